@@ -1,0 +1,261 @@
+"""Cameras as compositions of transport steps (paper §II-F, eq. 14, 15, 18).
+
+A camera is built into a *plan*: the list of 1-D transports (per slice, per
+lenslet, per axis) with the aperture weights and masks, all in the camera
+frame (README, "Conventions").  The plan is pure geometry; ``reference.py``
+evaluates it in float64 numpy and ``opencl_model.py`` on an OpenCL device.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .lightfield import AngularGrid, Grid1D, basis_volume, disk_coverage
+from .optics import RayMap, compose, propagation, thin_lens
+from .rotation import Grid3
+from .transport import Transport1D
+
+
+@dataclass(frozen=True)
+class ModelSettings:
+    angular_basis: str = "pillbox"
+    angular_samples: tuple[int, int] = (8, 8)
+    array_pitch: float | None = None  # microlens-array plane grid; None: the detector pitch
+
+
+@dataclass(frozen=True)
+class MicrolensArray:
+    distance_from_lens: float
+    distance_to_detector: float
+    radius: float
+    focal_lengths: tuple[float, ...]
+    pattern: str = "hex"
+    pitch: float | None = None
+
+    @property
+    def lattice_pitch(self) -> float:
+        return self.pitch if self.pitch is not None else 2.0 * self.radius
+
+    def lenslets(self, half_extent_s: float, half_extent_t: float):
+        """(centre_s, centre_t, focal_length) of lenslets centred within the half extents."""
+        p = self.lattice_pitch
+        n = len(self.focal_lengths)
+        out = []
+        if self.pattern == "hex":
+            bmax = int(np.ceil(half_extent_t / (p * np.sqrt(3) / 2))) + 1
+            for b in range(-bmax, bmax + 1):
+                ct = p * b * np.sqrt(3) / 2
+                amax = int(np.ceil(half_extent_s / p + abs(b) / 2)) + 1
+                for a in range(-amax, amax + 1):
+                    cs = p * (a + b / 2)
+                    if abs(cs) <= half_extent_s and abs(ct) <= half_extent_t:
+                        out.append((cs, ct, self.focal_lengths[(a - b) % n]))
+        else:
+            bmax = int(np.ceil(half_extent_t / p)) + 1
+            amax = int(np.ceil(half_extent_s / p)) + 1
+            for b in range(-bmax, bmax + 1):
+                for a in range(-amax, amax + 1):
+                    cs, ct = p * a, p * b
+                    if abs(cs) <= half_extent_s and abs(ct) <= half_extent_t:
+                        out.append((cs, ct, self.focal_lengths[(a + b) % n]))
+        return out
+
+
+@dataclass(frozen=True)
+class Camera:
+    name: str
+    kind: str                       # "single_lens" or "plenoptic"
+    position: tuple[float, float, float]
+    look_at: tuple[float, float, float]
+    up: tuple[float, float, float]
+    focal_length: float
+    lens_radius: float
+    pixels: tuple[int, int]         # (cols, rows) = (n_s, n_t)
+    pitch: float
+    detector_distance: float | None = None   # single lens
+    microlens_array: MicrolensArray | None = None
+    model: ModelSettings = field(default_factory=ModelSettings)
+
+    @property
+    def image_shape(self) -> tuple[int, int]:
+        return (self.pixels[1], self.pixels[0])
+
+    @property
+    def lens_to_detector(self) -> float:
+        if self.kind == "plenoptic":
+            m = self.microlens_array
+            return m.distance_from_lens + m.distance_to_detector
+        return self.detector_distance
+
+    @property
+    def detector_grids(self) -> tuple[Grid1D, Grid1D]:
+        return Grid1D(self.pixels[0], self.pitch), Grid1D(self.pixels[1], self.pitch)
+
+    @property
+    def angular_grid(self) -> AngularGrid:
+        return AngularGrid(self.lens_radius, tuple(self.model.angular_samples), self.model.angular_basis)
+
+
+# --------------------------------------------------------------------------
+# Plans
+
+@dataclass
+class SlicePlan:
+    """Transport of one camera-frame volume slice (index ``k`` along the camera axis)."""
+    index: int
+    s: Transport1D
+    t: Transport1D
+
+
+@dataclass
+class LensletPlan:
+    center: tuple[float, float]
+    focal_length: float
+    src_s: slice                    # patch of the array-plane grid
+    src_t: slice
+    dst_s: slice                    # patch of the detector grid
+    dst_t: slice
+    mask: np.ndarray                # (n_src_s, n_src_t) open fraction of each array pixel
+    s: Transport1D
+    t: Transport1D
+
+
+@dataclass
+class CameraPlan:
+    camera: Camera
+    volume_grid: Grid3              # camera-frame volume grid (lens-axis coordinates)
+    slice_thickness: float
+    weights: np.ndarray             # (n_ks, n_kt) aperture weights
+    slices: list[SlicePlan]         # to the detector (single lens) or to the array plane
+    array_grids: tuple[Grid1D, Grid1D] | None = None
+    array_norm: float = 1.0         # 1 / V^a
+    lenslets: list[LensletPlan] = field(default_factory=list)
+
+
+class GeometryError(ValueError):
+    """A camera/volume arrangement the model cannot represent (named in the message)."""
+
+
+def _axis_maps(camera: Camera, distance: float, to: float) -> tuple[RayMap, RayMap]:
+    """Ray maps from a plane ``distance`` in front of the main lens to the plane ``to``
+    behind it, and to the angular (main-lens) plane."""
+    to_angular = propagation(distance)
+    to_target = compose(to_angular, thin_lens(camera.focal_length), propagation(to))
+    return to_target, to_angular
+
+
+def build_plan(camera: Camera, grid: Grid3, lens_position: np.ndarray) -> CameraPlan:
+    """``grid``: camera-frame volume grid centred on the volume; ``lens_position``: the
+    lens centre in that frame."""
+    gs, gt, gz = grid
+    vol_s = gs.shifted(-lens_position[0])
+    vol_t = gt.shifted(-lens_position[1])
+    distances = lens_position[2] - gz.centers
+    if np.min(distances) - gz.pitch / 2 <= 0:
+        raise GeometryError(f"camera {camera.name!r}: the volume reaches behind the main lens "
+                            f"(nearest slice {np.min(distances):.3g} mm in front); move the camera back")
+    ang = camera.angular_grid
+    ws, wt = ang.cell_widths
+    basis = camera.model.angular_basis
+    det_s, det_t = camera.detector_grids
+
+    if camera.kind == "single_lens":
+        target_s, target_t = det_s, det_t
+        to_plane = camera.detector_distance
+    else:
+        mla = camera.microlens_array
+        to_plane = mla.distance_from_lens
+        target_s, target_t = _array_grids(camera)
+
+    slices = []
+    for k, d in enumerate(distances):
+        to_target, to_angular = _axis_maps(camera, float(d), to_plane)
+        s = Transport1D.between(vol_s, target_s, to_target, to_angular, ang.s_grid.centers, ws, basis)
+        t = Transport1D.between(vol_t, target_t, to_target, to_angular, ang.t_grid.centers, wt, basis)
+        slices.append(SlicePlan(k, s, t))
+    plan = CameraPlan(camera, (vol_s, vol_t, gz), gz.pitch, ang.weights, slices)
+    if camera.kind == "plenoptic":
+        plan.array_grids = (target_s, target_t)
+        b_a = -camera.microlens_array.distance_from_lens
+        plan.array_norm = 1.0 / (basis_volume(target_s.pitch, ws, b_a) * basis_volume(target_t.pitch, wt, b_a))
+        plan.lenslets = _lenslet_plans(camera, target_s, target_t, det_s, det_t)
+    return plan
+
+
+def _lenslet_transports(camera: Camera, cs: float, ct: float, f: float,
+                        src_s: Grid1D, src_t: Grid1D, dst_s: Grid1D, dst_t: Grid1D):
+    mla = camera.microlens_array
+    ang = camera.angular_grid
+    ws, wt = ang.cell_widths
+    to_target = propagation(mla.distance_to_detector)
+    out = []
+    for c, src, dst, cells, width in ((cs, src_s, dst_s, ang.s_grid, ws), (ct, src_t, dst_t, ang.t_grid, wt)):
+        to_angular = compose(propagation(mla.distance_from_lens), thin_lens(f, c)).inverse()
+        out.append(Transport1D.between(src, dst, to_target, to_angular, cells.centers, width,
+                                       camera.model.angular_basis))
+    return out
+
+
+def _lenslet_footprint(camera, cs, ct, f):
+    """Detector interval per axis reached through one lenslet, over the whole aperture."""
+    r = camera.microlens_array.radius
+    pt = Grid1D(1, 2 * r)
+    ts, tt = _lenslet_transports(camera, cs, ct, f, pt.shifted(cs), pt.shifted(ct), pt, pt)
+    return ts.target_range(), tt.target_range()
+
+
+def _array_grids(camera: Camera) -> tuple[Grid1D, Grid1D]:
+    """Array-plane grid over every lenslet whose light can reach the sensor (not only the
+    sensor's own area)."""
+    pitch = camera.model.array_pitch or camera.pitch
+    r = camera.microlens_array.radius
+    lenslets = _reaching_lenslets(camera)
+    if not lenslets:
+        raise GeometryError(f"camera {camera.name!r}: no microlens sends light onto the detector")
+    cs = np.array([l[0] for l in lenslets])
+    ct = np.array([l[1] for l in lenslets])
+    return (Grid1D.covering(cs.min() - r, cs.max() + r, pitch, anchor=-pitch / 2),
+            Grid1D.covering(ct.min() - r, ct.max() + r, pitch, anchor=-pitch / 2))
+
+
+def _reaching_lenslets(camera: Camera):
+    det_s, det_t = camera.detector_grids
+    mla = camera.microlens_array
+    # lenslets map roughly 1:1 onto the detector; search a generous margin around it
+    margin = 4 * mla.lattice_pitch + mla.radius
+    out = []
+    for cs, ct, f in mla.lenslets(det_s.hi + margin, det_t.hi + margin):
+        (s0, s1), (t0, t1) = _lenslet_footprint(camera, cs, ct, f)
+        if s1 > det_s.lo and s0 < det_s.hi and t1 > det_t.lo and t0 < det_t.hi:
+            out.append((cs, ct, f))
+    return out
+
+
+def _index_range(grid: Grid1D, lo: float, hi: float) -> slice:
+    a = int(np.floor((lo - grid.lo) / grid.pitch))
+    b = int(np.ceil((hi - grid.lo) / grid.pitch))
+    return slice(max(a, 0), min(b, grid.n))
+
+
+def _sub_grid(grid: Grid1D, sl: slice) -> Grid1D:
+    n = sl.stop - sl.start
+    return Grid1D(n, grid.pitch, grid.first + (sl.start + (n - 1) / 2) * grid.pitch)
+
+
+def _lenslet_plans(camera, arr_s, arr_t, det_s, det_t) -> list[LensletPlan]:
+    r = camera.microlens_array.radius
+    plans = []
+    for cs, ct, f in _reaching_lenslets(camera):
+        src_s = _index_range(arr_s, cs - r, cs + r)
+        src_t = _index_range(arr_t, ct - r, ct + r)
+        gs, gt = _sub_grid(arr_s, src_s), _sub_grid(arr_t, src_t)
+        (s0, s1), (t0, t1) = _lenslet_footprint(camera, cs, ct, f)
+        dst_s, dst_t = _index_range(det_s, s0, s1), _index_range(det_t, t0, t1)
+        if dst_s.stop <= dst_s.start or dst_t.stop <= dst_t.start:
+            continue
+        ds_grid, dt_grid = _sub_grid(det_s, dst_s), _sub_grid(det_t, dst_t)
+        ts, tt = _lenslet_transports(camera, cs, ct, f, gs, gt, ds_grid, dt_grid)
+        mask = disk_coverage(gs, gt, cs, ct, r)
+        plans.append(LensletPlan((cs, ct), f, src_s, src_t, dst_s, dst_t, mask, ts, tt))
+    return plans

@@ -1,0 +1,113 @@
+"""Light transport between two planes for one axis and every angular cell
+(paper §II-C; MODEL.md §3), and the same 1-D footprint for volume shears.
+
+For a ray leaving plane q at ``s`` that lands on the angular plane at ``w``
+and on plane p at ``s_p = α s + γ w + δ``, the transport entry between pixel
+j of q and pixel i of p in angular cell k is
+
+    B_ij = scale · h · (1/|α|) ∫_{x ∈ α·pixel_j + c_k − s_i} T(x) dx,
+
+with ``c_k = γ w_k + δ`` and ``T`` the unit-height trapezoid that is the box
+of the target pixel (width P) convolved with the box swept by the cell
+(width W = |γ|Δ0 for the pillbox basis, 0 for Dirac).  ``h`` is the height of
+``g_k`` (``min(Δ0, P/|γ|)`` pillbox, ``Δ0`` Dirac) and ``scale = 1/|b_q|``.
+The integral is a difference of the trapezoid's piecewise-quadratic
+antiderivative, so each entry costs O(1); it stays exact as γ → 0 (in focus)
+and for α < 0 (inverted images).  The OpenCL kernels evaluate the same
+formula (``kernels/footprint.cl``).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .lightfield import Grid1D
+from .optics import RayMap
+
+# Below this |α|·Δq (relative to P) the pixel is a point and the mean of T over it is T(mid).
+ALPHA_EPS = 1e-9
+
+
+def trapezoid_integral(x0, x1, plateau, ramp):
+    """∫_{x0}^{x1} T(x) dx for the unit trapezoid with half plateau ``plateau`` and ramp ``ramp``."""
+    b = plateau + ramp
+
+    def F(x):  # antiderivative from -inf
+        x = np.clip(x, -b, b)
+        left = np.where(ramp > 0, (x + b) ** 2 / (2 * np.where(ramp > 0, ramp, 1.0)), 0.0)
+        mid = 0.5 * ramp + (x + plateau)
+        right = 2 * plateau + ramp - np.where(ramp > 0, (b - x) ** 2 / (2 * np.where(ramp > 0, ramp, 1.0)), 0.0)
+        return np.where(x < -plateau, left, np.where(x <= plateau, mid, right))
+
+    return F(x1) - F(x0)
+
+
+def trapezoid_value(x, plateau, ramp):
+    ax = np.abs(x)
+    return np.where(ax <= plateau, 1.0,
+                    np.where(ax < plateau + ramp, (plateau + ramp - ax) / np.where(ramp > 0, ramp, 1.0), 0.0))
+
+
+def footprint(alpha, offset, src: Grid1D, dst: Grid1D, width, height, scale):
+    """Dense entries ``[..., i, j]`` (target i, source j) for each leading offset."""
+    offset = np.asarray(offset, dtype=float)[..., None, None]
+    sj = src.centers[None, :]
+    si = dst.centers[:, None]
+    P = dst.pitch
+    plateau = 0.5 * abs(P - width)
+    ramp = min(P, width)
+    if abs(alpha) * src.pitch > ALPHA_EPS * P:
+        xa = alpha * (sj - 0.5 * src.pitch) + offset - si
+        xb = alpha * (sj + 0.5 * src.pitch) + offset - si
+        integral = trapezoid_integral(np.minimum(xa, xb), np.maximum(xa, xb), plateau, ramp) / abs(alpha)
+    else:
+        integral = src.pitch * trapezoid_value(alpha * sj + offset - si, plateau, ramp)
+    return scale * height * integral
+
+
+@dataclass(frozen=True)
+class Transport1D:
+    """One axis of the transport from plane q (``src``) to plane p (``dst``) for every
+    angular cell: ``offsets[k] = γ w_k + δ``."""
+
+    src: Grid1D
+    dst: Grid1D
+    alpha: float
+    offsets: np.ndarray
+    width: float
+    height: float
+    scale: float
+
+    @staticmethod
+    def between(src: Grid1D, dst: Grid1D, to_target: RayMap, to_angular: RayMap,
+                cell_centers: np.ndarray, cell_width: float, basis: str) -> "Transport1D":
+        """From the ray maps q→p (``to_target``) and q→angular plane (``to_angular``)."""
+        a_q, b_q, c_q = to_angular.A, to_angular.B, to_angular.C
+        if abs(b_q) < 1e-12:
+            raise ValueError("source plane is conjugate to the angular plane")
+        E, F, G = to_target.A, to_target.B, to_target.C
+        alpha = E - F * a_q / b_q
+        gamma = F / b_q
+        delta = G - F * c_q / b_q
+        if basis == "pillbox":
+            width = abs(gamma) * cell_width
+            height = cell_width if width <= dst.pitch else dst.pitch / abs(gamma)
+        else:
+            width, height = 0.0, cell_width
+        offsets = gamma * np.asarray(cell_centers, dtype=float) + delta
+        return Transport1D(src, dst, float(alpha), offsets, float(width), float(height), 1.0 / abs(b_q))
+
+    def matrices(self) -> np.ndarray:
+        """(n_cells, dst.n, src.n) float64."""
+        return footprint(self.alpha, self.offsets, self.src, self.dst, self.width, self.height, self.scale)
+
+    def reach(self) -> float:
+        """Half-width in target coordinates beyond which an entry is zero."""
+        return 0.5 * (self.dst.pitch + self.width) + 0.5 * abs(self.alpha) * self.src.pitch
+
+    def target_range(self) -> tuple[float, float]:
+        """Interval of the target plane this transport can reach (over all cells)."""
+        lo = self.alpha * np.array([self.src.lo, self.src.hi])
+        return (float(lo.min() + self.offsets.min() - 0.5 * self.width),
+                float(lo.max() + self.offsets.max() + 0.5 * self.width))
