@@ -1,0 +1,114 @@
+"""``flame-tomography`` command line: a thin layer over the backend API."""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from .io import FileFormatError
+from .scene import Scene, SceneError
+
+
+def _noise(text: str):
+    from .simulate import Noise
+    try:
+        parts = [float(p) for p in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--noise {text!r}: expected PHOTONS[,READ[,SEED]]") from None
+    if not 1 <= len(parts) <= 3 or parts[0] <= 0 or (len(parts) > 1 and parts[1] < 0):
+        raise argparse.ArgumentTypeError(f"--noise {text!r}: expected PHOTONS>0[,READ>=0[,SEED]]")
+    return Noise(parts[0], parts[1] if len(parts) > 1 else 0.0, int(parts[2]) if len(parts) > 2 else 0)
+
+
+def cmd_simulate(args) -> int:
+    from .progress import Progress
+    from .simulate import simulate, write_outputs
+    scene = Scene.load(args.scene)
+    progress = Progress(len(scene.cameras), "simulate", enabled=not args.quiet)
+    try:
+        images, timings = simulate(scene, args.volume, args.noise, backend=args.backend,
+                                   device=args.device, progress=progress)
+    finally:
+        progress.close()
+    out = Path(args.out)
+    manifest = write_outputs(scene, images, timings, out,
+                             {"noise": vars(args.noise) if args.noise else None, "scene": str(args.scene)})
+    for name in images:
+        print(f"{name}: {out / (name + '.exr')}  (preview {out / (name + '.png')})")
+    print(f"manifest: {manifest}")
+    return 0
+
+
+def cmd_study(args) -> int:
+    from .study import angular_study
+    result = angular_study(Scene.load(args.scene), args.camera, out_dir=Path(args.out),
+                           sizes=args.sizes, reference_size=args.reference, device=args.device)
+    print(result["table"])
+    print(f"results: {Path(args.out) / 'angular_study.json'}, plot: {Path(args.out) / 'angular_study.png'}")
+    return 0
+
+
+def cmd_bench(args) -> int:
+    from .bench import run_bench
+    report = run_bench(args.problem, device=args.device, csr=not args.no_csr,
+                       numpy_reference=args.numpy_reference)
+    print(report["table"])
+    if args.json:
+        Path(args.json).write_text(json.dumps(report, indent=2))
+        print(f"json: {args.json}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="flame-tomography", description=__doc__)
+    sub = p.add_subparsers(dest="command", required=True)
+    dev = dict(default=None, help="OpenCL device: 'cpu', 'gpu', or an index/name fragment "
+                                  "(default: $FLAME_TOMO_DEVICE, else a GPU if present, else the CPU)")
+
+    s = sub.add_parser("simulate", help="images a scene's cameras would record of a volume")
+    s.add_argument("scene")
+    s.add_argument("--volume", type=Path, help="FILE.npy or FILE.vdb (default: the scene's [phantom])")
+    s.add_argument("--out", default="out/simulate", help="output folder (default: out/simulate)")
+    s.add_argument("--noise", type=_noise, help="PHOTONS[,READ[,SEED]]: Poisson noise at PHOTONS per unit "
+                                                "image value plus Gaussian read noise READ (photons rms)")
+    s.add_argument("--backend", choices=("opencl", "numpy"), default="opencl")
+    s.add_argument("--device", **dev)
+    s.add_argument("--quiet", action="store_true")
+    s.set_defaults(func=cmd_simulate)
+
+    st = sub.add_parser("study", help="experiments from the paper")
+    stsub = st.add_subparsers(dest="study", required=True)
+    a = stsub.add_parser("angular", help="paper §VI-A: time and NSD against angular discretization")
+    a.add_argument("scene")
+    a.add_argument("--camera", default=None, help="camera name (default: the first plenoptic camera)")
+    a.add_argument("--sizes", type=int, nargs="+", default=[2, 4, 8, 16, 32])
+    a.add_argument("--reference", type=int, default=64, help="Dirac reference discretization (default 64)")
+    a.add_argument("--out", default="out/study_angular")
+    a.add_argument("--device", **dev)
+    a.set_defaults(func=cmd_study)
+
+    b = sub.add_parser("bench", help="time forward/adjoint against the CSR matrix (not a test)")
+    b.add_argument("--problem", choices=("small", "medium", "paper"), default="small")
+    b.add_argument("--device", **dev)
+    b.add_argument("--json", help="also write the report here")
+    b.add_argument("--no-csr", action="store_true", help="skip the CSR baseline")
+    b.add_argument("--numpy-reference", action="store_true", help="also time the float64 numpy reference")
+    b.set_defaults(func=cmd_bench)
+    return p
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except (SceneError, FileFormatError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,94 @@
+"""Simulated camera images of a volume (``flame-tomography simulate``)."""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .io import FileFormatError, read_volume, write_image, write_json
+from .progress import Progress
+from .scene import Scene, SceneError
+from .volume import VolumeGrid, phantom
+
+
+@dataclass(frozen=True)
+class Noise:
+    """Poisson photon noise at ``photons_per_unit`` photons per unit of image value, plus
+    Gaussian read noise of ``read_noise`` photons (rms); ``seed`` makes it repeatable."""
+
+    photons_per_unit: float
+    read_noise: float = 0.0
+    seed: int = 0
+
+    def apply(self, image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        counts = rng.poisson(np.clip(image, 0, None) * self.photons_per_unit).astype(np.float64)
+        counts += rng.normal(0.0, self.read_noise, image.shape) if self.read_noise > 0 else 0.0
+        return (counts / self.photons_per_unit).astype(np.float32)
+
+
+def source_volume(scene: Scene, volume_file=None) -> tuple[np.ndarray, VolumeGrid]:
+    """The volume to image and its grid: a file (shape = [volume].shape or an integer
+    multiple of it, a finer grid over the same box) or the scene's phantom."""
+    if volume_file is None and scene.phantom.file:
+        volume_file = scene.resolve(scene.phantom.file)
+    if volume_file is not None:
+        x = read_volume(volume_file)
+        base = np.asarray(scene.volume.shape)
+        ratio = np.asarray(x.shape) / base
+        factor = int(round(ratio[0]))
+        if factor < 1 or not np.allclose(ratio, factor):
+            raise FileFormatError(f"{volume_file}: shape {x.shape} is neither [volume].shape "
+                                  f"{tuple(base)} nor an integer multiple of it")
+        if x.max() <= 0:
+            raise FileFormatError(f"{volume_file}: the volume is empty (no positive voxel)")
+        if x.min() < 0:
+            raise FileFormatError(f"{volume_file}: negative emission ({x.min():g}); emission must be >= 0")
+        return x, scene.volume.refined(factor)
+    factor = scene.phantom.supersample
+    grid = scene.volume.refined(factor)
+    return phantom(scene.phantom.kind, grid, supersample=2), grid
+
+
+def simulate(scene: Scene, volume_file=None, noise: Noise | None = None, backend: str = "opencl",
+             device=None, cameras=None, progress: Progress | None = None):
+    """Images of the source volume for each camera. Returns (images, timings)."""
+    from .system import SystemModel
+    x, grid = source_volume(scene, volume_file)
+    names = list(cameras or scene.camera_names)
+    progress = progress or Progress(len(names), "simulate", enabled=False)
+    rng = np.random.default_rng(noise.seed) if noise else None
+    images, timings = {}, {}
+    for name in names:
+        t0 = time.perf_counter()
+        try:
+            A = SystemModel(scene.camera(name), grid, backend=backend, device=device)
+        except ValueError as e:
+            raise SceneError(f"camera[{name}]: {e}") from None
+        t1 = time.perf_counter()
+        y = A.forward(x.astype(A.dtype))
+        t2 = time.perf_counter()
+        if noise:
+            y = noise.apply(y, rng)
+        images[name] = np.asarray(y, dtype=np.float32)
+        timings[name] = {"setup_s": t1 - t0, "forward_s": t2 - t1}
+        progress.step(name)
+    return images, timings
+
+
+def write_outputs(scene: Scene, images: dict, timings: dict, out_dir, extra: dict | None = None) -> Path:
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    cams = []
+    for name, img in images.items():
+        c = scene.camera(name)
+        write_image(out / f"{name}.exr", img)
+        write_image(out / f"{name}.png", img)
+        cams.append({"name": name, "kind": c.kind, "image": f"{name}.exr", "preview": f"{name}.png",
+                     "shape": list(img.shape), "sum": float(img.sum()), "max": float(img.max()),
+                     "angular_basis": c.model.angular_basis,
+                     "angular_samples": list(c.model.angular_samples), "timings": timings.get(name, {})})
+    manifest = {"cameras": cams, "volume": scene.to_dict()["volume"]} | (extra or {})
+    write_json(out / "manifest.json", manifest)
+    return out / "manifest.json"

@@ -1,0 +1,560 @@
+"""Independent Monte Carlo reference renderer for the camera models.
+
+This module shares no code with the project (it imports nothing from
+``flame_tomography``): it re-derives the geometry from the conventions in the
+README and traces continuous rays, so that agreement with the discretized
+light-transport model means something.
+
+What it computes, for each detector pixel ``i``::
+
+    y_i = ∫_pixel ∫ L(s, t, u, v) du dv ds dt
+
+with ``(u, v)`` the slopes of the ray *arriving at the detector* and ``L`` the
+radiance carried by that ray, i.e. the exact line integral of the voxel volume
+(piecewise constant, one box per voxel) along the scene part of the ray
+(camera-frame ``z_c <= 0``, in front of the main lens), with Euclidean path
+length.  Optics are paraxial ideal thin lenses::
+
+    propagate by d:   s += d * u
+    thin lens f, s0:  u -= (s - s0) / f
+
+Estimators
+----------
+``render`` (backward tracing, the reference):
+
+* single lens: sample a detector point ``s_d`` in the pixel and a point ``s_L``
+  uniformly on the main-lens disk.  Behind the lens the ray has slope
+  ``u' = (s_d - s_L) / D``; in front ``u = u' + s_L / f``.  At fixed ``s_d``,
+  ``du' dv' = ds_L dt_L / D²``, so ``y = A_pix · πR²/D² · E[L]``.
+* plenoptic: for every lenslet whose light can reach the pixel (its image on
+  the detector is a disk of centre ``c (1 + D_μd/D_μm)`` and radius
+  ``r |1 + D_μd/D_μm − D_μd/f_μ| + R D_μd/D_μm``), sample ``s_d`` in the pixel
+  and ``s_m`` uniformly on the lenslet disk; ``u'' = (s_d − s_m)/D_μd``, undo
+  the lenslet (``u' = u'' + (s_m − c)/f_μ``), propagate back to the main lens
+  (``s_L = s_m − D_μm u'``), reject if ``|s_L| > R``, undo the main lens.  Each
+  (pixel, lenslet) pair contributes ``A_pix · πr²/D_μd² · E[L · 1_hit]``.
+
+Samples are stratified: per batch, a jittered ``m × m`` grid over the pixel
+and an independent jittered ``m × m`` grid over the disk (concentric
+square-to-disk map, area preserving), randomly paired.  Each pixel gets
+``B`` independent batches (``B = 8`` unless ``samples_per_pixel`` is tiny); the
+returned value is the mean of the batch estimates and the standard error is
+their standard deviation over ``sqrt(B)``, which is an honest (unbiased
+variance) estimate whatever the stratification gains.  The number of samples
+actually used is ``B · m²`` with ``m = round(sqrt(samples_per_pixel / B))``
+(per pixel for the single lens, per (pixel, lenslet) pair for plenoptic).
+
+``render_forward`` (forward tracing, an independent cross-check of the
+geometry): samples scene-side rays at the main lens (``s_L`` on the disk,
+slope ``u`` uniform in a box that covers every ray reaching the detector),
+pushes them through the optics toward the detector and bins them.  Phase-space
+volume is conserved by propagation and thin lenses (unit Jacobian), so
+``y_i = πR² · |u-box| · E[L · 1(ray lands in pixel i)]``.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+__all__ = [
+    "camera_frame",
+    "volume_geometry",
+    "line_integrals",
+    "camera_ray_radiance",
+    "lenslet_centres",
+    "render",
+    "render_forward",
+    "nsd",
+    "noise_floor",
+]
+
+# Elements (rays × plane crossings) processed at once by the line integrator.
+_ELEMS_PER_CHUNK = 200_000
+# Rays generated at once by the renderers.
+_RAYS_PER_CHUNK = 250_000
+
+
+# --------------------------------------------------------------------------
+# geometry
+# --------------------------------------------------------------------------
+
+def _unit(v) -> np.ndarray:
+    v = np.asarray(v, dtype=np.float64)
+    n = np.linalg.norm(v)
+    if not n > 0:
+        raise ValueError(f"zero-length vector {v}")
+    return v / n
+
+
+def camera_frame(cam: dict) -> tuple[np.ndarray, np.ndarray]:
+    """(position, R) with R's columns the camera axes (right, up, -forward) in world."""
+    pos = np.asarray(cam["position"], dtype=np.float64)
+    fwd = _unit(np.asarray(cam["look_at"], dtype=np.float64) - pos)
+    right = _unit(np.cross(fwd, np.asarray(cam["up"], dtype=np.float64)))
+    up = np.cross(right, fwd)
+    return pos, np.column_stack([right, up, -fwd])
+
+
+def volume_geometry(scene: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(shape, voxel_size, lower corner of the voxel box)."""
+    vol = scene["volume"]
+    shape = np.asarray(vol["shape"], dtype=np.int64)
+    vs = np.asarray(vol["voxel_size"], dtype=np.float64)
+    centre = np.asarray(vol.get("center", [0.0, 0.0, 0.0]), dtype=np.float64)
+    return shape, vs, centre - shape * vs / 2.0
+
+
+def _find_camera(scene: dict, name: str) -> dict:
+    for cam in scene["camera"]:
+        if cam["name"] == name:
+            return cam
+    raise KeyError(f"no camera named {name!r}")
+
+
+# --------------------------------------------------------------------------
+# exact line integrals through the voxel boxes (Siddon)
+# --------------------------------------------------------------------------
+
+def line_integrals(origins, directions, volume, voxel_size, lower, lam_max=np.inf,
+                   lam_min=-np.inf) -> np.ndarray:
+    """∫ x(o + λ d) |d| dλ over λ in [lam_min, lam_max] for each ray.
+
+    ``origins``, ``directions``: (N, 3) world coordinates (directions need not
+    be unit vectors; the |d| factor makes the result a Euclidean path
+    integral).  ``volume`` (nx, ny, nz), boxes of ``voxel_size`` starting at
+    ``lower``.  Every crossing with a voxel plane is found, the crossings are
+    sorted, and each segment contributes its length times the value of the
+    voxel containing its midpoint.
+    """
+    o = np.asarray(origins, dtype=np.float64).reshape(-1, 3)
+    d = np.asarray(directions, dtype=np.float64).reshape(-1, 3)
+    x = np.ascontiguousarray(volume, dtype=np.float64)
+    shape = np.asarray(x.shape, dtype=np.int64)
+    vs = np.asarray(voxel_size, dtype=np.float64)
+    lo = np.asarray(lower, dtype=np.float64)
+    n_rays = o.shape[0]
+    out = np.zeros(n_rays)
+    lam_max = np.broadcast_to(np.asarray(lam_max, dtype=np.float64), (n_rays,))
+    lam_min = np.broadcast_to(np.asarray(lam_min, dtype=np.float64), (n_rays,))
+    flat = x.ravel()
+    strides = np.array([shape[1] * shape[2], shape[2], 1], dtype=np.int64)
+    planes = [lo[a] + np.arange(shape[a] + 1) * vs[a] for a in range(3)]
+    n_cross = int(shape.sum() + 3)
+    chunk = max(1, _ELEMS_PER_CHUNK // n_cross)
+    for start in range(0, n_rays, chunk):
+        sl = slice(start, min(n_rays, start + chunk))
+        oc, dc = o[sl], d[sl]
+        tmin = lam_min[sl].copy()
+        tmax = lam_max[sl].copy()
+        lams = []
+        with np.errstate(divide="ignore", invalid="ignore"):
+            for a in range(3):
+                da, pa = dc[:, a], oc[:, a]
+                par = da != 0.0
+                inv = np.where(par, 1.0 / np.where(par, da, 1.0), 0.0)
+                t0 = (planes[a][0] - pa) * inv
+                t1 = (planes[a][-1] - pa) * inv
+                inside = (pa >= planes[a][0]) & (pa <= planes[a][-1])
+                lo_a = np.where(par, np.minimum(t0, t1), np.where(inside, -np.inf, np.inf))
+                hi_a = np.where(par, np.maximum(t0, t1), np.where(inside, np.inf, -np.inf))
+                tmin = np.maximum(tmin, lo_a)
+                tmax = np.minimum(tmax, hi_a)
+                lam = (planes[a][None, :] - pa[:, None]) * inv[:, None]
+                # rays parallel to these planes never cross them
+                lam[~par] = -np.inf
+                lams.append(lam)
+        hit = tmax > tmin
+        if not np.any(hit):
+            continue
+        idx = np.nonzero(hit)[0]
+        tmin, tmax = tmin[idx], tmax[idx]
+        L = np.concatenate([tmin[:, None]] + [lam[idx] for lam in lams] + [tmax[:, None]], axis=1)
+        np.maximum(L, tmin[:, None], out=L)
+        np.minimum(L, tmax[:, None], out=L)
+        L.sort(axis=1)
+        seg = L[:, 1:] - L[:, :-1]
+        mid = L[:, 1:]
+        mid += L[:, :-1]
+        mid *= 0.5
+        lin = np.zeros(mid.shape, dtype=np.int64)
+        buf = np.empty(mid.shape)
+        for a in range(3):
+            np.multiply(mid, (dc[idx, a] / vs[a])[:, None], out=buf)
+            buf += ((oc[idx, a] - lo[a]) / vs[a])[:, None]
+            np.floor(buf, out=buf)
+            np.clip(buf, 0, shape[a] - 1, out=buf)
+            lin += buf.astype(np.int64) * strides[a]
+        vals = flat[lin]
+        out[start + idx] = np.einsum("ij,ij->i", seg, vals) * np.linalg.norm(dc[idx], axis=1)
+    return out
+
+
+def camera_ray_radiance(scene: dict, cam: dict, volume, s, t, u, v) -> np.ndarray:
+    """Radiance of scene-side rays given at the main-lens plane in camera coordinates.
+
+    The ray passes through ``(s, t, 0)`` with direction ``(u, v, 1)`` in the
+    camera frame; only its part in front of the lens (``z_c <= 0``) emits.
+    """
+    pos, R = camera_frame(cam)
+    s = np.ravel(s)
+    t = np.ravel(t)
+    u = np.ravel(u)
+    v = np.ravel(v)
+    origins = pos[None, :] + s[:, None] * R[:, 0] + t[:, None] * R[:, 1]
+    dirs = u[:, None] * R[:, 0] + v[:, None] * R[:, 1] + R[:, 2][None, :]
+    shape, vs, lo = volume_geometry(scene)
+    if tuple(np.shape(volume)) != tuple(shape):
+        raise ValueError(f"volume shape {np.shape(volume)} != scene shape {tuple(shape)}")
+    return line_integrals(origins, dirs, volume, vs, lo, lam_max=0.0)
+
+
+# --------------------------------------------------------------------------
+# sampling helpers
+# --------------------------------------------------------------------------
+
+def _jittered(rng, prefix: tuple, m: int) -> np.ndarray:
+    """(*prefix, m*m, 2) jittered-grid points in [0, 1)²."""
+    i, j = np.meshgrid(np.arange(m), np.arange(m), indexing="ij")
+    base = np.stack([i.ravel(), j.ravel()], axis=-1).astype(np.float64)
+    return (base + rng.random(prefix + (m * m, 2))) / m
+
+
+def _shuffle_last_but_one(rng, a: np.ndarray) -> np.ndarray:
+    """Independently permute axis -2 of ``a`` for every leading index."""
+    perm = np.argsort(rng.random(a.shape[:-1]), axis=-1)
+    return np.take_along_axis(a, perm[..., None], axis=-2)
+
+
+def _concentric_disk(p: np.ndarray) -> np.ndarray:
+    """Shirley–Chiu area-preserving map of [0,1)² onto the unit disk."""
+    a = 2.0 * p[..., 0] - 1.0
+    b = 2.0 * p[..., 1] - 1.0
+    use_a = np.abs(a) > np.abs(b)
+    r = np.where(use_a, a, b)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        phi = np.where(use_a, (np.pi / 4) * (b / a), np.pi / 2 - (np.pi / 4) * (a / b))
+    phi = np.where((a == 0) & (b == 0), 0.0, phi)
+    return np.stack([r * np.cos(phi), r * np.sin(phi)], axis=-1)
+
+
+def _uniform_disk(rng, n: int) -> np.ndarray:
+    return _concentric_disk(rng.random((n, 2)))
+
+
+def _batch_layout(spp: int) -> tuple[int, int]:
+    spp = int(spp)
+    if spp < 2:
+        raise ValueError("samples_per_pixel must be >= 2 (two batches give the error estimate)")
+    n_batches = min(8, spp) if spp < 16 else 8
+    m = max(1, int(round(math.sqrt(spp / n_batches))))
+    return n_batches, m
+
+
+def _pixel_centres(cols: int, rows: int, pitch: float):
+    s = (np.arange(cols) - (cols - 1) / 2.0) * pitch
+    t = ((rows - 1) / 2.0 - np.arange(rows)) * pitch
+    S, T = np.meshgrid(s, t)  # (rows, cols)
+    return S.ravel(), T.ravel()
+
+
+# --------------------------------------------------------------------------
+# microlens layout
+# --------------------------------------------------------------------------
+
+def _mla_params(cam: dict):
+    mla = cam["microlens_array"]
+    r = float(mla["radius"])
+    pitch = float(mla.get("pitch", 2.0 * r))
+    fls = [float(f) for f in mla["focal_lengths"]]
+    pattern = mla.get("pattern", "hex")
+    if pattern not in ("hex", "rect"):
+        raise ValueError(f"unknown microlens pattern {pattern!r}")
+    if pitch < 2.0 * r * (1 - 1e-12):
+        raise ValueError("overlapping lenslet disks are not supported")
+    return r, pitch, fls, pattern, float(mla["distance_from_lens"]), float(mla["distance_to_detector"])
+
+
+def lenslet_centres(cam: dict, half_extent: float):
+    """Lenslet centres (M, 2) and focal lengths (M,) with |centre|_inf <= half_extent."""
+    r, p, fls, pattern, _, _ = _mla_params(cam)
+    nf = len(fls)
+    if pattern == "hex":
+        bmax = int(math.ceil(half_extent / (p * math.sqrt(3) / 2))) + 1
+        amax = int(math.ceil(half_extent / p)) + bmax + 1
+    else:
+        bmax = int(math.ceil(half_extent / p)) + 1
+        amax = bmax
+    a, b = np.meshgrid(np.arange(-amax, amax + 1), np.arange(-bmax, bmax + 1), indexing="ij")
+    a, b = a.ravel(), b.ravel()
+    if pattern == "hex":
+        c = np.stack([p * (a + b / 2.0), p * b * math.sqrt(3) / 2.0], axis=1)
+        fi = np.mod(a - b, nf)
+    else:
+        c = np.stack([p * a, p * b], axis=1).astype(np.float64)
+        fi = np.mod(a + b, nf)
+    keep = np.all(np.abs(c) <= half_extent, axis=1)
+    return c[keep], np.asarray(fls)[fi[keep]]
+
+
+def _nearest_lenslet(cam: dict, s: np.ndarray, t: np.ndarray):
+    """For points on the array plane: (centre_s, centre_t, focal, inside-disk mask)."""
+    r, p, fls, pattern, _, _ = _mla_params(cam)
+    nf = len(fls)
+    if pattern == "hex":
+        bf = t / (p * math.sqrt(3) / 2)
+        af = s / p - bf / 2.0
+    else:
+        af, bf = s / p, t / p
+    a0, b0 = np.floor(af), np.floor(bf)
+    best = np.full(s.shape, np.inf)
+    ba = np.zeros(s.shape)
+    bb = np.zeros(s.shape)
+    for da in (0.0, 1.0):
+        for db in (0.0, 1.0):
+            a, b = a0 + da, b0 + db
+            if pattern == "hex":
+                cs, ct = p * (a + b / 2.0), p * b * math.sqrt(3) / 2.0
+            else:
+                cs, ct = p * a, p * b
+            d2 = (s - cs) ** 2 + (t - ct) ** 2
+            better = d2 < best
+            best = np.where(better, d2, best)
+            ba = np.where(better, a, ba)
+            bb = np.where(better, b, bb)
+    if pattern == "hex":
+        cs, ct = p * (ba + bb / 2.0), p * bb * math.sqrt(3) / 2.0
+        fi = np.mod(ba - bb, nf).astype(np.int64)
+    else:
+        cs, ct = p * ba, p * bb
+        fi = np.mod(ba + bb, nf).astype(np.int64)
+    return cs, ct, np.asarray(fls)[fi], best <= r * r
+
+
+# --------------------------------------------------------------------------
+# backward renderer
+# --------------------------------------------------------------------------
+
+def render(scene: dict, camera_name: str, volume, samples_per_pixel: int, seed: int):
+    """Monte Carlo image (rows, cols) and its standard error, both float64."""
+    cam = _find_camera(scene, camera_name)
+    volume = np.asarray(volume, dtype=np.float64)
+    rng = np.random.default_rng(seed)
+    kind = cam.get("kind", "single_lens")
+    if kind == "single_lens":
+        acc, w, shape = _backward_single(scene, cam, volume, samples_per_pixel, rng)
+    elif kind == "plenoptic":
+        acc, w, shape = _backward_plenoptic(scene, cam, volume, samples_per_pixel, rng)
+    else:
+        raise ValueError(f"unknown camera kind {kind!r}")
+    n_b = acc.shape[1]
+    est = acc.mean(axis=1) * w
+    se = acc.std(axis=1, ddof=1) / math.sqrt(n_b) * w
+    return est.reshape(shape), se.reshape(shape)
+
+
+def _detector(cam: dict):
+    det = cam["detector"]
+    cols, rows = (int(n) for n in det["pixels"])
+    return cols, rows, float(det["pitch"])
+
+
+def _backward_single(scene, cam, volume, spp, rng):
+    f = float(cam["lens"]["focal_length"])
+    R = float(cam["lens"]["radius"])
+    D = float(cam["detector"]["distance"])
+    cols, rows, pitch = _detector(cam)
+    n_b, m = _batch_layout(spp)
+    n = m * m
+    S, T = _pixel_centres(cols, rows, pitch)
+    n_pix = S.size
+    acc = np.zeros((n_pix, n_b))
+    chunk = max(1, _RAYS_PER_CHUNK // (n_b * n))
+    for start in range(0, n_pix, chunk):
+        sl = slice(start, min(n_pix, start + chunk))
+        k = sl.stop - sl.start
+        pp = _jittered(rng, (k, n_b), m)
+        lp = _shuffle_last_but_one(rng, _jittered(rng, (k, n_b), m))
+        disk = _concentric_disk(lp) * R
+        sd = S[sl, None, None] + (pp[..., 0] - 0.5) * pitch
+        td = T[sl, None, None] + (pp[..., 1] - 0.5) * pitch
+        sL, tL = disk[..., 0], disk[..., 1]
+        # slope behind the lens (travelling +z_c from lens to detector), then undo the lens
+        u = (sd - sL) / D + sL / f
+        v = (td - tL) / D + tL / f
+        L = camera_ray_radiance(scene, cam, volume, sL, tL, u, v)
+        acc[sl] = L.reshape(k, n_b, n).mean(axis=-1)
+    w = pitch * pitch * math.pi * R * R / (D * D)
+    return acc, w, (rows, cols)
+
+
+def _plenoptic_optics(cam):
+    f = float(cam["lens"]["focal_length"])
+    R = float(cam["lens"]["radius"])
+    r, p, fls, pattern, Dmm, Dmd = _mla_params(cam)
+    return f, R, r, fls, Dmm, Dmd
+
+
+def _image_radius(cam, f_mu):
+    f, R, r, fls, Dmm, Dmd = _plenoptic_optics(cam)
+    return r * np.abs(1.0 + Dmd / Dmm - Dmd / np.asarray(f_mu)) + R * Dmd / Dmm
+
+
+def _plenoptic_pairs(cam):
+    """(pixel index, lenslet centre s, t, focal) for every pair that can carry light."""
+    f, R, r, fls, Dmm, Dmd = _plenoptic_optics(cam)
+    cols, rows, pitch = _detector(cam)
+    half = 0.5 * pitch
+    rho_max = float(np.max(_image_radius(cam, fls)))
+    det_half = max(cols, rows) * pitch / 2.0
+    centres, focal = lenslet_centres(cam, (det_half + rho_max) / (1.0 + Dmd / Dmm) + r)
+    mag = 1.0 + Dmd / Dmm
+    S, T = _pixel_centres(cols, rows, pitch)
+    s_first = -(cols - 1) / 2.0 * pitch
+    t_first = (rows - 1) / 2.0 * pitch
+    pix, cs, ct, fs = [], [], [], []
+    rho = _image_radius(cam, focal)
+    for (c_s, c_t), f_mu, rh in zip(centres, focal, rho):
+        gs, gt = c_s * mag, c_t * mag
+        c0 = max(0, int(math.floor((gs - rh - half - s_first) / pitch)))
+        c1 = min(cols - 1, int(math.ceil((gs + rh + half - s_first) / pitch)))
+        r0 = max(0, int(math.floor((t_first - (gt + rh + half)) / pitch)))
+        r1 = min(rows - 1, int(math.ceil((t_first - (gt - rh - half)) / pitch)))
+        if c0 > c1 or r0 > r1:
+            continue
+        rr, cc = np.meshgrid(np.arange(r0, r1 + 1), np.arange(c0, c1 + 1), indexing="ij")
+        idx = (rr * cols + cc).ravel()
+        dx = np.maximum(np.abs(S[idx] - gs) - half, 0.0)
+        dy = np.maximum(np.abs(T[idx] - gt) - half, 0.0)
+        idx = idx[dx * dx + dy * dy <= (rh * (1 + 1e-9) + 1e-12) ** 2]
+        pix.append(idx)
+        cs.append(np.full(idx.size, c_s))
+        ct.append(np.full(idx.size, c_t))
+        fs.append(np.full(idx.size, f_mu))
+    if not pix:
+        return (np.zeros(0, np.int64),) + (np.zeros(0),) * 3
+    return np.concatenate(pix), np.concatenate(cs), np.concatenate(ct), np.concatenate(fs)
+
+
+def _backward_plenoptic(scene, cam, volume, spp, rng):
+    f, R, r, fls, Dmm, Dmd = _plenoptic_optics(cam)
+    cols, rows, pitch = _detector(cam)
+    n_b, m = _batch_layout(spp)
+    n = m * m
+    S, T = _pixel_centres(cols, rows, pitch)
+    pix, pcs, pct, pf = _plenoptic_pairs(cam)
+    acc = np.zeros((S.size, n_b))
+    chunk = max(1, _RAYS_PER_CHUNK // (n_b * n))
+    for start in range(0, pix.size, chunk):
+        sl = slice(start, min(pix.size, start + chunk))
+        k = sl.stop - sl.start
+        pp = _jittered(rng, (k, n_b), m)
+        lp = _shuffle_last_but_one(rng, _jittered(rng, (k, n_b), m))
+        disk = _concentric_disk(lp) * r
+        c_s, c_t, f_mu = pcs[sl, None, None], pct[sl, None, None], pf[sl, None, None]
+        sd = S[pix[sl], None, None] + (pp[..., 0] - 0.5) * pitch
+        td = T[pix[sl], None, None] + (pp[..., 1] - 0.5) * pitch
+        sm = c_s + disk[..., 0]
+        tm = c_t + disk[..., 1]
+        # behind the lenslet, toward the detector
+        u2 = (sd - sm) / Dmd
+        v2 = (td - tm) / Dmd
+        # undo the lenslet
+        u1 = u2 + (sm - c_s) / f_mu
+        v1 = v2 + (tm - c_t) / f_mu
+        # back to the main lens plane
+        sL = sm - Dmm * u1
+        tL = tm - Dmm * v1
+        hit = sL * sL + tL * tL <= R * R
+        # undo the main lens
+        u0 = u1 + sL / f
+        v0 = v1 + tL / f
+        L = np.zeros(hit.shape)
+        if np.any(hit):
+            L[hit] = camera_ray_radiance(scene, cam, volume, sL[hit], tL[hit], u0[hit], v0[hit])
+        np.add.at(acc, pix[sl], L.reshape(k, n_b, n).mean(axis=-1))
+    w = pitch * pitch * math.pi * r * r / (Dmd * Dmd)
+    return acc, w, (rows, cols)
+
+
+# --------------------------------------------------------------------------
+# forward renderer (cross-check)
+# --------------------------------------------------------------------------
+
+def render_forward(scene: dict, camera_name: str, volume, n_rays: int, seed: int,
+                   n_batches: int = 8):
+    """Forward-traced image (rows, cols) and standard error, for cross-checks."""
+    cam = _find_camera(scene, camera_name)
+    volume = np.asarray(volume, dtype=np.float64)
+    rng = np.random.default_rng(seed)
+    kind = cam.get("kind", "single_lens")
+    f = float(cam["lens"]["focal_length"])
+    R = float(cam["lens"]["radius"])
+    cols, rows, pitch = _detector(cam)
+    Hs, Ht = cols * pitch / 2.0, rows * pitch / 2.0
+    if kind == "single_lens":
+        D = float(cam["detector"]["distance"])
+        spread = R * abs(1.0 - D / f)
+        us = (Hs + spread) / D
+        vs = (Ht + spread) / D
+    elif kind == "plenoptic":
+        _, _, r, fls, Dmm, Dmd = _plenoptic_optics(cam)
+        rho = float(np.max(_image_radius(cam, fls)))
+        spread = R * abs(1.0 - Dmm / f)
+        us = (Hs + rho + r + spread) / Dmm
+        vs = (Ht + rho + r + spread) / Dmm
+    else:
+        raise ValueError(f"unknown camera kind {kind!r}")
+    per_batch = max(1, int(n_rays) // n_batches)
+    acc = np.zeros((n_batches, rows * cols))
+    for b in range(n_batches):
+        done = 0
+        while done < per_batch:
+            k = min(_RAYS_PER_CHUNK, per_batch - done)
+            done += k
+            disk = _uniform_disk(rng, k) * R
+            sL, tL = disk[:, 0], disk[:, 1]
+            u = (2.0 * rng.random(k) - 1.0) * us
+            v = (2.0 * rng.random(k) - 1.0) * vs
+            u1 = u - sL / f
+            v1 = v - tL / f
+            if kind == "single_lens":
+                sd = sL + D * u1
+                td = tL + D * v1
+                ok = np.ones(k, dtype=bool)
+            else:
+                sm = sL + Dmm * u1
+                tm = tL + Dmm * v1
+                cs, ct, fm, ok = _nearest_lenslet(cam, sm, tm)
+                u2 = u1 - (sm - cs) / fm
+                v2 = v1 - (tm - ct) / fm
+                sd = sm + Dmd * u2
+                td = tm + Dmd * v2
+            c = np.floor(sd / pitch + cols / 2.0)
+            rr = np.floor(rows / 2.0 - td / pitch)
+            ok &= (c >= 0) & (c < cols) & (rr >= 0) & (rr < rows)
+            if not np.any(ok):
+                continue
+            L = camera_ray_radiance(scene, cam, volume, sL[ok], tL[ok], u[ok], v[ok])
+            lin = (rr[ok] * cols + c[ok]).astype(np.int64)
+            acc[b] += np.bincount(lin, weights=L, minlength=rows * cols)
+    w = math.pi * R * R * (2 * us) * (2 * vs) / per_batch
+    est = acc.mean(axis=0) * w
+    se = acc.std(axis=0, ddof=1) / math.sqrt(n_batches) * w
+    return est.reshape(rows, cols), se.reshape(rows, cols)
+
+
+# --------------------------------------------------------------------------
+# error measures
+# --------------------------------------------------------------------------
+
+def nsd(y_model, y_ref) -> float:
+    """Normalized squared difference ||y_model - y_ref||² / ||y_ref||²."""
+    y_model = np.asarray(y_model, dtype=np.float64)
+    y_ref = np.asarray(y_ref, dtype=np.float64)
+    return float(np.sum((y_model - y_ref) ** 2) / np.sum(y_ref ** 2))
+
+
+def noise_floor(y_ref, stderr) -> float:
+    """Expected NSD of a perfect model against this MC image: sum(se²)/sum(y²)."""
+    return float(np.sum(np.asarray(stderr) ** 2) / np.sum(np.asarray(y_ref) ** 2))
