@@ -215,8 +215,10 @@ def _array_grids(camera: Camera) -> tuple[Grid1D, Grid1D]:
         raise GeometryError(f"camera {camera.name!r}: no microlens sends light onto the detector")
     cs = np.array([l[0] for l in lenslets])
     ct = np.array([l[1] for l in lenslets])
-    return (Grid1D.covering(cs.min() - r, cs.max() + r, pitch, anchor=-pitch / 2),
-            Grid1D.covering(ct.min() - r, ct.max() + r, pitch, anchor=-pitch / 2))
+    # a few pixels of margin so every padded lenslet patch lies inside the grid
+    m = r + 4 * pitch
+    return (Grid1D.covering(cs.min() - m, cs.max() + m, pitch, anchor=-pitch / 2),
+            Grid1D.covering(ct.min() - m, ct.max() + m, pitch, anchor=-pitch / 2))
 
 
 def _reaching_lenslets(camera: Camera):

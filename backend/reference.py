@@ -59,7 +59,7 @@ def from_image(image: np.ndarray) -> np.ndarray:
     return image[::-1, :].T
 
 
-def _slices_forward(plan: CameraPlan, xr: np.ndarray, merged: bool) -> np.ndarray:
+def _slices_forward(plan: CameraPlan, xr: np.ndarray, merged: bool, w: np.ndarray) -> np.ndarray:
     """Sum over slices of the per-cell transports; ``merged`` sums the cells with their
     weights (single lens), else returns every cell: (n_ks, n_kt, n_s, n_t)."""
     w = plan.weights
@@ -79,8 +79,7 @@ def _slices_forward(plan: CameraPlan, xr: np.ndarray, merged: bool) -> np.ndarra
     return out
 
 
-def _slices_adjoint(plan: CameraPlan, g: np.ndarray, merged: bool, shape) -> np.ndarray:
-    w = plan.weights
+def _slices_adjoint(plan: CameraPlan, g: np.ndarray, merged: bool, shape, w: np.ndarray) -> np.ndarray:
     dz = plan.slice_thickness
     xr = np.zeros(shape)
     if not merged:
@@ -96,11 +95,13 @@ def _slices_adjoint(plan: CameraPlan, g: np.ndarray, merged: bool, shape) -> np.
     return xr
 
 
-def camera_forward(plan: CameraPlan, xr: np.ndarray) -> np.ndarray:
+def camera_forward(plan: CameraPlan, xr: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
+    """``weights``: the aperture weights, optionally zeroed outside a subset of cells."""
     cam = plan.camera
+    w = plan.weights if weights is None else weights
     if cam.kind == "single_lens":
-        return to_image(_slices_forward(plan, xr, merged=True))
-    fa = _slices_forward(plan, xr, merged=False) * plan.array_norm   # [ks, kt, as, at]
+        return to_image(_slices_forward(plan, xr, True, w))
+    fa = _slices_forward(plan, xr, False, w) * plan.array_norm   # [ks, kt, as, at]
     det = np.zeros(cam.pixels)
     for lp in plan.lenslets:
         patch = fa[:, :, lp.src_s, lp.src_t] * lp.mask
@@ -110,12 +111,13 @@ def camera_forward(plan: CameraPlan, xr: np.ndarray) -> np.ndarray:
     return to_image(det)
 
 
-def camera_adjoint(plan: CameraPlan, image: np.ndarray) -> np.ndarray:
+def camera_adjoint(plan: CameraPlan, image: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
     cam = plan.camera
+    w = plan.weights if weights is None else weights
     shape = tuple(g.n for g in plan.volume_grid)
     g = from_image(np.asarray(image, dtype=float))
     if cam.kind == "single_lens":
-        return _slices_adjoint(plan, g, True, shape)
+        return _slices_adjoint(plan, g, True, shape, w)
     ks, kt = plan.weights.shape
     fa = np.zeros((ks, kt, plan.array_grids[0].n, plan.array_grids[1].n))
     for lp in plan.lenslets:
@@ -123,7 +125,7 @@ def camera_adjoint(plan: CameraPlan, image: np.ndarray) -> np.ndarray:
         T = np.einsum("aij,ik->ajk", Bs, g[lp.dst_s, lp.dst_t])       # [ks, js, it]
         patch = np.einsum("bij,aki->abkj", Bt, T)                      # [ks, kt, js, jt]
         fa[:, :, lp.src_s, lp.src_t] += patch * lp.mask
-    return _slices_adjoint(plan, fa * plan.array_norm, False, shape)
+    return _slices_adjoint(plan, fa * plan.array_norm, False, shape, w)
 
 
 # -- explicit sparse matrices (the CSR baseline of the benchmark) ----------------

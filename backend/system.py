@@ -46,6 +46,25 @@ class SystemModel:
         return (int(np.prod(self.image_shape)), int(np.prod(self.volume_shape)))
 
     @property
+    def angular_shape(self) -> tuple[int, int]:
+        """(n_ks, n_kt) angular cells; ``cells`` masks of this shape select ordered subsets."""
+        return tuple(self.plan.weights.shape)
+
+    def subset_weights(self, cells) -> np.ndarray:
+        """Aperture weights restricted to a boolean mask of cells (None: all cells)."""
+        if cells is None:
+            return self.plan.weights
+        cells = np.asarray(cells, dtype=bool)
+        if cells.shape != self.angular_shape:
+            raise ValueError(f"cells mask has shape {cells.shape}, expected {self.angular_shape}")
+        return self.plan.weights * cells
+
+    def subsets(self, n: int) -> list[np.ndarray]:
+        """``n`` disjoint masks covering every cell once: cell k (lexicographic) goes to k mod n."""
+        k = np.arange(int(np.prod(self.angular_shape))).reshape(self.angular_shape)
+        return [(k % n) == i for i in range(n)]
+
+    @property
     def dtype(self):
         return np.dtype(np.float32) if self.backend == "opencl" else np.dtype(np.float64)
 
@@ -56,21 +75,41 @@ class SystemModel:
             raise ValueError(f"{what} has shape {a.shape}, expected {tuple(shape)}")
         return a
 
-    def forward(self, x, out=None) -> np.ndarray:
+    def forward(self, x, out=None, cells=None) -> np.ndarray:
+        """``A x``; with ``cells`` (a boolean mask of ``angular_shape``), only those cells."""
         x = self._check(x, self.volume_shape, "volume")
+        w = self.subset_weights(cells)
         if self._cl is not None:
-            y = self._cl.forward(x)
+            y = self._cl.forward(x, w)
         else:
-            y = reference.camera_forward(self.plan, reference.resample_forward(self.resampling, x))
+            y = reference.camera_forward(self.plan, reference.resample_forward(self.resampling, x), w)
         return _into(out, y, self.dtype)
 
-    def adjoint(self, y, out=None) -> np.ndarray:
+    def adjoint(self, y, out=None, cells=None) -> np.ndarray:
         y = self._check(y, self.image_shape, "image")
+        w = self.subset_weights(cells)
         if self._cl is not None:
-            x = self._cl.adjoint(y)
+            x = self._cl.adjoint(y, w)
         else:
-            x = reference.resample_adjoint(self.resampling, reference.camera_adjoint(self.plan, y))
+            x = reference.resample_adjoint(self.resampling, reference.camera_adjoint(self.plan, y, w))
         return _into(out, x, self.dtype)
+
+    # -- device-resident application (OpenCL backend only) --------------------
+    @property
+    def queue(self):
+        return self._require_cl().queue
+
+    def forward_device(self, x_dev, out=None, cells=None):
+        """``A x`` on pyopencl arrays (float32, C order), nothing copied to the host."""
+        return self._require_cl().forward_device(x_dev, self.subset_weights(cells), out)
+
+    def adjoint_device(self, y_dev, out=None, cells=None):
+        return self._require_cl().adjoint_device(y_dev, self.subset_weights(cells), out)
+
+    def _require_cl(self):
+        if self._cl is None:
+            raise RuntimeError("device-resident operations need backend='opencl'")
+        return self._cl
 
     # -- views -------------------------------------------------------------
     def as_linear_operator(self):

@@ -1,0 +1,408 @@
+"""OpenCL evaluation of a camera plan and the volume resampling (float32).
+
+The 1-D footprints of every slice, lenslet, column and angular cell are
+tabulated once as bands (a few MB: O(K·N_z·N_s·taps), never the 3-D system
+matrix) from the same float64 formula as the reference; the kernels in
+``kernels/camera.cl`` gather through them.  Buffers stay on the device
+between forward and adjoint; ``forward_device``/``adjoint_device`` take and
+return ``pyopencl.array.Array`` so iterative solvers never touch the host.
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from .cameras import CameraPlan
+from .reference import _shear_matrices
+from .rotation import Resampling
+
+KERNEL_DIR = Path(__file__).resolve().parent.parent / "kernels"
+_CONTEXTS: dict = {}
+
+NO_PLATFORM_HELP = ("no OpenCL platform found. Install one: `pip install pocl-binary-distribution` "
+                    "(CPU, any Linux/macOS machine), or Debian's `apt install pocl-opencl-icd`, or "
+                    "your GPU vendor's OpenCL driver")
+
+
+class OpenCLUnavailable(RuntimeError):
+    pass
+
+
+def _cl():
+    try:
+        import pyopencl as cl
+        import pyopencl.array  # noqa: F401
+    except ImportError as e:
+        raise OpenCLUnavailable(f"pyopencl is not installed ({e}); pip install pyopencl") from None
+    return cl
+
+
+def list_devices():
+    cl = _cl()
+    try:
+        platforms = cl.get_platforms()
+    except cl.LogicError:
+        platforms = []
+    return [d for p in platforms for d in p.get_devices()]
+
+
+def choose_device(spec=None):
+    """``spec``: None (``$FLAME_TOMO_DEVICE``, else a GPU if present, else the CPU),
+    'gpu', 'cpu', an index into ``list_devices()``, or a fragment of a device name."""
+    cl = _cl()
+    devices = list_devices()
+    if not devices:
+        raise OpenCLUnavailable(NO_PLATFORM_HELP)
+    spec = spec if spec is not None else os.environ.get("FLAME_TOMO_DEVICE")
+    if spec is None or spec == "":
+        gpus = [d for d in devices if d.type & cl.device_type.GPU]
+        return gpus[0] if gpus else devices[0]
+    spec = str(spec)
+    if spec.isdigit():
+        i = int(spec)
+        if i >= len(devices):
+            raise OpenCLUnavailable(f"device index {i} out of range; devices: {[d.name for d in devices]}")
+        return devices[i]
+    kinds = {"gpu": cl.device_type.GPU, "cpu": cl.device_type.CPU}
+    if spec.lower() in kinds:
+        match = [d for d in devices if d.type & kinds[spec.lower()]]
+    else:
+        match = [d for d in devices if spec.lower() in d.name.lower()]
+    if not match:
+        raise OpenCLUnavailable(f"no OpenCL device matches {spec!r}; devices: {[d.name for d in devices]}")
+    return match[0]
+
+
+def context_for(device=None):
+    """(context, queue, kernels by name), cached per device."""
+    cl = _cl()
+    dev = device if isinstance(device, cl.Device) else choose_device(device)
+    key = dev.int_ptr
+    if key not in _CONTEXTS:
+        ctx = cl.Context([dev])
+        queue = cl.CommandQueue(ctx)
+        src = (KERNEL_DIR / "camera.cl").read_text()
+        prg = cl.Program(ctx, src).build()
+        kernels = {k.function_name: k for k in prg.all_kernels()}
+        _CONTEXTS[key] = (ctx, queue, kernels)
+    return _CONTEXTS[key]
+
+
+# -- bands ---------------------------------------------------------------------
+
+def _taps_needed(M: np.ndarray) -> int:
+    nz = M != 0
+    if not nz.any():
+        return 1
+    first = np.argmax(nz, axis=-1)
+    last = M.shape[-1] - 1 - np.argmax(nz[..., ::-1], axis=-1)
+    return int(np.max(np.where(nz.any(-1), last - first + 1, 1)))
+
+
+def band(M: np.ndarray, taps: int) -> tuple[np.ndarray, np.ndarray]:
+    """(start (…, rows) int32, coeffs (…, rows, taps) float32) of dense (…, rows, cols)."""
+    taps = min(taps, M.shape[-1])
+    nz = M != 0
+    first = np.where(nz.any(-1), np.argmax(nz, axis=-1), 0)
+    start = np.clip(first, 0, M.shape[-1] - taps)
+    idx = start[..., None] + np.arange(taps)
+    C = np.take_along_axis(M, idx, axis=-1)
+    if not np.isclose(np.abs(C).sum(), np.abs(M).sum(), rtol=1e-12, atol=0):
+        raise AssertionError("band narrower than the operator")
+    return start.astype(np.int32), C.astype(np.float32)
+
+
+def _bands(mats: list[np.ndarray]):
+    """Forward and transposed bands of a list of dense (…, rows, cols) blocks, stacked."""
+    tf = max(_taps_needed(m) for m in mats)
+    tt = max(_taps_needed(np.swapaxes(m, -1, -2)) for m in mats)
+    fwd = [band(m, tf) for m in mats]
+    adj = [band(np.swapaxes(m, -1, -2), tt) for m in mats]
+    stack = lambda parts, i: np.ascontiguousarray(np.stack([p[i] for p in parts]))
+    return (stack(fwd, 0), stack(fwd, 1), min(tf, mats[0].shape[-1]),
+            stack(adj, 0), stack(adj, 1), min(tt, mats[0].shape[-2]))
+
+
+def _permutation_strides(index_array: np.ndarray):
+    """(base, strides) such that out[i] = in[base + i·strides] for an index array."""
+    a = np.asarray(index_array)
+    base = int(a[0, 0, 0])
+    st = []
+    for ax in range(3):
+        e = [0, 0, 0]
+        if a.shape[ax] > 1:
+            e[ax] = 1
+            st.append(int(a[tuple(e)]) - base)
+        else:
+            st.append(0)
+    return base, st
+
+
+class OpenCLCameraModel:
+    def __init__(self, resampling: Resampling, plan: CameraPlan, device=None):
+        cl = _cl()
+        self.cl = cl
+        self.ctx, self.queue, self.k = context_for(device)
+        self.device = self.ctx.devices[0]
+        self.rs, self.plan = resampling, plan
+        self._upload = lambda a: cl.array.to_device(self.queue, np.ascontiguousarray(a))
+        self._empty = lambda shape: cl.array.empty(self.queue, tuple(int(s) for s in shape), np.float32)
+        self._setup_resampling()
+        if plan.camera.kind == "single_lens":
+            self._setup_slices(plan.camera.pixels[1])
+        else:
+            self._setup_slices(plan.array_grids[1].n)
+            self._setup_lenslets()
+
+    # -- set-up ------------------------------------------------------------------
+    def _setup_resampling(self):
+        rs = self.rs
+        world_shape = tuple(int(n) for n in rs.unpermute(np.zeros(tuple(g.n for g in rs.permuted_grid))).shape)
+        self.world_shape = world_shape
+        pshape = tuple(g.n for g in rs.permuted_grid)
+        idx = np.arange(int(np.prod(world_shape))).reshape(world_shape)
+        self.perm_fwd = (pshape, _permutation_strides(np.ascontiguousarray(rs.permute(idx))))
+        idxp = np.arange(int(np.prod(pshape))).reshape(pshape)
+        self.perm_adj = (world_shape, _permutation_strides(np.ascontiguousarray(rs.unpermute(idxp))))
+        self.shears = []
+        for sh in rs.shears:
+            E = _shear_matrices(sh)                  # (n_o1, n_o2, n_out, n_in)
+            n_out, n_in = E.shape[-2:]
+            flat = E.reshape(-1, n_out, n_in)
+            Jf, Cf, tf, Ja, Ca, ta = _bands([flat])
+            self.shears.append(dict(sh=sh, in_shape=tuple(g.n for g in sh.in_grid),
+                                    out_shape=tuple(g.n for g in sh.out_grid),
+                                    J=self._upload(Jf[0]), C=self._upload(Cf[0]), taps=tf,
+                                    JT=self._upload(Ja[0]), CT=self._upload(Ca[0]), tapsT=ta))
+        self.cam_shape = tuple(g.n for g in rs.out_grid)     # (s, t, z)
+        ns, nt, nz = self.cam_shape
+        idx = np.arange(ns * nt * nz).reshape(ns, nt, nz)
+        self.to_zmajor = ((nz, ns, nt), _permutation_strides(np.transpose(idx, (2, 0, 1))))
+        idxz = np.arange(ns * nt * nz).reshape(nz, ns, nt)
+        self.from_zmajor = ((ns, nt, nz), _permutation_strides(np.transpose(idxz, (1, 2, 0))))
+
+    def _setup_slices(self, nt_out):
+        plan = self.plan
+        Bs = [sp.s.matrices() for sp in plan.slices]   # (nks, n_dst, n_src)
+        Bt = [sp.t.matrices() for sp in plan.slices]
+        self.nks, self.nkt = plan.weights.shape
+        self.ns_out = Bs[0].shape[1]
+        self.nt_out = nt_out
+        Js, Cs, ts, JsT, CsT, tsT = _bands(Bs)
+        Jt, Ct, tt, JtT, CtT, ttT = _bands(Bt)
+        u = self._upload
+        self.sband = dict(J=u(Js), C=u(Cs), taps=ts, JT=u(JsT), CT=u(CsT), tapsT=tsT)
+        self.tband = dict(J=u(Jt), C=u(Ct), taps=tt, JT=u(JtT), CT=u(CtT), tapsT=ttT)
+        ns, nt, nz = self.cam_shape
+        self.T = self._empty((nz, self.nkt, ns, nt_out))
+        self.U = self._empty((nz, max(self.nks, self.nkt), ns, nt_out))
+
+    def _setup_lenslets(self):
+        plan = self.plan
+        lens = plan.lenslets
+        nks, nkt = self.nks, self.nkt
+        ps = max(l.src_s.stop - l.src_s.start for l in lens)
+        pt = max(l.src_t.stop - l.src_t.start for l in lens)
+        ds = max(l.dst_s.stop - l.dst_s.start for l in lens)
+        dt = max(l.dst_t.stop - l.dst_t.start for l in lens)
+        nas, nat = plan.array_grids[0].n, plan.array_grids[1].n
+        ns, nt = plan.camera.pixels
+        Bs = np.zeros((len(lens), nks, ds, ps))
+        Bt = np.zeros((len(lens), nkt, dt, pt))
+        M = np.zeros((len(lens), ps, pt))
+        for m, l in enumerate(lens):
+            a = l.s.matrices()
+            b = l.t.matrices()
+            Bs[m, :, :a.shape[1], :a.shape[2]] = a
+            Bt[m, :, :b.shape[1], :b.shape[2]] = b
+            M[m, :l.mask.shape[0], :l.mask.shape[1]] = l.mask
+        S0 = np.array([l.src_s.start for l in lens], np.int32)
+        T0 = np.array([l.src_t.start for l in lens], np.int32)
+        if np.any(S0 + ps > nas) or np.any(T0 + pt > nat):
+            raise AssertionError("array-plane grid too small for padded lenslet patches")
+        D0s = np.array([l.dst_s.start for l in lens], np.int32)
+        D0t = np.array([l.dst_t.start for l in lens], np.int32)
+        Js, Cs, ts, JsT, CsT, tsT = _bands([Bs])
+        Jt, Ct, tt, JtT, CtT, ttT = _bands([Bt])
+        u = self._upload
+        self.lens = dict(n=len(lens), ps=ps, pt=pt, ds=ds, dt=dt, nas=nas, nat=nat,
+                         Js=u(Js[0]), Cs=u(Cs[0]), ts=ts, JsT=u(JsT[0]), CsT=u(CsT[0]), tsT=tsT,
+                         Jt=u(Jt[0]), Ct=u(Ct[0]), tt=tt, JtT=u(JtT[0]), CtT=u(CtT[0]), ttT=ttT,
+                         M=u(M.astype(np.float32)), S0=u(S0), T0=u(T0), D0s=u(D0s), D0t=u(D0t))
+        det_cover = _cover_lists([(l.dst_s, l.dst_t) for l in lens], (ns, nt))
+        src_cover = _cover_lists([(l.src_s, l.src_t) for l in lens], (nas, nat))
+        self.lens.update(det_cover=u(det_cover), det_max=det_cover.shape[-1],
+                         src_cover=u(src_cover), src_max=src_cover.shape[-1])
+        K = nks * nkt
+        self.F = self._empty((K, nas, nat))
+        self.Q = self._empty((len(lens), nks, ps, dt))
+
+    # -- helpers -------------------------------------------------------------------
+    def _permute(self, src, spec):
+        shape, (base, st) = spec
+        out = self._empty(shape)
+        self.k["permute3"](self.queue, (shape[2], shape[1], shape[0]), None, src.data, out.data,
+                          np.int32(shape[1]), np.int32(shape[2]), np.int32(base),
+                          np.int32(st[0]), np.int32(st[1]), np.int32(st[2]))
+        return out
+
+    def _shear(self, src, s, adjoint):
+        sh = s["sh"]
+        in_shape, out_shape = (s["out_shape"], s["in_shape"]) if adjoint else (s["in_shape"], s["out_shape"])
+        a = sh.axis
+        outer = int(np.prod(in_shape[:a]))
+        inner = int(np.prod(in_shape[a + 1:]))
+        out = self._empty(out_shape)
+        C, J, taps = (s["CT"], s["JT"], s["tapsT"]) if adjoint else (s["C"], s["J"], s["taps"])
+        self.k["shear_axis"](self.queue, (inner, out_shape[a], outer), None, src.data, out.data,
+                            C.data, J.data, np.int32(in_shape[a]), np.int32(out_shape[a]),
+                            np.int32(inner), np.int32(taps))
+        return out
+
+    def _weights(self, w):
+        return self._upload(np.asarray(w, np.float32))
+
+    # -- device-resident operators --------------------------------------------------
+    def resample_forward_device(self, x):
+        v = self._permute(x, self.perm_fwd)
+        for s in self.shears:
+            v = self._shear(v, s, False)
+        return v
+
+    def resample_adjoint_device(self, v):
+        for s in reversed(self.shears):
+            v = self._shear(v, s, True)
+        return self._permute(v, self.perm_adj)
+
+    def forward_device(self, x, weights, out=None):
+        xz = self._permute(self.resample_forward_device(x), self.to_zmajor)
+        y_int = self._camera_forward(xz, self._weights(weights))
+        nt, ns = self.plan.camera.pixels[1], self.plan.camera.pixels[0]
+        img = self._permute(y_int, ((1, nt, ns), (nt - 1, [0, -1, nt])))
+        if out is not None:
+            out[...] = img
+            return out
+        return img.reshape(nt, ns)
+
+    def adjoint_device(self, y, weights, out=None):
+        nt, ns = self.plan.camera.pixels[1], self.plan.camera.pixels[0]
+        y_int = self._permute(y.reshape(1, nt, ns), ((1, ns, nt), ((nt - 1) * ns, [0, 1, -ns])))
+        xz = self._camera_adjoint(y_int.reshape(ns, nt), self._weights(weights))
+        x = self.resample_adjoint_device(self._permute(xz, self.from_zmajor))
+        if out is not None:
+            out[...] = x
+            return out
+        return x
+
+    def forward(self, x, weights):
+        xd = self._upload(np.asarray(x, np.float32))
+        return self.forward_device(xd, weights).get()
+
+    def adjoint(self, y, weights):
+        yd = self._upload(np.asarray(y, np.float32))
+        return self.adjoint_device(yd, weights).get()
+
+    # -- camera stages ------------------------------------------------------------------
+    def _t_filter(self, xz):
+        ns, nt_in, nz = self.cam_shape[0], self.cam_shape[1], self.cam_shape[2]
+        tb = self.tband
+        self.k["t_filter"](self.queue, (self.nt_out, ns, nz * self.nkt), None, xz.data, self.T.data,
+                          tb["C"].data, tb["J"].data, np.int32(self.nkt), np.int32(ns),
+                          np.int32(nt_in), np.int32(self.nt_out), np.int32(tb["taps"]),
+                          np.float32(self.plan.slice_thickness))
+
+    def _t_filter_adjoint(self, V):
+        ns, nt_in, nz = self.cam_shape[0], self.cam_shape[1], self.cam_shape[2]
+        tb = self.tband
+        xz = self._empty((nz, ns, nt_in))
+        self.k["t_filter_adjoint"](self.queue, (nt_in, ns, nz), None, V.data, xz.data,
+                                  tb["CT"].data, tb["JT"].data, np.int32(self.nkt), np.int32(ns),
+                                  np.int32(nt_in), np.int32(self.nt_out), np.int32(tb["tapsT"]),
+                                  np.float32(self.plan.slice_thickness))
+        return xz
+
+    def _camera_forward(self, xz, W):
+        ns_in, _, nz = self.cam_shape
+        sb = self.sband
+        q = self.queue
+        self._t_filter(xz)
+        m = ns_in * self.nt_out
+        if self.plan.camera.kind == "single_lens":
+            self.k["mix_cells"](q, (m, self.nks, nz), None, self.T.data, self.U.data, W.data,
+                               np.int32(self.nks), np.int32(self.nkt), np.int32(m))
+            y = self._empty((self.ns_out, self.nt_out))
+            self.k["s_gather_sum"](q, (self.nt_out, self.ns_out), None, self.U.data, y.data,
+                                  sb["C"].data, sb["J"].data, np.int32(nz), np.int32(self.nks),
+                                  np.int32(ns_in), np.int32(self.ns_out), np.int32(self.nt_out),
+                                  np.int32(sb["taps"]))
+            return y
+        L = self.lens
+        Wn = self._weights(W.get() * self.plan.array_norm)
+        K = self.nks * self.nkt
+        self.k["s_gather_cells"](q, (L["nat"], L["nas"], K), None, self.T.data, self.F.data,
+                                sb["C"].data, sb["J"].data, Wn.data, np.int32(nz), np.int32(self.nks),
+                                np.int32(self.nkt), np.int32(ns_in), np.int32(L["nas"]),
+                                np.int32(L["nat"]), np.int32(sb["taps"]))
+        self.k["lenslet_t"](q, (L["dt"], L["ps"], L["n"] * self.nks), None, self.F.data, self.Q.data,
+                           L["Ct"].data, L["Jt"].data, L["M"].data, L["S0"].data, L["T0"].data,
+                           np.int32(self.nks), np.int32(self.nkt), np.int32(L["nas"]), np.int32(L["nat"]),
+                           np.int32(L["ps"]), np.int32(L["pt"]), np.int32(L["dt"]), np.int32(L["tt"]))
+        ns, nt = self.plan.camera.pixels
+        y = self._empty((ns, nt))
+        self.k["lenslet_s"](q, (nt, ns), None, self.Q.data, y.data, L["Cs"].data, L["Js"].data,
+                           L["det_cover"].data, L["D0s"].data, L["D0t"].data, np.int32(self.nks),
+                           np.int32(L["ps"]), np.int32(L["ds"]), np.int32(L["dt"]), np.int32(ns),
+                           np.int32(nt), np.int32(L["det_max"]), np.int32(L["ts"]))
+        return y
+
+    def _camera_adjoint(self, y, W):
+        ns_in, _, nz = self.cam_shape
+        sb = self.sband
+        q = self.queue
+        G = self.U
+        if self.plan.camera.kind == "single_lens":
+            self.k["s_scatter"](q, (self.nt_out, ns_in, nz * self.nks), None, y.data, G.data,
+                               sb["CT"].data, sb["JT"].data, np.int32(ns_in), np.int32(self.ns_out),
+                               np.int32(self.nt_out), np.int32(sb["tapsT"]))
+            m = ns_in * self.nt_out
+            WT = self._weights(W.get().T)
+            self.k["mix_cells"](q, (m, self.nkt, nz), None, G.data, self.T.data, WT.data,
+                               np.int32(self.nkt), np.int32(self.nks), np.int32(m))
+            return self._t_filter_adjoint(self.T)
+        L = self.lens
+        ns, nt = self.plan.camera.pixels
+        self.k["lenslet_s_adjoint"](q, (L["dt"], L["ps"], L["n"] * self.nks), None, y.data, self.Q.data,
+                                   L["CsT"].data, L["JsT"].data, L["D0s"].data, L["D0t"].data,
+                                   np.int32(self.nks), np.int32(L["ps"]), np.int32(L["dt"]),
+                                   np.int32(ns), np.int32(nt), np.int32(L["tsT"]))
+        K = self.nks * self.nkt
+        self.k["lenslet_t_adjoint"](q, (L["nat"], L["nas"], K), None, self.Q.data, self.F.data,
+                                   L["CtT"].data, L["JtT"].data, L["M"].data, L["src_cover"].data,
+                                   L["S0"].data, L["T0"].data, np.int32(self.nks), np.int32(self.nkt),
+                                   np.int32(L["nas"]), np.int32(L["nat"]), np.int32(L["ps"]),
+                                   np.int32(L["pt"]), np.int32(L["dt"]), np.int32(L["src_max"]),
+                                   np.int32(L["ttT"]))
+        Wn = self._weights(W.get() * self.plan.array_norm)
+        self.k["s_scatter_cells"](q, (L["nat"], ns_in, nz * self.nkt), None, self.F.data, self.T.data,
+                                 sb["CT"].data, sb["JT"].data, Wn.data, np.int32(self.nks),
+                                 np.int32(self.nkt), np.int32(ns_in), np.int32(L["nas"]),
+                                 np.int32(L["nat"]), np.int32(sb["tapsT"]))
+        return self._t_filter_adjoint(self.T)
+
+
+def _cover_lists(patches, shape) -> np.ndarray:
+    """(n0, n1, max_cover) int32: indices of the patches covering each pixel, -1 padded."""
+    count = np.zeros(shape, np.int32)
+    for a, b in patches:
+        count[a, b] += 1
+    mc = max(int(count.max()), 1)
+    out = -np.ones(shape + (mc,), np.int32)
+    fill = np.zeros(shape, np.int32)
+    for m, (a, b) in enumerate(patches):
+        sub = fill[a, b]
+        ii, jj = np.meshgrid(np.arange(a.start, a.stop), np.arange(b.start, b.stop), indexing="ij")
+        out[ii, jj, sub] = m
+        fill[a, b] += 1
+    return out

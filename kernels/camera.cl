@@ -1,0 +1,306 @@
+// Separable light-transport and volume-resampling kernels (paper §IV-B).
+//
+// Every 1-D operator (one slice/lenslet/column and one angular cell, one
+// axis) is a band: output row r reads TAPS consecutive inputs from start
+// J[b][r] with coefficients C[b][r][tap].  The forward and the adjoint each
+// gather with their own band (the adjoint's is the transpose, built from the
+// same footprint values on the host), so every work-item owns exactly one
+// output element: no atomics, no races, and <Ax, y> = <x, A^T y> up to
+// float32 summation order.  Arrays are float32, C order; the fastest index
+// of each work-item grid is the fastest memory axis so neighbouring
+// work-items read and write neighbouring addresses.
+
+// out = permute/flip(in): out[i0][i1][i2] = in[ src index ]
+// src index = base + i0*st0 + i1*st1 + i2*st2 (strides may be negative).
+__kernel void permute3(__global const float *in, __global float *out,
+                       const int n1, const int n2,
+                       const int base, const int st0, const int st1, const int st2)
+{
+    const int i2 = get_global_id(0), i1 = get_global_id(1), i0 = get_global_id(2);
+    if (i2 >= n2 || i1 >= n1) return;
+    out[(i0 * n1 + i1) * n2 + i2] = in[base + i0 * st0 + i1 * st1 + i2 * st2];
+}
+
+// Shear along one axis of a 3-D array, split as (outer, axis, inner):
+// out[o][r][n] = sum_tap C[col][r][tap] * in[o][J[col][r] + tap][n]
+// where col = column index over the two other axes (outer * inner_n + inner).
+__kernel void shear_axis(__global const float *in, __global float *out,
+                         __global const float *C, __global const int *J,
+                         const int n_in, const int n_out, const int n_inner, const int taps)
+{
+    const int n = get_global_id(0), r = get_global_id(1), o = get_global_id(2);
+    if (n >= n_inner || r >= n_out) return;
+    const int col = o * n_inner + n;
+    const int row = col * n_out + r;
+    const int j0 = J[row];
+    __global const float *c = C + (size_t)row * taps;
+    float acc = 0.0f;
+    for (int t = 0; t < taps; ++t)
+        acc += c[t] * in[((size_t)o * n_in + j0 + t) * n_inner + n];
+    out[((size_t)o * n_out + r) * n_inner + n] = acc;
+}
+
+// t-axis transport of every slice for every t-cell (forward, step 1):
+// T[z][kt][js][it] = scale * sum_tap Ct[z][kt][it][tap] * X[z][js][Jt + tap]
+__kernel void t_filter(__global const float *X, __global float *T,
+                       __global const float *Ct, __global const int *Jt,
+                       const int nkt, const int ns, const int nt_in, const int nt_out,
+                       const int taps, const float scale)
+{
+    const int it = get_global_id(0), js = get_global_id(1), zk = get_global_id(2);
+    if (it >= nt_out || js >= ns) return;
+    const int z = zk / nkt;
+    const int row = zk * nt_out + it;
+    const int j0 = Jt[row];
+    __global const float *c = Ct + (size_t)row * taps;
+    __global const float *x = X + ((size_t)z * ns + js) * nt_in + j0;
+    float acc = 0.0f;
+    for (int t = 0; t < taps; ++t)
+        acc += c[t] * x[t];
+    T[((size_t)zk * ns + js) * nt_out + it] = scale * acc;
+}
+
+// Adjoint of t_filter summed over t-cells:
+// X[z][js][jt] = scale * sum_kt sum_tap CtT[z][kt][jt][tap] * V[z][kt][js][It + tap]
+__kernel void t_filter_adjoint(__global const float *V, __global float *X,
+                               __global const float *CtT, __global const int *It,
+                               const int nkt, const int ns, const int nt_in, const int nt_out,
+                               const int taps, const float scale)
+{
+    const int jt = get_global_id(0), js = get_global_id(1), z = get_global_id(2);
+    if (jt >= nt_in || js >= ns) return;
+    float acc = 0.0f;
+    for (int kt = 0; kt < nkt; ++kt) {
+        const int zk = z * nkt + kt;
+        const int row = zk * nt_in + jt;
+        const int i0 = It[row];
+        __global const float *c = CtT + (size_t)row * taps;
+        __global const float *v = V + ((size_t)zk * ns + js) * nt_out + i0;
+        for (int t = 0; t < taps; ++t)
+            acc += c[t] * v[t];
+    }
+    X[((size_t)z * ns + js) * nt_in + jt] = scale * acc;
+}
+
+// Merge angular cells with the aperture weights: the source light field of a
+// slice does not depend on angle, so the t-filtered images of all t-cells are
+// combined per s-cell before the s-transport (exact; saves n_kt s-transports).
+// out[z][a][m] = sum_b W[a][b] * in[z][b][m]   (W is n_a x n_b)
+__kernel void mix_cells(__global const float *in, __global float *out, __global const float *W,
+                        const int na, const int nb, const int m)
+{
+    const int e = get_global_id(0), a = get_global_id(1), z = get_global_id(2);
+    if (e >= m || a >= na) return;
+    float acc = 0.0f;
+    for (int b = 0; b < nb; ++b)
+        acc += W[a * nb + b] * in[((size_t)z * nb + b) * m + e];
+    out[((size_t)z * na + a) * m + e] = acc;
+}
+
+// s-axis transport to the detector summed over slices and s-cells (single lens):
+// y[is][it] = sum_z sum_ks sum_tap Cs[z][ks][is][tap] * U[z][ks][Js + tap][it]
+__kernel void s_gather_sum(__global const float *U, __global float *Y,
+                           __global const float *Cs, __global const int *Js,
+                           const int nz, const int nks, const int ns_in, const int ns_out,
+                           const int nt, const int taps)
+{
+    const int it = get_global_id(0), is = get_global_id(1);
+    if (it >= nt || is >= ns_out) return;
+    float acc = 0.0f;
+    for (int zk = 0; zk < nz * nks; ++zk) {
+        const int row = zk * ns_out + is;
+        const int j0 = Js[row];
+        __global const float *c = Cs + (size_t)row * taps;
+        __global const float *u = U + ((size_t)zk * ns_in + j0) * nt + it;
+        for (int t = 0; t < taps; ++t)
+            acc += c[t] * u[(size_t)t * nt];
+    }
+    Y[(size_t)is * nt + it] = acc;
+}
+
+// Adjoint of s_gather_sum for one slice block:
+// G[z][ks][js][it] = sum_tap CsT[z][ks][js][tap] * Y[Is + tap][it]
+__kernel void s_scatter(__global const float *Y, __global float *G,
+                        __global const float *CsT, __global const int *Is,
+                        const int ns_in, const int ns_out, const int nt, const int taps)
+{
+    const int it = get_global_id(0), js = get_global_id(1), zk = get_global_id(2);
+    if (it >= nt || js >= ns_in) return;
+    const int row = zk * ns_in + js;
+    const int i0 = Is[row];
+    __global const float *c = CsT + (size_t)row * taps;
+    float acc = 0.0f;
+    for (int t = 0; t < taps; ++t)
+        acc += c[t] * Y[(size_t)(i0 + t) * nt + it];
+    G[((size_t)zk * ns_in + js) * nt + it] = acc;
+}
+
+// s-axis transport to the microlens-array plane, every cell kept (plenoptic):
+// F[ks][kt][as][at] = W[ks][kt] * sum_z sum_tap Cs[z][ks][as][tap] * T[z][kt][Js + tap][at]
+__kernel void s_gather_cells(__global const float *T, __global float *F,
+                             __global const float *Cs, __global const int *Js,
+                             __global const float *W,
+                             const int nz, const int nks, const int nkt,
+                             const int ns_in, const int ns_out, const int nt, const int taps)
+{
+    const int at = get_global_id(0), as = get_global_id(1), k = get_global_id(2);
+    if (at >= nt || as >= ns_out) return;
+    const int ks = k / nkt, kt = k % nkt;
+    const float w = W[k];
+    float acc = 0.0f;
+    if (w != 0.0f) {
+        for (int z = 0; z < nz; ++z) {
+            const int row = (z * nks + ks) * ns_out + as;
+            const int j0 = Js[row];
+            __global const float *c = Cs + (size_t)row * taps;
+            __global const float *tt = T + (((size_t)z * nkt + kt) * ns_in + j0) * nt + at;
+            for (int t = 0; t < taps; ++t)
+                acc += c[t] * tt[(size_t)t * nt];
+        }
+    }
+    F[((size_t)k * ns_out + as) * nt + at] = w * acc;
+}
+
+// Adjoint of s_gather_cells for one slice block:
+// G[z][kt][js][at] = sum_ks W[ks][kt] * sum_tap CsT[z][ks][js][tap] * F[ks][kt][Is + tap][at]
+__kernel void s_scatter_cells(__global const float *F, __global float *G,
+                              __global const float *CsT, __global const int *Is,
+                              __global const float *W,
+                              const int nks, const int nkt, const int ns_in, const int ns_out,
+                              const int nt, const int taps)
+{
+    const int at = get_global_id(0), js = get_global_id(1), zk = get_global_id(2);
+    if (at >= nt || js >= ns_in) return;
+    const int z = zk / nkt, kt = zk % nkt;
+    float acc = 0.0f;
+    for (int ks = 0; ks < nks; ++ks) {
+        const float w = W[ks * nkt + kt];
+        if (w == 0.0f) continue;
+        const int row = (z * nks + ks) * ns_in + js;
+        const int i0 = Is[row];
+        __global const float *c = CsT + (size_t)row * taps;
+        __global const float *f = F + (((size_t)(ks * nkt + kt)) * ns_out + i0) * nt + at;
+        float part = 0.0f;
+        for (int t = 0; t < taps; ++t)
+            part += c[t] * f[(size_t)t * nt];
+        acc += w * part;
+    }
+    G[((size_t)zk * ns_in + js) * nt + at] = acc;
+}
+
+// Lenslets.  Each lenslet mu has a source patch of the array plane starting at
+// (S0[mu], T0[mu]) of size (ps, pt) (padded), a mask over it, and a detector
+// patch starting at (D0s[mu], D0t[mu]) of size (ds, dt) (padded).
+
+// Q[mu][ks][js][it] = sum_kt sum_tap Ct[mu][kt][it][tap] * M[mu][js][jt] * F[ks][kt][S0+js][T0+jt],
+// jt = Jt[mu][kt][it] + tap.
+__kernel void lenslet_t(__global const float *F, __global float *Q,
+                        __global const float *Ct, __global const int *Jt,
+                        __global const float *M, __global const int *S0, __global const int *T0,
+                        const int nks, const int nkt, const int nas, const int nat,
+                        const int ps, const int pt, const int dt, const int taps)
+{
+    const int it = get_global_id(0), js = get_global_id(1), mk = get_global_id(2);
+    if (it >= dt || js >= ps) return;
+    const int mu = mk / nks, ks = mk % nks;
+    const int as = S0[mu] + js;
+    float acc = 0.0f;
+    if (as < nas) {
+        for (int kt = 0; kt < nkt; ++kt) {
+            const int row = (mu * nkt + kt) * dt + it;
+            const int j0 = Jt[row];
+            __global const float *c = Ct + (size_t)row * taps;
+            __global const float *m = M + ((size_t)mu * ps + js) * pt;
+            __global const float *f = F + (((size_t)(ks * nkt + kt)) * nas + as) * nat + T0[mu];
+            for (int t = 0; t < taps; ++t) {
+                const int jt = j0 + t;
+                acc += c[t] * m[jt] * f[jt];
+            }
+        }
+    }
+    Q[(((size_t)mu * nks + ks) * ps + js) * dt + it] = acc;
+}
+
+// y[is][it] = sum over lenslets mu covering (is, it) of
+//             sum_ks sum_tap Cs[mu][ks][is-D0s][tap] * Q[mu][ks][Js + tap][it-D0t]
+__kernel void lenslet_s(__global const float *Q, __global float *Y,
+                        __global const float *Cs, __global const int *Js,
+                        __global const int *cover, __global const int *D0s, __global const int *D0t,
+                        const int nks, const int ps, const int ds, const int dt,
+                        const int ns, const int nt, const int max_cover, const int taps)
+{
+    const int it = get_global_id(0), is = get_global_id(1);
+    if (it >= nt || is >= ns) return;
+    float acc = 0.0f;
+    for (int q = 0; q < max_cover; ++q) {
+        const int mu = cover[((size_t)is * nt + it) * max_cover + q];
+        if (mu < 0) break;
+        const int ls = is - D0s[mu], lt = it - D0t[mu];
+        for (int ks = 0; ks < nks; ++ks) {
+            const int row = (mu * nks + ks) * ds + ls;
+            const int j0 = Js[row];
+            __global const float *c = Cs + (size_t)row * taps;
+            __global const float *qq = Q + (((size_t)mu * nks + ks) * ps + j0) * dt + lt;
+            for (int t = 0; t < taps; ++t)
+                acc += c[t] * qq[(size_t)t * dt];
+        }
+    }
+    Y[(size_t)is * nt + it] = acc;
+}
+
+// Adjoint of lenslet_s: Qa[mu][ks][js][it] = sum_tap CsT[mu][ks][js][tap] * Y[D0s + Is + tap][D0t + it]
+__kernel void lenslet_s_adjoint(__global const float *Y, __global float *Qa,
+                                __global const float *CsT, __global const int *Is,
+                                __global const int *D0s, __global const int *D0t,
+                                const int nks, const int ps, const int dt,
+                                const int ns, const int nt, const int taps)
+{
+    const int it = get_global_id(0), js = get_global_id(1), mk = get_global_id(2);
+    if (it >= dt || js >= ps) return;
+    const int mu = mk / nks;
+    const int row = mk * ps + js;
+    const int i0 = Is[row];
+    const int t_abs = D0t[mu] + it;
+    float acc = 0.0f;
+    if (t_abs < nt) {
+        __global const float *c = CsT + (size_t)row * taps;
+        for (int t = 0; t < taps; ++t) {
+            const int s_abs = D0s[mu] + i0 + t;
+            if (s_abs < ns)
+                acc += c[t] * Y[(size_t)s_abs * nt + t_abs];
+        }
+    }
+    Qa[((size_t)mk * ps + js) * dt + it] = acc;
+}
+
+// Adjoint of lenslet_t: Fa[ks][kt][as][at] = sum over lenslets mu whose source patch
+// covers (as, at) of M[mu][ls][lt] * sum_tap CtT[mu][kt][lt][tap] * Qa[mu][ks][ls][It + tap]
+__kernel void lenslet_t_adjoint(__global const float *Qa, __global float *Fa,
+                                __global const float *CtT, __global const int *It,
+                                __global const float *M, __global const int *cover,
+                                __global const int *S0, __global const int *T0,
+                                const int nks, const int nkt, const int nas, const int nat,
+                                const int ps, const int pt, const int dt,
+                                const int max_cover, const int taps)
+{
+    const int at = get_global_id(0), as = get_global_id(1), k = get_global_id(2);
+    if (at >= nat || as >= nas) return;
+    const int ks = k / nkt, kt = k % nkt;
+    float acc = 0.0f;
+    for (int q = 0; q < max_cover; ++q) {
+        const int mu = cover[((size_t)as * nat + at) * max_cover + q];
+        if (mu < 0) break;
+        const int ls = as - S0[mu], lt = at - T0[mu];
+        const float m = M[((size_t)mu * ps + ls) * pt + lt];
+        if (m == 0.0f) continue;
+        const int row = (mu * nkt + kt) * pt + lt;
+        const int i0 = It[row];
+        __global const float *c = CtT + (size_t)row * taps;
+        __global const float *qa = Qa + (((size_t)mu * nks + ks) * ps + ls) * dt + i0;
+        float part = 0.0f;
+        for (int t = 0; t < taps; ++t)
+            part += c[t] * qa[t];
+        acc += m * part;
+    }
+    Fa[((size_t)k * nas + as) * nat + at] = acc;
+}
