@@ -89,7 +89,8 @@ def build_parser() -> argparse.ArgumentParser:
     a.set_defaults(func=cmd_study)
 
     b = sub.add_parser("bench", help="time forward/adjoint against the CSR matrix (not a test)")
-    b.add_argument("--problem", choices=("small", "medium", "paper"), default="small")
+    b.add_argument("--problem", choices=("small", "medium", "paper", "authors"), default="small",
+                   help="three-camera set-ups (small 32³, medium 64³, paper 100³) or the authors' timing set-up")
     b.add_argument("--device", **dev)
     b.add_argument("--json", help="also write the report here")
     b.add_argument("--no-csr", action="store_true", help="skip the CSR baseline")

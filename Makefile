@@ -1,0 +1,39 @@
+# Two commands for a newcomer on a fresh Debian machine with Python 3.11:
+#   make demo   set everything up, simulate the bundled three-camera scene
+#   make test   set everything up, run the whole test suite
+PYTHON ?= python3
+VENV   ?= .venv
+PY      = $(VENV)/bin/python
+STAMP   = $(VENV)/.installed
+
+.PHONY: setup demo simulate test test-all study bench clean
+
+setup: $(STAMP)
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -e ".[test,blender]"
+	$(PY) -c "import flame_tomography.backend.opencl_model as m; print('OpenCL device:', m.choose_device().name)"
+	touch $(STAMP)
+
+demo: simulate
+
+simulate: setup
+	$(PY) -m flame_tomography simulate sample_scenes/paper_three_cameras_small.toml --out out/simulate
+
+test: setup
+	$(PY) -m pytest -q
+
+test-all: setup
+	$(PY) -m pytest -q -m "slow or not slow"
+
+study: setup
+	$(PY) -m flame_tomography study angular sample_scenes/paper_plenoptic_small.toml --out out/study_angular
+
+bench: setup
+	$(PY) -m flame_tomography bench --problem small --json out/bench_small.json
+	$(PY) -m flame_tomography bench --problem medium --json out/bench_medium.json
+
+clean:
+	rm -rf out build dist *.egg-info

@@ -1,0 +1,147 @@
+"""``flame-tomography bench``: matrix-free OpenCL operators against the same operator
+as an explicit CSR matrix (scipy), side by side in one run.  Not a timed test."""
+from __future__ import annotations
+
+import copy
+import time
+import tracemalloc
+from pathlib import Path
+
+import numpy as np
+
+from .scene import Scene
+
+SAMPLES = Path(__file__).resolve().parent.parent / "sample_scenes"
+
+
+def problem_scene(problem: str) -> Scene:
+    """Three-camera set-ups as in the paper at three sizes (8² pillbox)."""
+    import tomllib
+    with open(SAMPLES / "paper_three_cameras.toml", "rb") as fh:
+        d = tomllib.load(fh)
+    sizes = {"small": (32, 256, 0.02, 128, 0.04), "medium": (64, 1024, 0.005, 512, 0.01),
+             "paper": (100, 2048, 0.005, 1024, 0.005)}
+    if problem == "authors":
+        # the authors' own timing set-up: 50³ voxels of 2 mm; 256² single-lens pixels of 20 µm;
+        # a 1024² plenoptic camera spanning 24 × 24 lenslets (rect, 576 on the sensor)
+        d["volume"].update(shape=[50, 50, 50], voxel_size=[2.0] * 3)
+        plen, left = d["camera"][0], d["camera"][1]
+        plen["detector"]["pixels"] = [1024, 1024]
+        plen["microlens_array"].update(pattern="rect", pitch=1024 * 0.005 / 24)
+        left["detector"].update(pixels=[256, 256], pitch=0.02)
+        d["camera"] = [plen, left]
+    else:
+        n, pp, ppitch, sp, spitch = sizes[problem]
+        d["volume"].update(shape=[n] * 3, voxel_size=[100.0 / n] * 3)
+        d["camera"][0]["detector"].update(pixels=[pp, pp], pitch=ppitch)
+        for c in d["camera"][1:]:
+            c["detector"].update(pixels=[sp, sp], pitch=spitch)
+    for c in d["camera"]:
+        c["model"] = {"angular_basis": "pillbox", "angular_samples": [8, 8]}
+    return Scene.from_dict(d)
+
+
+def _best(f, repeats=3):
+    f()
+    best = np.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        f()
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def _device_bytes(model) -> int:
+    """Bytes of every device buffer the matrix-free model holds (tables + work buffers)."""
+    import pyopencl.array as cla
+    seen, total = set(), 0
+
+    def visit(v):
+        nonlocal total
+        if isinstance(v, cla.Array) and id(v) not in seen:
+            seen.add(id(v))
+            total += v.nbytes
+        elif isinstance(v, dict):
+            for e in v.values():
+                visit(e)
+        elif isinstance(v, (list, tuple)):
+            for e in v:
+                visit(e)
+    visit(vars(model._cl))
+    return total
+
+
+def bench_camera(scene: Scene, name: str, device=None, csr=True, numpy_reference=False,
+                 csr_limit_nnz=4e8) -> dict:
+    from .system import SystemModel
+    cam = scene.camera(name)
+    rng = np.random.default_rng(0)
+    t0 = time.perf_counter()
+    A = SystemModel(cam, scene.volume, device=device)
+    x = rng.random(A.volume_shape).astype(np.float32)
+    y = rng.random(A.image_shape).astype(np.float32)
+    A.forward(x)
+    first = time.perf_counter() - t0
+    row = {"camera": name, "kind": cam.kind, "voxels": int(np.prod(A.volume_shape)),
+           "pixels": int(np.prod(A.image_shape)), "lenslets": len(A.plan.lenslets),
+           "mf_first_image_s": first,
+           "mf_forward_s": _best(lambda: A.forward(x)),
+           "mf_adjoint_s": _best(lambda: A.adjoint(y)),
+           "mf_bytes": _device_bytes(A)}
+    row["mf_product_s"] = row["mf_forward_s"] + row["mf_adjoint_s"]
+    if numpy_reference:
+        R = SystemModel(cam, scene.volume, backend="numpy")
+        row["numpy_product_s"] = _best(lambda: (R.forward(x), R.adjoint(y)), repeats=1)
+    if csr:
+        R = SystemModel(cam, scene.volume, backend="numpy")
+        est = _estimate_nnz(R)
+        row["csr_nnz_estimate"] = est
+        if est <= csr_limit_nnz:
+            tracemalloc.start()
+            t0 = time.perf_counter()
+            M = R.to_sparse().astype(np.float32)
+            M.sort_indices()
+            _ = M @ x.ravel()
+            row["csr_first_image_s"] = time.perf_counter() - t0
+            row["csr_peak_build_bytes"] = tracemalloc.get_traced_memory()[1]
+            tracemalloc.stop()
+            MT = M.T.tocsr()
+            row["csr_bytes"] = M.data.nbytes + M.indices.nbytes + M.indptr.nbytes
+            row["csr_nnz"] = int(M.nnz)
+            row["csr_forward_s"] = _best(lambda: M @ x.ravel())
+            row["csr_adjoint_s"] = _best(lambda: MT @ y.ravel())
+            row["csr_product_s"] = row["csr_forward_s"] + row["csr_adjoint_s"]
+            del M, MT
+    return row
+
+
+def _estimate_nnz(R) -> float:
+    """nnz of the CSR from one column: a voxel near the centre, times the voxel count."""
+    x = np.zeros(R.volume_shape)
+    x[tuple(n // 2 for n in R.volume_shape)] = 1.0
+    return float(np.count_nonzero(R.forward(x)) * np.prod(R.volume_shape))
+
+
+def run_bench(problem="small", device=None, csr=True, numpy_reference=False) -> dict:
+    from .opencl_model import choose_device
+    scene = problem_scene(problem)
+    dev = choose_device(device)
+    rows = [bench_camera(scene, n, device=dev, csr=csr, numpy_reference=numpy_reference)
+            for n in scene.camera_names]
+    head = ("| camera | voxels | pixels | fwd+adj matrix-free (s) | fwd+adj CSR (s) | ratio CSR/MF | "
+            "first image MF (s) | first image CSR (s) | memory MF (MB) | memory CSR (MB) |")
+    lines = [head, "|" + "---|" * 10]
+    for r in rows:
+        c = r.get("csr_product_s")
+        lines.append(
+            f"| {r['camera']} | {r['voxels']} | {r['pixels']} | {r['mf_product_s']:.4f} | "
+            + (f"{c:.4f} | {c / r['mf_product_s']:.2f} | " if c else "n/a (too large) | n/a | ")
+            + f"{r['mf_first_image_s']:.3f} | "
+            + (f"{r['csr_first_image_s']:.2f} | " if c else "n/a | ")
+            + f"{r['mf_bytes'] / 1e6:.1f} | " + (f"{r['csr_bytes'] / 1e6:.1f} |" if c else
+                                                f"≥{r['csr_nnz_estimate'] * 8 / 1e6:.0f} (est.) |"))
+    if numpy_reference:
+        lines.append("")
+        lines += [f"numpy float64 reference {r['camera']}: {r['numpy_product_s']:.3f} s per fwd+adj "
+                  f"({r['numpy_product_s'] / r['mf_product_s']:.1f}× the OpenCL path)" for r in rows]
+    return {"problem": problem, "device": dev.name, "rows": rows, "table": "\n".join(lines)}
