@@ -115,6 +115,11 @@ def bench_camera(scene: Scene, name: str, device=None, csr=True, numpy_reference
     return row
 
 
+def _estimate_text(r) -> str:
+    est = r.get("csr_nnz_estimate")
+    return f"≈{est * 8 / 1e6:.0f} (est.) |" if est else "not run |"
+
+
 def _estimate_nnz(R) -> float:
     """nnz of the CSR from one column: a voxel near the centre, times the voxel count."""
     x = np.zeros(R.volume_shape)
@@ -139,7 +144,7 @@ def run_bench(problem="small", device=None, csr=True, numpy_reference=False) -> 
             + f"{r['mf_first_image_s']:.3f} | "
             + (f"{r['csr_first_image_s']:.2f} | " if c else "n/a | ")
             + f"{r['mf_bytes'] / 1e6:.1f} | " + (f"{r['csr_bytes'] / 1e6:.1f} |" if c else
-                                                f"≥{r['csr_nnz_estimate'] * 8 / 1e6:.0f} (est.) |"))
+                                                _estimate_text(r)))
     if numpy_reference:
         lines.append("")
         lines += [f"numpy float64 reference {r['camera']}: {r['numpy_product_s']:.3f} s per fwd+adj "

@@ -22,6 +22,7 @@ class ModelSettings:
     angular_basis: str = "pillbox"
     angular_samples: tuple[int, int] = (8, 8)
     array_pitch: float | None = None  # microlens-array plane grid; None: the detector pitch
+    rotation_oversample: int = 2      # camera-frame voxels per world voxel edge (rotated cameras)
 
 
 @dataclass(frozen=True)

@@ -15,7 +15,6 @@ from pathlib import Path
 import numpy as np
 
 from .cameras import CameraPlan
-from .reference import _shear_matrices
 from .rotation import Resampling
 
 KERNEL_DIR = Path(__file__).resolve().parent.parent / "kernels"
@@ -92,37 +91,27 @@ def context_for(device=None):
 
 # -- bands ---------------------------------------------------------------------
 
-def _taps_needed(M: np.ndarray) -> int:
-    nz = M != 0
-    if not nz.any():
-        return 1
-    first = np.argmax(nz, axis=-1)
-    last = M.shape[-1] - 1 - np.argmax(nz[..., ::-1], axis=-1)
-    return int(np.max(np.where(nz.any(-1), last - first + 1, 1)))
+def _stacked_bands(transports, upload, rows=None, rows_T=None):
+    """Forward and transposed bands of several ``Transport1D`` (one per slice or
+    lenslet) with common tap counts, stacked; ``rows``/``rows_T`` pad each block's
+    rows (lenslet patches differ in size; padded rows are zero)."""
+    taps = max(t.taps() for t in transports)
+    tapsT = max(t.taps(transpose=True) for t in transports)
 
+    def stack(transpose, n_rows, n_taps):
+        parts = [t.band(n_taps, transpose) for t in transports]
+        n_rows = n_rows or max(p[0].shape[-1] for p in parts)
+        width = max(p[1].shape[-1] for p in parts)
+        J = np.zeros((len(parts), parts[0][0].shape[0], n_rows), np.int32)
+        C = np.zeros((len(parts), parts[0][0].shape[0], n_rows, width), np.float32)
+        for i, (j, c) in enumerate(parts):
+            J[i, :, :j.shape[1]] = j
+            C[i, :, :c.shape[1], :c.shape[2]] = c
+        return upload(J), upload(C), width
 
-def band(M: np.ndarray, taps: int) -> tuple[np.ndarray, np.ndarray]:
-    """(start (…, rows) int32, coeffs (…, rows, taps) float32) of dense (…, rows, cols)."""
-    taps = min(taps, M.shape[-1])
-    nz = M != 0
-    first = np.where(nz.any(-1), np.argmax(nz, axis=-1), 0)
-    start = np.clip(first, 0, M.shape[-1] - taps)
-    idx = start[..., None] + np.arange(taps)
-    C = np.take_along_axis(M, idx, axis=-1)
-    if not np.isclose(np.abs(C).sum(), np.abs(M).sum(), rtol=1e-12, atol=0):
-        raise AssertionError("band narrower than the operator")
-    return start.astype(np.int32), C.astype(np.float32)
-
-
-def _bands(mats: list[np.ndarray]):
-    """Forward and transposed bands of a list of dense (…, rows, cols) blocks, stacked."""
-    tf = max(_taps_needed(m) for m in mats)
-    tt = max(_taps_needed(np.swapaxes(m, -1, -2)) for m in mats)
-    fwd = [band(m, tf) for m in mats]
-    adj = [band(np.swapaxes(m, -1, -2), tt) for m in mats]
-    stack = lambda parts, i: np.ascontiguousarray(np.stack([p[i] for p in parts]))
-    return (stack(fwd, 0), stack(fwd, 1), min(tf, mats[0].shape[-1]),
-            stack(adj, 0), stack(adj, 1), min(tt, mats[0].shape[-2]))
+    J, C, w = stack(False, rows, taps)
+    JT, CT, wT = stack(True, rows_T, tapsT)
+    return dict(J=J, C=C, taps=w, JT=JT, CT=CT, tapsT=wT)
 
 
 def _permutation_strides(index_array: np.ndarray):
@@ -159,23 +148,23 @@ class OpenCLCameraModel:
     # -- set-up ------------------------------------------------------------------
     def _setup_resampling(self):
         rs = self.rs
-        world_shape = tuple(int(n) for n in rs.unpermute(np.zeros(tuple(g.n for g in rs.permuted_grid))).shape)
-        self.world_shape = world_shape
-        pshape = tuple(g.n for g in rs.permuted_grid)
-        idx = np.arange(int(np.prod(world_shape))).reshape(world_shape)
-        self.perm_fwd = (pshape, _permutation_strides(np.ascontiguousarray(rs.permute(idx))))
-        idxp = np.arange(int(np.prod(pshape))).reshape(pshape)
-        self.perm_adj = (world_shape, _permutation_strides(np.ascontiguousarray(rs.unpermute(idxp))))
+        self.world_shape = rs.world_shape
+        self.oversample = rs.oversample
+        idx = np.arange(int(np.prod(rs.world_shape))).reshape(rs.world_shape)
+        turned = np.ascontiguousarray(rs.quarter_turn(idx))
+        self.coarse_shape = turned.shape
+        self.perm_fwd = (turned.shape, _permutation_strides(turned))
+        idxp = np.arange(idx.size).reshape(turned.shape)
+        self.perm_adj = (rs.world_shape, _permutation_strides(np.ascontiguousarray(rs.quarter_turn_adjoint(idxp))))
         self.shears = []
+        u = self._upload
         for sh in rs.shears:
-            E = _shear_matrices(sh)                  # (n_o1, n_o2, n_out, n_in)
-            n_out, n_in = E.shape[-2:]
-            flat = E.reshape(-1, n_out, n_in)
-            Jf, Cf, tf, Ja, Ca, ta = _bands([flat])
+            J, C, taps = sh.band()
+            JT, CT, tapsT = sh.band(transpose=True)
             self.shears.append(dict(sh=sh, in_shape=tuple(g.n for g in sh.in_grid),
                                     out_shape=tuple(g.n for g in sh.out_grid),
-                                    J=self._upload(Jf[0]), C=self._upload(Cf[0]), taps=tf,
-                                    JT=self._upload(Ja[0]), CT=self._upload(Ca[0]), tapsT=ta))
+                                    J=u(J), C=u(C.astype(np.float32)), taps=taps,
+                                    JT=u(JT), CT=u(CT.astype(np.float32)), tapsT=tapsT))
         self.cam_shape = tuple(g.n for g in rs.out_grid)     # (s, t, z)
         ns, nt, nz = self.cam_shape
         idx = np.arange(ns * nt * nz).reshape(ns, nt, nz)
@@ -185,16 +174,11 @@ class OpenCLCameraModel:
 
     def _setup_slices(self, nt_out):
         plan = self.plan
-        Bs = [sp.s.matrices() for sp in plan.slices]   # (nks, n_dst, n_src)
-        Bt = [sp.t.matrices() for sp in plan.slices]
         self.nks, self.nkt = plan.weights.shape
-        self.ns_out = Bs[0].shape[1]
+        self.ns_out = plan.slices[0].s.dst.n
         self.nt_out = nt_out
-        Js, Cs, ts, JsT, CsT, tsT = _bands(Bs)
-        Jt, Ct, tt, JtT, CtT, ttT = _bands(Bt)
-        u = self._upload
-        self.sband = dict(J=u(Js), C=u(Cs), taps=ts, JT=u(JsT), CT=u(CsT), tapsT=tsT)
-        self.tband = dict(J=u(Jt), C=u(Ct), taps=tt, JT=u(JtT), CT=u(CtT), tapsT=ttT)
+        self.sband = _stacked_bands([sp.s for sp in plan.slices], self._upload)
+        self.tband = _stacked_bands([sp.t for sp in plan.slices], self._upload)
         ns, nt, nz = self.cam_shape
         self.T = self._empty((nz, self.nkt, ns, nt_out))
         self.U = self._empty((nz, max(self.nks, self.nkt), ns, nt_out))
@@ -209,14 +193,8 @@ class OpenCLCameraModel:
         dt = max(l.dst_t.stop - l.dst_t.start for l in lens)
         nas, nat = plan.array_grids[0].n, plan.array_grids[1].n
         ns, nt = plan.camera.pixels
-        Bs = np.zeros((len(lens), nks, ds, ps))
-        Bt = np.zeros((len(lens), nkt, dt, pt))
-        M = np.zeros((len(lens), ps, pt))
+        M = np.zeros((len(lens), ps, pt), np.float32)
         for m, l in enumerate(lens):
-            a = l.s.matrices()
-            b = l.t.matrices()
-            Bs[m, :, :a.shape[1], :a.shape[2]] = a
-            Bt[m, :, :b.shape[1], :b.shape[2]] = b
             M[m, :l.mask.shape[0], :l.mask.shape[1]] = l.mask
         S0 = np.array([l.src_s.start for l in lens], np.int32)
         T0 = np.array([l.src_t.start for l in lens], np.int32)
@@ -224,13 +202,13 @@ class OpenCLCameraModel:
             raise AssertionError("array-plane grid too small for padded lenslet patches")
         D0s = np.array([l.dst_s.start for l in lens], np.int32)
         D0t = np.array([l.dst_t.start for l in lens], np.int32)
-        Js, Cs, ts, JsT, CsT, tsT = _bands([Bs])
-        Jt, Ct, tt, JtT, CtT, ttT = _bands([Bt])
         u = self._upload
+        sb = _stacked_bands([l.s for l in lens], u, rows=ds, rows_T=ps)
+        tb = _stacked_bands([l.t for l in lens], u, rows=dt, rows_T=pt)
         self.lens = dict(n=len(lens), ps=ps, pt=pt, ds=ds, dt=dt, nas=nas, nat=nat,
-                         Js=u(Js[0]), Cs=u(Cs[0]), ts=ts, JsT=u(JsT[0]), CsT=u(CsT[0]), tsT=tsT,
-                         Jt=u(Jt[0]), Ct=u(Ct[0]), tt=tt, JtT=u(JtT[0]), CtT=u(CtT[0]), ttT=ttT,
-                         M=u(M.astype(np.float32)), S0=u(S0), T0=u(T0), D0s=u(D0s), D0t=u(D0t))
+                         Js=sb["J"], Cs=sb["C"], ts=sb["taps"], JsT=sb["JT"], CsT=sb["CT"], tsT=sb["tapsT"],
+                         Jt=tb["J"], Ct=tb["C"], tt=tb["taps"], JtT=tb["JT"], CtT=tb["CT"], ttT=tb["tapsT"],
+                         M=u(M), S0=u(S0), T0=u(T0), D0s=u(D0s), D0t=u(D0t))
         det_cover = _cover_lists([(l.dst_s, l.dst_t) for l in lens], (ns, nt))
         src_cover = _cover_lists([(l.src_s, l.src_t) for l in lens], (nas, nat))
         self.lens.update(det_cover=u(det_cover), det_max=det_cover.shape[-1],
@@ -240,12 +218,23 @@ class OpenCLCameraModel:
         self.Q = self._empty((len(lens), nks, ps, dt))
 
     # -- helpers -------------------------------------------------------------------
-    def _permute(self, src, spec):
+    def _permute(self, src, spec, refine=1):
+        """Strided copy (quarter turns, transposes, flips); ``refine`` also splits each
+        voxel into refine³ (out index // refine addresses the source)."""
         shape, (base, st) = spec
+        shape = tuple(n * refine for n in shape)
         out = self._empty(shape)
         self.k["permute3"](self.queue, (shape[2], shape[1], shape[0]), None, src.data, out.data,
                           np.int32(shape[1]), np.int32(shape[2]), np.int32(base),
-                          np.int32(st[0]), np.int32(st[1]), np.int32(st[2]))
+                          np.int32(st[0]), np.int32(st[1]), np.int32(st[2]), np.int32(refine))
+        return out
+
+    def _block_sum(self, fine):
+        m = self.oversample
+        out = self._empty(self.coarse_shape)
+        n0, n1, n2 = self.coarse_shape
+        self.k["block_sum3"](self.queue, (n2, n1, n0), None, fine.data, out.data,
+                            np.int32(n1), np.int32(n2), np.int32(m))
         return out
 
     def _shear(self, src, s, adjoint):
@@ -266,7 +255,7 @@ class OpenCLCameraModel:
 
     # -- device-resident operators --------------------------------------------------
     def resample_forward_device(self, x):
-        v = self._permute(x, self.perm_fwd)
+        v = self._permute(x, self.perm_fwd, self.oversample)
         for s in self.shears:
             v = self._shear(v, s, False)
         return v
@@ -274,6 +263,8 @@ class OpenCLCameraModel:
     def resample_adjoint_device(self, v):
         for s in reversed(self.shears):
             v = self._shear(v, s, True)
+        if self.oversample > 1:
+            v = self._block_sum(v)
         return self._permute(v, self.perm_adj)
 
     def forward_device(self, x, weights, out=None):

@@ -10,26 +10,19 @@ import numpy as np
 
 from .cameras import CameraPlan
 from .rotation import Resampling, Shear
-from .transport import footprint
 
 
 # -- volume resampling ---------------------------------------------------------
 
-def _shear_matrices(sh: Shear) -> np.ndarray:
-    """(n_o1, n_o2, n_out, n_in)."""
-    return footprint(1.0, -sh.offsets(), sh.in_grid[sh.axis], sh.out_grid[sh.axis],
-                     0.0, 1.0, 1.0 / sh.out_grid[sh.axis].pitch)
-
-
 def shear_forward(sh: Shear, x: np.ndarray) -> np.ndarray:
     xm = np.moveaxis(x, sh.axis, -1)
-    y = np.einsum("abij,abj->abi", _shear_matrices(sh), xm)
+    y = np.einsum("abij,abj->abi", sh.matrices(), xm)
     return np.moveaxis(y, -1, sh.axis)
 
 
 def shear_adjoint(sh: Shear, y: np.ndarray) -> np.ndarray:
     ym = np.moveaxis(y, sh.axis, -1)
-    x = np.einsum("abij,abi->abj", _shear_matrices(sh), ym)
+    x = np.einsum("abij,abi->abj", sh.matrices(), ym)
     return np.moveaxis(x, -1, sh.axis)
 
 
@@ -138,14 +131,14 @@ def _sparse(m: np.ndarray):
 def resample_matrix(rs: Resampling):
     """CSR of world volume (C order) → camera-frame volume (C order)."""
     import scipy.sparse as sp
-    shape = tuple(int(n) for n in (rs.permuted_grid[0].n, rs.permuted_grid[1].n, rs.permuted_grid[2].n))
-    world_shape = tuple(np.asarray(rs.unpermute(np.zeros(shape))).shape)
+    world_shape = rs.world_shape
     idx = np.arange(int(np.prod(world_shape))).reshape(world_shape)
-    cols = np.ascontiguousarray(rs.permute(idx)).ravel()
-    M = sp.csr_matrix((np.ones(cols.size), (np.arange(cols.size), cols)), shape=(cols.size, cols.size))
-    cur = shape
+    fine = np.ascontiguousarray(rs.permute(idx))
+    cols = fine.ravel()
+    M = sp.csr_matrix((np.ones(cols.size), (np.arange(cols.size), cols)), shape=(cols.size, idx.size))
+    cur = fine.shape
     for sh in rs.shears:
-        E = _shear_matrices(sh)                     # (n_o1, n_o2, n_out, n_in)
+        E = sh.matrices()                     # (n_o1, n_o2, n_out, n_in)
         out_shape = tuple(g.n for g in sh.out_grid)
         o1, o2 = sh.others
         rows, cs, vals = [], [], []

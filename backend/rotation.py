@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .lightfield import Grid1D
+from .transport import band_taps, footprint, footprint_band
 
 Grid3 = tuple[Grid1D, Grid1D, Grid1D]
 
@@ -99,6 +100,24 @@ class Shear:
         c2 = self.in_grid[o2].centers[None, :]
         return self.coeffs[0] * c1 + self.coeffs[1] * c2
 
+    def _kernel(self):
+        o1, o2 = self.others
+        sweep = float(np.hypot(self.coeffs[0] * self.in_grid[o1].pitch, self.coeffs[1] * self.in_grid[o2].pitch))
+        out = self.out_grid[self.axis]
+        height = 1.0 if sweep <= out.pitch else out.pitch / sweep
+        return (1.0, -self.offsets(), self.in_grid[self.axis], out, sweep, height, 1.0 / out.pitch)
+
+    def matrices(self) -> np.ndarray:
+        """(n_o1, n_o2, n_out, n_in): the L2 projection of each sheared column."""
+        return footprint(*self._kernel())
+
+    def band(self, transpose=False):
+        """(start, coeffs, taps) of ``matrices()`` with rows over (n_o1, n_o2, rows)."""
+        k = self._kernel()
+        taps = band_taps(k[0], k[2], k[3], k[4], transpose)
+        start, C = footprint_band(*k, taps, transpose)
+        return start, C, taps
+
 
 def _support_bounds(A: np.ndarray, corners: np.ndarray) -> np.ndarray:
     """Bounding box of {p : A p ∈ box}, given the box's corners."""
@@ -116,27 +135,34 @@ class Resampling:
     permuted_grid: Grid3
     shears: tuple[Shear, ...]
     out_grid: Grid3
+    world_shape: tuple[int, int, int]
+    oversample: int = 1
 
     @property
     def is_permutation(self) -> bool:
         return not self.shears
 
     @staticmethod
-    def build(R: np.ndarray, shape, voxel_size) -> "Resampling":
+    def build(R: np.ndarray, shape, voxel_size, oversample: int = 1) -> "Resampling":
+        """``oversample``: split each voxel into ``oversample³`` (an exact change of
+        basis) before shearing, so a rotated camera sees finer camera-aligned boxes;
+        ignored for pure quarter turns, which need no resampling."""
         R = np.asarray(R, dtype=float)
         P, M = split_quarter_turns(R)
         perm = [int(np.argmax(np.abs(P[:, a]))) for a in range(3)]
         pgrid = tuple(Grid1D(int(shape[p]), float(voxel_size[p])) for p in perm)
         if np.allclose(M, np.eye(3), atol=1e-12):
-            return Resampling(R, P, np.eye(3), pgrid, (), pgrid)
+            return Resampling(R, P, np.eye(3), pgrid, (), pgrid, tuple(int(n) for n in shape))
+        m = int(oversample)
+        fine = tuple(Grid1D(g.n * m, g.pitch / m) for g in pgrid)
         D, (a, b), (c, d), (e, g) = shear_factors(M)
-        half = np.array([gr.n * gr.pitch / 2 for gr in pgrid])
+        half = np.array([gr.n * gr.pitch / 2 for gr in fine])
         corners = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]) * half
         Dm = np.diag(D)
         Sz = np.array([[1, 0, 0], [0, 1, 0], [a, b, 1.0]])
         Sx = np.array([[1, c, d], [0, 1, 0], [0, 0, 1.0]])
         Sy = np.array([[1, 0, 0], [e, 1, g], [0, 0, 1.0]])
-        grid = tuple(Grid1D(gr.n, gr.pitch / Di, gr.center / Di) for gr, Di in zip(pgrid, D))
+        grid = tuple(Grid1D(gr.n, gr.pitch / Di, gr.center / Di) for gr, Di in zip(fine, D))
         shears = []
         acc = Dm
         for axis, S, coeffs in ((2, Sz, (a, b)), (0, Sx, (c, d)), (1, Sy, (e, g))):
@@ -150,19 +176,34 @@ class Resampling:
             out = tuple(new if i == axis else grid[i] for i in range(3))
             shears.append(Shear(axis, (float(coeffs[0]), float(coeffs[1])), grid, out))
             grid = out
-        return Resampling(R, P, M, pgrid, tuple(shears), grid)
+        return Resampling(R, P, M, pgrid, tuple(shears), grid, tuple(int(n) for n in shape), m)
 
     # -- quarter turns ------------------------------------------------------
-    def permute(self, x: np.ndarray) -> np.ndarray:
-        """Array along world axes → array along the permuted axes ``g(p') = f(P p')``."""
+    def _axes(self):
         perm = [int(np.argmax(np.abs(self.P[:, a]))) for a in range(3)]
+        return perm, [a for a in range(3) if self.P[perm[a], a] < 0]
+
+    def quarter_turn(self, x: np.ndarray) -> np.ndarray:
+        """Array along world axes → array along the permuted axes ``g(p') = f(P p')``."""
+        perm, flips = self._axes()
         y = np.transpose(x, perm)
-        flips = [a for a in range(3) if self.P[perm[a], a] < 0]
         return np.flip(y, axis=flips) if flips else y
 
+    def quarter_turn_adjoint(self, y: np.ndarray) -> np.ndarray:
+        perm, flips = self._axes()
+        return np.transpose(np.flip(y, axis=flips) if flips else y, np.argsort(perm))
+
+    def permute(self, x: np.ndarray) -> np.ndarray:
+        """Quarter turns, then each voxel split ``oversample³`` times."""
+        y = self.quarter_turn(x)
+        for a in range(3) if self.oversample > 1 else ():
+            y = np.repeat(y, self.oversample, axis=a)
+        return y
+
     def unpermute(self, y: np.ndarray) -> np.ndarray:
-        perm = [int(np.argmax(np.abs(self.P[:, a]))) for a in range(3)]
-        flips = [a for a in range(3) if self.P[perm[a], a] < 0]
-        if flips:
-            y = np.flip(y, axis=flips)
-        return np.transpose(y, np.argsort(perm))
+        """The adjoint of ``permute``."""
+        m = self.oversample
+        if m > 1:
+            n = [s // m for s in y.shape]
+            y = y.reshape(n[0], m, n[1], m, n[2], m).sum(axis=(1, 3, 5))
+        return self.quarter_turn_adjoint(y)

@@ -219,7 +219,8 @@ def _parse_camera(d, index) -> tuple[Camera, Measurement]:
     mod = sec.table("model", {})
     samples = mod.vector("angular_samples", 2, (8, 8), kind=int, positive=True)
     settings = ModelSettings(mod.choice("angular_basis", ANGULAR_BASES, "pillbox"), samples,
-                             mod.number("array_pitch", None, positive=True))
+                             mod.number("array_pitch", None, positive=True),
+                             mod.integer("rotation_oversample", ModelSettings.rotation_oversample, minimum=1))
     mod.done()
     meas_sec = sec.table("measurement", None)
     meas = Measurement()
@@ -359,6 +360,7 @@ class Scene:
                           "angular_samples": list(c.model.angular_samples)}
             if c.model.array_pitch is not None:
                 d["model"]["array_pitch"] = c.model.array_pitch
+            d["model"]["rotation_oversample"] = c.model.rotation_oversample
             meas = self.measurements.get(c.name)
             if meas is not None:
                 md = {k: getattr(meas, k) for k in ("image", "weights", "bayer") if getattr(meas, k)}

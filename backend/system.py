@@ -23,7 +23,8 @@ class SystemModel:
         self.camera = camera
         self.grid = grid
         R = look_at_rotation(camera.position, camera.look_at, camera.up)
-        self.resampling = Resampling.build(R, grid.shape, grid.voxel_size)
+        self.resampling = Resampling.build(R, grid.shape, grid.voxel_size,
+                                           camera.model.rotation_oversample)
         lens = R.T @ (np.asarray(camera.position, float) - np.asarray(grid.center, float))
         self.plan: CameraPlan = build_plan(camera, self.resampling.out_grid, lens)
         self.backend = backend

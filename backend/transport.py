@@ -49,21 +49,67 @@ def trapezoid_value(x, plateau, ramp):
                     np.where(ax < plateau + ramp, (plateau + ramp - ax) / np.where(ramp > 0, ramp, 1.0), 0.0))
 
 
+def _entries(alpha, offset, sj, si, src_pitch, P, width, height, scale):
+    """The entry formula, elementwise over broadcast source/target centres."""
+    plateau = 0.5 * abs(P - width)
+    ramp = min(P, width)
+    if abs(alpha) * src_pitch > ALPHA_EPS * P:
+        xa = alpha * (sj - 0.5 * src_pitch) + offset - si
+        xb = alpha * (sj + 0.5 * src_pitch) + offset - si
+        integral = trapezoid_integral(np.minimum(xa, xb), np.maximum(xa, xb), plateau, ramp) / abs(alpha)
+    else:
+        integral = src_pitch * trapezoid_value(alpha * sj + offset - si, plateau, ramp)
+    return scale * height * integral
+
+
 def footprint(alpha, offset, src: Grid1D, dst: Grid1D, width, height, scale):
     """Dense entries ``[..., i, j]`` (target i, source j) for each leading offset."""
     offset = np.asarray(offset, dtype=float)[..., None, None]
-    sj = src.centers[None, :]
-    si = dst.centers[:, None]
-    P = dst.pitch
-    plateau = 0.5 * abs(P - width)
-    ramp = min(P, width)
-    if abs(alpha) * src.pitch > ALPHA_EPS * P:
-        xa = alpha * (sj - 0.5 * src.pitch) + offset - si
-        xb = alpha * (sj + 0.5 * src.pitch) + offset - si
-        integral = trapezoid_integral(np.minimum(xa, xb), np.maximum(xa, xb), plateau, ramp) / abs(alpha)
+    return _entries(alpha, offset, src.centers[None, :], dst.centers[:, None],
+                    src.pitch, dst.pitch, width, height, scale)
+
+
+def band_taps(alpha, src: Grid1D, dst: Grid1D, width, transpose=False) -> int:
+    """Entries per row that can be non-zero (rows: targets, or sources if ``transpose``)."""
+    reach = 0.5 * (dst.pitch + width) + 0.5 * abs(alpha) * src.pitch
+    if transpose:
+        return min(int(np.ceil(2 * reach / dst.pitch)) + 2, dst.n)
+    if abs(alpha) * src.pitch <= ALPHA_EPS * dst.pitch:
+        return src.n
+    return min(int(np.ceil(2 * reach / (abs(alpha) * src.pitch))) + 2, src.n)
+
+
+def footprint_band(alpha, offset, src: Grid1D, dst: Grid1D, width, height, scale, taps,
+                   transpose=False):
+    """The same entries as ``footprint``, only ``taps`` per row: (start[..., row],
+    coeffs[..., row, tap]).  Rows are targets (forward gathers) or, with
+    ``transpose``, sources (adjoint gathers); columns outside the grid are zero."""
+    offset = np.asarray(offset, dtype=float)[..., None]
+    reach = 0.5 * (dst.pitch + width) + 0.5 * abs(alpha) * src.pitch
+    if transpose:
+        rows, cols = src, dst
+        centre = alpha * src.centers + offset              # where source j lands
+        lo = np.floor((centre - reach - cols.first) / cols.pitch)
     else:
-        integral = src.pitch * trapezoid_value(alpha * sj + offset - si, plateau, ramp)
-    return scale * height * integral
+        rows, cols = dst, src
+        if abs(alpha) * src.pitch > ALPHA_EPS * dst.pitch:
+            centre = (dst.centers - offset) / alpha        # source position imaged onto target i
+            lo = np.floor((centre - reach / abs(alpha) - cols.first) / cols.pitch)
+        else:
+            lo = np.zeros(np.broadcast_shapes(offset.shape, (dst.n,)))
+    taps = min(int(taps), cols.n)
+    start = np.clip(lo, 0, max(cols.n - taps, 0)).astype(np.int64)
+    idx = start[..., None] + np.arange(taps)
+    col_centres = cols.first + idx * cols.pitch
+    row_centres = rows.centers[:, None]
+    if transpose:
+        C = _entries(alpha, offset[..., None], row_centres, col_centres, src.pitch, dst.pitch,
+                     width, height, scale)
+    else:
+        C = _entries(alpha, offset[..., None], col_centres, row_centres, src.pitch, dst.pitch,
+                     width, height, scale)
+    C = np.where(idx < cols.n, C, 0.0)
+    return start.astype(np.int32), C
 
 
 @dataclass(frozen=True)
@@ -101,6 +147,14 @@ class Transport1D:
     def matrices(self) -> np.ndarray:
         """(n_cells, dst.n, src.n) float64."""
         return footprint(self.alpha, self.offsets, self.src, self.dst, self.width, self.height, self.scale)
+
+    def taps(self, transpose=False) -> int:
+        return band_taps(self.alpha, self.src, self.dst, self.width, transpose)
+
+    def band(self, taps: int, transpose=False):
+        """(start (n_cells, rows), coeffs (n_cells, rows, taps)) of ``matrices()``."""
+        return footprint_band(self.alpha, self.offsets, self.src, self.dst, self.width, self.height,
+                              self.scale, taps, transpose)
 
     def reach(self) -> float:
         """Half-width in target coordinates beyond which an entry is zero."""

@@ -10,15 +10,30 @@
 // of each work-item grid is the fastest memory axis so neighbouring
 // work-items read and write neighbouring addresses.
 
-// out = permute/flip(in): out[i0][i1][i2] = in[ src index ]
-// src index = base + i0*st0 + i1*st1 + i2*st2 (strides may be negative).
+// out = permute/flip(in), each source voxel split m^3 times (m = 1: a plain permutation):
+// out[i0][i1][i2] = in[base + (i0/m)*st0 + (i1/m)*st1 + (i2/m)*st2] (strides may be negative).
 __kernel void permute3(__global const float *in, __global float *out,
                        const int n1, const int n2,
-                       const int base, const int st0, const int st1, const int st2)
+                       const int base, const int st0, const int st1, const int st2, const int m)
 {
     const int i2 = get_global_id(0), i1 = get_global_id(1), i0 = get_global_id(2);
     if (i2 >= n2 || i1 >= n1) return;
-    out[(i0 * n1 + i1) * n2 + i2] = in[base + i0 * st0 + i1 * st1 + i2 * st2];
+    out[((size_t)i0 * n1 + i1) * n2 + i2] = in[base + (i0 / m) * st0 + (i1 / m) * st1 + (i2 / m) * st2];
+}
+
+// Adjoint of the voxel split: coarse[c0][c1][c2] = sum of the m^3 fine voxels inside it.
+__kernel void block_sum3(__global const float *fine, __global float *coarse,
+                         const int n1, const int n2, const int m)
+{
+    const int c2 = get_global_id(0), c1 = get_global_id(1), c0 = get_global_id(2);
+    if (c2 >= n2 || c1 >= n1) return;
+    const int f1 = n1 * m, f2 = n2 * m;
+    float acc = 0.0f;
+    for (int a = 0; a < m; ++a)
+        for (int b = 0; b < m; ++b)
+            for (int c = 0; c < m; ++c)
+                acc += fine[((size_t)(c0 * m + a) * f1 + (c1 * m + b)) * f2 + (c2 * m + c)];
+    coarse[((size_t)c0 * n1 + c1) * n2 + c2] = acc;
 }
 
 // Shear along one axis of a 3-D array, split as (outer, axis, inner):

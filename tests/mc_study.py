@@ -15,7 +15,8 @@ Optical design (thin-lens equation ``1/d_o + 1/d_i = 1/f``):
 * single lens, f = 30 mm, R = 5 mm, volume centre at ``d_o`` = 300 mm:
   ``D = 1/(1/30 − 1/300)`` = 33.333 mm puts the volume in focus; the
   defocused case keeps the camera at 300 mm but focuses at 240 mm
-  (``D`` = 34.286 mm; blur-circle diameter ``2R·ΔD/D`` ≈ 0.28 mm ≈ 14 pixels).
+  (``D`` = 34.286 mm; blur-circle diameter ``2R·ΔD/d_i`` = 10·0.953/33.33 ≈ 0.29 mm,
+  12 pixels at 48² and 16 at 64²).
   The pitch makes the volume's width fill the sensor width:
   ``pitch = extent · (D/d_o) / cols``.
 * plenoptic (paper Table VI optics): f = 105 mm, R = 4.5 mm, ``D_μm`` = 112 mm,
@@ -182,16 +183,32 @@ def model_image(scene: dict, camera_name: str, x: np.ndarray, basis: str, K: int
 # the study
 # ---------------------------------------------------------------------------
 
-#: The two study set-ups: (label, scene builder kwargs, MC samples per pixel).
+#: The study set-ups: scene builder, MC samples per pixel, volume seed.  The blobs
+#: live in unit-box coordinates, so "single_lens_fine" is the "single_lens" scene
+#: voxelized twice as finely (same physical blobs).
 STUDY_CASES = {
+    # oblique (az 35°, el 20°), in focus: resampling of the volume into the camera frame
     "single_lens": dict(scene=lambda: single_lens_scene(pose="oblique", shape=(20, 20, 20), pixels=64),
                         spp=512, seed_volume=1),
+    "single_lens_fine": dict(scene=lambda: single_lens_scene(pose="oblique", shape=(40, 40, 40),
+                                                             voxel=0.25, pixels=64),
+                             spp=256, seed_volume=1),
+    # axial, focused at 240 mm: no resampling; isolates the angular discretization
+    "single_lens_axial_defocused": dict(
+        scene=lambda: single_lens_scene(pose="axial", shape=(20, 20, 20), pixels=64, focus=240.0),
+        spp=512, seed_volume=1),
+    "single_lens_defocused": dict(
+        scene=lambda: single_lens_scene(pose="oblique", shape=(20, 20, 20), pixels=64, focus=240.0),
+        spp=512, seed_volume=1),
     "plenoptic": dict(scene=lambda: plenoptic_scene(shape=(24, 24, 24), pixels=96, pitch=0.015),
-                      spp=256, seed_volume=2),
+                      spp=1024, seed_volume=2),
+    "plenoptic_oblique": dict(scene=lambda: plenoptic_scene(shape=(24, 24, 24), pixels=96, pitch=0.015,
+                                                            pose="oblique"),
+                              spp=1024, seed_volume=2),
 }
 
 
-def nsd_table(Ks=(2, 4, 8, 16, 32), bases=("pillbox", "dirac"), cases=("single_lens", "plenoptic"),
+def nsd_table(Ks=(2, 4, 8, 16, 32), bases=("pillbox", "dirac"), cases=tuple(STUDY_CASES),
               seed=12345, print_table=True, spp_scale=1.0) -> dict:
     """NSD of the model against the tracer for every (case, basis, K).
 

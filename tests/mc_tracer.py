@@ -174,8 +174,7 @@ def line_integrals(origins, directions, volume, voxel_size, lower, lam_max=np.in
         np.minimum(L, tmax[:, None], out=L)
         L.sort(axis=1)
         seg = L[:, 1:] - L[:, :-1]
-        mid = L[:, 1:]
-        mid += L[:, :-1]
+        mid = L[:, 1:] + L[:, :-1]
         mid *= 0.5
         lin = np.zeros(mid.shape, dtype=np.int64)
         buf = np.empty(mid.shape)
@@ -336,7 +335,12 @@ def _nearest_lenslet(cam: dict, s: np.ndarray, t: np.ndarray):
 # --------------------------------------------------------------------------
 
 def render(scene: dict, camera_name: str, volume, samples_per_pixel: int, seed: int):
-    """Monte Carlo image (rows, cols) and its standard error, both float64."""
+    """Monte Carlo image (rows, cols) and its standard error, both float64.
+
+    ``samples_per_pixel`` is per pixel (single lens) or per (pixel, lenslet)
+    pair that can carry light (plenoptic), rounded to ``B · m²`` (see the
+    module docstring).  The result depends only on the arguments.
+    """
     cam = _find_camera(scene, camera_name)
     volume = np.asarray(volume, dtype=np.float64)
     rng = np.random.default_rng(seed)

@@ -34,21 +34,24 @@ pytestmark = pytest.mark.skipif(not _OK, reason=_WHY)
 #: single-lens cases: scene kwargs, volume seed, MC samples per pixel
 SINGLE_CASES = {
     # camera axis = volume z: no resampling, the pure slice transport
-    "axial": dict(kw=dict(pose="axial", shape=(16, 16, 16), voxel=0.6, pixels=48), seed=11, spp=64),
+    "axial": dict(kw=dict(pose="axial", shape=(16, 16, 16), voxel=0.6, pixels=48), seed=11, spp=128),
     # azimuth 35°, elevation 20°
     "oblique": dict(kw=dict(pose="oblique", shape=(20, 20, 20), voxel=0.5, pixels=48), seed=12, spp=64),
     # azimuth −120°, elevation −50°, rolled up vector, volume off the origin
     "steep": dict(kw=dict(pose="steep", shape=(24, 24, 24), voxel=0.45, pixels=64,
                           center=(3.0, -2.0, 5.0)), seed=13, spp=64),
-    # camera at 300 mm focused at 240 mm: blur circle ≈ 14 pixels
+    # axial, focused at 240 mm: no resampling, the angular discretization alone
+    "axial_defocused": dict(kw=dict(pose="axial", shape=(20, 20, 20), voxel=0.5, pixels=48, focus=240.0),
+                            seed=15, spp=256),
+    # camera at 300 mm focused at 240 mm: blur circle ≈ 0.29 mm ≈ 12 pixels
     "defocused": dict(kw=dict(pose="oblique", shape=(20, 20, 20), voxel=0.5, pixels=48, focus=240.0),
-                      seed=14, spp=64),
+                      seed=14, spp=256),
 }
 
 #: plenoptic cases (paper Table VI optics, volume centred 828 mm in front)
 PLENOPTIC_CASES = {
     "axial": dict(kw=dict(pose="axial", shape=(24, 24, 24), voxel=0.5, pixels=96, pitch=0.015),
-                  seed=21, spp=128),
+                  seed=21, spp=256),
     "oblique": dict(kw=dict(pose="oblique", shape=(24, 24, 24), voxel=0.5, pixels=96, pitch=0.015),
                     seed=22, spp=128),
 }
@@ -91,6 +94,16 @@ def test_single_lens_matches_monte_carlo(name):
     nsd, floor, scale = _compare("single", name, "pillbox", 8)
     assert floor < 1e-3, f"MC noise floor {floor:.2e} too high for the test to mean anything"
     assert nsd < 1e-2, f"{name}: NSD {nsd:.3e} (MC floor {floor:.1e}, sum ratio {scale:.4f})"
+
+
+@pytest.mark.parametrize("basis", ["pillbox", "dirac"])
+def test_single_lens_converges_with_angular_samples(basis):
+    """Without resampling (axial camera), a defocused single lens converges to the MC floor."""
+    nsds = {K: _compare("single", "axial_defocused", basis, K) for K in (2, 8)}
+    floor = nsds[2][1]
+    assert floor < 3e-4
+    assert nsds[2][0] > nsds[8][0]
+    assert nsds[8][0] < 3 * floor + 1e-4, nsds
 
 
 def test_single_lens_dirac_matches_monte_carlo():
@@ -144,18 +157,23 @@ def test_rotated_plenoptic_matches_monte_carlo():
 
 @pytest.mark.slow
 def test_nsd_study_table(capsys):
-    res = mc_study.nsd_table()
+    res = mc_study.nsd_table(print_table=False)
     with capsys.disabled():
         print()
         print(mc_study.format_table(res, (2, 4, 8, 16, 32), ("pillbox", "dirac")))
-    plen = res["plenoptic"]
-    assert plen["noise_floor"] < 1e-3
-    assert plen[("pillbox", 16)]["nsd"] < 3e-2
-    assert plen[("pillbox", 32)]["nsd"] < plen[("pillbox", 4)]["nsd"]
-    assert plen[("dirac", 32)]["nsd"] < plen[("dirac", 4)]["nsd"]
-    single = res["single_lens"]
-    assert single[("pillbox", 8)]["nsd"] < 1e-2
+    assert all("error" not in r for case in res.values() for r in case.values() if isinstance(r, dict))
+    # the plenoptic transport converges with K toward the MC floor, for both bases
+    for name in ("plenoptic", "plenoptic_oblique"):
+        case = res[name]
+        assert case["noise_floor"] < 1e-3
+        assert case[("pillbox", 16)]["nsd"] < 3e-2
+        for basis in ("pillbox", "dirac"):
+            assert case[(basis, 32)]["nsd"] < case[(basis, 8)]["nsd"] < case[(basis, 4)]["nsd"]
+    # without resampling (axial camera) the single lens converges to the MC floor
+    axial = res["single_lens_axial_defocused"]
+    assert axial[("pillbox", 8)]["nsd"] < 3 * axial["noise_floor"] + 1e-4
+    # absolute scale
     for case in res.values():
         for key, r in case.items():
             if isinstance(key, tuple) and "scale" in r and key[1] >= 8:
-                assert abs(r["scale"] - 1) < 2e-2, (key, r)
+                assert abs(r["scale"] - 1) < 1e-2, (key, r)

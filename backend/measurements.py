@@ -1,0 +1,240 @@
+"""Measured images and pixel weights for reconstruction (``W_c`` of paper eq. 26).
+
+Each camera needs one image (the raw detector readout, README "Images") and
+may have a weight image, a Bayer channel and dead pixels.  This module finds
+the files, reads them, and turns them into validated float arrays:
+
+* ``--images DIR`` takes ``DIR/<camera name>.exr``, ``.tif``/``.tiff`` or
+  ``.png`` (in that order of preference: ``simulate`` writes an exact ``.exr``
+  beside a scaled ``.png`` preview) over any ``[camera.measurement].image``.
+* ``[camera.measurement].weights`` is a weight image of the camera's size.
+  Float files (EXR, TIFF) are used as stored (e.g. inverse variances);
+  integer files (PNG) are masks or relative weights and are scaled so their
+  largest value is 1 (0/255 and 0/65535 masks both become 0/1).  Dead pixels
+  are pixels of weight 0.
+* ``bayer = "red" | "green" | "blue"`` keeps the pixel sites of that colour
+  of an RGGB raw (row 0, column 0 is red; paper §VI-D used green only).
+* NaN/inf pixels get a warning and weight 0 (and value 0, so that they cannot
+  reach any arithmetic); negative pixels, an image whose weighted pixels are
+  all zero, and size mismatches are errors naming the camera and the file.
+
+Pixels of zero weight are set to 0 in the returned image: they never
+influence a reconstruction, whatever the file holds there.
+"""
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .scene import BAYER_CHANNELS, Scene, SceneError
+
+IMAGE_EXTENSIONS = (".exr", ".tif", ".tiff", ".png")
+INTEGER_EXTENSIONS = (".png",)
+
+
+class MeasurementError(SceneError):
+    """Unusable measured data; the message names the camera and the file."""
+
+
+class MeasurementWarning(UserWarning):
+    """Data that can be used after a repair (NaN pixels given weight 0)."""
+
+
+@dataclass
+class CameraMeasurement:
+    """One camera's validated data: ``image`` and ``weights`` float32 ``(rows, cols)``."""
+
+    name: str
+    image: np.ndarray
+    weights: np.ndarray
+    image_source: str = "<array>"
+    weights_source: str | None = None
+    bayer: str | None = None
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def weighted_pixels(self) -> int:
+        return int(np.count_nonzero(self.weights))
+
+    def summary(self) -> dict:
+        return {"image": self.image_source, "weights": self.weights_source, "bayer": self.bayer,
+                "shape": list(self.image.shape), "weighted_pixels": self.weighted_pixels,
+                "notes": list(self.notes)}
+
+
+# -- masks ----------------------------------------------------------------------
+
+def bayer_mask(shape, channel: str) -> np.ndarray:
+    """Boolean mask of the ``channel`` sites of an RGGB mosaic of ``shape`` (rows, cols):
+    red at (even row, even col), green at (even, odd) and (odd, even), blue at (odd, odd)."""
+    if channel not in BAYER_CHANNELS:
+        raise ValueError(f"bayer channel must be one of {BAYER_CHANNELS}, got {channel!r}")
+    r = np.arange(shape[0])[:, None] % 2
+    c = np.arange(shape[1])[None, :] % 2
+    if channel == "red":
+        return (r == 0) & (c == 0)
+    if channel == "blue":
+        return (r == 1) & (c == 1)
+    return (r + c) == 1
+
+
+def _shape_text(shape) -> str:
+    return f"{shape[0]} rows × {shape[1]} columns"
+
+
+# -- validation -------------------------------------------------------------------
+
+def prepare_camera(scene: Scene, name: str, image, weights=None, bayer: str | None = None,
+                   image_source: str = "<array>", weights_source: str | None = None,
+                   allow_negative: bool = False) -> CameraMeasurement:
+    """Validate one camera's image and weights against the scene's camera; see module doc."""
+    cam = scene.camera(name)
+    expected = tuple(cam.image_shape)
+    where = f"camera {name!r}"
+    img = np.asarray(image)
+    if img.ndim != 2 or tuple(img.shape) != expected:
+        raise MeasurementError(
+            f"{where}: image {image_source} is {'×'.join(map(str, img.shape))} "
+            f"({_shape_text(img.shape) if img.ndim == 2 else f'{img.ndim}-D'}) but the camera has "
+            f"detector.pixels = {list(cam.pixels)}, i.e. {_shape_text(expected)}")
+    if not np.issubdtype(img.dtype, np.number):
+        raise MeasurementError(f"{where}: image {image_source} holds {img.dtype}, expected numbers")
+    img = img.astype(np.float32, copy=True)
+    notes = []
+    if weights is None:
+        w = np.ones(expected, np.float32)
+    else:
+        w = np.asarray(weights)
+        if w.ndim != 2 or tuple(w.shape) != expected:
+            raise MeasurementError(
+                f"{where}: weight image {weights_source or '<array>'} is "
+                f"{'×'.join(map(str, w.shape))} but the camera image is {_shape_text(expected)} "
+                f"(detector.pixels = {list(cam.pixels)})")
+        w = w.astype(np.float32, copy=True)
+        bad_w = ~np.isfinite(w)
+        if bad_w.any():
+            raise MeasurementError(f"{where}: weight image {weights_source or '<array>'} has "
+                                   f"{int(bad_w.sum())} NaN/inf pixel(s), first at (row, col) "
+                                   f"{tuple(int(i) for i in np.argwhere(bad_w)[0])}")
+        if (w < 0).any():
+            raise MeasurementError(f"{where}: weight image {weights_source or '<array>'} has "
+                                   f"{int((w < 0).sum())} negative pixel(s) (min {float(w.min()):g}); "
+                                   f"weights must be >= 0")
+    if bayer is not None:
+        w *= bayer_mask(expected, bayer)
+        notes.append(f"bayer {bayer}: {int(bayer_mask(expected, bayer).sum())} pixel sites kept")
+    bad = ~np.isfinite(img)
+    if bad.any():
+        first = tuple(int(i) for i in np.argwhere(bad)[0])
+        msg = (f"{where}: image {image_source} has {int(bad.sum())} NaN/inf pixel(s) (first at "
+               f"(row, col) {first}); they get weight 0 and are ignored")
+        warnings.warn(msg, MeasurementWarning, stacklevel=3)
+        notes.append(msg)
+        w[bad] = 0.0
+    img[w == 0] = 0.0                   # zero-weight pixels never reach the arithmetic
+    if not w.any():
+        raise MeasurementError(f"{where}: no pixel has a positive weight (weights "
+                               f"{weights_source or '<array>'}{', bayer ' + bayer if bayer else ''}); "
+                               f"nothing to reconstruct from")
+    neg = (img < 0) & (w > 0)
+    if neg.any() and not allow_negative:
+        first = tuple(int(i) for i in np.argwhere(neg)[0])
+        raise MeasurementError(
+            f"{where}: image {image_source} has {int(neg.sum())} negative pixel(s) (min "
+            f"{float(img[neg].min()):g}, first at (row, col) {first}); emission images must be >= 0. "
+            f"Subtract the dark level and clip, give those pixels weight 0, or allow negative values "
+            f"(read noise) with --allow-negative / allow_negative=True")
+    if not (img[w > 0] != 0).any():
+        raise MeasurementError(f"{where}: image {image_source} is all zero where the weights are "
+                               f"positive (no light recorded): check the file and the exposure")
+    return CameraMeasurement(name, img, w, image_source, weights_source, bayer, notes)
+
+
+def prepare(scene: Scene, images: dict, weights: dict | None = None, bayer: dict | None = None,
+            allow_negative: bool = False, sources: dict | None = None) -> dict[str, CameraMeasurement]:
+    """Validate arrays given through the API: ``images`` maps camera names (a subset of the
+    scene's, in any order) to arrays; the result is in scene order."""
+    if not images:
+        raise MeasurementError("no images given: reconstruction needs at least one camera image")
+    unknown = [n for n in images if n not in scene.camera_names]
+    if unknown:
+        raise MeasurementError(f"images for unknown camera(s) {unknown}; the scene has {scene.camera_names}")
+    weights, bayer, sources = weights or {}, bayer or {}, sources or {}
+    extra = [n for n in weights if n not in images]
+    if extra:
+        raise MeasurementError(f"weights for camera(s) {extra} that have no image")
+    out = {}
+    for name in scene.camera_names:
+        if name not in images:
+            continue
+        src = sources.get(name, {})
+        out[name] = prepare_camera(scene, name, images[name], weights.get(name), bayer.get(name),
+                                   src.get("image", "<array>"), src.get("weights"), allow_negative)
+    return out
+
+
+# -- files ----------------------------------------------------------------------------
+
+def find_image(directory, name: str) -> Path | None:
+    d = Path(directory)
+    for ext in IMAGE_EXTENSIONS:
+        p = d / f"{name}{ext}"
+        if p.is_file():
+            return p
+    return None
+
+
+def _read(path: Path, what: str, camera: str) -> np.ndarray:
+    from .io import FileFormatError, read_image
+    try:
+        return read_image(path)
+    except FileFormatError as e:
+        raise MeasurementError(f"camera {camera!r}: {what}: {e}") from None
+
+
+def load_measurements(scene: Scene, images_dir=None, cameras=None,
+                      allow_negative: bool = False) -> dict[str, CameraMeasurement]:
+    """Read and validate every camera's image (and weights, Bayer channel) named by the scene
+    or found in ``images_dir``.  ``cameras``: restrict to these names (default: all)."""
+    names = list(cameras) if cameras is not None else scene.camera_names
+    for n in names:
+        scene.camera(n)                                  # unknown name -> SceneError
+    if images_dir is not None and not Path(images_dir).is_dir():
+        raise MeasurementError(f"--images {str(images_dir)!r}: not a folder")
+    missing = []
+    images, weights, bayer, sources = {}, {}, {}, {}
+    for name in names:
+        meas = scene.measurements.get(name)
+        path = find_image(images_dir, name) if images_dir is not None else None
+        if path is None and meas is not None and meas.image:
+            path = scene.resolve(meas.image)
+            if not path.is_file():
+                raise MeasurementError(f"camera {name!r}: [camera.measurement].image = {meas.image!r}: "
+                                       f"file {str(path)!r} does not exist")
+        if path is None:
+            tried = ([str(Path(images_dir) / f"{name}{e}") for e in (".exr", ".tif", ".png")]
+                     if images_dir is not None else [])
+            missing.append(f"camera {name!r}: no image ("
+                           + (f"none of {', '.join(tried)}; " if tried else "no --images folder; ")
+                           + "no [camera.measurement].image in the scene)")
+            continue
+        images[name] = _read(path, "image", name)
+        sources[name] = {"image": str(path)}
+        if meas is not None and meas.weights:
+            wp = scene.resolve(meas.weights)
+            if not wp.is_file():
+                raise MeasurementError(f"camera {name!r}: [camera.measurement].weights = "
+                                       f"{meas.weights!r}: file {str(wp)!r} does not exist")
+            w = _read(wp, "weights", name)
+            if wp.suffix.lower() in INTEGER_EXTENSIONS and np.isfinite(w).all() and w.max() > 0:
+                w = w / w.max()
+            weights[name] = w
+            sources[name]["weights"] = str(wp)
+        if meas is not None and meas.bayer:
+            bayer[name] = meas.bayer
+    if missing:
+        raise MeasurementError("missing image(s):\n  " + "\n  ".join(missing))
+    return prepare(scene, images, weights, bayer, allow_negative, sources)
