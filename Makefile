@@ -6,7 +6,7 @@ VENV   ?= .venv
 PY      = $(VENV)/bin/python
 STAMP   = $(VENV)/.installed
 
-.PHONY: setup demo simulate test test-all study bench clean
+.PHONY: setup demo simulate test test-all study bench clean extension extension-validate test-blender figures
 
 setup: $(STAMP)
 
@@ -35,5 +35,17 @@ bench: setup
 	$(PY) -m flame_tomography bench --problem small --json out/bench_small.json
 	$(PY) -m flame_tomography bench --problem medium --json out/bench_medium.json
 
+extension: setup
+	$(PY) tools/build_extension.py
+
+extension-validate: setup
+	$(PY) tools/build_extension.py --validate-only
+
+test-blender: setup
+	$(PY) -m pytest -q tests/test_blender.py tests/test_blender_install.py
+
+figures: setup
+	$(PY) tools/render_readme_figures.py
+
 clean:
-	rm -rf out build dist *.egg-info
+	rm -rf out build dist wheels *.egg-info
