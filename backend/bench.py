@@ -19,7 +19,7 @@ def problem_scene(problem: str) -> Scene:
     import tomllib
     with open(SAMPLES / "paper_three_cameras.toml", "rb") as fh:
         d = tomllib.load(fh)
-    sizes = {"small": (32, 256, 0.02, 128, 0.04), "medium": (64, 1024, 0.005, 512, 0.01),
+    sizes = {"small": (32, 320, 0.032, 128, 0.04), "medium": (64, 1024, 0.01, 512, 0.01),
              "paper": (100, 2048, 0.005, 1024, 0.005)}
     if problem == "authors":
         # the authors' own timing set-up: 50³ voxels of 2 mm; 256² single-lens pixels of 20 µm;

@@ -324,7 +324,7 @@ class OpenCLCameraModel:
             self.k["mix_cells"](q, (m, self.nks, nz), None, self.T.data, self.U.data, W.data,
                                np.int32(self.nks), np.int32(self.nkt), np.int32(m))
             y = self._empty((self.ns_out, self.nt_out))
-            self.k["s_gather_sum"](q, (self.nt_out, self.ns_out), None, self.U.data, y.data,
+            self.k["s_gather_sum"](q, (_quads(self.nt_out), self.ns_out), None, self.U.data, y.data,
                                   sb["C"].data, sb["J"].data, np.int32(nz), np.int32(self.nks),
                                   np.int32(ns_in), np.int32(self.ns_out), np.int32(self.nt_out),
                                   np.int32(sb["taps"]))
@@ -332,7 +332,7 @@ class OpenCLCameraModel:
         L = self.lens
         Wn = self._weights(W.get() * self.plan.array_norm)
         K = self.nks * self.nkt
-        self.k["s_gather_cells"](q, (L["nat"], L["nas"], K), None, self.T.data, self.F.data,
+        self.k["s_gather_cells"](q, (_quads(L["nat"]), L["nas"], K), None, self.T.data, self.F.data,
                                 sb["C"].data, sb["J"].data, Wn.data, np.int32(nz), np.int32(self.nks),
                                 np.int32(self.nkt), np.int32(ns_in), np.int32(L["nas"]),
                                 np.int32(L["nat"]), np.int32(sb["taps"]))
@@ -354,7 +354,7 @@ class OpenCLCameraModel:
         q = self.queue
         G = self.U
         if self.plan.camera.kind == "single_lens":
-            self.k["s_scatter"](q, (self.nt_out, ns_in, nz * self.nks), None, y.data, G.data,
+            self.k["s_scatter"](q, (_quads(self.nt_out), ns_in, nz * self.nks), None, y.data, G.data,
                                sb["CT"].data, sb["JT"].data, np.int32(ns_in), np.int32(self.ns_out),
                                np.int32(self.nt_out), np.int32(sb["tapsT"]))
             m = ns_in * self.nt_out
@@ -376,11 +376,16 @@ class OpenCLCameraModel:
                                    np.int32(L["pt"]), np.int32(L["dt"]), np.int32(L["src_max"]),
                                    np.int32(L["ttT"]))
         Wn = self._weights(W.get() * self.plan.array_norm)
-        self.k["s_scatter_cells"](q, (L["nat"], ns_in, nz * self.nkt), None, self.F.data, self.T.data,
+        self.k["s_scatter_cells"](q, (_quads(L["nat"]), ns_in, nz * self.nkt), None, self.F.data, self.T.data,
                                  sb["CT"].data, sb["JT"].data, Wn.data, np.int32(self.nks),
                                  np.int32(self.nkt), np.int32(ns_in), np.int32(L["nas"]),
                                  np.int32(L["nat"]), np.int32(sb["tapsT"]))
         return self._t_filter_adjoint(self.T)
+
+
+def _quads(n: int) -> int:
+    """Work-items for ``n`` outputs handled four at a time."""
+    return (n + 3) // 4
 
 
 def _cover_lists(patches, shape) -> np.ndarray:

@@ -145,21 +145,64 @@ def _auto_backend(backend):
         return "csr", "numpy"
 
 
-def noisy_images(images: dict, peak_photons: float, seed: int = 0) -> dict:
+PAPER_SENSOR_MM = {"plenoptic": 2048 * 0.005, "single_lens": 1024 * 0.005}   # Tables VI, VII
+#: tuned at small scale (docs/reconstruction.md §5): β relative to the data curvature
+DEMO_SETTINGS = {"beta_over_median_D": 3e-3, "potential": "huber", "delta": 0.01, "iterations": 100}
+
+
+def paper_sensor_scene(path) -> tuple[Scene, list[str]]:
+    """The scene with each detector's pitch set so the sensor spans the paper's (10.24 mm
+    plenoptic, 5.12 mm single lens) at the file's pixel count; the notes say what changed."""
+    scene = Scene.load(path)
+    d = scene.to_dict()
+    notes = []
+    for c in d["camera"]:
+        want = PAPER_SENSOR_MM[c["kind"]] / c["detector"]["pixels"][0]
+        if abs(c["detector"]["pitch"] - want) > 1e-9:
+            notes.append(f"camera {c['name']!r}: detector pitch {c['detector']['pitch']} -> {want:g} mm so the "
+                         f"{c['detector']['pixels'][0]}-pixel sensor spans the paper's "
+                         f"{PAPER_SENSOR_MM[c['kind']]:g} mm")
+            c["detector"]["pitch"] = want
+    return Scene.from_dict(d, base_dir=scene.base_dir), notes
+
+
+def noisy_images(images: dict, peak_photons: float, seed: int = 0) -> tuple[dict, dict]:
     """Poisson noise with ``peak_photons`` at each camera's brightest pixel (per-camera
-    exposure), returned in the images' physical units."""
+    exposure), in the images' physical units; and per-camera weights, the mean inverse
+    noise variance of each camera relative to the first (W_c of eq. 26, one value per camera)."""
     from .simulate import Noise
     rng = np.random.default_rng(seed)
-    return {n: Noise(peak_photons / float(np.max(y))).apply(y, rng) for n, y in images.items()}
+    noisy, w = {}, {}
+    for n, y in images.items():
+        ppu = peak_photons / float(np.max(y))
+        noisy[n] = Noise(ppu).apply(y, rng)
+        lit = noisy[n][noisy[n] > 0]
+        w[n] = ppu / float(lit.mean())            # Var(y_i) = y_i / ppu  ->  1 / Var ≈ ppu / mean(y)
+    first = next(iter(w.values()))
+    return noisy, {n: np.full(images[n].shape, w[n] / first, np.float32) for n in images}
 
 
-def truth_on_grid(scene: Scene):
+def truth_on_grid(scene: Scene, fine=None):
     """(fine phantom, its grid, the phantom averaged onto the reconstruction grid)."""
     from .simulate import source_volume
     from .volume import downsample
-    fine, grid = source_volume(scene)
+    if fine is None:
+        fine, grid = source_volume(scene)
+    else:
+        grid = scene.volume.refined(fine.shape[0] // scene.volume.shape[0])
     factor = grid.shape[0] // scene.volume.shape[0]
     return fine, grid, downsample(fine, factor) if factor > 1 else fine
+
+
+def simulate_volume(scene: Scene, x_fine, backend="opencl", device=None) -> dict:
+    """Noise-free images of a fine volume (an integer refinement of the scene's grid)."""
+    from .system import SystemModel
+    grid = scene.volume.refined(x_fine.shape[0] // scene.volume.shape[0])
+    out = {}
+    for name in scene.camera_names:
+        A = SystemModel(scene.camera(name), grid, backend=backend, device=device)
+        out[name] = np.asarray(A.forward(x_fine.astype(A.dtype)), np.float32)
+    return out
 
 
 def quality_table(rows: list[tuple[str, dict]]) -> str:
@@ -169,40 +212,60 @@ def quality_table(rows: list[tuple[str, dict]]) -> str:
     return "\n".join(lines)
 
 
+def tuned_reconstruct(scene, images, weights, settings, backend, device=None, progress=None, operators=None,
+                      beta_over_median_D=None):
+    """``reconstruct`` with β set to ``beta_over_median_D · median(D)`` (unit-free strength)."""
+    from .reconstruction import build_problem, solve
+    t0 = time.perf_counter()
+    pb = build_problem(scene, images, weights, settings, backend, device, operators)
+    if beta_over_median_D is not None:
+        pb.retune(beta=beta_over_median_D * pb.data_curvature())
+    t_build = time.perf_counter() - t0
+    r = solve(pb, progress)
+    r.timings["build_s"] = t_build
+    r.backend = f"{backend} / {r.backend}"
+    return r
+
+
 def run_demo(out_dir="out/demo", backend="auto", device=None, iterations=None, peak_photons=5000.0,
              seed=0, quiet=False, scene_path=DEMO_SCENE) -> dict:
     """Simulate the bundled three-camera scene from the finer phantom with Poisson noise,
     reconstruct on the coarse grid, compare with the phantom averaged onto that grid."""
     from .io import write_image, write_json
-    from .reconstruction import quality, reconstruct, write_reconstruction
-    from .simulate import simulate
+    from .reconstruction import quality, write_reconstruction
     out = Path(out_dir)
-    scene = Scene.load(scene_path)
-    settings = scene.reconstruction
-    if iterations is not None:
-        settings = dataclasses.replace(settings, iterations=iterations)
+    scene, notes = paper_sensor_scene(scene_path)
+    for n in notes:
+        print(f"note: {n}")
+    settings = dataclasses.replace(scene.reconstruction, potential=DEMO_SETTINGS["potential"],
+                                   delta=DEMO_SETTINGS["delta"],
+                                   iterations=iterations or DEMO_SETTINGS["iterations"])
     rb, sb = _auto_backend(backend)
     t0 = time.perf_counter()
     fine, fine_grid, truth = truth_on_grid(scene)
-    clean, _ = simulate(scene, backend=sb, device=device)
-    images = noisy_images(clean, peak_photons, seed)
+    clean = simulate_volume(scene, fine, sb, device)
+    images, weights = noisy_images(clean, peak_photons, seed)
     t_sim = time.perf_counter() - t0
     for name, img in images.items():
         write_image(out / "images" / f"{name}.exr", img)
+        write_image(out / "images" / f"{name}_weights.exr", weights[name])
     print(f"simulated {len(images)} cameras from the {fine_grid.shape[0]}³ phantom "
           f"({peak_photons:g} photons at each camera's brightest pixel) in {t_sim:.1f} s: {out / 'images'}")
     progress = _progress(settings.iterations, quiet)
     try:
         with _Interrupts(progress, quiet):
-            result = reconstruct(scene, images, settings=settings, backend=rb, device=device, progress=progress)
+            result = tuned_reconstruct(scene, images, weights, settings, rb, device, progress,
+                                       beta_over_median_D=DEMO_SETTINGS["beta_over_median_D"])
     finally:
         progress.close()
     q = quality(result.volume, truth)
     np.save(out / "truth.npy", truth.astype(np.float32))
     written = write_reconstruction(scene, result, out, truth=truth,
-                                   extra={"demo": {"scene": str(scene_path), "peak_photons": peak_photons,
-                                                   "seed": seed, "simulation_s": t_sim,
-                                                   "phantom_grid": list(fine_grid.shape)},
+                                   extra={"demo": {"scene": str(scene_path), "scene_changes": notes,
+                                                   "peak_photons": peak_photons, "seed": seed,
+                                                   "simulation_s": t_sim, "phantom_grid": list(fine_grid.shape),
+                                                   "camera_weights": {n: float(w.flat[0])
+                                                                      for n, w in weights.items()}},
                                           "quality": q})
     table = quality_table([(f"{scene_path.stem}, {result.iterations_done} iterations", q)])
     _print_summary(result, written, out)
@@ -211,14 +274,142 @@ def run_demo(out_dir="out/demo", backend="auto", device=None, iterations=None, p
     return {"quality": q, "table": table, "result": result, "out": str(out)}
 
 
+def _blob(grid, center, sigma):
+    X = np.meshgrid(*[a.centers for a in grid.axes], indexing="ij")
+    return np.exp(-0.5 * sum((x - c) ** 2 for x, c in zip(X, center)) / sigma ** 2)
+
+
+def _profiles(x):
+    """Profiles along x, y, z through the maximum of a volume."""
+    i, j, k = np.unravel_index(int(np.argmax(x)), x.shape)
+    return x[:, j, k], x[i, :, k], x[i, j, :]
+
+
+def run_experiments(out_dir="out/study_reconstruction", backend="auto", device=None, quick=False,
+                    peak_photons=5000.0, seed=0) -> dict:
+    """Paper §VI-C (plenoptic + two single-lens cameras at ±30°) and §VI-B (one plenoptic
+    camera, 2 subsets) at small scale: quality against the phantom, resolution along x, y
+    and z from a small blob, time per iteration, gains, and figures in ``out_dir``."""
+    from .io import write_json
+    from .reconstruction import build_operators, fwhm, plot_mip, quality
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    rb, sb = _auto_backend(backend)
+    iters = 20 if quick else DEMO_SETTINGS["iterations"]
+    setups = [("VI-C three cameras", DEMO_SCENE, 1), ("VI-B one plenoptic", PLENOPTIC_SCENE, 2)]
+    rows, report, curves, prof = [], {"setups": {}}, {}, {}
+    for label, path, subsets in setups:
+        scene, notes = paper_sensor_scene(path)
+        g = scene.volume
+        fine, fine_grid, truth = truth_on_grid(scene)
+        vs = np.asarray(g.voxel_size)
+        # a small blob (σ = 0.6 voxel) centred on a voxel off the axes: the point response
+        c_idx = np.asarray(g.shape) // 2 + np.array([1, -2, 2])
+        center = np.asarray(g.center) + (c_idx - (np.asarray(g.shape) - 1) / 2) * vs
+        blob_fine = _blob(fine_grid, center, 0.6 * vs[0])
+        _, _, blob = truth_on_grid(scene, blob_fine)
+        settings = dataclasses.replace(scene.reconstruction, potential=DEMO_SETTINGS["potential"],
+                                       delta=DEMO_SETTINGS["delta"], iterations=iters, subsets=subsets)
+        t0 = time.perf_counter()
+        ops = build_operators(scene, backend=rb, device=device, subsets=subsets)
+        t_ops = time.perf_counter() - t0
+        entry = {"scene": str(path), "scene_changes": notes, "settings": dataclasses.asdict(settings),
+                 "operators_s": t_ops}
+        for what, xf, xt in (("phantom", fine, truth), ("blob", blob_fine, blob)):
+            t0 = time.perf_counter()
+            clean = simulate_volume(scene, xf, sb, device)
+            images, weights = noisy_images(clean, peak_photons, seed)
+            t_sim = time.perf_counter() - t0
+            print(f"[{label}] {what}: simulated in {t_sim:.1f} s; reconstructing ({iters} iterations)", flush=True)
+            r = tuned_reconstruct(scene, images, weights, settings, rb, device, None, ops,
+                                  DEMO_SETTINGS["beta_over_median_D"])
+            mean_t = float(np.mean(r.iteration_times))
+            if what == "phantom":
+                q = quality(r.volume, xt)
+                rows.append((label, q))
+                curves[label] = r
+                plot_mip(r.volume, g, out / f"mip_{label.split()[0]}.png", truth=xt,
+                         title=f"§{label}: reconstruction vs phantom (max-intensity projections)")
+                np.save(out / f"recon_{label.split()[0]}.npy", r.volume)
+                entry["phantom"] = {"quality": q, "gains": r.gains, "iteration_s": mean_t,
+                                    "iterations": r.iterations_done, "restarts": r.restarts,
+                                    "cost": r.cost, "problem": r.info, "simulation_s": t_sim}
+            else:
+                px, py, pz = _profiles(r.volume)
+                tx, ty, tz = _profiles(xt)
+                res = {"fwhm_mm": {"x": fwhm(px, vs[0]), "y": fwhm(py, vs[1]), "z": fwhm(pz, vs[2])},
+                       "truth_fwhm_mm": {"x": fwhm(tx, vs[0]), "y": fwhm(ty, vs[1]), "z": fwhm(tz, vs[2])},
+                       "peak_index": [int(i) for i in np.unravel_index(int(np.argmax(r.volume)), r.volume.shape)],
+                       "true_index": [int(i) for i in c_idx]}
+                res["axial_over_transaxial"] = res["fwhm_mm"]["z"] / (0.5 * (res["fwhm_mm"]["x"] + res["fwhm_mm"]["y"]))
+                entry["blob"] = res
+                prof[label] = (px, pz, tx, tz)
+        report["setups"][label] = entry
+    # the subset comparison of §VI-B: 2 subsets against none, same budget
+    scene, _ = paper_sensor_scene(PLENOPTIC_SCENE)
+    fine, _, truth = truth_on_grid(scene)
+    images, weights = noisy_images(simulate_volume(scene, fine, sb, device), peak_photons, seed)
+    sub_costs = {}
+    for n in (1, 2):
+        st = dataclasses.replace(scene.reconstruction, potential=DEMO_SETTINGS["potential"],
+                                 delta=DEMO_SETTINGS["delta"], iterations=max(10, iters // 5), subsets=n)
+        r = tuned_reconstruct(scene, images, weights, st, rb, device, None,
+                              build_operators(scene, backend=rb, device=device, subsets=n),
+                              DEMO_SETTINGS["beta_over_median_D"])
+        sub_costs[n] = r.cost
+    report["subsets_VI-B"] = {"iterations": len(sub_costs[1]), "cost_no_subsets": sub_costs[1],
+                              "cost_2_subsets": sub_costs[2],
+                              "final_cost_ratio": sub_costs[2][-1] / sub_costs[1][-1]}
+    table = quality_table(rows)
+    res_lines = ["| set-up | FWHM x (mm) | FWHM y (mm) | FWHM z (mm) | z / transaxial | s per iteration | gains |",
+                 "|---|---|---|---|---|---|---|"]
+    for label, e in report["setups"].items():
+        f = e["blob"]["fwhm_mm"]
+        gains = ", ".join(f"{k} {v:.3f}" for k, v in e["phantom"]["gains"].items())
+        res_lines.append(f"| {label} | {f['x']:.1f} | {f['y']:.1f} | {f['z']:.1f} | "
+                         f"{e['blob']['axial_over_transaxial']:.2f} | {e['phantom']['iteration_s']:.3g} | {gains} |")
+    tf = next(iter(report["setups"].values()))["blob"]["truth_fwhm_mm"]
+    res_lines.append(f"| truth (blob averaged onto the grid) | {tf['x']:.1f} | {tf['y']:.1f} | {tf['z']:.1f} | "
+                     f"{tf['z'] / (0.5 * (tf['x'] + tf['y'])):.2f} | | |")
+    report["table"] = table + "\n\n" + "\n".join(res_lines)
+    report["backend"] = rb
+    _plot_study(curves, prof, report, out, vs)
+    write_json(out / "reconstruction_study.json", report)
+    return report
+
+
+def _plot_study(curves, prof, report, out, vs):
+    from .reconstruction import _plt, _save_fig
+    plt = _plt()
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
+    for label, r in curves.items():
+        axes[0].semilogy(np.arange(1, len(r.cost) + 1), r.cost, label=label)
+    axes[0].set_xlabel("iteration"); axes[0].set_ylabel("cost"); axes[0].legend(fontsize=8)
+    sb = report["subsets_VI-B"]
+    axes[1].semilogy(np.arange(1, len(sb["cost_no_subsets"]) + 1), sb["cost_no_subsets"], label="no subsets")
+    axes[1].semilogy(np.arange(1, len(sb["cost_2_subsets"]) + 1), sb["cost_2_subsets"], label="2 subsets")
+    axes[1].set_xlabel("iteration (one pass over all cells)"); axes[1].set_title("§VI-B subsets", fontsize=9)
+    axes[1].legend(fontsize=8)
+    for label, (px, pz, tx, tz) in prof.items():
+        xs = (np.arange(len(px)) - np.argmax(px)) * vs[0]
+        zs = (np.arange(len(pz)) - np.argmax(pz)) * vs[2]
+        l, = axes[2].plot(xs, px / px.max(), "-", label=f"{label.split()[0]} x")
+        axes[2].plot(zs, pz / pz.max(), "--", color=l.get_color(), label=f"{label.split()[0]} z")
+    axes[2].plot((np.arange(len(tx)) - np.argmax(tx)) * vs[0], tx / tx.max(), "k:", label="truth")
+    axes[2].set_xlim(-30, 30); axes[2].set_xlabel("offset from the peak (mm)")
+    axes[2].set_title("blob profiles: x solid, z dashed", fontsize=9); axes[2].legend(fontsize=7)
+    fig.tight_layout()
+    _save_fig(fig, out / "study_curves.png")
+    plt.close(fig)
+
+
 def cmd_demo(args) -> int:
     _warn_to_stderr()
-    run_demo(args.out, args.backend, args.device, args.iterations, args.photons, quiet=args.quiet)
-    return 0
+    rep = run_demo(args.out, args.backend, args.device, args.iterations, args.photons, quiet=args.quiet)
+    return 130 if rep["result"].cancelled else 0
 
 
 def cmd_study_reconstruction(args) -> int:
-    from .recon_study import run_experiments
     report = run_experiments(args.out, backend=args.backend, device=args.device, quick=args.quick)
     print(report["table"])
     print(f"results: {Path(args.out) / 'reconstruction_study.json'}; figures: {Path(args.out)}/*.png")

@@ -715,10 +715,13 @@ class ReconstructionProblem:
         a, s = self.arrays, self.settings
         ones = a.put(np.ones(self.volume_shape))
         c_r = regularizer_bound(s.beta)
+        self.coverage = {}
         if self.n_subsets == 1:
             D = None
             for c in self.cams:
                 d = c.op.adjoint(a.mul(c.w, c.op.forward(ones)))
+                dh = np.asarray(a.get(d))
+                self.coverage[c.name] = float(np.mean(dh > 1e-3 * dh.max())) if dh.max() > 0 else 0.0
                 D = d if D is None else a.add(D, d)
             self.inv_d = [a.inv_majorizer(D, c_r)]
             self.D = [D]
@@ -733,6 +736,31 @@ class ReconstructionProblem:
                     D = d if D is None else a.add(D, d)
                 self.inv_d.append(a.inv_majorizer(D, c_r))
                 self.D.append(D)
+
+    def data_curvature(self) -> float:
+        """Median over the seen voxels of the data majorizer ``D`` (the scale to set β against:
+        the regulariser's curvature bound is ``36β``)."""
+        if self.inv_d is None:
+            self.setup_majorizers()
+        D = np.mean([np.asarray(self.arrays.get(d), np.float64) for d in self.D], axis=0)
+        return float(np.median(D[D > 0])) if (D > 0).any() else 0.0
+
+    def retune(self, **changes):
+        """Change β, ν, ψ, δ or the gain switch without recomputing ``D``."""
+        if "subsets" in changes and changes["subsets"] != self.n_subsets:
+            raise ValueError("the number of subsets is fixed when the problem is built")
+        self.settings = validate_settings(dataclasses.replace(self.settings, **changes))
+        if self.inv_d is not None:
+            c_r = regularizer_bound(self.settings.beta)
+            self.inv_d = [self.arrays.inv_majorizer(d, c_r) for d in self.D]
+        return self
+
+    def info(self) -> dict:
+        med = self.data_curvature()
+        s = self.settings
+        return {"median_D": med, "regularizer_bound": regularizer_bound(s.beta),
+                "beta_over_median_D": s.beta / med if med else None,
+                "voxels_seen": getattr(self, "coverage", {})}
 
     # -- pieces ---------------------------------------------------------------------
     def project(self, x, subset=None):
@@ -813,6 +841,7 @@ class ReconstructionResult:
     backend: str = ""
     timings: dict = field(default_factory=dict)    # setup_s, forward_s, adjoint_s, update_s, cost_s
     measurements: dict = field(default_factory=dict)
+    info: dict = field(default_factory=dict)      # median_D, β/median(D), voxels seen per camera
 
     def report(self) -> dict:
         t = self.iteration_times
@@ -823,7 +852,8 @@ class ReconstructionResult:
                 "gains": self.gains,
                 "camera_sensitivity": {k: (1.0 / v if v else None) for k, v in self.gains.items()},
                 "iteration_times_s": t, "mean_iteration_s": float(np.mean(t)) if t else None,
-                "restarts": self.restarts, "timings": self.timings, "measurements": self.measurements}
+                "restarts": self.restarts, "timings": self.timings, "measurements": self.measurements,
+                "problem": self.info}
 
 
 @dataclass
@@ -1031,7 +1061,8 @@ def solve(problem: ReconstructionProblem, progress: Progress | None = None, x0=N
     Px = it.Px if it.Px is not None else P_.project(it.x)
     gains = dict(zip(P_.names, P_.gains(Px)))
     return ReconstructionResult(np.asarray(a.get(it.x), np.float32), gains, hist, times, it.n, cancelled, s,
-                                restarts, initial_cost, list(P_.names), a.name, timers)
+                                restarts, initial_cost, list(P_.names), a.name, timers,
+                                measurements=getattr(P_, "measurements", {}), info=P_.info())
 
 
 def _arrays_for(backend, operators, arrays=None):
@@ -1105,7 +1136,6 @@ def reconstruct(scene: Scene, images: dict, weights: dict | None = None,
     t_build = time.perf_counter() - t0
     result = solve(problem, progress, x0, start_iteration, resume, checkpoint, checkpoint_every)
     result.timings["build_s"] = t_build
-    result.measurements = getattr(problem, "measurements", {})
     result.backend = f"{backend} / {result.backend}"
     return result
 

@@ -10,6 +10,26 @@
 // of each work-item grid is the fastest memory axis so neighbouring
 // work-items read and write neighbouring addresses.
 
+// Work-items of the hot gathers own four consecutive outputs along the fastest
+// axis (float4 loads and stores); the last one of a row may own fewer.
+inline float4 load4(__global const float *p, const int n)
+{
+    if (n >= 4) return vload4(0, p);
+    float4 v = (float4)(0.0f);
+    if (n > 0) v.x = p[0];
+    if (n > 1) v.y = p[1];
+    if (n > 2) v.z = p[2];
+    return v;
+}
+
+inline void store4(__global float *p, const float4 v, const int n)
+{
+    if (n >= 4) { vstore4(v, 0, p); return; }
+    if (n > 0) p[0] = v.x;
+    if (n > 1) p[1] = v.y;
+    if (n > 2) p[2] = v.z;
+}
+
 // out = permute/flip(in), each source voxel split m^3 times (m = 1: a plain permutation):
 // out[i0][i1][i2] = in[base + (i0/m)*st0 + (i1/m)*st1 + (i2/m)*st2] (strides may be negative).
 __kernel void permute3(__global const float *in, __global float *out,
@@ -119,18 +139,19 @@ __kernel void s_gather_sum(__global const float *U, __global float *Y,
                            const int nz, const int nks, const int ns_in, const int ns_out,
                            const int nt, const int taps)
 {
-    const int it = get_global_id(0), is = get_global_id(1);
+    const int it = 4 * get_global_id(0), is = get_global_id(1);
     if (it >= nt || is >= ns_out) return;
-    float acc = 0.0f;
+    const int n = nt - it;
+    float4 acc = (float4)(0.0f);
     for (int zk = 0; zk < nz * nks; ++zk) {
         const int row = zk * ns_out + is;
         const int j0 = Js[row];
         __global const float *c = Cs + (size_t)row * taps;
         __global const float *u = U + ((size_t)zk * ns_in + j0) * nt + it;
         for (int t = 0; t < taps; ++t)
-            acc += c[t] * u[(size_t)t * nt];
+            acc += c[t] * load4(u + (size_t)t * nt, n);
     }
-    Y[(size_t)is * nt + it] = acc;
+    store4(Y + (size_t)is * nt + it, acc, n);
 }
 
 // Adjoint of s_gather_sum for one slice block:
@@ -139,15 +160,16 @@ __kernel void s_scatter(__global const float *Y, __global float *G,
                         __global const float *CsT, __global const int *Is,
                         const int ns_in, const int ns_out, const int nt, const int taps)
 {
-    const int it = get_global_id(0), js = get_global_id(1), zk = get_global_id(2);
+    const int it = 4 * get_global_id(0), js = get_global_id(1), zk = get_global_id(2);
     if (it >= nt || js >= ns_in) return;
+    const int n = nt - it;
     const int row = zk * ns_in + js;
     const int i0 = Is[row];
     __global const float *c = CsT + (size_t)row * taps;
-    float acc = 0.0f;
+    float4 acc = (float4)(0.0f);
     for (int t = 0; t < taps; ++t)
-        acc += c[t] * Y[(size_t)(i0 + t) * nt + it];
-    G[((size_t)zk * ns_in + js) * nt + it] = acc;
+        acc += c[t] * load4(Y + (size_t)(i0 + t) * nt + it, n);
+    store4(G + ((size_t)zk * ns_in + js) * nt + it, acc, n);
 }
 
 // s-axis transport to the microlens-array plane, every cell kept (plenoptic):
@@ -158,11 +180,12 @@ __kernel void s_gather_cells(__global const float *T, __global float *F,
                              const int nz, const int nks, const int nkt,
                              const int ns_in, const int ns_out, const int nt, const int taps)
 {
-    const int at = get_global_id(0), as = get_global_id(1), k = get_global_id(2);
+    const int at = 4 * get_global_id(0), as = get_global_id(1), k = get_global_id(2);
     if (at >= nt || as >= ns_out) return;
+    const int n = nt - at;
     const int ks = k / nkt, kt = k % nkt;
     const float w = W[k];
-    float acc = 0.0f;
+    float4 acc = (float4)(0.0f);
     if (w != 0.0f) {
         for (int z = 0; z < nz; ++z) {
             const int row = (z * nks + ks) * ns_out + as;
@@ -170,10 +193,10 @@ __kernel void s_gather_cells(__global const float *T, __global float *F,
             __global const float *c = Cs + (size_t)row * taps;
             __global const float *tt = T + (((size_t)z * nkt + kt) * ns_in + j0) * nt + at;
             for (int t = 0; t < taps; ++t)
-                acc += c[t] * tt[(size_t)t * nt];
+                acc += c[t] * load4(tt + (size_t)t * nt, n);
         }
     }
-    F[((size_t)k * ns_out + as) * nt + at] = w * acc;
+    store4(F + ((size_t)k * ns_out + as) * nt + at, w * acc, n);
 }
 
 // Adjoint of s_gather_cells for one slice block:
@@ -184,10 +207,11 @@ __kernel void s_scatter_cells(__global const float *F, __global float *G,
                               const int nks, const int nkt, const int ns_in, const int ns_out,
                               const int nt, const int taps)
 {
-    const int at = get_global_id(0), js = get_global_id(1), zk = get_global_id(2);
+    const int at = 4 * get_global_id(0), js = get_global_id(1), zk = get_global_id(2);
     if (at >= nt || js >= ns_in) return;
+    const int n = nt - at;
     const int z = zk / nkt, kt = zk % nkt;
-    float acc = 0.0f;
+    float4 acc = (float4)(0.0f);
     for (int ks = 0; ks < nks; ++ks) {
         const float w = W[ks * nkt + kt];
         if (w == 0.0f) continue;
@@ -195,12 +219,12 @@ __kernel void s_scatter_cells(__global const float *F, __global float *G,
         const int i0 = Is[row];
         __global const float *c = CsT + (size_t)row * taps;
         __global const float *f = F + (((size_t)(ks * nkt + kt)) * ns_out + i0) * nt + at;
-        float part = 0.0f;
+        float4 part = (float4)(0.0f);
         for (int t = 0; t < taps; ++t)
-            part += c[t] * f[(size_t)t * nt];
+            part += c[t] * load4(f + (size_t)t * nt, n);
         acc += w * part;
     }
-    G[((size_t)zk * ns_in + js) * nt + at] = acc;
+    store4(G + ((size_t)zk * ns_in + js) * nt + at, acc, n);
 }
 
 // Lenslets.  Each lenslet mu has a source patch of the array plane starting at
