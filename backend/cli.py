@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 from .io import FileFormatError
+from .opencl_model import OpenCLUnavailable
 from .scene import Scene, SceneError
 
 
@@ -103,7 +104,7 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (SceneError, FileFormatError) as e:
+    except (SceneError, FileFormatError, OpenCLUnavailable) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
