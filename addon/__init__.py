@@ -1,0 +1,60 @@
+"""The Blender face of the backend: properties, operators, panels.
+
+``register()`` and ``unregister()`` are idempotent: registering twice is a no-op,
+unregistering what is not registered is a no-op, and unregistering removes every
+class, property, menu entry and running job it added.
+"""
+from __future__ import annotations
+
+import bpy
+
+from . import jobs, checks, ops, panels, props
+
+CLASSES = (
+    props.FLAMETOMO_PG_camera,
+    props.FLAMETOMO_PG_volume,
+    props.FLAMETOMO_PG_object,
+    props.FLAMETOMO_PG_scene,
+    *ops.CLASSES,
+    *panels.CLASSES,
+)
+
+_registered = False
+
+
+def _expose_bundled_modules():
+    """Blender 4.4+ hides its openvdb / OpenImageIO bindings until asked for them."""
+    fn = getattr(bpy.utils, "expose_bundled_modules", None)
+    if fn is not None:
+        try:
+            fn()
+        except Exception:
+            pass
+
+
+def register():
+    global _registered
+    if _registered:
+        return
+    _expose_bundled_modules()
+    for cls in CLASSES:
+        bpy.utils.register_class(cls)
+    props.attach()
+    panels.attach()
+    _registered = True
+
+
+def unregister():
+    global _registered
+    if not _registered:
+        return
+    jobs.stop_all()
+    panels.detach()
+    props.detach()
+    for cls in reversed(CLASSES):
+        try:
+            bpy.utils.unregister_class(cls)
+        except RuntimeError:
+            pass
+    checks.clear_cache()
+    _registered = False

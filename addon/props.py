@@ -63,6 +63,11 @@ class FLAMETOMO_PG_camera(bpy.types.PropertyGroup):
                                        description="Angular samples across the main lens aperture (s, t)")
     array_pitch: FloatProperty(name="Array-plane pitch", default=0.0, min=0.0, precision=5,
                                description="Grid pitch on the microlens-array plane (mm); 0: the detector pitch")
+    rotation_oversample: IntProperty(name="Rotation oversampling", default=1, min=1, max=8,
+                                     description="Camera-frame voxels per world voxel edge (rotated cameras)")
+    extra: StringProperty(name="Other settings", default="", options={"HIDDEN"},
+                          description="Scene-file settings this version of the panel does not show (JSON), "
+                                      "written back on export")
     # -- microlens array (plenoptic) --------------------------------------------------
     mla_distance_from_lens: FloatProperty(name="Distance from lens", default=112.0, min=1e-3, precision=3,
                                           update=_sync_camera,
@@ -136,6 +141,9 @@ class FLAMETOMO_PG_scene(bpy.types.PropertyGroup):
                                description="The scene file last imported or exported")
     base_dir: StringProperty(name="Base folder", subtype="DIR_PATH",
                              description="Folder relative file names of the scene refer to")
+    extra: StringProperty(name="Other settings", default="", options={"HIDDEN"},
+                          description="Scene-file settings this version of the panel does not show (JSON), "
+                                      "written back on export")
     # -- simulation ------------------------------------------------------------------
     use_noise: BoolProperty(name="Noise", default=False, description="Add photon and read noise")
     photons_per_unit: FloatProperty(name="Photons per unit", default=1e6, min=1e-12,

@@ -1,3 +1,4 @@
+import os
 import sys
 from pathlib import Path
 
@@ -11,3 +12,14 @@ REPO = Path(__file__).resolve().parent.parent
 @pytest.fixture
 def rng():
     return np.random.default_rng(1234)
+
+
+@pytest.fixture(scope="session")
+def bpy_module(tmp_path_factory):
+    """``bpy``, imported once per test session (it cannot be re-imported cleanly).  As a
+    module (the PyPI wheel) it gets an empty temporary user folder, so tests never read or
+    change real preferences and extensions; inside a real Blender the caller sets
+    BLENDER_USER_RESOURCES before starting it (tests/run_in_blender.py does)."""
+    if "bpy" not in sys.modules:
+        os.environ["BLENDER_USER_RESOURCES"] = str(tmp_path_factory.mktemp("blender_user"))
+    return pytest.importorskip("bpy")

@@ -1,0 +1,398 @@
+"""Operators: build the set-up, exchange scene files, simulate, import images, reconstruct."""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import bpy
+from bpy.props import BoolProperty, CollectionProperty, EnumProperty, StringProperty
+from bpy_extras.io_utils import ExportHelper, ImportHelper
+
+from ..backend.scene import Scene, SceneError
+from . import checks, jobs, results, sync
+from .props import CAMERA_KINDS
+
+
+def _report_all(op, reports):
+    for level, text in reports:
+        op.report({level}, text)
+
+
+def _redraw(context):
+    wm = context.window_manager
+    for window in wm.windows:
+        for area in window.screen.areas:
+            if area.type in ("VIEW_3D", "STATUSBAR", "IMAGE_EDITOR"):
+                area.tag_redraw()
+
+
+class FLAMETOMO_OT_add_camera(bpy.types.Operator):
+    """Add a model camera (single lens or plenoptic) aimed at the volume"""
+    bl_idname = "flametomo.add_camera"
+    bl_label = "Add Camera"
+    bl_options = {"REGISTER", "UNDO"}
+
+    kind: EnumProperty(name="Kind", items=CAMERA_KINDS, default="SINGLE_LENS")
+    name: StringProperty(name="Name", default="", description="Object name (default: from the kind)")
+
+    def execute(self, context):
+        scene = context.scene
+        name = self.name or ("plenoptic" if self.kind == "PLENOPTIC" else "camera")
+        position, look_at, up = sync.default_pose(scene, self.kind)
+        ob = sync.new_camera(scene, name, self.kind)
+        sync.set_pose(ob, scene, position, look_at, up)
+        for other in context.selected_objects:
+            other.select_set(False)
+        ob.select_set(True)
+        context.view_layer.objects.active = ob
+        if scene.camera is None:
+            scene.camera = ob
+        return {"FINISHED"}
+
+
+class FLAMETOMO_OT_add_volume(bpy.types.Operator):
+    """Add the voxel volume: a box of shape × voxel size at the origin, with the phantom choice"""
+    bl_idname = "flametomo.add_volume"
+    bl_label = "Add Volume"
+    bl_options = {"REGISTER", "UNDO"}
+
+    def execute(self, context):
+        existing = sync.volume_object(context.scene)
+        if existing is not None:
+            self.report({"WARNING"}, f"the scene already has a volume ({existing.name}); only one is used")
+        ob = sync.new_volume(context.scene)
+        for other in context.selected_objects:
+            other.select_set(False)
+        ob.select_set(True)
+        context.view_layer.objects.active = ob
+        return {"FINISHED"}
+
+
+def _sample_items():
+    files = sorted(sync.SAMPLE_DIR.glob("*.toml")) if sync.SAMPLE_DIR.is_dir() else []
+    return tuple((p.stem, p.stem.replace("_", " ").capitalize(), f"Build {p.name}") for p in files) \
+        or (("NONE", "None", "No sample scenes found"),)
+
+
+SAMPLE_ITEMS = _sample_items()
+
+
+def _load(op, context, path, replace=True):
+    try:
+        sc = Scene.load(path)
+    except SceneError as e:
+        op.report({"ERROR"}, str(e))
+        return {"CANCELLED"}
+    sync.build_scene(context.scene, sc, replace=replace)
+    context.scene.flametomo.scene_file = str(path)
+    cams = sync.camera_objects(context.scene)
+    if cams and (context.scene.camera is None or context.scene.camera.name not in context.scene.objects):
+        context.scene.camera = cams[0]
+    op.report({"INFO"}, f"loaded {Path(path).name}: {len(sc.cameras)} camera(s), volume "
+                        f"{'×'.join(map(str, sc.volume.shape))}")
+    return {"FINISHED"}
+
+
+class FLAMETOMO_OT_load_sample_scene(bpy.types.Operator):
+    """Build one of the sample scenes shipped with the extension (replaces the current set-up)"""
+    bl_idname = "flametomo.load_sample_scene"
+    bl_label = "Load Sample Scene"
+    bl_options = {"REGISTER", "UNDO"}
+
+    name: EnumProperty(name="Sample", items=SAMPLE_ITEMS)
+
+    def execute(self, context):
+        path = sync.SAMPLE_DIR / f"{self.name}.toml"
+        if not path.is_file():
+            self.report({"ERROR"}, f"no sample scene {self.name!r} in {sync.SAMPLE_DIR}")
+            return {"CANCELLED"}
+        return _load(self, context, path)
+
+
+class FLAMETOMO_OT_import_scene(bpy.types.Operator, ImportHelper):
+    """Build the cameras and the volume of a scene file (TOML, millimetres)"""
+    bl_idname = "flametomo.import_scene"
+    bl_label = "Import Scene File"
+    bl_options = {"REGISTER", "UNDO"}
+
+    filename_ext = ".toml"
+    filter_glob: StringProperty(default="*.toml", options={"HIDDEN"})
+    replace: BoolProperty(name="Replace", default=True, description="Remove the current cameras and volume first")
+
+    def execute(self, context):
+        return _load(self, context, self.filepath, self.replace)
+
+
+class FLAMETOMO_OT_export_scene(bpy.types.Operator, ExportHelper):
+    """Write the cameras, the volume and the reconstruction settings as a scene file (TOML, millimetres)"""
+    bl_idname = "flametomo.export_scene"
+    bl_label = "Export Scene File"
+
+    filename_ext = ".toml"
+    filter_glob: StringProperty(default="*.toml", options={"HIDDEN"})
+
+    def execute(self, context):
+        path = Path(self.filepath)
+        try:
+            data = sync.scene_dict(context.scene, target_dir=str(path.parent.resolve()))
+            sc = Scene.from_dict(data, base_dir=path.parent)
+        except SceneError as e:
+            self.report({"ERROR"}, str(e))
+            return {"CANCELLED"}
+        path.parent.mkdir(parents=True, exist_ok=True)
+        sc.save(path)
+        context.scene.flametomo.scene_file = str(path)
+        self.report({"INFO"}, f"wrote {path}")
+        return {"FINISHED"}
+
+
+class _JobOperator:
+    """Shared by simulate/reconstruct: ``execute`` runs synchronously (scripts, tests);
+    ``invoke`` runs a worker thread polled by a modal timer, Esc cancels."""
+
+    _timer = None
+    _job = None
+
+    @classmethod
+    def poll(cls, context):
+        job = jobs.active()
+        return job is None or not job.running
+
+    def make_job(self, context):
+        raise NotImplementedError
+
+    def _make(self, context):
+        try:
+            return self.make_job(context)
+        except (SceneError, ValueError, RuntimeError, OSError) as e:
+            self.report({"ERROR"}, str(e))
+            return None
+
+    def execute(self, context):
+        job = self._make(context)
+        if job is None:
+            return {"CANCELLED"}
+        job.run()
+        reports = job.finish(context)
+        _report_all(self, reports)
+        return {"CANCELLED"} if job.state == "failed" else {"FINISHED"}
+
+    def invoke(self, context, event):
+        job = self._make(context)
+        if job is None:
+            return {"CANCELLED"}
+        try:
+            job.start()
+        except RuntimeError as e:
+            self.report({"ERROR"}, str(e))
+            return {"CANCELLED"}
+        self._job = job
+        wm = context.window_manager
+        self._timer = wm.event_timer_add(0.2, window=context.window)
+        wm.modal_handler_add(self)
+        _redraw(context)
+        return {"RUNNING_MODAL"}
+
+    def modal(self, context, event):
+        job = self._job
+        if event.type == "ESC" and event.value == "PRESS":
+            job.cancel()
+            _redraw(context)
+            return {"RUNNING_MODAL"}
+        if event.type != "TIMER":
+            return {"PASS_THROUGH"}
+        _redraw(context)
+        if job.running:
+            return {"PASS_THROUGH"}
+        context.window_manager.event_timer_remove(self._timer)
+        self._timer = None
+        _report_all(self, job.finish(context))
+        _redraw(context)
+        return {"CANCELLED"} if job.state == "failed" else {"FINISHED"}
+
+    def cancel(self, context):
+        if self._timer is not None:
+            context.window_manager.event_timer_remove(self._timer)
+            self._timer = None
+        if self._job is not None:
+            self._job.cancel()
+
+
+class FLAMETOMO_OT_simulate(_JobOperator, bpy.types.Operator):
+    """Simulate every camera's image of the phantom: float images <camera>.sim in the Image Editor,
+    EXR and PNG files in the output folder"""
+    bl_idname = "flametomo.simulate"
+    bl_label = "Simulate Images"
+
+    def make_job(self, context):
+        return jobs.SimulateJob.from_blender(context.scene)
+
+
+class FLAMETOMO_OT_reconstruct(_JobOperator, bpy.types.Operator):
+    """Reconstruct the volume from the cameras' images (measured or simulated) in the background;
+    Esc or Cancel stops and keeps the last iterate"""
+    bl_idname = "flametomo.reconstruct"
+    bl_label = "Reconstruct"
+
+    def make_job(self, context):
+        return jobs.ReconstructJob.from_blender(context.scene)
+
+
+class FLAMETOMO_OT_cancel_job(bpy.types.Operator):
+    """Stop the running simulation or reconstruction (a reconstruction keeps its last iterate)"""
+    bl_idname = "flametomo.cancel_job"
+    bl_label = "Cancel"
+
+    @classmethod
+    def poll(cls, context):
+        job = jobs.active()
+        return job is not None and job.running
+
+    def execute(self, context):
+        jobs.active().cancel()
+        return {"FINISHED"}
+
+
+def _read_with_blender(path):
+    """(rows, cols) float32 through Blender's image reader, as raw data (no colour
+    transform); integer formats come normalized to 0..1 (OpenImageIO keeps stored units)."""
+    try:
+        img = bpy.data.images.load(str(path), check_existing=False)
+    except RuntimeError:
+        return None
+    try:
+        img.colorspace_settings.is_data = True
+        return results.image_to_array(img)
+    finally:
+        bpy.data.images.remove(img)
+
+
+class FLAMETOMO_OT_import_images(bpy.types.Operator, ImportHelper):
+    """Import measured camera images (EXR, TIFF, PNG): files named after a camera go to that camera,
+    or pick the camera; with no file chosen, the images named in the cameras' measurement settings"""
+    bl_idname = "flametomo.import_images"
+    bl_label = "Import Camera Images"
+    bl_options = {"REGISTER", "UNDO"}
+
+    filter_glob: StringProperty(default="*.exr;*.tif;*.tiff;*.png", options={"HIDDEN"})
+    files: CollectionProperty(type=bpy.types.OperatorFileListElement, options={"HIDDEN", "SKIP_SAVE"})
+    directory: StringProperty(subtype="DIR_PATH", options={"HIDDEN", "SKIP_SAVE"})
+    camera: StringProperty(name="Camera", default="",
+                           description="Camera the (single) file belongs to; empty: match file names")
+
+    def _paths(self):
+        if self.files and any(f.name for f in self.files):
+            return [Path(self.directory) / f.name for f in self.files if f.name]
+        if self.filepath and os.path.isfile(self.filepath):
+            return [Path(self.filepath)]
+        return []
+
+    def execute(self, context):
+        from ..backend.io import FileFormatError, read_image
+        scene = context.scene
+        cams = {sync.model_name(ob): ob for ob in sync.camera_objects(scene)}
+        if not cams:
+            self.report({"ERROR"}, "no cameras: add or import the set-up first")
+            return {"CANCELLED"}
+        paths = self._paths()
+        pairs = []
+        if not paths:                                   # the scene's [camera.measurement].image files
+            base = sync.base_dir(scene)
+            for name, ob in cams.items():
+                p = ob.flametomo.camera.measurement_image
+                if p:
+                    pairs.append((name, Path(sync._abspath(p, base)), False))
+            if not pairs:
+                self.report({"ERROR"}, "no files chosen and no camera names a measured image")
+                return {"CANCELLED"}
+        elif self.camera:
+            if self.camera not in cams or len(paths) != 1:
+                self.report({"ERROR"}, f"camera {self.camera!r} needs exactly one file; cameras: {list(cams)}")
+                return {"CANCELLED"}
+            pairs.append((self.camera, paths[0], True))
+        else:
+            for p in paths:
+                stem = p.name.split(".")[0]
+                if stem not in cams:
+                    self.report({"WARNING"}, f"{p.name}: no camera named {stem!r} (cameras: {list(cams)})")
+                    continue
+                pairs.append((stem, p, True))
+        loaded = []
+        for name, path, remember in pairs:
+            ob = cams[name]
+            c = ob.flametomo.camera
+            try:
+                arr = read_image(path)
+            except FileFormatError as e:
+                if "OpenImageIO" not in str(e):
+                    self.report({"ERROR"}, str(e))
+                    return {"CANCELLED"}
+                arr = _read_with_blender(path)      # no OpenImageIO module: Blender's own reader
+                if arr is None:
+                    self.report({"ERROR"}, f"{path}: Blender cannot read this image")
+                    return {"CANCELLED"}
+            if arr.shape != (c.pixels[1], c.pixels[0]):
+                self.report({"ERROR"}, f"{path.name}: {arr.shape[0]} rows × {arr.shape[1]} columns, but camera "
+                                       f"{name!r} has {c.pixels[1]} rows × {c.pixels[0]} columns")
+                return {"CANCELLED"}
+            c.image = results.array_to_image(f"{name}.measured", arr, path)
+            if remember:
+                c.measurement_image = str(path)
+            loaded.append(name)
+        if not loaded:
+            return {"CANCELLED"}
+        self.report({"INFO"}, f"imported images for {', '.join(loaded)}")
+        return {"FINISHED"}
+
+
+class FLAMETOMO_OT_check_opencl(bpy.types.Operator):
+    """Look for OpenCL devices again (after installing a driver)"""
+    bl_idname = "flametomo.check_opencl"
+    bl_label = "Check OpenCL"
+
+    def execute(self, context):
+        ok, text = checks.opencl_status(refresh=True)
+        self.report({"INFO" if ok else "WARNING"}, text)
+        return {"FINISHED"}
+
+
+class FLAMETOMO_OT_sync(bpy.types.Operator):
+    """Re-sync the Blender cameras, microlens arrays and the volume box with the model
+    (after changing the unit scale)"""
+    bl_idname = "flametomo.sync"
+    bl_label = "Sync"
+    bl_options = {"REGISTER", "UNDO"}
+
+    def execute(self, context):
+        sync.sync_all(context.scene)
+        return {"FINISHED"}
+
+
+class FLAMETOMO_OT_view_image(bpy.types.Operator):
+    """Show a camera's image in an Image Editor"""
+    bl_idname = "flametomo.view_image"
+    bl_label = "View Image"
+
+    image: StringProperty(name="Image")
+
+    def execute(self, context):
+        img = bpy.data.images.get(self.image)
+        if img is None:
+            self.report({"ERROR"}, f"no image {self.image!r}")
+            return {"CANCELLED"}
+        for window in context.window_manager.windows:
+            for area in window.screen.areas:
+                if area.type == "IMAGE_EDITOR":
+                    area.spaces.active.image = img
+                    return {"FINISHED"}
+        bpy.ops.wm.window_new()
+        area = context.window_manager.windows[-1].screen.areas[0]
+        area.type = "IMAGE_EDITOR"
+        area.spaces.active.image = img
+        return {"FINISHED"}
+
+
+CLASSES = (FLAMETOMO_OT_add_camera, FLAMETOMO_OT_add_volume, FLAMETOMO_OT_load_sample_scene,
+           FLAMETOMO_OT_import_scene, FLAMETOMO_OT_export_scene, FLAMETOMO_OT_simulate,
+           FLAMETOMO_OT_reconstruct, FLAMETOMO_OT_cancel_job, FLAMETOMO_OT_import_images,
+           FLAMETOMO_OT_check_opencl, FLAMETOMO_OT_sync, FLAMETOMO_OT_view_image)

@@ -1,0 +1,125 @@
+"""Build the extension zip and install it into Blender's (temporary) user folder.
+
+The build is the real one (``tools/build_extension.py``: manifest validation,
+``build`` with Blender's extension tool), run on a copy of the source tree
+with one small wheel made here instead of the downloaded pyopencl ones (CI
+needs no network for this test); the wheel machinery is the same.
+"""
+from __future__ import annotations
+
+import base64
+import hashlib
+import importlib
+import shutil
+import sys
+import tomllib
+import zipfile
+from pathlib import Path
+
+import pytest
+
+pytestmark = pytest.mark.blender
+
+REPO = Path(__file__).resolve().parent.parent
+IGNORE = shutil.ignore_patterns(".git", ".venv", "__pycache__", "*.pyc", "tests", "out", "dist", "build",
+                                "wheels", "*.egg-info", ".hypothesis", ".pytest_cache", "docs")
+
+
+def _tool():
+    sys.path.insert(0, str(REPO / "tools"))
+    try:
+        return importlib.import_module("build_extension")
+    finally:
+        sys.path.pop(0)
+
+
+def _make_wheel(folder: Path, name="flametomo_probe", version="0.1") -> Path:
+    """A minimal pure-Python wheel (one module) with a valid RECORD."""
+    files = {f"{name}.py": "VALUE = 42\n",
+             f"{name}-{version}.dist-info/METADATA": f"Metadata-Version: 2.1\nName: {name}\nVersion: {version}\n",
+             f"{name}-{version}.dist-info/WHEEL": "Wheel-Version: 1.0\nGenerator: test\nRoot-Is-Purelib: true\n"
+                                                  "Tag: py3-none-any\n"}
+    record = []
+    for path, text in files.items():
+        digest = base64.urlsafe_b64encode(hashlib.sha256(text.encode()).digest()).rstrip(b"=").decode()
+        record.append(f"{path},sha256={digest},{len(text.encode())}")
+    record.append(f"{name}-{version}.dist-info/RECORD,,")
+    files[f"{name}-{version}.dist-info/RECORD"] = "\n".join(record) + "\n"
+    folder.mkdir(parents=True, exist_ok=True)
+    whl = folder / f"{name}-{version}-py3-none-any.whl"
+    with zipfile.ZipFile(whl, "w") as zf:
+        for path, text in files.items():
+            zf.writestr(path, text)
+    return whl
+
+
+def test_manifest_validates():
+    tool = _tool()
+    out = tool.validate(REPO)
+    assert "Success" in out or "success" in out.lower()
+    text = (REPO / "blender_manifest.toml").read_text()
+    assert "wheels" not in tomllib.loads(text) and tool.manifest_with_wheels(text, []) == text
+    with_wheels = tool.manifest_with_wheels(text, ["./wheels/a-1-py3-none-any.whl"])
+    data = tomllib.loads(with_wheels)
+    assert data["wheels"] == ["./wheels/a-1-py3-none-any.whl"]
+    assert data["id"] == "flame_tomography" and data["blender_version_min"] == "4.2.0"
+    assert "files" in data["permissions"]
+    assert tool.manifest_with_wheels(with_wheels, []) == text          # and back
+    assert tool._platform_of("manylinux_2_27_x86_64.manylinux_2_28_x86_64") == {"linux-x64"}
+    assert tool._platform_of("win_amd64") == {"windows-x64"}
+    assert tool._platform_of("macosx_11_0_arm64") == {"macos-arm64"}
+
+
+def test_build_install_enable_run(bpy_module, tmp_path):
+    bpy = bpy_module
+    import flame_tomography
+    tool = _tool()
+    src = tmp_path / "src"
+    shutil.copytree(REPO, src, ignore=IGNORE)
+    manifest_before = (src / "blender_manifest.toml").read_text()
+    _make_wheel(src / "wheels")
+    zips = tool.build(tmp_path / "dist", download=False, split=False, source=src,
+                      local_wheels=sorted((src / "wheels").glob("*.whl")))
+    assert (src / "blender_manifest.toml").read_text() == manifest_before   # restored
+    assert len(zips) == 1
+    names = zipfile.ZipFile(zips[0]).namelist()
+    assert "blender_manifest.toml" in names and "__init__.py" in names and "addon/ops.py" in names
+    assert "kernels/camera.cl" in names and any(n.startswith("sample_scenes/") for n in names)
+    assert "wheels/flametomo_probe-0.1-py3-none-any.whl" in names
+    assert not any(n.startswith(("tests/", "tools/", ".venv/", "docs/")) or "__pycache__" in n for n in names)
+
+    # the development copy steps aside while the installed one is registered
+    dev = sys.modules.get("flame_tomography.addon")
+    was_registered = bool(dev is not None and dev._registered)
+    flame_tomography.unregister()
+    repos = list(bpy.context.preferences.extensions.repos)
+    repo_index = next(i for i, r in enumerate(repos) if r.module == "user_default")
+    user_dir = Path(repos[repo_index].directory)
+    assert str(user_dir).startswith(str(Path(bpy.utils.user_resource("EXTENSIONS")))), user_dir
+    module = "bl_ext.user_default.flame_tomography"
+    try:
+        assert bpy.ops.extensions.package_install_files(filepath=str(zips[0]), repo="user_default",
+                                                        enable_on_install=True) == {"FINISHED"}
+        assert module in [a.module for a in bpy.context.preferences.addons]
+        op_cls = bpy.types.FLAMETOMO_OT_load_sample_scene
+        assert op_cls.__module__.startswith(module)
+        assert Path(sys.modules[module].__file__).resolve().is_relative_to(user_dir.resolve())
+        # the bundled wheel is importable
+        probe = importlib.import_module("flametomo_probe")
+        assert probe.VALUE == 42
+        # one operator from the installed copy
+        bpy.ops.wm.read_homefile(use_empty=True, use_factory_startup=True)
+        assert bpy.ops.flametomo.load_sample_scene(name="paper_plenoptic_small") == {"FINISHED"}
+        roles = sorted(ob.flametomo.role for ob in bpy.context.scene.objects)
+        assert roles == ["CAMERA", "MLA", "VOLUME"]
+    finally:
+        bpy.ops.preferences.addon_disable(module=module)
+        bpy.ops.extensions.package_uninstall(repo_index=repo_index, pkg_id="flame_tomography")
+        sys.modules.pop("flametomo_probe", None)
+    assert not (user_dir / "flame_tomography").exists()
+    assert not hasattr(bpy.types, "FLAMETOMO_OT_load_sample_scene")       # nothing left behind
+    assert not hasattr(bpy.types.Scene, "flametomo")
+    flame_tomography.register()                                           # the development copy again
+    assert bpy.types.FLAMETOMO_OT_load_sample_scene.__module__.startswith("flame_tomography.")
+    if not was_registered:
+        flame_tomography.unregister()

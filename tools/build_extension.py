@@ -1,0 +1,207 @@
+#!/usr/bin/env python3
+"""Build the Blender extension: one zip per platform, with pyopencl bundled.
+
+    python tools/build_extension.py                 # download wheels, validate, build dist/*.zip
+    python tools/build_extension.py --no-download   # no wheels: one zip for every platform
+    python tools/build_extension.py --validate-only
+
+Steps:
+
+1. ``pip download`` pyopencl and its dependencies as CPython 3.11 wheels for
+   linux-x64, windows-x64 and macos-arm64 into ``wheels/`` (not numpy:
+   Blender ships it), plus, on Linux, the PoCL CPU OpenCL runtime
+   (``pocl-binary-distribution``, ~58 MB; ``--no-pocl`` leaves it out), so
+   the extension has an OpenCL device even without a GPU driver.
+2. List them under ``wheels`` in ``blender_manifest.toml`` (the file is
+   restored afterwards, whatever happens).
+3. Validate the manifest and ``build --split-platforms`` with Blender's own
+   extension tool: ``blender --command extension ...`` when a ``blender``
+   binary is on PATH (or in ``$BLENDER``), else ``blender_ext.py`` from the
+   ``bpy`` wheel (``$BLENDER_EXT`` overrides the path).
+"""
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import os
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+MANIFEST = ROOT / "blender_manifest.toml"
+
+# Blender platform -> pip --platform tags (CPython 3.11, Blender 4.2-5.0's Python)
+PLATFORMS = {
+    "linux-x64": ["manylinux_2_28_x86_64", "manylinux_2_17_x86_64", "manylinux2014_x86_64"],
+    "windows-x64": ["win_amd64"],
+    "macos-arm64": ["macosx_11_0_arm64"],
+}
+REQUIREMENTS = ["pyopencl", "mako"]              # mako: pyopencl's array reductions
+EXTRA = {"linux-x64": ["pocl-binary-distribution"]}     # an OpenCL CPU device without drivers
+SKIP = ("numpy",)                                        # Blender ships numpy
+
+
+class BuildError(RuntimeError):
+    pass
+
+
+# -----------------------------------------------------------------------------
+# Blender's extension tool
+
+def extension_command() -> list[str]:
+    """The command prefix that runs Blender's extension CLI (``validate``, ``build``)."""
+    bpy = sys.modules.get("bpy")
+    inside = getattr(getattr(bpy, "app", None), "binary_path", "") if bpy is not None else ""
+    blender = os.environ.get("BLENDER") or inside or shutil.which("blender")
+    if os.environ.get("BLENDER_EXT"):
+        return [sys.executable, os.environ["BLENDER_EXT"]]
+    if blender and not os.environ.get("FLAMETOMO_USE_BPY_WHEEL"):
+        return [blender, "--factory-startup", "--command", "extension"]
+    spec = importlib.util.find_spec("bpy")
+    if spec is not None and spec.origin:
+        for cand in sorted(Path(spec.origin).parent.glob("*/scripts/addons_core/bl_pkg/cli/blender_ext.py")):
+            return [sys.executable, str(cand)]
+    raise BuildError("Blender's extension tool not found: put `blender` on PATH (or set $BLENDER), "
+                     "or pip install bpy, or set $BLENDER_EXT to .../bl_pkg/cli/blender_ext.py")
+
+
+def _run(cmd, **kw):
+    print("+", " ".join(str(c) for c in cmd), flush=True)
+    proc = subprocess.run([str(c) for c in cmd], text=True, capture_output=True, **kw)
+    out = (proc.stdout or "") + (proc.stderr or "")
+    if out.strip():
+        print(out.strip())
+    if proc.returncode != 0:
+        raise BuildError(f"command failed ({proc.returncode}): {' '.join(str(c) for c in cmd)}\n{out}")
+    return out
+
+
+# -----------------------------------------------------------------------------
+# Wheels
+
+def download_wheels(wheels_dir: Path, platforms, pocl=True) -> list[Path]:
+    """pip-download the requirements for each platform; returns the wheels (numpy removed)."""
+    wheels_dir.mkdir(parents=True, exist_ok=True)
+    for old in wheels_dir.glob("*.whl"):       # no stale versions
+        old.unlink()
+    for platform in platforms:
+        tags = PLATFORMS[platform]
+        common = [sys.executable, "-m", "pip", "download", "--only-binary=:all:", "--python-version", "3.11",
+                  "--implementation", "cp", "--abi", "cp311", "--abi", "abi3", "--abi", "none",
+                  "--dest", wheels_dir, "--disable-pip-version-check", "--quiet"]
+        for tag in tags:
+            common += ["--platform", tag]
+        _run(common + REQUIREMENTS)
+        if pocl:
+            for extra in EXTRA.get(platform, []):
+                _run(common + ["--no-deps", extra])
+    for skip in SKIP:
+        for whl in wheels_dir.glob(f"{skip}-*.whl"):
+            whl.unlink()
+    return sorted(wheels_dir.glob("*.whl"))
+
+
+def _platform_of(tag: str) -> set[str]:
+    """Blender platforms a wheel's platform tag runs on."""
+    out = set()
+    if tag == "any":
+        return set(PLATFORMS)
+    if "linux" in tag and "x86_64" in tag:
+        out.add("linux-x64")
+    if "win_amd64" in tag:
+        out.add("windows-x64")
+    if "macosx" in tag and ("arm64" in tag or "universal2" in tag):
+        out.add("macos-arm64")
+    return out
+
+
+def wheels_for(wheels, platforms) -> list[Path]:
+    """The wheels that belong to the chosen platforms (pure-Python ones always)."""
+    return [w for w in wheels if _platform_of(w.stem.split("-")[-1]) & set(platforms)]
+
+
+def manifest_with_wheels(text: str, wheel_paths) -> str:
+    """The manifest text with a ``wheels = [...]`` list (before the first table)."""
+    text = re.sub(r"(?ms)^wheels\s*=\s*\[.*?\]\s*\n", "", text)
+    if not wheel_paths:
+        return text
+    block = "wheels = [\n" + "".join(f'  "{p}",\n' for p in wheel_paths) + "]\n\n"
+    m = re.search(r"(?m)^\[", text)
+    return text[:m.start()] + block + text[m.start():] if m else text + "\n" + block
+
+
+# -----------------------------------------------------------------------------
+
+def validate(source=ROOT):
+    return _run(extension_command() + ["validate", source])
+
+
+def build(out_dir=None, download=True, split=True, platforms=None, pocl=True, wheels_dir=None,
+          source=ROOT, local_wheels=None) -> list[Path]:
+    """Build the extension zip(s) into ``out_dir``; returns their paths.  ``local_wheels``:
+    bundle these wheel files (copied into the source's wheels/ folder) instead of downloading."""
+    source = Path(source)
+    out_dir = Path(out_dir or source / "dist").resolve()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    platforms = list(platforms or PLATFORMS)
+    wheels_dir = Path(wheels_dir or source / "wheels")
+    manifest = source / "blender_manifest.toml"
+    original = manifest.read_text()
+    wheels = []
+    if local_wheels:
+        wheels_dir.mkdir(parents=True, exist_ok=True)
+        for whl in map(Path, local_wheels):
+            dest = wheels_dir / whl.name
+            if whl.resolve() != dest.resolve():
+                shutil.copy2(whl, dest)
+            wheels.append(dest)
+    elif download:
+        wheels = wheels_for(download_wheels(wheels_dir, platforms, pocl=pocl), platforms)
+        if not pocl:
+            wheels = [w for w in wheels if not w.name.startswith("pocl_binary_distribution")]
+    before = set(out_dir.glob("*.zip"))
+    try:
+        rel = ["./" + w.resolve().relative_to(source.resolve()).as_posix() for w in wheels]
+        manifest.write_text(manifest_with_wheels(original, rel))
+        validate(source)
+        cmd = extension_command() + ["build", "--source-dir", source, "--output-dir", out_dir]
+        if split and wheels:
+            cmd.append("--split-platforms")
+        _run(cmd)
+    finally:
+        manifest.write_text(original)
+    zips = sorted(set(out_dir.glob("*.zip")) - before) or sorted(out_dir.glob("*.zip"))
+    for z in zips:
+        print(f"built {z} ({z.stat().st_size / 1e6:.1f} MB)")
+    return zips
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", default=None, help="output folder (default: dist/)")
+    p.add_argument("--no-download", action="store_true", help="no wheels (pyopencl must come from elsewhere)")
+    p.add_argument("--no-pocl", action="store_true", help="leave the PoCL CPU runtime out of the Linux zip")
+    p.add_argument("--no-split", action="store_true", help="one zip for all platforms")
+    p.add_argument("--platform", action="append", choices=sorted(PLATFORMS), help="only these (repeatable)")
+    p.add_argument("--wheels-dir", default=None, help="where wheels go (default: wheels/)")
+    p.add_argument("--wheel", action="append", default=[], metavar="FILE.whl",
+                   help="bundle this local wheel instead of downloading (repeatable)")
+    p.add_argument("--validate-only", action="store_true", help="validate the manifest and stop")
+    args = p.parse_args(argv)
+    try:
+        if args.validate_only:
+            validate()
+            return 0
+        build(args.out, download=not args.no_download, split=not args.no_split, platforms=args.platform,
+              pocl=not args.no_pocl, wheels_dir=args.wheels_dir, local_wheels=args.wheel)
+    except BuildError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
