@@ -167,7 +167,8 @@ def build_plan(camera: Camera, grid: Grid3, lens_position: np.ndarray) -> Camera
     else:
         mla = camera.microlens_array
         to_plane = mla.distance_from_lens
-        target_s, target_t = _array_grids(camera)
+        reaching = _reaching_lenslets(camera)
+        target_s, target_t = _array_grids(camera, reaching)
 
     slices = []
     for k, d in enumerate(distances):
@@ -180,7 +181,7 @@ def build_plan(camera: Camera, grid: Grid3, lens_position: np.ndarray) -> Camera
         plan.array_grids = (target_s, target_t)
         b_a = -camera.microlens_array.distance_from_lens
         plan.array_norm = 1.0 / (basis_volume(target_s.pitch, ws, b_a) * basis_volume(target_t.pitch, wt, b_a))
-        plan.lenslets = _lenslet_plans(camera, target_s, target_t, det_s, det_t)
+        plan.lenslets = _lenslet_plans(camera, reaching, target_s, target_t, det_s, det_t)
     return plan
 
 
@@ -206,12 +207,11 @@ def _lenslet_footprint(camera, cs, ct, f):
     return ts.target_range(), tt.target_range()
 
 
-def _array_grids(camera: Camera) -> tuple[Grid1D, Grid1D]:
+def _array_grids(camera: Camera, lenslets) -> tuple[Grid1D, Grid1D]:
     """Array-plane grid over every lenslet whose light can reach the sensor (not only the
     sensor's own area)."""
     pitch = camera.model.array_pitch or camera.pitch
     r = camera.microlens_array.radius
-    lenslets = _reaching_lenslets(camera)
     if not lenslets:
         raise GeometryError(f"camera {camera.name!r}: no microlens sends light onto the detector")
     cs = np.array([l[0] for l in lenslets])
@@ -246,10 +246,10 @@ def _sub_grid(grid: Grid1D, sl: slice) -> Grid1D:
     return Grid1D(n, grid.pitch, grid.first + (sl.start + (n - 1) / 2) * grid.pitch)
 
 
-def _lenslet_plans(camera, arr_s, arr_t, det_s, det_t) -> list[LensletPlan]:
+def _lenslet_plans(camera, lenslets, arr_s, arr_t, det_s, det_t) -> list[LensletPlan]:
     r = camera.microlens_array.radius
     plans = []
-    for cs, ct, f in _reaching_lenslets(camera):
+    for cs, ct, f in lenslets:
         src_s = _index_range(arr_s, cs - r, cs + r)
         src_t = _index_range(arr_t, ct - r, ct + r)
         gs, gt = _sub_grid(arr_s, src_s), _sub_grid(arr_t, src_t)

@@ -18,6 +18,7 @@ from .cameras import CameraPlan
 from .rotation import Resampling
 
 KERNEL_DIR = Path(__file__).resolve().parent.parent / "kernels"
+WORK_BUFFER_FLOATS = 1 << 24      # 64 MB per slice work buffer; more slices go in chunks
 _CONTEXTS: dict = {}
 
 NO_PLATFORM_HELP = ("no OpenCL platform found. Install one: `pip install pocl-binary-distribution` "
@@ -180,8 +181,11 @@ class OpenCLCameraModel:
         self.sband = _stacked_bands([sp.s for sp in plan.slices], self._upload)
         self.tband = _stacked_bands([sp.t for sp in plan.slices], self._upload)
         ns, nt, nz = self.cam_shape
-        self.T = self._empty((nz, self.nkt, ns, nt_out))
-        self.U = self._empty((nz, max(self.nks, self.nkt), ns, nt_out))
+        # slices go through in chunks so the per-slice work buffers stay bounded
+        per_slice = max(self.nks, self.nkt) * ns * nt_out
+        self.z_chunk = int(max(1, min(nz, WORK_BUFFER_FLOATS // per_slice)))
+        self.T = self._empty((self.z_chunk, self.nkt, ns, nt_out))
+        self.U = self._empty((self.z_chunk, max(self.nks, self.nkt), ns, nt_out))
 
     def _setup_lenslets(self):
         plan = self.plan
@@ -296,46 +300,52 @@ class OpenCLCameraModel:
         return self.adjoint_device(yd, weights).get()
 
     # -- camera stages ------------------------------------------------------------------
-    def _t_filter(self, xz):
-        ns, nt_in, nz = self.cam_shape[0], self.cam_shape[1], self.cam_shape[2]
+    def _chunks(self):
+        nz = self.cam_shape[2]
+        for z0 in range(0, nz, self.z_chunk):
+            yield z0, min(self.z_chunk, nz - z0)
+
+    def _t_filter(self, xz, z0, nzc):
+        ns, nt_in = self.cam_shape[0], self.cam_shape[1]
         tb = self.tband
-        self.k["t_filter"](self.queue, (self.nt_out, ns, nz * self.nkt), None, xz.data, self.T.data,
+        self.k["t_filter"](self.queue, (self.nt_out, ns, nzc * self.nkt), None, xz.data, self.T.data,
                           tb["C"].data, tb["J"].data, np.int32(self.nkt), np.int32(ns),
                           np.int32(nt_in), np.int32(self.nt_out), np.int32(tb["taps"]),
-                          np.float32(self.plan.slice_thickness))
+                          np.float32(self.plan.slice_thickness), np.int32(z0))
 
-    def _t_filter_adjoint(self, V):
-        ns, nt_in, nz = self.cam_shape[0], self.cam_shape[1], self.cam_shape[2]
+    def _t_filter_adjoint(self, xz, z0, nzc):
+        ns, nt_in = self.cam_shape[0], self.cam_shape[1]
         tb = self.tband
-        xz = self._empty((nz, ns, nt_in))
-        self.k["t_filter_adjoint"](self.queue, (nt_in, ns, nz), None, V.data, xz.data,
+        self.k["t_filter_adjoint"](self.queue, (nt_in, ns, nzc), None, self.T.data, xz.data,
                                   tb["CT"].data, tb["JT"].data, np.int32(self.nkt), np.int32(ns),
                                   np.int32(nt_in), np.int32(self.nt_out), np.int32(tb["tapsT"]),
-                                  np.float32(self.plan.slice_thickness))
-        return xz
+                                  np.float32(self.plan.slice_thickness), np.int32(z0))
 
     def _camera_forward(self, xz, W):
-        ns_in, _, nz = self.cam_shape
+        ns_in = self.cam_shape[0]
         sb = self.sband
         q = self.queue
-        self._t_filter(xz)
         m = ns_in * self.nt_out
         if self.plan.camera.kind == "single_lens":
-            self.k["mix_cells"](q, (m, self.nks, nz), None, self.T.data, self.U.data, W.data,
-                               np.int32(self.nks), np.int32(self.nkt), np.int32(m))
             y = self._empty((self.ns_out, self.nt_out))
-            self.k["s_gather_sum"](q, (_quads(self.nt_out), self.ns_out), None, self.U.data, y.data,
-                                  sb["C"].data, sb["J"].data, np.int32(nz), np.int32(self.nks),
-                                  np.int32(ns_in), np.int32(self.ns_out), np.int32(self.nt_out),
-                                  np.int32(sb["taps"]))
+            for z0, nzc in self._chunks():
+                self._t_filter(xz, z0, nzc)
+                self.k["mix_cells"](q, (m, self.nks, nzc), None, self.T.data, self.U.data, W.data,
+                                   np.int32(self.nks), np.int32(self.nkt), np.int32(m))
+                self.k["s_gather_sum"](q, (_quads(self.nt_out), self.ns_out), None, self.U.data, y.data,
+                                      sb["C"].data, sb["J"].data, np.int32(nzc), np.int32(self.nks),
+                                      np.int32(ns_in), np.int32(self.ns_out), np.int32(self.nt_out),
+                                      np.int32(sb["taps"]), np.int32(z0), np.int32(z0 > 0))
             return y
         L = self.lens
         Wn = self._weights(W.get() * self.plan.array_norm)
         K = self.nks * self.nkt
-        self.k["s_gather_cells"](q, (_quads(L["nat"]), L["nas"], K), None, self.T.data, self.F.data,
-                                sb["C"].data, sb["J"].data, Wn.data, np.int32(nz), np.int32(self.nks),
-                                np.int32(self.nkt), np.int32(ns_in), np.int32(L["nas"]),
-                                np.int32(L["nat"]), np.int32(sb["taps"]))
+        for z0, nzc in self._chunks():
+            self._t_filter(xz, z0, nzc)
+            self.k["s_gather_cells"](q, (_quads(L["nat"]), L["nas"], K), None, self.T.data, self.F.data,
+                                    sb["C"].data, sb["J"].data, Wn.data, np.int32(nzc), np.int32(self.nks),
+                                    np.int32(self.nkt), np.int32(ns_in), np.int32(L["nas"]),
+                                    np.int32(L["nat"]), np.int32(sb["taps"]), np.int32(z0), np.int32(z0 > 0))
         self.k["lenslet_t"](q, (L["dt"], L["ps"], L["n"] * self.nks), None, self.F.data, self.Q.data,
                            L["Ct"].data, L["Jt"].data, L["M"].data, L["S0"].data, L["T0"].data,
                            np.int32(self.nks), np.int32(self.nkt), np.int32(L["nas"]), np.int32(L["nat"]),
@@ -349,19 +359,22 @@ class OpenCLCameraModel:
         return y
 
     def _camera_adjoint(self, y, W):
-        ns_in, _, nz = self.cam_shape
+        ns_in, nt_in, nz = self.cam_shape
         sb = self.sband
         q = self.queue
-        G = self.U
+        xz = self._empty((nz, ns_in, nt_in))
         if self.plan.camera.kind == "single_lens":
-            self.k["s_scatter"](q, (_quads(self.nt_out), ns_in, nz * self.nks), None, y.data, G.data,
-                               sb["CT"].data, sb["JT"].data, np.int32(ns_in), np.int32(self.ns_out),
-                               np.int32(self.nt_out), np.int32(sb["tapsT"]))
             m = ns_in * self.nt_out
             WT = self._weights(W.get().T)
-            self.k["mix_cells"](q, (m, self.nkt, nz), None, G.data, self.T.data, WT.data,
-                               np.int32(self.nkt), np.int32(self.nks), np.int32(m))
-            return self._t_filter_adjoint(self.T)
+            for z0, nzc in self._chunks():
+                self.k["s_scatter"](q, (_quads(self.nt_out), ns_in, nzc * self.nks), None, y.data,
+                                   self.U.data, sb["CT"].data, sb["JT"].data, np.int32(ns_in),
+                                   np.int32(self.ns_out), np.int32(self.nt_out), np.int32(sb["tapsT"]),
+                                   np.int32(self.nks), np.int32(z0))
+                self.k["mix_cells"](q, (m, self.nkt, nzc), None, self.U.data, self.T.data, WT.data,
+                                   np.int32(self.nkt), np.int32(self.nks), np.int32(m))
+                self._t_filter_adjoint(xz, z0, nzc)
+            return xz
         L = self.lens
         ns, nt = self.plan.camera.pixels
         self.k["lenslet_s_adjoint"](q, (L["dt"], L["ps"], L["n"] * self.nks), None, y.data, self.Q.data,
@@ -376,11 +389,13 @@ class OpenCLCameraModel:
                                    np.int32(L["pt"]), np.int32(L["dt"]), np.int32(L["src_max"]),
                                    np.int32(L["ttT"]))
         Wn = self._weights(W.get() * self.plan.array_norm)
-        self.k["s_scatter_cells"](q, (_quads(L["nat"]), ns_in, nz * self.nkt), None, self.F.data, self.T.data,
-                                 sb["CT"].data, sb["JT"].data, Wn.data, np.int32(self.nks),
-                                 np.int32(self.nkt), np.int32(ns_in), np.int32(L["nas"]),
-                                 np.int32(L["nat"]), np.int32(sb["tapsT"]))
-        return self._t_filter_adjoint(self.T)
+        for z0, nzc in self._chunks():
+            self.k["s_scatter_cells"](q, (_quads(L["nat"]), ns_in, nzc * self.nkt), None, self.F.data,
+                                     self.T.data, sb["CT"].data, sb["JT"].data, Wn.data, np.int32(self.nks),
+                                     np.int32(self.nkt), np.int32(ns_in), np.int32(L["nas"]),
+                                     np.int32(L["nat"]), np.int32(sb["tapsT"]), np.int32(z0))
+            self._t_filter_adjoint(xz, z0, nzc)
+        return xz
 
 
 def _quads(n: int) -> int:

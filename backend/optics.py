@@ -39,7 +39,8 @@ class RayMap:
         det = self.A * self.E - self.B * self.D
         if abs(det) < 1e-300:
             raise ValueError("ray map is singular and has no inverse")
-        return RayMap.from_matrix(np.linalg.inv(self.matrix))
+        a, b, d, e = self.E / det, -self.B / det, -self.D / det, self.A / det
+        return RayMap(a, b, -(a * self.C + b * self.F), d, e, -(d * self.C + e * self.F))
 
     def __call__(self, s, u):
         return self.A * s + self.B * u + self.C, self.D * s + self.E * u + self.F

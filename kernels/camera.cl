@@ -80,12 +80,12 @@ __kernel void shear_axis(__global const float *in, __global float *out,
 __kernel void t_filter(__global const float *X, __global float *T,
                        __global const float *Ct, __global const int *Jt,
                        const int nkt, const int ns, const int nt_in, const int nt_out,
-                       const int taps, const float scale)
+                       const int taps, const float scale, const int z0)
 {
     const int it = get_global_id(0), js = get_global_id(1), zk = get_global_id(2);
     if (it >= nt_out || js >= ns) return;
-    const int z = zk / nkt;
-    const int row = zk * nt_out + it;
+    const int z = z0 + zk / nkt;
+    const int row = (z0 * nkt + zk) * nt_out + it;
     const int j0 = Jt[row];
     __global const float *c = Ct + (size_t)row * taps;
     __global const float *x = X + ((size_t)z * ns + js) * nt_in + j0;
@@ -100,21 +100,21 @@ __kernel void t_filter(__global const float *X, __global float *T,
 __kernel void t_filter_adjoint(__global const float *V, __global float *X,
                                __global const float *CtT, __global const int *It,
                                const int nkt, const int ns, const int nt_in, const int nt_out,
-                               const int taps, const float scale)
+                               const int taps, const float scale, const int z0)
 {
     const int jt = get_global_id(0), js = get_global_id(1), z = get_global_id(2);
     if (jt >= nt_in || js >= ns) return;
     float acc = 0.0f;
     for (int kt = 0; kt < nkt; ++kt) {
         const int zk = z * nkt + kt;
-        const int row = zk * nt_in + jt;
+        const int row = ((z0 + z) * nkt + kt) * nt_in + jt;
         const int i0 = It[row];
         __global const float *c = CtT + (size_t)row * taps;
         __global const float *v = V + ((size_t)zk * ns + js) * nt_out + i0;
         for (int t = 0; t < taps; ++t)
             acc += c[t] * v[t];
     }
-    X[((size_t)z * ns + js) * nt_in + jt] = scale * acc;
+    X[((size_t)(z0 + z) * ns + js) * nt_in + jt] = scale * acc;
 }
 
 // Merge angular cells with the aperture weights: the source light field of a
@@ -137,14 +137,14 @@ __kernel void mix_cells(__global const float *in, __global float *out, __global 
 __kernel void s_gather_sum(__global const float *U, __global float *Y,
                            __global const float *Cs, __global const int *Js,
                            const int nz, const int nks, const int ns_in, const int ns_out,
-                           const int nt, const int taps)
+                           const int nt, const int taps, const int z0, const int accumulate)
 {
     const int it = 4 * get_global_id(0), is = get_global_id(1);
     if (it >= nt || is >= ns_out) return;
     const int n = nt - it;
-    float4 acc = (float4)(0.0f);
+    float4 acc = accumulate ? load4(Y + (size_t)is * nt + it, n) : (float4)(0.0f);
     for (int zk = 0; zk < nz * nks; ++zk) {
-        const int row = zk * ns_out + is;
+        const int row = (z0 * nks + zk) * ns_out + is;
         const int j0 = Js[row];
         __global const float *c = Cs + (size_t)row * taps;
         __global const float *u = U + ((size_t)zk * ns_in + j0) * nt + it;
@@ -158,12 +158,13 @@ __kernel void s_gather_sum(__global const float *U, __global float *Y,
 // G[z][ks][js][it] = sum_tap CsT[z][ks][js][tap] * Y[Is + tap][it]
 __kernel void s_scatter(__global const float *Y, __global float *G,
                         __global const float *CsT, __global const int *Is,
-                        const int ns_in, const int ns_out, const int nt, const int taps)
+                        const int ns_in, const int ns_out, const int nt, const int taps,
+                        const int nks, const int z0)
 {
     const int it = 4 * get_global_id(0), js = get_global_id(1), zk = get_global_id(2);
     if (it >= nt || js >= ns_in) return;
     const int n = nt - it;
-    const int row = zk * ns_in + js;
+    const int row = (z0 * nks + zk) * ns_in + js;
     const int i0 = Is[row];
     __global const float *c = CsT + (size_t)row * taps;
     float4 acc = (float4)(0.0f);
@@ -178,7 +179,8 @@ __kernel void s_gather_cells(__global const float *T, __global float *F,
                              __global const float *Cs, __global const int *Js,
                              __global const float *W,
                              const int nz, const int nks, const int nkt,
-                             const int ns_in, const int ns_out, const int nt, const int taps)
+                             const int ns_in, const int ns_out, const int nt, const int taps,
+                             const int z0, const int accumulate)
 {
     const int at = 4 * get_global_id(0), as = get_global_id(1), k = get_global_id(2);
     if (at >= nt || as >= ns_out) return;
@@ -188,7 +190,7 @@ __kernel void s_gather_cells(__global const float *T, __global float *F,
     float4 acc = (float4)(0.0f);
     if (w != 0.0f) {
         for (int z = 0; z < nz; ++z) {
-            const int row = (z * nks + ks) * ns_out + as;
+            const int row = ((z0 + z) * nks + ks) * ns_out + as;
             const int j0 = Js[row];
             __global const float *c = Cs + (size_t)row * taps;
             __global const float *tt = T + (((size_t)z * nkt + kt) * ns_in + j0) * nt + at;
@@ -196,7 +198,8 @@ __kernel void s_gather_cells(__global const float *T, __global float *F,
                 acc += c[t] * load4(tt + (size_t)t * nt, n);
         }
     }
-    store4(F + ((size_t)k * ns_out + as) * nt + at, w * acc, n);
+    __global float *f = F + ((size_t)k * ns_out + as) * nt + at;
+    store4(f, accumulate ? load4(f, n) + w * acc : w * acc, n);
 }
 
 // Adjoint of s_gather_cells for one slice block:
@@ -205,7 +208,7 @@ __kernel void s_scatter_cells(__global const float *F, __global float *G,
                               __global const float *CsT, __global const int *Is,
                               __global const float *W,
                               const int nks, const int nkt, const int ns_in, const int ns_out,
-                              const int nt, const int taps)
+                              const int nt, const int taps, const int z0)
 {
     const int at = 4 * get_global_id(0), js = get_global_id(1), zk = get_global_id(2);
     if (at >= nt || js >= ns_in) return;
@@ -215,7 +218,7 @@ __kernel void s_scatter_cells(__global const float *F, __global float *G,
     for (int ks = 0; ks < nks; ++ks) {
         const float w = W[ks * nkt + kt];
         if (w == 0.0f) continue;
-        const int row = (z * nks + ks) * ns_in + js;
+        const int row = ((z0 + z) * nks + ks) * ns_in + js;
         const int i0 = Is[row];
         __global const float *c = CsT + (size_t)row * taps;
         __global const float *f = F + (((size_t)(ks * nkt + kt)) * ns_out + i0) * nt + at;
