@@ -97,6 +97,9 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--no-csr", action="store_true", help="skip the CSR baseline")
     b.add_argument("--numpy-reference", action="store_true", help="also time the float64 numpy reference")
     b.set_defaults(func=cmd_bench)
+
+    from .recon_cli import add_commands
+    add_commands(sub)
     return p
 
 
