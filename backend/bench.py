@@ -25,6 +25,7 @@ def problem_scene(problem: str) -> Scene:
         # the authors' own timing set-up: 50³ voxels of 2 mm; 256² single-lens pixels of 20 µm;
         # a 1024² plenoptic camera spanning 24 × 24 lenslets (rect, 576 on the sensor)
         d["volume"].update(shape=[50, 50, 50], voxel_size=[2.0] * 3)
+        # (equal work: the authors resample rotated views at the world voxel size)
         plen, left = d["camera"][0], d["camera"][1]
         plen["detector"]["pixels"] = [1024, 1024]
         plen["microlens_array"].update(pattern="rect", pitch=1024 * 0.005 / 24)
@@ -38,6 +39,8 @@ def problem_scene(problem: str) -> Scene:
             c["detector"].update(pixels=[sp, sp], pitch=spitch)
     for c in d["camera"]:
         c["model"] = {"angular_basis": "pillbox", "angular_samples": [8, 8]}
+        if problem == "authors":
+            c["model"]["rotation_oversample"] = 1
     return Scene.from_dict(d)
 
 

@@ -18,7 +18,7 @@ from .cameras import CameraPlan
 from .rotation import Resampling
 
 KERNEL_DIR = Path(__file__).resolve().parent.parent / "kernels"
-WORK_BUFFER_FLOATS = 1 << 24      # 64 MB per slice work buffer; more slices go in chunks
+WORK_BUFFER_FLOATS = 1 << 21      # 8 MB per slice work buffer; more slices go in chunks
 _CONTEXTS: dict = {}
 
 NO_PLATFORM_HELP = ("no OpenCL platform found. Install one: `pip install pocl-binary-distribution` "

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .measurements import MeasurementError, MeasurementWarning
+from .measurements import MeasurementError
 from .reconstruction import BACKENDS
 from .scene import Scene, SceneError
 
@@ -89,7 +89,7 @@ def _warn_to_stderr():
 def cmd_reconstruct(args) -> int:
     from .measurements import load_measurements
     from .reconstruction import (check_resume, load_checkpoint, reconstruct, save_checkpoint,
-                                 write_reconstruction, _meta)
+                                 write_reconstruction)
     _warn_to_stderr()
     scene = Scene.load(args.scene)
     settings = scene.reconstruction
@@ -145,25 +145,8 @@ def _auto_backend(backend):
         return "csr", "numpy"
 
 
-PAPER_SENSOR_MM = {"plenoptic": 2048 * 0.005, "single_lens": 1024 * 0.005}   # Tables VI, VII
-#: tuned at small scale (docs/reconstruction.md §5): β relative to the data curvature
+#: tuned at small scale (docs/reconstruction.md §9): β relative to the data curvature
 DEMO_SETTINGS = {"beta_over_median_D": 3e-3, "potential": "huber", "delta": 0.01, "iterations": 100}
-
-
-def paper_sensor_scene(path) -> tuple[Scene, list[str]]:
-    """The scene with each detector's pitch set so the sensor spans the paper's (10.24 mm
-    plenoptic, 5.12 mm single lens) at the file's pixel count; the notes say what changed."""
-    scene = Scene.load(path)
-    d = scene.to_dict()
-    notes = []
-    for c in d["camera"]:
-        want = PAPER_SENSOR_MM[c["kind"]] / c["detector"]["pixels"][0]
-        if abs(c["detector"]["pitch"] - want) > 1e-9:
-            notes.append(f"camera {c['name']!r}: detector pitch {c['detector']['pitch']} -> {want:g} mm so the "
-                         f"{c['detector']['pixels'][0]}-pixel sensor spans the paper's "
-                         f"{PAPER_SENSOR_MM[c['kind']]:g} mm")
-            c["detector"]["pitch"] = want
-    return Scene.from_dict(d, base_dir=scene.base_dir), notes
 
 
 def noisy_images(images: dict, peak_photons: float, seed: int = 0) -> tuple[dict, dict]:
@@ -234,9 +217,7 @@ def run_demo(out_dir="out/demo", backend="auto", device=None, iterations=None, p
     from .io import write_image, write_json
     from .reconstruction import quality, write_reconstruction
     out = Path(out_dir)
-    scene, notes = paper_sensor_scene(scene_path)
-    for n in notes:
-        print(f"note: {n}")
+    scene = Scene.load(scene_path)
     settings = dataclasses.replace(scene.reconstruction, potential=DEMO_SETTINGS["potential"],
                                    delta=DEMO_SETTINGS["delta"],
                                    iterations=iterations or DEMO_SETTINGS["iterations"])
@@ -261,7 +242,7 @@ def run_demo(out_dir="out/demo", backend="auto", device=None, iterations=None, p
     q = quality(result.volume, truth)
     np.save(out / "truth.npy", truth.astype(np.float32))
     written = write_reconstruction(scene, result, out, truth=truth,
-                                   extra={"demo": {"scene": str(scene_path), "scene_changes": notes,
+                                   extra={"demo": {"scene": str(scene_path),
                                                    "peak_photons": peak_photons, "seed": seed,
                                                    "simulation_s": t_sim, "phantom_grid": list(fine_grid.shape),
                                                    "camera_weights": {n: float(w.flat[0])
@@ -279,10 +260,34 @@ def _blob(grid, center, sigma):
     return np.exp(-0.5 * sum((x - c) ** 2 for x, c in zip(X, center)) / sigma ** 2)
 
 
-def _profiles(x):
-    """Profiles along x, y, z through the maximum of a volume."""
-    i, j, k = np.unravel_index(int(np.argmax(x)), x.shape)
+def _profiles(x, at):
+    """Profiles along x, y, z through voxel ``at``."""
+    i, j, k = (int(a) for a in at)
     return x[:, j, k], x[i, :, k], x[i, j, :]
+
+
+def blob_resolution(x, truth, at, voxel_size) -> dict:
+    """Resolution from the reconstruction of a small blob centred on voxel ``at``: FWHM of
+    the profiles through ``at`` along x, y, z, the RMS width of the whole reconstruction
+    about ``at`` along each axis, and where the maximum landed."""
+    from .reconstruction import fwhm
+    vs = np.asarray(voxel_size, float)
+    out = {}
+    for key, v in (("recon", x), ("truth", truth)):
+        v = np.clip(np.asarray(v, np.float64), 0, None)
+        prof = _profiles(v, at)
+        coords = [(np.arange(n) - a) * d for n, a, d in zip(v.shape, at, vs)]
+        m = [v.sum(axis=tuple(i for i in range(3) if i != ax)) for ax in range(3)]
+        out[key] = {"fwhm_mm": dict(zip("xyz", (fwhm(p, d) for p, d in zip(prof, vs)))),
+                    "rms_mm": dict(zip("xyz", (float(np.sqrt(np.sum(mm * c * c) / np.sum(mm)))
+                                               for mm, c in zip(m, coords))))}
+    peak = np.unravel_index(int(np.argmax(x)), np.shape(x))
+    out["peak_offset_mm"] = dict(zip("xyz", ((np.asarray(peak) - np.asarray(at)) * vs).tolist()))
+    r = out["recon"]["rms_mm"]
+    out["axial_over_transaxial_rms"] = r["z"] / (0.5 * (r["x"] + r["y"]))
+    f = out["recon"]["fwhm_mm"]
+    out["axial_over_transaxial_fwhm"] = f["z"] / (0.5 * (f["x"] + f["y"]))
+    return out
 
 
 def run_experiments(out_dir="out/study_reconstruction", backend="auto", device=None, quick=False,
@@ -299,7 +304,7 @@ def run_experiments(out_dir="out/study_reconstruction", backend="auto", device=N
     setups = [("VI-C three cameras", DEMO_SCENE, 1), ("VI-B one plenoptic", PLENOPTIC_SCENE, 2)]
     rows, report, curves, prof = [], {"setups": {}}, {}, {}
     for label, path, subsets in setups:
-        scene, notes = paper_sensor_scene(path)
+        scene = Scene.load(path)
         g = scene.volume
         fine, fine_grid, truth = truth_on_grid(scene)
         vs = np.asarray(g.voxel_size)
@@ -313,7 +318,7 @@ def run_experiments(out_dir="out/study_reconstruction", backend="auto", device=N
         t0 = time.perf_counter()
         ops = build_operators(scene, backend=rb, device=device, subsets=subsets)
         t_ops = time.perf_counter() - t0
-        entry = {"scene": str(path), "scene_changes": notes, "settings": dataclasses.asdict(settings),
+        entry = {"scene": str(path), "settings": dataclasses.asdict(settings),
                  "operators_s": t_ops}
         for what, xf, xt in (("phantom", fine, truth), ("blob", blob_fine, blob)):
             t0 = time.perf_counter()
@@ -335,18 +340,12 @@ def run_experiments(out_dir="out/study_reconstruction", backend="auto", device=N
                                     "iterations": r.iterations_done, "restarts": r.restarts,
                                     "cost": r.cost, "problem": r.info, "simulation_s": t_sim}
             else:
-                px, py, pz = _profiles(r.volume)
-                tx, ty, tz = _profiles(xt)
-                res = {"fwhm_mm": {"x": fwhm(px, vs[0]), "y": fwhm(py, vs[1]), "z": fwhm(pz, vs[2])},
-                       "truth_fwhm_mm": {"x": fwhm(tx, vs[0]), "y": fwhm(ty, vs[1]), "z": fwhm(tz, vs[2])},
-                       "peak_index": [int(i) for i in np.unravel_index(int(np.argmax(r.volume)), r.volume.shape)],
-                       "true_index": [int(i) for i in c_idx]}
-                res["axial_over_transaxial"] = res["fwhm_mm"]["z"] / (0.5 * (res["fwhm_mm"]["x"] + res["fwhm_mm"]["y"]))
-                entry["blob"] = res
-                prof[label] = (px, pz, tx, tz)
+                res = blob_resolution(r.volume, xt, c_idx, vs)
+                entry["blob"] = res | {"gains": r.gains, "iteration_s": mean_t}
+                prof[label] = _profiles(r.volume, c_idx) + _profiles(xt, c_idx)
         report["setups"][label] = entry
     # the subset comparison of §VI-B: 2 subsets against none, same budget
-    scene, _ = paper_sensor_scene(PLENOPTIC_SCENE)
+    scene = Scene.load(PLENOPTIC_SCENE)
     fine, _, truth = truth_on_grid(scene)
     images, weights = noisy_images(simulate_volume(scene, fine, sb, device), peak_photons, seed)
     sub_costs = {}
@@ -361,16 +360,20 @@ def run_experiments(out_dir="out/study_reconstruction", backend="auto", device=N
                               "cost_2_subsets": sub_costs[2],
                               "final_cost_ratio": sub_costs[2][-1] / sub_costs[1][-1]}
     table = quality_table(rows)
-    res_lines = ["| set-up | FWHM x (mm) | FWHM y (mm) | FWHM z (mm) | z / transaxial | s per iteration | gains |",
-                 "|---|---|---|---|---|---|---|"]
+    res_lines = ["| set-up | FWHM x / y / z (mm) | RMS width x / y / z (mm) | z / transaxial (RMS) | "
+                 "peak offset z (mm) | s per iteration | gains γ |", "|---|---|---|---|---|---|---|"]
     for label, e in report["setups"].items():
-        f = e["blob"]["fwhm_mm"]
+        b = e["blob"]
+        f, w = b["recon"]["fwhm_mm"], b["recon"]["rms_mm"]
         gains = ", ".join(f"{k} {v:.3f}" for k, v in e["phantom"]["gains"].items())
-        res_lines.append(f"| {label} | {f['x']:.1f} | {f['y']:.1f} | {f['z']:.1f} | "
-                         f"{e['blob']['axial_over_transaxial']:.2f} | {e['phantom']['iteration_s']:.3g} | {gains} |")
-    tf = next(iter(report["setups"].values()))["blob"]["truth_fwhm_mm"]
-    res_lines.append(f"| truth (blob averaged onto the grid) | {tf['x']:.1f} | {tf['y']:.1f} | {tf['z']:.1f} | "
-                     f"{tf['z'] / (0.5 * (tf['x'] + tf['y'])):.2f} | | |")
+        res_lines.append(f"| {label} | {f['x']:.1f} / {f['y']:.1f} / {f['z']:.1f} | "
+                         f"{w['x']:.1f} / {w['y']:.1f} / {w['z']:.1f} | {b['axial_over_transaxial_rms']:.2f} | "
+                         f"{b['peak_offset_mm']['z']:+.1f} | {e['phantom']['iteration_s']:.3g} | {gains} |")
+    t = next(iter(report["setups"].values()))["blob"]["truth"]
+    f, w = t["fwhm_mm"], t["rms_mm"]
+    res_lines.append(f"| truth (blob averaged onto the grid) | {f['x']:.1f} / {f['y']:.1f} / {f['z']:.1f} | "
+                     f"{w['x']:.1f} / {w['y']:.1f} / {w['z']:.1f} | {w['z'] / (0.5 * (w['x'] + w['y'])):.2f} "
+                     f"| 0 | | |")
     report["table"] = table + "\n\n" + "\n".join(res_lines)
     report["backend"] = rb
     _plot_study(curves, prof, report, out, vs)
@@ -390,14 +393,14 @@ def _plot_study(curves, prof, report, out, vs):
     axes[1].semilogy(np.arange(1, len(sb["cost_2_subsets"]) + 1), sb["cost_2_subsets"], label="2 subsets")
     axes[1].set_xlabel("iteration (one pass over all cells)"); axes[1].set_title("§VI-B subsets", fontsize=9)
     axes[1].legend(fontsize=8)
-    for label, (px, pz, tx, tz) in prof.items():
-        xs = (np.arange(len(px)) - np.argmax(px)) * vs[0]
-        zs = (np.arange(len(pz)) - np.argmax(pz)) * vs[2]
-        l, = axes[2].plot(xs, px / px.max(), "-", label=f"{label.split()[0]} x")
-        axes[2].plot(zs, pz / pz.max(), "--", color=l.get_color(), label=f"{label.split()[0]} z")
-    axes[2].plot((np.arange(len(tx)) - np.argmax(tx)) * vs[0], tx / tx.max(), "k:", label="truth")
-    axes[2].set_xlim(-30, 30); axes[2].set_xlabel("offset from the peak (mm)")
-    axes[2].set_title("blob profiles: x solid, z dashed", fontsize=9); axes[2].legend(fontsize=7)
+    for label, (px, py, pz, tx, ty, tz) in prof.items():
+        xs = (np.arange(len(px)) - np.argmax(tx)) * vs[0]
+        zs = (np.arange(len(pz)) - np.argmax(tz)) * vs[2]
+        l, = axes[2].plot(xs, px / max(px.max(), 1e-30), "-", label=f"{label.split()[0]} x")
+        axes[2].plot(zs, pz / max(pz.max(), 1e-30), "--", color=l.get_color(), label=f"{label.split()[0]} z")
+    axes[2].plot(xs, tx / tx.max(), "k:", label="truth")
+    axes[2].set_xlabel("offset from the blob centre (mm)")
+    axes[2].set_title("blob profiles through its centre: x solid, z dashed", fontsize=9); axes[2].legend(fontsize=7)
     fig.tight_layout()
     _save_fig(fig, out / "study_curves.png")
     plt.close(fig)

@@ -67,7 +67,6 @@ import dataclasses
 import json
 import math
 import time
-import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -1194,7 +1193,7 @@ def _plt():
 
 def _save_fig(fig, path):
     from .io import atomic_write
-    atomic_write(Path(path), lambda tmp: fig.savefig(tmp, format="png", dpi=110, bbox_inches="tight"))
+    atomic_write(Path(path), lambda tmp: fig.savefig(tmp, format="png", dpi=110))
 
 
 def plot_cost(result: ReconstructionResult, path, title="reconstruction cost"):
@@ -1220,7 +1219,7 @@ def plot_mip(volume, grid, path, title="maximum-intensity projections", truth=No
     """MIPs along x, y, z (rows: reconstruction, and the truth when given)."""
     plt = _plt()
     vols = [("reconstruction", volume)] + ([("truth", truth)] if truth is not None else [])
-    fig, axes = plt.subplots(len(vols), 3, figsize=(10, 3.3 * len(vols)), squeeze=False)
+    fig, axes = plt.subplots(len(vols), 3, figsize=(11, 3.4 * len(vols)), squeeze=False, layout="constrained")
     ext = [(c - n * d / 2, c + n * d / 2) for n, d, c in zip(grid.shape, grid.voxel_size, grid.center)]
     names = "xyz"
     for row, (label, v) in enumerate(vols):
@@ -1235,7 +1234,7 @@ def plot_mip(volume, grid, path, title="maximum-intensity projections", truth=No
             ax.set_xlabel(f"{names[h]} (mm)")
             ax.set_ylabel(f"{names[w_]} (mm)")
             ax.set_title(f"{label}: max along {names[axis]}", fontsize=9)
-        fig.colorbar(im, ax=axes[row, :].tolist(), shrink=0.8)
+        fig.colorbar(im, ax=axes[row, :].tolist(), shrink=0.9, label="emission")
     fig.suptitle(title, fontsize=10)
     _save_fig(fig, path)
     plt.close(fig)
