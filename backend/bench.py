@@ -14,6 +14,69 @@ from .scene import Scene
 SAMPLES = Path(__file__).resolve().parent.parent / "sample_scenes"
 
 
+def scaled_scene(n: int) -> Scene:
+    """The three-camera set-up at n³ voxels, detectors scaled with n (10n plenoptic, 4n
+    single-lens pixels over the full-size sensors)."""
+    import tomllib
+    with open(SAMPLES / "paper_three_cameras.toml", "rb") as fh:
+        d = tomllib.load(fh)
+    d["volume"].update(shape=[n] * 3, voxel_size=[100.0 / n] * 3)
+    d["camera"][0]["detector"].update(pixels=[10 * n] * 2, pitch=10.24 / (10 * n))
+    for c in d["camera"][1:]:
+        c["detector"].update(pixels=[4 * n] * 2, pitch=5.12 / (4 * n))
+    for c in d["camera"]:
+        c["model"] = {"angular_basis": "pillbox", "angular_samples": [8, 8]}
+    return Scene.from_dict(d)
+
+
+def scaling_series(sizes=(8, 12, 16, 24), device=None, out="out/bench_scaling") -> dict:
+    """Per-product time ratio CSR / matrix-free as the problem grows (one plenoptic and
+    one rotated single-lens camera), with a plot."""
+    from .opencl_model import choose_device
+    dev = choose_device(device)
+    rows = []
+    for n in sizes:
+        sc = scaled_scene(n)
+        for name in ("plenoptic", "left"):
+            r = bench_camera(sc, name, device=dev)
+            r["n"] = n
+            rows.append(r)
+    lines = ["| camera | n³ | pixels | MF fwd+adj (s) | CSR fwd+adj (s) | CSR/MF | MF MB | CSR MB | CSR build (s) |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        c = r.get("csr_product_s")
+        lines.append(f"| {r['camera']} | {r['n']}³ | {r['pixels']} | {r['mf_product_s']:.4f} | "
+                     + (f"{c:.4f} | {c / r['mf_product_s']:.3f} | {r['mf_bytes'] / 1e6:.1f} | "
+                        f"{r['csr_bytes'] / 1e6:.1f} | {r['csr_first_image_s']:.1f} |" if c else
+                        f"n/a | n/a | {r['mf_bytes'] / 1e6:.1f} | {_estimate_text(r)} n/a |"))
+    report = {"device": dev.name, "rows": rows, "table": "\n".join(lines)}
+    Path(out).mkdir(parents=True, exist_ok=True)
+    _plot_scaling(rows, Path(out) / "scaling.png")
+    return report
+
+
+def _plot_scaling(rows, path):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, (a, b) = plt.subplots(1, 2, figsize=(9, 3.6))
+    for name, style in (("plenoptic", "o-"), ("left", "s--")):
+        rs = [r for r in rows if r["camera"] == name and r.get("csr_product_s")]
+        v = [r["voxels"] for r in rs]
+        a.plot(v, [r["csr_product_s"] / r["mf_product_s"] for r in rs], style, label=name)
+        b.plot(v, [r["csr_bytes"] / r["mf_bytes"] for r in rs], style, label=name)
+    for ax, title in ((a, "time per product: CSR / matrix-free"), (b, "memory: CSR / matrix-free")):
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.axhline(1.0, color="grey", lw=0.8)
+        ax.set_xlabel("voxels")
+        ax.set_title(title)
+        ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def problem_scene(problem: str) -> Scene:
     """Three-camera set-ups as in the paper at three sizes (8² pillbox)."""
     import tomllib

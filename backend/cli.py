@@ -51,9 +51,12 @@ def cmd_study(args) -> int:
 
 
 def cmd_bench(args) -> int:
-    from .bench import run_bench
-    report = run_bench(args.problem, device=args.device, csr=not args.no_csr,
-                       numpy_reference=args.numpy_reference)
+    from .bench import run_bench, scaling_series
+    if args.scaling:
+        report = scaling_series(tuple(args.scaling), device=args.device)
+    else:
+        report = run_bench(args.problem, device=args.device, csr=not args.no_csr,
+                           numpy_reference=args.numpy_reference)
     print(report["table"])
     if args.json:
         Path(args.json).write_text(json.dumps(report, indent=2))
@@ -96,6 +99,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--json", help="also write the report here")
     b.add_argument("--no-csr", action="store_true", help="skip the CSR baseline")
     b.add_argument("--numpy-reference", action="store_true", help="also time the float64 numpy reference")
+    b.add_argument("--scaling", type=int, nargs="+", metavar="N",
+                   help="instead: CSR/matrix-free ratios for the set-up at N³ voxels (plot in out/bench_scaling)")
     b.set_defaults(func=cmd_bench)
 
     from .recon_cli import add_commands

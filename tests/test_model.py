@@ -192,3 +192,23 @@ def test_to_sparse_matches_operator(rng):
         M = A.to_sparse()
         x = rng.random(A.volume_shape)
         assert np.allclose(M @ x.ravel(), A.forward(x).ravel(), rtol=1e-10, atol=1e-14)
+
+
+def test_bands_hold_every_nonzero_entry(rng):
+    """The OpenCL tables (bands) reproduce the dense footprint exactly, both directions,
+    for random magnifications (inverted too), offsets, widths and grids."""
+    from flame_tomography.backend.lightfield import Grid1D
+    from flame_tomography.backend.transport import Transport1D
+    for _ in range(30):
+        src = Grid1D(int(rng.integers(5, 40)), float(rng.uniform(0.01, 2.0)), float(rng.uniform(-1, 1)))
+        dst = Grid1D(int(rng.integers(5, 60)), float(rng.uniform(0.01, 0.5)), float(rng.uniform(-1, 1)))
+        tr = Transport1D(src, dst, float(rng.choice([-1, 1]) * rng.uniform(0.01, 3.0)),
+                         rng.uniform(-0.5, 0.5, 3), float(rng.choice([0.0, rng.uniform(0, 1.0)])), 1.3, 0.7)
+        dense = tr.matrices()
+        for transpose in (False, True):
+            start, C = tr.band(tr.taps(transpose), transpose)
+            rebuilt = np.zeros_like(dense if not transpose else np.swapaxes(dense, 1, 2))
+            k, r, t = np.indices(C.shape)
+            np.add.at(rebuilt, (k, r, start[k, r] + t), C)
+            ref = dense if not transpose else np.swapaxes(dense, 1, 2)
+            assert np.allclose(rebuilt, ref, rtol=0, atol=1e-12 * np.abs(ref).max())
