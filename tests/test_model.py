@@ -212,3 +212,14 @@ def test_bands_hold_every_nonzero_entry(rng):
             np.add.at(rebuilt, (k, r, start[k, r] + t), C)
             ref = dense if not transpose else np.swapaxes(dense, 1, 2)
             assert np.allclose(rebuilt, ref, rtol=0, atol=1e-12 * np.abs(ref).max())
+
+
+def test_linear_operator_view(rng):
+    sc = build("single", "pillbox", 15.0, k=2, pixels=24)
+    A = sc.system_model("cam")
+    L = A.as_linear_operator()
+    x = rng.random(A.volume_shape).astype(np.float32)
+    y = rng.random(A.image_shape).astype(np.float32)
+    assert L.shape == A.shape == (24 * 24, int(np.prod(A.volume_shape)))
+    assert np.allclose(L @ x.ravel(), A.forward(x).ravel())
+    assert np.allclose(L.T @ y.ravel(), A.adjoint(y).ravel())
