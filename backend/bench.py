@@ -41,6 +41,8 @@ def scaling_series(sizes=(8, 12, 16, 24), device=None, out="out/bench_scaling") 
             r = bench_camera(sc, name, device=dev)
             r["n"] = n
             rows.append(r)
+            print(f"n={n} {name}: matrix-free {r['mf_product_s']:.4f} s, CSR "
+                  f"{r.get('csr_product_s', float('nan')):.4f} s per fwd+adj", flush=True)
     lines = ["| camera | n³ | pixels | MF fwd+adj (s) | CSR fwd+adj (s) | CSR/MF | MF MB | CSR MB | CSR build (s) |",
              "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
