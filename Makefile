@@ -1,5 +1,5 @@
 # Two commands for a newcomer on a fresh Debian machine with Python 3.11:
-#   make demo   set everything up, simulate the bundled three-camera scene
+#   make demo   set everything up, simulate the bundled three-camera scene and reconstruct it
 #   make test   set everything up, run the whole test suite
 PYTHON ?= python3
 VENV   ?= .venv
@@ -17,7 +17,8 @@ $(STAMP): pyproject.toml
 	$(PY) -c "import flame_tomography.backend.opencl_model as m; print('OpenCL device:', m.choose_device().name)"
 	touch $(STAMP)
 
-demo: simulate
+demo: setup
+	$(PY) -m flame_tomography demo --out out/demo
 
 simulate: setup
 	$(PY) -m flame_tomography simulate sample_scenes/paper_three_cameras_small.toml --out out/simulate

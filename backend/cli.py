@@ -91,6 +91,8 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--out", default="out/study_angular")
     a.add_argument("--device", **dev)
     a.set_defaults(func=cmd_study)
+    from .recon_cli import add_study_commands
+    add_study_commands(stsub)
 
     b = sub.add_parser("bench", help="time forward/adjoint against the CSR matrix (not a test)")
     b.add_argument("--problem", choices=("small", "medium", "paper", "authors"), default="small",

@@ -88,8 +88,7 @@ def _warn_to_stderr():
 
 def cmd_reconstruct(args) -> int:
     from .measurements import load_measurements
-    from .reconstruction import (check_resume, load_checkpoint, reconstruct, save_checkpoint,
-                                 write_reconstruction)
+    from .reconstruction import load_checkpoint, reconstruct, save_checkpoint, write_reconstruction
     _warn_to_stderr()
     scene = Scene.load(args.scene)
     settings = scene.reconstruction
@@ -103,18 +102,23 @@ def cmd_reconstruct(args) -> int:
         raise MeasurementError(f"--out {str(out)!r} exists and is not a folder")
     state = None
     if args.resume:
-        state = load_checkpoint(out / CHECKPOINT)
-        check_resume(state, settings, list(data), tuple(scene.volume.shape))
+        state = load_checkpoint(out / CHECKPOINT)          # reconstruct() checks that it matches
         print(f"resuming after iteration {state.iteration} from {out / CHECKPOINT}")
     done = state.iteration if state is not None else 0
     progress = _progress(settings.iterations - done, args.quiet)
-    ckpt = lambda st: save_checkpoint(out / CHECKPOINT, st)  # noqa: E731
+    last = {"t": 0.0}
+
+    def ckpt(st):                      # every N iterations, at most every 5 s, and at the end
+        now = time.perf_counter()
+        if st.final or now - last["t"] >= 5.0:
+            save_checkpoint(out / CHECKPOINT, st)
+            last["t"] = now
     out.mkdir(parents=True, exist_ok=True)
     try:
         with _Interrupts(progress, args.quiet):
             result = reconstruct(scene, data, settings=settings, backend=args.backend, device=args.device,
                                  progress=progress, resume=state, checkpoint=ckpt,
-                                 checkpoint_every=args.checkpoint_every)
+                                 checkpoint_every=args.checkpoint_every, relative=not args.absolute)
     finally:
         progress.close()
     written = write_reconstruction(scene, result, out, extra={"scene": str(args.scene),
@@ -197,17 +201,13 @@ def quality_table(rows: list[tuple[str, dict]]) -> str:
 
 def tuned_reconstruct(scene, images, weights, settings, backend, device=None, progress=None, operators=None,
                       beta_over_median_D=None):
-    """``reconstruct`` with β set to ``beta_over_median_D · median(D)`` (unit-free strength)."""
-    from .reconstruction import build_problem, solve
-    t0 = time.perf_counter()
-    pb = build_problem(scene, images, weights, settings, backend, device, operators)
-    if beta_over_median_D is not None:
-        pb.retune(beta=beta_over_median_D * pb.data_curvature())
-    t_build = time.perf_counter() - t0
-    r = solve(pb, progress)
-    r.timings["build_s"] = t_build
-    r.backend = f"{backend} / {r.backend}"
-    return r
+    """``reconstruct`` with β = ``beta_over_median_D · median(D)`` (a unit-free strength)."""
+    from .reconstruction import reconstruct
+    if beta_over_median_D is None:
+        return reconstruct(scene, images, weights, settings, backend, device, progress, operators=operators)
+    settings = dataclasses.replace(settings, beta=beta_over_median_D, l1=0.0)
+    return reconstruct(scene, images, weights, settings, backend, device, progress, operators=operators,
+                       relative=True)
 
 
 def run_demo(out_dir="out/demo", backend="auto", device=None, iterations=None, peak_photons=5000.0,
@@ -240,7 +240,12 @@ def run_demo(out_dir="out/demo", backend="auto", device=None, iterations=None, p
     finally:
         progress.close()
     q = quality(result.volume, truth)
-    np.save(out / "truth.npy", truth.astype(np.float32))
+    from .io import atomic_write
+
+    def save_truth(tmp):
+        with open(tmp, "wb") as fh:
+            np.save(fh, truth.astype(np.float32))
+    atomic_write(out / "truth.npy", save_truth)
     written = write_reconstruction(scene, result, out, truth=truth,
                                    extra={"demo": {"scene": str(scene_path),
                                                    "peak_photons": peak_photons, "seed": seed,
@@ -445,10 +450,15 @@ def add_commands(subparsers):
     r.add_argument("--backend", choices=BACKENDS, default="opencl",
                    help="opencl (default), numpy (float64 reference) or csr (assembled scipy matrices)")
     r.add_argument("--device", default=None, help=_DEV_HELP)
+    r.add_argument("--absolute", action="store_true",
+                   help="read [reconstruction] beta and l1 as absolute weights of the cost; by default "
+                        "they are in units of the data curvature median(D), unit-free "
+                        "(beta = 1e-3 is a regulariser bound of 3.6%% of it)")
     r.add_argument("--allow-negative", action="store_true",
                    help="accept negative pixel values (read noise) instead of stopping")
     r.add_argument("--checkpoint-every", type=int, default=5, metavar="N",
-                   help="write the checkpoint every N iterations (default 5)")
+                   help="write the checkpoint every N iterations, at most every 5 s, and at the end "
+                        "(default 5)")
     r.add_argument("--quiet", action="store_true")
     r.set_defaults(func=_guard(cmd_reconstruct))
 
@@ -475,25 +485,3 @@ def add_study_commands(study_subparsers):
     s.add_argument("--quick", action="store_true", help="fewer iterations (a smoke run)")
     s.set_defaults(func=_guard(cmd_study_reconstruction))
     return s
-
-
-def main(argv=None) -> int:
-    """Stand-alone entry (``python -m flame_tomography.backend.recon_cli``) until cli.py wires it."""
-    p = argparse.ArgumentParser(prog="flame-tomography")
-    sub = p.add_subparsers(dest="command", required=True)
-    add_commands(sub)
-    st = sub.add_parser("study")
-    add_study_commands(st.add_subparsers(dest="study", required=True))
-    args = p.parse_args(argv)
-    try:
-        return args.func(args)
-    except SceneError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
-        return 130
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

@@ -387,6 +387,11 @@ class OpenCLArrays:
         import pyopencl.array as cla
         self.cl, self.cla, self.queue = cl, cla, queue
         self.dtype = np.dtype(np.float32)
+        try:                                   # reuse device buffers across iterations
+            from pyopencl.tools import ImmediateAllocator, MemoryPool
+            self.alloc = MemoryPool(ImmediateAllocator(queue))
+        except Exception:                      # noqa: BLE001 - plain allocation still works
+            self.alloc = None
         dev = queue.device
         self.double = bool(dev.double_fp_config)
         self.real = np.float64 if self.double else np.float32
@@ -414,16 +419,16 @@ class OpenCLArrays:
         return float(np.sum(self._partials.get(), dtype=np.float64))
 
     def put(self, a):
-        return self.cla.to_device(self.queue, np.ascontiguousarray(a, dtype=np.float32))
+        return self.cla.to_device(self.queue, np.ascontiguousarray(a, dtype=np.float32), allocator=self.alloc)
 
     def get(self, a):
         return a.get()
 
     def zeros(self, shape):
-        return self.cla.zeros(self.queue, tuple(int(s) for s in shape), np.float32)
+        return self.cla.zeros(self.queue, tuple(int(s) for s in shape), np.float32, allocator=self.alloc)
 
     def _empty_like(self, a):
-        return self.cla.empty(self.queue, a.shape, np.float32)
+        return self.cla.empty(self.queue, a.shape, np.float32, allocator=self.alloc)
 
     # -- algebra -------------------------------------------------------------------
     def lincomb(self, a, x, b, y):
@@ -759,7 +764,8 @@ class ReconstructionProblem:
         s = self.settings
         return {"median_D": med, "regularizer_bound": regularizer_bound(s.beta),
                 "beta_over_median_D": s.beta / med if med else None,
-                "voxels_seen": getattr(self, "coverage", {})}
+                "voxels_seen": getattr(self, "coverage", {}),
+                "relative_settings": getattr(self, "relative_settings", None)}
 
     # -- pieces ---------------------------------------------------------------------
     def project(self, x, subset=None):
@@ -869,6 +875,7 @@ class ReconstructionState:
     restarts: list
     initial_cost: float
     meta: dict = field(default_factory=dict)
+    final: bool = False          # the last call of a run (done, cancelled or interrupted)
 
 
 def _meta(settings, names, shape) -> dict:
@@ -1056,7 +1063,9 @@ def solve(problem: ReconstructionProblem, progress: Progress | None = None, x0=N
     del times[n_before + done_here:]
     restarts[:] = [r for r in restarts if r <= it.n]
     if checkpoint is not None:
-        checkpoint(state_of(it))
+        st = state_of(it)
+        st.final = True
+        checkpoint(st)
     Px = it.Px if it.Px is not None else P_.project(it.x)
     gains = dict(zip(P_.names, P_.gains(Px)))
     return ReconstructionResult(np.asarray(a.get(it.x), np.float32), gains, hist, times, it.n, cancelled, s,
@@ -1086,10 +1095,12 @@ def _arrays_for(backend, operators, arrays=None):
 def build_problem(scene: Scene, images: dict, weights: dict | None = None,
                   settings: ReconstructionSettings | None = None, backend: str = "opencl", device=None,
                   operators: dict | None = None, bayer: dict | None = None, allow_negative: bool = False,
-                  arrays=None) -> ReconstructionProblem:
+                  arrays=None, relative: bool = True) -> ReconstructionProblem:
     """Validate the data (``measurements.prepare``) and set up the problem on a back-end.
     ``images`` maps camera names to arrays or to ``CameraMeasurement`` (from
-    ``load_measurements``); only those cameras are used, in scene order."""
+    ``load_measurements``); only those cameras are used, in scene order.  ``relative``:
+    read β and ν in units of the data curvature ``median(D)`` (so β = 1e-3 means a
+    regulariser bound of 3.6% of the typical data curvature, whatever the image units)."""
     settings = validate_settings(settings or scene.reconstruction)
     if images and all(isinstance(v, CameraMeasurement) for v in images.values()):
         if weights:
@@ -1110,6 +1121,10 @@ def build_problem(scene: Scene, images: dict, weights: dict | None = None,
     arr = _arrays_for(backend, ops, arrays)
     problem = ReconstructionProblem(ops, [data[n] for n in names], settings, arr, tuple(scene.volume.shape))
     problem.measurements = {n: d.summary() for n, d in data.items()}
+    if relative:
+        med = problem.data_curvature()
+        problem.relative_settings = {"beta": settings.beta, "l1": settings.l1, "median_D": med}
+        problem.retune(beta=settings.beta * med, l1=settings.l1 * med)
     return problem
 
 
@@ -1118,7 +1133,7 @@ def reconstruct(scene: Scene, images: dict, weights: dict | None = None,
                 progress: Progress | None = None, x0=None, start_iteration: int = 0, checkpoint=None,
                 *, resume: ReconstructionState | None = None, checkpoint_every: int = 5,
                 operators: dict | None = None, bayer: dict | None = None, allow_negative: bool = False,
-                arrays=None) -> ReconstructionResult:
+                arrays=None, relative: bool = True) -> ReconstructionResult:
     """Reconstruct the emission volume from camera images (module doc for the algorithm).
 
     ``images``: camera name -> image array (or ``CameraMeasurement``); ``weights``: name ->
@@ -1128,10 +1143,12 @@ def reconstruct(scene: Scene, images: dict, weights: dict | None = None,
     ``x0``: warm start (momentum starts afresh); ``start_iteration``: iterations already
     done (the run stops at ``settings.iterations``).  ``checkpoint(state)`` is called every
     ``checkpoint_every`` iterations and at the end; ``resume=state`` continues such a state
-    exactly.  ``operators`` reuses ``build_operators`` output (e.g. assembled CSR)."""
+    exactly.  ``operators`` reuses ``build_operators`` output (e.g. assembled CSR).
+    ``relative=True`` reads β and ν in units of ``median(D)`` (``result.settings`` then holds
+    the absolute values used)."""
     t0 = time.perf_counter()
     problem = build_problem(scene, images, weights, settings, backend, device, operators, bayer,
-                            allow_negative, arrays)
+                            allow_negative, arrays, relative)
     t_build = time.perf_counter() - t0
     result = solve(problem, progress, x0, start_iteration, resume, checkpoint, checkpoint_every)
     result.timings["build_s"] = t_build

@@ -54,8 +54,7 @@ def from_image(image: np.ndarray) -> np.ndarray:
 
 def _slices_forward(plan: CameraPlan, xr: np.ndarray, merged: bool, w: np.ndarray) -> np.ndarray:
     """Sum over slices of the per-cell transports; ``merged`` sums the cells with their
-    weights (single lens), else returns every cell: (n_ks, n_kt, n_s, n_t)."""
-    w = plan.weights
+    weights ``w`` (single lens), else returns every cell: (n_ks, n_kt, n_s, n_t)."""
     dz = plan.slice_thickness
     out = None
     for sp in plan.slices:

@@ -67,17 +67,24 @@ def test_random_poses_adjoint(rng):
         assert rel_adjoint_error(A, x, y) < 1e-5
 
 
-def test_subsets_count_every_cell_once(rng):
+@pytest.mark.parametrize("backend", ["opencl", "numpy"])
+def test_subsets_count_every_cell_once(backend, rng):
     for kind in ("single", "plen"):
         sc = build(kind, "pillbox", 20.0, k=4)
-        A = sc.system_model(sc.camera_names[0])
-        x = rng.random(A.volume_shape).astype(np.float32)
+        A = sc.system_model(sc.camera_names[0], backend=backend)
+        x = rng.random(A.volume_shape).astype(A.dtype)
+        y = rng.random(A.image_shape).astype(A.dtype)
         full = A.forward(x)
         for n in (2, 3, 5):
             masks = A.subsets(n)
             assert np.array_equal(np.sum(masks, axis=0), np.ones(A.angular_shape))
             parts = sum(A.forward(x, cells=m).astype(np.float64) for m in masks)
             assert np.allclose(parts, full, rtol=1e-5, atol=1e-6 * full.max())
+            # each subset operator is still the adjoint of its own back-projection
+            m = masks[0]
+            lhs = np.vdot(A.forward(x, cells=m).astype(np.float64), y)
+            rhs = np.vdot(x, A.adjoint(y, cells=m).astype(np.float64))
+            assert abs(lhs - rhs) / abs(lhs) < 1e-5
 
 
 # -- absolute scale -------------------------------------------------------------------
