@@ -3,6 +3,7 @@ as an explicit CSR matrix (scipy), side by side in one run.  Not a timed test.""
 from __future__ import annotations
 
 import copy
+import dataclasses
 import time
 import tracemalloc
 from pathlib import Path
@@ -218,3 +219,60 @@ def run_bench(problem="small", device=None, csr=True, numpy_reference=False) -> 
         lines += [f"numpy float64 reference {r['camera']}: {r['numpy_product_s']:.3f} s per fwd+adj "
                   f"({r['numpy_product_s'] / r['mf_product_s']:.1f}× the OpenCL path)" for r in rows]
     return {"problem": problem, "device": dev.name, "rows": rows, "table": "\n".join(lines)}
+
+
+def authors_reconstruction_scene() -> Scene:
+    """The authors' reconstruction timing set-up: three 256² single-lens cameras of 20 µm
+    pixels (head-on and ±30°), 50³ voxels of 2 mm, 4² pillbox."""
+    import tomllib
+    with open(SAMPLES / "paper_three_cameras.toml", "rb") as fh:
+        d = tomllib.load(fh)
+    d["volume"].update(shape=[50] * 3, voxel_size=[2.0] * 3)
+    single = d["camera"][1]
+    cams = []
+    for name, yaw in (("center", 0.0), ("left", -30.0), ("right", 30.0)):
+        c = copy.deepcopy(single)
+        y = np.radians(yaw)
+        c.update(name=name, position=[722.3 * np.sin(y), 0.0, -722.3 * np.cos(y)])
+        c["detector"].update(pixels=[256, 256], pitch=0.02)
+        c["model"] = {"angular_basis": "pillbox", "angular_samples": [4, 4], "rotation_oversample": 1}
+        cams.append(c)
+    d["camera"] = cams
+    return Scene.from_dict(d)
+
+
+def reconstruction_bench(problems=("small", "authors"), iterations=5, csr=True, device=None) -> dict:
+    """Time per FISTA iteration, matrix-free (OpenCL) against the same iteration with CSR
+    matrices, with the share of forward, adjoint and update; on the authors' set-up also
+    the correlation with the truth after 21 iterations."""
+    from .reconstruction import quality, reconstruct
+    from .simulate import simulate, source_volume
+    from .volume import downsample
+    rows = []
+    for problem in problems:
+        sc = authors_reconstruction_scene() if problem == "authors" else problem_scene(problem)
+        images, _ = simulate(sc, backend="opencl", device=device)
+        truth = downsample(source_volume(sc)[0], sc.phantom.supersample)
+        backends = ("opencl", "csr") if csr else ("opencl",)
+        for backend in backends:
+            n = 21 if (problem == "authors" and backend == "opencl") else iterations
+            st = dataclasses.replace(sc.reconstruction, iterations=n, subsets=1)
+            r = reconstruct(sc, images, settings=st, backend=backend, device=device)
+            t = r.timings
+            per = float(np.median(r.iteration_times))
+            busy = sum(t.get(k, 0.0) for k in ("forward_s", "adjoint_s", "update_s")) or 1.0
+            row = {"problem": problem, "backend": backend, "iterations": n, "s_per_iteration": per,
+                   "forward_share": t.get("forward_s", 0) / busy, "adjoint_share": t.get("adjoint_s", 0) / busy,
+                   "update_share": t.get("update_s", 0) / busy, "setup_s": t.get("build_s")}
+            if problem == "authors" and backend == "opencl":
+                row["quality_after_21"] = quality(r.volume, truth)
+            rows.append(row)
+    lines = ["| problem | backend | s / iteration | forward | adjoint | update |", "|---|---|---|---|---|---|"]
+    lines += [f"| {r['problem']} | {r['backend']} | {r['s_per_iteration']:.3f} | {r['forward_share']:.0%} | "
+              f"{r['adjoint_share']:.0%} | {r['update_share']:.0%} |" for r in rows]
+    for r in rows:
+        if "quality_after_21" in r:
+            q = r["quality_after_21"]
+            lines.append(f"\nauthors' set-up after 21 iterations: correlation {q['correlation']:.3f}, "
+                         f"Dice {q['dice_40']:.3f}, relative L2 {q['relative_l2']:.3f}")
+    return {"rows": rows, "table": "\n".join(lines)}

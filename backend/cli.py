@@ -51,8 +51,10 @@ def cmd_study(args) -> int:
 
 
 def cmd_bench(args) -> int:
-    from .bench import run_bench, scaling_series
-    if args.scaling:
+    from .bench import reconstruction_bench, run_bench, scaling_series
+    if args.reconstruction:
+        report = reconstruction_bench(csr=not args.no_csr, device=args.device)
+    elif args.scaling:
         report = scaling_series(tuple(args.scaling), device=args.device)
     else:
         report = run_bench(args.problem, device=args.device, csr=not args.no_csr,
@@ -101,6 +103,9 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--json", help="also write the report here")
     b.add_argument("--no-csr", action="store_true", help="skip the CSR baseline")
     b.add_argument("--numpy-reference", action="store_true", help="also time the float64 numpy reference")
+    b.add_argument("--reconstruction", action="store_true",
+                   help="instead: time per FISTA iteration, matrix-free against CSR (small and the "
+                        "authors' three 256² single-lens set-up)")
     b.add_argument("--scaling", type=int, nargs="+", metavar="N",
                    help="instead: CSR/matrix-free ratios for the set-up at N³ voxels (plot in out/bench_scaling)")
     b.set_defaults(func=cmd_bench)

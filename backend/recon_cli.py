@@ -61,8 +61,8 @@ def _progress(total, quiet):
     return Progress(max(int(total), 0), "reconstruct", enabled=not quiet)
 
 
-def _print_summary(result, written, out, stream=sys.stdout):
-    p = lambda *a: print(*a, file=stream)  # noqa: E731
+def _print_summary(result, written, out, stream=None):
+    p = lambda *a: print(*a, file=stream or sys.stdout)  # noqa: E731
     mean = np.mean(result.iteration_times) if result.iteration_times else float("nan")
     p(f"iterations: {result.iterations_done} ({'stopped early' if result.cancelled else 'done'}), "
       f"{mean:.3g} s per iteration, final cost {result.cost[-1] if result.cost else result.initial_cost:.6g}")
