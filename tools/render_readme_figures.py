@@ -37,12 +37,10 @@ def _args():
     p.add_argument("--out", default=str(ROOT / "docs" / "img"))
     p.add_argument("--samples", type=int, default=48, help="Cycles samples per pixel")
     p.add_argument("--width", type=int, default=960)
-    p.add_argument("--iterations", type=int, default=30, help="reconstruction iterations")
+    p.add_argument("--iterations", type=int, default=60, help="reconstruction iterations")
     p.add_argument("--backend", default="opencl", choices=("opencl", "numpy"))
-    p.add_argument("--pitch", type=float, default=0.04,
-                   help="detector pitch (mm) for every camera; 0.04 gives the small scene's 256/128-pixel "
-                        "sensors the paper's sensor size (10.24/5.12 mm), so the cameras see the whole "
-                        "volume; 0 keeps the sample file's")
+    p.add_argument("--pitch", type=float, default=0.0,
+                   help="detector pitch (mm) for every camera; 0 (default) keeps the sample file's")
     return p.parse_args(argv)
 
 
