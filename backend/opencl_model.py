@@ -273,7 +273,7 @@ class OpenCLCameraModel:
 
     def forward_device(self, x, weights, out=None):
         xz = self._permute(self.resample_forward_device(x), self.to_zmajor)
-        y_int = self._camera_forward(xz, self._weights(weights))
+        y_int = self._camera_forward(xz, np.asarray(weights, np.float32))
         nt, ns = self.plan.camera.pixels[1], self.plan.camera.pixels[0]
         img = self._permute(y_int, ((1, nt, ns), (nt - 1, [0, -1, nt])))
         if out is not None:
@@ -284,7 +284,7 @@ class OpenCLCameraModel:
     def adjoint_device(self, y, weights, out=None):
         nt, ns = self.plan.camera.pixels[1], self.plan.camera.pixels[0]
         y_int = self._permute(y.reshape(1, nt, ns), ((1, ns, nt), ((nt - 1) * ns, [0, 1, -ns])))
-        xz = self._camera_adjoint(y_int.reshape(ns, nt), self._weights(weights))
+        xz = self._camera_adjoint(y_int.reshape(ns, nt), np.asarray(weights, np.float32))
         x = self.resample_adjoint_device(self._permute(xz, self.from_zmajor))
         if out is not None:
             out[...] = x
@@ -321,12 +321,14 @@ class OpenCLCameraModel:
                                   np.int32(nt_in), np.int32(self.nt_out), np.int32(tb["tapsT"]),
                                   np.float32(self.plan.slice_thickness), np.int32(z0))
 
-    def _camera_forward(self, xz, W):
+    def _camera_forward(self, xz, w):
+        """``w``: host aperture weights (n_ks, n_kt); only they are uploaded per call."""
         ns_in = self.cam_shape[0]
         sb = self.sband
         q = self.queue
         m = ns_in * self.nt_out
         if self.plan.camera.kind == "single_lens":
+            W = self._weights(w)
             y = self._empty((self.ns_out, self.nt_out))
             for z0, nzc in self._chunks():
                 self._t_filter(xz, z0, nzc)
@@ -338,7 +340,7 @@ class OpenCLCameraModel:
                                       np.int32(sb["taps"]), np.int32(z0), np.int32(z0 > 0))
             return y
         L = self.lens
-        Wn = self._weights(W.get() * self.plan.array_norm)
+        Wn = self._weights(w * self.plan.array_norm)
         K = self.nks * self.nkt
         for z0, nzc in self._chunks():
             self._t_filter(xz, z0, nzc)
@@ -358,14 +360,14 @@ class OpenCLCameraModel:
                            np.int32(nt), np.int32(L["det_max"]), np.int32(L["ts"]))
         return y
 
-    def _camera_adjoint(self, y, W):
+    def _camera_adjoint(self, y, w):
         ns_in, nt_in, nz = self.cam_shape
         sb = self.sband
         q = self.queue
         xz = self._empty((nz, ns_in, nt_in))
         if self.plan.camera.kind == "single_lens":
             m = ns_in * self.nt_out
-            WT = self._weights(W.get().T)
+            WT = self._weights(w.T)
             for z0, nzc in self._chunks():
                 self.k["s_scatter"](q, (_quads(self.nt_out), ns_in, nzc * self.nks), None, y.data,
                                    self.U.data, sb["CT"].data, sb["JT"].data, np.int32(ns_in),
@@ -388,7 +390,7 @@ class OpenCLCameraModel:
                                    np.int32(L["nas"]), np.int32(L["nat"]), np.int32(L["ps"]),
                                    np.int32(L["pt"]), np.int32(L["dt"]), np.int32(L["src_max"]),
                                    np.int32(L["ttT"]))
-        Wn = self._weights(W.get() * self.plan.array_norm)
+        Wn = self._weights(w * self.plan.array_norm)
         for z0, nzc in self._chunks():
             self.k["s_scatter_cells"](q, (_quads(L["nat"]), ns_in, nzc * self.nkt), None, self.F.data,
                                      self.T.data, sb["CT"].data, sb["JT"].data, Wn.data, np.int32(self.nks),
