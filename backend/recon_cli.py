@@ -6,7 +6,6 @@
 """
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import signal
 import sys
@@ -301,7 +300,7 @@ def run_experiments(out_dir="out/study_reconstruction", backend="auto", device=N
     camera, 2 subsets) at small scale: quality against the phantom, resolution along x, y
     and z from a small blob, time per iteration, gains, and figures in ``out_dir``."""
     from .io import write_json
-    from .reconstruction import build_operators, fwhm, plot_mip, quality
+    from .reconstruction import build_operators, plot_mip, quality
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     rb, sb = _auto_backend(backend)

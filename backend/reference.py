@@ -139,8 +139,6 @@ def resample_matrix(rs: Resampling):
     for sh in rs.shears:
         E = sh.matrices()                     # (n_o1, n_o2, n_out, n_in)
         out_shape = tuple(g.n for g in sh.out_grid)
-        o1, o2 = sh.others
-        rows, cs, vals = [], [], []
         out_idx = np.moveaxis(np.arange(int(np.prod(out_shape))).reshape(out_shape), sh.axis, -1)
         in_idx = np.moveaxis(np.arange(int(np.prod(cur))).reshape(cur), sh.axis, -1)
         a, b, i, j = np.nonzero(E)
@@ -163,7 +161,7 @@ def camera_matrix(plan: CameraPlan):
     def slice_columns(k):
         return np.arange(vs * vt) * vz + k
 
-    def place(block, k, n_rows):
+    def place(block, k):
         P = sp.csr_matrix((np.ones(vs * vt), (np.arange(vs * vt), slice_columns(k))), shape=(vs * vt, n_vol))
         return block @ P
 
@@ -174,7 +172,7 @@ def camera_matrix(plan: CameraPlan):
         for sp_ in plan.slices:
             Bs, Bt = sp_.s.matrices(), sp_.t.matrices()
             blk = sum(w[a, b] * sp.kron(_sparse(Bs[a]), _sparse(Bt[b]), format="csr") for a, b in cells)
-            A = A + dz * place(blk, sp_.index, ns * nt)
+            A = A + dz * place(blk, sp_.index)
     else:
         ns, nt = cam.pixels
         gas, gat = plan.array_grids
@@ -186,7 +184,7 @@ def camera_matrix(plan: CameraPlan):
             first = sp.csr_matrix((n_arr, n_vol))
             for sp_ in plan.slices:
                 Bs, Bt = sp_.s.matrices(), sp_.t.matrices()
-                first = first + dz * place(sp.kron(_sparse(Bs[a]), _sparse(Bt[b]), format="csr"), sp_.index, n_arr)
+                first = first + dz * place(sp.kron(_sparse(Bs[a]), _sparse(Bt[b]), format="csr"), sp_.index)
             rows, cols, vals = [], [], []
             for lp in plan.lenslets:
                 blk = sp.kron(_sparse(lp.s.matrices()[a]), _sparse(lp.t.matrices()[b]), format="coo")
