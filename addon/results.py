@@ -7,6 +7,7 @@ from pathlib import Path
 import bpy
 import numpy as np
 
+from . import sync
 from .units import mm_per_unit
 
 RESULT_COLLECTION = "Flame Tomography Result"
@@ -58,12 +59,7 @@ def image_to_array(img: bpy.types.Image) -> np.ndarray:
 # Reconstructed volumes
 
 def result_collection(scene) -> bpy.types.Collection:
-    coll = bpy.data.collections.get(RESULT_COLLECTION)
-    if coll is None:
-        coll = bpy.data.collections.new(RESULT_COLLECTION)
-    if coll.name not in scene.collection.children:
-        scene.collection.children.link(coll)
-    return coll
+    return sync.ensure_collection(scene, RESULT_COLLECTION)
 
 
 def _emission_material(name, vmax, extent_units, strength):

@@ -55,13 +55,18 @@ def suspended():
 # -----------------------------------------------------------------------------
 # Finding things
 
-def setup_collection(scene) -> bpy.types.Collection:
-    coll = bpy.data.collections.get(COLLECTION)
+def ensure_collection(scene, name: str) -> bpy.types.Collection:
+    """The collection ``name``, created and linked to the scene if needed."""
+    coll = bpy.data.collections.get(name)
     if coll is None:
-        coll = bpy.data.collections.new(COLLECTION)
+        coll = bpy.data.collections.new(name)
     if coll.name not in scene.collection.children:
         scene.collection.children.link(coll)
     return coll
+
+
+def setup_collection(scene) -> bpy.types.Collection:
+    return ensure_collection(scene, COLLECTION)
 
 
 def objects_with_role(scene, role) -> list:

@@ -180,14 +180,16 @@ def camera_matrix(plan: CameraPlan):
         arr_idx = np.arange(n_arr).reshape(gas.n, gat.n)
         det_idx = np.arange(ns * nt).reshape(ns, nt)
         A = sp.csr_matrix((ns * nt, n_vol))
+        # the 1-D footprints once, not once per cell
+        slice_mats = [(sp_.index, sp_.s.matrices(), sp_.t.matrices()) for sp_ in plan.slices]
+        lens_mats = [(lp.s.matrices(), lp.t.matrices()) for lp in plan.lenslets]
         for a, b in cells:
             first = sp.csr_matrix((n_arr, n_vol))
-            for sp_ in plan.slices:
-                Bs, Bt = sp_.s.matrices(), sp_.t.matrices()
-                first = first + dz * place(sp.kron(_sparse(Bs[a]), _sparse(Bt[b]), format="csr"), sp_.index)
+            for index, Bs, Bt in slice_mats:
+                first = first + dz * place(sp.kron(_sparse(Bs[a]), _sparse(Bt[b]), format="csr"), index)
             rows, cols, vals = [], [], []
-            for lp in plan.lenslets:
-                blk = sp.kron(_sparse(lp.s.matrices()[a]), _sparse(lp.t.matrices()[b]), format="coo")
+            for lp, (Ls, Lt) in zip(plan.lenslets, lens_mats):
+                blk = sp.kron(_sparse(Ls[a]), _sparse(Lt[b]), format="coo")
                 src = arr_idx[lp.src_s, lp.src_t].ravel()
                 dst = det_idx[lp.dst_s, lp.dst_t].ravel()
                 mask = lp.mask.ravel()
