@@ -8,6 +8,7 @@ evaluates it in float64 numpy and ``opencl_model.py`` on an OpenCL device.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 import numpy as np
 
@@ -63,10 +64,12 @@ class MicrolensArray:
         return out
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class Camera:
+    """What every camera kind has: a pose, a main lens and a detector.  A kind is a
+    subclass (``CAMERA_KINDS``); its ``kind`` is the word scene files use."""
+    kind: ClassVar[str]
     name: str
-    kind: str                       # "single_lens" or "plenoptic"
     position: tuple[float, float, float]
     look_at: tuple[float, float, float]
     up: tuple[float, float, float]
@@ -74,8 +77,6 @@ class Camera:
     lens_radius: float
     pixels: tuple[int, int]         # (cols, rows) = (n_s, n_t)
     pitch: float
-    detector_distance: float | None = None   # single lens
-    microlens_array: MicrolensArray | None = None
     model: ModelSettings = field(default_factory=ModelSettings)
 
     @property
@@ -84,10 +85,7 @@ class Camera:
 
     @property
     def lens_to_detector(self) -> float:
-        if self.kind == "plenoptic":
-            m = self.microlens_array
-            return m.distance_from_lens + m.distance_to_detector
-        return self.detector_distance
+        raise NotImplementedError
 
     @property
     def detector_grids(self) -> tuple[Grid1D, Grid1D]:
@@ -96,6 +94,32 @@ class Camera:
     @property
     def angular_grid(self) -> AngularGrid:
         return AngularGrid(self.lens_radius, tuple(self.model.angular_samples), self.model.angular_basis)
+
+
+@dataclass(frozen=True, kw_only=True)
+class SingleLensCamera(Camera):
+    """A main lens imaging onto the detector ``detector_distance`` behind it (eq. 14)."""
+    kind: ClassVar[str] = "single_lens"
+    detector_distance: float
+
+    @property
+    def lens_to_detector(self) -> float:
+        return self.detector_distance
+
+
+@dataclass(frozen=True, kw_only=True)
+class PlenopticCamera(Camera):
+    """A main lens, a microlens array and the detector behind it (plenoptic 2.0, eq. 15, 18)."""
+    kind: ClassVar[str] = "plenoptic"
+    microlens_array: MicrolensArray
+
+    @property
+    def lens_to_detector(self) -> float:
+        m = self.microlens_array
+        return m.distance_from_lens + m.distance_to_detector
+
+
+CAMERA_KINDS: dict[str, type[Camera]] = {c.kind: c for c in (SingleLensCamera, PlenopticCamera)}
 
 
 # --------------------------------------------------------------------------

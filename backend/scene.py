@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .cameras import Camera, GeometryError, MicrolensArray, ModelSettings
+from .cameras import CAMERA_KINDS, Camera, GeometryError, MicrolensArray, ModelSettings
 from .lightfield import ANGULAR_BASES
 from .volume import PHANTOMS, VolumeGrid
 
@@ -229,7 +229,10 @@ def _parse_camera(d, index) -> tuple[Camera, Measurement]:
                            meas_sec.choice("bayer", BAYER_CHANNELS + (None,), None))
         meas_sec.done()
     sec.done()
-    cam = Camera(name, kind, position, look_at, up, f, radius, pixels, pitch, distance, mla, settings)
+    common = dict(name=name, position=position, look_at=look_at, up=up, focal_length=f, lens_radius=radius,
+                  pixels=pixels, pitch=pitch, model=settings)
+    extra = dict(detector_distance=distance) if kind == "single_lens" else dict(microlens_array=mla)
+    cam = CAMERA_KINDS[kind](**common, **extra)
     return cam, meas
 
 
