@@ -1,4 +1,14 @@
-"""``flame-tomography`` command line: a thin layer over the backend API."""
+"""``flame-tomography`` command line: argument parsing and one call per command.
+
+    flame-tomography simulate SCENE [--volume FILE] [--out DIR] [--noise PHOTONS[,READ[,SEED]]]
+    flame-tomography reconstruct SCENE [--images DIR] [--out DIR] [--iterations N] [--resume]
+    flame-tomography demo [--out DIR]
+    flame-tomography study angular SCENE | study reconstruction
+    flame-tomography bench [--problem small|medium|paper|authors] | --reconstruction | --scaling N...
+
+The work is done by ``simulate.py``, ``cli_reconstruct.py`` and, for ``demo``, ``study``
+and ``bench``, by ``flame_tomography.experiments`` (imported only when those run).
+"""
 from __future__ import annotations
 
 import argparse
@@ -6,9 +16,15 @@ import json
 import sys
 from pathlib import Path
 
+from .cli_reconstruct import CHECKPOINT, run_reconstruct, warnings_to_stderr
 from .io import FileFormatError
+from .measurements import MeasurementError
 from .opencl_model import OpenCLUnavailable
+from .reconstruction import BACKENDS
 from .scene import Scene, SceneError
+
+DEVICE_HELP = ("OpenCL device: 'cpu', 'gpu', or an index/name fragment "
+               "(default: $FLAME_TOMO_DEVICE, else a GPU if present, else the CPU)")
 
 
 def _noise(text: str):
@@ -21,6 +37,8 @@ def _noise(text: str):
         raise argparse.ArgumentTypeError(f"--noise {text!r}: expected PHOTONS>0[,READ>=0[,SEED]]")
     return Noise(parts[0], parts[1] if len(parts) > 1 else 0.0, int(parts[2]) if len(parts) > 2 else 0)
 
+
+# -- one call per command ------------------------------------------------------------------------
 
 def cmd_simulate(args) -> int:
     from .progress import Progress
@@ -41,8 +59,22 @@ def cmd_simulate(args) -> int:
     return 0
 
 
-def cmd_study(args) -> int:
-    from .study import angular_study
+def cmd_reconstruct(args) -> int:
+    return run_reconstruct(args.scene, images=args.images, out=args.out, iterations=args.iterations,
+                           resume=args.resume, backend=args.backend, device=args.device, absolute=args.absolute,
+                           allow_negative=args.allow_negative, checkpoint_every=args.checkpoint_every,
+                           quiet=args.quiet)
+
+
+def cmd_demo(args) -> int:
+    from ..experiments.demo import run_demo
+    warnings_to_stderr()
+    report = run_demo(args.out, args.backend, args.device, args.iterations, args.photons, quiet=args.quiet)
+    return 130 if report["result"].cancelled else 0
+
+
+def cmd_study_angular(args) -> int:
+    from ..experiments.studies import angular_study
     result = angular_study(Scene.load(args.scene), args.camera, out_dir=Path(args.out),
                            sizes=args.sizes, reference_size=args.reference, device=args.device)
     print(result["table"])
@@ -50,8 +82,16 @@ def cmd_study(args) -> int:
     return 0
 
 
+def cmd_study_reconstruction(args) -> int:
+    from ..experiments.studies import reconstruction_study
+    report = reconstruction_study(args.out, backend=args.backend, device=args.device, quick=args.quick)
+    print(report["table"])
+    print(f"results: {Path(args.out) / 'reconstruction_study.json'}; figures: {Path(args.out)}/*.png")
+    return 0
+
+
 def cmd_bench(args) -> int:
-    from .bench import reconstruction_bench, run_bench, scaling_series
+    from ..experiments.bench import reconstruction_bench, run_bench, scaling_series
     if args.reconstruction:
         report = reconstruction_bench(csr=not args.no_csr, device=args.device)
     elif args.scaling:
@@ -66,11 +106,12 @@ def cmd_bench(args) -> int:
     return 0
 
 
+# -- arguments -----------------------------------------------------------------------------------
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="flame-tomography", description=__doc__)
+    p = argparse.ArgumentParser(prog="flame-tomography", description="``flame-tomography`` command line: "
+                                                                     "a thin layer over the backend API.")
     sub = p.add_subparsers(dest="command", required=True)
-    dev = dict(default=None, help="OpenCL device: 'cpu', 'gpu', or an index/name fragment "
-                                  "(default: $FLAME_TOMO_DEVICE, else a GPU if present, else the CPU)")
 
     s = sub.add_parser("simulate", help="images a scene's cameras would record of a volume")
     s.add_argument("scene")
@@ -79,7 +120,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--noise", type=_noise, help="PHOTONS[,READ[,SEED]]: Poisson noise at PHOTONS per unit "
                                                 "image value plus Gaussian read noise READ (photons rms)")
     s.add_argument("--backend", choices=("opencl", "numpy"), default="opencl")
-    s.add_argument("--device", **dev)
+    s.add_argument("--device", default=None, help=DEVICE_HELP)
     s.add_argument("--quiet", action="store_true")
     s.set_defaults(func=cmd_simulate)
 
@@ -91,15 +132,20 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--sizes", type=int, nargs="+", default=[2, 4, 8, 16, 32])
     a.add_argument("--reference", type=int, default=64, help="Dirac reference discretization (default 64)")
     a.add_argument("--out", default="out/study_angular")
-    a.add_argument("--device", **dev)
-    a.set_defaults(func=cmd_study)
-    from .recon_cli import add_study_commands
-    add_study_commands(stsub)
+    a.add_argument("--device", default=None, help=DEVICE_HELP)
+    a.set_defaults(func=cmd_study_angular)
+    sr = stsub.add_parser("reconstruction", help="paper §VI-B/VI-C: one plenoptic camera vs "
+                                                 "three cameras; quality and resolution")
+    sr.add_argument("--out", default="out/study_reconstruction")
+    sr.add_argument("--backend", choices=("auto",) + BACKENDS, default="auto")
+    sr.add_argument("--device", default=None, help=DEVICE_HELP)
+    sr.add_argument("--quick", action="store_true", help="fewer iterations (a smoke run)")
+    sr.set_defaults(func=cmd_study_reconstruction)
 
     b = sub.add_parser("bench", help="time forward/adjoint against the CSR matrix (not a test)")
     b.add_argument("--problem", choices=("small", "medium", "paper", "authors"), default="small",
                    help="three-camera set-ups (small 32³, medium 64³, paper 100³) or the authors' timing set-up")
-    b.add_argument("--device", **dev)
+    b.add_argument("--device", default=None, help=DEVICE_HELP)
     b.add_argument("--json", help="also write the report here")
     b.add_argument("--no-csr", action="store_true", help="skip the CSR baseline")
     b.add_argument("--numpy-reference", action="store_true", help="also time the float64 numpy reference")
@@ -110,8 +156,39 @@ def build_parser() -> argparse.ArgumentParser:
                    help="instead: CSR/matrix-free ratios for the set-up at N³ voxels (plot in out/bench_scaling)")
     b.set_defaults(func=cmd_bench)
 
-    from .recon_cli import add_commands
-    add_commands(sub)
+    r = sub.add_parser("reconstruct", help="reconstruct the emission volume from camera images",
+                       description="FISTA reconstruction with camera gains (paper §V).")
+    r.add_argument("scene")
+    r.add_argument("--images", type=Path, help="folder with <camera>.exr|.tif|.png for each camera "
+                                               "(over [camera.measurement].image)")
+    r.add_argument("--out", default="out/reconstruct", help="output folder (default: out/reconstruct)")
+    r.add_argument("--iterations", type=int, help="total iterations (default: [reconstruction].iterations)")
+    r.add_argument("--resume", action="store_true", help=f"continue from OUT/{CHECKPOINT}")
+    r.add_argument("--backend", choices=BACKENDS, default="opencl",
+                   help="opencl (default), numpy (float64 reference) or csr (assembled scipy matrices)")
+    r.add_argument("--device", default=None, help=DEVICE_HELP)
+    r.add_argument("--absolute", action="store_true",
+                   help="read [reconstruction] beta and l1 as absolute weights of the cost; by default "
+                        "they are in units of the data curvature median(D), unit-free "
+                        "(beta = 1e-3 is a regulariser bound of 3.6%% of it)")
+    r.add_argument("--allow-negative", action="store_true",
+                   help="accept negative pixel values (read noise) instead of stopping")
+    r.add_argument("--checkpoint-every", type=int, default=5, metavar="N",
+                   help="write the checkpoint every N iterations, at most every 5 s, and at the end "
+                        "(default 5)")
+    r.add_argument("--quiet", action="store_true")
+    r.set_defaults(func=cmd_reconstruct)
+
+    d = sub.add_parser("demo", help="simulate the bundled three-camera scene, reconstruct it, "
+                                    "and print the quality against the phantom")
+    d.add_argument("--out", default="out/demo", help="output folder (default: out/demo)")
+    d.add_argument("--iterations", type=int, default=None)
+    d.add_argument("--photons", type=float, default=5000.0,
+                   help="photons at each camera's brightest pixel (Poisson noise; default 5000)")
+    d.add_argument("--backend", choices=("auto",) + BACKENDS, default="auto")
+    d.add_argument("--device", default=None, help=DEVICE_HELP)
+    d.add_argument("--quiet", action="store_true")
+    d.set_defaults(func=cmd_demo)
     return p
 
 
@@ -119,7 +196,7 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (SceneError, FileFormatError, OpenCLUnavailable) as e:
+    except (SceneError, FileFormatError, OpenCLUnavailable, MeasurementError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

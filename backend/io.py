@@ -203,3 +203,16 @@ def read_volume(path) -> np.ndarray:
 
 def write_json(path, data):
     atomic_write(Path(path), lambda tmp: tmp.write_text(json.dumps(data, indent=2)))
+
+
+def write_npy(path, array: np.ndarray):
+    """``array`` as .npy, written atomically."""
+    def save(tmp: Path):
+        with open(tmp, "wb") as fh:
+            np.save(fh, array)
+    atomic_write(Path(path), save)
+
+
+def write_figure(path, figure, dpi: int = 110):
+    """A matplotlib figure as PNG, written atomically."""
+    atomic_write(Path(path), lambda tmp: figure.savefig(tmp, format="png", dpi=dpi))

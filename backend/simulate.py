@@ -53,9 +53,22 @@ def source_volume(scene: Scene, volume_file=None) -> tuple[np.ndarray, VolumeGri
 
 def simulate(scene: Scene, volume_file=None, noise: Noise | None = None, backend: str = "opencl",
              device=None, cameras=None, progress: Progress | None = None):
-    """Images of the source volume for each camera. Returns (images, timings)."""
-    from .system import SystemModel
+    """Images of the source volume (a file or the scene's phantom, see ``source_volume``)
+    for each camera. Returns (images, timings)."""
     x, grid = source_volume(scene, volume_file)
+    return image_volume(scene, x, grid, noise, backend=backend, device=device, cameras=cameras,
+                        progress=progress)
+
+
+def image_volume(scene: Scene, x: np.ndarray, grid: VolumeGrid | None = None, noise: Noise | None = None,
+                 backend: str = "opencl", device=None, cameras=None, progress: Progress | None = None):
+    """Images of the volume ``x`` on ``grid`` (default: the scene's grid refined by the
+    integer factor ``x.shape[0] // [volume].shape[0]``) for each camera, float32, with
+    ``noise`` if given. Returns (images, timings). The one place that images a volume
+    with every camera: ``simulate`` and the experiments call it."""
+    from .system import SystemModel
+    if grid is None:
+        grid = scene.volume.refined(x.shape[0] // scene.volume.shape[0])
     names = list(cameras or scene.camera_names)
     progress = progress or Progress(len(names), "simulate", enabled=False)
     rng = np.random.default_rng(noise.seed) if noise else None
@@ -69,7 +82,7 @@ def simulate(scene: Scene, volume_file=None, noise: Noise | None = None, backend
         t1 = time.perf_counter()
         y = A.forward(x.astype(A.dtype))
         t2 = time.perf_counter()
-        if noise:
+        if noise and rng is not None:
             y = noise.apply(y, rng)
         images[name] = np.asarray(y, dtype=np.float32)
         timings[name] = {"setup_s": t1 - t0, "forward_s": t2 - t1}

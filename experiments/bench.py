@@ -1,16 +1,25 @@
 """``flame-tomography bench``: matrix-free OpenCL operators against the same operator
-as an explicit CSR matrix (scipy), side by side in one run.  Not a timed test."""
+as an explicit CSR matrix (scipy), side by side in one run; and time per FISTA iteration.
+Not a timed test."""
 from __future__ import annotations
 
 import copy
 import dataclasses
 import time
+import tomllib
 import tracemalloc
 from pathlib import Path
 
 import numpy as np
 
-from .scene import Scene
+from ..backend.io import write_figure
+from ..backend.opencl_model import choose_device
+from ..backend.reconstruction import quality, reconstruct
+from ..backend.scene import Scene
+from ..backend.simulate import simulate, source_volume
+from ..backend.system import SystemModel
+from ..backend.volume import downsample
+from .figures import pyplot
 
 SAMPLES = Path(__file__).resolve().parent.parent / "sample_scenes"
 
@@ -18,7 +27,6 @@ SAMPLES = Path(__file__).resolve().parent.parent / "sample_scenes"
 def scaled_scene(n: int) -> Scene:
     """The three-camera set-up at n³ voxels, detectors scaled with n (10n plenoptic, 4n
     single-lens pixels over the full-size sensors)."""
-    import tomllib
     with open(SAMPLES / "paper_three_cameras.toml", "rb") as fh:
         d = tomllib.load(fh)
     d["volume"].update(shape=[n] * 3, voxel_size=[100.0 / n] * 3)
@@ -33,7 +41,6 @@ def scaled_scene(n: int) -> Scene:
 def scaling_series(sizes=(8, 12, 16, 24), device=None, out="out/bench_scaling") -> dict:
     """Per-product time ratio CSR / matrix-free as the problem grows (one plenoptic and
     one rotated single-lens camera), with a plot."""
-    from .opencl_model import choose_device
     dev = choose_device(device)
     rows = []
     for n in sizes:
@@ -59,9 +66,7 @@ def scaling_series(sizes=(8, 12, 16, 24), device=None, out="out/bench_scaling") 
 
 
 def _plot_scaling(rows, path):
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
     fig, (a, b) = plt.subplots(1, 2, figsize=(9, 3.6))
     for name, style in (("plenoptic", "o-"), ("left", "s--")):
         rs = [r for r in rows if r["camera"] == name and r.get("csr_product_s")]
@@ -76,13 +81,12 @@ def _plot_scaling(rows, path):
         ax.set_title(title)
         ax.legend()
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    write_figure(path, fig)
     plt.close(fig)
 
 
 def problem_scene(problem: str) -> Scene:
     """Three-camera set-ups as in the paper at three sizes (8² pillbox)."""
-    import tomllib
     with open(SAMPLES / "paper_three_cameras.toml", "rb") as fh:
         d = tomllib.load(fh)
     sizes = {"small": (32, 320, 0.032, 128, 0.04), "medium": (64, 1024, 0.01, 512, 0.01),
@@ -142,7 +146,6 @@ def _device_bytes(model) -> int:
 
 def bench_camera(scene: Scene, name: str, device=None, csr=True, numpy_reference=False,
                  csr_limit_nnz=4e8) -> dict:
-    from .system import SystemModel
     cam = scene.camera(name)
     rng = np.random.default_rng(0)
     t0 = time.perf_counter()
@@ -197,7 +200,6 @@ def _estimate_nnz(R) -> float:
 
 
 def run_bench(problem="small", device=None, csr=True, numpy_reference=False) -> dict:
-    from .opencl_model import choose_device
     scene = problem_scene(problem)
     dev = choose_device(device)
     rows = [bench_camera(scene, n, device=dev, csr=csr, numpy_reference=numpy_reference)
@@ -224,7 +226,6 @@ def run_bench(problem="small", device=None, csr=True, numpy_reference=False) -> 
 def authors_reconstruction_scene() -> Scene:
     """The authors' reconstruction timing set-up: three 256² single-lens cameras of 20 µm
     pixels (head-on and ±30°), 50³ voxels of 2 mm, 4² pillbox."""
-    import tomllib
     with open(SAMPLES / "paper_three_cameras.toml", "rb") as fh:
         d = tomllib.load(fh)
     d["volume"].update(shape=[50] * 3, voxel_size=[2.0] * 3)
@@ -245,9 +246,6 @@ def reconstruction_bench(problems=("small", "authors"), iterations=5, csr=True, 
     """Time per FISTA iteration, matrix-free (OpenCL) against the same iteration with CSR
     matrices, with the share of forward, adjoint and update; on the authors' set-up also
     the correlation with the truth after 21 iterations."""
-    from .reconstruction import quality, reconstruct
-    from .simulate import simulate, source_volume
-    from .volume import downsample
     rows = []
     for problem in problems:
         sc = authors_reconstruction_scene() if problem == "authors" else problem_scene(problem)

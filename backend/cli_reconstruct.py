@@ -1,0 +1,130 @@
+"""The ``reconstruct`` command's run: measurements in, FISTA with a progress bar,
+checkpoints and Ctrl-C handling, outputs and a summary out.  ``cli.py`` parses the
+arguments; the demo (``experiments/demo.py``) reuses the console helpers."""
+from __future__ import annotations
+
+import dataclasses
+import signal
+import sys
+import threading
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from .measurements import MeasurementError, load_measurements
+from .progress import Progress
+from .reconstruction import load_checkpoint, reconstruct, save_checkpoint, write_reconstruction
+from .scene import Scene, SceneError
+
+CHECKPOINT = "checkpoint.npz"
+#: seconds between checkpoints at least (the last iteration is always saved)
+CHECKPOINT_MIN_INTERVAL_S = 5.0
+
+
+class Interrupts:
+    """Ctrl-C while reconstructing: the first stops after the current iteration (through
+    ``progress.cancel()``), a second stops at once; the last complete iterate is kept
+    either way.  Only the main thread can own the SIGINT handler, elsewhere this is a no-op."""
+
+    def __init__(self, progress: Progress):
+        self.progress = progress
+        self.previous_handler = None
+
+    def __enter__(self):
+        if threading.current_thread() is threading.main_thread():
+            self.previous_handler = signal.signal(signal.SIGINT, self._handle)
+        return self
+
+    def _handle(self, signum, frame):
+        if self.progress.cancelled:
+            raise KeyboardInterrupt
+        self.progress.cancel()
+        print("\ninterrupt: stopping after this iteration and saving it (Ctrl-C again to stop now)",
+              file=sys.stderr, flush=True)
+
+    def __exit__(self, *exc):
+        if self.previous_handler is not None:
+            signal.signal(signal.SIGINT, self.previous_handler)
+        return False
+
+
+def reconstruct_progress(iterations: int, quiet: bool) -> Progress:
+    return Progress(max(int(iterations), 0), "reconstruct", enabled=not quiet)
+
+
+def print_summary(result, written: dict, stream=None) -> None:
+    """Iterations, time per iteration, final cost, gains, restarts and the files written."""
+    stream = stream or sys.stdout
+
+    def line(text):
+        print(text, file=stream)
+    mean = np.mean(result.iteration_times) if result.iteration_times else float("nan")
+    final_cost = result.cost[-1] if result.cost else result.initial_cost
+    line(f"iterations: {result.iterations_done} ({'stopped early' if result.cancelled else 'done'}), "
+         f"{mean:.3g} s per iteration, final cost {final_cost:.6g}")
+    line("gains γ_c (A_c x ≈ γ_c y_c): " + ", ".join(f"{k} {v:.4f}" for k, v in result.gains.items()))
+    if result.restarts:
+        line(f"momentum restarts at iterations {result.restarts}")
+    for name in ("recon.vdb", "recon.npy", "report.json", "cost.png", "mip.png"):
+        if name in written["files"]:
+            line(f"{name}: {written['files'][name]}")
+    if written.get("vdb_note"):
+        line(written["vdb_note"])
+
+
+def warnings_to_stderr() -> None:
+    """Print warnings as one ``warning: ...`` line each (no file and line number)."""
+    def show(message, category, filename, lineno, file=None, line=None):
+        print(f"warning: {message}", file=sys.stderr)
+    warnings.showwarning = show
+
+
+def run_reconstruct(scene_path, images=None, out="out/reconstruct", iterations: int | None = None,
+                    resume: bool = False, backend: str = "opencl", device=None, absolute: bool = False,
+                    allow_negative: bool = False, checkpoint_every: int = 5, quiet: bool = False) -> int:
+    """``flame-tomography reconstruct``; returns the exit status (130 when interrupted)."""
+    warnings_to_stderr()
+    scene = Scene.load(scene_path)
+    settings = scene.reconstruction
+    if iterations is not None:
+        if iterations < 1:
+            raise SceneError(f"--iterations {iterations}: expected an integer >= 1")
+        settings = dataclasses.replace(settings, iterations=iterations)
+    data = load_measurements(scene, images, allow_negative=allow_negative)
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise MeasurementError(f"--out {str(out)!r} exists and is not a folder")
+    state = None
+    if resume:
+        state = load_checkpoint(out / CHECKPOINT)          # reconstruct() checks that it matches
+        print(f"resuming after iteration {state.iteration} from {out / CHECKPOINT}")
+    done = state.iteration if state is not None else 0
+    progress = reconstruct_progress(settings.iterations - done, quiet)
+    last_saved = 0.0
+
+    def checkpoint(st):                # every N iterations, at most every 5 s, and at the end
+        nonlocal last_saved
+        now = time.perf_counter()
+        if st.final or now - last_saved >= CHECKPOINT_MIN_INTERVAL_S:
+            save_checkpoint(out / CHECKPOINT, st)
+            last_saved = now
+    out.mkdir(parents=True, exist_ok=True)
+    try:
+        with Interrupts(progress):
+            result = reconstruct(scene, data, settings=settings, backend=backend, device=device,
+                                 progress=progress, resume=state, checkpoint=checkpoint,
+                                 checkpoint_every=checkpoint_every, relative=not absolute)
+    finally:
+        progress.close()
+    written = write_reconstruction(scene, result, out, extra={"scene": str(scene_path),
+                                                               "images": str(images) if images else None,
+                                                               "checkpoint": str(out / CHECKPOINT)})
+    print_summary(result, written)
+    if result.cancelled:
+        print(f"interrupted after iteration {result.iterations_done}: the last complete iterate is saved; "
+              f"continue with: flame-tomography reconstruct {scene_path} --out {out} --resume"
+              + (f" --images {images}" if images else ""), file=sys.stderr)
+        return 130
+    return 0

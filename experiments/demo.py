@@ -1,0 +1,130 @@
+"""``flame-tomography demo``: simulate the bundled three-camera scene from its finer
+phantom with Poisson noise, reconstruct it and compare with the phantom.  The helpers
+(noise, truth on the grid, tuned β, quality table) are shared with ``studies.py``."""
+from __future__ import annotations
+
+import dataclasses
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..backend.cli_reconstruct import Interrupts, print_summary, reconstruct_progress
+from ..backend.io import write_image, write_json, write_npy
+from ..backend.reconstruction import quality, reconstruct, write_reconstruction
+from ..backend.scene import Scene
+from ..backend.simulate import Noise, image_volume, source_volume
+from ..backend.volume import VolumeGrid, downsample
+
+SAMPLE_SCENES = Path(__file__).resolve().parent.parent / "sample_scenes"
+DEMO_SCENE = SAMPLE_SCENES / "paper_three_cameras_small.toml"
+PLENOPTIC_SCENE = SAMPLE_SCENES / "paper_plenoptic_small.toml"
+
+#: tuned at small scale (docs/reconstruction.md §9): β relative to the data curvature
+DEMO_SETTINGS = {"beta_over_median_D": 3e-3, "potential": "huber", "delta": 0.01, "iterations": 100}
+
+
+def auto_backend(backend: str) -> tuple[str, str]:
+    """(reconstruction backend, simulation backend) for the requested one; for 'auto'
+    OpenCL when a device works, else CSR matrices and the numpy reference."""
+    if backend != "auto":
+        return backend, backend if backend != "csr" else "numpy"
+    try:
+        from ..backend.opencl_model import choose_device
+        choose_device(None)
+        return "opencl", "opencl"
+    except Exception as e:  # noqa: BLE001 - no OpenCL: fall back, but say so
+        print(f"note: no OpenCL device ({e}); using scipy CSR matrices (small problems only)", file=sys.stderr)
+        return "csr", "numpy"
+
+
+def noisy_images(images: dict, peak_photons: float, seed: int = 0) -> tuple[dict, dict]:
+    """Poisson noise with ``peak_photons`` at each camera's brightest pixel (per-camera
+    exposure), in the images' physical units; and per-camera weights, the mean inverse
+    noise variance of each camera relative to the first (W_c of eq. 26, one value per camera)."""
+    rng = np.random.default_rng(seed)
+    noisy, w = {}, {}
+    for n, y in images.items():
+        ppu = peak_photons / float(np.max(y))
+        noisy[n] = Noise(ppu).apply(y, rng)
+        lit = noisy[n][noisy[n] > 0]
+        w[n] = ppu / float(lit.mean())            # Var(y_i) = y_i / ppu  ->  1 / Var ≈ ppu / mean(y)
+    first = next(iter(w.values()))
+    return noisy, {n: np.full(images[n].shape, w[n] / first, np.float32) for n in images}
+
+
+def truth_on_grid(scene: Scene, fine: np.ndarray | None = None) -> tuple[np.ndarray, VolumeGrid, np.ndarray]:
+    """(fine phantom, its grid, the phantom averaged onto the reconstruction grid);
+    ``fine``: a volume on an integer refinement of the scene's grid instead of the phantom."""
+    if fine is None:
+        fine, grid = source_volume(scene)
+    else:
+        grid = scene.volume.refined(fine.shape[0] // scene.volume.shape[0])
+    factor = grid.shape[0] // scene.volume.shape[0]
+    return fine, grid, downsample(fine, factor) if factor > 1 else fine
+
+
+def quality_table(rows: list[tuple[str, dict]]) -> str:
+    lines = ["| set-up | relative L2 error | Dice (40% isosurface) | correlation |", "|---|---|---|---|"]
+    lines += [f"| {name} | {q['relative_l2']:.3f} | {q['dice_40']:.3f} | {q['correlation']:.3f} |"
+              for name, q in rows]
+    return "\n".join(lines)
+
+
+def tuned_reconstruct(scene, images, weights, settings, backend, device=None, progress=None, operators=None,
+                      beta_over_median_D=None):
+    """``reconstruct`` with β = ``beta_over_median_D · median(D)`` (a unit-free strength)."""
+    if beta_over_median_D is None:
+        return reconstruct(scene, images, weights, settings, backend, device, progress, operators=operators)
+    settings = dataclasses.replace(settings, beta=beta_over_median_D, l1=0.0)
+    return reconstruct(scene, images, weights, settings, backend, device, progress, operators=operators,
+                       relative=True)
+
+
+def demo_settings(scene: Scene, **changes):
+    """The scene's reconstruction settings with the demo's potential and δ."""
+    return dataclasses.replace(scene.reconstruction, potential=DEMO_SETTINGS["potential"],
+                               delta=DEMO_SETTINGS["delta"], **changes)
+
+
+def run_demo(out_dir="out/demo", backend="auto", device=None, iterations=None, peak_photons=5000.0,
+             seed=0, quiet=False, scene_path=DEMO_SCENE) -> dict:
+    """Simulate the bundled three-camera scene from the finer phantom with Poisson noise,
+    reconstruct on the coarse grid, compare with the phantom averaged onto that grid."""
+    out = Path(out_dir)
+    scene_path = Path(scene_path)
+    scene = Scene.load(scene_path)
+    settings = demo_settings(scene, iterations=iterations or DEMO_SETTINGS["iterations"])
+    rb, sb = auto_backend(backend)
+    t0 = time.perf_counter()
+    fine, fine_grid, truth = truth_on_grid(scene)
+    clean, _ = image_volume(scene, fine, backend=sb, device=device)
+    images, weights = noisy_images(clean, peak_photons, seed)
+    t_sim = time.perf_counter() - t0
+    for name, img in images.items():
+        write_image(out / "images" / f"{name}.exr", img)
+        write_image(out / "images" / f"{name}_weights.exr", weights[name])
+    print(f"simulated {len(images)} cameras from the {fine_grid.shape[0]}³ phantom "
+          f"({peak_photons:g} photons at each camera's brightest pixel) in {t_sim:.1f} s: {out / 'images'}")
+    progress = reconstruct_progress(settings.iterations, quiet)
+    try:
+        with Interrupts(progress):
+            result = tuned_reconstruct(scene, images, weights, settings, rb, device, progress,
+                                       beta_over_median_D=DEMO_SETTINGS["beta_over_median_D"])
+    finally:
+        progress.close()
+    q = quality(result.volume, truth)
+    write_npy(out / "truth.npy", truth.astype(np.float32))
+    written = write_reconstruction(scene, result, out, truth=truth,
+                                   extra={"demo": {"scene": str(scene_path),
+                                                   "peak_photons": peak_photons, "seed": seed,
+                                                   "simulation_s": t_sim, "phantom_grid": list(fine_grid.shape),
+                                                   "camera_weights": {n: float(w.flat[0])
+                                                                      for n, w in weights.items()}},
+                                          "quality": q})
+    table = quality_table([(f"{scene_path.stem}, {result.iterations_done} iterations", q)])
+    print_summary(result, written)
+    print(table)
+    write_json(out / "quality.json", {"quality": q, "table": table})
+    return {"quality": q, "table": table, "result": result, "out": str(out)}
