@@ -35,7 +35,7 @@ def _expose_blender_bundled_modules():
     if spec is None or spec.origin is None:
         return
     root = Path(spec.origin).parent
-    for cand in root.glob("*/python/lib/python%d.%d/site-packages" % sys.version_info[:2]):
+    for cand in root.glob("*/python/lib/python{}.{}/site-packages".format(*sys.version_info[:2])):
         if str(cand) not in sys.path:
             sys.path.append(str(cand))
 
@@ -150,7 +150,6 @@ def write_vdb(path, volume: np.ndarray, voxel_size, center, grid_name: str = "em
     m[3, :3] = origin          # OpenVDB matrices are row-vector convention
     grid.transform = vdb.createLinearTransform(m.tolist())
     atomic_write(Path(path), lambda tmp: vdb.write(str(tmp), grids=[grid]))
-    del grid
     return True
 
 

@@ -127,7 +127,7 @@ class Transport1D:
 
     @staticmethod
     def between(src: Grid1D, dst: Grid1D, to_target: RayMap, to_angular: RayMap,
-                cell_centers: np.ndarray, cell_width: float, basis: str) -> "Transport1D":
+                cell_centers: np.ndarray, cell_width: float, basis: str) -> Transport1D:
         """From the ray maps q→p (``to_target``) and q→angular plane (``to_angular``)."""
         a_q, b_q, c_q = to_angular.A, to_angular.B, to_angular.C
         if abs(b_q) < 1e-12:

@@ -19,8 +19,17 @@ from ..backend.scene import Scene
 from ..backend.simulate import image_volume
 from ..backend.system import SystemModel
 from ..backend.volume import phantom
-from .demo import (DEMO_SCENE, DEMO_SETTINGS, PLENOPTIC_SCENE, auto_backend, demo_settings, noisy_images,
-                   quality_table, truth_on_grid, tuned_reconstruct)
+from .demo import (
+    DEMO_SCENE,
+    DEMO_SETTINGS,
+    PLENOPTIC_SCENE,
+    auto_backend,
+    demo_settings,
+    noisy_images,
+    quality_table,
+    truth_on_grid,
+    tuned_reconstruct,
+)
 from .figures import pyplot
 
 # -- §VI-A: angular discretization ---------------------------------------------------------------
@@ -64,7 +73,7 @@ def angular_study(scene: Scene, camera: str | None = None, out_dir="out/study_an
             y, t = _timed_forward(model(basis, k), x)
             rows.append({"basis": basis, "samples": k, "nsd": nsd(y, ref), "time_s": t,
                          "image_sum": float(y.sum())})
-    table = ["| basis | K | NSD vs Dirac %d² | projection time (s) | image sum |" % reference_size,
+    table = [f"| basis | K | NSD vs Dirac {reference_size}² | projection time (s) | image sum |",
              "|---|---|---|---|---|"]
     table += [f"| {r['basis']} | {r['samples']}² | {r['nsd']:.3e} | {r['time_s']:.3f} | {r['image_sum']:.5g} |"
               for r in rows]
@@ -223,20 +232,24 @@ def _plot_study(curves, prof, report, out, vs):
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
     for label, r in curves.items():
         axes[0].semilogy(np.arange(1, len(r.cost) + 1), r.cost, label=label)
-    axes[0].set_xlabel("iteration"); axes[0].set_ylabel("cost"); axes[0].legend(fontsize=8)
+    axes[0].set_xlabel("iteration")
+    axes[0].set_ylabel("cost")
+    axes[0].legend(fontsize=8)
     sb = report["subsets_VI-B"]
     axes[1].semilogy(np.arange(1, len(sb["cost_no_subsets"]) + 1), sb["cost_no_subsets"], label="no subsets")
     axes[1].semilogy(np.arange(1, len(sb["cost_2_subsets"]) + 1), sb["cost_2_subsets"], label="2 subsets")
-    axes[1].set_xlabel("iteration (one pass over all cells)"); axes[1].set_title("§VI-B subsets", fontsize=9)
+    axes[1].set_xlabel("iteration (one pass over all cells)")
+    axes[1].set_title("§VI-B subsets", fontsize=9)
     axes[1].legend(fontsize=8)
-    for label, (px, py, pz, tx, ty, tz) in prof.items():
+    for label, (px, _py, pz, tx, _ty, tz) in prof.items():
         xs = (np.arange(len(px)) - np.argmax(tx)) * vs[0]
         zs = (np.arange(len(pz)) - np.argmax(tz)) * vs[2]
-        l, = axes[2].plot(xs, px / max(px.max(), 1e-30), "-", label=f"{label.split()[0]} x")
-        axes[2].plot(zs, pz / max(pz.max(), 1e-30), "--", color=l.get_color(), label=f"{label.split()[0]} z")
+        (line_x,) = axes[2].plot(xs, px / max(px.max(), 1e-30), "-", label=f"{label.split()[0]} x")
+        axes[2].plot(zs, pz / max(pz.max(), 1e-30), "--", color=line_x.get_color(), label=f"{label.split()[0]} z")
     axes[2].plot(xs, tx / tx.max(), "k:", label="truth")
     axes[2].set_xlabel("offset from the blob centre (mm)")
-    axes[2].set_title("blob profiles through its centre: x solid, z dashed", fontsize=9); axes[2].legend(fontsize=7)
+    axes[2].set_title("blob profiles through its centre: x solid, z dashed", fontsize=9)
+    axes[2].legend(fontsize=7)
     fig.tight_layout()
     write_figure(out / "study_curves.png", fig)
     plt.close(fig)

@@ -5,8 +5,17 @@ import numpy as np
 import pytest
 
 from flame_tomography.backend import Scene
-from flame_tomography.backend.io import (FileFormatError, openvdb_module, read_image, read_vdb,
-                                         read_volume, write_image, write_vdb)
+from flame_tomography.backend.io import (
+    FileFormatError,
+    openvdb_module,
+    read_image,
+    read_vdb,
+    read_volume,
+    write_figure,
+    write_image,
+    write_npy,
+    write_vdb,
+)
 
 
 def asymmetric(rows=5, cols=7):
@@ -39,6 +48,21 @@ def test_npy_volume_round_trip(tmp_path):
     x = np.random.default_rng(0).random((3, 4, 5))
     np.save(tmp_path / "v.npy", x)
     assert np.array_equal(read_volume(tmp_path / "v.npy"), x)
+    write_npy(tmp_path / "sub" / "w.npy", x.astype(np.float32))          # atomic, makes the folder
+    assert np.array_equal(np.load(tmp_path / "sub" / "w.npy"), x.astype(np.float32))
+    assert sorted(p.name for p in (tmp_path / "sub").iterdir()) == ["w.npy"]   # no temporary file left
+
+
+def test_write_figure_png(tmp_path):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(2, 1))
+    ax.plot([0, 1], [1, 0])
+    write_figure(tmp_path / "f.png", fig, dpi=50)
+    plt.close(fig)
+    assert (tmp_path / "f.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert [p.name for p in tmp_path.iterdir()] == ["f.png"]
 
 
 @pytest.mark.skipif(openvdb_module() is None, reason="no openvdb module (bpy wheel not installed)")
@@ -52,6 +76,7 @@ def test_vdb_round_trip_with_mm_transform(tmp_path):
 
 def test_simulate_cli_writes_images_and_manifest(tmp_path, capsys):
     import scenes
+
     from flame_tomography.backend.cli import main
     sc = Scene.from_dict(scenes.scene(scenes.single_lens("a", pixels=24), scenes.plenoptic("b", pixels=32, k=2),
                                       shape=(6, 6, 6)))
@@ -66,6 +91,27 @@ def test_simulate_cli_writes_images_and_manifest(tmp_path, capsys):
         assert img.shape == tuple(c["shape"]) and np.isclose(img.sum(), c["sum"], rtol=1e-5)
         assert (out / c["preview"]).exists()
     assert str(out / "a.exr") in capsys.readouterr().out
+
+
+def test_simulate_is_image_volume_of_the_source_volume():
+    """One simulation path: ``simulate`` images the source volume through ``image_volume``;
+    a volume on a refined grid is imaged on that grid (the factor read from its shape)."""
+    import scenes
+
+    from flame_tomography.backend.simulate import Noise, image_volume, simulate, source_volume
+    d = scenes.scene(scenes.single_lens("a", pixels=16, pitch=0.1, k=2), shape=(6, 6, 6), voxel=6.0)
+    d["phantom"]["supersample"] = 2
+    sc = Scene.from_dict(d)
+    x, grid = source_volume(sc)
+    assert x.shape == (12, 12, 12) and grid == sc.volume.refined(2)
+    images, timings = simulate(sc, backend="numpy")
+    again, _ = image_volume(sc, x, backend="numpy")                  # grid from the shape
+    assert set(timings["a"]) == {"setup_s", "forward_s"} and images["a"].dtype == np.float32
+    np.testing.assert_array_equal(images["a"], again["a"])
+    noisy, _ = simulate(sc, noise=Noise(1e4, seed=3), backend="numpy")
+    noisy_again, _ = image_volume(sc, x, grid, Noise(1e4, seed=3), backend="numpy")
+    np.testing.assert_array_equal(noisy["a"], noisy_again["a"])
+    assert not np.array_equal(noisy["a"], images["a"])
 
 
 def test_no_opencl_platform_says_how_to_install(monkeypatch):

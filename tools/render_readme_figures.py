@@ -96,6 +96,7 @@ def _mesh_object(bpy, name, verts, edges=(), faces=(), material=None, wire=None,
 
 def _look(ob, position, target, up=(0.0, 1.0, 0.0)):
     from mathutils import Matrix, Vector
+
     from flame_tomography.backend.rotation import look_at_rotation
     R = look_at_rotation(position, target, up)
     m = Matrix.Identity(4)
@@ -183,7 +184,8 @@ def camera_standins(bpy, scene):
         ln = _mesh_object(bpy, f"fig {ob.name} lens", ring, faces=[tuple(range(32))], material=lens_mat)
         ln.matrix_world = ob.matrix_world
         # field of view: the sensor's corners through the lens centre, out to the volume
-        plane = c.detector_distance if c.kind == "SINGLE_LENS" else c.mla_distance_from_lens + c.mla_distance_to_detector
+        plane = (c.detector_distance if c.kind == "SINGLE_LENS"
+                 else c.mla_distance_from_lens + c.mla_distance_to_detector)
         depth = (ob.matrix_world.translation - vol.matrix_world.translation).length * 1.12
         hs, ht = c.pixels[0] * c.pitch / 2 * k, c.pixels[1] * c.pitch / 2 * k
         far = [(-sx * hs * depth / (plane * k), -sy * ht * depth / (plane * k), -depth)
@@ -191,7 +193,7 @@ def camera_standins(bpy, scene):
         verts = [(0.0, 0.0, 0.0)] + far
         edges = [(0, 1), (0, 2), (0, 3), (0, 4), (1, 2), (2, 3), (3, 4), (4, 1)]
         fov = _mesh_object(bpy, f"fig {ob.name} fov", verts, edges=edges, material=fov_mat, wire=None)
-        skin = fov.modifiers.new("skin", "SKIN")
+        fov.modifiers.new("skin", "SKIN")
         for v in fov.data.skin_vertices[0].data:
             v.radius = (0.0012, 0.0012)
         fov.matrix_world = ob.matrix_world
@@ -271,6 +273,7 @@ def main() -> int:
     out.mkdir(parents=True, exist_ok=True)
     bpy = _bpy()
     from mathutils import Vector
+
     from flame_tomography.addon import jobs, results, sync
     from flame_tomography.addon.units import to_units
     tmp = tempfile.mkdtemp(prefix="flametomo_fig_")

@@ -1,0 +1,182 @@
+"""The command line (``backend/cli.py``): every command and flag, ``reconstruct`` end to end
+(bad input, resume, outputs), the studies through the CLI, and the layering rule that the
+library never imports the experiments."""
+import ast
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import scenes
+
+from flame_tomography.backend.cli import build_parser, main
+from flame_tomography.backend.io import write_image
+from flame_tomography.backend.scene import Scene
+from flame_tomography.backend.simulate import image_volume
+from flame_tomography.backend.volume import phantom
+
+REPO = Path(__file__).resolve().parent.parent
+
+#: every command with its options (README "Command line"); removing one breaks scripts
+COMMANDS = {
+    "simulate": {"--volume", "--out", "--noise", "--backend", "--device", "--quiet"},
+    "reconstruct": {"--images", "--out", "--iterations", "--resume", "--backend", "--device", "--absolute",
+                    "--allow-negative", "--checkpoint-every", "--quiet"},
+    "demo": {"--out", "--iterations", "--photons", "--backend", "--device", "--quiet"},
+    "bench": {"--problem", "--device", "--json", "--no-csr", "--numpy-reference", "--reconstruction", "--scaling"},
+    "study angular": {"--camera", "--sizes", "--reference", "--out", "--device"},
+    "study reconstruction": {"--out", "--backend", "--device", "--quick"},
+}
+
+
+def _subparsers(parser):
+    import argparse
+    action = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    return action.choices
+
+
+def test_every_command_and_flag():
+    commands = _subparsers(build_parser())
+    found = {}
+    for name, p in commands.items():
+        if name == "study":
+            for sub, sp in _subparsers(p).items():
+                found[f"study {sub}"] = {o for a in sp._actions for o in a.option_strings} - {"-h", "--help"}
+        else:
+            found[name] = {o for a in p._actions for o in a.option_strings} - {"-h", "--help"}
+    assert found == COMMANDS
+
+
+def _imports(path: Path, top_level_only=False):
+    """The module named by every import in a file (only the module-level ones if asked)."""
+    tree = ast.parse(path.read_text())
+    nodes = tree.body if top_level_only else ast.walk(tree)
+    for node in nodes:
+        if isinstance(node, ast.ImportFrom):
+            yield node.module or ""
+        elif isinstance(node, ast.Import):
+            for alias in node.names:
+                yield alias.name
+
+
+def test_library_imports_no_experiments():
+    library = [p for p in (REPO / "backend").glob("*.py") if p.name != "cli.py"]
+    library += list((REPO / "addon").glob("*.py")) + [REPO / "__init__.py"]
+    for path in library:
+        for module in _imports(path):
+            assert "experiments" not in module.split("."), f"{path.relative_to(REPO)} imports {module}"
+    # the CLI imports them inside the commands that use them, never at import time
+    for module in _imports(REPO / "backend" / "cli.py", top_level_only=True):
+        assert "experiments" not in module.split("."), module
+    code = ("import sys, flame_tomography.backend.cli as c; c.build_parser(); import flame_tomography.backend; "
+            "print(sorted(m for m in sys.modules if 'experiments' in m))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=REPO.parent,
+                         env=_env())
+    assert out.stdout.strip() == "[]", out.stdout
+
+
+def _env():
+    import os
+
+    import flame_tomography
+    root = str(Path(flame_tomography.__file__).resolve().parent.parent)
+    return os.environ | {"PYTHONPATH": os.pathsep.join(filter(None, [root, os.environ.get("PYTHONPATH")]))}
+
+
+def test_one_simulation_path():
+    """simulate.py is the only module that images a volume with every camera."""
+    hits = [p.relative_to(REPO).as_posix() for folder in ("backend", "experiments", "addon")
+            for p in (REPO / folder).glob("*.py") if "SystemModel(scene.camera(" in p.read_text()]
+    assert hits == ["backend/simulate.py"], hits
+
+
+# -- reconstruct end to end ----------------------------------------------------------------------
+
+def _three_camera_scene(**recon):
+    d = scenes.scene(scenes.single_lens("a", pixels=20, pitch=0.1, k=3),
+                     scenes.single_lens("b", pixels=20, pitch=0.1, k=3, yaw=30),
+                     scenes.single_lens("c", pixels=20, pitch=0.1, k=3, yaw=-30), shape=(8, 8, 8), voxel=5.0)
+    d["reconstruction"] = recon
+    return d
+
+
+@pytest.fixture(scope="module")
+def scene_files(tmp_path_factory):
+    """A scene file and a folder of images as ``simulate`` writes them (.exr + .png preview)."""
+    root = tmp_path_factory.mktemp("cli")
+    sc = Scene.from_dict(_three_camera_scene(iterations=8, beta=1e-6))
+    (root / "scene.toml").write_text(sc.to_toml())
+    images, _ = image_volume(sc, phantom("torch", sc.volume, 2), backend="numpy")
+    for n, y in images.items():
+        write_image(root / "images" / f"{n}.exr", y)
+        write_image(root / "images" / f"{n}.png", y)
+    return root
+
+
+def test_reconstruct_bad_input_resume_outputs(scene_files, tmp_path, capsys):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "notes.txt").write_text("mine")
+    scene = str(scene_files / "scene.toml")
+    # bad input first: a clear error, exit status 2, nothing in the folder changes
+    bad = tmp_path / "bad"
+    for n in "abc":
+        write_image(bad / f"{n}.exr", np.zeros((20, 20)))
+    before = sorted(p.name for p in out.rglob("*"))
+    assert main(["reconstruct", scene, "--images", str(bad), "--out", str(out), "--backend", "csr",
+                 "--quiet"]) == 2
+    assert "all zero" in capsys.readouterr().err
+    assert sorted(p.name for p in out.rglob("*")) == before
+    assert main(["reconstruct", scene, "--iterations", "0", "--out", str(out)]) == 2
+    assert "--iterations 0: expected an integer >= 1" in capsys.readouterr().err
+    # an interrupted-and-resumed run ends where an uninterrupted one does
+    common = ["--images", str(scene_files / "images"), "--backend", "csr", "--quiet", "--absolute"]
+    assert main(["reconstruct", scene, "--out", str(out), "--iterations", "5", "--checkpoint-every", "5",
+                 *common]) == 0
+    assert main(["reconstruct", scene, "--out", str(out), "--iterations", "8", "--resume", *common]) == 0
+    printed = capsys.readouterr().out
+    assert "resuming after iteration 5" in printed and "iterations: 8 (done)" in printed
+    assert "gains γ_c (A_c x ≈ γ_c y_c): a 1.0000" in printed and f"recon.npy: {out / 'recon.npy'}" in printed
+    ref = tmp_path / "ref"
+    assert main(["reconstruct", scene, "--out", str(ref), *common]) == 0
+    a, b = np.load(out / "recon.npy"), np.load(ref / "recon.npy")
+    np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-7 * b.max())
+    assert (out / "notes.txt").read_text() == "mine"
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["iterations_done"] == 8 and rep["scene"] == scene and rep["images"] == str(scene_files / "images")
+    for f in ("recon.npy", "report.json", "cost.png", "mip.png", "checkpoint.npz"):
+        assert (out / f).is_file(), f
+    # --resume with a missing checkpoint is a clear error; --out that is a file too
+    assert main(["reconstruct", scene, "--out", str(tmp_path / "empty"), "--resume", *common]) == 2
+    assert "no checkpoint" in capsys.readouterr().err
+    assert main(["reconstruct", scene, "--out", str(out / "notes.txt"), *common]) == 2
+    assert "exists and is not a folder" in capsys.readouterr().err
+
+
+def test_study_angular_through_the_cli(tmp_path, capsys):
+    """The angular study picks the plenoptic camera (a PlenopticCamera, not the first camera)."""
+    d = scenes.scene(scenes.single_lens("side", pixels=16, pitch=0.1, k=2),
+                     scenes.plenoptic("plen", pixels=32, pitch=0.04, k=2), shape=(6, 6, 6), voxel=6.0)
+    path = tmp_path / "scene.toml"
+    path.write_text(Scene.from_dict(d).to_toml())
+    out = tmp_path / "study"
+    assert main(["study", "angular", str(path), "--sizes", "2", "--reference", "4", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "| basis | K | NSD vs Dirac 4² |" in printed and f"plot: {out / 'angular_study.png'}" in printed
+    result = json.loads((out / "angular_study.json").read_text())
+    assert result["camera"] == "plen" and [r["basis"] for r in result["rows"]] == ["dirac", "pillbox"]
+    assert (out / "angular_study.png").is_file()
+
+
+@pytest.mark.slow
+def test_demo_quality(tmp_path):
+    """The demo (bundled three-camera scene, 64³ phantom, Poisson noise, 100 iterations).
+    Measured Dice 0.68: below the paper's goal of 0.8 at this scale (docs/reconstruction.md §9)."""
+    from flame_tomography.experiments.demo import run_demo
+    rep = run_demo(tmp_path, quiet=True)
+    q = rep["quality"]
+    assert q["dice_40"] >= 0.6 and q["correlation"] >= 0.75 and q["relative_l2"] <= 0.7, q
+    for f in ("recon.npy", "report.json", "mip.png", "cost.png", "quality.json", "images/plenoptic.exr"):
+        assert (tmp_path / f).is_file()
