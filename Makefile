@@ -1,12 +1,13 @@
 # Two commands for a newcomer on a fresh Debian machine with Python 3.11:
 #   make demo   set everything up, simulate the bundled three-camera scene and reconstruct it
 #   make test   set everything up, run the whole test suite
+#   make lint   ruff (style, imports, likely bugs) on everything, mypy on backend/ and experiments/
 PYTHON ?= python3
 VENV   ?= .venv
 PY      = $(VENV)/bin/python
 STAMP   = $(VENV)/.installed
 
-.PHONY: setup demo simulate test test-all study bench clean extension extension-validate test-blender figures
+.PHONY: setup demo simulate test lint test-all study bench clean extension extension-validate test-blender figures
 
 setup: $(STAMP)
 
@@ -25,6 +26,11 @@ simulate: setup
 
 test: setup
 	$(PY) -m pytest -q
+
+lint: setup
+	$(PY) -m ruff check .
+	mkdir -p build/typecheck && ln -sfn ../.. build/typecheck/flame_tomography
+	$(PY) -m mypy
 
 test-all: setup
 	$(PY) -m pytest -q -m "slow or not slow"

@@ -69,6 +69,7 @@ def write_image(path, image: np.ndarray):
         img = img[:, :, None]            # OpenImageIO wants (rows, cols, channels)
     rows, cols, ch = img.shape
     ext = path.suffix.lower()
+    data: np.ndarray
     if ext == ".png":
         peak = float(img.max()) if img.size and img.max() > 0 else 1.0
         data, fmt = np.clip(img / peak * 65535 + 0.5, 0, 65535).astype(np.uint16), "uint16"

@@ -46,8 +46,8 @@ def source_volume(scene: Scene, volume_file=None) -> tuple[np.ndarray, VolumeGri
         if x.min() < 0:
             raise FileFormatError(f"{volume_file}: negative emission ({x.min():g}); emission must be >= 0")
         return x, scene.volume.refined(factor)
-    factor = scene.phantom.supersample
-    grid = scene.volume.refined(factor)
+    assert scene.phantom.kind is not None          # the scene has a phantom kind whenever it has no file
+    grid = scene.volume.refined(scene.phantom.supersample)
     return phantom(scene.phantom.kind, grid, supersample=2), grid
 
 

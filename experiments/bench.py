@@ -255,15 +255,15 @@ def reconstruction_bench(problems=("small", "authors"), iterations=5, csr=True, 
         for backend in backends:
             n = 21 if (problem == "authors" and backend == "opencl") else iterations
             st = dataclasses.replace(sc.reconstruction, iterations=n, subsets=1)
-            r = reconstruct(sc, images, settings=st, backend=backend, device=device)
-            t = r.timings
-            per = float(np.median(r.iteration_times))
+            result = reconstruct(sc, images, settings=st, backend=backend, device=device)
+            t = result.timings
+            per = float(np.median(result.iteration_times))
             busy = sum(t.get(k, 0.0) for k in ("forward_s", "adjoint_s", "update_s")) or 1.0
             row = {"problem": problem, "backend": backend, "iterations": n, "s_per_iteration": per,
                    "forward_share": t.get("forward_s", 0) / busy, "adjoint_share": t.get("adjoint_s", 0) / busy,
                    "update_share": t.get("update_s", 0) / busy, "setup_s": t.get("build_s")}
             if problem == "authors" and backend == "opencl":
-                row["quality_after_21"] = quality(r.volume, truth)
+                row["quality_after_21"] = quality(result.volume, truth)
             rows.append(row)
     lines = ["| problem | backend | s / iteration | forward | adjoint | update |", "|---|---|---|---|---|---|"]
     lines += [f"| {r['problem']} | {r['backend']} | {r['s_per_iteration']:.3f} | {r['forward_share']:.0%} | "

@@ -7,6 +7,7 @@ import dataclasses
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -22,7 +23,7 @@ DEMO_SCENE = SAMPLE_SCENES / "paper_three_cameras_small.toml"
 PLENOPTIC_SCENE = SAMPLE_SCENES / "paper_plenoptic_small.toml"
 
 #: tuned at small scale (docs/reconstruction.md §9): β relative to the data curvature
-DEMO_SETTINGS = {"beta_over_median_D": 3e-3, "potential": "huber", "delta": 0.01, "iterations": 100}
+DEMO_SETTINGS: dict[str, Any] = {"beta_over_median_D": 3e-3, "potential": "huber", "delta": 0.01, "iterations": 100}
 
 
 def auto_backend(backend: str) -> tuple[str, str]:

@@ -9,6 +9,7 @@ from __future__ import annotations
 import dataclasses
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -122,7 +123,7 @@ def blob_resolution(x, truth, at, voxel_size) -> dict:
     the profiles through ``at`` along x, y, z, the RMS width of the whole reconstruction
     about ``at`` along each axis, and where the maximum landed."""
     vs = np.asarray(voxel_size, float)
-    out = {}
+    out: dict[str, Any] = {}
     for key, v in (("recon", x), ("truth", truth)):
         v = np.clip(np.asarray(v, np.float64), 0, None)
         prof = _profiles(v, at)
@@ -148,9 +149,12 @@ def reconstruction_study(out_dir="out/study_reconstruction", backend="auto", dev
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     rb, sb = auto_backend(backend)
-    iters = 20 if quick else DEMO_SETTINGS["iterations"]
+    iters: int = 20 if quick else DEMO_SETTINGS["iterations"]
     setups = [("VI-C three cameras", DEMO_SCENE, 1), ("VI-B one plenoptic", PLENOPTIC_SCENE, 2)]
-    rows, report, curves, prof = [], {"setups": {}}, {}, {}
+    rows: list[tuple[str, dict]] = []
+    report: dict[str, Any] = {"setups": {}}
+    curves: dict[str, Any] = {}
+    prof: dict[str, tuple] = {}
     for label, path, subsets in setups:
         scene = Scene.load(path)
         g = scene.volume
@@ -195,7 +199,7 @@ def reconstruction_study(out_dir="out/study_reconstruction", backend="auto", dev
     scene = Scene.load(PLENOPTIC_SCENE)
     fine, _, truth = truth_on_grid(scene)
     images, weights = noisy_images(image_volume(scene, fine, backend=sb, device=device)[0], peak_photons, seed)
-    sub_costs = {}
+    sub_costs: dict[int, list[float]] = {}
     for n in (1, 2):
         st = demo_settings(scene, iterations=max(10, iters // 5), subsets=n)
         r = tuned_reconstruct(scene, images, weights, st, rb, device, None,

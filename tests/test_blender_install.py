@@ -70,6 +70,21 @@ def test_manifest_validates():
     assert tool._platform_of("macosx_11_0_arm64") == {"macos-arm64"}
 
 
+def test_check_zip_refuses_experiments_and_tools(tmp_path):
+    tool = _tool()
+    good = tmp_path / "good.zip"
+    with zipfile.ZipFile(good, "w") as zf:
+        zf.writestr("backend/cli.py", "")
+    tool.check_zip(good)
+    for folder in ("experiments", "tools"):
+        bad = tmp_path / f"{folder}.zip"
+        with zipfile.ZipFile(bad, "w") as zf:
+            zf.writestr("backend/cli.py", "")
+            zf.writestr(f"{folder}/demo.py", "")
+        with pytest.raises(tool.BuildError, match=f"{folder}/demo.py"):
+            tool.check_zip(bad)
+
+
 def test_build_install_enable_run(bpy_module, tmp_path):
     bpy = bpy_module
     import flame_tomography
@@ -86,7 +101,9 @@ def test_build_install_enable_run(bpy_module, tmp_path):
     assert "blender_manifest.toml" in names and "__init__.py" in names and "addon/ops.py" in names
     assert "kernels/camera.cl" in names and any(n.startswith("sample_scenes/") for n in names)
     assert "wheels/flametomo_probe-0.1-py3-none-any.whl" in names
-    assert not any(n.startswith(("tests/", "tools/", ".venv/", "docs/")) or "__pycache__" in n for n in names)
+    assert not any(n.startswith(("tests/", "tools/", "experiments/", ".venv/", "docs/")) or "__pycache__" in n
+                   for n in names)
+    assert "backend/cli.py" in names and "backend/simulate.py" in names        # the library is all there
 
     # the development copy steps aside while the installed one is registered
     dev = sys.modules.get("flame_tomography.addon")

@@ -18,6 +18,8 @@ Steps:
    extension tool: ``blender --command extension ...`` when a ``blender``
    binary is on PATH (or in ``$BLENDER``), else ``blender_ext.py`` from the
    ``bpy`` wheel (``$BLENDER_EXT`` overrides the path).
+4. Check that no zip holds the experiments, tools or tests (the manifest's
+   ``paths_exclude_pattern`` leaves them out; the add-on needs none of them).
 """
 from __future__ import annotations
 
@@ -28,6 +30,7 @@ import re
 import shutil
 import subprocess
 import sys
+import zipfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -42,6 +45,7 @@ PLATFORMS = {
 REQUIREMENTS = ["pyopencl", "mako"]              # mako: pyopencl's array reductions
 EXTRA = {"linux-x64": ["pocl-binary-distribution"]}     # an OpenCL CPU device without drivers
 SKIP = ("numpy",)                                        # Blender ships numpy
+NOT_SHIPPED = ("experiments/", "tools/", "tests/")       # folders the zip must not contain
 
 
 class BuildError(RuntimeError):
@@ -135,6 +139,15 @@ def manifest_with_wheels(text: str, wheel_paths) -> str:
 
 # -----------------------------------------------------------------------------
 
+def check_zip(path: Path) -> None:
+    """Raise if the zip holds files of a folder that is not shipped (``NOT_SHIPPED``)."""
+    with zipfile.ZipFile(path) as zf:
+        shipped = [n for n in zf.namelist() if n.startswith(NOT_SHIPPED)]
+    if shipped:
+        raise BuildError(f"{path} contains {len(shipped)} file(s) that are not shipped, e.g. {shipped[0]}; "
+                         "check paths_exclude_pattern in blender_manifest.toml")
+
+
 def validate(source=ROOT):
     return _run(extension_command() + ["validate", source])
 
@@ -175,6 +188,7 @@ def build(out_dir=None, download=True, split=True, platforms=None, pocl=True, wh
         manifest.write_text(original)
     zips = sorted(set(out_dir.glob("*.zip")) - before) or sorted(out_dir.glob("*.zip"))
     for z in zips:
+        check_zip(z)
         print(f"built {z} ({z.stat().st_size / 1e6:.1f} MB)")
     return zips
 
