@@ -1,5 +1,6 @@
 """Light transport between two planes for one axis and every angular cell
-(paper §II-C; MODEL.md §3), and the same 1-D footprint for volume shears.
+(paper §II-C; README "The model", *Footprint*), and the same 1-D footprint
+for volume shears.
 
 For a ray leaving plane q at ``s`` that lands on the angular plane at ``w``
 and on plane p at ``s_p = α s + γ w + δ``, the transport entry between pixel
@@ -13,8 +14,9 @@ of the target pixel (width P) convolved with the box swept by the cell
 ``g_k`` (``min(Δ0, P/|γ|)`` pillbox, ``Δ0`` Dirac) and ``scale = 1/|b_q|``.
 The integral is a difference of the trapezoid's piecewise-quadratic
 antiderivative, so each entry costs O(1); it stays exact as γ → 0 (in focus)
-and for α < 0 (inverted images).  The OpenCL kernels evaluate the same
-formula (``kernels/footprint.cl``).
+and for α < 0 (inverted images).  The OpenCL path uses these same entries:
+``opencl_model.py`` tabulates them on the host in float64 as bands
+(``Transport1D.band``) that the gather kernels in ``kernels/camera.cl`` apply.
 """
 from __future__ import annotations
 

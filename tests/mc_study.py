@@ -153,7 +153,7 @@ def with_model(scene: dict, basis: str, K: int) -> dict:
 def model_available() -> tuple[bool, str]:
     try:
         from flame_tomography.backend import Scene  # noqa: F401
-    except Exception as e:  # noqa: BLE001 - any failure means "not testable yet"
+    except Exception as e:  # noqa: BLE001 - any failure means the model cannot be compared
         return False, f"flame_tomography.backend.Scene not importable: {e!r}"
     return True, ""
 
@@ -174,7 +174,7 @@ def model_image(scene: dict, camera_name: str, x: np.ndarray, basis: str, K: int
     else:
         try:
             A = sc.system_model(camera_name)
-        except ImportError:  # no OpenCL model (yet): the numpy reference shares its plan
+        except ImportError:  # no pyopencl: the numpy reference shares the OpenCL model's plan
             A = sc.system_model(camera_name, backend="numpy")
     return np.asarray(A.forward(np.asarray(x, dtype=np.float32)), dtype=np.float64)
 
