@@ -1,0 +1,73 @@
+"""The experiments' helpers (``flame_tomography.experiments``) on small synthetic inputs;
+the demo and the studies themselves run through the CLI (``make demo``, ``make study``)
+and, at full size, in the slow tests."""
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import scenes
+
+from flame_tomography.backend.scene import Scene
+from flame_tomography.experiments import bench, demo, studies
+
+
+def test_noisy_images_exposure_and_weights():
+    images = {"bright": np.full((30, 30), 4.0), "dim": np.full((30, 30), 0.5)}
+    noisy, weights = demo.noisy_images(images, peak_photons=1e4, seed=1)
+    again, _ = demo.noisy_images(images, peak_photons=1e4, seed=1)
+    assert all(np.array_equal(noisy[n], again[n]) for n in images)           # repeatable
+    for n, y in images.items():
+        assert noisy[n].dtype == np.float32 and noisy[n].mean() == pytest.approx(y.mean(), rel=0.01)
+        assert weights[n].shape == y.shape and np.ptp(weights[n]) == 0
+    # the same photons at each brightest pixel: the weight (1/variance) scales as 1/peak²
+    assert weights["bright"].flat[0] == 1.0
+    assert weights["dim"].flat[0] == pytest.approx((4.0 / 0.5) ** 2, rel=0.02)
+
+
+def test_truth_on_grid_averages_a_finer_volume():
+    sc = Scene.from_dict(scenes.scene(scenes.single_lens("a", pixels=8), shape=(4, 4, 4)))
+    fine = np.random.default_rng(0).random((8, 8, 8))
+    x, grid, truth = demo.truth_on_grid(sc, fine)
+    assert x is fine and grid == sc.volume.refined(2) and truth.shape == (4, 4, 4)
+    np.testing.assert_allclose(truth[0, 0, 0], fine[:2, :2, :2].mean())
+    assert demo.truth_on_grid(sc, truth)[2] is truth                          # same grid: unchanged
+
+
+def test_tables_and_backend_choice():
+    q = {"relative_l2": 0.5, "dice_40": 0.75, "correlation": 0.9}
+    assert demo.quality_table([("set-up", q)]).splitlines()[2] == "| set-up | 0.500 | 0.750 | 0.900 |"
+    assert demo.auto_backend("csr") == ("csr", "numpy") and demo.auto_backend("numpy") == ("numpy", "numpy")
+    settings = demo.demo_settings(Scene.load(demo.DEMO_SCENE), iterations=3)
+    assert (settings.potential, settings.delta, settings.iterations) == ("huber", 0.01, 3)
+
+
+def test_blob_resolution_of_a_gaussian():
+    n, sigma, vs = 21, 2.0, (1.0, 1.0, 2.0)
+    ax = np.arange(n) - 10
+    X, Y, Z = np.meshgrid(ax * vs[0], ax * vs[1], ax * vs[2], indexing="ij")
+    blob = np.exp(-0.5 * (X ** 2 + Y ** 2 + Z ** 2) / sigma ** 2)
+    res = studies.blob_resolution(blob, blob, (10, 10, 10), vs)
+    for a in "xyz":
+        assert res["recon"]["fwhm_mm"][a] == pytest.approx(2.3548 * sigma, rel=0.05)
+        assert res["recon"]["rms_mm"][a] == pytest.approx(sigma, rel=0.05)
+    assert res["peak_offset_mm"] == {"x": 0.0, "y": 0.0, "z": 0.0}
+    assert res["axial_over_transaxial_rms"] == pytest.approx(1.0, rel=0.05)
+
+
+def test_study_figure_is_written(tmp_path):
+    prof = tuple(np.exp(-0.5 * (np.arange(9) - 4.0) ** 2) for _ in range(6))
+    curve = SimpleNamespace(cost=[3.0, 2.0, 1.5])
+    report = {"subsets_VI-B": {"cost_no_subsets": [3.0, 2.0], "cost_2_subsets": [2.5, 1.0]}}
+    studies._plot_study({"VI-C three cameras": curve}, {"VI-C three cameras": prof}, report, tmp_path,
+                        np.array([1.0, 1.0, 1.0]))
+    assert (tmp_path / "study_curves.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_bench_scenes_and_one_camera():
+    sc = bench.scaled_scene(4)
+    assert sc.volume.shape == (4, 4, 4) and sc.camera_names == ["plenoptic", "left", "right"]
+    assert bench.problem_scene("authors").camera_names == ["plenoptic", "left"]
+    assert bench.authors_reconstruction_scene().camera_names == ["center", "left", "right"]
+    row = bench.bench_camera(sc, "left", csr=False)
+    assert row["voxels"] == 64 and row["pixels"] == 16 * 16 and row["mf_product_s"] > 0 and row["mf_bytes"] > 0
+    assert "csr_product_s" not in row
