@@ -237,23 +237,6 @@ def camera_images(bl_scene, scene):
     return images, sources
 
 
-def camera_weights(scene, names):
-    """Weight images named by the cameras' measurement settings (float files as stored,
-    integer files scaled to a maximum of 1, as the command line does)."""
-    from ..backend.io import read_image
-    from ..backend.measurements import INTEGER_EXTENSIONS
-    weights = {}
-    for name in names:
-        meas = scene.measurements.get(name)
-        if meas is not None and meas.weights:
-            path = scene.resolve(meas.weights)
-            w = read_image(path)
-            if path.suffix.lower() in INTEGER_EXTENSIONS and w.max() > 0:
-                w = w / w.max()
-            weights[name] = w
-    return weights
-
-
 class ReconstructJob(Job):
     """The scene's volume from the cameras' images; the result comes back as a Volume
     object with isosurfaces (``results.load_volume``)."""
@@ -269,10 +252,12 @@ class ReconstructJob(Job):
 
     @classmethod
     def from_blender(cls, bl_scene):
-        from ..backend.measurements import prepare
+        from ..backend.measurements import camera_weights, prepare
         scene = sync.scene_from_blender(bl_scene)
         images, sources = camera_images(bl_scene, scene)
-        weights = camera_weights(scene, images)
+        weights, weight_sources = camera_weights(scene, images)
+        for name, src in weight_sources.items():
+            sources[name]["weights"] = src
         bayer = {n: m.bayer for n, m in scene.measurements.items() if m.bayer and n in images}
         meas = prepare(scene, images, weights, bayer, sources=sources)
         backend, device = _backend_args(bl_scene)
@@ -280,25 +265,14 @@ class ReconstructJob(Job):
                    backend, device, output_dir(bl_scene) / "reconstruction")
 
     def work(self):
-        from ..backend.reconstruction import reconstruct, write_reconstruction
+        from ..backend.outputs import write_reconstruction
+        from ..backend.solver import reconstruct
         result = reconstruct(self.scene, self.images, weights=self.weights, settings=self.scene.reconstruction,
                              backend=self.backend, device=self.device, progress=self.progress)
-        try:
-            self.written = write_reconstruction(self.scene, result, self.out_dir)
-        except ImportError as e:         # no matplotlib (Blender): the volume files without the plots
-            self.written = self._write_volume_only(result, e)
+        self.written = write_reconstruction(self.scene, result, self.out_dir)
+        if self.written["plots_note"]:          # no matplotlib (Blender): the volume files only
+            self.reports.append(("INFO", self.written["plots_note"]))
         return result
-
-    def _write_volume_only(self, result, why):
-        import numpy as np
-        from ..backend.io import write_vdb
-        self.out_dir.mkdir(parents=True, exist_ok=True)
-        g = self.scene.volume
-        vol = np.ascontiguousarray(result.volume, np.float32)
-        np.save(self.out_dir / "recon.npy", vol)
-        write_vdb(self.vdb_path, vol, g.voxel_size, g.center, grid_name="emission")
-        self.reports.append(("INFO", f"plots skipped ({why})"))
-        return {"files": {"recon.npy": str(self.out_dir / "recon.npy")}}
 
     @property
     def vdb_path(self) -> Path:

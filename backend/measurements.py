@@ -223,18 +223,33 @@ def load_measurements(scene: Scene, images_dir=None, cameras=None,
             continue
         images[name] = _read(path, "image", name)
         sources[name] = {"image": str(path)}
-        if meas is not None and meas.weights:
-            wp = scene.resolve(meas.weights)
-            if not wp.is_file():
-                raise MeasurementError(f"camera {name!r}: [camera.measurement].weights = "
-                                       f"{meas.weights!r}: file {str(wp)!r} does not exist")
-            w = _read(wp, "weights", name)
-            if wp.suffix.lower() in INTEGER_EXTENSIONS and np.isfinite(w).all() and w.max() > 0:
-                w = w / w.max()
-            weights[name] = w
-            sources[name]["weights"] = str(wp)
+        w, w_source = camera_weights(scene, [name])
+        if w:
+            weights[name], sources[name]["weights"] = w[name], w_source[name]
         if meas is not None and meas.bayer:
             bayer[name] = meas.bayer
     if missing:
         raise MeasurementError("missing image(s):\n  " + "\n  ".join(missing))
     return prepare(scene, images, weights, bayer, allow_negative, sources)
+
+
+def camera_weights(scene: Scene, names) -> tuple[dict, dict]:
+    """The weight images named by the cameras' ``[camera.measurement].weights`` (cameras
+    without one are left out): float files as stored, integer files (PNG) scaled to a
+    maximum of 1 when finite (a NaN is left for ``prepare`` to report).  Returns
+    ``(weights, sources)``, both by camera name; the one reader of weight files (the
+    command line and the Blender add-on)."""
+    weights, sources = {}, {}
+    for name in names:
+        meas = scene.measurements.get(name)
+        if meas is None or not meas.weights:
+            continue
+        wp = scene.resolve(meas.weights)
+        if not wp.is_file():
+            raise MeasurementError(f"camera {name!r}: [camera.measurement].weights = "
+                                   f"{meas.weights!r}: file {str(wp)!r} does not exist")
+        w = _read(wp, "weights", name)
+        if wp.suffix.lower() in INTEGER_EXTENSIONS and np.isfinite(w).all() and w.max() > 0:
+            w = w / w.max()
+        weights[name], sources[name] = w, str(wp)
+    return weights, sources

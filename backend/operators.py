@@ -149,3 +149,28 @@ def _into(out, value):
         return value
     out[...] = value
     return out
+
+
+class Sum(LinearOperator):
+    """``ops[0] + ops[1] + …`` (operators of equal shapes), e.g. a camera as the sum of its
+    cell subsets."""
+
+    def __init__(self, ops):
+        self.ops = list(ops)
+        if not self.ops:
+            raise ValueError("a Sum needs at least one operator")
+        first = self.ops[0]
+        for op in self.ops[1:]:
+            if (tuple(op.domain_shape), tuple(op.range_shape)) != (tuple(first.domain_shape),
+                                                                   tuple(first.range_shape)):
+                raise ValueError(f"cannot add {type(op).__name__} ({op.domain_shape} -> {op.range_shape}) to "
+                                 f"{type(first).__name__} ({first.domain_shape} -> {first.range_shape})")
+        self.domain_shape, self.range_shape = tuple(first.domain_shape), tuple(first.range_shape)
+        self.dtype = np.result_type(*(op.dtype for op in self.ops))
+        self.on_device = all(op.on_device for op in self.ops)
+
+    def _forward(self, x, out):
+        return _into(out, sum(op.forward(x) for op in self.ops))
+
+    def _adjoint(self, y, out):
+        return _into(out, sum(op.adjoint(y) for op in self.ops))

@@ -16,11 +16,11 @@ from flame_tomography.backend.io import write_image
 from flame_tomography.backend.measurements import (MeasurementError, MeasurementWarning, bayer_mask,
                                                    load_measurements, prepare)
 from flame_tomography.backend.progress import Progress
-from flame_tomography.backend.reconstruction import (REGULARIZER_CURVATURE, NumpyArrays,
-                                                     build_operators, build_problem, dice, fwhm,
-                                                     neighbour_counts, reconstruct, regularizer_bound,
-                                                     regularizer_gradient, regularizer_hessian,
-                                                     regularizer_value, write_reconstruction)
+from flame_tomography.backend.metrics import dice, fwhm
+from flame_tomography.backend.outputs import write_reconstruction
+from flame_tomography.backend.solver import (REGULARIZER_CURVATURE, build_operators, build_problem,
+                                             neighbour_counts, reconstruct, regularizer_bound,
+                                             regularizer_gradient, regularizer_hessian, regularizer_value)
 from flame_tomography.backend.scene import ReconstructionSettings, Scene, SceneError
 
 # These tests state β and ν as absolute weights of the cost (the API default reads them
@@ -47,7 +47,7 @@ def three():
     sc = Scene.from_dict(three_camera_scene())
     ops = build_operators(sc, backend="csr")
     x = phantom("torch", sc.volume, 2)
-    images = {n: op.bind(NumpyArrays()).forward(x) for n, op in ops.items()}
+    images = {n: op.forward(x) for n, op in ops.items()}
     return sc, ops, x, images
 
 
@@ -70,7 +70,7 @@ def test_regularizer_gradient_matches_finite_differences(potential, rng):
           - regularizer_value(x - h * v, beta, potential, delta)) / (2 * h)
     assert np.vdot(g, v) == pytest.approx(fd, rel=1e-6)
     # R = (β/2) Σ_j Σ_{l∈N26(j)} ψ(x_j − x_l), written out with the full double sum
-    from flame_tomography.backend.reconstruction import psi
+    from flame_tomography.backend.solver import psi
     full = 0.0
     for idx in np.ndindex(x.shape):
         for o in np.ndindex(3, 3, 3):
@@ -114,7 +114,7 @@ def test_data_majorizer_bounds_the_reduced_hessian(rng):
     """D = diag(Σ AᵀWA1) majorizes Σ AᵀW^½ G W^½ A (gains eliminated) and Σ AᵀWA."""
     sc = Scene.from_dict(three_camera_scene(shape=(5, 5, 5), pixels=12))
     ops = build_operators(sc, backend="csr")
-    Ms = {n: op._get(None)[0].toarray() for n, op in ops.items()}
+    Ms = {n: op.matrix.toarray() for n, op in ops.items()}
     W = {n: (rng.uniform(0, 1, M.shape[0]) * (rng.uniform(size=M.shape[0]) > 0.2)).astype(np.float32)
          .astype(np.float64) for n, M in Ms.items()}     # weights are float32 images
     y = {n: rng.uniform(0, 1, M.shape[0]) for n, M in Ms.items()}
@@ -132,8 +132,8 @@ def test_data_majorizer_bounds_the_reduced_hessian(rng):
     assert np.linalg.eigvalsh(D - H_full).min() >= -1e-12 * D.max()
     assert np.linalg.eigvalsh(H_full - H_red).min() >= -1e-12 * D.max()
     # the solver's D (matrix-free: Aᵀ(W ⊙ A1)) is the same diagonal
-    images = {n: y[n].reshape(ops[n].image_shape) for n in Ms}
-    weights = {n: W[n].reshape(ops[n].image_shape) for n in Ms}
+    images = {n: y[n].reshape(ops[n].range_shape) for n in Ms}
+    weights = {n: W[n].reshape(ops[n].range_shape) for n in Ms}
     pb = build_problem(sc, images, weights, settings=S(iterations=1, beta=0.0), backend="csr", operators=ops)
     pb.setup_majorizers()
     np.testing.assert_allclose(pb.D[0].ravel(), np.diag(D), rtol=1e-10)
@@ -478,7 +478,7 @@ def test_opencl_device_path_matches_float64(three, subsets):
 @pytest.mark.parametrize("potential", ["quadratic", "huber", "fair"])
 def test_opencl_regularizer_kernels(potential, rng):
     from flame_tomography.backend.opencl_model import context_for
-    from flame_tomography.backend.reconstruction import OpenCLArrays
+    from flame_tomography.backend.solver import OpenCLArrays
     a = OpenCLArrays(context_for(None)[1])
     x = rng.uniform(0, 1, (5, 7, 6)).astype(np.float32)
     xd = a.put(x)

@@ -1,0 +1,266 @@
+"""Array back-ends: the solver's vector algebra on host numpy arrays or on OpenCL arrays.
+
+Both classes offer the same methods; the problem and FISTA call only these, so the
+same code runs on either.  ``forward``/``adjoint`` apply a ``LinearOperator`` to an
+array of this back-end: an operator with ``on_device`` takes the OpenCL back-end's
+arrays as they are (nothing leaves the device), any other operator gets a host copy
+and its result is put back.  This is the one place that knows where arrays live.
+
+The OpenCL kernels are in ``kernels/solver_*.cl``, one file per operation, with the
+potentials and the partial-sum reduction shared.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from .regularizer import POTENTIAL_CODES, regularizer_gradient, regularizer_value
+
+KERNEL_DIR = Path(__file__).resolve().parents[2] / "kernels"    # beside kernels/camera.cl
+#: shared definitions first, then one file per operation
+KERNEL_FILES = ("solver_potentials.cl", "solver_partial_sum.cl", "solver_lincomb.cl", "solver_mul.cl",
+                "solver_prox.cl", "solver_wresid.cl", "solver_reg_grad.cl", "solver_reg_value.cl",
+                "solver_sum.cl", "solver_dot.cl", "solver_wcost.cl")
+
+
+class NumpyArrays:
+    """Host arrays of ``dtype`` (float64: the reference)."""
+
+    device = False
+
+    def __init__(self, dtype=np.float64):
+        self.dtype = np.dtype(dtype)
+        self.name = f"numpy-{self.dtype.name}"
+
+    def put(self, a):
+        return np.array(a, dtype=self.dtype, copy=True)
+
+    def get(self, a):
+        return np.asarray(a)
+
+    def zeros(self, shape):
+        return np.zeros(shape, self.dtype)
+
+    # -- operators ---------------------------------------------------------------
+    def forward(self, op, x):
+        return np.asarray(op.forward(x), dtype=self.dtype)
+
+    def adjoint(self, op, y):
+        return np.asarray(op.adjoint(y), dtype=self.dtype)
+
+    # -- algebra -----------------------------------------------------------------
+    def lincomb(self, a, x, b, y):
+        return a * x + b * y
+
+    def scale(self, s, x):
+        return s * x
+
+    def add(self, x, y):
+        return x + y
+
+    def mul(self, x, y):
+        return x * y
+
+    def prox(self, z, g, gr, inv_d, nu):
+        return np.maximum(z - inv_d * (g + gr + nu), 0.0)
+
+    def reg_grad(self, x, beta, potential, delta):
+        return regularizer_gradient(x, beta, potential, delta)
+
+    def reg_value(self, x, beta, potential, delta) -> float:
+        return regularizer_value(x, beta, potential, delta)
+
+    def total(self, x) -> float:
+        return float(np.sum(x, dtype=np.float64))
+
+    def dot(self, a, b) -> float:
+        return float(np.dot(a.ravel().astype(np.float64), b.ravel().astype(np.float64)))
+
+    def wresid(self, p, gamma, w, wy):
+        return w * p - gamma * wy
+
+    def wcost(self, p, gamma, y, w) -> float:
+        r = p.astype(np.float64) - gamma * y.astype(np.float64)
+        return float(np.sum(w * r * r))
+
+    def inv_majorizer(self, d, c):
+        dt = d + c
+        return np.where(dt > 0, 1.0 / np.where(dt > 0, dt, 1.0), 0.0).astype(self.dtype)
+
+    def finish(self):
+        pass
+
+
+_PROGRAMS: dict = {}      # (context, REAL) -> kernels by name, scalar types declared
+
+
+def _solver_kernels(cl, context, double: bool) -> dict:
+    """Build ``kernels/solver_*.cl`` once per context and declare each kernel's scalar
+    argument types (``None``: a buffer or local memory)."""
+    key = (context.int_ptr, double)
+    if key not in _PROGRAMS:
+        real = np.float64 if double else np.float32
+        head = ("#pragma OPENCL EXTENSION cl_khr_fp64 : enable\n#define REAL double\n" if double
+                else "#define REAL float\n")
+        src = head + "\n".join((KERNEL_DIR / f).read_text() for f in KERNEL_FILES)
+        kernels = {k.function_name: k for k in cl.Program(context, src).build().all_kernels()}
+        f32, i32, buf = np.float32, np.int32, None
+        partial_sum = [i32, buf, buf]                 # n, out partials, local scratch
+        arg_types = {
+            "ft_lincomb": [buf, f32, buf, f32, buf, i32],
+            "ft_mul": [buf, buf, buf, i32],
+            "ft_prox": [buf, buf, buf, buf, buf, f32, i32],
+            "ft_wresid": [buf, buf, buf, f32, buf, i32],
+            "ft_reg_grad": [buf, buf, i32, i32, i32, i32, f32, f32],
+            "ft_reg_value": [buf, i32, i32, i32, i32, real] + partial_sum,
+            "ft_sum": [buf] + partial_sum,
+            "ft_dot": [buf, buf] + partial_sum,
+            "ft_wcost": [buf, real, buf, buf] + partial_sum,
+        }
+        for name, types in arg_types.items():
+            kernels[name].set_scalar_arg_dtypes(types)
+        _PROGRAMS[key] = kernels
+    return _PROGRAMS[key]
+
+
+class OpenCLArrays:
+    """The same algebra on ``pyopencl.array.Array`` (float32, one queue, buffers from a
+    memory pool).  Reductions accumulate in double where the device has it; only their
+    few work-group partial sums reach the host."""
+
+    device = True
+    GROUPS = 64
+
+    def __init__(self, queue):
+        import pyopencl as cl
+        import pyopencl.array as cla
+        self.cl, self.cla, self.queue = cl, cla, queue
+        self.dtype = np.dtype(np.float32)
+        try:                                   # reuse device buffers across iterations
+            from pyopencl.tools import ImmediateAllocator, MemoryPool
+            self.alloc = MemoryPool(ImmediateAllocator(queue))
+        except Exception:                      # noqa: BLE001 - plain allocation still works
+            self.alloc = None
+        dev = queue.device
+        self.double = bool(dev.double_fp_config)
+        self.real = np.float64 if self.double else np.float32
+        self.name = f"opencl ({dev.name.strip()})"
+        self.k = _solver_kernels(cl, queue.context, self.double)
+        ls = 1
+        limit = min(256, dev.max_work_group_size)
+        while ls * 2 <= limit:
+            ls *= 2
+        self.local = ls
+        self._partials = cla.empty(queue, (self.GROUPS,), self.real)
+
+    # -- helpers -------------------------------------------------------------------
+    def _run(self, name, n, *args):
+        ls = min(self.local, 64)
+        gs = (int(n) + ls - 1) // ls * ls
+        self.k[name](self.queue, (gs,), (ls,), *args)
+
+    def _reduce(self, name, n, *args) -> float:
+        self.k[name](self.queue, (self.GROUPS * self.local,), (self.local,), *args, n,
+                     self._partials.data, self.cl.LocalMemory(self.local * np.dtype(self.real).itemsize))
+        return float(np.sum(self._partials.get(), dtype=np.float64))
+
+    def put(self, a):
+        return self.cla.to_device(self.queue, np.ascontiguousarray(a, dtype=np.float32), allocator=self.alloc)
+
+    def get(self, a):
+        return a.get()
+
+    def zeros(self, shape):
+        return self.cla.zeros(self.queue, tuple(int(s) for s in shape), np.float32, allocator=self.alloc)
+
+    def _empty_like(self, a):
+        return self.cla.empty(self.queue, a.shape, np.float32, allocator=self.alloc)
+
+    # -- operators ---------------------------------------------------------------
+    def forward(self, op, x):
+        if op.on_device:
+            return op.forward(x)
+        return self.put(op.forward(x.get()))
+
+    def adjoint(self, op, y):
+        if op.on_device:
+            return op.adjoint(y)
+        return self.put(op.adjoint(y.get()))
+
+    # -- algebra -------------------------------------------------------------------
+    def lincomb(self, a, x, b, y):
+        out = self._empty_like(x)
+        self._run("ft_lincomb", x.size, out.data, a, x.data, b, y.data, x.size)
+        return out
+
+    def scale(self, s, x):
+        return self.lincomb(s, x, 0.0, x)
+
+    def add(self, x, y):
+        return self.lincomb(1.0, x, 1.0, y)
+
+    def mul(self, x, y):
+        out = self._empty_like(x)
+        self._run("ft_mul", x.size, out.data, x.data, y.data, x.size)
+        return out
+
+    def prox(self, z, g, gr, inv_d, nu):
+        out = self._empty_like(z)
+        self._run("ft_prox", z.size, out.data, z.data, g.data, gr.data, inv_d.data, nu, z.size)
+        return out
+
+    def reg_grad(self, x, beta, potential, delta):
+        out = self._empty_like(x)
+        nx, ny, nz = x.shape
+        self._run("ft_reg_grad", x.size, out.data, x.data, nx, ny, nz, POTENTIAL_CODES[potential], delta, beta)
+        return out
+
+    def reg_value(self, x, beta, potential, delta) -> float:
+        if beta == 0:
+            return 0.0
+        nx, ny, nz = x.shape
+        return beta * self._reduce("ft_reg_value", x.size, x.data, nx, ny, nz, POTENTIAL_CODES[potential], delta)
+
+    def total(self, x) -> float:
+        return self._reduce("ft_sum", x.size, x.data)
+
+    def dot(self, a, b) -> float:
+        return self._reduce("ft_dot", a.size, a.data, b.data)
+
+    def wresid(self, p, gamma, w, wy):
+        out = self._empty_like(p)
+        self._run("ft_wresid", p.size, out.data, w.data, p.data, gamma, wy.data, p.size)
+        return out
+
+    def wcost(self, p, gamma, y, w) -> float:
+        return self._reduce("ft_wcost", p.size, p.data, gamma, y.data, w.data)
+
+    def inv_majorizer(self, d, c):
+        dh = d.get().astype(np.float64) + c
+        return self.put(np.where(dh > 0, 1.0 / np.where(dh > 0, dh, 1.0), 0.0))
+
+    def finish(self):
+        self.queue.finish()
+
+
+def arrays_for(backend: str, operators, arrays=None):
+    """The array back-end for ``operators``: ``arrays`` when given ("numpy" or an instance),
+    else OpenCL arrays on the operators' queue for ``backend="opencl"``, else float64 numpy."""
+    if arrays == "numpy" or (arrays is None and backend != "opencl"):
+        return NumpyArrays(np.float64)
+    if isinstance(arrays, (NumpyArrays, OpenCLArrays)):
+        return arrays
+    queue = None
+    for op in operators:
+        q = getattr(op, "queue", None) if op.on_device else None
+        if q is None:
+            continue
+        if queue is None:
+            queue = q
+        elif q.context != queue.context:
+            raise RuntimeError("the cameras' OpenCL models live in different contexts; build them on one device")
+    if queue is None:
+        from ..opencl_model import context_for
+        queue = context_for(None)[1]
+    return OpenCLArrays(queue)

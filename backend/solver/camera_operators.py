@@ -1,0 +1,150 @@
+"""Cameras as the solver sees them: linear operators, with ordered subsets of angular cells.
+
+``build_operators`` gives one ``CameraOperator`` per camera: a ``LinearOperator``
+(backend/operators.py) volume → image over all of the camera's angular cells, which
+also hands out its restrictions to subsets of cells (``ordered_subsets``, eq. 29).
+The cells, their aperture weights and the partition come from the camera's
+``SystemModel`` (``subsets``, ``subset_weights``), the one place that defines them.
+
+* ``opencl`` / ``numpy``: the ``SystemModel`` evaluates matrix-free; with OpenCL the
+  operator accepts device arrays and they stay on the device.
+* ``csr``: ``MatrixCamera``, explicit scipy matrices (``operators.MatrixOperator``)
+  assembled once from the float64 reference; with subsets only the subset matrices are
+  assembled and the whole camera is their ``Sum``.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from ..operators import LinearOperator, MatrixOperator, Sum
+from ..scene import Scene, SceneError
+
+BACKENDS = ("opencl", "numpy", "csr")
+
+
+class CellRestriction(LinearOperator):
+    """A ``SystemModel`` over a boolean mask of its angular cells (None: all cells).  Host
+    arrays go through ``forward``/``adjoint``; with an OpenCL model, pyopencl arrays go
+    through ``forward_device``/``adjoint_device`` and never leave the device."""
+
+    def __init__(self, model, cells=None):
+        self.model = model
+        self.cells = None if cells is None else np.asarray(cells, bool)
+        self.domain_shape = tuple(model.volume_shape)
+        self.range_shape = tuple(model.image_shape)
+        self.dtype = np.dtype(model.dtype)
+        self.on_device = model.backend == "opencl"
+
+    def _forward(self, x, out):
+        if isinstance(x, np.ndarray):
+            return self.model.forward(x, out=out, cells=self.cells)
+        return self.model.forward_device(x, out=out, cells=self.cells)
+
+    def _adjoint(self, y, out):
+        if isinstance(y, np.ndarray):
+            return self.model.adjoint(y, out=out, cells=self.cells)
+        return self.model.adjoint_device(y, out=out, cells=self.cells)
+
+
+class CameraOperator(LinearOperator):
+    """``A_c`` of one camera (its ``SystemModel`` over all cells) and its restrictions to
+    subsets of cells, made once per mask."""
+
+    def __init__(self, model):
+        self.model = model
+        self.name = model.camera.name
+        self.domain_shape = tuple(model.volume_shape)
+        self.range_shape = tuple(model.image_shape)
+        self.dtype = np.dtype(model.dtype)
+        self.on_device = model.backend == "opencl"
+        self._restricted: dict = {}
+
+    @property
+    def queue(self):
+        """The OpenCL queue of the model (device arrays must live in its context)."""
+        return self.model.queue
+
+    def restricted(self, cells) -> LinearOperator:
+        """The camera over a boolean mask of ``model.angular_shape`` (None: all cells)."""
+        cells = None if cells is None else np.asarray(cells, bool)
+        key = None if cells is None else cells.tobytes()
+        if key not in self._restricted:
+            self._restricted[key] = self._restrict(cells)
+        return self._restricted[key]
+
+    def _restrict(self, cells) -> LinearOperator:
+        return CellRestriction(self.model, cells)
+
+    def ordered_subsets(self, n: int) -> list[tuple[LinearOperator, float]]:
+        """Eq. 29: the ``n`` subsets of ``SystemModel.subsets(n)`` (cell k in subset k mod n),
+        each as ``(A_{c,S}, s)`` with ``s = Σ_k w_k / Σ_{k∈S} w_k`` (aperture weights ``w``:
+        the paper's ``K/|S|`` with partly open cells counted by their opening), so that
+        ``A_c ≈ s A_{c,S}``."""
+        total = float(np.sum(self.model.subset_weights(None)))
+        subsets = []
+        for cells in self.model.subsets(n):
+            part = float(np.sum(self.model.subset_weights(cells)))
+            if part <= 0:
+                raise SceneError(f"camera {self.name!r}: an ordered subset contains no open angular cell "
+                                 f"(reconstruction.subsets is too large for angular_samples "
+                                 f"{list(self.model.angular_shape)}); use fewer subsets")
+            subsets.append((self.restricted(cells), total / part))
+        return subsets
+
+    def _forward(self, x, out):
+        return self.restricted(None).forward(x, out)
+
+    def _adjoint(self, y, out):
+        return self.restricted(None).adjoint(y, out)
+
+
+class MatrixCamera(CameraOperator):
+    """The ``csr`` back-end: CSR matrices (rows: image pixels, columns: voxels, both in C
+    order) of a float64 ``SystemModel``.  ``subsets > 1`` assembles only the matrices of
+    that many ordered subsets; the whole camera is then their sum."""
+
+    def __init__(self, model, subsets: int = 1):
+        if model.backend != "numpy":
+            raise ValueError("MatrixCamera assembles from a backend='numpy' SystemModel")
+        super().__init__(model)
+        self._resample = None
+        if subsets > 1:
+            self._restricted[None] = Sum([op for op, _ in self.ordered_subsets(subsets)])
+        else:
+            self.restricted(None)
+
+    @property
+    def matrix(self):
+        """The whole camera's CSR matrix."""
+        whole = self.restricted(None)
+        if isinstance(whole, MatrixOperator):
+            return whole.matrix
+        return sum(op.matrix for op in whole.ops).tocsr()
+
+    def _restrict(self, cells) -> MatrixOperator:
+        import scipy.sparse as sp
+        from .. import reference
+        if self._resample is None:
+            self._resample = reference.resample_matrix(self.model.resampling)
+        # camera_matrix reads the plan's aperture weights: restrict them to the cells
+        plan = dataclasses.replace(self.model.plan, weights=self.model.subset_weights(cells))
+        M = sp.csr_matrix((reference.camera_matrix(plan) @ self._resample).tocsr(), dtype=np.float64)
+        return MatrixOperator(M, self.range_shape, self.domain_shape)
+
+
+def build_operators(scene: Scene, names=None, backend: str = "opencl", device=None,
+                    subsets: int = 1) -> dict[str, CameraOperator]:
+    """One ``CameraOperator`` per camera (default: all, in scene order).  ``csr`` assembles
+    scipy matrices once (small problems: fast on a CPU, slow to build); with
+    ``subsets > 1`` only the subset matrices are built."""
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+    ops = {}
+    for name in list(names or scene.camera_names):
+        if backend == "csr":
+            ops[name] = MatrixCamera(scene.system_model(name, backend="numpy"), subsets)
+        else:
+            ops[name] = CameraOperator(scene.system_model(name, backend=backend, device=device))
+    return ops

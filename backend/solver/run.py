@@ -1,0 +1,124 @@
+"""The FISTA loop with its callbacks (``solve``) and the one-call ``reconstruct``."""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from ..progress import Progress
+from ..scene import ReconstructionSettings, Scene
+from . import fista
+from .callbacks import CheckpointCallback, PhaseTimer, ProgressCallback
+from .checkpoint import ReconstructionState, run_meta
+from .problem import ReconstructionProblem, build_problem
+from .result import ReconstructionResult
+
+
+class Run:
+    """One solve as the callbacks see it: the committed ``iterate`` and the histories
+    (``cost``, ``iteration_times``, ``restarts``: resumed iterations included)."""
+
+    def __init__(self, problem: ReconstructionProblem, iterate: fista.Iterate,
+                 resumed: ReconstructionState | None = None):
+        self.problem, self.iterate = problem, iterate
+        self.cost = list(resumed.cost) if resumed else []
+        self.iteration_times = list(resumed.iteration_times) if resumed else []
+        self.restarts = list(resumed.restarts) if resumed else []
+        self.initial_cost = resumed.initial_cost if resumed else iterate.cost
+        self.meta = run_meta(problem.settings, problem.names, problem.volume_shape)
+        self._start = (iterate.n, len(self.cost))
+
+    def commit(self, new: fista.Iterate, seconds: float, restarted: bool):
+        self.cost.append(new.cost)
+        self.iteration_times.append(seconds)
+        if restarted:
+            self.restarts.append(new.n)
+        self.iterate = new
+
+    def trim(self):
+        """Drop what an iteration interrupted before its commit left in the histories."""
+        n_iter, n_hist = self._start
+        keep = n_hist + self.iterate.n - n_iter
+        del self.cost[keep:]
+        del self.iteration_times[keep:]
+        self.restarts[:] = [r for r in self.restarts if r <= self.iterate.n]
+
+    def state(self) -> ReconstructionState:
+        a, it = self.problem.arrays, self.iterate
+        return ReconstructionState(it.n, a.get(it.x).copy(), a.get(it.x_prev).copy(), it.t, it.m, it.cost,
+                                   list(self.cost), list(self.iteration_times), list(self.restarts),
+                                   self.initial_cost, self.meta)
+
+
+def solve(problem: ReconstructionProblem, progress: Progress | None = None, x0=None,
+          start_iteration: int = 0, resume: ReconstructionState | None = None, checkpoint=None,
+          checkpoint_every: int = 5, rise_tolerance: float | None = None,
+          callbacks=()) -> ReconstructionResult:
+    """Run FISTA on a prepared problem up to ``settings.iterations`` (counting
+    ``start_iteration`` or the resumed ones).  ``progress`` steps once per iteration and
+    its ``cancel()`` stops after the current one; ``checkpoint(state)`` is called every
+    ``checkpoint_every`` iterations and at the end; ``callbacks``: more ``SolverCallback``s.
+    Ctrl-C stops at once; either way the result is the last complete iterate."""
+    a = problem.arrays
+    timer = PhaseTimer(a)
+    t0 = timer.now()
+    if problem.inv_d is None:
+        problem.setup_majorizers()
+    tol = rise_tolerance if rise_tolerance is not None else (1e-12 if a.dtype == np.float64 else 2e-6)
+    first = fista.resume(problem, resume) if resume is not None else fista.start(problem, x0, start_iteration)
+    run = Run(problem, first, resume)
+    timer.lap("setup_s", t0)
+    hooks = ([CheckpointCallback(checkpoint, checkpoint_every)] if checkpoint is not None else []) + \
+            ([ProgressCallback(progress)] if progress is not None else []) + list(callbacks)
+    step = fista.fista_step if problem.n_subsets == 1 else fista.subset_pass
+    cancelled = False
+    try:
+        while run.iterate.n < problem.settings.iterations and not cancelled:
+            t_start = time.perf_counter()
+            new, restarted = step(problem, run.iterate, timer, tol)
+            a.finish()
+            run.commit(new, time.perf_counter() - t_start, restarted)
+            cancelled = any([hook.after_iteration(run) for hook in hooks])   # every hook sees it
+    except KeyboardInterrupt:
+        cancelled = True
+    run.trim()
+    for hook in hooks:
+        hook.at_end(run)
+    return _result(run, cancelled, timer)
+
+
+def _result(run: Run, cancelled: bool, timer: PhaseTimer) -> ReconstructionResult:
+    problem, it, a = run.problem, run.iterate, run.problem.arrays
+    Px = it.Px if it.Px is not None else problem.project(it.x)
+    gains = dict(zip(problem.names, problem.gains(Px)))
+    return ReconstructionResult(np.asarray(a.get(it.x), np.float32), gains, run.cost, run.iteration_times, it.n,
+                                cancelled, problem.settings, run.restarts, run.initial_cost, list(problem.names),
+                                a.name, timer.totals, measurements=problem.measurements, info=problem.info())
+
+
+def reconstruct(scene: Scene, images: dict, weights: dict | None = None,
+                settings: ReconstructionSettings | None = None, backend: str = "opencl", device=None,
+                progress: Progress | None = None, x0=None, start_iteration: int = 0, checkpoint=None,
+                *, resume: ReconstructionState | None = None, checkpoint_every: int = 5,
+                operators: dict | None = None, bayer: dict | None = None, allow_negative: bool = False,
+                arrays=None, relative: bool = True) -> ReconstructionResult:
+    """Reconstruct the emission volume from camera images (docs/reconstruction.md).
+
+    ``images``: camera name -> image array (or ``CameraMeasurement``); ``weights``: name ->
+    weight image (default 1).  ``settings``: default ``scene.reconstruction``.
+    ``progress``: steps once per iteration; ``cancel()`` stops after the current one,
+    keeping the last complete iterate (``cancelled=True``; Ctrl-C does the same).
+    ``x0``: warm start (momentum starts afresh); ``start_iteration``: iterations already
+    done (the run stops at ``settings.iterations``).  ``checkpoint(state)`` is called every
+    ``checkpoint_every`` iterations and at the end; ``resume=state`` continues such a state
+    exactly.  ``operators`` reuses ``build_operators`` output (e.g. assembled CSR).
+    ``relative=True`` reads β and ν in units of ``median(D)`` (``result.settings`` then holds
+    the absolute values used)."""
+    t0 = time.perf_counter()
+    problem = build_problem(scene, images, weights, settings, backend, device, operators, bayer,
+                            allow_negative, arrays, relative)
+    t_build = time.perf_counter() - t0
+    result = solve(problem, progress, x0, start_iteration, resume, checkpoint, checkpoint_every)
+    result.timings["build_s"] = t_build
+    result.backend = f"{backend} / {result.backend}"
+    return result
