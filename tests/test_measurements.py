@@ -1,0 +1,103 @@
+"""Measured data: Bayer masks, bad arrays, NaN pixels, image and weight files."""
+import numpy as np
+import pytest
+
+from flame_tomography.backend.io import write_image
+from flame_tomography.backend.measurements import (MeasurementError, MeasurementWarning, bayer_mask,
+                                                   load_measurements, prepare)
+from flame_tomography.backend.scene import Scene
+from solver_helpers import S, reconstruct, scene_files, three  # noqa: F401
+
+
+def test_bayer_masks():
+    m = {c: bayer_mask((4, 6), c) for c in ("red", "green", "blue")}
+    assert m["red"][0, 0] and m["green"][0, 1] and m["green"][1, 0] and m["blue"][1, 1]
+    assert np.array_equal(m["red"].astype(int) + m["green"] + m["blue"], np.ones((4, 6), int))
+    assert m["green"].sum() == 12
+
+
+def test_bad_arrays_are_clear_errors(three):
+    sc, ops, x, images = three
+    good = dict(images)
+    with pytest.raises(MeasurementError, match=r"camera 'b'.*12×20.*20 rows × 20 columns"):
+        prepare(sc, good | {"b": np.ones((12, 20))})
+    with pytest.raises(MeasurementError, match="camera 'c'.*all zero"):
+        prepare(sc, good | {"c": np.zeros((20, 20))})
+    neg = images["a"].copy()
+    neg[3, 4] = -0.5
+    with pytest.raises(MeasurementError, match=r"camera 'a'.*1 negative pixel.*\(3, 4\)"):
+        prepare(sc, good | {"a": neg})
+    assert prepare(sc, good | {"a": neg}, allow_negative=True)["a"].image[3, 4] == -0.5
+    with pytest.raises(MeasurementError, match="camera 'a': weight image.*5×5"):
+        prepare(sc, good, {"a": np.ones((5, 5))})
+    with pytest.raises(MeasurementError, match="negative"):
+        prepare(sc, good, {"a": -np.ones((20, 20))})
+    with pytest.raises(MeasurementError, match="unknown camera"):
+        prepare(sc, good | {"zzz": images["a"]})
+    with pytest.raises(MeasurementError, match="no pixel has a positive weight"):
+        prepare(sc, good, {"a": np.zeros((20, 20))})
+
+
+def test_nan_pixels_warn_and_get_zero_weight(three):
+    sc, ops, x, images = three
+    bad = images["b"].copy()
+    bad[2, 3] = np.nan
+    bad[5, 5] = np.inf
+    with pytest.warns(MeasurementWarning, match=r"camera 'b'.*2 NaN/inf pixel.*weight 0"):
+        m = prepare(sc, images | {"b": bad})
+    assert m["b"].weights[2, 3] == 0 and m["b"].weights[5, 5] == 0 and np.isfinite(m["b"].image).all()
+    with pytest.warns(MeasurementWarning):
+        r = reconstruct(sc, images | {"b": bad}, settings=S(iterations=3), backend="csr", operators=ops)
+    assert np.isfinite(r.volume).all()
+
+
+def test_load_measurements_prefers_exr_and_checks_files(scene_files, three, tmp_path):
+    sc = Scene.load(scene_files / "scene.toml")
+    m = load_measurements(sc, scene_files / "images")
+    assert m["a"].image_source.endswith("a.exr")
+    np.testing.assert_allclose(m["b"].image, three[3]["b"].astype(np.float32), rtol=1e-6)
+    partial = tmp_path / "partial"
+    write_image(partial / "a.exr", three[3]["a"])
+    with pytest.raises(MeasurementError, match=r"(?s)camera 'b': no image.*b\.exr.*camera 'c'"):
+        load_measurements(sc, partial)
+    write_image(partial / "b.tif", np.ones((7, 7)))
+    write_image(partial / "c.exr", three[3]["c"])
+    with pytest.raises(MeasurementError, match=r"camera 'b'.*b\.tif is 7×7"):
+        load_measurements(sc, partial)
+    # [camera.measurement] with weights (PNG mask, scaled to 0/1) and a Bayer channel
+    d = sc.to_dict()
+    mask = np.ones((20, 20))
+    mask[:4] = 0
+    write_image(tmp_path / "mask.png", mask)
+    for c in d["camera"]:
+        c["measurement"] = {"image": str(scene_files / "images" / f"{c['name']}.exr")}
+    d["camera"][0]["measurement"] |= {"weights": "mask.png", "bayer": "green"}
+    sc2 = Scene.from_dict(d, base_dir=tmp_path)
+    m2 = load_measurements(sc2)
+    assert set(np.unique(m2["a"].weights)) == {0.0, 1.0}
+    assert m2["a"].weights[:4].sum() == 0 and m2["a"].weights[10, 10] == 0 and m2["a"].weights[10, 11] == 1
+    d["camera"][1]["measurement"] = {"image": "nowhere.exr"}
+    with pytest.raises(MeasurementError, match="camera 'b'.*nowhere.exr.*does not exist"):
+        load_measurements(Scene.from_dict(d, base_dir=tmp_path))
+
+
+def test_camera_weights_reads_the_scene_weight_files(three, tmp_path):
+    """The one reader of weight files (CLI and add-on): PNG masks scaled to 0/1, float
+    files as stored, cameras without weights left out, a missing file a clear error."""
+    from flame_tomography.backend.measurements import camera_weights
+    sc = three[0]
+    d = sc.to_dict()
+    mask = np.ones((20, 20))
+    mask[:3] = 0
+    write_image(tmp_path / "mask.png", mask)
+    inv_var = np.full((20, 20), 2.5, np.float32)
+    write_image(tmp_path / "inv_var.exr", inv_var)
+    d["camera"][0]["measurement"] = {"weights": "mask.png"}
+    d["camera"][1]["measurement"] = {"weights": "inv_var.exr"}
+    w, src = camera_weights(Scene.from_dict(d, base_dir=tmp_path), ["a", "b", "c"])
+    assert set(w) == {"a", "b"} and src["a"].endswith("mask.png")
+    assert set(np.unique(w["a"])) == {0.0, 1.0} and w["a"][:3].sum() == 0
+    np.testing.assert_array_equal(w["b"], inv_var)
+    d["camera"][2]["measurement"] = {"weights": "nowhere.png"}
+    with pytest.raises(MeasurementError, match="camera 'c'.*weights.*nowhere.png.*does not exist"):
+        camera_weights(Scene.from_dict(d, base_dir=tmp_path), ["c"])

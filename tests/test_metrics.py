@@ -1,0 +1,15 @@
+"""Quality measures."""
+import numpy as np
+import pytest
+
+from flame_tomography.backend.metrics import dice, fwhm
+
+
+def test_quality_measures():
+    t = np.zeros((10, 10, 10))
+    t[3:7, 3:7, 3:7] = 1
+    assert dice(t, t) == 1.0
+    s = np.roll(t, 2, axis=0)
+    assert dice(s, t) == pytest.approx(0.5)
+    p = np.exp(-0.5 * ((np.arange(41) - 20) / 3.0) ** 2)
+    assert fwhm(p, 0.5) == pytest.approx(2.3548 * 3.0 * 0.5, rel=0.01)

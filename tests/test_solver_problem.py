@@ -1,0 +1,184 @@
+"""The problem: the regulariser and its majorizer, the data majorizer, the relative
+strength, settings checks, the array back-ends and the cameras as operators."""
+import dataclasses
+
+import numpy as np
+import pytest
+
+from flame_tomography.backend.scene import Scene, SceneError
+from flame_tomography.backend.solver import (REGULARIZER_CURVATURE, build_operators, neighbour_counts,
+                                             regularizer_bound, regularizer_gradient, regularizer_hessian,
+                                             regularizer_value)
+from solver_helpers import S, _opencl_ok, build_problem, median_d, reconstruct, three, three_camera_scene  # noqa: F401
+
+
+@pytest.mark.parametrize("potential", ["quadratic", "huber", "fair"])
+def test_regularizer_gradient_matches_finite_differences(potential, rng):
+    x = rng.uniform(0, 1, (4, 5, 3))
+    beta, delta = 0.7, 0.2
+    g = regularizer_gradient(x, beta, potential, delta)
+    v = rng.normal(size=x.shape)
+    h = 1e-6
+    fd = (regularizer_value(x + h * v, beta, potential, delta)
+          - regularizer_value(x - h * v, beta, potential, delta)) / (2 * h)
+    assert np.vdot(g, v) == pytest.approx(fd, rel=1e-6)
+    # R = (β/2) Σ_j Σ_{l∈N26(j)} ψ(x_j − x_l), written out with the full double sum
+    from flame_tomography.backend.solver import psi
+    full = 0.0
+    for idx in np.ndindex(x.shape):
+        for o in np.ndindex(3, 3, 3):
+            j = tuple(np.add(idx, o) - 1)
+            if j != idx and all(0 <= a < n for a, n in zip(j, x.shape)):
+                full += psi(x[idx] - x[j], potential, delta)
+    assert regularizer_value(x, beta, potential, delta) == pytest.approx(beta / 2 * full, rel=1e-12)
+
+
+def test_neighbour_counts():
+    n = neighbour_counts((4, 4, 4))
+    assert n[1, 1, 1] == 26 and n[0, 0, 0] == 7 and n[0, 1, 1] == 17 and n[0, 0, 1] == 11
+
+
+@pytest.mark.parametrize("potential", ["quadratic", "huber", "fair"])
+def test_regularizer_bound_majorizes_and_table_v_does_not(potential, rng):
+    shape, beta = (6, 6, 6), 0.3
+    x = rng.uniform(0, 1, shape)
+    H = regularizer_hessian(x, beta, potential, delta=0.1).toarray()
+    # the explicit Hessian is the Hessian (finite differences of the gradient)
+    v = rng.normal(size=shape)
+    h = 1e-6
+    fd = (regularizer_gradient(x + h * v, beta, potential, 0.1)
+          - regularizer_gradient(x - h * v, beta, potential, 0.1)) / (2 * h)
+    if potential != "huber":        # huber's ψ'' jumps at ±δ; finite differences can straddle it
+        np.testing.assert_allclose(H @ v.ravel(), fd.ravel(), rtol=1e-5, atol=1e-8)
+    spectral = regularizer_bound(beta) * np.eye(H.shape[0])
+    gersh = np.diag(regularizer_bound(beta, shape, "gershgorin").ravel())
+    assert np.linalg.eigvalsh(spectral - H).min() >= -1e-9
+    assert np.linalg.eigvalsh(gersh - H).min() >= -1e-9
+    # random vectors: vᵀHv <= vᵀ(36β)v
+    V = rng.normal(size=(50, H.shape[0]))
+    assert np.all(np.einsum("ij,jk,ik->i", V, H, V) <= REGULARIZER_CURVATURE * beta * np.sum(V * V, 1))
+    # the paper's 26β is no majorizer of R = (β/2) Σ_j Σ_l ψ: the quadratic Hessian exceeds it
+    Hq = regularizer_hessian(x, beta, "quadratic").toarray()
+    lam = np.linalg.eigvalsh(Hq).max() / beta
+    assert 26 < lam <= 36
+
+
+def test_data_majorizer_bounds_the_reduced_hessian(rng):
+    """D = diag(Σ AᵀWA1) majorizes Σ AᵀW^½ G W^½ A (gains eliminated) and Σ AᵀWA."""
+    sc = Scene.from_dict(three_camera_scene(shape=(5, 5, 5), pixels=12))
+    ops = build_operators(sc, backend="csr")
+    Ms = {n: op.matrix.toarray() for n, op in ops.items()}
+    W = {n: (rng.uniform(0, 1, M.shape[0]) * (rng.uniform(size=M.shape[0]) > 0.2)).astype(np.float32)
+         .astype(np.float64) for n, M in Ms.items()}     # weights are float32 images
+    y = {n: rng.uniform(0, 1, M.shape[0]) for n, M in Ms.items()}
+    H_full = sum(M.T @ (W[n][:, None] * M) for n, M in Ms.items())
+    H_red = 0
+    for i, (n, M) in enumerate(Ms.items()):
+        B = np.sqrt(W[n])[:, None] * M
+        if i == 0:
+            H_red = H_red + B.T @ B
+        else:
+            u = np.sqrt(W[n]) * y[n]
+            G = np.eye(len(u)) - np.outer(u, u) / (u @ u)
+            H_red = H_red + B.T @ G @ B
+    D = np.diag(H_full @ np.ones(H_full.shape[0]))
+    assert np.linalg.eigvalsh(D - H_full).min() >= -1e-12 * D.max()
+    assert np.linalg.eigvalsh(H_full - H_red).min() >= -1e-12 * D.max()
+    # the solver's D (matrix-free: Aᵀ(W ⊙ A1)) is the same diagonal
+    images = {n: y[n].reshape(ops[n].range_shape) for n in Ms}
+    weights = {n: W[n].reshape(ops[n].range_shape) for n in Ms}
+    pb = build_problem(sc, images, weights, settings=S(iterations=1, beta=0.0), backend="csr", operators=ops)
+    pb.setup_majorizers()
+    np.testing.assert_allclose(pb.D[0].ravel(), np.diag(D), rtol=1e-10)
+    # with the regulariser: D + 36β I majorizes the whole reduced Hessian at any x
+    x = rng.uniform(0, 1, sc.volume.shape)
+    beta = 0.05 * np.median(np.diag(D))
+    Ht = H_red + regularizer_hessian(x, beta, "fair", 0.1).toarray()
+    assert np.linalg.eigvalsh(D + 36 * beta * np.eye(len(D)) - Ht).min() >= -1e-12 * D.max()
+
+
+def test_relative_strength_is_beta_times_median_d(three):
+    sc, ops, x, images = three
+    dm = median_d(sc, ops, images)
+    st = S(iterations=10, beta=2e-3, l1=1e-4, potential="huber", delta=0.05)
+    rel = reconstruct(sc, images, settings=st, backend="csr", operators=ops, relative=True)
+    ab = reconstruct(sc, images, settings=dataclasses.replace(st, beta=2e-3 * dm, l1=1e-4 * dm), backend="csr",
+                     operators=ops)
+    np.testing.assert_allclose(rel.volume, ab.volume, rtol=1e-9, atol=1e-12)
+    assert rel.settings.beta == pytest.approx(2e-3 * dm) and rel.info["relative_settings"]["beta"] == 2e-3
+
+
+def test_negative_beta_in_scene_file_is_a_scene_error(tmp_path):
+    d = three_camera_scene(iterations=5, beta=-1.0)
+    with pytest.raises(SceneError, match=r"reconstruction.beta = -1.0: expected a number >= 0"):
+        Scene.from_dict(d)
+    sc = Scene.from_dict(three_camera_scene())
+    with pytest.raises(SceneError, match="reconstruction.beta"):
+        reconstruct(sc, {"a": np.ones((20, 20))}, settings=S(beta=-1.0), backend="csr")
+    with pytest.raises(SceneError, match="reconstruction.delta"):
+        reconstruct(sc, {"a": np.ones((20, 20))}, settings=S(delta=0.0), backend="csr")
+
+
+@pytest.mark.skipif(not _opencl_ok(), reason="no OpenCL device")
+@pytest.mark.parametrize("potential", ["quadratic", "huber", "fair"])
+def test_opencl_regularizer_kernels(potential, rng):
+    from flame_tomography.backend.opencl_model import context_for
+    from flame_tomography.backend.solver import OpenCLArrays
+    a = OpenCLArrays(context_for(None)[1])
+    x = rng.uniform(0, 1, (5, 7, 6)).astype(np.float32)
+    xd = a.put(x)
+    np.testing.assert_allclose(a.get(a.reg_grad(xd, 0.3, potential, 0.1)),
+                               regularizer_gradient(x.astype(float), 0.3, potential, 0.1), rtol=1e-4, atol=1e-5)
+    assert a.reg_value(xd, 0.3, potential, 0.1) == pytest.approx(regularizer_value(x, 0.3, potential, 0.1),
+                                                                 rel=1e-6)
+    y = rng.uniform(0, 1, (9, 11)).astype(np.float32)
+    assert a.dot(a.put(y), a.put(y)) == pytest.approx(float(np.sum(y.astype(float) ** 2)), rel=1e-6)
+
+
+# -- the cameras as operators -------------------------------------------------------------------
+
+def test_camera_operators_are_adjoint_pairs_with_subsets(rng):
+    """Every camera operator the solver uses (matrix-free float64, CSR, each ordered subset,
+    and their sum) passes the dot test; a subset's matrix-free forward is its CSR forward
+    (the numpy reference honours the cell mask), and the subsets add up to the camera."""
+    from flame_tomography.backend.operators import Sum, dot_test
+    sc = Scene.from_dict(three_camera_scene(shape=(5, 5, 5), pixels=12))
+    free = build_operators(sc, ["b"], backend="numpy")["b"]
+    csr = build_operators(sc, ["b"], backend="csr", subsets=2)["b"]
+    assert dot_test(free, rng) < 1e-12 and dot_test(csr, rng) < 1e-12
+    x = rng.random(free.domain_shape)
+    parts = []
+    for (op_free, s_free), (op_csr, s_csr) in zip(free.ordered_subsets(2), csr.ordered_subsets(2)):
+        assert s_free == s_csr > 1
+        assert dot_test(op_free, rng) < 1e-12 and dot_test(op_csr, rng) < 1e-12
+        np.testing.assert_allclose(op_free.forward(x), op_csr.forward(x), rtol=1e-12, atol=1e-14)
+        parts.append(op_free)
+    whole = Sum(parts)
+    assert dot_test(whole, rng) < 1e-12
+    np.testing.assert_allclose(whole.forward(x), free.forward(x), rtol=1e-12)
+    full = build_operators(sc, ["b"], backend="csr")["b"]
+    np.testing.assert_allclose(csr.matrix.toarray(), full.matrix.toarray(), rtol=1e-12, atol=1e-15)
+
+
+def test_too_many_subsets_is_a_clear_error():
+    sc = Scene.from_dict(three_camera_scene(shape=(4, 4, 4), pixels=8, k=2))
+    with pytest.raises(SceneError, match="ordered subset contains no open angular cell"):
+        build_operators(sc, ["a"], backend="numpy")["a"].ordered_subsets(9)
+
+
+@pytest.mark.skipif(not _opencl_ok(), reason="no OpenCL device")
+def test_opencl_camera_operator_keeps_device_arrays(rng):
+    """With OpenCL the operator takes device arrays and returns device arrays; the array
+    back-end passes them through without a copy to the host."""
+    from flame_tomography.backend.operators import dot_test
+    from flame_tomography.backend.solver import OpenCLArrays
+    sc = Scene.from_dict(three_camera_scene(shape=(5, 5, 5), pixels=12))
+    op = build_operators(sc, ["b"], backend="opencl")["b"]
+    assert op.on_device and dot_test(op, rng) < 1e-5
+    a = OpenCLArrays(op.queue)
+    x = rng.random(op.domain_shape)
+    y = a.forward(op, a.put(x))
+    assert not isinstance(y, np.ndarray) and y.shape == op.range_shape
+    np.testing.assert_allclose(a.get(y), op.forward(x.astype(np.float32)), rtol=1e-6)
+    ref = build_operators(sc, ["b"], backend="numpy")["b"]
+    np.testing.assert_allclose(a.get(y), ref.forward(x), rtol=2e-4, atol=2e-5 * float(a.get(y).max()))
