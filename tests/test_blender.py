@@ -349,8 +349,8 @@ def test_import_images(fresh, tmp_path):
         bpy.ops.flametomo.import_images(filepath=str(tmp_path / "small.exr"), camera="plenoptic")
 
 
-@pytest.mark.skipif(not (REPO / "backend" / "reconstruction.py").exists(),
-                    reason="backend/reconstruction.py not written yet")
+@pytest.mark.skipif(not (REPO / "backend" / "solver").is_dir(),
+                    reason="backend/solver not written yet")
 def test_reconstruct_volume_and_isosurfaces(fresh, tmp_path, backend):
     """In a millimetre scene (4² angular samples to keep it quick): simulate, reconstruct in a worker thread, cancel after the
     first iterations (the last iterate is kept), and find the Volume object (grid
