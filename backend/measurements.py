@@ -176,6 +176,25 @@ def prepare(scene: Scene, images: dict, weights: dict | None = None, bayer: dict
     return out
 
 
+def inverse_variance_weights(images: dict, photons_per_unit: dict) -> dict[str, np.ndarray]:
+    """Camera weights ``W_c`` of eq. 26 for Poisson-noisy images (``Var y_i = y_i / ppu``,
+    ``ppu`` photons per image unit): one value per camera, its mean inverse noise variance
+    ``ppu / mean(y over the lit pixels)`` relative to the first camera's, as a float32
+    image.  Images with NaN/inf pixels or no lit pixel are errors."""
+    w = {}
+    for name, y in images.items():
+        y = np.asarray(y)
+        if not np.isfinite(y).all():
+            raise MeasurementError(f"camera {name!r}: the image has NaN/inf pixels; its noise variance "
+                                   f"cannot be estimated")
+        lit = y[y > 0]
+        if lit.size == 0:
+            raise MeasurementError(f"camera {name!r}: no lit pixel; its noise variance cannot be estimated")
+        w[name] = photons_per_unit[name] / float(lit.mean())
+    first = next(iter(w.values()))
+    return {name: np.full(np.shape(images[name]), w[name] / first, np.float32) for name in images}
+
+
 # -- files ----------------------------------------------------------------------------
 
 def find_image(directory, name: str) -> Path | None:

@@ -101,3 +101,21 @@ def test_camera_weights_reads_the_scene_weight_files(three, tmp_path):
     d["camera"][2]["measurement"] = {"weights": "nowhere.png"}
     with pytest.raises(MeasurementError, match="camera 'c'.*weights.*nowhere.png.*does not exist"):
         camera_weights(Scene.from_dict(d, base_dir=tmp_path), ["c"])
+
+
+def test_inverse_variance_weights(rng):
+    """Poisson images with ppu photons per unit: W_c = ppu / mean(lit y), relative to the
+    first camera; bad images are errors."""
+    from flame_tomography.backend.measurements import inverse_variance_weights
+    y = {"a": rng.poisson(50, (6, 7)) / 10.0, "b": rng.poisson(200, (6, 7)) / 4.0}
+    ppu = {"a": 10.0, "b": 4.0}
+    w = inverse_variance_weights(y, ppu)
+    expected_b = (4.0 / y["b"][y["b"] > 0].mean()) / (10.0 / y["a"][y["a"] > 0].mean())
+    assert w["a"].dtype == np.float32 and np.all(w["a"] == 1) and w["b"].shape == (6, 7)
+    np.testing.assert_allclose(w["b"], expected_b, rtol=1e-6)
+    bad = y["b"].copy()
+    bad[0, 0] = np.nan
+    with pytest.raises(MeasurementError, match="camera 'b'.*NaN"):
+        inverse_variance_weights(y | {"b": bad}, ppu)
+    with pytest.raises(MeasurementError, match="camera 'a'.*no lit pixel"):
+        inverse_variance_weights({"a": np.zeros((3, 3))}, ppu)
