@@ -104,25 +104,7 @@ def prepare_camera(scene: Scene, name: str, image, weights=None, bayer: str | No
         raise MeasurementError(f"{where}: image {image_source} holds {img.dtype}, expected numbers")
     img = img.astype(np.float32, copy=True)
     notes = []
-    if weights is None:
-        w = np.ones(expected, np.float32)
-    else:
-        w = np.asarray(weights)
-        if w.ndim != 2 or tuple(w.shape) != expected:
-            raise MeasurementError(
-                f"{where}: weight image {weights_source or '<array>'} is "
-                f"{'×'.join(map(str, w.shape))} but the camera image is {_shape_text(expected)} "
-                f"(detector.pixels = {list(cam.pixels)})")
-        w = w.astype(np.float32, copy=True)
-        bad_w = ~np.isfinite(w)
-        if bad_w.any():
-            raise MeasurementError(f"{where}: weight image {weights_source or '<array>'} has "
-                                   f"{int(bad_w.sum())} NaN/inf pixel(s), first at (row, col) "
-                                   f"{tuple(int(i) for i in np.argwhere(bad_w)[0])}")
-        if (w < 0).any():
-            raise MeasurementError(f"{where}: weight image {weights_source or '<array>'} has "
-                                   f"{int((w < 0).sum())} negative pixel(s) (min {float(w.min()):g}); "
-                                   f"weights must be >= 0")
+    w = _checked_weights(weights, expected, where, weights_source, cam.pixels)
     if bayer is not None:
         w *= bayer_mask(expected, bayer)
         notes.append(f"bayer {bayer}: {int(bayer_mask(expected, bayer).sum())} pixel sites kept")
@@ -151,6 +133,27 @@ def prepare_camera(scene: Scene, name: str, image, weights=None, bayer: str | No
         raise MeasurementError(f"{where}: image {image_source} is all zero where the weights are "
                                f"positive (no light recorded): check the file and the exposure")
     return CameraMeasurement(name, img, w, image_source, weights_source, bayer, notes)
+
+
+def _checked_weights(weights, expected, where, source, pixels) -> np.ndarray:
+    """float32 weights of the camera's image shape (ones when None), finite and >= 0."""
+    if weights is None:
+        return np.ones(expected, np.float32)
+    source = source or "<array>"
+    w = np.asarray(weights)
+    if w.ndim != 2 or tuple(w.shape) != expected:
+        raise MeasurementError(
+            f"{where}: weight image {source} is {'×'.join(map(str, w.shape))} but the camera image is "
+            f"{_shape_text(expected)} (detector.pixels = {list(pixels)})")
+    w = w.astype(np.float32, copy=True)
+    bad_w = ~np.isfinite(w)
+    if bad_w.any():
+        raise MeasurementError(f"{where}: weight image {source} has {int(bad_w.sum())} NaN/inf pixel(s), "
+                               f"first at (row, col) {tuple(int(i) for i in np.argwhere(bad_w)[0])}")
+    if (w < 0).any():
+        raise MeasurementError(f"{where}: weight image {source} has {int((w < 0).sum())} negative pixel(s) "
+                               f"(min {float(w.min()):g}); weights must be >= 0")
+    return w
 
 
 def prepare(scene: Scene, images: dict, weights: dict | None = None, bayer: dict | None = None,
