@@ -104,25 +104,7 @@ def prepare_camera(scene: Scene, name: str, image, weights=None, bayer: str | No
         raise MeasurementError(f"{where}: image {image_source} holds {img.dtype}, expected numbers")
     img = img.astype(np.float32, copy=True)
     notes = []
-    if weights is None:
-        w = np.ones(expected, np.float32)
-    else:
-        w = np.asarray(weights)
-        if w.ndim != 2 or tuple(w.shape) != expected:
-            raise MeasurementError(
-                f"{where}: weight image {weights_source or '<array>'} is "
-                f"{'×'.join(map(str, w.shape))} but the camera image is {_shape_text(expected)} "
-                f"(detector.pixels = {list(cam.pixels)})")
-        w = w.astype(np.float32, copy=True)
-        bad_w = ~np.isfinite(w)
-        if bad_w.any():
-            raise MeasurementError(f"{where}: weight image {weights_source or '<array>'} has "
-                                   f"{int(bad_w.sum())} NaN/inf pixel(s), first at (row, col) "
-                                   f"{tuple(int(i) for i in np.argwhere(bad_w)[0])}")
-        if (w < 0).any():
-            raise MeasurementError(f"{where}: weight image {weights_source or '<array>'} has "
-                                   f"{int((w < 0).sum())} negative pixel(s) (min {float(w.min()):g}); "
-                                   f"weights must be >= 0")
+    w = _checked_weights(weights, expected, where, weights_source, cam.pixels)
     if bayer is not None:
         w *= bayer_mask(expected, bayer)
         notes.append(f"bayer {bayer}: {int(bayer_mask(expected, bayer).sum())} pixel sites kept")
@@ -153,6 +135,27 @@ def prepare_camera(scene: Scene, name: str, image, weights=None, bayer: str | No
     return CameraMeasurement(name, img, w, image_source, weights_source, bayer, notes)
 
 
+def _checked_weights(weights, expected, where, source, pixels) -> np.ndarray:
+    """float32 weights of the camera's image shape (ones when None), finite and >= 0."""
+    if weights is None:
+        return np.ones(expected, np.float32)
+    source = source or "<array>"
+    w = np.asarray(weights)
+    if w.ndim != 2 or tuple(w.shape) != expected:
+        raise MeasurementError(
+            f"{where}: weight image {source} is {'×'.join(map(str, w.shape))} but the camera image is "
+            f"{_shape_text(expected)} (detector.pixels = {list(pixels)})")
+    w = w.astype(np.float32, copy=True)
+    bad_w = ~np.isfinite(w)
+    if bad_w.any():
+        raise MeasurementError(f"{where}: weight image {source} has {int(bad_w.sum())} NaN/inf pixel(s), "
+                               f"first at (row, col) {tuple(int(i) for i in np.argwhere(bad_w)[0])}")
+    if (w < 0).any():
+        raise MeasurementError(f"{where}: weight image {source} has {int((w < 0).sum())} negative pixel(s) "
+                               f"(min {float(w.min()):g}); weights must be >= 0")
+    return w
+
+
 def prepare(scene: Scene, images: dict, weights: dict | None = None, bayer: dict | None = None,
             allow_negative: bool = False, sources: dict | None = None) -> dict[str, CameraMeasurement]:
     """Validate arrays given through the API: ``images`` maps camera names (a subset of the
@@ -174,6 +177,25 @@ def prepare(scene: Scene, images: dict, weights: dict | None = None, bayer: dict
         out[name] = prepare_camera(scene, name, images[name], weights.get(name), bayer.get(name),
                                    src.get("image", "<array>"), src.get("weights"), allow_negative)
     return out
+
+
+def inverse_variance_weights(images: dict, photons_per_unit: dict) -> dict[str, np.ndarray]:
+    """Camera weights ``W_c`` of eq. 26 for Poisson-noisy images (``Var y_i = y_i / ppu``,
+    ``ppu`` photons per image unit): one value per camera, its mean inverse noise variance
+    ``ppu / mean(y over the lit pixels)`` relative to the first camera's, as a float32
+    image.  Images with NaN/inf pixels or no lit pixel are errors."""
+    w = {}
+    for name, y in images.items():
+        y = np.asarray(y)
+        if not np.isfinite(y).all():
+            raise MeasurementError(f"camera {name!r}: the image has NaN/inf pixels; its noise variance "
+                                   f"cannot be estimated")
+        lit = y[y > 0]
+        if lit.size == 0:
+            raise MeasurementError(f"camera {name!r}: no lit pixel; its noise variance cannot be estimated")
+        w[name] = photons_per_unit[name] / float(lit.mean())
+    first = next(iter(w.values()))
+    return {name: np.full(np.shape(images[name]), w[name] / first, np.float32) for name in images}
 
 
 # -- files ----------------------------------------------------------------------------
@@ -223,18 +245,33 @@ def load_measurements(scene: Scene, images_dir=None, cameras=None,
             continue
         images[name] = _read(path, "image", name)
         sources[name] = {"image": str(path)}
-        if meas is not None and meas.weights:
-            wp = scene.resolve(meas.weights)
-            if not wp.is_file():
-                raise MeasurementError(f"camera {name!r}: [camera.measurement].weights = "
-                                       f"{meas.weights!r}: file {str(wp)!r} does not exist")
-            w = _read(wp, "weights", name)
-            if wp.suffix.lower() in INTEGER_EXTENSIONS and np.isfinite(w).all() and w.max() > 0:
-                w = w / w.max()
-            weights[name] = w
-            sources[name]["weights"] = str(wp)
+        w, w_source = camera_weights(scene, [name])
+        if w:
+            weights[name], sources[name]["weights"] = w[name], w_source[name]
         if meas is not None and meas.bayer:
             bayer[name] = meas.bayer
     if missing:
         raise MeasurementError("missing image(s):\n  " + "\n  ".join(missing))
     return prepare(scene, images, weights, bayer, allow_negative, sources)
+
+
+def camera_weights(scene: Scene, names) -> tuple[dict, dict]:
+    """The weight images named by the cameras' ``[camera.measurement].weights`` (cameras
+    without one are left out): float files as stored, integer files (PNG) scaled to a
+    maximum of 1 when finite (a NaN is left for ``prepare`` to report).  Returns
+    ``(weights, sources)``, both by camera name; the one reader of weight files (the
+    command line and the Blender add-on)."""
+    weights, sources = {}, {}
+    for name in names:
+        meas = scene.measurements.get(name)
+        if meas is None or not meas.weights:
+            continue
+        wp = scene.resolve(meas.weights)
+        if not wp.is_file():
+            raise MeasurementError(f"camera {name!r}: [camera.measurement].weights = "
+                                   f"{meas.weights!r}: file {str(wp)!r} does not exist")
+        w = _read(wp, "weights", name)
+        if wp.suffix.lower() in INTEGER_EXTENSIONS and np.isfinite(w).all() and w.max() > 0:
+            w = w / w.max()
+        weights[name], sources[name] = w, str(wp)
+    return weights, sources
