@@ -20,7 +20,7 @@ from .cli_reconstruct import CHECKPOINT, run_reconstruct, warnings_to_stderr
 from .io import FileFormatError
 from .measurements import MeasurementError
 from .opencl_model import OpenCLUnavailable
-from .reconstruction import BACKENDS
+from .solver import BACKENDS
 from .scene import Scene, SceneError
 
 DEVICE_HELP = ("OpenCL device: 'cpu', 'gpu', or an index/name fragment "

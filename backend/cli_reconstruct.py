@@ -15,7 +15,8 @@ import numpy as np
 
 from .measurements import MeasurementError, load_measurements
 from .progress import Progress
-from .reconstruction import load_checkpoint, reconstruct, save_checkpoint, write_reconstruction
+from .outputs import write_reconstruction
+from .solver import load_checkpoint, reconstruct, save_checkpoint
 from .scene import Scene, SceneError
 
 CHECKPOINT = "checkpoint.npz"

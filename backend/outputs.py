@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .io import atomic_write, write_json, write_vdb
+from .io import write_figure, write_json, write_npy, write_vdb
 
 VDB_MISSING = ("no recon.vdb written: the openvdb Python module is not available (it ships with "
                "Blender 4.4 and later; outside Blender `pip install bpy` provides it); "
@@ -19,11 +19,6 @@ def pyplot():
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     return plt
-
-
-def save_figure(fig, path):
-    """``fig`` as a PNG, written atomically."""
-    atomic_write(Path(path), lambda tmp: fig.savefig(tmp, format="png", dpi=110))
 
 
 def plot_cost(result, path, title="reconstruction cost"):
@@ -42,7 +37,7 @@ def plot_cost(result, path, title="reconstruction cost"):
     ax.set_ylabel("cost F(x)")
     ax.set_title(title + (" (dotted: momentum restarts)" if result.restarts else ""), fontsize=9)
     ax.grid(alpha=0.3)
-    save_figure(fig, path)
+    write_figure(path, fig)
     plt.close(fig)
 
 
@@ -67,7 +62,7 @@ def plot_mip(volume, grid, path, title="maximum-intensity projections", truth=No
             ax.set_title(f"{label}: max along {names[axis]}", fontsize=9)
         fig.colorbar(im, ax=axes[row, :].tolist(), shrink=0.9, label="emission")
     fig.suptitle(title, fontsize=10)
-    save_figure(fig, path)
+    write_figure(path, fig)
     plt.close(fig)
 
 
@@ -83,10 +78,7 @@ def write_reconstruction(scene, result, out_dir, extra: dict | None = None, trut
     vol = np.ascontiguousarray(result.volume, np.float32)
     written = {}
 
-    def save_npy(tmp):
-        with open(tmp, "wb") as fh:
-            np.save(fh, vol)
-    atomic_write(out / "recon.npy", save_npy)
+    write_npy(out / "recon.npy", vol)
     written["recon.npy"] = str(out / "recon.npy")
     vdb_note = None
     try:

@@ -13,13 +13,14 @@ from pathlib import Path
 import numpy as np
 
 from ..backend.io import write_figure
+from ..backend.outputs import pyplot
 from ..backend.opencl_model import choose_device
-from ..backend.reconstruction import quality, reconstruct
+from ..backend.metrics import quality
+from ..backend.solver import reconstruct
 from ..backend.scene import Scene
 from ..backend.simulate import simulate, source_volume
 from ..backend.system import SystemModel
 from ..backend.volume import downsample
-from .figures import pyplot
 
 SAMPLES = Path(__file__).resolve().parent.parent / "sample_scenes"
 

@@ -13,7 +13,10 @@ import numpy as np
 
 from ..backend.cli_reconstruct import Interrupts, print_summary, reconstruct_progress
 from ..backend.io import write_image, write_json, write_npy
-from ..backend.reconstruction import quality, reconstruct, write_reconstruction
+from ..backend.measurements import inverse_variance_weights
+from ..backend.metrics import quality
+from ..backend.outputs import write_reconstruction
+from ..backend.solver import reconstruct
 from ..backend.scene import Scene
 from ..backend.simulate import Noise, image_volume, source_volume
 from ..backend.volume import VolumeGrid, downsample
@@ -45,14 +48,11 @@ def noisy_images(images: dict, peak_photons: float, seed: int = 0) -> tuple[dict
     exposure), in the images' physical units; and per-camera weights, the mean inverse
     noise variance of each camera relative to the first (W_c of eq. 26, one value per camera)."""
     rng = np.random.default_rng(seed)
-    noisy, w = {}, {}
+    noisy, ppu = {}, {}
     for n, y in images.items():
-        ppu = peak_photons / float(np.max(y))
-        noisy[n] = Noise(ppu).apply(y, rng)
-        lit = noisy[n][noisy[n] > 0]
-        w[n] = ppu / float(lit.mean())            # Var(y_i) = y_i / ppu  ->  1 / Var ≈ ppu / mean(y)
-    first = next(iter(w.values()))
-    return noisy, {n: np.full(images[n].shape, w[n] / first, np.float32) for n in images}
+        ppu[n] = peak_photons / float(np.max(y))
+        noisy[n] = Noise(ppu[n]).apply(y, rng)
+    return noisy, inverse_variance_weights(noisy, ppu)
 
 
 def truth_on_grid(scene: Scene, fine: np.ndarray | None = None) -> tuple[np.ndarray, VolumeGrid, np.ndarray]:

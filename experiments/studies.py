@@ -15,7 +15,9 @@ import numpy as np
 
 from ..backend.cameras import ModelSettings, PlenopticCamera
 from ..backend.io import write_figure, write_json
-from ..backend.reconstruction import build_operators, fwhm, plot_mip, quality
+from ..backend.metrics import fwhm, quality
+from ..backend.outputs import plot_mip, pyplot
+from ..backend.solver import build_operators
 from ..backend.scene import Scene
 from ..backend.simulate import image_volume
 from ..backend.system import SystemModel
@@ -31,7 +33,6 @@ from .demo import (
     truth_on_grid,
     tuned_reconstruct,
 )
-from .figures import pyplot
 
 # -- §VI-A: angular discretization ---------------------------------------------------------------
 

@@ -119,6 +119,8 @@ def test_reconstruct_bad_input_resume_outputs(scene_files, tmp_path, capsys):
     out = tmp_path / "out"
     out.mkdir()
     (out / "notes.txt").write_text("mine")
+    (out / "sub").mkdir()
+    (out / "sub" / "keep.npy").write_bytes(b"x")
     scene = str(scene_files / "scene.toml")
     # bad input first: a clear error, exit status 2, nothing in the folder changes
     bad = tmp_path / "bad"
@@ -143,11 +145,23 @@ def test_reconstruct_bad_input_resume_outputs(scene_files, tmp_path, capsys):
     assert main(["reconstruct", scene, "--out", str(ref), *common]) == 0
     a, b = np.load(out / "recon.npy"), np.load(ref / "recon.npy")
     np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-7 * b.max())
-    assert (out / "notes.txt").read_text() == "mine"
+    assert (out / "notes.txt").read_text() == "mine" and (out / "sub" / "keep.npy").read_bytes() == b"x"
     rep = json.loads((out / "report.json").read_text())
     assert rep["iterations_done"] == 8 and rep["scene"] == scene and rep["images"] == str(scene_files / "images")
+    assert len(rep["cost"]) == 8 and len(rep["iteration_times_s"]) == 8
+    assert rep["gains"]["a"] == 1.0 and rep["settings"]["beta"] == 1e-6 and "restarts" in rep
     for f in ("recon.npy", "report.json", "cost.png", "mip.png", "checkpoint.npz"):
         assert (out / f).is_file(), f
+    assert not [p for p in out.iterdir() if p.name.startswith(".")]      # no temporary files left
+    if rep["vdb_note"] is None:
+        from flame_tomography.backend.io import read_vdb
+        vol, vs, center = read_vdb(out / "recon.vdb", "emission")
+        np.testing.assert_allclose(vs, [5.0] * 3)
+        np.testing.assert_allclose(center, [0, 0, 0], atol=1e-9)
+        nz = np.argwhere(a > 0)
+        assert vol.shape == tuple(nz.max(0) - nz.min(0) + 1)
+    else:
+        assert "no recon.vdb written" in rep["vdb_note"]
     # --resume with a missing checkpoint is a clear error; --out that is a file too
     assert main(["reconstruct", scene, "--out", str(tmp_path / "empty"), "--resume", *common]) == 2
     assert "no checkpoint" in capsys.readouterr().err
