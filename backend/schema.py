@@ -1,0 +1,632 @@
+"""The scene-file schema: one table of every field (README, "Scene files").
+
+``FIELDS`` lists each key of a scene file once: where it sits (section,
+sub-table, key), its type, unit, default (or ``REQUIRED``), bounds and help
+text, and for camera fields which camera kinds it applies to.  Everything else
+is derived from it: parsing and validation (``parse_scene``), writing
+(``scene_dict``), the defaults of the settings dataclasses below, the
+validation of settings built in code (``validate_reconstruction``), and in the
+add-on the Blender properties, the panels and the import/export.  Adding a key
+is one line in ``FIELDS`` (plus the attribute of the object that uses it).
+
+Which camera kinds a camera field applies to is not written in the table: a
+field applies to a kind when the kind's class (``CAMERA_KINDS``) has the
+attribute the field sets (``detector_distance`` on ``SingleLensCamera``,
+``microlens_array`` on ``PlenopticCamera``), so a new kind gets its fields from
+its own dataclass.  ``preset`` is the value a new Blender camera (or volume)
+gets for a required field, per kind where the kinds differ: a camera made in
+Blender and the same camera written as a minimal scene file are the same model.
+"""
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import math
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import numpy as np
+
+from .cameras import CAMERA_KINDS, Camera, MicrolensArray, ModelSettings, PlenopticCamera, SingleLensCamera
+from .lightfield import ANGULAR_BASES
+from .volume import PHANTOMS, VolumeGrid
+
+
+class SceneError(ValueError):
+    """An invalid scene: the message names the key, the value and what was expected."""
+
+
+class _Required:
+    def __repr__(self):
+        return "REQUIRED"
+
+
+REQUIRED: Any = _Required()
+
+# field types
+NUMBER, INTEGER, VECTOR, NUMBERS, CHOICE, STRING, BOOLEAN, PATH = (
+    "number", "integer", "vector", "numbers", "choice", "string", "boolean", "path")
+MM, DEG, NONE = "mm", "deg", ""
+
+POTENTIALS = ("quadratic", "huber", "fair")
+BAYER_CHANNELS = ("red", "green", "blue")
+
+
+@dataclass(frozen=True)
+class Field:
+    """One key of the scene file.  ``attr``: the attribute it sets on the object built
+    from its table (default: the key); ``prop``: its Blender property (default: the
+    table's prefix + ``attr``)."""
+    section: str
+    table: str | None
+    key: str
+    type: str
+    help: str
+    default: Any = REQUIRED
+    unit: str = NONE
+    size: int = 0                       # vectors: number of elements
+    integers: bool = False              # vectors of integers
+    positive: bool = False
+    nonnegative: bool = False
+    minimum: int | None = None          # integers
+    choices: tuple = ()
+    choice_labels: tuple = ()           # Blender labels of the choices (default: capitalized)
+    check: Callable[[Any], str | None] | None = None   # extra per-value check: what was expected
+    excluded_by: str | None = None      # a key of the same table that, when given, replaces this one
+    label: str = ""
+    attr: str = ""
+    prop: str = ""
+    preset: Any = None                  # for a new Blender object: a value, or {camera class: value}
+    none_means: str = ""                # optional fields without a value: what that means (Blender: 0)
+    image_plane: bool = False           # the lens-to-image-plane distance of the kinds it applies to
+    in_blender: bool = True             # False: kept by the Blender object itself (name, pose, centre)
+    digits: int = 3                     # Blender display precision
+    soft_max: int | None = None         # Blender slider range
+    shown_if: tuple[str, tuple] | None = None   # Blender: drawn only when key has one of the values
+
+    def __post_init__(self):
+        object.__setattr__(self, "attr", self.attr or self.key)
+        if not self.label:
+            object.__setattr__(self, "label", self.key.replace("_", " ").capitalize())
+
+    @property
+    def required(self) -> bool:
+        return self.default is REQUIRED
+
+    @property
+    def path(self) -> str:
+        return ".".join(p for p in (self.section, self.table, self.key) if p)
+
+    def preset_for(self, kind: type[Camera] | None = None):
+        """The value a new Blender object of ``kind`` starts with."""
+        if isinstance(self.preset, dict):
+            if kind is None or kind not in self.preset:
+                return next(iter(self.preset.values()))
+            return self.preset[kind]
+        if self.preset is not None:
+            return self.preset
+        return None if self.required else self.default
+
+    @property
+    def description(self) -> str:
+        """The help text with its unit, and what 0 means where 0 stands for 'not given'."""
+        text = self.help + (f" ({self.unit})" if self.unit else "")
+        return text + (f"; 0: {self.none_means}" if self.none_means else "")
+
+
+@dataclass(frozen=True)
+class Table:
+    """A section of the scene file or a sub-table of one.  ``build``: the class made from
+    its fields (None: they go straight to the section's object); ``attr``: the attribute
+    of the section's object holding it (the kinds without it have no such table)."""
+    section: str
+    key: str | None
+    required: bool = True
+    build: type | None = None
+    attr: str | None = None
+    prefix: str = ""
+    label: str = ""
+    geometry: bool = False              # its fields change the camera/volume drawn in Blender
+    array: bool = False                 # [[section]]: a list of tables
+
+
+def _name_check(name):
+    if not name or not name.replace("_", "").replace("-", "").isalnum():
+        return "a non-empty name of letters, digits, '_' or '-'"
+    return None
+
+
+SL, PL = SingleLensCamera, PlenopticCamera
+_MS, _MLA = ModelSettings, MicrolensArray
+_F = Field
+
+FIELDS: tuple[Field, ...] = (
+    # -- [volume] ----------------------------------------------------------------------------
+    _F("volume", None, "shape", VECTOR, "Voxels along world x, y, z", size=3, integers=True, positive=True,
+       preset=(32, 32, 32)),
+    _F("volume", None, "voxel_size", VECTOR, "Voxel size", unit=MM, size=3, positive=True,
+       preset=(3.125, 3.125, 3.125), digits=4),
+    _F("volume", None, "center", VECTOR, "Centre of the volume", unit=MM, size=3, default=VolumeGrid.center,
+       in_blender=False),
+    # -- [phantom] ---------------------------------------------------------------------------
+    _F("phantom", None, "file", PATH, "Volume file (.npy or .vdb) to image instead of an analytic phantom",
+       default=None, label="Volume file", prop="phantom_file"),
+    _F("phantom", None, "kind", CHOICE, "What simulated images show", default="torch",
+       choices=tuple(sorted(PHANTOMS)), excluded_by="file", label="Phantom", prop="phantom"),
+    _F("phantom", None, "supersample", INTEGER, "Simulate on a grid this many times finer than the volume",
+       default=2, minimum=1, soft_max=8),
+    # -- [[camera]] --------------------------------------------------------------------------
+    _F("camera", None, "name", STRING, "Name of the camera (images are named after it)", check=_name_check,
+       preset={SL: "camera", PL: "plenoptic"}, in_blender=False),
+    _F("camera", None, "kind", CHOICE, "Camera kind", choices=tuple(CAMERA_KINDS), in_blender=False),
+    _F("camera", None, "position", VECTOR, "Centre of the main lens", unit=MM, size=3, in_blender=False),
+    _F("camera", None, "look_at", VECTOR, "The point the camera is aimed at", unit=MM, size=3, in_blender=False),
+    _F("camera", None, "up", VECTOR, "Up direction of the image", size=3, default=(0.0, 1.0, 0.0),
+       in_blender=False),
+    _F("camera", "lens", "focal_length", NUMBER, "Main lens focal length", unit=MM, positive=True,
+       preset={SL: 30.0, PL: 105.0}),
+    _F("camera", "lens", "radius", NUMBER, "Main lens aperture radius", unit=MM, positive=True,
+       attr="lens_radius", label="Lens radius", preset={SL: 5.0, PL: 4.5}),
+    _F("camera", "detector", "pixels", VECTOR, "Detector pixels (columns, rows)", size=2, integers=True,
+       positive=True, preset={SL: (128, 128), PL: (256, 256)}),
+    _F("camera", "detector", "pitch", NUMBER, "Detector pixel pitch", unit=MM, positive=True,
+       label="Pixel pitch", preset=0.02, digits=5),
+    _F("camera", "detector", "distance", NUMBER, "Distance from the main lens to the detector", unit=MM,
+       positive=True, attr="detector_distance", label="Detector distance", preset=31.3, image_plane=True),
+    _F("camera", "microlens_array", "distance_from_lens", NUMBER, "Main lens to microlens array", unit=MM,
+       positive=True, preset=112.0, image_plane=True),
+    _F("camera", "microlens_array", "distance_to_detector", NUMBER, "Microlens array to detector", unit=MM,
+       positive=True, preset=2.2, digits=4),
+    _F("camera", "microlens_array", "radius", NUMBER, "Radius of each lenslet", unit=MM, positive=True,
+       label="Lenslet radius", preset=0.1, digits=4),
+    _F("camera", "microlens_array", "focal_lengths", NUMBERS, "Lenslet focal lengths, assigned cyclically "
+       "over the lattice (multi-focus arrays); comma-separated in Blender", unit=MM, positive=True,
+       label="Focal lengths", preset=(2.8, 3.0, 3.2)),
+    _F("camera", "microlens_array", "pattern", CHOICE, "Lenslet lattice", default=_MLA.pattern,
+       choices=("hex", "rect"), choice_labels=("Hexagonal", "Rectangular"), label="Layout"),
+    _F("camera", "microlens_array", "pitch", NUMBER, "Lattice pitch", unit=MM, positive=True,
+       default=_MLA.pitch, none_means="twice the lenslet radius (touching lenslets)", label="Lenslet pitch",
+       digits=4),
+    _F("camera", "model", "angular_basis", CHOICE, "Angular discretization of the light field (paper §II)",
+       default=_MS.angular_basis, choices=ANGULAR_BASES),
+    _F("camera", "model", "angular_samples", VECTOR, "Angular samples across the main lens aperture (s, t)",
+       default=_MS.angular_samples, size=2, integers=True, positive=True),
+    _F("camera", "model", "array_pitch", NUMBER, "Grid pitch on the microlens-array plane", unit=MM,
+       positive=True, default=_MS.array_pitch, none_means="the detector pitch", label="Array-plane pitch",
+       digits=5),
+    _F("camera", "model", "rotation_oversample", INTEGER, "Camera-frame voxels per world voxel edge "
+       "(rotated cameras)", default=_MS.rotation_oversample, minimum=1, label="Rotation oversampling",
+       soft_max=8),
+    _F("camera", "measurement", "image", PATH, "Image file of this camera's measurement", default=None,
+       label="Measured image"),
+    _F("camera", "measurement", "weights", PATH, "Per-pixel weight image (empty: uniform)", default=None),
+    _F("camera", "measurement", "bayer", CHOICE, "Colour channel of a Bayer sensor to use (none: monochrome)",
+       default=None, choices=BAYER_CHANNELS, label="Bayer channel"),
+    # -- [reconstruction] --------------------------------------------------------------------
+    _F("reconstruction", None, "iterations", INTEGER, "Iterations of the solver", default=100, minimum=1),
+    _F("reconstruction", None, "beta", NUMBER, "Weight of the smoothness regularizer", default=1e-3,
+       nonnegative=True, digits=6),
+    _F("reconstruction", None, "l1", NUMBER, "Weight of the sparsity term", default=0.0, nonnegative=True,
+       label="L1", digits=6),
+    _F("reconstruction", None, "potential", CHOICE, "Regularizer potential on neighbour differences",
+       default="quadratic", choices=POTENTIALS),
+    _F("reconstruction", None, "delta", NUMBER, "Edge-preserving potential's scale", default=0.01,
+       positive=True, digits=5, shown_if=("potential", ("huber", "fair"))),
+    _F("reconstruction", None, "subsets", INTEGER, "Ordered subsets: the main-lens aperture's angular cells "
+       "are split into this many groups, one update per group (1: all cells at once)", default=1, minimum=1),
+    _F("reconstruction", None, "estimate_gains", BOOLEAN, "Estimate one gain per camera with the volume",
+       default=True),
+)
+
+
+def fields(section: str, table: Any = ...) -> list[Field]:
+    """The fields of ``section`` (only those of sub-table ``table`` when given; None:
+    the section's own keys)."""
+    return [f for f in FIELDS if f.section == section and (table is ... or f.table == table)]
+
+
+def field_at(section: str, table: str | None, key: str) -> Field:
+    for f in FIELDS:
+        if (f.section, f.table, f.key) == (section, table, key):
+            return f
+    raise KeyError(f"{section}.{table}.{key}")
+
+
+def _default(section: str, key: str):
+    return field_at(section, None, key).default
+
+
+# -- settings built from the table ---------------------------------------------------------
+# Their defaults are the table's (written once); the camera, volume and microlens-array
+# classes keep theirs in their own modules and the table reads them from there.
+
+@dataclass
+class PhantomSpec:
+    kind: str | None = _default("phantom", "kind")
+    file: str | None = _default("phantom", "file")
+    supersample: int = _default("phantom", "supersample")
+
+
+@dataclass
+class ReconstructionSettings:
+    iterations: int = _default("reconstruction", "iterations")
+    beta: float = _default("reconstruction", "beta")
+    l1: float = _default("reconstruction", "l1")
+    potential: str = _default("reconstruction", "potential")
+    delta: float = _default("reconstruction", "delta")
+    subsets: int = _default("reconstruction", "subsets")
+    estimate_gains: bool = _default("reconstruction", "estimate_gains")
+
+
+@dataclass
+class Measurement:
+    image: str | None = field_at("camera", "measurement", "image").default
+    weights: str | None = field_at("camera", "measurement", "weights").default
+    bayer: str | None = field_at("camera", "measurement", "bayer").default
+
+
+TABLES: tuple[Table, ...] = (
+    Table("volume", None, build=VolumeGrid, geometry=True),
+    Table("phantom", None, required=False, build=PhantomSpec),
+    Table("camera", None, array=True, label="Camera"),
+    Table("camera", "lens", geometry=True),
+    Table("camera", "detector", geometry=True),
+    Table("camera", "microlens_array", build=MicrolensArray, attr="microlens_array", prefix="mla_",
+          label="Microlens array", geometry=True),
+    Table("camera", "model", required=False, build=ModelSettings, attr="model", label="Model"),
+    Table("camera", "measurement", required=False, build=Measurement, prefix="measurement_",
+          label="Measurement"),
+    Table("reconstruction", None, required=False, build=ReconstructionSettings),
+)
+
+
+def table(section: str, key: str | None = None) -> Table:
+    return next(t for t in TABLES if (t.section, t.key) == (section, key))
+
+
+def sub_tables(section: str) -> list[Table]:
+    return [t for t in TABLES if t.section == section and t.key is not None]
+
+
+def prop_name(f: Field) -> str:
+    """The Blender property holding ``f`` (stored in .blend files: keep it stable)."""
+    return f.prop or table(f.section, f.table).prefix + f.attr
+
+
+# -- camera kinds --------------------------------------------------------------------------
+
+def _attributes(kind: type) -> set[str]:
+    return {a.name for a in dataclasses.fields(kind)}
+
+
+def applies(item: Field | Table, kind: type[Camera]) -> bool:
+    """Whether a camera field or sub-table belongs to cameras of class ``kind``: the class
+    has the attribute it sets."""
+    if isinstance(item, Field):
+        t = table(item.section, item.table)
+        if t.key is not None and t.attr is None and t.build is not None:
+            return True                               # its own object (the measurement)
+        if t.attr is not None:
+            return t.attr in _attributes(kind)
+        return item.attr in _attributes(kind) or hasattr(kind, item.attr)     # kind: a class attribute
+    if item.attr is None:
+        return True
+    return item.attr in _attributes(kind)
+
+
+def camera_fields(kind: type[Camera]) -> list[Field]:
+    """The fields of a camera of class ``kind``, in file order."""
+    return [f for f in fields("camera") if applies(f, kind)]
+
+
+def image_plane_field(kind: type[Camera]) -> Field:
+    """The distance from the main lens to the plane it images onto, for ``kind`` (the
+    detector, or the microlens array): what focusing is computed from."""
+    return next(f for f in camera_fields(kind) if f.image_plane)
+
+
+def kind_of(name: str) -> type[Camera]:
+    return CAMERA_KINDS[name]
+
+
+def _kinds_with(item) -> str:
+    return " or ".join(f'"{k}"' for k, cls in CAMERA_KINDS.items() if applies(item, cls))
+
+
+# -- reading -------------------------------------------------------------------------------
+
+_MISSING = object()
+
+
+class _Section:
+    """Typed reads from one TOML table; ``done()`` rejects keys nobody read."""
+
+    def __init__(self, data, path: str):
+        if not isinstance(data, dict):
+            raise SceneError(f"{path}: expected a table, got {data!r}")
+        self.data, self.path, self.seen = data, path, set()
+
+    def _get(self, key, default):
+        self.seen.add(key)
+        if key in self.data:
+            return self.data[key]
+        if default is _MISSING:
+            raise SceneError(f"{self.path}.{key}: missing (required)")
+        return default
+
+    def _fail(self, key, value, expected):
+        raise SceneError(f"{self.path}.{key} = {value!r}: expected {expected}")
+
+    def number(self, key, default=_MISSING, *, positive=False, nonnegative=False):
+        v = self._get(key, default)
+        if v is None:
+            return None
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            self._fail(key, v, "a finite number")
+        if positive and v <= 0:
+            self._fail(key, v, "a number > 0")
+        if nonnegative and v < 0:
+            self._fail(key, v, "a number >= 0")
+        return float(v)
+
+    def integer(self, key, default=_MISSING, *, minimum=None):
+        v = self._get(key, default)
+        if isinstance(v, bool) or not isinstance(v, int):
+            self._fail(key, v, "an integer")
+        if minimum is not None and v < minimum:
+            self._fail(key, v, f"an integer >= {minimum}")
+        return int(v)
+
+    def vector(self, key, n, default=_MISSING, *, kind=float, positive=False):
+        v = self._get(key, default)
+        what = f"a list of {n} {'positive ' if positive else ''}{'integers' if kind is int else 'numbers'}"
+        if not isinstance(v, (list, tuple)) or len(v) != n:
+            self._fail(key, v, what)
+        for e in v:
+            if isinstance(e, bool) or not isinstance(e, (int, float)) or not math.isfinite(e):
+                self._fail(key, v, what)
+            if kind is int and not isinstance(e, int):
+                self._fail(key, v, what)
+            if positive and e <= 0:
+                self._fail(key, v, what)
+        return tuple(kind(e) for e in v)
+
+    def numbers(self, key, default=_MISSING, *, positive=False):
+        v = self._get(key, default)
+        if not isinstance(v, (list, tuple)) or not v:
+            self._fail(key, v, "a non-empty list of numbers")
+        return self.vector(key, len(v), positive=positive)
+
+    def choice(self, key, options, default=_MISSING):
+        v = self._get(key, default)
+        if v not in options:
+            self._fail(key, v, "one of " + ", ".join(repr(o) for o in options))
+        return v
+
+    def string(self, key, default=_MISSING):
+        v = self._get(key, default)
+        if v is not None and not isinstance(v, str):
+            self._fail(key, v, "a string")
+        return v
+
+    def boolean(self, key, default=_MISSING):
+        v = self._get(key, default)
+        if not isinstance(v, bool):
+            self._fail(key, v, "true or false")
+        return v
+
+    def table(self, key, default=_MISSING):
+        v = self._get(key, default)
+        if v is None:
+            return None
+        return _Section(v, f"{self.path}.{key}")
+
+    def done(self):
+        for key in self.data:
+            if key not in self.seen:
+                close = difflib.get_close_matches(key, sorted(self.seen), n=1)
+                hint = f" (did you mean {close[0]!r}?)" if close else ""
+                known = ", ".join(sorted(self.seen))
+                raise SceneError(f"{self.path}.{key}: unknown key{hint}; known keys: {known}")
+
+
+def _read(sec: _Section, f: Field):
+    """The value of ``f`` in ``sec``, checked against the table (its default when absent)."""
+    default = _MISSING if f.required else f.default
+    if f.type == NUMBER:
+        v = sec.number(f.key, default, positive=f.positive, nonnegative=f.nonnegative)
+    elif f.type == INTEGER:
+        v = sec.integer(f.key, default, minimum=f.minimum)
+    elif f.type == VECTOR:
+        v = sec.vector(f.key, f.size, default, kind=int if f.integers else float, positive=f.positive)
+    elif f.type == NUMBERS:
+        v = sec.numbers(f.key, default, positive=f.positive)
+    elif f.type == CHOICE:
+        v = sec.choice(f.key, f.choices + ((None,) if f.default is None else ()), default)
+    elif f.type in (STRING, PATH):
+        v = sec.string(f.key, default)
+    elif f.type == BOOLEAN:
+        v = sec.boolean(f.key, default)
+    else:
+        raise TypeError(f"{f.path}: unknown field type {f.type!r}")
+    expected = f.check(v) if f.check is not None else None
+    if expected:
+        sec._fail(f.key, v, expected)
+    return v
+
+
+# Checks across the fields of one table: (section, sub-table) -> check(section reader, values).
+
+def _check_pose(sec: _Section, v: dict):
+    fwd = np.subtract(v["look_at"], v["position"])
+    up = v["up"]
+    if np.linalg.norm(fwd) == 0:
+        sec._fail("look_at", list(v["look_at"]), "a point different from position")
+    if np.linalg.norm(np.cross(fwd, up)) < 1e-9 * np.linalg.norm(fwd) * max(np.linalg.norm(up), 1e-300):
+        sec._fail("up", list(up), "a direction not parallel to look_at - position")
+
+
+def _check_lenslet_pitch(sec: _Section, v: dict):
+    if v["pitch"] is not None and v["pitch"] < 2 * v["radius"]:
+        sec._fail("pitch", v["pitch"], f"a pitch >= 2 * radius = {2 * v['radius']} (lenslets would overlap)")
+
+
+CHECKS: dict[tuple[str, str | None], Callable[[_Section, dict], None]] = {
+    ("camera", None): _check_pose,
+    ("camera", "microlens_array"): _check_lenslet_pitch,
+}
+
+
+def _read_table(sec: _Section, section: str, key: str | None, kind: type[Camera] | None = None,
+                given: dict | None = None) -> dict:
+    """``{attr: value}`` of the fields of one table (those of ``kind`` for cameras; ``given``:
+    values already read); a field of another kind that is given is an error naming the
+    kinds it belongs to."""
+    values = dict(given or {})
+    for f in fields(section, key):
+        if kind is not None and not applies(f, kind):
+            if f.key in sec.data:
+                sec._fail(f.key, sec.data[f.key], f"no {f.key} for a {kind.kind} camera (use kind = {_kinds_with(f)})")
+            continue
+        if f.excluded_by is not None and values.get(field_at(section, key, f.excluded_by).attr):
+            if f.key in sec.data:
+                sec._fail(f.key, sec.data[f.key], f"no {f.key} beside {f.excluded_by} (one or the other)")
+            values[f.attr] = None
+            continue
+        if f.attr in values:
+            continue
+        values[f.attr] = _read(sec, f)
+    check = CHECKS.get((section, key))
+    if check is not None:
+        check(sec, {f.key: values[f.attr] for f in fields(section, key) if f.attr in values})
+    return values
+
+
+def _read_object(data, section: str):
+    """The object of a single-table section (volume, phantom, reconstruction), or its
+    defaults when an optional section is absent."""
+    t = table(section)
+    if data is None:
+        return t.build()
+    sec = _Section(data, section)
+    obj = t.build(**_read_table(sec, section, None))
+    sec.done()
+    return obj
+
+
+def parse_camera(data, index: int) -> tuple[Camera, Measurement]:
+    """One [[camera]] table: the camera (of the class its kind names) and its measurement."""
+    sec = _Section(data, f"camera[{index}]")
+    name = _read(sec, field_at("camera", None, "name"))
+    sec.path = f"camera[{name}]"
+    kind = kind_of(_read(sec, field_at("camera", None, "kind")))
+    values = _read_table(sec, "camera", None, kind, given={"name": name, "kind": kind.kind})
+    del values["kind"]                               # the class, not an argument
+    measurement = Measurement()
+    for t in sub_tables("camera"):
+        if not applies(t, kind):
+            if t.key in data:
+                sec._fail(t.key, data[t.key], f"no {t.key} for a {kind.kind} camera (use kind = {_kinds_with(t)})")
+            continue
+        sub = sec.table(t.key, _MISSING if t.required else None)
+        if sub is None:
+            continue                                 # the camera's own defaults are the table's
+        sub_values = _read_table(sub, "camera", t.key, kind)
+        sub.done()
+        if t.build is Measurement:
+            measurement = Measurement(**sub_values)
+        elif t.build is not None:
+            values[t.attr] = t.build(**sub_values)
+        else:
+            values.update(sub_values)
+    sec.done()
+    return kind(**values), measurement
+
+
+def parse_scene(data) -> tuple:
+    """(volume, phantom, cameras, measurements, reconstruction) of a scene-file dict."""
+    top = _Section(data, "scene")
+    volume = _read_object(top._get("volume", _MISSING), "volume")
+    phantom = _read_object(top._get("phantom", None), "phantom")
+    cams_raw = top._get("camera", _MISSING)
+    if not isinstance(cams_raw, list) or not cams_raw:
+        top._fail("camera", cams_raw, "one or more [[camera]] tables")
+    cameras, measurements = [], {}
+    for i, c in enumerate(cams_raw):
+        cam, m = parse_camera(c, i)
+        if cam.name in measurements:
+            raise SceneError(f"camera[{i}].name = {cam.name!r}: expected a unique name (used twice)")
+        cameras.append(cam)
+        measurements[cam.name] = m
+    reconstruction = _read_object(top._get("reconstruction", None), "reconstruction")
+    top.done()
+    return volume, phantom, cameras, measurements, reconstruction
+
+
+def validate_reconstruction(settings: ReconstructionSettings) -> ReconstructionSettings:
+    """The scene file's checks for settings built in code (raises ``SceneError``)."""
+    data = {f.key: getattr(settings, f.attr) for f in fields("reconstruction")}
+    _read_table(_Section(data, "reconstruction"), "reconstruction", None)
+    return settings
+
+
+# -- writing -------------------------------------------------------------------------------
+
+def _plain(v):
+    return list(v) if isinstance(v, tuple) else v
+
+
+def _write(obj, section: str, key: str | None, kind=None) -> dict:
+    out = {}
+    for f in fields(section, key):
+        if kind is not None and not applies(f, kind):
+            continue
+        v = getattr(obj, f.attr)
+        if v is not None and v != "":
+            out[f.key] = _plain(v)
+    return out
+
+
+def camera_dict(cam: Camera, measurement: Measurement | None = None) -> dict:
+    kind = type(cam)
+    d = _write(cam, "camera", None, kind)
+    for t in sub_tables("camera"):
+        if not applies(t, kind):
+            continue
+        if t.build is Measurement:
+            sub = _write(measurement, "camera", t.key) if measurement is not None else {}
+        else:
+            sub = _write(getattr(cam, t.attr) if t.attr else cam, "camera", t.key, kind)
+        if sub or t.required:
+            d[t.key] = sub
+    return d
+
+
+def scene_dict(volume, phantom, cameras, measurements, reconstruction) -> dict:
+    """A plain dict in the scene-file schema; ``parse_scene`` reads it back unchanged."""
+    return {"volume": _write(volume, "volume", None), "phantom": _write(phantom, "phantom", None),
+            "camera": [camera_dict(c, measurements.get(c.name)) for c in cameras],
+            "reconstruction": _write(reconstruction, "reconstruction", None)}
+
+
+def known_keys(section: str) -> dict:
+    """``{key: None or {sub-keys}}`` of one [[camera]] table (``section="camera"``) or of
+    the whole file (``section=None``): what the schema reads, two levels deep."""
+    if section is None:
+        return {t.section: (None if t.array else {f.key for f in fields(t.section, None)})
+                for t in TABLES if t.key is None}
+    out: dict = {f.key: None for f in fields(section, None)}
+    out.update({t.key: {f.key for f in fields(section, t.key)} for t in sub_tables(section)})
+    return out
+
+
+def example_camera(kind: type[Camera], **given) -> dict:
+    """A minimal [[camera]] table of ``kind``: its required keys, at their presets unless
+    ``given`` (by key, e.g. ``position=...``)."""
+    d: dict = {}
+    for f in camera_fields(kind):
+        if not f.required:
+            continue
+        v = given[f.key] if f.key in given else (kind.kind if f.attr == "kind" else f.preset_for(kind))
+        (d.setdefault(f.table, {}) if f.table else d)[f.key] = _plain(v)
+    return d
