@@ -10,7 +10,7 @@ from bpy_extras.io_utils import ExportHelper, ImportHelper
 
 from ..backend.scene import Scene, SceneError
 from . import checks, jobs, results, sync
-from .props import CAMERA_KINDS
+from .props import CAMERA_KIND_ITEMS, kind_class
 
 
 def _report_all(op, reports):
@@ -32,14 +32,14 @@ class FLAMETOMO_OT_add_camera(bpy.types.Operator):
     bl_label = "Add Camera"
     bl_options = {"REGISTER", "UNDO"}
 
-    kind: EnumProperty(name="Kind", items=CAMERA_KINDS, default="SINGLE_LENS")
+    kind: EnumProperty(name="Kind", items=CAMERA_KIND_ITEMS, default=CAMERA_KIND_ITEMS[0][0])
     name: StringProperty(name="Name", default="", description="Object name (default: from the kind)")
 
     def execute(self, context):
         scene = context.scene
-        name = self.name or ("plenoptic" if self.kind == "PLENOPTIC" else "camera")
-        position, look_at, up = sync.default_pose(scene, self.kind)
-        ob = sync.new_camera(scene, name, self.kind)
+        kind = kind_class(self.kind)
+        position, look_at, up = sync.default_pose(scene, kind)
+        ob = sync.new_camera(scene, self.name or None, kind)
         sync.set_pose(ob, scene, position, look_at, up)
         for other in context.selected_objects:
             other.select_set(False)

@@ -1,5 +1,11 @@
 """Properties: the model's settings on cameras, the volume box and the scene.
 
+The properties of scene-file fields are made from the schema table
+(``backend/schema.py``): name, help text, bounds, default and type come from
+there; an optional number left out of the file (``None``) is 0 here.  What is
+not in scene files (roles, images, pose bookkeeping, devices, noise, display)
+is written out below.
+
 Model lengths (focal lengths, radii, pitches, distances) are stored in
 millimetres, as in scene files; where things sit in the 3-D scene (camera
 poses, the volume's centre) comes from the objects themselves, in scene units
@@ -12,8 +18,8 @@ import bpy
 from bpy.props import (BoolProperty, EnumProperty, FloatProperty, FloatVectorProperty, IntProperty,
                        IntVectorProperty, PointerProperty, StringProperty)
 
-from ..backend.lightfield import ANGULAR_BASES
-from ..backend.volume import PHANTOMS
+from ..backend import schema
+from ..backend.cameras import CAMERA_KINDS
 
 
 def _sync_camera(self, context):
@@ -38,86 +44,131 @@ ROLES = (("NONE", "None", "Not part of the flame-tomography set-up"),
          ("RESULT", "Result", "A reconstructed volume"),
          ("ISOSURFACE", "Isosurface", "An isosurface of a reconstructed volume"))
 
-CAMERA_KINDS = (("SINGLE_LENS", "Single lens", "A main lens focusing onto the detector"),
-                ("PLENOPTIC", "Plenoptic", "A main lens, a microlens array and the detector behind it"))
+# -- properties of scene-file fields, from the schema table ----------------------------------
+
+POSITIVE_MIN = 1e-12        # Blender's lower bound of a field that must be > 0
+NONE_ITEM = "NONE"          # the enum item of an optional choice left out of the file
+
+
+def camera_kind_items():
+    """The Blender enum of ``CAMERA_KINDS``; identifiers ``kind.upper()`` (stored in .blend files)."""
+    return [(name.upper(), name.replace("_", " ").capitalize(), (cls.__doc__ or "").split("\n")[0].replace("``", ""))
+            for name, cls in CAMERA_KINDS.items()]
+
+
+CAMERA_KIND_ITEMS = camera_kind_items()
+
+
+def kind_id(kind: type) -> str:
+    """The Blender enum identifier of a camera class."""
+    return kind.kind.upper()
+
+
+def kind_class(c) -> type:
+    """The camera class of a camera property group (or of an enum identifier)."""
+    return CAMERA_KINDS[(c if isinstance(c, str) else c.kind).lower()]
+
+
+def excluded_item(f: schema.Field) -> str:
+    """The enum item of a choice that stands for the field replacing it (the phantom's FILE)."""
+    return f.excluded_by.upper()
+
+
+def format_numbers(values) -> str:
+    return ", ".join(repr(float(v)) for v in values)
+
+
+def _choice_items(f: schema.Field):
+    labels = f.choice_labels or tuple(str(c).capitalize() for c in f.choices)
+    items = [(c, label, "") for c, label in zip(f.choices, labels)]
+    if f.default is None:
+        items.insert(0, (NONE_ITEM, "None", f.none_means))
+    if f.excluded_by:
+        other = schema.field_at(f.section, f.table, f.excluded_by)
+        items.append((excluded_item(f), other.label, other.help))
+    return items
+
+
+def schema_property(f: schema.Field, update=None):
+    """The Blender property of a scene-file field: its type, bounds, help text and the
+    preset of the first camera kind it applies to (0 / "" / None: left out of the file)."""
+    kw = dict(name=f.label, description=f.description)
+    if update is not None:
+        kw["update"] = update
+    default = f.preset_for()
+    if f.type == schema.NUMBER:
+        kw.update(default=0.0 if default is None else float(default), precision=f.digits)
+        if f.default is None or f.nonnegative:
+            kw["min"] = 0.0
+        elif f.positive:
+            kw["min"] = POSITIVE_MIN
+        return FloatProperty(**kw)
+    if f.type == schema.INTEGER:
+        kw["default"] = int(default)
+        if f.minimum is not None:
+            kw["min"] = f.minimum
+        if f.soft_max is not None:
+            kw["soft_max"] = f.soft_max
+        return IntProperty(**kw)
+    if f.type == schema.VECTOR:
+        kw.update(size=f.size, default=tuple(default))
+        if f.integers:
+            return IntVectorProperty(**kw, **({"min": 1} if f.positive else {}))
+        return FloatVectorProperty(**kw, precision=f.digits, **({"min": POSITIVE_MIN} if f.positive else {}))
+    if f.type == schema.NUMBERS:
+        return StringProperty(default=format_numbers(default), **kw)
+    if f.type == schema.CHOICE:
+        return EnumProperty(items=_choice_items(f), default=NONE_ITEM if default is None else default, **kw)
+    if f.type == schema.PATH:
+        return StringProperty(default=default or "", subtype="FILE_PATH", **kw)
+    if f.type == schema.STRING:
+        return StringProperty(default=default or "", **kw)
+    if f.type == schema.BOOLEAN:
+        return BoolProperty(default=bool(default), **kw)
+    raise TypeError(f"{f.path}: no Blender property for type {f.type!r}")
+
+
+def schema_properties(sections, update=None) -> dict:
+    """``{property name: property}`` of the fields of ``sections`` kept on Blender
+    properties; ``update`` on the fields that change the drawing."""
+    out = {}
+    for section in sections:
+        for f in schema.fields(section):
+            if f.in_blender:
+                geometry = schema.table(f.section, f.table).geometry
+                out[schema.prop_name(f)] = schema_property(f, update if geometry else None)
+    return out
+
+
+def _with_schema(cls, *sections, update=None):
+    """``cls`` with the properties of the schema's ``sections`` added (before registering)."""
+    cls.__annotations__.update(schema_properties(sections, update))
+    return cls
 
 
 class FLAMETOMO_PG_camera(bpy.types.PropertyGroup):
-    kind: EnumProperty(name="Kind", items=CAMERA_KINDS, default="SINGLE_LENS", update=_sync_camera,
-                       description="Single-lens or plenoptic camera")
-    focal_length: FloatProperty(name="Focal length", default=30.0, min=1e-3, precision=3, update=_sync_camera,
-                                description="Main lens focal length (mm)")
-    lens_radius: FloatProperty(name="Lens radius", default=5.0, min=1e-4, precision=3, update=_sync_camera,
-                               description="Main lens aperture radius (mm)")
-    detector_distance: FloatProperty(name="Detector distance", default=31.3, min=1e-3, precision=3,
-                                     update=_sync_camera,
-                                     description="Distance from the main lens to the detector (mm, single lens)")
-    pixels: IntVectorProperty(name="Pixels", size=2, default=(128, 128), min=1, update=_sync_camera,
-                              description="Detector pixels (columns, rows)")
-    pitch: FloatProperty(name="Pixel pitch", default=0.02, min=1e-6, precision=5, step=0.1,
-                         update=_sync_camera, description="Detector pixel pitch (mm)")
-    angular_basis: EnumProperty(name="Angular basis",
-                                items=[(b, b.capitalize(), f"{b} angular basis functions") for b in ANGULAR_BASES],
-                                description="Angular discretization of the light field (paper §II)")
-    angular_samples: IntVectorProperty(name="Angular samples", size=2, default=(8, 8), min=1,
-                                       description="Angular samples across the main lens aperture (s, t)")
-    array_pitch: FloatProperty(name="Array-plane pitch", default=0.0, min=0.0, precision=5,
-                               description="Grid pitch on the microlens-array plane (mm); 0: the detector pitch")
-    rotation_oversample: IntProperty(name="Rotation oversampling", default=1, min=1, max=8,
-                                     description="Camera-frame voxels per world voxel edge (rotated cameras)")
+    kind: EnumProperty(name="Kind", items=CAMERA_KIND_ITEMS, default=CAMERA_KIND_ITEMS[0][0],
+                       update=_sync_camera, description="Camera kind")
     extra: StringProperty(name="Other settings", default="", options={"HIDDEN"},
                           description="Scene-file settings this version of the panel does not show (JSON), "
                                       "written back on export")
-    # -- microlens array (plenoptic) --------------------------------------------------
-    mla_distance_from_lens: FloatProperty(name="Distance from lens", default=112.0, min=1e-3, precision=3,
-                                          update=_sync_camera,
-                                          description="Main lens to microlens array (mm)")
-    mla_distance_to_detector: FloatProperty(name="Distance to detector", default=2.2, min=1e-4, precision=4,
-                                            update=_sync_camera,
-                                            description="Microlens array to detector (mm)")
-    mla_radius: FloatProperty(name="Lenslet radius", default=0.1, min=1e-5, precision=4, update=_sync_camera,
-                              description="Radius of each lenslet (mm)")
-    mla_focal_lengths: StringProperty(name="Lenslet focal lengths", default="2.8, 3.0, 3.2", update=_sync_camera,
-                                      description="Comma-separated lenslet focal lengths (mm), assigned "
-                                                  "cyclically over the lattice (multi-focus arrays)")
-    mla_pattern: EnumProperty(name="Layout", items=(("hex", "Hexagonal", "Hexagonal lattice"),
-                                                    ("rect", "Rectangular", "Rectangular lattice")),
-                              update=_sync_camera, description="Lenslet lattice")
-    mla_pitch: FloatProperty(name="Lenslet pitch", default=0.0, min=0.0, precision=4, update=_sync_camera,
-                             description="Lattice pitch (mm); 0: twice the lenslet radius (touching lenslets)")
     # -- pose bookkeeping (exact scene-file round trips) ------------------------------
     look_at: FloatVectorProperty(name="Look at", size=3, default=(0.0, 0.0, 0.0),
                                  description="The point the camera was aimed at (mm); kept for scene files")
     up: FloatVectorProperty(name="Up", size=3, default=(0.0, 1.0, 0.0),
                             description="The up vector of the scene file; kept for scene files")
     order: IntProperty(name="Order", default=0, description="Position in the scene file")
-    # -- measurement ----------------------------------------------------------------
     image: PointerProperty(name="Image", type=bpy.types.Image,
                            description="The image reconstruction uses for this camera "
                                        "(imported measurement or simulation)")
-    measurement_image: StringProperty(name="Measured image", subtype="FILE_PATH",
-                                      description="Image file of this camera's measurement (scene file)")
-    measurement_weights: StringProperty(name="Weights", subtype="FILE_PATH",
-                                        description="Per-pixel weight image (scene file; empty: uniform)")
-    measurement_bayer: EnumProperty(name="Bayer channel",
-                                    items=(("NONE", "None", "Monochrome sensor"), ("red", "Red", ""),
-                                           ("green", "Green", ""), ("blue", "Blue", "")),
-                                    description="Colour channel of a Bayer sensor to use")
 
 
 class FLAMETOMO_PG_volume(bpy.types.PropertyGroup):
-    shape: IntVectorProperty(name="Shape", size=3, default=(32, 32, 32), min=1, update=_sync_volume,
-                             description="Voxels along world x, y, z")
-    voxel_size: FloatVectorProperty(name="Voxel size", size=3, default=(3.125, 3.125, 3.125), min=1e-6,
-                                    precision=4, update=_sync_volume, description="Voxel size (mm)")
-    phantom: EnumProperty(name="Phantom",
-                          items=[(k, k.capitalize(), f"The analytic {k} phantom") for k in sorted(PHANTOMS)]
-                          + [("FILE", "File", "A volume file (.npy or .vdb)")],
-                          default="torch", description="What simulated images show")
-    phantom_file: StringProperty(name="Volume file", subtype="FILE_PATH",
-                                 description="Volume file (.npy or .vdb) to image")
-    supersample: IntProperty(name="Supersample", default=2, min=1, max=8,
-                             description="Simulate on a grid this many times finer than the volume")
+    pass
+
+
+_with_schema(FLAMETOMO_PG_camera, "camera", update=_sync_camera)
+_with_schema(FLAMETOMO_PG_volume, "volume", "phantom", update=_sync_volume)
 
 
 class FLAMETOMO_PG_object(bpy.types.PropertyGroup):
@@ -150,19 +201,6 @@ class FLAMETOMO_PG_scene(bpy.types.PropertyGroup):
                                     description="Photons per unit of image value (Poisson noise)")
     read_noise: FloatProperty(name="Read noise", default=0.0, min=0.0, description="Read noise (photons rms)")
     seed: IntProperty(name="Seed", default=0, min=0, description="Noise seed")
-    # -- reconstruction --------------------------------------------------------------
-    iterations: IntProperty(name="Iterations", default=100, min=1, description="Iterations of the solver")
-    beta: FloatProperty(name="Beta", default=1e-3, min=0.0, precision=6,
-                        description="Weight of the smoothness regularizer")
-    l1: FloatProperty(name="L1", default=0.0, min=0.0, precision=6, description="Weight of the sparsity term")
-    potential: EnumProperty(name="Potential", items=(("quadratic", "Quadratic", ""), ("huber", "Huber", ""),
-                                                     ("fair", "Fair", "")),
-                            description="Regularizer potential on neighbour differences")
-    delta: FloatProperty(name="Delta", default=0.01, min=1e-12, precision=5,
-                         description="Edge-preserving potential's scale")
-    subsets: IntProperty(name="Subsets", default=1, min=1, description="Ordered subsets (cameras/pixels)")
-    estimate_gains: BoolProperty(name="Estimate gains", default=True,
-                                 description="Estimate one gain per camera with the volume")
     iso_fractions: FloatVectorProperty(name="Isosurfaces", size=3, default=(0.02, 0.4, 0.7), min=0.0, max=1.0,
                                        precision=3, update=_sync_isosurfaces,
                                        description="Isosurface levels as fractions of the maximum "
@@ -172,6 +210,8 @@ class FLAMETOMO_PG_scene(bpy.types.PropertyGroup):
                                      description="Brightness of the rendered flame (a ray across the box "
                                                  "through the maximum gains about this much)")
 
+
+_with_schema(FLAMETOMO_PG_scene, "reconstruction")
 
 CLASSES = (FLAMETOMO_PG_camera, FLAMETOMO_PG_volume, FLAMETOMO_PG_object, FLAMETOMO_PG_scene)
 

@@ -25,9 +25,11 @@ import bpy
 import numpy as np
 from mathutils import Matrix, Vector
 
-from ..backend.cameras import MicrolensArray
+from ..backend import schema
+from ..backend.cameras import SingleLensCamera
 from ..backend.rotation import look_at_rotation
 from ..backend.scene import Scene, SceneError
+from .props import NONE_ITEM, excluded_item, format_numbers, kind_class, kind_id
 from .units import mm_per_unit, tidy, to_units
 
 COLLECTION = "Flame Tomography"
@@ -190,17 +192,10 @@ def base_dir(scene) -> str:
     return os.getcwd()
 
 
-# Scene-file keys the add-on reads and writes itself; anything else in an imported file
-# (a newer schema) is kept as JSON and written back unchanged on export.
-KNOWN_CAMERA = {"name": None, "kind": None, "position": None, "look_at": None, "up": None,
-                "lens": {"focal_length", "radius"}, "detector": {"pixels", "pitch", "distance"},
-                "microlens_array": {"distance_from_lens", "distance_to_detector", "radius", "focal_lengths",
-                                    "pattern", "pitch"},
-                "model": {"angular_basis", "angular_samples", "array_pitch", "rotation_oversample"},
-                "measurement": {"image", "weights", "bayer"}}
-KNOWN_SCENE = {"volume": {"shape", "voxel_size", "center"}, "phantom": {"kind", "file", "supersample"},
-               "camera": None,
-               "reconstruction": {"iterations", "beta", "l1", "potential", "delta", "subsets", "estimate_gains"}}
+# Scene-file keys the add-on reads and writes itself (the schema's); anything else in an
+# imported file (a newer schema) is kept as JSON and written back unchanged on export.
+KNOWN_CAMERA = schema.known_keys("camera")
+KNOWN_SCENE = schema.known_keys(None)
 
 
 def unknown_keys(d: dict, known: dict) -> dict:
@@ -232,59 +227,107 @@ def merge_unknown(d: dict, extra_json: str) -> dict:
     return d
 
 
+# -----------------------------------------------------------------------------
+# Properties <-> scene-file values, by the schema's field types
+
+def _replacing(f: schema.Field):
+    """The choice field that ``f`` stands in for when chosen (the phantom's file), or None."""
+    return next((g for g in schema.fields(f.section, f.table) if g.excluded_by == f.key), None)
+
+
+def property_value(f: schema.Field, value):
+    """A scene-file value as the Blender property of ``f`` holds it."""
+    if f.type == schema.NUMBER:
+        return 0.0 if value is None else float(value)
+    if f.type == schema.INTEGER:
+        return int(value)
+    if f.type == schema.VECTOR:
+        return [int(v) if f.integers else float(v) for v in value]
+    if f.type == schema.NUMBERS:
+        return format_numbers(value)
+    if f.type == schema.CHOICE:
+        return NONE_ITEM if value is None else value
+    if f.type in (schema.STRING, schema.PATH):
+        return value or ""
+    return value
+
+
+def file_value(f: schema.Field, holder, where: str, scene=None, target_dir=None):
+    """The scene-file value of the Blender property of ``f`` on ``holder`` (None: left out)."""
+    v = getattr(holder, schema.prop_name(f))
+    if f.excluded_by is not None and v == excluded_item(f):
+        return None
+    other = _replacing(f)
+    if other is not None and getattr(holder, schema.prop_name(other)) != excluded_item(other):
+        return None
+    if f.type == schema.NUMBER:
+        return None if f.default is None and v <= 0 else tidy(v)
+    if f.type == schema.INTEGER:
+        return int(v)
+    if f.type == schema.VECTOR:
+        return [int(e) if f.integers else tidy(e) for e in v]
+    if f.type == schema.NUMBERS:
+        values = parse_focal_lengths(v)
+        if values is None:
+            raise SceneError(f"{where}.{f.key} = {v!r}: expected comma-separated positive numbers")
+        return [tidy(e) for e in values]
+    if f.type == schema.CHOICE:
+        return None if v == NONE_ITEM else v
+    if f.type == schema.PATH:
+        return _rebase(v, base_dir(scene), target_dir) if v else None
+    if f.type == schema.STRING:
+        return v or None
+    if f.type == schema.BOOLEAN:
+        return bool(v)
+    return v
+
+
+def _table_dict(flds, holder, where, scene=None, target_dir=None, placement=None) -> dict:
+    """A scene-file dict of ``flds`` (one section, sub-tables nested) from the properties of
+    ``holder``; ``placement``: the values the object itself keeps, by attribute."""
+    d: dict = {}
+    for f in flds:
+        if f.in_blender:
+            v = file_value(f, holder, where + (f".{f.table}" if f.table else ""), scene, target_dir)
+        else:
+            v = placement[f.attr]
+        if v is not None:
+            (d.setdefault(f.table, {}) if f.table else d)[f.key] = v
+    return d
+
+
+def apply_values(holder, flds, d: dict, kind=None):
+    """Set the properties of ``flds`` on ``holder`` from the scene-file dict ``d`` (one
+    section, sub-tables nested); a key ``d`` lacks gets its preset for ``kind``."""
+    for f in flds:
+        if not f.in_blender:
+            continue
+        if f.excluded_by is not None and schema.value_in(d, schema.field_at(f.section, f.table, f.excluded_by)):
+            setattr(holder, schema.prop_name(f), excluded_item(f))
+        else:
+            setattr(holder, schema.prop_name(f), property_value(f, schema.value_in(d, f, kind)))
+
+
 def camera_dict(ob, scene, target_dir=None) -> dict:
     c = ob.flametomo.camera
+    kind = kind_class(c)
     position, look_at, up = pose(ob, scene)
-    d = {"name": model_name(ob), "kind": c.kind.lower(), "position": position, "look_at": look_at, "up": up,
-         "lens": {"focal_length": tidy(c.focal_length), "radius": tidy(c.lens_radius)},
-         "detector": {"pixels": [int(v) for v in c.pixels], "pitch": tidy(c.pitch)}}
-    if c.kind == "SINGLE_LENS":
-        d["detector"]["distance"] = tidy(c.detector_distance)
-    else:
-        fl = parse_focal_lengths(c.mla_focal_lengths)
-        if fl is None:
-            raise SceneError(f"camera[{d['name']}].microlens_array.focal_lengths = {c.mla_focal_lengths!r}: "
-                             f"expected comma-separated positive numbers")
-        d["microlens_array"] = {"distance_from_lens": tidy(c.mla_distance_from_lens),
-                                "distance_to_detector": tidy(c.mla_distance_to_detector),
-                                "radius": tidy(c.mla_radius), "focal_lengths": [tidy(v) for v in fl],
-                                "pattern": c.mla_pattern}
-        if c.mla_pitch > 0:
-            d["microlens_array"]["pitch"] = tidy(c.mla_pitch)
-    d["model"] = {"angular_basis": c.angular_basis, "angular_samples": [int(v) for v in c.angular_samples]}
-    if c.array_pitch > 0:
-        d["model"]["array_pitch"] = tidy(c.array_pitch)
-    d["model"]["rotation_oversample"] = int(c.rotation_oversample)
-    meas = {}
-    old = base_dir(scene)
-    if c.measurement_image:
-        meas["image"] = _rebase(c.measurement_image, old, target_dir)
-    if c.measurement_weights:
-        meas["weights"] = _rebase(c.measurement_weights, old, target_dir)
-    if c.measurement_bayer != "NONE":
-        meas["bayer"] = c.measurement_bayer
-    if meas:
-        d["measurement"] = meas
+    name = model_name(ob)
+    placement = dict(name=name, kind=kind.kind, position=position, look_at=look_at, up=up)
+    d = _table_dict(schema.camera_fields(kind), c, f"camera[{name}]", scene, target_dir, placement)
     return merge_unknown(d, c.extra)
 
 
 def volume_dict(ob, scene, target_dir=None) -> tuple[dict, dict]:
     v = ob.flametomo.volume
     k = mm_per_unit(scene)
-    vol = {"shape": [int(n) for n in v.shape], "voxel_size": [tidy(s) for s in v.voxel_size],
-           "center": [tidy(c * k) for c in ob.matrix_world.translation]}
-    if v.phantom == "FILE":
-        ph = {"file": _rebase(v.phantom_file, base_dir(scene), target_dir)}
-    else:
-        ph = {"kind": v.phantom}
-    ph["supersample"] = int(v.supersample)
-    return vol, ph
+    vol = _table_dict(schema.fields("volume"), v, "volume", scene, target_dir,
+                      dict(center=[tidy(x * k) for x in ob.matrix_world.translation]))
+    return vol, _table_dict(schema.fields("phantom"), v, "phantom", scene, target_dir)
 
 
 def reconstruction_dict(scene) -> dict:
-    s = scene.flametomo
-    return {"iterations": int(s.iterations), "beta": tidy(s.beta), "l1": tidy(s.l1), "potential": s.potential,
-            "delta": tidy(s.delta), "subsets": int(s.subsets), "estimate_gains": bool(s.estimate_gains)}
+    return _table_dict(schema.fields("reconstruction"), scene.flametomo, "reconstruction")
 
 
 def scene_dict(scene, target_dir=None) -> dict:
@@ -334,8 +377,9 @@ def _unit_cube(name):
     return me
 
 
-def new_volume(scene, shape=(32, 32, 32), voxel_size=(3.125, 3.125, 3.125), center=(0.0, 0.0, 0.0),
-               phantom="torch", phantom_file="", supersample=2, name="Volume"):
+def new_volume(scene, volume=None, phantom=None, name="Volume"):
+    """The volume box, from the scene-file tables ``volume`` and ``phantom`` (missing keys:
+    their presets)."""
     ob = bpy.data.objects.new(name, _unit_cube(name))
     setup_collection(scene).objects.link(ob)
     ob.flametomo.role = "VOLUME"
@@ -345,13 +389,10 @@ def new_volume(scene, shape=(32, 32, 32), voxel_size=(3.125, 3.125, 3.125), cent
     ob.lock_rotation = (True, True, True)
     ob.lock_scale = (True, True, True)
     with suspended():
-        v = ob.flametomo.volume
-        v.shape = [int(n) for n in shape]
-        v.voxel_size = [float(s) for s in voxel_size]
-        v.phantom = phantom if phantom else "FILE"
-        v.phantom_file = phantom_file or ""
-        v.supersample = int(supersample)
-    ob.location = to_units(scene, [float(c) for c in center])
+        apply_values(ob.flametomo.volume, schema.fields("volume"), volume or {})
+        apply_values(ob.flametomo.volume, schema.fields("phantom"), phantom or {})
+    (center,) = [f for f in schema.fields("volume") if not f.in_blender]      # the object's location
+    ob.location = to_units(scene, [float(c) for c in schema.value_in(volume or {}, center)])
     sync_volume(ob, scene)
     return ob
 
@@ -365,18 +406,11 @@ def sync_volume(ob, scene):
     ob.scale = to_units(scene, extent)
 
 
-CAMERA_DEFAULTS = {
-    "SINGLE_LENS": dict(focal_length=30.0, lens_radius=5.0, detector_distance=31.3, pixels=(128, 128),
-                        pitch=0.02),
-    "PLENOPTIC": dict(focal_length=105.0, lens_radius=4.5, pixels=(256, 256), pitch=0.02,
-                      mla_distance_from_lens=112.0, mla_distance_to_detector=2.2, mla_radius=0.1,
-                      mla_focal_lengths="2.8, 3.0, 3.2", mla_pattern="hex", mla_pitch=0.0),
-}
-
-
-def new_camera(scene, name, kind="SINGLE_LENS", settings=None):
-    """A Blender camera object with the model's properties (defaults of ``kind``,
-    overridden by ``settings``), synced."""
+def new_camera(scene, name=None, kind=SingleLensCamera, camera=None):
+    """A Blender camera object of the camera class ``kind`` with the model's properties
+    from the [[camera]] table ``camera`` (missing keys: the presets of ``kind``, the same a
+    minimal scene file gets), synced.  ``name``: default the kind's preset name."""
+    name = name or schema.preset_camera(kind).name
     data = bpy.data.cameras.new(name)
     ob = bpy.data.objects.new(name, data)
     setup_collection(scene).objects.link(ob)
@@ -384,20 +418,23 @@ def new_camera(scene, name, kind="SINGLE_LENS", settings=None):
     ob.lock_scale = (True, True, True)
     c = ob.flametomo.camera
     with suspended():
-        c.kind = kind
-        for key, value in (CAMERA_DEFAULTS[kind] | (settings or {})).items():
-            setattr(c, key, value)
+        c.kind = kind_id(kind)
+        apply_values(c, schema.camera_fields(kind), camera or {}, kind)
         c.order = max((o.flametomo.camera.order for o in camera_objects(scene) if o != ob), default=-1) + 1
     sync_camera(ob, scene)
     return ob
 
 
-def focus_distance_mm(c) -> float:
-    """Object distance in focus on the detector (single lens) or on the microlens array
-    (plenoptic), thin-lens equation; infinity when the image plane is at or inside f."""
-    v = c.detector_distance if c.kind == "SINGLE_LENS" else c.mla_distance_from_lens
-    f = c.focal_length
+def _thin_lens_focus(f: float, v: float) -> float:
     return f * v / (v - f) if v > f else math.inf
+
+
+def focus_distance_mm(c) -> float:
+    """Object distance in focus on the camera's image plane (the detector of a single lens,
+    the microlens array of a plenoptic camera), thin-lens equation; infinity when the image
+    plane is at or inside f."""
+    v = getattr(c, schema.prop_name(schema.image_plane_field(kind_class(c))))
+    return _thin_lens_focus(c.focal_length, v)
 
 
 def sync_camera(ob, scene):
@@ -431,8 +468,9 @@ MAX_LENSLETS = 40000        # drawn; a larger array is drawn over its central pa
 def _lenslet_mesh(name, scene, c, fls):
     """Disks of the lenslets over the sensor (plus the sensor itself, ``distance_to_detector``
     behind), in the array's local frame (s, t) = (x, y), Blender units."""
-    mla = MicrolensArray(c.mla_distance_from_lens, c.mla_distance_to_detector, c.mla_radius, fls,
-                         c.mla_pattern, c.mla_pitch if c.mla_pitch > 0 else None)
+    lenslets = schema.table("camera", "microlens_array")
+    values = {f.attr: file_value(f, c, "") for f in schema.fields("camera", lenslets.key) if f.type != schema.NUMBERS}
+    mla = lenslets.build(focal_lengths=fls, **values)
     half_s, half_t = c.pixels[0] * c.pitch / 2, c.pixels[1] * c.pitch / 2
     p = mla.lattice_pitch
     cell = p * p * (math.sqrt(3) / 2 if mla.pattern == "hex" else 1.0)
@@ -477,7 +515,7 @@ def _lenslet_mesh(name, scene, c, fls):
 def sync_mla(ob, scene):
     child = mla_object(ob)
     c = ob.flametomo.camera
-    if c.kind != "PLENOPTIC":
+    if not schema.applies(schema.table("camera", "microlens_array"), kind_class(c)):
         if child is not None:
             _remove_object(child)
         return
@@ -531,15 +569,13 @@ def remove_setup(scene):
 
 
 def default_pose(scene, kind) -> tuple[list, list, list]:
-    """Where a new camera goes: in focus on the volume centre (or the origin), from -z,
-    each further camera 30 degrees further round the vertical (y) axis."""
+    """Where a new camera of class ``kind`` goes: in focus on the volume centre (or the
+    origin), from -z, each further camera 30 degrees further round the vertical (y) axis."""
     vol = volume_object(scene)
     k = mm_per_unit(scene)
     target = np.array([v * k for v in vol.matrix_world.translation]) if vol is not None else np.zeros(3)
-    d = CAMERA_DEFAULTS[kind]
-    f = d["focal_length"]
-    v = d.get("detector_distance") or d["mla_distance_from_lens"]
-    distance = f * v / (v - f)
+    preset = schema.preset_camera(kind)
+    distance = _thin_lens_focus(preset.focal_length, schema.value_of(preset, schema.image_plane_field(kind)))
     n = len(camera_objects(scene))
     yaw = math.radians(30.0) * ((n + 1) // 2) * (1 if n % 2 else -1)
     position = target + distance * np.array([math.sin(yaw), 0.0, -math.cos(yaw)])
@@ -551,36 +587,16 @@ def build_scene(scene, sc: Scene, replace=True):
     if replace:
         remove_setup(scene)
     full = sc.to_dict()
-    v = sc.volume
-    new_volume(scene, v.shape, v.voxel_size, v.center, phantom=sc.phantom.kind,
-               phantom_file=sc.phantom.file or "", supersample=sc.phantom.supersample)
+    new_volume(scene, *(full[section] for section in ("volume", "phantom")))
     for i, cam in enumerate(sc.cameras):
-        kind = cam.kind.upper()
-        settings = dict(focal_length=cam.focal_length, lens_radius=cam.lens_radius, pixels=cam.pixels,
-                        pitch=cam.pitch, angular_basis=cam.model.angular_basis,
-                        angular_samples=cam.model.angular_samples, array_pitch=cam.model.array_pitch or 0.0,
-                        rotation_oversample=getattr(cam.model, "rotation_oversample", 1))
-        if cam.kind == "single_lens":
-            settings["detector_distance"] = cam.detector_distance
-        else:
-            m = cam.microlens_array
-            settings |= dict(mla_distance_from_lens=m.distance_from_lens,
-                             mla_distance_to_detector=m.distance_to_detector, mla_radius=m.radius,
-                             mla_focal_lengths=", ".join(repr(float(f)) for f in m.focal_lengths),
-                             mla_pattern=m.pattern, mla_pitch=m.pitch or 0.0)
-        meas = sc.measurements.get(cam.name)
-        if meas is not None:
-            settings |= dict(measurement_image=meas.image or "", measurement_weights=meas.weights or "",
-                             measurement_bayer=meas.bayer or "NONE")
-        extra = unknown_keys(full["camera"][i], KNOWN_CAMERA)
-        settings["extra"] = json.dumps(extra) if extra else ""
-        ob = new_camera(scene, cam.name, kind, settings)
+        d = full["camera"][i]
+        extra = unknown_keys(d, KNOWN_CAMERA)
+        ob = new_camera(scene, cam.name, type(cam), d)
+        ob.flametomo.camera.extra = json.dumps(extra) if extra else ""
         ob.flametomo.camera.order = i
         set_pose(ob, scene, cam.position, cam.look_at, cam.up)
-    r = sc.reconstruction
     s = scene.flametomo
-    s.iterations, s.beta, s.l1, s.potential = r.iterations, r.beta, r.l1, r.potential
-    s.delta, s.subsets, s.estimate_gains = r.delta, r.subsets, r.estimate_gains
+    apply_values(s, schema.fields("reconstruction"), full["reconstruction"])
     s.base_dir = str(sc.base_dir)
     extra = unknown_keys(full, KNOWN_SCENE)
     s.extra = json.dumps(extra) if extra else ""

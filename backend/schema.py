@@ -159,8 +159,10 @@ FIELDS: tuple[Field, ...] = (
     _F("camera", None, "name", STRING, "Name of the camera (images are named after it)", check=_name_check,
        preset={SL: "camera", PL: "plenoptic"}, in_blender=False),
     _F("camera", None, "kind", CHOICE, "Camera kind", choices=tuple(CAMERA_KINDS), in_blender=False),
-    _F("camera", None, "position", VECTOR, "Centre of the main lens", unit=MM, size=3, in_blender=False),
-    _F("camera", None, "look_at", VECTOR, "The point the camera is aimed at", unit=MM, size=3, in_blender=False),
+    _F("camera", None, "position", VECTOR, "Centre of the main lens", unit=MM, size=3, in_blender=False,
+       preset=(0.0, 0.0, -1000.0)),             # placeholders: Blender aims new cameras at the volume
+    _F("camera", None, "look_at", VECTOR, "The point the camera is aimed at", unit=MM, size=3, in_blender=False,
+       preset=(0.0, 0.0, 0.0)),
     _F("camera", None, "up", VECTOR, "Up direction of the image", size=3, default=(0.0, 1.0, 0.0),
        in_blender=False),
     _F("camera", "lens", "focal_length", NUMBER, "Main lens focal length", unit=MM, positive=True,
@@ -630,3 +632,21 @@ def example_camera(kind: type[Camera], **given) -> dict:
         v = given[f.key] if f.key in given else (kind.kind if f.attr == "kind" else f.preset_for(kind))
         (d.setdefault(f.table, {}) if f.table else d)[f.key] = _plain(v)
     return d
+
+
+def preset_camera(kind: type[Camera]) -> Camera:
+    """The camera of class ``kind`` that a minimal scene file at the presets describes."""
+    return parse_camera(example_camera(kind), 0)[0]
+
+
+def value_in(d: dict, f: Field, kind: type[Camera] | None = None):
+    """The value of ``f`` in the scene-file dict ``d`` of its section (sub-tables nested),
+    else its preset for ``kind`` (else its default)."""
+    sub = (d.get(f.table) or {}) if f.table else d
+    return sub[f.key] if f.key in sub else f.preset_for(kind)
+
+
+def value_of(obj, f: Field):
+    """The value of ``f`` on the object built from its section (a camera, the volume ...)."""
+    t = table(f.section, f.table)
+    return getattr(getattr(obj, t.attr) if t.attr else obj, f.attr)
