@@ -4,8 +4,11 @@ from __future__ import annotations
 
 import bpy
 
+from ..backend import schema
+from ..backend.cameras import CAMERA_KINDS
 from . import checks, jobs, sync
 from .ops import SAMPLE_ITEMS
+from .props import excluded_item, kind_class, kind_id
 from .units import mm_per_unit
 
 CATEGORY = "Flame Tomography"
@@ -33,6 +36,40 @@ def _progress(layout, job):
         layout.label(text=job.text())
 
 
+def _lenslet_icon():
+    return "LIGHTPROBE_GRID" if bpy.app.version >= (4, 1, 0) else "OUTLINER_OB_LIGHTPROBE"
+
+
+def _kind_icon(kind) -> str:
+    """Cameras with a microlens array get the lenslet-grid icon."""
+    return _lenslet_icon() if schema.applies(schema.table("camera", "microlens_array"), kind) else "CAMERA_DATA"
+
+
+def _add_camera_buttons(layout, label=lambda name: name.replace("_", " ").title()):
+    for name, kind in CAMERA_KINDS.items():
+        layout.operator("flametomo.add_camera", text=label(name), icon=_kind_icon(kind)).kind = kind_id(kind)
+
+
+def _shown(f: schema.Field, holder) -> bool:
+    """Whether the panel draws ``f``: its ``shown_if`` holds, and a field that replaces a
+    choice (the phantom's file) only while that choice is picked."""
+    if f.shown_if is not None:
+        key, values = f.shown_if
+        if getattr(holder, schema.prop_name(schema.field_at(f.section, f.table, key))) not in values:
+            return False
+    replaced = sync._replacing(f)
+    return replaced is None or getattr(holder, schema.prop_name(replaced)) == excluded_item(replaced)
+
+
+def draw_fields(layout, holder, flds):
+    """The Blender properties of ``flds`` on ``holder``, in table order, in one column."""
+    col = layout.column(align=True)
+    for f in flds:
+        if f.in_blender and _shown(f, holder):
+            col.prop(holder, schema.prop_name(f))
+    return col
+
+
 class _Panel:
     bl_space_type = "VIEW_3D"
     bl_region_type = "UI"
@@ -47,10 +84,7 @@ class FLAMETOMO_PT_main(_Panel, bpy.types.Panel):
         layout = self.layout
         scene = context.scene
         col = layout.column(align=True)
-        row = col.row(align=True)
-        row.operator("flametomo.add_camera", text="Single Lens", icon="CAMERA_DATA").kind = "SINGLE_LENS"
-        row.operator("flametomo.add_camera", text="Plenoptic", icon="LIGHTPROBE_GRID"
-                     if bpy.app.version >= (4, 1, 0) else "OUTLINER_OB_LIGHTPROBE").kind = "PLENOPTIC"
+        _add_camera_buttons(col.row(align=True))
         col.operator("flametomo.add_volume", icon="MESH_CUBE")
         col = layout.column(align=True)
         col.menu("FLAMETOMO_MT_samples", icon="FILE_BLEND")
@@ -76,46 +110,44 @@ class FLAMETOMO_PT_camera(_Panel, bpy.types.Panel):
         ob = sync.camera_for(context.active_object)
         c = ob.flametomo.camera
         layout.label(text=f"{sync.model_name(ob)}", icon="OUTLINER_OB_CAMERA")
-        layout.prop(c, "kind")
-        col = layout.column(align=True)
-        col.prop(c, "focal_length")
-        col.prop(c, "lens_radius")
-        if c.kind == "SINGLE_LENS":
-            col.prop(c, "detector_distance")
-        col = layout.column(align=True)
-        col.prop(c, "pixels")
-        col.prop(c, "pitch")
-        col = layout.column(align=True)
-        col.prop(c, "angular_basis")
-        col.prop(c, "angular_samples")
-        col.prop(c, "array_pitch")
-        col.prop(c, "rotation_oversample")
-        if c.kind == "PLENOPTIC":
-            box = layout.box()
-            box.label(text="Microlens array", icon="LIGHTPROBE_GRID" if bpy.app.version >= (4, 1, 0)
-                      else "OUTLINER_OB_LIGHTPROBE")
-            col = box.column(align=True)
-            col.prop(c, "mla_distance_from_lens")
-            col.prop(c, "mla_distance_to_detector")
-            col.prop(c, "mla_radius")
-            col.prop(c, "mla_pitch")
-            col.prop(c, "mla_focal_lengths", text="Focal lengths")
-            col.prop(c, "mla_pattern")
-            mla = sync.mla_object(ob)
-            if mla is not None and "lenslets" in mla.data:
-                drawn, total = mla.data["lenslets"], mla.data.get("lenslets_total", mla.data["lenslets"])
-                box.label(text=f"{drawn} lenslets" if drawn == total else
-                          f"about {total} lenslets; the central {drawn} drawn")
-            for w in checks.microimages(ob):
-                _wrapped(box, w)
-        box = layout.box()
-        box.label(text="Measurement", icon="IMAGE_DATA")
-        box.prop(c, "image")
-        box.prop(c, "measurement_image")
-        box.prop(c, "measurement_weights")
-        box.prop(c, "measurement_bayer")
-        if c.image is not None:
-            box.operator("flametomo.view_image").image = c.image.name
+        layout.prop(c, schema.prop_name(schema.KIND))
+        kind = kind_class(c)
+        for t in sorted(schema.sub_tables("camera"), key=lambda t: bool(t.label)):   # boxes last
+            if not schema.applies(t, kind):
+                continue
+            box = layout
+            if t.label:                                   # the microlens array, the measurement
+                box = layout.box()
+                box.label(text=t.label, icon=_TABLE_ICONS.get(t.key, lambda: "NONE")())
+            before, after = _TABLE_EXTRAS.get(t.key, (None, None))
+            if before is not None:
+                before(box, ob, c)
+            draw_fields(box, c, schema.fields("camera", t.key))
+            if after is not None:
+                after(box, ob, c)
+
+
+def _lenslet_notes(box, ob, c):
+    mla = sync.mla_object(ob)
+    if mla is not None and "lenslets" in mla.data:
+        drawn, total = mla.data["lenslets"], mla.data.get("lenslets_total", mla.data["lenslets"])
+        box.label(text=f"{drawn} lenslets" if drawn == total else f"about {total} lenslets; the central {drawn} drawn")
+    for w in checks.microimages(ob):
+        _wrapped(box, w)
+
+
+def _image_pointer(box, ob, c):
+    box.prop(c, "image")
+
+
+def _view_image(box, ob, c):
+    if c.image is not None:
+        box.operator("flametomo.view_image").image = c.image.name
+
+
+# Per sub-table of [[camera]]: the box icon, and what the panel draws before/after its fields.
+_TABLE_ICONS = {"microlens_array": _lenslet_icon, "measurement": lambda: "IMAGE_DATA"}
+_TABLE_EXTRAS = {"microlens_array": (None, _lenslet_notes), "measurement": (_image_pointer, _view_image)}
 
 
 class FLAMETOMO_PT_volume(_Panel, bpy.types.Panel):
@@ -132,17 +164,11 @@ class FLAMETOMO_PT_volume(_Panel, bpy.types.Panel):
         ob = sync.volume_object(context.scene)
         v = ob.flametomo.volume
         layout.label(text=ob.name, icon="MESH_CUBE")
-        col = layout.column(align=True)
-        col.prop(v, "shape")
-        col.prop(v, "voxel_size")
+        draw_fields(layout, v, schema.fields("volume"))
         extent = [n * s for n, s in zip(v.shape, v.voxel_size)]
         layout.label(text="Size " + " × ".join(f"{e:g}" for e in extent) + " mm")
         layout.prop(ob, "location", text="Centre")
-        col = layout.column(align=True)
-        col.prop(v, "phantom")
-        if v.phantom == "FILE":
-            col.prop(v, "phantom_file")
-        col.prop(v, "supersample")
+        draw_fields(layout, v, schema.fields("phantom"))
 
 
 class FLAMETOMO_PT_simulate(_Panel, bpy.types.Panel):
@@ -192,15 +218,7 @@ class FLAMETOMO_PT_reconstruct(_Panel, bpy.types.Panel):
     def draw(self, context):
         layout = self.layout
         s = context.scene.flametomo
-        col = layout.column(align=True)
-        col.prop(s, "iterations")
-        col.prop(s, "beta")
-        col.prop(s, "l1")
-        col.prop(s, "potential")
-        if s.potential != "quadratic":
-            col.prop(s, "delta")
-        col.prop(s, "subsets")
-        col.prop(s, "estimate_gains")
+        draw_fields(layout, s, schema.fields("reconstruction"))
         job = jobs.active()
         if job is not None and job.label == "reconstruct" and job.running:
             _progress(layout, job)
@@ -227,8 +245,7 @@ class FLAMETOMO_MT_add(bpy.types.Menu):
 
     def draw(self, context):
         layout = self.layout
-        layout.operator("flametomo.add_camera", text="Single-Lens Camera", icon="CAMERA_DATA").kind = "SINGLE_LENS"
-        layout.operator("flametomo.add_camera", text="Plenoptic Camera", icon="CAMERA_DATA").kind = "PLENOPTIC"
+        _add_camera_buttons(layout, lambda name: name.replace("_", "-").title() + " Camera")
         layout.operator("flametomo.add_volume", text="Voxel Volume", icon="MESH_CUBE")
         layout.separator()
         layout.menu("FLAMETOMO_MT_samples")

@@ -147,8 +147,6 @@ def _with_schema(cls, *sections, update=None):
 
 
 class FLAMETOMO_PG_camera(bpy.types.PropertyGroup):
-    kind: EnumProperty(name="Kind", items=CAMERA_KIND_ITEMS, default=CAMERA_KIND_ITEMS[0][0],
-                       update=_sync_camera, description="Camera kind")
     extra: StringProperty(name="Other settings", default="", options={"HIDDEN"},
                           description="Scene-file settings this version of the panel does not show (JSON), "
                                       "written back on export")
@@ -168,6 +166,9 @@ class FLAMETOMO_PG_volume(bpy.types.PropertyGroup):
 
 
 _with_schema(FLAMETOMO_PG_camera, "camera", update=_sync_camera)
+FLAMETOMO_PG_camera.__annotations__[schema.prop_name(schema.KIND)] = EnumProperty(
+    name=schema.KIND.label, items=CAMERA_KIND_ITEMS, default=CAMERA_KIND_ITEMS[0][0], update=_sync_camera,
+    description=schema.KIND.description)
 _with_schema(FLAMETOMO_PG_volume, "volume", "phantom", update=_sync_volume)
 
 

@@ -149,10 +149,10 @@ FIELDS: tuple[Field, ...] = (
     _F("volume", None, "center", VECTOR, "Centre of the volume", unit=MM, size=3, default=VolumeGrid.center,
        in_blender=False),
     # -- [phantom] ---------------------------------------------------------------------------
-    _F("phantom", None, "file", PATH, "Volume file (.npy or .vdb) to image instead of an analytic phantom",
-       default=None, label="Volume file", prop="phantom_file"),
     _F("phantom", None, "kind", CHOICE, "What simulated images show", default="torch",
        choices=tuple(sorted(PHANTOMS)), excluded_by="file", label="Phantom", prop="phantom"),
+    _F("phantom", None, "file", PATH, "Volume file (.npy or .vdb) to image instead of an analytic phantom",
+       default=None, label="Volume file", prop="phantom_file"),
     _F("phantom", None, "supersample", INTEGER, "Simulate on a grid this many times finer than the volume",
        default=2, minimum=1, soft_max=8),
     # -- [[camera]] --------------------------------------------------------------------------
@@ -293,6 +293,9 @@ def sub_tables(section: str) -> list[Table]:
 def prop_name(f: Field) -> str:
     """The Blender property holding ``f`` (stored in .blend files: keep it stable)."""
     return f.prop or table(f.section, f.table).prefix + f.attr
+
+
+KIND = field_at("camera", None, "kind")          # its value picks the camera class (CAMERA_KINDS)
 
 
 # -- camera kinds --------------------------------------------------------------------------
@@ -490,11 +493,15 @@ def _read_table(sec: _Section, section: str, key: str | None, kind: type[Camera]
             if f.key in sec.data:
                 sec._fail(f.key, sec.data[f.key], f"no {f.key} for a {kind.kind} camera (use kind = {_kinds_with(f)})")
             continue
-        if f.excluded_by is not None and values.get(field_at(section, key, f.excluded_by).attr):
-            if f.key in sec.data:
-                sec._fail(f.key, sec.data[f.key], f"no {f.key} beside {f.excluded_by} (one or the other)")
-            values[f.attr] = None
-            continue
+        if f.excluded_by is not None:
+            other = field_at(section, key, f.excluded_by)
+            if other.attr not in values:
+                values[other.attr] = _read(sec, other)
+            if values[other.attr]:
+                if f.key in sec.data:
+                    sec._fail(f.key, sec.data[f.key], f"no {f.key} beside {f.excluded_by} (one or the other)")
+                values[f.attr] = None
+                continue
         if f.attr in values:
             continue
         values[f.attr] = _read(sec, f)
@@ -623,11 +630,11 @@ def known_keys(section: str) -> dict:
 
 
 def example_camera(kind: type[Camera], **given) -> dict:
-    """A minimal [[camera]] table of ``kind``: its required keys, at their presets unless
-    ``given`` (by key, e.g. ``position=...``)."""
+    """A minimal [[camera]] table of ``kind``: its required keys at their presets, and the
+    keys ``given`` (by key, e.g. ``position=...``)."""
     d: dict = {}
     for f in camera_fields(kind):
-        if not f.required:
+        if not f.required and f.key not in given:
             continue
         v = given[f.key] if f.key in given else (kind.kind if f.attr == "kind" else f.preset_for(kind))
         (d.setdefault(f.table, {}) if f.table else d)[f.key] = _plain(v)

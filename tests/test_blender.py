@@ -15,6 +15,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
+from flame_tomography.backend.cameras import ModelSettings
 from flame_tomography.backend.scene import Scene
 
 pytestmark = pytest.mark.blender
@@ -573,3 +574,98 @@ def test_modal_polling_and_cancel(fresh):
     assert job.wait(10)
     assert modal(op, context, SimpleNamespace(type="TIMER", value="NOTHING")) == {"FINISHED"}
     assert job.applied and ({"INFO"}, "applied") in reports
+
+
+# -- the schema table: file -> Blender -> file, and the defaults of Blender-made cameras -----------
+
+@pytest.mark.parametrize("phantom_file", [False, True], ids=["phantom", "phantom_file"])
+def test_every_schema_field_round_trips_file_blender_file(fresh, tmp_path, phantom_file):
+    """A scene setting every field of the table to a non-default value: built in Blender and
+    read back, it is the same scene; every field went through its Blender property."""
+    bpy = fresh
+    from test_schema import full_scene
+    from flame_tomography.addon import sync
+    from flame_tomography.backend import schema
+    scene = bpy.context.scene
+    sc = Scene.from_dict(full_scene(phantom_file), base_dir=tmp_path)
+    sync.build_scene(scene, sc)
+    bpy.context.view_layer.update()                       # the volume's matrix_world from its location
+    assert _close(sc.to_dict(), sync.scene_dict(scene)) == []
+    again = sync.scene_from_blender(scene)
+    assert again.cameras == sc.cameras and again.volume == sc.volume
+    assert again.phantom == sc.phantom and again.reconstruction == sc.reconstruction
+    assert again.measurements == sc.measurements
+
+    holders = {"camera": [ob.flametomo.camera for ob in sync.camera_objects(scene)],
+               "volume": [sync.volume_object(scene).flametomo.volume],
+               "reconstruction": [scene.flametomo]}
+    holders["phantom"] = holders["volume"]
+    for f in schema.FIELDS:
+        if not f.in_blender:
+            continue
+        name = schema.prop_name(f)
+        rna = holders[f.section][0].bl_rna.properties[name]
+        default = tuple(rna.default_array) if getattr(rna, "is_array", False) else rna.default
+        values = [tuple(getattr(h, name)) if getattr(rna, "is_array", False) else getattr(h, name)
+                  for h in holders[f.section]]
+        if f.section == "phantom" and f.key == ("kind" if phantom_file else "file"):
+            continue                                      # the phantom's kind or file: the one not used
+        assert any(v != default for v in values), f"{f.path}: Blender property {name} left at its default"
+
+
+@pytest.mark.parametrize("kind_name", ["single_lens", "plenoptic"])
+def test_blender_and_file_cameras_have_identical_defaults(fresh, kind_name):
+    """Add Camera gives the camera a minimal scene file describes (required keys at the
+    table's presets, optional keys left out), for every kind; so do Add Volume and the
+    scene's reconstruction settings."""
+    bpy = fresh
+    from flame_tomography.addon import sync
+    from flame_tomography.backend import schema
+    from flame_tomography.backend.cameras import CAMERA_KINDS
+    from flame_tomography.backend.scene import PhantomSpec, ReconstructionSettings
+    assert set(CAMERA_KINDS) == {"single_lens", "plenoptic"}        # a new kind: add it above
+    kind = CAMERA_KINDS[kind_name]
+    scene = bpy.context.scene
+    assert bpy.ops.flametomo.add_volume() == {"FINISHED"}
+    assert bpy.ops.flametomo.add_camera(kind=kind_name.upper()) == {"FINISHED"}
+    made = sync.scene_from_blender(scene)
+    (cam,) = made.cameras
+    volume = {f.key: list(f.preset) for f in schema.fields("volume") if f.required}
+    minimal = {"volume": volume,
+               "camera": [schema.example_camera(kind, position=list(cam.position), look_at=list(cam.look_at),
+                                                up=list(cam.up))]}
+    from_file = Scene.from_dict(minimal)
+    assert type(cam) is kind
+    assert cam == from_file.cameras[0]
+    assert cam.model == ModelSettings()
+    assert made.volume == from_file.volume
+    assert made.phantom == from_file.phantom == PhantomSpec()
+    assert made.reconstruction == from_file.reconstruction == ReconstructionSettings()
+    assert made.measurements == from_file.measurements
+
+
+def test_blender_property_defaults_are_the_tables(bpy):
+    """Each scene-file property's Blender default is the table's default (or its preset),
+    its description the help text, and 0 stands for an optional number left out."""
+    from flame_tomography.addon import props, sync
+    from flame_tomography.backend import schema
+    groups = {"camera": props.FLAMETOMO_PG_camera, "volume": props.FLAMETOMO_PG_volume,
+              "phantom": props.FLAMETOMO_PG_volume, "reconstruction": props.FLAMETOMO_PG_scene}
+    for f in schema.FIELDS:
+        if not f.in_blender:
+            continue
+        rna = groups[f.section].bl_rna.properties[schema.prop_name(f)]
+        expected = sync.property_value(f, f.preset_for())
+        got = list(rna.default_array) if getattr(rna, "is_array", False) else rna.default
+        if isinstance(expected, float):
+            assert got == pytest.approx(expected, rel=1e-6), f.path
+        elif isinstance(expected, list):
+            assert got == pytest.approx(expected, rel=1e-6), f.path
+        else:
+            assert got == expected, f.path
+        assert rna.description == f.description, f.path
+        if f.type == schema.NUMBER and f.default is None:
+            assert rna.hard_min == 0.0 and "0: " in rna.description, f.path
+    rot = props.FLAMETOMO_PG_camera.bl_rna.properties["rotation_oversample"]
+    assert rot.default == ModelSettings().rotation_oversample == 2
+    assert "angular cells" in props.FLAMETOMO_PG_scene.bl_rna.properties["subsets"].description

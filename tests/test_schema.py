@@ -1,0 +1,246 @@
+"""The schema table (backend/schema.py): every field round-trips, every bound is enforced
+with a message naming the key, and the defaults live in the table only."""
+from __future__ import annotations
+
+import copy
+import dataclasses
+
+import pytest
+
+from flame_tomography.backend import schema
+from flame_tomography.backend.cameras import CAMERA_KINDS, MicrolensArray, ModelSettings
+from flame_tomography.backend.scene import (Measurement, PhantomSpec, ReconstructionSettings, Scene,
+                                            SceneError, dumps_toml)
+from flame_tomography.backend.volume import VolumeGrid
+
+
+def full_scene(phantom_file=False) -> dict:
+    """A scene that sets every field of the table to a value other than its default (the
+    phantom's kind and file exclude each other: ``phantom_file`` picks the file)."""
+    return {
+        "volume": {"shape": [24, 20, 16], "voxel_size": [2.5, 3.0, 3.5], "center": [1.5, -2.0, 12.25]},
+        "phantom": ({"file": "volumes/flame.npy"} if phantom_file else {"kind": "ellipsoids"}) | {"supersample": 3},
+        "camera": [
+            {"name": "plen_a", "kind": "plenoptic", "position": [40.0, 25.0, -820.0], "look_at": [1.5, -2.0, 12.25],
+             "up": [0.1, 2.0, 0.0], "lens": {"focal_length": 104.0, "radius": 4.25},
+             "detector": {"pixels": [200, 160], "pitch": 0.025},
+             "microlens_array": {"distance_from_lens": 111.0, "distance_to_detector": 2.1, "radius": 0.095,
+                                 "focal_lengths": [2.8, 3.25], "pattern": "rect", "pitch": 0.22},
+             "model": {"angular_basis": "dirac", "angular_samples": [6, 4], "array_pitch": 0.0125,
+                       "rotation_oversample": 3},
+             "measurement": {"image": "images/plen_a.exr", "weights": "images/plen_a_w.png", "bayer": "green"}},
+            {"name": "side-1", "kind": "single_lens", "position": [-700.0, 100.0, 150.0], "look_at": [0.0, 0.0, 0.0],
+             "up": [0.0, 0.0, 1.0], "lens": {"focal_length": 31.0, "radius": 2.5},
+             "detector": {"pixels": [96, 64], "pitch": 0.03, "distance": 32.5},
+             "model": {"angular_basis": "dirac", "angular_samples": [5, 7], "array_pitch": 0.015,
+                       "rotation_oversample": 1},
+             "measurement": {"image": "side.tif", "bayer": "red"}},
+        ],
+        "reconstruction": {"iterations": 17, "beta": 0.002, "l1": 0.5, "potential": "huber", "delta": 0.03,
+                           "subsets": 2, "estimate_gains": False},
+    }
+
+
+def _locations(f: schema.Field, d: dict):
+    """The tables of ``d`` holding ``f`` (one per camera of a kind it applies to)."""
+    sections = d[f.section] if isinstance(d[f.section], list) else [d[f.section]]
+    for sec in sections:
+        if f.section == "camera" and not schema.applies(f, CAMERA_KINDS[sec["kind"]]):
+            continue
+        yield sec[f.table] if f.table else sec
+
+
+def test_full_scene_sets_every_field_to_a_non_default_value():
+    scenes = (full_scene(), full_scene(phantom_file=True))
+    for f in schema.FIELDS:
+        values = [t[f.key] for d in scenes for t in _locations(f, d) if f.key in t]
+        assert values, f"{f.path} is not in the full scenes"
+        if not f.required and f.default is not None:
+            assert any(v != schema._plain(f.default) for v in values), f"{f.path} only at its default"
+
+
+@pytest.mark.parametrize("phantom_file", [False, True])
+def test_every_field_round_trips_dict_and_toml(tmp_path, phantom_file):
+    d = full_scene(phantom_file)
+    sc = Scene.from_dict(d)
+    assert sc.to_dict() == d
+    p = tmp_path / "full.toml"
+    sc.save(p)
+    assert Scene.load(p).to_dict() == d
+    assert Scene.from_dict(sc.to_dict()).to_dict() == d
+
+
+def test_minimal_scene_gets_the_table_defaults():
+    """Only the required keys: every optional field reads back as its default."""
+    d = {"volume": {"shape": [4, 4, 4], "voxel_size": [1.0, 1.0, 1.0]},
+         "camera": [schema.example_camera(kind, name=f"c{i}", position=[0.0, 0.0, -400.0], look_at=[0.0, 0.0, 0.0])
+                    for i, kind in enumerate(CAMERA_KINDS.values())]}
+    sc = Scene.from_dict(d)
+    objects = {"volume": sc.volume, "phantom": sc.phantom, "reconstruction": sc.reconstruction}
+    for f in schema.FIELDS:
+        if f.required:
+            continue
+        if f.section == "camera":
+            for cam in sc.cameras:
+                if not schema.applies(f, type(cam)):
+                    continue
+                if f.table == "measurement":
+                    assert getattr(sc.measurements[cam.name], f.attr) == f.default, f.path
+                else:
+                    assert schema.value_of(cam, f) == f.default, f.path
+        else:
+            assert getattr(objects[f.section], f.attr) == f.default, f.path
+
+
+def test_dataclass_defaults_are_the_tables():
+    built = {("phantom", None): PhantomSpec(), ("reconstruction", None): ReconstructionSettings(),
+             ("camera", "measurement"): Measurement(), ("camera", "model"): ModelSettings(),
+             ("volume", None): VolumeGrid((1, 1, 1), (1.0, 1.0, 1.0)),
+             ("camera", "microlens_array"): MicrolensArray(1.0, 1.0, 0.1, (1.0,))}
+    for f in schema.FIELDS:
+        obj = built.get((f.section, f.table))
+        if obj is not None and not f.required:
+            assert getattr(obj, f.attr) == f.default, f.path
+    # the one that had drifted between the add-on and the backend
+    assert schema.field_at("camera", "model", "rotation_oversample").default == ModelSettings().rotation_oversample
+
+
+def _bad_values(f: schema.Field):
+    """Values of ``f`` out of its bounds or of the wrong type."""
+    if f.type == schema.NUMBER:
+        yield "x"
+        yield float("inf")
+        if f.positive:
+            yield 0.0
+        if f.nonnegative:
+            yield -1.0
+    elif f.type == schema.INTEGER:
+        yield 1.5
+        yield True
+        if f.minimum is not None:
+            yield f.minimum - 1
+    elif f.type == schema.VECTOR:
+        yield [1] * (f.size + 1)
+        yield ["a"] * f.size
+        if f.integers:
+            yield [1.5] * f.size
+        if f.positive:
+            yield [0] * f.size
+    elif f.type == schema.NUMBERS:
+        yield []
+        yield "3.0"
+        if f.positive:
+            yield [3.0, -1.0]
+    elif f.type == schema.CHOICE:
+        yield "no-such-choice"
+    elif f.type in (schema.STRING, schema.PATH):
+        yield 5
+    elif f.type == schema.BOOLEAN:
+        yield "yes"
+    if f.check is not None:
+        yield ""
+
+
+CASES = [(f, v) for f in schema.FIELDS for v in _bad_values(f)]
+
+
+@pytest.mark.parametrize("f,value", CASES, ids=[f"{f.path}={v!r}" for f, v in CASES])
+def test_out_of_bounds_value_is_rejected_naming_the_key(f, value):
+    d = full_scene()
+    (target, *_) = _locations(f, d)
+    target[f.key] = value
+    with pytest.raises(SceneError) as err:
+        Scene.from_dict(d)
+    message = str(err.value)
+    assert f".{f.key} = " in message and message.startswith(f.section), message
+
+
+@pytest.mark.parametrize("f", [f for f in schema.FIELDS if f.required], ids=lambda f: f.path)
+def test_missing_required_key_is_named(f):
+    d = full_scene()
+    (target, *_) = _locations(f, d)
+    del target[f.key]
+    with pytest.raises(SceneError, match=rf"\.{f.key}: missing \(required\)"):
+        Scene.from_dict(d)
+
+
+@pytest.mark.parametrize("f,value", [(f, v) for f, v in CASES if f.section == "reconstruction"],
+                         ids=[f"{f.key}={v!r}" for f, v in CASES if f.section == "reconstruction"])
+def test_settings_built_in_code_get_the_parsers_message(f, value):
+    d = full_scene()
+    d["reconstruction"][f.key] = value
+    with pytest.raises(SceneError) as parsed:
+        Scene.from_dict(d)
+    with pytest.raises(SceneError) as built:
+        schema.validate_reconstruction(dataclasses.replace(ReconstructionSettings(), **{f.attr: value}))
+    assert str(built.value) == str(parsed.value)
+
+
+def test_valid_settings_built_in_code_pass():
+    s = ReconstructionSettings(iterations=3, beta=0.0, potential="fair")
+    assert schema.validate_reconstruction(s) is s
+
+
+def test_fields_of_another_kind_are_named_with_the_kind_they_belong_to():
+    d = full_scene()
+    d["camera"][1]["microlens_array"] = copy.deepcopy(d["camera"][0]["microlens_array"])
+    with pytest.raises(SceneError, match=r'camera\[side-1\]\.microlens_array = .*no microlens_array for a '
+                                         r'single_lens camera \(use kind = "plenoptic"\)'):
+        Scene.from_dict(d)
+    d = full_scene()
+    d["camera"][0]["detector"]["distance"] = 31.3
+    with pytest.raises(SceneError, match=r'camera\[plen_a\]\.detector\.distance = 31.3: expected no distance '
+                                         r'for a plenoptic camera \(use kind = "single_lens"\)'):
+        Scene.from_dict(d)
+
+
+def test_phantom_kind_and_file_exclude_each_other():
+    d = full_scene(phantom_file=True)
+    d["phantom"]["kind"] = "torch"
+    with pytest.raises(SceneError, match=r"phantom\.kind = 'torch': expected no kind beside file"):
+        Scene.from_dict(d)
+
+
+def test_cross_field_checks():
+    d = full_scene()
+    d["camera"][1]["look_at"] = d["camera"][1]["position"]
+    with pytest.raises(SceneError, match=r"camera\[side-1\]\.look_at = .*a point different from position"):
+        Scene.from_dict(d)
+    d = full_scene()
+    d["camera"][0]["microlens_array"]["pitch"] = 0.15
+    with pytest.raises(SceneError, match=r"microlens_array\.pitch = 0\.15: expected a pitch >= 2 \* radius"):
+        Scene.from_dict(d)
+
+
+def test_known_keys_are_the_tables():
+    cam = schema.known_keys("camera")
+    top = schema.known_keys(None)
+    assert set(top) == {"volume", "phantom", "camera", "reconstruction"} and top["camera"] is None
+    for f in schema.FIELDS:
+        if f.section == "camera":
+            assert (f.key in cam[f.table]) if f.table else (cam[f.key] is None), f.path
+        else:
+            assert f.key in top[f.section], f.path
+
+
+def test_every_camera_kind_has_an_image_plane_and_a_preset_camera():
+    """Presets make a valid camera of each kind, focused at a finite distance."""
+    for name, kind in CAMERA_KINDS.items():
+        cam = schema.preset_camera(kind)
+        assert type(cam) is kind and cam.kind == name
+        image_plane = schema.value_of(cam, schema.image_plane_field(kind))
+        assert cam.focal_length < image_plane <= cam.lens_to_detector
+
+
+def test_help_text_and_blender_names_are_unique_per_group():
+    for section in ("camera", "volume", "reconstruction"):
+        flds = schema.fields(section) + (schema.fields("phantom") if section == "volume" else [])
+        names = [schema.prop_name(f) for f in flds if f.in_blender]
+        assert len(names) == len(set(names))
+    assert all(f.help for f in schema.FIELDS)
+
+
+def test_toml_writer_writes_every_type():
+    d = full_scene()
+    import tomllib
+    assert tomllib.loads(dumps_toml(d)) == d
