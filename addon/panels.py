@@ -42,7 +42,7 @@ def _lenslet_icon():
 
 def _kind_icon(kind) -> str:
     """Cameras with a microlens array get the lenslet-grid icon."""
-    return _lenslet_icon() if schema.applies(schema.table("camera", "microlens_array"), kind) else "CAMERA_DATA"
+    return _lenslet_icon() if schema.applies(schema.MICROLENS_ARRAY, kind) else "CAMERA_DATA"
 
 
 def _add_camera_buttons(layout, label=lambda name: name.replace("_", " ").title()):

@@ -468,8 +468,9 @@ MAX_LENSLETS = 40000        # drawn; a larger array is drawn over its central pa
 def _lenslet_mesh(name, scene, c, fls):
     """Disks of the lenslets over the sensor (plus the sensor itself, ``distance_to_detector``
     behind), in the array's local frame (s, t) = (x, y), Blender units."""
-    lenslets = schema.table("camera", "microlens_array")
-    values = {f.attr: file_value(f, c, "") for f in schema.fields("camera", lenslets.key) if f.type != schema.NUMBERS}
+    lenslets = schema.MICROLENS_ARRAY
+    values = {f.attr: file_value(f, c, "") for f in schema.fields(lenslets.section, lenslets.key)
+              if f.type != schema.NUMBERS}                   # the focal lengths: ``fls``, already checked
     mla = lenslets.build(focal_lengths=fls, **values)
     half_s, half_t = c.pixels[0] * c.pitch / 2, c.pixels[1] * c.pitch / 2
     p = mla.lattice_pitch
@@ -515,7 +516,7 @@ def _lenslet_mesh(name, scene, c, fls):
 def sync_mla(ob, scene):
     child = mla_object(ob)
     c = ob.flametomo.camera
-    if not schema.applies(schema.table("camera", "microlens_array"), kind_class(c)):
+    if not schema.applies(schema.MICROLENS_ARRAY, kind_class(c)):
         if child is not None:
             _remove_object(child)
         return

@@ -124,8 +124,8 @@ class Table:
     required: bool = True
     build: type | None = None
     attr: str | None = None
-    prefix: str = ""
-    label: str = ""
+    prefix: str = ""                    # of its fields' Blender properties
+    label: str = ""                     # Blender: drawn in a box of this title
     geometry: bool = False              # its fields change the camera/volume drawn in Blender
     array: bool = False                 # [[section]]: a list of tables
 
@@ -270,12 +270,12 @@ class Measurement:
 TABLES: tuple[Table, ...] = (
     Table("volume", None, build=VolumeGrid, geometry=True),
     Table("phantom", None, required=False, build=PhantomSpec),
-    Table("camera", None, array=True, label="Camera"),
+    Table("camera", None, array=True),
     Table("camera", "lens", geometry=True),
     Table("camera", "detector", geometry=True),
     Table("camera", "microlens_array", build=MicrolensArray, attr="microlens_array", prefix="mla_",
           label="Microlens array", geometry=True),
-    Table("camera", "model", required=False, build=ModelSettings, attr="model", label="Model"),
+    Table("camera", "model", required=False, build=ModelSettings, attr="model"),
     Table("camera", "measurement", required=False, build=Measurement, prefix="measurement_",
           label="Measurement"),
     Table("reconstruction", None, required=False, build=ReconstructionSettings),
@@ -284,6 +284,9 @@ TABLES: tuple[Table, ...] = (
 
 def table(section: str, key: str | None = None) -> Table:
     return next(t for t in TABLES if (t.section, t.key) == (section, key))
+
+
+MICROLENS_ARRAY = table("camera", "microlens_array")     # the cameras that have one are plenoptic
 
 
 def sub_tables(section: str) -> list[Table]:
