@@ -15,7 +15,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from flame_tomography.backend.cameras import ModelSettings
+from flame_tomography.backend.cameras import CAMERA_KINDS, ModelSettings
 from flame_tomography.backend.scene import Scene
 
 pytestmark = pytest.mark.blender
@@ -613,7 +613,7 @@ def test_every_schema_field_round_trips_file_blender_file(fresh, tmp_path, phant
         assert any(v != default for v in values), f"{f.path}: Blender property {name} left at its default"
 
 
-@pytest.mark.parametrize("kind_name", ["single_lens", "plenoptic"])
+@pytest.mark.parametrize("kind_name", list(CAMERA_KINDS))
 def test_blender_and_file_cameras_have_identical_defaults(fresh, kind_name):
     """Add Camera gives the camera a minimal scene file describes (required keys at the
     table's presets, optional keys left out), for every kind; so do Add Volume and the
@@ -621,9 +621,7 @@ def test_blender_and_file_cameras_have_identical_defaults(fresh, kind_name):
     bpy = fresh
     from flame_tomography.addon import sync
     from flame_tomography.backend import schema
-    from flame_tomography.backend.cameras import CAMERA_KINDS
     from flame_tomography.backend.scene import PhantomSpec, ReconstructionSettings
-    assert set(CAMERA_KINDS) == {"single_lens", "plenoptic"}        # a new kind: add it above
     kind = CAMERA_KINDS[kind_name]
     scene = bpy.context.scene
     assert bpy.ops.flametomo.add_volume() == {"FINISHED"}
