@@ -657,6 +657,8 @@ def value_in(d: dict, f: Field, kind: type[Camera] | None = None):
 
 
 def value_of(obj, f: Field):
-    """The value of ``f`` on the object built from its section (a camera, the volume ...)."""
+    """The value of ``f`` on the object built from its section (a camera, the volume, the
+    reconstruction settings; a measurement field: on the ``Measurement``)."""
     t = table(f.section, f.table)
-    return getattr(getattr(obj, t.attr) if t.attr else obj, f.attr)
+    holder = getattr(obj, t.attr) if t.attr and not isinstance(obj, t.build) else obj
+    return getattr(holder, f.attr)
