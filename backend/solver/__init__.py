@@ -25,7 +25,7 @@ from .arrays import NumpyArrays, OpenCLArrays, arrays_for
 from .callbacks import CheckpointCallback, PhaseTimer, ProgressCallback, SolverCallback
 from .camera_operators import BACKENDS, CameraOperator, CellRestriction, MatrixCamera, build_operators
 from .checkpoint import ReconstructionState, check_resume, load_checkpoint, save_checkpoint
-from .problem import ReconstructionProblem, build_problem, validate_settings
+from .problem import ReconstructionProblem, build_problem
 from .regularizer import (HALF_NEIGHBOURS, POTENTIAL_CODES, REGULARIZER_CURVATURE, ddpsi, dpsi,
                           neighbour_counts, psi, regularizer_bound, regularizer_gradient,
                           regularizer_hessian, regularizer_value)
@@ -37,5 +37,4 @@ __all__ = ["BACKENDS", "CameraOperator", "CellRestriction", "CheckpointCallback"
            "REGULARIZER_CURVATURE", "ReconstructionProblem", "ReconstructionResult", "ReconstructionState",
            "Run", "SolverCallback", "arrays_for", "build_operators", "build_problem", "check_resume", "ddpsi",
            "dpsi", "load_checkpoint", "neighbour_counts", "psi", "reconstruct", "regularizer_bound",
-           "regularizer_gradient", "regularizer_hessian", "regularizer_value", "save_checkpoint", "solve",
-           "validate_settings"]
+           "regularizer_gradient", "regularizer_hessian", "regularizer_value", "save_checkpoint", "solve"]

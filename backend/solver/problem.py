@@ -12,38 +12,17 @@ lives on the problem's array back-end (``arrays.py``).
 from __future__ import annotations
 
 import dataclasses
-import math
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from ..measurements import CameraMeasurement, MeasurementError, prepare
 from ..operators import LinearOperator
-from ..scene import POTENTIALS, ReconstructionSettings, Scene, SceneError
+from ..scene import ReconstructionSettings, Scene
+from ..schema import validate_reconstruction
 from .arrays import NumpyArrays, arrays_for
 from .camera_operators import build_operators
 from .regularizer import regularizer_bound
-
-
-def validate_settings(s: ReconstructionSettings) -> ReconstructionSettings:
-    """The scene parser's checks, for settings built in code."""
-    def bad(key, value, expected):
-        raise SceneError(f"reconstruction.{key} = {value!r}: expected {expected}")
-    if not isinstance(s.iterations, int) or isinstance(s.iterations, bool) or s.iterations < 1:
-        bad("iterations", s.iterations, "an integer >= 1")
-    for key in ("beta", "l1"):
-        v = getattr(s, key)
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
-            bad(key, v, "a number >= 0")
-    if s.potential not in POTENTIALS:
-        bad("potential", s.potential, "one of " + ", ".join(repr(p) for p in POTENTIALS))
-    if isinstance(s.delta, bool) or not isinstance(s.delta, (int, float)) or not s.delta > 0:
-        bad("delta", s.delta, "a number > 0")
-    if not isinstance(s.subsets, int) or isinstance(s.subsets, bool) or s.subsets < 1:
-        bad("subsets", s.subsets, "an integer >= 1")
-    if not isinstance(s.estimate_gains, bool):
-        bad("estimate_gains", s.estimate_gains, "true or false")
-    return s
 
 
 @dataclass
@@ -66,7 +45,7 @@ class ReconstructionProblem:
 
     def __init__(self, operators: list[LinearOperator], data: list[CameraMeasurement],
                  settings: ReconstructionSettings, arrays=None, volume_shape=None):
-        self.settings = validate_settings(settings)
+        self.settings = validate_reconstruction(settings)
         if not operators:
             raise MeasurementError("no cameras to reconstruct from")
         self.arrays = a = arrays or NumpyArrays(np.float64)
@@ -130,7 +109,7 @@ class ReconstructionProblem:
         """Change β, ν, ψ, δ or the gain switch without recomputing ``D``."""
         if "subsets" in changes and changes["subsets"] != self.n_subsets:
             raise ValueError("the number of subsets is fixed when the problem is built")
-        self.settings = validate_settings(dataclasses.replace(self.settings, **changes))
+        self.settings = validate_reconstruction(dataclasses.replace(self.settings, **changes))
         if self.inv_d is not None:
             c_r = regularizer_bound(self.settings.beta)
             self.inv_d = [self.arrays.inv_majorizer(d, c_r) for d in self.D]
@@ -234,7 +213,7 @@ def build_problem(scene: Scene, images: dict, weights: dict | None = None,
     camera name -> ``LinearOperator`` (default ``build_operators``).  ``relative``: read β
     and ν in units of the data curvature ``median(D)`` (so β = 1e-3 means a regulariser
     bound of 3.6% of the typical data curvature, whatever the image units)."""
-    settings = validate_settings(settings or scene.reconstruction)
+    settings = validate_reconstruction(settings or scene.reconstruction)
     if images and all(isinstance(v, CameraMeasurement) for v in images.values()):
         if weights:
             raise ValueError("weights come with CameraMeasurement objects; do not pass them twice")
