@@ -2,8 +2,10 @@
 
 A camera is built into a *plan*: the list of 1-D transports (per slice, per
 lenslet, per axis) with the aperture weights and masks, all in the camera
-frame (README, "Conventions").  The plan is pure geometry; ``reference.py``
-evaluates it in float64 numpy and ``opencl_model.py`` on an OpenCL device.
+frame (README, "Conventions").  The plan is pure geometry.  Each camera kind
+names the linear stages its model is the composition of (``Camera.stages``);
+``reference.py`` makes them in float64 numpy and ``opencl_model.py`` on an
+OpenCL device.
 """
 from __future__ import annotations
 
@@ -67,7 +69,9 @@ class MicrolensArray:
 @dataclass(frozen=True, kw_only=True)
 class Camera:
     """What every camera kind has: a pose, a main lens and a detector.  A kind is a
-    subclass (``CAMERA_KINDS``); its ``kind`` is the word scene files use."""
+    subclass (``CAMERA_KINDS``); its ``kind`` is the word scene files use.  Each kind
+    builds its own plan (``build_plan``) and says which stages its model is made of
+    (``stages``), so nothing outside the kind classes asks which kind a camera is."""
     kind: ClassVar[str]
     name: str
     position: tuple[float, float, float]
@@ -88,6 +92,24 @@ class Camera:
         raise NotImplementedError
 
     @property
+    def image_plane_distance(self) -> float:
+        """Distance behind the main lens of the plane the volume slices are transported to."""
+        raise NotImplementedError
+
+    @property
+    def image_plane_half_size(self) -> tuple[float, float]:
+        """Half extents (s, t) of the part of that plane whose light reaches the sensor,
+        seen through the main-lens centre (the field stop of the chief rays)."""
+        raise NotImplementedError
+
+    @property
+    def focus_distance(self) -> float:
+        """Object distance in front of the lens imaged sharply onto the image plane (thin
+        lens); infinity when the image plane is at or inside the focal length."""
+        v, f = self.image_plane_distance, self.focal_length
+        return f * v / (v - f) if v > f else float("inf")
+
+    @property
     def detector_grids(self) -> tuple[Grid1D, Grid1D]:
         return Grid1D(self.pixels[0], self.pitch), Grid1D(self.pixels[1], self.pitch)
 
@@ -95,10 +117,48 @@ class Camera:
     def angular_grid(self) -> AngularGrid:
         return AngularGrid(self.lens_radius, tuple(self.model.angular_samples), self.model.angular_basis)
 
+    # -- the model of this kind ----------------------------------------------------
+    def build_plan(self, grid: Grid3, lens_position: np.ndarray) -> "CameraPlan":
+        """The geometry of this camera's transports.  ``grid``: camera-frame volume grid
+        centred on the volume; ``lens_position``: the lens centre in that frame."""
+        raise NotImplementedError
+
+    def stages(self, plan: "CameraPlan", factory) -> list:
+        """The linear stages from the camera-frame volume to the image, outermost first
+        (``Composition`` order), made by ``factory`` (a back-end: ``reference.STAGES``
+        or an ``opencl_model.DeviceStages``)."""
+        raise NotImplementedError
+
+    def _slice_plan(self, grid: Grid3, lens_position: np.ndarray, target: tuple[Grid1D, Grid1D]) -> "CameraPlan":
+        """Transports of every volume slice to the image plane, sampled on ``target``."""
+        gs, gt, gz = grid
+        vol_s = gs.shifted(-lens_position[0])
+        vol_t = gt.shifted(-lens_position[1])
+        distances = lens_position[2] - gz.centers
+        # the camera-frame grid is padded around the volume (rotated cameras), so this
+        # can fail even where the volume's own corners are in front of the lens
+        if np.min(distances) - gz.pitch / 2 <= 0:
+            raise GeometryError(f"camera {self.name!r}: the volume reaches behind the main lens "
+                                f"(nearest slice {np.min(distances):.3g} mm in front); move the camera back")
+        ang = self.angular_grid
+        ws, wt = ang.cell_widths
+        basis = self.model.angular_basis
+        target_s, target_t = target
+        slices = []
+        for k, d in enumerate(distances):
+            to_target, to_angular = _axis_maps(self, float(d), self.image_plane_distance)
+            s = Transport1D.between(vol_s, target_s, to_target, to_angular, ang.s_grid.centers, ws, basis)
+            t = Transport1D.between(vol_t, target_t, to_target, to_angular, ang.t_grid.centers, wt, basis)
+            slices.append(SlicePlan(k, s, t))
+        return CameraPlan(self, (vol_s, vol_t, gz), gz.pitch, ang.weights, slices)
+
 
 @dataclass(frozen=True, kw_only=True)
 class SingleLensCamera(Camera):
-    """A main lens imaging onto the detector ``detector_distance`` behind it (eq. 14)."""
+    """A main lens imaging onto the detector ``detector_distance`` behind it (eq. 14).
+
+    Stages: slice transport to the detector (angular cells summed with the aperture
+    weights), then the image layout."""
     kind: ClassVar[str] = "single_lens"
     detector_distance: float
 
@@ -106,10 +166,27 @@ class SingleLensCamera(Camera):
     def lens_to_detector(self) -> float:
         return self.detector_distance
 
+    @property
+    def image_plane_distance(self) -> float:
+        return self.detector_distance
+
+    @property
+    def image_plane_half_size(self) -> tuple[float, float]:
+        return (self.pixels[0] * self.pitch / 2, self.pixels[1] * self.pitch / 2)
+
+    def build_plan(self, grid: Grid3, lens_position: np.ndarray) -> "CameraPlan":
+        return self._slice_plan(grid, lens_position, self.detector_grids)
+
+    def stages(self, plan: "CameraPlan", factory) -> list:
+        return [factory.image_layout(plan), factory.slices_to_image(plan)]
+
 
 @dataclass(frozen=True, kw_only=True)
 class PlenopticCamera(Camera):
-    """A main lens, a microlens array and the detector behind it (plenoptic 2.0, eq. 15, 18)."""
+    """A main lens, a microlens array and the detector behind it (plenoptic 2.0, eq. 15, 18).
+
+    Stages: slice transport to the microlens-array plane (one light field per angular
+    cell), the lenslet stage (array plane → detector), then the image layout."""
     kind: ClassVar[str] = "plenoptic"
     microlens_array: MicrolensArray
 
@@ -117,6 +194,30 @@ class PlenopticCamera(Camera):
     def lens_to_detector(self) -> float:
         m = self.microlens_array
         return m.distance_from_lens + m.distance_to_detector
+
+    @property
+    def image_plane_distance(self) -> float:
+        return self.microlens_array.distance_from_lens
+
+    @property
+    def image_plane_half_size(self) -> tuple[float, float]:
+        # the chief ray through the lens centre that ends on the sensor's edge crosses the array here
+        shrink = self.image_plane_distance / self.lens_to_detector
+        return (self.pixels[0] * self.pitch / 2 * shrink, self.pixels[1] * self.pitch / 2 * shrink)
+
+    def build_plan(self, grid: Grid3, lens_position: np.ndarray) -> "CameraPlan":
+        reaching = _reaching_lenslets(self)
+        array_s, array_t = _array_grids(self, reaching)
+        plan = self._slice_plan(grid, lens_position, (array_s, array_t))
+        ws, wt = self.angular_grid.cell_widths
+        b_a = -self.microlens_array.distance_from_lens
+        plan.array_grids = (array_s, array_t)
+        plan.array_norm = 1.0 / (basis_volume(array_s.pitch, ws, b_a) * basis_volume(array_t.pitch, wt, b_a))
+        plan.lenslets = _lenslet_plans(self, reaching, array_s, array_t, *self.detector_grids)
+        return plan
+
+    def stages(self, plan: "CameraPlan", factory) -> list:
+        return [factory.image_layout(plan), factory.lenslets(plan), factory.slices_to_light_field(plan)]
 
 
 CAMERA_KINDS: dict[str, type[Camera]] = {c.kind: c for c in (SingleLensCamera, PlenopticCamera)}
@@ -157,6 +258,26 @@ class CameraPlan:
     array_norm: float = 1.0         # 1 / V^a
     lenslets: list[LensletPlan] = field(default_factory=list)
 
+    @property
+    def volume_shape(self) -> tuple[int, int, int]:
+        """Camera-frame volume (s, t, z)."""
+        return tuple(g.n for g in self.volume_grid)
+
+    @property
+    def image_plane_shape(self) -> tuple[int, int]:
+        """(n_s, n_t) of the grid the slices are transported to."""
+        return (self.slices[0].s.dst.n, self.slices[0].t.dst.n)
+
+    @property
+    def detector_shape(self) -> tuple[int, int]:
+        """Internal detector array (n_s, n_t) = (cols, rows)."""
+        return tuple(int(n) for n in self.camera.pixels)
+
+    @property
+    def light_field_shape(self) -> tuple[int, int, int, int]:
+        """(n_ks, n_kt, n_s, n_t): one image-plane array per angular cell."""
+        return tuple(self.weights.shape) + self.image_plane_shape
+
 
 class GeometryError(ValueError):
     """A camera/volume arrangement the model cannot represent (named in the message)."""
@@ -168,45 +289,6 @@ def _axis_maps(camera: Camera, distance: float, to: float) -> tuple[RayMap, RayM
     to_angular = propagation(distance)
     to_target = compose(to_angular, thin_lens(camera.focal_length), propagation(to))
     return to_target, to_angular
-
-
-def build_plan(camera: Camera, grid: Grid3, lens_position: np.ndarray) -> CameraPlan:
-    """``grid``: camera-frame volume grid centred on the volume; ``lens_position``: the
-    lens centre in that frame."""
-    gs, gt, gz = grid
-    vol_s = gs.shifted(-lens_position[0])
-    vol_t = gt.shifted(-lens_position[1])
-    distances = lens_position[2] - gz.centers
-    if np.min(distances) - gz.pitch / 2 <= 0:
-        raise GeometryError(f"camera {camera.name!r}: the volume reaches behind the main lens "
-                            f"(nearest slice {np.min(distances):.3g} mm in front); move the camera back")
-    ang = camera.angular_grid
-    ws, wt = ang.cell_widths
-    basis = camera.model.angular_basis
-    det_s, det_t = camera.detector_grids
-
-    if camera.kind == "single_lens":
-        target_s, target_t = det_s, det_t
-        to_plane = camera.detector_distance
-    else:
-        mla = camera.microlens_array
-        to_plane = mla.distance_from_lens
-        reaching = _reaching_lenslets(camera)
-        target_s, target_t = _array_grids(camera, reaching)
-
-    slices = []
-    for k, d in enumerate(distances):
-        to_target, to_angular = _axis_maps(camera, float(d), to_plane)
-        s = Transport1D.between(vol_s, target_s, to_target, to_angular, ang.s_grid.centers, ws, basis)
-        t = Transport1D.between(vol_t, target_t, to_target, to_angular, ang.t_grid.centers, wt, basis)
-        slices.append(SlicePlan(k, s, t))
-    plan = CameraPlan(camera, (vol_s, vol_t, gz), gz.pitch, ang.weights, slices)
-    if camera.kind == "plenoptic":
-        plan.array_grids = (target_s, target_t)
-        b_a = -camera.microlens_array.distance_from_lens
-        plan.array_norm = 1.0 / (basis_volume(target_s.pitch, ws, b_a) * basis_volume(target_t.pitch, wt, b_a))
-        plan.lenslets = _lenslet_plans(camera, reaching, target_s, target_t, det_s, det_t)
-    return plan
 
 
 def _lenslet_transports(camera: Camera, cs: float, ct: float, f: float,

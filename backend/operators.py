@@ -84,6 +84,11 @@ class Composition(LinearOperator):
             y = op.adjoint(y)
         return self.ops[-1].adjoint(y, out=out)
 
+    def map(self, fn) -> "Composition":
+        """The composition of ``fn(op)`` for each stage (e.g. one stage swapped for a
+        restricted copy); the stages themselves are never changed."""
+        return Composition([fn(op) for op in self.ops])
+
 
 class Adjoint(LinearOperator):
     """``Aᵀ`` as an operator of its own."""

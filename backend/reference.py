@@ -2,13 +2,16 @@
 
 This is the reference the OpenCL path is held against: dense 1-D transport
 matrices per slice/lenslet and axis, applied with einsum.  It is meant for
-small problems and tests, not speed.
+small problems and tests, not speed.  Every stage of a camera is a
+``LinearOperator`` (``STAGES`` makes them for ``Camera.stages``) with its
+explicit sparse ``matrix()``.
 """
 from __future__ import annotations
 
 import numpy as np
 
 from .cameras import CameraPlan
+from .operators import Composition, LinearOperator
 from .rotation import Resampling, Shear
 
 
@@ -40,7 +43,7 @@ def resample_adjoint(rs: Resampling, y: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(rs.unpermute(x))
 
 
-# -- cameras -------------------------------------------------------------------
+# -- the stages -----------------------------------------------------------------
 # Internal detector/array arrays are indexed [s, t]; images are (rows, cols) with
 # rows running along -t (README, "Conventions").
 
@@ -52,72 +55,262 @@ def from_image(image: np.ndarray) -> np.ndarray:
     return image[::-1, :].T
 
 
-def _slices_forward(plan: CameraPlan, xr: np.ndarray, merged: bool, w: np.ndarray) -> np.ndarray:
-    """Sum over slices of the per-cell transports; ``merged`` sums the cells with their
-    weights ``w`` (single lens), else returns every cell: (n_ks, n_kt, n_s, n_t)."""
-    dz = plan.slice_thickness
-    out = None
-    for sp in plan.slices:
-        Bs, Bt = sp.s.matrices(), sp.t.matrices()
-        T = np.einsum("kij,sj->kis", Bt, xr[:, :, sp.index] * dz)      # [kt, it, js]
-        if merged:
+class VolumeResampling(LinearOperator):
+    """World volume (x, y, z) → camera-frame volume (s, t, z): quarter turns, the
+    voxel split, then the shears (``rotation.Resampling``)."""
+
+    def __init__(self, resampling: Resampling):
+        self.resampling = resampling
+        self.domain_shape = tuple(resampling.world_shape)
+        self.range_shape = tuple(g.n for g in resampling.out_grid)
+
+    def _forward(self, x, out):
+        return _into(out, resample_forward(self.resampling, x))
+
+    def _adjoint(self, y, out):
+        return _into(out, resample_adjoint(self.resampling, y))
+
+    def matrix(self):
+        return resample_matrix(self.resampling)
+
+
+class _SliceTransport(LinearOperator):
+    """Shared by the two slice transports: the camera-frame volume (s, t, z) is the
+    domain, each slice goes through its per-cell 1-D transports ``plan.slices``."""
+
+    def __init__(self, plan: CameraPlan, weights: np.ndarray | None = None):
+        self.plan = plan
+        self.weights = np.asarray(plan.weights if weights is None else weights, dtype=float)
+        self.domain_shape = plan.volume_shape
+
+    def with_weights(self, weights):
+        """The same transport restricted to other aperture weights (a subset of cells)."""
+        return type(self)(self.plan, weights)
+
+    def _slice_matrices(self):
+        return [(sp.index, sp.s.matrices(), sp.t.matrices()) for sp in self.plan.slices]
+
+    def _place(self, block, k):
+        """``block`` acting on slice ``k`` of the (s, t, z) volume, as columns of the whole volume."""
+        import scipy.sparse as sp
+        vs, vt, vz = self.domain_shape
+        cols = np.arange(vs * vt) * vz + k
+        P = sp.csr_matrix((np.ones(vs * vt), (np.arange(vs * vt), cols)), shape=(vs * vt, vs * vt * vz))
+        return block @ P
+
+    def _cells(self):
+        w = self.weights
+        return [(a, b) for a in range(w.shape[0]) for b in range(w.shape[1]) if w[a, b] > 0]
+
+
+class SlicesToImage(_SliceTransport):
+    """Camera-frame volume → the image plane [s, t], angular cells summed with the
+    aperture weights (single lens: the image plane is the detector)."""
+
+    def __init__(self, plan: CameraPlan, weights=None):
+        super().__init__(plan, weights)
+        self.range_shape = plan.image_plane_shape
+
+    def _forward(self, x, out):
+        dz, w = self.plan.slice_thickness, self.weights
+        y = np.zeros(self.range_shape)
+        for sp in self.plan.slices:
+            Bs, Bt = sp.s.matrices(), sp.t.matrices()
+            T = np.einsum("kij,sj->kis", Bt, x[:, :, sp.index] * dz)      # [kt, it, js]
             U = np.einsum("ab,bij->aij", w, T)                           # [ks, it, js]
-            contrib = np.einsum("kis,kts->it", Bs, U)                    # [is, it]
-        else:
-            contrib = np.einsum("ais,bts->abit", Bs, T)                  # [ks, kt, is, it]
-        out = contrib if out is None else out + contrib
-    if not merged:
-        out *= w[:, :, None, None]
-    return out
+            y += np.einsum("kis,kts->it", Bs, U)                         # [is, it]
+        return _into(out, y)
 
-
-def _slices_adjoint(plan: CameraPlan, g: np.ndarray, merged: bool, shape, w: np.ndarray) -> np.ndarray:
-    dz = plan.slice_thickness
-    xr = np.zeros(shape)
-    if not merged:
-        g = g * w[:, :, None, None]
-    for sp in plan.slices:
-        Bs, Bt = sp.s.matrices(), sp.t.matrices()
-        if merged:
+    def _adjoint(self, g, out):
+        dz, w = self.plan.slice_thickness, self.weights
+        x = np.zeros(self.domain_shape)
+        for sp in self.plan.slices:
+            Bs, Bt = sp.s.matrices(), sp.t.matrices()
             U = np.einsum("kis,it->kts", Bs, g)
             T = np.einsum("ab,aij->bij", w, U)
-        else:
+            x[:, :, sp.index] = dz * np.einsum("kij,kis->sj", Bt, T)
+        return _into(out, x)
+
+    def matrix(self):
+        import scipy.sparse as sp
+        w, dz = self.weights, self.plan.slice_thickness
+        A = sp.csr_matrix((int(np.prod(self.range_shape)), int(np.prod(self.domain_shape))))
+        for index, Bs, Bt in self._slice_matrices():
+            blk = sum(w[a, b] * sp.kron(_sparse(Bs[a]), _sparse(Bt[b]), format="csr") for a, b in self._cells())
+            A = A + dz * self._place(blk, index)
+        return A
+
+
+class SlicesToLightField(_SliceTransport):
+    """Camera-frame volume → the light field at the image plane, one [s, t] array per
+    angular cell (n_ks, n_kt, n_s, n_t), weighted and normalized by ``plan.array_norm``
+    (plenoptic: the image plane is the microlens-array plane)."""
+
+    def __init__(self, plan: CameraPlan, weights=None):
+        super().__init__(plan, weights)
+        self.range_shape = plan.light_field_shape
+
+    def _cell_scale(self):
+        return self.weights[:, :, None, None] * self.plan.array_norm
+
+    def _forward(self, x, out):
+        dz = self.plan.slice_thickness
+        f = np.zeros(self.range_shape)
+        for sp in self.plan.slices:
+            Bs, Bt = sp.s.matrices(), sp.t.matrices()
+            T = np.einsum("kij,sj->kis", Bt, x[:, :, sp.index] * dz)      # [kt, it, js]
+            f += np.einsum("ais,bts->abit", Bs, T)                       # [ks, kt, is, it]
+        return _into(out, f * self._cell_scale())
+
+    def _adjoint(self, g, out):
+        dz = self.plan.slice_thickness
+        g = g * self._cell_scale()
+        x = np.zeros(self.domain_shape)
+        for sp in self.plan.slices:
+            Bs, Bt = sp.s.matrices(), sp.t.matrices()
             T = np.einsum("ais,abit->bts", Bs, g)
-        xr[:, :, sp.index] = dz * np.einsum("kij,kis->sj", Bt, T)
-    return xr
+            x[:, :, sp.index] = dz * np.einsum("kij,kis->sj", Bt, T)
+        return _into(out, x)
+
+    def cell_matrices(self):
+        """{(a, b): CSR of cell (a, b) (image-plane pixels × volume)} for the cells with weight."""
+        import scipy.sparse as sp
+        dz, w = self.plan.slice_thickness, self.weights
+        n_arr = int(np.prod(self.range_shape[2:]))
+        mats = self._slice_matrices()          # the 1-D footprints once, not once per cell
+        out = {}
+        for a, b in self._cells():
+            first = sp.csr_matrix((n_arr, int(np.prod(self.domain_shape))))
+            for index, Bs, Bt in mats:
+                first = first + dz * self._place(sp.kron(_sparse(Bs[a]), _sparse(Bt[b]), format="csr"), index)
+            out[a, b] = (w[a, b] * self.plan.array_norm) * first
+        return out
+
+    def matrix(self):
+        import scipy.sparse as sp
+        nks, nkt, n_s, n_t = self.range_shape
+        blocks = self.cell_matrices()
+        empty = sp.csr_matrix((n_s * n_t, int(np.prod(self.domain_shape))))
+        return sp.vstack([blocks.get((a, b), empty) for a in range(nks) for b in range(nkt)], format="csr")
+
+
+class Lenslets(LinearOperator):
+    """The lenslet stage: the light field at the microlens-array plane (n_ks, n_kt,
+    n_as, n_at) → detector [s, t], each lenslet masking its patch and transporting it
+    to its detector patch."""
+
+    def __init__(self, plan: CameraPlan):
+        self.plan = plan
+        self.domain_shape = plan.light_field_shape
+        self.range_shape = plan.detector_shape
+
+    def _forward(self, f, out):
+        det = np.zeros(self.range_shape)
+        for lp in self.plan.lenslets:
+            patch = f[:, :, lp.src_s, lp.src_t] * lp.mask
+            Bs, Bt = lp.s.matrices(), lp.t.matrices()
+            T = np.einsum("bij,abkj->abki", Bt, patch)          # [ks, kt, js, it]
+            det[lp.dst_s, lp.dst_t] += np.einsum("aij,abjk->ik", Bs, T)
+        return _into(out, det)
+
+    def _adjoint(self, g, out):
+        f = np.zeros(self.domain_shape)
+        for lp in self.plan.lenslets:
+            Bs, Bt = lp.s.matrices(), lp.t.matrices()
+            T = np.einsum("aij,ik->ajk", Bs, g[lp.dst_s, lp.dst_t])       # [ks, js, it]
+            patch = np.einsum("bij,aki->abkj", Bt, T)                      # [ks, kt, js, jt]
+            f[:, :, lp.src_s, lp.src_t] += patch * lp.mask
+        return _into(out, f)
+
+    def cell_matrix(self, a, b, lens_mats=None):
+        """CSR of cell (a, b): detector pixels × array-plane pixels."""
+        import scipy.sparse as sp
+        _, _, n_as, n_at = self.domain_shape
+        ns, nt = self.range_shape
+        arr_idx = np.arange(n_as * n_at).reshape(n_as, n_at)
+        det_idx = np.arange(ns * nt).reshape(ns, nt)
+        lens_mats = lens_mats or self.lenslet_matrices()
+        rows, cols, vals = [], [], []
+        for lp, (Ls, Lt) in zip(self.plan.lenslets, lens_mats):
+            blk = sp.kron(_sparse(Ls[a]), _sparse(Lt[b]), format="coo")
+            src = arr_idx[lp.src_s, lp.src_t].ravel()
+            dst = det_idx[lp.dst_s, lp.dst_t].ravel()
+            mask = lp.mask.ravel()
+            rows.append(dst[blk.row]); cols.append(src[blk.col]); vals.append(blk.data * mask[blk.col])
+        return sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                             shape=(ns * nt, n_as * n_at))
+
+    def lenslet_matrices(self):
+        return [(lp.s.matrices(), lp.t.matrices()) for lp in self.plan.lenslets]
+
+    def matrix(self):
+        import scipy.sparse as sp
+        nks, nkt = self.domain_shape[:2]
+        mats = self.lenslet_matrices()
+        return sp.hstack([self.cell_matrix(a, b, mats) for a in range(nks) for b in range(nkt)], format="csr")
+
+    def matrix_after(self, light_field: SlicesToLightField):
+        """CSR of ``self ∘ light_field`` multiplied cell by cell (never stacking the cells)."""
+        import scipy.sparse as sp
+        mats = self.lenslet_matrices()
+        A = sp.csr_matrix((int(np.prod(self.range_shape)), int(np.prod(light_field.domain_shape))))
+        for (a, b), first in light_field.cell_matrices().items():
+            A = A + self.cell_matrix(a, b, mats) @ first
+        return A
+
+
+class ImageLayout(LinearOperator):
+    """Internal detector array [s, t] → image (rows, cols), rows running along -t."""
+
+    def __init__(self, plan: CameraPlan):
+        self.domain_shape = plan.detector_shape
+        self.range_shape = (self.domain_shape[1], self.domain_shape[0])
+
+    def _forward(self, x, out):
+        return _into(out, to_image(x))
+
+    def _adjoint(self, y, out):
+        return _into(out, from_image(y))
+
+    def matrix(self):
+        import scipy.sparse as sp
+        ns, nt = self.domain_shape
+        r = np.arange(ns * nt)
+        is_, it = r // nt, r % nt
+        return sp.csr_matrix((np.ones(r.size), ((nt - 1 - it) * ns + is_, r)), shape=(r.size, r.size))
+
+
+class ReferenceStages:
+    """The float64 numpy back-end's stage factory (``Camera.stages``)."""
+
+    resampling = VolumeResampling
+    slices_to_image = SlicesToImage
+    slices_to_light_field = SlicesToLightField
+    lenslets = Lenslets
+    image_layout = ImageLayout
+
+
+STAGES = ReferenceStages()
+
+
+def camera_operator(plan: CameraPlan, weights: np.ndarray | None = None) -> Composition:
+    """Camera-frame volume → image, as the composition of the camera's stages."""
+    op = Composition(plan.camera.stages(plan, STAGES))
+    return op if weights is None else with_weights(op, weights)
+
+
+def with_weights(op: Composition, weights) -> Composition:
+    """``op`` with its aperture-weighted stage restricted to ``weights``."""
+    return op.map(lambda stage: stage.with_weights(weights) if hasattr(stage, "with_weights") else stage)
 
 
 def camera_forward(plan: CameraPlan, xr: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
     """``weights``: the aperture weights, optionally zeroed outside a subset of cells."""
-    cam = plan.camera
-    w = plan.weights if weights is None else weights
-    if cam.kind == "single_lens":
-        return to_image(_slices_forward(plan, xr, True, w))
-    fa = _slices_forward(plan, xr, False, w) * plan.array_norm   # [ks, kt, as, at]
-    det = np.zeros(cam.pixels)
-    for lp in plan.lenslets:
-        patch = fa[:, :, lp.src_s, lp.src_t] * lp.mask
-        Bs, Bt = lp.s.matrices(), lp.t.matrices()
-        T = np.einsum("bij,abkj->abki", Bt, patch)          # [ks, kt, js, it]
-        det[lp.dst_s, lp.dst_t] += np.einsum("aij,abjk->ik", Bs, T)
-    return to_image(det)
+    return camera_operator(plan, weights).forward(np.asarray(xr, dtype=float))
 
 
 def camera_adjoint(plan: CameraPlan, image: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
-    cam = plan.camera
-    w = plan.weights if weights is None else weights
-    shape = tuple(g.n for g in plan.volume_grid)
-    g = from_image(np.asarray(image, dtype=float))
-    if cam.kind == "single_lens":
-        return _slices_adjoint(plan, g, True, shape, w)
-    ks, kt = plan.weights.shape
-    fa = np.zeros((ks, kt, plan.array_grids[0].n, plan.array_grids[1].n))
-    for lp in plan.lenslets:
-        Bs, Bt = lp.s.matrices(), lp.t.matrices()
-        T = np.einsum("aij,ik->ajk", Bs, g[lp.dst_s, lp.dst_t])       # [ks, js, it]
-        patch = np.einsum("bij,aki->abkj", Bt, T)                      # [ks, kt, js, jt]
-        fa[:, :, lp.src_s, lp.src_t] += patch * lp.mask
-    return _slices_adjoint(plan, fa * plan.array_norm, False, shape, w)
+    return camera_operator(plan, weights).adjoint(np.asarray(image, dtype=float))
 
 
 # -- explicit sparse matrices (the CSR baseline of the benchmark) ----------------
@@ -125,6 +318,21 @@ def camera_adjoint(plan: CameraPlan, image: np.ndarray, weights: np.ndarray | No
 def _sparse(m: np.ndarray):
     import scipy.sparse as sp
     return sp.csr_matrix(np.where(np.abs(m) > 0, m, 0.0))
+
+
+def sparse_matrix(op: LinearOperator):
+    """CSR of a reference stage or a composition of them (C-ordered arrays), multiplied
+    from the image side; a stage with ``matrix_after`` multiplies itself with the stage
+    it follows in one pass."""
+    ops = list(op.ops) if isinstance(op, Composition) else [op]
+    M, i = None, 0
+    while i < len(ops):
+        if i + 1 < len(ops) and hasattr(ops[i], "matrix_after"):
+            block, i = ops[i].matrix_after(ops[i + 1]), i + 2
+        else:
+            block, i = ops[i].matrix(), i + 1
+        M = block if M is None else M @ block
+    return M.tocsr()
 
 
 def resample_matrix(rs: Resampling):
@@ -151,56 +359,11 @@ def resample_matrix(rs: Resampling):
 
 def camera_matrix(plan: CameraPlan):
     """CSR of camera-frame volume (C order) → image (C order, rows × cols)."""
-    import scipy.sparse as sp
-    cam = plan.camera
-    vs, vt, vz = (g.n for g in plan.volume_grid)
-    n_vol = vs * vt * vz
-    w = plan.weights
-    dz = plan.slice_thickness
+    return sparse_matrix(camera_operator(plan))
 
-    def slice_columns(k):
-        return np.arange(vs * vt) * vz + k
 
-    def place(block, k):
-        P = sp.csr_matrix((np.ones(vs * vt), (np.arange(vs * vt), slice_columns(k))), shape=(vs * vt, n_vol))
-        return block @ P
-
-    cells = [(a, b) for a in range(w.shape[0]) for b in range(w.shape[1]) if w[a, b] > 0]
-    if cam.kind == "single_lens":
-        ns, nt = cam.pixels
-        A = sp.csr_matrix((ns * nt, n_vol))
-        for sp_ in plan.slices:
-            Bs, Bt = sp_.s.matrices(), sp_.t.matrices()
-            blk = sum(w[a, b] * sp.kron(_sparse(Bs[a]), _sparse(Bt[b]), format="csr") for a, b in cells)
-            A = A + dz * place(blk, sp_.index)
-    else:
-        ns, nt = cam.pixels
-        gas, gat = plan.array_grids
-        n_arr = gas.n * gat.n
-        arr_idx = np.arange(n_arr).reshape(gas.n, gat.n)
-        det_idx = np.arange(ns * nt).reshape(ns, nt)
-        A = sp.csr_matrix((ns * nt, n_vol))
-        # the 1-D footprints once, not once per cell
-        slice_mats = [(sp_.index, sp_.s.matrices(), sp_.t.matrices()) for sp_ in plan.slices]
-        lens_mats = [(lp.s.matrices(), lp.t.matrices()) for lp in plan.lenslets]
-        for a, b in cells:
-            first = sp.csr_matrix((n_arr, n_vol))
-            for index, Bs, Bt in slice_mats:
-                first = first + dz * place(sp.kron(_sparse(Bs[a]), _sparse(Bt[b]), format="csr"), index)
-            rows, cols, vals = [], [], []
-            for lp, (Ls, Lt) in zip(plan.lenslets, lens_mats):
-                blk = sp.kron(_sparse(Ls[a]), _sparse(Lt[b]), format="coo")
-                src = arr_idx[lp.src_s, lp.src_t].ravel()
-                dst = det_idx[lp.dst_s, lp.dst_t].ravel()
-                mask = lp.mask.ravel()
-                rows.append(dst[blk.row]); cols.append(src[blk.col]); vals.append(blk.data * mask[blk.col])
-            second = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
-                                   shape=(ns * nt, n_arr))
-            A = A + (w[a, b] * plan.array_norm) * (second @ first)
-    # internal [is, it] rows → image rows (r = nt-1-it, c = is)
-    ns, nt = cam.pixels
-    r = np.arange(ns * nt)
-    is_, it = r // nt, r % nt
-    img_row = (nt - 1 - it) * ns + is_
-    Pr = sp.csr_matrix((np.ones(r.size), (img_row, r)), shape=(r.size, r.size))
-    return (Pr @ A).tocsr()
+def _into(out, value):
+    if out is None:
+        return value
+    out[...] = value
+    return out

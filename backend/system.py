@@ -1,37 +1,54 @@
 """The system model of one camera: volume → camera frame → image, with its adjoint.
 
-``SystemModel`` is the linear operator ``A`` the rest of the product uses.
-It evaluates on an OpenCL device (float32, the default) or with the float64
-numpy reference (``backend="numpy"``); both share one geometric plan.
+``SystemModel`` is the linear operator ``A`` the rest of the product uses: the
+composition of the volume resampling and the stages the camera's kind names
+(``Camera.stages``).  It evaluates on an OpenCL device (float32, the default)
+or with the float64 numpy reference (``backend="numpy"``); both share one
+geometric plan and the same stages.
 """
 from __future__ import annotations
 
 import numpy as np
 
 from . import reference
-from .cameras import Camera, CameraPlan, build_plan
+from .cameras import Camera, CameraPlan
+from .operators import Composition, LinearOperator
 from .rotation import Resampling, look_at_rotation
 from .volume import VolumeGrid
 
+BACKENDS = ("opencl", "numpy")
+_RESTRICTED_CACHE = 64          # subset operators kept per model (one per cells mask)
 
-class SystemModel:
-    """``A``: float32 volume ``(nx, ny, nz)`` → float32 image ``(rows, cols)``."""
+
+class SystemModel(LinearOperator):
+    """``A``: volume ``(nx, ny, nz)`` → image ``(rows, cols)`` (float32 on OpenCL, float64
+    with numpy).  ``forward``/``adjoint`` take host arrays or, on OpenCL, pyopencl arrays;
+    ``cells`` (a boolean mask of ``angular_shape``) restricts to a subset of angular cells."""
 
     def __init__(self, camera: Camera, grid: VolumeGrid, backend: str = "opencl", device=None):
-        if backend not in ("opencl", "numpy"):
+        if backend not in BACKENDS:
             raise ValueError(f"backend must be 'opencl' or 'numpy', got {backend!r}")
         self.camera = camera
         self.grid = grid
+        self.backend = backend
         R = look_at_rotation(camera.position, camera.look_at, camera.up)
         self.resampling = Resampling.build(R, grid.shape, grid.voxel_size,
                                            camera.model.rotation_oversample)
         lens = R.T @ (np.asarray(camera.position, float) - np.asarray(grid.center, float))
-        self.plan: CameraPlan = build_plan(camera, self.resampling.out_grid, lens)
-        self.backend = backend
-        self._cl = None
+        self.plan: CameraPlan = camera.build_plan(self.resampling.out_grid, lens)
         if backend == "opencl":
-            from .opencl_model import OpenCLCameraModel
-            self._cl = OpenCLCameraModel(self.resampling, self.plan, device=device)
+            from .opencl_model import DeviceStages
+            factory = DeviceStages(device)
+            self._device = factory.dc
+        else:
+            factory = reference.STAGES
+            self._device = None
+        self.stages = Composition(camera.stages(self.plan, factory) + [factory.resampling(self.resampling)])
+        self.domain_shape = self.volume_shape
+        self.range_shape = self.image_shape
+        self.dtype = np.dtype(np.float32) if backend == "opencl" else np.dtype(np.float64)
+        self.on_device = backend == "opencl"
+        self._restricted: dict[bytes, Composition] = {}
 
     # -- shapes ------------------------------------------------------------
     @property
@@ -41,10 +58,6 @@ class SystemModel:
     @property
     def image_shape(self) -> tuple[int, int]:
         return self.camera.image_shape
-
-    @property
-    def shape(self) -> tuple[int, int]:
-        return (int(np.prod(self.image_shape)), int(np.prod(self.volume_shape)))
 
     @property
     def angular_shape(self) -> tuple[int, int]:
@@ -65,63 +78,103 @@ class SystemModel:
         k = np.arange(int(np.prod(self.angular_shape))).reshape(self.angular_shape)
         return [(k % n) == i for i in range(n)]
 
-    @property
-    def dtype(self):
-        return np.dtype(np.float32) if self.backend == "opencl" else np.dtype(np.float64)
+    def restricted(self, cells=None) -> Composition:
+        """The stages with the aperture-weighted one restricted to ``cells`` (None: all);
+        the restricted copies share every table and are kept per mask."""
+        if cells is None:
+            return self.stages
+        key = np.asarray(cells, dtype=bool).tobytes()
+        op = self._restricted.get(key)
+        if op is None:
+            w = self.subset_weights(cells)
+            op = reference.with_weights(self.stages, w)
+            if len(self._restricted) >= _RESTRICTED_CACHE:
+                self._restricted.pop(next(iter(self._restricted)))
+            self._restricted[key] = op
+        return op
 
     # -- application --------------------------------------------------------
-    def _check(self, a, shape, what):
-        a = np.asarray(a)
-        if a.shape != tuple(shape):
-            raise ValueError(f"{what} has shape {a.shape}, expected {tuple(shape)}")
-        return a
-
-    def forward(self, x, out=None, cells=None) -> np.ndarray:
+    def forward(self, x, out=None, cells=None):
         """``A x``; with ``cells`` (a boolean mask of ``angular_shape``), only those cells."""
-        x = self._check(x, self.volume_shape, "volume")
-        w = self.subset_weights(cells)
-        if self._cl is not None:
-            y = self._cl.forward(x, w)
+        if _is_device_array(x):
+            return self.forward_device(x, out, cells)
+        x = _checked(x, self.volume_shape, "volume")
+        op = self.restricted(cells)
+        if self._device is None:
+            y = op.forward(np.asarray(x, dtype=np.float64))
         else:
-            y = reference.camera_forward(self.plan, reference.resample_forward(self.resampling, x), w)
+            y = op.forward(self._device.upload(x, np.float32)).get()
         return _into(out, y, self.dtype)
 
-    def adjoint(self, y, out=None, cells=None) -> np.ndarray:
-        y = self._check(y, self.image_shape, "image")
-        w = self.subset_weights(cells)
-        if self._cl is not None:
-            x = self._cl.adjoint(y, w)
+    def adjoint(self, y, out=None, cells=None):
+        if _is_device_array(y):
+            return self.adjoint_device(y, out, cells)
+        y = _checked(y, self.image_shape, "image")
+        op = self.restricted(cells)
+        if self._device is None:
+            x = op.adjoint(np.asarray(y, dtype=np.float64))
         else:
-            x = reference.resample_adjoint(self.resampling, reference.camera_adjoint(self.plan, y, w))
+            x = op.adjoint(self._device.upload(y, np.float32)).get()
         return _into(out, x, self.dtype)
+
+    def _forward(self, x, out):
+        return self.forward(x, out)
+
+    def _adjoint(self, y, out):
+        return self.adjoint(y, out)
 
     # -- device-resident application (OpenCL backend only) --------------------
     @property
     def queue(self):
-        return self._require_cl().queue
+        return self._require_device().queue
 
     def forward_device(self, x_dev, out=None, cells=None):
         """``A x`` on pyopencl arrays (float32, C order), nothing copied to the host."""
-        return self._require_cl().forward_device(x_dev, self.subset_weights(cells), out)
+        self._require_device()
+        return self.restricted(cells).forward(_shaped(x_dev, self.volume_shape), out=out)
 
     def adjoint_device(self, y_dev, out=None, cells=None):
-        return self._require_cl().adjoint_device(y_dev, self.subset_weights(cells), out)
+        self._require_device()
+        return self.restricted(cells).adjoint(_shaped(y_dev, self.image_shape), out=out)
 
-    def _require_cl(self):
-        if self._cl is None:
+    def _require_device(self):
+        if self._device is None:
             raise RuntimeError("device-resident operations need backend='opencl'")
-        return self._cl
+        return self._device
+
+    def device_bytes(self) -> int:
+        """Bytes of every device buffer the model holds (tables and work buffers; arrays a
+        call returns come from the memory pool and are not counted)."""
+        if self._device is None:
+            return 0
+        seen: set = set()
+        return sum(a.nbytes for op in self.stages.ops for a in op.device_arrays()
+                   if id(a) not in seen and not seen.add(id(a)))
 
     # -- views -------------------------------------------------------------
     def as_linear_operator(self):
-        from scipy.sparse.linalg import LinearOperator
-        return LinearOperator(self.shape, dtype=self.dtype,
-                              matvec=lambda v: self.forward(np.reshape(v, self.volume_shape)).ravel(),
-                              rmatvec=lambda v: self.adjoint(np.reshape(v, self.image_shape)).ravel())
+        """A ``scipy.sparse.linalg.LinearOperator`` on flattened host arrays."""
+        return self.as_scipy()
 
     def to_sparse(self):
         """Explicit CSR of the same operator, assembled from the same plan (small problems)."""
-        return (reference.camera_matrix(self.plan) @ reference.resample_matrix(self.resampling)).tocsr()
+        return reference.sparse_matrix(Composition(self.camera.stages(self.plan, reference.STAGES)
+                                                   + [reference.STAGES.resampling(self.resampling)]))
+
+
+def _is_device_array(a) -> bool:
+    return not isinstance(a, np.ndarray) and hasattr(a, "queue") and hasattr(a, "data")
+
+
+def _shaped(a, shape):
+    return a if tuple(a.shape) == tuple(shape) else a.reshape(shape)
+
+
+def _checked(a, shape, what):
+    a = np.asarray(a)
+    if a.shape != tuple(shape):
+        raise ValueError(f"{what} has shape {a.shape}, expected {tuple(shape)}")
+    return a
 
 
 def _into(out, value, dtype):
