@@ -1,101 +1,84 @@
 """Warnings the panel shows before the user gets a bad result.
 
-* the volume (partly) outside a camera's field of view: its corners projected
-  through the lens centre onto the detector (plenoptic: onto the microlens
-  array, which spans the sensor) land off the sensor;
-* a plenoptic camera whose microlens images overlap (the main-lens aperture
-  seen from a lenslet centre, ``2 R D_μd / D_μ`` across, is wider than the
-  spacing of the microimage centres ``p (D_μ + D_μd) / D_μ``), are under two
-  pixels across, or are wider than the sensor;
-* no OpenCL device, with the fix.
+The set-up checks themselves live in the backend (``backend.setup_checks``:
+field of view, volume behind the lens, microimages); here the Blender set-up
+is turned into backend objects and the results shown.  A camera the backend
+rejects shows the backend's error instead.  Also: a lenslet focal-lengths text
+that does not parse, more than one volume box, and no OpenCL device, with
+the fix.
 """
 from __future__ import annotations
 
-import numpy as np
+import bpy
 
+from ..backend import setup_checks
+from ..backend.scene import Scene, SceneError
 from . import sync
-from .units import mm_per_unit
 
 _opencl_cache = None
 
 
-def _corners(vol_ob, scene):
-    v = vol_ob.flametomo.volume
-    k = mm_per_unit(scene)
-    center = np.array(vol_ob.matrix_world.translation) * k
-    half = np.array([n * s for n, s in zip(v.shape, v.voxel_size)]) / 2
-    signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)])
-    return center + signs * half
+def _backend_cameras(scene):
+    """(volume grid, backend cameras, errors): the set-up as the backend reads it, each
+    camera on its own so one camera's error does not hide the others' warnings."""
+    try:
+        d = sync.scene_dict(scene)
+    except SceneError as e:
+        return None, [], [str(e)]
+    volume, cams, errors = None, [], []
+    for cd in d["camera"]:
+        try:
+            sc = Scene.from_dict(dict(d, camera=[cd]), base_dir=sync.base_dir(scene))
+        except SceneError as e:
+            errors.append(str(e))
+            continue
+        volume = sc.volume
+        cams.append(sc.cameras[0])
+    return volume, cams, list(dict.fromkeys(errors))
 
 
-def field_of_view(cam_ob, vol_ob, scene) -> str | None:
-    """A warning when the volume is (partly) outside ``cam_ob``'s field of view, else None."""
-    c = cam_ob.flametomo.camera
-    k = mm_per_unit(scene)
-    mw = cam_ob.matrix_world
-    R = np.array(mw.to_3x3().normalized())
-    pos = np.array(mw.translation) * k
-    rel = (_corners(vol_ob, scene) - pos) @ R            # camera frame, mm
-    depth = -rel[:, 2]
-    name = sync.model_name(cam_ob)
-    if np.any(depth <= 0):
-        return f"{name}: the volume reaches behind the lens; move the camera away"
-    plane = c.detector_distance if c.kind == "SINGLE_LENS" else c.mla_distance_from_lens
-    st = -rel[:, :2] * (plane / depth)[:, None]          # chief rays through the lens centre
-    half = np.array([c.pixels[0] * c.pitch, c.pixels[1] * c.pitch]) / 2
-    if c.kind == "PLENOPTIC":
-        half = half * plane / (plane + c.mla_distance_to_detector)
-    outside = np.any(np.abs(st) > half, axis=1)
-    if not outside.any():
+def _backend_camera(cam_ob):
+    """The backend camera of one camera object, or None where the backend rejects it.
+    Its microimages depend on the camera alone, but the loader wants a volume: a
+    point-sized one at the camera's target stands in."""
+    scene = cam_ob.users_scene[0] if cam_ob.users_scene else bpy.context.scene
+    try:
+        cd = {k: v for k, v in sync.camera_dict(cam_ob, scene).items() if k != "measurement"}
+        stand_in = {"shape": [1, 1, 1], "voxel_size": [1e-6] * 3, "center": list(cd["look_at"])}
+        return Scene.from_dict({"volume": stand_in, "camera": [cd]}).cameras[0]
+    except SceneError:
         return None
-    lo, hi = st.min(axis=0), st.max(axis=0)
-    if np.any(lo > half) or np.any(hi < -half):
-        return f"{name}: the volume is outside the field of view"
-    seen = 2 * half * float(np.mean(depth)) / plane       # field of view at the volume's depth
-    return (f"{name}: the field of view ({seen[0]:.3g} × {seen[1]:.3g} mm at the volume's depth) misses "
-            f"{int(outside.sum())} of 8 volume corners; voxels no camera sees stay unconstrained")
+
+
+def _focal_lengths_text(cam_ob) -> list[str]:
+    c = cam_ob.flametomo.camera
+    if sync.mla_object(cam_ob) is None or sync.parse_focal_lengths(c.mla_focal_lengths) is not None:
+        return []
+    return [f"{sync.model_name(cam_ob)}: lenslet focal lengths {c.mla_focal_lengths!r} are not "
+            f"comma-separated positive numbers"]
 
 
 def microimages(cam_ob) -> list[str]:
-    """Warnings about a plenoptic camera's microlens images (empty when fine)."""
-    c = cam_ob.flametomo.camera
-    if c.kind != "PLENOPTIC":
-        return []
-    name = sync.model_name(cam_ob)
-    out = []
-    if sync.parse_focal_lengths(c.mla_focal_lengths) is None:
-        out.append(f"{name}: lenslet focal lengths {c.mla_focal_lengths!r} are not comma-separated "
-                   f"positive numbers")
-    pitch = c.mla_pitch if c.mla_pitch > 0 else 2 * c.mla_radius
-    if c.mla_pitch > 0 and c.mla_pitch < 2 * c.mla_radius:
-        out.append(f"{name}: lenslet pitch {c.mla_pitch:g} mm < 2 × radius: the lenslets overlap")
-    d_mu, d_md = c.mla_distance_from_lens, c.mla_distance_to_detector
-    diameter = 2 * c.lens_radius * d_md / d_mu
-    spacing = pitch * (d_mu + d_md) / d_mu
-    if diameter > spacing * (1 + 1e-6):
-        out.append(f"{name}: microimages overlap ({diameter:.4g} mm across, {spacing:.4g} mm apart); "
-                   f"use a lens radius ≤ {c.lens_radius * spacing / diameter:.4g} mm, a larger lenslet "
-                   f"pitch or a shorter distance to the detector")
-    if diameter < 2 * c.pitch:
-        out.append(f"{name}: microimages are {diameter / c.pitch:.2g} pixels across (< 2): the detector "
-                   f"cannot resolve directions; use smaller pixels or a longer distance to the detector")
-    if diameter > min(c.pixels[0], c.pixels[1]) * c.pitch:
-        out.append(f"{name}: a microimage ({diameter:.4g} mm) is wider than the sensor: it leaves the sensor")
+    """Warnings about a plenoptic camera's lenslets and microlens images (empty when fine)."""
+    out = _focal_lengths_text(cam_ob)
+    cam = None if out else _backend_camera(cam_ob)
+    if cam is not None:
+        out += [f"{cam.name}: {w}" for w in setup_checks.microimages(cam)]
     return out
 
 
 def scene_warnings(scene) -> list[str]:
     out = []
-    vol_ob = sync.volume_object(scene)
     if len(sync.objects_with_role(scene, "VOLUME")) > 1:
         out.append("more than one volume box: only the first one is used")
-    for ob in sync.camera_objects(scene):
-        if vol_ob is not None:
-            w = field_of_view(ob, vol_ob, scene)
-            if w:
-                out.append(w)
-        out.extend(microimages(ob))
-    return out
+    cam_obs = sync.camera_objects(scene)
+    if sync.volume_object(scene) is None or not cam_obs:
+        return out + [w for ob in cam_obs for w in microimages(ob)]
+    unparsed = [w for ob in cam_obs for w in _focal_lengths_text(ob)]
+    if unparsed:                     # the backend cannot read the set-up until these are fixed
+        return out + unparsed
+    volume, cams, errors = _backend_cameras(scene)
+    return out + errors + setup_checks.scene_warnings(volume, cams)
 
 
 def opencl_status(refresh=False) -> tuple[bool, str]:
