@@ -279,6 +279,13 @@ class CameraPlan:
         return tuple(self.weights.shape) + self.image_plane_shape
 
 
+def with_aperture_weights(stages, weights):
+    """A composition of camera stages with the stage that weights the angular cells (the
+    slice transport: it has ``with_weights``) restricted to ``weights``, e.g. zero outside
+    a subset of cells; the other stages are shared."""
+    return stages.map(lambda op: op.with_weights(weights) if hasattr(op, "with_weights") else op)
+
+
 class GeometryError(ValueError):
     """A camera/volume arrangement the model cannot represent (named in the message)."""
 

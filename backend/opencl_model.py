@@ -252,11 +252,9 @@ class DeviceStage(LinearOperator):
     def adjoint(self, y, out=None):
         return self._apply(super().adjoint, y, out, self.domain_shape)
 
-    @staticmethod
-    def _apply(method, a, out, out_shape):
+    def _apply(self, method, a, out, out_shape):
         if isinstance(a, np.ndarray):
-            r = method(_cl().array.to_device(_queue_of(method), np.ascontiguousarray(a, np.float32)), None).get()
-            return _into_host(out, r)
+            return _into_host(out, method(self.dc.upload(a, np.float32), None).get())
         if out is not None and not (out.dtype == np.float32 and out.flags.c_contiguous
                                     and tuple(out.shape) == tuple(out_shape)):
             r = method(a, None)
@@ -657,10 +655,6 @@ class DeviceStages:
 
     def image_layout(self, plan: CameraPlan) -> DeviceImageLayout:
         return DeviceImageLayout(self.dc, plan)
-
-
-def _queue_of(bound_method):
-    return bound_method.__self__.dc.queue
 
 
 def _into_host(out, value):

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .cameras import CameraPlan
+from .cameras import CameraPlan, with_aperture_weights
 from .operators import Composition, LinearOperator
 from .rotation import Resampling, Shear
 
@@ -296,12 +296,7 @@ STAGES = ReferenceStages()
 def camera_operator(plan: CameraPlan, weights: np.ndarray | None = None) -> Composition:
     """Camera-frame volume → image, as the composition of the camera's stages."""
     op = Composition(plan.camera.stages(plan, STAGES))
-    return op if weights is None else with_weights(op, weights)
-
-
-def with_weights(op: Composition, weights) -> Composition:
-    """``op`` with its aperture-weighted stage restricted to ``weights``."""
-    return op.map(lambda stage: stage.with_weights(weights) if hasattr(stage, "with_weights") else stage)
+    return op if weights is None else with_aperture_weights(op, weights)
 
 
 def camera_forward(plan: CameraPlan, xr: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:

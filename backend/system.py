@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from . import reference
-from .cameras import Camera, CameraPlan
+from .cameras import Camera, CameraPlan, with_aperture_weights
 from .operators import Composition, LinearOperator
 from .rotation import Resampling, look_at_rotation
 from .volume import VolumeGrid
@@ -87,7 +87,7 @@ class SystemModel(LinearOperator):
         op = self._restricted.get(key)
         if op is None:
             w = self.subset_weights(cells)
-            op = reference.with_weights(self.stages, w)
+            op = with_aperture_weights(self.stages, w)
             if len(self._restricted) >= _RESTRICTED_CACHE:
                 self._restricted.pop(next(iter(self._restricted)))
             self._restricted[key] = op
@@ -143,13 +143,14 @@ class SystemModel(LinearOperator):
         return self._device
 
     def device_bytes(self) -> int:
-        """Bytes of every device buffer the model holds (tables and work buffers; arrays a
-        call returns come from the memory pool and are not counted)."""
+        """Device memory the model needs: every table and work buffer it holds, plus one
+        output array per stage (what a call takes from the memory pool)."""
         if self._device is None:
             return 0
         seen: set = set()
-        return sum(a.nbytes for op in self.stages.ops for a in op.device_arrays()
+        held = sum(a.nbytes for op in self.stages.ops for a in op.device_arrays()
                    if id(a) not in seen and not seen.add(id(a)))
+        return held + sum(4 * int(np.prod(op.range_shape)) for op in self.stages.ops)
 
     # -- views -------------------------------------------------------------
     def as_linear_operator(self):
