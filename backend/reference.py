@@ -231,7 +231,7 @@ class Lenslets(LinearOperator):
         det_idx = np.arange(ns * nt).reshape(ns, nt)
         lens_mats = lens_mats or self.lenslet_matrices()
         rows, cols, vals = [], [], []
-        for lp, (Ls, Lt) in zip(self.plan.lenslets, lens_mats):
+        for lp, (Ls, Lt) in zip(self.plan.lenslets, lens_mats, strict=True):
             blk = sp.kron(_sparse(Ls[a]), _sparse(Lt[b]), format="coo")
             src = arr_idx[lp.src_s, lp.src_t].ravel()
             dst = det_idx[lp.dst_s, lp.dst_t].ravel()

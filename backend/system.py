@@ -37,7 +37,7 @@ class SystemModel(LinearOperator):
         lens = R.T @ (np.asarray(camera.position, float) - np.asarray(grid.center, float))
         self.plan: CameraPlan = camera.build_plan(self.resampling.out_grid, lens)
         if backend == "opencl":
-            from .opencl_model import DeviceStages
+            from .opencl_stages import DeviceStages
             factory = DeviceStages(device)
             self._device = factory.dc
         else:

@@ -9,7 +9,7 @@ import scipy.sparse as sp
 
 import scenes
 from flame_tomography.backend import Scene, reference
-from flame_tomography.backend.operators import Composition, LinearOperator, MatrixOperator, dot_test
+from flame_tomography.backend.operators import LinearOperator, MatrixOperator, dot_test
 from flame_tomography.backend.system import SystemModel
 
 CASES = [("single", "pillbox", 0.0), ("single", "dirac", 33.0), ("plen", "pillbox", 0.0),
@@ -114,7 +114,7 @@ def test_opencl_stages_match_the_reference_stages(kind, basis, yaw):
     D = SystemModel(sc.camera(name), sc.volume)
     R = SystemModel(sc.camera(name), sc.volume, backend="numpy")
     rng = np.random.default_rng(3)
-    for d, r in zip(D.stages.ops, R.stages.ops):
+    for d, r in zip(D.stages.ops, R.stages.ops, strict=True):
         assert d.domain_shape == r.domain_shape and d.range_shape == r.range_shape
         x, y = rng.random(r.domain_shape), rng.random(r.range_shape)
         for a, b in ((d.forward(x.astype(np.float32)), r.forward(x)), (d.adjoint(y.astype(np.float32)), r.adjoint(y))):
