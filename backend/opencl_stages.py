@@ -261,6 +261,8 @@ class _DeviceSliceTransport(DeviceStage):
     """Shared by the two slice transports: the camera-frame volume (s, t, z) is the
     domain; it is turned z-major, then the slices go through in chunks."""
 
+    mixes_cells = False             # needs the work buffer U (cells merged before the s-transport)
+
     def __init__(self, dc, plan: CameraPlan, weights=None, tables=None, work=None):
         super().__init__(dc)
         self.plan = plan
@@ -270,7 +272,8 @@ class _DeviceSliceTransport(DeviceStage):
         self.domain_shape = plan.volume_shape
         self._upload_weights()
 
-    mixes_cells = False
+    def _upload_weights(self):
+        raise NotImplementedError
 
     def with_weights(self, weights):
         """The same transport with other aperture weights (a subset of cells); it shares
