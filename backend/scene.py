@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import schema
+from . import schema, setup_checks
 from .cameras import Camera, GeometryError
 from .schema import BAYER_CHANNELS, POTENTIALS, Measurement, PhantomSpec, ReconstructionSettings, SceneError
 from .volume import VolumeGrid
@@ -59,15 +59,9 @@ class Scene:
 
     def _check_geometry(self, cam: Camera):
         """Physical sanity that the parser cannot see field by field."""
-        where = f"camera[{cam.name}]"
-        from .rotation import look_at_rotation
-        R = look_at_rotation(cam.position, cam.look_at, cam.up)
-        rel = self.volume.corners() - np.asarray(cam.position)
-        depth = -(rel @ R[:, 2])  # distance in front of the lens along the view axis
-        if np.min(depth) <= 0:
-            raise SceneError(f"{where}.position = {list(cam.position)}: the volume reaches behind the "
-                             f"main lens (nearest corner {np.min(depth):.3g} mm in front); move the "
-                             f"camera away from the volume")
+        behind = setup_checks.volume_behind_lens(cam, self.volume)
+        if behind:
+            raise SceneError(f"camera[{cam.name}].position = {list(cam.position)}: {behind}")
 
     # -- access ---------------------------------------------------------------
     @property

@@ -69,16 +69,6 @@ def field_of_view(camera: Camera, volume: VolumeGrid) -> str | None:
             f"{int(outside.sum())} of 8 volume corners; voxels no camera sees stay unconstrained")
 
 
-def lenslets_overlap(camera: Camera) -> str | None:
-    """Why a plenoptic camera's lenslets overlap (pitch under two radii), else None."""
-    if not isinstance(camera, PlenopticCamera):
-        return None
-    m = camera.microlens_array
-    if m.pitch is not None and m.pitch < 2 * m.radius:
-        return f"lenslet pitch {m.pitch:g} mm < 2 × radius = {2 * m.radius:g} mm: the lenslets overlap"
-    return None
-
-
 def microimage_size(camera: PlenopticCamera) -> tuple[float, float]:
     """(diameter, spacing) of the microlens images on the detector, mm."""
     m = camera.microlens_array
@@ -87,14 +77,11 @@ def microimage_size(camera: PlenopticCamera) -> tuple[float, float]:
 
 
 def microimages(camera: Camera) -> list[str]:
-    """Warnings about a plenoptic camera's lenslets and microlens images (empty when fine,
-    and for every other kind)."""
+    """Warnings about a plenoptic camera's microlens images (empty when fine, and for every
+    other kind).  Overlapping lenslets are a scene error (schema.py), not a warning."""
     if not isinstance(camera, PlenopticCamera):
         return []
     out = []
-    overlap = lenslets_overlap(camera)
-    if overlap:
-        out.append(overlap)
     diameter, spacing = microimage_size(camera)
     if diameter > spacing * (1 + 1e-6):
         out.append(f"microimages overlap ({diameter:.4g} mm across, {spacing:.4g} mm apart); "

@@ -125,26 +125,6 @@ def _best(f, repeats=3):
     return best
 
 
-def _device_bytes(model) -> int:
-    """Bytes of every device buffer the matrix-free model holds (tables + work buffers)."""
-    import pyopencl.array as cla
-    seen, total = set(), 0
-
-    def visit(v):
-        nonlocal total
-        if isinstance(v, cla.Array) and id(v) not in seen:
-            seen.add(id(v))
-            total += v.nbytes
-        elif isinstance(v, dict):
-            for e in v.values():
-                visit(e)
-        elif isinstance(v, (list, tuple)):
-            for e in v:
-                visit(e)
-    visit(vars(model._cl))
-    return total
-
-
 def bench_camera(scene: Scene, name: str, device=None, csr=True, numpy_reference=False,
                  csr_limit_nnz=4e8) -> dict:
     cam = scene.camera(name)
@@ -160,7 +140,7 @@ def bench_camera(scene: Scene, name: str, device=None, csr=True, numpy_reference
            "mf_first_image_s": first,
            "mf_forward_s": _best(lambda: A.forward(x)),
            "mf_adjoint_s": _best(lambda: A.adjoint(y)),
-           "mf_bytes": _device_bytes(A)}
+           "mf_bytes": A.device_bytes()}
     row["mf_product_s"] = row["mf_forward_s"] + row["mf_adjoint_s"]
     if numpy_reference:
         R = SystemModel(cam, scene.volume, backend="numpy")

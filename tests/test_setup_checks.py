@@ -78,8 +78,6 @@ def test_microimages():
     assert any("pixels across" in w for w in setup_checks.microimages(coarse))
     tiny = dataclasses.replace(cam, pixels=(8, 8))
     assert any("wider than the sensor" in w for w in setup_checks.microimages(tiny))
-    packed = dataclasses.replace(cam, microlens_array=dataclasses.replace(cam.microlens_array, pitch=0.15))
-    assert any("lenslets overlap" in w for w in setup_checks.microimages(packed))
     assert setup_checks.microimages(_single().cameras[0]) == []
 
 

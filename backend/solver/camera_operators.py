@@ -25,9 +25,8 @@ BACKENDS = ("opencl", "numpy", "csr")
 
 
 class CellRestriction(LinearOperator):
-    """A ``SystemModel`` over a boolean mask of its angular cells (None: all cells).  Host
-    arrays go through ``forward``/``adjoint``; with an OpenCL model, pyopencl arrays go
-    through ``forward_device``/``adjoint_device`` and never leave the device."""
+    """A ``SystemModel`` over a boolean mask of its angular cells (None: all cells); host
+    arrays or, with an OpenCL model, pyopencl arrays that never leave the device."""
 
     def __init__(self, model, cells=None):
         self.model = model
@@ -38,14 +37,10 @@ class CellRestriction(LinearOperator):
         self.on_device = model.backend == "opencl"
 
     def _forward(self, x, out):
-        if isinstance(x, np.ndarray):
-            return self.model.forward(x, out=out, cells=self.cells)
-        return self.model.forward_device(x, out=out, cells=self.cells)
+        return self.model.forward(x, out=out, cells=self.cells)
 
     def _adjoint(self, y, out):
-        if isinstance(y, np.ndarray):
-            return self.model.adjoint(y, out=out, cells=self.cells)
-        return self.model.adjoint_device(y, out=out, cells=self.cells)
+        return self.model.adjoint(y, out=out, cells=self.cells)
 
 
 class CameraOperator(LinearOperator):
