@@ -49,7 +49,7 @@ extension-validate: setup
 	$(PY) tools/build_extension.py --validate-only
 
 test-blender: setup
-	$(PY) -m pytest -q tests/test_blender.py tests/test_blender_install.py
+	$(PY) -m pytest -q tests/blender
 
 figures: setup
 	$(PY) tools/render_readme_figures.py

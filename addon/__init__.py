@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import bpy
 
-from . import jobs, checks, ops, panels, props
+from . import checks, jobs, ops, panels, props
 
 CLASSES = (
     props.FLAMETOMO_PG_camera,

@@ -280,6 +280,7 @@ class ReconstructJob(Job):
 
     def apply(self, context):
         import numpy as np
+
         from ..backend.io import openvdb_module
         vol = np.asarray(self.result.volume)
         if not self.vdb_path.is_file():

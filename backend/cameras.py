@@ -118,18 +118,18 @@ class Camera:
         return AngularGrid(self.lens_radius, tuple(self.model.angular_samples), self.model.angular_basis)
 
     # -- the model of this kind ----------------------------------------------------
-    def build_plan(self, grid: Grid3, lens_position: np.ndarray) -> "CameraPlan":
+    def build_plan(self, grid: Grid3, lens_position: np.ndarray) -> CameraPlan:
         """The geometry of this camera's transports.  ``grid``: camera-frame volume grid
         centred on the volume; ``lens_position``: the lens centre in that frame."""
         raise NotImplementedError
 
-    def stages(self, plan: "CameraPlan", factory) -> list:
+    def stages(self, plan: CameraPlan, factory) -> list:
         """The linear stages from the camera-frame volume to the image, outermost first
         (``Composition`` order), made by ``factory`` (a back-end: ``reference.STAGES``
         or an ``opencl_model.DeviceStages``)."""
         raise NotImplementedError
 
-    def _slice_plan(self, grid: Grid3, lens_position: np.ndarray, target: tuple[Grid1D, Grid1D]) -> "CameraPlan":
+    def _slice_plan(self, grid: Grid3, lens_position: np.ndarray, target: tuple[Grid1D, Grid1D]) -> CameraPlan:
         """Transports of every volume slice to the image plane, sampled on ``target``."""
         gs, gt, gz = grid
         vol_s = gs.shifted(-lens_position[0])
@@ -174,10 +174,10 @@ class SingleLensCamera(Camera):
     def image_plane_half_size(self) -> tuple[float, float]:
         return (self.pixels[0] * self.pitch / 2, self.pixels[1] * self.pitch / 2)
 
-    def build_plan(self, grid: Grid3, lens_position: np.ndarray) -> "CameraPlan":
+    def build_plan(self, grid: Grid3, lens_position: np.ndarray) -> CameraPlan:
         return self._slice_plan(grid, lens_position, self.detector_grids)
 
-    def stages(self, plan: "CameraPlan", factory) -> list:
+    def stages(self, plan: CameraPlan, factory) -> list:
         return [factory.image_layout(plan), factory.slices_to_image(plan)]
 
 
@@ -205,7 +205,7 @@ class PlenopticCamera(Camera):
         shrink = self.image_plane_distance / self.lens_to_detector
         return (self.pixels[0] * self.pitch / 2 * shrink, self.pixels[1] * self.pitch / 2 * shrink)
 
-    def build_plan(self, grid: Grid3, lens_position: np.ndarray) -> "CameraPlan":
+    def build_plan(self, grid: Grid3, lens_position: np.ndarray) -> CameraPlan:
         reaching = _reaching_lenslets(self)
         array_s, array_t = _array_grids(self, reaching)
         plan = self._slice_plan(grid, lens_position, (array_s, array_t))
@@ -216,7 +216,7 @@ class PlenopticCamera(Camera):
         plan.lenslets = _lenslet_plans(self, reaching, array_s, array_t, *self.detector_grids)
         return plan
 
-    def stages(self, plan: "CameraPlan", factory) -> list:
+    def stages(self, plan: CameraPlan, factory) -> list:
         return [factory.image_layout(plan), factory.lenslets(plan), factory.slices_to_light_field(plan)]
 
 

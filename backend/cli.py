@@ -20,8 +20,8 @@ from .cli_reconstruct import CHECKPOINT, run_reconstruct, warnings_to_stderr
 from .io import FileFormatError
 from .measurements import MeasurementError
 from .opencl_model import OpenCLUnavailable
-from .solver import BACKENDS
 from .scene import Scene, SceneError
+from .solver import BACKENDS
 
 DEVICE_HELP = ("OpenCL device: 'cpu', 'gpu', or an index/name fragment "
                "(default: $FLAME_TOMO_DEVICE, else a GPU if present, else the CPU)")

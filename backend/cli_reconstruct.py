@@ -14,10 +14,10 @@ from pathlib import Path
 import numpy as np
 
 from .measurements import MeasurementError, load_measurements
-from .progress import Progress
 from .outputs import write_reconstruction
-from .solver import load_checkpoint, reconstruct, save_checkpoint
+from .progress import Progress
 from .scene import Scene, SceneError
+from .solver import load_checkpoint, reconstruct, save_checkpoint
 
 CHECKPOINT = "checkpoint.npz"
 #: seconds between checkpoints at least (the last iteration is always saved)

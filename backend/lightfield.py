@@ -42,11 +42,11 @@ class Grid1D:
     def hi(self) -> float:
         return self.center + self.n * self.pitch / 2.0
 
-    def shifted(self, offset: float) -> "Grid1D":
+    def shifted(self, offset: float) -> Grid1D:
         return Grid1D(self.n, self.pitch, self.center + offset)
 
     @staticmethod
-    def covering(lo: float, hi: float, pitch: float, anchor: float | None = None) -> "Grid1D":
+    def covering(lo: float, hi: float, pitch: float, anchor: float | None = None) -> Grid1D:
         """The smallest grid of ``pitch`` covering [lo, hi]; with ``anchor``, cell edges
         fall on ``anchor + m * pitch``."""
         if anchor is None:

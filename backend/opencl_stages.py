@@ -75,7 +75,7 @@ class StridedCopy:
     refine: int = 1
 
     @staticmethod
-    def of(index_array: np.ndarray, refine: int = 1) -> "StridedCopy":
+    def of(index_array: np.ndarray, refine: int = 1) -> StridedCopy:
         """The copy that reproduces ``in.ravel()[index_array]`` (a strided view of indices)."""
         a = np.asarray(index_array)
         base = int(a[0, 0, 0])

@@ -41,12 +41,12 @@ class LinearOperator:
     def shape(self) -> tuple[int, int]:
         return (int(np.prod(self.range_shape)), int(np.prod(self.domain_shape)))
 
-    def __matmul__(self, other: "LinearOperator") -> "Composition":
+    def __matmul__(self, other: LinearOperator) -> Composition:
         """``A @ B``: first ``B``, then ``A``."""
         return Composition([self, other])
 
     @property
-    def T(self) -> "Adjoint":
+    def T(self) -> Adjoint:
         return Adjoint(self)
 
     def as_scipy(self):
@@ -84,7 +84,7 @@ class Composition(LinearOperator):
             y = op.adjoint(y)
         return self.ops[-1].adjoint(y, out=out)
 
-    def map(self, fn) -> "Composition":
+    def map(self, fn) -> Composition:
         """The composition of ``fn(op)`` for each stage (e.g. one stage swapped for a
         restricted copy); the stages themselves are never changed."""
         return Composition([fn(op) for op in self.ops])

@@ -28,14 +28,14 @@ class RayMap:
         return np.array([[self.A, self.B, self.C], [self.D, self.E, self.F], [0.0, 0.0, 1.0]])
 
     @staticmethod
-    def from_matrix(m: np.ndarray) -> "RayMap":
+    def from_matrix(m: np.ndarray) -> RayMap:
         return RayMap(*(float(v) for v in (m[0, 0], m[0, 1], m[0, 2], m[1, 0], m[1, 1], m[1, 2])))
 
-    def then(self, other: "RayMap") -> "RayMap":
+    def then(self, other: RayMap) -> RayMap:
         """The map that applies ``self`` first, then ``other``."""
         return RayMap.from_matrix(other.matrix @ self.matrix)
 
-    def inverse(self) -> "RayMap":
+    def inverse(self) -> RayMap:
         det = self.A * self.E - self.B * self.D
         if abs(det) < 1e-300:
             raise ValueError("ray map is singular and has no inverse")

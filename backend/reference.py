@@ -14,7 +14,6 @@ from .cameras import CameraPlan, with_aperture_weights
 from .operators import Composition, LinearOperator
 from .rotation import Resampling, Shear
 
-
 # -- volume resampling ---------------------------------------------------------
 
 def shear_forward(sh: Shear, x: np.ndarray) -> np.ndarray:

@@ -143,7 +143,7 @@ class Resampling:
         return not self.shears
 
     @staticmethod
-    def build(R: np.ndarray, shape, voxel_size, oversample: int = 1) -> "Resampling":
+    def build(R: np.ndarray, shape, voxel_size, oversample: int = 1) -> Resampling:
         """``oversample``: split each voxel into ``oversample³`` (an exact change of
         basis) before shearing, so a rotated camera sees finer camera-aligned boxes;
         ignored for pure quarter turns, which need no resampling."""

@@ -10,13 +10,10 @@ import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
-
 from . import schema, setup_checks
 from .cameras import Camera, GeometryError
 from .schema import BAYER_CHANNELS, POTENTIALS, Measurement, PhantomSpec, ReconstructionSettings, SceneError
 from .volume import VolumeGrid
-
 
 # The schema (every key, its type, default and bounds) and the settings it builds live in
 # schema.py; this module is the Scene built from a file.
@@ -37,7 +34,7 @@ class Scene:
     base_dir: Path = field(default_factory=Path.cwd)
 
     @staticmethod
-    def load(path) -> "Scene":
+    def load(path) -> Scene:
         path = Path(path)
         if not path.exists():
             raise SceneError(f"scene file {str(path)!r} does not exist")
@@ -49,7 +46,7 @@ class Scene:
         return Scene.from_dict(data, base_dir=path.parent)
 
     @staticmethod
-    def from_dict(data: dict, base_dir=None) -> "Scene":
+    def from_dict(data: dict, base_dir=None) -> Scene:
         volume, phantom, cameras, meas, recon = schema.parse_scene(data)
         scene = Scene(volume, cameras, phantom, recon, meas, copy.deepcopy(data),
                       Path(base_dir) if base_dir is not None else Path.cwd())

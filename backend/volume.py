@@ -29,7 +29,7 @@ class VolumeGrid:
     def voxel_volume(self) -> float:
         return float(np.prod(self.voxel_size))
 
-    def refined(self, factor: int) -> "VolumeGrid":
+    def refined(self, factor: int) -> VolumeGrid:
         return VolumeGrid(tuple(int(n) * factor for n in self.shape),
                           tuple(float(d) / factor for d in self.voxel_size), self.center)
 
@@ -62,7 +62,7 @@ def torch_ellipsoids() -> list[Ellipsoid]:
     out = [Ellipsoid((0.0, -0.45, 0.0), (0.16, 0.40, 0.16), 0.6),
            Ellipsoid((0.0, -0.30, 0.0), (0.08, 0.30, 0.08), 0.4)]
     lean = 0.5  # radians away from vertical
-    for angle, (dx, dz) in ((0, (1, 0)), (1, (-1, 0)), (2, (0, 1)), (3, (0, -1))):
+    for dx, dz in ((1, 0), (-1, 0), (0, 1), (0, -1)):
         cx, cz = 0.30 * dx, 0.30 * dz
         tilt = (-lean * dx, lean * dz)
         out.append(Ellipsoid((cx, 0.30, cz), (0.11, 0.42, 0.11), 1.0, tilt))

@@ -13,12 +13,12 @@ from pathlib import Path
 import numpy as np
 
 from ..backend.io import write_figure
-from ..backend.outputs import pyplot
-from ..backend.opencl_model import choose_device
 from ..backend.metrics import quality
-from ..backend.solver import reconstruct
+from ..backend.opencl_model import choose_device
+from ..backend.outputs import pyplot
 from ..backend.scene import Scene
 from ..backend.simulate import simulate, source_volume
+from ..backend.solver import reconstruct
 from ..backend.system import SystemModel
 from ..backend.volume import downsample
 

@@ -16,9 +16,9 @@ from ..backend.io import write_image, write_json, write_npy
 from ..backend.measurements import inverse_variance_weights
 from ..backend.metrics import quality
 from ..backend.outputs import write_reconstruction
-from ..backend.solver import reconstruct
 from ..backend.scene import Scene
 from ..backend.simulate import Noise, image_volume, source_volume
+from ..backend.solver import reconstruct
 from ..backend.volume import VolumeGrid, downsample
 
 SAMPLE_SCENES = Path(__file__).resolve().parent.parent / "sample_scenes"

@@ -17,9 +17,9 @@ from ..backend.cameras import ModelSettings, PlenopticCamera
 from ..backend.io import write_figure, write_json
 from ..backend.metrics import fwhm, quality
 from ..backend.outputs import plot_mip, pyplot
-from ..backend.solver import build_operators
 from ..backend.scene import Scene
 from ..backend.simulate import image_volume
+from ..backend.solver import build_operators
 from ..backend.system import SystemModel
 from ..backend.volume import phantom
 from .demo import (

@@ -8,7 +8,7 @@ Run the study (NSD of the model against the tracer for K = 2..32 angular
 cells per axis, both cameras, both angular bases) with::
 
     python tests/mc_study.py            # prints a markdown table
-    python -m pytest tests/test_model_vs_monte_carlo.py -m slow
+    python -m pytest tests/model/test_model_vs_monte_carlo.py -m slow
 
 Optical design (thin-lens equation ``1/d_o + 1/d_i = 1/f``):
 

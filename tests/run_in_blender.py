@@ -5,7 +5,7 @@
 The script starts a second Blender with an empty temporary user folder
 (BLENDER_USER_RESOURCES), so the install test never touches your own
 preferences or extensions, makes this checkout importable as
-``flame_tomography``, and runs tests/test_blender*.py with pytest; Blender
+``flame_tomography``, and runs tests/blender/ with pytest; Blender
 exits with pytest's status.
 
 Blender's Python needs pytest: ``<blender>/…/python/bin/python3.11 -m pip
@@ -24,7 +24,7 @@ import tempfile
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parent.parent
-TESTS = ["tests/test_blender.py", "tests/test_blender_install.py"]
+TESTS = ["tests/blender"]
 
 
 def _pytest_args() -> list[str]:
@@ -74,7 +74,7 @@ def main() -> int:
         print(__doc__)
         return 2
     if not bpy.app.binary_path:
-        print("run_in_blender: this is the bpy module, not a Blender; run `pytest tests/test_blender*.py`",
+        print("run_in_blender: this is the bpy module, not a Blender; run `pytest tests/blender`",
               file=sys.stderr)
         return 2
     if not os.environ.get("FLAMETOMO_IN_BLENDER_CHILD"):

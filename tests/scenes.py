@@ -42,3 +42,30 @@ def scene(*cameras, shape=(12, 12, 12), voxel=4.0):
     return {"volume": {"shape": list(shape), "voxel_size": [voxel] * 3, "center": [0.0, 0.0, 0.0]},
             "phantom": {"kind": "torch", "supersample": 1},
             "camera": [copy.deepcopy(c) for c in cameras]}
+
+
+def full_scene(phantom_file=False) -> dict:
+    """A scene that sets every field of the table to a value other than its default (the
+    phantom's kind and file exclude each other: ``phantom_file`` picks the file)."""
+    return {
+        "volume": {"shape": [24, 20, 16], "voxel_size": [2.5, 3.0, 3.5], "center": [1.5, -2.0, 12.25]},
+        "phantom": ({"file": "volumes/flame.npy"} if phantom_file else {"kind": "ellipsoids"}) | {"supersample": 3},
+        "camera": [
+            {"name": "plen_a", "kind": "plenoptic", "position": [40.0, 25.0, -820.0], "look_at": [1.5, -2.0, 12.25],
+             "up": [0.1, 2.0, 0.0], "lens": {"focal_length": 104.0, "radius": 4.25},
+             "detector": {"pixels": [200, 160], "pitch": 0.025},
+             "microlens_array": {"distance_from_lens": 111.0, "distance_to_detector": 2.1, "radius": 0.095,
+                                 "focal_lengths": [2.8, 3.25], "pattern": "rect", "pitch": 0.22},
+             "model": {"angular_basis": "dirac", "angular_samples": [6, 4], "array_pitch": 0.0125,
+                       "rotation_oversample": 3},
+             "measurement": {"image": "images/plen_a.exr", "weights": "images/plen_a_w.png", "bayer": "green"}},
+            {"name": "side-1", "kind": "single_lens", "position": [-700.0, 100.0, 150.0], "look_at": [0.0, 0.0, 0.0],
+             "up": [0.0, 0.0, 1.0], "lens": {"focal_length": 31.0, "radius": 2.5},
+             "detector": {"pixels": [96, 64], "pitch": 0.03, "distance": 32.5},
+             "model": {"angular_basis": "dirac", "angular_samples": [5, 7], "array_pitch": 0.015,
+                       "rotation_oversample": 1},
+             "measurement": {"image": "side.tif", "bayer": "red"}},
+        ],
+        "reconstruction": {"iterations": 17, "beta": 0.002, "l1": 0.5, "potential": "huber", "delta": 0.03,
+                           "subsets": 2, "estimate_gains": False},
+    }

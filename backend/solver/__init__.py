@@ -26,9 +26,19 @@ from .callbacks import CheckpointCallback, PhaseTimer, ProgressCallback, SolverC
 from .camera_operators import BACKENDS, CameraOperator, CellRestriction, MatrixCamera, build_operators
 from .checkpoint import ReconstructionState, check_resume, load_checkpoint, save_checkpoint
 from .problem import ReconstructionProblem, build_problem
-from .regularizer import (HALF_NEIGHBOURS, POTENTIAL_CODES, REGULARIZER_CURVATURE, ddpsi, dpsi,
-                          neighbour_counts, psi, regularizer_bound, regularizer_gradient,
-                          regularizer_hessian, regularizer_value)
+from .regularizer import (
+                          HALF_NEIGHBOURS,
+                          POTENTIAL_CODES,
+                          REGULARIZER_CURVATURE,
+                          ddpsi,
+                          dpsi,
+                          neighbour_counts,
+                          psi,
+                          regularizer_bound,
+                          regularizer_gradient,
+                          regularizer_hessian,
+                          regularizer_value,
+)
 from .result import ReconstructionResult
 from .run import Run, reconstruct, solve
 

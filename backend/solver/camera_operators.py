@@ -120,6 +120,7 @@ class MatrixCamera(CameraOperator):
 
     def _restrict(self, cells) -> MatrixOperator:
         import scipy.sparse as sp
+
         from .. import reference
         if self._resample is None:
             self._resample = reference.resample_matrix(self.model.resampling)

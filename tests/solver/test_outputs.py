@@ -3,8 +3,9 @@
 import json
 
 import numpy as np
+from solver_helpers import S, reconstruct
+
 from flame_tomography.backend.outputs import write_reconstruction
-from solver_helpers import S, reconstruct, three  # noqa: F401
 
 
 def test_write_reconstruction_without_openvdb(three, tmp_path, monkeypatch):

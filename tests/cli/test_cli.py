@@ -17,7 +17,7 @@ from flame_tomography.backend.scene import Scene
 from flame_tomography.backend.simulate import image_volume
 from flame_tomography.backend.volume import phantom
 
-REPO = Path(__file__).resolve().parent.parent
+REPO = Path(__file__).resolve().parents[2]
 
 #: every command with its options (README "Command line"); removing one breaks scripts
 COMMANDS = {

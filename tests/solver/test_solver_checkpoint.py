@@ -3,11 +3,11 @@ import dataclasses
 
 import numpy as np
 import pytest
+from solver_helpers import S, reconstruct
 
 from flame_tomography.backend.measurements import MeasurementError
 from flame_tomography.backend.progress import Progress
 from flame_tomography.backend.solver import build_operators
-from solver_helpers import S, reconstruct, three  # noqa: F401
 
 
 def test_cancel_keeps_the_last_complete_iterate(three):

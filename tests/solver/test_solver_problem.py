@@ -4,12 +4,18 @@ import dataclasses
 
 import numpy as np
 import pytest
+from solver_helpers import S, _opencl_ok, build_problem, median_d, reconstruct, three_camera_scene
 
 from flame_tomography.backend.scene import Scene, SceneError
-from flame_tomography.backend.solver import (REGULARIZER_CURVATURE, build_operators, neighbour_counts,
-                                             regularizer_bound, regularizer_gradient, regularizer_hessian,
-                                             regularizer_value)
-from solver_helpers import S, _opencl_ok, build_problem, median_d, reconstruct, three, three_camera_scene  # noqa: F401
+from flame_tomography.backend.solver import (
+    REGULARIZER_CURVATURE,
+    build_operators,
+    neighbour_counts,
+    regularizer_bound,
+    regularizer_gradient,
+    regularizer_hessian,
+    regularizer_value,
+)
 
 
 @pytest.mark.parametrize("potential", ["quadratic", "huber", "fair"])

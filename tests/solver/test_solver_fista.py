@@ -2,12 +2,12 @@
 pixels, and the OpenCL device path against float64."""
 import numpy as np
 import pytest
-
 import scenes
+from solver_helpers import S, _opencl_ok, build_problem, median_d, reconstruct
+
 from flame_tomography.backend.measurements import bayer_mask
 from flame_tomography.backend.scene import Scene
 from flame_tomography.backend.volume import phantom
-from solver_helpers import S, _opencl_ok, build_problem, median_d, reconstruct, three  # noqa: F401
 
 
 def test_gains_recovered_within_one_percent(three):

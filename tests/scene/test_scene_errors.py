@@ -3,8 +3,8 @@ import copy
 
 import numpy as np
 import pytest
-
 import scenes
+
 from flame_tomography.backend import Scene, SceneError
 from flame_tomography.backend.io import FileFormatError, read_volume
 from flame_tomography.backend.simulate import simulate

@@ -20,7 +20,7 @@ import pytest
 
 pytestmark = pytest.mark.blender
 
-REPO = Path(__file__).resolve().parent.parent
+REPO = Path(__file__).resolve().parents[2]
 IGNORE = shutil.ignore_patterns(".git", ".venv", "__pycache__", "*.pyc", "tests", "out", "dist", "build",
                                 "wheels", "*.egg-info", ".hypothesis", ".pytest_cache", "docs")
 

@@ -20,7 +20,7 @@ from flame_tomography.backend.scene import Scene
 
 pytestmark = pytest.mark.blender
 
-REPO = Path(__file__).resolve().parent.parent
+REPO = Path(__file__).resolve().parents[2]
 SAMPLES = sorted((REPO / "sample_scenes").glob("*.toml"))
 SMALL3 = REPO / "sample_scenes" / "paper_three_cameras_small.toml"
 
@@ -96,7 +96,7 @@ def test_register_unregister_twice(bpy):
         # one menu entry each, however often registered
         from flame_tomography.addon import panels
         for menu, fn in panels.MENUS:
-            draws = getattr(menu(), "_dyn_ui_initialize")()
+            draws = menu()._dyn_ui_initialize()
             assert draws.count(fn) == 1
     assert len({cls.__name__ for cls in addon.CLASSES}) == len(addon.CLASSES)
 
@@ -104,8 +104,8 @@ def test_register_unregister_twice(bpy):
 @pytest.mark.parametrize("scale", [1.0, 0.001])
 def test_add_cameras_and_volume(fresh, scale):
     bpy = fresh
-    from flame_tomography.backend.cameras import MicrolensArray
     from flame_tomography.addon import sync
+    from flame_tomography.backend.cameras import MicrolensArray
     scene = bpy.context.scene
     scene.unit_settings.scale_length = scale
     mm = 1000.0 * scale                                   # mm per Blender unit
@@ -244,6 +244,7 @@ def test_export_import_round_trip(fresh, tmp_path, scale):
 def test_moved_camera_exports_its_new_pose(fresh, tmp_path):
     bpy = fresh
     from mathutils import Matrix
+
     from flame_tomography.addon import sync
     from flame_tomography.backend.rotation import look_at_rotation
     bpy.ops.flametomo.import_scene(filepath=str(SMALL3))
@@ -350,13 +351,11 @@ def test_import_images(fresh, tmp_path):
         bpy.ops.flametomo.import_images(filepath=str(tmp_path / "small.exr"), camera="plenoptic")
 
 
-@pytest.mark.skipif(not (REPO / "backend" / "solver").is_dir(),
-                    reason="backend/solver not written yet")
 def test_reconstruct_volume_and_isosurfaces(fresh, tmp_path, backend):
-    """In a millimetre scene (4² angular samples to keep it quick): simulate, reconstruct in a worker thread, cancel after the
-    first iterations (the last iterate is kept), and find the Volume object (grid
-    ``emission``, over the volume box) and three isosurface meshes with vertices; then
-    once more through the operator's synchronous path."""
+    """In a millimetre scene (4² angular samples to keep it quick): simulate, reconstruct in a
+    worker thread, cancel after the first iterations (the last iterate is kept), and find the
+    Volume object (grid ``emission``, over the volume box) and three isosurface meshes with
+    vertices; then once more through the operator's synchronous path."""
     bpy = fresh
     from flame_tomography.addon import jobs, results, sync
     scene = bpy.context.scene
@@ -583,7 +582,8 @@ def test_every_schema_field_round_trips_file_blender_file(fresh, tmp_path, phant
     """A scene setting every field of the table to a non-default value: built in Blender and
     read back, it is the same scene; every field went through its Blender property."""
     bpy = fresh
-    from test_schema import full_scene
+    from scenes import full_scene
+
     from flame_tomography.addon import sync
     from flame_tomography.backend import schema
     scene = bpy.context.scene

@@ -3,15 +3,11 @@ self-consistency), so that it can serve as the reference for the model."""
 from __future__ import annotations
 
 import math
-import os
-import sys
 
+import mc_study  # noqa: E402
+import mc_tracer as mc
 import numpy as np
 import pytest
-
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import mc_study  # noqa: E402
-import mc_tracer as mc  # noqa: E402
 
 
 def _single_lens(f=30.0, R=5.0, D=None, d_o=300.0, pixels=(16, 12), pitch=0.02, position=None,

@@ -5,9 +5,9 @@ import re
 
 import numpy as np
 import pytest
+import scenes
 import scipy.sparse as sp
 
-import scenes
 from flame_tomography.backend import Scene, reference
 from flame_tomography.backend.operators import LinearOperator, MatrixOperator, dot_test
 from flame_tomography.backend.system import SystemModel

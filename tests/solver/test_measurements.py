@@ -1,12 +1,17 @@
 """Measured data: Bayer masks, bad arrays, NaN pixels, image and weight files."""
 import numpy as np
 import pytest
+from solver_helpers import S, reconstruct
 
 from flame_tomography.backend.io import write_image
-from flame_tomography.backend.measurements import (MeasurementError, MeasurementWarning, bayer_mask,
-                                                   load_measurements, prepare)
+from flame_tomography.backend.measurements import (
+    MeasurementError,
+    MeasurementWarning,
+    bayer_mask,
+    load_measurements,
+    prepare,
+)
 from flame_tomography.backend.scene import Scene
-from solver_helpers import S, reconstruct, scene_files, three  # noqa: F401
 
 
 def test_bayer_masks():

@@ -3,14 +3,10 @@ scipy CSR matrices or the float64 reference, so each file runs in seconds on 2 c
 import functools
 
 import numpy as np
-import pytest
-
 import scenes
+
 from flame_tomography.backend import solver
-from flame_tomography.backend.io import write_image
-from flame_tomography.backend.scene import ReconstructionSettings, Scene
-from flame_tomography.backend.solver import build_operators
-from flame_tomography.backend.volume import phantom
+from flame_tomography.backend.scene import ReconstructionSettings
 
 # These tests state β and ν as absolute weights of the cost (the API default reads them
 # relative to the data curvature, see test_relative_strength_is_beta_times_median_d).
@@ -29,33 +25,10 @@ def three_camera_scene(k=3, pixels=20, shape=(8, 8, 8), voxel=5.0, **recon):
     return d
 
 
-@pytest.fixture(scope="module")
-def three():
-    """Three single-lens cameras (0°, ±30°), CSR operators, the torch phantom and its images."""
-    sc = Scene.from_dict(three_camera_scene())
-    ops = build_operators(sc, backend="csr")
-    x = phantom("torch", sc.volume, 2)
-    images = {n: op.forward(x) for n, op in ops.items()}
-    return sc, ops, x, images
-
-
 def median_d(sc, ops, images):
     pb = build_problem(sc, images, settings=S(iterations=1, beta=0.0), backend="csr", operators=ops)
     pb.setup_majorizers()
     return float(np.median(pb.D[0][pb.D[0] > 0]))
-
-
-@pytest.fixture(scope="module")
-def scene_files(tmp_path_factory, three):
-    """A scene file and a folder of images as ``simulate`` writes them (.exr + .png preview)."""
-    sc, ops, x, images = three
-    root = tmp_path_factory.mktemp("recon")
-    d = three_camera_scene(iterations=8, beta=1e-6)
-    (root / "scene.toml").write_text(Scene.from_dict(d).to_toml())
-    for n, y in images.items():
-        write_image(root / "images" / f"{n}.exr", y)
-        write_image(root / "images" / f"{n}.png", y)
-    return root
 
 
 def _opencl_ok():

@@ -4,8 +4,8 @@ import math
 
 import numpy as np
 import pytest
-
 import scenes
+
 from flame_tomography.backend import Scene, setup_checks
 from flame_tomography.backend.cameras import MicrolensArray, PlenopticCamera, SingleLensCamera
 from flame_tomography.backend.volume import VolumeGrid

@@ -14,15 +14,10 @@ The model is used as the product uses it, ``Scene.from_dict(d).system_model(name
 """
 from __future__ import annotations
 
-import os
-import sys
-
+import mc_study  # noqa: E402
+import mc_tracer as mc
 import numpy as np
 import pytest
-
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import mc_study  # noqa: E402
-import mc_tracer as mc  # noqa: E402
 
 _OK, _WHY = mc_study.model_available()
 pytestmark = pytest.mark.skipif(not _OK, reason=_WHY)

@@ -2,8 +2,8 @@
 rotation properties, analytic cases."""
 import numpy as np
 import pytest
-
 import scenes
+
 from flame_tomography.backend import Scene
 from flame_tomography.backend.reference import resample_adjoint, resample_forward
 from flame_tomography.backend.rotation import Resampling, look_at_rotation
@@ -55,7 +55,7 @@ def test_opencl_matches_reference(kind, basis, yaw, rng):
 
 def test_random_poses_adjoint(rng):
     """Random look-at poses (yaw, pitch, off-centre targets) and up vectors."""
-    for trial in range(4):
+    for _ in range(4):
         yaw, pitch = rng.uniform(-180, 180), rng.uniform(-60, 60)
         target = rng.uniform(-5, 5, 3)
         cam = scenes.single_lens(yaw=yaw, pitch_deg=pitch, k=3, pixels=32, target=tuple(target))
