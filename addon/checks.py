@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import bpy
 
-from ..backend import setup_checks
+from ..backend import schema, setup_checks
 from ..backend.scene import Scene, SceneError
 from . import sync
 
@@ -38,14 +38,11 @@ def _backend_cameras(scene):
 
 
 def _backend_camera(cam_ob):
-    """The backend camera of one camera object, or None where the backend rejects it.
-    Its microimages depend on the camera alone, but the loader wants a volume: a
-    point-sized one at the camera's target stands in."""
+    """The backend camera of one camera object (its microimages depend on the camera
+    alone), or None where the backend rejects it."""
     scene = cam_ob.users_scene[0] if cam_ob.users_scene else bpy.context.scene
     try:
-        cd = {k: v for k, v in sync.camera_dict(cam_ob, scene).items() if k != "measurement"}
-        stand_in = {"shape": [1, 1, 1], "voxel_size": [1e-6] * 3, "center": list(cd["look_at"])}
-        return Scene.from_dict({"volume": stand_in, "camera": [cd]}).cameras[0]
+        return schema.parse_camera(sync.camera_dict(cam_ob, scene), 0)[0]
     except SceneError:
         return None
 

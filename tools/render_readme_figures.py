@@ -166,14 +166,16 @@ def camera_standins(bpy, scene):
     """A body, a lens and field-of-view edges for each model camera (these render)."""
     from flame_tomography.addon import sync
     from flame_tomography.addon.units import to_units
+    from flame_tomography.backend import schema
     body_mat = _material(bpy, "fig body", (0.12, 0.13, 0.15))
     lens_mat = _material(bpy, "fig lens", (0.25, 0.45, 0.85))
     fov_mat = _material(bpy, "fig fov", (0.2, 0.2, 0.22))
     vol = sync.volume_object(scene)
     for ob in sync.camera_objects(scene):
         c = ob.flametomo.camera
+        plenoptic = sync.mla_object(ob) is not None
         k = to_units(scene, 1.0)
-        w = (90.0 if c.kind == "PLENOPTIC" else 50.0) * k
+        w = (90.0 if plenoptic else 50.0) * k
         body = [(sx * w / 2, sy * w / 2, sz) for sx in (-1, 1) for sy in (-1, 1)
                 for sz in (0.02 * w, 1.6 * w)]
         faces = [(0, 1, 3, 2), (4, 6, 7, 5), (0, 4, 5, 1), (2, 3, 7, 6), (0, 2, 6, 4), (1, 5, 7, 3)]
@@ -184,8 +186,7 @@ def camera_standins(bpy, scene):
         ln = _mesh_object(bpy, f"fig {ob.name} lens", ring, faces=[tuple(range(32))], material=lens_mat)
         ln.matrix_world = ob.matrix_world
         # field of view: the sensor's corners through the lens centre, out to the volume
-        plane = (c.detector_distance if c.kind == "SINGLE_LENS"
-                 else c.mla_distance_from_lens + c.mla_distance_to_detector)
+        plane = schema.parse_camera(sync.camera_dict(ob, scene), 0)[0].lens_to_detector
         depth = (ob.matrix_world.translation - vol.matrix_world.translation).length * 1.12
         hs, ht = c.pixels[0] * c.pitch / 2 * k, c.pixels[1] * c.pitch / 2 * k
         far = [(-sx * hs * depth / (plane * k), -sy * ht * depth / (plane * k), -depth)
@@ -300,7 +301,7 @@ def main() -> int:
     _render(bpy, view, out / "setup.png")
 
     # 2. the microlens array, from the main lens (orthographic, a few lenslets across)
-    plen = next(ob for ob in sync.camera_objects(scene) if ob.flametomo.camera.kind == "PLENOPTIC")
+    plen = next(ob for ob in sync.camera_objects(scene) if sync.mla_object(ob) is not None)
     mla = sync.mla_object(plen)
     hide_all_but(bpy, [mla])
     mw = plen.matrix_world
