@@ -115,7 +115,8 @@ class Camera:
 
     @property
     def angular_grid(self) -> AngularGrid:
-        return AngularGrid(self.lens_radius, tuple(self.model.angular_samples), self.model.angular_basis)
+        ns, nt = self.model.angular_samples
+        return AngularGrid(self.lens_radius, (ns, nt), self.model.angular_basis)
 
     # -- the model of this kind ----------------------------------------------------
     def build_plan(self, grid: Grid3, lens_position: np.ndarray) -> CameraPlan:
@@ -261,7 +262,8 @@ class CameraPlan:
     @property
     def volume_shape(self) -> tuple[int, int, int]:
         """Camera-frame volume (s, t, z)."""
-        return tuple(g.n for g in self.volume_grid)
+        gs, gt, gz = self.volume_grid
+        return (gs.n, gt.n, gz.n)
 
     @property
     def image_plane_shape(self) -> tuple[int, int]:
@@ -271,12 +273,14 @@ class CameraPlan:
     @property
     def detector_shape(self) -> tuple[int, int]:
         """Internal detector array (n_s, n_t) = (cols, rows)."""
-        return tuple(int(n) for n in self.camera.pixels)
+        ns, nt = self.camera.pixels
+        return (int(ns), int(nt))
 
     @property
     def light_field_shape(self) -> tuple[int, int, int, int]:
         """(n_ks, n_kt, n_s, n_t): one image-plane array per angular cell."""
-        return tuple(self.weights.shape) + self.image_plane_shape
+        nks, nkt = self.weights.shape
+        return (nks, nkt) + self.image_plane_shape
 
 
 def with_aperture_weights(stages, weights):
@@ -298,7 +302,7 @@ def _axis_maps(camera: Camera, distance: float, to: float) -> tuple[RayMap, RayM
     return to_target, to_angular
 
 
-def _lenslet_transports(camera: Camera, cs: float, ct: float, f: float,
+def _lenslet_transports(camera: PlenopticCamera, cs: float, ct: float, f: float,
                         src_s: Grid1D, src_t: Grid1D, dst_s: Grid1D, dst_t: Grid1D):
     mla = camera.microlens_array
     ang = camera.angular_grid
@@ -320,7 +324,7 @@ def _lenslet_footprint(camera, cs, ct, f):
     return ts.target_range(), tt.target_range()
 
 
-def _array_grids(camera: Camera, lenslets) -> tuple[Grid1D, Grid1D]:
+def _array_grids(camera: PlenopticCamera, lenslets) -> tuple[Grid1D, Grid1D]:
     """Array-plane grid over every lenslet whose light can reach the sensor (not only the
     sensor's own area)."""
     pitch = camera.model.array_pitch or camera.pitch
@@ -335,7 +339,7 @@ def _array_grids(camera: Camera, lenslets) -> tuple[Grid1D, Grid1D]:
             Grid1D.covering(ct.min() - m, ct.max() + m, pitch, anchor=-pitch / 2))
 
 
-def _reaching_lenslets(camera: Camera):
+def _reaching_lenslets(camera: PlenopticCamera):
     det_s, det_t = camera.detector_grids
     mla = camera.microlens_array
     # lenslets map roughly 1:1 onto the detector; search a generous margin around it

@@ -21,7 +21,7 @@ import numpy as np
 from .cameras import CameraPlan
 from .opencl_model import DeviceContext, _cl, device_context
 from .operators import LinearOperator
-from .rotation import Resampling
+from .rotation import Grid3, Resampling
 
 WORK_BUFFER_FLOATS = 1 << 21      # 8 MB per slice work buffer; more slices go in chunks
 
@@ -87,11 +87,14 @@ class StridedCopy:
                 st.append(int(a[tuple(e)]) - base)
             else:
                 st.append(0)
-        return StridedCopy(tuple(int(n) for n in a.shape), base, tuple(st), refine)
+        n0, n1, n2 = (int(n) for n in a.shape)
+        st0, st1, st2 = st
+        return StridedCopy((n0, n1, n2), base, (st0, st1, st2), refine)
 
     @property
     def out_shape(self) -> tuple[int, int, int]:
-        return tuple(n * self.refine for n in self.shape)
+        n0, n1, n2 = (n * self.refine for n in self.shape)
+        return n0, n1, n2
 
     def run(self, dc: DeviceContext, src, out):
         n0, n1, n2 = self.out_shape
@@ -136,6 +139,11 @@ class DeviceStage(LinearOperator):
         return _arrays_in({k: v for k, v in vars(self).items() if k not in ("dc", "plan")})
 
 
+def _grid_shape(grid: Grid3) -> tuple[int, int, int]:
+    g0, g1, g2 = grid
+    return (g0.n, g1.n, g2.n)
+
+
 @dataclass
 class ShearTables:
     """One shear of the resampling: its axis, the array shapes before/after and the band."""
@@ -173,11 +181,12 @@ class DeviceResampling(DeviceStage):
             J, C, taps = sh.band()
             JT, CT, tapsT = sh.band(transpose=True)
             u = dc.upload_table
-            shears.append(ShearTables(sh.axis, tuple(g.n for g in sh.in_grid), tuple(g.n for g in sh.out_grid),
+            shears.append(ShearTables(sh.axis, _grid_shape(sh.in_grid), _grid_shape(sh.out_grid),
                                       BandPair(Band(u(J), u(C.astype(np.float32)), taps),
                                                Band(u(JT), u(CT.astype(np.float32)), tapsT))))
+        c0, c1, c2 = turned.shape
         self.tables = ResamplingTables(StridedCopy.of(turned, rs.oversample), StridedCopy.of(back),
-                                       rs.oversample, turned.shape, shears)
+                                       rs.oversample, (c0, c1, c2), shears)
         self.domain_shape = tuple(rs.world_shape)
         self.range_shape = tuple(g.n for g in rs.out_grid)
 
@@ -239,10 +248,11 @@ def _slice_tables(dc: DeviceContext, plan: CameraPlan) -> SliceTables:
     ns, nt, nz = plan.volume_shape
     idx = np.arange(ns * nt * nz).reshape(ns, nt, nz)
     idxz = np.arange(ns * nt * nz).reshape(nz, ns, nt)
+    nks, nkt = plan.weights.shape
     return SliceTables(_stacked_bands([sp.s for sp in plan.slices], dc.upload_table),
                        _stacked_bands([sp.t for sp in plan.slices], dc.upload_table),
                        StridedCopy.of(np.transpose(idx, (2, 0, 1))), StridedCopy.of(np.transpose(idxz, (1, 2, 0))),
-                       float(plan.slice_thickness), tuple(plan.weights.shape), plan.image_plane_shape)
+                       float(plan.slice_thickness), (nks, nkt), plan.image_plane_shape)
 
 
 def _slice_work(dc: DeviceContext, plan: CameraPlan, mixed: bool) -> SliceWork:
@@ -437,6 +447,7 @@ class DeviceLenslets(DeviceStage):
         pt = max(l.src_t.stop - l.src_t.start for l in lens)
         ds = max(l.dst_s.stop - l.dst_s.start for l in lens)
         dt = max(l.dst_t.stop - l.dst_t.start for l in lens)
+        assert plan.array_grids is not None, "the lenslet stage needs a plenoptic plan (array_grids)"
         nas, nat = plan.array_grids[0].n, plan.array_grids[1].n
         ns, nt = plan.detector_shape
         M = np.zeros((len(lens), ps, pt), np.float32)

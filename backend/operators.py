@@ -11,6 +11,8 @@ either and return the same kind.  ``out=`` writes into a given array.
 """
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 
@@ -20,7 +22,7 @@ class LinearOperator:
 
     domain_shape: tuple[int, ...]
     range_shape: tuple[int, ...]
-    dtype = np.dtype(np.float64)
+    dtype: np.dtype[Any] = np.dtype(np.float64)     # subclasses: float32 (OpenCL), or their data's
     on_device = False          # accepts pyopencl arrays
 
     # -- to implement -------------------------------------------------------------
@@ -135,7 +137,7 @@ def dot_test(op: LinearOperator, rng=None, x=None, y=None) -> float:
     aty = np.asarray(_host(op.adjoint(y)), dtype=np.float64)
     lhs = float(np.vdot(ax, y.astype(np.float64)))
     rhs = float(np.vdot(x.astype(np.float64), aty))
-    scale = max(abs(lhs), abs(rhs), np.finfo(float).tiny)
+    scale = max(abs(lhs), abs(rhs), float(np.finfo(float).tiny))
     return abs(lhs - rhs) / scale
 
 

@@ -8,6 +8,8 @@ explicit sparse ``matrix()``.
 """
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 from .cameras import CameraPlan, with_aperture_weights
@@ -318,7 +320,8 @@ def sparse_matrix(op: LinearOperator):
     """CSR of a reference stage or a composition of them (C-ordered arrays), multiplied
     from the image side; a stage with ``matrix_after`` multiplies itself with the stage
     it follows in one pass."""
-    ops = list(op.ops) if isinstance(op, Composition) else [op]
+    # reference stages: each has ``matrix()``, which ``LinearOperator`` does not declare
+    ops: list[Any] = list(op.ops) if isinstance(op, Composition) else [op]
     M, i = None, 0
     while i < len(ops):
         if i + 1 < len(ops) and hasattr(ops[i], "matrix_after"):
@@ -326,6 +329,7 @@ def sparse_matrix(op: LinearOperator):
         else:
             block, i = ops[i].matrix(), i + 1
         M = block if M is None else M @ block
+    assert M is not None, "a composition has at least one stage"
     return M.tocsr()
 
 

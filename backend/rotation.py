@@ -32,7 +32,7 @@ def look_at_rotation(position, look_at, up) -> np.ndarray:
         raise ValueError("look_at coincides with position")
     forward /= np.linalg.norm(forward)
     right = np.cross(forward, up)
-    if np.linalg.norm(right) < 1e-9 * max(np.linalg.norm(up), 1e-300):
+    if np.linalg.norm(right) < 1e-9 * max(float(np.linalg.norm(up)), 1e-300):
         raise ValueError("up is parallel to the viewing direction")
     right /= np.linalg.norm(right)
     true_up = np.cross(right, forward)
@@ -91,7 +91,8 @@ class Shear:
 
     @property
     def others(self) -> tuple[int, int]:
-        return tuple(a for a in range(3) if a != self.axis)
+        o1, o2 = (a for a in range(3) if a != self.axis)
+        return o1, o2
 
     def offsets(self) -> np.ndarray:
         """(n_o1, n_o2) shift of each column along ``axis``."""
@@ -150,9 +151,12 @@ class Resampling:
         R = np.asarray(R, dtype=float)
         P, M = split_quarter_turns(R)
         perm = [int(np.argmax(np.abs(P[:, a]))) for a in range(3)]
-        pgrid = tuple(Grid1D(int(shape[p]), float(voxel_size[p])) for p in perm)
+        g0, g1, g2 = (Grid1D(int(shape[p]), float(voxel_size[p])) for p in perm)
+        pgrid: Grid3 = (g0, g1, g2)
+        n0, n1, n2 = (int(n) for n in shape)
+        world_shape = (n0, n1, n2)
         if np.allclose(M, np.eye(3), atol=1e-12):
-            return Resampling(R, P, np.eye(3), pgrid, (), pgrid, tuple(int(n) for n in shape))
+            return Resampling(R, P, np.eye(3), pgrid, (), pgrid, world_shape)
         m = int(oversample)
         fine = tuple(Grid1D(g.n * m, g.pitch / m) for g in pgrid)
         D, (a, b), (c, d), (e, g) = shear_factors(M)
@@ -162,7 +166,8 @@ class Resampling:
         Sz = np.array([[1, 0, 0], [0, 1, 0], [a, b, 1.0]])
         Sx = np.array([[1, c, d], [0, 1, 0], [0, 0, 1.0]])
         Sy = np.array([[1, 0, 0], [e, 1, g], [0, 0, 1.0]])
-        grid = tuple(Grid1D(gr.n, gr.pitch / Di, gr.center / Di) for gr, Di in zip(fine, D))
+        g0, g1, g2 = (Grid1D(gr.n, gr.pitch / Di, gr.center / Di) for gr, Di in zip(fine, D))
+        grid: Grid3 = (g0, g1, g2)
         shears = []
         acc = Dm
         for axis, S, coeffs in ((2, Sz, (a, b)), (0, Sx, (c, d)), (1, Sy, (e, g))):
@@ -173,10 +178,11 @@ class Resampling:
             pitch = grid[axis].pitch
             new = Grid1D.covering(lo - pitch, hi + pitch, pitch)
             new = Grid1D(new.n, pitch, 0.0 if abs(new.center) < 1e-9 * pitch else new.center)
-            out = tuple(new if i == axis else grid[i] for i in range(3))
+            o0, o1, o2 = (new if i == axis else grid[i] for i in range(3))
+            out: Grid3 = (o0, o1, o2)
             shears.append(Shear(axis, (float(coeffs[0]), float(coeffs[1])), grid, out))
             grid = out
-        return Resampling(R, P, M, pgrid, tuple(shears), grid, tuple(int(n) for n in shape), m)
+        return Resampling(R, P, M, pgrid, tuple(shears), grid, world_shape, m)
 
     # -- quarter turns ------------------------------------------------------
     def _axes(self):

@@ -19,6 +19,7 @@ Blender and the same camera written as a minimal scene file are the same model.
 """
 from __future__ import annotations
 
+import builtins
 import dataclasses
 import difflib
 import math
@@ -98,7 +99,8 @@ class Field:
     def path(self) -> str:
         return ".".join(p for p in (self.section, self.table, self.key) if p)
 
-    def preset_for(self, kind: type[Camera] | None = None):
+    # ``builtins.type``: in this class body ``type`` is the field above
+    def preset_for(self, kind: builtins.type[Camera] | None = None):
         """The value a new Blender object of ``kind`` starts with."""
         if isinstance(self.preset, dict):
             if kind is None or kind not in self.preset:
@@ -350,6 +352,8 @@ _MISSING = object()
 class _Section:
     """Typed reads from one TOML table; ``done()`` rejects keys nobody read."""
 
+    seen: set[str]                      # the keys read
+
     def __init__(self, data, path: str):
         if not isinstance(data, dict):
             raise SceneError(f"{path}: expected a table, got {data!r}")
@@ -471,7 +475,7 @@ def _check_pose(sec: _Section, v: dict):
     up = v["up"]
     if np.linalg.norm(fwd) == 0:
         sec._fail("look_at", list(v["look_at"]), "a point different from position")
-    if np.linalg.norm(np.cross(fwd, up)) < 1e-9 * np.linalg.norm(fwd) * max(np.linalg.norm(up), 1e-300):
+    if np.linalg.norm(np.cross(fwd, up)) < 1e-9 * np.linalg.norm(fwd) * max(float(np.linalg.norm(up)), 1e-300):
         sec._fail("up", list(up), "a direction not parallel to look_at - position")
 
 
@@ -519,6 +523,7 @@ def _read_object(data, section: str):
     """The object of a single-table section (volume, phantom, reconstruction), or its
     defaults when an optional section is absent."""
     t = table(section)
+    assert t.build is not None, f"table {section!r} builds no object"
     if data is None:
         return t.build()
     sec = _Section(data, section)
@@ -661,5 +666,9 @@ def value_of(obj, f: Field):
     """The value of ``f`` on the object built from its section (a camera, the volume, the
     reconstruction settings; a measurement field: on the ``Measurement``)."""
     t = table(f.section, f.table)
-    holder = getattr(obj, t.attr) if t.attr and not isinstance(obj, t.build) else obj
+    holder = obj
+    if t.attr:
+        assert t.build is not None, f"table {f.section}.{f.table} is held in {t.attr!r} but builds no object"
+        if not isinstance(obj, t.build):
+            holder = getattr(obj, t.attr)
     return getattr(holder, f.attr)

@@ -8,6 +8,8 @@ geometric plan and the same stages.
 """
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 
 from . import reference
@@ -15,6 +17,9 @@ from .cameras import Camera, CameraPlan, with_aperture_weights
 from .operators import Composition, LinearOperator
 from .rotation import Resampling, look_at_rotation
 from .volume import VolumeGrid
+
+if TYPE_CHECKING:
+    from .opencl_stages import DeviceStages as _DeviceStages  # imported when used: needs OpenCL
 
 BACKENDS = ("opencl", "numpy")
 _RESTRICTED_CACHE = 64          # subset operators kept per model (one per cells mask)
@@ -36,6 +41,7 @@ class SystemModel(LinearOperator):
                                            camera.model.rotation_oversample)
         lens = R.T @ (np.asarray(camera.position, float) - np.asarray(grid.center, float))
         self.plan: CameraPlan = camera.build_plan(self.resampling.out_grid, lens)
+        factory: _DeviceStages | reference.ReferenceStages
         if backend == "opencl":
             from .opencl_stages import DeviceStages
             factory = DeviceStages(device)
@@ -53,7 +59,8 @@ class SystemModel(LinearOperator):
     # -- shapes ------------------------------------------------------------
     @property
     def volume_shape(self) -> tuple[int, int, int]:
-        return tuple(int(n) for n in self.grid.shape)
+        nx, ny, nz = (int(n) for n in self.grid.shape)
+        return nx, ny, nz
 
     @property
     def image_shape(self) -> tuple[int, int]:
@@ -62,7 +69,8 @@ class SystemModel(LinearOperator):
     @property
     def angular_shape(self) -> tuple[int, int]:
         """(n_ks, n_kt) angular cells; ``cells`` masks of this shape select ordered subsets."""
-        return tuple(self.plan.weights.shape)
+        nks, nkt = self.plan.weights.shape
+        return nks, nkt
 
     def subset_weights(self, cells) -> np.ndarray:
         """Aperture weights restricted to a boolean mask of cells (None: all cells)."""
@@ -148,8 +156,12 @@ class SystemModel(LinearOperator):
         if self._device is None:
             return 0
         seen: set = set()
-        held = sum(a.nbytes for op in self.stages.ops for a in op.device_arrays()
-                   if id(a) not in seen and not seen.add(id(a)))
+        held = 0
+        for op in self.stages.ops:
+            for a in op.device_arrays():
+                if id(a) not in seen:
+                    seen.add(id(a))
+                    held += a.nbytes
         return held + sum(4 * int(np.prod(op.range_shape)) for op in self.stages.ops)
 
     # -- views -------------------------------------------------------------

@@ -18,8 +18,9 @@ class VolumeGrid:
 
     @property
     def axes(self) -> tuple[Grid1D, Grid1D, Grid1D]:
-        return tuple(Grid1D(int(n), float(d), float(c))
-                     for n, d, c in zip(self.shape, self.voxel_size, self.center))
+        gx, gy, gz = (Grid1D(int(n), float(d), float(c))
+                      for n, d, c in zip(self.shape, self.voxel_size, self.center))
+        return gx, gy, gz
 
     @property
     def extent(self) -> np.ndarray:
@@ -30,8 +31,10 @@ class VolumeGrid:
         return float(np.prod(self.voxel_size))
 
     def refined(self, factor: int) -> VolumeGrid:
-        return VolumeGrid(tuple(int(n) * factor for n in self.shape),
-                          tuple(float(d) / factor for d in self.voxel_size), self.center)
+        nx, ny, nz = self.shape
+        dx, dy, dz = self.voxel_size
+        return VolumeGrid((int(nx) * factor, int(ny) * factor, int(nz) * factor),
+                          (float(dx) / factor, float(dy) / factor, float(dz) / factor), self.center)
 
     def corners(self) -> np.ndarray:
         half = self.extent / 2

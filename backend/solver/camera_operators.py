@@ -47,7 +47,7 @@ class CameraOperator(LinearOperator):
     """``A_c`` of one camera (its ``SystemModel`` over all cells) and its restrictions to
     subsets of cells, made once per mask."""
 
-    def __init__(self, model):
+    def __init__(self, model) -> None:
         self.model = model
         self.name = model.camera.name
         self.domain_shape = tuple(model.volume_shape)
@@ -137,7 +137,7 @@ def build_operators(scene: Scene, names=None, backend: str = "opencl", device=No
     ``subsets > 1`` only the subset matrices are built."""
     if backend not in BACKENDS:
         raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
-    ops = {}
+    ops: dict[str, CameraOperator] = {}
     for name in list(names or scene.camera_names):
         if backend == "csr":
             ops[name] = MatrixCamera(scene.system_model(name, backend="numpy"), subsets)

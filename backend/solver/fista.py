@@ -66,7 +66,12 @@ def fista_step(problem, it: Iterate, timer, tol: float) -> tuple[Iterate, bool]:
     a, s = problem.arrays, problem.settings
     t_new = next_t(it.t)
     z = it.x if it.m == 0 else a.lincomb(1 + it.m, it.x, -it.m, it.x_prev)
-    Pz = it.Px if it.m == 0 else [a.lincomb(1 + it.m, p, -it.m, q) for p, q in zip(it.Px, it.Pxp)]
+    if it.m == 0:
+        Pz = it.Px
+    else:
+        # without subsets start(), resume() and every step set both projections
+        assert it.Px is not None and it.Pxp is not None, "iterate without its projections"
+        Pz = [a.lincomb(1 + it.m, p, -it.m, q) for p, q in zip(it.Px, it.Pxp)]
     gains = problem.gains(Pz)
     t0 = timer.now()
     g = problem.data_gradient(Pz, gains)

@@ -54,8 +54,8 @@ class ReconstructionProblem:
         self.cams = [self._term(op, m) for op, m in zip(operators, data)]
         self.names = [c.name for c in self.cams]
         self._zero = a.zeros(self.volume_shape)
-        self.inv_d = None
-        self.D = None
+        self.inv_d: list | None = None            # set with D by setup_majorizers()
+        self.D: list | None = None
         self.coverage: dict = {}                  # camera -> fraction of voxels it sees
         self.measurements: dict = {}              # camera -> CameraMeasurement.summary()
         self.relative_settings: dict | None = None
@@ -102,6 +102,7 @@ class ReconstructionProblem:
         the regulariser's curvature bound is ``36β``)."""
         if self.inv_d is None:
             self.setup_majorizers()
+        assert self.D is not None, "setup_majorizers() sets D"
         D = np.mean([np.asarray(self.arrays.get(d), np.float64) for d in self.D], axis=0)
         return float(np.median(D[D > 0])) if (D > 0).any() else 0.0
 
