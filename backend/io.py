@@ -6,6 +6,7 @@ import json
 import os
 import sys
 import tempfile
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -90,30 +91,77 @@ def write_image(path, image: np.ndarray):
     atomic_write(path, write)
 
 
-def read_image(path, channel: int | None = None) -> np.ndarray:
-    """(rows, cols) float32.  Multi-channel files: ``channel`` picks one, else their mean.
-    Integer formats are read in their stored units (0..max), not normalized."""
-    oiio = _oiio()
-    path = Path(path)
+def _regular_file(path: Path, what: str) -> Path:
+    """``path`` if it is a regular file (after links), else a FileFormatError saying what it is."""
     if not path.exists():
-        raise FileFormatError(f"image file {str(path)!r} does not exist")
+        raise FileFormatError(f"{what} {str(path)!r} does not exist")
+    if path.is_dir():
+        raise FileFormatError(f"{what} {str(path)!r} is a folder, not a file")
+    if not path.is_file():
+        raise FileFormatError(f"{what} {str(path)!r} is not a regular file")
+    return path
+
+
+def _is_alpha(name: str, index: int, alpha_index: int) -> bool:
+    return index == alpha_index or name.split(".")[-1].upper() in ("A", "ALPHA")
+
+
+def read_image(path, channel: int | str | None = None, colour_default: str | None = None) -> np.ndarray:
+    """(rows, cols) float32 of one channel; integer formats in their stored units (0..max).
+
+    An image with one colour channel (a grey image, with or without alpha) gives that
+    channel.  Several colour channels (RGB, RGBA) need ``channel``: a name ("R", "G",
+    "B", matched against the file's channel names, a layer prefix such as "emission.R"
+    allowed) or a 0-based index; ``colour_default`` is the name used for them when
+    ``channel`` is None (the colour of a Bayer raw stored as RGB).  Alpha is never a
+    measurement: asking for it, or an image with alpha only, is an error naming the file."""
+    oiio = _oiio()
+    path = _regular_file(Path(path), "image file")
     inp = oiio.ImageInput.open(str(path))
     if inp is None:
         raise FileFormatError(f"{path}: not a readable image ({oiio.geterror()})")
-    spec = inp.spec()
-    data = inp.read_image(spec.format)
-    inp.close()
+    try:
+        spec = inp.spec()
+        names = [str(n) for n in spec.channelnames] or [f"channel {i}" for i in range(spec.nchannels)]
+        colour = [i for i, n in enumerate(names) if not _is_alpha(n, i, spec.alpha_channel)]
+        if channel is None and len(colour) > 1:
+            channel = colour_default
+        index = _channel_index(path, names, colour, channel)
+        data = inp.read_image(0, 0, index, index + 1, spec.format)
+    finally:
+        inp.close()
     if data is None:
-        raise FileFormatError(f"{path}: could not read pixels")
+        raise FileFormatError(f"{path}: could not read pixels ({oiio.geterror()})")
     data = np.asarray(data)
-    if data.ndim == 2:
-        data = data[:, :, None]
-    arr = data.astype(np.float32)
-    if channel is not None:
-        if channel >= arr.shape[2]:
-            raise FileFormatError(f"{path}: has {arr.shape[2]} channel(s), channel {channel} requested")
-        return arr[:, :, channel]
-    return arr.mean(axis=2) if arr.shape[2] > 1 else arr[:, :, 0]
+    return (data[:, :, 0] if data.ndim == 3 else data).astype(np.float32)
+
+
+def _channel_index(path: Path, names: list[str], colour: list[int], channel: int | str | None) -> int:
+    """The index of the channel to read (see ``read_image``)."""
+    listed = ", ".join(names)
+    if channel is None:
+        if len(colour) == 1:
+            return colour[0]
+        if not colour:
+            raise FileFormatError(f"{path}: no colour channel (channels: {listed}); alpha is never a measurement")
+        raise FileFormatError(f"{path}: {len(colour)} colour channels ({listed}) and no channel chosen: "
+                              f"set [camera.measurement] channel = \"R\", \"G\" or \"B\" (or bayer), or save "
+                              f"a one-channel image (alpha is never used)")
+    if isinstance(channel, str):
+        wanted = channel.upper()
+        matches = [i for i, n in enumerate(names) if n.split(".")[-1].upper() == wanted]
+        if not matches:
+            raise FileFormatError(f"{path}: no channel {channel!r} (channels: {listed})")
+        if len(matches) > 1:
+            raise FileFormatError(f"{path}: channel {channel!r} is ambiguous (channels: {listed})")
+        index = matches[0]
+    else:
+        index = int(channel)
+        if not 0 <= index < len(names):
+            raise FileFormatError(f"{path}: has {len(names)} channel(s) ({listed}), channel {channel} requested")
+    if index not in colour:
+        raise FileFormatError(f"{path}: channel {names[index]!r} is the alpha channel; alpha is never a measurement")
+    return index
 
 
 # -- volumes ---------------------------------------------------------------------
@@ -154,43 +202,102 @@ def write_vdb(path, volume: np.ndarray, voxel_size, center, grid_name: str = "em
     return True
 
 
-def read_vdb(path, grid_name: str | None = None):
-    """(array, voxel_size, center) of a float grid (the named one, else the first)."""
+class FileFormatWarning(UserWarning):
+    """A file used after a conversion the user should know of (a VDB resampled onto the
+    scene's voxel grid)."""
+
+
+SCALAR_GRID_TYPES = {"float": np.float32, "double": np.float64}
+
+
+def _vdb_block(path, grid_name: str | None = None):
+    """(active block, centre of its first voxel, voxel size) of a scalar grid of a .vdb
+    file (the named one, else the first), its transform checked to be axis aligned."""
     vdb = openvdb_module()
+    path = _regular_file(Path(path), "volume file")
     if vdb is None:
         raise FileFormatError(f"{path}: reading .vdb needs the openvdb module (bundled with Blender 4.4+)")
-    grids = vdb.readAllGridMetadata(str(path))
+    try:
+        grids = vdb.readAllGridMetadata(str(path))
+    except (OSError, RuntimeError, ValueError) as e:
+        raise FileFormatError(f"{path}: not a readable OpenVDB file ({e})") from None
     names = [g.name for g in grids]
-    name = grid_name or (names[0] if names else None)
+    if not names:
+        raise FileFormatError(f"{path}: holds no grid")
+    name = grid_name or names[0]
     if name not in names:
         raise FileFormatError(f"{path}: no grid {grid_name!r}; grids: {names}")
-    grid = vdb.read(str(path), name)
+    try:
+        grid = vdb.read(str(path), name)
+    except (OSError, RuntimeError, ValueError) as e:
+        raise FileFormatError(f"{path}: grid {name!r} cannot be read ({e})") from None
+    dtype = SCALAR_GRID_TYPES.get(grid.valueTypeName)
+    if dtype is None:
+        raise FileFormatError(f"{path}: grid {name!r} holds {grid.valueTypeName} values; expected a float "
+                              f"(fog volume) grid of emission")
+    if grid.background != 0:
+        raise FileFormatError(f"{path}: grid {name!r} has background value {grid.background:g} (a level set?); "
+                              f"expected a fog volume of emission with background 0")
+    transform = grid.transform
+    if not transform.isLinear:
+        raise FileFormatError(f"{path}: grid {name!r} has a {transform.typeName} (non-linear) transform; "
+                              f"expected an axis-aligned voxel grid")
+    origin = np.asarray(transform.indexToWorld((0, 0, 0)), float)
+    axes = np.array([np.asarray(transform.indexToWorld(e), float) - origin
+                     for e in ((1, 0, 0), (0, 1, 0), (0, 0, 1))])        # row a: index axis a in world
+    voxel = np.diag(axes).copy()
+    off = axes - np.diag(voxel)
+    if (voxel <= 0).any() or np.abs(off).max() > 1e-9 * np.abs(voxel).max():
+        raise FileFormatError(f"{path}: grid {name!r} is rotated, sheared or mirrored (index axes in world: "
+                              f"{np.round(axes, 6).tolist()}); expected voxel axes along world x, y, z")
+    if grid.activeVoxelCount() == 0:
+        raise FileFormatError(f"{path}: grid {name!r} has no active voxel (an empty volume)")
     (i0, j0, k0), (i1, j1, k1) = grid.evalActiveVoxelBoundingBox()
     shape = (i1 - i0 + 1, j1 - j0 + 1, k1 - k0 + 1)
-    arr = np.zeros(shape, dtype=np.float32)
+    if np.prod(shape, dtype=float) > 2 ** 31:
+        raise FileFormatError(f"{path}: grid {name!r}: its active region of {list(shape)} voxels is too large to read")
+    arr = np.zeros(shape, dtype=dtype)
     grid.copyToArray(arr, ijk=(i0, j0, k0))
-    vs = np.asarray(grid.transform.voxelSize())
-    first = np.asarray(grid.transform.indexToWorld((i0, j0, k0)))
-    center = first + (np.asarray(shape) - 1) / 2.0 * vs
-    return arr, tuple(vs), tuple(center)
+    first = origin + np.array([i0, j0, k0], float) @ axes
+    return arr, first, voxel
 
 
-def read_volume(path) -> np.ndarray:
-    """A volume file (.npy or .vdb) as float64, checked for NaN/inf and emptiness."""
-    path = Path(path)
-    if not path.exists():
-        raise FileFormatError(f"volume file {str(path)!r} does not exist")
-    if path.suffix == ".npy":
-        try:
-            arr = np.load(path, allow_pickle=False)
-        except Exception as e:
-            raise FileFormatError(f"{path}: not a readable .npy file ({e})") from None
-    elif path.suffix == ".vdb":
-        arr = read_vdb(path)[0]
+def read_vdb(path, grid_name: str | None = None):
+    """(array, voxel_size, center) of the active bounding box of a float grid (the named
+    one, else the first): the grid as stored, not placed on a scene grid (``read_volume``
+    with a ``grid`` does that)."""
+    arr, first, voxel = _vdb_block(path, grid_name)
+    center = first + (np.asarray(arr.shape) - 1) / 2.0 * voxel
+    return arr, tuple(voxel), tuple(center)
+
+
+def read_volume(path, grid=None, refine: bool = False) -> np.ndarray:
+    """A volume file (.npy or .vdb) as float64, checked: real finite numbers, 3-D, non-empty.
+
+    With ``grid`` (a ``VolumeGrid``) the result is a volume on it, or with ``refine`` on
+    ``grid.refined(f)`` for an integer ``f`` (the caller reads ``f`` from the shape): a
+    .npy by its shape, a .vdb by its transform, its active region placed in the box
+    (resampled conservatively, with a ``FileFormatWarning``, when its voxels are not
+    those of the grid; refused when it reaches outside the box).  Without ``grid`` a
+    .vdb gives its active block."""
+    path = _regular_file(Path(path), "volume file")
+    suffix = path.suffix.lower()
+    if suffix == ".npy":
+        arr = _read_npy(path)
+    elif suffix == ".vdb":
+        if grid is None:
+            arr = read_vdb(path)[0]
+        else:
+            arr = _vdb_on_grid(path, grid, refine)
     else:
         raise FileFormatError(f"{path}: unsupported volume extension; use .npy or .vdb")
     if arr.ndim != 3 or arr.size == 0:
         raise FileFormatError(f"{path}: expected a non-empty 3-D array, got shape {arr.shape}")
+    if np.iscomplexobj(arr):
+        raise FileFormatError(f"{path}: complex values (dtype {arr.dtype}); give the real emission")
+    if arr.dtype.names is not None:
+        raise FileFormatError(f"{path}: a structured array (fields {list(arr.dtype.names)}); "
+                              f"expected a plain 3-D array of numbers")
     if not np.issubdtype(arr.dtype, np.number):
         raise FileFormatError(f"{path}: expected numbers, got dtype {arr.dtype}")
     arr = arr.astype(np.float64)
@@ -198,6 +305,60 @@ def read_volume(path) -> np.ndarray:
     if bad.any():
         idx = tuple(int(i) for i in np.argwhere(bad)[0])
         raise FileFormatError(f"{path}: {int(bad.sum())} NaN/inf voxel(s), first at index {idx}")
+    if grid is not None and suffix == ".npy":
+        _check_npy_shape(path, arr.shape, grid, refine)
+    return arr
+
+
+def _read_npy(path: Path) -> np.ndarray:
+    with open(path, "rb") as fh:
+        magic = fh.read(6)
+    if magic[:4] == b"PK\x03\x04":                  # np.load would open it as a mapping
+        raise FileFormatError(f"{path}: a .npz archive, not a .npy array; save the volume with numpy.save")
+    if magic != b"\x93NUMPY":
+        raise FileFormatError(f"{path}: not a .npy file (" + ("empty" if not magic else "no numpy header")
+                              + "); save the volume with numpy.save")
+    try:
+        return np.load(path, allow_pickle=False)
+    except ValueError as e:
+        if "allow_pickle" in str(e):
+            raise FileFormatError(f"{path}: holds Python objects (dtype object); expected a 3-D array of "
+                                  f"numbers") from None
+        raise FileFormatError(f"{path}: not a readable .npy file ({e})") from None
+    except Exception as e:
+        raise FileFormatError(f"{path}: not a readable .npy file ({e})") from None
+
+
+def _check_npy_shape(path: Path, shape, grid, refine: bool):
+    base = np.asarray(grid.shape)
+    ratio = np.asarray(shape) / base
+    factor = int(round(float(ratio[0])))
+    if factor == 1 and np.allclose(ratio, 1):
+        return
+    if refine and factor >= 1 and np.allclose(ratio, factor):
+        return
+    if refine:
+        raise FileFormatError(f"{path}: shape {tuple(shape)} is neither [volume].shape {tuple(base)} "
+                              f"nor an integer multiple of it")
+    raise FileFormatError(f"{path}: shape {tuple(shape)} is not [volume].shape {tuple(base)}")
+
+
+def _vdb_on_grid(path: Path, grid, refine: bool) -> np.ndarray:
+    from .volume import GridMismatch, place_block
+    block, first, voxel = _vdb_block(path)
+    if not np.isfinite(block).all():                 # before any arithmetic on it
+        bad = np.argwhere(~np.isfinite(block))
+        raise FileFormatError(f"{path}: {len(bad)} NaN/inf voxel(s) in its active region")
+    try:
+        arr, target, resampled = place_block(block, first, voxel, grid, refine=refine)
+    except GridMismatch as e:
+        raise FileFormatError(f"{path}: {e}") from None
+    if resampled:
+        warnings.warn(f"{path}: voxel size {voxel.tolist()} mm, first voxel centre {np.round(first, 6).tolist()} mm "
+                      f"is not on the scene's grid (voxel size {list(grid.voxel_size)} mm, centre "
+                      f"{list(grid.center)} mm); resampled conservatively onto {list(target.shape)} voxels of "
+                      f"{list(target.voxel_size)} mm (box averages, total emission kept)",
+                      FileFormatWarning, stacklevel=3)
     return arr
 
 

@@ -14,6 +14,12 @@ the files, reads them, and turns them into validated float arrays:
   are pixels of weight 0.
 * ``bayer = "red" | "green" | "blue"`` keeps the pixel sites of that colour
   of an RGGB raw (row 0, column 0 is red; paper §VI-D used green only).
+* Images are read by channel: a file with one colour channel is used as is;
+  an RGB/RGBA file needs ``[camera.measurement].channel = "R" | "G" | "B"``
+  (or ``bayer``, which picks that colour); alpha is never used.  A candidate
+  path that is not a regular file (a folder named ``left.exr``) is an error.
+* Images so large that the solver's float32 sums of squares would overflow
+  (``Σ w·y² > 1e36``) are refused with the factor to divide them by.
 * NaN/inf pixels get a warning and weight 0 (and value 0, so that they cannot
   reach any arithmetic); negative pixels, an image whose weighted pixels are
   all zero, and size mismatches are errors naming the camera and the file.
@@ -29,9 +35,13 @@ from pathlib import Path
 
 import numpy as np
 
-from .scene import BAYER_CHANNELS, Scene, SceneError
+from .scene import BAYER_CHANNELS, Measurement, Scene, SceneError
 
 IMAGE_EXTENSIONS = (".exr", ".tif", ".tiff", ".png")
+BAYER_CHANNEL_LETTERS = {"red": "R", "green": "G", "blue": "B"}
+# The largest Σ W y² of one camera: the solver's float32 sums of squares must stay well
+# below float32's 3.4e38 (with room for the gains, the residuals and the gradient).
+FLOAT32_SAFE_SUM_OF_SQUARES = 1e36
 INTEGER_EXTENSIONS = (".png",)
 
 
@@ -132,7 +142,24 @@ def prepare_camera(scene: Scene, name: str, image, weights=None, bayer: str | No
     if not (img[w > 0] != 0).any():
         raise MeasurementError(f"{where}: image {image_source} is all zero where the weights are "
                                f"positive (no light recorded): check the file and the exposure")
+    _check_float32_range(img, w, where, image_source)
     return CameraMeasurement(name, img, w, image_source, weights_source, bayer, notes)
+
+
+def _check_float32_range(img: np.ndarray, w: np.ndarray, where: str, source: str):
+    """Refuse an image whose weighted sum of squares would overflow the solver's float32
+    arithmetic (its cost and gains are sums of squares over the pixels): the result
+    would be wrong without a sign of it."""
+    lit = w > 0
+    peak = float(np.max(np.abs(img[lit])))
+    total = float(np.sum(w[lit].astype(np.float64) * np.square(img[lit].astype(np.float64))))
+    if total <= FLOAT32_SAFE_SUM_OF_SQUARES:
+        return
+    factor = 10.0 ** np.ceil(np.log10(np.sqrt(total / 1e24)))     # brings Σ w·y² to about 1e24
+    raise MeasurementError(
+        f"{where}: image {source} is too large for the solver's float32 arithmetic: values up to {peak:.3g} "
+        f"over {int(lit.sum())} weighted pixels give Σ w·y² = {total:.3g} (limit {FLOAT32_SAFE_SUM_OF_SQUARES:g}); "
+        f"divide every camera's images by the same constant (e.g. {factor:g}): the reconstruction scales with them")
 
 
 def _checked_weights(weights, expected, where, source, pixels) -> np.ndarray:
@@ -201,20 +228,47 @@ def inverse_variance_weights(images: dict, photons_per_unit: dict) -> dict[str, 
 # -- files ----------------------------------------------------------------------------
 
 def find_image(directory, name: str) -> Path | None:
+    """``directory/<name>.exr`` (else ``.tif``, ``.tiff``, ``.png``), None when none exists;
+    a candidate that exists but is not a regular file (a folder named ``left.exr``) is an
+    error, never a silent fall-back to the next extension."""
     d = Path(directory)
     for ext in IMAGE_EXTENSIONS:
         p = d / f"{name}{ext}"
         if p.is_file():
             return p
+        if p.exists() or p.is_symlink():
+            what = "a folder" if p.is_dir() else ("a broken link" if not p.exists() else "not a regular file")
+            raise MeasurementError(f"camera {name!r}: {str(p)!r} is {what}, not an image file; remove or "
+                                   f"rename it (the .exr is preferred over the other extensions)")
     return None
 
 
-def _read(path: Path, what: str, camera: str) -> np.ndarray:
+def read_channels(meas: Measurement | None) -> dict:
+    """The ``read_image`` channel arguments of a camera's measurement: its ``channel``, and
+    for colour files without one the colour of its ``bayer`` sites."""
+    if meas is None:
+        return {}
+    return {"channel": meas.channel,
+            "colour_default": BAYER_CHANNEL_LETTERS[meas.bayer] if meas.bayer else None}
+
+
+def _read(path: Path, what: str, camera: str, meas: Measurement | None = None) -> np.ndarray:
     from .io import FileFormatError, read_image
     try:
-        return read_image(path)
+        return read_image(path, **read_channels(meas))
     except FileFormatError as e:
         raise MeasurementError(f"camera {camera!r}: {what}: {e}") from None
+
+
+def _measurement_file(scene: Scene, camera: str, key: str, value: str) -> Path:
+    """The file ``[camera.measurement].<key> = value`` names, checked to be a regular file."""
+    path = scene.resolve(value)
+    if not path.is_file():
+        what = ("is a folder, not a file" if path.is_dir() else
+                "is not a regular file" if path.exists() else "does not exist")
+        raise MeasurementError(f"camera {camera!r}: [camera.measurement].{key} = {value!r}: "
+                               f"{str(path)!r} {what}")
+    return path
 
 
 def load_measurements(scene: Scene, images_dir=None, cameras=None,
@@ -232,10 +286,7 @@ def load_measurements(scene: Scene, images_dir=None, cameras=None,
         meas = scene.measurements.get(name)
         path = find_image(images_dir, name) if images_dir is not None else None
         if path is None and meas is not None and meas.image:
-            path = scene.resolve(meas.image)
-            if not path.is_file():
-                raise MeasurementError(f"camera {name!r}: [camera.measurement].image = {meas.image!r}: "
-                                       f"file {str(path)!r} does not exist")
+            path = _measurement_file(scene, name, "image", meas.image)
         if path is None:
             tried = ([str(Path(images_dir) / f"{name}{e}") for e in (".exr", ".tif", ".png")]
                      if images_dir is not None else [])
@@ -243,7 +294,7 @@ def load_measurements(scene: Scene, images_dir=None, cameras=None,
                            + (f"none of {', '.join(tried)}; " if tried else "no --images folder; ")
                            + "no [camera.measurement].image in the scene)")
             continue
-        images[name] = _read(path, "image", name)
+        images[name] = _read(path, "image", name, meas)
         sources[name] = {"image": str(path)}
         w, w_source = camera_weights(scene, [name])
         if w:
@@ -266,11 +317,8 @@ def camera_weights(scene: Scene, names) -> tuple[dict, dict]:
         meas = scene.measurements.get(name)
         if meas is None or not meas.weights:
             continue
-        wp = scene.resolve(meas.weights)
-        if not wp.is_file():
-            raise MeasurementError(f"camera {name!r}: [camera.measurement].weights = "
-                                   f"{meas.weights!r}: file {str(wp)!r} does not exist")
-        w = _read(wp, "weights", name)
+        wp = _measurement_file(scene, name, "weights", meas.weights)
+        w = _read(wp, "weights", name, meas)
         if wp.suffix.lower() in INTEGER_EXTENSIONS and np.isfinite(w).all() and w.max() > 0:
             w = w / w.max()
         weights[name], sources[name] = w, str(wp)

@@ -38,11 +38,20 @@ class Scene:
         path = Path(path)
         if not path.exists():
             raise SceneError(f"scene file {str(path)!r} does not exist")
+        if path.is_dir():
+            raise SceneError(f"scene file {str(path)!r} is a folder; give the .toml file in it")
+        if not path.is_file():
+            raise SceneError(f"scene file {str(path)!r} is not a regular file")
         try:
-            with open(path, "rb") as fh:
-                data = tomllib.load(fh)
+            raw = path.read_bytes()
+        except OSError as e:
+            raise SceneError(f"scene file {str(path)!r} cannot be read: {e.strerror or e}") from None
+        try:
+            data = tomllib.loads(_scene_text(path, raw))
         except tomllib.TOMLDecodeError as e:
             raise SceneError(f"{path}: not valid TOML: {e}") from None
+        except RecursionError:
+            raise SceneError(f"{path}: not valid TOML: arrays or tables nested too deeply") from None
         return Scene.from_dict(data, base_dir=path.parent)
 
     @staticmethod
@@ -91,6 +100,20 @@ class Scene:
 
     def save(self, path):
         Path(path).write_text(self.to_toml())
+
+
+def _scene_text(path: Path, raw: bytes) -> str:
+    """The text of a scene file: UTF-8 (TOML's encoding); binary data or another encoding
+    is an error naming the first bad byte and its line."""
+    if b"\x00" in raw:
+        at = raw.index(b"\x00")
+        raise SceneError(f"{path}: not a text file (a NUL byte at offset {at}); a scene file is UTF-8 TOML text")
+    try:
+        return raw.decode("utf-8-sig")          # a byte-order mark is harmless
+    except UnicodeDecodeError as e:
+        line = raw[:e.start].count(b"\n") + 1
+        raise SceneError(f"{path}: not UTF-8 text (byte 0x{raw[e.start]:02x} at line {line}); a scene file is "
+                         f"UTF-8 TOML: re-save it as UTF-8 (e.g. iconv -f latin1 -t utf-8)") from None
 
 
 def _toml_value(v) -> str:

@@ -52,6 +52,7 @@ MM, DEG, NONE = "mm", "deg", ""
 
 POTENTIALS = ("quadratic", "huber", "fair")
 BAYER_CHANNELS = ("red", "green", "blue")
+IMAGE_CHANNELS = ("R", "G", "B")
 
 
 @dataclass(frozen=True)
@@ -207,6 +208,9 @@ FIELDS: tuple[Field, ...] = (
     _F("camera", "measurement", "weights", PATH, "Per-pixel weight image (empty: uniform)", default=None),
     _F("camera", "measurement", "bayer", CHOICE, "Colour channel of a Bayer sensor to use (none: monochrome)",
        default=None, choices=BAYER_CHANNELS, label="Bayer channel"),
+    _F("camera", "measurement", "channel", CHOICE, "Channel of a colour (RGB/RGBA) image or weight file to use, "
+       "never alpha (none: one colour channel; with bayer: that colour)", default=None, choices=IMAGE_CHANNELS,
+       choice_labels=("Red (R)", "Green (G)", "Blue (B)"), label="Image channel"),
     # -- [reconstruction] --------------------------------------------------------------------
     _F("reconstruction", None, "iterations", INTEGER, "Iterations of the solver", default=100, minimum=1),
     _F("reconstruction", None, "beta", NUMBER, "Weight of the smoothness regularizer", default=1e-3,
@@ -268,6 +272,7 @@ class Measurement:
     image: str | None = field_at("camera", "measurement", "image").default
     weights: str | None = field_at("camera", "measurement", "weights").default
     bayer: str | None = field_at("camera", "measurement", "bayer").default
+    channel: str | None = field_at("camera", "measurement", "channel").default
 
 
 TABLES: tuple[Table, ...] = (

@@ -28,23 +28,28 @@ class Noise:
         return (counts / self.photons_per_unit).astype(np.float32)
 
 
+# Emission whose total would overflow the float32 sums of the forward model.
+FLOAT32_SAFE_TOTAL = 1e36
+
+
 def source_volume(scene: Scene, volume_file=None) -> tuple[np.ndarray, VolumeGrid]:
-    """The volume to image and its grid: a file (shape = [volume].shape or an integer
-    multiple of it, a finer grid over the same box) or the scene's phantom."""
+    """The volume to image and its grid: a file on the scene's grid or an integer
+    refinement of it (a finer grid over the same box; a .npy by its shape, a .vdb by its
+    transform, see ``io.read_volume``) or the scene's phantom."""
     if volume_file is None and scene.phantom.file:
         volume_file = scene.resolve(scene.phantom.file)
     if volume_file is not None:
-        x = read_volume(volume_file)
-        base = np.asarray(scene.volume.shape)
-        ratio = np.asarray(x.shape) / base
-        factor = int(round(ratio[0]))
-        if factor < 1 or not np.allclose(ratio, factor):
-            raise FileFormatError(f"{volume_file}: shape {x.shape} is neither [volume].shape "
-                                  f"{tuple(base)} nor an integer multiple of it")
+        x = read_volume(volume_file, scene.volume, refine=True)
+        factor = x.shape[0] // scene.volume.shape[0]
         if x.max() <= 0:
             raise FileFormatError(f"{volume_file}: the volume is empty (no positive voxel)")
         if x.min() < 0:
             raise FileFormatError(f"{volume_file}: negative emission ({x.min():g}); emission must be >= 0")
+        total = float(np.sum(x))
+        if not total < FLOAT32_SAFE_TOTAL:
+            raise FileFormatError(f"{volume_file}: emission values up to {x.max():g} (total {total:g}) would "
+                                  f"overflow the model's float32 arithmetic (total limit {FLOAT32_SAFE_TOTAL:g}); "
+                                  f"scale the volume down (the images scale with it)")
         return x, scene.volume.refined(factor)
     assert scene.phantom.kind is not None          # the scene has a phantom kind whenever it has no file
     grid = scene.volume.refined(scene.phantom.supersample)

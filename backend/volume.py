@@ -48,6 +48,96 @@ def downsample(x: np.ndarray, factor: int) -> np.ndarray:
     return x.reshape(n[0], factor, n[1], factor, n[2], factor).mean(axis=(1, 3, 5))
 
 
+class GridMismatch(ValueError):
+    """A block of voxels that cannot be placed on a volume grid (the message says why;
+    the caller names the file)."""
+
+
+def _box_text(lo, hi) -> str:
+    return " × ".join(f"[{a:g}, {b:g}]" for a, b in zip(lo, hi)) + " mm"
+
+
+def _overlap_matrix(src_lo: float, src_pitch: float, n_src: int, grid: Grid1D) -> np.ndarray:
+    """``R[m, i]``: the fraction of target cell ``m`` covered by source cell ``i`` (1-D
+    box overlaps): the L2 projection of pillbox cells onto pillbox cells."""
+    src = src_lo + np.arange(n_src + 1) * src_pitch
+    tgt = grid.center - grid.n * grid.pitch / 2 + np.arange(grid.n + 1) * grid.pitch
+    lo = np.maximum(tgt[:-1, None], src[None, :-1])
+    hi = np.minimum(tgt[1:, None], src[None, 1:])
+    return np.clip(hi - lo, 0.0, None) / grid.pitch
+
+
+def place_block(block: np.ndarray, first_center, voxel_size, grid: VolumeGrid, refine: bool = False,
+                resample: bool = True) -> tuple[np.ndarray, VolumeGrid, bool]:
+    """The axis-aligned block of voxels ``block`` (voxel ``(0, 0, 0)`` centred at
+    ``first_center``, voxels of ``voxel_size``, mm) as a volume on ``grid``, zero outside
+    the block.  Returns ``(volume, its grid, resampled)``.
+
+    A block on the grid (same voxel size, centres aligned) is placed as is; with
+    ``refine`` so is one on an integer refinement of it (voxel size an integer fraction,
+    aligned), on ``grid.refined(f)``.  Anything else is resampled conservatively
+    (``resample``: each voxel the box average of the block over it, which keeps the
+    total emission) onto ``grid``, or with ``refine`` onto the finest integer
+    refinement no finer than the block; without ``resample`` it is a ``GridMismatch``.
+    Non-zero voxels outside the grid's box are a ``GridMismatch`` (they would be lost)."""
+    block = np.asarray(block)
+    v = np.asarray(voxel_size, float)
+    first = np.asarray(first_center, float)
+    d = np.asarray(grid.voxel_size, float)
+    box_lo = np.asarray(grid.center, float) - grid.extent / 2
+    box_hi = box_lo + grid.extent
+    nonzero = np.argwhere(block != 0)
+    if nonzero.size:
+        lo = first + (nonzero.min(axis=0) - 0.5) * v
+        hi = first + (nonzero.max(axis=0) + 0.5) * v
+        slack = 1e-6 * v
+        if (lo < box_lo - slack).any() or (hi > box_hi + slack).any():
+            raise GridMismatch(f"its non-zero voxels span {_box_text(lo, hi)}, beyond the scene's volume box "
+                               f"{_box_text(box_lo, box_hi)} ([volume] shape {list(grid.shape)}, voxel_size "
+                               f"{list(grid.voxel_size)}, center {list(grid.center)})")
+    ratio = d / v
+    factor = int(round(float(ratio[0])))
+    if factor >= 1 and np.allclose(ratio, factor, rtol=1e-6, atol=0) and (factor == 1 or refine):
+        target = grid.refined(factor)
+        t_first = np.asarray(target.center) - (np.asarray(target.shape) - 1) / 2 * np.asarray(target.voxel_size)
+        offset = (first - t_first) / v
+        start = np.round(offset).astype(int)
+        if np.allclose(offset, start, atol=1e-3, rtol=0):
+            return _placed(block, start, target), target, False
+    if not resample:
+        shift = np.mod((first - box_lo) / v - 0.5, 1.0)
+        what = (f"its voxel centres are shifted from the scene's by {np.round(shift, 4).tolist()} voxel"
+                if factor >= 1 and np.allclose(ratio, factor, rtol=1e-6, atol=0) else
+                f"voxel size {v.tolist()} mm, the scene's is {d.tolist()} mm"
+                + (" or an integer fraction of it" if refine else ""))
+        raise GridMismatch(what)
+    finest = int(np.floor(float(ratio.min()) * (1 + 1e-9))) if refine else 1
+    target = grid.refined(max(1, finest))
+    out = block.astype(np.float64)
+    rx, ry, rz = (_overlap_matrix(float(first[a] - v[a] / 2), float(v[a]), block.shape[a], target.axes[a])
+                  for a in range(3))
+    out = np.tensordot(rx, out, axes=(1, 0))              # (Mx, ny, nz)
+    out = np.tensordot(ry, out, axes=(1, 1))              # (My, Mx, nz)
+    out = np.tensordot(rz, out, axes=(1, 2))              # (Mz, My, Mx)
+    return np.ascontiguousarray(out.transpose(2, 1, 0)), target, True
+
+
+def _placed(block: np.ndarray, start: np.ndarray, target: VolumeGrid) -> np.ndarray:
+    """``block`` put at index ``start`` of a zero volume of ``target``'s shape; the parts
+    outside are all zero (``place_block`` checked)."""
+    out = np.zeros(target.shape, dtype=np.float64)
+    src, dst = [], []
+    for a in range(3):
+        lo, hi = int(start[a]), int(start[a]) + block.shape[a]
+        c_lo, c_hi = max(lo, 0), min(hi, target.shape[a])
+        if c_hi <= c_lo:
+            return out
+        dst.append(slice(c_lo, c_hi))
+        src.append(slice(c_lo - lo, c_hi - lo))
+    out[tuple(dst)] = block[tuple(src)]
+    return out
+
+
 # --------------------------------------------------------------------------
 # Phantoms: sums of uniform ellipsoids, in units of the volume's half-extent.
 

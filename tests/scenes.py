@@ -64,7 +64,7 @@ def full_scene(phantom_file=False) -> dict:
              "detector": {"pixels": [96, 64], "pitch": 0.03, "distance": 32.5},
              "model": {"angular_basis": "dirac", "angular_samples": [5, 7], "array_pitch": 0.015,
                        "rotation_oversample": 1},
-             "measurement": {"image": "side.tif", "bayer": "red"}},
+             "measurement": {"image": "side.tif", "bayer": "red", "channel": "R"}},
         ],
         "reconstruction": {"iterations": 17, "beta": 0.002, "l1": 0.5, "potential": "huber", "delta": 0.03,
                            "subsets": 2, "estimate_gains": False},
