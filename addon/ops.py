@@ -288,7 +288,9 @@ class FLAMETOMO_OT_import_images(bpy.types.Operator, ImportHelper):
         return []
 
     def execute(self, context):
+        from ..backend import schema
         from ..backend.io import FileFormatError, read_image
+        from ..backend.measurements import read_channels
         scene = context.scene
         cams = {sync.model_name(ob): ob for ob in sync.camera_objects(scene)}
         if not cams:
@@ -322,7 +324,11 @@ class FLAMETOMO_OT_import_images(bpy.types.Operator, ImportHelper):
             ob = cams[name]
             c = ob.flametomo.camera
             try:
-                arr = read_image(path)
+                measurement = schema.parse_camera(sync.camera_dict(ob, scene), 0)[1]
+                arr = read_image(path, **read_channels(measurement))
+            except SceneError as e:
+                self.report({"ERROR"}, str(e))
+                return {"CANCELLED"}
             except FileFormatError as e:
                 if "OpenImageIO" not in str(e):
                     self.report({"ERROR"}, str(e))
