@@ -265,11 +265,16 @@ class ReconstructJob(Job):
                    backend, device, output_dir(bl_scene) / "reconstruction")
 
     def work(self):
-        from ..backend.outputs import write_reconstruction
+        from ..backend.outputs import open_output_set, write_reconstruction
         from ..backend.solver import reconstruct
-        result = reconstruct(self.scene, self.images, weights=self.weights, settings=self.scene.reconstruction,
-                             backend=self.backend, device=self.device, progress=self.progress)
-        self.written = write_reconstruction(self.scene, result, self.out_dir)
+        # the folder is checked (writable, not in use) before the work; the files replace its
+        # old set as a whole (backend/output_set.py)
+        with open_output_set(self.out_dir) as outset:
+            result = reconstruct(self.scene, self.images, weights=self.weights,
+                                 settings=self.scene.reconstruction, backend=self.backend, device=self.device,
+                                 progress=self.progress)
+            self.written = write_reconstruction(self.scene, result, outset)
+            outset.commit()
         if self.written["plots_note"]:          # no matplotlib (Blender): the volume files only
             self.reports.append(("INFO", self.written["plots_note"]))
         return result

@@ -42,17 +42,18 @@ def _noise(text: str):
 
 def cmd_simulate(args) -> int:
     from .progress import Progress
-    from .simulate import simulate, write_outputs
+    from .simulate import open_simulation_output, simulate, write_outputs
     scene = Scene.load(args.scene)
-    progress = Progress(len(scene.cameras), "simulate", enabled=not args.quiet)
-    try:
-        images, timings = simulate(scene, args.volume, args.noise, backend=args.backend,
-                                   device=args.device, progress=progress)
-    finally:
-        progress.close()
+    with open_simulation_output(args.out) as outset:      # writable and not in use: before simulating
+        progress = Progress(len(scene.cameras), "simulate", enabled=not args.quiet)
+        try:
+            images, timings = simulate(scene, args.volume, args.noise, backend=args.backend,
+                                       device=args.device, progress=progress)
+        finally:
+            progress.close()
+        manifest = write_outputs(scene, images, timings, outset,
+                                 {"noise": vars(args.noise) if args.noise else None, "scene": str(args.scene)})
     out = Path(args.out)
-    manifest = write_outputs(scene, images, timings, out,
-                             {"noise": vars(args.noise) if args.noise else None, "scene": str(args.scene)})
     for name in images:
         print(f"{name}: {out / (name + '.exr')}  (preview {out / (name + '.png')})")
     print(f"manifest: {manifest}")

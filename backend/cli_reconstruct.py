@@ -9,17 +9,16 @@ import sys
 import threading
 import time
 import warnings
-from pathlib import Path
 
 import numpy as np
 
-from .measurements import MeasurementError, load_measurements
-from .outputs import write_reconstruction
+from .measurements import load_measurements
+from .output_set import CHECKPOINT, OutputSet
+from .outputs import RECONSTRUCTION_FILES, stage_reconstruction
 from .progress import Progress
 from .scene import Scene, SceneError
 from .solver import load_checkpoint, reconstruct, save_checkpoint
 
-CHECKPOINT = "checkpoint.npz"
 #: seconds between checkpoints at least (the last iteration is always saved)
 CHECKPOINT_MIN_INTERVAL_S = 5.0
 
@@ -93,35 +92,41 @@ def run_reconstruct(scene_path, images=None, out="out/reconstruct", iterations: 
         if iterations < 1:
             raise SceneError(f"--iterations {iterations}: expected an integer >= 1")
         settings = dataclasses.replace(settings, iterations=iterations)
-    data = load_measurements(scene, images, allow_negative=allow_negative)
-    out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise MeasurementError(f"--out {str(out)!r} exists and is not a folder")
-    state = None
-    if resume:
-        state = load_checkpoint(out / CHECKPOINT)          # reconstruct() checks that it matches
-        print(f"resuming after iteration {state.iteration} from {out / CHECKPOINT}")
-    done = state.iteration if state is not None else 0
-    progress = reconstruct_progress(settings.iterations - done, quiet)
-    last_saved = 0.0
-
-    def checkpoint(st):                # every N iterations, at most every 5 s, and at the end
-        nonlocal last_saved
-        now = time.perf_counter()
-        if st.final or now - last_saved >= CHECKPOINT_MIN_INTERVAL_S:
-            save_checkpoint(out / CHECKPOINT, st)
-            last_saved = now
-    out.mkdir(parents=True, exist_ok=True)
+    # the output folder before any computing: writable, not in use by another run, and
+    # what a killed run left there recovered (output_set); its checkpoints live in the staging area
+    outset = OutputSet(out, RECONSTRUCTION_FILES, resume=resume).open()
+    out = outset.target
     try:
-        with Interrupts(progress):
-            result = reconstruct(scene, data, settings=settings, backend=backend, device=device,
-                                 progress=progress, resume=state, checkpoint=checkpoint,
-                                 checkpoint_every=checkpoint_every, relative=not absolute)
+        data = load_measurements(scene, images, allow_negative=allow_negative)
+        state = None
+        if resume:
+            staged = outset.staging / CHECKPOINT         # the latest one of a run that did not finish
+            source = staged if staged.is_file() else out / CHECKPOINT
+            state = load_checkpoint(source)              # reconstruct() checks that it matches
+            print(f"resuming after iteration {state.iteration} from {source}")
+        done = state.iteration if state is not None else 0
+        progress = reconstruct_progress(settings.iterations - done, quiet)
+        last_saved = 0.0
+
+        def checkpoint(st):                # every N iterations, at most every 5 s, and at the end
+            nonlocal last_saved
+            now = time.perf_counter()
+            if st.final or now - last_saved >= CHECKPOINT_MIN_INTERVAL_S:
+                save_checkpoint(outset.path(CHECKPOINT), st)
+                last_saved = now
+        try:
+            with Interrupts(progress):
+                result = reconstruct(scene, data, settings=settings, backend=backend, device=device,
+                                     progress=progress, resume=state, checkpoint=checkpoint,
+                                     checkpoint_every=checkpoint_every, relative=not absolute)
+        finally:
+            progress.close()
+        written = stage_reconstruction(scene, result, outset,
+                                       extra={"scene": str(scene_path), "images": str(images) if images else None,
+                                              "checkpoint": str(out / CHECKPOINT)})
+        outset.commit()                    # the new set replaces the old one as a whole
     finally:
-        progress.close()
-    written = write_reconstruction(scene, result, out, extra={"scene": str(scene_path),
-                                                               "images": str(images) if images else None,
-                                                               "checkpoint": str(out / CHECKPOINT)})
+        outset.close()
     print_summary(result, written)
     if result.cancelled:
         print(f"interrupted after iteration {result.iterations_done}: the last complete iterate is saved; "

@@ -40,21 +40,39 @@ def _expose_blender_bundled_modules():
             sys.path.append(str(cand))
 
 
+class OutputError(FileFormatError):
+    """A file that could not be written (disk full, no permission, ...) or a folder that
+    cannot take a run's outputs; ``path`` and ``reason`` say which and why."""
+
+    def __init__(self, message: str, path=None, reason: str | None = None):
+        super().__init__(message)
+        self.path, self.reason = path, reason or message
+
+
 def atomic_write(path: Path, write):
     """Write through a temporary file in the same folder, then rename: a crash never
-    leaves a half-written file in place of a good one."""
+    leaves a half-written file in place of a good one.  A failed or empty write is an
+    ``OutputError`` naming ``path`` and the reason; ``path`` is then unchanged."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix="." + path.name, suffix=path.suffix)
-    os.close(fd)
+    tmp = None
     try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix="." + path.name, suffix=path.suffix)
+        os.close(fd)
         write(Path(tmp))
+        if os.path.getsize(tmp) == 0:
+            raise OutputError(f"{path}: written as an empty file (disk full?)", path, "empty file")
+        with open(tmp, "rb") as fh:      # on disk (a full disk shows here) before the rename
+            os.fsync(fh.fileno())
         umask = os.umask(0)
         os.umask(umask)
         os.chmod(tmp, 0o666 & ~umask)      # mkstemp makes 0600; give the usual file mode
         os.replace(tmp, path)
+    except OSError as e:
+        reason = e.strerror or str(e)
+        raise OutputError(f"{path}: cannot write ({reason})", path, reason) from None
     finally:
-        if os.path.exists(tmp):
+        if tmp is not None and os.path.exists(tmp):
             os.remove(tmp)
 
 
@@ -83,9 +101,10 @@ def write_image(path, image: np.ndarray):
         if out is None:
             raise FileFormatError(f"{path}: OpenImageIO cannot write this format: {oiio.geterror()}")
         spec = oiio.ImageSpec(cols, rows, ch, fmt)
-        if not out.open(str(tmp), spec) or not out.write_image(np.ascontiguousarray(data)):
-            raise FileFormatError(f"{path}: write failed: {out.geterror()}")
-        out.close()
+        if not out.open(str(tmp), spec) or not out.write_image(np.ascontiguousarray(data)) \
+                or out.close() is False:        # a full disk may only show when the file is closed
+            raise OutputError(f"{path}: cannot write ({out.geterror() or 'write failed'})", path,
+                              out.geterror() or "write failed")
 
     atomic_write(path, write)
 

@@ -1,12 +1,12 @@
 """The one writer of a reconstruction's files (the ``reconstruct`` command, the demo and
-the Blender add-on all call ``write_reconstruction``), and its two plots."""
+the Blender add-on all call ``write_reconstruction``), and its two plots.  The files are
+replaced as one set through ``output_set.OutputSet``."""
 from __future__ import annotations
-
-from pathlib import Path
 
 import numpy as np
 
-from .io import write_figure, write_json, write_npy, write_vdb
+from .io import OutputError, write_figure, write_json, write_npy, write_vdb
+from .output_set import CHECKPOINT, OutputSet
 
 VDB_MISSING = ("no recon.vdb written: the openvdb Python module is not available (it ships with "
                "Blender 4.4 and later; outside Blender `pip install bpy` provides it); "
@@ -66,27 +66,51 @@ def plot_mip(volume, grid, path, title="maximum-intensity projections", truth=No
     plt.close(fig)
 
 
+#: every file a reconstruction's set may hold (``output_set.OutputSet`` family)
+RECONSTRUCTION_FILES = ("recon.npy", "recon.vdb", "report.json", "cost.png", "mip.png", CHECKPOINT)
+
+
+def open_output_set(out_dir, family=RECONSTRUCTION_FILES, resume: bool = False) -> OutputSet:
+    """An opened ``OutputSet`` for ``out_dir``: checked writable and locked, before any work."""
+    return OutputSet(out_dir, family, resume=resume).open()
+
+
 def write_reconstruction(scene, result, out_dir, extra: dict | None = None, truth=None) -> dict:
     """recon.npy, recon.vdb (float grid ``emission``, mm transform), report.json, cost.png,
-    mip.png in ``out_dir``.  Only these files are replaced (each atomically); nothing else in
-    the folder is touched.  Without openvdb there is no .vdb, without matplotlib (as in
-    Blender) no plots; the result still counts.  Returns ``{"files": {name: path},
-    "vdb_note": why no .vdb or None, "plots_note": why no plots or None}``."""
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    mip.png in ``out_dir``, replaced as one set (``output_set``): a failed write is an
+    ``OutputError`` and the folder keeps its old set; nothing else in the folder is touched.
+    ``out_dir`` may be an opened ``OutputSet`` (then the caller adds its own files, e.g. the
+    checkpoint, and commits); otherwise the set is opened and committed here.  Without
+    openvdb there is no .vdb, without matplotlib (as in Blender) no plots; the result
+    still counts.  Returns ``{"files": {name: path}, "vdb_note": why no .vdb or None,
+    "plots_note": why no plots or None}``."""
+    own = not isinstance(out_dir, OutputSet)
+    outset = open_output_set(out_dir) if own else out_dir
+    try:
+        written = stage_reconstruction(scene, result, outset, extra, truth)
+        if own:
+            outset.commit()
+    finally:
+        if own:
+            outset.close()
+    return written
+
+
+def stage_reconstruction(scene, result, outset: OutputSet, extra: dict | None = None, truth=None) -> dict:
+    """Write the reconstruction's files into ``outset``'s staging folder (no commit)."""
     g = scene.volume
     vol = np.ascontiguousarray(result.volume, np.float32)
     written = {}
-
-    write_npy(out / "recon.npy", vol)
-    written["recon.npy"] = str(out / "recon.npy")
+    written["recon.npy"] = str(outset.write("recon.npy", lambda p: write_npy(p, vol)))
     vdb_note = None
     try:
-        ok = write_vdb(out / "recon.vdb", vol, g.voxel_size, g.center, grid_name="emission")
+        ok = write_vdb(outset.path("recon.vdb"), vol, g.voxel_size, g.center, grid_name="emission")
+    except OutputError:
+        raise                                    # a full disk is an error, not a missing module
     except Exception as e:                       # a broken openvdb install must not lose the result
         ok, vdb_note = False, f"no recon.vdb written: writing it failed ({e}); recon.npy holds the volume"
     if ok:
-        written["recon.vdb"] = str(out / "recon.vdb")
+        written["recon.vdb"] = str(outset.add("recon.vdb"))
     else:
         vdb_note = vdb_note or VDB_MISSING
     plots_note = None
@@ -95,15 +119,15 @@ def write_reconstruction(scene, result, out_dir, extra: dict | None = None, trut
     except ImportError as e:
         plots_note = f"plots skipped ({e})"
     else:
-        plot_cost(result, out / "cost.png")
-        written["cost.png"] = str(out / "cost.png")
-        plot_mip(vol, g, out / "mip.png", truth=truth)
-        written["mip.png"] = str(out / "mip.png")
+        written["cost.png"] = str(outset.write("cost.png", lambda p: plot_cost(result, p)))
+        written["mip.png"] = str(outset.write("mip.png", lambda p: plot_mip(vol, g, p, truth=truth)))
+    if (outset.staging / CHECKPOINT).is_file() and CHECKPOINT in outset.family:
+        written[CHECKPOINT] = str(outset.add(CHECKPOINT))
     report = result.report() | {"volume": {"shape": list(g.shape), "voxel_size": list(g.voxel_size),
                                            "center": list(g.center), "units": "mm"},
-                                "files": sorted(written), "vdb_note": vdb_note}
+                                "files": sorted(written),
+                                "vdb_note": vdb_note}
     if plots_note:
         report["plots_note"] = plots_note
-    write_json(out / "report.json", report | (extra or {}))
-    written["report.json"] = str(out / "report.json")
+    written["report.json"] = str(outset.write("report.json", lambda p: write_json(p, report | (extra or {}))))
     return {"files": written, "vdb_note": vdb_note, "plots_note": plots_note}

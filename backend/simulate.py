@@ -1,6 +1,7 @@
 """Simulated camera images of a volume (``flame-tomography simulate``)."""
 from __future__ import annotations
 
+import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -8,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from .io import FileFormatError, read_volume, write_image, write_json
+from .output_set import OutputSet
 from .progress import Progress
 from .scene import Scene, SceneError
 from .volume import VolumeGrid, phantom
@@ -90,18 +92,46 @@ def image_volume(scene: Scene, x: np.ndarray, grid: VolumeGrid | None = None, no
     return images, timings
 
 
+def simulation_family(out_dir) -> set:
+    """The files of a simulation's set in ``out_dir``: manifest.json and the images its
+    current manifest lists (an old set's cameras are replaced with it)."""
+    family = {"manifest.json"}
+    try:
+        old = json.loads((Path(out_dir) / "manifest.json").read_text())
+        for cam in old.get("cameras", []):
+            family |= {str(cam[k]) for k in ("image", "preview") if isinstance(cam.get(k), str)
+                       and "/" not in cam[k] and "\\" not in cam[k] and not cam[k].startswith(".")}
+    except (OSError, ValueError, AttributeError, TypeError):
+        pass
+    return family
+
+
+def open_simulation_output(out_dir) -> OutputSet:
+    """The output folder of a simulation, checked writable and locked (before any work)."""
+    return OutputSet(out_dir, simulation_family(out_dir)).open()
+
+
 def write_outputs(scene: Scene, images: dict, timings: dict, out_dir, extra: dict | None = None) -> Path:
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    cams = []
-    for name, img in images.items():
-        c = scene.camera(name)
-        write_image(out / f"{name}.exr", img)
-        write_image(out / f"{name}.png", img)
-        cams.append({"name": name, "kind": c.kind, "image": f"{name}.exr", "preview": f"{name}.png",
-                     "shape": list(img.shape), "sum": float(img.sum()), "max": float(img.max()),
-                     "angular_basis": c.model.angular_basis,
-                     "angular_samples": list(c.model.angular_samples), "timings": timings.get(name, {})})
-    manifest = {"cameras": cams, "volume": scene.to_dict()["volume"]} | (extra or {})
-    write_json(out / "manifest.json", manifest)
-    return out / "manifest.json"
+    """<camera>.exr (float32, exact), <camera>.png (preview) and manifest.json in ``out_dir``,
+    replaced as one set (``output_set``): a failed write is an ``OutputError`` naming the
+    file and the reason, and the folder keeps its old set.  ``out_dir`` may be an opened
+    ``OutputSet`` (``open_simulation_output``, to check the folder before simulating)."""
+    own = not isinstance(out_dir, OutputSet)
+    outset = open_simulation_output(out_dir) if own else out_dir
+    try:
+        cams = []
+        for name, img in images.items():
+            c = scene.camera(name)
+            outset.write(f"{name}.exr", lambda p, img=img: write_image(p, img))
+            outset.write(f"{name}.png", lambda p, img=img: write_image(p, img))
+            cams.append({"name": name, "kind": c.kind, "image": f"{name}.exr", "preview": f"{name}.png",
+                         "shape": list(img.shape), "sum": float(img.sum()), "max": float(img.max()),
+                         "angular_basis": c.model.angular_basis,
+                         "angular_samples": list(c.model.angular_samples), "timings": timings.get(name, {})})
+        manifest = {"cameras": cams, "volume": scene.to_dict()["volume"]} | (extra or {})
+        path = outset.write("manifest.json", lambda p: write_json(p, manifest))
+        outset.commit()
+    finally:
+        if own:
+            outset.close()
+    return path

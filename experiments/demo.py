@@ -15,7 +15,7 @@ from ..backend.cli_reconstruct import Interrupts, print_summary, reconstruct_pro
 from ..backend.io import write_image, write_json, write_npy
 from ..backend.measurements import inverse_variance_weights
 from ..backend.metrics import quality
-from ..backend.outputs import write_reconstruction
+from ..backend.outputs import RECONSTRUCTION_FILES, open_output_set, write_reconstruction
 from ..backend.scene import Scene
 from ..backend.simulate import Noise, image_volume, source_volume
 from ..backend.solver import reconstruct
@@ -98,34 +98,41 @@ def run_demo(out_dir="out/demo", backend="auto", device=None, iterations=None, p
     scene = Scene.load(scene_path)
     settings = demo_settings(scene, iterations=iterations or DEMO_SETTINGS["iterations"])
     rb, sb = auto_backend(backend)
-    t0 = time.perf_counter()
-    fine, fine_grid, truth = truth_on_grid(scene)
-    clean, _ = image_volume(scene, fine, backend=sb, device=device)
-    images, weights = noisy_images(clean, peak_photons, seed)
-    t_sim = time.perf_counter() - t0
-    for name, img in images.items():
-        write_image(out / "images" / f"{name}.exr", img)
-        write_image(out / "images" / f"{name}_weights.exr", weights[name])
-    print(f"simulated {len(images)} cameras from the {fine_grid.shape[0]}³ phantom "
-          f"({peak_photons:g} photons at each camera's brightest pixel) in {t_sim:.1f} s: {out / 'images'}")
-    progress = reconstruct_progress(settings.iterations, quiet)
-    try:
-        with Interrupts(progress):
-            result = tuned_reconstruct(scene, images, weights, settings, rb, device, progress,
-                                       beta_over_median_D=DEMO_SETTINGS["beta_over_median_D"])
-    finally:
-        progress.close()
-    q = quality(result.volume, truth)
-    write_npy(out / "truth.npy", truth.astype(np.float32))
-    written = write_reconstruction(scene, result, out, truth=truth,
-                                   extra={"demo": {"scene": str(scene_path),
-                                                   "peak_photons": peak_photons, "seed": seed,
-                                                   "simulation_s": t_sim, "phantom_grid": list(fine_grid.shape),
-                                                   "camera_weights": {n: float(w.flat[0])
-                                                                      for n, w in weights.items()}},
-                                          "quality": q})
-    table = quality_table([(f"{scene_path.stem}, {result.iterations_done} iterations", q)])
+    names = scene.camera_names
+    family = set(RECONSTRUCTION_FILES) | {"truth.npy", "quality.json"} | \
+        {f"images/{n}{suffix}.exr" for n in names for suffix in ("", "_weights")}
+    # one set: the folder is checked before simulating, and replaced as a whole at the end
+    with open_output_set(out, family) as outset:
+        t0 = time.perf_counter()
+        fine, fine_grid, truth = truth_on_grid(scene)
+        clean, _ = image_volume(scene, fine, backend=sb, device=device)
+        images, weights = noisy_images(clean, peak_photons, seed)
+        t_sim = time.perf_counter() - t0
+        for name, img in images.items():
+            outset.write(f"images/{name}.exr", lambda p, img=img: write_image(p, img))
+            outset.write(f"images/{name}_weights.exr", lambda p, name=name: write_image(p, weights[name]))
+        print(f"simulated {len(images)} cameras from the {fine_grid.shape[0]}³ phantom "
+              f"({peak_photons:g} photons at each camera's brightest pixel) in {t_sim:.1f} s: {out / 'images'}")
+        progress = reconstruct_progress(settings.iterations, quiet)
+        try:
+            with Interrupts(progress):
+                result = tuned_reconstruct(scene, images, weights, settings, rb, device, progress,
+                                           beta_over_median_D=DEMO_SETTINGS["beta_over_median_D"])
+        finally:
+            progress.close()
+        q = quality(result.volume, truth)
+        outset.write("truth.npy", lambda p: write_npy(p, truth.astype(np.float32)))
+        written = write_reconstruction(scene, result, outset, truth=truth,
+                                       extra={"demo": {"scene": str(scene_path),
+                                                       "peak_photons": peak_photons, "seed": seed,
+                                                       "simulation_s": t_sim,
+                                                       "phantom_grid": list(fine_grid.shape),
+                                                       "camera_weights": {n: float(w.flat[0])
+                                                                          for n, w in weights.items()}},
+                                              "quality": q})
+        table = quality_table([(f"{scene_path.stem}, {result.iterations_done} iterations", q)])
+        outset.write("quality.json", lambda p: write_json(p, {"quality": q, "table": table}))
+        outset.commit()
     print_summary(result, written)
     print(table)
-    write_json(out / "quality.json", {"quality": q, "table": table})
     return {"quality": q, "table": table, "result": result, "out": str(out)}

@@ -9,7 +9,7 @@ from ..progress import Progress
 from ..scene import ReconstructionSettings, Scene
 from . import fista
 from .callbacks import CheckpointCallback, PhaseTimer, ProgressCallback
-from .checkpoint import ReconstructionState, run_meta
+from .checkpoint import ReconstructionState, check_fingerprint, run_fingerprint, run_meta
 from .problem import ReconstructionProblem, build_problem
 from .result import ReconstructionResult
 
@@ -19,13 +19,15 @@ class Run:
     (``cost``, ``iteration_times``, ``restarts``: resumed iterations included)."""
 
     def __init__(self, problem: ReconstructionProblem, iterate: fista.Iterate,
-                 resumed: ReconstructionState | None = None):
+                 resumed: ReconstructionState | None = None, fingerprint: dict | None = None):
         self.problem, self.iterate = problem, iterate
         self.cost = list(resumed.cost) if resumed else []
         self.iteration_times = list(resumed.iteration_times) if resumed else []
         self.restarts = list(resumed.restarts) if resumed else []
         self.initial_cost = resumed.initial_cost if resumed else iterate.cost
         self.meta = run_meta(problem.settings, problem.names, problem.volume_shape)
+        if fingerprint is not None:          # checked by a resumed run (checkpoint.check_fingerprint)
+            self.meta["fingerprint"] = fingerprint
         self._start = (iterate.n, len(self.cost))
 
     def commit(self, new: fista.Iterate, seconds: float, restarted: bool):
@@ -53,11 +55,13 @@ class Run:
 def solve(problem: ReconstructionProblem, progress: Progress | None = None, x0=None,
           start_iteration: int = 0, resume: ReconstructionState | None = None, checkpoint=None,
           checkpoint_every: int = 5, rise_tolerance: float | None = None,
-          callbacks=()) -> ReconstructionResult:
+          callbacks=(), fingerprint: dict | None = None) -> ReconstructionResult:
     """Run FISTA on a prepared problem up to ``settings.iterations`` (counting
     ``start_iteration`` or the resumed ones).  ``progress`` steps once per iteration and
     its ``cancel()`` stops after the current one; ``checkpoint(state)`` is called every
     ``checkpoint_every`` iterations and at the end; ``callbacks``: more ``SolverCallback``s.
+    ``fingerprint`` (``checkpoint.run_fingerprint``) goes into every checkpoint, and a
+    ``resume`` state must carry the same one.
     Ctrl-C stops at once; either way the result is the last complete iterate."""
     a = problem.arrays
     timer = PhaseTimer(a)
@@ -65,8 +69,10 @@ def solve(problem: ReconstructionProblem, progress: Progress | None = None, x0=N
     if problem.inv_d is None:
         problem.setup_majorizers()
     tol = rise_tolerance if rise_tolerance is not None else (1e-12 if a.dtype == np.float64 else 2e-6)
+    if resume is not None and fingerprint is not None:
+        check_fingerprint(resume, fingerprint)      # names what changed, before the settings check
     first = fista.resume(problem, resume) if resume is not None else fista.start(problem, x0, start_iteration)
-    run = Run(problem, first, resume)
+    run = Run(problem, first, resume, fingerprint)
     timer.lap("setup_s", t0)
     hooks = ([CheckpointCallback(checkpoint, checkpoint_every)] if checkpoint is not None else []) + \
             ([ProgressCallback(progress)] if progress is not None else []) + list(callbacks)
@@ -117,8 +123,13 @@ def reconstruct(scene: Scene, images: dict, weights: dict | None = None,
     t0 = time.perf_counter()
     problem = build_problem(scene, images, weights, settings, backend, device, operators, bayer,
                             allow_negative, arrays, relative)
+    a = problem.arrays
+    fingerprint = run_fingerprint(scene, settings or scene.reconstruction, relative, backend,
+                                  {c.name: a.get(c.y) for c in problem.cams},
+                                  {c.name: a.get(c.w) for c in problem.cams})
     t_build = time.perf_counter() - t0
-    result = solve(problem, progress, x0, start_iteration, resume, checkpoint, checkpoint_every)
+    result = solve(problem, progress, x0, start_iteration, resume, checkpoint, checkpoint_every,
+                   fingerprint=fingerprint)
     result.timings["build_s"] = t_build
     result.backend = f"{backend} / {result.backend}"
     return result

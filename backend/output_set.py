@@ -1,0 +1,388 @@
+"""Output folders written as whole sets: the one output layer of ``simulate``,
+``reconstruct``, the demo and the Blender add-on.
+
+Design (crash-consistent set replacement):
+
+1. ``open()``: the target must be a folder (created if missing); a lock file
+   ``.flametomo.lock`` (owner pid, host, start time; created with ``O_EXCL``) refuses a
+   second run into the same folder, naming the owner; a lock whose pid is not alive on
+   this host is stale and taken over with a warning.  Under the lock a leftover commit
+   (below) is rolled forward, and a probe file checks that the folder is writable,
+   all before any computing.
+2. Every file of the run is written into the staging folder ``.flametomo-staging``
+   inside the target (same file system, so the renames below are atomic).  A failed
+   write (ENOSPC, EACCES, ...) is an ``OutputError`` naming the target path and the
+   reason; the target is untouched.  While a reconstruction runs, its checkpoints live
+   in the staging folder too, so ``--resume`` after a kill finds the latest one and a
+   finished result in the target keeps its own checkpoint.
+3. ``commit()``: each staged file is checked (size > 0 and its header re-read: .npy/.npz
+   by numpy, images by OpenImageIO, JSON parsed, VDB opened when openvdb exists); then a
+   small journal ``.flametomo-commit.json`` (files to move in, files of the old set to
+   remove) is written atomically, the files are renamed into place, the old set's other
+   members are removed, the journal is deleted and the staging folder removed.  SIGINT
+   is deferred while this runs.  A run killed during the renames leaves the journal: the
+   next ``open()`` (or ``recover()``) rolls it forward, so the folder is always either
+   the old complete set or the new complete set once recovered.  A staging folder
+   without a journal is an unfinished run: discarded, except its checkpoint when the
+   next run resumes.
+4. Files in the target that are no member of the set family (a user's notes.txt, a
+   sub-folder) are never touched.
+
+``FLAME_TOMO_COMMIT_DELAY_S`` (seconds, a test hook) sleeps between the renames so that
+kill tests can hit the commit.
+"""
+from __future__ import annotations
+
+import contextlib
+import errno
+import json
+import os
+import shutil
+import signal
+import socket
+import threading
+import time
+import warnings
+from pathlib import Path
+
+from .io import OutputError, openvdb_module
+
+LOCK = ".flametomo.lock"
+STAGING = ".flametomo-staging"
+JOURNAL = ".flametomo-commit.json"
+PROBE = ".flametomo-probe"
+CHECKPOINT = "checkpoint.npz"
+
+
+def _reason(e: OSError) -> str:
+    return e.strerror or str(e) or errno.errorcode.get(e.errno or 0, "write failed")
+
+
+def _fsync_dir(path: Path) -> None:
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:           # alive, owned by another user
+        return True
+    except OSError:
+        return False
+    return True
+
+
+@contextlib.contextmanager
+def sigint_deferred():
+    """Hold a Ctrl-C that arrives inside the block until its end (main thread only)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    caught = []
+    previous = signal.signal(signal.SIGINT, lambda signum, frame: caught.append(signum))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+        if caught:
+            raise KeyboardInterrupt
+
+
+# -- checks of written files ---------------------------------------------------------------------
+
+def check_written(path: Path) -> None:
+    """Raise ``OutputError`` unless ``path`` is a non-empty file whose header reads back."""
+    path = Path(path)
+    try:
+        size = path.stat().st_size
+    except OSError as e:
+        raise OutputError(f"{path}: not written ({_reason(e)})", path, _reason(e)) from None
+    if size == 0:
+        raise OutputError(f"{path}: written as an empty file (disk full?)", path, "empty file")
+    ext = path.suffix.lower()
+    try:
+        if ext == ".npy":
+            import numpy as np
+            with open(path, "rb") as fh:
+                version = np.lib.format.read_magic(fh)
+                read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                               else np.lib.format.read_array_header_2_0)
+                shape, _, dtype = read_header(fh)
+                need = fh.tell() + int(np.prod(shape)) * np.dtype(dtype).itemsize
+            if size < need:
+                raise ValueError(f"{size} bytes, the header needs {need}")
+        elif ext == ".npz":
+            import zipfile
+            with zipfile.ZipFile(path) as z:
+                bad = z.testzip()
+                if bad is not None:
+                    raise ValueError(f"member {bad} is corrupt")
+        elif ext == ".json":
+            json.loads(path.read_text())
+        elif ext in (".exr", ".tif", ".tiff", ".png"):
+            from .io import _oiio
+            oiio = _oiio()
+            inp = oiio.ImageInput.open(str(path))
+            if inp is None:
+                raise ValueError(oiio.geterror())
+            ok = inp.read_image(inp.spec().format) is not None
+            inp.close()
+            if not ok:
+                raise ValueError("pixels do not read back")
+        elif ext == ".vdb":
+            vdb = openvdb_module()
+            if vdb is not None:
+                vdb.readAllGridMetadata(str(path))
+    except OutputError:
+        raise
+    except Exception as e:
+        raise OutputError(f"{path}: written file does not read back ({e})", path, str(e)) from None
+
+
+# -- the lock ------------------------------------------------------------------------------------
+
+def _acquire_lock(target: Path) -> Path:
+    lock = target / LOCK
+    owner = {"pid": os.getpid(), "host": socket.gethostname(), "started": time.strftime("%Y-%m-%d %H:%M:%S")}
+    for _ in range(3):
+        try:
+            fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+        except FileExistsError:
+            try:
+                held = json.loads(lock.read_text())
+                pid, host = int(held["pid"]), str(held["host"])
+            except FileNotFoundError:
+                continue                          # released meanwhile: try again
+            except (OSError, ValueError, KeyError, TypeError):
+                held, pid, host = {}, None, socket.gethostname()   # a lock file cut short by a kill
+            if host != socket.gethostname():
+                raise OutputError(f"{target}: another run (pid {pid} on host {host}, since "
+                                  f"{held.get('started')}) is writing into this folder; wait for it or "
+                                  f"choose another output folder (delete {lock} if that run is gone)",
+                                  lock, "locked") from None
+            if pid is not None and _pid_alive(pid):
+                raise OutputError(f"{target}: another run (pid {pid} on this host, since {held.get('started')}) "
+                                  f"is writing into this folder; wait for it or choose another output folder",
+                                  lock, "locked") from None
+            warnings.warn(f"{target}: taking over the lock of a run that is gone "
+                          f"(pid {pid} on {host}, since {held.get('started')})", stacklevel=3)
+            with contextlib.suppress(FileNotFoundError):
+                lock.unlink()
+            continue
+        except OSError as e:
+            raise OutputError(f"{target}: cannot write into the output folder ({_reason(e)})",
+                              target, _reason(e)) from None
+        try:
+            os.write(fd, json.dumps(owner).encode())
+        except OSError as e:
+            os.close(fd)
+            lock.unlink(missing_ok=True)
+            raise OutputError(f"{target}: cannot write into the output folder ({_reason(e)})",
+                              target, _reason(e)) from None
+        os.close(fd)
+        return lock
+    raise OutputError(f"{target}: could not take the lock {lock}", lock, "locked")
+
+
+# -- recovery ------------------------------------------------------------------------------------
+
+def _apply_journal(target: Path, journal: dict) -> None:
+    staging = target / STAGING
+    for name in journal["move"]:
+        src = staging / name
+        if src.exists():                          # not yet moved
+            (target / name).parent.mkdir(parents=True, exist_ok=True)
+            os.replace(src, target / name)
+            delay = float(os.environ.get("FLAME_TOMO_COMMIT_DELAY_S", "0") or 0)
+            if delay > 0:
+                time.sleep(delay)
+    for name in journal["remove"]:
+        with contextlib.suppress(FileNotFoundError):
+            (target / name).unlink()
+    _fsync_dir(target)
+
+
+def recover(target, keep_checkpoint: bool = False) -> str | None:
+    """Finish or discard what a killed run left in ``target``: a commit journal is rolled
+    forward; a staging folder without a journal is removed (all but its checkpoint when
+    ``keep_checkpoint``).  Call it under the lock (``OutputSet.open`` does).  Returns a
+    note of what was done, or None."""
+    target = Path(target)
+    journal_path, staging = target / JOURNAL, target / STAGING
+    note = None
+    if journal_path.exists():
+        try:
+            journal = json.loads(journal_path.read_text())
+            _apply_journal(target, journal)
+            note = f"{target}: completed the interrupted replacement of {len(journal['move'])} file(s)"
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            note = f"{target}: discarded an unreadable commit journal ({e})"
+        journal_path.unlink(missing_ok=True)
+    for tmp in target.glob(JOURNAL + ".*"):
+        tmp.unlink(missing_ok=True)
+    if staging.is_dir():
+        for p in sorted(staging.rglob("*"), reverse=True):
+            if keep_checkpoint and p == staging / CHECKPOINT:
+                continue
+            if p.is_dir() and not p.is_symlink():
+                shutil.rmtree(p, ignore_errors=True)
+            else:
+                p.unlink(missing_ok=True)
+        if not any(staging.iterdir()):
+            staging.rmdir()
+    return note
+
+
+class OutputSet:
+    """The files of one run, written into ``target`` as one set (module docstring).
+
+    ``family``: every name a set of this kind may hold (relative paths); a member of the
+    family that the new set lacks is removed at the commit (an old recon.vdb must not stay
+    beside a new recon.npy).  Use as a context manager, or call ``open`` and ``close``::
+
+        with OutputSet(out, family) as outset:       # checks, lock, recovery: before work
+            outset.write("recon.npy", lambda path: write_npy(path, x))
+            outset.commit()
+    """
+
+    def __init__(self, target, family=(), resume: bool = False):
+        self.target = Path(target)
+        self.family = set(family)
+        self.resume = resume
+        self.staged: dict[str, Path] = {}
+        self.lock: Path | None = None
+        self.committed = False
+        self.notes: list[str] = []
+
+    @property
+    def staging(self) -> Path:
+        return self.target / STAGING
+
+    def final_path(self, name: str) -> Path:
+        return self.target / name
+
+    # -- open / close ------------------------------------------------------------------------
+    def open(self) -> OutputSet:
+        t = self.target
+        if t.exists() and not t.is_dir():
+            raise OutputError(f"--out {str(t)!r} exists and is not a folder", t, "not a folder")
+        try:
+            t.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise OutputError(f"--out {str(t)!r}: cannot create the output folder ({_reason(e)})",
+                              t, _reason(e)) from None
+        self.lock = _acquire_lock(t)
+        try:
+            note = recover(t, keep_checkpoint=self.resume)
+            if note:
+                self.notes.append(note)
+                warnings.warn(note, stacklevel=2)
+            probe = t / f"{PROBE}-{os.getpid()}"
+            try:
+                with open(probe, "wb") as fh:
+                    fh.write(b"\0" * 4096)
+                    fh.flush()
+                    os.fsync(fh.fileno())
+            finally:
+                probe.unlink(missing_ok=True)
+            self.staging.mkdir(exist_ok=True)
+        except OSError as e:
+            self.close()
+            raise OutputError(f"--out {str(t)!r}: cannot write into the output folder ({_reason(e)})",
+                              t, _reason(e)) from None
+        except BaseException:
+            self.close()
+            raise
+        return self
+
+    def close(self) -> None:
+        """Release the lock; an uncommitted staging folder is removed, except a checkpoint
+        in it (so that ``--resume`` can continue an interrupted or failed run)."""
+        if self.lock is None:
+            return
+        with contextlib.suppress(OSError):
+            recover(self.target, keep_checkpoint=True)
+        self.lock.unlink(missing_ok=True)
+        self.lock = None
+
+    def __enter__(self) -> OutputSet:
+        return self.open() if self.lock is None else self
+
+    def __exit__(self, *exc) -> bool:
+        self.close()
+        return False
+
+    # -- writing -----------------------------------------------------------------------------
+    def path(self, name: str) -> Path:
+        """Where ``name`` is staged (its parent folder exists)."""
+        p = self.staging / name
+        p.parent.mkdir(parents=True, exist_ok=True)
+        return p
+
+    def write(self, name: str, writer) -> Path:
+        """``writer(staged_path)`` writes the file; a failure is an ``OutputError`` naming the
+        file's final path and the reason.  Returns the final path."""
+        final = self.final_path(name)
+        try:
+            writer(self.path(name))
+        except OutputError as e:
+            raise OutputError(f"{final}: cannot write ({e.reason})", final, e.reason) from None
+        except OSError as e:
+            raise OutputError(f"{final}: cannot write ({_reason(e)})", final, _reason(e)) from None
+        self.staged[name] = self.staging / name
+        return final
+
+    def add(self, name: str) -> Path:
+        """Count a file already written at ``path(name)`` (a checkpoint) in the set."""
+        self.staged[name] = self.staging / name
+        return self.final_path(name)
+
+    def commit(self) -> dict:
+        """Check every staged file and replace the target's set by them (module docstring).
+        Returns {name: final path}."""
+        for name, p in self.staged.items():
+            try:
+                check_written(p)
+            except OutputError as e:
+                raise OutputError(f"{self.final_path(name)}: {e.reason}; the output folder is unchanged",
+                                  self.final_path(name), e.reason) from None
+        journal = {"move": sorted(self.staged), "remove": sorted(self.family - set(self.staged))}
+        jpath = self.target / JOURNAL
+        tmp = self.target / (JOURNAL + f".{os.getpid()}")
+        with sigint_deferred():
+            try:
+                for p in self.staged.values():      # the data on disk before the journal names it
+                    with open(p, "rb") as fh:
+                        os.fsync(fh.fileno())
+                with open(tmp, "w") as fh:
+                    fh.write(json.dumps(journal))
+                    fh.flush()
+                    os.fsync(fh.fileno())
+                os.replace(tmp, jpath)
+                _fsync_dir(self.target)
+            except OSError as e:
+                tmp.unlink(missing_ok=True)
+                raise OutputError(f"{jpath}: cannot write ({_reason(e)}); the output folder is unchanged",
+                                  jpath, _reason(e)) from None
+            _apply_journal(self.target, journal)
+            jpath.unlink(missing_ok=True)
+            shutil.rmtree(self.staging, ignore_errors=True)
+        self.committed = True
+        return {name: str(self.final_path(name)) for name in self.staged}
+
+
+def current_set(target, family) -> dict:
+    """{name: bytes} of the family's files present in ``target`` (tests compare sets)."""
+    target = Path(target)
+    return {n: (target / n).read_bytes() for n in sorted(family) if (target / n).is_file()}
