@@ -45,7 +45,8 @@ import time
 import warnings
 from pathlib import Path
 
-from .io import OutputError, openvdb_module
+from . import io as _io
+from .io import OutputError
 
 LOCK = ".flametomo.lock"
 STAGING = ".flametomo-staging"
@@ -131,8 +132,7 @@ def check_written(path: Path) -> None:
         elif ext == ".json":
             json.loads(path.read_text())
         elif ext in (".exr", ".tif", ".tiff", ".png"):
-            from .io import _oiio
-            oiio = _oiio()
+            oiio = _io._oiio()
             inp = oiio.ImageInput.open(str(path))
             if inp is None:
                 raise ValueError(oiio.geterror())
@@ -141,7 +141,7 @@ def check_written(path: Path) -> None:
             if not ok:
                 raise ValueError("pixels do not read back")
         elif ext == ".vdb":
-            vdb = openvdb_module()
+            vdb = _io.openvdb_module()
             if vdb is not None:
                 vdb.readAllGridMetadata(str(path))
     except OutputError:

@@ -112,7 +112,8 @@ def run_demo(out_dir="out/demo", backend="auto", device=None, iterations=None, p
             outset.write(f"images/{name}.exr", lambda p, img=img: write_image(p, img))
             outset.write(f"images/{name}_weights.exr", lambda p, name=name: write_image(p, weights[name]))
         print(f"simulated {len(images)} cameras from the {fine_grid.shape[0]}³ phantom "
-              f"({peak_photons:g} photons at each camera's brightest pixel) in {t_sim:.1f} s: {out / 'images'}")
+              f"({peak_photons:g} photons at each camera's brightest pixel) in {t_sim:.1f} s "
+              f"(written to {out / 'images'} with the result)")
         progress = reconstruct_progress(settings.iterations, quiet)
         try:
             with Interrupts(progress):

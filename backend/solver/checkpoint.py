@@ -104,8 +104,9 @@ def fingerprint_changes(old: dict | None, new: dict) -> list[str]:
     for k in nr:
         if orr.get(k) != nr[k]:
             if k == "relative":
-                out.append("reconstruction read beta/l1 " + ("relative" if nr[k] else "absolute (--absolute)")
-                           + " now, " + ("relative" if orr.get(k) else "absolute") + " in the checkpoint")
+                def how(relative):
+                    return "relative to median(D)" if relative else "absolute (--absolute)"
+                out.append(f"beta and l1 are read {how(nr[k])} now, {how(orr.get(k))} in the checkpoint")
             else:
                 out.append(f"reconstruction.{k} changed (checkpoint {orr.get(k)!r}, now {nr[k]!r})")
     if old.get("volume_shape") != new.get("volume_shape"):
@@ -171,7 +172,7 @@ def load_checkpoint(path) -> ReconstructionState:
         if not np.isfinite(arrays[name]).all():
             raise bad(f"{name} holds NaN or inf")
     iteration = int(sc[0])
-    if sc[0] != iteration or iteration < 0 or len(arrays["cost"]) != iteration:
+    if sc[0] != iteration or iteration < 0 or len(arrays["cost"]) > iteration:
         raise bad(f"iteration {sc[0]!r} does not match a history of {len(arrays['cost'])} costs")
     try:
         meta = json.loads(str(arrays["meta"]))

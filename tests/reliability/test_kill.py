@@ -1,0 +1,160 @@
+"""Issue 9, kill tests: ``reconstruct`` and ``simulate`` as subprocesses, stopped by SIGINT
+or SIGKILL at seeded random moments (the commit slowed by FLAME_TOMO_COMMIT_DELAY_S so
+that some land in it).  Once the folder is recovered (what the next run does first) it
+holds either the old complete set or the new complete set, and a resumed reconstruction
+ends where an uninterrupted one does."""
+import json
+import random
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+from conftest import RECON_SET, digest, env, report
+
+from flame_tomography.backend.cli import main
+from flame_tomography.backend.output_set import recover
+
+ITERATIONS = 12
+
+
+def _args(verb, scene_files, out, *extra):
+    common = ["--out", str(out), "--quiet"]
+    if verb == "reconstruct":
+        return ["reconstruct", str(scene_files / "scene.toml"), "--images", str(scene_files / "images"),
+                "--backend", "csr", *common, *map(str, extra)]
+    return ["simulate", str(scene_files / "scene.toml"), "--backend", "numpy", *common, *map(str, extra)]
+
+
+def _popen(args, delay):
+    return subprocess.Popen([sys.executable, "-m", "flame_tomography", *args], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True,
+                            env=env() | {"FLAME_TOMO_COMMIT_DELAY_S": str(delay)})
+
+
+def _timed_run(args, delay) -> float:
+    t0 = time.perf_counter()
+    p = _popen(args, delay)
+    _, err = p.communicate(timeout=120)
+    assert p.returncode == 0, err
+    return time.perf_counter() - t0
+
+
+def _kill_at(args, delay, at, sig):
+    p = _popen(args, delay)
+    time.sleep(at)
+    p.send_signal(sig)
+    _, err = p.communicate(timeout=120)
+    return p.returncode, err
+
+
+def _consistent_reconstruction(out) -> dict:
+    """The folder holds one complete reconstruction: the files its report names, and the
+    checkpoint's iterate is recon.npy at the report's iteration count."""
+    rep = report(out)
+    present = {n for n in RECON_SET if (out / n).is_file()}
+    assert present == set(rep["files"]) | {"report.json"}, (present, rep["files"])
+    with np.load(out / "checkpoint.npz") as z:
+        iteration, x = int(z["scalars"][0]), z["x"]
+    assert iteration == rep["iterations_done"] == len(rep["cost"])
+    np.testing.assert_array_equal(x.astype(np.float32), np.load(out / "recon.npy"))
+    assert rep["cancelled"] == (iteration < ITERATIONS)
+    return rep
+
+
+def _kill_reconstruct(scene_files, tmp_path, sig, trials, seed):
+    rng = random.Random(seed)
+    ref = tmp_path / "ref"
+    assert main(_args("reconstruct", scene_files, ref, "--iterations", ITERATIONS)) == 0
+    reference = np.load(ref / "recon.npy")
+    seen = set()
+    for trial in range(trials):
+        delay = 0.15 if trial % 2 else 0.0
+        new = _args("reconstruct", scene_files, tmp_path / f"t{trial}", "--iterations", ITERATIONS,
+                    "--checkpoint-every", 1)
+        if trial == 0:
+            duration = _timed_run(new, 0.0)
+            slow = _timed_run(_args("reconstruct", scene_files, tmp_path / "slow", "--iterations", ITERATIONS),
+                              0.15)
+        out = tmp_path / f"k{trial}"
+        assert main(_args("reconstruct", scene_files, out, "--iterations", 4)) == 0       # the old set
+        old = digest(out, RECON_SET)
+        at = rng.uniform(0.3, 1.05) * (slow if delay else duration)
+        rc, err = _kill_at(_args("reconstruct", scene_files, out, "--iterations", ITERATIONS,
+                                 "--checkpoint-every", 1), delay, at, sig)
+        recover(out, keep_checkpoint=True)
+        if digest(out, RECON_SET) == old:
+            seen.add("old")
+        else:
+            _consistent_reconstruction(out)
+            seen.add("new")
+        assert main(_args("reconstruct", scene_files, out, "--iterations", ITERATIONS, "--resume")) == 0, err
+        rep = _consistent_reconstruction(out)
+        assert rep["iterations_done"] == ITERATIONS and not rep["cancelled"]
+        np.testing.assert_allclose(np.load(out / "recon.npy"), reference, rtol=1e-6, atol=1e-7 * reference.max())
+    return seen
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGKILL], ids=["SIGINT", "SIGKILL"])
+def test_kill_reconstruct(scene_files, tmp_path, sig):
+    _kill_reconstruct(scene_files, tmp_path, sig, trials=2, seed=int(sig))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGKILL], ids=["SIGINT", "SIGKILL"])
+def test_kill_reconstruct_many_moments(scene_files, tmp_path, sig):
+    seen = _kill_reconstruct(scene_files, tmp_path, sig, trials=12, seed=100 + int(sig))
+    assert seen == {"old", "new"}, seen
+
+
+def _simulation_signature(out) -> dict:
+    """The images' bytes and the manifest without its timings."""
+    manifest = json.loads((out / "manifest.json").read_text())
+    for cam in manifest["cameras"]:
+        cam.pop("timings")
+    sig = {"manifest.json": manifest}
+    for cam in manifest["cameras"]:
+        for k in ("image", "preview"):
+            sig[cam[k]] = (out / cam[k]).read_bytes()
+    present = {p.name for p in out.iterdir() if not p.name.startswith(".")}
+    assert present == set(sig), (present, set(sig))
+    return sig
+
+
+def _kill_simulate(scene_files, tmp_path, sig, trials, seed):
+    rng = random.Random(seed)
+    new_args = ("--noise", "100,0,2")
+    assert main(_args("simulate", scene_files, tmp_path / "ref", *new_args)) == 0
+    new = _simulation_signature(tmp_path / "ref")
+    seen = set()
+    durations = {}
+    for trial in range(trials):
+        delay = 0.15 if trial % 2 else 0.0
+        if delay not in durations:
+            durations[delay] = _timed_run(_args("simulate", scene_files, tmp_path / f"d{delay}", *new_args), delay)
+        out = tmp_path / f"k{trial}"
+        assert main(_args("simulate", scene_files, out, "--noise", "100,0,1")) == 0          # the old set
+        old = _simulation_signature(out)
+        rc, err = _kill_at(_args("simulate", scene_files, out, *new_args), delay,
+                           rng.uniform(0.3, 1.05) * durations[delay], sig)
+        recover(out)
+        now = _simulation_signature(out)
+        assert now in (old, new), f"a mixed set after {sig!r} (exit {rc}): {err}"
+        seen.add("old" if now == old else "new")
+        assert main(_args("simulate", scene_files, out, *new_args)) == 0                   # a re-run
+        assert _simulation_signature(out) == new
+    return seen
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGKILL], ids=["SIGINT", "SIGKILL"])
+def test_kill_simulate(scene_files, tmp_path, sig):
+    _kill_simulate(scene_files, tmp_path, sig, trials=2, seed=int(sig))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGKILL], ids=["SIGINT", "SIGKILL"])
+def test_kill_simulate_many_moments(scene_files, tmp_path, sig):
+    seen = _kill_simulate(scene_files, tmp_path, sig, trials=12, seed=100 + int(sig))
+    assert seen == {"old", "new"}, seen
