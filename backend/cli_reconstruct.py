@@ -12,6 +12,7 @@ import warnings
 
 import numpy as np
 
+from .io import OutputError
 from .measurements import load_measurements
 from .output_set import CHECKPOINT, OutputSet
 from .outputs import RECONSTRUCTION_FILES, stage_reconstruction
@@ -112,7 +113,11 @@ def run_reconstruct(scene_path, images=None, out="out/reconstruct", iterations: 
             nonlocal last_saved
             now = time.perf_counter()
             if st.final or now - last_saved >= CHECKPOINT_MIN_INTERVAL_S:
-                save_checkpoint(outset.path(CHECKPOINT), st)
+                try:
+                    save_checkpoint(outset.path(CHECKPOINT), st)
+                except OutputError as e:           # name the file the user knows, not the staging area
+                    raise OutputError(f"{out / CHECKPOINT}: cannot write ({e.reason})", out / CHECKPOINT,
+                                      e.reason) from None
                 last_saved = now
         try:
             with Interrupts(progress):

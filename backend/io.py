@@ -61,7 +61,8 @@ def atomic_write(path: Path, write):
         os.close(fd)
         write(Path(tmp))
         if os.path.getsize(tmp) == 0:
-            raise OutputError(f"{path}: written as an empty file (disk full?)", path, "empty file")
+            raise OutputError(f"{path}: written as an empty file (disk full?)", path,
+                              "written as an empty file: disk full?")
         with open(tmp, "rb") as fh:      # on disk (a full disk shows here) before the rename
             os.fsync(fh.fileno())
         umask = os.umask(0)
@@ -103,8 +104,8 @@ def write_image(path, image: np.ndarray):
         spec = oiio.ImageSpec(cols, rows, ch, fmt)
         if not out.open(str(tmp), spec) or not out.write_image(np.ascontiguousarray(data)) \
                 or out.close() is False:        # a full disk may only show when the file is closed
-            raise OutputError(f"{path}: cannot write ({out.geterror() or 'write failed'})", path,
-                              out.geterror() or "write failed")
+            reason = " ".join(str(out.geterror()).split()) or "write failed"
+            raise OutputError(f"{path}: cannot write ({reason})", path, reason)
 
     atomic_write(path, write)
 

@@ -108,9 +108,10 @@ def check_written(path: Path) -> None:
     try:
         size = path.stat().st_size
     except OSError as e:
-        raise OutputError(f"{path}: not written ({_reason(e)})", path, _reason(e)) from None
+        raise OutputError(f"{path}: not written ({_reason(e)})", path, f"not written ({_reason(e)})") from None
     if size == 0:
-        raise OutputError(f"{path}: written as an empty file (disk full?)", path, "empty file")
+        raise OutputError(f"{path}: written as an empty file (disk full?)", path,
+                          "written as an empty file (disk full?)")
     ext = path.suffix.lower()
     try:
         if ext == ".npy":
@@ -147,7 +148,8 @@ def check_written(path: Path) -> None:
     except OutputError:
         raise
     except Exception as e:
-        raise OutputError(f"{path}: written file does not read back ({e})", path, str(e)) from None
+        raise OutputError(f"{path}: written file does not read back ({e})", path,
+                          f"written file does not read back ({e})") from None
 
 
 # -- the lock ------------------------------------------------------------------------------------

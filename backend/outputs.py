@@ -105,8 +105,9 @@ def stage_reconstruction(scene, result, outset: OutputSet, extra: dict | None = 
     vdb_note = None
     try:
         ok = write_vdb(outset.path("recon.vdb"), vol, g.voxel_size, g.center, grid_name="emission")
-    except OutputError:
-        raise                                    # a full disk is an error, not a missing module
+    except OutputError as e:                     # a full disk is an error, not a missing module
+        raise OutputError(f"{outset.final_path('recon.vdb')}: cannot write ({e.reason})",
+                          outset.final_path("recon.vdb"), e.reason) from None
     except Exception as e:                       # a broken openvdb install must not lose the result
         ok, vdb_note = False, f"no recon.vdb written: writing it failed ({e}); recon.npy holds the volume"
     if ok:

@@ -122,13 +122,15 @@ def test_full_disk_on_a_real_tmpfs(scene_files, tmp_path, capsys):
         _fill(disk, 24 * 1024)        # room for the checkpoints, not for the plots
         assert _recon(scene_files, rec, "--iterations", "3") == 2
         err = capsys.readouterr().err
-        assert "No space left on device" in err and "Traceback" not in err
+        assert ("No space left on device" in err or "disk full" in err) and str(rec) in err
+        assert "Traceback" not in err and ".flametomo" not in err and err.count("\n") == 1
         assert visible_tree(rec) == before_rec
         (disk / "filler.bin").unlink()
         _fill(disk, 8 * 1024)
         assert _simulate(scene_files, sim, "--noise", "100") == 2
         err = capsys.readouterr().err
-        assert "No space left on device" in err and "Traceback" not in err
+        assert ("No space left on device" in err or "disk full" in err) and str(sim) in err
+        assert "Traceback" not in err and ".flametomo" not in err and err.count("\n") == 1
         assert visible_tree(sim) == before_sim
 
 

@@ -38,3 +38,23 @@ def test_resume_continues_to_the_same_result(three, subsets):
     with pytest.raises(MeasurementError, match="checkpoint does not match"):
         reconstruct(sc, images, settings=dataclasses.replace(st, beta=2e-6), backend="csr", operators=ops_,
                     resume=mid)
+
+
+def test_resume_refuses_other_inputs_naming_them(three, tmp_path):
+    """The checkpoint carries a fingerprint of its inputs (through its file too); a resumed
+    run with other images or weights is refused with the camera's name."""
+    from flame_tomography.backend.solver import load_checkpoint, save_checkpoint
+    sc, ops, x, images = three
+    st = S(iterations=6, beta=1e-6)
+    states = []
+    reconstruct(sc, images, settings=st, backend="csr", operators=ops, checkpoint=states.append, checkpoint_every=3)
+    save_checkpoint(tmp_path / "c.npz", [s for s in states if s.iteration == 3][0])
+    mid = load_checkpoint(tmp_path / "c.npz")
+    assert mid.meta["fingerprint"]["reconstruction"]["beta"] == 1e-6
+    with pytest.raises(MeasurementError, match=r"match this reconstruction: image of camera 'b' changed; start"):
+        reconstruct(sc, dict(images, b=images["b"] * 1.01), settings=st, backend="csr", operators=ops, resume=mid)
+    weights = {n: np.ones_like(y) for n, y in images.items()} | {"c": np.full_like(images["c"], 2.0)}
+    with pytest.raises(MeasurementError, match=r"weights of camera 'c' changed"):
+        reconstruct(sc, images, weights, settings=st, backend="csr", operators=ops, resume=mid)
+    rest = reconstruct(sc, images, settings=st, backend="csr", operators=ops, resume=mid)
+    assert rest.iterations_done == 6
