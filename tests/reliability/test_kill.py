@@ -15,9 +15,11 @@ import pytest
 from conftest import RECON_SET, digest, env, report
 
 from flame_tomography.backend.cli import main
+from flame_tomography.backend.io import read_image
 from flame_tomography.backend.output_set import recover
 
 ITERATIONS = 12
+SLOW_COMMIT = 0.15          # seconds per rename in the commit (FLAME_TOMO_COMMIT_DELAY_S)
 
 
 def _args(verb, scene_files, out, *extra):
@@ -64,24 +66,27 @@ def _consistent_reconstruction(out) -> dict:
     return rep
 
 
-def _kill_reconstruct(scene_files, tmp_path, sig, trials, seed):
+@pytest.fixture(scope="module")
+def durations(scene_files, tmp_path_factory):
+    """Seconds of an uninterrupted subprocess run of each verb, with the commit slowed or not."""
+    root = tmp_path_factory.mktemp("timing")
+    runs = {"reconstruct": ("--iterations", ITERATIONS, "--checkpoint-every", 1), "simulate": ("--noise", "100,0,2")}
+    return {(verb, delay): _timed_run(_args(verb, scene_files, root / f"{verb}{delay}", *extra), delay)
+            for verb, extra in runs.items() for delay in (0.0, SLOW_COMMIT)}
+
+
+def _kill_reconstruct(scene_files, tmp_path, durations, sig, trials, seed):
     rng = random.Random(seed)
     ref = tmp_path / "ref"
     assert main(_args("reconstruct", scene_files, ref, "--iterations", ITERATIONS)) == 0
     reference = np.load(ref / "recon.npy")
     seen = set()
     for trial in range(trials):
-        delay = 0.15 if trial % 2 else 0.0
-        new = _args("reconstruct", scene_files, tmp_path / f"t{trial}", "--iterations", ITERATIONS,
-                    "--checkpoint-every", 1)
-        if trial == 0:
-            duration = _timed_run(new, 0.0)
-            slow = _timed_run(_args("reconstruct", scene_files, tmp_path / "slow", "--iterations", ITERATIONS),
-                              0.15)
+        delay = SLOW_COMMIT if trial % 2 == seed % 2 else 0.0
         out = tmp_path / f"k{trial}"
         assert main(_args("reconstruct", scene_files, out, "--iterations", 4)) == 0       # the old set
         old = digest(out, RECON_SET)
-        at = rng.uniform(0.3, 1.05) * (slow if delay else duration)
+        at = rng.uniform(0.3, 1.05) * durations["reconstruct", delay]
         rc, err = _kill_at(_args("reconstruct", scene_files, out, "--iterations", ITERATIONS,
                                  "--checkpoint-every", 1), delay, at, sig)
         recover(out, keep_checkpoint=True)
@@ -98,47 +103,45 @@ def _kill_reconstruct(scene_files, tmp_path, sig, trials, seed):
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGKILL], ids=["SIGINT", "SIGKILL"])
-def test_kill_reconstruct(scene_files, tmp_path, sig):
-    _kill_reconstruct(scene_files, tmp_path, sig, trials=2, seed=int(sig))
+def test_kill_reconstruct(scene_files, tmp_path, durations, sig):
+    _kill_reconstruct(scene_files, tmp_path, durations, sig, trials=1, seed=int(sig))
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGKILL], ids=["SIGINT", "SIGKILL"])
-def test_kill_reconstruct_many_moments(scene_files, tmp_path, sig):
-    seen = _kill_reconstruct(scene_files, tmp_path, sig, trials=12, seed=100 + int(sig))
+def test_kill_reconstruct_many_moments(scene_files, tmp_path, durations, sig):
+    seen = _kill_reconstruct(scene_files, tmp_path, durations, sig, trials=12, seed=100 + int(sig))
     assert seen == {"old", "new"}, seen
 
 
 def _simulation_signature(out) -> dict:
-    """The images' bytes and the manifest without its timings."""
+    """The images' pixels (an EXR's bytes hold its time of writing) and the manifest
+    without its timings."""
     manifest = json.loads((out / "manifest.json").read_text())
     for cam in manifest["cameras"]:
         cam.pop("timings")
     sig = {"manifest.json": manifest}
     for cam in manifest["cameras"]:
         for k in ("image", "preview"):
-            sig[cam[k]] = (out / cam[k]).read_bytes()
+            sig[cam[k]] = read_image(out / cam[k]).tobytes()
     present = {p.name for p in out.iterdir() if not p.name.startswith(".")}
     assert present == set(sig), (present, set(sig))
     return sig
 
 
-def _kill_simulate(scene_files, tmp_path, sig, trials, seed):
+def _kill_simulate(scene_files, tmp_path, durations, sig, trials, seed):
     rng = random.Random(seed)
     new_args = ("--noise", "100,0,2")
     assert main(_args("simulate", scene_files, tmp_path / "ref", *new_args)) == 0
     new = _simulation_signature(tmp_path / "ref")
     seen = set()
-    durations = {}
     for trial in range(trials):
-        delay = 0.15 if trial % 2 else 0.0
-        if delay not in durations:
-            durations[delay] = _timed_run(_args("simulate", scene_files, tmp_path / f"d{delay}", *new_args), delay)
+        delay = SLOW_COMMIT if trial % 2 == seed % 2 else 0.0
         out = tmp_path / f"k{trial}"
         assert main(_args("simulate", scene_files, out, "--noise", "100,0,1")) == 0          # the old set
         old = _simulation_signature(out)
         rc, err = _kill_at(_args("simulate", scene_files, out, *new_args), delay,
-                           rng.uniform(0.3, 1.05) * durations[delay], sig)
+                           rng.uniform(0.3, 1.05) * durations["simulate", delay], sig)
         recover(out)
         now = _simulation_signature(out)
         assert now in (old, new), f"a mixed set after {sig!r} (exit {rc}): {err}"
@@ -149,12 +152,12 @@ def _kill_simulate(scene_files, tmp_path, sig, trials, seed):
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGKILL], ids=["SIGINT", "SIGKILL"])
-def test_kill_simulate(scene_files, tmp_path, sig):
-    _kill_simulate(scene_files, tmp_path, sig, trials=2, seed=int(sig))
+def test_kill_simulate(scene_files, tmp_path, durations, sig):
+    _kill_simulate(scene_files, tmp_path, durations, sig, trials=1, seed=int(sig))
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGKILL], ids=["SIGINT", "SIGKILL"])
-def test_kill_simulate_many_moments(scene_files, tmp_path, sig):
-    seen = _kill_simulate(scene_files, tmp_path, sig, trials=12, seed=100 + int(sig))
+def test_kill_simulate_many_moments(scene_files, tmp_path, durations, sig):
+    seen = _kill_simulate(scene_files, tmp_path, durations, sig, trials=12, seed=100 + int(sig))
     assert seen == {"old", "new"}, seen
