@@ -321,9 +321,8 @@ class OutputSet:
     def __enter__(self) -> OutputSet:
         return self.open() if self.lock is None else self
 
-    def __exit__(self, *exc) -> bool:
+    def __exit__(self, *exc) -> None:
         self.close()
-        return False
 
     # -- writing -----------------------------------------------------------------------------
     def path(self, name: str) -> Path:
