@@ -161,3 +161,31 @@ def test_kill_simulate(scene_files, tmp_path, durations, sig):
 def test_kill_simulate_many_moments(scene_files, tmp_path, durations, sig):
     seen = _kill_simulate(scene_files, tmp_path, durations, sig, trials=12, seed=100 + int(sig))
     assert seen == {"old", "new"}, seen
+
+
+@pytest.mark.parametrize("verb", ["reconstruct", "simulate"])
+def test_kill_during_the_commit_is_rolled_forward(scene_files, tmp_path, verb):
+    """SIGKILL once the commit journal exists (renames slowed to 1 s each): the folder mixes
+    the sets only until recovery, which completes the new set."""
+    from flame_tomography.backend.output_set import JOURNAL
+    out = tmp_path / "out"
+    old_args = ("--iterations", 4) if verb == "reconstruct" else ("--noise", "100,0,1")
+    new_args = ("--iterations", ITERATIONS) if verb == "reconstruct" else ("--noise", "100,0,2")
+    assert main(_args(verb, scene_files, out, *old_args)) == 0
+    assert main(_args(verb, scene_files, tmp_path / "ref", *new_args)) == 0
+    p = _popen(_args(verb, scene_files, out, *new_args), 1.0)
+    deadline = time.monotonic() + 60
+    while not (out / JOURNAL).exists() and time.monotonic() < deadline and p.poll() is None:
+        time.sleep(0.01)
+    time.sleep(0.5)                     # inside the renames
+    p.kill()
+    p.communicate(timeout=60)
+    assert (out / JOURNAL).exists()
+    note = recover(out)
+    assert note and "completed the interrupted replacement" in note
+    if verb == "reconstruct":
+        rep = _consistent_reconstruction(out)
+        assert rep["iterations_done"] == ITERATIONS
+        np.testing.assert_array_equal(np.load(out / "recon.npy"), np.load(tmp_path / "ref" / "recon.npy"))
+    else:
+        assert _simulation_signature(out) == _simulation_signature(tmp_path / "ref")
