@@ -43,6 +43,7 @@ def _noise(text: str):
 def cmd_simulate(args) -> int:
     from .progress import Progress
     from .simulate import open_simulation_output, simulate, write_outputs
+    warnings_to_stderr()
     scene = Scene.load(args.scene)
     with open_simulation_output(args.out) as outset:      # writable and not in use: before simulating
         progress = Progress(len(scene.cameras), "simulate", enabled=not args.quiet)
