@@ -1,30 +1,11 @@
-"""Shared set-up of the reliability tests: a small three-camera scene (8³ voxels, 20²
-pixels) and its images as ``simulate`` writes them, so a reconstruction on CSR takes
-well under a second."""
-import hashlib
-import json
-import os
-import subprocess
-import sys
-from pathlib import Path
-
+"""Fixtures of the reliability tests (helpers: reliability_helpers.py)."""
 import pytest
-import scenes
+from reliability_helpers import scene_dict
 
 from flame_tomography.backend.io import write_image
 from flame_tomography.backend.scene import Scene
 from flame_tomography.backend.simulate import image_volume
 from flame_tomography.backend.volume import phantom
-
-RECON_SET = ("recon.npy", "recon.vdb", "report.json", "cost.png", "mip.png", "checkpoint.npz")
-
-
-def scene_dict(yaw_b=30.0, **recon):
-    d = scenes.scene(scenes.single_lens("a", pixels=20, pitch=0.1, k=3),
-                     scenes.single_lens("b", pixels=20, pitch=0.1, k=3, yaw=yaw_b),
-                     scenes.single_lens("c", pixels=20, pitch=0.1, k=3, yaw=-30), shape=(8, 8, 8), voxel=5.0)
-    d["reconstruction"] = recon or {"iterations": 8, "beta": 1e-6}
-    return d
 
 
 @pytest.fixture(scope="module")
@@ -38,38 +19,3 @@ def scene_files(tmp_path_factory):
         write_image(root / "images" / f"{n}.exr", y)
         write_image(root / "images" / f"{n}.png", y)
     return root
-
-
-def digest(folder, names) -> dict:
-    """{name: sha256} of the files of ``names`` present in ``folder``."""
-    folder = Path(folder)
-    return {n: hashlib.sha256((folder / n).read_bytes()).hexdigest() for n in names if (folder / n).is_file()}
-
-
-def tree(folder) -> dict:
-    """{relative path: bytes} of every file under ``folder`` (a byte-for-byte snapshot)."""
-    folder = Path(folder)
-    return {p.relative_to(folder).as_posix(): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
-
-
-def visible_tree(folder) -> dict:
-    """``tree`` without the hidden bookkeeping (lock, staging, journal)."""
-    return {k: v for k, v in tree(folder).items() if not any(part.startswith(".") for part in k.split("/"))}
-
-
-def env():
-    import flame_tomography
-    root = str(Path(flame_tomography.__file__).resolve().parent.parent)
-    return os.environ | {"PYTHONPATH": os.pathsep.join(filter(None, [root, os.environ.get("PYTHONPATH")])),
-                         "PYTHONUNBUFFERED": "1"}
-
-
-def cli(*args, timeout=120, **kw):
-    """``python -m flame_tomography ARGS`` in a subprocess; (returncode, stdout, stderr)."""
-    p = subprocess.run([sys.executable, "-m", "flame_tomography", *map(str, args)], capture_output=True, text=True,
-                       env=env() | kw.pop("extra_env", {}), timeout=timeout, **kw)
-    return p.returncode, p.stdout, p.stderr
-
-
-def report(folder) -> dict:
-    return json.loads((Path(folder) / "report.json").read_text())

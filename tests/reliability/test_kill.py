@@ -12,7 +12,7 @@ import time
 
 import numpy as np
 import pytest
-from conftest import RECON_SET, digest, env, report
+from reliability_helpers import RECON_SET, digest, env, report
 
 from flame_tomography.backend.cli import main
 from flame_tomography.backend.io import read_image

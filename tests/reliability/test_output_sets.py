@@ -10,7 +10,7 @@ import sys
 
 import numpy as np
 import pytest
-from conftest import RECON_SET, scene_dict, tree, visible_tree
+from reliability_helpers import RECON_SET, scene_dict, tree, visible_tree
 
 from flame_tomography.backend import outputs, simulate
 from flame_tomography.backend.cli import main
