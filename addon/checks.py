@@ -11,11 +11,12 @@ from __future__ import annotations
 
 import bpy
 
-from ..backend import schema, setup_checks
+from ..backend import resources, schema, setup_checks
 from ..backend.scene import Scene, SceneError
 from . import sync
 
 _opencl_cache = None
+_device_memory_cache: tuple[float, float] | None = None
 
 
 def _backend_cameras(scene):
@@ -75,7 +76,31 @@ def scene_warnings(scene) -> list[str]:
     if unparsed:                     # the backend cannot read the set-up until these are fixed
         return out + unparsed
     volume, cams, errors = _backend_cameras(scene)
-    return out + errors + setup_checks.scene_warnings(volume, cams)
+    return out + errors + setup_checks.scene_warnings(volume, cams) + resource_warnings(volume, cams)
+
+
+def resource_warnings(volume, cams) -> list[str]:
+    """Cameras whose model would not fit in memory (the backend refuses them before any work),
+    from counts alone (``backend.resources``: microseconds, nothing is built)."""
+    if volume is None:
+        return []
+    out = []
+    for cam in cams:
+        try:
+            resources.check_model(cam, volume, "opencl", device_memory=_device_memory())
+        except resources.ResourceError as e:
+            out.append(str(e))
+    return out
+
+
+def _device_memory() -> tuple[float, float]:
+    """(global memory, largest allocation) of the OpenCL device, probed once (no device: no
+    limit, the OpenCL status line says so)."""
+    global _device_memory_cache
+    if _device_memory_cache is None:
+        limits = resources.device_limits(None)
+        _device_memory_cache = (limits[0], limits[1]) if limits else (float("inf"), float("inf"))
+    return _device_memory_cache
 
 
 def opencl_status(refresh=False) -> tuple[bool, str]:
@@ -108,5 +133,6 @@ def opencl_status(refresh=False) -> tuple[bool, str]:
 
 
 def clear_cache():
-    global _opencl_cache
+    global _opencl_cache, _device_memory_cache
     _opencl_cache = None
+    _device_memory_cache = None

@@ -13,7 +13,12 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
+import os
+import re
 import sys
+import traceback
+import warnings
 from pathlib import Path
 
 from .cli_reconstruct import CHECKPOINT, run_reconstruct, warnings_to_stderr
@@ -27,39 +32,127 @@ DEVICE_HELP = ("OpenCL device: 'cpu', 'gpu', or an index/name fragment "
                "(default: $FLAME_TOMO_DEVICE, else a GPU if present, else the CPU)")
 
 
-def _noise(text: str):
-    from .simulate import Noise
+_UNSIGNED = re.compile(r"[0-9]+")
+
+
+def _finite(text: str) -> float | None:
     try:
-        parts = [float(p) for p in text.split(",")]
+        v = float(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"--noise {text!r}: expected PHOTONS[,READ[,SEED]]") from None
-    if not 1 <= len(parts) <= 3 or parts[0] <= 0 or (len(parts) > 1 and parts[1] < 0):
-        raise argparse.ArgumentTypeError(f"--noise {text!r}: expected PHOTONS>0[,READ>=0[,SEED]]")
-    return Noise(parts[0], parts[1] if len(parts) > 1 else 0.0, int(parts[2]) if len(parts) > 2 else 0)
+        return None
+    return v if math.isfinite(v) else None
+
+
+def _noise(text: str):
+    """``PHOTONS[,READ[,SEED]]``: PHOTONS finite > 0, READ finite >= 0, SEED an integer >= 0
+    written as one (1.7, -1, nan, inf are refused, never truncated or dropped)."""
+    from .simulate import Noise
+    parts = [p.strip() for p in text.split(",")]
+    expected = "expected PHOTONS[,READ[,SEED]] with PHOTONS a finite number > 0, READ a finite number >= 0 " \
+               "and SEED an integer >= 0"
+    if not 1 <= len(parts) <= 3:
+        raise argparse.ArgumentTypeError(f"--noise {text!r}: {expected}")
+    photons = _finite(parts[0])
+    read = _finite(parts[1]) if len(parts) > 1 else 0.0
+    seed = parts[2] if len(parts) > 2 else "0"
+    if photons is None or photons <= 0:
+        raise argparse.ArgumentTypeError(f"--noise {text!r}: PHOTONS {parts[0]!r}: {expected}")
+    if read is None or read < 0:
+        raise argparse.ArgumentTypeError(f"--noise {text!r}: READ {parts[1]!r}: {expected}")
+    if not _UNSIGNED.fullmatch(seed):
+        raise argparse.ArgumentTypeError(f"--noise {text!r}: SEED {seed!r}: {expected}")
+    return Noise(photons, read, int(seed))
+
+
+def _positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected an integer >= 1") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected an integer >= 1")
+    return v
+
+
+def load_scene(path) -> Scene:
+    """``Scene.load`` with every way a path can fail as a ``SceneError`` naming the file."""
+    path = Path(path)
+    try:
+        if path.exists() and not path.is_file():
+            raise SceneError(f"scene file {str(path)!r} is not a regular file")
+        return Scene.load(path)
+    except UnicodeDecodeError as e:
+        raise SceneError(f"{path}: not a UTF-8 text file (byte {e.start}: {e.reason})") from None
+    except OSError as e:
+        raise SceneError(f"{path}: cannot be read ({e.strerror or e})") from None
+
+
+def setup_warnings(scene: Scene) -> list[str]:
+    """The set-up checks' warnings of a scene (field of view, microimages), camera by camera."""
+    from . import setup_checks
+    return setup_checks.scene_warnings(scene.volume, scene.cameras)
+
+
+def _warn(lines) -> None:
+    for w in lines:
+        print(f"warning: {w}", file=sys.stderr)
 
 
 # -- one call per command ------------------------------------------------------------------------
 
 def cmd_simulate(args) -> int:
     from .progress import Progress
-    from .simulate import simulate, write_outputs
-    scene = Scene.load(args.scene)
+    from .simulate import SimulationWarning, simulate, write_outputs
+    scene = load_scene(args.scene)
+    found = setup_warnings(scene)
+    _warn(found)
     progress = Progress(len(scene.cameras), "simulate", enabled=not args.quiet)
     try:
-        images, timings = simulate(scene, args.volume, args.noise, backend=args.backend,
-                                   device=args.device, progress=progress)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always", SimulationWarning)
+            images, timings = simulate(scene, args.volume, args.noise, backend=args.backend,
+                                       device=args.device, progress=progress)
     finally:
         progress.close()
+    for w in caught:                                   # others (numpy's) are shown as they were
+        if issubclass(w.category, SimulationWarning):
+            found.append(str(w.message))
+            _warn([w.message])
+        else:
+            warnings.showwarning(w.message, w.category, w.filename, w.lineno)
     out = Path(args.out)
+    # the manifest's "warnings": the set-up warnings and the degenerate images, as printed
     manifest = write_outputs(scene, images, timings, out,
-                             {"noise": vars(args.noise) if args.noise else None, "scene": str(args.scene)})
+                             {"noise": vars(args.noise) if args.noise else None, "scene": str(args.scene),
+                              "warnings": found})
     for name in images:
         print(f"{name}: {out / (name + '.exr')}  (preview {out / (name + '.png')})")
     print(f"manifest: {manifest}")
     return 0
 
 
+def cmd_check(args) -> int:
+    """Validate a scene (every key, the geometry, the memory each camera's model needs on the
+    chosen back-end) and print the set-up warnings; builds nothing."""
+    from .resources import check_cameras, gib
+    scene = load_scene(args.scene)
+    estimates = check_cameras(scene.cameras, scene.volume, args.backend, args.device)
+    found = setup_warnings(scene)
+    print(f"{args.scene}: valid; {len(scene.cameras)} camera(s), volume {list(scene.volume.shape)} voxels")
+    for est in estimates:
+        where = f"{gib(est.device_bytes)} on the device, " if est.device_parts else ""
+        print(f"  {est.camera}: model about {where}{gib(est.host_bytes)} on the host to build")
+    for w in found:
+        print(f"warning: {w}")
+    return 0
+
+
 def cmd_reconstruct(args) -> int:
+    from .resources import check_cameras
+    scene = load_scene(args.scene)
+    check_cameras(scene.cameras, scene.volume, args.backend, args.device)     # all, before the first
+    warnings_to_stderr()
+    _warn(setup_warnings(scene))
     return run_reconstruct(args.scene, images=args.images, out=args.out, iterations=args.iterations,
                            resume=args.resume, backend=args.backend, device=args.device, absolute=args.absolute,
                            allow_negative=args.allow_negative, checkpoint_every=args.checkpoint_every,
@@ -75,7 +168,7 @@ def cmd_demo(args) -> int:
 
 def cmd_study_angular(args) -> int:
     from ..experiments.studies import angular_study
-    result = angular_study(Scene.load(args.scene), args.camera, out_dir=Path(args.out),
+    result = angular_study(load_scene(args.scene), args.camera, out_dir=Path(args.out),
                            sizes=args.sizes, reference_size=args.reference, device=args.device)
     print(result["table"])
     print(f"results: {Path(args.out) / 'angular_study.json'}, plot: {Path(args.out) / 'angular_study.png'}")
@@ -124,13 +217,25 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--quiet", action="store_true")
     s.set_defaults(func=cmd_simulate)
 
+    c = sub.add_parser("check", help="validate a scene file and print its set-up warnings (builds nothing)",
+                       description="Every key, the geometry and the memory each camera's model needs are "
+                                   "checked; exit status 0 when valid, 2 with one line naming the key "
+                                   "or file when not.")
+    c.add_argument("scene")
+    c.add_argument("--backend", choices=("opencl", "numpy", "csr"), default="opencl",
+                   help="the back-end whose memory needs are checked (default opencl)")
+    c.add_argument("--device", default=None, help=DEVICE_HELP)
+    c.set_defaults(func=cmd_check)
+
     st = sub.add_parser("study", help="experiments from the paper")
     stsub = st.add_subparsers(dest="study", required=True)
     a = stsub.add_parser("angular", help="paper §VI-A: time and NSD against angular discretization")
     a.add_argument("scene")
     a.add_argument("--camera", default=None, help="camera name (default: the first plenoptic camera)")
-    a.add_argument("--sizes", type=int, nargs="+", default=[2, 4, 8, 16, 32])
-    a.add_argument("--reference", type=int, default=64, help="Dirac reference discretization (default 64)")
+    a.add_argument("--sizes", type=_positive_int, nargs="+", default=[2, 4, 8, 16, 32],
+                   help="angular samples K per axis to time (each >= 1)")
+    a.add_argument("--reference", type=_positive_int, default=64,
+                   help="Dirac reference discretization (default 64)")
     a.add_argument("--out", default="out/study_angular")
     a.add_argument("--device", default=None, help=DEVICE_HELP)
     a.set_defaults(func=cmd_study_angular)
@@ -192,16 +297,57 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+#: where an internal error should be reported (printed with it)
+REPORT_TO = "the Flame Tomography issue tracker"
+#: set to 1 to see the traceback of an internal error
+DEBUG_ENV = "FLAME_TOMO_DEBUG"
+#: exit status of an internal error (a bug), beside 0 (done), 2 (bad input) and 130 (Ctrl-C)
+EXIT_INTERNAL = 3
+
+
+def _error(text) -> int:
+    print(f"error: {text}", file=sys.stderr)
+    return 2
+
+
 def main(argv=None) -> int:
+    """Exit status: 0 done; 2 bad input (one line ``error: ...`` naming the key or file),
+    also from argparse; 130 Ctrl-C (``cancelled``); 3 an internal error (a bug: one line
+    asking to report it; the traceback with ``FLAME_TOMO_DEBUG=1``)."""
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
     except (SceneError, FileFormatError, OpenCLUnavailable, MeasurementError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+        return _error(e)
     except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
+        print("cancelled", file=sys.stderr)
         return 130
+    except MemoryError:
+        return _error("not enough memory for this problem; use fewer voxels, fewer angular cells "
+                      "(model.angular_samples) or a smaller detector")
+    except OSError as e:                        # a path the user gave: unwritable, full, missing
+        where = f"{e.filename}: " if e.filename else ""
+        return _error(f"{where}{e.strerror or e}")
+    except Exception as e:
+        if _opencl_out_of_memory(e):
+            return _error(f"the OpenCL device ran out of memory ({e}); use fewer angular cells, a "
+                          f"coarser model.array_pitch, a smaller detector or volume")
+        if os.environ.get(DEBUG_ENV) == "1":
+            traceback.print_exc()
+        message = " ".join(str(e).split())
+        print(f"internal error: {type(e).__name__}: {message}; please report it at {REPORT_TO} with the "
+              f"command you ran{'' if os.environ.get(DEBUG_ENV) == '1' else f' ({DEBUG_ENV}=1 shows the traceback)'}",
+              file=sys.stderr)
+        return EXIT_INTERNAL
+
+
+def _opencl_out_of_memory(e: Exception) -> bool:
+    """An OpenCL allocation failure (resource limits, not a bug)."""
+    if type(e).__module__.split(".")[0] != "pyopencl":
+        return False
+    text = str(e).upper()
+    return any(k in text for k in ("MEM_OBJECT_ALLOCATION_FAILURE", "OUT_OF_RESOURCES", "OUT_OF_HOST_MEMORY",
+                                   "INVALID_BUFFER_SIZE"))
 
 
 if __name__ == "__main__":

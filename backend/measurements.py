@@ -54,6 +54,7 @@ class CameraMeasurement:
     weights_source: str | None = None
     bayer: str | None = None
     notes: list[str] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)      # the notes that are warnings
 
     @property
     def weighted_pixels(self) -> int:
@@ -132,7 +133,14 @@ def prepare_camera(scene: Scene, name: str, image, weights=None, bayer: str | No
     if not (img[w > 0] != 0).any():
         raise MeasurementError(f"{where}: image {image_source} is all zero where the weights are "
                                f"positive (no light recorded): check the file and the exposure")
-    return CameraMeasurement(name, img, w, image_source, weights_source, bayer, notes)
+    found = [n for n in notes if "NaN/inf" in n]
+    if not (img[w > 0] > 0).any():      # allowed negative: this camera's data only pull towards zero
+        msg = (f"{where}: image {image_source} has no positive pixel (max {float(img[w > 0].max()):g}): under "
+               f"--allow-negative its data pull the volume to zero; check the dark level subtracted")
+        warnings.warn(msg, MeasurementWarning, stacklevel=3)
+        notes.append(msg)
+        found.append(msg)
+    return CameraMeasurement(name, img, w, image_source, weights_source, bayer, notes, found)
 
 
 def _checked_weights(weights, expected, where, source, pixels) -> np.ndarray:

@@ -347,6 +347,8 @@ def _kinds_with(item) -> str:
 # -- reading -------------------------------------------------------------------------------
 
 _MISSING = object()
+#: every key the schema knows, at any level: a given key outside it is a typo
+_SCHEMA_KEYS = frozenset({f.key for f in FIELDS} | {t.key for t in TABLES if t.key} | {t.section for t in TABLES})
 
 
 class _Section:
@@ -364,6 +366,12 @@ class _Section:
         if key in self.data:
             return self.data[key]
         if default is _MISSING:
+            # a misspelt required key is reported as the unknown key it is, not only as missing
+            unknown = [k for k in self.data if isinstance(k, str) and k not in _SCHEMA_KEYS]
+            typos = difflib.get_close_matches(key, unknown, n=1)
+            if typos:
+                raise SceneError(f"{self.path}.{typos[0]}: unknown key (did you mean {key!r}?); "
+                                 f"{self.path}.{key} is missing (required)")
             raise SceneError(f"{self.path}.{key}: missing (required)")
         return default
 

@@ -40,12 +40,18 @@ def nearest_depth(camera: Camera, volume: VolumeGrid) -> float:
 
 
 def volume_behind_lens(camera: Camera, volume: VolumeGrid) -> str | None:
-    """Why the volume cannot be imaged because it reaches behind the main lens, else None."""
-    d = nearest_depth(camera, volume)
-    if d > 0:
+    """Why the volume cannot be imaged because it reaches behind the main lens, else None:
+    the whole volume behind the camera (it points away: aim it), or a part of it (the camera
+    is too close or inside it: move it back)."""
+    depth = -camera_frame_corners(camera, volume)[:, 2]
+    nearest, farthest = float(depth.min()), float(depth.max())
+    if nearest > 0:
         return None
-    return (f"the volume reaches behind the main lens (its nearest corner is {-d:.3g} mm behind the lens); "
-            f"move the camera away from the volume")
+    if farthest <= 0:
+        return (f"the volume is behind the camera (all of it, {-farthest:.3g} to {-nearest:.3g} mm behind the "
+                f"lens): the camera points away from it; aim it at the volume (look_at)")
+    return (f"the volume reaches behind the main lens (its nearest corner is {-nearest:.3g} mm behind the lens); "
+            f"move the camera back, away from the volume")
 
 
 def field_of_view(camera: Camera, volume: VolumeGrid) -> str | None:

@@ -1,7 +1,9 @@
 """Simulated camera images of a volume (``flame-tomography simulate``)."""
 from __future__ import annotations
 
+import math
 import time
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -9,6 +11,7 @@ import numpy as np
 
 from .io import FileFormatError, read_volume, write_image, write_json
 from .progress import Progress
+from .resources import check_cameras, check_phantom
 from .scene import Scene, SceneError
 from .volume import VolumeGrid, phantom
 
@@ -22,10 +25,49 @@ class Noise:
     read_noise: float = 0.0
     seed: int = 0
 
+    def __post_init__(self):
+        # a NaN or inf here would silently drop the noise or write images of inf
+        p, r, s = self.photons_per_unit, self.read_noise, self.seed
+        if isinstance(p, bool) or not isinstance(p, (int, float)) or not math.isfinite(p) or p <= 0:
+            raise SceneError(f"noise photons {p!r}: expected a finite number > 0")
+        if isinstance(r, bool) or not isinstance(r, (int, float)) or not math.isfinite(r) or r < 0:
+            raise SceneError(f"noise read noise {r!r}: expected a finite number >= 0")
+        if isinstance(s, bool) or not isinstance(s, (int, np.integer)) or s < 0:
+            raise SceneError(f"noise seed {s!r}: expected an integer >= 0")
+
     def apply(self, image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        counts = rng.poisson(np.clip(image, 0, None) * self.photons_per_unit).astype(np.float64)
+        lam = np.clip(np.nan_to_num(np.asarray(image, np.float64), nan=0.0, posinf=0.0), 0, None)
+        lam = lam * self.photons_per_unit
+        # numpy's Poisson sampler refuses means near 2^63; far below that it is a normal law
+        big = lam > POISSON_NORMAL_ABOVE
+        counts = rng.poisson(np.where(big, 0.0, lam)).astype(np.float64)
+        if big.any():
+            counts[big] = lam[big] + np.sqrt(lam[big]) * rng.standard_normal(int(big.sum()))
         counts += rng.normal(0.0, self.read_noise, image.shape) if self.read_noise > 0 else 0.0
         return (counts / self.photons_per_unit).astype(np.float32)
+
+
+#: above this mean photon count a pixel's Poisson noise is drawn from its normal limit
+POISSON_NORMAL_ABOVE = 1e15
+
+
+class SimulationWarning(UserWarning):
+    """A simulated image that is degenerate: all zero, or with non-finite pixels."""
+
+
+def image_warnings(name: str, image: np.ndarray) -> list[str]:
+    """Why a simulated image is not usable as it is (empty when fine)."""
+    bad = ~np.isfinite(image)
+    if bad.any():
+        return [f"{name}: the simulated image has {int(bad.sum())} non-finite pixel(s) (float32 overflow: "
+                f"the volume's values are too large, max {FLOAT32_MAX:.3g} per pixel); scale the volume down"]
+    if not image.any():
+        return [f"{name}: the simulated image is all zero: the volume lies outside this camera's field of "
+                f"view (or is empty where it looks); aim the camera at the volume (look_at)"]
+    return []
+
+
+FLOAT32_MAX = float(np.finfo(np.float32).max)
 
 
 def source_volume(scene: Scene, volume_file=None) -> tuple[np.ndarray, VolumeGrid]:
@@ -54,7 +96,12 @@ def source_volume(scene: Scene, volume_file=None) -> tuple[np.ndarray, VolumeGri
 def simulate(scene: Scene, volume_file=None, noise: Noise | None = None, backend: str = "opencl",
              device=None, cameras=None, progress: Progress | None = None):
     """Images of the source volume (a file or the scene's phantom, see ``source_volume``)
-    for each camera. Returns (images, timings)."""
+    for each camera. Returns (images, timings).  Work that would not fit in memory is refused
+    before any (``resources.ResourceError``); degenerate images warn (``SimulationWarning``)."""
+    if volume_file is None and not scene.phantom.file:
+        fine = scene.volume.refined(scene.phantom.supersample)
+        check_phantom(fine)
+        check_cameras([scene.camera(n) for n in (cameras or scene.camera_names)], fine, backend, device)
     x, grid = source_volume(scene, volume_file)
     return image_volume(scene, x, grid, noise, backend=backend, device=device, cameras=cameras,
                         progress=progress)
@@ -73,18 +120,24 @@ def image_volume(scene: Scene, x: np.ndarray, grid: VolumeGrid | None = None, no
     progress = progress or Progress(len(names), "simulate", enabled=False)
     rng = np.random.default_rng(noise.seed) if noise else None
     images, timings = {}, {}
+    check_cameras([scene.camera(n) for n in names], grid, backend, device)    # all, before the first
     for name in names:
         t0 = time.perf_counter()
         try:
-            A = SystemModel(scene.camera(name), grid, backend=backend, device=device)
+            A = SystemModel(scene.camera(name), grid, backend=backend, device=device, check_memory=False)
+        except SceneError:
+            raise
         except ValueError as e:
             raise SceneError(f"camera[{name}]: {e}") from None
         t1 = time.perf_counter()
         y = A.forward(x.astype(A.dtype))
         t2 = time.perf_counter()
-        if noise and rng is not None:
-            y = noise.apply(y, rng)
-        images[name] = np.asarray(y, dtype=np.float32)
+        with np.errstate(over="ignore", invalid="ignore"):
+            if noise and rng is not None:
+                y = noise.apply(y, rng)
+            images[name] = np.asarray(y, dtype=np.float32)
+        for w in image_warnings(name, images[name]):
+            warnings.warn(w, SimulationWarning, stacklevel=2)
         timings[name] = {"setup_s": t1 - t0, "forward_s": t2 - t1}
         progress.step(name)
     return images, timings

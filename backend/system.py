@@ -8,11 +8,14 @@ geometric plan and the same stages.
 """
 from __future__ import annotations
 
+import contextlib
+import signal
+import threading
 from typing import TYPE_CHECKING
 
 import numpy as np
 
-from . import reference
+from . import reference, resources
 from .cameras import Camera, CameraPlan, with_aperture_weights
 from .operators import Composition, LinearOperator
 from .rotation import Resampling, look_at_rotation
@@ -25,17 +28,43 @@ BACKENDS = ("opencl", "numpy")
 _RESTRICTED_CACHE = 64          # subset operators kept per model (one per cells mask)
 
 
+@contextlib.contextmanager
+def interruptible():
+    """Ctrl-C stops model building at once (there is nothing to keep yet), whatever SIGINT
+    handler the caller set for later work (the reconstruct verb's first Ctrl-C only asks to
+    stop after the current iteration).  Only the main thread owns SIGINT."""
+    previous = signal.getsignal(signal.SIGINT)
+    if threading.current_thread() is not threading.main_thread() or previous in (None, signal.SIG_IGN):
+        yield
+        return
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
 class SystemModel(LinearOperator):
     """``A``: volume ``(nx, ny, nz)`` → image ``(rows, cols)`` (float32 on OpenCL, float64
     with numpy).  ``forward``/``adjoint`` take host arrays or, on OpenCL, pyopencl arrays;
     ``cells`` (a boolean mask of ``angular_shape``) restricts to a subset of angular cells."""
 
-    def __init__(self, camera: Camera, grid: VolumeGrid, backend: str = "opencl", device=None):
+    def __init__(self, camera: Camera, grid: VolumeGrid, backend: str = "opencl", device=None,
+                 check_memory: bool = True):
+        """``check_memory``: refuse at once (``resources.ResourceError``, with the estimate and
+        the fix) a model that would not fit in host or device memory, before building it."""
         if backend not in BACKENDS:
             raise ValueError(f"backend must be 'opencl' or 'numpy', got {backend!r}")
         self.camera = camera
         self.grid = grid
         self.backend = backend
+        self.estimate: resources.ModelEstimate | None = None
+        if check_memory:
+            self.estimate = resources.check_model(camera, grid, backend, device)
+        with interruptible():
+            self._build(camera, grid, backend, device)
+
+    def _build(self, camera: Camera, grid: VolumeGrid, backend: str, device):
         R = look_at_rotation(camera.position, camera.look_at, camera.up)
         self.resampling = Resampling.build(R, grid.shape, grid.voxel_size,
                                            camera.model.rotation_oversample)

@@ -17,7 +17,7 @@ from ..backend.cameras import ModelSettings, PlenopticCamera
 from ..backend.io import write_figure, write_json
 from ..backend.metrics import fwhm, quality
 from ..backend.outputs import plot_mip, pyplot
-from ..backend.scene import Scene
+from ..backend.scene import Scene, SceneError
 from ..backend.simulate import image_volume
 from ..backend.solver import build_operators
 from ..backend.system import SystemModel
@@ -56,6 +56,10 @@ def angular_study(scene: Scene, camera: str | None = None, out_dir="out/study_an
                   sizes=(2, 4, 8, 16, 32), reference_size=64, device=None):
     """NSD of Dirac and pillbox images at each ``sizes``² against a Dirac
     ``reference_size``² image of the scene's phantom, with projection times."""
+    bad = [k for k in (*sizes, reference_size) if isinstance(k, bool) or not isinstance(k, int) or k < 1]
+    if bad or not sizes:
+        raise SceneError(f"angular study: sizes {list(sizes)} and reference {reference_size!r}: expected "
+                         f"integers >= 1 (angular samples per axis)")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     if camera is None:

@@ -52,6 +52,7 @@ class ReconstructionProblem:
         self.volume_shape = tuple(volume_shape or operators[0].domain_shape)
         self.n_subsets = self.settings.subsets
         self.cams = [self._term(op, m) for op, m in zip(operators, data)]
+        self.data = list(data)
         self.names = [c.name for c in self.cams]
         self._zero = a.zeros(self.volume_shape)
         self.inv_d: list | None = None            # set with D by setup_majorizers()
@@ -121,7 +122,17 @@ class ReconstructionProblem:
         s = self.settings
         return {"median_D": med, "regularizer_bound": regularizer_bound(s.beta),
                 "beta_over_median_D": s.beta / med if med else None,
-                "voxels_seen": self.coverage, "relative_settings": self.relative_settings}
+                "voxels_seen": self.coverage, "relative_settings": self.relative_settings,
+                "warnings": self.warnings()}
+
+    def warnings(self) -> list[str]:
+        """What makes this problem degenerate, for report.json (``problem.warnings``): the
+        measurements' warnings (NaN pixels, a camera with no positive pixel) and cameras
+        that see no voxel of the volume (their data give nothing)."""
+        out = [w for m in self.data for w in m.warnings]
+        out += [f"camera {name!r} sees no voxel of the volume (its field of view misses it): its data "
+                f"give nothing; aim it at the volume (look_at)" for name, seen in self.coverage.items() if seen == 0]
+        return out
 
     # -- pieces ---------------------------------------------------------------------
     def project(self, x, subset=None):
