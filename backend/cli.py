@@ -1,5 +1,6 @@
 """``flame-tomography`` command line: argument parsing and one call per command.
 
+    flame-tomography check SCENE [--backend opencl|numpy|csr]     (validate, print set-up warnings)
     flame-tomography simulate SCENE [--volume FILE] [--out DIR] [--noise PHOTONS[,READ[,SEED]]]
     flame-tomography reconstruct SCENE [--images DIR] [--out DIR] [--iterations N] [--resume]
     flame-tomography demo [--out DIR]
@@ -103,7 +104,12 @@ def _warn(lines) -> None:
 def cmd_simulate(args) -> int:
     from .progress import Progress
     from .simulate import SimulationWarning, simulate, write_outputs
+    from .resources import check_cameras, check_phantom
     scene = load_scene(args.scene)
+    if args.volume is None and not scene.phantom.file:      # refused before any warning or work
+        fine = scene.volume.refined(scene.phantom.supersample)
+        check_phantom(fine)
+        check_cameras(scene.cameras, fine, args.backend, args.device)
     found = setup_warnings(scene)
     _warn(found)
     progress = Progress(len(scene.cameras), "simulate", enabled=not args.quiet)
@@ -134,10 +140,18 @@ def cmd_simulate(args) -> int:
 def cmd_check(args) -> int:
     """Validate a scene (every key, the geometry, the memory each camera's model needs on the
     chosen back-end) and print the set-up warnings; builds nothing."""
-    from .resources import check_cameras, gib
+    from .resources import ResourceError, check_cameras, check_phantom, gib
     scene = load_scene(args.scene)
     estimates = check_cameras(scene.cameras, scene.volume, args.backend, args.device)
     found = setup_warnings(scene)
+    if not scene.phantom.file:          # simulate images the phantom on a finer grid
+        fine = scene.volume.refined(scene.phantom.supersample)
+        try:
+            check_phantom(fine)
+            check_cameras(scene.cameras, fine, "numpy" if args.backend == "numpy" else "opencl", args.device)
+        except ResourceError as e:
+            found.append(f"simulate from the phantom (phantom.supersample = {scene.phantom.supersample}) "
+                         f"would be refused: {e}")
     print(f"{args.scene}: valid; {len(scene.cameras)} camera(s), volume {list(scene.volume.shape)} voxels")
     for est in estimates:
         where = f"{gib(est.device_bytes)} on the device, " if est.device_parts else ""

@@ -33,10 +33,17 @@ PHANTOM_BYTES_PER_VOXEL = 1100
 #: host bytes per band entry while the float64 tables are computed (index, coefficients and
 #: the temporaries of ``transport._entries``)
 BUILD_BYTES_PER_ENTRY = 80
-#: shear taps assumed per row (a sheared box column overlaps at most a few target voxels)
-SHEAR_TAPS = 6
+#: band taps assumed per row of a shear or lenslet band (a sheared box column overlaps at most
+#: a few target voxels; measured: 2-3)
+SHEAR_TAPS = 3
 #: lenslets covering one detector or array pixel, at most (the cover lists' width)
 COVER = 4
+
+
+#: angular samples per axis beyond any use: the model converges by 32² (README "Accuracy"), and
+#: each cell costs a transport per slice and, for single-lens cameras, a cells × cells mix per
+#: pixel, so 10000² would run for hours in little memory
+MAX_ANGULAR_SAMPLES = 1024
 
 
 class ResourceError(SceneError):
@@ -76,6 +83,15 @@ def gib(n: float) -> str:
 
 # -- counting -------------------------------------------------------------------------------
 
+#: counts are clamped here (a count beyond it can never fit; keeps the arithmetic finite)
+COUNT_CAP = 10 ** 15
+
+
+def _count(x: float) -> int:
+    """A count from a float that may be huge or not finite (a nonsensical scene)."""
+    return int(min(x, COUNT_CAP)) if math.isfinite(x) else COUNT_CAP
+
+
 def camera_frame_shape(camera: Camera, grid: VolumeGrid) -> tuple[tuple[int, int, int], int, bool]:
     """((n_s, n_t, n_z) of the camera-frame volume, oversampling used, rotated?), from the
     pose alone: the bounding box of the rotated (split) voxel grid, as ``Resampling.build``."""
@@ -91,7 +107,8 @@ def camera_frame_shape(camera: Camera, grid: VolumeGrid) -> tuple[tuple[int, int
     D = shear_factors(M)[0]
     extent = np.array([n * d for n, d in zip(shape, pitch)])
     box = np.abs(M).T @ extent                             # camera-frame extent along each axis
-    n0, n1, n2 = (int(math.ceil(b / (d / m / Di))) + 3 for b, d, Di in zip(box, pitch, D))
+    with np.errstate(all="ignore"):
+        n0, n1, n2 = (_count(b / (d / m / Di) + 1) + 3 for b, d, Di in zip(box, pitch, D))
     return (n0, n1, n2), m, True
 
 
@@ -118,11 +135,11 @@ def _array_plane(camera: PlenopticCamera) -> tuple[int, int, int]:
     mla = camera.microlens_array
     pitch = camera.model.array_pitch or camera.pitch
     p = mla.lattice_pitch
-    margin = 2 * (4 * p + mla.radius + 4 * pitch)
+    margin = 2 * (p + mla.radius + 4 * pitch)
     ext = [n * camera.pitch + margin for n in camera.pixels]
     cell = p * p * (math.sqrt(3) / 2 if mla.pattern == "hex" else 1.0)
-    lenslets = int(math.ceil(ext[0] * ext[1] / cell))
-    return int(math.ceil(ext[0] / pitch)), int(math.ceil(ext[1] / pitch)), lenslets
+    reach = [n * camera.pitch + 2 * p for n in camera.pixels]
+    return _count(ext[0] / pitch + 1), _count(ext[1] / pitch + 1), _count(reach[0] * reach[1] / cell + 1)
 
 
 def estimate_model(camera: Camera, grid: VolumeGrid, backend: str = "opencl") -> ModelEstimate:
@@ -183,15 +200,18 @@ def estimate_model(camera: Camera, grid: VolumeGrid, backend: str = "opencl") ->
         est.largest_buffer = max(est.largest_buffer, light_field)
         mla = camera.microlens_array
         ap = camera.model.array_pitch or camera.pitch
-        patch = math.ceil(2 * mla.radius / ap) + 2
+        patch = _count(2 * mla.radius / ap + 2)
         micro = 2 * camera.lens_radius * mla.distance_to_detector / mla.distance_from_lens
-        det_patch = math.ceil((2 * mla.radius + micro) / camera.pitch) + 2
+        spread = mla.lattice_pitch * (mla.distance_from_lens + mla.distance_to_detector) / mla.distance_from_lens
+        det_patch = _count(max(spread, micro) / camera.pitch + 3)
+        taps = min(patch, SHEAR_TAPS)
         q = f32 * lenslets * nks * patch * det_patch
         dev["lenslet work buffer"] = q
         est.largest_buffer = max(est.largest_buffer, q)
-        dev["lenslet tables"] = lenslets * ((f32 + i32) * (nks + nkt) * (det_patch + patch) * patch
-                                            + f32 * patch * patch) + i32 * COVER * (detector + nas * nat)
-        host["lenslet tables"] = lenslets * (nks + nkt) * (det_patch + patch) * patch * BUILD_BYTES_PER_ENTRY / 4
+        rows = float(nks + nkt) * (det_patch + patch)
+        dev["lenslet tables"] = lenslets * (rows * (i32 + f32 * taps) + f32 * patch * patch) \
+            + i32 * COVER * (detector + nas * nat)
+        host["lenslet tables"] = lenslets * rows * taps * BUILD_BYTES_PER_ENTRY
         if backend == "numpy":
             host["array-plane light field"] = 2 * f64 * cells * nas * nat
     else:
@@ -274,6 +294,13 @@ def check_model(camera: Camera, grid: VolumeGrid, backend: str = "opencl", devic
     """Refuse (``ResourceError``) a model that would not fit; returns its estimate.
     ``host_bytes``/``device_memory`` ((global, max allocation)) override what is probed."""
     est = estimate_model(camera, grid, backend)
+    samples = list(camera.model.angular_samples)
+    if max(samples) > MAX_ANGULAR_SAMPLES:
+        raise ResourceError(
+            f"camera[{camera.name}].model.angular_samples = {samples}: at most {MAX_ANGULAR_SAMPLES} per axis "
+            f"({float(np.prod(samples)):.3g} cells: the model needs about {gib(est.host_bytes)} of host and "
+            f"{gib(est.device_bytes)} of device memory and hours per image; it converges by 32 × 32); "
+            f"use fewer angular cells")
     have = host_available() if host_bytes is None else host_bytes
     if have is not None and est.host_bytes > have:
         raise _refusal(est, "host", est.host_bytes, have, "host memory")

@@ -347,6 +347,8 @@ def _kinds_with(item) -> str:
 # -- reading -------------------------------------------------------------------------------
 
 _MISSING = object()
+#: integers beyond this are no count anyone means (and would not convert to floats exactly)
+MAX_INTEGER = 2 ** 53
 #: every key the schema knows, at any level: a given key outside it is a typo
 _SCHEMA_KEYS = frozenset({f.key for f in FIELDS} | {t.key for t in TABLES if t.key} | {t.section for t in TABLES})
 
@@ -396,6 +398,8 @@ class _Section:
             self._fail(key, v, "an integer")
         if minimum is not None and v < minimum:
             self._fail(key, v, f"an integer >= {minimum}")
+        if abs(v) > MAX_INTEGER:
+            self._fail(key, v, f"an integer of at most {MAX_INTEGER}")
         return int(v)
 
     def vector(self, key, n, default=_MISSING, *, kind=float, positive=False):
@@ -406,8 +410,8 @@ class _Section:
         for e in v:
             if isinstance(e, bool) or not isinstance(e, (int, float)) or not math.isfinite(e):
                 self._fail(key, v, what)
-            if kind is int and not isinstance(e, int):
-                self._fail(key, v, what)
+            if kind is int and (not isinstance(e, int) or abs(e) > MAX_INTEGER):
+                self._fail(key, v, what + f" (at most {MAX_INTEGER})")
             if positive and e <= 0:
                 self._fail(key, v, what)
         return tuple(kind(e) for e in v)

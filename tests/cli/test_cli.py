@@ -22,6 +22,7 @@ REPO = Path(__file__).resolve().parents[2]
 #: every command with its options (README "Command line"); removing one breaks scripts
 COMMANDS = {
     "simulate": {"--volume", "--out", "--noise", "--backend", "--device", "--quiet"},
+    "check": {"--backend", "--device"},
     "reconstruct": {"--images", "--out", "--iterations", "--resume", "--backend", "--device", "--absolute",
                     "--allow-negative", "--checkpoint-every", "--quiet"},
     "demo": {"--out", "--iterations", "--photons", "--backend", "--device", "--quiet"},

@@ -171,7 +171,7 @@ def test_simulate_api_warns_for_all_zero_and_overflow():
         image_volume(sc, x, backend="numpy")
     ok = Scene.from_dict(scenes.scene(scenes.single_lens(pixels=16, pitch=0.2, k=2), shape=(6, 6, 6), voxel=5.0))
     with pytest.warns(SimulationWarning, match="non-finite"):
-        image_volume(ok, np.full(ok.volume.shape, 1e38), backend="numpy")
+        image_volume(ok, np.full(ok.volume.shape, 1e300), backend="numpy")
     with warnings.catch_warnings():
         warnings.simplefilter("error", SimulationWarning)
         image_volume(ok, x, backend="numpy")          # a good image: no warning

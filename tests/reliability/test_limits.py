@@ -96,7 +96,7 @@ def test_estimate_is_close_to_what_a_model_takes(kind, yaw):
         pytest.skip(f"no OpenCL model: {e}")
     est = estimate_model(sc.cameras[0], sc.volume)
     ratio = est.device_bytes / A.device_bytes()
-    assert 0.5 < ratio < 4.0, (ratio, est.device_parts, A.device_bytes())
+    assert 0.6 < ratio < 2.5, (ratio, est.device_parts, A.device_bytes())
 
 
 def test_estimate_is_fast_and_builds_nothing():

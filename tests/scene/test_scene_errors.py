@@ -46,6 +46,11 @@ def mutate(path, value):
     (("camera", 1, "microlens_array", "pitch"), 0.1, "lenslets would overlap"),
     (("camera", 1, "microlens_array", "distance_from_lens"), 0.0, "distance_from_lens"),
     (("camera", 0, "position"), [0.0, 0.0, 10.0], "behind the main lens"),
+    (("camera", 0, "position"), [0.0, 0.0, 10.0], "move the camera back"),
+    (("camera", 0, "look_at"), [0.0, 0.0, -2000.0], "aim it at the volume (look_at)"),
+    (("camera", 0, "lens"), {"focal_lenght": 30.0, "radius": 5.0},
+     "camera[cam].lens.focal_lenght: unknown key (did you mean 'focal_length'?)"),
+    (("volume",), {"shpe": [4, 4, 4], "voxel_size": [1, 1, 1]}, "volume.shpe: unknown key (did you mean 'shape'?)"),
     (("camera",), [], "[[camera]]"),
 ])
 def test_invalid_field_names_key_value_and_expectation(path, value, needle):
@@ -101,6 +106,21 @@ def test_conjugate_plane_rejected():
     from flame_tomography.backend.lightfield import basis_volume
     with pytest.raises(ValueError, match="conjugate"):
         basis_volume(0.01, 1.0, 0.0)
+
+
+def test_pointing_away_is_not_told_to_move_away():
+    with pytest.raises(SceneError) as err:
+        Scene.from_dict(mutate(("camera", 0, "look_at"), [0.0, 0.0, -2000.0]))
+    assert "the volume is behind the camera" in str(err.value) and "move the camera" not in str(err.value)
+
+
+def test_missing_required_key_without_a_typo_is_still_missing():
+    with pytest.raises(SceneError, match=r"^camera\[cam\]\.lens\.focal_length: missing \(required\)$"):
+        Scene.from_dict(mutate(("camera", 0, "lens"), {"radius": 5.0}))
+    # a present, known key close to the missing one is not taken for a typo
+    d = mutate(("camera", 1, "microlens_array", "distance_from_lens"), KeyError)
+    with pytest.raises(SceneError, match=r"microlens_array\.distance_from_lens: missing \(required\)$"):
+        Scene.from_dict(d)
 
 
 def test_cli_reports_errors_without_traceback(tmp_path, capsys):
