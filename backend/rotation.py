@@ -28,11 +28,18 @@ def look_at_rotation(position, look_at, up) -> np.ndarray:
     """Columns: camera x (right), y (up), z (toward the camera) in world coordinates."""
     position, look_at, up = (np.asarray(v, dtype=float) for v in (position, look_at, up))
     forward = look_at - position
+    if not np.all(np.isfinite(forward)) or not np.all(np.isfinite(up)):
+        raise ValueError("position, look_at and up must be finite")
     if np.linalg.norm(forward) < 1e-12:
         raise ValueError("look_at coincides with position")
+    # scaled by their largest component first, so huge or tiny vectors neither overflow nor underflow
+    forward = forward / np.max(np.abs(forward))
     forward /= np.linalg.norm(forward)
+    if not np.any(up):
+        raise ValueError("up is parallel to the viewing direction")
+    up = up / np.max(np.abs(up))
     right = np.cross(forward, up)
-    if np.linalg.norm(right) < 1e-9 * max(float(np.linalg.norm(up)), 1e-300):
+    if np.linalg.norm(right) < 1e-9 * float(np.linalg.norm(up)):
         raise ValueError("up is parallel to the viewing direction")
     right /= np.linalg.norm(right)
     true_up = np.cross(right, forward)

@@ -31,6 +31,7 @@ import numpy as np
 
 from .cameras import CAMERA_KINDS, Camera, MicrolensArray, ModelSettings, PlenopticCamera, SingleLensCamera
 from .lightfield import ANGULAR_BASES
+from .rotation import look_at_rotation
 from .volume import PHANTOMS, VolumeGrid
 
 
@@ -349,6 +350,9 @@ def _kinds_with(item) -> str:
 _MISSING = object()
 #: integers beyond this are no count anyone means (and would not convert to floats exactly)
 MAX_INTEGER = 2 ** 53
+#: numbers beyond this (mm: a million km) or positive ones below MIN_POSITIVE overflow the geometry
+MAX_NUMBER = 1e12
+MIN_POSITIVE = 1e-12
 #: every key the schema knows, at any level: a given key outside it is a typo
 _SCHEMA_KEYS = frozenset({f.key for f in FIELDS} | {t.key for t in TABLES if t.key} | {t.section for t in TABLES})
 
@@ -386,8 +390,12 @@ class _Section:
             return None
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
             self._fail(key, v, "a finite number")
+        if abs(v) > MAX_NUMBER:
+            self._fail(key, v, f"a number of magnitude at most {MAX_NUMBER:g}")
         if positive and v <= 0:
             self._fail(key, v, "a number > 0")
+        if positive and v < MIN_POSITIVE:
+            self._fail(key, v, f"a number >= {MIN_POSITIVE:g}")
         if nonnegative and v < 0:
             self._fail(key, v, "a number >= 0")
         return float(v)
@@ -414,6 +422,8 @@ class _Section:
                 self._fail(key, v, what + f" (at most {MAX_INTEGER})")
             if positive and e <= 0:
                 self._fail(key, v, what)
+            if abs(e) > MAX_NUMBER or (positive and e < MIN_POSITIVE):
+                self._fail(key, v, what + f" of magnitude {MIN_POSITIVE:g} to {MAX_NUMBER:g}")
         return tuple(kind(e) for e in v)
 
     def numbers(self, key, default=_MISSING, *, positive=False):
@@ -485,9 +495,11 @@ def _read(sec: _Section, f: Field):
 def _check_pose(sec: _Section, v: dict):
     fwd = np.subtract(v["look_at"], v["position"])
     up = v["up"]
-    if np.linalg.norm(fwd) == 0:
+    if not np.all(np.isfinite(fwd)) or not np.linalg.norm(fwd) >= 1e-12:     # the model's tolerance
         sec._fail("look_at", list(v["look_at"]), "a point different from position")
-    if np.linalg.norm(np.cross(fwd, up)) < 1e-9 * np.linalg.norm(fwd) * max(float(np.linalg.norm(up)), 1e-300):
+    try:                                    # the pose the model will use: the same test, no other
+        look_at_rotation(v["position"], v["look_at"], up)
+    except ValueError:
         sec._fail("up", list(up), "a direction not parallel to look_at - position")
 
 

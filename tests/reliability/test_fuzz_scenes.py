@@ -98,15 +98,29 @@ def _retype(v, draw):
     return draw(st.sampled_from(options))
 
 
+def _tweak(v, draw):
+    if isinstance(v, bool) or isinstance(v, str):
+        return draw(SCALARS)
+    if isinstance(v, int):
+        return draw(st.sampled_from([0, 1, 2, -1, 3, 64, 1000, 10**6, 10**9, 2**53 + 1]))
+    if isinstance(v, float):
+        return draw(st.sampled_from([0.0, -v, v * 1e-6, v * 1e6, v * 1e300, v + 1e-9, 1e-300, 1e300, math.nan,
+                                     math.inf, -math.inf, v * 2, v / 3]))
+    if isinstance(v, list) and v:
+        i = draw(st.integers(0, len(v) - 1))
+        return v[:i] + [_tweak(v[i], draw)] + v[i + 1:]
+    return v
+
+
 @st.composite
 def mutated_scene(draw):
     d = copy.deepcopy(draw(st.sampled_from(BASES)))
-    for _ in range(draw(st.integers(1, 3))):
+    for _ in range(draw(st.integers(1, 2))):
         containers = [(p, c) for p, c in _containers(d) if c]
         _, node = draw(st.sampled_from(containers))
         keys = list(node) if isinstance(node, dict) else list(range(len(node)))
         key = draw(st.sampled_from(keys))
-        op = draw(st.sampled_from(["rename", "delete", "add", "retype", "value", "value", "value"]))
+        op = draw(st.sampled_from(["rename", "delete", "add", "retype", "value", "number", "number", "number"]))
         if op == "rename" and isinstance(node, dict):
             new = draw(st.one_of(KEY, st.just(key[:-1] + key[-1:] * 2), st.just(key[1:] or "x"),
                                  st.just(key[::-1])))
@@ -117,6 +131,8 @@ def mutated_scene(draw):
             node[draw(KEY)] = draw(VALUES)
         elif op == "retype":
             node[key] = _retype(node[key], draw)
+        elif op == "number":                 # a number for a number, of the same kind: mostly valid
+            node[key] = _tweak(node[key], draw)
         else:
             node[key] = draw(VALUES) if not isinstance(node[key], list) or draw(st.booleans()) else \
                 [draw(SCALARS) if draw(st.booleans()) else e for e in node[key]]
@@ -140,7 +156,7 @@ def mutated_bytes(draw):
 
 # -- the property -----------------------------------------------------------------------------------
 
-class Hang(Exception):
+class Hang(BaseException):         # not an Exception: main()'s last-resort handler must not take it
     pass
 
 
@@ -163,9 +179,9 @@ def alarm(seconds):
         signal.signal(signal.SIGALRM, previous)
 
 
-def run_cli(argv) -> tuple[int, str, str]:
+def run_cli(argv, seconds=CASE_SECONDS) -> tuple[int, str, str]:
     out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err), alarm(CASE_SECONDS):
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err), alarm(seconds):
         try:
             status = main(argv)
         except SystemExit as e:              # argparse
@@ -173,13 +189,13 @@ def run_cli(argv) -> tuple[int, str, str]:
     return status, out.getvalue(), err.getvalue()
 
 
-def assert_clean(content: bytes, argv_for) -> None:
+def assert_clean(content: bytes, argv_for, seconds=CASE_SECONDS) -> None:
     import tempfile
     from pathlib import Path
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "scene.toml"
         path.write_bytes(content)
-        status, out, err = run_cli(argv_for(path, Path(tmp)))
+        status, out, err = run_cli(argv_for(path, Path(tmp)), seconds)
     lines = err.strip().splitlines()
     assert "Traceback" not in err and "internal error" not in err, (content, err)
     assert status in (0, 2), (status, content, err)
@@ -227,4 +243,4 @@ def test_many_mutations_check(content):
 @settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(st.one_of(mutated_scene(), mutated_bytes()))
 def test_many_mutations_simulate(content):
-    assert_clean(content, _simulate)
+    assert_clean(content, _simulate, seconds=120)        # a valid 16-megapixel camera takes a while

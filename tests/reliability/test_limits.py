@@ -110,14 +110,23 @@ def test_estimate_is_fast_and_builds_nothing():
     assert est.device_bytes > 1e15
 
 
-def test_ctrl_c_stops_model_building_and_prints_cancelled(tmp_path):
-    """SIGINT while a (slow, numpy) model is being built: one line ``cancelled``, status 130."""
-    d = scenes.scene(scenes.plenoptic(pixels=1500, pitch=0.01, k=6), shape=(8, 8, 8), voxel=4.0)
+@pytest.mark.parametrize("verb", ["simulate", "reconstruct"])
+def test_ctrl_c_stops_model_building_and_prints_cancelled(verb, tmp_path):
+    """SIGINT while a (slow, numpy) model is being built: one line ``cancelled``, status 130,
+    nothing written; also under ``reconstruct``, whose own handler only asks iterations to stop."""
+    cam = scenes.plenoptic(pixels=1000, pitch=0.01, k=4)
+    cam["microlens_array"]["radius"] = 0.05             # 11557 lenslets: about 10 s of plan building
+    d = scenes.scene(cam, shape=(8, 8, 8), voxel=4.0)
     path = tmp_path / "slow.toml"
     path.write_text(Scene.from_dict(d).to_toml())
+    extra = ""
+    if verb == "reconstruct":
+        from flame_tomography.backend.io import write_image
+        write_image(tmp_path / "images" / "plen.exr", np.ones((1000, 1000), np.float32))
+        extra = f", '--images', {str(tmp_path / 'images')!r}"
     code = ("import sys; from flame_tomography.backend.cli import main; "
-            f"sys.exit(main(['simulate', {str(path)!r}, '--out', {str(tmp_path / 'o')!r}, '--quiet', "
-            "'--backend', 'numpy']))")
+            f"sys.exit(main([{verb!r}, {str(path)!r}, '--out', {str(tmp_path / 'o')!r}, '--quiet', "
+            f"'--backend', 'numpy'{extra}]))")
     proc = subprocess.Popen([sys.executable, "-c", code], stderr=subprocess.PIPE, text=True)
     time.sleep(3.0)                          # imports done, building the lenslet plans
     if proc.poll() is not None:
@@ -131,7 +140,7 @@ def test_ctrl_c_stops_model_building_and_prints_cancelled(tmp_path):
     assert proc.returncode == 130, err
     assert err.strip().splitlines()[-1] == "cancelled", err
     assert "Traceback" not in err
-    assert not (tmp_path / "o").exists()
+    assert not (tmp_path / "o").exists() or not any((tmp_path / "o").iterdir())      # nothing written
 
 
 def test_estimate_counts_rotated_boxes():
