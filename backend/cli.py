@@ -103,8 +103,8 @@ def _warn(lines) -> None:
 
 def cmd_simulate(args) -> int:
     from .progress import Progress
-    from .simulate import SimulationWarning, simulate, write_outputs
     from .resources import check_cameras, check_phantom
+    from .simulate import SimulationWarning, simulate, write_outputs
     scene = load_scene(args.scene)
     if args.volume is None and not scene.phantom.file:      # refused before any warning or work
         fine = scene.volume.refined(scene.phantom.supersample)
