@@ -215,8 +215,15 @@ def cmd_bench(args) -> int:
 
 # -- arguments -----------------------------------------------------------------------------------
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with its errors as one line (exit status 2), like every other input error."""
+
+    def error(self, message):
+        self.exit(2, f"error: {self.prog}: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="flame-tomography", description="``flame-tomography`` command line: "
+    p = _Parser(prog="flame-tomography", description="``flame-tomography`` command line: "
                                                                      "a thin layer over the backend API.")
     sub = p.add_subparsers(dest="command", required=True)
 

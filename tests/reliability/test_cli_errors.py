@@ -40,8 +40,9 @@ def test_noise_refused_with_one_line(noise, part, tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
         main(["simulate", str(path), "--noise", noise, "--out", str(tmp_path / "o")])
     assert e.value.code == 2
-    err = capsys.readouterr().err
-    assert "Traceback" not in err and f"--noise {noise!r}" in err and part in err
+    err = _one_error_line(capsys)
+    assert err.startswith("error: flame-tomography simulate: argument --noise: ")
+    assert f"--noise {noise!r}" in err and part in err
     assert not (tmp_path / "o").exists()
 
 
@@ -70,8 +71,8 @@ def test_study_angular_sizes_refused(args, tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
         main(["study", "angular", str(path), "--out", str(tmp_path / "o"), *args])
     assert e.value.code == 2
-    err = capsys.readouterr().err
-    assert "expected an integer >= 1" in err and "Traceback" not in err
+    err = _one_error_line(capsys)
+    assert "expected an integer >= 1" in err and err.startswith("error: flame-tomography study angular: ")
     from flame_tomography.experiments.studies import angular_study
     with pytest.raises(SceneError, match="integers >= 1"):
         angular_study(Scene.load(path), sizes=(0,), out_dir=tmp_path / "o")
