@@ -162,9 +162,11 @@ def cmd_check(args) -> int:
 
 
 def cmd_reconstruct(args) -> int:
-    from .resources import check_cameras
+    from .resources import check_reconstruction
     scene = load_scene(args.scene)
-    check_cameras(scene.cameras, scene.volume, args.backend, args.device)     # all, before the first
+    # every model, and all of them with the solver together, before the first is built
+    check_reconstruction(scene.cameras, scene.volume, "numpy" if args.backend == "csr" else args.backend,
+                         args.device, scene.reconstruction.subsets)
     warnings_to_stderr()
     _warn(setup_warnings(scene))
     return run_reconstruct(args.scene, images=args.images, out=args.out, iterations=args.iterations,

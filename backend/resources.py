@@ -333,3 +333,34 @@ def check_phantom(grid: VolumeGrid) -> None:
             f"[phantom]: voxelizing the phantom on {' × '.join(str(int(n)) for n in grid.shape)} voxels needs "
             f"about {gib(need)} of host memory but {gib(have)} is available; use fewer voxels "
             f"([volume].shape) or phantom.supersample = 1")
+
+
+#: volume-sized float32 arrays a reconstruction keeps besides the models (iterate, previous
+#: iterate, momentum point, gradient, majorizer and its inverse, regulariser work), per subset
+#: one majorizer more
+SOLVER_VOLUMES = 10
+
+
+def check_reconstruction(cameras, grid: VolumeGrid, backend: str = "opencl", device=None, subsets: int = 1,
+                         device_memory=None) -> list[ModelEstimate]:
+    """``check_cameras``, then the whole reconstruction: every camera's model lives on the device
+    at once, with the solver's volumes and the images; refused when their sum does not fit."""
+    estimates = check_cameras(cameras, grid, backend, device) if device_memory is None else \
+        [check_model(c, grid, backend, host_bytes=float("inf"), device_memory=device_memory) for c in cameras]
+    if backend != "opencl":
+        return estimates
+    limits = device_limits(device) if device_memory is None else (*device_memory, "the device")
+    if limits is None:
+        return estimates
+    voxels = float(np.prod([float(n) for n in grid.shape]))
+    pixels = float(sum(float(c.pixels[0]) * float(c.pixels[1]) for c in cameras))
+    solver = 4.0 * (voxels * (SOLVER_VOLUMES + 2 * subsets) + 4 * pixels)
+    total = sum(e.device_bytes for e in estimates) + solver
+    if total > limits[0]:
+        biggest = max(estimates, key=lambda e: e.device_bytes)
+        raise ResourceError(
+            f"the reconstruction needs about {gib(total)} of OpenCL device memory ({len(estimates)} camera "
+            f"model(s) held at once, the largest camera[{biggest.camera}] {gib(biggest.device_bytes)}; the "
+            f"solver {gib(solver)}) but {gib(limits[0])} are available ({limits[2]}); use "
+            f"{_FIXES.get(biggest.largest_part(), 'a smaller problem')} for camera[{biggest.camera}], or fewer cameras")
+    return estimates

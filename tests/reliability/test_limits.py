@@ -150,3 +150,14 @@ def test_estimate_counts_rotated_boxes():
     straight = Scene.from_dict(scenes.scene(scenes.single_lens(), shape=(10, 12, 14), voxel=1.0))
     assert resources.camera_frame_shape(straight.cameras[0], straight.volume) == ((10, 12, 14), 1, False)
     assert np.isclose(resources.estimate_model(straight.cameras[0], straight.volume, "numpy").device_bytes, 0)
+
+
+def test_reconstruction_counts_every_model_at_once():
+    d = scenes.scene(scenes.single_lens("a", pixels=32, pitch=0.1, k=4),
+                     scenes.single_lens("b", pixels=32, pitch=0.1, k=4, yaw=30), shape=(8, 8, 8), voxel=4.0)
+    sc = Scene.from_dict(d)
+    ests = resources.check_reconstruction(sc.cameras, sc.volume, device_memory=(1e12, 1e12))
+    each = max(e.device_bytes for e in ests)
+    total = sum(e.device_bytes for e in ests)
+    with pytest.raises(ResourceError, match=r"the reconstruction needs about .*\\(2 camera model\(s\) held at once"):
+        resources.check_reconstruction(sc.cameras, sc.volume, device_memory=((each + total) / 2, 1e12))
