@@ -159,5 +159,5 @@ def test_reconstruction_counts_every_model_at_once():
     ests = resources.check_reconstruction(sc.cameras, sc.volume, device_memory=(1e12, 1e12))
     each = max(e.device_bytes for e in ests)
     total = sum(e.device_bytes for e in ests)
-    with pytest.raises(ResourceError, match=r"the reconstruction needs about .*\\(2 camera model\(s\) held at once"):
+    with pytest.raises(ResourceError, match=r"the reconstruction needs about .*\(2 camera model\(s\) held at once"):
         resources.check_reconstruction(sc.cameras, sc.volume, device_memory=((each + total) / 2, 1e12))
