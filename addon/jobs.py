@@ -192,9 +192,10 @@ class SimulateJob(Job):
         return cls(sync.scene_from_blender(bl_scene), backend, device, noise, output_dir(bl_scene) / "simulate")
 
     def work(self):
-        from ..backend.simulate import simulate, write_outputs
+        from ..backend.simulate import image_warnings, simulate, write_outputs
         images, timings = simulate(self.scene, noise=self.noise, backend=self.backend, device=self.device,
                                    progress=self.progress)
+        self.reports += [("WARNING", w) for name, image in images.items() for w in image_warnings(name, image)]
         self.written = None
         self.write_error = None
         if self.out_dir is not None:
@@ -275,6 +276,7 @@ class ReconstructJob(Job):
                                  progress=self.progress)
             self.written = write_reconstruction(self.scene, result, outset)
             outset.commit()
+        self.reports += [("WARNING", w) for w in result.info.get("warnings", [])]
         if self.written["plots_note"]:          # no matplotlib (Blender): the volume files only
             self.reports.append(("INFO", self.written["plots_note"]))
         return result

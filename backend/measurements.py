@@ -310,7 +310,7 @@ def load_measurements(scene: Scene, images_dir=None, cameras=None,
         if meas is not None and meas.bayer:
             bayer[name] = meas.bayer
     if missing:
-        raise MeasurementError("missing image(s):\n  " + "\n  ".join(missing))
+        raise MeasurementError("missing image(s): " + "; ".join(missing))
     return prepare(scene, images, weights, bayer, allow_negative, sources)
 
 

@@ -148,8 +148,9 @@ def test_cli_simulate_with_a_text_vdb_exits_2_with_one_line(tmp_path, capsys):
     (tmp_path / "v.vdb").write_text("hello")
     assert main(["simulate", str(tmp_path / "s.toml"), "--volume", str(tmp_path / "v.vdb"),
                  "--out", str(tmp_path / "o"), "--quiet"]) == 2
-    err = capsys.readouterr().err
-    assert err.count("\n") == 1 and "v.vdb" in err and "Traceback" not in err
+    lines = capsys.readouterr().err.splitlines()       # set-up warnings may come before the error
+    errors = [line for line in lines if not line.startswith("warning: ")]
+    assert len(errors) == 1 and "v.vdb" in errors[0] and "Traceback" not in "\n".join(lines)
 
 
 # -- .npy volumes that are not real numbers (cases 7, 8) -------------------------------------

@@ -54,3 +54,9 @@ def cli(*args, timeout=120, **kw):
 
 def report(folder) -> dict:
     return json.loads((Path(folder) / "report.json").read_text())
+
+
+def errors_only(stderr: str) -> str:
+    """stderr without the set-up warnings the test scene's side cameras get (they miss part
+    of the volume): what is left is the one error line."""
+    return "".join(line for line in stderr.splitlines(keepends=True) if not line.startswith("warning: "))

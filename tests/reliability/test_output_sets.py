@@ -10,7 +10,7 @@ import sys
 
 import numpy as np
 import pytest
-from reliability_helpers import RECON_SET, scene_dict, tree, visible_tree
+from reliability_helpers import RECON_SET, errors_only, scene_dict, tree, visible_tree
 
 from flame_tomography.backend import outputs, simulate
 from flame_tomography.backend.cli import main
@@ -64,7 +64,7 @@ def test_reconstruct_failed_write_keeps_the_old_set(scene_files, finished, monke
     fail_at = 2 if writer == "write_figure" else 1          # the second plot: the first one was written
     monkeypatch.setattr(outputs, writer, _enospc_on_call(fail_at)(getattr(outputs, writer)))
     assert _recon(scene_files, finished, "--iterations", "3") == 2
-    err = capsys.readouterr().err
+    err = errors_only(capsys.readouterr().err)
     assert "cannot write (No space left on device)" in err and str(finished) in err and "Traceback" not in err
     assert err.count("\n") == 1
     assert visible_tree(finished) == before              # byte for byte, nothing added or removed
@@ -76,7 +76,7 @@ def test_simulate_failed_write_keeps_the_old_set(scene_files, tmp_path, monkeypa
     before = tree(out)
     monkeypatch.setattr(simulate, "write_image", _enospc_on_call(3)(write_image))
     assert _simulate(scene_files, out, "--noise", "100,0,3") == 2
-    err = capsys.readouterr().err
+    err = errors_only(capsys.readouterr().err)
     assert err.startswith("error: ") and "b.exr: cannot write (No space left on device)" in err
     assert tree(out) == before and not (out / STAGING).exists() and not (out / LOCK).exists()
 
@@ -121,14 +121,14 @@ def test_full_disk_on_a_real_tmpfs(scene_files, tmp_path, capsys):
         capsys.readouterr()
         _fill(disk, 24 * 1024)        # room for the checkpoints, not for the plots
         assert _recon(scene_files, rec, "--iterations", "3") == 2
-        err = capsys.readouterr().err
+        err = errors_only(capsys.readouterr().err)
         assert ("No space left on device" in err or "disk full" in err) and str(rec) in err
         assert "Traceback" not in err and ".flametomo" not in err and err.count("\n") == 1
         assert visible_tree(rec) == before_rec
         (disk / "filler.bin").unlink()
         _fill(disk, 8 * 1024)
         assert _simulate(scene_files, sim, "--noise", "100") == 2
-        err = capsys.readouterr().err
+        err = errors_only(capsys.readouterr().err)
         assert ("No space left on device" in err or "disk full" in err) and str(sim) in err
         assert "Traceback" not in err and ".flametomo" not in err and err.count("\n") == 1
         assert visible_tree(sim) == before_sim
@@ -140,7 +140,7 @@ def test_second_run_into_a_locked_folder_is_refused(scene_files, finished, capsy
     before = tree(finished)
     with OutputSet(finished, RECON_SET):           # a run in progress (this process)
         assert _recon(scene_files, finished) == 2
-        err = capsys.readouterr().err
+        err = errors_only(capsys.readouterr().err)
         assert f"another run (pid {os.getpid()} on this host" in err and "Traceback" not in err
         assert _simulate(scene_files, finished) == 2
         assert "another run" in capsys.readouterr().err
@@ -236,10 +236,10 @@ def test_out_on_a_file_or_under_a_file_before_any_work(scene_files, tmp_path, no
     f.write_text("mine")
     for verb in (_recon, _simulate):
         assert verb(scene_files, f) == 2
-        err = capsys.readouterr().err
+        err = errors_only(capsys.readouterr().err)
         assert err == f"error: --out {str(f)!r} exists and is not a folder\n"
         assert verb(scene_files, f / "sub") == 2
-        err = capsys.readouterr().err
+        err = errors_only(capsys.readouterr().err)
         assert "cannot create the output folder (Not a directory)" in err and err.count("\n") == 1
     assert f.read_text() == "mine"
 
@@ -249,10 +249,10 @@ def test_read_only_out_before_any_work(scene_files, tmp_path, no_model, capsys):
     with _tmpfs(ro, "1m", "ro"):
         for verb in (_recon, _simulate):
             assert verb(scene_files, ro / "out") == 2
-            err = capsys.readouterr().err
+            err = errors_only(capsys.readouterr().err)
             assert "Read-only file system" in err and err.count("\n") == 1
             assert verb(scene_files, ro) == 2
-            err = capsys.readouterr().err
+            err = errors_only(capsys.readouterr().err)
             assert "Read-only file system" in err and err.count("\n") == 1
 
 
@@ -299,13 +299,13 @@ def test_resume_names_what_changed(scene_files, stopped, tmp_path, capsys, flags
     for n in "abc":
         write_image(imgs / f"{n}.exr", read_image(scene_files / "images" / f"{n}.exr") * (1.5 if n == "c" else 1))
     assert _resume(scene_files, out, None, imgs, *flags) == 2
-    err = capsys.readouterr().err
+    err = errors_only(capsys.readouterr().err)
     assert "image of camera 'c' changed" in err and "'a'" not in err and err.count("\n") == 1
     # a moved camera
     moved = tmp_path / "moved.toml"
     moved.write_text(Scene.from_dict(scene_dict(yaw_b=31.0)).to_toml())
     assert _resume(scene_files, out, moved, None, *flags) == 2
-    err = capsys.readouterr().err
+    err = errors_only(capsys.readouterr().err)
     assert "camera 'b' geometry changed" in err and "beta" not in err
     # another beta
     other = tmp_path / "beta.toml"
@@ -354,6 +354,6 @@ def test_a_damaged_checkpoint_is_one_clear_line(scene_files, stopped, capsys, da
         ck.write_bytes(bytes(data))
     before = tree(out)
     assert _resume(scene_files, out) == 2
-    err = capsys.readouterr().err
+    err = errors_only(capsys.readouterr().err)
     assert message in err and err.count("\n") == 1 and "Traceback" not in err
     assert tree(out) == before
