@@ -14,8 +14,6 @@ import scenes
 from flame_tomography.backend.cli import build_parser, main
 from flame_tomography.backend.io import write_image
 from flame_tomography.backend.scene import Scene
-from flame_tomography.backend.simulate import image_volume
-from flame_tomography.backend.volume import phantom
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -106,14 +104,7 @@ def _three_camera_scene(**recon):
 @pytest.fixture(scope="module")
 def scene_files(tmp_path_factory):
     """A scene file and a folder of images as ``simulate`` writes them (.exr + .png preview)."""
-    root = tmp_path_factory.mktemp("cli")
-    sc = Scene.from_dict(_three_camera_scene(iterations=8, beta=1e-6))
-    (root / "scene.toml").write_text(sc.to_toml())
-    images, _ = image_volume(sc, phantom("torch", sc.volume, 2), backend="numpy")
-    for n, y in images.items():
-        write_image(root / "images" / f"{n}.exr", y)
-        write_image(root / "images" / f"{n}.png", y)
-    return root
+    return scenes.write_scene_files(tmp_path_factory.mktemp("cli"), _three_camera_scene(iterations=8, beta=1e-6))
 
 
 def test_reconstruct_bad_input_resume_outputs(scene_files, tmp_path, capsys):
