@@ -171,7 +171,7 @@ def cmd_reconstruct(args) -> int:
     _warn(setup_warnings(scene))
     return run_reconstruct(args.scene, images=args.images, out=args.out, iterations=args.iterations,
                            resume=args.resume, backend=args.backend, device=args.device, absolute=args.absolute,
-                           allow_negative=args.allow_negative, checkpoint_every=args.checkpoint_every,
+                           checkpoint_every=args.checkpoint_every,
                            quiet=args.quiet)
 
 
@@ -300,7 +300,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "they are in units of the data curvature median(D), unit-free "
                         "(beta = 1e-3 is a regulariser bound of 3.6%% of it)")
     r.add_argument("--allow-negative", action="store_true",
-                   help="accept negative pixel values (read noise) instead of stopping")
+                   help="no effect, kept for old command lines: negative pixel values (read noise) "
+                        "are always accepted and counted in report.json")
     r.add_argument("--checkpoint-every", type=int, default=5, metavar="N",
                    help="write the checkpoint every N iterations, at most every 5 s, and at the end "
                         "(default 5)")

@@ -66,6 +66,9 @@ def print_summary(result, written: dict, stream=None) -> None:
     line(f"iterations: {result.iterations_done} ({'stopped early' if result.cancelled else 'done'}), "
          f"{mean:.3g} s per iteration, final cost {final_cost:.6g}")
     line("gains γ_c (A_c x ≈ γ_c y_c): " + ", ".join(f"{k} {v:.4f}" for k, v in result.gains.items()))
+    negative = {k: m.get("negative_pixels", 0) for k, m in result.measurements.items()}
+    if any(negative.values()):
+        line("negative pixels (read noise, used as data): " + ", ".join(f"{k} {n}" for k, n in negative.items()))
     if result.restarts:
         line(f"momentum restarts at iterations {result.restarts}")
     for name in ("recon.vdb", "recon.npy", "report.json", "cost.png", "mip.png"):
@@ -84,7 +87,7 @@ def warnings_to_stderr() -> None:
 
 def run_reconstruct(scene_path, images=None, out="out/reconstruct", iterations: int | None = None,
                     resume: bool = False, backend: str = "opencl", device=None, absolute: bool = False,
-                    allow_negative: bool = False, checkpoint_every: int = 5, quiet: bool = False) -> int:
+                    checkpoint_every: int = 5, quiet: bool = False) -> int:
     """``flame-tomography reconstruct``; returns the exit status (130 when interrupted)."""
     warnings_to_stderr()
     scene = Scene.load(scene_path)
@@ -98,7 +101,7 @@ def run_reconstruct(scene_path, images=None, out="out/reconstruct", iterations: 
     outset = OutputSet(out, RECONSTRUCTION_FILES, resume=resume).open()
     out = outset.target
     try:
-        data = load_measurements(scene, images, allow_negative=allow_negative)
+        data = load_measurements(scene, images)
         state = None
         if resume:
             staged = outset.staging / CHECKPOINT         # the latest one of a run that did not finish

@@ -21,8 +21,15 @@ the files, reads them, and turns them into validated float arrays:
 * Images so large that the solver's float32 sums of squares would overflow
   (``Σ w·y² > 1e36``) are refused with the factor to divide them by.
 * NaN/inf pixels get a warning and weight 0 (and value 0, so that they cannot
-  reach any arithmetic); negative pixels, an image whose weighted pixels are
-  all zero, and size mismatches are errors naming the camera and the file.
+  reach any arithmetic); an image whose weighted pixels are all zero and size
+  mismatches are errors naming the camera and the file.
+* Negative pixels are data: a dark-subtracted image always has some from read
+  noise, and least squares takes them as they are (clipping them would bias
+  the dim regions up).  Their count is ``CameraMeasurement.negative_pixels``
+  (report.json ``measurements.<camera>.negative_pixels``);
+  ``allow_negative=False`` refuses them instead (for data that cannot have
+  any).  An image with no positive pixel at all gets a warning: its data only
+  pull towards zero.
 
 Pixels of zero weight are set to 0 in the returned image: they never
 influence a reconstruction, whatever the file holds there.
@@ -65,6 +72,7 @@ class CameraMeasurement:
     bayer: str | None = None
     notes: list[str] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)      # the notes that are warnings
+    negative_pixels: int = 0        # weighted pixels below 0 (read noise), kept as they are
 
     @property
     def weighted_pixels(self) -> int:
@@ -73,7 +81,7 @@ class CameraMeasurement:
     def summary(self) -> dict:
         return {"image": self.image_source, "weights": self.weights_source, "bayer": self.bayer,
                 "shape": list(self.image.shape), "weighted_pixels": self.weighted_pixels,
-                "notes": list(self.notes)}
+                "negative_pixels": self.negative_pixels, "notes": list(self.notes)}
 
 
 # -- masks ----------------------------------------------------------------------
@@ -100,7 +108,7 @@ def _shape_text(shape) -> str:
 
 def prepare_camera(scene: Scene, name: str, image, weights=None, bayer: str | None = None,
                    image_source: str = "<array>", weights_source: str | None = None,
-                   allow_negative: bool = False) -> CameraMeasurement:
+                   allow_negative: bool = True) -> CameraMeasurement:
     """Validate one camera's image and weights against the scene's camera; see module doc."""
     cam = scene.camera(name)
     expected = tuple(cam.image_shape)
@@ -137,21 +145,21 @@ def prepare_camera(scene: Scene, name: str, image, weights=None, bayer: str | No
         first = tuple(int(i) for i in np.argwhere(neg)[0])
         raise MeasurementError(
             f"{where}: image {image_source} has {int(neg.sum())} negative pixel(s) (min "
-            f"{float(img[neg].min()):g}, first at (row, col) {first}); emission images must be >= 0. "
-            f"Subtract the dark level and clip, give those pixels weight 0, or allow negative values "
-            f"(read noise) with --allow-negative / allow_negative=True")
+            f"{float(img[neg].min()):g}, first at (row, col) {first}) and allow_negative=False refuses "
+            f"them; give those pixels weight 0, or accept them (read noise, the default)")
     if not (img[w > 0] != 0).any():
         raise MeasurementError(f"{where}: image {image_source} is all zero where the weights are "
                                f"positive (no light recorded): check the file and the exposure")
     _check_float32_range(img, w, where, image_source)
     found = [n for n in notes if "NaN/inf" in n]
-    if not (img[w > 0] > 0).any():      # allowed negative: this camera's data only pull towards zero
-        msg = (f"{where}: image {image_source} has no positive pixel (max {float(img[w > 0].max()):g}): under "
-               f"--allow-negative its data pull the volume to zero; check the dark level subtracted")
+    if not (img[w > 0] > 0).any():      # negative or zero only: this camera's data only pull towards zero
+        msg = (f"{where}: image {image_source} has no positive pixel (max {float(img[w > 0].max()):g}): "
+               f"its data pull the volume to zero; check the dark level subtracted")
         warnings.warn(msg, MeasurementWarning, stacklevel=3)
         notes.append(msg)
         found.append(msg)
-    return CameraMeasurement(name, img, w, image_source, weights_source, bayer, notes, found)
+    return CameraMeasurement(name, img, w, image_source, weights_source, bayer, notes, found,
+                             negative_pixels=int(neg.sum()))
 
 
 def _check_float32_range(img: np.ndarray, w: np.ndarray, where: str, source: str):
@@ -192,7 +200,7 @@ def _checked_weights(weights, expected, where, source, pixels) -> np.ndarray:
 
 
 def prepare(scene: Scene, images: dict, weights: dict | None = None, bayer: dict | None = None,
-            allow_negative: bool = False, sources: dict | None = None) -> dict[str, CameraMeasurement]:
+            allow_negative: bool = True, sources: dict | None = None) -> dict[str, CameraMeasurement]:
     """Validate arrays given through the API: ``images`` maps camera names (a subset of the
     scene's, in any order) to arrays; the result is in scene order."""
     if not images:
@@ -280,7 +288,7 @@ def _measurement_file(scene: Scene, camera: str, key: str, value: str) -> Path:
 
 
 def load_measurements(scene: Scene, images_dir=None, cameras=None,
-                      allow_negative: bool = False) -> dict[str, CameraMeasurement]:
+                      allow_negative: bool = True) -> dict[str, CameraMeasurement]:
     """Read and validate every camera's image (and weights, Bayer channel) named by the scene
     or found in ``images_dir``.  ``cameras``: restrict to these names (default: all)."""
     names = list(cameras) if cameras is not None else scene.camera_names

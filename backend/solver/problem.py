@@ -217,7 +217,7 @@ def _total(a, parts):
 
 def build_problem(scene: Scene, images: dict, weights: dict | None = None,
                   settings: ReconstructionSettings | None = None, backend: str = "opencl", device=None,
-                  operators: dict | None = None, bayer: dict | None = None, allow_negative: bool = False,
+                  operators: dict | None = None, bayer: dict | None = None, allow_negative: bool = True,
                   arrays=None, relative: bool = True) -> ReconstructionProblem:
     """Validate the data (``measurements.prepare``) and set up the problem on a back-end.
     ``images`` maps camera names to arrays or to ``CameraMeasurement`` (from

@@ -106,7 +106,7 @@ def reconstruct(scene: Scene, images: dict, weights: dict | None = None,
                 settings: ReconstructionSettings | None = None, backend: str = "opencl", device=None,
                 progress: Progress | None = None, x0=None, start_iteration: int = 0, checkpoint=None,
                 *, resume: ReconstructionState | None = None, checkpoint_every: int = 5,
-                operators: dict | None = None, bayer: dict | None = None, allow_negative: bool = False,
+                operators: dict | None = None, bayer: dict | None = None, allow_negative: bool = True,
                 arrays=None, relative: bool = True) -> ReconstructionResult:
     """Reconstruct the emission volume from camera images (docs/reconstruction.md).
 
@@ -118,6 +118,8 @@ def reconstruct(scene: Scene, images: dict, weights: dict | None = None,
     done (the run stops at ``settings.iterations``).  ``checkpoint(state)`` is called every
     ``checkpoint_every`` iterations and at the end; ``resume=state`` continues such a state
     exactly.  ``operators`` reuses ``build_operators`` output (e.g. assembled CSR).
+    Negative pixels (read noise) are data, counted in ``result.measurements[name]
+    ["negative_pixels"]``; ``allow_negative=False`` refuses them instead.
     ``relative=True`` reads β and ν in units of ``median(D)`` (``result.settings`` then holds
     the absolute values used)."""
     t0 = time.perf_counter()

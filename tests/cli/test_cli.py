@@ -161,6 +161,33 @@ def test_reconstruct_bad_input_resume_outputs(scene_files, tmp_path, capsys):
     assert "exists and is not a folder" in capsys.readouterr().err
 
 
+def test_reconstruct_accepts_read_noise_and_counts_negative_pixels(scene_files, tmp_path, capsys):
+    """Dark-subtracted images with read noise: no flag needed, the negative pixels are counted
+    in report.json and the summary; the old --allow-negative is accepted and changes nothing."""
+    from flame_tomography.backend.io import read_image
+    rng = np.random.default_rng(3)
+    clean = {n: read_image(scene_files / "images" / f"{n}.exr") for n in "abc"}
+    sigma = 0.005 * max(float(y.max()) for y in clean.values())
+    noisy = tmp_path / "noisy"
+    counts = {}
+    for n, y in clean.items():
+        y = (y + rng.normal(0.0, sigma, y.shape)).astype(np.float32)
+        write_image(noisy / f"{n}.exr", y)
+        counts[n] = int((y < 0).sum())
+    assert all(c > 0 for c in counts.values())
+    scene = str(scene_files / "scene.toml")
+    common = ["--images", str(noisy), "--backend", "csr", "--quiet", "--iterations", "4"]
+    assert main(["reconstruct", scene, "--out", str(tmp_path / "new"), *common]) == 0
+    captured = capsys.readouterr()
+    assert "negative" not in captured.err          # read noise is no warning
+    assert ("negative pixels (read noise, used as data): "
+            + ", ".join(f"{n} {c}" for n, c in counts.items())) in captured.out
+    rep = json.loads((tmp_path / "new" / "report.json").read_text())
+    assert {n: m["negative_pixels"] for n, m in rep["measurements"].items()} == counts
+    assert main(["reconstruct", scene, "--out", str(tmp_path / "old"), "--allow-negative", *common]) == 0
+    np.testing.assert_array_equal(np.load(tmp_path / "old" / "recon.npy"), np.load(tmp_path / "new" / "recon.npy"))
+
+
 def test_study_angular_through_the_cli(tmp_path, capsys):
     """The angular study picks the plenoptic camera (a PlenopticCamera, not the first camera)."""
     d = scenes.scene(scenes.single_lens("side", pixels=16, pitch=0.1, k=2),

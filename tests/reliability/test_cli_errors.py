@@ -178,10 +178,11 @@ def test_simulate_api_warns_for_all_zero_and_overflow():
         image_volume(ok, x, backend="numpy")          # a good image: no warning
 
 
-def test_all_negative_camera_warns_under_allow_negative():
+def test_all_negative_camera_warns():
     sc = Scene.from_dict(scenes.scene(scenes.single_lens(pixels=8, pitch=0.2, k=2), shape=(6, 6, 6), voxel=5.0))
-    with pytest.warns(MeasurementWarning, match="no positive pixel.*allow-negative"):
-        data = prepare(sc, {"cam": -np.ones((8, 8))}, allow_negative=True)
+    with pytest.warns(MeasurementWarning, match="no positive pixel.*pull the volume to zero"):
+        data = prepare(sc, {"cam": -np.ones((8, 8))})
+    assert "allow" not in data["cam"].warnings[0]       # accepting negative pixels is the default
     assert data["cam"].warnings and data["cam"].warnings[0] in data["cam"].notes
     from flame_tomography.backend.solver import build_problem
     problem = build_problem(sc, data, backend="numpy", relative=False)

@@ -1,4 +1,7 @@
-"""Measured data: Bayer masks, bad arrays, NaN pixels, image and weight files."""
+"""Measured data: Bayer masks, bad arrays, NaN and negative pixels, image and weight files."""
+import json
+import warnings
+
 import numpy as np
 import pytest
 from solver_helpers import S, reconstruct
@@ -30,9 +33,8 @@ def test_bad_arrays_are_clear_errors(three):
         prepare(sc, good | {"c": np.zeros((20, 20))})
     neg = images["a"].copy()
     neg[3, 4] = -0.5
-    with pytest.raises(MeasurementError, match=r"camera 'a'.*1 negative pixel.*\(3, 4\)"):
-        prepare(sc, good | {"a": neg})
-    assert prepare(sc, good | {"a": neg}, allow_negative=True)["a"].image[3, 4] == -0.5
+    with pytest.raises(MeasurementError, match=r"camera 'a'.*1 negative pixel.*\(3, 4\).*allow_negative=False"):
+        prepare(sc, good | {"a": neg}, allow_negative=False)      # refused only when asked to
     with pytest.raises(MeasurementError, match="camera 'a': weight image.*5×5"):
         prepare(sc, good, {"a": np.ones((5, 5))})
     with pytest.raises(MeasurementError, match="negative"):
@@ -41,6 +43,47 @@ def test_bad_arrays_are_clear_errors(three):
         prepare(sc, good | {"zzz": images["a"]})
     with pytest.raises(MeasurementError, match="no pixel has a positive weight"):
         prepare(sc, good, {"a": np.zeros((20, 20))})
+
+
+def test_negative_pixels_are_data_and_counted(three):
+    """Negative pixels are accepted by default, kept as they are and counted per camera
+    (weighted pixels only: a pixel of weight 0 is not data)."""
+    sc, ops, x, images = three
+    neg = images["a"].copy()
+    neg[3, 4], neg[5, 6], neg[7, 8] = -0.5, -1e-3, -2.0
+    w = np.ones((20, 20))
+    w[7, 8] = 0.0
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", MeasurementWarning)          # no warning for read noise
+        m = prepare(sc, images | {"a": neg}, {"a": w})
+    assert m["a"].image[3, 4] == -0.5 and m["a"].image[5, 6] == np.float32(-1e-3)
+    assert m["a"].negative_pixels == 2 and m["b"].negative_pixels == 0
+    assert m["a"].summary()["negative_pixels"] == 2
+
+
+def test_read_noise_reconstruction_counts_negative_pixels(three, tmp_path):
+    """Images with zero-mean Gaussian read noise (many negative pixels) reconstruct with the
+    default settings, and report.json counts each camera's negative pixels exactly."""
+    from flame_tomography.backend.outputs import write_reconstruction
+    sc, ops, x, images = three
+    rng = np.random.default_rng(5)
+    sigma = 0.005 * max(float(y.max()) for y in images.values())
+    noisy = {n: (y + rng.normal(0.0, sigma, y.shape)).astype(np.float32) for n, y in images.items()}
+    counts = {n: int((y < 0).sum()) for n, y in noisy.items()}
+    assert all(c > 0 for c in counts.values())
+    settings = S(iterations=30, beta=1e-6)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", MeasurementWarning)
+        r = reconstruct(sc, noisy, settings=settings, backend="csr", operators=ops)
+    assert {n: m["negative_pixels"] for n, m in r.report()["measurements"].items()} == counts
+    assert np.isfinite(r.volume).all() and r.volume.min() >= 0
+    # as good as from the noise-free images (3 cameras on 8³ voxels reach 0.88 either way)
+    clean = reconstruct(sc, images, settings=settings, backend="csr", operators=ops)
+    corr = {k: np.corrcoef(v.ravel(), x.ravel())[0, 1] for k, v in (("noisy", r.volume), ("clean", clean.volume))}
+    assert corr["noisy"] > corr["clean"] - 0.01 and corr["clean"] > 0.85, corr
+    write_reconstruction(sc, r, tmp_path / "out")
+    rep = json.loads((tmp_path / "out" / "report.json").read_text())
+    assert {n: m["negative_pixels"] for n, m in rep["measurements"].items()} == counts
 
 
 def test_nan_pixels_warn_and_get_zero_weight(three):
