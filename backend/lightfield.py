@@ -115,3 +115,37 @@ def disk_coverage(grid_s: Grid1D, grid_t: Grid1D, cs: float, ct: float, r: float
     for a, b in zip(*np.nonzero((near < r) & (far > r))):
         out[a, b] = disk_rect_area(s[a, 0] - hs, s[a, 0] + hs, t[0, b] - ht, t[0, b] + ht, r) / (4 * hs * ht)
     return out
+
+
+def spread_subsets(weights: np.ndarray, n: int) -> list[np.ndarray]:
+    """``n`` disjoint boolean masks of the angular cells, covering each cell once, each
+    spread evenly over the whole aperture (ordered subsets, docs/reconstruction.md §4).
+
+    Cell ``(i, j)`` goes to subset ``(q·i + j) mod n``: every subset is a translate of
+    one lattice of cells whose shortest vector is as long as ``n`` allows (a rank-1
+    lattice: ``q`` maximises it; for 8×8 cells and n = 4 the 2×2 polyphase-like grid,
+    n = 8 a near-hexagonal one).  Any ``n`` consecutive cells of a row fall in ``n``
+    different subsets, so every compact patch of the aperture holds about the same
+    share of each subset: each subset sees the flame through the whole lens, not from
+    one side.  Among equally spread lattices ``q`` is picked to balance the subsets'
+    aperture weight (open area; the solver scales each subset by total/part anyway)."""
+    w = np.asarray(weights, dtype=np.float64)
+    n = int(n)
+    i, j = np.indices(w.shape)
+    if n <= 1:
+        return [np.ones(w.shape, bool)]
+
+    def shortest(q):
+        r = np.arange(-n, n + 1)
+        a, b = np.meshgrid(r, r, indexing="ij")
+        on = ((q * a + b) % n == 0) & ((a != 0) | (b != 0))
+        return float(np.min(a[on] ** 2 + b[on] ** 2))
+
+    def imbalance(q):
+        parts = np.bincount(((q * i + j) % n).ravel(), weights=w.ravel(), minlength=n)
+        return float(parts.max() - parts.min())
+
+    best = max(shortest(q) for q in range(n))
+    q = min((q for q in range(n) if shortest(q) == best), key=lambda q: (imbalance(q), q))
+    label = (q * i + j) % n
+    return [label == m for m in range(n)]

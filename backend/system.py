@@ -17,6 +17,7 @@ import numpy as np
 
 from . import reference, resources
 from .cameras import Camera, CameraPlan, with_aperture_weights
+from .lightfield import spread_subsets
 from .operators import Composition, LinearOperator
 from .rotation import Resampling, look_at_rotation
 from .volume import VolumeGrid
@@ -111,9 +112,9 @@ class SystemModel(LinearOperator):
         return self.plan.weights * cells
 
     def subsets(self, n: int) -> list[np.ndarray]:
-        """``n`` disjoint masks covering every cell once: cell k (lexicographic) goes to k mod n."""
-        k = np.arange(int(np.prod(self.angular_shape))).reshape(self.angular_shape)
-        return [(k % n) == i for i in range(n)]
+        """``n`` disjoint masks covering every cell once, each spread over the whole aperture
+        (``lightfield.spread_subsets``: cell (i, j) in subset (q·i + j) mod n)."""
+        return spread_subsets(self.plan.weights, n)
 
     def restricted(self, cells=None) -> Composition:
         """The stages with the aperture-weighted one restricted to ``cells`` (None: all);

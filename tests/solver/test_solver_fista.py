@@ -5,6 +5,7 @@ import pytest
 import scenes
 from solver_helpers import S, _opencl_ok, build_problem, median_d, reconstruct
 
+from flame_tomography.backend.lightfield import spread_subsets
 from flame_tomography.backend.measurements import bayer_mask
 from flame_tomography.backend.scene import Scene
 from flame_tomography.backend.volume import phantom
@@ -89,9 +90,8 @@ def test_subset_partition_counts_every_cell_once():
     for n in (1, 2, 3, 7):
         masks = A.subsets(n)
         assert np.array_equal(np.sum(masks, axis=0), np.ones(A.angular_shape, int))
-        k = np.arange(25).reshape(5, 5)
-        assert all(np.array_equal(np.flatnonzero(m.ravel()), np.flatnonzero(k.ravel() % n == i))
-                   for i, m in enumerate(masks))
+        # the order: lightfield.spread_subsets (tests/solver/test_solver_subsets.py)
+        assert all(np.array_equal(m, s) for m, s in zip(masks, spread_subsets(A.plan.weights, n), strict=True))
 
 
 def test_zero_weight_pixels_do_not_influence_the_result(three):
