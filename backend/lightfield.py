@@ -132,20 +132,23 @@ def spread_subsets(weights: np.ndarray, n: int) -> list[np.ndarray]:
     w = np.asarray(weights, dtype=np.float64)
     n = int(n)
     i, j = np.indices(w.shape)
-    if n <= 1:
-        return [np.ones(w.shape, bool)]
-
-    def shortest(q):
-        r = np.arange(-n, n + 1)
-        a, b = np.meshgrid(r, r, indexing="ij")
-        on = ((q * a + b) % n == 0) & ((a != 0) | (b != 0))
-        return float(np.min(a[on] ** 2 + b[on] ** 2))
+    if n >= w.size:                     # a cell per subset (the rest stay empty)
+        k = np.arange(w.size).reshape(w.shape)
+        return [k == m for m in range(n)]
+    # squared shortest vector of each lattice {(a, b): q·a + b ≡ 0 (mod n)}: it is at most
+    # about 2n/√3 long, so rows a <= √(2n) suffice, each with its shortest b
+    q = np.arange(n)[:, None]
+    a = np.arange(int(np.sqrt(2 * n)) + 2)[None, :]
+    r = (q * a) % n
+    b = np.minimum(r, n - r)
+    lengths = np.where(a == 0, n * n, a * a + b * b)
+    shortest = lengths.min(axis=1)
 
     def imbalance(q):
         parts = np.bincount(((q * i + j) % n).ravel(), weights=w.ravel(), minlength=n)
         return float(parts.max() - parts.min())
 
-    best = max(shortest(q) for q in range(n))
-    q = min((q for q in range(n) if shortest(q) == best), key=lambda q: (imbalance(q), q))
-    label = (q * i + j) % n
+    best = np.flatnonzero(shortest == shortest.max())
+    q_best = min((int(c) for c in best), key=lambda c: (imbalance(c), c))
+    label = (q_best * i + j) % n
     return [label == m for m in range(n)]

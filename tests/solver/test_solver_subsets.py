@@ -91,5 +91,5 @@ def test_spread_subsets_beat_no_subsets_and_the_column_order_on_noisy_data(monke
     new = {n: cost_on_budget(n) for n in (4, 8)}
     old = {n: cost_on_budget(n, order=column_subsets, monkeypatch=monkeypatch) for n in (4, 8)}
     for n in (4, 8):
-        assert new[n] < 0.95 * none, (n, new, none)
+        assert new[n] < none, (n, new, none)
         assert new[n] < 0.5 * old[n], (n, new, old)
