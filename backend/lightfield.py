@@ -115,3 +115,40 @@ def disk_coverage(grid_s: Grid1D, grid_t: Grid1D, cs: float, ct: float, r: float
     for a, b in zip(*np.nonzero((near < r) & (far > r))):
         out[a, b] = disk_rect_area(s[a, 0] - hs, s[a, 0] + hs, t[0, b] - ht, t[0, b] + ht, r) / (4 * hs * ht)
     return out
+
+
+def spread_subsets(weights: np.ndarray, n: int) -> list[np.ndarray]:
+    """``n`` disjoint boolean masks of the angular cells, covering each cell once, each
+    spread evenly over the whole aperture (ordered subsets, docs/reconstruction.md §4).
+
+    Cell ``(i, j)`` goes to subset ``(q·i + j) mod n``: every subset is a translate of
+    one lattice of cells whose shortest vector is as long as ``n`` allows (a rank-1
+    lattice: ``q`` maximises it; for 8×8 cells and n = 4 the 2×2 polyphase-like grid,
+    n = 8 a near-hexagonal one).  Any ``n`` consecutive cells of a row fall in ``n``
+    different subsets, so every compact patch of the aperture holds about the same
+    share of each subset: each subset sees the flame through the whole lens, not from
+    one side.  Among equally spread lattices ``q`` is picked to balance the subsets'
+    aperture weight (open area; the solver scales each subset by total/part anyway)."""
+    w = np.asarray(weights, dtype=np.float64)
+    n = int(n)
+    i, j = np.indices(w.shape)
+    if n >= w.size:                     # a cell per subset (the rest stay empty)
+        k = np.arange(w.size).reshape(w.shape)
+        return [k == m for m in range(n)]
+    # squared shortest vector of each lattice {(a, b): q·a + b ≡ 0 (mod n)}: it is at most
+    # about 2n/√3 long, so rows a <= √(2n) suffice, each with its shortest b
+    q = np.arange(n)[:, None]
+    a = np.arange(int(np.sqrt(2 * n)) + 2)[None, :]
+    r = (q * a) % n
+    b = np.minimum(r, n - r)
+    lengths = np.where(a == 0, n * n, a * a + b * b)
+    shortest = lengths.min(axis=1)
+
+    def imbalance(q):
+        parts = np.bincount(((q * i + j) % n).ravel(), weights=w.ravel(), minlength=n)
+        return float(parts.max() - parts.min())
+
+    best = np.flatnonzero(shortest == shortest.max())
+    q_best = min((int(c) for c in best), key=lambda c: (imbalance(c), c))
+    label = (q_best * i + j) % n
+    return [label == m for m in range(n)]
