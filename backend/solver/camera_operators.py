@@ -73,7 +73,7 @@ class CameraOperator(LinearOperator):
         return CellRestriction(self.model, cells)
 
     def ordered_subsets(self, n: int) -> list[tuple[LinearOperator, float]]:
-        """Eq. 29: the ``n`` subsets of ``SystemModel.subsets(n)`` (cell k in subset k mod n),
+        """Eq. 29: the ``n`` subsets of ``SystemModel.subsets(n)`` (cells spread over the whole aperture),
         each as ``(A_{c,S}, s)`` with ``s = Σ_k w_k / Σ_{k∈S} w_k`` (aperture weights ``w``:
         the paper's ``K/|S|`` with partly open cells counted by their opening), so that
         ``A_c ≈ s A_{c,S}``."""
