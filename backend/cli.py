@@ -75,19 +75,6 @@ def _positive_int(text: str) -> int:
     return v
 
 
-def load_scene(path) -> Scene:
-    """``Scene.load`` with every way a path can fail as a ``SceneError`` naming the file."""
-    path = Path(path)
-    try:
-        if path.exists() and not path.is_file():
-            raise SceneError(f"scene file {str(path)!r} is not a regular file")
-        return Scene.load(path)
-    except UnicodeDecodeError as e:
-        raise SceneError(f"{path}: not a UTF-8 text file (byte {e.start}: {e.reason})") from None
-    except OSError as e:
-        raise SceneError(f"{path}: cannot be read ({e.strerror or e})") from None
-
-
 def setup_warnings(scene: Scene) -> list[str]:
     """The set-up checks' warnings of a scene (field of view, microimages), camera by camera."""
     from . import setup_checks
@@ -106,7 +93,7 @@ def cmd_simulate(args) -> int:
     from .resources import check_cameras, check_phantom
     from .simulate import SimulationWarning, open_simulation_output, simulate, write_outputs
     warnings_to_stderr()
-    scene = load_scene(args.scene)
+    scene = Scene.load(args.scene)
     if args.volume is None and not scene.phantom.file:      # refused before any warning or work
         fine = scene.volume.refined(scene.phantom.supersample)
         check_phantom(fine)
@@ -141,7 +128,7 @@ def cmd_check(args) -> int:
     """Validate a scene (every key, the geometry, the memory each camera's model needs on the
     chosen back-end) and print the set-up warnings; builds nothing."""
     from .resources import ResourceError, check_cameras, check_phantom, gib
-    scene = load_scene(args.scene)
+    scene = Scene.load(args.scene)
     estimates = check_cameras(scene.cameras, scene.volume, args.backend, args.device)
     found = setup_warnings(scene)
     if not scene.phantom.file:          # simulate images the phantom on a finer grid
@@ -163,7 +150,7 @@ def cmd_check(args) -> int:
 
 def cmd_reconstruct(args) -> int:
     from .resources import check_reconstruction
-    scene = load_scene(args.scene)
+    scene = Scene.load(args.scene)
     # every model, and all of them with the solver together, before the first is built
     check_reconstruction(scene.cameras, scene.volume, "numpy" if args.backend == "csr" else args.backend,
                          args.device, scene.reconstruction.subsets)
@@ -184,7 +171,7 @@ def cmd_demo(args) -> int:
 
 def cmd_study_angular(args) -> int:
     from ..experiments.studies import angular_study
-    result = angular_study(load_scene(args.scene), args.camera, out_dir=Path(args.out),
+    result = angular_study(Scene.load(args.scene), args.camera, out_dir=Path(args.out),
                            sizes=args.sizes, reference_size=args.reference, device=args.device)
     print(result["table"])
     print(f"results: {Path(args.out) / 'angular_study.json'}, plot: {Path(args.out) / 'angular_study.png'}")
