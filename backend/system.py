@@ -136,24 +136,20 @@ class SystemModel(LinearOperator):
         """``A x``; with ``cells`` (a boolean mask of ``angular_shape``), only those cells."""
         if _is_device_array(x):
             return self.forward_device(x, out, cells)
-        x = _checked(x, self.volume_shape, "volume")
-        op = self.restricted(cells)
-        if self._device is None:
-            y = op.forward(np.asarray(x, dtype=np.float64))
-        else:
-            y = op.forward(self._device.upload(x, np.float32)).get()
-        return _into(out, y, self.dtype)
+        return self._on_host(self.restricted(cells).forward, _checked(x, self.volume_shape, "volume"), out)
 
     def adjoint(self, y, out=None, cells=None):
         if _is_device_array(y):
             return self.adjoint_device(y, out, cells)
-        y = _checked(y, self.image_shape, "image")
-        op = self.restricted(cells)
+        return self._on_host(self.restricted(cells).adjoint, _checked(y, self.image_shape, "image"), out)
+
+    def _on_host(self, apply, a, out):
+        """``apply`` to a host array: float64 in numpy, or through the device and back."""
         if self._device is None:
-            x = op.adjoint(np.asarray(y, dtype=np.float64))
+            result = apply(np.asarray(a, dtype=np.float64))
         else:
-            x = op.adjoint(self._device.upload(y, np.float32)).get()
-        return _into(out, x, self.dtype)
+            result = apply(self._device.upload(a, np.float32)).get()
+        return _into(out, result, self.dtype)
 
     def _forward(self, x, out):
         return self.forward(x, out)

@@ -85,3 +85,12 @@ def write_scene_files(root, d: dict):
         write_image(root / "images" / f"{n}.exr", y)
         write_image(root / "images" / f"{n}.png", y)
     return root
+
+
+def folder_with_user_files(out):
+    """``out`` created with files of a user's (notes.txt, sub/keep.npy) that no run may touch."""
+    out.mkdir()
+    (out / "notes.txt").write_text("mine")
+    (out / "sub").mkdir()
+    (out / "sub" / "keep.npy").write_bytes(b"x")
+    return out

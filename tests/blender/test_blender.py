@@ -667,3 +667,33 @@ def test_blender_property_defaults_are_the_tables(bpy):
     rot = props.FLAMETOMO_PG_camera.bl_rna.properties["rotation_oversample"]
     assert rot.default == ModelSettings().rotation_oversample == 2
     assert "angular cells" in props.FLAMETOMO_PG_scene.bl_rna.properties["subsets"].description
+
+
+def test_schema_fields_survive_save_reopen_and_a_moved_folder(fresh, tmp_path):
+    """Everything the schema puts on Blender objects (every field at a non-default value,
+    the microlens arrays, the volume box) is still there after the .blend is saved, its
+    folder moved, and the file reopened from the new place."""
+    bpy = fresh
+    import shutil
+
+    from scenes import full_scene
+
+    from flame_tomography.addon import sync
+    project = tmp_path / "project"
+    project.mkdir()
+    sc = Scene.from_dict(full_scene(), base_dir=project)
+    sync.build_scene(bpy.context.scene, sc)
+    bpy.context.view_layer.update()
+    before = sync.scene_dict(bpy.context.scene)
+    bpy.ops.wm.save_as_mainfile(filepath=str(project / "flame.blend"))
+    moved = tmp_path / "moved"
+    shutil.move(str(project), str(moved))
+    bpy.ops.wm.open_mainfile(filepath=str(moved / "flame.blend"))
+    scene = bpy.context.scene
+    assert _close(before, sync.scene_dict(scene)) == []
+    assert [sync.model_name(ob) for ob in sync.camera_objects(scene)] == sc.camera_names
+    plenoptic = [sync.model_name(ob) for ob in sync.camera_objects(scene) if sync.mla_object(ob) is not None]
+    assert plenoptic == ["plen_a"] and len(_objects(bpy, "VOLUME")) == 1
+    again = sync.scene_from_blender(scene)
+    assert again.cameras == sc.cameras and again.reconstruction == sc.reconstruction
+    assert again.measurements == sc.measurements

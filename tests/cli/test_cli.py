@@ -108,11 +108,7 @@ def scene_files(tmp_path_factory):
 
 
 def test_reconstruct_bad_input_resume_outputs(scene_files, tmp_path, capsys):
-    out = tmp_path / "out"
-    out.mkdir()
-    (out / "notes.txt").write_text("mine")
-    (out / "sub").mkdir()
-    (out / "sub" / "keep.npy").write_bytes(b"x")
+    out = scenes.folder_with_user_files(tmp_path / "out")
     scene = str(scene_files / "scene.toml")
     # bad input first: a clear error, exit status 2, nothing in the folder changes
     bad = tmp_path / "bad"

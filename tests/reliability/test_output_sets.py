@@ -10,6 +10,7 @@ import sys
 
 import numpy as np
 import pytest
+import scenes
 from reliability_helpers import RECON_SET, errors_only, scene_dict, tree, visible_tree
 
 from flame_tomography.backend import outputs, simulate
@@ -32,11 +33,7 @@ def _simulate(scene_files, out, *extra):
 @pytest.fixture
 def finished(scene_files, tmp_path, capsys):
     """A folder holding a finished 8-iteration result and a user's files."""
-    out = tmp_path / "out"
-    out.mkdir()
-    (out / "notes.txt").write_text("mine")
-    (out / "sub").mkdir()
-    (out / "sub" / "keep.npy").write_bytes(b"x")
+    out = scenes.folder_with_user_files(tmp_path / "out")
     assert _recon(scene_files, out, "--checkpoint-every", "5") == 0
     capsys.readouterr()
     return out
