@@ -52,6 +52,10 @@ NUMBER, INTEGER, VECTOR, NUMBERS, CHOICE, STRING, BOOLEAN, PATH = (
 MM, DEG, NONE = "mm", "deg", ""
 
 POTENTIALS = ("quadratic", "huber", "fair")
+#: how a camera file is turned against the upright picture (README, "Images")
+ORIENTATIONS = ("upright", "rotate180", "flip_rows", "flip_cols", "transpose")
+SUPPORT_WORDS = ("auto", "none")
+SUPPORT_FILE_EXTENSIONS = (".npy", ".vdb")
 BAYER_CHANNELS = ("red", "green", "blue")
 IMAGE_CHANNELS = ("R", "G", "B")
 
@@ -141,6 +145,12 @@ def _name_check(name):
     return None
 
 
+def _support_check(value):
+    if value in SUPPORT_WORDS or str(value).lower().endswith(SUPPORT_FILE_EXTENSIONS):
+        return None
+    return f"one of {', '.join(map(repr, SUPPORT_WORDS))} or a volume file ({', '.join(SUPPORT_FILE_EXTENSIONS)})"
+
+
 SL, PL = SingleLensCamera, PlenopticCamera
 _MS, _MLA = ModelSettings, MicrolensArray
 _F = Field
@@ -212,6 +222,15 @@ FIELDS: tuple[Field, ...] = (
     _F("camera", "measurement", "channel", CHOICE, "Channel of a colour (RGB/RGBA) image or weight file to use, "
        "never alpha (none: one colour channel; with bayer: that colour)", default=None, choices=IMAGE_CHANNELS,
        choice_labels=("Red (R)", "Green (G)", "Blue (B)"), label="Image channel"),
+    _F("camera", "measurement", "orientation", CHOICE, "How the image file is turned against the upright "
+       "picture seen through the camera (a camera mounted on its side or read out mirrored)",
+       default="upright", choices=ORIENTATIONS,
+       choice_labels=("Upright", "Rotated 180°", "Rows flipped", "Columns flipped", "Transposed")),
+    _F("camera", "measurement", "read_noise", NUMBER, "Standard deviation of the read noise, in image units",
+       default=None, nonnegative=True, none_means="estimated from the image", digits=6),
+    _F("camera", "measurement", "photons_per_unit", NUMBER, "Photo-electrons per image unit (shot noise: "
+       "variance = signal / photons_per_unit)", default=None, positive=True,
+       none_means="estimated from the image", label="Photons per unit", digits=4),
     # -- [reconstruction] --------------------------------------------------------------------
     _F("reconstruction", None, "iterations", INTEGER, "Iterations of the solver", default=100, minimum=1),
     _F("reconstruction", None, "beta", NUMBER, "Weight of the smoothness regularizer", default=1e-3,
@@ -224,8 +243,14 @@ FIELDS: tuple[Field, ...] = (
        positive=True, digits=5, shown_if=("potential", ("huber", "fair"))),
     _F("reconstruction", None, "subsets", INTEGER, "Ordered subsets: the main-lens aperture's angular cells "
        "are split into this many groups, one update per group (1: all cells at once)", default=1, minimum=1),
-    _F("reconstruction", None, "estimate_gains", BOOLEAN, "Estimate one gain per camera with the volume",
+    _F("reconstruction", None, "estimate_gains", BOOLEAN, "Estimate one gain per camera with the volume "
+       "(each camera records its gain times the model's image; the reference camera's gain is 1)",
        default=True),
+    _F("reconstruction", None, "reference_camera", STRING, "Camera whose gain is 1: it sets the volume's units",
+       default=None, check=lambda v: None if v is None else _name_check(v), none_means="the first camera"),
+    _F("reconstruction", None, "support", STRING, "Voxels the solver may make non-zero: auto (those some "
+       "lit pixel sees in every camera that sees them), none (all), or a volume file (.npy/.vdb, > 0: free)",
+       default="auto", check=_support_check),
 )
 
 
@@ -266,6 +291,8 @@ class ReconstructionSettings:
     delta: float = _default("reconstruction", "delta")
     subsets: int = _default("reconstruction", "subsets")
     estimate_gains: bool = _default("reconstruction", "estimate_gains")
+    reference_camera: str | None = _default("reconstruction", "reference_camera")
+    support: str = _default("reconstruction", "support")
 
 
 @dataclass
@@ -274,6 +301,9 @@ class Measurement:
     weights: str | None = field_at("camera", "measurement", "weights").default
     bayer: str | None = field_at("camera", "measurement", "bayer").default
     channel: str | None = field_at("camera", "measurement", "channel").default
+    orientation: str = field_at("camera", "measurement", "orientation").default
+    read_noise: float | None = field_at("camera", "measurement", "read_noise").default
+    photons_per_unit: float | None = field_at("camera", "measurement", "photons_per_unit").default
 
 
 TABLES: tuple[Table, ...] = (
@@ -606,6 +636,10 @@ def parse_scene(data) -> tuple:
         cameras.append(cam)
         measurements[cam.name] = m
     reconstruction = _read_object(top._get("reconstruction", None), "reconstruction")
+    ref = reconstruction.reference_camera
+    if ref is not None and ref not in measurements:
+        raise SceneError(f"reconstruction.reference_camera = {ref!r}: no camera has that name; expected one of "
+                         f"{list(measurements)} (or leave it out: the first camera)")
     top.done()
     return volume, phantom, cameras, measurements, reconstruction
 

@@ -58,16 +58,18 @@ def full_scene(phantom_file=False) -> dict:
                                  "focal_lengths": [2.8, 3.25], "pattern": "rect", "pitch": 0.22},
              "model": {"angular_basis": "dirac", "angular_samples": [6, 4], "array_pitch": 0.0125,
                        "rotation_oversample": 3},
-             "measurement": {"image": "images/plen_a.exr", "weights": "images/plen_a_w.png", "bayer": "green"}},
+             "measurement": {"image": "images/plen_a.exr", "weights": "images/plen_a_w.png", "bayer": "green",
+                             "orientation": "rotate180", "read_noise": 0.25, "photons_per_unit": 40.0}},
             {"name": "side-1", "kind": "single_lens", "position": [-700.0, 100.0, 150.0], "look_at": [0.0, 0.0, 0.0],
              "up": [0.0, 0.0, 1.0], "lens": {"focal_length": 31.0, "radius": 2.5},
              "detector": {"pixels": [96, 64], "pitch": 0.03, "distance": 32.5},
              "model": {"angular_basis": "dirac", "angular_samples": [5, 7], "array_pitch": 0.015,
                        "rotation_oversample": 1},
-             "measurement": {"image": "side.tif", "bayer": "red", "channel": "R"}},
+             "measurement": {"image": "side.tif", "bayer": "red", "channel": "R", "orientation": "transpose"}},
         ],
         "reconstruction": {"iterations": 17, "beta": 0.002, "l1": 0.5, "potential": "huber", "delta": 0.03,
-                           "subsets": 2, "estimate_gains": False},
+                           "subsets": 2, "estimate_gains": False,
+                           "reference_camera": "side-1", "support": "support.npy"},
     }
 
 
