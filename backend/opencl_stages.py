@@ -497,14 +497,16 @@ class DeviceLenslets(DeviceStage):
 
 
 class DeviceImageLayout(DeviceStage):
-    """Internal detector array [s, t] → image (rows, cols), rows along -t (``permute3``)."""
+    """Internal detector array [s, t] → upright image (rows, cols), rows along +t and
+    columns along -s (``permute3``)."""
 
     def __init__(self, dc: DeviceContext, plan: CameraPlan):
         super().__init__(dc)
         ns, nt = plan.detector_shape
         self.domain_shape, self.range_shape = (ns, nt), (nt, ns)
-        self.to_image = StridedCopy((1, nt, ns), nt - 1, (0, -1, nt))
-        self.from_image = StridedCopy((1, ns, nt), (nt - 1) * ns, (0, 1, -ns))
+        # image[r][c] = internal[ns-1-c][r];  internal[s][t] = image[t][ns-1-s]
+        self.to_image = StridedCopy((1, nt, ns), (ns - 1) * nt, (0, 1, -nt))
+        self.from_image = StridedCopy((1, ns, nt), ns - 1, (0, -1, ns))
 
     def _forward(self, x, out):
         return self.to_image.run(self.dc, x, self._out(out, self.range_shape))

@@ -45,15 +45,16 @@ def resample_adjoint(rs: Resampling, y: np.ndarray) -> np.ndarray:
 
 
 # -- the stages -----------------------------------------------------------------
-# Internal detector/array arrays are indexed [s, t]; images are (rows, cols) with
-# rows running along -t (README, "Conventions").
+# Internal detector/array arrays are indexed [s, t]; images are upright (rows, cols):
+# the lens inverts the scene, so rows run along +t and columns along -s (README,
+# "Conventions": image[r, c] = internal[n_s - 1 - c, r]).
 
 def to_image(internal: np.ndarray) -> np.ndarray:
-    return internal.T[::-1, :]
+    return internal.T[:, ::-1]
 
 
 def from_image(image: np.ndarray) -> np.ndarray:
-    return image[::-1, :].T
+    return image[:, ::-1].T
 
 
 class VolumeResampling(LinearOperator):
@@ -261,7 +262,8 @@ class Lenslets(LinearOperator):
 
 
 class ImageLayout(LinearOperator):
-    """Internal detector array [s, t] → image (rows, cols), rows running along -t."""
+    """Internal detector array [s, t] → upright image (rows, cols): rows along +t,
+    columns along -s."""
 
     def __init__(self, plan: CameraPlan):
         self.domain_shape = plan.detector_shape
@@ -278,7 +280,7 @@ class ImageLayout(LinearOperator):
         ns, nt = self.domain_shape
         r = np.arange(ns * nt)
         is_, it = r // nt, r % nt
-        return sp.csr_matrix((np.ones(r.size), ((nt - 1 - it) * ns + is_, r)), shape=(r.size, r.size))
+        return sp.csr_matrix((np.ones(r.size), (it * ns + (ns - 1 - is_), r)), shape=(r.size, r.size))
 
 
 class ReferenceStages:

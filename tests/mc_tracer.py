@@ -251,10 +251,19 @@ def _batch_layout(spp: int) -> tuple[int, int]:
 
 
 def _pixel_centres(cols: int, rows: int, pitch: float):
-    s = (np.arange(cols) - (cols - 1) / 2.0) * pitch
-    t = ((rows - 1) / 2.0 - np.arange(rows)) * pitch
+    """Detector (s, t) of each pixel centre, rows × cols flattened.  Images are upright
+    (README "Images"): the lens inverts the scene, so a point up and to the right lands at
+    s < 0, t < 0 on the detector and must appear at the top right of the array: columns
+    run along -s, rows along +t."""
+    s = ((cols - 1) / 2.0 - np.arange(cols)) * pitch
+    t = (np.arange(rows) - (rows - 1) / 2.0) * pitch
     S, T = np.meshgrid(s, t)  # (rows, cols)
     return S.ravel(), T.ravel()
+
+
+def _pixel_of(sd, td, cols: int, rows: int, pitch: float):
+    """(row, col) of the pixels containing detector points (inverse of ``_pixel_centres``)."""
+    return np.floor(td / pitch + rows / 2.0), np.floor(cols / 2.0 - sd / pitch)
 
 
 # --------------------------------------------------------------------------
@@ -414,16 +423,16 @@ def _plenoptic_pairs(cam):
     centres, focal = lenslet_centres(cam, (det_half + rho_max) / (1.0 + Dmd / Dmm) + r)
     mag = 1.0 + Dmd / Dmm
     S, T = _pixel_centres(cols, rows, pitch)
-    s_first = -(cols - 1) / 2.0 * pitch
-    t_first = (rows - 1) / 2.0 * pitch
+    s_first = (cols - 1) / 2.0 * pitch          # s of column 0 (columns run along -s)
+    t_first = -(rows - 1) / 2.0 * pitch         # t of row 0 (rows run along +t)
     pix, cs, ct, fs = [], [], [], []
     rho = _image_radius(cam, focal)
     for (c_s, c_t), f_mu, rh in zip(centres, focal, rho):
         gs, gt = c_s * mag, c_t * mag
-        c0 = max(0, int(math.floor((gs - rh - half - s_first) / pitch)))
-        c1 = min(cols - 1, int(math.ceil((gs + rh + half - s_first) / pitch)))
-        r0 = max(0, int(math.floor((t_first - (gt + rh + half)) / pitch)))
-        r1 = min(rows - 1, int(math.ceil((t_first - (gt - rh - half)) / pitch)))
+        c0 = max(0, int(math.floor((s_first - (gs + rh + half)) / pitch)))
+        c1 = min(cols - 1, int(math.ceil((s_first - (gs - rh - half)) / pitch)))
+        r0 = max(0, int(math.floor((gt - rh - half - t_first) / pitch)))
+        r1 = min(rows - 1, int(math.ceil((gt + rh + half - t_first) / pitch)))
         if c0 > c1 or r0 > r1:
             continue
         rr, cc = np.meshgrid(np.arange(r0, r1 + 1), np.arange(c0, c1 + 1), indexing="ij")
@@ -534,8 +543,7 @@ def render_forward(scene: dict, camera_name: str, volume, n_rays: int, seed: int
                 v2 = v1 - (tm - ct) / fm
                 sd = sm + Dmd * u2
                 td = tm + Dmd * v2
-            c = np.floor(sd / pitch + cols / 2.0)
-            rr = np.floor(rows / 2.0 - td / pitch)
+            rr, c = _pixel_of(sd, td, cols, rows, pitch)
             ok &= (c >= 0) & (c < cols) & (rr >= 0) & (rr < rows)
             if not np.any(ok):
                 continue

@@ -97,8 +97,8 @@ def _slab_expected(eps, T, cam):
     D = cam["detector"]["distance"]
     cols, rows = cam["detector"]["pixels"]
     p = cam["detector"]["pitch"]
-    s = (np.arange(cols) - (cols - 1) / 2.0) * p
-    t = ((rows - 1) / 2.0 - np.arange(rows)) * p
+    s = ((cols - 1) / 2.0 - np.arange(cols)) * p      # upright image: columns along -s,
+    t = (np.arange(rows) - (rows - 1) / 2.0) * p      # rows along +t
     S, Tt = np.meshgrid(s, t)
     # scene-side slope u = s_d/D + s_L (1/f - 1/D): E|u|² over pixel and lens disk
     m2 = (S ** 2 + Tt ** 2 + 2 * p * p / 12.0) / D ** 2 + (R ** 2 / 2.0) * (1.0 / f - 1.0 / D) ** 2
@@ -136,8 +136,8 @@ def test_tilted_slab_path_length():
     p = cam["detector"]["pitch"]
     _, Rot = mc.camera_frame(cam)
     n_cam = Rot.T @ np.array([0.0, 0.0, 1.0])  # slab normal in the camera frame
-    s = (np.arange(cols) - (cols - 1) / 2.0) * p
-    t = ((rows - 1) / 2.0 - np.arange(rows)) * p
+    s = ((cols - 1) / 2.0 - np.arange(cols)) * p      # upright image: columns along -s,
+    t = (np.arange(rows) - (rows - 1) / 2.0) * p      # rows along +t
     S, Tt = np.meshgrid(s, t)
     # scene-side slope u = s_d/D + s_L (1/f - 1/D): average the path factor |d|/|d·n| over the
     # lens disk by quadrature (Gauss-Legendre in r², uniform in angle); the pixel width only
@@ -163,7 +163,7 @@ def test_tilted_slab_path_length():
 
 
 # --------------------------------------------------------------------------
-# orientation: the image is inverted (README "Images")
+# orientation: the image is upright (README "Images")
 # --------------------------------------------------------------------------
 
 def _centroid(y):
@@ -171,7 +171,10 @@ def _centroid(y):
     return float((r * y).sum() / y.sum()), float((c * y).sum() / y.sum())
 
 
-def test_image_orientation_is_inverted():
+def test_image_is_upright():
+    """The lens inverts the scene onto the detector and the image array turns it back:
+    what lies to the camera's right is right of the centre column, what lies up is above
+    the centre row (row 0 the top), as a camera file or a Blender render shows it."""
     cam = _single_lens(pixels=(32, 32), pitch=0.02)
     scene = {"volume": {"shape": [21, 21, 3], "voxel_size": [0.3, 0.3, 0.3], "center": [0.0, 0.0, 0.0]},
              "camera": [cam]}
@@ -184,12 +187,12 @@ def test_image_orientation_is_inverted():
     up[10, 17, 1] = 1.0      # 7 voxels = 2.1 mm camera up (+y_c = +y)
     r1, c1 = _centroid(mc.render(scene, "c", right, 256, seed=0)[0])
     r2, c2 = _centroid(mc.render(scene, "c", up, 256, seed=0)[0])
-    # right in the scene -> negative s -> columns left of centre
+    # right in the scene -> right of the centre column
     assert r1 == pytest.approx(mid, abs=0.05)
-    assert mid - c1 == pytest.approx(1.8 * m / p, rel=0.02)
-    # up in the scene -> negative t -> rows below centre (larger row index)
+    assert c1 - mid == pytest.approx(1.8 * m / p, rel=0.02)
+    # up in the scene -> above the centre row (smaller row index)
     assert c2 == pytest.approx(mid, abs=0.05)
-    assert r2 - mid == pytest.approx(2.1 * m / p, rel=0.02)
+    assert mid - r2 == pytest.approx(2.1 * m / p, rel=0.02)
 
 
 # --------------------------------------------------------------------------
