@@ -14,6 +14,9 @@ the files, reads them, and turns them into validated float arrays:
   are pixels of weight 0.
 * ``bayer = "red" | "green" | "blue"`` keeps the pixel sites of that colour
   of an RGGB raw (row 0, column 0 is red; paper §VI-D used green only).
+* ``[camera.measurement].orientation`` says how the file is turned against the
+  upright picture (README "Images"); reading undoes it (``to_upright``) before
+  the shape check, for the image, the weight image and the Bayer sites alike.
 * Images are read by channel: a file with one colour channel is used as is;
   an RGB/RGBA file needs ``[camera.measurement].channel = "R" | "G" | "B"``
   (or ``bayer``, which picks that colour); alpha is never used.  A candidate
@@ -43,6 +46,7 @@ from pathlib import Path
 import numpy as np
 
 from .scene import BAYER_CHANNELS, Measurement, Scene, SceneError
+from .schema import ORIENTATIONS
 
 IMAGE_EXTENSIONS = (".exr", ".tif", ".tiff", ".png")
 BAYER_CHANNEL_LETTERS = {"red": "R", "green": "G", "blue": "B"}
@@ -104,12 +108,60 @@ def _shape_text(shape) -> str:
     return f"{shape[0]} rows × {shape[1]} columns"
 
 
+# -- orientation ------------------------------------------------------------------
+
+def to_upright(array: np.ndarray, orientation: str) -> np.ndarray:
+    """The upright picture (README "Images") from a file's array that is the upright one
+    turned by ``orientation`` (``[camera.measurement].orientation``): ``"rotate180"``,
+    ``"flip_rows"`` (rows in reverse order: upside down), ``"flip_cols"`` (columns in
+    reverse order: left-right mirrored) or ``"transpose"``.  Each is its own inverse, so
+    the same call also turns an upright array into the file's layout."""
+    a = np.asarray(array)
+    if orientation not in ORIENTATIONS:
+        raise ValueError(f"orientation must be one of {ORIENTATIONS}, got {orientation!r}")
+    turned = {"upright": a, "rotate180": a[::-1, ::-1], "flip_rows": a[::-1, :],
+              "flip_cols": a[:, ::-1], "transpose": a.T}[orientation]
+    return turned if orientation == "upright" else np.ascontiguousarray(turned)
+
+
+def _orientation(meas: Measurement | None) -> str:
+    return meas.orientation if meas is not None else "upright"
+
+
+def _upright_file(scene: Scene, name: str, array: np.ndarray, meas: Measurement | None, what: str,
+                  source) -> np.ndarray:
+    """A file's 2-D ``array`` turned upright by the camera's orientation; when turned it must
+    fit the camera, else the error names the orientation (an upright file's shape is
+    checked by ``prepare_camera``)."""
+    orientation = _orientation(meas)
+    if orientation == "upright" or np.ndim(array) != 2:
+        return array
+    up = to_upright(array, orientation)
+    expected = tuple(scene.camera(name).image_shape)
+    if up.shape != expected:
+        raise MeasurementError(
+            f"camera {name!r}: {what} {source} is {_shape_text(np.shape(array))} in the file; with "
+            f"[camera.measurement].orientation = {orientation!r} that is {_shape_text(up.shape)} but the "
+            f"camera has detector.pixels = {list(scene.camera(name).pixels)}, i.e. {_shape_text(expected)}: "
+            f"check the orientation or the detector's pixels")
+    return up
+
+
+def bayer_sites(shape, channel: str, orientation: str = "upright") -> np.ndarray:
+    """``bayer_mask`` of a file turned by ``orientation``, seen in the upright array of
+    ``shape``: the mosaic's row 0, column 0 is the file's (the sensor's readout order)."""
+    file_shape = tuple(shape)[::-1] if orientation == "transpose" else tuple(shape)
+    return to_upright(bayer_mask(file_shape, channel), orientation)
+
+
 # -- validation -------------------------------------------------------------------
 
 def prepare_camera(scene: Scene, name: str, image, weights=None, bayer: str | None = None,
                    image_source: str = "<array>", weights_source: str | None = None,
-                   allow_negative: bool = True) -> CameraMeasurement:
-    """Validate one camera's image and weights against the scene's camera; see module doc."""
+                   allow_negative: bool = True, orientation: str = "upright") -> CameraMeasurement:
+    """Validate one camera's (upright) image and weights against the scene's camera; see
+    module doc.  ``orientation``: that of the file the image was read from (the Bayer
+    sites are the file's)."""
     cam = scene.camera(name)
     expected = tuple(cam.image_shape)
     where = f"camera {name!r}"
@@ -125,8 +177,9 @@ def prepare_camera(scene: Scene, name: str, image, weights=None, bayer: str | No
     notes = []
     w = _checked_weights(weights, expected, where, weights_source, cam.pixels)
     if bayer is not None:
-        w *= bayer_mask(expected, bayer)
-        notes.append(f"bayer {bayer}: {int(bayer_mask(expected, bayer).sum())} pixel sites kept")
+        sites = bayer_sites(expected, bayer, orientation)
+        w *= sites
+        notes.append(f"bayer {bayer}: {int(sites.sum())} pixel sites kept")
     bad = ~np.isfinite(img)
     if bad.any():
         first = tuple(int(i) for i in np.argwhere(bad)[0])
@@ -200,9 +253,11 @@ def _checked_weights(weights, expected, where, source, pixels) -> np.ndarray:
 
 
 def prepare(scene: Scene, images: dict, weights: dict | None = None, bayer: dict | None = None,
-            allow_negative: bool = True, sources: dict | None = None) -> dict[str, CameraMeasurement]:
+            allow_negative: bool = True, sources: dict | None = None,
+            orientations: dict | None = None) -> dict[str, CameraMeasurement]:
     """Validate arrays given through the API: ``images`` maps camera names (a subset of the
-    scene's, in any order) to arrays; the result is in scene order."""
+    scene's, in any order) to upright arrays; the result is in scene order.
+    ``orientations``: by camera, that of the file an image was read from (``bayer`` sites)."""
     if not images:
         raise MeasurementError("no images given: reconstruction needs at least one camera image")
     unknown = [n for n in images if n not in scene.camera_names]
@@ -218,7 +273,8 @@ def prepare(scene: Scene, images: dict, weights: dict | None = None, bayer: dict
             continue
         src = sources.get(name, {})
         out[name] = prepare_camera(scene, name, images[name], weights.get(name), bayer.get(name),
-                                   src.get("image", "<array>"), src.get("weights"), allow_negative)
+                                   src.get("image", "<array>"), src.get("weights"), allow_negative,
+                                   (orientations or {}).get(name, "upright"))
     return out
 
 
@@ -310,7 +366,7 @@ def load_measurements(scene: Scene, images_dir=None, cameras=None,
                            + (f"none of {', '.join(tried)}; " if tried else "no --images folder; ")
                            + "no [camera.measurement].image in the scene)")
             continue
-        images[name] = _read(path, "image", name, meas)
+        images[name] = _upright_file(scene, name, _read(path, "image", name, meas), meas, "image", path)
         sources[name] = {"image": str(path)}
         w, w_source = camera_weights(scene, [name])
         if w:
@@ -319,13 +375,15 @@ def load_measurements(scene: Scene, images_dir=None, cameras=None,
             bayer[name] = meas.bayer
     if missing:
         raise MeasurementError("missing image(s): " + "; ".join(missing))
-    return prepare(scene, images, weights, bayer, allow_negative, sources)
+    orientations = {n: _orientation(scene.measurements.get(n)) for n in images}
+    return prepare(scene, images, weights, bayer, allow_negative, sources, orientations)
 
 
 def camera_weights(scene: Scene, names) -> tuple[dict, dict]:
     """The weight images named by the cameras' ``[camera.measurement].weights`` (cameras
     without one are left out): float files as stored, integer files (PNG) scaled to a
-    maximum of 1 when finite (a NaN is left for ``prepare`` to report).  Returns
+    maximum of 1 when finite (a NaN is left for ``prepare`` to report), turned upright by
+    the camera's orientation.  Returns
     ``(weights, sources)``, both by camera name; the one reader of weight files (the
     command line and the Blender add-on)."""
     weights, sources = {}, {}
@@ -334,7 +392,7 @@ def camera_weights(scene: Scene, names) -> tuple[dict, dict]:
         if meas is None or not meas.weights:
             continue
         wp = _measurement_file(scene, name, "weights", meas.weights)
-        w = _read(wp, "weights", name, meas)
+        w = _upright_file(scene, name, _read(wp, "weights", name, meas), meas, "weight image", wp)
         if wp.suffix.lower() in INTEGER_EXTENSIONS and np.isfinite(w).all() and w.max() > 0:
             w = w / w.max()
         weights[name], sources[name] = w, str(wp)
