@@ -445,15 +445,26 @@ def sync_camera(ob, scene):
     cam = ob.data
     cam.type = "PERSP"
     cam.lens_unit = "MILLIMETERS"
-    cam.lens = max(c.focal_length, 1.0)           # Blender's minimum is 1 mm
+    # The model images at the lens-detector distance D, not at f: Blender's pinhole
+    # "lens" is D, so its view is the model's chief rays (settings that are no valid
+    # camera yet fall back to the image plane's distance).
+    try:
+        D = schema.parse_camera(camera_dict(ob, scene), 0)[0].lens_to_detector
+    except SceneError:
+        D = getattr(c, schema.prop_name(schema.image_plane_field(kind_class(c))))
     width, height = c.pixels[0] * c.pitch, c.pixels[1] * c.pitch
+    # Blender's lens and sensor are at least 1 mm: scale both alike (the view is their ratio)
+    grow = max(1.0, 1.0 / max(D, 1e-9), 1.0 / max(min(width, height), 1e-9))
+    cam.lens = D * grow
     cam.sensor_fit = "HORIZONTAL" if width >= height else "VERTICAL"
-    cam.sensor_width = max(width, 1.0)            # Blender's minimum is 1 mm
-    cam.sensor_height = max(height, 1.0)
+    cam.sensor_width = width * grow
+    cam.sensor_height = height * grow
     cam.dof.use_dof = True
     d = focus_distance_mm(c)
     cam.dof.focus_distance = to_units(scene, d if math.isfinite(d) else 1e7)
-    cam.dof.aperture_fstop = c.focal_length / (2.0 * c.lens_radius)
+    # Cycles' aperture radius is lens [mm] · 1e-3 / (2 f-stop) in scene units, whatever the
+    # unit scale (intern/cycles/blender/camera.cpp): make it the lens radius R.
+    cam.dof.aperture_fstop = cam.lens * 1e-3 * mm_per_unit(scene) / (2.0 * c.lens_radius)
     cam.dof.aperture_blades = 0
     cam.clip_start = to_units(scene, 10.0)
     cam.clip_end = to_units(scene, 1e5)

@@ -125,10 +125,14 @@ def test_add_cameras_and_volume(fresh, scale):
     for ob in (single, plen):
         c, cam = ob.flametomo.camera, ob.data
         assert ob.type == "CAMERA"
-        assert cam.lens == pytest.approx(c.focal_length)
-        assert cam.sensor_width == pytest.approx(max(c.pixels[0] * c.pitch, 1.0), rel=1e-6)
+        # Blender's view is the model's: its lens is the lens-detector distance D, the view
+        # angle the sensor over D, and Cycles' aperture radius lens·1e-3/(2 f-stop) scene
+        # units (whatever the unit scale) is the lens radius
+        D = c.detector_distance if c.kind == "SINGLE_LENS" else c.mla_distance_from_lens + c.mla_distance_to_detector
+        assert cam.lens / cam.sensor_width == pytest.approx(D / (c.pixels[0] * c.pitch), rel=1e-6)
+        assert cam.lens == pytest.approx(D * max(1.0, 1.0 / (min(c.pixels) * c.pitch)), rel=1e-6)
         assert cam.dof.use_dof
-        assert cam.dof.aperture_fstop == pytest.approx(c.focal_length / (2 * c.lens_radius), rel=1e-6)
+        assert cam.lens * 1e-3 / (2 * cam.dof.aperture_fstop) == pytest.approx(c.lens_radius / mm, rel=1e-6)
         v = c.detector_distance if c.kind == "SINGLE_LENS" else c.mla_distance_from_lens
         f = c.focal_length
         assert cam.dof.focus_distance == pytest.approx(f * v / (v - f) / mm, rel=1e-5)
@@ -142,8 +146,11 @@ def test_add_cameras_and_volume(fresh, scale):
     # the synced Blender camera follows edits
     single.flametomo.camera.pitch = 0.05
     assert single.data.sensor_width == pytest.approx(128 * 0.05, rel=1e-6)
-    single.flametomo.camera.focal_length = 50.0
-    assert single.data.lens == pytest.approx(50.0)
+    single.flametomo.camera.detector_distance = 33.0
+    assert single.data.lens == pytest.approx(33.0)
+    single.flametomo.camera.focal_length = 31.0
+    assert single.data.lens == pytest.approx(33.0)
+    assert single.data.dof.focus_distance == pytest.approx(31.0 * 33.0 / 2.0 / mm, rel=1e-5)
     assert sync.mla_object(single) is None
 
     # plenoptic: the microlens array behind the lens, one disk per lenslet over the sensor
