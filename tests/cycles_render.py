@@ -55,15 +55,20 @@ def render_camera(scene, camera_name: str, volume: np.ndarray, grid=None, sample
     ``camera_name``.  ``step_rate``: the volume step as a fraction of a voxel; ``unit_scale``:
     Blender's unit scale (metres per scene unit).  Blender runs in a subprocess."""
     import flame_tomography
+    from flame_tomography.backend.cameras import SingleLensCamera
     from flame_tomography.backend.io import write_vdb
     grid = grid or scene.volume
+    if not isinstance(scene.camera(camera_name), SingleLensCamera):
+        raise ValueError(f"camera {camera_name!r}: Cycles renders single-lens cameras only (no microlens arrays)")
+    if tuple(np.shape(volume)) != tuple(grid.shape):
+        raise ValueError(f"volume of shape {np.shape(volume)} on a grid of {tuple(grid.shape)} voxels")
     with tempfile.TemporaryDirectory(prefix="flametomo_cycles_") as tmp:
         tmp = Path(tmp)
         if not write_vdb(tmp / "volume.vdb", volume, grid.voxel_size, grid.center, grid_name=GRID):
             raise RuntimeError("no OpenVDB module: Cycles renders need the bpy wheel")
-        scene.save(tmp / "scene.toml")
-        job = {"scene": str(tmp / "scene.toml"), "camera": camera_name, "vdb": str(tmp / "volume.vdb"),
-               "voxel": float(min(grid.voxel_size)), "samples": int(samples), "seed": int(seed),
+        job = {"scene": scene.to_dict(), "base_dir": str(scene.base_dir), "camera": camera_name,
+               "vdb": str(tmp / "volume.vdb"), "voxel": float(min(grid.voxel_size)), "samples": int(samples),
+               "seed": int(seed),
                "step_rate": float(step_rate), "unit_scale": float(unit_scale), "out": str(tmp / "render.npy")}
         (tmp / "job.json").write_text(json.dumps(job))
         root = str(Path(flame_tomography.__file__).resolve().parent.parent)
@@ -73,7 +78,8 @@ def render_camera(scene, camera_name: str, volume: np.ndarray, grid=None, sample
         done = subprocess.run([sys.executable, str(Path(__file__).resolve()), str(tmp / "job.json")], env=env,
                               capture_output=True, text=True, timeout=timeout)
         if done.returncode != 0:
-            raise RuntimeError(f"Cycles render failed ({done.returncode}):\n{done.stdout[-3000:]}\n{done.stderr[-3000:]}")
+            raise RuntimeError(f"Cycles render failed ({done.returncode}):\n{done.stdout[-3000:]}\n"
+                               f"{done.stderr[-3000:]}")
         radiance = np.load(tmp / "render.npy")
         LAST_TIMES["total"] = time.perf_counter() - t0
         LAST_TIMES["render"] = float(json.loads((tmp / "render.json").read_text())["render_s"])
@@ -188,7 +194,7 @@ def _main(job_path: str) -> int:
     job = json.loads(Path(job_path).read_text())
     flame_tomography.register()
     bpy.ops.wm.read_homefile(use_empty=True, use_factory_startup=True)
-    sc = Scene.load(job["scene"])
+    sc = Scene.from_dict(job["scene"], base_dir=job["base_dir"])
     setup_scene(bpy, sc, job["camera"], job["vdb"], job["voxel"], job["samples"], job["seed"], job["step_rate"],
                 job["unit_scale"])
     t0 = time.perf_counter()

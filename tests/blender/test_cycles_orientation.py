@@ -26,11 +26,13 @@ pytestmark = [pytest.mark.blender,
               pytest.mark.skipif(importlib.util.find_spec("bpy") is None, reason="needs the bpy module")]
 
 NSD_LIMIT = 1e-2
-SAMPLES, STEP = 32, 0.5          # ~2 s of Cycles on 2 cores; NSD 5e-5 (64: 4e-5, 256: 3e-5)
+SAMPLES, STEP = 32, 0.5          # ~2 s of Cycles on 2 cores
 
 
 def _scene(**phantom) -> Scene:
-    cam = scenes.single_lens("side", pixels=64, pitch=0.025, yaw=35.0, pitch_deg=20.0, k=8)
+    # rotation_oversample 1 keeps the model at ~3 s (2: ~20 s, NSD 6.8e-5 instead of 3.0e-4)
+    cam = scenes.single_lens("side", pixels=64, pitch=0.025, yaw=35.0, pitch_deg=20.0, k=4)
+    cam["model"]["rotation_oversample"] = 1
     d = scenes.scene(cam, shape=(24, 24, 24), voxel=1.25)
     d["phantom"] = phantom or d["phantom"]
     return Scene.from_dict(d)
@@ -74,14 +76,23 @@ def test_cycles_render_is_the_models_image(case, unit_scale):
     print(f"unit scale {unit_scale}: LSQ scale {scale:.4f}, NSD {nsd:.2e}, "
           f"Cycles {times['render']:.1f} s ({times['total']:.1f} s with Blender's start)")
     assert nsd < NSD_LIMIT
-    # measured 5.5e-5; the Blender lens at f instead of D (a 4.3 % wider view) gives 3.2e-3 and
-    # a scale of 1.042
+    # measured 3.0e-4 (the model with rotation_oversample 2: 6.8e-5); the Blender lens at f
+    # instead of D (a 4.3 % wider view) gives 3.2e-3 and a scale of 1.042
     assert nsd < 1e-3
     assert scale == pytest.approx(1.0, abs=0.02)          # the conversion to the model's units
     # no turn of the picture fits: a flipped convention fails the same test
     for orientation in ORIENTATIONS[1:]:
         _, wrong = fit(to_upright(render, orientation), model)
         assert wrong > 10 * NSD_LIMIT, (orientation, wrong)
+
+
+def test_render_camera_refuses_what_it_cannot_render():
+    sc = Scene.from_dict(scenes.scene(scenes.plenoptic("plen")))
+    with pytest.raises(ValueError, match="single-lens cameras only"):
+        cycles_render.render_camera(sc, "plen", np.zeros(sc.volume.shape, np.float32))
+    sc = _scene()
+    with pytest.raises(ValueError, match="volume of shape"):
+        cycles_render.render_camera(sc, "side", np.zeros((3, 3, 3), np.float32))
 
 
 # -- the add-on's .sim image against a render in bpy.data.images ----------------------------------
