@@ -139,7 +139,9 @@ def _placed(block: np.ndarray, start: np.ndarray, target: VolumeGrid) -> np.ndar
 
 
 # --------------------------------------------------------------------------
-# Phantoms: sums of uniform ellipsoids, in units of the volume's half-extent.
+# Phantoms: analytic emission densities in units of the volume's half-extent (a point
+# p in [-1, 1]³), each a shape with ``density(p)``; a phantom is a list of shapes whose
+# densities add.  ``voxelize`` box-integrates them at any resolution.
 
 @dataclass(frozen=True)
 class Ellipsoid:
@@ -147,6 +149,90 @@ class Ellipsoid:
     semi_axes: tuple[float, float, float]   # in half-extents
     value: float
     tilt: tuple[float, float] = (0.0, 0.0)  # rotation about z then about x, radians
+
+    def density(self, pts: np.ndarray) -> np.ndarray:
+        return self.value * self.inside(pts)
+
+    def inside(self, pts: np.ndarray) -> np.ndarray:
+        local = (pts - np.asarray(self.center)) @ _tilt_matrix(self.tilt)
+        return np.sum((local / np.asarray(self.semi_axes)) ** 2, axis=-1) <= 1.0
+
+
+@dataclass(frozen=True)
+class Lobe:
+    """A bulge on the plume's cone: an ellipsoid centred ``offset`` outside the cone's
+    mid-surface at height ``height`` and azimuth ``azimuth`` (radians from +x toward +z),
+    semi-axes (radial, vertical, tangential)."""
+    azimuth: float
+    height: float
+    semi_axes: tuple[float, float, float]
+    offset: float = 0.18
+
+
+@dataclass(frozen=True)
+class Plume:
+    """A non-convex plume rising along +y: a hollow cone (emission in a shell about the
+    mid-surface of radius ``r(y) = base_radius + spread·(y − bottom)``, ``thickness`` thick;
+    nothing on the axis above the narrow foot) with lobes bulging out of it, inside a dim
+    outer mantle (``mantle_value``, a few % of the peak) that wraps the shell and lobes
+    ``mantle`` further out.  The lobes break every symmetry a camera could confuse: 180°
+    about the axis, mirrors, upside down."""
+    bottom: float = -0.80
+    top: float = 0.60
+    base_radius: float = 0.08
+    spread: float = 0.32
+    thickness: float = 0.17
+    value: float = 1.0
+    lobe_value: float = 0.8
+    lobes: tuple[Lobe, ...] = (Lobe(np.radians(15.0), -0.30, (0.15, 0.17, 0.14)),
+                               Lobe(np.radians(130.0), 0.12, (0.17, 0.20, 0.16)),
+                               Lobe(np.radians(245.0), -0.08, (0.13, 0.15, 0.12)),
+                               Lobe(np.radians(310.0), 0.36, (0.12, 0.14, 0.12)))
+    mantle: float = 0.18
+    mantle_value: float = 0.03
+
+    def radius(self, y: np.ndarray) -> np.ndarray:
+        return self.base_radius + self.spread * (y - self.bottom)
+
+    def lobe_ellipsoid(self, lobe: Lobe, grow: float = 0.0) -> Ellipsoid:
+        r = float(self.radius(np.asarray(lobe.height))) + lobe.offset
+        c, s = np.cos(lobe.azimuth), np.sin(lobe.azimuth)
+        a, b, t = lobe.semi_axes
+        # local axes (radial, vertical, tangential) = (x, y, z) rotated by the azimuth about y
+        return _RotatedEllipsoid((r * c, lobe.height, r * s), (a + grow, b + grow, t + grow), lobe.azimuth)
+
+    def density(self, pts: np.ndarray) -> np.ndarray:
+        x, y, z = pts[..., 0], pts[..., 1], pts[..., 2]
+        rho = np.hypot(x, z)
+        gap = np.abs(rho - self.radius(y))
+        within = (y >= self.bottom) & (y <= self.top)
+        shell = within & (gap <= self.thickness / 2)
+        lobes = np.zeros(shell.shape, dtype=bool)
+        near = np.zeros(shell.shape, dtype=bool)
+        for lobe in self.lobes:
+            lobes |= self.lobe_ellipsoid(lobe).inside(pts)
+            near |= self.lobe_ellipsoid(lobe, self.mantle).inside(pts)
+        # the mantle: around the shell's outside and the lobes, never in the hollow
+        outside = rho >= self.radius(y) - self.thickness / 2
+        band = (y >= self.bottom - self.mantle) & (y <= self.top + self.mantle) & \
+            (gap <= self.thickness / 2 + self.mantle)
+        mantle = outside & (band | near)
+        return np.where(shell, self.value, np.where(lobes, self.lobe_value, np.where(mantle, self.mantle_value, 0.0)))
+
+
+@dataclass(frozen=True)
+class _RotatedEllipsoid:
+    center: tuple[float, float, float]
+    semi_axes: tuple[float, float, float]
+    azimuth: float                           # rotation of the local x axis toward +z, radians
+
+    def inside(self, pts: np.ndarray) -> np.ndarray:
+        d = pts - np.asarray(self.center)
+        c, s = np.cos(self.azimuth), np.sin(self.azimuth)
+        radial = d[..., 0] * c + d[..., 2] * s
+        tangential = -d[..., 0] * s + d[..., 2] * c
+        a, b, t = self.semi_axes
+        return (radial / a) ** 2 + (d[..., 1] / b) ** 2 + (tangential / t) ** 2 <= 1.0
 
 
 def torch_ellipsoids() -> list[Ellipsoid]:
@@ -160,6 +246,11 @@ def torch_ellipsoids() -> list[Ellipsoid]:
         tilt = (-lean * dx, lean * dz)
         out.append(Ellipsoid((cx, 0.30, cz), (0.11, 0.42, 0.11), 1.0, tilt))
     return out
+
+
+def plume_shapes() -> list[Plume]:
+    """The non-convex plume (``Plume``): hollow cone, four lobes, dim mantle."""
+    return [Plume()]
 
 
 def random_ellipsoids(n: int = 6, seed: int = 0) -> list[Ellipsoid]:
@@ -176,8 +267,9 @@ def _tilt_matrix(tilt):
     return rx @ rz
 
 
-def voxelize(ellipsoids: list[Ellipsoid], grid: VolumeGrid, supersample: int = 2) -> np.ndarray:
-    """Box integrals of the phantom over each voxel, by ``supersample³`` midpoints per voxel."""
+def voxelize(shapes: list, grid: VolumeGrid, supersample: int = 2) -> np.ndarray:
+    """Box integrals of the phantom (shapes with ``density(p)``, p in half-extents) over
+    each voxel, by ``supersample³`` midpoints per voxel."""
     ss = max(1, int(supersample))
     fine = grid.refined(ss)
     half = grid.extent / 2
@@ -185,13 +277,14 @@ def voxelize(ellipsoids: list[Ellipsoid], grid: VolumeGrid, supersample: int = 2
     X, Y, Z = np.meshgrid(*coords, indexing="ij")
     pts = np.stack([X, Y, Z], axis=-1)
     out = np.zeros(fine.shape)
-    for e in ellipsoids:
-        local = (pts - np.asarray(e.center)) @ _tilt_matrix(e.tilt)
-        out += e.value * (np.sum((local / np.asarray(e.semi_axes)) ** 2, axis=-1) <= 1.0)
+    for shape in shapes:
+        out += shape.density(pts)
     return downsample(out, ss) if ss > 1 else out
 
 
-PHANTOMS = {"torch": torch_ellipsoids, "ellipsoids": random_ellipsoids}
+#: analytic phantoms by name (the scene's ``[phantom] kind``): torch (four-pronged, paper
+#: Fig. 4), plume (hollow cone with lobes and a dim mantle, no symmetry), ellipsoids (random)
+PHANTOMS = {"torch": torch_ellipsoids, "plume": plume_shapes, "ellipsoids": random_ellipsoids}
 
 
 def phantom(kind: str, grid: VolumeGrid, supersample: int = 2) -> np.ndarray:
