@@ -1,0 +1,245 @@
+"""Images the project's model did not make, recorded as a camera records them: for the demo,
+the studies and the end-to-end quality tests (issue 8).
+
+The images come from the independent Monte Carlo tracer of the repository's tests
+(``tests/mc_tracer.py``: continuous rays, exact line integrals through the voxel boxes, no
+angular discretization, no code shared with the model), of a volume on a grid finer than the
+reconstruction's.  Then, as a camera records them (``record``):
+
+* gains: camera ``c`` records ``gains[c]`` times the physical image (the reference camera's
+  gain is 1: its units are the truth's);
+* shot noise: Poisson photon counts, ``peak_photons`` at each camera's brightest pixel;
+* read noise: Gaussian, ``read_noise`` times each camera's maximum (rms), so that dark
+  pixels go negative, as dark-subtracted data does;
+* orientation: a camera file is the upright picture seen through the camera (README
+  "Images"); ``camera_file`` makes sure of it whatever frame the tracer images in.
+
+Tracer images are expensive (tens of seconds to minutes); ``trace`` caches them in a folder
+under a hash of everything they depend on (the camera, the volume's bytes, samples, seed
+and the tracer's source).  ``write_camera_files`` writes a scene and its images as a user
+brings them (EXR, TIFF, 16-bit PNG).
+"""
+from __future__ import annotations
+
+import copy
+import hashlib
+import importlib.util
+import json
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import ModuleType
+from typing import Any
+
+import numpy as np
+
+from ..backend.volume import VolumeGrid, downsample
+
+REPO = Path(__file__).resolve().parent.parent
+TRACER_PATH = REPO / "tests" / "mc_tracer.py"
+
+
+def tracer() -> ModuleType:
+    """The Monte Carlo tracer module of the repository's tests (``tests/mc_tracer.py``)."""
+    mod = sys.modules.get("mc_tracer")
+    if mod is not None and Path(mod.__file__ or "").resolve() == TRACER_PATH:
+        return mod
+    if not TRACER_PATH.is_file():
+        raise FileNotFoundError(f"{TRACER_PATH}: the independent tracer is missing (it ships with the "
+                                f"repository's tests, not with the extension); run from a checkout")
+    spec = importlib.util.spec_from_file_location("mc_tracer", TRACER_PATH)
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules["mc_tracer"] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def camera_file(raw: np.ndarray, camera: dict) -> np.ndarray:
+    """The upright picture a camera file holds (README "Images": row 0 the top of the picture
+    seen through the camera, column 0 its left edge; the lens inverts, so column 0 lies at
+    ``+s`` and row 0 at ``-t`` on the detector) from the tracer's image of ``camera``: as it
+    is when the tracer's pixel 0 lies there, else turned by 180° (a tracer that images in
+    the older frame, row 0 at ``+t``: the sensor seen from behind)."""
+    cols, rows = camera["detector"]["pixels"]
+    S, T = tracer()._pixel_centres(int(cols), int(rows), float(camera["detector"]["pitch"]))
+    raw = np.asarray(raw)
+    return raw if (S[0] > 0 and T[0] < 0) else np.ascontiguousarray(raw[::-1, ::-1])
+
+
+def cropped_volume(volume: np.ndarray, grid: VolumeGrid) -> tuple[dict, np.ndarray]:
+    """(the tracer's ``[volume]`` table, the block) of ``volume`` on ``grid`` cut to the box of
+    its non-zero voxels: the same emission, and rays cross fewer planes."""
+    nz = np.argwhere(volume != 0)
+    lo, hi = nz.min(axis=0), nz.max(axis=0)
+    block = np.ascontiguousarray(volume[lo[0]:hi[0] + 1, lo[1]:hi[1] + 1, lo[2]:hi[2] + 1], np.float64)
+    vs = np.asarray(grid.voxel_size, float)
+    centre = np.asarray(grid.center, float) + ((lo + hi) / 2 - (np.asarray(grid.shape) - 1) / 2) * vs
+    return {"shape": list(block.shape), "voxel_size": vs.tolist(), "center": centre.tolist()}, block
+
+
+def cache_key(*parts, arrays=(), files=()) -> str:
+    """A hash of JSON-able ``parts``, the bytes of ``arrays`` and the contents of ``files``."""
+    h = hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode())
+    for a in arrays:
+        h.update(np.ascontiguousarray(a).tobytes())
+    for f in files:
+        h.update(Path(f).read_bytes())
+    return h.hexdigest()[:20]
+
+
+def cached(path: Path | None, make) -> tuple[dict, bool]:
+    """``make()`` (a dict of arrays and numbers) kept in ``path`` (.npz) when given; (the
+    dict, whether it came from the file)."""
+    if path is not None and path.is_file():
+        with np.load(path) as f:
+            return {k: f[k] for k in f.files}, True
+    out = make()
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.stem + ".partial.npz")
+        np.savez(tmp, **out)
+        tmp.replace(path)
+    return out, False
+
+
+def trace(scene: dict, camera: str, volume: np.ndarray, grid: VolumeGrid, samples: int, seed: int,
+          cache_dir: Path | None = None) -> tuple[np.ndarray, np.ndarray, float, bool]:
+    """(image, its standard error, seconds, from the cache) of ``scene``'s camera ``camera``
+    (a scene-file dict) looking at ``volume`` on ``grid``, by the tracer, in the tracer's
+    frame and physical units; ``samples`` per pixel (per pixel and lenslet, plenoptic)."""
+    mc = tracer()
+    cam = next(c for c in scene["camera"] if c["name"] == camera)
+    table, block = cropped_volume(volume, grid)
+    path = None
+    if cache_dir is not None:
+        key = cache_key(cam, table, samples, seed, arrays=[block], files=[TRACER_PATH])
+        path = Path(cache_dir) / f"{camera}_{key}.npz"
+
+    def make():
+        t0 = time.perf_counter()
+        y, se = mc.render({"volume": table, "camera": [cam]}, camera, block, samples, seed)
+        return {"image": y, "stderr": se, "seconds": time.perf_counter() - t0}
+    out, hit = cached(path, make)
+    return out["image"], out["stderr"], float(out["seconds"]), hit
+
+
+def record(image: np.ndarray, gain: float, rng: np.random.Generator, read_noise: float = 0.01,
+           peak_photons: float = 5000.0) -> tuple[np.ndarray, float, float]:
+    """(recorded image float32, read noise rms, photons per unit): ``gain`` times ``image``
+    with Poisson shot noise (``peak_photons`` at the brightest pixel) and Gaussian read noise
+    of ``read_noise`` times the brightest pixel (rms), in the image's units times the gain."""
+    signal = gain * np.clip(np.asarray(image, np.float64), 0, None)
+    peak = float(signal.max())
+    ppu = peak_photons / peak
+    read = read_noise * peak
+    counts = rng.poisson(signal * ppu).astype(np.float64) + rng.normal(0.0, read * ppu, signal.shape)
+    return (counts / ppu).astype(np.float32), read, ppu
+
+
+@dataclass
+class Recording:
+    """Images of a volume recorded by a scene's cameras, with what made them."""
+
+    source: str                          # "tracer" or "cycles"
+    scene: dict                          # the reconstruction's scene dict
+    truth_fine: np.ndarray               # the imaged volume, on ``fine_grid``
+    fine_grid: VolumeGrid
+    truth: np.ndarray                    # the imaged volume averaged onto the scene's grid
+    clean: dict                          # camera -> physical image, upright, no gain or noise
+    stderr: dict                         # camera -> the renderer's standard error (upright), or None
+    images: dict                         # camera -> what the camera file holds: upright, gain, noise
+    gains: dict                          # camera -> its gain (the first camera's 1)
+    read_noise: dict                     # camera -> rms read noise, image units
+    photons_per_unit: dict               # camera -> photons per image unit
+    render_s: dict = field(default_factory=dict)     # camera -> rendering seconds (0 when cached)
+    cached: dict = field(default_factory=dict)       # camera -> read from the cache
+    phantom: str = ""                                # what was imaged (for reports)
+    setup: Any = None                                # the caller's description of the set-up
+
+    @property
+    def cameras(self) -> list[str]:
+        return [c["name"] for c in self.scene["camera"]]
+
+    def renderer_noise_over_read_noise(self, camera: str) -> float:
+        """rms of the renderer's error (as recorded, with the gain) over the read noise."""
+        se = self.stderr.get(camera)
+        if se is None:
+            return float("nan")
+        return float(np.sqrt(np.mean((self.gains[camera] * se) ** 2)) / self.read_noise[camera])
+
+    def summary(self) -> dict:
+        return {"source": self.source, "cameras": self.cameras, "render_s": self.render_s, "cached": self.cached,
+                "gains": self.gains, "max": {n: float(self.images[n].max()) for n in self.cameras},
+                "negative_pixels": {n: int((self.images[n] < 0).sum()) for n in self.cameras},
+                "renderer_noise_over_read_noise": {n: self.renderer_noise_over_read_noise(n) for n in self.cameras},
+                "read_noise": self.read_noise, "photons_per_unit": self.photons_per_unit}
+
+
+def recorded(source: str, scene: dict, fine: np.ndarray, fine_grid: VolumeGrid, clean: dict, stderr: dict,
+             gains: dict, seed: int, read_noise: float, peak_photons: float, render_s: dict,
+             hits: dict) -> Recording:
+    """The ``Recording`` of upright physical images ``clean``: gains and noise (``record``),
+    seeded by ``seed``."""
+    factor = fine_grid.shape[0] // int(scene["volume"]["shape"][0])
+    rng = np.random.default_rng(seed)
+    images, read, ppu = {}, {}, {}
+    for name, y in clean.items():
+        images[name], read[name], ppu[name] = record(y, gains[name], rng, read_noise, peak_photons)
+    return Recording(source, scene, fine, fine_grid, downsample(fine, factor) if factor > 1 else fine, clean,
+                     stderr, images, dict(gains), read, ppu, {n: (0.0 if hits[n] else render_s[n]) for n in clean},
+                     dict(hits))
+
+
+def record_with_tracer(scene: dict, fine: np.ndarray, fine_grid: VolumeGrid, gains: dict, samples: dict,
+                       seed: int = 8, read_noise: float = 0.01, peak_photons: float = 5000.0,
+                       cache_dir: Path | None = None) -> Recording:
+    """Each camera of ``scene`` (a scene-file dict; the first is the reference) images
+    ``fine`` by the tracer (``samples[camera]`` per pixel), then records it (``record``)."""
+    clean, stderr, seconds, hits = {}, {}, {}, {}
+    for k, cam in enumerate(scene["camera"]):
+        name = cam["name"]
+        y, se, seconds[name], hits[name] = trace(scene, name, fine, fine_grid, samples[name], seed + k, cache_dir)
+        clean[name], stderr[name] = camera_file(y, cam), camera_file(se, cam)
+    return recorded("tracer", scene, fine, fine_grid, clean, stderr, gains, seed, read_noise, peak_photons,
+                    seconds, hits)
+
+
+# -- camera files, as a user brings them --------------------------------------------------------
+
+PNG_FULL_SCALE = 65535
+
+
+def write_camera_files(rec: Recording, root: Path, formats: dict) -> tuple[Path, dict]:
+    """``root/scene.toml`` naming ``root/images/<camera>.<ext>`` (``formats[camera]``: exr,
+    tif or png) in ``[camera.measurement]``, and no ``[reconstruction]`` (the defaults): EXR
+    and TIFF float32 with their negative pixels; a 16-bit PNG of integer counts, clipped at 0
+    and scaled to full range, as a camera's own software writes one.  Returns the scene's
+    path and each camera's gain in its file's units (the PNG's scale multiplies in)."""
+    from ..backend.io import _oiio, write_image
+    from ..backend.scene import Scene
+    root = Path(root)
+    (root / "images").mkdir(parents=True, exist_ok=True)
+    d = copy.deepcopy(rec.scene)
+    d.pop("reconstruction", None)
+    gains = dict(rec.gains)
+    for cam in d["camera"]:
+        name, ext = cam["name"], formats[cam["name"]]
+        path = root / "images" / f"{name}.{ext}"
+        img = rec.images[name]
+        if ext == "png":
+            scale = PNG_FULL_SCALE / float(img.max())
+            counts = np.clip(np.rint(img * scale), 0, PNG_FULL_SCALE).astype(np.uint16)
+            oiio = _oiio()
+            out = oiio.ImageOutput.create(str(path))
+            if out is None or not out.open(str(path), oiio.ImageSpec(counts.shape[1], counts.shape[0], 1, "uint16")) \
+                    or not out.write_image(counts[:, :, None]) or out.close() is False:
+                raise OSError(f"{path}: cannot write the 16-bit PNG ({oiio.geterror()})")
+            gains[name] *= scale
+        else:
+            write_image(path, img)
+        cam["measurement"] = {"image": f"images/{name}.{ext}"}
+    scene_path = root / "scene.toml"
+    scene_path.write_text(Scene.from_dict(d).to_toml())
+    return scene_path, gains
