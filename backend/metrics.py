@@ -22,10 +22,17 @@ def correlation(x, truth) -> float:
     return float(np.corrcoef(np.ravel(x), np.ravel(truth))[0, 1])
 
 
+def sum_ratio(x, truth) -> float:
+    """Total emission of ``x`` over the truth's: the absolute scale (1 when the volume comes
+    out in the truth's units, e.g. the reference camera's)."""
+    return float(np.sum(np.asarray(x, np.float64)) / np.sum(np.asarray(truth, np.float64)))
+
+
 def quality(x, truth) -> dict:
-    """The three measures the demo and the studies report."""
+    """The measures the demo, the studies and the quality tests report (``truth`` on the
+    reconstruction's grid: a finer phantom averaged onto it, ``volume.downsample``)."""
     return {"relative_l2": relative_l2(x, truth), "dice_40": dice(x, truth, 0.4),
-            "correlation": correlation(x, truth)}
+            "correlation": correlation(x, truth), "sum_ratio": sum_ratio(x, truth)}
 
 
 def fwhm(profile, spacing: float = 1.0) -> float:

@@ -114,7 +114,8 @@ def trace(scene: dict, camera: str, volume: np.ndarray, grid: VolumeGrid, sample
     table, block = cropped_volume(volume, grid)
     path = None
     if cache_dir is not None:
-        key = cache_key(cam, table, samples, seed, arrays=[block], files=[TRACER_PATH])
+        optics = {k: v for k, v in cam.items() if k not in ("model", "measurement")}   # what the tracer reads
+        key = cache_key(optics, table, samples, seed, arrays=[block], files=[TRACER_PATH])
         path = Path(cache_dir) / f"{camera}_{key}.npz"
 
     def make():
