@@ -6,6 +6,7 @@
     flame-tomography demo [--out DIR]
     flame-tomography study angular SCENE | study reconstruction
     flame-tomography bench [--problem small|medium|paper|authors] | --reconstruction | --scaling N...
+                                                      (--reconstruction: images on disk to recon.vdb, by phase)
 
 The work is done by ``simulate.py``, ``cli_reconstruct.py`` and, for ``demo``, ``study``
 and ``bench``, by ``flame_tomography.experiments`` (imported only when those run).
@@ -265,8 +266,10 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--no-csr", action="store_true", help="skip the CSR baseline")
     b.add_argument("--numpy-reference", action="store_true", help="also time the float64 numpy reference")
     b.add_argument("--reconstruction", action="store_true",
-                   help="instead: time per FISTA iteration, matrix-free against CSR (small and the "
-                        "authors' three 256² single-lens set-up)")
+                   help="instead: the time from images on disk to recon.vdb (reading, set-up, support, "
+                        "iterations, writing) for the small three-camera problem, then the time per FISTA "
+                        "iteration, matrix-free against CSR (small and the authors' three 256² single-lens "
+                        "set-up); the report also goes to out/bench_reconstruction/bench_reconstruction.json")
     b.add_argument("--scaling", type=int, nargs="+", metavar="N",
                    help="instead: CSR/matrix-free ratios for the set-up at N³ voxels (plot in out/bench_scaling)")
     b.set_defaults(func=cmd_bench)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import json
 import time
 import tomllib
 import tracemalloc
@@ -223,10 +224,73 @@ def authors_reconstruction_scene() -> Scene:
     return Scene.from_dict(d)
 
 
-def reconstruction_bench(problems=("small", "authors"), iterations=5, csr=True, device=None) -> dict:
-    """Time per FISTA iteration, matrix-free (OpenCL) against the same iteration with CSR
-    matrices, with the share of forward, adjoint and update; on the authors' set-up also
-    the correlation with the truth after 21 iterations."""
+def images_to_volume(out="out/bench_reconstruction", device=None, iterations: int | None = None,
+                     cache_dir=None) -> dict:
+    """The time from images on disk to ``recon.vdb`` for the small three-camera problem
+    (``sample_scenes/paper_three_cameras_small.toml``, the default settings), phase by phase,
+    as ``reconstruct`` runs them: reading the scene and images, set-up (the models, the
+    problem, its majorizers), support, iterations, writing the set (recon.vdb, .npy, report,
+    plots).  The images are the demo's (tracer images recorded with gains and noise, written
+    as EXR camera files into ``out/input``); only the timed run counts."""
+    from ..backend.measurements import load_measurements
+    from ..backend.output_set import OutputSet
+    from ..backend.outputs import RECONSTRUCTION_FILES, stage_reconstruction
+    from ..backend.scene import ReconstructionSettings
+    from . import recorded
+    from .demo import DEMO_SCENE, default_cache, tracer_recording
+    out = Path(out)
+    scene = Scene.load(DEMO_SCENE)
+    rec = tracer_recording(scene, cache_dir=cache_dir if cache_dir is not None else default_cache(out))
+    scene_file, _ = recorded.write_camera_files(rec, out / "input", {n: "exr" for n in scene.camera_names})
+    settings = ReconstructionSettings() if iterations is None else \
+        dataclasses.replace(ReconstructionSettings(), iterations=int(iterations))
+    phases: dict = {}
+    t0 = time.perf_counter()
+    sc = Scene.load(scene_file)
+    outset = OutputSet(out / "result", RECONSTRUCTION_FILES).open()
+    try:
+        data = load_measurements(sc)
+        t1 = time.perf_counter()
+        phases["read_s"] = t1 - t0
+        result = reconstruct(sc, data, settings=settings, backend="opencl", device=device)
+        t2 = time.perf_counter()
+        stage_reconstruction(sc, result, outset, extra={"scene": str(scene_file), "bench": True})
+        outset.commit()
+    finally:
+        outset.close()
+    t3 = time.perf_counter()
+    t = result.timings
+    phases["support_s"] = t.get("support_s")               # None: not a separate phase of this solver
+    phases["iterations_s"] = float(np.sum(result.iteration_times))
+    phases["setup_s"] = (t2 - t1) - phases["iterations_s"] - (phases["support_s"] or 0.0)
+    phases["writing_s"] = t3 - t2
+    phases["total_s"] = t3 - t0
+    vdb = out / "result" / "recon.vdb"
+    row = {"problem": "small", "scene": str(DEMO_SCENE), "images": "tracer, EXR camera files",
+           "iterations": result.iterations_done, "s_per_iteration": float(np.median(result.iteration_times)),
+           "voxels": int(np.prod(sc.volume.shape)), "recon_vdb": str(vdb) if vdb.is_file() else None,
+           "support_voxels": (result.info or {}).get("support_voxels"), "phases": phases,
+           "solver_timings": dict(t)}
+    head = ("| problem | read (s) | set-up (s) | support (s) | iterations (s) | writing (s) | total (s) | "
+            "s / iteration |")
+    sup = phases["support_s"]
+    table = "\n".join([head, "|---|---|---|---|---|---|---|---|",
+                       f"| small three-camera, {result.iterations_done} iterations | {phases['read_s']:.2f} | "
+                       f"{phases['setup_s']:.1f} | {'n/a' if sup is None else f'{sup:.2f}'} | "
+                       f"{phases['iterations_s']:.1f} | {phases['writing_s']:.2f} | {phases['total_s']:.1f} | "
+                       f"{row['s_per_iteration']:.3f} |"])
+    return {"row": row, "table": table}
+
+
+def reconstruction_bench(problems=("small", "authors"), iterations=5, csr=True, device=None,
+                         out="out/bench_reconstruction") -> dict:
+    """From images on disk to recon.vdb, phase by phase (``images_to_volume``); then the time
+    per FISTA iteration, matrix-free (OpenCL) against the same iteration with CSR matrices,
+    with the share of forward, adjoint and update; on the authors' set-up also the
+    correlation with the truth after 21 iterations.  The report also goes to
+    ``out/bench_reconstruction.json``."""
+    end_to_end = images_to_volume(out, device=device)
+    print(end_to_end["table"], flush=True)
     rows = []
     for problem in problems:
         sc = authors_reconstruction_scene() if problem == "authors" else problem_scene(problem)
@@ -254,4 +318,8 @@ def reconstruction_bench(problems=("small", "authors"), iterations=5, csr=True, 
             q = r["quality_after_21"]
             lines.append(f"\nauthors' set-up after 21 iterations: correlation {q['correlation']:.3f}, "
                          f"Dice {q['dice_40']:.3f}, relative L2 {q['relative_l2']:.3f}")
-    return {"rows": rows, "table": "\n".join(lines)}
+    report = {"images_to_volume": end_to_end["row"], "rows": rows,
+              "table": end_to_end["table"] + "\n\n" + "\n".join(lines)}
+    Path(out).mkdir(parents=True, exist_ok=True)
+    (Path(out) / "bench_reconstruction.json").write_text(json.dumps(report, indent=2, default=str))
+    return report
