@@ -17,21 +17,19 @@ from ..backend.cameras import ModelSettings, PlenopticCamera
 from ..backend.io import write_figure, write_json
 from ..backend.metrics import fwhm, quality
 from ..backend.outputs import plot_mip, pyplot
-from ..backend.scene import Scene, SceneError
-from ..backend.simulate import image_volume
-from ..backend.solver import build_operators
+from ..backend.scene import ReconstructionSettings, Scene, SceneError
+from ..backend.solver import build_operators, reconstruct
 from ..backend.system import SystemModel
 from ..backend.volume import phantom
 from .demo import (
     DEMO_SCENE,
-    DEMO_SETTINGS,
     PLENOPTIC_SCENE,
     auto_backend,
-    demo_settings,
-    noisy_images,
+    default_cache,
+    gains_text,
     quality_table,
+    tracer_recording,
     truth_on_grid,
-    tuned_reconstruct,
 )
 
 # -- §VI-A: angular discretization ---------------------------------------------------------------
@@ -147,19 +145,23 @@ def blob_resolution(x, truth, at, voxel_size) -> dict:
 
 
 def reconstruction_study(out_dir="out/study_reconstruction", backend="auto", device=None, quick=False,
-                         peak_photons=5000.0, seed=0) -> dict:
+                         peak_photons=5000.0, seed=0, cache_dir=None) -> dict:
     """Paper §VI-C (plenoptic + two single-lens cameras at ±30°) and §VI-B (one plenoptic
-    camera, 2 subsets) at small scale: quality against the phantom, resolution along x, y
-    and z from a small blob, time per iteration, gains, and figures in ``out_dir``."""
+    camera, 2 subsets) at small scale, from images the project's model did not make (the
+    Monte Carlo tracer's, recorded with gains and noise: ``demo.tracer_recording``) and the
+    default settings: quality against the phantom, resolution along x, y and z from a small
+    blob, time per iteration, gains, and figures in ``out_dir``."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    rb, sb = auto_backend(backend)
-    iters: int = 20 if quick else DEMO_SETTINGS["iterations"]
+    cache = Path(cache_dir) if cache_dir is not None else default_cache(out)
+    rb, _ = auto_backend(backend)
+    iters: int = 20 if quick else ReconstructionSettings().iterations
     setups = [("VI-C three cameras", DEMO_SCENE, 1), ("VI-B one plenoptic", PLENOPTIC_SCENE, 2)]
     rows: list[tuple[str, dict]] = []
-    report: dict[str, Any] = {"setups": {}}
+    report: dict[str, Any] = {"setups": {}, "images": "tracer"}
     curves: dict[str, Any] = {}
     prof: dict[str, tuple] = {}
+    recordings: dict[str, Any] = {}
     for label, path, subsets in setups:
         scene = Scene.load(path)
         g = scene.volume
@@ -170,7 +172,7 @@ def reconstruction_study(out_dir="out/study_reconstruction", backend="auto", dev
         center = np.asarray(g.center) + (c_idx - (np.asarray(g.shape) - 1) / 2) * vs
         blob_fine = _blob(fine_grid, center, 0.6 * vs[0])
         _, _, blob = truth_on_grid(scene, blob_fine)
-        settings = demo_settings(scene, iterations=iters, subsets=subsets)
+        settings = dataclasses.replace(ReconstructionSettings(), iterations=iters, subsets=subsets)
         t0 = time.perf_counter()
         ops = build_operators(scene, backend=rb, device=device, subsets=subsets)
         t_ops = time.perf_counter() - t0
@@ -178,49 +180,47 @@ def reconstruction_study(out_dir="out/study_reconstruction", backend="auto", dev
                  "operators_s": t_ops}
         for what, xf, xt in (("phantom", fine, truth), ("blob", blob_fine, blob)):
             t0 = time.perf_counter()
-            clean = image_volume(scene, xf, backend=sb, device=device)[0]
-            images, weights = noisy_images(clean, peak_photons, seed)
+            rec = tracer_recording(scene, peak_photons, seed, cache, fine=xf, fine_grid=fine_grid)
             t_sim = time.perf_counter() - t0
-            print(f"[{label}] {what}: simulated in {t_sim:.1f} s; reconstructing ({iters} iterations)", flush=True)
-            r = tuned_reconstruct(scene, images, weights, settings, rb, device, None, ops,
-                                  DEMO_SETTINGS["beta_over_median_D"])
+            print(f"[{label}] {what}: traced in {t_sim:.1f} s; reconstructing ({iters} iterations)", flush=True)
+            r = reconstruct(scene, rec.images, settings=settings, backend=rb, device=device, operators=ops)
             mean_t = float(np.mean(r.iteration_times))
             if what == "phantom":
+                recordings[label] = rec
                 q = quality(r.volume, xt)
                 rows.append((label, q))
                 curves[label] = r
                 plot_mip(r.volume, g, out / f"mip_{label.split()[0]}.png", truth=xt,
                          title=f"§{label}: reconstruction vs phantom (max-intensity projections)")
                 np.save(out / f"recon_{label.split()[0]}.npy", r.volume)
-                entry["phantom"] = {"quality": q, "gains": r.gains, "iteration_s": mean_t,
+                entry["phantom"] = {"quality": q, "gains": r.gains, "true_gains": rec.gains, "iteration_s": mean_t,
                                     "iterations": r.iterations_done, "restarts": r.restarts,
-                                    "cost": r.cost, "problem": r.info, "simulation_s": t_sim}
+                                    "cost": r.cost, "problem": r.info, "simulation_s": t_sim,
+                                    "recording": rec.summary()}
             else:
                 res = blob_resolution(r.volume, xt, c_idx, vs)
                 entry["blob"] = res | {"gains": r.gains, "iteration_s": mean_t}
                 prof[label] = _profiles(r.volume, c_idx) + _profiles(xt, c_idx)
         report["setups"][label] = entry
-    # the subset comparison of §VI-B: 2 subsets against none, same budget
+    # the subset comparison of §VI-B: 2 subsets against none, same budget, the same images
     scene = Scene.load(PLENOPTIC_SCENE)
-    fine, _, truth = truth_on_grid(scene)
-    images, weights = noisy_images(image_volume(scene, fine, backend=sb, device=device)[0], peak_photons, seed)
+    images = recordings["VI-B one plenoptic"].images
     sub_costs: dict[int, list[float]] = {}
     for n in (1, 2):
-        st = demo_settings(scene, iterations=max(10, iters // 5), subsets=n)
-        r = tuned_reconstruct(scene, images, weights, st, rb, device, None,
-                              build_operators(scene, backend=rb, device=device, subsets=n),
-                              DEMO_SETTINGS["beta_over_median_D"])
+        st = dataclasses.replace(ReconstructionSettings(), iterations=max(10, iters // 5), subsets=n)
+        r = reconstruct(scene, images, settings=st, backend=rb, device=device,
+                        operators=build_operators(scene, backend=rb, device=device, subsets=n))
         sub_costs[n] = r.cost
     report["subsets_VI-B"] = {"iterations": len(sub_costs[1]), "cost_no_subsets": sub_costs[1],
                               "cost_2_subsets": sub_costs[2],
                               "final_cost_ratio": sub_costs[2][-1] / sub_costs[1][-1]}
     table = quality_table(rows)
     res_lines = ["| set-up | FWHM x / y / z (mm) | RMS width x / y / z (mm) | z / transaxial (RMS) | "
-                 "peak offset z (mm) | s per iteration | gains γ |", "|---|---|---|---|---|---|---|"]
+                 "peak offset z (mm) | s per iteration | gains (true) |", "|---|---|---|---|---|---|---|"]
     for label, e in report["setups"].items():
         b = e["blob"]
         f, w = b["recon"]["fwhm_mm"], b["recon"]["rms_mm"]
-        gains = ", ".join(f"{k} {v:.3f}" for k, v in e["phantom"]["gains"].items())
+        gains = gains_text(e["phantom"]["gains"], e["phantom"]["true_gains"])
         res_lines.append(f"| {label} | {f['x']:.1f} / {f['y']:.1f} / {f['z']:.1f} | "
                          f"{w['x']:.1f} / {w['y']:.1f} / {w['z']:.1f} | {b['axial_over_transaxial_rms']:.2f} | "
                          f"{b['peak_offset_mm']['z']:+.1f} | {e['phantom']['iteration_s']:.3g} | {gains} |")

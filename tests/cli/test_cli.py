@@ -201,11 +201,13 @@ def test_study_angular_through_the_cli(tmp_path, capsys):
 
 @pytest.mark.slow
 def test_demo_quality(tmp_path):
-    """The demo (bundled three-camera scene, 64³ phantom, Poisson noise, 100 iterations).
-    Measured Dice 0.68: below the paper's goal of 0.8 at this scale (docs/reconstruction.md §9)."""
+    """The demo (bundled three-camera scene, the 64³ torch traced by the Monte Carlo tracer,
+    gains 0.8 and 1.25, shot and read noise, default settings) meets the issue's thresholds."""
+    import recon_data as rd
+
     from flame_tomography.experiments.demo import run_demo
-    rep = run_demo(tmp_path, quiet=True)
-    q = rep["quality"]
-    assert q["dice_40"] >= 0.6 and q["correlation"] >= 0.75 and q["relative_l2"] <= 0.7, q
+    rep = run_demo(tmp_path / "demo", quiet=True, cache_dir=tmp_path / "cache")
+    q = rd.assess(rep["result"].volume, rep["result"].gains, rep["recording"].truth, rep["recording"].gains)
+    assert not rd.shortfalls(q), rd.describe(q)
     for f in ("recon.npy", "report.json", "mip.png", "cost.png", "quality.json", "images/plenoptic.exr"):
-        assert (tmp_path / f).is_file()
+        assert (tmp_path / "demo" / f).is_file()

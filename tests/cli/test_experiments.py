@@ -34,11 +34,28 @@ def test_truth_on_grid_averages_a_finer_volume():
 
 
 def test_tables_and_backend_choice():
-    q = {"relative_l2": 0.5, "dice_40": 0.75, "correlation": 0.9}
-    assert demo.quality_table([("set-up", q)]).splitlines()[2] == "| set-up | 0.500 | 0.750 | 0.900 |"
+    q = {"relative_l2": 0.5, "dice_40": 0.75, "correlation": 0.9, "sum_ratio": 1.02}
+    assert demo.quality_table([("set-up", q)]).splitlines()[2] == "| set-up | 0.500 | 0.750 | 0.900 | 1.020 |"
     assert demo.auto_backend("csr") == ("csr", "numpy") and demo.auto_backend("numpy") == ("numpy", "numpy")
-    settings = demo.demo_settings(Scene.load(demo.DEMO_SCENE), iterations=3)
-    assert (settings.potential, settings.delta, settings.iterations) == ("huber", 0.01, 3)
+    assert demo.gains_text({"a": 1.0, "b": 0.79}, {"a": 1.0, "b": 0.8}) == "a 1.000 (true 1.000), b 0.790 (true 0.800)"
+
+
+def test_tracer_recording_is_what_cameras_record(tmp_path):
+    """The demo's images come from the tracer, not the model: each camera's gain times the
+    traced image, with shot and read noise (negative pixels), the traced images cached."""
+    d = scenes.scene(scenes.single_lens("a", pixels=12, pitch=0.2, k=2),
+                     scenes.single_lens("b", pixels=12, pitch=0.2, k=2, yaw=30), shape=(4, 4, 4), voxel=8.0)
+    d["phantom"]["supersample"] = 2
+    sc = Scene.from_dict(d)
+    rec = demo.tracer_recording(sc, peak_photons=1e6, cache_dir=tmp_path)
+    assert rec.source == "tracer" and rec.gains == {"a": 1.0, "b": 0.8}
+    assert rec.truth.shape == (4, 4, 4) and rec.truth_fine.shape == (8, 8, 8)
+    for n in ("a", "b"):
+        img = rec.images[n]
+        assert img.shape == (12, 12) and (img < 0).any()
+        assert img.sum() == pytest.approx(rec.gains[n] * rec.clean[n].sum(), rel=0.05)
+    again = demo.tracer_recording(sc, peak_photons=1e6, cache_dir=tmp_path)
+    assert all(again.cached.values()) and all(np.array_equal(again.clean[n], rec.clean[n]) for n in ("a", "b"))
 
 
 def test_blob_resolution_of_a_gaussian():
