@@ -1,5 +1,5 @@
 """Images the project's model did not make, recorded as a camera records them: for the demo,
-the studies and the end-to-end quality tests (issue 8).
+the studies and the end-to-end quality tests (issue 8); and that issue's three-camera set-up.
 
 The images come from the independent Monte Carlo tracer of the repository's tests
 (``tests/mc_tracer.py``: continuous rays, exact line integrals through the voxel boxes, no
@@ -34,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-from ..backend.volume import VolumeGrid, downsample
+from ..backend.volume import VolumeGrid, downsample, phantom
 
 REPO = Path(__file__).resolve().parent.parent
 TRACER_PATH = REPO / "tests" / "mc_tracer.py"
@@ -244,3 +244,108 @@ def write_camera_files(rec: Recording, root: Path, formats: dict) -> tuple[Path,
     scene_path = root / "scene.toml"
     scene_path.write_text(Scene.from_dict(d).to_toml())
     return scene_path, gains
+
+
+# -- the set-up of issue 8 -----------------------------------------------------------------------
+# A plenoptic camera head-on (paper Table VI optics), single-lens cameras at −30° ("left") and
+# +35° ("right") (Table VII optics), a 100 mm box on n³ voxels; the phantom voxelized at twice
+# the grid's resolution (each fine voxel from 2³ midpoints of the analytic shapes).  The
+# tracer's cameras differ in brightness per pixel by more than 10× (the plenoptic camera, the
+# reference, is the dimmest).  The end-to-end tests (tests/quality) and ``study
+# reconstruction`` use it.
+
+CAMERAS = ("plenoptic", "left", "right")
+#: what each camera records against the physical image (the first is the reference)
+GAINS = {"plenoptic": 1.0, "left": 0.8, "right": 1.25}
+YAWS = {"left": -30.0, "right": 35.0}
+CYCLES_YAWS = {"center": 0.0, "left": -30.0, "right": 30.0}
+CYCLES_GAINS = {"center": 1.0, "left": 0.8, "right": 1.25}
+BOX_MM = 100.0
+#: focus: single lens f = 30 mm, D = 31.3 mm images the plane at 722.3 mm; the plenoptic
+#: camera's middle lenslets (3.0 mm at 2.2 mm) with f = 105 mm the plane at 828 mm
+SINGLE_DISTANCE, PLENOPTIC_DISTANCE = 1.0 / (1.0 / 30.0 - 1.0 / 31.3), 828.0
+#: each camera's file in the format another camera might write (the CLI test)
+FILE_FORMATS = {"plenoptic": "exr", "left": "tif", "right": "png"}
+
+
+def single_lens(name: str, yaw: float, pixels: int) -> dict:
+    y = np.radians(yaw)
+    return {"name": name, "kind": "single_lens",
+            "position": [round(SINGLE_DISTANCE * np.sin(y), 4), 0.0, round(-SINGLE_DISTANCE * np.cos(y), 4)],
+            "look_at": [0.0, 0.0, 0.0], "up": [0.0, 1.0, 0.0], "lens": {"focal_length": 30.0, "radius": 5.0},
+            "detector": {"pixels": [pixels] * 2, "pitch": 5.12 / pixels, "distance": 31.3}}
+
+
+@dataclass(frozen=True)
+class Setup:
+    """Sizes of one version of the set-up: grid ``n³`` over the box, detectors over the
+    full-size sensors (plenoptic 10.24 mm, single lens 5.12 mm), tracer samples."""
+
+    n: int
+    plenoptic_pixels: int
+    single_pixels: int
+    plenoptic_spp: int          # per (pixel, lenslet) pair
+    single_spp: int             # per pixel
+    read_noise: float = 0.01    # rms, of each camera's maximum
+    peak_photons: float = 5000.0
+    seed: int = 8
+    #: the plenoptic model's array-plane grid in detector pitches (README "Accuracy": ×2 costs
+    #: 1.5e-3 NSD against 1.0e-3 at a third of the projection time, "a sound trade for iterative work")
+    array_pitch_factor: int = 1
+    cycles_samples: int = 32    # per pixel
+    cycles_step: float = 0.5    # Cycles' volume step, in fine voxels
+
+    def volume(self) -> dict:
+        return {"shape": [self.n] * 3, "voxel_size": [BOX_MM / self.n] * 3, "center": [0.0, 0.0, 0.0]}
+
+    def scene_dict(self) -> dict:
+        """The reconstruction's scene: grid and cameras; no [reconstruction] (its defaults)."""
+        plen = {"name": "plenoptic", "kind": "plenoptic", "position": [0.0, 0.0, -PLENOPTIC_DISTANCE],
+                "look_at": [0.0, 0.0, 0.0], "up": [0.0, 1.0, 0.0], "lens": {"focal_length": 105.0, "radius": 4.5},
+                "detector": {"pixels": [self.plenoptic_pixels] * 2, "pitch": 10.24 / self.plenoptic_pixels},
+                "microlens_array": {"distance_from_lens": 112.0, "distance_to_detector": 2.2, "radius": 0.1,
+                                    "focal_lengths": [2.8, 3.0, 3.2], "pattern": "hex"}}
+        if self.array_pitch_factor != 1:
+            plen["model"] = {"array_pitch": self.array_pitch_factor * 10.24 / self.plenoptic_pixels}
+        return {"volume": self.volume(),
+                "camera": [plen] + [single_lens(n, yaw, self.single_pixels) for n, yaw in YAWS.items()]}
+
+    def cycles_scene_dict(self) -> dict:
+        """Single-lens cameras head-on and at ±30° (what Cycles can render)."""
+        return {"volume": self.volume(),
+                "camera": [single_lens(n, yaw, self.single_pixels) for n, yaw in CYCLES_YAWS.items()]}
+
+    @property
+    def grid(self) -> VolumeGrid:
+        return VolumeGrid((self.n,) * 3, (BOX_MM / self.n,) * 3)
+
+    def samples(self) -> dict:
+        return {"plenoptic": self.plenoptic_spp, "left": self.single_spp, "right": self.single_spp}
+
+
+#: the default suite's version (24³; 45-90 s of tracing per phantom on 2 cores, once: cached)
+SMALL = Setup(n=24, plenoptic_pixels=240, single_pixels=96, plenoptic_spp=128, single_spp=64, array_pitch_factor=2)
+#: the issue's 40³ set-up, its read noise of 0.5 % and the plenoptic camera's default model (slow
+#: tests and ``study reconstruction``; more tracer samples to keep the tracer's noise below the read noise)
+ISSUE = Setup(n=40, plenoptic_pixels=400, single_pixels=160, plenoptic_spp=288, single_spp=128,
+              read_noise=0.005)
+
+
+def fine_phantom(kind: str, setup: Setup) -> tuple[np.ndarray, VolumeGrid]:
+    """The phantom on the grid refined by 2, each fine voxel from 2³ midpoints."""
+    fine_grid = setup.grid.refined(2)
+    return phantom(kind, fine_grid, supersample=2), fine_grid
+
+
+def noise_seed(setup: Setup, kind: str) -> int:
+    """Seed of the tracer and the noise for phantom ``kind`` (each phantom its own draws)."""
+    return setup.seed * 1000 + sum(map(ord, kind))
+
+
+def make_data(kind: str, setup: Setup = SMALL, cache_dir: Path | None = None) -> Recording:
+    """Tracer images of phantom ``kind`` recorded by the set-up's cameras."""
+    fine, fine_grid = fine_phantom(kind, setup)
+    rec = record_with_tracer(setup.scene_dict(), fine, fine_grid, GAINS, setup.samples(), noise_seed(setup, kind),
+                             setup.read_noise, setup.peak_photons, cache_dir)
+    rec.phantom, rec.setup = kind, setup
+    return rec

@@ -21,6 +21,7 @@ from ..backend.scene import ReconstructionSettings, Scene, SceneError
 from ..backend.solver import build_operators, reconstruct
 from ..backend.system import SystemModel
 from ..backend.volume import phantom
+from . import recorded
 from .demo import (
     DEMO_SCENE,
     PLENOPTIC_SCENE,
@@ -147,8 +148,9 @@ def blob_resolution(x, truth, at, voxel_size) -> dict:
 def reconstruction_study(out_dir="out/study_reconstruction", backend="auto", device=None, quick=False,
                          peak_photons=5000.0, seed=0, cache_dir=None) -> dict:
     """Paper §VI-C (plenoptic + two single-lens cameras at ±30°) and §VI-B (one plenoptic
-    camera, 2 subsets) at small scale, from images the project's model did not make (the
-    Monte Carlo tracer's, recorded with gains and noise: ``demo.tracer_recording``) and the
+    camera, 2 subsets) at small scale, and (not with ``quick``) issue 8's set-up at 40³ for
+    the torch and the plume, from images the project's model did not make (the Monte Carlo
+    tracer's, recorded with gains and noise: ``demo.tracer_recording``, ``recorded``) and the
     default settings: quality against the phantom, resolution along x, y and z from a small
     blob, time per iteration, gains, and figures in ``out_dir``."""
     out = Path(out_dir)
@@ -202,6 +204,20 @@ def reconstruction_study(out_dir="out/study_reconstruction", backend="auto", dev
                 entry["blob"] = res | {"gains": r.gains, "iteration_s": mean_t}
                 prof[label] = _profiles(r.volume, c_idx) + _profiles(xt, c_idx)
         report["setups"][label] = entry
+    # the set-up of issue 8 at its own size (40³; a plenoptic camera head-on, single lens at
+    # −30° and +35°), both phantoms, the default settings from scene to volume
+    report["issue_setup"] = {}
+    for kind in () if quick else ("torch", "plume"):
+        t0 = time.perf_counter()
+        rec = recorded.make_data(kind, recorded.ISSUE, cache)
+        t_sim = time.perf_counter() - t0
+        print(f"[issue 8 set-up] {kind}: traced in {t_sim:.1f} s; reconstructing with the defaults", flush=True)
+        r = reconstruct(Scene.from_dict(rec.scene), rec.images, backend=rb, device=device)
+        q = quality(r.volume, rec.truth)
+        rows.append((f"issue 8 set-up, 40³, {kind}", q))
+        report["issue_setup"][kind] = {"quality": q, "gains": r.gains, "true_gains": rec.gains,
+                                       "iterations": r.iterations_done, "simulation_s": t_sim,
+                                       "iteration_s": float(np.mean(r.iteration_times)), "recording": rec.summary()}
     # the subset comparison of §VI-B: 2 subsets against none, same budget, the same images
     scene = Scene.load(PLENOPTIC_SCENE)
     images = recordings["VI-B one plenoptic"].images

@@ -1,6 +1,7 @@
 """Reconstruction test data that the project's model did not make (issue 8).
 
-The set-up of the issue, scaled down: a plenoptic camera head-on (paper Table VI optics),
+The set-up of the issue (``experiments/recorded.py``: ``Setup``, ``SMALL`` for the default
+suite, ``ISSUE`` the issue's 40³): a plenoptic camera head-on (paper Table VI optics),
 single-lens cameras at −30° ("left") and +35° ("right") (Table VII optics), a 100 mm box
 reconstructed on ``n³`` voxels.  The phantom is voxelized at twice the grid's resolution
 (``2n``³, each fine voxel from 2³ midpoints of the analytic shapes) and imaged by the
@@ -17,109 +18,33 @@ everything they depend on; noise is drawn afresh (seeded), which is cheap.
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from flame_tomography.backend.volume import VolumeGrid, phantom
 from flame_tomography.experiments import recorded
-from flame_tomography.experiments.recorded import Recording, cache_key, cached
-
-CAMERAS = ("plenoptic", "left", "right")
-#: what each camera records against the physical image (the first is the reference)
-GAINS = {"plenoptic": 1.0, "left": 0.8, "right": 1.25}
-YAWS = {"left": -30.0, "right": 35.0}
-CYCLES_YAWS = {"center": 0.0, "left": -30.0, "right": 30.0}
-CYCLES_GAINS = {"center": 1.0, "left": 0.8, "right": 1.25}
-BOX_MM = 100.0
-#: focus: single lens f = 30 mm, D = 31.3 mm images the plane at 722.3 mm; the plenoptic
-#: camera's middle lenslets (3.0 mm at 2.2 mm) with f = 105 mm the plane at 828 mm
-SINGLE_DISTANCE, PLENOPTIC_DISTANCE = 1.0 / (1.0 / 30.0 - 1.0 / 31.3), 828.0
-#: each camera's file in the format another camera might write (the CLI test)
-FILE_FORMATS = {"plenoptic": "exr", "left": "tif", "right": "png"}
-PNG_FULL_SCALE = recorded.PNG_FULL_SCALE
-
-
-def single_lens(name: str, yaw: float, pixels: int) -> dict:
-    y = np.radians(yaw)
-    return {"name": name, "kind": "single_lens",
-            "position": [round(SINGLE_DISTANCE * np.sin(y), 4), 0.0, round(-SINGLE_DISTANCE * np.cos(y), 4)],
-            "look_at": [0.0, 0.0, 0.0], "up": [0.0, 1.0, 0.0], "lens": {"focal_length": 30.0, "radius": 5.0},
-            "detector": {"pixels": [pixels] * 2, "pitch": 5.12 / pixels, "distance": 31.3}}
-
-
-@dataclass(frozen=True)
-class Setup:
-    """Sizes of one version of the set-up: grid ``n³`` over the box, detectors over the
-    full-size sensors (plenoptic 10.24 mm, single lens 5.12 mm), tracer samples."""
-
-    n: int
-    plenoptic_pixels: int
-    single_pixels: int
-    plenoptic_spp: int          # per (pixel, lenslet) pair
-    single_spp: int             # per pixel
-    read_noise: float = 0.01    # rms, of each camera's maximum
-    peak_photons: float = 5000.0
-    seed: int = 8
-    #: the plenoptic model's array-plane grid in detector pitches (README "Accuracy": ×2 costs
-    #: 1.5e-3 NSD against 1.0e-3 at a third of the projection time, "a sound trade for iterative work")
-    array_pitch_factor: int = 1
-    cycles_samples: int = 32    # per pixel
-    cycles_step: float = 0.5    # Cycles' volume step, in fine voxels
-
-    def volume(self) -> dict:
-        return {"shape": [self.n] * 3, "voxel_size": [BOX_MM / self.n] * 3, "center": [0.0, 0.0, 0.0]}
-
-    def scene_dict(self) -> dict:
-        """The reconstruction's scene: grid and cameras; no [reconstruction] (its defaults)."""
-        plen = {"name": "plenoptic", "kind": "plenoptic", "position": [0.0, 0.0, -PLENOPTIC_DISTANCE],
-                "look_at": [0.0, 0.0, 0.0], "up": [0.0, 1.0, 0.0], "lens": {"focal_length": 105.0, "radius": 4.5},
-                "detector": {"pixels": [self.plenoptic_pixels] * 2, "pitch": 10.24 / self.plenoptic_pixels},
-                "microlens_array": {"distance_from_lens": 112.0, "distance_to_detector": 2.2, "radius": 0.1,
-                                    "focal_lengths": [2.8, 3.0, 3.2], "pattern": "hex"}}
-        if self.array_pitch_factor != 1:
-            plen["model"] = {"array_pitch": self.array_pitch_factor * 10.24 / self.plenoptic_pixels}
-        return {"volume": self.volume(),
-                "camera": [plen] + [single_lens(n, yaw, self.single_pixels) for n, yaw in YAWS.items()]}
-
-    def cycles_scene_dict(self) -> dict:
-        """Single-lens cameras head-on and at ±30° (what Cycles can render)."""
-        return {"volume": self.volume(),
-                "camera": [single_lens(n, yaw, self.single_pixels) for n, yaw in CYCLES_YAWS.items()]}
-
-    @property
-    def grid(self) -> VolumeGrid:
-        return VolumeGrid((self.n,) * 3, (BOX_MM / self.n,) * 3)
-
-    def samples(self) -> dict:
-        return {"plenoptic": self.plenoptic_spp, "left": self.single_spp, "right": self.single_spp}
-
-
-#: the default suite's version (24³; 45-90 s of tracing per phantom on 2 cores, once: cached)
-SMALL = Setup(n=24, plenoptic_pixels=240, single_pixels=96, plenoptic_spp=128, single_spp=64, array_pitch_factor=2)
-#: the issue's 40³ set-up (slow tests and ``study``)
-ISSUE = Setup(n=40, plenoptic_pixels=400, single_pixels=160, plenoptic_spp=128, single_spp=64,
-              read_noise=0.005)
-
-
-def fine_phantom(kind: str, setup: Setup) -> tuple[np.ndarray, VolumeGrid]:
-    """The phantom on the grid refined by 2, each fine voxel from 2³ midpoints."""
-    fine_grid = setup.grid.refined(2)
-    return phantom(kind, fine_grid, supersample=2), fine_grid
-
-
-def _seed(setup: Setup, kind: str) -> int:
-    return setup.seed * 1000 + sum(map(ord, kind))
-
-
-def make_data(kind: str, setup: Setup = SMALL, cache_dir: Path | None = None) -> Recording:
-    """Tracer images of phantom ``kind`` recorded by the set-up's cameras."""
-    fine, fine_grid = fine_phantom(kind, setup)
-    rec = recorded.record_with_tracer(setup.scene_dict(), fine, fine_grid, GAINS, setup.samples(),
-                                      _seed(setup, kind), setup.read_noise, setup.peak_photons, cache_dir)
-    rec.phantom, rec.setup = kind, setup
-    return rec
+from flame_tomography.experiments.recorded import (  # noqa: E402,F401 - the set-up, re-exported for the tests
+    BOX_MM,
+    CAMERAS,
+    CYCLES_GAINS,
+    CYCLES_YAWS,
+    FILE_FORMATS,
+    GAINS,
+    ISSUE,
+    PLENOPTIC_DISTANCE,
+    PNG_FULL_SCALE,
+    SINGLE_DISTANCE,
+    SMALL,
+    YAWS,
+    Recording,
+    Setup,
+    cache_key,
+    cached,
+    fine_phantom,
+    make_data,
+    noise_seed,
+    single_lens,
+)
 
 
 def make_cycles_data(kind: str, setup: Setup = SMALL, cache_dir: Path | None = None) -> Recording:
@@ -147,7 +72,7 @@ def make_cycles_data(kind: str, setup: Setup = SMALL, cache_dir: Path | None = N
         out, hits[name] = cached(path, make)
         clean[name], seconds[name] = out["image"], float(out["seconds"])
     rec = recorded.recorded("cycles", d, fine, fine_grid, clean, {n: None for n in clean}, CYCLES_GAINS,
-                            _seed(setup, kind), setup.read_noise, setup.peak_photons, seconds, hits)
+                            noise_seed(setup, kind), setup.read_noise, setup.peak_photons, seconds, hits)
     rec.phantom, rec.setup = kind, setup
     return rec
 
