@@ -298,7 +298,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--quiet", action="store_true")
     r.set_defaults(func=cmd_reconstruct)
 
-    d = sub.add_parser("demo", help="simulate the bundled three-camera scene, reconstruct it, "
+    d = sub.add_parser("demo", help="trace the bundled three-camera scene's phantom with the independent "
+                                    "tracer, record it with gains and noise, reconstruct it with the defaults, "
                                     "and print the quality against the phantom")
     d.add_argument("--out", default="out/demo", help="output folder (default: out/demo)")
     d.add_argument("--iterations", type=int, default=None)

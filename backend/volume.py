@@ -1,6 +1,7 @@
 """The voxel volume (pillbox voxels, paper eq. 16) and analytic phantoms."""
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -159,6 +160,21 @@ class Ellipsoid:
 
 
 @dataclass(frozen=True)
+class _RotatedEllipsoid:
+    center: tuple[float, float, float]
+    semi_axes: tuple[float, float, float]
+    azimuth: float                           # rotation of the local x axis toward +z, radians
+
+    def inside(self, pts: np.ndarray) -> np.ndarray:
+        d = pts - np.asarray(self.center)
+        c, s = np.cos(self.azimuth), np.sin(self.azimuth)
+        radial = d[..., 0] * c + d[..., 2] * s
+        tangential = -d[..., 0] * s + d[..., 2] * c
+        a, b, t = self.semi_axes
+        return (radial / a) ** 2 + (d[..., 1] / b) ** 2 + (tangential / t) ** 2 <= 1.0
+
+
+@dataclass(frozen=True)
 class Lobe:
     """A bulge on the plume's cone: an ellipsoid centred ``offset`` outside the cone's
     mid-surface at height ``height`` and azimuth ``azimuth`` (radians from +x toward +z),
@@ -194,7 +210,7 @@ class Plume:
     def radius(self, y: np.ndarray) -> np.ndarray:
         return self.base_radius + self.spread * (y - self.bottom)
 
-    def lobe_ellipsoid(self, lobe: Lobe, grow: float = 0.0) -> Ellipsoid:
+    def lobe_ellipsoid(self, lobe: Lobe, grow: float = 0.0) -> _RotatedEllipsoid:
         r = float(self.radius(np.asarray(lobe.height))) + lobe.offset
         c, s = np.cos(lobe.azimuth), np.sin(lobe.azimuth)
         a, b, t = lobe.semi_axes
@@ -218,21 +234,6 @@ class Plume:
             (gap <= self.thickness / 2 + self.mantle)
         mantle = outside & (band | near)
         return np.where(shell, self.value, np.where(lobes, self.lobe_value, np.where(mantle, self.mantle_value, 0.0)))
-
-
-@dataclass(frozen=True)
-class _RotatedEllipsoid:
-    center: tuple[float, float, float]
-    semi_axes: tuple[float, float, float]
-    azimuth: float                           # rotation of the local x axis toward +z, radians
-
-    def inside(self, pts: np.ndarray) -> np.ndarray:
-        d = pts - np.asarray(self.center)
-        c, s = np.cos(self.azimuth), np.sin(self.azimuth)
-        radial = d[..., 0] * c + d[..., 2] * s
-        tangential = -d[..., 0] * s + d[..., 2] * c
-        a, b, t = self.semi_axes
-        return (radial / a) ** 2 + (d[..., 1] / b) ** 2 + (tangential / t) ** 2 <= 1.0
 
 
 def torch_ellipsoids() -> list[Ellipsoid]:
@@ -284,7 +285,8 @@ def voxelize(shapes: list, grid: VolumeGrid, supersample: int = 2) -> np.ndarray
 
 #: analytic phantoms by name (the scene's ``[phantom] kind``): torch (four-pronged, paper
 #: Fig. 4), plume (hollow cone with lobes and a dim mantle, no symmetry), ellipsoids (random)
-PHANTOMS = {"torch": torch_ellipsoids, "plume": plume_shapes, "ellipsoids": random_ellipsoids}
+PHANTOMS: dict[str, Callable[[], list]] = {"torch": torch_ellipsoids, "plume": plume_shapes,
+                                           "ellipsoids": random_ellipsoids}
 
 
 def phantom(kind: str, grid: VolumeGrid, supersample: int = 2) -> np.ndarray:
