@@ -1,0 +1,129 @@
+"""Reconstruction test data that the project's model did not make (issue 8).
+
+The set-up of the issue (``experiments/recorded.py``: ``Setup``, ``SMALL`` for the default
+suite, ``ISSUE`` the issue's 40³): a plenoptic camera head-on (paper Table VI optics),
+single-lens cameras at −30° ("left") and +35° ("right") (Table VII optics), a 100 mm box
+reconstructed on ``n³`` voxels.  The phantom is voxelized at twice the grid's resolution
+(``2n``³, each fine voxel from 2³ midpoints of the analytic shapes) and imaged by the
+independent Monte Carlo tracer (``tests/mc_tracer.py``) or by Cycles
+(``tests/cycles_render.py``, single-lens cameras head-on and at ±30°), never by the
+project's model; then recorded as a camera records it (``experiments/recorded.py``): gains
+0.8 and 1.25 on the non-reference cameras, shot noise, Gaussian read noise (negative
+pixels), upright files.  The tracer's cameras differ in brightness per pixel by more than
+10× (the plenoptic camera, the reference, is the dimmest).
+
+Rendered images are cached in a folder (the tests: the pytest cache) under a hash of
+everything they depend on; noise is drawn afresh (seeded), which is cheap.
+"""
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+
+from flame_tomography.experiments import recorded
+from flame_tomography.experiments.recorded import (  # noqa: E402,F401 - the set-up, re-exported for the tests
+    BOX_MM,
+    CAMERAS,
+    CYCLES_GAINS,
+    CYCLES_YAWS,
+    FILE_FORMATS,
+    GAINS,
+    ISSUE,
+    PLENOPTIC_DISTANCE,
+    PNG_FULL_SCALE,
+    SINGLE_DISTANCE,
+    SMALL,
+    YAWS,
+    Recording,
+    Setup,
+    cache_key,
+    cached,
+    fine_phantom,
+    make_data,
+    noise_seed,
+    single_lens,
+)
+
+
+def make_cycles_data(kind: str, setup: Setup = SMALL, cache_dir: Path | None = None) -> Recording:
+    """Cycles renders of phantom ``kind`` (upright, in the model's units: ``cycles_render``)
+    recorded by single-lens cameras head-on and at ±30°."""
+    import cycles_render
+
+    from flame_tomography.backend.scene import Scene
+    d = setup.cycles_scene_dict()
+    sc = Scene.from_dict(d)
+    fine, fine_grid = fine_phantom(kind, setup)
+    clean, seconds, hits = {}, {}, {}
+    for k, cam in enumerate(d["camera"]):
+        name = cam["name"]
+        path = None
+        if cache_dir is not None:
+            key = cache_key(cam, d["volume"], setup.cycles_samples, setup.cycles_step, k,
+                            arrays=[fine.astype(np.float32)], files=[cycles_render.__file__])
+            path = Path(cache_dir) / f"cycles_{name}_{key}.npz"
+
+        def make(name=name, k=k):
+            image = cycles_render.render_camera(sc, name, fine.astype(np.float32), fine_grid,
+                                                samples=setup.cycles_samples, seed=k, step_rate=setup.cycles_step)
+            return {"image": image, "seconds": cycles_render.LAST_TIMES.get("total", 0.0)}
+        out, hits[name] = cached(path, make)
+        clean[name], seconds[name] = out["image"], float(out["seconds"])
+    rec = recorded.recorded("cycles", d, fine, fine_grid, clean, {n: None for n in clean}, CYCLES_GAINS,
+                            noise_seed(setup, kind), setup.read_noise, setup.peak_photons, seconds, hits)
+    rec.phantom, rec.setup = kind, setup
+    return rec
+
+
+def write_camera_files(rec: Recording, root: Path) -> tuple[Path, dict]:
+    return recorded.write_camera_files(rec, root, FILE_FORMATS)
+
+
+def summary(rec: Recording) -> dict:
+    return {"phantom": rec.phantom, "setup": dataclasses.asdict(rec.setup)} | rec.summary()
+
+
+def opencl_available() -> tuple[bool, str]:
+    """(whether the default back-end has a device, why not)."""
+    try:
+        from flame_tomography.backend.opencl_model import choose_device
+        choose_device(None)
+        return True, ""
+    except Exception as e:  # noqa: BLE001 - any failure means: no device to run the default back-end on
+        return False, f"no OpenCL device: {e}"
+
+
+# -- what the end-to-end tests assert (issue 8) -----------------------------------------------
+
+#: Dice of the 40 % isosurfaces and correlation against the truth on the grid, at least
+MINIMUM = {"dice_40": 0.8, "correlation": 0.9}
+#: relative errors of the gains and of the volume's sum (the reference camera's units), at most
+GAIN_TOLERANCE, SUM_TOLERANCE = 0.02, 0.05
+
+
+def assess(volume: np.ndarray, gains: dict, truth: np.ndarray, expected_gains: dict) -> dict:
+    """Quality of a reconstruction (``metrics.quality``) and the relative error of each
+    camera's gain (``gains[c]``: camera ``c`` records ``g_c`` times the model's image)."""
+    from flame_tomography.backend.metrics import quality
+    q = quality(volume, truth)
+    q["gain_errors"] = {n: float(gains[n]) / expected_gains[n] - 1.0 for n in expected_gains}
+    q["gains"] = {n: float(gains[n]) for n in expected_gains}
+    return q
+
+
+def shortfalls(q: dict) -> list[str]:
+    """What misses the issue's thresholds (empty: all met)."""
+    out = [f"{k} {q[k]:.3f} < {v}" for k, v in MINIMUM.items() if not q[k] >= v]
+    out += [f"gain of {n} {q['gains'][n]:.4g}: {e:+.1%} off" for n, e in q["gain_errors"].items()
+            if not abs(e) <= GAIN_TOLERANCE]
+    if not abs(q["sum_ratio"] - 1.0) <= SUM_TOLERANCE:
+        out.append(f"volume sum {q['sum_ratio']:.3f} of the truth's")
+    return out
+
+
+def describe(q: dict) -> str:
+    gains = ", ".join(f"{n} {g:.4g} ({q['gain_errors'][n]:+.1%})" for n, g in q["gains"].items())
+    return (f"Dice {q['dice_40']:.3f}, correlation {q['correlation']:.3f}, relative L2 {q['relative_l2']:.3f}, "
+            f"sum ratio {q['sum_ratio']:.3f}, gains {gains}")
