@@ -65,7 +65,9 @@ def print_summary(result, written: dict, stream=None) -> None:
     final_cost = result.cost[-1] if result.cost else result.initial_cost
     line(f"iterations: {result.iterations_done} ({'stopped early' if result.cancelled else 'done'}), "
          f"{mean:.3g} s per iteration, final cost {final_cost:.6g}")
-    line("gains γ_c (A_c x ≈ γ_c y_c): " + ", ".join(f"{k} {v:.4f}" for k, v in result.gains.items()))
+    ref = result.info.get("reference_camera")
+    line(f"gains g_c (camera c records g_c × the model's image; reference {ref}): "
+         + ", ".join(f"{k} {v:.4f}" for k, v in result.gains.items()))
     negative = {k: m.get("negative_pixels", 0) for k, m in result.measurements.items()}
     if any(negative.values()):
         line("negative pixels (read noise, used as data): " + ", ".join(f"{k} {n}" for k, n in negative.items()))

@@ -21,7 +21,7 @@ KERNEL_DIR = Path(__file__).resolve().parents[2] / "kernels"    # beside kernels
 #: shared definitions first, then one file per operation
 KERNEL_FILES = ("solver_potentials.cl", "solver_partial_sum.cl", "solver_lincomb.cl", "solver_mul.cl",
                 "solver_prox.cl", "solver_wresid.cl", "solver_reg_grad.cl", "solver_reg_value.cl",
-                "solver_sum.cl", "solver_dot.cl", "solver_wcost.cl")
+                "solver_sum.cl", "solver_dot.cl", "solver_wcost.cl", "solver_inv_majorizer.cl")
 
 
 class NumpyArrays:
@@ -77,16 +77,20 @@ class NumpyArrays:
     def dot(self, a, b) -> float:
         return float(np.dot(a.ravel().astype(np.float64), b.ravel().astype(np.float64)))
 
-    def wresid(self, p, gamma, w, wy):
-        return w * p - gamma * wy
+    def wresid(self, p, a, b, w, wy):
+        """``a W p − b W y``."""
+        return a * w * p - b * wy
 
-    def wcost(self, p, gamma, y, w) -> float:
-        r = p.astype(np.float64) - gamma * y.astype(np.float64)
+    def wcost(self, p, a, b, y, w) -> float:
+        """``Σ w (a p − b y)²``."""
+        r = a * p.astype(np.float64) - b * y.astype(np.float64)
         return float(np.sum(w * r * r))
 
-    def inv_majorizer(self, d, c):
+    def inv_majorizer(self, d, c, free):
+        """``free / (d + c)``, 0 where ``d + c <= 0`` or ``free`` is 0."""
         dt = d + c
-        return np.where(dt > 0, 1.0 / np.where(dt > 0, dt, 1.0), 0.0).astype(self.dtype)
+        ok = (dt > 0) & (free > 0)
+        return np.where(ok, 1.0 / np.where(ok, dt, 1.0), 0.0).astype(self.dtype)
 
     def finish(self):
         pass
@@ -111,12 +115,13 @@ def _solver_kernels(cl, context, double: bool) -> dict:
             "ft_lincomb": [buf, f32, buf, f32, buf, i32],
             "ft_mul": [buf, buf, buf, i32],
             "ft_prox": [buf, buf, buf, buf, buf, f32, i32],
-            "ft_wresid": [buf, buf, buf, f32, buf, i32],
+            "ft_wresid": [buf, buf, buf, f32, f32, buf, i32],
             "ft_reg_grad": [buf, buf, i32, i32, i32, i32, f32, f32],
             "ft_reg_value": [buf, i32, i32, i32, i32, real] + partial_sum,
             "ft_sum": [buf] + partial_sum,
             "ft_dot": [buf, buf] + partial_sum,
-            "ft_wcost": [buf, real, buf, buf] + partial_sum,
+            "ft_wcost": [buf, real, real, buf, buf] + partial_sum,
+            "ft_inv_majorizer": [buf, buf, f32, buf, i32],
         }
         for name, types in arg_types.items():
             kernels[name].set_scalar_arg_dtypes(types)
@@ -228,17 +233,18 @@ class OpenCLArrays:
     def dot(self, a, b) -> float:
         return self._reduce("ft_dot", a.size, a.data, b.data)
 
-    def wresid(self, p, gamma, w, wy):
+    def wresid(self, p, a, b, w, wy):
         out = self._empty_like(p)
-        self._run("ft_wresid", p.size, out.data, w.data, p.data, gamma, wy.data, p.size)
+        self._run("ft_wresid", p.size, out.data, w.data, p.data, a, b, wy.data, p.size)
         return out
 
-    def wcost(self, p, gamma, y, w) -> float:
-        return self._reduce("ft_wcost", p.size, p.data, gamma, y.data, w.data)
+    def wcost(self, p, a, b, y, w) -> float:
+        return self._reduce("ft_wcost", p.size, p.data, a, b, y.data, w.data)
 
-    def inv_majorizer(self, d, c):
-        dh = d.get().astype(np.float64) + c
-        return self.put(np.where(dh > 0, 1.0 / np.where(dh > 0, dh, 1.0), 0.0))
+    def inv_majorizer(self, d, c, free):
+        out = self._empty_like(d)
+        self._run("ft_inv_majorizer", d.size, out.data, d.data, c, free.data, d.size)
+        return out
 
     def finish(self):
         self.queue.finish()

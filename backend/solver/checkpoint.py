@@ -50,7 +50,8 @@ def array_sha(a) -> str:
 
 
 #: reconstruction settings a resumed run must share (not the iteration count)
-FINGERPRINT_SETTINGS = ("beta", "l1", "potential", "delta", "subsets", "estimate_gains")
+FINGERPRINT_SETTINGS = ("beta", "l1", "potential", "delta", "subsets", "estimate_gains", "reference_camera",
+                        "support")
 
 
 def run_fingerprint(scene, settings, relative: bool, backend: str, images: dict, weights: dict) -> dict:

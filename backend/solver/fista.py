@@ -1,10 +1,11 @@
 """FISTA on the reduced cost (Table V with the corrections of docs/reconstruction.md §3, §4).
 
 ``fista_step`` is one iteration without subsets: momentum point ``z`` (its projection
-by linearity from those of the iterates), gains, one adjoint per camera, the update
-``x⁺ = [z − D_t⁻¹(∇F(z) + ν)]_+``, one forward per camera for the exact cost; if the
-cost rises the iterate is rejected and the momentum reset (the next step is a plain
-majorize-minimize step, so the cost is monotone).  ``subset_pass`` is one iteration with
+by linearity from those of the iterates), gains ``g(z)``, one adjoint per camera, the
+update ``x⁺ = [z − D_g⁻¹(∇F(z) + ν)]_+`` with the majorizer at those gains, one forward
+per camera for the exact cost; if the cost rises the iterate is rejected and the
+momentum reset (the next step is a plain majorize-minimize step, so the cost is
+monotone).  ``subset_pass`` is one iteration with
 ordered subsets: a sub-step per subset, then the full cost; a rise only resets the
 momentum.  Both return a new ``Iterate`` and whether the momentum was restarted.
 """
@@ -36,7 +37,8 @@ def next_t(t: float) -> float:
 
 
 def start(problem, x0=None, iteration: int = 0) -> Iterate:
-    """The first iterate: 0, or the warm start ``x0`` clipped to >= 0 (momentum afresh)."""
+    """The first iterate: 0, or the warm start ``x0`` clipped to >= 0 and to the support
+    (momentum afresh)."""
     a = problem.arrays
     if x0 is None:
         x, Px = a.zeros(problem.volume_shape), problem.zero_images()
@@ -44,7 +46,7 @@ def start(problem, x0=None, iteration: int = 0) -> Iterate:
         x0 = np.asarray(x0)
         if x0.shape != problem.volume_shape:
             raise ValueError(f"x0 has shape {x0.shape}, expected {problem.volume_shape}")
-        x = a.put(np.maximum(x0, 0))
+        x = a.put(np.where(problem.support, np.maximum(x0, 0), 0.0))
         Px = problem.project(x)
     return Iterate(int(iteration), x, x, 1.0, 0.0, problem.cost(x, Px), Px, Px)
 
@@ -76,7 +78,7 @@ def fista_step(problem, it: Iterate, timer, tol: float) -> tuple[Iterate, bool]:
     t0 = timer.now()
     g = problem.data_gradient(Pz, gains)
     t0 = timer.lap("adjoint_s", t0)
-    x_new = a.prox(z, g, problem.regularizer_gradient(z), problem.inv_d[0], s.l1)
+    x_new = a.prox(z, g, problem.regularizer_gradient(z), problem.inverse_majorizer(gains, 0), s.l1)
     t0 = timer.lap("update_s", t0)
     Px_new = problem.project(x_new)
     t0 = timer.lap("forward_s", t0)
@@ -96,9 +98,10 @@ def subset_pass(problem, it: Iterate, timer, tol: float) -> tuple[Iterate, bool]
         t0 = timer.now()
         Pz = problem.project(z, n)
         t0 = timer.lap("forward_s", t0)
-        g = problem.data_gradient(Pz, problem.gains(Pz), n)
+        gains = problem.gains(Pz)
+        g = problem.data_gradient(Pz, gains, n)
         t0 = timer.lap("adjoint_s", t0)
-        x_new = a.prox(z, g, problem.regularizer_gradient(z), problem.inv_d[n], s.l1)
+        x_new = a.prox(z, g, problem.regularizer_gradient(z), problem.inverse_majorizer(gains, n), s.l1)
         timer.lap("update_s", t0)
         t_next = next_t(t)
         x, x_prev, t, m = x_new, x, t_next, (t - 1.0) / t_next

@@ -1,17 +1,21 @@
-"""The reconstruction problem: data terms, camera gains, weights, the regulariser, the
+"""The reconstruction problem: data terms, camera gains, weights, the support, the
 majorizers, and the reduced cost with its gradient and KKT residual.
 
-    F(x) = min_γ Σ_c ½‖A_c x − γ_c y_c‖²_{W_c} + ν 1ᵀx + R(x)        (x >= 0)
+    F(x) = min_{g >= 0} Σ_c ½‖g_c A_c x − y_c‖²_{W_c} + ν 1ᵀx + R(x)     (x >= 0, x = 0 off the support)
 
-with the gains in closed form, ``γ_c = y_cᵀW_c A_c x / y_cᵀW_c y_c`` (camera 1: 1), and
-the diagonal majorizer ``D + 36β`` of ``∇²F``, ``D = diag(Σ_c A_cᵀW_cA_c 1)`` (with
-ordered subsets one per subset, ``s² diag(A_{c,S}ᵀW_cA_{c,S} 1)``).  Derivations:
-docs/reconstruction.md §1, §2, §4.  The cameras are ``LinearOperator``s; every array
-lives on the problem's array back-end (``arrays.py``).
+camera ``c`` records ``g_c`` times the model's image; the reference camera's gain is 1 (it
+sets the units of ``x``), the others' are eliminated in closed form,
+``g_c = y_cᵀW_c A_c x / (A_c x)ᵀW_c A_c x``.  For fixed gains the cost is a quadratic that
+majorizes ``F`` (equal at the gains' point), with the diagonal majorizer
+``Σ_c g_c² D_c + 36β``, ``D_c = diag(A_cᵀW_cA_c 1)`` kept per camera (and per ordered subset:
+``s² diag(A_{c,S}ᵀW_cA_{c,S} 1)``) and recombined when the gains change.  Derivations:
+docs/reconstruction.md §1, §2, §4.  The cameras are ``LinearOperator``s; every array lives
+on the problem's array back-end (``arrays.py``).
 """
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -27,7 +31,7 @@ from .regularizer import regularizer_bound
 
 @dataclass
 class CameraTerm:
-    """One camera's data term ``½‖A x − γ y‖²_W``, its arrays on the back-end."""
+    """One camera's data term ``½‖g A x − y‖²_W``, its arrays on the back-end."""
     name: str
     op: LinearOperator
     y: object                   # image, 0 where the weight is 0
@@ -35,16 +39,18 @@ class CameraTerm:
     wy: object                  # W y
     ywy: float                  # yᵀW y
     subsets: list = field(default_factory=list)     # [(A_S, scale s)] with ordered subsets
+    D: list = field(default_factory=list)           # diag(AᵀWA1), one per subset (or one)
 
 
 class ReconstructionProblem:
     """Cameras (``LinearOperator``s volume → image, in the order of ``data``), their
     measurements and the majorizers on one array back-end; evaluates cost and gradient.
     With ``settings.subsets > 1`` each operator must offer ``ordered_subsets(n)``
-    (``CameraOperator`` does)."""
+    (``CameraOperator`` does).  ``support``: a boolean volume of the voxels that may be
+    non-zero (None: all; ``set_support`` changes it)."""
 
     def __init__(self, operators: list[LinearOperator], data: list[CameraMeasurement],
-                 settings: ReconstructionSettings, arrays=None, volume_shape=None):
+                 settings: ReconstructionSettings, arrays=None, volume_shape=None, support=None):
         self.settings = validate_reconstruction(settings)
         if not operators:
             raise MeasurementError("no cameras to reconstruct from")
@@ -54,12 +60,16 @@ class ReconstructionProblem:
         self.cams = [self._term(op, m) for op, m in zip(operators, data)]
         self.data = list(data)
         self.names = [c.name for c in self.cams]
+        self.ref = self._reference(self.settings.reference_camera)
         self._zero = a.zeros(self.volume_shape)
-        self.inv_d: list | None = None            # set with D by setup_majorizers()
-        self.D: list | None = None
+        self.ready = False                        # set by setup_majorizers()
+        self.initial_gains: list[float] = [1.0] * len(self.cams)
+        self._inverse: dict = {}                  # subset -> (gains, inverse majorizer)
         self.coverage: dict = {}                  # camera -> fraction of voxels it sees
         self.measurements: dict = {}              # camera -> CameraMeasurement.summary()
         self.relative_settings: dict | None = None
+        self.support_info: dict = {"mode": "none"}
+        self.set_support(support)
 
     def _term(self, op, m: CameraMeasurement) -> CameraTerm:
         a = self.arrays
@@ -77,44 +87,110 @@ class ReconstructionProblem:
             term.subsets = op.ordered_subsets(self.n_subsets)
         return term
 
+    def _reference(self, name) -> int:
+        """Index of the reference camera (gain 1): ``reference_camera``, else the first."""
+        if name is None:
+            return 0
+        if name not in self.names:
+            raise MeasurementError(f"reconstruction.reference_camera = {name!r}: no camera of this reconstruction "
+                                   f"has that name (cameras with images: {self.names}); name one of them, or "
+                                   f"leave it out for the first")
+        return self.names.index(name)
+
+    # -- support ------------------------------------------------------------------
+    def set_support(self, support, info: dict | None = None):
+        """Hold the voxels where ``support`` is False at zero (None: every voxel free)."""
+        if support is None:
+            free = np.ones(self.volume_shape, bool)
+        else:
+            free = np.asarray(support, bool)
+            if free.shape != self.volume_shape:
+                raise ValueError(f"support has shape {free.shape}, expected {self.volume_shape}")
+        self.support = free
+        self.free = self.arrays.put(free.astype(np.float64))
+        n = int(free.sum())
+        self.support_info = (info or {"mode": "none" if support is None else "given"}) | {
+            "voxels": n, "fraction": n / free.size}
+        self._inverse = {}
+
     # -- majorizers ---------------------------------------------------------------
     def setup_majorizers(self):
-        """``D`` (one volume, or one per subset) from one forward and one adjoint of a
-        volume of ones per camera (and subset); ``inv_d = 1 / (D + 36β)``."""
+        """``D_c`` per camera (and subset) from one forward and one adjoint of a volume of
+        ones per camera (and subset), and the starting gains (``initial_gains``)."""
         a = self.arrays
         ones = a.put(np.ones(self.volume_shape))
-        if self.n_subsets == 1:
-            parts = []
-            for c in self.cams:
-                d = a.adjoint(c.op, a.mul(c.w, a.forward(c.op, ones)))
-                dh = np.asarray(a.get(d))
-                self.coverage[c.name] = float(np.mean(dh > 1e-3 * dh.max())) if dh.max() > 0 else 0.0
-                parts.append(d)
-            self.D = [_total(a, parts)]
-        else:
-            self.D = [_total(a, [a.scale(s * s, a.adjoint(op, a.mul(c.w, a.forward(op, ones))))
-                                 for c in self.cams for op, s in [c.subsets[n]]])
-                      for n in range(self.n_subsets)]
-        c_r = regularizer_bound(self.settings.beta)
-        self.inv_d = [a.inv_majorizer(D, c_r) for D in self.D]
+        uniform = []                                   # (yᵀW A1, (A1)ᵀW A1) per camera
+        for c in self.cams:
+            ops = [(c.op, 1.0)] if self.n_subsets == 1 else c.subsets
+            c.D, p1 = [], None
+            for op, s in ops:
+                p = a.forward(op, ones)
+                c.D.append(a.scale(s * s, a.adjoint(op, a.mul(c.w, p))))
+                p1 = p if p1 is None else a.add(p1, p)  # the subsets add up to the camera
+            dh = np.sum([np.asarray(a.get(d), np.float64) for d in c.D], axis=0)
+            self.coverage[c.name] = float(np.mean(dh > 1e-3 * dh.max())) if dh.max() > 0 else 0.0
+            uniform.append((a.dot(c.wy, p1), a.wcost(p1, 1.0, 0.0, c.y, c.w)))
+        self.initial_gains = self._uniform_gains(uniform)
+        self._inverse = {}
+        self.ready = True
+
+    def _uniform_gains(self, uniform) -> list[float]:
+        """The gains at ``x ∝ 1`` (the scale fitted to the reference camera): where ``A x = 0``
+        (the start, ``x = 0``) the closed form is undefined and these stand in."""
+        if not self.settings.estimate_gains:
+            return [1.0] * len(self.cams)
+        yp, pp = uniform[self.ref]
+        alpha = yp / pp if pp > 0 else 0.0
+        gains = []
+        for i, (yp_c, pp_c) in enumerate(uniform):
+            g = 1.0 if i == self.ref else (yp_c / (alpha * pp_c) if alpha > 0 and pp_c > 0 else 1.0)
+            gains.append(g if math.isfinite(g) and g > 0 else 1.0)
+        return gains
+
+    def majorizer(self, gains=None, subset: int = 0):
+        """``Σ_c g_c² D_c`` (of ``subset``) on the back-end; default gains: ``initial_gains``."""
+        if not self.ready:
+            self.setup_majorizers()
+        a = self.arrays
+        gains = self.initial_gains if gains is None else gains
+        total = None
+        for c, g in zip(self.cams, gains):
+            if g == 0:
+                continue
+            total = a.scale(g * g, c.D[subset]) if total is None else a.lincomb(1.0, total, g * g, c.D[subset])
+        return a.zeros(self.volume_shape) if total is None else total
+
+    def inverse_majorizer(self, gains, subset: int = 0):
+        """``free / (Σ_c g_c² D_c + 36β)``, recomputed only when the gains change."""
+        key = tuple(float(g) for g in gains)
+        cached = self._inverse.get(subset)
+        if cached is None or cached[0] != key:
+            inv = self.arrays.inv_majorizer(self.majorizer(key, subset), regularizer_bound(self.settings.beta),
+                                            self.free)
+            self._inverse[subset] = cached = (key, inv)
+        return cached[1]
 
     def data_curvature(self) -> float:
-        """Median over the seen voxels of the data majorizer ``D`` (the scale to set β against:
-        the regulariser's curvature bound is ``36β``)."""
-        if self.inv_d is None:
+        """Median, over the voxels seen and free, of the data majorizer ``Σ_c g_c² D_c`` at the
+        starting gains (averaged over the subsets): the scale to set β against (the
+        regulariser's curvature bound is ``36β``)."""
+        if not self.ready:
             self.setup_majorizers()
-        assert self.D is not None, "setup_majorizers() sets D"
-        D = np.mean([np.asarray(self.arrays.get(d), np.float64) for d in self.D], axis=0)
-        return float(np.median(D[D > 0])) if (D > 0).any() else 0.0
+        D = np.mean([np.asarray(self.arrays.get(self.majorizer(None, n)), np.float64)
+                     for n in range(self.n_subsets)], axis=0)
+        sel = (D > 0) & self.support
+        if not sel.any():
+            sel = D > 0
+        return float(np.median(D[sel])) if sel.any() else 0.0
 
     def retune(self, **changes):
         """Change β, ν, ψ, δ or the gain switch without recomputing ``D``."""
         if "subsets" in changes and changes["subsets"] != self.n_subsets:
             raise ValueError("the number of subsets is fixed when the problem is built")
         self.settings = validate_reconstruction(dataclasses.replace(self.settings, **changes))
-        if self.inv_d is not None:
-            c_r = regularizer_bound(self.settings.beta)
-            self.inv_d = [self.arrays.inv_majorizer(d, c_r) for d in self.D]
+        if "reference_camera" in changes:
+            self.ref = self._reference(self.settings.reference_camera)
+        self._inverse = {}
         return self
 
     def info(self) -> dict:
@@ -123,7 +199,9 @@ class ReconstructionProblem:
         return {"median_D": med, "regularizer_bound": regularizer_bound(s.beta),
                 "beta_over_median_D": s.beta / med if med else None,
                 "voxels_seen": self.coverage, "relative_settings": self.relative_settings,
-                "warnings": self.warnings()}
+                "reference_camera": self.names[self.ref],
+                "initial_gains": dict(zip(self.names, self.initial_gains)),
+                "support": self.support_info, "warnings": self.warnings()}
 
     def warnings(self) -> list[str]:
         """What makes this problem degenerate, for report.json (``problem.warnings``): the
@@ -146,24 +224,36 @@ class ReconstructionProblem:
         return [self.arrays.zeros(c.op.range_shape) for c in self.cams]
 
     def gains(self, P) -> list[float]:
-        """Closed-form ``γ_c = y_cᵀW_c p_c / y_cᵀW_c y_c`` (camera 1: 1)."""
+        """Closed-form ``g_c = max(0, y_cᵀW_c p_c / p_cᵀW_c p_c)`` (reference camera: 1; where
+        ``p_c = 0``: ``initial_gains``)."""
         if not self.settings.estimate_gains:
             return [1.0] * len(self.cams)
-        return [1.0] + [self.arrays.dot(c.wy, p) / c.ywy for c, p in zip(self.cams[1:], P[1:])]
+        if not self.ready:
+            self.setup_majorizers()
+        a = self.arrays
+        out = []
+        for i, (c, p) in enumerate(zip(self.cams, P)):
+            if i == self.ref:
+                out.append(1.0)
+                continue
+            pwp = a.wcost(p, 1.0, 0.0, c.y, c.w)
+            g = a.dot(c.wy, p) / pwp if pwp > 0 else self.initial_gains[i]
+            out.append(max(g, 0.0) if math.isfinite(g) else self.initial_gains[i])
+        return out
 
     def cost(self, x, P, gains=None) -> float:
         """``F(x)`` from the projections ``P = project(x)``."""
         a, s = self.arrays, self.settings
         gains = self.gains(P) if gains is None else gains
-        data = sum(0.5 * a.wcost(p, g, c.y, c.w) for c, p, g in zip(self.cams, P, gains))
+        data = sum(0.5 * a.wcost(p, g, 1.0, c.y, c.w) for c, p, g in zip(self.cams, P, gains))
         return data + s.l1 * a.total(x) + a.reg_value(x, s.beta, s.potential, s.delta)
 
     def data_gradient(self, P, gains, subset=None):
-        """``Σ_c A_cᵀ(W_c p_c − γ_c W_c y_c)`` (with ``subset``: ``Σ_c s A_{c,S}ᵀ(…)``)."""
+        """``Σ_c g_c A_cᵀW_c(g_c p_c − y_c)`` (with ``subset``: ``Σ_c s A_{c,S}ᵀ(…)``)."""
         a = self.arrays
         parts = []
-        for c, p, gam in zip(self.cams, P, gains):
-            r = a.wresid(p, gam, c.w, c.wy)
+        for c, p, g in zip(self.cams, P, gains):
+            r = a.wresid(p, g * g, g, c.w, c.wy)
             if subset is None:
                 parts.append(a.adjoint(c.op, r))
             else:
@@ -192,18 +282,20 @@ class ReconstructionProblem:
         return self.cost(xd, P, gains), dict(zip(self.names, gains))
 
     def kkt_residual(self, x) -> dict:
-        """KKT of ``min F(x) + ν1ᵀx, x >= 0``: ``g = ∇F + ν``; ``g_j = 0`` where ``x_j > 0``,
-        ``g_j >= 0`` where ``x_j = 0``.  Returns the worst violation relative to
-        ``max|g(0)|`` (the gradient scale at the start) and its parts."""
+        """KKT of ``min F(x) + ν1ᵀx, x >= 0`` over the free voxels (the others are fixed at 0):
+        ``g = ∇F + ν``; ``g_j = 0`` where ``x_j > 0``, ``g_j >= 0`` where ``x_j = 0``.  Returns the
+        worst violation relative to ``max|g(0)|`` (the gradient scale at the start) and its parts."""
         x = np.asarray(x, np.float64)
+        free = self.support
         g = self.gradient(x) + self.settings.l1
         g0 = self.gradient(np.zeros(self.volume_shape)) + self.settings.l1
-        scale = float(np.max(np.abs(g0))) or 1.0
-        pos = x > 0
+        scale = float(np.max(np.abs(g0[free]))) if free.any() else 1.0
+        scale = scale or 1.0
+        pos, zero = (x > 0) & free, (x <= 0) & free
         stationarity = float(np.max(np.abs(g[pos]))) if pos.any() else 0.0
-        dual = float(max(0.0, -np.min(g[~pos]))) if (~pos).any() else 0.0
+        dual = float(max(0.0, -np.min(g[zero]))) if zero.any() else 0.0
         return {"relative": max(stationarity, dual) / scale, "stationarity": stationarity / scale,
-                "dual_feasibility": dual / scale, "complementarity": float(np.max(np.abs(x * g))) / scale,
+                "dual_feasibility": dual / scale, "complementarity": float(np.max(np.abs(x * g)[free])) / scale,
                 "scale": scale}
 
 
@@ -236,6 +328,12 @@ def build_problem(scene: Scene, images: dict, weights: dict | None = None,
     else:
         data = prepare(scene, images, weights, bayer, allow_negative)
     names = list(data)
+    ref = settings.reference_camera
+    if ref is not None and ref not in names:         # before the (costly) operators are built
+        where = ("has no image in this reconstruction" if ref in scene.camera_names
+                 else f"is not a camera of the scene (cameras: {scene.camera_names})")
+        raise MeasurementError(f"reconstruction.reference_camera = {ref!r} {where}; name one of the cameras with "
+                               f"images {names}, or leave it out for the first")
     if operators is None:
         operators = build_operators(scene, names, backend, device, settings.subsets)
     missing = [n for n in names if n not in operators]

@@ -12,7 +12,7 @@ from ..scene import ReconstructionSettings
 @dataclass
 class ReconstructionResult:
     volume: np.ndarray                    # float32 (nx, ny, nz)
-    gains: dict                           # camera -> γ_c (A_c x ≈ γ_c y_c; first camera 1)
+    gains: dict                           # camera -> g_c (y_c ≈ g_c A_c x; the reference camera 1)
     cost: list                            # F after each iteration (all iterations, resumed ones too)
     iteration_times: list                 # seconds per iteration
     iterations_done: int
@@ -24,7 +24,7 @@ class ReconstructionResult:
     backend: str = ""
     timings: dict = field(default_factory=dict)    # setup_s, forward_s, adjoint_s, update_s, cost_s
     measurements: dict = field(default_factory=dict)
-    info: dict = field(default_factory=dict)      # median_D, β/median(D), voxels seen per camera
+    info: dict = field(default_factory=dict)      # median_D, β/median(D), voxels seen, reference, support
 
     def report(self) -> dict:
         t = self.iteration_times
@@ -33,7 +33,6 @@ class ReconstructionResult:
                 "iterations_done": self.iterations_done, "cancelled": self.cancelled,
                 "initial_cost": self.initial_cost, "cost": self.cost,
                 "gains": self.gains,
-                "camera_sensitivity": {k: (1.0 / v if v else None) for k, v in self.gains.items()},
                 "iteration_times_s": t, "mean_iteration_s": float(np.mean(t)) if t else None,
                 "restarts": self.restarts, "timings": self.timings, "measurements": self.measurements,
                 "problem": self.info}

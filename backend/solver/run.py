@@ -66,7 +66,7 @@ def solve(problem: ReconstructionProblem, progress: Progress | None = None, x0=N
     a = problem.arrays
     timer = PhaseTimer(a)
     t0 = timer.now()
-    if problem.inv_d is None:
+    if not problem.ready:
         problem.setup_majorizers()
     tol = rise_tolerance if rise_tolerance is not None else (1e-12 if a.dtype == np.float64 else 2e-6)
     if resume is not None and fingerprint is not None:

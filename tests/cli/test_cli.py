@@ -128,7 +128,8 @@ def test_reconstruct_bad_input_resume_outputs(scene_files, tmp_path, capsys):
     assert main(["reconstruct", scene, "--out", str(out), "--iterations", "8", "--resume", *common]) == 0
     printed = capsys.readouterr().out
     assert "resuming after iteration 5" in printed and "iterations: 8 (done)" in printed
-    assert "gains γ_c (A_c x ≈ γ_c y_c): a 1.0000" in printed and f"recon.npy: {out / 'recon.npy'}" in printed
+    assert "gains g_c (camera c records g_c × the model's image; reference a): a 1.0000" in printed
+    assert f"recon.npy: {out / 'recon.npy'}" in printed
     ref = tmp_path / "ref"
     assert main(["reconstruct", scene, "--out", str(ref), *common]) == 0
     a, b = np.load(out / "recon.npy"), np.load(ref / "recon.npy")

@@ -25,10 +25,15 @@ def three_camera_scene(k=3, pixels=20, shape=(8, 8, 8), voxel=5.0, **recon):
     return d
 
 
-def median_d(sc, ops, images):
-    pb = build_problem(sc, images, settings=S(iterations=1, beta=0.0), backend="csr", operators=ops)
+def median_d(sc, ops, images, **kw):
+    """Median over the seen (and free) voxels of the data majorizer Σ_c g_c² D_c at the
+    starting gains, D_c = diag(A_cᵀW_cA_c 1) from the explicit matrices."""
+    pb = build_problem(sc, images, settings=S(iterations=1, beta=0.0), backend="csr", operators=ops, **kw)
     pb.setup_majorizers()
-    return float(np.median(pb.D[0][pb.D[0] > 0]))
+    D = sum(g * g * (ops[c.name].matrix.T @ (np.asarray(c.w).ravel() * (ops[c.name].matrix @ np.ones(pb.support.size))))
+            for c, g in zip(pb.cams, pb.initial_gains)).reshape(pb.volume_shape)
+    sel = (D > 0) & pb.support
+    return float(np.median(D[sel]))
 
 
 def _opencl_ok():

@@ -13,7 +13,7 @@ from flame_tomography.backend.volume import phantom
 
 def test_gains_recovered_within_one_percent(three):
     """Camera b records 0.7×, camera c 1.4× what camera a does (plus 0.5% noise): the
-    estimated gains γ (A x ≈ γ y) are their inverses, the sensitivities 1/γ = 0.7 and 1.4."""
+    estimated gains (y_c ≈ g_c A_c x, camera a the reference) are 0.7 and 1.4."""
     sc, ops, x, images = three
     rng = np.random.default_rng(5)
     true = {"a": 1.0, "b": 0.7, "c": 1.4}
@@ -21,9 +21,31 @@ def test_gains_recovered_within_one_percent(three):
     r = reconstruct(sc, data, settings=S(iterations=300, beta=0.0), backend="csr", operators=ops)
     assert r.gains["a"] == 1.0
     for n in ("b", "c"):
-        assert 1 / r.gains[n] == pytest.approx(true[n], rel=0.01)
+        assert r.gains[n] == pytest.approx(true[n], rel=0.01)
     rep = r.report()
-    assert rep["camera_sensitivity"]["b"] == pytest.approx(0.7, rel=0.01)
+    assert rep["gains"]["b"] == pytest.approx(0.7, rel=0.01) and "camera_sensitivity" not in rep
+
+
+def test_reference_camera_sets_the_units(three):
+    """With camera b (0.7× camera a) as the reference the volume is in b's units (0.7× the
+    volume in a's) and the gains are relative to b; a reference camera that is not in the
+    scene, or has no image, is a clear error before anything is built."""
+    from flame_tomography.backend.measurements import MeasurementError
+    sc, ops, x, images = three
+    true = {"a": 1.0, "b": 0.7, "c": 1.4}
+    data = {n: true[n] * y for n, y in images.items()}
+    st = S(iterations=200, beta=0.0)
+    ra = reconstruct(sc, data, settings=st, backend="csr", operators=ops)
+    rb = reconstruct(sc, data, settings=S(iterations=200, beta=0.0, reference_camera="b"), backend="csr",
+                     operators=ops)
+    assert rb.gains["b"] == 1.0 and rb.info["reference_camera"] == "b"
+    assert rb.gains["a"] == pytest.approx(1 / 0.7, rel=1e-3) and rb.gains["c"] == pytest.approx(2.0, rel=1e-3)
+    assert rb.volume.sum() == pytest.approx(0.7 * ra.volume.sum(), rel=1e-3)
+    with pytest.raises(MeasurementError, match=r"reference_camera = 'nope' is not a camera of the scene"):
+        reconstruct(sc, data, settings=S(reference_camera="nope"), backend="csr", operators=ops)
+    with pytest.raises(MeasurementError, match=r"reference_camera = 'c' has no image in this reconstruction"):
+        reconstruct(sc, {"a": data["a"], "b": data["b"]}, settings=S(reference_camera="c"), backend="csr",
+                    operators=ops)
 
 
 def test_cost_monotone_with_restarts_and_kkt(three):

@@ -69,38 +69,47 @@ def test_regularizer_bound_majorizes_and_table_v_does_not(potential, rng):
     assert 26 < lam <= 36
 
 
-def test_data_majorizer_bounds_the_reduced_hessian(rng):
-    """D = diag(Σ AᵀWA1) majorizes Σ AᵀW^½ G W^½ A (gains eliminated) and Σ AᵀWA."""
+def test_majorizer_bounds_the_reduced_cost(rng):
+    """D_c = diag(A_cᵀW_cA_c 1) ⪰ A_cᵀW_cA_c (kept per camera, recombined as Σ_c g_c² D_c); with
+    the gains at z the quadratic Σ_c ½‖g_c A_c x − y_c‖² majorizes the reduced cost (equal at
+    z), so with the regulariser F(x) <= F(z) + ∇F(z)ᵀ(x − z) + ½ (x − z)ᵀ(Σ_c g_c(z)² D_c + 36β)(x − z)
+    for every x, and the closed-form gains minimize over the gains."""
     sc = Scene.from_dict(three_camera_scene(shape=(5, 5, 5), pixels=12))
     ops = build_operators(sc, backend="csr")
     Ms = {n: op.matrix.toarray() for n, op in ops.items()}
     W = {n: (rng.uniform(0, 1, M.shape[0]) * (rng.uniform(size=M.shape[0]) > 0.2)).astype(np.float32)
          .astype(np.float64) for n, M in Ms.items()}     # weights are float32 images
-    y = {n: rng.uniform(0, 1, M.shape[0]) for n, M in Ms.items()}
-    H_full = sum(M.T @ (W[n][:, None] * M) for n, M in Ms.items())
-    H_red = 0
-    for i, (n, M) in enumerate(Ms.items()):
-        B = np.sqrt(W[n])[:, None] * M
-        if i == 0:
-            H_red = H_red + B.T @ B
-        else:
-            u = np.sqrt(W[n]) * y[n]
-            G = np.eye(len(u)) - np.outer(u, u) / (u @ u)
-            H_red = H_red + B.T @ G @ B
-    D = np.diag(H_full @ np.ones(H_full.shape[0]))
-    assert np.linalg.eigvalsh(D - H_full).min() >= -1e-12 * D.max()
-    assert np.linalg.eigvalsh(H_full - H_red).min() >= -1e-12 * D.max()
-    # the solver's D (matrix-free: Aᵀ(W ⊙ A1)) is the same diagonal
+    xt = rng.uniform(0, 1, sc.volume.shape)
+    true_gains = {"a": 1.0, "b": 0.6, "c": 1.7}
+    y = {n: true_gains[n] * M @ xt.ravel() + rng.normal(0, 0.05, M.shape[0]) for n, M in Ms.items()}
     images = {n: y[n].reshape(ops[n].range_shape) for n in Ms}
     weights = {n: W[n].reshape(ops[n].range_shape) for n in Ms}
     pb = build_problem(sc, images, weights, settings=S(iterations=1, beta=0.0), backend="csr", operators=ops)
     pb.setup_majorizers()
-    np.testing.assert_allclose(pb.D[0].ravel(), np.diag(D), rtol=1e-10)
-    # with the regulariser: D + 36β I majorizes the whole reduced Hessian at any x
-    x = rng.uniform(0, 1, sc.volume.shape)
-    beta = 0.05 * np.median(np.diag(D))
-    Ht = H_red + regularizer_hessian(x, beta, "fair", 0.1).toarray()
-    assert np.linalg.eigvalsh(D + 36 * beta * np.eye(len(D)) - Ht).min() >= -1e-12 * D.max()
+    Dc = {}
+    for c in pb.cams:
+        M = Ms[c.name]
+        H = M.T @ (W[c.name][:, None] * M)
+        Dc[c.name] = H @ np.ones(H.shape[0])
+        np.testing.assert_allclose(np.asarray(c.D[0]).ravel(), Dc[c.name], rtol=1e-10)     # matrix-free Aᵀ(W ⊙ A1)
+        assert np.linalg.eigvalsh(np.diag(Dc[c.name]) - H).min() >= -1e-12 * Dc[c.name].max()
+    g = [1.0, 0.5, 2.0]
+    np.testing.assert_allclose(np.asarray(pb.majorizer(g)).ravel(), sum(gi * gi * Dc[n] for gi, n in zip(g, Ms)),
+                               rtol=1e-12)
+    beta = 0.05 * np.median(sum(Dc.values()))
+    pb.retune(beta=beta, potential="fair", delta=0.1)
+    for _ in range(20):
+        z = rng.uniform(0, 1, sc.volume.shape) * (rng.uniform(size=sc.volume.shape) > 0.3)
+        x = np.maximum(z + rng.normal(0, 0.5, z.shape), 0)
+        Fz, gz = pb.evaluate(z)
+        Fx, _ = pb.evaluate(x)
+        Dt = np.asarray(pb.majorizer(list(gz.values()))) + 36 * beta
+        bound = Fz + np.vdot(pb.gradient(z), x - z) + 0.5 * np.sum(Dt * (x - z) ** 2)
+        assert Fx <= bound + 1e-9 * abs(bound)
+        # the closed form minimizes over the gains: any other gains give a larger cost
+        P = pb.project(z)
+        for d in (0.97, 1.03):
+            assert pb.cost(z, P, [1.0, gz["b"] * d, gz["c"]]) > Fz and pb.cost(z, P, [1.0, gz["b"], gz["c"] / d]) > Fz
 
 
 def test_relative_strength_is_beta_times_median_d(three):
