@@ -7,8 +7,15 @@ the files, reads them, and turns them into validated float arrays:
 * ``--images DIR`` takes ``DIR/<camera name>.exr``, ``.tif``/``.tiff`` or
   ``.png`` (in that order of preference: ``simulate`` writes an exact ``.exr``
   beside a scaled ``.png`` preview) over any ``[camera.measurement].image``.
+* Pixel weights ``W`` come from the camera's noise model by default
+  (``backend/noise.py``): ``1 / (read² + signal / photons_per_unit)``, the two
+  constants from ``[camera.measurement] read_noise`` and ``photons_per_unit`` or,
+  where those are left out, estimated from the image itself.  A weight image,
+  the Bayer mask and the mask of finite pixels multiply in.
+  ``noise_weights=False`` (API) uses the weight image alone as ``W``.
 * ``[camera.measurement].weights`` is a weight image of the camera's size.
-  Float files (EXR, TIFF) are used as stored (e.g. inverse variances);
+  Float files (EXR, TIFF) are used as stored (relative reliabilities, or a
+  complete ``W`` of inverse variances with ``noise_weights=False``);
   integer files (PNG) are masks or relative weights and are scaled so their
   largest value is 1 (0/255 and 0/65535 masks both become 0/1).  Dead pixels
   are pixels of weight 0.
@@ -42,6 +49,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .noise import NoiseModel, estimate_noise, noise_weights
 from .scene import BAYER_CHANNELS, Measurement, Scene, SceneError
 
 IMAGE_EXTENSIONS = (".exr", ".tif", ".tiff", ".png")
@@ -73,6 +81,7 @@ class CameraMeasurement:
     notes: list[str] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)      # the notes that are warnings
     negative_pixels: int = 0        # weighted pixels below 0 (read noise), kept as they are
+    noise: NoiseModel | None = None  # the noise model whose 1/variance is in ``weights`` (None: weights as given)
 
     @property
     def weighted_pixels(self) -> int:
@@ -81,7 +90,8 @@ class CameraMeasurement:
     def summary(self) -> dict:
         return {"image": self.image_source, "weights": self.weights_source, "bayer": self.bayer,
                 "shape": list(self.image.shape), "weighted_pixels": self.weighted_pixels,
-                "negative_pixels": self.negative_pixels, "notes": list(self.notes)}
+                "negative_pixels": self.negative_pixels,
+                "noise": self.noise.summary() if self.noise is not None else None, "notes": list(self.notes)}
 
 
 # -- masks ----------------------------------------------------------------------
@@ -108,8 +118,10 @@ def _shape_text(shape) -> str:
 
 def prepare_camera(scene: Scene, name: str, image, weights=None, bayer: str | None = None,
                    image_source: str = "<array>", weights_source: str | None = None,
-                   allow_negative: bool = True) -> CameraMeasurement:
-    """Validate one camera's image and weights against the scene's camera; see module doc."""
+                   allow_negative: bool = True, noise_weights: bool = True) -> CameraMeasurement:
+    """Validate one camera's image and weights against the scene's camera, and (with
+    ``noise_weights``) multiply the noise model's inverse variances into the weights; see
+    module doc."""
     cam = scene.camera(name)
     expected = tuple(cam.image_shape)
     where = f"camera {name!r}"
@@ -150,8 +162,14 @@ def prepare_camera(scene: Scene, name: str, image, weights=None, bayer: str | No
     if not (img[w > 0] != 0).any():
         raise MeasurementError(f"{where}: image {image_source} is all zero where the weights are "
                                f"positive (no light recorded): check the file and the exposure")
+    model, why = None, None
+    if noise_weights:
+        model, w, why = _with_noise_weights(scene, name, img, w, bayer, image_source)
+        if why:
+            warnings.warn(why, MeasurementWarning, stacklevel=3)
+            notes.append(why)
     _check_float32_range(img, w, where, image_source)
-    found = [n for n in notes if "NaN/inf" in n]
+    found = [n for n in notes if "NaN/inf" in n] + ([why] if why else [])
     if not (img[w > 0] > 0).any():      # negative or zero only: this camera's data only pull towards zero
         msg = (f"{where}: image {image_source} has no positive pixel (max {float(img[w > 0].max()):g}): "
                f"its data pull the volume to zero; check the dark level subtracted")
@@ -159,7 +177,26 @@ def prepare_camera(scene: Scene, name: str, image, weights=None, bayer: str | No
         notes.append(msg)
         found.append(msg)
     return CameraMeasurement(name, img, w, image_source, weights_source, bayer, notes, found,
-                             negative_pixels=int(neg.sum()))
+                             negative_pixels=int(neg.sum()), noise=model)
+
+
+def _with_noise_weights(scene: Scene, name: str, img: np.ndarray, w: np.ndarray, bayer, source):
+    """(the camera's noise model, ``w`` times its inverse variances as float32, a warning or
+    None); when the noise cannot be estimated: (None, ``w``, why)."""
+    meas = scene.measurements.get(name) or Measurement()
+    valid = w > 0
+    try:
+        model = estimate_noise(img, valid, bayer, meas.read_noise, meas.photons_per_unit)
+    except ValueError as e:
+        return None, w, (f"camera {name!r}: image {source}: {e}; its weights are the weight image alone (give "
+                         f"[camera.measurement] read_noise and photons_per_unit for weights from its noise)")
+    inv_var = noise_weights(img, model, valid)
+    out = (w.astype(np.float64) * inv_var).astype(np.float32)
+    if not np.isfinite(out).all() or (valid & (out <= 0)).any():
+        raise MeasurementError(f"camera {name!r}: image {source}: its noise variance (read noise {model.read_noise:.3g}) "
+                               f"is too small for float32 weights; scale the images up (every camera by the same "
+                               f"factor: the reconstruction scales with them)")
+    return model, out, None
 
 
 def _check_float32_range(img: np.ndarray, w: np.ndarray, where: str, source: str):
@@ -200,9 +237,11 @@ def _checked_weights(weights, expected, where, source, pixels) -> np.ndarray:
 
 
 def prepare(scene: Scene, images: dict, weights: dict | None = None, bayer: dict | None = None,
-            allow_negative: bool = True, sources: dict | None = None) -> dict[str, CameraMeasurement]:
+            allow_negative: bool = True, sources: dict | None = None,
+            noise_weights: bool = True) -> dict[str, CameraMeasurement]:
     """Validate arrays given through the API: ``images`` maps camera names (a subset of the
-    scene's, in any order) to arrays; the result is in scene order."""
+    scene's, in any order) to arrays; the result is in scene order.  ``noise_weights``:
+    weights from each camera's noise model (module doc), times ``weights`` when given."""
     if not images:
         raise MeasurementError("no images given: reconstruction needs at least one camera image")
     unknown = [n for n in images if n not in scene.camera_names]
@@ -218,15 +257,16 @@ def prepare(scene: Scene, images: dict, weights: dict | None = None, bayer: dict
             continue
         src = sources.get(name, {})
         out[name] = prepare_camera(scene, name, images[name], weights.get(name), bayer.get(name),
-                                   src.get("image", "<array>"), src.get("weights"), allow_negative)
+                                   src.get("image", "<array>"), src.get("weights"), allow_negative, noise_weights)
     return out
 
 
 def inverse_variance_weights(images: dict, photons_per_unit: dict) -> dict[str, np.ndarray]:
-    """Camera weights ``W_c`` of eq. 26 for Poisson-noisy images (``Var y_i = y_i / ppu``,
-    ``ppu`` photons per image unit): one value per camera, its mean inverse noise variance
-    ``ppu / mean(y over the lit pixels)`` relative to the first camera's, as a float32
-    image.  Images with NaN/inf pixels or no lit pixel are errors."""
+    """One weight per camera for Poisson-noisy images (``Var y_i = y_i / ppu``, ``ppu``
+    photons per image unit): its mean inverse noise variance ``ppu / mean(y over the lit
+    pixels)`` relative to the first camera's, as a float32 image (the per-camera weights
+    of paper eq. 26, for ``noise_weights=False``; the default per-pixel noise model
+    supersedes them).  Images with NaN/inf pixels or no lit pixel are errors."""
     w = {}
     for name, y in images.items():
         y = np.asarray(y)
@@ -287,10 +327,11 @@ def _measurement_file(scene: Scene, camera: str, key: str, value: str) -> Path:
     return path
 
 
-def load_measurements(scene: Scene, images_dir=None, cameras=None,
-                      allow_negative: bool = True) -> dict[str, CameraMeasurement]:
+def load_measurements(scene: Scene, images_dir=None, cameras=None, allow_negative: bool = True,
+                      noise_weights: bool = True) -> dict[str, CameraMeasurement]:
     """Read and validate every camera's image (and weights, Bayer channel) named by the scene
-    or found in ``images_dir``.  ``cameras``: restrict to these names (default: all)."""
+    or found in ``images_dir``.  ``cameras``: restrict to these names (default: all).
+    ``noise_weights``: as ``prepare``."""
     names = list(cameras) if cameras is not None else scene.camera_names
     for n in names:
         scene.camera(n)                                  # unknown name -> SceneError
@@ -319,7 +360,7 @@ def load_measurements(scene: Scene, images_dir=None, cameras=None,
             bayer[name] = meas.bayer
     if missing:
         raise MeasurementError("missing image(s): " + "; ".join(missing))
-    return prepare(scene, images, weights, bayer, allow_negative, sources)
+    return prepare(scene, images, weights, bayer, allow_negative, sources, noise_weights)
 
 
 def camera_weights(scene: Scene, names) -> tuple[dict, dict]:

@@ -76,11 +76,14 @@ def quality_table(rows: list[tuple[str, dict]]) -> str:
 def tuned_reconstruct(scene, images, weights, settings, backend, device=None, progress=None, operators=None,
                       beta_over_median_D=None):
     """``reconstruct`` with β = ``beta_over_median_D · median(D)`` (a unit-free strength)."""
+    # hand-made weights are the whole W; without them the noise model gives W (the default)
+    noise = weights is None
     if beta_over_median_D is None:
-        return reconstruct(scene, images, weights, settings, backend, device, progress, operators=operators)
+        return reconstruct(scene, images, weights, settings, backend, device, progress, operators=operators,
+                           noise_weights=noise)
     settings = dataclasses.replace(settings, beta=beta_over_median_D, l1=0.0)
     return reconstruct(scene, images, weights, settings, backend, device, progress, operators=operators,
-                       relative=True)
+                       relative=True, noise_weights=noise)
 
 
 def demo_settings(scene: Scene, **changes):
@@ -100,24 +103,23 @@ def run_demo(out_dir="out/demo", backend="auto", device=None, iterations=None, p
     rb, sb = auto_backend(backend)
     names = scene.camera_names
     family = set(RECONSTRUCTION_FILES) | {"truth.npy", "quality.json"} | \
-        {f"images/{n}{suffix}.exr" for n in names for suffix in ("", "_weights")}
+        {f"images/{n}{suffix}.exr" for n in names for suffix in ("", "_weights")}   # (old sets had weights)
     # one set: the folder is checked before simulating, and replaced as a whole at the end
     with open_output_set(out, family) as outset:
         t0 = time.perf_counter()
         fine, fine_grid, truth = truth_on_grid(scene)
         clean, _ = image_volume(scene, fine, backend=sb, device=device)
-        images, weights = noisy_images(clean, peak_photons, seed)
+        images, _ = noisy_images(clean, peak_photons, seed)      # weights: the noise model's (the default)
         t_sim = time.perf_counter() - t0
         for name, img in images.items():
             outset.write(f"images/{name}.exr", lambda p, img=img: write_image(p, img))
-            outset.write(f"images/{name}_weights.exr", lambda p, name=name: write_image(p, weights[name]))
         print(f"simulated {len(images)} cameras from the {fine_grid.shape[0]}³ phantom "
               f"({peak_photons:g} photons at each camera's brightest pixel) in {t_sim:.1f} s "
               f"(written to {out / 'images'} with the result)")
         progress = reconstruct_progress(settings.iterations, quiet)
         try:
             with Interrupts(progress):
-                result = tuned_reconstruct(scene, images, weights, settings, rb, device, progress,
+                result = tuned_reconstruct(scene, images, None, settings, rb, device, progress,
                                            beta_over_median_D=DEMO_SETTINGS["beta_over_median_D"])
         finally:
             progress.close()
@@ -127,9 +129,7 @@ def run_demo(out_dir="out/demo", backend="auto", device=None, iterations=None, p
                                        extra={"demo": {"scene": str(scene_path),
                                                        "peak_photons": peak_photons, "seed": seed,
                                                        "simulation_s": t_sim,
-                                                       "phantom_grid": list(fine_grid.shape),
-                                                       "camera_weights": {n: float(w.flat[0])
-                                                                          for n, w in weights.items()}},
+                                                       "phantom_grid": list(fine_grid.shape)},
                                               "quality": q})
         table = quality_table([(f"{scene_path.stem}, {result.iterations_done} iterations", q)])
         outset.write("quality.json", lambda p: write_json(p, {"quality": q, "table": table}))

@@ -61,6 +61,7 @@ class ReconstructionProblem:
         self.data = list(data)
         self.names = [c.name for c in self.cams]
         self.ref = self._reference(self.settings.reference_camera)
+        self.anchor = self._anchor()
         self._zero = a.zeros(self.volume_shape)
         self.ready = False                        # set by setup_majorizers()
         self.initial_gains: list[float] = [1.0] * len(self.cams)
@@ -96,6 +97,42 @@ class ReconstructionProblem:
                                    f"has that name (cameras with images: {self.names}); name one of them, or "
                                    f"leave it out for the first")
         return self.names.index(name)
+
+    def _anchor(self) -> int:
+        """The camera whose gain is held at 1 while solving: the one with the most
+        information about the scale (largest ``yᵀWy``, the sum of its pixels' SNR²).  Only
+        the anchor's term resists the regulariser's pull toward a smaller ``x`` (the other
+        terms are scale-free), so anchoring a dim camera would shrink the volume and, with
+        it, smooth it far more than β says; the result is then given in the reference
+        camera's units (``to_reference``)."""
+        if not self.settings.estimate_gains:
+            return self.ref
+        return int(np.argmax([c.ywy for c in self.cams]))
+
+    def fitted_gains(self, P) -> list[float]:
+        """Every camera's closed-form gain for projections ``P``, the anchor's too."""
+        a = self.arrays
+        out = []
+        for c, p in zip(self.cams, P):
+            pwp = a.wcost(p, 1.0, 0.0, c.y, c.w)
+            g = a.dot(c.wy, p) / pwp if pwp > 0 else 0.0
+            out.append(max(g, 0.0) if math.isfinite(g) else 0.0)
+        return out
+
+    def to_reference(self, P) -> tuple[float, list[float]]:
+        """``(s, gains)`` for projections ``P`` of an iterate ``x``: the volume in the reference
+        camera's units is ``s x`` and the gains relative to the reference are ``ĝ_c / s``, with
+        ``ĝ_c`` every camera's closed-form gain at ``x`` (the anchor's too) and ``s = ĝ_ref``.
+        The regulariser shrinks ``x`` (as any Tikhonov term shrinks an amplitude that only the
+        data hold); refitting the scale to the reference camera's own data takes that
+        shrinkage out of what is reported, while the shape is the regularised one."""
+        if not self.settings.estimate_gains:
+            return 1.0, [1.0] * len(self.cams)
+        g = self.fitted_gains(P)
+        s = g[self.ref]
+        if not s > 0:                 # the reference camera's image does not fit at all: keep anchor units
+            return 1.0, self.gains(P)
+        return s, [gi / s for gi in g]
 
     # -- support ------------------------------------------------------------------
     def set_support(self, support, info: dict | None = None):
@@ -135,15 +172,15 @@ class ReconstructionProblem:
         self.ready = True
 
     def _uniform_gains(self, uniform) -> list[float]:
-        """The gains at ``x ∝ 1`` (the scale fitted to the reference camera): where ``A x = 0``
+        """The gains at ``x ∝ 1`` (the scale fitted to the anchor camera): where ``A x = 0``
         (the start, ``x = 0``) the closed form is undefined and these stand in."""
         if not self.settings.estimate_gains:
             return [1.0] * len(self.cams)
-        yp, pp = uniform[self.ref]
+        yp, pp = uniform[self.anchor]
         alpha = yp / pp if pp > 0 else 0.0
         gains = []
         for i, (yp_c, pp_c) in enumerate(uniform):
-            g = 1.0 if i == self.ref else (yp_c / (alpha * pp_c) if alpha > 0 and pp_c > 0 else 1.0)
+            g = 1.0 if i == self.anchor else (yp_c / (alpha * pp_c) if alpha > 0 and pp_c > 0 else 1.0)
             gains.append(g if math.isfinite(g) and g > 0 else 1.0)
         return gains
 
@@ -188,8 +225,13 @@ class ReconstructionProblem:
         if "subsets" in changes and changes["subsets"] != self.n_subsets:
             raise ValueError("the number of subsets is fixed when the problem is built")
         self.settings = validate_reconstruction(dataclasses.replace(self.settings, **changes))
-        if "reference_camera" in changes:
+        if "reference_camera" in changes or "estimate_gains" in changes:
             self.ref = self._reference(self.settings.reference_camera)
+            anchor = self._anchor()
+            if anchor != self.anchor and self.ready:
+                self.anchor = anchor
+                self.setup_majorizers()           # the starting gains are relative to the anchor
+            self.anchor = anchor
         self._inverse = {}
         return self
 
@@ -199,7 +241,7 @@ class ReconstructionProblem:
         return {"median_D": med, "regularizer_bound": regularizer_bound(s.beta),
                 "beta_over_median_D": s.beta / med if med else None,
                 "voxels_seen": self.coverage, "relative_settings": self.relative_settings,
-                "reference_camera": self.names[self.ref],
+                "reference_camera": self.names[self.ref], "anchor_camera": self.names[self.anchor],
                 "initial_gains": dict(zip(self.names, self.initial_gains)),
                 "support": self.support_info, "warnings": self.warnings()}
 
@@ -224,7 +266,7 @@ class ReconstructionProblem:
         return [self.arrays.zeros(c.op.range_shape) for c in self.cams]
 
     def gains(self, P) -> list[float]:
-        """Closed-form ``g_c = max(0, y_cᵀW_c p_c / p_cᵀW_c p_c)`` (reference camera: 1; where
+        """Closed-form ``g_c = max(0, y_cᵀW_c p_c / p_cᵀW_c p_c)`` (the anchor camera: 1; where
         ``p_c = 0``: ``initial_gains``)."""
         if not self.settings.estimate_gains:
             return [1.0] * len(self.cams)
@@ -233,7 +275,7 @@ class ReconstructionProblem:
         a = self.arrays
         out = []
         for i, (c, p) in enumerate(zip(self.cams, P)):
-            if i == self.ref:
+            if i == self.anchor:
                 out.append(1.0)
                 continue
             pwp = a.wcost(p, 1.0, 0.0, c.y, c.w)
@@ -275,7 +317,7 @@ class ReconstructionProblem:
         return np.asarray(a.get(g), np.float64)
 
     def evaluate(self, x) -> tuple[float, dict]:
-        """``(F(x), gains)`` for a host volume."""
+        """``(F(x), gains)`` for a host volume (anchor units: the anchor's gain is 1)."""
         xd = self.arrays.put(x)
         P = self.project(xd)
         gains = self.gains(P)
@@ -310,13 +352,15 @@ def _total(a, parts):
 def build_problem(scene: Scene, images: dict, weights: dict | None = None,
                   settings: ReconstructionSettings | None = None, backend: str = "opencl", device=None,
                   operators: dict | None = None, bayer: dict | None = None, allow_negative: bool = True,
-                  arrays=None, relative: bool = True) -> ReconstructionProblem:
+                  arrays=None, relative: bool = True, noise_weights: bool = True) -> ReconstructionProblem:
     """Validate the data (``measurements.prepare``) and set up the problem on a back-end.
     ``images`` maps camera names to arrays or to ``CameraMeasurement`` (from
     ``load_measurements``); only those cameras are used, in scene order.  ``operators``:
     camera name -> ``LinearOperator`` (default ``build_operators``).  ``relative``: read β
     and ν in units of the data curvature ``median(D)`` (so β = 1e-3 means a regulariser
-    bound of 3.6% of the typical data curvature, whatever the image units)."""
+    bound of 3.6% of the typical data curvature, whatever the image units).
+    ``noise_weights``: pixel weights from each camera's noise model, times ``weights``
+    (``measurements.prepare``; False: ``weights`` alone, default 1)."""
     settings = validate_reconstruction(settings or scene.reconstruction)
     if images and all(isinstance(v, CameraMeasurement) for v in images.values()):
         if weights:
@@ -326,7 +370,7 @@ def build_problem(scene: Scene, images: dict, weights: dict | None = None,
         if unknown:
             raise MeasurementError(f"images for unknown camera(s) {unknown}; the scene has {scene.camera_names}")
     else:
-        data = prepare(scene, images, weights, bayer, allow_negative)
+        data = prepare(scene, images, weights, bayer, allow_negative, noise_weights=noise_weights)
     names = list(data)
     ref = settings.reference_camera
     if ref is not None and ref not in names:         # before the (costly) operators are built

@@ -96,8 +96,10 @@ def solve(problem: ReconstructionProblem, progress: Progress | None = None, x0=N
 def _result(run: Run, cancelled: bool, timer: PhaseTimer) -> ReconstructionResult:
     problem, it, a = run.problem, run.iterate, run.problem.arrays
     Px = it.Px if it.Px is not None else problem.project(it.x)
-    gains = dict(zip(problem.names, problem.gains(Px)))
-    return ReconstructionResult(np.asarray(a.get(it.x), np.float32), gains, run.cost, run.iteration_times, it.n,
+    scale, gains = problem.to_reference(Px)          # the reference camera's units
+    volume = np.asarray(a.get(it.x), np.float64) * scale
+    return ReconstructionResult(volume.astype(np.float32), dict(zip(problem.names, gains)), run.cost,
+                                run.iteration_times, it.n,
                                 cancelled, problem.settings, run.restarts, run.initial_cost, list(problem.names),
                                 a.name, timer.totals, measurements=problem.measurements, info=problem.info())
 
@@ -107,11 +109,12 @@ def reconstruct(scene: Scene, images: dict, weights: dict | None = None,
                 progress: Progress | None = None, x0=None, start_iteration: int = 0, checkpoint=None,
                 *, resume: ReconstructionState | None = None, checkpoint_every: int = 5,
                 operators: dict | None = None, bayer: dict | None = None, allow_negative: bool = True,
-                arrays=None, relative: bool = True) -> ReconstructionResult:
+                arrays=None, relative: bool = True, noise_weights: bool = True) -> ReconstructionResult:
     """Reconstruct the emission volume from camera images (docs/reconstruction.md).
 
     ``images``: camera name -> image array (or ``CameraMeasurement``); ``weights``: name ->
-    weight image (default 1).  ``settings``: default ``scene.reconstruction``.
+    weight image (default 1), multiplied into the noise model's inverse variances
+    (``noise_weights=False``: the weights alone).  ``settings``: default ``scene.reconstruction``.
     ``progress``: steps once per iteration; ``cancel()`` stops after the current one,
     keeping the last complete iterate (``cancelled=True``; Ctrl-C does the same).
     ``x0``: warm start (momentum starts afresh); ``start_iteration``: iterations already
@@ -124,7 +127,7 @@ def reconstruct(scene: Scene, images: dict, weights: dict | None = None,
     the absolute values used)."""
     t0 = time.perf_counter()
     problem = build_problem(scene, images, weights, settings, backend, device, operators, bayer,
-                            allow_negative, arrays, relative)
+                            allow_negative, arrays, relative, noise_weights)
     a = problem.arrays
     fingerprint = run_fingerprint(scene, settings or scene.reconstruction, relative, backend,
                                   {c.name: a.get(c.y) for c in problem.cams},

@@ -77,13 +77,18 @@ def test_read_noise_reconstruction_counts_negative_pixels(three, tmp_path):
         r = reconstruct(sc, noisy, settings=settings, backend="csr", operators=ops)
     assert {n: m["negative_pixels"] for n, m in r.report()["measurements"].items()} == counts
     assert np.isfinite(r.volume).all() and r.volume.min() >= 0
-    # as good as from the noise-free images (3 cameras on 8³ voxels reach 0.88 either way)
-    clean = reconstruct(sc, images, settings=settings, backend="csr", operators=ops)
+    # as good as from the noise-free images with the same (noise-model) weights
+    w = {n: m.weights for n, m in prepare(sc, noisy).items()}
+    assert all(m["noise"]["read_noise_source"] == "estimated" for m in r.report()["measurements"].values())
+    clean = reconstruct(sc, images, w, settings=settings, backend="csr", operators=ops, noise_weights=False)
     corr = {k: np.corrcoef(v.ravel(), x.ravel())[0, 1] for k, v in (("noisy", r.volume), ("clean", clean.volume))}
     assert corr["noisy"] > corr["clean"] - 0.01 and corr["clean"] > 0.85, corr
     write_reconstruction(sc, r, tmp_path / "out")
     rep = json.loads((tmp_path / "out" / "report.json").read_text())
     assert {n: m["negative_pixels"] for n, m in rep["measurements"].items()} == counts
+    for m in rep["measurements"].values():           # the noise model each camera's weights came from
+        assert m["noise"]["read_noise_source"] == "estimated"
+        assert m["noise"]["read_noise"] == pytest.approx(sigma, rel=0.3)      # (from 20² pixels only)
 
 
 def test_nan_pixels_warn_and_get_zero_weight(three):
@@ -121,9 +126,13 @@ def test_load_measurements_prefers_exr_and_checks_files(scene_files, three, tmp_
         c["measurement"] = {"image": str(scene_files / "images" / f"{c['name']}.exr")}
     d["camera"][0]["measurement"] |= {"weights": "mask.png", "bayer": "green"}
     sc2 = Scene.from_dict(d, base_dir=tmp_path)
-    m2 = load_measurements(sc2)
+    m2 = load_measurements(sc2, noise_weights=False)
     assert set(np.unique(m2["a"].weights)) == {0.0, 1.0}
     assert m2["a"].weights[:4].sum() == 0 and m2["a"].weights[10, 10] == 0 and m2["a"].weights[10, 11] == 1
+    # by default the noise model's inverse variances multiply in: the same pixels, other values
+    m3 = load_measurements(sc2)
+    np.testing.assert_array_equal(m3["a"].weights > 0, m2["a"].weights > 0)
+    assert m3["a"].noise is not None and m3["a"].summary()["noise"]["read_noise_source"] == "estimated"
     d["camera"][1]["measurement"] = {"image": "nowhere.exr"}
     with pytest.raises(MeasurementError, match="camera 'b'.*nowhere.exr.*does not exist"):
         load_measurements(Scene.from_dict(d, base_dir=tmp_path))

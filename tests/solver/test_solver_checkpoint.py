@@ -51,7 +51,9 @@ def test_resume_refuses_other_inputs_naming_them(three, tmp_path):
     save_checkpoint(tmp_path / "c.npz", [s for s in states if s.iteration == 3][0])
     mid = load_checkpoint(tmp_path / "c.npz")
     assert mid.meta["fingerprint"]["reconstruction"]["beta"] == 1e-6
-    with pytest.raises(MeasurementError, match=r"match this reconstruction: image of camera 'b' changed; start"):
+    # (the noise-model weights follow the image)
+    with pytest.raises(MeasurementError, match=r"match this reconstruction: image of camera 'b' changed; "
+                                               r"weights of camera 'b' changed; start"):
         reconstruct(sc, dict(images, b=images["b"] * 1.01), settings=st, backend="csr", operators=ops, resume=mid)
     weights = {n: np.ones_like(y) for n, y in images.items()} | {"c": np.full_like(images["c"], 2.0)}
     with pytest.raises(MeasurementError, match=r"weights of camera 'c' changed"):

@@ -81,7 +81,7 @@ def test_nnls_agrees_with_scipy(rng):
     y = np.maximum(y + rng.normal(0, 0.05 * y.std(), y.shape), 0)
     xn, rn = nnls(M, y, maxiter=10000)
     r = reconstruct(sc, {"a": y.reshape(A.image_shape)}, settings=S(iterations=8000, beta=0.0),
-                    backend="csr")
+                    backend="csr", noise_weights=False)
     xf = r.volume.astype(np.float64).ravel()
     assert 0.5 * np.sum((M @ xf - y) ** 2) == pytest.approx(0.5 * rn ** 2, rel=1e-7)
     assert np.linalg.norm(xf - xn) / np.linalg.norm(xn) < 2e-3
@@ -116,6 +116,7 @@ def test_subset_partition_counts_every_cell_once():
         assert all(np.array_equal(m, s) for m, s in zip(masks, spread_subsets(A.plan.weights, n), strict=True))
 
 
+@pytest.mark.filterwarnings("ignore:camera 'a'.*too few to estimate the noise")   # 20² pixels, 70 % of them
 def test_zero_weight_pixels_do_not_influence_the_result(three):
     sc, ops, x, images = three
     rng = np.random.default_rng(2)

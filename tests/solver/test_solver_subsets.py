@@ -62,7 +62,8 @@ def test_each_subset_spans_all_four_quadrants_of_the_aperture(n):
 def noisy_problem():
     """A plenoptic camera head-on (4.4-pixel microimages, 8×8 cells) and a single-lens one
     at 60°, 8×8×6 voxels; images of the torch on a 2× finer grid with Poisson noise (1000
-    photons at each camera's peak) and inverse-variance camera weights."""
+    photons at each camera's peak) and inverse-variance camera weights (one per camera, as
+    given: ``noise_weights=False``, the set-up the table in docs/reconstruction.md §4 measured)."""
     sc = Scene.from_dict(scenes.scene(scenes.plenoptic("p", pixels=24, pitch=0.04, k=8),
                                       scenes.single_lens("s", pixels=24, pitch=0.03, k=8, yaw=60.0),
                                       shape=(8, 8, 6), voxel=1.0))
@@ -79,7 +80,7 @@ def cost_on_budget(n, projections=12, order=None, monkeypatch=None):
     iterations = projections // 2 if n == 1 else projections // 3
     ops = build_operators(sc, backend="csr", subsets=n)
     r = reconstruct(sc, noisy, weights, settings=S(iterations=iterations, beta=0.0, subsets=n),
-                    backend="csr", operators=ops)
+                    backend="csr", operators=ops, noise_weights=False)
     assert len(r.cost) == iterations
     return r.cost[-1]
 
