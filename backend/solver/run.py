@@ -101,7 +101,8 @@ def _result(run: Run, cancelled: bool, timer: PhaseTimer) -> ReconstructionResul
     return ReconstructionResult(volume.astype(np.float32), dict(zip(problem.names, gains)), run.cost,
                                 run.iteration_times, it.n,
                                 cancelled, problem.settings, run.restarts, run.initial_cost, list(problem.names),
-                                a.name, timer.totals, measurements=problem.measurements, info=problem.info())
+                                a.name, timer.totals, measurements=problem.measurements, info=problem.info(),
+                                scale=scale)
 
 
 def reconstruct(scene: Scene, images: dict, weights: dict | None = None,

@@ -63,7 +63,7 @@ def test_cost_monotone_with_restarts_and_kkt(three):
     assert np.all(np.diff(c) <= 1e-12 * c[0]), np.diff(c).max()
     assert len(r.restarts) >= 1
     pb = build_problem(sc, data, settings=st, backend="csr", operators=ops)
-    k = pb.kkt_residual(r.volume.astype(np.float64))
+    k = pb.kkt_residual(r.volume.astype(np.float64) / r.scale)      # the solver's own units
     assert k["relative"] < 1e-6, k
     assert (r.volume >= 0).all()
     assert np.sum(r.volume == 0) > 0           # the constraint is active somewhere
