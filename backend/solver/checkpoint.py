@@ -54,11 +54,13 @@ FINGERPRINT_SETTINGS = ("beta", "l1", "potential", "delta", "subsets", "estimate
                         "support")
 
 
-def run_fingerprint(scene, settings, relative: bool, backend: str, images: dict, weights: dict) -> dict:
+def run_fingerprint(scene, settings, relative: bool, backend: str, images: dict, weights: dict,
+                    support=None) -> dict:
     """What a checkpoint depends on: the scene's model settings and each camera's geometry
     (``scene.to_dict()`` without [reconstruction] and measurement paths), the images and
-    weights actually used (sha256 of the arrays), the reconstruction settings as given,
-    relative/absolute, the back-end and the volume shape."""
+    weights actually used (sha256 of the arrays), the support (the voxels held at zero),
+    the reconstruction settings as given, relative/absolute, the back-end and the volume
+    shape."""
     d = scene.to_dict()
     cameras = {}
     for cam in d.get("camera", d.get("cameras", [])) or []:
@@ -72,7 +74,8 @@ def run_fingerprint(scene, settings, relative: bool, backend: str, images: dict,
             "weights": {n: array_sha(v) for n, v in weights.items()},
             "reconstruction": {k: s.get(k) for k in FINGERPRINT_SETTINGS} | {"relative": bool(relative),
                                                                             "backend": str(backend)},
-            "volume_shape": list(scene.volume.shape)}
+            "volume_shape": list(scene.volume.shape),
+            "support": array_sha(np.asarray(support, bool)) if support is not None else None}
 
 
 def fingerprint_changes(old: dict | None, new: dict) -> list[str]:
@@ -110,6 +113,8 @@ def fingerprint_changes(old: dict | None, new: dict) -> list[str]:
                 out.append(f"beta and l1 are read {how(nr[k])} now, {how(orr.get(k))} in the checkpoint")
             else:
                 out.append(f"reconstruction.{k} changed (checkpoint {orr.get(k)!r}, now {nr[k]!r})")
+    if old.get("support") != new.get("support") and "reconstruction.support changed" not in " ".join(out):
+        out.append("the support (the voxels held at zero, from the images or the support file) changed")
     if old.get("volume_shape") != new.get("volume_shape"):
         out.append(f"volume shape changed (checkpoint {old.get('volume_shape')}, now {new.get('volume_shape')})")
     return out

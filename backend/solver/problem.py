@@ -24,6 +24,7 @@ from ..measurements import CameraMeasurement, MeasurementError, prepare
 from ..operators import LinearOperator
 from ..scene import ReconstructionSettings, Scene
 from ..schema import validate_reconstruction
+from ..support import resolve_support
 from .arrays import NumpyArrays, arrays_for
 from .camera_operators import build_operators
 from .regularizer import regularizer_bound
@@ -358,7 +359,8 @@ def build_problem(scene: Scene, images: dict, weights: dict | None = None,
     ``load_measurements``); only those cameras are used, in scene order.  ``operators``:
     camera name -> ``LinearOperator`` (default ``build_operators``).  ``relative``: read β
     and ν in units of the data curvature ``median(D)`` (so β = 1e-3 means a regulariser
-    bound of 3.6% of the typical data curvature, whatever the image units).
+    bound of 3.6% of the typical data curvature, whatever the image units).  The support
+    (``settings.support``: "auto", "none" or a volume file) is set here (``support.py``).
     ``noise_weights``: pixel weights from each camera's noise model, times ``weights``
     (``measurements.prepare``; False: ``weights`` alone, default 1)."""
     settings = validate_reconstruction(settings or scene.reconstruction)
@@ -387,6 +389,7 @@ def build_problem(scene: Scene, images: dict, weights: dict | None = None,
     problem = ReconstructionProblem(ops, [data[n] for n in names], settings, arrays_for(backend, ops, arrays),
                                     tuple(scene.volume.shape))
     problem.measurements = {n: d.summary() for n, d in data.items()}
+    resolve_support(scene, problem)          # before β: median(D) is taken over the free voxels
     if relative:
         med = problem.data_curvature()
         problem.relative_settings = {"beta": settings.beta, "l1": settings.l1, "median_D": med}

@@ -132,7 +132,7 @@ def reconstruct(scene: Scene, images: dict, weights: dict | None = None,
     a = problem.arrays
     fingerprint = run_fingerprint(scene, settings or scene.reconstruction, relative, backend,
                                   {c.name: a.get(c.y) for c in problem.cams},
-                                  {c.name: a.get(c.w) for c in problem.cams})
+                                  {c.name: a.get(c.w) for c in problem.cams}, problem.support)
     t_build = time.perf_counter() - t0
     result = solve(problem, progress, x0, start_iteration, resume, checkpoint, checkpoint_every,
                    fingerprint=fingerprint)
