@@ -193,9 +193,9 @@ def _with_noise_weights(scene: Scene, name: str, img: np.ndarray, w: np.ndarray,
     inv_var = noise_weights(img, model, valid)
     out = (w.astype(np.float64) * inv_var).astype(np.float32)
     if not np.isfinite(out).all() or (valid & (out <= 0)).any():
-        raise MeasurementError(f"camera {name!r}: image {source}: its noise variance (read noise {model.read_noise:.3g}) "
-                               f"is too small for float32 weights; scale the images up (every camera by the same "
-                               f"factor: the reconstruction scales with them)")
+        raise MeasurementError(f"camera {name!r}: image {source}: its noise variance (read noise "
+                               f"{model.read_noise:.3g}) is too small for float32 weights; scale the images up "
+                               f"(every camera by the same factor: the reconstruction scales with them)")
     return model, out, None
 
 

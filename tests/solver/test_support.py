@@ -106,7 +106,8 @@ def test_wrong_shape_support_file_is_one_line_through_the_cli(tmp_path, capsys):
                  "--backend", "numpy", "--quiet"])
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1, err
-    assert err[0].startswith("error: reconstruction.support = 'mask.npy': ") and "mask.npy has shape [4, 5, 6]" in err[0]
+    assert err[0].startswith("error: reconstruction.support = 'mask.npy': ")
+    assert "mask.npy has shape [4, 5, 6]" in err[0]
     assert "the grid ([volume].shape) is [6, 6, 6]" in err[0] and "give a volume of the grid's shape" in err[0]
     assert not (out / "recon.npy").exists()
 
