@@ -66,7 +66,7 @@ def solve(problem: ReconstructionProblem, progress: Progress | None = None, x0=N
     a = problem.arrays
     timer = PhaseTimer(a)
     t0 = timer.now()
-    if problem.inv_d is None:
+    if not problem.ready:
         problem.setup_majorizers()
     tol = rise_tolerance if rise_tolerance is not None else (1e-12 if a.dtype == np.float64 else 2e-6)
     if resume is not None and fingerprint is not None:
@@ -96,10 +96,13 @@ def solve(problem: ReconstructionProblem, progress: Progress | None = None, x0=N
 def _result(run: Run, cancelled: bool, timer: PhaseTimer) -> ReconstructionResult:
     problem, it, a = run.problem, run.iterate, run.problem.arrays
     Px = it.Px if it.Px is not None else problem.project(it.x)
-    gains = dict(zip(problem.names, problem.gains(Px)))
-    return ReconstructionResult(np.asarray(a.get(it.x), np.float32), gains, run.cost, run.iteration_times, it.n,
+    scale, gains = problem.to_reference(Px)          # the reference camera's units
+    volume = np.asarray(a.get(it.x), np.float64) * scale
+    return ReconstructionResult(volume.astype(np.float32), dict(zip(problem.names, gains)), run.cost,
+                                run.iteration_times, it.n,
                                 cancelled, problem.settings, run.restarts, run.initial_cost, list(problem.names),
-                                a.name, timer.totals, measurements=problem.measurements, info=problem.info())
+                                a.name, timer.totals, measurements=problem.measurements, info=problem.info(),
+                                scale=scale)
 
 
 def reconstruct(scene: Scene, images: dict, weights: dict | None = None,
@@ -107,11 +110,12 @@ def reconstruct(scene: Scene, images: dict, weights: dict | None = None,
                 progress: Progress | None = None, x0=None, start_iteration: int = 0, checkpoint=None,
                 *, resume: ReconstructionState | None = None, checkpoint_every: int = 5,
                 operators: dict | None = None, bayer: dict | None = None, allow_negative: bool = True,
-                arrays=None, relative: bool = True) -> ReconstructionResult:
+                arrays=None, relative: bool = True, noise_weights: bool = True) -> ReconstructionResult:
     """Reconstruct the emission volume from camera images (docs/reconstruction.md).
 
     ``images``: camera name -> image array (or ``CameraMeasurement``); ``weights``: name ->
-    weight image (default 1).  ``settings``: default ``scene.reconstruction``.
+    weight image (default 1), multiplied into the noise model's inverse variances
+    (``noise_weights=False``: the weights alone).  ``settings``: default ``scene.reconstruction``.
     ``progress``: steps once per iteration; ``cancel()`` stops after the current one,
     keeping the last complete iterate (``cancelled=True``; Ctrl-C does the same).
     ``x0``: warm start (momentum starts afresh); ``start_iteration``: iterations already
@@ -124,11 +128,11 @@ def reconstruct(scene: Scene, images: dict, weights: dict | None = None,
     the absolute values used)."""
     t0 = time.perf_counter()
     problem = build_problem(scene, images, weights, settings, backend, device, operators, bayer,
-                            allow_negative, arrays, relative)
+                            allow_negative, arrays, relative, noise_weights)
     a = problem.arrays
     fingerprint = run_fingerprint(scene, settings or scene.reconstruction, relative, backend,
                                   {c.name: a.get(c.y) for c in problem.cams},
-                                  {c.name: a.get(c.w) for c in problem.cams})
+                                  {c.name: a.get(c.w) for c in problem.cams}, problem.support)
     t_build = time.perf_counter() - t0
     result = solve(problem, progress, x0, start_iteration, resume, checkpoint, checkpoint_every,
                    fingerprint=fingerprint)
