@@ -39,6 +39,8 @@ class CameraTerm:
     w: object                   # weights W
     wy: object                  # W y
     ywy: float                  # yᵀW y
+    valid: object = None        # 1 where the weight is > 0 (the pixels the gains' sums run over)
+    flux: float = 0.0           # Σ y over those pixels: the light this camera recorded
     subsets: list = field(default_factory=list)     # [(A_S, scale s)] with ordered subsets
     D: list = field(default_factory=list)           # diag(AᵀWA1), one per subset (or one)
 
@@ -82,7 +84,8 @@ class ReconstructionProblem:
                                    f"the camera gives {tuple(op.range_shape)}")
         w = np.asarray(m.weights, np.float64)
         y = np.where(w > 0, np.asarray(m.image, np.float64), 0.0)
-        term = CameraTerm(m.name, op, a.put(y), a.put(w), a.put(w * y), float(np.sum(w * y * y)))
+        term = CameraTerm(m.name, op, a.put(y), a.put(w), a.put(w * y), float(np.sum(w * y * y)),
+                          a.put((w > 0).astype(np.float64)), float(np.sum(y)))
         if self.n_subsets > 1:
             if not hasattr(op, "ordered_subsets"):
                 raise ValueError(f"camera {m.name!r}: this operator has no angular cells to split")
@@ -110,15 +113,19 @@ class ReconstructionProblem:
             return self.ref
         return int(np.argmax([c.ywy for c in self.cams]))
 
+    def _gain(self, c: CameraTerm, p) -> float:
+        """``g = Σ y / Σ p`` over the camera's weighted pixels (0 where undefined): the light it
+        recorded over the light the model predicts.  Not the least-squares ``yᵀWp / pᵀWp``:
+        wherever the prediction is smoother than the data (a grid coarser than the flame, the
+        regulariser) ``yᵀWp > pᵀWp`` and that ratio comes out high (12 % at 24³ on tracer
+        images); sums are blind to blur and their noise has zero mean (docs §2)."""
+        predicted = self.arrays.dot(c.valid, p)
+        g = c.flux / predicted if predicted > 0 else 0.0
+        return max(g, 0.0) if math.isfinite(g) else 0.0
+
     def fitted_gains(self, P) -> list[float]:
-        """Every camera's closed-form gain for projections ``P``, the anchor's too."""
-        a = self.arrays
-        out = []
-        for c, p in zip(self.cams, P):
-            pwp = a.wcost(p, 1.0, 0.0, c.y, c.w)
-            g = a.dot(c.wy, p) / pwp if pwp > 0 else 0.0
-            out.append(max(g, 0.0) if math.isfinite(g) else 0.0)
-        return out
+        """Every camera's gain for projections ``P``, the anchor's too."""
+        return [self._gain(c, p) for c, p in zip(self.cams, P)]
 
     def to_reference(self, P) -> tuple[float, list[float]]:
         """``(s, gains)`` for projections ``P`` of an iterate ``x``: the volume in the reference
@@ -157,7 +164,7 @@ class ReconstructionProblem:
         ones per camera (and subset), and the starting gains (``initial_gains``)."""
         a = self.arrays
         ones = a.put(np.ones(self.volume_shape))
-        uniform = []                                   # (yᵀW A1, (A1)ᵀW A1) per camera
+        uniform = []                                   # (Σ y, Σ A1) per camera
         for c in self.cams:
             ops = [(c.op, 1.0)] if self.n_subsets == 1 else c.subsets
             c.D, p1 = [], None
@@ -167,7 +174,7 @@ class ReconstructionProblem:
                 p1 = p if p1 is None else a.add(p1, p)  # the subsets add up to the camera
             dh = np.sum([np.asarray(a.get(d), np.float64) for d in c.D], axis=0)
             self.coverage[c.name] = float(np.mean(dh > 1e-3 * dh.max())) if dh.max() > 0 else 0.0
-            uniform.append((a.dot(c.wy, p1), a.wcost(p1, 1.0, 0.0, c.y, c.w)))
+            uniform.append((c.flux, a.dot(c.valid, p1)))
         self.initial_gains = self._uniform_gains(uniform)
         self._inverse = {}
         self.ready = True
@@ -267,21 +274,19 @@ class ReconstructionProblem:
         return [self.arrays.zeros(c.op.range_shape) for c in self.cams]
 
     def gains(self, P) -> list[float]:
-        """Closed-form ``g_c = max(0, y_cᵀW_c p_c / p_cᵀW_c p_c)`` (the anchor camera: 1; where
-        ``p_c = 0``: ``initial_gains``)."""
+        """``g_c = Σ y_c / Σ p_c`` (``_gain``; the anchor camera: 1; where ``p_c = 0``:
+        ``initial_gains``)."""
         if not self.settings.estimate_gains:
             return [1.0] * len(self.cams)
         if not self.ready:
             self.setup_majorizers()
-        a = self.arrays
         out = []
         for i, (c, p) in enumerate(zip(self.cams, P)):
             if i == self.anchor:
                 out.append(1.0)
                 continue
-            pwp = a.wcost(p, 1.0, 0.0, c.y, c.w)
-            g = a.dot(c.wy, p) / pwp if pwp > 0 else self.initial_gains[i]
-            out.append(max(g, 0.0) if math.isfinite(g) else self.initial_gains[i])
+            g = self._gain(c, p)
+            out.append(g if g > 0 else self.initial_gains[i])
         return out
 
     def cost(self, x, P, gains=None) -> float:
