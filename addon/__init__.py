@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import bpy
 
-from . import checks, jobs, ops, panels, props
+from . import checks, jobs, ops, panels, paths, props
 
 CLASSES = (
     props.FLAMETOMO_PG_camera,
@@ -41,6 +41,7 @@ def register():
         bpy.utils.register_class(cls)
     props.attach()
     panels.attach()
+    paths.attach()
     _registered = True
 
 
@@ -49,6 +50,7 @@ def unregister():
     if not _registered:
         return
     jobs.stop_all()
+    paths.detach()
     panels.detach()
     props.detach()
     for cls in reversed(CLASSES):

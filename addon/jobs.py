@@ -14,8 +14,6 @@ iterate, which ``finish`` loads like a finished one.
 """
 from __future__ import annotations
 
-import os
-import tempfile
 import threading
 import time
 import traceback
@@ -24,7 +22,7 @@ from pathlib import Path
 import bpy
 
 from ..backend.progress import Cancelled, Progress
-from . import results, sync
+from . import paths, results, sync
 
 _active = None
 
@@ -49,14 +47,8 @@ def stop_all(timeout=10.0):
 
 
 def output_dir(scene) -> Path:
-    """Where results go: the scene's output folder, else beside the .blend file, else a
-    temporary folder."""
-    s = scene.flametomo.output_dir
-    if s:
-        return Path(bpy.path.abspath(s))
-    if bpy.data.filepath:
-        return Path(os.path.dirname(bpy.data.filepath)) / "flame_tomography_out"
-    return Path(tempfile.gettempdir()) / "flame_tomography_out"
+    """Where results go (``paths.output_dir``)."""
+    return paths.output_dir(scene)
 
 
 class Job:
@@ -248,7 +240,7 @@ class ReconstructJob(Job):
         self.scene = scene
         self.images, self.weights = images, weights
         self.backend, self.device = backend, device
-        self.out_dir = Path(out_dir) if out_dir else Path(tempfile.mkdtemp(prefix="flametomo_"))
+        self.out_dir = Path(out_dir) if out_dir else paths.session_dir() / "reconstruction"
         super().__init__(scene.reconstruction.iterations)
 
     @classmethod

@@ -9,7 +9,7 @@ from bpy.props import BoolProperty, CollectionProperty, EnumProperty, StringProp
 from bpy_extras.io_utils import ExportHelper, ImportHelper
 
 from ..backend.scene import Scene, SceneError
-from . import checks, jobs, results, sync
+from . import checks, jobs, paths, results, sync
 from .props import CAMERA_KIND_ITEMS, kind_class
 
 
@@ -77,14 +77,18 @@ def _sample_items():
 SAMPLE_ITEMS = _sample_items()
 
 
-def _load(op, context, path, replace=True):
+def _load(op, context, path, replace=True, sample=False):
     try:
         sc = Scene.load(path)
     except SceneError as e:
         op.report({"ERROR"}, str(e))
         return {"CANCELLED"}
     sync.build_scene(context.scene, sc, replace=replace)
-    context.scene.flametomo.scene_file = str(path)
+    # a sample names no files: it is not the project's scene file, and the extension's
+    # folder is no base for the project's relative names
+    context.scene.flametomo.scene_file = "" if sample else paths.stored(path)
+    if sample:
+        context.scene.flametomo.base_dir = ""
     cams = sync.camera_objects(context.scene)
     if cams and (context.scene.camera is None or context.scene.camera.name not in context.scene.objects):
         context.scene.camera = cams[0]
@@ -106,7 +110,7 @@ class FLAMETOMO_OT_load_sample_scene(bpy.types.Operator):
         if not path.is_file():
             self.report({"ERROR"}, f"no sample scene {self.name!r} in {sync.SAMPLE_DIR}")
             return {"CANCELLED"}
-        return _load(self, context, path)
+        return _load(self, context, path, sample=True)
 
 
 class FLAMETOMO_OT_import_scene(bpy.types.Operator, ImportHelper):
@@ -141,7 +145,7 @@ class FLAMETOMO_OT_export_scene(bpy.types.Operator, ExportHelper):
             return {"CANCELLED"}
         path.parent.mkdir(parents=True, exist_ok=True)
         sc.save(path)
-        context.scene.flametomo.scene_file = str(path)
+        context.scene.flametomo.scene_file = paths.stored(path)
         self.report({"INFO"}, f"wrote {path}")
         return {"FINISHED"}
 
@@ -296,9 +300,9 @@ class FLAMETOMO_OT_import_images(bpy.types.Operator, ImportHelper):
         if not cams:
             self.report({"ERROR"}, "no cameras: add or import the set-up first")
             return {"CANCELLED"}
-        paths = self._paths()
+        files = self._paths()
         pairs = []
-        if not paths:                                   # the scene's [camera.measurement].image files
+        if not files:                                   # the scene's [camera.measurement].image files
             base = sync.base_dir(scene)
             for name, ob in cams.items():
                 p = ob.flametomo.camera.measurement_image
@@ -308,12 +312,12 @@ class FLAMETOMO_OT_import_images(bpy.types.Operator, ImportHelper):
                 self.report({"ERROR"}, "no files chosen and no camera names a measured image")
                 return {"CANCELLED"}
         elif self.camera:
-            if self.camera not in cams or len(paths) != 1:
+            if self.camera not in cams or len(files) != 1:
                 self.report({"ERROR"}, f"camera {self.camera!r} needs exactly one file; cameras: {list(cams)}")
                 return {"CANCELLED"}
-            pairs.append((self.camera, paths[0], True))
+            pairs.append((self.camera, files[0], True))
         else:
-            for p in paths:
+            for p in files:
                 stem = p.name.split(".")[0]
                 if stem not in cams:
                     self.report({"WARNING"}, f"{p.name}: no camera named {stem!r} (cameras: {list(cams)})")
@@ -343,7 +347,7 @@ class FLAMETOMO_OT_import_images(bpy.types.Operator, ImportHelper):
                 return {"CANCELLED"}
             c.image = results.array_to_image(f"{name}.measured", arr, path)
             if remember:
-                c.measurement_image = str(path)
+                c.measurement_image = paths.stored(path)
             loaded.append(name)
         if not loaded:
             return {"CANCELLED"}

@@ -30,6 +30,19 @@ from ..backend import schema
 from ..backend.cameras import CAMERA_KINDS
 
 
+def _path_options() -> set:
+    """Blender 4.5+ warns when a file-name property without this option gets a ``//``
+    (relative to the .blend) name, which is how the add-on keeps them (``paths.py``)."""
+    try:
+        StringProperty(options={"PATH_SUPPORTS_BLEND_RELATIVE"})
+    except TypeError:
+        return set()
+    return {"PATH_SUPPORTS_BLEND_RELATIVE"}
+
+
+PATH_OPTIONS = _path_options()
+
+
 def _sync_camera(self, context):
     from . import sync
     sync.sync_camera(self.id_data, context.scene)
@@ -128,7 +141,7 @@ def schema_property(f: schema.Field, update=None):
     if f.type == schema.CHOICE:
         return EnumProperty(items=_choice_items(f), default=NONE_ITEM if default is None else default, **kw)
     if f.type == schema.PATH:
-        return StringProperty(default=default or "", subtype="FILE_PATH", **kw)
+        return StringProperty(default=default or "", subtype="FILE_PATH", options=PATH_OPTIONS, **kw)
     if f.type == schema.STRING:
         return StringProperty(default=default or "", **kw)
     if f.type == schema.BOOLEAN:
@@ -194,12 +207,12 @@ class FLAMETOMO_PG_scene(bpy.types.PropertyGroup):
     device: StringProperty(name="Device", default="",
                            description="OpenCL device: 'cpu', 'gpu', an index or a name fragment "
                                        "(empty: a GPU if present, else the CPU)")
-    output_dir: StringProperty(name="Output folder", subtype="DIR_PATH", default="",
+    output_dir: StringProperty(name="Output folder", subtype="DIR_PATH", default="", options=PATH_OPTIONS,
                                description="Where images and reconstructions are written "
                                            "(empty: next to the .blend file, else a temporary folder)")
-    scene_file: StringProperty(name="Scene file", subtype="FILE_PATH",
+    scene_file: StringProperty(name="Scene file", subtype="FILE_PATH", options=PATH_OPTIONS,
                                description="The scene file last imported or exported")
-    base_dir: StringProperty(name="Base folder", subtype="DIR_PATH",
+    base_dir: StringProperty(name="Base folder", subtype="DIR_PATH", options=PATH_OPTIONS,
                              description="Folder relative file names of the scene refer to")
     extra: StringProperty(name="Other settings", default="", options={"HIDDEN"},
                           description="Scene-file settings this version of the panel does not show (JSON), "

@@ -7,7 +7,7 @@ from pathlib import Path
 import bpy
 import numpy as np
 
-from . import sync
+from . import paths, sync
 from .units import mm_per_unit
 
 RESULT_COLLECTION = "Flame Tomography Result"
@@ -22,7 +22,12 @@ ISO_ALPHA = (0.25, 0.45, 1.0)
 def array_to_image(name: str, array, filepath: str | None = None) -> bpy.types.Image:
     """A float image ``name`` holding ``array`` (rows, cols; row 0 the top edge) in its
     R, G and B channels, so the Image Editor shows it the way the array prints
-    (Blender stores rows bottom-up)."""
+    (Blender stores rows bottom-up).
+
+    The image belongs to the .blend: packed into it as a float32 OpenEXR (exact; Blender
+    packs float buffers as EXR) and kept with a fake user, so a simulation or a measurement
+    survives save and reopen even when no camera points at it.  ``filepath``: the file it
+    came from or was written to, kept (relative to the .blend) as ``flametomo_file``."""
     a = np.asarray(array, dtype=np.float32)
     rows, cols = a.shape
     img = bpy.data.images.get(name)
@@ -36,9 +41,13 @@ def array_to_image(name: str, array, filepath: str | None = None) -> bpy.types.I
     rgba[..., :3] = a[::-1, :, None]
     img.pixels.foreach_set(rgba.ravel())
     img.update()
+    img.use_fake_user = True
+    img.pack()
     img["flametomo_max"] = float(a.max()) if a.size else 0.0
     if filepath:
-        img["flametomo_file"] = str(filepath)
+        img["flametomo_file"] = paths.stored(filepath)
+    elif "flametomo_file" in img:
+        del img["flametomo_file"]
     return img
 
 
@@ -138,7 +147,7 @@ def load_volume(scene, vdb_path, vmax: float, extent_mm, name="Flame"):
     ``scene.flametomo.iso_fractions`` of ``vmax``.  Replaces an earlier result."""
     remove_results(scene)
     vol = bpy.data.volumes.new(name)
-    vol.filepath = str(Path(vdb_path).resolve())
+    vol.filepath = paths.stored(Path(vdb_path).resolve())
     if not vol.grids.load():
         err = vol.grids.error_message
         bpy.data.volumes.remove(vol)
@@ -153,6 +162,7 @@ def load_volume(scene, vdb_path, vmax: float, extent_mm, name="Flame"):
     ob.flametomo.role = "RESULT"
     ob.scale = (k, k, k)                   # the file's transform is in mm
     ob["flametomo_max"] = float(vmax)
+    ob["flametomo_files"] = paths.stored(Path(vdb_path).resolve().parent)
     ob["flametomo_extent"] = float(max(extent_mm)) * k
     vol.display.density = 1.0 / max(vmax, 1e-30)      # the viewport shows the normalized grid
     vol.materials.append(_emission_material(f"{name} emission", vmax, float(max(extent_mm)) * k,

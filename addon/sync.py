@@ -29,6 +29,7 @@ from ..backend import schema
 from ..backend.cameras import SingleLensCamera
 from ..backend.rotation import look_at_rotation
 from ..backend.scene import Scene, SceneError
+from . import paths
 from .props import NONE_ITEM, excluded_item, format_numbers, kind_class, kind_id
 from .units import mm_per_unit, tidy, to_units
 
@@ -162,10 +163,7 @@ def pose(ob, scene):
 # Reading the set-up as a scene file
 
 def _abspath(path: str, base_dir) -> str:
-    p = bpy.path.abspath(path) if path.startswith("//") else path
-    if not os.path.isabs(p) and base_dir:
-        p = os.path.join(base_dir, p)
-    return os.path.normpath(p)
+    return paths.absolute(path, base_dir)
 
 
 def _rebase(path: str, old_base, new_base) -> str:
@@ -184,12 +182,12 @@ def _rebase(path: str, old_base, new_base) -> str:
 
 
 def base_dir(scene) -> str:
+    """The folder the scene's relative file names refer to: the imported scene file's
+    (kept relative to the .blend), else the .blend's, else the working folder."""
     s = scene.flametomo.base_dir
     if s:
-        return bpy.path.abspath(s)
-    if bpy.data.filepath:
-        return os.path.dirname(bpy.data.filepath)
-    return os.getcwd()
+        return paths.absolute(s)
+    return paths.blend_dir() or os.getcwd()
 
 
 # Scene-file keys the add-on reads and writes itself (the schema's); anything else in an
@@ -598,6 +596,6 @@ def build_scene(scene, sc: Scene, replace=True):
         set_pose(ob, scene, cam.position, cam.look_at, cam.up)
     s = scene.flametomo
     apply_values(s, schema.fields("reconstruction"), full["reconstruction"])
-    s.base_dir = str(sc.base_dir)
+    s.base_dir = paths.stored(sc.base_dir)
     extra = unknown_keys(full, KNOWN_SCENE)
     s.extra = json.dumps(extra) if extra else ""

@@ -25,26 +25,6 @@ SAMPLES = sorted((REPO / "sample_scenes").glob("*.toml"))
 SMALL3 = REPO / "sample_scenes" / "paper_three_cameras_small.toml"
 
 
-@pytest.fixture(scope="module")
-def bpy(bpy_module):
-    import flame_tomography
-    flame_tomography.register()
-    yield bpy_module
-    flame_tomography.unregister()
-
-
-@pytest.fixture
-def fresh(bpy):
-    bpy.ops.wm.read_homefile(use_empty=True, use_factory_startup=True)
-    return bpy
-
-
-@pytest.fixture(scope="module")
-def backend(bpy):
-    from flame_tomography.addon import checks
-    return "opencl" if checks.opencl_status()[0] else "numpy"
-
-
 def _addon():
     from flame_tomography import addon
     return addon
