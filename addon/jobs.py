@@ -207,7 +207,7 @@ class SimulateJob(Job):
                 c = ob.flametomo.camera
                 if c.image is None or c.image.name.endswith(".sim"):
                     c.image = img
-        where = f" and written to {self.out_dir}" if self.written else ""
+        where = f" and written to {paths.describe(self.out_dir)}" if self.written else ""
         self.reports.append(("INFO", f"simulated {len(self.result)} image(s) ({', '.join(self.result)}){where}"))
         if self.write_error:
             self.reports.append(("WARNING", f"images not written to disk: {self.write_error}"))
@@ -292,4 +292,4 @@ class ReconstructJob(Job):
         n = getattr(self.result, "iterations_done", None)
         what = "cancelled, kept the last iterate" if self.state == "cancelled" else "finished"
         self.reports.append(("INFO", f"reconstruction {what}" + (f" after {n} iteration(s)" if n is not None else "")
-                             + f"; files in {self.out_dir}"))
+                             + f"; files in {paths.describe(self.out_dir)}"))

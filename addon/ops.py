@@ -355,6 +355,32 @@ class FLAMETOMO_OT_import_images(bpy.types.Operator, ImportHelper):
         return {"FINISHED"}
 
 
+class FLAMETOMO_OT_keep_results(bpy.types.Operator):
+    """Copy the reconstruction's files into the output folder (beside the .blend) and read
+    them from there (results made before the .blend was saved live in a temporary folder)"""
+    bl_idname = "flametomo.keep_results"
+    bl_label = "Keep Results"
+    bl_options = {"REGISTER", "UNDO"}
+
+    @classmethod
+    def poll(cls, context):
+        obs = results.result_objects(context.scene, "RESULT")
+        if not obs:
+            return False
+        here = paths.output_dir(context.scene) / "reconstruction"
+        return results.result_file(obs[0]).parent != here
+
+    def execute(self, context):
+        from ..backend.io import FileFormatError
+        try:
+            folder = results.keep_results(context.scene)
+        except (RuntimeError, FileFormatError) as e:
+            self.report({"ERROR"}, str(e))
+            return {"CANCELLED"}
+        self.report({"INFO"}, f"the reconstruction's files are now read from {paths.describe(folder)}")
+        return {"FINISHED"}
+
+
 class FLAMETOMO_OT_check_opencl(bpy.types.Operator):
     """Look for OpenCL devices again (after installing a driver)"""
     bl_idname = "flametomo.check_opencl"
@@ -405,4 +431,4 @@ class FLAMETOMO_OT_view_image(bpy.types.Operator):
 CLASSES = (FLAMETOMO_OT_add_camera, FLAMETOMO_OT_add_volume, FLAMETOMO_OT_load_sample_scene,
            FLAMETOMO_OT_import_scene, FLAMETOMO_OT_export_scene, FLAMETOMO_OT_simulate,
            FLAMETOMO_OT_reconstruct, FLAMETOMO_OT_cancel_job, FLAMETOMO_OT_import_images,
-           FLAMETOMO_OT_check_opencl, FLAMETOMO_OT_sync, FLAMETOMO_OT_view_image)
+           FLAMETOMO_OT_check_opencl, FLAMETOMO_OT_sync, FLAMETOMO_OT_view_image, FLAMETOMO_OT_keep_results)

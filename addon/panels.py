@@ -6,7 +6,7 @@ import bpy
 
 from ..backend import schema
 from ..backend.cameras import CAMERA_KINDS
-from . import checks, jobs, sync
+from . import checks, jobs, paths, results, sync
 from .ops import SAMPLE_ITEMS
 from .props import excluded_item, kind_class, kind_id
 from .units import mm_per_unit
@@ -190,6 +190,9 @@ class FLAMETOMO_PT_simulate(_Panel, bpy.types.Panel):
                 _wrapped(layout, text)
                 layout.operator("flametomo.check_opencl", icon="FILE_REFRESH")
         layout.prop(s, "output_dir")
+        note = paths.output_note(context.scene)
+        if note:
+            _wrapped(layout, note, icon="INFO")
         col = layout.column(align=True)
         col.prop(s, "use_noise")
         if s.use_noise:
@@ -228,6 +231,11 @@ class FLAMETOMO_PT_reconstruct(_Panel, bpy.types.Panel):
         col = layout.column(align=True)
         col.prop(s, "iso_fractions")
         col.prop(s, "emission_strength")
+        notes = results.result_notes(context.scene)
+        for w in notes:
+            _wrapped(layout, w)
+        if notes and bpy.data.filepath:
+            layout.operator("flametomo.keep_results", icon="FILE_TICK")
 
 
 class FLAMETOMO_MT_samples(bpy.types.Menu):

@@ -61,7 +61,7 @@ def relative_to(path: str, folder: str) -> str:
         rel = os.path.relpath(path, folder)
     except ValueError:
         return path
-    return "//" + rel.replace(os.sep, "/")
+    return "//" + ("" if rel == os.curdir else rel.replace(os.sep, "/"))
 
 
 def stored(path) -> str:
@@ -92,6 +92,14 @@ def output_dir(scene) -> Path:
     if folder:
         return Path(folder) / OUTPUT_FOLDER / Path(bpy.data.filepath).stem
     return session_dir()
+
+
+def describe(folder) -> str:
+    """A folder as reports name it, saying when it is only this session's."""
+    text = str(folder)
+    if in_session_dir(text):
+        text += " (this Blender session's folder: the .blend is not saved yet)"
+    return text
 
 
 def output_note(scene) -> str | None:

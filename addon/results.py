@@ -2,6 +2,8 @@
 object with an emission material and isosurfaces (Volume to Mesh)."""
 from __future__ import annotations
 
+import os
+import shutil
 from pathlib import Path
 
 import bpy
@@ -212,3 +214,50 @@ def update_isosurfaces(scene):
         ob.name = f"{vol_ob.name} {fraction * 100:g}%"
     for ob in existing.values():
         bpy.data.objects.remove(ob, do_unlink=True)
+
+
+# -----------------------------------------------------------------------------
+# Where a result's files are
+
+def result_file(ob) -> Path:
+    """The .vdb file a result Volume reads (Blender resolves ``//`` against the .blend)."""
+    return Path(os.path.normpath(bpy.path.abspath(ob.data.filepath)))
+
+
+def result_notes(scene) -> list[str]:
+    """What the panel says about a result whose files are gone or only temporary (a file
+    saved after reconstructing: saving moves no files)."""
+    out = []
+    for ob in result_objects(scene, "RESULT"):
+        vdb = result_file(ob)
+        if not vdb.is_file():
+            out.append(f"{ob.name}: its file {vdb} is missing (moved or deleted): Reconstruct again")
+        elif bpy.data.filepath and paths.in_session_dir(str(vdb)):
+            out.append(f"{ob.name}: its files are in this Blender session's temporary folder {vdb.parent}, "
+                       f"not with the .blend: Keep Results copies them into the output folder")
+    return out
+
+
+def keep_results(scene) -> Path:
+    """Copy the result's files (the whole reconstruction set) into the scene's output folder
+    and read them from there; the originals stay.  Returns the folder."""
+    from ..backend.outputs import RECONSTRUCTION_FILES, open_output_set
+    (ob,) = result_objects(scene, "RESULT")[:1] or (None,)
+    if ob is None:
+        raise RuntimeError("no reconstruction to keep: Reconstruct first")
+    src = result_file(ob).parent
+    target = paths.output_dir(scene) / "reconstruction"
+    if src.resolve() == target.resolve():
+        return target
+    if not (src / "recon.vdb").is_file():
+        raise RuntimeError(f"{src / 'recon.vdb'} is missing: Reconstruct again")
+    with open_output_set(target) as outset:
+        for name in RECONSTRUCTION_FILES:
+            f = src / name
+            if f.is_file():
+                outset.write(name, lambda p, f=f: shutil.copy2(f, p))
+        outset.commit()
+    ob.data.filepath = paths.stored(target / "recon.vdb")
+    ob["flametomo_files"] = paths.stored(target)
+    ob.data.grids.load()
+    return target

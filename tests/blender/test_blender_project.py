@@ -5,8 +5,12 @@ leave nothing half-made, the default render shows the flame.
 """
 from __future__ import annotations
 
+from pathlib import Path
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
+from test_blender import _Layout
 
 pytestmark = pytest.mark.blender
 
@@ -72,3 +76,149 @@ def test_images_survive_save_and_reopen(quick, tmp_path):
     assert result.data.filepath.startswith("//flame_tomography_out/flame/reconstruction/")
     assert (project / "flame_tomography_out" / "flame" / "reconstruction" / "recon.vdb").is_file()
     assert sync.camera_objects(scene)
+
+
+def _quick_scene_file(folder, measured: dict):
+    """The small three-camera sample made quick (as ``quick_setup``), written to
+    ``folder/scene.toml`` with measurement images (relative to the scene file)."""
+    from conftest import SMALL3
+
+    from flame_tomography.backend.scene import Scene
+    d = Scene.load(SMALL3).to_dict()
+    d["volume"].update(shape=[16, 16, 16], voxel_size=[6.25] * 3)
+    d["phantom"]["supersample"] = 1
+    d["reconstruction"]["iterations"] = 2
+    for cam in d["camera"]:
+        cam["model"]["angular_samples"] = [2, 2]
+        if cam["name"] in measured:
+            cam["measurement"] = {"image": measured[cam["name"]]}
+    Scene.from_dict(d, base_dir=folder).save(folder / "scene.toml")
+    return folder / "scene.toml"
+
+
+def _result(bpy):
+    (ob,) = [ob for ob in bpy.context.scene.objects if ob.flametomo.role == "RESULT"]
+    return ob
+
+
+def _isosurface_vertices(bpy):
+    dg = bpy.context.evaluated_depsgraph_get()
+    return [len(ob.evaluated_get(dg).data.vertices) for ob in bpy.context.scene.objects
+            if ob.flametomo.role == "ISOSURFACE"]
+
+
+def test_project_folder_can_be_moved(fresh, backend, tmp_path):
+    """Scene file, measurement, .blend and results in one folder: saved, the folder copied
+    elsewhere and the original deleted, the reopened file finds everything: the Volume's
+    grid and its isosurfaces load, the measurement is imported again from the new place,
+    and Reconstruct runs and writes beside the moved .blend."""
+    import shutil
+
+    from flame_tomography.addon import sync
+    from flame_tomography.backend.io import write_image
+    bpy = fresh
+    project = tmp_path / "project"
+    (project / "data").mkdir(parents=True)
+    write_image(project / "data" / "left.exr", (np.random.default_rng(1).random((128, 128)) * 1e-3)
+                .astype(np.float32))
+    scene_file = _quick_scene_file(project, {"left": "data/left.exr"})
+    assert bpy.ops.flametomo.import_scene(filepath=str(scene_file)) == {"FINISHED"}
+    scene = bpy.context.scene
+    scene.flametomo.backend = backend
+    assert scene.flametomo.base_dir == str(project)                 # unsaved: absolute
+    assert bpy.ops.wm.save_as_mainfile(filepath=str(project / "flame.blend")) == {"FINISHED"}
+    assert scene.flametomo.base_dir == "//" and scene.flametomo.scene_file == "//scene.toml"
+    assert bpy.ops.flametomo.import_images() == {"FINISHED"}       # the scene's measurement
+    assert bpy.ops.flametomo.simulate() == {"FINISHED"}
+    assert bpy.ops.flametomo.reconstruct() == {"FINISHED"}
+    assert _result(bpy).data.filepath == "//flame_tomography_out/flame/reconstruction/recon.vdb"
+    assert all(n > 0 for n in _isosurface_vertices(bpy))
+    bpy.ops.wm.save_mainfile()
+
+    moved = tmp_path / "elsewhere" / "moved"
+    shutil.copytree(project, moved)
+    shutil.rmtree(project)
+    bpy.ops.wm.read_homefile(use_empty=True, use_factory_startup=True)
+    bpy.ops.wm.open_mainfile(filepath=str(moved / "flame.blend"))
+    scene = bpy.context.scene
+    vol = _result(bpy).data
+    assert vol.grids.load() and "emission" in [g.name for g in vol.grids], vol.grids.error_message
+    counts = _isosurface_vertices(bpy)
+    assert len(counts) == 3 and all(n > 0 for n in counts)
+    assert sync.base_dir(scene) == str(moved)
+    cams = {sync.model_name(ob): ob for ob in sync.camera_objects(scene)}
+    bpy.data.images.remove(bpy.data.images["left.measured"])
+    assert bpy.ops.flametomo.import_images() == {"FINISHED"}       # found in the moved folder
+    assert cams["left"].flametomo.camera.image.name == "left.measured"
+    assert bpy.ops.flametomo.reconstruct() == {"FINISHED"}
+    assert (moved / "flame_tomography_out" / "flame" / "reconstruction" / "recon.vdb").is_file()
+    assert not project.exists()
+    from flame_tomography.addon import results
+    assert results.result_notes(scene) == []
+
+
+def test_unsaved_file_writes_into_its_session_folder(quick, tmp_path):
+    """An unsaved file's outputs go to a folder of this Blender session (made by mkdtemp
+    under the temporary folder, named with the process id: never one shared folder), and
+    the panel and the reports say so.  Save As moves nothing: the result still reads its
+    files from the session folder, the panel says so, and Keep Results copies them beside
+    the .blend (the originals stay)."""
+    import os
+    import tempfile
+
+    from flame_tomography.addon import jobs, panels, paths, results
+    scene = quick()
+    bpy = __import__("bpy")
+    out = jobs.output_dir(scene)
+    assert out == paths.session_dir() and out.parent == Path(tempfile.gettempdir())
+    assert str(os.getpid()) in out.name and out != Path(tempfile.gettempdir()) / "flame_tomography_out"
+    log = []
+    panels.FLAMETOMO_PT_simulate.draw(SimpleNamespace(layout=_Layout(log)), bpy.context)
+    assert "session's folder" in " ".join(text for kind, text in log if kind == "label")     # wrapped lines
+
+    reports = []
+    job = jobs.SimulateJob.from_blender(scene).run()
+    reports += job.finish(bpy.context)
+    job = jobs.ReconstructJob.from_blender(scene).run()
+    reports += job.finish(bpy.context)
+    assert any("session's folder" in text for _, text in reports), reports
+    session_vdb = out / "reconstruction" / "recon.vdb"
+    assert results.result_file(_result(bpy)) == session_vdb
+
+    project = tmp_path / "project"
+    project.mkdir()
+    before = sorted(p.name for p in (out / "reconstruction").iterdir())
+    assert bpy.ops.wm.save_as_mainfile(filepath=str(project / "flame.blend")) == {"FINISHED"}
+    assert sorted(p.name for p in project.iterdir()) == ["flame.blend"]          # nothing moved
+    assert sorted(p.name for p in (out / "reconstruction").iterdir()) == before
+    assert results.result_file(_result(bpy)) == session_vdb
+    (note,) = results.result_notes(scene)
+    assert "temporary folder" in note and "Keep Results" in note
+    assert paths.output_note(scene) is None
+
+    assert bpy.ops.flametomo.keep_results() == {"FINISHED"}
+    kept = project / "flame_tomography_out" / "flame" / "reconstruction"
+    assert (kept / "recon.vdb").is_file() and (kept / "report.json").is_file() and session_vdb.is_file()
+    assert _result(bpy).data.filepath == "//flame_tomography_out/flame/reconstruction/recon.vdb"
+    assert _result(bpy).data.grids.load() and results.result_notes(scene) == []
+    assert not bpy.ops.flametomo.keep_results.poll()
+
+
+def test_save_a_copy_keeps_the_open_files_names(quick, tmp_path):
+    """Save As with copy=True writes names relative to the copy into the copy, while the
+    open file keeps its own."""
+    from flame_tomography.addon import sync
+    scene = quick()
+    bpy = __import__("bpy")
+    a, b = tmp_path / "a", tmp_path / "b" / "deeper"
+    a.mkdir()
+    b.mkdir(parents=True)
+    (a / "scene.toml").write_text("")
+    scene.flametomo.scene_file = str(a / "scene.toml")
+    bpy.ops.wm.save_as_mainfile(filepath=str(a / "flame.blend"))
+    assert scene.flametomo.scene_file == "//scene.toml"
+    bpy.ops.wm.save_as_mainfile(filepath=str(b / "copy.blend"), copy=True)
+    assert scene.flametomo.scene_file == "//scene.toml" and bpy.data.filepath == str(a / "flame.blend")
+    bpy.ops.wm.open_mainfile(filepath=str(b / "copy.blend"))
+    assert bpy.context.scene.flametomo.scene_file == "//../../a/scene.toml"
+    assert sync.base_dir(bpy.context.scene) == str(b)
