@@ -37,8 +37,11 @@ def _set_active(job):
     _active = job
 
 
-def stop_all(timeout=10.0):
-    """Cancel and forget the active job (unregister)."""
+def stop_all(timeout=0.2):
+    """Cancel and forget the active job (unregister): waits a moment at most.  A worker still
+    in the middle of a step stops at its next check (it touches no Blender data, so it may
+    outlive the add-on); a cancelled reconstruction still commits its last iterate as a
+    whole set."""
     job = _active
     if job is not None:
         job.cancel()
@@ -143,7 +146,8 @@ class Job:
             self.reports.append(("WARNING", f"{self.label} cancelled before a result"))
         else:
             try:
-                self.apply(context)
+                with sync.all_or_nothing():         # nothing half-made when bringing it in fails
+                    self.apply(context)
             except Exception as e:
                 self.traceback = traceback.format_exc()
                 self.reports.append(("ERROR", f"{self.label}: {e}"))

@@ -26,7 +26,36 @@ def _redraw(context):
                 area.tag_redraw()
 
 
-class FLAMETOMO_OT_add_camera(bpy.types.Operator):
+class _AddOperator:
+    """Adds objects to the set-up's collection and selects them: in Object Mode (an Edit Mode
+    is left first, as Blender's Add menu does), and only while that collection is in the view
+    layer (a new object there could not be selected)."""
+
+    @classmethod
+    def poll(cls, context):
+        mode = context.mode
+        if mode != "OBJECT" and not mode.startswith("EDIT"):
+            cls.poll_message_set(f"switch to Object Mode first (now {mode.replace('_', ' ').title()})")
+            return False
+        why = sync.collection_unusable(context.view_layer, sync.COLLECTION)
+        if why:
+            cls.poll_message_set(why[0].upper() + why[1:])
+            return False
+        return True
+
+    def execute(self, context):
+        sync.leave_edit_mode(context)
+        try:
+            with sync.all_or_nothing():
+                ob = self.add(context)
+                sync.select_only(context, ob)
+        except (SceneError, ValueError, RuntimeError) as e:
+            self.report({"ERROR"}, f"{self.bl_label}: {e}; nothing was added")
+            return {"CANCELLED"}
+        return {"FINISHED"}
+
+
+class FLAMETOMO_OT_add_camera(_AddOperator, bpy.types.Operator):
     """Add a model camera (single lens or plenoptic) aimed at the volume"""
     bl_idname = "flametomo.add_camera"
     bl_label = "Add Camera"
@@ -35,37 +64,28 @@ class FLAMETOMO_OT_add_camera(bpy.types.Operator):
     kind: EnumProperty(name="Kind", items=CAMERA_KIND_ITEMS, default=CAMERA_KIND_ITEMS[0][0])
     name: StringProperty(name="Name", default="", description="Object name (default: from the kind)")
 
-    def execute(self, context):
+    def add(self, context):
         scene = context.scene
         kind = kind_class(self.kind)
         position, look_at, up = sync.default_pose(scene, kind)
         ob = sync.new_camera(scene, self.name or None, kind)
         sync.set_pose(ob, scene, position, look_at, up)
-        for other in context.selected_objects:
-            other.select_set(False)
-        ob.select_set(True)
-        context.view_layer.objects.active = ob
         if scene.camera is None:
             scene.camera = ob
-        return {"FINISHED"}
+        return ob
 
 
-class FLAMETOMO_OT_add_volume(bpy.types.Operator):
+class FLAMETOMO_OT_add_volume(_AddOperator, bpy.types.Operator):
     """Add the voxel volume: a box of shape × voxel size at the origin, with the phantom choice"""
     bl_idname = "flametomo.add_volume"
     bl_label = "Add Volume"
     bl_options = {"REGISTER", "UNDO"}
 
-    def execute(self, context):
+    def add(self, context):
         existing = sync.volume_object(context.scene)
         if existing is not None:
             self.report({"WARNING"}, f"the scene already has a volume ({existing.name}); only one is used")
-        ob = sync.new_volume(context.scene)
-        for other in context.selected_objects:
-            other.select_set(False)
-        ob.select_set(True)
-        context.view_layer.objects.active = ob
-        return {"FINISHED"}
+        return sync.new_volume(context.scene)
 
 
 def _sample_items():
@@ -83,7 +103,11 @@ def _load(op, context, path, replace=True, sample=False):
     except SceneError as e:
         op.report({"ERROR"}, str(e))
         return {"CANCELLED"}
-    sync.build_scene(context.scene, sc, replace=replace)
+    try:
+        sync.build_scene(context.scene, sc, replace=replace)
+    except (SceneError, ValueError, RuntimeError) as e:
+        op.report({"ERROR"}, f"{Path(path).name}: the set-up could not be built ({e}); nothing was changed")
+        return {"CANCELLED"}
     # a sample names no files: it is not the project's scene file, and the extension's
     # folder is no base for the project's relative names
     context.scene.flametomo.scene_file = "" if sample else paths.stored(path)
@@ -227,6 +251,7 @@ class FLAMETOMO_OT_simulate(_JobOperator, bpy.types.Operator):
     EXR and PNG files in the output folder"""
     bl_idname = "flametomo.simulate"
     bl_label = "Simulate Images"
+    bl_options = {"REGISTER", "UNDO"}           # images, objects, materials: one undo step
 
     def make_job(self, context):
         return jobs.SimulateJob.from_blender(context.scene)
@@ -237,6 +262,7 @@ class FLAMETOMO_OT_reconstruct(_JobOperator, bpy.types.Operator):
     Esc or Cancel stops and keeps the last iterate"""
     bl_idname = "flametomo.reconstruct"
     bl_label = "Reconstruct"
+    bl_options = {"REGISTER", "UNDO"}           # images, objects, materials: one undo step
 
     def make_job(self, context):
         return jobs.ReconstructJob.from_blender(context.scene)

@@ -76,7 +76,7 @@ def result_collection(scene) -> bpy.types.Collection:
 def _emission_material(name, vmax, extent_units, strength):
     """Emission only: the grid value, normalized by the maximum, times ``strength`` per
     box width (so the look does not depend on units), as a flame-coloured emission."""
-    mat = bpy.data.materials.get(name) or bpy.data.materials.new(name)
+    mat = bpy.data.materials.new(name)          # a new one: an earlier result keeps its own
     if bpy.app.version < (5, 0, 0):
         mat.use_nodes = True
     nt = mat.node_tree
@@ -131,45 +131,32 @@ def result_objects(scene, role):
     return [ob for ob in scene.objects if ob.flametomo.role == role]
 
 
-def remove_results(scene):
-    for role in ("ISOSURFACE", "RESULT"):
-        for ob in result_objects(scene, role):
-            data = ob.data
-            bpy.data.objects.remove(ob, do_unlink=True)
-            if data is not None and data.users == 0:
-                if isinstance(data, bpy.types.Volume):
-                    bpy.data.volumes.remove(data)
-                elif isinstance(data, bpy.types.Mesh):
-                    bpy.data.meshes.remove(data)
-
-
 def load_volume(scene, vdb_path, vmax: float, extent_mm, name="Flame"):
     """The reconstruction ``vdb_path`` as a Volume object (grid ``emission``, an index-to-world
     transform in mm scaled into scene units) with the emission material and isosurfaces at
-    ``scene.flametomo.iso_fractions`` of ``vmax``.  Replaces an earlier result."""
-    remove_results(scene)
-    vol = bpy.data.volumes.new(name)
-    vol.filepath = paths.stored(Path(vdb_path).resolve())
-    if not vol.grids.load():
-        err = vol.grids.error_message
-        bpy.data.volumes.remove(vol)
-        raise RuntimeError(f"{vdb_path}: Blender cannot read the volume: {err}")
-    names = [g.name for g in vol.grids]
-    if GRID not in names:
-        bpy.data.volumes.remove(vol)
-        raise RuntimeError(f"{vdb_path}: no {GRID!r} grid (grids: {names})")
-    k = 1.0 / mm_per_unit(scene)
-    ob = bpy.data.objects.new(name, vol)
-    result_collection(scene).objects.link(ob)
-    ob.flametomo.role = "RESULT"
-    ob.scale = (k, k, k)                   # the file's transform is in mm
-    ob["flametomo_max"] = float(vmax)
-    ob["flametomo_files"] = paths.stored(Path(vdb_path).resolve().parent)
-    ob["flametomo_extent"] = float(max(extent_mm)) * k
-    vol.display.density = 1.0 / max(vmax, 1e-30)      # the viewport shows the normalized grid
-    vol.materials.append(_emission_material(f"{name} emission", vmax, float(max(extent_mm)) * k,
-                                            scene.flametomo.emission_strength))
-    update_isosurfaces(scene)
+    ``scene.flametomo.iso_fractions`` of ``vmax``.  Replaces an earlier result, all or
+    nothing: when the new one cannot be made, the earlier one stays."""
+    old = result_objects(scene, "ISOSURFACE") + result_objects(scene, "RESULT")
+    with sync.replacing(old):
+        vol = bpy.data.volumes.new(name)
+        vol.filepath = paths.stored(Path(vdb_path).resolve())
+        if not vol.grids.load():
+            raise RuntimeError(f"{vdb_path}: Blender cannot read the volume: {vol.grids.error_message}")
+        names = [g.name for g in vol.grids]
+        if GRID not in names:
+            raise RuntimeError(f"{vdb_path}: no {GRID!r} grid (grids: {names})")
+        k = 1.0 / mm_per_unit(scene)
+        ob = bpy.data.objects.new(name, vol)
+        result_collection(scene).objects.link(ob)
+        ob.flametomo.role = "RESULT"
+        ob.scale = (k, k, k)                   # the file's transform is in mm
+        ob["flametomo_max"] = float(vmax)
+        ob["flametomo_files"] = paths.stored(Path(vdb_path).resolve().parent)
+        ob["flametomo_extent"] = float(max(extent_mm)) * k
+        vol.display.density = 1.0 / max(vmax, 1e-30)      # the viewport shows the normalized grid
+        vol.materials.append(_emission_material(f"{name} emission", vmax, float(max(extent_mm)) * k,
+                                                scene.flametomo.emission_strength))
+        update_isosurfaces(scene)
     return ob
 
 

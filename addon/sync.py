@@ -72,6 +72,86 @@ def setup_collection(scene) -> bpy.types.Collection:
     return ensure_collection(scene, COLLECTION)
 
 
+def _layer_states(layer, excluded=False, hidden=False):
+    """(collection, excluded, hidden) of every layer collection below ``layer``, with what its
+    parents pass down."""
+    for child in layer.children:
+        ex = excluded or child.exclude
+        hid = hidden or child.hide_viewport or child.collection.hide_viewport or child.collection.hide_select
+        yield child.collection, ex, hid
+        yield from _layer_states(child, ex, hid)
+
+
+def collection_unusable(view_layer, name: str) -> str | None:
+    """Why a new object in collection ``name`` could not be selected in ``view_layer`` (the
+    collection excluded, hidden or unselectable there, with the fix), or None."""
+    coll = bpy.data.collections.get(name)
+    if coll is None:
+        return None                                  # made (and included) when needed
+    states = [(ex, hid) for c, ex, hid in _layer_states(view_layer.layer_collection) if c == coll]
+    if not states or any(not ex and not hid for ex, hid in states):
+        return None                                  # not in this scene yet (linked when needed), or usable
+    if all(ex for ex, _ in states):
+        return (f"the '{name}' collection is excluded from view layer '{view_layer.name}': tick its checkbox "
+                f"in the Outliner")
+    return f"the '{name}' collection is hidden or unselectable: show it (eye icon) in the Outliner"
+
+
+def leave_edit_mode(context):
+    """Back to Object Mode (Blender's own Add menu does the same), so no object is left in
+    Edit Mode while a new one becomes the active one."""
+    if context.mode != "OBJECT" and context.view_layer.objects.active is not None:
+        bpy.ops.object.mode_set(mode="OBJECT")
+
+
+def select_only(context, ob):
+    for other in context.selected_objects:
+        other.select_set(False)
+    ob.select_set(True)
+    context.view_layer.objects.active = ob
+
+
+@contextlib.contextmanager
+def replacing(objects):
+    """Replace ``objects`` by what the block makes, all or nothing: they are set aside while
+    it runs (renamed out of the new ones' way, their role cleared), removed when it succeeds,
+    and put back as they were when it fails (what it made is removed, ``all_or_nothing``)."""
+    saved = [(ob, ob.name, ob.data.name if ob.data is not None else None, ob.flametomo.role) for ob in objects]
+    for ob, name, data_name, _ in saved:
+        ob.name = f"{name}.replaced"
+        if data_name is not None:
+            ob.data.name = f"{data_name}.replaced"
+        ob.flametomo.role = "NONE"
+    try:
+        with all_or_nothing():
+            yield
+    except BaseException:
+        for ob, name, data_name, role in reversed(saved):
+            ob.name, ob.flametomo.role = name, role
+            if data_name is not None:
+                ob.data.name = data_name
+        raise
+    for ob, *_ in saved:
+        _remove_object(ob)
+
+
+NEW_DATA = ("objects", "meshes", "cameras", "volumes", "materials", "collections", "images")
+
+
+@contextlib.contextmanager
+def all_or_nothing():
+    """Objects and data made inside the block are removed again when it raises, so a failed
+    operation leaves nothing half-made behind."""
+    before = {name: {d.as_pointer() for d in getattr(bpy.data, name)} for name in NEW_DATA}
+    try:
+        yield
+    except BaseException:
+        made = [d for name in NEW_DATA for d in getattr(bpy.data, name) if d.as_pointer() not in before[name]]
+        if made:
+            bpy.data.batch_remove(made)
+        raise
+
+
 def objects_with_role(scene, role) -> list:
     return [ob for ob in scene.objects if ob.flametomo.role == role]
 
@@ -582,9 +662,14 @@ def default_pose(scene, kind) -> tuple[list, list, list]:
 
 
 def build_scene(scene, sc: Scene, replace=True):
-    """Objects for the backend scene ``sc`` in the Blender ``scene``."""
-    if replace:
-        remove_setup(scene)
+    """Objects for the backend scene ``sc`` in the Blender ``scene``; ``replace``: instead of
+    the current set-up.  All or nothing (``replacing``)."""
+    old = [ob for role in ("MLA", "CAMERA", "VOLUME") for ob in objects_with_role(scene, role)] if replace else []
+    with replacing(old):
+        _build(scene, sc)
+
+
+def _build(scene, sc: Scene):
     full = sc.to_dict()
     new_volume(scene, *(full[section] for section in ("volume", "phantom")))
     for i, cam in enumerate(sc.cameras):

@@ -222,3 +222,146 @@ def test_save_a_copy_keeps_the_open_files_names(quick, tmp_path):
     bpy.ops.wm.open_mainfile(filepath=str(b / "copy.blend"))
     assert bpy.context.scene.flametomo.scene_file == "//../../a/scene.toml"
     assert sync.base_dir(bpy.context.scene) == str(b)
+
+
+# -- operators that cannot leave a mess ----------------------------------------------------------
+
+def _data_counts(bpy):
+    return {name: len(getattr(bpy.data, name)) for name in ("objects", "meshes", "cameras", "volumes",
+                                                             "materials", "images")}
+
+
+def test_add_with_the_collection_excluded_or_hidden(fresh):
+    """Add Camera / Add Volume while the set-up's collection is excluded from the view layer
+    (or hidden): refused by poll with the fix, nothing made (no stray camera, no error at
+    select_set); included again, they work."""
+    bpy = fresh
+    from flame_tomography.addon import sync
+    assert bpy.ops.flametomo.add_volume() == {"FINISHED"}
+    layer = bpy.context.view_layer.layer_collection.children[sync.COLLECTION]
+    for attr in ("exclude", "hide_viewport"):
+        setattr(layer, attr, True)
+        before = _data_counts(bpy)
+        for op in (bpy.ops.flametomo.add_camera, bpy.ops.flametomo.add_volume):
+            assert not op.poll()
+            with pytest.raises(RuntimeError, match="poll"):
+                op()
+        assert _data_counts(bpy) == before
+        why = sync.collection_unusable(bpy.context.view_layer, sync.COLLECTION)
+        assert ("tick its checkbox" if attr == "exclude" else "show it") in why
+        setattr(layer, attr, False)
+    assert bpy.ops.flametomo.add_camera(kind="PLENOPTIC") == {"FINISHED"}
+    assert bpy.context.active_object.flametomo.role == "CAMERA" and bpy.context.active_object.select_get()
+
+
+def test_add_camera_with_the_box_in_edit_mode(fresh):
+    """Add Camera with the volume box in Edit Mode: the box leaves Edit Mode (as with
+    Blender's own Add menu), the new camera is the active, selected object."""
+    bpy = fresh
+    from flame_tomography.addon import sync
+    bpy.ops.flametomo.add_volume()
+    box = sync.volume_object(bpy.context.scene)
+    bpy.ops.object.mode_set(mode="EDIT")
+    assert bpy.context.mode == "EDIT_MESH" and box.mode == "EDIT"
+    assert bpy.ops.flametomo.add_camera(kind="SINGLE_LENS") == {"FINISHED"}
+    assert bpy.context.mode == "OBJECT" and box.mode == "OBJECT"
+    cam = bpy.context.active_object
+    assert cam.flametomo.role == "CAMERA" and cam.select_get() and not box.select_get()
+    # sculpting (no Edit Mode to leave): refused, with the fix
+    bpy.context.view_layer.objects.active = box
+    bpy.ops.object.mode_set(mode="SCULPT")
+    assert not bpy.ops.flametomo.add_camera.poll()
+    bpy.ops.object.mode_set(mode="OBJECT")
+
+
+def test_failures_leave_nothing_half_made(fresh, monkeypatch, tmp_path):
+    """An error while adding a camera, importing a scene or bringing in a result removes what
+    was made, and what was there before stays as it was."""
+    bpy = fresh
+    from conftest import SMALL3
+
+    from flame_tomography.addon import results, sync
+    scene = bpy.context.scene
+    assert bpy.ops.flametomo.load_sample_scene(name="paper_plenoptic_small") == {"FINISHED"}
+    setup = sorted(ob.name for ob in scene.objects)
+    before = _data_counts(bpy)
+
+    def broken(*a, **k):
+        raise RuntimeError("broken on purpose")
+
+    monkeypatch.setattr(sync, "set_pose", broken)
+    with pytest.raises(RuntimeError, match="broken on purpose.*nothing was added"):
+        bpy.ops.flametomo.add_camera(kind="PLENOPTIC")
+    assert _data_counts(bpy) == before and sorted(ob.name for ob in scene.objects) == setup
+    # importing a file fails at its first camera: the volume made before goes again, the old set-up stays
+    with pytest.raises(RuntimeError, match="could not be built.*nothing was changed"):
+        bpy.ops.flametomo.import_scene(filepath=str(SMALL3))
+    monkeypatch.undo()
+    assert _data_counts(bpy) == before and sorted(ob.name for ob in scene.objects) == setup
+    assert [sync.model_name(ob) for ob in sync.camera_objects(scene)] == ["plenoptic"]
+
+    # a result that cannot be read: the earlier result stays
+    bad = tmp_path / "bad.vdb"
+    bad.write_bytes(b"not a vdb")
+    from flame_tomography.backend.io import write_vdb
+    good = tmp_path / "good" / "recon.vdb"
+    vol = np.zeros((8, 8, 8), np.float32)
+    vol[2:6, 2:6, 2:6] = 1.0
+    assert write_vdb(good, vol, (12.5,) * 3, (0.0, 0.0, 0.0))
+    first = results.load_volume(scene, good, 1.0, (100.0,) * 3)
+    before = _data_counts(bpy)
+    with pytest.raises(RuntimeError, match="cannot read"):
+        results.load_volume(scene, bad, 1.0, (100.0,) * 3)
+    assert _data_counts(bpy) == before
+    assert [ob.name for ob in scene.objects if ob.flametomo.role == "RESULT"] == [first.name] == ["Flame"]
+    assert len([ob for ob in scene.objects if ob.flametomo.role == "ISOSURFACE"]) == 3
+
+
+def test_operators_make_one_undo_step_each(bpy):
+    """The bpy module keeps no undo stack (no window), so the operators' options are what can
+    be checked: every operator that changes the file is one undo step (Simulate and
+    Reconstruct: their images, objects and materials with it); the others change nothing."""
+    from flame_tomography.addon import ops
+    changes = {"add_camera", "add_volume", "load_sample_scene", "import_scene", "simulate", "reconstruct",
+               "import_images", "keep_results", "sync"}
+    for cls in ops.CLASSES:
+        name = cls.bl_idname.split(".")[1]
+        if name in changes:
+            assert {"REGISTER", "UNDO"} <= set(getattr(cls, "bl_options", ())), name
+        else:
+            assert "UNDO" not in getattr(cls, "bl_options", set()), name
+    assert changes <= {cls.bl_idname.split(".")[1] for cls in ops.CLASSES}
+
+
+def test_unregister_does_not_wait_for_a_running_job(bpy):
+    """Disabling the extension while a job runs cancels it and returns at once: the worker
+    (blocked inside a step here, as in a long model build) is not waited for; it stops
+    later by itself."""
+    import threading
+
+    import flame_tomography
+    from flame_tomography.addon import jobs
+    release = threading.Event()
+
+    class Stuck(jobs.Job):
+        label = "reconstruct"
+
+        def work(self):
+            release.wait(60)                  # one step that ignores cancel
+            self.progress.step("done")
+            return SimpleNamespace(cancelled=False)
+
+    job = Stuck(3).start()
+    # the step ends by itself after 5 s: an unregister that waited for the worker (it used to,
+    # for up to 10 s) would find it finished
+    watchdog = threading.Timer(5.0, release.set)
+    watchdog.start()
+    try:
+        flame_tomography.unregister()
+        assert job._thread.is_alive() and job.progress.cancelled       # asked to stop, not waited for
+        assert jobs.active() is None and not hasattr(bpy.types.Scene, "flametomo")
+    finally:
+        release.set()
+        watchdog.cancel()
+        flame_tomography.register()
+    assert job.wait(30)
