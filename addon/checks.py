@@ -14,6 +14,7 @@ import bpy
 from ..backend import resources, schema, setup_checks
 from ..backend.scene import Scene, SceneError
 from . import sync
+from .units import mm_per_unit
 
 _opencl_cache = None
 _device_memory_cache: tuple[float, float] | None = None
@@ -58,6 +59,11 @@ def _focal_lengths_text(cam_ob) -> list[str]:
 
 def microimages(cam_ob) -> list[str]:
     """Warnings about a plenoptic camera's lenslets and microlens images (empty when fine)."""
+    state = repr((_holder_state(cam_ob.flametomo.camera), sync.mla_object(cam_ob) is not None))
+    return _cached((("camera", cam_ob.name), state), lambda: _microimages(cam_ob))
+
+
+def _microimages(cam_ob) -> list[str]:
     out = _focal_lengths_text(cam_ob)
     cam = None if out else _backend_camera(cam_ob)
     if cam is not None:
@@ -65,7 +71,49 @@ def microimages(cam_ob) -> list[str]:
     return out
 
 
+def _value(v):
+    if isinstance(v, bpy.types.ID):
+        return v.name
+    if hasattr(v, "__len__") and not isinstance(v, str):
+        return tuple(v)
+    return v
+
+
+def _holder_state(holder) -> tuple:
+    return tuple((name, _value(getattr(holder, name))) for name in holder.bl_rna.properties.keys()
+                 if name != "rna_type")
+
+
+def _state(scene) -> str:
+    """Everything the warnings depend on (units, every camera's and volume box's settings and
+    placement): they are worked out again only when this changes, not on every redraw."""
+    parts: list = [mm_per_unit(scene)]
+    for ob in scene.objects:
+        role = ob.flametomo.role
+        if role in ("CAMERA", "VOLUME"):
+            holder = ob.flametomo.camera if role == "CAMERA" else ob.flametomo.volume
+            parts.append((ob.name, role, tuple(tuple(r) for r in ob.matrix_world), _holder_state(holder)))
+    return repr(parts)
+
+
+_warnings_cache: dict = {}
+
+
+def _cached(key, compute):
+    hit = _warnings_cache.get(key[0])
+    if hit is not None and hit[0] == key[1]:
+        return list(hit[1])
+    value = compute()
+    _warnings_cache[key[0]] = (key[1], value)
+    return list(value)
+
+
 def scene_warnings(scene) -> list[str]:
+    """The panel's warnings about the set-up (worked out again only when it changed)."""
+    return _cached((("scene", scene.name), _state(scene)), lambda: _scene_warnings(scene))
+
+
+def _scene_warnings(scene) -> list[str]:
     out = []
     if len(sync.objects_with_role(scene, "VOLUME")) > 1:
         out.append("more than one volume box: only the first one is used")
@@ -136,3 +184,4 @@ def clear_cache():
     global _opencl_cache, _device_memory_cache
     _opencl_cache = None
     _device_memory_cache = None
+    _warnings_cache.clear()

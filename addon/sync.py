@@ -543,13 +543,55 @@ def sync_camera(ob, scene):
 MAX_LENSLETS = 40000        # drawn; a larger array is drawn over its central part
 
 
-def _lenslet_mesh(name, scene, c, fls):
-    """Disks of the lenslets over the sensor (plus the sensor itself, ``distance_to_detector``
-    behind), in the array's local frame (s, t) = (x, y), Blender units."""
+def _lattice(c, fls):
+    """The backend's microlens array of the camera's settings (no lenslets listed yet)."""
     lenslets = schema.MICROLENS_ARRAY
     values = {f.attr: file_value(f, c, "") for f in schema.fields(lenslets.section, lenslets.key)
               if f.type != schema.NUMBERS}                   # the focal lengths: ``fls``, already checked
-    mla = lenslets.build(focal_lengths=fls, **values)
+    return lenslets.build(focal_lengths=fls, **values)
+
+
+def _ring(seg: int, radius: float) -> np.ndarray:
+    angles = -np.linspace(0.0, 2 * np.pi, seg, endpoint=False)      # clockwise: disks face the lens
+    return np.stack([np.cos(angles), np.sin(angles)], axis=1) * radius
+
+
+def _material_slot(fls, index_of):
+    return [index_of[f] for f in fls]
+
+
+def drawing_keys(scene, c, fls) -> tuple[str, dict]:
+    """(topology, shape) of the lenslet mesh: the topology (which lenslets, how many corners,
+    which material each) changes with the lattice and the sensor; the shape (disk radius,
+    sensor distance, the focal lengths' colours) with the rest.  The array's place behind the
+    lens is in neither: a slider step that changes neither (the main lens, the array's
+    distance, the model's settings) leaves the mesh alone, one that changes only the shape
+    changes that part in place."""
+    mla = _lattice(c, fls)
+    index_of = {f: i for i, f in enumerate(fls)}
+    topology = repr((mla.pattern, mla.lattice_pitch, tuple(c.pixels), c.pitch, mm_per_unit(scene), MAX_LENSLETS,
+                     [index_of[f] for f in fls]))
+    return topology, {"radius": repr(c.mla_radius), "sensor": repr(c.mla_distance_to_detector),
+                      "focal_lengths": repr(fls)}
+
+
+def _lenslet_materials(me, fls):
+    mats = [_material(f"FlameTomo lenslet f={tidy(f):g}", LENSLET_COLOURS[i % len(LENSLET_COLOURS)])
+            for i, f in enumerate(fls)] + [_material("FlameTomo sensor", SENSOR_COLOUR)]
+    if len(me.materials) != len(mats):
+        me.materials.clear()
+        for m in mats:
+            me.materials.append(m)
+    else:
+        for i, m in enumerate(mats):
+            if me.materials[i] != m:
+                me.materials[i] = m
+
+
+def _lenslet_mesh(name, scene, c, fls):
+    """Disks of the lenslets over the sensor (plus the sensor itself, ``distance_to_detector``
+    behind), in the array's local frame (s, t) = (x, y), Blender units."""
+    mla = _lattice(c, fls)
     half_s, half_t = c.pixels[0] * c.pitch / 2, c.pixels[1] * c.pitch / 2
     p = mla.lattice_pitch
     cell = p * p * (math.sqrt(3) / 2 if mla.pattern == "hex" else 1.0)
@@ -559,13 +601,11 @@ def _lenslet_mesh(name, scene, c, fls):
     n = len(lenslets)
     seg = 16 if n <= 5000 else 8
     k = 1.0 / mm_per_unit(scene)
-    angles = -np.linspace(0.0, 2 * np.pi, seg, endpoint=False)      # clockwise: disks face the lens
-    ring = np.stack([np.cos(angles), np.sin(angles)], axis=1) * c.mla_radius
     centres = np.array([(cs, ct) for cs, ct, _ in lenslets], dtype=float).reshape(-1, 2)
     index_of = {f: i for i, f in enumerate(fls)}
     mat_index = np.array([index_of.get(f, 0) for _, _, f in lenslets] + [len(fls)], dtype=np.int32)
     verts = np.zeros((n * seg + 4, 3))
-    verts[:n * seg, :2] = (centres[:, None, :] + ring[None, :, :]).reshape(-1, 2) * k
+    verts[:n * seg, :2] = (centres[:, None, :] + _ring(seg, c.mla_radius)[None, :, :]).reshape(-1, 2) * k
     z = c.mla_distance_to_detector * k
     verts[n * seg:] = [(-half_s * k, -half_t * k, z), (-half_s * k, half_t * k, z),
                        (half_s * k, half_t * k, z), (half_s * k, -half_t * k, z)]   # facing the lens (-z)
@@ -579,16 +619,33 @@ def _lenslet_mesh(name, scene, c, fls):
     me.polygons.foreach_set("loop_start", loop_start)
     if not bpy.types.MeshPolygon.bl_rna.properties["loop_total"].is_readonly:       # Blender < 4.0
         me.polygons.foreach_set("loop_total", np.append(np.full(n, seg), 4).astype(np.int32))
-    me.update(calc_edges=True)
-    me.validate()
-    for i, f in enumerate(fls):
-        me.materials.append(_material(f"FlameTomo lenslet f={tidy(f):g}",
-                                      LENSLET_COLOURS[i % len(LENSLET_COLOURS)]))
-    me.materials.append(_material("FlameTomo sensor", SENSOR_COLOUR))
+    me.update(calc_edges=True)          # valid by construction: no me.validate() (a third of the time)
+    _lenslet_materials(me, fls)
     me.polygons.foreach_set("material_index", mat_index)
     me["lenslets"] = n
+    me["segments"] = seg
     me["lenslets_total"] = n if shrink >= 1.0 else int(round(total))
     return me
+
+
+def _reshape_lenslets(me, scene, c, fls, changed):
+    """The same lattice with another disk radius, sensor distance or focal lengths: that part
+    of the mesh changed in place (a disk's centre is the mean of its corners)."""
+    k = 1.0 / mm_per_unit(scene)
+    n, seg = int(me["lenslets"]), int(me["segments"])
+    if "radius" in changed:
+        co = np.empty(len(me.vertices) * 3, dtype=np.float32)
+        me.vertices.foreach_get("co", co)
+        co = co.reshape(-1, 3)
+        centres = co[:n * seg, :2].astype(np.float64).reshape(n, seg, 2).mean(axis=1)
+        co[:n * seg, :2] = (centres[:, None, :] + _ring(seg, c.mla_radius * k)[None, :, :]).reshape(-1, 2)
+        me.vertices.foreach_set("co", co.ravel())
+    if "sensor" in changed:
+        for v in me.vertices[n * seg:]:
+            v.co.z = c.mla_distance_to_detector * k
+    if "focal_lengths" in changed:
+        _lenslet_materials(me, fls)
+    me.update()
 
 
 def sync_mla(ob, scene):
@@ -602,19 +659,29 @@ def sync_mla(ob, scene):
     if fls is None:
         return                              # the panel shows the error; keep the last drawing
     name = f"{ob.name}.mla"
-    me = _lenslet_mesh(name, scene, c, fls)
-    if child is None:
-        child = bpy.data.objects.new(name, me)
-        for coll in ob.users_collection:
-            coll.objects.link(child)
-        child.flametomo.role = "MLA"
-        child.parent = ob
-        child.lock_location = child.lock_rotation = child.lock_scale = (True, True, True)
+    topology, shape = drawing_keys(scene, c, fls)
+    me = child.data if child is not None else None
+    if me is None or me.get("flametomo_topology") != topology:
+        me = _lenslet_mesh(name, scene, c, fls)
+        if child is None:
+            child = bpy.data.objects.new(name, me)
+            for coll in ob.users_collection:
+                coll.objects.link(child)
+            child.flametomo.role = "MLA"
+            child.parent = ob
+            child.lock_location = child.lock_rotation = child.lock_scale = (True, True, True)
+        else:
+            old = child.data
+            child.data = me
+            if old.users == 0:
+                bpy.data.meshes.remove(old)
+        me["flametomo_topology"] = topology
     else:
-        old = child.data
-        child.data = me
-        if old.users == 0:
-            bpy.data.meshes.remove(old)
+        changed = {part for part, key in shape.items() if me.get(f"flametomo_{part}") != key}
+        if changed:
+            _reshape_lenslets(me, scene, c, fls, changed)
+    for part, key in shape.items():
+        me[f"flametomo_{part}"] = key
     child.matrix_parent_inverse = Matrix.Identity(4)
     child.location = (0.0, 0.0, to_units(scene, c.mla_distance_from_lens))   # behind the lens: +z
     child.rotation_euler = (0.0, 0.0, 0.0)

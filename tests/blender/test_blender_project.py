@@ -365,3 +365,54 @@ def test_unregister_does_not_wait_for_a_running_job(bpy):
         watchdog.cancel()
         flame_tomography.register()
     assert job.wait(30)
+
+
+# -- property callbacks rebuild only what changed -----------------------------------------------------
+
+def _mesh_state(me):
+    co = np.empty(len(me.vertices) * 3, np.float32)
+    me.vertices.foreach_get("co", co)
+    idx = np.empty(len(me.polygons), np.int32)
+    me.polygons.foreach_get("material_index", idx)
+    return co.reshape(-1, 3), idx, [m.name for m in me.materials]
+
+
+def test_lenslet_mesh_is_rebuilt_only_when_it_changes(fresh):
+    """A setting that does not change the array's drawing (the main lens, the model, the
+    array's distance from the lens) leaves the lenslet mesh alone (only the array object
+    moves); one that changes only its shape (disk radius at a set pitch, sensor distance,
+    focal lengths) changes the mesh in place, giving what a rebuild gives; one that changes
+    the lattice or the sensor rebuilds it.  The mesh is valid without me.validate()."""
+    bpy = fresh
+    from flame_tomography.addon import sync
+    bpy.ops.flametomo.add_volume()
+    bpy.ops.flametomo.add_camera(kind="PLENOPTIC")
+    (cam,) = sync.camera_objects(bpy.context.scene)
+    c = cam.flametomo.camera
+    c.mla_pitch = 0.25
+    mla = sync.mla_object(cam)
+    assert mla.data.validate(verbose=False) is False            # nothing to fix
+    mla.data["marker"] = 1
+    for prop, value in (("focal_length", 100.0), ("lens_radius", 4.0), ("angular_samples", (6, 6)),
+                        ("rotation_oversample", 1), ("mla_distance_from_lens", 115.0)):
+        setattr(c, prop, value)
+        assert "marker" in sync.mla_object(cam).data, prop
+    assert sync.mla_object(cam).location.z == pytest.approx(0.115)
+
+    for prop, value in (("mla_radius", 0.09), ("mla_distance_to_detector", 2.5),
+                        ("mla_focal_lengths", "2.9, 3.0, 3.3")):
+        setattr(c, prop, value)
+        assert "marker" in sync.mla_object(cam).data, prop               # changed in place
+    in_place = _mesh_state(sync.mla_object(cam).data)
+    sync.mla_object(cam).data["flametomo_topology"] = ""                 # force a rebuild
+    sync.sync_camera(cam, bpy.context.scene)
+    rebuilt = _mesh_state(sync.mla_object(cam).data)
+    assert "marker" not in sync.mla_object(cam).data
+    np.testing.assert_allclose(in_place[0], rebuilt[0], atol=1e-7)
+    assert np.array_equal(in_place[1], rebuilt[1]) and in_place[2] == rebuilt[2]
+    assert "FlameTomo lenslet f=3.3" in rebuilt[2]
+
+    for prop, value in (("mla_pattern", "rect"), ("pixels", (300, 256)), ("mla_pitch", 0.3)):
+        sync.mla_object(cam).data["marker"] = 1
+        setattr(c, prop, value)
+        assert "marker" not in sync.mla_object(cam).data, prop
