@@ -7,7 +7,8 @@ VENV   ?= .venv
 PY      = $(VENV)/bin/python
 STAMP   = $(VENV)/.installed
 
-.PHONY: setup demo simulate test lint test-all study bench clean extension extension-validate test-blender figures
+.PHONY: setup demo simulate test lint test-all study bench clean extension extension-validate test-blender figures \
+        test-bpy
 
 setup: $(STAMP)
 
@@ -51,8 +52,33 @@ extension-validate: setup
 test-blender: setup
 	$(PY) -m pytest -q tests/blender
 
+# The headless Blender tests on another Blender line, with that bpy wheel from PyPI in a venv
+# of its own (what the extension zip bundles: pyopencl, mako, PoCL; no scipy, matplotlib):
+#   make test-bpy                   Blender 5.2 LTS (Python 3.13; CI runs this)
+#   make test-bpy BPY=4.2.23        Blender 4.2 LTS (Python 3.11); also BPY=4.5.17, 5.1.2
+# BPY_PYTHON: the Python of that line (python3.11 for 4.2-5.0, python3.13 for 5.1+, found on
+# PATH or under pyenv); BPY_VENV: where the venv goes.
+BPY        ?= 5.2.4
+BPY_ABI     = $(if $(filter 4.% 5.0.%,$(BPY)),3.11,3.13)
+BPY_PYTHON ?= $(shell for p in $$(command -v python$(BPY_ABI)) \
+                  $$(ls -d $$(pyenv root 2>/dev/null)/versions/$(BPY_ABI).*/bin/python$(BPY_ABI) 2>/dev/null); do \
+                  "$$p" -c "" 2>/dev/null && echo "$$p" && break; done)
+BPY_VENV   ?= .venv-bpy-$(BPY)
+
+$(BPY_VENV)/.installed-$(BPY):
+	@test -n "$(BPY_PYTHON)" || { echo "make test-bpy: no python$(BPY_ABI) for bpy $(BPY); set BPY_PYTHON"; exit 1; }
+	$(BPY_PYTHON) -m venv $(BPY_VENV)
+	$(BPY_VENV)/bin/python -m pip install --quiet --upgrade pip
+	$(BPY_VENV)/bin/python -m pip install --quiet "bpy==$(BPY)" pytest pyopencl mako \
+	    "pocl-binary-distribution; platform_system == 'Linux'"
+	touch $@
+
+test-bpy: $(BPY_VENV)/.installed-$(BPY)
+	mkdir -p build/bpy-path && ln -sfn ../.. build/bpy-path/flame_tomography
+	PYTHONPATH=build/bpy-path $(BPY_VENV)/bin/python -m pytest -q -p no:cacheprovider tests/blender
+
 figures: setup
 	$(PY) tools/render_readme_figures.py
 
 clean:
-	rm -rf out build dist wheels *.egg-info
+	rm -rf out build dist wheels *.egg-info .venv-bpy-*

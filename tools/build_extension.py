@@ -1,23 +1,28 @@
 #!/usr/bin/env python3
-"""Build the Blender extension: one zip per platform, with pyopencl bundled.
+"""Build the Blender extension: one zip per platform and Python ABI, with pyopencl bundled.
 
     python tools/build_extension.py                 # download wheels, validate, build dist/*.zip
-    python tools/build_extension.py --no-download   # no wheels: one zip for every platform
+    python tools/build_extension.py --abi cp313     # only the Blender 5.1+ zips
+    python tools/build_extension.py --no-download   # no wheels: one zip for every platform and Blender
     python tools/build_extension.py --validate-only
 
-Steps:
+Blender 4.2 to 5.0 run Python 3.11, Blender 5.1 and later Python 3.13; a compiled
+wheel works with one of them, and Blender refuses an extension whose wheels do not
+match its Python.  So for each ABI (``ABIS``):
 
-1. ``pip download`` pyopencl and its dependencies as CPython 3.11 wheels for
-   linux-x64, windows-x64 and macos-arm64 into ``wheels/`` (not numpy:
-   Blender ships it), plus, on Linux, the PoCL CPU OpenCL runtime
-   (``pocl-binary-distribution``, ~58 MB; ``--no-pocl`` leaves it out), so
-   the extension has an OpenCL device even without a GPU driver.
-2. List them under ``wheels`` in ``blender_manifest.toml`` (the file is
+1. ``pip download --only-binary=:all: --python-version X.Y --abi cpXY`` pyopencl and
+   its dependencies for linux-x64, windows-x64 and macos-arm64 into
+   ``wheels/<abi>/`` (not numpy: Blender ships it), plus, on Linux, the PoCL CPU
+   OpenCL runtime (``pocl-binary-distribution``, ~58 MB; ``--no-pocl`` leaves it out),
+   so the extension has an OpenCL device even without a GPU driver.
+2. Write them under ``wheels`` into ``blender_manifest.toml``, with the Blender range
+   of that ABI as ``blender_version_min``/``blender_version_max`` (the file is
    restored afterwards, whatever happens).
 3. Validate the manifest and ``build --split-platforms`` with Blender's own
-   extension tool: ``blender --command extension ...`` when a ``blender``
-   binary is on PATH (or in ``$BLENDER``), else ``blender_ext.py`` from the
-   ``bpy`` wheel (``$BLENDER_EXT`` overrides the path).
+   extension tool: ``blender --command extension ...`` when a ``blender`` binary is
+   on PATH (or in ``$BLENDER``), else ``blender_ext.py`` from the ``bpy`` wheel
+   (``$BLENDER_EXT`` overrides the path); the zips are named
+   ``flame_tomography-<version>-<abi>-<platform>.zip``.
 4. Check that no zip holds the experiments, tools or tests (the manifest's
    ``paths_exclude_pattern`` leaves them out; the add-on needs none of them).
 """
@@ -30,17 +35,24 @@ import re
 import shutil
 import subprocess
 import sys
+import tempfile
 import zipfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 MANIFEST = ROOT / "blender_manifest.toml"
 
-# Blender platform -> pip --platform tags (CPython 3.11, Blender 4.2-5.0's Python)
+# Blender platform -> pip --platform tags
 PLATFORMS = {
     "linux-x64": ["manylinux_2_28_x86_64", "manylinux_2_17_x86_64", "manylinux2014_x86_64"],
     "windows-x64": ["win_amd64"],
     "macos-arm64": ["macosx_11_0_arm64"],
+}
+# Python ABI -> its Python and the Blender versions of its zips (blender_version_max: the
+# first version not supported; the last one, the newest Blender the tests ran on, + 1)
+ABIS = {
+    "cp311": {"python": "3.11", "blender_version_min": "4.2.0", "blender_version_max": "5.1.0"},
+    "cp313": {"python": "3.13", "blender_version_min": "5.1.0", "blender_version_max": "5.3.0"},
 }
 REQUIREMENTS = ["pyopencl", "mako"]              # mako: pyopencl's array reductions
 EXTRA = {"linux-x64": ["pocl-binary-distribution"]}     # an OpenCL CPU device without drivers
@@ -86,15 +98,17 @@ def _run(cmd, **kw):
 # -----------------------------------------------------------------------------
 # Wheels
 
-def download_wheels(wheels_dir: Path, platforms, pocl=True) -> list[Path]:
-    """pip-download the requirements for each platform; returns the wheels (numpy removed)."""
+def download_wheels(wheels_dir: Path, platforms, pocl=True, abi="cp311") -> list[Path]:
+    """pip-download the requirements for each platform, for the Python of ``abi``; returns
+    the wheels (numpy removed)."""
     wheels_dir.mkdir(parents=True, exist_ok=True)
     for old in wheels_dir.glob("*.whl"):       # no stale versions
         old.unlink()
     for platform in platforms:
         tags = PLATFORMS[platform]
-        common = [sys.executable, "-m", "pip", "download", "--only-binary=:all:", "--python-version", "3.11",
-                  "--implementation", "cp", "--abi", "cp311", "--abi", "abi3", "--abi", "none",
+        common = [sys.executable, "-m", "pip", "download", "--only-binary=:all:",
+                  "--python-version", ABIS[abi]["python"], "--implementation", "cp",
+                  "--abi", abi, "--abi", "abi3", "--abi", "none",
                   "--dest", wheels_dir, "--disable-pip-version-check", "--quiet"]
         for tag in tags:
             common += ["--platform", tag]
@@ -127,9 +141,23 @@ def wheels_for(wheels, platforms) -> list[Path]:
     return [w for w in wheels if _platform_of(w.stem.split("-")[-1]) & set(platforms)]
 
 
-def manifest_with_wheels(text: str, wheel_paths) -> str:
-    """The manifest text with a ``wheels = [...]`` list (before the first table)."""
+def manifest_with_wheels(text: str, wheel_paths, versions: dict | None = None, platforms=None) -> str:
+    """The manifest text with a ``wheels = [...]`` list (before the first table); with
+    ``versions`` ({"blender_version_min": ..., "blender_version_max": ...}) that range, with
+    ``platforms`` only those platforms."""
     text = re.sub(r"(?ms)^wheels\s*=\s*\[.*?\]\s*\n", "", text)
+    if platforms is not None:
+        line = "platforms = [" + ", ".join(f'"{p}"' for p in platforms) + "]"
+        text, n = re.subn(r"(?m)^platforms\s*=.*$", line, text)
+        if not n:
+            raise BuildError("blender_manifest.toml has no platforms line to set")
+    for key, value in (versions or {}).items():
+        if not key.startswith("blender_version_"):
+            continue
+        line = f'{key} = "{value}"'
+        text, n = re.subn(rf"(?m)^{key}\s*=.*$", line, text)
+        if not n:
+            raise BuildError(f"blender_manifest.toml has no {key} line to set")
     if not wheel_paths:
         return text
     block = "wheels = [\n" + "".join(f'  "{p}",\n' for p in wheel_paths) + "]\n\n"
@@ -152,33 +180,20 @@ def validate(source=ROOT):
     return _run(extension_command() + ["validate", source])
 
 
-def build(out_dir=None, download=True, split=True, platforms=None, pocl=True, wheels_dir=None,
-          source=ROOT, local_wheels=None) -> list[Path]:
-    """Build the extension zip(s) into ``out_dir``; returns their paths.  ``local_wheels``:
-    bundle these wheel files (copied into the source's wheels/ folder) instead of downloading."""
-    source = Path(source)
-    out_dir = Path(out_dir or source / "dist").resolve()
-    out_dir.mkdir(parents=True, exist_ok=True)
-    platforms = list(platforms or PLATFORMS)
-    wheels_dir = Path(wheels_dir or source / "wheels")
+def _build_one(source: Path, out_dir: Path, wheels, split: bool, versions: dict | None = None,
+               platforms=None) -> list[Path]:
+    """One ``build`` with ``wheels`` listed (and the Blender range ``versions``, the
+    ``platforms``) in the manifest, restored afterwards; returns the new zips."""
     manifest = source / "blender_manifest.toml"
     original = manifest.read_text()
-    wheels = []
-    if local_wheels:
-        wheels_dir.mkdir(parents=True, exist_ok=True)
-        for whl in map(Path, local_wheels):
-            dest = wheels_dir / whl.name
-            if whl.resolve() != dest.resolve():
-                shutil.copy2(whl, dest)
-            wheels.append(dest)
-    elif download:
-        wheels = wheels_for(download_wheels(wheels_dir, platforms, pocl=pocl), platforms)
-        if not pocl:
-            wheels = [w for w in wheels if not w.name.startswith("pocl_binary_distribution")]
     before = set(out_dir.glob("*.zip"))
     try:
-        rel = ["./" + w.resolve().relative_to(source.resolve()).as_posix() for w in wheels]
-        manifest.write_text(manifest_with_wheels(original, rel))
+        try:
+            rel = ["./" + w.resolve().relative_to(source.resolve()).as_posix() for w in wheels]
+        except ValueError:
+            raise BuildError(f"the wheels must lie inside the source folder {source} (the manifest names them "
+                             f"relative to it); choose a --wheels-dir there") from None
+        manifest.write_text(manifest_with_wheels(original, rel, versions, platforms))
         validate(source)
         cmd = extension_command() + ["build", "--source-dir", source, "--output-dir", out_dir]
         if split and wheels:
@@ -186,7 +201,62 @@ def build(out_dir=None, download=True, split=True, platforms=None, pocl=True, wh
         _run(cmd)
     finally:
         manifest.write_text(original)
-    zips = sorted(set(out_dir.glob("*.zip")) - before) or sorted(out_dir.glob("*.zip"))
+    return sorted(set(out_dir.glob("*.zip")) - before) or sorted(out_dir.glob("*.zip"))
+
+
+def _abi_name(zip_path: Path, abi: str) -> str:
+    """``id-version-platform.zip`` -> ``id-version-abi-platform.zip`` (``id-version-abi.zip``
+    for a zip of every platform)."""
+    stem = zip_path.stem
+    for platform in PLATFORMS:
+        tag = platform.replace("-", "_")
+        if stem.endswith("-" + tag):
+            return f"{stem[:-len(tag) - 1]}-{abi}-{tag}.zip"
+    return f"{stem}-{abi}.zip"
+
+
+def build(out_dir=None, download=True, split=True, platforms=None, pocl=True, wheels_dir=None,
+          source=ROOT, local_wheels=None, abis=None) -> list[Path]:
+    """Build the extension zip(s) into ``out_dir``; returns their paths.
+
+    Per Python ABI (``abis``, default all of ``ABIS``): its wheels (downloaded into
+    ``wheels/<abi>/``, or ``local_wheels[abi]`` when ``local_wheels`` is a dict) and its
+    Blender range, zips named with the ABI.  ``local_wheels`` as a list: one build bundling
+    those files (copied into the source's wheels/ folder) with the manifest's own range;
+    ``download=False``: one build without wheels (every platform, every Blender)."""
+    source = Path(source)
+    out_dir = Path(out_dir or source / "dist").resolve()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    platforms = list(platforms or PLATFORMS)
+    wheels_dir = Path(wheels_dir or source / "wheels")
+
+    def copied(files, folder):
+        folder.mkdir(parents=True, exist_ok=True)
+        out = []
+        for whl in map(Path, files):
+            dest = folder / whl.name
+            if whl.resolve() != dest.resolve():
+                shutil.copy2(whl, dest)
+            out.append(dest)
+        return out
+
+    if (local_wheels is not None and not isinstance(local_wheels, dict)) or (not download and not local_wheels):
+        wheels = copied(local_wheels or [], wheels_dir)
+        zips = _build_one(source, out_dir, wheels, split, platforms=platforms if wheels else None)
+    else:
+        zips = []
+        for abi in abis or (list(local_wheels) if isinstance(local_wheels, dict) else list(ABIS)):
+            if isinstance(local_wheels, dict):
+                wheels = wheels_for(copied(local_wheels.get(abi, []), wheels_dir / abi), platforms)
+            else:
+                wheels = wheels_for(download_wheels(wheels_dir / abi, platforms, pocl=pocl, abi=abi), platforms)
+                if not pocl:
+                    wheels = [w for w in wheels if not w.name.startswith("pocl_binary_distribution")]
+            with tempfile.TemporaryDirectory(dir=out_dir, prefix=".build-") as tmp:
+                for z in _build_one(source, Path(tmp), wheels, split, ABIS[abi], platforms):
+                    dest = out_dir / _abi_name(z, abi)
+                    os.replace(z, dest)
+                    zips.append(dest)
     for z in zips:
         check_zip(z)
         print(f"built {z} ({z.stat().st_size / 1e6:.1f} MB)")
@@ -200,6 +270,8 @@ def main(argv=None) -> int:
     p.add_argument("--no-pocl", action="store_true", help="leave the PoCL CPU runtime out of the Linux zip")
     p.add_argument("--no-split", action="store_true", help="one zip for all platforms")
     p.add_argument("--platform", action="append", choices=sorted(PLATFORMS), help="only these (repeatable)")
+    p.add_argument("--abi", action="append", choices=sorted(ABIS),
+                   help="only the zips of this Python ABI (repeatable): cp311 for Blender 4.2-5.0, cp313 for 5.1+")
     p.add_argument("--wheels-dir", default=None, help="where wheels go (default: wheels/)")
     p.add_argument("--wheel", action="append", default=[], metavar="FILE.whl",
                    help="bundle this local wheel instead of downloading (repeatable)")
@@ -210,7 +282,7 @@ def main(argv=None) -> int:
             validate()
             return 0
         build(args.out, download=not args.no_download, split=not args.no_split, platforms=args.platform,
-              pocl=not args.no_pocl, wheels_dir=args.wheels_dir, local_wheels=args.wheel)
+              pocl=not args.no_pocl, wheels_dir=args.wheels_dir, local_wheels=args.wheel or None, abis=args.abi)
     except BuildError as e:
         print(f"error: {e}", file=sys.stderr)
         return 1

@@ -21,7 +21,7 @@ import pytest
 pytestmark = pytest.mark.blender
 
 REPO = Path(__file__).resolve().parents[2]
-IGNORE = shutil.ignore_patterns(".git", ".venv", "__pycache__", "*.pyc", "tests", "out", "dist", "build",
+IGNORE = shutil.ignore_patterns(".git", ".venv*", "__pycache__", "*.pyc", "tests", "out", "dist", "build",
                                 "wheels", "*.egg-info", ".hypothesis", ".pytest_cache", "docs")
 
 
@@ -33,12 +33,12 @@ def _tool():
         sys.path.pop(0)
 
 
-def _make_wheel(folder: Path, name="flametomo_probe", version="0.1") -> Path:
-    """A minimal pure-Python wheel (one module) with a valid RECORD."""
+def _make_wheel(folder: Path, name="flametomo_probe", version="0.1", tag="py3-none-any") -> Path:
+    """A minimal wheel (one pure module, tagged ``tag``) with a valid RECORD."""
     files = {f"{name}.py": "VALUE = 42\n",
              f"{name}-{version}.dist-info/METADATA": f"Metadata-Version: 2.1\nName: {name}\nVersion: {version}\n",
              f"{name}-{version}.dist-info/WHEEL": "Wheel-Version: 1.0\nGenerator: test\nRoot-Is-Purelib: true\n"
-                                                  "Tag: py3-none-any\n"}
+                                                  f"Tag: {tag}\n"}
     record = []
     for path, text in files.items():
         digest = base64.urlsafe_b64encode(hashlib.sha256(text.encode()).digest()).rstrip(b"=").decode()
@@ -46,7 +46,7 @@ def _make_wheel(folder: Path, name="flametomo_probe", version="0.1") -> Path:
     record.append(f"{name}-{version}.dist-info/RECORD,,")
     files[f"{name}-{version}.dist-info/RECORD"] = "\n".join(record) + "\n"
     folder.mkdir(parents=True, exist_ok=True)
-    whl = folder / f"{name}-{version}-py3-none-any.whl"
+    whl = folder / f"{name}-{version}-{tag}.whl"
     with zipfile.ZipFile(whl, "w") as zf:
         for path, text in files.items():
             zf.writestr(path, text)
@@ -63,6 +63,12 @@ def test_manifest_validates():
     data = tomllib.loads(with_wheels)
     assert data["wheels"] == ["./wheels/a-1-py3-none-any.whl"]
     assert data["id"] == "flame_tomography" and data["blender_version_min"] == "4.2.0"
+    assert data["blender_version_max"] == "5.3.0"                      # tested up to 5.2 LTS
+    ranged = tomllib.loads(tool.manifest_with_wheels(text, [], tool.ABIS["cp313"]))
+    assert (ranged["blender_version_min"], ranged["blender_version_max"]) == ("5.1.0", "5.3.0")
+    assert {a["python"] for a in tool.ABIS.values()} == {"3.11", "3.13"}
+    assert tool._abi_name(Path("flame_tomography-0.1.0-linux_x64.zip"), "cp311") == \
+        "flame_tomography-0.1.0-cp311-linux_x64.zip"
     assert "files" in data["permissions"]
     assert tool.manifest_with_wheels(with_wheels, []) == text          # and back
     assert tool._platform_of("manylinux_2_27_x86_64.manylinux_2_28_x86_64") == {"linux-x64"}
@@ -140,3 +146,57 @@ def test_build_install_enable_run(bpy_module, tmp_path):
     assert bpy.types.FLAMETOMO_OT_load_sample_scene.__module__.startswith("flame_tomography.")
     if not was_registered:
         flame_tomography.unregister()
+
+
+def test_one_zip_per_python_abi(bpy_module, tmp_path):
+    """Per Python ABI one zip per platform, each with the wheels of its Python and the
+    Blender range of that line in its manifest; this Blender refuses the other line's zip
+    and installs and enables its own."""
+    bpy = bpy_module
+    tool = _tool()
+    src = tmp_path / "src"
+    shutil.copytree(REPO, src, ignore=IGNORE)
+    wheels = {abi: [_make_wheel(tmp_path / abi, tag=f"{abi}-{abi}-manylinux_2_28_x86_64")] for abi in tool.ABIS}
+    zips = tool.build(tmp_path / "dist", source=src, platforms=["linux-x64"], local_wheels=wheels)
+    assert sorted(z.name for z in zips) == ["flame_tomography-0.1.0-cp311-linux_x64.zip",
+                                            "flame_tomography-0.1.0-cp313-linux_x64.zip"]
+    ours = f"cp{sys.version_info[0]}{sys.version_info[1]}"
+    for z in zips:
+        abi = z.name.split("-")[2]
+        with zipfile.ZipFile(z) as zf:
+            manifest = tomllib.loads(zf.read("blender_manifest.toml").decode())
+            names = zf.namelist()
+        assert manifest["blender_version_min"] == tool.ABIS[abi]["blender_version_min"]
+        assert manifest["blender_version_max"] == tool.ABIS[abi]["blender_version_max"]
+        assert [n for n in names if n.endswith(".whl")] == [f"wheels/{abi}/flametomo_probe-0.1-{abi}-{abi}-"
+                                                            f"manylinux_2_28_x86_64.whl"]
+    other = next(z for z in zips if ours not in z.name)
+    dev = sys.modules.get("flame_tomography.addon")
+    was_registered = bool(dev is not None and dev._registered)
+    import flame_tomography
+    flame_tomography.unregister()
+    try:
+        repos = list(bpy.context.preferences.extensions.repos)
+        user_dir = Path(next(r for r in repos if r.module == "user_default").directory)
+        try:     # refused (this Blender is outside the zip's range, its Python not the wheels'): a report
+            bpy.ops.extensions.package_install_files(filepath=str(other), repo="user_default", enable_on_install=True)
+        except RuntimeError as e:
+            assert "version" in str(e) or "compatible" in str(e)
+        assert "bl_ext.user_default.flame_tomography" not in [a.module for a in bpy.context.preferences.addons]
+        assert not (user_dir / "flame_tomography").exists()
+        mine = next(z for z in zips if ours in z.name)
+        module = "bl_ext.user_default.flame_tomography"
+        try:
+            assert bpy.ops.extensions.package_install_files(filepath=str(mine), repo="user_default",
+                                                            enable_on_install=True) == {"FINISHED"}
+            assert module in [a.module for a in bpy.context.preferences.addons]
+            assert importlib.import_module("flametomo_probe").VALUE == 42
+        finally:
+            bpy.ops.preferences.addon_disable(module=module)
+            repo_index = next(i for i, r in enumerate(repos) if r.module == "user_default")
+            bpy.ops.extensions.package_uninstall(repo_index=repo_index, pkg_id="flame_tomography")
+            sys.modules.pop("flametomo_probe", None)
+        assert not (user_dir / "flame_tomography").exists()
+    finally:
+        if was_registered:
+            flame_tomography.register()
