@@ -64,12 +64,13 @@ BPY_PYTHON ?= $(shell for p in $$(command -v python$(BPY_ABI)) \
                   $$(ls -d $$(pyenv root 2>/dev/null)/versions/$(BPY_ABI).*/bin/python$(BPY_ABI) 2>/dev/null); do \
                   "$$p" -c "" 2>/dev/null && echo "$$p" && break; done)
 BPY_VENV   ?= .venv-bpy-$(BPY)
+BPY_NUMPY   = $(if $(filter 3.11,$(BPY_ABI)),"numpy<2","numpy>=2.2,<3")    # as that Blender ships it
 
 $(BPY_VENV)/.installed-$(BPY):
 	@test -n "$(BPY_PYTHON)" || { echo "make test-bpy: no python$(BPY_ABI) for bpy $(BPY); set BPY_PYTHON"; exit 1; }
 	$(BPY_PYTHON) -m venv $(BPY_VENV)
 	$(BPY_VENV)/bin/python -m pip install --quiet --upgrade pip
-	$(BPY_VENV)/bin/python -m pip install --quiet "bpy==$(BPY)" pytest pyopencl mako \
+	$(BPY_VENV)/bin/python -m pip install --quiet "bpy==$(BPY)" $(BPY_NUMPY) pytest pyopencl mako \
 	    "pocl-binary-distribution; platform_system == 'Linux'"
 	touch $@
 

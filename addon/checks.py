@@ -180,6 +180,56 @@ def opencl_status(refresh=False) -> tuple[bool, str]:
     return _opencl_cache
 
 
+# -- Python modules this Blender may lack (Blender 4.2 and 4.3 have no openvdb and OpenImageIO
+# modules, no Blender bundles matplotlib): what goes without them, and the fix that applies here
+
+def have_module(name: str) -> bool:
+    from ..backend import io
+    if name == "openvdb":
+        return io.openvdb_module() is not None
+    if name == "OpenImageIO":
+        try:
+            io._oiio()
+        except io.FileFormatError:
+            return False
+        return True
+    try:
+        __import__(name)
+    except ImportError:
+        return False
+    return True
+
+
+_PIP_NAMES = {"OpenImageIO": "openimageio", "openvdb": None, "matplotlib": "matplotlib"}
+_BUNDLED_SINCE = {"OpenImageIO": (4, 4), "openvdb": (4, 4)}
+
+
+def module_fix(name: str) -> str:
+    """How to get module ``name`` into this Blender, in words."""
+    import sys
+    ways = []
+    since = _BUNDLED_SINCE.get(name)
+    if since is not None and tuple(bpy.app.version[:2]) < since:
+        ways.append(f"Blender {since[0]}.{since[1]} and later bundle it")
+    pip = _PIP_NAMES.get(name)
+    if pip:
+        ways.append(f"install it into this Blender's Python: {sys.executable} -m pip install {pip}")
+    return "; ".join(ways) or "a Blender build that has it"
+
+
+def module_notes() -> list[str]:
+    """What works differently in this Blender for want of a module, for the panel."""
+    version = bpy.app.version_string.split()[0]
+    out = []
+    if not have_module("OpenImageIO"):
+        out.append(f"Blender {version} has no OpenImageIO module: images are read with Blender's own reader, "
+                   f"simulations are kept in the .blend without EXR/PNG files ({module_fix('OpenImageIO')})")
+    if not have_module("openvdb"):
+        out.append(f"Blender {version} has no openvdb module: results are written with the add-on's own VDB "
+                   f"writer; a phantom file must be .npy, not .vdb ({module_fix('openvdb')})")
+    return out
+
+
 def clear_cache():
     global _opencl_cache, _device_memory_cache
     _opencl_cache = None

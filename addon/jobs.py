@@ -22,7 +22,7 @@ from pathlib import Path
 import bpy
 
 from ..backend.progress import Cancelled, Progress
-from . import paths, results, sync
+from . import checks, paths, results, sync
 
 _active = None
 
@@ -179,13 +179,28 @@ class SimulateJob(Job):
         self.out_dir = Path(out_dir) if out_dir else None
         super().__init__(len(scene.cameras))
 
+    files_note = None           # why no EXR/PNG files are written (no OpenImageIO module)
+
     @classmethod
     def from_blender(cls, bl_scene):
+        from ..backend.scene import SceneError
         from ..backend.simulate import Noise
         s = bl_scene.flametomo
         noise = Noise(s.photons_per_unit, s.read_noise, s.seed) if s.use_noise else None
         backend, device = _backend_args(bl_scene)
-        return cls(sync.scene_from_blender(bl_scene), backend, device, noise, output_dir(bl_scene) / "simulate")
+        scene = sync.scene_from_blender(bl_scene)
+        # what this Blender lacks is found before simulating, not after
+        vdb_phantom = bool(scene.phantom.file) and str(scene.phantom.file).lower().endswith(".vdb")
+        if vdb_phantom and not checks.have_module("openvdb"):
+            raise SceneError(f"phantom file {scene.phantom.file}: this Blender ({bpy.app.version_string.split()[0]}) "
+                             f"has no openvdb module to read .vdb files: save the phantom as .npy "
+                             f"({checks.module_fix('openvdb')})")
+        job = cls(scene, backend, device, noise, output_dir(bl_scene) / "simulate")
+        if not checks.have_module("OpenImageIO"):
+            job.files_note = (f"no EXR/PNG files written: this Blender ({bpy.app.version_string.split()[0]}) has no "
+                              f"OpenImageIO module ({checks.module_fix('OpenImageIO')}); the images are kept in "
+                              f"the .blend")
+        return job
 
     def work(self):
         from ..backend.simulate import image_warnings, simulate, write_outputs
@@ -194,7 +209,7 @@ class SimulateJob(Job):
         self.reports += [("WARNING", w) for name, image in images.items() for w in image_warnings(name, image)]
         self.written = None
         self.write_error = None
-        if self.out_dir is not None:
+        if self.out_dir is not None and self.files_note is None:
             try:
                 self.written = write_outputs(self.scene, images, timings, self.out_dir)
             except Exception as e:             # images still come into Blender
@@ -213,6 +228,8 @@ class SimulateJob(Job):
                     c.image = img
         where = f" and written to {paths.describe(self.out_dir)}" if self.written else ""
         self.reports.append(("INFO", f"simulated {len(self.result)} image(s) ({', '.join(self.result)}){where}"))
+        if self.files_note:
+            self.reports.append(("INFO", self.files_note))
         if self.write_error:
             self.reports.append(("WARNING", f"images not written to disk: {self.write_error}"))
 
@@ -249,10 +266,20 @@ class ReconstructJob(Job):
 
     @classmethod
     def from_blender(cls, bl_scene):
+        from ..backend.io import FileFormatError
         from ..backend.measurements import camera_weights, prepare
+        from ..backend.scene import SceneError
         scene = sync.scene_from_blender(bl_scene)
         images, sources = camera_images(bl_scene, scene)
-        weights, weight_sources = camera_weights(scene, images)
+        try:
+            weights, weight_sources = camera_weights(scene, images)
+        except (SceneError, FileFormatError) as e:
+            if "OpenImageIO" not in str(e) or checks.have_module("OpenImageIO"):
+                raise
+            named = ", ".join(f"{n}: {m.weights}" for n, m in scene.measurements.items() if m.weights)
+            raise SceneError(f"weights files ({named}): this Blender ({bpy.app.version_string.split()[0]}) has no "
+                             f"OpenImageIO module to read them ({checks.module_fix('OpenImageIO')}), or clear "
+                             f"the cameras' Weights setting") from None
         for name, src in weight_sources.items():
             sources[name]["weights"] = src
         bayer = {n: m.bayer for n, m in scene.measurements.items() if m.bayer and n in images}
@@ -273,8 +300,11 @@ class ReconstructJob(Job):
             self.written = write_reconstruction(self.scene, result, outset)
             outset.commit()
         self.reports += [("WARNING", w) for w in result.info.get("warnings", [])]
-        if self.written["plots_note"]:          # no matplotlib (Blender): the volume files only
-            self.reports.append(("INFO", self.written["plots_note"]))
+        if self.written["plots_note"]:          # no matplotlib (no Blender bundles it): no plots
+            self.reports.append(("INFO", "report.json written; cost.png and mip.png skipped: this Blender's Python "
+                                         f"has no matplotlib ({checks.module_fix('matplotlib')})"))
+        if self.written["vdb_note"]:
+            self.reports.append(("WARNING", self.written["vdb_note"]))
         return result
 
     @property
@@ -284,15 +314,16 @@ class ReconstructJob(Job):
     def apply(self, context):
         import numpy as np
 
-        from ..backend.io import openvdb_module
         vol = np.asarray(self.result.volume)
         if not self.vdb_path.is_file():
-            if openvdb_module() is None:
-                raise RuntimeError("the reconstruction was written without a .vdb file: loading volumes needs "
-                                   "the openvdb module (Blender 4.4+) or pyopenvdb (full Blender 4.2/4.3 "
-                                   f"builds); the volume is in {self.out_dir}")
-            raise RuntimeError(f"no {self.vdb_path} was written")
-        results.load_volume(context.scene, self.vdb_path, float(vol.max()), self.scene.volume.extent)
+            why = self.written["vdb_note"] if getattr(self, "written", None) else None
+            raise RuntimeError(f"no {self.vdb_path} was written ({why or 'see the console'}); the volume is "
+                               f"{self.out_dir / 'recon.npy'}")
+        grid = self.scene.volume
+        vol_ob = results.load_volume(context.scene, self.vdb_path, float(vol.max()), grid.extent, volume=vol,
+                                     voxel_size_mm=grid.voxel_size)
+        if context.scene.flametomo.render_camera == "FRAME":      # F12 shows the flame
+            context.scene.camera = results.frame_flame(context.scene, vol_ob, vol, grid)
         n = getattr(self.result, "iterations_done", None)
         what = "cancelled, kept the last iterate" if self.state == "cancelled" else "finished"
         self.reports.append(("INFO", f"reconstruction {what}" + (f" after {n} iteration(s)" if n is not None else "")

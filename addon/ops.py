@@ -5,6 +5,7 @@ import os
 from pathlib import Path
 
 import bpy
+import numpy as np
 from bpy.props import BoolProperty, CollectionProperty, EnumProperty, StringProperty
 from bpy_extras.io_utils import ExportHelper, ImportHelper
 
@@ -283,18 +284,34 @@ class FLAMETOMO_OT_cancel_job(bpy.types.Operator):
         return {"FINISHED"}
 
 
-def _read_with_blender(path):
-    """(rows, cols) float32 through Blender's image reader, as raw data (no colour
-    transform); integer formats come normalized to 0..1 (OpenImageIO keeps stored units)."""
+def _read_with_blender(path, channel=None, colour_default=None):
+    """(rows, cols) float32 through Blender's image reader (no OpenImageIO module, as in
+    Blender 4.2/4.3), as raw data (no colour transform); integer formats come normalized to
+    0..1 (OpenImageIO keeps stored units).  A colour image gives the channel asked for
+    ("R", "G", "B" or 0-2, else ``colour_default``), as ``io.read_image`` does; None when
+    Blender cannot read the file, a ``FileFormatError`` when the channel is missing."""
+    from ..backend.io import FileFormatError
     try:
         img = bpy.data.images.load(str(path), check_existing=False)
     except RuntimeError:
         return None
     try:
         img.colorspace_settings.is_data = True
-        return results.image_to_array(img)
+        cols, rows = img.size
+        ch = img.channels
+        buf = np.empty(rows * cols * ch, dtype=np.float32)
+        img.pixels.foreach_get(buf)
+        rgb = buf.reshape(rows, cols, ch)[::-1, :, :min(3, ch)]
     finally:
         bpy.data.images.remove(img)
+    if rgb.shape[2] == 1 or all(np.array_equal(rgb[..., 0], rgb[..., i]) for i in range(1, rgb.shape[2])):
+        return np.ascontiguousarray(rgb[..., 0])           # grey
+    pick = colour_default if channel is None else channel
+    index = {"R": 0, "G": 1, "B": 2}.get(str(pick).upper(), pick) if pick is not None else None
+    if not isinstance(index, int) or not 0 <= index < rgb.shape[2]:
+        raise FileFormatError(f"{path}: {rgb.shape[2]} colour channels and no channel chosen: set the camera's "
+                              f"Channel (R, G or B) or Bayer setting, or save a one-channel image")
+    return np.ascontiguousarray(rgb[..., index])
 
 
 class FLAMETOMO_OT_import_images(bpy.types.Operator, ImportHelper):
@@ -363,7 +380,11 @@ class FLAMETOMO_OT_import_images(bpy.types.Operator, ImportHelper):
                 if "OpenImageIO" not in str(e):
                     self.report({"ERROR"}, str(e))
                     return {"CANCELLED"}
-                arr = _read_with_blender(path)      # no OpenImageIO module: Blender's own reader
+                try:                                # no OpenImageIO module: Blender's own reader
+                    arr = _read_with_blender(path, **read_channels(measurement))
+                except FileFormatError as e2:
+                    self.report({"ERROR"}, str(e2))
+                    return {"CANCELLED"}
                 if arr is None:
                     self.report({"ERROR"}, f"{path}: Blender cannot read this image")
                     return {"CANCELLED"}
@@ -404,6 +425,31 @@ class FLAMETOMO_OT_keep_results(bpy.types.Operator):
             self.report({"ERROR"}, str(e))
             return {"CANCELLED"}
         self.report({"INFO"}, f"the reconstruction's files are now read from {paths.describe(folder)}")
+        return {"FINISHED"}
+
+
+class FLAMETOMO_OT_render_through(bpy.types.Operator):
+    """Render (F12) through this model camera: it becomes the scene camera and the render
+    gets its sensor's aspect ratio"""
+    bl_idname = "flametomo.render_through"
+    bl_label = "Render Through This Camera"
+    bl_options = {"REGISTER", "UNDO"}
+
+    camera: StringProperty(name="Camera", description="The model camera (object name); empty: the active one")
+
+    def execute(self, context):
+        ob = context.scene.objects.get(self.camera) if self.camera else sync.camera_for(context.active_object)
+        if ob is None or ob.flametomo.role != "CAMERA":
+            self.report({"ERROR"}, f"no model camera {self.camera!r}" if self.camera else "select a model camera")
+            return {"CANCELLED"}
+        scene = context.scene
+        scene.camera = ob
+        c = ob.flametomo.camera
+        r = scene.render
+        aspect = c.pixels[1] / c.pixels[0] * r.pixel_aspect_x / r.pixel_aspect_y
+        r.resolution_y = max(1, round(r.resolution_x * aspect))
+        scene.flametomo.render_camera = "KEEP"
+        self.report({"INFO"}, f"F12 renders through {ob.name} ({r.resolution_x} × {r.resolution_y})")
         return {"FINISHED"}
 
 
@@ -457,4 +503,5 @@ class FLAMETOMO_OT_view_image(bpy.types.Operator):
 CLASSES = (FLAMETOMO_OT_add_camera, FLAMETOMO_OT_add_volume, FLAMETOMO_OT_load_sample_scene,
            FLAMETOMO_OT_import_scene, FLAMETOMO_OT_export_scene, FLAMETOMO_OT_simulate,
            FLAMETOMO_OT_reconstruct, FLAMETOMO_OT_cancel_job, FLAMETOMO_OT_import_images,
-           FLAMETOMO_OT_check_opencl, FLAMETOMO_OT_sync, FLAMETOMO_OT_view_image, FLAMETOMO_OT_keep_results)
+           FLAMETOMO_OT_check_opencl, FLAMETOMO_OT_sync, FLAMETOMO_OT_view_image, FLAMETOMO_OT_keep_results,
+           FLAMETOMO_OT_render_through)

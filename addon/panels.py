@@ -143,6 +143,7 @@ def _image_pointer(box, ob, c):
 def _view_image(box, ob, c):
     if c.image is not None:
         box.operator("flametomo.view_image").image = c.image.name
+    box.operator("flametomo.render_through", icon="RESTRICT_RENDER_OFF").camera = ob.name
 
 
 # Per sub-table of [[camera]]: the box icon, and what the panel draws before/after its fields.
@@ -193,6 +194,8 @@ class FLAMETOMO_PT_simulate(_Panel, bpy.types.Panel):
         note = paths.output_note(context.scene)
         if note:
             _wrapped(layout, note, icon="INFO")
+        for note in checks.module_notes():
+            _wrapped(layout, note, icon="INFO")
         col = layout.column(align=True)
         col.prop(s, "use_noise")
         if s.use_noise:
@@ -231,6 +234,7 @@ class FLAMETOMO_PT_reconstruct(_Panel, bpy.types.Panel):
         col = layout.column(align=True)
         col.prop(s, "iso_fractions")
         col.prop(s, "emission_strength")
+        col.prop(s, "render_camera")
         notes = results.result_notes(context.scene)
         for w in notes:
             _wrapped(layout, w)

@@ -32,12 +32,17 @@ from ..backend.cameras import CAMERA_KINDS
 
 def _path_options() -> set:
     """Blender 4.5+ warns when a file-name property without this option gets a ``//``
-    (relative to the .blend) name, which is how the add-on keeps them (``paths.py``)."""
+    (relative to the .blend) name, which is how the add-on keeps them (``paths.py``); older
+    ones refuse the option when the class is registered, so a throwaway class tries it."""
+    option = {"PATH_SUPPORTS_BLEND_RELATIVE"}
+    probe = type("FLAMETOMO_PG_path_probe", (bpy.types.PropertyGroup,),
+                 {"__annotations__": {"path": StringProperty(options=option)}})
     try:
-        StringProperty(options={"PATH_SUPPORTS_BLEND_RELATIVE"})
-    except TypeError:
+        bpy.utils.register_class(probe)
+    except (TypeError, ValueError):
         return set()
-    return {"PATH_SUPPORTS_BLEND_RELATIVE"}
+    bpy.utils.unregister_class(probe)
+    return option
 
 
 PATH_OPTIONS = _path_options()
@@ -63,7 +68,8 @@ ROLES = (("NONE", "None", "Not part of the flame-tomography set-up"),
          ("MLA", "Microlens array", "The microlens array drawn behind a plenoptic camera's lens"),
          ("VOLUME", "Volume", "The voxel volume to reconstruct"),
          ("RESULT", "Result", "A reconstructed volume"),
-         ("ISOSURFACE", "Isosurface", "An isosurface of a reconstructed volume"))
+         ("ISOSURFACE", "Isosurface", "An isosurface of a reconstructed volume"),
+         ("VIEW", "View camera", "The camera that frames the reconstructed flame for rendering"))
 
 # -- properties of scene-file fields, from the schema table ----------------------------------
 
@@ -227,10 +233,16 @@ class FLAMETOMO_PG_scene(bpy.types.PropertyGroup):
                                        precision=3, update=_sync_isosurfaces,
                                        description="Isosurface levels as fractions of the maximum "
                                                    "(blue, green, red; 0 hides one)")
-    emission_strength: FloatProperty(name="Emission strength", default=5.0, min=0.0,
+    emission_strength: FloatProperty(name="Emission strength", default=1.0, min=0.0, soft_max=10.0,
                                      update=_sync_isosurfaces,
-                                     description="Brightness of the rendered flame (a ray across the box "
-                                                 "through the maximum gains about this much)")
+                                     description="Brightness of the rendered flame: the brightest ray through it "
+                                                 "gains about this much (1: near white, not saturated); emission "
+                                                 "below the lowest isosurface is not drawn")
+    render_camera: EnumProperty(name="Render through", default="FRAME",
+                                items=(("FRAME", "Flame View", "After Reconstruct, aim the 'Flame View' camera at "
+                                                               "the flame and make it the scene camera (F12)"),
+                                       ("KEEP", "Scene camera", "Leave the scene camera as it is")),
+                                description="The camera F12 renders through after Reconstruct")
 
 
 _with_schema(FLAMETOMO_PG_scene, "reconstruction")

@@ -15,7 +15,8 @@ from .units import mm_per_unit
 RESULT_COLLECTION = "Flame Tomography Result"
 GRID = "emission"
 ISO_COLOURS = ((0.10, 0.35, 1.00), (0.10, 0.80, 0.20), (1.00, 0.10, 0.08))   # blue, green, red
-ISO_ALPHA = (0.25, 0.45, 1.0)
+ISO_ALPHA = (0.15, 0.3, 0.5)           # opaque part of each isosurface in a render
+ISO_EMISSION = 0.25                      # their faint glow, against a flame of about 1
 
 
 # -----------------------------------------------------------------------------
@@ -73,9 +74,39 @@ def result_collection(scene) -> bpy.types.Collection:
     return sync.ensure_collection(scene, RESULT_COLLECTION)
 
 
-def _emission_material(name, vmax, extent_units, strength):
-    """Emission only: the grid value, normalized by the maximum, times ``strength`` per
-    box width (so the look does not depend on units), as a flame-coloured emission."""
+# The material's haze cut: the flame's emission is the grid value mapped from [cut, 1] x max
+# to [0, 1] (the low-level haze below the lowest isosurface is not drawn; the data keep it),
+# scaled so that the brightest ray through the box gains ``emission_strength``.  The
+# brightest ray is measured on the data, for a table of cuts (``peak_paths``), so the scale
+# follows the isosurface settings without the data at hand (after reopening the file).
+CUTS = np.round(np.linspace(0.0, 0.9, 91), 4)
+
+
+def peak_paths(volume, voxel_size_units) -> list[float]:
+    """For each cut of ``CUTS``: the largest line integral (scene units) of the mapped
+    emission ``clip((v / max - cut) / (1 - cut), 0, 1)`` along the grid's axes."""
+    v = np.asarray(volume, np.float64)
+    vmax = float(v.max()) if v.size else 0.0
+    if vmax <= 0:
+        return [0.0] * len(CUTS)
+    v = v / vmax
+    out = []
+    for cut in CUTS:
+        m = np.clip((v - cut) / (1.0 - cut), 0.0, 1.0)
+        out.append(max(float(m.sum(axis=a).max()) * voxel_size_units[a] for a in range(3)))
+    return out
+
+
+def haze_cut(scene) -> float:
+    """The lowest non-zero isosurface fraction: below it the material draws nothing."""
+    fractions = [f for f in scene.flametomo.iso_fractions if f > 0]
+    return float(min(fractions)) if fractions else 0.0
+
+
+def _emission_material(name, vmax):
+    """Emission only: the grid value mapped from [cut, 1] x ``vmax`` to [0, 1]
+    (``flametomo_cut``), coloured by a flame ramp and times ``flametomo_scale``
+    (``update_material`` sets both)."""
     mat = bpy.data.materials.new(name)          # a new one: an earlier result keeps its own
     if bpy.app.version < (5, 0, 0):
         mat.use_nodes = True
@@ -85,16 +116,16 @@ def _emission_material(name, vmax, extent_units, strength):
     out.location = (600, 0)
     attr = nt.nodes.new("ShaderNodeAttribute")
     attr.attribute_name = GRID
-    attr.location = (-600, 0)
+    attr.location = (-700, 0)
+    cut = nt.nodes.new("ShaderNodeMapRange")
+    cut.name = "flametomo_cut"
+    cut.clamp = True
+    cut.inputs["From Max"].default_value = max(vmax, 1e-30)
+    cut.location = (-450, 0)
     scale = nt.nodes.new("ShaderNodeMath")
     scale.name = "flametomo_scale"
     scale.operation = "MULTIPLY"
-    scale.inputs[1].default_value = strength / max(vmax, 1e-30) / max(extent_units, 1e-30)
-    scale.location = (-350, -150)
-    norm = nt.nodes.new("ShaderNodeMath")
-    norm.operation = "MULTIPLY"
-    norm.inputs[1].default_value = 1.0 / max(vmax, 1e-30)
-    norm.location = (-350, 150)
+    scale.location = (-150, -150)
     ramp = nt.nodes.new("ShaderNodeValToRGB")
     ramp.location = (-150, 200)
     els = ramp.color_ramp.elements
@@ -103,39 +134,131 @@ def _emission_material(name, vmax, extent_units, strength):
     emit = nt.nodes.new("ShaderNodeEmission")
     emit.location = (250, 0)
     links = nt.links
-    links.new(attr.outputs["Fac"], norm.inputs[0])
-    links.new(attr.outputs["Fac"], scale.inputs[0])
-    links.new(norm.outputs[0], ramp.inputs["Fac"])
+    links.new(attr.outputs["Fac"], cut.inputs["Value"])
+    links.new(cut.outputs["Result"], ramp.inputs["Fac"])
+    links.new(cut.outputs["Result"], scale.inputs[0])
     links.new(ramp.outputs["Color"], emit.inputs["Color"])
     links.new(scale.outputs[0], emit.inputs["Strength"])
     links.new(emit.outputs["Emission"], out.inputs["Volume"])
     return mat
 
 
+def update_material(scene, vol_ob):
+    """The haze cut and the scale of the result's emission from the isosurface settings and
+    the emission strength (the brightest ray gains about ``emission_strength``)."""
+    mat = vol_ob.data.materials[0] if len(vol_ob.data.materials) else None
+    if mat is None or mat.node_tree is None or "flametomo_scale" not in mat.node_tree.nodes:
+        return
+    vmax = float(vol_ob.get("flametomo_max", 1.0))
+    cut = haze_cut(scene)
+    mat.node_tree.nodes["flametomo_cut"].inputs["From Min"].default_value = cut * vmax
+    paths_ = list(vol_ob.get("flametomo_paths", []))
+    path = float(np.interp(cut, CUTS, paths_)) if len(paths_) == len(CUTS) else \
+        float(vol_ob.get("flametomo_extent", 1.0)) * 0.3         # no table: a third of the box's width
+    mat.node_tree.nodes["flametomo_scale"].inputs[1].default_value = \
+        scene.flametomo.emission_strength / max(path, 1e-30)
+
+
 def _surface_material(name, colour, alpha):
+    """An isosurface that shows in a render without lights (the flame is the only light):
+    a faint emission of its colour, ``alpha`` of it opaque, the rest transparent; the
+    viewport shows its colour."""
     mat = bpy.data.materials.get(name) or bpy.data.materials.new(name)
     mat.diffuse_color = (*colour, alpha)
     if bpy.app.version < (5, 0, 0):
         mat.use_nodes = True
-    if mat.node_tree is not None:
-        bsdf = next((n for n in mat.node_tree.nodes if n.type == "BSDF_PRINCIPLED"), None)
-        if bsdf is not None:
-            bsdf.inputs["Base Color"].default_value = (*colour, 1.0)
-            bsdf.inputs["Alpha"].default_value = alpha
+    nt = mat.node_tree
+    nt.nodes.clear()
+    out = nt.nodes.new("ShaderNodeOutputMaterial")
+    out.location = (400, 0)
+    clear = nt.nodes.new("ShaderNodeBsdfTransparent")
+    clear.location = (0, 100)
+    emit = nt.nodes.new("ShaderNodeEmission")
+    emit.inputs["Color"].default_value = (*colour, 1.0)
+    emit.inputs["Strength"].default_value = ISO_EMISSION
+    emit.location = (0, -100)
+    mix = nt.nodes.new("ShaderNodeMixShader")
+    mix.inputs["Fac"].default_value = alpha
+    mix.location = (200, 0)
+    nt.links.new(clear.outputs[0], mix.inputs[1])
+    nt.links.new(emit.outputs[0], mix.inputs[2])
+    nt.links.new(mix.outputs[0], out.inputs["Surface"])
     if hasattr(mat, "surface_render_method"):          # EEVEE Next (4.2+)
-        mat.surface_render_method = "BLENDED" if alpha < 1 else "DITHERED"
+        mat.surface_render_method = "BLENDED"
     return mat
+
+
+# -----------------------------------------------------------------------------
+# A camera that frames the flame (F12 shows it)
+
+VIEW_NAME = "Flame View"
+
+
+def frame_flame(scene, vol_ob, volume, grid, direction=None, lens=50.0):
+    """The "Flame View" camera (made or moved) looking at the flame (the box holding 98 % of
+    the emission above the haze cut along each axis), from ``direction`` (from the flame
+    to the camera; default: where the first model camera is), at the distance that fits
+    that box's bounding sphere into the narrower side of the frame."""
+    v = np.asarray(volume, np.float64)
+    vmax = float(v.max()) if v.size else 0.0
+    m = np.clip(v - haze_cut(scene) * vmax, 0.0, None) if vmax > 0 else np.ones_like(v)
+    if not m.any():
+        m = np.ones_like(v)
+    # the box holding all but 1 % of the drawn emission on each side, along each axis (a few
+    # faint voxels far out, reconstruction noise, would otherwise set the framing)
+    lo_i, hi_i = [], []
+    for a in range(3):
+        c = np.cumsum(m.sum(axis=tuple(b for b in range(3) if b != a)))
+        c /= c[-1]
+        lo_i.append(int(np.searchsorted(c, 0.01)))
+        hi_i.append(int(np.searchsorted(c, 0.99)))
+    vs, centre_mm = np.asarray(grid.voxel_size, float), np.asarray(grid.center, float)
+    first = centre_mm - (np.asarray(v.shape) - 1) / 2.0 * vs
+    lo, hi = first + np.array(lo_i) * vs - vs / 2, first + np.array(hi_i) * vs + vs / 2
+    k = 1.0 / mm_per_unit(scene)
+    centre, radius = (lo + hi) / 2 * k, float(np.linalg.norm(hi - lo)) / 2 * k
+    if direction is None:
+        cams = sync.camera_objects(scene)
+        direction = (np.array(cams[0].matrix_world.translation) - centre) if cams else np.array([0.0, 0.0, -1.0])
+    direction = np.asarray(direction, float) / (np.linalg.norm(direction) or 1.0)
+    cam_ob = next((ob for ob in result_objects(scene, "VIEW")), None)
+    if cam_ob is None:
+        cam_ob = bpy.data.objects.new(VIEW_NAME, bpy.data.cameras.new(VIEW_NAME))
+        result_collection(scene).objects.link(cam_ob)
+        cam_ob.flametomo.role = "VIEW"
+    cam = cam_ob.data
+    cam.lens, cam.sensor_width, cam.sensor_fit = lens, 36.0, "AUTO"
+    r = scene.render
+    aspect = (r.resolution_x * r.pixel_aspect_x) / max(r.resolution_y * r.pixel_aspect_y, 1e-9)
+    half_fov = np.arctan(18.0 / lens * min(aspect, 1.0 / aspect))     # the narrower side
+    distance = radius / np.sin(half_fov) * 1.05
+    position = centre + direction * distance
+    up = (0.0, 1.0, 0.0) if abs(direction[1]) < 0.9 else (0.0, 0.0, 1.0)
+    from ..backend.rotation import look_at_rotation
+    R = look_at_rotation(position, centre, up)
+    from mathutils import Matrix, Vector
+    m = Matrix.Identity(4)
+    for i in range(3):
+        for j in range(3):
+            m[i][j] = float(R[i, j])
+    m.translation = Vector(position.tolist())
+    cam_ob.matrix_world = m
+    cam.clip_start, cam.clip_end = max(distance - 2 * radius, distance * 0.01), distance + 4 * radius
+    cam.dof.use_dof = False
+    return cam_ob
 
 
 def result_objects(scene, role):
     return [ob for ob in scene.objects if ob.flametomo.role == role]
 
 
-def load_volume(scene, vdb_path, vmax: float, extent_mm, name="Flame"):
+def load_volume(scene, vdb_path, vmax: float, extent_mm, name="Flame", volume=None, voxel_size_mm=None):
     """The reconstruction ``vdb_path`` as a Volume object (grid ``emission``, an index-to-world
     transform in mm scaled into scene units) with the emission material and isosurfaces at
-    ``scene.flametomo.iso_fractions`` of ``vmax``.  Replaces an earlier result, all or
-    nothing: when the new one cannot be made, the earlier one stays."""
+    ``scene.flametomo.iso_fractions`` of ``vmax``; ``volume`` (the array, with its
+    ``voxel_size_mm``) sets the emission's scale from the data (``peak_paths``).  Replaces
+    an earlier result, all or nothing: when the new one cannot be made, the earlier one
+    stays."""
     old = result_objects(scene, "ISOSURFACE") + result_objects(scene, "RESULT")
     with sync.replacing(old):
         vol = bpy.data.volumes.new(name)
@@ -153,25 +276,24 @@ def load_volume(scene, vdb_path, vmax: float, extent_mm, name="Flame"):
         ob["flametomo_max"] = float(vmax)
         ob["flametomo_files"] = paths.stored(Path(vdb_path).resolve().parent)
         ob["flametomo_extent"] = float(max(extent_mm)) * k
+        if volume is not None and voxel_size_mm is not None:
+            ob["flametomo_paths"] = peak_paths(volume, [d * k for d in voxel_size_mm])
         vol.display.density = 1.0 / max(vmax, 1e-30)      # the viewport shows the normalized grid
-        vol.materials.append(_emission_material(f"{name} emission", vmax, float(max(extent_mm)) * k,
-                                                scene.flametomo.emission_strength))
+        vol.render.space = "WORLD"             # emission per scene unit (the object's space is mm)
+        vol.materials.append(_emission_material(f"{name} emission", vmax))
         update_isosurfaces(scene)
     return ob
 
 
 def update_isosurfaces(scene):
     """(Re)make one Volume-to-Mesh isosurface per non-zero fraction of the result's maximum,
-    and refresh the emission strength."""
+    and refresh the emission's haze cut and strength."""
     results = result_objects(scene, "RESULT")
     if not results:
         return
     vol_ob = results[0]
     vmax = float(vol_ob.get("flametomo_max", 1.0))
-    mat = vol_ob.data.materials[0] if len(vol_ob.data.materials) else None
-    if mat is not None and mat.node_tree is not None and "flametomo_scale" in mat.node_tree.nodes:
-        mat.node_tree.nodes["flametomo_scale"].inputs[1].default_value = (
-            scene.flametomo.emission_strength / max(vmax, 1e-30) / max(vol_ob.get("flametomo_extent", 1.0), 1e-30))
+    update_material(scene, vol_ob)
     existing = {int(ob.get("flametomo_slot", -1)): ob for ob in result_objects(scene, "ISOSURFACE")}
     for slot, (fraction, colour, alpha) in enumerate(zip(scene.flametomo.iso_fractions, ISO_COLOURS, ISO_ALPHA)):
         ob = existing.pop(slot, None)

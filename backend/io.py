@@ -203,11 +203,16 @@ def openvdb_module():
 
 def write_vdb(path, volume: np.ndarray, voxel_size, center, grid_name: str = "emission"):
     """A float fog-volume grid whose index-to-world transform is in mm, so voxel (i, j, k)
-    lands at ``center + (idx - (shape-1)/2) * voxel_size``.  Returns False (and writes
-    nothing) when no OpenVDB module is available."""
+    lands at ``center + (idx - (shape-1)/2) * voxel_size``.  Written with the openvdb module
+    where there is one, else by ``vdb_file_bytes`` (no module needed: Blender 4.2/4.3
+    have none); returns True."""
     vdb = openvdb_module()
     if vdb is None:
-        return False
+        vs = np.asarray(voxel_size, float)
+        origin = np.asarray(center, float) - (np.asarray(np.shape(volume)) - 1) / 2.0 * vs
+        data = vdb_file_bytes(volume, vs, origin, grid_name)
+        atomic_write(Path(path), lambda tmp: tmp.write_bytes(data))
+        return True
     vol = np.ascontiguousarray(volume, dtype=np.float32)
     grid = vdb.FloatGrid()
     grid.copyFromArray(vol)
@@ -220,6 +225,86 @@ def write_vdb(path, volume: np.ndarray, voxel_size, center, grid_name: str = "em
     grid.transform = vdb.createLinearTransform(m.tolist())
     atomic_write(Path(path), lambda tmp: vdb.write(str(tmp), grids=[grid]))
     return True
+
+
+def vdb_file_bytes(volume: np.ndarray, voxel_size, origin, grid_name: str = "emission") -> bytes:
+    """An OpenVDB file (format 224, uncompressed) of one float fog-volume grid, from numpy
+    alone: index (i, j, k) of ``volume`` is voxel (i, j, k), at ``origin + idx * voxel_size``
+    in the world (a ScaleTranslateMap); voxels that are not 0 are active.
+
+    The layout is OpenVDB's ``Tree_float_5_4_3``: a root node with one 4096³ internal
+    node at the origin, 128³ internal nodes below it, and 8³ leaves holding the values;
+    leaves that are all 0 are left out.  Written as ``openvdb.write`` writes without
+    compression: header, file metadata, one grid descriptor with its stream offsets, the
+    grid's compression flags, metadata (``class``, ``name``), transform, topology (node
+    masks, a flag byte and every value of each internal node) and buffers (each leaf's
+    value mask, flag byte and 512 values)."""
+    import struct
+    import uuid
+
+    vol = np.asarray(volume, dtype=np.float32)
+    if vol.ndim != 3:
+        raise ValueError(f"a VDB grid needs a 3-D array, got shape {vol.shape}")
+    if max(vol.shape) > 4096:
+        raise ValueError(f"volume of shape {vol.shape}: more than 4096 voxels along an axis")
+
+    def string(text: str) -> bytes:
+        b = text.encode()
+        return struct.pack("<I", len(b)) + b
+
+    def mask(bits: np.ndarray) -> bytes:                   # NodeMask: uint64 words, bit n of word n >> 6
+        return np.packbits(bits.astype(np.uint8), bitorder="little").tobytes()
+
+    all_values = b"\x06"                                    # NO_MASK_AND_ALL_VALS: every value follows
+    nb = [-(-n // 8) for n in vol.shape]                    # leaves per axis
+    padded = np.zeros([8 * n for n in nb], np.float32)
+    padded[:vol.shape[0], :vol.shape[1], :vol.shape[2]] = vol
+    leaves = padded.reshape(nb[0], 8, nb[1], 8, nb[2], 8).transpose(0, 2, 4, 1, 3, 5).reshape(*nb, 512)
+    used = (leaves != 0).any(axis=3)                        # leaves with an active voxel
+
+    topology, buffers = [], []
+    node5_children = np.zeros(32 ** 3, bool)
+    node4_parts = []
+    for a in range(-(-nb[0] // 16)):                        # the 128³ nodes in index order (x, y, z)
+        for b in range(-(-nb[1] // 16)):
+            for c in range(-(-nb[2] // 16)):
+                block = used[16 * a:16 * a + 16, 16 * b:16 * b + 16, 16 * c:16 * c + 16]
+                if not block.any():
+                    continue
+                node5_children[(a << 10) + (b << 5) + c] = True
+                children = np.zeros((16, 16, 16), bool)
+                children[:block.shape[0], :block.shape[1], :block.shape[2]] = block
+                part = [mask(children.ravel()), mask(np.zeros(4096, bool)), all_values,
+                        np.zeros(4096, np.float32).tobytes()]
+                for i, j, k in np.argwhere(children):       # leaves in index order
+                    values = leaves[16 * a + i, 16 * b + j, 16 * c + k]
+                    active = mask(values != 0)
+                    part.append(active)
+                    buffers += [active, all_values, values.tobytes()]
+                node4_parts.append(b"".join(part))
+    if node4_parts:
+        topology = [struct.pack("<f", 0.0), struct.pack("<II", 0, 1), struct.pack("<iii", 0, 0, 0),
+                    mask(node5_children), mask(np.zeros(32 ** 3, bool)), all_values,
+                    np.zeros(32 ** 3, np.float32).tobytes(), *node4_parts]
+    else:                                                    # an empty grid: a root without children
+        topology = [struct.pack("<f", 0.0), struct.pack("<II", 0, 0)]
+
+    grid_meta = [("class", "fog volume"), ("name", grid_name)]
+    scale = np.asarray(voxel_size, float)                   # the map stores its derived values too
+    transform = np.concatenate([np.asarray(origin, float), scale, np.abs(scale), 1.0 / scale, 1.0 / scale ** 2,
+                                0.5 / scale]).astype("<f8").tobytes()
+    head = b"".join([struct.pack("<q", 0x56444220), struct.pack("<III", 224, 10, 0), b"\x01",
+                     str(uuid.uuid4()).encode(), struct.pack("<I", 0), struct.pack("<i", 1),
+                     string(grid_name), string("Tree_float_5_4_3"), string("")])
+    grid = b"".join([struct.pack("<I", 0),                  # compression: none
+                     struct.pack("<I", len(grid_meta)),
+                     *(string(k) + string("string") + string(v) for k, v in grid_meta),
+                     string("ScaleTranslateMap"), transform,
+                     struct.pack("<i", 1), *topology])       # the tree: one buffer per node
+    grid_pos = len(head) + 24
+    block_pos = grid_pos + len(grid)
+    body = b"".join(buffers)
+    return head + struct.pack("<qqq", grid_pos, block_pos, block_pos + len(body)) + grid + body
 
 
 class FileFormatWarning(UserWarning):

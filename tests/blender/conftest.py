@@ -2,12 +2,8 @@
 test, the compute backend to use, and a quick set-up of the small sample scene."""
 from __future__ import annotations
 
-from pathlib import Path
-
 import pytest
-
-REPO = Path(__file__).resolve().parents[2]
-SMALL3 = REPO / "sample_scenes" / "paper_three_cameras_small.toml"
+from blender_helpers import quick_setup
 
 
 @pytest.fixture(scope="module")
@@ -30,25 +26,30 @@ def backend(bpy):
     return "opencl" if checks.opencl_status()[0] else "numpy"
 
 
-def quick_setup(bpy, backend, iterations=2, shape=16):
-    """The small three-camera sample made quick (same box and optics, a coarser volume,
-    2² angular samples, no phantom supersampling, few iterations): the paths under test
-    are the same, the numbers cheaper."""
-    from flame_tomography.addon import sync
-    scene = bpy.context.scene
-    assert bpy.ops.flametomo.load_sample_scene(name=SMALL3.stem) == {"FINISHED"}
-    v = sync.volume_object(scene).flametomo.volume
-    v.shape = (shape,) * 3
-    v.voxel_size = (100.0 / shape,) * 3
-    v.supersample = 1
-    for ob in sync.camera_objects(scene):
-        ob.flametomo.camera.angular_samples = (2, 2)
-    scene.flametomo.backend = backend
-    scene.flametomo.iterations = iterations
-    return scene
-
-
 @pytest.fixture
 def quick(fresh, backend):
     """``quick(**kw)``: the quick set-up (``quick_setup``) in the fresh file."""
     return lambda **kw: quick_setup(fresh, backend, **kw)
+
+
+# The bpy 4.2 module (PyPI wheel) crashes while the interpreter shuts down once a property
+# with a Python update callback has been registered, even after it is unregistered again
+# (a plain `register_class` of a one-property group shows it; 4.5 and later do not).  The
+# tests have all run and reported by then; so that `make test-bpy BPY=4.2.x` returns pytest's
+# status and not the crash's, the process ends at once after the report, as Blender itself
+# would.  Only for the bpy module (no Blender binary), before 4.3.
+_status = {}
+
+
+def pytest_sessionfinish(session, exitstatus):
+    _status["exit"] = int(exitstatus)
+
+
+def pytest_unconfigure(config):
+    import os
+    import sys
+    bpy = sys.modules.get("bpy")
+    if bpy is not None and not bpy.app.binary_path and tuple(bpy.app.version[:2]) < (4, 3) and "exit" in _status:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(_status["exit"])

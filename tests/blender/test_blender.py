@@ -14,6 +14,7 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from blender_helpers import have_oiio, write_exr
 
 from flame_tomography.backend.cameras import CAMERA_KINDS, ModelSettings
 from flame_tomography.backend.scene import Scene
@@ -303,22 +304,30 @@ def test_simulate_images_match_backend(fresh, tmp_path, backend):
         img.pixels.foreach_get(raw)
         raw = raw.reshape(rows, cols, 4)
         assert np.array_equal(raw[-1, :, 0], got[0]) and np.array_equal(raw[..., 1], raw[..., 0])
-        np.testing.assert_array_equal(read_image(tmp_path / "out" / "simulate" / f"{name}.exr"), got)
+        if have_oiio():                   # the EXR files (Blender 4.2/4.3 have no module to write them)
+            np.testing.assert_array_equal(read_image(tmp_path / "out" / "simulate" / f"{name}.exr"), got)
+        else:
+            assert not (tmp_path / "out" / "simulate").exists()
 
 
 def test_import_images(fresh, tmp_path):
     bpy = fresh
     from flame_tomography.addon import results, sync
-    from flame_tomography.backend.io import write_image
     bpy.ops.flametomo.load_sample_scene(name=SMALL3.stem)
     rng = np.random.default_rng(0)
     left = rng.random((128, 128)).astype(np.float32)
     right = rng.random((128, 128)).astype(np.float32)
-    write_image(tmp_path / "left.exr", left)
-    write_image(tmp_path / "right.tif", right)
-    write_image(tmp_path / "other.exr", right)
+    write_exr(tmp_path / "left.exr", left)
+    right_name = "right.exr"
+    if have_oiio():                       # float TIFF: OpenImageIO only (Blender writes 8/16-bit TIFF)
+        from flame_tomography.backend.io import write_image
+        right_name = "right.tif"
+        write_image(tmp_path / right_name, right)
+    else:
+        write_exr(tmp_path / right_name, right)
+    write_exr(tmp_path / "other.exr", right)
     r = bpy.ops.flametomo.import_images(directory=str(tmp_path),
-                                        files=[{"name": "left.exr"}, {"name": "right.tif"}, {"name": "other.exr"}])
+                                        files=[{"name": "left.exr"}, {"name": right_name}, {"name": "other.exr"}])
     assert r == {"FINISHED"}
     cams = {sync.model_name(o): o for o in sync.camera_objects(bpy.context.scene)}
     assert cams["left"].flametomo.camera.image.name == "left.measured"
@@ -326,7 +335,7 @@ def test_import_images(fresh, tmp_path):
     np.testing.assert_array_equal(results.image_to_array(bpy.data.images["right.measured"]), right)
     assert cams["left"].flametomo.camera.measurement_image == str(tmp_path / "left.exr")
     # a file of the wrong size for the camera is refused
-    write_image(tmp_path / "small.exr", left[:50])
+    write_exr(tmp_path / "small.exr", left[:50])
     with pytest.raises(RuntimeError, match="50 rows"):
         bpy.ops.flametomo.import_images(filepath=str(tmp_path / "small.exr"), camera="plenoptic")
 

@@ -10,6 +10,7 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from blender_helpers import SMALL3, write_exr
 from test_blender import _Layout
 
 pytestmark = pytest.mark.blender
@@ -31,7 +32,6 @@ def test_images_survive_save_and_reopen(quick, tmp_path):
     save and reopen they hold the same pixels, the camera still points at its measurement,
     whose source file name is kept relative to the .blend, and Reconstruct runs on them."""
     from flame_tomography.addon import sync
-    from flame_tomography.backend.io import write_image
     scene = quick()
     bpy = __import__("bpy")
     project = tmp_path / "project"
@@ -39,7 +39,7 @@ def test_images_survive_save_and_reopen(quick, tmp_path):
     assert bpy.ops.flametomo.simulate() == {"FINISHED"}
     rng = np.random.default_rng(3)
     measured = (rng.random((128, 128)) * 1e-3).astype(np.float32)       # not a simulation
-    write_image(project / "data" / "left.exr", measured)
+    write_exr(project / "data" / "left.exr", measured)
     assert bpy.ops.flametomo.import_images(filepath=str(project / "data" / "left.exr"),
                                            camera="left") == {"FINISHED"}
     cams = _cameras(bpy)
@@ -81,8 +81,6 @@ def test_images_survive_save_and_reopen(quick, tmp_path):
 def _quick_scene_file(folder, measured: dict):
     """The small three-camera sample made quick (as ``quick_setup``), written to
     ``folder/scene.toml`` with measurement images (relative to the scene file)."""
-    from conftest import SMALL3
-
     from flame_tomography.backend.scene import Scene
     d = Scene.load(SMALL3).to_dict()
     d["volume"].update(shape=[16, 16, 16], voxel_size=[6.25] * 3)
@@ -115,11 +113,10 @@ def test_project_folder_can_be_moved(fresh, backend, tmp_path):
     import shutil
 
     from flame_tomography.addon import sync
-    from flame_tomography.backend.io import write_image
     bpy = fresh
     project = tmp_path / "project"
     (project / "data").mkdir(parents=True)
-    write_image(project / "data" / "left.exr", (np.random.default_rng(1).random((128, 128)) * 1e-3)
+    write_exr(project / "data" / "left.exr", (np.random.default_rng(1).random((128, 128)) * 1e-3)
                 .astype(np.float32))
     scene_file = _quick_scene_file(project, {"left": "data/left.exr"})
     assert bpy.ops.flametomo.import_scene(filepath=str(scene_file)) == {"FINISHED"}
@@ -278,8 +275,6 @@ def test_failures_leave_nothing_half_made(fresh, monkeypatch, tmp_path):
     """An error while adding a camera, importing a scene or bringing in a result removes what
     was made, and what was there before stays as it was."""
     bpy = fresh
-    from conftest import SMALL3
-
     from flame_tomography.addon import results, sync
     scene = bpy.context.scene
     assert bpy.ops.flametomo.load_sample_scene(name="paper_plenoptic_small") == {"FINISHED"}
@@ -323,7 +318,7 @@ def test_operators_make_one_undo_step_each(bpy):
     Reconstruct: their images, objects and materials with it); the others change nothing."""
     from flame_tomography.addon import ops
     changes = {"add_camera", "add_volume", "load_sample_scene", "import_scene", "simulate", "reconstruct",
-               "import_images", "keep_results", "sync"}
+               "import_images", "keep_results", "sync", "render_through"}
     for cls in ops.CLASSES:
         name = cls.bl_idname.split(".")[1]
         if name in changes:
@@ -416,3 +411,156 @@ def test_lenslet_mesh_is_rebuilt_only_when_it_changes(fresh):
         sync.mla_object(cam).data["marker"] = 1
         setattr(c, prop, value)
         assert "marker" not in sync.mla_object(cam).data, prop
+
+
+# -- Blender 4.2/4.3: no openvdb, no OpenImageIO; no matplotlib in any Blender ----------------------
+
+def test_vdb_writer_without_openvdb(bpy, tmp_path, monkeypatch):
+    """The add-on's own VDB writer (no openvdb module) makes a file that the openvdb module and
+    Blender read as the same grid: values, active voxels, mm transform, name and class."""
+    import sys
+
+    from flame_tomography.backend import io
+    vdb = io.openvdb_module()
+    if vdb is None:
+        pytest.skip("no openvdb module to check the file against")
+    rng = np.random.default_rng(5)
+    vol = rng.random((20, 9, 130)).astype(np.float32)
+    vol[vol < 0.7] = 0.0
+    monkeypatch.setitem(sys.modules, "openvdb", None)
+    monkeypatch.setitem(sys.modules, "pyopenvdb", None)
+    assert io.openvdb_module() is None
+    path = tmp_path / "own.vdb"
+    assert io.write_vdb(path, vol, (1.5, 2.0, 3.0), (4.0, -5.0, 6.0))
+    monkeypatch.undo()
+    grid = vdb.read(str(path), "emission")
+    back = np.zeros(vol.shape, np.float32)
+    grid.copyToArray(back, ijk=(0, 0, 0))
+    assert np.array_equal(back, vol) and grid.activeVoxelCount() == int((vol != 0).sum())
+    assert grid.gridClass == vdb.GridClass.FOG_VOLUME and grid.background == 0.0
+    first = np.array([4.0, -5.0, 6.0]) - (np.array(vol.shape) - 1) / 2 * np.array([1.5, 2.0, 3.0])
+    assert np.allclose(grid.transform.indexToWorld((0, 0, 0)), first)
+    assert np.allclose(grid.transform.indexToWorld((1, 1, 1)), first + [1.5, 2.0, 3.0])
+    arr, voxel, center = io.read_vdb(path)                    # the backend's reader: the active block
+    (i0, j0, k0), (i1, j1, k1) = grid.evalActiveVoxelBoundingBox()
+    assert np.array_equal(arr, vol[i0:i1 + 1, j0:j1 + 1, k0:k1 + 1]) and np.allclose(voxel, (1.5, 2.0, 3.0))
+    blender_vol = bpy.data.volumes.new("probe")
+    try:
+        blender_vol.filepath = str(path)
+        assert blender_vol.grids.load(), blender_vol.grids.error_message
+        assert [g.name for g in blender_vol.grids] == ["emission"]
+        assert np.allclose(np.diag(np.array(blender_vol.grids["emission"].matrix_object))[:3], (1.5, 2.0, 3.0))
+    finally:
+        bpy.data.volumes.remove(blender_vol)
+
+
+def _hide_modules(monkeypatch, *names):
+    import sys
+    for name in names:
+        monkeypatch.setitem(sys.modules, name, None)
+
+
+def test_blender_42_without_openvdb_openimageio_matplotlib(quick, tmp_path, monkeypatch):
+    """As in Blender 4.2/4.3 (no openvdb, no OpenImageIO) and without matplotlib (no
+    Blender has it): the panel says what works differently and names the fix for this
+    Blender; Simulate keeps its images in the .blend and says why no EXR files; a measured
+    EXR is imported with Blender's reader; Reconstruct still gives a Volume with
+    isosurfaces and writes report.json (no plots, with a note); a .vdb phantom is refused
+    before anything is computed, naming the fix; no message claims Blender bundles a
+    module it does not have."""
+    import json
+
+    from flame_tomography.addon import checks, jobs
+    scene = quick()
+    bpy = __import__("bpy")
+    scene.flametomo.output_dir = str(tmp_path / "out")
+    write_exr(tmp_path / "left.exr", np.full((128, 128), 1e-4, np.float32))       # before hiding the modules
+    _hide_modules(monkeypatch, "openvdb", "pyopenvdb", "OpenImageIO", "matplotlib")
+    notes = checks.module_notes()
+    assert any("no OpenImageIO module" in n for n in notes) and any("no openvdb module" in n for n in notes)
+
+    reports = []
+    job = jobs.SimulateJob.from_blender(scene).run()
+    reports += job.finish(bpy.context)
+    assert job.state == "done" and all(f"{n}.sim" in bpy.data.images for n in ("left", "right", "plenoptic"))
+    assert any("no EXR/PNG files written" in text and "kept in the .blend" in text for _, text in reports)
+    assert not (tmp_path / "out" / "simulate").exists()
+
+    assert bpy.ops.flametomo.import_images(filepath=str(tmp_path / "left.exr"), camera="left") == {"FINISHED"}
+    from flame_tomography.addon import results
+    assert np.array_equal(results.image_to_array(bpy.data.images["left.measured"]), np.full((128, 128), 1e-4,
+                                                                                             np.float32))
+
+    job = jobs.ReconstructJob.from_blender(scene).run()
+    reports += job.finish(bpy.context)
+    assert job.state == "done", job.error or reports
+    vol = _result(bpy).data
+    assert vol.grids.load() and "emission" in [g.name for g in vol.grids]
+    assert all(n > 0 for n in _isosurface_vertices(bpy))
+    out = tmp_path / "out" / "reconstruction"
+    report = json.loads((out / "report.json").read_text())
+    assert "recon.vdb" in report["files"] and not (out / "cost.png").exists() and not (out / "mip.png").exists()
+    assert "plots_note" in report
+    assert any("cost.png and mip.png skipped" in text and "matplotlib" in text for _, text in reports)
+
+    from flame_tomography.addon import props, sync
+    from flame_tomography.backend import schema
+    v = sync.volume_object(scene).flametomo.volume
+    (tmp_path / "phantom.vdb").write_bytes(b"")
+    v.phantom = props.excluded_item(schema.field_at("phantom", None, "kind"))
+    v.phantom_file = str(tmp_path / "phantom.vdb")
+    from flame_tomography.backend.scene import SceneError
+    with pytest.raises(SceneError, match="no openvdb module to read .vdb files: save the phantom as .npy"):
+        jobs.SimulateJob.from_blender(scene)
+    texts = [text for _, text in reports] + notes
+    assert not any("Blender bundles it" in t for t in texts)
+
+
+# -- render-ready results ------------------------------------------------------------------------------
+
+def test_f12_after_reconstruct_shows_the_flame(quick, tmp_path):
+    """After Reconstruct the scene camera is the "Flame View" camera framing the flame, and a
+    small headless Cycles render through it shows the flame over a sensible part of the
+    frame, not saturated (the emission scale comes from the data's brightest ray), no haze
+    towards the edges (emission below the lowest isosurface is cut in the material, the
+    data keep it), the isosurfaces visible (bluish pixels of the 2 % surface).  Render
+    Through makes a model camera the scene camera with its sensor's aspect."""
+    from blender_helpers import render
+
+    from flame_tomography.addon import results, sync
+    scene = quick(iterations=8)
+    bpy = __import__("bpy")
+    scene.flametomo.output_dir = str(tmp_path / "out")
+    assert bpy.ops.flametomo.simulate() == {"FINISHED"}
+    assert bpy.ops.flametomo.reconstruct() == {"FINISHED"}
+    assert scene.camera is not None and scene.camera.flametomo.role == "VIEW"
+    vol_ob = _result(bpy)
+    assert vol_ob.data.render.space == "WORLD"
+    nodes = vol_ob.data.materials[0].node_tree.nodes
+    assert nodes["flametomo_cut"].inputs["From Min"].default_value == pytest.approx(0.02 * vol_ob["flametomo_max"])
+    data = np.load(tmp_path / "out" / "reconstruction" / "recon.npy")
+    assert (0 < data).mean() > (data > 0.02 * data.max()).mean()            # the haze is in the data
+
+    px = render(bpy, scene, tmp_path / "f12.png")
+    lum = px.mean(axis=2)
+    assert px.max() < 0.99 and (px >= 0.99).sum() == 0, px.max()              # not blown out
+    covered = (lum > 0.05).mean()
+    assert 0.05 < covered < 0.6, covered                                       # the flame fills a part
+    rows, cols = lum.shape
+    edge = np.concatenate([lum[: rows // 10].ravel(), lum[-rows // 10:].ravel(),
+                           lum[:, : cols // 10].ravel(), lum[:, -cols // 10:].ravel()])
+    assert edge.max() < 0.05, edge.max()                                       # no haze round it
+    centre = lum[rows // 4: 3 * rows // 4, cols // 4: 3 * cols // 4]
+    assert centre.max() > 0.3                                                  # the core is bright
+    bluish = (px[..., 2] > px[..., 0] + 0.05).mean()
+    assert bluish > 0.01, bluish                                               # the 2 % isosurface shows
+
+    plen = sync.camera_objects(scene)[0]
+    assert bpy.ops.flametomo.render_through(camera=plen.name) == {"FINISHED"}
+    assert scene.camera == plen and scene.flametomo.render_camera == "KEEP"
+    assert bpy.ops.flametomo.reconstruct() == {"FINISHED"}
+    assert scene.camera == plen and results.result_objects(scene, "VIEW")       # the user's choice kept
+    plen.flametomo.camera.pixels = (320, 240)
+    assert bpy.ops.flametomo.render_through(camera=plen.name) == {"FINISHED"}
+    r = scene.render
+    assert r.resolution_y / r.resolution_x == pytest.approx(240 / 320, abs=0.01)

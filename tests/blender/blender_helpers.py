@@ -1,0 +1,79 @@
+"""Helpers of the Blender tests (imported by the test modules and conftest.py)."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[2]
+SMALL3 = REPO / "sample_scenes" / "paper_three_cameras_small.toml"
+
+
+def have_oiio() -> bool:
+    from flame_tomography.addon import checks
+    return checks.have_module("OpenImageIO")
+
+
+def write_exr(path, array):
+    """A one-value-per-pixel float EXR: through OpenImageIO where this Blender has it, else
+    (Blender 4.2/4.3) through Blender's own writer (grey RGBA, float32, exact)."""
+    if have_oiio():
+        from flame_tomography.backend.io import write_image
+        write_image(path, array)
+        return
+    import bpy
+    a = np.asarray(array, np.float32)
+    rows, cols = a.shape
+    img = bpy.data.images.new("flametomo_test_write", width=cols, height=rows, alpha=False, float_buffer=True,
+                              is_data=True)
+    try:
+        rgba = np.ones((rows, cols, 4), np.float32)
+        rgba[..., :3] = a[::-1, :, None]
+        img.pixels.foreach_set(rgba.ravel())
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        img.filepath_raw = str(path)
+        img.file_format = "OPEN_EXR"
+        img.save()
+    finally:
+        bpy.data.images.remove(img)
+
+
+def quick_setup(bpy, backend, iterations=2, shape=16):
+    """The small three-camera sample made quick (same box and optics, a coarser volume,
+    2² angular samples, no phantom supersampling, few iterations): the paths under test
+    are the same, the numbers cheaper."""
+    from flame_tomography.addon import sync
+    scene = bpy.context.scene
+    assert bpy.ops.flametomo.load_sample_scene(name=SMALL3.stem) == {"FINISHED"}
+    v = sync.volume_object(scene).flametomo.volume
+    v.shape = (shape,) * 3
+    v.voxel_size = (100.0 / shape,) * 3
+    v.supersample = 1
+    for ob in sync.camera_objects(scene):
+        ob.flametomo.camera.angular_samples = (2, 2)
+    scene.flametomo.backend = backend
+    scene.flametomo.iterations = iterations
+    return scene
+
+
+def render(bpy, scene, path, width=120, height=90, samples=8):
+    """F12 headless: Cycles on the CPU, a small PNG through the scene's view transform;
+    returns the (rows, cols, 3) display values in 0..1, row 0 the top."""
+    r = scene.render
+    r.engine = "CYCLES"
+    scene.cycles.samples = samples
+    scene.cycles.device = "CPU"
+    if hasattr(scene.cycles, "use_denoising"):
+        scene.cycles.use_denoising = False
+    r.resolution_x, r.resolution_y, r.resolution_percentage = width, height, 100
+    r.image_settings.file_format = "PNG"
+    r.filepath = str(path)
+    bpy.ops.render.render(write_still=True)
+    img = bpy.data.images.load(str(path), check_existing=False)
+    try:
+        img.colorspace_settings.is_data = True            # the PNG's stored values
+        px = np.empty(img.size[0] * img.size[1] * img.channels, np.float32)
+        img.pixels.foreach_get(px)
+        return px.reshape(img.size[1], img.size[0], img.channels)[::-1, :, :3].copy()
+    finally:
+        bpy.data.images.remove(img)
