@@ -183,7 +183,18 @@ def opencl_status(refresh=False) -> tuple[bool, str]:
 # -- Python modules this Blender may lack (Blender 4.2 and 4.3 have no openvdb and OpenImageIO
 # modules, no Blender bundles matplotlib): what goes without them, and the fix that applies here
 
+_module_cache: dict[str, bool] = {}
+
+
 def have_module(name: str) -> bool:
+    """Whether this Blender's Python has module ``name`` (looked for once; the panel asks on
+    every redraw)."""
+    if name not in _module_cache:
+        _module_cache[name] = _find_module(name)
+    return _module_cache[name]
+
+
+def _find_module(name: str) -> bool:
     from ..backend import io
     if name == "openvdb":
         return io.openvdb_module() is not None
@@ -235,3 +246,4 @@ def clear_cache():
     _opencl_cache = None
     _device_memory_cache = None
     _warnings_cache.clear()
+    _module_cache.clear()

@@ -15,8 +15,9 @@ from .units import mm_per_unit
 RESULT_COLLECTION = "Flame Tomography Result"
 GRID = "emission"
 ISO_COLOURS = ((0.10, 0.35, 1.00), (0.10, 0.80, 0.20), (1.00, 0.10, 0.08))   # blue, green, red
-ISO_ALPHA = (0.15, 0.3, 0.5)           # opaque part of each isosurface in a render
-ISO_EMISSION = 0.25                      # their faint glow, against a flame of about 1
+ISO_ALPHA = (0.15, 0.3, 0.5)           # how much each isosurface shows in a render:
+ISO_BLOCK = 0.3                          #   light of the flame it stops, times alpha
+ISO_EMISSION = 0.4                       #   its own glow, times alpha (the flame's brightest ray: ~1)
 
 
 # -----------------------------------------------------------------------------
@@ -160,9 +161,10 @@ def update_material(scene, vol_ob):
 
 
 def _surface_material(name, colour, alpha):
-    """An isosurface that shows in a render without lights (the flame is the only light):
-    a faint emission of its colour, ``alpha`` of it opaque, the rest transparent; the
-    viewport shows its colour."""
+    """An isosurface that shows in a render without lights (the flame is the only light) and
+    does not hide the flame: a faint glow of its colour added to a surface that lets most
+    light through (``alpha`` sets both: the inner surfaces show more); the viewport shows
+    its colour."""
     mat = bpy.data.materials.get(name) or bpy.data.materials.new(name)
     mat.diffuse_color = (*colour, alpha)
     if bpy.app.version < (5, 0, 0):
@@ -172,17 +174,17 @@ def _surface_material(name, colour, alpha):
     out = nt.nodes.new("ShaderNodeOutputMaterial")
     out.location = (400, 0)
     clear = nt.nodes.new("ShaderNodeBsdfTransparent")
+    clear.inputs["Color"].default_value = (*([1.0 - ISO_BLOCK * alpha] * 3), 1.0)
     clear.location = (0, 100)
     emit = nt.nodes.new("ShaderNodeEmission")
     emit.inputs["Color"].default_value = (*colour, 1.0)
-    emit.inputs["Strength"].default_value = ISO_EMISSION
+    emit.inputs["Strength"].default_value = ISO_EMISSION * alpha
     emit.location = (0, -100)
-    mix = nt.nodes.new("ShaderNodeMixShader")
-    mix.inputs["Fac"].default_value = alpha
-    mix.location = (200, 0)
-    nt.links.new(clear.outputs[0], mix.inputs[1])
-    nt.links.new(emit.outputs[0], mix.inputs[2])
-    nt.links.new(mix.outputs[0], out.inputs["Surface"])
+    add = nt.nodes.new("ShaderNodeAddShader")
+    add.location = (200, 0)
+    nt.links.new(clear.outputs[0], add.inputs[0])
+    nt.links.new(emit.outputs[0], add.inputs[1])
+    nt.links.new(add.outputs[0], out.inputs["Surface"])
     if hasattr(mat, "surface_render_method"):          # EEVEE Next (4.2+)
         mat.surface_render_method = "BLENDED"
     return mat

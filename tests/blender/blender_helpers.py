@@ -77,3 +77,75 @@ def render(bpy, scene, path, width=120, height=90, samples=8):
         return px.reshape(img.size[1], img.size[0], img.channels)[::-1, :, :3].copy()
     finally:
         bpy.data.images.remove(img)
+
+
+def display(array, gamma=1 / 2.2):
+    """A camera image as display values 0..1 (scaled to its maximum, gamma for the eye)."""
+    a = np.asarray(array, np.float64)
+    peak = float(a.max()) if a.size and a.max() > 0 else 1.0
+    return np.clip(a / peak, 0.0, 1.0) ** gamma
+
+
+def save_png(bpy, path, rgb):
+    """(rows, cols) or (rows, cols, 3) display values 0..1 (row 0 the top) as an 8-bit PNG
+    through Blender's image writer."""
+    a = np.asarray(rgb, np.float32)
+    if a.ndim == 2:
+        a = np.repeat(a[..., None], 3, axis=2)
+    rows, cols = a.shape[:2]
+    img = bpy.data.images.new("flametomo_picture", width=cols, height=rows, alpha=False)
+    try:
+        rgba = np.ones((rows, cols, 4), np.float32)
+        rgba[..., :3] = a[::-1]
+        img.pixels.foreach_set(rgba.ravel())
+        img.filepath_raw = str(path)
+        img.file_format = "PNG"
+        img.save()
+    finally:
+        bpy.data.images.remove(img)
+
+
+def first_session(bpy, folder, backend="opencl", iterations=2, shape=16, angular=2, size=(96, 72), samples=4):
+    """The walk-through of docs/blender.md "Your first session", with the operators only (so
+    it runs the installed extension as well as this checkout): in an empty file Add Volume
+    and Add Camera; Load Sample Scene (the small three-camera set-up replaces them); Add
+    Camera (a fourth, single-lens camera); Simulate; Reconstruct; save; reopen; F12.
+    ``iterations``, ``shape`` (voxels per axis), ``angular`` (samples per axis) and the
+    render's ``size``/``samples`` set the cost.  Returns what a caller checks or shows:
+    the simulated images, the renders before and after reopening, the .blend's path."""
+    from pathlib import Path
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    out = {}
+    bpy.ops.wm.read_homefile(use_empty=True, use_factory_startup=True)
+    scene = bpy.context.scene
+    assert bpy.ops.flametomo.add_volume() == {"FINISHED"}
+    assert bpy.ops.flametomo.add_camera(kind="PLENOPTIC") == {"FINISHED"}
+    out["added"] = sorted(ob.flametomo.role for ob in scene.objects)
+    assert bpy.ops.flametomo.load_sample_scene(name=SMALL3.stem) == {"FINISHED"}
+    assert bpy.ops.flametomo.add_camera(kind="SINGLE_LENS", name="fourth") == {"FINISHED"}
+    box = next(ob for ob in scene.objects if ob.flametomo.role == "VOLUME").flametomo.volume
+    box.shape, box.voxel_size, box.supersample = (shape,) * 3, (100.0 / shape,) * 3, 1
+    for ob in scene.objects:
+        if ob.flametomo.role == "CAMERA":
+            ob.flametomo.camera.angular_samples = (angular, angular)
+    scene.flametomo.backend = backend
+    scene.flametomo.iterations = iterations
+    assert bpy.ops.wm.save_as_mainfile(filepath=str(folder / "first.blend")) == {"FINISHED"}
+    assert bpy.ops.flametomo.simulate() == {"FINISHED"}
+    out["images"] = {img.name: _pixels(img) for img in bpy.data.images if img.name.endswith(".sim")}
+    assert bpy.ops.flametomo.reconstruct() == {"FINISHED"}
+    out["camera"] = scene.camera.name
+    out["render"] = render(bpy, scene, folder / "f12.png", *size, samples=samples)
+    assert bpy.ops.wm.save_mainfile() == {"FINISHED"}
+    bpy.ops.wm.read_homefile(use_empty=True, use_factory_startup=True)
+    bpy.ops.wm.open_mainfile(filepath=str(folder / "first.blend"))
+    out["reopened"] = render(bpy, bpy.context.scene, folder / "f12_reopened.png", *size, samples=samples)
+    out["blend"] = folder / "first.blend"
+    return out
+
+
+def _pixels(img):
+    px = np.empty(img.size[0] * img.size[1] * img.channels, np.float32)
+    img.pixels.foreach_get(px)
+    return px.reshape(img.size[1], img.size[0], img.channels)[::-1, :, 0].copy()

@@ -16,9 +16,19 @@ import tomllib
 import zipfile
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 pytestmark = pytest.mark.blender
+
+
+def backend_name():
+    from flame_tomography.backend.opencl_model import OpenCLUnavailable, choose_device
+    try:
+        choose_device(None)
+    except (OpenCLUnavailable, ImportError):
+        return "numpy"
+    return "opencl"
 
 REPO = Path(__file__).resolve().parents[2]
 IGNORE = shutil.ignore_patterns(".git", ".venv*", "__pycache__", "*.pyc", "tests", "out", "dist", "build",
@@ -92,6 +102,9 @@ def test_check_zip_refuses_experiments_and_tools(tmp_path):
 
 
 def test_build_install_enable_run(bpy_module, tmp_path):
+    """The real build (on a copy of the tree, a small local wheel) installed into the
+    temporary user folder and enabled; the wheel importable; the first-session walk-through
+    run with the installed copy; uninstalled without leftovers."""
     bpy = bpy_module
     import flame_tomography
     tool = _tool()
@@ -130,11 +143,18 @@ def test_build_install_enable_run(bpy_module, tmp_path):
         # the bundled wheel is importable
         probe = importlib.import_module("flametomo_probe")
         assert probe.VALUE == 42
-        # one operator from the installed copy
-        bpy.ops.wm.read_homefile(use_empty=True, use_factory_startup=True)
-        assert bpy.ops.flametomo.load_sample_scene(name="paper_plenoptic_small") == {"FINISHED"}
-        roles = sorted(ob.flametomo.role for ob in bpy.context.scene.objects)
-        assert roles == ["CAMERA", "MLA", "VOLUME"]
+        # the walk-through of docs/blender.md with the installed copy: add a volume and a camera,
+        # load a sample, add a camera, simulate, reconstruct, save, reopen, render
+        from blender_helpers import first_session
+        done = first_session(bpy, tmp_path / "session", backend=backend_name())
+        assert done["added"] == ["CAMERA", "MLA", "VOLUME"]
+        assert sorted(done["images"]) == ["fourth.sim", "left.sim", "plenoptic.sim", "right.sim"]
+        assert all(a.max() > 0 for a in done["images"].values())
+        assert done["camera"] == "Flame View"
+        for picture in (done["render"], done["reopened"]):
+            assert picture.max() > 0.2 and (picture >= 0.99).sum() == 0      # the flame, not blown out
+        np.testing.assert_allclose(done["reopened"], done["render"], atol=0.1)
+        assert (tmp_path / "session" / "flame_tomography_out" / "first" / "reconstruction" / "recon.vdb").is_file()
     finally:
         bpy.ops.preferences.addon_disable(module=module)
         bpy.ops.extensions.package_uninstall(repo_index=repo_index, pkg_id="flame_tomography")

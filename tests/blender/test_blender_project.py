@@ -454,13 +454,17 @@ def test_vdb_writer_without_openvdb(bpy, tmp_path, monkeypatch):
         bpy.data.volumes.remove(blender_vol)
 
 
-def _hide_modules(monkeypatch, *names):
+def _hide_modules(monkeypatch, request, *names):
     import sys
+
+    from flame_tomography.addon import checks
     for name in names:
         monkeypatch.setitem(sys.modules, name, None)
+    checks._module_cache.clear()                         # looked for again, now missing
+    request.addfinalizer(checks._module_cache.clear)     # and again once they are back
 
 
-def test_blender_42_without_openvdb_openimageio_matplotlib(quick, tmp_path, monkeypatch):
+def test_blender_42_without_openvdb_openimageio_matplotlib(quick, tmp_path, monkeypatch, request):
     """As in Blender 4.2/4.3 (no openvdb, no OpenImageIO) and without matplotlib (no
     Blender has it): the panel says what works differently and names the fix for this
     Blender; Simulate keeps its images in the .blend and says why no EXR files; a measured
@@ -475,7 +479,7 @@ def test_blender_42_without_openvdb_openimageio_matplotlib(quick, tmp_path, monk
     bpy = __import__("bpy")
     scene.flametomo.output_dir = str(tmp_path / "out")
     write_exr(tmp_path / "left.exr", np.full((128, 128), 1e-4, np.float32))       # before hiding the modules
-    _hide_modules(monkeypatch, "openvdb", "pyopenvdb", "OpenImageIO", "matplotlib")
+    _hide_modules(monkeypatch, request, "openvdb", "pyopenvdb", "OpenImageIO", "matplotlib")
     notes = checks.module_notes()
     assert any("no OpenImageIO module" in n for n in notes) and any("no openvdb module" in n for n in notes)
 
@@ -558,6 +562,7 @@ def test_f12_after_reconstruct_shows_the_flame(quick, tmp_path):
     plen = sync.camera_objects(scene)[0]
     assert bpy.ops.flametomo.render_through(camera=plen.name) == {"FINISHED"}
     assert scene.camera == plen and scene.flametomo.render_camera == "KEEP"
+    scene.flametomo.iterations = 1
     assert bpy.ops.flametomo.reconstruct() == {"FINISHED"}
     assert scene.camera == plen and results.result_objects(scene, "VIEW")       # the user's choice kept
     plen.flametomo.camera.pixels = (320, 240)
