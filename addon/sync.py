@@ -556,10 +556,6 @@ def _ring(seg: int, radius: float) -> np.ndarray:
     return np.stack([np.cos(angles), np.sin(angles)], axis=1) * radius
 
 
-def _material_slot(fls, index_of):
-    return [index_of[f] for f in fls]
-
-
 def drawing_keys(scene, c, fls) -> tuple[str, dict]:
     """(topology, shape) of the lenslet mesh: the topology (which lenslets, how many corners,
     which material each) changes with the lattice and the sensor; the shape (disk radius,
