@@ -81,9 +81,9 @@ def write_reconstruction(scene, result, out_dir, extra: dict | None = None, trut
     ``OutputError`` and the folder keeps its old set; nothing else in the folder is touched.
     ``out_dir`` may be an opened ``OutputSet`` (then the caller adds its own files, e.g. the
     checkpoint, and commits); otherwise the set is opened and committed here.  Without
-    openvdb there is no .vdb, without matplotlib (as in Blender) no plots; the result
-    still counts.  Returns ``{"files": {name: path}, "vdb_note": why no .vdb or None,
-    "plots_note": why no plots or None}``."""
+    openvdb the .vdb comes from io's own writer; without matplotlib (as in Blender) there
+    are no plots; the result still counts.  Returns ``{"files": {name: path}, "vdb_note":
+    why no .vdb or None, "plots_note": why no plots or None}``."""
     own = not isinstance(out_dir, OutputSet)
     outset = open_output_set(out_dir) if own else out_dir
     try:

@@ -12,10 +12,19 @@ def test_write_reconstruction_without_openvdb(three, tmp_path, monkeypatch):
     sc, ops, x, images = three
     r = reconstruct(sc, images, settings=S(iterations=2), backend="csr", operators=ops)
     import flame_tomography.backend.io as io
+    real = io.openvdb_module()
     monkeypatch.setattr(io, "openvdb_module", lambda: None)
     w = write_reconstruction(sc, r, tmp_path)
-    assert "recon.vdb" not in w["files"] and "openvdb" in w["vdb_note"] and not (tmp_path / "recon.vdb").exists()
+    # recon.vdb by the backend's own writer (io.vdb_file_bytes: Blender 4.2/4.3 have no module)
+    assert "recon.vdb" in w["files"] and w["vdb_note"] is None and (tmp_path / "recon.vdb").is_file()
     assert np.array_equal(np.load(tmp_path / "recon.npy"), r.volume)
+    monkeypatch.undo()
+    if real is not None:                      # the file read back by the openvdb module
+        arr, voxel, center = io.read_vdb(tmp_path / "recon.vdb", "emission")
+        nz = np.argwhere(np.asarray(r.volume, np.float32) != 0)
+        lo, hi = nz.min(0), nz.max(0) + 1
+        assert np.array_equal(arr, np.asarray(r.volume, np.float32)[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]])
+        assert np.allclose(voxel, sc.volume.voxel_size)
 
 
 def test_write_reconstruction_without_matplotlib(three, tmp_path, monkeypatch):
