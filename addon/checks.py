@@ -14,6 +14,7 @@ import bpy
 from ..backend import resources, schema, setup_checks
 from ..backend.scene import Scene, SceneError
 from . import sync
+from .units import mm_per_unit
 
 _opencl_cache = None
 _device_memory_cache: tuple[float, float] | None = None
@@ -58,6 +59,11 @@ def _focal_lengths_text(cam_ob) -> list[str]:
 
 def microimages(cam_ob) -> list[str]:
     """Warnings about a plenoptic camera's lenslets and microlens images (empty when fine)."""
+    state = repr((_holder_state(cam_ob.flametomo.camera), sync.mla_object(cam_ob) is not None))
+    return _cached((("camera", cam_ob.name), state), lambda: _microimages(cam_ob))
+
+
+def _microimages(cam_ob) -> list[str]:
     out = _focal_lengths_text(cam_ob)
     cam = None if out else _backend_camera(cam_ob)
     if cam is not None:
@@ -65,7 +71,49 @@ def microimages(cam_ob) -> list[str]:
     return out
 
 
+def _value(v):
+    if isinstance(v, bpy.types.ID):
+        return v.name
+    if hasattr(v, "__len__") and not isinstance(v, str):
+        return tuple(v)
+    return v
+
+
+def _holder_state(holder) -> tuple:
+    return tuple((name, _value(getattr(holder, name))) for name in holder.bl_rna.properties.keys()
+                 if name != "rna_type")
+
+
+def _state(scene) -> str:
+    """Everything the warnings depend on (units, every camera's and volume box's settings and
+    placement): they are worked out again only when this changes, not on every redraw."""
+    parts: list = [mm_per_unit(scene)]
+    for ob in scene.objects:
+        role = ob.flametomo.role
+        if role in ("CAMERA", "VOLUME"):
+            holder = ob.flametomo.camera if role == "CAMERA" else ob.flametomo.volume
+            parts.append((ob.name, role, tuple(tuple(r) for r in ob.matrix_world), _holder_state(holder)))
+    return repr(parts)
+
+
+_warnings_cache: dict = {}
+
+
+def _cached(key, compute):
+    hit = _warnings_cache.get(key[0])
+    if hit is not None and hit[0] == key[1]:
+        return list(hit[1])
+    value = compute()
+    _warnings_cache[key[0]] = (key[1], value)
+    return list(value)
+
+
 def scene_warnings(scene) -> list[str]:
+    """The panel's warnings about the set-up (worked out again only when it changed)."""
+    return _cached((("scene", scene.name), _state(scene)), lambda: _scene_warnings(scene))
+
+
+def _scene_warnings(scene) -> list[str]:
     out = []
     if len(sync.objects_with_role(scene, "VOLUME")) > 1:
         out.append("more than one volume box: only the first one is used")
@@ -132,7 +180,70 @@ def opencl_status(refresh=False) -> tuple[bool, str]:
     return _opencl_cache
 
 
+# -- Python modules this Blender may lack (Blender 4.2 and 4.3 have no openvdb and OpenImageIO
+# modules, no Blender bundles matplotlib): what goes without them, and the fix that applies here
+
+_module_cache: dict[str, bool] = {}
+
+
+def have_module(name: str) -> bool:
+    """Whether this Blender's Python has module ``name`` (looked for once; the panel asks on
+    every redraw)."""
+    if name not in _module_cache:
+        _module_cache[name] = _find_module(name)
+    return _module_cache[name]
+
+
+def _find_module(name: str) -> bool:
+    from ..backend import io
+    if name == "openvdb":
+        return io.openvdb_module() is not None
+    if name == "OpenImageIO":
+        try:
+            io._oiio()
+        except io.FileFormatError:
+            return False
+        return True
+    try:
+        __import__(name)
+    except ImportError:
+        return False
+    return True
+
+
+_PIP_NAMES = {"OpenImageIO": "openimageio", "openvdb": None, "matplotlib": "matplotlib"}
+_BUNDLED_SINCE = {"OpenImageIO": (4, 4), "openvdb": (4, 4)}
+
+
+def module_fix(name: str) -> str:
+    """How to get module ``name`` into this Blender, in words."""
+    import sys
+    ways = []
+    since = _BUNDLED_SINCE.get(name)
+    if since is not None and tuple(bpy.app.version[:2]) < since:
+        ways.append(f"Blender {since[0]}.{since[1]} and later bundle it")
+    pip = _PIP_NAMES.get(name)
+    if pip:
+        ways.append(f"install it into this Blender's Python: {sys.executable} -m pip install {pip}")
+    return "; ".join(ways) or "a Blender build that has it"
+
+
+def module_notes() -> list[str]:
+    """What works differently in this Blender for want of a module, for the panel."""
+    version = bpy.app.version_string.split()[0]
+    out = []
+    if not have_module("OpenImageIO"):
+        out.append(f"Blender {version} has no OpenImageIO module: images are read with Blender's own reader, "
+                   f"simulations are kept in the .blend without EXR/PNG files ({module_fix('OpenImageIO')})")
+    if not have_module("openvdb"):
+        out.append(f"Blender {version} has no openvdb module: results are written with the add-on's own VDB "
+                   f"writer; a phantom file must be .npy, not .vdb ({module_fix('openvdb')})")
+    return out
+
+
 def clear_cache():
     global _opencl_cache, _device_memory_cache
     _opencl_cache = None
     _device_memory_cache = None
+    _warnings_cache.clear()
+    _module_cache.clear()

@@ -5,11 +5,12 @@ import os
 from pathlib import Path
 
 import bpy
+import numpy as np
 from bpy.props import BoolProperty, CollectionProperty, EnumProperty, StringProperty
 from bpy_extras.io_utils import ExportHelper, ImportHelper
 
 from ..backend.scene import Scene, SceneError
-from . import checks, jobs, results, sync
+from . import checks, jobs, paths, results, sync
 from .props import CAMERA_KIND_ITEMS, kind_class
 
 
@@ -26,7 +27,36 @@ def _redraw(context):
                 area.tag_redraw()
 
 
-class FLAMETOMO_OT_add_camera(bpy.types.Operator):
+class _AddOperator:
+    """Adds objects to the set-up's collection and selects them: in Object Mode (an Edit Mode
+    is left first, as Blender's Add menu does), and only while that collection is in the view
+    layer (a new object there could not be selected)."""
+
+    @classmethod
+    def poll(cls, context):
+        mode = context.mode
+        if mode != "OBJECT" and not mode.startswith("EDIT"):
+            cls.poll_message_set(f"switch to Object Mode first (now {mode.replace('_', ' ').title()})")
+            return False
+        why = sync.collection_unusable(context.view_layer, sync.COLLECTION)
+        if why:
+            cls.poll_message_set(why[0].upper() + why[1:])
+            return False
+        return True
+
+    def execute(self, context):
+        sync.leave_edit_mode(context)
+        try:
+            with sync.all_or_nothing():
+                ob = self.add(context)
+                sync.select_only(context, ob)
+        except (SceneError, ValueError, RuntimeError) as e:
+            self.report({"ERROR"}, f"{self.bl_label}: {e}; nothing was added")
+            return {"CANCELLED"}
+        return {"FINISHED"}
+
+
+class FLAMETOMO_OT_add_camera(_AddOperator, bpy.types.Operator):
     """Add a model camera (single lens or plenoptic) aimed at the volume"""
     bl_idname = "flametomo.add_camera"
     bl_label = "Add Camera"
@@ -35,37 +65,28 @@ class FLAMETOMO_OT_add_camera(bpy.types.Operator):
     kind: EnumProperty(name="Kind", items=CAMERA_KIND_ITEMS, default=CAMERA_KIND_ITEMS[0][0])
     name: StringProperty(name="Name", default="", description="Object name (default: from the kind)")
 
-    def execute(self, context):
+    def add(self, context):
         scene = context.scene
         kind = kind_class(self.kind)
         position, look_at, up = sync.default_pose(scene, kind)
         ob = sync.new_camera(scene, self.name or None, kind)
         sync.set_pose(ob, scene, position, look_at, up)
-        for other in context.selected_objects:
-            other.select_set(False)
-        ob.select_set(True)
-        context.view_layer.objects.active = ob
         if scene.camera is None:
             scene.camera = ob
-        return {"FINISHED"}
+        return ob
 
 
-class FLAMETOMO_OT_add_volume(bpy.types.Operator):
+class FLAMETOMO_OT_add_volume(_AddOperator, bpy.types.Operator):
     """Add the voxel volume: a box of shape × voxel size at the origin, with the phantom choice"""
     bl_idname = "flametomo.add_volume"
     bl_label = "Add Volume"
     bl_options = {"REGISTER", "UNDO"}
 
-    def execute(self, context):
+    def add(self, context):
         existing = sync.volume_object(context.scene)
         if existing is not None:
             self.report({"WARNING"}, f"the scene already has a volume ({existing.name}); only one is used")
-        ob = sync.new_volume(context.scene)
-        for other in context.selected_objects:
-            other.select_set(False)
-        ob.select_set(True)
-        context.view_layer.objects.active = ob
-        return {"FINISHED"}
+        return sync.new_volume(context.scene)
 
 
 def _sample_items():
@@ -77,14 +98,22 @@ def _sample_items():
 SAMPLE_ITEMS = _sample_items()
 
 
-def _load(op, context, path, replace=True):
+def _load(op, context, path, replace=True, sample=False):
     try:
         sc = Scene.load(path)
     except SceneError as e:
         op.report({"ERROR"}, str(e))
         return {"CANCELLED"}
-    sync.build_scene(context.scene, sc, replace=replace)
-    context.scene.flametomo.scene_file = str(path)
+    try:
+        sync.build_scene(context.scene, sc, replace=replace)
+    except (SceneError, ValueError, RuntimeError) as e:
+        op.report({"ERROR"}, f"{Path(path).name}: the set-up could not be built ({e}); nothing was changed")
+        return {"CANCELLED"}
+    # a sample names no files: it is not the project's scene file, and the extension's
+    # folder is no base for the project's relative names
+    context.scene.flametomo.scene_file = "" if sample else paths.stored(path)
+    if sample:
+        context.scene.flametomo.base_dir = ""
     cams = sync.camera_objects(context.scene)
     if cams and (context.scene.camera is None or context.scene.camera.name not in context.scene.objects):
         context.scene.camera = cams[0]
@@ -106,7 +135,7 @@ class FLAMETOMO_OT_load_sample_scene(bpy.types.Operator):
         if not path.is_file():
             self.report({"ERROR"}, f"no sample scene {self.name!r} in {sync.SAMPLE_DIR}")
             return {"CANCELLED"}
-        return _load(self, context, path)
+        return _load(self, context, path, sample=True)
 
 
 class FLAMETOMO_OT_import_scene(bpy.types.Operator, ImportHelper):
@@ -141,7 +170,7 @@ class FLAMETOMO_OT_export_scene(bpy.types.Operator, ExportHelper):
             return {"CANCELLED"}
         path.parent.mkdir(parents=True, exist_ok=True)
         sc.save(path)
-        context.scene.flametomo.scene_file = str(path)
+        context.scene.flametomo.scene_file = paths.stored(path)
         self.report({"INFO"}, f"wrote {path}")
         return {"FINISHED"}
 
@@ -223,6 +252,7 @@ class FLAMETOMO_OT_simulate(_JobOperator, bpy.types.Operator):
     EXR and PNG files in the output folder"""
     bl_idname = "flametomo.simulate"
     bl_label = "Simulate Images"
+    bl_options = {"REGISTER", "UNDO"}           # images, objects, materials: one undo step
 
     def make_job(self, context):
         return jobs.SimulateJob.from_blender(context.scene)
@@ -233,6 +263,7 @@ class FLAMETOMO_OT_reconstruct(_JobOperator, bpy.types.Operator):
     Esc or Cancel stops and keeps the last iterate"""
     bl_idname = "flametomo.reconstruct"
     bl_label = "Reconstruct"
+    bl_options = {"REGISTER", "UNDO"}           # images, objects, materials: one undo step
 
     def make_job(self, context):
         return jobs.ReconstructJob.from_blender(context.scene)
@@ -253,18 +284,34 @@ class FLAMETOMO_OT_cancel_job(bpy.types.Operator):
         return {"FINISHED"}
 
 
-def _read_with_blender(path):
-    """(rows, cols) float32 through Blender's image reader, as raw data (no colour
-    transform); integer formats come normalized to 0..1 (OpenImageIO keeps stored units)."""
+def _read_with_blender(path, channel=None, colour_default=None):
+    """(rows, cols) float32 through Blender's image reader (no OpenImageIO module, as in
+    Blender 4.2/4.3), as raw data (no colour transform); integer formats come normalized to
+    0..1 (OpenImageIO keeps stored units).  A colour image gives the channel asked for
+    ("R", "G", "B" or 0-2, else ``colour_default``), as ``io.read_image`` does; None when
+    Blender cannot read the file, a ``FileFormatError`` when the channel is missing."""
+    from ..backend.io import FileFormatError
     try:
         img = bpy.data.images.load(str(path), check_existing=False)
     except RuntimeError:
         return None
     try:
         img.colorspace_settings.is_data = True
-        return results.image_to_array(img)
+        cols, rows = img.size
+        ch = img.channels
+        buf = np.empty(rows * cols * ch, dtype=np.float32)
+        img.pixels.foreach_get(buf)
+        rgb = buf.reshape(rows, cols, ch)[::-1, :, :min(3, ch)]
     finally:
         bpy.data.images.remove(img)
+    if rgb.shape[2] == 1 or all(np.array_equal(rgb[..., 0], rgb[..., i]) for i in range(1, rgb.shape[2])):
+        return np.ascontiguousarray(rgb[..., 0])           # grey
+    pick = colour_default if channel is None else channel
+    index = {"R": 0, "G": 1, "B": 2}.get(str(pick).upper(), pick) if pick is not None else None
+    if not isinstance(index, int) or not 0 <= index < rgb.shape[2]:
+        raise FileFormatError(f"{path}: {rgb.shape[2]} colour channels and no channel chosen: set the camera's "
+                              f"Channel (R, G or B) or Bayer setting, or save a one-channel image")
+    return np.ascontiguousarray(rgb[..., index])
 
 
 class FLAMETOMO_OT_import_images(bpy.types.Operator, ImportHelper):
@@ -296,9 +343,9 @@ class FLAMETOMO_OT_import_images(bpy.types.Operator, ImportHelper):
         if not cams:
             self.report({"ERROR"}, "no cameras: add or import the set-up first")
             return {"CANCELLED"}
-        paths = self._paths()
+        files = self._paths()
         pairs = []
-        if not paths:                                   # the scene's [camera.measurement].image files
+        if not files:                                   # the scene's [camera.measurement].image files
             base = sync.base_dir(scene)
             for name, ob in cams.items():
                 p = ob.flametomo.camera.measurement_image
@@ -308,12 +355,12 @@ class FLAMETOMO_OT_import_images(bpy.types.Operator, ImportHelper):
                 self.report({"ERROR"}, "no files chosen and no camera names a measured image")
                 return {"CANCELLED"}
         elif self.camera:
-            if self.camera not in cams or len(paths) != 1:
+            if self.camera not in cams or len(files) != 1:
                 self.report({"ERROR"}, f"camera {self.camera!r} needs exactly one file; cameras: {list(cams)}")
                 return {"CANCELLED"}
-            pairs.append((self.camera, paths[0], True))
+            pairs.append((self.camera, files[0], True))
         else:
-            for p in paths:
+            for p in files:
                 stem = p.name.split(".")[0]
                 if stem not in cams:
                     self.report({"WARNING"}, f"{p.name}: no camera named {stem!r} (cameras: {list(cams)})")
@@ -333,7 +380,11 @@ class FLAMETOMO_OT_import_images(bpy.types.Operator, ImportHelper):
                 if "OpenImageIO" not in str(e):
                     self.report({"ERROR"}, str(e))
                     return {"CANCELLED"}
-                arr = _read_with_blender(path)      # no OpenImageIO module: Blender's own reader
+                try:                                # no OpenImageIO module: Blender's own reader
+                    arr = _read_with_blender(path, **read_channels(measurement))
+                except FileFormatError as e2:
+                    self.report({"ERROR"}, str(e2))
+                    return {"CANCELLED"}
                 if arr is None:
                     self.report({"ERROR"}, f"{path}: Blender cannot read this image")
                     return {"CANCELLED"}
@@ -343,11 +394,62 @@ class FLAMETOMO_OT_import_images(bpy.types.Operator, ImportHelper):
                 return {"CANCELLED"}
             c.image = results.array_to_image(f"{name}.measured", arr, path)
             if remember:
-                c.measurement_image = str(path)
+                c.measurement_image = paths.stored(path)
             loaded.append(name)
         if not loaded:
             return {"CANCELLED"}
         self.report({"INFO"}, f"imported images for {', '.join(loaded)}")
+        return {"FINISHED"}
+
+
+class FLAMETOMO_OT_keep_results(bpy.types.Operator):
+    """Copy the reconstruction's files into the output folder (beside the .blend) and read
+    them from there (results made before the .blend was saved live in a temporary folder)"""
+    bl_idname = "flametomo.keep_results"
+    bl_label = "Keep Results"
+    bl_options = {"REGISTER", "UNDO"}
+
+    @classmethod
+    def poll(cls, context):
+        obs = results.result_objects(context.scene, "RESULT")
+        if not obs:
+            return False
+        here = paths.output_dir(context.scene) / "reconstruction"
+        return results.result_file(obs[0]).parent != here
+
+    def execute(self, context):
+        from ..backend.io import FileFormatError
+        try:
+            folder = results.keep_results(context.scene)
+        except (RuntimeError, FileFormatError) as e:
+            self.report({"ERROR"}, str(e))
+            return {"CANCELLED"}
+        self.report({"INFO"}, f"the reconstruction's files are now read from {paths.describe(folder)}")
+        return {"FINISHED"}
+
+
+class FLAMETOMO_OT_render_through(bpy.types.Operator):
+    """Render (F12) through this model camera: it becomes the scene camera and the render
+    gets its sensor's aspect ratio"""
+    bl_idname = "flametomo.render_through"
+    bl_label = "Render Through This Camera"
+    bl_options = {"REGISTER", "UNDO"}
+
+    camera: StringProperty(name="Camera", description="The model camera (object name); empty: the active one")
+
+    def execute(self, context):
+        ob = context.scene.objects.get(self.camera) if self.camera else sync.camera_for(context.active_object)
+        if ob is None or ob.flametomo.role != "CAMERA":
+            self.report({"ERROR"}, f"no model camera {self.camera!r}" if self.camera else "select a model camera")
+            return {"CANCELLED"}
+        scene = context.scene
+        scene.camera = ob
+        c = ob.flametomo.camera
+        r = scene.render
+        aspect = c.pixels[1] / c.pixels[0] * r.pixel_aspect_x / r.pixel_aspect_y
+        r.resolution_y = max(1, round(r.resolution_x * aspect))
+        scene.flametomo.render_camera = "KEEP"
+        self.report({"INFO"}, f"F12 renders through {ob.name} ({r.resolution_x} × {r.resolution_y})")
         return {"FINISHED"}
 
 
@@ -401,4 +503,5 @@ class FLAMETOMO_OT_view_image(bpy.types.Operator):
 CLASSES = (FLAMETOMO_OT_add_camera, FLAMETOMO_OT_add_volume, FLAMETOMO_OT_load_sample_scene,
            FLAMETOMO_OT_import_scene, FLAMETOMO_OT_export_scene, FLAMETOMO_OT_simulate,
            FLAMETOMO_OT_reconstruct, FLAMETOMO_OT_cancel_job, FLAMETOMO_OT_import_images,
-           FLAMETOMO_OT_check_opencl, FLAMETOMO_OT_sync, FLAMETOMO_OT_view_image)
+           FLAMETOMO_OT_check_opencl, FLAMETOMO_OT_sync, FLAMETOMO_OT_view_image, FLAMETOMO_OT_keep_results,
+           FLAMETOMO_OT_render_through)

@@ -29,6 +29,7 @@ from ..backend import schema
 from ..backend.cameras import SingleLensCamera
 from ..backend.rotation import look_at_rotation
 from ..backend.scene import Scene, SceneError
+from . import paths
 from .props import NONE_ITEM, excluded_item, format_numbers, kind_class, kind_id
 from .units import mm_per_unit, tidy, to_units
 
@@ -69,6 +70,86 @@ def ensure_collection(scene, name: str) -> bpy.types.Collection:
 
 def setup_collection(scene) -> bpy.types.Collection:
     return ensure_collection(scene, COLLECTION)
+
+
+def _layer_states(layer, excluded=False, hidden=False):
+    """(collection, excluded, hidden) of every layer collection below ``layer``, with what its
+    parents pass down."""
+    for child in layer.children:
+        ex = excluded or child.exclude
+        hid = hidden or child.hide_viewport or child.collection.hide_viewport or child.collection.hide_select
+        yield child.collection, ex, hid
+        yield from _layer_states(child, ex, hid)
+
+
+def collection_unusable(view_layer, name: str) -> str | None:
+    """Why a new object in collection ``name`` could not be selected in ``view_layer`` (the
+    collection excluded, hidden or unselectable there, with the fix), or None."""
+    coll = bpy.data.collections.get(name)
+    if coll is None:
+        return None                                  # made (and included) when needed
+    states = [(ex, hid) for c, ex, hid in _layer_states(view_layer.layer_collection) if c == coll]
+    if not states or any(not ex and not hid for ex, hid in states):
+        return None                                  # not in this scene yet (linked when needed), or usable
+    if all(ex for ex, _ in states):
+        return (f"the '{name}' collection is excluded from view layer '{view_layer.name}': tick its checkbox "
+                f"in the Outliner")
+    return f"the '{name}' collection is hidden or unselectable: show it (eye icon) in the Outliner"
+
+
+def leave_edit_mode(context):
+    """Back to Object Mode (Blender's own Add menu does the same), so no object is left in
+    Edit Mode while a new one becomes the active one."""
+    if context.mode != "OBJECT" and context.view_layer.objects.active is not None:
+        bpy.ops.object.mode_set(mode="OBJECT")
+
+
+def select_only(context, ob):
+    for other in context.selected_objects:
+        other.select_set(False)
+    ob.select_set(True)
+    context.view_layer.objects.active = ob
+
+
+@contextlib.contextmanager
+def replacing(objects):
+    """Replace ``objects`` by what the block makes, all or nothing: they are set aside while
+    it runs (renamed out of the new ones' way, their role cleared), removed when it succeeds,
+    and put back as they were when it fails (what it made is removed, ``all_or_nothing``)."""
+    saved = [(ob, ob.name, ob.data.name if ob.data is not None else None, ob.flametomo.role) for ob in objects]
+    for ob, name, data_name, _ in saved:
+        ob.name = f"{name}.replaced"
+        if data_name is not None:
+            ob.data.name = f"{data_name}.replaced"
+        ob.flametomo.role = "NONE"
+    try:
+        with all_or_nothing():
+            yield
+    except BaseException:
+        for ob, name, data_name, role in reversed(saved):
+            ob.name, ob.flametomo.role = name, role
+            if data_name is not None:
+                ob.data.name = data_name
+        raise
+    for ob, *_ in saved:
+        _remove_object(ob)
+
+
+NEW_DATA = ("objects", "meshes", "cameras", "volumes", "materials", "collections", "images")
+
+
+@contextlib.contextmanager
+def all_or_nothing():
+    """Objects and data made inside the block are removed again when it raises, so a failed
+    operation leaves nothing half-made behind."""
+    before = {name: {d.as_pointer() for d in getattr(bpy.data, name)} for name in NEW_DATA}
+    try:
+        yield
+    except BaseException:
+        made = [d for name in NEW_DATA for d in getattr(bpy.data, name) if d.as_pointer() not in before[name]]
+        if made:
+            bpy.data.batch_remove(made)
+        raise
 
 
 def objects_with_role(scene, role) -> list:
@@ -162,10 +243,7 @@ def pose(ob, scene):
 # Reading the set-up as a scene file
 
 def _abspath(path: str, base_dir) -> str:
-    p = bpy.path.abspath(path) if path.startswith("//") else path
-    if not os.path.isabs(p) and base_dir:
-        p = os.path.join(base_dir, p)
-    return os.path.normpath(p)
+    return paths.absolute(path, base_dir)
 
 
 def _rebase(path: str, old_base, new_base) -> str:
@@ -184,12 +262,12 @@ def _rebase(path: str, old_base, new_base) -> str:
 
 
 def base_dir(scene) -> str:
+    """The folder the scene's relative file names refer to: the imported scene file's
+    (kept relative to the .blend), else the .blend's, else the working folder."""
     s = scene.flametomo.base_dir
     if s:
-        return bpy.path.abspath(s)
-    if bpy.data.filepath:
-        return os.path.dirname(bpy.data.filepath)
-    return os.getcwd()
+        return paths.absolute(s)
+    return paths.blend_dir() or os.getcwd()
 
 
 # Scene-file keys the add-on reads and writes itself (the schema's); anything else in an
@@ -476,13 +554,51 @@ def sync_camera(ob, scene):
 MAX_LENSLETS = 40000        # drawn; a larger array is drawn over its central part
 
 
-def _lenslet_mesh(name, scene, c, fls):
-    """Disks of the lenslets over the sensor (plus the sensor itself, ``distance_to_detector``
-    behind), in the array's local frame (s, t) = (x, y), Blender units."""
+def _lattice(c, fls):
+    """The backend's microlens array of the camera's settings (no lenslets listed yet)."""
     lenslets = schema.MICROLENS_ARRAY
     values = {f.attr: file_value(f, c, "") for f in schema.fields(lenslets.section, lenslets.key)
               if f.type != schema.NUMBERS}                   # the focal lengths: ``fls``, already checked
-    mla = lenslets.build(focal_lengths=fls, **values)
+    return lenslets.build(focal_lengths=fls, **values)
+
+
+def _ring(seg: int, radius: float) -> np.ndarray:
+    angles = -np.linspace(0.0, 2 * np.pi, seg, endpoint=False)      # clockwise: disks face the lens
+    return np.stack([np.cos(angles), np.sin(angles)], axis=1) * radius
+
+
+def drawing_keys(scene, c, fls) -> tuple[str, dict]:
+    """(topology, shape) of the lenslet mesh: the topology (which lenslets, how many corners,
+    which material each) changes with the lattice and the sensor; the shape (disk radius,
+    sensor distance, the focal lengths' colours) with the rest.  The array's place behind the
+    lens is in neither: a slider step that changes neither (the main lens, the array's
+    distance, the model's settings) leaves the mesh alone, one that changes only the shape
+    changes that part in place."""
+    mla = _lattice(c, fls)
+    index_of = {f: i for i, f in enumerate(fls)}
+    topology = repr((mla.pattern, mla.lattice_pitch, tuple(c.pixels), c.pitch, mm_per_unit(scene), MAX_LENSLETS,
+                     [index_of[f] for f in fls]))
+    return topology, {"radius": repr(c.mla_radius), "sensor": repr(c.mla_distance_to_detector),
+                      "focal_lengths": repr(fls)}
+
+
+def _lenslet_materials(me, fls):
+    mats = [_material(f"FlameTomo lenslet f={tidy(f):g}", LENSLET_COLOURS[i % len(LENSLET_COLOURS)])
+            for i, f in enumerate(fls)] + [_material("FlameTomo sensor", SENSOR_COLOUR)]
+    if len(me.materials) != len(mats):
+        me.materials.clear()
+        for m in mats:
+            me.materials.append(m)
+    else:
+        for i, m in enumerate(mats):
+            if me.materials[i] != m:
+                me.materials[i] = m
+
+
+def _lenslet_mesh(name, scene, c, fls):
+    """Disks of the lenslets over the sensor (plus the sensor itself, ``distance_to_detector``
+    behind), in the array's local frame (s, t) = (x, y), Blender units."""
+    mla = _lattice(c, fls)
     half_s, half_t = c.pixels[0] * c.pitch / 2, c.pixels[1] * c.pitch / 2
     p = mla.lattice_pitch
     cell = p * p * (math.sqrt(3) / 2 if mla.pattern == "hex" else 1.0)
@@ -492,13 +608,11 @@ def _lenslet_mesh(name, scene, c, fls):
     n = len(lenslets)
     seg = 16 if n <= 5000 else 8
     k = 1.0 / mm_per_unit(scene)
-    angles = -np.linspace(0.0, 2 * np.pi, seg, endpoint=False)      # clockwise: disks face the lens
-    ring = np.stack([np.cos(angles), np.sin(angles)], axis=1) * c.mla_radius
     centres = np.array([(cs, ct) for cs, ct, _ in lenslets], dtype=float).reshape(-1, 2)
     index_of = {f: i for i, f in enumerate(fls)}
     mat_index = np.array([index_of.get(f, 0) for _, _, f in lenslets] + [len(fls)], dtype=np.int32)
     verts = np.zeros((n * seg + 4, 3))
-    verts[:n * seg, :2] = (centres[:, None, :] + ring[None, :, :]).reshape(-1, 2) * k
+    verts[:n * seg, :2] = (centres[:, None, :] + _ring(seg, c.mla_radius)[None, :, :]).reshape(-1, 2) * k
     z = c.mla_distance_to_detector * k
     verts[n * seg:] = [(-half_s * k, -half_t * k, z), (-half_s * k, half_t * k, z),
                        (half_s * k, half_t * k, z), (half_s * k, -half_t * k, z)]   # facing the lens (-z)
@@ -512,16 +626,33 @@ def _lenslet_mesh(name, scene, c, fls):
     me.polygons.foreach_set("loop_start", loop_start)
     if not bpy.types.MeshPolygon.bl_rna.properties["loop_total"].is_readonly:       # Blender < 4.0
         me.polygons.foreach_set("loop_total", np.append(np.full(n, seg), 4).astype(np.int32))
-    me.update(calc_edges=True)
-    me.validate()
-    for i, f in enumerate(fls):
-        me.materials.append(_material(f"FlameTomo lenslet f={tidy(f):g}",
-                                      LENSLET_COLOURS[i % len(LENSLET_COLOURS)]))
-    me.materials.append(_material("FlameTomo sensor", SENSOR_COLOUR))
+    me.update(calc_edges=True)          # valid by construction: no me.validate() (a third of the time)
+    _lenslet_materials(me, fls)
     me.polygons.foreach_set("material_index", mat_index)
     me["lenslets"] = n
+    me["segments"] = seg
     me["lenslets_total"] = n if shrink >= 1.0 else int(round(total))
     return me
+
+
+def _reshape_lenslets(me, scene, c, fls, changed):
+    """The same lattice with another disk radius, sensor distance or focal lengths: that part
+    of the mesh changed in place (a disk's centre is the mean of its corners)."""
+    k = 1.0 / mm_per_unit(scene)
+    n, seg = int(me["lenslets"]), int(me["segments"])
+    if "radius" in changed:
+        co = np.empty(len(me.vertices) * 3, dtype=np.float32)
+        me.vertices.foreach_get("co", co)
+        co = co.reshape(-1, 3)
+        centres = co[:n * seg, :2].astype(np.float64).reshape(n, seg, 2).mean(axis=1)
+        co[:n * seg, :2] = (centres[:, None, :] + _ring(seg, c.mla_radius * k)[None, :, :]).reshape(-1, 2)
+        me.vertices.foreach_set("co", co.ravel())
+    if "sensor" in changed:
+        for v in me.vertices[n * seg:]:
+            v.co.z = c.mla_distance_to_detector * k
+    if "focal_lengths" in changed:
+        _lenslet_materials(me, fls)
+    me.update()
 
 
 def sync_mla(ob, scene):
@@ -535,19 +666,29 @@ def sync_mla(ob, scene):
     if fls is None:
         return                              # the panel shows the error; keep the last drawing
     name = f"{ob.name}.mla"
-    me = _lenslet_mesh(name, scene, c, fls)
-    if child is None:
-        child = bpy.data.objects.new(name, me)
-        for coll in ob.users_collection:
-            coll.objects.link(child)
-        child.flametomo.role = "MLA"
-        child.parent = ob
-        child.lock_location = child.lock_rotation = child.lock_scale = (True, True, True)
+    topology, shape = drawing_keys(scene, c, fls)
+    me = child.data if child is not None else None
+    if me is None or me.get("flametomo_topology") != topology:
+        me = _lenslet_mesh(name, scene, c, fls)
+        if child is None:
+            child = bpy.data.objects.new(name, me)
+            for coll in ob.users_collection:
+                coll.objects.link(child)
+            child.flametomo.role = "MLA"
+            child.parent = ob
+            child.lock_location = child.lock_rotation = child.lock_scale = (True, True, True)
+        else:
+            old = child.data
+            child.data = me
+            if old.users == 0:
+                bpy.data.meshes.remove(old)
+        me["flametomo_topology"] = topology
     else:
-        old = child.data
-        child.data = me
-        if old.users == 0:
-            bpy.data.meshes.remove(old)
+        changed = {part for part, key in shape.items() if me.get(f"flametomo_{part}") != key}
+        if changed:
+            _reshape_lenslets(me, scene, c, fls, changed)
+    for part, key in shape.items():
+        me[f"flametomo_{part}"] = key
     child.matrix_parent_inverse = Matrix.Identity(4)
     child.location = (0.0, 0.0, to_units(scene, c.mla_distance_from_lens))   # behind the lens: +z
     child.rotation_euler = (0.0, 0.0, 0.0)
@@ -595,9 +736,14 @@ def default_pose(scene, kind) -> tuple[list, list, list]:
 
 
 def build_scene(scene, sc: Scene, replace=True):
-    """Objects for the backend scene ``sc`` in the Blender ``scene``."""
-    if replace:
-        remove_setup(scene)
+    """Objects for the backend scene ``sc`` in the Blender ``scene``; ``replace``: instead of
+    the current set-up.  All or nothing (``replacing``)."""
+    old = [ob for role in ("MLA", "CAMERA", "VOLUME") for ob in objects_with_role(scene, role)] if replace else []
+    with replacing(old):
+        _build(scene, sc)
+
+
+def _build(scene, sc: Scene):
     full = sc.to_dict()
     new_volume(scene, *(full[section] for section in ("volume", "phantom")))
     for i, cam in enumerate(sc.cameras):
@@ -609,6 +755,6 @@ def build_scene(scene, sc: Scene, replace=True):
         set_pose(ob, scene, cam.position, cam.look_at, cam.up)
     s = scene.flametomo
     apply_values(s, schema.fields("reconstruction"), full["reconstruction"])
-    s.base_dir = str(sc.base_dir)
+    s.base_dir = paths.stored(sc.base_dir)
     extra = unknown_keys(full, KNOWN_SCENE)
     s.extra = json.dumps(extra) if extra else ""
