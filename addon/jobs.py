@@ -283,10 +283,12 @@ class ReconstructJob(Job):
         for name, src in weight_sources.items():
             sources[name]["weights"] = src
         bayer = {n: m.bayer for n, m in scene.measurements.items() if m.bayer and n in images}
-        meas = prepare(scene, images, weights, bayer, sources=sources)
+        # the images are upright already (import turned them); the Bayer sites are the files'
+        orientations = {n: m.orientation for n, m in scene.measurements.items() if n in images}
+        meas = prepare(scene, images, weights, bayer, sources=sources, orientations=orientations)
         backend, device = _backend_args(bl_scene)
-        return cls(scene, {n: m.image for n, m in meas.items()}, {n: m.weights for n, m in meas.items()},
-                   backend, device, output_dir(bl_scene) / "reconstruction")
+        # the validated measurements go on whole: their weights already hold the noise model's
+        return cls(scene, meas, None, backend, device, output_dir(bl_scene) / "reconstruction")
 
     def work(self):
         from ..backend.outputs import open_output_set, write_reconstruction

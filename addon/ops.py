@@ -337,7 +337,7 @@ class FLAMETOMO_OT_import_images(bpy.types.Operator, ImportHelper):
     def execute(self, context):
         from ..backend import schema
         from ..backend.io import FileFormatError, read_image
-        from ..backend.measurements import read_channels
+        from ..backend.measurements import read_channels, to_upright
         scene = context.scene
         cams = {sync.model_name(ob): ob for ob in sync.camera_objects(scene)}
         if not cams:
@@ -388,8 +388,10 @@ class FLAMETOMO_OT_import_images(bpy.types.Operator, ImportHelper):
                 if arr is None:
                     self.report({"ERROR"}, f"{path}: Blender cannot read this image")
                     return {"CANCELLED"}
+            arr = to_upright(arr, measurement.orientation)      # the file as the camera is mounted
             if arr.shape != (c.pixels[1], c.pixels[0]):
-                self.report({"ERROR"}, f"{path.name}: {arr.shape[0]} rows × {arr.shape[1]} columns, but camera "
+                self.report({"ERROR"}, f"{path.name}: {arr.shape[0]} rows × {arr.shape[1]} columns "
+                                       f"({measurement.orientation}), but camera "
                                        f"{name!r} has {c.pixels[1]} rows × {c.pixels[0]} columns")
                 return {"CANCELLED"}
             c.image = results.array_to_image(f"{name}.measured", arr, path)

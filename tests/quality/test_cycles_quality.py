@@ -4,7 +4,7 @@ rendered by Blender's Cycles (``tests/cycles_render.py``: the add-on's Blender c
 emission-only OpenVDB volume, linear EXR, box filter) and converted to the model's units
 (radiance × pixel area × πR²/D²), then recorded with gains 0.8 and 1.25, shot and read noise
 (``recon_data``).  Reconstructed with the default settings through the public API; the
-same thresholds as the tracer's data.  The default suite runs the plume (no symmetry: an
+same floor and targets as the tracer's data.  The default suite runs the plume (no symmetry: an
 image turned the wrong way cannot pass); ``-m slow`` adds the torch."""
 from __future__ import annotations
 
@@ -33,6 +33,7 @@ def _check(rec, what):
     q = rd.assess(result.volume, result.gains, rec.truth, rec.gains)
     print(f"\n{what}: {rd.describe(q)} (Cycles {sum(rec.render_s.values()):.0f} s, "
           f"reconstruction {time.perf_counter() - t0:.0f} s)")
+    print(f"  against the issue's targets: {'; '.join(rd.shortfalls(q, rd.TARGET)) or 'all met'}")
     missed = rd.shortfalls(q)
     assert not missed, f"{what}: {'; '.join(missed)} ({rd.describe(q)})"
 
