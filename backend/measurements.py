@@ -215,6 +215,7 @@ def prepare_camera(scene: Scene, name: str, image, weights=None, bayer: str | No
     if not (img[w > 0] != 0).any():
         raise MeasurementError(f"{where}: image {image_source} is all zero where the weights are "
                                f"positive (no light recorded): check the file and the exposure")
+    _check_float32_range(img, w, where, image_source)       # before weights that could hide it
     model, why = None, None
     if noise_weights:
         model, w, why = _with_noise_weights(scene, name, img, w, bayer, image_source)

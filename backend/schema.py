@@ -246,6 +246,10 @@ FIELDS: tuple[Field, ...] = (
     _F("reconstruction", None, "estimate_gains", BOOLEAN, "Estimate one gain per camera with the volume "
        "(each camera records its gain times the model's image; the reference camera's gain is 1)",
        default=True),
+    _F("reconstruction", None, "gain_estimator", CHOICE, "How each camera's gain is estimated: flux (its "
+       "recorded light over the model's, blind to blur) or least_squares (the cost's exact minimiser)",
+       default="flux", choices=("flux", "least_squares"), choice_labels=("Flux", "Least squares"),
+       shown_if=("estimate_gains", (True,))),
     _F("reconstruction", None, "reference_camera", STRING, "Camera whose gain is 1: it sets the volume's units",
        default=None, check=lambda v: None if v is None else _name_check(v), none_means="the first camera"),
     _F("reconstruction", None, "support", STRING, "Voxels the solver may make non-zero: auto (those some "
@@ -291,6 +295,7 @@ class ReconstructionSettings:
     delta: float = _default("reconstruction", "delta")
     subsets: int = _default("reconstruction", "subsets")
     estimate_gains: bool = _default("reconstruction", "estimate_gains")
+    gain_estimator: str = _default("reconstruction", "gain_estimator")
     reference_camera: str | None = _default("reconstruction", "reference_camera")
     support: str = _default("reconstruction", "support")
 

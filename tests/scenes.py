@@ -68,7 +68,7 @@ def full_scene(phantom_file=False) -> dict:
              "measurement": {"image": "side.tif", "bayer": "red", "channel": "R", "orientation": "transpose"}},
         ],
         "reconstruction": {"iterations": 17, "beta": 0.002, "l1": 0.5, "potential": "huber", "delta": 0.03,
-                           "subsets": 2, "estimate_gains": False,
+                           "subsets": 2, "estimate_gains": False, "gain_estimator": "least_squares",
                            "reference_camera": "side-1", "support": "support.npy"},
     }
 

@@ -115,12 +115,18 @@ class ReconstructionProblem:
 
     def _gain(self, c: CameraTerm, p) -> float:
         """``g = Σ y / Σ p`` over the camera's weighted pixels (0 where undefined): the light it
-        recorded over the light the model predicts.  Not the least-squares ``yᵀWp / pᵀWp``:
-        wherever the prediction is smoother than the data (a grid coarser than the flame, the
-        regulariser) ``yᵀWp > pᵀWp`` and that ratio comes out high (12 % at 24³ on tracer
+        recorded over the light the model predicts (``gain_estimator = "least_squares"``:
+        ``yᵀWp / pᵀWp``, the cost's minimiser over ``g``).  Flux by default: wherever the
+        prediction is smoother than the data (a grid coarser than the flame, the
+        regulariser) ``yᵀWp > pᵀWp`` and the least-squares ratio comes out high (12 % at 24³ on tracer
         images); sums are blind to blur and their noise has zero mean (docs §2)."""
-        predicted = self.arrays.dot(c.valid, p)
-        g = c.flux / predicted if predicted > 0 else 0.0
+        a = self.arrays
+        if self.settings.gain_estimator == "least_squares":       # the cost's own minimiser over g
+            predicted = a.wcost(p, 1.0, 0.0, c.y, c.w)
+            g = a.dot(c.wy, p) / predicted if predicted > 0 else 0.0
+        else:
+            predicted = a.dot(c.valid, p)
+            g = c.flux / predicted if predicted > 0 else 0.0
         return max(g, 0.0) if math.isfinite(g) else 0.0
 
     def fitted_gains(self, P) -> list[float]:

@@ -39,7 +39,8 @@ def test_turned_files_are_read_upright(tmp_path, orientation):
     weights = _upright_picture(seed=1) / (ROWS * COLS)
     write_image(tmp_path / "a.exr", _file_layout(picture, orientation))
     write_image(tmp_path / "a_w.exr", _file_layout(weights, orientation))
-    m = load_measurements(_scene(tmp_path, image="a.exr", weights="a_w.exr", orientation=orientation))["a"]
+    sc = _scene(tmp_path, image="a.exr", weights="a_w.exr", orientation=orientation)
+    m = load_measurements(sc, noise_weights=False)["a"]
     np.testing.assert_array_equal(m.image, picture)
     np.testing.assert_array_equal(m.weights, weights)
     # and the inverse: each turn undoes itself
@@ -53,7 +54,8 @@ def test_bayer_sites_are_the_files(tmp_path, orientation):
     picture = _upright_picture()
     raw = _file_layout(picture, orientation)
     write_image(tmp_path / "a.exr", raw)
-    m = load_measurements(_scene(tmp_path, image="a.exr", bayer="red", orientation=orientation))["a"]
+    m = load_measurements(_scene(tmp_path, image="a.exr", bayer="red", orientation=orientation),
+                          noise_weights=False)["a"]
     kept_in_file = to_upright(m.weights, orientation) > 0          # back into the file's layout
     np.testing.assert_array_equal(kept_in_file, bayer_mask(raw.shape, "red"))
     np.testing.assert_array_equal(to_upright(m.image, orientation)[kept_in_file], raw[kept_in_file])

@@ -61,7 +61,8 @@ def _consistent_reconstruction(out) -> dict:
     with np.load(out / "checkpoint.npz") as z:
         iteration, x = int(z["scalars"][0]), z["x"]
     assert iteration == rep["iterations_done"] == len(rep["cost"])
-    np.testing.assert_array_equal(x.astype(np.float32), np.load(out / "recon.npy"))
+    # recon.npy is the checkpoint's iterate in the reference camera's units
+    np.testing.assert_allclose(x * rep["scale_from_anchor"], np.load(out / "recon.npy"), rtol=1e-6)
     assert rep["cancelled"] == (iteration < ITERATIONS)
     return rep
 

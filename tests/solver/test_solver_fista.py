@@ -57,7 +57,9 @@ def test_cost_monotone_with_restarts_and_kkt(three):
     data = {n: np.maximum(y + rng.normal(0, 0.03 * y.max(), y.shape), 0) for n, y in images.items()}
     data["b"] = data["b"] * 1.3
     dm = median_d(sc, ops, data)
-    st = S(iterations=400, beta=1e-3 * dm, l1=1e-3 * dm * x.max(), potential="huber", delta=0.05)
+    # the least-squares gains minimise the cost exactly, so it is monotone and KKT holds (flux: docs §1)
+    st = S(iterations=400, beta=1e-3 * dm, l1=1e-3 * dm * x.max(), potential="huber", delta=0.05,
+           gain_estimator="least_squares")
     r = reconstruct(sc, data, settings=st, backend="csr", operators=ops)
     c = np.r_[r.initial_cost, r.cost]
     assert np.all(np.diff(c) <= 1e-12 * c[0]), np.diff(c).max()
@@ -80,8 +82,8 @@ def test_nnls_agrees_with_scipy(rng):
     y = M @ xt.ravel()
     y = np.maximum(y + rng.normal(0, 0.05 * y.std(), y.shape), 0)
     xn, rn = nnls(M, y, maxiter=10000)
-    r = reconstruct(sc, {"a": y.reshape(A.image_shape)}, settings=S(iterations=8000, beta=0.0),
-                    backend="csr", noise_weights=False)
+    r = reconstruct(sc, {"a": y.reshape(A.image_shape)}, settings=S(iterations=8000, beta=0.0,
+                    gain_estimator="least_squares"), backend="csr", noise_weights=False)
     xf = r.volume.astype(np.float64).ravel()
     assert 0.5 * np.sum((M @ xf - y) ** 2) == pytest.approx(0.5 * rn ** 2, rel=1e-7)
     assert np.linalg.norm(xf - xn) / np.linalg.norm(xn) < 2e-3

@@ -84,8 +84,8 @@ def test_majorizer_bounds_the_reduced_cost(rng):
     y = {n: true_gains[n] * M @ xt.ravel() + rng.normal(0, 0.05, M.shape[0]) for n, M in Ms.items()}
     images = {n: y[n].reshape(ops[n].range_shape) for n in Ms}
     weights = {n: W[n].reshape(ops[n].range_shape) for n in Ms}
-    pb = build_problem(sc, images, weights, settings=S(iterations=1, beta=0.0), backend="csr", operators=ops,
-                       noise_weights=False)
+    pb = build_problem(sc, images, weights, settings=S(iterations=1, beta=0.0, gain_estimator="least_squares"),
+                       backend="csr", operators=ops, noise_weights=False)
     pb.setup_majorizers()
     Dc = {}
     for c in pb.cams:
