@@ -14,7 +14,6 @@ looking at:
 from __future__ import annotations
 
 import argparse
-import os
 import shutil
 import sys
 import tempfile
@@ -40,18 +39,8 @@ def _args():
 
 
 def _bpy():
-    if "bpy" not in sys.modules:
-        os.environ["BLENDER_USER_RESOURCES"] = tempfile.mkdtemp(prefix="flametomo_figures_")
-    import bpy
-    try:
-        import flame_tomography
-    except ImportError:                       # inside a Blender: this checkout as the package
-        sys.path.insert(0, str(ROOT / "tests"))
-        from run_in_blender import _import_checkout
-        _import_checkout()
-        import flame_tomography
-    flame_tomography.register()
-    return bpy
+    from blender_session import registered_bpy  # tools/, beside this script
+    return registered_bpy("flametomo_figures_")
 
 
 def _square(image, side=256):
