@@ -34,6 +34,7 @@ DILATE_PIXELS = 2
 DILATE_VOXELS = 1
 SEEN = 1e-6
 DARK = 1e-3
+OBSERVED = 0.1
 
 
 class SupportError(SceneError):
@@ -81,10 +82,9 @@ def auto_support(problem) -> tuple[np.ndarray, dict]:
     a = problem.arrays
     dark = np.zeros(problem.volume_shape, bool)
     cams = {}
-    for c, m in zip(problem.cams, problem.data):
-        valid = (np.asarray(m.weights) > 0).astype(np.float64)
+    for i, (c, m) in enumerate(zip(problem.cams, problem.data)):
         lit, read = lit_mask(m)
-        seen = np.asarray(a.get(a.adjoint(c.op, a.put(valid))), np.float64)
+        seen = problem.sensitivity(i)
         on_lit = np.asarray(a.get(a.adjoint(c.op, a.put(lit.astype(np.float64)))), np.float64)
         top = float(seen.max())
         dark_c = (seen > SEEN * top) & (on_lit <= DARK * seen) if top > 0 else np.zeros_like(dark)
@@ -94,6 +94,25 @@ def auto_support(problem) -> tuple[np.ndarray, dict]:
     free = dilate3d(~dark, DILATE_VOXELS)
     return free, {"mode": "auto", "cameras": cams, "lit_sigmas": LIT_SIGMAS, "dilate_pixels": DILATE_PIXELS,
                   "dilate_voxels": DILATE_VOXELS}
+
+
+def lit_hull(problem) -> np.ndarray:
+    """The voxels where the light is: every camera that sees the voxel lands at least half
+    of its footprint on lit pixels (not dilated).  The data curvature ``median(D)`` that β
+    is read against is taken here (``ReconstructionProblem.data_curvature``): with
+    inverse-variance weights the dark background weighs hundreds of times more per pixel
+    than the flame, and a median over all voxels would make β that much stronger where
+    the flame is (307× on the demo's set-up)."""
+    a = problem.arrays
+    hull = np.ones(problem.volume_shape, bool)
+    for i, (c, m) in enumerate(zip(problem.cams, problem.data)):
+        lit, _ = lit_mask(m, dilation=0)
+        seen = problem.sensitivity(i)
+        if not seen.max() > 0:
+            continue
+        on_lit = np.asarray(a.get(a.adjoint(c.op, a.put(lit.astype(np.float64)))), np.float64)
+        hull &= (seen <= OBSERVED * seen.max()) | (on_lit >= 0.5 * seen)
+    return hull
 
 
 def file_support(scene, value: str) -> np.ndarray:
@@ -116,16 +135,36 @@ def file_support(scene, value: str) -> np.ndarray:
     return vol > 0
 
 
+def observed(problem) -> np.ndarray:
+    """The voxels at least two cameras see (``Aᵀ V`` above ``OBSERVED`` of its maximum), when
+    the reconstruction has two cameras or more; else every voxel.  A voxel only one camera
+    sees has no depth: light can move along that camera's rays to it at no cost in any
+    other camera, so it collects whatever the camera's image disagrees with the others
+    on (model mismatch, noise, a gain error) — the emission found on the first and last
+    slices along the plenoptic camera's axis (docs/reconstruction.md §5c)."""
+    n = len(problem.cams)
+    if n < 2:
+        return np.ones(problem.volume_shape, bool)
+    count = np.zeros(problem.volume_shape, int)
+    for i in range(n):
+        sv = problem.sensitivity(i)
+        count += sv > OBSERVED * sv.max() if sv.max() > 0 else 0
+    return count >= 2
+
+
 def resolve_support(scene, problem):
-    """Set ``problem``'s support from its settings (``"auto"``, ``"none"`` or a file)."""
+    """Set ``problem``'s support from its settings (``"auto"``, ``"none"`` or a file), less
+    the voxels fewer than two cameras see (``observed``)."""
     value = problem.settings.support
     if value == "none":
-        problem.set_support(None, {"mode": "none"})
+        mask, info = np.ones(problem.volume_shape, bool), {"mode": "none"}
     elif value == "auto":
         mask, info = auto_support(problem)
-        problem.set_support(mask, info)
     elif value in SUPPORT_WORDS:
         raise SupportError(f"reconstruction.support = {value!r}: not handled")      # a new word in the schema
     else:
-        problem.set_support(file_support(scene, value), {"mode": "file", "file": str(scene.resolve(value))})
+        mask, info = file_support(scene, value), {"mode": "file", "file": str(scene.resolve(value))}
+    seen = observed(problem)
+    info["unobserved_voxels"] = int((~seen).sum())     # held at zero: fewer than two cameras see them
+    problem.set_support(mask & seen, info)
     return problem

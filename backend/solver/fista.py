@@ -38,8 +38,8 @@ def next_t(t: float) -> float:
 
 def start(problem, x0=None, iteration: int = 0) -> Iterate:
     """The first iterate: 0, or the warm start ``x0`` (in the reference camera's units, as
-    results are) clipped to >= 0 and to the support and scaled to the anchor camera's
-    units (momentum afresh)."""
+    results are) clipped to >= 0 and to the support and scaled to the solver's units
+    (momentum afresh)."""
     a = problem.arrays
     if x0 is None:
         x, Px = a.zeros(problem.volume_shape), problem.zero_images()
@@ -49,14 +49,14 @@ def start(problem, x0=None, iteration: int = 0) -> Iterate:
             raise ValueError(f"x0 has shape {x0.shape}, expected {problem.volume_shape}")
         x = a.put(np.where(problem.support, np.maximum(x0, 0), 0.0))
         Px = problem.project(x)
-        anchor = problem.anchor
-        if problem.settings.estimate_gains and anchor != problem.ref:
-            # x0 is in the reference camera's units (as results are): to the anchor's
-            c = problem.cams[anchor]
-            pwp = a.wcost(Px[anchor], 1.0, 0.0, c.y, c.w)
-            g = a.dot(c.wy, Px[anchor]) / pwp if pwp > 0 else 1.0
-            if g > 0 and g != 1.0:
-                x, Px = a.scale(g, x), [a.scale(g, p) for p in Px]
+        if problem.settings.estimate_gains:
+            # x0 is in the reference camera's units (as results are): to the solver's, where the
+            # gains meet the scale condition
+            g = problem.flux_gains(Px)
+            w = problem.scale_weights * (np.asarray(g) > 0)
+            if w.sum() > 0:
+                s = float(np.exp(np.sum(w * np.log(np.maximum(g, 1e-300))) / w.sum()))
+                x, Px = a.scale(s, x), [a.scale(s, p) for p in Px]
     return Iterate(int(iteration), x, x, 1.0, 0.0, problem.cost(x, Px), Px, Px)
 
 

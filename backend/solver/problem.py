@@ -41,6 +41,9 @@ class CameraTerm:
     ywy: float                  # yᵀW y
     subsets: list = field(default_factory=list)     # [(A_S, scale s)] with ordered subsets
     D: list = field(default_factory=list)           # diag(AᵀWA1), one per subset (or one)
+    sensitivity: object = None                      # AᵀV (host), see ReconstructionProblem.sensitivity
+    valid: object = None                            # V: 1 where the weight is > 0 (flux_gains)
+    light: float = 0.0                              # Σ V y
 
 
 class ReconstructionProblem:
@@ -62,7 +65,7 @@ class ReconstructionProblem:
         self.data = list(data)
         self.names = [c.name for c in self.cams]
         self.ref = self._reference(self.settings.reference_camera)
-        self.anchor = self._anchor()
+        self.scale_weights = self._scale_weights()
         self._zero = a.zeros(self.volume_shape)
         self.ready = False                        # set by setup_majorizers()
         self.initial_gains: list[float] = [1.0] * len(self.cams)
@@ -71,6 +74,7 @@ class ReconstructionProblem:
         self.measurements: dict = {}              # camera -> CameraMeasurement.summary()
         self.relative_settings: dict | None = None
         self.support_info: dict = {"mode": "none"}
+        self._hull = None                         # support.lit_hull, for data_curvature
         self.set_support(support)
 
     def _term(self, op, m: CameraMeasurement) -> CameraTerm:
@@ -99,39 +103,52 @@ class ReconstructionProblem:
                                    f"leave it out for the first")
         return self.names.index(name)
 
-    def _anchor(self) -> int:
-        """The camera whose gain is held at 1 while solving: the one with the most
-        information about the scale (largest ``yᵀWy``, the sum of its pixels' SNR²).  Only
-        the anchor's term resists the regulariser's pull toward a smaller ``x`` (the other
-        terms are scale-free), so anchoring a dim camera would shrink the volume and, with
-        it, smooth it far more than β says; the result is then given in the reference
-        camera's units (``to_reference``)."""
+    def _scale_weights(self) -> np.ndarray:
+        """The weights ``w_c`` of the scale condition ``Σ_c w_c log g_c = 0``: each camera's
+        information about a common scale, ``yᵀWy`` less its count of weighted pixels (the
+        noise's share), normalised.  Fixing one camera's gain instead (``g_ref = 1``) leaves
+        only that camera's term to resist the regulariser's pull toward a smaller ``x``
+        (every other term is scale-free); with the condition every camera resists, and
+        with these weights as much as with known gains (docs/reconstruction.md §1)."""
         if not self.settings.estimate_gains:
-            return self.ref
-        return int(np.argmax([c.ywy for c in self.cams]))
+            return np.ones(len(self.cams)) / len(self.cams)
+        w = []
+        for c in self.cams:
+            n = float(np.count_nonzero(np.asarray(self.arrays.get(c.w))))
+            w.append(max(c.ywy - n, 1e-2 * c.ywy, 0.0))
+        w = np.asarray(w, np.float64)
+        return w / w.sum() if w.sum() > 0 else np.ones(len(self.cams)) / len(self.cams)
 
-    def fitted_gains(self, P) -> list[float]:
-        """Every camera's closed-form gain for projections ``P``, the anchor's too."""
+    def flux_gains(self, P) -> list[float]:
+        """Every camera's gain as the ratio of its recorded light to the model's, over its
+        weighted pixels: ``Σ_i V_i y_i / Σ_i V_i p_i`` (0 where that is not positive)."""
         a = self.arrays
         out = []
         for c, p in zip(self.cams, P):
-            pwp = a.wcost(p, 1.0, 0.0, c.y, c.w)
-            g = a.dot(c.wy, p) / pwp if pwp > 0 else 0.0
-            out.append(max(g, 0.0) if math.isfinite(g) else 0.0)
+            if c.valid is None:
+                valid = (np.asarray(a.get(c.w)) > 0).astype(np.float64)
+                c.valid = a.put(valid)
+                c.light = float(np.sum(valid * np.asarray(a.get(c.y), np.float64)))
+            model = a.dot(c.valid, p)
+            g = c.light / model if model > 0 else 0.0
+            out.append(g if math.isfinite(g) and g > 0 else 0.0)
         return out
 
     def to_reference(self, P) -> tuple[float, list[float]]:
         """``(s, gains)`` for projections ``P`` of an iterate ``x``: the volume in the reference
         camera's units is ``s x`` and the gains relative to the reference are ``ĝ_c / s``, with
-        ``ĝ_c`` every camera's closed-form gain at ``x`` (the anchor's too) and ``s = ĝ_ref``.
-        The regulariser shrinks ``x`` (as any Tikhonov term shrinks an amplitude that only the
-        data hold); refitting the scale to the reference camera's own data takes that
-        shrinkage out of what is reported, while the shape is the regularised one."""
-        if not self.settings.estimate_gains:
-            return 1.0, [1.0] * len(self.cams)
-        g = self.fitted_gains(P)
+        ``ĝ_c`` every camera's light ratio at ``x`` (``flux_gains``) and ``s = ĝ_ref``.
+        Refitting the scale to the reference camera takes the regulariser's shrinkage of
+        the amplitude out of what is reported (the shape is the regularised one); light
+        ratios rather than the cost's weighted fits, because the model keeps every image's
+        sum exactly (README, "The model") while the coarse grid's blur, which a weighted fit
+        reads as a lower or higher gain (4.5 % on the demo's set-up), moves light around
+        inside the image only."""
+        if not self.settings.estimate_gains or len(self.cams) == 1:
+            return 1.0, [1.0] * len(self.cams)        # one camera: its gain is 1 under the condition
+        g = self.flux_gains(P)
         s = g[self.ref]
-        if not s > 0:                 # the reference camera's image does not fit at all: keep anchor units
+        if not s > 0:                 # the reference camera's image does not fit at all: keep the solver's units
             return 1.0, self.gains(P)
         return s, [gi / s for gi in g]
 
@@ -157,33 +174,49 @@ class ReconstructionProblem:
         ones per camera (and subset), and the starting gains (``initial_gains``)."""
         a = self.arrays
         ones = a.put(np.ones(self.volume_shape))
-        uniform = []                                   # (yᵀW A1, (A1)ᵀW A1) per camera
         for c in self.cams:
             ops = [(c.op, 1.0)] if self.n_subsets == 1 else c.subsets
-            c.D, p1 = [], None
-            for op, s in ops:
-                p = a.forward(op, ones)
-                c.D.append(a.scale(s * s, a.adjoint(op, a.mul(c.w, p))))
-                p1 = p if p1 is None else a.add(p1, p)  # the subsets add up to the camera
+            c.D = [a.scale(s * s, a.adjoint(op, a.mul(c.w, a.forward(op, ones)))) for op, s in ops]
             dh = np.sum([np.asarray(a.get(d), np.float64) for d in c.D], axis=0)
             self.coverage[c.name] = float(np.mean(dh > 1e-3 * dh.max())) if dh.max() > 0 else 0.0
-            uniform.append((a.dot(c.wy, p1), a.wcost(p1, 1.0, 0.0, c.y, c.w)))
-        self.initial_gains = self._uniform_gains(uniform)
+        self.initial_gains = self._flux_gains()
         self._inverse = {}
         self.ready = True
 
-    def _uniform_gains(self, uniform) -> list[float]:
-        """The gains at ``x ∝ 1`` (the scale fitted to the anchor camera): where ``A x = 0``
-        (the start, ``x = 0``) the closed form is undefined and these stand in."""
+    def sensitivity(self, i: int) -> np.ndarray:
+        """Camera ``i``'s ``Aᵀ V`` (``V`` its weighted pixels): how much of its image a unit of
+        emission in each voxel reaches (host float64; cached, the support uses it too)."""
+        c = self.cams[i]
+        if c.sensitivity is None:
+            a = self.arrays
+            valid = a.put((np.asarray(a.get(c.w)) > 0).astype(np.float64))
+            c.sensitivity = np.asarray(a.get(a.adjoint(c.op, valid)), np.float64)
+        return c.sensitivity
+
+    def _flux_gains(self) -> list[float]:
+        """Starting gains, where ``A x = 0`` (``x = 0``) leaves the closed form undefined: each
+        camera's recorded light over its sensitivity to the voxels every camera sees,
+        ``Σ_i y_ci / median(A_cᵀV_c)``, scaled to meet the scale condition.  Light and sensitivity do
+        not depend on the weights, so the strongly weighted dark background (1/read²)
+        cannot tip them as it tips a weighted fit of a uniform volume (which started the
+        plenoptic camera of the demo's set-up at 39× its gain)."""
         if not self.settings.estimate_gains:
             return [1.0] * len(self.cams)
-        yp, pp = uniform[self.anchor]
-        alpha = yp / pp if pp > 0 else 0.0
-        gains = []
-        for i, (yp_c, pp_c) in enumerate(uniform):
-            g = 1.0 if i == self.anchor else (yp_c / (alpha * pp_c) if alpha > 0 and pp_c > 0 else 1.0)
-            gains.append(g if math.isfinite(g) and g > 0 else 1.0)
-        return gains
+        sens = [self.sensitivity(i) for i in range(len(self.cams))]
+        common = self.support.copy()
+        for sv in sens:
+            common &= (sv > 0.1 * sv.max()) if sv.max() > 0 else np.zeros_like(common)
+        flux = []
+        for c, sv in zip(self.cams, sens):
+            y = np.asarray(self.arrays.get(c.y), np.float64)
+            level = float(np.median(sv[common])) if common.any() else 0.0
+            flux.append(float(np.sum(y)) / level if level > 0 else 0.0)
+        ok = [f > 0 and math.isfinite(f) for f in flux]
+        if not any(ok):
+            return [1.0] * len(self.cams)
+        w = self.scale_weights * np.asarray(ok)
+        mean = float(np.sum(w * np.log([f if o else 1.0 for f, o in zip(flux, ok)])) / w.sum())
+        return [f / math.exp(mean) if o else 1.0 for f, o in zip(flux, ok)]
 
     def majorizer(self, gains=None, subset: int = 0):
         """``Σ_c g_c² D_c`` (of ``subset``) on the back-end; default gains: ``initial_gains``."""
@@ -209,17 +242,20 @@ class ReconstructionProblem:
         return cached[1]
 
     def data_curvature(self) -> float:
-        """Median, over the voxels seen and free, of the data majorizer ``Σ_c g_c² D_c`` at the
-        starting gains (averaged over the subsets): the scale to set β against (the
-        regulariser's curvature bound is ``36β``)."""
+        """Median of the data majorizer ``Σ_c g_c² D_c`` at the starting gains (averaged over the
+        subsets) over the voxels where the light is (``support.lit_hull``, free ones; else all
+        seen free voxels): the scale to set β against (the regulariser's bound is ``36β``)."""
         if not self.ready:
             self.setup_majorizers()
         D = np.mean([np.asarray(self.arrays.get(self.majorizer(None, n)), np.float64)
                      for n in range(self.n_subsets)], axis=0)
-        sel = (D > 0) & self.support
-        if not sel.any():
-            sel = D > 0
-        return float(np.median(D[sel])) if sel.any() else 0.0
+        if self._hull is None:
+            from ..support import lit_hull
+            self._hull = lit_hull(self)
+        for sel in ((D > 0) & self.support & self._hull, (D > 0) & self.support, D > 0):
+            if sel.any():
+                return float(np.median(D[sel]))
+        return 0.0
 
     def retune(self, **changes):
         """Change β, ν, ψ, δ or the gain switch without recomputing ``D``."""
@@ -228,11 +264,9 @@ class ReconstructionProblem:
         self.settings = validate_reconstruction(dataclasses.replace(self.settings, **changes))
         if "reference_camera" in changes or "estimate_gains" in changes:
             self.ref = self._reference(self.settings.reference_camera)
-            anchor = self._anchor()
-            if anchor != self.anchor and self.ready:
-                self.anchor = anchor
-                self.setup_majorizers()           # the starting gains are relative to the anchor
-            self.anchor = anchor
+            self.scale_weights = self._scale_weights()
+            if self.ready:
+                self.setup_majorizers()           # the starting gains follow the scale condition
         self._inverse = {}
         return self
 
@@ -242,7 +276,8 @@ class ReconstructionProblem:
         return {"median_D": med, "regularizer_bound": regularizer_bound(s.beta),
                 "beta_over_median_D": s.beta / med if med else None,
                 "voxels_seen": self.coverage, "relative_settings": self.relative_settings,
-                "reference_camera": self.names[self.ref], "anchor_camera": self.names[self.anchor],
+                "reference_camera": self.names[self.ref],
+                "scale_weights": dict(zip(self.names, self.scale_weights.tolist())),
                 "initial_gains": dict(zip(self.names, self.initial_gains)),
                 "support": self.support_info, "warnings": self.warnings()}
 
@@ -267,22 +302,16 @@ class ReconstructionProblem:
         return [self.arrays.zeros(c.op.range_shape) for c in self.cams]
 
     def gains(self, P) -> list[float]:
-        """Closed-form ``g_c = max(0, y_cᵀW_c p_c / p_cᵀW_c p_c)`` (the anchor camera: 1; where
-        ``p_c = 0``: ``initial_gains``)."""
+        """The gains that minimize the cost for projections ``P`` under the scale condition
+        ``Σ_c w_c log g_c = 0`` (``scale_gains``); where ``p_c = 0``: ``initial_gains``."""
         if not self.settings.estimate_gains:
             return [1.0] * len(self.cams)
         if not self.ready:
             self.setup_majorizers()
         a = self.arrays
-        out = []
-        for i, (c, p) in enumerate(zip(self.cams, P)):
-            if i == self.anchor:
-                out.append(1.0)
-                continue
-            pwp = a.wcost(p, 1.0, 0.0, c.y, c.w)
-            g = a.dot(c.wy, p) / pwp if pwp > 0 else self.initial_gains[i]
-            out.append(max(g, 0.0) if math.isfinite(g) else self.initial_gains[i])
-        return out
+        yp = [a.dot(c.wy, p) for c, p in zip(self.cams, P)]
+        pp = [a.wcost(p, 1.0, 0.0, c.y, c.w) for c, p in zip(self.cams, P)]
+        return scale_gains(yp, pp, self.scale_weights, self.initial_gains)
 
     def cost(self, x, P, gains=None) -> float:
         """``F(x)`` from the projections ``P = project(x)``."""
@@ -318,7 +347,7 @@ class ReconstructionProblem:
         return np.asarray(a.get(g), np.float64)
 
     def evaluate(self, x) -> tuple[float, dict]:
-        """``(F(x), gains)`` for a host volume (anchor units: the anchor's gain is 1)."""
+        """``(F(x), gains)`` for a host volume (the solver's units, under the scale condition)."""
         xd = self.arrays.put(x)
         P = self.project(xd)
         gains = self.gains(P)
@@ -340,6 +369,56 @@ class ReconstructionProblem:
         return {"relative": max(stationarity, dual) / scale, "stationarity": stationarity / scale,
                 "dual_feasibility": dual / scale, "complementarity": float(np.max(np.abs(x * g)[free])) / scale,
                 "scale": scale}
+
+
+def scale_gains(yp, pp, weights, fallback) -> list[float]:
+    """``argmin_g Σ_c ½(g_c² pp_c − 2 g_c yp_c)`` subject to ``Σ_c w_c log g_c = 0`` (over the
+    cameras whose own optimum ``g*_c = yp_c / pp_c`` is positive; the others: 0, or
+    ``fallback`` where ``pp_c = 0``).  With ``g_c = g*_c e^{v_c}`` and ``I_c = pp_c g*_c²``
+    the problem is ``min Σ ½ I_c (e^{v_c} − 1)²`` s.t. ``Σ w_c v_c = −Σ w_c log g*_c``; its
+    Lagrange condition ``I_c t(t − 1) = μ w_c`` (``t = e^v``) gives ``t_c(μ)``, increasing in μ,
+    and μ is found by bisection on the condition."""
+    n = len(yp)
+    out = [0.0] * n
+    act = []
+    for c in range(n):
+        if not pp[c] > 0 or not math.isfinite(pp[c]):
+            out[c] = fallback[c]
+        elif yp[c] > 0 and math.isfinite(yp[c]):
+            act.append(c)
+    if not act:
+        return out
+    w = np.asarray([weights[c] for c in act], np.float64)
+    if not w.sum() > 0:
+        w = np.ones(len(act))
+    w = w / w.sum()
+    gstar = np.asarray([yp[c] / pp[c] for c in act], np.float64)
+    info = np.asarray([pp[c] for c in act], np.float64) * gstar * gstar
+    target = -float(np.sum(w * np.log(gstar)))
+
+    def v(mu):
+        t = 0.5 * (1.0 + np.sqrt(np.maximum(1.0 + 4.0 * mu * w / info, 0.0)))
+        return np.log(t)
+    lo = float(np.max(-info / (4.0 * w)))          # t = 1/2 for one camera: the smallest v allowed
+    if float(np.sum(w * v(lo))) >= target:          # the condition wants gains below half their optimum
+        vs = v(lo) + (target - float(np.sum(w * v(lo))))          # a common shift meets it exactly
+    else:
+        hi = max(1.0, abs(lo))
+        while float(np.sum(w * v(hi))) < target:
+            hi *= 4.0
+        for _ in range(200):
+            mid = 0.5 * (lo + hi)
+            if float(np.sum(w * v(mid))) < target:
+                lo = mid
+            else:
+                hi = mid
+            if hi - lo <= 1e-15 * max(abs(hi), abs(lo), 1e-300):
+                break
+        vs = v(0.5 * (lo + hi))
+        vs = vs + (target - float(np.sum(w * vs)))          # the last rounding, spread evenly
+    for c, g, vc in zip(act, gstar, vs):
+        out[c] = float(g * math.exp(vc))
+    return out
 
 
 def _total(a, parts):

@@ -25,7 +25,7 @@ class ReconstructionResult:
     timings: dict = field(default_factory=dict)    # setup_s, forward_s, adjoint_s, update_s, cost_s
     measurements: dict = field(default_factory=dict)
     info: dict = field(default_factory=dict)      # median_D, β/median(D), voxels seen, reference, support
-    scale: float = 1.0                    # volume = scale × the solver's iterate (anchor camera's units)
+    scale: float = 1.0                    # volume = scale × the solver's iterate (its own units)
 
     def report(self) -> dict:
         t = self.iteration_times
@@ -33,7 +33,7 @@ class ReconstructionResult:
                 "settings": dataclasses.asdict(self.settings),
                 "iterations_done": self.iterations_done, "cancelled": self.cancelled,
                 "initial_cost": self.initial_cost, "cost": self.cost,
-                "gains": self.gains, "scale_from_anchor": self.scale,
+                "gains": self.gains, "scale_from_solver_units": self.scale,
                 "iteration_times_s": t, "mean_iteration_s": float(np.mean(t)) if t else None,
                 "restarts": self.restarts, "timings": self.timings, "measurements": self.measurements,
                 "problem": self.info}

@@ -26,13 +26,16 @@ def three_camera_scene(k=3, pixels=20, shape=(8, 8, 8), voxel=5.0, **recon):
 
 
 def median_d(sc, ops, images, **kw):
-    """Median over the seen (and free) voxels of the data majorizer Σ_c g_c² D_c at the
-    starting gains, D_c = diag(A_cᵀW_cA_c 1) from the explicit matrices."""
+    """Median over the seen and free voxels where the light is (support.lit_hull) of the
+    data majorizer Σ_c g_c² D_c at the starting gains, D_c = diag(A_cᵀW_cA_c 1) from the
+    explicit matrices."""
+    from flame_tomography.backend.support import lit_hull
     pb = build_problem(sc, images, settings=S(iterations=1, beta=0.0), backend="csr", operators=ops, **kw)
     pb.setup_majorizers()
-    D = sum(g * g * (ops[c.name].matrix.T @ (np.asarray(c.w).ravel() * (ops[c.name].matrix @ np.ones(pb.support.size))))
+    ones = np.ones(pb.support.size)
+    D = sum(g * g * (ops[c.name].matrix.T @ (np.asarray(c.w).ravel() * (ops[c.name].matrix @ ones)))
             for c, g in zip(pb.cams, pb.initial_gains)).reshape(pb.volume_shape)
-    sel = (D > 0) & pb.support
+    sel = (D > 0) & pb.support & lit_hull(pb)
     return float(np.median(D[sel]))
 
 

@@ -80,7 +80,7 @@ def test_nnls_agrees_with_scipy(rng):
     y = M @ xt.ravel()
     y = np.maximum(y + rng.normal(0, 0.05 * y.std(), y.shape), 0)
     xn, rn = nnls(M, y, maxiter=10000)
-    r = reconstruct(sc, {"a": y.reshape(A.image_shape)}, settings=S(iterations=8000, beta=0.0),
+    r = reconstruct(sc, {"a": y.reshape(A.image_shape)}, settings=S(iterations=8000, beta=0.0, support="none"),
                     backend="csr", noise_weights=False)
     xf = r.volume.astype(np.float64).ravel()
     assert 0.5 * np.sum((M @ xf - y) ** 2) == pytest.approx(0.5 * rn ** 2, rel=1e-7)

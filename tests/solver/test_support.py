@@ -73,7 +73,8 @@ def test_support_holds_voxels_at_zero_and_is_reported(scene_ops, tmp_path):
     rep = json.loads((tmp_path / "report.json").read_text())["problem"]["support"]
     assert rep["voxels"] == int(pb.support.sum()) and rep["fraction"] == pytest.approx(pb.support.mean())
     none = build_problem(sc, data, settings=S(iterations=1, support="none"), backend=BACKEND, operators=ops)
-    assert none.support.all() and none.info()["support"] == {"mode": "none", "voxels": 4096, "fraction": 1.0}
+    assert none.support.all()
+    assert none.info()["support"] == {"mode": "none", "voxels": 4096, "fraction": 1.0, "unobserved_voxels": 0}
 
 
 def test_support_from_a_volume_file(scene_ops, tmp_path):

@@ -32,7 +32,7 @@ def single_lens(name: str, yaw_deg: float, distance: float = 300.0, pixels: int 
     D = 1.0 / (1.0 / f - 1.0 / distance)
     a = math.radians(yaw_deg)
     return {"name": name, "kind": "single_lens", "position": [distance * math.sin(a), 0.0, distance * math.cos(a)],
-            "look_at": [0.0, 0.0, 0.0], "up": [0.0, 1.0, 0.0], "lens": {"focal_length": f, "radius": 10.0},
+            "look_at": [0.0, 0.0, 0.0], "up": [0.0, 1.0, 0.0], "lens": {"focal_length": f, "radius": 11.0},
             "detector": {"pixels": [pixels, pixels], "pitch": field * (D / distance) / pixels, "distance": D},
             "model": {"angular_basis": "pillbox", "angular_samples": [K, K]}}
 
