@@ -51,12 +51,11 @@ def start(problem, x0=None, iteration: int = 0) -> Iterate:
         Px = problem.project(x)
         if problem.settings.estimate_gains:
             # x0 is in the reference camera's units (as results are): to the solver's, where the
-            # gains meet the scale condition
+            # gains meet the scale condition Σ a_c g_c = 1
             g = problem.flux_gains(Px)
-            w = problem.scale_weights * (np.asarray(g) > 0)
-            if w.sum() > 0:
-                s = float(np.exp(np.sum(w * np.log(np.maximum(g, 1e-300))) / w.sum()))
-                x, Px = a.scale(s, x), [a.scale(s, p) for p in Px]
+            total = float(np.dot(problem.scale_coefficients, g))
+            if total > 0:
+                x, Px = a.scale(total, x), [a.scale(total, p) for p in Px]
     return Iterate(int(iteration), x, x, 1.0, 0.0, problem.cost(x, Px), Px, Px)
 
 

@@ -66,6 +66,7 @@ class ReconstructionProblem:
         self.names = [c.name for c in self.cams]
         self.ref = self._reference(self.settings.reference_camera)
         self.scale_weights = self._scale_weights()
+        self.scale_coefficients = list(self.scale_weights)     # a_c = w_c / g⁰_c, set with the starting gains
         self._zero = a.zeros(self.volume_shape)
         self.ready = False                        # set by setup_majorizers()
         self.initial_gains: list[float] = [1.0] * len(self.cams)
@@ -104,7 +105,7 @@ class ReconstructionProblem:
         return self.names.index(name)
 
     def _scale_weights(self) -> np.ndarray:
-        """The weights ``w_c`` of the scale condition ``Σ_c w_c log g_c = 0``: each camera's
+        """The weights ``w_c`` of the scale condition ``Σ_c (w_c / g⁰_c) g_c = 1``: each camera's
         information about a common scale, ``yᵀWy`` less its count of weighted pixels (the
         noise's share), normalised.  Fixing one camera's gain instead (``g_ref = 1``) leaves
         only that camera's term to resist the regulariser's pull toward a smaller ``x``
@@ -180,6 +181,7 @@ class ReconstructionProblem:
             dh = np.sum([np.asarray(a.get(d), np.float64) for d in c.D], axis=0)
             self.coverage[c.name] = float(np.mean(dh > 1e-3 * dh.max())) if dh.max() > 0 else 0.0
         self.initial_gains = self._flux_gains()
+        self.scale_coefficients = [w / g for w, g in zip(self.scale_weights, self.initial_gains)]
         self._inverse = {}
         self.ready = True
 
@@ -196,7 +198,7 @@ class ReconstructionProblem:
     def _flux_gains(self) -> list[float]:
         """Starting gains, where ``A x = 0`` (``x = 0``) leaves the closed form undefined: each
         camera's recorded light over its sensitivity to the voxels every camera sees,
-        ``Σ_i y_ci / median(A_cᵀV_c)``, scaled to meet the scale condition.  Light and sensitivity do
+        ``Σ_i y_ci / median(A_cᵀV_c)`` (their information-weighted log mean scaled to 0).  Light and sensitivity do
         not depend on the weights, so the strongly weighted dark background (1/read²)
         cannot tip them as it tips a weighted fit of a uniform volume (which started the
         plenoptic camera of the demo's set-up at 39× its gain)."""
@@ -303,7 +305,7 @@ class ReconstructionProblem:
 
     def gains(self, P) -> list[float]:
         """The gains that minimize the cost for projections ``P`` under the scale condition
-        ``Σ_c w_c log g_c = 0`` (``scale_gains``); where ``p_c = 0``: ``initial_gains``."""
+        ``Σ_c a_c g_c = 1`` (``scale_gains``); where ``p_c = 0``: ``initial_gains``."""
         if not self.settings.estimate_gains:
             return [1.0] * len(self.cams)
         if not self.ready:
@@ -311,7 +313,7 @@ class ReconstructionProblem:
         a = self.arrays
         yp = [a.dot(c.wy, p) for c, p in zip(self.cams, P)]
         pp = [a.wcost(p, 1.0, 0.0, c.y, c.w) for c, p in zip(self.cams, P)]
-        return scale_gains(yp, pp, self.scale_weights, self.initial_gains)
+        return scale_gains(yp, pp, self.scale_coefficients, self.initial_gains)
 
     def cost(self, x, P, gains=None) -> float:
         """``F(x)`` from the projections ``P = project(x)``."""
@@ -371,53 +373,32 @@ class ReconstructionProblem:
                 "scale": scale}
 
 
-def scale_gains(yp, pp, weights, fallback) -> list[float]:
-    """``argmin_g Σ_c ½(g_c² pp_c − 2 g_c yp_c)`` subject to ``Σ_c w_c log g_c = 0`` (over the
-    cameras whose own optimum ``g*_c = yp_c / pp_c`` is positive; the others: 0, or
-    ``fallback`` where ``pp_c = 0``).  With ``g_c = g*_c e^{v_c}`` and ``I_c = pp_c g*_c²``
-    the problem is ``min Σ ½ I_c (e^{v_c} − 1)²`` s.t. ``Σ w_c v_c = −Σ w_c log g*_c``; its
-    Lagrange condition ``I_c t(t − 1) = μ w_c`` (``t = e^v``) gives ``t_c(μ)``, increasing in μ,
-    and μ is found by bisection on the condition."""
+def scale_gains(yp, pp, coef, fallback) -> list[float]:
+    """``argmin_{g >= 0} Σ_c ½(g_c² pp_c − 2 g_c yp_c)`` subject to ``Σ_c coef_c g_c = 1``: a convex
+    quadratic on a plane, in closed form, ``g_c = (yp_c − λ coef_c) / pp_c`` with λ from the
+    condition; gains that come out negative are set to 0 and the rest solved again.
+    Cameras with ``pp_c = 0`` (``p_c = 0``: the start) keep ``fallback_c``, the rest meet
+    what is left of the condition."""
     n = len(yp)
     out = [0.0] * n
-    act = []
+    free, budget = [], 1.0
     for c in range(n):
-        if not pp[c] > 0 or not math.isfinite(pp[c]):
-            out[c] = fallback[c]
-        elif yp[c] > 0 and math.isfinite(yp[c]):
-            act.append(c)
-    if not act:
-        return out
-    w = np.asarray([weights[c] for c in act], np.float64)
-    if not w.sum() > 0:
-        w = np.ones(len(act))
-    w = w / w.sum()
-    gstar = np.asarray([yp[c] / pp[c] for c in act], np.float64)
-    info = np.asarray([pp[c] for c in act], np.float64) * gstar * gstar
-    target = -float(np.sum(w * np.log(gstar)))
-
-    def v(mu):
-        t = 0.5 * (1.0 + np.sqrt(np.maximum(1.0 + 4.0 * mu * w / info, 0.0)))
-        return np.log(t)
-    lo = float(np.max(-info / (4.0 * w)))          # t = 1/2 for one camera: the smallest v allowed
-    if float(np.sum(w * v(lo))) >= target:          # the condition wants gains below half their optimum
-        vs = v(lo) + (target - float(np.sum(w * v(lo))))          # a common shift meets it exactly
-    else:
-        hi = max(1.0, abs(lo))
-        while float(np.sum(w * v(hi))) < target:
-            hi *= 4.0
-        for _ in range(200):
-            mid = 0.5 * (lo + hi)
-            if float(np.sum(w * v(mid))) < target:
-                lo = mid
-            else:
-                hi = mid
-            if hi - lo <= 1e-15 * max(abs(hi), abs(lo), 1e-300):
-                break
-        vs = v(0.5 * (lo + hi))
-        vs = vs + (target - float(np.sum(w * vs)))          # the last rounding, spread evenly
-    for c, g, vc in zip(act, gstar, vs):
-        out[c] = float(g * math.exp(vc))
+        if not (pp[c] > 0 and math.isfinite(pp[c]) and math.isfinite(yp[c])):
+            out[c] = float(fallback[c])
+            budget -= coef[c] * out[c]
+        else:
+            free.append(c)
+    while free:
+        s_ay = sum(coef[c] * yp[c] / pp[c] for c in free)
+        s_aa = sum(coef[c] * coef[c] / pp[c] for c in free)
+        lam = (s_ay - budget) / s_aa if s_aa > 0 else 0.0
+        g = {c: (yp[c] - lam * coef[c]) / pp[c] for c in free}
+        negative = [c for c in free if g[c] < 0]
+        if not negative:
+            for c in free:
+                out[c] = float(g[c])
+            break
+        free = [c for c in free if c not in negative]
     return out
 
 

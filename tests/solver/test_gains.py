@@ -7,8 +7,7 @@ import pytest
 import tracer_data as T
 
 from flame_tomography.backend.scene import ReconstructionSettings as S
-from flame_tomography.backend.scene import Scene
-from flame_tomography.backend.solver import build_operators, build_problem, reconstruct
+from flame_tomography.backend.solver import build_problem, reconstruct
 from flame_tomography.backend.volume import downsample
 
 GAINS = {"plen": 1.0, "left": 2.0, "right": 0.5}
@@ -18,8 +17,7 @@ GAINS = {"plen": 1.0, "left": 2.0, "right": 0.5}
 def data():
     """The scene, its CSR operators and noisy images (1000 photons at each camera's peak,
     2 photons of read noise)."""
-    sc = Scene.from_dict(T.scene_dict())
-    ops = build_operators(sc, backend="csr")
+    sc, ops = T.scene_and_operators("csr")
     images = {cam: T.noisy(T.clean("smooth", cam), 1000.0, 2.0, GAINS[cam], seed=i)[0]
               for i, cam in enumerate(("plen", "left", "right"))}
     return sc, ops, images

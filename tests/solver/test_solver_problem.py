@@ -113,6 +113,33 @@ def test_majorizer_bounds_the_reduced_cost(rng):
             assert pb.cost(z, P, [1.0, gz["b"] * d, gz["c"]]) > Fz and pb.cost(z, P, [1.0, gz["b"], gz["c"] / d]) > Fz
 
 
+def test_gains_under_the_scale_condition(rng):
+    """``scale_gains`` minimizes Σ_c ½(g_c² P_c − 2 g_c Y_c) over g >= 0 on Σ_c a_c g_c = 1: the
+    condition holds, any move along it costs more, and a camera whose image does not
+    correlate with the model gets 0."""
+    from flame_tomography.backend.solver.problem import scale_gains
+    for _ in range(20):
+        n = int(rng.integers(2, 5))
+        pp = rng.uniform(0.1, 10, n)
+        yp = pp * rng.uniform(0.2, 5, n)
+        a = rng.uniform(0.1, 1, n)
+        g = np.asarray(scale_gains(yp, pp, a, [1.0] * n))
+        assert abs(np.sum(a * g) - 1) < 1e-12 and (g >= 0).all()
+
+        def cost(gg):
+            return float(np.sum(0.5 * gg * gg * pp - gg * yp))
+        for _ in range(10):
+            d = rng.normal(size=n)
+            d -= np.sum(a * d) / np.sum(a * a) * a                    # along the plane
+            for eps in (1e-3, -1e-3):
+                moved = g + eps * d
+                if (moved >= 0).all():
+                    assert cost(moved) >= cost(g) - 1e-12 * abs(cost(g))
+    g = scale_gains([3.0, -1.0], [2.0, 1.0], [0.5, 0.5], [1.0, 1.0])
+    assert g[1] == 0.0 and g[0] == pytest.approx(2.0)
+    assert scale_gains([3.0, 1.0], [0.0, 1.0], [0.5, 0.5], [1.2, 1.0]) == [1.2, pytest.approx(0.8)]
+
+
 def test_relative_strength_is_beta_times_median_d(three):
     sc, ops, x, images = three
     dm = median_d(sc, ops, images)

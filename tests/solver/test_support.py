@@ -28,8 +28,7 @@ def images(kind, peak=1000.0, read=2.0):
 
 @pytest.fixture(scope="module")
 def scene_ops():
-    sc = Scene.from_dict(T.scene_dict())
-    return sc, build_operators(sc, backend=BACKEND)
+    return T.scene_and_operators(BACKEND)
 
 
 def leakage(support, kind):

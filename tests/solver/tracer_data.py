@@ -107,6 +107,16 @@ def clean(kind: str, camera: str, K_plenoptic: int = 12, look_offset: tuple = (0
     return mc.render(d, camera, truth(kind), spp, seed)[0]
 
 
+@functools.lru_cache(maxsize=2)
+def scene_and_operators(backend: str = "csr"):
+    """The scene of ``scene_dict()`` and its operators, built once per process (CSR assembly
+    takes ~15 s on 2 cores) for the modules that share them."""
+    from flame_tomography.backend.scene import Scene
+    from flame_tomography.backend.solver import build_operators
+    sc = Scene.from_dict(scene_dict())
+    return sc, build_operators(sc, backend=backend)
+
+
 def noisy(image: np.ndarray, peak_photons: float, read_photons: float, gain: float = 1.0, seed: int = 0):
     """``gain × image`` with Poisson noise at ``peak_photons`` at its brightest pixel and
     Gaussian read noise of ``read_photons``; returns (image, read noise in image units,
