@@ -126,7 +126,7 @@ def test_gains_under_the_scale_condition(rng):
         g = np.asarray(scale_gains(yp, pp, a, [1.0] * n))
         assert abs(np.sum(a * g) - 1) < 1e-12 and (g >= 0).all()
 
-        def cost(gg):
+        def cost(gg, pp=pp, yp=yp):
             return float(np.sum(0.5 * gg * gg * pp - gg * yp))
         for _ in range(10):
             d = rng.normal(size=n)
