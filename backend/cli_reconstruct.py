@@ -68,6 +68,17 @@ def print_summary(result, written: dict, stream=None) -> None:
     ref = result.info.get("reference_camera")
     line(f"gains g_c (camera c records g_c × the model's image; reference {ref}): "
          + ", ".join(f"{k} {v:.4f}" for k, v in result.gains.items()))
+    noise = {k: m["noise"] for k, m in result.measurements.items() if m.get("noise")}
+    if noise:
+        def ppu(n):
+            return "∞" if n["photons_per_unit"] is None else f"{n['photons_per_unit']:.4g}"
+        line("noise: " + "; ".join(f"{k} read {n['read_noise']:.3g} ({n['read_noise_source']}), {ppu(n)} photons "
+                                   f"per unit ({n['photons_per_unit_source']})" for k, n in noise.items()))
+    sup = result.info.get("support") or {}
+    if sup:
+        line(f"support ({sup.get('mode')}): {sup.get('voxels')} voxels free ({100 * sup.get('fraction', 1):.1f} %)"
+             + (f", {sup['unobserved_voxels']} seen by fewer than two cameras held at zero"
+                if sup.get("unobserved_voxels") else ""))
     negative = {k: m.get("negative_pixels", 0) for k, m in result.measurements.items()}
     if any(negative.values()):
         line("negative pixels (read noise, used as data): " + ", ".join(f"{k} {n}" for k, n in negative.items()))
