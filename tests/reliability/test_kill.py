@@ -54,14 +54,16 @@ def _kill_at(args, delay, at, sig):
 
 def _consistent_reconstruction(out) -> dict:
     """The folder holds one complete reconstruction: the files its report names, and the
-    checkpoint's iterate is recon.npy at the report's iteration count."""
+    checkpoint's iterate (the solver's units) times the report's scale is recon.npy at the
+    report's iteration count."""
     rep = report(out)
     present = {n for n in RECON_SET if (out / n).is_file()}
     assert present == set(rep["files"]) | {"report.json"}, (present, rep["files"])
     with np.load(out / "checkpoint.npz") as z:
         iteration, x = int(z["scalars"][0]), z["x"]
     assert iteration == rep["iterations_done"] == len(rep["cost"])
-    np.testing.assert_array_equal(x.astype(np.float32), np.load(out / "recon.npy"))
+    scale = rep.get("scale_from_solver_units", 1.0)
+    np.testing.assert_array_equal((x.astype(np.float64) * scale).astype(np.float32), np.load(out / "recon.npy"))
     assert rep["cancelled"] == (iteration < ITERATIONS)
     return rep
 

@@ -167,7 +167,8 @@ def test_new_run_into_a_finished_folder_replaces_the_whole_set(scene_files, fini
     rep = json.loads((finished / "report.json").read_text())
     with np.load(finished / "checkpoint.npz") as z:
         assert int(z["scalars"][0]) == 12 == rep["iterations_done"]
-        np.testing.assert_array_equal(z["x"].astype(np.float32), np.load(finished / "recon.npy"))
+        x = (z["x"].astype(np.float64) * rep.get("scale_from_solver_units", 1.0)).astype(np.float32)
+        np.testing.assert_array_equal(x, np.load(finished / "recon.npy"))     # the iterate in the solver's units
     assert (finished / "notes.txt").read_text() == "mine" and (finished / "sub" / "keep.npy").read_bytes() == b"x"
     assert not [p for p in finished.iterdir() if p.name.startswith(".")]
 
