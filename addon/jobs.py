@@ -273,7 +273,7 @@ class ReconstructJob(Job):
         with open_output_set(self.out_dir) as outset:
             result = reconstruct(self.scene, self.images, weights=self.weights,
                                  settings=self.scene.reconstruction, backend=self.backend, device=self.device,
-                                 progress=self.progress)
+                                 progress=self.progress, noise_weights=False)   # prepare() applied the noise model
             self.written = write_reconstruction(self.scene, result, outset)
             outset.commit()
         self.reports += [("WARNING", w) for w in result.info.get("warnings", [])]

@@ -75,7 +75,7 @@ class NoiseModel:
         return self.read_noise ** 2 + b * np.maximum(signal, 0.0)
 
     def summary(self) -> dict:
-        out = {"read_noise": self.read_noise,
+        out: dict = {"read_noise": self.read_noise,
                "photons_per_unit": self.photons_per_unit if math.isfinite(self.photons_per_unit) else None,
                "read_noise_source": self.read_source, "photons_per_unit_source": self.photons_source,
                "variance": "read_noise² + signal / photons_per_unit"}
@@ -272,8 +272,8 @@ def estimate_noise(image, valid=None, bayer: str | None = None, read_noise: floa
     applied = 0.0
     if given_a is None and read < floor:
         read, applied = floor, floor
-    ppu = float(photons_per_unit) if given_b is not None else (1.0 / b if b > 0 else math.inf)
-    return NoiseModel(float(read_noise) if given_a is not None else read, ppu,
+    ppu = float(photons_per_unit) if photons_per_unit is not None else (1.0 / b if b > 0 else math.inf)
+    return NoiseModel(float(read_noise) if read_noise is not None else read, ppu,
                       "given" if given_a is not None else "estimated",
                       "given" if given_b is not None else "estimated", applied, int(r.size), order)
 

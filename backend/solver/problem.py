@@ -1,16 +1,19 @@
 """The reconstruction problem: data terms, camera gains, weights, the support, the
 majorizers, and the reduced cost with its gradient and KKT residual.
 
-    F(x) = min_{g >= 0} Σ_c ½‖g_c A_c x − y_c‖²_{W_c} + ν 1ᵀx + R(x)     (x >= 0, x = 0 off the support)
+    F(x) = min_{g >= 0, Σ_c a_c g_c = 1} Σ_c ½‖g_c A_c x − y_c‖²_{W_c} + ν 1ᵀx + R(x)
+           (x >= 0, x = 0 off the support)
 
-camera ``c`` records ``g_c`` times the model's image; the reference camera's gain is 1 (it
-sets the units of ``x``), the others' are eliminated in closed form,
-``g_c = y_cᵀW_c A_c x / (A_c x)ᵀW_c A_c x``.  For fixed gains the cost is a quadratic that
-majorizes ``F`` (equal at the gains' point), with the diagonal majorizer
-``Σ_c g_c² D_c + 36β``, ``D_c = diag(A_cᵀW_cA_c 1)`` kept per camera (and per ordered subset:
+Camera ``c`` records ``g_c`` times the model's image.  While solving, the scale is held
+by every camera through the condition ``Σ_c a_c g_c = 1`` (``a_c`` from each camera's
+information and starting gain), under which the gains are a closed form
+(``scale_gains``); results are refitted to the reference camera, whose gain is then 1
+(``to_reference``).  For fixed gains the cost is a quadratic that majorizes ``F``
+(equal at the gains' point), with the diagonal majorizer ``Σ_c g_c² D_c + 36β``,
+``D_c = diag(A_cᵀW_cA_c 1)`` kept per camera (and per ordered subset:
 ``s² diag(A_{c,S}ᵀW_cA_{c,S} 1)``) and recombined when the gains change.  Derivations:
-docs/reconstruction.md §1, §2, §4.  The cameras are ``LinearOperator``s; every array lives
-on the problem's array back-end (``arrays.py``).
+docs/reconstruction.md §1, §2, §4, §5c.  The cameras are ``LinearOperator``s; every array
+lives on the problem's array back-end (``arrays.py``).
 """
 from __future__ import annotations
 
@@ -75,7 +78,7 @@ class ReconstructionProblem:
         self.measurements: dict = {}              # camera -> CameraMeasurement.summary()
         self.relative_settings: dict | None = None
         self.support_info: dict = {"mode": "none"}
-        self._hull = None                         # support.lit_hull, for data_curvature
+        self._hull: np.ndarray | None = None      # support.lit_hull, for data_curvature
         self.set_support(support)
 
     def _term(self, op, m: CameraMeasurement) -> CameraTerm:
@@ -113,11 +116,11 @@ class ReconstructionProblem:
         with these weights as much as with known gains (docs/reconstruction.md §1)."""
         if not self.settings.estimate_gains:
             return np.ones(len(self.cams)) / len(self.cams)
-        w = []
+        info = []
         for c in self.cams:
             n = float(np.count_nonzero(np.asarray(self.arrays.get(c.w))))
-            w.append(max(c.ywy - n, 1e-2 * c.ywy, 0.0))
-        w = np.asarray(w, np.float64)
+            info.append(max(c.ywy - n, 1e-2 * c.ywy, 0.0))
+        w = np.asarray(info, np.float64)
         return w / w.sum() if w.sum() > 0 else np.ones(len(self.cams)) / len(self.cams)
 
     def flux_gains(self, P) -> list[float]:
@@ -193,15 +196,15 @@ class ReconstructionProblem:
             a = self.arrays
             valid = a.put((np.asarray(a.get(c.w)) > 0).astype(np.float64))
             c.sensitivity = np.asarray(a.get(a.adjoint(c.op, valid)), np.float64)
-        return c.sensitivity
+        return np.asarray(c.sensitivity)
 
     def _flux_gains(self) -> list[float]:
         """Starting gains, where ``A x = 0`` (``x = 0``) leaves the closed form undefined: each
         camera's recorded light over its sensitivity to the voxels every camera sees,
-        ``Σ_i y_ci / median(A_cᵀV_c)`` (their information-weighted log mean scaled to 0).  Light and sensitivity do
-        not depend on the weights, so the strongly weighted dark background (1/read²)
-        cannot tip them as it tips a weighted fit of a uniform volume (which started the
-        plenoptic camera of the demo's set-up at 39× its gain)."""
+        ``Σ_i y_ci / median(A_cᵀV_c)`` (their information-weighted log mean scaled to 0).
+        Light and sensitivity do not depend on the weights, so the strongly weighted dark
+        background (1/read²) cannot tip them as it tips a weighted fit of a uniform volume
+        (which started the plenoptic camera of the demo's set-up at 39× its gain)."""
         if not self.settings.estimate_gains:
             return [1.0] * len(self.cams)
         sens = [self.sensitivity(i) for i in range(len(self.cams))]
@@ -453,5 +456,8 @@ def build_problem(scene: Scene, images: dict, weights: dict | None = None,
     if relative:
         med = problem.data_curvature()
         problem.relative_settings = {"beta": settings.beta, "l1": settings.l1, "median_D": med}
-        problem.retune(beta=settings.beta * med, l1=settings.l1 * med)
+        # the absolute weights follow the data's units (with inverse-variance weights they can be
+        # far beyond the scene file's range); the relative ones were checked
+        problem.settings = dataclasses.replace(problem.settings, beta=settings.beta * med, l1=settings.l1 * med)
+        problem._inverse = {}
     return problem
