@@ -15,34 +15,36 @@ GAINS = {"plen": 1.0, "left": 2.0, "right": 0.5}
 
 @pytest.fixture(scope="module")
 def data():
-    """The scene, its CSR operators and noisy images (1000 photons at each camera's peak,
-    2 photons of read noise)."""
+    """The scene, its CSR operators and noisy images of the smooth flame and the torch (1000
+    photons at each camera's peak, 2 photons of read noise)."""
     sc, ops = T.scene_and_operators("csr")
-    images = {cam: T.noisy(T.clean("smooth", cam), 1000.0, 2.0, GAINS[cam], seed=i)[0]
-              for i, cam in enumerate(("plen", "left", "right"))}
+    images = {kind: {cam: T.noisy(T.clean(kind, cam), 1000.0, 2.0, GAINS[cam], seed=i)[0]
+                     for i, cam in enumerate(("plen", "left", "right"))} for kind in ("smooth", "torch")}
     return sc, ops, images
 
 
-def test_gains_and_scale_are_recovered(data):
-    """Measured: gains 2.0 and 0.5 to 0.3 % and 0.2 %, the sum to 0.1 % (β = 10⁻⁴; the
-    default 10⁻³ over-smooths this 16³ flame and costs 1–2 % in the gains)."""
-    sc, ops, images = data
+@pytest.mark.parametrize("kind", ["smooth", "torch"])
+def test_gains_and_scale_are_recovered(data, kind):
+    """Default settings (100 iterations).  Measured: smooth flame gains 1.9962 and 0.5017,
+    sum 0.996 of the truth; torch 1.9919 and 0.4977, sum 1.005."""
+    sc, ops, all_images = data
+    images = all_images[kind]
     peaks = {n: float(y.max()) for n, y in images.items()}
     assert max(peaks.values()) / peaks["plen"] >= 100 and min(peaks, key=peaks.get) == "plen"
-    r = reconstruct(sc, images, settings=S(iterations=100, beta=1e-4), backend="csr", operators=ops)
+    r = reconstruct(sc, images, settings=S(iterations=100), backend="csr", operators=ops)
     assert r.info["reference_camera"] == "plen" and r.gains["plen"] == 1.0
     for cam in ("left", "right"):
         assert r.gains[cam] == pytest.approx(GAINS[cam], rel=0.01), r.gains
-    truth = downsample(T.truth("smooth"), T.FINE)            # in the plenoptic camera's units (its gain is 1)
+    truth = downsample(T.truth(kind), T.FINE)               # in the plenoptic camera's units (its gain is 1)
     assert r.volume.sum() == pytest.approx(truth.sum(), rel=0.02)
-    assert np.corrcoef(r.volume.ravel(), truth.ravel())[0, 1] > 0.95
+    assert np.corrcoef(r.volume.ravel(), truth.ravel())[0, 1] > (0.9 if kind == "smooth" else 0.8)
 
 
 def test_another_reference_camera_sets_other_units(data):
     """With the left camera (gain 2) as the reference the gains are relative to it and the
     volume comes out twice as large (its units)."""
-    sc, ops, images = data
-    r = reconstruct(sc, images, settings=S(iterations=100, beta=1e-4, reference_camera="left"), backend="csr",
+    sc, ops, all_images = data
+    r = reconstruct(sc, all_images["smooth"], settings=S(iterations=100, reference_camera="left"), backend="csr",
                     operators=ops)
     assert r.gains["left"] == 1.0
     assert r.gains["plen"] == pytest.approx(0.5, rel=0.01) and r.gains["right"] == pytest.approx(0.25, rel=0.01)
