@@ -32,7 +32,7 @@ def single_lens(name: str, yaw_deg: float, distance: float = 300.0, pixels: int 
     D = 1.0 / (1.0 / f - 1.0 / distance)
     a = math.radians(yaw_deg)
     return {"name": name, "kind": "single_lens", "position": [distance * math.sin(a), 0.0, distance * math.cos(a)],
-            "look_at": [0.0, 0.0, 0.0], "up": [0.0, 1.0, 0.0], "lens": {"focal_length": f, "radius": 10.0},
+            "look_at": [0.0, 0.0, 0.0], "up": [0.0, 1.0, 0.0], "lens": {"focal_length": f, "radius": 11.0},
             "detector": {"pixels": [pixels, pixels], "pitch": field * (D / distance) / pixels, "distance": D},
             "model": {"angular_basis": "pillbox", "angular_samples": [K, K]}}
 
@@ -105,6 +105,16 @@ def clean(kind: str, camera: str, K_plenoptic: int = 12, look_offset: tuple = (0
     spp = spp or SPP[cam["kind"]]
     seed = 1 + sum(map(ord, camera))
     return mc.render(d, camera, truth(kind), spp, seed)[0]
+
+
+@functools.lru_cache(maxsize=2)
+def scene_and_operators(backend: str = "csr"):
+    """The scene of ``scene_dict()`` and its operators, built once per process (CSR assembly
+    takes ~15 s on 2 cores) for the modules that share them."""
+    from flame_tomography.backend.scene import Scene
+    from flame_tomography.backend.solver import build_operators
+    sc = Scene.from_dict(scene_dict())
+    return sc, build_operators(sc, backend=backend)
 
 
 def noisy(image: np.ndarray, peak_photons: float, read_photons: float, gain: float = 1.0, seed: int = 0):
