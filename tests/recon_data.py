@@ -101,9 +101,10 @@ def opencl_available() -> tuple[bool, str]:
 #: grid (at least), relative errors of the gains and of the volume's sum (the reference
 #: camera's units, at most).  Not met yet at the suite's 24³ (README "Reconstruction quality").
 TARGET = {"dice_40": 0.8, "correlation": 0.9, "gain": 0.02, "sum": 0.05}
-#: what the default settings reach today, with a margin: the suite's regression floor (before
-#: the model-side, flux-matched gains, upright images and noise weights: Dice 0.0–0.25)
-FLOOR = {"dice_40": 0.7, "correlation": 0.78, "gain": 0.05, "sum": 0.06}
+#: what the default settings reach today: the suite's regression floor.  Gains and sums are held
+#: to the issue's targets; Dice and correlation to what 24³ reaches, with a margin (before the
+#: model-side gains, upright images and noise weights: Dice 0.0–0.25)
+FLOOR = {"dice_40": 0.7, "correlation": 0.78, "gain": TARGET["gain"], "sum": TARGET["sum"]}
 
 
 def assess(volume: np.ndarray, gains: dict, truth: np.ndarray, expected_gains: dict) -> dict:
