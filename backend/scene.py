@@ -12,13 +12,21 @@ from pathlib import Path
 
 from . import schema, setup_checks
 from .cameras import Camera, GeometryError
-from .schema import BAYER_CHANNELS, POTENTIALS, Measurement, PhantomSpec, ReconstructionSettings, SceneError
+from .schema import (
+    BAYER_CHANNELS,
+    POTENTIALS,
+    Measurement,
+    PhantomSpec,
+    ReconstructionSettings,
+    SceneError,
+    SequenceSpec,
+)
 from .volume import VolumeGrid
 
 # The schema (every key, its type, default and bounds) and the settings it builds live in
 # schema.py; this module is the Scene built from a file.
 __all__ = ["BAYER_CHANNELS", "POTENTIALS", "Measurement", "PhantomSpec", "ReconstructionSettings", "Scene",
-           "SceneError", "dumps_toml"]
+           "SceneError", "SequenceSpec", "dumps_toml"]
 
 
 @dataclass
@@ -32,6 +40,7 @@ class Scene:
     measurements: dict[str, Measurement] = field(default_factory=dict)
     source: dict = field(default_factory=dict, repr=False)
     base_dir: Path = field(default_factory=Path.cwd)
+    sequence: SequenceSpec | None = None          # [sequence]: the frames of an image sequence
 
     @staticmethod
     def load(path) -> Scene:
@@ -56,9 +65,9 @@ class Scene:
 
     @staticmethod
     def from_dict(data: dict, base_dir=None) -> Scene:
-        volume, phantom, cameras, meas, recon = schema.parse_scene(data)
+        volume, phantom, cameras, meas, recon, sequence = schema.parse_scene(data)
         scene = Scene(volume, cameras, phantom, recon, meas, copy.deepcopy(data),
-                      Path(base_dir) if base_dir is not None else Path.cwd())
+                      Path(base_dir) if base_dir is not None else Path.cwd(), sequence)
         for cam in cameras:
             scene._check_geometry(cam)
         return scene
@@ -93,7 +102,8 @@ class Scene:
 
     def to_dict(self) -> dict:
         """A plain dict in the scene-file schema (round-trips through ``from_dict``)."""
-        return schema.scene_dict(self.volume, self.phantom, self.cameras, self.measurements, self.reconstruction)
+        return schema.scene_dict(self.volume, self.phantom, self.cameras, self.measurements, self.reconstruction,
+                                 self.sequence)
 
     def to_toml(self) -> str:
         return dumps_toml(self.to_dict())

@@ -91,6 +91,7 @@ class Field:
     digits: int = 3                     # Blender display precision
     soft_max: int | None = None         # Blender slider range
     shown_if: tuple[str, tuple] | None = None   # Blender: drawn only when key has one of the values
+    omit_default: bool = False          # not written at its default (a later key: older files stay as they were)
 
     def __post_init__(self):
         object.__setattr__(self, "attr", self.attr or self.key)
@@ -149,6 +150,20 @@ def _support_check(value):
     if value in SUPPORT_WORDS or str(value).lower().endswith(SUPPORT_FILE_EXTENSIONS):
         return None
     return f"one of {', '.join(map(repr, SUPPORT_WORDS))} or a volume file ({', '.join(SUPPORT_FILE_EXTENSIONS)})"
+
+
+def _pattern_check(value):
+    """A ``str.format`` pattern naming only ``{camera}`` and ``{frame}`` (with a format spec)."""
+    import string
+    try:
+        names = {name for _, name, _, _ in string.Formatter().parse(value) if name is not None}
+        value.format(camera="c", frame=0)
+    except (ValueError, IndexError, KeyError, TypeError):
+        names = {"?"}
+    if "camera" not in names or not names <= {"camera", "frame"}:
+        return ("a file pattern with {camera} and optionally {frame} (a format such as {frame:04d}), "
+                "e.g. \"images/{camera}/{frame:04d}.tif\"")
+    return None
 
 
 SL, PL = SingleLensCamera, PlenopticCamera
@@ -231,6 +246,9 @@ FIELDS: tuple[Field, ...] = (
     _F("camera", "measurement", "photons_per_unit", NUMBER, "Photo-electrons per image unit (shot noise: "
        "variance = signal / photons_per_unit)", default=None, positive=True,
        none_means="estimated from the image", label="Photons per unit", digits=4),
+    _F("camera", "measurement", "frame_offset", INTEGER, "Added to a frame's number to find this camera's file "
+       "or page of a [sequence] (a camera whose numbering is shifted)", default=0, label="Frame offset",
+       omit_default=True),
     # -- [reconstruction] --------------------------------------------------------------------
     _F("reconstruction", None, "iterations", INTEGER, "Iterations of the solver", default=100, minimum=1),
     _F("reconstruction", None, "beta", NUMBER, "Weight of the smoothness regularizer", default=1e-3,
@@ -251,6 +269,15 @@ FIELDS: tuple[Field, ...] = (
     _F("reconstruction", None, "support", STRING, "Voxels the solver may make non-zero: auto (those some "
        "lit pixel sees in every camera that sees them), none (all), or a volume file (.npy/.vdb, > 0: free)",
        default="auto", check=_support_check),
+    # -- [sequence] (image sequences: reconstruct-sequence, backend/sequence.py) -----------------
+    _F("sequence", None, "pattern", STRING, "Each camera's frame files, relative to the scene: a pattern with "
+       "{camera} and {frame} (e.g. images/{camera}/{frame:04d}.tif); without {frame}, one multi-page TIFF per "
+       "camera whose page (from 0) is the frame's number", check=_pattern_check),
+    _F("sequence", None, "first", INTEGER, "First frame number", default=0, minimum=0),
+    _F("sequence", None, "last", INTEGER, "Last frame number (included)", minimum=0),
+    _F("sequence", None, "step", INTEGER, "Frame number step", default=1, minimum=1),
+    _F("sequence", None, "gain_frames", INTEGER, "Frames at the start of the sequence whose camera gains are "
+       "estimated (geometric mean) and held for every frame", default=1, minimum=1),
 )
 
 
@@ -304,6 +331,17 @@ class Measurement:
     orientation: str = field_at("camera", "measurement", "orientation").default
     read_noise: float | None = field_at("camera", "measurement", "read_noise").default
     photons_per_unit: float | None = field_at("camera", "measurement", "photons_per_unit").default
+    frame_offset: int = field_at("camera", "measurement", "frame_offset").default
+
+
+@dataclass
+class SequenceSpec:
+    """``[sequence]``: the frames of an image sequence (backend/sequence.py)."""
+    pattern: str
+    last: int
+    first: int = _default("sequence", "first")
+    step: int = _default("sequence", "step")
+    gain_frames: int = _default("sequence", "gain_frames")
 
 
 TABLES: tuple[Table, ...] = (
@@ -318,6 +356,7 @@ TABLES: tuple[Table, ...] = (
     Table("camera", "measurement", required=False, build=Measurement, prefix="measurement_",
           label="Measurement"),
     Table("reconstruction", None, required=False, build=ReconstructionSettings),
+    Table("sequence", None, required=False, build=SequenceSpec),
 )
 
 
@@ -621,7 +660,7 @@ def parse_camera(data, index: int) -> tuple[Camera, Measurement]:
 
 
 def parse_scene(data) -> tuple:
-    """(volume, phantom, cameras, measurements, reconstruction) of a scene-file dict."""
+    """(volume, phantom, cameras, measurements, reconstruction, sequence or None) of a scene-file dict."""
     top = _Section(data, "scene")
     volume = _read_object(top._get("volume", _MISSING), "volume")
     phantom = _read_object(top._get("phantom", None), "phantom")
@@ -640,8 +679,13 @@ def parse_scene(data) -> tuple:
     if ref is not None and ref not in measurements:
         raise SceneError(f"reconstruction.reference_camera = {ref!r}: no camera has that name; expected one of "
                          f"{list(measurements)} (or leave it out: the first camera)")
+    raw = top._get("sequence", None)
+    sequence = _read_object(raw, "sequence") if raw is not None else None
+    if sequence is not None and sequence.last < sequence.first:
+        raise SceneError(f"sequence.last = {sequence.last}: expected a frame number >= sequence.first = "
+                         f"{sequence.first}")
     top.done()
-    return volume, phantom, cameras, measurements, reconstruction
+    return volume, phantom, cameras, measurements, reconstruction, sequence
 
 
 def validate_reconstruction(settings: ReconstructionSettings) -> ReconstructionSettings:
@@ -663,7 +707,7 @@ def _write(obj, section: str, key: str | None, kind=None) -> dict:
         if kind is not None and not applies(f, kind):
             continue
         v = getattr(obj, f.attr)
-        if v is not None and v != "":
+        if v is not None and v != "" and not (f.omit_default and v == f.default):
             out[f.key] = _plain(v)
     return out
 
@@ -683,11 +727,14 @@ def camera_dict(cam: Camera, measurement: Measurement | None = None) -> dict:
     return d
 
 
-def scene_dict(volume, phantom, cameras, measurements, reconstruction) -> dict:
+def scene_dict(volume, phantom, cameras, measurements, reconstruction, sequence=None) -> dict:
     """A plain dict in the scene-file schema; ``parse_scene`` reads it back unchanged."""
-    return {"volume": _write(volume, "volume", None), "phantom": _write(phantom, "phantom", None),
-            "camera": [camera_dict(c, measurements.get(c.name)) for c in cameras],
-            "reconstruction": _write(reconstruction, "reconstruction", None)}
+    out = {"volume": _write(volume, "volume", None), "phantom": _write(phantom, "phantom", None),
+           "camera": [camera_dict(c, measurements.get(c.name)) for c in cameras],
+           "reconstruction": _write(reconstruction, "reconstruction", None)}
+    if sequence is not None:
+        out["sequence"] = _write(sequence, "sequence", None)
+    return out
 
 
 def known_keys(section: str) -> dict:

@@ -59,7 +59,8 @@ def full_scene(phantom_file=False) -> dict:
              "model": {"angular_basis": "dirac", "angular_samples": [6, 4], "array_pitch": 0.0125,
                        "rotation_oversample": 3},
              "measurement": {"image": "images/plen_a.exr", "weights": "images/plen_a_w.png", "bayer": "green",
-                             "orientation": "rotate180", "read_noise": 0.25, "photons_per_unit": 40.0}},
+                             "orientation": "rotate180", "read_noise": 0.25, "photons_per_unit": 40.0,
+                             "frame_offset": -2}},
             {"name": "side-1", "kind": "single_lens", "position": [-700.0, 100.0, 150.0], "look_at": [0.0, 0.0, 0.0],
              "up": [0.0, 0.0, 1.0], "lens": {"focal_length": 31.0, "radius": 2.5},
              "detector": {"pixels": [96, 64], "pitch": 0.03, "distance": 32.5},
@@ -70,6 +71,8 @@ def full_scene(phantom_file=False) -> dict:
         "reconstruction": {"iterations": 17, "beta": 0.002, "l1": 0.5, "potential": "huber", "delta": 0.03,
                            "subsets": 2, "estimate_gains": False,
                            "reference_camera": "side-1", "support": "support.npy"},
+        "sequence": {"pattern": "frames/{camera}/{frame:05d}.exr", "first": 3, "last": 40, "step": 2,
+                     "gain_frames": 4},
     }
 
 

@@ -16,6 +16,7 @@ from flame_tomography.backend.scene import (
     ReconstructionSettings,
     Scene,
     SceneError,
+    SequenceSpec,
     dumps_toml,
 )
 from flame_tomography.backend.volume import VolumeGrid
@@ -57,8 +58,9 @@ def test_minimal_scene_gets_the_table_defaults():
                     for i, kind in enumerate(CAMERA_KINDS.values())]}
     sc = Scene.from_dict(d)
     objects = {"volume": sc.volume, "phantom": sc.phantom, "reconstruction": sc.reconstruction}
+    assert sc.sequence is None                      # an optional section: absent, not defaulted
     for f in schema.FIELDS:
-        if f.required:
+        if f.required or f.section == "sequence":
             continue
         if f.section == "camera":
             for cam in sc.cameras:
@@ -74,6 +76,7 @@ def test_minimal_scene_gets_the_table_defaults():
 
 def test_dataclass_defaults_are_the_tables():
     built = {("phantom", None): PhantomSpec(), ("reconstruction", None): ReconstructionSettings(),
+             ("sequence", None): SequenceSpec("images/{camera}/{frame}.tif", 5),
              ("camera", "measurement"): Measurement(), ("camera", "model"): ModelSettings(),
              ("volume", None): VolumeGrid((1, 1, 1), (1.0, 1.0, 1.0)),
              ("camera", "microlens_array"): MicrolensArray(1.0, 1.0, 0.1, (1.0,))}
@@ -195,7 +198,7 @@ def test_cross_field_checks():
 def test_known_keys_are_the_tables():
     cam = schema.known_keys("camera")
     top = schema.known_keys(None)
-    assert set(top) == {"volume", "phantom", "camera", "reconstruction"} and top["camera"] is None
+    assert set(top) == {"volume", "phantom", "camera", "reconstruction", "sequence"} and top["camera"] is None
     for f in schema.FIELDS:
         if f.section == "camera":
             assert (f.key in cam[f.table]) if f.table else (cam[f.key] is None), f.path
