@@ -126,7 +126,24 @@ def _is_alpha(name: str, index: int, alpha_index: int) -> bool:
     return index == alpha_index or name.split(".")[-1].upper() in ("A", "ALPHA")
 
 
-def read_image(path, channel: int | str | None = None, colour_default: str | None = None) -> np.ndarray:
+def image_pages(path) -> int:
+    """The number of pages (OpenImageIO subimages) of an image file: a multi-page TIFF's frames."""
+    oiio = _oiio()
+    path = _regular_file(Path(path), "image file")
+    inp = oiio.ImageInput.open(str(path))
+    if inp is None:
+        raise FileFormatError(f"{path}: not a readable image ({oiio.geterror()})")
+    try:
+        n = 1
+        while inp.seek_subimage(n, 0):
+            n += 1
+        return n
+    finally:
+        inp.close()
+
+
+def read_image(path, channel: int | str | None = None, colour_default: str | None = None,
+               page: int = 0) -> np.ndarray:
     """(rows, cols) float32 of one channel; integer formats in their stored units (0..max).
 
     An image with one colour channel (a grey image, with or without alpha) gives that
@@ -134,20 +151,23 @@ def read_image(path, channel: int | str | None = None, colour_default: str | Non
     "B", matched against the file's channel names, a layer prefix such as "emission.R"
     allowed) or a 0-based index; ``colour_default`` is the name used for them when
     ``channel`` is None (the colour of a Bayer raw stored as RGB).  Alpha is never a
-    measurement: asking for it, or an image with alpha only, is an error naming the file."""
+    measurement: asking for it, or an image with alpha only, is an error naming the file.
+    ``page``: the page (subimage, from 0) of a multi-page file."""
     oiio = _oiio()
     path = _regular_file(Path(path), "image file")
     inp = oiio.ImageInput.open(str(path))
     if inp is None:
         raise FileFormatError(f"{path}: not a readable image ({oiio.geterror()})")
     try:
+        if page and not inp.seek_subimage(page, 0):
+            raise FileFormatError(f"{path}: has no page {page} (it has {image_pages(path)}, numbered from 0)")
         spec = inp.spec()
         names = [str(n) for n in spec.channelnames] or [f"channel {i}" for i in range(spec.nchannels)]
         colour = [i for i, n in enumerate(names) if not _is_alpha(n, i, spec.alpha_channel)]
         if channel is None and len(colour) > 1:
             channel = colour_default
         index = _channel_index(path, names, colour, channel)
-        data = inp.read_image(0, 0, index, index + 1, spec.format)
+        data = inp.read_image(page, 0, index, index + 1, spec.format)
     finally:
         inp.close()
     if data is None:

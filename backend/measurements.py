@@ -47,7 +47,7 @@ influence a reconstruction, whatever the file holds there.
 from __future__ import annotations
 
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -315,6 +315,31 @@ def prepare(scene: Scene, images: dict, weights: dict | None = None, bayer: dict
         out[name] = prepare_camera(scene, name, images[name], weights.get(name), bayer.get(name),
                                    src.get("image", "<array>"), src.get("weights"), allow_negative,
                                    (orientations or {}).get(name, "upright"), noise_weights)
+    return out
+
+
+def with_known_gains(data: dict[str, CameraMeasurement], gains: dict) -> dict[str, CameraMeasurement]:
+    """The measurements of cameras with known gains (camera ``c`` records ``gains[c]`` times
+    the model's image) as those of cameras of gain 1: ``y / g`` with weights ``g² W`` (the
+    variance of ``y / g`` is ``Var y / g²``) and the noise model in the new units (read noise
+    ``/ g``, photons per unit ``× g``).  With the gains no longer estimated, the cost is then
+    exactly ``Σ_c ½‖g_c A_c x − y_c‖²_{W_c}`` at the known gains (``reconstruct(..., gains=)``)."""
+    missing = [n for n in data if n not in gains]
+    if missing:
+        raise MeasurementError(f"known gains: no gain for camera(s) {missing}; give one for every camera with "
+                               f"an image ({list(data)})")
+    out = {}
+    for name, m in data.items():
+        g = gains[name]
+        if isinstance(g, bool) or not isinstance(g, (int, float, np.floating)) or not np.isfinite(g) or g <= 0:
+            raise MeasurementError(f"known gains: camera {name!r} has gain {g!r}; expected a finite number > 0")
+        g = float(g)
+        noise = m.noise
+        if noise is not None:
+            noise = replace(noise, read_noise=noise.read_noise / g, photons_per_unit=noise.photons_per_unit * g)
+        out[name] = replace(m, image=(m.image / g).astype(np.float32),
+                            weights=(m.weights.astype(np.float64) * g * g).astype(np.float32), noise=noise,
+                            notes=m.notes + [f"known gain {g:.6g}: image / gain, weights × gain²"])
     return out
 
 

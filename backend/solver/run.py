@@ -1,6 +1,7 @@
 """The FISTA loop with its callbacks (``solve``) and the one-call ``reconstruct``."""
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import numpy as np
@@ -110,7 +111,8 @@ def reconstruct(scene: Scene, images: dict, weights: dict | None = None,
                 progress: Progress | None = None, x0=None, start_iteration: int = 0, checkpoint=None,
                 *, resume: ReconstructionState | None = None, checkpoint_every: int = 5,
                 operators: dict | None = None, bayer: dict | None = None, allow_negative: bool = True,
-                arrays=None, relative: bool = True, noise_weights: bool = True) -> ReconstructionResult:
+                arrays=None, relative: bool = True, noise_weights: bool = True,
+                gains: dict | None = None) -> ReconstructionResult:
     """Reconstruct the emission volume from camera images (docs/reconstruction.md).
 
     ``images``: camera name -> image array (or ``CameraMeasurement``); ``weights``: name ->
@@ -125,8 +127,19 @@ def reconstruct(scene: Scene, images: dict, weights: dict | None = None,
     Negative pixels (read noise) are data, counted in ``result.measurements[name]
     ["negative_pixels"]``; ``allow_negative=False`` refuses them instead.
     ``relative=True`` reads β and ν in units of ``median(D)`` (``result.settings`` then holds
-    the absolute values used)."""
+    the absolute values used).  ``gains``: known camera gains (camera -> g_c, every camera
+    with an image), held fixed instead of estimated (``measurements.with_known_gains``; an
+    image sequence holds one set for all its frames); the volume is in the units they imply
+    (the reference camera's when its gain is 1), and ``result.gains`` are these."""
     t0 = time.perf_counter()
+    if gains is not None:
+        from ..measurements import CameraMeasurement, prepare, with_known_gains
+        if not (images and all(isinstance(v, CameraMeasurement) for v in images.values())):
+            images = prepare(scene, images, weights, bayer, allow_negative, noise_weights=noise_weights)
+        elif weights:
+            raise ValueError("weights come with CameraMeasurement objects; do not pass them twice")
+        images, weights = with_known_gains(images, gains), None
+        settings = dataclasses.replace(settings or scene.reconstruction, estimate_gains=False)
     problem = build_problem(scene, images, weights, settings, backend, device, operators, bayer,
                             allow_negative, arrays, relative, noise_weights)
     a = problem.arrays
@@ -137,5 +150,8 @@ def reconstruct(scene: Scene, images: dict, weights: dict | None = None,
     result = solve(problem, progress, x0, start_iteration, resume, checkpoint, checkpoint_every,
                    fingerprint=fingerprint)
     result.timings["build_s"] = t_build
+    if gains is not None:
+        result.gains = {n: float(gains[n]) for n in result.cameras}
+        result.info["gains"] = "known (held fixed)"
     result.backend = f"{backend} / {result.backend}"
     return result
