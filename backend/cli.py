@@ -3,6 +3,8 @@
     flame-tomography check SCENE [--backend opencl|numpy|csr]     (validate, print set-up warnings)
     flame-tomography simulate SCENE [--volume FILE] [--out DIR] [--noise PHOTONS[,READ[,SEED]]]
     flame-tomography reconstruct SCENE [--images DIR] [--out DIR] [--iterations N] [--resume]
+    flame-tomography reconstruct-sequence SCENE [--frames A:B[:S]] --out DIR [--scheduler ADDRESS | --workers N]
+                                          [--warm-start] [--strict]      (frames on Dask: sequence.py)
     flame-tomography demo [--out DIR]
     flame-tomography study angular SCENE | study reconstruction
     flame-tomography bench [--problem small|medium|paper|authors] | --reconstruction | --scaling N...
@@ -163,6 +165,16 @@ def cmd_reconstruct(args) -> int:
                            quiet=args.quiet)
 
 
+def cmd_reconstruct_sequence(args) -> int:
+    from .cli_sequence import run_sequence
+    from .resources import check_reconstruction
+    scene = Scene.load(args.scene)
+    check_reconstruction(scene.cameras, scene.volume, "numpy" if args.backend == "csr" else args.backend,
+                         args.device, scene.reconstruction.subsets)
+    return run_sequence(args.scene, args.out, args.frames, args.scheduler, args.workers, args.warm_start,
+                        args.strict, args.iterations, args.backend, args.device, args.quiet)
+
+
 def cmd_demo(args) -> int:
     from ..experiments.demo import run_demo
     warnings_to_stderr()
@@ -297,6 +309,30 @@ def build_parser() -> argparse.ArgumentParser:
                         "(default 5)")
     r.add_argument("--quiet", action="store_true")
     r.set_defaults(func=cmd_reconstruct)
+
+    q = sub.add_parser("reconstruct-sequence", help="reconstruct every frame of the scene's [sequence] on Dask",
+                       description="Each frame one task on a Dask cluster (a local one by default); gains and "
+                                   "noise models held for the sequence; one set of files per frame and "
+                                   "sequence.json in OUT; a second run does only the frames not done.")
+    q.add_argument("scene")
+    q.add_argument("--frames", metavar="A:B[:S]", help="frames A to B included, step S (default: [sequence] "
+                                                       "first, last, step)")
+    q.add_argument("--out", required=True, help="output folder")
+    where = q.add_mutually_exclusive_group()
+    where.add_argument("--scheduler", metavar="ADDRESS", help="a running Dask scheduler (tcp://host:8786); "
+                                                              "default: a local cluster on this machine")
+    where.add_argument("--workers", type=_positive_int, metavar="N",
+                       help="worker processes of the local cluster (default: the CPU count)")
+    q.add_argument("--warm-start", action="store_true",
+                   help="start each frame from the previous frame's result (the frames then run one after "
+                        "another: no parallelism)")
+    q.add_argument("--strict", action="store_true", help="a frame missing for a camera is an error (default: "
+                                                         "skipped and reported)")
+    q.add_argument("--iterations", type=int, help="iterations per frame (default: [reconstruction].iterations)")
+    q.add_argument("--backend", choices=BACKENDS, default="opencl")
+    q.add_argument("--device", default=None, help=DEVICE_HELP)
+    q.add_argument("--quiet", action="store_true")
+    q.set_defaults(func=cmd_reconstruct_sequence)
 
     d = sub.add_parser("demo", help="trace the bundled three-camera scene's phantom with the independent "
                                     "tracer, record it with gains and noise, reconstruct it with the defaults, "

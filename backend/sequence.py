@@ -547,6 +547,7 @@ def _run_frames(client, held, settings, backend, device, todo, gains, warm_start
         futures[fut] = f
         previous = fut
     entries = {int(e["frame"]): e for e in record["frames"]}
+    say.started = time.perf_counter()            # the rate of the frames, not of the set-up
     pending = as_completed(list(futures))
     try:
         for fut in pending:
