@@ -471,6 +471,7 @@ def reconstruct_sequence(scene: Scene, out, frames=None, *, client=None, workers
         gains = record["held"]["gains"]
         record["missing"] = [dataclasses.asdict(m) for m in missing]
         record["failed"] = []
+        record.pop("cancelled", None)
         record["requested"] = wanted
         _write_record(out, record)
         run = SequenceRun(out, [], sorted(finished), {}, missing, gains, held, settings, record=record)
