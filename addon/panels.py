@@ -231,6 +231,8 @@ class FLAMETOMO_PT_reconstruct(_Panel, bpy.types.Panel):
             layout.operator("flametomo.cancel_job", text="Cancel (keep last iterate)", icon="CANCEL")
         else:
             layout.operator("flametomo.reconstruct", icon="VOLUME_DATA")
+        from .sequence_ops import draw_sequence
+        draw_sequence(layout, s, job)
         col = layout.column(align=True)
         col.prop(s, "iso_fractions")
         col.prop(s, "emission_strength")

@@ -245,7 +245,7 @@ class FLAMETOMO_PG_scene(bpy.types.PropertyGroup):
                                 description="The camera F12 renders through after Reconstruct")
 
 
-_with_schema(FLAMETOMO_PG_scene, "reconstruction")
+_with_schema(FLAMETOMO_PG_scene, "reconstruction", "sequence")
 
 CLASSES = (FLAMETOMO_PG_camera, FLAMETOMO_PG_volume, FLAMETOMO_PG_object, FLAMETOMO_PG_scene)
 

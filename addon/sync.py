@@ -420,6 +420,8 @@ def scene_dict(scene, target_dir=None) -> dict:
     vol, ph = volume_dict(vol_ob, scene, target_dir)
     d = {"volume": vol, "phantom": ph, "camera": [camera_dict(ob, scene, target_dir) for ob in cams],
          "reconstruction": reconstruction_dict(scene)}
+    if scene.flametomo.sequence_pattern:           # [sequence]: only when a pattern is set
+        d["sequence"] = _table_dict(schema.fields("sequence"), scene.flametomo, "sequence")
     return merge_unknown(d, scene.flametomo.extra)
 
 
@@ -755,6 +757,7 @@ def _build(scene, sc: Scene):
         set_pose(ob, scene, cam.position, cam.look_at, cam.up)
     s = scene.flametomo
     apply_values(s, schema.fields("reconstruction"), full["reconstruction"])
+    apply_values(s, schema.fields("sequence"), full.get("sequence", {}))
     s.base_dir = paths.stored(sc.base_dir)
     extra = unknown_keys(full, KNOWN_SCENE)
     s.extra = json.dumps(extra) if extra else ""

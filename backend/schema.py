@@ -274,7 +274,7 @@ FIELDS: tuple[Field, ...] = (
        "{camera} and {frame} (e.g. images/{camera}/{frame:04d}.tif); without {frame}, one multi-page TIFF per "
        "camera whose page (from 0) is the frame's number", check=_pattern_check),
     _F("sequence", None, "first", INTEGER, "First frame number", default=0, minimum=0),
-    _F("sequence", None, "last", INTEGER, "Last frame number (included)", minimum=0),
+    _F("sequence", None, "last", INTEGER, "Last frame number (included)", minimum=0, preset=0),
     _F("sequence", None, "step", INTEGER, "Frame number step", default=1, minimum=1),
     _F("sequence", None, "gain_frames", INTEGER, "Frames at the start of the sequence whose camera gains are "
        "estimated (geometric mean) and held for every frame", default=1, minimum=1),
@@ -356,7 +356,7 @@ TABLES: tuple[Table, ...] = (
     Table("camera", "measurement", required=False, build=Measurement, prefix="measurement_",
           label="Measurement"),
     Table("reconstruction", None, required=False, build=ReconstructionSettings),
-    Table("sequence", None, required=False, build=SequenceSpec),
+    Table("sequence", None, required=False, build=SequenceSpec, prefix="sequence_", label="Sequence"),
 )
 
 

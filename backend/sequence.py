@@ -302,8 +302,10 @@ def _noise_summary(scene: Scene, data: dict, frame: int) -> dict:
 class SequenceProgress:
     """Frames done / total, the rate, the time left and the dashboard, on a stream (stderr)."""
 
-    def __init__(self, total: int, stream=None, dashboard: str | None = None, enabled: bool = True):
+    def __init__(self, total: int, stream=None, dashboard: str | None = None, enabled: bool = True,
+                 on_frame=None):
         self.total, self.done, self.failed = total, 0, 0
+        self.on_frame = on_frame
         self.stream = stream or sys.stderr
         self.dashboard, self.enabled = dashboard, enabled
         self.started = time.perf_counter()
@@ -321,6 +323,8 @@ class SequenceProgress:
         left = (self.total - finished) / rate if rate > 0 else float("nan")
         self.line(f"frames {finished}/{self.total} ({self.failed} failed), {rate * 3600:.0f} frames/h, "
                   f"about {left:.0f} s left; frame {frame}: {note}")
+        if self.on_frame is not None:
+            self.on_frame(finished, self.total, f"frame {frame}: {note}")
 
 
 @dataclass
@@ -423,15 +427,18 @@ def _has_dashboard() -> bool:
 def reconstruct_sequence(scene: Scene, out, frames=None, *, client=None, workers: int | None = None,
                          scheduler: str | None = None, warm_start: bool = False, strict: bool = False,
                          settings: ReconstructionSettings | None = None, backend: str = "opencl", device=None,
-                         progress: bool = True, stream=None, extra: dict | None = None) -> SequenceRun:
+                         progress: bool = True, stream=None, extra: dict | None = None, on_frame=None,
+                         should_stop=None) -> SequenceRun:
     """Reconstruct the frames of ``scene``'s ``[sequence]`` (module doc) into ``out``.
 
     ``frames``: ``"A:B[:S]"`` or a tuple (default: the scene's first..last).  ``client``: a
     ``distributed.Client`` to use (else one is started: ``scheduler``, or a ``LocalCluster``
     of ``workers`` processes, closed at the end).  ``strict``: a missing frame is an error.
     ``settings``: default ``scene.reconstruction``.  Ctrl-C cancels the outstanding tasks;
-    what is written stays (``cancelled=True``).  A frame whose task fails is in ``failed``
-    with its reason; the others are written."""
+    what is written stays (``cancelled=True``), and so does ``should_stop()`` turning true
+    (polled; the Blender add-on's Cancel).  ``on_frame(done, total, message)``: called after
+    each frame (written or failed).  A frame whose task fails is in ``failed`` with its
+    reason; the others are written."""
     settings = settings or scene.reconstruction
     wanted = frame_numbers(scene, frames)
     spec = require_sequence(scene)
@@ -455,7 +462,7 @@ def reconstruct_sequence(scene: Scene, out, frames=None, *, client=None, workers
                                 f"{SEQUENCE_JSON} to start afresh")
         finished = _finished(out, record)
         todo = [f for f in present if f not in finished]
-        say = SequenceProgress(len(todo), stream, enabled=progress)
+        say = SequenceProgress(len(todo), stream, enabled=progress, on_frame=on_frame)
         for m in missing:
             say.line(f"warning: skipped {m.text()}")
         if owned:
@@ -476,7 +483,7 @@ def reconstruct_sequence(scene: Scene, out, frames=None, *, client=None, workers
         _write_record(out, record)
         run = SequenceRun(out, [], sorted(finished), {}, missing, gains, held, settings, record=record)
         _run_frames(client, held, settings, backend, device, todo, gains, warm_start, out, record, run, say,
-                    extra or {})
+                    extra or {}, should_stop)
     finally:
         if owned and client is not None:
             client.close()
@@ -536,7 +543,10 @@ def _reason(e: BaseException) -> str:
     return text if isinstance(e, (SceneError, FileFormatError, OSError)) else f"{type(e).__name__}: {text}"
 
 
-def _run_frames(client, held, settings, backend, device, todo, gains, warm_start, out, record, run, say, extra):
+def _run_frames(client, held, settings, backend, device, todo, gains, warm_start, out, record, run, say, extra,
+                should_stop=None):
+    import threading
+
     from distributed import as_completed
     futures = {}
     previous = None
@@ -550,9 +560,19 @@ def _run_frames(client, held, settings, backend, device, todo, gains, warm_start
     entries = {int(e["frame"]): e for e in record["frames"]}
     say.started = time.perf_counter()            # the rate of the frames, not of the set-up
     pending = as_completed(list(futures))
+    stop = threading.Event()
+    if should_stop is not None:                 # cancels the tasks: as_completed then yields them at once
+        def watch():
+            while not stop.wait(0.2):
+                if should_stop():
+                    stop.set()
+                    client.cancel(list(futures))
+        threading.Thread(target=watch, daemon=True, name="flametomo-sequence-cancel").start()
     try:
         for fut in pending:
             f = futures[fut]
+            if stop.is_set() and should_stop is not None and should_stop():
+                raise KeyboardInterrupt
             try:
                 res = fut.result()
             except Exception as e:
@@ -578,3 +598,5 @@ def _run_frames(client, held, settings, backend, device, todo, gains, warm_start
         _write_record(out, record)
         say.line(f"cancelled: {len(run.frames_done)} frame(s) written this run; the others are cancelled "
                  f"(run again to do them)")
+    finally:
+        stop.set()
