@@ -369,7 +369,7 @@ def _table_dict(flds, holder, where, scene=None, target_dir=None, placement=None
             v = file_value(f, holder, where + (f".{f.table}" if f.table else ""), scene, target_dir)
         else:
             v = placement[f.attr]
-        if v is not None:
+        if v is not None and not (f.omit_default and v == f.default):
             (d.setdefault(f.table, {}) if f.table else d)[f.key] = v
     return d
 

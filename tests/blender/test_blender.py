@@ -590,11 +590,11 @@ def test_every_schema_field_round_trips_file_blender_file(fresh, tmp_path, phant
     again = sync.scene_from_blender(scene)
     assert again.cameras == sc.cameras and again.volume == sc.volume
     assert again.phantom == sc.phantom and again.reconstruction == sc.reconstruction
-    assert again.measurements == sc.measurements
+    assert again.measurements == sc.measurements and again.sequence == sc.sequence
 
     holders = {"camera": [ob.flametomo.camera for ob in sync.camera_objects(scene)],
                "volume": [sync.volume_object(scene).flametomo.volume],
-               "reconstruction": [scene.flametomo]}
+               "reconstruction": [scene.flametomo], "sequence": [scene.flametomo]}
     holders["phantom"] = holders["volume"]
     for f in schema.FIELDS:
         if not f.in_blender:
@@ -644,7 +644,8 @@ def test_blender_property_defaults_are_the_tables(bpy):
     from flame_tomography.addon import props, sync
     from flame_tomography.backend import schema
     groups = {"camera": props.FLAMETOMO_PG_camera, "volume": props.FLAMETOMO_PG_volume,
-              "phantom": props.FLAMETOMO_PG_volume, "reconstruction": props.FLAMETOMO_PG_scene}
+              "phantom": props.FLAMETOMO_PG_volume, "reconstruction": props.FLAMETOMO_PG_scene,
+              "sequence": props.FLAMETOMO_PG_scene}
     for f in schema.FIELDS:
         if not f.in_blender:
             continue
