@@ -7,7 +7,7 @@
                                           [--warm-start] [--strict]      (frames on Dask: sequence.py)
     flame-tomography demo [--out DIR]
     flame-tomography study angular SCENE | study reconstruction
-    flame-tomography bench [--problem small|medium|paper|authors] | --reconstruction | --scaling N...
+    flame-tomography bench [--problem small|medium|paper|authors] | --reconstruction | --sequence | --scaling N...
                                                       (--reconstruction: images on disk to recon.vdb, by phase)
 
 The work is done by ``simulate.py``, ``cli_reconstruct.py`` and, for ``demo``, ``study``
@@ -201,7 +201,10 @@ def cmd_study_reconstruction(args) -> int:
 
 def cmd_bench(args) -> int:
     from ..experiments.bench import reconstruction_bench, run_bench, scaling_series
-    if args.reconstruction:
+    if args.sequence:
+        from ..experiments.bench_sequence import sequence_bench
+        report = sequence_bench()
+    elif args.reconstruction:
         report = reconstruction_bench(csr=not args.no_csr, device=args.device)
     elif args.scaling:
         report = scaling_series(tuple(args.scaling), device=args.device)
@@ -282,6 +285,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "iterations, writing) for the small three-camera problem, then the time per FISTA "
                         "iteration, matrix-free against CSR (small and the authors' three 256² single-lens "
                         "set-up); the report also goes to out/bench_reconstruction/bench_reconstruction.json")
+    b.add_argument("--sequence", action="store_true",
+                   help="instead: frames per hour of reconstruct-sequence on a local Dask cluster of 1 and 2 "
+                        "workers against a plain loop (overhead per task, scaling, worker memory; "
+                        "out/bench_sequence)")
     b.add_argument("--scaling", type=int, nargs="+", metavar="N",
                    help="instead: CSR/matrix-free ratios for the set-up at N³ voxels (plot in out/bench_scaling)")
     b.set_defaults(func=cmd_bench)

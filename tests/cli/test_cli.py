@@ -24,7 +24,10 @@ COMMANDS = {
     "reconstruct": {"--images", "--out", "--iterations", "--resume", "--backend", "--device", "--absolute",
                     "--allow-negative", "--checkpoint-every", "--quiet"},
     "demo": {"--out", "--iterations", "--photons", "--backend", "--device", "--quiet"},
-    "bench": {"--problem", "--device", "--json", "--no-csr", "--numpy-reference", "--reconstruction", "--scaling"},
+    "bench": {"--problem", "--device", "--json", "--no-csr", "--numpy-reference", "--reconstruction", "--scaling",
+              "--sequence"},
+    "reconstruct-sequence": {"--frames", "--out", "--scheduler", "--workers", "--warm-start", "--strict",
+                             "--iterations", "--backend", "--device", "--quiet"},
     "study angular": {"--camera", "--sizes", "--reference", "--out", "--device"},
     "study reconstruction": {"--out", "--backend", "--device", "--quick"},
 }
