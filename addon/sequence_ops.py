@@ -81,7 +81,8 @@ def sequence_frames(folder: Path) -> tuple[list[int], dict]:
     record = json.loads(rec_path.read_text()) if rec_path.is_file() else {}
     frames = sorted(int(e["frame"]) for e in record.get("frames", []))
     if not frames:
-        frames = sorted(int(p.stem.split("_")[-1]) for p in folder.glob("recon_*.vdb") if p.stem.split("_")[-1].isdigit())
+        numbers = (p.stem.split("_")[-1] for p in folder.glob("recon_*.vdb"))
+        frames = sorted(int(n) for n in numbers if n.isdigit())
     return [f for f in frames if (folder / f"recon_{f:04d}.vdb").is_file()], record
 
 

@@ -329,7 +329,8 @@ def build_parser() -> argparse.ArgumentParser:
     where.add_argument("--scheduler", metavar="ADDRESS", help="a running Dask scheduler (tcp://host:8786); "
                                                               "default: a local cluster on this machine")
     where.add_argument("--workers", type=_positive_int, metavar="N",
-                       help="worker processes of the local cluster (default: the CPU count)")
+                       help="worker processes of the local cluster (default 1: on a CPU, PoCL already runs "
+                            "each frame on every core; the cores are shared between N workers)")
     q.add_argument("--warm-start", action="store_true",
                    help="start each frame from the previous frame's result (the frames then run one after "
                         "another: no parallelism)")

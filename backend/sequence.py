@@ -202,7 +202,8 @@ def held_scene(scene: Scene, data: dict) -> Scene:
         m = scene.measurements.get(name) or Measurement()
         noise = data[name].noise if name in data else None
         if noise is not None:
-            m = dataclasses.replace(m, read_noise=float(noise.read_noise), photons_per_unit=float(noise.photons_per_unit))
+            m = dataclasses.replace(m, read_noise=float(noise.read_noise),
+                                    photons_per_unit=float(noise.photons_per_unit))
         meas[name] = m
     return dataclasses.replace(scene, measurements=meas)
 
@@ -399,10 +400,20 @@ def _finished(out: Path, record: dict | None) -> dict:
             if all((out / f).is_file() for f in e.get("files", [])) and e.get("files")}
 
 
+def local_worker_env(workers: int) -> dict:
+    """Environment of a local cluster's workers: PoCL (the OpenCL CPU device) runs every kernel
+    on all the machine's cores, so N workers on one CPU share them, ``cpus // N`` threads each
+    (``POCL_MAX_PTHREAD_COUNT``), instead of N × cpus threads fighting; a GPU ignores it.  A
+    value the user set is kept."""
+    if "POCL_MAX_PTHREAD_COUNT" in os.environ:
+        return {}
+    return {"POCL_MAX_PTHREAD_COUNT": str(max(1, (os.cpu_count() or 1) // max(workers, 1)))}
+
+
 def start_cluster(workers: int | None = None, scheduler: str | None = None, threads_per_worker: int = 1):
     """(a ``distributed.Client``, the cluster it owns or None): a ``LocalCluster`` of
-    ``workers`` processes (default: the CPU count) with one thread each, or the running
-    scheduler at ``scheduler``."""
+    ``workers`` processes (default: one; see ``local_worker_env`` for why more on one CPU
+    rarely pays) with one thread each, or the running scheduler at ``scheduler``."""
     try:
         from distributed import Client, LocalCluster
     except ImportError:
@@ -413,8 +424,9 @@ def start_cluster(workers: int | None = None, scheduler: str | None = None, thre
         except OSError as e:
             raise SequenceError(f"--scheduler {scheduler}: cannot connect ({e}); start one with "
                                 f"`dask scheduler` (or leave --scheduler out for a local cluster)") from None
-    cluster = LocalCluster(n_workers=workers or os.cpu_count() or 1, threads_per_worker=threads_per_worker,
-                           processes=True, dashboard_address=":0" if _has_dashboard() else None)
+    n = workers or 1
+    cluster = LocalCluster(n_workers=n, threads_per_worker=threads_per_worker, processes=True,
+                           dashboard_address=":0" if _has_dashboard() else None, env=local_worker_env(n))
     return Client(cluster), cluster
 
 

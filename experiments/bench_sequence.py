@@ -4,18 +4,21 @@ LocalCluster of 1 and 2 workers against a plain loop in one process (not a timed
 The problem: three single-lens cameras (head-on, −40°, +45°; 64² pixels, 4² pillbox cells)
 around a 24³ grid of 0.5 mm voxels, a flame of two ellipsoids that rises 0.25 mm and
 flickers from frame to frame, imaged from a grid twice as fine (``simulate.image_volume``)
-with gains, shot and read noise; 40 iterations per frame (the frames are timing data, not
+with gains, shot and read noise; 6 frames of 30 iterations (the frames are timing data, not
 quality data).  Every variant does the same work per frame: read the frame's images,
 reconstruct it with the held gains, write its set of files.
 
 * **loop**: one process, operators built once, frame after frame (``sequence.load_frame``,
   ``reconstruct``, the frame's output set): the per-frame cost without Dask.
 * **dask, N workers**: ``reconstruct_sequence`` on a LocalCluster of N processes with one
-  thread each (the cluster's start-up timed apart); the gain frames' work excluded by
+  thread each and ``cpus // N`` PoCL threads (``sequence.local_worker_env``; the
+  cluster's start-up timed apart); the gain frames' work excluded by
   giving the held gains from the loop (the same ``sequence.json``).
 
 Reported: wall time and frames per hour of each, the overhead per task (Dask with one
-worker minus the loop, per frame, with one operator build in each), the scaling efficiency
+worker minus the loop, per frame, with one operator build in each; and, within one run and so
+free of the drift between runs on a shared machine, the time the workers spent outside a task
+per frame: ``(wall × workers − Σ task seconds) / frames``), the scaling efficiency
 ``T₁ / (2 T₂)``, and each worker's resident memory after the run.  A cluster of N workers
 then takes about ``frames × per-frame cost / N + overhead × frames / N`` plus its start-up
 (README "Sequences").
@@ -34,7 +37,7 @@ import numpy as np
 from ..backend.io import write_image
 from ..backend.scene import Scene
 from ..backend.simulate import image_volume
-from ..backend.volume import Ellipsoid, VolumeGrid, voxelize
+from ..backend.volume import Ellipsoid, voxelize
 from .recorded import record
 
 GAINS = {"front": 1.0, "left": 0.8, "right": 1.25}
@@ -80,8 +83,8 @@ def _rss_mb() -> float:
     return psutil.Process().memory_info().rss / 2 ** 20
 
 
-def sequence_bench(out_dir="out/bench_sequence", frames: int = 8, workers=(1, 2), n: int = 24,
-                   pixels: int = 64, iterations: int = 40) -> dict:
+def sequence_bench(out_dir="out/bench_sequence", frames: int = 6, workers=(1, 2), n: int = 24,
+                   pixels: int = 64, iterations: int = 30) -> dict:
     """Run the bench (module doc); the report also goes to ``out_dir/bench_sequence.json``."""
     import shutil
 
@@ -135,7 +138,8 @@ def sequence_bench(out_dir="out/bench_sequence", frames: int = 8, workers=(1, 2)
         target.mkdir(parents=True)
         (target / sequence.SEQUENCE_JSON).write_text(json.dumps(record))
         t0 = time.perf_counter()
-        cluster = LocalCluster(n_workers=w, threads_per_worker=1, processes=True, dashboard_address=None)
+        cluster = LocalCluster(n_workers=w, threads_per_worker=1, processes=True, dashboard_address=None,
+                               env=sequence.local_worker_env(w))      # the cores shared: cpus // w PoCL threads each
         client = Client(cluster)
         client.wait_for_workers(w)
         t_start = time.perf_counter() - t0
@@ -149,8 +153,14 @@ def sequence_bench(out_dir="out/bench_sequence", frames: int = 8, workers=(1, 2)
             client.close()
             cluster.close()
         assert len(run.frames_done) == frames, run.failed
+        tasks = [e["seconds"] for e in run.record["frames"]]
         report[f"dask_{w}"] = {"workers": w, "wall_s": wall, "cluster_start_s": t_start,
-                               "frames_per_hour": frames / wall * 3600, "worker_memory_mb": memory}
+                               "frames_per_hour": frames / wall * 3600, "worker_memory_mb": memory,
+                               "task_s": tasks, "mean_task_s": float(np.mean(tasks)),
+                               "operators_s": [e["operators_s"] for e in run.record["frames"] if e["operators_built"]],
+                               # the time the workers were not inside a task (scheduling, transfers, the
+                               # client writing), per frame: Dask's overhead measured within one run
+                               "idle_per_task_s": (wall * w - float(np.sum(tasks))) / frames}
     one, loop = report.get("dask_1"), report["loop"]
     if one:
         report["overhead_per_task_s"] = (one["wall_s"] - loop["wall_s"]) / frames
@@ -163,21 +173,24 @@ def sequence_bench(out_dir="out/bench_sequence", frames: int = 8, workers=(1, 2)
 
 
 def _table(r: dict) -> str:
-    lines = ["| run | wall (s) | frames / hour | memory (MB per process) |", "|---|---|---|---|"]
+    lines = ["| run | wall (s) | frames / hour | mean frame (s) | worker idle per frame (s) | memory (MB each) |",
+             "|---|---|---|---|---|---|"]
     lp = r["loop"]
     lines.append(f"| plain loop, one process | {lp['wall_s']:.1f} | {lp['frames_per_hour']:.0f} | "
-                 f"{lp['memory_mb']:.0f} |")
+                 f"{lp['mean_frame_s']:.2f} | – | {lp['memory_mb']:.0f} |")
     for k in sorted(k for k in r if k.startswith("dask_")):
         d = r[k]
         lines.append(f"| Dask LocalCluster, {d['workers']} worker(s) (+{d['cluster_start_s']:.1f} s start) | "
-                     f"{d['wall_s']:.1f} | {d['frames_per_hour']:.0f} | "
-                     f"{', '.join(f'{m:.0f}' for m in d['worker_memory_mb'])} |")
+                     f"{d['wall_s']:.1f} | {d['frames_per_hour']:.0f} | {d['mean_task_s']:.2f} | "
+                     f"{d['idle_per_task_s']:.3f} | {', '.join(f'{m:.0f}' for m in d['worker_memory_mb'])} |")
     p = r["problem"]
     lines.append(f"\n{p['frames']} frames of {p['voxels'][0]}³ voxels, {p['cameras']} cameras of {p['pixels']}², "
                  f"{p['iterations']} iterations; mean frame {lp['mean_frame_s']:.2f} s in the loop "
                  f"(operators {lp['operators_s']:.1f} s once)")
     if "overhead_per_task_s" in r:
-        lines.append(f"overhead per task (Dask, 1 worker, against the loop): {r['overhead_per_task_s']:.3f} s")
+        lines.append(f"overhead per task: Dask with 1 worker against the loop (two runs) "
+                     f"{r['overhead_per_task_s']:.3f} s; the worker's idle time per task within its run "
+                     f"{r['dask_1']['idle_per_task_s']:.3f} s")
     if "scaling_efficiency_2" in r:
         lines.append(f"scaling efficiency with 2 workers: {r['scaling_efficiency_2']:.2f}")
     return "\n".join(lines)

@@ -39,8 +39,8 @@ def test_ctrl_c_cancels_and_a_second_run_does_the_rest(tmp_path, frames):
     assert rec.get("cancelled") and 1 <= len(done) < 4, rec
     assert not (out / ".flametomo.lock").exists() and not (out / ".flametomo-staging").exists()
     kept = {f: os.stat(out / f).st_mtime_ns for k in done for f in (f"recon_{k:04d}.npy", f"report_{k:04d}.json")}
-    again = subprocess.run(_command(scene, out, "--iterations", "40", "--frames", "0:3"), capture_output=True, text=True, env=env,
-                           timeout=180)
+    again = subprocess.run(_command(scene, out, "--iterations", "40", "--frames", "0:3"), capture_output=True,
+                           text=True, env=env, timeout=180)
     assert again.returncode == 0, again.stderr
     assert f"{len(done)} frame(s) already done" in again.stderr
     assert "frames/h" in again.stderr and "about" in again.stderr            # progress: rate, time left
