@@ -392,12 +392,27 @@ def read_record(out) -> dict | None:
         raise SequenceError(f"{p}: unreadable ({e}); remove it to start the sequence afresh") from None
 
 
-def _finished(out: Path, record: dict | None) -> dict:
-    """frame -> its entry, for the frames of ``record`` whose files are all in ``out``."""
-    if not record:
-        return {}
-    return {int(e["frame"]): e for e in record.get("frames", [])
-            if all((out / f).is_file() for f in e.get("files", [])) and e.get("files")}
+def _finished(out: Path, record: dict | None, frames, fingerprint: str) -> dict:
+    """frame -> its entry, for the frames whose files are all in ``out``: those ``record``
+    lists, and those of ``frames`` whose report says they belong to this sequence
+    (``fingerprint``) though ``record`` lacks them (the run stopped after writing the frame's
+    set, before ``sequence.json``)."""
+    listed = {int(e["frame"]): e for e in (record or {}).get("frames", [])}
+    out_entries = {}
+    for f in sorted(set(listed) | set(frames)):
+        entry = listed.get(f)
+        if entry is None:
+            rep = out / frame_files(f)[2]
+            try:
+                seq = json.loads(rep.read_text()).get("sequence") or {} if rep.is_file() else {}
+            except (OSError, ValueError):
+                seq = {}
+            if seq.get("fingerprint") != fingerprint or not isinstance(seq.get("entry"), dict):
+                continue
+            entry = seq["entry"] | {"files": json.loads(rep.read_text()).get("files", [])}
+        if entry.get("files") and all((out / name).is_file() for name in entry["files"]):
+            out_entries[f] = entry
+    return out_entries
 
 
 def local_worker_env(workers: int) -> dict:
@@ -472,7 +487,7 @@ def reconstruct_sequence(scene: Scene, out, frames=None, *, client=None, workers
             raise SequenceError(f"{out / SEQUENCE_JSON}: written by a run of another scene or settings (fingerprint "
                                 f"{record.get('fingerprint')}, this run {fp}); use another --out, or remove "
                                 f"{SEQUENCE_JSON} to start afresh")
-        finished = _finished(out, record)
+        finished = _finished(out, record, wanted, fp) if record is not None else {}
         todo = [f for f in present if f not in finished]
         say = SequenceProgress(len(todo), stream, enabled=progress, on_frame=on_frame)
         for m in missing:
@@ -492,6 +507,7 @@ def reconstruct_sequence(scene: Scene, out, frames=None, *, client=None, workers
         record["failed"] = []
         record.pop("cancelled", None)
         record["requested"] = wanted
+        record["frames"] = [finished[k] for k in sorted(finished)]     # what is on disk, adopted ones included
         _write_record(out, record)
         run = SequenceRun(out, [], sorted(finished), {}, missing, gains, held, settings, record=record)
         _run_frames(client, held, settings, backend, device, todo, gains, warm_start, out, record, run, say,
@@ -594,11 +610,15 @@ def _run_frames(client, held, settings, backend, device, todo, gains, warm_start
                 _write_record(out, record)
                 say.step(f, False, f"failed: {reason}")
                 continue
-            files = _write_frame_set(out, held, res, extra | {"held_gains": gains})
-            entries[f] = {"frame": f, "files": files, "seconds": res["seconds"], "read_s": res["read_s"],
-                          "operators_built": res["operators_built"], "operators_s": res["operators_s"],
-                          "worker_pid": res["worker_pid"], "gains": res["gains"], "quality": res["quality"],
-                          "finished": time.strftime("%Y-%m-%dT%H:%M:%S")}
+            entry = {"frame": f, "files": [], "seconds": res["seconds"], "read_s": res["read_s"],
+                     "operators_built": res["operators_built"], "operators_s": res["operators_s"],
+                     "worker_pid": res["worker_pid"], "gains": res["gains"], "quality": res["quality"],
+                     "finished": time.strftime("%Y-%m-%dT%H:%M:%S")}
+            # the frame's report holds its sequence.json entry: a run stopped between the two
+            # (Ctrl-C, a killed client) finds the frame complete next time (``_finished``)
+            entry["files"] = _write_frame_set(out, held, res, extra | {"held_gains": gains, "sequence": {
+                "fingerprint": record["fingerprint"], "entry": entry}})
+            entries[f] = entry
             record["frames"] = [entries[k] for k in sorted(entries)]     # in frame order
             _write_record(out, record)
             run.frames_done.append(f)

@@ -83,6 +83,15 @@ def test_restart_does_only_missing_frames(first_run, client):
     assert (out / "recon_0002.npy").read_bytes() == kept["recon_0002.npy"]
     after = _mtimes(out, range(sd.FRAMES))
     assert all(after[f] == before[f] for k in (0, 1, 3, 5) for f in sequence.frame_files(k))
+    # a client stopped after writing frame 5's set but before sequence.json named it: the frame's
+    # report says it belongs to this sequence, so it is taken as done, not made again
+    rec = json.loads((out / "sequence.json").read_text())
+    rec["frames"] = [e for e in rec["frames"] if e["frame"] != 5]
+    (out / "sequence.json").write_text(json.dumps(rec))
+    fourth = sequence.reconstruct_sequence(scene, out, client=client, progress=False)
+    assert fourth.frames_done == [] and 5 in fourth.frames_skipped
+    assert _mtimes(out, [5]) == {f: after[f] for f in sequence.frame_files(5)}
+    assert [e["frame"] for e in json.loads((out / "sequence.json").read_text())["frames"]] == list(range(sd.FRAMES))
 
 
 def test_a_worker_killed_mid_run_and_the_run_completes(tmp_path, frames, first_run, client):
