@@ -489,6 +489,7 @@ def reconstruct_sequence(scene: Scene, out, frames=None, *, client=None, workers
                                 f"{SEQUENCE_JSON} to start afresh")
         finished = _finished(out, record, wanted, fp) if record is not None else {}
         todo = [f for f in present if f not in finished]
+        skipped = [f for f in present if f in finished]
         say = SequenceProgress(len(todo), stream, enabled=progress, on_frame=on_frame)
         for m in missing:
             say.line(f"warning: skipped {m.text()}")
@@ -497,8 +498,8 @@ def reconstruct_sequence(scene: Scene, out, frames=None, *, client=None, workers
         link = client.dashboard_link if _has_dashboard() else None
         say.line(f"dask: {len(client.scheduler_info().get('workers', {}))} worker(s), scheduler "
                  f"{client.scheduler.address}; dashboard: {link or 'none (pip install bokeh for one)'}")
-        if finished:
-            say.line(f"{len(finished)} frame(s) already done in {out} (kept as they are); {len(todo)} to do")
+        if skipped:
+            say.line(f"{len(skipped)} frame(s) already done in {out} (kept as they are); {len(todo)} to do")
         if record is None:
             record = _start_record(scene, settings, backend, device, warm_start, fp, present, spec, client, say)
         held = held_scene_from_record(scene, record)
@@ -509,9 +510,9 @@ def reconstruct_sequence(scene: Scene, out, frames=None, *, client=None, workers
         record["requested"] = wanted
         record["frames"] = [finished[k] for k in sorted(finished)]     # what is on disk, adopted ones included
         _write_record(out, record)
-        run = SequenceRun(out, [], sorted(finished), {}, missing, gains, held, settings, record=record)
+        run = SequenceRun(out, [], skipped, {}, missing, gains, held, settings, record=record)
         _run_frames(client, held, settings, backend, device, todo, gains, warm_start, out, record, run, say,
-                    extra or {}, should_stop)
+                    extra or {}, should_stop, present)
     finally:
         if owned and client is not None:
             client.close()
@@ -572,19 +573,25 @@ def _reason(e: BaseException) -> str:
 
 
 def _run_frames(client, held, settings, backend, device, todo, gains, warm_start, out, record, run, say, extra,
-                should_stop=None):
+                should_stop=None, present=()):
     import threading
 
     from distributed import as_completed
     futures = {}
-    previous = None
+    by_frame: dict = {}
+    order = list(present) or list(todo)
     for i, f in enumerate(todo):
         job = FrameJob(held, f, settings, gains, backend, device)
+        previous = None
+        if warm_start and order.index(f) > 0:       # the chain: the frame before, running or on disk
+            before = order[order.index(f) - 1]
+            previous = by_frame.get(before)
+            if previous is None and (out / frame_files(before)[0]).is_file():
+                previous = {"volume": np.load(out / frame_files(before)[0])}
         # earlier frames first (priority), each task once (pure=False: no result reused by key)
-        fut = client.submit(frame_task, job, previous if warm_start else None, pure=False,
+        fut = client.submit(frame_task, job, previous, pure=False,
                             priority=len(todo) - i, key=f"frame-{f}-{uuid.uuid4().hex[:8]}")
-        futures[fut] = f
-        previous = fut
+        futures[fut], by_frame[f] = f, fut
     entries = {int(e["frame"]): e for e in record["frames"]}
     say.started = time.perf_counter()            # the rate of the frames, not of the set-up
     pending = as_completed(list(futures))

@@ -152,6 +152,12 @@ def test_warm_start_chains_the_frames(tmp_path, frames, client):
         prev = got
     cold = reconstruct(run.scene, sequence.load_frame(run.scene, 2), settings=run.settings, gains=run.gains)
     assert not np.allclose(cold.volume, prev)          # the warm start did change the result
+    # started again without frame 2: it starts from frame 1's file, and comes out the same
+    for f in sequence.frame_files(2):
+        (out / f).unlink()
+    again = sequence.reconstruct_sequence(scene, out, client=client, warm_start=True, progress=False)
+    assert again.frames_done == [2] and again.frames_skipped == [0, 1]
+    assert np.array_equal(np.load(out / "recon_0002.npy"), prev)
 
 
 def test_multi_page_tiffs_and_frame_offsets_give_the_same_frames(tmp_path, frames):
