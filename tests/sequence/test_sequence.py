@@ -139,8 +139,10 @@ def test_missing_and_corrupt_frames_are_reported_and_the_others_finish(tmp_path,
 
 
 def test_warm_start_chains_the_frames(tmp_path, frames, client):
+    """(through a running scheduler's address, as ``--scheduler`` connects)"""
     scene = Scene.load(sd.write_sequence(tmp_path, frames[:3]))
-    run = sequence.reconstruct_sequence(scene, tmp_path / "out", client=client, warm_start=True, progress=False)
+    run = sequence.reconstruct_sequence(scene, tmp_path / "out", scheduler=client.scheduler.address,
+                                        warm_start=True, progress=False)
     assert sorted(run.frames_done) == [0, 1, 2]
     out = tmp_path / "out"
     prev = np.load(out / "recon_0000.npy")
