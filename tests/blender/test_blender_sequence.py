@@ -106,3 +106,31 @@ def test_reconstruct_sequence_without_a_pattern_or_dask_says_what_to_do(fresh, m
     monkeypatch.setattr(sequence_ops, "have_dask", lambda: False)
     with pytest.raises(SceneError, match=r"needs Dask.*pip install \"dask\[distributed\]\".*reconstruct-sequence"):
         sequence_ops.ReconstructSequenceJob.from_blender(bpy.context.scene)
+
+
+def test_cancel_keeps_the_frames_written(fresh, tmp_path, frames):
+    """Cancel (Esc) while the sequence runs in its worker thread: the frames written stay, the
+    rest is cancelled, and what was written is loaded as the sequence."""
+    pytest.importorskip("distributed")
+    bpy = fresh
+    import time
+
+    from flame_tomography.addon import jobs, sequence_ops
+    assert bpy.ops.flametomo.import_scene(filepath=str(sd.write_sequence(tmp_path / "data", frames[:4]))) \
+        == {"FINISHED"}
+    scene = bpy.context.scene
+    scene.flametomo.output_dir = str(tmp_path / "out")
+    scene.flametomo.iterations = 60                       # frames slow enough to cancel between
+    job = sequence_ops.ReconstructSequenceJob.from_blender(scene).start()
+    deadline = time.time() + 120
+    while job.status()["done"] < 1 and job.running and time.time() < deadline:
+        time.sleep(0.05)
+    job.cancel()
+    assert job.wait(120)
+    assert job.state == "cancelled", job.error
+    done = job.result.frames_done
+    assert 1 <= len(done) < 4 and job.result.cancelled
+    reports = job.finish(bpy.context)
+    assert any("sequence cancelled" in text for _, text in reports) and jobs.active() is None
+    (vol_ob,) = _objects(bpy, "RESULT")
+    assert sorted(vol_ob["flametomo_frames"]) == sorted(done)
