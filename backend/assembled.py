@@ -57,7 +57,7 @@ def _sparse():
     return sp
 
 
-# -- 1-D footprints, stacked ----------------------------------------------------------
+# -- 1-D footprints -------------------------------------------------------------------
 
 def _stacked(transports, rows: int | None = None, cols: int | None = None) -> np.ndarray:
     """Dense entries of several ``Transport1D`` (same cell count), zero-padded to a common
@@ -84,30 +84,53 @@ def _stacked(transports, rows: int | None = None, cols: int | None = None) -> np
     return out
 
 
-def _column_support(B: np.ndarray):
-    """For dense (…, cells, rows, cols): per column the first row with a non-zero entry in
-    any cell and the width covering every column's rows: (lo (…, cols), width)."""
-    nz = np.any(B != 0, axis=-3)                               # (…, rows, cols)
-    anyc = nz.any(axis=-2)
-    rows = nz.shape[-2]
-    lo = np.where(anyc, np.argmax(nz, axis=-2), 0)
-    hi = np.where(anyc, rows - 1 - np.argmax(nz[..., ::-1, :], axis=-2), -1)
-    width = int(max(1, (hi - lo + 1).max()))
-    return lo, width
+@dataclass
+class ColumnBands:
+    """The 1-D transports of every slice by source column: source ``j`` of slice ``k``
+    reaches targets ``lo[k, j] + i`` (i < width) with ``entries[k, a, j, i]`` in cell ``a``
+    (zero beyond the grid): the union over cells of each column's footprint, from the same
+    formula as the bands (``transport.footprint_band`` with ``transpose``)."""
+    lo: np.ndarray              # (nz, n_src) int64
+    entries: np.ndarray         # (nz, cells, n_src, width) float64
+    n_dst: int
 
+    @property
+    def width(self) -> int:
+        return self.entries.shape[-1]
 
-def _gather_columns(B: np.ndarray, lo: np.ndarray, width: int) -> np.ndarray:
-    """(n, cells, rows, cols) → (n, cols, width, cells): the entries of rows lo..lo+width-1 of
-    each column (zero beyond the grid)."""
-    n, cells, rows, cols = B.shape
-    r = lo[:, :, None] + np.arange(width)                      # (n, cols, width)
-    ok = r < rows
-    r = np.minimum(r, rows - 1)
-    k = np.arange(n)[:, None, None, None]
-    c = np.arange(cols)[None, :, None, None]
-    a = np.arange(cells)[None, None, None, :]
-    G = B[k, a, r[..., None], c]                               # (n, cols, width, cells)
-    return np.where(ok[..., None], G, 0.0)
+    @staticmethod
+    def of(transports) -> ColumnBands:
+        los, his = [], []
+        for t in transports:
+            centre = t.alpha * t.src.centers[None, :] + t.offsets[:, None]        # (cells, n_src)
+            reach = t.reach()
+            los.append(np.floor((centre.min(axis=0) - reach - t.dst.first) / t.dst.pitch))
+            his.append(np.ceil((centre.max(axis=0) + reach - t.dst.first) / t.dst.pitch))
+        n_dst = transports[0].dst.n
+        lo = np.clip(np.array(los), 0, n_dst - 1).astype(np.int64)
+        hi = np.clip(np.array(his), -1, n_dst - 1).astype(np.int64)
+        width = int(max(1, (hi - lo + 1).max()))
+        E = np.zeros((len(transports), len(transports[0].offsets), transports[0].src.n, width))
+        for k, t in enumerate(transports):
+            rows = lo[k][:, None] + np.arange(width)                             # (n_src, width)
+            e = _entries(t.alpha, t.offsets[:, None, None], t.src.centers[None, :, None],
+                         t.dst.first + rows[None] * t.dst.pitch, t.src.pitch, t.dst.pitch,
+                         t.width, t.height, t.scale)
+            E[k] = np.where((rows <= hi[k][:, None])[None], e, 0.0)
+        return ColumnBands(lo, E, n_dst)
+
+    def row_columns(self):
+        """Per slice and target row, the first and last source column with a non-zero entry
+        in any cell: (first (nz, n_dst), last), first > last where none."""
+        nz, _, n_src, width = self.entries.shape
+        hit = np.any(self.entries != 0, axis=1)                                   # (nz, n_src, width)
+        k, j, i = np.nonzero(hit)
+        r = self.lo[k, j] + i
+        first = np.full((nz, self.n_dst), n_src, np.int64)
+        last = np.full((nz, self.n_dst), -1, np.int64)
+        np.minimum.at(first, (k, r), j)
+        np.maximum.at(last, (k, r), j)
+        return first, last
 
 
 # -- the stages as matrix builders -----------------------------------------------------
@@ -170,26 +193,29 @@ class SlicesToImageMatrix(_SliceStage):
         self.range_shape = plan.image_plane_shape
 
     def matrix(self, weights=None):
-        sp = _sparse()
         plan = self.plan
         w = self.weights if weights is None else np.asarray(weights, float)
         vs, vt, vz = plan.volume_shape
         ns, nt = self.range_shape
         idx = np.array([s.index for s in plan.slices])
-        Bs = _stacked([s.s for s in plan.slices])               # (nz, ks, ns, vs)
-        Bt = _stacked([s.t for s in plan.slices])               # (nz, kt, nt, vt)
-        los, ws_ = _column_support(Bs)
-        lot, wt_ = _column_support(Bt)
-        Gs = _gather_columns(Bs, los, ws_)                      # (nz, vs, ws, ks)
-        Gt = _gather_columns(Bt, lot, wt_)                      # (nz, vt, wt, kt)
-        nz = len(idx)
-        left = (Gs.reshape(nz, vs * ws_, -1) @ (w * plan.slice_thickness))     # (nz, vs·ws, kt)
-        V = left @ Gt.reshape(nz, vt * wt_, -1).transpose(0, 2, 1)           # (nz, vs·ws, vt·wt)
-        V = V.reshape(nz, vs, ws_, vt, wt_)
-        k, js, i, jt, i2 = np.nonzero(V)
-        rows = (los[k, js] + i) * nt + (lot[k, jt] + i2)
-        cols = (js * vt + jt) * vz + idx[k]
-        return sp.csr_matrix((V[k, js, i, jt, i2], (rows, cols)), shape=(ns * nt, vs * vt * vz))
+        Bs = ColumnBands.of([s.s for s in plan.slices])           # entries (nz, ks, vs, ws)
+        Bt = ColumnBands.of([s.t for s in plan.slices])
+        nz, ws_, wt_ = len(idx), Bs.width, Bt.width
+        # entry (i, i2) of voxel column (js, jt): Σ_ab Bs[a, js, i] w_ab Bt[b, jt, i2]
+        Gs = Bs.entries.transpose(0, 2, 3, 1).reshape(nz, vs * ws_, -1)
+        Gt = Bt.entries.transpose(0, 1, 2, 3).reshape(nz, -1, vt * wt_)
+        V = (Gs @ (w * plan.slice_thickness)) @ Gt                        # (nz, vs·ws, vt·wt)
+        # each entry's row and column: a part per (slice, voxel row) plus a part per place in the block
+        js, i = np.divmod(np.arange(vs * ws_), ws_)
+        jt, i2 = np.divmod(np.arange(vt * wt_), wt_)
+        row_s = (Bs.lo[:, js] + i) * nt                                    # (nz, vs·ws)
+        col_s = js * vt * vz + idx[:, None]
+        row_t = Bt.lo[:, jt] + i2                                          # (nz, vt·wt)
+        col_t = jt * vz
+        keep = V != 0
+        rows = (row_s[:, :, None] + row_t[:, None, :])[keep]
+        cols = (col_s[:, :, None] + col_t[None, None, :])[keep]
+        return _csr(V[keep], rows, cols, (ns * nt, vs * vt * vz))
 
 
 class SlicesToLightFieldMatrix(_SliceStage):
@@ -209,96 +235,106 @@ class LensletsMatrix(_Stage):
         self.domain_shape = plan.light_field_shape
         self.range_shape = plan.detector_shape
 
-    def matrix_after(self, light_field: SlicesToLightFieldMatrix):
-        sp = _sparse()
+    def matrix_after(self, light_field: SlicesToLightFieldMatrix, dtype=np.float32):
+        """``dtype``: of the dense block products (float32 to float32 rounding, float64 exact)."""
         plan = self.plan
         lens = plan.lenslets
         vs, vt, vz = plan.volume_shape
         ns, nt = plan.detector_shape
-        nas, nat = plan.array_grids[0].n, plan.array_grids[1].n
-        c = light_field.weights * plan.array_norm * plan.slice_thickness       # (ks, kt)
+        c = (light_field.weights * plan.array_norm * plan.slice_thickness).astype(dtype)   # (ks, kt)
         nks, nkt = c.shape
         idx = np.array([s.index for s in plan.slices])
-        Bs = _stacked([s.s for s in plan.slices])               # (nz, ks, nas, vs)
-        Bt = _stacked([s.t for s in plan.slices])               # (nz, kt, nat, vt)
+        Bs = ColumnBands.of([s.s for s in plan.slices])           # array plane ← voxel columns
+        Bt = ColumnBands.of([s.t for s in plan.slices])
         PS = max(l.src_s.stop - l.src_s.start for l in lens)
         PT = max(l.src_t.stop - l.src_t.start for l in lens)
         DS = max(l.dst_s.stop - l.dst_s.start for l in lens)
         DT = max(l.dst_t.stop - l.dst_t.start for l in lens)
-        Ls = _stacked([l.s for l in lens], DS, PS)              # (μ, ks, DS, PS)
-        Lt = _stacked([l.t for l in lens], DT, PT)              # (μ, kt, DT, PT)
-        mask = np.zeros((len(lens), PS, PT))
+        Ls = _stacked([l.s for l in lens], DS, PS).astype(dtype)    # (μ, ks, DS, PS)
+        Lt = _stacked([l.t for l in lens], DT, PT).astype(dtype)    # (μ, kt, DT, PT)
+        mask = np.zeros((len(lens), PS, PT), dtype)
         for m, l in enumerate(lens):
             mask[m, :l.mask.shape[0], :l.mask.shape[1]] = l.mask
         s0 = np.array([l.src_s.start for l in lens])
         t0 = np.array([l.src_t.start for l in lens])
         d0s = np.array([l.dst_s.start for l in lens])
         d0t = np.array([l.dst_t.start for l in lens])
-        # the voxel columns whose footprint (any cell) reaches each lenslet's patch, per slice
+        # the voxel columns whose footprint (any cell) meets each lenslet's patch, per slice
         j0s, js_n = _patch_columns(Bs, s0, PS)                   # (μ, nz)
         j0t, jt_n = _patch_columns(Bt, t0, PT)
         JS, JT = max(int(js_n.max()), 1), max(int(jt_n.max()), 1)
         nzs = len(idx)
-        per_lenslet = nzs * (DS * JS * nks * PS + DT * JT * nkt * PT + DS * JS * DT * JT)
+        F = nzs * DT * JT                                        # columns of the t side per lenslet
+        per_lenslet = nzs * DS * JS * nks * PS + 3 * nkt * PT * F + nzs * DS * JS * DT * JT
         batch = max(1, LENSLET_BATCH_FLOATS // max(per_lenslet, 1))
-        parts = []
+        # an entry (d_s, j_s, d_t, j_t) of block (μ, k): its detector pixel and voxel
+        ds, js, dt, jt = (a.ravel() for a in np.meshgrid(np.arange(DS), np.arange(JS), np.arange(DT),
+                                                          np.arange(JT), indexing="ij"))
+        det_rel = (ds * nt + dt).reshape(DS * JS, DT * JT).astype(np.int32)
+        vox_rel = ((js * vt + jt) * vz).reshape(DS * JS, DT * JT).astype(np.int32)
+        det_base = (d0s * nt + d0t).astype(np.int32)
+        vox_base = ((j0s * vt + j0t) * vz + idx[None, :]).astype(np.int32)
+        vals, rows, cols = [], [], []
         for m0 in range(0, len(lens), batch):
             sl = slice(m0, min(m0 + batch, len(lens)))
-            Es = _lenslet_side(Ls[sl], Bs, s0[sl], j0s[sl], js_n[sl], PS, JS)   # (μ, nz, DS·JS, ks·PS)
-            Et = _lenslet_side(Lt[sl], Bt, t0[sl], j0t[sl], jt_n[sl], PT, JT)   # (μ, nz, DT·JT, kt·PT)
-            mu, n_z = Et.shape[:2]
-            # Σ_b c_ab E_t[…, b, p_t], then Σ_pt m[p_s, p_t] (…): E_t becomes (…, a, p_s)
-            Et = (c @ Et.reshape(mu, n_z, DT * JT, nkt, PT))
-            Et = Et @ mask[sl, None, None].transpose(0, 1, 2, 4, 3)
-            blocks = Es @ Et.reshape(mu, n_z, DT * JT, nks * PS).transpose(0, 1, 3, 2)
-            blocks = blocks.reshape(mu, n_z, DS, JS, DT, JT)
-            m, k, ds, js, dt, jt = np.nonzero(blocks)
-            g = m + m0
-            rows = (d0s[g] + ds) * nt + (d0t[g] + dt)
-            cols = ((j0s[g, k] + js) * vt + (j0t[g, k] + jt)) * vz + idx[k]
-            parts.append((blocks[m, k, ds, js, dt, jt], rows.astype(np.int64), cols.astype(np.int64)))
-        vals = np.concatenate([p[0] for p in parts])
-        rows = np.concatenate([p[1] for p in parts])
-        cols = np.concatenate([p[2] for p in parts])
-        A = sp.csr_matrix((vals, (rows, cols)), shape=(ns * nt, vs * vt * vz))
-        A.sum_duplicates()           # neighbouring lenslets' detector patches overlap
-        return A
+            mu = sl.stop - sl.start
+            Gs = _patch_entries(Bs, s0[sl], j0s[sl], js_n[sl], PS, JS, dtype)           # (μ, nz, JS, ks, PS)
+            Gt = _patch_entries(Bt, t0[sl], j0t[sl], jt_n[sl], PT, JT, dtype)           # (μ, nz, JT, kt, PT)
+            # t side, Z[μ, (b, p_t), (k, d_t, j_t)] = L_t[μ, b, d_t, p_t] G_t[μ, k, j_t, b, p_t]
+            Z = Lt.transpose(0, 1, 3, 2)[sl, :, :, None, :, None] * \
+                Gt.transpose(0, 3, 4, 1, 2)[:, :, :, :, None, :]                 # (μ, kt, PT, nz, DT, JT)
+            Z = c @ Z.reshape(mu, nkt, PT * F)                                   # Σ_b c_ab: (μ, ks, PT·F)
+            R = mask[sl, None] @ Z.reshape(mu, nks, PT, F)                       # Σ_pt m: (μ, ks, PS, F)
+            R = R.reshape(mu, nks * PS, nzs, DT * JT).transpose(0, 2, 1, 3)      # (μ, nz, ks·PS, DT·JT)
+            # s side, E[μ, k, (d_s, j_s), (a, p_s)] = L_s[μ, a, d_s, p_s] G_s[μ, k, j_s, a, p_s]
+            E = Ls.transpose(0, 2, 1, 3)[sl, None, :, None] * Gs[:, :, None]      # (μ, nz, DS, JS, ks, PS)
+            blocks = E.reshape(mu, nzs, DS * JS, nks * PS) @ R                   # (μ, nz, DS·JS, DT·JT)
+            keep = blocks != 0
+            vals.append(blocks[keep])
+            rows.append(np.broadcast_to((det_base[sl, None, None] + det_rel)[:, None], keep.shape)[keep])
+            cols.append((vox_base[sl, :, None, None] + vox_rel)[keep])
+        # neighbouring lenslets' detector patches overlap: the CSR sums their entries
+        return _csr(np.concatenate(vals), np.concatenate(rows), np.concatenate(cols), (ns * nt, vs * vt * vz))
 
 
-def _patch_columns(B: np.ndarray, start: np.ndarray, width: int):
+def _csr(vals, rows, cols, shape):
+    """CSR from triplets (duplicates summed)."""
+    sp = _sparse()
+    A = sp.coo_matrix((vals, (rows.astype(np.int32), cols.astype(np.int32))),
+                      shape=shape).tocsr()
+    A.sum_duplicates()
+    return A
+
+
+def _patch_columns(B: ColumnBands, start: np.ndarray, width: int):
     """Per lenslet and slice, the first voxel column whose footprint (any cell) meets the
-    rows start..start+width-1 of ``B`` (nz, cells, rows, cols), and how many do."""
-    nz_rows = np.any(B != 0, axis=1)                          # (nz, rows, cols)
-    n_rows, cols = nz_rows.shape[1:]
-    has = nz_rows.any(axis=2)
-    first = np.where(has, np.argmax(nz_rows, axis=2), cols)   # (nz, rows)
-    last = np.where(has, cols - 1 - np.argmax(nz_rows[:, :, ::-1], axis=2), -1)
+    target rows start..start+width-1, and how many columns do."""
+    first, last = B.row_columns()                             # (nz, rows)
+    n_rows = first.shape[1]
     r = start[:, None] + np.arange(width)                     # (μ, width)
     ok = r < n_rows
     r = np.minimum(r, n_rows - 1)
-    f = np.where(ok[:, None, :], first[:, r].transpose(1, 0, 2), cols).min(axis=2)   # (μ, nz)
+    big = np.iinfo(np.int64).max
+    f = np.where(ok[:, None, :], first[:, r].transpose(1, 0, 2), big).min(axis=2)   # (μ, nz)
     la = np.where(ok[:, None, :], last[:, r].transpose(1, 0, 2), -1).max(axis=2)
     n = np.maximum(la - f + 1, 0)
     return np.where(n > 0, f, 0), n
 
 
-def _lenslet_side(L, B, start, j0, jn, P, J):
-    """E[μ, k, (d, j), (a, p)] = L[μ, a, d, p] · B[k, a, start_μ + p, j0_μk + j] (0 beyond the
-    patch, the grid or the ``jn`` columns that reach it)."""
-    mu, cells, D, _ = L.shape
-    nz, _, rows, cols = B.shape
-    r = start[:, None] + np.arange(P)                         # (μ, P)
-    r_ok = r < rows
-    r = np.minimum(r, rows - 1)
-    j = j0[:, :, None] + np.arange(J)                         # (μ, nz, J)
-    j_ok = (np.arange(J)[None, None, :] < jn[:, :, None]) & (j < cols)
-    j = np.minimum(j, cols - 1)
-    k = np.arange(nz)[None, :, None, None, None]
-    a = np.arange(cells)[None, None, None, :, None]
-    G = B[k, a, r[:, None, None, None, :], j[:, :, :, None, None]]     # (μ, nz, J, cells, P)
-    G = np.where(r_ok[:, None, None, None, :] & j_ok[..., None, None], G, 0.0)
-    E = L.transpose(0, 2, 1, 3)[:, None, :, None, :, :] * G[:, :, None, :, :, :]   # (μ, nz, D, J, cells, P)
-    return E.reshape(mu, nz, D * J, cells * P)
+def _patch_entries(B: ColumnBands, start, j0, jn, P, J, dtype):
+    """G[μ, k, j, a, p] = entry of target row start_μ + p, source column j0_μk + j, cell a, slice k
+    (0 beyond the grid, the band or the ``jn`` columns that reach the patch)."""
+    nz, cells, n_src, width = B.entries.shape
+    r = start[:, None] + np.arange(P)                          # (μ, P)
+    j = j0[:, :, None] + np.arange(J)                          # (μ, nz, J)
+    j_ok = (np.arange(J)[None, None, :] < jn[:, :, None]) & (j < n_src)
+    j = np.minimum(j, n_src - 1)
+    k = np.arange(nz)[None, :, None]
+    i = r[:, None, None, :] - B.lo[k, j][..., None]           # (μ, nz, J, P): tap in the column's band
+    ok = j_ok[..., None] & (i >= 0) & (i < width)
+    i = np.clip(i, 0, width - 1)
+    G = B.entries[k[..., None, None], np.arange(cells)[:, None], j[..., None, None], i[:, :, :, None, :]]
+    return np.where(ok[:, :, :, None, :], G, 0.0).astype(dtype)
 
 
 class ImageLayoutMatrix(_Stage):
@@ -348,7 +384,7 @@ def assemble(model, cells=None, dtype=np.float32):
             layout, i = op, i + 1                                 # a row permutation, applied last
             continue
         if i + 1 < len(ops) and hasattr(op, "matrix_after"):
-            block, i = op.matrix_after(ops[i + 1]), i + 2
+            block, i = op.matrix_after(ops[i + 1], dtype), i + 2
         else:
             block, i = op.matrix(), i + 1
         M = block if M is None else M @ block
