@@ -15,7 +15,8 @@ the matrix-free stages, by vectorized numpy: a camera is the composition of its 
   never formed.  For each lenslet μ and slice k the block from the voxels that reach the
   lenslet's patch to its detector patch is
 
-      A_μk[(d_s, j_s), (d_t, j_t)] = Σ_{a, p_s, b, p_t} E_s[(d_s, j_s), (a, p_s)] · c_ab m_μ[p_s, p_t] · E_t[(d_t, j_t), (b, p_t)]
+      A_μk[(d_s, j_s), (d_t, j_t)] = Σ_{a, p_s, b, p_t} E_s[(d_s, j_s), (a, p_s)] · c_ab m_μ[p_s, p_t]
+                                                         · E_t[(d_t, j_t), (b, p_t)]
 
   with ``E_s = L_{μ,a}[d_s, p_s] B_{k,a}[p_s, j_s]`` (lenslet band times slice band, one
   axis at a time) and ``c_ab`` the cell weights: dense products of a few dozen rows,
@@ -43,6 +44,7 @@ from pathlib import Path
 import numpy as np
 
 from .cameras import CameraPlan
+from .operators import LinearOperator
 from .rotation import Resampling
 from .transport import _entries
 
@@ -413,3 +415,306 @@ def _compact(M, dtype):
                         shape=M.shape)
     out.has_sorted_indices = True
     return out
+
+
+# -- the cells of a camera without its plan ----------------------------------------------
+
+class CameraCells:
+    """What the solver asks of a camera besides its products (shapes, angular cells, their
+    aperture weights and ordered subsets), from the camera alone: a matrix loaded from the
+    cache needs no plan.  ``model()`` builds the float64 plan when a matrix must be
+    assembled."""
+
+    backend = "assembled"
+    dtype = np.dtype(np.float32)
+
+    def __init__(self, camera, grid):
+        self.camera, self.grid = camera, grid
+        self.weights = camera.angular_grid.weights
+        self._model = None
+
+    @property
+    def volume_shape(self) -> tuple[int, int, int]:
+        nx, ny, nz = (int(n) for n in self.grid.shape)
+        return nx, ny, nz
+
+    @property
+    def image_shape(self) -> tuple[int, int]:
+        return self.camera.image_shape
+
+    @property
+    def angular_shape(self) -> tuple[int, int]:
+        a, b = self.weights.shape
+        return a, b
+
+    def subset_weights(self, cells):
+        if cells is None:
+            return self.weights
+        cells = np.asarray(cells, bool)
+        if cells.shape != self.angular_shape:
+            raise ValueError(f"cells mask has shape {cells.shape}, expected {self.angular_shape}")
+        return self.weights * cells
+
+    def subsets(self, n: int):
+        from .lightfield import spread_subsets
+        return spread_subsets(self.weights, n)
+
+    def model(self):
+        if self._model is None:
+            from .system import SystemModel
+            self._model = SystemModel(self.camera, self.grid, backend="numpy", check_memory=False)
+        return self._model
+
+
+# -- fingerprint and disk cache ---------------------------------------------------------
+
+CACHE_ENV = "FLAME_TOMOGRAPHY_CACHE"
+
+
+def default_cache_dir() -> Path:
+    """``$FLAME_TOMOGRAPHY_CACHE``, else ``$XDG_CACHE_HOME/flame_tomography``, else
+    ``~/.cache/flame_tomography``."""
+    env = os.environ.get(CACHE_ENV)
+    if env:
+        return Path(env).expanduser()
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base).expanduser() / "flame_tomography"
+
+
+def _camera_entries(camera) -> dict:
+    """Everything about a camera the matrix depends on (its name does not: cameras of
+    other scenes, frames and workers with the same optics share one matrix)."""
+    import dataclasses
+    d = dataclasses.asdict(camera)
+    d.pop("name", None)
+    d["kind"] = camera.kind
+    return d
+
+
+def fingerprint(camera, grid, cells=None, dtype=np.float32) -> str:
+    """sha256 of the camera's entries, the grid, the cells and the format version."""
+    cells = None if cells is None else np.asarray(cells, bool).astype(int).tolist()
+    doc = {"format": FORMAT_VERSION, "camera": _camera_entries(camera),
+           "grid": {"shape": [int(n) for n in grid.shape], "voxel_size": [float(v) for v in grid.voxel_size],
+                    "center": [float(v) for v in grid.center]},
+           "cells": cells, "dtype": np.dtype(dtype).name}
+    return hashlib.sha256(json.dumps(doc, sort_keys=True, default=_json_default).encode()).hexdigest()
+
+
+def _json_default(v):
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    if isinstance(v, np.generic):
+        return v.item()
+    raise TypeError(f"cannot fingerprint {type(v).__name__}")
+
+
+class CacheError(ValueError):
+    """A cached matrix that cannot be used (truncated, corrupt, another key); it is rebuilt."""
+
+
+@dataclass
+class AssemblyCache:
+    """Matrices on disk, one ``<key>.npz`` per camera and cell subset, under ``folder``
+    (default ``default_cache_dir()/matrices``).  ``enabled=False``: build, never store."""
+    folder: Path | None = None
+    enabled: bool = True
+
+    def __post_init__(self):
+        self.folder = Path(self.folder) if self.folder is not None else default_cache_dir() / "matrices"
+
+    @staticmethod
+    def of(cache) -> AssemblyCache:
+        """``cache``: an ``AssemblyCache``, a folder, None (the default folder) or False (off)."""
+        if isinstance(cache, AssemblyCache):
+            return cache
+        if cache is False:
+            return AssemblyCache(enabled=False)
+        return AssemblyCache(None if cache in (None, True) else Path(cache) / "matrices")
+
+    def path(self, key: str) -> Path:
+        assert self.folder is not None
+        return self.folder / f"{key}.npz"
+
+    def load(self, key: str):
+        """The matrix stored under ``key``; None when there is none; ``CacheError`` when the
+        file is unusable."""
+        path = self.path(key)
+        if not self.enabled or not path.is_file():
+            return None
+        sp = _sparse()
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                if str(z["key"]) != key or int(z["format"]) != FORMAT_VERSION:
+                    raise CacheError(f"{path}: written for another camera or format")
+                shape = tuple(int(n) for n in z["shape"])
+                data, indices, indptr = z["data"], z["indices"], z["indptr"]
+        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:
+            raise CacheError(f"{path}: unreadable ({e})") from None
+        if (len(shape) != 2 or indptr.shape != (shape[0] + 1,) or indptr[0] != 0 or indptr[-1] != data.size
+                or indices.size != data.size or np.any(np.diff(indptr) < 0)
+                or (indices.size and (indices.min() < 0 or indices.max() >= shape[1]))
+                or not np.all(np.isfinite(data))):
+            raise CacheError(f"{path}: inconsistent matrix")
+        M = sp.csr_matrix((data, indices, indptr), shape=shape)
+        M.has_sorted_indices = True
+        return M
+
+    def store(self, key: str, M) -> Path | None:
+        """Write ``M`` under ``key`` atomically (a temporary file renamed into place, so a
+        reader never sees half a file); a cache that cannot be written is skipped."""
+        if not self.enabled:
+            return None
+        from .io import OutputError, atomic_write
+        path = self.path(key)
+
+        def write(tmp: Path):
+            with open(tmp, "wb") as fh:
+                np.savez(fh, key=np.array(key), format=np.array(FORMAT_VERSION), shape=np.array(M.shape),
+                         data=M.data, indices=M.indices, indptr=M.indptr)
+        try:
+            atomic_write(path, write)
+        except OutputError:
+            return None
+        return path
+
+
+_MEMORY: dict[str, object] = {}     # key -> matrix, this process (cleared by ``clear_memory``)
+_MEMORY_LIMIT = 8
+
+
+def clear_memory():
+    """Forget the matrices held in this process (the disk cache stays)."""
+    _MEMORY.clear()
+
+
+def assembled_matrix(camera, grid, cells=None, cache=None, cameras: CameraCells | None = None,
+                     info: dict | None = None):
+    """The float32 CSR matrix of ``camera`` on ``grid`` over ``cells``: from this process,
+    else from the disk cache (``cache``: see ``AssemblyCache.of``), else assembled (and
+    stored).  ``info`` (a dict) receives ``source`` ("memory", "disk" or "built"), the
+    seconds it took and, where a cache file was unusable, why."""
+    store = AssemblyCache.of(cache)
+    key = fingerprint(camera, grid, cells)
+    t0 = time.perf_counter()
+    info = {} if info is None else info
+    info["key"] = key
+    if key in _MEMORY:
+        info.update(source="memory", seconds=time.perf_counter() - t0)
+        return _MEMORY[key]
+    M = None
+    try:
+        M = store.load(key)
+        source = "disk"
+    except CacheError as e:
+        info["cache_problem"] = str(e)
+    if M is None:
+        cells_of = cameras or CameraCells(camera, grid)
+        M = assemble(cells_of.model(), cells)
+        source = "built"
+        store.store(key, M)
+    if len(_MEMORY) >= _MEMORY_LIMIT:
+        _MEMORY.pop(next(iter(_MEMORY)))
+    _MEMORY[key] = M
+    info.update(source=source, seconds=time.perf_counter() - t0, nnz=int(M.nnz))
+    return M
+
+
+# -- applying the matrix ------------------------------------------------------------------
+
+_SPMV: dict = {}                     # context -> the solver_spmv.cl kernels
+
+
+def _spmv_kernels(context):
+    key = context.int_ptr
+    if key not in _SPMV:
+        import pyopencl as cl
+        src = (Path(__file__).resolve().parents[1] / "kernels" / "solver_spmv.cl").read_text()
+        prg = cl.Program(context, src).build()
+        k = {kn.function_name: kn for kn in prg.all_kernels()}
+        k["ft_csr_spmv"].set_scalar_arg_dtypes([None, None, None, None, None, np.int32])
+        k["ft_csr_spmv_group"].set_scalar_arg_dtypes([None, None, None, None, None, np.int32, None])
+        _SPMV[key] = k
+    return _SPMV[key]
+
+
+class DeviceCSR:
+    """A CSR matrix on an OpenCL device and its product with device vectors."""
+
+    def __init__(self, queue, M):
+        import pyopencl.array as cla
+        self.queue, self.rows, self.cols, self.nnz = queue, int(M.shape[0]), int(M.shape[1]), int(M.nnz)
+        self.indptr = cla.to_device(queue, np.ascontiguousarray(M.indptr, np.int32))
+        self.indices = cla.to_device(queue, np.ascontiguousarray(M.indices, np.int32))
+        self.data = cla.to_device(queue, np.ascontiguousarray(M.data, np.float32))
+        self.kernels = _spmv_kernels(queue.context)
+        dev = queue.device
+        import pyopencl as cl
+        # a work-group per row where rows are long and the device is wide (a GPU)
+        self.group = 0
+        if dev.type & cl.device_type.GPU and self.nnz > 16 * self.rows:
+            self.group = 64 if self.nnz > 128 * self.rows else 32
+
+    @property
+    def nbytes(self) -> int:
+        return int(self.indptr.nbytes + self.indices.nbytes + self.data.nbytes)
+
+    def apply(self, x, out=None, allocator=None):
+        import pyopencl as cl
+        import pyopencl.array as cla
+        y = out if out is not None else cla.empty(self.queue, (self.rows,), np.float32, allocator=allocator)
+        args = (y.data, self.indptr.data, self.indices.data, self.data.data, x.data, np.int32(self.rows))
+        if self.group:
+            g = self.group
+            self.kernels["ft_csr_spmv_group"](self.queue, (self.rows * g,), (g,), *args,
+                                              cl.LocalMemory(4 * g))
+        else:
+            ls = 64
+            self.kernels["ft_csr_spmv"](self.queue, ((self.rows + ls - 1) // ls * ls,), (ls,), *args)
+        return y
+
+
+class AssembledOperator(LinearOperator):
+    """``A`` as its assembled matrix: forward ``M x``, adjoint ``Mᵀ y`` with the transpose stored
+    (CSR of ``Mᵀ``, so neither product needs atomics or a scatter).  On the host (scipy, float32)
+    or, with ``queue``, on that OpenCL device: it then takes and returns pyopencl arrays
+    (``on_device``) and nothing leaves the device."""
+
+    def __init__(self, M, range_shape, domain_shape, queue=None):
+        self.domain_shape, self.range_shape = tuple(domain_shape), tuple(range_shape)
+        self.dtype = np.dtype(np.float32)
+        self.matrix = M
+        self.matrix_T = M.T.tocsr()
+        self.matrix_T.sort_indices()
+        self.queue = queue
+        self.on_device = queue is not None
+        self._dev = None
+        if queue is not None:
+            self._dev = (DeviceCSR(queue, self.matrix), DeviceCSR(queue, self.matrix_T))
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes of the two matrices (host; the same again on a device)."""
+        return int(sum(m.data.nbytes + m.indices.nbytes + m.indptr.nbytes for m in (self.matrix, self.matrix_T)))
+
+    def _apply(self, which: int, a, out, out_shape):
+        if self._dev is not None and not isinstance(a, np.ndarray):
+            flat = a.reshape(-1) if a.flags.c_contiguous else a.copy().reshape(-1)
+            y = self._dev[which].apply(flat)
+            y = y.reshape(out_shape)
+            if out is not None:
+                out[...] = y
+                return out
+            return y
+        M = self.matrix if which == 0 else self.matrix_T
+        y = (M @ np.asarray(a, np.float32).ravel()).reshape(out_shape)
+        if out is not None:
+            out[...] = y
+            return out
+        return y
+
+    def _forward(self, x, out):
+        return self._apply(0, x, out, self.range_shape)
+
+    def _adjoint(self, y, out):
+        return self._apply(1, y, out, self.domain_shape)
