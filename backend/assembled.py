@@ -718,3 +718,63 @@ class AssembledOperator(LinearOperator):
 
     def _adjoint(self, y, out):
         return self._apply(1, y, out, self.domain_shape)
+
+
+# -- estimates from counts (nothing built) ------------------------------------------------
+
+def _image_plane_maps(camera, grid):
+    """(|α|, aperture sweep) per axis of the transport from the volume to the image plane,
+    at the nearest, middle and farthest depth: ``Transport1D.between`` with the two rim cells."""
+    from .cameras import _axis_maps
+    from .lightfield import Grid1D
+    from .transport import Transport1D
+    d = float(np.mean(grid.voxel_size))
+    depth = float(np.linalg.norm(np.subtract(camera.position, grid.center)))
+    half = 0.5 * float(np.linalg.norm(np.asarray(grid.shape) * np.asarray(grid.voxel_size))) / np.sqrt(3)
+    R = camera.lens_radius
+    out = []
+    for z in (depth - half, depth, depth + half):
+        if z <= 0:
+            continue
+        to_target, to_angular = _axis_maps(camera, z, camera.image_plane_distance)
+        tr = Transport1D.between(Grid1D(1, d), Grid1D(1, camera.pitch), to_target, to_angular,
+                                 np.array([-R, R]), 2 * R, "dirac")
+        out.append((abs(tr.alpha), abs(tr.offsets[1] - tr.offsets[0])))
+    return out or [(1.0, 0.0)]
+
+
+def estimate_nnz(camera, grid) -> float:
+    """Non-zeros of the camera's matrix from its counts alone (microseconds): each voxel's
+    footprint on the image plane (its projected size times |α| plus the aperture's sweep),
+    on the detector (single lens) or through the lenslets it lights (plenoptic: each lights
+    a spot of its microimage).  Within a small factor of the truth (held by the tests), to
+    decide whether the matrix fits before anything is assembled."""
+    from .cameras import PlenopticCamera, _lenslet_transports
+    from .rotation import look_at_rotation
+    R = look_at_rotation(camera.position, camera.look_at, camera.up)
+    d = float(np.mean(grid.voxel_size))
+    extent = d * np.abs(R[:, :2]).sum(axis=0)                     # a voxel's projection along s, t
+    box = np.abs(R[:, :2]).T @ (np.asarray(grid.shape) * np.asarray(grid.voxel_size))   # the volume's
+    n_world = float(np.prod([float(n) for n in grid.shape]))
+    sensor = np.asarray(camera.image_plane_half_size) * 2
+    counts = []
+    for alpha, sweep in _image_plane_maps(camera, grid):
+        foot = alpha * extent + sweep                              # on the image plane, per axis
+        seen = float(np.prod(np.minimum(1.0, (sensor + foot) / (alpha * box + foot))))   # voxels in view
+        if not isinstance(camera, PlenopticCamera):
+            counts.append(seen * float(np.prod(np.minimum(foot, sensor) / camera.pitch + 1.0)))
+            continue
+        mla = camera.microlens_array
+        p, r = mla.lattice_pitch, mla.radius
+        cell = p * p * (np.sqrt(3) / 2 if mla.pattern == "hex" else 1.0)
+        lit = float(np.prod(np.minimum(foot, sensor) + p)) / cell  # lenslets the footprint meets
+        from .lightfield import Grid1D
+        g = Grid1D(1, 2 * r)
+        ts, _ = _lenslet_transports(camera, 0.0, 0.0, mla.focal_lengths[len(mla.focal_lengths) // 2], g, g, g, g)
+        # through one lenslet: its part of the footprint, shrunk by the lenslet, plus the sub-aperture's sweep
+        part = np.minimum(foot, 2 * r)
+        sub = np.minimum(1.0, 2 * r / np.maximum(sweep, 1e-12))
+        micro = 2 * camera.lens_radius * mla.distance_to_detector / mla.distance_from_lens
+        spot = np.minimum(abs(ts.alpha) * part + micro * sub, max(micro, p)) / camera.pitch + 1.0
+        counts.append(seen * min(lit * float(np.prod(spot)), float(np.prod(camera.pixels))))
+    return n_world * float(np.mean(counts))
