@@ -778,3 +778,258 @@ def estimate_nnz(camera, grid) -> float:
         spot = np.minimum(abs(ts.alpha) * part + micro * sub, max(micro, p)) / camera.pitch + 1.0
         counts.append(seen * min(lit * float(np.prod(spot)), float(np.prod(camera.pixels))))
     return n_world * float(np.mean(counts))
+
+
+def product_work(camera, grid) -> float:
+    """Multiply-adds of one matrix-free forward plus adjoint (the gathers of the slice
+    transport, the cell mix, the lenslets and the shears), from counts: the time of a
+    matrix-free product is this times a rate measured once per device (``Rates``)."""
+    from . import resources as rsc
+    from .cameras import PlenopticCamera
+    from .lightfield import Grid1D
+    (ns, nt, nz), m, rotated = rsc.camera_frame_shape(camera, grid)
+    nks, nkt = (int(k) for k in camera.model.angular_samples)
+    Ns, Nt = (int(n) for n in camera.pixels)
+    pitch = float(np.mean(grid.voxel_size)) / m
+    src = (Grid1D(ns, pitch), Grid1D(nt, pitch))
+    plen = isinstance(camera, PlenopticCamera)
+    if plen:
+        nas, nat, lenslets = rsc._array_plane(camera)
+        ap = camera.model.array_pitch or camera.pitch
+        dst = (Grid1D(nas, ap), Grid1D(nat, ap))
+    else:
+        nas, nat, lenslets = Ns, Nt, 0
+        dst = camera.detector_grids
+    depth = float(np.linalg.norm(np.subtract(camera.position, grid.center)))
+    widths = (2 * camera.lens_radius / nks, 2 * camera.lens_radius / nkt)
+    ts, tt, _, _ = rsc._slice_taps(camera, [depth], src, dst, widths)
+    if plen:
+        mla = camera.microlens_array
+        patch = 2 * mla.radius / ap + 2
+        det_patch = max(mla.lattice_pitch, 2 * camera.lens_radius * mla.distance_to_detector
+                        / mla.distance_from_lens) / camera.pitch + 3
+        per_slice = nkt * ns * nat * tt + nks * nkt * nas * nat * ts
+        extra = nks * nkt * lenslets * patch * det_patch * min(patch, rsc.SHEAR_TAPS)
+    else:
+        per_slice = nkt * ns * Nt * tt + nks * nkt * ns * Nt + nks * Ns * Nt * ts
+        extra = 0.0
+    shears = 3.0 * ns * nt * nz * rsc.SHEAR_TAPS if rotated else 0.0
+    return 2.0 * (float(nz) * per_slice + extra + shears)
+
+
+# -- the automatic choice ----------------------------------------------------------------
+
+#: host bytes per non-zero while a matrix is assembled (the triplets, the CSR and its transpose)
+BUILD_BYTES_PER_NNZ = 48
+#: bytes per non-zero of the operator kept for the solver: the CSR and the CSR of its transpose
+HELD_BYTES_PER_NNZ = 16
+#: used until this device's rates are measured (this project's 2-core CPU, PoCL)
+DEFAULT_RATES = {"mf_s_per_unit": {"single_lens": 2e-9, "plenoptic": 2e-9}, "csr_s_per_nnz": 4e-9,
+                 "device_csr_s_per_nnz": None, "assembly_s_per_nnz": 5e-7}
+
+
+def device_key(device=None) -> str:
+    """Names the hardware the rates belong to: the OpenCL device (platform, name, driver,
+    compute units) and the host's processor count."""
+    parts = [f"cpus={os.cpu_count()}"]
+    try:
+        import pyopencl as cl
+
+        from .opencl_model import choose_device
+        dev = device if isinstance(device, cl.Device) else choose_device(device)
+        parts += [dev.platform.name.strip(), dev.name.strip(), dev.driver_version.strip(),
+                  f"units={dev.max_compute_units}"]
+    except Exception:                   # noqa: BLE001 - no OpenCL: the host alone
+        parts.append("no-opencl")
+    return "|".join(parts)
+
+
+@dataclass
+class Rates:
+    """Seconds per unit of work on one device: matrix-free (per ``product_work`` unit, per
+    camera kind), a CSR forward plus adjoint per non-zero (host scipy, and on the device),
+    assembly per non-zero.  Measured once per device (``measure``) and kept in the cache
+    folder (``rates.json``)."""
+    mf_s_per_unit: dict
+    csr_s_per_nnz: float
+    device_csr_s_per_nnz: float | None
+    assembly_s_per_nnz: float
+    measured: bool = False
+
+    @staticmethod
+    def for_device(device=None, cache=None, measure: bool = True) -> Rates:
+        folder = _cache_root(cache)
+        key = device_key(device)
+        path = folder / "rates.json" if folder is not None else None
+        table = {}
+        if path is not None and path.is_file():
+            try:
+                table = json.loads(path.read_text())
+            except (OSError, ValueError):
+                table = {}
+        entry = table.get(key) if isinstance(table, dict) else None
+        if isinstance(entry, dict) and entry.get("format") == FORMAT_VERSION:
+            return Rates(entry["mf_s_per_unit"], entry["csr_s_per_nnz"], entry.get("device_csr_s_per_nnz"),
+                         entry["assembly_s_per_nnz"], True)
+        if not measure:
+            return Rates(**DEFAULT_RATES)
+        rates = Rates.measure(device)
+        if path is not None:
+            from .io import OutputError, write_json
+            table = table if isinstance(table, dict) else {}
+            table[key] = {"format": FORMAT_VERSION, "mf_s_per_unit": rates.mf_s_per_unit,
+                          "csr_s_per_nnz": rates.csr_s_per_nnz,
+                          "device_csr_s_per_nnz": rates.device_csr_s_per_nnz,
+                          "assembly_s_per_nnz": rates.assembly_s_per_nnz}
+            try:
+                write_json(path, table)
+            except OutputError:
+                pass
+        return rates
+
+    @staticmethod
+    def measure(device=None) -> Rates:
+        """Time a probe set-up (a 24³ volume, a 96² single-lens camera at 30°, a 128²
+        plenoptic camera; 8² cells) matrix-free and assembled, a few seconds."""
+        from .scene import Scene
+        scene = Scene.from_dict(_probe_scene())
+        mf, csr, dev_csr, asm = {}, [], [], []
+        for cam in scene.cameras:
+            r = _probe_camera(cam, scene.volume, device)
+            asm.append(r["assembly"])
+            csr.append(r["csr"])
+            mf[cam.kind] = r["mf"]
+            if r["device_csr"] is not None:
+                dev_csr.append(r["device_csr"])
+        return Rates(mf, float(np.median(csr)), float(np.median(dev_csr)) if dev_csr else None,
+                     float(np.median(asm)), True)
+
+
+def _probe_camera(cam, grid, device) -> dict:
+    """Seconds per unit of one probe camera: assembly and CSR products per non-zero (host and
+    device), matrix-free products per ``product_work`` unit (inf without OpenCL)."""
+    rng = np.random.default_rng(0)
+    t0 = time.perf_counter()
+    cells = CameraCells(cam, grid)
+    M = assemble(cells.model())
+    out = {"assembly": (time.perf_counter() - t0) / max(M.nnz, 1), "mf": float("inf"), "device_csr": None}
+    x = rng.random(cells.volume_shape).astype(np.float32)
+    y = rng.random(cam.image_shape).astype(np.float32)
+    out["csr"] = _product_time(AssembledOperator(M, cam.image_shape, cells.volume_shape), x, y) / M.nnz
+    try:
+        from .system import SystemModel
+        A = SystemModel(cam, grid, device=device, check_memory=False)
+    except Exception:                   # noqa: BLE001 - no OpenCL device: the matrix-free path is not offered
+        return out
+    import pyopencl.array as cla
+    out["mf"] = _product_time(A, x, y) / product_work(cam, grid)
+    dop = AssembledOperator(M, cam.image_shape, cells.volume_shape, queue=A.queue)
+    out["device_csr"] = _product_time(dop, cla.to_device(A.queue, x), cla.to_device(A.queue, y), A.queue) / M.nnz
+    return out
+
+
+def _product_time(op, x, y, queue=None, repeats=3) -> float:
+    """Best time of ``op.forward(x)`` and ``op.adjoint(y)`` (waiting for ``queue``)."""
+    def product():
+        op.forward(x)
+        op.adjoint(y)
+        if queue is not None:
+            queue.finish()
+    return _best(product, repeats)
+
+
+def _best(f, repeats=3) -> float:
+    f()
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        f()
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def _probe_scene() -> dict:
+    def cam(name, kind, yaw, pixels, pitch):
+        y = np.radians(yaw)
+        c = {"name": name, "kind": kind, "look_at": [0.0, 0.0, 0.0], "up": [0.0, 1.0, 0.0],
+             "detector": {"pixels": [pixels, pixels], "pitch": pitch},
+             "model": {"angular_basis": "pillbox", "angular_samples": [8, 8]}}
+        if kind == "single_lens":
+            d = 1.0 / (1.0 / 30.0 - 1.0 / 31.3)
+            c.update(position=[d * np.sin(y), 0.0, -d * np.cos(y)], lens={"focal_length": 30.0, "radius": 5.0})
+            c["detector"]["distance"] = 31.3
+        else:
+            c.update(position=[0.0, 0.0, -828.0], lens={"focal_length": 105.0, "radius": 4.5},
+                     microlens_array={"distance_from_lens": 112.0, "distance_to_detector": 2.2, "radius": 0.1,
+                                      "focal_lengths": [2.8, 3.0, 3.2], "pattern": "hex"})
+        return c
+    return {"volume": {"shape": [24, 24, 24], "voxel_size": [2.0] * 3, "center": [0.0, 0.0, 0.0]},
+            "camera": [cam("single", "single_lens", 30.0, 96, 0.04), cam("plenoptic", "plenoptic", 0.0, 128, 0.032)]}
+
+
+def _cache_root(cache) -> Path | None:
+    if cache is False or (isinstance(cache, AssemblyCache) and not cache.enabled):
+        return None
+    if isinstance(cache, AssemblyCache):
+        assert cache.folder is not None
+        return cache.folder.parent
+    return default_cache_dir() if cache in (None, True) else Path(cache)
+
+
+@dataclass
+class Choice:
+    """What ``backend = "auto"`` picked for one camera and why (one line)."""
+    camera: str
+    backend: str                     # "assembled" or "opencl"
+    reason: str
+    nnz_estimate: float
+    seconds_assembled: float
+    seconds_matrix_free: float
+
+
+def choose(camera, grid, products: int = 200, cache=None, device=None, rates: Rates | None = None,
+           host_bytes: float | None = None, device_bytes: float | None = None, on_device: bool = False,
+           cells=None) -> Choice:
+    """Matrix-free or assembled for one camera: the matrix must fit (``BUILD_BYTES_PER_NNZ``
+    per estimated non-zero on the host while it is built; ``HELD_BYTES_PER_NNZ`` on the
+    device when applied there), then the faster to ``products`` forward+adjoint pairs,
+    counting the assembly unless the matrix is in the cache."""
+    from .resources import gib, host_available
+    store = AssemblyCache.of(cache)
+    key = fingerprint(camera, grid, cells)
+    cached_nnz = _cached_nnz(store, key)
+    nnz = float(cached_nnz) if cached_nnz is not None else estimate_nnz(camera, grid)
+    rates = rates or Rates.for_device(device, cache)
+    have = host_available() if host_bytes is None else host_bytes
+    mf_rate = rates.mf_s_per_unit.get(camera.kind, max(rates.mf_s_per_unit.values()))
+    t_mf = products * mf_rate * product_work(camera, grid)
+    csr_rate = rates.device_csr_s_per_nnz if (on_device and rates.device_csr_s_per_nnz) else rates.csr_s_per_nnz
+    t_build = 0.0 if cached_nnz is not None else rates.assembly_s_per_nnz * nnz
+    t_asm = t_build + products * csr_rate * nnz
+    need = (HELD_BYTES_PER_NNZ if cached_nnz is not None else BUILD_BYTES_PER_NNZ) * nnz
+    size = f"{nnz / 1e6:.3g}M non-zeros{' (cached)' if cached_nnz is not None else ' (estimated)'}"
+    if have is not None and need > 0.8 * have:
+        return Choice(camera.name, "opencl", f"matrix-free: the matrix ({size}) needs about {gib(need)} of "
+                      f"host memory, {gib(have)} available", nnz, t_asm, t_mf)
+    if on_device and device_bytes is not None and HELD_BYTES_PER_NNZ * nnz > 0.8 * device_bytes:
+        return Choice(camera.name, "opencl", f"matrix-free: the matrix ({size}) needs about "
+                      f"{gib(HELD_BYTES_PER_NNZ * nnz)} of device memory, {gib(device_bytes)} there", nnz, t_asm, t_mf)
+    how = "from the cache" if cached_nnz is not None else f"assembly ≈ {t_build:.1f} s"
+    if t_asm < t_mf:
+        return Choice(camera.name, "assembled", f"assembled: {size}, {how}, ≈ {t_asm:.1f} s for {products} "
+                      f"products against ≈ {t_mf:.1f} s matrix-free", nnz, t_asm, t_mf)
+    return Choice(camera.name, "opencl", f"matrix-free: ≈ {t_mf:.1f} s for {products} products against "
+                  f"≈ {t_asm:.1f} s assembled ({size}, {how})", nnz, t_asm, t_mf)
+
+
+def _cached_nnz(store: AssemblyCache, key: str) -> int | None:
+    """The non-zeros of a matrix in the cache (read from its row pointers only), or None."""
+    if key in _MEMORY:
+        return int(_MEMORY[key].nnz)
+    if not store.enabled or not store.path(key).is_file():
+        return None
+    try:
+        with np.load(store.path(key), allow_pickle=False) as z:
+            return int(z["indptr"][-1]) if str(z["key"]) == key else None
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, IndexError):
+        return None
