@@ -848,7 +848,7 @@ def device_key(device=None) -> str:
 class Rates:
     """Seconds per unit of work on one device: matrix-free (per ``product_work`` unit, per
     camera kind), a CSR forward plus adjoint per non-zero (host scipy, and on the device),
-    assembly per non-zero.  Measured once per device (``measure``) and kept in the cache
+    assembly per non-zero (the plan, which both paths build, not counted).  Measured once per device (``measure``) and kept in the cache
     folder (``rates.json``)."""
     mf_s_per_unit: dict
     csr_s_per_nnz: float
@@ -909,9 +909,10 @@ def _probe_camera(cam, grid, device) -> dict:
     """Seconds per unit of one probe camera: assembly and CSR products per non-zero (host and
     device), matrix-free products per ``product_work`` unit (inf without OpenCL)."""
     rng = np.random.default_rng(0)
-    t0 = time.perf_counter()
     cells = CameraCells(cam, grid)
-    M = assemble(cells.model())
+    model = cells.model()             # the plan: both paths build it (a cached matrix needs none)
+    t0 = time.perf_counter()
+    M = assemble(model)
     out = {"assembly": (time.perf_counter() - t0) / max(M.nnz, 1), "mf": float("inf"), "device_csr": None}
     x = rng.random(cells.volume_shape).astype(np.float32)
     y = rng.random(cam.image_shape).astype(np.float32)

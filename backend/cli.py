@@ -153,8 +153,8 @@ def cmd_reconstruct(args) -> int:
     from .resources import check_reconstruction
     scene = Scene.load(args.scene)
     # every model, and all of them with the solver together, before the first is built
-    check_reconstruction(scene.cameras, scene.volume, "numpy" if args.backend == "csr" else args.backend,
-                         args.device, scene.reconstruction.subsets)
+    checked = {"csr": "numpy", "assembled": "numpy", "auto": "opencl"}.get(args.backend, args.backend)
+    check_reconstruction(scene.cameras, scene.volume, checked, args.device, scene.reconstruction.subsets)
     warnings_to_stderr()
     _warn(setup_warnings(scene))
     return run_reconstruct(args.scene, images=args.images, out=args.out, iterations=args.iterations,
@@ -253,7 +253,7 @@ def build_parser() -> argparse.ArgumentParser:
     sr = stsub.add_parser("reconstruction", help="paper §VI-B/VI-C: one plenoptic camera vs "
                                                  "three cameras; quality and resolution")
     sr.add_argument("--out", default="out/study_reconstruction")
-    sr.add_argument("--backend", choices=("auto",) + BACKENDS, default="auto")
+    sr.add_argument("--backend", choices=BACKENDS, default="auto")
     sr.add_argument("--device", default=None, help=DEVICE_HELP)
     sr.add_argument("--quick", action="store_true", help="fewer iterations (a smoke run)")
     sr.set_defaults(func=cmd_study_reconstruction)
@@ -282,8 +282,11 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--out", default="out/reconstruct", help="output folder (default: out/reconstruct)")
     r.add_argument("--iterations", type=int, help="total iterations (default: [reconstruction].iterations)")
     r.add_argument("--resume", action="store_true", help=f"continue from OUT/{CHECKPOINT}")
-    r.add_argument("--backend", choices=BACKENDS, default="opencl",
-                   help="opencl (default), numpy (float64 reference) or csr (assembled scipy matrices)")
+    r.add_argument("--backend", choices=BACKENDS, default="auto",
+                   help="auto (default: per camera matrix-free or assembled, whichever the memory and time "
+                        "estimates favour; report.json says which and why), opencl (matrix-free), assembled "
+                        "(float32 matrices built in seconds, cached on disk), numpy (float64 reference) or "
+                        "csr (float64 scipy matrices from the reference)")
     r.add_argument("--device", default=None, help=DEVICE_HELP)
     r.add_argument("--absolute", action="store_true",
                    help="read [reconstruction] beta and l1 as absolute weights of the cost; by default "
@@ -305,7 +308,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--iterations", type=int, default=None)
     d.add_argument("--photons", type=float, default=5000.0,
                    help="photons at each camera's brightest pixel (Poisson noise; default 5000)")
-    d.add_argument("--backend", choices=("auto",) + BACKENDS, default="auto")
+    d.add_argument("--backend", choices=BACKENDS, default="auto")
     d.add_argument("--device", default=None, help=DEVICE_HELP)
     d.add_argument("--quiet", action="store_true")
     d.set_defaults(func=cmd_demo)

@@ -43,16 +43,17 @@ READ_NOISE = 0.01
 
 def auto_backend(backend: str) -> tuple[str, str]:
     """(reconstruction backend, simulation backend) for the requested one; for 'auto'
-    OpenCL when a device works, else CSR matrices and the numpy reference."""
+    the solver's own per-camera choice (matrix-free or assembled) with OpenCL simulation when
+    a device works, else assembled matrices on the host and the numpy reference."""
     if backend != "auto":
-        return backend, backend if backend != "csr" else "numpy"
+        return backend, backend if backend in ("opencl", "numpy") else "numpy"
     try:
         from ..backend.opencl_model import choose_device
         choose_device(None)
-        return "opencl", "opencl"
+        return "auto", "opencl"
     except Exception as e:  # noqa: BLE001 - no OpenCL: fall back, but say so
-        print(f"note: no OpenCL device ({e}); using scipy CSR matrices (small problems only)", file=sys.stderr)
-        return "csr", "numpy"
+        print(f"note: no OpenCL device ({e}); using assembled matrices on the host", file=sys.stderr)
+        return "assembled", "numpy"
 
 
 def noisy_images(images: dict, peak_photons: float, seed: int = 0) -> tuple[dict, dict]:

@@ -252,8 +252,11 @@ class OpenCLArrays:
 
 def arrays_for(backend: str, operators, arrays=None):
     """The array back-end for ``operators``: ``arrays`` when given ("numpy" or an instance),
-    else OpenCL arrays on the operators' queue for ``backend="opencl"``, else float64 numpy."""
-    if arrays == "numpy" or (arrays is None and backend != "opencl"):
+    else OpenCL arrays on the operators' queue for ``backend="opencl"`` (and for ``assembled``
+    or ``auto`` when an operator works on the device), else float64 numpy."""
+    on_device = any(op.on_device for op in operators)
+    if arrays == "numpy" or (arrays is None and backend != "opencl"
+                             and not (backend in ("assembled", "auto") and on_device)):
         return NumpyArrays(np.float64)
     if isinstance(arrays, (NumpyArrays, OpenCLArrays)):
         return arrays

@@ -11,6 +11,12 @@ The cells, their aperture weights and the partition come from the camera's
 * ``csr``: ``MatrixCamera``, explicit scipy matrices (``operators.MatrixOperator``)
   assembled once from the float64 reference; with subsets only the subset matrices are
   assembled and the whole camera is their ``Sum``.
+* ``assembled``: ``AssembledCamera``, the float32 matrices of ``backend/assembled.py``
+  (built in seconds, kept in the disk cache), applied with scipy or, with a device queue,
+  by the OpenCL CSR kernels.
+* ``auto`` (the default of ``reconstruct``): per camera, ``assembled.choose`` picks
+  matrix-free (``opencl``) or ``assembled`` from estimates of memory and time; each
+  operator's ``choice`` says which and why.
 """
 from __future__ import annotations
 
@@ -21,7 +27,7 @@ import numpy as np
 from ..operators import LinearOperator, MatrixOperator, Sum
 from ..scene import Scene, SceneError
 
-BACKENDS = ("opencl", "numpy", "csr")
+BACKENDS = ("opencl", "numpy", "csr", "assembled", "auto")
 
 
 class CellRestriction(LinearOperator):
@@ -130,17 +136,92 @@ class MatrixCamera(CameraOperator):
         return MatrixOperator(M, self.range_shape, self.domain_shape)
 
 
+class AssembledCamera(CameraOperator):
+    """The ``assembled`` back-end: float32 CSR matrices of ``assembled.assembled_matrix`` (from
+    the disk cache when there), each with its transpose.  ``queue``: apply them on that OpenCL
+    device (the operator then takes device arrays); None: scipy on the host.  ``subsets > 1``
+    assembles only the subset matrices; the whole camera is their sum."""
+
+    def __init__(self, camera, grid, subsets: int = 1, queue=None, cache=None):
+        from ..assembled import CameraCells
+        cells = CameraCells(camera, grid)
+        super().__init__(cells)
+        self.camera, self.grid, self.queue_, self.cache = camera, grid, queue, cache
+        self.on_device = queue is not None
+        self.builds: list[dict] = []            # per matrix: its source (memory, disk, built) and seconds
+        if subsets > 1:
+            self._restricted[None] = Sum([op for op, _ in self.ordered_subsets(subsets)])
+        else:
+            self.restricted(None)
+
+    @property
+    def queue(self):
+        return self.queue_
+
+    def _restrict(self, cells) -> LinearOperator:
+        from ..assembled import AssembledOperator, assembled_matrix
+        info: dict = {}
+        M = assembled_matrix(self.camera, self.grid, cells, self.cache, self.model, info)
+        self.builds.append(info)
+        return AssembledOperator(M, self.range_shape, self.domain_shape, queue=self.queue_)
+
+
+def _device_queue(device):
+    """The OpenCL queue of ``device`` (None where there is no OpenCL)."""
+    try:
+        from ..opencl_model import context_for
+        return context_for(device)[1]
+    except Exception:                   # noqa: BLE001 - no OpenCL: host products only
+        return None
+
+
 def build_operators(scene: Scene, names=None, backend: str = "opencl", device=None,
-                    subsets: int = 1) -> dict[str, CameraOperator]:
+                    subsets: int = 1, iterations: int | None = None, cache=None,
+                    choices: dict | None = None) -> dict[str, CameraOperator]:
     """One ``CameraOperator`` per camera (default: all, in scene order).  ``csr`` assembles
     scipy matrices once (small problems: fast on a CPU, slow to build); with
-    ``subsets > 1`` only the subset matrices are built."""
+    ``subsets > 1`` only the subset matrices are built.  ``assembled``: the fast float32
+    assembly with its disk cache (``cache``: a folder, None for the default, False for
+    none); ``auto``: per camera matrix-free or assembled (``assembled.choose``, for
+    ``iterations`` iterations), each operator's ``choice`` (and ``choices[name]``) saying which
+    and why.  Assembled matrices are applied on the OpenCL device when it is a GPU or when
+    another camera is matrix-free (the solver's arrays are then on the device), else with
+    scipy on the host."""
     if backend not in BACKENDS:
         raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+    names = list(names or scene.camera_names)
+    picked: dict[str, tuple[str, str]] = {}
+    if backend == "auto":
+        from ..assembled import choose
+        products = 2 * (iterations if iterations is not None else scene.reconstruction.iterations) + 4
+        for name in names:
+            ch = choose(scene.camera(name), scene.volume, products, cache=cache, device=device)
+            picked[name] = (ch.backend, ch.reason)
+    else:
+        picked = {n: (backend, f"{backend}: chosen explicitly") for n in names}
+    queue = None
+    if any(b == "assembled" for b, _ in picked.values()):
+        queue = _device_queue(device)
+        gpu = queue is not None and _is_gpu(queue)
+        if not (gpu or any(b == "opencl" for b, _ in picked.values())):
+            queue = None
     ops: dict[str, CameraOperator] = {}
-    for name in list(names or scene.camera_names):
-        if backend == "csr":
+    for name in names:
+        kind, reason = picked[name]
+        if kind == "csr":
             ops[name] = MatrixCamera(scene.system_model(name, backend="numpy"), subsets)
+        elif kind == "assembled":
+            ops[name] = AssembledCamera(scene.camera(name), scene.volume, subsets, queue, cache)
+            where = "on the device" if queue is not None else "with scipy on the host"
+            reason = f"{reason}; applied {where}"
         else:
-            ops[name] = CameraOperator(scene.system_model(name, backend=backend, device=device))
+            ops[name] = CameraOperator(scene.system_model(name, backend=kind, device=device))
+        ops[name].choice = {"backend": kind, "reason": reason}
+        if choices is not None:
+            choices[name] = ops[name].choice
     return ops
+
+
+def _is_gpu(queue) -> bool:
+    import pyopencl as cl
+    return bool(queue.device.type & cl.device_type.GPU)

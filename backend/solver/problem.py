@@ -284,7 +284,8 @@ class ReconstructionProblem:
                 "reference_camera": self.names[self.ref],
                 "scale_weights": dict(zip(self.names, self.scale_weights.tolist())),
                 "initial_gains": dict(zip(self.names, self.initial_gains)),
-                "support": self.support_info, "warnings": self.warnings()}
+                "support": self.support_info, "warnings": self.warnings(),
+                "operators": getattr(self, "operator_choices", {})}
 
     def warnings(self) -> list[str]:
         """What makes this problem degenerate, for report.json (``problem.warnings``): the
@@ -414,7 +415,7 @@ def _total(a, parts):
 
 
 def build_problem(scene: Scene, images: dict, weights: dict | None = None,
-                  settings: ReconstructionSettings | None = None, backend: str = "opencl", device=None,
+                  settings: ReconstructionSettings | None = None, backend: str = "auto", device=None,
                   operators: dict | None = None, bayer: dict | None = None, allow_negative: bool = True,
                   arrays=None, relative: bool = True, noise_weights: bool = True) -> ReconstructionProblem:
     """Validate the data (``measurements.prepare``) and set up the problem on a back-end.
@@ -444,7 +445,7 @@ def build_problem(scene: Scene, images: dict, weights: dict | None = None,
         raise MeasurementError(f"reconstruction.reference_camera = {ref!r} {where}; name one of the cameras with "
                                f"images {names}, or leave it out for the first")
     if operators is None:
-        operators = build_operators(scene, names, backend, device, settings.subsets)
+        operators = build_operators(scene, names, backend, device, settings.subsets, settings.iterations)
     missing = [n for n in names if n not in operators]
     if missing:
         raise ValueError(f"no operator for camera(s) {missing}")
@@ -452,6 +453,7 @@ def build_problem(scene: Scene, images: dict, weights: dict | None = None,
     problem = ReconstructionProblem(ops, [data[n] for n in names], settings, arrays_for(backend, ops, arrays),
                                     tuple(scene.volume.shape))
     problem.measurements = {n: d.summary() for n, d in data.items()}
+    problem.operator_choices = {n: getattr(operators[n], "choice", None) for n in names}
     resolve_support(scene, problem)          # before β: median(D) is taken over the free voxels
     if relative:
         med = problem.data_curvature()

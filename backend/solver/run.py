@@ -106,7 +106,7 @@ def _result(run: Run, cancelled: bool, timer: PhaseTimer) -> ReconstructionResul
 
 
 def reconstruct(scene: Scene, images: dict, weights: dict | None = None,
-                settings: ReconstructionSettings | None = None, backend: str = "opencl", device=None,
+                settings: ReconstructionSettings | None = None, backend: str = "auto", device=None,
                 progress: Progress | None = None, x0=None, start_iteration: int = 0, checkpoint=None,
                 *, resume: ReconstructionState | None = None, checkpoint_every: int = 5,
                 operators: dict | None = None, bayer: dict | None = None, allow_negative: bool = True,
