@@ -600,8 +600,11 @@ def assembled_matrix(camera, grid, cells=None, cache=None, cameras: CameraCells 
     info = {} if info is None else info
     info["key"] = key
     if key in _MEMORY:
-        info.update(source="memory", seconds=time.perf_counter() - t0)
-        return _MEMORY[key]
+        M = _MEMORY[key]
+        if store.enabled and not store.path(key).is_file():     # another cache folder than before
+            store.store(key, M)
+        info.update(source="memory", seconds=time.perf_counter() - t0, nnz=int(M.nnz))
+        return M
     M = None
     try:
         M = store.load(key)
@@ -754,6 +757,8 @@ def estimate_nnz(camera, grid) -> float:
     R = look_at_rotation(camera.position, camera.look_at, camera.up)
     d = float(np.mean(grid.voxel_size))
     extent = d * np.abs(R[:, :2]).sum(axis=0)                     # a voxel's projection along s, t
+    if not np.allclose(np.abs(R), np.round(np.abs(R)), atol=1e-9):
+        extent += d            # the shears' box overlaps widen a rotated voxel by about a voxel
     box = np.abs(R[:, :2]).T @ (np.asarray(grid.shape) * np.asarray(grid.voxel_size))   # the volume's
     n_world = float(np.prod([float(n) for n in grid.shape]))
     sensor = np.asarray(camera.image_plane_half_size) * 2
@@ -848,7 +853,8 @@ def device_key(device=None) -> str:
 class Rates:
     """Seconds per unit of work on one device: matrix-free (per ``product_work`` unit, per
     camera kind), a CSR forward plus adjoint per non-zero (host scipy, and on the device),
-    assembly per non-zero (the plan, which both paths build, not counted).  Measured once per device (``measure``) and kept in the cache
+    assembly per non-zero (the plan, which both paths build, not counted).  Measured once per
+    device (``measure``) and kept in the cache
     folder (``rates.json``)."""
     mf_s_per_unit: dict
     csr_s_per_nnz: float

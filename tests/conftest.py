@@ -9,6 +9,20 @@ sys.path.insert(0, str(Path(__file__).parent))
 REPO = Path(__file__).resolve().parent.parent
 
 
+@pytest.fixture(scope="session", autouse=True)
+def assembly_cache(tmp_path_factory):
+    """Assembled matrices and the measured rates (backend/assembled.py) go to a folder of this
+    test session, never to the user's cache; subprocesses inherit it."""
+    folder = tmp_path_factory.mktemp("flame_tomography_cache")
+    old = os.environ.get("FLAME_TOMOGRAPHY_CACHE")
+    os.environ["FLAME_TOMOGRAPHY_CACHE"] = str(folder)
+    yield folder
+    if old is None:
+        os.environ.pop("FLAME_TOMOGRAPHY_CACHE", None)
+    else:
+        os.environ["FLAME_TOMOGRAPHY_CACHE"] = old
+
+
 @pytest.fixture
 def rng():
     return np.random.default_rng(1234)

@@ -1,0 +1,244 @@
+"""The assembled operator (backend/assembled.py): the matrix equals the matrix-free operator,
+the disk cache is keyed by everything the matrix depends on and survives a restart, and
+``auto`` picks what its estimates say."""
+from __future__ import annotations
+
+import dataclasses
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import scenes
+
+from flame_tomography.backend import assembled as asm
+from flame_tomography.backend.scene import Scene
+
+
+def _opencl_ok() -> bool:
+    try:
+        from flame_tomography.backend.opencl_model import choose_device
+        choose_device(None)
+        return True
+    except Exception:  # noqa: BLE001
+        return False
+
+
+OPENCL = _opencl_ok()
+
+CAMERAS = {
+    "single axial": scenes.single_lens(k=4, defocus=40.0),
+    "single rotated": scenes.single_lens(yaw=30.0, pitch_deg=12.0, k=4),
+    "single rotated, oversample 1": scenes.single_lens(yaw=-25.0, k=3) | {
+        "model": {"angular_basis": "pillbox", "angular_samples": [3, 3], "rotation_oversample": 1}},
+    "plenoptic hex": scenes.plenoptic(k=4),
+    "plenoptic rect, rotated": scenes.plenoptic(k=3, yaw=20.0, pattern="rect", focal_lengths=(2.9, 3.1)),
+}
+
+
+def _rel(a, b):
+    return float(np.linalg.norm(np.ravel(a) - np.ravel(b)) / np.linalg.norm(np.ravel(b)))
+
+
+@pytest.mark.parametrize("basis", ["pillbox", "dirac"])
+@pytest.mark.parametrize("name", list(CAMERAS))
+def test_assembled_equals_matrix_free(name, basis, rng):
+    """Forward and adjoint of the float32 matrix against the matrix-free operator (OpenCL,
+    float32) and the float64 reference, over all cells and over ordered subsets; the float64
+    assembly against the reference to 1e-12."""
+    cam = dict(CAMERAS[name])
+    cam["model"] = dict(cam["model"], angular_basis=basis)
+    sc = Scene.from_dict(scenes.scene(cam, shape=(9, 8, 10)))
+    ref = sc.system_model("cam" if "single" in name else "plen", backend="numpy")
+    mf = sc.system_model(ref.camera.name) if OPENCL else None
+    x = rng.random(ref.volume_shape)
+    y = rng.random(ref.image_shape)
+    masks = [None, ref.subsets(3)[1], rng.random(ref.angular_shape) < 0.4]
+    for cells in masks:
+        M = asm.assemble(ref, cells)
+        assert M.dtype == np.float32 and M.indices.dtype == np.int32 and M.indptr.dtype == np.int32
+        assert M.shape == ref.shape
+        fx, gy = ref.forward(x, cells=cells), ref.adjoint(y, cells=cells)
+        assert _rel(M @ x.ravel(), fx) < 1e-5
+        assert _rel(M.T @ y.ravel(), gy) < 1e-5
+        if mf is not None:
+            assert _rel(M @ x.ravel(), mf.forward(x.astype(np.float32), cells=cells)) < 1e-5
+            assert _rel(M.T @ y.ravel(), mf.adjoint(y.astype(np.float32), cells=cells)) < 1e-5
+    M64 = asm.assemble(ref, masks[1], dtype=np.float64)
+    assert _rel(M64 @ x.ravel(), ref.forward(x, cells=masks[1])) < 1e-12
+    assert _rel(M64.T @ y.ravel(), ref.adjoint(y, cells=masks[1])) < 1e-12
+
+
+def test_assembled_matches_old_to_sparse():
+    """The fast assembly and the reference's explicit CSR are the same matrix."""
+    sc = Scene.from_dict(scenes.scene(scenes.single_lens(yaw=20.0, k=2, pixels=24),
+                                      scenes.plenoptic(k=2, pixels=32), shape=(8, 8, 8)))
+    for name in sc.camera_names:
+        A = sc.system_model(name, backend="numpy")
+        old = A.to_sparse().toarray()
+        new = asm.assemble(A, dtype=np.float64).toarray()
+        assert np.abs(new - old).max() <= 1e-12 * np.abs(old).max()
+
+
+def test_nnz_estimate_within_a_small_factor():
+    """The estimate that decides whether a matrix fits, from counts alone."""
+    sc = Scene.from_dict(scenes.scene(*(dict(c, name=f"c{i}") for i, c in enumerate(CAMERAS.values()))))
+    for cam in sc.cameras:
+        true = asm.assembled_matrix(cam, sc.volume, cache=False).nnz
+        assert 1 / 3 < asm.estimate_nnz(cam, sc.volume) / true < 3, cam.name
+
+
+# -- the cache --------------------------------------------------------------------------
+
+def _scene(**model):
+    cam = scenes.single_lens(yaw=30.0, k=3, pixels=24)
+    cam["model"] = dict(cam["model"], **model)
+    return Scene.from_dict(scenes.scene(cam, shape=(8, 8, 8)))
+
+
+def test_cache_survives_a_restart(tmp_path):
+    sc = _scene()
+    cam, grid = sc.cameras[0], sc.volume
+    info: dict = {}
+    M = asm.assembled_matrix(cam, grid, cache=tmp_path, info=info)
+    assert info["source"] == "built"
+    assert len(list((tmp_path / "matrices").glob("*.npz"))) == 1
+    asm.clear_memory()
+    info = {}
+    M2 = asm.assembled_matrix(cam, grid, cache=tmp_path, info=info)
+    assert info["source"] == "disk" and (M != M2).nnz == 0
+    # a new process finds it too, without assembling
+    code = ("import sys; sys.path.insert(0, 'tests'); import scenes;"
+            "from flame_tomography.backend import assembled as a;"
+            "from flame_tomography.backend.scene import Scene; a.assemble = None;"
+            "c = scenes.single_lens(yaw=30.0, k=3, pixels=24); sc = Scene.from_dict(scenes.scene(c, shape=(8, 8, 8)));"
+            f"i = {{}}; M = a.assembled_matrix(sc.cameras[0], sc.volume, cache={str(tmp_path)!r}, info=i);"
+            "print(i['source'], M.nnz)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                         cwd=str(asm.Path(__file__).resolve().parents[2]))
+    assert out.stdout.split() == ["disk", str(M.nnz)]
+
+
+def test_cache_key_follows_every_input():
+    sc = _scene()
+    cam, grid = sc.cameras[0], sc.volume
+    base = asm.fingerprint(cam, grid)
+    assert asm.fingerprint(dataclasses.replace(cam, name="other"), grid) == base      # names do not matter
+    changed = [dataclasses.replace(cam, position=(cam.position[0] + 1e-6,) + tuple(cam.position[1:])),
+               dataclasses.replace(cam, look_at=(0.0, 0.1, 0.0)), dataclasses.replace(cam, up=(0.1, 1.0, 0.0)),
+               dataclasses.replace(cam, focal_length=cam.focal_length * 1.001),
+               dataclasses.replace(cam, lens_radius=4.0), dataclasses.replace(cam, pixels=(24, 25)),
+               dataclasses.replace(cam, pitch=0.041), dataclasses.replace(cam, detector_distance=31.0)]
+    for field, value in (("angular_basis", "dirac"), ("angular_samples", (3, 4)), ("rotation_oversample", 1),
+                         ("array_pitch", 0.02)):
+        changed.append(dataclasses.replace(cam, model=dataclasses.replace(cam.model, **{field: value})))
+    plen = Scene.from_dict(scenes.scene(scenes.plenoptic(k=2))).cameras[0]
+    mla = plen.microlens_array
+    plen_keys = {asm.fingerprint(plen, grid)} | {
+        asm.fingerprint(dataclasses.replace(plen, microlens_array=dataclasses.replace(mla, **{f: v})), grid)
+        for f, v in (("distance_from_lens", 111.0), ("distance_to_detector", 2.1), ("radius", 0.09),
+                     ("focal_lengths", (2.8, 3.0)), ("pattern", "rect"), ("pitch", 0.21))}
+    assert len(plen_keys) == 7
+    grids = [dataclasses.replace(grid, shape=(8, 8, 9)), dataclasses.replace(grid, voxel_size=(4.0, 4.0, 4.1)),
+             dataclasses.replace(grid, center=(0.0, 0.0, 0.5))]
+    keys = {base} | {asm.fingerprint(c, grid) for c in changed} | {asm.fingerprint(cam, g) for g in grids}
+    keys |= {asm.fingerprint(cam, grid, np.eye(3, dtype=bool))}
+    assert len(keys) == 1 + len(changed) + len(grids) + 1
+
+
+@pytest.mark.parametrize("damage", ["truncated", "garbage", "other key", "bad index"])
+def test_damaged_cache_file_is_rebuilt(tmp_path, damage):
+    sc = _scene()
+    cam, grid = sc.cameras[0], sc.volume
+    M = asm.assembled_matrix(cam, grid, cache=tmp_path)
+    asm.clear_memory()
+    path = asm.AssemblyCache.of(tmp_path).path(asm.fingerprint(cam, grid))
+    raw = path.read_bytes()
+    if damage == "truncated":
+        path.write_bytes(raw[: len(raw) // 2])
+    elif damage == "garbage":
+        path.write_bytes(b"not a matrix" * 10)
+    else:
+        with np.load(path) as z:
+            d = dict(z)
+        if damage == "other key":
+            d["key"] = np.array("0" * 64)
+        else:
+            d["indices"] = d["indices"].copy()
+            d["indices"][0] = 10 ** 6
+        with open(path, "wb") as fh:
+            np.savez(fh, **d)
+    info: dict = {}
+    M2 = asm.assembled_matrix(cam, grid, cache=tmp_path, info=info)
+    assert info["source"] == "built" and "cache_problem" in info
+    assert (M != M2).nnz == 0
+    asm.clear_memory()
+    info = {}
+    asm.assembled_matrix(cam, grid, cache=tmp_path, info=info)
+    assert info["source"] == "disk"                  # the rebuilt file replaced the damaged one
+
+
+# -- the automatic choice ---------------------------------------------------------------
+
+RATES = asm.Rates({"single_lens": 2e-9, "plenoptic": 2e-9}, 4e-9, None, 5e-7)
+
+
+def test_auto_picks_what_the_estimates_say(tmp_path):
+    sc = Scene.from_dict(scenes.scene(scenes.plenoptic(k=4), scenes.single_lens(yaw=30.0, k=4)))
+    for cam in sc.cameras:
+        small = asm.choose(cam, sc.volume, 200, cache=tmp_path, rates=RATES, host_bytes=8e9)
+        assert small.backend == "assembled" and "assembly" in small.reason
+        assert small.seconds_assembled < small.seconds_matrix_free
+        nnz = asm.estimate_nnz(cam, sc.volume)
+        tight = asm.choose(cam, sc.volume, 200, cache=tmp_path, rates=RATES,
+                           host_bytes=asm.BUILD_BYTES_PER_NNZ * nnz)       # the matrix does not fit
+        assert tight.backend == "opencl" and "host memory" in tight.reason
+        slow_csr = dataclasses.replace(RATES, csr_s_per_nnz=1.0)
+        assert asm.choose(cam, sc.volume, 200, cache=tmp_path, rates=slow_csr, host_bytes=8e9).backend == "opencl"
+        one = asm.choose(cam, sc.volume, 1, cache=tmp_path, rates=dataclasses.replace(RATES, assembly_s_per_nnz=1e-3),
+                         host_bytes=8e9)
+        assert one.backend == "opencl"               # one product does not pay for a slow assembly
+        asm.assembled_matrix(cam, sc.volume, cache=tmp_path)
+        cached = asm.choose(cam, sc.volume, 1, cache=tmp_path,
+                            rates=dataclasses.replace(RATES, assembly_s_per_nnz=1e-3), host_bytes=8e9)
+        assert cached.backend == "assembled" and "cache" in cached.reason
+
+
+def test_rates_are_measured_once_and_kept(tmp_path, monkeypatch):
+    calls = []
+    monkeypatch.setattr(asm.Rates, "measure", staticmethod(lambda device=None: calls.append(1) or RATES))
+    a = asm.Rates.for_device(None, tmp_path)
+    b = asm.Rates.for_device(None, tmp_path)
+    assert calls == [1] and (tmp_path / "rates.json").is_file()
+    assert b.measured and b.csr_s_per_nnz == a.csr_s_per_nnz
+
+
+def test_build_operators_auto_reports_each_choice(tmp_path, monkeypatch):
+    from flame_tomography.backend.solver import build_operators
+    monkeypatch.setattr(asm.Rates, "for_device", staticmethod(lambda device=None, cache=None, measure=True: RATES))
+    sc = Scene.from_dict(scenes.scene(scenes.single_lens(yaw=30.0, k=3, pixels=24), shape=(8, 8, 8)))
+    ops = build_operators(sc, backend="auto", cache=tmp_path, iterations=50)
+    ch = ops["cam"].choice
+    assert ch["backend"] == "assembled" and "applied" in ch["reason"]
+    A = sc.system_model("cam", backend="numpy")
+    x = np.random.default_rng(0).random(A.volume_shape)
+    assert _rel(ops["cam"].forward(x), A.forward(x)) < 1e-5
+
+
+@pytest.mark.skipif(not OPENCL, reason="no OpenCL device")
+def test_device_products_equal_host(rng):
+    import pyopencl.array as cla
+    sc = Scene.from_dict(scenes.scene(scenes.plenoptic(k=3), scenes.single_lens(yaw=30.0, k=3)))
+    for cam in sc.cameras:
+        A = sc.system_model(cam.name)
+        M = asm.assembled_matrix(cam, sc.volume, cache=False)
+        host = asm.AssembledOperator(M, A.image_shape, A.volume_shape)
+        dev = asm.AssembledOperator(M, A.image_shape, A.volume_shape, queue=A.queue)
+        x = rng.random(A.volume_shape).astype(np.float32)
+        y = rng.random(A.image_shape).astype(np.float32)
+        assert _rel(dev.forward(cla.to_device(A.queue, x)).get(), host.forward(x)) < 1e-6
+        assert _rel(dev.adjoint(cla.to_device(A.queue, y)).get(), host.adjoint(y)) < 1e-6
+        for d in dev._dev:                        # the work-group-per-row kernel too
+            d.group = 32
+        assert _rel(dev.forward(cla.to_device(A.queue, x)).get(), host.forward(x)) < 1e-6
+        assert _rel(dev.adjoint(cla.to_device(A.queue, y)).get(), host.adjoint(y)) < 1e-6
