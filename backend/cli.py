@@ -188,8 +188,10 @@ def cmd_study_reconstruction(args) -> int:
 
 
 def cmd_bench(args) -> int:
-    from ..experiments.bench import reconstruction_bench, run_bench, scaling_series
-    if args.reconstruction:
+    from ..experiments.bench import bench_assembled, reconstruction_bench, run_bench, scaling_series
+    if args.assembled:
+        report = bench_assembled(tuple(args.assembled), device=args.device, old_csr=args.old_csr)
+    elif args.reconstruction:
         report = reconstruction_bench(csr=not args.no_csr, device=args.device)
     elif args.scaling:
         report = scaling_series(tuple(args.scaling), device=args.device)
@@ -272,6 +274,13 @@ def build_parser() -> argparse.ArgumentParser:
                         "set-up); the report also goes to out/bench_reconstruction/bench_reconstruction.json")
     b.add_argument("--scaling", type=int, nargs="+", metavar="N",
                    help="instead: CSR/matrix-free ratios for the set-up at N³ voxels (plot in out/bench_scaling)")
+    b.add_argument("--assembled", nargs="+", metavar="PROBLEM",
+                   help="instead: matrix-free against the assembled operator per camera (products, assembly, "
+                        "cache) and per FISTA run (opencl, assembled, auto with an empty and a full cache) for "
+                        "problems small, issue40 (the issue's 40³ set-up), medium or scaledN; the report also "
+                        "goes to out/bench_assembled/bench_assembled.json")
+    b.add_argument("--old-csr", action="store_true",
+                   help="with --assembled: also time the old float64 to_sparse assembly (small only; minutes)")
     b.set_defaults(func=cmd_bench)
 
     r = sub.add_parser("reconstruct", help="reconstruct the emission volume from camera images",

@@ -6,6 +6,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import json
+import tempfile
 import time
 import tomllib
 import tracemalloc
@@ -322,4 +323,148 @@ def reconstruction_bench(problems=("small", "authors"), iterations=5, csr=True, 
               "table": end_to_end["table"] + "\n\n" + "\n".join(lines)}
     Path(out).mkdir(parents=True, exist_ok=True)
     (Path(out) / "bench_reconstruction.json").write_text(json.dumps(report, indent=2, default=str))
+    return report
+
+
+# -- the assembled operator against matrix-free (bench --assembled) -----------------------
+
+def issue_scene() -> Scene:
+    """Issue 11's 40³ three-camera set-up: a 512² plenoptic camera and two 128² single-lens
+    cameras at ±30°, 6² pillbox cells (``recorded.ISSUE``'s geometry)."""
+    from . import recorded
+    setup = dataclasses.replace(recorded.ISSUE, plenoptic_pixels=512, single_pixels=128)
+    d = setup.scene_dict()
+    for c in d["camera"]:
+        c["model"] = {"angular_basis": "pillbox", "angular_samples": [6, 6]}
+    return Scene.from_dict(d)
+
+
+def assembled_problem(problem: str) -> Scene:
+    if problem == "issue40":
+        return issue_scene()
+    if problem.startswith("scaled"):
+        return scaled_scene(int(problem[len("scaled"):]))
+    return problem_scene(problem)
+
+
+def bench_assembled_camera(scene: Scene, name: str, device=None, old_csr=False) -> dict:
+    """One camera: matrix-free build and products; the plan, the assembly (no cache), the
+    matrix's size and its products with scipy and on the OpenCL device; optionally the old
+    float64 ``to_sparse`` assembly."""
+    import pyopencl.array as cla
+
+    from ..backend import assembled as asm
+    cam = scene.camera(name)
+    rng = np.random.default_rng(0)
+    t0 = time.perf_counter()
+    A = SystemModel(cam, scene.volume, device=device, check_memory=False)
+    x = rng.random(A.volume_shape).astype(np.float32)
+    y = rng.random(A.image_shape).astype(np.float32)
+    A.forward(x)
+    row = {"camera": name, "kind": cam.kind, "voxels": int(np.prod(A.volume_shape)),
+           "pixels": int(np.prod(A.image_shape)), "mf_first_image_s": time.perf_counter() - t0,
+           "mf_product_s": asm._product_time(A, x, y, A.queue), "mf_bytes": A.device_bytes(),
+           "nnz_estimate": asm.estimate_nnz(cam, scene.volume)}
+    t0 = time.perf_counter()
+    cells = asm.CameraCells(cam, scene.volume)
+    model = cells.model()
+    row["plan_s"] = time.perf_counter() - t0
+    tracemalloc.start()
+    t0 = time.perf_counter()
+    M = asm.assemble(model)
+    row["assembly_s"] = time.perf_counter() - t0
+    row["assembly_peak_bytes"] = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    t0 = time.perf_counter()
+    host = asm.AssembledOperator(M, A.image_shape, A.volume_shape)
+    row["transpose_s"] = time.perf_counter() - t0
+    row["nnz"] = int(M.nnz)
+    row["csr_bytes"] = host.nbytes
+    row["csr_host_product_s"] = asm._product_time(host, x, y)
+    dev = asm.AssembledOperator(M, A.image_shape, A.volume_shape, queue=A.queue)
+    row["csr_device_product_s"] = asm._product_time(dev, cla.to_device(A.queue, x), cla.to_device(A.queue, y),
+                                                    A.queue)
+    row["max_rel_error"] = max(
+        float(np.linalg.norm(host.forward(x) - A.forward(x)) / np.linalg.norm(A.forward(x))),
+        float(np.linalg.norm(host.adjoint(y) - A.adjoint(y)) / np.linalg.norm(A.adjoint(y))))
+    with tempfile.TemporaryDirectory() as d:
+        asm.AssemblyCache.of(d).store("k" * 64, M)
+        t0 = time.perf_counter()
+        asm.AssemblyCache.of(d).load("k" * 64)
+        row["cache_load_s"] = time.perf_counter() - t0
+    if old_csr:
+        R = SystemModel(cam, scene.volume, backend="numpy", check_memory=False)
+        t0 = time.perf_counter()
+        R.to_sparse()
+        row["old_to_sparse_s"] = time.perf_counter() - t0
+    return row
+
+
+def bench_assembled(problems=("small", "issue40"), device=None, iterations=5, old_csr=False,
+                    out="out/bench_assembled") -> dict:
+    """Matrix-free against assembled, side by side in one run (``bench --assembled``): per camera
+    the products and the assembly; per problem the FISTA iteration with each back-end and the
+    time to solution (model building or assembly plus 100 iterations: the build measured, 100 ×
+    the median of ``iterations`` measured iterations), ``auto`` with an empty cache and again
+    with the matrices cached (a second run, another frame)."""
+    import os
+
+    from ..backend import assembled as asm
+    dev = choose_device(device)
+    rows, runs = [], []
+    for problem in problems:
+        scene = assembled_problem(problem)
+        cams = [bench_assembled_camera(scene, n, dev, old_csr and problem == "small") for n in scene.camera_names]
+        for r in cams:
+            r["problem"] = problem
+            print(json.dumps(r), flush=True)
+        rows += cams
+        images, _ = simulate(scene, backend="opencl", device=dev)
+        st = dataclasses.replace(scene.reconstruction, iterations=iterations)
+        with tempfile.TemporaryDirectory() as cache:
+            old = os.environ.get(asm.CACHE_ENV)
+            os.environ[asm.CACHE_ENV] = cache
+            try:
+                asm.Rates.for_device(dev)               # measured once per device (not part of a run)
+                for label, backend in (("matrix-free", "opencl"), ("assembled", "assembled"),
+                                       ("auto, empty cache", "auto"), ("auto, cached", "auto")):
+                    if label != "auto, cached":
+                        asm.clear_memory()
+                        for f in Path(cache, "matrices").glob("*.npz"):
+                            f.unlink()
+                    else:
+                        asm.clear_memory()              # a new process: only the disk cache
+                    t0 = time.perf_counter()
+                    res = reconstruct(scene, images, settings=st, backend=backend, device=dev)
+                    wall = time.perf_counter() - t0
+                    per = float(np.median(res.iteration_times))
+                    setup = wall - float(np.sum(res.iteration_times))
+                    run = {"problem": problem, "run": label, "backend": res.backend, "setup_s": setup,
+                           "s_per_iteration": per, "iterations": iterations,
+                           "time_to_solution_100_s": setup + 100 * per, "time_20_s": setup + 20 * per,
+                           "operators": res.info.get("operators")}
+                    print(json.dumps(run, default=str), flush=True)
+                    runs.append(run)
+            finally:
+                if old is None:
+                    os.environ.pop(asm.CACHE_ENV, None)
+                else:
+                    os.environ[asm.CACHE_ENV] = old
+    head = ("| problem | camera | nnz | matrix (MB) | MF fwd+adj (s) | CSR host fwd+adj (s) | CSR device fwd+adj (s) "
+            "| MF / CSR | MF build (s) | plan (s) | assembly (s) | cache load (s) | old to_sparse (s) |")
+    lines = [head, "|" + "---|" * 13]
+    for r in rows:
+        best = min(r["csr_host_product_s"], r["csr_device_product_s"])
+        lines.append(f"| {r['problem']} | {r['camera']} | {r['nnz'] / 1e6:.2f}M | {r['csr_bytes'] / 1e6:.0f} | "
+                     f"{r['mf_product_s']:.3f} | {r['csr_host_product_s']:.4f} | {r['csr_device_product_s']:.4f} | "
+                     f"{r['mf_product_s'] / best:.0f}× | {r['mf_first_image_s']:.2f} | {r['plan_s']:.2f} | "
+                     f"{r['assembly_s']:.2f} | {r['cache_load_s']:.2f} | "
+                     + (f"{r['old_to_sparse_s']:.0f} |" if "old_to_sparse_s" in r else "n/a |"))
+    lines += ["", "| problem | run | set-up (s) | s / iteration | build + 20 iterations (s) | "
+                  "build + 100 iterations (s) |", "|---|---|---|---|---|---|"]
+    lines += [f"| {r['problem']} | {r['run']} | {r['setup_s']:.1f} | {r['s_per_iteration']:.3f} | "
+              f"{r['time_20_s']:.1f} | {r['time_to_solution_100_s']:.1f} |" for r in runs]
+    report = {"device": dev.name, "cameras": rows, "runs": runs, "table": "\n".join(lines)}
+    Path(out).mkdir(parents=True, exist_ok=True)
+    (Path(out) / "bench_assembled.json").write_text(json.dumps(report, indent=2, default=str))
     return report
