@@ -295,13 +295,18 @@ class ReconstructJob(Job):
         from ..backend.solver import reconstruct
         # the folder is checked (writable, not in use) before the work; the files replace its
         # old set as a whole (backend/output_set.py)
+        # OpenCL reconstructs with the backend's automatic choice per camera: matrix-free or the
+        # assembled matrix (cached on disk), whichever its estimates favour; the reports say which
+        backend = "auto" if self.backend == "opencl" else self.backend
         with open_output_set(self.out_dir) as outset:
             result = reconstruct(self.scene, self.images, weights=self.weights,
-                                 settings=self.scene.reconstruction, backend=self.backend, device=self.device,
+                                 settings=self.scene.reconstruction, backend=backend, device=self.device,
                                  progress=self.progress)
             self.written = write_reconstruction(self.scene, result, outset)
             outset.commit()
         self.reports += [("WARNING", w) for w in result.info.get("warnings", [])]
+        self.reports += [("INFO", f"camera {name}: {choice['reason']}")
+                         for name, choice in (result.info.get("operators") or {}).items() if choice]
         if self.written["plots_note"]:          # no matplotlib (no Blender bundles it): no plots
             self.reports.append(("INFO", "report.json written; cost.png and mip.png skipped: this Blender's Python "
                                          f"has no matplotlib ({checks.module_fix('matplotlib')})"))
