@@ -194,7 +194,8 @@ class SlicesToImageMatrix(_SliceStage):
         super().__init__(plan, weights)
         self.range_shape = plan.image_plane_shape
 
-    def matrix(self, weights=None):
+    def matrix(self, weights=None, dtype=np.float64):
+        """``dtype``: of the dense blocks (float32 to float32 rounding, float64 exact)."""
         plan = self.plan
         w = self.weights if weights is None else np.asarray(weights, float)
         vs, vt, vz = plan.volume_shape
@@ -204,16 +205,17 @@ class SlicesToImageMatrix(_SliceStage):
         Bt = ColumnBands.of([s.t for s in plan.slices])
         nz, ws_, wt_ = len(idx), Bs.width, Bt.width
         # entry (i, i2) of voxel column (js, jt): Σ_ab Bs[a, js, i] w_ab Bt[b, jt, i2]
-        Gs = Bs.entries.transpose(0, 2, 3, 1).reshape(nz, vs * ws_, -1)
-        Gt = Bt.entries.transpose(0, 1, 2, 3).reshape(nz, -1, vt * wt_)
-        V = (Gs @ (w * plan.slice_thickness)) @ Gt                        # (nz, vs·ws, vt·wt)
+        Gs = Bs.entries.transpose(0, 2, 3, 1).reshape(nz, vs * ws_, -1).astype(dtype)
+        Gt = Bt.entries.reshape(nz, -1, vt * wt_).astype(dtype)
+        V = (Gs @ (w * plan.slice_thickness).astype(dtype)) @ Gt          # (nz, vs·ws, vt·wt)
         # each entry's row and column: a part per (slice, voxel row) plus a part per place in the block
         js, i = np.divmod(np.arange(vs * ws_), ws_)
         jt, i2 = np.divmod(np.arange(vt * wt_), wt_)
-        row_s = (Bs.lo[:, js] + i) * nt                                    # (nz, vs·ws)
-        col_s = js * vt * vz + idx[:, None]
-        row_t = Bt.lo[:, jt] + i2                                          # (nz, vt·wt)
-        col_t = jt * vz
+        i32 = np.int32
+        row_s = ((Bs.lo[:, js] + i) * nt).astype(i32)                      # (nz, vs·ws)
+        col_s = (js * vt * vz + idx[:, None]).astype(i32)
+        row_t = (Bt.lo[:, jt] + i2).astype(i32)                            # (nz, vt·wt)
+        col_t = (jt * vz).astype(i32)
         keep = V != 0
         rows = (row_s[:, :, None] + row_t[:, None, :])[keep]
         cols = (col_s[:, :, None] + col_t[None, None, :])[keep]
@@ -302,7 +304,7 @@ class LensletsMatrix(_Stage):
 def _csr(vals, rows, cols, shape):
     """CSR from triplets (duplicates summed)."""
     sp = _sparse()
-    A = sp.coo_matrix((vals, (rows.astype(np.int32), cols.astype(np.int32))),
+    A = sp.coo_matrix((vals, (rows.astype(np.int32, copy=False), cols.astype(np.int32, copy=False))),
                       shape=shape).tocsr()
     A.sum_duplicates()
     return A
@@ -388,7 +390,7 @@ def assemble(model, cells=None, dtype=np.float32):
         if i + 1 < len(ops) and hasattr(op, "matrix_after"):
             block, i = op.matrix_after(ops[i + 1], dtype), i + 2
         else:
-            block, i = op.matrix(), i + 1
+            block, i = (op.matrix(dtype=dtype) if isinstance(op, SlicesToImageMatrix) else op.matrix()), i + 1
         M = block if M is None else M @ block
     assert M is not None, "a camera has at least one stage besides its layout"
     rs = model.resampling
@@ -746,21 +748,29 @@ def _image_plane_maps(camera, grid):
     return out or [(1.0, 0.0)]
 
 
-def estimate_nnz(camera, grid) -> float:
+def estimate_nnz(camera, grid, camera_frame: bool = False) -> float:
     """Non-zeros of the camera's matrix from its counts alone (microseconds): each voxel's
     footprint on the image plane (its projected size times |α| plus the aperture's sweep),
     on the detector (single lens) or through the lenslets it lights (plenoptic: each lights
     a spot of its microimage).  Within a small factor of the truth (held by the tests), to
-    decide whether the matrix fits before anything is assembled."""
+    decide whether the matrix fits before anything is assembled.  ``camera_frame``: of the
+    matrix from the camera-frame volume a rotated camera is assembled through (its finer,
+    padded voxels: ``rotation_oversample``)."""
     from .cameras import PlenopticCamera, _lenslet_transports
+    from .resources import camera_frame_shape
     from .rotation import look_at_rotation
     R = look_at_rotation(camera.position, camera.look_at, camera.up)
     d = float(np.mean(grid.voxel_size))
     extent = d * np.abs(R[:, :2]).sum(axis=0)                     # a voxel's projection along s, t
-    if not np.allclose(np.abs(R), np.round(np.abs(R)), atol=1e-9):
+    rotated = not np.allclose(np.abs(R), np.round(np.abs(R)), atol=1e-9)
+    n_world = float(np.prod([float(n) for n in grid.shape]))
+    if camera_frame and rotated:
+        shape, m, _ = camera_frame_shape(camera, grid)
+        extent = np.full(2, d / m)
+        n_world = float(np.prod([float(n) for n in shape]))
+    elif rotated:
         extent += d            # the shears' box overlaps widen a rotated voxel by about a voxel
     box = np.abs(R[:, :2]).T @ (np.asarray(grid.shape) * np.asarray(grid.voxel_size))   # the volume's
-    n_world = float(np.prod([float(n) for n in grid.shape]))
     sensor = np.asarray(camera.image_plane_half_size) * 2
     counts = []
     for alpha, sweep in _image_plane_maps(camera, grid):
@@ -783,6 +793,14 @@ def estimate_nnz(camera, grid) -> float:
         spot = np.minimum(abs(ts.alpha) * part + micro * sub, max(micro, p)) / camera.pitch + 1.0
         counts.append(seen * min(lit * float(np.prod(spot)), float(np.prod(camera.pixels))))
     return n_world * float(np.mean(counts))
+
+
+def build_bytes(camera, grid, nnz: float | None = None) -> float:
+    """Host bytes at the peak of assembling the camera's matrix: its triplets and CSR
+    (``BUILD_BYTES_PER_NNZ``), or for a rotated camera the larger camera-frame matrix and its
+    dense blocks (``FRAME_BYTES_PER_NNZ``) before the resampling folds it onto the voxels."""
+    nnz = estimate_nnz(camera, grid) if nnz is None else nnz
+    return max(BUILD_BYTES_PER_NNZ * nnz, FRAME_BYTES_PER_NNZ * estimate_nnz(camera, grid, camera_frame=True))
 
 
 def product_work(camera, grid) -> float:
@@ -824,8 +842,12 @@ def product_work(camera, grid) -> float:
 
 # -- the automatic choice ----------------------------------------------------------------
 
-#: host bytes per non-zero while a matrix is assembled (the triplets, the CSR and its transpose)
-BUILD_BYTES_PER_NNZ = 48
+#: host bytes per non-zero while a matrix is assembled (the triplets, the CSR and its transpose;
+#: measured 52 for the small plenoptic camera)
+BUILD_BYTES_PER_NNZ = 56
+#: ... per non-zero of a rotated camera's camera-frame matrix (its dense blocks with their zeros,
+#: their indices, the product with the resampling; measured 105 in float64 for the small problem)
+FRAME_BYTES_PER_NNZ = 100
 #: bytes per non-zero of the operator kept for the solver: the CSR and the CSR of its transpose
 HELD_BYTES_PER_NNZ = 16
 #: used until this device's rates are measured (this project's 2-core CPU, PoCL)
@@ -1013,7 +1035,7 @@ def choose(camera, grid, products: int = 200, cache=None, device=None, rates: Ra
     csr_rate = rates.device_csr_s_per_nnz if (on_device and rates.device_csr_s_per_nnz) else rates.csr_s_per_nnz
     t_build = 0.0 if cached_nnz is not None else rates.assembly_s_per_nnz * nnz
     t_asm = t_build + products * csr_rate * nnz
-    need = (HELD_BYTES_PER_NNZ if cached_nnz is not None else BUILD_BYTES_PER_NNZ) * nnz
+    need = HELD_BYTES_PER_NNZ * nnz if cached_nnz is not None else build_bytes(camera, grid, nnz)
     size = f"{nnz / 1e6:.3g}M non-zeros{' (cached)' if cached_nnz is not None else ' (estimated)'}"
     if have is not None and need > 0.8 * have:
         return Choice(camera.name, "opencl", f"matrix-free: the matrix ({size}) needs about {gib(need)} of "
