@@ -242,3 +242,19 @@ def test_device_products_equal_host(rng):
             d.group = 32
         assert _rel(dev.forward(cla.to_device(A.queue, x)).get(), host.forward(x)) < 1e-6
         assert _rel(dev.adjoint(cla.to_device(A.queue, y)).get(), host.adjoint(y)) < 1e-6
+
+
+@pytest.mark.skipif(not OPENCL, reason="no OpenCL device")
+@pytest.mark.parametrize("subsets", [1, 2])
+def test_reconstruct_assembled_equals_matrix_free(subsets, tmp_path):
+    """The same FISTA iterates from either operator (float32 both), with ordered subsets
+    (only the subset matrices are assembled)."""
+    from flame_tomography.backend.simulate import simulate
+    from flame_tomography.backend.solver import reconstruct
+    sc = Scene.from_dict(scenes.scene(scenes.plenoptic(k=4), scenes.single_lens(yaw=30.0, k=4), shape=(10, 10, 10)))
+    images, _ = simulate(sc, backend="opencl")
+    st = dataclasses.replace(sc.reconstruction, iterations=6, subsets=subsets)
+    mf = reconstruct(sc, images, settings=st, backend="opencl")
+    r = reconstruct(sc, images, settings=st, backend="assembled")
+    assert _rel(r.volume, mf.volume) < 1e-4
+    assert {n: c["backend"] for n, c in r.info["operators"].items()} == {"plen": "assembled", "cam": "assembled"}
