@@ -852,7 +852,9 @@ FRAME_BYTES_PER_NNZ = 100
 HELD_BYTES_PER_NNZ = 16
 #: used until this device's rates are measured (this project's 2-core CPU, PoCL)
 DEFAULT_RATES = {"mf_s_per_unit": {"single_lens": 2e-9, "plenoptic": 2e-9}, "csr_s_per_nnz": 4e-9,
-                 "device_csr_s_per_nnz": None, "assembly_s_per_nnz": 5e-7}
+                 "device_csr_s_per_nnz": None, "assembly_s_per_nnz": {"single_lens": 1e-6, "plenoptic": 5e-7}}
+#: the layout of rates.json (rates of another layout are measured again)
+RATES_FORMAT = 2
 
 
 def device_key(device=None) -> str:
@@ -881,7 +883,7 @@ class Rates:
     mf_s_per_unit: dict
     csr_s_per_nnz: float
     device_csr_s_per_nnz: float | None
-    assembly_s_per_nnz: float
+    assembly_s_per_nnz: dict          # per camera kind (a rotated camera pays for its camera-frame matrix)
     measured: bool = False
 
     @staticmethod
@@ -896,7 +898,7 @@ class Rates:
             except (OSError, ValueError):
                 table = {}
         entry = table.get(key) if isinstance(table, dict) else None
-        if isinstance(entry, dict) and entry.get("format") == FORMAT_VERSION:
+        if isinstance(entry, dict) and entry.get("format") == RATES_FORMAT:
             return Rates(entry["mf_s_per_unit"], entry["csr_s_per_nnz"], entry.get("device_csr_s_per_nnz"),
                          entry["assembly_s_per_nnz"], True)
         if not measure:
@@ -905,7 +907,7 @@ class Rates:
         if path is not None:
             from .io import OutputError, write_json
             table = table if isinstance(table, dict) else {}
-            table[key] = {"format": FORMAT_VERSION, "mf_s_per_unit": rates.mf_s_per_unit,
+            table[key] = {"format": RATES_FORMAT, "mf_s_per_unit": rates.mf_s_per_unit,
                           "csr_s_per_nnz": rates.csr_s_per_nnz,
                           "device_csr_s_per_nnz": rates.device_csr_s_per_nnz,
                           "assembly_s_per_nnz": rates.assembly_s_per_nnz}
@@ -921,16 +923,15 @@ class Rates:
         plenoptic camera; 8² cells) matrix-free and assembled, a few seconds."""
         from .scene import Scene
         scene = Scene.from_dict(_probe_scene())
-        mf, csr, dev_csr, asm = {}, [], [], []
+        mf, csr, dev_csr, asm = {}, [], [], {}
         for cam in scene.cameras:
             r = _probe_camera(cam, scene.volume, device)
-            asm.append(r["assembly"])
+            asm[cam.kind] = r["assembly"]
             csr.append(r["csr"])
             mf[cam.kind] = r["mf"]
             if r["device_csr"] is not None:
                 dev_csr.append(r["device_csr"])
-        return Rates(mf, float(np.median(csr)), float(np.median(dev_csr)) if dev_csr else None,
-                     float(np.median(asm)), True)
+        return Rates(mf, float(np.median(csr)), float(np.median(dev_csr)) if dev_csr else None, asm, True)
 
 
 def _probe_camera(cam, grid, device) -> dict:
@@ -1033,7 +1034,8 @@ def choose(camera, grid, products: int = 200, cache=None, device=None, rates: Ra
     mf_rate = rates.mf_s_per_unit.get(camera.kind, max(rates.mf_s_per_unit.values()))
     t_mf = products * mf_rate * product_work(camera, grid)
     csr_rate = rates.device_csr_s_per_nnz if (on_device and rates.device_csr_s_per_nnz) else rates.csr_s_per_nnz
-    t_build = 0.0 if cached_nnz is not None else rates.assembly_s_per_nnz * nnz
+    asm_rate = rates.assembly_s_per_nnz.get(camera.kind, max(rates.assembly_s_per_nnz.values()))
+    t_build = 0.0 if cached_nnz is not None else asm_rate * nnz
     t_asm = t_build + products * csr_rate * nnz
     need = HELD_BYTES_PER_NNZ * nnz if cached_nnz is not None else build_bytes(camera, grid, nnz)
     size = f"{nnz / 1e6:.3g}M non-zeros{' (cached)' if cached_nnz is not None else ' (estimated)'}"

@@ -20,7 +20,7 @@ from ..backend.opencl_model import choose_device
 from ..backend.outputs import pyplot
 from ..backend.scene import Scene
 from ..backend.simulate import simulate, source_volume
-from ..backend.solver import reconstruct
+from ..backend.solver import build_operators, reconstruct
 from ..backend.system import SystemModel
 from ..backend.volume import downsample
 
@@ -435,7 +435,9 @@ def bench_assembled(problems=("small", "issue40"), device=None, iterations=5, ol
                     else:
                         asm.clear_memory()              # a new process: only the disk cache
                     t0 = time.perf_counter()
-                    res = reconstruct(scene, images, settings=st, backend=backend, device=dev)
+                    # auto decides for the 100 iterations of a real run (the default), of which a few are timed
+                    ops = build_operators(scene, backend=backend, device=dev, iterations=100)
+                    res = reconstruct(scene, images, settings=st, backend=backend, device=dev, operators=ops)
                     wall = time.perf_counter() - t0
                     per = float(np.median(res.iteration_times))
                     setup = wall - float(np.sum(res.iteration_times))

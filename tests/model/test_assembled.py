@@ -180,7 +180,7 @@ def test_damaged_cache_file_is_rebuilt(tmp_path, damage):
 
 # -- the automatic choice ---------------------------------------------------------------
 
-RATES = asm.Rates({"single_lens": 2e-9, "plenoptic": 2e-9}, 4e-9, None, 5e-7)
+RATES = asm.Rates({"single_lens": 2e-9, "plenoptic": 2e-9}, 4e-9, None, {"single_lens": 1e-6, "plenoptic": 5e-7})
 
 
 def test_auto_picks_what_the_estimates_say(tmp_path):
@@ -195,12 +195,11 @@ def test_auto_picks_what_the_estimates_say(tmp_path):
         assert tight.backend == "opencl" and "host memory" in tight.reason
         slow_csr = dataclasses.replace(RATES, csr_s_per_nnz=1.0)
         assert asm.choose(cam, sc.volume, 200, cache=tmp_path, rates=slow_csr, host_bytes=8e9).backend == "opencl"
-        one = asm.choose(cam, sc.volume, 1, cache=tmp_path, rates=dataclasses.replace(RATES, assembly_s_per_nnz=1e-3),
-                         host_bytes=8e9)
+        slow_build = dataclasses.replace(RATES, assembly_s_per_nnz={cam.kind: 1e-3})
+        one = asm.choose(cam, sc.volume, 1, cache=tmp_path, rates=slow_build, host_bytes=8e9)
         assert one.backend == "opencl"               # one product does not pay for a slow assembly
         asm.assembled_matrix(cam, sc.volume, cache=tmp_path)
-        cached = asm.choose(cam, sc.volume, 1, cache=tmp_path,
-                            rates=dataclasses.replace(RATES, assembly_s_per_nnz=1e-3), host_bytes=8e9)
+        cached = asm.choose(cam, sc.volume, 1, cache=tmp_path, rates=slow_build, host_bytes=8e9)
         assert cached.backend == "assembled" and "cache" in cached.reason
 
 
