@@ -400,7 +400,7 @@ def bench_assembled_camera(scene: Scene, name: str, device=None, old_csr=False) 
     return row
 
 
-def bench_assembled(problems=("small", "issue40"), device=None, iterations=5, old_csr=False,
+def bench_assembled(problems=("small", "issue40"), device=None, iterations=3, old_csr=False,
                     out="out/bench_assembled") -> dict:
     """Matrix-free against assembled, side by side in one run (``bench --assembled``): per camera
     the products and the assembly; per problem the FISTA iteration with each back-end and the
