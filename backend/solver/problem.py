@@ -417,7 +417,8 @@ def _total(a, parts):
 def build_problem(scene: Scene, images: dict, weights: dict | None = None,
                   settings: ReconstructionSettings | None = None, backend: str = "auto", device=None,
                   operators: dict | None = None, bayer: dict | None = None, allow_negative: bool = True,
-                  arrays=None, relative: bool = True, noise_weights: bool = True) -> ReconstructionProblem:
+                  arrays=None, relative: bool = True, noise_weights: bool = True,
+                  assembly_cache=None) -> ReconstructionProblem:
     """Validate the data (``measurements.prepare``) and set up the problem on a back-end.
     ``images`` maps camera names to arrays or to ``CameraMeasurement`` (from
     ``load_measurements``); only those cameras are used, in scene order.  ``operators``:
@@ -426,7 +427,8 @@ def build_problem(scene: Scene, images: dict, weights: dict | None = None,
     bound of 3.6% of the typical data curvature, whatever the image units).  The support
     (``settings.support``: "auto", "none" or a volume file) is set here (``support.py``).
     ``noise_weights``: pixel weights from each camera's noise model, times ``weights``
-    (``measurements.prepare``; False: ``weights`` alone, default 1)."""
+    (``measurements.prepare``; False: ``weights`` alone, default 1).  ``assembly_cache``: the
+    folder of assembled matrices (``assembled.AssemblyCache.of``: None the default, False none)."""
     settings = validate_reconstruction(settings or scene.reconstruction)
     if images and all(isinstance(v, CameraMeasurement) for v in images.values()):
         if weights:
@@ -445,7 +447,8 @@ def build_problem(scene: Scene, images: dict, weights: dict | None = None,
         raise MeasurementError(f"reconstruction.reference_camera = {ref!r} {where}; name one of the cameras with "
                                f"images {names}, or leave it out for the first")
     if operators is None:
-        operators = build_operators(scene, names, backend, device, settings.subsets, settings.iterations)
+        operators = build_operators(scene, names, backend, device, settings.subsets, settings.iterations,
+                                    cache=assembly_cache)
     missing = [n for n in names if n not in operators]
     if missing:
         raise ValueError(f"no operator for camera(s) {missing}")

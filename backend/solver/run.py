@@ -110,7 +110,8 @@ def reconstruct(scene: Scene, images: dict, weights: dict | None = None,
                 progress: Progress | None = None, x0=None, start_iteration: int = 0, checkpoint=None,
                 *, resume: ReconstructionState | None = None, checkpoint_every: int = 5,
                 operators: dict | None = None, bayer: dict | None = None, allow_negative: bool = True,
-                arrays=None, relative: bool = True, noise_weights: bool = True) -> ReconstructionResult:
+                arrays=None, relative: bool = True, noise_weights: bool = True,
+                assembly_cache=None) -> ReconstructionResult:
     """Reconstruct the emission volume from camera images (docs/reconstruction.md).
 
     ``images``: camera name -> image array (or ``CameraMeasurement``); ``weights``: name ->
@@ -122,13 +123,16 @@ def reconstruct(scene: Scene, images: dict, weights: dict | None = None,
     done (the run stops at ``settings.iterations``).  ``checkpoint(state)`` is called every
     ``checkpoint_every`` iterations and at the end; ``resume=state`` continues such a state
     exactly.  ``operators`` reuses ``build_operators`` output (e.g. assembled CSR).
+    ``backend``: "auto" (per camera matrix-free or assembled, ``result.info["operators"]``
+    says which and why), "opencl", "assembled", "numpy" or "csr"; ``assembly_cache``: the
+    folder of assembled matrices (None: ``$FLAME_TOMOGRAPHY_CACHE`` or the user cache, False: none).
     Negative pixels (read noise) are data, counted in ``result.measurements[name]
     ["negative_pixels"]``; ``allow_negative=False`` refuses them instead.
     ``relative=True`` reads β and ν in units of ``median(D)`` (``result.settings`` then holds
     the absolute values used)."""
     t0 = time.perf_counter()
     problem = build_problem(scene, images, weights, settings, backend, device, operators, bayer,
-                            allow_negative, arrays, relative, noise_weights)
+                            allow_negative, arrays, relative, noise_weights, assembly_cache)
     a = problem.arrays
     fingerprint = run_fingerprint(scene, settings or scene.reconstruction, relative, backend,
                                   {c.name: a.get(c.y) for c in problem.cams},
