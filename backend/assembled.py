@@ -799,7 +799,10 @@ def build_bytes(camera, grid, nnz: float | None = None) -> float:
     """Host bytes at the peak of assembling the camera's matrix: its triplets and CSR
     (``BUILD_BYTES_PER_NNZ``), or for a rotated camera the larger camera-frame matrix and its
     dense blocks (``FRAME_BYTES_PER_NNZ``) before the resampling folds it onto the voxels."""
+    from .resources import camera_frame_shape
     nnz = estimate_nnz(camera, grid) if nnz is None else nnz
+    if not camera_frame_shape(camera, grid)[2]:       # a quarter turn: no camera-frame matrix
+        return BUILD_BYTES_PER_NNZ * nnz
     return max(BUILD_BYTES_PER_NNZ * nnz, FRAME_BYTES_PER_NNZ * estimate_nnz(camera, grid, camera_frame=True))
 
 
