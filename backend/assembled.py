@@ -138,8 +138,11 @@ class ColumnBands:
 # -- the stages as matrix builders -----------------------------------------------------
 
 class _Stage:
-    """A stage of ``Camera.stages`` made by ``STAGES``: its shapes and its matrix."""
+    """A stage of ``Camera.stages`` made by ``STAGES``: its shapes and its matrix.  ``maps``:
+    (row map, column map) applied to the triplets the stage assembles (``assemble`` sets them
+    where the stages after and before it are renumberings)."""
     weights: np.ndarray | None = None
+    maps: tuple | None = None
 
     def matrix(self, weights=None):
         raise NotImplementedError
@@ -219,7 +222,7 @@ class SlicesToImageMatrix(_SliceStage):
         keep = V != 0
         rows = (row_s[:, :, None] + row_t[:, None, :])[keep]
         cols = (col_s[:, :, None] + col_t[None, None, :])[keep]
-        return _csr(V[keep], rows, cols, (ns * nt, vs * vt * vz))
+        return _csr(V[keep], rows, cols, (ns * nt, vs * vt * vz), self.maps)
 
 
 class SlicesToLightFieldMatrix(_SliceStage):
@@ -285,25 +288,36 @@ class LensletsMatrix(_Stage):
             Gs = _patch_entries(Bs, s0[sl], j0s[sl], js_n[sl], PS, JS, dtype)           # (μ, nz, JS, ks, PS)
             Gt = _patch_entries(Bt, t0[sl], j0t[sl], jt_n[sl], PT, JT, dtype)           # (μ, nz, JT, kt, PT)
             # t side, Z[μ, (b, p_t), (k, d_t, j_t)] = L_t[μ, b, d_t, p_t] G_t[μ, k, j_t, b, p_t]
-            Z = Lt.transpose(0, 1, 3, 2)[sl, :, :, None, :, None] * \
-                Gt.transpose(0, 3, 4, 1, 2)[:, :, :, :, None, :]                 # (μ, kt, PT, nz, DT, JT)
+            Z = np.multiply(Lt.transpose(0, 1, 3, 2)[sl, :, :, None, :, None],
+                            Gt.transpose(0, 3, 4, 1, 2)[:, :, :, :, None, :], order="C")   # (μ, kt, PT, nz, DT, JT)
             Z = c @ Z.reshape(mu, nkt, PT * F)                                   # Σ_b c_ab: (μ, ks, PT·F)
             R = mask[sl, None] @ Z.reshape(mu, nks, PT, F)                       # Σ_pt m: (μ, ks, PS, F)
             R = R.reshape(mu, nks * PS, nzs, DT * JT).transpose(0, 2, 1, 3)      # (μ, nz, ks·PS, DT·JT)
             # s side, E[μ, k, (d_s, j_s), (a, p_s)] = L_s[μ, a, d_s, p_s] G_s[μ, k, j_s, a, p_s]
-            E = Ls.transpose(0, 2, 1, 3)[sl, None, :, None] * Gs[:, :, None]      # (μ, nz, DS, JS, ks, PS)
+            E = np.multiply(Ls.transpose(0, 2, 1, 3)[sl, None, :, None], Gs[:, :, None], order="C")
+            # E: (μ, nz, DS, JS, ks, PS)
             blocks = E.reshape(mu, nzs, DS * JS, nks * PS) @ R                   # (μ, nz, DS·JS, DT·JT)
             keep = blocks != 0
             vals.append(blocks[keep])
             rows.append(np.broadcast_to((det_base[sl, None, None] + det_rel)[:, None], keep.shape)[keep])
             cols.append((vox_base[sl, :, None, None] + vox_rel)[keep])
         # neighbouring lenslets' detector patches overlap: the CSR sums their entries
-        return _csr(np.concatenate(vals), np.concatenate(rows), np.concatenate(cols), (ns * nt, vs * vt * vz))
+        return _csr(np.concatenate(vals), np.concatenate(rows), np.concatenate(cols), (ns * nt, vs * vt * vz),
+                    self.maps)
 
 
-def _csr(vals, rows, cols, shape):
-    """CSR from triplets (duplicates summed)."""
+def _csr(vals, rows, cols, shape, maps=None):
+    """CSR from triplets (duplicates summed).  ``maps`` (row map or None, column map or None):
+    renumber rows and columns first (the image layout, a quarter turn), so that the matrix is
+    sorted once."""
     sp = _sparse()
+    row_map, col_map = maps or (None, None)
+    if row_map is not None:
+        rows = row_map[rows]
+        shape = (row_map.size, shape[1])
+    if col_map is not None:
+        cols = col_map[cols]
+        shape = (shape[0], int(col_map.max()) + 1 if col_map.size else 0)
     A = sp.coo_matrix((vals, (rows.astype(np.int32, copy=False), cols.astype(np.int32, copy=False))),
                       shape=shape).tocsr()
     A.sum_duplicates()
@@ -379,31 +393,30 @@ def assemble(model, cells=None, dtype=np.float32):
     weights = model.subset_weights(cells)
     ops = model.camera.stages(model.plan, STAGES)
     ops = [op.with_weights(weights) if hasattr(op, "with_weights") else op for op in ops]
+    rs = model.resampling
+    # the image layout and a quarter turn renumber rows and columns: applied to the triplets
+    row_map = col_map = None
+    if ops and isinstance(ops[0], ImageLayoutMatrix):
+        order = ops.pop(0).row_order()
+        row_map = np.empty_like(order)
+        row_map[order] = np.arange(order.size)
+    if rs.is_permutation:
+        world = np.arange(int(np.prod(rs.world_shape))).reshape(rs.world_shape)
+        col_map = np.ascontiguousarray(rs.permute(world)).ravel()
     M = None
     i = 0
-    layout = None
     while i < len(ops):
         op = ops[i]
-        if isinstance(op, ImageLayoutMatrix) and M is None:
-            layout, i = op, i + 1                                 # a row permutation, applied last
-            continue
+        last = i + (2 if (i + 1 < len(ops) and hasattr(op, "matrix_after")) else 1) == len(ops)
+        op.maps = (row_map if M is None else None, col_map if last else None)
         if i + 1 < len(ops) and hasattr(op, "matrix_after"):
             block, i = op.matrix_after(ops[i + 1], dtype), i + 2
         else:
             block, i = (op.matrix(dtype=dtype) if isinstance(op, SlicesToImageMatrix) else op.matrix()), i + 1
         M = block if M is None else M @ block
     assert M is not None, "a camera has at least one stage besides its layout"
-    rs = model.resampling
-    if rs.is_permutation:           # a quarter turn: the columns are renumbered, nothing summed
-        world = np.arange(int(np.prod(rs.world_shape))).reshape(rs.world_shape)
-        to_world = np.ascontiguousarray(rs.permute(world)).ravel()
-        M = M.tocsr()
-        M = _sparse().csr_matrix((M.data, to_world[M.indices], M.indptr), shape=(M.shape[0], world.size))
-    else:
+    if not rs.is_permutation:
         M = M @ resampling_matrix(rs)
-    M = M.tocsr()
-    if layout is not None:
-        M = M[layout.row_order()]
     return _compact(M, dtype)
 
 
