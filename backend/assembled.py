@@ -595,7 +595,11 @@ class AssemblyCache:
 
 
 _MEMORY: dict[str, object] = {}     # key -> matrix, this process (cleared by ``clear_memory``)
-_MEMORY_LIMIT = 8
+_MEMORY_LIMIT_BYTES = 2e9            # the oldest matrices are forgotten beyond this (the disk keeps them)
+
+
+def _nbytes(M) -> int:
+    return int(M.data.nbytes + M.indices.nbytes + M.indptr.nbytes)
 
 
 def clear_memory():
@@ -631,9 +635,9 @@ def assembled_matrix(camera, grid, cells=None, cache=None, cameras: CameraCells 
         M = assemble(cells_of.model(), cells)
         source = "built"
         store.store(key, M)
-    if len(_MEMORY) >= _MEMORY_LIMIT:
-        _MEMORY.pop(next(iter(_MEMORY)))
     _MEMORY[key] = M
+    while len(_MEMORY) > 1 and sum(_nbytes(m) for m in _MEMORY.values()) > _MEMORY_LIMIT_BYTES:
+        _MEMORY.pop(next(iter(_MEMORY)))
     info.update(source=source, seconds=time.perf_counter() - t0, nnz=int(M.nnz))
     return M
 
