@@ -40,6 +40,7 @@ import time
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -248,7 +249,7 @@ class LensletsMatrix(_Stage):
         lens = plan.lenslets
         vs, vt, vz = plan.volume_shape
         ns, nt = plan.detector_shape
-        c = (light_field.weights * plan.array_norm * plan.slice_thickness).astype(dtype)   # (ks, kt)
+        c = (np.asarray(light_field.weights) * plan.array_norm * plan.slice_thickness).astype(dtype)   # (ks, kt)
         nks, nkt = c.shape
         idx = np.array([s.index for s in plan.slices])
         Bs = ColumnBands.of([s.s for s in plan.slices])           # array plane ← voxel columns
@@ -594,7 +595,7 @@ class AssemblyCache:
         return path
 
 
-_MEMORY: dict[str, object] = {}     # key -> matrix, this process (cleared by ``clear_memory``)
+_MEMORY: dict[str, Any] = {}     # key -> matrix, this process (cleared by ``clear_memory``)
 _MEMORY_LIMIT_BYTES = 2e9            # the oldest matrices are forgotten beyond this (the disk keeps them)
 
 
@@ -871,8 +872,9 @@ FRAME_BYTES_PER_NNZ = 100
 #: bytes per non-zero of the operator kept for the solver: the CSR and the CSR of its transpose
 HELD_BYTES_PER_NNZ = 16
 #: used until this device's rates are measured (this project's 2-core CPU, PoCL)
-DEFAULT_RATES = {"mf_s_per_unit": {"single_lens": 2e-9, "plenoptic": 2e-9}, "csr_s_per_nnz": 4e-9,
-                 "device_csr_s_per_nnz": None, "assembly_s_per_nnz": {"single_lens": 1e-6, "plenoptic": 5e-7}}
+DEFAULT_RATES: dict[str, Any] = {"mf_s_per_unit": {"single_lens": 2e-9, "plenoptic": 2e-9}, "csr_s_per_nnz": 4e-9,
+                                 "device_csr_s_per_nnz": None,
+                                 "assembly_s_per_nnz": {"single_lens": 1e-6, "plenoptic": 5e-7}}
 #: the layout of rates.json (rates of another layout are measured again)
 RATES_FORMAT = 2
 

@@ -51,7 +51,9 @@ class CellRestriction(LinearOperator):
 
 class CameraOperator(LinearOperator):
     """``A_c`` of one camera (its ``SystemModel`` over all cells) and its restrictions to
-    subsets of cells, made once per mask."""
+    subsets of cells, made once per mask.  ``choice``: the back-end and why (``build_operators``)."""
+
+    choice: dict | None = None
 
     def __init__(self, model) -> None:
         self.model = model

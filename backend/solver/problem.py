@@ -76,6 +76,7 @@ class ReconstructionProblem:
         self._inverse: dict = {}                  # subset -> (gains, inverse majorizer)
         self.coverage: dict = {}                  # camera -> fraction of voxels it sees
         self.measurements: dict = {}              # camera -> CameraMeasurement.summary()
+        self.operator_choices: dict = {}          # camera -> {"backend", "reason"} (build_problem)
         self.relative_settings: dict | None = None
         self.support_info: dict = {"mode": "none"}
         self._hull: np.ndarray | None = None      # support.lit_hull, for data_curvature
@@ -285,7 +286,7 @@ class ReconstructionProblem:
                 "scale_weights": dict(zip(self.names, self.scale_weights.tolist())),
                 "initial_gains": dict(zip(self.names, self.initial_gains)),
                 "support": self.support_info, "warnings": self.warnings(),
-                "operators": getattr(self, "operator_choices", {})}
+                "operators": self.operator_choices}
 
     def warnings(self) -> list[str]:
         """What makes this problem degenerate, for report.json (``problem.warnings``): the
