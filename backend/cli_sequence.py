@@ -10,7 +10,7 @@ from .scene import Scene, SceneError
 
 
 def run_sequence(scene_path, out, frames=None, scheduler=None, workers=None, warm_start=False, strict=False,
-                 iterations=None, backend="opencl", device=None, quiet=False) -> int:
+                 iterations=None, backend="auto", device=None, quiet=False) -> int:
     """Exit status: 0 every frame written (missing ones skipped with a warning), 2 a frame
     failed (each named with its reason on stderr; the others are written), 130 Ctrl-C."""
     from .sequence import reconstruct_sequence

@@ -244,7 +244,7 @@ class FrameJob:
     frame: int
     settings: ReconstructionSettings
     gains: dict | None                     # held gains; None: estimate them (the gain frames)
-    backend: str = "opencl"
+    backend: str = "auto"
     device: object = None
 
 
@@ -453,7 +453,7 @@ def _has_dashboard() -> bool:
 
 def reconstruct_sequence(scene: Scene, out, frames=None, *, client=None, workers: int | None = None,
                          scheduler: str | None = None, warm_start: bool = False, strict: bool = False,
-                         settings: ReconstructionSettings | None = None, backend: str = "opencl", device=None,
+                         settings: ReconstructionSettings | None = None, backend: str = "auto", device=None,
                          progress: bool = True, stream=None, extra: dict | None = None, on_frame=None,
                          should_stop=None) -> SequenceRun:
     """Reconstruct the frames of ``scene``'s ``[sequence]`` (module doc) into ``out``.

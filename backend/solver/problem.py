@@ -76,6 +76,7 @@ class ReconstructionProblem:
         self._inverse: dict = {}                  # subset -> (gains, inverse majorizer)
         self.coverage: dict = {}                  # camera -> fraction of voxels it sees
         self.measurements: dict = {}              # camera -> CameraMeasurement.summary()
+        self.operator_choices: dict = {}          # camera -> {"backend", "reason"} (build_problem)
         self.relative_settings: dict | None = None
         self.support_info: dict = {"mode": "none"}
         self._hull: np.ndarray | None = None      # support.lit_hull, for data_curvature
@@ -284,7 +285,8 @@ class ReconstructionProblem:
                 "reference_camera": self.names[self.ref],
                 "scale_weights": dict(zip(self.names, self.scale_weights.tolist())),
                 "initial_gains": dict(zip(self.names, self.initial_gains)),
-                "support": self.support_info, "warnings": self.warnings()}
+                "support": self.support_info, "warnings": self.warnings(),
+                "operators": self.operator_choices}
 
     def warnings(self) -> list[str]:
         """What makes this problem degenerate, for report.json (``problem.warnings``): the
@@ -414,9 +416,10 @@ def _total(a, parts):
 
 
 def build_problem(scene: Scene, images: dict, weights: dict | None = None,
-                  settings: ReconstructionSettings | None = None, backend: str = "opencl", device=None,
+                  settings: ReconstructionSettings | None = None, backend: str = "auto", device=None,
                   operators: dict | None = None, bayer: dict | None = None, allow_negative: bool = True,
-                  arrays=None, relative: bool = True, noise_weights: bool = True) -> ReconstructionProblem:
+                  arrays=None, relative: bool = True, noise_weights: bool = True,
+                  assembly_cache=None) -> ReconstructionProblem:
     """Validate the data (``measurements.prepare``) and set up the problem on a back-end.
     ``images`` maps camera names to arrays or to ``CameraMeasurement`` (from
     ``load_measurements``); only those cameras are used, in scene order.  ``operators``:
@@ -425,7 +428,8 @@ def build_problem(scene: Scene, images: dict, weights: dict | None = None,
     bound of 3.6% of the typical data curvature, whatever the image units).  The support
     (``settings.support``: "auto", "none" or a volume file) is set here (``support.py``).
     ``noise_weights``: pixel weights from each camera's noise model, times ``weights``
-    (``measurements.prepare``; False: ``weights`` alone, default 1)."""
+    (``measurements.prepare``; False: ``weights`` alone, default 1).  ``assembly_cache``: the
+    folder of assembled matrices (``assembled.AssemblyCache.of``: None the default, False none)."""
     settings = validate_reconstruction(settings or scene.reconstruction)
     if images and all(isinstance(v, CameraMeasurement) for v in images.values()):
         if weights:
@@ -444,7 +448,8 @@ def build_problem(scene: Scene, images: dict, weights: dict | None = None,
         raise MeasurementError(f"reconstruction.reference_camera = {ref!r} {where}; name one of the cameras with "
                                f"images {names}, or leave it out for the first")
     if operators is None:
-        operators = build_operators(scene, names, backend, device, settings.subsets)
+        operators = build_operators(scene, names, backend, device, settings.subsets, settings.iterations,
+                                    cache=assembly_cache)
     missing = [n for n in names if n not in operators]
     if missing:
         raise ValueError(f"no operator for camera(s) {missing}")
@@ -452,6 +457,7 @@ def build_problem(scene: Scene, images: dict, weights: dict | None = None,
     problem = ReconstructionProblem(ops, [data[n] for n in names], settings, arrays_for(backend, ops, arrays),
                                     tuple(scene.volume.shape))
     problem.measurements = {n: d.summary() for n, d in data.items()}
+    problem.operator_choices = {n: getattr(operators[n], "choice", None) for n in names}
     resolve_support(scene, problem)          # before β: median(D) is taken over the free voxels
     if relative:
         med = problem.data_curvature()

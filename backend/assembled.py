@@ -1,0 +1,1088 @@
+"""The assembled operator: a camera's system matrix built in seconds, cached on disk.
+
+``assemble(model, cells)`` builds the sparse matrix (rows: image pixels, columns: world
+voxels, both in C order) of a ``SystemModel`` from the same plan and footprint tables as
+the matrix-free stages, by vectorized numpy: a camera is the composition of its stages
+(``Camera.stages``) and ``STAGES`` makes each of them as a matrix builder.
+
+* Volume resampling: the quarter turn with the voxel split is a column map; each shear's
+  band (``Shear.band``) is one CSR; they are multiplied (scipy ``@``).
+* Slice transport to the image (single lens): per slice, each voxel column's support is
+  the union over cells of its 1-D footprints, and its entries are ``B_sᵀ W B_t`` (the
+  aperture weights mix the cells exactly as the matrix-free path merges them), one batched
+  matrix product for all slices at once.
+* Lenslets after the slice transport (plenoptic): the per-cell array-plane light field is
+  never formed.  For each lenslet μ and slice k the block from the voxels that reach the
+  lenslet's patch to its detector patch is
+
+      A_μk[(d_s, j_s), (d_t, j_t)] = Σ_{a, p_s, b, p_t} E_s[(d_s, j_s), (a, p_s)] · c_ab m_μ[p_s, p_t]
+                                                         · E_t[(d_t, j_t), (b, p_t)]
+
+  with ``E_s = L_{μ,a}[d_s, p_s] B_{k,a}[p_s, j_s]`` (lenslet band times slice band, one
+  axis at a time) and ``c_ab`` the cell weights: dense products of a few dozen rows,
+  batched over lenslets and slices, so the sum over cells costs BLAS time.
+* Image layout: a row permutation.
+
+Values are computed in float64 and stored as float32 (``dtype``), indices int32.  The
+matrix is exact: the tests hold it against the matrix-free operator (forward and adjoint,
+every camera kind, basis and subset of cells) to float32 rounding.
+
+``AssemblyCache`` keeps each matrix on disk under a fingerprint of everything it depends
+on (the camera's scene entries, the grid, the cells, the format version), written
+atomically; ``assembled_matrix`` is the one call that loads or builds and stores.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import time
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .cameras import CameraPlan
+from .operators import LinearOperator
+from .rotation import Resampling
+from .transport import _entries
+
+#: bump when the matrix layout or the assembly changes: every cached matrix is rebuilt
+FORMAT_VERSION = 1
+#: lenslets per batch of the plenoptic product (bounds the dense temporaries to ~100 MB)
+LENSLET_BATCH_FLOATS = 12_000_000
+
+
+def _sparse():
+    import scipy.sparse as sp
+    return sp
+
+
+# -- 1-D footprints -------------------------------------------------------------------
+
+def _stacked(transports, rows: int | None = None, cols: int | None = None) -> np.ndarray:
+    """Dense entries of several ``Transport1D`` (same cell count), zero-padded to a common
+    (rows, cols): (n, n_cells, rows, cols) float64.  Transports that share α, width, height,
+    scale and pitches (lenslets of one focal length) are evaluated in one broadcast."""
+    n_rows = rows or max(t.dst.n for t in transports)
+    n_cols = cols or max(t.src.n for t in transports)
+    n_cells = len(transports[0].offsets)
+    out = np.zeros((len(transports), n_cells, n_rows, n_cols))
+    groups: dict = {}
+    for i, t in enumerate(transports):
+        key = (t.alpha, t.width, t.height, t.scale, t.src.pitch, t.dst.pitch)
+        groups.setdefault(key, []).append(i)
+    for (alpha, width, height, scale, sp_, dp), idx in groups.items():
+        tr = [transports[i] for i in idx]
+        src = np.array([t.src.first for t in tr])[:, None] + np.arange(n_cols) * sp_      # (g, cols)
+        dst = np.array([t.dst.first for t in tr])[:, None] + np.arange(n_rows) * dp       # (g, rows)
+        off = np.stack([t.offsets for t in tr])                                          # (g, cells)
+        E = _entries(alpha, off[:, :, None, None], src[:, None, None, :], dst[:, None, :, None],
+                     sp_, dp, width, height, scale)
+        valid = (np.arange(n_rows)[None, :, None] < np.array([t.dst.n for t in tr])[:, None, None]) & \
+                (np.arange(n_cols)[None, None, :] < np.array([t.src.n for t in tr])[:, None, None])
+        out[idx] = np.where(valid[:, None], E, 0.0)
+    return out
+
+
+@dataclass
+class ColumnBands:
+    """The 1-D transports of every slice by source column: source ``j`` of slice ``k``
+    reaches targets ``lo[k, j] + i`` (i < width) with ``entries[k, a, j, i]`` in cell ``a``
+    (zero beyond the grid): the union over cells of each column's footprint, from the same
+    formula as the bands (``transport.footprint_band`` with ``transpose``)."""
+    lo: np.ndarray              # (nz, n_src) int64
+    entries: np.ndarray         # (nz, cells, n_src, width) float64
+    n_dst: int
+
+    @property
+    def width(self) -> int:
+        return self.entries.shape[-1]
+
+    @staticmethod
+    def of(transports) -> ColumnBands:
+        los, his = [], []
+        for t in transports:
+            centre = t.alpha * t.src.centers[None, :] + t.offsets[:, None]        # (cells, n_src)
+            reach = t.reach()
+            los.append(np.floor((centre.min(axis=0) - reach - t.dst.first) / t.dst.pitch))
+            his.append(np.ceil((centre.max(axis=0) + reach - t.dst.first) / t.dst.pitch))
+        n_dst = transports[0].dst.n
+        lo = np.clip(np.array(los), 0, n_dst - 1).astype(np.int64)
+        hi = np.clip(np.array(his), -1, n_dst - 1).astype(np.int64)
+        width = int(max(1, (hi - lo + 1).max()))
+        E = np.zeros((len(transports), len(transports[0].offsets), transports[0].src.n, width))
+        for k, t in enumerate(transports):
+            rows = lo[k][:, None] + np.arange(width)                             # (n_src, width)
+            e = _entries(t.alpha, t.offsets[:, None, None], t.src.centers[None, :, None],
+                         t.dst.first + rows[None] * t.dst.pitch, t.src.pitch, t.dst.pitch,
+                         t.width, t.height, t.scale)
+            E[k] = np.where((rows <= hi[k][:, None])[None], e, 0.0)
+        return ColumnBands(lo, E, n_dst)
+
+    def row_columns(self):
+        """Per slice and target row, the first and last source column with a non-zero entry
+        in any cell: (first (nz, n_dst), last), first > last where none."""
+        nz, _, n_src, width = self.entries.shape
+        hit = np.any(self.entries != 0, axis=1)                                   # (nz, n_src, width)
+        k, j, i = np.nonzero(hit)
+        r = self.lo[k, j] + i
+        first = np.full((nz, self.n_dst), n_src, np.int64)
+        last = np.full((nz, self.n_dst), -1, np.int64)
+        np.minimum.at(first, (k, r), j)
+        np.maximum.at(last, (k, r), j)
+        return first, last
+
+
+# -- the stages as matrix builders -----------------------------------------------------
+
+class _Stage:
+    """A stage of ``Camera.stages`` made by ``STAGES``: its shapes and its matrix.  ``maps``:
+    (row map, column map) applied to the triplets the stage assembles (``assemble`` sets them
+    where the stages after and before it are renumberings)."""
+    weights: np.ndarray | None = None
+    maps: tuple | None = None
+
+    def matrix(self, weights=None):
+        raise NotImplementedError
+
+
+class ResamplingMatrix(_Stage):
+    def __init__(self, rs: Resampling):
+        self.rs = rs
+        self.domain_shape = tuple(rs.world_shape)
+        self.range_shape = tuple(g.n for g in rs.out_grid)
+
+    def matrix(self, weights=None):
+        return resampling_matrix(self.rs)
+
+
+def resampling_matrix(rs: Resampling):
+    """CSR of world volume (C order) → camera-frame volume (C order), from the shear bands."""
+    sp = _sparse()
+    world = np.arange(int(np.prod(rs.world_shape))).reshape(rs.world_shape)
+    fine = np.ascontiguousarray(rs.permute(world)).ravel()      # world voxel of each split voxel
+    M = sp.csr_matrix((np.ones(fine.size), (np.arange(fine.size), fine)), shape=(fine.size, world.size))
+    for sh in rs.shears:
+        start, C, taps = sh.band()
+        in_shape = tuple(g.n for g in sh.in_grid)
+        out_shape = tuple(g.n for g in sh.out_grid)
+        out_idx = np.moveaxis(np.arange(int(np.prod(out_shape))).reshape(out_shape), sh.axis, -1)
+        in_idx = np.moveaxis(np.arange(int(np.prod(in_shape))).reshape(in_shape), sh.axis, -1)
+        j = start[..., None] + np.arange(C.shape[-1])           # (o1, o2, n_out, taps)
+        ok = (j < in_shape[sh.axis]) & (C != 0)
+        o1, o2 = np.meshgrid(np.arange(out_idx.shape[0]), np.arange(out_idx.shape[1]), indexing="ij")
+        cols = in_idx[o1[..., None, None], o2[..., None, None], np.minimum(j, in_shape[sh.axis] - 1)]
+        rows = np.broadcast_to(out_idx[..., None], j.shape)
+        S = sp.csr_matrix((C[ok], (rows[ok], cols[ok])), shape=(out_idx.size, in_idx.size))
+        M = S @ M
+    return M.tocsr()
+
+
+class _SliceStage(_Stage):
+    def __init__(self, plan: CameraPlan, weights=None):
+        self.plan = plan
+        self.weights = np.asarray(plan.weights if weights is None else weights, float)
+        self.domain_shape = plan.volume_shape
+
+    def with_weights(self, weights):
+        return type(self)(self.plan, weights)
+
+
+class SlicesToImageMatrix(_SliceStage):
+    """Camera-frame volume → image plane [s, t], cells mixed by the aperture weights."""
+
+    def __init__(self, plan, weights=None):
+        super().__init__(plan, weights)
+        self.range_shape = plan.image_plane_shape
+
+    def matrix(self, weights=None, dtype=np.float64):
+        """``dtype``: of the dense blocks (float32 to float32 rounding, float64 exact)."""
+        plan = self.plan
+        w = self.weights if weights is None else np.asarray(weights, float)
+        vs, vt, vz = plan.volume_shape
+        ns, nt = self.range_shape
+        idx = np.array([s.index for s in plan.slices])
+        Bs = ColumnBands.of([s.s for s in plan.slices])           # entries (nz, ks, vs, ws)
+        Bt = ColumnBands.of([s.t for s in plan.slices])
+        nz, ws_, wt_ = len(idx), Bs.width, Bt.width
+        # entry (i, i2) of voxel column (js, jt): Σ_ab Bs[a, js, i] w_ab Bt[b, jt, i2]
+        Gs = Bs.entries.transpose(0, 2, 3, 1).reshape(nz, vs * ws_, -1).astype(dtype)
+        Gt = Bt.entries.reshape(nz, -1, vt * wt_).astype(dtype)
+        V = (Gs @ (w * plan.slice_thickness).astype(dtype)) @ Gt          # (nz, vs·ws, vt·wt)
+        # each entry's row and column: a part per (slice, voxel row) plus a part per place in the block
+        js, i = np.divmod(np.arange(vs * ws_), ws_)
+        jt, i2 = np.divmod(np.arange(vt * wt_), wt_)
+        i32 = np.int32
+        row_s = ((Bs.lo[:, js] + i) * nt).astype(i32)                      # (nz, vs·ws)
+        col_s = (js * vt * vz + idx[:, None]).astype(i32)
+        row_t = (Bt.lo[:, jt] + i2).astype(i32)                            # (nz, vt·wt)
+        col_t = (jt * vz).astype(i32)
+        keep = V != 0
+        rows = (row_s[:, :, None] + row_t[:, None, :])[keep]
+        cols = (col_s[:, :, None] + col_t[None, None, :])[keep]
+        return _csr(V[keep], rows, cols, (ns * nt, vs * vt * vz), self.maps)
+
+
+class SlicesToLightFieldMatrix(_SliceStage):
+    """Camera-frame volume → the light field at the array plane; only ever assembled
+    together with the lenslet stage that follows it (``LensletsMatrix.matrix_after``)."""
+
+    def __init__(self, plan, weights=None):
+        super().__init__(plan, weights)
+        self.range_shape = plan.light_field_shape
+
+
+class LensletsMatrix(_Stage):
+    """Array-plane light field → detector, multiplied with the slice transport before it."""
+
+    def __init__(self, plan: CameraPlan):
+        self.plan = plan
+        self.domain_shape = plan.light_field_shape
+        self.range_shape = plan.detector_shape
+
+    def matrix_after(self, light_field: SlicesToLightFieldMatrix, dtype=np.float32):
+        """``dtype``: of the dense block products (float32 to float32 rounding, float64 exact)."""
+        plan = self.plan
+        lens = plan.lenslets
+        vs, vt, vz = plan.volume_shape
+        ns, nt = plan.detector_shape
+        c = (np.asarray(light_field.weights) * plan.array_norm * plan.slice_thickness).astype(dtype)   # (ks, kt)
+        nks, nkt = c.shape
+        idx = np.array([s.index for s in plan.slices])
+        Bs = ColumnBands.of([s.s for s in plan.slices])           # array plane ← voxel columns
+        Bt = ColumnBands.of([s.t for s in plan.slices])
+        PS = max(l.src_s.stop - l.src_s.start for l in lens)
+        PT = max(l.src_t.stop - l.src_t.start for l in lens)
+        DS = max(l.dst_s.stop - l.dst_s.start for l in lens)
+        DT = max(l.dst_t.stop - l.dst_t.start for l in lens)
+        Ls = _stacked([l.s for l in lens], DS, PS).astype(dtype)    # (μ, ks, DS, PS)
+        Lt = _stacked([l.t for l in lens], DT, PT).astype(dtype)    # (μ, kt, DT, PT)
+        mask = np.zeros((len(lens), PS, PT), dtype)
+        for m, l in enumerate(lens):
+            mask[m, :l.mask.shape[0], :l.mask.shape[1]] = l.mask
+        s0 = np.array([l.src_s.start for l in lens])
+        t0 = np.array([l.src_t.start for l in lens])
+        d0s = np.array([l.dst_s.start for l in lens])
+        d0t = np.array([l.dst_t.start for l in lens])
+        # the voxel columns whose footprint (any cell) meets each lenslet's patch, per slice
+        j0s, js_n = _patch_columns(Bs, s0, PS)                   # (μ, nz)
+        j0t, jt_n = _patch_columns(Bt, t0, PT)
+        JS, JT = max(int(js_n.max()), 1), max(int(jt_n.max()), 1)
+        nzs = len(idx)
+        F = nzs * DT * JT                                        # columns of the t side per lenslet
+        per_lenslet = nzs * DS * JS * nks * PS + 3 * nkt * PT * F + nzs * DS * JS * DT * JT
+        batch = max(1, LENSLET_BATCH_FLOATS // max(per_lenslet, 1))
+        # an entry (d_s, j_s, d_t, j_t) of block (μ, k): its detector pixel and voxel
+        ds, js, dt, jt = (a.ravel() for a in np.meshgrid(np.arange(DS), np.arange(JS), np.arange(DT),
+                                                          np.arange(JT), indexing="ij"))
+        det_rel = (ds * nt + dt).reshape(DS * JS, DT * JT).astype(np.int32)
+        vox_rel = ((js * vt + jt) * vz).reshape(DS * JS, DT * JT).astype(np.int32)
+        det_base = (d0s * nt + d0t).astype(np.int32)
+        vox_base = ((j0s * vt + j0t) * vz + idx[None, :]).astype(np.int32)
+        vals, rows, cols = [], [], []
+        for m0 in range(0, len(lens), batch):
+            sl = slice(m0, min(m0 + batch, len(lens)))
+            mu = sl.stop - sl.start
+            Gs = _patch_entries(Bs, s0[sl], j0s[sl], js_n[sl], PS, JS, dtype)           # (μ, nz, JS, ks, PS)
+            Gt = _patch_entries(Bt, t0[sl], j0t[sl], jt_n[sl], PT, JT, dtype)           # (μ, nz, JT, kt, PT)
+            # t side, Z[μ, (b, p_t), (k, d_t, j_t)] = L_t[μ, b, d_t, p_t] G_t[μ, k, j_t, b, p_t]
+            Z = np.multiply(Lt.transpose(0, 1, 3, 2)[sl, :, :, None, :, None],
+                            Gt.transpose(0, 3, 4, 1, 2)[:, :, :, :, None, :], order="C")   # (μ, kt, PT, nz, DT, JT)
+            Z = c @ Z.reshape(mu, nkt, PT * F)                                   # Σ_b c_ab: (μ, ks, PT·F)
+            R = mask[sl, None] @ Z.reshape(mu, nks, PT, F)                       # Σ_pt m: (μ, ks, PS, F)
+            R = R.reshape(mu, nks * PS, nzs, DT * JT).transpose(0, 2, 1, 3)      # (μ, nz, ks·PS, DT·JT)
+            # s side, E[μ, k, (d_s, j_s), (a, p_s)] = L_s[μ, a, d_s, p_s] G_s[μ, k, j_s, a, p_s]
+            E = np.multiply(Ls.transpose(0, 2, 1, 3)[sl, None, :, None], Gs[:, :, None], order="C")
+            # E: (μ, nz, DS, JS, ks, PS)
+            blocks = E.reshape(mu, nzs, DS * JS, nks * PS) @ R                   # (μ, nz, DS·JS, DT·JT)
+            keep = blocks != 0
+            vals.append(blocks[keep])
+            rows.append(np.broadcast_to((det_base[sl, None, None] + det_rel)[:, None], keep.shape)[keep])
+            cols.append((vox_base[sl, :, None, None] + vox_rel)[keep])
+        # neighbouring lenslets' detector patches overlap: the CSR sums their entries
+        return _csr(np.concatenate(vals), np.concatenate(rows), np.concatenate(cols), (ns * nt, vs * vt * vz),
+                    self.maps)
+
+
+def _csr(vals, rows, cols, shape, maps=None):
+    """CSR from triplets (duplicates summed).  ``maps`` (row map or None, column map or None):
+    renumber rows and columns first (the image layout, a quarter turn), so that the matrix is
+    sorted once."""
+    sp = _sparse()
+    row_map, col_map = maps or (None, None)
+    if row_map is not None:
+        rows = row_map[rows]
+        shape = (row_map.size, shape[1])
+    if col_map is not None:
+        cols = col_map[cols]
+        shape = (shape[0], int(col_map.max()) + 1 if col_map.size else 0)
+    A = sp.coo_matrix((vals, (rows.astype(np.int32, copy=False), cols.astype(np.int32, copy=False))),
+                      shape=shape).tocsr()
+    A.sum_duplicates()
+    return A
+
+
+def _patch_columns(B: ColumnBands, start: np.ndarray, width: int):
+    """Per lenslet and slice, the first voxel column whose footprint (any cell) meets the
+    target rows start..start+width-1, and how many columns do."""
+    first, last = B.row_columns()                             # (nz, rows)
+    n_rows = first.shape[1]
+    r = start[:, None] + np.arange(width)                     # (μ, width)
+    ok = r < n_rows
+    r = np.minimum(r, n_rows - 1)
+    big = np.iinfo(np.int64).max
+    f = np.where(ok[:, None, :], first[:, r].transpose(1, 0, 2), big).min(axis=2)   # (μ, nz)
+    la = np.where(ok[:, None, :], last[:, r].transpose(1, 0, 2), -1).max(axis=2)
+    n = np.maximum(la - f + 1, 0)
+    return np.where(n > 0, f, 0), n
+
+
+def _patch_entries(B: ColumnBands, start, j0, jn, P, J, dtype):
+    """G[μ, k, j, a, p] = entry of target row start_μ + p, source column j0_μk + j, cell a, slice k
+    (0 beyond the grid, the band or the ``jn`` columns that reach the patch)."""
+    nz, cells, n_src, width = B.entries.shape
+    r = start[:, None] + np.arange(P)                          # (μ, P)
+    j = j0[:, :, None] + np.arange(J)                          # (μ, nz, J)
+    j_ok = (np.arange(J)[None, None, :] < jn[:, :, None]) & (j < n_src)
+    j = np.minimum(j, n_src - 1)
+    k = np.arange(nz)[None, :, None]
+    i = r[:, None, None, :] - B.lo[k, j][..., None]           # (μ, nz, J, P): tap in the column's band
+    ok = j_ok[..., None] & (i >= 0) & (i < width)
+    i = np.clip(i, 0, width - 1)
+    G = B.entries[k[..., None, None], np.arange(cells)[:, None], j[..., None, None], i[:, :, :, None, :]]
+    return np.where(ok[:, :, :, None, :], G, 0.0).astype(dtype)
+
+
+class ImageLayoutMatrix(_Stage):
+    """Internal detector [s, t] → upright image (rows along +t, columns along -s)."""
+
+    def __init__(self, plan: CameraPlan):
+        self.domain_shape = plan.detector_shape
+        self.range_shape = (self.domain_shape[1], self.domain_shape[0])
+
+    def row_order(self) -> np.ndarray:
+        """Internal index of each image pixel (C order): ``image[r, c] = internal[ns-1-c, r]``."""
+        ns, nt = self.domain_shape
+        r, c = np.meshgrid(np.arange(nt), np.arange(ns), indexing="ij")
+        return ((ns - 1 - c) * nt + r).ravel()
+
+    def matrix(self, weights=None):
+        sp = _sparse()
+        order = self.row_order()
+        return sp.csr_matrix((np.ones(order.size), (np.arange(order.size), order)), shape=(order.size,) * 2)
+
+
+class AssemblyStages:
+    """The stage factory of ``Camera.stages`` whose stages are matrix builders."""
+    resampling = ResamplingMatrix
+    slices_to_image = SlicesToImageMatrix
+    slices_to_light_field = SlicesToLightFieldMatrix
+    lenslets = LensletsMatrix
+    image_layout = ImageLayoutMatrix
+
+
+STAGES = AssemblyStages()
+
+
+def assemble(model, cells=None, dtype=np.float32):
+    """The CSR matrix of ``model`` (a ``SystemModel``, either back-end) over ``cells`` (a
+    boolean mask of ``model.angular_shape``; None: all): rows are image pixels, columns
+    world voxels, both in C order; ``dtype`` values, int32 indices, sorted."""
+    weights = model.subset_weights(cells)
+    ops = model.camera.stages(model.plan, STAGES)
+    ops = [op.with_weights(weights) if hasattr(op, "with_weights") else op for op in ops]
+    rs = model.resampling
+    # the image layout and a quarter turn renumber rows and columns: applied to the triplets
+    row_map = col_map = None
+    if ops and isinstance(ops[0], ImageLayoutMatrix):
+        order = ops.pop(0).row_order()
+        row_map = np.empty_like(order)
+        row_map[order] = np.arange(order.size)
+    if rs.is_permutation:
+        world = np.arange(int(np.prod(rs.world_shape))).reshape(rs.world_shape)
+        col_map = np.ascontiguousarray(rs.permute(world)).ravel()
+    M = None
+    i = 0
+    while i < len(ops):
+        op = ops[i]
+        last = i + (2 if (i + 1 < len(ops) and hasattr(op, "matrix_after")) else 1) == len(ops)
+        op.maps = (row_map if M is None else None, col_map if last else None)
+        if i + 1 < len(ops) and hasattr(op, "matrix_after"):
+            block, i = op.matrix_after(ops[i + 1], dtype), i + 2
+        else:
+            block, i = (op.matrix(dtype=dtype) if isinstance(op, SlicesToImageMatrix) else op.matrix()), i + 1
+        M = block if M is None else M @ block
+    assert M is not None, "a camera has at least one stage besides its layout"
+    if not rs.is_permutation:
+        M = M @ resampling_matrix(rs)
+    return _compact(M, dtype)
+
+
+def _compact(M, dtype):
+    """Sorted CSR with ``dtype`` values and int32 indices."""
+    sp = _sparse()
+    M = M.tocsr()
+    M.sum_duplicates()
+    M.sort_indices()
+    out = sp.csr_matrix((M.data.astype(dtype), M.indices.astype(np.int32), M.indptr.astype(np.int32)),
+                        shape=M.shape)
+    out.has_sorted_indices = True
+    return out
+
+
+# -- the cells of a camera without its plan ----------------------------------------------
+
+class CameraCells:
+    """What the solver asks of a camera besides its products (shapes, angular cells, their
+    aperture weights and ordered subsets), from the camera alone: a matrix loaded from the
+    cache needs no plan.  ``model()`` builds the float64 plan when a matrix must be
+    assembled."""
+
+    backend = "assembled"
+    dtype = np.dtype(np.float32)
+
+    def __init__(self, camera, grid):
+        self.camera, self.grid = camera, grid
+        self.weights = camera.angular_grid.weights
+        self._model = None
+
+    @property
+    def volume_shape(self) -> tuple[int, int, int]:
+        nx, ny, nz = (int(n) for n in self.grid.shape)
+        return nx, ny, nz
+
+    @property
+    def image_shape(self) -> tuple[int, int]:
+        return self.camera.image_shape
+
+    @property
+    def angular_shape(self) -> tuple[int, int]:
+        a, b = self.weights.shape
+        return a, b
+
+    def subset_weights(self, cells):
+        if cells is None:
+            return self.weights
+        cells = np.asarray(cells, bool)
+        if cells.shape != self.angular_shape:
+            raise ValueError(f"cells mask has shape {cells.shape}, expected {self.angular_shape}")
+        return self.weights * cells
+
+    def subsets(self, n: int):
+        from .lightfield import spread_subsets
+        return spread_subsets(self.weights, n)
+
+    def model(self):
+        if self._model is None:
+            from .system import SystemModel
+            self._model = SystemModel(self.camera, self.grid, backend="numpy", check_memory=False)
+        return self._model
+
+
+# -- fingerprint and disk cache ---------------------------------------------------------
+
+CACHE_ENV = "FLAME_TOMOGRAPHY_CACHE"
+
+
+def default_cache_dir() -> Path:
+    """``$FLAME_TOMOGRAPHY_CACHE``, else ``$XDG_CACHE_HOME/flame_tomography``, else
+    ``~/.cache/flame_tomography``."""
+    env = os.environ.get(CACHE_ENV)
+    if env:
+        return Path(env).expanduser()
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base).expanduser() / "flame_tomography"
+
+
+def _camera_entries(camera) -> dict:
+    """Everything about a camera the matrix depends on (its name does not: cameras of
+    other scenes, frames and workers with the same optics share one matrix)."""
+    import dataclasses
+    d = dataclasses.asdict(camera)
+    d.pop("name", None)
+    d["kind"] = camera.kind
+    return d
+
+
+def fingerprint(camera, grid, cells=None, dtype=np.float32) -> str:
+    """sha256 of the camera's entries, the grid, the cells and the format version."""
+    cells = None if cells is None else np.asarray(cells, bool).astype(int).tolist()
+    doc = {"format": FORMAT_VERSION, "camera": _camera_entries(camera),
+           "grid": {"shape": [int(n) for n in grid.shape], "voxel_size": [float(v) for v in grid.voxel_size],
+                    "center": [float(v) for v in grid.center]},
+           "cells": cells, "dtype": np.dtype(dtype).name}
+    return hashlib.sha256(json.dumps(doc, sort_keys=True, default=_json_default).encode()).hexdigest()
+
+
+def _json_default(v):
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    if isinstance(v, np.generic):
+        return v.item()
+    raise TypeError(f"cannot fingerprint {type(v).__name__}")
+
+
+class CacheError(ValueError):
+    """A cached matrix that cannot be used (truncated, corrupt, another key); it is rebuilt."""
+
+
+@dataclass
+class AssemblyCache:
+    """Matrices on disk, one ``<key>.npz`` per camera and cell subset, under ``folder``
+    (default ``default_cache_dir()/matrices``).  ``enabled=False``: build, never store."""
+    folder: Path | None = None
+    enabled: bool = True
+
+    def __post_init__(self):
+        self.folder = Path(self.folder) if self.folder is not None else default_cache_dir() / "matrices"
+
+    @staticmethod
+    def of(cache) -> AssemblyCache:
+        """``cache``: an ``AssemblyCache``, a folder, None (the default folder) or False (off)."""
+        if isinstance(cache, AssemblyCache):
+            return cache
+        if cache is False:
+            return AssemblyCache(enabled=False)
+        return AssemblyCache(None if cache in (None, True) else Path(cache) / "matrices")
+
+    def path(self, key: str) -> Path:
+        assert self.folder is not None
+        return self.folder / f"{key}.npz"
+
+    def load(self, key: str):
+        """The matrix stored under ``key``; None when there is none; ``CacheError`` when the
+        file is unusable."""
+        path = self.path(key)
+        if not self.enabled or not path.is_file():
+            return None
+        sp = _sparse()
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                if str(z["key"]) != key or int(z["format"]) != FORMAT_VERSION:
+                    raise CacheError(f"{path}: written for another camera or format")
+                shape = tuple(int(n) for n in z["shape"])
+                data, indices, indptr = z["data"], z["indices"], z["indptr"]
+        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:
+            raise CacheError(f"{path}: unreadable ({e})") from None
+        if (len(shape) != 2 or indptr.shape != (shape[0] + 1,) or indptr[0] != 0 or indptr[-1] != data.size
+                or indices.size != data.size or np.any(np.diff(indptr) < 0)
+                or (indices.size and (indices.min() < 0 or indices.max() >= shape[1]))
+                or not np.all(np.isfinite(data))):
+            raise CacheError(f"{path}: inconsistent matrix")
+        M = sp.csr_matrix((data, indices, indptr), shape=shape)
+        M.has_sorted_indices = True
+        return M
+
+    def store(self, key: str, M) -> Path | None:
+        """Write ``M`` under ``key`` atomically (a temporary file renamed into place, so a
+        reader never sees half a file); a cache that cannot be written is skipped."""
+        if not self.enabled:
+            return None
+        from .io import OutputError, atomic_write
+        path = self.path(key)
+
+        def write(tmp: Path):
+            with open(tmp, "wb") as fh:
+                np.savez(fh, key=np.array(key), format=np.array(FORMAT_VERSION), shape=np.array(M.shape),
+                         data=M.data, indices=M.indices, indptr=M.indptr)
+        try:
+            atomic_write(path, write)
+        except OutputError:
+            return None
+        return path
+
+
+_MEMORY: dict[str, Any] = {}     # key -> matrix, this process (cleared by ``clear_memory``)
+_MEMORY_LIMIT_BYTES = 2e9            # the oldest matrices are forgotten beyond this (the disk keeps them)
+
+
+def _nbytes(M) -> int:
+    return int(M.data.nbytes + M.indices.nbytes + M.indptr.nbytes)
+
+
+def clear_memory():
+    """Forget the matrices held in this process (the disk cache stays)."""
+    _MEMORY.clear()
+
+
+def assembled_matrix(camera, grid, cells=None, cache=None, cameras: CameraCells | None = None,
+                     info: dict | None = None):
+    """The float32 CSR matrix of ``camera`` on ``grid`` over ``cells``: from this process,
+    else from the disk cache (``cache``: see ``AssemblyCache.of``), else assembled (and
+    stored).  ``info`` (a dict) receives ``source`` ("memory", "disk" or "built"), the
+    seconds it took and, where a cache file was unusable, why."""
+    store = AssemblyCache.of(cache)
+    key = fingerprint(camera, grid, cells)
+    t0 = time.perf_counter()
+    info = {} if info is None else info
+    info["key"] = key
+    if key in _MEMORY:
+        M = _MEMORY[key]
+        if store.enabled and not store.path(key).is_file():     # another cache folder than before
+            store.store(key, M)
+        info.update(source="memory", seconds=time.perf_counter() - t0, nnz=int(M.nnz))
+        return M
+    M = None
+    try:
+        M = store.load(key)
+        source = "disk"
+    except CacheError as e:
+        info["cache_problem"] = str(e)
+    if M is None:
+        cells_of = cameras or CameraCells(camera, grid)
+        M = assemble(cells_of.model(), cells)
+        source = "built"
+        store.store(key, M)
+    _MEMORY[key] = M
+    while len(_MEMORY) > 1 and sum(_nbytes(m) for m in _MEMORY.values()) > _MEMORY_LIMIT_BYTES:
+        _MEMORY.pop(next(iter(_MEMORY)))
+    info.update(source=source, seconds=time.perf_counter() - t0, nnz=int(M.nnz))
+    return M
+
+
+# -- applying the matrix ------------------------------------------------------------------
+
+_SPMV: dict = {}                     # context -> the solver_spmv.cl kernels
+
+
+def _spmv_kernels(context):
+    key = context.int_ptr
+    if key not in _SPMV:
+        import pyopencl as cl
+        src = (Path(__file__).resolve().parents[1] / "kernels" / "solver_spmv.cl").read_text()
+        prg = cl.Program(context, src).build()
+        k = {kn.function_name: kn for kn in prg.all_kernels()}
+        k["ft_csr_spmv"].set_scalar_arg_dtypes([None, None, None, None, None, np.int32])
+        k["ft_csr_spmv_group"].set_scalar_arg_dtypes([None, None, None, None, None, np.int32, None])
+        _SPMV[key] = k
+    return _SPMV[key]
+
+
+class DeviceCSR:
+    """A CSR matrix on an OpenCL device and its product with device vectors."""
+
+    def __init__(self, queue, M):
+        import pyopencl.array as cla
+        self.queue, self.rows, self.cols, self.nnz = queue, int(M.shape[0]), int(M.shape[1]), int(M.nnz)
+        self.indptr = cla.to_device(queue, np.ascontiguousarray(M.indptr, np.int32))
+        self.indices = cla.to_device(queue, np.ascontiguousarray(M.indices, np.int32))
+        self.data = cla.to_device(queue, np.ascontiguousarray(M.data, np.float32))
+        self.kernels = _spmv_kernels(queue.context)
+        dev = queue.device
+        import pyopencl as cl
+        # a work-group per row where rows are long and the device is wide (a GPU)
+        self.group = 0
+        if dev.type & cl.device_type.GPU and self.nnz > 16 * self.rows:
+            self.group = 64 if self.nnz > 128 * self.rows else 32
+
+    @property
+    def nbytes(self) -> int:
+        return int(self.indptr.nbytes + self.indices.nbytes + self.data.nbytes)
+
+    def apply(self, x, out=None, allocator=None):
+        import pyopencl as cl
+        import pyopencl.array as cla
+        y = out if out is not None else cla.empty(self.queue, (self.rows,), np.float32, allocator=allocator)
+        args = (y.data, self.indptr.data, self.indices.data, self.data.data, x.data, np.int32(self.rows))
+        if self.group:
+            g = self.group
+            self.kernels["ft_csr_spmv_group"](self.queue, (self.rows * g,), (g,), *args,
+                                              cl.LocalMemory(4 * g))
+        else:
+            ls = 64
+            self.kernels["ft_csr_spmv"](self.queue, ((self.rows + ls - 1) // ls * ls,), (ls,), *args)
+        return y
+
+
+class AssembledOperator(LinearOperator):
+    """``A`` as its assembled matrix: forward ``M x``, adjoint ``Mᵀ y`` with the transpose stored
+    (CSR of ``Mᵀ``, so neither product needs atomics or a scatter).  On the host (scipy, float32)
+    or, with ``queue``, on that OpenCL device: it then takes and returns pyopencl arrays
+    (``on_device``) and nothing leaves the device."""
+
+    def __init__(self, M, range_shape, domain_shape, queue=None):
+        self.domain_shape, self.range_shape = tuple(domain_shape), tuple(range_shape)
+        self.dtype = np.dtype(np.float32)
+        self.matrix = M
+        self.matrix_T = M.T.tocsr()
+        self.matrix_T.sort_indices()
+        self.queue = queue
+        self.on_device = queue is not None
+        self._dev = None
+        if queue is not None:
+            self._dev = (DeviceCSR(queue, self.matrix), DeviceCSR(queue, self.matrix_T))
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes of the two matrices (host; the same again on a device)."""
+        return int(sum(m.data.nbytes + m.indices.nbytes + m.indptr.nbytes for m in (self.matrix, self.matrix_T)))
+
+    def _apply(self, which: int, a, out, out_shape):
+        if self._dev is not None and not isinstance(a, np.ndarray):
+            flat = a.reshape(-1) if a.flags.c_contiguous else a.copy().reshape(-1)
+            y = self._dev[which].apply(flat)
+            y = y.reshape(out_shape)
+            if out is not None:
+                out[...] = y
+                return out
+            return y
+        M = self.matrix if which == 0 else self.matrix_T
+        y = (M @ np.asarray(a, np.float32).ravel()).reshape(out_shape)
+        if out is not None:
+            out[...] = y
+            return out
+        return y
+
+    def _forward(self, x, out):
+        return self._apply(0, x, out, self.range_shape)
+
+    def _adjoint(self, y, out):
+        return self._apply(1, y, out, self.domain_shape)
+
+
+# -- estimates from counts (nothing built) ------------------------------------------------
+
+def _image_plane_maps(camera, grid):
+    """(|α|, aperture sweep) per axis of the transport from the volume to the image plane,
+    at the nearest, middle and farthest depth: ``Transport1D.between`` with the two rim cells."""
+    from .cameras import _axis_maps
+    from .lightfield import Grid1D
+    from .transport import Transport1D
+    d = float(np.mean(grid.voxel_size))
+    depth = float(np.linalg.norm(np.subtract(camera.position, grid.center)))
+    half = 0.5 * float(np.linalg.norm(np.asarray(grid.shape) * np.asarray(grid.voxel_size))) / np.sqrt(3)
+    R = camera.lens_radius
+    out = []
+    for z in (depth - half, depth, depth + half):
+        if z <= 0:
+            continue
+        to_target, to_angular = _axis_maps(camera, z, camera.image_plane_distance)
+        tr = Transport1D.between(Grid1D(1, d), Grid1D(1, camera.pitch), to_target, to_angular,
+                                 np.array([-R, R]), 2 * R, "dirac")
+        out.append((abs(tr.alpha), abs(tr.offsets[1] - tr.offsets[0])))
+    return out or [(1.0, 0.0)]
+
+
+def estimate_nnz(camera, grid, camera_frame: bool = False) -> float:
+    """Non-zeros of the camera's matrix from its counts alone (microseconds): each voxel's
+    footprint on the image plane (its projected size times |α| plus the aperture's sweep),
+    on the detector (single lens) or through the lenslets it lights (plenoptic: each lights
+    a spot of its microimage).  Within a small factor of the truth (held by the tests), to
+    decide whether the matrix fits before anything is assembled.  ``camera_frame``: of the
+    matrix from the camera-frame volume a rotated camera is assembled through (its finer,
+    padded voxels: ``rotation_oversample``)."""
+    from .cameras import PlenopticCamera, _lenslet_transports
+    from .resources import camera_frame_shape
+    from .rotation import look_at_rotation
+    R = look_at_rotation(camera.position, camera.look_at, camera.up)
+    d = float(np.mean(grid.voxel_size))
+    extent = d * np.abs(R[:, :2]).sum(axis=0)                     # a voxel's projection along s, t
+    rotated = not np.allclose(np.abs(R), np.round(np.abs(R)), atol=1e-9)
+    n_world = float(np.prod([float(n) for n in grid.shape]))
+    if camera_frame and rotated:
+        shape, m, _ = camera_frame_shape(camera, grid)
+        extent = np.full(2, d / m)
+        n_world = float(np.prod([float(n) for n in shape]))
+    elif rotated:
+        extent += d            # the shears' box overlaps widen a rotated voxel by about a voxel
+    box = np.abs(R[:, :2]).T @ (np.asarray(grid.shape) * np.asarray(grid.voxel_size))   # the volume's
+    sensor = np.asarray(camera.image_plane_half_size) * 2
+    counts = []
+    for alpha, sweep in _image_plane_maps(camera, grid):
+        foot = alpha * extent + sweep                              # on the image plane, per axis
+        seen = float(np.prod(np.minimum(1.0, (sensor + foot) / (alpha * box + foot))))   # voxels in view
+        if not isinstance(camera, PlenopticCamera):
+            counts.append(seen * float(np.prod(np.minimum(foot, sensor) / camera.pitch + 1.0)))
+            continue
+        mla = camera.microlens_array
+        p, r = mla.lattice_pitch, mla.radius
+        cell = p * p * (np.sqrt(3) / 2 if mla.pattern == "hex" else 1.0)
+        lit = float(np.prod(np.minimum(foot, sensor) + p)) / cell  # lenslets the footprint meets
+        from .lightfield import Grid1D
+        g = Grid1D(1, 2 * r)
+        ts, _ = _lenslet_transports(camera, 0.0, 0.0, mla.focal_lengths[len(mla.focal_lengths) // 2], g, g, g, g)
+        # through one lenslet: its part of the footprint, shrunk by the lenslet, plus the sub-aperture's sweep
+        part = np.minimum(foot, 2 * r)
+        sub = np.minimum(1.0, 2 * r / np.maximum(sweep, 1e-12))
+        micro = 2 * camera.lens_radius * mla.distance_to_detector / mla.distance_from_lens
+        spot = np.minimum(abs(ts.alpha) * part + micro * sub, max(micro, p)) / camera.pitch + 1.0
+        counts.append(seen * min(lit * float(np.prod(spot)), float(np.prod(camera.pixels))))
+    return n_world * float(np.mean(counts))
+
+
+def build_bytes(camera, grid, nnz: float | None = None) -> float:
+    """Host bytes at the peak of assembling the camera's matrix: its triplets and CSR
+    (``BUILD_BYTES_PER_NNZ``), or for a rotated camera the larger camera-frame matrix and its
+    dense blocks (``FRAME_BYTES_PER_NNZ``) before the resampling folds it onto the voxels."""
+    from .resources import camera_frame_shape
+    nnz = estimate_nnz(camera, grid) if nnz is None else nnz
+    if not camera_frame_shape(camera, grid)[2]:       # a quarter turn: no camera-frame matrix
+        return BUILD_BYTES_PER_NNZ * nnz
+    return max(BUILD_BYTES_PER_NNZ * nnz, FRAME_BYTES_PER_NNZ * estimate_nnz(camera, grid, camera_frame=True))
+
+
+def product_work(camera, grid) -> float:
+    """Multiply-adds of one matrix-free forward plus adjoint (the gathers of the slice
+    transport, the cell mix, the lenslets and the shears), from counts: the time of a
+    matrix-free product is this times a rate measured once per device (``Rates``)."""
+    from . import resources as rsc
+    from .cameras import PlenopticCamera
+    from .lightfield import Grid1D
+    (ns, nt, nz), m, rotated = rsc.camera_frame_shape(camera, grid)
+    nks, nkt = (int(k) for k in camera.model.angular_samples)
+    Ns, Nt = (int(n) for n in camera.pixels)
+    pitch = float(np.mean(grid.voxel_size)) / m
+    src = (Grid1D(ns, pitch), Grid1D(nt, pitch))
+    plen = isinstance(camera, PlenopticCamera)
+    if plen:
+        nas, nat, lenslets = rsc._array_plane(camera)
+        ap = camera.model.array_pitch or camera.pitch
+        dst = (Grid1D(nas, ap), Grid1D(nat, ap))
+    else:
+        nas, nat, lenslets = Ns, Nt, 0
+        dst = camera.detector_grids
+    depth = float(np.linalg.norm(np.subtract(camera.position, grid.center)))
+    widths = (2 * camera.lens_radius / nks, 2 * camera.lens_radius / nkt)
+    ts, tt, _, _ = rsc._slice_taps(camera, [depth], src, dst, widths)
+    if plen:
+        mla = camera.microlens_array
+        patch = 2 * mla.radius / ap + 2
+        det_patch = max(mla.lattice_pitch, 2 * camera.lens_radius * mla.distance_to_detector
+                        / mla.distance_from_lens) / camera.pitch + 3
+        per_slice = nkt * ns * nat * tt + nks * nkt * nas * nat * ts
+        extra = nks * nkt * lenslets * patch * det_patch * min(patch, rsc.SHEAR_TAPS)
+    else:
+        per_slice = nkt * ns * Nt * tt + nks * nkt * ns * Nt + nks * Ns * Nt * ts
+        extra = 0.0
+    shears = 3.0 * ns * nt * nz * rsc.SHEAR_TAPS if rotated else 0.0
+    return 2.0 * (float(nz) * per_slice + extra + shears)
+
+
+# -- the automatic choice ----------------------------------------------------------------
+
+#: host bytes per non-zero while a matrix is assembled (the triplets, the CSR and its transpose;
+#: measured 52 for the small plenoptic camera)
+BUILD_BYTES_PER_NNZ = 56
+#: ... per non-zero of a rotated camera's camera-frame matrix (its dense blocks with their zeros,
+#: their indices, the product with the resampling; measured 105 in float64 for the small problem)
+FRAME_BYTES_PER_NNZ = 100
+#: bytes per non-zero of the operator kept for the solver: the CSR and the CSR of its transpose
+HELD_BYTES_PER_NNZ = 16
+#: used until this device's rates are measured (this project's 2-core CPU, PoCL)
+DEFAULT_RATES: dict[str, Any] = {"mf_s_per_unit": {"single_lens": 2e-9, "plenoptic": 2e-9}, "csr_s_per_nnz": 4e-9,
+                                 "device_csr_s_per_nnz": None,
+                                 "assembly_s_per_nnz": {"single_lens": 1e-6, "plenoptic": 5e-7}}
+#: the layout of rates.json (rates of another layout are measured again)
+RATES_FORMAT = 2
+
+
+def device_key(device=None) -> str:
+    """Names the hardware the rates belong to: the OpenCL device (platform, name, driver,
+    compute units) and the host's processor count."""
+    parts = [f"cpus={os.cpu_count()}"]
+    try:
+        import pyopencl as cl
+
+        from .opencl_model import choose_device
+        dev = device if isinstance(device, cl.Device) else choose_device(device)
+        parts += [dev.platform.name.strip(), dev.name.strip(), dev.driver_version.strip(),
+                  f"units={dev.max_compute_units}"]
+    except Exception:                   # noqa: BLE001 - no OpenCL: the host alone
+        parts.append("no-opencl")
+    return "|".join(parts)
+
+
+@dataclass
+class Rates:
+    """Seconds per unit of work on one device: matrix-free (per ``product_work`` unit, per
+    camera kind), a CSR forward plus adjoint per non-zero (host scipy, and on the device),
+    assembly per non-zero (the plan, which both paths build, not counted).  Measured once per
+    device (``measure``) and kept in the cache
+    folder (``rates.json``)."""
+    mf_s_per_unit: dict
+    csr_s_per_nnz: float
+    device_csr_s_per_nnz: float | None
+    assembly_s_per_nnz: dict          # per camera kind (a rotated camera pays for its camera-frame matrix)
+    measured: bool = False
+
+    @staticmethod
+    def for_device(device=None, cache=None, measure: bool = True) -> Rates:
+        folder = _cache_root(cache)
+        key = device_key(device)
+        path = folder / "rates.json" if folder is not None else None
+        table = {}
+        if path is not None and path.is_file():
+            try:
+                table = json.loads(path.read_text())
+            except (OSError, ValueError):
+                table = {}
+        entry = table.get(key) if isinstance(table, dict) else None
+        if isinstance(entry, dict) and entry.get("format") == RATES_FORMAT:
+            return Rates(entry["mf_s_per_unit"], entry["csr_s_per_nnz"], entry.get("device_csr_s_per_nnz"),
+                         entry["assembly_s_per_nnz"], True)
+        if not measure:
+            return Rates(**DEFAULT_RATES)
+        rates = Rates.measure(device)
+        if path is not None:
+            from .io import OutputError, write_json
+            table = table if isinstance(table, dict) else {}
+            table[key] = {"format": RATES_FORMAT, "mf_s_per_unit": rates.mf_s_per_unit,
+                          "csr_s_per_nnz": rates.csr_s_per_nnz,
+                          "device_csr_s_per_nnz": rates.device_csr_s_per_nnz,
+                          "assembly_s_per_nnz": rates.assembly_s_per_nnz}
+            try:
+                write_json(path, table)
+            except OutputError:
+                pass
+        return rates
+
+    @staticmethod
+    def measure(device=None) -> Rates:
+        """Time a probe set-up (a 24³ volume, a 96² single-lens camera at 30°, a 128²
+        plenoptic camera; 8² cells) matrix-free and assembled, a few seconds."""
+        from .scene import Scene
+        scene = Scene.from_dict(_probe_scene())
+        mf, csr, dev_csr, asm = {}, [], [], {}
+        for cam in scene.cameras:
+            r = _probe_camera(cam, scene.volume, device)
+            asm[cam.kind] = r["assembly"]
+            csr.append(r["csr"])
+            mf[cam.kind] = r["mf"]
+            if r["device_csr"] is not None:
+                dev_csr.append(r["device_csr"])
+        return Rates(mf, float(np.median(csr)), float(np.median(dev_csr)) if dev_csr else None, asm, True)
+
+
+def _probe_camera(cam, grid, device) -> dict:
+    """Seconds per unit of one probe camera: assembly and CSR products per non-zero (host and
+    device), matrix-free products per ``product_work`` unit (inf without OpenCL)."""
+    rng = np.random.default_rng(0)
+    cells = CameraCells(cam, grid)
+    model = cells.model()             # the plan: both paths build it (a cached matrix needs none)
+    t0 = time.perf_counter()
+    M = assemble(model)
+    out = {"assembly": (time.perf_counter() - t0) / max(M.nnz, 1), "mf": float("inf"), "device_csr": None}
+    x = rng.random(cells.volume_shape).astype(np.float32)
+    y = rng.random(cam.image_shape).astype(np.float32)
+    out["csr"] = _product_time(AssembledOperator(M, cam.image_shape, cells.volume_shape), x, y) / M.nnz
+    try:
+        from .system import SystemModel
+        A = SystemModel(cam, grid, device=device, check_memory=False)
+    except Exception:                   # noqa: BLE001 - no OpenCL device: the matrix-free path is not offered
+        return out
+    import pyopencl.array as cla
+    out["mf"] = _product_time(A, x, y) / product_work(cam, grid)
+    dop = AssembledOperator(M, cam.image_shape, cells.volume_shape, queue=A.queue)
+    out["device_csr"] = _product_time(dop, cla.to_device(A.queue, x), cla.to_device(A.queue, y), A.queue) / M.nnz
+    return out
+
+
+def _product_time(op, x, y, queue=None, repeats=3) -> float:
+    """Best time of ``op.forward(x)`` and ``op.adjoint(y)`` (waiting for ``queue``)."""
+    def product():
+        op.forward(x)
+        op.adjoint(y)
+        if queue is not None:
+            queue.finish()
+    return _best(product, repeats)
+
+
+def _best(f, repeats=3) -> float:
+    f()
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        f()
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def _probe_scene() -> dict:
+    def cam(name, kind, yaw, pixels, pitch):
+        y = np.radians(yaw)
+        c = {"name": name, "kind": kind, "look_at": [0.0, 0.0, 0.0], "up": [0.0, 1.0, 0.0],
+             "detector": {"pixels": [pixels, pixels], "pitch": pitch},
+             "model": {"angular_basis": "pillbox", "angular_samples": [8, 8]}}
+        if kind == "single_lens":
+            d = 1.0 / (1.0 / 30.0 - 1.0 / 31.3)
+            c.update(position=[d * np.sin(y), 0.0, -d * np.cos(y)], lens={"focal_length": 30.0, "radius": 5.0})
+            c["detector"]["distance"] = 31.3
+        else:
+            c.update(position=[0.0, 0.0, -828.0], lens={"focal_length": 105.0, "radius": 4.5},
+                     microlens_array={"distance_from_lens": 112.0, "distance_to_detector": 2.2, "radius": 0.1,
+                                      "focal_lengths": [2.8, 3.0, 3.2], "pattern": "hex"})
+        return c
+    return {"volume": {"shape": [24, 24, 24], "voxel_size": [2.0] * 3, "center": [0.0, 0.0, 0.0]},
+            "camera": [cam("single", "single_lens", 30.0, 96, 0.04), cam("plenoptic", "plenoptic", 0.0, 128, 0.032)]}
+
+
+def _cache_root(cache) -> Path | None:
+    if cache is False or (isinstance(cache, AssemblyCache) and not cache.enabled):
+        return None
+    if isinstance(cache, AssemblyCache):
+        assert cache.folder is not None
+        return cache.folder.parent
+    return default_cache_dir() if cache in (None, True) else Path(cache)
+
+
+@dataclass
+class Choice:
+    """What ``backend = "auto"`` picked for one camera and why (one line)."""
+    camera: str
+    backend: str                     # "assembled" or "opencl"
+    reason: str
+    nnz_estimate: float
+    seconds_assembled: float
+    seconds_matrix_free: float
+
+
+def choose(camera, grid, products: int = 200, cache=None, device=None, rates: Rates | None = None,
+           host_bytes: float | None = None, device_bytes: float | None = None, on_device: bool = False,
+           cells=None) -> Choice:
+    """Matrix-free or assembled for one camera: the matrix must fit (``BUILD_BYTES_PER_NNZ``
+    per estimated non-zero on the host while it is built; ``HELD_BYTES_PER_NNZ`` on the
+    device when applied there), then the faster to ``products`` forward+adjoint pairs,
+    counting the assembly unless the matrix is in the cache."""
+    from .resources import gib, host_available
+    store = AssemblyCache.of(cache)
+    key = fingerprint(camera, grid, cells)
+    cached_nnz = _cached_nnz(store, key)
+    nnz = float(cached_nnz) if cached_nnz is not None else estimate_nnz(camera, grid)
+    rates = rates or Rates.for_device(device, cache)
+    have = host_available() if host_bytes is None else host_bytes
+    mf_rate = rates.mf_s_per_unit.get(camera.kind, max(rates.mf_s_per_unit.values()))
+    t_mf = products * mf_rate * product_work(camera, grid)
+    csr_rate = rates.device_csr_s_per_nnz if (on_device and rates.device_csr_s_per_nnz) else rates.csr_s_per_nnz
+    asm_rate = rates.assembly_s_per_nnz.get(camera.kind, max(rates.assembly_s_per_nnz.values()))
+    t_build = 0.0 if cached_nnz is not None else asm_rate * nnz
+    t_asm = t_build + products * csr_rate * nnz
+    need = HELD_BYTES_PER_NNZ * nnz if cached_nnz is not None else build_bytes(camera, grid, nnz)
+    size = f"{nnz / 1e6:.3g}M non-zeros{' (cached)' if cached_nnz is not None else ' (estimated)'}"
+    if have is not None and need > 0.8 * have:
+        return Choice(camera.name, "opencl", f"matrix-free: the matrix ({size}) needs about {gib(need)} of "
+                      f"host memory, {gib(have)} available", nnz, t_asm, t_mf)
+    if on_device and device_bytes is not None and HELD_BYTES_PER_NNZ * nnz > 0.8 * device_bytes:
+        return Choice(camera.name, "opencl", f"matrix-free: the matrix ({size}) needs about "
+                      f"{gib(HELD_BYTES_PER_NNZ * nnz)} of device memory, {gib(device_bytes)} there", nnz, t_asm, t_mf)
+    how = "from the cache" if cached_nnz is not None else f"assembly ≈ {t_build:.1f} s"
+    if t_asm < t_mf:
+        return Choice(camera.name, "assembled", f"assembled: {size}, {how}, ≈ {t_asm:.1f} s for {products} "
+                      f"products against ≈ {t_mf:.1f} s matrix-free", nnz, t_asm, t_mf)
+    return Choice(camera.name, "opencl", f"matrix-free: ≈ {t_mf:.1f} s for {products} products against "
+                  f"≈ {t_asm:.1f} s assembled ({size}, {how})", nnz, t_asm, t_mf)
+
+
+def _cached_nnz(store: AssemblyCache, key: str) -> int | None:
+    """The non-zeros of a matrix in the cache (read from its row pointers only), or None."""
+    if key in _MEMORY:
+        return int(_MEMORY[key].nnz)
+    if not store.enabled or not store.path(key).is_file():
+        return None
+    try:
+        with np.load(store.path(key), allow_pickle=False) as z:
+            return int(z["indptr"][-1]) if str(z["key"]) == key else None
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, IndexError):
+        return None
