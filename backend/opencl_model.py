@@ -98,13 +98,21 @@ class DeviceContext:
     queue: object
     kernels: dict
     pool: object
+    #: profiling only (``profiling_context``): (kernel, global size, args, event) per launch
+    #: and the shape of every pool array handed out
+    events: list | None = None
+    allocations: list | None = None
 
     def launch(self, name: str, size: tuple, *args):
         """Run kernel ``name`` over the global ``size``; arrays are passed as their buffers."""
-        self.kernels[name](self.queue, size, None, *[getattr(a, "data", a) for a in args])
+        evt = self.kernels[name](self.queue, size, None, *[getattr(a, "data", a) for a in args])
+        if self.events is not None:
+            self.events.append((name, tuple(size), args, evt))
 
     def empty(self, shape):
         """An uninitialised float32 array from the pool."""
+        if self.allocations is not None:
+            self.allocations.append(tuple(int(n) for n in shape))
         return _cl().array.empty(self.queue, tuple(int(n) for n in shape), np.float32, allocator=self.pool)
 
     def upload(self, a: np.ndarray, dtype=None):
@@ -126,6 +134,8 @@ def device_context(device=None) -> DeviceContext:
     cached per device."""
     cl = _cl()
     import pyopencl.tools
+    if isinstance(device, DeviceContext):
+        return device
     dev = device if isinstance(device, cl.Device) else choose_device(device)
     key = dev.int_ptr
     if key not in _CONTEXTS:
@@ -142,6 +152,19 @@ def device_context(device=None) -> DeviceContext:
         pool = pyopencl.tools.MemoryPool(pyopencl.tools.ImmediateAllocator(queue))
         _CONTEXTS[key] = DeviceContext(ctx, queue, kernels, pool)
     return _CONTEXTS[key]
+
+
+def profiling_context(device=None) -> DeviceContext:
+    """A fresh ``DeviceContext`` on the same device, context and kernels whose queue records
+    OpenCL profiling events for every launch (``events``) and counts pool arrays
+    (``allocations``); pass it as ``device`` to ``SystemModel``.  For profile runs only:
+    profiling queues may serialise work."""
+    cl = _cl()
+    import pyopencl.tools
+    base = device_context(device)
+    queue = cl.CommandQueue(base.context, properties=cl.command_queue_properties.PROFILING_ENABLE)
+    pool = pyopencl.tools.MemoryPool(pyopencl.tools.ImmediateAllocator(queue))
+    return DeviceContext(base.context, queue, base.kernels, pool, events=[], allocations=[])
 
 
 def context_for(device=None):

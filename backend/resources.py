@@ -252,6 +252,8 @@ def device_limits(device=None) -> tuple[float, float, str] | None:
         from .opencl_model import OpenCLUnavailable, choose_device
         try:
             import pyopencl as cl
+            if hasattr(device, "queue"):         # a DeviceContext (e.g. a profiling one)
+                device = device.queue.device
             dev = device if isinstance(device, cl.Device) else choose_device(device)
         except OpenCLUnavailable:
             return None

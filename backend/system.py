@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import signal
 import threading
+import time
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -66,11 +67,15 @@ class SystemModel(LinearOperator):
             self._build(camera, grid, backend, device)
 
     def _build(self, camera: Camera, grid: VolumeGrid, backend: str, device):
+        clock = time.perf_counter
+        t = {"start": clock()}
         R = look_at_rotation(camera.position, camera.look_at, camera.up)
         self.resampling = Resampling.build(R, grid.shape, grid.voxel_size,
                                            camera.model.rotation_oversample)
+        t["resampling"] = clock()
         lens = R.T @ (np.asarray(camera.position, float) - np.asarray(grid.center, float))
         self.plan: CameraPlan = camera.build_plan(self.resampling.out_grid, lens)
+        t["plan"] = clock()
         factory: _DeviceStages | reference.ReferenceStages
         if backend == "opencl":
             from .opencl_stages import DeviceStages
@@ -79,7 +84,14 @@ class SystemModel(LinearOperator):
         else:
             factory = reference.STAGES
             self._device = None
-        self.stages = Composition(camera.stages(self.plan, factory) + [factory.resampling(self.resampling)])
+        t["device"] = clock()
+        stages = camera.stages(self.plan, factory)
+        t["camera stages"] = clock()
+        self.stages = Composition(stages + [factory.resampling(self.resampling)])
+        t["resampling stage"] = clock()
+        #: seconds per step of the build (README "Speed"): rotation factors, plan, device
+        #: context (and program build, first time), the camera's stages, the resampling stage
+        self.build_timings = {k: t[k] - t[p] for p, k in zip(list(t), list(t)[1:])}
         self.domain_shape = self.volume_shape
         self.range_shape = self.image_shape
         self.dtype = np.dtype(np.float32) if backend == "opencl" else np.dtype(np.float64)
