@@ -14,10 +14,10 @@ from typing import ClassVar
 
 import numpy as np
 
-from .lightfield import AngularGrid, Grid1D, basis_volume, disk_coverage
-from .optics import RayMap, compose, propagation, thin_lens
+from .lightfield import AngularGrid, Grid1D, basis_volume
+from .optics import RayMap, compose, disk_rect_areas, propagation, thin_lens
 from .rotation import Grid3
-from .transport import Transport1D
+from .transport import Transport1D, transport_parameters
 
 
 @dataclass(frozen=True)
@@ -302,26 +302,39 @@ def _axis_maps(camera: Camera, distance: float, to: float) -> tuple[RayMap, RayM
     return to_target, to_angular
 
 
-def _lenslet_transports(camera: PlenopticCamera, cs: float, ct: float, f: float,
-                        src_s: Grid1D, src_t: Grid1D, dst_s: Grid1D, dst_t: Grid1D):
+def _lenslet_maps(camera: PlenopticCamera, c, f):
+    """(to_target, to_angular) ray maps of lenslets centred at ``c`` (an array: one axis of
+    many lenslets at once) with focal lengths ``f``."""
     mla = camera.microlens_array
+    f = np.asarray(f, dtype=float)
+    lens = RayMap(D=-1.0 / f, F=np.asarray(c, dtype=float) / f)      # thin_lens(f, c), elementwise
+    return propagation(mla.distance_to_detector), compose(propagation(mla.distance_from_lens), lens).inverse()
+
+
+def _lenslet_parameters(camera: PlenopticCamera, cs, ct, f):
+    """Per axis (s, t): (alpha, offsets (L, cells), width, height, scale) of every lenslet's
+    transport (``Transport1D.between`` for arrays of lenslets)."""
     ang = camera.angular_grid
     ws, wt = ang.cell_widths
-    to_target = propagation(mla.distance_to_detector)
     out = []
-    for c, src, dst, cells, width in ((cs, src_s, dst_s, ang.s_grid, ws), (ct, src_t, dst_t, ang.t_grid, wt)):
-        to_angular = compose(propagation(mla.distance_from_lens), thin_lens(f, c)).inverse()
-        out.append(Transport1D.between(src, dst, to_target, to_angular, cells.centers, width,
-                                       camera.model.angular_basis))
+    for c, cells, width in ((cs, ang.s_grid, ws), (ct, ang.t_grid, wt)):
+        to_target, to_angular = _lenslet_maps(camera, c, f)
+        out.append(transport_parameters(to_target, to_angular, cells.centers, width,
+                                        camera.model.angular_basis, camera.pitch))
     return out
 
 
-def _lenslet_footprint(camera, cs, ct, f):
-    """Detector interval per axis reached through one lenslet, over the whole aperture."""
+def _lenslet_footprints(camera: PlenopticCamera, cs, ct, f):
+    """Detector interval per axis reached through each lenslet, over the whole aperture:
+    ((s0, s1), (t0, t1)), arrays over the lenslets (``Transport1D.target_range`` of a
+    one-pixel source as wide as the lenslet)."""
     r = camera.microlens_array.radius
-    pt = Grid1D(1, 2 * r)
-    ts, tt = _lenslet_transports(camera, cs, ct, f, pt.shifted(cs), pt.shifted(ct), pt, pt)
-    return ts.target_range(), tt.target_range()
+    out = []
+    for c, (alpha, offsets, width, _, _) in zip((cs, ct), _lenslet_parameters(camera, cs, ct, f)):
+        a, b = alpha * (c - r), alpha * (c + r)
+        out.append((np.minimum(a, b) + offsets.min(axis=-1) - 0.5 * width,
+                    np.maximum(a, b) + offsets.max(axis=-1) + 0.5 * width))
+    return out
 
 
 def _array_grids(camera: PlenopticCamera, lenslets) -> tuple[Grid1D, Grid1D]:
@@ -344,12 +357,13 @@ def _reaching_lenslets(camera: PlenopticCamera):
     mla = camera.microlens_array
     # lenslets map roughly 1:1 onto the detector; search a generous margin around it
     margin = 4 * mla.lattice_pitch + mla.radius
-    out = []
-    for cs, ct, f in mla.lenslets(det_s.hi + margin, det_t.hi + margin):
-        (s0, s1), (t0, t1) = _lenslet_footprint(camera, cs, ct, f)
-        if s1 > det_s.lo and s0 < det_s.hi and t1 > det_t.lo and t0 < det_t.hi:
-            out.append((cs, ct, f))
-    return out
+    cand = mla.lenslets(det_s.hi + margin, det_t.hi + margin)
+    if not cand:
+        return []
+    cs, ct, f = (np.array(v, dtype=float) for v in zip(*cand))
+    (s0, s1), (t0, t1) = _lenslet_footprints(camera, cs, ct, f)
+    keep = (s1 > det_s.lo) & (s0 < det_s.hi) & (t1 > det_t.lo) & (t0 < det_t.hi)
+    return [l for l, k in zip(cand, keep) if k]
 
 
 def _index_range(grid: Grid1D, lo: float, hi: float) -> slice:
@@ -363,19 +377,62 @@ def _sub_grid(grid: Grid1D, sl: slice) -> Grid1D:
     return Grid1D(n, grid.pitch, grid.first + (sl.start + (n - 1) / 2) * grid.pitch)
 
 
+def _index_ranges(grid: Grid1D, lo, hi):
+    """``_index_range`` elementwise: (start, stop) arrays."""
+    a = np.floor((lo - grid.lo) / grid.pitch).astype(np.int64)
+    b = np.ceil((hi - grid.lo) / grid.pitch).astype(np.int64)
+    return np.maximum(a, 0), np.minimum(b, grid.n)
+
+
 def _lenslet_plans(camera, lenslets, arr_s, arr_t, det_s, det_t) -> list[LensletPlan]:
+    """Every lenslet's patches, mask and transports, computed for all lenslets at once (the
+    same arithmetic as one lenslet at a time, elementwise)."""
+    if not lenslets:
+        return []
     r = camera.microlens_array.radius
+    cs, ct, f = (np.array(v, dtype=float) for v in zip(*lenslets))
+    src = [_index_ranges(g, c - r, c + r) for g, c in ((arr_s, cs), (arr_t, ct))]
+    (s0, s1), (t0, t1) = _lenslet_footprints(camera, cs, ct, f)
+    dst = [_index_ranges(det_s, s0, s1), _index_ranges(det_t, t0, t1)]
+    masks = _lenslet_masks(arr_s, arr_t, src, cs, ct, r)
+    (as_, os_, ws_, hs_, ss_), (at_, ot_, wt_, ht_, st_) = _lenslet_parameters(camera, cs, ct, f)
     plans = []
-    for cs, ct, f in lenslets:
-        src_s = _index_range(arr_s, cs - r, cs + r)
-        src_t = _index_range(arr_t, ct - r, ct + r)
-        gs, gt = _sub_grid(arr_s, src_s), _sub_grid(arr_t, src_t)
-        (s0, s1), (t0, t1) = _lenslet_footprint(camera, cs, ct, f)
-        dst_s, dst_t = _index_range(det_s, s0, s1), _index_range(det_t, t0, t1)
-        if dst_s.stop <= dst_s.start or dst_t.stop <= dst_t.start:
+    for m in range(len(lenslets)):
+        sls, slt = slice(int(src[0][0][m]), int(src[0][1][m])), slice(int(src[1][0][m]), int(src[1][1][m]))
+        dls, dlt = slice(int(dst[0][0][m]), int(dst[0][1][m])), slice(int(dst[1][0][m]), int(dst[1][1][m]))
+        if dls.stop <= dls.start or dlt.stop <= dlt.start:
             continue
-        ds_grid, dt_grid = _sub_grid(det_s, dst_s), _sub_grid(det_t, dst_t)
-        ts, tt = _lenslet_transports(camera, cs, ct, f, gs, gt, ds_grid, dt_grid)
-        mask = disk_coverage(gs, gt, cs, ct, r)
-        plans.append(LensletPlan((cs, ct), f, src_s, src_t, dst_s, dst_t, mask, ts, tt))
+        gs, gt = _sub_grid(arr_s, sls), _sub_grid(arr_t, slt)
+        ts = Transport1D(gs, _sub_grid(det_s, dls), float(as_[m]), os_[m], float(ws_[m]), float(hs_[m]),
+                         float(ss_[m]))
+        tt = Transport1D(gt, _sub_grid(det_t, dlt), float(at_[m]), ot_[m], float(wt_[m]), float(ht_[m]),
+                         float(st_[m]))
+        mask = masks[m, :sls.stop - sls.start, :slt.stop - slt.start]
+        plans.append(LensletPlan((float(cs[m]), float(ct[m])), float(f[m]), sls, slt, dls, dlt, mask, ts, tt))
     return plans
+
+
+def _lenslet_masks(arr_s: Grid1D, arr_t: Grid1D, src, cs, ct, r) -> np.ndarray:
+    """(L, p_s, p_t) open fraction of each pixel of each lenslet's source patch (padded with
+    zeros): ``disk_coverage`` of every lenslet at once."""
+    (a0, a1), (b0, b1) = src
+    ps, pt = int((a1 - a0).max()), int((b1 - b0).max())
+    i = a0[:, None] + np.arange(ps)[None, :]
+    j = b0[:, None] + np.arange(pt)[None, :]
+    # the centres of each sub-grid, as _sub_grid(...).centers computes them
+    ns, nt = (a1 - a0), (b1 - b0)
+    cen_s = arr_s.first + (a0 + (ns - 1) / 2) * arr_s.pitch
+    cen_t = arr_t.first + (b0 + (nt - 1) / 2) * arr_t.pitch
+    gs = cen_s[:, None] + (np.arange(ps)[None, :] - (ns[:, None] - 1) / 2.0) * arr_s.pitch
+    gt = cen_t[:, None] + (np.arange(pt)[None, :] - (nt[:, None] - 1) / 2.0) * arr_t.pitch
+    hs, ht = arr_s.pitch / 2, arr_t.pitch / 2
+    s = (gs - cs[:, None])[:, :, None]
+    t = (gt - ct[:, None])[:, None, :]
+    near = np.hypot(np.maximum(np.abs(s) - hs, 0), np.maximum(np.abs(t) - ht, 0))
+    far = np.hypot(np.abs(s) + hs, np.abs(t) + ht)
+    out = np.where(far <= r, 1.0, 0.0)
+    rim = (near < r) & (far > r)
+    m, a, b = np.nonzero(rim)
+    out[m, a, b] = disk_rect_areas(s[m, a, 0] - hs, s[m, a, 0] + hs, t[m, 0, b] - ht, t[m, 0, b] + ht, r) / (4 * hs * ht)
+    inside = (i < a1[:, None])[:, :, None] & (j < b1[:, None])[:, None, :]
+    return np.where(inside, out, 0.0)

@@ -188,8 +188,10 @@ def cmd_study_reconstruction(args) -> int:
 
 
 def cmd_bench(args) -> int:
-    from ..experiments.bench import reconstruction_bench, run_bench, scaling_series
-    if args.reconstruction:
+    from ..experiments.bench import build_only, reconstruction_bench, run_bench, scaling_series
+    if args.build_only:
+        report = build_only(args.problem, device=args.device)
+    elif args.reconstruction:
         report = reconstruction_bench(csr=not args.no_csr, device=args.device)
     elif args.scaling:
         report = scaling_series(tuple(args.scaling), device=args.device)
@@ -270,6 +272,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "iterations, writing) for the small three-camera problem, then the time per FISTA "
                         "iteration, matrix-free against CSR (small and the authors' three 256² single-lens "
                         "set-up); the report also goes to out/bench_reconstruction/bench_reconstruction.json")
+    b.add_argument("--build-only", action="store_true",
+                   help="instead: build every camera's model of --problem and hold them all; time per "
+                        "camera and step, peak host memory (RSS, traced Python allocations) and device bytes")
     b.add_argument("--scaling", type=int, nargs="+", metavar="N",
                    help="instead: CSR/matrix-free ratios for the set-up at N³ voxels (plot in out/bench_scaling)")
     b.set_defaults(func=cmd_bench)

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .optics import disk_rect_area
+from .optics import disk_rect_areas
 
 ANGULAR_BASES = ("pillbox", "dirac")
 
@@ -112,8 +112,8 @@ def disk_coverage(grid_s: Grid1D, grid_t: Grid1D, cs: float, ct: float, r: float
     near = np.hypot(np.maximum(np.abs(s) - hs, 0), np.maximum(np.abs(t) - ht, 0))
     far = np.hypot(np.abs(s) + hs, np.abs(t) + ht)
     out = np.where(far <= r, 1.0, 0.0)
-    for a, b in zip(*np.nonzero((near < r) & (far > r))):
-        out[a, b] = disk_rect_area(s[a, 0] - hs, s[a, 0] + hs, t[0, b] - ht, t[0, b] + ht, r) / (4 * hs * ht)
+    a, b = np.nonzero((near < r) & (far > r))
+    out[a, b] = disk_rect_areas(s[a, 0] - hs, s[a, 0] + hs, t[0, b] - ht, t[0, b] + ht, r) / (4 * hs * ht)
     return out
 
 

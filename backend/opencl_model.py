@@ -75,7 +75,8 @@ _I, _F = np.int32, np.float32
 KERNEL_ARGS: dict[str, tuple] = {
     "permute3": (None, None) + (_I,) * 7,                 # in, out; n1 n2 base st0 st1 st2 m
     "block_sum3": (None, None) + (_I,) * 3,               # fine, coarse; n1 n2 m
-    "shear_axis": (None,) * 4 + (_I,) * 4,                # in out C J; n_in n_out n_inner taps
+    "band_table": (None,) * 4 + (_I,) * 4,                # J C P O; n_cells n_rows width transpose
+    "shear_axis": (None,) * 3 + (_I,) * 6,                # in out G; n_in n_out n_inner n2 taps transpose
     "t_filter": (None,) * 4 + (_I,) * 5 + (_F, _I),       # X T Ct Jt; nkt ns nt_in nt_out taps; scale; z0
     "t_filter_adjoint": (None,) * 4 + (_I,) * 5 + (_F, _I),
     "mix_cells": (None,) * 3 + (_I,) * 3,                 # in out W; na nb m
@@ -102,6 +103,9 @@ class DeviceContext:
     #: and the shape of every pool array handed out
     events: list | None = None
     allocations: list | None = None
+    #: the float type footprint entries are computed in on this device (float64 where it has
+    #: cl_khr_fp64, as the host reference; else float32)
+    real: type = np.float32
 
     def launch(self, name: str, size: tuple, *args):
         """Run kernel ``name`` over the global ``size``; arrays are passed as their buffers."""
@@ -124,9 +128,9 @@ class DeviceContext:
         """A table kept for the model's lifetime (outside the pool, counted on its own)."""
         return _cl().array.to_device(self.queue, np.ascontiguousarray(a))
 
-    def work_buffer(self, shape):
+    def work_buffer(self, shape, dtype=np.float32):
         """A buffer kept for the model's lifetime, overwritten by every call."""
-        return _cl().array.empty(self.queue, tuple(int(n) for n in shape), np.float32)
+        return _cl().array.empty(self.queue, tuple(int(n) for n in shape), dtype)
 
 
 def device_context(device=None) -> DeviceContext:
@@ -142,7 +146,9 @@ def device_context(device=None) -> DeviceContext:
         ctx = cl.Context([dev])
         queue = cl.CommandQueue(ctx)
         src = (KERNEL_DIR / "camera.cl").read_text()
-        prg = cl.Program(ctx, src).build()
+        fp64 = "cl_khr_fp64" in dev.extensions
+        # constant options, so pyopencl's binary cache (keyed by source and options) is reused
+        prg = cl.Program(ctx, src).build(options=["-DREAL_DOUBLE"] if fp64 else [])
         kernels = {k.function_name: k for k in prg.all_kernels()}
         for name, types in KERNEL_ARGS.items():
             k = kernels[name]
@@ -150,7 +156,7 @@ def device_context(device=None) -> DeviceContext:
                 raise AssertionError(f"camera.cl {name} takes {k.num_args} arguments, KERNEL_ARGS lists {len(types)}")
             k.set_scalar_arg_dtypes(list(types))
         pool = pyopencl.tools.MemoryPool(pyopencl.tools.ImmediateAllocator(queue))
-        _CONTEXTS[key] = DeviceContext(ctx, queue, kernels, pool)
+        _CONTEXTS[key] = DeviceContext(ctx, queue, kernels, pool, real=np.float64 if fp64 else np.float32)
     return _CONTEXTS[key]
 
 
@@ -164,7 +170,7 @@ def profiling_context(device=None) -> DeviceContext:
     base = device_context(device)
     queue = cl.CommandQueue(base.context, properties=cl.command_queue_properties.PROFILING_ENABLE)
     pool = pyopencl.tools.MemoryPool(pyopencl.tools.ImmediateAllocator(queue))
-    return DeviceContext(base.context, queue, base.kernels, pool, events=[], allocations=[])
+    return DeviceContext(base.context, queue, base.kernels, pool, events=[], allocations=[], real=base.real)
 
 
 def context_for(device=None):

@@ -22,6 +22,7 @@ from .cameras import CameraPlan
 from .opencl_model import DeviceContext, _cl, device_context
 from .operators import LinearOperator
 from .rotation import Grid3, Resampling
+from .transport import band_taps
 
 WORK_BUFFER_FLOATS = 1 << 21      # 8 MB per slice work buffer; more slices go in chunks
 
@@ -44,25 +45,69 @@ class BandPair:
     adjoint: Band
 
 
-def _stacked_bands(transports, upload, rows=None, rows_T=None) -> BandPair:
+def _stacked_bands(transports, dc: DeviceContext, rows=None, rows_T=None) -> BandPair:
     """Forward and transposed bands of several ``Transport1D`` (one per slice or
     lenslet) with common tap counts, stacked; ``rows``/``rows_T`` pad each block's
-    rows (lenslet patches differ in size; padded rows are zero)."""
-    taps = max(t.taps() for t in transports)
-    tapsT = max(t.taps(transpose=True) for t in transports)
+    rows (lenslet patches differ in size; padded rows are zero).  The entries are
+    computed on the device (``band_table``, the formula of ``transport.footprint_band``)."""
+    tr = list(transports)
+    alpha = np.array([t.alpha for t in tr])
+    width = np.array([t.width for t in tr])
+    sp, dp = np.array([t.src.pitch for t in tr]), np.array([t.dst.pitch for t in tr])
+    sn, dn = np.array([t.src.n for t in tr]), np.array([t.dst.n for t in tr])
+    reach = 0.5 * (dp + width) + 0.5 * np.abs(alpha) * sp
+    # transport.band_taps, elementwise
+    taps_T = np.minimum(np.ceil(2 * reach / dp).astype(np.int64) + 2, dn)
+    point = np.abs(alpha) * sp <= 1e-9 * dp
+    taps_F = np.where(point, sn, np.minimum(np.ceil(2 * reach / np.where(point, 1.0, np.abs(alpha) * sp))
+                                            .astype(np.int64) + 2, sn))
+    params = np.stack([alpha, width, np.array([t.height * t.scale for t in tr]), sp,
+                       np.array([t.src.center for t in tr]), sn, dp, np.array([t.dst.center for t in tr]), dn,
+                       np.zeros(len(tr))], axis=1)
+    offsets = dc.upload_table(np.stack([np.asarray(t.offsets, float) for t in tr]).astype(dc.real))
+    n_cells = offsets.shape[1]
 
-    def stack(transpose, n_rows, n_taps) -> Band:
-        parts = [t.band(n_taps, transpose) for t in transports]
-        n_rows = n_rows or max(p[0].shape[-1] for p in parts)
-        width = max(p[1].shape[-1] for p in parts)
-        J = np.zeros((len(parts), parts[0][0].shape[0], n_rows), np.int32)
-        C = np.zeros((len(parts), parts[0][0].shape[0], n_rows, width), np.float32)
-        for i, (j, c) in enumerate(parts):
-            J[i, :, :j.shape[1]] = j
-            C[i, :, :c.shape[1], :c.shape[2]] = c
-        return Band(upload(J), upload(C), width)
+    def stack(transpose, n_rows, taps) -> Band:
+        cols = dn if transpose else sn
+        own = np.minimum(taps, cols)
+        w = int(own.max())
+        n_rows = int(n_rows or (sn if transpose else dn).max())
+        P = params.copy()
+        P[:, 9] = own
+        J = dc.work_buffer((len(tr), n_cells, n_rows), np.int32)
+        C = dc.work_buffer((len(tr), n_cells, n_rows, w))
+        dc.launch("band_table", (n_rows, n_cells, len(tr)), J, C, dc.upload_table(P.astype(dc.real)), offsets,
+                  n_cells, n_rows, w, int(transpose))
+        Jc, Cc, wc = _compact_band(J.get(), C.get(), cols)
+        if wc == w:
+            return Band(J, C, w)
+        return Band(dc.upload_table(Jc), dc.upload_table(Cc), wc)
 
-    return BandPair(stack(False, rows, taps), stack(True, rows_T, tapsT))
+    return BandPair(stack(False, rows, int(taps_F.max())), stack(True, rows_T, int(taps_T.max())))
+
+
+def _compact_band(J: np.ndarray, C: np.ndarray, cols_n: np.ndarray):
+    """The same band with the taps that are zero in every row dropped: each row starts at its
+    first non-zero entry (kept inside its block's ``cols_n`` columns), and the width is the
+    widest run of non-zeros.  The footprint's tap count (``band_taps``) allows a cell of
+    slack either side; gathers then do only the work the entries need, and sum the same
+    non-zero terms in the same order."""
+    W = C.shape[-1]
+    nz = C != 0
+    any_ = nz.any(axis=-1)
+    if not any_.any():
+        return J, C, W
+    first = np.where(any_, nz.argmax(axis=-1), 0)
+    last = np.where(any_, W - 1 - nz[..., ::-1].argmax(axis=-1), 0)
+    w = int((last - first + 1)[any_].max())
+    if w >= W:
+        return J, C, W
+    n = np.asarray(cols_n, np.int64).reshape((-1,) + (1,) * (J.ndim - 1))
+    start = np.clip(J.astype(np.int64) + first, 0, np.maximum(n - w, 0))
+    src = (start - J)[..., None] + np.arange(w)       # tap of C that lands on each new tap
+    ok = (src >= 0) & (src < W)
+    Cc = np.where(ok, np.take_along_axis(C, np.clip(src, 0, W - 1), axis=-1), 0.0).astype(np.float32)
+    return start.astype(np.int32), Cc, w
 
 
 @dataclass(frozen=True)
@@ -146,11 +191,25 @@ def _grid_shape(grid: Grid3) -> tuple[int, int, int]:
 
 @dataclass
 class ShearTables:
-    """One shear of the resampling: its axis, the array shapes before/after and the band."""
+    """One shear of the resampling: its axis, the array shapes before/after, the geometry its
+    entries are computed from on the fly (``shear_axis``: no tables) and the taps per row."""
     axis: int
     in_shape: tuple[int, int, int]
     out_shape: tuple[int, int, int]
-    band: BandPair
+    geometry: object                # device array of 12 reals (camera.cl shear_axis)
+    n2: int                         # cells of the second of the two other axes
+    taps: int                       # forward (rows: output cells)
+    taps_T: int                     # adjoint (rows: input cells)
+
+
+def _shear_tables(dc: DeviceContext, sh) -> ShearTables:
+    o1, o2 = sh.others
+    g1, g2 = sh.in_grid[o1], sh.in_grid[o2]
+    alpha, _, src, dst, sweep, height, scale = sh._kernel()
+    G = np.array([sh.coeffs[0], g1.first, g1.pitch, sh.coeffs[1], g2.first, g2.pitch,
+                  src.first, src.pitch, dst.first, dst.pitch, sweep, height * scale])
+    return ShearTables(sh.axis, _grid_shape(sh.in_grid), _grid_shape(sh.out_grid), dc.upload_table(G.astype(dc.real)),
+                       g2.n, band_taps(alpha, src, dst, sweep), band_taps(alpha, src, dst, sweep, transpose=True))
 
 
 @dataclass
@@ -176,14 +235,7 @@ class DeviceResampling(DeviceStage):
         idx = np.arange(int(np.prod(rs.world_shape))).reshape(rs.world_shape)
         turned = np.ascontiguousarray(rs.quarter_turn(idx))
         back = np.ascontiguousarray(rs.quarter_turn_adjoint(np.arange(idx.size).reshape(turned.shape)))
-        shears = []
-        for sh in rs.shears:
-            J, C, taps = sh.band()
-            JT, CT, tapsT = sh.band(transpose=True)
-            u = dc.upload_table
-            shears.append(ShearTables(sh.axis, _grid_shape(sh.in_grid), _grid_shape(sh.out_grid),
-                                      BandPair(Band(u(J), u(C.astype(np.float32)), taps),
-                                               Band(u(JT), u(CT.astype(np.float32)), tapsT))))
+        shears = [_shear_tables(dc, sh) for sh in rs.shears]
         c0, c1, c2 = turned.shape
         self.tables = ResamplingTables(StridedCopy.of(turned, rs.oversample), StridedCopy.of(back),
                                        rs.oversample, (c0, c1, c2), shears)
@@ -191,13 +243,13 @@ class DeviceResampling(DeviceStage):
         self.range_shape = tuple(g.n for g in rs.out_grid)
 
     def _shear(self, src, sh: ShearTables, adjoint: bool, out=None):
-        in_shape, out_shape = (sh.out_shape, sh.in_shape) if adjoint else (sh.in_shape, sh.out_shape)
-        band = sh.band.adjoint if adjoint else sh.band.forward
+        out_shape = sh.in_shape if adjoint else sh.out_shape
         a = sh.axis
-        outer, inner = int(np.prod(in_shape[:a])), int(np.prod(in_shape[a + 1:]))
+        outer, inner = int(np.prod(out_shape[:a])), int(np.prod(out_shape[a + 1:]))
         out = self._out(out, out_shape)
-        self.dc.launch("shear_axis", (inner, out_shape[a], outer), src, out, band.coeffs, band.start,
-                       in_shape[a], out_shape[a], inner, band.taps)
+        self.dc.launch("shear_axis", (inner, out_shape[a], outer), src, out, sh.geometry,
+                       sh.in_shape[a], sh.out_shape[a], inner, sh.n2, sh.taps_T if adjoint else sh.taps,
+                       int(adjoint))
         return out
 
     def _forward(self, x, out):
@@ -249,8 +301,8 @@ def _slice_tables(dc: DeviceContext, plan: CameraPlan) -> SliceTables:
     idx = np.arange(ns * nt * nz).reshape(ns, nt, nz)
     idxz = np.arange(ns * nt * nz).reshape(nz, ns, nt)
     nks, nkt = plan.weights.shape
-    return SliceTables(_stacked_bands([sp.s for sp in plan.slices], dc.upload_table),
-                       _stacked_bands([sp.t for sp in plan.slices], dc.upload_table),
+    return SliceTables(_stacked_bands([sp.s for sp in plan.slices], dc),
+                       _stacked_bands([sp.t for sp in plan.slices], dc),
                        StridedCopy.of(np.transpose(idx, (2, 0, 1))), StridedCopy.of(np.transpose(idxz, (1, 2, 0))),
                        float(plan.slice_thickness), (nks, nkt), plan.image_plane_shape)
 
@@ -462,8 +514,8 @@ class DeviceLenslets(DeviceStage):
         src_cover = _cover_lists([(l.src_s, l.src_t) for l in lens], (nas, nat))
         self.tables = LensletTables(
             len(lens), (nas, nat), (ps, pt), (ds, dt),
-            _stacked_bands([l.s for l in lens], u, rows=ds, rows_T=ps),
-            _stacked_bands([l.t for l in lens], u, rows=dt, rows_T=pt),
+            _stacked_bands([l.s for l in lens], dc, rows=ds, rows_T=ps),
+            _stacked_bands([l.t for l in lens], dc, rows=dt, rows_T=pt),
             u(M), u(S0), u(T0), u(np.array([l.dst_s.start for l in lens], np.int32)),
             u(np.array([l.dst_t.start for l in lens], np.int32)),
             u(det_cover), det_cover.shape[-1], u(src_cover), src_cover.shape[-1])
@@ -570,16 +622,22 @@ def _quads(n: int) -> int:
 
 
 def _cover_lists(patches, shape) -> np.ndarray:
-    """(n0, n1, max_cover) int32: indices of the patches covering each pixel, -1 padded."""
-    count = np.zeros(shape, np.int32)
-    for a, b in patches:
-        count[a, b] += 1
-    mc = max(int(count.max()), 1)
-    out = -np.ones(shape + (mc,), np.int32)
-    fill = np.zeros(shape, np.int32)
-    for m, (a, b) in enumerate(patches):
-        sub = fill[a, b]
-        ii, jj = np.meshgrid(np.arange(a.start, a.stop), np.arange(b.start, b.stop), indexing="ij")
-        out[ii, jj, sub] = m
-        fill[a, b] += 1
-    return out
+    """(n0, n1, max_cover) int32: indices of the patches covering each pixel, -1 padded, in
+    patch order."""
+    a0, a1 = (np.array([p[0].start for p in patches]), np.array([p[0].stop for p in patches]))
+    b0, b1 = (np.array([p[1].start for p in patches]), np.array([p[1].stop for p in patches]))
+    ha, hb = int((a1 - a0).max(initial=0)), int((b1 - b0).max(initial=0))
+    # every (patch, pixel) pair of the padded patches, then only the real ones
+    i = a0[:, None, None] + np.arange(ha)[None, :, None]
+    j = b0[:, None, None] + np.arange(hb)[None, None, :]
+    real = (i < a1[:, None, None]) & (j < b1[:, None, None])
+    m = np.broadcast_to(np.arange(len(patches))[:, None, None], real.shape)[real]
+    pix = (np.broadcast_to(i, real.shape)[real] * shape[1] + np.broadcast_to(j, real.shape)[real])
+    order = np.argsort(pix, kind="stable")          # by pixel, patches in order within each
+    pix, m = pix[order], m[order]
+    first = np.searchsorted(pix, pix, side="left")
+    rank = np.arange(len(pix)) - first
+    mc = max(int(rank.max(initial=0)) + 1, 1)
+    out = -np.ones((shape[0] * shape[1], mc), np.int32)
+    out[pix, rank] = m
+    return out.reshape(shape + (mc,))

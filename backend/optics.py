@@ -32,12 +32,16 @@ class RayMap:
         return RayMap(*(float(v) for v in (m[0, 0], m[0, 1], m[0, 2], m[1, 0], m[1, 1], m[1, 2])))
 
     def then(self, other: RayMap) -> RayMap:
-        """The map that applies ``self`` first, then ``other``."""
-        return RayMap.from_matrix(other.matrix @ self.matrix)
+        """The map that applies ``self`` first, then ``other`` (``other.matrix @ self.matrix``,
+        written out: model building composes tens of thousands of these)."""
+        a, b, c, d, e, f = self.A, self.B, self.C, self.D, self.E, self.F
+        return RayMap(other.A * a + other.B * d, other.A * b + other.B * e, other.A * c + other.B * f + other.C,
+                      other.D * a + other.E * d, other.D * b + other.E * e, other.D * c + other.E * f + other.F)
 
     def inverse(self) -> RayMap:
+        """The inverse map (elementwise where the fields are arrays: many maps at once)."""
         det = self.A * self.E - self.B * self.D
-        if abs(det) < 1e-300:
+        if np.any(np.abs(det) < 1e-300):
             raise ValueError("ray map is singular and has no inverse")
         a, b, d, e = self.E / det, -self.B / det, -self.D / det, self.A / det
         return RayMap(a, b, -(a * self.C + b * self.F), d, e, -(d * self.C + e * self.F))
@@ -106,6 +110,28 @@ def _disk_strip_integral(x0: float, x1: float, y0: float, y1: float, r: float) -
         bot = -(H(b) - H(a)) if bot_is_h else y0 * (b - a)
         total += top - bot
     return total
+
+
+def disk_rect_areas(x0, x1, y0, y1, r: float) -> np.ndarray:
+    """``disk_rect_area`` elementwise over arrays (disk at the origin), in closed form:
+    the overlap of [y0, y1] with [-h(u), h(u)] is clip(y1, ±h) - clip(y0, ±h), and
+    ``∫ clip(y, ±h(u)) du`` is piecewise the antiderivative of h or a line."""
+    x0, x1, y0, y1 = (np.asarray(v, dtype=float) for v in (x0, x1, y0, y1))
+    a, b = np.clip(x0, -r, r), np.clip(x1, -r, r)
+    return np.maximum(_clip_integral(y1, a, b, r) - _clip_integral(y0, a, b, r), 0.0)
+
+
+def _clip_integral(y, a, b, r):
+    """∫_a^b clip(y, -h(u), h(u)) du, h = sqrt(r² - u²), for -r <= a <= b <= r."""
+    def H(x):
+        return 0.5 * (x * np.sqrt(np.maximum(r * r - x * x, 0.0)) + r * r * np.arcsin(np.clip(x / r, -1.0, 1.0)))
+
+    xc = np.sqrt(np.maximum(r * r - y * y, 0.0))       # |y| >= r: xc = 0, clip is ±h everywhere
+    sg = np.sign(y)
+    # u < -xc and u > xc: clip = sign(y)·h;  |u| <= xc: clip = y
+    outer = (H(np.minimum(b, -xc)) - H(np.minimum(a, -xc))) + (H(np.maximum(b, xc)) - H(np.maximum(a, xc)))
+    inner = np.clip(b, -xc, xc) - np.clip(a, -xc, xc)
+    return sg * outer + np.where(np.abs(y) < r, y, 0.0) * inner
 
 
 def disk_rect_area(x0: float, x1: float, y0: float, y1: float, r: float,

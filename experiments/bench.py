@@ -205,6 +205,53 @@ def run_bench(problem="small", device=None, csr=True, numpy_reference=False) -> 
     return {"problem": problem, "device": dev.name, "rows": rows, "table": "\n".join(lines)}
 
 
+def _peak_rss() -> float:
+    """This process's peak resident memory in bytes (Linux: ru_maxrss is in kB)."""
+    import resource
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024.0
+
+
+def build_only(problem: str = "paper", device=None, trace: bool = False) -> dict:
+    """Build every camera's matrix-free model of ``problem`` and hold them all at once (as a
+    reconstruction does): seconds per camera and per build step, the peak host memory (RSS,
+    and the peak of Python allocations traced by tracemalloc) and each model's device bytes.
+    On a CPU OpenCL device (PoCL) the device buffers are host memory, so the RSS includes
+    them; on a GPU the total is RSS + device bytes.  ``trace``: also the peak of Python
+    allocations (tracemalloc; slows building)."""
+    scene = problem_scene(problem)
+    dev = choose_device(device)
+    if trace:
+        tracemalloc.start()
+    rss0 = _peak_rss()
+    rows, models = [], []
+    t_all = time.perf_counter()
+    for name in scene.camera_names:
+        t0 = time.perf_counter()
+        A = SystemModel(scene.camera(name), scene.volume, device=dev)
+        A._device.queue.finish()
+        rows.append({"camera": name, "build_s": time.perf_counter() - t0, "steps_s": A.build_timings,
+                     "device_bytes": A.device_bytes(), "peak_rss_bytes": _peak_rss()})
+        models.append(A)
+    total = time.perf_counter() - t_all
+    traced = tracemalloc.get_traced_memory()[1] if trace else None
+    if trace:
+        tracemalloc.stop()
+    cpu = dev.type & 2 != 0                     # CL_DEVICE_TYPE_CPU: device buffers are in the RSS
+    device_total = float(sum(r["device_bytes"] for r in rows))
+    peak = _peak_rss() + (0.0 if cpu else device_total)
+    lines = ["| camera | build (s) | " + " | ".join(rows[0]["steps_s"]) + " | device MB | peak RSS so far (MB) |",
+             "|---|---|" + "---|" * len(rows[0]["steps_s"]) + "---|---|"]
+    lines += [f"| {r['camera']} | {r['build_s']:.1f} | " + " | ".join(f"{v:.2f}" for v in r["steps_s"].values())
+              + f" | {r['device_bytes'] / 1e6:.0f} | {r['peak_rss_bytes'] / 1e6:.0f} |" for r in rows]
+    lines.append(f"\nall {len(rows)} cameras: {total:.1f} s; peak memory {peak / 1e9:.2f} GB "
+                 f"({'RSS, device buffers included (CPU device)' if cpu else 'RSS + device bytes'}; "
+                 f"RSS before building {rss0 / 1e9:.2f} GB; device bytes {device_total / 1e9:.2f} GB"
+                 + (f"; traced Python allocations peak {traced / 1e9:.2f} GB)" if trace else ")"))
+    return {"problem": problem, "device": dev.name.strip(), "rows": rows, "total_build_s": total,
+            "peak_bytes": peak, "peak_rss_bytes": _peak_rss(), "rss_before_bytes": rss0,
+            "device_bytes": device_total, "traced_peak_bytes": traced, "table": "\n".join(lines)}
+
+
 def authors_reconstruction_scene() -> Scene:
     """The authors' reconstruction timing set-up: three 256² single-lens cameras of 20 µm
     pixels (head-on and ±30°), 50³ voxels of 2 mm, 4² pillbox."""

@@ -10,6 +10,96 @@
 // of each work-item grid is the fastest memory axis so neighbouring
 // work-items read and write neighbouring addresses.
 
+// Footprint entries (transport.py, README "The model", *Footprint*) evaluated on the device,
+// in double precision where the device has it (REAL_DOUBLE), so tables need not be computed on
+// the host and the rotation's shears need none at all.
+#ifdef REAL_DOUBLE
+#pragma OPENCL EXTENSION cl_khr_fp64 : enable
+typedef double real;
+#else
+typedef float real;
+#endif
+
+// Antiderivative from -inf of the unit trapezoid with half plateau p and ramp w.
+inline real trap_F(real x, const real p, const real w)
+{
+    const real b = p + w;
+    x = clamp(x, -b, b);
+    if (x < -p) return w > 0 ? (x + b) * (x + b) / (2 * w) : (real)0;
+    if (x <= p) return (real)0.5 * w + (x + p);
+    return 2 * p + w - (w > 0 ? (b - x) * (b - x) / (2 * w) : (real)0);
+}
+
+inline real trap_value(const real x, const real p, const real w)
+{
+    const real ax = fabs(x);
+    if (ax <= p) return (real)1;
+    if (ax < p + w) return (p + w - ax) / (w > 0 ? w : (real)1);
+    return (real)0;
+}
+
+// Entry between source centre sj (pitch sp) and target centre si: alpha, offset of the ray map,
+// plateau/ramp of the trapezoid, hs = height * scale; sharp: the source pixel is not a point.
+inline real footprint_entry(const real alpha, const real offset, const real sj, const real si,
+                            const real sp, const real p, const real w, const real hs, const int sharp)
+{
+    if (sharp) {
+        const real xa = alpha * (sj - (real)0.5 * sp) + offset - si;
+        const real xb = alpha * (sj + (real)0.5 * sp) + offset - si;
+        return hs * ((trap_F(fmax(xa, xb), p, w) - trap_F(fmin(xa, xb), p, w)) / fabs(alpha));
+    }
+    return hs * (sp * trap_value(alpha * sj + offset - si, p, w));
+}
+
+// Band tables of a stack of 1-D transports (transport.stacked_band): block b, cell k, row r.
+// P[b] = alpha, width, height*scale, src pitch, src centre, src n, dst pitch, dst centre, dst n,
+// own taps (NPARAM reals); O[b][k] the cell offsets.  Rows beyond a block's own are zero.
+#define NPARAM 10
+__kernel void band_table(__global int *J, __global float *C, __global const real *P,
+                         __global const real *O, const int n_cells, const int n_rows,
+                         const int width, const int transpose)
+{
+    const int r = get_global_id(0), k = get_global_id(1), b = get_global_id(2);
+    if (r >= n_rows || k >= n_cells) return;
+    __global const real *q = P + (size_t)b * NPARAM;
+    const real alpha = q[0], wd = q[1], hs = q[2], sp = q[3], sc = q[4], dp = q[6], dc = q[7];
+    const int sn = (int)q[5], dn = (int)q[8], taps = (int)q[9];
+    const real offset = O[(size_t)b * n_cells + k];
+    const real reach = (real)0.5 * (dp + wd) + (real)0.5 * fabs(alpha) * sp;
+    const int sharp = fabs(alpha) * sp > (real)1e-9 * dp;
+    const real plateau = (real)0.5 * fabs(dp - wd), ramp = fmin(dp, wd);
+    const size_t row = ((size_t)b * n_cells + k) * n_rows + r;
+    __global float *c = C + row * width;
+    const real rp = transpose ? sp : dp, rc = transpose ? sc : dc;
+    const int rn = transpose ? sn : dn;
+    const real cp = transpose ? dp : sp, cc = transpose ? dc : sc;
+    const int cn = transpose ? dn : sn;
+    if (r >= rn) {
+        J[row] = 0;
+        for (int t = 0; t < width; ++t) c[t] = 0.0f;
+        return;
+    }
+    const real rcen = rc + (r - (rn - 1) / (real)2) * rp;
+    const real first = cc - (cn - 1) / (real)2 * cp;
+    real lo;
+    if (transpose)
+        lo = floor((alpha * rcen + offset - reach - first) / cp);
+    else
+        lo = sharp ? floor(((rcen - offset) / alpha - reach / fabs(alpha) - first) / cp) : (real)0;
+    const int start = (int)clamp(lo, (real)0, (real)max(cn - taps, 0));
+    J[row] = start;
+    for (int t = 0; t < width; ++t) {
+        const int j = start + t;
+        real v = 0;
+        if (t < taps && j < cn) {
+            const real ccen = first + j * cp;
+            v = transpose ? footprint_entry(alpha, offset, rcen, ccen, sp, plateau, ramp, hs, sharp)
+                          : footprint_entry(alpha, offset, ccen, rcen, sp, plateau, ramp, hs, sharp);
+        }
+        c[t] = (float)v;
+    }
+}
+
 // Work-items of the hot gathers own four consecutive outputs along the fastest
 // axis (float4 loads and stores); the last one of a row may own fewer.
 inline float4 load4(__global const float *p, const int n)
@@ -56,23 +146,39 @@ __kernel void block_sum3(__global const float *fine, __global float *coarse,
     coarse[((size_t)c0 * n1 + c1) * n2 + c2] = acc;
 }
 
-// Shear along one axis of a 3-D array, split as (outer, axis, inner):
-// out[o][r][n] = sum_tap C[col][r][tap] * in[o][J[col][r] + tap][n]
-// where col = column index over the two other axes (outer * inner_n + inner).
-__kernel void shear_axis(__global const float *in, __global float *out,
-                         __global const float *C, __global const int *J,
-                         const int n_in, const int n_out, const int n_inner, const int taps)
+// Shear along one axis of a 3-D array, split as (outer, axis, inner), its entries computed on the
+// fly (rotation.Shear: an L2 projection of each sheared column, alpha = 1, no tables):
+// out[o][r][n] = sum_j B_col(r, j) * in[o][j][n], col = o * n_inner + n the column over the two
+// other axes (i1, i2) = (col / n2, col % n2), whose offset is -(k1 c1[i1] + k2 c2[i2]).
+// G = (k1, c1 first, c1 pitch, k2, c2 first, c2 pitch, in first, in pitch, out first, out pitch,
+// sweep width, height * scale).  transpose: the adjoint (rows over the input cells).
+__kernel void shear_axis(__global const float *in, __global float *out, __global const real *G,
+                         const int n_in, const int n_out, const int n_inner, const int n2,
+                         const int taps, const int transpose)
 {
     const int n = get_global_id(0), r = get_global_id(1), o = get_global_id(2);
-    if (n >= n_inner || r >= n_out) return;
+    const int n_rows = transpose ? n_in : n_out, n_cols = transpose ? n_out : n_in;
+    if (n >= n_inner || r >= n_rows) return;
     const int col = o * n_inner + n;
-    const int row = col * n_out + r;
-    const int j0 = J[row];
-    __global const float *c = C + (size_t)row * taps;
+    const real offset = -(G[0] * (G[1] + (col / n2) * G[2]) + G[3] * (G[4] + (col % n2) * G[5]));
+    const real sf = G[6], sp = G[7], df = G[8], dp = G[9], wd = G[10], hs = G[11];
+    const real plateau = (real)0.5 * fabs(dp - wd), ramp = fmin(dp, wd);
+    const real reach = (real)0.5 * (dp + wd) + (real)0.5 * sp;
+    const real rcen = transpose ? sf + r * sp : df + r * dp;
+    const real cf = transpose ? df : sf, cp = transpose ? dp : sp;
+    const real lo = transpose ? floor((rcen + offset - reach - cf) / cp)
+                              : floor(((rcen - offset) - reach - cf) / cp);
+    const int start = (int)clamp(lo, (real)0, (real)max(n_cols - taps, 0));
     float acc = 0.0f;
-    for (int t = 0; t < taps; ++t)
-        acc += c[t] * in[((size_t)o * n_in + j0 + t) * n_inner + n];
-    out[((size_t)o * n_out + r) * n_inner + n] = acc;
+    for (int t = 0; t < taps; ++t) {
+        const int j = start + t;
+        if (j >= n_cols) break;
+        const real ccen = cf + j * cp;
+        const real e = transpose ? footprint_entry(1, offset, rcen, ccen, sp, plateau, ramp, hs, 1)
+                                 : footprint_entry(1, offset, ccen, rcen, sp, plateau, ramp, hs, 1);
+        acc += (float)e * in[((size_t)o * n_cols + j) * n_inner + n];
+    }
+    out[((size_t)o * n_rows + r) * n_inner + n] = acc;
 }
 
 // t-axis transport of every slice for every t-cell (forward, step 1):
