@@ -218,7 +218,8 @@ class PlenopticCamera(Camera):
         return plan
 
     def stages(self, plan: CameraPlan, factory) -> list:
-        return [factory.image_layout(plan), factory.lenslets(plan), factory.slices_to_light_field(plan)]
+        # [lenslets, slices_to_light_field], or one stage where a back-end bounds the light field's memory
+        return [factory.image_layout(plan)] + factory.through_lenslets(plan)
 
 
 CAMERA_KINDS: dict[str, type[Camera]] = {c.kind: c for c in (SingleLensCamera, PlenopticCamera)}
@@ -433,6 +434,7 @@ def _lenslet_masks(arr_s: Grid1D, arr_t: Grid1D, src, cs, ct, r) -> np.ndarray:
     out = np.where(far <= r, 1.0, 0.0)
     rim = (near < r) & (far > r)
     m, a, b = np.nonzero(rim)
-    out[m, a, b] = disk_rect_areas(s[m, a, 0] - hs, s[m, a, 0] + hs, t[m, 0, b] - ht, t[m, 0, b] + ht, r) / (4 * hs * ht)
+    area = disk_rect_areas(s[m, a, 0] - hs, s[m, a, 0] + hs, t[m, 0, b] - ht, t[m, 0, b] + ht, r)
+    out[m, a, b] = area / (4 * hs * ht)
     inside = (i < a1[:, None])[:, :, None] & (j < b1[:, None])[:, None, :]
     return np.where(inside, out, 0.0)

@@ -75,20 +75,20 @@ _I, _F = np.int32, np.float32
 KERNEL_ARGS: dict[str, tuple] = {
     "permute3": (None, None) + (_I,) * 7,                 # in, out; n1 n2 base st0 st1 st2 m
     "block_sum3": (None, None) + (_I,) * 3,               # fine, coarse; n1 n2 m
-    "band_table": (None,) * 4 + (_I,) * 4,                # J C P O; n_cells n_rows width transpose
+    "band_table": (None,) * 4 + (_I,) * 4,                # J C P O; n_cells n_rows width mode
     "shear_axis": (None,) * 3 + (_I,) * 6,                # in out G; n_in n_out n_inner n2 taps transpose
     "t_filter": (None,) * 4 + (_I,) * 5 + (_F, _I),       # X T Ct Jt; nkt ns nt_in nt_out taps; scale; z0
-    "t_filter_adjoint": (None,) * 4 + (_I,) * 5 + (_F, _I),
+    "t_filter_adjoint": (None,) * 4 + (_I,) * 5 + (_F, _I, _I),   # ...; z0 accumulate
     "mix_cells": (None,) * 3 + (_I,) * 3,                 # in out W; na nb m
     "s_gather_sum": (None,) * 4 + (_I,) * 8,              # U Y Cs Js; nz nks ns_in ns_out nt taps z0 accumulate
     "s_scatter": (None,) * 4 + (_I,) * 6,                 # Y G CsT Is; ns_in ns_out nt taps nks z0
-    "s_gather_cells": (None,) * 5 + (_I,) * 9,            # T F Cs Js W; nz nks nkt ns_in ns_out nt taps z0 acc.
-    "s_scatter_cells": (None,) * 5 + (_I,) * 7,           # F G CsT Is W; nks nkt ns_in ns_out nt taps z0
-    "lenslet_t": (None,) * 7 + (_I,) * 8,                 # F Q Ct Jt M S0 T0; nks nkt nas nat ps pt dt taps
+    "s_gather_cells": (None,) * 5 + (_I,) * 10,           # T F Cs Js W; nz nks nkt ns_in ns_out nt taps z0 acc. k0
+    "s_scatter_cells": (None,) * 5 + (_I,) * 9,           # F G CsT Is W; nks nkt ns_in ns_out nt taps z0 g0 ng
+    "lenslet_t": (None,) * 7 + (_I,) * 10,                # F Q Ct Jt M S0 T0; nks nkt nas nat ps pt dt taps g0 ng
     "lenslet_s": (None,) * 7 + (_I,) * 8,                 # Q Y Cs Js cover D0s D0t; nks ps ds dt ns nt max taps
     "lenslet_s_adjoint": (None,) * 6 + (_I,) * 6,         # Y Qa CsT Is D0s D0t; nks ps dt ns nt taps
-    "lenslet_t_adjoint": (None,) * 8 + (_I,) * 9,         # Qa Fa CtT It M cover S0 T0; nks nkt nas nat ps pt dt
-}                                                         #   max_cover taps
+    "lenslet_t_adjoint": (None,) * 8 + (_I,) * 10,        # Qa Fa CtT It M cover S0 T0; nks nkt nas nat ps pt dt
+}                                                         #   max_cover taps k0
 
 
 @dataclass

@@ -3,10 +3,12 @@
 Each stage of a camera (``Camera.stages``) is a ``LinearOperator`` on
 ``pyopencl.array.Array``: ``DeviceStages`` makes them on one device, the
 same set of stages as ``reference.STAGES`` makes in float64 numpy.  The 1-D
-footprints of every slice, lenslet, column and angular cell are tabulated
-once as bands (a few MB: O(K·N_z·N_s·taps), never the 3-D system matrix)
-from the same float64 formula as the reference; the kernels in
-``kernels/camera.cl`` gather through them.  Tables and work buffers live in
+footprints of every slice, lenslet and angular cell are tabulated once as
+bands (a few MB: O(K·N_z·N_s·taps), never the 3-D system matrix), computed
+on the device from the reference's formula (``band_table``) and compacted to
+their non-zero taps; the kernels in ``kernels/camera.cl`` gather through
+them.  The rotation's shears compute their entries on the fly (no tables:
+at the paper's size they would be GBs).  Tables and work buffers live in
 one small dataclass per stage; the arrays a call returns come from the
 device's memory pool, so chaining stages allocates nothing new in steady
 state and nothing goes through the host.  Host arrays given to a stage are
@@ -21,6 +23,7 @@ import numpy as np
 from .cameras import CameraPlan
 from .opencl_model import DeviceContext, _cl, device_context
 from .operators import LinearOperator
+from .resources import LIGHT_FIELD_FLOATS  # 256 MB: a larger light field is held a few s-cells at a time
 from .rotation import Grid3, Resampling
 from .transport import band_taps
 
@@ -63,51 +66,30 @@ def _stacked_bands(transports, dc: DeviceContext, rows=None, rows_T=None) -> Ban
                                             .astype(np.int64) + 2, sn))
     params = np.stack([alpha, width, np.array([t.height * t.scale for t in tr]), sp,
                        np.array([t.src.center for t in tr]), sn, dp, np.array([t.dst.center for t in tr]), dn,
-                       np.zeros(len(tr))], axis=1)
+                       np.zeros(len(tr)), np.zeros(len(tr))], axis=1)
     offsets = dc.upload_table(np.stack([np.asarray(t.offsets, float) for t in tr]).astype(dc.real))
     n_cells = offsets.shape[1]
 
     def stack(transpose, n_rows, taps) -> Band:
-        cols = dn if transpose else sn
-        own = np.minimum(taps, cols)
-        w = int(own.max())
+        own = np.minimum(taps, dn if transpose else sn)
         n_rows = int(n_rows or (sn if transpose else dn).max())
         P = params.copy()
-        P[:, 9] = own
+        P[:, 9], P[:, 10] = own, int(transpose)
+        P = dc.upload_table(P.astype(dc.real))
+        size = (n_rows, n_cells, len(tr))
+        # the footprint's tap count allows a cell of slack either side: measure the widest run
+        # of non-zeros (mode 1), then write the band compacted to it (mode 2); gathers then do
+        # only the work the entries need and sum the same non-zero terms in the same order
         J = dc.work_buffer((len(tr), n_cells, n_rows), np.int32)
+        dc.launch("band_table", size, J, offsets, P, offsets, n_cells, n_rows, int(own.max()), 1)
+        w = max(int(J.get().max()), 1)
+        mode = 2 if w < int(own.max()) else 0
+        w = w if mode == 2 else int(own.max())
         C = dc.work_buffer((len(tr), n_cells, n_rows, w))
-        dc.launch("band_table", (n_rows, n_cells, len(tr)), J, C, dc.upload_table(P.astype(dc.real)), offsets,
-                  n_cells, n_rows, w, int(transpose))
-        Jc, Cc, wc = _compact_band(J.get(), C.get(), cols)
-        if wc == w:
-            return Band(J, C, w)
-        return Band(dc.upload_table(Jc), dc.upload_table(Cc), wc)
+        dc.launch("band_table", size, J, C, P, offsets, n_cells, n_rows, w, mode)
+        return Band(J, C, w)
 
     return BandPair(stack(False, rows, int(taps_F.max())), stack(True, rows_T, int(taps_T.max())))
-
-
-def _compact_band(J: np.ndarray, C: np.ndarray, cols_n: np.ndarray):
-    """The same band with the taps that are zero in every row dropped: each row starts at its
-    first non-zero entry (kept inside its block's ``cols_n`` columns), and the width is the
-    widest run of non-zeros.  The footprint's tap count (``band_taps``) allows a cell of
-    slack either side; gathers then do only the work the entries need, and sum the same
-    non-zero terms in the same order."""
-    W = C.shape[-1]
-    nz = C != 0
-    any_ = nz.any(axis=-1)
-    if not any_.any():
-        return J, C, W
-    first = np.where(any_, nz.argmax(axis=-1), 0)
-    last = np.where(any_, W - 1 - nz[..., ::-1].argmax(axis=-1), 0)
-    w = int((last - first + 1)[any_].max())
-    if w >= W:
-        return J, C, W
-    n = np.asarray(cols_n, np.int64).reshape((-1,) + (1,) * (J.ndim - 1))
-    start = np.clip(J.astype(np.int64) + first, 0, np.maximum(n - w, 0))
-    src = (start - J)[..., None] + np.arange(w)       # tap of C that lands on each new tap
-    ok = (src >= 0) & (src < W)
-    Cc = np.where(ok, np.take_along_axis(C, np.clip(src, 0, W - 1), axis=-1), 0.0).astype(np.float32)
-    return start.astype(np.int32), Cc, w
 
 
 @dataclass(frozen=True)
@@ -358,12 +340,12 @@ class _DeviceSliceTransport(DeviceStage):
         self.dc.launch("t_filter", (nt_out, ns, nzc * nkt), xz, self.work.T, b.coeffs, b.start,
                        nkt, ns, nt_in, nt_out, b.taps, self.tables.thickness, z0)
 
-    def _t_filter_adjoint(self, xz, z0, nzc):
+    def _t_filter_adjoint(self, xz, z0, nzc, accumulate=False):
         ns, nt_in = self.domain_shape[:2]
         nkt, nt_out = self.tables.cells[1], self.tables.image_plane[1]
         b = self.tables.t.adjoint
         self.dc.launch("t_filter_adjoint", (nt_in, ns, nzc), self.work.T, xz, b.coeffs, b.start,
-                       nkt, ns, nt_in, nt_out, b.taps, self.tables.thickness, z0)
+                       nkt, ns, nt_in, nt_out, b.taps, self.tables.thickness, z0, int(accumulate))
 
     def _from_zmajor(self, xz, out):
         tb = self.tables
@@ -436,27 +418,37 @@ class DeviceSlicesToLightField(_DeviceSliceTransport):
         self.W = self.dc.upload_table((self.weights * self.plan.array_norm).astype(np.float32))
 
     def _forward(self, x, out):
-        xz = self._zmajor(x)
+        f = self._out(out, self.range_shape)
+        self.forward_cells(self._zmajor(x), f, 0, self.range_shape[0])
+        return f
+
+    def forward_cells(self, xz, f, g0: int, ng: int):
+        """The light field of the s-cells g0 .. g0+ng-1 (all their t-cells) into ``f`` (which
+        holds those cells only), from the z-major volume ``xz``."""
         ns_in = self.domain_shape[0]
         nks, nkt, nas, nat = self.range_shape
         b = self.tables.s.forward
-        f = self._out(out, self.range_shape)
         for z0, nzc in self._chunks():
             self._t_filter(xz, z0, nzc)
-            self.dc.launch("s_gather_cells", (_quads(nat), nas, nks * nkt), self.work.T, f, b.coeffs, b.start,
-                           self.W, nzc, nks, nkt, ns_in, nas, nat, b.taps, z0, int(z0 > 0))
-        return f
+            self.dc.launch("s_gather_cells", (_quads(nat), nas, ng * nkt), self.work.T, f, b.coeffs, b.start,
+                           self.W, nzc, nks, nkt, ns_in, nas, nat, b.taps, z0, int(z0 > 0), g0 * nkt)
 
     def _adjoint(self, f, out):
         ns_in, nt_in, nz = self.domain_shape
+        xz = self.dc.empty((nz, ns_in, nt_in))
+        self.adjoint_cells(f, xz, 0, self.range_shape[0], False)
+        return self._from_zmajor(xz, out)
+
+    def adjoint_cells(self, f, xz, g0: int, ng: int, accumulate: bool):
+        """The adjoint from the light field of the s-cells g0 .. g0+ng-1 (``f`` holds those
+        only) into the z-major volume ``xz``, added to it with ``accumulate``."""
+        ns_in = self.domain_shape[0]
         nks, nkt, nas, nat = self.range_shape
         b = self.tables.s.adjoint
-        xz = self.dc.empty((nz, ns_in, nt_in))
         for z0, nzc in self._chunks():
             self.dc.launch("s_scatter_cells", (_quads(nat), ns_in, nzc * nkt), f, self.work.T, b.coeffs,
-                           b.start, self.W, nks, nkt, ns_in, nas, nat, b.taps, z0)
-            self._t_filter_adjoint(xz, z0, nzc)
-        return self._from_zmajor(xz, out)
+                           b.start, self.W, nks, nkt, ns_in, nas, nat, b.taps, z0, g0, ng)
+            self._t_filter_adjoint(xz, z0, nzc, accumulate)
 
 
 @dataclass
@@ -525,27 +517,92 @@ class DeviceLenslets(DeviceStage):
         self.range_shape = plan.detector_shape
 
     def _forward(self, f, out):
+        self.t_forward(f, 0, self.cells[0])
+        return self.s_forward(out)
+
+    def t_forward(self, f, g0: int, ng: int):
+        """``Q`` of the s-cells g0 .. g0+ng-1 from their light field ``f`` (those cells only)."""
         L, (nks, nkt) = self.tables, self.cells
-        (nas, nat), (ps, pt), (ds, dt) = L.array_shape, L.patch, L.det_patch
+        (nas, nat), (ps, pt), dt = L.array_shape, L.patch, L.det_patch[1]
+        self.dc.launch("lenslet_t", (dt, ps, L.count * ng), f, self.Q, L.t.forward.coeffs, L.t.forward.start,
+                       L.mask, L.src_s0, L.src_t0, nks, nkt, nas, nat, ps, pt, dt, L.t.forward.taps, g0, ng)
+
+    def s_forward(self, out):
+        """The detector image from ``Q``."""
+        L, nks = self.tables, self.cells[0]
+        ps, (ds, dt) = L.patch[0], L.det_patch
         ns, nt = self.range_shape
-        self.dc.launch("lenslet_t", (dt, ps, L.count * nks), f, self.Q, L.t.forward.coeffs, L.t.forward.start,
-                       L.mask, L.src_s0, L.src_t0, nks, nkt, nas, nat, ps, pt, dt, L.t.forward.taps)
         y = self._out(out, self.range_shape)
         self.dc.launch("lenslet_s", (nt, ns), self.Q, y, L.s.forward.coeffs, L.s.forward.start, L.det_cover,
                        L.dst_s0, L.dst_t0, nks, ps, ds, dt, ns, nt, L.det_cover_max, L.s.forward.taps)
         return y
 
     def _adjoint(self, y, out):
-        L, (nks, nkt) = self.tables, self.cells
-        (nas, nat), (ps, pt), dt = L.array_shape, L.patch, L.det_patch[1]
+        self.s_adjoint(y)
+        f = self._out(out, self.domain_shape)
+        self.t_adjoint(f, 0, self.cells[0] * self.cells[1])
+        return f
+
+    def s_adjoint(self, y):
+        """``Q`` from the detector image."""
+        L, nks = self.tables, self.cells[0]
+        ps, dt = L.patch[0], L.det_patch[1]
         ns, nt = self.range_shape
         self.dc.launch("lenslet_s_adjoint", (dt, ps, L.count * nks), y, self.Q, L.s.adjoint.coeffs,
                        L.s.adjoint.start, L.dst_s0, L.dst_t0, nks, ps, dt, ns, nt, L.s.adjoint.taps)
-        f = self._out(out, self.domain_shape)
-        self.dc.launch("lenslet_t_adjoint", (nat, nas, nks * nkt), self.Q, f, L.t.adjoint.coeffs,
+
+    def t_adjoint(self, f, k0: int, nk: int):
+        """The light field of the cells k0 .. k0+nk-1 (``f`` holds those only) from ``Q``."""
+        L, (nks, nkt) = self.tables, self.cells
+        (nas, nat), (ps, pt), dt = L.array_shape, L.patch, L.det_patch[1]
+        self.dc.launch("lenslet_t_adjoint", (nat, nas, nk), self.Q, f, L.t.adjoint.coeffs,
                        L.t.adjoint.start, L.mask, L.src_cover, L.src_s0, L.src_t0, nks, nkt, nas, nat,
-                       ps, pt, dt, L.src_cover_max, L.t.adjoint.taps)
-        return f
+                       ps, pt, dt, L.src_cover_max, L.t.adjoint.taps, k0)
+
+
+class DeviceSlicesThroughLenslets(DeviceStage):
+    """Camera-frame volume → detector through the microlens array: the slice transport to
+    the array plane and the lenslet stage in one, the light field held for ``group`` s-cells
+    at a time (``F``: group × n_kt array-plane images), so that a large camera's model never
+    holds the whole K·N_a light field (the paper-size plenoptic camera: 1.1 GB of it).  Each
+    group repeats the t-axis transport of the slices, a small part of the work.  The same
+    operator as ``lenslets ∘ slices_to_light_field``, to float32 summation order."""
+
+    def __init__(self, lf: DeviceSlicesToLightField, lens: DeviceLenslets, group: int, F=None):
+        super().__init__(lf.dc)
+        self.lf, self.lens, self.group = lf, lens, int(group)
+        nks, nkt, nas, nat = lf.range_shape
+        self.F = F if F is not None else lf.dc.work_buffer((self.group, nkt, nas, nat))
+        self.domain_shape, self.range_shape = lf.domain_shape, lens.range_shape
+
+    def with_weights(self, weights):
+        """The same stage with other aperture weights (a subset of cells); shares every buffer."""
+        return DeviceSlicesThroughLenslets(self.lf.with_weights(weights), self.lens, self.group, self.F)
+
+    def _groups(self):
+        nks = self.lf.range_shape[0]
+        for g0 in range(0, nks, self.group):
+            yield g0, min(self.group, nks - g0)
+
+    def _forward(self, x, out):
+        xz = self.lf._zmajor(x)
+        for g0, ng in self._groups():
+            self.lf.forward_cells(xz, self.F, g0, ng)
+            self.lens.t_forward(self.F, g0, ng)
+        return self.lens.s_forward(out)
+
+    def _adjoint(self, y, out):
+        self.lens.s_adjoint(y)
+        ns_in, nt_in, nz = self.domain_shape
+        nkt = self.lf.range_shape[1]
+        xz = self.dc.empty((nz, ns_in, nt_in))
+        for g0, ng in self._groups():
+            self.lens.t_adjoint(self.F, g0 * nkt, ng * nkt)
+            self.lf.adjoint_cells(self.F, xz, g0, ng, g0 > 0)
+        return self.lf._from_zmajor(xz, out)
+
+    def device_arrays(self):
+        return _arrays_in([self.lf.device_arrays(), self.lens.device_arrays(), self.F])
 
 
 class DeviceImageLayout(DeviceStage):
@@ -584,6 +641,16 @@ class DeviceStages:
 
     def lenslets(self, plan: CameraPlan) -> DeviceLenslets:
         return DeviceLenslets(self.dc, plan)
+
+    def through_lenslets(self, plan: CameraPlan) -> list:
+        """Camera-frame volume → detector through the microlens array: ``[lenslets,
+        slices_to_light_field]``, or where their light field would exceed
+        ``LIGHT_FIELD_FLOATS`` one stage holding it a group of s-cells at a time."""
+        lf, lens = self.slices_to_light_field(plan), self.lenslets(plan)
+        nks, nkt, nas, nat = plan.light_field_shape
+        if nks * nkt * nas * nat <= LIGHT_FIELD_FLOATS:
+            return [lens, lf]
+        return [DeviceSlicesThroughLenslets(lf, lens, max(1, LIGHT_FIELD_FLOATS // (nkt * nas * nat)))]
 
     def image_layout(self, plan: CameraPlan) -> DeviceImageLayout:
         return DeviceImageLayout(self.dc, plan)
@@ -631,12 +698,14 @@ def _cover_lists(patches, shape) -> np.ndarray:
     i = a0[:, None, None] + np.arange(ha)[None, :, None]
     j = b0[:, None, None] + np.arange(hb)[None, None, :]
     real = (i < a1[:, None, None]) & (j < b1[:, None, None])
-    m = np.broadcast_to(np.arange(len(patches))[:, None, None], real.shape)[real]
-    pix = (np.broadcast_to(i, real.shape)[real] * shape[1] + np.broadcast_to(j, real.shape)[real])
-    order = np.argsort(pix, kind="stable")          # by pixel, patches in order within each
-    pix, m = pix[order], m[order]
-    first = np.searchsorted(pix, pix, side="left")
-    rank = np.arange(len(pix)) - first
+    L = len(patches)
+    # unique keys pixel·L + patch, sorted: by pixel, the patches in order within each
+    keys = ((i * shape[1] + j) * L + np.arange(L)[:, None, None])[real]
+    keys.sort()
+    pix, m = keys // L, keys % L
+    n = np.arange(len(keys))
+    run_start = np.maximum.accumulate(np.where(np.r_[True, pix[1:] != pix[:-1]], n, 0))
+    rank = n - run_start
     mc = max(int(rank.max(initial=0)) + 1, 1)
     out = -np.ones((shape[0] * shape[1], mc), np.int32)
     out[pix, rank] = m

@@ -292,6 +292,10 @@ class ReferenceStages:
     lenslets = Lenslets
     image_layout = ImageLayout
 
+    def through_lenslets(self, plan: CameraPlan) -> list:
+        """Camera-frame volume → detector through the microlens array (outermost first)."""
+        return [self.lenslets(plan), self.slices_to_light_field(plan)]
+
 
 STAGES = ReferenceStages()
 

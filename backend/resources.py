@@ -1,8 +1,9 @@
 """Memory a camera model will need, estimated from counts before anything is built, and the
 checks that refuse work that cannot fit (README "What happens when things go wrong").
 
-Building a model allocates, on the host, float64 band tables while they are computed
-and, on an OpenCL device, float32 tables, work buffers and one output array per stage.
+Building a model allocates, on the host, the plan (lenslet masks and cover lists; with
+numpy, float64 matrices) and, on an OpenCL device, float32 tables (computed there), work
+buffers and one output array per stage.
 ``estimate_model`` counts them from the scene's numbers alone (voxels, the camera-frame
 box a rotation makes, angular cells, detector and microlens-array pixels, lenslets), in
 microseconds and without building the plan, so that an absurd ``angular_samples``, a
@@ -30,9 +31,8 @@ from .volume import VolumeGrid
 #: host bytes per voxel of the grid a phantom is voxelized on (``volume.voxelize`` at its
 #: 2³ midpoints: coordinates, the point stack and per-ellipsoid temporaries, measured)
 PHANTOM_BYTES_PER_VOXEL = 1100
-#: host bytes per band entry while the float64 tables are computed (index, coefficients and
-#: the temporaries of ``transport._entries``)
-BUILD_BYTES_PER_ENTRY = 80
+#: the array-plane light field a plenoptic model holds at most (opencl_stages.LIGHT_FIELD_FLOATS)
+LIGHT_FIELD_FLOATS = 1 << 26
 #: band taps assumed per row of a shear or lenslet band (a sheared box column overlaps at most
 #: a few target voxels; measured: 2-3)
 SHEAR_TAPS = 3
@@ -158,11 +158,9 @@ def estimate_model(camera: Camera, grid: VolumeGrid, backend: str = "opencl") ->
     # the volume resampling: quarter turn with the voxel split, three shears
     dev["volume and camera-frame copies"] = f32 * (n_world + n_world * m ** 3 + 3 * n_cam)
     host["volume index tables"] = 24 * n_world
-    if rotated:
-        dev["rotation shear tables"] = 3 * 2 * n_cam * (i32 + f32 * SHEAR_TAPS)
-        host["rotation shear tables"] = n_cam * SHEAR_TAPS * BUILD_BYTES_PER_ENTRY
-        if backend == "numpy":                       # dense (n_o1, n_o2, n_out, n_in) per shear
-            host["rotation shear matrices"] = 2 * f64 * n_cam * max(ns, nt, nz)
+    if rotated and backend == "numpy":               # dense (n_o1, n_o2, n_out, n_in) per shear
+        host["rotation shear matrices"] = 2 * f64 * n_cam * max(ns, nt, nz)
+    # (OpenCL: the shears' entries are computed on the fly, no tables)
 
     # the slice transport to the image plane (the detector, or the microlens-array plane)
     cam_pitch = [float(np.mean(grid.voxel_size)) / m] * 3
@@ -181,9 +179,7 @@ def estimate_model(camera: Camera, grid: VolumeGrid, backend: str = "opencl") ->
     ts, tt, tst, ttt = _slice_taps(camera, depths, src, dst, widths)
     entries_s = nks * (nas * ts + ns * tst)
     entries_t = nkt * (nat * tt + nt * ttt)
-    dev["slice tables"] = nz * (f32 + i32) * (entries_s + entries_t)
-    host["slice tables"] = nz * (entries_s + entries_t) * (f64 + i32 + f32 + i32) \
-        + max(entries_s, entries_t) * BUILD_BYTES_PER_ENTRY
+    dev["slice tables"] = nz * (f32 + i32) * (entries_s + entries_t)     # computed on the device
     per_slice = float(max(nks, nkt)) * ns * nat
     z_chunk = max(1.0, min(float(nz), (1 << 21) // max(per_slice, 1.0)))
     mixed = not isinstance(camera, PlenopticCamera)
@@ -196,6 +192,8 @@ def estimate_model(camera: Camera, grid: VolumeGrid, backend: str = "opencl") ->
     # the plenoptic stages: the per-cell array-plane light field and the lenslets
     if isinstance(camera, PlenopticCamera):
         light_field = f32 * cells * nas * nat
+        if light_field > f32 * LIGHT_FIELD_FLOATS:   # held a group of s-cells at a time (opencl_stages)
+            light_field = f32 * nkt * nas * nat * max(1, LIGHT_FIELD_FLOATS // (nkt * nas * nat))
         dev["array-plane light field"] = light_field
         est.largest_buffer = max(est.largest_buffer, light_field)
         mla = camera.microlens_array
@@ -211,7 +209,8 @@ def estimate_model(camera: Camera, grid: VolumeGrid, backend: str = "opencl") ->
         rows = float(nks + nkt) * (det_patch + patch)
         dev["lenslet tables"] = lenslets * (rows * (i32 + f32 * taps) + f32 * patch * patch) \
             + i32 * COVER * (detector + nas * nat)
-        host["lenslet tables"] = lenslets * rows * taps * BUILD_BYTES_PER_ENTRY
+        # the plan's masks and cover lists on the host while building (tables: on the device)
+        host["lenslet tables"] = lenslets * f64 * (4 * patch * patch) + 24.0 * (detector + nas * nat)
         if backend == "numpy":
             host["array-plane light field"] = 2 * f64 * cells * nas * nat
     else:

@@ -15,8 +15,9 @@ of the target pixel (width P) convolved with the box swept by the cell
 The integral is a difference of the trapezoid's piecewise-quadratic
 antiderivative, so each entry costs O(1); it stays exact as γ → 0 (in focus)
 and for α < 0 (inverted images).  The OpenCL path uses these same entries:
-``opencl_model.py`` tabulates them on the host in float64 as bands
-(``Transport1D.band``) that the gather kernels in ``kernels/camera.cl`` apply.
+``kernels/camera.cl`` (``footprint_entry``, in double precision where the device has it)
+tabulates them on the device as bands (``band_table``, the layout of ``footprint_band``)
+that the gather kernels apply, and computes the rotation's shear entries on the fly.
 """
 from __future__ import annotations
 

@@ -54,16 +54,20 @@ inline real footprint_entry(const real alpha, const real offset, const real sj, 
 // Band tables of a stack of 1-D transports (transport.stacked_band): block b, cell k, row r.
 // P[b] = alpha, width, height*scale, src pitch, src centre, src n, dst pitch, dst centre, dst n,
 // own taps (NPARAM reals); O[b][k] the cell offsets.  Rows beyond a block's own are zero.
+// mode 0: J[row] = start, C[row][t] for t < width (the band as transport.footprint_band has it);
+// mode 1: J[row] = the run of taps from the row's first to its last non-zero entry (0: none);
+// mode 2: the same entries compacted to `width` taps (at least every row's run), each row
+// starting at its first non-zero entry, kept inside the block's columns.
 #define NPARAM 10
 __kernel void band_table(__global int *J, __global float *C, __global const real *P,
                          __global const real *O, const int n_cells, const int n_rows,
-                         const int width, const int transpose)
+                         const int width, const int mode)
 {
     const int r = get_global_id(0), k = get_global_id(1), b = get_global_id(2);
     if (r >= n_rows || k >= n_cells) return;
-    __global const real *q = P + (size_t)b * NPARAM;
+    __global const real *q = P + (size_t)b * (NPARAM + 1);
     const real alpha = q[0], wd = q[1], hs = q[2], sp = q[3], sc = q[4], dp = q[6], dc = q[7];
-    const int sn = (int)q[5], dn = (int)q[8], taps = (int)q[9];
+    const int sn = (int)q[5], dn = (int)q[8], taps = (int)q[9], transpose = (int)q[10];
     const real offset = O[(size_t)b * n_cells + k];
     const real reach = (real)0.5 * (dp + wd) + (real)0.5 * fabs(alpha) * sp;
     const int sharp = fabs(alpha) * sp > (real)1e-9 * dp;
@@ -76,7 +80,8 @@ __kernel void band_table(__global int *J, __global float *C, __global const real
     const int cn = transpose ? dn : sn;
     if (r >= rn) {
         J[row] = 0;
-        for (int t = 0; t < width; ++t) c[t] = 0.0f;
+        if (mode != 1)
+            for (int t = 0; t < width; ++t) c[t] = 0.0f;
         return;
     }
     const real rcen = rc + (r - (rn - 1) / (real)2) * rp;
@@ -87,17 +92,33 @@ __kernel void band_table(__global int *J, __global float *C, __global const real
     else
         lo = sharp ? floor(((rcen - offset) / alpha - reach / fabs(alpha) - first) / cp) : (real)0;
     const int start = (int)clamp(lo, (real)0, (real)max(cn - taps, 0));
-    J[row] = start;
-    for (int t = 0; t < width; ++t) {
-        const int j = start + t;
-        real v = 0;
-        if (t < taps && j < cn) {
-            const real ccen = first + j * cp;
-            v = transpose ? footprint_entry(alpha, offset, rcen, ccen, sp, plateau, ramp, hs, sharp)
-                          : footprint_entry(alpha, offset, ccen, rcen, sp, plateau, ramp, hs, sharp);
-        }
-        c[t] = (float)v;
+#define ENTRY(j) ((float)(transpose ? footprint_entry(alpha, offset, rcen, first + (j) * cp, sp, plateau, ramp, hs, sharp) \
+                                    : footprint_entry(alpha, offset, first + (j) * cp, rcen, sp, plateau, ramp, hs, sharp)))
+    const int stop = min(start + taps, cn);          // the row's window: [start, stop)
+    if (mode == 0) {
+        J[row] = start;
+        for (int t = 0; t < width; ++t)
+            c[t] = start + t < stop ? ENTRY(start + t) : 0.0f;
+        return;
     }
+    int f = -1, l = -1;
+    for (int j = start; j < stop; ++j)
+        if (ENTRY(j) != 0.0f) {
+            if (f < 0) f = j;
+            l = j;
+            if (mode == 2) break;
+        }
+    if (mode == 1) {
+        J[row] = f < 0 ? 0 : l - f + 1;
+        return;
+    }
+    const int s2 = clamp(f < 0 ? start : f, 0, max(cn - width, 0));
+    J[row] = s2;
+    for (int t = 0; t < width; ++t) {
+        const int j = s2 + t;
+        c[t] = (j >= start && j < stop) ? ENTRY(j) : 0.0f;
+    }
+#undef ENTRY
 }
 
 // Work-items of the hot gathers own four consecutive outputs along the fastest
@@ -201,12 +222,12 @@ __kernel void t_filter(__global const float *X, __global float *T,
     T[((size_t)zk * ns + js) * nt_out + it] = scale * acc;
 }
 
-// Adjoint of t_filter summed over t-cells:
-// X[z][js][jt] = scale * sum_kt sum_tap CtT[z][kt][jt][tap] * V[z][kt][js][It + tap]
+// Adjoint of t_filter summed over t-cells (accumulate: added to X):
+// X[z][js][jt] (+)= scale * sum_kt sum_tap CtT[z][kt][jt][tap] * V[z][kt][js][It + tap]
 __kernel void t_filter_adjoint(__global const float *V, __global float *X,
                                __global const float *CtT, __global const int *It,
                                const int nkt, const int ns, const int nt_in, const int nt_out,
-                               const int taps, const float scale, const int z0)
+                               const int taps, const float scale, const int z0, const int accumulate)
 {
     const int jt = get_global_id(0), js = get_global_id(1), z = get_global_id(2);
     if (jt >= nt_in || js >= ns) return;
@@ -220,7 +241,8 @@ __kernel void t_filter_adjoint(__global const float *V, __global float *X,
         for (int t = 0; t < taps; ++t)
             acc += c[t] * v[t];
     }
-    X[((size_t)(z0 + z) * ns + js) * nt_in + jt] = scale * acc;
+    __global float *x = X + ((size_t)(z0 + z) * ns + js) * nt_in + jt;
+    *x = accumulate ? *x + scale * acc : scale * acc;
 }
 
 // Merge angular cells with the aperture weights: the source light field of a
@@ -279,16 +301,17 @@ __kernel void s_scatter(__global const float *Y, __global float *G,
     store4(G + ((size_t)zk * ns_in + js) * nt + it, acc, n);
 }
 
-// s-axis transport to the microlens-array plane, every cell kept (plenoptic):
-// F[ks][kt][as][at] = W[ks][kt] * sum_z sum_tap Cs[z][ks][as][tap] * T[z][kt][Js + tap][at]
+// s-axis transport to the microlens-array plane, every cell kept (plenoptic), for the cells
+// k0 + (0 .. global size 2) (F holds those cells only):
+// F[k - k0][as][at] = W[ks][kt] * sum_z sum_tap Cs[z][ks][as][tap] * T[z][kt][Js + tap][at]
 __kernel void s_gather_cells(__global const float *T, __global float *F,
                              __global const float *Cs, __global const int *Js,
                              __global const float *W,
                              const int nz, const int nks, const int nkt,
                              const int ns_in, const int ns_out, const int nt, const int taps,
-                             const int z0, const int accumulate)
+                             const int z0, const int accumulate, const int k0)
 {
-    const int at = 4 * get_global_id(0), as = get_global_id(1), k = get_global_id(2);
+    const int at = 4 * get_global_id(0), as = get_global_id(1), k = k0 + get_global_id(2);
     if (at >= nt || as >= ns_out) return;
     const int n = nt - at;
     const int ks = k / nkt, kt = k % nkt;
@@ -304,30 +327,31 @@ __kernel void s_gather_cells(__global const float *T, __global float *F,
                 acc += c[t] * load4(tt + (size_t)t * nt, n);
         }
     }
-    __global float *f = F + ((size_t)k * ns_out + as) * nt + at;
+    __global float *f = F + ((size_t)get_global_id(2) * ns_out + as) * nt + at;
     store4(f, accumulate ? load4(f, n) + w * acc : w * acc, n);
 }
 
-// Adjoint of s_gather_cells for one slice block:
-// G[z][kt][js][at] = sum_ks W[ks][kt] * sum_tap CsT[z][ks][js][tap] * F[ks][kt][Is + tap][at]
+// Adjoint of s_gather_cells for one slice block and the s-cells g0 .. g0 + ng - 1 (F holds
+// those cells only):
+// G[z][kt][js][at] = sum_ks W[ks][kt] * sum_tap CsT[z][ks][js][tap] * F[ks - g0][kt][Is + tap][at]
 __kernel void s_scatter_cells(__global const float *F, __global float *G,
                               __global const float *CsT, __global const int *Is,
                               __global const float *W,
                               const int nks, const int nkt, const int ns_in, const int ns_out,
-                              const int nt, const int taps, const int z0)
+                              const int nt, const int taps, const int z0, const int g0, const int ng)
 {
     const int at = 4 * get_global_id(0), js = get_global_id(1), zk = get_global_id(2);
     if (at >= nt || js >= ns_in) return;
     const int n = nt - at;
     const int z = zk / nkt, kt = zk % nkt;
     float4 acc = (float4)(0.0f);
-    for (int ks = 0; ks < nks; ++ks) {
+    for (int ks = g0; ks < g0 + ng; ++ks) {
         const float w = W[ks * nkt + kt];
         if (w == 0.0f) continue;
         const int row = ((z0 + z) * nks + ks) * ns_in + js;
         const int i0 = Is[row];
         __global const float *c = CsT + (size_t)row * taps;
-        __global const float *f = F + (((size_t)(ks * nkt + kt)) * ns_out + i0) * nt + at;
+        __global const float *f = F + (((size_t)((ks - g0) * nkt + kt)) * ns_out + i0) * nt + at;
         float4 part = (float4)(0.0f);
         for (int t = 0; t < taps; ++t)
             part += c[t] * load4(f + (size_t)t * nt, n);
@@ -340,17 +364,18 @@ __kernel void s_scatter_cells(__global const float *F, __global float *G,
 // (S0[mu], T0[mu]) of size (ps, pt) (padded), a mask over it, and a detector
 // patch starting at (D0s[mu], D0t[mu]) of size (ds, dt) (padded).
 
-// Q[mu][ks][js][it] = sum_kt sum_tap Ct[mu][kt][it][tap] * M[mu][js][jt] * F[ks][kt][S0+js][T0+jt],
+// For the s-cells ks = g0 .. g0 + ng - 1 (F holds those cells only):
+// Q[mu][ks][js][it] = sum_kt sum_tap Ct[mu][kt][it][tap] * M[mu][js][jt] * F[ks - g0][kt][S0+js][T0+jt],
 // jt = Jt[mu][kt][it] + tap.
 __kernel void lenslet_t(__global const float *F, __global float *Q,
                         __global const float *Ct, __global const int *Jt,
                         __global const float *M, __global const int *S0, __global const int *T0,
                         const int nks, const int nkt, const int nas, const int nat,
-                        const int ps, const int pt, const int dt, const int taps)
+                        const int ps, const int pt, const int dt, const int taps, const int g0, const int ng)
 {
     const int it = get_global_id(0), js = get_global_id(1), mk = get_global_id(2);
     if (it >= dt || js >= ps) return;
-    const int mu = mk / nks, ks = mk % nks;
+    const int mu = mk / ng, ks = g0 + mk % ng;
     const int as = S0[mu] + js;
     float acc = 0.0f;
     if (as < nas) {
@@ -359,7 +384,7 @@ __kernel void lenslet_t(__global const float *F, __global float *Q,
             const int j0 = Jt[row];
             __global const float *c = Ct + (size_t)row * taps;
             __global const float *m = M + ((size_t)mu * ps + js) * pt;
-            __global const float *f = F + (((size_t)(ks * nkt + kt)) * nas + as) * nat + T0[mu];
+            __global const float *f = F + (((size_t)((ks - g0) * nkt + kt)) * nas + as) * nat + T0[mu];
             for (int t = 0; t < taps; ++t) {
                 const int jt = j0 + t;
                 acc += c[t] * m[jt] * f[jt];
@@ -421,17 +446,18 @@ __kernel void lenslet_s_adjoint(__global const float *Y, __global float *Qa,
     Qa[((size_t)mk * ps + js) * dt + it] = acc;
 }
 
-// Adjoint of lenslet_t: Fa[ks][kt][as][at] = sum over lenslets mu whose source patch
-// covers (as, at) of M[mu][ls][lt] * sum_tap CtT[mu][kt][lt][tap] * Qa[mu][ks][ls][It + tap]
+// Adjoint of lenslet_t for the cells k = k0 + (0 .. global size 2) (Fa holds those only):
+// Fa[k - k0][as][at] = sum over lenslets mu whose source patch covers (as, at) of
+// M[mu][ls][lt] * sum_tap CtT[mu][kt][lt][tap] * Qa[mu][ks][ls][It + tap]
 __kernel void lenslet_t_adjoint(__global const float *Qa, __global float *Fa,
                                 __global const float *CtT, __global const int *It,
                                 __global const float *M, __global const int *cover,
                                 __global const int *S0, __global const int *T0,
                                 const int nks, const int nkt, const int nas, const int nat,
                                 const int ps, const int pt, const int dt,
-                                const int max_cover, const int taps)
+                                const int max_cover, const int taps, const int k0)
 {
-    const int at = get_global_id(0), as = get_global_id(1), k = get_global_id(2);
+    const int at = get_global_id(0), as = get_global_id(1), k = k0 + get_global_id(2);
     if (at >= nat || as >= nas) return;
     const int ks = k / nkt, kt = k % nkt;
     float acc = 0.0f;
@@ -450,5 +476,5 @@ __kernel void lenslet_t_adjoint(__global const float *Qa, __global float *Fa,
             part += c[t] * qa[t];
         acc += m * part;
     }
-    Fa[((size_t)k * nas + as) * nat + at] = acc;
+    Fa[((size_t)get_global_id(2) * nas + as) * nat + at] = acc;
 }

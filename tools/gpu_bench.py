@@ -81,8 +81,8 @@ def run(device: str | None, tiny: bool) -> dict:
         yd = A.forward_device(xd)
         A.queue.finish()
         images[row["camera"]] = yd.get()
-        row["forward_s"] = _best(lambda: A.forward_device(xd), A.queue.finish)
-        row["adjoint_s"] = _best(lambda: A.adjoint_device(yd), A.queue.finish)
+        row["forward_s"] = _best(lambda A=A, xd=xd: A.forward_device(xd), A.queue.finish)
+        row["adjoint_s"] = _best(lambda A=A, yd=yd: A.adjoint_device(yd), A.queue.finish)
         row["product_s"] = row["forward_s"] + row["adjoint_s"]
     report["device_bytes"] = float(sum(r["device_bytes"] for r in report["cameras"]))
     ops = {n: CameraOperator(m) for n, m in models.items()}

@@ -235,7 +235,7 @@ def markdown(report: dict) -> str:
                              f"{1e3 * k['floor_cpu_s']:.2f} ({k['bound_cpu']}) | {k['ratio_cpu']:.1f} | "
                              f"{1e6 * k['floor_h100_s']:.1f} |")
     lines += ["", "| camera | product | wall (ms) | kernels (ms) | host + launch (ms) | upload (ms) | "
-              "download (ms) | pool arrays | CPU floor (ms) | wall / floor |", "|---|---|---|---|---|---|---|---|---|---|"]
+              "download (ms) | pool arrays | CPU floor (ms) | wall / floor |", "|" + "---|" * 10]
     for c in report["cameras"]:
         for what in ("forward", "adjoint"):
             p = c[what]
@@ -258,8 +258,8 @@ def main(argv=None) -> int:
     p.add_argument("--device", default=None)
     p.add_argument("--json", help="also write the report here")
     a = p.parse_args(argv)
-    from flame_tomography.experiments.bench import problem_scene
     from flame_tomography.backend.opencl_model import choose_device
+    from flame_tomography.experiments.bench import problem_scene
     scene = problem_scene(a.problem)
     machines = {"cpu": machine_limits(), "h100": H100_SXM}
     dev = choose_device(a.device)

@@ -1,0 +1,40 @@
+"""A plenoptic camera whose array-plane light field is too large to hold (the paper-size
+camera) goes through one stage that holds it a few s-cells at a time: the same operator as
+the two stages it fuses, with an exact adjoint, for every cell subset."""
+import numpy as np
+import pytest
+import scenes
+
+from flame_tomography.backend import Scene, opencl_stages
+from flame_tomography.backend.operators import dot_test
+from flame_tomography.backend.system import SystemModel
+
+
+def _models(monkeypatch, yaw, basis, group_cells):
+    cam = scenes.plenoptic(basis=basis, yaw=yaw, k=4, pixels=40)
+    sc = Scene.from_dict(scenes.scene(cam, shape=(8, 9, 7), voxel=5.0))
+    whole = SystemModel(sc.camera(sc.camera_names[0]), sc.volume)
+    nks, nkt, nas, nat = whole.plan.light_field_shape
+    # a budget below the light field: groups of `group_cells` s-cells
+    monkeypatch.setattr(opencl_stages, "LIGHT_FIELD_FLOATS", group_cells * nkt * nas * nat)
+    grouped = SystemModel(sc.camera(sc.camera_names[0]), sc.volume)
+    return whole, grouped
+
+
+@pytest.mark.parametrize("yaw,basis,group", [(0.0, "pillbox", 1), (-25.0, "dirac", 3)])
+def test_grouped_light_field_is_the_same_operator(monkeypatch, rng, yaw, basis, group):
+    whole, grouped = _models(monkeypatch, yaw, basis, group)
+    names = [type(op).__name__ for op in grouped.stages.ops]
+    assert names == ["DeviceImageLayout", "DeviceSlicesThroughLenslets", "DeviceResampling"]
+    fused = grouped.stages.ops[1]
+    nks, nkt, nas, nat = whole.plan.light_field_shape
+    assert tuple(fused.F.shape) == (group, nkt, nas, nat)           # never the whole light field
+    assert grouped.device_bytes() < whole.device_bytes()
+    x = rng.random(whole.volume_shape).astype(np.float32)
+    y = rng.random(whole.image_shape).astype(np.float32)
+    for cells in (None, whole.subsets(3)[1]):
+        for a, b in ((grouped.forward(x, cells=cells), whole.forward(x, cells=cells)),
+                     (grouped.adjoint(y, cells=cells), whole.adjoint(y, cells=cells))):
+            assert np.linalg.norm(a - b) / np.linalg.norm(b) < 1e-6
+        assert dot_test(grouped.restricted(cells), rng) < 1e-5
+    assert dot_test(fused, rng) < 1e-5
