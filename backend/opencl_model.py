@@ -75,7 +75,8 @@ _I, _F = np.int32, np.float32
 KERNEL_ARGS: dict[str, tuple] = {
     "permute3": (None, None) + (_I,) * 7,                 # in, out; n1 n2 base st0 st1 st2 m
     "block_sum3": (None, None) + (_I,) * 3,               # fine, coarse; n1 n2 m
-    "band_table": (None,) * 4 + (_I,) * 4,                # J C P O; n_cells n_rows width mode
+    "band_table": (None,) * 5 + (_I,) * 3,                # J C S P O; n_cells n_rows width
+    "band_compact": (None,) * 5 + (_I,) * 4,              # J C Jc Cc P; n_cells n_rows w_in w_out
     "shear_axis": (None,) * 3 + (_I,) * 6,                # in out G; n_in n_out n_inner n2 taps transpose
     "t_filter": (None,) * 4 + (_I,) * 5 + (_F, _I),       # X T Ct Jt; nkt ns nt_in nt_out taps; scale; z0
     "t_filter_adjoint": (None,) * 4 + (_I,) * 5 + (_F, _I, _I),   # ...; z0 accumulate

@@ -77,16 +77,20 @@ def _stacked_bands(transports, dc: DeviceContext, rows=None, rows_T=None) -> Ban
         P[:, 9], P[:, 10] = own, int(transpose)
         P = dc.upload_table(P.astype(dc.real))
         size = (n_rows, n_cells, len(tr))
-        # the footprint's tap count allows a cell of slack either side: measure the widest run
-        # of non-zeros (mode 1), then write the band compacted to it (mode 2); gathers then do
-        # only the work the entries need and sum the same non-zero terms in the same order
+        # the footprint's tap count allows a cell of slack either side: the widest run of
+        # non-zeros (S) is the width the band is compacted to; gathers then do only the work
+        # the entries need and sum the same non-zero terms in the same order
+        W = int(own.max())
         J = dc.work_buffer((len(tr), n_cells, n_rows), np.int32)
-        dc.launch("band_table", size, J, offsets, P, offsets, n_cells, n_rows, int(own.max()), 1)
-        w = max(int(J.get().max()), 1)
-        mode = 2 if w < int(own.max()) else 0
-        w = w if mode == 2 else int(own.max())
-        C = dc.work_buffer((len(tr), n_cells, n_rows, w))
-        dc.launch("band_table", size, J, C, P, offsets, n_cells, n_rows, w, mode)
+        S = dc.work_buffer((len(tr), n_cells, n_rows), np.int32)
+        C = dc.work_buffer((len(tr), n_cells, n_rows, W))
+        dc.launch("band_table", size, J, C, S, P, offsets, n_cells, n_rows, W)
+        w = max(int(S.get().max()), 1)
+        if w < W:
+            Jc = dc.work_buffer((len(tr), n_cells, n_rows), np.int32)
+            Cc = dc.work_buffer((len(tr), n_cells, n_rows, w))
+            dc.launch("band_compact", size, J, C, Jc, Cc, P, n_cells, n_rows, W, w)
+            J, C = Jc, Cc
         return Band(J, C, w)
 
     return BandPair(stack(False, rows, int(taps_F.max())), stack(True, rows_T, int(taps_T.max())))
@@ -691,15 +695,37 @@ def _quads(n: int) -> int:
 def _cover_lists(patches, shape) -> np.ndarray:
     """(n0, n1, max_cover) int32: indices of the patches covering each pixel, -1 padded, in
     patch order."""
+    pairs = sum((a.stop - a.start) * (b.stop - b.start) for a, b in patches)
+    # measured: one sort of all (pixel, patch) pairs is faster for many small patches (the
+    # small problem: 0.05 s against 0.4 s), a pass over the patches for large ones (paper size)
+    return _cover_sorted(patches, shape) if pairs < (1 << 21) else _cover_by_patch(patches, shape)
+
+
+def _cover_by_patch(patches, shape) -> np.ndarray:
+    """One pass over the patches on views of the output (no index arrays)."""
+    count = np.zeros(shape, np.int32)
+    for a, b in patches:
+        count[a, b] += 1
+    mc = max(int(count.max(initial=0)), 1)
+    out = -np.ones(shape + (mc,), np.int32)
+    count[...] = 0
+    for m, (a, b) in enumerate(patches):
+        fill = count[a, b]
+        np.put_along_axis(out[a, b], fill[..., None], np.int32(m), axis=-1)
+        fill += 1
+    return out
+
+
+def _cover_sorted(patches, shape) -> np.ndarray:
+    """Every (patch, pixel) pair as a unique key pixel·L + patch, sorted: by pixel, the
+    patches in order within each; a patch's rank at a pixel is its place in that run."""
     a0, a1 = (np.array([p[0].start for p in patches]), np.array([p[0].stop for p in patches]))
     b0, b1 = (np.array([p[1].start for p in patches]), np.array([p[1].stop for p in patches]))
     ha, hb = int((a1 - a0).max(initial=0)), int((b1 - b0).max(initial=0))
-    # every (patch, pixel) pair of the padded patches, then only the real ones
     i = a0[:, None, None] + np.arange(ha)[None, :, None]
     j = b0[:, None, None] + np.arange(hb)[None, None, :]
     real = (i < a1[:, None, None]) & (j < b1[:, None, None])
     L = len(patches)
-    # unique keys pixel·L + patch, sorted: by pixel, the patches in order within each
     keys = ((i * shape[1] + j) * L + np.arange(L)[:, None, None])[real]
     keys.sort()
     pix, m = keys // L, keys % L

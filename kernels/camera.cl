@@ -46,7 +46,9 @@ inline real footprint_entry(const real alpha, const real offset, const real sj, 
     if (sharp) {
         const real xa = alpha * (sj - (real)0.5 * sp) + offset - si;
         const real xb = alpha * (sj + (real)0.5 * sp) + offset - si;
-        return hs * ((trap_F(fmax(xa, xb), p, w) - trap_F(fmin(xa, xb), p, w)) / fabs(alpha));
+        const real lo = fmin(xa, xb), hi = fmax(xa, xb);
+        if (hi <= -(p + w) || lo >= p + w) return (real)0;     // outside the trapezoid: exactly 0
+        return hs * ((trap_F(hi, p, w) - trap_F(lo, p, w)) / fabs(alpha));
     }
     return hs * (sp * trap_value(alpha * sj + offset - si, p, w));
 }
@@ -54,14 +56,12 @@ inline real footprint_entry(const real alpha, const real offset, const real sj, 
 // Band tables of a stack of 1-D transports (transport.stacked_band): block b, cell k, row r.
 // P[b] = alpha, width, height*scale, src pitch, src centre, src n, dst pitch, dst centre, dst n,
 // own taps (NPARAM reals); O[b][k] the cell offsets.  Rows beyond a block's own are zero.
-// mode 0: J[row] = start, C[row][t] for t < width (the band as transport.footprint_band has it);
-// mode 1: J[row] = the run of taps from the row's first to its last non-zero entry (0: none);
-// mode 2: the same entries compacted to `width` taps (at least every row's run), each row
-// starting at its first non-zero entry, kept inside the block's columns.
+// J[row] = start, C[row][t] for t < width (the band as transport.footprint_band has it) and
+// S[row] = the run of taps from the row's first to its last non-zero entry (0: none), which
+// band_compact then drops the zero taps around.
 #define NPARAM 10
-__kernel void band_table(__global int *J, __global float *C, __global const real *P,
-                         __global const real *O, const int n_cells, const int n_rows,
-                         const int width, const int mode)
+__kernel void band_table(__global int *J, __global float *C, __global int *S, __global const real *P,
+                         __global const real *O, const int n_cells, const int n_rows, const int width)
 {
     const int r = get_global_id(0), k = get_global_id(1), b = get_global_id(2);
     if (r >= n_rows || k >= n_cells) return;
@@ -80,8 +80,8 @@ __kernel void band_table(__global int *J, __global float *C, __global const real
     const int cn = transpose ? dn : sn;
     if (r >= rn) {
         J[row] = 0;
-        if (mode != 1)
-            for (int t = 0; t < width; ++t) c[t] = 0.0f;
+        S[row] = 0;
+        for (int t = 0; t < width; ++t) c[t] = 0.0f;
         return;
     }
     const real rcen = rc + (r - (rn - 1) / (real)2) * rp;
@@ -92,33 +92,46 @@ __kernel void band_table(__global int *J, __global float *C, __global const real
     else
         lo = sharp ? floor(((rcen - offset) / alpha - reach / fabs(alpha) - first) / cp) : (real)0;
     const int start = (int)clamp(lo, (real)0, (real)max(cn - taps, 0));
-#define ENTRY(j) ((float)(transpose ? footprint_entry(alpha, offset, rcen, first + (j) * cp, sp, plateau, ramp, hs, sharp) \
-                                    : footprint_entry(alpha, offset, first + (j) * cp, rcen, sp, plateau, ramp, hs, sharp)))
-    const int stop = min(start + taps, cn);          // the row's window: [start, stop)
-    if (mode == 0) {
-        J[row] = start;
-        for (int t = 0; t < width; ++t)
-            c[t] = start + t < stop ? ENTRY(start + t) : 0.0f;
-        return;
-    }
+const int stop = min(start + taps, cn);          // the row's window: [start, stop)
+    J[row] = start;
     int f = -1, l = -1;
-    for (int j = start; j < stop; ++j)
-        if (ENTRY(j) != 0.0f) {
-            if (f < 0) f = j;
-            l = j;
-            if (mode == 2) break;
-        }
-    if (mode == 1) {
-        J[row] = f < 0 ? 0 : l - f + 1;
-        return;
-    }
-    const int s2 = clamp(f < 0 ? start : f, 0, max(cn - width, 0));
-    J[row] = s2;
     for (int t = 0; t < width; ++t) {
-        const int j = s2 + t;
-        c[t] = (j >= start && j < stop) ? ENTRY(j) : 0.0f;
+        const int j = start + t;
+        float v = 0.0f;
+        if (j < stop)
+            v = (float)(transpose ? footprint_entry(alpha, offset, rcen, first + j * cp, sp, plateau, ramp, hs, sharp)
+                                  : footprint_entry(alpha, offset, first + j * cp, rcen, sp, plateau, ramp, hs, sharp));
+        c[t] = v;
+        if (v != 0.0f) {
+            if (f < 0) f = t;
+            l = t;
+        }
     }
-#undef ENTRY
+    S[row] = f < 0 ? 0 : l - f + 1;
+}
+
+// The band of band_table (width w_in) with the taps that are zero in every row dropped
+// (w_out: the widest run S): each row starts at its first non-zero entry, kept inside its
+// block's columns; the same entries, so gathers sum the same non-zero terms in the same order.
+__kernel void band_compact(__global const int *J, __global const float *C, __global int *Jc,
+                           __global float *Cc, __global const real *P, const int n_cells, const int n_rows,
+                           const int w_in, const int w_out)
+{
+    const int r = get_global_id(0), k = get_global_id(1), b = get_global_id(2);
+    if (r >= n_rows || k >= n_cells) return;
+    __global const real *q = P + (size_t)b * (NPARAM + 1);
+    const int cn = (int)q[10] ? (int)q[8] : (int)q[5];
+    const size_t row = ((size_t)b * n_cells + k) * n_rows + r;
+    __global const float *c = C + row * w_in;
+    int f = 0;
+    while (f < w_in && c[f] == 0.0f) ++f;
+    const int j0 = J[row];
+    const int s2 = clamp(f < w_in ? j0 + f : j0, 0, max(cn - w_out, 0));
+    Jc[row] = s2;
+    for (int t = 0; t < w_out; ++t) {
+        const int u = s2 + t - j0;
+        Cc[row * w_out + t] = (u >= 0 && u < w_in) ? c[u] : 0.0f;
+    }
 }
 
 // Work-items of the hot gathers own four consecutive outputs along the fastest

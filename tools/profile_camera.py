@@ -23,6 +23,9 @@ from pathlib import Path
 
 import numpy as np
 
+#: flops of one footprint entry computed on the fly (camera.cl footprint_entry: two edges, two
+#: antiderivatives of the trapezoid, their difference and scale; in double where available)
+SHEAR_ENTRY_FLOPS = 30
 H100_SXM = {"name": "H100 SXM (datasheet)", "bandwidth": 3.35e12, "peak": 67e12}
 
 
@@ -63,11 +66,12 @@ def kernel_cost(name: str, size: tuple, args: tuple) -> tuple[float, float]:
         n = float(np.prod(size))
         m = s[2]
         return f4 * n * (1 + m ** 3), n * m ** 3
-    if name == "shear_axis":
-        n_in, n_out, inner, taps = s
-        outer = size[2]
-        n = float(inner * n_out * outer)
-        return f4 * (n + outer * n_in * inner + n * (taps + 1)), 2.0 * taps * n
+    if name == "shear_axis":                       # entries computed on the fly: no tables read
+        n_in, n_out, inner, n2, taps, transpose = s
+        outer, rows = size[2], size[1]
+        n = float(inner * rows * outer)
+        cols = n_out if transpose else n_in
+        return f4 * (n + outer * cols * inner), (2.0 + SHEAR_ENTRY_FLOPS) * taps * n
     if name == "t_filter":
         nkt, ns, nt_in, nt_out, taps = s[:5]
         nzc = size[2] // nkt
@@ -94,21 +98,21 @@ def kernel_cost(name: str, size: tuple, args: tuple) -> tuple[float, float]:
         n = float(nt * ns_in * size[2])
         return f4 * (n + ns_out * nt + size[2] * ns_in * (taps + 1)), 2.0 * taps * n
     if name == "s_gather_cells":
-        nz, nks, nkt, ns_in, ns_out, nt, taps, z0, acc = s
-        n = float(nks * nkt * ns_out * nt)
+        nz, nks, nkt, ns_in, ns_out, nt, taps, z0, acc, k0 = s
+        n = float(size[2] * ns_out * nt)
         return (f4 * (n * (1 + acc) + nz * nkt * ns_in * nt + nz * nks * ns_out * (taps + 1)),
                 2.0 * taps * nz * n)
     if name == "s_scatter_cells":
-        nks, nkt, ns_in, ns_out, nt, taps, z0 = s
+        nks, nkt, ns_in, ns_out, nt, taps, z0, g0, ng = s
         nzc = size[2] // nkt
         n = float(nt * ns_in * nzc * nkt)
-        return (f4 * (n + nks * nkt * ns_out * nt + nzc * nks * ns_in * (taps + 1)),
-                2.0 * taps * nks * n)
+        return (f4 * (n + ng * nkt * ns_out * nt + nzc * ng * ns_in * (taps + 1)),
+                2.0 * taps * ng * n)
     if name == "lenslet_t":
-        nks, nkt, nas, nat, ps, pt, dt, taps = s
-        L = size[2] // nks
-        n = float(dt * ps * L * nks)
-        return (f4 * (n + nks * nkt * nas * nat + L * ps * pt + L * nkt * dt * (taps + 1)),
+        nks, nkt, nas, nat, ps, pt, dt, taps, g0, ng = s
+        L = size[2] // ng
+        n = float(dt * ps * L * ng)
+        return (f4 * (n + ng * nkt * nas * nat + L * ps * pt + L * nkt * dt * (taps + 1)),
                 3.0 * taps * nkt * n)
     if name == "lenslet_s":
         nks, ps, ds, dt, ns, nt, max_cover, taps = s
@@ -121,9 +125,9 @@ def kernel_cost(name: str, size: tuple, args: tuple) -> tuple[float, float]:
         n = float(np.prod(size))
         return f4 * (n + ns * nt + size[2] * ps * (taps + 1)), 2.0 * taps * n
     if name == "lenslet_t_adjoint":
-        nks, nkt, nas, nat, ps, pt, dt, max_cover, taps = s
+        nks, nkt, nas, nat, ps, pt, dt, max_cover, taps, k0 = s
         L = args[0].shape[0]
-        n = float(nks * nkt * nas * nat)
+        n = float(size[2] * nas * nat)
         cover = L * ps * pt / (nas * nat)
         return (f4 * (n + L * nks * ps * dt + nas * nat * max_cover + L * ps * pt + L * nkt * pt * (taps + 1)),
                 (2.0 * taps + 1) * n * cover)
