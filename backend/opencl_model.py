@@ -78,6 +78,8 @@ KERNEL_ARGS: dict[str, tuple] = {
     "band_table": (None,) * 5 + (_I,) * 3,                # J C S P O; n_cells n_rows width
     "band_compact": (None,) * 5 + (_I,) * 4,              # J C Jc Cc P; n_cells n_rows w_in w_out
     "shear_axis": (None,) * 3 + (_I,) * 6,                # in out G; n_in n_out n_inner n2 taps transpose
+    "shear_table": (None,) * 3 + (_I,) * 6,               # J C G; n_in n_out n_inner n2 taps transpose
+    "shear_table_apply": (None,) * 4 + (_I,) * 4,         # in out C J; n_in n_out n_inner taps
     "t_filter": (None,) * 4 + (_I,) * 5 + (_F, _I),       # X T Ct Jt; nkt ns nt_in nt_out taps; scale; z0
     "t_filter_adjoint": (None,) * 4 + (_I,) * 5 + (_F, _I, _I),   # ...; z0 accumulate
     "mix_cells": (None,) * 3 + (_I,) * 3,                 # in out W; na nb m

@@ -16,6 +16,7 @@ uploaded and the result downloaded (tests, ``dot_test``).
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -23,7 +24,7 @@ import numpy as np
 from .cameras import CameraPlan
 from .opencl_model import DeviceContext, _cl, device_context
 from .operators import LinearOperator
-from .resources import LIGHT_FIELD_FLOATS  # 256 MB: a larger light field is held a few s-cells at a time
+from .resources import LIGHT_FIELD_FLOATS, SHEAR_TABLE_FLOATS
 from .rotation import Grid3, Resampling
 from .transport import band_taps
 
@@ -186,6 +187,7 @@ class ShearTables:
     n2: int                         # cells of the second of the two other axes
     taps: int                       # forward (rows: output cells)
     taps_T: int                     # adjoint (rows: input cells)
+    band: BandPair | None = None    # the entries as tables, where they fit (shear_table)
 
 
 def _shear_tables(dc: DeviceContext, sh) -> ShearTables:
@@ -196,6 +198,25 @@ def _shear_tables(dc: DeviceContext, sh) -> ShearTables:
                   src.first, src.pitch, dst.first, dst.pitch, sweep, height * scale])
     return ShearTables(sh.axis, _grid_shape(sh.in_grid), _grid_shape(sh.out_grid), dc.upload_table(G.astype(dc.real)),
                        g2.n, band_taps(alpha, src, dst, sweep), band_taps(alpha, src, dst, sweep, transpose=True))
+
+
+def _shear_table_floats(sh: ShearTables) -> int:
+    return int(np.prod(sh.out_shape)) * (sh.taps + 1) + int(np.prod(sh.in_shape)) * (sh.taps_T + 1)
+
+
+def _with_band(dc: DeviceContext, sh: ShearTables) -> ShearTables:
+    """The shear with its entries tabulated on the device (the same values ``shear_axis``
+    computes on the fly, so either path gives the same sums)."""
+    a = sh.axis
+    outer, inner = int(np.prod(sh.in_shape[:a])), int(np.prod(sh.in_shape[a + 1:]))
+    bands = []
+    for transpose, rows, taps in ((0, sh.out_shape[a], sh.taps), (1, sh.in_shape[a], sh.taps_T)):
+        J = dc.work_buffer((outer * inner * rows,), np.int32)
+        C = dc.work_buffer((outer * inner * rows, taps))
+        dc.launch("shear_table", (inner, rows, outer), J, C, sh.geometry, sh.in_shape[a], sh.out_shape[a], inner,
+                  sh.n2, taps, transpose)
+        bands.append(Band(J, C, taps))
+    return dataclasses.replace(sh, band=BandPair(bands[0], bands[1]))
 
 
 @dataclass
@@ -222,6 +243,10 @@ class DeviceResampling(DeviceStage):
         turned = np.ascontiguousarray(rs.quarter_turn(idx))
         back = np.ascontiguousarray(rs.quarter_turn_adjoint(np.arange(idx.size).reshape(turned.shape)))
         shears = [_shear_tables(dc, sh) for sh in rs.shears]
+        # tables where they fit (a product then reads its entries instead of computing them:
+        # 2-4× faster shears on a CPU); the paper's rotated cameras compute them on the fly
+        if sum(_shear_table_floats(sh) for sh in shears) <= SHEAR_TABLE_FLOATS:
+            shears = [_with_band(dc, sh) for sh in shears]
         c0, c1, c2 = turned.shape
         self.tables = ResamplingTables(StridedCopy.of(turned, rs.oversample), StridedCopy.of(back),
                                        rs.oversample, (c0, c1, c2), shears)
@@ -233,6 +258,12 @@ class DeviceResampling(DeviceStage):
         a = sh.axis
         outer, inner = int(np.prod(out_shape[:a])), int(np.prod(out_shape[a + 1:]))
         out = self._out(out, out_shape)
+        if sh.band is not None:
+            b = sh.band.adjoint if adjoint else sh.band.forward
+            n_in, n_out = (sh.out_shape[a], sh.in_shape[a]) if adjoint else (sh.in_shape[a], sh.out_shape[a])
+            self.dc.launch("shear_table_apply", (inner, out_shape[a], outer), src, out, b.coeffs, b.start,
+                           n_in, n_out, inner, b.taps)
+            return out
         self.dc.launch("shear_axis", (inner, out_shape[a], outer), src, out, sh.geometry,
                        sh.in_shape[a], sh.out_shape[a], inner, sh.n2, sh.taps_T if adjoint else sh.taps,
                        int(adjoint))

@@ -31,8 +31,11 @@ from .volume import VolumeGrid
 #: host bytes per voxel of the grid a phantom is voxelized on (``volume.voxelize`` at its
 #: 2³ midpoints: coordinates, the point stack and per-ellipsoid temporaries, measured)
 PHANTOM_BYTES_PER_VOXEL = 1100
-#: the array-plane light field a plenoptic model holds at most (opencl_stages.LIGHT_FIELD_FLOATS)
+#: the array-plane light field a plenoptic model holds at most (256 MB; a larger one is held a
+#: group of s-cells at a time, opencl_stages.DeviceSlicesThroughLenslets)
 LIGHT_FIELD_FLOATS = 1 << 26
+#: a rotated camera's shear tables at most (128 MB); larger ones are computed on the fly
+SHEAR_TABLE_FLOATS = 1 << 25
 #: band taps assumed per row of a shear or lenslet band (a sheared box column overlaps at most
 #: a few target voxels; measured: 2-3)
 SHEAR_TAPS = 3
@@ -160,7 +163,9 @@ def estimate_model(camera: Camera, grid: VolumeGrid, backend: str = "opencl") ->
     host["volume index tables"] = 24 * n_world
     if rotated and backend == "numpy":               # dense (n_o1, n_o2, n_out, n_in) per shear
         host["rotation shear matrices"] = 2 * f64 * n_cam * max(ns, nt, nz)
-    # (OpenCL: the shears' entries are computed on the fly, no tables)
+    shear_floats = 3 * 2 * n_cam * (1 + SHEAR_TAPS)
+    if rotated and shear_floats <= SHEAR_TABLE_FLOATS:   # else computed on the fly, no tables
+        dev["rotation shear tables"] = f32 * shear_floats
 
     # the slice transport to the image plane (the detector, or the microlens-array plane)
     cam_pitch = [float(np.mean(grid.voxel_size)) / m] * 3

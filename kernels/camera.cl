@@ -180,39 +180,79 @@ __kernel void block_sum3(__global const float *fine, __global float *coarse,
     coarse[((size_t)c0 * n1 + c1) * n2 + c2] = acc;
 }
 
-// Shear along one axis of a 3-D array, split as (outer, axis, inner), its entries computed on the
-// fly (rotation.Shear: an L2 projection of each sheared column, alpha = 1, no tables):
+// Shear along one axis of a 3-D array, split as (outer, axis, inner) (rotation.Shear: an L2
+// projection of each sheared column, alpha = 1):
 // out[o][r][n] = sum_j B_col(r, j) * in[o][j][n], col = o * n_inner + n the column over the two
 // other axes (i1, i2) = (col / n2, col % n2), whose offset is -(k1 c1[i1] + k2 c2[i2]).
 // G = (k1, c1 first, c1 pitch, k2, c2 first, c2 pitch, in first, in pitch, out first, out pitch,
 // sweep width, height * scale).  transpose: the adjoint (rows over the input cells).
+// SHEAR_ROW sets up one output row: its first column `start` and what its entries need.
+#define SHEAR_ROW                                                                                        \
+    const int n_rows = transpose ? n_in : n_out, n_cols = transpose ? n_out : n_in;                     \
+    if (n >= n_inner || r >= n_rows) return;                                                            \
+    const int col = o * n_inner + n;                                                                    \
+    const real offset = -(G[0] * (G[1] + (col / n2) * G[2]) + G[3] * (G[4] + (col % n2) * G[5]));      \
+    const real sf = G[6], sp = G[7], df = G[8], dp = G[9], wd = G[10], hs = G[11];                      \
+    const real plateau = (real)0.5 * fabs(dp - wd), ramp = fmin(dp, wd);                                \
+    const real reach = (real)0.5 * (dp + wd) + (real)0.5 * sp;                                          \
+    const real rcen = transpose ? sf + r * sp : df + r * dp;                                            \
+    const real cf = transpose ? df : sf, cp = transpose ? dp : sp;                                      \
+    const real lo = transpose ? floor((rcen + offset - reach - cf) / cp)                                \
+                              : floor(((rcen - offset) - reach - cf) / cp);                             \
+    const int start = (int)clamp(lo, (real)0, (real)max(n_cols - taps, 0));
+#define SHEAR_ENTRY(j) ((float)(transpose ? footprint_entry(1, offset, rcen, cf + (j) * cp, sp, plateau, ramp, hs, 1) \
+                                          : footprint_entry(1, offset, cf + (j) * cp, rcen, sp, plateau, ramp, hs, 1)))
+
+// The entries computed on the fly (no tables: at the paper's size they would be GBs).
 __kernel void shear_axis(__global const float *in, __global float *out, __global const real *G,
                          const int n_in, const int n_out, const int n_inner, const int n2,
                          const int taps, const int transpose)
 {
     const int n = get_global_id(0), r = get_global_id(1), o = get_global_id(2);
-    const int n_rows = transpose ? n_in : n_out, n_cols = transpose ? n_out : n_in;
-    if (n >= n_inner || r >= n_rows) return;
-    const int col = o * n_inner + n;
-    const real offset = -(G[0] * (G[1] + (col / n2) * G[2]) + G[3] * (G[4] + (col % n2) * G[5]));
-    const real sf = G[6], sp = G[7], df = G[8], dp = G[9], wd = G[10], hs = G[11];
-    const real plateau = (real)0.5 * fabs(dp - wd), ramp = fmin(dp, wd);
-    const real reach = (real)0.5 * (dp + wd) + (real)0.5 * sp;
-    const real rcen = transpose ? sf + r * sp : df + r * dp;
-    const real cf = transpose ? df : sf, cp = transpose ? dp : sp;
-    const real lo = transpose ? floor((rcen + offset - reach - cf) / cp)
-                              : floor(((rcen - offset) - reach - cf) / cp);
-    const int start = (int)clamp(lo, (real)0, (real)max(n_cols - taps, 0));
+    SHEAR_ROW
     float acc = 0.0f;
     for (int t = 0; t < taps; ++t) {
         const int j = start + t;
         if (j >= n_cols) break;
-        const real ccen = cf + j * cp;
-        const real e = transpose ? footprint_entry(1, offset, rcen, ccen, sp, plateau, ramp, hs, 1)
-                                 : footprint_entry(1, offset, ccen, rcen, sp, plateau, ramp, hs, 1);
-        acc += (float)e * in[((size_t)o * n_cols + j) * n_inner + n];
+        acc += SHEAR_ENTRY(j) * in[((size_t)o * n_cols + j) * n_inner + n];
     }
     out[((size_t)o * n_rows + r) * n_inner + n] = acc;
+}
+
+// The same entries as a table (J[row] = start, C[row][t]; row = col * n_rows + r), for
+// shear_table_apply: where the tables fit, a product reads them instead of recomputing.
+__kernel void shear_table(__global int *J, __global float *C, __global const real *G,
+                          const int n_in, const int n_out, const int n_inner, const int n2,
+                          const int taps, const int transpose)
+{
+    const int n = get_global_id(0), r = get_global_id(1), o = get_global_id(2);
+    SHEAR_ROW
+    const size_t row = (size_t)col * n_rows + r;
+    J[row] = start;
+    for (int t = 0; t < taps; ++t)
+        C[row * taps + t] = start + t < n_cols ? SHEAR_ENTRY(start + t) : 0.0f;
+}
+#undef SHEAR_ROW
+#undef SHEAR_ENTRY
+
+// shear_axis through the table of shear_table:
+// out[o][r][n] = sum_tap C[col][r][tap] * in[o][J[col][r] + tap][n]
+__kernel void shear_table_apply(__global const float *in, __global float *out,
+                                __global const float *C, __global const int *J,
+                                const int n_in, const int n_out, const int n_inner, const int taps)
+{
+    const int n = get_global_id(0), r = get_global_id(1), o = get_global_id(2);
+    if (n >= n_inner || r >= n_out) return;
+    const int col = o * n_inner + n;
+    const size_t row = (size_t)col * n_out + r;
+    const int j0 = J[row];
+    __global const float *c = C + row * taps;
+    float acc = 0.0f;
+    for (int t = 0; t < taps; ++t) {
+        if (j0 + t >= n_in) break;
+        acc += c[t] * in[((size_t)o * n_in + j0 + t) * n_inner + n];
+    }
+    out[((size_t)o * n_out + r) * n_inner + n] = acc;
 }
 
 // t-axis transport of every slice for every t-cell (forward, step 1):

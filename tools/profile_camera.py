@@ -72,6 +72,11 @@ def kernel_cost(name: str, size: tuple, args: tuple) -> tuple[float, float]:
         n = float(inner * rows * outer)
         cols = n_out if transpose else n_in
         return f4 * (n + outer * cols * inner), (2.0 + SHEAR_ENTRY_FLOPS) * taps * n
+    if name == "shear_table_apply":
+        n_in, n_out, inner, taps = s
+        outer = size[2]
+        n = float(inner * n_out * outer)
+        return f4 * (n + outer * n_in * inner + n * (taps + 1)), 2.0 * taps * n
     if name == "t_filter":
         nkt, ns, nt_in, nt_out, taps = s[:5]
         nzc = size[2] // nkt
