@@ -367,19 +367,13 @@ def _reaching_lenslets(camera: PlenopticCamera):
     return [l for l, k in zip(cand, keep) if k]
 
 
-def _index_range(grid: Grid1D, lo: float, hi: float) -> slice:
-    a = int(np.floor((lo - grid.lo) / grid.pitch))
-    b = int(np.ceil((hi - grid.lo) / grid.pitch))
-    return slice(max(a, 0), min(b, grid.n))
-
-
 def _sub_grid(grid: Grid1D, sl: slice) -> Grid1D:
     n = sl.stop - sl.start
     return Grid1D(n, grid.pitch, grid.first + (sl.start + (n - 1) / 2) * grid.pitch)
 
 
 def _index_ranges(grid: Grid1D, lo, hi):
-    """``_index_range`` elementwise: (start, stop) arrays."""
+    """The cells of ``grid`` that [lo, hi] overlaps, elementwise: (start, stop) arrays."""
     a = np.floor((lo - grid.lo) / grid.pitch).astype(np.int64)
     b = np.ceil((hi - grid.lo) / grid.pitch).astype(np.int64)
     return np.maximum(a, 0), np.minimum(b, grid.n)

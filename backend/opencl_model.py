@@ -109,10 +109,21 @@ class DeviceContext:
     #: the float type footprint entries are computed in on this device (float64 where it has
     #: cl_khr_fp64, as the host reference; else float32)
     real: type = np.float32
+    #: work-items per work-group along the fastest dimension ($FLAME_TOMO_LOCAL0; 0: the driver's choice)
+    local0: int = 64
 
     def launch(self, name: str, size: tuple, *args):
-        """Run kernel ``name`` over the global ``size``; arrays are passed as their buffers."""
-        evt = self.kernels[name](self.queue, size, None, *[getattr(a, "data", a) for a in args])
+        """Run kernel ``name`` over the global ``size``; arrays are passed as their buffers.
+        The fastest dimension goes in work-groups of up to ``local0`` work-items, the global
+        size rounded up to a whole number of them (every camera kernel checks its bound on
+        that dimension): left to the driver, a prime size such as 2089 gets work-groups of one
+        item, which neither PoCL's vectorizer nor a GPU can use."""
+        local = None
+        if self.local0 > 1:
+            l0 = min(self.local0, 1 << max(int(size[0]) - 1, 0).bit_length())
+            size = (-(-int(size[0]) // l0) * l0,) + tuple(int(n) for n in size[1:])
+            local = (l0,) + (1,) * (len(size) - 1)
+        evt = self.kernels[name](self.queue, size, local, *[getattr(a, "data", a) for a in args])
         if self.events is not None:
             self.events.append((name, tuple(size), args, evt))
 
@@ -159,7 +170,9 @@ def device_context(device=None) -> DeviceContext:
                 raise AssertionError(f"camera.cl {name} takes {k.num_args} arguments, KERNEL_ARGS lists {len(types)}")
             k.set_scalar_arg_dtypes(list(types))
         pool = pyopencl.tools.MemoryPool(pyopencl.tools.ImmediateAllocator(queue))
-        _CONTEXTS[key] = DeviceContext(ctx, queue, kernels, pool, real=np.float64 if fp64 else np.float32)
+        local0 = int(os.environ.get("FLAME_TOMO_LOCAL0", "64"))
+        _CONTEXTS[key] = DeviceContext(ctx, queue, kernels, pool, real=np.float64 if fp64 else np.float32,
+                                       local0=local0)
     return _CONTEXTS[key]
 
 
@@ -173,7 +186,8 @@ def profiling_context(device=None) -> DeviceContext:
     base = device_context(device)
     queue = cl.CommandQueue(base.context, properties=cl.command_queue_properties.PROFILING_ENABLE)
     pool = pyopencl.tools.MemoryPool(pyopencl.tools.ImmediateAllocator(queue))
-    return DeviceContext(base.context, queue, base.kernels, pool, events=[], allocations=[], real=base.real)
+    return DeviceContext(base.context, queue, base.kernels, pool, events=[], allocations=[], real=base.real,
+                         local0=base.local0)
 
 
 def context_for(device=None):

@@ -126,12 +126,14 @@ def transport_parameters(to_target: RayMap, to_angular: RayMap, cell_centers, ce
     alpha = E - F * a_q / b_q
     gamma = F / b_q
     delta = G - F * c_q / b_q
+    width: np.ndarray
+    height: np.ndarray
     if basis == "pillbox":
         width = np.abs(gamma) * cell_width
         with np.errstate(divide="ignore"):
             height = np.where(width <= dst_pitch, cell_width, dst_pitch / np.abs(gamma))
     else:
-        width, height = 0.0 * gamma, cell_width + 0.0 * gamma
+        width, height = np.asarray(0.0 * gamma), np.asarray(cell_width + 0.0 * gamma)
     offsets = np.multiply.outer(gamma, np.asarray(cell_centers, dtype=float)) + np.expand_dims(delta, -1)
     return alpha, offsets, width, height, 1.0 / np.abs(b_q)
 
@@ -179,78 +181,3 @@ class Transport1D:
         return (float(lo.min() + self.offsets.min() - 0.5 * self.width),
                 float(lo.max() + self.offsets.max() + 0.5 * self.width))
 
-
-def stacked_band(transports, taps: int, transpose: bool = False, n_rows: int | None = None,
-                 max_entries: int = 1 << 22):
-    """``Transport1D.band`` of many transports at once, stacked and zero padded: (start
-    int32 (B, n_cells, n_rows), coeffs float32 (B, n_cells, n_rows, width)), ``width`` the
-    widest block's taps (each block's own taps are ``min(taps, n_cols)``) and ``n_rows`` at
-    least the longest block's rows.  The same entries, bit for bit, as one ``band`` per
-    transport, computed elementwise over the blocks (in groups of at most ``max_entries``
-    entries, so the float64 temporaries stay bounded)."""
-    tr = list(transports)
-    rows_n = np.array([(t.src if transpose else t.dst).n for t in tr])
-    cols_n = np.array([(t.dst if transpose else t.src).n for t in tr])
-    own_taps = np.minimum(int(taps), cols_n)
-    width = int(own_taps.max())
-    n_rows = int(n_rows or rows_n.max())
-    n_cells = len(tr[0].offsets)
-    J = np.zeros((len(tr), n_cells, n_rows), np.int32)
-    C = np.zeros((len(tr), n_cells, n_rows, width), np.float32)
-    group = max(1, max_entries // max(1, n_cells * n_rows * width))
-    for g0 in range(0, len(tr), group):
-        sl = slice(g0, min(g0 + group, len(tr)))
-        J[sl], C[sl] = _band_group(tr[sl], own_taps[sl], width, n_rows, transpose)
-    return J, C
-
-
-def _col(values, dtype=float):
-    """(B,) → (B, 1, 1, 1) for broadcasting over (cells, rows, taps)."""
-    return np.asarray(values, dtype=dtype)[:, None, None, None]
-
-
-def _band_group(tr, own_taps, width, n_rows, transpose):
-    """``footprint_band`` elementwise over a group of transports; axes (block, cell, row, tap)."""
-    alpha = _col([t.alpha for t in tr])
-    width_w = _col([t.width for t in tr])
-    height = _col([t.height for t in tr])
-    scale = _col([t.scale for t in tr])
-    offset = np.stack([np.asarray(t.offsets, float) for t in tr])[:, :, None, None]
-    sp, sc, sn = (_col([getattr(t.src, k) for t in tr]) for k in ("pitch", "center", "n"))
-    dp, dc, dn = (_col([getattr(t.dst, k) for t in tr]) for k in ("pitch", "center", "n"))
-    r = np.arange(n_rows)[None, None, :, None]
-    reach = 0.5 * (dp + width_w) + 0.5 * np.abs(alpha) * sp
-    sharp = np.abs(alpha) * sp > ALPHA_EPS * dp            # the pixel is not a point
-    if transpose:
-        rp, rc, rn, cp, cc, cn = sp, sc, sn, dp, dc, dn
-    else:
-        rp, rc, rn, cp, cc, cn = dp, dc, dn, sp, sc, sn
-    row_centres = rc + (r - (rn - 1) / 2.0) * rp
-    cols_first = cc - (cn - 1) / 2.0 * cp
-    if transpose:
-        centre = alpha * row_centres + offset
-        lo = np.floor((centre - reach - cols_first) / cp)
-    else:
-        safe = np.where(sharp, alpha, 1.0)
-        centre = (row_centres - offset) / safe
-        lo = np.where(sharp, np.floor((centre - reach / np.abs(safe) - cols_first) / cp), 0.0)
-    taps_b = _col(own_taps, np.int64)
-    start = np.clip(lo, 0, np.maximum(cn - taps_b, 0)).astype(np.int64)
-    idx = start + np.arange(width)[None, None, None, :]
-    col_centres = cols_first + idx * cp
-    if transpose:
-        sj, si = row_centres, col_centres
-    else:
-        sj, si = col_centres, row_centres
-    plateau = 0.5 * np.abs(dp - width_w)
-    ramp = np.minimum(dp, width_w)
-    xa = alpha * (sj - 0.5 * sp) + offset - si
-    xb = alpha * (sj + 0.5 * sp) + offset - si
-    with np.errstate(divide="ignore", invalid="ignore"):
-        wide = trapezoid_integral(np.minimum(xa, xb), np.maximum(xa, xb), plateau, ramp) / np.abs(alpha)
-    point = sp * trapezoid_value(alpha * sj + offset - si, plateau, ramp)
-    Cb = scale * height * np.where(sharp, wide, point)
-    keep = (idx < cn) & (np.arange(width) < taps_b) & (r < rn)
-    Cb = np.where(keep, Cb, 0.0)
-    Jb = np.where(r[..., 0] < rn[..., 0], start[..., 0], 0)
-    return Jb.astype(np.int32), Cb.astype(np.float32)

@@ -223,7 +223,8 @@ def build_only(problem: str = "paper", device=None, trace: bool = False) -> dict
     if trace:
         tracemalloc.start()
     rss0 = _peak_rss()
-    rows, models = [], []
+    rows: list[dict] = []
+    models = []
     t_all = time.perf_counter()
     for name in scene.camera_names:
         t0 = time.perf_counter()
@@ -233,7 +234,7 @@ def build_only(problem: str = "paper", device=None, trace: bool = False) -> dict
                      "device_bytes": A.device_bytes(), "peak_rss_bytes": _peak_rss()})
         models.append(A)
     total = time.perf_counter() - t_all
-    traced = tracemalloc.get_traced_memory()[1] if trace else None
+    traced = tracemalloc.get_traced_memory()[1] if trace else 0
     if trace:
         tracemalloc.stop()
     cpu = dev.type & 2 != 0                     # CL_DEVICE_TYPE_CPU: device buffers are in the RSS
