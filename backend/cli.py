@@ -200,12 +200,14 @@ def cmd_study_reconstruction(args) -> int:
 
 
 def cmd_bench(args) -> int:
-    from ..experiments.bench import bench_assembled, reconstruction_bench, run_bench, scaling_series
+    from ..experiments.bench import bench_assembled, build_only, reconstruction_bench, run_bench, scaling_series
     if args.sequence:
         from ..experiments.bench_sequence import sequence_bench
         report = sequence_bench()
     elif args.assembled:
         report = bench_assembled(tuple(args.assembled), device=args.device, old_csr=args.old_csr)
+    elif args.build_only:
+        report = build_only(args.problem, device=args.device)
     elif args.reconstruction:
         report = reconstruction_bench(csr=not args.no_csr, device=args.device)
     elif args.scaling:
@@ -291,6 +293,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="instead: frames per hour of reconstruct-sequence on a local Dask cluster of 1 and 2 "
                         "workers against a plain loop (overhead per task, scaling, worker memory; "
                         "out/bench_sequence)")
+    b.add_argument("--build-only", action="store_true",
+                   help="instead: build every camera's model of --problem and hold them all; time per "
+                        "camera and step, peak host memory (RSS, traced Python allocations) and device bytes")
     b.add_argument("--scaling", type=int, nargs="+", metavar="N",
                    help="instead: CSR/matrix-free ratios for the set-up at N³ voxels (plot in out/bench_scaling)")
     b.add_argument("--assembled", nargs="+", metavar="PROBLEM",

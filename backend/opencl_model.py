@@ -75,19 +75,23 @@ _I, _F = np.int32, np.float32
 KERNEL_ARGS: dict[str, tuple] = {
     "permute3": (None, None) + (_I,) * 7,                 # in, out; n1 n2 base st0 st1 st2 m
     "block_sum3": (None, None) + (_I,) * 3,               # fine, coarse; n1 n2 m
-    "shear_axis": (None,) * 4 + (_I,) * 4,                # in out C J; n_in n_out n_inner taps
+    "band_table": (None,) * 5 + (_I,) * 3,                # J C S P O; n_cells n_rows width
+    "band_compact": (None,) * 5 + (_I,) * 4,              # J C Jc Cc P; n_cells n_rows w_in w_out
+    "shear_axis": (None,) * 3 + (_I,) * 6,                # in out G; n_in n_out n_inner n2 taps transpose
+    "shear_table": (None,) * 3 + (_I,) * 6,               # J C G; n_in n_out n_inner n2 taps transpose
+    "shear_table_apply": (None,) * 4 + (_I,) * 4,         # in out C J; n_in n_out n_inner taps
     "t_filter": (None,) * 4 + (_I,) * 5 + (_F, _I),       # X T Ct Jt; nkt ns nt_in nt_out taps; scale; z0
-    "t_filter_adjoint": (None,) * 4 + (_I,) * 5 + (_F, _I),
+    "t_filter_adjoint": (None,) * 4 + (_I,) * 5 + (_F, _I, _I),   # ...; z0 accumulate
     "mix_cells": (None,) * 3 + (_I,) * 3,                 # in out W; na nb m
     "s_gather_sum": (None,) * 4 + (_I,) * 8,              # U Y Cs Js; nz nks ns_in ns_out nt taps z0 accumulate
     "s_scatter": (None,) * 4 + (_I,) * 6,                 # Y G CsT Is; ns_in ns_out nt taps nks z0
-    "s_gather_cells": (None,) * 5 + (_I,) * 9,            # T F Cs Js W; nz nks nkt ns_in ns_out nt taps z0 acc.
-    "s_scatter_cells": (None,) * 5 + (_I,) * 7,           # F G CsT Is W; nks nkt ns_in ns_out nt taps z0
-    "lenslet_t": (None,) * 7 + (_I,) * 8,                 # F Q Ct Jt M S0 T0; nks nkt nas nat ps pt dt taps
+    "s_gather_cells": (None,) * 5 + (_I,) * 10,           # T F Cs Js W; nz nks nkt ns_in ns_out nt taps z0 acc. k0
+    "s_scatter_cells": (None,) * 5 + (_I,) * 9,           # F G CsT Is W; nks nkt ns_in ns_out nt taps z0 g0 ng
+    "lenslet_t": (None,) * 7 + (_I,) * 10,                # F Q Ct Jt M S0 T0; nks nkt nas nat ps pt dt taps g0 ng
     "lenslet_s": (None,) * 7 + (_I,) * 8,                 # Q Y Cs Js cover D0s D0t; nks ps ds dt ns nt max taps
     "lenslet_s_adjoint": (None,) * 6 + (_I,) * 6,         # Y Qa CsT Is D0s D0t; nks ps dt ns nt taps
-    "lenslet_t_adjoint": (None,) * 8 + (_I,) * 9,         # Qa Fa CtT It M cover S0 T0; nks nkt nas nat ps pt dt
-}                                                         #   max_cover taps
+    "lenslet_t_adjoint": (None,) * 8 + (_I,) * 10,        # Qa Fa CtT It M cover S0 T0; nks nkt nas nat ps pt dt
+}                                                         #   max_cover taps k0
 
 
 @dataclass
@@ -98,13 +102,35 @@ class DeviceContext:
     queue: object
     kernels: dict
     pool: object
+    #: profiling only (``profiling_context``): (kernel, global size, args, event) per launch
+    #: and the shape of every pool array handed out
+    events: list | None = None
+    allocations: list | None = None
+    #: the float type footprint entries are computed in on this device (float64 where it has
+    #: cl_khr_fp64, as the host reference; else float32)
+    real: type = np.float32
+    #: work-items per work-group along the fastest dimension ($FLAME_TOMO_LOCAL0; 0: the driver's choice)
+    local0: int = 64
 
     def launch(self, name: str, size: tuple, *args):
-        """Run kernel ``name`` over the global ``size``; arrays are passed as their buffers."""
-        self.kernels[name](self.queue, size, None, *[getattr(a, "data", a) for a in args])
+        """Run kernel ``name`` over the global ``size``; arrays are passed as their buffers.
+        The fastest dimension goes in work-groups of up to ``local0`` work-items, the global
+        size rounded up to a whole number of them (every camera kernel checks its bound on
+        that dimension): left to the driver, a prime size such as 2089 gets work-groups of one
+        item, which neither PoCL's vectorizer nor a GPU can use."""
+        local = None
+        if self.local0 > 1:
+            l0 = min(self.local0, 1 << max(int(size[0]) - 1, 0).bit_length())
+            size = (-(-int(size[0]) // l0) * l0,) + tuple(int(n) for n in size[1:])
+            local = (l0,) + (1,) * (len(size) - 1)
+        evt = self.kernels[name](self.queue, size, local, *[getattr(a, "data", a) for a in args])
+        if self.events is not None:
+            self.events.append((name, tuple(size), args, evt))
 
     def empty(self, shape):
         """An uninitialised float32 array from the pool."""
+        if self.allocations is not None:
+            self.allocations.append(tuple(int(n) for n in shape))
         return _cl().array.empty(self.queue, tuple(int(n) for n in shape), np.float32, allocator=self.pool)
 
     def upload(self, a: np.ndarray, dtype=None):
@@ -116,9 +142,9 @@ class DeviceContext:
         """A table kept for the model's lifetime (outside the pool, counted on its own)."""
         return _cl().array.to_device(self.queue, np.ascontiguousarray(a))
 
-    def work_buffer(self, shape):
+    def work_buffer(self, shape, dtype=np.float32):
         """A buffer kept for the model's lifetime, overwritten by every call."""
-        return _cl().array.empty(self.queue, tuple(int(n) for n in shape), np.float32)
+        return _cl().array.empty(self.queue, tuple(int(n) for n in shape), dtype)
 
 
 def device_context(device=None) -> DeviceContext:
@@ -126,13 +152,17 @@ def device_context(device=None) -> DeviceContext:
     cached per device."""
     cl = _cl()
     import pyopencl.tools
+    if isinstance(device, DeviceContext):
+        return device
     dev = device if isinstance(device, cl.Device) else choose_device(device)
     key = dev.int_ptr
     if key not in _CONTEXTS:
         ctx = cl.Context([dev])
         queue = cl.CommandQueue(ctx)
         src = (KERNEL_DIR / "camera.cl").read_text()
-        prg = cl.Program(ctx, src).build()
+        fp64 = "cl_khr_fp64" in dev.extensions
+        # constant options, so pyopencl's binary cache (keyed by source and options) is reused
+        prg = cl.Program(ctx, src).build(options=["-DREAL_DOUBLE"] if fp64 else [])
         kernels = {k.function_name: k for k in prg.all_kernels()}
         for name, types in KERNEL_ARGS.items():
             k = kernels[name]
@@ -140,8 +170,24 @@ def device_context(device=None) -> DeviceContext:
                 raise AssertionError(f"camera.cl {name} takes {k.num_args} arguments, KERNEL_ARGS lists {len(types)}")
             k.set_scalar_arg_dtypes(list(types))
         pool = pyopencl.tools.MemoryPool(pyopencl.tools.ImmediateAllocator(queue))
-        _CONTEXTS[key] = DeviceContext(ctx, queue, kernels, pool)
+        local0 = int(os.environ.get("FLAME_TOMO_LOCAL0", "64"))
+        _CONTEXTS[key] = DeviceContext(ctx, queue, kernels, pool, real=np.float64 if fp64 else np.float32,
+                                       local0=local0)
     return _CONTEXTS[key]
+
+
+def profiling_context(device=None) -> DeviceContext:
+    """A fresh ``DeviceContext`` on the same device, context and kernels whose queue records
+    OpenCL profiling events for every launch (``events``) and counts pool arrays
+    (``allocations``); pass it as ``device`` to ``SystemModel``.  For profile runs only:
+    profiling queues may serialise work."""
+    cl = _cl()
+    import pyopencl.tools
+    base = device_context(device)
+    queue = cl.CommandQueue(base.context, properties=cl.command_queue_properties.PROFILING_ENABLE)
+    pool = pyopencl.tools.MemoryPool(pyopencl.tools.ImmediateAllocator(queue))
+    return DeviceContext(base.context, queue, base.kernels, pool, events=[], allocations=[], real=base.real,
+                         local0=base.local0)
 
 
 def context_for(device=None):

@@ -3,10 +3,12 @@
 Each stage of a camera (``Camera.stages``) is a ``LinearOperator`` on
 ``pyopencl.array.Array``: ``DeviceStages`` makes them on one device, the
 same set of stages as ``reference.STAGES`` makes in float64 numpy.  The 1-D
-footprints of every slice, lenslet, column and angular cell are tabulated
-once as bands (a few MB: O(K·N_z·N_s·taps), never the 3-D system matrix)
-from the same float64 formula as the reference; the kernels in
-``kernels/camera.cl`` gather through them.  Tables and work buffers live in
+footprints of every slice, lenslet and angular cell are tabulated once as
+bands (a few MB: O(K·N_z·N_s·taps), never the 3-D system matrix), computed
+on the device from the reference's formula (``band_table``) and compacted to
+their non-zero taps; the kernels in ``kernels/camera.cl`` gather through
+them.  The rotation's shears compute their entries on the fly (no tables:
+at the paper's size they would be GBs).  Tables and work buffers live in
 one small dataclass per stage; the arrays a call returns come from the
 device's memory pool, so chaining stages allocates nothing new in steady
 state and nothing goes through the host.  Host arrays given to a stage are
@@ -14,6 +16,7 @@ uploaded and the result downloaded (tests, ``dot_test``).
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -21,7 +24,9 @@ import numpy as np
 from .cameras import CameraPlan
 from .opencl_model import DeviceContext, _cl, device_context
 from .operators import LinearOperator
+from .resources import LIGHT_FIELD_FLOATS, SHEAR_TABLE_FLOATS
 from .rotation import Grid3, Resampling
+from .transport import band_taps
 
 WORK_BUFFER_FLOATS = 1 << 21      # 8 MB per slice work buffer; more slices go in chunks
 
@@ -44,25 +49,52 @@ class BandPair:
     adjoint: Band
 
 
-def _stacked_bands(transports, upload, rows=None, rows_T=None) -> BandPair:
+def _stacked_bands(transports, dc: DeviceContext, rows=None, rows_T=None) -> BandPair:
     """Forward and transposed bands of several ``Transport1D`` (one per slice or
     lenslet) with common tap counts, stacked; ``rows``/``rows_T`` pad each block's
-    rows (lenslet patches differ in size; padded rows are zero)."""
-    taps = max(t.taps() for t in transports)
-    tapsT = max(t.taps(transpose=True) for t in transports)
+    rows (lenslet patches differ in size; padded rows are zero).  The entries are
+    computed on the device (``band_table``, the formula of ``transport.footprint_band``)."""
+    tr = list(transports)
+    alpha = np.array([t.alpha for t in tr])
+    width = np.array([t.width for t in tr])
+    sp, dp = np.array([t.src.pitch for t in tr]), np.array([t.dst.pitch for t in tr])
+    sn, dn = np.array([t.src.n for t in tr]), np.array([t.dst.n for t in tr])
+    reach = 0.5 * (dp + width) + 0.5 * np.abs(alpha) * sp
+    # transport.band_taps, elementwise
+    taps_T = np.minimum(np.ceil(2 * reach / dp).astype(np.int64) + 2, dn)
+    point = np.abs(alpha) * sp <= 1e-9 * dp
+    taps_F = np.where(point, sn, np.minimum(np.ceil(2 * reach / np.where(point, 1.0, np.abs(alpha) * sp))
+                                            .astype(np.int64) + 2, sn))
+    params = np.stack([alpha, width, np.array([t.height * t.scale for t in tr]), sp,
+                       np.array([t.src.center for t in tr]), sn, dp, np.array([t.dst.center for t in tr]), dn,
+                       np.zeros(len(tr)), np.zeros(len(tr))], axis=1)
+    offsets = dc.upload_table(np.stack([np.asarray(t.offsets, float) for t in tr]).astype(dc.real))
+    n_cells = offsets.shape[1]
 
-    def stack(transpose, n_rows, n_taps) -> Band:
-        parts = [t.band(n_taps, transpose) for t in transports]
-        n_rows = n_rows or max(p[0].shape[-1] for p in parts)
-        width = max(p[1].shape[-1] for p in parts)
-        J = np.zeros((len(parts), parts[0][0].shape[0], n_rows), np.int32)
-        C = np.zeros((len(parts), parts[0][0].shape[0], n_rows, width), np.float32)
-        for i, (j, c) in enumerate(parts):
-            J[i, :, :j.shape[1]] = j
-            C[i, :, :c.shape[1], :c.shape[2]] = c
-        return Band(upload(J), upload(C), width)
+    def stack(transpose, n_rows, taps) -> Band:
+        own = np.minimum(taps, dn if transpose else sn)
+        n_rows = int(n_rows or (sn if transpose else dn).max())
+        P = params.copy()
+        P[:, 9], P[:, 10] = own, int(transpose)
+        P = dc.upload_table(P.astype(dc.real))
+        size = (n_rows, n_cells, len(tr))
+        # the footprint's tap count allows a cell of slack either side: the widest run of
+        # non-zeros (S) is the width the band is compacted to; gathers then do only the work
+        # the entries need and sum the same non-zero terms in the same order
+        W = int(own.max())
+        J = dc.work_buffer((len(tr), n_cells, n_rows), np.int32)
+        S = dc.work_buffer((len(tr), n_cells, n_rows), np.int32)
+        C = dc.work_buffer((len(tr), n_cells, n_rows, W))
+        dc.launch("band_table", size, J, C, S, P, offsets, n_cells, n_rows, W)
+        w = max(int(S.get().max()), 1)
+        if w < W:
+            Jc = dc.work_buffer((len(tr), n_cells, n_rows), np.int32)
+            Cc = dc.work_buffer((len(tr), n_cells, n_rows, w))
+            dc.launch("band_compact", size, J, C, Jc, Cc, P, n_cells, n_rows, W, w)
+            J, C = Jc, Cc
+        return Band(J, C, w)
 
-    return BandPair(stack(False, rows, taps), stack(True, rows_T, tapsT))
+    return BandPair(stack(False, rows, int(taps_F.max())), stack(True, rows_T, int(taps_T.max())))
 
 
 @dataclass(frozen=True)
@@ -146,11 +178,45 @@ def _grid_shape(grid: Grid3) -> tuple[int, int, int]:
 
 @dataclass
 class ShearTables:
-    """One shear of the resampling: its axis, the array shapes before/after and the band."""
+    """One shear of the resampling: its axis, the array shapes before/after, the geometry its
+    entries are computed from on the fly (``shear_axis``: no tables) and the taps per row."""
     axis: int
     in_shape: tuple[int, int, int]
     out_shape: tuple[int, int, int]
-    band: BandPair
+    geometry: object                # device array of 12 reals (camera.cl shear_axis)
+    n2: int                         # cells of the second of the two other axes
+    taps: int                       # forward (rows: output cells)
+    taps_T: int                     # adjoint (rows: input cells)
+    band: BandPair | None = None    # the entries as tables, where they fit (shear_table)
+
+
+def _shear_tables(dc: DeviceContext, sh) -> ShearTables:
+    o1, o2 = sh.others
+    g1, g2 = sh.in_grid[o1], sh.in_grid[o2]
+    alpha, _, src, dst, sweep, height, scale = sh._kernel()
+    G = np.array([sh.coeffs[0], g1.first, g1.pitch, sh.coeffs[1], g2.first, g2.pitch,
+                  src.first, src.pitch, dst.first, dst.pitch, sweep, height * scale])
+    return ShearTables(sh.axis, _grid_shape(sh.in_grid), _grid_shape(sh.out_grid), dc.upload_table(G.astype(dc.real)),
+                       g2.n, band_taps(alpha, src, dst, sweep), band_taps(alpha, src, dst, sweep, transpose=True))
+
+
+def _shear_table_floats(sh: ShearTables) -> int:
+    return int(np.prod(sh.out_shape)) * (sh.taps + 1) + int(np.prod(sh.in_shape)) * (sh.taps_T + 1)
+
+
+def _with_band(dc: DeviceContext, sh: ShearTables) -> ShearTables:
+    """The shear with its entries tabulated on the device (the same values ``shear_axis``
+    computes on the fly, so either path gives the same sums)."""
+    a = sh.axis
+    outer, inner = int(np.prod(sh.in_shape[:a])), int(np.prod(sh.in_shape[a + 1:]))
+    bands = []
+    for transpose, rows, taps in ((0, sh.out_shape[a], sh.taps), (1, sh.in_shape[a], sh.taps_T)):
+        J = dc.work_buffer((outer * inner * rows,), np.int32)
+        C = dc.work_buffer((outer * inner * rows, taps))
+        dc.launch("shear_table", (inner, rows, outer), J, C, sh.geometry, sh.in_shape[a], sh.out_shape[a], inner,
+                  sh.n2, taps, transpose)
+        bands.append(Band(J, C, taps))
+    return dataclasses.replace(sh, band=BandPair(bands[0], bands[1]))
 
 
 @dataclass
@@ -176,14 +242,11 @@ class DeviceResampling(DeviceStage):
         idx = np.arange(int(np.prod(rs.world_shape))).reshape(rs.world_shape)
         turned = np.ascontiguousarray(rs.quarter_turn(idx))
         back = np.ascontiguousarray(rs.quarter_turn_adjoint(np.arange(idx.size).reshape(turned.shape)))
-        shears = []
-        for sh in rs.shears:
-            J, C, taps = sh.band()
-            JT, CT, tapsT = sh.band(transpose=True)
-            u = dc.upload_table
-            shears.append(ShearTables(sh.axis, _grid_shape(sh.in_grid), _grid_shape(sh.out_grid),
-                                      BandPair(Band(u(J), u(C.astype(np.float32)), taps),
-                                               Band(u(JT), u(CT.astype(np.float32)), tapsT))))
+        shears = [_shear_tables(dc, sh) for sh in rs.shears]
+        # tables where they fit (a product then reads its entries instead of computing them:
+        # 2-4× faster shears on a CPU); the paper's rotated cameras compute them on the fly
+        if sum(_shear_table_floats(sh) for sh in shears) <= SHEAR_TABLE_FLOATS:
+            shears = [_with_band(dc, sh) for sh in shears]
         c0, c1, c2 = turned.shape
         self.tables = ResamplingTables(StridedCopy.of(turned, rs.oversample), StridedCopy.of(back),
                                        rs.oversample, (c0, c1, c2), shears)
@@ -191,13 +254,19 @@ class DeviceResampling(DeviceStage):
         self.range_shape = tuple(g.n for g in rs.out_grid)
 
     def _shear(self, src, sh: ShearTables, adjoint: bool, out=None):
-        in_shape, out_shape = (sh.out_shape, sh.in_shape) if adjoint else (sh.in_shape, sh.out_shape)
-        band = sh.band.adjoint if adjoint else sh.band.forward
+        out_shape = sh.in_shape if adjoint else sh.out_shape
         a = sh.axis
-        outer, inner = int(np.prod(in_shape[:a])), int(np.prod(in_shape[a + 1:]))
+        outer, inner = int(np.prod(out_shape[:a])), int(np.prod(out_shape[a + 1:]))
         out = self._out(out, out_shape)
-        self.dc.launch("shear_axis", (inner, out_shape[a], outer), src, out, band.coeffs, band.start,
-                       in_shape[a], out_shape[a], inner, band.taps)
+        if sh.band is not None:
+            b = sh.band.adjoint if adjoint else sh.band.forward
+            n_in, n_out = (sh.out_shape[a], sh.in_shape[a]) if adjoint else (sh.in_shape[a], sh.out_shape[a])
+            self.dc.launch("shear_table_apply", (inner, out_shape[a], outer), src, out, b.coeffs, b.start,
+                           n_in, n_out, inner, b.taps)
+            return out
+        self.dc.launch("shear_axis", (inner, out_shape[a], outer), src, out, sh.geometry,
+                       sh.in_shape[a], sh.out_shape[a], inner, sh.n2, sh.taps_T if adjoint else sh.taps,
+                       int(adjoint))
         return out
 
     def _forward(self, x, out):
@@ -249,8 +318,8 @@ def _slice_tables(dc: DeviceContext, plan: CameraPlan) -> SliceTables:
     idx = np.arange(ns * nt * nz).reshape(ns, nt, nz)
     idxz = np.arange(ns * nt * nz).reshape(nz, ns, nt)
     nks, nkt = plan.weights.shape
-    return SliceTables(_stacked_bands([sp.s for sp in plan.slices], dc.upload_table),
-                       _stacked_bands([sp.t for sp in plan.slices], dc.upload_table),
+    return SliceTables(_stacked_bands([sp.s for sp in plan.slices], dc),
+                       _stacked_bands([sp.t for sp in plan.slices], dc),
                        StridedCopy.of(np.transpose(idx, (2, 0, 1))), StridedCopy.of(np.transpose(idxz, (1, 2, 0))),
                        float(plan.slice_thickness), (nks, nkt), plan.image_plane_shape)
 
@@ -306,12 +375,12 @@ class _DeviceSliceTransport(DeviceStage):
         self.dc.launch("t_filter", (nt_out, ns, nzc * nkt), xz, self.work.T, b.coeffs, b.start,
                        nkt, ns, nt_in, nt_out, b.taps, self.tables.thickness, z0)
 
-    def _t_filter_adjoint(self, xz, z0, nzc):
+    def _t_filter_adjoint(self, xz, z0, nzc, accumulate=False):
         ns, nt_in = self.domain_shape[:2]
         nkt, nt_out = self.tables.cells[1], self.tables.image_plane[1]
         b = self.tables.t.adjoint
         self.dc.launch("t_filter_adjoint", (nt_in, ns, nzc), self.work.T, xz, b.coeffs, b.start,
-                       nkt, ns, nt_in, nt_out, b.taps, self.tables.thickness, z0)
+                       nkt, ns, nt_in, nt_out, b.taps, self.tables.thickness, z0, int(accumulate))
 
     def _from_zmajor(self, xz, out):
         tb = self.tables
@@ -384,27 +453,37 @@ class DeviceSlicesToLightField(_DeviceSliceTransport):
         self.W = self.dc.upload_table((self.weights * self.plan.array_norm).astype(np.float32))
 
     def _forward(self, x, out):
-        xz = self._zmajor(x)
+        f = self._out(out, self.range_shape)
+        self.forward_cells(self._zmajor(x), f, 0, self.range_shape[0])
+        return f
+
+    def forward_cells(self, xz, f, g0: int, ng: int):
+        """The light field of the s-cells g0 .. g0+ng-1 (all their t-cells) into ``f`` (which
+        holds those cells only), from the z-major volume ``xz``."""
         ns_in = self.domain_shape[0]
         nks, nkt, nas, nat = self.range_shape
         b = self.tables.s.forward
-        f = self._out(out, self.range_shape)
         for z0, nzc in self._chunks():
             self._t_filter(xz, z0, nzc)
-            self.dc.launch("s_gather_cells", (_quads(nat), nas, nks * nkt), self.work.T, f, b.coeffs, b.start,
-                           self.W, nzc, nks, nkt, ns_in, nas, nat, b.taps, z0, int(z0 > 0))
-        return f
+            self.dc.launch("s_gather_cells", (_quads(nat), nas, ng * nkt), self.work.T, f, b.coeffs, b.start,
+                           self.W, nzc, nks, nkt, ns_in, nas, nat, b.taps, z0, int(z0 > 0), g0 * nkt)
 
     def _adjoint(self, f, out):
         ns_in, nt_in, nz = self.domain_shape
+        xz = self.dc.empty((nz, ns_in, nt_in))
+        self.adjoint_cells(f, xz, 0, self.range_shape[0], False)
+        return self._from_zmajor(xz, out)
+
+    def adjoint_cells(self, f, xz, g0: int, ng: int, accumulate: bool):
+        """The adjoint from the light field of the s-cells g0 .. g0+ng-1 (``f`` holds those
+        only) into the z-major volume ``xz``, added to it with ``accumulate``."""
+        ns_in = self.domain_shape[0]
         nks, nkt, nas, nat = self.range_shape
         b = self.tables.s.adjoint
-        xz = self.dc.empty((nz, ns_in, nt_in))
         for z0, nzc in self._chunks():
             self.dc.launch("s_scatter_cells", (_quads(nat), ns_in, nzc * nkt), f, self.work.T, b.coeffs,
-                           b.start, self.W, nks, nkt, ns_in, nas, nat, b.taps, z0)
-            self._t_filter_adjoint(xz, z0, nzc)
-        return self._from_zmajor(xz, out)
+                           b.start, self.W, nks, nkt, ns_in, nas, nat, b.taps, z0, g0, ng)
+            self._t_filter_adjoint(xz, z0, nzc, accumulate)
 
 
 @dataclass
@@ -462,8 +541,8 @@ class DeviceLenslets(DeviceStage):
         src_cover = _cover_lists([(l.src_s, l.src_t) for l in lens], (nas, nat))
         self.tables = LensletTables(
             len(lens), (nas, nat), (ps, pt), (ds, dt),
-            _stacked_bands([l.s for l in lens], u, rows=ds, rows_T=ps),
-            _stacked_bands([l.t for l in lens], u, rows=dt, rows_T=pt),
+            _stacked_bands([l.s for l in lens], dc, rows=ds, rows_T=ps),
+            _stacked_bands([l.t for l in lens], dc, rows=dt, rows_T=pt),
             u(M), u(S0), u(T0), u(np.array([l.dst_s.start for l in lens], np.int32)),
             u(np.array([l.dst_t.start for l in lens], np.int32)),
             u(det_cover), det_cover.shape[-1], u(src_cover), src_cover.shape[-1])
@@ -473,27 +552,92 @@ class DeviceLenslets(DeviceStage):
         self.range_shape = plan.detector_shape
 
     def _forward(self, f, out):
+        self.t_forward(f, 0, self.cells[0])
+        return self.s_forward(out)
+
+    def t_forward(self, f, g0: int, ng: int):
+        """``Q`` of the s-cells g0 .. g0+ng-1 from their light field ``f`` (those cells only)."""
         L, (nks, nkt) = self.tables, self.cells
-        (nas, nat), (ps, pt), (ds, dt) = L.array_shape, L.patch, L.det_patch
+        (nas, nat), (ps, pt), dt = L.array_shape, L.patch, L.det_patch[1]
+        self.dc.launch("lenslet_t", (dt, ps, L.count * ng), f, self.Q, L.t.forward.coeffs, L.t.forward.start,
+                       L.mask, L.src_s0, L.src_t0, nks, nkt, nas, nat, ps, pt, dt, L.t.forward.taps, g0, ng)
+
+    def s_forward(self, out):
+        """The detector image from ``Q``."""
+        L, nks = self.tables, self.cells[0]
+        ps, (ds, dt) = L.patch[0], L.det_patch
         ns, nt = self.range_shape
-        self.dc.launch("lenslet_t", (dt, ps, L.count * nks), f, self.Q, L.t.forward.coeffs, L.t.forward.start,
-                       L.mask, L.src_s0, L.src_t0, nks, nkt, nas, nat, ps, pt, dt, L.t.forward.taps)
         y = self._out(out, self.range_shape)
         self.dc.launch("lenslet_s", (nt, ns), self.Q, y, L.s.forward.coeffs, L.s.forward.start, L.det_cover,
                        L.dst_s0, L.dst_t0, nks, ps, ds, dt, ns, nt, L.det_cover_max, L.s.forward.taps)
         return y
 
     def _adjoint(self, y, out):
-        L, (nks, nkt) = self.tables, self.cells
-        (nas, nat), (ps, pt), dt = L.array_shape, L.patch, L.det_patch[1]
+        self.s_adjoint(y)
+        f = self._out(out, self.domain_shape)
+        self.t_adjoint(f, 0, self.cells[0] * self.cells[1])
+        return f
+
+    def s_adjoint(self, y):
+        """``Q`` from the detector image."""
+        L, nks = self.tables, self.cells[0]
+        ps, dt = L.patch[0], L.det_patch[1]
         ns, nt = self.range_shape
         self.dc.launch("lenslet_s_adjoint", (dt, ps, L.count * nks), y, self.Q, L.s.adjoint.coeffs,
                        L.s.adjoint.start, L.dst_s0, L.dst_t0, nks, ps, dt, ns, nt, L.s.adjoint.taps)
-        f = self._out(out, self.domain_shape)
-        self.dc.launch("lenslet_t_adjoint", (nat, nas, nks * nkt), self.Q, f, L.t.adjoint.coeffs,
+
+    def t_adjoint(self, f, k0: int, nk: int):
+        """The light field of the cells k0 .. k0+nk-1 (``f`` holds those only) from ``Q``."""
+        L, (nks, nkt) = self.tables, self.cells
+        (nas, nat), (ps, pt), dt = L.array_shape, L.patch, L.det_patch[1]
+        self.dc.launch("lenslet_t_adjoint", (nat, nas, nk), self.Q, f, L.t.adjoint.coeffs,
                        L.t.adjoint.start, L.mask, L.src_cover, L.src_s0, L.src_t0, nks, nkt, nas, nat,
-                       ps, pt, dt, L.src_cover_max, L.t.adjoint.taps)
-        return f
+                       ps, pt, dt, L.src_cover_max, L.t.adjoint.taps, k0)
+
+
+class DeviceSlicesThroughLenslets(DeviceStage):
+    """Camera-frame volume → detector through the microlens array: the slice transport to
+    the array plane and the lenslet stage in one, the light field held for ``group`` s-cells
+    at a time (``F``: group × n_kt array-plane images), so that a large camera's model never
+    holds the whole K·N_a light field (the paper-size plenoptic camera: 1.1 GB of it).  Each
+    group repeats the t-axis transport of the slices, a small part of the work.  The same
+    operator as ``lenslets ∘ slices_to_light_field``, to float32 summation order."""
+
+    def __init__(self, lf: DeviceSlicesToLightField, lens: DeviceLenslets, group: int, F=None):
+        super().__init__(lf.dc)
+        self.lf, self.lens, self.group = lf, lens, int(group)
+        nks, nkt, nas, nat = lf.range_shape
+        self.F = F if F is not None else lf.dc.work_buffer((self.group, nkt, nas, nat))
+        self.domain_shape, self.range_shape = lf.domain_shape, lens.range_shape
+
+    def with_weights(self, weights):
+        """The same stage with other aperture weights (a subset of cells); shares every buffer."""
+        return DeviceSlicesThroughLenslets(self.lf.with_weights(weights), self.lens, self.group, self.F)
+
+    def _groups(self):
+        nks = self.lf.range_shape[0]
+        for g0 in range(0, nks, self.group):
+            yield g0, min(self.group, nks - g0)
+
+    def _forward(self, x, out):
+        xz = self.lf._zmajor(x)
+        for g0, ng in self._groups():
+            self.lf.forward_cells(xz, self.F, g0, ng)
+            self.lens.t_forward(self.F, g0, ng)
+        return self.lens.s_forward(out)
+
+    def _adjoint(self, y, out):
+        self.lens.s_adjoint(y)
+        ns_in, nt_in, nz = self.domain_shape
+        nkt = self.lf.range_shape[1]
+        xz = self.dc.empty((nz, ns_in, nt_in))
+        for g0, ng in self._groups():
+            self.lens.t_adjoint(self.F, g0 * nkt, ng * nkt)
+            self.lf.adjoint_cells(self.F, xz, g0, ng, g0 > 0)
+        return self.lf._from_zmajor(xz, out)
+
+    def device_arrays(self):
+        return _arrays_in([self.lf.device_arrays(), self.lens.device_arrays(), self.F])
 
 
 class DeviceImageLayout(DeviceStage):
@@ -533,6 +677,16 @@ class DeviceStages:
     def lenslets(self, plan: CameraPlan) -> DeviceLenslets:
         return DeviceLenslets(self.dc, plan)
 
+    def through_lenslets(self, plan: CameraPlan) -> list:
+        """Camera-frame volume → detector through the microlens array: ``[lenslets,
+        slices_to_light_field]``, or where their light field would exceed
+        ``LIGHT_FIELD_FLOATS`` one stage holding it a group of s-cells at a time."""
+        lf, lens = self.slices_to_light_field(plan), self.lenslets(plan)
+        nks, nkt, nas, nat = plan.light_field_shape
+        if nks * nkt * nas * nat <= LIGHT_FIELD_FLOATS:
+            return [lens, lf]
+        return [DeviceSlicesThroughLenslets(lf, lens, max(1, LIGHT_FIELD_FLOATS // (nkt * nas * nat)))]
+
     def image_layout(self, plan: CameraPlan) -> DeviceImageLayout:
         return DeviceImageLayout(self.dc, plan)
 
@@ -570,16 +724,46 @@ def _quads(n: int) -> int:
 
 
 def _cover_lists(patches, shape) -> np.ndarray:
-    """(n0, n1, max_cover) int32: indices of the patches covering each pixel, -1 padded."""
+    """(n0, n1, max_cover) int32: indices of the patches covering each pixel, -1 padded, in
+    patch order."""
+    pairs = sum((a.stop - a.start) * (b.stop - b.start) for a, b in patches)
+    # measured: one sort of all (pixel, patch) pairs is faster for many small patches (the
+    # small problem: 0.05 s against 0.4 s), a pass over the patches for large ones (paper size)
+    return _cover_sorted(patches, shape) if pairs < (1 << 21) else _cover_by_patch(patches, shape)
+
+
+def _cover_by_patch(patches, shape) -> np.ndarray:
+    """One pass over the patches on views of the output (no index arrays)."""
     count = np.zeros(shape, np.int32)
     for a, b in patches:
         count[a, b] += 1
-    mc = max(int(count.max()), 1)
+    mc = max(int(count.max(initial=0)), 1)
     out = -np.ones(shape + (mc,), np.int32)
-    fill = np.zeros(shape, np.int32)
+    count[...] = 0
     for m, (a, b) in enumerate(patches):
-        sub = fill[a, b]
-        ii, jj = np.meshgrid(np.arange(a.start, a.stop), np.arange(b.start, b.stop), indexing="ij")
-        out[ii, jj, sub] = m
-        fill[a, b] += 1
+        fill = count[a, b]
+        np.put_along_axis(out[a, b], fill[..., None], np.int32(m), axis=-1)
+        fill += 1
     return out
+
+
+def _cover_sorted(patches, shape) -> np.ndarray:
+    """Every (patch, pixel) pair as a unique key pixel·L + patch, sorted: by pixel, the
+    patches in order within each; a patch's rank at a pixel is its place in that run."""
+    a0, a1 = (np.array([p[0].start for p in patches]), np.array([p[0].stop for p in patches]))
+    b0, b1 = (np.array([p[1].start for p in patches]), np.array([p[1].stop for p in patches]))
+    ha, hb = int((a1 - a0).max(initial=0)), int((b1 - b0).max(initial=0))
+    i = a0[:, None, None] + np.arange(ha)[None, :, None]
+    j = b0[:, None, None] + np.arange(hb)[None, None, :]
+    real = (i < a1[:, None, None]) & (j < b1[:, None, None])
+    L = len(patches)
+    keys = ((i * shape[1] + j) * L + np.arange(L)[:, None, None])[real]
+    keys.sort()
+    pix, m = keys // L, keys % L
+    n = np.arange(len(keys))
+    run_start = np.maximum.accumulate(np.where(np.r_[True, pix[1:] != pix[:-1]], n, 0))
+    rank = n - run_start
+    mc = max(int(rank.max(initial=0)) + 1, 1)
+    out = -np.ones((shape[0] * shape[1], mc), np.int32)
+    out[pix, rank] = m
+    return out.reshape(shape + (mc,))

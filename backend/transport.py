@@ -15,8 +15,9 @@ of the target pixel (width P) convolved with the box swept by the cell
 The integral is a difference of the trapezoid's piecewise-quadratic
 antiderivative, so each entry costs O(1); it stays exact as γ → 0 (in focus)
 and for α < 0 (inverted images).  The OpenCL path uses these same entries:
-``opencl_model.py`` tabulates them on the host in float64 as bands
-(``Transport1D.band``) that the gather kernels in ``kernels/camera.cl`` apply.
+``kernels/camera.cl`` (``footprint_entry``, in double precision where the device has it)
+tabulates them on the device as bands (``band_table``, the layout of ``footprint_band``)
+that the gather kernels apply, and computes the rotation's shear entries on the fly.
 """
 from __future__ import annotations
 
@@ -114,6 +115,29 @@ def footprint_band(alpha, offset, src: Grid1D, dst: Grid1D, width, height, scale
     return start.astype(np.int32), C
 
 
+def transport_parameters(to_target: RayMap, to_angular: RayMap, cell_centers, cell_width: float, basis: str,
+                         dst_pitch):
+    """(alpha, offsets[..., cell], width, height, scale) of ``Transport1D.between``, elementwise
+    where the maps' fields are arrays (many lenslets at once, the same arithmetic)."""
+    a_q, b_q, c_q = to_angular.A, to_angular.B, to_angular.C
+    if np.any(np.abs(b_q) < 1e-12):
+        raise ValueError("source plane is conjugate to the angular plane")
+    E, F, G = to_target.A, to_target.B, to_target.C
+    alpha = E - F * a_q / b_q
+    gamma = F / b_q
+    delta = G - F * c_q / b_q
+    width: np.ndarray
+    height: np.ndarray
+    if basis == "pillbox":
+        width = np.abs(gamma) * cell_width
+        with np.errstate(divide="ignore"):
+            height = np.where(width <= dst_pitch, cell_width, dst_pitch / np.abs(gamma))
+    else:
+        width, height = np.asarray(0.0 * gamma), np.asarray(cell_width + 0.0 * gamma)
+    offsets = np.multiply.outer(gamma, np.asarray(cell_centers, dtype=float)) + np.expand_dims(delta, -1)
+    return alpha, offsets, width, height, 1.0 / np.abs(b_q)
+
+
 @dataclass(frozen=True)
 class Transport1D:
     """One axis of the transport from plane q (``src``) to plane p (``dst``) for every
@@ -131,20 +155,9 @@ class Transport1D:
     def between(src: Grid1D, dst: Grid1D, to_target: RayMap, to_angular: RayMap,
                 cell_centers: np.ndarray, cell_width: float, basis: str) -> Transport1D:
         """From the ray maps q→p (``to_target``) and q→angular plane (``to_angular``)."""
-        a_q, b_q, c_q = to_angular.A, to_angular.B, to_angular.C
-        if abs(b_q) < 1e-12:
-            raise ValueError("source plane is conjugate to the angular plane")
-        E, F, G = to_target.A, to_target.B, to_target.C
-        alpha = E - F * a_q / b_q
-        gamma = F / b_q
-        delta = G - F * c_q / b_q
-        if basis == "pillbox":
-            width = abs(gamma) * cell_width
-            height = cell_width if width <= dst.pitch else dst.pitch / abs(gamma)
-        else:
-            width, height = 0.0, cell_width
-        offsets = gamma * np.asarray(cell_centers, dtype=float) + delta
-        return Transport1D(src, dst, float(alpha), offsets, float(width), float(height), 1.0 / abs(b_q))
+        alpha, offsets, width, height, scale = transport_parameters(to_target, to_angular, cell_centers,
+                                                                    cell_width, basis, dst.pitch)
+        return Transport1D(src, dst, float(alpha), offsets, float(width), float(height), float(scale))
 
     def matrices(self) -> np.ndarray:
         """(n_cells, dst.n, src.n) float64."""
@@ -167,3 +180,4 @@ class Transport1D:
         lo = self.alpha * np.array([self.src.lo, self.src.hi])
         return (float(lo.min() + self.offsets.min() - 0.5 * self.width),
                 float(lo.max() + self.offsets.max() + 0.5 * self.width))
+

@@ -10,6 +10,130 @@
 // of each work-item grid is the fastest memory axis so neighbouring
 // work-items read and write neighbouring addresses.
 
+// Footprint entries (transport.py, README "The model", *Footprint*) evaluated on the device,
+// in double precision where the device has it (REAL_DOUBLE), so tables need not be computed on
+// the host and the rotation's shears need none at all.
+#ifdef REAL_DOUBLE
+#pragma OPENCL EXTENSION cl_khr_fp64 : enable
+typedef double real;
+#else
+typedef float real;
+#endif
+
+// Antiderivative from -inf of the unit trapezoid with half plateau p and ramp w.
+inline real trap_F(real x, const real p, const real w)
+{
+    const real b = p + w;
+    x = clamp(x, -b, b);
+    if (x < -p) return w > 0 ? (x + b) * (x + b) / (2 * w) : (real)0;
+    if (x <= p) return (real)0.5 * w + (x + p);
+    return 2 * p + w - (w > 0 ? (b - x) * (b - x) / (2 * w) : (real)0);
+}
+
+inline real trap_value(const real x, const real p, const real w)
+{
+    const real ax = fabs(x);
+    if (ax <= p) return (real)1;
+    if (ax < p + w) return (p + w - ax) / (w > 0 ? w : (real)1);
+    return (real)0;
+}
+
+// Entry between source centre sj (pitch sp) and target centre si: alpha, offset of the ray map,
+// plateau/ramp of the trapezoid, hs = height * scale; sharp: the source pixel is not a point.
+inline real footprint_entry(const real alpha, const real offset, const real sj, const real si,
+                            const real sp, const real p, const real w, const real hs, const int sharp)
+{
+    if (sharp) {
+        const real xa = alpha * (sj - (real)0.5 * sp) + offset - si;
+        const real xb = alpha * (sj + (real)0.5 * sp) + offset - si;
+        const real lo = fmin(xa, xb), hi = fmax(xa, xb);
+        if (hi <= -(p + w) || lo >= p + w) return (real)0;     // outside the trapezoid: exactly 0
+        return hs * ((trap_F(hi, p, w) - trap_F(lo, p, w)) / fabs(alpha));
+    }
+    return hs * (sp * trap_value(alpha * sj + offset - si, p, w));
+}
+
+// Band tables of a stack of 1-D transports (transport.stacked_band): block b, cell k, row r.
+// P[b] = alpha, width, height*scale, src pitch, src centre, src n, dst pitch, dst centre, dst n,
+// own taps (NPARAM reals); O[b][k] the cell offsets.  Rows beyond a block's own are zero.
+// J[row] = start, C[row][t] for t < width (the band as transport.footprint_band has it) and
+// S[row] = the run of taps from the row's first to its last non-zero entry (0: none), which
+// band_compact then drops the zero taps around.
+#define NPARAM 10
+__kernel void band_table(__global int *J, __global float *C, __global int *S, __global const real *P,
+                         __global const real *O, const int n_cells, const int n_rows, const int width)
+{
+    const int r = get_global_id(0), k = get_global_id(1), b = get_global_id(2);
+    if (r >= n_rows || k >= n_cells) return;
+    __global const real *q = P + (size_t)b * (NPARAM + 1);
+    const real alpha = q[0], wd = q[1], hs = q[2], sp = q[3], sc = q[4], dp = q[6], dc = q[7];
+    const int sn = (int)q[5], dn = (int)q[8], taps = (int)q[9], transpose = (int)q[10];
+    const real offset = O[(size_t)b * n_cells + k];
+    const real reach = (real)0.5 * (dp + wd) + (real)0.5 * fabs(alpha) * sp;
+    const int sharp = fabs(alpha) * sp > (real)1e-9 * dp;
+    const real plateau = (real)0.5 * fabs(dp - wd), ramp = fmin(dp, wd);
+    const size_t row = ((size_t)b * n_cells + k) * n_rows + r;
+    __global float *c = C + row * width;
+    const real rp = transpose ? sp : dp, rc = transpose ? sc : dc;
+    const int rn = transpose ? sn : dn;
+    const real cp = transpose ? dp : sp, cc = transpose ? dc : sc;
+    const int cn = transpose ? dn : sn;
+    if (r >= rn) {
+        J[row] = 0;
+        S[row] = 0;
+        for (int t = 0; t < width; ++t) c[t] = 0.0f;
+        return;
+    }
+    const real rcen = rc + (r - (rn - 1) / (real)2) * rp;
+    const real first = cc - (cn - 1) / (real)2 * cp;
+    real lo;
+    if (transpose)
+        lo = floor((alpha * rcen + offset - reach - first) / cp);
+    else
+        lo = sharp ? floor(((rcen - offset) / alpha - reach / fabs(alpha) - first) / cp) : (real)0;
+    const int start = (int)clamp(lo, (real)0, (real)max(cn - taps, 0));
+const int stop = min(start + taps, cn);          // the row's window: [start, stop)
+    J[row] = start;
+    int f = -1, l = -1;
+    for (int t = 0; t < width; ++t) {
+        const int j = start + t;
+        float v = 0.0f;
+        if (j < stop)
+            v = (float)(transpose ? footprint_entry(alpha, offset, rcen, first + j * cp, sp, plateau, ramp, hs, sharp)
+                                  : footprint_entry(alpha, offset, first + j * cp, rcen, sp, plateau, ramp, hs, sharp));
+        c[t] = v;
+        if (v != 0.0f) {
+            if (f < 0) f = t;
+            l = t;
+        }
+    }
+    S[row] = f < 0 ? 0 : l - f + 1;
+}
+
+// The band of band_table (width w_in) with the taps that are zero in every row dropped
+// (w_out: the widest run S): each row starts at its first non-zero entry, kept inside its
+// block's columns; the same entries, so gathers sum the same non-zero terms in the same order.
+__kernel void band_compact(__global const int *J, __global const float *C, __global int *Jc,
+                           __global float *Cc, __global const real *P, const int n_cells, const int n_rows,
+                           const int w_in, const int w_out)
+{
+    const int r = get_global_id(0), k = get_global_id(1), b = get_global_id(2);
+    if (r >= n_rows || k >= n_cells) return;
+    __global const real *q = P + (size_t)b * (NPARAM + 1);
+    const int cn = (int)q[10] ? (int)q[8] : (int)q[5];
+    const size_t row = ((size_t)b * n_cells + k) * n_rows + r;
+    __global const float *c = C + row * w_in;
+    int f = 0;
+    while (f < w_in && c[f] == 0.0f) ++f;
+    const int j0 = J[row];
+    const int s2 = clamp(f < w_in ? j0 + f : j0, 0, max(cn - w_out, 0));
+    Jc[row] = s2;
+    for (int t = 0; t < w_out; ++t) {
+        const int u = s2 + t - j0;
+        Cc[row * w_out + t] = (u >= 0 && u < w_in) ? c[u] : 0.0f;
+    }
+}
+
 // Work-items of the hot gathers own four consecutive outputs along the fastest
 // axis (float4 loads and stores); the last one of a row may own fewer.
 inline float4 load4(__global const float *p, const int n)
@@ -56,22 +180,78 @@ __kernel void block_sum3(__global const float *fine, __global float *coarse,
     coarse[((size_t)c0 * n1 + c1) * n2 + c2] = acc;
 }
 
-// Shear along one axis of a 3-D array, split as (outer, axis, inner):
+// Shear along one axis of a 3-D array, split as (outer, axis, inner) (rotation.Shear: an L2
+// projection of each sheared column, alpha = 1):
+// out[o][r][n] = sum_j B_col(r, j) * in[o][j][n], col = o * n_inner + n the column over the two
+// other axes (i1, i2) = (col / n2, col % n2), whose offset is -(k1 c1[i1] + k2 c2[i2]).
+// G = (k1, c1 first, c1 pitch, k2, c2 first, c2 pitch, in first, in pitch, out first, out pitch,
+// sweep width, height * scale).  transpose: the adjoint (rows over the input cells).
+// SHEAR_ROW sets up one output row: its first column `start` and what its entries need.
+#define SHEAR_ROW                                                                                        \
+    const int n_rows = transpose ? n_in : n_out, n_cols = transpose ? n_out : n_in;                     \
+    if (n >= n_inner || r >= n_rows) return;                                                            \
+    const int col = o * n_inner + n;                                                                    \
+    const real offset = -(G[0] * (G[1] + (col / n2) * G[2]) + G[3] * (G[4] + (col % n2) * G[5]));      \
+    const real sf = G[6], sp = G[7], df = G[8], dp = G[9], wd = G[10], hs = G[11];                      \
+    const real plateau = (real)0.5 * fabs(dp - wd), ramp = fmin(dp, wd);                                \
+    const real reach = (real)0.5 * (dp + wd) + (real)0.5 * sp;                                          \
+    const real rcen = transpose ? sf + r * sp : df + r * dp;                                            \
+    const real cf = transpose ? df : sf, cp = transpose ? dp : sp;                                      \
+    const real lo = transpose ? floor((rcen + offset - reach - cf) / cp)                                \
+                              : floor(((rcen - offset) - reach - cf) / cp);                             \
+    const int start = (int)clamp(lo, (real)0, (real)max(n_cols - taps, 0));
+#define SHEAR_ENTRY(j) ((float)(transpose ? footprint_entry(1, offset, rcen, cf + (j) * cp, sp, plateau, ramp, hs, 1) \
+                                          : footprint_entry(1, offset, cf + (j) * cp, rcen, sp, plateau, ramp, hs, 1)))
+
+// The entries computed on the fly (no tables: at the paper's size they would be GBs).
+__kernel void shear_axis(__global const float *in, __global float *out, __global const real *G,
+                         const int n_in, const int n_out, const int n_inner, const int n2,
+                         const int taps, const int transpose)
+{
+    const int n = get_global_id(0), r = get_global_id(1), o = get_global_id(2);
+    SHEAR_ROW
+    float acc = 0.0f;
+    for (int t = 0; t < taps; ++t) {
+        const int j = start + t;
+        if (j >= n_cols) break;
+        acc += SHEAR_ENTRY(j) * in[((size_t)o * n_cols + j) * n_inner + n];
+    }
+    out[((size_t)o * n_rows + r) * n_inner + n] = acc;
+}
+
+// The same entries as a table (J[row] = start, C[row][t]; row = col * n_rows + r), for
+// shear_table_apply: where the tables fit, a product reads them instead of recomputing.
+__kernel void shear_table(__global int *J, __global float *C, __global const real *G,
+                          const int n_in, const int n_out, const int n_inner, const int n2,
+                          const int taps, const int transpose)
+{
+    const int n = get_global_id(0), r = get_global_id(1), o = get_global_id(2);
+    SHEAR_ROW
+    const size_t row = (size_t)col * n_rows + r;
+    J[row] = start;
+    for (int t = 0; t < taps; ++t)
+        C[row * taps + t] = start + t < n_cols ? SHEAR_ENTRY(start + t) : 0.0f;
+}
+#undef SHEAR_ROW
+#undef SHEAR_ENTRY
+
+// shear_axis through the table of shear_table:
 // out[o][r][n] = sum_tap C[col][r][tap] * in[o][J[col][r] + tap][n]
-// where col = column index over the two other axes (outer * inner_n + inner).
-__kernel void shear_axis(__global const float *in, __global float *out,
-                         __global const float *C, __global const int *J,
-                         const int n_in, const int n_out, const int n_inner, const int taps)
+__kernel void shear_table_apply(__global const float *in, __global float *out,
+                                __global const float *C, __global const int *J,
+                                const int n_in, const int n_out, const int n_inner, const int taps)
 {
     const int n = get_global_id(0), r = get_global_id(1), o = get_global_id(2);
     if (n >= n_inner || r >= n_out) return;
     const int col = o * n_inner + n;
-    const int row = col * n_out + r;
+    const size_t row = (size_t)col * n_out + r;
     const int j0 = J[row];
-    __global const float *c = C + (size_t)row * taps;
+    __global const float *c = C + row * taps;
     float acc = 0.0f;
-    for (int t = 0; t < taps; ++t)
+    for (int t = 0; t < taps; ++t) {
+        if (j0 + t >= n_in) break;
         acc += c[t] * in[((size_t)o * n_in + j0 + t) * n_inner + n];
+    }
     out[((size_t)o * n_out + r) * n_inner + n] = acc;
 }
 
@@ -95,12 +275,12 @@ __kernel void t_filter(__global const float *X, __global float *T,
     T[((size_t)zk * ns + js) * nt_out + it] = scale * acc;
 }
 
-// Adjoint of t_filter summed over t-cells:
-// X[z][js][jt] = scale * sum_kt sum_tap CtT[z][kt][jt][tap] * V[z][kt][js][It + tap]
+// Adjoint of t_filter summed over t-cells (accumulate: added to X):
+// X[z][js][jt] (+)= scale * sum_kt sum_tap CtT[z][kt][jt][tap] * V[z][kt][js][It + tap]
 __kernel void t_filter_adjoint(__global const float *V, __global float *X,
                                __global const float *CtT, __global const int *It,
                                const int nkt, const int ns, const int nt_in, const int nt_out,
-                               const int taps, const float scale, const int z0)
+                               const int taps, const float scale, const int z0, const int accumulate)
 {
     const int jt = get_global_id(0), js = get_global_id(1), z = get_global_id(2);
     if (jt >= nt_in || js >= ns) return;
@@ -114,7 +294,8 @@ __kernel void t_filter_adjoint(__global const float *V, __global float *X,
         for (int t = 0; t < taps; ++t)
             acc += c[t] * v[t];
     }
-    X[((size_t)(z0 + z) * ns + js) * nt_in + jt] = scale * acc;
+    __global float *x = X + ((size_t)(z0 + z) * ns + js) * nt_in + jt;
+    *x = accumulate ? *x + scale * acc : scale * acc;
 }
 
 // Merge angular cells with the aperture weights: the source light field of a
@@ -173,16 +354,17 @@ __kernel void s_scatter(__global const float *Y, __global float *G,
     store4(G + ((size_t)zk * ns_in + js) * nt + it, acc, n);
 }
 
-// s-axis transport to the microlens-array plane, every cell kept (plenoptic):
-// F[ks][kt][as][at] = W[ks][kt] * sum_z sum_tap Cs[z][ks][as][tap] * T[z][kt][Js + tap][at]
+// s-axis transport to the microlens-array plane, every cell kept (plenoptic), for the cells
+// k0 + (0 .. global size 2) (F holds those cells only):
+// F[k - k0][as][at] = W[ks][kt] * sum_z sum_tap Cs[z][ks][as][tap] * T[z][kt][Js + tap][at]
 __kernel void s_gather_cells(__global const float *T, __global float *F,
                              __global const float *Cs, __global const int *Js,
                              __global const float *W,
                              const int nz, const int nks, const int nkt,
                              const int ns_in, const int ns_out, const int nt, const int taps,
-                             const int z0, const int accumulate)
+                             const int z0, const int accumulate, const int k0)
 {
-    const int at = 4 * get_global_id(0), as = get_global_id(1), k = get_global_id(2);
+    const int at = 4 * get_global_id(0), as = get_global_id(1), k = k0 + get_global_id(2);
     if (at >= nt || as >= ns_out) return;
     const int n = nt - at;
     const int ks = k / nkt, kt = k % nkt;
@@ -198,30 +380,31 @@ __kernel void s_gather_cells(__global const float *T, __global float *F,
                 acc += c[t] * load4(tt + (size_t)t * nt, n);
         }
     }
-    __global float *f = F + ((size_t)k * ns_out + as) * nt + at;
+    __global float *f = F + ((size_t)get_global_id(2) * ns_out + as) * nt + at;
     store4(f, accumulate ? load4(f, n) + w * acc : w * acc, n);
 }
 
-// Adjoint of s_gather_cells for one slice block:
-// G[z][kt][js][at] = sum_ks W[ks][kt] * sum_tap CsT[z][ks][js][tap] * F[ks][kt][Is + tap][at]
+// Adjoint of s_gather_cells for one slice block and the s-cells g0 .. g0 + ng - 1 (F holds
+// those cells only):
+// G[z][kt][js][at] = sum_ks W[ks][kt] * sum_tap CsT[z][ks][js][tap] * F[ks - g0][kt][Is + tap][at]
 __kernel void s_scatter_cells(__global const float *F, __global float *G,
                               __global const float *CsT, __global const int *Is,
                               __global const float *W,
                               const int nks, const int nkt, const int ns_in, const int ns_out,
-                              const int nt, const int taps, const int z0)
+                              const int nt, const int taps, const int z0, const int g0, const int ng)
 {
     const int at = 4 * get_global_id(0), js = get_global_id(1), zk = get_global_id(2);
     if (at >= nt || js >= ns_in) return;
     const int n = nt - at;
     const int z = zk / nkt, kt = zk % nkt;
     float4 acc = (float4)(0.0f);
-    for (int ks = 0; ks < nks; ++ks) {
+    for (int ks = g0; ks < g0 + ng; ++ks) {
         const float w = W[ks * nkt + kt];
         if (w == 0.0f) continue;
         const int row = ((z0 + z) * nks + ks) * ns_in + js;
         const int i0 = Is[row];
         __global const float *c = CsT + (size_t)row * taps;
-        __global const float *f = F + (((size_t)(ks * nkt + kt)) * ns_out + i0) * nt + at;
+        __global const float *f = F + (((size_t)((ks - g0) * nkt + kt)) * ns_out + i0) * nt + at;
         float4 part = (float4)(0.0f);
         for (int t = 0; t < taps; ++t)
             part += c[t] * load4(f + (size_t)t * nt, n);
@@ -234,17 +417,18 @@ __kernel void s_scatter_cells(__global const float *F, __global float *G,
 // (S0[mu], T0[mu]) of size (ps, pt) (padded), a mask over it, and a detector
 // patch starting at (D0s[mu], D0t[mu]) of size (ds, dt) (padded).
 
-// Q[mu][ks][js][it] = sum_kt sum_tap Ct[mu][kt][it][tap] * M[mu][js][jt] * F[ks][kt][S0+js][T0+jt],
+// For the s-cells ks = g0 .. g0 + ng - 1 (F holds those cells only):
+// Q[mu][ks][js][it] = sum_kt sum_tap Ct[mu][kt][it][tap] * M[mu][js][jt] * F[ks - g0][kt][S0+js][T0+jt],
 // jt = Jt[mu][kt][it] + tap.
 __kernel void lenslet_t(__global const float *F, __global float *Q,
                         __global const float *Ct, __global const int *Jt,
                         __global const float *M, __global const int *S0, __global const int *T0,
                         const int nks, const int nkt, const int nas, const int nat,
-                        const int ps, const int pt, const int dt, const int taps)
+                        const int ps, const int pt, const int dt, const int taps, const int g0, const int ng)
 {
     const int it = get_global_id(0), js = get_global_id(1), mk = get_global_id(2);
     if (it >= dt || js >= ps) return;
-    const int mu = mk / nks, ks = mk % nks;
+    const int mu = mk / ng, ks = g0 + mk % ng;
     const int as = S0[mu] + js;
     float acc = 0.0f;
     if (as < nas) {
@@ -253,7 +437,7 @@ __kernel void lenslet_t(__global const float *F, __global float *Q,
             const int j0 = Jt[row];
             __global const float *c = Ct + (size_t)row * taps;
             __global const float *m = M + ((size_t)mu * ps + js) * pt;
-            __global const float *f = F + (((size_t)(ks * nkt + kt)) * nas + as) * nat + T0[mu];
+            __global const float *f = F + (((size_t)((ks - g0) * nkt + kt)) * nas + as) * nat + T0[mu];
             for (int t = 0; t < taps; ++t) {
                 const int jt = j0 + t;
                 acc += c[t] * m[jt] * f[jt];
@@ -315,17 +499,18 @@ __kernel void lenslet_s_adjoint(__global const float *Y, __global float *Qa,
     Qa[((size_t)mk * ps + js) * dt + it] = acc;
 }
 
-// Adjoint of lenslet_t: Fa[ks][kt][as][at] = sum over lenslets mu whose source patch
-// covers (as, at) of M[mu][ls][lt] * sum_tap CtT[mu][kt][lt][tap] * Qa[mu][ks][ls][It + tap]
+// Adjoint of lenslet_t for the cells k = k0 + (0 .. global size 2) (Fa holds those only):
+// Fa[k - k0][as][at] = sum over lenslets mu whose source patch covers (as, at) of
+// M[mu][ls][lt] * sum_tap CtT[mu][kt][lt][tap] * Qa[mu][ks][ls][It + tap]
 __kernel void lenslet_t_adjoint(__global const float *Qa, __global float *Fa,
                                 __global const float *CtT, __global const int *It,
                                 __global const float *M, __global const int *cover,
                                 __global const int *S0, __global const int *T0,
                                 const int nks, const int nkt, const int nas, const int nat,
                                 const int ps, const int pt, const int dt,
-                                const int max_cover, const int taps)
+                                const int max_cover, const int taps, const int k0)
 {
-    const int at = get_global_id(0), as = get_global_id(1), k = get_global_id(2);
+    const int at = get_global_id(0), as = get_global_id(1), k = k0 + get_global_id(2);
     if (at >= nat || as >= nas) return;
     const int ks = k / nkt, kt = k % nkt;
     float acc = 0.0f;
@@ -344,5 +529,5 @@ __kernel void lenslet_t_adjoint(__global const float *Qa, __global float *Fa,
             part += c[t] * qa[t];
         acc += m * part;
     }
-    Fa[((size_t)k * nas + as) * nat + at] = acc;
+    Fa[((size_t)get_global_id(2) * nas + as) * nat + at] = acc;
 }
