@@ -162,6 +162,15 @@ class SingleLensCamera(Camera):
     weights), then the image layout."""
     kind: ClassVar[str] = "single_lens"
     detector_distance: float
+    #: the detector's centre shifted in its own plane from the optical axis, (s, t) mm: the
+    #: principal-point offset a calibration finds (README "Images")
+    detector_offset: tuple[float, float] = (0.0, 0.0)
+
+    @property
+    def detector_grids(self) -> tuple[Grid1D, Grid1D]:
+        # the transports land on the shifted pixels; the image layout is unchanged
+        ds, dt = self.detector_offset
+        return Grid1D(self.pixels[0], self.pitch, float(ds)), Grid1D(self.pixels[1], self.pitch, float(dt))
 
     @property
     def lens_to_detector(self) -> float:

@@ -190,6 +190,9 @@ FIELDS: tuple[Field, ...] = (
        label="Pixel pitch", preset=0.02, digits=5),
     _F("camera", "detector", "distance", NUMBER, "Distance from the main lens to the detector", unit=MM,
        positive=True, attr="detector_distance", label="Detector distance", preset=31.3, image_plane=True),
+    _F("camera", "detector", "offset", VECTOR, "Shift of the detector in its own plane (s, t) from the optical axis: "
+       "the principal-point offset (column (cols-1)/2 + s/pitch, row (rows-1)/2 - t/pitch)", unit=MM, size=2,
+       default=SL.detector_offset, attr="detector_offset", label="Detector offset", digits=5),
     _F("camera", "microlens_array", "distance_from_lens", NUMBER, "Main lens to microlens array", unit=MM,
        positive=True, preset=112.0, image_plane=True),
     _F("camera", "microlens_array", "distance_to_detector", NUMBER, "Microlens array to detector", unit=MM,

@@ -1,0 +1,538 @@
+"""Camera poses (and intrinsics) from images of a calibration target, with OpenCV
+(README, "Calibrating the cameras").
+
+The paraxial single-lens camera is a pinhole for the chief ray through the lens centre
+(in focus or not: a defocused point's blur disk is centred on it), so in OpenCV's frame
+(x right, y down, z forward) its matrix is ``K = [[D/p, 0, c_x], [0, D/p, c_y], [0, 0, 1]]``
+with ``D`` the detector distance, ``p`` the pixel pitch and the principal point
+``c_x = (cols - 1)/2 + offset_s/p``, ``c_y = (rows - 1)/2 - offset_t/p`` (README "Images":
+columns run along -s, rows along +t, the lens inverts; ``detector.offset`` shifts the
+detector in its own plane).  OpenCV's pixel centres are integers, as the upright image's.
+
+One pose of the board seen by every camera gives each camera's pose in the world frame the
+target file fixes (``solvePnP``); with ``intrinsics`` more poses give ``D``, the offset and
+the radial distortion (``calibrateCamera``), the distortion only reported (the model has
+none; ``undistort`` writes corrected images).  Plenoptic cameras are left as they are (their
+pose: ``refine.refine_poses`` from flame images, or typed in).  OpenCV is imported only here.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .cameras import Camera, SingleLensCamera
+from .rotation import look_at_rotation
+from .schema import SceneError
+from .target import MIN_CORNERS, Target, TargetError, load_target
+
+__all__ = ["CalibrationError", "Detection", "CameraCalibration", "Calibration", "camera_matrix",
+           "intrinsics_from_matrix", "world_to_opencv", "pose_from_opencv", "project", "detect_corners",
+           "calibrate_cameras", "write_calibration", "load_target", "perturbed_pose", "TargetError"]
+
+
+class CalibrationError(SceneError):
+    """A calibration that cannot be made (a board not found, too few corners, a wrong image
+    size): one line naming the camera and the file."""
+
+
+def _cv2():
+    try:
+        import cv2
+    except ImportError:
+        raise CalibrationError("camera calibration needs OpenCV: pip install 'opencv-python-headless>=4.8'") \
+            from None
+    return cv2
+
+
+# -- the camera model in OpenCV's terms ------------------------------------------------------
+
+def camera_matrix(cam: SingleLensCamera) -> np.ndarray:
+    """OpenCV's ``K`` of a single-lens camera (module docstring)."""
+    cols, rows = cam.pixels
+    f = cam.detector_distance / cam.pitch
+    ds, dt = cam.detector_offset
+    return np.array([[f, 0.0, (cols - 1) / 2 + ds / cam.pitch],
+                     [0.0, f, (rows - 1) / 2 - dt / cam.pitch],
+                     [0.0, 0.0, 1.0]])
+
+
+def intrinsics_from_matrix(K: np.ndarray, cam: SingleLensCamera) -> dict:
+    """``detector_distance`` and ``detector_offset`` of ``K`` (square pixels: ``f`` the mean of
+    ``f_x`` and ``f_y``)."""
+    cols, rows = cam.pixels
+    p = cam.pitch
+    f = 0.5 * (K[0, 0] + K[1, 1])
+    return {"detector_distance": float(f * p),
+            "detector_offset": (float((K[0, 2] - (cols - 1) / 2) * p), float(-(K[1, 2] - (rows - 1) / 2) * p))}
+
+
+def world_to_opencv(cam: Camera) -> tuple[np.ndarray, np.ndarray]:
+    """(R, t) with ``X_cv = R X_world + t``: OpenCV's x = camera right, y = -camera up,
+    z = forward (README "Camera frame")."""
+    Rc = look_at_rotation(cam.position, cam.look_at, cam.up)       # columns: right, up, back
+    R = np.vstack([Rc[:, 0], -Rc[:, 1], -Rc[:, 2]])
+    return R, -R @ np.asarray(cam.position, float)
+
+
+def pose_from_opencv(R: np.ndarray, t: np.ndarray, nominal: Camera) -> dict:
+    """``position``, ``look_at``, ``up`` of the pose ``X_cv = R X + t``; ``look_at`` is the
+    point of the new axis nearest the nominal ``look_at`` (the scene's aim stays meaningful)."""
+    R = np.asarray(R, float)
+    pos = -R.T @ np.asarray(t, float).ravel()
+    fwd, up = R[2], -R[1]
+    dist = float((np.asarray(nominal.look_at, float) - pos) @ fwd)
+    if not dist > 0:
+        dist = float(np.linalg.norm(np.subtract(nominal.look_at, nominal.position)))
+    return {"position": _rounded(pos), "look_at": _rounded(pos + dist * fwd), "up": _rounded(up, 9)}
+
+
+def _rounded(v, digits: int = 6) -> tuple[float, float, float]:
+    return tuple(round(float(e), digits) for e in v)   # type: ignore[return-value]
+
+
+def project(cam: SingleLensCamera, points: np.ndarray, K: np.ndarray | None = None, dist=None) -> np.ndarray:
+    """Pixel (column, row) of world points (N, 3) in the upright image of ``cam``."""
+    cv2 = _cv2()
+    R, t = world_to_opencv(cam)
+    rvec, _ = cv2.Rodrigues(R)
+    K = camera_matrix(cam) if K is None else K
+    px, _ = cv2.projectPoints(np.asarray(points, np.float64).reshape(-1, 1, 3), rvec, t, K,
+                              np.zeros(5) if dist is None else np.asarray(dist, float))
+    return px.reshape(-1, 2)
+
+
+def perturbed_pose(cam: Camera, rotation_deg=(0.0, 0.0, 0.0), shift_mm=(0.0, 0.0, 0.0)) -> dict:
+    """``position``, ``look_at``, ``up`` of ``cam`` turned about its lens centre by the
+    rotation vector ``rotation_deg`` (camera frame: right, up, back; degrees) and moved by
+    ``shift_mm`` (camera frame): the six pose numbers of ``refine`` and of the tests."""
+    Rc = look_at_rotation(cam.position, cam.look_at, cam.up)
+    w = np.radians(np.asarray(rotation_deg, float))
+    Rc_new = Rc @ _rodrigues(w)
+    pos = np.asarray(cam.position, float) + Rc @ np.asarray(shift_mm, float)
+    dist = float(np.linalg.norm(np.subtract(cam.look_at, cam.position)))
+    return {"position": tuple(pos), "look_at": tuple(pos - dist * Rc_new[:, 2]), "up": tuple(Rc_new[:, 1])}
+
+
+def _rodrigues(w: np.ndarray) -> np.ndarray:
+    th = float(np.linalg.norm(w))
+    if th < 1e-300:
+        return np.eye(3)
+    k = w / th
+    Kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + math.sin(th) * Kx + (1 - math.cos(th)) * Kx @ Kx
+
+
+def angle_between(a, b) -> float:
+    """Degrees between two directions."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    c = float(a @ b / (np.linalg.norm(a) * np.linalg.norm(b)))
+    return math.degrees(math.acos(max(-1.0, min(1.0, c))))
+
+
+def viewing_direction(cam: Camera) -> np.ndarray:
+    f = np.subtract(cam.look_at, cam.position)
+    return f / np.linalg.norm(f)
+
+
+# -- images and corners ----------------------------------------------------------------------
+
+@dataclass
+class Detection:
+    """The corners of the board found in one camera's image of one pose."""
+    camera: str
+    source: str                          # the image file
+    image: np.ndarray                    # the 8-bit grey picture searched (upright)
+    pixels: np.ndarray                   # (N, 2) column, row (sub-pixel)
+    board_xy: np.ndarray                 # (N, 2) board coordinates (mm) of the same corners
+    method: str = ""
+
+    @property
+    def count(self) -> int:
+        return int(len(self.pixels))
+
+
+def read_grey(path: Path) -> np.ndarray:
+    """(rows, cols) float32 of an image file: the mean of its colour channels (alpha is
+    never read)."""
+    from .io import FileFormatError, _oiio, _regular_file
+    oiio = _oiio()
+    path = _regular_file(Path(path), "image file")
+    inp = oiio.ImageInput.open(str(path))
+    if inp is None:
+        raise FileFormatError(f"{path}: not a readable image ({oiio.geterror()})")
+    try:
+        spec = inp.spec()
+        data = inp.read_image(0, 0, 0, spec.nchannels, "float")
+    finally:
+        inp.close()
+    if data is None:
+        raise FileFormatError(f"{path}: could not read pixels ({oiio.geterror()})")
+    data = np.asarray(data, np.float32)
+    if data.ndim == 2:
+        return data
+    colour = [i for i in range(data.shape[2]) if i != spec.alpha_channel] or [0]
+    return data[:, :, colour].mean(axis=2)
+
+
+def to_grey8(image: np.ndarray) -> np.ndarray:
+    """An 8-bit picture of any image (float, any units): its 0.5-99.5 % range stretched."""
+    a = np.asarray(image, np.float64)
+    finite = np.isfinite(a)
+    if not finite.any():
+        return np.zeros(a.shape, np.uint8)
+    lo, hi = np.percentile(a[finite], [0.5, 99.5])
+    if not hi > lo:
+        hi = lo + 1.0
+    return np.clip(np.where(finite, (a - lo) / (hi - lo), 0) * 255 + 0.5, 0, 255).astype(np.uint8)
+
+
+def _board_symmetries(nx: int, ny: int):
+    """Index permutations of the (ny, nx) corner grid that map the grid onto itself: a
+    checkerboard's corners carry no label, so OpenCV's first corner may be any end."""
+    idx = np.arange(nx * ny).reshape(ny, nx)
+    out = [idx, idx[::-1, :], idx[:, ::-1], idx[::-1, ::-1]]
+    if nx == ny:
+        out += [a.T for a in out]
+    return [a.ravel() for a in out]
+
+
+def _subpixel(cv2, grey: np.ndarray, corners: np.ndarray, spacing: float) -> np.ndarray:
+    half = int(max(2, min(15, round(spacing * 0.35))))
+    crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 100, 1e-4)
+    c = np.ascontiguousarray(corners.reshape(-1, 1, 2), np.float32)
+    return cv2.cornerSubPix(grey, c, (half, half), (-1, -1), crit).reshape(-1, 2).astype(np.float64)
+
+
+def detect_corners(grey: np.ndarray, target: Target, camera: str, source: str,
+                   expected: np.ndarray | None = None) -> Detection:
+    """The board's corners in an 8-bit picture, sub-pixel.  Checkerboard: OpenCV's
+    ``findChessboardCornersSB`` (else ``findChessboardCorners``), refined by ``cornerSubPix``;
+    ``expected`` (the nominal pose's pixels of ``target.board_corners()``) picks which end of
+    the unlabelled grid is which.  ChArUco: ``CharucoDetector`` (corners by id)."""
+    cv2 = _cv2()
+    if target.kind == "charuco":
+        return _detect_charuco(cv2, grey, target, camera, source)
+    nx, ny = target.inner_corners
+    ok, corners = cv2.findChessboardCornersSB(grey, (nx, ny), cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_EXHAUSTIVE
+                                              | cv2.CALIB_CB_ACCURACY)
+    method = "findChessboardCornersSB + cornerSubPix"
+    if not ok:
+        ok, corners = cv2.findChessboardCorners(grey, (nx, ny), cv2.CALIB_CB_ADAPTIVE_THRESH
+                                                | cv2.CALIB_CB_NORMALIZE_IMAGE)
+        method = "findChessboardCorners + cornerSubPix"
+    if not ok or corners is None:
+        raise CalibrationError(f"camera {camera!r}: the checkerboard ({nx} x {ny} inner corners, target squares = "
+                               f"{list(target.squares)}) was not found in {source}; the whole board must be in view, "
+                               f"lit evenly and in focus, and [target] squares must count the board's squares")
+    px = corners.reshape(-1, 2).astype(np.float64)
+    spacing = float(np.median(np.linalg.norm(np.diff(px.reshape(ny, nx, 2), axis=1), axis=-1)))
+    px = _subpixel(cv2, grey, px, spacing)
+    board = target.board_corners()
+    if expected is not None:
+        best = min(_board_symmetries(nx, ny), key=lambda perm: float(np.sum((px[perm] - expected) ** 2)))
+        px = px[best]
+    return Detection(camera, source, grey, px, board, method)
+
+
+def charuco_board(target: Target):
+    cv2 = _cv2()
+    d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, target.dictionary))
+    return cv2.aruco.CharucoBoard(tuple(target.squares), target.square_size, target.marker_size, d)
+
+
+def _detect_charuco(cv2, grey, target: Target, camera: str, source: str) -> Detection:
+    board = charuco_board(target)
+    corners, ids, _, marker_ids = cv2.aruco.CharucoDetector(board).detectBoard(grey)
+    n = 0 if ids is None else len(ids)
+    if n == 0:
+        markers = 0 if marker_ids is None else len(marker_ids)
+        raise CalibrationError(f"camera {camera!r}: the ChArUco board ({target.dictionary}, squares = "
+                               f"{list(target.squares)}) was not found in {source} ({markers} markers seen); the "
+                               f"board must be in view, lit evenly and in focus, and the target file must name its "
+                               f"dictionary and squares")
+    if n < MIN_CORNERS:
+        raise CalibrationError(f"camera {camera!r}: only {n} corners of the ChArUco board found in {source}; a pose "
+                               f"needs at least {MIN_CORNERS}: bring more of the board into view")
+    ids = ids.ravel()
+    obj = board.getChessboardCorners()[ids, :2].astype(np.float64)
+    # OpenCV's board frame: origin at the board's corner, y down the printed rows; ours: from the centre
+    board_xy = obj - np.asarray(target.size) / 2
+    return Detection(camera, source, grey, corners.reshape(-1, 2).astype(np.float64), board_xy,
+                     "CharucoDetector")
+
+
+# -- calibration ------------------------------------------------------------------------------
+
+@dataclass
+class CameraCalibration:
+    name: str
+    nominal: SingleLensCamera
+    calibrated: SingleLensCamera
+    detection: Detection
+    reprojection_rms: float
+    reprojection_max: float
+    residuals: np.ndarray                          # (N, 2) pixels: projected - detected
+    intrinsics: dict | None = None                 # with --intrinsics: what calibrateCamera gave
+    distortion: np.ndarray | None = None           # OpenCV's (k1, k2, p1, p2, k3)
+    K: np.ndarray | None = None
+
+    def report(self) -> dict:
+        n, c = self.nominal, self.calibrated
+        out = {"corners": self.detection.count, "image": self.detection.source, "method": self.detection.method,
+               "reprojection_rms_px": self.reprojection_rms, "reprojection_max_px": self.reprojection_max,
+               "nominal": {"position": list(n.position), "look_at": list(n.look_at), "up": list(n.up)},
+               "calibrated": {"position": list(c.position), "look_at": list(c.look_at), "up": list(c.up)},
+               "position_change_mm": float(np.linalg.norm(np.subtract(c.position, n.position))),
+               "direction_change_deg": angle_between(viewing_direction(c), viewing_direction(n)),
+               "up_change_deg": angle_between(look_at_rotation(c.position, c.look_at, c.up)[:, 1],
+                                              look_at_rotation(n.position, n.look_at, n.up)[:, 1])}
+        if self.intrinsics is not None:
+            out["intrinsics"] = self.intrinsics
+        return out
+
+
+@dataclass
+class Calibration:
+    """The scene with calibrated cameras, and what each camera's calibration found."""
+    scene: object                                   # backend.scene.Scene
+    cameras: dict[str, CameraCalibration]
+    skipped: dict[str, str] = field(default_factory=dict)      # camera -> why it was left as it was
+    target: Target | None = None
+
+    def report(self) -> dict:
+        t = self.target
+        return {"target": None if t is None else {"kind": t.kind, "squares": list(t.squares),
+                                                  "square_size": t.square_size, "source": t.source,
+                                                  "poses": 1 + len(t.poses)},
+                "cameras": {n: c.report() for n, c in self.cameras.items()}, "skipped": self.skipped}
+
+
+def _camera_image(scene, name: str, folder: Path, what: str) -> tuple[np.ndarray, Path]:
+    """The upright float image of camera ``name`` in ``folder`` (checked against its detector)."""
+    from .measurements import find_image, to_upright
+    if not Path(folder).is_dir():
+        raise CalibrationError(f"{what} {str(folder)!r}: not a folder of <camera>.png|tif|exr images")
+    path = find_image(folder, name)
+    if path is None:
+        raise CalibrationError(f"camera {name!r}: no image of the target in {folder} (expected {name}.png, "
+                               f"{name}.tif or {name}.exr)")
+    img = read_grey(path)
+    meas = scene.measurements.get(name)
+    orientation = meas.orientation if meas is not None else "upright"
+    cam = scene.camera(name)
+    cols, rows = cam.pixels
+    expected = (cols, rows) if orientation == "transpose" else (rows, cols)     # the file's (rows, cols)
+    if img.shape != expected:
+        raise CalibrationError(f"camera {name!r}: {path} is {img.shape[1]} x {img.shape[0]} pixels, but the scene's "
+                               f"detector has pixels = [{cols}, {rows}] (columns, rows); give this camera's own "
+                               f"image or fix [camera.detector] pixels")
+    return np.ascontiguousarray(to_upright(img, orientation)), path
+
+
+def _detect(scene, name: str, folder: Path, target: Target, cam: SingleLensCamera, what: str,
+            use_nominal: bool) -> Detection:
+    img, path = _camera_image(scene, name, folder, what)
+    expected = project(cam, target.to_world(target.board_corners())) if use_nominal else None
+    return detect_corners(to_grey8(img), target, name, str(path), expected)
+
+
+def _solve_pose(cv2, det: Detection, target: Target, cam: SingleLensCamera, K, dist):
+    """(R, t) of the camera from the world pose's corners, starting from the nominal pose."""
+    world = target.to_world(det.board_xy)
+    R0, t0 = world_to_opencv(cam)
+    rvec, _ = cv2.Rodrigues(R0)
+    obj = world.reshape(-1, 1, 3).astype(np.float64)
+    img = det.pixels.reshape(-1, 1, 2).astype(np.float64)
+    ok, rvec, tvec = cv2.solvePnP(obj, img, K, dist, rvec.copy(), t0.reshape(3, 1).copy(), useExtrinsicGuess=True,
+                                  flags=cv2.SOLVEPNP_ITERATIVE)
+    if not ok:
+        raise CalibrationError(f"camera {det.camera!r}: no pose fits the corners found in {det.source}")
+    crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 200, 1e-12)
+    rvec, tvec = cv2.solvePnPRefineLM(obj, img, K, dist, rvec, tvec, crit)
+    proj, _ = cv2.projectPoints(obj, rvec, tvec, K, dist)
+    res = proj.reshape(-1, 2) - det.pixels
+    R, _ = cv2.Rodrigues(rvec)
+    return R, tvec.ravel(), res
+
+
+def _intrinsics(cv2, cam: SingleLensCamera, detections: list[Detection]):
+    """``calibrateCamera`` over every pose of one camera: square pixels, no tangential
+    distortion, radial k1, k2; starts from the scene's ``K``."""
+    cols, rows = cam.pixels
+    obj = [np.column_stack([d.board_xy, np.zeros(d.count)]).reshape(-1, 1, 3).astype(np.float32) for d in detections]
+    img = [d.pixels.reshape(-1, 1, 2).astype(np.float32) for d in detections]
+    flags = (cv2.CALIB_USE_INTRINSIC_GUESS | cv2.CALIB_FIX_ASPECT_RATIO | cv2.CALIB_ZERO_TANGENT_DIST
+             | cv2.CALIB_FIX_K3)
+    crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 200, 1e-12)
+    rms, K, dist, _, _ = cv2.calibrateCamera(obj, img, (cols, rows), camera_matrix(cam).copy(), np.zeros(5),
+                                             flags=flags, criteria=crit)
+    return float(rms), K, dist.ravel()
+
+
+def calibrate_cameras(scene, images, target: Target, cameras=None, intrinsics: bool = False) -> Calibration:
+    """Each single-lens camera's pose from its image of the target in ``images``
+    (``<camera>.png|tif|exr``, the upright picture as ``[camera.measurement] orientation``
+    says); with ``intrinsics`` also its detector distance and offset (and the radial
+    distortion, reported) from every pose of the target (``[[target.pose]]`` folders).
+    ``cameras``: names to calibrate (default: every single-lens camera).  Returns the
+    scene with the new poses and what each camera's calibration found."""
+    from .scene import Scene
+    cv2 = _cv2()
+    names = list(cameras) if cameras else [c.name for c in scene.cameras]
+    skipped: dict[str, str] = {}
+    if intrinsics and not target.poses:
+        raise TargetError(f"{target.source}: --intrinsics needs more poses of the board: add [[target.pose]] tables "
+                          f"with images = \"FOLDER\" (four or more poses in all, tilted differently)")
+    done: dict[str, CameraCalibration] = {}
+    for name in names:
+        cam = scene.camera(name)
+        if not isinstance(cam, SingleLensCamera):
+            why = (f"a {cam.kind} camera: its pose is not calibrated from the target (refine it from flame "
+                   f"images, refine.refine_poses, or type it in)")
+            if cameras:
+                raise CalibrationError(f"camera {name!r}: {why}")
+            skipped[name] = why
+            continue
+        det = _detect(scene, name, Path(images), target, cam, "--images", True)
+        if det.count < MIN_CORNERS:
+            raise CalibrationError(f"camera {name!r}: only {det.count} corners of the board found in {det.source}; a "
+                                   f"pose needs at least {MIN_CORNERS}: use a board with more squares")
+        K, dist = camera_matrix(cam), np.zeros(5)
+        found = None
+        new_cam = cam
+        if intrinsics:
+            dets = [det] + [_detect(scene, name, p.images, target, cam, f"[[target.pose]] {k + 1} images", False)
+                            for k, p in enumerate(target.poses)]
+            rms, K, dist = _intrinsics(cv2, cam, dets)
+            found = intrinsics_from_matrix(K, cam)
+            new_cam = dataclasses.replace(cam, detector_distance=round(found["detector_distance"], 6),
+                                          detector_offset=_rounded(found["detector_offset"]))
+            found = {"detector_distance": found["detector_distance"], "detector_offset_mm": list(found["detector_offset"]),
+                     "principal_point_px": [float(K[0, 2]), float(K[1, 2])],
+                     "principal_point_offset_px": [float(K[0, 2] - (cam.pixels[0] - 1) / 2),
+                                                   float(K[1, 2] - (cam.pixels[1] - 1) / 2)],
+                     "focal_px": [float(K[0, 0]), float(K[1, 1])],
+                     "radial_distortion": {"k1": float(dist[0]), "k2": float(dist[1])},
+                     "calibrate_rms_px": rms, "poses": len(dets),
+                     "nominal_detector_distance": cam.detector_distance}
+        R, t, res = _solve_pose(cv2, det, target, cam, K, dist)
+        new_cam = dataclasses.replace(new_cam, **pose_from_opencv(R, t, cam))
+        err = np.linalg.norm(res, axis=1)
+        done[name] = CameraCalibration(name, cam, new_cam, det, float(np.sqrt(np.mean(err ** 2))), float(err.max()),
+                                       res, found, dist, K)
+    new_cameras = [done[c.name].calibrated if c.name in done else c for c in scene.cameras]
+    calibrated = Scene(scene.volume, new_cameras, scene.phantom, scene.reconstruction, dict(scene.measurements),
+                       scene.source, scene.base_dir)
+    for c in new_cameras:
+        calibrated._check_geometry(c)
+    return Calibration(calibrated, done, skipped, target)
+
+
+# -- writing ---------------------------------------------------------------------------------
+
+def _rebased(d: dict, old: Path, new: Path) -> dict:
+    """The scene dict ``d`` with its relative file paths (measurements, phantom file, support
+    file) made relative to ``new`` instead of ``old``."""
+    def move(p):
+        if not p or Path(p).is_absolute() or p in ("auto", "none"):
+            return p
+        return os.path.relpath((old / p).resolve(), new.resolve())
+    for cam in d.get("camera", []):
+        m = cam.get("measurement") or {}
+        for key in ("image", "weights"):
+            if key in m:
+                m[key] = move(m[key])
+    if "file" in d.get("phantom", {}):
+        d["phantom"]["file"] = move(d["phantom"]["file"])
+    rec = d.get("reconstruction", {})
+    if "support" in rec:
+        rec["support"] = move(rec["support"])
+    return d
+
+
+def report_folder(out: Path) -> Path:
+    """Where the report of a calibration written to ``out`` goes: ``<out stem>_calibration/``."""
+    out = Path(out)
+    return out.with_name(out.stem + "_calibration")
+
+
+def corner_picture(cal: CameraCalibration) -> np.ndarray:
+    """A colour picture (BGR) of the searched image with the detected corners (green
+    crosses, the first one red) and the calibrated pose's reprojections (blue circles)."""
+    cv2 = _cv2()
+    grey = cal.detection.image
+    scale = max(1, int(math.ceil(600 / max(grey.shape))))
+    pic = cv2.cvtColor(cv2.resize(grey, None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST),
+                       cv2.COLOR_GRAY2BGR)
+    pts = (cal.detection.pixels + 0.5) * scale - 0.5
+    proj = (cal.detection.pixels + cal.residuals + 0.5) * scale - 0.5
+    size = max(4, int(round(0.012 * max(pic.shape))))
+    for k, (p, q) in enumerate(zip(pts, proj)):
+        colour = (0, 0, 255) if k == 0 else (0, 200, 0)
+        cv2.drawMarker(pic, (int(round(p[0])), int(round(p[1]))), colour, cv2.MARKER_CROSS, size, 1)
+        cv2.circle(pic, (int(round(q[0])), int(round(q[1]))), max(2, size // 2), (255, 80, 0), 1)
+    text = f"{cal.name}: {cal.detection.count} corners, reprojection rms {cal.reprojection_rms:.3f} px"
+    cv2.putText(pic, text, (8, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (0, 0, 255), 1, cv2.LINE_AA)
+    return pic
+
+
+def _write_png(path: Path, bgr: np.ndarray):
+    from .io import atomic_write
+    cv2 = _cv2()
+    ok, buf = cv2.imencode(".png", bgr)
+    if not ok:
+        raise CalibrationError(f"{path}: cannot encode the picture")
+    atomic_write(path, lambda tmp: tmp.write_bytes(buf.tobytes()))
+
+
+def undistort_images(calibration: Calibration, images, folder: Path) -> dict:
+    """Each calibrated camera's image in ``images`` with the radial distortion found by
+    ``--intrinsics`` removed (same ``K``), as float32 EXR in ``folder``; returns the paths."""
+    from .io import write_image
+    cv2 = _cv2()
+    out = {}
+    for name, cal in calibration.cameras.items():
+        if cal.distortion is None or cal.intrinsics is None:
+            continue
+        img, _ = _camera_image(calibration.scene, name, Path(images), "--undistort")
+        K = camera_matrix(cal.calibrated)
+        fixed = cv2.undistort(img.astype(np.float32), cal.K, cal.distortion, None, K)
+        out[name] = folder / f"{name}.exr"
+        write_image(out[name], fixed)
+    return out
+
+
+def write_calibration(calibration: Calibration, scene_path, out, undistort=None) -> dict:
+    """The calibrated scene to ``out`` (atomically; never over ``scene_path``), and beside it
+    ``<out stem>_calibration/``: ``report.json`` and ``corners_<camera>.png``; with
+    ``undistort`` (a folder of images) ``undistorted/<camera>.exr``.  Returns the paths."""
+    from .io import atomic_write, write_json
+    from .scene import Scene, dumps_toml
+    out, scene_path = Path(out), Path(scene_path)
+    if out.exists() and scene_path.exists() and out.resolve() == scene_path.resolve():
+        raise CalibrationError(f"--out {str(out)!r} is the input scene; give a new file name (the input is never "
+                               f"overwritten)")
+    if out.is_dir():
+        raise CalibrationError(f"--out {str(out)!r} is a folder; give the .toml file to write")
+    d = _rebased(calibration.scene.to_dict(), calibration.scene.base_dir, out.parent)
+    Scene.from_dict(d, base_dir=out.parent)          # what is written reads back
+    text = dumps_toml(d)
+    atomic_write(out, lambda tmp: tmp.write_text(text))
+    folder = report_folder(out)
+    written = {"scene": out, "report": folder / "report.json"}
+    report = calibration.report()
+    report["scene"] = {"input": str(scene_path), "output": str(out)}
+    for name, cal in calibration.cameras.items():
+        written[f"corners_{name}"] = folder / f"corners_{name}.png"
+        _write_png(written[f"corners_{name}"], corner_picture(cal))
+    if undistort is not None:
+        for name, p in undistort_images(calibration, undistort, folder / "undistorted").items():
+            written[f"undistorted_{name}"] = p
+        report["undistorted"] = {k: str(v) for k, v in written.items() if k.startswith("undistorted_")}
+    write_json(written["report"], report)
+    return written
