@@ -471,11 +471,11 @@ def corner_picture(cal: CameraCalibration) -> np.ndarray:
                        cv2.COLOR_GRAY2BGR)
     pts = (cal.detection.pixels + 0.5) * scale - 0.5
     proj = (cal.detection.pixels + cal.residuals + 0.5) * scale - 0.5
-    size = max(4, int(round(0.012 * max(pic.shape))))
+    size = max(8, int(round(0.025 * max(pic.shape))))
     for k, (p, q) in enumerate(zip(pts, proj)):
         colour = (0, 0, 255) if k == 0 else (0, 200, 0)
-        cv2.drawMarker(pic, (int(round(p[0])), int(round(p[1]))), colour, cv2.MARKER_CROSS, size, 1)
-        cv2.circle(pic, (int(round(q[0])), int(round(q[1]))), max(2, size // 2), (255, 80, 0), 1)
+        cv2.drawMarker(pic, (int(round(p[0])), int(round(p[1]))), colour, cv2.MARKER_CROSS, size, 2)
+        cv2.circle(pic, (int(round(q[0])), int(round(q[1]))), max(3, size // 2), (255, 80, 0), 1, cv2.LINE_AA)
     text = f"{cal.name}: {cal.detection.count} corners, reprojection rms {cal.reprojection_rms:.3f} px"
     cv2.putText(pic, text, (8, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (0, 0, 255), 1, cv2.LINE_AA)
     return pic
@@ -507,7 +507,7 @@ def undistort_images(calibration: Calibration, images, folder: Path) -> dict:
     return out
 
 
-def write_calibration(calibration: Calibration, scene_path, out, undistort=None) -> dict:
+def write_calibration(calibration: Calibration, scene_path, out, undistort=None, extra: dict | None = None) -> dict:
     """The calibrated scene to ``out`` (atomically; never over ``scene_path``), and beside it
     ``<out stem>_calibration/``: ``report.json`` and ``corners_<camera>.png``; with
     ``undistort`` (a folder of images) ``undistorted/<camera>.exr``.  Returns the paths."""
@@ -527,6 +527,7 @@ def write_calibration(calibration: Calibration, scene_path, out, undistort=None)
     written = {"scene": out, "report": folder / "report.json"}
     report = calibration.report()
     report["scene"] = {"input": str(scene_path), "output": str(out)}
+    report.update(extra or {})
     for name, cal in calibration.cameras.items():
         written[f"corners_{name}"] = folder / f"corners_{name}.png"
         _write_png(written[f"corners_{name}"], corner_picture(cal))

@@ -4,6 +4,8 @@
     flame-tomography simulate SCENE [--volume FILE] [--out DIR] [--noise PHOTONS[,READ[,SEED]]]
     flame-tomography reconstruct SCENE [--images DIR] [--out DIR] [--iterations N] [--resume]
     flame-tomography demo [--out DIR]
+    flame-tomography calibrate-cameras SCENE --images DIR --target T.toml --out OUT.toml [--cameras a,b]
+                                       [--intrinsics] [--undistort DIR] [--refine-from-flame DIR]
     flame-tomography study angular SCENE | study reconstruction
     flame-tomography bench [--problem small|medium|paper|authors] | --reconstruction | --scaling N...
                                                       (--reconstruction: images on disk to recon.vdb, by phase)
@@ -23,6 +25,7 @@ import traceback
 import warnings
 from pathlib import Path
 
+from . import cli_calibrate
 from .cli_reconstruct import CHECKPOINT, run_reconstruct, warnings_to_stderr
 from .io import FileFormatError
 from .measurements import MeasurementError
@@ -309,6 +312,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--device", default=None, help=DEVICE_HELP)
     d.add_argument("--quiet", action="store_true")
     d.set_defaults(func=cmd_demo)
+    cli_calibrate.add_parser(sub)
     return p
 
 

@@ -19,6 +19,7 @@ ones); this module knows nothing of OpenCV.
 """
 from __future__ import annotations
 
+import difflib
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
@@ -123,10 +124,30 @@ def _unit(sec: _Section, key: str, v) -> np.ndarray:
     return a / n
 
 
+#: the keys of each table of a target file (a misspelt one is named with these)
+KEYS = {"": ("target",), "target": ("kind", "squares", "square_size", "center", "x_axis", "y_axis", "dictionary",
+                                    "marker_size", "pose"), "target.pose": ("images",)}
+
+
+def _known_keys(data, where: str, source: str) -> None:
+    """An unknown key first (a typo of a required one is not reported as missing)."""
+    if not isinstance(data, dict):
+        raise TargetError(f"{source}: {where or 'the file'}: expected a table, got {data!r}")
+    valid = KEYS[where.split("[")[0]]
+    for key in data:
+        if key not in valid:
+            close = difflib.get_close_matches(str(key), valid, n=1)
+            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            raise TargetError(f"{source}: {where + '.' if where else ''}{key}: unknown key{hint}; valid keys: "
+                              f"{', '.join(valid)}")
+
+
 def _parse(data, source: str, base_dir: Path) -> Target:
+    _known_keys(data, "", source)
     top = _Section(data, source)
     sec = top.table("target")
     top.done()
+    _known_keys(sec.data, "target", source)
     sec.path = f"{source}: target"
     kind = sec.choice("kind", KINDS)
     squares = sec.vector("squares", 2, kind=int, positive=True)
@@ -162,6 +183,7 @@ def _parse(data, source: str, base_dir: Path) -> Target:
         sec._fail("pose", poses_raw, "[[target.pose]] tables, each with images = \"FOLDER\"")
     poses = []
     for k, p in enumerate(poses_raw):
+        _known_keys(p, f"target.pose[{k}]", source)
         ps = _Section(p, f"{source}: target.pose[{k}]")
         images = ps.string("images")
         ps.done()

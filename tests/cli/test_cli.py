@@ -27,6 +27,8 @@ COMMANDS = {
     "bench": {"--problem", "--device", "--json", "--no-csr", "--numpy-reference", "--reconstruction", "--scaling"},
     "study angular": {"--camera", "--sizes", "--reference", "--out", "--device"},
     "study reconstruction": {"--out", "--backend", "--device", "--quick"},
+    "calibrate-cameras": {"--images", "--target", "--out", "--cameras", "--intrinsics", "--undistort",
+                          "--refine-from-flame", "--backend", "--device"},
 }
 
 

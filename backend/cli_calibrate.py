@@ -1,0 +1,89 @@
+"""``flame-tomography calibrate-cameras``: camera poses (and intrinsics) from images of a
+calibration target, optionally refined from flame images (README, "Calibrating the cameras").
+
+    flame-tomography calibrate-cameras SCENE --images DIR --target TARGET.toml --out OUT.toml
+        [--cameras a,b] [--intrinsics] [--undistort IMAGES_DIR] [--refine-from-flame IMAGES_DIR]
+
+Writes OUT.toml (the scene with the new poses; never over SCENE) and OUT's
+``<stem>_calibration/`` folder: ``report.json`` (reprojection error per camera, the pose
+changes, intrinsics) and ``corners_<camera>.png``.
+"""
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def _names(text: str) -> list[str]:
+    names = [n.strip() for n in text.split(",") if n.strip()]
+    if not names:
+        raise argparse.ArgumentTypeError(f"--cameras {text!r}: expected camera names separated by commas")
+    return names
+
+
+def add_parser(sub) -> None:
+    c = sub.add_parser("calibrate-cameras", help="camera poses (and intrinsics) from images of a checkerboard or "
+                                                 "ChArUco target, into a new scene file",
+                       description="Finds the target's corners (OpenCV, sub-pixel) in DIR/<camera>.png|tif|exr, "
+                                   "estimates each single-lens camera's pose in the world frame the target file "
+                                   "fixes, and writes the scene with the new position, look_at and up to OUT; "
+                                   "the report (reprojection error per camera, pictures of the corners) goes to "
+                                   "OUT's <stem>_calibration/ folder.")
+    c.add_argument("scene")
+    c.add_argument("--images", type=Path, required=True, help="folder of <camera>.png|tif|exr: the target in the "
+                                                               "pose of [target] (upright images)")
+    c.add_argument("--target", type=Path, required=True, help="the target file (TOML: [target], [[target.pose]])")
+    c.add_argument("--out", type=Path, required=True, help="the calibrated scene file to write (not SCENE)")
+    c.add_argument("--cameras", type=_names, default=None, help="only these cameras, comma-separated (default: every "
+                                                                  "single-lens camera)")
+    c.add_argument("--intrinsics", action="store_true", help="also the detector distance, the principal-point offset "
+                                                              "(detector.offset) and the radial distortion (reported), "
+                                                              "from every pose of the target ([[target.pose]])")
+    c.add_argument("--undistort", type=Path, default=None, metavar="IMAGES_DIR",
+                   help="with --intrinsics: write these images with the radial distortion removed to "
+                        "<stem>_calibration/undistorted/")
+    c.add_argument("--refine-from-flame", type=Path, default=None, metavar="IMAGES_DIR",
+                   help="then refine the poses (six numbers per camera, the reference camera fixed) so that a "
+                        "reconstruction from these flame images fits them best; misfit before and after reported")
+    c.add_argument("--backend", choices=("opencl", "numpy"), default="opencl",
+                   help="the model's back-end for --refine-from-flame")
+    c.add_argument("--device", default=None, help="OpenCL device for --refine-from-flame")
+    c.set_defaults(func=cmd_calibrate)
+
+
+def cmd_calibrate(args) -> int:
+    from . import calibration
+    from .scene import Scene
+    from .target import load_target
+    scene = Scene.load(args.scene)
+    target = load_target(args.target)
+    if args.undistort is not None and not args.intrinsics:
+        raise calibration.CalibrationError("--undistort needs --intrinsics (the distortion is found from the "
+                                           "target's poses)")
+    if args.cameras:
+        for n in args.cameras:
+            scene.camera(n)                               # an unknown name: one line listing the cameras
+    cal = calibration.calibrate_cameras(scene, args.images, target, args.cameras, args.intrinsics)
+    refined = None
+    if args.refine_from_flame is not None:
+        from .refine import refine_from_images
+        refined = refine_from_images(cal.scene, args.refine_from_flame, backend=args.backend, device=args.device)
+        cal.scene = refined.scene
+    written = calibration.write_calibration(cal, args.scene, args.out, args.undistort,
+                                            extra={"refinement": refined.report()} if refined else None)
+    for name, c in cal.cameras.items():
+        moved = c.report()
+        print(f"{name}: {c.detection.count} corners, reprojection rms {c.reprojection_rms:.3f} px "
+              f"(max {c.reprojection_max:.3f}); moved {moved['position_change_mm']:.2f} mm, turned "
+              f"{moved['direction_change_deg']:.3f} deg" + (f"; detector distance {c.intrinsics['detector_distance']:.4f} mm, "
+                                                            f"offset {c.intrinsics['principal_point_offset_px'][0]:+.2f}, "
+                                                            f"{c.intrinsics['principal_point_offset_px'][1]:+.2f} px, "
+                                                            f"k1 {c.intrinsics['radial_distortion']['k1']:+.3g}"
+                                                            if c.intrinsics else ""))
+    for name, why in cal.skipped.items():
+        print(f"{name}: left as it was ({why})")
+    if refined is not None:
+        print(f"refined from flame images: misfit {refined.misfit_before:.6g} -> {refined.misfit_after:.6g}")
+    print(f"scene: {written['scene']}")
+    print(f"report: {written['report']}")
+    return 0

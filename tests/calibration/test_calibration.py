@@ -1,0 +1,137 @@
+"""Camera poses from images of a checkerboard (issue 12), made by the tests' own ray caster
+(``tests/target_render.py``) from cameras at their true poses, a few mm and a fraction of a
+degree off the scene's nominal ones: the calibrated poses must come within 0.5 mm and
+0.02° of the truth with a reprojection error under 0.1 px; bad input is one line."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from calib_setup import BOARD, nominal_dict, render_all, target_table, true_dict, write_target
+
+from flame_tomography.backend.calibration import angle_between, viewing_direction
+from flame_tomography.backend.cli import main
+from flame_tomography.backend.io import write_image
+from flame_tomography.backend.scene import Scene
+from flame_tomography.backend.target import TargetError, parse_target
+
+pytest.importorskip("cv2")
+
+
+@pytest.fixture(scope="module")
+def lab(tmp_path_factory):
+    root = tmp_path_factory.mktemp("calibration")
+    nominal = nominal_dict()
+    truth = true_dict(nominal)
+    (root / "scene.toml").write_text(Scene.from_dict(nominal).to_toml())
+    write_target(root / "target.toml", target_table())
+    render_all(truth, BOARD, root / "target_images")
+    return {"root": root, "nominal": nominal, "truth": Scene.from_dict(truth)}
+
+
+def _run(lab, *extra, images="target_images", target="target.toml", out="calibrated.toml"):
+    r = lab["root"]
+    return main(["calibrate-cameras", str(r / "scene.toml"), "--images", str(r / images), "--target",
+                 str(r / target), "--out", str(r / out), *extra])
+
+
+def _one_line_error(capsys, *words):
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: ") and "\n" not in err and "Traceback" not in err, err
+    for w in words:
+        assert w in err, err
+    return err
+
+
+def test_poses_recovered_from_one_target_pose(lab, capsys):
+    before = (lab["root"] / "scene.toml").read_text()
+    assert _run(lab) == 0
+    assert (lab["root"] / "scene.toml").read_text() == before            # the input is never touched
+    out = Scene.load(lab["root"] / "calibrated.toml")
+    report = json.loads((lab["root"] / "calibrated_calibration" / "report.json").read_text())
+    nominal = Scene.from_dict(lab["nominal"])
+    for name in ("center", "left", "right"):
+        true, got, nom = lab["truth"].camera(name), out.camera(name), nominal.camera(name)
+        # the nominal pose is off by more than what the calibration must reach
+        assert np.linalg.norm(np.subtract(nom.position, true.position)) > 1.0
+        assert angle_between(viewing_direction(nom), viewing_direction(true)) > 0.05
+        dpos = float(np.linalg.norm(np.subtract(got.position, true.position)))
+        ddir = angle_between(viewing_direction(got), viewing_direction(true))
+        # the roll: the camera's up axis as the model builds it
+        from flame_tomography.backend.rotation import look_at_rotation
+        droll = angle_between(look_at_rotation(got.position, got.look_at, got.up)[:, 1],
+                              look_at_rotation(true.position, true.look_at, true.up)[:, 1])
+        rms = report["cameras"][name]["reprojection_rms_px"]
+        print(f"{name}: position {dpos:.3f} mm, direction {ddir:.4f} deg, up {droll:.4f} deg, rms {rms:.3f} px")
+        assert dpos < 0.5 and ddir < 0.02 and droll < 0.05
+        assert rms < 0.1 and report["cameras"][name]["corners"] == 11 * 8
+        assert (lab["root"] / "calibrated_calibration" / f"corners_{name}.png").stat().st_size > 1000
+    assert "reprojection rms" in capsys.readouterr().out
+
+
+def test_only_the_named_cameras_change(lab):
+    assert _run(lab, "--cameras", "left", out="only_left.toml") == 0
+    out = Scene.load(lab["root"] / "only_left.toml")
+    nominal = Scene.from_dict(lab["nominal"])
+    assert out.camera("center").position == nominal.camera("center").position
+    assert out.camera("left").position != nominal.camera("left").position
+
+
+def test_target_file_typo_is_one_line_listing_the_keys(lab, capsys):
+    table = target_table()
+    table["target"]["sqaures"] = table["target"].pop("squares")
+    write_target(lab["root"] / "typo.toml", table)
+    assert _run(lab, target="typo.toml", out="typo_out.toml") == 2
+    _one_line_error(capsys, "sqaures", "did you mean 'squares'", "valid keys", "square_size")
+    assert not (lab["root"] / "typo_out.toml").exists()
+
+
+@pytest.mark.parametrize("change, words", [
+    ({"kind": "chessboard"}, ["kind", "'checkerboard', 'charuco'"]),
+    ({"squares": [2, 7]}, ["squares", "at least 3"]),
+    ({"y_axis": [1.0, 1.0, 0.0]}, ["y_axis", "perpendicular"]),
+    ({"marker_size": 5.0}, ["marker_size", "charuco"]),
+    ({"kind": "charuco", "marker_size": 6.0}, ["dictionary"]),
+])
+def test_target_values_are_checked(change, words):
+    table = target_table()
+    table["target"].update(change)
+    with pytest.raises(TargetError) as e:
+        parse_target(table, "t.toml")
+    for w in words:
+        assert w in str(e.value)
+
+
+def test_board_not_found_names_the_camera(lab, capsys, tmp_path):
+    folder = lab["root"] / "no_board"
+    folder.mkdir(exist_ok=True)
+    for name in ("center", "left", "right"):
+        src = lab["root"] / "target_images" / f"{name}.exr"
+        (folder / src.name).write_bytes(src.read_bytes())
+    rng = np.random.default_rng(0)
+    write_image(folder / "left.exr", (500 + 50 * rng.standard_normal((384, 384))).astype(np.float32))
+    assert _run(lab, images="no_board", out="nb.toml") == 2
+    _one_line_error(capsys, "camera 'left'", "not found", "left.exr")
+
+
+def test_wrong_image_size(lab, capsys):
+    folder = lab["root"] / "small"
+    folder.mkdir(exist_ok=True)
+    for name in ("center", "left", "right"):
+        write_image(folder / f"{name}.exr", np.ones((200, 300), np.float32))
+    assert _run(lab, images="small", out="ws.toml") == 2
+    _one_line_error(capsys, "camera 'center'", "300 x 200 pixels", "pixels = [384, 384]")
+
+
+def test_out_may_not_be_the_input(lab, capsys):
+    assert _run(lab, out="scene.toml") == 2
+    _one_line_error(capsys, "the input scene")
+
+
+def test_missing_image_and_unknown_camera(lab, capsys):
+    assert _run(lab, "--cameras", "nosuch", out="x.toml") == 2
+    _one_line_error(capsys, "nosuch")
+    (lab["root"] / "empty").mkdir(exist_ok=True)
+    assert _run(lab, images="empty", out="x.toml") == 2
+    _one_line_error(capsys, "camera 'center'", "no image of the target")
