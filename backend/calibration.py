@@ -260,10 +260,11 @@ def _detect_charuco(cv2, grey, target: Target, camera: str, source: str) -> Dete
                                f"needs at least {MIN_CORNERS}: bring more of the board into view")
     ids = ids.ravel()
     obj = board.getChessboardCorners()[ids, :2].astype(np.float64)
+    # the detector's own sub-pixel corners (cornerSubPix here is pulled off by the markers' edges)
+    px = corners.reshape(-1, 2).astype(np.float64)
     # OpenCV's board frame: origin at the board's corner, y down the printed rows; ours: from the centre
     board_xy = obj - np.asarray(target.size) / 2
-    return Detection(camera, source, grey, corners.reshape(-1, 2).astype(np.float64), board_xy,
-                     "CharucoDetector")
+    return Detection(camera, source, grey, px, board_xy, "CharucoDetector")
 
 
 # -- calibration ------------------------------------------------------------------------------

@@ -8,6 +8,8 @@ where it stands in the world (README, "Calibrating the cameras").
     center = [0.0, 0.0, 0.0]       # world position of the board's centre (mm)
     x_axis = [1.0, 0.0, 0.0]       # world direction of the board's x
     y_axis = [0.0, 1.0, 0.0]       # world direction of the board's y
+                                   # (x right, y down on the printed side: x_axis × y_axis points
+                                   # into the board, away from the cameras that see it)
 
     [[target.pose]]                # more poses of the same board, for --intrinsics
     images = "pose2"               # folder of <camera>.png|tif|exr, relative to the target file

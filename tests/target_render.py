@@ -100,7 +100,7 @@ def render_board(camera: dict, board: dict, ss: int = 4, noise: float = 0.01, se
 
 
 def tilted_board(center, squares, square_size, yaw_deg: float, pitch_deg: float, roll_deg: float = 0.0) -> dict:
-    """A board facing the cameras (normal toward -z, the scene's cameras' side) turned by yaw
+    """A board with its printed side toward the cameras (at -z) turned by yaw
     (about y), pitch (about x) and roll (about its normal), degrees."""
     def rot(axis, deg):
         a = np.radians(deg)
@@ -109,7 +109,8 @@ def tilted_board(center, squares, square_size, yaw_deg: float, pitch_deg: float,
         K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
         return np.eye(3) + s * K + (1 - c) * K @ K
     R = rot([0, 1, 0], yaw_deg) @ rot([1, 0, 0], pitch_deg) @ rot([0, 0, 1], roll_deg)
-    # x right, y down as seen from the cameras at -z (x × y, the normal, toward them)
-    x_axis, y_axis = R @ [1.0, 0.0, 0.0], R @ [0.0, -1.0, 0.0]
+    # x right, y down as the cameras at -z (looking along +z, up +y: their right is -x) see the
+    # printed side; x × y then points away from them, into the board
+    x_axis, y_axis = R @ [-1.0, 0.0, 0.0], R @ [0.0, -1.0, 0.0]
     return {"center": list(map(float, center)), "x_axis": [float(v) for v in x_axis],
             "y_axis": [float(v) for v in y_axis], "squares": list(squares), "square_size": float(square_size)}

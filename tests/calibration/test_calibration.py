@@ -63,7 +63,8 @@ def test_poses_recovered_from_one_target_pose(lab, capsys):
         droll = angle_between(look_at_rotation(got.position, got.look_at, got.up)[:, 1],
                               look_at_rotation(true.position, true.look_at, true.up)[:, 1])
         rms = report["cameras"][name]["reprojection_rms_px"]
-        print(f"{name}: position {dpos:.3f} mm, direction {ddir:.4f} deg, up {droll:.4f} deg, rms {rms:.3f} px")
+        with capsys.disabled():
+            print(f"\n{name}: position {dpos:.3f} mm, direction {ddir:.4f} deg, up {droll:.4f} deg, rms {rms:.3f} px")
         assert dpos < 0.5 and ddir < 0.02 and droll < 0.05
         assert rms < 0.1 and report["cameras"][name]["corners"] == 11 * 8
         assert (lab["root"] / "calibrated_calibration" / f"corners_{name}.png").stat().st_size > 1000
@@ -135,3 +136,44 @@ def test_missing_image_and_unknown_camera(lab, capsys):
     (lab["root"] / "empty").mkdir(exist_ok=True)
     assert _run(lab, images="empty", out="x.toml") == 2
     _one_line_error(capsys, "camera 'center'", "no image of the target")
+
+
+#: a ChArUco board with squares large enough for its markers' bits at 384² pixels
+CHARUCO = dict(BOARD, squares=[8, 6], square_size=12.0)
+
+
+def _charuco(lab, board: dict, folder: str):
+    import cv2
+    table = target_table(board, kind="charuco", dictionary="DICT_4X4_50", marker_size=9.0)
+    write_target(lab["root"] / "charuco.toml", table)
+    t = parse_target(table)
+    from flame_tomography.backend.calibration import charuco_board
+    nx, ny = t.squares
+    texture = charuco_board(t).generateImage((nx * 60, ny * 60), marginSize=0)
+    assert texture.dtype == np.uint8 and cv2 is not None
+    render_all(true_dict(lab["nominal"]), board, lab["root"] / folder, texture=texture)
+
+
+def test_charuco_board(lab, capsys):
+    _charuco(lab, CHARUCO, "charuco_images")
+    assert _run(lab, images="charuco_images", target="charuco.toml", out="charuco_out.toml") == 0
+    out = Scene.load(lab["root"] / "charuco_out.toml")
+    report = json.loads((lab["root"] / "charuco_out_calibration" / "report.json").read_text())
+    for name in ("center", "left", "right"):
+        true, got = lab["truth"].camera(name), out.camera(name)
+        dpos = float(np.linalg.norm(np.subtract(got.position, true.position)))
+        ddir = angle_between(viewing_direction(got), viewing_direction(true))
+        with capsys.disabled():
+            print(f"\ncharuco {name}: position {dpos:.3f} mm, direction {ddir:.4f} deg, "
+                  f"{report['cameras'][name]['corners']} corners, rms {report['cameras'][name]['reprojection_rms_px']:.3f} px")
+        # ChArUco's corners (the detector's interpolation between markers) are less precise than the
+        # checkerboard's at this resolution; a wrong board frame would be off by many mm and degrees
+        assert dpos < 2.0 and ddir < 0.1 and report["cameras"][name]["reprojection_rms_px"] < 0.5
+
+
+def test_too_few_corners(lab, capsys):
+    # the board far off to the side: only a corner of it in view
+    off = dict(CHARUCO, center=[75.0, 55.0, 5.0])
+    _charuco(lab, off, "charuco_edge")
+    assert _run(lab, images="charuco_edge", target="charuco.toml", out="edge.toml") == 2
+    _one_line_error(capsys, "camera 'center'", "corners")
