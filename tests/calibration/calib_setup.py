@@ -47,8 +47,8 @@ def true_dict(nominal: dict, seed: int = 3, degrees: float = 0.3, mm: float = 3.
 BOARD = target_render.tilted_board([2.0, -3.0, 5.0], (12, 9), 8.0, 20.0, 35.0, 5.0)
 #: more poses of the same board for --intrinsics (placement unknown to the calibration)
 EXTRA_POSES = [target_render.tilted_board(c, (12, 9), 8.0, yaw, pitch, roll) for c, yaw, pitch, roll in
-               (([0.0, 0.0, -10.0], -25.0, 30.0, -10.0), ([8.0, 6.0, 15.0], 30.0, -25.0, 15.0),
-                ([-6.0, 4.0, 0.0], 0.0, -35.0, 30.0), ([5.0, -6.0, 20.0], -30.0, 0.0, -20.0))]
+               (([4.0, 0.0, -10.0], -25.0, 30.0, -10.0), ([4.0, 4.0, 15.0], 30.0, -25.0, 15.0),
+                ([0.0, 2.0, 0.0], 0.0, -35.0, 20.0), ([-3.0, -4.0, 10.0], -30.0, 0.0, -20.0))]
 
 
 def target_table(board: dict = BOARD, **extra) -> dict:
@@ -67,8 +67,11 @@ def _with_poses(table: dict) -> str:
     return text + "".join(f'\n[[target.pose]]\nimages = "{p["images"]}"\n' for p in poses)
 
 
-def render_all(scene_dict: dict, board: dict, folder, seed: int = 1, **kw) -> None:
-    """Each camera's upright picture of ``board`` as ``folder/<camera>.exr``."""
+def render_all(scene_dict: dict, board: dict, folder, seed: int = 1, cameras=None, **kw) -> None:
+    """Each camera's (of ``cameras``, default all) upright picture of ``board`` as
+    ``folder/<camera>.exr``."""
     folder.mkdir(parents=True, exist_ok=True)
     for k, cam in enumerate(scene_dict["camera"]):
+        if cameras is not None and cam["name"] not in cameras:
+            continue
         write_image(folder / f"{cam['name']}.exr", target_render.render_board(cam, board, seed=seed + k, **kw))

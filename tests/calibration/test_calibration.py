@@ -177,3 +177,47 @@ def test_too_few_corners(lab, capsys):
     _charuco(lab, off, "charuco_edge")
     assert _run(lab, images="charuco_edge", target="charuco.toml", out="edge.toml") == 2
     _one_line_error(capsys, "camera 'center'", "corners")
+
+
+@pytest.mark.slow          # about 20 s of CPU (ten 384² pictures), 45 s wall on the shared 2 cores
+def test_intrinsics_from_five_poses(tmp_path, capsys):
+    """--intrinsics with the world pose and four more: the true cameras' detector distance is
+    0.5 % longer than the scene says, their detectors shifted by a few pixels, and their lenses
+    have radial distortion (k1 = 1, up to 1.3 px at the sensor's corners)."""
+    from calib_setup import EXTRA_POSES
+    nominal = nominal_dict()
+    truth = true_dict(nominal, seed=5)
+    shifts = {"center": (0.04, -0.03), "left": (-0.05, 0.02), "right": (0.0, 0.06)}
+    for cam in truth["camera"]:
+        cam["detector"]["distance"] = 31.3 * 1.005
+        cam["detector"]["offset"] = list(shifts[cam["name"]])
+    (tmp_path / "scene.toml").write_text(Scene.from_dict(nominal).to_toml())
+    table = target_table()
+    table["target"]["pose"] = [{"images": f"pose{k}"} for k in range(1, 5)]
+    write_target(tmp_path / "target.toml", table)
+    names = ("center", "right")                   # two of the three: the test's time
+    render_all(truth, BOARD, tmp_path / "world", k1=1.0, cameras=names)
+    for k, board in enumerate(EXTRA_POSES, start=1):
+        render_all(truth, board, tmp_path / f"pose{k}", seed=10 * k, k1=1.0, cameras=names)
+    assert main(["calibrate-cameras", str(tmp_path / "scene.toml"), "--images", str(tmp_path / "world"),
+                 "--target", str(tmp_path / "target.toml"), "--out", str(tmp_path / "out.toml"), "--intrinsics",
+                 "--cameras", ",".join(names), "--undistort", str(tmp_path / "world")]) == 0
+    out = Scene.load(tmp_path / "out.toml")
+    report = json.loads((tmp_path / "out_calibration" / "report.json").read_text())
+    true_scene = Scene.from_dict(truth)
+    for name in names:
+        got, true = out.camera(name), true_scene.camera(name)
+        pitch = got.pitch
+        d_err = got.detector_distance / true.detector_distance - 1
+        pp_err = np.subtract(got.detector_offset, true.detector_offset) / pitch
+        k1 = report["cameras"][name]["intrinsics"]["radial_distortion"]["k1"]
+        dpos = float(np.linalg.norm(np.subtract(got.position, true.position)))
+        ddir = angle_between(viewing_direction(got), viewing_direction(true))
+        with capsys.disabled():
+            print(f"\n{name}: detector distance {d_err:+.4%}, principal point {pp_err[0]:+.3f}, {pp_err[1]:+.3f} px, "
+                  f"k1 {k1:.3f}, position {dpos:.3f} mm, direction {ddir:.4f} deg")
+        assert abs(d_err) < 0.002 and np.all(np.abs(pp_err) < 1.0)
+        assert 0.7 < k1 < 1.3
+        # the distance along the line of sight scales with the detector distance found (0.1 % = 0.7 mm)
+        assert dpos < 1.5 and ddir < 0.02
+        assert (tmp_path / "out_calibration" / "undistorted" / f"{name}.exr").is_file()
