@@ -372,6 +372,13 @@ def _detector(cam: dict):
     return cols, rows, float(det["pitch"])
 
 
+def _detector_offset(cam: dict) -> tuple[float, float]:
+    """(s, t) of the detector's centre: a single-lens detector may be shifted in its own plane
+    off the optical axis (``detector.offset``, the principal-point offset)."""
+    s, t = cam["detector"].get("offset", (0.0, 0.0))
+    return float(s), float(t)
+
+
 def _backward_single(scene, cam, volume, spp, rng):
     f = float(cam["lens"]["focal_length"])
     R = float(cam["lens"]["radius"])
@@ -380,6 +387,8 @@ def _backward_single(scene, cam, volume, spp, rng):
     n_b, m = _batch_layout(spp)
     n = m * m
     S, T = _pixel_centres(cols, rows, pitch)
+    off_s, off_t = _detector_offset(cam)
+    S, T = S + off_s, T + off_t
     n_pix = S.size
     acc = np.zeros((n_pix, n_b))
     chunk = max(1, _RAYS_PER_CHUNK // (n_b * n))
@@ -507,7 +516,7 @@ def render_forward(scene: dict, camera_name: str, volume, n_rays: int, seed: int
     Hs, Ht = cols * pitch / 2.0, rows * pitch / 2.0
     if kind == "single_lens":
         D = float(cam["detector"]["distance"])
-        spread = R * abs(1.0 - D / f)
+        spread = R * abs(1.0 - D / f) + max(map(abs, _detector_offset(cam)))
         us = (Hs + spread) / D
         vs = (Ht + spread) / D
     elif kind == "plenoptic":
@@ -543,7 +552,8 @@ def render_forward(scene: dict, camera_name: str, volume, n_rays: int, seed: int
                 v2 = v1 - (tm - ct) / fm
                 sd = sm + Dmd * u2
                 td = tm + Dmd * v2
-            rr, c = _pixel_of(sd, td, cols, rows, pitch)
+            off_s, off_t = _detector_offset(cam) if kind == "single_lens" else (0.0, 0.0)
+            rr, c = _pixel_of(sd - off_s, td - off_t, cols, rows, pitch)
             ok &= (c >= 0) & (c < cols) & (rr >= 0) & (rr < rows)
             if not np.any(ok):
                 continue

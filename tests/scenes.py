@@ -62,7 +62,7 @@ def full_scene(phantom_file=False) -> dict:
                              "orientation": "rotate180", "read_noise": 0.25, "photons_per_unit": 40.0}},
             {"name": "side-1", "kind": "single_lens", "position": [-700.0, 100.0, 150.0], "look_at": [0.0, 0.0, 0.0],
              "up": [0.0, 0.0, 1.0], "lens": {"focal_length": 31.0, "radius": 2.5},
-             "detector": {"pixels": [96, 64], "pitch": 0.03, "distance": 32.5},
+             "detector": {"pixels": [96, 64], "pitch": 0.03, "distance": 32.5, "offset": [0.045, -0.02]},
              "model": {"angular_basis": "dirac", "angular_samples": [5, 7], "array_pitch": 0.015,
                        "rotation_oversample": 1},
              "measurement": {"image": "side.tif", "bayer": "red", "channel": "R", "orientation": "transpose"}},
