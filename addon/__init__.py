@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import bpy
 
-from . import checks, jobs, ops, panels, paths, props
+from . import calibrate, checks, jobs, ops, panels, paths, props
 
 CLASSES = (
     props.FLAMETOMO_PG_camera,
@@ -16,6 +16,7 @@ CLASSES = (
     props.FLAMETOMO_PG_object,
     props.FLAMETOMO_PG_scene,
     *ops.CLASSES,
+    *calibrate.CLASSES,
     *panels.CLASSES,
 )
 

@@ -209,6 +209,7 @@ class FLAMETOMO_PT_simulate(_Panel, bpy.types.Panel):
         else:
             layout.operator("flametomo.simulate", icon="RENDER_STILL")
         layout.operator("flametomo.import_images", icon="IMAGE_DATA")
+        layout.operator("flametomo.calibrate_cameras", icon="CAMERA_DATA")
         sims = [img for img in bpy.data.images if img.name.endswith((".sim", ".measured"))]
         if sims:
             col = layout.column(align=True)
