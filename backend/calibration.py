@@ -22,6 +22,7 @@ import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -29,6 +30,9 @@ from .cameras import Camera, SingleLensCamera
 from .rotation import look_at_rotation
 from .schema import SceneError
 from .target import MIN_CORNERS, Target, TargetError, load_target
+
+if TYPE_CHECKING:
+    from .scene import Scene
 
 __all__ = ["CalibrationError", "Detection", "CameraCalibration", "Calibration", "camera_matrix",
            "intrinsics_from_matrix", "world_to_opencv", "pose_from_opencv", "project", "detect_corners",
@@ -241,7 +245,7 @@ def detect_corners(grey: np.ndarray, target: Target, camera: str, source: str,
 
 def charuco_board(target: Target):
     cv2 = _cv2()
-    d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, target.dictionary))
+    d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, str(target.dictionary)))
     return cv2.aruco.CharucoBoard(tuple(target.squares), target.square_size, target.marker_size, d)
 
 
@@ -300,7 +304,7 @@ class CameraCalibration:
 @dataclass
 class Calibration:
     """The scene with calibrated cameras, and what each camera's calibration found."""
-    scene: object                                   # backend.scene.Scene
+    scene: Scene
     cameras: dict[str, CameraCalibration]
     skipped: dict[str, str] = field(default_factory=dict)      # camera -> why it was left as it was
     target: Target | None = None
@@ -412,8 +416,10 @@ def calibrate_cameras(scene, images, target: Target, cameras=None, intrinsics: b
             rms, K, dist = _intrinsics(cv2, cam, dets)
             found = intrinsics_from_matrix(K, cam)
             new_cam = dataclasses.replace(cam, detector_distance=round(found["detector_distance"], 6),
-                                          detector_offset=_rounded(found["detector_offset"]))
-            found = {"detector_distance": found["detector_distance"], "detector_offset_mm": list(found["detector_offset"]),
+                                          detector_offset=(round(found["detector_offset"][0], 6),
+                                                           round(found["detector_offset"][1], 6)))
+            found = {"detector_distance": found["detector_distance"],
+                     "detector_offset_mm": list(found["detector_offset"]),
                      "principal_point_px": [float(K[0, 2]), float(K[1, 2])],
                      "principal_point_offset_px": [float(K[0, 2] - (cam.pixels[0] - 1) / 2),
                                                    float(K[1, 2] - (cam.pixels[1] - 1) / 2)],

@@ -73,13 +73,15 @@ def cmd_calibrate(args) -> int:
                                             extra={"refinement": refined.report()} if refined else None)
     for name, c in cal.cameras.items():
         moved = c.report()
-        print(f"{name}: {c.detection.count} corners, reprojection rms {c.reprojection_rms:.3f} px "
-              f"(max {c.reprojection_max:.3f}); moved {moved['position_change_mm']:.2f} mm, turned "
-              f"{moved['direction_change_deg']:.3f} deg" + (f"; detector distance {c.intrinsics['detector_distance']:.4f} mm, "
-                                                            f"offset {c.intrinsics['principal_point_offset_px'][0]:+.2f}, "
-                                                            f"{c.intrinsics['principal_point_offset_px'][1]:+.2f} px, "
-                                                            f"k1 {c.intrinsics['radial_distortion']['k1']:+.3g}"
-                                                            if c.intrinsics else ""))
+        line = (f"{name}: {c.detection.count} corners, reprojection rms {c.reprojection_rms:.3f} px "
+                f"(max {c.reprojection_max:.3f}); moved {moved['position_change_mm']:.2f} mm, turned "
+                f"{moved['direction_change_deg']:.3f} deg")
+        if c.intrinsics:
+            i = c.intrinsics
+            line += (f"; detector distance {i['detector_distance']:.4f} mm, principal point offset "
+                     f"{i['principal_point_offset_px'][0]:+.2f}, {i['principal_point_offset_px'][1]:+.2f} px, "
+                     f"k1 {i['radial_distortion']['k1']:+.3g}")
+        print(line)
     for name, why in cal.skipped.items():
         print(f"{name}: left as it was ({why})")
     if refined is not None:

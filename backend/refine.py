@@ -19,11 +19,15 @@ from __future__ import annotations
 import dataclasses
 import time
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from .calibration import angle_between, perturbed_pose, viewing_direction
 from .cameras import Camera
+
+if TYPE_CHECKING:
+    from .scene import Scene
 
 #: weight of the prior against the data's relative misfit (only breaks the turn/shift tie)
 PRIOR_WEIGHT = 1e-2
@@ -31,7 +35,7 @@ PRIOR_WEIGHT = 1e-2
 
 @dataclass
 class Refinement:
-    scene: object                                       # the scene with the refined poses
+    scene: Scene                                        # the scene with the refined poses
     deltas: dict                                        # camera -> {"rotation_deg": [3], "shift_mm": [3]}
     misfit_before: float                                # relative data misfit, nominal poses
     misfit_after: float                                 # the same, refined poses
@@ -72,14 +76,25 @@ def _residual(p: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, float]:
     return g * p - y, float(y @ y)
 
 
+def search_model(cam: Camera) -> Camera:
+    """The camera with the lighter model the pose search builds at each trial pose: no
+    rotation oversampling and at most 4² angular cells (20x quicker to build; its image
+    differs from the full model's by a blur-like NSD of ~2e-3 that does not depend on the
+    pose).  The misfits reported are the full model's."""
+    k = tuple(min(4, int(n)) for n in cam.model.angular_samples)
+    return dataclasses.replace(cam, model=dataclasses.replace(cam.model, rotation_oversample=1,
+                                                              angular_samples=k))   # type: ignore[arg-type]
+
+
 def _moved(cam: Camera, v: np.ndarray, prior_deg: float, prior_mm: float) -> Camera:
     pose = perturbed_pose(cam, v[:3] * prior_deg, v[3:] * prior_mm)
-    return dataclasses.replace(cam, **{k: tuple(float(e) for e in val) for k, val in pose.items()})
+    p, a, u = (tuple(float(e) for e in pose[k]) for k in ("position", "look_at", "up"))
+    return dataclasses.replace(cam, position=p, look_at=a, up=u)   # type: ignore[arg-type]
 
 
 def refine_poses(scene, images: dict, cameras=None, outer: int = 3, fista_iterations: int = 8,
                  prior_deg: float = 0.5, prior_mm: float = 0.1, backend: str = "opencl", device=None,
-                 evaluations_per_camera: int = 40, progress=None) -> Refinement:
+                 evaluations_per_camera: int = 40, light: bool = True, progress=None) -> Refinement:
     """Refine the poses of ``cameras`` (default: every camera but the reference) from flame
     ``images`` (camera -> upright image, as ``solver.reconstruct`` takes them).  Returns the
     refined scene, the six numbers per camera and the data misfit before and after (each
@@ -88,6 +103,7 @@ def refine_poses(scene, images: dict, cameras=None, outer: int = 3, fista_iterat
 
     from .scene import Scene
     from .solver import reconstruct
+    from .system import SystemModel
     t0 = time.perf_counter()
     ref = scene.reconstruction.reference_camera or scene.cameras[0].name
     names = list(cameras) if cameras else [c.name for c in scene.cameras if c.name != ref]
@@ -116,11 +132,12 @@ def refine_poses(scene, images: dict, cameras=None, outer: int = 3, fista_iterat
         for n in names:
             y = images[n]
 
-            def residuals(p, n=n, y=y):
+            def residuals(p, n=n, y=y, x=x):
                 nonlocal evaluations
                 evaluations += 1
-                A = with_cams({n: _moved(nominal[n], p, prior_deg, prior_mm)}).system_model(n, backend=backend,
-                                                                                           device=device)
+                trial = _moved(nominal[n], p, prior_deg, prior_mm)
+                A = SystemModel(search_model(trial) if light else trial, scene.volume, backend=backend, device=device,
+                                check_memory=False)
                 r, y2 = _residual(A.forward(x.astype(A.dtype)), y)
                 return np.concatenate([r / np.sqrt(y2), PRIOR_WEIGHT * p])
 

@@ -164,8 +164,9 @@ def test_charuco_board(lab, capsys):
         dpos = float(np.linalg.norm(np.subtract(got.position, true.position)))
         ddir = angle_between(viewing_direction(got), viewing_direction(true))
         with capsys.disabled():
+            c = report["cameras"][name]
             print(f"\ncharuco {name}: position {dpos:.3f} mm, direction {ddir:.4f} deg, "
-                  f"{report['cameras'][name]['corners']} corners, rms {report['cameras'][name]['reprojection_rms_px']:.3f} px")
+                  f"{c['corners']} corners, rms {c['reprojection_rms_px']:.3f} px")
         # ChArUco's corners (the detector's interpolation between markers) are less precise than the
         # checkerboard's at this resolution; a wrong board frame would be off by many mm and degrees
         assert dpos < 2.0 and ddir < 0.1 and report["cameras"][name]["reprojection_rms_px"] < 0.5
