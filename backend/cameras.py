@@ -103,6 +103,11 @@ class Camera:
         raise NotImplementedError
 
     @property
+    def image_plane_center(self) -> tuple[float, float]:
+        """(s, t) of the centre of that part of the plane (a shifted detector moves it)."""
+        return (0.0, 0.0)
+
+    @property
     def focus_distance(self) -> float:
         """Object distance in front of the lens imaged sharply onto the image plane (thin
         lens); infinity when the image plane is at or inside the focal length."""
@@ -165,6 +170,10 @@ class SingleLensCamera(Camera):
     #: the detector's centre shifted in its own plane from the optical axis, (s, t) mm: the
     #: principal-point offset a calibration finds (README "Images")
     detector_offset: tuple[float, float] = (0.0, 0.0)
+
+    @property
+    def image_plane_center(self) -> tuple[float, float]:
+        return (float(self.detector_offset[0]), float(self.detector_offset[1]))
 
     @property
     def detector_grids(self) -> tuple[Grid1D, Grid1D]:

@@ -62,7 +62,7 @@ def field_of_view(camera: Camera, volume: VolumeGrid) -> str | None:
     rel = camera_frame_corners(camera, volume)
     depth = -rel[:, 2]
     plane = camera.image_plane_distance
-    st = -rel[:, :2] * (plane / depth)[:, None]          # chief rays through the lens centre
+    st = -rel[:, :2] * (plane / depth)[:, None] - np.array(camera.image_plane_center)   # chief rays
     half = np.array(camera.image_plane_half_size)
     outside = np.any(np.abs(st) > half, axis=1)
     if not outside.any():
