@@ -23,7 +23,7 @@ def render_cache(request, tmp_path_factory):
     return cache.mkdir("flame_tomography_renders") if cache is not None else tmp_path_factory.mktemp("renders")
 
 
-@pytest.mark.slow        # about 2-4 minutes on the shared 2 cores (the tracer's images cached after the first run)
+@pytest.mark.slow        # 6.5 min on the shared 2 cores with the tracing (its images cached after the first run)
 def test_calibrated_poses_reconstruct_better(tmp_path, render_cache, capsys):
     nominal = nominal_dict()
     truth = true_dict(nominal)
