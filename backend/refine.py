@@ -29,8 +29,9 @@ from .cameras import Camera
 if TYPE_CHECKING:
     from .scene import Scene
 
-#: weight of the prior against the data's relative misfit (only breaks the turn/shift tie)
-PRIOR_WEIGHT = 1e-2
+#: weight of the prior against the data's relative misfit: one prior unit (0.5°, 0.1 mm) costs as much as
+#: a relative misfit of ~1e-3, so numbers the data barely see (the roll, a sideways shift) stay put
+PRIOR_WEIGHT = 0.03
 
 
 @dataclass
@@ -94,7 +95,8 @@ def _moved(cam: Camera, v: np.ndarray, prior_deg: float, prior_mm: float) -> Cam
 
 def refine_poses(scene, images: dict, cameras=None, outer: int = 3, fista_iterations: int = 8,
                  prior_deg: float = 0.5, prior_mm: float = 0.1, backend: str = "opencl", device=None,
-                 evaluations_per_camera: int = 40, light: bool = True, progress=None) -> Refinement:
+                 evaluations_per_camera: int = 60, light: bool = True, step: float = 0.2,
+                 progress=None) -> Refinement:
     """Refine the poses of ``cameras`` (default: every camera but the reference) from flame
     ``images`` (camera -> upright image, as ``solver.reconstruct`` takes them).  Returns the
     refined scene, the six numbers per camera and the data misfit before and after (each
@@ -141,8 +143,29 @@ def refine_poses(scene, images: dict, cameras=None, outer: int = 3, fista_iterat
                 r, y2 = _residual(A.forward(x.astype(A.dtype)), y)
                 return np.concatenate([r / np.sqrt(y2), PRIOR_WEIGHT * p])
 
-            fit = least_squares(residuals, v[n], method="trf", diff_step=0.05, x_scale=1.0,
-                                max_nfev=evaluations_per_camera // max(1, outer), xtol=1e-4, ftol=1e-6)
+            last: dict = {}
+
+            def cached(p, residuals=residuals, last=last):
+                key = np.asarray(p, float).tobytes()
+                if key not in last:
+                    last.clear()
+                    last[key] = residuals(p)
+                return last[key]
+
+            def jacobian(p, cached=cached, residuals=residuals):
+                # forward differences of a fixed step: scipy's relative steps fall back to ~1e-8 at
+                # zero, where the float32 model's rounding, not the pose, sets the difference
+                r0 = cached(p)
+                cols = []
+                for i in range(len(p)):
+                    e = np.array(p, float)
+                    e[i] += step
+                    cols.append((residuals(e) - r0) / step)
+                return np.column_stack(cols)
+
+            fit = least_squares(cached, v[n], jac=jacobian, method="trf", x_scale=1.0,
+                                max_nfev=max(2, evaluations_per_camera // (7 * max(1, outer)) + 1), xtol=1e-4,
+                                ftol=1e-6)
             v[n] = fit.x
         current = with_cams({n: _moved(nominal[n], v[n], prior_deg, prior_mm) for n in names})
         x = solve(current)
