@@ -93,14 +93,21 @@ def _moved(cam: Camera, v: np.ndarray, prior_deg: float, prior_mm: float) -> Cam
     return dataclasses.replace(cam, position=p, look_at=a, up=u)   # type: ignore[arg-type]
 
 
-def refine_poses(scene, images: dict, cameras=None, outer: int = 3, fista_iterations: int = 8,
+def refine_poses(scene, images: dict, cameras=None, outer: int = 4, fista_iterations: int = 15,
                  prior_deg: float = 0.5, prior_mm: float = 0.1, backend: str = "opencl", device=None,
-                 evaluations_per_camera: int = 60, light: bool = True, step: float = 0.2,
+                 evaluations_per_camera: int = 120, light: bool = True, step: float = 0.02,
                  progress=None) -> Refinement:
     """Refine the poses of ``cameras`` (default: every camera but the reference) from flame
     ``images`` (camera -> upright image, as ``solver.reconstruct`` takes them).  Returns the
     refined scene, the six numbers per camera and the data misfit before and after (each
-    from a reconstruction of ``fista_iterations`` with those poses)."""
+    from a reconstruction of ``fista_iterations`` with those poses).
+
+    ``outer``: reconstruct-then-fit rounds; ``evaluations_per_camera``: about how many trial
+    models each camera's fits build in all; ``light``: the fits build ``search_model`` of each
+    trial pose (else the camera's own model); ``step``: the finite-difference step of the
+    numbers, in prior units (0.01° and 0.002 mm by default: small against the curvature of
+    the misfit, large against the float32 model's rounding); ``progress(k, misfit)`` after
+    each round."""
     from scipy.optimize import least_squares
 
     from .scene import Scene
@@ -163,7 +170,8 @@ def refine_poses(scene, images: dict, cameras=None, outer: int = 3, fista_iterat
                     cols.append((residuals(e) - r0) / step)
                 return np.column_stack(cols)
 
-            fit = least_squares(cached, v[n], jac=jacobian, method="trf", x_scale=1.0,
+            # x_scale: the first trial steps are 0.3 prior units (0.15°), the size of what is sought
+            fit = least_squares(cached, v[n], jac=jacobian, method="trf", x_scale=0.3,
                                 max_nfev=max(2, evaluations_per_camera // (7 * max(1, outer)) + 1), xtol=1e-4,
                                 ftol=1e-6)
             v[n] = fit.x

@@ -22,7 +22,7 @@ def render_cache(request, tmp_path_factory):
     return cache.mkdir("flame_tomography_renders") if cache is not None else tmp_path_factory.mktemp("renders")
 
 
-@pytest.mark.slow        # about 3.5 minutes on the shared 2 cores (four outer iterations, ~150 trial models)
+@pytest.mark.slow        # minutes on the shared 2 cores (four outer iterations, ~100-150 trial models)
 def test_refinement_recovers_a_turned_camera(render_cache, capsys):
     truth = nominal_dict()
     rec = flame(truth, render_cache)
@@ -34,7 +34,7 @@ def test_refinement_recovers_a_turned_camera(render_cache, capsys):
     next(c for c in bad["camera"] if c["name"] == "right").update({k: list(v) for k, v in pose.items()})
     start = Scene.from_dict(bad)
     before = angle_between(viewing_direction(start.camera("right")), viewing_direction(true_scene.camera("right")))
-    r = refine_poses(start, rec.images, cameras=["right"], outer=4, fista_iterations=15)
+    r = refine_poses(start, rec.images, cameras=["right"])      # 4 rounds of 15 FISTA iterations
     after = angle_between(viewing_direction(r.scene.camera("right")), viewing_direction(true_scene.camera("right")))
     moved = float(np.linalg.norm(np.subtract(r.scene.camera("right").position, true_scene.camera("right").position)))
     with capsys.disabled():
