@@ -11,8 +11,10 @@ fixes the frame.
 A small turn of a camera and a sideways shift of it move its picture almost alike (they
 differ by the parallax across the volume's depth, a fraction of a pixel), so the data alone
 barely tell them apart; each number is therefore measured in units of its prior uncertainty
-(``prior_deg``, ``prior_mm``) and a weak prior on them picks, of the poses that fit alike,
-the one that needs the smallest change — a turn, for a camera bumped after its calibration.
+(``prior_deg``, ``prior_mm``) and a prior on them picks, of the poses that fit alike, the one
+that needs the smallest change — a turn, for a camera bumped after its calibration.  A turn
+that moves the picture along the plane of co-planar cameras is not seen at all (the
+reconstruction shifts to suit it); README "Calibrating the cameras" has the measurements.
 """
 from __future__ import annotations
 
