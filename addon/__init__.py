@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import bpy
 
-from . import checks, jobs, ops, panels, paths, props, sequence_ops
+from . import calibrate, checks, jobs, ops, panels, paths, props, sequence_ops
 
 CLASSES = (
     props.FLAMETOMO_PG_camera,
@@ -17,6 +17,7 @@ CLASSES = (
     props.FLAMETOMO_PG_scene,
     *ops.CLASSES,
     *sequence_ops.CLASSES,
+    *calibrate.CLASSES,
     *panels.CLASSES,
 )
 

@@ -25,11 +25,13 @@ COMMANDS = {
                     "--allow-negative", "--checkpoint-every", "--quiet"},
     "demo": {"--out", "--iterations", "--photons", "--backend", "--device", "--quiet"},
     "bench": {"--problem", "--device", "--json", "--no-csr", "--numpy-reference", "--reconstruction", "--scaling",
-              "--sequence"},
+              "--sequence", "--assembled", "--old-csr", "--build-only"},
     "reconstruct-sequence": {"--frames", "--out", "--scheduler", "--workers", "--warm-start", "--strict",
                              "--iterations", "--backend", "--device", "--quiet"},
     "study angular": {"--camera", "--sizes", "--reference", "--out", "--device"},
     "study reconstruction": {"--out", "--backend", "--device", "--quick"},
+    "calibrate-cameras": {"--images", "--target", "--out", "--cameras", "--intrinsics", "--undistort",
+                          "--refine-from-flame", "--backend", "--device"},
 }
 
 
