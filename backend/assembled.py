@@ -774,7 +774,7 @@ def estimate_nnz(camera, grid, camera_frame: bool = False) -> float:
     decide whether the matrix fits before anything is assembled.  ``camera_frame``: of the
     matrix from the camera-frame volume a rotated camera is assembled through (its finer,
     padded voxels: ``rotation_oversample``)."""
-    from .cameras import PlenopticCamera, _lenslet_transports
+    from .cameras import PlenopticCamera, _lenslet_parameters
     from .resources import camera_frame_shape
     from .rotation import look_at_rotation
     R = look_at_rotation(camera.position, camera.look_at, camera.up)
@@ -801,14 +801,13 @@ def estimate_nnz(camera, grid, camera_frame: bool = False) -> float:
         p, r = mla.lattice_pitch, mla.radius
         cell = p * p * (np.sqrt(3) / 2 if mla.pattern == "hex" else 1.0)
         lit = float(np.prod(np.minimum(foot, sensor) + p)) / cell  # lenslets the footprint meets
-        from .lightfield import Grid1D
-        g = Grid1D(1, 2 * r)
-        ts, _ = _lenslet_transports(camera, 0.0, 0.0, mla.focal_lengths[len(mla.focal_lengths) // 2], g, g, g, g)
+        f_mid = mla.focal_lengths[len(mla.focal_lengths) // 2]
+        alpha = float(np.abs(np.asarray(_lenslet_parameters(camera, 0.0, 0.0, f_mid)[0][0])).max())
         # through one lenslet: its part of the footprint, shrunk by the lenslet, plus the sub-aperture's sweep
         part = np.minimum(foot, 2 * r)
         sub = np.minimum(1.0, 2 * r / np.maximum(sweep, 1e-12))
         micro = 2 * camera.lens_radius * mla.distance_to_detector / mla.distance_from_lens
-        spot = np.minimum(abs(ts.alpha) * part + micro * sub, max(micro, p)) / camera.pitch + 1.0
+        spot = np.minimum(alpha * part + micro * sub, max(micro, p)) / camera.pitch + 1.0
         counts.append(seen * min(lit * float(np.prod(spot)), float(np.prod(camera.pixels))))
     return n_world * float(np.mean(counts))
 
