@@ -383,6 +383,11 @@ class AssemblyStages:
     lenslets = LensletsMatrix
     image_layout = ImageLayoutMatrix
 
+    def through_lenslets(self, plan: CameraPlan) -> list:
+        """``[lenslets, slices_to_light_field]``: the lenslets' matrix is built after (and
+        summed over) the light field's cells, so no light field is ever held here."""
+        return [self.lenslets(plan), self.slices_to_light_field(plan)]
+
 
 STAGES = AssemblyStages()
 

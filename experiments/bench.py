@@ -227,9 +227,10 @@ def build_only(problem: str = "paper", device=None, trace: bool = False) -> dict
     rows: list[dict] = []
     models = []
     t_all = time.perf_counter()
-    for name in scene.camera_names:
+    for camera in scene.cameras:            # built and held, never imaging (simulate.py does that)
+        name = camera.name
         t0 = time.perf_counter()
-        A = SystemModel(scene.camera(name), scene.volume, device=dev)
+        A = SystemModel(camera, scene.volume, device=dev)
         A._device.queue.finish()
         rows.append({"camera": name, "build_s": time.perf_counter() - t0, "steps_s": A.build_timings,
                      "device_bytes": A.device_bytes(), "peak_rss_bytes": _peak_rss()})
