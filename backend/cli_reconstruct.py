@@ -98,17 +98,22 @@ def warnings_to_stderr() -> None:
     warnings.showwarning = show
 
 
+def settings_with_iterations(scene: Scene, iterations: int | None):
+    """The scene's reconstruction settings, with ``--iterations`` when given."""
+    if iterations is None:
+        return scene.reconstruction
+    if iterations < 1:
+        raise SceneError(f"--iterations {iterations}: expected an integer >= 1")
+    return dataclasses.replace(scene.reconstruction, iterations=iterations)
+
+
 def run_reconstruct(scene_path, images=None, out="out/reconstruct", iterations: int | None = None,
-                    resume: bool = False, backend: str = "opencl", device=None, absolute: bool = False,
+                    resume: bool = False, backend: str = "auto", device=None, absolute: bool = False,
                     checkpoint_every: int = 5, quiet: bool = False) -> int:
     """``flame-tomography reconstruct``; returns the exit status (130 when interrupted)."""
     warnings_to_stderr()
     scene = Scene.load(scene_path)
-    settings = scene.reconstruction
-    if iterations is not None:
-        if iterations < 1:
-            raise SceneError(f"--iterations {iterations}: expected an integer >= 1")
-        settings = dataclasses.replace(settings, iterations=iterations)
+    settings = settings_with_iterations(scene, iterations)
     # the output folder before any computing: writable, not in use by another run, and
     # what a killed run left there recovered (output_set); its checkpoints live in the staging area
     outset = OutputSet(out, RECONSTRUCTION_FILES, resume=resume).open()

@@ -2,11 +2,10 @@
 (``cli.py`` parses the arguments)."""
 from __future__ import annotations
 
-import dataclasses
 import sys
 
-from .cli_reconstruct import warnings_to_stderr
-from .scene import Scene, SceneError
+from .cli_reconstruct import settings_with_iterations, warnings_to_stderr
+from .scene import Scene
 
 
 def run_sequence(scene_path, out, frames=None, scheduler=None, workers=None, warm_start=False, strict=False,
@@ -16,11 +15,7 @@ def run_sequence(scene_path, out, frames=None, scheduler=None, workers=None, war
     from .sequence import reconstruct_sequence
     warnings_to_stderr()
     scene = Scene.load(scene_path)
-    settings = scene.reconstruction
-    if iterations is not None:
-        if iterations < 1:
-            raise SceneError(f"--iterations {iterations}: expected an integer >= 1")
-        settings = dataclasses.replace(settings, iterations=iterations)
+    settings = settings_with_iterations(scene, iterations)
     run = reconstruct_sequence(scene, out, frames, workers=workers, scheduler=scheduler, warm_start=warm_start,
                                strict=strict, settings=settings, backend=backend, device=device,
                                progress=not quiet, extra={"scene": str(scene_path)})

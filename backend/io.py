@@ -126,13 +126,20 @@ def _is_alpha(name: str, index: int, alpha_index: int) -> bool:
     return index == alpha_index or name.split(".")[-1].upper() in ("A", "ALPHA")
 
 
-def image_pages(path) -> int:
-    """The number of pages (OpenImageIO subimages) of an image file: a multi-page TIFF's frames."""
+def open_image(path) -> tuple[Path, object]:
+    """``(path, ImageInput)`` of an image file, or one line naming the file that cannot be
+    read; the caller closes the input."""
     oiio = _oiio()
     path = _regular_file(Path(path), "image file")
     inp = oiio.ImageInput.open(str(path))
     if inp is None:
         raise FileFormatError(f"{path}: not a readable image ({oiio.geterror()})")
+    return path, inp
+
+
+def image_pages(path) -> int:
+    """The number of pages (OpenImageIO subimages) of an image file: a multi-page TIFF's frames."""
+    path, inp = open_image(path)
     try:
         n = 1
         while inp.seek_subimage(n, 0):
@@ -153,11 +160,7 @@ def read_image(path, channel: int | str | None = None, colour_default: str | Non
     ``channel`` is None (the colour of a Bayer raw stored as RGB).  Alpha is never a
     measurement: asking for it, or an image with alpha only, is an error naming the file.
     ``page``: the page (subimage, from 0) of a multi-page file."""
-    oiio = _oiio()
-    path = _regular_file(Path(path), "image file")
-    inp = oiio.ImageInput.open(str(path))
-    if inp is None:
-        raise FileFormatError(f"{path}: not a readable image ({oiio.geterror()})")
+    path, inp = open_image(path)
     try:
         if page and not inp.seek_subimage(page, 0):
             raise FileFormatError(f"{path}: has no page {page} (it has {image_pages(path)}, numbered from 0)")
@@ -171,7 +174,7 @@ def read_image(path, channel: int | str | None = None, colour_default: str | Non
     finally:
         inp.close()
     if data is None:
-        raise FileFormatError(f"{path}: could not read pixels ({oiio.geterror()})")
+        raise FileFormatError(f"{path}: could not read pixels ({_oiio().geterror()})")
     data = np.asarray(data)
     return (data[:, :, 0] if data.ndim == 3 else data).astype(np.float32)
 
