@@ -12,8 +12,11 @@ detector in its own plane).  OpenCV's pixel centres are integers, as the upright
 One pose of the board seen by every camera gives each camera's pose in the world frame the
 target file fixes (``solvePnP``); with ``intrinsics`` more poses give ``D``, the offset and
 the radial distortion (``calibrateCamera``), the distortion only reported (the model has
-none; ``undistort`` writes corrected images).  Plenoptic cameras are left as they are (their
-pose: ``refine.refine_poses`` from flame images, or typed in).  OpenCV is imported only here.
+none; ``undistort`` writes corrected images).  A plenoptic camera has no pinhole ``K``: its
+corners are found in a refocused image of the board's nominal plane (the model's adjoint of
+the target image on a one-voxel slab, over the slab's sensitivity), and the in-plane shift
+and rotation that carry them onto the board give its pose (its distance along the axis, which
+refocusing measures poorly, stays nominal).  OpenCV is imported only here.
 """
 from __future__ import annotations
 
@@ -26,7 +29,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .cameras import Camera, SingleLensCamera
+from .cameras import Camera, PlenopticCamera, SingleLensCamera
 from .rotation import look_at_rotation
 from .schema import SceneError
 from .target import MIN_CORNERS, Target, TargetError, load_target
@@ -36,7 +39,7 @@ if TYPE_CHECKING:
 
 __all__ = ["CalibrationError", "Detection", "CameraCalibration", "Calibration", "camera_matrix",
            "intrinsics_from_matrix", "world_to_opencv", "pose_from_opencv", "project", "detect_corners",
-           "calibrate_cameras", "write_calibration", "load_target", "perturbed_pose", "TargetError"]
+           "calibrate_cameras", "refocus", "Refocus", "write_calibration", "load_target", "perturbed_pose", "TargetError"]
 
 
 class CalibrationError(SceneError):
@@ -285,6 +288,7 @@ class CameraCalibration:
     intrinsics: dict | None = None                 # with --intrinsics: what calibrateCamera gave
     distortion: np.ndarray | None = None           # OpenCV's (k1, k2, p1, p2, k3)
     K: np.ndarray | None = None
+    plenoptic: dict | None = None                  # a plenoptic camera: the refocusing and its fit (mm)
 
     def report(self) -> dict:
         n, c = self.nominal, self.calibrated
@@ -298,6 +302,9 @@ class CameraCalibration:
                                               look_at_rotation(n.position, n.look_at, n.up)[:, 1])}
         if self.intrinsics is not None:
             out["intrinsics"] = self.intrinsics
+        if self.plenoptic is not None:
+            out["plenoptic"] = self.plenoptic
+            out["reprojection_unit"] = "refocused pixels"
         return out
 
 
@@ -379,13 +386,175 @@ def _intrinsics(cv2, cam: SingleLensCamera, detections: list[Detection]):
     return float(rms), K, dist.ravel()
 
 
-def calibrate_cameras(scene, images, target: Target, cameras=None, intrinsics: bool = False) -> Calibration:
+# -- plenoptic cameras: corners in a refocused image ----------------------------------------------
+
+#: refocused-slab voxels per lenslet pitch projected to the board's plane (finer than the
+#: camera's lateral resolution, so cornerSubPix has several samples per blurred edge)
+REFOCUS_OVERSAMPLE = 2
+#: a refocused pixel is kept when its sensitivity Aᵀ1 is at least this fraction of the slab's most
+#: sensitive one (outside the camera's view Aᵀy / Aᵀ1 is noise over nothing)
+MIN_SENSITIVITY = 0.05
+
+
+@dataclass
+class Refocus:
+    """A plenoptic camera's refocused image of a thin slab perpendicular to (the world axis
+    nearest) its viewing axis: ``image[i, j]`` is the slab voxel whose two in-plane axes are
+    ``axes`` (world axis indices, image rows along ``axes[0]``)."""
+    image: np.ndarray                  # (rows, cols) Aᵀy / Aᵀ1, NaN where unseen
+    grid: object                       # the slab's VolumeGrid
+    axes: tuple[int, int]              # world axes of the image's rows and columns
+    normal_axis: int                   # the slab's thin axis
+
+    def to_world(self, pixels: np.ndarray) -> np.ndarray:
+        """World points (N, 3) of image points (N, 2: column, row; pixel centres at integers)."""
+        g = self.grid
+        lower = np.asarray(g.center, float) - np.asarray(g.shape) * np.asarray(g.voxel_size) / 2
+        out = np.tile(np.asarray(g.center, float), (len(pixels), 1))
+        for k, idx in ((self.axes[0], pixels[:, 1]), (self.axes[1], pixels[:, 0])):
+            out[:, k] = lower[k] + (np.asarray(idx, float) + 0.5) * g.voxel_size[k]
+        return out
+
+    def to_pixels(self, world: np.ndarray) -> np.ndarray:
+        g = self.grid
+        lower = np.asarray(g.center, float) - np.asarray(g.shape) * np.asarray(g.voxel_size) / 2
+        w = np.asarray(world, float)
+        row = (w[:, self.axes[0]] - lower[self.axes[0]]) / g.voxel_size[self.axes[0]] - 0.5
+        col = (w[:, self.axes[1]] - lower[self.axes[1]]) / g.voxel_size[self.axes[1]] - 0.5
+        return np.column_stack([col, row])
+
+
+def refocus_voxel(cam, depth: float) -> float:
+    """The slab's voxel (mm): the lenslet pitch seen through the main-lens centre at ``depth``
+    (mm in front of the lens), over ``REFOCUS_OVERSAMPLE``."""
+    mla = cam.microlens_array
+    return mla.lattice_pitch * depth / mla.distance_from_lens / REFOCUS_OVERSAMPLE
+
+
+def refocus(cam, image: np.ndarray, center, extent: float, backend: str = "opencl", device=None) -> Refocus:
+    """``Aᵀy / Aᵀ1`` of camera ``cam``'s upright image ``y`` on a one-voxel-thick square slab
+    (side ``extent`` mm) centred at ``center``, perpendicular to the world axis nearest the
+    camera's viewing axis: the picture of that plane a refocusing gives, without vignetting."""
+    from .system import SystemModel
+    from .volume import VolumeGrid
+    fwd = viewing_direction(cam)
+    normal = int(np.argmax(np.abs(fwd)))
+    depth = float((np.asarray(center, float) - np.asarray(cam.position, float)) @ fwd)
+    voxel = refocus_voxel(cam, depth)
+    n = int(math.ceil(extent / voxel))
+    shape = [n, n, n]
+    shape[normal] = 1
+    grid = VolumeGrid(tuple(shape), (voxel,) * 3, tuple(float(c) for c in center))
+    model = SystemModel(cam, grid, backend, device)
+    back = np.asarray(model.adjoint(np.asarray(image, np.float64)), np.float64)
+    sens = np.asarray(model.adjoint(np.ones(model.image_shape)), np.float64)
+    axes = tuple(k for k in range(3) if k != normal)
+    back, sens = np.squeeze(back, axis=normal), np.squeeze(sens, axis=normal)
+    seen = sens >= MIN_SENSITIVITY * float(sens.max()) if sens.max() > 0 else np.zeros(sens.shape, bool)
+    img = np.where(seen, back / np.where(seen, sens, 1.0), np.nan)
+    return Refocus(img, grid, (axes[0], axes[1]), normal)
+
+
+def _plane_points(cam, points: np.ndarray, center) -> np.ndarray:
+    """``points`` (N, 3) moved along the rays through ``cam``'s lens centre onto the plane
+    perpendicular to its axis through ``center``: where a refocusing at that depth shows them."""
+    pos = np.asarray(cam.position, float)
+    fwd = viewing_direction(cam)
+    depth = float((np.asarray(center, float) - pos) @ fwd)
+    d = np.asarray(points, float) - pos
+    return pos + d * (depth / (d @ fwd))[:, None]
+
+
+def _rigid_about_axis(src: np.ndarray, dst: np.ndarray, right: np.ndarray, up: np.ndarray, origin: np.ndarray):
+    """The rotation about the axis ``right x up`` through ``origin`` and the shift along
+    ``right``, ``up`` that best map ``src`` onto ``dst`` (N, 3; least squares, Kabsch in the
+    plane): (angle in radians, shift (2,), the 3-D transform and its inverse as functions, the
+    rotation matrix)."""
+    E = np.column_stack([right, up])
+    a, b = (src - origin) @ E, (dst - origin) @ E
+    ca, cb = a.mean(axis=0), b.mean(axis=0)
+    H = (a - ca).T @ (b - cb)
+    ang = math.atan2(H[0, 1] - H[1, 0], H[0, 0] + H[1, 1])
+    R2 = np.array([[math.cos(ang), -math.sin(ang)], [math.sin(ang), math.cos(ang)]])
+    shift = cb - R2 @ ca
+    axis = np.cross(right, up)
+    R3 = _rodrigues(axis * ang)
+
+    def apply(x):
+        x = np.atleast_2d(np.asarray(x, float))
+        return origin + (x - origin) @ R3.T + E @ shift
+
+    def inverse(x):
+        x = np.atleast_2d(np.asarray(x, float))
+        return origin + (x - origin - E @ shift) @ R3
+
+    return ang, shift, apply, inverse, R3
+
+
+def _calibrate_plenoptic(scene, name: str, folder: Path, target: Target, cam, backend: str, device):
+    """One plenoptic camera's corrected pose (module docstring: ``calibrate_cameras``) and
+    what it found."""
+    img, path = _camera_image(scene, name, folder, "--images")
+    corners_world = target.to_world(target.board_corners())
+    center = np.asarray(target.center, float)
+    w, h = target.size
+    # the board and its one-square margin, whatever its turn in the slab
+    extent = float(math.hypot(w, h) + 2 * target.square_size)
+    ref = refocus(cam, img, center, extent, backend, device)
+    expected_world = _plane_points(cam, corners_world, center)
+    # the slab is perpendicular to a world axis: the board's corners seen there
+    expected_slab = _onto_slab(cam, expected_world, ref)
+    grey = to_grey8(np.where(np.isfinite(ref.image), ref.image, np.nanmedian(ref.image)))
+    det = detect_corners(grey, target, name, f"the refocused image of {path} (depth "
+                         f"{float((center - np.asarray(cam.position)) @ viewing_direction(cam)):.1f} mm)",
+                         ref.to_pixels(expected_slab))
+    if det.count < MIN_CORNERS:
+        raise CalibrationError(f"camera {name!r}: only {det.count} corners of the board found in {det.source}; a "
+                               f"pose needs at least {MIN_CORNERS}: use a board with more squares")
+    seen = _plane_points(cam, ref.to_world(det.pixels), center)           # where the nominal camera sees them
+    board = _plane_points(cam, target.to_world(det.board_xy), center)     # where they are
+    Rc = look_at_rotation(cam.position, cam.look_at, cam.up)
+    # the camera moved as the board's corners must move to land where it sees them (the camera and
+    # the board in one rigid frame): shift across the axis and turn about it, the distance kept
+    ang, shift, move, unmove, R3 = _rigid_about_axis(seen, board, Rc[:, 0], Rc[:, 1], center)
+    res_mm = move(seen) - board
+    pose = {"position": _rounded(move(cam.position)[0]), "look_at": _rounded(move(cam.look_at)[0]),
+            "up": _rounded(R3 @ np.asarray(cam.up, float), 9)}
+    new_cam = dataclasses.replace(cam, **pose)
+    # where the fitted pose puts the board's corners in the refocused image, minus where they were found
+    res_px = ref.to_pixels(_onto_slab(cam, unmove(board), ref)) - det.pixels
+    err_mm = np.linalg.norm(res_mm, axis=1)
+    err_px = np.linalg.norm(res_px, axis=1)
+    found = {"method": "refocused image (adjoint / sensitivity) at the board's nominal plane; in-plane shift and "
+                       "rotation about the axis (Kabsch), distance along the axis kept nominal",
+             "refocus_voxel_mm": float(ref.grid.voxel_size[0]), "refocus_pixels": list(ref.image.shape),
+             "roll_deg": math.degrees(ang), "lateral_shift_mm": [float(s) for s in shift],
+             "corner_rms_mm": float(np.sqrt(np.mean(err_mm ** 2))), "corner_max_mm": float(err_mm.max())}
+    return CameraCalibration(name, cam, new_cam, det, float(np.sqrt(np.mean(err_px ** 2))), float(err_px.max()),
+                             res_px, None, None, None, found)
+
+
+def _onto_slab(cam, points: np.ndarray, ref: Refocus) -> np.ndarray:
+    """``points`` moved along the rays through the lens centre onto the slab's (axis-aligned)
+    plane."""
+    pos = np.asarray(cam.position, float)
+    k = ref.normal_axis
+    d = np.asarray(points, float) - pos
+    lam = (ref.grid.center[k] - pos[k]) / d[:, k]
+    return pos + d * lam[:, None]
+
+
+def calibrate_cameras(scene, images, target: Target, cameras=None, intrinsics: bool = False,
+                      backend: str = "opencl", device=None) -> Calibration:
     """Each single-lens camera's pose from its image of the target in ``images``
     (``<camera>.png|tif|exr``, the upright picture as ``[camera.measurement] orientation``
     says); with ``intrinsics`` also its detector distance and offset (and the radial
     distortion, reported) from every pose of the target (``[[target.pose]]`` folders).
-    ``cameras``: names to calibrate (default: every single-lens camera).  Returns the
-    scene with the new poses and what each camera's calibration found."""
+    ``cameras``: names to calibrate (default: every camera).  A plenoptic camera's pose comes
+    from the corners in its refocused image at the board's nominal plane (``refocus``: the
+    model's adjoint on ``backend``/``device``, over its sensitivity), fitted as an in-plane
+    shift and a rotation about its axis; its distance along the axis stays nominal.  Returns
+    the scene with the new poses and what each camera's calibration found."""
     from .scene import Scene
     cv2 = _cv2()
     names = list(cameras) if cameras else [c.name for c in scene.cameras]
@@ -396,9 +565,11 @@ def calibrate_cameras(scene, images, target: Target, cameras=None, intrinsics: b
     done: dict[str, CameraCalibration] = {}
     for name in names:
         cam = scene.camera(name)
+        if isinstance(cam, PlenopticCamera):
+            done[name] = _calibrate_plenoptic(scene, name, Path(images), target, cam, backend, device)
+            continue
         if not isinstance(cam, SingleLensCamera):
-            why = (f"a {cam.kind} camera: its pose is not calibrated from the target (refine it from flame "
-                   f"images, refine.refine_poses, or type it in)")
+            why = f"a {cam.kind} camera: its pose is not calibrated from the target (refine it from flame images)"
             if cameras:
                 raise CalibrationError(f"camera {name!r}: {why}")
             skipped[name] = why

@@ -25,7 +25,7 @@ def add_parser(sub) -> None:
     c = sub.add_parser("calibrate-cameras", help="camera poses (and intrinsics) from images of a checkerboard or "
                                                  "ChArUco target, into a new scene file",
                        description="Finds the target's corners (OpenCV, sub-pixel) in DIR/<camera>.png|tif|exr, "
-                                   "estimates each single-lens camera's pose in the world frame the target file "
+                                   "estimates each camera's pose (plenoptic: from a refocused image) in the world frame the target file "
                                    "fixes, and writes the scene with the new position, look_at and up to OUT; "
                                    "the report (reprojection error per camera, pictures of the corners) goes to "
                                    "OUT's <stem>_calibration/ folder.")
@@ -35,7 +35,7 @@ def add_parser(sub) -> None:
     c.add_argument("--target", type=Path, required=True, help="the target file (TOML: [target], [[target.pose]])")
     c.add_argument("--out", type=Path, required=True, help="the calibrated scene file to write (not SCENE)")
     c.add_argument("--cameras", type=_names, default=None, help="only these cameras, comma-separated (default: every "
-                                                                  "single-lens camera)")
+                                                                  "camera)")
     c.add_argument("--intrinsics", action="store_true", help="also the detector distance, the principal-point offset "
                                                               "(detector.offset) and the radial distortion (reported), "
                                                               "from every pose of the target ([[target.pose]])")
@@ -46,8 +46,8 @@ def add_parser(sub) -> None:
                    help="then refine the poses (six numbers per camera, the reference camera fixed) so that a "
                         "reconstruction from these flame images fits them best; misfit before and after reported")
     c.add_argument("--backend", choices=("opencl", "numpy"), default="opencl",
-                   help="the model's back-end for --refine-from-flame")
-    c.add_argument("--device", default=None, help="OpenCL device for --refine-from-flame")
+                   help="the model's back-end for the plenoptic cameras' refocusing and --refine-from-flame")
+    c.add_argument("--device", default=None, help="OpenCL device for the refocusing and --refine-from-flame")
     c.set_defaults(func=cmd_calibrate)
 
 
@@ -63,7 +63,8 @@ def cmd_calibrate(args) -> int:
     if args.cameras:
         for n in args.cameras:
             scene.camera(n)                               # an unknown name: one line listing the cameras
-    cal = calibration.calibrate_cameras(scene, args.images, target, args.cameras, args.intrinsics)
+    cal = calibration.calibrate_cameras(scene, args.images, target, args.cameras, args.intrinsics, args.backend,
+                                        args.device)
     refined = None
     if args.refine_from_flame is not None:
         from .refine import refine_from_images
@@ -76,6 +77,9 @@ def cmd_calibrate(args) -> int:
         line = (f"{name}: {c.detection.count} corners, reprojection rms {c.reprojection_rms:.3f} px "
                 f"(max {c.reprojection_max:.3f}); moved {moved['position_change_mm']:.2f} mm, turned "
                 f"{moved['direction_change_deg']:.3f} deg")
+        if c.plenoptic:
+            line = line.replace(" px", " refocused px", 1) + (f"; corners {c.plenoptic['corner_rms_mm']:.3f} mm rms "
+                                                                f"(nominal distance kept)")
         if c.intrinsics:
             i = c.intrinsics
             line += (f"; detector distance {i['detector_distance']:.4f} mm, principal point offset "
