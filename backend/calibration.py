@@ -399,29 +399,36 @@ MIN_SENSITIVITY = 0.05
 @dataclass
 class Refocus:
     """A plenoptic camera's refocused image of a thin slab perpendicular to (the world axis
-    nearest) its viewing axis: ``image[i, j]`` is the slab voxel whose two in-plane axes are
-    ``axes`` (world axis indices, image rows along ``axes[0]``)."""
+    nearest) its viewing axis, shown as the camera sees it: columns along the world axis
+    nearest the camera's right (``cols``), rows along the one nearest its down (``rows``),
+    each ``(world axis, +1 or -1)`` for the direction pixel indices grow in."""
     image: np.ndarray                  # (rows, cols) Aᵀy / Aᵀ1, NaN where unseen
     grid: object                       # the slab's VolumeGrid
-    axes: tuple[int, int]              # world axes of the image's rows and columns
+    rows: tuple[int, int]
+    cols: tuple[int, int]
     normal_axis: int                   # the slab's thin axis
+
+    def _lower(self) -> np.ndarray:
+        g = self.grid
+        return np.asarray(g.center, float) - np.asarray(g.shape) * np.asarray(g.voxel_size) / 2
 
     def to_world(self, pixels: np.ndarray) -> np.ndarray:
         """World points (N, 3) of image points (N, 2: column, row; pixel centres at integers)."""
-        g = self.grid
-        lower = np.asarray(g.center, float) - np.asarray(g.shape) * np.asarray(g.voxel_size) / 2
+        g, lower = self.grid, self._lower()
         out = np.tile(np.asarray(g.center, float), (len(pixels), 1))
-        for k, idx in ((self.axes[0], pixels[:, 1]), (self.axes[1], pixels[:, 0])):
-            out[:, k] = lower[k] + (np.asarray(idx, float) + 0.5) * g.voxel_size[k]
+        for (k, sign), idx in ((self.rows, pixels[:, 1]), (self.cols, pixels[:, 0])):
+            idx = np.asarray(idx, float) if sign > 0 else g.shape[k] - 1 - np.asarray(idx, float)
+            out[:, k] = lower[k] + (idx + 0.5) * g.voxel_size[k]
         return out
 
     def to_pixels(self, world: np.ndarray) -> np.ndarray:
-        g = self.grid
-        lower = np.asarray(g.center, float) - np.asarray(g.shape) * np.asarray(g.voxel_size) / 2
+        g, lower = self.grid, self._lower()
         w = np.asarray(world, float)
-        row = (w[:, self.axes[0]] - lower[self.axes[0]]) / g.voxel_size[self.axes[0]] - 0.5
-        col = (w[:, self.axes[1]] - lower[self.axes[1]]) / g.voxel_size[self.axes[1]] - 0.5
-        return np.column_stack([col, row])
+        out = []
+        for k, sign in (self.cols, self.rows):
+            idx = (w[:, k] - lower[k]) / g.voxel_size[k] - 0.5
+            out.append(idx if sign > 0 else g.shape[k] - 1 - idx)
+        return np.column_stack(out)
 
 
 def refocus_voxel(cam, depth: float) -> float:
@@ -440,6 +447,10 @@ def refocus(cam, image: np.ndarray, center, extent: float, backend: str = "openc
     fwd = viewing_direction(cam)
     normal = int(np.argmax(np.abs(fwd)))
     depth = float((np.asarray(center, float) - np.asarray(cam.position, float)) @ fwd)
+    if not depth > cam.focal_length:
+        raise CalibrationError(f"camera {cam.name!r}: the target's center is {depth:.1f} mm in front of its lens, not "
+                               f"beyond its focal length ({cam.focal_length} mm); fix [target] center or the "
+                               f"camera's position and look_at")
     voxel = refocus_voxel(cam, depth)
     n = int(math.ceil(extent / voxel))
     shape = [n, n, n]
@@ -448,11 +459,20 @@ def refocus(cam, image: np.ndarray, center, extent: float, backend: str = "openc
     model = SystemModel(cam, grid, backend, device)
     back = np.asarray(model.adjoint(np.asarray(image, np.float64)), np.float64)
     sens = np.asarray(model.adjoint(np.ones(model.image_shape)), np.float64)
-    axes = tuple(k for k in range(3) if k != normal)
     back, sens = np.squeeze(back, axis=normal), np.squeeze(sens, axis=normal)
     seen = sens >= MIN_SENSITIVITY * float(sens.max()) if sens.max() > 0 else np.zeros(sens.shape, bool)
     img = np.where(seen, back / np.where(seen, sens, 1.0), np.nan)
-    return Refocus(img, grid, (axes[0], axes[1]), normal)
+    # as the camera sees it (the picture in the report; the corner search does not care)
+    Rc = look_at_rotation(cam.position, cam.look_at, cam.up)
+    right, down = Rc[:, 0], -Rc[:, 1]
+    axes = [k for k in range(3) if k != normal]                     # img's two axes, in order
+    col = max(axes, key=lambda k: abs(right[k]))
+    row = next(k for k in axes if k != col)
+    if axes.index(row) == 1:
+        img = img.T                                                 # (row axis, column axis)
+    rows, cols = (row, 1 if down[row] > 0 else -1), (col, 1 if right[col] > 0 else -1)
+    img = img[::rows[1], ::cols[1]]
+    return Refocus(np.ascontiguousarray(img), grid, rows, cols, normal)
 
 
 def _plane_points(cam, points: np.ndarray, center) -> np.ndarray:
