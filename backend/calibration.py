@@ -39,7 +39,8 @@ if TYPE_CHECKING:
 
 __all__ = ["CalibrationError", "Detection", "CameraCalibration", "Calibration", "camera_matrix",
            "intrinsics_from_matrix", "world_to_opencv", "pose_from_opencv", "project", "detect_corners",
-           "calibrate_cameras", "refocus", "Refocus", "write_calibration", "load_target", "perturbed_pose", "TargetError"]
+           "calibrate_cameras", "refocus", "Refocus", "write_calibration", "load_target", "perturbed_pose",
+           "TargetError"]
 
 
 class CalibrationError(SceneError):

@@ -25,10 +25,10 @@ def add_parser(sub) -> None:
     c = sub.add_parser("calibrate-cameras", help="camera poses (and intrinsics) from images of a checkerboard or "
                                                  "ChArUco target, into a new scene file",
                        description="Finds the target's corners (OpenCV, sub-pixel) in DIR/<camera>.png|tif|exr, "
-                                   "estimates each camera's pose (plenoptic: from a refocused image) in the world frame the target file "
-                                   "fixes, and writes the scene with the new position, look_at and up to OUT; "
-                                   "the report (reprojection error per camera, pictures of the corners) goes to "
-                                   "OUT's <stem>_calibration/ folder.")
+                                   "estimates each camera's pose (plenoptic: from a refocused image) in the world "
+                                   "frame the target file fixes, and writes the scene with the new position, "
+                                   "look_at and up to OUT; the report (reprojection error per camera, pictures of "
+                                   "the corners) goes to OUT's <stem>_calibration/ folder.")
     c.add_argument("scene")
     c.add_argument("--images", type=Path, required=True, help="folder of <camera>.png|tif|exr: the target in the "
                                                                "pose of [target] (upright images)")
