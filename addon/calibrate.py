@@ -72,8 +72,10 @@ class FLAMETOMO_OT_calibrate_cameras(bpy.types.Operator):
         try:
             sc = sync.scene_from_blender(scene)
             target = load_target(bpy.path.abspath(self.target))
-            cal = calibrate_cameras(sc, bpy.path.abspath(self.images), target, intrinsics=self.intrinsics)
-        except (SceneError, OSError) as e:
+            settings = scene.flametomo       # a plenoptic camera's refocused image is the model's adjoint
+            cal = calibrate_cameras(sc, bpy.path.abspath(self.images), target, intrinsics=self.intrinsics,
+                                    backend=settings.backend, device=settings.device or None)
+        except (SceneError, OSError, RuntimeError) as e:
             self.report({"ERROR"}, str(e))
             return {"CANCELLED"}
         objects = {sync.model_name(ob): ob for ob in sync.camera_objects(scene)}
