@@ -10,7 +10,7 @@ Blender 4.2 to 5.0 run Python 3.11, Blender 5.1 and later Python 3.13; a compile
 wheel works with one of them, and Blender refuses an extension whose wheels do not
 match its Python.  So for each ABI (``ABIS``):
 
-1. ``pip download --only-binary=:all: --python-version X.Y --abi cpXY`` pyopencl and
+1. ``pip download --only-binary=:all: --python-version X.Y --abi cpXY`` pyopencl, OpenCV and
    its dependencies for linux-x64, windows-x64 and macos-arm64 into
    ``wheels/<abi>/`` (not numpy: Blender ships it), plus, on Linux, the PoCL CPU
    OpenCL runtime (``pocl-binary-distribution``, ~58 MB; ``--no-pocl`` leaves it out),
@@ -51,10 +51,13 @@ PLATFORMS = {
 # Python ABI -> its Python and the Blender versions of its zips (blender_version_max: the
 # first version not supported; the last one, the newest Blender the tests ran on, + 1)
 ABIS = {
-    "cp311": {"python": "3.11", "blender_version_min": "4.2.0", "blender_version_max": "5.1.0"},
-    "cp313": {"python": "3.13", "blender_version_min": "5.1.0", "blender_version_max": "5.3.0"},
+    "cp311": {"python": "3.11", "blender_version_min": "4.2.0", "blender_version_max": "5.1.0",
+              "requirements": ["opencv-python-headless<4.12"]},    # 4.12+ is built for numpy 2 only
+    "cp313": {"python": "3.13", "blender_version_min": "5.1.0", "blender_version_max": "5.3.0",
+              "requirements": ["opencv-python-headless>=4.10"]},
 }
-REQUIREMENTS = ["pyopencl", "mako"]              # mako: pyopencl's array reductions
+# mako: pyopencl's array reductions; OpenCV (per ABI, above): Calibrate Cameras finds the target's corners
+REQUIREMENTS = ["pyopencl", "mako"]
 EXTRA = {"linux-x64": ["pocl-binary-distribution"]}     # an OpenCL CPU device without drivers
 SKIP = ("numpy",)                                        # Blender ships numpy
 NOT_SHIPPED = ("experiments/", "tools/", "tests/")       # folders the zip must not contain
@@ -112,7 +115,7 @@ def download_wheels(wheels_dir: Path, platforms, pocl=True, abi="cp311") -> list
                   "--dest", wheels_dir, "--disable-pip-version-check", "--quiet"]
         for tag in tags:
             common += ["--platform", tag]
-        _run(common + REQUIREMENTS)
+        _run(common + REQUIREMENTS + ABIS[abi]["requirements"])
         if pocl:
             for extra in EXTRA.get(platform, []):
                 _run(common + ["--no-deps", extra])
