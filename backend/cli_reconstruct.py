@@ -27,7 +27,7 @@ CHECKPOINT_MIN_INTERVAL_S = 5.0
 class Interrupts:
     """Ctrl-C while reconstructing: the first stops after the current iteration (through
     ``progress.cancel()``), a second stops at once; the last complete iterate is kept
-    either way.  Only the main thread can own the SIGINT handler, elsewhere this is a no-op."""
+    either way.  Before the first iteration (building, set-up) it stops at once.  Only the main thread can own the SIGINT handler, elsewhere this is a no-op."""
 
     def __init__(self, progress: Progress):
         self.progress = progress
@@ -39,7 +39,9 @@ class Interrupts:
         return self
 
     def _handle(self, signum, frame):
-        if self.progress.cancelled:
+        # before the first iteration of this run there is nothing to keep: stop at once
+        # (model building and the set-up can take minutes on a large model)
+        if self.progress.cancelled or self.progress.done == 0:
             raise KeyboardInterrupt
         self.progress.cancel()
         print("\ninterrupt: stopping after this iteration and saving it (Ctrl-C again to stop now)",
