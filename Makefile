@@ -65,13 +65,14 @@ BPY_PYTHON ?= $(shell for p in $$(command -v python$(BPY_ABI)) \
                   "$$p" -c "" 2>/dev/null && echo "$$p" && break; done)
 BPY_VENV   ?= .venv-bpy-$(BPY)
 BPY_NUMPY   = $(if $(filter 3.11,$(BPY_ABI)),"numpy<2","numpy>=2.2,<3")    # as that Blender ships it
+BPY_OPENCV  = $(if $(filter 3.11,$(BPY_ABI)),"opencv-python-headless<4.12","opencv-python-headless>=4.10")
 
 $(BPY_VENV)/.installed-$(BPY):
 	@test -n "$(BPY_PYTHON)" || { echo "make test-bpy: no python$(BPY_ABI) for bpy $(BPY); set BPY_PYTHON"; exit 1; }
 	$(BPY_PYTHON) -m venv $(BPY_VENV)
 	$(BPY_VENV)/bin/python -m pip install --quiet --upgrade pip
 	$(BPY_VENV)/bin/python -m pip install --quiet "bpy==$(BPY)" $(BPY_NUMPY) pytest pyopencl mako \
-	    "pocl-binary-distribution; platform_system == 'Linux'"
+	    "pocl-binary-distribution; platform_system == 'Linux'" $(BPY_OPENCV)
 	touch $@
 
 test-bpy: $(BPY_VENV)/.installed-$(BPY)

@@ -21,6 +21,8 @@ The cells, their aperture weights and the partition come from the camera's
 from __future__ import annotations
 
 import dataclasses
+import importlib.util
+import sys
 
 import numpy as np
 
@@ -193,7 +195,14 @@ def build_operators(scene: Scene, names=None, backend: str = "opencl", device=No
         raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
     names = list(names or scene.camera_names)
     picked: dict[str, tuple[str, str]] = {}
-    if backend == "auto":
+    have_scipy = importlib.util.find_spec("scipy") is not None      # Blender's Python has none
+    if backend in ("csr", "assembled") and not have_scipy:
+        raise SceneError(f"backend {backend!r} builds scipy sparse matrices, and scipy is not installed in this "
+                         f"Python ({sys.executable}): pip install scipy, or use backend 'opencl'")
+    if backend == "auto" and not have_scipy:
+        why = "matrix-free: the assembled matrix needs scipy, which this Python lacks"
+        picked = {n: ("opencl", why) for n in names}
+    elif backend == "auto":
         from ..assembled import choose
         products = 2 * (iterations if iterations is not None else scene.reconstruction.iterations) + 4
         for name in names:

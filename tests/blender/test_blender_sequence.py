@@ -11,9 +11,12 @@ pytestmark = pytest.mark.blender
 
 
 @pytest.fixture(scope="module")
-def frames(request):
-    """The recorded frames (tracer images cached in the pytest cache, as tests/sequence does)."""
-    return sd.recorded_frames(request.config.cache.mkdir("flame_tomography_sequence"), frames=4)
+def frames(request, tmp_path_factory):
+    """The recorded frames (tracer images cached in the pytest cache, as tests/sequence does; a
+    temporary folder with ``-p no:cacheprovider``)."""
+    cache = getattr(request.config, "cache", None)
+    folder = cache.mkdir("flame_tomography_sequence") if cache is not None else tmp_path_factory.mktemp("sequence")
+    return sd.recorded_frames(folder, frames=4)
 
 
 def _objects(bpy, role):
