@@ -841,19 +841,13 @@ def product_work(camera, grid) -> float:
     pitch = float(np.mean(grid.voxel_size)) / m
     src = (Grid1D(ns, pitch), Grid1D(nt, pitch))
     plen = isinstance(camera, PlenopticCamera)
-    if plen:
-        nas, nat, lenslets = rsc._array_plane(camera)
-        ap = camera.model.array_pitch or camera.pitch
-        dst = (Grid1D(nas, ap), Grid1D(nat, ap))
-    else:
-        nas, nat, lenslets = Ns, Nt, 0
-        dst = camera.detector_grids
+    nas, nat, lenslets, dst = rsc.image_plane_grids(camera)
     depth = float(np.linalg.norm(np.subtract(camera.position, grid.center)))
     widths = (2 * camera.lens_radius / nks, 2 * camera.lens_radius / nkt)
     ts, tt, _, _ = rsc._slice_taps(camera, [depth], src, dst, widths)
     if plen:
         mla = camera.microlens_array
-        patch = 2 * mla.radius / ap + 2
+        patch = 2 * mla.radius / dst[0].pitch + 2
         det_patch = max(mla.lattice_pitch, 2 * camera.lens_radius * mla.distance_to_detector
                         / mla.distance_from_lens) / camera.pitch + 3
         per_slice = nkt * ns * nat * tt + nks * nkt * nas * nat * ts

@@ -36,6 +36,7 @@ from .target import MIN_CORNERS, Target, TargetError, load_target
 
 if TYPE_CHECKING:
     from .scene import Scene
+    from .volume import VolumeGrid
 
 __all__ = ["CalibrationError", "Detection", "CameraCalibration", "Calibration", "camera_matrix",
            "intrinsics_from_matrix", "world_to_opencv", "pose_from_opencv", "project", "detect_corners",
@@ -404,14 +405,14 @@ class Refocus:
     nearest the camera's right (``cols``), rows along the one nearest its down (``rows``),
     each ``(world axis, +1 or -1)`` for the direction pixel indices grow in."""
     image: np.ndarray                  # (rows, cols) Aᵀy / Aᵀ1, NaN where unseen
-    grid: object                       # the slab's VolumeGrid
+    grid: VolumeGrid                   # the slab
     rows: tuple[int, int]
     cols: tuple[int, int]
     normal_axis: int                   # the slab's thin axis
 
     def _lower(self) -> np.ndarray:
         g = self.grid
-        return np.asarray(g.center, float) - np.asarray(g.shape) * np.asarray(g.voxel_size) / 2
+        return np.asarray(g.center, dtype=np.float64) - np.asarray(g.shape) * np.asarray(g.voxel_size) / 2
 
     def to_world(self, pixels: np.ndarray) -> np.ndarray:
         """World points (N, 3) of image points (N, 2: column, row; pixel centres at integers)."""
@@ -454,9 +455,9 @@ def refocus(cam, image: np.ndarray, center, extent: float, backend: str = "openc
                                f"camera's position and look_at")
     voxel = refocus_voxel(cam, depth)
     n = int(math.ceil(extent / voxel))
-    shape = [n, n, n]
-    shape[normal] = 1
-    grid = VolumeGrid(tuple(shape), (voxel,) * 3, tuple(float(c) for c in center))
+    nx, ny, nz = (1 if k == normal else n for k in range(3))
+    cx, cy, cz = (float(c) for c in center)
+    grid = VolumeGrid((nx, ny, nz), (voxel, voxel, voxel), (cx, cy, cz))
     model = SystemModel(cam, grid, backend, device)
     back = np.asarray(model.adjoint(np.asarray(image, np.float64)), np.float64)
     sens = np.asarray(model.adjoint(np.ones(model.image_shape)), np.float64)

@@ -27,7 +27,8 @@ CHECKPOINT_MIN_INTERVAL_S = 5.0
 class Interrupts:
     """Ctrl-C while reconstructing: the first stops after the current iteration (through
     ``progress.cancel()``), a second stops at once; the last complete iterate is kept
-    either way.  Before the first iteration (building, set-up) it stops at once.  Only the main thread can own the SIGINT handler, elsewhere this is a no-op."""
+    either way.  Before the first iteration (building, set-up) it stops at once.  Only the
+    main thread can own the SIGINT handler, elsewhere this is a no-op."""
 
     def __init__(self, progress: Progress):
         self.progress = progress

@@ -8,6 +8,7 @@ import sys
 import tempfile
 import warnings
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -126,7 +127,7 @@ def _is_alpha(name: str, index: int, alpha_index: int) -> bool:
     return index == alpha_index or name.split(".")[-1].upper() in ("A", "ALPHA")
 
 
-def open_image(path) -> tuple[Path, object]:
+def open_image(path) -> tuple[Path, Any]:
     """``(path, ImageInput)`` of an image file, or one line naming the file that cannot be
     read; the caller closes the input."""
     oiio = _oiio()

@@ -132,6 +132,17 @@ def _slice_taps(camera: Camera, depth_range, src: tuple[Grid1D, Grid1D], dst: tu
     return ts, tt, tst, ttt
 
 
+def image_plane_grids(camera):
+    """``(n_s, n_t, lenslets, (grid_s, grid_t))`` of the plane the slices are carried to: the
+    microlens-array plane's grid (and its lenslet count) for a plenoptic camera, else the detector."""
+    if isinstance(camera, PlenopticCamera):
+        nas, nat, lenslets = _array_plane(camera)
+        ap = camera.model.array_pitch or camera.pitch
+        return nas, nat, lenslets, (Grid1D(nas, ap), Grid1D(nat, ap))
+    Ns, Nt = (int(n) for n in camera.pixels)
+    return Ns, Nt, 0, camera.detector_grids
+
+
 def _array_plane(camera: PlenopticCamera) -> tuple[int, int, int]:
     """(n_as, n_at, lenslets) of the microlens-array plane grid (``cameras._array_grids``):
     the sensor's extent plus the ring of lenslets whose microimages spill onto it."""
@@ -170,13 +181,7 @@ def estimate_model(camera: Camera, grid: VolumeGrid, backend: str = "opencl") ->
     # the slice transport to the image plane (the detector, or the microlens-array plane)
     cam_pitch = [float(np.mean(grid.voxel_size)) / m] * 3
     src = (Grid1D(ns, cam_pitch[0]), Grid1D(nt, cam_pitch[1]))
-    if isinstance(camera, PlenopticCamera):
-        nas, nat, lenslets = _array_plane(camera)
-        ap = camera.model.array_pitch or camera.pitch
-        dst = (Grid1D(nas, ap), Grid1D(nat, ap))
-    else:
-        nas, nat, lenslets = Ns, Nt, 0
-        dst = camera.detector_grids
+    nas, nat, lenslets, dst = image_plane_grids(camera)
     lens_depth = float(np.linalg.norm(np.subtract(camera.position, grid.center)))
     half_depth = 0.5 * nz * cam_pitch[2]
     depths = [d for d in (lens_depth - half_depth, lens_depth, lens_depth + half_depth) if d > 0] or [lens_depth]
