@@ -302,7 +302,7 @@ def images_to_volume(out="out/bench_reconstruction", device=None, iterations: in
         data = load_measurements(sc)
         t1 = time.perf_counter()
         phases["read_s"] = t1 - t0
-        result = reconstruct(sc, data, settings=settings, backend="opencl", device=device)
+        result = reconstruct(sc, data, settings=settings, device=device)     # the default back-end, auto
         t2 = time.perf_counter()
         stage_reconstruction(sc, result, outset, extra={"scene": str(scene_file), "bench": True})
         outset.commit()
@@ -320,6 +320,7 @@ def images_to_volume(out="out/bench_reconstruction", device=None, iterations: in
            "iterations": result.iterations_done, "s_per_iteration": float(np.median(result.iteration_times)),
            "voxels": int(np.prod(sc.volume.shape)), "recon_vdb": str(vdb) if vdb.is_file() else None,
            "support_voxels": (result.info or {}).get("support_voxels"), "phases": phases,
+           "operators": (result.info or {}).get("operators"),
            "solver_timings": dict(t)}
     head = ("| problem | read (s) | set-up (s) | support (s) | iterations (s) | writing (s) | total (s) | "
             "s / iteration |")
