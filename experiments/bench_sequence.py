@@ -38,20 +38,14 @@ from ..backend.io import write_image
 from ..backend.scene import Scene
 from ..backend.simulate import image_volume
 from ..backend.volume import Ellipsoid, voxelize
-from .recorded import record
+from .recorded import focused_single_lens, record
 
 GAINS = {"front": 1.0, "left": 0.8, "right": 1.25}
 YAWS = {"front": 0.0, "left": -40.0, "right": 45.0}
 
 
 def _camera(name: str, yaw: float, pixels: int) -> dict:
-    f, distance, field = 30.0, 300.0, 14.0
-    D = 1.0 / (1.0 / f - 1.0 / distance)
-    a = math.radians(yaw)
-    return {"name": name, "kind": "single_lens", "position": [distance * math.sin(a), 0.0, distance * math.cos(a)],
-            "look_at": [0.0, 0.0, 0.0], "up": [0.0, 1.0, 0.0], "lens": {"focal_length": f, "radius": 11.0},
-            "detector": {"pixels": [pixels, pixels], "pitch": field * (D / distance) / pixels, "distance": D},
-            "model": {"angular_basis": "pillbox", "angular_samples": [4, 4]}}
+    return focused_single_lens(name, yaw, pixels=pixels, field=14.0)
 
 
 def bench_scene_dict(n: int = 24, pixels: int = 64, frames: int = 8, iterations: int = 40) -> dict:

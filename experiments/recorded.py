@@ -25,6 +25,7 @@ import copy
 import hashlib
 import importlib.util
 import json
+import math
 import sys
 import time
 from dataclasses import dataclass, field
@@ -266,6 +267,19 @@ BOX_MM = 100.0
 SINGLE_DISTANCE, PLENOPTIC_DISTANCE = 1.0 / (1.0 / 30.0 - 1.0 / 31.3), 828.0
 #: each camera's file in the format another camera might write (the CLI test)
 FILE_FORMATS = {"plenoptic": "exr", "left": "tif", "right": "png"}
+
+
+def focused_single_lens(name: str, yaw_deg: float, distance: float = 300.0, pixels: int = 48,
+                        field: float = 10.0, samples: int = 4) -> dict:
+    """A single-lens camera (f = 30 mm, R = 11 mm) in focus at the origin from ``distance`` mm on
+    +z, yawed about +y; ``field`` mm across the sensor at the origin; ``samples``² pillbox cells."""
+    f = 30.0
+    D = 1.0 / (1.0 / f - 1.0 / distance)
+    a = math.radians(yaw_deg)
+    return {"name": name, "kind": "single_lens", "position": [distance * math.sin(a), 0.0, distance * math.cos(a)],
+            "look_at": [0.0, 0.0, 0.0], "up": [0.0, 1.0, 0.0], "lens": {"focal_length": f, "radius": 11.0},
+            "detector": {"pixels": [pixels, pixels], "pitch": field * (D / distance) / pixels, "distance": D},
+            "model": {"angular_basis": "pillbox", "angular_samples": [samples, samples]}}
 
 
 def single_lens(name: str, yaw: float, pixels: int) -> dict:

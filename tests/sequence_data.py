@@ -14,7 +14,6 @@ their inputs (``recorded.trace``), so only the first run traces them (~0.2 s a c
 from __future__ import annotations
 
 import copy
-import math
 from pathlib import Path
 
 import mc_study
@@ -35,13 +34,7 @@ RECONSTRUCTION = {"iterations": 15}
 
 def single_lens(name: str, yaw_deg: float, distance: float = 300.0, pixels: int = 32, field: float = 8.0) -> dict:
     """A single-lens camera in focus at the volume's centre, yawed about +y, ``field`` mm across."""
-    f = 30.0
-    D = 1.0 / (1.0 / f - 1.0 / distance)
-    a = math.radians(yaw_deg)
-    return {"name": name, "kind": "single_lens", "position": [distance * math.sin(a), 0.0, distance * math.cos(a)],
-            "look_at": [0.0, 0.0, 0.0], "up": [0.0, 1.0, 0.0], "lens": {"focal_length": f, "radius": 11.0},
-            "detector": {"pixels": [pixels, pixels], "pitch": field * (D / distance) / pixels, "distance": D},
-            "model": {"angular_basis": "pillbox", "angular_samples": [4, 4]}}
+    return recorded.focused_single_lens(name, yaw_deg, distance, pixels, field)
 
 
 def scene_dict(pattern: str = "images/{camera}/{frame:04d}.tif", last: int = FRAMES - 1, **sequence) -> dict:

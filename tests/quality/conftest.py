@@ -12,25 +12,24 @@ def render_cache(request, tmp_path_factory):
     return cache.mkdir("flame_tomography_renders") if cache is not None else tmp_path_factory.mktemp("renders")
 
 
-@pytest.fixture(scope="session")
-def tracer_data(render_cache):
-    """``tracer_data(phantom, setup=recon_data.SMALL)``: the data set, made once per session."""
+def _once(make, render_cache):
+    """``get(phantom, setup=recon_data.SMALL)``: ``make``'s data set, made once per session."""
     made = {}
 
     def get(kind: str, setup: recon_data.Setup = recon_data.SMALL):
         if (kind, setup) not in made:
-            made[kind, setup] = recon_data.make_data(kind, setup, render_cache)
+            made[kind, setup] = make(kind, setup, render_cache)
         return made[kind, setup]
     return get
+
+
+@pytest.fixture(scope="session")
+def tracer_data(render_cache):
+    """``tracer_data(phantom, setup=recon_data.SMALL)``: tracer images, made once per session."""
+    return _once(recon_data.make_data, render_cache)
 
 
 @pytest.fixture(scope="session")
 def cycles_data(render_cache):
     """``cycles_data(phantom, setup=recon_data.SMALL)``: Cycles renders, made once per session."""
-    made = {}
-
-    def get(kind: str, setup: recon_data.Setup = recon_data.SMALL):
-        if (kind, setup) not in made:
-            made[kind, setup] = recon_data.make_cycles_data(kind, setup, render_cache)
-        return made[kind, setup]
-    return get
+    return _once(recon_data.make_cycles_data, render_cache)

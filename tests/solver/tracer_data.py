@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import copy
 import functools
-import math
 
 import mc_study
 import mc_tracer as mc
@@ -17,6 +16,7 @@ import numpy as np
 
 from flame_tomography.backend.simulate import Noise
 from flame_tomography.backend.volume import Ellipsoid, VolumeGrid, phantom, voxelize
+from flame_tomography.experiments import recorded
 
 SHAPE, VOXEL = (16, 16, 16), 0.5            # the reconstruction grid (8 mm cube)
 FINE = 2                                    # the truth's grid is twice as fine
@@ -26,15 +26,8 @@ SPP = {"single_lens": 64, "plenoptic": 96}
 
 def single_lens(name: str, yaw_deg: float, distance: float = 300.0, pixels: int = 48, field: float = 10.0,
                 K: int = 6) -> dict:
-    """A single-lens camera in focus at the volume's centre, yawed about +y; ``field`` mm
-    across the sensor at the centre."""
-    f = 30.0
-    D = 1.0 / (1.0 / f - 1.0 / distance)
-    a = math.radians(yaw_deg)
-    return {"name": name, "kind": "single_lens", "position": [distance * math.sin(a), 0.0, distance * math.cos(a)],
-            "look_at": [0.0, 0.0, 0.0], "up": [0.0, 1.0, 0.0], "lens": {"focal_length": f, "radius": 11.0},
-            "detector": {"pixels": [pixels, pixels], "pitch": field * (D / distance) / pixels, "distance": D},
-            "model": {"angular_basis": "pillbox", "angular_samples": [K, K]}}
+    """A single-lens camera in focus at the volume's centre, yawed about +y (``recorded.focused_single_lens``)."""
+    return recorded.focused_single_lens(name, yaw_deg, distance, pixels, field, K)
 
 
 def scene_dict(K_plenoptic: int = 12, reconstruction: dict | None = None) -> dict:
