@@ -3,6 +3,9 @@
 frame follows the timeline, isosurfaces that follow it, all kept through save and reopen."""
 from __future__ import annotations
 
+import shutil
+from pathlib import Path
+
 import numpy as np
 import pytest
 import sequence_data as sd
@@ -97,6 +100,19 @@ def test_reconstruct_and_load_a_sequence_that_follows_the_timeline(fresh, tmp_pa
     (again,) = _objects(bpy, "RESULT")
     assert again.data.is_sequence and again.data.frame_start == 0
     assert sequence_ops.sequence_frames(folder)[0] == [0, 1, 2, 3]
+
+    # the project folder moved elsewhere, the original gone: the frames still follow the timeline
+    bpy.ops.wm.save_as_mainfile(filepath=str(blend))
+    moved = tmp_path.parent / f"{tmp_path.name}_moved"
+    shutil.copytree(tmp_path, moved)
+    shutil.rmtree(tmp_path)
+    bpy.ops.wm.open_mainfile(filepath=str(moved / "flame.blend"))
+    (vol_ob,) = _objects(bpy, "RESULT")
+    (iso,) = _objects(bpy, "ISOSURFACE")
+    bpy.context.scene.frame_set(3)
+    frame_file = Path(bpy.path.abspath(_frame_file(bpy, vol_ob)))
+    assert frame_file.is_file() and moved in frame_file.parents and frame_file.name == "recon_0003.vdb"
+    assert _iso_y_range(bpy, iso) == pytest.approx(ranges[3], abs=1e-4)
 
 
 def test_reconstruct_sequence_without_a_pattern_or_dask_says_what_to_do(fresh, monkeypatch):
