@@ -180,6 +180,17 @@ def read_image(path, channel: int | str | None = None, colour_default: str | Non
     return (data[:, :, 0] if data.ndim == 3 else data).astype(np.float32)
 
 
+def integer_bits(path) -> int | None:
+    """The bits per value of an integer image file (8, 16, 32), None for a float file."""
+    path, inp = open_image(path)
+    try:
+        fmt = str(inp.spec().format)
+    finally:
+        inp.close()
+    bits = {"uint8": 8, "int8": 8, "uint16": 16, "int16": 16, "uint32": 32, "int32": 32}
+    return bits.get(fmt)
+
+
 def _channel_index(path: Path, names: list[str], colour: list[int], channel: int | str | None) -> int:
     """The index of the channel to read (see ``read_image``)."""
     listed = ", ".join(names)

@@ -54,7 +54,7 @@ import numpy as np
 
 from .noise import NoiseModel, estimate_noise, noise_weights
 from .scene import BAYER_CHANNELS, Measurement, Scene, SceneError
-from .schema import ORIENTATIONS
+from .schema import BAYER_PATTERNS, ORIENTATIONS
 
 IMAGE_EXTENSIONS = (".exr", ".tif", ".tiff", ".png")
 BAYER_CHANNEL_LETTERS = {"red": "R", "green": "G", "blue": "B"}
@@ -86,6 +86,7 @@ class CameraMeasurement:
     warnings: list[str] = field(default_factory=list)      # the notes that are warnings
     negative_pixels: int = 0        # weighted pixels below 0 (read noise), kept as they are
     noise: NoiseModel | None = None  # the noise model whose 1/variance is in ``weights`` (None: weights as given)
+    removed: dict = field(default_factory=dict)   # raw rule -> pixels it gave weight 0 (saturated, hot, dead)
 
     @property
     def weighted_pixels(self) -> int:
@@ -94,24 +95,34 @@ class CameraMeasurement:
     def summary(self) -> dict:
         return {"image": self.image_source, "weights": self.weights_source, "bayer": self.bayer,
                 "shape": list(self.image.shape), "weighted_pixels": self.weighted_pixels,
-                "negative_pixels": self.negative_pixels,
+                "negative_pixels": self.negative_pixels, "removed": dict(self.removed),
                 "noise": self.noise.summary() if self.noise is not None else None, "notes": list(self.notes)}
 
 
 # -- masks ----------------------------------------------------------------------
 
-def bayer_mask(shape, channel: str) -> np.ndarray:
-    """Boolean mask of the ``channel`` sites of an RGGB mosaic of ``shape`` (rows, cols):
-    red at (even row, even col), green at (even, odd) and (odd, even), blue at (odd, odd)."""
+def bayer_mask(shape, channel: str, pattern: str = "RGGB") -> np.ndarray:
+    """Boolean mask of the ``channel`` sites of a Bayer mosaic of ``shape`` (rows, cols) whose
+    first two rows and columns hold ``pattern`` (``BAYER_PATTERNS``: "RGGB" is red at (even
+    row, even col), green at (even, odd) and (odd, even), blue at (odd, odd))."""
     if channel not in BAYER_CHANNELS:
         raise ValueError(f"bayer channel must be one of {BAYER_CHANNELS}, got {channel!r}")
+    if pattern not in BAYER_PATTERNS:
+        raise ValueError(f"bayer pattern must be one of {BAYER_PATTERNS}, got {pattern!r}")
+    letter = BAYER_CHANNEL_LETTERS[channel]
     r = np.arange(shape[0])[:, None] % 2
     c = np.arange(shape[1])[None, :] % 2
-    if channel == "red":
-        return (r == 0) & (c == 0)
-    if channel == "blue":
-        return (r == 1) & (c == 1)
-    return (r + c) == 1
+    phase = 2 * r + c                              # index of the site's letter in the pattern
+    return np.isin(phase, [i for i, x in enumerate(pattern) if x == letter])
+
+
+def bayer_phases(shape, orientation: str = "upright") -> np.ndarray:
+    """(rows, cols) int: each upright pixel's place 0..3 in the file's 2 × 2 mosaic cell
+    (2 · (file row mod 2) + file column mod 2)."""
+    file_shape = tuple(shape)[::-1] if orientation == "transpose" else tuple(shape)
+    r = np.arange(file_shape[0])[:, None] % 2
+    c = np.arange(file_shape[1])[None, :] % 2
+    return to_upright(np.broadcast_to(2 * r + c, file_shape), orientation)
 
 
 def _shape_text(shape) -> str:
@@ -157,11 +168,204 @@ def _upright_file(scene: Scene, name: str, array: np.ndarray, meas: Measurement 
     return up
 
 
-def bayer_sites(shape, channel: str, orientation: str = "upright") -> np.ndarray:
+def bayer_sites(shape, channel: str, orientation: str = "upright", pattern: str = "RGGB") -> np.ndarray:
     """``bayer_mask`` of a file turned by ``orientation``, seen in the upright array of
     ``shape``: the mosaic's row 0, column 0 is the file's (the sensor's readout order)."""
     file_shape = tuple(shape)[::-1] if orientation == "transpose" else tuple(shape)
-    return to_upright(bayer_mask(file_shape, channel), orientation)
+    return to_upright(bayer_mask(file_shape, channel, pattern), orientation)
+
+
+# -- raw sensor data: dark, white, saturation, hot and dead pixels -------------------
+
+#: a hot pixel: its dark-frame value above the frame's median by this many robust standard
+#: deviations (1.4826 × the median absolute deviation)
+HOT_SIGMAS = 8.0
+#: the smallest dark-frame spread assumed (counts): a quantized dark frame can have a MAD of 0
+MIN_DARK_SPREAD = 0.5
+#: a dead pixel: in a lit part of the white image, below this fraction of the model's prediction
+#: (relative to the median of its Bayer colour)
+DEAD_FRACTION = 0.5
+#: lit: where the model's white image is at least this fraction of its 99th percentile (the
+#: microimages' cores; their rims and the gaps between them are left uncorrected)
+LIT_FRACTION = 0.5
+
+
+def hot_pixels(dark: np.ndarray) -> np.ndarray:
+    """Boolean mask of the pixels of a dark frame far above its level (``HOT_SIGMAS``)."""
+    d = np.asarray(dark, np.float64)
+    level = float(np.median(d))
+    spread = max(1.4826 * float(np.median(np.abs(d - level))), MIN_DARK_SPREAD)
+    return d > level + HOT_SIGMAS * spread
+
+
+def relative_flat(white: np.ndarray, model_white: np.ndarray, phases: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(flat, lit)``: the dark-subtracted white image over the model's white image, each
+    Bayer colour (``phases``: ``bayer_phases``) scaled to a median of 1 over the lit pixels,
+    and 1 outside them; the flat field is then the pixels' gains alone, not the vignetting
+    the model already predicts."""
+    m = np.asarray(model_white, np.float64)
+    positive = m[m > 0]
+    lit = m >= LIT_FRACTION * (float(np.percentile(positive, 99)) if positive.size else np.inf)
+    flat = np.ones(m.shape)
+    ratio = np.where(lit, np.asarray(white, np.float64) / np.where(lit, m, 1.0), 1.0)
+    for p in range(4):
+        sel = lit & (phases == p)
+        if sel.any():
+            med = float(np.median(ratio[sel]))
+            flat[sel] = ratio[sel] / med if med > 0 else 0.0
+    return flat, lit
+
+
+def dead_pixels(flat: np.ndarray, lit: np.ndarray) -> np.ndarray:
+    """Boolean mask of the lit pixels whose white value is far below the model's (``DEAD_FRACTION``)."""
+    return lit & (flat < DEAD_FRACTION)
+
+
+def model_white_image(camera) -> np.ndarray:
+    """The model's upright image of a uniform radiance filling the main lens (cached per camera)."""
+    if camera not in _MODEL_WHITES:
+        from .reference import white_image
+        if len(_MODEL_WHITES) > 4:
+            _MODEL_WHITES.clear()
+        _MODEL_WHITES[camera] = white_image(camera)
+    return _MODEL_WHITES[camera]
+
+
+def raw_frame(scene: Scene, name: str, value, what: str) -> np.ndarray:
+    """A frame of camera ``name`` (its image, white or dark frame) as an upright float64 array
+    in sensor counts: ``value`` a file (read as ``read_counts``) or an array laid out as the
+    file (turned upright by the camera's orientation); a wrong size is one line naming it."""
+    from .io import FileFormatError
+    meas = scene.measurements.get(name)
+    cam = scene.camera(name)
+    if isinstance(value, (str, Path)):
+        path = Path(value) if Path(value).is_absolute() else scene.resolve(str(value))
+        try:
+            arr = read_counts(path, meas)
+        except FileFormatError as e:
+            raise MeasurementError(f"camera {name!r}: {what}: {e}") from None
+        source = str(path)
+    else:
+        arr, source = np.asarray(value), "<array>"
+        if arr.ndim != 2 or not np.issubdtype(arr.dtype, np.number):
+            raise MeasurementError(f"camera {name!r}: {what} {source}: expected a 2-D array of numbers, got "
+                                   f"{arr.dtype} of shape {arr.shape}")
+    arr = _upright_file(scene, name, arr, meas, what, source)
+    if tuple(arr.shape) != tuple(cam.image_shape):
+        raise MeasurementError(f"camera {name!r}: {what} {source} is {_shape_text(arr.shape)} but the camera has "
+                               f"detector.pixels = {list(cam.pixels)}, i.e. {_shape_text(cam.image_shape)}")
+    arr = np.asarray(arr, np.float64)
+    if not np.isfinite(arr).all():
+        raise MeasurementError(f"camera {name!r}: {what} {source} has {int((~np.isfinite(arr)).sum())} NaN/inf "
+                               f"pixel(s); a dark or white frame must be finite")
+    return arr
+
+
+@dataclass
+class FlatField:
+    """What a camera's dark and white frames say about every image of it (``flat_field``)."""
+    dark: np.ndarray | float          # subtracted from each image (counts)
+    hot: np.ndarray | None            # bool: from the dark frame
+    flat: np.ndarray | None           # divides each dark-subtracted image (``relative_flat``)
+    dead: np.ndarray | None           # bool: from the white frame
+    notes: list[str] = field(default_factory=list)
+
+
+_FLAT_FIELDS: dict = {}
+_MODEL_WHITES: dict = {}
+
+
+def _file_key(scene: Scene, value) -> tuple:
+    if not value:
+        return (value,)
+    p = scene.resolve(value)
+    try:
+        st = p.stat()
+        return (str(p), st.st_mtime_ns, st.st_size)
+    except OSError:
+        return (str(p),)
+
+
+def check_dark_below_white(name: str, dark, white: np.ndarray, dark_source: str, white_source: str):
+    """A dark frame (or level) at or above the white image's mean is an error: swapped files."""
+    d, wm = float(np.mean(dark)), float(np.mean(white))
+    if d >= wm:
+        raise MeasurementError(f"camera {name!r}: the dark frame {dark_source} (mean {d:.4g} counts) is not darker "
+                               f"than the white image {white_source} (mean {wm:.4g}): swapped files, or a white "
+                               f"image taken with the lens capped")
+
+
+def flat_field(scene: Scene, name: str) -> FlatField:
+    """The camera's ``dark``/``dark_level`` and ``white`` (``[camera.measurement]``) read once
+    (cached by file and camera): the dark to subtract, hot pixels, the relative flat field and
+    dead pixels."""
+    meas = scene.measurements.get(name) or Measurement()
+    cam = scene.camera(name)
+    key = (name, cam, meas.orientation, meas.bit_depth, meas.channel, meas.bayer,
+           _file_key(scene, meas.dark), meas.dark_level, _file_key(scene, meas.white))
+    if key in _FLAT_FIELDS:
+        return _FLAT_FIELDS[key]
+    notes: list[str] = []
+    dark: np.ndarray | float = 0.0
+    hot = flat = dead = None
+    if meas.dark:
+        dark = raw_frame(scene, name, _measurement_file(scene, name, "dark", meas.dark), "dark frame")
+        hot = hot_pixels(dark)
+        notes.append(f"dark frame {meas.dark} subtracted (median {float(np.median(dark)):.4g} counts)")
+    elif meas.dark_level is not None:
+        dark = float(meas.dark_level)
+        notes.append(f"dark level {dark:g} counts subtracted")
+    if meas.white:
+        white = raw_frame(scene, name, _measurement_file(scene, name, "white", meas.white), "white image")
+        check_dark_below_white(name, dark, white, str(meas.dark or meas.dark_level), str(meas.white))
+        flat, lit = relative_flat(white - dark, model_white_image(cam), bayer_phases(white.shape, meas.orientation))
+        dead = dead_pixels(flat, lit)
+        notes.append(f"white image {meas.white}: divided by it over the model's white image ({int(lit.sum())} lit "
+                     f"pixels corrected)")
+    out = FlatField(dark, hot, flat, dead, notes)
+    if len(_FLAT_FIELDS) > 8:
+        _FLAT_FIELDS.clear()
+    _FLAT_FIELDS[key] = out
+    return out
+
+
+@dataclass
+class RawCorrection:
+    image: np.ndarray                 # float64: dark subtracted, flat fielded
+    mask: np.ndarray                  # float32 0/1: the pixels the rules keep
+    notes: list[str]
+    removed: dict[str, int]           # rule -> pixels it removed (a pixel may be removed by several)
+
+
+def raw_corrections(scene: Scene, name: str, image: np.ndarray, orientation: str = "upright") -> RawCorrection:
+    """Apply camera ``name``'s raw rules (``[camera.measurement]`` saturation, dark or
+    dark_level, white) to its upright ``image`` in sensor counts: pixels at or above the
+    saturation, hot pixels of the dark frame and dead pixels of the white image get mask 0;
+    the dark is subtracted and the image divided by the relative flat field."""
+    meas = scene.measurements.get(name) or Measurement()
+    img = np.asarray(image, np.float64)
+    mask = np.ones(img.shape, np.float32)
+    notes, removed = [], {}
+    if meas.saturation is not None:
+        sat = img >= meas.saturation
+        mask[sat] = 0
+        removed["saturated"] = int(sat.sum())
+        notes.append(f"saturation {meas.saturation:g}: {removed['saturated']} pixel(s) at or above it removed")
+    if not (meas.dark or meas.dark_level is not None or meas.white):
+        return RawCorrection(img, mask, notes, removed)
+    ff = flat_field(scene, name)
+    notes += ff.notes
+    img = img - ff.dark
+    for rule, bad in (("hot", ff.hot), ("dead", ff.dead)):
+        if bad is not None:
+            mask[bad] = 0
+            removed[rule] = int(bad.sum())
+            notes.append(f"{rule} pixels ({'dark frame' if rule == 'hot' else 'white image'}): "
+                         f"{removed[rule]} removed")
+    if ff.flat is not None:
+        good = ff.flat > 0
+        img = np.where(good, img / np.where(good, ff.flat, 1.0), img)
+    return RawCorrection(img, mask, notes, removed)
 
 
 # -- validation -------------------------------------------------------------------
@@ -185,13 +389,15 @@ def prepare_camera(scene: Scene, name: str, image, weights=None, bayer: str | No
             f"detector.pixels = {list(cam.pixels)}, i.e. {_shape_text(expected)}")
     if not np.issubdtype(img.dtype, np.number):
         raise MeasurementError(f"{where}: image {image_source} holds {img.dtype}, expected numbers")
-    img = img.astype(np.float32, copy=True)
-    notes = []
-    w = _checked_weights(weights, expected, where, weights_source, cam.pixels)
+    meas = scene.measurements.get(name) or Measurement()
+    raw = raw_corrections(scene, name, img, orientation)
+    img = raw.image.astype(np.float32, copy=True)
+    notes = list(raw.notes)
+    w = _checked_weights(weights, expected, where, weights_source, cam.pixels) * raw.mask
     if bayer is not None:
-        sites = bayer_sites(expected, bayer, orientation)
+        sites = bayer_sites(expected, bayer, orientation, meas.bayer_pattern)
         w *= sites
-        notes.append(f"bayer {bayer}: {int(sites.sum())} pixel sites kept")
+        notes.append(f"bayer {bayer} ({meas.bayer_pattern}): {int(sites.sum())} pixel sites kept")
     bad = ~np.isfinite(img)
     if bad.any():
         first = tuple(int(i) for i in np.argwhere(bad)[0])
@@ -231,7 +437,7 @@ def prepare_camera(scene: Scene, name: str, image, weights=None, bayer: str | No
         notes.append(msg)
         found.append(msg)
     return CameraMeasurement(name, img, w, image_source, weights_source, bayer, notes, found,
-                             negative_pixels=int(neg.sum()), noise=model)
+                             negative_pixels=int(neg.sum()), noise=model, removed=raw.removed)
 
 
 def _with_noise_weights(scene: Scene, name: str, img: np.ndarray, w: np.ndarray, bayer, source):
@@ -390,10 +596,24 @@ def read_channels(meas: Measurement | None) -> dict:
             "colour_default": BAYER_CHANNEL_LETTERS[meas.bayer] if meas.bayer else None}
 
 
+def read_counts(path, meas: Measurement | None = None, page: int = 0) -> np.ndarray:
+    """(rows, cols) float32 of an image file as the file lays it out, in sensor counts: an
+    integer file's values divided by ``2^(file bits - bit_depth)`` when the camera's
+    ``[camera.measurement].bit_depth`` says they sit in the top bits (module doc)."""
+    from .io import integer_bits, read_image
+    data = read_image(path, page=page, **read_channels(meas))
+    depth = meas.bit_depth if meas is not None else 0
+    if depth:
+        bits = integer_bits(path)
+        if bits is not None and bits > depth:
+            data = data / np.float32(2 ** (bits - depth))
+    return data
+
+
 def _read(path: Path, what: str, camera: str, meas: Measurement | None = None) -> np.ndarray:
-    from .io import FileFormatError, read_image
+    from .io import FileFormatError
     try:
-        return read_image(path, **read_channels(meas))
+        return read_counts(path, meas)
     except FileFormatError as e:
         raise MeasurementError(f"camera {camera!r}: {what}: {e}") from None
 

@@ -371,3 +371,23 @@ def _into(out, value):
         return value
     out[...] = value
     return out
+
+
+def white_image(camera) -> np.ndarray:
+    """The model's upright image (float64, largest value 1) of a uniform radiance filling the
+    main lens: a white (flat-field) image as the model predicts it, vignetting included.  A
+    plenoptic camera's is the lenslet stage applied to a light field that is the same at
+    every array-plane pixel in every angular cell (each cell weighted by its aperture
+    weight); a single-lens camera's is uniform (the model has no vignetting there)."""
+    from .cameras import PlenopticCamera
+    from .lightfield import Grid1D
+    if not isinstance(camera, PlenopticCamera):
+        return np.ones(camera.image_shape)
+    one = Grid1D(1, 1.0)
+    # a one-voxel volume far in front of the lens: only the plan's lenslets are used
+    plan = camera.build_plan((one, one, one), np.array([0.0, 0.0, 10.0 * camera.focal_length]))
+    light = np.broadcast_to(plan.weights[:, :, None, None], plan.light_field_shape)
+    det = Lenslets(plan).forward(np.ascontiguousarray(light, dtype=np.float64))
+    img = to_image(det)
+    peak = float(img.max())
+    return img / peak if peak > 0 else img

@@ -57,6 +57,8 @@ ORIENTATIONS = ("upright", "rotate180", "flip_rows", "flip_cols", "transpose")
 SUPPORT_WORDS = ("auto", "none")
 SUPPORT_FILE_EXTENSIONS = (".npy", ".vdb")
 BAYER_CHANNELS = ("red", "green", "blue")
+#: a Bayer mosaic's colours at (row 0, col 0), (0, 1), (1, 0), (1, 1) of the file
+BAYER_PATTERNS = ("RGGB", "GRBG", "GBRG", "BGGR")
 IMAGE_CHANNELS = ("R", "G", "B")
 
 
@@ -237,6 +239,24 @@ FIELDS: tuple[Field, ...] = (
     _F("camera", "measurement", "weights", PATH, "Per-pixel weight image (empty: uniform)", default=None),
     _F("camera", "measurement", "bayer", CHOICE, "Colour channel of a Bayer sensor to use (none: monochrome)",
        default=None, choices=BAYER_CHANNELS, label="Bayer channel"),
+    _F("camera", "measurement", "bayer_pattern", CHOICE, "The Bayer mosaic's colours at the file's first two "
+       "rows and columns (row 0: the first two letters)", default="RGGB", choices=BAYER_PATTERNS,
+       label="Bayer pattern", omit_default=True, shown_if=("bayer", BAYER_CHANNELS)),
+    _F("camera", "measurement", "bit_depth", INTEGER, "Significant bits of an integer image file's values, held in "
+       "its top bits (a 12-bit sensor in a 16-bit TIFF written << 4: 12); values are then divided by "
+       "2^(file bits - bit_depth) into sensor counts (0: the values as stored)", default=0, minimum=0,
+       label="Bit depth", soft_max=16, omit_default=True),
+    _F("camera", "measurement", "dark", PATH, "Dark frame (same exposure, lens capped) subtracted from the image "
+       "and the white image; its hot pixels get weight 0", default=None, label="Dark frame"),
+    _F("camera", "measurement", "dark_level", NUMBER, "Constant dark level subtracted instead of a dark frame, in "
+       "sensor counts", default=None, nonnegative=True, none_means="no dark level", label="Dark level",
+       digits=2),
+    _F("camera", "measurement", "white", PATH, "White (flat-field) image: the image is divided by it over the model's "
+       "own white image (pixel gains, not the vignetting the model predicts); its dead pixels get weight 0",
+       default=None, label="White image"),
+    _F("camera", "measurement", "saturation", NUMBER, "Pixels at or above this raw value (sensor counts, before the "
+       "dark is subtracted) get weight 0", default=None, positive=True, none_means="no saturation limit",
+       digits=1),
     _F("camera", "measurement", "channel", CHOICE, "Channel of a colour (RGB/RGBA) image or weight file to use, "
        "never alpha (none: one colour channel; with bayer: that colour)", default=None, choices=IMAGE_CHANNELS,
        choice_labels=("Red (R)", "Green (G)", "Blue (B)"), label="Image channel"),
@@ -334,6 +354,12 @@ class Measurement:
     orientation: str = field_at("camera", "measurement", "orientation").default
     read_noise: float | None = field_at("camera", "measurement", "read_noise").default
     photons_per_unit: float | None = field_at("camera", "measurement", "photons_per_unit").default
+    bayer_pattern: str = field_at("camera", "measurement", "bayer_pattern").default
+    bit_depth: int = field_at("camera", "measurement", "bit_depth").default
+    dark: str | None = field_at("camera", "measurement", "dark").default
+    dark_level: float | None = field_at("camera", "measurement", "dark_level").default
+    white: str | None = field_at("camera", "measurement", "white").default
+    saturation: float | None = field_at("camera", "measurement", "saturation").default
     frame_offset: int = field_at("camera", "measurement", "frame_offset").default
 
 
@@ -585,9 +611,15 @@ def _check_lenslet_pitch(sec: _Section, v: dict):
         sec._fail("pitch", v["pitch"], f"a pitch >= 2 * radius = {2 * v['radius']} (lenslets would overlap)")
 
 
+def _check_dark(sec: _Section, v: dict):
+    if v["dark"] and v["dark_level"] is not None:
+        sec._fail("dark_level", v["dark_level"], "no dark_level beside dark (a dark frame or a constant, not both)")
+
+
 CHECKS: dict[tuple[str, str | None], Callable[[_Section, dict], None]] = {
     ("camera", None): _check_pose,
     ("camera", "microlens_array"): _check_lenslet_pitch,
+    ("camera", "measurement"): _check_dark,
 }
 
 

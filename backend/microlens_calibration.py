@@ -1,0 +1,629 @@
+"""Calibration of a plenoptic camera's microlens array from a white image (README, "Using a
+real plenoptic camera").
+
+A white image (a uniform diffuser filling the main lens) shows one bright microimage
+behind every lenslet.  Its centre is where the lenslet's chief ray through the main-lens
+centre lands, so the microimage centres form the lenslet lattice magnified by
+``k = (D_μm + D_μd) / D_μm`` about the main lens's axis (README "Microlens arrays").  In the
+detector's ``(s, t)`` frame (origin at the sensor's centre) lenslet ``(a, b)`` of an array
+with pitch ``p``, rotation ``θ`` and offset ``O`` behind a main lens whose axis is off the
+sensor's centre by ``-detector.offset = -A`` images at::
+
+    M(a, b) = k O + (k - 1) A + k p R(θ) n(a, b)        (n: the unit hex or rect lattice)
+
+The steps:
+
+1. dark subtracted; each Bayer colour scaled to the same level; hot (dark frame) and
+   saturated pixels marked;
+2. microimages found as local maxima of the smoothed image, the lattice's rotation and
+   spacing from their neighbours' directions (6-fold for hex, 4-fold for rect) and each one
+   indexed ``(a, b)``;
+3. every microimage that lies whole on the sensor and holds no marked pixel measured to
+   sub-pixel accuracy (Gaussian-weighted centroid, iterated onto the microimage's centre
+   of symmetry);
+4. the lattice ``T = kO + (k-1)A``, ``σ = kp`` and ``θ`` fitted by least squares (scipy,
+   soft-L1 loss: a few bad microimages do not pull it); then the model's own white image
+   of the fitted array finds dead pixels (white far below the model's prediction), the
+   microimages they touch are dropped and the lattice refitted.
+
+What the centres cannot say, and what decides it:
+
+* ``O`` and ``A`` enter only as ``kO + (k-1)A``.  Paraxially a shift of the main lens
+  against the sensor and array is a turn of the whole camera about its lens centre
+  (sensor by ``A``, array by ``A D_μm/(D_μm + D_μd)``), so microimage shapes carry no sign of
+  it; the microimages' brightness does where the optics vignette (cos⁴, a lens barrel):
+  it is symmetric about the main lens's axis.  The brightness of every microimage is fitted
+  with a paraboloid; where its curvature is significant (``AXIS_SIGNIFICANCE`` standard
+  errors) its vertex is the axis, else the scene's ``detector.offset`` is kept and the
+  report says the axis was not observable (the camera pose calibration,
+  ``calibrate-cameras``, absorbs it as a turn).
+* ``σ = kp`` gives the main lens–array distance only as well as the pitch is known
+  (``dD/D = -(k/(k-1)) dp/p``, 51× for Table VI).  Without a target the scene's distance is
+  kept and the pitch fitted (an error ``ε`` in the distance makes the pitch wrong by only
+  ``ε (k-1)/k``); the distance the nominal pitch would give is reported with its
+  uncertainty.  With an image of a textured plane at a known distance ``z`` in front of the
+  lens, the main lens images the plane ``v = 1/(1/f - 1/z)`` behind it, ``a = v - D_μm``
+  behind the array, and neighbouring microimages see the same point shifted by
+  ``(1 - D_μd/a)`` times the lenslet spacing: the shift that makes neighbouring microimages
+  agree best (photo-consistency over every pair of neighbours) gives ``a``, hence
+  ``D_μm``, and then ``p = σ/k``.  The same image shows which lattice sites carry which
+  focal length: each site's sharpness, averaged by focal-length type, is compared with
+  the blur each focal length gives at that distance for each of the ``n`` ways the types
+  can be laid on the lattice, and the array's index origin is moved to the best one.
+"""
+from __future__ import annotations
+
+import copy
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .cameras import PlenopticCamera
+from .measurements import (
+    MeasurementError,
+    bayer_phases,
+    check_dark_below_white,
+    dead_pixels,
+    hot_pixels,
+    model_white_image,
+    raw_frame,
+    relative_flat,
+)
+from .scene import Measurement, Scene, SceneError
+
+#: the main lens's axis is taken from the microimages' brightness only when the fitted
+#: falloff's curvature is this many standard errors from zero
+AXIS_SIGNIFICANCE = 8.0
+#: at least this many microimages must be found, and this fraction of them on the lattice
+MIN_MICROIMAGES = 20
+MIN_ON_LATTICE = 0.6
+#: the lattice's angular order (|mean exp(i·order·φ)| of the neighbour directions) below
+#: which no lattice is visible
+MIN_ORDER = 0.5
+SQRT3 = math.sqrt(3.0)
+
+
+class MicrolensCalibrationError(SceneError):
+    """A white (or target) image that cannot calibrate the array; the message says why."""
+
+
+# -- the lattice ------------------------------------------------------------------------------
+
+def lattice_basis(pattern: str) -> np.ndarray:
+    """(2, 2): the unit lattice's vectors of indices a and b as columns (README "Microlens arrays")."""
+    return np.array([[1.0, 0.5], [0.0, SQRT3 / 2]]) if pattern == "hex" else np.eye(2)
+
+
+def site_type(pattern: str, ab: np.ndarray, n: int) -> np.ndarray:
+    """The focal-length index of lattice sites ``ab`` (N, 2)."""
+    ab = np.asarray(ab)
+    return ((ab[:, 0] - ab[:, 1]) if pattern == "hex" else (ab[:, 0] + ab[:, 1])) % n
+
+
+def _rot(theta: float) -> np.ndarray:
+    c, s = math.cos(theta), math.sin(theta)
+    return np.array([[c, -s], [s, c]])
+
+
+def lattice_points(params, ab: np.ndarray, pattern: str) -> np.ndarray:
+    """(N, 2) (s, t) of lattice sites ``ab`` for ``params = (T_s, T_t, spacing, rotation rad)``."""
+    ts, tt, sp, th = params
+    return np.array([ts, tt]) + sp * (_rot(th) @ lattice_basis(pattern) @ np.asarray(ab, float).T).T
+
+
+def pixels_to_st(rc: np.ndarray, cam) -> np.ndarray:
+    """Upright (row, col) pixel positions → detector (s, t) mm from the sensor's centre (README "Images")."""
+    rows, cols = cam.image_shape
+    rc = np.asarray(rc, float)
+    return np.column_stack([((cols - 1) / 2 - rc[:, 1]) * cam.pitch, (rc[:, 0] - (rows - 1) / 2) * cam.pitch])
+
+
+def st_to_pixels(st: np.ndarray, cam) -> np.ndarray:
+    rows, cols = cam.image_shape
+    st = np.asarray(st, float)
+    return np.column_stack([(rows - 1) / 2 + st[:, 1] / cam.pitch, (cols - 1) / 2 - st[:, 0] / cam.pitch])
+
+
+def magnification(cam: PlenopticCamera) -> float:
+    """``k = (D_μm + D_μd) / D_μm``: lenslet centres to microimage centres."""
+    m = cam.microlens_array
+    return (m.distance_from_lens + m.distance_to_detector) / m.distance_from_lens
+
+
+def microimage_radius(cam: PlenopticCamera) -> float:
+    """Radius (mm) of the largest microimage: the lenslet disk's image blurred by the main lens's."""
+    m = cam.microlens_array
+    dm, dd = m.distance_from_lens, m.distance_to_detector
+    return max(m.radius * abs(1 + dd / dm - dd / f) for f in m.focal_lengths) + cam.lens_radius * dd / dm
+
+
+# -- finding microimages ------------------------------------------------------------------------
+
+def _levelled(image: np.ndarray, phases: np.ndarray) -> np.ndarray:
+    """Each Bayer colour (``phases``) of ``image`` divided by its 90th percentile, so that the
+    mosaic does not show in a white image."""
+    out = np.array(image, np.float64)
+    for p in range(4):
+        sel = phases == p
+        if sel.any():
+            level = float(np.percentile(out[sel], 90))
+            if level > 0:
+                out[sel] /= level
+    return out
+
+
+def find_peaks(image: np.ndarray, spacing_px: float) -> np.ndarray:
+    """(N, 2) integer (row, col) of the local maxima of ``image`` smoothed at a quarter of the
+    microimage spacing: one per bright microimage."""
+    from scipy import ndimage
+    smooth = ndimage.gaussian_filter(image, max(0.2 * spacing_px, 0.7))
+    size = max(3, int(round(0.7 * spacing_px)) | 1)
+    peak = (smooth == ndimage.maximum_filter(smooth, size=size))
+    low = ndimage.minimum_filter(smooth, size=int(round(1.5 * spacing_px)) | 1)
+    contrast = smooth - low
+    strong = contrast > 0.25 * float(np.percentile(contrast[peak], 90)) if peak.any() else peak
+    edge = 1
+    peak[:edge], peak[-edge:], peak[:, :edge], peak[:, -edge:] = False, False, False, False
+    return np.argwhere(peak & strong)
+
+
+def rough_lattice(points: np.ndarray, pattern: str, spacing: float, rotation: float):
+    """(spacing, rotation rad, order, fraction on the lattice) from the neighbour vectors of
+    ``points`` (N, 2) (s, t), near the nominal ``spacing`` and nearest the nominal
+    ``rotation`` (the lattice's symmetry leaves it defined modulo 60° or 90°)."""
+    from scipy.spatial import cKDTree
+    order = 6 if pattern == "hex" else 4
+    dist, idx = cKDTree(points).query(points, k=min(len(points), order + 1))
+    vec = points[idx[:, 1:]] - points[:, None, :]
+    length = dist[:, 1:]
+    near = (length > 0.6 * spacing) & (length < 1.4 * spacing)
+    if near.sum() < order:
+        return None
+    phi = np.arctan2(vec[..., 1][near], vec[..., 0][near])
+    z = np.mean(np.exp(1j * order * phi))
+    base = float(np.angle(z)) / order
+    period = 2 * math.pi / order
+    rot = base + period * round((rotation - base) / period)
+    on = float(np.mean(near.sum(axis=1) >= 2))
+    return float(np.median(length[near])), rot, float(abs(z)), on
+
+
+def index_sites(points: np.ndarray, params, pattern: str) -> tuple[np.ndarray, np.ndarray]:
+    """Nearest lattice indices (N, 2) of ``points`` and their distance from the site, in spacings."""
+    ts, tt, sp, th = params
+    inv = np.linalg.inv(sp * _rot(th) @ lattice_basis(pattern))
+    u = (inv @ (np.asarray(points) - np.array([ts, tt])).T).T
+    ab = np.round(u).astype(np.int64)
+    miss = np.linalg.norm((lattice_basis(pattern) @ (u - ab).T).T, axis=1)
+    return ab, miss
+
+
+def subpixel_centres(image: np.ndarray, guess_rc: np.ndarray, spacing_px: float, iterations: int = 12):
+    """(N, 2) float (row, col): each microimage's centre, by a centroid weighted with a
+    Gaussian (σ = a quarter of the spacing) re-centred on the result until it stays (the
+    centre of a symmetric spot, whatever the pixel phase)."""
+    h = int(math.ceil(0.65 * spacing_px))
+    sig2 = (0.25 * spacing_px) ** 2
+    rows, cols = image.shape
+    c = np.array(guess_rc, float)
+    dr, dc = np.mgrid[-h:h + 1, -h:h + 1]
+    for _ in range(iterations):
+        base = np.round(c).astype(np.int64)
+        r = np.clip(base[:, 0, None, None] + dr[None], 0, rows - 1)
+        q = np.clip(base[:, 1, None, None] + dc[None], 0, cols - 1)
+        v = image[r, q]
+        yr, yc = r - c[:, 0, None, None], q - c[:, 1, None, None]
+        g = v * np.exp(-(yr ** 2 + yc ** 2) / (2 * sig2))
+        total = g.sum(axis=(1, 2))
+        total = np.where(total > 0, total, 1.0)
+        step = np.column_stack([(g * yr).sum(axis=(1, 2)), (g * yc).sum(axis=(1, 2))]) / total[:, None]
+        c = c + step
+        if np.max(np.abs(step)) < 1e-5:
+            break
+    return c
+
+
+@dataclass
+class LatticeFit:
+    """The microimage lattice on the sensor: ``params = (T_s, T_t, spacing, rotation)`` (mm,
+    mm, mm, rad), their covariance, the sites used and the residuals (px)."""
+    pattern: str
+    params: np.ndarray
+    cov: np.ndarray
+    ab: np.ndarray
+    residuals_px: np.ndarray          # (N,) distance of each used centre from its fitted site
+    inliers: np.ndarray               # bool (N,)
+
+    @property
+    def sigma(self) -> np.ndarray:
+        return np.sqrt(np.diag(self.cov))
+
+
+def fit_lattice(points: np.ndarray, ab: np.ndarray, pattern: str, x0, pitch_px: float) -> LatticeFit:
+    """Least squares (soft-L1 loss) of ``lattice_points`` to ``points`` (N, 2 (s, t) mm)."""
+    from scipy.optimize import least_squares
+    points, ab = np.asarray(points, float), np.asarray(ab)
+    if len(points) < MIN_MICROIMAGES:
+        raise MicrolensCalibrationError(f"only {len(points)} usable microimages; at least {MIN_MICROIMAGES} needed")
+
+    def resid(p):
+        return (lattice_points(p, ab, pattern) - points).ravel()
+
+    r0 = resid(np.asarray(x0, float))
+    scale = max(1.4826 * float(np.median(np.abs(r0))), 1e-4 * pitch_px * 0 + 1e-6)
+    sol = least_squares(resid, np.asarray(x0, float), loss="soft_l1", f_scale=2 * scale, x_scale="jac")
+    res = sol.fun.reshape(-1, 2)
+    dist = np.linalg.norm(res, axis=1)
+    spread = 1.4826 * float(np.median(np.abs(sol.fun)))
+    inliers = dist < max(6 * spread, 1e-9)
+    # covariance of the least-squares solution from the inliers (robust scale of the residuals)
+    J = sol.jac.reshape(-1, 2, 4)[inliers].reshape(-1, 4)
+    dof = max(2 * int(inliers.sum()) - 4, 1)
+    s2 = float(np.sum(res[inliers] ** 2)) / dof
+    cov = np.linalg.pinv(J.T @ J) * s2
+    return LatticeFit(pattern, sol.x, cov, ab, dist / pitch_px, inliers)
+
+
+# -- the calibration -------------------------------------------------------------------------------
+
+@dataclass
+class WhiteCalibration:
+    """The result of ``calibrate_white``: the calibrated scene, the fitted microimage centres,
+    the weights image and the report."""
+    scene: Scene
+    camera: str
+    centres: np.ndarray               # (n, 2) fitted microimage centres, (row, col) px
+    weights: np.ndarray               # (rows, cols) float32: relative white, hot/dead/saturated 0
+    white: np.ndarray                 # (rows, cols) the levelled white image (the picture's background)
+    values: dict                      # the report's content
+    removed: dict = field(default_factory=dict)
+    white_source: str | None = None
+    dark_source: str | None = None
+
+    def report(self) -> dict:
+        """Fitted values, uncertainties, residuals (px rms, max), pixels removed per rule."""
+        out = copy.deepcopy(self.values)
+        out["pixels_removed"] = dict(self.removed)
+        return out
+
+    def picture(self) -> np.ndarray:
+        """(rows·z, cols·z, 3) uint8 RGB: the white image with the fitted centres (red) and the
+        lattice sites not used (blue)."""
+        zoom = max(1, int(math.ceil(900 / max(self.white.shape))))
+        grey = np.clip(self.white / max(float(np.percentile(self.white, 99.5)), 1e-12), 0, 1)
+        pic = np.repeat(np.repeat((grey * 200).astype(np.uint8), zoom, 0), zoom, 1)
+        pic = np.stack([pic] * 3, axis=-1)
+        for colour, pts in (((60, 120, 255), self.values.get("_unused_rc", [])), ((255, 30, 30), self.centres)):
+            pts = np.asarray(pts, float).reshape(-1, 2)
+            rr = np.round((pts[:, 0] + 0.5) * zoom - 0.5).astype(int)
+            cc = np.round((pts[:, 1] + 0.5) * zoom - 0.5).astype(int)
+            for d in range(-max(1, zoom // 3), max(1, zoom // 3) + 1):
+                for a, b in ((rr + d, cc), (rr, cc + d)):
+                    ok = (a >= 0) & (a < pic.shape[0]) & (b >= 0) & (b < pic.shape[1])
+                    pic[a[ok], b[ok]] = colour
+        return pic
+
+    def write(self, scene_path, out_scene_path) -> dict:
+        """The calibrated scene (atomically; never over ``scene_path``), and beside it
+        ``<out stem>_calibration/``: ``<camera>_weights.exr``, ``report.json`` and
+        ``<camera>_white.png`` (the white image with the fitted centres).  Returns the paths."""
+        return write_white_calibration(self, scene_path, out_scene_path)
+
+
+def _frame_or_level(scene, name, value, what):
+    if value is None:
+        return None
+    if isinstance(value, (int, float, np.floating)) and not isinstance(value, bool):
+        return float(value)
+    return raw_frame(scene, name, value, what)
+
+
+def _source(value) -> str | None:
+    if value is None:
+        return None
+    if isinstance(value, (str, Path)):
+        return str(value)
+    if isinstance(value, (int, float, np.floating)):
+        return f"level {float(value):g}"
+    return "<array>"
+
+
+def calibrate_white(scene: Scene, camera_name: str, white, dark=None, target=None, target_distance=None,
+                    progress=None) -> WhiteCalibration:
+    """Calibrate camera ``camera_name``'s microlens array (pitch, rotation, offset, the main
+    lens's axis, and with a ``target`` image of a textured plane ``target_distance`` mm in
+    front of the main lens, the main lens–array distance and the focal-length types) from a
+    ``white`` image; ``dark``: a dark frame, a constant, or None for the scene's
+    ``[camera.measurement] dark`` / ``dark_level``.  Frames are arrays laid out as the files
+    (sensor counts) or paths (read as ``reconstruct`` reads them: ``bit_depth``, orientation).
+    ``progress``: a ``Progress`` (7 steps), for cancelling."""
+    cam = scene.camera(camera_name)
+    if not isinstance(cam, PlenopticCamera):
+        raise MicrolensCalibrationError(f"camera {camera_name!r} is a {cam.kind} camera; a white-image calibration "
+                                        f"needs a plenoptic camera (one with a microlens array)")
+    if target is not None and (target_distance is None or not target_distance > cam.focal_length):
+        raise MicrolensCalibrationError(f"--target needs --target-distance: the target plane's distance in front of "
+                                        f"the main lens, in mm, beyond its focal length ({cam.focal_length} mm)")
+    meas = scene.measurements.get(camera_name) or Measurement()
+
+    def step(msg):
+        if progress is not None:
+            progress.step(msg)
+
+    white_arr = raw_frame(scene, camera_name, white, "white image")
+    if dark is None:
+        dark = meas.dark if meas.dark else meas.dark_level
+    dark_arr = _frame_or_level(scene, camera_name, dark, "dark frame")
+    dark_val = 0.0 if dark_arr is None else dark_arr
+    check_dark_below_white(camera_name, dark_val, white_arr, _source(dark) or "0", _source(white) or "<array>")
+    phases = bayer_phases(white_arr.shape, meas.orientation)
+    removed = {}
+    bad = np.zeros(white_arr.shape, bool)
+    if isinstance(dark_arr, np.ndarray):
+        hot = hot_pixels(dark_arr)
+        removed["hot"] = int(hot.sum())
+        bad |= hot
+    if meas.saturation is not None:
+        sat = white_arr >= meas.saturation
+        removed["saturated"] = int(sat.sum())
+        bad |= sat
+    level = _levelled(white_arr - dark_val, phases)
+    step("white image read")
+
+    # -- 1. a rough lattice from the local maxima
+    k = magnification(cam)
+    mla = cam.microlens_array
+    nominal_spacing = k * mla.lattice_pitch
+    spacing_px = nominal_spacing / cam.pitch
+    img = np.where(bad, np.median(level), level)
+    peaks = find_peaks(img, spacing_px)
+    where = f"camera {camera_name!r}: white image {_source(white) or '<array>'}"
+    rough = rough_lattice(pixels_to_st(peaks, cam), mla.pattern, nominal_spacing, math.radians(mla.rotation)) \
+        if len(peaks) >= MIN_MICROIMAGES else None
+    if rough is None or rough[2] < MIN_ORDER or rough[3] < MIN_ON_LATTICE:
+        found = f"{len(peaks)} bright spots" + (f", lattice order {rough[2]:.2f}, {100 * rough[3]:.0f} % with "
+                                                f"neighbours" if rough else "")
+        raise MicrolensCalibrationError(
+            f"{where}: no microimage lattice visible ({found}; expected {mla.pattern} microimages "
+            f"{spacing_px:.2f} px apart): check that it is a white image of this camera (a uniform diffuser "
+            f"filling the main lens), its exposure and the dark frame")
+    spacing0, rot0 = rough[0], rough[1]
+    det_off = np.array(cam.detector_offset, float)
+    origin = k * np.array(mla.offset, float) + (k - 1) * det_off
+    peaks_st = pixels_to_st(peaks, cam)
+    params = np.array([*peaks_st[np.argmin(np.linalg.norm(peaks_st - origin, axis=1))], spacing0, rot0])
+    # index outward from the centre, refitting as the indexed region grows
+    for radius in (6, 14, 1e9):
+        near = np.linalg.norm(peaks_st - params[:2], axis=1) <= radius * params[2]
+        ab, miss = index_sites(peaks_st[near], params, mla.pattern)
+        ok = miss < 0.3
+        if ok.sum() < 4:
+            raise MicrolensCalibrationError(f"{where}: no microimage lattice visible (the bright spots do not lie on a "
+                                            f"{mla.pattern} lattice)")
+        params = fit_lattice(peaks_st[near][ok], ab[ok], mla.pattern, params, cam.pitch).params
+    step("lattice found")
+
+    # -- 2. every whole microimage, to sub-pixel accuracy; 3. the lattice; 4. dead pixels
+    rows, cols = cam.image_shape
+    r_mi = microimage_radius(cam) / cam.pitch
+    half = np.array([rows, cols]) * cam.pitch / 2
+    span = int(np.ceil(np.hypot(*half) / (params[2] * (SQRT3 / 2 if mla.pattern == "hex" else 1)))) + 2
+    a, b = np.meshgrid(np.arange(-span, span + 1), np.arange(-span, span + 1), indexing="ij")
+    all_ab = np.column_stack([a.ravel(), b.ravel()])
+    dead = np.zeros(bad.shape, bool)
+    fit = None
+    for _ in range(2):
+        guess = st_to_pixels(lattice_points(params, all_ab, mla.pattern), cam)
+        inside = ((guess[:, 0] >= r_mi + 0.5) & (guess[:, 0] <= rows - 1.5 - r_mi)
+                  & (guess[:, 1] >= r_mi + 0.5) & (guess[:, 1] <= cols - 1.5 - r_mi))
+        onsensor = ((guess[:, 0] > -0.5) & (guess[:, 0] < rows - 0.5) & (guess[:, 1] > -0.5)
+                    & (guess[:, 1] < cols - 0.5))
+        sites, g = all_ab[inside], guess[inside]
+        marked = bad | dead
+        from scipy import ndimage
+        near_bad = ndimage.binary_dilation(marked, iterations=max(1, int(math.ceil(0.5 * spacing_px)))) \
+            if marked.any() else marked
+        touched = near_bad[np.round(g[:, 0]).astype(int), np.round(g[:, 1]).astype(int)]
+        centres = subpixel_centres(img, g[~touched], spacing_px)
+        moved = np.linalg.norm(centres - g[~touched], axis=1) > 0.35 * spacing_px
+        use_ab, use_rc = sites[~touched][~moved], centres[~moved]
+        fit = fit_lattice(pixels_to_st(use_rc, cam), use_ab, mla.pattern, params, cam.pitch)
+        params = fit.params
+        # the model's white image of the array fitted so far finds the dead pixels
+        trial = _calibrated_camera(cam, params, det_off, mla.distance_from_lens)
+        flat, lit = relative_flat(white_arr - dark_val, model_white_image(trial), phases)
+        dead = dead_pixels(flat, lit) & ~bad
+        step("microimages measured")
+    assert fit is not None
+    removed["dead"] = int(dead.sum())
+    counts = {"sites_on_sensor": int(onsensor.sum()), "cut_by_sensor_edge": int(onsensor.sum() - inside.sum()),
+              "touching_marked_pixels": int(touched.sum()), "not_found": int(moved.sum()),
+              "outliers": int((~fit.inliers).sum()), "used": int(fit.inliers.sum())}
+
+    # -- the main lens's axis from the microimages' brightness
+    axis = _axis_from_brightness(img, use_rc[fit.inliers], spacing_px, cam)
+    if axis["observable"]:
+        det_off = -np.array(axis["axis_st_mm"])
+    step("main lens axis")
+
+    # -- the distance and pitch (and with a target, the types)
+    values = _lattice_values(cam, fit, det_off, counts)
+    distance = mla.distance_from_lens
+    target_report = None
+    if target is not None:
+        target_arr = raw_frame(scene, camera_name, target, "target image")
+        target_report = _target_calibration(cam, fit, det_off, target_arr - dark_val, phases, float(target_distance),
+                                            bad | dead, spacing_px)
+        distance = target_report["distance_from_lens"]
+        if target_report["type_shift"] is not None:
+            fit = _shift_types(fit, target_report["type_shift"], mla.pattern, len(mla.focal_lengths))
+    step("target")
+    calibrated = _calibrated_camera(cam, fit.params, det_off, distance)
+    values = _lattice_values(cam, fit, det_off, counts, calibrated)
+    values["main_lens_axis"] = axis
+    values["target"] = target_report
+    values["_unused_rc"] = np.round(np.asarray(g[touched]), 3).tolist()
+    # the weights: the white image relative to its level, 0 where a rule removed the pixel
+    weights = np.clip(level, 0, 1).astype(np.float32)
+    weights[bad | dead] = 0
+    new_scene = _with_camera(scene, calibrated)
+    step("done")
+    return WhiteCalibration(new_scene, camera_name, use_rc[fit.inliers], weights, level, values, removed,
+                            _source(white), _source(dark))
+
+
+def _calibrated_camera(cam: PlenopticCamera, params, det_off, distance: float) -> PlenopticCamera:
+    """``cam`` with the array the lattice ``params`` and main-lens axis ``det_off`` give, at ``distance``."""
+    from dataclasses import replace
+    mla = cam.microlens_array
+    k = (distance + mla.distance_to_detector) / distance
+    ts, tt, sp, th = params
+    offset = (np.array([ts, tt]) - (k - 1) * np.asarray(det_off, float)) / k
+    deg = math.degrees(th)
+    new = replace(mla, distance_from_lens=float(distance), pitch=float(sp / k), rotation=float(deg),
+                  offset=(float(offset[0]), float(offset[1])))
+    return replace(cam, microlens_array=new, detector_offset=(float(det_off[0]), float(det_off[1])))
+
+
+def _with_camera(scene: Scene, cam: PlenopticCamera) -> Scene:
+    """A new Scene with camera ``cam.name`` replaced by ``cam`` (validated as a scene file)."""
+    from . import schema
+    d = scene.to_dict()
+    for i, c in enumerate(d["camera"]):
+        if c["name"] == cam.name:
+            d["camera"][i] = schema.camera_dict(cam, scene.measurements.get(cam.name))
+    return Scene.from_dict(d, base_dir=scene.base_dir)
+
+
+def _axis_from_brightness(img: np.ndarray, centres_rc: np.ndarray, spacing_px: float, cam) -> dict:
+    """The main lens's axis on the sensor from the microimages' brightness (module doc): the
+    vertex of ``F = c0 + c1 s + c2 t + c3 (s² + t²)`` fitted to each microimage's light."""
+    rows, cols = img.shape
+    h = int(math.ceil(0.5 * spacing_px))
+    dr, dc = np.mgrid[-h:h + 1, -h:h + 1]
+    base = np.round(centres_rc).astype(int)
+    r = np.clip(base[:, 0, None, None] + dr[None], 0, rows - 1)
+    q = np.clip(base[:, 1, None, None] + dc[None], 0, cols - 1)
+    inside = ((r - centres_rc[:, 0, None, None]) ** 2 + (q - centres_rc[:, 1, None, None]) ** 2) <= (0.5 * spacing_px) ** 2
+    flux = (img[r, q] * inside).sum(axis=(1, 2)) / inside.sum(axis=(1, 2))
+    st = pixels_to_st(centres_rc, cam)
+    X = np.column_stack([np.ones(len(st)), st[:, 0], st[:, 1], (st ** 2).sum(axis=1)])
+    coef, *_ = np.linalg.lstsq(X, flux, rcond=None)
+    res = flux - X @ coef
+    keep = np.abs(res) < 5 * 1.4826 * np.median(np.abs(res)) + 1e-12
+    coef, *_ = np.linalg.lstsq(X[keep], flux[keep], rcond=None)
+    res = flux[keep] - X[keep] @ coef
+    cov = np.linalg.pinv(X[keep].T @ X[keep]) * float(np.sum(res ** 2)) / max(int(keep.sum()) - 4, 1)
+    c0, c1, c2, c3 = coef
+    sig3 = float(np.sqrt(cov[3, 3]))
+    significance = abs(c3) / sig3 if sig3 > 0 else 0.0
+    out = {"observable": bool(significance >= AXIS_SIGNIFICANCE and c3 < 0), "falloff_significance": significance,
+           "brightness_spread": float(np.std(flux[keep]) / np.mean(flux[keep]))}
+    if out["observable"]:
+        axis = -np.array([c1, c2]) / (2 * c3)
+        # the vertex's uncertainty, propagated from c1, c2, c3
+        J = np.array([[-1 / (2 * c3), 0, c1 / (2 * c3 ** 2)], [0, -1 / (2 * c3), c2 / (2 * c3 ** 2)]])
+        sig = np.sqrt(np.diag(J @ cov[1:, 1:] @ J.T))
+        out.update(axis_st_mm=[float(axis[0]), float(axis[1])], axis_sigma_mm=[float(sig[0]), float(sig[1])],
+                   note="the microimages' brightness falls off about the main lens's axis: detector.offset fitted")
+    else:
+        out.update(axis_st_mm=[float(-v) for v in cam.detector_offset],
+                   note="not observable (the microimages' brightness has no significant falloff): detector.offset "
+                        "kept as in the scene; paraxially a main-lens shift is a turn of the camera about its lens "
+                        "centre, which calibrate-cameras finds")
+    return out
+
+
+def _lattice_values(cam, fit: LatticeFit, det_off, counts, calibrated=None) -> dict:
+    """The report's numbers: lattice, array and distance with their standard errors."""
+    mla = cam.microlens_array
+    ts, tt, sp, th = fit.params
+    sts, stt, ssp, sth = fit.sigma
+    dd = mla.distance_to_detector
+    new = calibrated.microlens_array if calibrated is not None else mla
+    D = new.distance_from_lens
+    k = (D + dd) / D
+    # the distance the scene's (nominal) pitch would give, and its sensitivities
+    ratio = sp / mla.lattice_pitch
+    d_nominal = dd / (ratio - 1) if ratio > 1 else float("inf")
+    dD_dsp = -dd / mla.lattice_pitch / (ratio - 1) ** 2 if ratio > 1 else float("nan")
+    res = fit.residuals_px[fit.inliers]
+    out = {
+        "camera": cam.name, "pattern": mla.pattern, "microimages": counts,
+        "lattice": {"spacing_mm": float(sp), "spacing_sigma_mm": float(ssp), "spacing_px": float(sp / cam.pitch),
+                    "rotation_deg": math.degrees(th), "rotation_sigma_deg": math.degrees(sth),
+                    "centre_st_mm": [float(ts), float(tt)], "centre_sigma_mm": [float(sts), float(stt)]},
+        "residual_px": {"rms": float(np.sqrt(np.mean(res ** 2))) if res.size else None,
+                        "max": float(res.max()) if res.size else None,
+                        "max_with_outliers": float(fit.residuals_px.max()) if fit.residuals_px.size else None},
+        "microlens_array": {"pitch": float(sp / k), "pitch_sigma": float(ssp / k),
+                            "rotation": math.degrees(th), "rotation_sigma": math.degrees(sth),
+                            "offset": [float(v) for v in new.offset],
+                            "offset_sigma_um": [1e3 * float(sts) / k, 1e3 * float(stt) / k],
+                            "distance_from_lens": float(D),
+                            "nominal": {"pitch": mla.lattice_pitch, "rotation": mla.rotation,
+                                        "offset": list(mla.offset), "distance_from_lens": mla.distance_from_lens}},
+        "distance_from_spacing": {
+            "distance_from_lens_mm": float(d_nominal), "sigma_mm": float(abs(dD_dsp) * ssp),
+            "per_1e-4_pitch_error_mm": float(abs(dD_dsp) * sp * 1e-4),
+            "note": "the main lens-array distance the scene's lenslet pitch would give; it is only as good as that "
+                    "pitch (dD/D = -k/(k-1) dp/p)"},
+        "detector_offset": [float(v) for v in det_off],
+    }
+    return out
+
+
+# -- the target image: distance and focal-length types -------------------------------------------
+
+def _target_calibration(cam, fit: LatticeFit, det_off, target: np.ndarray, phases, z: float, bad, spacing_px):
+    """Main lens–array distance and the focal-length types from the image of a textured plane
+    ``z`` mm in front of the main lens (module doc)."""
+    raise MicrolensCalibrationError("target calibration: not implemented yet")
+
+
+def _shift_types(fit: LatticeFit, shift, pattern: str, n: int) -> LatticeFit:
+    raise NotImplementedError
+
+
+# -- writing --------------------------------------------------------------------------------------
+
+def write_white_calibration(cal: WhiteCalibration, scene_path, out) -> dict:
+    from .calibration import _rebased, _write_png, report_folder
+    from .io import atomic_write, write_image, write_json
+    from .scene import dumps_toml
+    out, scene_path = Path(out), Path(scene_path)
+    if out.exists() and scene_path.exists() and out.resolve() == scene_path.resolve():
+        raise MicrolensCalibrationError(f"--out {str(out)!r} is the input scene; give a new file name (the input is "
+                                        f"never overwritten)")
+    if out.is_dir():
+        raise MicrolensCalibrationError(f"--out {str(out)!r} is a folder; give the .toml file to write")
+    folder = report_folder(out)
+    written = {"scene": out, "weights": folder / f"{cal.camera}_weights.exr", "report": folder / "report.json",
+               "picture": folder / f"{cal.camera}_white.png"}
+    d = _rebased(cal.scene.to_dict(), cal.scene.base_dir, out.parent)
+    for c in d["camera"]:
+        if c["name"] == cal.camera:
+            m = c.setdefault("measurement", {})
+            m["weights"] = str(Path(folder.name) / written["weights"].name)
+            for key, src in (("white", cal.white_source), ("dark", cal.dark_source)):
+                if src and src != "<array>" and not src.startswith("level "):
+                    p = Path(src)
+                    p = p if p.is_absolute() else (cal.scene.base_dir / p)
+                    import os
+                    m[key] = os.path.relpath(p.resolve(), out.parent.resolve())
+                    if key == "dark":
+                        m.pop("dark_level", None)
+    Scene.from_dict(d, base_dir=out.parent)          # what is written reads back
+    write_image(written["weights"], cal.weights)
+    report = cal.report()
+    report.pop("_unused_rc", None)
+    report["scene"] = {"input": str(scene_path), "output": str(out)}
+    report["files"] = {k: str(v) for k, v in written.items()}
+    write_json(written["report"], json.loads(json.dumps(report, default=float)))
+    _write_png(written["picture"], cal.picture()[:, :, ::-1])
+    text = dumps_toml(d)
+    atomic_write(out, lambda tmp: tmp.write_text(text))
+    return written
