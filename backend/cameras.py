@@ -36,33 +36,47 @@ class MicrolensArray:
     focal_lengths: tuple[float, ...]
     pattern: str = "hex"
     pitch: float | None = None
+    #: in-plane turn of the lattice, degrees counter-clockwise from +s toward +t (README
+    #: "Microlens arrays"): a real array is glued on at a fraction of a degree
+    rotation: float = 0.0
+    #: (s, t) mm of lenslet (0, 0) from the detector's centre
+    offset: tuple[float, float] = (0.0, 0.0)
 
     @property
     def lattice_pitch(self) -> float:
         return self.pitch if self.pitch is not None else 2.0 * self.radius
 
-    def lenslets(self, half_extent_s: float, half_extent_t: float):
-        """(centre_s, centre_t, focal_length) of lenslets centred within the half extents."""
+    def lenslets(self, half_extent_s: float, half_extent_t: float, origin: tuple[float, float] = (0.0, 0.0)):
+        """(centre_s, centre_t, focal_length) of the lenslets centred within the half extents
+        of ``origin`` (the detector's centre, which the array's ``offset`` is measured from).
+
+        Lenslet (a, b) sits at ``origin + offset + R(rotation) · nominal(a, b)``; only the
+        centres move (the lenslets stay round), and the focal-length type stays the lattice
+        index's.  Enumerated by rows ``b``, then ``a``, both increasing."""
         p = self.lattice_pitch
         n = len(self.focal_lengths)
+        hex_ = self.pattern == "hex"
+        th = np.radians(self.rotation)
+        c, sn = float(np.cos(th)), float(np.sin(th))
+        os_, ot = float(origin[0]) + float(self.offset[0]), float(origin[1]) + float(self.offset[1])
+        # the search rectangle's corners in the unrotated lattice frame bound the indices
+        xs = np.array([-half_extent_s, half_extent_s, -half_extent_s, half_extent_s]) + (origin[0] - os_)
+        ys = np.array([-half_extent_t, -half_extent_t, half_extent_t, half_extent_t]) + (origin[1] - ot)
+        u, v = c * xs + sn * ys, -sn * xs + c * ys
+        row = p * np.sqrt(3) / 2 if hex_ else p
+        b0, b1 = int(np.floor(v.min() / row)) - 1, int(np.ceil(v.max() / row)) + 1
         out = []
-        if self.pattern == "hex":
-            bmax = int(np.ceil(half_extent_t / (p * np.sqrt(3) / 2))) + 1
-            for b in range(-bmax, bmax + 1):
-                ct = p * b * np.sqrt(3) / 2
-                amax = int(np.ceil(half_extent_s / p + abs(b) / 2)) + 1
-                for a in range(-amax, amax + 1):
-                    cs = p * (a + b / 2)
-                    if abs(cs) <= half_extent_s and abs(ct) <= half_extent_t:
-                        out.append((cs, ct, self.focal_lengths[(a - b) % n]))
-        else:
-            bmax = int(np.ceil(half_extent_t / p)) + 1
-            amax = int(np.ceil(half_extent_s / p)) + 1
-            for b in range(-bmax, bmax + 1):
-                for a in range(-amax, amax + 1):
-                    cs, ct = p * a, p * b
-                    if abs(cs) <= half_extent_s and abs(ct) <= half_extent_t:
-                        out.append((cs, ct, self.focal_lengths[(a + b) % n]))
+        for b in range(b0, b1 + 1):
+            shift = b / 2 if hex_ else 0
+            a0, a1 = int(np.floor(u.min() / p - shift)) - 1, int(np.ceil(u.max() / p - shift)) + 1
+            for a in range(a0, a1 + 1):
+                if hex_:
+                    xs_, ys_ = p * (a + b / 2), p * b * np.sqrt(3) / 2
+                else:
+                    xs_, ys_ = p * a, p * b
+                cs, ct = os_ + (c * xs_ - sn * ys_), ot + (sn * xs_ + c * ys_)
+                if abs(cs - origin[0]) <= half_extent_s and abs(ct - origin[1]) <= half_extent_t:
+                    out.append((cs, ct, self.focal_lengths[((a - b) if hex_ else (a + b)) % n]))
         return out
 
 
@@ -82,6 +96,10 @@ class Camera:
     pixels: tuple[int, int]         # (cols, rows) = (n_s, n_t)
     pitch: float
     model: ModelSettings = field(default_factory=ModelSettings)
+    #: the detector's centre shifted in its own plane from the optical axis, (s, t) mm: the
+    #: principal-point offset a calibration finds (README "Images"); plenoptic: the main
+    #: lens's axis off the sensor's centre (the microlens array moves with the sensor)
+    detector_offset: tuple[float, float] = (0.0, 0.0)
 
     @property
     def image_shape(self) -> tuple[int, int]:
@@ -105,7 +123,8 @@ class Camera:
     @property
     def image_plane_center(self) -> tuple[float, float]:
         """(s, t) of the centre of that part of the plane (a shifted detector moves it)."""
-        return (0.0, 0.0)
+        shrink = self.image_plane_distance / self.lens_to_detector
+        return (float(self.detector_offset[0]) * shrink, float(self.detector_offset[1]) * shrink)
 
     @property
     def focus_distance(self) -> float:
@@ -116,7 +135,9 @@ class Camera:
 
     @property
     def detector_grids(self) -> tuple[Grid1D, Grid1D]:
-        return Grid1D(self.pixels[0], self.pitch), Grid1D(self.pixels[1], self.pitch)
+        # the transports land on the shifted pixels; the image layout is unchanged
+        ds, dt = self.detector_offset
+        return Grid1D(self.pixels[0], self.pitch, float(ds)), Grid1D(self.pixels[1], self.pitch, float(dt))
 
     @property
     def angular_grid(self) -> AngularGrid:
@@ -167,19 +188,6 @@ class SingleLensCamera(Camera):
     weights), then the image layout."""
     kind: ClassVar[str] = "single_lens"
     detector_distance: float
-    #: the detector's centre shifted in its own plane from the optical axis, (s, t) mm: the
-    #: principal-point offset a calibration finds (README "Images")
-    detector_offset: tuple[float, float] = (0.0, 0.0)
-
-    @property
-    def image_plane_center(self) -> tuple[float, float]:
-        return (float(self.detector_offset[0]), float(self.detector_offset[1]))
-
-    @property
-    def detector_grids(self) -> tuple[Grid1D, Grid1D]:
-        # the transports land on the shifted pixels; the image layout is unchanged
-        ds, dt = self.detector_offset
-        return Grid1D(self.pixels[0], self.pitch, float(ds)), Grid1D(self.pixels[1], self.pitch, float(dt))
 
     @property
     def lens_to_detector(self) -> float:
@@ -374,9 +382,14 @@ def _array_grids(camera: PlenopticCamera, lenslets) -> tuple[Grid1D, Grid1D]:
 def _reaching_lenslets(camera: PlenopticCamera):
     det_s, det_t = camera.detector_grids
     mla = camera.microlens_array
-    # lenslets map roughly 1:1 onto the detector; search a generous margin around it
+    # lenslets map roughly 1:1 onto the detector (magnified (D_μm + D_μd)/D_μm about the optical
+    # axis, so a shifted detector sees lenslets shifted by its offset times D_μd/(D_μm + D_μd)
+    # less); search a generous margin around it
     margin = 4 * mla.lattice_pitch + mla.radius
-    cand = mla.lenslets(det_s.hi + margin, det_t.hi + margin)
+    slip = mla.distance_to_detector / camera.lens_to_detector
+    cand = mla.lenslets(det_s.n * det_s.pitch / 2.0 + margin + abs(det_s.center) * slip,
+                        det_t.n * det_t.pitch / 2.0 + margin + abs(det_t.center) * slip,
+                        origin=(det_s.center, det_t.center))
     if not cand:
         return []
     cs, ct, f = (np.array(v, dtype=float) for v in zip(*cand))

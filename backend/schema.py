@@ -206,8 +206,9 @@ FIELDS: tuple[Field, ...] = (
     _F("camera", "detector", "distance", NUMBER, "Distance from the main lens to the detector", unit=MM,
        positive=True, attr="detector_distance", label="Detector distance", preset=31.3, image_plane=True),
     _F("camera", "detector", "offset", VECTOR, "Shift of the detector in its own plane (s, t) from the optical axis: "
-       "the principal-point offset (column (cols-1)/2 + s/pitch, row (rows-1)/2 - t/pitch)", unit=MM, size=2,
-       default=SL.detector_offset, attr="detector_offset", label="Detector offset", digits=5),
+       "the principal-point offset (column (cols-1)/2 + s/pitch, row (rows-1)/2 - t/pitch); plenoptic: where the "
+       "main lens's axis meets the sensor, the microlens array moving with the sensor", unit=MM, size=2,
+       default=SL.detector_offset, attr="detector_offset", label="Detector offset", digits=5, omit_default=True),
     _F("camera", "microlens_array", "distance_from_lens", NUMBER, "Main lens to microlens array", unit=MM,
        positive=True, preset=112.0, image_plane=True),
     _F("camera", "microlens_array", "distance_to_detector", NUMBER, "Microlens array to detector", unit=MM,
@@ -222,6 +223,12 @@ FIELDS: tuple[Field, ...] = (
     _F("camera", "microlens_array", "pitch", NUMBER, "Lattice pitch", unit=MM, positive=True,
        default=_MLA.pitch, none_means="twice the lenslet radius (touching lenslets)", label="Lenslet pitch",
        digits=4),
+    _F("camera", "microlens_array", "rotation", NUMBER, "In-plane rotation of the lenslet lattice, "
+       "counter-clockwise from +s toward +t", unit=DEG, default=_MLA.rotation, label="Array rotation", digits=4,
+       omit_default=True),
+    _F("camera", "microlens_array", "offset", VECTOR, "Centre of lenslet (0, 0) in the detector frame (s, t), "
+       "from the detector's centre", unit=MM, size=2, default=_MLA.offset, label="Array offset", digits=5,
+       omit_default=True),
     _F("camera", "model", "angular_basis", CHOICE, "Angular discretization of the light field (paper §II)",
        default=_MS.angular_basis, choices=ANGULAR_BASES),
     _F("camera", "model", "angular_samples", VECTOR, "Angular samples across the main lens aperture (s, t)",

@@ -283,60 +283,78 @@ def _mla_params(cam: dict):
     return r, pitch, fls, pattern, float(mla["distance_from_lens"]), float(mla["distance_to_detector"])
 
 
-def lenslet_centres(cam: dict, half_extent: float):
-    """Lenslet centres (M, 2) and focal lengths (M,) with |centre|_inf <= half_extent."""
+def _lattice_frame(cam: dict):
+    """(origin (2,), rotation matrix (2, 2)) of the lenslet lattice on the array plane, in
+    optical-axis coordinates: lenslet (a, b) sits at ``origin + M @ nominal(a, b)``.  The
+    array is fixed to the sensor: its ``offset`` is measured from the sensor's centre, which
+    is ``detector.offset`` off the optical axis."""
+    mla = cam["microlens_array"]
+    th = math.radians(float(mla.get("rotation", 0.0)))
+    M = np.array([[math.cos(th), -math.sin(th)], [math.sin(th), math.cos(th)]])
+    origin = np.asarray(_detector_offset(cam)) + np.asarray(mla.get("offset", (0.0, 0.0)), dtype=np.float64)
+    return origin, M
+
+
+def _nominal(pattern: str, p: float, a, b):
+    """Unrotated lattice point (s, t) of index (a, b)."""
+    if pattern == "hex":
+        return p * (a + b / 2.0), p * b * math.sqrt(3) / 2.0
+    return p * a, p * b
+
+
+def _focal_index(pattern: str, a, b, nf: int):
+    return np.mod(a - b if pattern == "hex" else a + b, nf).astype(np.int64)
+
+
+def lenslet_centres(cam: dict, half_extent: float, centre=(0.0, 0.0)):
+    """Lenslet centres (M, 2) and focal lengths (M,) with |centre_μ - centre|_inf <= half_extent
+    (optical-axis coordinates on the array plane)."""
     r, p, fls, pattern, _, _ = _mla_params(cam)
-    nf = len(fls)
-    if pattern == "hex":
-        bmax = int(math.ceil(half_extent / (p * math.sqrt(3) / 2))) + 1
-        amax = int(math.ceil(half_extent / p)) + bmax + 1
-    else:
-        bmax = int(math.ceil(half_extent / p)) + 1
-        amax = bmax
-    a, b = np.meshgrid(np.arange(-amax, amax + 1), np.arange(-bmax, bmax + 1), indexing="ij")
+    origin, M = _lattice_frame(cam)
+    # indices: a disc around the search square's centre, in the unrotated lattice frame
+    q = M.T @ (np.asarray(centre, dtype=np.float64) - origin)
+    reach = half_extent * math.sqrt(2.0) + 2 * p
+    row = p * math.sqrt(3) / 2 if pattern == "hex" else p
+    b = np.arange(math.floor((q[1] - reach) / row), math.ceil((q[1] + reach) / row) + 1)
+    a_lo = math.floor((q[0] - reach) / p - (b.max() if pattern == "hex" else 0) / 2.0) - 1
+    a_hi = math.ceil((q[0] + reach) / p - (b.min() if pattern == "hex" else 0) / 2.0) + 1
+    a, b = np.meshgrid(np.arange(a_lo, a_hi + 1), b, indexing="ij")
     a, b = a.ravel(), b.ravel()
-    if pattern == "hex":
-        c = np.stack([p * (a + b / 2.0), p * b * math.sqrt(3) / 2.0], axis=1)
-        fi = np.mod(a - b, nf)
-    else:
-        c = np.stack([p * a, p * b], axis=1).astype(np.float64)
-        fi = np.mod(a + b, nf)
-    keep = np.all(np.abs(c) <= half_extent, axis=1)
-    return c[keep], np.asarray(fls)[fi[keep]]
+    c = np.stack(_nominal(pattern, p, a, b), axis=1).astype(np.float64) @ M.T + origin
+    keep = np.all(np.abs(c - np.asarray(centre)) <= half_extent, axis=1)
+    return c[keep], np.asarray(fls)[_focal_index(pattern, a, b, len(fls))[keep]]
 
 
 def _nearest_lenslet(cam: dict, s: np.ndarray, t: np.ndarray):
     """For points on the array plane: (centre_s, centre_t, focal, inside-disk mask)."""
     r, p, fls, pattern, _, _ = _mla_params(cam)
-    nf = len(fls)
+    origin, M = _lattice_frame(cam)
+    # into the lattice's own frame (M orthogonal: its inverse is its transpose)
+    x, y = s - origin[0], t - origin[1]
+    ls, lt = M[0, 0] * x + M[1, 0] * y, M[0, 1] * x + M[1, 1] * y
     if pattern == "hex":
-        bf = t / (p * math.sqrt(3) / 2)
-        af = s / p - bf / 2.0
+        bf = lt / (p * math.sqrt(3) / 2)
+        af = ls / p - bf / 2.0
     else:
-        af, bf = s / p, t / p
+        af, bf = ls / p, lt / p
     a0, b0 = np.floor(af), np.floor(bf)
     best = np.full(s.shape, np.inf)
     ba = np.zeros(s.shape)
     bb = np.zeros(s.shape)
+    # the nearest lattice point of a point in a cell of the (a, b) basis is one of its corners
     for da in (0.0, 1.0):
         for db in (0.0, 1.0):
             a, b = a0 + da, b0 + db
-            if pattern == "hex":
-                cs, ct = p * (a + b / 2.0), p * b * math.sqrt(3) / 2.0
-            else:
-                cs, ct = p * a, p * b
-            d2 = (s - cs) ** 2 + (t - ct) ** 2
+            cs, ct = _nominal(pattern, p, a, b)
+            d2 = (ls - cs) ** 2 + (lt - ct) ** 2
             better = d2 < best
             best = np.where(better, d2, best)
             ba = np.where(better, a, ba)
             bb = np.where(better, b, bb)
-    if pattern == "hex":
-        cs, ct = p * (ba + bb / 2.0), p * bb * math.sqrt(3) / 2.0
-        fi = np.mod(ba - bb, nf).astype(np.int64)
-    else:
-        cs, ct = p * ba, p * bb
-        fi = np.mod(ba + bb, nf).astype(np.int64)
-    return cs, ct, np.asarray(fls)[fi], best <= r * r
+    ns, nt = _nominal(pattern, p, ba, bb)
+    cs = origin[0] + M[0, 0] * ns + M[0, 1] * nt
+    ct = origin[1] + M[1, 0] * ns + M[1, 1] * nt
+    return cs, ct, np.asarray(fls)[_focal_index(pattern, ba, bb, len(fls))], best <= r * r
 
 
 # --------------------------------------------------------------------------
@@ -373,8 +391,9 @@ def _detector(cam: dict):
 
 
 def _detector_offset(cam: dict) -> tuple[float, float]:
-    """(s, t) of the detector's centre: a single-lens detector may be shifted in its own plane
-    off the optical axis (``detector.offset``, the principal-point offset)."""
+    """(s, t) of the detector's centre: the detector may be shifted in its own plane off the
+    optical axis (``detector.offset``: a single lens's principal point; plenoptic: the main
+    lens's axis off the sensor's centre, the microlens array fixed to the sensor)."""
     s, t = cam["detector"].get("offset", (0.0, 0.0))
     return float(s), float(t)
 
@@ -429,11 +448,14 @@ def _plenoptic_pairs(cam):
     half = 0.5 * pitch
     rho_max = float(np.max(_image_radius(cam, fls)))
     det_half = max(cols, rows) * pitch / 2.0
-    centres, focal = lenslet_centres(cam, (det_half + rho_max) / (1.0 + Dmd / Dmm) + r)
     mag = 1.0 + Dmd / Dmm
+    off_s, off_t = _detector_offset(cam)
+    # a lenslet at c has its microimage about c * mag: those reaching the (shifted) sensor
+    centres, focal = lenslet_centres(cam, (det_half + rho_max) / mag + r, (off_s / mag, off_t / mag))
     S, T = _pixel_centres(cols, rows, pitch)
-    s_first = (cols - 1) / 2.0 * pitch          # s of column 0 (columns run along -s)
-    t_first = -(rows - 1) / 2.0 * pitch         # t of row 0 (rows run along +t)
+    S, T = S + off_s, T + off_t
+    s_first = off_s + (cols - 1) / 2.0 * pitch          # s of column 0 (columns run along -s)
+    t_first = off_t - (rows - 1) / 2.0 * pitch          # t of row 0 (rows run along +t)
     pix, cs, ct, fs = [], [], [], []
     rho = _image_radius(cam, focal)
     for (c_s, c_t), f_mu, rh in zip(centres, focal, rho):
@@ -464,6 +486,8 @@ def _backward_plenoptic(scene, cam, volume, spp, rng):
     n_b, m = _batch_layout(spp)
     n = m * m
     S, T = _pixel_centres(cols, rows, pitch)
+    off_s, off_t = _detector_offset(cam)
+    S, T = S + off_s, T + off_t
     pix, pcs, pct, pf = _plenoptic_pairs(cam)
     acc = np.zeros((S.size, n_b))
     chunk = max(1, _RAYS_PER_CHUNK // (n_b * n))
@@ -522,7 +546,7 @@ def render_forward(scene: dict, camera_name: str, volume, n_rays: int, seed: int
     elif kind == "plenoptic":
         _, _, r, fls, Dmm, Dmd = _plenoptic_optics(cam)
         rho = float(np.max(_image_radius(cam, fls)))
-        spread = R * abs(1.0 - Dmm / f)
+        spread = R * abs(1.0 - Dmm / f) + max(map(abs, _detector_offset(cam)))
         us = (Hs + rho + r + spread) / Dmm
         vs = (Ht + rho + r + spread) / Dmm
     else:
@@ -552,7 +576,7 @@ def render_forward(scene: dict, camera_name: str, volume, n_rays: int, seed: int
                 v2 = v1 - (tm - ct) / fm
                 sd = sm + Dmd * u2
                 td = tm + Dmd * v2
-            off_s, off_t = _detector_offset(cam) if kind == "single_lens" else (0.0, 0.0)
+            off_s, off_t = _detector_offset(cam)
             rr, c = _pixel_of(sd - off_s, td - off_t, cols, rows, pitch)
             ok &= (c >= 0) & (c < cols) & (rr >= 0) & (rr < rows)
             if not np.any(ok):

@@ -29,13 +29,22 @@ def single_lens(name="cam", pixels=48, pitch=0.04, yaw=0.0, pitch_deg=0.0, basis
 
 
 def plenoptic(name="plen", pixels=64, pitch=0.02, yaw=0.0, basis="pillbox", k=8, pattern="hex",
-              focal_lengths=(2.8, 3.0, 3.2)):
-    return {"name": name, "kind": "plenoptic", "position": pose(828.0, yaw), "look_at": [0.0, 0.0, 0.0],
-            "up": [0.0, 1.0, 0.0], "lens": {"focal_length": 105.0, "radius": 4.5},
-            "detector": {"pixels": [pixels, pixels], "pitch": pitch},
-            "microlens_array": {"distance_from_lens": 112.0, "distance_to_detector": 2.2, "radius": 0.1,
-                                "focal_lengths": list(focal_lengths), "pattern": pattern},
-            "model": {"angular_basis": basis, "angular_samples": [k, k]}}
+              focal_lengths=(2.8, 3.0, 3.2), rotation=None, offset=None, detector_offset=None):
+    """A Table VI plenoptic camera; ``rotation``, ``offset`` (the array's) and
+    ``detector_offset`` are written only when given."""
+    cam = {"name": name, "kind": "plenoptic", "position": pose(828.0, yaw), "look_at": [0.0, 0.0, 0.0],
+           "up": [0.0, 1.0, 0.0], "lens": {"focal_length": 105.0, "radius": 4.5},
+           "detector": {"pixels": [pixels, pixels], "pitch": pitch},
+           "microlens_array": {"distance_from_lens": 112.0, "distance_to_detector": 2.2, "radius": 0.1,
+                               "focal_lengths": list(focal_lengths), "pattern": pattern},
+           "model": {"angular_basis": basis, "angular_samples": [k, k]}}
+    if rotation is not None:
+        cam["microlens_array"]["rotation"] = float(rotation)
+    if offset is not None:
+        cam["microlens_array"]["offset"] = list(offset)
+    if detector_offset is not None:
+        cam["detector"]["offset"] = list(detector_offset)
+    return cam
 
 
 def scene(*cameras, shape=(12, 12, 12), voxel=4.0):
@@ -53,9 +62,10 @@ def full_scene(phantom_file=False) -> dict:
         "camera": [
             {"name": "plen_a", "kind": "plenoptic", "position": [40.0, 25.0, -820.0], "look_at": [1.5, -2.0, 12.25],
              "up": [0.1, 2.0, 0.0], "lens": {"focal_length": 104.0, "radius": 4.25},
-             "detector": {"pixels": [200, 160], "pitch": 0.025},
+             "detector": {"pixels": [200, 160], "pitch": 0.025, "offset": [0.012, -0.008]},
              "microlens_array": {"distance_from_lens": 111.0, "distance_to_detector": 2.1, "radius": 0.095,
-                                 "focal_lengths": [2.8, 3.25], "pattern": "rect", "pitch": 0.22},
+                                 "focal_lengths": [2.8, 3.25], "pattern": "rect", "pitch": 0.22,
+                                 "rotation": 0.35, "offset": [0.004, -0.0025]},
              "model": {"angular_basis": "dirac", "angular_samples": [6, 4], "array_pitch": 0.0125,
                        "rotation_oversample": 3},
              "measurement": {"image": "images/plen_a.exr", "weights": "images/plen_a_w.png", "bayer": "green",

@@ -33,6 +33,8 @@ CAMERAS = {
         "model": {"angular_basis": "pillbox", "angular_samples": [3, 3], "rotation_oversample": 1}},
     "plenoptic hex": scenes.plenoptic(k=4),
     "plenoptic rect, rotated": scenes.plenoptic(k=3, yaw=20.0, pattern="rect", focal_lengths=(2.9, 3.1)),
+    "plenoptic hex, array turned and shifted": scenes.plenoptic(k=3, rotation=7.0, offset=(0.061, -0.017),
+                                                               detector_offset=(0.033, 0.021)),
 }
 
 
@@ -137,8 +139,10 @@ def test_cache_key_follows_every_input():
     plen_keys = {asm.fingerprint(plen, grid)} | {
         asm.fingerprint(dataclasses.replace(plen, microlens_array=dataclasses.replace(mla, **{f: v})), grid)
         for f, v in (("distance_from_lens", 111.0), ("distance_to_detector", 2.1), ("radius", 0.09),
-                     ("focal_lengths", (2.8, 3.0)), ("pattern", "rect"), ("pitch", 0.21))}
-    assert len(plen_keys) == 7
+                     ("focal_lengths", (2.8, 3.0)), ("pattern", "rect"), ("pitch", 0.21),
+                     ("rotation", 0.01), ("offset", (0.0, 1e-4)))}
+    plen_keys.add(asm.fingerprint(dataclasses.replace(plen, detector_offset=(1e-4, 0.0)), grid))
+    assert len(plen_keys) == 10
     grids = [dataclasses.replace(grid, shape=(8, 8, 9)), dataclasses.replace(grid, voxel_size=(4.0, 4.0, 4.1)),
              dataclasses.replace(grid, center=(0.0, 0.0, 0.5))]
     keys = {base} | {asm.fingerprint(c, grid) for c in changed} | {asm.fingerprint(cam, g) for g in grids}
