@@ -63,7 +63,6 @@ import numpy as np
 
 from .cameras import PlenopticCamera
 from .measurements import (
-    MeasurementError,
     bayer_phases,
     check_dark_below_white,
     dead_pixels,
@@ -253,7 +252,7 @@ def fit_lattice(points: np.ndarray, ab: np.ndarray, pattern: str, x0, pitch_px: 
         return (lattice_points(p, ab, pattern) - points).ravel()
 
     r0 = resid(np.asarray(x0, float))
-    scale = max(1.4826 * float(np.median(np.abs(r0))), 1e-4 * pitch_px * 0 + 1e-6)
+    scale = max(1.4826 * float(np.median(np.abs(r0))), 1e-6)
     sol = least_squares(resid, np.asarray(x0, float), loss="soft_l1", f_scale=2 * scale, x_scale="jac")
     res = sol.fun.reshape(-1, 2)
     dist = np.linalg.norm(res, axis=1)
@@ -483,8 +482,10 @@ def _calibrated_camera(cam: PlenopticCamera, params, det_off, distance: float) -
     ts, tt, sp, th = params
     offset = (np.array([ts, tt]) - (k - 1) * np.asarray(det_off, float)) / k
     deg = math.degrees(th)
-    new = replace(mla, distance_from_lens=float(distance), pitch=float(sp / k), rotation=float(deg),
-                  offset=(float(offset[0]), float(offset[1])))
+    pitch = float(sp / k)
+    # touching lenslets (pitch = 2 radius) stay touching when the pitch comes out a little smaller
+    new = replace(mla, distance_from_lens=float(distance), pitch=pitch, rotation=float(deg),
+                  offset=(float(offset[0]), float(offset[1])), radius=min(mla.radius, pitch / 2))
     return replace(cam, microlens_array=new, detector_offset=(float(det_off[0]), float(det_off[1])))
 
 
@@ -507,7 +508,8 @@ def _axis_from_brightness(img: np.ndarray, centres_rc: np.ndarray, spacing_px: f
     base = np.round(centres_rc).astype(int)
     r = np.clip(base[:, 0, None, None] + dr[None], 0, rows - 1)
     q = np.clip(base[:, 1, None, None] + dc[None], 0, cols - 1)
-    inside = ((r - centres_rc[:, 0, None, None]) ** 2 + (q - centres_rc[:, 1, None, None]) ** 2) <= (0.5 * spacing_px) ** 2
+    dist2 = (r - centres_rc[:, 0, None, None]) ** 2 + (q - centres_rc[:, 1, None, None]) ** 2
+    inside = dist2 <= (0.5 * spacing_px) ** 2
     flux = (img[r, q] * inside).sum(axis=(1, 2)) / inside.sum(axis=(1, 2))
     st = pixels_to_st(centres_rc, cam)
     X = np.column_stack([np.ones(len(st)), st[:, 0], st[:, 1], (st ** 2).sum(axis=1)])
