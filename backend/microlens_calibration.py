@@ -448,21 +448,27 @@ def calibrate_white(scene: Scene, camera_name: str, white, dark=None, target=Non
         det_off = -np.array(axis["axis_st_mm"])
     step("main lens axis")
 
-    # -- the distance and pitch (and with a target, the types)
-    values = _lattice_values(cam, fit, det_off, counts)
+    # -- which sites carry which focal length: the microimages' sizes in the white image
+    n_types = len(mla.focal_lengths)
+    types = _types_from_white(img, use_rc[fit.inliers], fit.ab[fit.inliers], cam, spacing_px, fit.params[3])
+    if types["decided"] and types["shift"]:
+        fit = _shift_types(fit, types["shift"], mla.pattern, n_types)
+    # -- the distance and pitch (and with a target, the types where the sizes cannot tell)
     distance = mla.distance_from_lens
     target_report = None
     if target is not None:
         target_arr = raw_frame(scene, camera_name, target, "target image")
-        target_report = _target_calibration(cam, fit, det_off, target_arr - dark_val, phases, float(target_distance),
-                                            bad | dead, spacing_px)
+        target_report = _target_calibration(cam, fit, target_arr - dark_val, white_arr - dark_val,
+                                            float(target_distance), bad | dead, spacing_px)
         distance = target_report["distance_from_lens"]
-        if target_report["type_shift"] is not None:
-            fit = _shift_types(fit, target_report["type_shift"], mla.pattern, len(mla.focal_lengths))
+        if not types["decided"] and target_report["type_shift"]:
+            fit = _shift_types(fit, target_report["type_shift"], mla.pattern, n_types)
+            types.update(shift=target_report["type_shift"], source="target sharpness")
     step("target")
     calibrated = _calibrated_camera(cam, fit.params, det_off, distance)
     values = _lattice_values(cam, fit, det_off, counts, calibrated)
     values["main_lens_axis"] = axis
+    values["focal_length_types"] = types
     values["target"] = target_report
     values["_unused_rc"] = np.round(np.asarray(g[touched]), 3).tolist()
     # the weights: the white image relative to its level, 0 where a rule removed the pixel
@@ -580,14 +586,241 @@ def _lattice_values(cam, fit: LatticeFit, det_off, counts, calibrated=None) -> d
 
 # -- the target image: distance and focal-length types -------------------------------------------
 
-def _target_calibration(cam, fit: LatticeFit, det_off, target: np.ndarray, phases, z: float, bad, spacing_px):
+#: the ratio of a point's shift between neighbouring microimages to their lenslets' spacing is
+#: searched this far either side of its nominal value, in this many steps
+TARGET_SEARCH, TARGET_STEPS = 0.3, 41
+#: a microimage's core, where its white image is bright enough to divide by (a fraction of the spacing)
+CORE = 0.42
+
+
+def _neighbour_pairs(ab: np.ndarray, pattern: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(i, j, n): index pairs of neighbouring sites in ``ab`` (each pair once) and their index step."""
+    steps = [(1, 0), (0, 1), (-1, 1)] if pattern == "hex" else [(1, 0), (0, 1)]
+    where = {tuple(v): i for i, v in enumerate(ab.tolist())}
+    I, J, N = [], [], []
+    for i, (a, b) in enumerate(ab.tolist()):
+        for da, db in steps:
+            j = where.get((a + da, b + db))
+            if j is not None:
+                I.append(i), J.append(j), N.append((da, db))
+    return np.array(I, int), np.array(J, int), np.array(N, float).reshape(-1, 2)
+
+
+def _bilinear(img: np.ndarray, r: np.ndarray, c: np.ndarray) -> np.ndarray:
+    rows, cols = img.shape
+    r = np.clip(r, 0, rows - 1.000001)
+    c = np.clip(c, 0, cols - 1.000001)
+    r0, c0 = np.floor(r).astype(int), np.floor(c).astype(int)
+    fr, fc = r - r0, c - c0
+    return ((1 - fr) * (1 - fc) * img[r0, c0] + (1 - fr) * fc * img[r0, c0 + 1]
+            + fr * (1 - fc) * img[r0 + 1, c0] + fr * fc * img[r0 + 1, c0 + 1])
+
+
+def _target_calibration(cam, fit: LatticeFit, target: np.ndarray, white: np.ndarray, z: float,
+                        bad: np.ndarray, spacing_px: float) -> dict:
     """Main lens–array distance and the focal-length types from the image of a textured plane
-    ``z`` mm in front of the main lens (module doc)."""
-    raise MicrolensCalibrationError("target calibration: not implemented yet")
+    ``z`` mm in front of the main lens (module doc); ``white``: the dark-subtracted white image."""
+    mla = cam.microlens_array
+    f, dd = cam.focal_length, mla.distance_to_detector
+    v = f * z / (z - f)                               # the plane's image behind the main lens
+    sp, th = fit.params[2], fit.params[3]
+    use = fit.inliers
+    ab = fit.ab[use]
+    centres = st_to_pixels(lattice_points(fit.params, ab, fit.pattern), cam)
+    lit = white > 0.3 * float(np.percentile(white, 95))
+    q = np.where(lit & ~bad, target / np.where(lit, white, 1.0), np.nan)
+    # the core pixels of every microimage, as offsets from its centre's pixel
+    h = int(math.ceil(CORE * spacing_px))
+    dr, dc = (x.ravel() for x in np.mgrid[-h:h + 1, -h:h + 1])
+    base = np.round(centres).astype(int)
+    pr, pc = base[:, 0, None] + dr[None], base[:, 1, None] + dc[None]
+    rows, cols = q.shape
+    on = (pr >= 0) & (pr < rows) & (pc >= 0) & (pc < cols)
+    pr, pc = np.clip(pr, 0, rows - 1), np.clip(pc, 0, cols - 1)
+    core = on & (((pr - centres[:, 0, None]) ** 2 + (pc - centres[:, 1, None]) ** 2) <= (CORE * spacing_px) ** 2)
+    I, J, N = _neighbour_pairs(ab, fit.pattern)
+    if len(I) < MIN_MICROIMAGES:
+        raise MicrolensCalibrationError(f"camera {cam.name!r}: target image: too few neighbouring microimages "
+                                        f"({len(I)} pairs) to compare")
+    step_st = sp * (_rot(th) @ lattice_basis(fit.pattern) @ N.T).T          # microimage spacing, (s, t) mm
+    step_px = np.column_stack([step_st[:, 1], -step_st[:, 0]]) / cam.pitch    # as (row, col)
+    # each pair is compared on a pixel grid about the midpoint of its two centres, both sides
+    # interpolated alike (half the shift each way), so interpolation blurs both the same
+    mid = (centres[I] + centres[J]) / 2
+    u = np.column_stack([dr, dc]).astype(float)
+    radius2 = (CORE * spacing_px) ** 2
+    from scipy import ndimage
+    valid = np.isfinite(q)
+    # cubic-spline interpolation (bilinear blurs by how far between pixels a point falls, which
+    # differs between the two sides of a pair and pulls the shift); unlit pixels are invalid
+    coeffs = ndimage.spline_filter(np.where(valid, q, float(np.nanmedian(q))), order=3)
+    invalid = ndimage.binary_dilation(~valid)
+
+    def sample(p):
+        vals = ndimage.map_coordinates(coeffs, [p[..., 0].ravel(), p[..., 1].ravel()], order=3,
+                                       prefilter=False, mode="nearest").reshape(p.shape[:-1])
+        r = np.clip(np.round(p[..., 0]).astype(int), 0, q.shape[0] - 1)
+        c = np.clip(np.round(p[..., 1]).astype(int), 0, q.shape[1] - 1)
+        return np.where(invalid[r, c], np.nan, vals)
+
+    def cost(ratio: float, every: int = 1) -> float:
+        # a point seen at P in microimage i is seen at P + ratio · (lenslet spacing) in microimage j
+        sel = slice(None, None, every)
+        shift = ratio * step_px[sel] / magnification(cam)
+        pi = mid[sel, None, :] + u[None] - shift[:, None, :] / 2
+        pj = mid[sel, None, :] + u[None] + shift[:, None, :] / 2
+        ok = ((((pi - centres[I[sel], None, :]) ** 2).sum(-1) <= radius2)
+              & (((pj - centres[J[sel], None, :]) ** 2).sum(-1) <= radius2))
+        vi, vj = sample(pi), sample(pj)
+        ok &= np.isfinite(vi) & np.isfinite(vj)
+        if ok.sum() < 50:
+            return np.inf
+        return float(np.mean((vi - vj)[ok] ** 2) / np.var(np.concatenate([vi[ok], vj[ok]])))
+
+    a_nom = v - mla.distance_from_lens
+    r_nom = 1 - dd / a_nom
+    ratios = r_nom + np.linspace(-TARGET_SEARCH, TARGET_SEARCH, TARGET_STEPS)
+    costs = np.array([cost(r, every=4) for r in ratios])         # coarse: a quarter of the pairs
+    best = int(np.nanargmin(costs))
+    if not np.isfinite(costs[best]) or best in (0, len(ratios) - 1) or costs[best] > 0.8 * float(np.median(costs)):
+        raise MicrolensCalibrationError(
+            f"camera {cam.name!r}: target image: neighbouring microimages do not agree at any shift (best "
+            f"{costs[best]:.3g} of the median {float(np.median(costs)):.3g}): check that it shows a textured plane "
+            f"{z:g} mm in front of the lens, in the microimages' depth of field")
+    # refine: a parabola through a finer scan about the minimum
+    fine = ratios[best] + np.linspace(-1.5, 1.5, 13) * (ratios[1] - ratios[0])
+    fcost = np.array([cost(r) for r in fine])
+    m = int(np.argmin(fcost))
+    sel = slice(max(m - 4, 0), min(m + 5, len(fine)))
+    c2, c1, _ = np.polyfit(fine[sel], fcost[sel], 2)
+    ratio = float(-c1 / (2 * c2)) if c2 > 0 else float(fine[m])
+    a = dd / (1 - ratio)
+    distance = v - a
+    # with the new distance the lenslet spacing σ/k changes a little: once more about it
+    k_new = (distance + dd) / distance
+    ratio *= k_new / magnification(cam)
+    a = dd / (1 - ratio)
+    distance = v - a
+    # the curvature of the cost gives the ratio's uncertainty (cost ∝ mean squared difference)
+    sharp = _type_sharpness(q, core, pr, pc, ab, fit.pattern, len(mla.focal_lengths))
+    blur = [abs(1 - dd * (1 / fl + 1 / a)) for fl in mla.focal_lengths]
+    shift, agree = _best_type_shift(-sharp, blur)
+    return {"target_distance_mm": z, "image_distance_mm": float(v), "disparity_ratio": ratio,
+            "distance_from_lens": float(distance), "intermediate_image_behind_array_mm": float(a),
+            "nominal_distance_from_lens": mla.distance_from_lens,
+            "sharpness_by_index_type": [float(x) for x in sharp], "predicted_blur_by_focal_length": blur,
+            "type_shift": shift, "types_ranked_as_predicted": agree,
+            "cost_min": float(fcost[m]), "cost_median": float(np.median(costs))}
 
 
-def _shift_types(fit: LatticeFit, shift, pattern: str, n: int) -> LatticeFit:
-    raise NotImplementedError
+def _type_sharpness(q, core, pr, pc, ab, pattern: str, n: int) -> np.ndarray:
+    """Mean sharpness (squared Laplacian over variance, in each microimage's core) by the
+    sites' index type ``site_type``."""
+    from scipy import ndimage
+    filled = np.where(np.isfinite(q), q, np.nanmedian(q))
+    lap = ndimage.laplace(ndimage.gaussian_filter(filled, 0.5))
+    L = np.where(core, lap[pr, pc], np.nan)
+    V = np.where(core, filled[pr, pc], np.nan)
+    per = np.nanmean(L ** 2, axis=1) / np.maximum(np.nanvar(V, axis=1), 1e-30)
+    types = site_type(pattern, ab, n)
+    return np.array([float(np.nanmedian(per[types == t])) if (types == t).any() else np.nan for t in range(n)])
+
+
+def _best_type_shift(measured, predicted) -> tuple[int | None, bool]:
+    """The cyclic shift ``c`` (index type ``t`` is focal length ``(t + c) mod n``) for which the
+    ``predicted`` values by focal length rank the index types as their ``measured`` values do
+    (and whether the ranks agree exactly); None for one focal length."""
+    n = len(predicted)
+    if n < 2:
+        return None, True
+    order = np.argsort(np.argsort(np.asarray(measured)))
+    best, score = 0, None
+    for c in range(n):
+        pred = np.argsort(np.argsort([predicted[(t + c) % n] for t in range(n)]))
+        d = float(np.sum((order - pred) ** 2))
+        if score is None or d < score:
+            best, score = c, d
+    return best, score == 0
+
+
+def type_sizes(img: np.ndarray, centres_rc: np.ndarray, ab: np.ndarray, pattern: str, n: int,
+               spacing_px: float, rotation: float) -> tuple[np.ndarray, np.ndarray]:
+    """The white image's microimages' rim brightness by index type (median, and its standard
+    error): a lenslet of focal length ``f`` images its disk ``r |1 + D_μd/D_μm - D_μd/f|`` wide,
+    so the types' microimages reach out differently.  Measured as the mean at 0.38–0.56
+    spacings from the centre, in the directions between neighbours (where no neighbour's light
+    reaches), over the mean within 0.25 spacings."""
+    rows, cols = img.shape
+    h = int(math.ceil(0.6 * spacing_px))
+    dr, dc = np.mgrid[-h:h + 1, -h:h + 1]
+    base = np.round(centres_rc).astype(int)
+    r = np.clip(base[:, 0, None, None] + dr[None], 0, rows - 1)
+    q = np.clip(base[:, 1, None, None] + dc[None], 0, cols - 1)
+    yr, yc = r - centres_rc[:, 0, None, None], q - centres_rc[:, 1, None, None]
+    dist = np.hypot(yr, yc) / spacing_px
+    period = math.pi / 3 if pattern == "hex" else math.pi / 2
+    phi = np.mod(np.arctan2(yr, -yc) - rotation, period)            # (s, t) = (-col, row) directions
+    gap = np.abs(phi - period / 2) < 0.2 * period
+    rim = gap & (dist >= 0.38) & (dist <= 0.56)
+    core = dist <= 0.25
+    v = img[r, q]
+    ratio = (v * rim).sum(axis=(1, 2)) / np.maximum(rim.sum(axis=(1, 2)), 1)
+    ratio = ratio / np.maximum((v * core).sum(axis=(1, 2)) / np.maximum(core.sum(axis=(1, 2)), 1), 1e-30)
+    types = site_type(pattern, ab, n)
+    med = np.array([float(np.median(ratio[types == t])) if (types == t).any() else np.nan for t in range(n)])
+    # standard error of each median (1.2533 σ/√N for a normal spread, σ from the MAD)
+    se = np.array([1.2533 * 1.4826 * float(np.median(np.abs(ratio[types == t] - med[t])))
+                   / math.sqrt(max(int((types == t).sum()), 1)) for t in range(n)])
+    return med, se
+
+
+#: the focal-length types are told apart by their microimages' sizes when their predicted
+#: radii differ by at least this fraction
+MIN_SIZE_CONTRAST = 0.02
+SIZE_SIGMAS = 5.0
+
+
+def _types_from_white(img, centres_rc, ab, cam, spacing_px, rotation) -> dict:
+    """The cyclic type shift from the white image's microimage sizes (``type_sizes``) against
+    each focal length's predicted microimage radius."""
+    mla = cam.microlens_array
+    dm, dd = mla.distance_from_lens, mla.distance_to_detector
+    n = len(mla.focal_lengths)
+    radius = [mla.radius * abs(1 + dd / dm - dd / f) + cam.lens_radius * dd / dm for f in mla.focal_lengths]
+    out: dict = {"predicted_radius_mm_by_focal_length": radius, "shift": 0, "decided": False,
+                 "source": "white image sizes"}
+    if n < 2:
+        out.update(decided=True, note="one focal length")
+        return out
+    sizes, se = type_sizes(img, centres_rc, ab, mla.pattern, n, spacing_px, rotation)
+    gaps = np.diff(np.sort(radius)) / np.mean(radius)
+    order = np.argsort(sizes)
+    # the measured sizes must be told apart: consecutive ones SIZE_SIGMAS standard errors apart
+    apart = bool(np.all(np.diff(sizes[order]) > SIZE_SIGMAS * np.hypot(se[order][1:], se[order][:-1])))
+    shift, agree = _best_type_shift(sizes, radius)
+    out.update(rim_brightness_by_index_type=[float(v) for v in sizes], rim_brightness_se=[float(v) for v in se],
+               sizes_distinct=apart, ranked_as_predicted=bool(agree))
+    if gaps.min() >= MIN_SIZE_CONTRAST and apart and agree:
+        out.update(shift=int(shift), decided=True)
+    else:
+        out["note"] = "the types' microimages are too alike in size; a target image decides"
+    return out
+
+
+def _shift_types(fit: LatticeFit, shift: int, pattern: str, n: int) -> LatticeFit:
+    """``fit`` with its index origin moved by the smallest lattice step ``m`` that makes index
+    type ``t`` the focal length ``(t + shift) mod n`` (``site_type`` of the new indices)."""
+    from dataclasses import replace
+    if shift % n == 0:
+        return fit
+    ts, tt, sp, th = fit.params
+    cands = [(ma, mb) for ma in range(-n, n + 1) for mb in range(-n, n + 1)
+             if ((ma - mb) if pattern == "hex" else (ma + mb)) % n == (-shift) % n]
+    step = lambda m: sp * (_rot(th) @ lattice_basis(pattern) @ np.asarray(m, float))      # noqa: E731
+    m = min(cands, key=lambda m: float(np.linalg.norm(step(m))))        # the smallest move
+    params = fit.params.copy()
+    params[:2] += step(m)
+    return replace(fit, params=params, ab=fit.ab - np.asarray(m))
 
 
 # -- writing --------------------------------------------------------------------------------------

@@ -27,12 +27,20 @@ def lattice_centres(rows, cols, pixel_pitch, pitch, rotation_deg, offset, k, pat
 
 def white(rows=320, cols=320, pixel_pitch=0.032, pitch=0.2, rotation=0.0, offset=(0.0, 0.0), k=114.2 / 112.0,
           pattern="hex", radius=0.088, edge=0.012, peak=2500.0, dark=64.0, read=2.0, prnu=0.01,
-          bayer=(1.0, 0.8, 0.8, 0.6), seed=0, dead=None, hot=0, det_off=(0.0, 0.0), falloff=0.0):
+          bayer=(1.0, 0.8, 0.8, 0.6), seed=0, dead=None, hot=0, det_off=(0.0, 0.0), falloff=0.0,
+          type_radii=None):
     """(raw uint16 counts (rows, cols), truth dict).  ``dead``: (row, col, size) of a square
     cluster of dead pixels; ``hot``: how many hot pixels; ``falloff``: relative brightness
-    lost per mm² from the main lens's axis (cos⁴-like vignetting)."""
+    lost per mm² from the main lens's axis (cos⁴-like vignetting); ``type_radii``: a disk radius
+    per focal-length type ((a - b) mod n for hex, (a + b) mod n for rect) instead of ``radius``."""
     rng = np.random.default_rng(seed)
-    centres, _ = lattice_centres(rows, cols, pixel_pitch, pitch, rotation, offset, k, pattern, det_off)
+    centres, ab = lattice_centres(rows, cols, pixel_pitch, pitch, rotation, offset, k, pattern, det_off)
+    if type_radii is not None:
+        n = len(type_radii)
+        types = ((ab[:, 0] - ab[:, 1]) if pattern == "hex" else (ab[:, 0] + ab[:, 1])) % n
+        radii = np.asarray(type_radii, float)[types]
+    else:
+        radii = np.full(len(centres), radius)
     sub = 4
     rr = (np.arange(rows * sub) + 0.5) / sub - 0.5
     cc = (np.arange(cols * sub) + 0.5) / sub - 0.5
@@ -41,7 +49,8 @@ def white(rows=320, cols=320, pixel_pitch=0.032, pitch=0.2, rotation=0.0, offset
     S, T = np.meshgrid(s, t)                      # (rows*sub, cols*sub)
     from scipy.spatial import cKDTree
     d, i = cKDTree(centres).query(np.column_stack([S.ravel(), T.ravel()]))
-    disk = 0.5 * (1 - np.tanh((d - radius) / edge))
+    disk = 0.5 * (1 - np.tanh((d - radii[i]) / edge))      # the same flux in each: fainter when larger
+    disk *= (radius / radii[i]) ** 2
     axis = -np.asarray(det_off, float)
     c = centres[i]
     bright = 1 - falloff * ((c[:, 0] - axis[0]) ** 2 + (c[:, 1] - axis[1]) ** 2)
@@ -78,3 +87,54 @@ def dark(rows=320, cols=320, dark=64.0, read=2.0, seed=0, hot=0):
     if hot:
         counts[hot_pixels(rows, cols, hot, seed)] += 800
     return np.clip(np.round(counts), 0, 4095).astype(np.uint16)
+
+
+def texture(x, y, seed=5, n=40, shortest=0.3, longest=1.2):
+    """A random smooth texture (sum of ``n`` sinusoids, wavelengths ``shortest``..``longest`` mm)."""
+    rng = np.random.default_rng(seed)
+    out = np.zeros(np.shape(x))
+    for _ in range(n):
+        lam = rng.uniform(shortest, longest)
+        ang, ph = rng.uniform(0, np.pi), rng.uniform(0, 2 * np.pi)
+        out += np.cos(2 * np.pi / lam * (np.cos(ang) * x + np.sin(ang) * y) + ph)
+    return np.clip(0.5 + 0.25 * out / np.sqrt(n / 2), 0.02, 1.0)
+
+
+def target(distance_from_lens=112.0, z=743.0, f=105.0, dd=2.2, rows=320, cols=320, pixel_pitch=0.032, pitch=0.2,
+           rotation=0.0, offset=(0.0, 0.0), pattern="hex", radius=0.088, edge=0.012, peak=2500.0, dark=64.0,
+           read=2.0, seed=0, focal_lengths=(2.8, 3.0, 3.2), bayer=(1.0, 0.8, 0.8, 0.6)):
+    """(raw counts, truth): the analytic white's microimages filled with a textured plane ``z``
+    mm in front of a main lens of focal length ``f``: pixel P of the microimage of lenslet L
+    sees the intermediate image at X = L + (P - L) a / dd (a = v - distance), each lenslet
+    type's microimage blurred by its defocus (a Gaussian of its blur circle's radius)."""
+    from scipy import ndimage
+    rng = np.random.default_rng(seed)
+    v = f * z / (z - f)
+    a = v - distance_from_lens
+    k = (distance_from_lens + dd) / distance_from_lens
+    centres, ab = lattice_centres(rows, cols, pixel_pitch, pitch, rotation, offset, k, pattern)
+    types = ((ab[:, 0] - ab[:, 1]) if pattern == "hex" else (ab[:, 0] + ab[:, 1])) % len(focal_lengths)
+    lens = centres / k
+    sub = 3
+    rr = (np.arange(rows * sub) + 0.5) / sub - 0.5
+    cc = (np.arange(cols * sub) + 0.5) / sub - 0.5
+    S, T = np.meshgrid(((cols - 1) / 2 - cc) * pixel_pitch, (rr - (rows - 1) / 2) * pixel_pitch)
+    from scipy.spatial import cKDTree
+    d, i = cKDTree(centres).query(np.column_stack([S.ravel(), T.ravel()]))
+    disk = (0.5 * (1 - np.tanh((d - radius) / edge))).reshape(S.shape)
+    L = lens[i]
+    X = L[:, 0] + (S.ravel() - L[:, 0]) * a / dd
+    Y = L[:, 1] + (T.ravel() - L[:, 1]) * a / dd
+    tex = texture(X, Y).reshape(S.shape)
+    out = np.zeros(S.shape)
+    ty = types[i].reshape(S.shape)
+    for t, fl in enumerate(focal_lengths):
+        blur_mm = 0.1 * abs(1 - dd * (1 / fl + 1 / a))           # the blur circle's radius (lenslet radius 0.1)
+        sig = blur_mm / pixel_pitch * sub / 2
+        layer = ndimage.gaussian_filter(tex, sig) if sig > 0.05 else tex
+        out[ty == t] = layer[ty == t]
+    img = (out * disk).reshape(rows, sub, cols, sub).mean(axis=(1, 3))
+    phase = 2 * (np.arange(rows)[:, None] % 2) + np.arange(cols)[None, :] % 2
+    img = img * np.asarray(bayer)[phase]                 # the same colour response as the white image
+    counts = rng.poisson(peak * img) + dark + read * rng.standard_normal((rows, cols))
+    return np.clip(np.round(counts), 0, 4095).astype(np.uint16), {"a": a, "v": v}
