@@ -8,6 +8,8 @@
     flame-tomography demo [--out DIR]
     flame-tomography calibrate-cameras SCENE --images DIR --target T.toml --out OUT.toml [--cameras a,b]
                                        [--intrinsics] [--undistort DIR] [--refine-from-flame DIR]
+    flame-tomography calibrate WHITE [--dark D] --scene SCENE --camera NAME [--out OUT.toml]
+                               [--target IMG --target-distance MM]     (microlens array: cli_microlens.py)
     flame-tomography study angular SCENE | study reconstruction
     flame-tomography bench [--problem small|medium|paper|authors] | --reconstruction | --sequence | --scaling N...
                                                       (--reconstruction: images on disk to recon.vdb, by phase)
@@ -27,7 +29,7 @@ import traceback
 import warnings
 from pathlib import Path
 
-from . import cli_calibrate
+from . import cli_calibrate, cli_microlens
 from .cli_reconstruct import CHECKPOINT, run_reconstruct, warnings_to_stderr
 from .io import FileFormatError
 from .measurements import MeasurementError
@@ -374,6 +376,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--quiet", action="store_true")
     d.set_defaults(func=cmd_demo)
     cli_calibrate.add_parser(sub)
+    cli_microlens.add_parser(sub)
     return p
 
 

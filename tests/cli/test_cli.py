@@ -32,6 +32,7 @@ COMMANDS = {
     "study reconstruction": {"--out", "--backend", "--device", "--quick"},
     "calibrate-cameras": {"--images", "--target", "--out", "--cameras", "--intrinsics", "--undistort",
                           "--refine-from-flame", "--backend", "--device"},
+    "calibrate": {"--dark", "--scene", "--camera", "--out", "--target", "--target-distance", "--quiet"},
 }
 
 
