@@ -63,6 +63,8 @@ __all__ = [
     "line_integrals",
     "camera_ray_radiance",
     "lenslet_centres",
+    "uniform_radiance",
+    "plane_radiance",
     "render",
     "render_forward",
     "nsd",
@@ -206,6 +208,35 @@ def camera_ray_radiance(scene: dict, cam: dict, volume, s, t, u, v) -> np.ndarra
     if tuple(np.shape(volume)) != tuple(shape):
         raise ValueError(f"volume shape {np.shape(volume)} != scene shape {tuple(shape)}")
     return line_integrals(origins, dirs, volume, vs, lo, lam_max=0.0)
+
+
+def uniform_radiance(value: float = 1.0):
+    """A white source: radiance ``value`` on every ray that enters the main lens (a uniform
+    diffuser filling its aperture), for ``render(..., radiance=...)``."""
+    def radiance(s, t, u, v):
+        return np.full(np.size(s), float(value))
+    return radiance
+
+
+def plane_radiance(distance: float, texture):
+    """A flat target perpendicular to the optical axis ``distance`` mm in front of the main
+    lens: a ray's radiance is ``texture(x, y)`` (camera-frame x right, y up, mm from the
+    axis) where it leaves the plane, for ``render(..., radiance=...)``."""
+    def radiance(s, t, u, v):
+        # the ray through (s, t, 0) along (u, v, 1) crosses z_c = -distance at λ = -distance
+        return np.asarray(texture(np.ravel(s) - distance * np.ravel(u), np.ravel(t) - distance * np.ravel(v)),
+                          dtype=np.float64)
+    return radiance
+
+
+def _passes_stop(stop, sL, tL, u1, v1):
+    """Rays leaving the main lens at (sL, tL) with slopes (u1, v1) that clear a second
+    circular stop ``stop = (distance behind the lens, radius)`` centred on the axis (a lens
+    barrel: the field-dependent vignetting of a real main lens); all when ``stop`` is None."""
+    if stop is None:
+        return np.ones(np.shape(sL), dtype=bool)
+    z, rad = stop
+    return (sL + z * u1) ** 2 + (tL + z * v1) ** 2 <= rad * rad
 
 
 # --------------------------------------------------------------------------
@@ -361,21 +392,30 @@ def _nearest_lenslet(cam: dict, s: np.ndarray, t: np.ndarray):
 # backward renderer
 # --------------------------------------------------------------------------
 
-def render(scene: dict, camera_name: str, volume, samples_per_pixel: int, seed: int):
+def render(scene: dict, camera_name: str, volume, samples_per_pixel: int, seed: int, radiance=None,
+           stop=None):
     """Monte Carlo image (rows, cols) and its standard error, both float64.
 
     ``samples_per_pixel`` is per pixel (single lens) or per (pixel, lenslet)
     pair that can carry light (plenoptic), rounded to ``B · m²`` (see the
     module docstring).  The result depends only on the arguments.
+    ``radiance``: instead of the volume (then None), the radiance of scene-side
+    rays at the main lens, ``radiance(s, t, u, v)`` in the camera frame
+    (``uniform_radiance``, ``plane_radiance``).  ``stop``: a second aperture
+    behind the main lens (``_passes_stop``), which the project's model lacks.
     """
     cam = _find_camera(scene, camera_name)
-    volume = np.asarray(volume, dtype=np.float64)
+    if radiance is None:
+        volume = np.asarray(volume, dtype=np.float64)
+
+        def radiance(s, t, u, v):
+            return camera_ray_radiance(scene, cam, volume, s, t, u, v)
     rng = np.random.default_rng(seed)
     kind = cam.get("kind", "single_lens")
     if kind == "single_lens":
-        acc, w, shape = _backward_single(scene, cam, volume, samples_per_pixel, rng)
+        acc, w, shape = _backward_single(cam, radiance, stop, samples_per_pixel, rng)
     elif kind == "plenoptic":
-        acc, w, shape = _backward_plenoptic(scene, cam, volume, samples_per_pixel, rng)
+        acc, w, shape = _backward_plenoptic(cam, radiance, stop, samples_per_pixel, rng)
     else:
         raise ValueError(f"unknown camera kind {kind!r}")
     n_b = acc.shape[1]
@@ -398,7 +438,7 @@ def _detector_offset(cam: dict) -> tuple[float, float]:
     return float(s), float(t)
 
 
-def _backward_single(scene, cam, volume, spp, rng):
+def _backward_single(cam, radiance, stop, spp, rng):
     f = float(cam["lens"]["focal_length"])
     R = float(cam["lens"]["radius"])
     D = float(cam["detector"]["distance"])
@@ -421,9 +461,11 @@ def _backward_single(scene, cam, volume, spp, rng):
         td = T[sl, None, None] + (pp[..., 1] - 0.5) * pitch
         sL, tL = disk[..., 0], disk[..., 1]
         # slope behind the lens (travelling +z_c from lens to detector), then undo the lens
-        u = (sd - sL) / D + sL / f
-        v = (td - tL) / D + tL / f
-        L = camera_ray_radiance(scene, cam, volume, sL, tL, u, v)
+        u1, v1 = (sd - sL) / D, (td - tL) / D
+        u, v = u1 + sL / f, v1 + tL / f
+        hit = _passes_stop(stop, sL, tL, u1, v1)
+        L = np.zeros(hit.shape)
+        L[hit] = radiance(sL[hit], tL[hit], u[hit], v[hit])
         acc[sl] = L.reshape(k, n_b, n).mean(axis=-1)
     w = pitch * pitch * math.pi * R * R / (D * D)
     return acc, w, (rows, cols)
@@ -480,7 +522,7 @@ def _plenoptic_pairs(cam):
     return np.concatenate(pix), np.concatenate(cs), np.concatenate(ct), np.concatenate(fs)
 
 
-def _backward_plenoptic(scene, cam, volume, spp, rng):
+def _backward_plenoptic(cam, radiance, stop, spp, rng):
     f, R, r, fls, Dmm, Dmd = _plenoptic_optics(cam)
     cols, rows, pitch = _detector(cam)
     n_b, m = _batch_layout(spp)
@@ -511,13 +553,13 @@ def _backward_plenoptic(scene, cam, volume, spp, rng):
         # back to the main lens plane
         sL = sm - Dmm * u1
         tL = tm - Dmm * v1
-        hit = sL * sL + tL * tL <= R * R
+        hit = (sL * sL + tL * tL <= R * R) & _passes_stop(stop, sL, tL, u1, v1)
         # undo the main lens
         u0 = u1 + sL / f
         v0 = v1 + tL / f
         L = np.zeros(hit.shape)
         if np.any(hit):
-            L[hit] = camera_ray_radiance(scene, cam, volume, sL[hit], tL[hit], u0[hit], v0[hit])
+            L[hit] = radiance(sL[hit], tL[hit], u0[hit], v0[hit])
         np.add.at(acc, pix[sl], L.reshape(k, n_b, n).mean(axis=-1))
     w = pitch * pitch * math.pi * r * r / (Dmd * Dmd)
     return acc, w, (rows, cols)
