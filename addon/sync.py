@@ -369,7 +369,7 @@ def _table_dict(flds, holder, where, scene=None, target_dir=None, placement=None
             v = file_value(f, holder, where + (f".{f.table}" if f.table else ""), scene, target_dir)
         else:
             v = placement[f.attr]
-        if v is not None and not (f.omit_default and v == f.default):
+        if v is not None and not (f.omit_default and v == schema._plain(f.default)):   # vectors: lists
             (d.setdefault(f.table, {}) if f.table else d)[f.key] = v
     return d
 
@@ -578,8 +578,8 @@ def drawing_keys(scene, c, fls) -> tuple[str, dict]:
     changes that part in place."""
     mla = _lattice(c, fls)
     index_of = {f: i for i, f in enumerate(fls)}
-    topology = repr((mla.pattern, mla.lattice_pitch, tuple(c.pixels), c.pitch, mm_per_unit(scene), MAX_LENSLETS,
-                     [index_of[f] for f in fls]))
+    topology = repr((mla.pattern, mla.lattice_pitch, mla.rotation, tuple(mla.offset), tuple(c.detector_offset),
+                     tuple(c.pixels), c.pitch, mm_per_unit(scene), MAX_LENSLETS, [index_of[f] for f in fls]))
     return topology, {"radius": repr(c.mla_radius), "sensor": repr(c.mla_distance_to_detector),
                       "focal_lengths": repr(fls)}
 
@@ -599,14 +599,17 @@ def _lenslet_materials(me, fls):
 
 def _lenslet_mesh(name, scene, c, fls):
     """Disks of the lenslets over the sensor (plus the sensor itself, ``distance_to_detector``
-    behind), in the array's local frame (s, t) = (x, y), Blender units."""
+    behind), in the array's local frame (s, t) = (x, y) about the main lens's axis, Blender
+    units: the sensor's centre at ``detector.offset``, the lattice turned by the array's
+    ``rotation`` and shifted by its ``offset`` from there (README "Microlens arrays")."""
     mla = _lattice(c, fls)
     half_s, half_t = c.pixels[0] * c.pitch / 2, c.pixels[1] * c.pitch / 2
+    o_s, o_t = (float(v) for v in c.detector_offset)
     p = mla.lattice_pitch
     cell = p * p * (math.sqrt(3) / 2 if mla.pattern == "hex" else 1.0)
     total = 4 * half_s * half_t / cell                       # about how many cover the sensor
     shrink = min(1.0, math.sqrt(MAX_LENSLETS / total)) if total > 0 else 1.0
-    lenslets = mla.lenslets(half_s * shrink, half_t * shrink)
+    lenslets = mla.lenslets(half_s * shrink, half_t * shrink, origin=(o_s, o_t))
     n = len(lenslets)
     seg = 16 if n <= 5000 else 8
     k = 1.0 / mm_per_unit(scene)
@@ -616,8 +619,9 @@ def _lenslet_mesh(name, scene, c, fls):
     verts = np.zeros((n * seg + 4, 3))
     verts[:n * seg, :2] = (centres[:, None, :] + _ring(seg, c.mla_radius)[None, :, :]).reshape(-1, 2) * k
     z = c.mla_distance_to_detector * k
-    verts[n * seg:] = [(-half_s * k, -half_t * k, z), (-half_s * k, half_t * k, z),
-                       (half_s * k, half_t * k, z), (half_s * k, -half_t * k, z)]   # facing the lens (-z)
+    verts[n * seg:] = [((o_s - half_s) * k, (o_t - half_t) * k, z), ((o_s - half_s) * k, (o_t + half_t) * k, z),
+                       ((o_s + half_s) * k, (o_t + half_t) * k, z),
+                       ((o_s + half_s) * k, (o_t - half_t) * k, z)]   # facing the lens (-z)
     loop_start = np.append(np.arange(n) * seg, n * seg).astype(np.int32)
     me = bpy.data.meshes.new(name)
     me.vertices.add(len(verts))
