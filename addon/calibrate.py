@@ -2,8 +2,16 @@
 cameras").  It reads the set-up as a scene, lets the backend find the board's corners and
 the poses, then moves the camera objects (and, with intrinsics, their detector distance and
 offset) in one undo step and shows the board as a checkered plane where the target file
-puts it."""
+puts it.
+
+*Calibrate from White Image*: a thin face over ``backend.microlens_calibration`` (README,
+"Using a real plenoptic camera") for one plenoptic camera: the array's fitted settings and
+the weights image in one undo step, and the white image with the fitted centres as an image
+datablock (packed into the .blend)."""
 from __future__ import annotations
+
+import importlib.util
+import sys
 
 import bpy
 from bpy.props import BoolProperty, StringProperty
@@ -11,7 +19,7 @@ from mathutils import Matrix, Vector
 
 from ..backend import schema
 from ..backend.scene import SceneError
-from . import sync
+from . import paths, sync
 from .units import to_units
 
 TARGET_OBJECT = "Calibration Target"
@@ -98,4 +106,120 @@ class FLAMETOMO_OT_calibrate_cameras(bpy.types.Operator):
         return context.window_manager.invoke_props_dialog(self)
 
 
-CLASSES = (FLAMETOMO_OT_calibrate_cameras,)
+#: what the white-image calibration needs beyond the extension's own dependencies (the bpy 5.2
+#: extension ships without SciPy)
+WHITE_MODULES = ("scipy",)
+WHITE_FIX = (f"install it into this Blender's Python: {sys.executable} -m pip install scipy; or run `flame-tomography "
+             f"calibrate WHITE --scene SCENE --camera NAME --out OUT.toml` outside Blender and import OUT.toml")
+#: the camera's settings a white-image calibration changes (README "Using a real plenoptic camera")
+WHITE_KEYS = {"microlens_array": ("distance_from_lens", "pitch", "rotation", "offset", "focal_lengths"),
+              "detector": ("offset",)}
+
+
+def white_calibration_missing() -> str | None:
+    """Why *Calibrate from White Image* cannot run in this Blender (a module it lacks), else None."""
+    missing = [m for m in WHITE_MODULES if importlib.util.find_spec(m) is None]
+    if missing:
+        return f"Calibrate from White Image needs {', '.join(missing)}, which this Blender's Python lacks: {WHITE_FIX}"
+    return None
+
+
+def white_picture(name: str, rgb, stored_path: str):
+    """The picture (rows, cols, 3 uint8, top row first) as the image datablock ``name``,
+    packed into the .blend (it survives a moved folder) and named after ``stored_path``."""
+    import numpy as np
+    rows, cols = rgb.shape[:2]
+    img = bpy.data.images.get(name)
+    if img is not None and tuple(img.size) != (cols, rows):
+        bpy.data.images.remove(img)
+        img = None
+    if img is None:
+        img = bpy.data.images.new(name, cols, rows, alpha=False)
+    rgba = np.ones((rows, cols, 4), np.float32)
+    rgba[:, :, :3] = np.asarray(rgb, np.float32)[::-1] / 255.0       # Blender's rows run bottom-up
+    img.pixels.foreach_set(rgba.ravel())
+    img.filepath_raw = stored_path
+    img.file_format = "PNG"
+    img.pack()
+    img.use_fake_user = True            # kept in the .blend though nothing displays it yet
+    return img
+
+
+class FLAMETOMO_OT_calibrate_white(bpy.types.Operator):
+    """The plenoptic camera's microlens array (pitch, rotation, offset, the main lens's axis) from a white image
+    (a uniform diffuser over the main lens); shows the white image with the fitted microimage centres"""
+    bl_idname = "flametomo.calibrate_white"
+    bl_label = "Calibrate from White Image"
+    bl_options = {"REGISTER", "UNDO"}           # the array's settings and the weights: one undo step
+
+    camera: StringProperty(name="Camera", description="The plenoptic camera object to calibrate")
+    filepath: StringProperty(name="White Image", subtype="FILE_PATH",
+                             description="The white image: a uniform diffuser filling the main lens, raw "
+                                         "(TIFF/PNG/EXR)")
+    dark: StringProperty(name="Dark Frame", subtype="FILE_PATH",
+                         description="Optional dark frame (same exposure, lens capped); empty: the camera's dark "
+                                     "frame or dark level")
+    filter_glob: StringProperty(default="*.tif;*.tiff;*.png;*.exr", options={"HIDDEN"})
+
+    @classmethod
+    def description(cls, context, properties):
+        return white_calibration_missing() or cls.__doc__
+
+    def execute(self, context):
+        scene = context.scene
+        missing = white_calibration_missing()
+        ob = bpy.data.objects.get(self.camera) if self.camera else sync.camera_for(context.active_object)
+        try:
+            if missing:
+                raise SceneError(missing)
+            if ob is None or ob.flametomo.role != "CAMERA":
+                raise SceneError("Calibrate from White Image: choose a plenoptic camera (none given)")
+            name = sync.model_name(ob)
+            if not self.filepath:
+                raise SceneError(f"camera {name!r}: no white image given; choose the white image file")
+            white = paths.absolute(self.filepath)
+            dark = paths.absolute(self.dark) if self.dark else None
+            from ..backend.microlens_calibration import calibrate_white
+            cal = calibrate_white(sync.scene_from_blender(scene), name, white, dark=dark)
+            folder = paths.output_dir(scene) / "calibration"
+            weights = folder / f"{name}_weights.exr"
+            from ..backend.io import write_image, write_json
+            write_image(weights, cal.weights)
+            report = cal.report()
+            report.pop("_unused_rc", None)
+            write_json(folder / f"{name}_report.json", report)
+        except (SceneError, OSError, ValueError) as e:   # the backend's messages: one line each
+            self.report({"ERROR"}, str(e))
+            return {"CANCELLED"}
+        new = cal.scene.camera(name)
+        kind = type(new)
+        d = schema.camera_dict(new)
+        flds = [f for f in schema.camera_fields(kind) if f.key in WHITE_KEYS.get(f.table, ())]
+        c = ob.flametomo.camera
+        with sync.suspended():
+            sync.apply_values(c, flds, d, kind)
+            for key, path in (("weights", weights), ("white", white), ("dark", dark)):
+                if path is not None:
+                    setattr(c, schema.prop_name(schema.field_at("camera", "measurement", key)), paths.stored(str(path)))
+        sync.sync_camera(ob, scene)
+        img = white_picture(f"{name}.white", cal.picture(), paths.stored(str(folder / f"{name}_white.png")))
+        for area in context.screen.areas if context.screen else ():
+            if area.type == "IMAGE_EDITOR":
+                area.spaces.active.image = img
+        m = report["microlens_array"]
+        off_um = [v * 1000 for v in m["offset"]]
+        self.report({"INFO"}, f"{name}: pitch {m['pitch']:.6g} mm, rotation {m['rotation']:.4f}°, offset "
+                    f"({off_um[0]:.2f}, {off_um[1]:.2f}) µm from {len(cal.centres)} microimages, residual "
+                    f"{report['residual_px']['rms']:.3f} px rms; picture: image {img.name!r}")
+        return {"FINISHED"}
+
+    def invoke(self, context, event):
+        missing = white_calibration_missing()
+        if missing:
+            self.report({"ERROR"}, missing)
+            return {"CANCELLED"}
+        context.window_manager.fileselect_add(self)
+        return {"RUNNING_MODAL"}
+
+
+CLASSES = (FLAMETOMO_OT_calibrate_cameras, FLAMETOMO_OT_calibrate_white)

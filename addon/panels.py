@@ -134,6 +134,13 @@ def _lenslet_notes(box, ob, c):
         box.label(text=f"{drawn} lenslets" if drawn == total else f"about {total} lenslets; the central {drawn} drawn")
     for w in checks.microimages(ob):
         _wrapped(box, w)
+    if mla is not None:
+        from .calibrate import white_calibration_missing
+        missing = white_calibration_missing()
+        if missing:
+            _wrapped(box, missing, icon="INFO")
+        else:
+            box.operator("flametomo.calibrate_white", icon="IMAGE_DATA").camera = ob.name
 
 
 def _image_pointer(box, ob, c):

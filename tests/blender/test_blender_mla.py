@@ -80,3 +80,127 @@ def test_drawn_lattice_follows_rotation_and_offset(fresh, tmp_path):
     assert exported["microlens_array"]["rotation"] == pytest.approx(ROTATION)
     assert exported["microlens_array"]["offset"] == pytest.approx(list(OFFSET))
     assert exported["detector"]["offset"] == pytest.approx(list(DETECTOR))
+
+
+TRUE = dict(rotation=0.3, offset=(0.004, -0.003), detector_offset=(0.02, -0.01), pitch=0.2002)
+
+
+def _raw_files(request, folder):
+    """The nominal scene (Table VI small plenoptic camera, raw measurement keys) and a white and
+    a dark frame of the true array from the synthetic raw camera, in ``folder``."""
+    import sys
+    from pathlib import Path
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    import raw_camera as rc
+
+    from flame_tomography.backend.scene import Scene
+    cache = request.config.cache.mkdir("flame_tomography_renders") if getattr(request.config, "cache", None) \
+        else folder / "renders"
+    cam = rc.RawCamera(**TRUE, seed=3, cache_dir=cache)
+    cam.white(folder / "white.tif")
+    cam.dark(folder / "dark.tif")
+    d = cam.nominal_scene
+    d["camera"][0]["measurement"] = {"bayer_pattern": "RGGB", "bit_depth": 12}
+    (folder / "scene.toml").write_text(Scene.from_dict(d).to_toml())
+    return cam
+
+
+def test_calibrate_from_white_image(fresh, tmp_path, request):
+    """The operator on a plenoptic camera: the array's settings become the fitted ones (near the
+    truth), one undo restores them all, the weights image is set (relative to the .blend) and
+    the white image with the fitted centres is a packed image; all survive saving, moving the
+    folder and reopening."""
+    pytest.importorskip("scipy")
+    import shutil
+
+    from flame_tomography.addon import calibrate, sync
+    bpy = fresh
+    project = tmp_path / "project"
+    project.mkdir()
+    _raw_files(request, project)
+    assert bpy.ops.flametomo.import_scene(filepath=str(project / "scene.toml")) == {"FINISHED"}
+    assert bpy.ops.wm.save_as_mainfile(filepath=str(project / "flame.blend")) == {"FINISHED"}
+    (ob,) = sync.camera_objects(bpy.context.scene)
+    c = ob.flametomo.camera
+    before = (c.mla_rotation, tuple(c.mla_offset), c.mla_pitch, tuple(c.detector_offset), c.measurement_weights)
+    assert before == (0.0, (0.0, 0.0), 0.0, (0.0, 0.0), "")
+    assert bpy.ops.flametomo.calibrate_white(camera=ob.name, filepath=str(project / "white.tif"),
+                                             dark=str(project / "dark.tif")) == {"FINISHED"}
+
+    def check():
+        (ob,) = sync.camera_objects(bpy.context.scene)
+        c = ob.flametomo.camera
+        assert c.mla_rotation == pytest.approx(TRUE["rotation"], abs=0.01)
+        assert c.mla_pitch == pytest.approx(TRUE["pitch"], rel=3e-3)
+        assert tuple(c.detector_offset) != (0.0, 0.0)
+        assert c.measurement_weights.startswith("//") and c.measurement_white.startswith("//")
+        assert bpy.path.abspath(c.measurement_weights) and (Path(bpy.path.abspath(c.measurement_weights))).is_file()
+        img = bpy.data.images[f"{sync.model_name(ob)}.white"]
+        zoom = img.size[0] // c.pixels[0]                                 # the picture is enlarged
+        assert img.packed_file is not None and zoom >= 1 and tuple(img.size) == (zoom * c.pixels[0], zoom * c.pixels[1])
+        px = np.array(img.pixels[:]).reshape(img.size[1], img.size[0], 4)
+        assert (px[:, :, 0] > 0.9).sum() > 1000 and (px[:, :, 1] < 0.2).sum() > 0     # red crosses: the centres
+        return c.mla_rotation, tuple(c.mla_offset), c.mla_pitch, tuple(c.detector_offset)
+
+    from pathlib import Path
+    after = check()
+    # every change is made inside the one operator call, which is one undo step (the bpy module
+    # keeps no undo stack, no window: ``ed.undo`` cannot run here; its option is what can be checked)
+    assert {"REGISTER", "UNDO"} <= calibrate.FLAMETOMO_OT_calibrate_white.bl_options
+    if bpy.ops.ed.undo.poll():                                  # a real Blender with a window
+        assert bpy.ops.ed.undo() == {"FINISHED"}
+        c = sync.camera_objects(bpy.context.scene)[0].flametomo.camera
+        assert (c.mla_rotation, tuple(c.mla_offset), c.mla_pitch, tuple(c.detector_offset),
+                c.measurement_weights) == before                      # one step restores them all
+        assert bpy.ops.ed.redo() == {"FINISHED"}
+        assert check() == after
+    assert bpy.ops.wm.save_mainfile() == {"FINISHED"}
+    moved = tmp_path / "moved"
+    shutil.copytree(project, moved)
+    shutil.rmtree(project)
+    bpy.ops.wm.read_homefile(use_empty=True, use_factory_startup=True)
+    bpy.ops.wm.open_mainfile(filepath=str(moved / "flame.blend"))
+    assert check() == after
+    assert calibrate.white_calibration_missing() is None
+
+
+@pytest.mark.parametrize("bad", ["wrong size", "no lattice"])
+def test_calibrate_from_bad_white_image_is_one_message(fresh, tmp_path, bad):
+    pytest.importorskip("scipy")
+    import sys
+    from pathlib import Path
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    import raw_camera as rc
+    import scenes
+
+    from flame_tomography.addon import sync
+    from flame_tomography.backend.scene import Scene
+    bpy = fresh
+    (tmp_path / "scene.toml").write_text(Scene.from_dict(scenes.scene(scenes.plenoptic(pixels=96))).to_toml())
+    rng = np.random.default_rng(0)
+    shape = (80, 96) if bad == "wrong size" else (96, 96)
+    rc.write_tiff16(tmp_path / "white.tif", rng.integers(1000, 1100, shape).astype(np.uint16))
+    assert bpy.ops.flametomo.import_scene(filepath=str(tmp_path / "scene.toml")) == {"FINISHED"}
+    (ob,) = sync.camera_objects(bpy.context.scene)
+    with pytest.raises(RuntimeError) as err:
+        bpy.ops.flametomo.calibrate_white(camera=ob.name, filepath=str(tmp_path / "white.tif"))
+    text = str(err.value)
+    assert "Traceback" not in text and ("96" in text if bad == "wrong size" else "lattice" in text), text
+    assert ob.flametomo.camera.mla_rotation == 0.0 and ob.flametomo.camera.measurement_weights == ""
+
+
+def test_calibrate_from_white_image_without_scipy_says_what_to_do(fresh, tmp_path, monkeypatch):
+    """In a Blender whose Python lacks SciPy (the bpy 5.2 extension) the operator refuses with
+    the fix in one message, and nothing changes."""
+    import importlib.util
+
+    from flame_tomography.addon import calibrate, sync
+    bpy = fresh
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "scipy" else real(name, *a))
+    assert "pip install scipy" in calibrate.white_calibration_missing()
+    assert bpy.ops.flametomo.import_scene(filepath=str(_scene_file(tmp_path))) == {"FINISHED"}
+    (ob,) = sync.camera_objects(bpy.context.scene)
+    with pytest.raises(RuntimeError, match="needs scipy, which this Blender's Python lacks"):
+        bpy.ops.flametomo.calibrate_white(camera=ob.name, filepath=str(tmp_path / "white.tif"))
+    assert ob.flametomo.camera.mla_rotation == pytest.approx(ROTATION)
