@@ -10,7 +10,6 @@ the fit's residuals), ``<camera>_weights.exr`` and ``<camera>_white.png``.
 """
 from __future__ import annotations
 
-import argparse
 from pathlib import Path
 
 

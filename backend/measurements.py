@@ -182,9 +182,13 @@ def bayer_sites(shape, channel: str, orientation: str = "upright", pattern: str 
 HOT_SIGMAS = 8.0
 #: the smallest dark-frame spread assumed (counts): a quantized dark frame can have a MAD of 0
 MIN_DARK_SPREAD = 0.5
-#: a dead pixel: in a lit part of the white image, below this fraction of the model's prediction
-#: (relative to the median of its Bayer colour)
+#: a dead pixel: in a lit part of the white image, below this fraction of what its neighbours
+#: predict (``white_prediction``)
 DEAD_FRACTION = 0.5
+#: vignetted away: a lit pixel (by the model) whose white is below this fraction of the model's
+#: white (relative flat field; e.g. a lens barrel cutting the corners' microimages, which the
+#: model lacks): dividing by so small a flat would only amplify noise
+VIGNETTED_FRACTION = 0.25
 #: lit: where the model's white image is at least this fraction of its 99th percentile (the
 #: microimages' cores; their rims and the gaps between them are left uncorrected)
 LIT_FRACTION = 0.5
@@ -216,9 +220,52 @@ def relative_flat(white: np.ndarray, model_white: np.ndarray, phases: np.ndarray
     return flat, lit
 
 
-def dead_pixels(flat: np.ndarray, lit: np.ndarray) -> np.ndarray:
-    """Boolean mask of the lit pixels whose white value is far below the model's (``DEAD_FRACTION``)."""
-    return lit & (flat < DEAD_FRACTION)
+def microimage_steps(camera) -> np.ndarray:
+    """(m, 2) (row, col) px: the steps from a microimage to its nearest neighbours on the sensor
+    (the lenslet lattice's, magnified ``(D_μm + D_μd)/D_μm``, README "Microlens arrays")."""
+    mla = camera.microlens_array
+    k = (mla.distance_from_lens + mla.distance_to_detector) / mla.distance_from_lens
+    th = np.radians(mla.rotation)
+    if mla.pattern == "hex":
+        units = [(1.0, 0.0), (0.5, np.sqrt(3) / 2), (-0.5, np.sqrt(3) / 2)]
+    else:
+        units = [(1.0, 0.0), (0.0, 1.0)]
+    out = []
+    for u, v in units:
+        s = k * mla.lattice_pitch * (np.cos(th) * u - np.sin(th) * v)
+        t = k * mla.lattice_pitch * (np.sin(th) * u + np.cos(th) * v)
+        out += [(t / camera.pitch, -s / camera.pitch), (-t / camera.pitch, s / camera.pitch)]   # (row, col)
+    return np.array(out)
+
+
+def white_prediction(white: np.ndarray, camera, phases: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(levelled, predicted)``: the dark-subtracted white image with each Bayer colour scaled to
+    the same level, and each pixel's value as its neighbours predict it: for a plenoptic camera
+    the median of the same place in the neighbouring microimages (one lattice step away,
+    interpolated), which holds whatever vignetting the optics add; else the median of the
+    5 × 5 pixels around it."""
+    from scipy import ndimage
+    w = np.array(white, np.float64)
+    for p in range(4):
+        sel = phases == p
+        if sel.any():
+            level = float(np.percentile(w[sel], 90))
+            if level > 0:
+                w[sel] /= level
+    if getattr(camera, "microlens_array", None) is None:
+        return w, ndimage.median_filter(w, size=5, mode="nearest")
+    r, c = np.mgrid[0:w.shape[0], 0:w.shape[1]].astype(np.float64)
+    samples = [ndimage.map_coordinates(w, [r + dr, c + dc], order=1, mode="constant", cval=np.nan)
+               for dr, dc in microimage_steps(camera)]
+    return w, np.nanmedian(np.stack(samples), axis=0)
+
+
+def dead_pixels(levelled: np.ndarray, predicted: np.ndarray) -> np.ndarray:
+    """Boolean mask of the lit pixels (the prediction at least ``LIT_FRACTION`` of its 99th
+    percentile) whose white value is far below the prediction (``DEAD_FRACTION``)."""
+    pred = np.where(np.isfinite(predicted), predicted, 0.0)
+    lit = pred >= LIT_FRACTION * float(np.percentile(pred, 99))
+    return lit & (levelled < DEAD_FRACTION * pred)
 
 
 def model_white_image(camera) -> np.ndarray:
@@ -269,6 +316,7 @@ class FlatField:
     flat: np.ndarray | None           # divides each dark-subtracted image (``relative_flat``)
     dead: np.ndarray | None           # bool: from the white frame
     notes: list[str] = field(default_factory=list)
+    vignetted: np.ndarray | None = None   # bool: the white far below the model's (VIGNETTED_FRACTION)
 
 
 _FLAT_FIELDS: dict = {}
@@ -307,7 +355,7 @@ def flat_field(scene: Scene, name: str) -> FlatField:
         return _FLAT_FIELDS[key]
     notes: list[str] = []
     dark: np.ndarray | float = 0.0
-    hot = flat = dead = None
+    hot = flat = dead = vignetted = None
     if meas.dark:
         dark = raw_frame(scene, name, _measurement_file(scene, name, "dark", meas.dark), "dark frame")
         hot = hot_pixels(dark)
@@ -318,11 +366,13 @@ def flat_field(scene: Scene, name: str) -> FlatField:
     if meas.white:
         white = raw_frame(scene, name, _measurement_file(scene, name, "white", meas.white), "white image")
         check_dark_below_white(name, dark, white, str(meas.dark or meas.dark_level), str(meas.white))
-        flat, lit = relative_flat(white - dark, model_white_image(cam), bayer_phases(white.shape, meas.orientation))
-        dead = dead_pixels(flat, lit)
+        phases = bayer_phases(white.shape, meas.orientation)
+        flat, lit = relative_flat(white - dark, model_white_image(cam), phases)
+        dead = dead_pixels(*white_prediction(white - dark, cam, phases))
+        vignetted = lit & (flat < VIGNETTED_FRACTION) & ~dead
         notes.append(f"white image {meas.white}: divided by it over the model's white image ({int(lit.sum())} lit "
                      f"pixels corrected)")
-    out = FlatField(dark, hot, flat, dead, notes)
+    out = FlatField(dark, hot, flat, dead, notes, vignetted)
     if len(_FLAT_FIELDS) > 8:
         _FLAT_FIELDS.clear()
     _FLAT_FIELDS[key] = out
@@ -340,7 +390,7 @@ class RawCorrection:
 def raw_corrections(scene: Scene, name: str, image: np.ndarray, orientation: str = "upright") -> RawCorrection:
     """Apply camera ``name``'s raw rules (``[camera.measurement]`` saturation, dark or
     dark_level, white) to its upright ``image`` in sensor counts: pixels at or above the
-    saturation, hot pixels of the dark frame and dead pixels of the white image get mask 0;
+    saturation, hot pixels of the dark frame, dead and vignetted pixels of the white image get mask 0;
     the dark is subtracted and the image divided by the relative flat field."""
     meas = scene.measurements.get(name) or Measurement()
     img = np.asarray(image, np.float64)
@@ -356,12 +406,13 @@ def raw_corrections(scene: Scene, name: str, image: np.ndarray, orientation: str
     ff = flat_field(scene, name)
     notes += ff.notes
     img = img - ff.dark
-    for rule, bad in (("hot", ff.hot), ("dead", ff.dead)):
+    for rule, bad, why in (("hot", ff.hot, "dark frame far above its level"),
+                           ("dead", ff.dead, "white far below its neighbours"),
+                           ("vignetted", ff.vignetted, "white far below the model's white")):
         if bad is not None:
             mask[bad] = 0
             removed[rule] = int(bad.sum())
-            notes.append(f"{rule} pixels ({'dark frame' if rule == 'hot' else 'white image'}): "
-                         f"{removed[rule]} removed")
+            notes.append(f"{rule} pixels ({why}): {removed[rule]} removed")
     if ff.flat is not None:
         good = ff.flat > 0
         img = np.where(good, img / np.where(good, ff.flat, 1.0), img)

@@ -67,9 +67,8 @@ from .measurements import (
     check_dark_below_white,
     dead_pixels,
     hot_pixels,
-    model_white_image,
     raw_frame,
-    relative_flat,
+    white_prediction,
 )
 from .scene import Measurement, Scene, SceneError
 
@@ -429,12 +428,17 @@ def calibrate_white(scene: Scene, camera_name: str, white, dark=None, target=Non
         centres = subpixel_centres(img, g[~touched], spacing_px)
         moved = np.linalg.norm(centres - g[~touched], axis=1) > 0.35 * spacing_px
         use_ab, use_rc = sites[~touched][~moved], centres[~moved]
-        fit = fit_lattice(pixels_to_st(use_rc, cam), use_ab, mla.pattern, params, cam.pitch)
+        # vignetted microimages (a lens barrel cuts them: a cat's eye) are not symmetric about
+        # their chief ray; the lattice is fitted to the unvignetted ones
+        flux = microimage_flux(img, use_rc, spacing_px)
+        whole = flux >= UNVIGNETTED * float(np.percentile(flux, 95))
+        if whole.sum() < max(MIN_MICROIMAGES, MIN_WHOLE * len(flux)):
+            whole = np.ones(len(flux), bool)
+        fit = fit_lattice(pixels_to_st(use_rc[whole], cam), use_ab[whole], mla.pattern, params, cam.pitch)
         params = fit.params
-        # the model's white image of the array fitted so far finds the dead pixels
+        # the neighbouring microimages of the lattice fitted so far predict each pixel's white
         trial = _calibrated_camera(cam, params, det_off, mla.distance_from_lens)
-        flat, lit = relative_flat(white_arr - dark_val, model_white_image(trial), phases)
-        dead = dead_pixels(flat, lit) & ~bad
+        dead = dead_pixels(*white_prediction(white_arr - dark_val, trial, phases)) & ~bad
         step("microimages measured")
     assert fit is not None
     removed["dead"] = int(dead.sum())
@@ -442,15 +446,16 @@ def calibrate_white(scene: Scene, camera_name: str, white, dark=None, target=Non
               "touching_marked_pixels": int(touched.sum()), "not_found": int(moved.sum()),
               "outliers": int((~fit.inliers).sum()), "used": int(fit.inliers.sum())}
 
+    counts["vignetted"] = int((~whole).sum())
     # -- the main lens's axis from the microimages' brightness
-    axis = _axis_from_brightness(img, use_rc[fit.inliers], spacing_px, cam)
+    axis = _axis_from_brightness(flux, use_rc, cam)
     if axis["observable"]:
         det_off = -np.array(axis["axis_st_mm"])
     step("main lens axis")
 
     # -- which sites carry which focal length: the microimages' sizes in the white image
     n_types = len(mla.focal_lengths)
-    types = _types_from_white(img, use_rc[fit.inliers], fit.ab[fit.inliers], cam, spacing_px, fit.params[3])
+    types = _types_from_white(img, use_rc[whole][fit.inliers], fit.ab[fit.inliers], cam, spacing_px, fit.params[3])
     if types["decided"] and types["shift"]:
         fit = _shift_types(fit, types["shift"], mla.pattern, n_types)
     # -- the distance and pitch (and with a target, the types where the sizes cannot tell)
@@ -476,7 +481,7 @@ def calibrate_white(scene: Scene, camera_name: str, white, dark=None, target=Non
     weights[bad | dead] = 0
     new_scene = _with_camera(scene, calibrated)
     step("done")
-    return WhiteCalibration(new_scene, camera_name, use_rc[fit.inliers], weights, level, values, removed,
+    return WhiteCalibration(new_scene, camera_name, use_rc[whole][fit.inliers], weights, level, values, removed,
                             _source(white), _source(dark))
 
 
@@ -505,9 +510,14 @@ def _with_camera(scene: Scene, cam: PlenopticCamera) -> Scene:
     return Scene.from_dict(d, base_dir=scene.base_dir)
 
 
-def _axis_from_brightness(img: np.ndarray, centres_rc: np.ndarray, spacing_px: float, cam) -> dict:
-    """The main lens's axis on the sensor from the microimages' brightness (module doc): the
-    vertex of ``F = c0 + c1 s + c2 t + c3 (s² + t²)`` fitted to each microimage's light."""
+#: a microimage whose light is at least this fraction of the brightest ones' is unvignetted
+UNVIGNETTED = 0.97
+#: ... and at least this fraction of the microimages must be, else all are fitted
+MIN_WHOLE = 0.05
+
+
+def microimage_flux(img: np.ndarray, centres_rc: np.ndarray, spacing_px: float) -> np.ndarray:
+    """The mean of ``img`` within half a spacing of each centre: each microimage's light."""
     rows, cols = img.shape
     h = int(math.ceil(0.5 * spacing_px))
     dr, dc = np.mgrid[-h:h + 1, -h:h + 1]
@@ -516,7 +526,12 @@ def _axis_from_brightness(img: np.ndarray, centres_rc: np.ndarray, spacing_px: f
     q = np.clip(base[:, 1, None, None] + dc[None], 0, cols - 1)
     dist2 = (r - centres_rc[:, 0, None, None]) ** 2 + (q - centres_rc[:, 1, None, None]) ** 2
     inside = dist2 <= (0.5 * spacing_px) ** 2
-    flux = (img[r, q] * inside).sum(axis=(1, 2)) / inside.sum(axis=(1, 2))
+    return (img[r, q] * inside).sum(axis=(1, 2)) / inside.sum(axis=(1, 2))
+
+
+def _axis_from_brightness(flux: np.ndarray, centres_rc: np.ndarray, cam) -> dict:
+    """The main lens's axis on the sensor from the microimages' brightness ``flux`` (module
+    doc): the vertex of ``F = c0 + c1 s + c2 t + c3 (s² + t²)`` fitted to it."""
     st = pixels_to_st(centres_rc, cam)
     X = np.column_stack([np.ones(len(st)), st[:, 0], st[:, 1], (st ** 2).sum(axis=1)])
     coef, *_ = np.linalg.lstsq(X, flux, rcond=None)
@@ -590,7 +605,7 @@ def _lattice_values(cam, fit: LatticeFit, det_off, counts, calibrated=None) -> d
 #: searched this far either side of its nominal value, in this many steps
 TARGET_SEARCH, TARGET_STEPS = 0.3, 41
 #: a microimage's core, where its white image is bright enough to divide by (a fraction of the spacing)
-CORE = 0.42
+CORE = 0.3
 
 
 def _neighbour_pairs(ab: np.ndarray, pattern: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
