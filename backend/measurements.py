@@ -189,6 +189,9 @@ DEAD_FRACTION = 0.5
 #: white (relative flat field; e.g. a lens barrel cutting the corners' microimages, which the
 #: model lacks): dividing by so small a flat would only amplify noise
 VIGNETTED_FRACTION = 0.25
+#: dead pixels are looked for where the neighbours predict at least this fraction of the
+#: white's 99th percentile (the microimages to their rims)
+DEAD_LIT_FRACTION = 0.4
 #: lit: where the model's white image is at least this fraction of its 99th percentile (the
 #: microimages' cores; their rims and the gaps between them are left uncorrected)
 LIT_FRACTION = 0.5
@@ -261,10 +264,10 @@ def white_prediction(white: np.ndarray, camera, phases: np.ndarray) -> tuple[np.
 
 
 def dead_pixels(levelled: np.ndarray, predicted: np.ndarray) -> np.ndarray:
-    """Boolean mask of the lit pixels (the prediction at least ``LIT_FRACTION`` of its 99th
+    """Boolean mask of the lit pixels (the prediction at least ``DEAD_LIT_FRACTION`` of its 99th
     percentile) whose white value is far below the prediction (``DEAD_FRACTION``)."""
     pred = np.where(np.isfinite(predicted), predicted, 0.0)
-    lit = pred >= LIT_FRACTION * float(np.percentile(pred, 99))
+    lit = pred >= DEAD_LIT_FRACTION * float(np.percentile(pred, 99))
     return lit & (levelled < DEAD_FRACTION * pred)
 
 
@@ -445,6 +448,7 @@ def prepare_camera(scene: Scene, name: str, image, weights=None, bayer: str | No
     img = raw.image.astype(np.float32, copy=True)
     notes = list(raw.notes)
     w = _checked_weights(weights, expected, where, weights_source, cam.pixels) * raw.mask
+    sites = None
     if bayer is not None:
         sites = bayer_sites(expected, bayer, orientation, meas.bayer_pattern)
         w *= sites
@@ -475,7 +479,7 @@ def prepare_camera(scene: Scene, name: str, image, weights=None, bayer: str | No
     _check_float32_range(img, w, where, image_source)       # before weights that could hide it
     model, why = None, None
     if noise_weights:
-        model, w, why = _with_noise_weights(scene, name, img, w, bayer, image_source)
+        model, w, why = _with_noise_weights(scene, name, img, w, sites, image_source)
         if why:
             warnings.warn(why, MeasurementWarning, stacklevel=3)
             notes.append(why)
@@ -491,13 +495,13 @@ def prepare_camera(scene: Scene, name: str, image, weights=None, bayer: str | No
                              negative_pixels=int(neg.sum()), noise=model, removed=raw.removed)
 
 
-def _with_noise_weights(scene: Scene, name: str, img: np.ndarray, w: np.ndarray, bayer, source):
+def _with_noise_weights(scene: Scene, name: str, img: np.ndarray, w: np.ndarray, sites, source):
     """(the camera's noise model, ``w`` times its inverse variances as float32, a warning or
     None); when the noise cannot be estimated: (None, ``w``, why)."""
     meas = scene.measurements.get(name) or Measurement()
     valid = w > 0
     try:
-        model = estimate_noise(img, valid, bayer, meas.read_noise, meas.photons_per_unit)
+        model = estimate_noise(img, valid, sites, meas.read_noise, meas.photons_per_unit)
     except ValueError as e:
         return None, w, (f"camera {name!r}: image {source}: {e}; its weights are the weight image alone (give "
                          f"[camera.measurement] read_noise and photons_per_unit for weights from its noise)")

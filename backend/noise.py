@@ -127,10 +127,14 @@ def local_mean(image: np.ndarray, valid: np.ndarray, r: int = 1, centre: bool = 
 
 # -- estimation ----------------------------------------------------------------------------
 
-def _lattices(shape, bayer: str | None):
-    """Row/column slices of the regular sub-lattices the estimate runs on."""
+def _lattices(shape, bayer):
+    """Row/column slices of the regular sub-lattices the estimate runs on; ``bayer``: None, a
+    colour of an RGGB mosaic, or a boolean mask of the colour's sites (any pattern, turned)."""
     if bayer is None:
         return [(slice(None), slice(None))]
+    if not isinstance(bayer, str):
+        sites = np.asarray(bayer, bool)
+        return [(slice(r, None, 2), slice(c, None, 2)) for r in (0, 1) for c in (0, 1) if sites[r::2, c::2].all()]
     if bayer == "red":
         return [(slice(0, None, 2), slice(0, None, 2))]
     if bayer == "blue":
@@ -243,7 +247,7 @@ def _weighted_nonnegative_line(s, v, w, a_fixed, b_fixed):
     return min(cands, key=lambda ab: float(np.sum(w * (v - ab[0] - ab[1] * s) ** 2)))
 
 
-def estimate_noise(image, valid=None, bayer: str | None = None, read_noise: float | None = None,
+def estimate_noise(image, valid=None, bayer=None, read_noise: float | None = None,
                    photons_per_unit: float | None = None) -> NoiseModel:
     """The noise model of ``image`` (module doc); ``read_noise`` / ``photons_per_unit``
     when given are kept and only the other is estimated.  ``valid``: the pixels to use

@@ -70,7 +70,9 @@ def white(rows=320, cols=320, pixel_pitch=0.032, pitch=0.2, rotation=0.0, offset
         hot_mask = hot_pixels(rows, cols, hot, seed)
     counts[hot_mask] += 800
     raw = np.clip(np.round(counts), 0, 4095).astype(np.uint16)
-    return raw, {"dead": dead_mask, "hot": hot_mask, "pitch": pitch, "rotation": rotation, "offset": offset}
+    lit = img > 0.5 * img.max()                        # inside the microimages
+    return raw, {"dead": dead_mask, "hot": hot_mask, "lit": lit, "pitch": pitch, "rotation": rotation,
+                 "offset": offset}
 
 
 def hot_pixels(rows, cols, n, seed):
