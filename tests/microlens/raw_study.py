@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import copy
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -28,14 +29,21 @@ import raw_camera as rc  # noqa: E402
 from flame_tomography.backend.io import write_image  # noqa: E402
 
 SCENE = HERE.parents[1] / "sample_scenes" / "paper_three_cameras_small.toml"
-#: the plenoptic camera's true array: turned, shifted by a fraction of a pitch, 0.4 % off its pitch
-TRUE = dict(rotation=-0.45, offset=(0.031, 0.017), pitch=0.2008)
+#: the plenoptic camera's true array: turned, shifted by half a pitch (a glued array sits anywhere
+#: within one), 0.4 % off its pitch
+TRUE = dict(rotation=-0.45, offset=(0.083, -0.061), pitch=0.2008)
 TARGET_MM, TARGET_CELL = 743.0, 4.0
 
 
-def _measurement(name: str, folder: Path, bayer: str) -> dict:
+#: the raw sensor's noise, as its data sheet gives it (tests/raw_camera.py Sensor: 0.4 DN per
+#: photo-electron, 2 DN read noise, in the image and again in the dark frame subtracted)
+READ_NOISE_DN, ELECTRONS_PER_DN = math.hypot(2.0, 2.0), 1 / 0.4
+
+
+def _measurement(name: str, bayer: str) -> dict:
     return {"image": f"{name}_flame.tif", "dark": f"{name}_dark.tif", "white": f"{name}_white.tif",
-            "bayer": "green", "bayer_pattern": bayer, "bit_depth": 12}
+            "bayer": "green", "bayer_pattern": bayer, "bit_depth": 12, "read_noise": READ_NOISE_DN,
+            "photons_per_unit": ELECTRONS_PER_DN}
 
 
 def make_files(out: Path, cache=None, seed: int = 7) -> dict:
@@ -60,8 +68,11 @@ def make_files(out: Path, cache=None, seed: int = 7) -> dict:
         raw.flame(fine, out / f"{name}_flame.tif")
         if plen:
             raw.target(out / f"{name}_target.tif", TARGET_MM, cell=TARGET_CELL)
-        write_image(out / f"{name}_ideal.exr", raw.traced("flame", volume=fine, grid=rc._scene_grid(base, fine.shape)))
-        nominal["camera"][i]["measurement"] = _measurement(name, out, bayers[name])
+        # the ideal images: the tracer's float images through the true optics without the sensor
+        # and without the lens barrel (which the model lacks; the raw pipeline's white corrects it)
+        bare = rc.RawCamera(base, name, **(TRUE if plen else {}), seed=seed + i, stop=None, cache_dir=cache)
+        write_image(out / f"{name}_ideal.exr", bare.traced("flame", volume=fine, grid=rc._scene_grid(base, fine.shape)))
+        nominal["camera"][i]["measurement"] = _measurement(name, bayers[name])
         ideal["camera"][i] = copy.deepcopy(raw.true_camera)
         ideal["camera"][i]["measurement"] = {"image": f"{name}_ideal.exr"}
     return {"nominal": nominal, "ideal": ideal}
@@ -83,11 +94,25 @@ def run(out: Path, cache=None, backend: str = "auto") -> dict:
                           target_distance=TARGET_MM)
     cal.write(out / "scene_nominal.toml", out / "scene_calibrated.toml")
     result = {"calibration": {k: v for k, v in cal.report().items() if not k.startswith("_")}}
-    for label, scene in (("ideal", Scene.from_dict(scenes["ideal"], base_dir=out)),
-                         ("calibrated", Scene.load(out / "scene_calibrated.toml")), ("nominal", nominal)):
+    calibrated = Scene.load(out / "scene_calibrated.toml")
+    # the ideal images weighted as the raw ones are: the same noise, in their units (each camera's
+    # raw counts per ideal unit from the calibrated raw data)
+    raw_data = load_measurements(calibrated)
+    ideal_dict = copy.deepcopy(scenes["ideal"])
+    for cam in ideal_dict["camera"]:
+        m = raw_data[cam["name"]]
+        from flame_tomography.backend.io import read_image
+        ideal = read_image(out / cam["measurement"]["image"])
+        lit = (m.weights > 0) & (ideal > 0.2 * ideal.max())
+        g = float(np.median(m.image[lit] / ideal[lit]))
+        cam["measurement"].update(read_noise=READ_NOISE_DN / g, photons_per_unit=ELECTRONS_PER_DN * g)
+    for label, scene in (("ideal", Scene.from_dict(ideal_dict, base_dir=out)), ("calibrated", calibrated),
+                         ("nominal", nominal)):
         data = load_measurements(scene)
         r = reconstruct(scene, data, backend=backend)
-        result[label] = {"quality": quality(r.volume, truth),
+        # the plenoptic camera alone: where its array's placement is all there is to go on
+        alone = reconstruct(scene, {"plenoptic": data["plenoptic"]}, backend=backend)
+        result[label] = {"quality": quality(r.volume, truth), "plenoptic_alone": quality(alone.volume, truth),
                          "removed": {n: m.removed for n, m in data.items()}}
         print(label, result[label], flush=True)
     (out / "raw_study.json").write_text(json.dumps(result, indent=1, default=float))

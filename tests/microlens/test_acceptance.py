@@ -1,0 +1,118 @@
+"""Issue 15's acceptance on tracer-made raw images (tests/raw_camera.py; slow: each camera's
+white, dark and target images are traced once and cached in the pytest cache).
+
+Three true arrays of the small Table VI plenoptic camera — a fraction of a degree and a few
+µm; a pitch 0.4 % off its nominal value, turned the other way and shifted by a sixth of a
+pitch; the main lens–array distance 0.9 % off and the sensor off the main lens's axis —
+calibrated from the raw white, dark and target (743 mm) files with the scene's nominal
+array: pitch within 0.05 %, rotation within 0.02°, offset within 0.5 µm, the distance within
+0.2 %, every lattice site's focal length right, every dead pixel inside a microimage found
+and under 0.1 % of the other pixels removed.  The end-to-end reconstruction is
+``raw_study.py`` (``test_raw_study``)."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import raw_camera as rc
+
+from flame_tomography.backend import Scene
+from flame_tomography.backend.microlens_calibration import calibrate_white
+
+pytestmark = pytest.mark.slow
+
+TARGET_MM, CELL = 743.0, 4.0
+CASES = {
+    "0.3 deg, 4 um": dict(rotation=0.3, offset=(0.004, -0.003), bayer="RGGB"),
+    "-0.45 deg, 1/6 pitch, pitch +0.4 %": dict(rotation=-0.45, offset=(0.031, 0.017), pitch=0.2008, bayer="GRBG"),
+    "0.12 deg, distance +0.9 %, sensor off axis": dict(rotation=0.12, offset=(-0.012, 0.045), distance_from_lens=113.0,
+                                                       detector_offset=(0.03, -0.02), bayer="BGGR"),
+}
+
+
+@pytest.fixture(scope="module")
+def cache(request, tmp_path_factory):
+    c = getattr(request.config, "cache", None)
+    return c.mkdir("flame_tomography_renders") if c is not None else tmp_path_factory.mktemp("renders")
+
+
+def _calibrated(case, cache, tmp_path):
+    cam = rc.RawCamera(**CASES[case], seed=11, cache_dir=cache)
+    cam.white(tmp_path / "white.tif")
+    cam.dark(tmp_path / "dark.tif")
+    cam.target(tmp_path / "target.tif", TARGET_MM, cell=CELL)
+    d = cam.nominal_scene
+    d["camera"][0]["measurement"] = {"bit_depth": 12, "bayer_pattern": CASES[case]["bayer"]}
+    scene = Scene.from_dict(d, base_dir=tmp_path)
+    cal = calibrate_white(scene, "plenoptic", "white.tif", "dark.tif", "target.tif", TARGET_MM)
+    return cam, cal
+
+
+def _focal_lengths_at(camera, centres_rc):
+    """The focal length of the lenslet whose microimage centre is nearest each (row, col)."""
+    from flame_tomography.backend.cameras import _reaching_lenslets
+    from flame_tomography.backend.microlens_calibration import magnification, st_to_pixels
+    lens = np.array(_reaching_lenslets(camera))
+    k = magnification(camera)
+    det = np.asarray(camera.detector_offset)
+    rc_ = st_to_pixels(lens[:, :2] * k - det, camera)
+    from scipy.spatial import cKDTree
+    d, i = cKDTree(rc_).query(centres_rc)
+    return lens[i, 2], d
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_calibration_on_raw_images(case, cache, tmp_path):
+    cam, cal = _calibrated(case, cache, tmp_path)
+    t, r = cam.truth, cal.report()
+    m = r["microlens_array"]
+    print(case, {"pitch_%": 100 * (m["pitch"] / t["pitch"] - 1), "rotation_deg": m["rotation"] - t["rotation"],
+                 "offset_um": (1e3 * (np.array(m["offset"]) - t["offset"])).tolist(),
+                 "distance_%": 100 * (m["distance_from_lens"] / t["distance_from_lens"] - 1),
+                 "residual": r["residual_px"], "axis": r["main_lens_axis"]["axis_st_mm"]})
+    assert abs(m["pitch"] / t["pitch"] - 1) < 5e-4
+    assert abs(m["rotation"] - t["rotation"]) < 0.02
+    assert np.linalg.norm(np.array(m["offset"]) - t["offset"]) < 0.5e-3
+    assert abs(m["distance_from_lens"] / t["distance_from_lens"] - 1) < 2e-3
+    # every true microimage's lenslet has its true focal length in the calibrated model
+    focal, dist = _focal_lengths_at(cal.scene.camera("plenoptic"), t["centres"])
+    assert dist.max() < 0.3 and np.array_equal(focal, t["focal_lengths"])
+    # dead pixels inside the microimages all found; few others removed (hot pixels are the dark's)
+    zero = cal.weights == 0
+    white = cam.traced("white")
+    inside = white > 0.5 * white.max()
+    assert zero[t["dead"] & inside].all()
+    false = zero & ~t["dead"] & ~t["hot"]
+    assert false.sum() < 1e-3 * zero.size, false.sum()
+    assert zero[t["hot"]].all()
+
+
+def test_nominal_array_is_not_the_true_one(cache, tmp_path):
+    """The cases above are not won by the nominal array: its microimage centres are off the true
+    ones by more than the calibrated array's, everywhere but the centre."""
+    cam, cal = _calibrated("-0.45 deg, 1/6 pitch, pitch +0.4 %", cache, tmp_path)
+    from flame_tomography.backend.microlens_calibration import magnification, st_to_pixels
+    truth = cam.truth["centres"]
+
+    def miss(camera):
+        from flame_tomography.backend.cameras import _reaching_lenslets
+        from scipy.spatial import cKDTree
+        lens = np.array(_reaching_lenslets(camera))[:, :2]
+        rc_ = st_to_pixels(lens * magnification(camera) - np.asarray(camera.detector_offset), camera)
+        return cKDTree(rc_).query(truth)[0]
+
+    nominal = Scene.from_dict(cam.nominal_scene).camera("plenoptic")
+    assert np.percentile(miss(nominal), 90) > 0.5 > 10 * np.percentile(miss(cal.scene.camera("plenoptic")), 90)
+    assert math.isfinite(cal.report()["residual_px"]["rms"])
+
+
+def test_raw_study(tmp_path, cache):
+    """Calibrate then reconstruct from raw flame images: within 0.03 Dice of reconstructing from
+    the tracer's ideal float images with the true array; with the nominal array worse."""
+    import raw_study
+    r = raw_study.run(tmp_path, cache)
+    ideal, cal, nom = (r[k]["quality"]["dice_40"] for k in ("ideal", "calibrated", "nominal"))
+    print({"ideal": ideal, "calibrated": cal, "nominal": nom})
+    assert abs(cal - ideal) < 0.03
+    assert nom < cal - 0.03
