@@ -96,8 +96,9 @@ def test_nominal_array_is_not_the_true_one(cache, tmp_path):
     truth = cam.truth["centres"]
 
     def miss(camera):
-        from flame_tomography.backend.cameras import _reaching_lenslets
         from scipy.spatial import cKDTree
+
+        from flame_tomography.backend.cameras import _reaching_lenslets
         lens = np.array(_reaching_lenslets(camera))[:, :2]
         rc_ = st_to_pixels(lens * magnification(camera) - np.asarray(camera.detector_offset), camera)
         return cKDTree(rc_).query(truth)[0]
