@@ -617,7 +617,9 @@ def _neighbour_pairs(ab: np.ndarray, pattern: str) -> tuple[np.ndarray, np.ndarr
         for da, db in steps:
             j = where.get((a + da, b + db))
             if j is not None:
-                I.append(i), J.append(j), N.append((da, db))
+                I.append(i)
+                J.append(j)
+                N.append((da, db))
     return np.array(I, int), np.array(J, int), np.array(N, float).reshape(-1, 2)
 
 
@@ -815,7 +817,7 @@ def _types_from_white(img, centres_rc, ab, cam, spacing_px, rotation) -> dict:
     shift, agree = _best_type_shift(sizes, radius)
     out.update(rim_brightness_by_index_type=[float(v) for v in sizes], rim_brightness_se=[float(v) for v in se],
                sizes_distinct=apart, ranked_as_predicted=bool(agree))
-    if gaps.min() >= MIN_SIZE_CONTRAST and apart and agree:
+    if shift is not None and gaps.min() >= MIN_SIZE_CONTRAST and apart and agree:
         out.update(shift=int(shift), decided=True)
     else:
         out["note"] = "the types' microimages are too alike in size; a target image decides"
