@@ -336,8 +336,8 @@ class FLAMETOMO_OT_import_images(bpy.types.Operator, ImportHelper):
 
     def execute(self, context):
         from ..backend import schema
-        from ..backend.io import FileFormatError, read_image
-        from ..backend.measurements import read_channels, to_upright
+        from ..backend.io import FileFormatError
+        from ..backend.measurements import read_channels, read_counts, to_upright
         scene = context.scene
         cams = {sync.model_name(ob): ob for ob in sync.camera_objects(scene)}
         if not cams:
@@ -372,7 +372,7 @@ class FLAMETOMO_OT_import_images(bpy.types.Operator, ImportHelper):
             c = ob.flametomo.camera
             try:
                 measurement = schema.parse_camera(sync.camera_dict(ob, scene), 0)[1]
-                arr = read_image(path, **read_channels(measurement))
+                arr = read_counts(path, measurement)       # in sensor counts (bit_depth)
             except SceneError as e:
                 self.report({"ERROR"}, str(e))
                 return {"CANCELLED"}

@@ -20,7 +20,18 @@ the files, reads them, and turns them into validated float arrays:
   largest value is 1 (0/255 and 0/65535 masks both become 0/1).  Dead pixels
   are pixels of weight 0.
 * ``bayer = "red" | "green" | "blue"`` keeps the pixel sites of that colour
-  of an RGGB raw (row 0, column 0 is red; paper §VI-D used green only).
+  of a Bayer raw whose file's first 2 × 2 pixels hold ``bayer_pattern``
+  (default RGGB: row 0, column 0 is red; paper §VI-D used green only).
+* Raw files (``raw_corrections``, README "Using a real plenoptic camera"): an
+  integer file's values are divided by ``2^(file bits - bit_depth)`` into sensor
+  counts; pixels at or above ``saturation`` get weight 0; ``dark`` (a frame: its
+  hot pixels get weight 0) or ``dark_level`` is subtracted; with ``white`` the
+  image is divided by the white over the model's own white image
+  (``model_white_image``), each Bayer colour scaled to 1, so the pixel gains
+  go and the vignetting the model predicts stays; the white's dead pixels
+  (far below what its neighbouring microimages show) and vignetted ones (far
+  below the model's white) get weight 0.  ``CameraMeasurement.removed`` counts
+  the pixels each rule removed.
 * ``[camera.measurement].orientation`` says how the file is turned against the
   upright picture (README "Images"); reading undoes it (``to_upright``) before
   the shape check, for the image, the weight image and the Bayer sites alike.

@@ -56,13 +56,13 @@ from pathlib import Path
 
 import numpy as np
 
-from .io import FileFormatError, read_image, write_json, write_npy, write_vdb
+from .io import FileFormatError, write_json, write_npy, write_vdb
 from .measurements import (
     MeasurementError,
     _upright_file,
     camera_weights,
     prepare,
-    read_channels,
+    read_counts,
 )
 from .output_set import OutputSet
 from .scene import Measurement, ReconstructionSettings, Scene, SceneError
@@ -177,7 +177,7 @@ def load_frame(scene: Scene, frame: int, noise_weights: bool = True) -> dict:
         path, page = frame_source(scene, name, frame)
         where = f"{path}" + (f" page {page}" if page is not None else "")
         try:
-            raw = read_image(path, page=page or 0, **read_channels(meas))
+            raw = read_counts(path, meas, page=page or 0)
         except FileFormatError as e:
             raise MeasurementError(f"frame {frame}: camera {name!r}: image: {e}") from None
         images[name] = _upright_file(scene, name, raw, meas, "image", where)
