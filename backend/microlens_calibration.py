@@ -280,6 +280,8 @@ class WhiteCalibration:
     removed: dict = field(default_factory=dict)
     white_source: str | None = None
     dark_source: str | None = None
+    left_out: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))    # sites touching a marked pixel
+    vignetted: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))   # measured, not fitted
 
     def report(self) -> dict:
         """Fitted values, uncertainties, residuals (px rms, max), pixels removed per rule."""
@@ -288,18 +290,23 @@ class WhiteCalibration:
         return out
 
     def picture(self) -> np.ndarray:
-        """(rows·z, cols·z, 3) uint8 RGB: the white image with the fitted centres (red) and the
-        lattice sites not used (blue)."""
-        zoom = max(1, int(math.ceil(900 / max(self.white.shape))))
+        """(rows·z, cols·z, 3) uint8 RGB: the white image with the fitted centres (red), the
+        vignetted microimages' centres, measured but not fitted (yellow), the sites left out
+        for a marked pixel (blue), and the pixels of weight 0 (magenta)."""
+        zoom = max(4, int(math.ceil(900 / max(self.white.shape))))
         grey = np.clip(self.white / max(float(np.percentile(self.white, 99.5)), 1e-12), 0, 1)
         pic = np.repeat(np.repeat((grey * 200).astype(np.uint8), zoom, 0), zoom, 1)
         pic = np.stack([pic] * 3, axis=-1)
-        for colour, pts in (((60, 120, 255), self.values.get("_unused_rc", [])), ((255, 30, 30), self.centres)):
+        zero = np.repeat(np.repeat(self.weights == 0, zoom, 0), zoom, 1)
+        pic[zero] = (200, 0, 200)
+        for colour, pts in (((60, 120, 255), self.left_out), ((240, 200, 0), self.vignetted),
+                            ((255, 30, 30), self.centres)):
             pts = np.asarray(pts, float).reshape(-1, 2)
             rr = np.round((pts[:, 0] + 0.5) * zoom - 0.5).astype(int)
             cc = np.round((pts[:, 1] + 0.5) * zoom - 0.5).astype(int)
-            for d in range(-max(1, zoom // 3), max(1, zoom // 3) + 1):
-                for a, b in ((rr + d, cc), (rr, cc + d)):
+            arm = max(2, zoom // 2)
+            for d in range(-arm, arm + 1):
+                for a, b in ((rr + d, cc), (rr, cc + d), (rr + d, cc + 1), (rr + 1, cc + d)):
                     ok = (a >= 0) & (a < pic.shape[0]) & (b >= 0) & (b < pic.shape[1])
                     pic[a[ok], b[ok]] = colour
         return pic
@@ -475,14 +482,13 @@ def calibrate_white(scene: Scene, camera_name: str, white, dark=None, target=Non
     values["main_lens_axis"] = axis
     values["focal_length_types"] = types
     values["target"] = target_report
-    values["_unused_rc"] = np.round(np.asarray(g[touched]), 3).tolist()
     # the weights: the white image relative to its level, 0 where a rule removed the pixel
     weights = np.clip(level, 0, 1).astype(np.float32)
     weights[bad | dead] = 0
     new_scene = _with_camera(scene, calibrated)
     step("done")
     return WhiteCalibration(new_scene, camera_name, use_rc[whole][fit.inliers], weights, level, values, removed,
-                            _source(white), _source(dark))
+                            _source(white), _source(dark), g[touched], use_rc[~whole])
 
 
 def _calibrated_camera(cam: PlenopticCamera, params, det_off, distance: float) -> PlenopticCamera:
@@ -871,7 +877,6 @@ def write_white_calibration(cal: WhiteCalibration, scene_path, out) -> dict:
     Scene.from_dict(d, base_dir=out.parent)          # what is written reads back
     write_image(written["weights"], cal.weights)
     report = cal.report()
-    report.pop("_unused_rc", None)
     report["scene"] = {"input": str(scene_path), "output": str(out)}
     report["files"] = {k: str(v) for k, v in written.items()}
     write_json(written["report"], json.loads(json.dumps(report, default=float)))

@@ -93,7 +93,7 @@ def run(out: Path, cache=None, backend: str = "auto") -> dict:
     cal = calibrate_white(nominal, "plenoptic", "plenoptic_white.tif", target="plenoptic_target.tif",
                           target_distance=TARGET_MM)
     cal.write(out / "scene_nominal.toml", out / "scene_calibrated.toml")
-    result = {"calibration": {k: v for k, v in cal.report().items() if not k.startswith("_")}}
+    result = {"calibration": cal.report()}
     calibrated = Scene.load(out / "scene_calibrated.toml")
     # the ideal images weighted as the raw ones are: the same noise, in their units (each camera's
     # raw counts per ideal unit from the calibrated raw data)

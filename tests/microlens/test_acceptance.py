@@ -110,10 +110,13 @@ def test_nominal_array_is_not_the_true_one(cache, tmp_path):
 
 def test_raw_study(tmp_path, cache):
     """Calibrate then reconstruct from raw flame images: within 0.03 Dice of reconstructing from
-    the tracer's ideal float images with the true array; with the nominal array worse."""
+    the tracer's ideal float images with the true array, with the three cameras and with the
+    plenoptic camera alone; with the nominal array the plenoptic camera alone is worse (with
+    the two single-lens cameras beside it, the 32³ reconstruction hardly notices)."""
     import raw_study
     r = raw_study.run(tmp_path, cache)
-    ideal, cal, nom = (r[k]["quality"]["dice_40"] for k in ("ideal", "calibrated", "nominal"))
-    print({"ideal": ideal, "calibrated": cal, "nominal": nom})
-    assert abs(cal - ideal) < 0.03
-    assert nom < cal - 0.03
+    for part in ("quality", "plenoptic_alone"):
+        ideal, cal, nom = (r[k][part]["dice_40"] for k in ("ideal", "calibrated", "nominal"))
+        print(part, {"ideal": ideal, "calibrated": cal, "nominal": nom})
+        assert abs(cal - ideal) < 0.03
+    assert r["nominal"]["plenoptic_alone"]["dice_40"] < r["calibrated"]["plenoptic_alone"]["dice_40"] - 0.03
