@@ -67,10 +67,19 @@ def test_calibration_on_raw_images(case, cache, tmp_path):
     cam, cal = _calibrated(case, cache, tmp_path)
     t, r = cam.truth, cal.report()
     m = r["microlens_array"]
-    print(case, {"pitch_%": 100 * (m["pitch"] / t["pitch"] - 1), "rotation_deg": m["rotation"] - t["rotation"],
+    zero = cal.weights == 0
+    white = cam.traced("white")
+    inside = white > 0.5 * white.max()
+    false = zero & ~t["dead"] & ~t["hot"]
+    print(case, {"pitch_%": 100 * (m["pitch"] / t["pitch"] - 1), "pitch_sigma_%": 100 * m["pitch_sigma"] / t["pitch"],
+                 "rotation_deg": m["rotation"] - t["rotation"], "rotation_sigma": m["rotation_sigma"],
                  "offset_um": (1e3 * (np.array(m["offset"]) - t["offset"])).tolist(),
+                 "offset_sigma_um": m["offset_sigma_um"],
                  "distance_%": 100 * (m["distance_from_lens"] / t["distance_from_lens"] - 1),
-                 "residual": r["residual_px"], "axis": r["main_lens_axis"]["axis_st_mm"]})
+                 "residual": r["residual_px"], "axis": r["main_lens_axis"]["axis_st_mm"],
+                 "dead_inside": [int(zero[t["dead"] & inside].sum()), int((t["dead"] & inside).sum())],
+                 "false": int(false.sum()), "used": r["microimages"]["used"],
+                 "types": r["focal_length_types"]["source"]})
     assert abs(m["pitch"] / t["pitch"] - 1) < 5e-4
     assert abs(m["rotation"] - t["rotation"]) < 0.02
     assert np.linalg.norm(np.array(m["offset"]) - t["offset"]) < 0.5e-3
@@ -79,11 +88,7 @@ def test_calibration_on_raw_images(case, cache, tmp_path):
     focal, dist = _focal_lengths_at(cal.scene.camera("plenoptic"), t["centres"])
     assert dist.max() < 0.3 and np.array_equal(focal, t["focal_lengths"])
     # dead pixels inside the microimages all found; few others removed (hot pixels are the dark's)
-    zero = cal.weights == 0
-    white = cam.traced("white")
-    inside = white > 0.5 * white.max()
     assert zero[t["dead"] & inside].all()
-    false = zero & ~t["dead"] & ~t["hot"]
     assert false.sum() < 1e-3 * zero.size, false.sum()
     assert zero[t["hot"]].all()
 
