@@ -65,19 +65,17 @@ class MicrolensArray:
         u, v = c * xs + sn * ys, -sn * xs + c * ys
         row = p * np.sqrt(3) / 2 if hex_ else p
         b0, b1 = int(np.floor(v.min() / row)) - 1, int(np.ceil(v.max() / row)) + 1
-        out = []
-        for b in range(b0, b1 + 1):
-            shift = b / 2 if hex_ else 0
-            a0, a1 = int(np.floor(u.min() / p - shift)) - 1, int(np.ceil(u.max() / p - shift)) + 1
-            for a in range(a0, a1 + 1):
-                if hex_:
-                    xs_, ys_ = p * (a + b / 2), p * b * np.sqrt(3) / 2
-                else:
-                    xs_, ys_ = p * a, p * b
-                cs, ct = os_ + (c * xs_ - sn * ys_), ot + (sn * xs_ + c * ys_)
-                if abs(cs - origin[0]) <= half_extent_s and abs(ct - origin[1]) <= half_extent_t:
-                    out.append((cs, ct, self.focal_lengths[((a - b) if hex_ else (a + b)) % n]))
-        return out
+        slant = max(abs(b0), abs(b1)) / 2 if hex_ else 0
+        a0, a1 = int(np.floor(u.min() / p - slant)) - 1, int(np.ceil(u.max() / p + slant)) + 1
+        b, a = (g.ravel() for g in np.meshgrid(np.arange(b0, b1 + 1), np.arange(a0, a1 + 1), indexing="ij"))
+        if hex_:
+            xs_, ys_ = p * (a + b / 2), p * b * np.sqrt(3) / 2
+        else:
+            xs_, ys_ = p * a, p * b
+        cs, ct = os_ + (c * xs_ - sn * ys_), ot + (sn * xs_ + c * ys_)
+        keep = (np.abs(cs - origin[0]) <= half_extent_s) & (np.abs(ct - origin[1]) <= half_extent_t)
+        kind = ((a - b) if hex_ else (a + b)) % n
+        return [(float(x), float(y), self.focal_lengths[k]) for x, y, k in zip(cs[keep], ct[keep], kind[keep])]
 
 
 @dataclass(frozen=True, kw_only=True)
