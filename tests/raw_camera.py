@@ -7,7 +7,8 @@ turned by ``rotation`` (deg), shifted by ``offset`` (mm), maybe with a ``pitch``
 lens–array distance off their nominal values, and the main lens's axis off the sensor's centre
 (``detector_offset``) — the README's "Microlens arrays" convention.  The independent Monte
 Carlo tracer (``mc_tracer.render``) images through those true optics, with a second aperture
-behind the main lens (``stop``: a lens barrel, which the project's model lacks) so that the
+behind the main lens (``stop``, default ``barrel_stop``: a lens barrel, which the project's
+model lacks) so that the
 microimages vignette toward the sensor's corners as in a real camera:
 
 * ``white``: a uniform diffuser filling the main lens (constant radiance on every ray through it);
@@ -95,6 +96,20 @@ def random_dots(cell: float = 1.5, seed: int = 0):
     return texture
 
 
+def barrel_stop(cam: dict) -> tuple[float, float]:
+    """A lens barrel for ``mc_tracer.render(stop=...)``: a circular stop 5/14 of the way from the
+    main lens to its image plane (the array, or a single lens's detector), wide enough that the
+    vignetting starts half way out to the sensor's edge (Table VI optics: 40 mm behind the lens,
+    radius 3.79 mm; the corner microimages lose about 28 % of their light)."""
+    R = float(cam["lens"]["radius"])
+    mla = cam.get("microlens_array")
+    D = float(mla["distance_from_lens"]) if mla else float(cam["detector"]["distance"])
+    total = D + (float(mla["distance_to_detector"]) if mla else 0.0)
+    half = max(int(n) for n in cam["detector"]["pixels"]) * float(cam["detector"]["pitch"]) / 2 * D / total
+    z = D * 5 / 14
+    return z, R * (1 - z / D) + 0.5 * (z / D) * half
+
+
 def _load(scene) -> dict:
     if isinstance(scene, dict):
         return copy.deepcopy(scene)
@@ -153,7 +168,7 @@ class RawCamera:
     bayer: str = "RGGB"
     seed: int = 0
     sensor: Sensor = field(default_factory=Sensor)
-    stop: tuple[float, float] | None = (40.0, 3.8)      # (mm behind the main lens, radius mm)
+    stop: tuple[float, float] | str | None = "auto"   # (mm behind the main lens, radius mm); None: none
     samples: dict = field(default_factory=lambda: {"white": 256, "target": 64, "flame": 128})
     cache_dir: str | Path | None = None
 
@@ -177,6 +192,8 @@ class RawCamera:
             if self.distance_from_lens is not None:
                 mla["distance_from_lens"] = float(self.distance_from_lens)
         self.true_camera = cam
+        if self.stop == "auto":
+            self.stop = barrel_stop(cam)
         self.true_scene = dict(copy.deepcopy(self.nominal_scene),
                                camera=[cam if c["name"] == self.camera else copy.deepcopy(c)
                                        for c in self.nominal_scene["camera"]])
