@@ -42,7 +42,8 @@ def test_raw_files_round_trip(camera, tmp_path):
 
 def _centroids(white, centres, pitch_px, radius):
     """(centres, intensity centroids) of the microimages around ``centres`` (row, col) within
-    ``radius`` px of the sensor's centre (where the barrel does not cut them)."""
+    ``radius`` px of the sensor's centre (the barrel cuts those farther out into cat's eyes, whose
+    centroids lie off the chief ray's landing point, away from the axis: 0.23 px at the corners)."""
     rows, cols = white.shape
     R, C = np.mgrid[0:rows, 0:cols]
     keep, out = [], []
@@ -72,8 +73,8 @@ def test_truth_centres_are_the_microimages(camera, cache):
     truth = camera.truth
     white = camera.traced("white")
     pitch_px = truth["microimage_pitch_px"]
-    src, got = _centroids(white, truth["centres"], pitch_px, 100)
-    assert len(src) > 500
+    src, got = _centroids(white, truth["centres"], pitch_px, 70)    # inside the barrel's reach
+    assert len(src) > 300
     lin, shift = _affine(src, got)
     assert np.abs(lin).max() < 1e-4 and np.abs(shift).max() < 0.01
     nominal = rc.RawCamera(seed=3, cache_dir=cache).microimage_centres()[0]
