@@ -12,8 +12,8 @@ from flame_tomography.backend.operators import dot_test
 from flame_tomography.backend.system import SystemModel
 
 
-def _models(monkeypatch, yaw, basis, group_cells):
-    cam = scenes.plenoptic(basis=basis, yaw=yaw, k=4, pixels=40)
+def _models(monkeypatch, yaw, basis, group_cells, **placement):
+    cam = scenes.plenoptic(basis=basis, yaw=yaw, k=4, pixels=40, **placement)
     sc = Scene.from_dict(scenes.scene(cam, shape=(8, 9, 7), voxel=5.0))
     whole = SystemModel(sc.camera(sc.camera_names[0]), sc.volume)
     nks, nkt, nas, nat = whole.plan.light_field_shape
@@ -23,9 +23,11 @@ def _models(monkeypatch, yaw, basis, group_cells):
     return whole, grouped
 
 
-@pytest.mark.parametrize("yaw,basis,group", [(0.0, "pillbox", 1), (-25.0, "dirac", 3)])
-def test_grouped_light_field_is_the_same_operator(monkeypatch, rng, yaw, basis, group):
-    whole, grouped = _models(monkeypatch, yaw, basis, group)
+@pytest.mark.parametrize("yaw,basis,group,placement", [
+    (0.0, "pillbox", 1, {}), (-25.0, "dirac", 3, {}),
+    (10.0, "pillbox", 2, dict(rotation=7.0, offset=(0.05, -0.03), detector_offset=(0.03, 0.02)))])   # issue 15
+def test_grouped_light_field_is_the_same_operator(monkeypatch, rng, yaw, basis, group, placement):
+    whole, grouped = _models(monkeypatch, yaw, basis, group, **placement)
     names = [type(op).__name__ for op in grouped.stages.ops]
     assert names == ["DeviceImageLayout", "DeviceSlicesThroughLenslets", "DeviceResampling"]
     fused = grouped.stages.ops[1]

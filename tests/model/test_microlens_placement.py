@@ -99,3 +99,18 @@ def test_zero_placement_is_todays_model():
     assert Scene.from_dict(scenes.scene(scenes.plenoptic(pixels=64, rotation=0.0))).to_dict()["camera"][0][
         "microlens_array"].keys() == {"distance_from_lens", "distance_to_detector", "radius", "focal_lengths",
                                        "pattern"}                # defaults are not written: old files unchanged
+
+
+def test_sensor_off_the_axis_moves_the_field_of_view():
+    """The part of the array plane whose light reaches a shifted sensor is centred on the
+    chief ray through the sensor's centre: ``detector.offset · D_μm / (D_μm + D_μd)``; a sensor
+    shifted by more than its width sees none of a volume on the axis."""
+    from flame_tomography.backend.setup_checks import field_of_view
+    sc = Scene.from_dict(scenes.scene(scenes.plenoptic(pixels=64, detector_offset=(0.1, -0.2)), shape=(4, 4, 4),
+                                      voxel=1.0))
+    cam = sc.camera("plen")
+    np.testing.assert_allclose(cam.image_plane_center, np.array([0.1, -0.2]) * 112.0 / 114.2)
+    assert field_of_view(cam, sc.volume) is None
+    far = Scene.from_dict(scenes.scene(scenes.plenoptic(pixels=64, detector_offset=(1.5, 0.0)), shape=(4, 4, 4),
+                                       voxel=1.0))
+    assert field_of_view(far.camera("plen"), far.volume) == "the volume is outside the field of view"
