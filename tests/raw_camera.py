@@ -210,6 +210,7 @@ class RawCamera:
         self._hot_signal = np.where(self._hot, rng.uniform(300.0, 2000.0, self.shape), 0.0)
         self._dead = None                 # placed on lit microimages once the white image is traced
         self._scale: float | None = None  # photo-electrons per model unit (from the white image)
+        self._memo: dict = {}
 
     # -- the truth ------------------------------------------------------------------
     @property
@@ -276,23 +277,28 @@ class RawCamera:
         self._dead = dead
 
     # -- tracing (cached) -------------------------------------------------------------
-    def _cache_path(self, kind: str, *parts) -> Path | None:
-        if self.cache_dir is None:
-            return None
+    def _cached(self, kind: str, parts, make) -> np.ndarray:
+        """``make()``, kept in memory and, with ``cache_dir``, on disk under a hash of everything
+        the traced image depends on (the optics, the stop, the samples, the seed, ``parts``, the
+        tracer's and this module's code)."""
         h = hashlib.sha256(json.dumps([kind, self.true_camera, self.stop, self.samples.get(kind), self.seed,
                                        parts], sort_keys=True, default=str).encode())
-        h.update(Path(mc.__file__).read_bytes())
-        return Path(self.cache_dir) / f"raw_{kind}_{h.hexdigest()[:20]}.npy"
-
-    def _cached(self, path: Path | None, make) -> np.ndarray:
+        for f in (mc.__file__, __file__):
+            h.update(Path(f).read_bytes())
+        key = f"raw_{kind}_{h.hexdigest()[:20]}"
+        if key in self._memo:
+            return self._memo[key]
+        path = None if self.cache_dir is None else Path(self.cache_dir) / f"{key}.npy"
         if path is not None and path.is_file():
-            return np.load(path)
-        out = make()
-        if path is not None:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_name(path.stem + ".partial.npy")
-            np.save(tmp, out)
-            tmp.replace(path)
+            out = np.load(path)
+        else:
+            out = make()
+            if path is not None:
+                path.parent.mkdir(parents=True, exist_ok=True)
+                tmp = path.with_name(path.stem + ".partial.npy")
+                np.save(tmp, out)
+                tmp.replace(path)
+        self._memo[key] = out
         return out
 
     def traced(self, kind: str, distance: float | None = None, volume=None, grid=None, cell: float = 1.5) -> np.ndarray:
@@ -303,17 +309,17 @@ class RawCamera:
         spp, seed = self.samples[kind], self.seed * 100 + {"white": 1, "target": 2, "flame": 3}[kind]
         scene = {"volume": self.true_scene["volume"], "camera": [self.true_camera]}
         if kind == "white":
-            return self._cached(self._cache_path(kind), lambda: mc.render(
+            return self._cached(kind, [], lambda: mc.render(
                 scene, self.camera, None, spp, seed, radiance=mc.uniform_radiance(), stop=self.stop)[0])
         if kind == "target":
             assert distance is not None and distance > 0
             tex = random_dots(cell, seed=self.seed)
-            return self._cached(self._cache_path(kind, distance, cell), lambda: mc.render(
+            return self._cached(kind, [distance, cell], lambda: mc.render(
                 scene, self.camera, None, spp, seed, radiance=mc.plane_radiance(distance, tex), stop=self.stop)[0])
         vol = np.ascontiguousarray(volume, np.float64)
         table, block = _cropped(vol, grid)
         key = hashlib.sha256(block.tobytes()).hexdigest()[:16]
-        return self._cached(self._cache_path(kind, table, key), lambda: mc.render(
+        return self._cached(kind, [table, key], lambda: mc.render(
             {"volume": table, "camera": [self.true_camera]}, self.camera, block, spp, seed, stop=self.stop)[0])
 
     # -- the sensor ---------------------------------------------------------------------
