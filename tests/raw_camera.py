@@ -165,7 +165,7 @@ class RawCamera:
     pitch: float | None = None
     distance_from_lens: float | None = None
     detector_offset: tuple[float, float] = (0.0, 0.0)
-    bayer: str = "RGGB"
+    bayer: str | None = "RGGB"                        # None: a monochrome sensor
     seed: int = 0
     sensor: Sensor = field(default_factory=Sensor)
     stop: tuple[float, float] | str | None = "auto"   # (mm behind the main lens, radius mm); None: none
@@ -199,10 +199,11 @@ class RawCamera:
                                        for c in self.nominal_scene["camera"]])
         cols, rows = (int(n) for n in cam["detector"]["pixels"])
         self.shape = (rows, cols)
-        self._rng_fixed = np.random.default_rng([self.seed, 1])
         self._exposures = 0
         s = self.sensor
-        rng = self._rng_fixed
+        if s.bits + s.shift > 16:
+            raise ValueError(f"{s.bits} bits shifted by {s.shift} do not fit a 16-bit file")
+        rng = np.random.default_rng([self.seed, 1])         # the sensor's fixed patterns
         self._prnu = 1.0 + s.prnu * rng.standard_normal(self.shape)
         self._dark_pattern = s.dark_pattern * rng.standard_normal(self.shape)
         self._hot = np.zeros(self.shape, bool)
