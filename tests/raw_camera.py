@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import copy
 import hashlib
+import inspect
 import json
 import os
 import tempfile
@@ -281,11 +282,11 @@ class RawCamera:
     def _cached(self, kind: str, parts, make) -> np.ndarray:
         """``make()``, kept in memory and, with ``cache_dir``, on disk under a hash of everything
         the traced image depends on (the optics, the stop, the samples, the seed, ``parts``, the
-        tracer's and this module's code)."""
+        tracer's code and the target's texture; not the sensor's, which is applied afterwards)."""
         h = hashlib.sha256(json.dumps([kind, self.true_camera, self.stop, self.samples.get(kind), self.seed,
                                        parts], sort_keys=True, default=str).encode())
-        for f in (mc.__file__, __file__):
-            h.update(Path(f).read_bytes())
+        h.update(Path(mc.__file__).read_bytes())
+        h.update(inspect.getsource(random_dots).encode())
         key = f"raw_{kind}_{h.hexdigest()[:20]}"
         if key in self._memo:
             return self._memo[key]
