@@ -153,3 +153,24 @@ def test_flame_is_mostly_green(cache):
 def test_bad_bayer_pattern_is_named():
     with pytest.raises(ValueError, match="unknown Bayer pattern 'RGBG'"):
         rc.RawCamera(bayer="RGBG")
+
+
+def test_tracer_white_source_is_the_models_white_image():
+    """The tracer's white source (constant radiance on every ray through the main lens, no
+    barrel) through a turned, shifted array on an off-axis sensor against the model's white
+    image (``reference.white_image``, shape only: it is scaled to 1): NSD 2.0e-3 at 8² cells,
+    7.9e-4 at 16² (MC floor 6.6e-4)."""
+    import mc_study
+    import mc_tracer as mc
+
+    from flame_tomography.backend import Scene
+    from flame_tomography.backend.reference import white_image
+    scene = mc_study.plenoptic_scene(pose="axial", shape=(24, 24, 24), voxel=0.5, pixels=96, pitch=0.015, K=8)
+    cam = scene["camera"][0]
+    cam["microlens_array"].update(rotation=7.0, offset=[0.071, 0.043])
+    cam["detector"]["offset"] = [0.0531, -0.0377]
+    y, se = mc.render(scene, cam["name"], None, 128, 1, radiance=mc.uniform_radiance())
+    w = white_image(Scene.from_dict(scene).camera(cam["name"]))
+    scale = float((w * y).sum() / (w * w).sum())
+    assert mc.noise_floor(y, se) < 1e-3
+    assert mc.nsd(scale * w, y) < 3e-3
