@@ -416,3 +416,34 @@ def _cropped(volume: np.ndarray, grid) -> tuple[dict, np.ndarray]:
     centre = np.asarray(grid.center, float) + ((lo + hi) / 2 - (np.asarray(grid.shape) - 1) / 2) * vs
     return {"shape": list(block.shape), "voxel_size": vs.tolist(), "center": centre.tolist()}, block
 
+
+
+def demo_picture(camera: RawCamera, scale: int = 1, zoom: int = 4, crop: int = 40) -> np.ndarray:
+    """(rows, cols) uint8: the raw white frame (dark level off, the Bayer mosaic left in;
+    ``scale`` screen pixels per sensor pixel) beside two ``crop``-pixel corners of it ``zoom``
+    times enlarged — the sensor's top-left corner (cat's-eye microimages of the lens barrel)
+    and the dead-pixel cluster (README "The synthetic raw camera")."""
+    s = camera.sensor
+    raw = (camera.white() >> s.shift).astype(float) - s.dark_level
+    grey = np.clip(raw / np.percentile(raw, 99.5), 0, 1)
+    rows, cols = grey.shape
+    dead = camera.dead_mask
+    near = sum(np.roll(np.roll(dead, i, 0), j, 1) for i in (-1, 0, 1) for j in (-1, 0, 1))
+    r0, c0 = np.unravel_index(np.argmax(near * dead), dead.shape)       # inside the cluster
+    r0, c0 = int(np.clip(r0 - crop // 2, 0, rows - crop)), int(np.clip(c0 - crop // 2, 0, cols - crop))
+    big = [np.kron(g, np.ones((zoom, zoom))) for g in (grey[:crop, :crop], grey[r0:r0 + crop, c0:c0 + crop])]
+    side = np.concatenate([big[0], np.ones((zoom, big[0].shape[1])), big[1]], axis=0)
+    full = np.kron(grey, np.ones((scale, scale)))
+    h = max(full.shape[0], side.shape[0])
+    pad = [np.pad(a, ((0, h - a.shape[0]), (0, 0)), constant_values=1.0) for a in (full, side)]
+    out = np.concatenate([pad[0], np.ones((h, zoom)), pad[1]], axis=1)
+    return (out * 255).astype(np.uint8)
+
+
+if __name__ == "__main__":          # python tests/raw_camera.py docs/img/raw_white.png
+    import sys
+
+    import cv2
+    pic = demo_picture(RawCamera(rotation=0.3, offset=(0.004, -0.003), detector_offset=(0.02, -0.01), pitch=0.2002,
+                                 seed=3))
+    cv2.imwrite(sys.argv[1] if len(sys.argv) > 1 else "raw_white.png", pic)
