@@ -14,7 +14,7 @@ import importlib.util
 import sys
 
 import bpy
-from bpy.props import BoolProperty, StringProperty
+from bpy.props import BoolProperty, FloatProperty, StringProperty
 from mathutils import Matrix, Vector
 
 from ..backend import schema
@@ -147,7 +147,8 @@ def white_picture(name: str, rgb, stored_path: str):
 
 class FLAMETOMO_OT_calibrate_white(bpy.types.Operator):
     """The plenoptic camera's microlens array (pitch, rotation, offset, the main lens's axis) from a white image
-    (a uniform diffuser over the main lens); shows the white image with the fitted microimage centres"""
+    (a uniform diffuser over the main lens), with a target image also its distance from the main lens; shows the
+    white image with the fitted microimage centres"""
     bl_idname = "flametomo.calibrate_white"
     bl_label = "Calibrate from White Image"
     bl_options = {"REGISTER", "UNDO"}           # the array's settings and the weights: one undo step
@@ -159,6 +160,12 @@ class FLAMETOMO_OT_calibrate_white(bpy.types.Operator):
     dark: StringProperty(name="Dark Frame", subtype="FILE_PATH",
                          description="Optional dark frame (same exposure, lens capped); empty: the camera's dark "
                                      "frame or dark level")
+    target: StringProperty(name="Target Image", subtype="FILE_PATH",
+                           description="Optional image of a textured plane perpendicular to the axis at the Target "
+                                       "distance: calibrates the main lens-array distance and the focal-length types")
+    target_distance: FloatProperty(name="Target Distance", min=0.0, default=0.0, precision=2,
+                                   description="The target plane's distance in front of the main lens (mm); 0: no "
+                                               "target")
     filter_glob: StringProperty(default="*.tif;*.tiff;*.png;*.exr", options={"HIDDEN"})
 
     @classmethod
@@ -179,8 +186,10 @@ class FLAMETOMO_OT_calibrate_white(bpy.types.Operator):
                 raise SceneError(f"camera {name!r}: no white image given; choose the white image file")
             white = paths.absolute(self.filepath)
             dark = paths.absolute(self.dark) if self.dark else None
+            target = paths.absolute(self.target) if self.target else None
             from ..backend.microlens_calibration import calibrate_white
-            cal = calibrate_white(sync.scene_from_blender(scene), name, white, dark=dark)
+            cal = calibrate_white(sync.scene_from_blender(scene), name, white, dark=dark, target=target,
+                                  target_distance=self.target_distance if target else None)
             folder = paths.output_dir(scene) / "calibration"
             weights = folder / f"{name}_weights.exr"
             from ..backend.io import write_image, write_json

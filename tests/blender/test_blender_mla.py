@@ -82,7 +82,7 @@ def test_drawn_lattice_follows_rotation_and_offset(fresh, tmp_path):
     assert exported["detector"]["offset"] == pytest.approx(list(DETECTOR))
 
 
-TRUE = dict(rotation=0.3, offset=(0.004, -0.003), detector_offset=(0.02, -0.01), pitch=0.2002)
+TRUE = dict(rotation=0.3, offset=(0.004, -0.003), detector_offset=(0.02, -0.01), pitch=0.2002, distance_from_lens=112.3)
 
 
 def _raw_files(request, folder):
@@ -99,6 +99,7 @@ def _raw_files(request, folder):
     cam = rc.RawCamera(**TRUE, seed=3, cache_dir=cache)
     cam.white(folder / "white.tif")
     cam.dark(folder / "dark.tif")
+    cam.target(folder / "target.tif", 828.0)
     d = cam.nominal_scene
     d["camera"][0]["measurement"] = {"bayer_pattern": "RGGB", "bit_depth": 12}
     (folder / "scene.toml").write_text(Scene.from_dict(d).to_toml())
@@ -106,8 +107,9 @@ def _raw_files(request, folder):
 
 
 def test_calibrate_from_white_image(fresh, tmp_path, request):
-    """The operator on a plenoptic camera: the array's settings become the fitted ones (near the
-    truth), one undo restores them all, the weights image is set (relative to the .blend) and
+    """The operator on a plenoptic camera with a white image, a dark frame and a target image: the
+    array's settings become the fitted ones (near the truth, the main lens-array distance off its
+    nominal 112 mm too), one undo restores them all, the weights image is set (relative to the .blend) and
     the white image with the fitted centres is a packed image; all survive saving, moving the
     folder and reopening."""
     pytest.importorskip("scipy")
@@ -123,15 +125,17 @@ def test_calibrate_from_white_image(fresh, tmp_path, request):
     (ob,) = sync.camera_objects(bpy.context.scene)
     c = ob.flametomo.camera
     before = (c.mla_rotation, tuple(c.mla_offset), c.mla_pitch, tuple(c.detector_offset), c.measurement_weights)
-    assert before == (0.0, (0.0, 0.0), 0.0, (0.0, 0.0), "")
+    assert before == (0.0, (0.0, 0.0), 0.0, (0.0, 0.0), "") and c.mla_distance_from_lens == 112.0
     assert bpy.ops.flametomo.calibrate_white(camera=ob.name, filepath=str(project / "white.tif"),
-                                             dark=str(project / "dark.tif")) == {"FINISHED"}
+                                             dark=str(project / "dark.tif"), target=str(project / "target.tif"),
+                                             target_distance=828.0) == {"FINISHED"}
 
     def check():
         (ob,) = sync.camera_objects(bpy.context.scene)
         c = ob.flametomo.camera
         assert c.mla_rotation == pytest.approx(TRUE["rotation"], abs=0.01)
         assert c.mla_pitch == pytest.approx(TRUE["pitch"], rel=3e-3)
+        assert c.mla_distance_from_lens == pytest.approx(TRUE["distance_from_lens"], rel=2e-3)   # nominal 112
         assert tuple(c.detector_offset) != (0.0, 0.0)
         assert c.measurement_weights.startswith("//") and c.measurement_white.startswith("//")
         assert bpy.path.abspath(c.measurement_weights) and (Path(bpy.path.abspath(c.measurement_weights))).is_file()
