@@ -215,11 +215,11 @@ class FLAMETOMO_OT_calibrate_white(bpy.types.Operator):
         for area in context.screen.areas if context.screen else ():
             if area.type == "IMAGE_EDITOR":
                 area.spaces.active.image = img
-        m = report["microlens_array"]
-        off_um = [v * 1000 for v in m["offset"]]
-        self.report({"INFO"}, f"{name}: pitch {m['pitch']:.6g} mm, rotation {m['rotation']:.4f}°, offset "
-                    f"({off_um[0]:.2f}, {off_um[1]:.2f}) µm from {len(cal.centres)} microimages, residual "
-                    f"{report['residual_px']['rms']:.3f} px rms; picture: image {img.name!r}")
+        m = new.microlens_array
+        rms = (report.get("residual_px") or {}).get("rms", float("nan"))
+        self.report({"INFO"}, f"{name}: pitch {m.lattice_pitch:.6g} mm, rotation {m.rotation:.4f}°, offset "
+                    f"({m.offset[0] * 1000:.2f}, {m.offset[1] * 1000:.2f}) µm, distance {m.distance_from_lens:.5g} mm "
+                    f"from {len(cal.centres)} microimages, residual {rms:.3f} px rms; picture: image {img.name!r}")
         return {"FINISHED"}
 
     def invoke(self, context, event):
