@@ -44,6 +44,13 @@ variance) estimate whatever the stratification gains.  The number of samples
 actually used is ``B · m²`` with ``m = round(sqrt(samples_per_pixel / B))``
 (per pixel for the single lens, per (pixel, lenslet) pair for plenoptic).
 
+Lenslet ``(a, b)`` sits at ``detector.offset + microlens_array.offset +
+R(rotation) · nominal(a, b)`` (README "Microlens arrays"), and the pixels of a
+sensor off the axis at ``detector.offset`` plus their place on the sensor.
+``render(..., radiance=...)`` traces other sources than a volume (a white
+diffuser filling the main lens, a textured plane), ``stop=`` adds a second
+aperture behind the main lens (a lens barrel) that the project's model lacks.
+
 ``render_forward`` (forward tracing, an independent cross-check of the
 geometry): samples scene-side rays at the main lens (``s_L`` on the disk,
 slope ``u`` uniform in a box that covers every ray reaching the detector),
