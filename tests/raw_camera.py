@@ -7,7 +7,8 @@ turned by ``rotation`` (deg), shifted by ``offset`` (mm), maybe with a ``pitch``
 lens–array distance off their nominal values, and the main lens's axis off the sensor's centre
 (``detector_offset``) — the README's "Microlens arrays" convention.  The independent Monte
 Carlo tracer (``mc_tracer.render``) images through those true optics, with a second aperture
-behind the main lens (``stop``: a lens barrel, which the project's model lacks) so that the
+behind the main lens (``stop``, default ``barrel_stop``: a lens barrel, which the project's
+model lacks) so that the
 microimages vignette toward the sensor's corners as in a real camera:
 
 * ``white``: a uniform diffuser filling the main lens (constant radiance on every ray through it);
@@ -33,6 +34,7 @@ from __future__ import annotations
 
 import copy
 import hashlib
+import inspect
 import json
 import os
 import tempfile
@@ -95,6 +97,20 @@ def random_dots(cell: float = 1.5, seed: int = 0):
     return texture
 
 
+def barrel_stop(cam: dict) -> tuple[float, float]:
+    """A lens barrel for ``mc_tracer.render(stop=...)``: a circular stop 5/14 of the way from the
+    main lens to its image plane (the array, or a single lens's detector), wide enough that the
+    vignetting starts half way out to the sensor's edge (Table VI optics: 40 mm behind the lens,
+    radius 3.79 mm; the corner microimages lose about 28 % of their light)."""
+    R = float(cam["lens"]["radius"])
+    mla = cam.get("microlens_array")
+    D = float(mla["distance_from_lens"]) if mla else float(cam["detector"]["distance"])
+    total = D + (float(mla["distance_to_detector"]) if mla else 0.0)
+    half = max(int(n) for n in cam["detector"]["pixels"]) * float(cam["detector"]["pitch"]) / 2 * D / total
+    z = D * 5 / 14
+    return z, R * (1 - z / D) + 0.5 * (z / D) * half
+
+
 def _load(scene) -> dict:
     if isinstance(scene, dict):
         return copy.deepcopy(scene)
@@ -150,10 +166,10 @@ class RawCamera:
     pitch: float | None = None
     distance_from_lens: float | None = None
     detector_offset: tuple[float, float] = (0.0, 0.0)
-    bayer: str = "RGGB"
+    bayer: str | None = "RGGB"                        # None: a monochrome sensor
     seed: int = 0
     sensor: Sensor = field(default_factory=Sensor)
-    stop: tuple[float, float] | None = (40.0, 3.8)      # (mm behind the main lens, radius mm)
+    stop: tuple[float, float] | str | None = "auto"   # (mm behind the main lens, radius mm); None: none
     samples: dict = field(default_factory=lambda: {"white": 256, "target": 64, "flame": 128})
     cache_dir: str | Path | None = None
 
@@ -177,15 +193,18 @@ class RawCamera:
             if self.distance_from_lens is not None:
                 mla["distance_from_lens"] = float(self.distance_from_lens)
         self.true_camera = cam
+        if self.stop == "auto":
+            self.stop = barrel_stop(cam)
         self.true_scene = dict(copy.deepcopy(self.nominal_scene),
                                camera=[cam if c["name"] == self.camera else copy.deepcopy(c)
                                        for c in self.nominal_scene["camera"]])
         cols, rows = (int(n) for n in cam["detector"]["pixels"])
         self.shape = (rows, cols)
-        self._rng_fixed = np.random.default_rng([self.seed, 1])
         self._exposures = 0
         s = self.sensor
-        rng = self._rng_fixed
+        if s.bits + s.shift > 16:
+            raise ValueError(f"{s.bits} bits shifted by {s.shift} do not fit a 16-bit file")
+        rng = np.random.default_rng([self.seed, 1])         # the sensor's fixed patterns
         self._prnu = 1.0 + s.prnu * rng.standard_normal(self.shape)
         self._dark_pattern = s.dark_pattern * rng.standard_normal(self.shape)
         self._hot = np.zeros(self.shape, bool)
@@ -193,6 +212,7 @@ class RawCamera:
         self._hot_signal = np.where(self._hot, rng.uniform(300.0, 2000.0, self.shape), 0.0)
         self._dead = None                 # placed on lit microimages once the white image is traced
         self._scale: float | None = None  # photo-electrons per model unit (from the white image)
+        self._memo: dict = {}
 
     # -- the truth ------------------------------------------------------------------
     @property
@@ -259,23 +279,28 @@ class RawCamera:
         self._dead = dead
 
     # -- tracing (cached) -------------------------------------------------------------
-    def _cache_path(self, kind: str, *parts) -> Path | None:
-        if self.cache_dir is None:
-            return None
+    def _cached(self, kind: str, parts, make) -> np.ndarray:
+        """``make()``, kept in memory and, with ``cache_dir``, on disk under a hash of everything
+        the traced image depends on (the optics, the stop, the samples, the seed, ``parts``, the
+        tracer's code and the target's texture; not the sensor's, which is applied afterwards)."""
         h = hashlib.sha256(json.dumps([kind, self.true_camera, self.stop, self.samples.get(kind), self.seed,
                                        parts], sort_keys=True, default=str).encode())
         h.update(Path(mc.__file__).read_bytes())
-        return Path(self.cache_dir) / f"raw_{kind}_{h.hexdigest()[:20]}.npy"
-
-    def _cached(self, path: Path | None, make) -> np.ndarray:
+        h.update(inspect.getsource(random_dots).encode())
+        key = f"raw_{kind}_{h.hexdigest()[:20]}"
+        if key in self._memo:
+            return self._memo[key]
+        path = None if self.cache_dir is None else Path(self.cache_dir) / f"{key}.npy"
         if path is not None and path.is_file():
-            return np.load(path)
-        out = make()
-        if path is not None:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_name(path.stem + ".partial.npy")
-            np.save(tmp, out)
-            tmp.replace(path)
+            out = np.load(path)
+        else:
+            out = make()
+            if path is not None:
+                path.parent.mkdir(parents=True, exist_ok=True)
+                tmp = path.with_name(path.stem + ".partial.npy")
+                np.save(tmp, out)
+                tmp.replace(path)
+        self._memo[key] = out
         return out
 
     def traced(self, kind: str, distance: float | None = None, volume=None, grid=None, cell: float = 1.5) -> np.ndarray:
@@ -286,17 +311,17 @@ class RawCamera:
         spp, seed = self.samples[kind], self.seed * 100 + {"white": 1, "target": 2, "flame": 3}[kind]
         scene = {"volume": self.true_scene["volume"], "camera": [self.true_camera]}
         if kind == "white":
-            return self._cached(self._cache_path(kind), lambda: mc.render(
+            return self._cached(kind, [], lambda: mc.render(
                 scene, self.camera, None, spp, seed, radiance=mc.uniform_radiance(), stop=self.stop)[0])
         if kind == "target":
             assert distance is not None and distance > 0
             tex = random_dots(cell, seed=self.seed)
-            return self._cached(self._cache_path(kind, distance, cell), lambda: mc.render(
+            return self._cached(kind, [distance, cell], lambda: mc.render(
                 scene, self.camera, None, spp, seed, radiance=mc.plane_radiance(distance, tex), stop=self.stop)[0])
         vol = np.ascontiguousarray(volume, np.float64)
         table, block = _cropped(vol, grid)
         key = hashlib.sha256(block.tobytes()).hexdigest()[:16]
-        return self._cached(self._cache_path(kind, table, key), lambda: mc.render(
+        return self._cached(kind, [table, key], lambda: mc.render(
             {"volume": table, "camera": [self.true_camera]}, self.camera, block, spp, seed, stop=self.stop)[0])
 
     # -- the sensor ---------------------------------------------------------------------
@@ -391,3 +416,34 @@ def _cropped(volume: np.ndarray, grid) -> tuple[dict, np.ndarray]:
     centre = np.asarray(grid.center, float) + ((lo + hi) / 2 - (np.asarray(grid.shape) - 1) / 2) * vs
     return {"shape": list(block.shape), "voxel_size": vs.tolist(), "center": centre.tolist()}, block
 
+
+
+def demo_picture(camera: RawCamera, scale: int = 1, zoom: int = 4, crop: int = 40) -> np.ndarray:
+    """(rows, cols) uint8: the raw white frame (dark level off, the Bayer mosaic left in;
+    ``scale`` screen pixels per sensor pixel) beside two ``crop``-pixel corners of it ``zoom``
+    times enlarged — the sensor's top-left corner (cat's-eye microimages of the lens barrel)
+    and the dead-pixel cluster (README "The synthetic raw camera")."""
+    s = camera.sensor
+    raw = (camera.white() >> s.shift).astype(float) - s.dark_level
+    grey = np.clip(raw / np.percentile(raw, 99.5), 0, 1)
+    rows, cols = grey.shape
+    dead = camera.dead_mask
+    near = sum(np.roll(np.roll(dead, i, 0), j, 1) for i in (-1, 0, 1) for j in (-1, 0, 1))
+    r0, c0 = np.unravel_index(np.argmax(near * dead), dead.shape)       # inside the cluster
+    r0, c0 = int(np.clip(r0 - crop // 2, 0, rows - crop)), int(np.clip(c0 - crop // 2, 0, cols - crop))
+    big = [np.kron(g, np.ones((zoom, zoom))) for g in (grey[:crop, :crop], grey[r0:r0 + crop, c0:c0 + crop])]
+    side = np.concatenate([big[0], np.ones((zoom, big[0].shape[1])), big[1]], axis=0)
+    full = np.kron(grey, np.ones((scale, scale)))
+    h = max(full.shape[0], side.shape[0])
+    pad = [np.pad(a, ((0, h - a.shape[0]), (0, 0)), constant_values=1.0) for a in (full, side)]
+    out = np.concatenate([pad[0], np.ones((h, zoom)), pad[1]], axis=1)
+    return (out * 255).astype(np.uint8)
+
+
+if __name__ == "__main__":          # python tests/raw_camera.py docs/img/raw_white.png
+    import sys
+
+    import cv2
+    pic = demo_picture(RawCamera(rotation=0.3, offset=(0.004, -0.003), detector_offset=(0.02, -0.01), pitch=0.2002,
+                                 seed=3))
+    cv2.imwrite(sys.argv[1] if len(sys.argv) > 1 else "raw_white.png", pic)

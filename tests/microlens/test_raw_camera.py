@@ -42,7 +42,8 @@ def test_raw_files_round_trip(camera, tmp_path):
 
 def _centroids(white, centres, pitch_px, radius):
     """(centres, intensity centroids) of the microimages around ``centres`` (row, col) within
-    ``radius`` px of the sensor's centre (where the barrel does not cut them)."""
+    ``radius`` px of the sensor's centre (the barrel cuts those farther out into cat's eyes, whose
+    centroids lie off the chief ray's landing point, away from the axis: 0.23 px at the corners)."""
     rows, cols = white.shape
     R, C = np.mgrid[0:rows, 0:cols]
     keep, out = [], []
@@ -72,8 +73,8 @@ def test_truth_centres_are_the_microimages(camera, cache):
     truth = camera.truth
     white = camera.traced("white")
     pitch_px = truth["microimage_pitch_px"]
-    src, got = _centroids(white, truth["centres"], pitch_px, 100)
-    assert len(src) > 500
+    src, got = _centroids(white, truth["centres"], pitch_px, 70)    # inside the barrel's reach
+    assert len(src) > 300
     lin, shift = _affine(src, got)
     assert np.abs(lin).max() < 1e-4 and np.abs(shift).max() < 0.01
     nominal = rc.RawCamera(seed=3, cache_dir=cache).microimage_centres()[0]
@@ -152,3 +153,24 @@ def test_flame_is_mostly_green(cache):
 def test_bad_bayer_pattern_is_named():
     with pytest.raises(ValueError, match="unknown Bayer pattern 'RGBG'"):
         rc.RawCamera(bayer="RGBG")
+
+
+def test_tracer_white_source_is_the_models_white_image():
+    """The tracer's white source (constant radiance on every ray through the main lens, no
+    barrel) through a turned, shifted array on an off-axis sensor against the model's white
+    image (``reference.white_image``, shape only: it is scaled to 1): NSD 2.0e-3 at 8² cells,
+    7.9e-4 at 16² (MC floor 6.6e-4)."""
+    import mc_study
+    import mc_tracer as mc
+
+    from flame_tomography.backend import Scene
+    from flame_tomography.backend.reference import white_image
+    scene = mc_study.plenoptic_scene(pose="axial", shape=(24, 24, 24), voxel=0.5, pixels=96, pitch=0.015, K=8)
+    cam = scene["camera"][0]
+    cam["microlens_array"].update(rotation=7.0, offset=[0.071, 0.043])
+    cam["detector"]["offset"] = [0.0531, -0.0377]
+    y, se = mc.render(scene, cam["name"], None, 128, 1, radiance=mc.uniform_radiance())
+    w = white_image(Scene.from_dict(scene).camera(cam["name"]))
+    scale = float((w * y).sum() / (w * w).sum())
+    assert mc.noise_floor(y, se) < 1e-3
+    assert mc.nsd(scale * w, y) < 3e-3
