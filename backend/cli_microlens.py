@@ -56,9 +56,13 @@ def cmd_calibrate(args) -> int:
     scene = Scene.load(args.scene)
     scene.camera(args.camera)                         # an unknown name: one line listing the cameras
     out = args.out if args.out is not None else Path(args.scene).with_name(Path(args.scene).stem + "_calibrated.toml")
+    # files given on the command line are relative to the working folder (the API's to the scene's)
+    here = [None if v is None or isinstance(v, float) else str(Path(v).resolve())
+            for v in (args.white, args.dark, args.target)]
+    dark = args.dark if isinstance(args.dark, float) else here[1]
     progress = Progress(7, "calibrate", enabled=not args.quiet)
     try:
-        cal = calibrate_white(scene, args.camera, args.white, args.dark, args.target, args.target_distance, progress)
+        cal = calibrate_white(scene, args.camera, here[0], dark, here[2], args.target_distance, progress)
     finally:
         progress.close()
     written = cal.write(args.scene, out)

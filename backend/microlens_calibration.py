@@ -280,6 +280,7 @@ class WhiteCalibration:
     removed: dict = field(default_factory=dict)
     white_source: str | None = None
     dark_source: str | None = None
+    dark_level: float | None = None   # a constant dark level given instead of a frame
     left_out: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))    # sites touching a marked pixel
     vignetted: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))   # measured, not fitted
 
@@ -343,7 +344,8 @@ def calibrate_white(scene: Scene, camera_name: str, white, dark=None, target=Non
     front of the main lens, the main lens–array distance and the focal-length types) from a
     ``white`` image; ``dark``: a dark frame, a constant, or None for the scene's
     ``[camera.measurement] dark`` / ``dark_level``.  Frames are arrays laid out as the files
-    (sensor counts) or paths (read as ``reconstruct`` reads them: ``bit_depth``, orientation).
+    (sensor counts) or paths, relative to the scene's folder (read as ``reconstruct`` reads
+    them: ``bit_depth``, orientation).
     ``progress``: a ``Progress`` (7 steps), for cancelling."""
     cam = scene.camera(camera_name)
     if not isinstance(cam, PlenopticCamera):
@@ -488,7 +490,8 @@ def calibrate_white(scene: Scene, camera_name: str, white, dark=None, target=Non
     new_scene = _with_camera(scene, calibrated)
     step("done")
     return WhiteCalibration(new_scene, camera_name, use_rc[whole][fit.inliers], weights, level, values, removed,
-                            _source(white), _source(dark), g[touched], use_rc[~whole])
+                            _source(white), _source(dark), dark_arr if isinstance(dark_arr, float) else None,
+                            g[touched], use_rc[~whole])
 
 
 def _calibrated_camera(cam: PlenopticCamera, params, det_off, distance: float) -> PlenopticCamera:
@@ -523,16 +526,18 @@ MIN_WHOLE = 0.05
 
 
 def microimage_flux(img: np.ndarray, centres_rc: np.ndarray, spacing_px: float) -> np.ndarray:
-    """The mean of ``img`` within half a spacing of each centre: each microimage's light."""
+    """Each microimage's light: the mean of ``img`` about its centre weighted by a Gaussian of
+    0.35 spacings (a smooth window: a hard-edged one would count more or fewer pixels as the
+    centre moves between them)."""
     rows, cols = img.shape
-    h = int(math.ceil(0.5 * spacing_px))
+    h = int(math.ceil(0.9 * spacing_px))
     dr, dc = np.mgrid[-h:h + 1, -h:h + 1]
     base = np.round(centres_rc).astype(int)
     r = np.clip(base[:, 0, None, None] + dr[None], 0, rows - 1)
     q = np.clip(base[:, 1, None, None] + dc[None], 0, cols - 1)
     dist2 = (r - centres_rc[:, 0, None, None]) ** 2 + (q - centres_rc[:, 1, None, None]) ** 2
-    inside = dist2 <= (0.5 * spacing_px) ** 2
-    return (img[r, q] * inside).sum(axis=(1, 2)) / inside.sum(axis=(1, 2))
+    g = np.exp(-dist2 / (2 * (0.35 * spacing_px) ** 2))
+    return (img[r, q] * g).sum(axis=(1, 2)) / g.sum(axis=(1, 2))
 
 
 def _axis_from_brightness(flux: np.ndarray, centres_rc: np.ndarray, cam) -> dict:
@@ -629,16 +634,6 @@ def _neighbour_pairs(ab: np.ndarray, pattern: str) -> tuple[np.ndarray, np.ndarr
     return np.array(I, int), np.array(J, int), np.array(N, float).reshape(-1, 2)
 
 
-def _bilinear(img: np.ndarray, r: np.ndarray, c: np.ndarray) -> np.ndarray:
-    rows, cols = img.shape
-    r = np.clip(r, 0, rows - 1.000001)
-    c = np.clip(c, 0, cols - 1.000001)
-    r0, c0 = np.floor(r).astype(int), np.floor(c).astype(int)
-    fr, fc = r - r0, c - c0
-    return ((1 - fr) * (1 - fc) * img[r0, c0] + (1 - fr) * fc * img[r0, c0 + 1]
-            + fr * (1 - fc) * img[r0 + 1, c0] + fr * fc * img[r0 + 1, c0 + 1])
-
-
 def _target_calibration(cam, fit: LatticeFit, target: np.ndarray, white: np.ndarray, z: float,
                         bad: np.ndarray, spacing_px: float) -> dict:
     """Main lens–array distance and the focal-length types from the image of a textured plane
@@ -686,9 +681,8 @@ def _target_calibration(cam, fit: LatticeFit, target: np.ndarray, white: np.ndar
         c = np.clip(np.round(p[..., 1]).astype(int), 0, q.shape[1] - 1)
         return np.where(invalid[r, c], np.nan, vals)
 
-    def cost(ratio: float, every: int = 1) -> float:
+    def cost(ratio: float, sel=slice(None)) -> float:
         # a point seen at P in microimage i is seen at P + ratio · (lenslet spacing) in microimage j
-        sel = slice(None, None, every)
         shift = ratio * step_px[sel] / magnification(cam)
         pi = mid[sel, None, :] + u[None] - shift[:, None, :] / 2
         pj = mid[sel, None, :] + u[None] + shift[:, None, :] / 2
@@ -703,37 +697,44 @@ def _target_calibration(cam, fit: LatticeFit, target: np.ndarray, white: np.ndar
     a_nom = v - mla.distance_from_lens
     r_nom = 1 - dd / a_nom
     ratios = r_nom + np.linspace(-TARGET_SEARCH, TARGET_SEARCH, TARGET_STEPS)
-    costs = np.array([cost(r, every=4) for r in ratios])         # coarse: a quarter of the pairs
+    costs = np.array([cost(r, slice(None, None, 4)) for r in ratios])       # coarse: a quarter of the pairs
     best = int(np.nanargmin(costs))
     if not np.isfinite(costs[best]) or best in (0, len(ratios) - 1) or costs[best] > 0.8 * float(np.median(costs)):
         raise MicrolensCalibrationError(
             f"camera {cam.name!r}: target image: neighbouring microimages do not agree at any shift (best "
             f"{costs[best]:.3g} of the median {float(np.median(costs)):.3g}): check that it shows a textured plane "
             f"{z:g} mm in front of the lens, in the microimages' depth of field")
-    # refine: a parabola through a finer scan about the minimum
     fine = ratios[best] + np.linspace(-1.5, 1.5, 13) * (ratios[1] - ratios[0])
-    fcost = np.array([cost(r) for r in fine])
-    m = int(np.argmin(fcost))
-    sel = slice(max(m - 4, 0), min(m + 5, len(fine)))
-    c2, c1, _ = np.polyfit(fine[sel], fcost[sel], 2)
-    ratio = float(-c1 / (2 * c2)) if c2 > 0 else float(fine[m])
+
+    def refined(sel) -> tuple[float, float]:
+        """(ratio, its cost): a parabola through a finer scan about the minimum, over pairs ``sel``."""
+        fcost = np.array([cost(r, sel) for r in fine])
+        m = int(np.argmin(fcost))
+        near = slice(max(m - 4, 0), min(m + 5, len(fine)))
+        c2, c1, _ = np.polyfit(fine[near], fcost[near], 2)
+        return (float(-c1 / (2 * c2)) if c2 > 0 else float(fine[m])), float(fcost[m])
+
+    ratio, best_cost = refined(slice(None))
+    # the two halves of the pairs apart give the ratio's standard error (half their difference)
+    halves = [refined(slice(h, None, 2))[0] for h in (0, 1)]
+    ratio_se = abs(halves[0] - halves[1]) / 2
+    # the shift was in lenslet spacings σ/k at the nominal k; at the distance found k is a little other
     a = dd / (1 - ratio)
-    distance = v - a
-    # with the new distance the lenslet spacing σ/k changes a little: once more about it
-    k_new = (distance + dd) / distance
+    k_new = (v - a + dd) / (v - a)
     ratio *= k_new / magnification(cam)
     a = dd / (1 - ratio)
     distance = v - a
-    # the curvature of the cost gives the ratio's uncertainty (cost ∝ mean squared difference)
+    distance_se = dd / (1 - ratio) ** 2 * ratio_se                        # |dD/dratio| × its error
     sharp = _type_sharpness(q, core, pr, pc, ab, fit.pattern, len(mla.focal_lengths))
     blur = [abs(1 - dd * (1 / fl + 1 / a)) for fl in mla.focal_lengths]
     shift, agree = _best_type_shift(-sharp, blur)
     return {"target_distance_mm": z, "image_distance_mm": float(v), "disparity_ratio": ratio,
-            "distance_from_lens": float(distance), "intermediate_image_behind_array_mm": float(a),
+            "distance_from_lens": float(distance), "distance_sigma_mm": float(distance_se),
+            "intermediate_image_behind_array_mm": float(a),
             "nominal_distance_from_lens": mla.distance_from_lens,
             "sharpness_by_index_type": [float(x) for x in sharp], "predicted_blur_by_focal_length": blur,
             "type_shift": shift, "types_ranked_as_predicted": agree,
-            "cost_min": float(fcost[m]), "cost_median": float(np.median(costs))}
+            "cost_min": best_cost, "cost_median": float(np.median(costs))}
 
 
 def _type_sharpness(q, core, pr, pc, ab, pattern: str, n: int) -> np.ndarray:
@@ -866,6 +867,9 @@ def write_white_calibration(cal: WhiteCalibration, scene_path, out) -> dict:
         if c["name"] == cal.camera:
             m = c.setdefault("measurement", {})
             m["weights"] = str(Path(folder.name) / written["weights"].name)
+            if cal.dark_level is not None:
+                m["dark_level"] = cal.dark_level
+                m.pop("dark", None)
             for key, src in (("white", cal.white_source), ("dark", cal.dark_source)):
                 if src and src != "<array>" and not src.startswith("level "):
                     p = Path(src)
