@@ -440,7 +440,11 @@ def calibrate_white(scene: Scene, camera_name: str, white, dark=None, target=Non
         # vignetted microimages (a lens barrel cuts them: a cat's eye) are not symmetric about
         # their chief ray; the lattice is fitted to the unvignetted ones
         flux = microimage_flux(img, use_rc, spacing_px)
-        whole = flux >= UNVIGNETTED * float(np.percentile(flux, 95))
+        # per focal-length type: the types' microimages differ in size, so in their light in the window
+        kinds = site_type(mla.pattern, use_ab, len(mla.focal_lengths))
+        whole = np.zeros(len(flux), bool)
+        for t in np.unique(kinds):
+            whole[kinds == t] = flux[kinds == t] >= UNVIGNETTED * float(np.percentile(flux[kinds == t], 95))
         if whole.sum() < max(MIN_MICROIMAGES, MIN_WHOLE * len(flux)):
             whole = np.ones(len(flux), bool)
         fit = fit_lattice(pixels_to_st(use_rc[whole], cam), use_ab[whole], mla.pattern, params, cam.pitch)
@@ -457,7 +461,7 @@ def calibrate_white(scene: Scene, camera_name: str, white, dark=None, target=Non
 
     counts["vignetted"] = int((~whole).sum())
     # -- the main lens's axis from the microimages' brightness
-    axis = _axis_from_brightness(flux, use_rc, cam)
+    axis = _axis_from_brightness(flux, use_rc, kinds, cam)
     if axis["observable"]:
         det_off = -np.array(axis["axis_st_mm"])
     step("main lens axis")
@@ -540,10 +544,14 @@ def microimage_flux(img: np.ndarray, centres_rc: np.ndarray, spacing_px: float) 
     return (img[r, q] * g).sum(axis=(1, 2)) / g.sum(axis=(1, 2))
 
 
-def _axis_from_brightness(flux: np.ndarray, centres_rc: np.ndarray, cam) -> dict:
+def _axis_from_brightness(flux: np.ndarray, centres_rc: np.ndarray, kinds: np.ndarray, cam) -> dict:
     """The main lens's axis on the sensor from the microimages' brightness ``flux`` (module
-    doc): the vertex of ``F = c0 + c1 s + c2 t + c3 (s² + t²)`` fitted to it."""
+    doc): the vertex of ``F = c0 + c1 s + c2 t + c3 (s² + t²)`` fitted to it, relative to each
+    focal-length type's (``kinds``) own level."""
     st = pixels_to_st(centres_rc, cam)
+    flux = flux.copy()
+    for t in np.unique(kinds):
+        flux[kinds == t] /= float(np.median(flux[kinds == t]))
     X = np.column_stack([np.ones(len(st)), st[:, 0], st[:, 1], (st ** 2).sum(axis=1)])
     coef, *_ = np.linalg.lstsq(X, flux, rcond=None)
     res = flux - X @ coef
