@@ -252,6 +252,19 @@ def microimage_steps(camera) -> np.ndarray:
     return np.array(out)
 
 
+def levelled(image: np.ndarray, phases: np.ndarray) -> np.ndarray:
+    """``image`` (float64) with each Bayer colour (``phases``: ``bayer_phases``) divided by its
+    90th percentile, so that the mosaic does not show in a white image."""
+    out = np.array(image, np.float64)
+    for p in range(4):
+        sel = phases == p
+        if sel.any():
+            level = float(np.percentile(out[sel], 90))
+            if level > 0:
+                out[sel] /= level
+    return out
+
+
 def white_prediction(white: np.ndarray, camera, phases: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``(levelled, predicted)``: the dark-subtracted white image with each Bayer colour scaled to
     the same level, and each pixel's value as its neighbours predict it: for a plenoptic camera
@@ -259,13 +272,7 @@ def white_prediction(white: np.ndarray, camera, phases: np.ndarray) -> tuple[np.
     interpolated), which holds whatever vignetting the optics add; else the median of the
     5 × 5 pixels around it."""
     from scipy import ndimage
-    w = np.array(white, np.float64)
-    for p in range(4):
-        sel = phases == p
-        if sel.any():
-            level = float(np.percentile(w[sel], 90))
-            if level > 0:
-                w[sel] /= level
+    w = levelled(white, phases)
     if getattr(camera, "microlens_array", None) is None:
         return w, ndimage.median_filter(w, size=5, mode="nearest")
     r, c = np.mgrid[0:w.shape[0], 0:w.shape[1]].astype(np.float64)

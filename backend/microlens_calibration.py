@@ -67,6 +67,7 @@ from .measurements import (
     check_dark_below_white,
     dead_pixels,
     hot_pixels,
+    levelled,
     raw_frame,
     white_prediction,
 )
@@ -139,19 +140,6 @@ def microimage_radius(cam: PlenopticCamera) -> float:
 
 
 # -- finding microimages ------------------------------------------------------------------------
-
-def _levelled(image: np.ndarray, phases: np.ndarray) -> np.ndarray:
-    """Each Bayer colour (``phases``) of ``image`` divided by its 90th percentile, so that the
-    mosaic does not show in a white image."""
-    out = np.array(image, np.float64)
-    for p in range(4):
-        sel = phases == p
-        if sel.any():
-            level = float(np.percentile(out[sel], 90))
-            if level > 0:
-                out[sel] /= level
-    return out
-
 
 def find_peaks(image: np.ndarray, spacing_px: float) -> np.ndarray:
     """(N, 2) integer (row, col) of the local maxima of ``image`` smoothed at a quarter of the
@@ -377,7 +365,7 @@ def calibrate_white(scene: Scene, camera_name: str, white, dark=None, target=Non
         sat = white_arr >= meas.saturation
         removed["saturated"] = int(sat.sum())
         bad |= sat
-    level = _levelled(white_arr - dark_val, phases)
+    level = levelled(white_arr - dark_val, phases)
     step("white image read")
 
     # -- 1. a rough lattice from the local maxima
