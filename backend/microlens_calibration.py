@@ -22,8 +22,10 @@ The steps:
    sub-pixel accuracy (Gaussian-weighted centroid, iterated onto the microimage's centre
    of symmetry);
 4. the lattice ``T = kO + (k-1)A``, ``σ = kp`` and ``θ`` fitted by least squares (scipy,
-   soft-L1 loss: a few bad microimages do not pull it); then the model's own white image
-   of the fitted array finds dead pixels (white far below the model's prediction), the
+   soft-L1 loss: a few bad microimages do not pull it) to the unvignetted microimages (a
+   lens barrel cuts the outer ones into cat's eyes, whose light is not centred on their
+   chief ray; ``UNVIGNETTED``); then the neighbouring microimages of the fitted lattice
+   predict each pixel's white and find the dead pixels (``measurements.dead_pixels``), the
    microimages they touch are dropped and the lattice refitted.
 
 What the centres cannot say, and what decides it:
@@ -46,10 +48,13 @@ What the centres cannot say, and what decides it:
   behind the array, and neighbouring microimages see the same point shifted by
   ``(1 - D_μd/a)`` times the lenslet spacing: the shift that makes neighbouring microimages
   agree best (photo-consistency over every pair of neighbours) gives ``a``, hence
-  ``D_μm``, and then ``p = σ/k``.  The same image shows which lattice sites carry which
-  focal length: each site's sharpness, averaged by focal-length type, is compared with
-  the blur each focal length gives at that distance for each of the ``n`` ways the types
-  can be laid on the lattice, and the array's index origin is moved to the best one.
+  ``D_μm``, and then ``p = σ/k``.
+* Which lattice site carries which focal length: the index origin is ambiguous by whole
+  lattice steps, which move the types.  A lenslet of focal length ``f`` images its disk
+  ``r |1 + D_μd/D_μm - D_μd/f|`` wide, so the white image's microimages of each type reach
+  out differently (``type_sizes``); ranked against that prediction they give the types,
+  and where they are too alike the target's sharpness per type does; the origin then moves
+  by the smallest lattice step that puts the types right.
 """
 from __future__ import annotations
 
