@@ -224,8 +224,15 @@ def test_forward_and_backward_single_lens_agree():
     assert mc.nsd(yf, yb) < 0.02
 
 
-def test_forward_and_backward_plenoptic_agree():
+@pytest.mark.parametrize("placement", [{}, {"rotation": 7.0, "offset": [0.071, 0.043], "detector": [0.0531, -0.0377]}])
+def test_forward_and_backward_plenoptic_agree(placement):
+    """Backward (lenslet by lenslet) and forward (nearest lenslet of each ray) tracing, also
+    through a turned, shifted array on a sensor off the axis (issue 15)."""
     scene = mc_study.plenoptic_scene(shape=(12, 12, 12), voxel=1.0, pixels=40, pitch=0.02)
+    cam = scene["camera"][0]
+    if placement:
+        cam["microlens_array"].update(rotation=placement["rotation"], offset=placement["offset"])
+        cam["detector"]["offset"] = placement["detector"]
     x = mc_study.blob_volume((12, 12, 12), seed=6)
     yb, seb = mc.render(scene, "plen", x, 32, seed=1)
     yf, sef = mc.render_forward(scene, "plen", x, 600_000, seed=2)
