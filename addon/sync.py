@@ -539,6 +539,10 @@ def sync_camera(ob, scene):
     cam.sensor_fit = "HORIZONTAL" if width >= height else "VERTICAL"
     cam.sensor_width = width * grow
     cam.sensor_height = height * grow
+    # a detector shifted off the optical axis (detector.offset, both kinds): the view through the
+    # lens centre shifts the other way, in units of the fitted sensor side (README "Images")
+    fit = max(width, height, 1e-12)
+    cam.shift_x, cam.shift_y = (-float(v) / fit for v in c.detector_offset)
     cam.dof.use_dof = True
     d = focus_distance_mm(c)
     cam.dof.focus_distance = to_units(scene, d if math.isfinite(d) else 1e7)

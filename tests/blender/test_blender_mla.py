@@ -208,3 +208,40 @@ def test_calibrate_from_white_image_without_scipy_says_what_to_do(fresh, tmp_pat
     with pytest.raises(RuntimeError, match="needs scipy, which this Blender's Python lacks"):
         bpy.ops.flametomo.calibrate_white(camera=ob.name, filepath=str(tmp_path / "white.tif"))
     assert ob.flametomo.camera.mla_rotation == pytest.approx(ROTATION)
+
+
+@pytest.mark.parametrize("kind", ["single_lens", "plenoptic"])
+def test_blender_view_follows_the_detector_offset(fresh, tmp_path, kind):
+    """A point on the optical axis lands at the principal point the README's "Images" puts at
+    column (cols - 1)/2 + s0/pitch, row (rows - 1)/2 - t0/pitch: in Blender's view (camera
+    shift) as in the model."""
+    import sys
+    from pathlib import Path
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    import scenes
+    from bpy_extras.object_utils import world_to_camera_view
+    from mathutils import Vector
+
+    from flame_tomography.addon import sync
+    from flame_tomography.addon.units import to_units
+    from flame_tomography.backend.scene import Scene
+    bpy = fresh
+    s0, t0 = 0.31, -0.17
+    if kind == "plenoptic":
+        cam = scenes.plenoptic(pixels=96, detector_offset=(s0, t0))
+    else:
+        cam = scenes.single_lens(pixels=96, pitch=0.02)
+        cam["detector"]["offset"] = [s0, t0]
+    path = tmp_path / "scene.toml"
+    path.write_text(Scene.from_dict(scenes.scene(cam)).to_toml())
+    assert bpy.ops.flametomo.import_scene(filepath=str(path)) == {"FINISHED"}
+    (ob,) = sync.camera_objects(bpy.context.scene)
+    c = ob.flametomo.camera
+    cols, rows = c.pixels
+    width, height = cols * c.pitch, rows * c.pitch
+    render = bpy.context.scene.render                 # the frame of the camera's pixels (as Render Through)
+    render.resolution_x, render.resolution_y, render.resolution_percentage = cols, rows, 100
+    axis = ob.matrix_world @ Vector((0.0, 0.0, -to_units(bpy.context.scene, 800.0)))     # 800 mm ahead
+    x, y, _ = world_to_camera_view(bpy.context.scene, ob, axis)
+    # Blender's view: x from the left edge, y from the bottom edge, 0..1 over the frame
+    assert x == pytest.approx(0.5 + s0 / width, abs=1e-5) and y == pytest.approx(0.5 + t0 / height, abs=1e-5)
