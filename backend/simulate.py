@@ -118,7 +118,6 @@ def image_volume(scene: Scene, x: np.ndarray, grid: VolumeGrid | None = None, no
     integer factor ``x.shape[0] // [volume].shape[0]``) for each camera, float32, with
     ``noise`` if given. Returns (images, timings). The one place that images a volume
     with every camera: ``simulate`` and the experiments call it."""
-    from .system import SystemModel
     if grid is None:
         grid = scene.volume.refined(x.shape[0] // scene.volume.shape[0])
     names = list(cameras or scene.camera_names)
@@ -128,24 +127,38 @@ def image_volume(scene: Scene, x: np.ndarray, grid: VolumeGrid | None = None, no
     check_cameras([scene.camera(n) for n in names], grid, backend, device)    # all, before the first
     for name in names:
         t0 = time.perf_counter()
-        try:
-            A = SystemModel(scene.camera(name), grid, backend=backend, device=device, check_memory=False)
-        except SceneError:
-            raise
-        except ValueError as e:
-            raise SceneError(f"camera[{name}]: {e}") from None
+        A = camera_model(scene, name, grid, backend, device)
         t1 = time.perf_counter()
-        y = A.forward(x.astype(A.dtype))
-        t2 = time.perf_counter()
-        with np.errstate(over="ignore", invalid="ignore"):
-            if noise and rng is not None:
-                y = noise.apply(y, rng)
-            images[name] = np.asarray(y, dtype=np.float32)
-        for w in image_warnings(name, images[name]):
-            warnings.warn(w, SimulationWarning, stacklevel=2)
-        timings[name] = {"setup_s": t1 - t0, "forward_s": t2 - t1}
+        images[name] = camera_image(name, A, x, noise, rng)
+        timings[name] = {"setup_s": t1 - t0, "forward_s": time.perf_counter() - t1}
         progress.step(name)
     return images, timings
+
+
+def camera_model(scene: Scene, name: str, grid: VolumeGrid, backend: str = "opencl", device=None):
+    """The system model of camera ``name`` on ``grid``; a camera the model cannot be built
+    for is a ``SceneError`` naming it.  Memory is checked by the caller (``check_cameras``)."""
+    from .system import SystemModel
+    try:
+        return SystemModel(scene.camera(name), grid, backend=backend, device=device, check_memory=False)
+    except SceneError:
+        raise
+    except ValueError as e:
+        raise SceneError(f"camera[{name}]: {e}") from None
+
+
+def camera_image(name: str, A, x: np.ndarray, noise: Noise | None = None,
+                 rng: np.random.Generator | None = None) -> np.ndarray:
+    """One camera's float32 image of ``x`` through its model ``A`` (with ``noise`` drawn from
+    ``rng``); a degenerate image warns (``SimulationWarning``)."""
+    y = A.forward(x.astype(A.dtype))
+    with np.errstate(over="ignore", invalid="ignore"):
+        if noise and rng is not None:
+            y = noise.apply(y, rng)
+        image = np.asarray(y, dtype=np.float32)
+    for w in image_warnings(name, image):
+        warnings.warn(w, SimulationWarning, stacklevel=3)
+    return image
 
 
 def simulation_family(out_dir) -> set:
