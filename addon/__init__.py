@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import bpy
 
-from . import calibrate, checks, jobs, ops, panels, paths, props, sequence_ops
+from . import calibrate, checks, jobs, ops, panels, paths, preview, props, sequence_ops
 
 CLASSES = (
     props.FLAMETOMO_PG_camera,
@@ -17,6 +17,7 @@ CLASSES = (
     props.FLAMETOMO_PG_scene,
     *ops.CLASSES,
     *sequence_ops.CLASSES,
+    *preview.CLASSES,
     *calibrate.CLASSES,
     *panels.CLASSES,
 )
@@ -44,6 +45,7 @@ def register():
     props.attach()
     panels.attach()
     paths.attach()
+    preview.attach()
     _registered = True
 
 
@@ -52,6 +54,7 @@ def unregister():
     if not _registered:
         return
     jobs.stop_all()
+    preview.detach()
     paths.detach()
     panels.detach()
     props.detach()

@@ -208,9 +208,12 @@ class FLAMETOMO_PT_simulate(_Panel, bpy.types.Panel):
             layout.operator("flametomo.cancel_job", icon="CANCEL")
         else:
             layout.operator("flametomo.simulate", icon="RENDER_STILL")
+        row = layout.row(align=True)
+        row.operator("flametomo.preview", icon="HIDE_OFF")
+        row.prop(s, "live_preview", toggle=True)
         layout.operator("flametomo.import_images", icon="IMAGE_DATA")
         layout.operator("flametomo.calibrate_cameras", icon="CAMERA_DATA")
-        sims = [img for img in bpy.data.images if img.name.endswith((".sim", ".measured"))]
+        sims = [img for img in bpy.data.images if img.name.endswith((".sim", ".measured", ".preview"))]
         if sims:
             col = layout.column(align=True)
             for img in sims:

@@ -243,6 +243,9 @@ class FLAMETOMO_PG_scene(bpy.types.PropertyGroup):
                                                                "the flame and make it the scene camera (F12)"),
                                        ("KEEP", "Scene camera", "Leave the scene camera as it is")),
                                 description="The camera F12 renders through after Reconstruct")
+    live_preview: BoolProperty(name="Live Preview", default=False,
+                               description="Preview the images again once a camera or the volume has been moved or "
+                                           "changed (after the edit pauses); only changed cameras are imaged")
 
 
 _with_schema(FLAMETOMO_PG_scene, "reconstruction", "sequence")
