@@ -35,8 +35,30 @@ A = SystemModel(cam, scene.volume)
 t3 = time.perf_counter()
 image = A.forward(np.ones(A.volume_shape, np.float32))
 t4 = time.perf_counter()
-print(json.dumps({"import_s": t1 - t0, "context_s": t2 - t1, "build_s": t3 - t2, "projection_s": t4 - t3,
-                  "preview_s": t4 - t1, "cpu_s": time.process_time() - c0, "image_sum": float(image.sum())}))
+out = {"import_s": t1 - t0, "context_s": t2 - t1, "build_s": t3 - t2, "projection_s": t4 - t3,
+       "preview_s": t4 - t1, "cpu_s": time.process_time() - c0, "image_sum": float(image.sum())}
+try:                                   # the add-on's PreviewSession, where the checkout has one
+    from flame_tomography.backend.preview import PreviewSession
+except ImportError:
+    PreviewSession = None
+if PreviewSession is not None:
+    d = scene.to_dict()
+    session = PreviewSession()
+    t5 = time.perf_counter()
+    session.preview(Scene.from_dict(d, base_dir=scene.base_dir))   # models of the first process: cold
+    t6 = time.perf_counter()
+    moved = []
+    for deg in (2.0, 4.0):              # the first camera turned about y: it alone is built again
+        c = d["camera"][0]
+        x, y, z = c["position"]
+        a = np.radians(deg)
+        c["position"] = [x * np.cos(a) + z * np.sin(a), y, -x * np.sin(a) + z * np.cos(a)]
+        p = session.preview(Scene.from_dict(d, base_dir=scene.base_dir))
+        moved.append(p.timings["total_s"])
+    t7 = time.perf_counter()
+    session.preview(Scene.from_dict(d, base_dir=scene.base_dir))
+    out |= {"session_cold_s": t6 - t5, "session_moved_s": min(moved), "session_unchanged_s": time.perf_counter() - t7}
+print(json.dumps(out))
 """
 
 
@@ -66,10 +88,13 @@ def main(argv=None) -> int:
                     if key not in best or r["preview_s"] < best[key]["preview_s"]:
                         best[key] = r
     lines = ["| checkout | program cache | context + compile (s) | model build (s) | projection (s) | "
-             "preview = context + build + projection (s) | CPU (s) |", "|---|---|---|---|---|---|---|"]
+             "preview = context + build + projection (s) | CPU (s) | PreviewSession: first / a camera moved / "
+             "unchanged (s) |", "|---|---|---|---|---|---|---|---|"]
     for (root, state), r in best.items():
+        sess = (f"{r['session_cold_s']:.2f} / {r['session_moved_s']:.2f} / {r['session_unchanged_s']:.3f}"
+                if "session_cold_s" in r else "-")
         lines.append(f"| {root} | {state} | {r['context_s']:.2f} | {r['build_s']:.2f} | {r['projection_s']:.2f} | "
-                     f"{r['preview_s']:.2f} | {r['cpu_s']:.2f} |")
+                     f"{r['preview_s']:.2f} | {r['cpu_s']:.2f} | {sess} |")
     print("\n".join(lines))
     if a.json:
         Path(a.json).write_text(json.dumps({f"{k[0]}|{k[1]}": v for k, v in best.items()}, indent=2))
