@@ -20,13 +20,14 @@ from .schema import (
     ReconstructionSettings,
     SceneError,
     SequenceSpec,
+    Window,
 )
 from .volume import VolumeGrid
 
 # The schema (every key, its type, default and bounds) and the settings it builds live in
 # schema.py; this module is the Scene built from a file.
 __all__ = ["BAYER_CHANNELS", "POTENTIALS", "Measurement", "PhantomSpec", "ReconstructionSettings", "Scene",
-           "SceneError", "SequenceSpec", "dumps_toml"]
+           "SceneError", "SequenceSpec", "Window", "dumps_toml"]
 
 
 @dataclass
@@ -41,6 +42,7 @@ class Scene:
     source: dict = field(default_factory=dict, repr=False)
     base_dir: Path = field(default_factory=Path.cwd)
     sequence: SequenceSpec | None = None          # [sequence]: the frames of an image sequence
+    windows: list[Window] = field(default_factory=list)   # [[window]]: optical access (design.py)
 
     @staticmethod
     def load(path) -> Scene:
@@ -65,9 +67,9 @@ class Scene:
 
     @staticmethod
     def from_dict(data: dict, base_dir=None) -> Scene:
-        volume, phantom, cameras, meas, recon, sequence = schema.parse_scene(data)
+        volume, phantom, cameras, meas, recon, sequence, windows = schema.parse_scene(data)
         scene = Scene(volume, cameras, phantom, recon, meas, copy.deepcopy(data),
-                      Path(base_dir) if base_dir is not None else Path.cwd(), sequence)
+                      Path(base_dir) if base_dir is not None else Path.cwd(), sequence, windows)
         for cam in cameras:
             scene._check_geometry(cam)
         return scene
@@ -103,7 +105,7 @@ class Scene:
     def to_dict(self) -> dict:
         """A plain dict in the scene-file schema (round-trips through ``from_dict``)."""
         return schema.scene_dict(self.volume, self.phantom, self.cameras, self.measurements, self.reconstruction,
-                                 self.sequence)
+                                 self.sequence, self.windows)
 
     def to_toml(self) -> str:
         return dumps_toml(self.to_dict())

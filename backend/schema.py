@@ -281,6 +281,16 @@ FIELDS: tuple[Field, ...] = (
     _F("sequence", None, "step", INTEGER, "Frame number step", default=1, minimum=1),
     _F("sequence", None, "gain_frames", INTEGER, "Frames at the start of the sequence whose camera gains are "
        "estimated (geometric mean) and held for every frame", default=1, minimum=1),
+    # -- [[window]] (optical access of a combustion chamber: backend/design.py) -----------------
+    # not on Blender objects (in_blender=False): the add-on keeps a scene's windows as they are
+    _F("window", None, "name", STRING, "Name of the window", check=_name_check, in_blender=False),
+    _F("window", None, "center", VECTOR, "Centre of the window's rectangle in the chamber wall", unit=MM, size=3,
+       in_blender=False),
+    _F("window", None, "normal", VECTOR, "Normal of the window's plane (either side)", size=3, in_blender=False),
+    _F("window", None, "up", VECTOR, "Direction of the rectangle's height (made normal to the window)", size=3,
+       default=(0.0, 1.0, 0.0), in_blender=False),
+    _F("window", None, "size", VECTOR, "Width and height of the rectangle", unit=MM, size=2, positive=True,
+       in_blender=False),
 )
 
 
@@ -337,6 +347,27 @@ class Measurement:
     frame_offset: int = field_at("camera", "measurement", "frame_offset").default
 
 
+@dataclass(frozen=True)
+class Window:
+    """``[[window]]``: a rectangle in the chamber wall that cameras look through (README,
+    "Designing a set-up").  With windows in a scene, a line of sight that crosses none is
+    blocked by the walls (``design.line_of_sight_open``)."""
+    name: str
+    center: tuple[float, float, float]
+    normal: tuple[float, float, float]
+    size: tuple[float, float]
+    up: tuple[float, float, float] = field_at("window", None, "up").default
+
+    def frame(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Unit (normal, width direction, height direction) of the rectangle."""
+        n = np.asarray(self.normal, float)
+        n = n / np.linalg.norm(n)
+        up = np.asarray(self.up, float)
+        v = up - np.dot(up, n) * n
+        v /= np.linalg.norm(v)
+        return n, np.cross(v, n), v
+
+
 @dataclass
 class SequenceSpec:
     """``[sequence]``: the frames of an image sequence (backend/sequence.py)."""
@@ -360,6 +391,7 @@ TABLES: tuple[Table, ...] = (
           label="Measurement"),
     Table("reconstruction", None, required=False, build=ReconstructionSettings),
     Table("sequence", None, required=False, build=SequenceSpec, prefix="sequence_", label="Sequence"),
+    Table("window", None, required=False, build=Window, array=True),
 )
 
 
@@ -585,8 +617,17 @@ def _check_lenslet_pitch(sec: _Section, v: dict):
         sec._fail("pitch", v["pitch"], f"a pitch >= 2 * radius = {2 * v['radius']} (lenslets would overlap)")
 
 
+def _check_window(sec: _Section, v: dict):
+    n, up = np.asarray(v["normal"], float), np.asarray(v["up"], float)
+    if not np.linalg.norm(n) > 1e-12:
+        sec._fail("normal", list(v["normal"]), "a non-zero direction")
+    if np.linalg.norm(np.cross(n / np.linalg.norm(n), up)) <= 1e-9 * max(float(np.linalg.norm(up)), 1e-300):
+        sec._fail("up", list(v["up"]), "a direction not parallel to normal")
+
+
 CHECKS: dict[tuple[str, str | None], Callable[[_Section, dict], None]] = {
     ("camera", None): _check_pose,
+    ("window", None): _check_window,
     ("camera", "microlens_array"): _check_lenslet_pitch,
 }
 
@@ -663,7 +704,8 @@ def parse_camera(data, index: int) -> tuple[Camera, Measurement]:
 
 
 def parse_scene(data) -> tuple:
-    """(volume, phantom, cameras, measurements, reconstruction, sequence or None) of a scene-file dict."""
+    """(volume, phantom, cameras, measurements, reconstruction, sequence or None, windows) of a
+    scene-file dict."""
     top = _Section(data, "scene")
     volume = _read_object(top._get("volume", _MISSING), "volume")
     phantom = _read_object(top._get("phantom", None), "phantom")
@@ -684,11 +726,30 @@ def parse_scene(data) -> tuple:
                          f"{list(measurements)} (or leave it out: the first camera)")
     raw = top._get("sequence", None)
     sequence = _read_object(raw, "sequence") if raw is not None else None
+    windows = parse_windows(top._get("window", None))
     if sequence is not None and sequence.last < sequence.first:
         raise SceneError(f"sequence.last = {sequence.last}: expected a frame number >= sequence.first = "
                          f"{sequence.first}")
     top.done()
-    return volume, phantom, cameras, measurements, reconstruction, sequence
+    return volume, phantom, cameras, measurements, reconstruction, sequence, windows
+
+
+def parse_windows(raw) -> list[Window]:
+    """The [[window]] tables (none: an empty list), names unique."""
+    if raw is None:
+        return []
+    if not isinstance(raw, list):
+        raise SceneError(f"window = {raw!r}: expected [[window]] tables")
+    out: list[Window] = []
+    for i, w in enumerate(raw):
+        sec = _Section(w, f"window[{i}]")
+        name = _read(sec, field_at("window", None, "name"))
+        sec.path = f"window[{name}]"
+        if any(o.name == name for o in out):
+            raise SceneError(f"window[{i}].name = {name!r}: expected a unique name (used twice)")
+        out.append(Window(**_read_table(sec, "window", None, given={"name": name})))
+        sec.done()
+    return out
 
 
 def validate_reconstruction(settings: ReconstructionSettings) -> ReconstructionSettings:
@@ -730,13 +791,15 @@ def camera_dict(cam: Camera, measurement: Measurement | None = None) -> dict:
     return d
 
 
-def scene_dict(volume, phantom, cameras, measurements, reconstruction, sequence=None) -> dict:
+def scene_dict(volume, phantom, cameras, measurements, reconstruction, sequence=None, windows=()) -> dict:
     """A plain dict in the scene-file schema; ``parse_scene`` reads it back unchanged."""
     out = {"volume": _write(volume, "volume", None), "phantom": _write(phantom, "phantom", None),
            "camera": [camera_dict(c, measurements.get(c.name)) for c in cameras],
            "reconstruction": _write(reconstruction, "reconstruction", None)}
     if sequence is not None:
         out["sequence"] = _write(sequence, "sequence", None)
+    if windows:
+        out["window"] = [_write(w, "window", None) for w in windows]
     return out
 
 

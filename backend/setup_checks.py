@@ -30,8 +30,7 @@ from .volume import VolumeGrid
 def camera_frame_corners(camera: Camera, volume: VolumeGrid) -> np.ndarray:
     """(8, 3) volume corners in the camera frame (x right, y up, z toward the camera), mm
     from the lens centre."""
-    R = look_at_rotation(camera.position, camera.look_at, camera.up)
-    return (volume.corners() - np.asarray(camera.position, dtype=float)) @ R
+    return camera_frame(camera, volume.corners())
 
 
 def nearest_depth(camera: Camera, volume: VolumeGrid) -> float:
@@ -54,6 +53,22 @@ def volume_behind_lens(camera: Camera, volume: VolumeGrid) -> str | None:
             f"move the camera back, away from the volume")
 
 
+def camera_frame(camera: Camera, points) -> np.ndarray:
+    """(n, 3) world points in the camera frame (x right, y up, z toward the camera), mm from
+    the lens centre."""
+    R = look_at_rotation(camera.position, camera.look_at, camera.up)
+    return (np.asarray(points, dtype=float).reshape(-1, 3) - np.asarray(camera.position, dtype=float)) @ R
+
+
+def chief_ray_offsets(camera: Camera, rel: np.ndarray) -> np.ndarray:
+    """(n, 2) where the chief rays (through the lens centre) of camera-frame points ``rel``
+    (in front of the lens) cross the image plane, relative to the centre of its part that
+    reaches the sensor; inside the field of view where ``|offset| <= image_plane_half_size``."""
+    depth = -rel[:, 2]
+    plane = camera.image_plane_distance
+    return -rel[:, :2] * (plane / depth)[:, None] - np.array(camera.image_plane_center)
+
+
 def field_of_view(camera: Camera, volume: VolumeGrid) -> str | None:
     """A warning when the volume is (partly) outside the camera's field of view, else None."""
     behind = volume_behind_lens(camera, volume)
@@ -62,7 +77,7 @@ def field_of_view(camera: Camera, volume: VolumeGrid) -> str | None:
     rel = camera_frame_corners(camera, volume)
     depth = -rel[:, 2]
     plane = camera.image_plane_distance
-    st = -rel[:, :2] * (plane / depth)[:, None] - np.array(camera.image_plane_center)   # chief rays
+    st = chief_ray_offsets(camera, rel)
     half = np.array(camera.image_plane_half_size)
     outside = np.any(np.abs(st) > half, axis=1)
     if not outside.any():
