@@ -167,3 +167,377 @@ def coverage(scene: Scene, blur_pixels: float = 2.0) -> Coverage:
     fractions = {k: float(np.mean(count >= k)) for k in (1, 2, 3)}
     return Coverage(seen, count, angle.reshape(shape).astype(np.float32), in_focus, fractions, slabs, blur,
                     blocked, float(blur_pixels))
+
+
+# -- predicted resolution (Fessler & Rogers 1996) -------------------------------------------
+
+#: CG stops at this residual relative to the right-hand side, or after MAX_CG iterations
+CG_TOLERANCE = 1e-3
+MAX_CG = 300
+#: a point's footprint: voxels where ``AᵀWA e_j`` exceeds this fraction of its peak, dilated
+FOOTPRINT_THRESHOLD = 1e-3
+FOOTPRINT_DILATION = 2
+#: photons at each camera's brightest pixel of the background image (the default photon level)
+DEFAULT_PHOTONS = 5000.0
+
+
+def sample_points(volume: VolumeGrid, points=27) -> np.ndarray:
+    """(n, 3) voxel indices: ``points`` = k³ gives a k×k×k grid at ``(i + 1)/(k + 1)`` of
+    each axis (27: 1/4, 1/2, 3/4); an ``(n, 3)`` array is taken as voxel indices."""
+    shape = np.asarray(volume.shape)
+    if np.ndim(points) == 0:
+        n = int(points)
+        k = round(n ** (1 / 3))
+        if n < 1 or k ** 3 != n:
+            raise SceneError(f"points = {points!r}: expected a cube number (1, 8, 27, 64, ...) or voxel indices")
+        q = (np.arange(k) + 1) / (k + 1)
+        axes = [np.minimum((qq * s).astype(int), s - 1) for qq, s in zip([q] * 3, shape)]
+        return np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+    idx = np.asarray(points)
+    if idx.ndim != 2 or idx.shape[1] != 3 or not np.issubdtype(idx.dtype, np.integer):
+        raise SceneError(f"points: expected a count or an (n, 3) array of voxel indices, got shape {idx.shape}")
+    if (idx < 0).any() or (idx >= shape).any():
+        raise SceneError(f"points: voxel indices outside the volume's shape {list(shape)}")
+    return idx.astype(int)
+
+
+def background_level(scene: Scene) -> float:
+    """The typical emission of the scene's flame: the mean of its phantom (or volume file)
+    over the voxels above 5 % of its peak, on the scene's grid."""
+    from .simulate import source_volume
+    from .volume import downsample
+    x, grid = source_volume(scene)
+    f = x.shape[0] // scene.volume.shape[0]
+    x = downsample(np.asarray(x, np.float64), f) if f > 1 else np.asarray(x, np.float64)
+    top = float(x.max())
+    return float(np.mean(x[x > 0.05 * top])) if top > 0 else 1.0
+
+
+@dataclass
+class DesignProblem:
+    """The reconstruction problem of a set-up imaging ``background`` (its noise-free images at
+    the photon level): the operators, ``W`` and ``β`` exactly as ``reconstruct`` builds them."""
+    problem: object                  # solver.problem.ReconstructionProblem (β absolute)
+    background: np.ndarray
+    level: float
+    photons_per_unit: dict
+    read_noise: dict
+    build_s: float = 0.0
+
+
+def design_problem(scene: Scene, settings=None, photons=None, read_noise: float = 0.0, background=None,
+                   backend: str = "auto", device=None, operators=None) -> DesignProblem:
+    """The problem ``reconstruct`` would solve for images of ``background`` (default: a
+    uniform volume at ``background_level``) at ``photons`` photons at each camera's brightest
+    pixel (default ``DEFAULT_PHOTONS``; a camera's ``[camera.measurement] photons_per_unit``
+    when the scene gives it and ``photons`` is None) and ``read_noise`` photons rms: the
+    weights are that noise model's ``noise.noise_weights`` of the mean images, β is relative
+    (``build_problem``), the support "auto" of those images (and voxels two cameras see)."""
+    import time
+
+    from .measurements import CameraMeasurement
+    from .noise import NoiseModel, noise_weights
+    from .schema import validate_reconstruction
+    from .solver.camera_operators import build_operators
+    from .solver.problem import build_problem
+    check_design_scene(scene)
+    t0 = time.perf_counter()
+    settings = validate_reconstruction(settings or scene.reconstruction)
+    if photons is not None and not (photons > 0 and math.isfinite(photons)):
+        raise SceneError(f"photons = {photons!r}: expected a number > 0 (photons at the brightest pixel)")
+    if not (read_noise >= 0 and math.isfinite(read_noise)):
+        raise SceneError(f"read_noise = {read_noise!r}: expected a number >= 0 (photons rms)")
+    if background is None:
+        level = background_level(scene)
+        x = np.full(scene.volume.shape, level)
+    else:
+        x = np.asarray(background, np.float64)
+        if x.shape != tuple(scene.volume.shape):
+            raise SceneError(f"background volume of shape {list(x.shape)}: expected the grid's {list(scene.volume.shape)}")
+        level = float(np.mean(x[x > 0.05 * x.max()])) if x.max() > 0 else 1.0
+    names = scene.camera_names
+    if operators is None:
+        operators = build_operators(scene, names, backend, device, 1, 2 * MAX_CG)
+    data, ppu, read = {}, {}, {}
+    for n in names:
+        y = np.asarray(operators[n].forward(x.astype(operators[n].dtype)), np.float64)
+        peak = float(y.max())
+        if not peak > 0:
+            raise SceneError(f"camera {n!r} sees nothing of the volume: aim it at the volume (look_at)")
+        given = scene.measurements[n].photons_per_unit if n in scene.measurements else None
+        ppu[n] = float(photons / peak if photons is not None else (given or DEFAULT_PHOTONS / peak))
+        read[n] = read_noise / ppu[n]                       # image units
+        model = NoiseModel(read[n], ppu[n])
+        valid = np.ones(y.shape, bool)
+        data[n] = CameraMeasurement(n, y.astype(np.float32), noise_weights(y, model, valid).astype(np.float32),
+                                    "<design background>", noise=model)
+    problem = build_problem(scene, data, settings=settings, backend=backend, device=device, operators=operators)
+    return DesignProblem(problem, x, level, ppu, read, time.perf_counter() - t0)
+
+
+class _Hessian:
+    """``H = Σ_c A_cᵀW_cA_c + β L`` on the free voxels (``L`` the quadratic regularizer's
+    Hessian, ``regularizer.regularizer_hessian``: the curvature of every potential at a
+    smooth background), and ``F = Σ_c A_cᵀW_cA_c`` alone, on the problem's array back-end."""
+
+    def __init__(self, problem):
+        self.p, self.a = problem, problem.arrays
+        self.beta = float(problem.settings.beta)
+        a = self.a
+        if not problem.ready:
+            problem.setup_majorizers()
+        from .solver.regularizer import neighbour_counts
+        diag = np.asarray(a.get(problem.majorizer([1.0] * len(problem.cams))), np.float64)
+        diag = diag + self.beta * neighbour_counts(problem.volume_shape)
+        free = np.asarray(problem.support, bool)
+        self.free = a.put(free.astype(np.float64))
+        self.minv = a.put(np.where(free & (diag > 0), 1.0 / np.where(diag > 0, diag, 1.0), 0.0))
+        self.products = 0
+
+    def data(self, v):
+        a = self.a
+        parts = [a.adjoint(c.op, a.mul(c.w, a.forward(c.op, v))) for c in self.p.cams]
+        self.products += 1
+        total = parts[0]
+        for q in parts[1:]:
+            total = a.add(total, q)
+        return total
+
+    def __call__(self, v):
+        a = self.a
+        v = a.mul(self.free, v)
+        out = self.data(v)
+        if self.beta:
+            out = a.add(out, a.reg_grad(v, self.beta, "quadratic", 1.0))
+        return a.mul(self.free, out)
+
+
+def conjugate_gradients(H, b, tol: float = CG_TOLERANCE, max_iter: int = MAX_CG, progress=None):
+    """Solve ``H x = b`` (``H`` a ``_Hessian``) by conjugate gradients preconditioned with the
+    diagonal ``D + β n_j`` (``D = AᵀWA1``).  Returns (x, iterations, relative residual)."""
+    a = H.a
+    b = a.mul(H.free, b)
+    nb = math.sqrt(max(a.dot(b, b), 0.0))
+    x = a.zeros(H.p.volume_shape)
+    if nb == 0:
+        return x, 0, 0.0
+    r = b
+    z = a.mul(H.minv, r)
+    p = z
+    rz = a.dot(r, z)
+    rel, k = 1.0, 0
+    for k in range(1, max_iter + 1):
+        if progress is not None:
+            progress.check()
+        q = H(p)
+        alpha = rz / a.dot(p, q)
+        x = a.lincomb(1.0, x, alpha, p)
+        r = a.lincomb(1.0, r, -alpha, q)
+        rel = math.sqrt(max(a.dot(r, r), 0.0)) / nb
+        if rel < tol:
+            break
+        z = a.mul(H.minv, r)
+        rz_new = a.dot(r, z)
+        p = a.lincomb(1.0, z, rz_new / rz, p)
+        rz = rz_new
+    return x, k, rel
+
+
+def group_points(masks: list[np.ndarray]) -> list[list[int]]:
+    """Greedy grouping of points whose footprints (boolean volumes) are pairwise disjoint:
+    each point joins the first group none of whose footprints it overlaps."""
+    groups: list[list[int]] = []
+    unions: list[np.ndarray] = []
+    for i, m in enumerate(masks):
+        for g, u in zip(groups, unions):
+            if not (u & m).any():
+                g.append(i)
+                u |= m
+                break
+        else:
+            groups.append([i])
+            unions.append(m.copy())
+    return groups
+
+
+def profile_width(profile, step: float, centre: int) -> tuple[float, float, bool]:
+    """(FWHM, equivalent width = area / peak, cut) of a sampled 1-D profile (samples ``step``
+    mm apart) about its sample ``centre`` (its peak): the half-maximum crossings found by
+    linear interpolation on each side; ``cut`` when the profile does not fall to half its
+    peak before an end (the volume's box cuts it), where the FWHM is then the equivalent
+    width."""
+    y = np.asarray(profile, np.float64)
+    peak = y[centre]
+    if not peak > 0:
+        return math.nan, math.nan, True
+    equivalent = float(np.sum(y) * step / peak)
+    half = peak / 2
+    edges = []
+    for direction in (-1, 1):
+        i = centre
+        while 0 <= i + direction < len(y) and y[i + direction] > half:
+            i += direction
+        j = i + direction
+        if not 0 <= j < len(y):
+            return equivalent, equivalent, True
+        frac = (y[i] - half) / (y[i] - y[j])
+        edges.append(i + direction * frac)
+    return float((edges[1] - edges[0]) * step), equivalent, False
+
+
+def _axis_profiles(response: np.ndarray, peak, voxel_size):
+    out = []
+    for axis in range(3):
+        sl = list(peak)
+        sl[axis] = slice(None)
+        out.append(profile_width(response[tuple(sl)], float(voxel_size[axis]), int(peak[axis])))
+    return out
+
+
+def _direction_profile(response: np.ndarray, peak, direction, voxel_size, step_voxels: float = 0.25):
+    """(FWHM, equivalent, cut) along the unit world ``direction`` through ``peak`` (trilinear)."""
+    from scipy.ndimage import map_coordinates
+    d = np.asarray(direction, float) / np.asarray(voxel_size, float)      # index units per mm
+    d_step = d / np.linalg.norm(d) * step_voxels                          # one step in index units
+    step_mm = float(np.linalg.norm(d_step * np.asarray(voxel_size, float)))
+    shape = np.asarray(response.shape)
+    # steps to the box's faces in each direction (the last voxel centres)
+    with np.errstate(divide="ignore"):
+        t_hi = np.where(d_step > 0, (shape - 1 - np.asarray(peak)) / d_step,
+                        np.where(d_step < 0, -np.asarray(peak) / d_step, np.inf))
+        t_lo = np.where(d_step > 0, np.asarray(peak) / d_step,
+                        np.where(d_step < 0, (np.asarray(peak) - shape + 1) / d_step, np.inf))
+    n_hi, n_lo = int(np.floor(np.min(t_hi))), int(np.floor(np.min(t_lo)))
+    t = np.arange(-n_lo, n_hi + 1)
+    coords = np.asarray(peak, float)[:, None] + d_step[:, None] * t[None, :]
+    prof = map_coordinates(response, coords, order=1, mode="nearest")
+    return profile_width(prof, step_mm, n_lo)
+
+
+@dataclass
+class Resolution:
+    """What ``predict_resolution`` finds at each of ``n`` sample points."""
+    points: np.ndarray                       # (n, 3) voxel indices
+    points_mm: np.ndarray                    # (n, 3) their centres, mm
+    fwhm: np.ndarray                         # (n, 3) mm along x, y, z (equivalent width where cut)
+    equivalent: np.ndarray                   # (n, 3) area-over-peak widths, mm
+    cut: np.ndarray                          # (n, 3) bool: the volume's box cuts the profile
+    fwhm_camera: dict[str, np.ndarray]       # camera -> (n,) mm along its optical axis
+    cut_camera: dict[str, np.ndarray]        # camera -> (n,) bool
+    equivalent_camera: dict[str, np.ndarray]  # camera -> (n,) mm
+    noise: np.ndarray                        # (n,) predicted standard deviation, volume units
+    noise_relative: np.ndarray               # (n,) that over the background level
+    level: float                             # background emission (volume units)
+    photons: float | None                    # photons at each camera's brightest pixel
+    beta: float                              # absolute β used (relative × median curvature)
+    groups: list[list[int]]                  # the points solved together
+    cg: list[dict]                           # per solve: group, kind, iterations, residual
+    products: int                            # forward+adjoint products of all cameras
+    timings: dict = field(default_factory=dict)
+    responses: dict[int, np.ndarray] | None = None   # point -> its response (keep_responses)
+    free: np.ndarray | None = None           # (n,) bool: the point is in the support
+
+    @property
+    def depth(self) -> np.ndarray:
+        """(n,) the widest width along a camera's axis (the depth resolution of the set-up)."""
+        return np.max(np.stack(list(self.fwhm_camera.values())), axis=0)
+
+
+def predict_resolution(scene: Scene, points=27, settings=None, photons=None, progress=None, backend: str = "auto",
+                       device=None, *, read_noise: float = 0.0, background=None, operators=None,
+                       tol: float = CG_TOLERANCE, max_iter: int = MAX_CG, keep_responses: bool = False,
+                       design: DesignProblem | None = None) -> Resolution:
+    """The local impulse response of the penalized weighted least squares ``reconstruct``
+    solves (Fessler & Rogers 1996) at sample points ``j``:
+
+        l_j = (Σ_c A_cᵀW_cA_c + β L)⁻¹ Σ_c A_cᵀW_cA_c e_j,
+
+    with ``W``, β and the support of ``design_problem`` (the images of a background flame at
+    the photon level), ``L`` the quadratic regularizer's Hessian, solved by preconditioned
+    conjugate gradients.  Points whose footprints (``AᵀWA e_j`` above ``FOOTPRINT_THRESHOLD`` of
+    its peak, dilated by ``FOOTPRINT_DILATION`` voxels) are disjoint share one solve.  Widths are
+    measured through each response's peak along x, y, z and along each camera's axis
+    (trilinear); where the box cuts a profile, its equivalent width stands for the FWHM.
+    The noise figure is Fessler's ``Var x̂_j ≈ e_jᵀH⁻¹FH⁻¹e_j = u_jᵀ F u_j``, ``u = H⁻¹ Σ e_j``
+    per group (one more solve), ``u_j`` its part on point j's footprint."""
+    import time
+
+    from .solver.regularizer import regularizer_bound  # noqa: F401  (β's majorizer: the same module)
+    from .support import dilate3d
+    t0 = time.perf_counter()
+    idx = sample_points(scene.volume, points)
+    dp = design or design_problem(scene, settings, photons, read_noise, background, backend, device, operators)
+    problem = dp.problem
+    timings = {"build_s": dp.build_s}
+    H = _Hessian(problem)
+    a = H.a
+    free = np.asarray(problem.support, bool)
+    n = len(idx)
+    prog = progress
+    # footprints: one F e_j per point
+    t1 = time.perf_counter()
+    Fe, masks = [], []
+    for j, (i0, i1, i2) in enumerate(idx):
+        e = np.zeros(problem.volume_shape)
+        e[i0, i1, i2] = 1.0
+        f = np.asarray(a.get(H.data(a.put(e))), np.float64) * free
+        Fe.append(f)
+        top = float(f.max())
+        masks.append(dilate3d(f > FOOTPRINT_THRESHOLD * top, FOOTPRINT_DILATION) if top > 0
+                     else np.zeros(free.shape, bool))
+        if prog is not None:
+            prog.step(f"footprint {j + 1}/{n}")
+    groups = group_points(masks)
+    timings["footprints_s"] = time.perf_counter() - t1
+    responses: dict[int, np.ndarray] = {}
+    cg, noise = [], np.full(n, math.nan)
+    t_resp = t_noise = 0.0
+    for g, members in enumerate(groups):
+        ts = time.perf_counter()
+        b = np.sum([Fe[j] for j in members], axis=0)
+        x, it, rel = conjugate_gradients(H, a.put(b), tol, max_iter, prog)
+        cg.append({"group": g, "solve": "response", "points": list(members), "iterations": it, "residual": rel})
+        l_all = np.asarray(a.get(x), np.float64)
+        for j in members:
+            responses[j] = l_all * masks[j]
+        t_resp += time.perf_counter() - ts
+        if prog is not None:
+            prog.step(f"responses {g + 1}/{len(groups)}")
+        ts = time.perf_counter()
+        e = np.zeros(problem.volume_shape)
+        for j in members:
+            e[tuple(idx[j])] = 1.0
+        u, it, rel = conjugate_gradients(H, a.put(e), tol, max_iter, prog)
+        cg.append({"group": g, "solve": "noise", "points": list(members), "iterations": it, "residual": rel})
+        u_host = np.asarray(a.get(u), np.float64)
+        Fu = np.asarray(a.get(H.data(a.put(u_host))), np.float64)
+        for j in members:
+            noise[j] = math.sqrt(max(float(np.sum(u_host * masks[j] * Fu)), 0.0))
+        t_noise += time.perf_counter() - ts
+        if prog is not None:
+            prog.step(f"noise {g + 1}/{len(groups)}")
+    timings["responses_s"], timings["noise_s"] = t_resp, t_noise
+    vs = np.asarray(scene.volume.voxel_size, float)
+    fwhm, eq, cut = np.full((n, 3), math.nan), np.full((n, 3), math.nan), np.ones((n, 3), bool)
+    cams = scene.cameras
+    fc = {c.name: np.full(n, math.nan) for c in cams}
+    ec = {c.name: np.full(n, math.nan) for c in cams}
+    cc = {c.name: np.ones(n, bool) for c in cams}
+    centers = voxel_centers(scene.volume)
+    in_support = np.array([bool(free[tuple(p)]) for p in idx])
+    for j in range(n):
+        r = responses[j]
+        if not in_support[j] or not r.max() > 0:
+            continue
+        peak = np.unravel_index(int(np.argmax(r)), r.shape)
+        for k, (w, e_, c_) in enumerate(_axis_profiles(r, peak, vs)):
+            fwhm[j, k], eq[j, k], cut[j, k] = w, e_, c_
+        for cam in cams:
+            axis = np.asarray(cam.look_at, float) - np.asarray(cam.position, float)
+            fc[cam.name][j], ec[cam.name][j], cc[cam.name][j] = _direction_profile(r, peak, axis, vs)
+    noise[~in_support] = math.nan
+    timings["total_s"] = time.perf_counter() - t0
+    pts_mm = centers[idx[:, 0], idx[:, 1], idx[:, 2]]
+    return Resolution(idx, pts_mm, fwhm, eq, cut, fc, cc, ec, noise, noise / dp.level, dp.level, photons,
+                      float(problem.settings.beta), groups, cg, H.products, timings,
+                      responses if keep_responses else None, in_support)
