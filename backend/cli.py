@@ -8,7 +8,9 @@
     flame-tomography demo [--out DIR]
     flame-tomography calibrate-cameras SCENE --images DIR --target T.toml --out OUT.toml [--cameras a,b]
                                        [--intrinsics] [--undistort DIR] [--refine-from-flame DIR]
-    flame-tomography study angular SCENE | study reconstruction
+    flame-tomography design SCENE [SCENE ...] [--out DIR] [--points N] [--blur-pixels N] [--photons P]
+                                                      (coverage and predicted resolution: cli_design.py)
+    flame-tomography study angular SCENE | study reconstruction | study design
     flame-tomography bench [--problem small|medium|paper|authors] | --reconstruction | --sequence | --scaling N...
                                                       (--reconstruction: images on disk to recon.vdb, by phase)
 
@@ -27,7 +29,7 @@ import traceback
 import warnings
 from pathlib import Path
 
-from . import cli_calibrate
+from . import cli_calibrate, cli_design
 from .cli_reconstruct import CHECKPOINT, run_reconstruct, warnings_to_stderr
 from .io import FileFormatError
 from .measurements import MeasurementError
@@ -374,6 +376,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--quiet", action="store_true")
     d.set_defaults(func=cmd_demo)
     cli_calibrate.add_parser(sub)
+    cli_design.add_parser(sub)
     return p
 
 
@@ -394,7 +397,8 @@ def main(argv=None) -> int:
     """Exit status: 0 done; 2 bad input (one line ``error: ...`` naming the key or file),
     also from argparse; 130 Ctrl-C (``cancelled``); 3 an internal error (a bug: one line
     asking to report it; the traceback with ``FLAME_TOMO_DEBUG=1``)."""
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(cli_design.route(list(sys.argv[1:] if argv is None else argv), parser))
     try:
         return args.func(args)
     except (SceneError, FileFormatError, OpenCLUnavailable, MeasurementError) as e:

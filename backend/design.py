@@ -24,7 +24,8 @@ from .scene import Scene, SceneError
 from .setup_checks import camera_frame, chief_ray_offsets
 from .volume import VolumeGrid
 
-__all__ = ["Coverage", "coverage", "defocus_blur_pixels", "focus_slab", "line_of_sight_open", "voxel_centers"]
+__all__ = ["Coverage", "Evaluation", "Resolution", "coverage", "defocus_blur_pixels", "design_problem", "evaluate",
+           "focus_slab", "line_of_sight_open", "predict_resolution", "sample_points", "voxel_centers"]
 
 
 def voxel_centers(volume: VolumeGrid) -> np.ndarray:
@@ -174,6 +175,8 @@ def coverage(scene: Scene, blur_pixels: float = 2.0) -> Coverage:
 #: CG stops at this residual relative to the right-hand side, or after MAX_CG iterations
 CG_TOLERANCE = 1e-3
 MAX_CG = 300
+#: the noise solves (a delta on the right: slower to converge) stop at this residual
+NOISE_TOLERANCE = 1e-2
 #: a point's footprint: voxels where ``AᵀWA e_j`` exceeds this fraction of its peak, dilated
 FOOTPRINT_THRESHOLD = 1e-3
 FOOTPRINT_DILATION = 2
@@ -253,7 +256,8 @@ def design_problem(scene: Scene, settings=None, photons=None, read_noise: float 
     else:
         x = np.asarray(background, np.float64)
         if x.shape != tuple(scene.volume.shape):
-            raise SceneError(f"background volume of shape {list(x.shape)}: expected the grid's {list(scene.volume.shape)}")
+            raise SceneError(f"background volume of shape {list(x.shape)}: expected the grid's "
+                             f"{list(scene.volume.shape)}")
         level = float(np.mean(x[x > 0.05 * x.max()])) if x.max() > 0 else 1.0
     names = scene.camera_names
     if operators is None:
@@ -326,7 +330,8 @@ def conjugate_gradients(H, b, tol: float = CG_TOLERANCE, max_iter: int = MAX_CG,
     p = z
     rz = a.dot(r, z)
     rel, k = 1.0, 0
-    for k in range(1, max_iter + 1):
+    while k < max_iter:
+        k += 1
         if progress is not None:
             progress.check()
         q = H(p)
@@ -445,7 +450,8 @@ class Resolution:
 
 def predict_resolution(scene: Scene, points=27, settings=None, photons=None, progress=None, backend: str = "auto",
                        device=None, *, read_noise: float = 0.0, background=None, operators=None,
-                       tol: float = CG_TOLERANCE, max_iter: int = MAX_CG, keep_responses: bool = False,
+                       tol: float = CG_TOLERANCE, noise_tol: float = NOISE_TOLERANCE, max_iter: int = MAX_CG,
+                       keep_responses: bool = False,
                        design: DesignProblem | None = None) -> Resolution:
     """The local impulse response of the penalized weighted least squares ``reconstruct``
     solves (Fessler & Rogers 1996) at sample points ``j``:
@@ -462,7 +468,6 @@ def predict_resolution(scene: Scene, points=27, settings=None, photons=None, pro
     per group (one more solve), ``u_j`` its part on point j's footprint."""
     import time
 
-    from .solver.regularizer import regularizer_bound  # noqa: F401  (β's majorizer: the same module)
     from .support import dilate3d
     t0 = time.perf_counter()
     idx = sample_points(scene.volume, points)
@@ -507,7 +512,7 @@ def predict_resolution(scene: Scene, points=27, settings=None, photons=None, pro
         e = np.zeros(problem.volume_shape)
         for j in members:
             e[tuple(idx[j])] = 1.0
-        u, it, rel = conjugate_gradients(H, a.put(e), tol, max_iter, prog)
+        u, it, rel = conjugate_gradients(H, a.put(e), noise_tol, max_iter, prog)
         cg.append({"group": g, "solve": "noise", "points": list(members), "iterations": it, "residual": rel})
         u_host = np.asarray(a.get(u), np.float64)
         Fu = np.asarray(a.get(H.data(a.put(u_host))), np.float64)
@@ -541,3 +546,138 @@ def predict_resolution(scene: Scene, points=27, settings=None, photons=None, pro
     return Resolution(idx, pts_mm, fwhm, eq, cut, fc, cc, ec, noise, noise / dp.level, dp.level, photons,
                       float(problem.settings.beta), groups, cg, H.products, timings,
                       responses if keep_responses else None, in_support)
+
+
+# -- evaluation of a set-up -----------------------------------------------------------------
+
+def time_per_iteration(problem, repeats: int = 2) -> float:
+    """Seconds of one forward and one adjoint of every camera (what one solver iteration
+    costs at least), the best of ``repeats``."""
+    import time
+    a = problem.arrays
+    x = a.put(np.ones(problem.volume_shape))
+    best = math.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for c in problem.cams:
+            a.adjoint(c.op, a.forward(c.op, x))
+        a.finish()
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def _median(v) -> float:
+    v = np.asarray(v, float)
+    v = v[np.isfinite(v)]
+    return float(np.median(v)) if v.size else math.nan
+
+
+def _worst(v) -> float:
+    v = np.asarray(v, float)
+    v = v[np.isfinite(v)]
+    return float(np.max(v)) if v.size else math.nan
+
+
+@dataclass
+class Evaluation:
+    """``evaluate``'s result: coverage, predicted resolution and the time of each phase."""
+    scene: Scene
+    coverage: Coverage
+    resolution: Resolution
+    timings: dict
+    seconds_per_iteration: float
+    photons_per_unit: dict = field(default_factory=dict)    # camera -> photons per image unit used
+
+    def summary(self) -> dict:
+        """One column of the comparison table (``flame-tomography design``)."""
+        r, c = self.resolution, self.coverage
+        out: dict = {"cameras": len(self.scene.cameras), "camera_names": self.scene.camera_names,
+                     "seen_by_1": c.fractions[1], "seen_by_2": c.fractions[2], "seen_by_3": c.fractions[3]}
+        for k, axis in enumerate("xyz"):
+            out[f"fwhm_{axis}_median_mm"] = _median(r.fwhm[:, k])
+            out[f"fwhm_{axis}_worst_mm"] = _worst(r.fwhm[:, k])
+        out["fwhm_depth_median_mm"] = _median(r.depth)
+        out["fwhm_depth_worst_mm"] = _worst(r.depth)
+        out["cut_by_box"] = int(np.sum(r.cut))
+        out["noise_median"] = _median(r.noise_relative)
+        out["noise_worst"] = _worst(r.noise_relative)
+        out["in_focus"] = {n: float(np.mean(m)) for n, m in c.in_focus.items()}
+        out["seconds_per_iteration"] = self.seconds_per_iteration
+        out["points"] = int(len(r.points))
+        out["groups"] = len(r.groups)
+        out["beta_absolute"] = r.beta
+        out["background_level"] = r.level
+        out["timings_s"] = dict(self.timings)
+        return out
+
+    def volumes(self) -> dict[str, np.ndarray]:
+        """name -> (nx, ny, nz) float32: ``coverage`` (cameras that see the voxel),
+        ``max_angle`` (degrees) and the resolution maps ``fwhm_x``, ``fwhm_y``, ``fwhm_z``,
+        ``fwhm_depth`` (mm) and ``noise`` (relative to the background), interpolated
+        trilinearly between the sample points where they form a grid (the default k³), else
+        from the nearest sample point; NaN-free (a point outside the support takes its
+        nearest neighbour's value)."""
+        r = self.resolution
+        out = {"coverage": self.coverage.count.astype(np.float32),
+               "max_angle": self.coverage.max_angle_deg.astype(np.float32)}
+        shape = tuple(self.scene.volume.shape)
+        maps = {"fwhm_x": r.fwhm[:, 0], "fwhm_y": r.fwhm[:, 1], "fwhm_z": r.fwhm[:, 2], "fwhm_depth": r.depth,
+                "noise": r.noise_relative}
+        for name, v in maps.items():
+            out[name] = interpolate_points(r.points, v, shape)
+        return out
+
+
+def _filled(points: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """``values`` with each NaN replaced by the value of the nearest finite point."""
+    v = np.asarray(values, float).copy()
+    ok = np.isfinite(v)
+    if not ok.any():
+        return np.zeros_like(v)
+    for i in np.flatnonzero(~ok):
+        d = np.sum((points[ok] - points[i]) ** 2, axis=1)
+        v[i] = v[ok][int(np.argmin(d))]
+    return v
+
+
+def interpolate_points(points: np.ndarray, values: np.ndarray, shape) -> np.ndarray:
+    """A (nx, ny, nz) float32 map of ``values`` at voxel indices ``points``: trilinear on the
+    grid they form when they are a full grid (clamped beyond its outer points), else the
+    nearest point's value."""
+    from scipy.interpolate import RegularGridInterpolator
+    pts = np.asarray(points)
+    v = _filled(pts, values)
+    axes = [np.unique(pts[:, k]) for k in range(3)]
+    grid_idx = np.stack(np.meshgrid(*(np.arange(s) for s in shape), indexing="ij"), axis=-1).reshape(-1, 3)
+    if len(pts) == int(np.prod([len(a) for a in axes])) and all(len(a) >= 2 for a in axes):
+        table = np.full([len(a) for a in axes], math.nan)
+        for p, val in zip(pts, v):
+            table[tuple(int(np.searchsorted(axes[k], p[k])) for k in range(3))] = val
+        if np.isfinite(table).all():
+            f = RegularGridInterpolator(axes, table, method="linear")
+            clamped = np.clip(grid_idx, [a[0] for a in axes], [a[-1] for a in axes])
+            return f(clamped).reshape(shape).astype(np.float32)
+    from scipy.spatial import cKDTree
+    _, nearest = cKDTree(pts).query(grid_idx)
+    return v[nearest].reshape(shape).astype(np.float32)
+
+
+def evaluate(scene: Scene, points=27, blur_pixels: float = 2.0, settings=None, photons=None, progress=None,
+             backend: str = "auto", device=None, **kwargs) -> Evaluation:
+    """Coverage and predicted resolution of a set-up, with the time of each phase
+    (``build_s``: the operators and the design problem; ``coverage_s``; ``footprints_s``;
+    ``responses_s``; ``noise_s``; ``iteration_s``: one forward+adjoint of every camera).
+    ``kwargs`` go to ``predict_resolution``."""
+    import time
+    t0 = time.perf_counter()
+    cov = coverage(scene, blur_pixels)
+    t_cov = time.perf_counter() - t0
+    dp = kwargs.pop("design", None) or design_problem(scene, settings, photons, kwargs.pop("read_noise", 0.0),
+                                                      kwargs.pop("background", None), backend, device,
+                                                      kwargs.pop("operators", None))
+    res = predict_resolution(scene, points, settings, photons, progress, backend, device, design=dp, **kwargs)
+    per_iteration = time_per_iteration(dp.problem)
+    timings = {"build_s": dp.build_s, "coverage_s": t_cov, "footprints_s": res.timings["footprints_s"],
+               "responses_s": res.timings["responses_s"], "noise_s": res.timings["noise_s"],
+               "total_s": time.perf_counter() - t0}
+    return Evaluation(scene, cov, res, timings, per_iteration, dict(dp.photons_per_unit))

@@ -237,17 +237,29 @@ def write_vdb(path, volume: np.ndarray, voxel_size, center, grid_name: str = "em
         data = vdb_file_bytes(volume, vs, origin, grid_name)
         atomic_write(Path(path), lambda tmp: tmp.write_bytes(data))
         return True
-    vol = np.ascontiguousarray(volume, dtype=np.float32)
-    grid = vdb.FloatGrid()
-    grid.copyFromArray(vol)
-    grid.name = grid_name
-    grid.gridClass = vdb.GridClass.FOG_VOLUME
-    vs = np.asarray(voxel_size, float)
-    origin = np.asarray(center, float) - (np.asarray(vol.shape) - 1) / 2.0 * vs
-    m = np.diag([vs[0], vs[1], vs[2], 1.0])
-    m[3, :3] = origin          # OpenVDB matrices are row-vector convention
-    grid.transform = vdb.createLinearTransform(m.tolist())
-    atomic_write(Path(path), lambda tmp: vdb.write(str(tmp), grids=[grid]))
+    return write_vdb_grids(path, {grid_name: volume}, voxel_size, center)
+
+
+def write_vdb_grids(path, volumes: dict, voxel_size, center) -> bool:
+    """Several float fog-volume grids (name -> array of one shape) in one VDB file, placed as
+    ``write_vdb`` places one; needs the openvdb module (False, nothing written, without it)."""
+    vdb = openvdb_module()
+    if vdb is None:
+        return False
+    grids = []
+    for name, volume in volumes.items():
+        vol = np.ascontiguousarray(volume, dtype=np.float32)
+        grid = vdb.FloatGrid()
+        grid.copyFromArray(vol)
+        grid.name = name
+        grid.gridClass = vdb.GridClass.FOG_VOLUME
+        vs = np.asarray(voxel_size, float)
+        origin = np.asarray(center, float) - (np.asarray(vol.shape) - 1) / 2.0 * vs
+        m = np.diag([vs[0], vs[1], vs[2], 1.0])
+        m[3, :3] = origin          # OpenVDB matrices are row-vector convention
+        grid.transform = vdb.createLinearTransform(m.tolist())
+        grids.append(grid)
+    atomic_write(Path(path), lambda tmp: vdb.write(str(tmp), grids=grids))
     return True
 
 

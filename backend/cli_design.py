@@ -1,0 +1,227 @@
+"""``flame-tomography design``: evaluate and compare camera set-ups before the experiment
+(README, "Designing a set-up").
+
+    flame-tomography design SCENE [SCENE ...] [--out DIR] [--points N] [--blur-pixels N]
+                            [--photons P] [--backend ...] [--device ...]
+
+(the same as ``design compare ...``).  Prints one table with a column per set-up and writes
+``DIR/design.json``, ``DIR/design.png`` (resolution maps through the volume's centre, one
+colour scale) and ``DIR/design_<scene>.npz`` (+ ``.vdb`` where the openvdb module is) of the
+coverage and resolution volumes.  ``design`` is a group of sub-commands: a first word that
+is not one of them (``compare``, ...) is a scene of ``compare``.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+from pathlib import Path
+
+#: the design sub-command a command line without one runs
+DEFAULT = "compare"
+
+
+def _positive(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a number > 0") from None
+    if not (v > 0 and math.isfinite(v)):
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a number > 0")
+    return v
+
+
+def _cube(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a cube number (1, 8, 27, 64, ...)") from None
+    k = round(n ** (1 / 3)) if n > 0 else 0
+    if n < 1 or k ** 3 != n:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a cube number (1, 8, 27, 64, ...): a k×k×k grid")
+    return n
+
+
+def add_parser(sub):
+    """The ``design`` group and its ``compare`` sub-command; returns the group's sub-parsers
+    (``design optimize`` is added to them)."""
+    d = sub.add_parser("design", help="coverage and predicted 3-D resolution of camera set-ups, side by side",
+                       description="Evaluate camera set-ups before the experiment: `design SCENE [SCENE ...]` "
+                                   "(= `design compare ...`).")
+    dsub = d.add_subparsers(dest="design", required=True)
+    c = dsub.add_parser("compare", help="one table with a column per set-up, JSON, PNG of resolution maps",
+                        description="Coverage (cameras that see each voxel, viewing angles, depth of field) and "
+                                    "the predicted resolution (local impulse response of the regularized "
+                                    "reconstruction at sample points, with reconstruct's weights and β) of each "
+                                    "scene; writes design.json, design.png and design_<scene>.npz to --out.")
+    c.add_argument("scenes", nargs="+", metavar="SCENE")
+    c.add_argument("--out", type=Path, default=Path("out/design"), help="folder of the results (default out/design)")
+    c.add_argument("--points", type=_cube, default=27, help="sample points, a k×k×k grid at (i+1)/(k+1) of each "
+                                                            "axis (default 27: 1/4, 1/2, 3/4)")
+    c.add_argument("--blur-pixels", type=_positive, default=2.0, help="in focus: defocus blur under this many "
+                                                                        "pixels (default 2)")
+    c.add_argument("--photons", type=_positive, default=None,
+                   help="photons at each camera's brightest pixel of the background flame (default: the scene's "
+                        "photons_per_unit, else 5000)")
+    c.add_argument("--backend", choices=("auto", "opencl", "assembled", "numpy", "csr"), default="auto",
+                   help="the operators' back-end (default auto, as reconstruct)")
+    c.add_argument("--device", default=None, help="OpenCL device")
+    c.set_defaults(func=cmd_compare)
+    return dsub
+
+
+def route(argv: list[str], parser) -> list[str]:
+    """``design A.toml ...`` as ``design compare A.toml ...`` (the first word after ``design``
+    not one of its sub-commands nor a help flag)."""
+    if len(argv) >= 2 and argv[0] == "design":
+        group = parser._subparsers._group_actions[0].choices["design"]
+        names = group._subparsers._group_actions[0].choices
+        if argv[1] not in names and argv[1] not in ("-h", "--help"):
+            return ["design", DEFAULT] + argv[1:]
+    return argv
+
+
+def _names(paths) -> list[str]:
+    """A column name per scene: its file's stem (numbered where two share one)."""
+    stems = [Path(p).stem for p in paths]
+    out = []
+    for i, s in enumerate(stems):
+        out.append(s if stems.count(s) == 1 else f"{s}#{stems[:i + 1].count(s)}")
+    return out
+
+
+ROWS = (("cameras", "cameras", "{:d}"),
+        ("seen_by_1", "seen by >= 1 (%)", "pct"), ("seen_by_2", "seen by >= 2 (%)", "pct"),
+        ("seen_by_3", "seen by >= 3 (%)", "pct"),
+        ("fwhm_x_median_mm", "FWHM x median (mm)", "{:.2f}"), ("fwhm_x_worst_mm", "FWHM x worst (mm)", "{:.2f}"),
+        ("fwhm_y_median_mm", "FWHM y median (mm)", "{:.2f}"), ("fwhm_y_worst_mm", "FWHM y worst (mm)", "{:.2f}"),
+        ("fwhm_z_median_mm", "FWHM z median (mm)", "{:.2f}"), ("fwhm_z_worst_mm", "FWHM z worst (mm)", "{:.2f}"),
+        ("fwhm_depth_median_mm", "depth FWHM median (mm)", "{:.2f}"),
+        ("fwhm_depth_worst_mm", "depth FWHM worst (mm)", "{:.2f}"),
+        ("noise_median", "noise median (% of flame)", "pct2"), ("noise_worst", "noise worst (% of flame)", "pct2"),
+        ("seconds_per_iteration", "time per iteration (s)", "{:.3f}"),
+        ("evaluation_s", "evaluation time (s)", "{:.1f}"))
+
+
+def _cell(value, fmt: str) -> str:
+    if value is None or (isinstance(value, float) and not math.isfinite(value)):
+        return "-"
+    if fmt == "pct":
+        return f"{100 * value:.1f}"
+    if fmt == "pct2":
+        return f"{100 * value:.2f}"
+    return fmt.format(value)
+
+
+def table(columns: dict[str, dict]) -> str:
+    """The comparison table: a row per figure, a column per set-up."""
+    head = ["", *columns]
+    rows = [[label, *(_cell(col.get(key), fmt) for col in columns.values())] for key, label, fmt in ROWS]
+    widths = [max(len(r[i]) for r in [head, *rows]) for i in range(len(head))]
+    lines = ["  ".join(h.ljust(w) if i == 0 else h.rjust(w) for i, (h, w) in enumerate(zip(head, widths)))]
+    lines.append("  ".join("-" * w for w in widths))
+    lines += ["  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(r, widths)))
+              for r in rows]
+    return "\n".join(lines)
+
+
+MAPS = ("fwhm_x", "fwhm_y", "fwhm_z", "fwhm_depth")
+
+
+def figure(results: dict):
+    """Per set-up (a row): the FWHM maps on the x–z slice through the volume's centre (one
+    colour scale for all), the sample points, and the cameras that see each voxel."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+    top = max(float(np.nanmax(v[m])) for _, (ev, vols) in results.items() for m in MAPS for v in [vols])
+    fig, axes = plt.subplots(len(results), len(MAPS) + 1, figsize=(3.0 * (len(MAPS) + 1), 2.9 * len(results)),
+                             squeeze=False, layout="constrained")
+    fig.suptitle("predicted FWHM on the x–z slice through the volume's centre (one colour scale)", fontsize=9)
+    for row, (name, (ev, vols)) in zip(axes, results.items()):
+        vol = ev.scene.volume
+        gx, _, gz = vol.axes
+        extent = (gz.lo, gz.hi, gx.lo, gx.hi)
+        j = vol.shape[1] // 2
+        for ax, m in zip(row, MAPS):
+            im = ax.imshow(vols[m][:, j, :], origin="lower", extent=extent, vmin=0, vmax=top, cmap="viridis",
+                           aspect="auto")
+            ax.set_title(f"{m} (mm)", fontsize=8)
+            ax.set_xlabel("z (mm)", fontsize=7)
+            ax.set_ylabel(f"{name}\nx (mm)" if m == MAPS[0] else "x (mm)", fontsize=7)
+            ax.tick_params(labelsize=6)
+        fig.colorbar(im, ax=list(row[:len(MAPS)]), fraction=0.02, pad=0.01)
+        ax = row[-1]
+        n_cam = len(ev.scene.cameras)
+        im2 = ax.imshow(vols["coverage"][:, j, :], origin="lower", extent=extent, vmin=0, vmax=max(n_cam, 1),
+                        cmap="magma", aspect="auto")
+        ax.set_title("cameras that see the voxel", fontsize=8)
+        ax.tick_params(labelsize=6)
+        fig.colorbar(im2, ax=ax, fraction=0.05, pad=0.02)
+    return fig
+
+
+def cmd_compare(args) -> int:
+    from . import design
+    from .io import atomic_write, write_figure, write_json, write_vdb_grids
+    from .progress import Progress
+    from .scene import Scene
+    scenes = [Scene.load(p) for p in args.scenes]          # every file checked before any work
+    for p, sc in zip(args.scenes, scenes):
+        try:
+            design.check_design_scene(sc)
+        except design.SceneError as e:
+            raise design.SceneError(f"{p}: {e}") from None
+    names = _names(args.scenes)
+    results, columns, report = {}, {}, {}
+    for name, path, sc in zip(names, args.scenes, scenes):
+        prog = Progress(2 * args.points + 4, f"design {name}", enabled=True)
+        try:
+            ev = design.evaluate(sc, args.points, args.blur_pixels, photons=args.photons, progress=prog,
+                                 backend=args.backend, device=args.device)
+        finally:
+            prog.close()
+        vols = ev.volumes()
+        results[name] = (ev, vols)
+        col = ev.summary()
+        col["evaluation_s"] = ev.timings["total_s"]
+        columns[name] = col
+        r = ev.resolution
+        report[name] = {"scene": str(path), "summary": col, "coverage": ev.coverage.summary(),
+                        "points": [{"voxel": [int(v) for v in r.points[i]], "mm": [float(v) for v in r.points_mm[i]],
+                                    "fwhm_mm": _floats(r.fwhm[i]), "equivalent_mm": _floats(r.equivalent[i]),
+                                    "cut": [bool(v) for v in r.cut[i]],
+                                    "fwhm_camera_mm": {c: _float(v[i]) for c, v in r.fwhm_camera.items()},
+                                    "noise_relative": _float(r.noise_relative[i])} for i in range(len(r.points))],
+                        "cg": r.cg, "groups": r.groups, "products": r.products,
+                        "photons_per_unit": ev.photons_per_unit}
+        out = args.out / f"design_{name}.npz"
+        atomic_write(out, lambda tmp, v=vols: _save_npz(tmp, v))
+        vol = sc.volume
+        write_vdb_grids(args.out / f"design_{name}.vdb", vols, vol.voxel_size, vol.center)
+    print(table(columns))
+    write_json(args.out / "design.json", {"settings": {"points": args.points, "blur_pixels": args.blur_pixels,
+                                                       "photons": args.photons, "backend": args.backend},
+                                          "setups": report})
+    fig = figure(results)
+    write_figure(args.out / "design.png", fig)
+    import matplotlib.pyplot as plt
+    plt.close(fig)
+    print(f"results: {args.out / 'design.json'}, maps: {args.out / 'design.png'}, volumes: "
+          f"{args.out}/design_<scene>.npz")
+    return 0
+
+
+def _save_npz(tmp: Path, vols: dict):
+    import numpy as np
+    with open(tmp, "wb") as fh:
+        np.savez_compressed(fh, **vols)
+
+
+def _float(v):
+    v = float(v)
+    return v if math.isfinite(v) else None
+
+
+def _floats(vs):
+    return [_float(v) for v in vs]
