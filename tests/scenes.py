@@ -73,6 +73,10 @@ def full_scene(phantom_file=False) -> dict:
                            "reference_camera": "side-1", "support": "support.npy"},
         "sequence": {"pattern": "frames/{camera}/{frame:05d}.exr", "first": 3, "last": 40, "step": 2,
                      "gain_frames": 4},
+        "window": [{"name": "port_a", "center": [0.0, 0.0, -120.0], "normal": [0.0, 0.0, 1.0], "up": [0.0, 0.5, 0.5],
+                    "size": [80.0, 60.0]},
+                   {"name": "port-b", "center": [-110.0, 10.0, 20.0], "normal": [-1.0, 0.0, 0.2], "up": [0.0, 1.0, 0.0],
+                    "size": [50.0, 40.0]}],
     }
 
 

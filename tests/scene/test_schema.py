@@ -59,8 +59,9 @@ def test_minimal_scene_gets_the_table_defaults():
     sc = Scene.from_dict(d)
     objects = {"volume": sc.volume, "phantom": sc.phantom, "reconstruction": sc.reconstruction}
     assert sc.sequence is None                      # an optional section: absent, not defaulted
+    assert sc.windows == []                         # no [[window]]: nothing blocks a line of sight
     for f in schema.FIELDS:
-        if f.required or f.section == "sequence":
+        if f.required or f.section in ("sequence", "window"):
             continue
         if f.section == "camera":
             for cam in sc.cameras:
@@ -184,6 +185,25 @@ def test_phantom_kind_and_file_exclude_each_other():
         Scene.from_dict(d)
 
 
+def test_window_checks():
+    d = full_scene()
+    d["window"][0]["normal"] = [0.0, 0.0, 0.0]
+    with pytest.raises(SceneError, match=r"window\[port_a\]\.normal = \[0\.0, 0\.0, 0\.0\]: expected a non-zero"):
+        Scene.from_dict(d)
+    d = full_scene()
+    d["window"][0]["up"] = [0.0, 0.0, -3.0]
+    with pytest.raises(SceneError, match=r"window\[port_a\]\.up = .*not parallel to normal"):
+        Scene.from_dict(d)
+    d = full_scene()
+    d["window"][1]["name"] = "port_a"
+    with pytest.raises(SceneError, match=r"window\[1\]\.name = 'port_a': expected a unique name"):
+        Scene.from_dict(d)
+    d = full_scene()
+    d["window"][1]["sise"] = [1.0, 2.0]
+    with pytest.raises(SceneError, match=r"window\[port-b\]\.sise: unknown key \(did you mean 'size'\?\)"):
+        Scene.from_dict(d)
+
+
 def test_cross_field_checks():
     d = full_scene()
     d["camera"][1]["look_at"] = d["camera"][1]["position"]
@@ -198,10 +218,13 @@ def test_cross_field_checks():
 def test_known_keys_are_the_tables():
     cam = schema.known_keys("camera")
     top = schema.known_keys(None)
-    assert set(top) == {"volume", "phantom", "camera", "reconstruction", "sequence"} and top["camera"] is None
+    assert set(top) == {"volume", "phantom", "camera", "reconstruction", "sequence", "window"}
+    assert top["camera"] is None and top["window"] is None
     for f in schema.FIELDS:
         if f.section == "camera":
             assert (f.key in cam[f.table]) if f.table else (cam[f.key] is None), f.path
+        elif f.section == "window":                  # an array of tables, like [[camera]]
+            assert schema.known_keys("window")[f.key] is None, f.path
         else:
             assert f.key in top[f.section], f.path
 
