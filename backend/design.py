@@ -279,7 +279,7 @@ def design_problem(scene: Scene, settings=None, photons=None, read_noise: float 
     return DesignProblem(problem, x, level, ppu, read, time.perf_counter() - t0)
 
 
-class _Hessian:
+class Hessian:
     """``H = Σ_c A_cᵀW_cA_c + β L`` on the free voxels (``L`` the quadratic regularizer's
     Hessian, ``regularizer.regularizer_hessian``: the curvature of every potential at a
     smooth background), and ``F = Σ_c A_cᵀW_cA_c`` alone, on the problem's array back-end."""
@@ -317,7 +317,7 @@ class _Hessian:
 
 
 def conjugate_gradients(H, b, tol: float = CG_TOLERANCE, max_iter: int = MAX_CG, progress=None):
-    """Solve ``H x = b`` (``H`` a ``_Hessian``) by conjugate gradients preconditioned with the
+    """Solve ``H x = b`` (``H`` a ``Hessian``) by conjugate gradients preconditioned with the
     diagonal ``D + β n_j`` (``D = AᵀWA1``).  Returns (x, iterations, relative residual)."""
     a = H.a
     b = a.mul(H.free, b)
@@ -474,7 +474,7 @@ def predict_resolution(scene: Scene, points=27, settings=None, photons=None, pro
     dp = design or design_problem(scene, settings, photons, read_noise, background, backend, device, operators)
     problem = dp.problem
     timings = {"build_s": dp.build_s}
-    H = _Hessian(problem)
+    H = Hessian(problem)
     a = H.a
     free = np.asarray(problem.support, bool)
     n = len(idx)
