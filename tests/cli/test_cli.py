@@ -30,6 +30,8 @@ COMMANDS = {
                              "--iterations", "--backend", "--device", "--quiet"},
     "study angular": {"--camera", "--sizes", "--reference", "--out", "--device"},
     "study reconstruction": {"--out", "--backend", "--device", "--quick"},
+    "study design": {"--out", "--backend", "--device", "--quick"},
+    "design compare": {"--out", "--points", "--blur-pixels", "--photons", "--backend", "--device"},
     "calibrate-cameras": {"--images", "--target", "--out", "--cameras", "--intrinsics", "--undistort",
                           "--refine-from-flame", "--backend", "--device"},
 }
@@ -45,7 +47,7 @@ def test_every_command_and_flag():
     commands = _subparsers(build_parser())
     found = {}
     for name, p in commands.items():
-        if name == "study":
+        if name in ("study", "design"):          # groups of sub-commands
             for sub, sp in _subparsers(p).items():
                 found[f"study {sub}"] = {o for a in sp._actions for o in a.option_strings} - {"-h", "--help"}
         else:

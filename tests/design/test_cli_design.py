@@ -1,0 +1,78 @@
+"""``flame-tomography design``: the comparison table, design.json, design.png and the volumes
+for two small set-ups, and one-line errors."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from design_scenes import one_plenoptic, two_cameras
+
+from flame_tomography.backend.cli import main
+from flame_tomography.backend.scene import Scene
+
+
+@pytest.fixture(scope="module")
+def two_setups(tmp_path_factory):
+    root = tmp_path_factory.mktemp("design_cli")
+    a, b = root / "stereo.toml", root / "plenoptic.toml"
+    Scene.from_dict(two_cameras(shape=(8, 8, 8), voxel=4.0)).save(a)
+    Scene.from_dict(one_plenoptic(shape=(8, 8, 8), voxel=4.0)).save(b)
+    return root, a, b
+
+
+def test_design_compares_two_setups(two_setups, capsys):
+    root, a, b = two_setups
+    out = root / "out"
+    assert main(["design", str(a), str(b), "--out", str(out), "--points", "8", "--photons", "3000",
+                 "--backend", "csr"]) == 0
+    text = capsys.readouterr().out
+    header = next(line for line in text.splitlines() if "stereo" in line)
+    assert "plenoptic" in header
+    rows = {line.split("  ")[0].strip(): line.split()[-2:] for line in text.splitlines() if "  " in line}
+    assert rows["cameras"] == ["2", "1"]
+    report = json.loads((out / "design.json").read_text())
+    assert set(report["setups"]) == {"stereo", "plenoptic"} and report["settings"]["photons"] == 3000.0
+    st, pl = report["setups"]["stereo"], report["setups"]["plenoptic"]
+    assert len(st["points"]) == 8 and st["summary"]["cameras"] == 2
+    for key in ("build_s", "coverage_s", "footprints_s", "responses_s", "noise_s"):
+        assert st["summary"]["timings_s"][key] >= 0
+    # one plenoptic camera alone resolves depth far worse than across
+    assert pl["summary"]["fwhm_depth_median_mm"] > 2 * pl["summary"]["fwhm_x_median_mm"]
+    assert (out / "design.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    vols = np.load(out / "design_stereo.npz")
+    assert set(vols.files) == {"coverage", "max_angle", "fwhm_x", "fwhm_y", "fwhm_z", "fwhm_depth", "noise"}
+    assert vols["coverage"].shape == (8, 8, 8) and vols["coverage"].max() == 2
+    # the explicit sub-command is the same command
+    assert main(["design", "compare", str(a), "--out", str(root / "again"), "--points", "1",
+                 "--backend", "csr"]) == 0
+
+
+@pytest.mark.parametrize("args, message", [
+    (["missing.toml"], "does not exist"),
+    (["--points", "10"], "cube number"),
+])
+def test_design_errors_are_one_line(two_setups, capsys, args, message):
+    root, a, _ = two_setups
+    argv = ["design", *args] if args[0].endswith(".toml") else ["design", str(a), *args]
+    with pytest.raises(SystemExit) if args[0].startswith("--") else _no_raise():
+        assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and len(err.splitlines()) == 1
+
+
+def test_an_empty_scene_is_one_line(tmp_path, capsys):
+    empty = tmp_path / "empty.toml"
+    empty.write_text("[volume]\nshape = [4, 4, 4]\nvoxel_size = [1.0, 1.0, 1.0]\n")
+    assert main(["design", str(empty), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "camera" in err and len(err.splitlines()) == 1
+    assert not (tmp_path / "o").exists()
+
+
+class _no_raise:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
