@@ -66,7 +66,45 @@ def add_parser(sub):
                    help="the operators' back-end (default auto, as reconstruct)")
     c.add_argument("--device", default=None, help="OpenCL device")
     c.set_defaults(func=cmd_compare)
+    _add_optimize(dsub)
     return dsub
+
+
+def _budget(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected an integer >= 1 (cheap evaluations)") from None
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected an integer >= 1 (cheap evaluations)")
+    return n
+
+
+def _add_optimize(dsub):
+    from .placement import METRICS, SURFACES
+    o = dsub.add_parser("optimize", help="move some cameras to where the predicted depth resolution is best",
+                        description="Move the --move cameras on a ring (azimuth about the vertical through the "
+                                    "volume's centre) or a sphere cap (azimuth and elevation), distance kept and "
+                                    "aimed at the centre, to minimize a predicted width (a cheap Fourier estimate "
+                                    "of the local impulse response; the best few confirmed by the full prediction). "
+                                    "Writes DIR/<scene>_optimized.toml and DIR/optimize_trace.json.")
+    o.add_argument("scene", metavar="SCENE")
+    o.add_argument("--move", required=True, help="the cameras to move, comma-separated (e.g. left,right)")
+    o.add_argument("--on", default="ring", help=f"where they move: {' or '.join(SURFACES)} (default ring)")
+    o.add_argument("--min-separation", type=float, default=10.0,
+                   help="smallest angle between two cameras' viewing directions, degrees (default 10)")
+    o.add_argument("--budget", type=_budget, default=40, help="cheap evaluations of the search (default 40)")
+    o.add_argument("--metric", default="worst_depth", help="what to minimize: " + "; ".join(
+        f"{k}: {v}" for k, v in METRICS.items()) + " (default worst_depth)")
+    o.add_argument("--points", type=_cube, default=27, help="sample points, a k×k×k grid (default 27)")
+    o.add_argument("--confirm", type=int, default=2,
+                   help="best distinct candidates the full prediction confirms, besides the start (default 2)")
+    o.add_argument("--out", type=Path, default=Path("out/optimize"), help="folder of the results "
+                                                                          "(default out/optimize)")
+    o.add_argument("--backend", choices=("auto", "opencl", "assembled", "numpy", "csr"), default="auto",
+                   help="the full prediction's back-end (default auto)")
+    o.add_argument("--device", default=None, help="OpenCL device")
+    o.set_defaults(func=cmd_optimize)
 
 
 def route(argv: list[str], parser) -> list[str]:
@@ -225,3 +263,59 @@ def _float(v):
 
 def _floats(vs):
     return [_float(v) for v in vs]
+
+
+def _relocated(data, base: Path, out: Path):
+    """``data`` (a scene dict) with every relative name of an existing file made relative to
+    ``out`` instead of ``base`` (the written scene lives in another folder)."""
+    import os
+    if isinstance(data, dict):
+        return {k: _relocated(v, base, out) for k, v in data.items()}
+    if isinstance(data, list):
+        return [_relocated(v, base, out) for v in data]
+    if isinstance(data, str) and data and not Path(data).is_absolute() and (base / data).exists() \
+            and base.resolve() != out.resolve():
+        return os.path.relpath((base / data).resolve(), out.resolve())
+    return data
+
+
+def cmd_optimize(args) -> int:
+    from .io import atomic_write, write_json
+    from .placement import PlacementError, check_request, optimize
+    from .progress import Progress
+    from .scene import Scene, dumps_toml
+    scene = Scene.load(args.scene)
+    check_request(scene, args.move, args.on, args.budget, args.metric, args.min_separation)   # before any work
+    if args.confirm < 0:
+        raise PlacementError(f"--confirm {args.confirm}: expected an integer >= 0")
+    target = args.out / f"{Path(args.scene).stem}_optimized.toml"
+    if target.resolve() == Path(args.scene).resolve():
+        raise PlacementError(f"--out {args.out}: the result would overwrite the input {args.scene}; choose another "
+                             f"folder")
+    prog = Progress(args.budget + args.confirm + 1, "optimize", enabled=True)
+    try:
+        found = optimize(scene, args.move, on=args.on, min_separation=args.min_separation, budget=args.budget,
+                         metric=args.metric, points=args.points, confirm=args.confirm, backend=args.backend,
+                         device=args.device, progress=prog)
+    finally:
+        prog.close()
+    data = _relocated(found.scene.to_dict(), scene.base_dir, args.out)
+    atomic_write(target, lambda tmp: tmp.write_text(dumps_toml(data)))
+    write_json(args.out / "optimize_trace.json", {"scene": str(args.scene), "move": args.move, "on": args.on,
+                                                 "min_separation_deg": args.min_separation, "budget": args.budget,
+                                                 "points": args.points, **found.report()})
+
+    def show(e):
+        if e is None:
+            return "-"
+        conf = e.get("confirmed")
+        return f"{e['approximate']:.2f} mm approximate" + (f", {conf:.2f} mm confirmed" if conf is not None else "")
+    for label, e in (("start", found.start), ("best", found.best)):
+        where = ", ".join(f"{n} azimuth {a[0]:.1f}° elevation {a[1]:.1f}°" for n, a in (e or {}).get("angles",
+                                                                                                   {}).items())
+        print(f"{label}: {args.metric} {show(e)} ({where})")
+    t = found.timings
+    print(f"{t['evaluations']} evaluations ({t['refused']} candidates refused by the constraints) in "
+          f"{t['search_s']:.1f} s, confirmation {t['confirm_s']:.1f} s")
+    print(f"scene: {target}, trace: {args.out / 'optimize_trace.json'}")
+    return 0

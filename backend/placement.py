@@ -10,14 +10,17 @@ candidates with the full ``design.predict_resolution``.
 The cheap approximation (``FourierEstimate``), after Fessler and Rogers (1996): at a
 sample voxel ``j`` the local impulse response ``(F + βR)⁻¹ F e_j`` (``F = Σ_c A_cᵀW_cA_c``)
 is, where ``F`` is locally shift-invariant, ``IFFT[F̂_j / (F̂_j + βR̂)]``, with ``F̂_j`` the
-Fourier transform of the column ``F e_j`` centred on ``j`` (zero-padded to twice the
-volume) and ``R̂`` that of the quadratic regularizer's stencil; one ``F e_j`` per sample point
+Fourier transform of the column ``F e_j`` centred on ``j`` (periodic over the volume's
+box: a plenoptic camera's depth response spans the box, and wrapped it keeps the level it
+has there; zero-padded it would spread thinner and the peak come out sharper) and ``R̂``
+that of the quadratic regularizer's stencil; one ``F e_j`` per sample point
 and no solve.  Every camera's matrix is assembled once (``assembled.assembled_matrix``) in
 its starting pose; a moved camera sees the volume as its starting pose sees the volume
 turned the other way (``_turn``: trilinear, a sparse matrix), so each candidate costs a few
-sparse products and the FFTs.  The weights are those of Poisson noise on a uniform flame
-(``W = 1/(A 1)``, per pixel, where the camera sees light), β the scene's relative β times
-the median data curvature ``median(Σ_c A_cᵀW_cA_c 1)`` as ``reconstruct`` sets it.
+sparse products and the FFTs.  The weights are ``design.design_problem``'s, Poisson noise on
+a uniform flame at ``design.DEFAULT_PHOTONS`` photons at each camera's brightest pixel,
+β the scene's relative β times the median data curvature ``median(Σ_c A_cᵀW_cA_c 1)`` (over
+the voxels any camera sees: the search does not find the support ``reconstruct`` would).
 
 Constraints: the viewing directions (centre → camera) of any two cameras at least
 ``min_separation`` degrees apart; with ``[[window]]`` tables, each moved camera's lines of
@@ -30,6 +33,7 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -105,17 +109,6 @@ def separation_deg(scene: Scene) -> float:
         for v in dirs[i + 1:]:
             out = min(out, math.degrees(math.acos(float(np.clip(u @ v, -1.0, 1.0)))))
     return out
-
-
-def sample_points(grid: VolumeGrid, points: int = 27) -> np.ndarray:
-    """(n, 3) voxel indices of a k×k×k grid of points (``points`` = k³) at fractions
-    (i+1)/(k+1) of the volume along each axis: 27 points at 1/4, 1/2 and 3/4."""
-    k = round(points ** (1 / 3))
-    if points < 1 or k ** 3 != points:
-        raise PlacementError(f"points = {points}: expected a cube (1, 8, 27, 64, ...)")
-    per_axis = [np.clip(np.round(np.arange(1, k + 1) / (k + 1) * n - 0.5), 0, n - 1).astype(int)
-                for n in grid.shape]
-    return np.stack(np.meshgrid(*per_axis, indexing="ij"), axis=-1).reshape(-1, 3)
 
 
 def _centres(grid: VolumeGrid, idx) -> np.ndarray:
@@ -205,6 +198,7 @@ class FourierEstimate:
 
     def __init__(self, scene: Scene, move, points: int = 27, beta: float | None = None, cache=None):
         from .assembled import assembled_matrix
+        from .design import DEFAULT_PHOTONS, sample_points
         self.scene, self.move = scene, list(move)
         self.grid = g = scene.volume
         self.points = sample_points(g, points)
@@ -214,16 +208,18 @@ class FourierEstimate:
         for cam in scene.cameras:
             A = assembled_matrix(cam, g, cache=cache).astype(np.float64)
             ybar = A @ np.ones(A.shape[1])
-            # Poisson noise on a uniform flame: variance ∝ the pixel's light; dark pixels carry nothing
-            lit = ybar > 1e-3 * ybar.max() if ybar.max() > 0 else np.zeros_like(ybar, bool)
-            self.A[cam.name], self.W[cam.name] = A, np.where(lit, 1.0 / np.where(lit, ybar, 1.0), 0.0)
+            top = float(ybar.max()) or 1.0
+            # design_problem's Poisson weights for a uniform flame, DEFAULT_PHOTONS at the brightest
+            # pixel: W ∝ 1 / (top · ȳ), floored at one photon's variance (a common factor drops out)
+            self.A[cam.name] = A
+            self.W[cam.name] = 1.0 / (top * np.maximum(ybar, top / DEFAULT_PHOTONS))
         self.R0 = {n: look_at_rotation(scene.camera(n).position, scene.camera(n).look_at, scene.camera(n).up)
                    for n in self.move}
         E = self._unit_columns()
         fixed = [c.name for c in scene.cameras if c.name not in self.move]
         self._fixed_F = sum((self._F(n, E) for n in fixed), np.zeros((E.shape[0], E.shape[1])))
         self._fixed_D = sum((self._F(n, np.ones((E.shape[0], 1)))[:, 0] for n in fixed), np.zeros(E.shape[0]))
-        self.padded = tuple(2 * int(k) for k in g.shape)
+        self.padded = tuple(int(k) for k in g.shape)
         self.Rhat = _regularizer_spectrum(self.padded)
 
     def _unit_columns(self):
@@ -288,10 +284,12 @@ class FourierEstimate:
 
 def metric_value(metric: str, fwhm: np.ndarray, depth: dict) -> float:
     """The value of ``metric`` (``METRICS``) from widths at the sample points."""
-    worst_axis = np.max(np.asarray(fwhm), axis=1)
-    worst_cam = np.max(np.stack([np.asarray(v) for v in depth.values()]), axis=0)
-    return float({"worst_depth": np.max(worst_cam), "median_depth": np.median(worst_cam),
-                  "worst_fwhm": np.max(worst_axis), "median_fwhm": np.median(worst_axis)}[metric])
+    with np.errstate(all="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)          # a point out of the support: NaN
+        worst_axis = np.nanmax(np.asarray(fwhm, float), axis=1)
+        worst_cam = np.nanmax(np.stack([np.asarray(v, float) for v in depth.values()]), axis=0)
+        return float({"worst_depth": np.nanmax(worst_cam), "median_depth": np.nanmedian(worst_cam),
+                      "worst_fwhm": np.nanmax(worst_axis), "median_fwhm": np.nanmedian(worst_axis)}[metric])
 
 
 def confirmed_metric(scene: Scene, metric: str, points: int, backend: str = "auto", device=None) -> float | None:
@@ -400,13 +398,13 @@ def optimize(scene: Scene, move, on: str = "ring", min_separation: float = 10.0,
     class _Spent(Exception):
         pass
 
-    def objective(v) -> float:
+    def objective(v, check: bool = True) -> float:
         ang = angles_of(v)
         key = tuple(sorted(ang.items()))
         if key in seen:
             return seen[key]
         candidate = place(scene, ang)
-        why = refusal(candidate)
+        why = refusal(candidate) if check else None
         if why is not None:
             state["refused"] += 1
             trace.append({"angles": {n: list(a) for n, a in ang.items()}, "refused": why})
@@ -421,14 +419,15 @@ def optimize(scene: Scene, move, on: str = "ring", min_separation: float = 10.0,
         value = metric_value(metric, w["fwhm"], w["depth"])
         state["evals"] += 1
         trace.append({"angles": {n: list(a) for n, a in ang.items()}, "approximate": value,
-                      "evaluation": state["evals"], "seconds": round(clock() - t, 3)})
-        seen[key] = value
+                      "evaluation": state["evals"], "seconds": round(clock() - t, 3)}
+                     | ({} if check else {"start": True, "feasible": refusal(candidate) is None}))
+        seen[key] = value if check or refusal(candidate) is None else 1e9
         progress.step(f"{metric} {value:.2f} mm")
         return value
 
     x0 = np.array([v for n in names for v in ((start[n][0],) if on == "ring" else start[n])])
     try:
-        objective(x0)                               # the starting set-up, for comparison
+        objective(x0, check=False)                  # the starting set-up, for comparison (feasible or not)
         n_global = max(0, (2 * budget) // 3 - 1)
         if n_global:
             sobol = qmc.Sobol(d=len(lo), scramble=True, seed=seed)
@@ -436,7 +435,7 @@ def optimize(scene: Scene, move, on: str = "ring", min_separation: float = 10.0,
                 if state["evals"] >= n_global + 1:
                     break
                 objective(v)
-        scored = [e for e in trace if "approximate" in e]
+        scored = [e for e in trace if "approximate" in e and e.get("feasible", True)]
         if scored:
             best0 = min(scored, key=lambda e: e["approximate"])
             v0 = np.array([x for n in names for x in (best0["angles"][n][:per])])
@@ -449,7 +448,8 @@ def optimize(scene: Scene, move, on: str = "ring", min_separation: float = 10.0,
     except Cancelled:
         raise
     timings["search_s"] = clock() - t0 - timings["setup_s"]
-    scored = sorted((e for e in trace if "approximate" in e), key=lambda e: e["approximate"])
+    scored = sorted((e for e in trace if "approximate" in e and e.get("feasible", True)),
+                    key=lambda e: e["approximate"])
     if not scored:
         raise PlacementError(f"no feasible placement found for {', '.join(names)} (min separation "
                              f"{min_separation:g}°, windows: {len(scene.windows)}); lower --min-separation or "
@@ -470,7 +470,8 @@ def optimize(scene: Scene, move, on: str = "ring", min_separation: float = 10.0,
                                           metric, points, backend, device)
         progress.step("confirm")
     timings["confirm_s"] = clock() - t1
-    confirmed = [e for e in distinct + [first] if e is not None and e.get("confirmed") is not None]
+    confirmed = [e for e in distinct + [first] if e is not None and e.get("confirmed") is not None
+                 and e.get("feasible", True)]
     best = min(confirmed, key=lambda e: e["confirmed"]) if confirmed else scored[0]
     angles = {n: (float(a[0]), float(a[1])) for n, a in best["angles"].items()}
     pick = lambda e: {k: e.get(k) for k in ("angles", "approximate", "confirmed")} if e else None  # noqa: E731
@@ -481,4 +482,4 @@ def optimize(scene: Scene, move, on: str = "ring", min_separation: float = 10.0,
 
 
 __all__ = ["METRICS", "SURFACES", "FourierEstimate", "PlacementError", "Search", "camera_angles", "check_request",
-           "fwhm_along", "metric_value", "optimize", "place", "sample_points", "separation_deg"]
+           "fwhm_along", "metric_value", "optimize", "place", "separation_deg"]
