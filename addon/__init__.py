@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import bpy
 
-from . import calibrate, checks, jobs, ops, panels, paths, preview, props, sequence_ops
+from . import calibrate, checks, design_ops, jobs, ops, panels, paths, preview, props, sequence_ops
 
 CLASSES = (
     props.FLAMETOMO_PG_camera,
@@ -20,6 +20,7 @@ CLASSES = (
     *preview.CLASSES,
     *calibrate.CLASSES,
     *panels.CLASSES,
+    *design_ops.CLASSES,               # its panel is a child of panels' main one
 )
 
 _registered = False

@@ -69,7 +69,9 @@ ROLES = (("NONE", "None", "Not part of the flame-tomography set-up"),
          ("VOLUME", "Volume", "The voxel volume to reconstruct"),
          ("RESULT", "Result", "A reconstructed volume"),
          ("ISOSURFACE", "Isosurface", "An isosurface of a reconstructed volume"),
-         ("VIEW", "View camera", "The camera that frames the reconstructed flame for rendering"))
+         ("VIEW", "View camera", "The camera that frames the reconstructed flame for rendering"),
+         ("DESIGN", "Design volume", "A predicted coverage or resolution volume (Evaluate Set-up)"),
+         ("SLAB", "In-focus slab", "The depth range a camera holds in focus (Evaluate Set-up)"))
 
 # -- properties of scene-file fields, from the schema table ----------------------------------
 
@@ -243,6 +245,12 @@ class FLAMETOMO_PG_scene(bpy.types.PropertyGroup):
                                                                "the flame and make it the scene camera (F12)"),
                                        ("KEEP", "Scene camera", "Leave the scene camera as it is")),
                                 description="The camera F12 renders through after Reconstruct")
+    design_points: IntProperty(name="Points", default=27, min=1, max=343,
+                               description="Sample points of the predicted resolution: a k×k×k grid (a cube number)")
+    design_blur_pixels: FloatProperty(name="Blur", default=2.0, min=0.01, soft_max=20.0,
+                                      description="In focus: defocus blur under this many pixels")
+    design_summary: StringProperty(name="Design summary", default="", options={"HIDDEN"},
+                                   description="The last Evaluate Set-up's summary (JSON)")
     live_preview: BoolProperty(name="Live Preview", default=False,
                                description="Preview the images again once a camera or the volume has been moved or "
                                            "changed (after the edit pauses); only changed cameras are imaged")

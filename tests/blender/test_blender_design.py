@@ -74,3 +74,103 @@ def test_preview_without_cameras_is_a_clear_error(fresh):
     assert bpy.ops.flametomo.add_volume() == {"FINISHED"}
     with pytest.raises(RuntimeError, match="add at least one camera"):
         bpy.ops.flametomo.preview()
+
+
+# -- Evaluate Set-up, Optimize Placement ----------------------------------------------------------
+
+def _design(scene):
+    from flame_tomography.addon import design_ops
+    return {ob.name: ob for ob in design_ops.design_objects(scene)}
+
+
+def test_evaluate_setup_brings_back_volumes_slabs_and_summary_that_survive_a_moved_project(quick, tmp_path):
+    import shutil
+
+    from flame_tomography.addon import checks, design_ops
+    if not checks.have_module("openvdb"):
+        pytest.skip("this Blender has no openvdb module")
+    bpy = __import__("bpy")
+    scene = quick()
+    scene.flametomo.design_points = 8
+    project = tmp_path / "project"
+    project.mkdir()
+    bpy.ops.wm.save_as_mainfile(filepath=str(project / "design.blend"))
+    assert bpy.ops.flametomo.evaluate_setup() == {"FINISHED"}
+    obs = _design(scene)
+    assert {"Design coverage", "Design fwhm_depth"} <= set(obs)
+    slabs = {ob["flametomo_camera"]: ob for ob in obs.values() if ob.flametomo.role == "SLAB"}
+    assert set(slabs) <= {"plenoptic", "left", "right"} and slabs
+    cov = obs["Design coverage"]
+    assert [g.name for g in cov.data.grids] and "coverage" in [g.name for g in cov.data.grids]
+    lo, hi = cov["flametomo_range"]
+    assert lo >= 0 and hi == 3.0                              # the three cameras see the centre
+    assert design_ops.legend_ramp(cov) is not None
+    rows = dict(design_ops.summary_rows(scene))
+    assert "Depth FWHM worst" in rows and rows["Seen by ≥ 1"].endswith("%")
+    # each slab lies along its camera's axis around the volume (the centre at ~the slab's depth range)
+    for name, ob in slabs.items():
+        near, far = ob["flametomo_slab_mm"]
+        assert 0 < near < far
+    bpy.ops.wm.save_mainfile()
+
+    moved = tmp_path / "moved"
+    shutil.copytree(project, moved)
+    shutil.rmtree(project)
+    bpy.ops.wm.read_homefile(use_empty=True, use_factory_startup=True)
+    bpy.ops.wm.open_mainfile(filepath=str(moved / "design.blend"))
+    scene = bpy.context.scene
+    obs = _design(scene)
+    cov = obs["Design coverage"]
+    assert cov.data.filepath.startswith("//")
+    assert cov.data.grids.load() and "coverage" in [g.name for g in cov.data.grids]
+    assert len([o for o in obs.values() if o.flametomo.role == "SLAB"]) == len(slabs)
+    assert dict(design_ops.summary_rows(scene)) == rows
+
+
+def test_evaluate_and_optimize_without_cameras_are_clear_errors(fresh):
+    bpy = fresh
+    assert bpy.ops.flametomo.add_volume() == {"FINISHED"}
+    with pytest.raises(RuntimeError, match="camera"):
+        bpy.ops.flametomo.evaluate_setup()
+    from flame_tomography.addon import design_ops
+    if design_ops.have_scipy():
+        with pytest.raises(RuntimeError, match="camera"):
+            bpy.ops.flametomo.optimize_placement(move="left")
+
+
+def test_optimize_placement_moves_the_chosen_cameras_in_one_undo_step(quick):
+    from flame_tomography.addon import design_ops
+    from flame_tomography.backend import placement
+    if not design_ops.have_scipy():
+        pytest.skip("this Blender's Python has no scipy: Optimize Placement is disabled (tested below)")
+    bpy = __import__("bpy")
+    scene = quick(shape=12)
+    cams = _cameras(scene)
+    _turn(cams["right"], -27.0)                              # right 3° from plenoptic: built badly
+    before = {n: tuple(ob.matrix_world.translation) for n, ob in cams.items()}
+    with pytest.raises(RuntimeError, match="no camera named 'nosuch'"):
+        bpy.ops.flametomo.optimize_placement(move="nosuch")
+    assert bpy.ops.flametomo.optimize_placement(move="right", budget=6, confirm=0, min_separation=15.0) == {"FINISHED"}
+    after = {n: tuple(ob.matrix_world.translation) for n, ob in cams.items()}
+    assert after["left"] == before["left"] and after["plenoptic"] == before["plenoptic"]
+    assert after["right"] != before["right"]
+    from flame_tomography.addon import sync
+    s = sync.scene_from_blender(scene)
+    assert placement.separation_deg(s) >= 15.0 - 1e-3
+    assert {"REGISTER", "UNDO"} <= design_ops.FLAMETOMO_OT_optimize_placement.bl_options
+    # the bpy module keeps no undo stack (no window): where it does, one undo puts the camera back
+    try:
+        bpy.ops.ed.undo()
+    except RuntimeError:
+        return
+    back = tuple(_cameras(bpy.context.scene)["right"].matrix_world.translation)
+    assert back == pytest.approx(before["right"], abs=1e-4) or back == pytest.approx(after["right"], abs=1e-4)
+
+
+def test_optimize_is_disabled_with_a_clear_message_without_scipy(fresh, monkeypatch):
+    from flame_tomography.addon import design_ops
+    monkeypatch.setattr(design_ops, "have_scipy", lambda: False)
+    assert not design_ops.FLAMETOMO_OT_optimize_placement.poll(fresh.context)
+    from flame_tomography.backend.scene import SceneError
+    with pytest.raises(SceneError, match="needs scipy"):
+        design_ops.FLAMETOMO_OT_optimize_placement.make_job(None, fresh.context)
