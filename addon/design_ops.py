@@ -235,8 +235,8 @@ class OptimizeJob(jobs.Job):
             sync.set_pose(cams[name], context.scene, cam.position, cam.look_at, cam.up)
         b, s = found.best, found.start
         conf = lambda e: f", {e['confirmed']:.2f} mm confirmed" if e and e.get("confirmed") is not None else ""  # noqa: E731
-        self.reports.append(("INFO", f"{found.metric}: {s['approximate']:.2f} mm{conf(s)} at the start, "
-                                     f"{b['approximate']:.2f} mm{conf(b)} now; moved "
+        was = f"{s['approximate']:.2f} mm{conf(s)} at the start, " if s else ""
+        self.reports.append(("INFO", f"{found.metric}: {was}{b['approximate']:.2f} mm{conf(b)} now; moved "
                                      + ", ".join(f"{n} to azimuth {a[0]:.1f}°, elevation {a[1]:.1f}°"
                                                  for n, a in found.angles.items())))
 

@@ -313,7 +313,7 @@ class Search:
     scene: Scene
     angles: dict[str, tuple[float, float]]
     metric: str
-    start: dict
+    start: dict | None                       # None where the start could not be scored
     best: dict
     trace: list[dict] = field(default_factory=list)
     timings: dict = field(default_factory=dict)
@@ -457,7 +457,7 @@ def optimize(scene: Scene, move, on: str = "ring", min_separation: float = 10.0,
     # the full prediction confirms the best distinct candidates and the start
     t1 = clock()
     distinct: list[dict] = []
-    for e in scored:
+    for e in scored if confirm > 0 else []:
         if all(max(abs(a - b) for n in names for a, b in zip(e["angles"][n], d["angles"][n])) > 2.0
                for d in distinct):
             distinct.append(e)
@@ -474,11 +474,12 @@ def optimize(scene: Scene, move, on: str = "ring", min_separation: float = 10.0,
                  and e.get("feasible", True)]
     best = min(confirmed, key=lambda e: e["confirmed"]) if confirmed else scored[0]
     angles = {n: (float(a[0]), float(a[1])) for n, a in best["angles"].items()}
-    pick = lambda e: {k: e.get(k) for k in ("angles", "approximate", "confirmed")} if e else None  # noqa: E731
+    keys = ("angles", "approximate", "confirmed", "feasible")
     timings["total_s"] = clock() - t0
     timings["evaluations"] = state["evals"]
     timings["refused"] = state["refused"]
-    return Search(place(scene, angles), angles, metric, pick(first), pick(best), trace, timings)
+    return Search(place(scene, angles), angles, metric, {k: first[k] for k in keys if k in first} if first else None,
+                  {k: best[k] for k in keys if k in best}, trace, timings)
 
 
 __all__ = ["METRICS", "SURFACES", "FourierEstimate", "PlacementError", "Search", "camera_angles", "check_request",

@@ -90,7 +90,7 @@ def test_evaluate_setup_brings_back_volumes_slabs_and_summary_that_survive_a_mov
     if not checks.have_module("openvdb"):
         pytest.skip("this Blender has no openvdb module")
     bpy = __import__("bpy")
-    scene = quick()
+    scene = quick(shape=12)
     scene.flametomo.design_points = 8
     project = tmp_path / "project"
     project.mkdir()
@@ -107,10 +107,19 @@ def test_evaluate_setup_brings_back_volumes_slabs_and_summary_that_survive_a_mov
     assert design_ops.legend_ramp(cov) is not None
     rows = dict(design_ops.summary_rows(scene))
     assert "Depth FWHM worst" in rows and rows["Seen by ≥ 1"].endswith("%")
-    # each slab lies along its camera's axis around the volume (the centre at ~the slab's depth range)
+    # each slab: a box along its camera's axis, centred (near + far)/2 in front of the lens, holding
+    # the distance the camera is focused at (the centre of the volume for these cameras)
+    from flame_tomography.addon.units import mm_per_unit
+    k = mm_per_unit(scene)
     for name, ob in slabs.items():
         near, far = ob["flametomo_slab_mm"]
-        assert 0 < near < far
+        cam = _cameras(scene)[name]
+        lens = np.array(cam.matrix_world.translation) * k
+        centre = np.array(ob.matrix_world.translation) * k
+        axis = -np.array(cam.matrix_world.to_3x3().normalized().col[2])
+        assert np.linalg.norm(centre - lens) == pytest.approx((near + far) / 2, rel=1e-4)
+        assert np.allclose((centre - lens) / np.linalg.norm(centre - lens), axis, atol=1e-4)
+        assert near < np.linalg.norm(lens) < far
     bpy.ops.wm.save_mainfile()
 
     moved = tmp_path / "moved"
