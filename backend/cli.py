@@ -196,6 +196,14 @@ def cmd_study_angular(args) -> int:
     return 0
 
 
+def cmd_study_design(args) -> int:
+    from ..experiments.studies import design_study
+    report = design_study(args.out, backend=args.backend, device=args.device, quick=args.quick)
+    print(report["table"])
+    print(f"results: {Path(args.out) / 'design_study.json'}")
+    return 0
+
+
 def cmd_study_reconstruction(args) -> int:
     from ..experiments.studies import reconstruction_study
     report = reconstruction_study(args.out, backend=args.backend, device=args.device, quick=args.quick)
@@ -281,6 +289,13 @@ def build_parser() -> argparse.ArgumentParser:
     sr.add_argument("--device", default=None, help=DEVICE_HELP)
     sr.add_argument("--quick", action="store_true", help="fewer iterations (a smoke run)")
     sr.set_defaults(func=cmd_study_reconstruction)
+    sd = stsub.add_parser("design", help="issue 13: predicted resolution against reconstructions of a small "
+                                         "blob on a background flame (tracer images)")
+    sd.add_argument("--out", default="out/study_design")
+    sd.add_argument("--backend", choices=BACKENDS, default="auto")
+    sd.add_argument("--device", default=None, help=DEVICE_HELP)
+    sd.add_argument("--quick", action="store_true", help="a 20³ version with small detectors (the slow test's)")
+    sd.set_defaults(func=cmd_study_design)
 
     b = sub.add_parser("bench", help="time forward/adjoint against the CSR matrix (not a test)")
     b.add_argument("--problem", choices=("small", "medium", "paper", "authors"), default="small",

@@ -278,3 +278,158 @@ def _plot_study(curves, prof, report, out, vs):
     fig.tight_layout()
     write_figure(out / "study_curves.png", fig)
     plt.close(fig)
+
+
+# -- issue 13: the predicted resolution against reconstructions of a small blob ---------------------
+
+#: where the blob goes, as fractions of each axis (the centre and two points of the 27-point grid)
+DESIGN_POSITIONS = ((0.5, 0.5, 0.5), (0.25, 0.5, 0.75), (0.75, 0.25, 0.25))
+DESIGN_TOLERANCE = 0.25
+
+
+def design_background(grid) -> np.ndarray:
+    """A positive background flame over the whole box: 0.5 plus a broad Gaussian (σ 30 % of the box)."""
+    X = np.meshgrid(*[a.centers for a in grid.axes], indexing="ij")
+    box = np.asarray(grid.extent, float)
+    return 0.5 + np.exp(-0.5 * sum((x / (0.3 * b)) ** 2 for x, b in zip(X, box)))
+
+
+def design_blob(grid, center_mm, sigma_mm) -> np.ndarray:
+    """A Gaussian blob of unit peak, cut to 0 beyond 3σ (the tracer then crosses only its box)."""
+    X = np.meshgrid(*[a.centers for a in grid.axes], indexing="ij")
+    r2 = sum((x - c) ** 2 for x, c in zip(X, center_mm)) / sigma_mm ** 2
+    return np.where(r2 <= 9.0, np.exp(-0.5 * r2), 0.0)
+
+
+def _traced(scene_dict: dict, cams, volume, grid, samples, seed, cache) -> dict:
+    """Upright tracer images (physical units) of ``volume`` by every camera."""
+    out = {}
+    for k, cam in enumerate(cams):
+        y, _, _, _ = recorded.trace(scene_dict, cam.name, volume, grid, samples[cam.kind], seed + k, cache)
+        cd = next(c for c in scene_dict["camera"] if c["name"] == cam.name)
+        out[cam.name] = recorded.camera_file(y, cd)
+    return out
+
+
+def _widths(response, peak, vs) -> dict:
+    from ..backend.design import _axis_profiles
+    w = _axis_profiles(response, peak, vs)
+    return {"fwhm_mm": [float(a[0]) for a in w], "equivalent_mm": [float(a[1]) for a in w],
+            "cut": [bool(a[2]) for a in w]}
+
+
+def design_study(out_dir="out/study_design", backend="auto", device=None, quick=False, cache_dir=None,
+                 iterations=None, peak_photons=5000.0, read_noise=0.01, seed=0) -> dict:
+    """Issue 13's validation, as Fessler & Rogers measure a local impulse response: a positive
+    background flame (``design_background``) with and without a small blob (``design_blob``, σ =
+    0.6 voxel) at three positions, imaged by the Monte Carlo tracer on the grid refined by 2
+    (the blob traced alone with the same rays and added: the tracer's images are linear in the
+    volume), recorded with the same shot and read noise draws, both reconstructed by
+    ``reconstruct`` (quadratic potential, the scene's relative β, gains known), the difference
+    taken; its widths through its peak along x, y, z against the prediction (``design``: the
+    same W, β and support for the background's images, and the response ``H⁻¹ F b`` to the blob
+    ``b`` on the grid).  Set-up: ``paper_three_cameras_small.toml`` (``quick``: a 20³ version with
+    smaller detectors and fewer tracer samples).  Also the one-plenoptic set-up's predicted depth
+    width against its transaxial one.  Writes ``design_study.json`` and ``design_study.png``."""
+    from ..backend import design
+    from ..backend.volume import downsample
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    cache = Path(cache_dir) if cache_dir is not None else default_cache(out)
+    rb, _ = auto_backend(backend)
+    scene = Scene.load(DEMO_SCENE)
+    samples = {"plenoptic": 128, "single_lens": 64}
+    if quick:
+        d = scene.to_dict()
+        d["volume"] = {"shape": [20, 20, 20], "voxel_size": [5.0] * 3, "center": [0.0, 0.0, 0.0]}
+        for cam in d["camera"]:
+            cam["detector"]["pixels"] = [p // 2 for p in cam["detector"]["pixels"]]
+            cam["detector"]["pitch"] *= 2
+            cam["model"] = {"angular_basis": "pillbox", "angular_samples": [6, 6]}
+        scene = Scene.from_dict(d)
+        samples = {"plenoptic": 32, "single_lens": 32}
+    iters = int(iterations or (150 if quick else 300))
+    settings = dataclasses.replace(scene.reconstruction, iterations=iters, potential="quadratic",
+                                   estimate_gains=False, l1=0.0, subsets=1)
+    grid = scene.volume
+    fine_grid = grid.refined(2)
+    vs = np.asarray(grid.voxel_size, float)
+    d = scene.to_dict()
+    t0 = time.perf_counter()
+    bg_fine = design_background(fine_grid)
+    clean_bg = _traced(d, scene.cameras, bg_fine, fine_grid, samples, 8 + seed, cache)
+    ppu = {n: peak_photons / float(y.max()) for n, y in clean_bg.items()}
+    read = {n: read_noise * float(y.max()) for n, y in clean_bg.items()}
+
+    def recorded_images(clean):
+        rng = np.random.default_rng(1000 + seed)          # the same draws for every volume
+        return {n: ((rng.poisson(np.clip(y, 0, None) * ppu[n]) + rng.normal(0.0, read[n] * ppu[n], y.shape))
+                    / ppu[n]).astype(np.float32) for n, y in clean.items()}
+    ops = build_operators(scene, scene.camera_names, rb, device, 1, 2 * iters)
+    images_bg = recorded_images(clean_bg)
+    t_trace = time.perf_counter() - t0
+    t1 = time.perf_counter()
+    res_bg = reconstruct(scene, images_bg, settings=settings, backend=rb, device=device, operators=ops)
+    t_recon = time.perf_counter() - t1
+    # the prediction: the same problem built from the background's noise-free model images
+    bg = downsample(bg_fine, 2)
+    dp = design.design_problem(scene, settings, photons=peak_photons, read_noise=read_noise * peak_photons,
+                               background=bg, backend=rb, device=device, operators=ops)
+    H = design.Hessian(dp.problem)
+    rows = []
+    for pos in DESIGN_POSITIONS:
+        at = tuple(int(f * n) for f, n in zip(pos, grid.shape))
+        centre = np.asarray(design.voxel_centers(grid)[at], float)
+        blob_fine = 1.5 * design_blob(fine_grid, centre, 0.6 * float(vs.min()))
+        t2 = time.perf_counter()
+        clean_blob = _traced(d, scene.cameras, blob_fine, fine_grid, samples, 8 + seed, cache)
+        images = recorded_images({n: clean_bg[n] + clean_blob[n] for n in clean_bg})
+        t_trace += time.perf_counter() - t2
+        t3 = time.perf_counter()
+        res = reconstruct(scene, images, settings=settings, backend=rb, device=device, operators=ops)
+        t_recon += time.perf_counter() - t3
+        measured = np.asarray(res.volume, np.float64) - np.asarray(res_bg.volume, np.float64)
+        b = downsample(blob_fine, 2)
+        x, it, rel = design.conjugate_gradients(H, H.data(dp.problem.arrays.put(b)), 1e-4, 1000)
+        predicted = np.asarray(dp.problem.arrays.get(x), np.float64)
+        peak_m = np.unravel_index(int(np.argmax(measured)), measured.shape)
+        peak_p = np.unravel_index(int(np.argmax(predicted)), predicted.shape)
+        m, p = _widths(measured, peak_m, vs), _widths(predicted, peak_p, vs)
+        point = design.predict_resolution(scene, np.array([at]), design=dp)
+        ratio = [mw / pw for mw, pw in zip(m["fwhm_mm"], p["fwhm_mm"])]
+        rows.append({"voxel": list(at), "mm": centre.tolist(), "measured": m, "predicted": p,
+                     "ratio_measured_over_predicted": ratio,
+                     "within_tolerance": bool(all(abs(r - 1) <= DESIGN_TOLERANCE for r in ratio)),
+                     "point_response_fwhm_mm": point.fwhm[0].tolist(), "point_cut": point.cut[0].tolist(),
+                     "peak_offset_voxels": (np.asarray(peak_m) - np.asarray(at)).tolist(),
+                     "cg": {"iterations": it, "residual": rel},
+                     "amplitude": {"measured_peak": float(measured.max()), "predicted_peak": float(predicted.max())}})
+    plen = Scene.load(PLENOPTIC_SCENE)
+    if quick:
+        pd = plen.to_dict()
+        pd["volume"] = scene.to_dict()["volume"]
+        pd["camera"] = [c for c in scene.to_dict()["camera"] if c["kind"] == "plenoptic"]
+        plen = Scene.from_dict(pd)
+    pres = design.predict_resolution(plen, 1 if quick else 27, backend=rb, device=device)
+    trans = float(np.nanmedian(pres.fwhm[:, :2]))
+    depth = float(np.nanmedian(pres.depth))
+    report = {"setup": "quick 20³" if quick else str(DEMO_SCENE.name), "iterations": iters,
+              "beta_relative": settings.beta, "beta_absolute_prediction": float(dp.problem.settings.beta),
+              "beta_absolute_reconstruction": float(res_bg.settings.beta), "positions": rows,
+              "tolerance": DESIGN_TOLERANCE, "all_within_tolerance": all(r["within_tolerance"] for r in rows),
+              "plenoptic_alone": {"scene": PLENOPTIC_SCENE.name if not quick else "quick 20³",
+                                  "transaxial_fwhm_median_mm": trans, "depth_fwhm_median_mm": depth,
+                                  "depth_over_transaxial": depth / trans},
+              "seconds": {"trace": t_trace, "reconstruct": t_recon, "total": time.perf_counter() - t0},
+              "tracer_samples": samples, "peak_photons": peak_photons, "read_noise": read_noise}
+    lines = ["position (voxel)   axis  measured (mm)  predicted (mm)  ratio"]
+    for r in rows:
+        for k, axis in enumerate("xyz"):
+            cut = "*" if (r["measured"]["cut"][k] or r["predicted"]["cut"][k]) else " "
+            lines.append(f"{str(tuple(r['voxel'])):17}  {axis}     {r['measured']['fwhm_mm'][k]:8.2f}{cut}     "
+                         f"{r['predicted']['fwhm_mm'][k]:8.2f}       {r['ratio_measured_over_predicted'][k]:.3f}")
+    lines.append(f"one plenoptic camera: depth FWHM {depth:.1f} mm, transaxial {trans:.2f} mm "
+                 f"(× {depth / trans:.1f})   (* equivalent width: cut by the box)")
+    report["table"] = "\n".join(lines)
+    write_json(out / "design_study.json", report)
+    return report
