@@ -229,13 +229,15 @@ class DesignProblem:
 
 
 def design_problem(scene: Scene, settings=None, photons=None, read_noise: float = 0.0, background=None,
-                   backend: str = "auto", device=None, operators=None) -> DesignProblem:
+                   backend: str = "auto", device=None, operators=None, noise: dict | None = None) -> DesignProblem:
     """The problem ``reconstruct`` would solve for images of ``background`` (default: a
     uniform volume at ``background_level``) at ``photons`` photons at each camera's brightest
     pixel (default ``DEFAULT_PHOTONS``; a camera's ``[camera.measurement] photons_per_unit``
     when the scene gives it and ``photons`` is None) and ``read_noise`` photons rms: the
     weights are that noise model's ``noise.noise_weights`` of the mean images, β is relative
-    (``build_problem``), the support "auto" of those images (and voxels two cameras see)."""
+    (``build_problem``), the support "auto" of those images (and voxels two cameras see).
+    ``noise``: camera -> ``NoiseModel`` to use instead (e.g. what ``reconstruct`` estimated from
+    recorded images, ``result.measurements[camera]["noise"]``)."""
     import time
 
     from .measurements import CameraMeasurement
@@ -268,10 +270,14 @@ def design_problem(scene: Scene, settings=None, photons=None, read_noise: float 
         peak = float(y.max())
         if not peak > 0:
             raise SceneError(f"camera {n!r} sees nothing of the volume: aim it at the volume (look_at)")
-        given = scene.measurements[n].photons_per_unit if n in scene.measurements else None
-        ppu[n] = float(photons / peak if photons is not None else (given or DEFAULT_PHOTONS / peak))
-        read[n] = read_noise / ppu[n]                       # image units
-        model = NoiseModel(read[n], ppu[n])
+        if noise is not None and n in noise:
+            model = noise[n]
+            ppu[n], read[n] = float(model.photons_per_unit), float(model.read_noise)
+        else:
+            given = scene.measurements[n].photons_per_unit if n in scene.measurements else None
+            ppu[n] = float(photons / peak if photons is not None else (given or DEFAULT_PHOTONS / peak))
+            read[n] = read_noise / ppu[n]                       # image units
+            model = NoiseModel(read[n], ppu[n])
         valid = np.ones(y.shape, bool)
         data[n] = CameraMeasurement(n, y.astype(np.float32), noise_weights(y, model, valid).astype(np.float32),
                                     "<design background>", noise=model)

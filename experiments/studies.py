@@ -7,6 +7,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 from pathlib import Path
 from typing import Any
@@ -319,7 +320,7 @@ def _widths(response, peak, vs) -> dict:
 
 
 def design_study(out_dir="out/study_design", backend="auto", device=None, quick=False, cache_dir=None,
-                 iterations=None, peak_photons=5000.0, read_noise=0.01, seed=0) -> dict:
+                 iterations=None, peak_photons=5000.0, read_noise=0.01, seed=0, blob_sigma=1.0) -> dict:
     """Issue 13's validation, as Fessler & Rogers measure a local impulse response: a positive
     background flame (``design_background``) with and without a small blob (``design_blob``, σ =
     0.6 voxel) at three positions, imaged by the Monte Carlo tracer on the grid refined by 2
@@ -332,22 +333,24 @@ def design_study(out_dir="out/study_design", backend="auto", device=None, quick=
     smaller detectors and fewer tracer samples).  Also the one-plenoptic set-up's predicted depth
     width against its transaxial one.  Writes ``design_study.json`` and ``design_study.png``."""
     from ..backend import design
+    from ..backend.simulate import image_volume
     from ..backend.volume import downsample
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     cache = Path(cache_dir) if cache_dir is not None else default_cache(out)
-    rb, _ = auto_backend(backend)
+    rb, sim_backend = auto_backend(backend)
     scene = Scene.load(DEMO_SCENE)
     samples = {"plenoptic": 128, "single_lens": 64}
     if quick:
         d = scene.to_dict()
         d["volume"] = {"shape": [20, 20, 20], "voxel_size": [5.0] * 3, "center": [0.0, 0.0, 0.0]}
         for cam in d["camera"]:
-            cam["detector"]["pixels"] = [p // 2 for p in cam["detector"]["pixels"]]
-            cam["detector"]["pitch"] *= 2
+            if cam["kind"] != "plenoptic":          # the plenoptic camera's microimages stay 6.25 pixels wide
+                cam["detector"]["pixels"] = [p // 2 for p in cam["detector"]["pixels"]]
+                cam["detector"]["pitch"] *= 2
             cam["model"] = {"angular_basis": "pillbox", "angular_samples": [6, 6]}
         scene = Scene.from_dict(d)
-        samples = {"plenoptic": 32, "single_lens": 32}
+        samples = {"plenoptic": 48, "single_lens": 32}
     iters = int(iterations or (150 if quick else 300))
     settings = dataclasses.replace(scene.reconstruction, iterations=iters, potential="quadratic",
                                    estimate_gains=False, l1=0.0, subsets=1)
@@ -371,16 +374,20 @@ def design_study(out_dir="out/study_design", backend="auto", device=None, quick=
     t1 = time.perf_counter()
     res_bg = reconstruct(scene, images_bg, settings=settings, backend=rb, device=device, operators=ops)
     t_recon = time.perf_counter() - t1
-    # the prediction: the same problem built from the background's noise-free model images
+    # the prediction: the same problem built from the background's noise-free model images, at the
+    # noise reconstruct found in the recorded ones (shot and read noise, and the tracer's own)
     bg = downsample(bg_fine, 2)
-    dp = design.design_problem(scene, settings, photons=peak_photons, read_noise=read_noise * peak_photons,
-                               background=bg, backend=rb, device=device, operators=ops)
+    from ..backend.noise import NoiseModel
+    found = {n: res_bg.measurements[n]["noise"] for n in scene.camera_names}
+    models = {n: NoiseModel(m["read_noise"], m["photons_per_unit"] or math.inf) for n, m in found.items()}
+    dp = design.design_problem(scene, settings, background=bg, backend=rb, device=device, operators=ops,
+                               noise=models)
     H = design.Hessian(dp.problem)
     rows = []
     for pos in DESIGN_POSITIONS:
         at = tuple(int(f * n) for f, n in zip(pos, grid.shape))
         centre = np.asarray(design.voxel_centers(grid)[at], float)
-        blob_fine = 1.5 * design_blob(fine_grid, centre, 0.6 * float(vs.min()))
+        blob_fine = 1.5 * design_blob(fine_grid, centre, blob_sigma * float(vs.min()))
         t2 = time.perf_counter()
         clean_blob = _traced(d, scene.cameras, blob_fine, fine_grid, samples, 8 + seed, cache)
         images = recorded_images({n: clean_bg[n] + clean_blob[n] for n in clean_bg})
@@ -392,12 +399,25 @@ def design_study(out_dir="out/study_design", backend="auto", device=None, quick=
         b = downsample(blob_fine, 2)
         x, it, rel = design.conjugate_gradients(H, H.data(dp.problem.arrays.put(b)), 1e-4, 1000)
         predicted = np.asarray(dp.problem.arrays.get(x), np.float64)
-        peak_m = np.unravel_index(int(np.argmax(measured)), measured.shape)
+        # the same with the blob imaged by the model on the fine grid (no coarse-voxel blur of the data)
+        a = dp.problem.arrays
+        fine_images, _ = image_volume(scene, blob_fine, fine_grid, backend=sim_backend, device=device)
+        rhs = None
+        for c in dp.problem.cams:
+            part = a.adjoint(c.op, a.mul(c.w, a.put(fine_images[c.name])))
+            rhs = part if rhs is None else a.add(rhs, part)
+        xf, _, _ = design.conjugate_gradients(H, rhs, 1e-4, 1000)
+        predicted_fine = np.asarray(a.get(xf), np.float64)
+        near = np.zeros(measured.shape, bool)             # the response's peak near the blob, not a noise spike
+        near[tuple(slice(max(a - 2, 0), a + 3) for a in at)] = True
+        peak_m = np.unravel_index(int(np.argmax(np.where(near, measured, -np.inf))), measured.shape)
         peak_p = np.unravel_index(int(np.argmax(predicted)), predicted.shape)
         m, p = _widths(measured, peak_m, vs), _widths(predicted, peak_p, vs)
+        pf = _widths(predicted_fine, np.unravel_index(int(np.argmax(predicted_fine)), predicted.shape), vs)
         point = design.predict_resolution(scene, np.array([at]), design=dp)
         ratio = [mw / pw for mw, pw in zip(m["fwhm_mm"], p["fwhm_mm"])]
         rows.append({"voxel": list(at), "mm": centre.tolist(), "measured": m, "predicted": p,
+                     "predicted_fine_data": pf,
                      "ratio_measured_over_predicted": ratio,
                      "within_tolerance": bool(all(abs(r - 1) <= DESIGN_TOLERANCE for r in ratio)),
                      "point_response_fwhm_mm": point.fwhm[0].tolist(), "point_cut": point.cut[0].tolist(),
@@ -421,7 +441,8 @@ def design_study(out_dir="out/study_design", backend="auto", device=None, quick=
                                   "transaxial_fwhm_median_mm": trans, "depth_fwhm_median_mm": depth,
                                   "depth_over_transaxial": depth / trans},
               "seconds": {"trace": t_trace, "reconstruct": t_recon, "total": time.perf_counter() - t0},
-              "tracer_samples": samples, "peak_photons": peak_photons, "read_noise": read_noise}
+              "tracer_samples": samples, "peak_photons": peak_photons, "read_noise": read_noise,
+              "noise_found": found}
     lines = ["position (voxel)   axis  measured (mm)  predicted (mm)  ratio"]
     for r in rows:
         for k, axis in enumerate("xyz"):
