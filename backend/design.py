@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -23,6 +24,9 @@ from .cameras import Camera, PlenopticCamera
 from .scene import Scene, SceneError
 from .setup_checks import camera_frame, chief_ray_offsets
 from .volume import VolumeGrid
+
+if TYPE_CHECKING:
+    from .solver.problem import ReconstructionProblem
 
 __all__ = ["Coverage", "Evaluation", "Resolution", "coverage", "defocus_blur_pixels", "design_problem", "evaluate",
            "focus_slab", "line_of_sight_open", "predict_resolution", "sample_points", "voxel_centers"]
@@ -220,7 +224,7 @@ def background_level(scene: Scene) -> float:
 class DesignProblem:
     """The reconstruction problem of a set-up imaging ``background`` (its noise-free images at
     the photon level): the operators, ``W`` and ``β`` exactly as ``reconstruct`` builds them."""
-    problem: object                  # solver.problem.ReconstructionProblem (β absolute)
+    problem: ReconstructionProblem   # β absolute
     background: np.ndarray
     level: float
     photons_per_unit: dict
@@ -491,7 +495,7 @@ def predict_resolution(scene: Scene, points=27, settings=None, photons=None, pro
     for j, (i0, i1, i2) in enumerate(idx):
         e = np.zeros(problem.volume_shape)
         e[i0, i1, i2] = 1.0
-        f = np.asarray(a.get(H.data(a.put(e))), np.float64) * free
+        f = np.where(free, np.asarray(a.get(H.data(a.put(e))), np.float64), 0.0)
         Fe.append(f)
         top = float(f.max())
         masks.append(dilate3d(f > FOOTPRINT_THRESHOLD * top, FOOTPRINT_DILATION) if top > 0
