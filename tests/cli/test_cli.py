@@ -49,7 +49,7 @@ def test_every_command_and_flag():
     for name, p in commands.items():
         if name in ("study", "design"):          # groups of sub-commands
             for sub, sp in _subparsers(p).items():
-                found[f"study {sub}"] = {o for a in sp._actions for o in a.option_strings} - {"-h", "--help"}
+                found[f"{name} {sub}"] = {o for a in sp._actions for o in a.option_strings} - {"-h", "--help"}
         else:
             found[name] = {o for a in p._actions for o in a.option_strings} - {"-h", "--help"}
     assert found == COMMANDS
