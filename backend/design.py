@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -23,6 +24,9 @@ from .cameras import Camera, PlenopticCamera
 from .scene import Scene, SceneError
 from .setup_checks import camera_frame, chief_ray_offsets
 from .volume import VolumeGrid
+
+if TYPE_CHECKING:
+    from .solver.problem import ReconstructionProblem
 
 __all__ = ["Coverage", "Evaluation", "Resolution", "coverage", "defocus_blur_pixels", "design_problem", "evaluate",
            "focus_slab", "line_of_sight_open", "predict_resolution", "sample_points", "voxel_centers"]
@@ -220,7 +224,7 @@ def background_level(scene: Scene) -> float:
 class DesignProblem:
     """The reconstruction problem of a set-up imaging ``background`` (its noise-free images at
     the photon level): the operators, ``W`` and ``β`` exactly as ``reconstruct`` builds them."""
-    problem: object                  # solver.problem.ReconstructionProblem (β absolute)
+    problem: ReconstructionProblem   # β absolute
     background: np.ndarray
     level: float
     photons_per_unit: dict
@@ -229,13 +233,15 @@ class DesignProblem:
 
 
 def design_problem(scene: Scene, settings=None, photons=None, read_noise: float = 0.0, background=None,
-                   backend: str = "auto", device=None, operators=None) -> DesignProblem:
+                   backend: str = "auto", device=None, operators=None, noise: dict | None = None) -> DesignProblem:
     """The problem ``reconstruct`` would solve for images of ``background`` (default: a
     uniform volume at ``background_level``) at ``photons`` photons at each camera's brightest
     pixel (default ``DEFAULT_PHOTONS``; a camera's ``[camera.measurement] photons_per_unit``
     when the scene gives it and ``photons`` is None) and ``read_noise`` photons rms: the
     weights are that noise model's ``noise.noise_weights`` of the mean images, β is relative
-    (``build_problem``), the support "auto" of those images (and voxels two cameras see)."""
+    (``build_problem``), the support "auto" of those images (and voxels two cameras see).
+    ``noise``: camera -> ``NoiseModel`` to use instead (e.g. what ``reconstruct`` estimated from
+    recorded images, ``result.measurements[camera]["noise"]``)."""
     import time
 
     from .measurements import CameraMeasurement
@@ -268,10 +274,14 @@ def design_problem(scene: Scene, settings=None, photons=None, read_noise: float 
         peak = float(y.max())
         if not peak > 0:
             raise SceneError(f"camera {n!r} sees nothing of the volume: aim it at the volume (look_at)")
-        given = scene.measurements[n].photons_per_unit if n in scene.measurements else None
-        ppu[n] = float(photons / peak if photons is not None else (given or DEFAULT_PHOTONS / peak))
-        read[n] = read_noise / ppu[n]                       # image units
-        model = NoiseModel(read[n], ppu[n])
+        if noise is not None and n in noise:
+            model = noise[n]
+            ppu[n], read[n] = float(model.photons_per_unit), float(model.read_noise)
+        else:
+            given = scene.measurements[n].photons_per_unit if n in scene.measurements else None
+            ppu[n] = float(photons / peak if photons is not None else (given or DEFAULT_PHOTONS / peak))
+            read[n] = read_noise / ppu[n]                       # image units
+            model = NoiseModel(read[n], ppu[n])
         valid = np.ones(y.shape, bool)
         data[n] = CameraMeasurement(n, y.astype(np.float32), noise_weights(y, model, valid).astype(np.float32),
                                     "<design background>", noise=model)
@@ -485,7 +495,7 @@ def predict_resolution(scene: Scene, points=27, settings=None, photons=None, pro
     for j, (i0, i1, i2) in enumerate(idx):
         e = np.zeros(problem.volume_shape)
         e[i0, i1, i2] = 1.0
-        f = np.asarray(a.get(H.data(a.put(e))), np.float64) * free
+        f = np.where(free, np.asarray(a.get(H.data(a.put(e))), np.float64), 0.0)
         Fe.append(f)
         top = float(f.max())
         masks.append(dilate3d(f > FOOTPRINT_THRESHOLD * top, FOOTPRINT_DILATION) if top > 0
