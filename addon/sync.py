@@ -273,7 +273,10 @@ def base_dir(scene) -> str:
 # Scene-file keys the add-on reads and writes itself (the schema's); anything else in an
 # imported file (a newer schema) is kept as JSON and written back unchanged on export.
 KNOWN_CAMERA = schema.known_keys("camera")
-KNOWN_SCENE = schema.known_keys(None)
+#: what the panel shows of a scene file; the tables no Blender property holds (the chamber's
+#: [[window]]s) stay in the scene's ``extra`` and go back to the file as they came
+KNOWN_SCENE = {k: v for k, v in schema.known_keys(None).items()
+               if k == "camera" or any(f.in_blender for f in schema.fields(k, None))}
 
 
 def unknown_keys(d: dict, known: dict) -> dict:
