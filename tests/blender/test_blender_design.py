@@ -148,7 +148,7 @@ def test_evaluate_and_optimize_without_cameras_are_clear_errors(fresh):
 
 
 def test_optimize_placement_moves_the_chosen_cameras_in_one_undo_step(quick):
-    from flame_tomography.addon import design_ops
+    from flame_tomography.addon import design_ops, sync
     from flame_tomography.backend import placement
     if not design_ops.have_scipy():
         pytest.skip("this Blender's Python has no scipy: Optimize Placement is disabled (tested below)")
@@ -159,21 +159,21 @@ def test_optimize_placement_moves_the_chosen_cameras_in_one_undo_step(quick):
     before = {n: tuple(ob.matrix_world.translation) for n, ob in cams.items()}
     with pytest.raises(RuntimeError, match="no camera named 'nosuch'"):
         bpy.ops.flametomo.optimize_placement(move="nosuch")
-    assert bpy.ops.flametomo.optimize_placement(move="right", budget=6, confirm=0, min_separation=15.0) == {"FINISHED"}
-    after = {n: tuple(ob.matrix_world.translation) for n, ob in cams.items()}
-    assert after["left"] == before["left"] and after["plenoptic"] == before["plenoptic"]
+    bpy.ops.ed.undo_push(message="before optimizing")
+    assert bpy.ops.flametomo.optimize_placement(move="left,right", budget=6, confirm=0,
+                                                min_separation=15.0) == {"FINISHED"}
+    after = {n: tuple(ob.matrix_world.translation) for n, ob in _cameras(scene).items()}
+    assert after["plenoptic"] == before["plenoptic"]
     assert after["right"] != before["right"]
-    from flame_tomography.addon import sync
-    s = sync.scene_from_blender(scene)
-    assert placement.separation_deg(s) >= 15.0 - 1e-3
+    assert placement.separation_deg(sync.scene_from_blender(scene)) >= 15.0 - 1e-3
+    # Blender pushes an UNDO operator's step when it finishes in the UI; the bpy module does not,
+    # so the test pushes it: one step back puts both cameras where they were
     assert {"REGISTER", "UNDO"} <= design_ops.FLAMETOMO_OT_optimize_placement.bl_options
-    # the bpy module keeps no undo stack (no window): where it does, one undo puts the camera back
-    try:
-        bpy.ops.ed.undo()
-    except RuntimeError:
-        return
-    back = tuple(_cameras(bpy.context.scene)["right"].matrix_world.translation)
-    assert back == pytest.approx(before["right"], abs=1e-4) or back == pytest.approx(after["right"], abs=1e-4)
+    bpy.ops.ed.undo_push(message="Optimize Placement")
+    bpy.ops.ed.undo()
+    back = {n: tuple(ob.matrix_world.translation) for n, ob in _cameras(bpy.context.scene).items()}
+    for n in before:
+        assert back[n] == pytest.approx(before[n], abs=1e-5), n
 
 
 def test_optimize_is_disabled_with_a_clear_message_without_scipy(fresh, monkeypatch):
