@@ -353,7 +353,7 @@ def design_study(out_dir="out/study_design", backend="auto", device=None, quick=
         samples = {"plenoptic": 48, "single_lens": 32}
     iters = int(iterations or (150 if quick else 300))
     settings = dataclasses.replace(scene.reconstruction, iterations=iters, potential="quadratic",
-                                   estimate_gains=False, l1=0.0, subsets=1)
+                                   estimate_gains=False, l1=0.0, subsets=1, support="none")
     grid = scene.volume
     fine_grid = grid.refined(2)
     vs = np.asarray(grid.voxel_size, float)
@@ -372,13 +372,23 @@ def design_study(out_dir="out/study_design", backend="auto", device=None, quick=
     images_bg = recorded_images(clean_bg)
     t_trace = time.perf_counter() - t0
     t1 = time.perf_counter()
-    res_bg = reconstruct(scene, images_bg, settings=settings, backend=rb, device=device, operators=ops)
+    # reconstruct's own problem for the background's images: its noise models, W and absolute β
+    from ..backend.solver.problem import build_problem
+    first = build_problem(scene, images_bg, settings=settings, backend=rb, device=device, operators=ops)
+    found = {n: first.measurements[n]["noise"] for n in scene.camera_names}
+    # both reconstructions of a pair with the same W (what reconstruct's noise model makes of the
+    # background's images) and the same absolute β and support: the linearization Fessler & Rogers
+    # measure; weights estimated anew from each image would move the whole background's misfit too
+    from ..backend.measurements import prepare
+    weights = {n: m.weights for n, m in prepare(scene, images_bg).items()}
+    fixed = dataclasses.replace(settings, beta=float(first.settings.beta))
+    same_w = {"weights": weights, "noise_weights": False, "relative": False}
+    res_bg = reconstruct(scene, images_bg, settings=fixed, backend=rb, device=device, operators=ops, **same_w)
     t_recon = time.perf_counter() - t1
     # the prediction: the same problem built from the background's noise-free model images, at the
     # noise reconstruct found in the recorded ones (shot and read noise, and the tracer's own)
     bg = downsample(bg_fine, 2)
     from ..backend.noise import NoiseModel
-    found = {n: res_bg.measurements[n]["noise"] for n in scene.camera_names}
     models = {n: NoiseModel(m["read_noise"], m["photons_per_unit"] or math.inf) for n, m in found.items()}
     dp = design.design_problem(scene, settings, background=bg, backend=rb, device=device, operators=ops,
                                noise=models)
@@ -393,7 +403,7 @@ def design_study(out_dir="out/study_design", backend="auto", device=None, quick=
         images = recorded_images({n: clean_bg[n] + clean_blob[n] for n in clean_bg})
         t_trace += time.perf_counter() - t2
         t3 = time.perf_counter()
-        res = reconstruct(scene, images, settings=settings, backend=rb, device=device, operators=ops)
+        res = reconstruct(scene, images, settings=fixed, backend=rb, device=device, operators=ops, **same_w)
         t_recon += time.perf_counter() - t3
         measured = np.asarray(res.volume, np.float64) - np.asarray(res_bg.volume, np.float64)
         b = downsample(blob_fine, 2)
@@ -415,10 +425,12 @@ def design_study(out_dir="out/study_design", backend="auto", device=None, quick=
         m, p = _widths(measured, peak_m, vs), _widths(predicted, peak_p, vs)
         pf = _widths(predicted_fine, np.unravel_index(int(np.argmax(predicted_fine)), predicted.shape), vs)
         point = design.predict_resolution(scene, np.array([at]), design=dp)
-        ratio = [mw / pw for mw, pw in zip(m["fwhm_mm"], p["fwhm_mm"])]
+        # where the box cuts either profile, both are compared by their equivalent widths
+        compared = [("equivalent_mm" if (m["cut"][k] or p["cut"][k]) else "fwhm_mm") for k in range(3)]
+        ratio = [m[key][k] / p[key][k] for k, key in enumerate(compared)]
         rows.append({"voxel": list(at), "mm": centre.tolist(), "measured": m, "predicted": p,
                      "predicted_fine_data": pf,
-                     "ratio_measured_over_predicted": ratio,
+                     "ratio_measured_over_predicted": ratio, "compared": compared,
                      "within_tolerance": bool(all(abs(r - 1) <= DESIGN_TOLERANCE for r in ratio)),
                      "point_response_fwhm_mm": point.fwhm[0].tolist(), "point_cut": point.cut[0].tolist(),
                      "peak_offset_voxels": (np.asarray(peak_m) - np.asarray(at)).tolist(),
@@ -435,7 +447,7 @@ def design_study(out_dir="out/study_design", backend="auto", device=None, quick=
     depth = float(np.nanmedian(pres.depth))
     report = {"setup": "quick 20³" if quick else str(DEMO_SCENE.name), "iterations": iters,
               "beta_relative": settings.beta, "beta_absolute_prediction": float(dp.problem.settings.beta),
-              "beta_absolute_reconstruction": float(res_bg.settings.beta), "positions": rows,
+              "beta_absolute_reconstruction": float(first.settings.beta), "positions": rows,
               "tolerance": DESIGN_TOLERANCE, "all_within_tolerance": all(r["within_tolerance"] for r in rows),
               "plenoptic_alone": {"scene": PLENOPTIC_SCENE.name if not quick else "quick 20³",
                                   "transaxial_fwhm_median_mm": trans, "depth_fwhm_median_mm": depth,
@@ -446,9 +458,10 @@ def design_study(out_dir="out/study_design", backend="auto", device=None, quick=
     lines = ["position (voxel)   axis  measured (mm)  predicted (mm)  ratio"]
     for r in rows:
         for k, axis in enumerate("xyz"):
-            cut = "*" if (r["measured"]["cut"][k] or r["predicted"]["cut"][k]) else " "
-            lines.append(f"{str(tuple(r['voxel'])):17}  {axis}     {r['measured']['fwhm_mm'][k]:8.2f}{cut}     "
-                         f"{r['predicted']['fwhm_mm'][k]:8.2f}       {r['ratio_measured_over_predicted'][k]:.3f}")
+            key = r["compared"][k]
+            cut = "*" if key == "equivalent_mm" else " "
+            lines.append(f"{str(tuple(r['voxel'])):17}  {axis}     {r['measured'][key][k]:8.2f}{cut}     "
+                         f"{r['predicted'][key][k]:8.2f}{cut}      {r['ratio_measured_over_predicted'][k]:.3f}")
     lines.append(f"one plenoptic camera: depth FWHM {depth:.1f} mm, transaxial {trans:.2f} mm "
                  f"(× {depth / trans:.1f})   (* equivalent width: cut by the box)")
     report["table"] = "\n".join(lines)
