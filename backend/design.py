@@ -411,7 +411,6 @@ def _axis_profiles(response: np.ndarray, peak, voxel_size):
 
 def _direction_profile(response: np.ndarray, peak, direction, voxel_size, step_voxels: float = 0.25):
     """(FWHM, equivalent, cut) along the unit world ``direction`` through ``peak`` (trilinear)."""
-    from scipy.ndimage import map_coordinates
     d = np.asarray(direction, float) / np.asarray(voxel_size, float)      # index units per mm
     d_step = d / np.linalg.norm(d) * step_voxels                          # one step in index units
     step_mm = float(np.linalg.norm(d_step * np.asarray(voxel_size, float)))
@@ -425,8 +424,25 @@ def _direction_profile(response: np.ndarray, peak, direction, voxel_size, step_v
     n_hi, n_lo = int(np.floor(np.min(t_hi))), int(np.floor(np.min(t_lo)))
     t = np.arange(-n_lo, n_hi + 1)
     coords = np.asarray(peak, float)[:, None] + d_step[:, None] * t[None, :]
-    prof = map_coordinates(response, coords, order=1, mode="nearest")
+    prof = trilinear(response, coords)
     return profile_width(prof, step_mm, n_lo)
+
+
+def trilinear(volume: np.ndarray, coords) -> np.ndarray:
+    """``volume`` at fractional voxel indices ``coords`` (3, m), trilinear, clamped to the box
+    (numpy only: Blender's Python has no scipy, and Evaluate Set-up runs there)."""
+    v = np.asarray(volume, float)
+    n = np.asarray(v.shape)
+    c = np.clip(np.asarray(coords, float), 0, (n - 1)[:, None])
+    base = np.minimum(np.floor(c).astype(int), np.maximum(n - 2, 0)[:, None])
+    f = c - base
+    out = np.zeros(c.shape[1])
+    for corner in np.ndindex(2, 2, 2):
+        off = np.asarray(corner)[:, None]
+        k = np.minimum(base + off, (n - 1)[:, None])
+        w = np.prod(np.where(off == 1, f, 1 - f), axis=0)
+        out += w * v[k[0], k[1], k[2]]
+    return out
 
 
 @dataclass
@@ -657,7 +673,6 @@ def interpolate_points(points: np.ndarray, values: np.ndarray, shape) -> np.ndar
     """A (nx, ny, nz) float32 map of ``values`` at voxel indices ``points``: trilinear on the
     grid they form when they are a full grid (clamped beyond its outer points), else the
     nearest point's value."""
-    from scipy.interpolate import RegularGridInterpolator
     pts = np.asarray(points)
     v = _filled(pts, values)
     axes = [np.unique(pts[:, k]) for k in range(3)]
@@ -667,11 +682,13 @@ def interpolate_points(points: np.ndarray, values: np.ndarray, shape) -> np.ndar
         for p, val in zip(pts, v):
             table[tuple(int(np.searchsorted(axes[k], p[k])) for k in range(3))] = val
         if np.isfinite(table).all():
-            f = RegularGridInterpolator(axes, table, method="linear")
-            clamped = np.clip(grid_idx, [a[0] for a in axes], [a[-1] for a in axes])
-            return f(clamped).reshape(shape).astype(np.float32)
-    from scipy.spatial import cKDTree
-    _, nearest = cKDTree(pts).query(grid_idx)
+            # each voxel's fractional place in the table (clamped beyond its outer points)
+            where = np.stack([np.interp(grid_idx[:, k], axes[k], np.arange(len(axes[k]))) for k in range(3)])
+            return trilinear(table, where).reshape(shape).astype(np.float32)
+    nearest = np.empty(len(grid_idx), int)
+    for i in range(0, len(grid_idx), 32768):            # numpy, in slices: no k-d tree (no scipy)
+        chunk = grid_idx[i:i + 32768]
+        nearest[i:i + 32768] = np.argmin(((chunk[:, None, :] - pts[None, :, :]) ** 2).sum(axis=2), axis=1)
     return v[nearest].reshape(shape).astype(np.float32)
 
 
