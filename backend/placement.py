@@ -14,7 +14,11 @@ Fourier transform of the column ``F e_j`` centred on ``j`` (periodic over the vo
 box: a plenoptic camera's depth response spans the box, and wrapped it keeps the level it
 has there; zero-padded it would spread thinner and the peak come out sharper) and ``R̂``
 that of the quadratic regularizer's stencil; one ``F e_j`` per sample point
-and no solve.  Every camera's matrix is assembled once (``assembled.assembled_matrix``) in
+and no solve.  Its widths are equivalent widths (area over peak) along the directions: the
+estimate's response has the full solve's sharp peak but a lower pedestal (the depth
+response the box confines), so its FWHM hardly tells set-ups apart, while its equivalent
+width, which weighs the pedestal, ranks them as the full prediction's FWHM does (README,
+"Placement search").  Every camera's matrix is assembled once (``assembled.assembled_matrix``) in
 its starting pose; a moved camera sees the volume as its starting pose sees the volume
 turned the other way (``_turn``: trilinear, a sparse matrix), so each candidate costs a few
 sparse products and the FFTs.  The weights are ``design.design_problem``'s, Poisson noise on
@@ -118,35 +122,23 @@ def _centres(grid: VolumeGrid, idx) -> np.ndarray:
 
 # -- widths of a response --------------------------------------------------------------------------
 
-def fwhm_along(response: np.ndarray, centre, direction, voxel_size, cap: float) -> float:
-    """Full width at half maximum (mm) of ``response`` (a volume, peak near index ``centre``)
-    along the unit ``direction`` (world, mm), sampled trilinearly every quarter voxel;
-    ``cap`` (mm) where a side does not fall to half within ``cap``/2."""
+def equivalent_along(response: np.ndarray, centre, direction, voxel_size) -> float:
+    """Equivalent width (mm: area over peak, the positive part) of the periodic ``response``
+    (peak at index ``centre``) along the unit world ``direction``, over the chord of the box
+    through its centre, sampled trilinearly every quarter voxel."""
     from scipy.ndimage import map_coordinates
     vs = np.asarray(voxel_size, float)
+    d = np.abs(np.asarray(direction, float))
+    extent = np.asarray(response.shape) * vs
+    chord = float(np.min(np.where(d > 1e-12, extent / np.where(d > 1e-12, d, 1.0), np.inf)))
     step = 0.25 * float(vs.min())
-    t = np.arange(-cap / 2, cap / 2 + step / 2, step)
+    t = np.arange(-chord / 2, chord / 2, step)
     coords = np.asarray(centre, float)[:, None] + (np.asarray(direction, float) / vs)[:, None] * t[None, :]
-    prof = map_coordinates(response, coords, order=1, mode="constant", cval=0.0)
-    i0 = int(np.argmin(np.abs(t)))
-    peak = prof[i0]
+    prof = map_coordinates(response, coords, order=1, mode="grid-wrap")
+    peak = float(prof[int(np.argmin(np.abs(t)))])
     if not peak > 0:
-        return cap
-    half = peak / 2
-
-    def side(seq, ts):
-        below = np.nonzero(seq < half)[0]
-        if not below.size:
-            return None
-        k = below[0]                        # seq[k-1] >= half > seq[k]
-        f = (seq[k - 1] - half) / (seq[k - 1] - seq[k])
-        return abs(ts[k - 1] + f * (ts[k] - ts[k - 1]))
-
-    right = side(prof[i0:], t[i0:])
-    left = side(prof[i0::-1], t[i0::-1])
-    if right is None or left is None:
-        return cap
-    return float(min(cap, left + right))
+        return chord
+    return float(min(chord, np.sum(np.clip(prof, 0.0, None)) * step / peak))
 
 
 # -- the cheap approximation ------------------------------------------------------------------------
@@ -193,8 +185,8 @@ def _regularizer_spectrum(shape) -> np.ndarray:
 class FourierEstimate:
     """The search's cheap local impulse responses (module doc) for candidate poses of the
     cameras in ``move`` of ``scene``.  ``evaluate(scene)`` gives the widths at the sample
-    points: ``fwhm`` (n, 3) along x, y, z and ``depth`` {camera: (n,)} along each camera's
-    axis, mm."""
+    points, equivalent widths (area over peak, ``equivalent_along``; mm): ``fwhm`` (n, 3)
+    along x, y, z and ``depth`` {camera: (n,)} along each camera's axis."""
 
     def __init__(self, scene: Scene, move, points: int = 27, beta: float | None = None, cache=None):
         from .assembled import assembled_matrix
@@ -270,15 +262,13 @@ class FourierEstimate:
         l, beta = self.responses(scene)
         vs = np.asarray(self.grid.voxel_size, float)
         centre = np.asarray(self.padded) // 2
-        caps = np.asarray(self.padded) * vs
-        fwhm = np.array([[fwhm_along(l[i], centre, np.eye(3)[a], vs, caps[a]) for a in range(3)]
+        fwhm = np.array([[equivalent_along(l[i], centre, np.eye(3)[a], vs) for a in range(3)]
                          for i in range(len(l))])
         depth = {}
         for cam in scene.cameras:
             axis = np.asarray(cam.look_at, float) - np.asarray(cam.position, float)
             axis /= np.linalg.norm(axis)
-            cap = float(np.abs(axis) @ caps)
-            depth[cam.name] = np.array([fwhm_along(l[i], centre, axis, vs, cap) for i in range(len(l))])
+            depth[cam.name] = np.array([equivalent_along(l[i], centre, axis, vs) for i in range(len(l))])
         return {"fwhm": fwhm, "depth": depth, "beta": beta}
 
 
@@ -483,4 +473,4 @@ def optimize(scene: Scene, move, on: str = "ring", min_separation: float = 10.0,
 
 
 __all__ = ["METRICS", "SURFACES", "FourierEstimate", "PlacementError", "Search", "camera_angles", "check_request",
-           "fwhm_along", "metric_value", "optimize", "place", "separation_deg"]
+           "equivalent_along", "metric_value", "optimize", "place", "separation_deg"]
