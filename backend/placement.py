@@ -42,7 +42,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .progress import Cancelled, Progress
+from .progress import Progress
 from .rotation import look_at_rotation
 from .scene import Scene, SceneError
 from .volume import VolumeGrid
@@ -354,7 +354,7 @@ def optimize(scene: Scene, move, on: str = "ring", min_separation: float = 10.0,
     names = check_request(scene, move, on, budget, metric, min_separation)
     clock = time.perf_counter
     t0 = clock()
-    progress = progress or Progress(budget + confirm, "optimize", enabled=False)
+    progress = progress or Progress(budget + confirm + 1, "optimize", enabled=False)
     est = FourierEstimate(scene, names, points, cache=cache)
     timings = {"setup_s": clock() - t0}
     start = {n: camera_angles(scene, n)[:2] for n in names}
@@ -394,8 +394,8 @@ def optimize(scene: Scene, move, on: str = "ring", min_separation: float = 10.0,
         if key in seen:
             return seen[key]
         candidate = place(scene, ang)
-        why = refusal(candidate) if check else None
-        if why is not None:
+        why = refusal(candidate)
+        if why is not None and check:
             state["refused"] += 1
             trace.append({"angles": {n: list(a) for n, a in ang.items()}, "refused": why})
             if state["refused"] > REFUSED_TRIES * budget:
@@ -410,8 +410,8 @@ def optimize(scene: Scene, move, on: str = "ring", min_separation: float = 10.0,
         state["evals"] += 1
         trace.append({"angles": {n: list(a) for n, a in ang.items()}, "approximate": value,
                       "evaluation": state["evals"], "seconds": round(clock() - t, 3)}
-                     | ({} if check else {"start": True, "feasible": refusal(candidate) is None}))
-        seen[key] = value if check or refusal(candidate) is None else 1e9
+                     | ({} if check else {"start": True, "feasible": why is None}))
+        seen[key] = value if why is None else 1e9          # an infeasible start is no place to go
         progress.step(f"{metric} {value:.2f} mm")
         return value
 
@@ -435,8 +435,6 @@ def optimize(scene: Scene, move, on: str = "ring", min_separation: float = 10.0,
                               "maxfev": 10 * budget})
     except _Spent:
         pass
-    except Cancelled:
-        raise
     timings["search_s"] = clock() - t0 - timings["setup_s"]
     scored = sorted((e for e in trace if "approximate" in e and e.get("feasible", True)),
                     key=lambda e: e["approximate"])

@@ -42,3 +42,15 @@ def test_a_new_phantom_reimages_every_camera_with_the_kept_models():
     d["phantom"] = {"kind": "ellipsoids", "supersample": 1}
     p = s.preview(Scene.from_dict(d))
     assert sorted(p.changed) == ["a", "b"] and s.builds == 2
+
+
+def test_a_changed_optic_rebuilds_that_camera_and_a_renamed_one_keeps_its_model():
+    s = PreviewSession(backend="numpy")
+    s.preview(_scene())
+    d = _scene().to_dict()
+    d["camera"][0]["lens"]["radius"] = 2.5                  # camera a stopped down
+    p = s.preview(Scene.from_dict(d))
+    assert p.changed == ["a"] and s.builds == 3
+    d["camera"][1]["name"] = "b2"                           # the same optics and pose: its model is kept
+    p = s.preview(Scene.from_dict(d))
+    assert p.changed == ["b2"] and s.builds == 3 and s.projections == 4
