@@ -92,7 +92,8 @@ def _add_optimize(dsub):
     o.add_argument("--move", required=True, help="the cameras to move, comma-separated (e.g. left,right)")
     o.add_argument("--on", default="ring", help=f"where they move: {' or '.join(SURFACES)} (default ring)")
     o.add_argument("--min-separation", type=float, default=10.0,
-                   help="smallest angle between two cameras' viewing directions, degrees (default 10)")
+                   help="smallest angle between a moved camera's viewing direction and any other's, degrees "
+                        "(default 10)")
     o.add_argument("--budget", type=_budget, default=40, help="cheap evaluations of the search (default 40)")
     o.add_argument("--metric", default="worst_depth", help="what to minimize: " + "; ".join(
         f"{k}: {v}" for k, v in METRICS.items()) + " (default worst_depth)")

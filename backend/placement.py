@@ -26,8 +26,8 @@ a uniform flame at ``design.DEFAULT_PHOTONS`` photons at each camera's brightest
 β the scene's relative β times the median data curvature ``median(Σ_c A_cᵀW_cA_c 1)`` (over
 the voxels any camera sees: the search does not find the support ``reconstruct`` would).
 
-Constraints: the viewing directions (centre → camera) of any two cameras at least
-``min_separation`` degrees apart; with ``[[window]]`` tables, each moved camera's lines of
+Constraints: the viewing directions (centre → camera) of a moved camera and any other at
+least ``min_separation`` degrees apart; with ``[[window]]`` tables, each moved camera's lines of
 sight from the sample points to its lens must pass a window (``design.line_of_sight_open``).
 The search: a scrambled Sobol set over the angles (two thirds of the budget), then
 Nelder-Mead from the best feasible point (the rest); infeasible candidates are refused
@@ -103,15 +103,18 @@ def place(scene: Scene, angles: dict[str, tuple[float, float]]) -> Scene:
     return Scene.from_dict(d, base_dir=scene.base_dir)
 
 
-def separation_deg(scene: Scene) -> float:
-    """The smallest angle between two cameras' viewing directions (centre → camera), °."""
+def separation_deg(scene: Scene, moving=None) -> float:
+    """The smallest angle between two cameras' viewing directions (centre → camera), °; with
+    ``moving`` (names), only over pairs with one of them (the pairs a search can change)."""
     c = np.asarray(scene.volume.center, float)
-    dirs = [np.asarray(cam.position, float) - c for cam in scene.cameras]
+    names = scene.camera_names
+    dirs = [np.asarray(scene.camera(n).position, float) - c for n in names]
     dirs = [v / np.linalg.norm(v) for v in dirs]
     out = 180.0
     for i, u in enumerate(dirs):
-        for v in dirs[i + 1:]:
-            out = min(out, math.degrees(math.acos(float(np.clip(u @ v, -1.0, 1.0)))))
+        for k in range(i + 1, len(dirs)):
+            if moving is None or names[i] in moving or names[k] in moving:
+                out = min(out, math.degrees(math.acos(float(np.clip(u @ dirs[k], -1.0, 1.0)))))
     return out
 
 
@@ -373,7 +376,7 @@ def optimize(scene: Scene, move, on: str = "ring", min_separation: float = 10.0,
         return out
 
     def refusal(candidate: Scene) -> str | None:
-        sep = separation_deg(candidate)
+        sep = separation_deg(candidate, names)
         if sep < min_separation:
             return f"two cameras {sep:.1f}° apart (< {min_separation:g}°)"
         for n in names:

@@ -139,3 +139,16 @@ def test_cli_optimize_writes_the_scene_and_the_trace(tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert "camera" in err and len(err.splitlines()) == 1, err
     assert math.isfinite(trace["best"]["approximate"])
+
+
+def test_on_a_cap_elevation_moves_too_within_its_limit():
+    s = _tiny()
+    found = P.optimize(s, ["top"], on="cap", min_separation=20.0, budget=6, points=1, confirm=0, cache=False)
+    d0 = P.camera_angles(s, "top")[2]
+    moved = [e for e in found.trace if "approximate" in e][1:]
+    assert moved and any(abs(e["angles"]["top"][1] - 90.0) > 1 for e in moved)
+    for e in moved:
+        az, el = e["angles"]["top"]
+        assert abs(el) <= P.ELEVATION_LIMIT
+        cand = P.place(s, {"top": (az, el)})
+        assert P.camera_angles(cand, "top")[2] == pytest.approx(d0, rel=1e-6)
