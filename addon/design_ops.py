@@ -258,7 +258,8 @@ class FLAMETOMO_OT_optimize_placement(_JobOperator, bpy.types.Operator):
     on: EnumProperty(name="On", items=(("ring", "Ring", "Azimuth about the vertical, elevation kept"),
                                        ("cap", "Sphere cap", "Azimuth and elevation")))
     min_separation: FloatProperty(name="Min separation", default=10.0, min=0.0, max=179.0,
-                                  description="Smallest angle between a moved camera's viewing direction and any other's (°)")
+                                  description="Smallest angle between a moved camera's viewing direction and "
+                                              "any other's (°)")
     budget: IntProperty(name="Budget", default=40, min=1, description="Cheap evaluations of the search")
     metric: EnumProperty(name="Metric", items=_metric_items)
     confirm: IntProperty(name="Confirm", default=2, min=0,
