@@ -478,7 +478,7 @@ def predict_resolution(scene: Scene, points=27, settings=None, photons=None, pro
                        device=None, *, read_noise: float = 0.0, background=None, operators=None,
                        tol: float = CG_TOLERANCE, noise_tol: float = NOISE_TOLERANCE, max_iter: int = MAX_CG,
                        keep_responses: bool = False,
-                       design: DesignProblem | None = None, noise: bool = True) -> Resolution:
+                       design: DesignProblem | None = None, with_noise: bool = True) -> Resolution:
     """The local impulse response of the penalized weighted least squares ``reconstruct``
     solves (Fessler & Rogers 1996) at sample points ``j``:
 
@@ -491,7 +491,7 @@ def predict_resolution(scene: Scene, points=27, settings=None, photons=None, pro
     measured through each response's peak along x, y, z and along each camera's axis
     (trilinear); where the box cuts a profile, its equivalent width stands for the FWHM.
     The noise figure is Fessler's ``Var x̂_j ≈ e_jᵀH⁻¹FH⁻¹e_j = u_jᵀ F u_j``, ``u = H⁻¹ Σ e_j``
-    per group (one more solve), ``u_j`` its part on point j's footprint; ``noise=False``
+    per group (one more solve), ``u_j`` its part on point j's footprint; ``with_noise=False``
     skips those solves (the noise figures are then NaN: the placement search's confirmation)."""
     import time
 
@@ -522,7 +522,7 @@ def predict_resolution(scene: Scene, points=27, settings=None, photons=None, pro
     groups = group_points(masks)
     timings["footprints_s"] = time.perf_counter() - t1
     responses: dict[int, np.ndarray] = {}
-    with_noise, (cg, noise) = noise, ([], np.full(n, math.nan))      # noise=False: widths only (NaN noise)
+    cg, noise = [], np.full(n, math.nan)
     t_resp = t_noise = 0.0
     for g, members in enumerate(groups):
         ts = time.perf_counter()

@@ -292,7 +292,7 @@ def confirmed_metric(scene: Scene, metric: str, points: int, backend: str = "aut
     predict = getattr(design, "predict_resolution", None)
     if predict is None:
         return None
-    r = predict(scene, points=points, backend=backend, device=device, noise=False)
+    r = predict(scene, points=points, backend=backend, device=device, with_noise=False)
     return metric_value(metric, r.fwhm, r.fwhm_camera)
 
 

@@ -41,7 +41,7 @@ def main(argv=None) -> int:
         cand = P.place(scene, {n: (v, P.camera_angles(scene, n)[1]) for n, v in zip(names, az)})
         w = est.evaluate(cand)
         t = time.perf_counter()
-        r = design.predict_resolution(cand, noise=False)
+        r = design.predict_resolution(cand, with_noise=False)
         row = {"azimuths": az, "approximate": P.metric_value(a.metric, w["fwhm"], w["depth"]),
                "full": P.metric_value(a.metric, r.fwhm, r.fwhm_camera), "full_s": time.perf_counter() - t}
         rows.append(row)
