@@ -364,10 +364,20 @@ def design_study(out_dir="out/study_design", backend="auto", device=None, quick=
     ppu = {n: peak_photons / float(y.max()) for n, y in clean_bg.items()}
     read = {n: read_noise * float(y.max()) for n, y in clean_bg.items()}
 
+    # shot noise in its normal limit (the flame fills the box: thousands of photons where it is seen)
+    # and read noise, from one standard-normal field per camera shared by every volume: the
+    # difference of a pair then holds the mean response, not two independent draws (numpy's
+    # Poisson sampler would lose step between two images whose means differ)
+    rng = np.random.default_rng(1000 + seed)
+    fields = {n: (rng.standard_normal(y.shape), rng.standard_normal(y.shape)) for n, y in clean_bg.items()}
+
     def recorded_images(clean):
-        rng = np.random.default_rng(1000 + seed)          # the same draws for every volume
-        return {n: ((rng.poisson(np.clip(y, 0, None) * ppu[n]) + rng.normal(0.0, read[n] * ppu[n], y.shape))
-                    / ppu[n]).astype(np.float32) for n, y in clean.items()}
+        out = {}
+        for n, y in clean.items():
+            photons = np.clip(y, 0, None) * ppu[n]
+            shot, dark = fields[n]
+            out[n] = ((photons + np.sqrt(photons) * shot + read[n] * ppu[n] * dark) / ppu[n]).astype(np.float32)
+        return out
     ops = build_operators(scene, scene.camera_names, rb, device, 1, 2 * iters)
     images_bg = recorded_images(clean_bg)
     t_trace = time.perf_counter() - t0
