@@ -183,3 +183,26 @@ def test_optimize_is_disabled_with_a_clear_message_without_scipy(fresh, monkeypa
     from flame_tomography.backend.scene import SceneError
     with pytest.raises(SceneError, match="needs scipy"):
         design_ops.FLAMETOMO_OT_optimize_placement.make_job(None, fresh.context)
+
+
+def test_evaluate_and_optimize_jobs_can_be_cancelled(quick):
+    """The operators' jobs in a worker thread (as the modal operators run them): Cancel stops
+    them at their next step and nothing is brought into Blender."""
+    from flame_tomography.addon import checks, design_ops
+    if not checks.have_module("openvdb"):
+        pytest.skip("this Blender has no openvdb module")
+    bpy = __import__("bpy")
+    scene = quick(shape=12)
+    jobs = [design_ops.EvaluateJob.from_blender(scene)]
+    if design_ops.have_scipy():
+        jobs.append(design_ops.FLAMETOMO_OT_optimize_placement.make_job(
+            type("Op", (), {"move": "right", "on": "ring", "min_separation": 10.0, "budget": 5,
+                            "metric": "worst_depth", "confirm": 0})(), bpy.context))
+    for job in jobs:
+        job.start()
+        job.cancel()
+        assert job.wait(120)
+        reports = job.finish(bpy.context)
+        assert job.state == "cancelled", (job.state, job.error)
+        assert any("cancelled" in text for _, text in reports)
+    assert not design_ops.design_objects(scene)
