@@ -175,7 +175,7 @@ def cmd_compare(args) -> int:
     names = _names(args.scenes)
     results, columns, report = {}, {}, {}
     for name, path, sc in zip(names, args.scenes, scenes):
-        prog = Progress(2 * args.points + 4, f"design {name}", enabled=True)
+        prog = Progress(3 * args.points, f"design {name}", enabled=True)     # at most: n footprints, 2n solves
         try:
             ev = design.evaluate(sc, args.points, args.blur_pixels, photons=args.photons, progress=prog,
                                  backend=args.backend, device=args.device)

@@ -503,6 +503,8 @@ def predict_resolution(scene: Scene, points=27, settings=None, photons=None, pro
         if prog is not None:
             prog.step(f"footprint {j + 1}/{n}")
     groups = group_points(masks)
+    if prog is not None:                # now the number of solves is known: n footprints + 2 per group
+        prog.total = n + 2 * len(groups)
     timings["footprints_s"] = time.perf_counter() - t1
     responses: dict[int, np.ndarray] = {}
     cg, noise = [], np.full(n, math.nan)

@@ -166,3 +166,16 @@ def test_maps_interpolate_the_sample_points_trilinearly():
     assert vol[3, 4, 5] == pytest.approx(1.0 + i @ np.array([0.5, -0.25, 2.0]), rel=1e-6)
     values[0] = np.nan                                   # a point outside the support: its neighbour's value
     assert np.isfinite(design.interpolate_points(pts, values, (9, 9, 9))).all()
+
+
+def test_progress_steps_and_cancels(tiny):
+    from flame_tomography.backend.progress import Cancelled, Progress
+    sc, dp = tiny
+    seen = []
+    prog = Progress(100, "design", enabled=False, callback=lambda done, total, msg: seen.append((done, total)))
+    res = design.predict_resolution(sc, 8, design=dp, progress=prog)
+    assert seen[-1] == (8 + 2 * len(res.groups),) * 2          # every footprint and solve, then done
+    prog = Progress(100, "design", enabled=False)
+    prog.cancel()
+    with pytest.raises(Cancelled):
+        design.predict_resolution(sc, 8, design=dp, progress=prog)
