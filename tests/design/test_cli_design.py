@@ -68,6 +68,16 @@ def test_an_empty_scene_is_one_line(tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert "camera" in err and len(err.splitlines()) == 1
     assert not (tmp_path / "o").exists()
+    no_volume = tmp_path / "no_volume.toml"
+    no_volume.write_text(_toml_without(two_cameras(), "volume"))
+    assert main(["design", str(no_volume), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "volume" in err and "missing" in err and len(err.splitlines()) == 1
+
+
+def _toml_without(d: dict, key: str) -> str:
+    from flame_tomography.backend.scene import dumps_toml
+    return dumps_toml({k: v for k, v in d.items() if k != key})
 
 
 class _no_raise:
