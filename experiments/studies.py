@@ -323,15 +323,18 @@ def design_study(out_dir="out/study_design", backend="auto", device=None, quick=
                  iterations=None, peak_photons=5000.0, read_noise=0.01, seed=0, blob_sigma=1.0) -> dict:
     """Issue 13's validation, as Fessler & Rogers measure a local impulse response: a positive
     background flame (``design_background``) with and without a small blob (``design_blob``, σ =
-    0.6 voxel) at three positions, imaged by the Monte Carlo tracer on the grid refined by 2
-    (the blob traced alone with the same rays and added: the tracer's images are linear in the
-    volume), recorded with the same shot and read noise draws, both reconstructed by
-    ``reconstruct`` (quadratic potential, the scene's relative β, gains known), the difference
-    taken; its widths through its peak along x, y, z against the prediction (``design``: the
-    same W, β and support for the background's images, and the response ``H⁻¹ F b`` to the blob
-    ``b`` on the grid).  Set-up: ``paper_three_cameras_small.toml`` (``quick``: a 20³ version with
-    smaller detectors and fewer tracer samples).  Also the one-plenoptic set-up's predicted depth
-    width against its transaxial one.  Writes ``design_study.json`` and ``design_study.png``."""
+    ``blob_sigma`` voxels) at three positions, imaged by the Monte Carlo tracer on the grid
+    refined by 2 (the blob traced alone with the same rays and added: the tracer's images are
+    linear in the volume), recorded with shot and read noise from one normal field per camera
+    for both images of a pair, both reconstructed by ``reconstruct`` (quadratic potential, gains
+    known, support "none") with the same W and absolute β (what ``reconstruct`` derives from the
+    background's images), the difference taken; its widths through its peak along x, y, z
+    against the prediction (``design``: the problem built from the background's noise-free model
+    images at the noise ``reconstruct`` found, and the response ``H⁻¹ F b`` to the blob ``b`` on
+    the grid).  Set-up: ``paper_three_cameras_small.toml`` (``quick``: a 20³ version with smaller
+    single-lens detectors, 6² angular cells and fewer tracer samples).  Also the one-plenoptic
+    set-up's predicted depth width against its transaxial one.  Writes ``design_study.json``,
+    ``design_study.png`` (the profiles) and ``design_study_responses.npz``."""
     from ..backend import design
     from ..backend.simulate import image_volume
     from ..backend.volume import downsample
@@ -389,8 +392,7 @@ def design_study(out_dir="out/study_design", backend="auto", device=None, quick=
     # both reconstructions of a pair with the same W (what reconstruct's noise model makes of the
     # background's images) and the same absolute β and support: the linearization Fessler & Rogers
     # measure; weights estimated anew from each image would move the whole background's misfit too
-    from ..backend.measurements import prepare
-    weights = {n: m.weights for n, m in prepare(scene, images_bg).items()}
+    weights = {c.name: np.asarray(first.arrays.get(c.w), np.float32) for c in first.cams}
     fixed = dataclasses.replace(settings, beta=float(first.settings.beta))
     same_w = {"weights": weights, "noise_weights": False, "relative": False}
     res_bg = reconstruct(scene, images_bg, settings=fixed, backend=rb, device=device, operators=ops, **same_w)
@@ -403,7 +405,7 @@ def design_study(out_dir="out/study_design", backend="auto", device=None, quick=
     dp = design.design_problem(scene, settings, background=bg, backend=rb, device=device, operators=ops,
                                noise=models)
     H = design.Hessian(dp.problem)
-    rows = []
+    rows, volumes = [], {}
     for pos in DESIGN_POSITIONS:
         at = tuple(int(f * n) for f, n in zip(pos, grid.shape))
         centre = np.asarray(design.voxel_centers(grid)[at], float)
@@ -429,12 +431,13 @@ def design_study(out_dir="out/study_design", backend="auto", device=None, quick=
         xf, _, _ = design.conjugate_gradients(H, rhs, 1e-4, 1000)
         predicted_fine = np.asarray(a.get(xf), np.float64)
         near = np.zeros(measured.shape, bool)             # the response's peak near the blob, not a noise spike
-        near[tuple(slice(max(a - 2, 0), a + 3) for a in at)] = True
+        near[tuple(slice(max(i - 2, 0), i + 3) for i in at)] = True
         peak_m = np.unravel_index(int(np.argmax(np.where(near, measured, -np.inf))), measured.shape)
         peak_p = np.unravel_index(int(np.argmax(predicted)), predicted.shape)
         m, p = _widths(measured, peak_m, vs), _widths(predicted, peak_p, vs)
         pf = _widths(predicted_fine, np.unravel_index(int(np.argmax(predicted_fine)), predicted.shape), vs)
         point = design.predict_resolution(scene, np.array([at]), design=dp)
+        volumes[f"measured_{len(rows)}"], volumes[f"predicted_{len(rows)}"] = measured, predicted
         # where the box cuts either profile, both are compared by their equivalent widths
         compared = [("equivalent_mm" if (m["cut"][k] or p["cut"][k]) else "fwhm_mm") for k in range(3)]
         ratio = [m[key][k] / p[key][k] for k, key in enumerate(compared)]
@@ -476,4 +479,29 @@ def design_study(out_dir="out/study_design", backend="auto", device=None, quick=
                  f"(× {depth / trans:.1f})   (* equivalent width: cut by the box)")
     report["table"] = "\n".join(lines)
     write_json(out / "design_study.json", report)
+    np.savez_compressed(out / "design_study_responses.npz", **volumes)
+    fig = _plot_design_study(rows, volumes, vs)
+    write_figure(out / "design_study.png", fig)
+    pyplot().close(fig)
     return report
+
+
+def _plot_design_study(rows, volumes, vs):
+    """Per position (a row), the measured and predicted responses along x, y, z through the peak."""
+    plt = pyplot()
+    fig, axes = plt.subplots(len(rows), 3, figsize=(10, 2.4 * len(rows)), squeeze=False, layout="constrained")
+    for n, (row, ax_row) in enumerate(zip(rows, axes)):
+        at = row["voxel"]
+        for k, (ax, axis) in enumerate(zip(ax_row, "xyz")):
+            for key, style in (("measured", "o-"), ("predicted", "-")):
+                v = volumes[f"{key}_{n}"]
+                sl = list(at)
+                sl[k] = slice(None)
+                prof = v[tuple(sl)]
+                ax.plot((np.arange(len(prof)) - at[k]) * vs[k], prof, style, ms=3, label=key)
+            ax.set_title(f"blob at voxel {tuple(at)}: along {axis}", fontsize=8)
+            ax.set_xlabel(f"{axis} − blob (mm)", fontsize=7)
+            ax.tick_params(labelsize=6)
+            ax.axhline(0, color="0.7", lw=0.5)
+        ax_row[0].legend(fontsize=7)
+    return fig
