@@ -573,11 +573,6 @@ def test_modal_polling_and_cancel(fresh):
 
 # -- the schema table: file -> Blender -> file, and the defaults of Blender-made cameras -----------
 
-def _without_windows(d: dict) -> dict:
-    """The scene without its [[window]]s: they are not kept on Blender objects yet (README, "Scene files")."""
-    return {k: v for k, v in d.items() if k != "window"}
-
-
 @pytest.mark.parametrize("phantom_file", [False, True], ids=["phantom", "phantom_file"])
 def test_every_schema_field_round_trips_file_blender_file(fresh, tmp_path, phantom_file):
     """A scene setting every field of the table to a non-default value: built in Blender and
@@ -588,7 +583,7 @@ def test_every_schema_field_round_trips_file_blender_file(fresh, tmp_path, phant
     from flame_tomography.addon import sync
     from flame_tomography.backend import schema
     scene = bpy.context.scene
-    sc = Scene.from_dict(_without_windows(full_scene(phantom_file)), base_dir=tmp_path)
+    sc = Scene.from_dict(full_scene(phantom_file), base_dir=tmp_path)
     sync.build_scene(scene, sc)
     bpy.context.view_layer.update()                       # the volume's matrix_world from its location
     assert _close(sc.to_dict(), sync.scene_dict(scene)) == []
@@ -683,7 +678,7 @@ def test_schema_fields_survive_save_reopen_and_a_moved_folder(fresh, tmp_path):
     from flame_tomography.addon import sync
     project = tmp_path / "project"
     project.mkdir()
-    sc = Scene.from_dict(_without_windows(full_scene()), base_dir=project)
+    sc = Scene.from_dict(full_scene(), base_dir=project)
     sync.build_scene(bpy.context.scene, sc)
     bpy.context.view_layer.update()
     before = sync.scene_dict(bpy.context.scene)
