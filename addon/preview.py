@@ -70,9 +70,13 @@ def show_beside(context, ob) -> bool:
     view = next((a for a in screen.areas if a.type == "VIEW_3D"), None)
     editor = next((a for a in screen.areas if a.type == "IMAGE_EDITOR"), None)
     if editor is None and view is not None:
-        with context.temp_override(window=window, area=view):
-            bpy.ops.screen.area_split(direction="VERTICAL", factor=0.5)
-        editor = next((a for a in screen.areas if a.type == "VIEW_3D" and a != view), None)
+        before = {a.as_pointer() for a in screen.areas}
+        try:
+            with context.temp_override(window=window, screen=screen, area=view):
+                bpy.ops.screen.area_split(direction="VERTICAL", factor=0.5)
+        except RuntimeError:                   # a screen that cannot be split: the image is still made
+            pass
+        editor = next((a for a in screen.areas if a.as_pointer() not in before), None)
         if editor is not None:
             editor.type = "IMAGE_EDITOR"
     if view is not None:
