@@ -206,3 +206,23 @@ def test_evaluate_and_optimize_jobs_can_be_cancelled(quick):
         assert job.state == "cancelled", (job.state, job.error)
         assert any("cancelled" in text for _, text in reports)
     assert not design_ops.design_objects(scene)
+
+
+def test_preview_shows_the_image_beside_the_cameras_cycles_view(quick):
+    """With a window (the bpy module has one, never drawn): Preview of a camera makes it the
+    scene camera, a 3D view looks through it in rendered shading, and an Image Editor split
+    off beside it shows that camera's preview."""
+    bpy = __import__("bpy")
+    scene = quick()
+    win = bpy.context.window_manager.windows[0]
+    areas = lambda kind: [a for a in win.screen.areas if a.type == kind]  # noqa: E731
+    if not areas("VIEW_3D"):
+        pytest.skip("this file's screen has no 3D view")
+    n_editors = len(areas("IMAGE_EDITOR"))
+    with bpy.context.temp_override(window=win):
+        assert bpy.ops.flametomo.preview(camera="left") == {"FINISHED"}
+    assert scene.camera.name == "left"
+    view = areas("VIEW_3D")[0].spaces.active
+    assert view.region_3d.view_perspective == "CAMERA" and view.shading.type == "RENDERED"
+    editors = areas("IMAGE_EDITOR")
+    assert len(editors) == max(1, n_editors) and editors[0].spaces.active.image.name == "left.preview"
