@@ -324,7 +324,15 @@ def draw_panel(layout, context):
         box.operator("flametomo.cancel_job", icon="CANCEL")
     else:
         box.operator("flametomo.evaluate_setup", icon="VIEWZOOM")
-        box.operator("flametomo.optimize_placement", icon="ORIENTATION_GIMBAL")
+        col = box.column(align=True)
+        col.prop(s, "design_on", expand=True)
+        col.prop(s, "design_min_separation")
+        row = col.row(align=True)
+        row.prop(s, "design_budget")
+        row.prop(s, "design_confirm")
+        op = col.operator("flametomo.optimize_placement", icon="ORIENTATION_GIMBAL")
+        op.on, op.min_separation = s.design_on, s.design_min_separation
+        op.budget, op.confirm = s.design_budget, s.design_confirm
         if not have_scipy():
             box.label(text="Optimize needs scipy (see the operator's message)", icon="INFO")
     rows = summary_rows(context.scene)

@@ -249,6 +249,15 @@ class FLAMETOMO_PG_scene(bpy.types.PropertyGroup):
                                description="Sample points of the predicted resolution: a k×k×k grid (a cube number)")
     design_blur_pixels: FloatProperty(name="Blur", default=2.0, min=0.01, soft_max=20.0,
                                       description="In focus: defocus blur under this many pixels")
+    design_on: EnumProperty(name="On", items=(("ring", "Ring", "Azimuth about the vertical, elevation kept"),
+                                              ("cap", "Sphere cap", "Azimuth and elevation")),
+                            description="Where Optimize Placement moves the cameras")
+    design_min_separation: FloatProperty(name="Min separation", default=10.0, min=0.0, max=179.0,
+                                         description="Smallest angle between a moved camera's viewing direction "
+                                                     "and any other's (°)")
+    design_budget: IntProperty(name="Budget", default=40, min=1, description="Cheap evaluations of the search")
+    design_confirm: IntProperty(name="Confirm", default=2, min=0,
+                                description="Best candidates the full prediction confirms (besides the start)")
     design_summary: StringProperty(name="Design summary", default="", options={"HIDDEN"},
                                    description="The last Evaluate Set-up's summary (JSON)")
     live_preview: BoolProperty(name="Live Preview", default=False,
