@@ -394,8 +394,11 @@ def design_study(out_dir="out/study_design", backend="auto", device=None, quick=
     # measure; weights estimated anew from each image would move the whole background's misfit too
     weights = {c.name: np.asarray(first.arrays.get(c.w), np.float32) for c in first.cams}
     fixed = dataclasses.replace(settings, beta=float(first.settings.beta))
-    same_w = {"weights": weights, "noise_weights": False, "relative": False}
-    res_bg = reconstruct(scene, images_bg, settings=fixed, backend=rb, device=device, operators=ops, **same_w)
+
+    def solved(images):
+        return reconstruct(scene, images, weights, settings=fixed, backend=rb, device=device, operators=ops,
+                           noise_weights=False, relative=False)
+    res_bg = solved(images_bg)
     t_recon = time.perf_counter() - t1
     # the prediction: the same problem built from the background's noise-free model images, at the
     # noise reconstruct found in the recorded ones (shot and read noise, and the tracer's own)
@@ -405,7 +408,8 @@ def design_study(out_dir="out/study_design", backend="auto", device=None, quick=
     dp = design.design_problem(scene, settings, background=bg, backend=rb, device=device, operators=ops,
                                noise=models)
     H = design.Hessian(dp.problem)
-    rows, volumes = [], {}
+    rows: list[dict] = []
+    volumes: dict[str, np.ndarray] = {}
     for pos in DESIGN_POSITIONS:
         at = tuple(int(f * n) for f, n in zip(pos, grid.shape))
         centre = np.asarray(design.voxel_centers(grid)[at], float)
@@ -415,7 +419,7 @@ def design_study(out_dir="out/study_design", backend="auto", device=None, quick=
         images = recorded_images({n: clean_bg[n] + clean_blob[n] for n in clean_bg})
         t_trace += time.perf_counter() - t2
         t3 = time.perf_counter()
-        res = reconstruct(scene, images, settings=fixed, backend=rb, device=device, operators=ops, **same_w)
+        res = solved(images)
         t_recon += time.perf_counter() - t3
         measured = np.asarray(res.volume, np.float64) - np.asarray(res_bg.volume, np.float64)
         b = downsample(blob_fine, 2)
