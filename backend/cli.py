@@ -10,7 +10,9 @@
                                        [--intrinsics] [--undistort DIR] [--refine-from-flame DIR]
     flame-tomography calibrate WHITE [--dark D] --scene SCENE --camera NAME [--out OUT.toml]
                                [--target IMG --target-distance MM]     (microlens array: cli_microlens.py)
-    flame-tomography study angular SCENE | study reconstruction
+    flame-tomography design SCENE [SCENE ...] [--out DIR] [--points N] [--blur-pixels N] [--photons P]
+                                                      (coverage and predicted resolution: cli_design.py)
+    flame-tomography study angular SCENE | study reconstruction | study design
     flame-tomography bench [--problem small|medium|paper|authors] | --reconstruction | --sequence | --scaling N...
                                                       (--reconstruction: images on disk to recon.vdb, by phase)
 
@@ -29,7 +31,7 @@ import traceback
 import warnings
 from pathlib import Path
 
-from . import cli_calibrate, cli_microlens
+from . import cli_calibrate, cli_design, cli_microlens
 from .cli_reconstruct import CHECKPOINT, run_reconstruct, warnings_to_stderr
 from .io import FileFormatError
 from .measurements import MeasurementError
@@ -196,6 +198,14 @@ def cmd_study_angular(args) -> int:
     return 0
 
 
+def cmd_study_design(args) -> int:
+    from ..experiments.studies import design_study
+    report = design_study(args.out, backend=args.backend, device=args.device, quick=args.quick)
+    print(report["table"])
+    print(f"results: {Path(args.out) / 'design_study.json'}")
+    return 0
+
+
 def cmd_study_reconstruction(args) -> int:
     from ..experiments.studies import reconstruction_study
     report = reconstruction_study(args.out, backend=args.backend, device=args.device, quick=args.quick)
@@ -281,6 +291,13 @@ def build_parser() -> argparse.ArgumentParser:
     sr.add_argument("--device", default=None, help=DEVICE_HELP)
     sr.add_argument("--quick", action="store_true", help="fewer iterations (a smoke run)")
     sr.set_defaults(func=cmd_study_reconstruction)
+    sd = stsub.add_parser("design", help="issue 13: predicted resolution against reconstructions of a small "
+                                         "blob on a background flame (tracer images)")
+    sd.add_argument("--out", default="out/study_design")
+    sd.add_argument("--backend", choices=BACKENDS, default="auto")
+    sd.add_argument("--device", default=None, help=DEVICE_HELP)
+    sd.add_argument("--quick", action="store_true", help="a 20³ version with small detectors (the slow test's)")
+    sd.set_defaults(func=cmd_study_design)
 
     b = sub.add_parser("bench", help="time forward/adjoint against the CSR matrix (not a test)")
     b.add_argument("--problem", choices=("small", "medium", "paper", "authors"), default="small",
@@ -377,6 +394,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.set_defaults(func=cmd_demo)
     cli_calibrate.add_parser(sub)
     cli_microlens.add_parser(sub)
+    cli_design.add_parser(sub)
     return p
 
 
@@ -397,7 +415,8 @@ def main(argv=None) -> int:
     """Exit status: 0 done; 2 bad input (one line ``error: ...`` naming the key or file),
     also from argparse; 130 Ctrl-C (``cancelled``); 3 an internal error (a bug: one line
     asking to report it; the traceback with ``FLAME_TOMO_DEBUG=1``)."""
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(cli_design.route(list(sys.argv[1:] if argv is None else argv), parser))
     try:
         return args.func(args)
     except (SceneError, FileFormatError, OpenCLUnavailable, MeasurementError) as e:

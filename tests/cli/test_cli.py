@@ -30,6 +30,10 @@ COMMANDS = {
                              "--iterations", "--backend", "--device", "--quiet"},
     "study angular": {"--camera", "--sizes", "--reference", "--out", "--device"},
     "study reconstruction": {"--out", "--backend", "--device", "--quick"},
+    "study design": {"--out", "--backend", "--device", "--quick"},
+    "design compare": {"--out", "--points", "--blur-pixels", "--photons", "--backend", "--device"},
+    "design optimize": {"--move", "--on", "--min-separation", "--budget", "--metric", "--points", "--confirm",
+                        "--out", "--backend", "--device"},
     "calibrate-cameras": {"--images", "--target", "--out", "--cameras", "--intrinsics", "--undistort",
                           "--refine-from-flame", "--backend", "--device"},
     "calibrate": {"--dark", "--scene", "--camera", "--out", "--target", "--target-distance", "--quiet"},
@@ -46,9 +50,9 @@ def test_every_command_and_flag():
     commands = _subparsers(build_parser())
     found = {}
     for name, p in commands.items():
-        if name == "study":
+        if name in ("study", "design"):          # groups of sub-commands
             for sub, sp in _subparsers(p).items():
-                found[f"study {sub}"] = {o for a in sp._actions for o in a.option_strings} - {"-h", "--help"}
+                found[f"{name} {sub}"] = {o for a in sp._actions for o in a.option_strings} - {"-h", "--help"}
         else:
             found[name] = {o for a in p._actions for o in a.option_strings} - {"-h", "--help"}
     assert found == COMMANDS
