@@ -14,6 +14,7 @@ it crosses one of their rectangles.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
@@ -21,6 +22,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from .cameras import Camera, PlenopticCamera
+from .operators import LinearOperator
 from .scene import Scene, SceneError
 from .setup_checks import camera_frame, chief_ray_offsets
 from .volume import VolumeGrid
@@ -230,6 +232,7 @@ class DesignProblem:
     photons_per_unit: dict
     read_noise: dict
     build_s: float = 0.0
+    blind: list = field(default_factory=list)     # cameras that see nothing of the volume: left out
 
 
 def design_problem(scene: Scene, settings=None, photons=None, read_noise: float = 0.0, background=None,
@@ -241,7 +244,9 @@ def design_problem(scene: Scene, settings=None, photons=None, read_noise: float 
     weights are that noise model's ``noise.noise_weights`` of the mean images, β is relative
     (``build_problem``), the support "auto" of those images (and voxels two cameras see).
     ``noise``: camera -> ``NoiseModel`` to use instead (e.g. what ``reconstruct`` estimated from
-    recorded images, ``result.measurements[camera]["noise"]``)."""
+    recorded images, ``result.measurements[camera]["noise"]``).  With ``[[window]]``s, each
+    camera's operator leaves out the voxels whose line of sight to it is blocked
+    (``ThroughWindows``)."""
     import time
 
     from .measurements import CameraMeasurement
@@ -268,12 +273,15 @@ def design_problem(scene: Scene, settings=None, photons=None, read_noise: float 
     names = scene.camera_names
     if operators is None:
         operators = build_operators(scene, names, backend, device, 1, 2 * MAX_CG)
-    data, ppu, read = {}, {}, {}
+    operators = _through_windows(scene, operators)
+    settings = dataclasses.replace(settings, subsets=1)      # the converged solution does not depend on them
+    data, ppu, read, blind = {}, {}, {}, []
     for n in names:
         y = np.asarray(operators[n].forward(x.astype(operators[n].dtype)), np.float64)
         peak = float(y.max())
-        if not peak > 0:
-            raise SceneError(f"camera {n!r} sees nothing of the volume: aim it at the volume (look_at)")
+        if not peak > 0:                # outside its field of view, or behind the walls: no data
+            blind.append(n)
+            continue
         if noise is not None and n in noise:
             model = noise[n]
             ppu[n], read[n] = float(model.photons_per_unit), float(model.read_noise)
@@ -285,8 +293,47 @@ def design_problem(scene: Scene, settings=None, photons=None, read_noise: float 
         valid = np.ones(y.shape, bool)
         data[n] = CameraMeasurement(n, y.astype(np.float32), noise_weights(y, model, valid).astype(np.float32),
                                     "<design background>", noise=model)
+    if not data:
+        raise SceneError(f"no camera sees the volume (cameras {blind}): aim them at it (look_at), or check the "
+                         f"[[window]]s they must look through")
     problem = build_problem(scene, data, settings=settings, backend=backend, device=device, operators=operators)
-    return DesignProblem(problem, x, level, ppu, read, time.perf_counter() - t0)
+    return DesignProblem(problem, x, level, ppu, read, time.perf_counter() - t0, blind)
+
+
+class ThroughWindows(LinearOperator):
+    """A camera behind the chamber's walls: voxels whose line of sight to its lens centre is
+    blocked (``line_of_sight_open``) send it nothing, ``A diag(open)``; host or device arrays."""
+
+    def __init__(self, op, open_mask: np.ndarray):
+        self.op = op
+        self.domain_shape, self.range_shape = tuple(op.domain_shape), tuple(op.range_shape)
+        self.dtype, self.on_device = op.dtype, op.on_device
+        self.choice = getattr(op, "choice", None)
+        self.mask = np.asarray(open_mask, op.dtype)
+        self._device_mask = None
+
+    def _masked(self, v):
+        if isinstance(v, np.ndarray):
+            return v * self.mask
+        if self._device_mask is None:
+            import pyopencl.array as cla
+            self._device_mask = cla.to_device(v.queue, self.mask)
+        return v * self._device_mask
+
+    def _forward(self, x, out):
+        return self.op.forward(self._masked(x), out)
+
+    def _adjoint(self, y, out):
+        return self._masked(self.op.adjoint(y))
+
+
+def _through_windows(scene: Scene, operators: dict) -> dict:
+    """The operators with each camera's blocked voxels masked, where the scene has windows."""
+    if not scene.windows:
+        return operators
+    pts = voxel_centers(scene.volume)
+    return {n: ThroughWindows(op, line_of_sight_open(scene, pts, scene.camera(n).position))
+            for n, op in operators.items()}
 
 
 class Hessian:

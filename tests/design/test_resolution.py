@@ -179,3 +179,30 @@ def test_progress_steps_and_cancels(tiny):
     prog.cancel()
     with pytest.raises(Cancelled):
         design.predict_resolution(sc, 8, design=dp, progress=prog)
+
+
+def test_a_camera_behind_the_wall_adds_nothing_to_the_resolution():
+    """A window only the left camera looks through: the prediction is the left camera's alone."""
+    d = two_cameras(shape=(6, 6, 6), voxel=5.0, pixels=16, k=2)
+    left = Scene.from_dict(d).camera("left")
+    # a window across the left camera's lines of sight, 100 mm in front of the volume's centre
+    toward = np.asarray(left.position) / np.linalg.norm(left.position)
+    d["window"] = [{"name": "port", "center": (100.0 * toward).tolist(), "normal": toward.tolist(),
+                    "size": [60.0, 60.0]}]
+    walled = Scene.from_dict(d)
+    cov = design.coverage(walled)
+    unwalled = design.coverage(Scene.from_dict(two_cameras(shape=(6, 6, 6), voxel=5.0, pixels=16, k=2)))
+    assert (cov.seen["left"] == unwalled.seen["left"]).all() and cov.seen["left"].any()
+    assert not cov.seen["right"].any() and unwalled.seen["right"].any()
+    alone_d = two_cameras(shape=(6, 6, 6), voxel=5.0, pixels=16, k=2)
+    alone_d["camera"] = [c for c in alone_d["camera"] if c["name"] == "left"]
+    alone = Scene.from_dict(alone_d)
+    pts = np.array([[2, 3, 3], [3, 2, 2]])
+    assert design.design_problem(walled, backend="csr").blind == ["right"]
+    got = design.predict_resolution(walled, pts, backend="csr", tol=1e-8, noise_tol=1e-8)
+    expected = design.predict_resolution(alone, pts, backend="csr", tol=1e-8, noise_tol=1e-8)
+    np.testing.assert_allclose(got.fwhm, expected.fwhm, rtol=1e-4)
+    np.testing.assert_allclose(got.noise, expected.noise, rtol=1e-4)
+    open_scene = design.predict_resolution(Scene.from_dict(two_cameras(shape=(6, 6, 6), voxel=5.0, pixels=16, k=2)),
+                                           pts, backend="csr", tol=1e-8)
+    assert not np.allclose(open_scene.fwhm, got.fwhm, rtol=1e-2)      # without the wall the right camera counts
