@@ -8,7 +8,7 @@
     flame-tomography demo [--out DIR]
     flame-tomography calibrate-cameras SCENE --images DIR --target T.toml --out OUT.toml [--cameras a,b]
                                        [--intrinsics] [--undistort DIR] [--refine-from-flame DIR]
-    flame-tomography study angular SCENE | study reconstruction
+    flame-tomography study angular SCENE | study reconstruction | study quality [--phantoms ...] [--variants ...]
     flame-tomography bench [--problem small|medium|paper|authors] | --reconstruction | --sequence | --scaling N...
                                                       (--reconstruction: images on disk to recon.vdb, by phase)
 
@@ -202,6 +202,15 @@ def cmd_study_reconstruction(args) -> int:
     return 0
 
 
+def cmd_study_quality(args) -> int:
+    from ..experiments.quality_study import quality_study
+    report = quality_study(args.out, args.phantoms, args.variants, args.setup, args.every,
+                           args.cache, args.device)
+    print(report["table"])
+    print(f"results: {Path(args.out) / 'quality_study.json'}")
+    return 0
+
+
 def cmd_bench(args) -> int:
     from ..experiments.bench import bench_assembled, build_only, reconstruction_bench, run_bench, scaling_series
     if args.sequence:
@@ -279,6 +288,21 @@ def build_parser() -> argparse.ArgumentParser:
     sr.add_argument("--device", default=None, help=DEVICE_HELP)
     sr.add_argument("--quick", action="store_true", help="fewer iterations (a smoke run)")
     sr.set_defaults(func=cmd_study_reconstruction)
+    sq = stsub.add_parser("quality", help="issue 8: what caps the quality on tracer data; variants of the "
+                                          "defaults (known gains, iterations, β, support, potential, subsets)")
+    sq.add_argument("--phantoms", nargs="+", choices=("plume", "torch"), default=["plume"])
+    sq.add_argument("--variants", nargs="+", default=["defaults"],
+                    help="variants of the default settings (experiments/quality_study.py VARIANTS: defaults, "
+                         "'known gains', 'iterations 400', beta×0.3, beta×3, 'support none', huber, "
+                         "'subsets 4'; default: defaults)")
+    sq.add_argument("--setup", choices=("issue", "small"), default="issue",
+                    help="issue: the issue's 40³ set-up (default); small: the test suite's 24³")
+    sq.add_argument("--every", type=_positive_int, default=50,
+                    help="print the cost and the iterate's Dice and correlation every N iterations (default 50)")
+    sq.add_argument("--cache", default=None, help="folder of the traced images (default: beside --out)")
+    sq.add_argument("--out", default="out/study_quality")
+    sq.add_argument("--device", default=None, help=DEVICE_HELP)
+    sq.set_defaults(func=cmd_study_quality)
 
     b = sub.add_parser("bench", help="time forward/adjoint against the CSR matrix (not a test)")
     b.add_argument("--problem", choices=("small", "medium", "paper", "authors"), default="small",

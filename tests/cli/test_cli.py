@@ -30,6 +30,7 @@ COMMANDS = {
                              "--iterations", "--backend", "--device", "--quiet"},
     "study angular": {"--camera", "--sizes", "--reference", "--out", "--device"},
     "study reconstruction": {"--out", "--backend", "--device", "--quick"},
+    "study quality": {"--phantoms", "--variants", "--setup", "--every", "--cache", "--out", "--device"},
     "calibrate-cameras": {"--images", "--target", "--out", "--cameras", "--intrinsics", "--undistort",
                           "--refine-from-flame", "--backend", "--device"},
 }
@@ -203,6 +204,15 @@ def test_study_angular_through_the_cli(tmp_path, capsys):
     result = json.loads((out / "angular_study.json").read_text())
     assert result["camera"] == "plen" and [r["basis"] for r in result["rows"]] == ["dirac", "pillbox"]
     assert (out / "angular_study.png").is_file()
+
+
+def test_study_quality_names_an_unknown_variant(tmp_path, capsys):
+    """A misspelt variant is one line naming it and the ones there are, before anything is traced."""
+    assert main(["study", "quality", "--variants", "defaults", "beta*3", "--cache", str(tmp_path / "cache"),
+                 "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert "unknown variant(s) beta*3" in err and "beta×3" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "cache").exists()
 
 
 @pytest.mark.slow

@@ -1,0 +1,129 @@
+"""What caps the reconstruction's quality on independent data (issue 8;
+``flame-tomography study quality``).
+
+The issue's set-up (``recorded.ISSUE``: 40³, a 400² plenoptic camera head-on, 160² single-lens
+cameras at −30° and +35°, tracer images of a phantom at 80³, gains 0.8 and 1.25, read noise of
+0.5 %) is traced once (cached) and reconstructed with variants of the default settings.  Each
+row: Dice of the 40 % isosurfaces, correlation, relative L2 and sum ratio against the truth,
+the estimated gains, seconds; every ``every`` iterations the cost and the shape measures of the
+iterate (Dice and correlation do not depend on the volume's scale), so one long run answers
+whether more iterations help.
+"""
+from __future__ import annotations
+
+import dataclasses
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..backend.io import write_json
+from ..backend.metrics import correlation, dice, quality
+from ..backend.scene import Scene, SceneError
+from ..backend.solver import reconstruct
+from . import recorded
+
+#: name -> (settings changed, reconstruct keywords); "beta×k" multiplies the default β
+VARIANTS: dict[str, tuple[dict, dict]] = {
+    "defaults": ({}, {}),
+    "known gains": ({}, {"gains": "true"}),
+    "iterations 400": ({"iterations": 400}, {}),
+    "beta×0.3": ({"beta": 0.3}, {}),
+    "beta×3": ({"beta": 3.0}, {}),
+    "support none": ({"support": "none"}, {}),
+    "huber": ({"potential": "huber"}, {}),
+    "subsets 4": ({"subsets": 4}, {}),
+}
+SETUPS = {"issue": recorded.ISSUE, "small": recorded.SMALL}
+
+
+def variant_settings(base, changes: dict):
+    """The default ``base`` settings with ``changes`` (``beta``: a factor on the default)."""
+    changes = dict(changes)
+    if "beta" in changes:
+        changes["beta"] = base.beta * changes["beta"]
+    return dataclasses.replace(base, **changes)
+
+
+class _Trace:
+    """Checkpoint callback: the cost and the shape measures every ``every`` iterations."""
+
+    def __init__(self, truth: np.ndarray, every: int, t0: float, echo):
+        self.truth, self.every, self.t0, self.echo, self.rows = truth, every, t0, echo, []
+
+    def __call__(self, state):
+        if state.iteration % self.every and not state.final:
+            return
+        if self.rows and self.rows[-1]["iteration"] == state.iteration:
+            return
+        x = np.asarray(state.x, np.float64).reshape(self.truth.shape)
+        row = {"iteration": int(state.iteration), "cost": float(state.cost_x),
+               "dice_40": dice(x, self.truth, 0.4), "correlation": correlation(x, self.truth),
+               "seconds": time.perf_counter() - self.t0}
+        self.rows.append(row)
+        self.echo(f"    it {row['iteration']:4d}  cost {row['cost']:.6g}  Dice {row['dice_40']:.3f}  "
+                  f"corr {row['correlation']:.3f}  ({row['seconds']:.0f} s)")
+
+
+def run_variant(rec: recorded.Recording, name: str, every: int = 50, device=None, assembly_cache=None,
+                echo=print) -> dict:
+    """Reconstruct ``rec`` with variant ``name`` of the defaults; its row of the table."""
+    if name not in VARIANTS:
+        raise SceneError(f"quality study: unknown variant {name!r}; expected one of {', '.join(VARIANTS)}")
+    changes, kwargs = VARIANTS[name]
+    scene = Scene.from_dict(rec.scene)
+    settings = variant_settings(scene.reconstruction, changes)
+    kwargs = dict(kwargs)
+    if kwargs.get("gains") == "true":
+        kwargs["gains"] = dict(rec.gains)
+    echo(f"  {rec.phantom}, {name}: {settings.iterations} iterations, β {settings.beta:g}, "
+         f"potential {settings.potential}, subsets {settings.subsets}, support {settings.support}")
+    t0 = time.perf_counter()
+    trace = _Trace(rec.truth, every, t0, echo)
+    result = reconstruct(scene, rec.images, settings=settings, device=device, checkpoint=trace,
+                         checkpoint_every=every, assembly_cache=assembly_cache, **kwargs)
+    seconds = time.perf_counter() - t0
+    q = quality(result.volume, rec.truth)
+    return {"phantom": rec.phantom, "variant": name, **q, "gains": {n: float(result.gains[n]) for n in rec.gains},
+            "seconds": seconds, "iterations": result.iterations_done, "trace": trace.rows,
+            "support_voxels": result.info["support"].get("voxels")}
+
+
+def table(rows: list[dict], cameras) -> str:
+    head = "| phantom | variant | Dice | correlation | relative L2 | sum ratio | gains | s |"
+    lines = [head, "|" + "---|" * 8]
+    for r in rows:
+        gains = ", ".join(f"{r['gains'][n]:.3f}" for n in cameras[1:])
+        lines.append(f"| {r['phantom']} | {r['variant']} | {r['dice_40']:.3f} | {r['correlation']:.3f} | "
+                     f"{r['relative_l2']:.3f} | {r['sum_ratio']:.3f} | {gains} | {r['seconds']:.0f} |")
+    return "\n".join(lines)
+
+
+def quality_study(out_dir="out/study_quality", phantoms=("plume",), variants=("defaults",), setup: str = "issue",
+                  every: int = 50, cache_dir=None, device=None, echo=print) -> dict:
+    """Each phantom's tracer data (traced once, kept in ``cache_dir``, default beside
+    ``out_dir``) reconstructed with each variant; the report (also ``quality_study.json``,
+    rewritten after every run so an interrupted study keeps what it measured)."""
+    if setup not in SETUPS:
+        raise SceneError(f"quality study: unknown set-up {setup!r}; expected one of {', '.join(SETUPS)}")
+    unknown = [v for v in variants if v not in VARIANTS]
+    if unknown:
+        raise SceneError(f"quality study: unknown variant(s) {', '.join(unknown)}; expected {', '.join(VARIANTS)}")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    cache = Path(cache_dir) if cache_dir is not None else out.resolve().parent / ".render_cache"
+    # assembled matrices reused across runs (FLAME_TOMOGRAPHY_CACHE wins when set)
+    assembly = Path(os.environ["FLAME_TOMOGRAPHY_CACHE"]) if os.environ.get("FLAME_TOMOGRAPHY_CACHE") \
+        else cache / "assembled"
+    rows: list[dict] = []
+    report = {"setup": dataclasses.asdict(SETUPS[setup]), "rows": rows, "table": ""}
+    for kind in phantoms:
+        t0 = time.perf_counter()
+        rec = recorded.make_data(kind, SETUPS[setup], cache)
+        echo(f"{kind}: data in {time.perf_counter() - t0:.0f} s (cached: {rec.cached})")
+        for name in variants:
+            rows.append(run_variant(rec, name, every, device, assembly, echo))
+            report["table"] = table(rows, rec.cameras)
+            write_json(out / "quality_study.json", report)
+    return report
