@@ -20,8 +20,8 @@ import numpy as np
 
 from ..backend.io import write_json
 from ..backend.metrics import correlation, dice, quality
-from ..backend.scene import Scene, SceneError
-from ..backend.solver import reconstruct
+from ..backend.scene import ReconstructionSettings, Scene, SceneError
+from ..backend.solver import build_problem, reconstruct
 from . import recorded
 
 #: name -> (settings changed, reconstruct keywords); "beta×k" multiplies the default β
@@ -29,20 +29,58 @@ VARIANTS: dict[str, tuple[dict, dict]] = {
     "defaults": ({}, {}),
     "known gains": ({}, {"gains": "true"}),
     "iterations 400": ({"iterations": 400}, {}),
+    "beta×0.1": ({"beta": 0.1}, {}),
     "beta×0.3": ({"beta": 0.3}, {}),
     "beta×3": ({"beta": 3.0}, {}),
     "support none": ({"support": "none"}, {}),
+    "unit weights": ({}, {"noise_weights": False}),
     "huber": ({"potential": "huber"}, {}),
+    "huber beta×3": ({"potential": "huber", "beta": 3.0}, {}),
     "subsets 4": ({"subsets": 4}, {}),
 }
 SETUPS = {"issue": recorded.ISSUE, "small": recorded.SMALL}
+
+
+def parse_variant(name: str) -> tuple[dict, dict]:
+    """A ``VARIANTS`` name, or ``key=value`` words of ``[reconstruction]`` keys (``beta=×3``: a
+    factor on the default β) and ``gains=true`` (the true gains held), ``weights=unit`` (no noise
+    model), e.g. ``"potential=huber beta=×10 delta=0.03"``."""
+    if name in VARIANTS:
+        return VARIANTS[name]
+    fields = {f.name: f.type for f in dataclasses.fields(ReconstructionSettings)}
+    changes: dict = {}
+    kwargs: dict = {}
+    for word in name.split():
+        key, _, value = word.partition("=")
+        if key == "gains" and value == "true":
+            kwargs["gains"] = "true"
+        elif key == "weights" and value == "unit":
+            kwargs["noise_weights"] = False
+        elif key == "beta" and value.startswith("×"):
+            changes["beta"] = _number(name, value[1:])
+        elif key in fields and value:
+            changes[key] = value if key in ("potential", "support") else _number(name, value)
+        else:
+            raise SceneError(f"quality study: unknown variant(s) {name}; expected one of {', '.join(VARIANTS)} "
+                             f"or key=value words (e.g. 'potential=huber beta=×10')")
+        if key == "beta" and not value.startswith("×"):
+            changes["beta"] = ("absolute", changes["beta"])
+    return changes, kwargs
+
+
+def _number(name: str, text: str):
+    try:
+        return int(text) if text.isdigit() else float(text)
+    except ValueError:
+        raise SceneError(f"quality study: variant {name!r}: {text!r} is not a number") from None
 
 
 def variant_settings(base, changes: dict):
     """The default ``base`` settings with ``changes`` (``beta``: a factor on the default)."""
     changes = dict(changes)
     if "beta" in changes:
-        changes["beta"] = base.beta * changes["beta"]
+        b = changes["beta"]
+        changes["beta"] = b[1] if isinstance(b, tuple) else base.beta * b
     return dataclasses.replace(base, **changes)
 
 
@@ -66,12 +104,31 @@ class _Trace:
                   f"corr {row['correlation']:.3f}  ({row['seconds']:.0f} s)")
 
 
+class DataFit:
+    """χ² per pixel of each camera, ``mean(w (y − g A x)²)`` over the weighted pixels, with the
+    default noise weights: about 1 where a volume explains the data to the noise."""
+
+    def __init__(self, rec: recorded.Recording, device=None, assembly_cache=None):
+        self.problem = build_problem(Scene.from_dict(rec.scene), rec.images, device=device,
+                                     assembly_cache=assembly_cache)
+        a = self.problem.arrays
+        self.data = [(c.name, np.asarray(a.get(c.y), np.float64), np.asarray(a.get(c.w), np.float64))
+                     for c in self.problem.cams]
+
+    def __call__(self, volume: np.ndarray, gains: dict) -> dict:
+        a = self.problem.arrays
+        P = self.problem.project(a.put(np.asarray(volume, a.dtype)))
+        out = {}
+        for (name, y, w), p in zip(self.data, P):
+            r = y - gains[name] * np.asarray(a.get(p), np.float64)
+            out[name] = float(np.sum(w * r * r) / max(1, np.count_nonzero(w)))
+        return out
+
+
 def run_variant(rec: recorded.Recording, name: str, every: int = 50, device=None, assembly_cache=None,
-                echo=print) -> dict:
+                echo=print, fit: DataFit | None = None) -> dict:
     """Reconstruct ``rec`` with variant ``name`` of the defaults; its row of the table."""
-    if name not in VARIANTS:
-        raise SceneError(f"quality study: unknown variant {name!r}; expected one of {', '.join(VARIANTS)}")
-    changes, kwargs = VARIANTS[name]
+    changes, kwargs = parse_variant(name)
     scene = Scene.from_dict(rec.scene)
     settings = variant_settings(scene.reconstruction, changes)
     kwargs = dict(kwargs)
@@ -85,18 +142,22 @@ def run_variant(rec: recorded.Recording, name: str, every: int = 50, device=None
                          checkpoint_every=every, assembly_cache=assembly_cache, **kwargs)
     seconds = time.perf_counter() - t0
     q = quality(result.volume, rec.truth)
+    if fit is not None:
+        q["chi2_per_pixel"] = fit(result.volume, result.gains)
     return {"phantom": rec.phantom, "variant": name, **q, "gains": {n: float(result.gains[n]) for n in rec.gains},
-            "seconds": seconds, "iterations": result.iterations_done, "trace": trace.rows,
+            "seconds": seconds, "iterations": result.iterations_done, "scale": result.scale, "trace": trace.rows,
             "support_voxels": result.info["support"].get("voxels")}
 
 
 def table(rows: list[dict], cameras) -> str:
-    head = "| phantom | variant | Dice | correlation | relative L2 | sum ratio | gains | s |"
-    lines = [head, "|" + "---|" * 8]
+    head = (f"| phantom | variant | Dice | correlation | relative L2 | sum ratio | gains | "
+            f"χ²/pixel ({', '.join(cameras)}) | s |")
+    lines = [head, "|" + "---|" * 9]
     for r in rows:
         gains = ", ".join(f"{r['gains'][n]:.3f}" for n in cameras[1:])
+        chi2 = ", ".join(f"{r['chi2_per_pixel'][n]:.2f}" for n in cameras) if r.get("chi2_per_pixel") else ""
         lines.append(f"| {r['phantom']} | {r['variant']} | {r['dice_40']:.3f} | {r['correlation']:.3f} | "
-                     f"{r['relative_l2']:.3f} | {r['sum_ratio']:.3f} | {gains} | {r['seconds']:.0f} |")
+                     f"{r['relative_l2']:.3f} | {r['sum_ratio']:.3f} | {gains} | {chi2} | {r['seconds']:.0f} |")
     return "\n".join(lines)
 
 
@@ -107,9 +168,8 @@ def quality_study(out_dir="out/study_quality", phantoms=("plume",), variants=("d
     rewritten after every run so an interrupted study keeps what it measured)."""
     if setup not in SETUPS:
         raise SceneError(f"quality study: unknown set-up {setup!r}; expected one of {', '.join(SETUPS)}")
-    unknown = [v for v in variants if v not in VARIANTS]
-    if unknown:
-        raise SceneError(f"quality study: unknown variant(s) {', '.join(unknown)}; expected {', '.join(VARIANTS)}")
+    for v in variants:
+        parse_variant(v)           # a bad name fails before anything is traced
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     cache = Path(cache_dir) if cache_dir is not None else out.resolve().parent / ".render_cache"
@@ -121,9 +181,13 @@ def quality_study(out_dir="out/study_quality", phantoms=("plume",), variants=("d
     for kind in phantoms:
         t0 = time.perf_counter()
         rec = recorded.make_data(kind, SETUPS[setup], cache)
-        echo(f"{kind}: data in {time.perf_counter() - t0:.0f} s (cached: {rec.cached})")
+        fit = DataFit(rec, device, assembly)
+        truth_fit = fit(rec.truth, rec.gains)     # the floor: the truth on the grid, the true gains
+        echo(f"{kind}: data in {time.perf_counter() - t0:.0f} s (cached: {rec.cached}); χ²/pixel of the truth "
+             + ", ".join(f"{n} {v:.2f}" for n, v in truth_fit.items()))
+        report.setdefault("truth_chi2_per_pixel", {})[kind] = truth_fit
         for name in variants:
-            rows.append(run_variant(rec, name, every, device, assembly, echo))
+            rows.append(run_variant(rec, name, every, device, assembly, echo, fit))
             report["table"] = table(rows, rec.cameras)
             write_json(out / "quality_study.json", report)
     return report
