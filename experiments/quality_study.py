@@ -21,6 +21,7 @@ import numpy as np
 from ..backend.io import write_json
 from ..backend.metrics import correlation, dice, quality
 from ..backend.scene import ReconstructionSettings, Scene, SceneError
+from ..backend.schema import validate_reconstruction
 from ..backend.solver import build_problem, reconstruct
 from . import recorded
 
@@ -44,7 +45,10 @@ SETUPS = {"issue": recorded.ISSUE, "small": recorded.SMALL}
 def parse_variant(name: str) -> tuple[dict, dict]:
     """A ``VARIANTS`` name, or ``key=value`` words of ``[reconstruction]`` keys (``beta=×3``: a
     factor on the default β) and ``gains=true`` (the true gains held), ``weights=unit`` (no noise
-    model), e.g. ``"potential=huber beta=×10 delta=0.03"``."""
+    model), e.g. ``"potential=huber beta=×10 delta=0.03"``.  Diagnostics (the project's model
+    makes the images, so they say what caps the quality, never how good it is): ``images=model40``
+    the model's images of the truth on the grid, ``images=model80`` of the phantom on the fine
+    grid, each with the gains and the same noise as the tracer's images."""
     if name in VARIANTS:
         return VARIANTS[name]
     fields = {f.name: f.type for f in dataclasses.fields(ReconstructionSettings)}
@@ -56,6 +60,8 @@ def parse_variant(name: str) -> tuple[dict, dict]:
             kwargs["gains"] = "true"
         elif key == "weights" and value == "unit":
             kwargs["noise_weights"] = False
+        elif key == "images" and value in ("model40", "model80"):
+            kwargs["images"] = value
         elif key == "beta" and value.startswith("×"):
             changes["beta"] = _number(name, value[1:])
         elif key in fields and value:
@@ -125,6 +131,17 @@ class DataFit:
         return out
 
 
+def model_images(rec: recorded.Recording, which: str, device=None) -> dict:
+    """The tracer's images with the tracer's clean image replaced by the model's (``which``:
+    model40, of the truth on the grid; model80, of the phantom on the fine grid): the same
+    gains and noise draw, no mismatch between renderer and model (model40: none at all)."""
+    from ..backend.simulate import image_volume
+    scene = Scene.from_dict(rec.scene)
+    x, grid = (rec.truth, scene.volume) if which == "model40" else (rec.truth_fine, rec.fine_grid)
+    made, _ = image_volume(scene, np.asarray(x, np.float32), grid, device=device)
+    return {n: (rec.images[n] + rec.gains[n] * (made[n] - rec.clean[n])).astype(np.float32) for n in rec.cameras}
+
+
 def run_variant(rec: recorded.Recording, name: str, every: int = 50, device=None, assembly_cache=None,
                 echo=print, fit: DataFit | None = None) -> dict:
     """Reconstruct ``rec`` with variant ``name`` of the defaults; its row of the table."""
@@ -134,15 +151,18 @@ def run_variant(rec: recorded.Recording, name: str, every: int = 50, device=None
     kwargs = dict(kwargs)
     if kwargs.get("gains") == "true":
         kwargs["gains"] = dict(rec.gains)
+    images = rec.images
+    if "images" in kwargs:
+        images = model_images(rec, kwargs.pop("images"), device)
     echo(f"  {rec.phantom}, {name}: {settings.iterations} iterations, β {settings.beta:g}, "
          f"potential {settings.potential}, subsets {settings.subsets}, support {settings.support}")
     t0 = time.perf_counter()
     trace = _Trace(rec.truth, every, t0, echo)
-    result = reconstruct(scene, rec.images, settings=settings, device=device, checkpoint=trace,
+    result = reconstruct(scene, images, settings=settings, device=device, checkpoint=trace,
                          checkpoint_every=every, assembly_cache=assembly_cache, **kwargs)
     seconds = time.perf_counter() - t0
     q = quality(result.volume, rec.truth)
-    if fit is not None:
+    if fit is not None and images is rec.images:      # the fit is to the tracer's images
         q["chi2_per_pixel"] = fit(result.volume, result.gains)
     return {"phantom": rec.phantom, "variant": name, **q, "gains": {n: float(result.gains[n]) for n in rec.gains},
             "seconds": seconds, "iterations": result.iterations_done, "scale": result.scale, "trace": trace.rows,
@@ -168,8 +188,8 @@ def quality_study(out_dir="out/study_quality", phantoms=("plume",), variants=("d
     rewritten after every run so an interrupted study keeps what it measured)."""
     if setup not in SETUPS:
         raise SceneError(f"quality study: unknown set-up {setup!r}; expected one of {', '.join(SETUPS)}")
-    for v in variants:
-        parse_variant(v)           # a bad name fails before anything is traced
+    for v in variants:             # a bad variant fails before anything is traced
+        validate_reconstruction(variant_settings(ReconstructionSettings(), parse_variant(v)[0]))
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     cache = Path(cache_dir) if cache_dir is not None else out.resolve().parent / ".render_cache"
