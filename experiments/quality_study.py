@@ -48,7 +48,8 @@ def parse_variant(name: str) -> tuple[dict, dict]:
     model), e.g. ``"potential=huber beta=×10 delta=0.03"``.  Diagnostics (the project's model
     makes the images, so they say what caps the quality, never how good it is): ``images=model40``
     the model's images of the truth on the grid, ``images=model80`` of the phantom on the fine
-    grid, each with the gains and the same noise as the tracer's images."""
+    grid, each with the gains and the same noise as the tracer's images; with them ``cameras=N``
+    adds single-lens cameras up to N (``EXTRA_YAWS``)."""
     if name in VARIANTS:
         return VARIANTS[name]
     fields = {f.name: f.type for f in dataclasses.fields(ReconstructionSettings)}
@@ -62,6 +63,8 @@ def parse_variant(name: str) -> tuple[dict, dict]:
             kwargs["noise_weights"] = False
         elif key == "images" and value in ("model40", "model80"):
             kwargs["images"] = value
+        elif key == "cameras" and value.isdigit():
+            kwargs["cameras"] = int(value)
         elif key == "beta" and value.startswith("×"):
             changes["beta"] = _number(name, value[1:])
         elif key in fields and value:
@@ -71,6 +74,9 @@ def parse_variant(name: str) -> tuple[dict, dict]:
                              f"or key=value words (e.g. 'potential=huber beta=×10')")
         if key == "beta" and not value.startswith("×"):
             changes["beta"] = ("absolute", changes["beta"])
+    if "cameras" in kwargs and "images" not in kwargs:
+        raise SceneError(f"quality study: variant {name!r}: cameras=N needs images=model40 or images=model80 "
+                         f"(the added cameras have no tracer images)")
     return changes, kwargs
 
 
@@ -131,15 +137,30 @@ class DataFit:
         return out
 
 
-def model_images(rec: recorded.Recording, which: str, device=None) -> dict:
-    """The tracer's images with the tracer's clean image replaced by the model's (``which``:
-    model40, of the truth on the grid; model80, of the phantom on the fine grid): the same
-    gains and noise draw, no mismatch between renderer and model (model40: none at all)."""
+#: yaws of the single-lens cameras the ``cameras=N`` diagnostic adds (model40 images only)
+EXTRA_YAWS = (65.0, -70.0, 90.0)
+
+
+def model_images(rec: recorded.Recording, which: str, device=None, cameras: int = 0) -> tuple[Scene, dict]:
+    """(scene, images): the tracer's images with the tracer's clean image replaced by the
+    model's (``which``: model40, of the truth on the grid; model80, of the phantom on the fine
+    grid): the same gains and noise draw, no mismatch between renderer and model (model40:
+    none at all).  ``cameras`` > the set-up's: single-lens cameras at ``EXTRA_YAWS`` added,
+    their model images recorded with gain 1 and the set-up's noise."""
     from ..backend.simulate import image_volume
-    scene = Scene.from_dict(rec.scene)
+    d = {**rec.scene, "camera": list(rec.scene["camera"])}
+    extra = [f"extra{k}" for k in range(max(0, cameras - len(rec.cameras)))]
+    if len(extra) > len(EXTRA_YAWS):
+        raise SceneError(f"quality study: cameras={cameras}: at most {len(rec.cameras) + len(EXTRA_YAWS)}")
+    d["camera"] += [recorded.single_lens(n, yaw, rec.setup.single_pixels) for n, yaw in zip(extra, EXTRA_YAWS)]
+    scene = Scene.from_dict(d)
     x, grid = (rec.truth, scene.volume) if which == "model40" else (rec.truth_fine, rec.fine_grid)
     made, _ = image_volume(scene, np.asarray(x, np.float32), grid, device=device)
-    return {n: (rec.images[n] + rec.gains[n] * (made[n] - rec.clean[n])).astype(np.float32) for n in rec.cameras}
+    images = {n: (rec.images[n] + rec.gains[n] * (made[n] - rec.clean[n])).astype(np.float32) for n in rec.cameras}
+    rng = np.random.default_rng(rec.setup.seed)
+    for n in extra:
+        images[n] = recorded.record(made[n], 1.0, rng, rec.setup.read_noise, rec.setup.peak_photons)[0]
+    return scene, images
 
 
 def run_variant(rec: recorded.Recording, name: str, every: int = 50, device=None, assembly_cache=None,
@@ -153,7 +174,7 @@ def run_variant(rec: recorded.Recording, name: str, every: int = 50, device=None
         kwargs["gains"] = dict(rec.gains)
     images = rec.images
     if "images" in kwargs:
-        images = model_images(rec, kwargs.pop("images"), device)
+        scene, images = model_images(rec, kwargs.pop("images"), device, kwargs.pop("cameras", 0))
     echo(f"  {rec.phantom}, {name}: {settings.iterations} iterations, β {settings.beta:g}, "
          f"potential {settings.potential}, subsets {settings.subsets}, support {settings.support}")
     t0 = time.perf_counter()

@@ -15,11 +15,13 @@ def test_variants_change_the_defaults_as_named():
     assert variant_settings(base, parse_variant("beta×0.3")[0]).beta == pytest.approx(0.3 * base.beta)
     assert parse_variant("known gains") == ({}, {"gains": "true"})
     assert parse_variant("weights=unit images=model40")[1] == {"noise_weights": False, "images": "model40"}
+    assert parse_variant("images=model40 cameras=6")[1] == {"images": "model40", "cameras": 6}
     for name in VARIANTS:                  # every named variant gives valid settings
         variant_settings(base, parse_variant(name)[0])
 
 
-@pytest.mark.parametrize("bad", ["beta*3", "potential", "colour=red", "iterations=many", "images=cycles"])
+@pytest.mark.parametrize("bad", ["beta*3", "potential", "colour=red", "iterations=many", "images=cycles",
+                                 "cameras=6"])
 def test_a_bad_variant_is_named(bad):
     with pytest.raises(SceneError, match="quality study"):
         parse_variant(bad)
