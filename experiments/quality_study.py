@@ -100,7 +100,8 @@ class _Trace:
     """Checkpoint callback: the cost and the shape measures every ``every`` iterations."""
 
     def __init__(self, truth: np.ndarray, every: int, t0: float, echo):
-        self.truth, self.every, self.t0, self.echo, self.rows = truth, every, t0, echo, []
+        self.truth, self.every, self.t0, self.echo = truth, every, t0, echo
+        self.rows: list[dict] = []
 
     def __call__(self, state):
         if state.iteration % self.every and not state.final:
@@ -218,7 +219,9 @@ def quality_study(out_dir="out/study_quality", phantoms=("plume",), variants=("d
     assembly = Path(os.environ["FLAME_TOMOGRAPHY_CACHE"]) if os.environ.get("FLAME_TOMOGRAPHY_CACHE") \
         else cache / "assembled"
     rows: list[dict] = []
-    report = {"setup": dataclasses.asdict(SETUPS[setup]), "rows": rows, "table": ""}
+    truth_fits: dict = {}
+    report = {"setup": dataclasses.asdict(SETUPS[setup]), "truth_chi2_per_pixel": truth_fits, "rows": rows,
+              "table": ""}
     for kind in phantoms:
         t0 = time.perf_counter()
         rec = recorded.make_data(kind, SETUPS[setup], cache)
@@ -226,7 +229,7 @@ def quality_study(out_dir="out/study_quality", phantoms=("plume",), variants=("d
         truth_fit = fit(rec.truth, rec.gains)     # the floor: the truth on the grid, the true gains
         echo(f"{kind}: data in {time.perf_counter() - t0:.0f} s (cached: {rec.cached}); χ²/pixel of the truth "
              + ", ".join(f"{n} {v:.2f}" for n, v in truth_fit.items()))
-        report.setdefault("truth_chi2_per_pixel", {})[kind] = truth_fit
+        truth_fits[kind] = truth_fit
         for name in variants:
             rows.append(run_variant(rec, name, every, device, assembly, echo, fit))
             report["table"] = table(rows, rec.cameras)
