@@ -294,7 +294,9 @@ def build_parser() -> argparse.ArgumentParser:
     sq.add_argument("--variants", nargs="+", default=["defaults"],
                     help="variants of the default settings (experiments/quality_study.py VARIANTS: defaults, "
                          "'known gains', 'iterations 400', beta×0.1, beta×0.3, beta×3, 'support none', "
-                         "'unit weights', huber, 'huber beta×3', 'subsets 4'; default: defaults)")
+                         "'unit weights', huber, 'huber beta×3', 'subsets 4'; or key=value words: any "
+                         "[reconstruction] key, beta=×K, gains=true, weights=unit, and the diagnostics "
+                         "images=model40|model80 [cameras=N]; default: defaults)")
     sq.add_argument("--setup", choices=("issue", "small"), default="issue",
                     help="issue: the issue's 40³ set-up (default); small: the test suite's 24³")
     sq.add_argument("--every", type=_positive_int, default=50,

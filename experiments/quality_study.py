@@ -47,12 +47,13 @@ def parse_variant(name: str) -> tuple[dict, dict]:
     factor on the default β) and ``gains=true`` (the true gains held), ``weights=unit`` (no noise
     model), e.g. ``"potential=huber beta=×10 delta=0.03"``.  Diagnostics (the project's model
     makes the images, so they say what caps the quality, never how good it is): ``images=model40``
-    the model's images of the truth on the grid, ``images=model80`` of the phantom on the fine
-    grid, each with the gains and the same noise as the tracer's images; with them ``cameras=N``
-    adds single-lens cameras up to N (``EXTRA_YAWS``)."""
+    the model's images of the truth on the reconstruction grid (40³ in the issue's set-up),
+    ``images=model80`` of the phantom on the grid refined by 2, each with the gains and the
+    same noise as the tracer's images; with them ``cameras=N`` adds single-lens cameras up to N
+    (``EXTRA_YAWS``)."""
     if name in VARIANTS:
         return VARIANTS[name]
-    fields = {f.name: f.type for f in dataclasses.fields(ReconstructionSettings)}
+    fields = {f.name for f in dataclasses.fields(ReconstructionSettings)}
     changes: dict = {}
     kwargs: dict = {}
     for word in name.split():
@@ -65,15 +66,13 @@ def parse_variant(name: str) -> tuple[dict, dict]:
             kwargs["images"] = value
         elif key == "cameras" and value.isdigit():
             kwargs["cameras"] = int(value)
-        elif key == "beta" and value.startswith("×"):
-            changes["beta"] = _number(name, value[1:])
+        elif key == "beta" and value:      # ×k: a factor on the default; else the value itself
+            changes["beta"] = _number(name, value[1:]) if value.startswith("×") else ("absolute", _number(name, value))
         elif key in fields and value:
             changes[key] = value if key in ("potential", "support") else _number(name, value)
         else:
             raise SceneError(f"quality study: unknown variant(s) {name}; expected one of {', '.join(VARIANTS)} "
                              f"or key=value words (e.g. 'potential=huber beta=×10')")
-        if key == "beta" and not value.startswith("×"):
-            changes["beta"] = ("absolute", changes["beta"])
     if "cameras" in kwargs and "images" not in kwargs:
         raise SceneError(f"quality study: variant {name!r}: cameras=N needs images=model40 or images=model80 "
                          f"(the added cameras have no tracer images)")
@@ -88,7 +87,8 @@ def _number(name: str, text: str):
 
 
 def variant_settings(base, changes: dict):
-    """The default ``base`` settings with ``changes`` (``beta``: a factor on the default)."""
+    """The default ``base`` settings with ``changes`` (``beta``: a factor on the default, or
+    ``("absolute", value)``)."""
     changes = dict(changes)
     if "beta" in changes:
         b = changes["beta"]
@@ -138,7 +138,7 @@ class DataFit:
         return out
 
 
-#: yaws of the single-lens cameras the ``cameras=N`` diagnostic adds (model40 images only)
+#: yaws of the single-lens cameras the ``cameras=N`` diagnostic adds (model images only)
 EXTRA_YAWS = (65.0, -70.0, 90.0)
 
 
