@@ -31,3 +31,29 @@ def test_a_bad_value_fails_before_tracing(tmp_path):
     with pytest.raises(SceneError, match="potential"):
         quality_study(tmp_path / "out", variants=["potential=cubic"], cache_dir=tmp_path / "cache")
     assert not (tmp_path / "cache").exists()
+
+
+def test_study_quality_through_the_cli(render_cache, tmp_path, capsys):
+    """``study quality`` on the suite's 24³ tracer data (the session's cached images): the row
+    of the defaults, the iterate's shape measures every 50 iterations (scale-free, so the last
+    equals the result's), the χ² of the truth against the tracer's images (model mismatch: > 1)."""
+    import json
+
+    import recon_data as rd
+
+    from flame_tomography.backend.cli import main
+    ok, why = rd.opencl_available()
+    if not ok:
+        pytest.skip(why)
+    out = tmp_path / "study"
+    assert main(["study", "quality", "--setup", "small", "--phantoms", "torch", "--variants", "defaults",
+                 "--cache", str(render_cache), "--out", str(out)]) == 0
+    assert "| torch | defaults |" in capsys.readouterr().out
+    report = json.loads((out / "quality_study.json").read_text())
+    (row,) = report["rows"]
+    assert [t["iteration"] for t in row["trace"]] == [50, 100]
+    assert row["trace"][-1]["correlation"] == pytest.approx(row["correlation"], abs=1e-6)
+    assert row["trace"][-1]["dice_40"] == pytest.approx(row["dice_40"], abs=1e-6)
+    errors = {n: row["gains"][n] / rd.GAINS[n] - 1 for n in ("left", "right")}
+    assert not rd.shortfalls({**row, "gain_errors": errors})          # the suite's floor
+    assert all(v > 1.0 for v in report["truth_chi2_per_pixel"]["torch"].values())
