@@ -1,0 +1,237 @@
+"""What caps the reconstruction's quality on independent data (issue 8;
+``flame-tomography study quality``).
+
+The issue's set-up (``recorded.ISSUE``: 40³, a 400² plenoptic camera head-on, 160² single-lens
+cameras at −30° and +35°, tracer images of a phantom at 80³, gains 0.8 and 1.25, read noise of
+0.5 %) is traced once (cached) and reconstructed with variants of the default settings.  Each
+row: Dice of the 40 % isosurfaces, correlation, relative L2 and sum ratio against the truth,
+the estimated gains, seconds; every ``every`` iterations the cost and the shape measures of the
+iterate (Dice and correlation do not depend on the volume's scale), so one long run answers
+whether more iterations help.
+"""
+from __future__ import annotations
+
+import dataclasses
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..backend.io import write_json
+from ..backend.metrics import correlation, dice, quality
+from ..backend.scene import ReconstructionSettings, Scene, SceneError
+from ..backend.schema import validate_reconstruction
+from ..backend.solver import build_problem, reconstruct
+from . import recorded
+
+#: name -> (settings changed, reconstruct keywords); "beta×k" multiplies the default β
+VARIANTS: dict[str, tuple[dict, dict]] = {
+    "defaults": ({}, {}),
+    "known gains": ({}, {"gains": "true"}),
+    "iterations 400": ({"iterations": 400}, {}),
+    "beta×0.1": ({"beta": 0.1}, {}),
+    "beta×0.3": ({"beta": 0.3}, {}),
+    "beta×3": ({"beta": 3.0}, {}),
+    "support none": ({"support": "none"}, {}),
+    "unit weights": ({}, {"noise_weights": False}),
+    "huber": ({"potential": "huber"}, {}),
+    "huber beta×3": ({"potential": "huber", "beta": 3.0}, {}),
+    "subsets 4": ({"subsets": 4}, {}),
+}
+SETUPS = {"issue": recorded.ISSUE, "small": recorded.SMALL}
+
+
+def parse_variant(name: str) -> tuple[dict, dict]:
+    """A ``VARIANTS`` name, or ``key=value`` words of ``[reconstruction]`` keys (``beta=×3``: a
+    factor on the default β) and ``gains=true`` (the true gains held), ``weights=unit`` (no noise
+    model), e.g. ``"potential=huber beta=×10 delta=0.03"``.  Diagnostics (the project's model
+    makes the images, so they say what caps the quality, never how good it is): ``images=model40``
+    the model's images of the truth on the reconstruction grid (40³ in the issue's set-up),
+    ``images=model80`` of the phantom on the grid refined by 2, each with the gains and the
+    same noise as the tracer's images; with them ``cameras=N`` adds single-lens cameras up to N
+    (``EXTRA_YAWS``)."""
+    if name in VARIANTS:
+        return VARIANTS[name]
+    fields = {f.name for f in dataclasses.fields(ReconstructionSettings)}
+    changes: dict = {}
+    kwargs: dict = {}
+    for word in name.split():
+        key, _, value = word.partition("=")
+        if key == "gains" and value == "true":
+            kwargs["gains"] = "true"
+        elif key == "weights" and value == "unit":
+            kwargs["noise_weights"] = False
+        elif key == "images" and value in ("model40", "model80"):
+            kwargs["images"] = value
+        elif key == "cameras" and value.isdigit():
+            kwargs["cameras"] = int(value)
+        elif key == "beta" and value:      # ×k: a factor on the default; else the value itself
+            changes["beta"] = _number(name, value[1:]) if value.startswith("×") else ("absolute", _number(name, value))
+        elif key in fields and value:
+            changes[key] = value if key in ("potential", "support") else _number(name, value)
+        else:
+            raise SceneError(f"quality study: unknown variant(s) {name}; expected one of {', '.join(VARIANTS)} "
+                             f"or key=value words (e.g. 'potential=huber beta=×10')")
+    if "cameras" in kwargs and "images" not in kwargs:
+        raise SceneError(f"quality study: variant {name!r}: cameras=N needs images=model40 or images=model80 "
+                         f"(the added cameras have no tracer images)")
+    return changes, kwargs
+
+
+def _number(name: str, text: str):
+    try:
+        return int(text) if text.isdigit() else float(text)
+    except ValueError:
+        raise SceneError(f"quality study: variant {name!r}: {text!r} is not a number") from None
+
+
+def variant_settings(base, changes: dict):
+    """The default ``base`` settings with ``changes`` (``beta``: a factor on the default, or
+    ``("absolute", value)``)."""
+    changes = dict(changes)
+    if "beta" in changes:
+        b = changes["beta"]
+        changes["beta"] = b[1] if isinstance(b, tuple) else base.beta * b
+    return dataclasses.replace(base, **changes)
+
+
+class _Trace:
+    """Checkpoint callback: the cost and the shape measures every ``every`` iterations."""
+
+    def __init__(self, truth: np.ndarray, every: int, t0: float, echo):
+        self.truth, self.every, self.t0, self.echo = truth, every, t0, echo
+        self.rows: list[dict] = []
+
+    def __call__(self, state):
+        if state.iteration % self.every and not state.final:
+            return
+        if self.rows and self.rows[-1]["iteration"] == state.iteration:
+            return
+        x = np.asarray(state.x, np.float64).reshape(self.truth.shape)
+        row = {"iteration": int(state.iteration), "cost": float(state.cost_x),
+               "dice_40": dice(x, self.truth, 0.4), "correlation": correlation(x, self.truth),
+               "seconds": time.perf_counter() - self.t0}
+        self.rows.append(row)
+        self.echo(f"    it {row['iteration']:4d}  cost {row['cost']:.6g}  Dice {row['dice_40']:.3f}  "
+                  f"corr {row['correlation']:.3f}  ({row['seconds']:.0f} s)")
+
+
+class DataFit:
+    """χ² per pixel of each camera, ``mean(w (y − g A x)²)`` over the weighted pixels, with the
+    default noise weights: about 1 where a volume explains the data to the noise."""
+
+    def __init__(self, rec: recorded.Recording, device=None, assembly_cache=None):
+        self.problem = build_problem(Scene.from_dict(rec.scene), rec.images, device=device,
+                                     assembly_cache=assembly_cache)
+        a = self.problem.arrays
+        self.data = [(c.name, np.asarray(a.get(c.y), np.float64), np.asarray(a.get(c.w), np.float64))
+                     for c in self.problem.cams]
+
+    def __call__(self, volume: np.ndarray, gains: dict) -> dict:
+        a = self.problem.arrays
+        P = self.problem.project(a.put(np.asarray(volume, a.dtype)))
+        out = {}
+        for (name, y, w), p in zip(self.data, P):
+            r = y - gains[name] * np.asarray(a.get(p), np.float64)
+            out[name] = float(np.sum(w * r * r) / max(1, np.count_nonzero(w)))
+        return out
+
+
+#: yaws of the single-lens cameras the ``cameras=N`` diagnostic adds (model images only)
+EXTRA_YAWS = (65.0, -70.0, 90.0)
+
+
+def model_images(rec: recorded.Recording, which: str, device=None, cameras: int = 0) -> tuple[Scene, dict]:
+    """(scene, images): the tracer's images with the tracer's clean image replaced by the
+    model's (``which``: model40, of the truth on the grid; model80, of the phantom on the fine
+    grid): the same gains and noise draw, no mismatch between renderer and model (model40:
+    none at all).  ``cameras`` > the set-up's: single-lens cameras at ``EXTRA_YAWS`` added,
+    their model images recorded with gain 1 and the set-up's noise."""
+    from ..backend.simulate import image_volume
+    d = {**rec.scene, "camera": list(rec.scene["camera"])}
+    extra = [f"extra{k}" for k in range(max(0, cameras - len(rec.cameras)))]
+    if len(extra) > len(EXTRA_YAWS):
+        raise SceneError(f"quality study: cameras={cameras}: at most {len(rec.cameras) + len(EXTRA_YAWS)}")
+    d["camera"] += [recorded.single_lens(n, yaw, rec.setup.single_pixels) for n, yaw in zip(extra, EXTRA_YAWS)]
+    scene = Scene.from_dict(d)
+    x, grid = (rec.truth, scene.volume) if which == "model40" else (rec.truth_fine, rec.fine_grid)
+    made, _ = image_volume(scene, np.asarray(x, np.float32), grid, device=device)
+    images = {n: (rec.images[n] + rec.gains[n] * (made[n] - rec.clean[n])).astype(np.float32) for n in rec.cameras}
+    rng = np.random.default_rng(rec.setup.seed)
+    for n in extra:
+        images[n] = recorded.record(made[n], 1.0, rng, rec.setup.read_noise, rec.setup.peak_photons)[0]
+    return scene, images
+
+
+def run_variant(rec: recorded.Recording, name: str, every: int = 50, device=None, assembly_cache=None,
+                echo=print, fit: DataFit | None = None) -> dict:
+    """Reconstruct ``rec`` with variant ``name`` of the defaults; its row of the table."""
+    changes, kwargs = parse_variant(name)
+    scene = Scene.from_dict(rec.scene)
+    settings = variant_settings(scene.reconstruction, changes)
+    kwargs = dict(kwargs)
+    if kwargs.get("gains") == "true":
+        kwargs["gains"] = dict(rec.gains)
+    images = rec.images
+    if "images" in kwargs:
+        scene, images = model_images(rec, kwargs.pop("images"), device, kwargs.pop("cameras", 0))
+    echo(f"  {rec.phantom}, {name}: {settings.iterations} iterations, β {settings.beta:g}, "
+         f"potential {settings.potential}, subsets {settings.subsets}, support {settings.support}")
+    t0 = time.perf_counter()
+    trace = _Trace(rec.truth, every, t0, echo)
+    result = reconstruct(scene, images, settings=settings, device=device, checkpoint=trace,
+                         checkpoint_every=every, assembly_cache=assembly_cache, **kwargs)
+    seconds = time.perf_counter() - t0
+    q = quality(result.volume, rec.truth)
+    if fit is not None and images is rec.images:      # the fit is to the tracer's images
+        q["chi2_per_pixel"] = fit(result.volume, result.gains)
+    return {"phantom": rec.phantom, "variant": name, **q, "gains": {n: float(result.gains[n]) for n in rec.gains},
+            "seconds": seconds, "iterations": result.iterations_done, "scale": result.scale, "trace": trace.rows,
+            "support_voxels": result.info["support"].get("voxels")}
+
+
+def table(rows: list[dict], cameras) -> str:
+    head = (f"| phantom | variant | Dice | correlation | relative L2 | sum ratio | gains | "
+            f"χ²/pixel ({', '.join(cameras)}) | s |")
+    lines = [head, "|" + "---|" * 9]
+    for r in rows:
+        gains = ", ".join(f"{r['gains'][n]:.3f}" for n in cameras[1:])
+        chi2 = ", ".join(f"{r['chi2_per_pixel'][n]:.2f}" for n in cameras) if r.get("chi2_per_pixel") else ""
+        lines.append(f"| {r['phantom']} | {r['variant']} | {r['dice_40']:.3f} | {r['correlation']:.3f} | "
+                     f"{r['relative_l2']:.3f} | {r['sum_ratio']:.3f} | {gains} | {chi2} | {r['seconds']:.0f} |")
+    return "\n".join(lines)
+
+
+def quality_study(out_dir="out/study_quality", phantoms=("plume",), variants=("defaults",), setup: str = "issue",
+                  every: int = 50, cache_dir=None, device=None, echo=print) -> dict:
+    """Each phantom's tracer data (traced once, kept in ``cache_dir``, default beside
+    ``out_dir``) reconstructed with each variant; the report (also ``quality_study.json``,
+    rewritten after every run so an interrupted study keeps what it measured)."""
+    if setup not in SETUPS:
+        raise SceneError(f"quality study: unknown set-up {setup!r}; expected one of {', '.join(SETUPS)}")
+    for v in variants:             # a bad variant fails before anything is traced
+        validate_reconstruction(variant_settings(ReconstructionSettings(), parse_variant(v)[0]))
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    cache = Path(cache_dir) if cache_dir is not None else out.resolve().parent / ".render_cache"
+    # assembled matrices reused across runs (FLAME_TOMOGRAPHY_CACHE wins when set)
+    assembly = Path(os.environ["FLAME_TOMOGRAPHY_CACHE"]) if os.environ.get("FLAME_TOMOGRAPHY_CACHE") \
+        else cache / "assembled"
+    rows: list[dict] = []
+    truth_fits: dict = {}
+    report = {"setup": dataclasses.asdict(SETUPS[setup]), "truth_chi2_per_pixel": truth_fits, "rows": rows,
+              "table": ""}
+    for kind in phantoms:
+        t0 = time.perf_counter()
+        rec = recorded.make_data(kind, SETUPS[setup], cache)
+        fit = DataFit(rec, device, assembly)
+        truth_fit = fit(rec.truth, rec.gains)     # the floor: the truth on the grid, the true gains
+        echo(f"{kind}: data in {time.perf_counter() - t0:.0f} s (cached: {rec.cached}); χ²/pixel of the truth "
+             + ", ".join(f"{n} {v:.2f}" for n, v in truth_fit.items()))
+        truth_fits[kind] = truth_fit
+        for name in variants:
+            rows.append(run_variant(rec, name, every, device, assembly, echo, fit))
+            report["table"] = table(rows, rec.cameras)
+            write_json(out / "quality_study.json", report)
+    return report

@@ -1,0 +1,59 @@
+"""``study quality``'s variants (experiments/quality_study.py): the words a variant is made of
+and the settings they give; the study itself runs from the command line (minutes at 40³)."""
+import pytest
+
+from flame_tomography.backend.scene import ReconstructionSettings, SceneError
+from flame_tomography.experiments.quality_study import VARIANTS, parse_variant, quality_study, variant_settings
+
+
+def test_variants_change_the_defaults_as_named():
+    base = ReconstructionSettings()
+    s = variant_settings(base, parse_variant("potential=huber beta=×10 delta=0.03 iterations=300")[0])
+    assert (s.potential, s.beta, s.delta, s.iterations) == ("huber", pytest.approx(10 * base.beta), 0.03, 300)
+    assert s.support == base.support and s.subsets == base.subsets
+    assert variant_settings(base, parse_variant("beta=0.5")[0]).beta == 0.5          # absolute
+    assert variant_settings(base, parse_variant("beta×0.3")[0]).beta == pytest.approx(0.3 * base.beta)
+    assert parse_variant("known gains") == ({}, {"gains": "true"})
+    assert parse_variant("weights=unit images=model40")[1] == {"noise_weights": False, "images": "model40"}
+    assert parse_variant("images=model40 cameras=6")[1] == {"images": "model40", "cameras": 6}
+    for name in VARIANTS:                  # every named variant gives valid settings
+        variant_settings(base, parse_variant(name)[0])
+
+
+@pytest.mark.parametrize("bad", ["beta*3", "potential", "colour=red", "iterations=many", "images=cycles",
+                                 "cameras=6"])
+def test_a_bad_variant_is_named(bad):
+    with pytest.raises(SceneError, match="quality study"):
+        parse_variant(bad)
+
+
+def test_a_bad_value_fails_before_tracing(tmp_path):
+    with pytest.raises(SceneError, match="potential"):
+        quality_study(tmp_path / "out", variants=["potential=cubic"], cache_dir=tmp_path / "cache")
+    assert not (tmp_path / "cache").exists()
+
+
+def test_study_quality_through_the_cli(render_cache, tmp_path, capsys):
+    """``study quality`` on the suite's 24³ tracer data (the session's cached images): the row
+    of the defaults, the iterate's shape measures every 50 iterations (scale-free, so the last
+    equals the result's), the χ² of the truth against the tracer's images (model mismatch: > 1)."""
+    import json
+
+    import recon_data as rd
+
+    from flame_tomography.backend.cli import main
+    ok, why = rd.opencl_available()
+    if not ok:
+        pytest.skip(why)
+    out = tmp_path / "study"
+    assert main(["study", "quality", "--setup", "small", "--phantoms", "torch", "--variants", "defaults",
+                 "--cache", str(render_cache), "--out", str(out)]) == 0
+    assert "| torch | defaults |" in capsys.readouterr().out
+    report = json.loads((out / "quality_study.json").read_text())
+    (row,) = report["rows"]
+    assert [t["iteration"] for t in row["trace"]] == [50, 100]
+    assert row["trace"][-1]["correlation"] == pytest.approx(row["correlation"], abs=1e-6)
+    assert row["trace"][-1]["dice_40"] == pytest.approx(row["dice_40"], abs=1e-6)
+    errors = {n: row["gains"][n] / rd.GAINS[n] - 1 for n in ("left", "right")}
+    assert not rd.shortfalls({**row, "gain_errors": errors})          # the suite's floor
+    assert all(v > 1.0 for v in report["truth_chi2_per_pixel"]["torch"].values())
