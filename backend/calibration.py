@@ -707,6 +707,16 @@ def undistort_images(calibration: Calibration, images, folder: Path) -> dict:
     return out
 
 
+def check_output_scene(out: Path, scene_path: Path, error=None):
+    """Refuse an ``--out`` that is the input scene or a folder (raises ``error``, a
+    SceneError subclass): a calibration never overwrites what the user has."""
+    error = error or CalibrationError
+    if out.exists() and scene_path.exists() and out.resolve() == scene_path.resolve():
+        raise error(f"--out {str(out)!r} is the input scene; give a new file name (the input is never overwritten)")
+    if out.is_dir():
+        raise error(f"--out {str(out)!r} is a folder; give the .toml file to write")
+
+
 def write_calibration(calibration: Calibration, scene_path, out, undistort=None, extra: dict | None = None) -> dict:
     """The calibrated scene to ``out`` (atomically; never over ``scene_path``), and beside it
     ``<out stem>_calibration/``: ``report.json`` and ``corners_<camera>.png``; with
@@ -714,11 +724,7 @@ def write_calibration(calibration: Calibration, scene_path, out, undistort=None,
     from .io import atomic_write, write_json
     from .scene import Scene, dumps_toml
     out, scene_path = Path(out), Path(scene_path)
-    if out.exists() and scene_path.exists() and out.resolve() == scene_path.resolve():
-        raise CalibrationError(f"--out {str(out)!r} is the input scene; give a new file name (the input is never "
-                               f"overwritten)")
-    if out.is_dir():
-        raise CalibrationError(f"--out {str(out)!r} is a folder; give the .toml file to write")
+    check_output_scene(out, scene_path, CalibrationError)
     d = _rebased(calibration.scene.to_dict(), calibration.scene.base_dir, out.parent)
     Scene.from_dict(d, base_dir=out.parent)          # what is written reads back
     text = dumps_toml(d)

@@ -851,15 +851,11 @@ def _shift_types(fit: LatticeFit, shift: int, pattern: str, n: int) -> LatticeFi
 # -- writing --------------------------------------------------------------------------------------
 
 def write_white_calibration(cal: WhiteCalibration, scene_path, out) -> dict:
-    from .calibration import _rebased, _write_png, report_folder
+    from .calibration import _rebased, _write_png, check_output_scene, report_folder
     from .io import atomic_write, write_image, write_json
     from .scene import dumps_toml
     out, scene_path = Path(out), Path(scene_path)
-    if out.exists() and scene_path.exists() and out.resolve() == scene_path.resolve():
-        raise MicrolensCalibrationError(f"--out {str(out)!r} is the input scene; give a new file name (the input is "
-                                        f"never overwritten)")
-    if out.is_dir():
-        raise MicrolensCalibrationError(f"--out {str(out)!r} is a folder; give the .toml file to write")
+    check_output_scene(out, scene_path, MicrolensCalibrationError)
     folder = report_folder(out)
     written = {"scene": out, "weights": folder / f"{cal.camera}_weights.exr", "report": folder / "report.json",
                "picture": folder / f"{cal.camera}_white.png"}
