@@ -133,7 +133,8 @@ def _design_volume(scene, coll, vdb_path: Path, grid: str, values):
 
 def _ramp_material(name: str, grid: str, lo: float, hi: float):
     mat = bpy.data.materials.new(name)
-    mat.use_nodes = True
+    if bpy.app.version < (5, 0, 0):              # always on from 5.0 (the setter is deprecated)
+        mat.use_nodes = True
     nt = mat.node_tree
     nt.nodes.clear()
     attr = nt.nodes.new("ShaderNodeAttribute")
