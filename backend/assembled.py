@@ -702,6 +702,60 @@ class DeviceCSR:
         return y
 
 
+def host_threads() -> int:
+    """Threads of a host product: ``$FLAME_TOMOGRAPHY_THREADS``, else the cores this process may use."""
+    env = os.environ.get("FLAME_TOMOGRAPHY_THREADS", "").strip()
+    if env.isdigit() and int(env) > 0:
+        return int(env)
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
+_SPMV_POOL: Any = None
+#: below this many non-zeros a product is not worth splitting across threads
+SPLIT_NNZ = 1 << 20
+
+
+class HostCSR:
+    """``M @ x`` for a float32 CSR matrix on all the host's cores: rows in blocks of about equal
+    non-zeros, each block one scipy sparsetools product (it releases the GIL) into its slice of
+    ``y``.  Each row's sum is formed as ``M @ x`` forms it, so the result is bit-identical;
+    scipy's products are single-threaded and memory-bound, and the cores' combined bandwidth
+    is what the solver's products need."""
+
+    def __init__(self, M, threads: int | None = None):
+        self.M = M
+        n = threads or host_threads()
+        self.blocks: list[tuple[int, int]] = []
+        try:
+            from scipy.sparse import _sparsetools
+            self._matvec = _sparsetools.csr_matvec
+        except (ImportError, AttributeError):      # a scipy without it: the plain product
+            n = 1
+        if n > 1 and M.nnz >= SPLIT_NNZ:
+            cuts = np.searchsorted(M.indptr, np.linspace(0, M.nnz, n + 1)[1:-1])
+            edges = [0, *sorted({int(c) for c in cuts}), M.shape[0]]
+            self.blocks = [(a, b) for a, b in zip(edges[:-1], edges[1:]) if b > a]
+
+    def __matmul__(self, x: np.ndarray) -> np.ndarray:
+        M = self.M
+        if len(self.blocks) < 2:
+            return M @ x
+        global _SPMV_POOL
+        if _SPMV_POOL is None:
+            from concurrent.futures import ThreadPoolExecutor
+            _SPMV_POOL = ThreadPoolExecutor(max_workers=host_threads(), thread_name_prefix="ft-spmv")
+        y = np.zeros(M.shape[0], np.float32)
+        x = np.ascontiguousarray(x, np.float32)
+
+        def rows(block):
+            a, b = block
+            self._matvec(b - a, M.shape[1], M.indptr[a:b + 1], M.indices, M.data, x, y[a:b])
+
+        for f in [_SPMV_POOL.submit(rows, blk) for blk in self.blocks]:
+            f.result()
+        return y
+
+
 class AssembledOperator(LinearOperator):
     """``A`` as its assembled matrix: forward ``M x``, adjoint ``Mᵀ y`` with the transpose stored
     (CSR of ``Mᵀ``, so neither product needs atomics or a scatter).  On the host (scipy, float32)
@@ -719,6 +773,8 @@ class AssembledOperator(LinearOperator):
         self._dev = None
         if queue is not None:
             self._dev = (DeviceCSR(queue, self.matrix), DeviceCSR(queue, self.matrix_T))
+        else:
+            self._host = (HostCSR(self.matrix), HostCSR(self.matrix_T))
 
     @property
     def nbytes(self) -> int:
@@ -734,8 +790,7 @@ class AssembledOperator(LinearOperator):
                 out[...] = y
                 return out
             return y
-        M = self.matrix if which == 0 else self.matrix_T
-        y = (M @ np.asarray(a, np.float32).ravel()).reshape(out_shape)
+        y = (self._host[which] @ np.asarray(a, np.float32).ravel()).reshape(out_shape)
         if out is not None:
             out[...] = y
             return out

@@ -261,3 +261,17 @@ def test_reconstruct_assembled_equals_matrix_free(subsets, tmp_path):
     r = reconstruct(sc, images, settings=st, backend="assembled")
     assert _rel(r.volume, mf.volume) < 1e-4
     assert {n: c["backend"] for n, c in r.info["operators"].items()} == {"plen": "assembled", "cam": "assembled"}
+
+
+def test_host_product_on_several_threads_is_bit_identical():
+    """HostCSR splits the rows across threads; every row's sum is the plain product's."""
+    import scipy.sparse as sp
+
+    from flame_tomography.backend.assembled import HostCSR
+    rng = np.random.default_rng(3)
+    M = sp.random(5000, 3000, density=0.08, format="csr", random_state=rng, dtype=np.float32)
+    x = rng.standard_normal(3000).astype(np.float32)
+    split = HostCSR(M, threads=3)
+    assert len(split.blocks) == 3 and split.blocks[0][0] == 0 and split.blocks[-1][1] == 5000
+    assert np.array_equal(split @ x, M @ x)
+    assert np.array_equal(HostCSR(M, threads=1) @ x, M @ x)
