@@ -44,7 +44,7 @@ from typing import Any
 
 import numpy as np
 
-from .cameras import CameraPlan
+from .cameras import AngularCells, CameraPlan, StageFactory
 from .operators import LinearOperator
 from .rotation import Resampling
 from .transport import _entries
@@ -375,18 +375,14 @@ class ImageLayoutMatrix(_Stage):
         return sp.csr_matrix((np.ones(order.size), (np.arange(order.size), order)), shape=(order.size,) * 2)
 
 
-class AssemblyStages:
-    """The stage factory of ``Camera.stages`` whose stages are matrix builders."""
+class AssemblyStages(StageFactory):
+    """The stage factory of ``Camera.stages`` whose stages are matrix builders (the lenslets'
+    matrix is built after, and summed over, the light field's cells: no light field is held)."""
     resampling = ResamplingMatrix
     slices_to_image = SlicesToImageMatrix
     slices_to_light_field = SlicesToLightFieldMatrix
     lenslets = LensletsMatrix
     image_layout = ImageLayoutMatrix
-
-    def through_lenslets(self, plan: CameraPlan) -> list:
-        """``[lenslets, slices_to_light_field]``: the lenslets' matrix is built after (and
-        summed over) the light field's cells, so no light field is ever held here."""
-        return [self.lenslets(plan), self.slices_to_light_field(plan)]
 
 
 STAGES = AssemblyStages()
@@ -440,7 +436,7 @@ def _compact(M, dtype):
 
 # -- the cells of a camera without its plan ----------------------------------------------
 
-class CameraCells:
+class CameraCells(AngularCells):
     """What the solver asks of a camera besides its products (shapes, angular cells, their
     aperture weights and ordered subsets), from the camera alone: a matrix loaded from the
     cache needs no plan.  ``model()`` builds the float64 plan when a matrix must be
@@ -451,34 +447,7 @@ class CameraCells:
 
     def __init__(self, camera, grid):
         self.camera, self.grid = camera, grid
-        self.weights = camera.angular_grid.weights
         self._model = None
-
-    @property
-    def volume_shape(self) -> tuple[int, int, int]:
-        nx, ny, nz = (int(n) for n in self.grid.shape)
-        return nx, ny, nz
-
-    @property
-    def image_shape(self) -> tuple[int, int]:
-        return self.camera.image_shape
-
-    @property
-    def angular_shape(self) -> tuple[int, int]:
-        a, b = self.weights.shape
-        return a, b
-
-    def subset_weights(self, cells):
-        if cells is None:
-            return self.weights
-        cells = np.asarray(cells, bool)
-        if cells.shape != self.angular_shape:
-            raise ValueError(f"cells mask has shape {cells.shape}, expected {self.angular_shape}")
-        return self.weights * cells
-
-    def subsets(self, n: int):
-        from .lightfield import spread_subsets
-        return spread_subsets(self.weights, n)
 
     def model(self):
         if self._model is None:

@@ -9,8 +9,9 @@ OpenCL device.
 """
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -244,6 +245,61 @@ class PlenopticCamera(Camera):
     def stages(self, plan: CameraPlan, factory) -> list:
         # [lenslets, slices_to_light_field], or one stage where a back-end bounds the light field's memory
         return [factory.image_layout(plan)] + factory.through_lenslets(plan)
+
+
+class AngularCells:
+    """Shapes, angular cells, their aperture weights and ordered subsets of ``camera`` on
+    ``grid``: what the solver asks of a camera besides its products, shared by the built
+    model (``SystemModel``) and the camera of an assembled matrix (``assembled.CameraCells``)."""
+    camera: Camera
+    grid: Any
+
+    @property
+    def cell_weights(self) -> np.ndarray:
+        return self.camera.angular_grid.weights
+
+    @property
+    def volume_shape(self) -> tuple[int, int, int]:
+        nx, ny, nz = (int(n) for n in self.grid.shape)
+        return nx, ny, nz
+
+    @property
+    def image_shape(self) -> tuple[int, int]:
+        return self.camera.image_shape
+
+    @property
+    def angular_shape(self) -> tuple[int, int]:
+        """(n_ks, n_kt) angular cells; ``cells`` masks of this shape select ordered subsets."""
+        nks, nkt = self.cell_weights.shape
+        return nks, nkt
+
+    def subset_weights(self, cells) -> np.ndarray:
+        """Aperture weights restricted to a boolean mask of cells (None: all cells)."""
+        if cells is None:
+            return self.cell_weights
+        cells = np.asarray(cells, dtype=bool)
+        if cells.shape != self.angular_shape:
+            raise ValueError(f"cells mask has shape {cells.shape}, expected {self.angular_shape}")
+        return self.cell_weights * cells
+
+    def subsets(self, n: int) -> list[np.ndarray]:
+        """``n`` disjoint masks covering every cell once, each spread over the whole aperture
+        (``lightfield.spread_subsets``: cell (i, j) in subset (q·i + j) mod n)."""
+        from .lightfield import spread_subsets
+        return spread_subsets(self.cell_weights, n)
+
+
+class StageFactory:
+    """What ``Camera.stages`` builds its stages with; each back-end names its stage classes
+    (``resampling``, ``slices_to_image``, ``slices_to_light_field``, ``lenslets``,
+    ``image_layout``).  ``through_lenslets``: camera-frame volume → detector through the
+    microlens array, ``[lenslets, slices_to_light_field]`` (outermost first); a back-end that
+    bounds the light field's memory overrides it with one stage."""
+    lenslets: Callable[[CameraPlan], Any]
+    slices_to_light_field: Callable[[CameraPlan], Any]
+
+    def through_lenslets(self, plan: CameraPlan) -> list:
+        return [self.lenslets(plan), self.slices_to_light_field(plan)]
 
 
 CAMERA_KINDS: dict[str, type[Camera]] = {c.kind: c for c in (SingleLensCamera, PlenopticCamera)}

@@ -192,19 +192,25 @@ def index_sites(points: np.ndarray, params, pattern: str) -> tuple[np.ndarray, n
     return ab, miss
 
 
+def windows(shape, centres_rc: np.ndarray, half: int) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 2h+1, 2h+1) row and column indices of the pixels within ``half`` of each centre's
+    nearest pixel, clipped to the image: ``img[r, q]`` are the microimages' patches."""
+    rows, cols = shape
+    dr, dc = np.mgrid[-half:half + 1, -half:half + 1]
+    base = np.round(centres_rc).astype(np.int64)
+    return (np.clip(base[:, 0, None, None] + dr[None], 0, rows - 1),
+            np.clip(base[:, 1, None, None] + dc[None], 0, cols - 1))
+
+
 def subpixel_centres(image: np.ndarray, guess_rc: np.ndarray, spacing_px: float, iterations: int = 12):
     """(N, 2) float (row, col): each microimage's centre, by a centroid weighted with a
     Gaussian (σ = a quarter of the spacing) re-centred on the result until it stays (the
     centre of a symmetric spot, whatever the pixel phase)."""
     h = int(math.ceil(0.65 * spacing_px))
     sig2 = (0.25 * spacing_px) ** 2
-    rows, cols = image.shape
     c = np.array(guess_rc, float)
-    dr, dc = np.mgrid[-h:h + 1, -h:h + 1]
     for _ in range(iterations):
-        base = np.round(c).astype(np.int64)
-        r = np.clip(base[:, 0, None, None] + dr[None], 0, rows - 1)
-        q = np.clip(base[:, 1, None, None] + dc[None], 0, cols - 1)
+        r, q = windows(image.shape, c, h)
         v = image[r, q]
         yr, yc = r - c[:, 0, None, None], q - c[:, 1, None, None]
         g = v * np.exp(-(yr ** 2 + yc ** 2) / (2 * sig2))
@@ -526,12 +532,7 @@ def microimage_flux(img: np.ndarray, centres_rc: np.ndarray, spacing_px: float) 
     """Each microimage's light: the mean of ``img`` about its centre weighted by a Gaussian of
     0.35 spacings (a smooth window: a hard-edged one would count more or fewer pixels as the
     centre moves between them)."""
-    rows, cols = img.shape
-    h = int(math.ceil(0.9 * spacing_px))
-    dr, dc = np.mgrid[-h:h + 1, -h:h + 1]
-    base = np.round(centres_rc).astype(int)
-    r = np.clip(base[:, 0, None, None] + dr[None], 0, rows - 1)
-    q = np.clip(base[:, 1, None, None] + dc[None], 0, cols - 1)
+    r, q = windows(img.shape, centres_rc, int(math.ceil(0.9 * spacing_px)))
     dist2 = (r - centres_rc[:, 0, None, None]) ** 2 + (q - centres_rc[:, 1, None, None]) ** 2
     g = np.exp(-dist2 / (2 * (0.35 * spacing_px) ** 2))
     return (img[r, q] * g).sum(axis=(1, 2)) / g.sum(axis=(1, 2))
@@ -775,12 +776,7 @@ def type_sizes(img: np.ndarray, centres_rc: np.ndarray, ab: np.ndarray, pattern:
     so the types' microimages reach out differently.  Measured as the mean at 0.38–0.56
     spacings from the centre, in the directions between neighbours (where no neighbour's light
     reaches), over the mean within 0.25 spacings."""
-    rows, cols = img.shape
-    h = int(math.ceil(0.6 * spacing_px))
-    dr, dc = np.mgrid[-h:h + 1, -h:h + 1]
-    base = np.round(centres_rc).astype(int)
-    r = np.clip(base[:, 0, None, None] + dr[None], 0, rows - 1)
-    q = np.clip(base[:, 1, None, None] + dc[None], 0, cols - 1)
+    r, q = windows(img.shape, centres_rc, int(math.ceil(0.6 * spacing_px)))
     yr, yc = r - centres_rc[:, 0, None, None], q - centres_rc[:, 1, None, None]
     dist = np.hypot(yr, yc) / spacing_px
     period = math.pi / 3 if pattern == "hex" else math.pi / 2

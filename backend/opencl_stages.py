@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .cameras import CameraPlan
+from .cameras import CameraPlan, StageFactory
 from .opencl_model import DeviceContext, _cl, device_context
 from .operators import LinearOperator
 from .resources import LIGHT_FIELD_FLOATS, SHEAR_TABLE_FLOATS
@@ -659,7 +659,7 @@ class DeviceImageLayout(DeviceStage):
         return self.from_image.run(self.dc, y, self._out(out, self.domain_shape))
 
 
-class DeviceStages:
+class DeviceStages(StageFactory):
     """The OpenCL back-end's stage factory (``Camera.stages``) on one device."""
 
     def __init__(self, device=None):

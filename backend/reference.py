@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from .cameras import CameraPlan, with_aperture_weights
+from .cameras import CameraPlan, StageFactory, with_aperture_weights
 from .operators import Composition, LinearOperator
 from .rotation import Resampling, Shear
 
@@ -283,7 +283,7 @@ class ImageLayout(LinearOperator):
         return sp.csr_matrix((np.ones(r.size), (it * ns + (ns - 1 - is_), r)), shape=(r.size, r.size))
 
 
-class ReferenceStages:
+class ReferenceStages(StageFactory):
     """The float64 numpy back-end's stage factory (``Camera.stages``)."""
 
     resampling = VolumeResampling
@@ -291,10 +291,6 @@ class ReferenceStages:
     slices_to_light_field = SlicesToLightField
     lenslets = Lenslets
     image_layout = ImageLayout
-
-    def through_lenslets(self, plan: CameraPlan) -> list:
-        """Camera-frame volume → detector through the microlens array (outermost first)."""
-        return [self.lenslets(plan), self.slices_to_light_field(plan)]
 
 
 STAGES = ReferenceStages()

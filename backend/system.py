@@ -17,8 +17,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from . import reference, resources
-from .cameras import Camera, CameraPlan, with_aperture_weights
-from .lightfield import spread_subsets
+from .cameras import AngularCells, Camera, CameraPlan, with_aperture_weights
 from .operators import Composition, LinearOperator
 from .rotation import Resampling, look_at_rotation
 from .volume import VolumeGrid
@@ -46,7 +45,7 @@ def interruptible():
         signal.signal(signal.SIGINT, previous)
 
 
-class SystemModel(LinearOperator):
+class SystemModel(AngularCells, LinearOperator):
     """``A``: volume ``(nx, ny, nz)`` → image ``(rows, cols)`` (float32 on OpenCL, float64
     with numpy).  ``forward``/``adjoint`` take host arrays or, on OpenCL, pyopencl arrays;
     ``cells`` (a boolean mask of ``angular_shape``) restricts to a subset of angular cells."""
@@ -98,35 +97,9 @@ class SystemModel(LinearOperator):
         self.on_device = backend == "opencl"
         self._restricted: dict[bytes, Composition] = {}
 
-    # -- shapes ------------------------------------------------------------
     @property
-    def volume_shape(self) -> tuple[int, int, int]:
-        nx, ny, nz = (int(n) for n in self.grid.shape)
-        return nx, ny, nz
-
-    @property
-    def image_shape(self) -> tuple[int, int]:
-        return self.camera.image_shape
-
-    @property
-    def angular_shape(self) -> tuple[int, int]:
-        """(n_ks, n_kt) angular cells; ``cells`` masks of this shape select ordered subsets."""
-        nks, nkt = self.plan.weights.shape
-        return nks, nkt
-
-    def subset_weights(self, cells) -> np.ndarray:
-        """Aperture weights restricted to a boolean mask of cells (None: all cells)."""
-        if cells is None:
-            return self.plan.weights
-        cells = np.asarray(cells, dtype=bool)
-        if cells.shape != self.angular_shape:
-            raise ValueError(f"cells mask has shape {cells.shape}, expected {self.angular_shape}")
-        return self.plan.weights * cells
-
-    def subsets(self, n: int) -> list[np.ndarray]:
-        """``n`` disjoint masks covering every cell once, each spread over the whole aperture
-        (``lightfield.spread_subsets``: cell (i, j) in subset (q·i + j) mod n)."""
-        return spread_subsets(self.plan.weights, n)
+    def cell_weights(self) -> np.ndarray:
+        return self.plan.weights
 
     def restricted(self, cells=None) -> Composition:
         """The stages with the aperture-weighted one restricted to ``cells`` (None: all);
