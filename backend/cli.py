@@ -217,7 +217,7 @@ def cmd_study_reconstruction(args) -> int:
 def cmd_study_quality(args) -> int:
     from ..experiments.quality_study import quality_study
     report = quality_study(args.out, args.phantoms, args.variants, args.setup, args.every,
-                           args.cache, args.device)
+                           args.cache, args.device, sources=args.data)
     print(report["table"])
     print(f"results: {Path(args.out) / 'quality_study.json'}")
     return 0
@@ -314,8 +314,12 @@ def build_parser() -> argparse.ArgumentParser:
                     help="variants of the default settings (experiments/quality_study.py VARIANTS: defaults, "
                          "'known gains', 'iterations 400', beta×0.1, beta×0.3, beta×3, 'support none', "
                          "'unit weights', huber, 'huber beta×3', 'subsets 4'; or key=value words: any "
-                         "[reconstruction] key, beta=×K, gains=true, weights=unit, and the diagnostics "
+                         "[reconstruction] key, beta=×K, beta=grid×K or beta=snr×K (the candidate rules of "
+                         "docs/reconstruction.md §2b), gains=true, weights=unit, and the diagnostics "
                          "images=model40|model80 [cameras=N]; default: defaults)")
+    sq.add_argument("--data", nargs="+", choices=("tracer", "cycles"), default=["tracer"],
+                    help="who makes the images: the Monte Carlo tracer (plenoptic + two single-lens cameras, "
+                         "default) and/or Cycles (three single-lens cameras; needs bpy)")
     sq.add_argument("--setup", choices=("issue", "small"), default="issue",
                     help="issue: the issue's 40³ set-up (default); small: the test suite's 24³")
     sq.add_argument("--every", type=_positive_int, default=50,

@@ -281,14 +281,15 @@ FIELDS: tuple[Field, ...] = (
        omit_default=True),
     # -- [reconstruction] --------------------------------------------------------------------
     _F("reconstruction", None, "iterations", INTEGER, "Iterations of the solver", default=100, minimum=1),
-    _F("reconstruction", None, "beta", NUMBER, "Weight of the smoothness regularizer", default=1e-3,
-       nonnegative=True, digits=6),
+    _F("reconstruction", None, "beta", NUMBER, "Weight of the smoothness regularizer, in units of the median data "
+       "curvature (1e-3: a regularizer bound of 3.6% of it)", default=1e-3, nonnegative=True, digits=6),
     _F("reconstruction", None, "l1", NUMBER, "Weight of the sparsity term", default=0.0, nonnegative=True,
        label="L1", digits=6),
     _F("reconstruction", None, "potential", CHOICE, "Regularizer potential on neighbour differences",
        default="quadratic", choices=POTENTIALS),
-    _F("reconstruction", None, "delta", NUMBER, "Edge-preserving potential's scale", default=0.01,
-       positive=True, digits=5, shown_if=("potential", ("huber", "fair"))),
+    _F("reconstruction", None, "delta", NUMBER, "Edge-preserving potential's scale, relative to the volume's level "
+       "(a high percentile of the first solver step, in the images' units): neighbour differences above delta "
+       "times it are edges", default=0.05, positive=True, digits=5, shown_if=("potential", ("huber", "fair"))),
     _F("reconstruction", None, "subsets", INTEGER, "Ordered subsets: the main-lens aperture's angular cells "
        "are split into this many groups, one update per group (1: all cells at once)", default=1, minimum=1),
     _F("reconstruction", None, "estimate_gains", BOOLEAN, "Estimate one gain per camera with the volume "

@@ -40,6 +40,14 @@ VARIANTS: dict[str, tuple[dict, dict]] = {
     "subsets 4": ({"subsets": 4}, {}),
 }
 SETUPS = {"issue": recorded.ISSUE, "small": recorded.SMALL}
+#: who made the images: the tracer (plenoptic + two single-lens cameras) or Cycles (three single-lens)
+SOURCES = {"tracer": recorded.make_data, "cycles": recorded.make_cycles_data}
+#: the candidate rules for β of docs/reconstruction.md §2b (``beta=grid×k``, ``beta=snr×k``): the
+#: grid the relative β keeps its meaning on, and the χ² of one voxel at the volume's level,
+#: ``median(D)·level²``, on that grid, where the noise-aware rule keeps the default weight (the
+#: suite's 24³ plume: 4229 on 24³, i.e. 3172 on 32³)
+REFERENCE_CELLS = 32.0
+REFERENCE_VOXEL_CHI2 = 3172.0
 
 
 def parse_variant(name: str) -> tuple[dict, dict]:
@@ -67,7 +75,13 @@ def parse_variant(name: str) -> tuple[dict, dict]:
         elif key == "cameras" and value.isdigit():
             kwargs["cameras"] = int(value)
         elif key == "beta" and value:      # ×k: a factor on the default; else the value itself
-            changes["beta"] = _number(name, value[1:]) if value.startswith("×") else ("absolute", _number(name, value))
+            rule, times, factor = value.partition("×")
+            if times and rule in ("grid", "snr"):          # a candidate rule of §2b, times k
+                changes["beta"] = (rule, _number(name, factor))
+            elif times and not rule:
+                changes["beta"] = _number(name, factor)
+            else:
+                changes["beta"] = ("absolute", _number(name, value))
         elif key in fields and value:
             changes[key] = value if key in ("potential", "support") else _number(name, value)
         else:
@@ -86,14 +100,32 @@ def _number(name: str, text: str):
         raise SceneError(f"quality study: variant {name!r}: {text!r} is not a number") from None
 
 
-def variant_settings(base, changes: dict):
-    """The default ``base`` settings with ``changes`` (``beta``: a factor on the default, or
-    ``("absolute", value)``)."""
+def variant_settings(base, changes: dict, rule_factor=None):
+    """The default ``base`` settings with ``changes`` (``beta``: a factor on the default,
+    ``("absolute", value)``, or ``(rule, k)``: ``k`` times the default times
+    ``rule_factor(rule)``, the factor of a candidate rule of §2b, 1 without one)."""
     changes = dict(changes)
     if "beta" in changes:
         b = changes["beta"]
-        changes["beta"] = b[1] if isinstance(b, tuple) else base.beta * b
+        if isinstance(b, tuple) and b[0] == "absolute":
+            changes["beta"] = b[1]
+        elif isinstance(b, tuple):
+            changes["beta"] = base.beta * b[1] * (rule_factor(b[0]) if rule_factor else 1.0)
+        else:
+            changes["beta"] = base.beta * b
     return dataclasses.replace(base, **changes)
+
+
+def rule_factors(problem) -> dict:
+    """What the candidate rules of docs/reconstruction.md §2b multiply the default relative β by
+    on ``problem`` (built with the defaults): ``grid``, the same emission-field prior on any grid
+    of the box, ``(n/n_ref)²``; ``snr``, also the same weight against the noise, the prior fixed
+    in χ² units, ``(n_ref/n)·K/(median(D)·level²)`` (``K``: ``REFERENCE_VOXEL_CHI2``)."""
+    ratio = float(np.prod(problem.volume_shape)) ** (1.0 / 3.0) / REFERENCE_CELLS
+    level = problem.volume_level()
+    chi2 = problem.data_curvature() * level * level
+    return {"grid": ratio ** 2, "snr": REFERENCE_VOXEL_CHI2 / (ratio * chi2) if chi2 > 0 else 1.0,
+            "voxel_chi2": chi2, "level": level}
 
 
 class _Trace:
@@ -169,14 +201,15 @@ def run_variant(rec: recorded.Recording, name: str, every: int = 50, device=None
     """Reconstruct ``rec`` with variant ``name`` of the defaults; its row of the table."""
     changes, kwargs = parse_variant(name)
     scene = Scene.from_dict(rec.scene)
-    settings = variant_settings(scene.reconstruction, changes)
+    rules = rule_factors(fit.problem) if fit is not None else {}
+    settings = variant_settings(scene.reconstruction, changes, rules.get if rules else None)
     kwargs = dict(kwargs)
     if kwargs.get("gains") == "true":
         kwargs["gains"] = dict(rec.gains)
     images = rec.images
     if "images" in kwargs:
         scene, images = model_images(rec, kwargs.pop("images"), device, kwargs.pop("cameras", 0))
-    echo(f"  {rec.phantom}, {name}: {settings.iterations} iterations, β {settings.beta:g}, "
+    echo(f"  {rec.source} {rec.phantom}, {name}: {settings.iterations} iterations, β {settings.beta:g}, "
          f"potential {settings.potential}, subsets {settings.subsets}, support {settings.support}")
     t0 = time.perf_counter()
     trace = _Trace(rec.truth, every, t0, echo)
@@ -186,30 +219,39 @@ def run_variant(rec: recorded.Recording, name: str, every: int = 50, device=None
     q = quality(result.volume, rec.truth)
     if fit is not None and images is rec.images:      # the fit is to the tracer's images
         q["chi2_per_pixel"] = fit(result.volume, result.gains)
-    return {"phantom": rec.phantom, "variant": name, **q, "gains": {n: float(result.gains[n]) for n in rec.gains},
+    return {"source": rec.source, "phantom": rec.phantom, "variant": name, "beta": settings.beta, **q,
+            "gains": {n: float(result.gains[n]) for n in rec.gains},
             "seconds": seconds, "iterations": result.iterations_done, "scale": result.scale, "trace": trace.rows,
             "support_voxels": result.info["support"].get("voxels")}
 
 
 def table(rows: list[dict], cameras) -> str:
-    head = (f"| phantom | variant | Dice | correlation | relative L2 | sum ratio | gains | "
+    head = (f"| data | phantom | variant | relative β | Dice | correlation | relative L2 | sum ratio | gains | "
             f"χ²/pixel ({', '.join(cameras)}) | s |")
-    lines = [head, "|" + "---|" * 9]
+    lines = [head, "|" + "---|" * 11]
     for r in rows:
         gains = ", ".join(f"{r['gains'][n]:.3f}" for n in cameras[1:])
         chi2 = ", ".join(f"{r['chi2_per_pixel'][n]:.2f}" for n in cameras) if r.get("chi2_per_pixel") else ""
-        lines.append(f"| {r['phantom']} | {r['variant']} | {r['dice_40']:.3f} | {r['correlation']:.3f} | "
+        lines.append(f"| {r['source']} | {r['phantom']} | {r['variant']} | {r['beta']:.3g} | {r['dice_40']:.3f} | "
+                     f"{r['correlation']:.3f} | "
                      f"{r['relative_l2']:.3f} | {r['sum_ratio']:.3f} | {gains} | {chi2} | {r['seconds']:.0f} |")
     return "\n".join(lines)
 
 
 def quality_study(out_dir="out/study_quality", phantoms=("plume",), variants=("defaults",), setup: str = "issue",
-                  every: int = 50, cache_dir=None, device=None, echo=print) -> dict:
-    """Each phantom's tracer data (traced once, kept in ``cache_dir``, default beside
-    ``out_dir``) reconstructed with each variant; the report (also ``quality_study.json``,
-    rewritten after every run so an interrupted study keeps what it measured)."""
+                  every: int = 50, cache_dir=None, device=None, echo=print, sources=("tracer",)) -> dict:
+    """Each phantom's images from each of ``sources`` (``SOURCES``: rendered once, kept in
+    ``cache_dir``, default beside ``out_dir``) reconstructed with each variant; the report
+    (also ``quality_study.json``, rewritten after every run so an interrupted study keeps
+    what it measured)."""
     if setup not in SETUPS:
         raise SceneError(f"quality study: unknown set-up {setup!r}; expected one of {', '.join(SETUPS)}")
+    bad = [s for s in sources if s not in SOURCES]
+    if bad:
+        raise SceneError(f"quality study: unknown image source(s) {bad}; expected {', '.join(SOURCES)}")
+    if "cycles" in sources and any("images=" in v for v in variants):
+        raise SceneError("quality study: the images=model40|model80 diagnostics replace the tracer's images; "
+                         "run them with the tracer source only")
     for v in variants:             # a bad variant fails before anything is traced
         validate_reconstruction(variant_settings(ReconstructionSettings(), parse_variant(v)[0]))
     out = Path(out_dir)
@@ -218,20 +260,28 @@ def quality_study(out_dir="out/study_quality", phantoms=("plume",), variants=("d
     # assembled matrices reused across runs (FLAME_TOMOGRAPHY_CACHE wins when set)
     assembly = Path(os.environ["FLAME_TOMOGRAPHY_CACHE"]) if os.environ.get("FLAME_TOMOGRAPHY_CACHE") \
         else cache / "assembled"
-    rows: list[dict] = []
+    rows: dict[str, list[dict]] = {}
     truth_fits: dict = {}
-    report = {"setup": dataclasses.asdict(SETUPS[setup]), "truth_chi2_per_pixel": truth_fits, "rows": rows,
-              "table": ""}
-    for kind in phantoms:
-        t0 = time.perf_counter()
-        rec = recorded.make_data(kind, SETUPS[setup], cache)
-        fit = DataFit(rec, device, assembly)
-        truth_fit = fit(rec.truth, rec.gains)     # the floor: the truth on the grid, the true gains
-        echo(f"{kind}: data in {time.perf_counter() - t0:.0f} s (cached: {rec.cached}); χ²/pixel of the truth "
-             + ", ".join(f"{n} {v:.2f}" for n, v in truth_fit.items()))
-        truth_fits[kind] = truth_fit
-        for name in variants:
-            rows.append(run_variant(rec, name, every, device, assembly, echo, fit))
-            report["table"] = table(rows, rec.cameras)
-            write_json(out / "quality_study.json", report)
+    all_rows: list[dict] = []
+    rules: dict = {}
+    report = {"setup": dataclasses.asdict(SETUPS[setup]), "truth_chi2_per_pixel": truth_fits, "rules": rules,
+              "rows": all_rows, "table": ""}
+    tables: dict[str, str] = {}
+    for source in sources:
+        for kind in phantoms:
+            t0 = time.perf_counter()
+            rec = SOURCES[source](kind, SETUPS[setup], cache)
+            fit = DataFit(rec, device, assembly)
+            truth_fit = fit(rec.truth, rec.gains)     # the floor: the truth on the grid, the true gains
+            echo(f"{source} {kind}: data in {time.perf_counter() - t0:.0f} s (cached: {rec.cached}); χ²/pixel of "
+                 f"the truth " + ", ".join(f"{n} {v:.2f}" for n, v in truth_fit.items()))
+            truth_fits[f"{source} {kind}" if source != "tracer" else kind] = truth_fit
+            rules[f"{source} {kind}"] = rule_factors(fit.problem)
+            for name in variants:
+                row = run_variant(rec, name, every, device, assembly, echo, fit)
+                rows.setdefault(source, []).append(row)
+                all_rows.append(row)
+                tables[source] = table(rows[source], rec.cameras)      # each source its cameras
+                report["table"] = "\n\n".join(tables.values())
+                write_json(out / "quality_study.json", report)
     return report

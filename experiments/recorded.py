@@ -57,6 +57,23 @@ def tracer() -> ModuleType:
     return mod
 
 
+def cycles_render() -> ModuleType:
+    """The Cycles renderer of the repository's tests (``tests/cycles_render.py``; needs ``bpy``)."""
+    path = REPO / "tests" / "cycles_render.py"
+    mod = sys.modules.get("cycles_render")
+    if mod is not None and Path(mod.__file__ or "").resolve() == path:
+        return mod
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: the Cycles renderer is missing (it ships with the repository's tests); "
+                                f"run from a checkout")
+    spec = importlib.util.spec_from_file_location("cycles_render", path)
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules["cycles_render"] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
 def camera_file(raw: np.ndarray, camera: dict) -> np.ndarray:
     """The upright picture a camera file holds (README "Images": row 0 the top of the picture
     seen through the camera, column 0 its left edge; the lens inverts, so column 0 lies at
@@ -361,5 +378,34 @@ def make_data(kind: str, setup: Setup = SMALL, cache_dir: Path | None = None) ->
     fine, fine_grid = fine_phantom(kind, setup)
     rec = record_with_tracer(setup.scene_dict(), fine, fine_grid, GAINS, setup.samples(), noise_seed(setup, kind),
                              setup.read_noise, setup.peak_photons, cache_dir)
+    rec.phantom, rec.setup = kind, setup
+    return rec
+
+
+def make_cycles_data(kind: str, setup: Setup = SMALL, cache_dir: Path | None = None) -> Recording:
+    """Cycles renders of phantom ``kind`` (upright, in the model's units: ``tests/cycles_render.py``)
+    recorded by single-lens cameras head-on and at ±30°."""
+    from ..backend.scene import Scene
+    cr = cycles_render()
+    d = setup.cycles_scene_dict()
+    sc = Scene.from_dict(d)
+    fine, fine_grid = fine_phantom(kind, setup)
+    clean, seconds, hits = {}, {}, {}
+    for k, cam in enumerate(d["camera"]):
+        name = cam["name"]
+        path = None
+        if cache_dir is not None:
+            key = cache_key(cam, d["volume"], setup.cycles_samples, setup.cycles_step, k,
+                            arrays=[fine.astype(np.float32)], files=[cr.__file__])
+            path = Path(cache_dir) / f"cycles_{name}_{key}.npz"
+
+        def make(name=name, k=k):
+            image = cr.render_camera(sc, name, fine.astype(np.float32), fine_grid, samples=setup.cycles_samples,
+                                     seed=k, step_rate=setup.cycles_step)
+            return {"image": image, "seconds": cr.LAST_TIMES.get("total", 0.0)}
+        out, hits[name] = cached(path, make)
+        clean[name], seconds[name] = out["image"], float(out["seconds"])
+    rec = recorded("cycles", d, fine, fine_grid, clean, {n: None for n in clean}, CYCLES_GAINS,
+                   noise_seed(setup, kind), setup.read_noise, setup.peak_photons, seconds, hits)
     rec.phantom, rec.setup = kind, setup
     return rec

@@ -41,40 +41,11 @@ from flame_tomography.experiments.recorded import (  # noqa: E402,F401 - the set
     cache_key,
     cached,
     fine_phantom,
+    make_cycles_data,
     make_data,
     noise_seed,
     single_lens,
 )
-
-
-def make_cycles_data(kind: str, setup: Setup = SMALL, cache_dir: Path | None = None) -> Recording:
-    """Cycles renders of phantom ``kind`` (upright, in the model's units: ``cycles_render``)
-    recorded by single-lens cameras head-on and at ±30°."""
-    import cycles_render
-
-    from flame_tomography.backend.scene import Scene
-    d = setup.cycles_scene_dict()
-    sc = Scene.from_dict(d)
-    fine, fine_grid = fine_phantom(kind, setup)
-    clean, seconds, hits = {}, {}, {}
-    for k, cam in enumerate(d["camera"]):
-        name = cam["name"]
-        path = None
-        if cache_dir is not None:
-            key = cache_key(cam, d["volume"], setup.cycles_samples, setup.cycles_step, k,
-                            arrays=[fine.astype(np.float32)], files=[cycles_render.__file__])
-            path = Path(cache_dir) / f"cycles_{name}_{key}.npz"
-
-        def make(name=name, k=k):
-            image = cycles_render.render_camera(sc, name, fine.astype(np.float32), fine_grid,
-                                                samples=setup.cycles_samples, seed=k, step_rate=setup.cycles_step)
-            return {"image": image, "seconds": cycles_render.LAST_TIMES.get("total", 0.0)}
-        out, hits[name] = cached(path, make)
-        clean[name], seconds[name] = out["image"], float(out["seconds"])
-    rec = recorded.recorded("cycles", d, fine, fine_grid, clean, {n: None for n in clean}, CYCLES_GAINS,
-                            noise_seed(setup, kind), setup.read_noise, setup.peak_photons, seconds, hits)
-    rec.phantom, rec.setup = kind, setup
-    return rec
 
 
 def write_camera_files(rec: Recording, root: Path) -> tuple[Path, dict]:

@@ -32,6 +32,10 @@ from .arrays import NumpyArrays, arrays_for
 from .camera_operators import build_operators
 from .regularizer import regularizer_bound
 
+#: the percentile of the first step that ``volume_level`` takes (a high one: δ is set against
+#: the flame's bright part, and the top 1 % of the voxels keeps a few stray ones out)
+LEVEL_PERCENTILE = 99.0
+
 
 @dataclass
 class CameraTerm:
@@ -247,10 +251,10 @@ class ReconstructionProblem:
             self._inverse[subset] = cached = (key, inv)
         return cached[1]
 
-    def data_curvature(self) -> float:
-        """Median of the data majorizer ``Σ_c g_c² D_c`` at the starting gains (averaged over the
-        subsets) over the voxels where the light is (``support.lit_hull``, free ones; else all
-        seen free voxels): the scale to set β against (the regulariser's bound is ``36β``)."""
+    def _start_majorizer(self) -> tuple[np.ndarray, np.ndarray]:
+        """(``Σ_c g⁰_c² D_c`` averaged over the subsets, host float64; the voxels to take its
+        statistics over: the free ones where the light is, ``support.lit_hull``, else all
+        seen free voxels, else all seen)."""
         if not self.ready:
             self.setup_majorizers()
         D = np.mean([np.asarray(self.arrays.get(self.majorizer(None, n)), np.float64)
@@ -260,8 +264,31 @@ class ReconstructionProblem:
             self._hull = lit_hull(self)
         for sel in ((D > 0) & self.support & self._hull, (D > 0) & self.support, D > 0):
             if sel.any():
-                return float(np.median(D[sel]))
-        return 0.0
+                return D, sel
+        return D, D > 0
+
+    def data_curvature(self) -> float:
+        """Median of the data majorizer ``Σ_c g_c² D_c`` at the starting gains (averaged over the
+        subsets) over the voxels where the light is (``_start_majorizer``): the scale to set β
+        against (the regulariser's bound is ``36β``)."""
+        D, sel = self._start_majorizer()
+        return float(np.median(D[sel])) if sel.any() else 0.0
+
+    def volume_level(self) -> float:
+        """A level of the volume in the solver's units from the data alone, to read a relative
+        δ against: the ``LEVEL_PERCENTILE`` percentile, over the voxels of ``data_curvature``,
+        of the first majorize-minimize step from 0 without the prior,
+        ``Σ_c g⁰_c A_cᵀW_c y_c / Σ_c g⁰_c² D_c`` — a weighted mean of the emission along each
+        voxel's rays, so it follows the images' units and not the grid (one adjoint per
+        camera, at set-up; fixed before the first iteration, so the cost FISTA minimizes is
+        one fixed function; docs/reconstruction.md §2b)."""
+        D, sel = self._start_majorizer()
+        if not sel.any():
+            return 0.0
+        a = self.arrays
+        back = -np.asarray(a.get(self.data_gradient(self.zero_images(), self.initial_gains)), np.float64)
+        step = np.maximum(back[sel], 0.0) / D[sel]
+        return float(np.percentile(step, LEVEL_PERCENTILE))
 
     def retune(self, **changes):
         """Change β, ν, ψ, δ or the gain switch without recomputing ``D``."""
@@ -460,10 +487,24 @@ def build_problem(scene: Scene, images: dict, weights: dict | None = None,
     problem.operator_choices = {n: getattr(operators[n], "choice", None) for n in names}
     resolve_support(scene, problem)          # before β: median(D) is taken over the free voxels
     if relative:
-        med = problem.data_curvature()
-        problem.relative_settings = {"beta": settings.beta, "l1": settings.l1, "median_D": med}
-        # the absolute weights follow the data's units (with inverse-variance weights they can be
-        # far beyond the scene file's range); the relative ones were checked
-        problem.settings = dataclasses.replace(problem.settings, beta=settings.beta * med, l1=settings.l1 * med)
-        problem._inverse = {}
+        set_relative(problem, settings)
     return problem
+
+
+def set_relative(problem: ReconstructionProblem, settings: ReconstructionSettings):
+    """Read ``settings``' β, ν and δ as relative (``build_problem(relative=True)``): the cost uses
+    ``β·median(D)``, ``ν·median(D)`` and, for the edge-preserving potentials, ``δ·level``
+    (``volume_level``), so that none of them depends on the images' units
+    (docs/reconstruction.md §2b)."""
+    med = problem.data_curvature()
+    changes: dict = {"beta": settings.beta * med, "l1": settings.l1 * med}
+    problem.relative_settings = {"beta": settings.beta, "l1": settings.l1, "median_D": med}
+    if settings.potential != "quadratic":
+        level = problem.volume_level()
+        problem.relative_settings |= {"delta": settings.delta, "level": level}
+        if level > 0:
+            changes["delta"] = settings.delta * level
+    # the absolute weights follow the data's units (with inverse-variance weights they can be
+    # far beyond the scene file's range); the relative ones were checked
+    problem.settings = dataclasses.replace(problem.settings, **changes)
+    problem._inverse = {}

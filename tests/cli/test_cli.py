@@ -34,7 +34,7 @@ COMMANDS = {
     "design compare": {"--out", "--points", "--blur-pixels", "--photons", "--backend", "--device"},
     "design optimize": {"--move", "--on", "--min-separation", "--budget", "--metric", "--points", "--confirm",
                         "--out", "--backend", "--device"},
-    "study quality": {"--phantoms", "--variants", "--setup", "--every", "--cache", "--out", "--device"},
+    "study quality": {"--phantoms", "--variants", "--data", "--setup", "--every", "--cache", "--out", "--device"},
     "calibrate-cameras": {"--images", "--target", "--out", "--cameras", "--intrinsics", "--undistort",
                           "--refine-from-flame", "--backend", "--device"},
     "calibrate": {"--dark", "--scene", "--camera", "--out", "--target", "--target-distance", "--quiet"},

@@ -20,8 +20,21 @@ def test_variants_change_the_defaults_as_named():
         variant_settings(base, parse_variant(name)[0])
 
 
+def test_candidate_rules_multiply_the_default_beta():
+    """``beta=grid×k`` / ``beta=snr×k``: k times the default β times the rule's factor on the
+    problem (docs/reconstruction.md §2b), which ``run_variant`` takes from the problem."""
+    base = ReconstructionSettings()
+    changes = parse_variant("beta=grid×2")[0]
+    assert changes == {"beta": ("grid", 2)}
+    factors = {"grid": 1.5625, "snr": 0.2}
+    assert variant_settings(base, changes, factors.get).beta == pytest.approx(2 * 1.5625 * base.beta)
+    assert variant_settings(base, parse_variant("beta=snr×0.5")[0], factors.get).beta == \
+        pytest.approx(0.5 * 0.2 * base.beta)
+    assert variant_settings(base, parse_variant("beta=×3")[0], factors.get).beta == pytest.approx(3 * base.beta)
+
+
 @pytest.mark.parametrize("bad", ["beta*3", "potential", "colour=red", "iterations=many", "images=cycles",
-                                 "cameras=6"])
+                                 "cameras=6", "beta=size×2", "beta=grid×many"])
 def test_a_bad_variant_is_named(bad):
     with pytest.raises(SceneError, match="quality study"):
         parse_variant(bad)
@@ -30,6 +43,12 @@ def test_a_bad_variant_is_named(bad):
 def test_a_bad_value_fails_before_tracing(tmp_path):
     with pytest.raises(SceneError, match="potential"):
         quality_study(tmp_path / "out", variants=["potential=cubic"], cache_dir=tmp_path / "cache")
+    assert not (tmp_path / "cache").exists()
+    with pytest.raises(SceneError, match="image source"):
+        quality_study(tmp_path / "out", sources=["camera"], cache_dir=tmp_path / "cache")
+    with pytest.raises(SceneError, match="tracer source only"):
+        quality_study(tmp_path / "out", variants=["images=model40"], sources=["tracer", "cycles"],
+                      cache_dir=tmp_path / "cache")
     assert not (tmp_path / "cache").exists()
 
 

@@ -49,7 +49,7 @@ def test_three_cameras_leave_the_faces_empty(setup):
     Measured 0.16 % and 0.14 % (huber), and on the demo's set-up (32³ voxels, tracer images
     of the 64³ torch) 0.0 % and 0.0 %, which before the fixes of §5c held 4.8 % and 3.0 %."""
     sc, ops, images = setup
-    r = reconstruct(sc, images, settings=S(iterations=200, beta=3e-3, potential="huber", delta=0.01,
+    r = reconstruct(sc, images, settings=S(iterations=200, beta=3e-3, potential="huber", delta=0.05,
                                            support="none"), backend="csr", operators=ops)
     first, last, _ = faces(r.volume)
     assert first < 0.003 and last < 0.003, (first, last)
