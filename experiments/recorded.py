@@ -41,37 +41,31 @@ REPO = Path(__file__).resolve().parent.parent
 TRACER_PATH = REPO / "tests" / "mc_tracer.py"
 
 
-def tracer() -> ModuleType:
-    """The Monte Carlo tracer module of the repository's tests (``tests/mc_tracer.py``)."""
-    mod = sys.modules.get("mc_tracer")
-    if mod is not None and Path(mod.__file__ or "").resolve() == TRACER_PATH:
+def _tests_module(name: str, what: str) -> ModuleType:
+    """Module ``tests/<name>.py`` of the repository (once per process, as ``name``)."""
+    path = REPO / "tests" / f"{name}.py"
+    mod = sys.modules.get(name)
+    if mod is not None and Path(mod.__file__ or "").resolve() == path:
         return mod
-    if not TRACER_PATH.is_file():
-        raise FileNotFoundError(f"{TRACER_PATH}: the independent tracer is missing (it ships with the "
-                                f"repository's tests, not with the extension); run from a checkout")
-    spec = importlib.util.spec_from_file_location("mc_tracer", TRACER_PATH)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: {what} is missing (it ships with the repository's tests, not with the "
+                                f"extension); run from a checkout")
+    spec = importlib.util.spec_from_file_location(name, path)
     assert spec is not None and spec.loader is not None
     mod = importlib.util.module_from_spec(spec)
-    sys.modules["mc_tracer"] = mod
+    sys.modules[name] = mod
     spec.loader.exec_module(mod)
     return mod
+
+
+def tracer() -> ModuleType:
+    """The Monte Carlo tracer module of the repository's tests (``tests/mc_tracer.py``)."""
+    return _tests_module("mc_tracer", "the independent tracer")
 
 
 def cycles_render() -> ModuleType:
     """The Cycles renderer of the repository's tests (``tests/cycles_render.py``; needs ``bpy``)."""
-    path = REPO / "tests" / "cycles_render.py"
-    mod = sys.modules.get("cycles_render")
-    if mod is not None and Path(mod.__file__ or "").resolve() == path:
-        return mod
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: the Cycles renderer is missing (it ships with the repository's tests); "
-                                f"run from a checkout")
-    spec = importlib.util.spec_from_file_location("cycles_render", path)
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["cycles_render"] = mod
-    spec.loader.exec_module(mod)
-    return mod
+    return _tests_module("cycles_render", "the Cycles renderer")
 
 
 def camera_file(raw: np.ndarray, camera: dict) -> np.ndarray:
