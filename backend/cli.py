@@ -374,9 +374,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "csr (float64 scipy matrices from the reference)")
     r.add_argument("--device", default=None, help=DEVICE_HELP)
     r.add_argument("--absolute", action="store_true",
-                   help="read [reconstruction] beta and l1 as absolute weights of the cost; by default "
-                        "they are in units of the data curvature median(D), unit-free "
-                        "(beta = 1e-3 is a regulariser bound of 3.6%% of it)")
+                   help="read [reconstruction] beta, l1 and delta as absolute values of the cost; by default "
+                        "beta and l1 are in units of the data curvature median(D), unit-free "
+                        "(beta = 1e-3 is a regulariser bound of 3.6%% of it), and delta in units of the "
+                        "volume's level")
     r.add_argument("--allow-negative", action="store_true",
                    help="no effect, kept for old command lines: negative pixel values (read noise) "
                         "are always accepted and counted in report.json")
