@@ -158,7 +158,9 @@ class RawCamera:
     user starts from; ``rotation``, ``offset``, ``pitch`` (the true lattice pitch; None: the
     nominal), ``distance_from_lens`` (true main lens–array distance; None: nominal) and
     ``detector_offset`` are the truth the tracer images with.  ``samples``: tracer samples per
-    (pixel, lenslet) pair of each kind of image."""
+    (pixel, lenslet) pair of each kind of image.  ``noise_seed``: the exposures' photon and read
+    noise draws (None: from ``seed``); the tracing and the sensor's fixed patterns (PRNU, dark
+    pattern, hot and dead pixels) stay those of ``seed``, so that noise realizations pair."""
     scene: dict | str | Path = SAMPLE_SCENE
     camera: str = "plenoptic"
     rotation: float = 0.0
@@ -172,6 +174,7 @@ class RawCamera:
     stop: tuple[float, float] | str | None = "auto"   # (mm behind the main lens, radius mm); None: none
     samples: dict = field(default_factory=lambda: {"white": 256, "target": 64, "flame": 128})
     cache_dir: str | Path | None = None
+    noise_seed: int | None = None
 
     def __post_init__(self):
         self.nominal_scene = _load(self.scene)
@@ -344,7 +347,8 @@ class RawCamera:
         """The raw frame (rows, cols) uint16 as written (``<< shift``) of ``image`` (model units;
         None: a dark frame) at ``exposure`` times the white image's exposure."""
         s = self.sensor
-        rng = np.random.default_rng([self.seed, 3, self._exposures])
+        rng = np.random.default_rng([self.seed, 3, self._exposures] if self.noise_seed is None
+                                    else [self.seed, 3, self._exposures, self.noise_seed, 1])
         self._exposures += 1
         dn = s.dark_level + self._dark_pattern + self._hot_signal
         if image is not None:

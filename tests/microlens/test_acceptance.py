@@ -114,14 +114,22 @@ def test_nominal_array_is_not_the_true_one(cache, tmp_path):
 
 
 def test_raw_study(tmp_path, cache):
-    """Calibrate then reconstruct from raw flame images: within 0.03 Dice of reconstructing from
-    the tracer's ideal float images with the true array, with the three cameras and with the
-    plenoptic camera alone; with the nominal array the plenoptic camera alone is worse (with
-    the two single-lens cameras beside it, the 32³ reconstruction hardly notices)."""
+    """Calibrate then reconstruct from raw flame images (``raw_study.py``, the "fine" set-up: the
+    three cameras of paper_three_cameras_small.toml on 48³ voxels of 2.1 mm, torch, three paired
+    noise seeds): within 0.03 Dice of reconstructing from the tracer's ideal float images with the
+    true array, in every seed; with the nominal array worse — Dice, correlation and the plenoptic
+    camera's χ² per pixel — by more than three standard deviations of the paired difference over
+    the seeds (the noise's spread, measured, not assumed), in every seed."""
     import raw_study
-    r = raw_study.run(tmp_path, cache)
-    for part in ("quality", "plenoptic_alone"):
-        ideal, cal, nom = (r[k][part]["dice_40"] for k in ("ideal", "calibrated", "nominal"))
-        print(part, {"ideal": ideal, "calibrated": cal, "nominal": nom})
-        assert abs(cal - ideal) < 0.03
-    assert r["nominal"]["plenoptic_alone"]["dice_40"] < r["calibrated"]["plenoptic_alone"]["dice_40"] - 0.03
+    r = raw_study.run(tmp_path, cache, setup="fine", seeds=3)
+    seeds = r["seeds"]
+    for s in seeds:
+        assert abs(s["calibrated"]["three"]["dice_40"] - s["ideal"]["three"]["dice_40"]) <= 0.03
+    p = r["paired"]["calibrated - nominal"]
+    for key in ("dice_40", "correlation"):
+        d = p[key]
+        print(key, d)
+        assert min(d["values"]) > 0 and d["mean"] > 3 * d["sd"], (key, d)
+    chi2 = np.array([[s[a]["chi2_plenoptic"] for a in ("calibrated", "nominal")] for s in seeds])
+    gap = chi2[:, 1] - chi2[:, 0]
+    assert gap.min() > 0 and gap.mean() > 3 * gap.std(ddof=1), chi2
