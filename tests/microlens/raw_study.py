@@ -144,7 +144,7 @@ def measures(x: np.ndarray, truth: np.ndarray, grid) -> dict:
     def com(v):
         idx = np.indices(v.shape).reshape(3, -1)
         w = np.clip(v, 0, None).ravel()
-        return (idx @ w / w.sum() - (np.asarray(v.shape)[:, None] - 1)[:, 0] / 2) * np.asarray(grid.voxel_size)
+        return (idx @ w / w.sum() - (np.asarray(v.shape) - 1) / 2) * np.asarray(grid.voxel_size)
     return {"dice_40": dice(x, t, 0.4), "correlation": correlation(x, t),
             "relative_l2": float(np.linalg.norm(_scaled(x, t) - t) / np.linalg.norm(t)),
             "com_offset_mm": (com(x) - com(t)).tolist()}
@@ -218,26 +218,27 @@ def one_seed(out: Path, base: dict, fine: np.ndarray, truth: np.ndarray, cache, 
     return result
 
 
+def _mean_sd(values) -> dict:
+    v = np.asarray(values, np.float64)
+    return {"mean": float(v.mean()), "sd": float(v.std(ddof=1)) if v.size > 1 else float("nan"), "values": v.tolist()}
+
+
 def paired(seeds: list[dict]) -> dict:
-    """Mean ± sd over the seeds of each measure's paired differences that the study reports."""
-    def get(s, arm, part, key):
-        return s[arm][part][key]
+    """Mean ± sd over the seeds of the paired differences the study reports, and of each arm's
+    plenoptic χ² per pixel."""
     pairs = {"calibrated - ideal": (("calibrated", "three"), ("ideal", "three")),
              "calibrated - nominal": (("calibrated", "three"), ("nominal", "three")),
              "calibrated - nominal_kept": (("calibrated", "three"), ("nominal_kept", "three")),
              "three - single (calibrated)": (("calibrated", "three"), ("single", "two")),
              "alone: calibrated - ideal": (("calibrated", "plenoptic_alone"), ("ideal", "plenoptic_alone")),
              "alone: calibrated - nominal": (("calibrated", "plenoptic_alone"), ("nominal", "plenoptic_alone"))}
-    out = {}
-    for label, ((a, pa), (b, pb)) in pairs.items():
-        out[label] = {}
-        for key in ("dice_40", "correlation", "relative_l2"):
-            d = np.array([get(s, a, pa, key) - get(s, b, pb, key) for s in seeds])
-            out[label][key] = {"mean": float(d.mean()), "sd": float(d.std(ddof=1)) if d.size > 1 else float("nan"),
-                               "values": d.tolist()}
+    out: dict = {label: {key: _mean_sd([s[a][pa][key] - s[b][pb][key] for s in seeds])
+                         for key in ("dice_40", "correlation", "relative_l2")}
+                 for label, ((a, pa), (b, pb)) in pairs.items()}
     for arm in ("ideal", "calibrated", "nominal", "nominal_kept"):
-        c = np.array([s[arm]["chi2_plenoptic"] for s in seeds])
-        out[f"chi2_plenoptic {arm}"] = {"mean": float(c.mean()), "sd": float(c.std(ddof=1)) if c.size > 1 else 0.0}
+        out[f"chi2_plenoptic {arm}"] = _mean_sd([s[arm]["chi2_plenoptic"] for s in seeds])
+    out["chi2_plenoptic nominal - calibrated"] = _mean_sd([s["nominal"]["chi2_plenoptic"]
+                                                            - s["calibrated"]["chi2_plenoptic"] for s in seeds])
     return out
 
 

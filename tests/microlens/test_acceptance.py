@@ -130,6 +130,5 @@ def test_raw_study(tmp_path, cache):
         d = p[key]
         print(key, d)
         assert min(d["values"]) > 0 and d["mean"] > 3 * d["sd"], (key, d)
-    chi2 = np.array([[s[a]["chi2_plenoptic"] for a in ("calibrated", "nominal")] for s in seeds])
-    gap = chi2[:, 1] - chi2[:, 0]
-    assert gap.min() > 0 and gap.mean() > 3 * gap.std(ddof=1), chi2
+    gap = r["paired"]["chi2_plenoptic nominal - calibrated"]
+    assert min(gap["values"]) > 0 and gap["mean"] > 3 * gap["sd"], gap
