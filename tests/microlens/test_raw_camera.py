@@ -150,6 +150,18 @@ def test_flame_is_mostly_green(cache):
     assert 1800 < raw.max() < 2300
 
 
+def test_noise_seed_draws_new_noise_on_the_same_sensor():
+    """Paired noise realizations (raw_study): another ``noise_seed`` draws other read noise, the
+    same one the same frames, and the sensor's fixed patterns (dark pattern, hot pixels) stay."""
+    a, b, c = (rc.RawCamera(**TRUE, seed=3, noise_seed=k) for k in (0, 1, 0))
+    da, db, dc = ((cam.dark() >> cam.sensor.shift).astype(float) for cam in (a, b, c))
+    assert np.array_equal(da, dc) and not np.array_equal(da, db)
+    s = a.sensor
+    assert 0.8 * s.read_noise * np.sqrt(2) < np.std(da - db) < 1.2 * s.read_noise * np.sqrt(2)
+    hot = da > s.dark_level + 200
+    assert hot.sum() == s.hot_pixels and np.array_equal(hot, db > s.dark_level + 200)
+
+
 def test_bad_bayer_pattern_is_named():
     with pytest.raises(ValueError, match="unknown Bayer pattern 'RGBG'"):
         rc.RawCamera(bayer="RGBG")
