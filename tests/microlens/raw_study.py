@@ -60,7 +60,7 @@ READ_NOISE_DN, ELECTRONS_PER_DN = math.hypot(2.0, 2.0), 1 / 0.4
 def base_scene(setup: str) -> dict:
     """The scene a user writes (nominal array): "small" paper_three_cameras_small.toml (32³ of
     3.1 mm, 320² plenoptic pixels, single-lens cameras at ±30°); "fine" the same cameras on 48³
-    voxels of 2.1 mm (about a lenslet's footprint at the focal plane); "issue8" the issue-8 set-up
+    voxels of 2.1 mm (1.4 lenslets' footprint at the focal plane, against 2 at 32³); "issue8" the issue-8 set-up
     (40³, 400² plenoptic pixels head-on, 160² single-lens at −30° and +35°) with the small
     scene's [reconstruction]."""
     small = rc._load(SCENE)
