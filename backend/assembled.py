@@ -244,13 +244,13 @@ class LensletsMatrix(_Stage):
         self.range_shape = plan.detector_shape
 
     def matrix_after(self, light_field: SlicesToLightFieldMatrix, dtype=np.float32):
-        """``dtype``: of the dense block products (float32 to float32 rounding, float64 exact)."""
+        """``dtype``: of the dense block products (float32 to float32 rounding, float64 exact).
+        Batches of lenslets, in the order of their detector rows, on the host's threads."""
         plan = self.plan
         lens = plan.lenslets
         vs, vt, vz = plan.volume_shape
         ns, nt = plan.detector_shape
         c = (np.asarray(light_field.weights) * plan.array_norm * plan.slice_thickness).astype(dtype)   # (ks, kt)
-        nks, nkt = c.shape
         idx = np.array([s.index for s in plan.slices])
         Bs = ColumnBands.of([s.s for s in plan.slices])           # array plane ← voxel columns
         Bt = ColumnBands.of([s.t for s in plan.slices])
@@ -258,8 +258,6 @@ class LensletsMatrix(_Stage):
         PT = max(l.src_t.stop - l.src_t.start for l in lens)
         DS = max(l.dst_s.stop - l.dst_s.start for l in lens)
         DT = max(l.dst_t.stop - l.dst_t.start for l in lens)
-        Ls = _stacked([l.s for l in lens], DS, PS).astype(dtype)    # (μ, ks, DS, PS)
-        Lt = _stacked([l.t for l in lens], DT, PT).astype(dtype)    # (μ, kt, DT, PT)
         mask = np.zeros((len(lens), PS, PT), dtype)
         for m, l in enumerate(lens):
             mask[m, :l.mask.shape[0], :l.mask.shape[1]] = l.mask
@@ -270,48 +268,206 @@ class LensletsMatrix(_Stage):
         # the voxel columns whose footprint (any cell) meets each lenslet's patch, per slice
         j0s, js_n = _patch_columns(Bs, s0, PS)                   # (μ, nz)
         j0t, jt_n = _patch_columns(Bt, t0, PT)
-        JS, JT = max(int(js_n.max()), 1), max(int(jt_n.max()), 1)
-        nzs = len(idx)
-        F = nzs * DT * JT                                        # columns of the t side per lenslet
-        per_lenslet = nzs * DS * JS * nks * PS + 3 * nkt * PT * F + nzs * DS * JS * DT * JT
-        batch = max(1, LENSLET_BATCH_FLOATS // max(per_lenslet, 1))
-        # an entry (d_s, j_s, d_t, j_t) of block (μ, k): its detector pixel and voxel
-        ds, js, dt, jt = (a.ravel() for a in np.meshgrid(np.arange(DS), np.arange(JS), np.arange(DT),
-                                                          np.arange(JT), indexing="ij"))
-        det_rel = (ds * nt + dt).reshape(DS * JS, DT * JT).astype(np.int32)
-        vox_rel = ((js * vt + jt) * vz).reshape(DS * JS, DT * JT).astype(np.int32)
-        det_base = (d0s * nt + d0t).astype(np.int32)
-        vox_base = ((j0s * vt + j0t) * vz + idx[None, :]).astype(np.int32)
-        vals, rows, cols = [], [], []
-        for m0 in range(0, len(lens), batch):
-            sl = slice(m0, min(m0 + batch, len(lens)))
-            mu = sl.stop - sl.start
-            Gs = _patch_entries(Bs, s0[sl], j0s[sl], js_n[sl], PS, JS, dtype)           # (μ, nz, JS, ks, PS)
-            Gt = _patch_entries(Bt, t0[sl], j0t[sl], jt_n[sl], PT, JT, dtype)           # (μ, nz, JT, kt, PT)
-            # t side, Z[μ, (b, p_t), (k, d_t, j_t)] = L_t[μ, b, d_t, p_t] G_t[μ, k, j_t, b, p_t]
-            Z = np.multiply(Lt.transpose(0, 1, 3, 2)[sl, :, :, None, :, None],
-                            Gt.transpose(0, 3, 4, 1, 2)[:, :, :, :, None, :], order="C")   # (μ, kt, PT, nz, DT, JT)
-            Z = c @ Z.reshape(mu, nkt, PT * F)                                   # Σ_b c_ab: (μ, ks, PT·F)
-            R = mask[sl, None] @ Z.reshape(mu, nks, PT, F)                       # Σ_pt m: (μ, ks, PS, F)
-            R = R.reshape(mu, nks * PS, nzs, DT * JT).transpose(0, 2, 1, 3)      # (μ, nz, ks·PS, DT·JT)
-            # s side, E[μ, k, (d_s, j_s), (a, p_s)] = L_s[μ, a, d_s, p_s] G_s[μ, k, j_s, a, p_s]
-            E = np.multiply(Ls.transpose(0, 2, 1, 3)[sl, None, :, None], Gs[:, :, None], order="C")
-            # E: (μ, nz, DS, JS, ks, PS)
-            blocks = E.reshape(mu, nzs, DS * JS, nks * PS) @ R                   # (μ, nz, DS·JS, DT·JT)
-            keep = blocks != 0
-            vals.append(blocks[keep])
-            rows.append(np.broadcast_to((det_base[sl, None, None] + det_rel)[:, None], keep.shape)[keep])
-            cols.append((vox_base[sl, :, None, None] + vox_rel)[keep])
+        g = _LensletGeometry(
+            c=c, Ls=_stacked([l.s for l in lens], DS, PS).astype(dtype).transpose(0, 2, 1, 3),   # (μ, DS, ks, PS)
+            Lt=_stacked([l.t for l in lens], DT, PT).astype(dtype).transpose(0, 1, 3, 2),        # (μ, kt, PT, DT)
+            mask=mask, Bs=Bs, Bt=Bt, s0=s0, t0=t0, j0s=j0s, js_n=js_n, j0t=j0t, jt_n=jt_n,
+            JS=max(int(js_n.max()), 1), JT=max(int(jt_n.max()), 1), nt=nt, vt=vt, vz=vz,
+            d0s=d0s, d0t=d0t,
+            vox_base=((j0s * vt + j0t) * vz + idx[None, :]).astype(np.int32), dtype=dtype)
+        row_map, col_map = self.maps or (None, None)
+        n_rows = ns * nt if row_map is None else row_map.size
+        n_cols = vs * vt * vz if col_map is None else int(col_map.max()) + 1
+        g.row_s, g.row_t = _separable(row_map, ns, nt)
+        # lenslets in the order of their first row, so that a batch's rows are a narrow range
+        rows = g.row_s[np.minimum(d0s[:, None] + np.arange(DS), ns - 1)].min(axis=1) + \
+            g.row_t[np.minimum(d0t[:, None] + np.arange(DT), nt - 1)].min(axis=1)
+        order = np.argsort(rows, kind="stable")
+
+        def part(sl):
+            v, r, cc = g.triplets(sl)
+            return v, r, (cc if col_map is None else col_map[cc].astype(np.int32))
+
+        parts = _map_threads(part, np.array_split(order, max(1, -(-len(lens) // g.batch))))
         # neighbouring lenslets' detector patches overlap: the CSR sums their entries
-        return _csr(np.concatenate(vals), np.concatenate(rows), np.concatenate(cols), (ns * nt, vs * vt * vz),
-                    self.maps)
+        return _csr_from_parts(parts, (n_rows, n_cols), dtype)
+
+
+@dataclass
+class _LensletGeometry:
+    """The per-lenslet tables of ``LensletsMatrix.matrix_after`` and the non-zero triplets of a
+    batch of lenslets.  Only the (detector pixel, voxel column) pairs that some cell connects
+    are multiplied: per lenslet and slice, the rows (d_s, j_s) of the s side and the columns
+    (d_t, j_t) of the t side that can be non-zero (from the patterns of the lenslet bands and
+    the slice bands), about 40 % of each padded block."""
+    c: np.ndarray; Ls: np.ndarray; Lt: np.ndarray; mask: np.ndarray          # noqa: E702
+    Bs: ColumnBands; Bt: ColumnBands                                            # noqa: E702
+    s0: np.ndarray; t0: np.ndarray; j0s: np.ndarray; js_n: np.ndarray          # noqa: E702
+    j0t: np.ndarray; jt_n: np.ndarray; JS: int; JT: int; nt: int; vt: int; vz: int   # noqa: E702
+    d0s: np.ndarray; d0t: np.ndarray; vox_base: np.ndarray; dtype: Any            # noqa: E702
+    row_s: Any = None; row_t: Any = None                                        # noqa: E702
+
+    @property
+    def batch(self) -> int:
+        _, DS, nks, PS = self.Ls.shape
+        _, nkt, PT, DT = self.Lt.shape
+        nzs = self.j0s.shape[1]
+        F = nzs * DT * self.JT
+        per_lenslet = nzs * DS * self.JS * nks * PS + 3 * nkt * PT * F + nzs * DS * self.JS * DT * self.JT
+        return max(1, LENSLET_BATCH_FLOATS // max(per_lenslet, 1))
+
+    def triplets(self, sl: np.ndarray):
+        """(values, detector rows, voxel columns) of the lenslets ``sl`` (indices, any order)."""
+        dtype = self.dtype
+        _, DS, nks, PS = self.Ls.shape
+        _, nkt, PT, DT = self.Lt.shape
+        JS, JT = self.JS, self.JT
+        mu, nzs = len(sl), self.j0s.shape[1]
+        Gs = _patch_entries(self.Bs, self.s0[sl], self.j0s[sl], self.js_n[sl], PS, JS, dtype)   # (μ, nz, JS, ks, PS)
+        Gt = _patch_entries(self.Bt, self.t0[sl], self.j0t[sl], self.jt_n[sl], PT, JT, dtype)   # (μ, nz, JT, kt, PT)
+        Ls, Lt, mask = self.Ls[sl], self.Lt[sl], self.mask[sl]
+        # which (d_s, j_s) and (d_t, j_t) some term reaches, per lenslet and slice: products of
+        # 0/1 patterns (exact), cells without weight and array pixels outside the mask left out
+        on_a = np.any(self.c != 0, axis=1).astype(dtype)
+        on_b = np.any(self.c != 0, axis=0).astype(dtype)
+        ps_on = np.any(mask != 0, axis=2).astype(dtype)                        # (μ, PS)
+        pt_on = np.any(mask != 0, axis=1).astype(dtype)                        # (μ, PT)
+        ls_pat = (Ls != 0) * on_a[None, None, :, None] * ps_on[:, None, None, :]
+        lt_pat = (Lt != 0) * on_b[None, :, None, None] * pt_on[:, None, :, None]
+        gs_pat = (Gs != 0).astype(dtype).reshape(mu, nzs, JS, nks * PS)
+        gt_pat = (Gt != 0).astype(dtype).reshape(mu, nzs, JT, nkt * PT)
+        pat_s = ls_pat.reshape(mu, 1, DS, nks * PS) @ gs_pat.transpose(0, 1, 3, 2)          # (μ, nz, DS, JS)
+        pat_t = gt_pat @ lt_pat.reshape(mu, 1, nkt * PT, DT)                               # (μ, nz, JT, DT)
+        rs_i, NR = _nonzero_first(pat_s.reshape(mu, nzs, DS * JS))             # (μ, nz, NR): d_s·JS + j_s
+        ct_i, NC = _nonzero_first(pat_t.transpose(0, 1, 3, 2).reshape(mu, nzs, DT * JT))   # d_t·JT + j_t
+        d_s, j_s = np.divmod(rs_i, JS)
+        d_t, j_t = np.divmod(ct_i, JT)
+        m_i = np.arange(mu)[:, None, None]
+        k_i = np.arange(nzs)[None, :, None]
+        # t side, Z[μ, (b, p_t), (d_t, k, j_t)] = L_t[μ, b, d_t, p_t] G_t[μ, k, j_t, b, p_t]
+        Z = np.multiply(Lt[:, :, :, :, None, None], Gt.transpose(0, 3, 4, 1, 2)[:, :, :, None], order="C")
+        F = DT * nzs * JT
+        Z = self.c @ Z.reshape(mu, nkt, PT * F)                                 # Σ_b c_ab: (μ, ks, PT·F)
+        R = mask[:, None] @ Z.reshape(mu, nks, PT, F)                           # Σ_pt m: (μ, ks, PS, F)
+        Rc = R.reshape(mu, nks * PS, DT, nzs, JT)[m_i, :, d_t, k_i, j_t]        # (μ, nz, NC, ks·PS)
+        # s side, E[μ, k, (d_s, j_s), (a, p_s)] = L_s[μ, a, d_s, p_s] G_s[μ, k, j_s, a, p_s]
+        Ec = np.multiply(Ls[m_i, d_s], Gs[m_i, k_i, j_s]).reshape(mu, nzs, NR, nks * PS)
+        blocks = Ec @ Rc.transpose(0, 1, 3, 2)                                  # (μ, nz, NR, NC)
+        keep = blocks != 0
+        # detector rows after the image layout: a sum of a part per s and a part per t
+        row_s = self.row_s[np.minimum(self.d0s[sl][:, None, None] + d_s, self.row_s.size - 1)]   # (μ, nz, NR)
+        row_t = self.row_t[np.minimum(self.d0t[sl][:, None, None] + d_t, self.row_t.size - 1)]   # (μ, nz, NC)
+        col_s = self.vox_base[sl][:, :, None] + j_s * (self.vt * self.vz)
+        rows = (row_s[..., None] + row_t[:, :, None, :])[keep]
+        cols = (col_s[..., None] + (j_t * self.vz)[:, :, None, :])[keep]
+        return blocks[keep], rows.astype(np.int32), cols.astype(np.int32)
+
+
+def _nonzero_first(pattern: np.ndarray):
+    """Per leading index, the positions of the last axis where ``pattern`` is non-zero, first
+    (ascending), padded with zero positions to the largest count: (positions, count)."""
+    n = max(1, int(np.count_nonzero(pattern, axis=-1).max()))
+    return np.argsort(pattern == 0, axis=-1, kind="stable")[..., :n], n
+
+
+def _map_threads(f, items):
+    """``[f(i) for i in items]`` on ``host_threads`` threads (numpy's and scipy's large loops
+    release the GIL)."""
+    if len(items) < 2 or host_threads() < 2:
+        return [f(i) for i in items]
+    from concurrent.futures import ThreadPoolExecutor
+    with ThreadPoolExecutor(max_workers=min(len(items), host_threads()), thread_name_prefix="ft-asm") as pool:
+        return list(pool.map(f, items))
+
+
+def _separable(row_map, ns: int, nt: int):
+    """(part per s, part per t) with ``row_map[s·nt + t] = part_s[s] + part_t[t]`` (the image
+    layout is a transpose with a flip; None: the identity)."""
+    if row_map is None:
+        return (np.arange(ns) * nt).astype(np.int32), np.arange(nt, dtype=np.int32)
+    m = row_map.reshape(ns, nt).astype(np.int64)
+    part_s, part_t = m[:, 0] - m[0, 0], m[0, :]
+    if not np.array_equal(m, part_s[:, None] + part_t[None, :]):
+        raise ValueError("the image layout is not a sum of a row part and a column part")
+    return part_s.astype(np.int32), part_t.astype(np.int32)
+
+
+#: triplets per block of rows of ``_csr_from_parts`` (its counting sorts stay in the caches)
+CSR_BLOCK_TRIPLETS = 1 << 20
+
+
+def _csr_from_parts(parts, shape, dtype):
+    """Canonical CSR from lists of triplets (values, rows, columns), each part's rows a narrow
+    range: the rows are cut into blocks of about ``CSR_BLOCK_TRIPLETS``, each block gathers the
+    parts that reach it and is sorted on its own (``_canonical_csr``), the blocks on the host's
+    threads."""
+    n_rows, n_cols = shape
+    parts = [p for p in parts if p[0].size]
+    if not parts:
+        return _sparse().csr_matrix(shape, dtype=dtype)
+    spans = np.array([(int(p[1].min()), int(p[1].max())) for p in parts])
+    total = sum(p[0].size for p in parts)
+    cuts = np.linspace(0, n_rows, max(1, min(n_rows, total // CSR_BLOCK_TRIPLETS)) + 1).astype(np.int64)
+
+    def block(ab):
+        a, b = ab
+        vals, rows, cols = [], [], []
+        for (v, r, c), (lo, hi) in zip(parts, spans):
+            if hi < a or lo >= b:
+                continue
+            if lo < a or hi >= b:
+                sel = (r >= a) & (r < b)
+                v, r, c = v[sel], r[sel], c[sel]
+            vals.append(v)
+            rows.append(r - a)
+            cols.append(c)
+        if not vals:
+            return _sparse().csr_matrix((b - a, n_cols), dtype=dtype)
+        return _canonical_csr(np.concatenate(vals), np.concatenate(rows), np.concatenate(cols), (b - a, n_cols))
+
+    return _stack_rows(_map_threads(block, [(int(a), int(b)) for a, b in zip(cuts[:-1], cuts[1:])]), n_cols)
+
+
+def _canonical_csr(vals, rows, cols, shape):
+    """Sorted CSR (duplicates summed) from triplets by two counting sorts, no comparison sort:
+    by column into the transpose's CSR, then back by row, which leaves each row's columns
+    ascending and its duplicates adjacent."""
+    sp = _sparse()
+    from scipy.sparse import _sparsetools as st
+    n_rows, n_cols = (int(n) for n in shape)
+    nnz = int(vals.size)
+    if nnz >= 2**31:
+        raise ValueError(f"a matrix of {nnz} non-zeros does not fit int32 indices")
+    rows, cols = rows.astype(np.int32, copy=False), cols.astype(np.int32, copy=False)
+    tp, ti, tv = np.empty(n_cols + 1, np.int32), np.empty(nnz, np.int32), np.empty(nnz, vals.dtype)
+    st.coo_tocsr(n_cols, n_rows, nnz, cols, rows, vals, tp, ti, tv)
+    ip, ix, v = np.empty(n_rows + 1, np.int32), np.empty(nnz, np.int32), np.empty(nnz, vals.dtype)
+    st.csr_tocsc(n_cols, n_rows, tp, ti, tv, ip, ix, v)
+    del tp, ti, tv
+    M = sp.csr_matrix((v, ix, ip), shape=(n_rows, n_cols))
+    M.has_sorted_indices = True
+    M.sum_duplicates()
+    return M
+
+
+def _stack_rows(blocks, n_cols):
+    """The CSR of consecutive blocks of rows (each canonical)."""
+    sp = _sparse()
+    if len(blocks) == 1:
+        return blocks[0]
+    offsets = np.cumsum([0] + [b.nnz for b in blocks])
+    indptr = np.concatenate([[0]] + [b.indptr[1:] + o for b, o in zip(blocks, offsets[:-1])]).astype(np.int32)
+    M = sp.csr_matrix((np.concatenate([b.data for b in blocks]), np.concatenate([b.indices for b in blocks]),
+                       indptr), shape=(sum(b.shape[0] for b in blocks), n_cols))
+    M.has_sorted_indices = True
+    M.has_canonical_format = True
+    return M
 
 
 def _csr(vals, rows, cols, shape, maps=None):
     """CSR from triplets (duplicates summed).  ``maps`` (row map or None, column map or None):
     renumber rows and columns first (the image layout, a quarter turn), so that the matrix is
     sorted once."""
-    sp = _sparse()
     row_map, col_map = maps or (None, None)
     if row_map is not None:
         rows = row_map[rows]
@@ -319,10 +475,7 @@ def _csr(vals, rows, cols, shape, maps=None):
     if col_map is not None:
         cols = col_map[cols]
         shape = (shape[0], int(col_map.max()) + 1 if col_map.size else 0)
-    A = sp.coo_matrix((vals, (rows.astype(np.int32, copy=False), cols.astype(np.int32, copy=False))),
-                      shape=shape).tocsr()
-    A.sum_duplicates()
-    return A
+    return _canonical_csr(vals, rows, cols, shape)
 
 
 def _patch_columns(B: ColumnBands, start: np.ndarray, width: int):
@@ -428,8 +581,8 @@ def _compact(M, dtype):
     M = M.tocsr()
     M.sum_duplicates()
     M.sort_indices()
-    out = sp.csr_matrix((M.data.astype(dtype), M.indices.astype(np.int32), M.indptr.astype(np.int32)),
-                        shape=M.shape)
+    out = sp.csr_matrix((M.data.astype(dtype, copy=False), M.indices.astype(np.int32, copy=False),
+                         M.indptr.astype(np.int32, copy=False)), shape=M.shape)
     out.has_sorted_indices = True
     return out
 
