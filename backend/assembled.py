@@ -165,8 +165,7 @@ def resampling_matrix(rs: Resampling):
     world = np.arange(int(np.prod(rs.world_shape))).reshape(rs.world_shape)
     fine = np.ascontiguousarray(rs.permute(world)).ravel()      # world voxel of each split voxel
     M = sp.csr_matrix((np.ones(fine.size), (np.arange(fine.size), fine)), shape=(fine.size, world.size))
-    for sh in rs.shears:
-        start, C, taps = sh.band()
+    for sh, (start, C, _) in zip(rs.shears, _map_threads(lambda sh: sh.band(), rs.shears)):
         in_shape = tuple(g.n for g in sh.in_grid)
         out_shape = tuple(g.n for g in sh.out_grid)
         out_idx = np.moveaxis(np.arange(int(np.prod(out_shape))).reshape(out_shape), sh.axis, -1)
@@ -208,22 +207,34 @@ class SlicesToImageMatrix(_SliceStage):
         Bs = ColumnBands.of([s.s for s in plan.slices])           # entries (nz, ks, vs, ws)
         Bt = ColumnBands.of([s.t for s in plan.slices])
         nz, ws_, wt_ = len(idx), Bs.width, Bt.width
-        # entry (i, i2) of voxel column (js, jt): Σ_ab Bs[a, js, i] w_ab Bt[b, jt, i2]
-        Gs = Bs.entries.transpose(0, 2, 3, 1).reshape(nz, vs * ws_, -1).astype(dtype)
-        Gt = Bt.entries.reshape(nz, -1, vt * wt_).astype(dtype)
-        V = (Gs @ (w * plan.slice_thickness).astype(dtype)) @ Gt          # (nz, vs·ws, vt·wt)
-        # each entry's row and column: a part per (slice, voxel row) plus a part per place in the block
+        row_map, col_map = self.maps or (None, None)
+        part_s, part_t = _separable(row_map, ns, nt)
+        n_cols = vs * vt * vz if col_map is None else int(col_map.max()) + 1
+        W = (w * plan.slice_thickness).astype(dtype)
         js, i = np.divmod(np.arange(vs * ws_), ws_)
         jt, i2 = np.divmod(np.arange(vt * wt_), wt_)
-        i32 = np.int32
-        row_s = ((Bs.lo[:, js] + i) * nt).astype(i32)                      # (nz, vs·ws)
-        col_s = (js * vt * vz + idx[:, None]).astype(i32)
-        row_t = (Bt.lo[:, jt] + i2).astype(i32)                            # (nz, vt·wt)
-        col_t = (jt * vz).astype(i32)
-        keep = V != 0
-        rows = (row_s[:, :, None] + row_t[:, None, :])[keep]
-        cols = (col_s[:, :, None] + col_t[None, None, :])[keep]
-        return _csr(V[keep], rows, cols, (ns * nt, vs * vt * vz), self.maps)
+
+        def slices(k):
+            # entry (i, i2) of voxel column (js, jt): Σ_ab Bs[a, js, i] w_ab Bt[b, jt, i2]
+            Gs = Bs.entries[k].transpose(0, 2, 3, 1).reshape(k.size, vs * ws_, -1).astype(dtype)
+            Gt = Bt.entries[k].reshape(k.size, -1, vt * wt_).astype(dtype)
+            V = (Gs @ W) @ Gt                                                   # (nz, vs·ws, vt·wt)
+            # each entry's row and column: a part per (slice, voxel row) plus a part per place in the block
+            row_s = part_s[np.minimum(Bs.lo[k][:, js] + i, ns - 1)]             # (nz, vs·ws)
+            row_t = part_t[np.minimum(Bt.lo[k][:, jt] + i2, nt - 1)]            # (nz, vt·wt)
+            col_s = (js * vt * vz + idx[k, None]).astype(np.int32)
+            col_t = (jt * vz).astype(np.int32)
+            keep = V != 0
+            rows = (row_s[:, :, None] + row_t[:, None, :])[keep]
+            cols = (col_s[:, :, None] + col_t[None, None, :])[keep]
+            return _canonical_csr(V[keep], rows, cols if col_map is None else col_map[cols], (ns * nt, n_cols))
+
+        # slices on the host's threads; their columns are disjoint, so the sum is a merge
+        parts = _map_threads(slices, np.array_split(np.arange(nz), min(nz, host_threads())))
+        M = parts[0]
+        for P in parts[1:]:
+            M = M + P
+        return M
 
 
 class SlicesToLightFieldMatrix(_SliceStage):
@@ -271,7 +282,8 @@ class LensletsMatrix(_Stage):
         g = _LensletGeometry(
             c=c, Ls=_stacked([l.s for l in lens], DS, PS).astype(dtype).transpose(0, 2, 1, 3),   # (μ, DS, ks, PS)
             Lt=_stacked([l.t for l in lens], DT, PT).astype(dtype).transpose(0, 1, 3, 2),        # (μ, kt, PT, DT)
-            mask=mask, Bs=Bs, Bt=Bt, s0=s0, t0=t0, j0s=j0s, js_n=js_n, j0t=j0t, jt_n=jt_n,
+            mask=mask, Ts=_PatchTable(Bs, PS, dtype), Tt=_PatchTable(Bt, PT, dtype),
+            s0=s0, t0=t0, j0s=j0s, js_n=js_n, j0t=j0t, jt_n=jt_n,
             JS=max(int(js_n.max()), 1), JT=max(int(jt_n.max()), 1), nt=nt, vt=vt, vz=vz,
             d0s=d0s, d0t=d0t,
             vox_base=((j0s * vt + j0t) * vz + idx[None, :]).astype(np.int32), dtype=dtype)
@@ -301,7 +313,7 @@ class _LensletGeometry:
     (d_t, j_t) of the t side that can be non-zero (from the patterns of the lenslet bands and
     the slice bands), about 40 % of each padded block."""
     c: np.ndarray; Ls: np.ndarray; Lt: np.ndarray; mask: np.ndarray          # noqa: E702
-    Bs: ColumnBands; Bt: ColumnBands                                            # noqa: E702
+    Ts: _PatchTable; Tt: _PatchTable                                            # noqa: E702
     s0: np.ndarray; t0: np.ndarray; j0s: np.ndarray; js_n: np.ndarray          # noqa: E702
     j0t: np.ndarray; jt_n: np.ndarray; JS: int; JT: int; nt: int; vt: int; vz: int   # noqa: E702
     d0s: np.ndarray; d0t: np.ndarray; vox_base: np.ndarray; dtype: Any            # noqa: E702
@@ -323,8 +335,8 @@ class _LensletGeometry:
         _, nkt, PT, DT = self.Lt.shape
         JS, JT = self.JS, self.JT
         mu, nzs = len(sl), self.j0s.shape[1]
-        Gs = _patch_entries(self.Bs, self.s0[sl], self.j0s[sl], self.js_n[sl], PS, JS, dtype)   # (μ, nz, JS, ks, PS)
-        Gt = _patch_entries(self.Bt, self.t0[sl], self.j0t[sl], self.jt_n[sl], PT, JT, dtype)   # (μ, nz, JT, kt, PT)
+        Gs = self.Ts.patch(self.s0[sl], self.j0s[sl], self.js_n[sl], JS)      # (μ, nz, JS, ks, PS)
+        Gt = self.Tt.patch(self.t0[sl], self.j0t[sl], self.jt_n[sl], JT)      # (μ, nz, JT, kt, PT)
         Ls, Lt, mask = self.Ls[sl], self.Lt[sl], self.mask[sl]
         # which (d_s, j_s) and (d_t, j_t) some term reaches, per lenslet and slice: products of
         # 0/1 patterns (exact), cells without weight and array pixels outside the mask left out
@@ -373,6 +385,7 @@ def _nonzero_first(pattern: np.ndarray):
 def _map_threads(f, items):
     """``[f(i) for i in items]`` on ``host_threads`` threads (numpy's and scipy's large loops
     release the GIL)."""
+    items = list(items)
     if len(items) < 2 or host_threads() < 2:
         return [f(i) for i in items]
     from concurrent.futures import ThreadPoolExecutor
@@ -451,14 +464,21 @@ def _canonical_csr(vals, rows, cols, shape):
 
 
 def _stack_rows(blocks, n_cols):
-    """The CSR of consecutive blocks of rows (each canonical)."""
+    """The CSR of consecutive blocks of rows (each canonical), copied in on the host's threads."""
     sp = _sparse()
     if len(blocks) == 1:
         return blocks[0]
     offsets = np.cumsum([0] + [b.nnz for b in blocks])
     indptr = np.concatenate([[0]] + [b.indptr[1:] + o for b, o in zip(blocks, offsets[:-1])]).astype(np.int32)
-    M = sp.csr_matrix((np.concatenate([b.data for b in blocks]), np.concatenate([b.indices for b in blocks]),
-                       indptr), shape=(sum(b.shape[0] for b in blocks), n_cols))
+    data = np.empty(offsets[-1], blocks[0].dtype)
+    indices = np.empty(offsets[-1], np.int32)
+
+    def copy(i):
+        data[offsets[i]:offsets[i + 1]] = blocks[i].data
+        indices[offsets[i]:offsets[i + 1]] = blocks[i].indices
+
+    _map_threads(copy, range(len(blocks)))
+    M = sp.csr_matrix((data, indices, indptr), shape=(sum(b.shape[0] for b in blocks), n_cols))
     M.has_sorted_indices = True
     M.has_canonical_format = True
     return M
@@ -493,20 +513,27 @@ def _patch_columns(B: ColumnBands, start: np.ndarray, width: int):
     return np.where(n > 0, f, 0), n
 
 
-def _patch_entries(B: ColumnBands, start, j0, jn, P, J, dtype):
-    """G[μ, k, j, a, p] = entry of target row start_μ + p, source column j0_μk + j, cell a, slice k
-    (0 beyond the grid, the band or the ``jn`` columns that reach the patch)."""
-    nz, cells, n_src, width = B.entries.shape
-    r = start[:, None] + np.arange(P)                          # (μ, P)
-    j = j0[:, :, None] + np.arange(J)                          # (μ, nz, J)
-    j_ok = (np.arange(J)[None, None, :] < jn[:, :, None]) & (j < n_src)
-    j = np.minimum(j, n_src - 1)
-    k = np.arange(nz)[None, :, None]
-    i = r[:, None, None, :] - B.lo[k, j][..., None]           # (μ, nz, J, P): tap in the column's band
-    ok = j_ok[..., None] & (i >= 0) & (i < width)
-    i = np.clip(i, 0, width - 1)
-    G = B.entries[k[..., None, None], np.arange(cells)[:, None], j[..., None, None], i[:, :, :, None, :]]
-    return np.where(ok[:, :, :, None, :], G, 0.0).astype(dtype)
+class _PatchTable:
+    """The entries of a ``ColumnBands`` by target row: ``D[k, j, a, r]`` (a zero column after
+    the last source column, zero rows after the last target row), read as windows of ``P``
+    consecutive rows, so that a lenslet's patch is one gather of whole (cells, P) tiles."""
+
+    def __init__(self, B: ColumnBands, P: int, dtype):
+        nz, cells, n_src, width = B.entries.shape
+        D = np.zeros((nz, n_src + 1, cells, B.n_dst + max(P, width)), dtype)
+        k, j, i = np.meshgrid(np.arange(nz), np.arange(n_src), np.arange(width), indexing="ij")
+        D[k[:, :, None], j[:, :, None], np.arange(cells)[:, None], (B.lo[k, j] + i)[:, :, None]] = \
+            B.entries.transpose(0, 2, 1, 3)                                     # (nz, n_src, cells, width)
+        self.windows = np.lib.stride_tricks.sliding_window_view(D, P, axis=3)   # (nz, n_src+1, cells, rows, P)
+        self.n_src = n_src
+
+    def patch(self, start, j0, jn, J):
+        """G[μ, k, j, a, p] = entry of target row start_μ + p, source column j0_μk + j, cell a, slice k
+        (0 beyond the grid, the band or the ``jn`` columns that reach the patch)."""
+        j = j0[:, :, None] + np.arange(J)                                      # (μ, nz, J)
+        j = np.where((np.arange(J) < jn[:, :, None]) & (j < self.n_src), j, self.n_src)
+        k = np.arange(j.shape[1])[None, :, None]
+        return self.windows[k, j, :, start[:, None, None]]
 
 
 class ImageLayoutMatrix(_Stage):
@@ -558,6 +585,12 @@ def assemble(model, cells=None, dtype=np.float32):
     if rs.is_permutation:
         world = np.arange(int(np.prod(rs.world_shape))).reshape(rs.world_shape)
         col_map = np.ascontiguousarray(rs.permute(world)).ravel()
+    pending = None
+    if not rs.is_permutation:      # the resampling's matrix is built beside the camera's stages
+        from concurrent.futures import ThreadPoolExecutor
+        pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="ft-asm-rs")
+        pending = pool.submit(resampling_matrix, rs)
+        pool.shutdown(wait=False)
     M = None
     i = 0
     while i < len(ops):
@@ -570,8 +603,8 @@ def assemble(model, cells=None, dtype=np.float32):
             block, i = (op.matrix(dtype=dtype) if isinstance(op, SlicesToImageMatrix) else op.matrix()), i + 1
         M = block if M is None else M @ block
     assert M is not None, "a camera has at least one stage besides its layout"
-    if not rs.is_permutation:
-        M = M @ resampling_matrix(rs)
+    if pending is not None:
+        M = M @ pending.result()
     return _compact(M, dtype)
 
 
