@@ -50,7 +50,7 @@ from .rotation import Resampling
 from .transport import _entries
 
 #: bump when the matrix layout or the assembly changes: every cached matrix is rebuilt
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 #: lenslets per batch of the plenoptic product (bounds the dense temporaries to ~100 MB)
 LENSLET_BATCH_FLOATS = 12_000_000
 
@@ -263,12 +263,14 @@ class LensletsMatrix(_Stage):
         ns, nt = plan.detector_shape
         c = (np.asarray(light_field.weights) * plan.array_norm * plan.slice_thickness).astype(dtype)   # (ks, kt)
         idx = np.array([s.index for s in plan.slices])
-        Bs = ColumnBands.of([s.s for s in plan.slices])           # array plane ← voxel columns
-        Bt = ColumnBands.of([s.t for s in plan.slices])
         PS = max(l.src_s.stop - l.src_s.start for l in lens)
         PT = max(l.src_t.stop - l.src_t.start for l in lens)
         DS = max(l.dst_s.stop - l.dst_s.start for l in lens)
         DT = max(l.dst_t.stop - l.dst_t.start for l in lens)
+        # the footprint tables of both axes, the slices' (array plane ← voxel columns) and the lenslets'
+        Bs, Bt, Ls, Lt = _map_threads(lambda f: f(), [
+            lambda: ColumnBands.of([s.s for s in plan.slices]), lambda: ColumnBands.of([s.t for s in plan.slices]),
+            lambda: _stacked([l.s for l in lens], DS, PS), lambda: _stacked([l.t for l in lens], DT, PT)])
         mask = np.zeros((len(lens), PS, PT), dtype)
         for m, l in enumerate(lens):
             mask[m, :l.mask.shape[0], :l.mask.shape[1]] = l.mask
@@ -280,8 +282,8 @@ class LensletsMatrix(_Stage):
         j0s, js_n = _patch_columns(Bs, s0, PS)                   # (μ, nz)
         j0t, jt_n = _patch_columns(Bt, t0, PT)
         g = _LensletGeometry(
-            c=c, Ls=_stacked([l.s for l in lens], DS, PS).astype(dtype).transpose(0, 2, 1, 3),   # (μ, DS, ks, PS)
-            Lt=_stacked([l.t for l in lens], DT, PT).astype(dtype).transpose(0, 1, 3, 2),        # (μ, kt, PT, DT)
+            c=c, Ls=Ls.astype(dtype).transpose(0, 2, 1, 3),                    # (μ, DS, ks, PS)
+            Lt=Lt.astype(dtype).transpose(0, 1, 3, 2),                         # (μ, kt, PT, DT)
             mask=mask, Ts=_PatchTable(Bs, PS, dtype), Tt=_PatchTable(Bt, PT, dtype),
             s0=s0, t0=t0, j0s=j0s, js_n=js_n, j0t=j0t, jt_n=jt_n,
             JS=max(int(js_n.max()), 1), JT=max(int(jt_n.max()), 1), nt=nt, vt=vt, vz=vz,
@@ -412,18 +414,31 @@ CSR_BLOCK_TRIPLETS = 1 << 20
 def _csr_from_parts(parts, shape, dtype):
     """Canonical CSR from lists of triplets (values, rows, columns), each part's rows a narrow
     range: the rows are cut into blocks of about ``CSR_BLOCK_TRIPLETS``, each block gathers the
-    parts that reach it and is sorted on its own (``_canonical_csr``), the blocks on the host's
-    threads."""
+    parts that reach it and is sorted on its own (``_sort_triplets``, on the host's threads)
+    straight into its place in the matrix's arrays, which are then closed up: the arrays are
+    allocated once (fresh memory is slow to touch)."""
+    sp = _sparse()
     n_rows, n_cols = shape
     parts = [p for p in parts if p[0].size]
     if not parts:
-        return _sparse().csr_matrix(shape, dtype=dtype)
+        return sp.csr_matrix(shape, dtype=dtype)
     spans = np.array([(int(p[1].min()), int(p[1].max())) for p in parts])
     total = sum(p[0].size for p in parts)
-    cuts = np.linspace(0, n_rows, max(1, min(n_rows, total // CSR_BLOCK_TRIPLETS)) + 1).astype(np.int64)
+    step = -(-n_rows // max(1, min(n_rows, total // CSR_BLOCK_TRIPLETS)))
+    n_blocks = -(-n_rows // step)
+    counts = np.zeros(n_blocks, np.int64)
+    for (v, r, _), (lo, hi) in zip(parts, spans):
+        if lo // step == hi // step:
+            counts[lo // step] += v.size
+        else:
+            counts += np.bincount(r // step, minlength=n_blocks)
+    offsets = np.concatenate([[0], np.cumsum(counts)])
+    if offsets[-1] >= 2**31:
+        raise ValueError(f"a matrix of {offsets[-1]} non-zeros does not fit int32 indices")
+    data, indices = np.empty(offsets[-1], parts[0][0].dtype), np.empty(offsets[-1], np.int32)
 
-    def block(ab):
-        a, b = ab
+    def block(i):
+        a, b = i * step, min(n_rows, (i + 1) * step)
         vals, rows, cols = [], [], []
         for (v, r, c), (lo, hi) in zip(parts, spans):
             if hi < a or lo >= b:
@@ -434,51 +449,56 @@ def _csr_from_parts(parts, shape, dtype):
             vals.append(v)
             rows.append(r - a)
             cols.append(c)
+        out = slice(offsets[i], offsets[i + 1])
         if not vals:
-            return _sparse().csr_matrix((b - a, n_cols), dtype=dtype)
-        return _canonical_csr(np.concatenate(vals), np.concatenate(rows), np.concatenate(cols), (b - a, n_cols))
+            return np.zeros(b - a + 1, np.int32)
+        return _sort_triplets(np.concatenate(vals), np.concatenate(rows), np.concatenate(cols), (b - a, n_cols),
+                              data[out], indices[out])
 
-    return _stack_rows(_map_threads(block, [(int(a), int(b)) for a, b in zip(cuts[:-1], cuts[1:])]), n_cols)
-
-
-def _canonical_csr(vals, rows, cols, shape):
-    """Sorted CSR (duplicates summed) from triplets by two counting sorts, no comparison sort:
-    by column into the transpose's CSR, then back by row, which leaves each row's columns
-    ascending and its duplicates adjacent."""
-    sp = _sparse()
-    from scipy.sparse import _sparsetools as st
-    n_rows, n_cols = (int(n) for n in shape)
-    nnz = int(vals.size)
-    if nnz >= 2**31:
-        raise ValueError(f"a matrix of {nnz} non-zeros does not fit int32 indices")
-    rows, cols = rows.astype(np.int32, copy=False), cols.astype(np.int32, copy=False)
-    tp, ti, tv = np.empty(n_cols + 1, np.int32), np.empty(nnz, np.int32), np.empty(nnz, vals.dtype)
-    st.coo_tocsr(n_cols, n_rows, nnz, cols, rows, vals, tp, ti, tv)
-    ip, ix, v = np.empty(n_rows + 1, np.int32), np.empty(nnz, np.int32), np.empty(nnz, vals.dtype)
-    st.csr_tocsc(n_cols, n_rows, tp, ti, tv, ip, ix, v)
-    del tp, ti, tv
-    M = sp.csr_matrix((v, ix, ip), shape=(n_rows, n_cols))
+    indptrs = _map_threads(block, range(n_blocks))
+    # close up the gaps the summed duplicates left
+    pointers, at = [np.zeros(1, np.int32)], 0
+    for i, ip in enumerate(indptrs):
+        n = int(ip[-1])
+        if at != offsets[i]:
+            data[at:at + n] = data[offsets[i]:offsets[i] + n]
+            indices[at:at + n] = indices[offsets[i]:offsets[i] + n]
+        pointers.append(ip[1:] + at)
+        at += n
+    M = sp.csr_matrix((data[:at], indices[:at], np.concatenate(pointers).astype(np.int32)), shape=shape)
     M.has_sorted_indices = True
-    M.sum_duplicates()
+    M.has_canonical_format = True
     return M
 
 
-def _stack_rows(blocks, n_cols):
-    """The CSR of consecutive blocks of rows (each canonical), copied in on the host's threads."""
+def _sort_triplets(vals, rows, cols, shape, data, indices):
+    """Sort triplets into CSR order by two counting sorts, no comparison sort: by column into
+    the transpose's CSR, then back by row, which leaves each row's columns ascending and its
+    duplicates adjacent; the duplicates are then summed.  Writes ``data`` and ``indices`` (of
+    the triplets' size; the first ``indptr[-1]`` are the matrix's) and returns ``indptr``."""
+    from scipy.sparse import _sparsetools as st
+    n_rows, n_cols = (int(n) for n in shape)
+    nnz = int(vals.size)
+    rows, cols = rows.astype(np.int32, copy=False), cols.astype(np.int32, copy=False)
+    tp, ti, tv = np.empty(n_cols + 1, np.int32), np.empty(nnz, np.int32), np.empty(nnz, vals.dtype)
+    st.coo_tocsr(n_cols, n_rows, nnz, cols, rows, vals, tp, ti, tv)
+    indptr = np.empty(n_rows + 1, np.int32)
+    st.csr_tocsc(n_cols, n_rows, tp, ti, tv, indptr, indices, data)
+    st.csr_sum_duplicates(n_rows, n_cols, indptr, indices, data)
+    return indptr
+
+
+def _canonical_csr(vals, rows, cols, shape):
+    """Sorted CSR (duplicates summed) from triplets (``_sort_triplets``)."""
     sp = _sparse()
-    if len(blocks) == 1:
-        return blocks[0]
-    offsets = np.cumsum([0] + [b.nnz for b in blocks])
-    indptr = np.concatenate([[0]] + [b.indptr[1:] + o for b, o in zip(blocks, offsets[:-1])]).astype(np.int32)
-    data = np.empty(offsets[-1], blocks[0].dtype)
-    indices = np.empty(offsets[-1], np.int32)
-
-    def copy(i):
-        data[offsets[i]:offsets[i + 1]] = blocks[i].data
-        indices[offsets[i]:offsets[i + 1]] = blocks[i].indices
-
-    _map_threads(copy, range(len(blocks)))
-    M = sp.csr_matrix((data, indices, indptr), shape=(sum(b.shape[0] for b in blocks), n_cols))
+    if vals.size >= 2**31:
+        raise ValueError(f"a matrix of {vals.size} non-zeros does not fit int32 indices")
+    data, indices = np.empty(vals.size, vals.dtype), np.empty(vals.size, np.int32)
+    indptr = _sort_triplets(vals, rows, cols, shape, data, indices)
+    n = int(indptr[-1])
+    if n < vals.size:
+        data, indices = data[:n].copy(), indices[:n].copy()
+    M = sp.csr_matrix((data, indices, indptr), shape=tuple(int(k) for k in shape))
     M.has_sorted_indices = True
     M.has_canonical_format = True
     return M
@@ -1084,7 +1104,7 @@ DEFAULT_RATES: dict[str, Any] = {"mf_s_per_unit": {"single_lens": 2e-9, "plenopt
                                  "device_csr_s_per_nnz": None,
                                  "assembly_s_per_nnz": {"single_lens": 1e-6, "plenoptic": 5e-7}}
 #: the layout of rates.json (rates of another layout are measured again)
-RATES_FORMAT = 2
+RATES_FORMAT = 3
 
 
 def device_key(device=None) -> str:
