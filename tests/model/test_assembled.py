@@ -275,3 +275,51 @@ def test_host_product_on_several_threads_is_bit_identical():
     assert len(split.blocks) == 3 and split.blocks[0][0] == 0 and split.blocks[-1][1] == 5000
     assert np.array_equal(split @ x, M @ x)
     assert np.array_equal(HostCSR(M, threads=1) @ x, M @ x)
+
+
+# -- the fast assembly: threads, batches, blocks of rows -------------------------------------
+
+@pytest.mark.parametrize("name", ["plenoptic hex", "plenoptic rect, rotated", "single rotated",
+                                  "single rotated, oversample 1"])
+def test_assembly_is_the_same_on_any_number_of_threads(name, monkeypatch, rng):
+    """Lenslets in many small batches, rows in many CSR blocks, slices split across threads:
+    the matrix is bit for bit the one of one thread, equal to rounding to the one of a single
+    batch and block, and equal to the matrix-free reference."""
+    sc = Scene.from_dict(scenes.scene(CAMERAS[name], shape=(9, 8, 10)))
+    ref = sc.system_model("cam" if "single" in name else "plen", backend="numpy")
+    whole = asm.assemble(ref)
+    monkeypatch.setattr(asm, "LENSLET_BATCH_FLOATS", 1)          # one lenslet per batch
+    monkeypatch.setattr(asm, "CSR_BLOCK_TRIPLETS", 300)
+    built = {}
+    for threads in ("1", "3"):
+        monkeypatch.setenv("FLAME_TOMOGRAPHY_THREADS", threads)
+        built[threads] = asm.assemble(ref)
+    one, many = built["1"], built["3"]
+    assert many.has_canonical_format and one.nnz == many.nnz
+    assert np.array_equal(one.indptr, many.indptr) and np.array_equal(one.indices, many.indices)
+    assert np.array_equal(one.data, many.data)
+    assert np.abs(many - whole).max() <= 1e-6 * np.abs(whole).max()
+    x = rng.random(ref.volume_shape)
+    assert _rel(many @ x.ravel(), ref.forward(x)) < 1e-5
+
+
+def test_csr_from_parts_equals_scipy(monkeypatch):
+    """The counting-sort CSR of triplets with duplicates, in parts of narrow row ranges and in
+    many blocks of rows, is scipy's (sorted, duplicates summed; integer values: exact sums)."""
+    import scipy.sparse as sp
+    rng = np.random.default_rng(5)
+    shape = (700, 90)
+    parts = []
+    for lo in range(0, 700, 50):
+        n = int(rng.integers(0, 400))
+        r = rng.integers(lo, min(700, lo + 80), n).astype(np.int32)
+        parts.append((rng.integers(1, 9, n).astype(np.float32), r, rng.integers(0, 90, n).astype(np.int32)))
+    monkeypatch.setattr(asm, "CSR_BLOCK_TRIPLETS", 200)
+    M = asm._csr_from_parts(parts, shape, np.float32)
+    v, r, c = (np.concatenate(a) for a in zip(*parts))
+    S = sp.coo_matrix((v, (r, c)), shape=shape).tocsr()
+    S.sum_duplicates()
+    assert np.array_equal(M.indptr, S.indptr) and np.array_equal(M.indices, S.indices)
+    assert np.array_equal(M.data, S.data)
+    C = asm._canonical_csr(v, r, c, shape)
+    assert np.array_equal(C.indices, S.indices) and np.array_equal(C.data, S.data)
