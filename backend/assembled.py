@@ -165,7 +165,7 @@ def resampling_matrix(rs: Resampling):
     world = np.arange(int(np.prod(rs.world_shape))).reshape(rs.world_shape)
     fine = np.ascontiguousarray(rs.permute(world)).ravel()      # world voxel of each split voxel
     M = sp.csr_matrix((np.ones(fine.size), (np.arange(fine.size), fine)), shape=(fine.size, world.size))
-    for sh, (start, C, _) in zip(rs.shears, _map_threads(lambda sh: sh.band(), rs.shears)):
+    for sh, (start, C) in zip(rs.shears, [_shear_band(sh) for sh in rs.shears]):
         in_shape = tuple(g.n for g in sh.in_grid)
         out_shape = tuple(g.n for g in sh.out_grid)
         out_idx = np.moveaxis(np.arange(int(np.prod(out_shape))).reshape(out_shape), sh.axis, -1)
@@ -180,6 +180,24 @@ def resampling_matrix(rs: Resampling):
     return M.tocsr()
 
 
+#: entries per piece of a shear's band (its float64 temporaries stay in reused memory)
+BAND_PIECE_ENTRIES = 1 << 17
+
+
+def _shear_band(sh):
+    """``Shear.band()`` (start, coeffs) computed in pieces of the first other axis on the
+    host's threads: the same elementwise formula, so the same numbers, without the
+    gigabyte of float64 temporaries one call over the whole volume makes."""
+    from .transport import band_taps, footprint_band
+    alpha, offsets, src, dst, width, height, scale = sh._kernel()
+    taps = band_taps(alpha, src, dst, width)
+    per_row = int(np.prod(offsets.shape[1:])) * dst.n * taps
+    n = max(1, min(offsets.shape[0], offsets.size * dst.n * taps // max(BAND_PIECE_ENTRIES, per_row)))
+    pieces = _map_threads(lambda o: footprint_band(alpha, o, src, dst, width, height, scale, taps),
+                          np.array_split(offsets, n, axis=0))
+    return np.concatenate([p[0] for p in pieces]), np.concatenate([p[1] for p in pieces])
+
+
 class _SliceStage(_Stage):
     def __init__(self, plan: CameraPlan, weights=None):
         self.plan = plan
@@ -188,6 +206,10 @@ class _SliceStage(_Stage):
 
     def with_weights(self, weights):
         return type(self)(self.plan, weights)
+
+
+#: groups of slices of ``SlicesToImageMatrix`` built on separate threads
+SLICE_GROUPS = int(os.environ.get("FT_SLICE_GROUPS", "2"))
 
 
 class SlicesToImageMatrix(_SliceStage):
@@ -230,7 +252,7 @@ class SlicesToImageMatrix(_SliceStage):
             return _canonical_csr(V[keep], rows, cols if col_map is None else col_map[cols], (ns * nt, n_cols))
 
         # slices on the host's threads; their columns are disjoint, so the sum is a merge
-        parts = _map_threads(slices, np.array_split(np.arange(nz), min(nz, host_threads())))
+        parts = _map_threads(slices, np.array_split(np.arange(nz), min(nz, SLICE_GROUPS)))
         M = parts[0]
         for P in parts[1:]:
             M = M + P
@@ -606,7 +628,7 @@ def assemble(model, cells=None, dtype=np.float32):
         world = np.arange(int(np.prod(rs.world_shape))).reshape(rs.world_shape)
         col_map = np.ascontiguousarray(rs.permute(world)).ravel()
     pending = None
-    if not rs.is_permutation:      # the resampling's matrix is built beside the camera's stages
+    if not rs.is_permutation and host_threads() > 1:      # the resampling's matrix beside the camera's stages
         from concurrent.futures import ThreadPoolExecutor
         pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="ft-asm-rs")
         pending = pool.submit(resampling_matrix, rs)
@@ -623,8 +645,8 @@ def assemble(model, cells=None, dtype=np.float32):
             block, i = (op.matrix(dtype=dtype) if isinstance(op, SlicesToImageMatrix) else op.matrix()), i + 1
         M = block if M is None else M @ block
     assert M is not None, "a camera has at least one stage besides its layout"
-    if pending is not None:
-        M = M @ pending.result()
+    if not rs.is_permutation:
+        M = M @ (pending.result() if pending is not None else resampling_matrix(rs))
     return _compact(M, dtype)
 
 

@@ -59,7 +59,7 @@ def profile_camera(scene, name: str) -> dict:
     model = cells.model()
     row = {"camera": name, "kind": cam.kind, "plan_s": time.perf_counter() - t0}
     os.environ["FLAME_TOMOGRAPHY_THREADS"] = "1"
-    prof = cProfile.Profile()
+    prof = cProfile.Profile(time.process_time)      # CPU seconds: robust to a shared machine
     t0 = time.perf_counter()
     prof.enable()
     M = asm.assemble(model)
