@@ -208,10 +208,6 @@ class _SliceStage(_Stage):
         return type(self)(self.plan, weights)
 
 
-#: groups of slices of ``SlicesToImageMatrix`` built on separate threads
-SLICE_GROUPS = int(os.environ.get("FT_SLICE_GROUPS", "2"))
-
-
 class SlicesToImageMatrix(_SliceStage):
     """Camera-frame volume → image plane [s, t], cells mixed by the aperture weights."""
 
@@ -252,7 +248,7 @@ class SlicesToImageMatrix(_SliceStage):
             return _canonical_csr(V[keep], rows, cols if col_map is None else col_map[cols], (ns * nt, n_cols))
 
         # slices on the host's threads; their columns are disjoint, so the sum is a merge
-        parts = _map_threads(slices, np.array_split(np.arange(nz), min(nz, SLICE_GROUPS)))
+        parts = _map_threads(slices, np.array_split(np.arange(nz), min(nz, host_threads())))
         M = parts[0]
         for P in parts[1:]:
             M = M + P
@@ -1124,7 +1120,7 @@ HELD_BYTES_PER_NNZ = 16
 #: used until this device's rates are measured (this project's 2-core CPU, PoCL)
 DEFAULT_RATES: dict[str, Any] = {"mf_s_per_unit": {"single_lens": 2e-9, "plenoptic": 2e-9}, "csr_s_per_nnz": 4e-9,
                                  "device_csr_s_per_nnz": None,
-                                 "assembly_s_per_nnz": {"single_lens": 1e-6, "plenoptic": 5e-7}}
+                                 "assembly_s_per_nnz": {"single_lens": 5e-7, "plenoptic": 1.5e-7}}
 #: the layout of rates.json (rates of another layout are measured again)
 RATES_FORMAT = 3
 
