@@ -20,8 +20,13 @@ the matrix-free stages, by vectorized numpy: a camera is the composition of its 
 
   with ``E_s = L_{μ,a}[d_s, p_s] B_{k,a}[p_s, j_s]`` (lenslet band times slice band, one
   axis at a time) and ``c_ab`` the cell weights: dense products of a few dozen rows,
-  batched over lenslets and slices, so the sum over cells costs BLAS time.
-* Image layout: a row permutation.
+  batched over lenslets and slices, so the sum over cells costs BLAS time.  Only the rows
+  (d_s, j_s) and columns (d_t, j_t) that some cell connects are multiplied (their 0/1
+  patterns first); batches of lenslets in the order of their detector rows run on the
+  host's threads.
+* Image layout: a row permutation, separable (a part per s plus a part per t).
+* The CSR: blocks of rows, each put in order by two counting sorts and its duplicates
+  summed (``_csr_from_parts``), on the host's threads; no global sort.
 
 Values are computed in float64 and stored as float32 (``dtype``), indices int32.  The
 matrix is exact: the tests hold it against the matrix-free operator (forward and adjoint,
@@ -1110,7 +1115,7 @@ def product_work(camera, grid) -> float:
 # -- the automatic choice ----------------------------------------------------------------
 
 #: host bytes per non-zero while a matrix is assembled (the triplets, the CSR and its transpose;
-#: measured 52 for the small plenoptic camera)
+#: measured 26-35 for the plenoptic cameras of ``bench --assembled``, 52 before the blocked sort)
 BUILD_BYTES_PER_NNZ = 56
 #: ... per non-zero of a rotated camera's camera-frame matrix (its dense blocks with their zeros,
 #: their indices, the product with the resampling; measured 105 in float64 for the small problem)
