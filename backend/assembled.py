@@ -309,7 +309,7 @@ class LensletsMatrix(_Stage):
             Lt=Lt.astype(dtype).transpose(0, 1, 3, 2),                         # (μ, kt, PT, DT)
             mask=mask, Ts=_PatchTable(Bs, PS, dtype), Tt=_PatchTable(Bt, PT, dtype),
             s0=s0, t0=t0, j0s=j0s, js_n=js_n, j0t=j0t, jt_n=jt_n,
-            JS=max(int(js_n.max()), 1), JT=max(int(jt_n.max()), 1), nt=nt, vt=vt, vz=vz,
+            JS=max(int(js_n.max()), 1), JT=max(int(jt_n.max()), 1), vt=vt, vz=vz,
             d0s=d0s, d0t=d0t,
             vox_base=((j0s * vt + j0t) * vz + idx[None, :]).astype(np.int32), dtype=dtype)
         row_map, col_map = self.maps or (None, None)
@@ -340,7 +340,7 @@ class _LensletGeometry:
     c: np.ndarray; Ls: np.ndarray; Lt: np.ndarray; mask: np.ndarray          # noqa: E702
     Ts: _PatchTable; Tt: _PatchTable                                            # noqa: E702
     s0: np.ndarray; t0: np.ndarray; j0s: np.ndarray; js_n: np.ndarray          # noqa: E702
-    j0t: np.ndarray; jt_n: np.ndarray; JS: int; JT: int; nt: int; vt: int; vz: int   # noqa: E702
+    j0t: np.ndarray; jt_n: np.ndarray; JS: int; JT: int; vt: int; vz: int       # noqa: E702
     d0s: np.ndarray; d0t: np.ndarray; vox_base: np.ndarray; dtype: Any            # noqa: E702
     row_s: Any = None; row_t: Any = None                                        # noqa: E702
 
@@ -488,6 +488,7 @@ def _csr_from_parts(parts, shape, dtype):
             indices[at:at + n] = indices[offsets[i]:offsets[i] + n]
         pointers.append(ip[1:] + at)
         at += n
+    # views: the few per cent of slack are not worth a copy into fresh memory
     M = sp.csr_matrix((data[:at], indices[:at], np.concatenate(pointers).astype(np.int32)), shape=shape)
     M.has_sorted_indices = True
     M.has_canonical_format = True
@@ -525,20 +526,6 @@ def _canonical_csr(vals, rows, cols, shape):
     M.has_sorted_indices = True
     M.has_canonical_format = True
     return M
-
-
-def _csr(vals, rows, cols, shape, maps=None):
-    """CSR from triplets (duplicates summed).  ``maps`` (row map or None, column map or None):
-    renumber rows and columns first (the image layout, a quarter turn), so that the matrix is
-    sorted once."""
-    row_map, col_map = maps or (None, None)
-    if row_map is not None:
-        rows = row_map[rows]
-        shape = (row_map.size, shape[1])
-    if col_map is not None:
-        cols = col_map[cols]
-        shape = (shape[0], int(col_map.max()) + 1 if col_map.size else 0)
-    return _canonical_csr(vals, rows, cols, shape)
 
 
 def _patch_columns(B: ColumnBands, start: np.ndarray, width: int):
