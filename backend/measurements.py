@@ -194,15 +194,23 @@ HOT_SIGMAS = 8.0
 #: the smallest dark-frame spread assumed (counts): a quantized dark frame can have a MAD of 0
 MIN_DARK_SPREAD = 0.5
 #: a dead pixel: in a lit part of the white image, below this fraction of what its neighbours
-#: predict (``white_prediction``)
+#: predict (``white_prediction``) ...
 DEAD_FRACTION = 0.5
+#: ... and short of it by this many robust standard deviations of white − prediction among the
+#: pixels of about the same predicted level (``dead_pixels``)
+DEAD_SIGMAS = 4.5
 #: vignetted away: a lit pixel (by the model) whose white is below this fraction of the model's
 #: white (relative flat field; e.g. a lens barrel cutting the corners' microimages, which the
 #: model lacks): dividing by so small a flat would only amplify noise
 VIGNETTED_FRACTION = 0.25
 #: dead pixels are looked for where the neighbours predict at least this fraction of the
-#: white's 99th percentile (the microimages to their rims)
-DEAD_LIT_FRACTION = 0.4
+#: white's 99th percentile (down the microimages' rims; how far down they are found is set by
+#: the prediction's spread there, ``DEAD_SIGMAS``)
+DEAD_LIT_FRACTION = 0.03
+#: the predicted levels' bins for that spread: edges this factor apart, each with at least
+#: ``DEAD_BIN_PIXELS`` pixels (a sparser bin joins the next one up)
+DEAD_BIN_STEP = 1.2
+DEAD_BIN_PIXELS = 50
 #: lit: where the model's white image is at least this fraction of its 99th percentile (the
 #: microimages' cores; their rims and the gaps between them are left uncorrected)
 LIT_FRACTION = 0.5
@@ -235,21 +243,24 @@ def relative_flat(white: np.ndarray, model_white: np.ndarray, phases: np.ndarray
 
 
 def microimage_steps(camera) -> np.ndarray:
-    """(m, 2) (row, col) px: the steps from a microimage to its nearest neighbours on the sensor
-    (the lenslet lattice's, magnified ``(D_μm + D_μd)/D_μm``, README "Microlens arrays")."""
+    """(m, 2) (row, col) px: the steps from a microimage to the nearest microimages of the same
+    focal-length type on the sensor (the lenslet lattice's, magnified ``(D_μm + D_μd)/D_μm``,
+    README "Microlens arrays"): the types' microimages differ in size, so only a same-type
+    neighbour shows a rim as this one has it (hex, three types: the six at √3 pitches)."""
     mla = camera.microlens_array
     k = (mla.distance_from_lens + mla.distance_to_detector) / mla.distance_from_lens
     th = np.radians(mla.rotation)
-    if mla.pattern == "hex":
-        units = [(1.0, 0.0), (0.5, np.sqrt(3) / 2), (-0.5, np.sqrt(3) / 2)]
-    else:
-        units = [(1.0, 0.0), (0.0, 1.0)]
-    out = []
-    for u, v in units:
-        s = k * mla.lattice_pitch * (np.cos(th) * u - np.sin(th) * v)
-        t = k * mla.lattice_pitch * (np.sin(th) * u + np.cos(th) * v)
-        out += [(t / camera.pitch, -s / camera.pitch), (-t / camera.pitch, s / camera.pitch)]   # (row, col)
-    return np.array(out)
+    n = len(mla.focal_lengths)
+    hex_ = mla.pattern == "hex"
+    basis = np.array([[1.0, 0.5], [0.0, np.sqrt(3) / 2]]) if hex_ else np.eye(2)   # index a, b columns
+    da, db = (g.ravel() for g in np.mgrid[-2 * n:2 * n + 1, -2 * n:2 * n + 1])
+    same = (((da - db) if hex_ else (da + db)) % n == 0) & ((da != 0) | (db != 0))
+    uv = basis @ np.stack([da[same], db[same]]).astype(np.float64)
+    length = np.hypot(*uv)
+    uv = uv[:, length <= np.sort(length)[5] * (1 + 1e-9)]          # the nearest ring(s): at least 6
+    s = k * mla.lattice_pitch * (np.cos(th) * uv[0] - np.sin(th) * uv[1])
+    t = k * mla.lattice_pitch * (np.sin(th) * uv[0] + np.cos(th) * uv[1])
+    return np.stack([t / camera.pitch, -s / camera.pitch], axis=1)         # (row, col)
 
 
 def levelled(image: np.ndarray, phases: np.ndarray) -> np.ndarray:
@@ -268,25 +279,54 @@ def levelled(image: np.ndarray, phases: np.ndarray) -> np.ndarray:
 def white_prediction(white: np.ndarray, camera, phases: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``(levelled, predicted)``: the dark-subtracted white image with each Bayer colour scaled to
     the same level, and each pixel's value as its neighbours predict it: for a plenoptic camera
-    the median of the same place in the neighbouring microimages (one lattice step away,
-    interpolated), which holds whatever vignetting the optics add; else the median of the
-    5 × 5 pixels around it."""
+    the median of the same place in the nearest microimages of the same focal-length type
+    (``microimage_steps``), which holds whatever vignetting the optics add, interpolated by
+    cubic splines (linear interpolation blurs a rim a pixel wide and predicts light where the
+    rim has none); else the median of the 5 × 5 pixels around it."""
     from scipy import ndimage
     w = levelled(white, phases)
     if getattr(camera, "microlens_array", None) is None:
         return w, ndimage.median_filter(w, size=5, mode="nearest")
     r, c = np.mgrid[0:w.shape[0], 0:w.shape[1]].astype(np.float64)
-    samples = [ndimage.map_coordinates(w, [r + dr, c + dc], order=1, mode="constant", cval=np.nan)
+    samples = [ndimage.map_coordinates(w, [r + dr, c + dc], order=3, mode="constant", cval=np.nan)
                for dr, dc in microimage_steps(camera)]
     return w, np.nanmedian(np.stack(samples), axis=0)
 
 
 def dead_pixels(levelled: np.ndarray, predicted: np.ndarray) -> np.ndarray:
     """Boolean mask of the lit pixels (the prediction at least ``DEAD_LIT_FRACTION`` of its 99th
-    percentile) whose white value is far below the prediction (``DEAD_FRACTION``)."""
+    percentile) whose white value is far below the prediction (``DEAD_FRACTION``) and short of
+    it by ``DEAD_SIGMAS`` robust standard deviations (1.4826 × MAD) of white − prediction over
+    the pixels of about the same predicted level.  The spread is measured, not modelled from the
+    counts' Poisson noise: down a rim the prediction's own error (the microimages' sub-pixel
+    places, vignetting) far exceeds the noise, and it sets how far down a dead pixel can be told
+    from a dim live one."""
     pred = np.where(np.isfinite(predicted), predicted, 0.0)
-    lit = pred >= DEAD_LIT_FRACTION * float(np.percentile(pred, 99))
-    return lit & (levelled < DEAD_FRACTION * pred)
+    dead = np.zeros(pred.shape, bool)
+    top = float(np.percentile(pred, 99))
+    if not top > 0:
+        return dead
+    floor = DEAD_LIT_FRACTION * top
+    lit = pred >= floor
+    level = np.floor(np.log(np.where(lit, pred, floor) / floor) / np.log(DEAD_BIN_STEP)).astype(int)
+    group, g, size = [], 0, 0
+    for n in np.bincount(level[lit]):        # sparse bins join the next one up ...
+        group.append(g)
+        size += n
+        if size >= DEAD_BIN_PIXELS:
+            g, size = g + 1, 0
+    groups = np.array(group)
+    if size and g:                           # ... and a sparse top the one below
+        groups[groups == g] = g - 1
+    bins = np.where(lit, groups[level], -1)
+    levelled = np.asarray(levelled, np.float64)
+    deficit = pred - levelled
+    for b in np.unique(bins[lit]):
+        sel = bins == b
+        r = deficit[sel]
+        spread = 1.4826 * float(np.median(np.abs(r - np.median(r))))
+        dead[sel] = (levelled[sel] < DEAD_FRACTION * pred[sel]) & (r > DEAD_SIGMAS * spread)
+    return dead
 
 
 def model_white_image(camera) -> np.ndarray:
