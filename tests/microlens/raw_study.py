@@ -51,6 +51,8 @@ ARRAYS = {"half pitch": dict(rotation=-0.45, offset=(0.083, -0.061), pitch=0.200
 TARGET_MM, TARGET_CELL = 743.0, 4.0
 #: the tracing and the sensors' fixed patterns (per camera: SEED + its index)
 SEED = 7
+#: the cameras' Bayer patterns, in the scene's order
+BAYERS = ("GRBG", "RGGB", "BGGR")
 
 #: the raw sensor's noise, as its data sheet gives it (tests/raw_camera.py Sensor: 0.4 DN per
 #: photo-electron, 2 DN read noise, in the image and again in the dark frame subtracted)
@@ -83,6 +85,14 @@ def _measurement(name: str, bayer: str) -> dict:
             "photons_per_unit": ELECTRONS_PER_DN}
 
 
+def raw_camera(base: dict, i: int, cache=None, noise_seed: int = 0, true: dict = ARRAYS["half pitch"]) -> rc.RawCamera:
+    """Camera ``i`` of ``base`` as the study's raw camera makes it: the plenoptic one with the
+    ``true`` array and a lens barrel."""
+    plen = "microlens_array" in base["camera"][i]
+    return rc.RawCamera(base, base["camera"][i]["name"], **(true if plen else {}), bayer=BAYERS[i], seed=SEED + i,
+                        stop=(40.0, 3.8) if plen else None, cache_dir=cache, noise_seed=noise_seed)
+
+
 def make_files(out: Path, base: dict, fine: np.ndarray, cache=None, noise_seed: int = 0,
                true: dict = ARRAYS["half pitch"]) -> dict:
     """The raw files (and the ideal float images) of every camera in ``out`` for one draw of the
@@ -90,12 +100,10 @@ def make_files(out: Path, base: dict, fine: np.ndarray, cache=None, noise_seed: 
     (float images through the true optics, in counts with the raw images' photon and read noise)."""
     out.mkdir(parents=True, exist_ok=True)
     nominal, ideal = copy.deepcopy(base), copy.deepcopy(base)
-    bayers = ("GRBG", "RGGB", "BGGR")
     for i, cam in enumerate(base["camera"]):
         name = cam["name"]
         plen = "microlens_array" in cam
-        raw = rc.RawCamera(base, name, **(true if plen else {}), bayer=bayers[i], seed=SEED + i,
-                           stop=(40.0, 3.8) if plen else None, cache_dir=cache, noise_seed=noise_seed)
+        raw = raw_camera(base, i, cache, noise_seed, true)
         raw.white(out / f"{name}_white.tif")
         raw.dark(out / f"{name}_dark.tif")
         raw.flame(fine, out / f"{name}_flame.tif")
@@ -111,7 +119,7 @@ def make_files(out: Path, base: dict, fine: np.ndarray, cache=None, noise_seed: 
         e = np.clip(bare.traced("flame", volume=fine, grid=grid), 0, None) * electrons
         counts = raw.sensor.gain * rng.poisson(e) + READ_NOISE_DN * rng.standard_normal(e.shape)
         write_image(out / f"{name}_ideal.exr", counts.astype(np.float32))
-        nominal["camera"][i]["measurement"] = _measurement(name, bayers[i])
+        nominal["camera"][i]["measurement"] = _measurement(name, BAYERS[i])
         ideal["camera"][i] = copy.deepcopy(raw.true_camera)
         ideal["camera"][i]["measurement"] = {"image": f"{name}_ideal.exr", "read_noise": READ_NOISE_DN,
                                              "photons_per_unit": ELECTRONS_PER_DN}

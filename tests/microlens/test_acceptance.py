@@ -6,8 +6,9 @@ Three true arrays of the small Table VI plenoptic camera — a fraction of a deg
 pitch; the main lens–array distance 0.9 % off and the sensor off the main lens's axis —
 calibrated from the raw white, dark and target (743 mm) files with the scene's nominal
 array: pitch within 0.05 %, rotation within 0.02°, offset within 0.5 µm, the distance within
-0.2 %, every lattice site's focal length right, every dead pixel inside a microimage found
-and under 0.1 % of the other pixels removed.  The end-to-end reconstruction is
+0.2 %, every lattice site's focal length right, every dead pixel inside a microimage (its
+white above ``INSIDE`` = 10 % of the peak, down the rims) found and under 0.1 % of the other
+pixels removed; the same on the 400² plenoptic camera of the issue-8 set-up.  The end-to-end reconstruction is
 ``raw_study.py`` (``test_raw_study``)."""
 from __future__ import annotations
 
@@ -23,6 +24,10 @@ from flame_tomography.backend.microlens_calibration import calibrate_white
 pytestmark = pytest.mark.slow
 
 TARGET_MM, CELL = 743.0, 4.0
+#: "inside a microimage": the traced white above this fraction of its peak — down the rims to
+#: where ``measurements.dead_pixels`` finds them (below it the neighbours' prediction is too
+#: uncertain to tell a dead pixel from a dim live one; the rule's floor, DEAD_LIT_FRACTION, is lower)
+INSIDE = 0.1
 CASES = {
     "0.3 deg, 4 um": dict(rotation=0.3, offset=(0.004, -0.003), bayer="RGGB"),
     "-0.45 deg, 1/6 pitch, pitch +0.4 %": dict(rotation=-0.45, offset=(0.031, 0.017), pitch=0.2008, bayer="GRBG"),
@@ -69,7 +74,7 @@ def test_calibration_on_raw_images(case, cache, tmp_path):
     m = r["microlens_array"]
     zero = cal.weights == 0
     white = cam.traced("white")
-    inside = white > 0.5 * white.max()
+    inside = white > INSIDE * white.max()
     false = zero & ~t["dead"] & ~t["hot"]
     print(case, {"pitch_%": 100 * (m["pitch"] / t["pitch"] - 1), "pitch_sigma_%": 100 * m["pitch_sigma"] / t["pitch"],
                  "rotation_deg": m["rotation"] - t["rotation"], "rotation_sigma": m["rotation_sigma"],
@@ -91,6 +96,28 @@ def test_calibration_on_raw_images(case, cache, tmp_path):
     assert zero[t["dead"] & inside].all()
     assert false.sum() < 1e-3 * zero.size, false.sum()
     assert zero[t["hot"]].all()
+
+
+def test_dead_pixels_issue8_camera(cache, tmp_path):
+    """The 400² plenoptic camera of the issue-8 set-up, as ``raw_study.py --setup issue8`` makes
+    it (its white and dark frames, the "half pitch" array): the white calibration's weights
+    remove all 28 dead pixels, 5 of them on microimage rims at 7–40 % of the peak, and under
+    0.1 % of the others."""
+    import raw_study
+    base = raw_study.base_scene("issue8")
+    i = [c["name"] for c in base["camera"]].index("plenoptic")
+    cam = raw_study.raw_camera(base, i, cache)
+    cam.white(tmp_path / "white.tif")
+    cam.dark(tmp_path / "dark.tif")
+    base["camera"][i]["measurement"] = {"bit_depth": 12, "bayer_pattern": raw_study.BAYERS[i]}
+    cal = calibrate_white(Scene.from_dict(base, base_dir=tmp_path), "plenoptic", "white.tif", "dark.tif")
+    t, zero = cam.truth, cal.weights == 0
+    white = cam.traced("white")
+    false = zero & ~t["dead"] & ~t["hot"]
+    print("dead found", int(zero[t["dead"]].sum()), "of", int(t["dead"].sum()), "at white/peak",
+          np.round(np.sort(white[t["dead"]] / white.max()), 3).tolist(), "false", int(false.sum()))
+    assert t["dead"].sum() == 28 and zero[t["dead"]].all()
+    assert false.sum() < 1e-3 * zero.size, false.sum()
 
 
 def test_nominal_array_is_not_the_true_one(cache, tmp_path):

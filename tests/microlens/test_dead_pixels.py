@@ -32,7 +32,8 @@ def _clean_white(cam) -> np.ndarray:
     """The noise-free white (DN): the hex microimage lattice (spacing k · pitch, turned), type
     (a − b) mod 3, each a disk with a one-pixel linear edge, averaged over SUB² points a pixel."""
     mla = cam.microlens_array
-    spacing = (mla.distance_from_lens + mla.distance_to_detector) / mla.distance_from_lens * mla.lattice_pitch / cam.pitch
+    k = (mla.distance_from_lens + mla.distance_to_detector) / mla.distance_from_lens
+    spacing = k * mla.lattice_pitch / cam.pitch
     a, b = (g.ravel() for g in np.mgrid[-20:21, -20:21])
     th = np.radians(ROTATION)
     x, y = spacing * (a + b / 2), spacing * b * np.sqrt(3) / 2
@@ -43,7 +44,8 @@ def _clean_white(cam) -> np.ndarray:
     pts = np.stack([(r.ravel() + 0.5) / SUB - 0.5, (c.ravel() + 0.5) / SUB - 0.5], axis=1)
     dist, i = cKDTree(centres).query(pts)
     disk = np.clip(radius[i] - dist + 0.5, 0.0, 1.0).reshape(SHAPE[0], SUB, SHAPE[1], SUB).mean(axis=(1, 3))
-    rho2 = (((np.mgrid[0:SHAPE[0], 0:SHAPE[1]] - (np.array(SHAPE)[:, None, None] - 1) / 2) / (SHAPE[0] / 2)) ** 2).sum(0)
+    off_centre = np.mgrid[0:SHAPE[0], 0:SHAPE[1]] - (np.array(SHAPE)[:, None, None] - 1) / 2
+    rho2 = ((off_centre / (SHAPE[0] / 2)) ** 2).sum(0)
     return PEAK * disk * (1.0 - 0.25 * rho2)
 
 
