@@ -901,11 +901,14 @@ SPLIT_NNZ = 1 << 20
 
 
 class HostCSR:
-    """``M @ x`` for a float32 CSR matrix on all the host's cores: rows in blocks of about equal
-    non-zeros, each block one scipy sparsetools product (it releases the GIL) into its slice of
-    ``y``.  Each row's sum is formed as ``M @ x`` forms it, so the result is bit-identical;
-    scipy's products are single-threaded and memory-bound, and the cores' combined bandwidth
-    is what the solver's products need."""
+    """``M @ x`` and ``Mᵀ @ y`` for a float32 CSR matrix on all the host's cores: rows in blocks
+    of about equal non-zeros, each block one scipy sparsetools product (it releases the GIL).
+    Forward, each block fills its slice of ``y`` and every row's sum is formed as ``M @ x``
+    forms it (bit-identical). The adjoint reads the same CSR as the CSC of ``Mᵀ`` (no transpose
+    built or held): each block scatters into its own copy of the voxels, summed in block order,
+    so it equals ``M.T @ y`` to float32 rounding and is the same for the same number of blocks.
+    scipy's products are single-threaded and memory-bound; the cores' combined bandwidth is
+    what the solver's products need."""
 
     def __init__(self, M, threads: int | None = None):
         self.M = M
@@ -913,22 +916,25 @@ class HostCSR:
         self.blocks: list[tuple[int, int]] = []
         try:
             from scipy.sparse import _sparsetools
-            self._matvec = _sparsetools.csr_matvec
-        except (ImportError, AttributeError):      # a scipy without it: the plain product
+            self._matvec, self._rmatvec = _sparsetools.csr_matvec, _sparsetools.csc_matvec
+        except (ImportError, AttributeError):      # a scipy without them: the plain products
             n = 1
         if n > 1 and M.nnz >= SPLIT_NNZ:
             cuts = np.searchsorted(M.indptr, np.linspace(0, M.nnz, n + 1)[1:-1])
             edges = [0, *sorted({int(c) for c in cuts}), M.shape[0]]
             self.blocks = [(a, b) for a, b in zip(edges[:-1], edges[1:]) if b > a]
 
-    def __matmul__(self, x: np.ndarray) -> np.ndarray:
-        M = self.M
-        if len(self.blocks) < 2:
-            return M @ x
+    def _on_blocks(self, work):
         global _SPMV_POOL
         if _SPMV_POOL is None:
             from concurrent.futures import ThreadPoolExecutor
             _SPMV_POOL = ThreadPoolExecutor(max_workers=host_threads(), thread_name_prefix="ft-spmv")
+        return [f.result() for f in [_SPMV_POOL.submit(work, blk) for blk in self.blocks]]
+
+    def __matmul__(self, x: np.ndarray) -> np.ndarray:
+        M = self.M
+        if len(self.blocks) < 2:
+            return M @ x
         y = np.zeros(M.shape[0], np.float32)
         x = np.ascontiguousarray(x, np.float32)
 
@@ -936,35 +942,57 @@ class HostCSR:
             a, b = block
             self._matvec(b - a, M.shape[1], M.indptr[a:b + 1], M.indices, M.data, x, y[a:b])
 
-        for f in [_SPMV_POOL.submit(rows, blk) for blk in self.blocks]:
-            f.result()
+        self._on_blocks(rows)
         return y
+
+    def rmatvec(self, y: np.ndarray) -> np.ndarray:
+        """``Mᵀ @ y``."""
+        M = self.M
+        if len(self.blocks) < 2:
+            return M.T @ y
+        y = np.ascontiguousarray(y, np.float32)
+
+        def rows(block):
+            a, b = block
+            part = np.zeros(M.shape[1], np.float32)
+            self._rmatvec(M.shape[1], b - a, M.indptr[a:b + 1], M.indices, M.data, y[a:b], part)
+            return part
+
+        parts = self._on_blocks(rows)
+        out = parts[0]
+        for part in parts[1:]:
+            out += part
+        return out
 
 
 class AssembledOperator(LinearOperator):
-    """``A`` as its assembled matrix: forward ``M x``, adjoint ``Mᵀ y`` with the transpose stored
-    (CSR of ``Mᵀ``, so neither product needs atomics or a scatter).  On the host (scipy, float32)
-    or, with ``queue``, on that OpenCL device: it then takes and returns pyopencl arrays
+    """``A`` as its assembled matrix: forward ``M x``, adjoint ``Mᵀ y``.  On the host (scipy,
+    float32, ``HostCSR``: the adjoint reads the same CSR, no transpose is built) or, with
+    ``queue``, on that OpenCL device, which holds the transpose's CSR too, so that neither
+    product needs atomics or a scatter: it then takes and returns pyopencl arrays
     (``on_device``) and nothing leaves the device."""
 
     def __init__(self, M, range_shape, domain_shape, queue=None):
         self.domain_shape, self.range_shape = tuple(domain_shape), tuple(range_shape)
         self.dtype = np.dtype(np.float32)
         self.matrix = M
-        self.matrix_T = M.T.tocsr()
-        self.matrix_T.sort_indices()
         self.queue = queue
         self.on_device = queue is not None
         self._dev = None
         if queue is not None:
-            self._dev = (DeviceCSR(queue, self.matrix), DeviceCSR(queue, self.matrix_T))
+            M_T = M.T.tocsr()
+            M_T.sort_indices()
+            self._dev = (DeviceCSR(queue, M), DeviceCSR(queue, M_T))
+            self._held = (M, M_T)
         else:
-            self._host = (HostCSR(self.matrix), HostCSR(self.matrix_T))
+            self._host = HostCSR(M)
+            self._held = (M,)
 
     @property
     def nbytes(self) -> int:
-        """Bytes of the two matrices (host; the same again on a device)."""
-        return int(sum(m.data.nbytes + m.indices.nbytes + m.indptr.nbytes for m in (self.matrix, self.matrix_T)))
+        """Bytes of the matrices held (the matrix; on a device also its transpose, and the same
+        again there)."""
+        return int(sum(m.data.nbytes + m.indices.nbytes + m.indptr.nbytes for m in self._held))
 
     def _apply(self, which: int, a, out, out_shape):
         if self._dev is not None and not isinstance(a, np.ndarray):
@@ -975,7 +1003,8 @@ class AssembledOperator(LinearOperator):
                 out[...] = y
                 return out
             return y
-        y = (self._host[which] @ np.asarray(a, np.float32).ravel()).reshape(out_shape)
+        v = np.asarray(a, np.float32).ravel()
+        y = (self._host @ v if which == 0 else self._host.rmatvec(v)).reshape(out_shape)
         if out is not None:
             out[...] = y
             return out
@@ -1101,14 +1130,15 @@ def product_work(camera, grid) -> float:
 
 # -- the automatic choice ----------------------------------------------------------------
 
-#: host bytes per non-zero while a matrix is assembled (the triplets, the CSR and its transpose;
+#: host bytes per non-zero while a matrix is assembled (the triplets and the CSR;
 #: measured 26-35 for the plenoptic cameras of ``bench --assembled``, 52 before the blocked sort)
 BUILD_BYTES_PER_NNZ = 56
 #: ... per non-zero of a rotated camera's camera-frame matrix (its dense blocks with their zeros,
 #: their indices, the product with the resampling; measured 105 in float64 for the small problem)
 FRAME_BYTES_PER_NNZ = 100
-#: bytes per non-zero of the operator kept for the solver: the CSR and the CSR of its transpose
-HELD_BYTES_PER_NNZ = 16
+#: bytes per non-zero of a matrix kept for the solver (float32 value, int32 index); applied on a
+#: device, the CSR of its transpose is held too (twice this)
+HELD_BYTES_PER_NNZ = 8
 #: used until this device's rates are measured (this project's 2-core CPU, PoCL)
 DEFAULT_RATES: dict[str, Any] = {"mf_s_per_unit": {"single_lens": 2e-9, "plenoptic": 2e-9}, "csr_s_per_nnz": 4e-9,
                                  "device_csr_s_per_nnz": None,
@@ -1281,8 +1311,8 @@ def choose(camera, grid, products: int = 200, cache=None, device=None, rates: Ra
            host_bytes: float | None = None, device_bytes: float | None = None, on_device: bool = False,
            cells=None) -> Choice:
     """Matrix-free or assembled for one camera: the matrix must fit (``BUILD_BYTES_PER_NNZ``
-    per estimated non-zero on the host while it is built; ``HELD_BYTES_PER_NNZ`` on the
-    device when applied there), then the faster to ``products`` forward+adjoint pairs,
+    per estimated non-zero on the host while it is built; ``HELD_BYTES_PER_NNZ``, twice on a
+    device with its transpose), then the faster to ``products`` forward+adjoint pairs,
     counting the assembly unless the matrix is in the cache."""
     from .resources import gib, host_available
     store = AssemblyCache.of(cache)
@@ -1297,14 +1327,15 @@ def choose(camera, grid, products: int = 200, cache=None, device=None, rates: Ra
     asm_rate = rates.assembly_s_per_nnz.get(camera.kind, max(rates.assembly_s_per_nnz.values()))
     t_build = 0.0 if cached_nnz is not None else asm_rate * nnz
     t_asm = t_build + products * csr_rate * nnz
-    need = HELD_BYTES_PER_NNZ * nnz if cached_nnz is not None else build_bytes(camera, grid, nnz)
+    held = HELD_BYTES_PER_NNZ * nnz * (2 if on_device else 1)
+    need = held if cached_nnz is not None else build_bytes(camera, grid, nnz)
     size = f"{nnz / 1e6:.3g}M non-zeros{' (cached)' if cached_nnz is not None else ' (estimated)'}"
     if have is not None and need > 0.8 * have:
         return Choice(camera.name, "opencl", f"matrix-free: the matrix ({size}) needs about {gib(need)} of "
                       f"host memory, {gib(have)} available", nnz, t_asm, t_mf)
-    if on_device and device_bytes is not None and HELD_BYTES_PER_NNZ * nnz > 0.8 * device_bytes:
+    if on_device and device_bytes is not None and held > 0.8 * device_bytes:
         return Choice(camera.name, "opencl", f"matrix-free: the matrix ({size}) needs about "
-                      f"{gib(HELD_BYTES_PER_NNZ * nnz)} of device memory, {gib(device_bytes)} there", nnz, t_asm, t_mf)
+                      f"{gib(held)} of device memory, {gib(device_bytes)} there", nnz, t_asm, t_mf)
     how = "from the cache" if cached_nnz is not None else f"assembly ≈ {t_build:.1f} s"
     if t_asm < t_mf:
         return Choice(camera.name, "assembled", f"assembled: {size}, {how}, ≈ {t_asm:.1f} s for {products} "

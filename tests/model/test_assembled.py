@@ -264,7 +264,8 @@ def test_reconstruct_assembled_equals_matrix_free(subsets, tmp_path):
 
 
 def test_host_product_on_several_threads_is_bit_identical():
-    """HostCSR splits the rows across threads; every row's sum is the plain product's."""
+    """HostCSR splits the rows across threads; every row's sum is the plain product's; the
+    adjoint equals ``M.T @ y`` to float32 rounding."""
     import scipy.sparse as sp
 
     from flame_tomography.backend.assembled import HostCSR
@@ -275,6 +276,14 @@ def test_host_product_on_several_threads_is_bit_identical():
     assert len(split.blocks) == 3 and split.blocks[0][0] == 0 and split.blocks[-1][1] == 5000
     assert np.array_equal(split @ x, M @ x)
     assert np.array_equal(HostCSR(M, threads=1) @ x, M @ x)
+    # the adjoint reads the same CSR (no transpose): per-block scatters summed in block order
+    y = rng.standard_normal(5000).astype(np.float32)
+    ref = M.T.astype(np.float64) @ y.astype(np.float64)
+    got = split.rmatvec(y)
+    assert got.dtype == np.float32 and got.shape == (3000,)
+    assert np.abs(got - ref).max() < 1e-5 * np.abs(ref).max()
+    assert np.array_equal(split.rmatvec(y), got)                  # the same blocks, the same sums
+    assert np.array_equal(HostCSR(M, threads=1).rmatvec(y), M.T @ y)
 
 
 # -- the fast assembly: threads, batches, blocks of rows -------------------------------------
