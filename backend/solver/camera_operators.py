@@ -142,7 +142,7 @@ class MatrixCamera(CameraOperator):
 
 class AssembledCamera(CameraOperator):
     """The ``assembled`` back-end: float32 CSR matrices of ``assembled.assembled_matrix`` (from
-    the disk cache when there), each with its transpose.  ``queue``: apply them on that OpenCL
+    the disk cache when there).  ``queue``: apply them (and their transposes) on that OpenCL
     device (the operator then takes device arrays); None: scipy on the host.  ``subsets > 1``
     assembles only the subset matrices; the whole camera is their sum."""
 
