@@ -1,6 +1,6 @@
 """Where the assembly time goes: each camera of a problem assembled once on one thread under
 cProfile (so every step is seen; the step's share is its functions' time), then again on
-every core (the wall time a user waits), plus the transpose the solver's adjoint needs and
+every core (the wall time a user waits), plus the transpose a device's adjoint needs and
 the cache's write and read.
 
     PYTHONPATH=<dir holding flame_tomography> python tools/profile_assembly.py \
