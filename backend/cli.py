@@ -32,6 +32,7 @@ import warnings
 from pathlib import Path
 
 from . import cli_calibrate, cli_design, cli_microlens
+from .cli_args import positive_int
 from .cli_reconstruct import CHECKPOINT, run_reconstruct, warnings_to_stderr
 from .io import FileFormatError
 from .measurements import MeasurementError
@@ -75,14 +76,15 @@ def _noise(text: str):
     return Noise(photons, read, int(seed))
 
 
-def _positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected an integer >= 1") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected an integer >= 1")
-    return v
+def _study_parser(stsub, name: str, help: str, backend: bool = True):
+    """A ``study`` sub-command with the options every study has: ``--out`` (default
+    out/study_<name>), ``--device`` and, where it reconstructs, ``--backend``."""
+    p = stsub.add_parser(name, help=help)
+    p.add_argument("--out", default=f"out/study_{name}")
+    if backend:
+        p.add_argument("--backend", choices=BACKENDS, default="auto")
+    p.add_argument("--device", default=None, help=DEVICE_HELP)
+    return p
 
 
 def setup_warnings(scene: Scene) -> list[str]:
@@ -283,32 +285,25 @@ def build_parser() -> argparse.ArgumentParser:
 
     st = sub.add_parser("study", help="experiments from the paper")
     stsub = st.add_subparsers(dest="study", required=True)
-    a = stsub.add_parser("angular", help="paper §VI-A: time and NSD against angular discretization")
+    a = _study_parser(stsub, "angular", "paper §VI-A: time and NSD against angular discretization", backend=False)
     a.add_argument("scene")
     a.add_argument("--camera", default=None, help="camera name (default: the first plenoptic camera)")
-    a.add_argument("--sizes", type=_positive_int, nargs="+", default=[2, 4, 8, 16, 32],
+    a.add_argument("--sizes", type=positive_int, nargs="+", default=[2, 4, 8, 16, 32],
                    help="angular samples K per axis to time (each >= 1)")
-    a.add_argument("--reference", type=_positive_int, default=64,
+    a.add_argument("--reference", type=positive_int, default=64,
                    help="Dirac reference discretization (default 64)")
-    a.add_argument("--out", default="out/study_angular")
-    a.add_argument("--device", default=None, help=DEVICE_HELP)
     a.set_defaults(func=cmd_study_angular)
-    sr = stsub.add_parser("reconstruction", help="paper §VI-B/VI-C: one plenoptic camera vs "
-                                                 "three cameras; quality and resolution")
-    sr.add_argument("--out", default="out/study_reconstruction")
-    sr.add_argument("--backend", choices=BACKENDS, default="auto")
-    sr.add_argument("--device", default=None, help=DEVICE_HELP)
+    sr = _study_parser(stsub, "reconstruction", "paper §VI-B/VI-C: one plenoptic camera vs three cameras; "
+                                                "quality and resolution")
     sr.add_argument("--quick", action="store_true", help="fewer iterations (a smoke run)")
     sr.set_defaults(func=cmd_study_reconstruction)
-    sd = stsub.add_parser("design", help="issue 13: predicted resolution against reconstructions of a small "
-                                         "blob on a background flame (tracer images)")
-    sd.add_argument("--out", default="out/study_design")
-    sd.add_argument("--backend", choices=BACKENDS, default="auto")
-    sd.add_argument("--device", default=None, help=DEVICE_HELP)
+    sd = _study_parser(stsub, "design", "issue 13: predicted resolution against reconstructions of a small "
+                                        "blob on a background flame (tracer images)")
     sd.add_argument("--quick", action="store_true", help="a 20³ version with small detectors (the slow test's)")
     sd.set_defaults(func=cmd_study_design)
-    sq = stsub.add_parser("quality", help="issue 8: what caps the quality on tracer data; variants of the "
-                                          "defaults (known gains, iterations, β, support, potential, subsets)")
+    sq = _study_parser(stsub, "quality", "issue 8: what caps the quality on tracer data; variants of the "
+                                         "defaults (known gains, iterations, β, support, potential, subsets)",
+                       backend=False)
     sq.add_argument("--phantoms", nargs="+", choices=("plume", "torch"), default=["plume"])
     sq.add_argument("--variants", nargs="+", default=["defaults"],
                     help="variants of the default settings (experiments/quality_study.py VARIANTS: defaults, "
@@ -322,11 +317,9 @@ def build_parser() -> argparse.ArgumentParser:
                          "default) and/or Cycles (three single-lens cameras; needs bpy)")
     sq.add_argument("--setup", choices=("issue", "small"), default="issue",
                     help="issue: the issue's 40³ set-up (default); small: the test suite's 24³")
-    sq.add_argument("--every", type=_positive_int, default=50,
+    sq.add_argument("--every", type=positive_int, default=50,
                     help="print the cost and the iterate's Dice and correlation every N iterations (default 50)")
     sq.add_argument("--cache", default=None, help="folder of the traced images (default: beside --out)")
-    sq.add_argument("--out", default="out/study_quality")
-    sq.add_argument("--device", default=None, help=DEVICE_HELP)
     sq.set_defaults(func=cmd_study_quality)
 
     b = sub.add_parser("bench", help="time forward/adjoint against the CSR matrix (not a test)")
@@ -398,7 +391,7 @@ def build_parser() -> argparse.ArgumentParser:
     where = q.add_mutually_exclusive_group()
     where.add_argument("--scheduler", metavar="ADDRESS", help="a running Dask scheduler (tcp://host:8786); "
                                                               "default: a local cluster on this machine")
-    where.add_argument("--workers", type=_positive_int, metavar="N",
+    where.add_argument("--workers", type=positive_int, metavar="N",
                        help="worker processes of the local cluster (default 1: on a CPU, PoCL already runs "
                             "each frame on every core; the cores are shared between N workers)")
     q.add_argument("--warm-start", action="store_true",

@@ -16,18 +16,10 @@ import argparse
 import math
 from pathlib import Path
 
+from .cli_args import positive_int, positive_number
+
 #: the design sub-command a command line without one runs
 DEFAULT = "compare"
-
-
-def _positive(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected a number > 0") from None
-    if not (v > 0 and math.isfinite(v)):
-        raise argparse.ArgumentTypeError(f"{text!r}: expected a number > 0")
-    return v
 
 
 def _cube(text: str) -> int:
@@ -57,9 +49,9 @@ def add_parser(sub):
     c.add_argument("--out", type=Path, default=Path("out/design"), help="folder of the results (default out/design)")
     c.add_argument("--points", type=_cube, default=27, help="sample points, a k×k×k grid at (i+1)/(k+1) of each "
                                                             "axis (default 27: 1/4, 1/2, 3/4)")
-    c.add_argument("--blur-pixels", type=_positive, default=2.0, help="in focus: defocus blur under this many "
+    c.add_argument("--blur-pixels", type=positive_number, default=2.0, help="in focus: defocus blur under this many "
                                                                         "pixels (default 2)")
-    c.add_argument("--photons", type=_positive, default=None,
+    c.add_argument("--photons", type=positive_number, default=None,
                    help="photons at each camera's brightest pixel of the background flame (default: the scene's "
                         "photons_per_unit, else 5000)")
     c.add_argument("--backend", choices=("auto", "opencl", "assembled", "numpy", "csr"), default="auto",
@@ -68,16 +60,6 @@ def add_parser(sub):
     c.set_defaults(func=cmd_compare)
     _add_optimize(dsub)
     return dsub
-
-
-def _budget(text: str) -> int:
-    try:
-        n = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected an integer >= 1 (cheap evaluations)") from None
-    if n < 1:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected an integer >= 1 (cheap evaluations)")
-    return n
 
 
 def _add_optimize(dsub):
@@ -94,7 +76,7 @@ def _add_optimize(dsub):
     o.add_argument("--min-separation", type=float, default=10.0,
                    help="smallest angle between a moved camera's viewing direction and any other's, degrees "
                         "(default 10)")
-    o.add_argument("--budget", type=_budget, default=40, help="cheap evaluations of the search (default 40)")
+    o.add_argument("--budget", type=positive_int, default=40, help="cheap evaluations of the search (default 40)")
     o.add_argument("--metric", default="worst_depth", help="what to minimize: " + "; ".join(
         f"{k}: {v}" for k, v in METRICS.items()) + " (default worst_depth)")
     o.add_argument("--points", type=_cube, default=27, help="sample points, a k×k×k grid (default 27)")
