@@ -34,15 +34,16 @@ every camera kind, basis and subset of cells) to float32 rounding.
 
 ``AssemblyCache`` keeps each matrix on disk under a fingerprint of everything it depends
 on (the camera's scene entries, the grid, the cells, the format version), written
-atomically; ``assembled_matrix`` is the one call that loads or builds and stores.
+atomically on a background thread; ``assembled_matrix`` is the one call that loads or builds
+and stores.
 """
 from __future__ import annotations
 
 import hashlib
 import json
 import os
+import threading
 import time
-import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -55,9 +56,10 @@ from .rotation import Resampling
 from .transport import _entries
 
 #: bump when the matrix layout or the assembly changes: every cached matrix is rebuilt
-FORMAT_VERSION = 2
-#: lenslets per batch of the plenoptic product (bounds the dense temporaries to ~100 MB)
-LENSLET_BATCH_FLOATS = 12_000_000
+FORMAT_VERSION = 3
+#: lenslets per batch of the plenoptic product: its dense temporaries (~16 MB each) stay below
+#: glibc's 32 MB mmap threshold, so freed memory is reused instead of mapped and touched afresh
+LENSLET_BATCH_FLOATS = 4_000_000
 
 
 def _sparse():
@@ -173,14 +175,15 @@ def resampling_matrix(rs: Resampling):
     for sh, (start, C) in zip(rs.shears, [_shear_band(sh) for sh in rs.shears]):
         in_shape = tuple(g.n for g in sh.in_grid)
         out_shape = tuple(g.n for g in sh.out_grid)
-        out_idx = np.moveaxis(np.arange(int(np.prod(out_shape))).reshape(out_shape), sh.axis, -1)
-        in_idx = np.moveaxis(np.arange(int(np.prod(in_shape))).reshape(in_shape), sh.axis, -1)
-        j = start[..., None] + np.arange(C.shape[-1])           # (o1, o2, n_out, taps)
+        out_idx = np.moveaxis(np.arange(int(np.prod(out_shape)), dtype=np.int32).reshape(out_shape), sh.axis, -1)
+        # source index of tap j of each output: the output's two other coordinates, j along the axis
+        in_base = np.moveaxis(np.arange(int(np.prod(in_shape)), dtype=np.int32).reshape(in_shape), sh.axis, -1)[..., 0]
+        stride = int(np.prod(in_shape[sh.axis + 1:]))
+        j = start[..., None] + np.arange(C.shape[-1], dtype=np.int32)   # (o1, o2, n_out, taps)
         ok = (j < in_shape[sh.axis]) & (C != 0)
-        o1, o2 = np.meshgrid(np.arange(out_idx.shape[0]), np.arange(out_idx.shape[1]), indexing="ij")
-        cols = in_idx[o1[..., None, None], o2[..., None, None], np.minimum(j, in_shape[sh.axis] - 1)]
+        cols = in_base[:, :, None, None] + j * np.int32(stride)
         rows = np.broadcast_to(out_idx[..., None], j.shape)
-        S = sp.csr_matrix((C[ok], (rows[ok], cols[ok])), shape=(out_idx.size, in_idx.size))
+        S = _canonical_csr(C[ok], rows[ok], cols[ok], (out_idx.size, int(np.prod(in_shape))))
         M = S @ M
     return M.tocsr()
 
@@ -719,9 +722,30 @@ class CacheError(ValueError):
     """A cached matrix that cannot be used (truncated, corrupt, another key); it is rebuilt."""
 
 
+#: a cache file is a stream of .npy records: header (format, rows, columns, non-zeros), key
+#: (ASCII bytes), data, indices, indptr; plain records, so writing and reading are a copy each
+#: (no zip CRC over hundreds of megabytes)
+CACHE_SUFFIX = ".csr"
+#: temporary files of writes that a killed process left are removed after this many seconds
+STALE_WRITE_S = 3600.0
+
+_WRITES: dict[Path, Any] = {}        # path -> the Future of its background write (this process)
+_WRITER: list = []                   # the one background writer thread (made on first use)
+_LOCK = threading.Lock()
+
+
+def _read_header(fh, key: str, path: Path) -> np.ndarray:
+    head = np.load(fh, allow_pickle=False)
+    stored = np.load(fh, allow_pickle=False)
+    if head.shape != (4,) or stored.dtype != np.uint8 or stored.tobytes() != key.encode() \
+            or int(head[0]) != FORMAT_VERSION:
+        raise CacheError(f"{path}: written for another camera or format")
+    return head
+
+
 @dataclass
 class AssemblyCache:
-    """Matrices on disk, one ``<key>.npz`` per camera and cell subset, under ``folder``
+    """Matrices on disk, one ``<key>.csr`` per camera and cell subset, under ``folder``
     (default ``default_cache_dir()/matrices``).  ``enabled=False``: build, never store."""
     folder: Path | None = None
     enabled: bool = True
@@ -740,25 +764,27 @@ class AssemblyCache:
 
     def path(self, key: str) -> Path:
         assert self.folder is not None
-        return self.folder / f"{key}.npz"
+        return self.folder / f"{key}{CACHE_SUFFIX}"
 
     def load(self, key: str):
         """The matrix stored under ``key``; None when there is none; ``CacheError`` when the
         file is unusable."""
         path = self.path(key)
+        _wait_for_write(path)
         if not self.enabled or not path.is_file():
             return None
         sp = _sparse()
         try:
-            with np.load(path, allow_pickle=False) as z:
-                if str(z["key"]) != key or int(z["format"]) != FORMAT_VERSION:
-                    raise CacheError(f"{path}: written for another camera or format")
-                shape = tuple(int(n) for n in z["shape"])
-                data, indices, indptr = z["data"], z["indices"], z["indptr"]
-        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:
+            with open(path, "rb") as fh:
+                head = _read_header(fh, key, path)
+                data, indices, indptr = (np.load(fh, allow_pickle=False) for _ in range(3))
+        except (OSError, ValueError, EOFError) as e:
+            if isinstance(e, CacheError):
+                raise
             raise CacheError(f"{path}: unreadable ({e})") from None
-        if (len(shape) != 2 or indptr.shape != (shape[0] + 1,) or indptr[0] != 0 or indptr[-1] != data.size
-                or indices.size != data.size or np.any(np.diff(indptr) < 0)
+        shape = (int(head[1]), int(head[2]))
+        if (indptr.shape != (shape[0] + 1,) or indptr[0] != 0 or indptr[-1] != data.size or data.size != head[3]
+                or indices.size != data.size or data.dtype != np.float32 or np.any(np.diff(indptr) < 0)
                 or (indices.size and (indices.min() < 0 or indices.max() >= shape[1]))
                 or not np.all(np.isfinite(data))):
             raise CacheError(f"{path}: inconsistent matrix")
@@ -766,23 +792,94 @@ class AssemblyCache:
         M.has_sorted_indices = True
         return M
 
-    def store(self, key: str, M) -> Path | None:
-        """Write ``M`` under ``key`` atomically (a temporary file renamed into place, so a
-        reader never sees half a file); a cache that cannot be written is skipped."""
+    def nnz(self, key: str) -> int | None:
+        """The non-zeros of the matrix stored under ``key`` (its header only), or None."""
+        path = self.path(key)
+        _wait_for_write(path)
+        if not self.enabled or not path.is_file():
+            return None
+        try:
+            with open(path, "rb") as fh:
+                return int(_read_header(fh, key, path)[3])
+        except (OSError, ValueError, EOFError):
+            return None
+
+    def store(self, key: str, M, wait: bool = False) -> Path | None:
+        """Write ``M`` under ``key`` atomically (a temporary file renamed into place once it is
+        on disk, so a reader never sees half a file), on a background thread unless ``wait``:
+        the solver starts while the file is written (``wait_for_cache_writes``; the process
+        waits for it at exit).  A cache that cannot be written is skipped; matrices are never
+        changed in place, so the thread reads what was built."""
         if not self.enabled:
             return None
-        from .io import OutputError, atomic_write
         path = self.path(key)
+        head = np.array([FORMAT_VERSION, M.shape[0], M.shape[1], M.nnz], np.int64)
 
         def write(tmp: Path):
             with open(tmp, "wb") as fh:
-                np.savez(fh, key=np.array(key), format=np.array(FORMAT_VERSION), shape=np.array(M.shape),
-                         data=M.data, indices=M.indices, indptr=M.indptr)
+                for a in (head, np.frombuffer(key.encode(), np.uint8), M.data, M.indices, M.indptr):
+                    np.save(fh, np.ascontiguousarray(a), allow_pickle=False)
+
+        def job():
+            from . import io
+            _lower_priority()
+            if not path.parent.is_dir():     # a temporary cache folder already removed
+                return None
+            try:
+                io.atomic_write(path, write)
+            except io.OutputError:
+                return None
+            self._tidy()
+            return path
+
         try:
-            atomic_write(path, write)
-        except OutputError:
+            path.parent.mkdir(parents=True, exist_ok=True)
+        except OSError:
             return None
+        if wait:
+            return job()
+        with _LOCK:
+            if not _WRITER:
+                from concurrent.futures import ThreadPoolExecutor
+                _WRITER.append(ThreadPoolExecutor(max_workers=1, thread_name_prefix="ft-cache"))
+            _WRITES[path] = _WRITER[0].submit(job)
         return path
+
+    def _tidy(self):
+        """Remove what is never read again: temporary files a killed process left and the
+        files of older cache formats (``.npz``)."""
+        assert self.folder is not None
+        now = time.time()
+        for f in list(self.folder.glob(".*")) + list(self.folder.glob("*.npz")):
+            try:
+                if f.suffix == ".npz" or now - f.stat().st_mtime > STALE_WRITE_S:
+                    f.unlink()
+            except OSError:
+                pass
+
+
+def _lower_priority():
+    """Let the writer thread yield to the solver's (Linux: a thread's nice value is its own)."""
+    try:
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 10)
+    except (AttributeError, OSError):
+        pass
+
+
+def _wait_for_write(path: Path):
+    with _LOCK:
+        pending = _WRITES.pop(path, None)
+    if pending is not None:
+        pending.result()
+
+
+def wait_for_cache_writes():
+    """Wait until every matrix this process stored is on disk (or was skipped)."""
+    with _LOCK:
+        pending = list(_WRITES.values())
+        _WRITES.clear()
+    for f in pending:
+        f.result()
 
 
 _MEMORY: dict[str, Any] = {}     # key -> matrix, this process (cleared by ``clear_memory``)
@@ -795,7 +892,8 @@ def _nbytes(M) -> int:
 
 def clear_memory():
     """Forget the matrices held in this process (the disk cache stays)."""
-    _MEMORY.clear()
+    with _LOCK:
+        _MEMORY.clear()
 
 
 def assembled_matrix(camera, grid, cells=None, cache=None, cameras: CameraCells | None = None,
@@ -809,9 +907,9 @@ def assembled_matrix(camera, grid, cells=None, cache=None, cameras: CameraCells 
     t0 = time.perf_counter()
     info = {} if info is None else info
     info["key"] = key
-    if key in _MEMORY:
-        M = _MEMORY[key]
-        if store.enabled and not store.path(key).is_file():     # another cache folder than before
+    M = _MEMORY.get(key)
+    if M is not None:
+        if store.enabled and store.nnz(key) is None:         # another cache folder than before
             store.store(key, M)
         info.update(source="memory", seconds=time.perf_counter() - t0, nnz=int(M.nnz))
         return M
@@ -826,9 +924,10 @@ def assembled_matrix(camera, grid, cells=None, cache=None, cameras: CameraCells 
         M = assemble(cells_of.model(), cells)
         source = "built"
         store.store(key, M)
-    _MEMORY[key] = M
-    while len(_MEMORY) > 1 and sum(_nbytes(m) for m in _MEMORY.values()) > _MEMORY_LIMIT_BYTES:
-        _MEMORY.pop(next(iter(_MEMORY)))
+    with _LOCK:                      # cameras may be assembled on several threads at once
+        _MEMORY[key] = M
+        while len(_MEMORY) > 1 and sum(_nbytes(m) for m in _MEMORY.values()) > _MEMORY_LIMIT_BYTES:
+            _MEMORY.pop(next(iter(_MEMORY)))
     info.update(source=source, seconds=time.perf_counter() - t0, nnz=int(M.nnz))
     return M
 
@@ -1345,13 +1444,6 @@ def choose(camera, grid, products: int = 200, cache=None, device=None, rates: Ra
 
 
 def _cached_nnz(store: AssemblyCache, key: str) -> int | None:
-    """The non-zeros of a matrix in the cache (read from its row pointers only), or None."""
-    if key in _MEMORY:
-        return int(_MEMORY[key].nnz)
-    if not store.enabled or not store.path(key).is_file():
-        return None
-    try:
-        with np.load(store.path(key), allow_pickle=False) as z:
-            return int(z["indptr"][-1]) if str(z["key"]) == key else None
-    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, IndexError):
-        return None
+    """The non-zeros of a matrix in this process or in the cache (its header only), or None."""
+    M = _MEMORY.get(key)
+    return int(M.nnz) if M is not None else store.nnz(key)

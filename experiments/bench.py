@@ -480,7 +480,8 @@ def bench_assembled(problems=("small", "issue40"), device=None, iterations=3, ol
                                        ("auto, empty cache", "auto"), ("auto, cached", "auto")):
                     if label != "auto, cached":
                         asm.clear_memory()
-                        for f in Path(cache, "matrices").glob("*.npz"):
+                        asm.wait_for_cache_writes()
+                        for f in Path(cache, "matrices").glob("*" + asm.CACHE_SUFFIX):
                             f.unlink()
                     else:
                         asm.clear_memory()              # a new process: only the disk cache
@@ -489,11 +490,15 @@ def bench_assembled(problems=("small", "issue40"), device=None, iterations=3, ol
                     ops = build_operators(scene, backend=backend, device=dev, iterations=100)
                     res = reconstruct(scene, images, settings=st, backend=backend, device=dev, operators=ops)
                     wall = time.perf_counter() - t0
+                    t1 = time.perf_counter()
+                    asm.wait_for_cache_writes()         # what the process still waits for at exit
+                    cache_wait = time.perf_counter() - t1
                     per = float(np.median(res.iteration_times))
                     setup = wall - float(np.sum(res.iteration_times))
                     run = {"problem": problem, "run": label, "backend": res.backend, "setup_s": setup,
                            "s_per_iteration": per, "iterations": iterations,
                            "time_to_solution_100_s": setup + 100 * per, "time_20_s": setup + 20 * per,
+                           "cache_write_wait_s": cache_wait,
                            "operators": res.info.get("operators")}
                     print(json.dumps(run, default=str), flush=True)
                     runs.append(run)

@@ -82,7 +82,7 @@ def profile_camera(scene, name: str) -> dict:
     with tempfile.TemporaryDirectory() as d:
         store = asm.AssemblyCache.of(d)
         t0 = time.perf_counter()
-        store.store("k" * 64, M)
+        store.store("k" * 64, M, wait=True)
         row["cache_write_s"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         store.load("k" * 64)

@@ -216,13 +216,13 @@ def build_operators(scene: Scene, names=None, backend: str = "opencl", device=No
         gpu = queue is not None and _is_gpu(queue)
         if not (gpu or any(b == "opencl" for b, _ in picked.values())):
             queue = None
-    ops: dict[str, CameraOperator] = {}
+    ops: dict[str, CameraOperator] = _assembled_cameras(
+        scene, [n for n in names if picked[n][0] == "assembled"], subsets, queue, cache)
     for name in names:
         kind, reason = picked[name]
         if kind == "csr":
             ops[name] = MatrixCamera(scene.system_model(name, backend="numpy"), subsets)
         elif kind == "assembled":
-            ops[name] = AssembledCamera(scene.camera(name), scene.volume, subsets, queue, cache)
             where = "on the device" if queue is not None else "with scipy on the host"
             reason = f"{reason}; applied {where}"
         else:
@@ -230,7 +230,22 @@ def build_operators(scene: Scene, names=None, backend: str = "opencl", device=No
         ops[name].choice = {"backend": kind, "reason": reason}
         if choices is not None:
             choices[name] = ops[name].choice
-    return ops
+    return {n: ops[n] for n in names}                    # scene order: the first is the reference
+
+
+def _assembled_cameras(scene: Scene, names, subsets, queue, cache) -> dict[str, CameraOperator]:
+    """``AssembledCamera`` of each of ``names``, two at a time, the largest matrix first: one
+    assembly alone leaves a core partly idle (its steps that hold the GIL), two keep both busy."""
+    from ..assembled import estimate_nnz, host_threads
+
+    def make(name):
+        return name, AssembledCamera(scene.camera(name), scene.volume, subsets, queue, cache)
+    order = sorted(names, key=lambda n: -estimate_nnz(scene.camera(n), scene.volume))
+    if len(order) < 2 or host_threads() < 2:
+        return dict(map(make, order))
+    from concurrent.futures import ThreadPoolExecutor
+    with ThreadPoolExecutor(max_workers=2, thread_name_prefix="ft-cameras") as pool:
+        return dict(pool.map(make, order))
 
 
 def _is_gpu(queue) -> bool:

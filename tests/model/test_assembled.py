@@ -4,14 +4,17 @@ the disk cache is keyed by everything the matrix depends on and survives a resta
 from __future__ import annotations
 
 import dataclasses
+import os
 import subprocess
 import sys
+import threading
 
 import numpy as np
 import pytest
 import scenes
 
 from flame_tomography.backend import assembled as asm
+from flame_tomography.backend import io
 from flame_tomography.backend.scene import Scene
 
 
@@ -104,7 +107,8 @@ def test_cache_survives_a_restart(tmp_path):
     info: dict = {}
     M = asm.assembled_matrix(cam, grid, cache=tmp_path, info=info)
     assert info["source"] == "built"
-    assert len(list((tmp_path / "matrices").glob("*.npz"))) == 1
+    asm.wait_for_cache_writes()                      # written on a background thread
+    assert [f.suffix for f in (tmp_path / "matrices").iterdir()] == [".csr"]
     asm.clear_memory()
     info = {}
     M2 = asm.assembled_matrix(cam, grid, cache=tmp_path, info=info)
@@ -156,22 +160,25 @@ def test_damaged_cache_file_is_rebuilt(tmp_path, damage):
     cam, grid = sc.cameras[0], sc.volume
     M = asm.assembled_matrix(cam, grid, cache=tmp_path)
     asm.clear_memory()
-    path = asm.AssemblyCache.of(tmp_path).path(asm.fingerprint(cam, grid))
+    key = asm.fingerprint(cam, grid)
+    path = asm.AssemblyCache.of(tmp_path).path(key)
+    asm.wait_for_cache_writes()
     raw = path.read_bytes()
     if damage == "truncated":
         path.write_bytes(raw[: len(raw) // 2])
     elif damage == "garbage":
         path.write_bytes(b"not a matrix" * 10)
     else:
-        with np.load(path) as z:
-            d = dict(z)
+        with open(path, "rb") as fh:
+            records = [np.load(fh) for _ in range(5)]          # header, key, data, indices, indptr
         if damage == "other key":
-            d["key"] = np.array("0" * 64)
+            records[1] = np.frombuffer(("0" * 64).encode(), np.uint8)
         else:
-            d["indices"] = d["indices"].copy()
-            d["indices"][0] = 10 ** 6
+            records[3] = records[3].copy()
+            records[3][0] = 10 ** 6
         with open(path, "wb") as fh:
-            np.savez(fh, **d)
+            for r in records:
+                np.save(fh, r)
     info: dict = {}
     M2 = asm.assembled_matrix(cam, grid, cache=tmp_path, info=info)
     assert info["source"] == "built" and "cache_problem" in info
@@ -180,6 +187,33 @@ def test_damaged_cache_file_is_rebuilt(tmp_path, damage):
     info = {}
     asm.assembled_matrix(cam, grid, cache=tmp_path, info=info)
     assert info["source"] == "disk"                  # the rebuilt file replaced the damaged one
+
+
+def test_cache_is_written_in_the_background_and_tidied(tmp_path, monkeypatch):
+    sc = _scene()
+    cam, grid = sc.cameras[0], sc.volume
+    folder = tmp_path / "matrices"
+    folder.mkdir()
+    stale, fresh, old = folder / ".abc.csr", folder / ".def.csr", folder / ("1" * 64 + ".npz")
+    for f in (stale, fresh, old):
+        f.write_bytes(b"left by a killed run")
+    os.utime(stale, (1e9, 1e9))
+    release = threading.Event()
+    atomic_write = io.atomic_write
+
+    def slow(path, write):
+        release.wait(10)
+        return atomic_write(path, write)
+    monkeypatch.setattr(io, "atomic_write", slow)
+    M = asm.assembled_matrix(cam, grid, cache=tmp_path)
+    path = asm.AssemblyCache.of(tmp_path).path(asm.fingerprint(cam, grid))
+    assert not path.exists()                         # returned before its file is written
+    asm.clear_memory()
+    release.set()
+    info: dict = {}
+    M2 = asm.assembled_matrix(cam, grid, cache=tmp_path, info=info)   # waits for the write, reads it
+    assert info["source"] == "disk" and (M != M2).nnz == 0
+    assert sorted(f.name for f in folder.iterdir()) == sorted([path.name, fresh.name])
 
 
 # -- the automatic choice ---------------------------------------------------------------
