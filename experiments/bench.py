@@ -438,7 +438,7 @@ def bench_assembled_camera(scene: Scene, name: str, device=None, old_csr=False) 
         float(np.linalg.norm(host.forward(x) - A.forward(x)) / np.linalg.norm(A.forward(x))),
         float(np.linalg.norm(host.adjoint(y) - A.adjoint(y)) / np.linalg.norm(A.adjoint(y))))
     with tempfile.TemporaryDirectory() as d:
-        asm.AssemblyCache.of(d).store("k" * 64, M)
+        asm.AssemblyCache.of(d).store("k" * 64, M, wait=True)
         t0 = time.perf_counter()
         asm.AssemblyCache.of(d).load("k" * 64)
         row["cache_load_s"] = time.perf_counter() - t0
@@ -485,6 +485,7 @@ def bench_assembled(problems=("small", "issue40"), device=None, iterations=3, ol
                             f.unlink()
                     else:
                         asm.clear_memory()              # a new process: only the disk cache
+                        asm.wait_for_cache_writes()     # (the run before waited for its file at exit)
                     t0 = time.perf_counter()
                     # auto decides for the 100 iterations of a real run (the default), of which a few are timed
                     ops = build_operators(scene, backend=backend, device=dev, iterations=100)
