@@ -44,6 +44,7 @@ import json
 import os
 import threading
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -731,6 +732,7 @@ STALE_WRITE_S = 3600.0
 
 _WRITES: dict[Path, Any] = {}        # path -> the Future of its background write (this process)
 _WRITER: list = []                   # the one background writer thread (made on first use)
+_HELD: list[list] = []               # writes held by ``cache_writes_after`` blocks, innermost last
 _LOCK = threading.Lock()
 
 
@@ -839,10 +841,10 @@ class AssemblyCache:
         if wait:
             return job()
         with _LOCK:
-            if not _WRITER:
-                from concurrent.futures import ThreadPoolExecutor
-                _WRITER.append(ThreadPoolExecutor(max_workers=1, thread_name_prefix="ft-cache"))
-            _WRITES[path] = _WRITER[0].submit(job)
+            if _HELD:
+                _HELD[-1].append((path, job))
+            else:
+                _submit(path, job)
         return path
 
     def _tidy(self):
@@ -856,6 +858,30 @@ class AssemblyCache:
                     f.unlink()
             except OSError:
                 pass
+
+
+def _submit(path: Path, job):
+    """Queue ``job`` on the background writer (caller holds ``_LOCK``)."""
+    if not _WRITER:
+        from concurrent.futures import ThreadPoolExecutor
+        _WRITER.append(ThreadPoolExecutor(max_workers=1, thread_name_prefix="ft-cache"))
+    _WRITES[path] = _WRITER[0].submit(job)
+
+
+@contextmanager
+def cache_writes_after():
+    """Hold the cache writes of matrices built inside the block until it ends: the solver's
+    iterations run without a file being copied beside them (on this CPU the copy of a 433 MB
+    matrix into the page cache slowed the first iterations by half), and the file is written
+    while the results are (the process still waits for it at exit)."""
+    with _LOCK:
+        _HELD.append([])
+    try:
+        yield
+    finally:
+        with _LOCK:
+            for path, job in _HELD.pop():
+                _submit(path, job)
 
 
 def _lower_priority():
@@ -986,8 +1012,27 @@ class DeviceCSR:
         return y
 
 
+_LOCAL = threading.local()              # ``threads``: this thread's own limit (``thread_limit``)
+
+
+@contextmanager
+def thread_limit(n: int):
+    """Within the block, this thread's assembly uses at most ``n`` threads (a camera assembled
+    beside a larger one: its own threads would only contend for the cores the other has)."""
+    old = getattr(_LOCAL, "threads", None)
+    _LOCAL.threads = max(1, int(n))
+    try:
+        yield
+    finally:
+        _LOCAL.threads = old
+
+
 def host_threads() -> int:
-    """Threads of a host product: ``$FLAME_TOMOGRAPHY_THREADS``, else the cores this process may use."""
+    """Threads of a host product or assembly: this thread's ``thread_limit``, else
+    ``$FLAME_TOMOGRAPHY_THREADS``, else the cores this process may use."""
+    limit = getattr(_LOCAL, "threads", None)
+    if limit:
+        return limit
     env = os.environ.get("FLAME_TOMOGRAPHY_THREADS", "").strip()
     if env.isdigit() and int(env) > 0:
         return int(env)

@@ -234,18 +234,25 @@ def build_operators(scene: Scene, names=None, backend: str = "opencl", device=No
 
 
 def _assembled_cameras(scene: Scene, names, subsets, queue, cache) -> dict[str, CameraOperator]:
-    """``AssembledCamera`` of each of ``names``, two at a time, the largest matrix first: one
-    assembly alone leaves a core partly idle (its steps that hold the GIL), two keep both busy."""
-    from ..assembled import estimate_nnz, host_threads
+    """``AssembledCamera`` of each of ``names``: the largest matrix on the host's threads and,
+    beside it, the others one after another on one thread each (one assembly alone leaves a
+    core partly idle in its steps that hold the GIL; more threads than cores only contend)."""
+    from ..assembled import estimate_nnz, host_threads, thread_limit
 
     def make(name):
         return name, AssembledCamera(scene.camera(name), scene.volume, subsets, queue, cache)
+
+    def rest(others):
+        with thread_limit(1):
+            return [make(n) for n in others]
     order = sorted(names, key=lambda n: -estimate_nnz(scene.camera(n), scene.volume))
     if len(order) < 2 or host_threads() < 2:
         return dict(map(make, order))
     from concurrent.futures import ThreadPoolExecutor
-    with ThreadPoolExecutor(max_workers=2, thread_name_prefix="ft-cameras") as pool:
-        return dict(pool.map(make, order))
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="ft-cameras") as pool:
+        beside = pool.submit(rest, order[1:])
+        largest = make(order[0])
+        return dict([largest] + beside.result())
 
 
 def _is_gpu(queue) -> bool:

@@ -143,15 +143,17 @@ def reconstruct(scene: Scene, images: dict, weights: dict | None = None,
             raise ValueError("weights come with CameraMeasurement objects; do not pass them twice")
         images, weights = with_known_gains(images, gains), None
         settings = dataclasses.replace(settings or scene.reconstruction, estimate_gains=False)
-    problem = build_problem(scene, images, weights, settings, backend, device, operators, bayer,
-                            allow_negative, arrays, relative, noise_weights, assembly_cache)
-    a = problem.arrays
-    fingerprint = run_fingerprint(scene, settings or scene.reconstruction, relative, backend,
-                                  {c.name: a.get(c.y) for c in problem.cams},
-                                  {c.name: a.get(c.w) for c in problem.cams}, problem.support)
-    t_build = time.perf_counter() - t0
-    result = solve(problem, progress, x0, start_iteration, resume, checkpoint, checkpoint_every,
-                   fingerprint=fingerprint)
+    from ..assembled import cache_writes_after
+    with cache_writes_after():          # matrices assembled here go to the disk cache after the solve
+        problem = build_problem(scene, images, weights, settings, backend, device, operators, bayer,
+                                allow_negative, arrays, relative, noise_weights, assembly_cache)
+        a = problem.arrays
+        fingerprint = run_fingerprint(scene, settings or scene.reconstruction, relative, backend,
+                                      {c.name: a.get(c.y) for c in problem.cams},
+                                      {c.name: a.get(c.w) for c in problem.cams}, problem.support)
+        t_build = time.perf_counter() - t0
+        result = solve(problem, progress, x0, start_iteration, resume, checkpoint, checkpoint_every,
+                       fingerprint=fingerprint)
     result.timings["build_s"] = t_build
     if gains is not None:
         result.gains = {n: float(gains[n]) for n in result.cameras}

@@ -216,6 +216,41 @@ def test_cache_is_written_in_the_background_and_tidied(tmp_path, monkeypatch):
     assert sorted(f.name for f in folder.iterdir()) == sorted([path.name, fresh.name])
 
 
+def test_cache_writes_wait_for_the_end_of_a_solve(tmp_path):
+    sc = _scene()
+    cam, grid = sc.cameras[0], sc.volume
+    path = asm.AssemblyCache.of(tmp_path).path(asm.fingerprint(cam, grid))
+    with asm.cache_writes_after():
+        asm.assembled_matrix(cam, grid, cache=tmp_path)
+        asm.wait_for_cache_writes()                  # nothing is queued yet: the write is held
+        assert not path.exists()
+    asm.wait_for_cache_writes()
+    assert path.is_file()
+
+
+def test_thread_limit_is_the_threads_own():
+    seen = {}
+    with asm.thread_limit(1):
+        seen["inside"] = asm.host_threads()
+        t = threading.Thread(target=lambda: seen.setdefault("other thread", asm.host_threads()))
+        t.start()
+        t.join()
+    assert seen["inside"] == 1 and seen["other thread"] == asm.host_threads()
+
+
+def test_cameras_assembled_side_by_side_keep_the_scene_order(tmp_path):
+    from flame_tomography.backend.solver import build_operators
+    sc = Scene.from_dict(scenes.scene(scenes.single_lens(yaw=30.0, k=3, pixels=24), scenes.plenoptic(k=2),
+                                      scenes.single_lens(yaw=-30.0, k=3, pixels=24, name="right"),
+                                      shape=(8, 8, 8)))
+    ops = build_operators(sc, backend="assembled", cache=tmp_path)
+    assert list(ops) == sc.camera_names
+    x = np.random.default_rng(1).random(sc.volume.shape).astype(np.float32)
+    for name, op in ops.items():
+        alone = asm.assemble(sc.system_model(name, backend="numpy"))
+        assert np.array_equal(op.forward(x).ravel(), alone @ x.ravel())
+
+
 # -- the automatic choice ---------------------------------------------------------------
 
 RATES = asm.Rates({"single_lens": 2e-9, "plenoptic": 2e-9}, 4e-9, None, {"single_lens": 1e-6, "plenoptic": 5e-7})
