@@ -780,9 +780,9 @@ class AssemblyCache:
             with open(path, "rb") as fh:
                 head = _read_header(fh, key, path)
                 data, indices, indptr = (np.load(fh, allow_pickle=False) for _ in range(3))
+        except CacheError:
+            raise
         except (OSError, ValueError, EOFError) as e:
-            if isinstance(e, CacheError):
-                raise
             raise CacheError(f"{path}: unreadable ({e})") from None
         shape = (int(head[1]), int(head[2]))
         if (indptr.shape != (shape[0] + 1,) or indptr[0] != 0 or indptr[-1] != data.size or data.size != head[3]
@@ -824,7 +824,6 @@ class AssemblyCache:
 
         def job():
             from . import io
-            _lower_priority()
             if not path.parent.is_dir():     # a temporary cache folder already removed
                 return None
             try:
@@ -841,6 +840,9 @@ class AssemblyCache:
         if wait:
             return job()
         with _LOCK:
+            running = _WRITES.get(path)
+            if (running is not None and not running.done()) or any(path == p for held in _HELD for p, _ in held):
+                return path                  # already on its way
             if _HELD:
                 _HELD[-1].append((path, job))
             else:
@@ -864,7 +866,8 @@ def _submit(path: Path, job):
     """Queue ``job`` on the background writer (caller holds ``_LOCK``)."""
     if not _WRITER:
         from concurrent.futures import ThreadPoolExecutor
-        _WRITER.append(ThreadPoolExecutor(max_workers=1, thread_name_prefix="ft-cache"))
+        _WRITER.append(ThreadPoolExecutor(max_workers=1, thread_name_prefix="ft-cache",
+                                          initializer=_lower_priority))
     _WRITES[path] = _WRITER[0].submit(job)
 
 
