@@ -31,7 +31,8 @@ def test_ctrl_c_cancels_and_a_second_run_does_the_rest(tmp_path, frames):
     scene = sd.write_sequence(tmp_path, frames)
     out = tmp_path / "out"
     env = os.environ | {"PYTHONUNBUFFERED": "1"}
-    proc = subprocess.Popen(_command(scene, out, "--iterations", "25", "--frames", "0:2"), stdout=subprocess.PIPE,
+    # enough iterations that the frames after the first take longer than Ctrl-C takes to arrive
+    proc = subprocess.Popen(_command(scene, out, "--iterations", "150", "--frames", "0:2"), stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, env=env, start_new_session=True)
     deadline = time.time() + 90
     while time.time() < deadline and proc.poll() is None and not _frames_recorded(out):
@@ -46,7 +47,7 @@ def test_ctrl_c_cancels_and_a_second_run_does_the_rest(tmp_path, frames):
     assert rec.get("cancelled") and 1 <= len(done) < 3, rec
     assert not (out / ".flametomo.lock").exists() and not (out / ".flametomo-staging").exists()
     kept = {f: os.stat(out / f).st_mtime_ns for k in done for f in (f"recon_{k:04d}.npy", f"report_{k:04d}.json")}
-    again = subprocess.run(_command(scene, out, "--iterations", "25", "--frames", "0:2"), capture_output=True,
+    again = subprocess.run(_command(scene, out, "--iterations", "150", "--frames", "0:2"), capture_output=True,
                            text=True, env=env, timeout=180)
     assert again.returncode == 0, again.stderr
     assert f"{len(done)} frame(s) already done" in again.stderr
