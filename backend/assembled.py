@@ -42,6 +42,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import sys
 import threading
 import time
 from contextlib import contextmanager
@@ -871,12 +872,20 @@ def _submit(path: Path, job):
     _WRITES[path] = _WRITER[0].submit(job)
 
 
+#: Linux runs the writer thread at idle priority: it then takes only what the solver leaves
+IDLE_WRITER = sys.platform.startswith("linux") and hasattr(os, "SCHED_IDLE")
+
+
 @contextmanager
 def cache_writes_after():
-    """Hold the cache writes of matrices built inside the block until it ends: the solver's
-    iterations run without a file being copied beside them (on this CPU the copy of a 433 MB
-    matrix into the page cache slowed the first iterations by half), and the file is written
-    while the results are (the process still waits for it at exit)."""
+    """Where the writer cannot run at idle priority, hold the cache writes of matrices built
+    inside the block until it ends, so the solver's iterations run without a file being
+    copied beside them (the copy of a 433 MB matrix into the page cache slowed the first
+    iterations by half on this CPU at normal priority); the process waits for them at exit.
+    At idle priority (``IDLE_WRITER``) the write goes on at once, in the solver's gaps."""
+    if IDLE_WRITER:
+        yield
+        return
     with _LOCK:
         _HELD.append([])
     try:
@@ -888,11 +897,12 @@ def cache_writes_after():
 
 
 def _lower_priority():
-    """Let the writer thread yield to the solver's (Linux: a thread's nice value is its own)."""
-    try:
-        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 10)
-    except (AttributeError, OSError):
-        pass
+    """The writer thread at idle priority (Linux: pid 0 is the calling thread, not the process)."""
+    if IDLE_WRITER:
+        try:
+            os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+        except OSError:
+            pass
 
 
 def _wait_for_write(path: Path):

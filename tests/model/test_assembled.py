@@ -216,7 +216,16 @@ def test_cache_is_written_in_the_background_and_tidied(tmp_path, monkeypatch):
     assert sorted(f.name for f in folder.iterdir()) == sorted([path.name, fresh.name])
 
 
-def test_cache_writes_wait_for_the_end_of_a_solve(tmp_path):
+@pytest.mark.skipif(not asm.IDLE_WRITER, reason="idle scheduling is Linux's")
+def test_cache_writer_runs_at_idle_priority(tmp_path):
+    sc = _scene()
+    asm.assembled_matrix(sc.cameras[0], sc.volume, cache=tmp_path)
+    assert asm._WRITER[0].submit(os.sched_getscheduler, 0).result() == os.SCHED_IDLE
+    assert os.sched_getscheduler(0) != os.SCHED_IDLE          # not the caller's
+
+
+def test_cache_writes_wait_for_the_end_of_a_solve(tmp_path, monkeypatch):
+    monkeypatch.setattr(asm, "IDLE_WRITER", False)           # elsewhere than Linux: held
     sc = _scene()
     cam, grid = sc.cameras[0], sc.volume
     path = asm.AssemblyCache.of(tmp_path).path(asm.fingerprint(cam, grid))
