@@ -948,7 +948,7 @@ def assembled_matrix(camera, grid, cells=None, cache=None, cameras: CameraCells 
     info["key"] = key
     M = _MEMORY.get(key)
     if M is not None:
-        if store.enabled and store.nnz(key) is None:         # another cache folder than before
+        if store.enabled and not store.path(key).is_file():  # another folder (a write on its way is not redone)
             store.store(key, M)
         info.update(source="memory", seconds=time.perf_counter() - t0, nnz=int(M.nnz))
         return M

@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -58,31 +59,34 @@ def main(argv=None) -> int:
     ap.add_argument("--iterations", type=int, default=20)
     ap.add_argument("--json", type=Path, default=Path("out/bench_time_to_flame.json"))
     args = ap.parse_args(argv)
+    import numpy as np
+
     from flame_tomography.backend.simulate import simulate
     from flame_tomography.experiments.bench import issue_scene
     scene = issue_scene()
     work = Path(tempfile.mkdtemp(prefix="ft-ttf-"))
-    doc = scene.to_dict() if hasattr(scene, "to_dict") else None
-    if doc is None:
-        raise SystemExit("Scene.to_dict is needed to hand the scene to the other checkouts")
-    (work / "scene.json").write_text(json.dumps(doc))
-    images, _ = simulate(scene, backend="opencl")
-    import numpy as np
-    np.savez(work / "images.npz", **images)
     rows = []
-    for r in range(args.runs):
-        for spec in args.runs_of:
-            folder, backend = spec.rsplit(":", 1)
-            cache = tempfile.mkdtemp(prefix="ft-ttf-cache-")
-            env = dict(os.environ, PYTHONPATH=str(Path(folder).resolve()), FLAME_TOMOGRAPHY_CACHE=cache)
-            out = subprocess.run([sys.executable, "-c", CHILD, str(work / "scene.json"), backend,
-                                  str(args.iterations), str(work / "images.npz")],
-                                 env=env, capture_output=True, text=True)
-            if out.returncode:
-                raise SystemExit(f"{spec}: {out.stderr.strip().splitlines()[-1]}")
-            row = dict(json.loads(out.stdout.strip().splitlines()[-1]), checkout=folder, requested=backend, round=r)
-            print(json.dumps(row), flush=True)
-            rows.append(row)
+    try:
+        (work / "scene.json").write_text(json.dumps(scene.to_dict()))
+        images, _ = simulate(scene, backend="opencl")
+        np.savez(work / "images.npz", **images)
+        for r in range(args.runs):
+            for spec in args.runs_of:
+                folder, backend = spec.rsplit(":", 1)
+                cache = work / f"cache-{r}-{len(rows)}"        # empty for each run, removed after it
+                env = dict(os.environ, PYTHONPATH=str(Path(folder).resolve()), FLAME_TOMOGRAPHY_CACHE=str(cache))
+                out = subprocess.run([sys.executable, "-c", CHILD, str(work / "scene.json"), backend,
+                                      str(args.iterations), str(work / "images.npz")],
+                                     env=env, capture_output=True, text=True)
+                shutil.rmtree(cache, ignore_errors=True)
+                if out.returncode:
+                    raise SystemExit(f"{spec}: {out.stderr.strip().splitlines()[-1]}")
+                row = dict(json.loads(out.stdout.strip().splitlines()[-1]), checkout=folder, requested=backend,
+                           round=r)
+                print(json.dumps(row), flush=True)
+                rows.append(row)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps(rows, indent=2))
     return 0

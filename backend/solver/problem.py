@@ -84,6 +84,7 @@ class ReconstructionProblem:
         self.relative_settings: dict | None = None
         self.support_info: dict = {"mode": "none"}
         self._hull: np.ndarray | None = None      # support.lit_hull, for data_curvature
+        self._start_D: np.ndarray | None = None   # Σ g⁰² D on the host (``_start_majorizer``)
         self.set_support(support)
 
     def _term(self, op, m: CameraMeasurement) -> CameraTerm:
@@ -191,6 +192,7 @@ class ReconstructionProblem:
         self.initial_gains = self._flux_gains()
         self.scale_coefficients = [w / g for w, g in zip(self.scale_weights, self.initial_gains)]
         self._inverse = {}
+        self._start_D = None
         self.ready = True
 
     def sensitivity(self, i: int) -> np.ndarray:
@@ -257,8 +259,10 @@ class ReconstructionProblem:
         seen free voxels, else all seen)."""
         if not self.ready:
             self.setup_majorizers()
-        D = np.mean([np.asarray(self.arrays.get(self.majorizer(None, n)), np.float64)
-                     for n in range(self.n_subsets)], axis=0)
+        if self._start_D is None:            # read from the device once per set of majorizers
+            self._start_D = np.mean([np.asarray(self.arrays.get(self.majorizer(None, n)), np.float64)
+                                     for n in range(self.n_subsets)], axis=0)
+        D = self._start_D
         if self._hull is None:
             from ..support import lit_hull
             self._hull = lit_hull(self)
