@@ -311,7 +311,9 @@ def build_parser() -> argparse.ArgumentParser:
                          "'unit weights', huber, 'huber beta×3', 'subsets 4'; or key=value words: any "
                          "[reconstruction] key, beta=×K, beta=grid×K or beta=snr×K (the candidate rules of "
                          "docs/reconstruction.md §2b), gains=true, weights=unit, and the diagnostics "
-                         "images=model40|model80 [cameras=N]; default: defaults)")
+                         "images=model40|model80 [cameras=N], exact=CAMERA[,CAMERA] (those cameras' images the "
+                         "model's of the truth on the grid), oversample=N (model.rotation_oversample), read=F "
+                         "and photons=N|inf (the images recorded afresh with that noise); default: defaults)")
     sq.add_argument("--data", nargs="+", choices=("tracer", "cycles"), default=["tracer"],
                     help="who makes the images: the Monte Carlo tracer (plenoptic + two single-lens cameras, "
                          "default) and/or Cycles (three single-lens cameras; needs bpy)")

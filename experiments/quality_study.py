@@ -58,7 +58,12 @@ def parse_variant(name: str) -> tuple[dict, dict]:
     the model's images of the truth on the reconstruction grid (40³ in the issue's set-up),
     ``images=model80`` of the phantom on the grid refined by 2, each with the gains and the
     same noise as the tracer's images; with them ``cameras=N`` adds single-lens cameras up to N
-    (``EXTRA_YAWS``)."""
+    (``EXTRA_YAWS``); ``oversample=N`` sets every camera's ``model.rotation_oversample`` (the
+    reconstruction's model and the model's images); ``exact=left,right`` gives the named
+    cameras the model40 images and the others what they had (which camera's mismatch costs
+    what); ``read=F`` and ``photons=N`` (``inf``: no shot noise) record the clean images afresh
+    with that read noise (a fraction of each camera's maximum) and photon count (at each
+    camera's brightest pixel)."""
     if name in VARIANTS:
         return VARIANTS[name]
     fields = {f.name for f in dataclasses.fields(ReconstructionSettings)}
@@ -74,6 +79,15 @@ def parse_variant(name: str) -> tuple[dict, dict]:
             kwargs["images"] = value
         elif key == "cameras" and value.isdigit():
             kwargs["cameras"] = int(value)
+        elif key == "oversample" and value.isdigit() and int(value) >= 1:
+            kwargs["oversample"] = int(value)
+        elif key == "exact" and value:
+            kwargs["exact"] = tuple(value.split(","))
+        elif key in ("read", "photons") and value:
+            number = float(_number(name, value))
+            if not (number >= 0 if key == "read" else number > 0):
+                raise SceneError(f"quality study: variant {name!r}: {key} must be {'≥' if key == 'read' else '>'} 0")
+            kwargs[key] = number
         elif key == "beta" and value:      # ×k: a factor on the default; else the value itself
             rule, times, factor = value.partition("×")
             if times and rule in ("grid", "snr"):          # a candidate rule of §2b, times k
@@ -206,9 +220,28 @@ def run_variant(rec: recorded.Recording, name: str, every: int = 50, device=None
     kwargs = dict(kwargs)
     if kwargs.get("gains") == "true":
         kwargs["gains"] = dict(rec.gains)
+    if "oversample" in kwargs:
+        cams = [{**c, "model": {**c.get("model", {}), "rotation_oversample": kwargs["oversample"]}}
+                for c in rec.scene["camera"]]
+        rec = dataclasses.replace(rec, scene={**rec.scene, "camera": cams})
+        scene = Scene.from_dict(rec.scene)
+        del kwargs["oversample"]
+        fit = None                   # its model is the scene's own
+    if "read" in kwargs or "photons" in kwargs:
+        read, photons = kwargs.pop("read", rec.setup.read_noise), kwargs.pop("photons", rec.setup.peak_photons)
+        rec = recorded.rerecord(rec, read, photons, recorded.noise_seed(rec.setup, rec.phantom))
+        fit = None                   # its weights are of the images as first recorded
     images = rec.images
+    exact = kwargs.pop("exact", ())
+    unknown = [n for n in exact if n not in rec.cameras]
+    if unknown:
+        raise SceneError(f"quality study: variant {name!r}: exact={','.join(unknown)}: no such camera; "
+                         f"the set-up has {', '.join(rec.cameras)}")
     if "images" in kwargs:
         scene, images = model_images(rec, kwargs.pop("images"), device, kwargs.pop("cameras", 0))
+    if exact:
+        grid_images = model_images(rec, "model40", device)[1]
+        images = {**images, **{n: grid_images[n] for n in exact}}
     echo(f"  {rec.source} {rec.phantom}, {name}: {settings.iterations} iterations, β {settings.beta:g}, "
          f"potential {settings.potential}, subsets {settings.subsets}, support {settings.support}")
     t0 = time.perf_counter()
@@ -249,9 +282,9 @@ def quality_study(out_dir="out/study_quality", phantoms=("plume",), variants=("d
     bad = [s for s in sources if s not in SOURCES]
     if bad:
         raise SceneError(f"quality study: unknown image source(s) {bad}; expected {', '.join(SOURCES)}")
-    if "cycles" in sources and any("images=" in v for v in variants):
-        raise SceneError("quality study: the images=model40|model80 diagnostics replace the tracer's images; "
-                         "run them with the tracer source only")
+    if "cycles" in sources and any("images=" in v or "exact=" in v for v in variants):
+        raise SceneError("quality study: the images=model40|model80 and exact= diagnostics replace the tracer's "
+                         "images; run them with the tracer source only")
     for v in variants:             # a bad variant fails before anything is traced
         validate_reconstruction(variant_settings(ReconstructionSettings(), parse_variant(v)[0]))
     out = Path(out_dir)

@@ -141,12 +141,15 @@ def trace(scene: dict, camera: str, volume: np.ndarray, grid: VolumeGrid, sample
 def record(image: np.ndarray, gain: float, rng: np.random.Generator, read_noise: float = 0.01,
            peak_photons: float = 5000.0) -> tuple[np.ndarray, float, float]:
     """(recorded image float32, read noise rms, photons per unit): ``gain`` times ``image``
-    with Poisson shot noise (``peak_photons`` at the brightest pixel) and Gaussian read noise
-    of ``read_noise`` times the brightest pixel (rms), in the image's units times the gain."""
+    with Poisson shot noise (``peak_photons`` at the brightest pixel; ``inf``: none) and
+    Gaussian read noise of ``read_noise`` times the brightest pixel (rms), in the image's
+    units times the gain."""
     signal = gain * np.clip(np.asarray(image, np.float64), 0, None)
     peak = float(signal.max())
-    ppu = peak_photons / peak
     read = read_noise * peak
+    if np.isinf(peak_photons):
+        return (signal + rng.normal(0.0, read, signal.shape)).astype(np.float32), read, np.inf
+    ppu = peak_photons / peak
     counts = rng.poisson(signal * ppu).astype(np.float64) + rng.normal(0.0, read * ppu, signal.shape)
     return (counts / ppu).astype(np.float32), read, ppu
 
@@ -203,6 +206,15 @@ def recorded(source: str, scene: dict, fine: np.ndarray, fine_grid: VolumeGrid, 
     return Recording(source, scene, fine, fine_grid, downsample(fine, factor) if factor > 1 else fine, clean,
                      stderr, images, dict(gains), read, ppu, {n: (0.0 if hits[n] else render_s[n]) for n in clean},
                      dict(hits))
+
+
+def rerecord(rec: Recording, read_noise: float, peak_photons: float, seed: int) -> Recording:
+    """``rec`` with its clean images recorded afresh (``record``): the same gains, other noise."""
+    from dataclasses import replace
+    rng = np.random.default_rng(seed)
+    made = {n: record(rec.clean[n], rec.gains[n], rng, read_noise, peak_photons) for n in rec.cameras}
+    return replace(rec, images={n: m[0] for n, m in made.items()}, read_noise={n: m[1] for n, m in made.items()},
+                   photons_per_unit={n: m[2] for n, m in made.items()})
 
 
 def record_with_tracer(scene: dict, fine: np.ndarray, fine_grid: VolumeGrid, gains: dict, samples: dict,
