@@ -107,6 +107,14 @@ def parse_variant(name: str) -> tuple[dict, dict]:
     return changes, kwargs
 
 
+def check_exact(name: str, exact, cameras):
+    """``exact=`` names cameras of the set-up."""
+    unknown = [n for n in exact if n not in cameras]
+    if unknown:
+        raise SceneError(f"quality study: variant {name!r}: exact={','.join(unknown)}: no such camera; "
+                         f"the set-up has {', '.join(cameras)}")
+
+
 def _number(name: str, text: str):
     try:
         return int(text) if text.isdigit() else float(text)
@@ -233,10 +241,7 @@ def run_variant(rec: recorded.Recording, name: str, every: int = 50, device=None
         fit = None                   # its weights are of the images as first recorded
     images = rec.images
     exact = kwargs.pop("exact", ())
-    unknown = [n for n in exact if n not in rec.cameras]
-    if unknown:
-        raise SceneError(f"quality study: variant {name!r}: exact={','.join(unknown)}: no such camera; "
-                         f"the set-up has {', '.join(rec.cameras)}")
+    check_exact(name, exact, rec.cameras)
     if "images" in kwargs:
         scene, images = model_images(rec, kwargs.pop("images"), device, kwargs.pop("cameras", 0))
     if exact:
@@ -285,8 +290,11 @@ def quality_study(out_dir="out/study_quality", phantoms=("plume",), variants=("d
     if "cycles" in sources and any("images=" in v or "exact=" in v for v in variants):
         raise SceneError("quality study: the images=model40|model80 and exact= diagnostics replace the tracer's "
                          "images; run them with the tracer source only")
+    cameras = [c["name"] for c in SETUPS[setup].scene_dict()["camera"]]
     for v in variants:             # a bad variant fails before anything is traced
-        validate_reconstruction(variant_settings(ReconstructionSettings(), parse_variant(v)[0]))
+        changes, kwargs = parse_variant(v)
+        validate_reconstruction(variant_settings(ReconstructionSettings(), changes))
+        check_exact(v, kwargs.get("exact", ()), cameras)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     cache = Path(cache_dir) if cache_dir is not None else out.resolve().parent / ".render_cache"

@@ -76,6 +76,8 @@ def test_a_bad_value_fails_before_tracing(tmp_path):
                       cache_dir=tmp_path / "cache")
     with pytest.raises(SceneError, match="tracer source only"):
         quality_study(tmp_path / "out", variants=["exact=left"], sources=["cycles"], cache_dir=tmp_path / "cache")
+    with pytest.raises(SceneError, match="exact=middle: no such camera; the set-up has plenoptic, left, right"):
+        quality_study(tmp_path / "out", variants=["exact=left,middle"], cache_dir=tmp_path / "cache")
     assert not (tmp_path / "cache").exists()
 
 
@@ -103,16 +105,3 @@ def test_study_quality_through_the_cli(render_cache, tmp_path, capsys):
     errors = {n: row["gains"][n] / rd.GAINS[n] - 1 for n in ("left", "right")}
     assert not rd.shortfalls({**row, "gain_errors": errors})          # the suite's floor
     assert all(v > 1.0 for v in report["truth_chi2_per_pixel"]["torch"].values())
-
-
-def test_exact_names_a_camera_of_the_setup(render_cache, tmp_path, capsys):
-    import recon_data as rd
-
-    from flame_tomography.backend.cli import main
-    ok, why = rd.opencl_available()
-    if not ok:
-        pytest.skip(why)
-    assert main(["study", "quality", "--setup", "small", "--phantoms", "torch", "--variants", "exact=left,middle",
-                 "--cache", str(render_cache), "--out", str(tmp_path / "study")]) == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert err[-1].endswith("exact=middle: no such camera; the set-up has plenoptic, left, right"), err
