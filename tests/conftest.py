@@ -1,4 +1,5 @@
 import os
+import signal
 import sys
 from pathlib import Path
 
@@ -21,6 +22,21 @@ def assembly_cache(tmp_path_factory):
         os.environ.pop("FLAME_TOMOGRAPHY_CACHE", None)
     else:
         os.environ["FLAME_TOMOGRAPHY_CACHE"] = old
+
+
+@pytest.fixture(scope="session", autouse=True)
+def ctrl_c_reaches_children():
+    """Ctrl-C as a terminal delivers it, to every command the tests start.  A suite started in
+    the background of a non-interactive shell (``make test &``) inherits SIGINT ignored, and an
+    ignored signal stays ignored across exec, so the Ctrl-C tests' commands would never see
+    theirs; a handled one is reset to the default there, which Python turns into
+    KeyboardInterrupt."""
+    if signal.getsignal(signal.SIGINT) != signal.SIG_IGN:
+        yield
+        return
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 @pytest.fixture
