@@ -478,14 +478,10 @@ def bench_assembled(problems=("small", "issue40"), device=None, iterations=3, ol
                 asm.Rates.for_device(dev)               # measured once per device (not part of a run)
                 for label, backend in (("matrix-free", "opencl"), ("assembled", "assembled"),
                                        ("auto, empty cache", "auto"), ("auto, cached", "auto")):
-                    if label != "auto, cached":
-                        asm.clear_memory()
-                        asm.wait_for_cache_writes()
+                    asm.clear_memory()                  # a new process: at most the disk cache
+                    if label != "auto, cached":         # (each run below waits for its writes)
                         for f in Path(cache, "matrices").glob("*" + asm.CACHE_SUFFIX):
                             f.unlink()
-                    else:
-                        asm.clear_memory()              # a new process: only the disk cache
-                        asm.wait_for_cache_writes()     # (the run before waited for its file at exit)
                     t0 = time.perf_counter()
                     # auto decides for the 100 iterations of a real run (the default), of which a few are timed
                     ops = build_operators(scene, backend=backend, device=dev, iterations=100)

@@ -28,7 +28,7 @@ import json
 import math
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from types import ModuleType
 from typing import Any
@@ -199,22 +199,26 @@ def recorded(source: str, scene: dict, fine: np.ndarray, fine_grid: VolumeGrid, 
     """The ``Recording`` of upright physical images ``clean``: gains and noise (``record``),
     seeded by ``seed``."""
     factor = fine_grid.shape[0] // int(scene["volume"]["shape"][0])
-    rng = np.random.default_rng(seed)
-    images, read, ppu = {}, {}, {}
-    for name, y in clean.items():
-        images[name], read[name], ppu[name] = record(y, gains[name], rng, read_noise, peak_photons)
+    images, read, ppu = _record_all(clean, gains, seed, read_noise, peak_photons)
     return Recording(source, scene, fine, fine_grid, downsample(fine, factor) if factor > 1 else fine, clean,
                      stderr, images, dict(gains), read, ppu, {n: (0.0 if hits[n] else render_s[n]) for n in clean},
                      dict(hits))
 
 
+def _record_all(clean: dict, gains: dict, seed: int, read_noise: float, peak_photons: float):
+    """(images, read noise, photons per unit) per camera: each of ``clean`` recorded (``record``),
+    the cameras in order from one generator seeded by ``seed``."""
+    rng = np.random.default_rng(seed)
+    images, read, ppu = {}, {}, {}
+    for name, y in clean.items():
+        images[name], read[name], ppu[name] = record(y, gains[name], rng, read_noise, peak_photons)
+    return images, read, ppu
+
+
 def rerecord(rec: Recording, read_noise: float, peak_photons: float, seed: int) -> Recording:
     """``rec`` with its clean images recorded afresh (``record``): the same gains, other noise."""
-    from dataclasses import replace
-    rng = np.random.default_rng(seed)
-    made = {n: record(rec.clean[n], rec.gains[n], rng, read_noise, peak_photons) for n in rec.cameras}
-    return replace(rec, images={n: m[0] for n, m in made.items()}, read_noise={n: m[1] for n, m in made.items()},
-                   photons_per_unit={n: m[2] for n, m in made.items()})
+    images, read, ppu = _record_all(rec.clean, rec.gains, seed, read_noise, peak_photons)
+    return replace(rec, images=images, read_noise=read, photons_per_unit=ppu)
 
 
 def record_with_tracer(scene: dict, fine: np.ndarray, fine_grid: VolumeGrid, gains: dict, samples: dict,

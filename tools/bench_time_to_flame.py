@@ -61,6 +61,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     import numpy as np
 
+    from flame_tomography.backend.io import write_json
     from flame_tomography.backend.simulate import simulate
     from flame_tomography.experiments.bench import issue_scene
     scene = issue_scene()
@@ -88,7 +89,7 @@ def main(argv=None) -> int:
     finally:
         shutil.rmtree(work, ignore_errors=True)
     args.json.parent.mkdir(parents=True, exist_ok=True)
-    args.json.write_text(json.dumps(rows, indent=2))
+    write_json(args.json, rows)
     return 0
 
 
