@@ -31,12 +31,12 @@ import traceback
 import warnings
 from pathlib import Path
 
-from . import cli_calibrate, cli_design, cli_microlens
+from . import cli_calibrate, cli_design, cli_devices, cli_microlens
 from .cli_args import positive_int
 from .cli_reconstruct import CHECKPOINT, run_reconstruct, warnings_to_stderr
 from .io import FileFormatError
 from .measurements import MeasurementError
-from .opencl_model import OpenCLUnavailable
+from .opencl_model import OpenCLUnavailable, in_use, working_device
 from .scene import Scene, SceneError
 from .solver import BACKENDS
 
@@ -128,7 +128,7 @@ def cmd_simulate(args) -> int:
         # the manifest's "warnings": the set-up warnings and the degenerate images, as printed
         manifest = write_outputs(scene, images, timings, outset,
                                  {"noise": vars(args.noise) if args.noise else None, "scene": str(args.scene),
-                                  "warnings": found})
+                                  "warnings": found, "compute": in_use(args.device)})
     out = Path(args.out)
     for name in images:
         print(f"{name}: {out / (name + '.exr')}  (preview {out / (name + '.png')})")
@@ -421,6 +421,7 @@ def build_parser() -> argparse.ArgumentParser:
     cli_calibrate.add_parser(sub)
     cli_microlens.add_parser(sub)
     cli_design.add_parser(sub)
+    cli_devices.add_parser(sub)
     return p
 
 
@@ -444,6 +445,8 @@ def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(cli_design.route(list(sys.argv[1:] if argv is None else argv), parser))
     try:
+        if getattr(args, "device", None) is not None:    # a named device that does not work: said first
+            working_device(args.device)
         return args.func(args)
     except (SceneError, FileFormatError, OpenCLUnavailable, MeasurementError) as e:
         return _error(e)

@@ -1,11 +1,24 @@
-"""OpenCL devices for the camera model: finding one, its context and queue, the
-compiled camera kernels (``kernels/camera.cl``) with their argument types
-declared once, and a memory pool (``DeviceContext``).  The stages that run
-on it are in ``opencl_stages.py``.
+"""OpenCL devices for the camera model: finding one that works, its context and queue,
+the compiled camera kernels (``kernels/camera.cl``) with their argument types declared
+once, and a memory pool (``DeviceContext``).  The stages that run on it are in
+``opencl_stages.py``.
+
+A device is probed before it is used: the project's programs (camera, solver and sparse
+kernels) are built on it once per platform, device, driver and kernel source, and the
+outcome is kept in ``devices.json`` in the cache folder.  A driver that cannot compile for
+this processor (an old PoCL on a new CPU) is skipped with one warning and the next device
+is tried, GPUs first.  Where none works, ``working_device`` answers None and the product
+runs on the host (the cameras' assembled matrices, ``system.SystemModel``).
 """
 from __future__ import annotations
 
+import ctypes
+import hashlib
+import json
 import os
+import sys
+import time
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -14,16 +27,30 @@ import numpy as np
 KERNEL_DIR = Path(__file__).resolve().parent.parent / "kernels"
 _CONTEXTS: dict = {}
 
-NO_PLATFORM_HELP = ("no OpenCL platform found. Install one: `pip install pocl-binary-distribution` "
-                    "(CPU, any Linux/macOS machine), or Debian's `apt install pocl-opencl-icd`, or "
-                    "your GPU vendor's OpenCL driver")
+#: the OpenCL runtimes a user can add, and how (README "OpenCL devices")
+INSTALL_HELP = ("install an OpenCL runtime that knows this processor (`apt install pocl-opencl-icd`, or "
+                "`pip install 'flame_tomography[intel-cpu]'`) or a GPU driver")
+NO_PLATFORM_HELP = f"no OpenCL platform found; {INSTALL_HELP}"
+#: ``--device`` / ``$FLAME_TOMO_DEVICE`` word for the host path (no OpenCL at all)
+HOST = "host"
+DEVICE_ENV = "FLAME_TOMO_DEVICE"
+#: test hook: a probe of a device whose name contains this text (any device: ``all``) fails as a
+#: compiler that does not know the processor would, so the host path is exercised on any machine
+FAIL_BUILDS_ENV = "FLAME_TOMO_FAIL_BUILDS"
+#: the layout of devices.json (entries of another layout are probed again)
+PROBE_FORMAT = 1
 
 
 class OpenCLUnavailable(RuntimeError):
     pass
 
 
+class DeviceWarning(UserWarning):
+    """A device skipped because its probe failed, or the host path taken (one line each)."""
+
+
 def _cl():
+    _add_pip_runtimes()
     try:
         import pyopencl as cl
         import pyopencl.array  # noqa: F401
@@ -32,32 +59,195 @@ def _cl():
     return cl
 
 
+_PIP_RUNTIMES_DONE = False
+
+
+def _add_pip_runtimes() -> None:
+    """Make an OpenCL runtime installed from PyPI into this Python visible to the ICD loader,
+    without the user setting variables: Intel's CPU runtime (``intel-opencl-rt``) puts
+    ``libintelocl.so`` and its libraries in ``<prefix>/lib``, where no loader looks.  Its
+    dependencies are loaded first (the dynamic linker does not search there either) and the
+    library is named in ``OCL_ICD_FILENAMES``, which the loader reads, beside its vendors
+    folder, on the first platform query.  Nothing happens where the runtime is not installed
+    or the user set ``OCL_ICD_FILENAMES`` already."""
+    global _PIP_RUNTIMES_DONE
+    if _PIP_RUNTIMES_DONE or "pyopencl._cl" in sys.modules:
+        return
+    _PIP_RUNTIMES_DONE = True
+    lib = Path(sys.prefix) / "lib"
+    intel = lib / "libintelocl.so"
+    if not intel.is_file() or os.environ.get("OCL_ICD_FILENAMES"):
+        return
+    try:
+        for dep in ("libintlc.so.5", "libimf.so", "libsvml.so", "libirng.so", "libtbb.so.12"):
+            if (lib / dep).is_file():
+                ctypes.CDLL(str(lib / dep), mode=ctypes.RTLD_GLOBAL)
+    except OSError as e:
+        warnings.warn(f"Intel's OpenCL CPU runtime in {lib} cannot be loaded ({e}); reinstall it with "
+                      f"`pip install --force-reinstall intel-opencl-rt intel-cmplr-lib-rt tbb`",
+                      DeviceWarning, stacklevel=3)
+        return
+    os.environ["OCL_ICD_FILENAMES"] = str(intel)
+
+
 def list_devices():
+    """Every device of every platform, in the loader's order."""
     cl = _cl()
     try:
         platforms = cl.get_platforms()
     except cl.LogicError:
         platforms = []
-    return [d for p in platforms for d in p.get_devices()]
+    devices = []
+    for p in platforms:
+        try:
+            devices += p.get_devices()
+        except cl.Error:                 # a platform without devices of its own
+            pass
+    return devices
 
 
-def choose_device(spec=None):
-    """``spec``: None (``$FLAME_TOMO_DEVICE``, else a GPU if present, else the CPU),
-    'gpu', 'cpu', an index into ``list_devices()``, or a fragment of a device name."""
+# -- probing ---------------------------------------------------------------------------------
+
+@dataclass
+class Probe:
+    """Whether the project's programs build and run on a device, and how long that took."""
+    ok: bool
+    message: str = ""              # the compiler's (or driver's) first error line
+    seconds: float = 0.0           # building the programs, when it was done
+    cached: bool = False           # from devices.json, not built now
+
+    def line(self) -> str:
+        return "works" if self.ok else f"fails: {self.message}"
+
+
+_PROBES: dict = {}
+
+
+def describe(dev) -> str:
+    """``name (platform, driver version)`` of a device, as the messages name it."""
+    return f"{dev.name.strip()} ({dev.platform.name.strip()}, driver {dev.driver_version.strip()})"
+
+
+def _sources_digest() -> str:
+    h = hashlib.sha256()
+    for f in sorted(KERNEL_DIR.glob("*.cl")):
+        h.update(f.name.encode() + f.read_bytes())
+    return h.hexdigest()[:16]
+
+
+def _probe_key(dev) -> str:
+    return "|".join([dev.platform.name.strip(), dev.platform.version.strip(), dev.name.strip(),
+                     dev.driver_version.strip(), _sources_digest()])
+
+
+def _probe_file() -> Path:
+    from .assembled import default_cache_dir
+    return default_cache_dir() / "devices.json"
+
+
+def _read_probes() -> dict:
+    try:
+        table = json.loads(_probe_file().read_text())
+    except (OSError, ValueError):
+        return {}
+    return table if isinstance(table, dict) else {}
+
+
+def _first_error(e: Exception) -> str:
+    """The line of a build log that says what went wrong (else the exception's first line)."""
+    text = str(e)
+    for line in text.splitlines():
+        if "error" in line.lower() and "clBuildProgram failed" not in line:
+            return " ".join(line.split())[:300]
+    return " ".join(text.split())[:300]
+
+
+def probe(dev, use_cache: bool = True) -> Probe:
+    """Build the project's programs on ``dev`` and run one of their kernels: once per process,
+    and per platform, device, driver and kernel source in ``devices.json``."""
+    hook = os.environ.get(FAIL_BUILDS_ENV, "")
+    if hook and (hook == "all" or hook.lower() in dev.name.lower()):
+        return Probe(False, f"error: builds made to fail ({FAIL_BUILDS_ENV}={hook})")
+    key = _probe_key(dev)
+    if key in _PROBES:
+        return _PROBES[key]
+    entry = _read_probes().get(key) if use_cache else None
+    if isinstance(entry, dict) and entry.get("format") == PROBE_FORMAT:
+        result = Probe(bool(entry.get("ok")), str(entry.get("message", "")), float(entry.get("seconds", 0.0)),
+                       cached=True)
+    else:
+        t0 = time.perf_counter()
+        try:
+            with warnings.catch_warnings():     # a driver's remarks on a build that succeeds
+                warnings.simplefilter("ignore", getattr(_cl(), "CompilerWarning", UserWarning))
+                _build_programs(dev)
+            result = Probe(True, seconds=time.perf_counter() - t0)
+        except Exception as e:           # noqa: BLE001 - any build or run failure rules the device out
+            _CONTEXTS.pop(dev.int_ptr, None)
+            result = Probe(False, _first_error(e), time.perf_counter() - t0)
+        _store_probe(key, result)
+    _PROBES[key] = result
+    return result
+
+
+def _store_probe(key: str, result: Probe) -> None:
+    from .io import OutputError, write_json
+    table = _read_probes()
+    table[key] = {"format": PROBE_FORMAT, "ok": result.ok, "message": result.message, "seconds": result.seconds}
+    try:
+        _probe_file().parent.mkdir(parents=True, exist_ok=True)
+        write_json(_probe_file(), table)
+    except (OSError, OutputError):     # a read-only cache: probed again next time
+        pass
+
+
+def _build_programs(dev) -> None:
+    """Every program the product builds on a device, as it builds them (so the driver's
+    binary cache serves the real runs), and one kernel launched."""
     cl = _cl()
-    devices = list_devices()
-    if not devices:
-        raise OpenCLUnavailable(NO_PLATFORM_HELP)
-    spec = spec if spec is not None else os.environ.get("FLAME_TOMO_DEVICE")
-    if spec is None or spec == "":
-        gpus = [d for d in devices if d.type & cl.device_type.GPU]
-        return gpus[0] if gpus else devices[0]
-    spec = str(spec)
+    from .assembled import _spmv_kernels
+    from .solver.arrays import _solver_kernels
+    dc = device_context(dev)
+    _solver_kernels(cl, dc.context, bool(dev.double_fp_config))
+    _spmv_kernels(dc.context)
+    x = dc.upload(np.arange(64, dtype=np.float32).reshape(4, 4, 4))
+    y = dc.empty((4, 4, 4))
+    dc.launch("permute3", (4, 4, 4), x, y, 4, 4, 0, 1, 4, 16, 1)       # a transpose of axes 0 and 2
+    if not np.array_equal(y.get(), x.get().transpose(2, 1, 0)):
+        raise RuntimeError("error: a kernel returned wrong values (a 4³ transpose)")
+
+
+def _ordered(devices):
+    """GPUs first, then the rest, each in the loader's order."""
+    cl = _cl()
+    return sorted(devices, key=lambda d: 0 if d.type & cl.device_type.GPU else 1)
+
+
+_WARNED: set = set()
+
+
+def _skip(dev, result: Probe) -> None:
+    """One warning per process for a device whose probe failed when it was built (a failure
+    read from devices.json is skipped quietly: ``flame-tomography devices`` lists it)."""
+    key = _probe_key(dev)
+    if result.cached or key in _WARNED:
+        return
+    _WARNED.add(key)
+    warnings.warn(f"OpenCL device {describe(dev)} skipped: it cannot build the project's kernels "
+                  f"({result.message}); the next device is tried", DeviceWarning, stacklevel=4)
+
+
+def _spec(spec) -> str:
+    return str(spec if spec is not None else os.environ.get(DEVICE_ENV, "")).strip()
+
+
+def _matching(devices, spec: str):
+    cl = _cl()
     if spec.isdigit():
         i = int(spec)
         if i >= len(devices):
             raise OpenCLUnavailable(f"device index {i} out of range; devices: {[d.name for d in devices]}")
-        return devices[i]
+        return [devices[i]]
     kinds = {"gpu": cl.device_type.GPU, "cpu": cl.device_type.CPU}
     if spec.lower() in kinds:
         match = [d for d in devices if d.type & kinds[spec.lower()]]
@@ -65,7 +255,79 @@ def choose_device(spec=None):
         match = [d for d in devices if spec.lower() in d.name.lower()]
     if not match:
         raise OpenCLUnavailable(f"no OpenCL device matches {spec!r}; devices: {[d.name for d in devices]}")
-    return match[0]
+    return match
+
+
+def choose_device(spec=None):
+    """The device to run on: ``spec`` None (``$FLAME_TOMO_DEVICE``, else the first device whose
+    probe passes, GPUs first), 'gpu', 'cpu', an index into ``list_devices()`` or a fragment of
+    a device name (the first matching device that passes).  ``OpenCLUnavailable`` when no
+    device (of those named) passes its probe, or ``spec`` is 'host'."""
+    spec = _spec(spec)
+    if spec.lower() == HOST:
+        raise OpenCLUnavailable(f"the host path was asked for ({DEVICE_ENV} or --device is '{HOST}')")
+    devices = list_devices()
+    if not devices:
+        raise OpenCLUnavailable(NO_PLATFORM_HELP)
+    candidates = _ordered(devices) if not spec else _matching(devices, spec)
+    failed = []
+    for dev in candidates:
+        result = probe(dev)
+        if result.ok:
+            return dev
+        if not spec:
+            _skip(dev, result)
+        failed.append(f"{describe(dev)}: {result.message}")
+    what = f"the OpenCL device {spec!r}" if spec else "no OpenCL device"
+    raise OpenCLUnavailable(f"{what} cannot build the project's kernels ({'; '.join(failed)}); {INSTALL_HELP}"
+                            + ("" if spec else f", or --device {HOST}"))
+
+
+def working_device(spec=None):
+    """The device ``choose_device(spec)`` picks, or None where none was named and none works:
+    the host path.  A named device that fails its probe is an error (``OpenCLUnavailable``)."""
+    s = _spec(spec)
+    if s.lower() == HOST:
+        return None
+    try:
+        return choose_device(spec)
+    except OpenCLUnavailable:
+        if s:
+            raise
+        return None
+
+
+_HOST_NOTED = False
+
+
+def note_host_path() -> None:
+    """Say once per process, in one line, that no OpenCL device works and the host is used."""
+    global _HOST_NOTED
+    if _HOST_NOTED:
+        return
+    _HOST_NOTED = True
+    warnings.warn(host_line(), DeviceWarning, stacklevel=3)
+
+
+def host_line() -> str:
+    why = "asked for" if _spec(None).lower() == HOST else "no OpenCL device works"
+    return (f"running on the host ({why}): each camera's matrix is assembled once (cached) and applied on "
+            f"the host's threads; to use OpenCL, {INSTALL_HELP}")
+
+
+def in_use(device=None, queue=None) -> dict:
+    """What the computing runs on, for manifests and reports: ``{"device": ..., "why": ...}``;
+    with ``queue``, that queue's device."""
+    if queue is not None:
+        return {"device": describe(queue.device), "why": "the device the cameras' models were built on"}
+    try:
+        dev = working_device(device)
+    except OpenCLUnavailable as e:
+        return {"device": None, "why": str(e)}
+    if dev is None:
+        return {"device": HOST, "why": host_line()}
+    return {"device": describe(dev), "why": f"named ({_spec(device)!r})" if _spec(device) else
+            "the first device whose probe passes, GPUs first"}
 
 
 _I, _F = np.int32, np.float32

@@ -227,6 +227,10 @@ def estimate_model(camera: Camera, grid: VolumeGrid, backend: str = "opencl") ->
         dev["image plane"] = f32 * detector
     dev["detector and image"] = 2 * f32 * detector
     est.largest_buffer = max(est.largest_buffer, f32 * detector, f32 * n_cam, f32 * n_world * m ** 3)
+    if backend == "host":               # the plan on the host, then the assembled matrix (system.HOST)
+        from .assembled import build_bytes
+        est.host_parts = host | {"assembled matrix": build_bytes(camera, grid)}
+        est.device_parts = {}
     if backend == "numpy":              # no band tables: dense matrices per call, arrays in float64
         dense = ("volume index tables", "aperture weights", "slice matrices", "rotation shear matrices",
                  "array-plane light field")
@@ -286,6 +290,8 @@ _FIXES = {
     "volume and camera-frame copies": "fewer voxels ([volume].shape) or model.rotation_oversample = 1",
     "volume index tables": "fewer voxels ([volume].shape)",
     "aperture weights": "fewer angular cells (model.angular_samples)",
+    "assembled matrix": "a working OpenCL device (README \"OpenCL devices\"), fewer angular cells "
+                        "(model.angular_samples), a smaller detector or fewer voxels",
     "image plane": "a smaller detector (detector.pixels)",
     "detector and image": "a smaller detector (detector.pixels)",
 }
@@ -304,6 +310,8 @@ def check_model(camera: Camera, grid: VolumeGrid, backend: str = "opencl", devic
                 host_bytes: float | None = None, device_memory=None) -> ModelEstimate:
     """Refuse (``ResourceError``) a model that would not fit; returns its estimate.
     ``host_bytes``/``device_memory`` ((global, max allocation)) override what is probed."""
+    from .system import on_host_or_device
+    backend = on_host_or_device(backend, device)
     est = estimate_model(camera, grid, backend)
     samples = list(camera.model.angular_samples)
     if max(samples) > MAX_ANGULAR_SAMPLES:
@@ -315,6 +323,8 @@ def check_model(camera: Camera, grid: VolumeGrid, backend: str = "opencl", devic
     have = host_available() if host_bytes is None else host_bytes
     if have is not None and est.host_bytes > have:
         raise _refusal(est, "host", est.host_bytes, have, "host memory")
+    if backend == "host":
+        warn_host_assembly(camera, grid)
     if backend == "opencl":
         limits = device_limits(device) if device_memory is None else (*device_memory, "the device")
         if limits is not None:
@@ -327,6 +337,29 @@ def check_model(camera: Camera, grid: VolumeGrid, backend: str = "opencl", devic
                     f"but the OpenCL device ({name}) allocates at most {gib(max_alloc)} at once "
                     f"(largest part: {est.largest_part()}); use {_FIXES.get(est.largest_part(), 'a smaller problem')}")
     return est
+
+
+#: on the host path, an assembly expected to take longer than this is announced before it starts
+SLOW_ASSEMBLY_S = 60.0
+
+
+def warn_host_assembly(camera: Camera, grid: VolumeGrid) -> None:
+    """On the host path, say before the work when assembling a camera's matrix will take long
+    (the estimate from its counts and this machine's rate; nothing is said for a cached matrix)."""
+    import warnings
+
+    from . import assembled as asm
+    from .opencl_model import INSTALL_HELP, DeviceWarning
+    key = asm.fingerprint(camera, grid)
+    if asm._cached_nnz(asm.AssemblyCache.of(None), key) is not None:
+        return
+    nnz = asm.estimate_nnz(camera, grid)
+    rates = asm.Rates.for_device(None, measure=False).assembly_s_per_nnz
+    seconds = nnz * rates.get(camera.kind, max(rates.values()))
+    if seconds > SLOW_ASSEMBLY_S:
+        warnings.warn(f"camera[{camera.name}]: on the host its matrix (about {nnz / 1e6:.0f}M non-zeros) takes "
+                      f"about {seconds / 60:.0f} min to assemble before its first image (cached for the next runs); "
+                      f"to start at once, {INSTALL_HELP}", DeviceWarning, stacklevel=3)
 
 
 def check_cameras(cameras, grid: VolumeGrid, backend: str = "opencl", device=None) -> list[ModelEstimate]:

@@ -4,7 +4,10 @@
 composition of the volume resampling and the stages the camera's kind names
 (``Camera.stages``).  It evaluates on an OpenCL device (float32, the default)
 or with the float64 numpy reference (``backend="numpy"``); both share one
-geometric plan and the same stages.
+geometric plan and the same stages.  Where no OpenCL device works (and none was
+named), ``backend="opencl"`` runs on the host instead: the camera's float32 matrix,
+assembled from the same plan (and cached), applied on the host's threads, which
+gives the device's results to float32 rounding (``backend`` then reads "host").
 """
 from __future__ import annotations
 
@@ -18,6 +21,7 @@ import numpy as np
 
 from . import reference, resources
 from .cameras import AngularCells, Camera, CameraPlan, with_aperture_weights
+from .opencl_model import HOST  # what backend="opencl" becomes where no OpenCL device works
 from .operators import Composition, LinearOperator
 from .rotation import Resampling, look_at_rotation
 from .volume import VolumeGrid
@@ -56,6 +60,7 @@ class SystemModel(AngularCells, LinearOperator):
         the fix) a model that would not fit in host or device memory, before building it."""
         if backend not in BACKENDS:
             raise ValueError(f"backend must be 'opencl' or 'numpy', got {backend!r}")
+        backend = on_host_or_device(backend, device)
         self.camera = camera
         self.grid = grid
         self.backend = backend
@@ -76,6 +81,7 @@ class SystemModel(AngularCells, LinearOperator):
         self.plan: CameraPlan = camera.build_plan(self.resampling.out_grid, lens)
         t["plan"] = clock()
         factory: _DeviceStages | reference.ReferenceStages
+        self._matrices: dict[bytes, LinearOperator] = {}
         if backend == "opencl":
             from .opencl_stages import DeviceStages
             factory = DeviceStages(device)
@@ -93,7 +99,7 @@ class SystemModel(AngularCells, LinearOperator):
         self.build_timings = {k: t[k] - t[p] for p, k in zip(list(t), list(t)[1:])}
         self.domain_shape = self.volume_shape
         self.range_shape = self.image_shape
-        self.dtype = np.dtype(np.float32) if backend == "opencl" else np.dtype(np.float64)
+        self.dtype = np.dtype(np.float64) if backend == "numpy" else np.dtype(np.float32)
         self.on_device = backend == "opencl"
         self._restricted: dict[bytes, Composition] = {}
 
@@ -104,6 +110,8 @@ class SystemModel(AngularCells, LinearOperator):
     def restricted(self, cells=None) -> Composition:
         """The stages with the aperture-weighted one restricted to ``cells`` (None: all);
         the restricted copies share every table and are kept per mask."""
+        if self.backend == HOST:
+            return self._matrix(cells)
         if cells is None:
             return self.stages
         key = np.asarray(cells, dtype=bool).tobytes()
@@ -114,6 +122,22 @@ class SystemModel(AngularCells, LinearOperator):
             if len(self._restricted) >= _RESTRICTED_CACHE:
                 self._restricted.pop(next(iter(self._restricted)))
             self._restricted[key] = op
+        return op
+
+    def _matrix(self, cells=None) -> LinearOperator:
+        """The host path's operator over ``cells``: the assembled matrix (from this process,
+        the disk cache, or built from this model's plan), kept per mask."""
+        from types import SimpleNamespace
+
+        from .assembled import AssembledOperator, assembled_matrix
+        key = b"" if cells is None else np.asarray(cells, dtype=bool).tobytes()
+        op = self._matrices.get(key)
+        if op is None:
+            M = assembled_matrix(self.camera, self.grid, cells, cameras=SimpleNamespace(model=lambda: self))
+            op = AssembledOperator(M, self.image_shape, self.volume_shape)
+            if len(self._matrices) >= _RESTRICTED_CACHE:
+                self._matrices.pop(next(iter(self._matrices)))
+            self._matrices[key] = op
         return op
 
     # -- application --------------------------------------------------------
@@ -129,9 +153,10 @@ class SystemModel(AngularCells, LinearOperator):
         return self._on_host(self.restricted(cells).adjoint, _checked(y, self.image_shape, "image"), out)
 
     def _on_host(self, apply, a, out):
-        """``apply`` to a host array: float64 in numpy, or through the device and back."""
+        """``apply`` to a host array: float64 in numpy, float32 on the host path, or through the
+        device and back."""
         if self._device is None:
-            result = apply(np.asarray(a, dtype=np.float64))
+            result = apply(np.asarray(a, dtype=self.dtype))
         else:
             result = apply(self._device.upload(a, np.float32)).get()
         return _into(out, result, self.dtype)
@@ -184,6 +209,20 @@ class SystemModel(AngularCells, LinearOperator):
         """Explicit CSR of the same operator, assembled from the same plan (small problems)."""
         return reference.sparse_matrix(Composition(self.camera.stages(self.plan, reference.STAGES)
                                                    + [reference.STAGES.resampling(self.resampling)]))
+
+
+def on_host_or_device(backend: str, device=None) -> str:
+    """``backend`` as it will run: "opencl" becomes ``HOST`` where no OpenCL device works
+    and none was named (said once per process); a named device that fails is an error."""
+    if backend != "opencl" or not (device is None or isinstance(device, (str, int))):
+        return backend                   # a device object was chosen already
+    from .opencl_model import note_host_path, working_device
+    spec = None if device is None else str(device)
+    if working_device(spec) is not None:
+        return backend
+    if (spec or "").lower() != HOST:
+        note_host_path()
+    return HOST
 
 
 def _is_device_array(a) -> bool:

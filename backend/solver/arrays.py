@@ -269,7 +269,6 @@ def arrays_for(backend: str, operators, arrays=None):
             queue = q
         elif q.context != queue.context:
             raise RuntimeError("the cameras' OpenCL models live in different contexts; build them on one device")
-    if queue is None:
-        from ..opencl_model import context_for
-        queue = context_for(None)[1]
+    if queue is None:                   # no operator on a device: the host path (system.HOST)
+        return NumpyArrays(np.float64)
     return OpenCLArrays(queue)

@@ -317,7 +317,15 @@ class ReconstructionProblem:
                 "scale_weights": dict(zip(self.names, self.scale_weights.tolist())),
                 "initial_gains": dict(zip(self.names, self.initial_gains)),
                 "support": self.support_info, "warnings": self.warnings(),
-                "operators": self.operator_choices}
+                "operators": self.operator_choices, "compute": self._compute()}
+
+    def _compute(self) -> dict:
+        """The device the solver's arrays live on, or the host (and why)."""
+        from ..opencl_model import in_use
+        queue = getattr(self.arrays, "queue", None)
+        if queue is not None:
+            return in_use(queue=queue)
+        return {"device": "host", "why": "the chosen back-end's arrays are on the host"}
 
     def warnings(self) -> list[str]:
         """What makes this problem degenerate, for report.json (``problem.warnings``): the

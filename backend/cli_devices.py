@@ -1,0 +1,115 @@
+"""``flame-tomography devices``: every OpenCL platform and device with its probe result,
+its driver and the time of one small forward+adjoint product, the host path beside them,
+and which one the other verbs use and why (README "OpenCL devices").
+
+    flame-tomography devices [--reprobe] [--no-timing] [--json FILE] [--require]
+
+``--require``: exit status 1 when no device works (``make setup`` uses it to decide whether
+to install a runtime); the table is printed either way.
+"""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from . import opencl_model as ocl
+
+#: the camera of the timing: the automatic choice's probe single-lens camera (96², 8² cells, 24³ volume)
+TIMED_CAMERA = "single"
+
+
+def add_parser(sub):
+    d = sub.add_parser("devices", help="list the OpenCL devices, probe each, time a small product, say which is used",
+                       description="Every OpenCL platform and device: whether the project's kernels build and run "
+                                   "on it (probed once per driver, kept in the cache folder), its driver, and "
+                                   "the seconds of one small forward+adjoint product; the host path beside "
+                                   "them; and which one is used and why.")
+    d.add_argument("--reprobe", action="store_true", help="build the kernels again on every device (after a "
+                                                          "driver update, the cache is already skipped)")
+    d.add_argument("--no-timing", action="store_true", help="probe only, time no product")
+    d.add_argument("--json", type=Path, default=None, help="also write the table as JSON to this file")
+    d.add_argument("--require", action="store_true", help="exit status 1 when no OpenCL device works")
+    d.set_defaults(func=cmd_devices)
+
+
+def _timed_model():
+    from .assembled import _probe_scene
+    from .scene import Scene
+    scene = Scene.from_dict(_probe_scene())
+    return scene.camera(TIMED_CAMERA), scene.volume
+
+
+def product_seconds(device, repeats: int = 3) -> float:
+    """Best time of one forward plus adjoint of the timing camera on ``device`` (an OpenCL
+    device, or None for the host path's assembled matrix, its assembly not counted)."""
+    from .system import HOST, SystemModel
+    cam, grid = _timed_model()
+    if device is None:
+        A = SystemModel(cam, grid, backend="opencl", device=ocl.HOST, check_memory=False)
+        assert A.backend == HOST
+    else:
+        A = SystemModel(cam, grid, device=device, check_memory=False)
+    rng = np.random.default_rng(0)
+    x = rng.random(A.volume_shape).astype(np.float32)
+    y = rng.random(A.image_shape).astype(np.float32)
+    A.adjoint(A.forward(x))                      # builds, compiles, assembles: not timed
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        A.forward(x)
+        A.adjoint(y)
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def device_table(reprobe: bool = False, timing: bool = True) -> dict:
+    """Every device with its probe and timing, the host path, and the device the verbs use."""
+    rows = []
+    try:
+        devices = ocl.list_devices()
+        problem = "" if devices else ocl.NO_PLATFORM_HELP
+    except ocl.OpenCLUnavailable as e:
+        devices, problem = [], str(e)
+    cl = ocl._cl() if devices else None
+    for i, dev in enumerate(devices):
+        result = ocl.probe(dev, use_cache=not reprobe)
+        kind = "GPU" if cl is not None and dev.type & cl.device_type.GPU else "CPU"
+        row = {"index": i, "name": dev.name.strip(), "platform": dev.platform.name.strip(),
+               "driver": dev.driver_version.strip(), "type": kind, "units": int(dev.max_compute_units),
+               "memory_gib": float(dev.global_mem_size) / 2 ** 30, "probe": result.line(),
+               "ok": result.ok, "product_s": None}
+        if result.ok and timing:
+            row["product_s"] = product_seconds(dev)
+        rows.append(row)
+    host = {"name": "host", "threads": None, "product_s": None}
+    from .assembled import host_threads
+    host["threads"] = host_threads()
+    if timing:
+        host["product_s"] = product_seconds(None)
+    used = ocl.in_use()
+    return {"devices": rows, "host": host, "used": used, "problem": problem}
+
+
+def cmd_devices(args) -> int:
+    from .cli_reconstruct import warnings_to_stderr
+    from .io import write_json
+    warnings_to_stderr()
+    table = device_table(args.reprobe, not args.no_timing)
+    if table["problem"]:
+        print(table["problem"])
+    for r in table["devices"]:
+        t = f"{r['product_s'] * 1e3:8.1f} ms" if r["product_s"] is not None else "       -   "
+        print(f"[{r['index']}] {r['type']} {r['name']} ({r['platform']}, driver {r['driver']}, {r['units']} units, "
+              f"{r['memory_gib']:.1f} GiB): {r['probe']}")
+        print(f"      forward+adjoint of a 96² camera on 24³ voxels: {t.strip()}")
+    h = table["host"]
+    t = f"{h['product_s'] * 1e3:.1f} ms" if h["product_s"] is not None else "-"
+    print(f"[host] assembled matrices on {h['threads']} threads: forward+adjoint of the same camera {t} "
+          f"(after its assembly, cached)")
+    used = table["used"]
+    print(f"used: {used['device']} — {used['why']}")
+    if args.json is not None:
+        write_json(args.json, table)
+    return 1 if args.require and used["device"] in (None, ocl.HOST) else 0
