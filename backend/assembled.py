@@ -1174,73 +1174,269 @@ class AssembledOperator(LinearOperator):
         return self._apply(1, y, out, self.domain_shape)
 
 
+
 # -- estimates from counts (nothing built) ------------------------------------------------
 
-def _image_plane_maps(camera, grid):
-    """(|α|, aperture sweep) per axis of the transport from the volume to the image plane,
-    at the nearest, middle and farthest depth: ``Transport1D.between`` with the two rim cells."""
-    from .cameras import _axis_maps
-    from .lightfield import Grid1D
-    from .transport import Transport1D
-    d = float(np.mean(grid.voxel_size))
-    depth = float(np.linalg.norm(np.subtract(camera.position, grid.center)))
-    half = 0.5 * float(np.linalg.norm(np.asarray(grid.shape) * np.asarray(grid.voxel_size))) / np.sqrt(3)
-    R = camera.lens_radius
-    out = []
-    for z in (depth - half, depth, depth + half):
-        if z <= 0:
-            continue
-        to_target, to_angular = _axis_maps(camera, z, camera.image_plane_distance)
-        tr = Transport1D.between(Grid1D(1, d), Grid1D(1, camera.pitch), to_target, to_angular,
-                                 np.array([-R, R]), 2 * R, "dirac")
-        out.append((abs(tr.alpha), abs(tr.offsets[1] - tr.offsets[0])))
-    return out or [(1.0, 0.0)]
+#: depth layers of ``estimate_nnz``: a footprint changes slowly with depth (its defocus), so
+#: each layer's voxels share the footprints of the layer's sample voxels
+ESTIMATE_LAYERS = 8
+#: sample voxels per layer, near the optical axis: their footprints differ by the voxel's place
+#: against the lenslet lattice (plenoptic) or against the camera-frame voxels (rotated)
+ESTIMATE_SAMPLES = 8
+#: at most this many voxels are placed on the sensor one by one (more: every k-th per axis)
+ESTIMATE_VOXELS = 1 << 18
+
+
+def _open_range(centre, half, grid):
+    """Indices of the cells of ``grid`` whose centre lies strictly within ``half`` of
+    ``centre`` (elementwise): where a footprint entry is non-zero.  Unclamped."""
+    lo = np.floor((centre - half - grid.first) / grid.pitch).astype(np.int64) + 1
+    hi = np.ceil((centre + half - grid.first) / grid.pitch).astype(np.int64) - 1
+    return lo, hi
+
+
+def _paint(lo_s, hi_s, lo_t, hi_t):
+    """The union of the index rectangles [lo_s, hi_s] × [lo_t, hi_t] (inclusive; empty ones
+    skipped): (boolean window, its first s index, its first t index)."""
+    keep = (hi_s >= lo_s) & (hi_t >= lo_t)
+    lo_s, hi_s, lo_t, hi_t = lo_s[keep], hi_s[keep], lo_t[keep], hi_t[keep]
+    if not lo_s.size:
+        return np.zeros((1, 1), bool), 0, 0
+    s0, t0 = int(lo_s.min()), int(lo_t.min())
+    shape = (int(hi_s.max()) - s0 + 2, int(hi_t.max()) - t0 + 2)
+    corners = [(lo_s, lo_t, 1), (hi_s + 1, lo_t, -1), (lo_s, hi_t + 1, -1), (hi_s + 1, hi_t + 1, 1)]
+    flat = np.concatenate([(i - s0) * shape[1] + (j - t0) for i, j, _ in corners])
+    sign = np.repeat([1, -1, -1, 1], lo_s.size)
+    D = np.bincount(flat, sign, shape[0] * shape[1]).reshape(shape)
+    return (D.cumsum(0).cumsum(1) > 0)[:-1, :-1], s0, t0
+
+
+class _FootprintGeometry:
+    """What ``estimate_nnz`` needs of a camera, without its plan: the camera-frame grid, the
+    cells, the grid the slices land on and (plenoptic) the lenslets and their transports;
+    ``footprint`` gives the exact non-zero pattern of one voxel's column by the rules the
+    assembly's entries follow (an entry is non-zero where the footprint's trapezoid overlaps)."""
+
+    def __init__(self, camera, grid, camera_frame: bool):
+        from .cameras import PlenopticCamera, _array_grids, _lenslet_footprints, _lenslet_parameters, _reaching_lenslets
+        from .lightfield import Grid1D
+        from .rotation import Resampling, look_at_rotation
+        self.camera, self.grid = camera, grid
+        self.R = look_at_rotation(camera.position, camera.look_at, camera.up)
+        self.rs = Resampling.build(self.R, grid.shape, grid.voxel_size, camera.model.rotation_oversample)
+        self.lens = self.R.T @ (np.asarray(camera.position, float) - np.asarray(grid.center, float))
+        self.camera_frame = camera_frame and not self.rs.is_permutation
+        ang = camera.angular_grid
+        self.cells = np.argwhere(ang.weights != 0)                         # (cells, 2): (a, b)
+        self.cell_centres = (ang.s_grid.centers, ang.t_grid.centers)
+        self.cell_widths = ang.cell_widths
+        self.detector = camera.detector_grids
+        self.plenoptic = isinstance(camera, PlenopticCamera)
+        self.to_detector = 1.0
+        if self.plenoptic:
+            # the lattice and the array-plane grid a sensor's width beyond the sensor on every side:
+            # a sample voxel's pattern is found whole and then clipped where other voxels lie
+            reaching = _reaching_lenslets(camera)
+            real = _array_grids(camera, reaching)
+            det_s, det_t = self.detector
+            lenslets = camera.microlens_array.lenslets(1.5 * det_s.n * det_s.pitch, 1.5 * det_t.n * det_t.pitch,
+                                                        origin=(det_s.center, det_t.center)) or reaching
+            self.target = tuple(Grid1D.covering(g.lo - g.n * g.pitch, g.hi + g.n * g.pitch, g.pitch,
+                                                anchor=-g.pitch / 2) for g in real)
+            self.cs, self.ct, self.f = (np.array(v, float) for v in zip(*lenslets))
+            self.lens_params = _lenslet_parameters(camera, self.cs, self.ct, self.f)   # per axis
+            (s0, s1), (t0, t1) = _lenslet_footprints(camera, self.cs, self.ct, self.f)
+            self.lens_dst = [(np.floor((a - g.lo) / g.pitch), np.ceil((b - g.lo) / g.pitch) - 1)
+                             for (a, b), g in zip(((s0, s1), (t0, t1)), self.detector)]
+            self.to_detector = camera.lens_to_detector / camera.image_plane_distance
+        else:
+            self.target = self.detector
+
+    def slice_parameters(self, distance: float):
+        """Per axis (α, offsets per cell, width) of the slice transport at ``distance``."""
+        from .cameras import _axis_maps
+        from .transport import transport_parameters
+        to_target, to_angular = _axis_maps(self.camera, float(distance), self.camera.image_plane_distance)
+        out = []
+        for axis in range(2):
+            a, off, w, _, _ = transport_parameters(to_target, to_angular, self.cell_centres[axis],
+                                                   self.cell_widths[axis], self.camera.model.angular_basis,
+                                                   self.target[axis].pitch)
+            out.append((float(a), np.asarray(off, float), float(w)))
+        return out
+
+    def support(self, q: np.ndarray):
+        """The camera-frame voxels (lens-axis s, t, distance in front of the lens, and their
+        pitches) that the world voxel centred at camera-frame ``q`` reaches: itself after a
+        quarter turn, else its split voxels carried through the three shears (an output takes
+        from every input whose sheared box it overlaps, as ``Shear.band``)."""
+        from .rotation import shear_factors
+        rs = self.rs
+        if rs.is_permutation or self.camera_frame:
+            g = rs.out_grid
+            pts = np.array([q])
+        else:
+            m = rs.oversample
+            grid = rs.shears[0].in_grid
+            # the split voxels of the world voxel, on the first shear's grid (the quarter-turned
+            # frame, axes scaled by D: coordinates (M q) / D)
+            at = (rs.M @ q) / shear_factors(rs.M)[0]
+            idx = [np.flatnonzero(np.abs(g.centers - c) < 0.5 * g.pitch * m) for g, c in zip(grid, at)]
+            cur = np.array(np.meshgrid(*idx, indexing="ij")).reshape(3, -1).T
+            for sh in rs.shears:
+                o1, o2 = sh.others
+                src, dst = sh.in_grid[sh.axis], sh.out_grid[sh.axis]
+                pit = [sh.in_grid[i].pitch for i in range(3)]
+                sweep = float(np.hypot(sh.coeffs[0] * pit[o1], sh.coeffs[1] * pit[o2]))
+                off = (sh.coeffs[0] * sh.in_grid[o1].centers[cur[:, o1]]
+                       + sh.coeffs[1] * sh.in_grid[o2].centers[cur[:, o2]])
+                lo, hi = _open_range(src.centers[cur[:, sh.axis]] - off, 0.5 * (dst.pitch + sweep + src.pitch), dst)
+                lo, hi = np.maximum(lo, 0), np.minimum(hi, dst.n - 1)
+                n = np.maximum(hi - lo + 1, 0)
+                rows = np.repeat(cur, n, axis=0)
+                rows[:, sh.axis] = np.repeat(lo, n) + (np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n))
+                cur = np.unique(rows, axis=0)
+            g = rs.out_grid
+            pts = np.stack([g[i].centers[cur[:, i]] for i in range(3)], axis=1)
+        return (pts[:, 0] - self.lens[0], pts[:, 1] - self.lens[1], self.lens[2] - pts[:, 2],
+                (g[0].pitch, g[1].pitch))
+
+    def footprint(self, q: np.ndarray):
+        """The detector pixels of the column of the voxel at camera-frame ``q``, unclipped by
+        the sensor: (boolean window, first s index, first t index)."""
+        s, t, z, pitches = self.support(q)
+        parts = []                               # per depth: (cell, lo_s, hi_s, lo_t, hi_t) over cells × voxels
+        for depth in np.unique(z):
+            at = z == depth
+            ranges = []
+            for axis, (alpha, off, width), x, k in zip(range(2), self.slice_parameters(depth), (s[at], t[at]),
+                                                     self.cells.T):
+                half = 0.5 * (self.target[axis].pitch + width) + 0.5 * abs(alpha) * pitches[axis]
+                ranges += list(_open_range(alpha * x[None, :] + off[k][:, None], half, self.target[axis]))
+            cell = np.broadcast_to(np.arange(len(self.cells))[:, None], ranges[0].shape)
+            parts.append([cell.ravel()] + [r.ravel() for r in ranges])
+        cell, lo_s, hi_s, lo_t, hi_t = (np.concatenate(p) for p in zip(*parts))
+        if not self.plenoptic:
+            return _paint(lo_s, hi_s, lo_t, hi_t)
+        return self._through_lenslets(cell, lo_s, hi_s, lo_t, hi_t)
+
+    def _through_lenslets(self, cell, lo_s, hi_s, lo_t, hi_t):
+        """The detector pixels that the array-plane pixels lit in each cell reach through every
+        lenslet whose disk they overlap (its mask is non-zero there)."""
+        gs, gt = self.target
+        ns, nt = gs.n, gt.n
+        lo_s, hi_s = np.maximum(lo_s, 0), np.minimum(hi_s, ns - 1)      # the array-plane grid's rows
+        lo_t, hi_t = np.maximum(lo_t, 0), np.minimum(hi_t, nt - 1)
+        base = int(lo_s.min())
+        width = int(hi_s.max()) - base + 1
+        # one window for all cells: each cell's rows stacked along s
+        lit, s0, t0 = _paint(cell * width + lo_s - base, cell * width + hi_s - base, lo_t, hi_t)
+        row, p_t = np.nonzero(lit)
+        c_i, p_s, p_t = (row + s0) // width, (row + s0) % width + base, p_t + t0
+        if not c_i.size:
+            return lit[:0], 0, 0
+        r = self.camera.microlens_array.radius
+        # the lenslets whose mask opens each lit array pixel (its square comes within r of the centre)
+        pix, where = np.unique(p_s * nt + p_t, return_inverse=True)
+        us, ut = gs.first + (pix // nt) * gs.pitch, gt.first + (pix % nt) * gt.pitch
+        near = np.flatnonzero((self.cs >= us.min() - r - gs.pitch) & (self.cs <= us.max() + r + gs.pitch) &
+                              (self.ct >= ut.min() - r - gt.pitch) & (self.ct <= ut.max() + r + gt.pitch))
+        ds = np.maximum(np.abs(us[:, None] - self.cs[near][None, :]) - 0.5 * gs.pitch, 0)
+        dt = np.maximum(np.abs(ut[:, None] - self.ct[near][None, :]) - 0.5 * gt.pitch, 0)
+        px, j = np.nonzero(np.hypot(ds, dt) < r)
+        # join (cell, pixel) with (pixel, lenslet)
+        order = np.argsort(where, kind="stable")
+        start = np.searchsorted(where[order], np.arange(pix.size))
+        count = np.bincount(where, minlength=pix.size)
+        n = count[px]
+        e = order[np.repeat(start[px], n) + (np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n))]
+        m, c = np.repeat(near[j], n), c_i[e]
+        us, ut = us[np.repeat(px, n)], ut[np.repeat(px, n)]
+        out = []
+        for axis, u, k in ((0, us, self.cells[c, 0]), (1, ut, self.cells[c, 1])):
+            alpha, off, width, _, _ = self.lens_params[axis]
+            det = self.detector[axis]
+            half = 0.5 * (det.pitch + width[m]) + 0.5 * np.abs(alpha[m]) * self.target[axis].pitch
+            lo, hi = _open_range(alpha[m] * u + off[m, k], half, det)
+            first, last = self.lens_dst[axis]
+            out += [np.maximum(lo, first[m]).astype(np.int64), np.minimum(hi, last[m]).astype(np.int64)]
+        return _paint(*out)
+
+    def chief_pixel(self, s, t, depth: float):
+        """Where the chief rays of voxels at lens-axis (s, t) and ``depth`` meet the detector, in
+        (fractional) pixel indices: the image-plane point carried on to the sensor (plenoptic:
+        the microimages lie about their lenslets, which sit on the chief rays)."""
+        out = []
+        for (alpha, off, _), x, det in zip(self.slice_parameters(depth), (s, t), self.detector):
+            out.append(((alpha * x + off.mean()) * self.to_detector - det.first) / det.pitch)
+        return out
+
+
+def _voxel_centres(geo: _FootprintGeometry, limit: int):
+    """Camera-frame centres (n, 3) of the matrix's columns (every k-th per axis beyond
+    ``limit``) and how many columns each stands for."""
+    if geo.camera_frame:
+        axes = [g.centers for g in geo.rs.out_grid]
+    else:
+        axes = [g.centers for g in geo.grid.axes]
+    total = float(np.prod([len(a) for a in axes]))
+    step = max(1, int(np.ceil((total / limit) ** (1 / 3))))
+    axes = [a[(len(a) % step) // 2::step] for a in axes]
+    p = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+    if not geo.camera_frame:
+        p = (p - np.asarray(geo.grid.center, float)) @ geo.R      # world → camera frame: Rᵀ (p - centre)
+    return p, total / len(p)
 
 
 def estimate_nnz(camera, grid, camera_frame: bool = False) -> float:
-    """Non-zeros of the camera's matrix from its counts alone (microseconds): each voxel's
-    footprint on the image plane (its projected size times |α| plus the aperture's sweep),
-    on the detector (single lens) or through the lenslets it lights (plenoptic: each lights
-    a spot of its microimage).  Within a small factor of the truth (held by the tests), to
-    decide whether the matrix fits before anything is assembled.  ``camera_frame``: of the
-    matrix from the camera-frame volume a rotated camera is assembled through (its finer,
+    """Non-zeros of the camera's matrix from its geometry, nothing assembled (milliseconds):
+    the voxels fall into ``ESTIMATE_LAYERS`` depth layers; in each, the exact column pattern of
+    ``ESTIMATE_SAMPLES`` voxels near the optical axis is found by the entries' own support rules
+    (``_FootprintGeometry.footprint``: each cell's trapezoid footprint on the image plane, for a
+    plenoptic camera through every lenslet whose mask the lit array pixels open, for a rotated
+    camera over the camera-frame voxels its shears spread a voxel to), and every voxel of the
+    layer counts that pattern moved to its chief ray and clipped by the sensor.  ``camera_frame``:
+    of the matrix from the camera-frame volume a rotated camera is assembled through (its finer,
     padded voxels: ``rotation_oversample``)."""
-    from .cameras import PlenopticCamera, _lenslet_parameters
-    from .resources import camera_frame_shape
-    from .rotation import look_at_rotation
-    R = look_at_rotation(camera.position, camera.look_at, camera.up)
-    d = float(np.mean(grid.voxel_size))
-    extent = d * np.abs(R[:, :2]).sum(axis=0)                     # a voxel's projection along s, t
-    rotated = not np.allclose(np.abs(R), np.round(np.abs(R)), atol=1e-9)
-    n_world = float(np.prod([float(n) for n in grid.shape]))
-    if camera_frame and rotated:
-        shape, m, _ = camera_frame_shape(camera, grid)
-        extent = np.full(2, d / m)
-        n_world = float(np.prod([float(n) for n in shape]))
-    elif rotated:
-        extent += d            # the shears' box overlaps widen a rotated voxel by about a voxel
-    box = np.abs(R[:, :2]).T @ (np.asarray(grid.shape) * np.asarray(grid.voxel_size))   # the volume's
-    sensor = np.asarray(camera.image_plane_half_size) * 2
-    counts = []
-    for alpha, sweep in _image_plane_maps(camera, grid):
-        foot = alpha * extent + sweep                              # on the image plane, per axis
-        seen = float(np.prod(np.minimum(1.0, (sensor + foot) / (alpha * box + foot))))   # voxels in view
-        if not isinstance(camera, PlenopticCamera):
-            counts.append(seen * float(np.prod(np.minimum(foot, sensor) / camera.pitch + 1.0)))
-            continue
-        mla = camera.microlens_array
-        p, r = mla.lattice_pitch, mla.radius
-        cell = p * p * (np.sqrt(3) / 2 if mla.pattern == "hex" else 1.0)
-        lit = float(np.prod(np.minimum(foot, sensor) + p)) / cell  # lenslets the footprint meets
-        f_mid = mla.focal_lengths[len(mla.focal_lengths) // 2]
-        alpha = float(np.abs(np.asarray(_lenslet_parameters(camera, 0.0, 0.0, f_mid)[0][0])).max())
-        # through one lenslet: its part of the footprint, shrunk by the lenslet, plus the sub-aperture's sweep
-        part = np.minimum(foot, 2 * r)
-        sub = np.minimum(1.0, 2 * r / np.maximum(sweep, 1e-12))
-        micro = 2 * camera.lens_radius * mla.distance_to_detector / mla.distance_from_lens
-        spot = np.minimum(alpha * part + micro * sub, max(micro, p)) / camera.pitch + 1.0
-        counts.append(seen * min(lit * float(np.prod(spot)), float(np.prod(camera.pixels))))
-    return n_world * float(np.mean(counts))
+    geo = _FootprintGeometry(camera, grid, camera_frame)
+    q, weight = _voxel_centres(geo, ESTIMATE_VOXELS)
+    lateral = np.hypot(q[:, 0] - geo.lens[0], q[:, 1] - geo.lens[1])
+    depth = geo.lens[2] - q[:, 2]
+    edges = np.linspace(depth.min(), depth.max(), ESTIMATE_LAYERS + 1)
+    layer = np.clip(np.searchsorted(edges, depth, side="right") - 1, 0, ESTIMATE_LAYERS - 1)
+    n_s, n_t = (g.n for g in geo.detector)
+    total = 0.0
+    pick = np.random.default_rng(0)             # the same samples every time
+    for k in np.unique(layer):
+        members = np.flatnonzero(layer == k)
+        # samples whose chief ray lands in the sensor's middle half: their footprints lie whole on
+        # the sensor (a plenoptic footprint needs the lenslets around it); at random places, so
+        # that their places against the pixels and lenslets spread
+        ms, mt = geo.chief_pixel(q[members, 0] - geo.lens[0], q[members, 1] - geo.lens[1], float(edges[k:k + 2].mean()))
+        central = members[(np.abs(ms - (n_s - 1) / 2) <= n_s / 4) & (np.abs(mt - (n_t - 1) / 2) <= n_t / 4)]
+        if central.size:
+            samples = pick.choice(central, min(ESTIMATE_SAMPLES, central.size), replace=False)
+        else:
+            samples = members[np.argsort(lateral[members], kind="stable")[:ESTIMATE_SAMPLES]]
+        counts = []
+        for i in samples:
+            F, f_s, f_t = geo.footprint(q[i])
+            if not F.any():
+                counts.append(0.0)
+                continue
+            sat = np.zeros((F.shape[0] + 1, F.shape[1] + 1), np.int64)
+            sat[1:, 1:] = F.cumsum(0).cumsum(1)
+            # every voxel of the layer: the sample's pattern moved by the difference of their chief rays
+            ref_s, ref_t = geo.chief_pixel(q[i, 0] - geo.lens[0], q[i, 1] - geo.lens[1], depth[i])
+            vs, vt = geo.chief_pixel(q[members, 0] - geo.lens[0], q[members, 1] - geo.lens[1], depth[i])
+            a_s = f_s + np.rint(vs - ref_s).astype(np.int64)
+            a_t = f_t + np.rint(vt - ref_t).astype(np.int64)
+            i0, i1 = np.clip(-a_s, 0, F.shape[0]), np.clip(n_s - a_s, 0, F.shape[0])
+            j0, j1 = np.clip(-a_t, 0, F.shape[1]), np.clip(n_t - a_t, 0, F.shape[1])
+            inside = sat[i1, j1] - sat[i0, j1] - sat[i1, j0] + sat[i0, j0]
+            counts.append(float(np.where((i1 > i0) & (j1 > j0), inside, 0).sum()))
+        total += float(np.mean(counts))
+    return total * weight
 
 
 def build_bytes(camera, grid, nnz: float | None = None) -> float:
@@ -1302,6 +1498,10 @@ DEFAULT_RATES: dict[str, Any] = {"mf_s_per_unit": {"single_lens": 2e-9, "plenopt
                                  "assembly_s_per_nnz": {"single_lens": 5e-7, "plenoptic": 1.5e-7}}
 #: the layout of rates.json (rates of another layout are measured again)
 RATES_FORMAT = 3
+#: runs a cached matrix is expected to serve: a reconstruct is rarely run once (its repeats with
+#: other settings, the frames of a sequence, a design study's variants reuse the same matrix), so
+#: with a writable cache ``choose`` charges each run this share of the assembly
+CACHED_RUNS = 3
 
 
 def device_key(device=None) -> str:
@@ -1335,9 +1535,13 @@ class Rates:
 
     @staticmethod
     def for_device(device=None, cache=None, measure: bool = True) -> Rates:
+        """This device's rates: from this process, else ``rates.json`` in the cache folder, else
+        measured (``measure``; else ``DEFAULT_RATES``) and kept in both."""
         folder = _cache_root(cache)
         key = device_key(device)
         path = folder / "rates.json" if folder is not None else None
+        if (key, path) in _RATES:
+            return _RATES[key, path]
         table = {}
         if path is not None and path.is_file():
             try:
@@ -1346,11 +1550,15 @@ class Rates:
                 table = {}
         entry = table.get(key) if isinstance(table, dict) else None
         if isinstance(entry, dict) and entry.get("format") == RATES_FORMAT:
-            return Rates(entry["mf_s_per_unit"], entry["csr_s_per_nnz"], entry.get("device_csr_s_per_nnz"),
-                         entry["assembly_s_per_nnz"], True)
+            rates = Rates(entry["mf_s_per_unit"], entry["csr_s_per_nnz"], entry.get("device_csr_s_per_nnz"),
+                          entry["assembly_s_per_nnz"], True)
+            _RATES[key, path] = rates
+            return rates
         if not measure:
             return Rates(**DEFAULT_RATES)
         rates = Rates.measure(device)
+        if path is None:                      # no cache folder: kept for this process only
+            _RATES[key, path] = rates
         if path is not None:
             from .io import OutputError, write_json
             table = table if isinstance(table, dict) else {}
@@ -1379,6 +1587,9 @@ class Rates:
             if r["device_csr"] is not None:
                 dev_csr.append(r["device_csr"])
         return Rates(mf, float(np.median(csr)), float(np.median(dev_csr)) if dev_csr else None, asm, True)
+
+
+_RATES: dict = {}                       # (device key, rates.json or None) -> rates read or measured in this process
 
 
 def _probe_camera(cam, grid, device) -> dict:
@@ -1469,8 +1680,9 @@ def choose(camera, grid, products: int = 200, cache=None, device=None, rates: Ra
            cells=None) -> Choice:
     """Matrix-free or assembled for one camera: the matrix must fit (``BUILD_BYTES_PER_NNZ``
     per estimated non-zero on the host while it is built; ``HELD_BYTES_PER_NNZ``, twice on a
-    device with its transpose), then the faster to ``products`` forward+adjoint pairs,
-    counting the assembly unless the matrix is in the cache."""
+    device with its transpose), then the faster to ``products`` forward+adjoint pairs.  A matrix
+    in the cache costs no assembly; one to be built into a writable cache costs this run a
+    ``CACHED_RUNS``-th of its assembly (the later runs load it), without a cache the whole."""
     from .resources import gib, host_available
     store = AssemblyCache.of(cache)
     key = fingerprint(camera, grid, cells)
@@ -1483,7 +1695,8 @@ def choose(camera, grid, products: int = 200, cache=None, device=None, rates: Ra
     csr_rate = rates.device_csr_s_per_nnz if (on_device and rates.device_csr_s_per_nnz) else rates.csr_s_per_nnz
     asm_rate = rates.assembly_s_per_nnz.get(camera.kind, max(rates.assembly_s_per_nnz.values()))
     t_build = 0.0 if cached_nnz is not None else asm_rate * nnz
-    t_asm = t_build + products * csr_rate * nnz
+    runs = CACHED_RUNS if cached_nnz is None and _cache_writable(store) else 1
+    t_asm = t_build / runs + products * csr_rate * nnz
     held = HELD_BYTES_PER_NNZ * nnz * (2 if on_device else 1)
     need = held if cached_nnz is not None else build_bytes(camera, grid, nnz)
     size = f"{nnz / 1e6:.3g}M non-zeros{' (cached)' if cached_nnz is not None else ' (estimated)'}"
@@ -1493,12 +1706,30 @@ def choose(camera, grid, products: int = 200, cache=None, device=None, rates: Ra
     if on_device and device_bytes is not None and held > 0.8 * device_bytes:
         return Choice(camera.name, "opencl", f"matrix-free: the matrix ({size}) needs about "
                       f"{gib(held)} of device memory, {gib(device_bytes)} there", nnz, t_asm, t_mf)
-    how = "from the cache" if cached_nnz is not None else f"assembly ≈ {t_build:.1f} s"
+    if cached_nnz is not None:
+        how = "from the cache"
+    elif runs > 1:
+        how = f"assembly ≈ {t_build:.1f} s shared by the {runs} runs the cached matrix serves"
+    else:
+        how = f"assembly ≈ {t_build:.1f} s counted whole ({'cache off' if not store.enabled else 'cache not writable'})"
     if t_asm < t_mf:
         return Choice(camera.name, "assembled", f"assembled: {size}, {how}, ≈ {t_asm:.1f} s for {products} "
                       f"products against ≈ {t_mf:.1f} s matrix-free", nnz, t_asm, t_mf)
     return Choice(camera.name, "opencl", f"matrix-free: ≈ {t_mf:.1f} s for {products} products against "
                   f"≈ {t_asm:.1f} s assembled ({size}, {how})", nnz, t_asm, t_mf)
+
+
+def _cache_writable(store: AssemblyCache) -> bool:
+    """Whether a matrix built now would be stored: the cache is on and its folder (or the
+    nearest folder above it that exists, where it would be made) is writable."""
+    if not store.enabled or store.folder is None:
+        return False
+    folder = Path(store.folder)
+    while not folder.exists():
+        if folder.parent == folder:
+            return False
+        folder = folder.parent
+    return folder.is_dir() and os.access(folder, os.W_OK | os.X_OK)
 
 
 def _cached_nnz(store: AssemblyCache, key: str) -> int | None:

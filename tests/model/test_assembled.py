@@ -4,6 +4,7 @@ the disk cache is keyed by everything the matrix depends on and survives a resta
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import subprocess
 import sys
@@ -85,12 +86,33 @@ def test_assembled_matches_old_to_sparse():
         assert np.abs(new - old).max() <= 1e-12 * np.abs(old).max()
 
 
-def test_nnz_estimate_within_a_small_factor():
-    """The estimate that decides whether a matrix fits, from counts alone."""
-    sc = Scene.from_dict(scenes.scene(*(dict(c, name=f"c{i}") for i, c in enumerate(CAMERAS.values()))))
+#: cameras beyond ``CAMERAS`` for the estimate: other pixels, pitch, cells, lattice, basis, pose
+ESTIMATE_CAMERAS = [scenes.single_lens(pixels=96, pitch=0.03, k=6), scenes.single_lens(yaw=45.0, k=5, defocus=-60.0),
+                    scenes.plenoptic(pixels=96, k=5, pattern="rect"),
+                    scenes.plenoptic(pixels=96, k=4, yaw=-30.0, basis="dirac")]
+
+
+def test_nnz_estimate_within_ten_percent():
+    """The estimate that decides whether a matrix fits and what its assembly costs, from the
+    geometry alone, against the assembled matrices of single-lens and plenoptic cameras (hex and
+    square lattices, turned and shifted arrays, rotated and axis-aligned)."""
+    cams = list(CAMERAS.values()) + ESTIMATE_CAMERAS
+    sc = Scene.from_dict(scenes.scene(*(dict(c, name=f"c{i}") for i, c in enumerate(cams))))
     for cam in sc.cameras:
-        true = asm.assembled_matrix(cam, sc.volume, cache=False).nnz
-        assert 1 / 3 < asm.estimate_nnz(cam, sc.volume) / true < 3, cam.name
+        true = asm.assemble(asm.CameraCells(cam, sc.volume).model()).nnz      # not kept: no other test finds it
+        assert 0.9 < asm.estimate_nnz(cam, sc.volume) / true < 1.1, cam.name
+
+
+def test_camera_frame_nnz_estimate_within_ten_percent(monkeypatch):
+    """... and of the camera-frame matrix a rotated camera is assembled through (its build memory)."""
+    import scipy.sparse as sp
+    sc = Scene.from_dict(scenes.scene(CAMERAS["single rotated"], CAMERAS["plenoptic rect, rotated"]))
+    estimates = {cam.name: asm.estimate_nnz(cam, sc.volume, camera_frame=True) for cam in sc.cameras}
+    monkeypatch.setattr(asm, "resampling_matrix", lambda rs: sp.identity(
+        int(np.prod([g.n for g in rs.out_grid])), format="csr"))            # stop before the resampling
+    for cam in sc.cameras:
+        true = asm.assemble(asm.CameraCells(cam, sc.volume).model()).nnz
+        assert 0.9 < estimates[cam.name] / true < 1.1, cam.name
 
 
 # -- the cache --------------------------------------------------------------------------
@@ -283,6 +305,72 @@ def test_auto_picks_what_the_estimates_say(tmp_path):
         asm.assembled_matrix(cam, sc.volume, cache=tmp_path)
         cached = asm.choose(cam, sc.volume, 1, cache=tmp_path, rates=slow_build, host_bytes=8e9)
         assert cached.backend == "assembled" and "cache" in cached.reason
+
+
+def _paying_off_in(runs: float, cam, grid, products=50):
+    """Rates under which the camera's assembly costs ``runs`` times its matrix-free products
+    (host products free)."""
+    nnz, t_mf = asm.estimate_nnz(cam, grid), products * 2e-9 * asm.product_work(cam, grid)
+    return asm.Rates({cam.kind: 2e-9}, 1e-15, None, {cam.kind: runs * t_mf / nnz}, True)
+
+
+def test_auto_shares_the_assembly_among_the_runs_a_cached_matrix_serves(tmp_path):
+    """An assembly that pays off over two runs is chosen when the cache keeps the matrix for the
+    next runs; with the cache off (or not writable) the whole assembly is counted."""
+    sc = Scene.from_dict(scenes.scene(scenes.plenoptic(k=3), scenes.single_lens(yaw=30.0, k=3)))
+    for cam in sc.cameras:
+        rates = _paying_off_in(2.0, cam, sc.volume)
+        shared = asm.choose(cam, sc.volume, 50, cache=tmp_path, rates=rates, host_bytes=8e9)
+        assert shared.backend == "assembled", shared.reason
+        assert f"shared by the {asm.CACHED_RUNS} runs" in shared.reason
+        whole = asm.choose(cam, sc.volume, 50, cache=False, rates=rates, host_bytes=8e9)
+        assert whole.backend == "opencl" and "counted whole (cache off)" in whole.reason
+        assert whole.seconds_assembled > shared.seconds_assembled
+        slow = _paying_off_in(asm.CACHED_RUNS + 1.0, cam, sc.volume)       # not even over the cached runs
+        assert asm.choose(cam, sc.volume, 50, cache=tmp_path, rates=slow, host_bytes=8e9).backend == "opencl"
+    if os.geteuid() != 0:                         # root writes anywhere
+        locked = tmp_path / "locked"
+        locked.mkdir(mode=0o500)
+        try:
+            ch = asm.choose(sc.cameras[1], sc.volume, 50, cache=locked, rates=_paying_off_in(2.0, sc.cameras[1],
+                            sc.volume), host_bytes=8e9)
+            assert ch.backend == "opencl" and "cache not writable" in ch.reason
+        finally:
+            locked.chmod(0o700)
+
+
+def test_auto_measures_the_rates_of_this_machine(tmp_path, monkeypatch):
+    """``auto`` without rates measures them once on this machine and keeps them under its device
+    key; no working OpenCL device (any error from the device chooser) leaves only the host's
+    rates, the matrix-free one infinite, and the matrix is assembled."""
+    from flame_tomography.backend import opencl_model, system
+
+    def no_device(*args, **kwargs):
+        raise RuntimeError("no OpenCL device works")
+
+    real_model = system.SystemModel
+
+    def host_only(*args, backend="opencl", **kwargs):
+        if backend != "numpy":
+            no_device()
+        return real_model(*args, backend=backend, **kwargs)
+
+    monkeypatch.setattr(opencl_model, "choose_device", no_device)
+    monkeypatch.setattr(system, "SystemModel", host_only)
+    key = asm.device_key(None)
+    assert key.endswith("no-opencl")
+    measured = []
+    real_measure = asm.Rates.measure
+    monkeypatch.setattr(asm.Rates, "measure", staticmethod(lambda device=None: measured.append(1)
+                                                           or real_measure(device)))
+    sc = Scene.from_dict(scenes.scene(scenes.single_lens(yaw=30.0, k=3, pixels=24), shape=(8, 8, 8)))
+    ch = asm.choose(sc.cameras[0], sc.volume, 50, cache=tmp_path, host_bytes=8e9)
+    assert measured == [1] and ch.backend == "assembled" and ch.seconds_matrix_free == float("inf")
+    kept = json.loads((tmp_path / "rates.json").read_text())[key]
+    assert kept["mf_s_per_unit"]["single_lens"] == float("inf") and kept["device_csr_s_per_nnz"] is None
+    assert kept["csr_s_per_nnz"] > 0 and all(r > 0 for r in kept["assembly_s_per_nnz"].values())
+    asm.choose(sc.cameras[0], sc.volume, 50, cache=tmp_path, host_bytes=8e9)
+    assert measured == [1]                        # read back, not measured again
 
 
 def test_rates_are_measured_once_and_kept(tmp_path, monkeypatch):
