@@ -152,31 +152,34 @@ def _device_memory() -> tuple[float, float]:
 
 
 def opencl_status(refresh=False) -> tuple[bool, str]:
-    """(ok, text): the OpenCL device the backend would use, or why there is none and the fix.
-    Cached (probing drivers is slow); ``refresh`` probes again."""
+    """(ok, text): the OpenCL device the backend uses (the first whose probe passes), or the
+    host path it falls back to and the fix.  Cached (probing drivers is slow); ``refresh``
+    probes again."""
     global _opencl_cache
     if _opencl_cache is not None and not refresh:
         return _opencl_cache
+    import importlib.util
     try:
-        from ..backend.opencl_model import OpenCLUnavailable, choose_device
+        from ..backend import opencl_model as ocl
     except ImportError as e:
         _opencl_cache = (False, f"the OpenCL backend cannot be loaded ({e})")
         return _opencl_cache
+    if refresh:
+        ocl.forget_probes()
     try:
-        dev = choose_device(None)
-        _opencl_cache = (True, f"OpenCL: {dev.name.strip()}")
-    except OpenCLUnavailable as e:
-        text = str(e)
-        if "pyopencl" in text:
-            text = ("pyopencl is missing: install the extension build for your platform (it bundles "
-                    "pyopencl), or use the NumPy backend (slow)")
-        else:
-            text = ("No OpenCL device. Fix: install your GPU's OpenCL driver (NVIDIA, AMD, Intel), or a "
-                    "CPU runtime (Linux: the Linux build bundles PoCL; else `pip install "
-                    "pocl-binary-distribution` into Blender's Python), or use the NumPy backend (slow)")
-        _opencl_cache = (False, text)
-    except Exception as e:                # a broken driver
-        _opencl_cache = (False, f"OpenCL failed: {e}; update the driver or use the NumPy backend (slow)")
+        dev = ocl.working_device(None)
+    except Exception as e:               # noqa: BLE001 - a broken driver or loader
+        dev, why = None, str(e)
+    else:
+        why = ""
+    if dev is not None:
+        _opencl_cache = (True, f"OpenCL: {ocl.describe(dev)}")
+    elif importlib.util.find_spec("scipy") is not None:
+        _opencl_cache = (False, f"No working OpenCL device{f' ({why})' if why else ''}: runs on the host "
+                                f"(each camera's matrix assembled once, cached). For OpenCL, {ocl.INSTALL_HELP}")
+    else:
+        _opencl_cache = (False, f"No working OpenCL device, and this Python has no scipy for the host path: use "
+                                f"the NumPy backend (slow), or {ocl.INSTALL_HELP}")
     return _opencl_cache
 
 

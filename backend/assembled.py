@@ -1609,6 +1609,8 @@ def _probe_camera(cam, grid, device) -> dict:
         A = SystemModel(cam, grid, device=device, check_memory=False)
     except Exception:                   # noqa: BLE001 - no OpenCL device: the matrix-free path is not offered
         return out
+    if not A.on_device:                 # the host path: no matrix-free products either
+        return out
     import pyopencl.array as cla
     out["mf"] = _product_time(A, x, y) / product_work(cam, grid)
     dop = AssembledOperator(M, cam.image_shape, cells.volume_shape, queue=A.queue)

@@ -71,23 +71,36 @@ def _add_pip_runtimes() -> None:
     folder, on the first platform query.  Nothing happens where the runtime is not installed
     or the user set ``OCL_ICD_FILENAMES`` already."""
     global _PIP_RUNTIMES_DONE
-    if _PIP_RUNTIMES_DONE or "pyopencl._cl" in sys.modules:
+    if _PIP_RUNTIMES_DONE:
         return
     _PIP_RUNTIMES_DONE = True
-    lib = Path(sys.prefix) / "lib"
-    intel = lib / "libintelocl.so"
-    if not intel.is_file() or os.environ.get("OCL_ICD_FILENAMES"):
+    found = pip_runtime(Path(sys.prefix))
+    if found is None or os.environ.get("OCL_ICD_FILENAMES"):
         return
+    library, dependencies = found
     try:
-        for dep in ("libintlc.so.5", "libimf.so", "libsvml.so", "libirng.so", "libtbb.so.12"):
-            if (lib / dep).is_file():
-                ctypes.CDLL(str(lib / dep), mode=ctypes.RTLD_GLOBAL)
+        for dep in dependencies:
+            ctypes.CDLL(str(dep), mode=ctypes.RTLD_GLOBAL)
     except OSError as e:
-        warnings.warn(f"Intel's OpenCL CPU runtime in {lib} cannot be loaded ({e}); reinstall it with "
+        warnings.warn(f"Intel's OpenCL CPU runtime in {library.parent} cannot be loaded ({e}); reinstall it with "
                       f"`pip install --force-reinstall intel-opencl-rt intel-cmplr-lib-rt tbb`",
                       DeviceWarning, stacklevel=3)
         return
-    os.environ["OCL_ICD_FILENAMES"] = str(intel)
+    os.environ["OCL_ICD_FILENAMES"] = str(library)
+
+
+#: the libraries Intel's CPU runtime needs besides its own, in load order
+_INTEL_DEPENDENCIES = ("libintlc.so.5", "libimf.so", "libsvml.so", "libirng.so", "libtbb.so.12")
+
+
+def pip_runtime(prefix: Path):
+    """(the ICD library, its dependencies to load first) of Intel's CPU runtime installed
+    under ``prefix`` (a venv), or None."""
+    lib = prefix / "lib"
+    intel = lib / "libintelocl.so"
+    if not intel.is_file():
+        return None
+    return intel, [lib / d for d in _INTEL_DEPENDENCIES if (lib / d).is_file()]
 
 
 def list_devices():
@@ -188,6 +201,14 @@ def probe(dev, use_cache: bool = True) -> Probe:
         _store_probe(key, result)
     _PROBES[key] = result
     return result
+
+
+def forget_probes() -> None:
+    """Probe again on the next choice (after a driver was installed or the test hook set)."""
+    _PROBES.clear()
+    _WARNED.clear()
+    global _HOST_NOTED
+    _HOST_NOTED = False
 
 
 def _store_probe(key: str, result: Probe) -> None:
@@ -310,9 +331,11 @@ def note_host_path() -> None:
 
 
 def host_line() -> str:
+    from .system import have_scipy
     why = "asked for" if _spec(None).lower() == HOST else "no OpenCL device works"
-    return (f"running on the host ({why}): each camera's matrix is assembled once (cached) and applied on "
-            f"the host's threads; to use OpenCL, {INSTALL_HELP}")
+    how = ("each camera's matrix is assembled once (cached) and applied on the host's threads" if have_scipy() else
+           "with the float64 reference (slow: this Python has no scipy for the assembled matrices)")
+    return f"running on the host ({why}): {how}; to use OpenCL, {INSTALL_HELP}"
 
 
 def in_use(device=None, queue=None) -> dict:

@@ -227,9 +227,9 @@ def estimate_model(camera: Camera, grid: VolumeGrid, backend: str = "opencl") ->
         dev["image plane"] = f32 * detector
     dev["detector and image"] = 2 * f32 * detector
     est.largest_buffer = max(est.largest_buffer, f32 * detector, f32 * n_cam, f32 * n_world * m ** 3)
-    if backend == "host":               # the plan on the host, then the assembled matrix (system.HOST)
-        from .assembled import build_bytes
-        est.host_parts = host | {"assembled matrix": build_bytes(camera, grid)}
+    if backend == "host":               # the plan and the arrays on the host (system.HOST); the
+        arrays = ("volume and camera-frame copies", "image plane", "detector and image")  # matrix: check_model
+        est.host_parts = host | {k: dev[k] for k in arrays if k in dev}
         est.device_parts = {}
     if backend == "numpy":              # no band tables: dense matrices per call, arrays in float64
         dense = ("volume index tables", "aperture weights", "slice matrices", "rotation shear matrices",
@@ -310,8 +310,9 @@ def check_model(camera: Camera, grid: VolumeGrid, backend: str = "opencl", devic
                 host_bytes: float | None = None, device_memory=None) -> ModelEstimate:
     """Refuse (``ResourceError``) a model that would not fit; returns its estimate.
     ``host_bytes``/``device_memory`` ((global, max allocation)) override what is probed."""
-    from .system import on_host_or_device
-    backend = on_host_or_device(backend, device)
+    if device_memory is None:           # else a device's limits were given: a device is meant
+        from .system import on_host_or_device
+        backend = on_host_or_device(backend, device)
     est = estimate_model(camera, grid, backend)
     samples = list(camera.model.angular_samples)
     if max(samples) > MAX_ANGULAR_SAMPLES:
@@ -323,7 +324,11 @@ def check_model(camera: Camera, grid: VolumeGrid, backend: str = "opencl", devic
     have = host_available() if host_bytes is None else host_bytes
     if have is not None and est.host_bytes > have:
         raise _refusal(est, "host", est.host_bytes, have, "host memory")
-    if backend == "host":
+    if backend == "host":               # the matrix's estimate walks its footprints: once the rest fits
+        from .assembled import build_bytes
+        est.host_parts["assembled matrix"] = build_bytes(camera, grid)
+        if have is not None and est.host_bytes > have:
+            raise _refusal(est, "host", est.host_bytes, have, "host memory")
         warn_host_assembly(camera, grid)
     if backend == "opencl":
         limits = device_limits(device) if device_memory is None else (*device_memory, "the device")

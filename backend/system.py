@@ -222,7 +222,16 @@ def on_host_or_device(backend: str, device=None) -> str:
         return backend
     if (spec or "").lower() != HOST:
         note_host_path()
-    return HOST
+    return HOST if have_scipy() else "numpy"      # the float64 reference where scipy is missing (Blender)
+
+
+def have_scipy() -> bool:
+    """Whether scipy's sparse matrices can be imported (the host path's matrices need them)."""
+    try:
+        import scipy.sparse  # noqa: F401
+    except ImportError:
+        return False
+    return True
 
 
 def _is_device_array(a) -> bool:

@@ -16,7 +16,7 @@ import numpy as np
 
 from ..backend.io import write_figure
 from ..backend.metrics import quality
-from ..backend.opencl_model import choose_device
+from ..backend.opencl_model import HOST, working_device
 from ..backend.outputs import pyplot
 from ..backend.scene import Scene
 from ..backend.simulate import simulate, source_volume
@@ -44,7 +44,7 @@ def scaled_scene(n: int) -> Scene:
 def scaling_series(sizes=(8, 12, 16, 24), device=None, out="out/bench_scaling") -> dict:
     """Per-product time ratio CSR / matrix-free as the problem grows (one plenoptic and
     one rotated single-lens camera), with a plot."""
-    dev = choose_device(device)
+    dev = working_device(device)              # None: the host path (no OpenCL device works)
     rows = []
     for n in sizes:
         sc = scaled_scene(n)
@@ -62,7 +62,7 @@ def scaling_series(sizes=(8, 12, 16, 24), device=None, out="out/bench_scaling") 
                      + (f"{c:.4f} | {c / r['mf_product_s']:.3f} | {r['mf_bytes'] / 1e6:.1f} | "
                         f"{r['csr_bytes'] / 1e6:.1f} | {r['csr_first_image_s']:.1f} |" if c else
                         f"n/a | n/a | {r['mf_bytes'] / 1e6:.1f} | {_estimate_text(r)} n/a |"))
-    report = {"device": dev.name, "rows": rows, "table": "\n".join(lines)}
+    report = {"device": _name(dev), "rows": rows, "table": "\n".join(lines)}
     Path(out).mkdir(parents=True, exist_ok=True)
     _plot_scaling(rows, Path(out) / "scaling.png")
     return report
@@ -127,6 +127,11 @@ def _best(f, repeats=3):
     return best
 
 
+def _name(dev) -> str:
+    """The device's name in a report, or the host path's."""
+    return HOST if dev is None else dev.name.strip()
+
+
 def bench_camera(scene: Scene, name: str, device=None, csr=True, numpy_reference=False,
                  csr_limit_nnz=4e8) -> dict:
     cam = scene.camera(name)
@@ -142,7 +147,7 @@ def bench_camera(scene: Scene, name: str, device=None, csr=True, numpy_reference
            "mf_first_image_s": first,
            "mf_forward_s": _best(lambda: A.forward(x)),
            "mf_adjoint_s": _best(lambda: A.adjoint(y)),
-           "mf_bytes": A.device_bytes()}
+           "mf_bytes": A.device_bytes(), "mf_on": A.backend}
     row["mf_product_s"] = row["mf_forward_s"] + row["mf_adjoint_s"]
     if numpy_reference:
         R = SystemModel(cam, scene.volume, backend="numpy")
@@ -184,7 +189,7 @@ def _estimate_nnz(R) -> float:
 
 def run_bench(problem="small", device=None, csr=True, numpy_reference=False) -> dict:
     scene = problem_scene(problem)
-    dev = choose_device(device)
+    dev = working_device(device)              # None: the host path (no OpenCL device works)
     rows = [bench_camera(scene, n, device=dev, csr=csr, numpy_reference=numpy_reference)
             for n in scene.camera_names]
     head = ("| camera | voxels | pixels | fwd+adj matrix-free (s) | fwd+adj CSR (s) | ratio CSR/MF | "
@@ -203,7 +208,7 @@ def run_bench(problem="small", device=None, csr=True, numpy_reference=False) -> 
         lines.append("")
         lines += [f"numpy float64 reference {r['camera']}: {r['numpy_product_s']:.3f} s per fwd+adj "
                   f"({r['numpy_product_s'] / r['mf_product_s']:.1f}× the OpenCL path)" for r in rows]
-    return {"problem": problem, "device": dev.name, "rows": rows, "table": "\n".join(lines)}
+    return {"problem": problem, "device": _name(dev), "rows": rows, "table": "\n".join(lines)}
 
 
 def _peak_rss() -> float:
@@ -220,7 +225,7 @@ def build_only(problem: str = "paper", device=None, trace: bool = False) -> dict
     them; on a GPU the total is RSS + device bytes.  ``trace``: also the peak of Python
     allocations (tracemalloc; slows building)."""
     scene = problem_scene(problem)
-    dev = choose_device(device)
+    dev = working_device(device)              # None: the host path (no OpenCL device works)
     if trace:
         tracemalloc.start()
     rss0 = _peak_rss()
@@ -239,7 +244,7 @@ def build_only(problem: str = "paper", device=None, trace: bool = False) -> dict
     traced = tracemalloc.get_traced_memory()[1] if trace else 0
     if trace:
         tracemalloc.stop()
-    cpu = dev.type & 2 != 0                     # CL_DEVICE_TYPE_CPU: device buffers are in the RSS
+    cpu = dev is None or dev.type & 2 != 0                     # CL_DEVICE_TYPE_CPU: device buffers are in the RSS
     device_total = float(sum(r["device_bytes"] for r in rows))
     peak = _peak_rss() + (0.0 if cpu else device_total)
     lines = ["| camera | build (s) | " + " | ".join(rows[0]["steps_s"]) + " | device MB | peak RSS so far (MB) |",
@@ -250,7 +255,7 @@ def build_only(problem: str = "paper", device=None, trace: bool = False) -> dict
                  f"({'RSS, device buffers included (CPU device)' if cpu else 'RSS + device bytes'}; "
                  f"RSS before building {rss0 / 1e9:.2f} GB; device bytes {device_total / 1e9:.2f} GB"
                  + (f"; traced Python allocations peak {traced / 1e9:.2f} GB)" if trace else ")"))
-    return {"problem": problem, "device": dev.name.strip(), "rows": rows, "total_build_s": total,
+    return {"problem": problem, "device": _name(dev), "rows": rows, "total_build_s": total,
             "peak_bytes": peak, "peak_rss_bytes": _peak_rss(), "rss_before_bytes": rss0,
             "device_bytes": device_total, "traced_peak_bytes": traced, "table": "\n".join(lines)}
 
@@ -413,7 +418,8 @@ def bench_assembled_camera(scene: Scene, name: str, device=None, old_csr=False) 
     A.forward(x)
     row = {"camera": name, "kind": cam.kind, "voxels": int(np.prod(A.volume_shape)),
            "pixels": int(np.prod(A.image_shape)), "mf_first_image_s": time.perf_counter() - t0,
-           "mf_product_s": asm._product_time(A, x, y, A.queue), "mf_bytes": A.device_bytes(),
+           "mf_product_s": asm._product_time(A, x, y, A.queue if A.on_device else None), "mf_bytes": A.device_bytes(),
+           "mf_on": A.backend,
            "nnz_estimate": asm.estimate_nnz(cam, scene.volume)}
     t0 = time.perf_counter()
     cells = asm.CameraCells(cam, scene.volume)
@@ -431,9 +437,11 @@ def bench_assembled_camera(scene: Scene, name: str, device=None, old_csr=False) 
     row["nnz"] = int(M.nnz)
     row["csr_bytes"] = host.nbytes
     row["csr_host_product_s"] = asm._product_time(host, x, y)
-    dev = asm.AssembledOperator(M, A.image_shape, A.volume_shape, queue=A.queue)
-    row["csr_device_product_s"] = asm._product_time(dev, cla.to_device(A.queue, x), cla.to_device(A.queue, y),
-                                                    A.queue)
+    row["csr_device_product_s"] = None
+    if A.on_device:                      # else the host path: no device to apply the matrix on
+        dev = asm.AssembledOperator(M, A.image_shape, A.volume_shape, queue=A.queue)
+        row["csr_device_product_s"] = asm._product_time(dev, cla.to_device(A.queue, x), cla.to_device(A.queue, y),
+                                                        A.queue)
     row["max_rel_error"] = max(
         float(np.linalg.norm(host.forward(x) - A.forward(x)) / np.linalg.norm(A.forward(x))),
         float(np.linalg.norm(host.adjoint(y) - A.adjoint(y)) / np.linalg.norm(A.adjoint(y))))
@@ -460,7 +468,7 @@ def bench_assembled(problems=("small", "issue40"), device=None, iterations=3, ol
     import os
 
     from ..backend import assembled as asm
-    dev = choose_device(device)
+    dev = working_device(device)              # None: the host path (no OpenCL device works)
     rows, runs = [], []
     for problem in problems:
         scene = assembled_problem(problem)
@@ -508,9 +516,11 @@ def bench_assembled(problems=("small", "issue40"), device=None, iterations=3, ol
             "| MF / CSR | MF build (s) | plan (s) | assembly (s) | cache load (s) | old to_sparse (s) |")
     lines = [head, "|" + "---|" * 13]
     for r in rows:
-        best = min(r["csr_host_product_s"], r["csr_device_product_s"])
+        on_device = r["csr_device_product_s"]
+        best = min(r["csr_host_product_s"], on_device if on_device is not None else float("inf"))
         lines.append(f"| {r['problem']} | {r['camera']} | {r['nnz'] / 1e6:.2f}M | {r['csr_bytes'] / 1e6:.0f} | "
-                     f"{r['mf_product_s']:.3f} | {r['csr_host_product_s']:.4f} | {r['csr_device_product_s']:.4f} | "
+                     f"{r['mf_product_s']:.3f} | {r['csr_host_product_s']:.4f} | "
+                     f"{'-' if on_device is None else f'{on_device:.4f}'} | "
                      f"{r['mf_product_s'] / best:.0f}× | {r['mf_first_image_s']:.2f} | {r['plan_s']:.2f} | "
                      f"{r['assembly_s']:.2f} | {r['cache_load_s']:.2f} | "
                      + (f"{r['old_to_sparse_s']:.0f} |" if "old_to_sparse_s" in r else "n/a |"))
@@ -518,7 +528,7 @@ def bench_assembled(problems=("small", "issue40"), device=None, iterations=3, ol
                   "build + 100 iterations (s) |", "|---|---|---|---|---|---|"]
     lines += [f"| {r['problem']} | {r['run']} | {r['setup_s']:.1f} | {r['s_per_iteration']:.3f} | "
               f"{r['time_20_s']:.1f} | {r['time_to_solution_100_s']:.1f} |" for r in runs]
-    report = {"device": dev.name, "cameras": rows, "runs": runs, "table": "\n".join(lines)}
+    report = {"device": _name(dev), "cameras": rows, "runs": runs, "table": "\n".join(lines)}
     Path(out).mkdir(parents=True, exist_ok=True)
     (Path(out) / "bench_assembled.json").write_text(json.dumps(report, indent=2, default=str))
     return report

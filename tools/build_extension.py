@@ -56,8 +56,9 @@ ABIS = {
     "cp313": {"python": "3.13", "blender_version_min": "5.1.0", "blender_version_max": "5.3.0",
               "requirements": ["opencv-python-headless>=4.10"]},
 }
-# mako: pyopencl's array reductions; OpenCV (per ABI, above): Calibrate Cameras finds the target's corners
-REQUIREMENTS = ["pyopencl", "mako"]
+# mako: pyopencl's array reductions; scipy: the assembled matrices (the host path where no OpenCL device
+# works, and the fast path for small set-ups); OpenCV (per ABI, above): Calibrate Cameras finds the target's corners
+REQUIREMENTS = ["pyopencl", "mako", "scipy"]
 EXTRA = {"linux-x64": ["pocl-binary-distribution"]}     # an OpenCL CPU device without drivers
 SKIP = ("numpy",)                                        # Blender ships numpy
 NOT_SHIPPED = ("experiments/", "tools/", "tests/")       # folders the zip must not contain

@@ -457,7 +457,7 @@ def test_warnings(fresh):
     ok, text = checks.opencl_status(refresh=True)
     assert isinstance(ok, bool) and text
     if not ok:
-        assert "NumPy" in text                        # the fix names the way out
+        assert "host" in text or "NumPy" in text      # the fallback and the fix
 
 
 class _Layout:

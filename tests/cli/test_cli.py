@@ -38,6 +38,7 @@ COMMANDS = {
     "calibrate-cameras": {"--images", "--target", "--out", "--cameras", "--intrinsics", "--undistort",
                           "--refine-from-flame", "--backend", "--device"},
     "calibrate": {"--dark", "--scene", "--camera", "--out", "--target", "--target-distance", "--quiet"},
+    "devices": {"--reprobe", "--no-timing", "--json", "--require"},
 }
 
 

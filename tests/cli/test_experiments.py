@@ -86,5 +86,6 @@ def test_bench_scenes_and_one_camera():
     assert bench.problem_scene("authors").camera_names == ["plenoptic", "left"]
     assert bench.authors_reconstruction_scene().camera_names == ["center", "left", "right"]
     row = bench.bench_camera(sc, "left", csr=False)
-    assert row["voxels"] == 64 and row["pixels"] == 16 * 16 and row["mf_product_s"] > 0 and row["mf_bytes"] > 0
+    assert row["voxels"] == 64 and row["pixels"] == 16 * 16 and row["mf_product_s"] > 0
+    assert row["mf_bytes"] > 0 if row["mf_on"] == "opencl" else row["mf_on"] == "host"
     assert "csr_product_s" not in row

@@ -114,17 +114,3 @@ def test_simulate_is_image_volume_of_the_source_volume():
     assert not np.array_equal(noisy["a"], images["a"])
 
 
-def test_no_opencl_platform_says_how_to_install(monkeypatch):
-    from flame_tomography.backend import opencl_model
-    monkeypatch.setattr(opencl_model, "list_devices", lambda: [])
-    with pytest.raises(opencl_model.OpenCLUnavailable, match="pocl"):
-        opencl_model.choose_device()
-
-
-def test_device_selection_by_kind_and_name():
-    from flame_tomography.backend import opencl_model
-    devs = opencl_model.list_devices()
-    assert opencl_model.choose_device("0") == devs[0]
-    assert opencl_model.choose_device(devs[0].name[:5]) == devs[0]
-    with pytest.raises(opencl_model.OpenCLUnavailable, match="no OpenCL device matches"):
-        opencl_model.choose_device("no-such-device-xyz")

@@ -11,6 +11,8 @@ from flame_tomography.backend import Scene, opencl_stages, resources
 from flame_tomography.backend.operators import dot_test
 from flame_tomography.backend.system import SystemModel
 
+pytestmark = pytest.mark.usefixtures("opencl_device")       # the device's bounded-memory stages
+
 
 def _models(monkeypatch, yaw, basis, group_cells, **placement):
     cam = scenes.plenoptic(basis=basis, yaw=yaw, k=4, pixels=40, **placement)

@@ -95,7 +95,9 @@ def test_each_kind_names_its_stages():
 
 @pytest.mark.parametrize("backend", ["numpy", "opencl"])
 @pytest.mark.parametrize("kind,basis,yaw", CASES)
-def test_every_stage_and_the_whole_camera_pass_the_dot_test(kind, basis, yaw, backend):
+def test_every_stage_and_the_whole_camera_pass_the_dot_test(kind, basis, yaw, backend, request):
+    if backend == "opencl":
+        request.getfixturevalue("opencl_device")
     sc, name = build(kind, basis, yaw)
     A = SystemModel(sc.camera(name), sc.volume, backend=backend)
     rng = np.random.default_rng(7)
@@ -109,7 +111,7 @@ def test_every_stage_and_the_whole_camera_pass_the_dot_test(kind, basis, yaw, ba
 
 
 @pytest.mark.parametrize("kind,basis,yaw", CASES)
-def test_opencl_stages_match_the_reference_stages(kind, basis, yaw):
+def test_opencl_stages_match_the_reference_stages(kind, basis, yaw, opencl_device):
     sc, name = build(kind, basis, yaw)
     D = SystemModel(sc.camera(name), sc.volume)
     R = SystemModel(sc.camera(name), sc.volume, backend="numpy")
@@ -136,7 +138,7 @@ def test_reference_stage_matrices_match_their_operators(rng):
 
 # -- device-resident use --------------------------------------------------------------------
 
-def test_device_arrays_stay_on_the_device_and_out_is_written(rng):
+def test_device_arrays_stay_on_the_device_and_out_is_written(rng, opencl_device):
     import pyopencl.array as cla
     sc, name = build("plen", yaw=15.0)
     A = sc.system_model(name)
@@ -159,7 +161,7 @@ def test_device_arrays_stay_on_the_device_and_out_is_written(rng):
     assert A.restricted(m) is A.restricted(m.copy())   # one subset operator per mask
 
 
-def test_device_stages_compose_with_each_other(rng):
+def test_device_stages_compose_with_each_other(rng, opencl_device):
     sc, name = build("single", yaw=30.0)
     A = sc.system_model(name)
     layout, transport, resampling = A.stages.ops
@@ -170,7 +172,7 @@ def test_device_stages_compose_with_each_other(rng):
     assert np.allclose(whole.forward(x), A.forward(x), rtol=1e-6, atol=1e-7)
 
 
-def test_repeated_calls_reuse_pool_memory(rng):
+def test_repeated_calls_reuse_pool_memory(rng, opencl_device):
     sc, name = build("plen")
     A = sc.system_model(name)
     pool = A.stages.ops[0].dc.pool
@@ -184,7 +186,7 @@ def test_repeated_calls_reuse_pool_memory(rng):
     assert A.device_bytes() > 0
 
 
-def test_kernel_argument_table_covers_every_kernel():
+def test_kernel_argument_table_covers_every_kernel(opencl_device):
     from flame_tomography.backend import opencl_model
     src = (opencl_model.KERNEL_DIR / "camera.cl").read_text()
     kernels = set(re.findall(r"__kernel\s+void\s+(\w+)", src))

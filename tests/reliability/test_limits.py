@@ -84,9 +84,8 @@ def test_limits_given_explicitly():
 
 @pytest.mark.parametrize("kind", ["single_lens", "plenoptic"])
 @pytest.mark.parametrize("yaw", [0.0, 30.0])
-def test_estimate_is_close_to_what_a_model_takes(kind, yaw):
+def test_estimate_is_close_to_what_a_model_takes(kind, yaw, opencl_device):
     """The estimate from counts against ``SystemModel.device_bytes`` of the built model."""
-    pytest.importorskip("pyopencl")
     cam = scenes.single_lens(pixels=48, pitch=0.05, k=4, yaw=yaw) if kind == "single_lens" else \
         scenes.plenoptic(pixels=96, pitch=0.02, k=4, yaw=yaw)
     sc = Scene.from_dict(scenes.scene(cam, shape=(12, 12, 12), voxel=3.0))
