@@ -666,9 +666,10 @@ class CameraCells(AngularCells):
     backend = "assembled"
     dtype = np.dtype(np.float32)
 
-    def __init__(self, camera, grid):
+    def __init__(self, camera, grid, model=None):
+        """``model``: a ``SystemModel`` of the camera whose plan is used (else built when needed)."""
         self.camera, self.grid = camera, grid
-        self._model = None
+        self._model = model
 
     def model(self):
         if self._model is None:

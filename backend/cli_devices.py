@@ -83,11 +83,8 @@ def device_table(reprobe: bool = False, timing: bool = True) -> dict:
         if result.ok and timing:
             row["product_s"] = product_seconds(dev)
         rows.append(row)
-    host = {"name": "host", "threads": None, "product_s": None}
     from .assembled import host_threads
-    host["threads"] = host_threads()
-    if timing:
-        host["product_s"] = product_seconds(None)
+    host = {"name": "host", "threads": host_threads(), "product_s": product_seconds(None) if timing else None}
     used = ocl.in_use()
     return {"devices": rows, "host": host, "used": used, "problem": problem}
 

@@ -107,7 +107,7 @@ class SystemModel(AngularCells, LinearOperator):
     def cell_weights(self) -> np.ndarray:
         return self.plan.weights
 
-    def restricted(self, cells=None) -> Composition:
+    def restricted(self, cells=None) -> LinearOperator:
         """The stages with the aperture-weighted one restricted to ``cells`` (None: all);
         the restricted copies share every table and are kept per mask."""
         if self.backend == HOST:
@@ -127,13 +127,11 @@ class SystemModel(AngularCells, LinearOperator):
     def _matrix(self, cells=None) -> LinearOperator:
         """The host path's operator over ``cells``: the assembled matrix (from this process,
         the disk cache, or built from this model's plan), kept per mask."""
-        from types import SimpleNamespace
-
-        from .assembled import AssembledOperator, assembled_matrix
+        from .assembled import AssembledOperator, CameraCells, assembled_matrix
         key = b"" if cells is None else np.asarray(cells, dtype=bool).tobytes()
         op = self._matrices.get(key)
         if op is None:
-            M = assembled_matrix(self.camera, self.grid, cells, cameras=SimpleNamespace(model=lambda: self))
+            M = assembled_matrix(self.camera, self.grid, cells, cameras=CameraCells(self.camera, self.grid, self))
             op = AssembledOperator(M, self.image_shape, self.volume_shape)
             if len(self._matrices) >= _RESTRICTED_CACHE:
                 self._matrices.pop(next(iter(self._matrices)))

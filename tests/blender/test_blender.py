@@ -317,6 +317,36 @@ def test_simulate_images_match_backend(fresh, tmp_path, backend):
             assert not (tmp_path / "out" / "simulate").exists()
 
 
+def test_simulate_without_a_working_device_runs_on_the_host(fresh, tmp_path, monkeypatch):
+    """Every OpenCL build made to fail: the panel's status names the host path and the fix,
+    and Simulate (backend OpenCL) gives the device's images from the assembled matrices."""
+    pytest.importorskip("scipy")
+    bpy = fresh
+    from flame_tomography.addon import checks, results, sync
+    from flame_tomography.backend import opencl_model
+    from flame_tomography.backend.simulate import simulate
+    d = Scene.load(SMALL3).to_dict()
+    d["phantom"]["supersample"] = 1
+    ref, _ = simulate(Scene.from_dict(d))                       # on the device where one works
+    scene = bpy.context.scene
+    bpy.ops.flametomo.load_sample_scene(name=SMALL3.stem)
+    sync.volume_object(scene).flametomo.volume.supersample = 1
+    scene.flametomo.backend = "opencl"
+    scene.flametomo.output_dir = str(tmp_path / "out")
+    monkeypatch.setenv(opencl_model.FAIL_BUILDS_ENV, "all")
+    try:
+        ok, text = checks.opencl_status(refresh=True)
+        assert not ok and "runs on the host" in text and "pocl-opencl-icd" in text
+        assert bpy.ops.flametomo.simulate() == {"FINISHED"}
+        for ob in sync.camera_objects(scene):
+            name = sync.model_name(ob)
+            got = results.image_to_array(bpy.data.images[f"{name}.sim"])
+            np.testing.assert_allclose(got, ref[name], rtol=0, atol=1e-5 * float(ref[name].max()))
+    finally:
+        monkeypatch.delenv(opencl_model.FAIL_BUILDS_ENV)
+        checks.opencl_status(refresh=True)
+
+
 def test_import_images(fresh, tmp_path):
     bpy = fresh
     from flame_tomography.addon import results, sync
