@@ -13,6 +13,7 @@ runs on the host (the cameras' assembled matrices, ``system.SystemModel``).
 from __future__ import annotations
 
 import ctypes
+import functools
 import hashlib
 import json
 import os
@@ -141,6 +142,7 @@ def describe(dev) -> str:
     return f"{dev.name.strip()} ({dev.platform.name.strip()}, driver {dev.driver_version.strip()})"
 
 
+@functools.lru_cache(maxsize=1)
 def _sources_digest() -> str:
     h = hashlib.sha256()
     for f in sorted(KERNEL_DIR.glob("*.cl")):

@@ -321,11 +321,15 @@ class ReconstructionProblem:
 
     def _compute(self) -> dict:
         """The device the solver's arrays live on, or the host (and why)."""
-        from ..opencl_model import in_use
+        from ..opencl_model import HOST, in_use
         queue = getattr(self.arrays, "queue", None)
         if queue is not None:
             return in_use(queue=queue)
-        return {"device": "host", "why": "the chosen back-end's arrays are on the host"}
+        used = in_use()
+        if used["device"] == HOST:
+            return used
+        return {"device": HOST, "why": "the cameras' operators and the solver's arrays run on the host (the "
+                                       "back-end's choice: assembled matrices with scipy, or the reference)"}
 
     def warnings(self) -> list[str]:
         """What makes this problem degenerate, for report.json (``problem.warnings``): the
