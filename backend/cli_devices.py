@@ -97,14 +97,14 @@ def cmd_devices(args) -> int:
     if table["problem"]:
         print(table["problem"])
     for r in table["devices"]:
-        t = f"{r['product_s'] * 1e3:8.1f} ms" if r["product_s"] is not None else "       -   "
         print(f"[{r['index']}] {r['type']} {r['name']} ({r['platform']}, driver {r['driver']}, {r['units']} units, "
               f"{r['memory_gib']:.1f} GiB): {r['probe']}")
-        print(f"      forward+adjoint of a 96² camera on 24³ voxels: {t.strip()}")
+        if r["ok"] and r["product_s"] is not None:
+            print(f"      forward+adjoint of a 96² camera on 24³ voxels: {r['product_s'] * 1e3:.1f} ms")
     h = table["host"]
-    t = f"{h['product_s'] * 1e3:.1f} ms" if h["product_s"] is not None else "-"
-    print(f"[host] assembled matrices on {h['threads']} threads: forward+adjoint of the same camera {t} "
-          f"(after its assembly, cached)")
+    timed = f": forward+adjoint of the same camera {h['product_s'] * 1e3:.1f} ms (after its assembly, cached)" \
+        if h["product_s"] is not None else ""
+    print(f"[host] assembled matrices on {h['threads']} threads{timed}")
     used = table["used"]
     print(f"used: {used['device']} — {used['why']}")
     if args.json is not None:

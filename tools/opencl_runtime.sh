@@ -22,8 +22,10 @@ fi
 case "$choice" in
     distro)
         echo "opencl: installing the distribution's PoCL (pocl-opencl-icd)"
-        { apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq pocl-opencl-icd; } \
-            || echo "opencl: apt-get could not install pocl-opencl-icd" ;;
+        log=$(mktemp)
+        { apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq pocl-opencl-icd; } >"$log" 2>&1 \
+            || { tail -n 5 "$log"; echo "opencl: apt-get could not install pocl-opencl-icd"; }
+        rm -f "$log" ;;
     intel)
         echo "opencl: installing Intel's OpenCL CPU runtime into the venv (pip install .[intel-cpu])"
         "$PY" -m pip install --quiet -e ".[intel-cpu]" || echo "opencl: pip could not install the Intel runtime" ;;
