@@ -22,8 +22,7 @@ def fresh(bpy):
 
 @pytest.fixture(scope="module")
 def backend(bpy):
-    from flame_tomography.addon import checks
-    return "opencl" if checks.opencl_status()[0] else "numpy"
+    return "opencl"          # the add-on's default: on the host where no OpenCL device works (with scipy)
 
 
 @pytest.fixture

@@ -115,7 +115,6 @@ def _buffer(img) -> np.ndarray:
 
 def test_sim_image_shows_what_cycles_renders(bpy, case, tmp_path):
     sc, fine, x, model = case
-    from flame_tomography.addon import checks
     from flame_tomography.backend.io import write_vdb
     np.save(tmp_path / "blobs.npy", x)                          # the phantom the add-on simulates
     assert write_vdb(tmp_path / "blobs.vdb", x, fine.voxel_size, fine.center, grid_name=cycles_render.GRID)
@@ -123,7 +122,7 @@ def test_sim_image_shows_what_cycles_renders(bpy, case, tmp_path):
     bpy.ops.wm.read_homefile(use_empty=True, use_factory_startup=True)
     cycles_render.setup_scene(bpy, sc, "side", tmp_path / "blobs.vdb", min(fine.voxel_size), SAMPLES, 0, STEP)
     scene = bpy.context.scene
-    scene.flametomo.backend = "opencl" if checks.opencl_status()[0] else "numpy"
+    scene.flametomo.backend = "opencl"      # on the host where no OpenCL device works
     scene.flametomo.output_dir = str(tmp_path / "out")
     assert bpy.ops.flametomo.simulate() == {"FINISHED"}
     sim = _buffer(bpy.data.images["side.sim"])
