@@ -19,7 +19,7 @@ from mathutils import Matrix, Vector
 
 from ..backend import schema
 from ..backend.scene import SceneError
-from . import paths, sync
+from . import jobs, paths, sync
 from .units import to_units
 
 TARGET_OBJECT = "Calibration Target"
@@ -73,6 +73,10 @@ class FLAMETOMO_OT_calibrate_cameras(bpy.types.Operator):
                            description="Folder of <camera>.png|tif|exr showing the target in the pose of [target]")
     intrinsics: BoolProperty(name="Intrinsics", default=False,
                              description="Also the detector distance and offset, from every pose of the target")
+
+    @classmethod
+    def poll(cls, context):
+        return not jobs.refuse_while_running(cls, "its set-up (the cameras this moves)")
 
     def execute(self, context):
         from ..backend.calibration import calibrate_cameras, load_target
@@ -166,11 +170,16 @@ class FLAMETOMO_OT_calibrate_white(bpy.types.Operator):
     target_distance: FloatProperty(name="Target Distance", min=0.0, default=0.0, precision=2,
                                    description="The target plane's distance in front of the main lens (mm); 0: no "
                                                "target")
-    filter_glob: StringProperty(default="*.tif;*.tiff;*.png;*.exr", options={"HIDDEN"})
+    filter_glob: StringProperty(default="*.tif;*.tiff;*.png;*.exr", options={"HIDDEN"},
+                                description="Files the browser shows")
 
     @classmethod
     def description(cls, context, properties):
         return white_calibration_missing() or cls.__doc__
+
+    @classmethod
+    def poll(cls, context):
+        return not jobs.refuse_while_running(cls, "its set-up (the camera settings this changes)")
 
     def execute(self, context):
         scene = context.scene

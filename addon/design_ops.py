@@ -58,7 +58,9 @@ class EvaluateJob(jobs.Job):
         self.scene, self.out_dir = scene, Path(out_dir)
         self.points, self.blur_pixels = points, blur_pixels
         self.backend, self.device = backend, device
-        super().__init__(2 * points + 4)
+        # the footprints are the steps known at the start: the backend raises the total by the
+        # solves once it has grouped the points (a total said is never taken back)
+        super().__init__(points)
 
     @classmethod
     def from_blender(cls, bl_scene):
@@ -72,7 +74,16 @@ class EvaluateJob(jobs.Job):
         s = bl_scene.flametomo
         backend, device = jobs._backend_args(bl_scene)
         return cls(scene, jobs.output_dir(bl_scene) / "design", s.design_points, s.design_blur_pixels,
-                   backend, device)
+                   backend, device).bind(bl_scene)
+
+    def phase(self, message):
+        """Footprints (cheap, one per point), then the solves (two per group of points, each a
+        conjugate-gradient run): during the footprints the solves are not timed yet, so the
+        time left is a lower bound; their number is known (and the total grows to it) once
+        the points are grouped."""
+        if message.startswith("footprint"):
+            return "footprint", False
+        return "solve", True
 
     def work(self):
         from ..backend import design
@@ -222,6 +233,13 @@ class OptimizeJob(jobs.Job):
         self.backend, self.device = backend, device
         super().__init__(budget + confirm + 1)
 
+    def phase(self, message):
+        """The search's cheap evaluations, then ``confirm`` full predictions (each far dearer):
+        while searching, the time left is a lower bound."""
+        if message == "confirm":
+            return "confirm", True
+        return "search", self.kw["confirm"] == 0
+
     def work(self):
         from ..backend.placement import optimize
         backend = "auto" if self.backend == "opencl" else self.backend
@@ -257,19 +275,20 @@ class FLAMETOMO_OT_optimize_placement(_JobOperator, bpy.types.Operator):
     move: StringProperty(name="Cameras", default="",
                          description="Cameras to move, comma-separated (empty: the selected model cameras)")
     on: EnumProperty(name="On", items=(("ring", "Ring", "Azimuth about the vertical, elevation kept"),
-                                       ("cap", "Sphere cap", "Azimuth and elevation")))
+                                       ("cap", "Sphere cap", "Azimuth and elevation")),
+                     description="Where the cameras may move")
     min_separation: FloatProperty(name="Min separation", default=10.0, min=0.0, max=179.0,
                                   description="Smallest angle between a moved camera's viewing direction and "
                                               "any other's (°)")
     budget: IntProperty(name="Budget", default=40, min=1, description="Cheap evaluations of the search")
-    metric: EnumProperty(name="Metric", items=_metric_items)
+    metric: EnumProperty(name="Metric", items=_metric_items, description="What the search makes smallest")
     confirm: IntProperty(name="Confirm", default=2, min=0,
                          description="Best candidates the full prediction confirms (besides the start)")
 
     @classmethod
     def poll(cls, context):
         if not have_scipy():
-            cls.poll_message_set(f"needs scipy, which this Blender's Python lacks: {SCIPY_FIX}")
+            jobs.poll_message(cls, f"needs scipy, which this Blender's Python lacks: {SCIPY_FIX}")
             return False
         return super().poll(context)
 
@@ -286,7 +305,7 @@ class FLAMETOMO_OT_optimize_placement(_JobOperator, bpy.types.Operator):
         check_request(scene, move, self.on, self.budget, self.metric, self.min_separation)
         backend, device = jobs._backend_args(bl_scene)
         return OptimizeJob(scene, move, self.on, self.min_separation, self.budget, self.metric, self.confirm,
-                           backend, device)
+                           backend, device).bind(bl_scene)
 
 
 # -- panel ---------------------------------------------------------------------------------------

@@ -27,20 +27,33 @@ def _redraw(context):
                 area.tag_redraw()
 
 
-class _AddOperator:
-    """Adds objects to the set-up's collection and selects them: in Object Mode (an Edit Mode
-    is left first, as Blender's Add menu does), and only while that collection is in the view
-    layer (a new object there could not be selected)."""
+class _Locked:
+    """``poll`` refuses while a job runs that uses what the operator changes (``uses``), with
+    the reason in the tooltip, as Blender greys out what would change a render in progress."""
+
+    uses = "its set-up (cameras, volume, scene file)"
 
     @classmethod
     def poll(cls, context):
+        return not jobs.refuse_while_running(cls, cls.uses)
+
+
+class _AddOperator:
+    """Adds objects to the set-up's collection and selects them: in Object Mode (an Edit Mode
+    is left first, as Blender's Add menu does), and only while that collection is in the view
+    layer (a new object there could not be selected); not while a job runs."""
+
+    @classmethod
+    def poll(cls, context):
+        if jobs.refuse_while_running(cls, "its set-up (cameras, volume, scene file)"):
+            return False
         mode = context.mode
         if mode != "OBJECT" and not mode.startswith("EDIT"):
-            cls.poll_message_set(f"switch to Object Mode first (now {mode.replace('_', ' ').title()})")
+            jobs.poll_message(cls, f"switch to Object Mode first (now {mode.replace('_', ' ').title()})")
             return False
         why = sync.collection_unusable(context.view_layer, sync.COLLECTION)
         if why:
-            cls.poll_message_set(why[0].upper() + why[1:])
+            jobs.poll_message(cls, why[0].upper() + why[1:])
             return False
         return True
 
@@ -62,7 +75,8 @@ class FLAMETOMO_OT_add_camera(_AddOperator, bpy.types.Operator):
     bl_label = "Add Camera"
     bl_options = {"REGISTER", "UNDO"}
 
-    kind: EnumProperty(name="Kind", items=CAMERA_KIND_ITEMS, default=CAMERA_KIND_ITEMS[0][0])
+    kind: EnumProperty(name="Kind", items=CAMERA_KIND_ITEMS, default=CAMERA_KIND_ITEMS[0][0],
+                       description="The camera model: single lens or plenoptic (with a microlens array)")
     name: StringProperty(name="Name", default="", description="Object name (default: from the kind)")
 
     def add(self, context):
@@ -98,6 +112,25 @@ def _sample_items():
 SAMPLE_ITEMS = _sample_items()
 
 
+def default_cube(scene):
+    """The General template's 2 m "Cube" (a mesh of 8 vertices, not part of the set-up) while
+    it is shown and encloses the volume box, else None: it would hide the set-up in the
+    viewport and, rendered, wall in every camera."""
+    from mathutils import Vector
+    vol = sync.volume_object(scene)
+    if vol is None:
+        return None
+    centre = vol.matrix_world.translation
+    for ob in scene.objects:
+        if (ob.type != "MESH" or not ob.name.startswith("Cube") or ob.flametomo.role != "NONE"
+                or len(ob.data.vertices) != 8 or (ob.hide_render and ob.hide_viewport)):
+            continue
+        corners = [ob.matrix_world @ Vector(c) for c in ob.bound_box]
+        if all(min(c[i] for c in corners) < centre[i] < max(c[i] for c in corners) for i in range(3)):
+            return ob
+    return None
+
+
 def _load(op, context, path, replace=True, sample=False):
     try:
         sc = Scene.load(path)
@@ -119,16 +152,20 @@ def _load(op, context, path, replace=True, sample=False):
         context.scene.camera = cams[0]
     op.report({"INFO"}, f"loaded {Path(path).name}: {len(sc.cameras)} camera(s), volume "
                         f"{'×'.join(map(str, sc.volume.shape))}")
+    cube = default_cube(context.scene)
+    if cube is not None:
+        cube.hide_viewport = cube.hide_render = True
+        op.report({"INFO"}, f"hid the default {cube.name!r}: it enclosed the set-up (show it again in the Outliner)")
     return {"FINISHED"}
 
 
-class FLAMETOMO_OT_load_sample_scene(bpy.types.Operator):
+class FLAMETOMO_OT_load_sample_scene(_Locked, bpy.types.Operator):
     """Build one of the sample scenes shipped with the extension (replaces the current set-up)"""
     bl_idname = "flametomo.load_sample_scene"
     bl_label = "Load Sample Scene"
     bl_options = {"REGISTER", "UNDO"}
 
-    name: EnumProperty(name="Sample", items=SAMPLE_ITEMS)
+    name: EnumProperty(name="Sample", items=SAMPLE_ITEMS, description="The sample scene file to build")
 
     def execute(self, context):
         path = sync.SAMPLE_DIR / f"{self.name}.toml"
@@ -138,27 +175,30 @@ class FLAMETOMO_OT_load_sample_scene(bpy.types.Operator):
         return _load(self, context, path, sample=True)
 
 
-class FLAMETOMO_OT_import_scene(bpy.types.Operator, ImportHelper):
+class FLAMETOMO_OT_import_scene(_Locked, bpy.types.Operator, ImportHelper):
     """Build the cameras and the volume of a scene file (TOML, millimetres)"""
     bl_idname = "flametomo.import_scene"
     bl_label = "Import Scene File"
     bl_options = {"REGISTER", "UNDO"}
 
     filename_ext = ".toml"
-    filter_glob: StringProperty(default="*.toml", options={"HIDDEN"})
+    filter_glob: StringProperty(default="*.toml", options={"HIDDEN"}, description="Files the browser shows")
     replace: BoolProperty(name="Replace", default=True, description="Remove the current cameras and volume first")
 
     def execute(self, context):
         return _load(self, context, self.filepath, self.replace)
 
 
-class FLAMETOMO_OT_export_scene(bpy.types.Operator, ExportHelper):
-    """Write the cameras, the volume and the reconstruction settings as a scene file (TOML, millimetres)"""
+class FLAMETOMO_OT_export_scene(_Locked, bpy.types.Operator, ExportHelper):
+    """Write the cameras, the volume and the reconstruction settings as a scene file (TOML, millimetres);
+    it becomes the set-up's scene file"""
     bl_idname = "flametomo.export_scene"
     bl_label = "Export Scene File"
+    bl_options = {"REGISTER", "UNDO"}           # the scene's Scene file setting: one undo step
+    uses = "its scene file"
 
     filename_ext = ".toml"
-    filter_glob: StringProperty(default="*.toml", options={"HIDDEN"})
+    filter_glob: StringProperty(default="*.toml", options={"HIDDEN"}, description="Files the browser shows")
 
     def execute(self, context):
         path = Path(self.filepath)
@@ -184,18 +224,18 @@ class _JobOperator:
 
     @classmethod
     def poll(cls, context):
-        job = jobs.active()
-        return job is None or not job.running
+        return not jobs.refuse_while_running(cls, "the compute device (one job at a time)")
 
     def make_job(self, context):
         raise NotImplementedError
 
     def _make(self, context):
         try:
-            return self.make_job(context)
+            job = self.make_job(context)
         except (SceneError, ValueError, RuntimeError, OSError) as e:
             self.report({"ERROR"}, str(e))
             return None
+        return job if job.setup is not None else job.bind(context.scene)
 
     def execute(self, context):
         job = self._make(context)
@@ -204,7 +244,7 @@ class _JobOperator:
         job.run()
         reports = job.finish(context)
         _report_all(self, reports)
-        return {"CANCELLED"} if job.state == "failed" else {"FINISHED"}
+        return {"CANCELLED"} if job.state in ("failed", "discarded") else {"FINISHED"}
 
     def invoke(self, context, event):
         job = self._make(context)
@@ -237,7 +277,7 @@ class _JobOperator:
         self._timer = None
         _report_all(self, job.finish(context))
         _redraw(context)
-        return {"CANCELLED"} if job.state == "failed" else {"FINISHED"}
+        return {"CANCELLED"} if job.state in ("failed", "discarded") else {"FINISHED"}
 
     def cancel(self, context):
         if self._timer is not None:
@@ -270,14 +310,20 @@ class FLAMETOMO_OT_reconstruct(_JobOperator, bpy.types.Operator):
 
 
 class FLAMETOMO_OT_cancel_job(bpy.types.Operator):
-    """Stop the running simulation or reconstruction (a reconstruction keeps its last iterate)"""
+    """Stop the running job after its current step (a reconstruction keeps its last iterate)"""
     bl_idname = "flametomo.cancel_job"
     bl_label = "Cancel"
 
     @classmethod
     def poll(cls, context):
-        job = jobs.active()
-        return job is not None and job.running
+        job = jobs.running()
+        if job is None:
+            jobs.poll_message(cls, "no job is running")
+            return False
+        if job.progress.cancelled:
+            jobs.poll_message(cls, f"{job.title} is stopping already: it ends after its current step")
+            return False
+        return True
 
     def execute(self, context):
         jobs.active().cancel()
@@ -314,16 +360,21 @@ def _read_with_blender(path, channel=None, colour_default=None):
     return np.ascontiguousarray(rgb[..., index])
 
 
-class FLAMETOMO_OT_import_images(bpy.types.Operator, ImportHelper):
+class FLAMETOMO_OT_import_images(_Locked, bpy.types.Operator, ImportHelper):
     """Import measured camera images (EXR, TIFF, PNG): files named after a camera go to that camera,
     or pick the camera; with no file chosen, the images named in the cameras' measurement settings"""
     bl_idname = "flametomo.import_images"
     bl_label = "Import Camera Images"
     bl_options = {"REGISTER", "UNDO"}
 
-    filter_glob: StringProperty(default="*.exr;*.tif;*.tiff;*.png", options={"HIDDEN"})
-    files: CollectionProperty(type=bpy.types.OperatorFileListElement, options={"HIDDEN", "SKIP_SAVE"})
-    directory: StringProperty(subtype="DIR_PATH", options={"HIDDEN", "SKIP_SAVE"})
+    uses = "its images"
+
+    filter_glob: StringProperty(default="*.exr;*.tif;*.tiff;*.png", options={"HIDDEN"},
+                                description="Files the browser shows")
+    files: CollectionProperty(type=bpy.types.OperatorFileListElement, options={"HIDDEN", "SKIP_SAVE"},
+                              description="The image files chosen")
+    directory: StringProperty(subtype="DIR_PATH", options={"HIDDEN", "SKIP_SAVE"},
+                              description="The folder of the files chosen")
     camera: StringProperty(name="Camera", default="",
                            description="Camera the (single) file belongs to; empty: match file names")
 
@@ -413,11 +464,18 @@ class FLAMETOMO_OT_keep_results(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
+        if jobs.refuse_while_running(cls, "the output folder"):
+            return False
         obs = results.result_objects(context.scene, "RESULT")
         if not obs:
+            jobs.poll_message(cls, "no finished reconstruction to keep: Reconstruct first")
             return False
         here = paths.output_dir(context.scene) / "reconstruction"
-        return results.result_file(obs[0]).parent != here
+        if results.result_file(obs[0]).parent == here:
+            jobs.poll_message(cls, f"the reconstruction's files are in the output folder already "
+                                   f"({paths.describe(here)})")
+            return False
+        return True
 
     def execute(self, context):
         from ..backend.io import FileFormatError
@@ -439,6 +497,13 @@ class FLAMETOMO_OT_render_through(bpy.types.Operator):
 
     camera: StringProperty(name="Camera", description="The model camera (object name); empty: the active one")
 
+    @classmethod
+    def poll(cls, context):
+        if not sync.camera_objects(context.scene):
+            jobs.poll_message(cls, "no model camera in the scene: add a camera or load a set-up")
+            return False
+        return True
+
     def execute(self, context):
         ob = context.scene.objects.get(self.camera) if self.camera else sync.camera_for(context.active_object)
         if ob is None or ob.flametomo.role != "CAMERA":
@@ -455,10 +520,11 @@ class FLAMETOMO_OT_render_through(bpy.types.Operator):
         return {"FINISHED"}
 
 
-class FLAMETOMO_OT_check_opencl(bpy.types.Operator):
+class FLAMETOMO_OT_check_opencl(_Locked, bpy.types.Operator):
     """Look for OpenCL devices again (after installing a driver)"""
     bl_idname = "flametomo.check_opencl"
     bl_label = "Check OpenCL"
+    uses = "the compute device"
 
     def execute(self, context):
         ok, text = checks.opencl_status(refresh=True)
@@ -466,7 +532,7 @@ class FLAMETOMO_OT_check_opencl(bpy.types.Operator):
         return {"FINISHED"}
 
 
-class FLAMETOMO_OT_sync(bpy.types.Operator):
+class FLAMETOMO_OT_sync(_Locked, bpy.types.Operator):
     """Re-sync the Blender cameras, microlens arrays and the volume box with the model
     (after changing the unit scale)"""
     bl_idname = "flametomo.sync"
@@ -483,7 +549,14 @@ class FLAMETOMO_OT_view_image(bpy.types.Operator):
     bl_idname = "flametomo.view_image"
     bl_label = "View Image"
 
-    image: StringProperty(name="Image")
+    image: StringProperty(name="Image", description="The image (its name in the file) to show")
+
+    @classmethod
+    def poll(cls, context):
+        if not len(bpy.data.images):
+            jobs.poll_message(cls, "no images yet: Simulate, Preview or Import Camera Images first")
+            return False
+        return True
 
     def execute(self, context):
         img = bpy.data.images.get(self.image)

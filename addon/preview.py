@@ -18,7 +18,7 @@ import time
 import bpy
 
 from ..backend.scene import SceneError
-from . import results, sync
+from . import jobs, results, sync
 
 DEBOUNCE_S = 0.4
 SUFFIX = ".preview"
@@ -101,6 +101,10 @@ class FLAMETOMO_OT_preview(bpy.types.Operator):
                                      description="The model camera to show (object name); empty: the active one, "
                                                  "else the scene camera")
 
+    @classmethod
+    def poll(cls, context):
+        return not jobs.refuse_while_running(cls, "the compute device (one job at a time)")
+
     def execute(self, context):
         scene = context.scene
         try:
@@ -135,13 +139,16 @@ def note_change(scene, now=None) -> None:
 def live_tick(now=None) -> float | None:
     """The timer's step: once edits paused for ``DEBOUNCE_S``, preview the scene that changed
     (errors are printed: a half-built set-up must not stop the timer).  Returns the seconds
-    to the next check, None when nothing is pending (the timer ends)."""
+    to the next check, None when nothing is pending (the timer ends).  While a job runs the
+    preview waits for it (one job at a time on the device)."""
     since, name = _pending["since"], _pending["scene"]
     if since is None:
         return None
     now = time.monotonic() if now is None else now
     if now - since < DEBOUNCE_S:
         return DEBOUNCE_S - (now - since)
+    if jobs.running() is not None:          # one job at a time: preview once it has finished
+        return 1.0
     _pending.update(since=None, scene=None)
     scene = bpy.data.scenes.get(name) if name else None
     if scene is not None and scene.flametomo.live_preview:

@@ -258,6 +258,10 @@ class FLAMETOMO_PG_scene(bpy.types.PropertyGroup):
     design_budget: IntProperty(name="Budget", default=40, min=1, description="Cheap evaluations of the search")
     design_confirm: IntProperty(name="Confirm", default=2, min=0,
                                 description="Best candidates the full prediction confirms (besides the start)")
+    setup_token: StringProperty(name="Set-up token", default="", options={"HIDDEN"},
+                                description="New whenever the set-up is replaced (a sample loaded, a scene "
+                                            "file imported): a job's result goes only into the set-up it was "
+                                            "made from")
     design_summary: StringProperty(name="Design summary", default="", options={"HIDDEN"},
                                    description="The last Evaluate Set-up's summary (JSON)")
     live_preview: BoolProperty(name="Live Preview", default=False,

@@ -108,7 +108,8 @@ def _emission_material(name, vmax):
     """Emission only: the grid value mapped from [cut, 1] x ``vmax`` to [0, 1]
     (``flametomo_cut``), coloured by a flame ramp and times ``flametomo_scale``
     (``update_material`` sets both)."""
-    mat = bpy.data.materials.new(name)          # a new one: an earlier result keeps its own
+    mat = bpy.data.materials.new(name)          # a new one: an earlier result keeps its own (replacing
+    #                                             sets the earlier one aside and removes it with it)
     if bpy.app.version < (5, 0, 0):
         mat.use_nodes = True
     nt = mat.node_tree
@@ -301,10 +302,7 @@ def update_isosurfaces(scene):
         ob = existing.pop(slot, None)
         if fraction <= 0:
             if ob is not None:
-                me = ob.data
-                bpy.data.objects.remove(ob, do_unlink=True)
-                if me.users == 0:
-                    bpy.data.meshes.remove(me)
+                sync._remove_object(ob)         # with its mesh and material, which nothing else uses
             continue
         if ob is None:
             name = f"{vol_ob.name} isosurface {slot + 1}"
@@ -324,7 +322,7 @@ def update_isosurfaces(scene):
         ob.modifiers["Isosurface"].threshold = float(fraction) * vmax
         ob.name = f"{vol_ob.name} {fraction * 100:g}%"
     for ob in existing.values():
-        bpy.data.objects.remove(ob, do_unlink=True)
+        sync._remove_object(ob)
 
 
 # -----------------------------------------------------------------------------

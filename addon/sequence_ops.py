@@ -53,7 +53,7 @@ class ReconstructSequenceJob(jobs.Job):
             raise SceneError(f"Reconstruct Sequence needs Dask, which this Blender's Python lacks: {DASK_FIX}")
         scene = sync.scene_from_blender(bl_scene)
         backend, device = jobs._backend_args(bl_scene)
-        return cls(scene, jobs.output_dir(bl_scene) / "sequence", backend, device)
+        return cls(scene, jobs.output_dir(bl_scene) / "sequence", backend, device).bind(bl_scene)
 
     def work(self):
         from ..backend.sequence import reconstruct_sequence
@@ -142,7 +142,12 @@ class FLAMETOMO_OT_load_sequence(bpy.types.Operator, ImportHelper):
     bl_label = "Load Sequence"
     bl_options = {"REGISTER", "UNDO"}
     filename_ext = ".json"
-    filter_glob: StringProperty(default="sequence.json;recon_*.vdb", options={"HIDDEN"})
+    filter_glob: StringProperty(default="sequence.json;recon_*.vdb", options={"HIDDEN"},
+                                description="Files the browser shows")
+
+    @classmethod
+    def poll(cls, context):
+        return not jobs.refuse_while_running(cls, "the result it would replace")
 
     def execute(self, context):
         path = Path(self.filepath)

@@ -117,11 +117,17 @@ def replacing(objects):
     it runs (renamed out of the new ones' way, their role cleared), removed when it succeeds,
     and put back as they were when it fails (what it made is removed, ``all_or_nothing``)."""
     saved = [(ob, ob.name, ob.data.name if ob.data is not None else None, ob.flametomo.role) for ob in objects]
+    # materials only the replaced objects use step aside too, so the new ones get their names
+    mats = {m.as_pointer(): m for ob in objects if ob.data is not None
+            for m in getattr(ob.data, "materials", ()) if m is not None and m.users == 1}
+    mat_names = [(m, m.name) for m in mats.values()]
     for ob, name, data_name, _ in saved:
         ob.name = f"{name}.replaced"
         if data_name is not None:
             ob.data.name = f"{data_name}.replaced"
         ob.flametomo.role = "NONE"
+    for m, name in mat_names:
+        m.name = f"{name}.replaced"
     try:
         with all_or_nothing():
             yield
@@ -130,6 +136,8 @@ def replacing(objects):
             ob.name, ob.flametomo.role = name, role
             if data_name is not None:
                 ob.data.name = data_name
+        for m, name in mat_names:
+            m.name = name
         raise
     for ob, *_ in saved:
         _remove_object(ob)
@@ -717,14 +725,20 @@ def sync_all(scene):
 
 
 def _remove_object(ob):
+    """Remove ``ob``, its data when nothing else uses it, and then that data's materials
+    when nothing else uses them (no orphans left behind)."""
     data = ob.data
     bpy.data.objects.remove(ob, do_unlink=True)
     if data is not None and data.users == 0:
+        mats = [m for m in getattr(data, "materials", ()) if m is not None]
         for kind, coll in ((bpy.types.Mesh, bpy.data.meshes), (bpy.types.Camera, bpy.data.cameras),
                            (bpy.types.Volume, bpy.data.volumes)):
             if isinstance(data, kind):
                 coll.remove(data)
                 break
+        for m in {m.as_pointer(): m for m in mats}.values():
+            if m.users == 0:
+                bpy.data.materials.remove(m)
 
 
 def remove_setup(scene):
@@ -750,10 +764,27 @@ def default_pose(scene, kind) -> tuple[list, list, list]:
 
 def build_scene(scene, sc: Scene, replace=True):
     """Objects for the backend scene ``sc`` in the Blender ``scene``; ``replace``: instead of
-    the current set-up.  All or nothing (``replacing``)."""
+    the current set-up.  All or nothing (``replacing``).  A new set-up token
+    (``setup_token``): a job made from the set-up before does not bring its result in."""
     old = [ob for role in ("MLA", "CAMERA", "VOLUME") for ob in objects_with_role(scene, role)] if replace else []
     with replacing(old):
         _build(scene, sc)
+        new_setup_token(scene)
+
+
+def setup_token(scene) -> str:
+    """The scene's set-up token (made on first use): which set-up a job was made from."""
+    s = scene.flametomo
+    if not s.setup_token:
+        s.setup_token = new_setup_token(scene)
+    return s.setup_token
+
+
+def new_setup_token(scene) -> str:
+    """A new set-up token for ``scene`` (its set-up was replaced)."""
+    import uuid
+    scene.flametomo.setup_token = uuid.uuid4().hex
+    return scene.flametomo.setup_token
 
 
 def _build(scene, sc: Scene):

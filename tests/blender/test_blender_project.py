@@ -315,10 +315,11 @@ def test_failures_leave_nothing_half_made(fresh, monkeypatch, tmp_path):
 def test_operators_make_one_undo_step_each(bpy):
     """The bpy module keeps no undo stack (no window), so the operators' options are what can
     be checked: every operator that changes the file is one undo step (Simulate and
-    Reconstruct: their images, objects and materials with it); the others change nothing."""
+    Reconstruct: their images, objects and materials with it; Export: the Scene file setting);
+    the others change nothing."""
     from flame_tomography.addon import ops
-    changes = {"add_camera", "add_volume", "load_sample_scene", "import_scene", "simulate", "reconstruct",
-               "import_images", "keep_results", "sync", "render_through"}
+    changes = {"add_camera", "add_volume", "load_sample_scene", "import_scene", "export_scene", "simulate",
+               "reconstruct", "import_images", "keep_results", "sync", "render_through"}
     for cls in ops.CLASSES:
         name = cls.bl_idname.split(".")[1]
         if name in changes:
