@@ -8,9 +8,14 @@ never touches ``bpy``), and is finished in the main thread again
 modal timer; scripts and headless tests, where timers never fire, call
 ``run`` or ``start``/``wait`` and then ``finish`` themselves.
 
-Only one job runs at a time (``active()``).  ``cancel()`` asks the backend to
-stop at the next step; a cancelled reconstruction still returns its last
-iterate, which ``finish`` loads like a finished one.
+Only one job runs at a time (``active()``), and while it runs the operators
+that would change what it reads refuse in their ``poll`` with the reason
+(``refuse_while_running``).  A job notes the set-up it was made from (``bind``:
+the scene and its set-up token); ``finish`` brings the result into that set-up
+only, and says so in one line where it was replaced.  ``cancel()`` asks the
+backend to stop at the next step; a cancelled reconstruction still returns its
+last iterate, which ``finish`` loads like a finished one.  ``status()`` gives
+the time left from measured step times (``estimate``).
 """
 from __future__ import annotations
 
@@ -87,15 +92,16 @@ def setup_identity(bl_scene) -> tuple[str, str]:
 
 
 def setup_scene(identity):
-    """The Blender scene of ``identity`` if it is still there with the same set-up, else None."""
+    """The Blender scene of ``identity`` if it is still there with the same set-up (renamed
+    meanwhile: the one scene with that set-up), else None."""
     name, token = identity
     try:
-        scene = bpy.data.scenes.get(name)
+        scenes = list(bpy.data.scenes)
     except (AttributeError, ReferenceError):
         return None
-    if scene is None or getattr(scene.flametomo, "setup_token", "") != token:
-        return None
-    return scene
+    same = [sc for sc in scenes if getattr(sc.flametomo, "setup_token", "") == token]
+    named = [sc for sc in same if sc.name == name]
+    return named[0] if named else (same[0] if len(same) == 1 else None)
 
 
 class _SceneContext:

@@ -63,6 +63,7 @@ class _AddOperator:
             with sync.all_or_nothing():
                 ob = self.add(context)
                 sync.select_only(context, ob)
+                sync.setup_token(context.scene)     # made with the set-up: in its undo step
         except (SceneError, ValueError, RuntimeError) as e:
             self.report({"ERROR"}, f"{self.bl_label}: {e}; nothing was added")
             return {"CANCELLED"}

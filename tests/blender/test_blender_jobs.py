@@ -136,6 +136,13 @@ def test_a_result_is_not_loaded_into_a_replaced_setup(fresh, quick):
     assert job.state == "done", reports
     assert results.result_objects(scene, "RESULT") and not results.result_objects(other, "RESULT")
 
+    # a scene renamed while its job ran is still its set-up
+    job = jobs.ReconstructJob.from_blender(scene)
+    job.run()
+    scene.name = "Renamed"
+    reports = job.finish(SimpleNamespace(scene=other))
+    assert job.state == "done", reports
+
 
 def test_progress_time_left_from_measured_steps_and_totals_never_go_down(bpy):
     """``jobs.estimate`` with a fake clock: the set-up before the first step does not count
