@@ -44,13 +44,19 @@ def clear():
 def preview(bl_scene, cameras=None):
     """Preview ``cameras`` (object or model names; default all) of the Blender scene; returns
     the backend ``Preview``.  Bad set-ups raise ``SceneError`` (one line)."""
+    from ..backend.opencl_model import OpenCLUnavailable
     from ..backend.resources import ResourceError
     scene = sync.scene_from_blender(bl_scene)
     s = bl_scene.flametomo
     try:
         result = session(s.backend, s.device).preview(scene, cameras)
-    except (ResourceError, ValueError) as e:
+    except (ResourceError, ValueError, OpenCLUnavailable) as e:
         raise SceneError(str(e)) from None
+    except Exception as e:                   # a driver that fails after its probe passed
+        if type(e).__module__.split(".")[0] != "pyopencl":
+            raise
+        raise SceneError(f"the OpenCL device failed ({' '.join(str(e).split())[:200]}); Check OpenCL probes the "
+                         f"devices again, or set Device to 'host'") from None
     for name in result.changed:
         img = results.array_to_image(name + SUFFIX, result.images[name])
         img["flametomo_preview_s"] = result.timings["total_s"]

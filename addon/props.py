@@ -209,12 +209,13 @@ class FLAMETOMO_PG_object(bpy.types.PropertyGroup):
 
 
 class FLAMETOMO_PG_scene(bpy.types.PropertyGroup):
-    backend: EnumProperty(name="Backend", items=(("opencl", "OpenCL", "OpenCL device (GPU or CPU); fast"),
+    backend: EnumProperty(name="Backend", items=(("opencl", "OpenCL", "OpenCL device (GPU or CPU), fast; where "
+                                                  "none works, the cameras' assembled matrices on the host"),
                                                  ("numpy", "NumPy", "Float64 reference on the CPU; slow")),
                           description="Where the camera model runs")
     device: StringProperty(name="Device", default="",
-                           description="OpenCL device: 'cpu', 'gpu', an index or a name fragment "
-                                       "(empty: a GPU if present, else the CPU)")
+                           description="OpenCL device: 'cpu', 'gpu', an index, a name fragment or 'host' "
+                                       "(empty: the first device whose probe passes, GPUs first)")
     output_dir: StringProperty(name="Output folder", subtype="DIR_PATH", default="", options=PATH_OPTIONS,
                                description="Where images and reconstructions are written "
                                            "(empty: next to the .blend file, else a temporary folder)")
