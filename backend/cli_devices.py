@@ -1,5 +1,6 @@
 """``flame-tomography devices``: every OpenCL platform and device with its probe result,
-its driver and the time of one small forward+adjoint product, the host path beside them,
+its driver and the time of one small forward+adjoint product (timed by the probe), the host
+path beside them,
 and which one the other verbs use and why (README "OpenCL devices").
 
     flame-tomography devices [--reprobe] [--no-timing] [--json FILE] [--require]
@@ -9,10 +10,7 @@ to install a runtime); the table is printed either way.
 """
 from __future__ import annotations
 
-import time
 from pathlib import Path
-
-import numpy as np
 
 from . import opencl_model as ocl
 
@@ -28,40 +26,10 @@ def add_parser(sub):
                                    "them; and which one is used and why.")
     d.add_argument("--reprobe", action="store_true", help="build the kernels again on every device (after a "
                                                           "driver update, the cache is already skipped)")
-    d.add_argument("--no-timing", action="store_true", help="probe only, time no product")
+    d.add_argument("--no-timing", action="store_true", help="leave out the timings (and the host path's assembly)")
     d.add_argument("--json", type=Path, default=None, help="also write the table as JSON to this file")
     d.add_argument("--require", action="store_true", help="exit status 1 when no OpenCL device works")
     d.set_defaults(func=cmd_devices)
-
-
-def _timed_model():
-    from .assembled import _probe_scene
-    from .scene import Scene
-    scene = Scene.from_dict(_probe_scene())
-    return scene.camera(TIMED_CAMERA), scene.volume
-
-
-def product_seconds(device, repeats: int = 3) -> float:
-    """Best time of one forward plus adjoint of the timing camera on ``device`` (an OpenCL
-    device, or None for the host path's assembled matrix, its assembly not counted)."""
-    from .system import HOST, SystemModel
-    cam, grid = _timed_model()
-    if device is None:
-        A = SystemModel(cam, grid, backend="opencl", device=ocl.HOST, check_memory=False)
-        assert A.backend == HOST
-    else:
-        A = SystemModel(cam, grid, device=device, check_memory=False)
-    rng = np.random.default_rng(0)
-    x = rng.random(A.volume_shape).astype(np.float32)
-    y = rng.random(A.image_shape).astype(np.float32)
-    A.adjoint(A.forward(x))                      # builds, compiles, assembles: not timed
-    best = float("inf")
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        A.forward(x)
-        A.adjoint(y)
-        best = min(best, time.perf_counter() - t0)
-    return best
 
 
 def device_table(reprobe: bool = False, timing: bool = True) -> dict:
@@ -79,12 +47,10 @@ def device_table(reprobe: bool = False, timing: bool = True) -> dict:
         row = {"index": i, "name": dev.name.strip(), "platform": dev.platform.name.strip(),
                "driver": dev.driver_version.strip(), "type": kind, "units": int(dev.max_compute_units),
                "memory_gib": float(dev.global_mem_size) / 2 ** 30, "probe": result.line(),
-               "ok": result.ok, "product_s": None}
-        if result.ok and timing:
-            row["product_s"] = product_seconds(dev)
+               "ok": result.ok, "product_s": result.product_s if timing else None}
         rows.append(row)
     from .assembled import host_threads
-    host = {"name": "host", "threads": host_threads(), "product_s": product_seconds(None) if timing else None}
+    host = {"name": "host", "threads": host_threads(), "product_s": ocl.product_seconds(ocl.HOST) if timing else None}
     used = ocl.in_use()
     return {"devices": rows, "host": host, "used": used, "problem": problem}
 

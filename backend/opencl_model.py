@@ -7,7 +7,8 @@ A device is probed before it is used: the project's programs (camera, solver and
 kernels) are built on it once per platform, device, driver and kernel source, and the
 outcome is kept in ``devices.json`` in the cache folder.  A driver that cannot compile for
 this processor (an old PoCL on a new CPU) is skipped with one warning and the next device
-is tried, GPUs first.  Where none works, ``working_device`` answers None and the product
+is tried.  Of the devices that pass, GPUs come first, then the fastest at one small product
+timed by the probe.  Where none works, ``working_device`` answers None and the product
 runs on the host (the cameras' assembled matrices, ``system.SystemModel``).
 """
 from __future__ import annotations
@@ -39,7 +40,7 @@ DEVICE_ENV = "FLAME_TOMO_DEVICE"
 #: compiler that does not know the processor would, so the host path is exercised on any machine
 FAIL_BUILDS_ENV = "FLAME_TOMO_FAIL_BUILDS"
 #: the layout of devices.json (entries of another layout are probed again)
-PROBE_FORMAT = 1
+PROBE_FORMAT = 2
 
 
 class OpenCLUnavailable(RuntimeError):
@@ -128,6 +129,7 @@ class Probe:
     ok: bool
     message: str = ""              # the compiler's (or driver's) first error line
     seconds: float = 0.0           # building the programs, when it was done
+    product_s: float | None = None  # one forward+adjoint of the timing camera (``product_seconds``)
     cached: bool = False           # from devices.json, not built now
 
     def line(self) -> str:
@@ -189,14 +191,15 @@ def probe(dev, use_cache: bool = True) -> Probe:
     entry = _read_probes().get(key) if use_cache else None
     if isinstance(entry, dict) and entry.get("format") == PROBE_FORMAT:
         result = Probe(bool(entry.get("ok")), str(entry.get("message", "")), float(entry.get("seconds", 0.0)),
-                       cached=True)
+                       entry.get("product_s"), cached=True)
     else:
         t0 = time.perf_counter()
         try:
             with warnings.catch_warnings():     # a driver's remarks on a build that succeeds
                 warnings.simplefilter("ignore", getattr(_cl(), "CompilerWarning", UserWarning))
                 _build_programs(dev)
-            result = Probe(True, seconds=time.perf_counter() - t0)
+                built = time.perf_counter() - t0
+                result = Probe(True, seconds=built, product_s=product_seconds(dev))
         except Exception as e:           # noqa: BLE001 - any build or run failure rules the device out
             _CONTEXTS.pop(dev.int_ptr, None)
             result = Probe(False, _first_error(e), time.perf_counter() - t0)
@@ -216,7 +219,8 @@ def forget_probes() -> None:
 def _store_probe(key: str, result: Probe) -> None:
     from .io import OutputError, write_json
     table = _read_probes()
-    table[key] = {"format": PROBE_FORMAT, "ok": result.ok, "message": result.message, "seconds": result.seconds}
+    table[key] = {"format": PROBE_FORMAT, "ok": result.ok, "message": result.message, "seconds": result.seconds,
+                  "product_s": result.product_s}
     try:
         _probe_file().parent.mkdir(parents=True, exist_ok=True)
         write_json(_probe_file(), table)
@@ -240,10 +244,34 @@ def _build_programs(dev) -> None:
         raise RuntimeError("error: a kernel returned wrong values (a 4³ transpose)")
 
 
-def _ordered(devices):
-    """GPUs first, then the rest, each in the loader's order."""
-    cl = _cl()
-    return sorted(devices, key=lambda d: 0 if d.type & cl.device_type.GPU else 1)
+#: the camera the probe times: the automatic choice's probe single-lens camera (96², 8² cells, 24³ voxels)
+TIMED_CAMERA = "single"
+
+
+def product_seconds(device, repeats: int = 3) -> float:
+    """Best time of one forward plus adjoint of the timing camera on ``device`` (an OpenCL
+    device, or ``HOST`` for the host path's assembled matrix, its assembly not counted)."""
+    from .assembled import _probe_scene
+    from .scene import Scene
+    from .system import SystemModel
+    scene = Scene.from_dict(_probe_scene())
+    camera = scene.camera(TIMED_CAMERA)
+    A = SystemModel(camera, scene.volume, device=device, check_memory=False)
+    rng = np.random.default_rng(0)
+    x = rng.random(A.volume_shape).astype(np.float32)
+    y = rng.random(A.image_shape).astype(np.float32)
+    A.adjoint(A.forward(x))                      # builds, compiles, assembles: not timed
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        A.forward(x)
+        A.adjoint(y)
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def _kind(dev) -> int:
+    return 0 if dev.type & _cl().device_type.GPU else 1
 
 
 _WARNED: set = set()
@@ -282,9 +310,10 @@ def _matching(devices, spec: str):
 
 
 def choose_device(spec=None):
-    """The device to run on: ``spec`` None (``$FLAME_TOMO_DEVICE``, else the first device whose
-    probe passes, GPUs first), 'gpu', 'cpu', an index into ``list_devices()`` or a fragment of
-    a device name (the first matching device that passes).  ``OpenCLUnavailable`` when no
+    """The device to run on: ``spec`` None (``$FLAME_TOMO_DEVICE``, else of the devices whose
+    probe passes the GPUs, then the fastest at the probe's product), 'gpu', 'cpu', an index
+    into ``list_devices()`` or a fragment of a device name (of the matching devices that pass,
+    the same order).  ``OpenCLUnavailable`` when no
     device (of those named) passes its probe, or ``spec`` is 'host'."""
     spec = _spec(spec)
     if spec.lower() == HOST:
@@ -292,15 +321,18 @@ def choose_device(spec=None):
     devices = list_devices()
     if not devices:
         raise OpenCLUnavailable(NO_PLATFORM_HELP)
-    candidates = _ordered(devices) if not spec else _matching(devices, spec)
-    failed = []
+    candidates = devices if not spec else _matching(devices, spec)
+    failed, working = [], []
     for dev in candidates:
         result = probe(dev)
         if result.ok:
-            return dev
+            working.append((_kind(dev), result.product_s if result.product_s is not None else float("inf"), dev))
+            continue
         if not spec:
             _skip(dev, result)
         failed.append(f"{describe(dev)}: {result.message}")
+    if working:                       # GPUs first, then the fastest of the probe's product
+        return min(working, key=lambda w: w[:2])[2]
     what = f"the OpenCL device {spec!r}" if spec else "no OpenCL device"
     raise OpenCLUnavailable(f"{what} cannot build the project's kernels ({'; '.join(failed)}); {INSTALL_HELP}"
                             + ("" if spec else f", or --device {HOST}"))
@@ -352,7 +384,7 @@ def in_use(device=None, queue=None) -> dict:
     if dev is None:
         return {"device": HOST, "why": host_line()}
     return {"device": describe(dev), "why": f"named ({_spec(device)!r})" if _spec(device) else
-            "the first device whose probe passes, GPUs first"}
+            "of the devices whose probe passes, GPUs first, then the fastest"}
 
 
 _I, _F = np.int32, np.float32

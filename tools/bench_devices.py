@@ -2,8 +2,9 @@
 OpenCL device this machine lists (with its probe result) and the host path, one forward+adjoint
 of each camera of the small problem (``bench --problem small``, matrix-free on a device; the
 assembled matrix on the host, its assembly timed apart), and the 40³ set-up's time to a flame
-(``bench.issue_scene``: simulated images to the volume with ``backend = "auto"``, 20 iterations)
-in a fresh process on an empty matrix cache and again on the filled one.  A benchmark, not a test.
+(``bench.issue_scene``: simulated images to the volume, 20 iterations) in a fresh process with
+``backend = "auto"`` on an empty matrix cache and again on the filled one, and on a device
+matrix-free (``backend = "opencl"``).  A benchmark, not a test.
 
     python tools/bench_devices.py [--iterations 20] [--json docs/bench_devices.json]
 """
@@ -29,13 +30,13 @@ with np.load(sys.argv[2]) as z:
     images = {k: z[k] for k in z.files}
 st = dataclasses.replace(scene.reconstruction, iterations=int(sys.argv[3]))
 t0 = time.perf_counter()
-res = solver.reconstruct(scene, images, settings=st)
+res = solver.reconstruct(scene, images, settings=st, backend=sys.argv[4])
 wall = time.perf_counter() - t0
 from flame_tomography.backend.assembled import wait_for_cache_writes
 wait_for_cache_writes()
 print(json.dumps({"to_volume_s": wall, "process_s": time.perf_counter() - t_start,
-                  "choices": {k: v["backend"] for k, v in res.info["problem"]["operators"].items()},
-                  "compute": res.info["problem"]["compute"]["device"]}))
+                  "choices": {k: v["backend"] for k, v in res.info["operators"].items()},
+                  "compute": res.info["compute"]["device"]}))
 """
 
 
@@ -91,17 +92,36 @@ def main(argv=None) -> int:
             row["small"] = small_products(spec)
             cache = work / f"cache-{spec}"
             env = dict(os.environ, FLAME_TOMO_DEVICE=spec, FLAME_TOMOGRAPHY_CACHE=str(cache))
-            for label in ("empty cache", "cached"):
+            runs_of = [("empty cache", "auto"), ("cached", "auto")] + ([] if spec == ocl.HOST else
+                                                                      [("matrix-free", "opencl")])
+            for label, backend in runs_of:
                 out = subprocess.run([sys.executable, "-c", CHILD, str(work / "scene.json"), str(work / "images.npz"),
-                                      str(args.iterations)], env=env, capture_output=True, text=True, check=True)
+                                      str(args.iterations), backend], env=env, capture_output=True, text=True)
+                if out.returncode != 0:
+                    raise SystemExit(f"{name}, {label}: {out.stderr[-2000:]}")
                 row[f"flame_{label}"] = json.loads(out.stdout.strip().splitlines()[-1])
         rows.append(row)
         print(json.dumps(row), flush=True)
+    print(table(rows))
     import platform
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
     write_json(args.json, {"machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
                            "commit": commit, "iterations": args.iterations, "rows": rows})
     return 0
+
+
+def table(rows) -> str:
+    """The benchmarks page's table: one row per device and the host path."""
+    def s(v):
+        return "-" if v is None else f"{v:.2f}"
+    lines = ["| device | probe | small: plenoptic / left / right fwd+adj (s) | 40³ auto, empty cache (s) | "
+             "40³ auto, cached (s) | 40³ matrix-free (s) |", "|---|---|---|---|---|---|"]
+    for r in rows:
+        small = r.get("small")
+        cams = " / ".join(f"{v['product_s']:.3f}" for v in small.values()) if small else "-"
+        flame = [r.get(f"flame_{k}", {}).get("to_volume_s") for k in ("empty cache", "cached", "matrix-free")]
+        lines.append(f"| {r['device']} | {r['probe']} | {cams} | {s(flame[0])} | {s(flame[1])} | {s(flame[2])} |")
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":

@@ -29,12 +29,13 @@ def _fake(name, kind, pointer):
 
 @pytest.fixture
 def fake_devices(monkeypatch, tmp_path):
-    """A GPU whose compiler does not know the processor, then a CPU that works; builds counted."""
+    """A GPU whose compiler does not know the processor, then two CPUs that work, the second
+    faster; builds counted."""
     monkeypatch.setenv("FLAME_TOMOGRAPHY_CACHE", str(tmp_path))
     monkeypatch.delenv(ocl.DEVICE_ENV, raising=False)
     monkeypatch.delenv(ocl.FAIL_BUILDS_ENV, raising=False)
     pytest.importorskip("pyopencl")
-    devices = [_fake("Broken GPU", GPU, 1), _fake("Good CPU", CPU, 2)]
+    devices = [_fake("Broken GPU", GPU, 1), _fake("Slow CPU", CPU, 2), _fake("Good CPU", CPU, 3)]
     built = []
 
     def build(dev):
@@ -44,6 +45,7 @@ def fake_devices(monkeypatch, tmp_path):
                                "error: unknown target CPU 'generic'\nDevice Broken GPU failed to build the program")
     monkeypatch.setattr(ocl, "list_devices", lambda: devices)
     monkeypatch.setattr(ocl, "_build_programs", build)
+    monkeypatch.setattr(ocl, "product_seconds", lambda dev: {"Slow CPU": 0.3, "Good CPU": 0.1}[dev.name])
     ocl.forget_probes()
     yield devices, built
     ocl.forget_probes()
@@ -52,18 +54,27 @@ def fake_devices(monkeypatch, tmp_path):
 def test_a_device_whose_build_fails_is_skipped_with_one_warning(fake_devices, tmp_path):
     devices, built = fake_devices
     with pytest.warns(ocl.DeviceWarning) as caught:
-        assert ocl.choose_device() is devices[1]
+        assert ocl.choose_device() is devices[2]          # of the CPUs that work, the faster
     lines = [str(w.message) for w in caught]
     assert len(lines) == 1 and "Broken GPU" in lines[0] and "unknown target CPU 'generic'" in lines[0]
-    assert built == ["Broken GPU", "Good CPU"]            # the GPU first
+    assert built == ["Broken GPU", "Slow CPU", "Good CPU"]
     table = json.loads((tmp_path / "devices.json").read_text())
-    assert sorted(e["ok"] for e in table.values()) == [False, True]
+    assert sorted(e["ok"] for e in table.values()) == [False, True, True]
+    assert sorted(e["product_s"] or 0 for e in table.values()) == [0, 0.1, 0.3]
     # a new process: the outcome is read, nothing is built again, and the known failure is quiet
     ocl.forget_probes()
     with warnings.catch_warnings():
         warnings.simplefilter("error", ocl.DeviceWarning)
-        assert ocl.choose_device() is devices[1]
-    assert built == ["Broken GPU", "Good CPU"]
+        assert ocl.choose_device() is devices[2]
+    assert built == ["Broken GPU", "Slow CPU", "Good CPU"]
+
+
+def test_a_working_gpu_comes_before_a_faster_cpu(fake_devices, monkeypatch):
+    devices, _ = fake_devices
+    devices[0].name = "Good GPU"                          # its build works now
+    monkeypatch.setattr(ocl, "product_seconds", lambda dev: {"Slow CPU": 0.3, "Good CPU": 0.1, "Good GPU": 1.0}
+                        [dev.name])
+    assert ocl.choose_device() is devices[0]
 
 
 def test_a_named_device_that_fails_is_an_error(fake_devices):
@@ -72,6 +83,7 @@ def test_a_named_device_that_fails_is_an_error(fake_devices):
     with pytest.raises(ocl.OpenCLUnavailable, match="cannot build"):
         ocl.working_device("gpu")
     assert ocl.choose_device("cpu").name == "Good CPU"
+    assert ocl.choose_device("slow").name == "Slow CPU"
     with pytest.raises(ocl.OpenCLUnavailable, match="no OpenCL device matches"):
         ocl.choose_device("no-such-device-xyz")
 
