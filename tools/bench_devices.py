@@ -103,11 +103,25 @@ def main(argv=None) -> int:
         rows.append(row)
         print(json.dumps(row), flush=True)
     print(table(rows))
-    import platform
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
-    write_json(args.json, {"machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
+    write_json(args.json, {"machine": f"{cpu_name()}, {os.cpu_count()} cores",
                            "commit": commit, "iterations": args.iterations, "rows": rows})
     return 0
+
+
+def cpu_name() -> str:
+    """The processor's model name and family (/proc/cpuinfo), else the machine type."""
+    import platform
+    info = {}
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            key, _, value = line.partition(":")
+            info.setdefault(key.strip(), value.strip())
+    except OSError:
+        pass
+    if "model name" in info:
+        return f"{info['model name']} (CPU family {info.get('cpu family', '?')})"
+    return platform.processor() or platform.machine()
 
 
 def table(rows) -> str:
