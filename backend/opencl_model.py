@@ -285,7 +285,8 @@ def _skip(dev, result: Probe) -> None:
         return
     _WARNED.add(key)
     warnings.warn(f"OpenCL device {describe(dev)} skipped: it cannot build the project's kernels "
-                  f"({result.message}); the next device is tried", DeviceWarning, stacklevel=4)
+                  f"({result.message}); the next device is tried (to use this one, update its driver; "
+                  f"`flame-tomography devices` lists them all)", DeviceWarning, stacklevel=4)
 
 
 def _spec(spec) -> str:
