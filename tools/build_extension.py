@@ -10,8 +10,8 @@ Blender 4.2 to 5.0 run Python 3.11, Blender 5.1 and later Python 3.13; a compile
 wheel works with one of them, and Blender refuses an extension whose wheels do not
 match its Python.  So for each ABI (``ABIS``):
 
-1. ``pip download --only-binary=:all: --python-version X.Y --abi cpXY`` pyopencl, OpenCV and
-   its dependencies for linux-x64, windows-x64 and macos-arm64 into
+1. ``pip download --only-binary=:all: --python-version X.Y --abi cpXY`` pyopencl, scipy, OpenCV
+   and their dependencies for linux-x64, windows-x64 and macos-arm64 into
    ``wheels/<abi>/`` (not numpy: Blender ships it), plus, on Linux, the PoCL CPU
    OpenCL runtime (``pocl-binary-distribution``, ~58 MB; ``--no-pocl`` leaves it out),
    so the extension has an OpenCL device even without a GPU driver.
@@ -46,7 +46,7 @@ MANIFEST = ROOT / "blender_manifest.toml"
 PLATFORMS = {
     "linux-x64": ["manylinux_2_28_x86_64", "manylinux_2_17_x86_64", "manylinux2014_x86_64"],
     "windows-x64": ["win_amd64"],
-    "macos-arm64": ["macosx_11_0_arm64"],
+    "macos-arm64": ["macosx_11_0_arm64", "macosx_12_0_arm64"],   # scipy's arm64 wheels want macOS 12
 }
 # Python ABI -> its Python and the Blender versions of its zips (blender_version_max: the
 # first version not supported; the last one, the newest Blender the tests ran on, + 1)
@@ -267,6 +267,21 @@ def build(out_dir=None, download=True, split=True, platforms=None, pocl=True, wh
     return zips
 
 
+DOCS = Path(__file__).resolve().parents[1] / "docs" / "blender.md"
+
+
+def update_docs_sizes(zips, docs: Path = DOCS) -> None:
+    """Rewrite the size column of the docs' table of zips (``| `name.zip` | Blender | size |``)
+    from the zips just built; rows of zips not built keep their size."""
+    sizes = {Path(z).name: Path(z).stat().st_size for z in zips}
+    lines = docs.read_text().splitlines(keepends=True)
+    for i, line in enumerate(lines):
+        m = re.match(r"\| `([^`]+\.zip)` \| ([^|]+) \| [^|]+ \|\s*$", line)
+        if m and m.group(1) in sizes:
+            lines[i] = f"| `{m.group(1)}` | {m.group(2).strip()} | {sizes[m.group(1)] / 1e6:.1f} MB |\n"
+    docs.write_text("".join(lines))
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", default=None, help="output folder (default: dist/)")
@@ -280,13 +295,18 @@ def main(argv=None) -> int:
     p.add_argument("--wheel", action="append", default=[], metavar="FILE.whl",
                    help="bundle this local wheel instead of downloading (repeatable)")
     p.add_argument("--validate-only", action="store_true", help="validate the manifest and stop")
+    p.add_argument("--update-docs", action="store_true",
+                   help="write the built zips' sizes into docs/blender.md's table of zips")
     args = p.parse_args(argv)
     try:
         if args.validate_only:
             validate()
             return 0
-        build(args.out, download=not args.no_download, split=not args.no_split, platforms=args.platform,
-              pocl=not args.no_pocl, wheels_dir=args.wheels_dir, local_wheels=args.wheel or None, abis=args.abi)
+        zips = build(args.out, download=not args.no_download, split=not args.no_split, platforms=args.platform,
+                     pocl=not args.no_pocl, wheels_dir=args.wheels_dir, local_wheels=args.wheel or None,
+                     abis=args.abi)
+        if args.update_docs:
+            update_docs_sizes(zips)
     except BuildError as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
