@@ -149,3 +149,23 @@ def _pixels(img):
     px = np.empty(img.size[0] * img.size[1] * img.channels, np.float32)
     img.pixels.foreach_get(px)
     return px.reshape(img.size[1], img.size[0], img.channels)[::-1, :, 0].copy()
+
+
+def check_operators(bpy, addon):
+    """Each FLAMETOMO operator of ``addon`` (the add-on package: the development or an installed
+    copy): its own ``poll``, a description (the tooltip), a description on every property; the
+    ones that change the file are one undo step."""
+    root = addon.__name__.rsplit(".addon", 1)[0]
+    ops = [cls for cls in addon.CLASSES if issubclass(cls, bpy.types.Operator)]
+    assert len(ops) >= 21
+    no_undo = {"cancel_job", "check_opencl", "view_image"}        # change no Blender data
+    for cls in ops:
+        name = cls.bl_idname.split(".")[1]
+        assert any("poll" in vars(c) for c in cls.__mro__ if c.__module__.startswith(root)), name
+        rna = getattr(bpy.ops.flametomo, name).get_rna_type()
+        assert rna.description.strip(), name
+        for prop in rna.properties:
+            if prop.identifier != "rna_type":
+                assert prop.description.strip(), f"{name}.{prop.identifier}"
+        if name not in no_undo:
+            assert {"REGISTER", "UNDO"} <= set(getattr(cls, "bl_options", ())), name

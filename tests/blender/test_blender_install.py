@@ -140,12 +140,13 @@ def test_build_install_enable_run(bpy_module, tmp_path):
         op_cls = bpy.types.FLAMETOMO_OT_load_sample_scene
         assert op_cls.__module__.startswith(module)
         assert Path(sys.modules[module].__file__).resolve().is_relative_to(user_dir.resolve())
+        from blender_helpers import check_operators, first_session
+        check_operators(bpy, sys.modules[module + ".addon"])   # the installed copy's operators, guarded
         # the bundled wheel is importable
         probe = importlib.import_module("flametomo_probe")
         assert probe.VALUE == 42
         # the walk-through of docs/blender.md with the installed copy: add a volume and a camera,
         # load a sample, add a camera, simulate, reconstruct, save, reopen, render
-        from blender_helpers import first_session
         done = first_session(bpy, tmp_path / "session", backend=backend_name())
         assert done["added"] == ["CAMERA", "MLA", "VOLUME"]
         assert sorted(done["images"]) == ["fourth.sim", "left.sim", "plenoptic.sim", "right.sim"]

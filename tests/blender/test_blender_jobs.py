@@ -7,36 +7,16 @@ import threading
 from types import SimpleNamespace
 
 import pytest
-from blender_helpers import SMALL3
+from blender_helpers import SMALL3, check_operators
 
 pytestmark = pytest.mark.blender
-
-
-def _operators(bpy):
-    from flame_tomography import addon
-    return [cls for cls in addon.CLASSES if issubclass(cls, bpy.types.Operator)]
-
-
-def _own_poll(cls) -> bool:
-    return any("poll" in vars(c) for c in cls.__mro__ if c.__module__.startswith("flame_tomography"))
 
 
 def test_every_operator_has_poll_a_description_and_described_properties(bpy):
     """Each FLAMETOMO operator: its own ``poll``, a description (the tooltip), a description
     on every property; the ones that change the file are one undo step."""
-    ops = _operators(bpy)
-    assert len(ops) >= 21
-    no_undo = {"cancel_job", "check_opencl", "view_image"}        # change no Blender data
-    for cls in ops:
-        name = cls.bl_idname.split(".")[1]
-        assert _own_poll(cls), name
-        rna = getattr(bpy.ops.flametomo, name).get_rna_type()
-        assert rna.description.strip(), name
-        for prop in rna.properties:
-            if prop.identifier != "rna_type":
-                assert prop.description.strip(), f"{name}.{prop.identifier}"
-        if name not in no_undo:
-            assert {"REGISTER", "UNDO"} <= set(getattr(cls, "bl_options", ())), name
+    from flame_tomography import addon
+    check_operators(bpy, addon)
 
 
 def _refusal(op, **kw) -> str:
