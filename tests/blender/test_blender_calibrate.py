@@ -11,11 +11,15 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "calibration"))
 
+from blender_helpers import have_oiio
+
 pytestmark = pytest.mark.blender
 
 
 def test_calibrate_cameras_moves_the_cameras_and_shows_the_target(fresh, tmp_path):
     pytest.importorskip("cv2")
+    if not have_oiio():
+        pytest.skip("the target's renders are read as image files: Blender 4.2/4.3 have no OpenImageIO")
     from calib_setup import BOARD, nominal_dict, render_all, target_table, true_dict, write_target
 
     from flame_tomography.addon import calibrate, sync

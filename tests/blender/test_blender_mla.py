@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from blender_helpers import have_oiio
 
 pytestmark = pytest.mark.blender
 
@@ -113,6 +114,8 @@ def test_calibrate_from_white_image(fresh, tmp_path, request):
     the white image with the fitted centres is a packed image; all survive saving, moving the
     folder and reopening."""
     pytest.importorskip("scipy")
+    if not have_oiio():
+        pytest.skip("the raw camera's test images are TIFFs: Blender 4.2/4.3 have no OpenImageIO")
     import shutil
 
     from flame_tomography.addon import calibrate, sync
@@ -171,6 +174,8 @@ def test_calibrate_from_white_image(fresh, tmp_path, request):
 @pytest.mark.parametrize("bad", ["wrong size", "no lattice"])
 def test_calibrate_from_bad_white_image_is_one_message(fresh, tmp_path, bad):
     pytest.importorskip("scipy")
+    if not have_oiio():
+        pytest.skip("the raw camera's test images are TIFFs: Blender 4.2/4.3 have no OpenImageIO")
     import sys
     from pathlib import Path
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))

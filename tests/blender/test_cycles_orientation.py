@@ -16,6 +16,7 @@ import cycles_render
 import numpy as np
 import pytest
 import scenes
+from blender_helpers import have_oiio
 
 from flame_tomography.backend import Scene
 from flame_tomography.backend.measurements import to_upright
@@ -23,7 +24,9 @@ from flame_tomography.backend.schema import ORIENTATIONS
 from flame_tomography.backend.simulate import image_volume
 
 pytestmark = [pytest.mark.blender,
-              pytest.mark.skipif(importlib.util.find_spec("bpy") is None, reason="needs the bpy module")]
+              pytest.mark.skipif(importlib.util.find_spec("bpy") is None, reason="needs the bpy module"),
+              pytest.mark.skipif(importlib.util.find_spec("bpy") is not None and not have_oiio(),
+                                 reason="Cycles' renders are read with OpenImageIO, which Blender 4.2/4.3 lack")]
 
 NSD_LIMIT = 1e-2
 SAMPLES, STEP = 32, 0.5          # ~2 s of Cycles on 2 cores
