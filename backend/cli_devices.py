@@ -1,7 +1,6 @@
 """``flame-tomography devices``: every OpenCL platform and device with its probe result,
 its driver and the time of one small forward+adjoint product (timed by the probe), the host
-path beside them,
-and which one the other verbs use and why (README "OpenCL devices").
+path beside them, and which one the other verbs use and why (README "OpenCL devices").
 
     flame-tomography devices [--reprobe] [--no-timing] [--json FILE] [--require]
 
@@ -14,9 +13,6 @@ from pathlib import Path
 
 from . import opencl_model as ocl
 
-#: the camera of the timing: the automatic choice's probe single-lens camera (96², 8² cells, 24³ volume)
-TIMED_CAMERA = "single"
-
 
 def add_parser(sub):
     d = sub.add_parser("devices", help="list the OpenCL devices, probe each, time a small product, say which is used",
@@ -24,8 +20,8 @@ def add_parser(sub):
                                    "on it (probed once per driver, kept in the cache folder), its driver, and "
                                    "the seconds of one small forward+adjoint product; the host path beside "
                                    "them; and which one is used and why.")
-    d.add_argument("--reprobe", action="store_true", help="build the kernels again on every device (after a "
-                                                          "driver update, the cache is already skipped)")
+    d.add_argument("--reprobe", action="store_true", help="build the kernels again on every device (a new "
+                                                          "driver is probed by itself)")
     d.add_argument("--no-timing", action="store_true", help="leave out the timings (and the host path's assembly)")
     d.add_argument("--json", type=Path, default=None, help="also write the table as JSON to this file")
     d.add_argument("--require", action="store_true", help="exit status 1 when no OpenCL device works")
