@@ -11,7 +11,6 @@ the solver tests) are shared with ``studies.py``."""
 from __future__ import annotations
 
 import dataclasses
-import sys
 import time
 from pathlib import Path
 
@@ -43,17 +42,11 @@ READ_NOISE = 0.01
 
 def auto_backend(backend: str) -> tuple[str, str]:
     """(reconstruction backend, simulation backend) for the requested one; for 'auto'
-    the solver's own per-camera choice (matrix-free or assembled) with OpenCL simulation when
-    a device works, else assembled matrices on the host and the numpy reference."""
+    the solver's own per-camera choice (matrix-free or assembled) and the OpenCL simulation,
+    both on the host's assembled matrices where no device works (said in one line)."""
     if backend != "auto":
         return backend, backend if backend in ("opencl", "numpy") else "numpy"
-    try:
-        from ..backend.opencl_model import choose_device
-        choose_device(None)
-        return "auto", "opencl"
-    except Exception as e:  # noqa: BLE001 - no OpenCL: fall back, but say so
-        print(f"note: no OpenCL device ({e}); using assembled matrices on the host", file=sys.stderr)
-        return "assembled", "numpy"
+    return "auto", "opencl"
 
 
 def noisy_images(images: dict, peak_photons: float, seed: int = 0) -> tuple[dict, dict]:
