@@ -115,6 +115,10 @@ class EvaluateJob(jobs.Job):
         self.reports.append(("INFO", f"evaluated in {t['total_s']:.1f} s: worst depth FWHM "
                                      f"{self.summary.get('fwhm_depth_worst_mm') or float('nan'):.1f} mm; files in "
                                      f"{paths.describe(self.out_dir)}"))
+        if not have_scipy():                 # the slow path, said with what it costs
+            self.reports.append(("WARNING", "evaluated matrix-free: this Blender's Python has no scipy for the "
+                                            "cameras' assembled matrices (minutes instead of seconds); "
+                                            + SCIPY_FIX))
 
 
 def _design_volume(scene, coll, vdb_path: Path, grid: str, values):
@@ -354,7 +358,8 @@ def draw_panel(layout, context):
         op.on, op.min_separation = s.design_on, s.design_min_separation
         op.budget, op.confirm = s.design_budget, s.design_confirm
         if not have_scipy():
-            box.label(text="Optimize needs scipy (see the operator's message)", icon="INFO")
+            box.label(text="No scipy: Evaluate Set-up and Reconstruct run matrix-free (slow, minutes "
+                           "instead of seconds); Optimize needs it", icon="INFO")
     rows = summary_rows(context.scene)
     if rows:
         col = box.column(align=True)
