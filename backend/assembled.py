@@ -839,7 +839,7 @@ class AssemblyCache:
             path.parent.mkdir(parents=True, exist_ok=True)
         except OSError:
             return None
-        if wait:
+        if wait or not BACKGROUND_WRITES:
             return job()
         with _LOCK:
             running = _WRITES.get(path)
@@ -873,6 +873,9 @@ def _submit(path: Path, job):
     _WRITES[path] = _WRITER[0].submit(job)
 
 
+#: cache files written on a background thread (False: by the thread that built the matrix; a
+#: host application whose main thread must not run beside another Python thread sets it)
+BACKGROUND_WRITES = True
 #: Linux runs the writer thread at idle priority: it then takes only what the solver leaves
 IDLE_WRITER = sys.platform.startswith("linux") and hasattr(os, "SCHED_IDLE")
 
