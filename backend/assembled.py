@@ -1392,7 +1392,19 @@ def _voxel_centres(geo: _FootprintGeometry, limit: int):
     return p, total / len(p)
 
 
+_NNZ_ESTIMATES: dict[tuple[str, bool], float] = {}   # (fingerprint, camera_frame) -> estimate, this process
+
+
 def estimate_nnz(camera, grid, camera_frame: bool = False) -> float:
+    """``_estimate_nnz``, once per camera optics and grid in a process (the choice, the memory
+    checks and the assembly order all ask for it; a large plenoptic camera takes about a second)."""
+    key = (fingerprint(camera, grid), camera_frame)
+    if key not in _NNZ_ESTIMATES:
+        _NNZ_ESTIMATES[key] = _estimate_nnz(camera, grid, camera_frame)
+    return _NNZ_ESTIMATES[key]
+
+
+def _estimate_nnz(camera, grid, camera_frame: bool = False) -> float:
     """Non-zeros of the camera's matrix from its geometry, nothing assembled (milliseconds):
     the voxels fall into ``ESTIMATE_LAYERS`` depth layers; in each, the exact column pattern of
     ``ESTIMATE_SAMPLES`` voxels near the optical axis is found by the entries' own support rules
