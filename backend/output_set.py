@@ -18,18 +18,30 @@ Design (crash-consistent set replacement):
 3. ``commit()``: each staged file is checked (size > 0 and its header re-read: .npy/.npz
    by numpy, images by OpenImageIO, JSON parsed, VDB opened when openvdb exists); then a
    small journal ``.flametomo-commit.json`` (files to move in, files of the old set to
-   remove) is written atomically, the files are renamed into place, the old set's other
-   members are removed, the journal is deleted and the staging folder removed.  SIGINT
-   is deferred while this runs.  A run killed during the renames leaves the journal: the
-   next ``open()`` (or ``recover()``) rolls it forward, so the folder is always either
-   the old complete set or the new complete set once recovered.  A staging folder
-   without a journal is an unfinished run: discarded, except its checkpoint when the
-   next run resumes.
+   remove) is written atomically and the set is replaced in three phases: (1) every old
+   member that is replaced or removed is moved aside into ``.flametomo-backup`` (same file
+   system), (2) the new files are moved in, (3) the backup and the journal are deleted.
+   A rename that fails in (1) or (2) (EPERM on an immutable file, EBUSY, EROFS, ...) rolls
+   back: the new files go back to staging, the old ones back in place, and the
+   ``OutputError`` names the user's file (its final path), the reason, and that the output
+   folder is unchanged.  SIGINT is deferred while this runs.  A run killed during the
+   commit leaves the journal: the next ``open()`` (or ``recover()``) rolls it forward from
+   whatever state the files are in (each step is decided by which of staging, target and
+   backup still hold a name), or back when a rename fails again, so the folder is always
+   either the old complete set or the new complete set once recovered.  A staging folder
+   without a journal is an unfinished run: discarded, except its checkpoint when the next
+   run resumes.
 4. Files in the target that are no member of the set family (a user's notes.txt, a
    sub-folder) are never touched.
 
-``FLAME_TOMO_COMMIT_DELAY_S`` (seconds, a test hook) sleeps between the renames so that
-kill tests can hit the commit.
+Test hooks (environment variables):
+
+* ``FLAME_TOMO_COMMIT_DELAY_S`` (seconds) sleeps after each rename of phase (2) so that
+  kill tests can hit the commit.
+* ``FLAME_TOMO_FAIL_RENAME`` makes renames of phases (1) and (2) fail with EPERM, as on an
+  immutable file: a member's name (e.g. ``mip.png``) fails every rename of that member;
+  ``random:<probability>:<seed>`` fails each rename with that probability (seeded, the
+  same sequence in every commit).  The renames of a roll-back never fail by this hook.
 """
 from __future__ import annotations
 
@@ -37,6 +49,7 @@ import contextlib
 import errno
 import json
 import os
+import random
 import shutil
 import signal
 import socket
@@ -51,6 +64,7 @@ from .io import OutputError
 LOCK = ".flametomo.lock"
 STAGING = ".flametomo-staging"
 JOURNAL = ".flametomo-commit.json"
+BACKUP = ".flametomo-backup"
 PROBE = ".flametomo-probe"
 CHECKPOINT = "checkpoint.npz"
 
@@ -199,38 +213,127 @@ def _acquire_lock(target: Path) -> Path:
 
 # -- recovery ------------------------------------------------------------------------------------
 
-def _apply_journal(target: Path, journal: dict) -> None:
-    staging = target / STAGING
-    for name in journal["move"]:
-        src = staging / name
-        if src.exists():                          # not yet moved
-            (target / name).parent.mkdir(parents=True, exist_ok=True)
-            os.replace(src, target / name)
-            delay = float(os.environ.get("FLAME_TOMO_COMMIT_DELAY_S", "0") or 0)
-            if delay > 0:
-                time.sleep(delay)
+class _Renames:
+    """The forward renames of one commit or recovery, with the ``FLAME_TOMO_FAIL_RENAME`` hook."""
+
+    def __init__(self):
+        spec = os.environ.get("FLAME_TOMO_FAIL_RENAME", "").strip()
+        self.name, self.rng, self.p = None, None, 0.0
+        if spec.startswith("random:"):
+            try:
+                _, p, seed = spec.split(":")
+                self.p, self.rng = float(p), random.Random(int(seed))
+            except ValueError:
+                raise OutputError(f"FLAME_TOMO_FAIL_RENAME={spec!r}: expected a file name or "
+                                  f"random:<probability>:<seed>", None, "bad test hook") from None
+        elif spec:
+            self.name = spec
+        self.delay = float(os.environ.get("FLAME_TOMO_COMMIT_DELAY_S", "0") or 0)
+
+    def __call__(self, src: Path, dst: Path, name: str) -> None:
+        try:
+            if (self.name is not None and name == self.name) or (self.rng is not None
+                                                                  and self.rng.random() < self.p):
+                raise PermissionError(errno.EPERM, os.strerror(errno.EPERM), str(src))
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            os.replace(src, dst)
+        except OSError as e:
+            e.member = name                    # type: ignore[attr-defined]  # the user's file, for the message
+            raise
+
+
+def _roll_forward(target: Path, journal: dict, rename: _Renames) -> None:
+    """Phases (1) and (2) from whatever state the files are in: a name still in staging
+    has not been moved in yet (its old file, if any, goes aside first)."""
+    staging, backup = target / STAGING, target / BACKUP
+    for name in journal["move"]:                                    # (1) the old files aside
+        if (staging / name).exists() and (target / name).exists():
+            rename(target / name, backup / name, name)
     for name in journal["remove"]:
-        with contextlib.suppress(FileNotFoundError):
-            (target / name).unlink()
+        if (target / name).exists():
+            rename(target / name, backup / name, name)
+    for name in journal["move"]:                                    # (2) the new ones in
+        if (staging / name).exists():
+            rename(staging / name, target / name, name)
+            if rename.delay > 0:
+                time.sleep(rename.delay)
     _fsync_dir(target)
+
+
+def _roll_back(target: Path, journal: dict) -> None:
+    """Undo phases (1) and (2): a name no longer in staging was moved in (the new file),
+    a name in the backup is an old file moved aside."""
+    staging, backup = target / STAGING, target / BACKUP
+    for name in journal["move"]:
+        if not (staging / name).exists() and (target / name).exists():
+            (staging / name).parent.mkdir(parents=True, exist_ok=True)
+            os.replace(target / name, staging / name)
+    for name in [*journal["move"], *journal["remove"]]:
+        if (backup / name).exists():
+            (target / name).parent.mkdir(parents=True, exist_ok=True)
+            os.replace(backup / name, target / name)
+    _fsync_dir(target)
+
+
+def _finish(target: Path) -> None:
+    """Phase (3): the backup goes, then the journal (a backup without a journal is stale)."""
+    shutil.rmtree(target / BACKUP, ignore_errors=True)
+    (target / JOURNAL).unlink(missing_ok=True)
+    _fsync_dir(target)
+
+
+def _apply_journal(target: Path, journal: dict) -> None:
+    """Replace the old set by the staged one (the phases of the module docstring); on a
+    failed rename roll back and raise an ``OutputError`` naming the member's final path
+    (``restored`` tells whether the old set is back in place)."""
+    journal = {"move": list(journal.get("move", [])), "remove": list(journal.get("remove", []))}
+    try:
+        _roll_forward(target, journal, _Renames())
+    except OSError as e:
+        member = target / getattr(e, "member", Path(e.filename or "?").name)
+        try:
+            _roll_back(target, journal)
+        except OSError as e2:                 # the journal stays: the next open() tries again
+            err = OutputError(f"{member}: cannot replace ({_reason(e)}), and restoring the old set failed too "
+                              f"({_reason(e2)}); the next run into {target} completes or undoes the "
+                              f"replacement", member, _reason(e))
+            err.restored = False              # type: ignore[attr-defined]
+            raise err from None
+        (target / JOURNAL).unlink(missing_ok=True)
+        shutil.rmtree(target / BACKUP, ignore_errors=True)
+        _fsync_dir(target)
+        err = OutputError(f"{member}: cannot replace ({_reason(e)}); the output folder is unchanged",
+                          member, _reason(e))
+        err.restored = True                   # type: ignore[attr-defined]
+        raise err from None
+    _finish(target)
 
 
 def recover(target, keep_checkpoint: bool = False) -> str | None:
     """Finish or discard what a killed run left in ``target``: a commit journal is rolled
-    forward; a staging folder without a journal is removed (all but its checkpoint when
-    ``keep_checkpoint``).  Call it under the lock (``OutputSet.open`` does).  Returns a
-    note of what was done, or None."""
+    forward (back when a rename fails: ``OutputError``); a staging folder without a journal
+    is removed (all but its checkpoint when ``keep_checkpoint``), as is a stale backup
+    folder.  Call it under the lock (``OutputSet.open`` does).  Returns a note of what was
+    done, or None."""
     target = Path(target)
     journal_path, staging = target / JOURNAL, target / STAGING
     note = None
     if journal_path.exists():
         try:
             journal = json.loads(journal_path.read_text())
-            _apply_journal(target, journal)
-            note = f"{target}: completed the interrupted replacement of {len(journal['move'])} file(s)"
+            n = len(journal["move"])
         except (OSError, ValueError, KeyError, TypeError) as e:
             note = f"{target}: discarded an unreadable commit journal ({e})"
-        journal_path.unlink(missing_ok=True)
+            journal_path.unlink(missing_ok=True)
+        else:
+            try:
+                _apply_journal(target, journal)
+                note = f"{target}: completed the interrupted replacement of {n} file(s)"
+            except OutputError as e:
+                if not getattr(e, "restored", False):
+                    raise
+                note = f"{target}: undid an interrupted replacement, the old set is kept ({e.reason})"
+    shutil.rmtree(target / BACKUP, ignore_errors=True)        # stale: its journal is gone
     for tmp in target.glob(JOURNAL + ".*"):
         tmp.unlink(missing_ok=True)
     if staging.is_dir():
@@ -313,7 +416,7 @@ class OutputSet:
         in it (so that ``--resume`` can continue an interrupted or failed run)."""
         if self.lock is None:
             return
-        with contextlib.suppress(OSError):
+        with contextlib.suppress(OSError, OutputError):
             recover(self.target, keep_checkpoint=True)
         self.lock.unlink(missing_ok=True)
         self.lock = None
@@ -376,8 +479,7 @@ class OutputSet:
                 tmp.unlink(missing_ok=True)
                 raise OutputError(f"{jpath}: cannot write ({_reason(e)}); the output folder is unchanged",
                                   jpath, _reason(e)) from None
-            _apply_journal(self.target, journal)
-            jpath.unlink(missing_ok=True)
+            _apply_journal(self.target, journal)          # rolls back and raises on a failed rename
             shutil.rmtree(self.staging, ignore_errors=True)
         self.committed = True
         return {name: str(self.final_path(name)) for name in self.staged}
