@@ -182,54 +182,96 @@ def figure(results: dict):
     return fig
 
 
+#: the files of a design comparison's set: an older run's design_<scene>.npz/.vdb belong to
+#: it too, so a run with other scenes leaves no stale volume beside a design.json that does
+#: not list it (output_set: wildcard family names)
+DESIGN_FILES = ("design.json", "design.png", "design_*.npz", "design_*.vdb")
+#: the files of a placement search's set (the scene's name completes the first)
+OPTIMIZE_FILES = ("optimize_trace.json",)
+
+
+def _warn(lines) -> None:
+    import sys
+    for w in lines:
+        print(f"warning: {w}", file=sys.stderr, flush=True)
+
+
 def cmd_compare(args) -> int:
     from . import design
-    from .io import atomic_write, write_figure, write_json, write_vdb_grids
+    from .io import write_figure, write_json, write_vdb_grids
+    from .output_set import open_outputs
     from .progress import Progress
+    from .cli_reconstruct import warnings_to_stderr
     from .scene import Scene
+    warnings_to_stderr()
     scenes = [Scene.load(p) for p in args.scenes]          # every file checked before any work
     for p, sc in zip(args.scenes, scenes):
         try:
             design.check_design_scene(sc)
+            design.check_points(sc.volume, args.points)
         except design.SceneError as e:
             raise design.SceneError(f"{p}: {e}") from None
     names = _names(args.scenes)
-    results, columns, report = {}, {}, {}
-    for name, path, sc in zip(names, args.scenes, scenes):
-        prog = Progress(3 * args.points, f"design {name}", enabled=True)     # at most: n footprints, 2n solves
-        try:
-            ev = design.evaluate(sc, args.points, args.blur_pixels, photons=args.photons, progress=prog,
-                                 backend=args.backend, device=args.device)
-        finally:
-            prog.close()
-        vols = ev.volumes()
-        results[name] = (ev, vols)
-        col = ev.summary()
-        col["evaluation_s"] = ev.timings["total_s"]
-        columns[name] = col
-        r = ev.resolution
-        report[name] = {"scene": str(path), "summary": col, "coverage": ev.coverage.summary(),
-                        "points": [{"voxel": [int(v) for v in r.points[i]], "mm": [float(v) for v in r.points_mm[i]],
-                                    "fwhm_mm": _floats(r.fwhm[i]), "equivalent_mm": _floats(r.equivalent[i]),
-                                    "cut": [bool(v) for v in r.cut[i]],
-                                    "fwhm_camera_mm": {c: _float(v[i]) for c, v in r.fwhm_camera.items()},
-                                    "noise_relative": _float(r.noise_relative[i])} for i in range(len(r.points))],
-                        "cg": r.cg, "groups": r.groups, "products": r.products,
-                        "photons_per_unit": ev.photons_per_unit}
-        out = args.out / f"design_{name}.npz"
-        atomic_write(out, lambda tmp, v=vols: _save_npz(tmp, v))
-        vol = sc.volume
-        write_vdb_grids(args.out / f"design_{name}.vdb", vols, vol.voxel_size, vol.center)
-    print(table(columns))
-    write_json(args.out / "design.json", {"settings": {"points": args.points, "blur_pixels": args.blur_pixels,
-                                                       "photons": args.photons, "backend": args.backend},
-                                          "setups": report})
-    fig = figure(results)
-    write_figure(args.out / "design.png", fig)
-    import matplotlib.pyplot as plt
-    plt.close(fig)
-    print(f"results: {args.out / 'design.json'}, maps: {args.out / 'design.png'}, volumes: "
-          f"{args.out}/design_<scene>.npz")
+    # coverage is cheap: a camera (or a set-up) that sees nothing is told before the work
+    covs, notes = {}, {}
+    for name, sc in zip(names, scenes):
+        covs[name] = design.coverage(sc, args.blur_pixels)
+        notes[name] = design.coverage_warnings(covs[name])
+        _warn(f"{name}: {w}" for w in notes[name])
+    if all(c.fractions[1] == 0 for c in covs.values()):
+        raise design.SceneError("no camera of any set-up sees the volume: aim the cameras at it (look_at), or check "
+                                "the [[window]]s they look through")
+    outset = open_outputs(args.out, DESIGN_FILES)            # a folder, writable, locked: before the work
+    out = outset.target
+    try:
+        results, columns, report = {}, {}, {}
+        for name, path, sc in zip(names, args.scenes, scenes):
+            cov = covs[name]
+            if cov.fractions[1] == 0:                         # nothing to predict: coverage only
+                columns[name] = {"cameras": len(sc.cameras), "camera_names": sc.camera_names,
+                                 "seen_by_1": 0.0, "seen_by_2": 0.0, "seen_by_3": 0.0}
+                report[name] = {"scene": str(path), "summary": columns[name], "coverage": cov.summary(),
+                                "points": [], "warnings": notes[name]}
+                vols = {"coverage": cov.count.astype("float32"), "max_angle": cov.max_angle_deg.astype("float32")}
+            else:
+                prog = Progress(3 * args.points, f"design {name}", enabled=True)  # at most: n footprints, 2n solves
+                try:
+                    ev = design.evaluate(sc, args.points, args.blur_pixels, photons=args.photons, progress=prog,
+                                         backend=args.backend, device=args.device, coverage_of=cov)
+                finally:
+                    prog.close()
+                vols = ev.volumes()
+                results[name] = (ev, vols)
+                col = ev.summary()
+                col["evaluation_s"] = ev.timings["total_s"]
+                columns[name] = col
+                r = ev.resolution
+                report[name] = {"scene": str(path), "summary": col, "coverage": cov.summary(),
+                                "points": [{"voxel": [int(v) for v in r.points[i]],
+                                            "mm": [float(v) for v in r.points_mm[i]],
+                                            "fwhm_mm": _floats(r.fwhm[i]), "equivalent_mm": _floats(r.equivalent[i]),
+                                            "cut": [bool(v) for v in r.cut[i]],
+                                            "fwhm_camera_mm": {c: _float(v[i]) for c, v in r.fwhm_camera.items()},
+                                            "noise_relative": _float(r.noise_relative[i])}
+                                           for i in range(len(r.points))],
+                                "cg": r.cg, "groups": r.groups, "products": r.products,
+                                "photons_per_unit": ev.photons_per_unit, "warnings": notes[name]}
+            outset.write(f"design_{name}.npz", lambda p, v=vols: _save_npz(p, v))
+            vol = sc.volume
+            if write_vdb_grids(outset.path(f"design_{name}.vdb"), vols, vol.voxel_size, vol.center):
+                outset.add(f"design_{name}.vdb")
+        print(table(columns))
+        outset.write("design.json", lambda p: write_json(p, {
+            "settings": {"points": args.points, "blur_pixels": args.blur_pixels, "photons": args.photons,
+                         "backend": args.backend}, "setups": report}))
+        fig = figure(results)
+        outset.write("design.png", lambda p: write_figure(p, fig))
+        import matplotlib.pyplot as plt
+        plt.close(fig)
+        outset.commit()                         # the new set replaces the old one as a whole
+    finally:
+        outset.close()
+    print(f"results: {out / 'design.json'}, maps: {out / 'design.png'}, volumes: {out}/design_<scene>.npz")
     return 0
 
 
@@ -263,30 +305,40 @@ def _relocated(data, base: Path, out: Path):
 
 
 def cmd_optimize(args) -> int:
-    from .io import atomic_write, write_json
+    from .io import write_json
+    from .output_set import open_outputs
     from .placement import PlacementError, check_request, optimize
     from .progress import Progress
+    from .cli_reconstruct import warnings_to_stderr
     from .scene import Scene, dumps_toml
+    warnings_to_stderr()
     scene = Scene.load(args.scene)
-    check_request(scene, args.move, args.on, args.budget, args.metric, args.min_separation)   # before any work
+    check_request(scene, args.move, args.on, args.budget, args.metric, args.min_separation,
+                  args.points)                                      # before any work
     if args.confirm < 0:
         raise PlacementError(f"--confirm {args.confirm}: expected an integer >= 0")
-    target = args.out / f"{Path(args.scene).stem}_optimized.toml"
-    if target.resolve() == Path(args.scene).resolve():
+    toml_name = f"{Path(args.scene).stem}_optimized.toml"
+    if (args.out / toml_name).resolve() == Path(args.scene).resolve():
         raise PlacementError(f"--out {args.out}: the result would overwrite the input {args.scene}; choose another "
                              f"folder")
-    prog = Progress(args.budget + args.confirm + 1, "optimize", enabled=True)
+    outset = open_outputs(args.out, (toml_name, *OPTIMIZE_FILES))   # a folder, writable, locked: before the work
+    target = outset.final_path(toml_name)
     try:
-        found = optimize(scene, args.move, on=args.on, min_separation=args.min_separation, budget=args.budget,
-                         metric=args.metric, points=args.points, confirm=args.confirm, backend=args.backend,
-                         device=args.device, progress=prog)
+        prog = Progress(args.budget + args.confirm + 1, "optimize", enabled=True)
+        try:
+            found = optimize(scene, args.move, on=args.on, min_separation=args.min_separation, budget=args.budget,
+                             metric=args.metric, points=args.points, confirm=args.confirm, backend=args.backend,
+                             device=args.device, progress=prog)
+        finally:
+            prog.close()
+        data = _relocated(found.scene.to_dict(), scene.base_dir, args.out)
+        outset.write(toml_name, lambda p: p.write_text(dumps_toml(data)))
+        outset.write("optimize_trace.json", lambda p: write_json(p, {
+            "scene": str(args.scene), "move": args.move, "on": args.on, "min_separation_deg": args.min_separation,
+            "budget": args.budget, "points": args.points, **found.report()}))
+        outset.commit()
     finally:
-        prog.close()
-    data = _relocated(found.scene.to_dict(), scene.base_dir, args.out)
-    atomic_write(target, lambda tmp: tmp.write_text(dumps_toml(data)))
-    write_json(args.out / "optimize_trace.json", {"scene": str(args.scene), "move": args.move, "on": args.on,
-                                                 "min_separation_deg": args.min_separation, "budget": args.budget,
-                                                 "points": args.points, **found.report()})
+        outset.close()
 
     def show(e):
         if e is None:

@@ -30,7 +30,8 @@ from .volume import VolumeGrid
 if TYPE_CHECKING:
     from .solver.problem import ReconstructionProblem
 
-__all__ = ["Coverage", "Evaluation", "Resolution", "coverage", "defocus_blur_pixels", "design_problem", "evaluate",
+__all__ = ["Coverage", "Evaluation", "Resolution", "check_points", "coverage", "coverage_warnings",
+           "defocus_blur_pixels", "design_problem", "evaluate",
            "focus_slab", "line_of_sight_open", "predict_resolution", "sample_points", "voxel_centers"]
 
 
@@ -124,6 +125,30 @@ class Coverage:
                 "blocked": {n: float(np.mean(m)) for n, m in self.blocked.items()},
                 "slabs_mm": {n: (list(s) if s else None) for n, s in self.slabs.items()},
                 "blur_pixels": self.blur_pixels}
+
+
+def coverage_warnings(cov: Coverage) -> list[str]:
+    """One line per camera that sees none of the volume's voxels (outside its field of view
+    or behind the walls: it adds nothing to the set-up), and one when no camera sees any."""
+    out = [f"camera {n} sees 0 % of the volume: aim it at the volume (look_at) or check its field of view"
+           + (" and the [[window]]s it looks through" if cov.blocked.get(n) is not None and cov.blocked[n].any()
+              else "") for n, m in cov.seen.items() if not m.any()]
+    if cov.fractions[1] == 0:
+        out.append("no camera of the set-up sees the volume")
+    return out
+
+
+def check_points(volume: VolumeGrid, points: int) -> None:
+    """Refuse a k×k×k sample grid with more points along an axis than the volume has voxels
+    there (they would share voxels): one line with the numbers and the largest count."""
+    n = int(points)
+    k = round(n ** (1 / 3)) if n > 0 else 0
+    shape = [int(v) for v in volume.shape]
+    if k > min(shape):
+        m = min(shape)
+        raise SceneError(f"--points {n} is a {k}×{k}×{k} grid, but the volume is "
+                         f"{'×'.join(map(str, shape))} voxels ({int(np.prod(shape))}): {k} points along an axis "
+                         f"of {m} voxels would share voxels; give --points {m ** 3} or fewer")
 
 
 def check_design_scene(scene: Scene):
@@ -742,14 +767,15 @@ def interpolate_points(points: np.ndarray, values: np.ndarray, shape) -> np.ndar
 
 
 def evaluate(scene: Scene, points=27, blur_pixels: float = 2.0, settings=None, photons=None, progress=None,
-             backend: str = "auto", device=None, **kwargs) -> Evaluation:
+             backend: str = "auto", device=None, coverage_of: Coverage | None = None, **kwargs) -> Evaluation:
     """Coverage and predicted resolution of a set-up, with the time of each phase
     (``build_s``: the operators and the design problem; ``coverage_s``; ``footprints_s``;
     ``responses_s``; ``noise_s``; ``iteration_s``: one forward+adjoint of every camera).
-    ``kwargs`` go to ``predict_resolution``."""
+    ``coverage_of``: the scene's ``coverage`` when the caller has it already (checked before
+    the work).  ``kwargs`` go to ``predict_resolution``."""
     import time
     t0 = time.perf_counter()
-    cov = coverage(scene, blur_pixels)
+    cov = coverage_of if coverage_of is not None else coverage(scene, blur_pixels)
     t_cov = time.perf_counter() - t0
     dp = kwargs.pop("design", None) or design_problem(scene, settings, photons, kwargs.pop("read_noise", 0.0),
                                                       kwargs.pop("background", None), backend, device,

@@ -354,7 +354,9 @@ class OutputSet:
 
     ``family``: every name a set of this kind may hold (relative paths); a member of the
     family that the new set lacks is removed at the commit (an old recon.vdb must not stay
-    beside a new recon.npy).  Use as a context manager, or call ``open`` and ``close``::
+    beside a new recon.npy).  A name with a wildcard (``design_*.npz``) stands for every
+    file of the folder it matches when the set is opened (an older run's per-scene files
+    belong to the old set).  Use as a context manager, or call ``open`` and ``close``::
 
         with OutputSet(out, family) as outset:       # checks, lock, recovery: before work
             outset.write("recon.npy", lambda path: write_npy(path, x))
@@ -363,7 +365,8 @@ class OutputSet:
 
     def __init__(self, target, family=(), resume: bool = False):
         self.target = Path(target)
-        self.family = set(family)
+        self.patterns = {f for f in family if any(c in f for c in "*?[")}
+        self.family = set(family) - self.patterns
         self.resume = resume
         self.staged: dict[str, Path] = {}
         self.lock: Path | None = None
@@ -393,6 +396,8 @@ class OutputSet:
             if note:
                 self.notes.append(note)
                 warnings.warn(note, stacklevel=2)
+            for pattern in sorted(self.patterns):
+                self.family |= {p.relative_to(t).as_posix() for p in t.glob(pattern) if p.is_file()}
             probe = t / f"{PROBE}-{os.getpid()}"
             try:
                 with open(probe, "wb") as fh:
@@ -483,6 +488,35 @@ class OutputSet:
             shutil.rmtree(self.staging, ignore_errors=True)
         self.committed = True
         return {name: str(self.final_path(name)) for name in self.staged}
+
+
+def open_outputs(target, family=(), resume: bool = False) -> OutputSet:
+    """The output folder of a verb, opened (a folder, writable, locked, leftovers recovered)
+    before any work: every verb that writes files under ``--out`` starts with this."""
+    return OutputSet(target, family, resume=resume).open()
+
+
+def check_output_file(path) -> Path:
+    """Before the work of a verb that writes one file (``bench --json FILE``): ``path`` is
+    no folder and its folder exists (or can be made) and takes a file.  ``OutputError``
+    otherwise; the file itself is written later with ``io.atomic_write``."""
+    path = Path(path)
+    if path.is_dir():
+        raise OutputError(f"{path}: is a folder; give a file name", path, "is a folder")
+    parent = path.parent
+    if parent.exists() and not parent.is_dir():
+        raise OutputError(f"{path}: {parent} is not a folder", path, "not a folder")
+    try:
+        parent.mkdir(parents=True, exist_ok=True)
+        probe = parent / f"{PROBE}-{os.getpid()}"
+        try:
+            with open(probe, "wb") as fh:
+                fh.write(b"\0")
+        finally:
+            probe.unlink(missing_ok=True)
+    except OSError as e:
+        raise OutputError(f"{path}: cannot write into {parent} ({_reason(e)})", path, _reason(e)) from None
+    return path
 
 
 def current_set(target, family) -> dict:

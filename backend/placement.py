@@ -56,6 +56,14 @@ METRICS = {
 }
 ELEVATION_LIMIT = 75.0          # degrees: a cap camera stays this far from looking along its up
 REFUSED_TRIES = 50              # refused candidates allowed per evaluation of the budget
+#: --budget above this is refused: a Sobol set plus Nelder-Mead in 1 to 4 angles per camera
+#: has long converged, and the search would run for hours on any but the smallest grid
+MAX_BUDGET = 10000
+#: a cheap evaluation takes about EVAL_S0 + EVAL_S_PER_POINT_VOXEL × points × voxels seconds
+#: (one FFT of the box per sample point; measured on 2 CPU cores: 8³ to 24³ voxels, 27 points)
+EVAL_S0, EVAL_S_PER_POINT_VOXEL = 0.005, 5e-8
+#: a search estimated to run longer than this (seconds) is warned about before it starts
+LONG_SEARCH_S = 3600.0
 
 
 class PlacementError(SceneError):
@@ -317,8 +325,16 @@ class Search:
                 "start": self.start, "best": self.best, "timings": self.timings, "trace": self.trace}
 
 
-def check_request(scene: Scene, move, on: str, budget: int, metric: str, min_separation: float) -> list[str]:
-    """The cameras to move, checked (one-line ``PlacementError`` naming the fix otherwise)."""
+def evaluation_seconds(scene: Scene, points: int) -> float:
+    """The rough time of one cheap evaluation (``EVAL_S0``, ``EVAL_S_PER_POINT_VOXEL``)."""
+    return EVAL_S0 + EVAL_S_PER_POINT_VOXEL * int(points) * int(np.prod(scene.volume.shape))
+
+
+def check_request(scene: Scene, move, on: str, budget: int, metric: str, min_separation: float,
+                  points: int | None = None) -> list[str]:
+    """The cameras to move, checked (one-line ``PlacementError`` naming the fix otherwise);
+    with ``points``, the sample grid too, and a budget estimated to run over
+    ``LONG_SEARCH_S`` is warned about (``UserWarning``) with the estimate."""
     if not scene.cameras:
         raise PlacementError("the scene has no camera: add [[camera]] tables (the set-up to improve)")
     if int(np.prod(scene.volume.shape)) == 0:
@@ -336,6 +352,20 @@ def check_request(scene: Scene, move, on: str, budget: int, metric: str, min_sep
         raise PlacementError(f"--on {on!r}: expected 'ring' (azimuth) or 'cap' (azimuth and elevation)")
     if isinstance(budget, bool) or not isinstance(budget, int) or budget < 1:
         raise PlacementError(f"--budget {budget!r}: expected an integer >= 1 (the number of cheap evaluations)")
+    if budget > MAX_BUDGET:
+        each = evaluation_seconds(scene, points or 27)
+        raise PlacementError(f"--budget {budget}: at most {MAX_BUDGET} cheap evaluations (each about {each:.2g} s "
+                             f"on this grid, {budget * each / 3600:.3g} h in all; the search converges in far "
+                             f"fewer): give --budget {MAX_BUDGET} or less")
+    if points is not None:
+        from .design import check_points
+        check_points(scene.volume, points)
+        each = evaluation_seconds(scene, points)
+        if budget * each > LONG_SEARCH_S:
+            warnings.warn(f"--budget {budget}: the search takes about {budget * each / 3600:.2g} h (about "
+                          f"{each:.2g} s per cheap evaluation of {points} points on "
+                          f"{'×'.join(map(str, scene.volume.shape))} voxels); a smaller --budget or --points "
+                          f"is faster", stacklevel=2)
     if metric not in METRICS:
         raise PlacementError(f"--metric {metric!r}: expected one of {', '.join(METRICS)}")
     if not (math.isfinite(min_separation) and 0 <= min_separation < 180):
@@ -473,5 +503,6 @@ def optimize(scene: Scene, move, on: str = "ring", min_separation: float = 10.0,
                   {k: best[k] for k in keys if k in best}, trace, timings)
 
 
-__all__ = ["METRICS", "SURFACES", "FourierEstimate", "PlacementError", "Search", "camera_angles", "check_request",
-           "equivalent_along", "metric_value", "optimize", "place", "separation_deg"]
+__all__ = ["MAX_BUDGET", "METRICS", "SURFACES", "FourierEstimate", "PlacementError", "Search", "camera_angles",
+           "check_request",
+           "equivalent_along", "evaluation_seconds", "metric_value", "optimize", "place", "separation_deg"]
