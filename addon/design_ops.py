@@ -31,6 +31,7 @@ from .units import mm_per_unit
 
 COLLECTION = "Flame Tomography Design"
 VDB_NAME = "design.vdb"
+DESIGN_FILES = (VDB_NAME, "design.json")         # the job's output set (backend/output_set.py)
 DESIGN_SHOWN = ("coverage", "fwhm_depth")        # grids that become objects (the file holds them all)
 UNITS = {"coverage": "cameras", "max_angle": "°", "fwhm_x": "mm", "fwhm_y": "mm", "fwhm_z": "mm",
          "fwhm_depth": "mm", "noise": "of the flame"}
@@ -88,16 +89,27 @@ class EvaluateJob(jobs.Job):
     def work(self):
         from ..backend import design
         from ..backend.io import write_json, write_vdb_grids
+        from ..backend.output_set import open_outputs
         backend = "auto" if self.backend == "opencl" else self.backend
-        ev = design.evaluate(self.scene, self.points, self.blur_pixels, progress=self.progress, backend=backend,
-                             device=self.device)
-        self.volumes = ev.volumes()
-        grid = self.scene.volume
-        write_vdb_grids(self.out_dir / VDB_NAME, self.volumes, grid.voxel_size, grid.center)
+        cov = design.coverage(self.scene, self.blur_pixels)
+        notes = design.coverage_warnings(cov)
+        # the folder is checked (writable, not in use) before the work; design.vdb and
+        # design.json replace the old pair as a whole (backend/output_set.py)
+        with open_outputs(self.out_dir, DESIGN_FILES) as outset:
+            ev = design.evaluate(self.scene, self.points, self.blur_pixels, progress=self.progress, backend=backend,
+                                 device=self.device, coverage_of=cov)
+            self.volumes = ev.volumes()
+            grid = self.scene.volume
+            if write_vdb_grids(outset.path(VDB_NAME), self.volumes, grid.voxel_size, grid.center):
+                outset.add(VDB_NAME)
+            outset.write("design.json", lambda p: write_json(p, {"summary": ev.summary(),
+                                                                 "coverage": ev.coverage.summary(),
+                                                                 "warnings": notes}))
+            outset.commit()
         self.summary = {k: v for k, v in ev.summary().items() if not isinstance(v, dict)}
         self.summary["timings_s"] = {k: round(float(v), 3) for k, v in ev.timings.items()}
         self.slabs = dict(ev.coverage.slabs)
-        write_json(self.out_dir / "design.json", {"summary": ev.summary(), "coverage": ev.coverage.summary()})
+        self.reports += [("WARNING", w) for w in notes]
         return ev
 
     def apply(self, context):
