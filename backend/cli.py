@@ -138,11 +138,16 @@ def cmd_simulate(args) -> int:
 
 def cmd_check(args) -> int:
     """Validate a scene (every key, the geometry, the memory each camera's model needs on the
-    chosen back-end) and print the set-up warnings; builds nothing."""
+    chosen back-end, and what the verbs refuse about its files: ``preflight``) and print the
+    set-up warnings; builds nothing."""
+    from .preflight import check_before_work
     from .resources import ResourceError, check_cameras, check_phantom, gib
     scene = Scene.load(args.scene)
     estimates = check_cameras(scene.cameras, scene.volume, args.backend, args.device)
-    found = setup_warnings(scene)
+    with warnings.catch_warnings():          # printed below with the set-up warnings, on stdout
+        warnings.simplefilter("ignore")
+        files = check_before_work(scene, images=True, images_dir=args.images, sequence=scene.sequence is not None)
+    found = setup_warnings(scene) + files
     if not scene.phantom.file:          # simulate images the phantom on a finer grid
         fine = scene.volume.refined(scene.phantom.supersample)
         try:
@@ -161,11 +166,13 @@ def cmd_check(args) -> int:
 
 
 def cmd_reconstruct(args) -> int:
+    from .preflight import check_before_work
     from .resources import check_reconstruction
     scene = Scene.load(args.scene)
     # every model, and all of them with the solver together, before the first is built
     checked = {"csr": "numpy", "assembled": "numpy", "auto": "opencl"}.get(args.backend, args.backend)
     check_reconstruction(scene.cameras, scene.volume, checked, args.device, scene.reconstruction.subsets)
+    check_before_work(scene)            # the files and settings `check` refuses; its warnings come with the run
     warnings_to_stderr()
     _warn(setup_warnings(scene))
     return run_reconstruct(args.scene, images=args.images, out=args.out, iterations=args.iterations,
@@ -176,10 +183,12 @@ def cmd_reconstruct(args) -> int:
 
 def cmd_reconstruct_sequence(args) -> int:
     from .cli_sequence import run_sequence
+    from .preflight import check_before_work
     from .resources import check_reconstruction
     scene = Scene.load(args.scene)
     check_reconstruction(scene.cameras, scene.volume, "numpy" if args.backend == "csr" else args.backend,
                          args.device, scene.reconstruction.subsets)
+    check_before_work(scene)            # its frames are scanned by the run, with --frames
     return run_sequence(args.scene, args.out, args.frames, args.scheduler, args.workers, args.warm_start,
                         args.strict, args.iterations, args.backend, args.device, args.quiet)
 
@@ -274,10 +283,14 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=cmd_simulate)
 
     c = sub.add_parser("check", help="validate a scene file and print its set-up warnings (builds nothing)",
-                       description="Every key, the geometry and the memory each camera's model needs are "
-                                   "checked; exit status 0 when valid, 2 with one line naming the key "
-                                   "or file when not.")
+                       description="Every key, the geometry, the memory each camera's model needs and what "
+                                   "reconstruct and reconstruct-sequence refuse about the files the scene "
+                                   "names (support, weights, images, [sequence] frames) and its subsets are "
+                                   "checked; exit status 0 when valid, 2 with one line naming the key or "
+                                   "file when not.")
     c.add_argument("scene")
+    c.add_argument("--images", type=Path, help="also check the images reconstruct --images would read from "
+                                               "this folder (default: those the scene names)")
     c.add_argument("--backend", choices=("opencl", "numpy", "csr"), default="opencl",
                    help="the back-end whose memory needs are checked (default opencl)")
     c.add_argument("--device", default=None, help=DEVICE_HELP)

@@ -1,6 +1,7 @@
 """Files: images through OpenImageIO (EXR, TIFF, PNG), volumes as .npy or OpenVDB."""
 from __future__ import annotations
 
+import contextlib
 import importlib.util
 import json
 import os
@@ -127,14 +128,53 @@ def _is_alpha(name: str, index: int, alpha_index: int) -> bool:
     return index == alpha_index or name.split(".")[-1].upper() in ("A", "ALPHA")
 
 
+@contextlib.contextmanager
+def library_stderr():
+    """Catch what the image libraries under OpenImageIO (OpenEXR, libpng, libtiff) print
+    straight to file descriptor 2, beside OpenImageIO's own error mechanism: it would
+    reach the user as raw lines after our one-line error.  Yields a list that holds the
+    caught text (stripped) once the block ends; where fd 2 cannot be redirected (closed),
+    nothing is caught."""
+    caught: list[str] = []
+    try:
+        sys.stderr.flush()
+        saved = os.dup(2)
+    except (OSError, ValueError):
+        yield caught
+        return
+    with tempfile.TemporaryFile() as tmp:
+        os.dup2(tmp.fileno(), 2)
+        try:
+            yield caught
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            tmp.seek(0)
+            caught.append(tmp.read().decode("utf-8", "replace").strip())
+
+
+def _reason(*texts) -> str:
+    """One line of the distinct non-empty lines of the libraries' messages."""
+    lines: list[str] = []
+    for t in texts:
+        for line in str(t or "").splitlines():
+            line = " ".join(line.split())
+            if line and line not in lines:
+                lines.append(line)
+    return "; ".join(lines)
+
+
 def open_image(path) -> tuple[Path, Any]:
     """``(path, ImageInput)`` of an image file, or one line naming the file that cannot be
     read; the caller closes the input."""
     oiio = _oiio()
     path = _regular_file(Path(path), "image file")
-    inp = oiio.ImageInput.open(str(path))
+    with library_stderr() as printed:
+        inp = oiio.ImageInput.open(str(path))
     if inp is None:
-        raise FileFormatError(f"{path}: not a readable image ({oiio.geterror()})")
+        reason = _reason(oiio.geterror(), *printed)
+        raise FileFormatError(f"{path}: not a readable image ({reason or 'unknown format'}); "
+                              f"an empty, truncated or damaged file, or not an EXR, TIFF or PNG")
     return path, inp
 
 
@@ -171,11 +211,16 @@ def read_image(path, channel: int | str | None = None, colour_default: str | Non
         if channel is None and len(colour) > 1:
             channel = colour_default
         index = _channel_index(path, names, colour, channel)
-        data = inp.read_image(page, 0, index, index + 1, spec.format)
+        with library_stderr() as printed:
+            data = inp.read_image(page, 0, index, index + 1, spec.format)
+        # a truncated TIFF gives an array of garbage with the error set: the error decides
+        failed = data is None or inp.has_error
+        reason = _reason(inp.geterror(), _oiio().geterror(), *printed) if failed else ""
     finally:
         inp.close()
-    if data is None:
-        raise FileFormatError(f"{path}: could not read pixels ({_oiio().geterror()})")
+    if failed:
+        raise FileFormatError(f"{path}: truncated or damaged: its pixels cannot be read"
+                              + (f" ({reason})" if reason else "") + "; write or copy the file again, whole")
     data = np.asarray(data)
     return (data[:, :, 0] if data.ndim == 3 else data).astype(np.float32)
 

@@ -73,6 +73,10 @@ BAYER_CHANNEL_LETTERS = {"red": "R", "green": "G", "blue": "B"}
 # below float32's 3.4e38 (with room for the gains, the residuals and the gradient).
 FLOAT32_SAFE_SUM_OF_SQUARES = 1e36
 INTEGER_EXTENSIONS = (".png",)
+# Above this fraction of an image's weighted pixels at the file's full scale the clipping is
+# a warning: a handful at the hottest spot is common, one in a hundred already cuts the
+# flame's core off (the model then spreads the missing light elsewhere).
+SATURATED_FRACTION = 0.01
 
 
 class MeasurementError(SceneError):
@@ -535,6 +539,13 @@ def prepare_camera(scene: Scene, name: str, image, weights=None, bayer: str | No
         raise MeasurementError(f"{where}: image {image_source} is all zero where the weights are "
                                f"positive (no light recorded): check the file and the exposure")
     _check_float32_range(img, w, where, image_source)       # before weights that could hide it
+    constant = None
+    values = img[w > 0]
+    if float(values.min()) == float(values.max()):      # a level without structure: nothing to locate
+        constant = (f"{where}: image {image_source} is constant ({float(values[0]):g} at every weighted pixel): "
+                    f"it carries no structure, only a level; check the file, the exposure and the dark level")
+        warnings.warn(constant, MeasurementWarning, stacklevel=3)
+        notes.append(constant)
     model, why = None, None
     if noise_weights:
         model, w, why = _with_noise_weights(scene, name, img, w, sites, image_source)
@@ -542,7 +553,7 @@ def prepare_camera(scene: Scene, name: str, image, weights=None, bayer: str | No
             warnings.warn(why, MeasurementWarning, stacklevel=3)
             notes.append(why)
     _check_float32_range(img, w, where, image_source)
-    found = [n for n in notes if "NaN/inf" in n] + ([why] if why else [])
+    found = [n for n in notes if "NaN/inf" in n] + ([constant] if constant else []) + ([why] if why else [])
     if not (img[w > 0] > 0).any():      # negative or zero only: this camera's data only pull towards zero
         msg = (f"{where}: image {image_source} has no positive pixel (max {float(img[w > 0].max()):g}): "
                f"its data pull the volume to zero; check the dark level subtracted")
@@ -712,15 +723,33 @@ def read_channels(meas: Measurement | None) -> dict:
 def read_counts(path, meas: Measurement | None = None, page: int = 0) -> np.ndarray:
     """(rows, cols) float32 of an image file as the file lays it out, in sensor counts: an
     integer file's values divided by ``2^(file bits - bit_depth)`` when the camera's
-    ``[camera.measurement].bit_depth`` says they sit in the top bits (module doc)."""
-    from .io import integer_bits, read_image
+    ``[camera.measurement].bit_depth`` says they sit in the top bits (module doc).  A bit
+    depth beyond the file's own is an error: the file cannot hold those bits."""
+    from .io import FileFormatError, integer_bits, read_image
     data = read_image(path, page=page, **read_channels(meas))
     depth = meas.bit_depth if meas is not None else 0
     if depth:
         bits = integer_bits(path)
+        if bits is not None and depth > bits:
+            article = "an" if bits == 8 else "a"
+            raise FileFormatError(f"[camera.measurement].bit_depth = {depth}, but {path} is {article} {bits}-bit "
+                                  f"file: give bit_depth <= {bits} (the sensor's significant bits in the "
+                                  f"file's top bits), or 0 for the values as stored")
         if bits is not None and bits > depth:
             data = data / np.float32(2 ** (bits - depth))
     return data
+
+
+def full_scale(path, meas: Measurement | None = None) -> float | None:
+    """The largest value in sensor counts an integer image file can record (``2^bits - 1``
+    of its ``bit_depth``, else of the file's bits): a pixel at it is saturated.  None for a
+    float file (no ceiling)."""
+    from .io import integer_bits
+    bits = integer_bits(path)
+    if bits is None:
+        return None
+    depth = (meas.bit_depth if meas is not None else 0) or bits
+    return float(2 ** depth - 1)
 
 
 def _read(path: Path, what: str, camera: str, meas: Measurement | None = None) -> np.ndarray:
@@ -753,7 +782,7 @@ def load_measurements(scene: Scene, images_dir=None, cameras=None, allow_negativ
     if images_dir is not None and not Path(images_dir).is_dir():
         raise MeasurementError(f"--images {str(images_dir)!r}: not a folder")
     missing = []
-    images, weights, bayer, sources = {}, {}, {}, {}
+    images, weights, bayer, sources, saturated = {}, {}, {}, {}, {}
     for name in names:
         meas = scene.measurements.get(name)
         path = find_image(images_dir, name) if images_dir is not None else None
@@ -768,6 +797,14 @@ def load_measurements(scene: Scene, images_dir=None, cameras=None, allow_negativ
             continue
         images[name] = _upright_file(scene, name, _read(path, "image", name, meas), meas, "image", path)
         sources[name] = {"image": str(path)}
+        top = full_scale(path, meas)
+        if top is not None:
+            saturated[name] = images[name] >= top
+            if saturated[name].all():
+                raise MeasurementError(
+                    f"camera {name!r}: image {path}: every pixel is at the file's full-scale value {top:g} "
+                    f"(saturated): no result from it can mean anything; record it again with a shorter "
+                    f"exposure, a smaller aperture or less gain")
         w, w_source = camera_weights(scene, [name])
         if w:
             weights[name], sources[name]["weights"] = w[name], w_source[name]
@@ -776,7 +813,40 @@ def load_measurements(scene: Scene, images_dir=None, cameras=None, allow_negativ
     if missing:
         raise MeasurementError("missing image(s): " + "; ".join(missing))
     orientations = {n: _orientation(scene.measurements.get(n)) for n in images}
-    return prepare(scene, images, weights, bayer, allow_negative, sources, orientations, noise_weights)
+    out = prepare(scene, images, weights, bayer, allow_negative, sources, orientations, noise_weights)
+    for name, sat in saturated.items():
+        _note_saturated(out[name], sat)
+    return out
+
+
+def _note_saturated(m: CameraMeasurement, saturated: np.ndarray):
+    """Count the weighted pixels at the file's full scale in ``m``'s notes, and warn when
+    they are more than ``SATURATED_FRACTION`` of them: clipped pixels record less than the
+    light that reached them, which the model cannot know."""
+    lit = m.weights > 0
+    n = int((saturated & lit).sum())
+    if not n:
+        return
+    fraction = n / max(int(lit.sum()), 1)
+    m.notes.append(f"{n} weighted pixel(s) at the file's full-scale value (saturated)")
+    if fraction > SATURATED_FRACTION:
+        msg = (f"camera {m.name!r}: image {m.image_source}: {100 * fraction:.3g} % of its weighted pixels ({n}) "
+               f"are saturated (at the file's full-scale value): they record less light than they received; "
+               f"set [camera.measurement].saturation to give them weight 0, or record with a shorter exposure")
+        warnings.warn(msg, MeasurementWarning, stacklevel=3)
+        m.notes.append(msg)
+        m.warnings.append(msg)
+
+
+def weight_files(scene: Scene, names) -> dict[str, np.ndarray]:
+    """``camera_weights`` checked as ``prepare`` checks them (the camera's size, finite,
+    >= 0), without the images: what a verb refuses about the weight files before work."""
+    weights, sources = camera_weights(scene, names)
+    out = {}
+    for name, w in weights.items():
+        cam = scene.camera(name)
+        out[name] = _checked_weights(w, tuple(cam.image_shape), f"camera {name!r}", sources[name], cam.pixels)
+    return out
 
 
 def camera_weights(scene: Scene, names) -> tuple[dict, dict]:

@@ -252,7 +252,8 @@ FIELDS: tuple[Field, ...] = (
     _F("camera", "measurement", "bit_depth", INTEGER, "Significant bits of an integer image file's values, held in "
        "its top bits (a 12-bit sensor in a 16-bit TIFF written << 4: 12); values are then divided by "
        "2^(file bits - bit_depth) into sensor counts (0: the values as stored)", default=0, minimum=0,
-       label="Bit depth", soft_max=16, omit_default=True),
+       label="Bit depth", soft_max=16, omit_default=True,
+       check=lambda v: None if v <= 32 else "at most 32 (the bits of an integer image file: 8, 16 or 32)"),
     _F("camera", "measurement", "dark", PATH, "Dark frame (same exposure, lens capped) subtracted from the image "
        "and the white image; its hot pixels get weight 0", default=None, label="Dark frame"),
     _F("camera", "measurement", "dark_level", NUMBER, "Constant dark level subtracted instead of a dark frame, in "

@@ -20,6 +20,7 @@ majorizer is 0 there; ``x`` starts at 0, a warm start is clipped to the support)
 """
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -35,10 +36,18 @@ DILATE_VOXELS = 1
 SEEN = 1e-6
 DARK = 1e-3
 OBSERVED = 0.1
+#: a support keeping less than this fraction of the grid, or fewer voxels than this (a 3³
+#: block: the smallest with a voxel whose 26 neighbours are all free), gets a warning
+FEW_FRACTION = 0.01
+FEW_VOXELS = 27
 
 
 class SupportError(SceneError):
     """A support that cannot be used (the message names the file and the fix)."""
+
+
+class SupportWarning(UserWarning):
+    """A support that leaves (almost) nothing to reconstruct."""
 
 
 def dilate3d(mask: np.ndarray, r: int = 1) -> np.ndarray:
@@ -132,7 +141,23 @@ def file_support(scene, value: str) -> np.ndarray:
         raise SupportError(f"{where}: {path} has shape {list(vol.shape)} but the grid ([volume].shape) is "
                            f"{list(grid.shape)}; give a volume of the grid's shape (> 0 where emission may be), "
                            f"or support = \"auto\" or \"none\"")
-    return vol > 0
+    free = vol > 0
+    if not free.any():
+        raise SupportError(f"{where}: {path} has no voxel > 0 (max {float(vol.max()):g}): it leaves no voxel to "
+                           f"reconstruct; give a volume that is > 0 where emission may be, or support = \"auto\" "
+                           f"or \"none\"")
+    return free
+
+
+def few_voxels(free: np.ndarray, where: str) -> str | None:
+    """A warning when a support keeps fewer than ``FEW_FRACTION`` of the grid's voxels or
+    fewer than ``FEW_VOXELS``, else None: the emission can only go there, whatever the
+    images show."""
+    n, total = int(np.count_nonzero(free)), int(np.size(free))
+    if n >= FEW_VOXELS and n >= FEW_FRACTION * total:
+        return None
+    return (f"{where} keeps {n} of {total} voxels ({100 * n / total:.2g} %): the reconstruction can put emission "
+            f"only there; check the support (voxels > 0 are free), or use support = \"auto\"")
 
 
 def observed(problem) -> np.ndarray:
@@ -166,5 +191,15 @@ def resolve_support(scene, problem):
         mask, info = file_support(scene, value), {"mode": "file", "file": str(scene.resolve(value))}
     seen = observed(problem)
     info["unobserved_voxels"] = int((~seen).sum())     # held at zero: fewer than two cameras see them
-    problem.set_support(mask & seen, info)
+    free = mask & seen
+    found = []
+    if not free.any():
+        found.append(f"reconstruction.support = {value!r}: no voxel is free ({int(mask.sum())} in the support, "
+                     f"{int(seen.sum())} seen by two cameras or more, none both): the result is all zero")
+    elif value not in SUPPORT_WORDS:        # a file: "auto" follows the light, a small flame is no fault
+        found += [w for w in [few_voxels(free, f"reconstruction.support = {value!r}")] if w]
+    for w in found:
+        warnings.warn(w, SupportWarning, stacklevel=2)
+    info["warnings"] = found
+    problem.set_support(free, info)
     return problem

@@ -333,9 +333,11 @@ class ReconstructionProblem:
 
     def warnings(self) -> list[str]:
         """What makes this problem degenerate, for report.json (``problem.warnings``): the
-        measurements' warnings (NaN pixels, a camera with no positive pixel) and cameras
-        that see no voxel of the volume (their data give nothing)."""
+        measurements' warnings (NaN pixels, a camera with no positive pixel), the support's
+        (none or very few voxels free) and cameras that see no voxel of the volume (their
+        data give nothing)."""
         out = [w for m in self.data for w in m.warnings]
+        out += list(self.support_info.get("warnings", []))
         out += [f"camera {name!r} sees no voxel of the volume (its field of view misses it): its data "
                 f"give nothing; aim it at the volume (look_at)" for name, seen in self.coverage.items() if seen == 0]
         return out
