@@ -12,7 +12,9 @@ whether more iterations help.
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
+import re
 import time
 from pathlib import Path
 
@@ -21,7 +23,8 @@ import numpy as np
 from ..backend.io import write_json
 from ..backend.metrics import correlation, dice, quality
 from ..backend.scene import ReconstructionSettings, Scene, SceneError
-from ..backend.schema import validate_reconstruction
+from ..backend.schema import BOOLEAN, CHOICE, INTEGER, NUMBER, validate_reconstruction
+from ..backend.schema import fields as schema_fields
 from ..backend.solver import build_problem, reconstruct
 from . import recorded
 
@@ -66,45 +69,118 @@ def parse_variant(name: str) -> tuple[dict, dict]:
     camera's brightest pixel)."""
     if name in VARIANTS:
         return VARIANTS[name]
-    fields = {f.name for f in dataclasses.fields(ReconstructionSettings)}
+    settings = {f.key: f for f in schema_fields("reconstruction")}
     changes: dict = {}
     kwargs: dict = {}
     for word in name.split():
-        key, _, value = word.partition("=")
-        if key == "gains" and value == "true":
+        key, eq, value = word.partition("=")
+        bad = _complaint(name, word)
+        if not eq or not key:
+            if key in settings or key in DIAGNOSTIC_WORDS:
+                raise bad(f"{key}=VALUE")
+            raise SceneError(f"quality study: unknown variant {name!r}; expected one of {', '.join(VARIANTS)} "
+                             f"or key=value words (e.g. 'potential=huber beta=×10'; see --help)")
+        if key == "gains":
+            if value != "true":
+                raise bad("gains=true (the true gains held)")
             kwargs["gains"] = "true"
-        elif key == "weights" and value == "unit":
+        elif key == "weights":
+            if value != "unit":
+                raise bad("weights=unit (no noise model)")
             kwargs["noise_weights"] = False
-        elif key == "images" and value in ("model40", "model80"):
+        elif key == "images":
+            if value not in ("model40", "model80"):
+                raise bad("images=model40 or images=model80")
             kwargs["images"] = value
-        elif key == "cameras" and value.isdigit():
-            kwargs["cameras"] = int(value)
-        elif key == "oversample" and value.isdigit() and int(value) >= 1:
-            kwargs["oversample"] = int(value)
-        elif key == "exact" and value:
+        elif key in ("cameras", "oversample"):
+            kwargs[key] = _count(value, bad)
+        elif key == "exact":
+            if not value or "" in value.split(","):
+                raise bad("exact=CAMERA[,CAMERA] (camera names of the set-up)")
             kwargs["exact"] = tuple(value.split(","))
-        elif key in ("read", "photons") and value:
-            number = float(_number(name, value))
+        elif key in ("read", "photons"):
+            number = _real(value, bad, "a number >= 0" if key == "read" else "a number > 0 or inf")
             if not (number >= 0 if key == "read" else number > 0):
-                raise SceneError(f"quality study: variant {name!r}: {key} must be {'≥' if key == 'read' else '>'} 0")
+                raise bad("a number >= 0" if key == "read" else "a number > 0 or inf")
             kwargs[key] = number
-        elif key == "beta" and value:      # ×k: a factor on the default; else the value itself
-            rule, times, factor = value.partition("×")
-            if times and rule in ("grid", "snr"):          # a candidate rule of §2b, times k
-                changes["beta"] = (rule, _number(name, factor))
-            elif times and not rule:
-                changes["beta"] = _number(name, factor)
-            else:
-                changes["beta"] = ("absolute", _number(name, value))
-        elif key in fields and value:
-            changes[key] = value if key in ("potential", "support") else _number(name, value)
+        elif key == "beta":                # ×k: a factor on the default; grid×k, snr×k: a rule; else the value
+            rule, times, factor = value.partition("×") if "×" in value else ("", "", value)
+            if rule not in ("", "grid", "snr"):
+                raise bad("beta=×K, beta=grid×K or beta=snr×K (K a number >= 0), or beta=VALUE")
+            number = _real(factor, bad, "a number >= 0 (beta=×K, beta=grid×K, beta=snr×K "
+                                                            "or beta=VALUE)")
+            if not 0 <= number < math.inf:
+                raise bad("a number >= 0 (beta=×K, beta=grid×K, beta=snr×K or beta=VALUE)")
+            changes["beta"] = (rule, number) if rule else number if times else ("absolute", number)
+        elif key in settings:
+            changes[key] = _setting(settings[key], value, bad)
         else:
-            raise SceneError(f"quality study: unknown variant(s) {name}; expected one of {', '.join(VARIANTS)} "
-                             f"or key=value words (e.g. 'potential=huber beta=×10')")
+            known = ", ".join(sorted(settings)) + ", " + ", ".join(DIAGNOSTIC_WORDS)
+            raise SceneError(f"quality study: variant {name!r}: {word}: unknown key {key!r}; the keys are {known}")
     if "cameras" in kwargs and "images" not in kwargs:
         raise SceneError(f"quality study: variant {name!r}: cameras=N needs images=model40 or images=model80 "
                          f"(the added cameras have no tracer images)")
     return changes, kwargs
+
+
+def _complaint(name: str, word: str):
+    """``bad(expected)``: the error naming the variant, the word and what it should be."""
+    def bad(expected: str) -> SceneError:
+        return SceneError(f"quality study: variant {name!r}: {word}: expected {expected}")
+    return bad
+
+
+#: the key=value words besides the [reconstruction] keys (``parse_variant``)
+DIAGNOSTIC_WORDS = ("gains", "weights", "images", "cameras", "exact", "oversample", "read", "photons")
+
+
+def _count(text: str, bad) -> int:
+    """A positive integer written as one (``0``, ``-5``, ``2.5`` refused, naming the sign)."""
+    if not re.fullmatch(r"[+-]?[0-9]+", text):
+        raise bad("a positive integer")
+    if int(text) < 1:
+        raise bad("a positive integer")
+    return int(text)
+
+
+def _real(text: str, bad, expected: str) -> float:
+    """A number that is not NaN (``inf`` allowed; the caller checks the range)."""
+    try:
+        number = float(text)
+    except ValueError:
+        raise bad(expected) from None
+    if math.isnan(number):
+        raise bad(expected)
+    return int(text) if re.fullmatch(r"[0-9]+", text) else number
+
+
+def _setting(f, text: str, bad):
+    """The value of ``[reconstruction] <f.key>`` in ``text``, checked as the scene file checks it."""
+    if f.type == INTEGER:
+        value = _count(text, bad) if (f.minimum or 0) >= 1 else None
+        if value is None:
+            if not re.fullmatch(r"[+-]?[0-9]+", text) or int(text) < (f.minimum or 0):
+                raise bad(f"an integer >= {f.minimum or 0}")
+            value = int(text)
+        return value
+    if f.type == NUMBER:
+        what = "a number > 0" if f.positive else "a number >= 0" if f.nonnegative else "a finite number"
+        value = _real(text, bad, what)
+        if not math.isfinite(value) or (f.positive and value <= 0) or (f.nonnegative and value < 0):
+            raise bad(what)
+        return value
+    if f.type == BOOLEAN:
+        if text not in ("true", "false"):
+            raise bad("true or false")
+        return text == "true"
+    if f.type == CHOICE:
+        if text not in f.choices:
+            raise bad("one of " + ", ".join(f.choices))
+        return text
+    expected = f.check(text) if f.check is not None else None
+    if not text or expected:
+        raise bad(expected or "a value")
+    return text
 
 
 def check_exact(name: str, exact, cameras):
@@ -113,13 +189,6 @@ def check_exact(name: str, exact, cameras):
     if unknown:
         raise SceneError(f"quality study: variant {name!r}: exact={','.join(unknown)}: no such camera; "
                          f"the set-up has {', '.join(cameras)}")
-
-
-def _number(name: str, text: str):
-    try:
-        return int(text) if text.isdigit() else float(text)
-    except ValueError:
-        raise SceneError(f"quality study: variant {name!r}: {text!r} is not a number") from None
 
 
 def variant_settings(base, changes: dict, rule_factor=None):
