@@ -34,7 +34,7 @@ from pathlib import Path
 from . import cli_calibrate, cli_design, cli_devices, cli_microlens
 from .cli_args import positive_int
 from .cli_reconstruct import CHECKPOINT, run_reconstruct, warnings_to_stderr
-from .io import FileFormatError
+from .io import FileFormatError, atomic_write
 from .measurements import MeasurementError
 from .opencl_model import OpenCLUnavailable, in_use, working_device
 from .scene import Scene, SceneError
@@ -236,6 +236,9 @@ def cmd_study_quality(args) -> int:
 
 def cmd_bench(args) -> int:
     from ..experiments.bench import bench_assembled, build_only, reconstruction_bench, run_bench, scaling_series
+    from .output_set import check_output_file
+    if args.json:
+        check_output_file(args.json)             # a folder or an unwritable place: said before the work
     if args.sequence:
         from ..experiments.bench_sequence import sequence_bench
         report = sequence_bench()
@@ -252,7 +255,7 @@ def cmd_bench(args) -> int:
                            numpy_reference=args.numpy_reference)
     print(report["table"])
     if args.json:
-        Path(args.json).write_text(json.dumps(report, indent=2))
+        atomic_write(Path(args.json), lambda tmp: tmp.write_text(json.dumps(report, indent=2)))
         print(f"json: {args.json}")
     return 0
 

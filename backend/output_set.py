@@ -369,6 +369,7 @@ class OutputSet:
         self.family = set(family) - self.patterns
         self.resume = resume
         self.staged: dict[str, Path] = {}
+        self.pending: set[str] = set()          # staged since the last commit
         self.lock: Path | None = None
         self.committed = False
         self.notes: list[str] = []
@@ -450,28 +451,32 @@ class OutputSet:
         except OSError as e:
             raise OutputError(f"{final}: cannot write ({_reason(e)})", final, _reason(e)) from None
         self.staged[name] = self.staging / name
+        self.pending.add(name)
         return final
 
     def add(self, name: str) -> Path:
         """Count a file already written at ``path(name)`` (a checkpoint) in the set."""
         self.staged[name] = self.staging / name
+        self.pending.add(name)
         return self.final_path(name)
 
     def commit(self) -> dict:
         """Check every staged file and replace the target's set by them (module docstring).
-        Returns {name: final path}."""
-        for name, p in self.staged.items():
+        Returns {name: final path}.  A set may be committed again after more writes (a
+        study that keeps what it measured so far): only the files written since are moved,
+        and the earlier ones stay members of the set."""
+        for name in sorted(self.pending):
             try:
-                check_written(p)
+                check_written(self.staged[name])
             except OutputError as e:
                 raise OutputError(f"{self.final_path(name)}: {e.reason}; the output folder is unchanged",
                                   self.final_path(name), e.reason) from None
-        journal = {"move": sorted(self.staged), "remove": sorted(self.family - set(self.staged))}
+        journal = {"move": sorted(self.pending), "remove": sorted(self.family - set(self.staged))}
         jpath = self.target / JOURNAL
         tmp = self.target / (JOURNAL + f".{os.getpid()}")
         with sigint_deferred():
             try:
-                for p in self.staged.values():      # the data on disk before the journal names it
+                for p in (self.staged[n] for n in self.pending):   # the data on disk before the journal names it
                     with open(p, "rb") as fh:
                         os.fsync(fh.fileno())
                 with open(tmp, "w") as fh:
@@ -487,6 +492,7 @@ class OutputSet:
             _apply_journal(self.target, journal)          # rolls back and raises on a failed rename
             shutil.rmtree(self.staging, ignore_errors=True)
         self.committed = True
+        self.pending.clear()
         return {name: str(self.final_path(name)) for name in self.staged}
 
 
@@ -494,6 +500,24 @@ def open_outputs(target, family=(), resume: bool = False) -> OutputSet:
     """The output folder of a verb, opened (a folder, writable, locked, leftovers recovered)
     before any work: every verb that writes files under ``--out`` starts with this."""
     return OutputSet(target, family, resume=resume).open()
+
+
+@contextlib.contextmanager
+def outputs_of(out, family=()):
+    """The output set of a block of work: ``out`` a folder (opened here, before the block;
+    committed when the block ends without an error; closed always) or an ``OutputSet`` a
+    caller opened earlier (used as it is: that caller commits).  Studies and benches write
+    their files with ``outset.write(name, writer)`` inside the block."""
+    if isinstance(out, OutputSet):
+        yield out
+        return
+    outset = open_outputs(out, family)
+    try:
+        yield outset
+        if outset.pending or not outset.committed:
+            outset.commit()
+    finally:
+        outset.close()
 
 
 def check_output_file(path) -> Path:

@@ -17,6 +17,7 @@ import numpy as np
 from ..backend.io import write_figure
 from ..backend.metrics import quality
 from ..backend.opencl_model import HOST, working_device
+from ..backend.output_set import outputs_of
 from ..backend.outputs import pyplot
 from ..backend.scene import Scene
 from ..backend.simulate import simulate, source_volume
@@ -44,6 +45,11 @@ def scaled_scene(n: int) -> Scene:
 def scaling_series(sizes=(8, 12, 16, 24), device=None, out="out/bench_scaling") -> dict:
     """Per-product time ratio CSR / matrix-free as the problem grows (one plenoptic and
     one rotated single-lens camera), with a plot."""
+    with outputs_of(out, ("scaling.png",)) as outset:     # the folder checked and locked before the work
+        return _scaling_series(sizes, device, outset)
+
+
+def _scaling_series(sizes, device, outset) -> dict:
     dev = working_device(device)              # None: the host path (no OpenCL device works)
     rows = []
     for n in sizes:
@@ -63,8 +69,7 @@ def scaling_series(sizes=(8, 12, 16, 24), device=None, out="out/bench_scaling") 
                         f"{r['csr_bytes'] / 1e6:.1f} | {r['csr_first_image_s']:.1f} |" if c else
                         f"n/a | n/a | {r['mf_bytes'] / 1e6:.1f} | {_estimate_text(r)} n/a |"))
     report = {"device": _name(dev), "rows": rows, "table": "\n".join(lines)}
-    Path(out).mkdir(parents=True, exist_ok=True)
-    _plot_scaling(rows, Path(out) / "scaling.png")
+    outset.write("scaling.png", lambda p: _plot_scaling(rows, p))
     return report
 
 
@@ -345,7 +350,12 @@ def reconstruction_bench(problems=("small", "authors"), iterations=5, csr=True, 
     with the share of forward, adjoint and update; on the authors' set-up also the
     correlation with the truth after 21 iterations.  The report also goes to
     ``out/bench_reconstruction.json``."""
-    end_to_end = images_to_volume(out, device=device)
+    with outputs_of(out, ("bench_reconstruction.json",)) as outset:   # checked and locked before the work
+        return _reconstruction_bench(problems, iterations, csr, device, outset)
+
+
+def _reconstruction_bench(problems, iterations, csr, device, outset) -> dict:
+    end_to_end = images_to_volume(outset.target, device=device)
     print(end_to_end["table"], flush=True)
     rows = []
     for problem in problems:
@@ -376,8 +386,7 @@ def reconstruction_bench(problems=("small", "authors"), iterations=5, csr=True, 
                          f"Dice {q['dice_40']:.3f}, relative L2 {q['relative_l2']:.3f}")
     report = {"images_to_volume": end_to_end["row"], "rows": rows,
               "table": end_to_end["table"] + "\n\n" + "\n".join(lines)}
-    Path(out).mkdir(parents=True, exist_ok=True)
-    (Path(out) / "bench_reconstruction.json").write_text(json.dumps(report, indent=2, default=str))
+    outset.write("bench_reconstruction.json", lambda p: p.write_text(json.dumps(report, indent=2, default=str)))
     return report
 
 
@@ -465,6 +474,11 @@ def bench_assembled(problems=("small", "issue40"), device=None, iterations=3, ol
     time to solution (model building or assembly plus 100 iterations: the build measured, 100 ×
     the median of ``iterations`` measured iterations), ``auto`` with an empty cache and again
     with the matrices cached (a second run, another frame)."""
+    with outputs_of(out, ("bench_assembled.json",)) as outset:     # checked and locked before the work
+        return _bench_assembled(problems, device, iterations, old_csr, outset)
+
+
+def _bench_assembled(problems, device, iterations, old_csr, outset) -> dict:
     import os
 
     from ..backend import assembled as asm
@@ -529,6 +543,5 @@ def bench_assembled(problems=("small", "issue40"), device=None, iterations=3, ol
     lines += [f"| {r['problem']} | {r['run']} | {r['setup_s']:.1f} | {r['s_per_iteration']:.3f} | "
               f"{r['time_20_s']:.1f} | {r['time_to_solution_100_s']:.1f} |" for r in runs]
     report = {"device": _name(dev), "cameras": rows, "runs": runs, "table": "\n".join(lines)}
-    Path(out).mkdir(parents=True, exist_ok=True)
-    (Path(out) / "bench_assembled.json").write_text(json.dumps(report, indent=2, default=str))
+    outset.write("bench_assembled.json", lambda p: p.write_text(json.dumps(report, indent=2, default=str)))
     return report

@@ -79,7 +79,14 @@ def _rss_mb() -> float:
 
 def sequence_bench(out_dir="out/bench_sequence", frames: int = 6, workers=(1, 2), n: int = 24,
                    pixels: int = 64, iterations: int = 30) -> dict:
-    """Run the bench (module doc); the report also goes to ``out_dir/bench_sequence.json``."""
+    """Run the bench (module doc); the report also goes to ``out_dir/bench_sequence.json``
+    (an output set: the folder checked and locked before the work)."""
+    from ..backend.output_set import outputs_of
+    with outputs_of(out_dir, ("bench_sequence.json",)) as outset:
+        return _sequence_bench(outset, frames, workers, n, pixels, iterations)
+
+
+def _sequence_bench(outset, frames, workers, n, pixels, iterations) -> dict:
     import shutil
 
     from distributed import Client, LocalCluster
@@ -87,8 +94,9 @@ def sequence_bench(out_dir="out/bench_sequence", frames: int = 6, workers=(1, 2)
     from ..backend import sequence
     from ..backend.output_set import OutputSet
     from ..backend.solver import build_operators, reconstruct
-    out = Path(out_dir)
-    shutil.rmtree(out, ignore_errors=True)
+    out = outset.target
+    for scratch in ["data", "loop", *(f"dask_{w}" for w in workers)]:   # the last run's, not the user's files
+        shutil.rmtree(out / scratch, ignore_errors=True)
     scene_path = write_frames(out / "data", bench_scene_dict(n, pixels, frames, iterations), frames)
     scene = Scene.load(scene_path)
     data0 = sequence.load_frame(scene, 0)
@@ -161,8 +169,8 @@ def sequence_bench(out_dir="out/bench_sequence", frames: int = 6, workers=(1, 2)
     if one and "dask_2" in report:
         report["scaling_efficiency_2"] = one["wall_s"] / (2 * report["dask_2"]["wall_s"])
     report["table"] = _table(report)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "bench_sequence.json").write_text(json.dumps({k: v for k, v in report.items() if k != "table"}, indent=2))
+    outset.write("bench_sequence.json", lambda p: p.write_text(
+        json.dumps({k: v for k, v in report.items() if k != "table"}, indent=2)))
     return report
 
 

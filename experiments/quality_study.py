@@ -22,6 +22,7 @@ import numpy as np
 
 from ..backend.io import write_json
 from ..backend.metrics import correlation, dice, quality
+from ..backend.output_set import outputs_of
 from ..backend.scene import ReconstructionSettings, Scene, SceneError
 from ..backend.schema import BOOLEAN, CHOICE, INTEGER, NUMBER, validate_reconstruction
 from ..backend.schema import fields as schema_fields
@@ -51,6 +52,10 @@ SOURCES = {"tracer": recorded.make_data, "cycles": recorded.make_cycles_data}
 #: suite's 24³ plume: 4229 on 24³, i.e. 3172 on 32³)
 REFERENCE_CELLS = 32.0
 REFERENCE_VOXEL_CHI2 = 3172.0
+
+
+#: the study's output set (``output_set.OutputSet``)
+QUALITY_FILES = ("quality_study.json",)
 
 
 def parse_variant(name: str) -> tuple[dict, dict]:
@@ -364,8 +369,13 @@ def quality_study(out_dir="out/study_quality", phantoms=("plume",), variants=("d
         changes, kwargs = parse_variant(v)
         validate_reconstruction(variant_settings(ReconstructionSettings(), changes))
         check_exact(v, kwargs.get("exact", ()), cameras)
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    # the folder checked and locked before the work; the report is committed after every run
+    with outputs_of(out_dir, QUALITY_FILES) as outset:
+        return _quality_study(outset, phantoms, variants, setup, every, cache_dir, device, echo, sources)
+
+
+def _quality_study(outset, phantoms, variants, setup, every, cache_dir, device, echo, sources) -> dict:
+    out = outset.target
     cache = Path(cache_dir) if cache_dir is not None else out.resolve().parent / ".render_cache"
     # assembled matrices reused across runs (FLAME_TOMOGRAPHY_CACHE wins when set)
     assembly = Path(os.environ["FLAME_TOMOGRAPHY_CACHE"]) if os.environ.get("FLAME_TOMOGRAPHY_CACHE") \
@@ -393,5 +403,6 @@ def quality_study(out_dir="out/study_quality", phantoms=("plume",), variants=("d
                 all_rows.append(row)
                 tables[source] = table(rows[source], rec.cameras)      # each source its cameras
                 report["table"] = "\n\n".join(tables.values())
-                write_json(out / "quality_study.json", report)
+                outset.write("quality_study.json", lambda p: write_json(p, report))
+                outset.commit()
     return report

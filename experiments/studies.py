@@ -15,8 +15,9 @@ from typing import Any
 import numpy as np
 
 from ..backend.cameras import ModelSettings, PlenopticCamera
-from ..backend.io import write_figure, write_json
+from ..backend.io import write_figure, write_json, write_npy
 from ..backend.metrics import fwhm, quality
+from ..backend.output_set import outputs_of
 from ..backend.outputs import plot_mip, pyplot
 from ..backend.scene import ReconstructionSettings, Scene, SceneError
 from ..backend.solver import build_operators, reconstruct
@@ -35,6 +36,12 @@ from .demo import (
 )
 
 # -- §VI-A: angular discretization ---------------------------------------------------------------
+
+#: each study's output set (``output_set.OutputSet``): replaced as a whole by the next run
+ANGULAR_FILES = ("angular_study.json", "angular_study.png")
+RECONSTRUCTION_STUDY_FILES = ("reconstruction_study.json", "study_curves.png", "mip_*.png", "recon_*.npy")
+DESIGN_STUDY_FILES = ("design_study.json", "design_study.png", "design_study_responses.npz")
+
 
 def nsd(y: np.ndarray, ref: np.ndarray) -> float:
     """Normalized squared difference ||y - ref||² / ||ref||² (paper §VI-A)."""
@@ -60,8 +67,11 @@ def angular_study(scene: Scene, camera: str | None = None, out_dir="out/study_an
     if bad or not sizes:
         raise SceneError(f"angular study: sizes {list(sizes)} and reference {reference_size!r}: expected "
                          f"integers >= 1 (angular samples per axis)")
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    with outputs_of(out_dir, ANGULAR_FILES) as outset:      # the folder checked and locked before the work
+        return _angular_study(scene, camera, outset, sizes, reference_size, device)
+
+
+def _angular_study(scene, camera, outset, sizes, reference_size, device):
     if camera is None:
         plen = [c.name for c in scene.cameras if isinstance(c, PlenopticCamera)]
         camera = plen[0] if plen else scene.camera_names[0]
@@ -86,8 +96,8 @@ def angular_study(scene: Scene, camera: str | None = None, out_dir="out/study_an
     result = {"camera": camera, "reference": {"basis": "dirac", "samples": reference_size,
                                               "time_s": ref_time, "image_sum": float(ref.sum())},
               "rows": rows, "table": "\n".join(table)}
-    write_json(out / "angular_study.json", result)
-    _plot_angular(rows, out / "angular_study.png", reference_size)
+    outset.write("angular_study.json", lambda p: write_json(p, result))
+    outset.write("angular_study.png", lambda p: _plot_angular(rows, p, reference_size))
     return result
 
 
@@ -154,8 +164,12 @@ def reconstruction_study(out_dir="out/study_reconstruction", backend="auto", dev
     tracer's, recorded with gains and noise: ``demo.tracer_recording``, ``recorded``) and the
     default settings: quality against the phantom, resolution along x, y and z from a small
     blob, time per iteration, gains, and figures in ``out_dir``."""
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    with outputs_of(out_dir, RECONSTRUCTION_STUDY_FILES) as outset:   # checked and locked before the work
+        return _reconstruction_study(outset, backend, device, quick, peak_photons, seed, cache_dir)
+
+
+def _reconstruction_study(outset, backend, device, quick, peak_photons, seed, cache_dir) -> dict:
+    out = outset.target
     cache = Path(cache_dir) if cache_dir is not None else default_cache(out)
     rb, _ = auto_backend(backend)
     iters: int = 20 if quick else ReconstructionSettings().iterations
@@ -193,9 +207,10 @@ def reconstruction_study(out_dir="out/study_reconstruction", backend="auto", dev
                 q = quality(r.volume, xt)
                 rows.append((label, q))
                 curves[label] = r
-                plot_mip(r.volume, g, out / f"mip_{label.split()[0]}.png", truth=xt,
-                         title=f"§{label}: reconstruction vs phantom (max-intensity projections)")
-                np.save(out / f"recon_{label.split()[0]}.npy", r.volume)
+                key = label.split()[0]
+                outset.write(f"mip_{key}.png", lambda p, r=r, g=g, xt=xt, label=label: plot_mip(
+                    r.volume, g, p, truth=xt, title=f"§{label}: reconstruction vs phantom (max-intensity projections)"))
+                outset.write(f"recon_{key}.npy", lambda p, r=r: write_npy(p, r.volume))
                 entry["phantom"] = {"quality": q, "gains": r.gains, "true_gains": rec.gains, "iteration_s": mean_t,
                                     "iterations": r.iterations_done, "restarts": r.restarts,
                                     "cost": r.cost, "problem": r.info, "simulation_s": t_sim,
@@ -248,12 +263,12 @@ def reconstruction_study(out_dir="out/study_reconstruction", backend="auto", dev
                      f"| 0 | | |")
     report["table"] = table + "\n\n" + "\n".join(res_lines)
     report["backend"] = rb
-    _plot_study(curves, prof, report, out, vs)
-    write_json(out / "reconstruction_study.json", report)
+    outset.write("study_curves.png", lambda p: _plot_study(curves, prof, report, p, vs))
+    outset.write("reconstruction_study.json", lambda p: write_json(p, report))
     return report
 
 
-def _plot_study(curves, prof, report, out, vs):
+def _plot_study(curves, prof, report, path, vs):
     plt = pyplot()
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
     for label, r in curves.items():
@@ -277,7 +292,7 @@ def _plot_study(curves, prof, report, out, vs):
     axes[2].set_title("blob profiles through its centre: x solid, z dashed", fontsize=9)
     axes[2].legend(fontsize=7)
     fig.tight_layout()
-    write_figure(out / "study_curves.png", fig)
+    write_figure(path, fig)
     plt.close(fig)
 
 
@@ -335,11 +350,17 @@ def design_study(out_dir="out/study_design", backend="auto", device=None, quick=
     single-lens detectors, 6² angular cells and fewer tracer samples).  Also the one-plenoptic
     set-up's predicted depth width against its transaxial one.  Writes ``design_study.json``,
     ``design_study.png`` (the profiles) and ``design_study_responses.npz``."""
+    with outputs_of(out_dir, DESIGN_STUDY_FILES) as outset:    # checked and locked before the work
+        return _design_study(outset, backend, device, quick, cache_dir, iterations, peak_photons, read_noise,
+                             seed, blob_sigma)
+
+
+def _design_study(outset, backend, device, quick, cache_dir, iterations, peak_photons, read_noise, seed,
+                  blob_sigma) -> dict:
     from ..backend import design
     from ..backend.simulate import image_volume
     from ..backend.volume import downsample
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    out = outset.target
     cache = Path(cache_dir) if cache_dir is not None else default_cache(out)
     rb, sim_backend = auto_backend(backend)
     scene = Scene.load(DEMO_SCENE)
@@ -482,10 +503,10 @@ def design_study(out_dir="out/study_design", backend="auto", device=None, quick=
     lines.append(f"one plenoptic camera: depth FWHM {depth:.1f} mm, transaxial {trans:.2f} mm "
                  f"(× {depth / trans:.1f})   (* equivalent width: cut by the box)")
     report["table"] = "\n".join(lines)
-    write_json(out / "design_study.json", report)
-    np.savez_compressed(out / "design_study_responses.npz", **volumes)
+    outset.write("design_study.json", lambda p: write_json(p, report))
+    outset.write("design_study_responses.npz", lambda p: np.savez_compressed(p, **volumes))
     fig = _plot_design_study(rows, volumes, vs)
-    write_figure(out / "design_study.png", fig)
+    outset.write("design_study.png", lambda p: write_figure(p, fig))
     pyplot().close(fig)
     return report
 
