@@ -20,6 +20,7 @@ refocusing measures poorly, stays nominal).  OpenCV is imported only here.
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 import os
@@ -41,7 +42,8 @@ if TYPE_CHECKING:
 __all__ = ["CalibrationError", "Detection", "CameraCalibration", "Calibration", "camera_matrix",
            "intrinsics_from_matrix", "world_to_opencv", "pose_from_opencv", "project", "detect_corners",
            "calibrate_cameras", "refocus", "Refocus", "write_calibration", "load_target", "perturbed_pose",
-           "TargetError"]
+           "TargetError", "check_target_in_view", "check_plausible", "pose_uncertainty", "check_output_scene",
+           "open_calibration_output", "calibration_family"]
 
 
 class CalibrationError(SceneError):
@@ -159,6 +161,7 @@ class Detection:
     pixels: np.ndarray                   # (N, 2) column, row (sub-pixel)
     board_xy: np.ndarray                 # (N, 2) board coordinates (mm) of the same corners
     method: str = ""
+    spacing: float = 0.0                 # checkerboard: the corners' spacing (px, the shorter way)
 
     @property
     def count(self) -> int:
@@ -210,8 +213,18 @@ def _board_symmetries(nx: int, ny: int):
     return [a.ravel() for a in out]
 
 
+def _grid_spacing(px: np.ndarray, nx: int, ny: int) -> float:
+    """The median distance between neighbouring corners (px) along the board's x or y,
+    whichever is shorter (a tilted board is foreshortened one way)."""
+    g = px.reshape(ny, nx, 2)
+    along = [np.linalg.norm(np.diff(g, axis=a), axis=-1) for a in (1, 0)]
+    return float(min(np.median(d) for d in along if d.size))
+
+
 def _subpixel(cv2, grey: np.ndarray, corners: np.ndarray, spacing: float) -> np.ndarray:
-    half = int(max(2, min(15, round(spacing * 0.35))))
+    # the window reaches 0.4 of the way to the next corner: wider catches a corner several
+    # pixels off (cornerSubPix returns its start when the saddle lies outside the window)
+    half = int(max(2, min(15, round(spacing * 0.4))))
     crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 100, 1e-4)
     c = np.ascontiguousarray(corners.reshape(-1, 1, 2), np.float32)
     return cv2.cornerSubPix(grey, c, (half, half), (-1, -1), crit).reshape(-1, 2).astype(np.float64)
@@ -239,13 +252,13 @@ def detect_corners(grey: np.ndarray, target: Target, camera: str, source: str,
                                f"{list(target.squares)}) was not found in {source}; the whole board must be in view, "
                                f"lit evenly and in focus, and [target] squares must count the board's squares")
     px = corners.reshape(-1, 2).astype(np.float64)
-    spacing = float(np.median(np.linalg.norm(np.diff(px.reshape(ny, nx, 2), axis=1), axis=-1)))
+    spacing = _grid_spacing(px, nx, ny)
     px = _subpixel(cv2, grey, px, spacing)
     board = target.board_corners()
     if expected is not None:
         best = min(_board_symmetries(nx, ny), key=lambda perm: float(np.sum((px[perm] - expected) ** 2)))
         px = px[best]
-    return Detection(camera, source, grey, px, board, method)
+    return Detection(camera, source, grey, px, board, method, spacing)
 
 
 def charuco_board(target: Target):
@@ -291,6 +304,8 @@ class CameraCalibration:
     distortion: np.ndarray | None = None           # OpenCV's (k1, k2, p1, p2, k3)
     K: np.ndarray | None = None
     plenoptic: dict | None = None                  # a plenoptic camera: the refocusing and its fit (mm)
+    uncertainty: dict | None = None                # ``pose_uncertainty``: the pose's standard deviations
+    warnings: list = field(default_factory=list)   # camera-prefixed lines, also printed on stderr
 
     def report(self) -> dict:
         n, c = self.nominal, self.calibrated
@@ -302,6 +317,9 @@ class CameraCalibration:
                "direction_change_deg": angle_between(viewing_direction(c), viewing_direction(n)),
                "up_change_deg": angle_between(look_at_rotation(c.position, c.look_at, c.up)[:, 1],
                                               look_at_rotation(n.position, n.look_at, n.up)[:, 1])}
+        if self.uncertainty is not None:
+            out["uncertainty"] = self.uncertainty
+        out["warnings"] = list(self.warnings)
         if self.intrinsics is not None:
             out["intrinsics"] = self.intrinsics
         if self.plenoptic is not None:
@@ -323,7 +341,11 @@ class Calibration:
         return {"target": None if t is None else {"kind": t.kind, "squares": list(t.squares),
                                                   "square_size": t.square_size, "source": t.source,
                                                   "poses": 1 + len(t.poses)},
-                "cameras": {n: c.report() for n, c in self.cameras.items()}, "skipped": self.skipped}
+                "cameras": {n: c.report() for n, c in self.cameras.items()}, "skipped": self.skipped,
+                "warnings": self.warnings(), "bounds": BOUNDS}
+
+    def warnings(self) -> list[str]:
+        return [w for c in self.cameras.values() for w in c.warnings]
 
 
 def _camera_image(scene, name: str, folder: Path, what: str) -> tuple[np.ndarray, Path]:
@@ -386,6 +408,164 @@ def _intrinsics(cv2, cam: SingleLensCamera, detections: list[Detection]):
     rms, K, dist, _, _ = cv2.calibrateCamera(obj, img, (cols, rows), camera_matrix(cam).copy(), np.zeros(5),
                                              flags=flags, criteria=crit)
     return float(rms), K, dist.ravel()
+
+
+# -- plausibility and uncertainty ----------------------------------------------------------------
+
+#: a calibrated camera further from its nominal position than this fraction of its nominal
+#: distance to the volume's centre, or whose viewing direction turned by more than
+#: ``MAX_TURN_DEG``, is refused: that is no correction of the set-up but a board placed or
+#: oriented otherwise than the target file says (the cameras swap sides, or face away)
+MAX_MOVE_FRACTION = 0.2
+MAX_TURN_DEG = 10.0
+#: warn when the standard deviation of where a calibrated camera's lines of sight cross the
+#: volume exceeds this fraction of the smallest voxel side (what a reconstruction feels; the
+#: position alone is far less certain, but its error is mostly offset by a turn that keeps
+#: the rays through the board where they are)
+MAX_SIGHT_SIGMA_VOXELS = 0.5
+#: a change from the nominal pose is significant beyond the 3σ (99.73 %) level of χ² with as
+#: many degrees of freedom as the pose has fitted numbers (6 single-lens, 3 plenoptic)
+CHI2_3SIGMA = {6: 20.0619, 3: 14.1563}
+BOUNDS = {"max_move_fraction_of_distance": MAX_MOVE_FRACTION, "max_turn_deg": MAX_TURN_DEG,
+          "max_sight_sigma_voxels": MAX_SIGHT_SIGMA_VOXELS, "significance": "3 sigma (chi-square 99.73 %)"}
+
+
+def check_target_in_view(scene, target: Target, names) -> None:
+    """Refuse a target file whose board the nominal cameras ``names`` cannot see: its centre
+    behind a camera's lens, or its printed side turned away from it (``x_axis × y_axis`` points
+    into the board, away from the cameras).  Needs no image: run it before any work."""
+    center, normal = np.asarray(target.center, float), target.normal
+    for name in names:
+        cam = scene.camera(name)
+        if not isinstance(cam, (SingleLensCamera, PlenopticCamera)):
+            continue
+        depth = float((center - np.asarray(cam.position, float)) @ viewing_direction(cam))
+        if not depth > cam.focal_length:
+            where = "behind" if depth <= 0 else "too near"
+            raise CalibrationError(f"{target.source}: [target] center = {list(target.center)} is {where} camera "
+                                   f"{name!r} ({depth:.1f} mm along its nominal viewing direction, which needs more "
+                                   f"than its focal length, {cam.focal_length} mm): give the board's world position "
+                                   f"in the scene's frame (mm)")
+        if float((np.asarray(cam.position, float) - center) @ normal) >= 0:
+            raise CalibrationError(f"{target.source}: camera {name!r} would see the back of the board: x_axis × "
+                                   f"y_axis = {_rounded(normal, 4)} must point away from the cameras (x right and "
+                                   f"y down as the printed side is seen); reverse x_axis or y_axis, or swap them")
+
+
+def check_plausible(cal: CameraCalibration, target: Target, volume) -> None:
+    """Refuse a calibrated pose that cannot be the camera's (a ``CalibrationError`` naming the
+    reason): behind the board or the board behind it, moved or turned beyond ``MAX_MOVE_FRACTION``
+    / ``MAX_TURN_DEG`` from the nominal pose, or no longer seeing the volume."""
+    from .setup_checks import field_of_view, volume_behind_lens
+    name, nom, new = cal.name, cal.nominal, cal.calibrated
+    center = np.asarray(target.center, float)
+    pos = np.asarray(new.position, float)
+    side = float((pos - center) @ target.normal)
+    if side >= 0:
+        raise CalibrationError(f"camera {name!r}: the calibrated pose puts it {side:.1f} mm behind the board (on its "
+                               f"unprinted side): the corners were matched mirrored; check [target] x_axis and y_axis "
+                               f"(x right, y down on the printed side)")
+    depth = float((center - pos) @ viewing_direction(new))
+    if not depth > 0:
+        raise CalibrationError(f"camera {name!r}: the calibrated pose has the board behind the camera ({-depth:.1f} mm "
+                               f"behind its lens); check [target] center, x_axis and y_axis")
+    moved = float(np.linalg.norm(pos - np.asarray(nom.position, float)))
+    distance = float(np.linalg.norm(np.subtract(volume.center, nom.position)))
+    turned = angle_between(viewing_direction(new), viewing_direction(nom))
+    if moved > MAX_MOVE_FRACTION * distance or turned > MAX_TURN_DEG:
+        raise CalibrationError(f"camera {name!r}: the calibrated pose is {moved:.1f} mm "
+                               f"({100 * moved / distance:.0f} % of its distance to the volume) and {turned:.1f}° "
+                               f"from the nominal one, beyond the {100 * MAX_MOVE_FRACTION:.0f} % and "
+                               f"{MAX_TURN_DEG:g}° a calibration may change: check [target] center, x_axis and "
+                               f"y_axis against the scene's frame, or fix the camera's nominal position and look_at")
+    gone = volume_behind_lens(new, volume) or field_of_view(new, volume)
+    if gone and (volume_behind_lens(new, volume) or gone == "the volume is outside the field of view"):
+        raise CalibrationError(f"camera {name!r}: with the calibrated pose {gone}; check [target] center, x_axis and "
+                               f"y_axis against the scene's frame")
+    if gone and not field_of_view(nom, volume):
+        cal.warnings.append(f"{name}: with the calibrated pose {gone}")
+
+
+def _pose_jacobian(cv2, points: np.ndarray, R: np.ndarray, C: np.ndarray, K, dist) -> np.ndarray:
+    """(2N, 6) derivative of the pixels of ``points`` (N, 3) with respect to the pose numbers
+    (ω: a turn in OpenCV's camera frame, radians; C: the lens centre, world mm), at
+    ``X_cv = R (X - C)`` (central differences: exact enough, and OpenCV's own Jacobian is in
+    Rodrigues numbers, which wrap at 180° where cameras facing +z sit)."""
+    obj = np.asarray(points, np.float64).reshape(-1, 1, 3)
+
+    def px(q):
+        Rq = _rodrigues(q[:3]) @ R
+        rvec, _ = cv2.Rodrigues(Rq)
+        out, _ = cv2.projectPoints(obj, rvec, -Rq @ (C + q[3:]), K, dist)
+        return out.reshape(-1)
+    J = np.empty((obj.shape[0] * 2, 6))
+    for k, h in enumerate((1e-6,) * 3 + (1e-4,) * 3):
+        e = np.zeros(6)
+        e[k] = h
+        J[:, k] = (px(e) - px(-e)) / (2 * h)
+    return J
+
+
+def pose_uncertainty(cv2, cam: SingleLensCamera, board_world: np.ndarray, residuals: np.ndarray, R, t, K, dist,
+                     volume, nominal: SingleLensCamera) -> dict:
+    """The standard deviations of a pose fitted to corners: covariance ``σ² (JᵀJ)⁻¹`` of the six
+    pose numbers (``J`` the corners' pixels' derivative, ``σ²`` the residuals' sum of squares
+    over ``2N - 6``), as the lens centre's per world axis and their norm (mm), the viewing
+    direction's and the roll's (degrees), and where the lines of sight cross the volume (the
+    largest over its corners and centre, mm at each point); and whether the change from the
+    nominal pose is significant (``CHI2_3SIGMA``)."""
+    R = np.asarray(R, float)
+    C = -R.T @ np.asarray(t, float).ravel()
+    J = _pose_jacobian(cv2, board_world, R, C, K, dist)
+    dof = J.shape[0] - 6
+    s2 = float(np.sum(np.asarray(residuals) ** 2)) / dof
+    cov = s2 * np.linalg.pinv(J.T @ J)
+    pts = np.vstack([volume.corners(), np.asarray(volume.center, float)])
+    Jv = _pose_jacobian(cv2, pts, R, C, K, dist).reshape(len(pts), 2, 6)
+    depth = (pts - C) @ R[2]
+    sight_px = np.sqrt(np.einsum("pik,kl,pil->p", Jv, cov, Jv))
+    sight_mm = sight_px * depth / float(K[0, 0])
+    # the change from the nominal pose in the same numbers: R_nom = exp(Δω) R, Δ C
+    R0, t0 = world_to_opencv(nominal)
+    dw, _ = cv2.Rodrigues(R0 @ R.T)
+    dq = np.concatenate([dw.ravel(), (-R0.T @ t0) - C])
+    return _summary(cov[3:, 3:], math.sqrt(cov[0, 0] + cov[1, 1]), math.sqrt(cov[2, 2]), sight_mm, cov, dq, s2,
+                    volume)
+
+
+def _summary(pos_cov, direction_rad, roll_rad, sight_mm, cov, dq, s2, volume, unit: str = "px") -> dict:
+    d2 = float(dq @ np.linalg.pinv(cov) @ dq)
+    n = len(dq)
+    voxel = float(min(volume.voxel_size))
+    sight = float(np.max(sight_mm))
+    return {"position_sigma_mm": [float(math.sqrt(max(v, 0.0))) for v in np.diag(pos_cov)],
+            "position_sigma_norm_mm": float(math.sqrt(max(float(np.trace(pos_cov)), 0.0))),
+            "direction_sigma_deg": None if direction_rad is None else math.degrees(direction_rad),
+            "roll_sigma_deg": math.degrees(roll_rad),
+            "sight_sigma_mm": sight, "sight_sigma_voxels": sight / voxel,
+            "residual_sigma": math.sqrt(s2), "residual_unit": unit, "fitted_numbers": n,
+            "change_mahalanobis": math.sqrt(d2), "change_significant": bool(d2 > CHI2_3SIGMA[n]),
+            "method": "covariance sigma^2 (J^T J)^-1 of the fitted pose numbers, sigma^2 from the residuals "
+                      f"over their degrees of freedom; significant beyond chi-square({n}) at 99.73 %"}
+
+
+def _checked(cal: CameraCalibration, target: Target, volume) -> CameraCalibration:
+    """``cal`` once plausible (``check_plausible``), with its warnings."""
+    check_plausible(cal, target, volume)
+    _uncertainty_warnings(cal, volume)
+    return cal
+
+
+def _uncertainty_warnings(cal: CameraCalibration, volume) -> None:
+    u = cal.uncertainty
+    if u is None:
+        return
+    voxel = float(min(volume.voxel_size))
+    if u["sight_sigma_mm"] > MAX_SIGHT_SIGMA_VOXELS * voxel:
+        cal.warnings.append(f"{cal.name}: the calibrated pose is uncertain: its lines of sight in the volume are "
+                            f"uncertain by {u['sight_sigma_mm']:.2f} mm (1σ), over {MAX_SIGHT_SIGMA_VOXELS:g} of a "
+                            f"voxel ({voxel:.3g} mm); use a board with more squares, nearer or filling more of the "
+                            f"image, and sharp, evenly lit images")
 
 
 # -- plenoptic cameras: corners in a refocused image ----------------------------------------------
@@ -552,8 +732,38 @@ def _calibrate_plenoptic(scene, name: str, folder: Path, target: Target, cam, ba
              "refocus_voxel_mm": float(ref.grid.voxel_size[0]), "refocus_pixels": list(ref.image.shape),
              "roll_deg": math.degrees(ang), "lateral_shift_mm": [float(s) for s in shift],
              "corner_rms_mm": float(np.sqrt(np.mean(err_mm ** 2))), "corner_max_mm": float(err_mm.max())}
+    unc = _plenoptic_uncertainty(cam, seen, res_mm, ang, shift, R3, Rc, center, scene.volume)
     return CameraCalibration(name, cam, new_cam, det, float(np.sqrt(np.mean(err_px ** 2))), float(err_px.max()),
-                             res_px, None, None, None, found)
+                             res_px, None, None, None, found, unc)
+
+
+def _plenoptic_uncertainty(cam, seen, res_mm, ang, shift, R3, Rc, center, volume) -> dict:
+    """``pose_uncertainty`` of the plenoptic fit's three numbers (the turn about the axis, the
+    shift across it) from its corners on the board's plane: the position across the axis, the
+    roll and the lines of sight at the board's plane; the direction and the distance along the
+    axis are kept nominal (not fitted: no standard deviation)."""
+    E = np.column_stack([Rc[:, 0], Rc[:, 1]])
+    R2 = np.array([[math.cos(ang), -math.sin(ang)], [math.sin(ang), math.cos(ang)]])
+
+    def jac(a):                                      # d(R2 a + s)/d(θ, s) per point: (n, 2, 3)
+        ra = a @ R2.T
+        out = np.zeros((len(a), 2, 3))
+        out[:, 0, 0], out[:, 1, 0] = -ra[:, 1], ra[:, 0]
+        out[:, 0, 1] = out[:, 1, 2] = 1.0
+        return out
+    a = (np.asarray(seen, float) - center) @ E
+    J = jac(a).reshape(-1, 3)
+    s2 = float(np.sum((np.asarray(res_mm) @ E) ** 2)) / (J.shape[0] - 3)
+    cov = s2 * np.linalg.pinv(J.T @ J)
+    axis = np.cross(Rc[:, 0], Rc[:, 1])
+    G = np.column_stack([np.cross(axis, R3 @ (np.asarray(cam.position, float) - center)), E])
+    pts = _plane_points(cam, np.vstack([volume.corners(), np.asarray(volume.center, float)]), center)
+    Jv = jac((pts - center) @ E)
+    sight = np.sqrt(np.einsum("pik,kl,pil->p", Jv, cov, Jv))
+    out = _summary(G @ cov @ G.T, None, math.sqrt(cov[0, 0]), sight, cov, np.array([ang, *shift]), s2, volume,
+                   "mm on the board's plane")
+    out["method"] += "; the viewing direction and the distance along the axis are kept nominal (not fitted)"
+    return out
 
 
 def _onto_slab(cam, points: np.ndarray, ref: Refocus) -> np.ndarray:
@@ -580,6 +790,7 @@ def calibrate_cameras(scene, images, target: Target, cameras=None, intrinsics: b
     from .scene import Scene
     cv2 = _cv2()
     names = list(cameras) if cameras else [c.name for c in scene.cameras]
+    check_target_in_view(scene, target, names)
     skipped: dict[str, str] = {}
     if intrinsics and not target.poses:
         raise TargetError(f"{target.source}: --intrinsics needs more poses of the board: add [[target.pose]] tables "
@@ -588,7 +799,8 @@ def calibrate_cameras(scene, images, target: Target, cameras=None, intrinsics: b
     for name in names:
         cam = scene.camera(name)
         if isinstance(cam, PlenopticCamera):
-            done[name] = _calibrate_plenoptic(scene, name, Path(images), target, cam, backend, device)
+            done[name] = _checked(_calibrate_plenoptic(scene, name, Path(images), target, cam, backend, device),
+                                  target, scene.volume)
             continue
         if not isinstance(cam, SingleLensCamera):
             why = f"a {cam.kind} camera: its pose is not calibrated from the target (refine it from flame images)"
@@ -621,10 +833,17 @@ def calibrate_cameras(scene, images, target: Target, cameras=None, intrinsics: b
                      "calibrate_rms_px": rms, "poses": len(dets),
                      "nominal_detector_distance": cam.detector_distance}
         R, t, res = _solve_pose(cv2, det, target, cam, K, dist)
+        if det.spacing > 0:
+            # once more from where the fitted pose puts the corners: a corner the first search placed
+            # pixels off (small squares) then starts inside cornerSubPix's reach
+            det = dataclasses.replace(det, pixels=_subpixel(cv2, det.image, det.pixels + res, det.spacing))
+            R, t, res = _solve_pose(cv2, det, target, cam, K, dist)
         new_cam = dataclasses.replace(new_cam, **pose_from_opencv(R, t, cam))
         err = np.linalg.norm(res, axis=1)
-        done[name] = CameraCalibration(name, cam, new_cam, det, float(np.sqrt(np.mean(err ** 2))), float(err.max()),
-                                       res, found, dist, K)
+        unc = pose_uncertainty(cv2, cam, target.to_world(det.board_xy), res, R, t, K, dist, scene.volume, cam)
+        done[name] = _checked(CameraCalibration(name, cam, new_cam, det, float(np.sqrt(np.mean(err ** 2))),
+                                                float(err.max()), res, found, dist, K, uncertainty=unc),
+                              target, scene.volume)
     new_cameras = [done[c.name].calibrated if c.name in done else c for c in scene.cameras]
     calibrated = Scene(scene.volume, new_cameras, scene.phantom, scene.reconstruction, dict(scene.measurements),
                        scene.source, scene.base_dir)
@@ -690,10 +909,9 @@ def _write_png(path: Path, bgr: np.ndarray):
     atomic_write(path, lambda tmp: tmp.write_bytes(buf.tobytes()))
 
 
-def undistort_images(calibration: Calibration, images, folder: Path) -> dict:
-    """Each calibrated camera's image in ``images`` with the radial distortion found by
-    ``--intrinsics`` removed (same ``K``), as float32 EXR in ``folder``; returns the paths."""
-    from .io import write_image
+def undistorted(calibration: Calibration, images) -> dict:
+    """{camera: float32 image}: each calibrated camera's image in ``images`` with the radial
+    distortion found by ``--intrinsics`` removed (same ``K``)."""
     cv2 = _cv2()
     out = {}
     for name, cal in calibration.cameras.items():
@@ -701,45 +919,113 @@ def undistort_images(calibration: Calibration, images, folder: Path) -> dict:
             continue
         img, _ = _camera_image(calibration.scene, name, Path(images), "--undistort")
         K = camera_matrix(cal.calibrated)
-        fixed = cv2.undistort(img.astype(np.float32), cal.K, cal.distortion, None, K)
-        out[name] = folder / f"{name}.exr"
-        write_image(out[name], fixed)
+        out[name] = cv2.undistort(img.astype(np.float32), cal.K, cal.distortion, None, K)
     return out
 
 
-def check_output_scene(out: Path, scene_path: Path, error=None):
-    """Refuse an ``--out`` that is the input scene or a folder (raises ``error``, a
-    SceneError subclass): a calibration never overwrites what the user has."""
+def check_output_scene(out, scene_path, error=None) -> Path:
+    """``out`` once it can be a calibration's new scene file, else ``error`` (a SceneError
+    subclass) naming why: a calibration never overwrites what the user has, and a wrong path
+    is refused before any work.  Returns ``out`` as a Path."""
     error = error or CalibrationError
-    if out.exists() and scene_path.exists() and out.resolve() == scene_path.resolve():
+    out, scene_path = Path(out), Path(scene_path)
+    if out.resolve() == scene_path.resolve():
         raise error(f"--out {str(out)!r} is the input scene; give a new file name (the input is never overwritten)")
     if out.is_dir():
-        raise error(f"--out {str(out)!r} is a folder; give the .toml file to write")
+        raise error(f"--out {str(out)!r} is a folder; it must be a .toml file path (e.g. "
+                    f"{str(out / 'calibrated.toml')!r})")
+    if out.suffix.lower() != ".toml":
+        raise error(f"--out {str(out)!r}: it must be a .toml file path (the calibrated scene file)")
+    if out.exists() and not out.is_file():
+        raise error(f"--out {str(out)!r} exists and is not a file; it must be a .toml file path")
+    for up in out.parents:
+        if up.exists():
+            if not up.is_dir():
+                raise error(f"--out {str(out)!r}: {str(up)!r} is a file, not a folder; give a path inside a folder")
+            break
+    return out
 
 
-def write_calibration(calibration: Calibration, scene_path, out, undistort=None, extra: dict | None = None) -> dict:
-    """The calibrated scene to ``out`` (atomically; never over ``scene_path``), and beside it
-    ``<out stem>_calibration/``: ``report.json`` and ``corners_<camera>.png``; with
-    ``undistort`` (a folder of images) ``undistorted/<camera>.exr``.  Returns the paths."""
-    from .io import atomic_write, write_json
+def scene_family(out: Path, files) -> set[str]:
+    """The names (relative to ``out``'s folder) of a calibration's output set: the scene file
+    and ``files`` in ``<stem>_calibration/``."""
+    folder = report_folder(out).name
+    return {out.name} | {f"{folder}/{f}" for f in files}
+
+
+def calibration_family(out: Path, scene) -> set[str]:
+    """Every file a ``calibrate-cameras`` set written to ``out`` may hold (a camera's old
+    corner picture goes with the old set)."""
+    names = [c.name for c in scene.cameras]
+    return scene_family(out, ["report.json"] + [f"corners_{n}.png" for n in names]
+                        + [f"undistorted/{n}.exr" for n in names])
+
+
+@contextlib.contextmanager
+def open_calibration_output(out, family, error=None):
+    """The opened ``OutputSet`` of a calibration's files (``out``'s folder, locked and probed
+    writable before any work), closed after the block; a folder it had to create is removed
+    again when nothing was committed (a refused calibration leaves nothing behind)."""
+    from .io import OutputError
+    from .output_set import OutputSet
+    error = error or CalibrationError
+    out = Path(out)
+    folder = out.parent
+    made = [p for p in [folder, *folder.parents] if not p.exists()]
+    try:
+        outset = OutputSet(folder, family).open()
+    except OutputError as e:
+        _remove_empty(made)
+        raise error(f"--out {str(out)!r}: cannot write there ({e.reason}); give a writable folder") from None
+    try:
+        yield outset
+    finally:
+        outset.close()
+        if not outset.committed:
+            _remove_empty(made)
+
+
+def _remove_empty(folders) -> None:
+    for p in folders:                 # innermost first
+        try:
+            p.rmdir()
+        except OSError:
+            return
+
+
+def _scene_text(scene, out: Path) -> str:
     from .scene import Scene, dumps_toml
-    out, scene_path = Path(out), Path(scene_path)
-    check_output_scene(out, scene_path, CalibrationError)
-    d = _rebased(calibration.scene.to_dict(), calibration.scene.base_dir, out.parent)
+    d = _rebased(scene.to_dict(), scene.base_dir, out.parent)
     Scene.from_dict(d, base_dir=out.parent)          # what is written reads back
-    text = dumps_toml(d)
-    atomic_write(out, lambda tmp: tmp.write_text(text))
-    folder = report_folder(out)
-    written = {"scene": out, "report": folder / "report.json"}
+    return dumps_toml(d)
+
+
+def write_calibration(calibration: Calibration, scene_path, out, undistort=None, extra: dict | None = None,
+                      outset=None) -> dict:
+    """The calibrated scene to ``out`` (never over ``scene_path``), and beside it
+    ``<out stem>_calibration/``: ``report.json`` and ``corners_<camera>.png``; with
+    ``undistort`` (a folder of images) ``undistorted/<camera>.exr``: one set, replaced whole
+    (``output_set``) through ``outset`` (an ``open_calibration_output``; default: opened here).
+    Returns the paths."""
+    from .io import write_image, write_json
+    out, scene_path = check_output_scene(out, scene_path, CalibrationError), Path(scene_path)
+    if outset is None:
+        with open_calibration_output(out, calibration_family(out, calibration.scene)) as own:
+            return write_calibration(calibration, scene_path, out, undistort, extra, own)
+    text = _scene_text(calibration.scene, out)
+    folder = report_folder(out).name
     report = calibration.report()
     report["scene"] = {"input": str(scene_path), "output": str(out)}
     report.update(extra or {})
+    written = {"scene": outset.write(out.name, lambda p: p.write_text(text))}
     for name, cal in calibration.cameras.items():
-        written[f"corners_{name}"] = folder / f"corners_{name}.png"
-        _write_png(written[f"corners_{name}"], corner_picture(cal))
+        pic = corner_picture(cal)
+        written[f"corners_{name}"] = outset.write(f"{folder}/corners_{name}.png", lambda p, pic=pic: _write_png(p, pic))
     if undistort is not None:
-        for name, p in undistort_images(calibration, undistort, folder / "undistorted").items():
-            written[f"undistorted_{name}"] = p
+        for name, img in undistorted(calibration, undistort).items():
+            written[f"undistorted_{name}"] = outset.write(f"{folder}/undistorted/{name}.exr",
+                                                          lambda p, img=img: write_image(p, img))
         report["undistorted"] = {k: str(v) for k, v in written.items() if k.startswith("undistorted_")}
-    write_json(written["report"], report)
+    written["report"] = outset.write(f"{folder}/report.json", lambda p: write_json(p, report))
+    outset.commit()
     return written

@@ -6,7 +6,9 @@ calibration target, optionally refined from flame images (README, "Calibrating t
 
 Writes OUT.toml (the scene with the new poses; never over SCENE) and OUT's
 ``<stem>_calibration/`` folder: ``report.json`` (reprojection error per camera, the pose
-changes, intrinsics) and ``corners_<camera>.png``.
+changes with their standard deviations, warnings, intrinsics) and ``corners_<camera>.png``,
+as one set (``output_set``).  Implausible poses (behind the board, swapped sides, the
+volume out of view) are refused with the reason and nothing is written.
 """
 from __future__ import annotations
 
@@ -51,10 +53,20 @@ def add_parser(sub) -> None:
     c.set_defaults(func=cmd_calibrate)
 
 
+def _folder(flag: str, path: Path | None, what: str) -> None:
+    from .calibration import CalibrationError
+    if path is not None and not path.is_dir():
+        state = "is a file" if path.exists() else "does not exist"
+        raise CalibrationError(f"{flag} {str(path)!r} {state}; give the folder of {what}")
+
+
 def cmd_calibrate(args) -> int:
+    import sys
+
     from . import calibration
     from .scene import Scene
     from .target import load_target
+    # every argument checked, and the output folder locked and probed, before an image is read
     scene = Scene.load(args.scene)
     target = load_target(args.target)
     if args.undistort is not None and not args.intrinsics:
@@ -63,33 +75,57 @@ def cmd_calibrate(args) -> int:
     if args.cameras:
         for n in args.cameras:
             scene.camera(n)                               # an unknown name: one line listing the cameras
-    cal = calibration.calibrate_cameras(scene, args.images, target, args.cameras, args.intrinsics, args.backend,
-                                        args.device)
-    refined = None
-    if args.refine_from_flame is not None:
-        from .refine import refine_from_images
-        refined = refine_from_images(cal.scene, args.refine_from_flame, backend=args.backend, device=args.device)
-        cal.scene = refined.scene
-    written = calibration.write_calibration(cal, args.scene, args.out, args.undistort,
-                                            extra={"refinement": refined.report()} if refined else None)
+    _folder("--images", args.images, "<camera>.png|tif|exr images of the target")
+    _folder("--undistort", args.undistort, "images to undistort")
+    _folder("--refine-from-flame", args.refine_from_flame, "flame images")
+    out = calibration.check_output_scene(args.out, args.scene)
+    calibration.check_target_in_view(scene, target, args.cameras or scene.camera_names)
+    with calibration.open_calibration_output(out, calibration.calibration_family(out, scene)) as outset:
+        cal = calibration.calibrate_cameras(scene, args.images, target, args.cameras, args.intrinsics, args.backend,
+                                            args.device)
+        refined = None
+        if args.refine_from_flame is not None:
+            from .refine import refine_from_images
+            refined = refine_from_images(cal.scene, args.refine_from_flame, backend=args.backend, device=args.device)
+            cal.scene = refined.scene
+        written = calibration.write_calibration(cal, args.scene, out, args.undistort,
+                                                extra={"refinement": refined.report()} if refined else None,
+                                                outset=outset)
     for name, c in cal.cameras.items():
-        moved = c.report()
-        line = (f"{name}: {c.detection.count} corners, reprojection rms {c.reprojection_rms:.3f} px "
-                f"(max {c.reprojection_max:.3f}); moved {moved['position_change_mm']:.2f} mm, turned "
-                f"{moved['direction_change_deg']:.3f} deg")
-        if c.plenoptic:
-            line = line.replace(" px", " refocused px", 1) + (f"; corners {c.plenoptic['corner_rms_mm']:.3f} mm rms "
-                                                                f"(nominal distance kept)")
-        if c.intrinsics:
-            i = c.intrinsics
-            line += (f"; detector distance {i['detector_distance']:.4f} mm, principal point offset "
-                     f"{i['principal_point_offset_px'][0]:+.2f}, {i['principal_point_offset_px'][1]:+.2f} px, "
-                     f"k1 {i['radial_distortion']['k1']:+.3g}")
-        print(line)
+        print(camera_line(name, c))
     for name, why in cal.skipped.items():
         print(f"{name}: left as it was ({why})")
+    for w in cal.warnings():
+        print(f"warning: {w}", file=sys.stderr)
     if refined is not None:
         print(f"refined from flame images: misfit {refined.misfit_before:.6g} -> {refined.misfit_after:.6g}")
     print(f"scene: {written['scene']}")
     print(f"report: {written['report']}")
     return 0
+
+
+def camera_line(name: str, c) -> str:
+    """One camera's printed summary: corners, reprojection error, the pose change with its
+    standard deviation (1σ) and whether it is significant."""
+    r = c.report()
+    u = r.get("uncertainty") or {}
+    sd_dir = u.get("direction_sigma_deg")
+    moved = f"moved {r['position_change_mm']:.2f} mm"
+    turned = f"turned {r['direction_change_deg']:.3f}°"
+    if u:
+        moved += f" ± {u['position_sigma_norm_mm']:.2f} mm"
+        turned += f" ± {sd_dir:.3f}°" if sd_dir is not None else " (direction kept)"
+    line = (f"{name}: {c.detection.count} corners, reprojection rms {c.reprojection_rms:.3f} px "
+            f"(max {c.reprojection_max:.3f}); {moved}, {turned}")
+    if u:
+        line += (f" (1σ; lines of sight in the volume ± {u['sight_sigma_mm']:.3f} mm; "
+                 + ("a significant change)" if u["change_significant"] else "within 3σ of the nominal pose)"))
+    if c.plenoptic:
+        line = line.replace(" px", " refocused px", 1) + (f"; corners {c.plenoptic['corner_rms_mm']:.3f} mm rms "
+                                                            f"(nominal distance kept)")
+    if c.intrinsics:
+        i = c.intrinsics
+        line += (f"; detector distance {i['detector_distance']:.4f} mm, principal point offset "
+                 f"{i['principal_point_offset_px'][0]:+.2f}, {i['principal_point_offset_px'][1]:+.2f} px, "
+                 f"k1 {i['radial_distortion']['k1']:+.3g}")
+    return line
