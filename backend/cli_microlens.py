@@ -6,7 +6,8 @@
 
 Writes OUT.toml (default: SCENE's stem + ``_calibrated.toml``; never over SCENE) and OUT's
 ``<stem>_calibration/`` folder: ``report.json`` (the fitted values, their uncertainties and
-the fit's residuals), ``<camera>_weights.exr`` and ``<camera>_white.png``.
+the fit's residuals), ``<camera>_weights.exr`` and ``<camera>_white.png``, as one set
+(``output_set``); the arguments and the output folder are checked before an image is read.
 """
 from __future__ import annotations
 
@@ -14,11 +15,30 @@ from pathlib import Path
 
 
 def _dark(text: str):
-    """A dark frame's path, or a constant dark level (a number)."""
+    """A dark frame's path, or a constant dark level (a finite number)."""
+    import argparse
+    import math
     try:
-        return float(text)
+        value = float(text)
     except ValueError:
         return text
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"the dark level must be a finite number (sensor counts) or a dark "
+                                         f"frame's file, not {text!r}")
+    return value
+
+
+def _distance(text: str) -> float:
+    import argparse
+    import math
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"it must be a positive distance in mm (the target plane's distance in "
+                                         f"front of the main lens), not {text!r}")
+    return value
 
 
 def add_parser(sub) -> None:
@@ -40,32 +60,47 @@ def add_parser(sub) -> None:
                                                            "<scene stem>_calibrated.toml beside the scene)")
     c.add_argument("--target", default=None, help="an image of a textured plane perpendicular to the camera's "
                                                   "axis: calibrates the main lens-array distance")
-    c.add_argument("--target-distance", type=float, default=None, metavar="MM",
+    c.add_argument("--target-distance", type=_distance, default=None, metavar="MM",
                    help="the target plane's distance in front of the main lens (mm)")
     c.add_argument("--quiet", action="store_true", help="no progress bar")
     c.set_defaults(func=cmd_calibrate)
 
 
+def _file(flag: str, path, what: str) -> None:
+    from .microlens_calibration import MicrolensCalibrationError
+    if path is not None and not Path(path).is_file():
+        state = "is a folder" if Path(path).is_dir() else "does not exist"
+        raise MicrolensCalibrationError(f"{flag} {str(path)!r} {state}; give {what}")
+
+
 def cmd_calibrate(args) -> int:
-    from .microlens_calibration import MicrolensCalibrationError, calibrate_white
+    from .calibration import check_output_scene, open_calibration_output
+    from .microlens_calibration import MicrolensCalibrationError, calibrate_white, check_white_arguments, white_family
     from .progress import Progress
     from .scene import Scene
+    # every argument checked, and the output folder locked and probed, before an image is read
     if (args.target is None) != (args.target_distance is None):
         raise MicrolensCalibrationError("--target and --target-distance go together: the target image and its "
                                         "distance in front of the main lens (mm)")
     scene = Scene.load(args.scene)
     scene.camera(args.camera)                         # an unknown name: one line listing the cameras
+    check_white_arguments(scene.camera(args.camera), args.target, args.target_distance)
+    _file("white image", args.white, "the white image's file")
+    _file("--dark", None if isinstance(args.dark, float) else args.dark, "a dark frame's file or a constant dark level")
+    _file("--target", args.target, "the target image's file")
     out = args.out if args.out is not None else Path(args.scene).with_name(Path(args.scene).stem + "_calibrated.toml")
+    out = check_output_scene(out, args.scene, MicrolensCalibrationError)
     # files given on the command line are relative to the working folder (the API's to the scene's)
     here = [None if v is None or isinstance(v, float) else str(Path(v).resolve())
             for v in (args.white, args.dark, args.target)]
     dark = args.dark if isinstance(args.dark, float) else here[1]
-    progress = Progress(7, "calibrate", enabled=not args.quiet)
-    try:
-        cal = calibrate_white(scene, args.camera, here[0], dark, here[2], args.target_distance, progress)
-    finally:
-        progress.close()
-    written = cal.write(args.scene, out)
+    with open_calibration_output(out, white_family(out, scene), MicrolensCalibrationError) as outset:
+        progress = Progress(7, "calibrate", enabled=not args.quiet)
+        try:
+            cal = calibrate_white(scene, args.camera, here[0], dark, here[2], args.target_distance, progress)
+        finally:
+            progress.close()
+        written = cal.write(args.scene, out, outset)
     r = cal.report()
     m, lat, res = r["microlens_array"], r["lattice"], r["residual_px"]
     print(f"{args.camera}: {r['microimages']['used']} microimages, residual {res['rms']:.3f} px rms (max "

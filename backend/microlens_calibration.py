@@ -61,6 +61,7 @@ from __future__ import annotations
 import copy
 import json
 import math
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -311,11 +312,12 @@ class WhiteCalibration:
                     pic[a[ok], b[ok]] = colour
         return pic
 
-    def write(self, scene_path, out_scene_path) -> dict:
-        """The calibrated scene (atomically; never over ``scene_path``), and beside it
+    def write(self, scene_path, out_scene_path, outset=None) -> dict:
+        """The calibrated scene (never over ``scene_path``), and beside it
         ``<out stem>_calibration/``: ``<camera>_weights.exr``, ``report.json`` and
-        ``<camera>_white.png`` (the white image with the fitted centres).  Returns the paths."""
-        return write_white_calibration(self, scene_path, out_scene_path)
+        ``<camera>_white.png`` (the white image with the fitted centres), as one set
+        (``write_white_calibration``).  Returns the paths."""
+        return write_white_calibration(self, scene_path, out_scene_path, outset)
 
 
 def _frame_or_level(scene, name, value, what):
@@ -336,6 +338,28 @@ def _source(value) -> str | None:
     return "<array>"
 
 
+def check_white_arguments(cam, target, target_distance) -> PlenopticCamera:
+    """Refuse (one line) a camera without a microlens array, or a target image without a
+    distance that is a finite number of mm beyond the main lens's focal length."""
+    if not isinstance(cam, PlenopticCamera):
+        raise MicrolensCalibrationError(f"camera {cam.name!r} is a {cam.kind} camera; a white-image calibration "
+                                        f"needs a plenoptic camera (one with a microlens array)")
+    if target is None:
+        return cam
+    if target_distance is None:
+        raise MicrolensCalibrationError(f"--target needs --target-distance: the target plane's distance in front of "
+                                        f"the main lens, in mm, beyond its focal length ({cam.focal_length} mm)")
+    d = float(target_distance)
+    if not (math.isfinite(d) and d > 0):
+        raise MicrolensCalibrationError(f"--target-distance {target_distance!r}: it must be a positive distance in mm "
+                                        f"(the target plane's distance in front of the main lens)")
+    if not d > cam.focal_length:
+        raise MicrolensCalibrationError(f"--target-distance {d:g}: the target plane must lie beyond the main lens's "
+                                        f"focal length ({cam.focal_length} mm) to be imaged; give its distance in "
+                                        f"front of the main lens in mm")
+    return cam
+
+
 def calibrate_white(scene: Scene, camera_name: str, white, dark=None, target=None, target_distance=None,
                     progress=None) -> WhiteCalibration:
     """Calibrate camera ``camera_name``'s microlens array (pitch, rotation, offset, the main
@@ -346,13 +370,7 @@ def calibrate_white(scene: Scene, camera_name: str, white, dark=None, target=Non
     (sensor counts) or paths, relative to the scene's folder (read as ``reconstruct`` reads
     them: ``bit_depth``, orientation).
     ``progress``: a ``Progress`` (7 steps), for cancelling."""
-    cam = scene.camera(camera_name)
-    if not isinstance(cam, PlenopticCamera):
-        raise MicrolensCalibrationError(f"camera {camera_name!r} is a {cam.kind} camera; a white-image calibration "
-                                        f"needs a plenoptic camera (one with a microlens array)")
-    if target is not None and (target_distance is None or not target_distance > cam.focal_length):
-        raise MicrolensCalibrationError(f"--target needs --target-distance: the target plane's distance in front of "
-                                        f"the main lens, in mm, beyond its focal length ({cam.focal_length} mm)")
+    cam = check_white_arguments(scene.camera(camera_name), target, target_distance)
     meas = scene.measurements.get(camera_name) or Measurement()
 
     def step(msg):
@@ -846,20 +864,32 @@ def _shift_types(fit: LatticeFit, shift: int, pattern: str, n: int) -> LatticeFi
 
 # -- writing --------------------------------------------------------------------------------------
 
-def write_white_calibration(cal: WhiteCalibration, scene_path, out) -> dict:
-    from .calibration import _rebased, _write_png, check_output_scene, report_folder
-    from .io import atomic_write, write_image, write_json
+def white_family(out: Path, scene: Scene) -> set[str]:
+    """Every file a ``calibrate`` set written to ``out`` may hold (``calibration.scene_family``)."""
+    from .calibration import scene_family
+    names = [c.name for c in scene.cameras]
+    return scene_family(Path(out), ["report.json"] + [f"{n}_weights.exr" for n in names]
+                        + [f"{n}_white.png" for n in names])
+
+
+def write_white_calibration(cal: WhiteCalibration, scene_path, out, outset=None) -> dict:
+    """``WhiteCalibration.write``: the files staged in ``outset`` (an opened
+    ``calibration.open_calibration_output``; default: opened here) and committed as one set."""
+    from .calibration import _rebased, _write_png, check_output_scene, open_calibration_output, report_folder
+    from .io import write_image, write_json
     from .scene import dumps_toml
-    out, scene_path = Path(out), Path(scene_path)
-    check_output_scene(out, scene_path, MicrolensCalibrationError)
+    out, scene_path = check_output_scene(out, scene_path, MicrolensCalibrationError), Path(scene_path)
+    if outset is None:
+        with open_calibration_output(out, white_family(out, cal.scene), MicrolensCalibrationError) as own:
+            return write_white_calibration(cal, scene_path, out, own)
     folder = report_folder(out)
-    written = {"scene": out, "weights": folder / f"{cal.camera}_weights.exr", "report": folder / "report.json",
-               "picture": folder / f"{cal.camera}_white.png"}
+    names = {"weights": f"{cal.camera}_weights.exr", "report": "report.json", "picture": f"{cal.camera}_white.png"}
+    written = {"scene": out} | {k: folder / v for k, v in names.items()}
     d = _rebased(cal.scene.to_dict(), cal.scene.base_dir, out.parent)
     for c in d["camera"]:
         if c["name"] == cal.camera:
             m = c.setdefault("measurement", {})
-            m["weights"] = str(Path(folder.name) / written["weights"].name)
+            m["weights"] = str(Path(folder.name) / names["weights"])
             if cal.dark_level is not None:
                 m["dark_level"] = cal.dark_level
                 m.pop("dark", None)
@@ -867,17 +897,19 @@ def write_white_calibration(cal: WhiteCalibration, scene_path, out) -> dict:
                 if src and src != "<array>" and not src.startswith("level "):
                     p = Path(src)
                     p = p if p.is_absolute() else (cal.scene.base_dir / p)
-                    import os
                     m[key] = os.path.relpath(p.resolve(), out.parent.resolve())
                     if key == "dark":
                         m.pop("dark_level", None)
     Scene.from_dict(d, base_dir=out.parent)          # what is written reads back
-    write_image(written["weights"], cal.weights)
     report = cal.report()
     report["scene"] = {"input": str(scene_path), "output": str(out)}
     report["files"] = {k: str(v) for k, v in written.items()}
-    write_json(written["report"], json.loads(json.dumps(report, default=float)))
-    _write_png(written["picture"], cal.picture()[:, :, ::-1])
     text = dumps_toml(d)
-    atomic_write(out, lambda tmp: tmp.write_text(text))
+    rel = f"{folder.name}/"
+    outset.write(rel + names["weights"], lambda p: write_image(p, cal.weights))
+    outset.write(rel + names["report"], lambda p: write_json(p, json.loads(json.dumps(report, default=float))))
+    picture = cal.picture()[:, :, ::-1]
+    outset.write(rel + names["picture"], lambda p: _write_png(p, picture))
+    outset.write(out.name, lambda p: p.write_text(text))
+    outset.commit()
     return written
