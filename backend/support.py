@@ -200,6 +200,7 @@ def resolve_support(scene, problem):
         found += [w for w in [few_voxels(free, f"reconstruction.support = {value!r}")] if w]
     for w in found:
         warnings.warn(w, SupportWarning, stacklevel=2)
-    info["warnings"] = found
+    if found:                               # report.json's problem.warnings collects them
+        info["warnings"] = found
     problem.set_support(free, info)
     return problem
