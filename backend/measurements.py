@@ -24,10 +24,10 @@ the files, reads them, and turns them into validated float arrays:
   (default RGGB: row 0, column 0 is red; paper §VI-D used green only).
 * Raw files (``raw_corrections``, README "Using a real plenoptic camera"): an
   integer file's values are divided by ``2^(file bits - bit_depth)`` into sensor
-  counts; pixels at or above ``saturation`` get weight 0; ``dark`` (a frame: its
-  hot pixels get weight 0) or ``dark_level`` is subtracted; with ``white`` the
-  image is divided by the white over the model's own white image
-  (``model_white_image``), each Bayer colour scaled to 1, so the pixel gains
+  counts (a ``bit_depth`` above the file's bits is an error); pixels at or above
+  ``saturation`` get weight 0; ``dark`` (a frame: its hot pixels get weight 0)
+  or ``dark_level`` is subtracted; with ``white`` the image is divided by the
+  white over the model's own white image (``model_white_image``), each Bayer colour scaled to 1, so the pixel gains
   go and the vignetting the model predicts stays; the white's dead pixels
   (far below what its neighbouring microimages show) and vignetted ones (far
   below the model's white) get weight 0.  ``CameraMeasurement.removed`` counts
@@ -51,6 +51,11 @@ the files, reads them, and turns them into validated float arrays:
   ``allow_negative=False`` refuses them instead (for data that cannot have
   any).  An image with no positive pixel at all gets a warning: its data only
   pull towards zero.
+* A constant image (one value at every weighted pixel) gets a warning: it carries
+  no structure.  An integer image whose pixels are all at the file's full scale
+  (``full_scale``: saturated) is an error; more than ``SATURATED_FRACTION`` of its
+  weighted pixels there is a warning (``[camera.measurement].saturation`` gives
+  them weight 0).
 
 Pixels of zero weight are set to 0 in the returned image: they never
 influence a reconstruction, whatever the file holds there.
@@ -797,14 +802,9 @@ def load_measurements(scene: Scene, images_dir=None, cameras=None, allow_negativ
             continue
         images[name] = _upright_file(scene, name, _read(path, "image", name, meas), meas, "image", path)
         sources[name] = {"image": str(path)}
-        top = full_scale(path, meas)
-        if top is not None:
-            saturated[name] = images[name] >= top
-            if saturated[name].all():
-                raise MeasurementError(
-                    f"camera {name!r}: image {path}: every pixel is at the file's full-scale value {top:g} "
-                    f"(saturated): no result from it can mean anything; record it again with a shorter "
-                    f"exposure, a smaller aperture or less gain")
+        sat = saturated_pixels(name, path, images[name], meas)
+        if sat is not None:
+            saturated[name] = sat
         w, w_source = camera_weights(scene, [name])
         if w:
             weights[name], sources[name]["weights"] = w[name], w_source[name]
@@ -815,11 +815,26 @@ def load_measurements(scene: Scene, images_dir=None, cameras=None, allow_negativ
     orientations = {n: _orientation(scene.measurements.get(n)) for n in images}
     out = prepare(scene, images, weights, bayer, allow_negative, sources, orientations, noise_weights)
     for name, sat in saturated.items():
-        _note_saturated(out[name], sat)
+        note_saturated(out[name], sat)
     return out
 
 
-def _note_saturated(m: CameraMeasurement, saturated: np.ndarray):
+def saturated_pixels(name: str, path, counts: np.ndarray, meas: Measurement | None) -> np.ndarray | None:
+    """The pixels of camera ``name``'s image ``counts`` (read from ``path``) at the file's
+    full scale (``full_scale``; None for a float file); all of them is an error: no result
+    from it can mean anything.  ``note_saturated`` reports them once the weights are known."""
+    top = full_scale(path, meas)
+    if top is None:
+        return None
+    sat = np.asarray(counts) >= top
+    if sat.all():
+        raise MeasurementError(f"camera {name!r}: image {path}: every pixel is at the file's full-scale value "
+                               f"{top:g} (saturated): no result from it can mean anything; record it again with a "
+                               f"shorter exposure, a smaller aperture or less gain")
+    return sat
+
+
+def note_saturated(m: CameraMeasurement, saturated: np.ndarray):
     """Count the weighted pixels at the file's full scale in ``m``'s notes, and warn when
     they are more than ``SATURATED_FRACTION`` of them: clipped pixels record less than the
     light that reached them, which the model cannot know."""
