@@ -162,18 +162,17 @@ def _real(text: str, bad, expected: str) -> float:
 def _setting(f, text: str, bad):
     """The value of ``[reconstruction] <f.key>`` in ``text``, checked as the scene file checks it."""
     if f.type == INTEGER:
-        value = _count(text, bad) if (f.minimum or 0) >= 1 else None
-        if value is None:
-            if not re.fullmatch(r"[+-]?[0-9]+", text) or int(text) < (f.minimum or 0):
-                raise bad(f"an integer >= {f.minimum or 0}")
-            value = int(text)
-        return value
+        if (f.minimum or 0) >= 1:
+            return _count(text, bad)
+        if not re.fullmatch(r"[+-]?[0-9]+", text) or int(text) < (f.minimum or 0):
+            raise bad(f"an integer >= {f.minimum or 0}")
+        return int(text)
     if f.type == NUMBER:
         what = "a number > 0" if f.positive else "a number >= 0" if f.nonnegative else "a finite number"
-        value = _real(text, bad, what)
-        if not math.isfinite(value) or (f.positive and value <= 0) or (f.nonnegative and value < 0):
+        number = _real(text, bad, what)
+        if not math.isfinite(number) or (f.positive and number <= 0) or (f.nonnegative and number < 0):
             raise bad(what)
-        return value
+        return number
     if f.type == BOOLEAN:
         if text not in ("true", "false"):
             raise bad("true or false")
