@@ -7,6 +7,7 @@ import json
 import os
 import sys
 import tempfile
+import threading
 import warnings
 from pathlib import Path
 from typing import Any
@@ -134,23 +135,28 @@ def library_stderr():
     straight to file descriptor 2, beside OpenImageIO's own error mechanism: it would
     reach the user as raw lines after our one-line error.  Yields a list that holds the
     caught text (stripped) once the block ends; where fd 2 cannot be redirected (closed),
-    nothing is caught."""
+    nothing is caught.  fd 2 is the process's: one capture at a time (``_STDERR_LOCK``), so
+    that two threads reading images never restore each other's redirection."""
     caught: list[str] = []
-    try:
-        sys.stderr.flush()
-        saved = os.dup(2)
-    except (OSError, ValueError):
-        yield caught
-        return
-    with tempfile.TemporaryFile() as tmp:
-        os.dup2(tmp.fileno(), 2)
+    with _STDERR_LOCK:
         try:
+            sys.stderr.flush()
+            saved = os.dup(2)
+        except (OSError, ValueError):
             yield caught
-        finally:
-            os.dup2(saved, 2)
-            os.close(saved)
-            tmp.seek(0)
-            caught.append(tmp.read().decode("utf-8", "replace").strip())
+            return
+        with tempfile.TemporaryFile() as tmp:
+            os.dup2(tmp.fileno(), 2)
+            try:
+                yield caught
+            finally:
+                os.dup2(saved, 2)
+                os.close(saved)
+                tmp.seek(0)
+                caught.append(tmp.read().decode("utf-8", "replace").strip())
+
+
+_STDERR_LOCK = threading.RLock()
 
 
 def _reason(*texts) -> str:
