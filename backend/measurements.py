@@ -853,6 +853,16 @@ def note_saturated(m: CameraMeasurement, saturated: np.ndarray):
         m.warnings.append(msg)
 
 
+def raw_frame_files(scene: Scene, names) -> None:
+    """The cameras' ``[camera.measurement]`` dark and white frames are regular files (read
+    with the images: the white's model image is a forward projection, not for a check)."""
+    for name in names:
+        meas = scene.measurements.get(name)
+        for key in ("dark", "white"):
+            if meas is not None and getattr(meas, key):
+                _measurement_file(scene, name, key, getattr(meas, key))
+
+
 def weight_files(scene: Scene, names) -> dict[str, np.ndarray]:
     """``camera_weights`` checked as ``prepare`` checks them (the camera's size, finite,
     >= 0), without the images: what a verb refuses about the weight files before work."""

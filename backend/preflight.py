@@ -6,7 +6,7 @@ two cannot drift apart.
   a voxel > 0 (``support.file_support``); one that keeps very few voxels is a warning
   (``support.few_voxels``);
 * ``[camera.measurement].weights``: regular, readable files of the camera's size, finite
-  and >= 0 (``measurements.weight_files``);
+  and >= 0 (``measurements.weight_files``); ``dark`` and ``white``: regular files;
 * ``[reconstruction] subsets``: every ordered subset of every camera holds an open angular
   cell (the solver's ``CameraOperator.ordered_subsets`` refuses it after the models are
   built: minutes on a large camera);
@@ -66,7 +66,7 @@ def check_before_work(scene: Scene, images: bool = False, images_dir=None, seque
     """Raise (``SceneError``: one line naming the key or file and the fix) what a verb would
     refuse about ``scene`` and its files (module doc); return the warnings they give (a
     verb reports those itself as it meets them, ``check`` prints them)."""
-    from .measurements import load_measurements, weight_files
+    from .measurements import load_measurements, raw_frame_files, weight_files
     from .schema import SUPPORT_WORDS
     from .support import few_voxels, file_support
     found: list[str] = []
@@ -78,6 +78,7 @@ def check_before_work(scene: Scene, images: bool = False, images_dir=None, seque
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         weight_files(scene, scene.camera_names)
+        raw_frame_files(scene, scene.camera_names)
         if images:
             named = [n for n in scene.camera_names if (m := scene.measurements.get(n)) is not None and m.image]
             if images_dir is not None or named:

@@ -63,6 +63,8 @@ def _broken(root, case: str):
     if case == "weights of another size":
         _png(root / "w.png", np.full((10, 20), 255, np.uint8))
         return _scene(root, weights="w.png"), "weight image"
+    if case == "missing dark frame":
+        return _scene(root, dark="dark.png"), "dark = 'dark.png'"
     if case == "too many subsets":
         d["reconstruction"]["subsets"] = 1000
         return _scene(root, d), "reconstruction.subsets = 1000: camera 'a' has 9 open angular cells"
@@ -76,7 +78,8 @@ def _broken(root, case: str):
 
 
 BROKEN = ["missing support", "empty support", "support of another shape", "missing weights",
-          "weights of another size", "too many subsets", "bit depth beyond the file's", "all saturated"]
+          "weights of another size", "missing dark frame", "too many subsets", "bit depth beyond the file's",
+          "all saturated"]
 
 
 @pytest.mark.parametrize("case", BROKEN)
