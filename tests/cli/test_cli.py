@@ -20,7 +20,7 @@ REPO = Path(__file__).resolve().parents[2]
 #: every command with its options (README "Command line"); removing one breaks scripts
 COMMANDS = {
     "simulate": {"--volume", "--out", "--noise", "--backend", "--device", "--quiet"},
-    "check": {"--backend", "--device"},
+    "check": {"--backend", "--device", "--images"},
     "reconstruct": {"--images", "--out", "--iterations", "--resume", "--backend", "--device", "--absolute",
                     "--allow-negative", "--checkpoint-every", "--quiet"},
     "demo": {"--out", "--iterations", "--photons", "--backend", "--device", "--quiet"},
@@ -217,7 +217,7 @@ def test_study_quality_names_an_unknown_variant(tmp_path, capsys):
     assert main(["study", "quality", "--variants", "defaults", "beta*3", "--cache", str(tmp_path / "cache"),
                  "--out", str(tmp_path / "out")]) == 2
     err = capsys.readouterr().err
-    assert "unknown variant(s) beta*3" in err and "beta×3" in err and len(err.strip().splitlines()) == 1
+    assert "unknown variant 'beta*3'" in err and "beta×3" in err and len(err.strip().splitlines()) == 1
     assert not (tmp_path / "cache").exists()
 
 
