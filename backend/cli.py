@@ -411,7 +411,8 @@ def build_parser() -> argparse.ArgumentParser:
                                                               "default: a local cluster on this machine")
     where.add_argument("--workers", type=positive_int, metavar="N",
                        help="worker processes of the local cluster (default 1: on a CPU, PoCL already runs "
-                            "each frame on every core; the cores are shared between N workers)")
+                            "each frame on every core; the cores are shared between N workers); capped, with a "
+                            "note, at the frames to do, the cores and the workers whose memory fits")
     q.add_argument("--warm-start", action="store_true",
                    help="start each frame from the previous frame's result (the frames then run one after "
                         "another: no parallelism)")
@@ -420,7 +421,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--iterations", type=int, help="iterations per frame (default: [reconstruction].iterations)")
     q.add_argument("--backend", choices=BACKENDS, default="opencl")
     q.add_argument("--device", default=None, help=DEVICE_HELP)
-    q.add_argument("--quiet", action="store_true")
+    q.add_argument("--quiet", action="store_true", help="no progress lines (warnings and errors are printed)")
     q.set_defaults(func=cmd_reconstruct_sequence)
 
     d = sub.add_parser("demo", help="trace the bundled three-camera scene's phantom with the independent "

@@ -42,13 +42,17 @@ chain of dependent tasks and run one after another whatever the number of worker
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import json
+import logging
 import math
 import os
+import signal
 import string
 import sys
+import threading
 import time
 import uuid
 from dataclasses import dataclass
@@ -166,6 +170,39 @@ def scan(scene: Scene, frames: list[int]) -> tuple[list[int], list[Missing]]:
                     lacking.append(Missing(frame, cam, str(path), f"no page {page}, it has {pages[path]}"))
         (missing.extend(lacking) if lacking else ok.append(frame))
     return ok, missing
+
+
+def _ranges(frames: list[int]) -> str:
+    return f"frame {frames[0]}" if len(frames) == 1 else f"frames {frames[0]} to {frames[-1]}"
+
+
+def check_sequence(scene: Scene, frames=None, strict: bool = False) -> tuple[list[int], list[Missing]]:
+    """Before any work: ``SequenceError`` (one line naming the key, frame and file, and the fix)
+    when there is nothing to reconstruct or the frames run past the recording; else (the
+    frames every camera has an image of, what is missing: skipped and reported).  What
+    ``reconstruct-sequence`` and ``check`` both say."""
+    spec = require_sequence(scene)
+    wanted = frame_numbers(scene, frames)
+    present, missing = scan(scene, wanted)
+    if missing and strict:
+        raise SequenceError(f"missing frames (--strict): {missing[0].text()}"
+                            + (f"; and {len(missing) - 1} more" if len(missing) > 1 else ""))
+    nothing = [f for f in wanted if sum(m.frame == f for m in missing) == len(scene.camera_names)]
+    where = f"--frames {frames}" if isinstance(frames, str) else f"[sequence] first = {wanted[0]}, last = {wanted[-1]}"
+    if not present:
+        m = missing[0]
+        if len(nothing) == len(wanted):
+            raise SequenceError(f"[sequence] pattern = {spec.pattern!r} matches no image of {_ranges(wanted)} "
+                                f"(camera {m.camera!r}, frame {m.frame}: {m.file}: {m.why}); the pattern is "
+                                f"relative to the scene's folder {scene.base_dir}")
+        raise SequenceError(f"no frame of {_ranges(wanted)} has an image for every camera ({m.text()})")
+    tail = [f for f in wanted if f > present[-1]]
+    if tail and all(f in nothing for f in tail):
+        verb = "has" if len(tail) == 1 else "have"
+        raise SequenceError(f"{where}: {_ranges(tail)} {verb} no image for any camera (the recording ends at "
+                            f"frame {present[-1]}); ask for frames up to {present[-1]} (--frames "
+                            f"{wanted[0]}:{present[-1]}, or [sequence] last = {present[-1]})")
+    return present, missing
 
 
 def load_frame(scene: Scene, frame: int, noise_weights: bool = True) -> dict:
@@ -315,7 +352,12 @@ class SequenceProgress:
         if self.enabled:
             print(text, file=self.stream, flush=True)
 
-    def step(self, frame: int, ok: bool, note: str = ""):
+    def warn(self, text: str):
+        """A line about the result (a skipped frame, a capped worker count): printed with the
+        progress off too."""
+        print(text, file=self.stream, flush=True)
+
+    def step(self, frame: int, ok: bool, note: str = "", detail: str | None = None):
         self.done += ok
         self.failed += not ok
         finished = self.done + self.failed
@@ -325,7 +367,7 @@ class SequenceProgress:
         self.line(f"frames {finished}/{self.total} ({self.failed} failed), {rate * 3600:.0f} frames/h, "
                   f"about {left:.0f} s left; frame {frame}: {note}")
         if self.on_frame is not None:
-            self.on_frame(finished, self.total, f"frame {frame}: {note}")
+            self.on_frame(finished, self.total, f"frame {frame}: {detail or note}")
 
 
 @dataclass
@@ -425,24 +467,148 @@ def local_worker_env(workers: int) -> dict:
     return {"POCL_MAX_PTHREAD_COUNT": str(max(1, (os.cpu_count() or 1) // max(workers, 1)))}
 
 
+#: the form ``--scheduler`` expects
+SCHEDULER_FORM = "tcp://HOST:PORT (e.g. tcp://127.0.0.1:8786)"
+#: seconds a scheduler has to answer: an address that does not answer is said at once, not after Dask's 30 s
+CONNECT_TIMEOUT_S = 5
+#: a local worker process's memory besides its models and volumes (Python, NumPy, Dask, the
+#: OpenCL runtime: about 225 MB measured on PoCL)
+WORKER_BASE_BYTES = 300e6
+#: set to 1 to keep Dask's own log records (the CLI's FLAME_TOMO_DEBUG)
+DEBUG_ENV = "FLAME_TOMO_DEBUG"
+
+
+def _distributed():
+    try:
+        import distributed
+    except ImportError:
+        raise SequenceError("reconstruct-sequence needs Dask: pip install \"dask[distributed]\"") from None
+    return distributed
+
+
+def check_scheduler_address(address: str) -> str:
+    """``address`` as Dask spells it (``tcp://`` added where left out), or ``SequenceError``
+    naming it and the expected form: said before any work."""
+    _distributed()
+    from distributed.comm import parse_address, parse_host_port, registry
+    try:
+        scheme, location = parse_address(address)
+        registry.get_backend(scheme)                # an unknown scheme: ValueError naming the known ones
+        if scheme in ("tcp", "tls", "ws", "wss"):
+            _, port = parse_host_port(location)
+            if not 0 < int(port) < 65536:
+                raise ValueError(f"port {port} is not in 1..65535")
+    except (ValueError, TypeError) as e:
+        why = " ".join(str(e).split())
+        raise SequenceError(f"--scheduler {address!r}: not a scheduler address ({why}); expected "
+                            f"{SCHEDULER_FORM}") from None
+    return f"{scheme}://{location}"
+
+
+def connect_scheduler(address: str, timeout: float = CONNECT_TIMEOUT_S):
+    """A ``distributed.Client`` of the scheduler at ``address`` (``check_scheduler_address``);
+    one that does not answer within ``timeout`` s is a ``SequenceError`` with the reason."""
+    address = check_scheduler_address(address)
+    try:
+        return _distributed().Client(address, timeout=f"{timeout}s")
+    except (OSError, ValueError) as e:          # TimeoutError, a refused connection, an unknown host
+        cause = e.__cause__ if e.__cause__ is not None else e
+        why = " ".join(str(cause).split())
+        if "] " in why:                        # Dask wraps the socket's error in its connector's repr
+            why = why.rsplit("] ", 1)[1]
+        raise SequenceError(f"--scheduler {address}: no scheduler answers within {timeout:g} s ({why}); "
+                            f"check HOST:PORT, start one there with `dask scheduler`, or leave --scheduler "
+                            f"out for a local cluster") from None
+
+
+def worker_bytes(scene: Scene, backend: str = "opencl", settings: ReconstructionSettings | None = None) -> float:
+    """Host memory one local worker process holds: its own (``WORKER_BASE_BYTES``), the
+    cameras' models (``resources.estimate_model``, kept for every later frame) and the solver's
+    volumes."""
+    from .resources import SOLVER_VOLUMES, estimate_model
+    settings = settings or scene.reconstruction
+    models = sum(estimate_model(c, scene.volume, backend).host_bytes for c in scene.cameras)
+    voxels = float(np.prod([float(n) for n in scene.volume.shape]))
+    return WORKER_BASE_BYTES + models + 4.0 * voxels * (SOLVER_VOLUMES + 2 * settings.subsets)
+
+
+def plan_workers(scene: Scene, requested: int | None, frames: int, backend: str = "opencl",
+                 settings: ReconstructionSettings | None = None, cpus: int | None = None,
+                 available: float | None = None) -> tuple[int, list[str]]:
+    """(local worker processes to start, one note per cap): ``requested`` (default 1) capped at
+    the frames to do, the machine's cores (``cpus``) and the workers whose memory
+    (``worker_bytes``) fits the memory available now (``available``); ``SequenceError`` when not
+    even one does."""
+    from .resources import gib, host_available
+    n = requested or 1
+    notes = []
+    cpus = cpus or os.cpu_count() or 1
+    if n > max(frames, 1):
+        n, _ = max(frames, 1), notes.append(f"{max(frames, 1)} (one per frame to do)")
+    if n > cpus:
+        n, _ = cpus, notes.append(f"{cpus} (the machine's cores)")
+    need = worker_bytes(scene, "numpy" if backend == "csr" else backend, settings)
+    available = host_available() if available is None else available
+    if available is not None and n * need > available:
+        fit = int(available // need)
+        if fit < 1:
+            raise SequenceError(f"one worker process needs about {gib(need)} of memory (its models and volumes) "
+                                f"but {gib(available)} are available; use fewer voxels or cameras, or another "
+                                f"machine (--scheduler)")
+        notes.append(f"{fit} (each needs about {gib(need)} of memory, {gib(available)} available)")
+        n = fit
+    if requested is not None and notes:
+        return n, [f"note: --workers {requested}: starting {n} worker(s): capped at " + "; then at ".join(notes)]
+    return n, []
+
+
+def _worker_plugin():
+    """The local cluster's worker processes (a ``distributed.WorkerPlugin``): they ignore
+    Ctrl-C, which a terminal sends to them too (the client cancels and shuts them down; a
+    worker stopped by it would print its traceback and be restarted), and end with
+    ``os._exit`` when closed: they hold nothing to save, and a cancelled frame's OpenCL threads
+    would otherwise keep the interpreter's exit waiting and abort it ("terminate called ...")."""
+    from distributed import WorkerPlugin
+
+    class QuietExit(WorkerPlugin):
+        name = "flametomo-quiet-exit"
+
+        def setup(self, worker):
+            if threading.current_thread() is threading.main_thread():
+                signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+        def teardown(self, worker):
+            for stream in (sys.stdout, sys.stderr):
+                with contextlib.suppress(Exception):
+                    stream.flush()
+            os._exit(0)
+
+    return QuietExit()
+
+
 def start_cluster(workers: int | None = None, scheduler: str | None = None, threads_per_worker: int = 1):
     """(a ``distributed.Client``, the cluster it owns or None): a ``LocalCluster`` of
     ``workers`` processes (default: one; see ``local_worker_env`` for why more on one CPU
     rarely pays) with one thread each, or the running scheduler at ``scheduler``."""
-    try:
-        from distributed import Client, LocalCluster
-    except ImportError:
-        raise SequenceError("reconstruct-sequence needs Dask: pip install \"dask[distributed]\"") from None
+    distributed = _distributed()
     if scheduler:
-        try:
-            return Client(scheduler, timeout="20s"), None
-        except OSError as e:
-            raise SequenceError(f"--scheduler {scheduler}: cannot connect ({e}); start one with "
-                                f"`dask scheduler` (or leave --scheduler out for a local cluster)") from None
+        return connect_scheduler(scheduler), None
     n = workers or 1
-    cluster = LocalCluster(n_workers=n, threads_per_worker=threads_per_worker, processes=True,
-                           dashboard_address=":0" if _has_dashboard() else None, env=local_worker_env(n))
-    return Client(cluster), cluster
+    quiet = os.environ.get(DEBUG_ENV) != "1"
+    # silence_logs: the workers' log records stay in them (a failed task is reported by the
+    # client, one line per frame, not as Dask's "Compute Failed" block with its traceback)
+    cluster = distributed.LocalCluster(n_workers=n, threads_per_worker=threads_per_worker, processes=True,
+                                       dashboard_address=":0" if _has_dashboard() else None,
+                                       env=local_worker_env(n),
+                                       silence_logs=logging.CRITICAL if quiet else logging.WARN)
+    client = distributed.Client(cluster)
+    try:
+        client.register_plugin(_worker_plugin())
+    except BaseException:
+        client.close()
+        cluster.close()
+        raise
+    return client, cluster
 
 
 def _has_dashboard() -> bool:
@@ -451,74 +617,149 @@ def _has_dashboard() -> bool:
     return importlib.util.find_spec("bokeh") is not None
 
 
+@contextlib.contextmanager
+def dask_logs_quiet():
+    """Dask's log records in this process (the scheduler of a local cluster, the client: a
+    failed or cancelled task, a worker shutting down) kept off stderr for the run: every
+    failure reaches the user as one line naming the frame.  ``FLAME_TOMO_DEBUG=1`` keeps them."""
+    if os.environ.get(DEBUG_ENV) == "1":
+        yield
+        return
+    _distributed()                              # its logging is configured when imported
+    # the handlers of "distributed" (its children propagate to them, with levels of their own);
+    # asyncio and tornado log through the root logger's last resort
+    handlers = list(logging.getLogger("distributed").handlers)
+    loggers = [logging.getLogger(name) for name in ("asyncio", "tornado", "bokeh")]
+    saved = [h.level for h in handlers], [lg.level for lg in loggers]
+    for h in handlers:
+        h.setLevel(logging.CRITICAL + 1)
+    for lg in loggers:
+        lg.setLevel(logging.CRITICAL + 1)
+    try:
+        yield
+    finally:
+        for h, level in zip(handlers, saved[0]):
+            h.setLevel(level)
+        for lg, level in zip(loggers, saved[1]):
+            lg.setLevel(level)
+
+
+class CtrlC:
+    """The run's Ctrl-C (main thread only): the first raises ``KeyboardInterrupt`` (the run
+    cancels); a later one, while the run writes ``sequence.json``, shuts the cluster down and
+    releases the folder, only says it is on its way: interrupting that clean-up would leave the
+    lock, the staging folder and worker processes behind."""
+
+    def __init__(self, stream=None):
+        self.stream = stream or sys.stderr
+        self.count = 0
+        self.previous = None
+
+    def _handler(self, signum, frame):
+        self.count += 1
+        if self.count == 1:
+            raise KeyboardInterrupt
+        if self.count == 2:
+            with contextlib.suppress(Exception):     # a print cut into by this one: say nothing
+                print("cancelling: shutting the workers down and releasing the output folder; a moment",
+                      file=self.stream, flush=True)
+
+    def cancelling(self):
+        """From now on Ctrl-C waits (the first may have come through a deferring block)."""
+        self.count = max(self.count, 1)
+
+    def __enter__(self) -> CtrlC:
+        if threading.current_thread() is threading.main_thread():
+            self.previous = signal.signal(signal.SIGINT, self._handler)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self.previous is not None:
+            signal.signal(signal.SIGINT, self.previous)
+            self.previous = None
+
+
 def reconstruct_sequence(scene: Scene, out, frames=None, *, client=None, workers: int | None = None,
                          scheduler: str | None = None, warm_start: bool = False, strict: bool = False,
                          settings: ReconstructionSettings | None = None, backend: str = "auto", device=None,
                          progress: bool = True, stream=None, extra: dict | None = None, on_frame=None,
-                         should_stop=None) -> SequenceRun:
+                         should_stop=None, ctrl_c: CtrlC | None = None) -> SequenceRun:
     """Reconstruct the frames of ``scene``'s ``[sequence]`` (module doc) into ``out``.
 
     ``frames``: ``"A:B[:S]"`` or a tuple (default: the scene's first..last).  ``client``: a
     ``distributed.Client`` to use (else one is started: ``scheduler``, or a ``LocalCluster``
-    of ``workers`` processes, closed at the end).  ``strict``: a missing frame is an error.
-    ``settings``: default ``scene.reconstruction``.  Ctrl-C cancels the outstanding tasks;
-    what is written stays (``cancelled=True``), and so does ``should_stop()`` turning true
-    (polled; the Blender add-on's Cancel).  ``on_frame(done, total, message)``: called after
-    each frame (written or failed).  A frame whose task fails is in ``failed`` with its
-    reason; the others are written."""
+    of ``workers`` processes, capped by ``plan_workers``, closed at the end).  ``strict``: a
+    missing frame is an error.  ``settings``: default ``scene.reconstruction``.  ``progress``:
+    the progress lines (warnings about the result are printed either way).  Ctrl-C cancels the
+    outstanding tasks; what is written stays (``cancelled=True``), a second Ctrl-C during the
+    clean-up waits for it; so does ``should_stop()`` turning true (polled; the Blender add-on's
+    Cancel).  ``ctrl_c``: a ``CtrlC`` the caller entered already (the CLI keeps it until the
+    process ends).  ``on_frame(done, total, message)``: called after each frame (written or
+    failed).  A frame whose task fails is in ``failed`` with its reason; the others are written."""
     settings = settings or scene.reconstruction
     wanted = frame_numbers(scene, frames)
     spec = require_sequence(scene)
     out = Path(out)
-    present, missing = scan(scene, wanted)
-    if missing and strict:
-        raise SequenceError(f"missing frames (--strict): {missing[0].text()}"
-                            + (f"; and {len(missing) - 1} more" if len(missing) > 1 else ""))
-    if not present:
-        first = missing[0].text() if missing else "no frames"
-        raise SequenceError(f"no frame has an image for every camera ({first})")
-    outset = OutputSet(out, [SEQUENCE_JSON]).open()          # the lock for the whole run; recovery
+    present, missing = check_sequence(scene, frames, strict)
+    say = SequenceProgress(0, stream, enabled=progress, on_frame=on_frame)
     owned = client is None
     cluster = None
-    try:
-        fp = sequence_fingerprint(scene, settings, backend, warm_start)
-        record = read_record(out)
-        if record is not None and record.get("fingerprint") != fp:
-            raise SequenceError(f"{out / SEQUENCE_JSON}: written by a run of another scene or settings (fingerprint "
-                                f"{record.get('fingerprint')}, this run {fp}); use another --out, or remove "
-                                f"{SEQUENCE_JSON} to start afresh")
-        finished = _finished(out, record, wanted, fp) if record is not None else {}
-        todo = [f for f in present if f not in finished]
-        skipped = [f for f in present if f in finished]
-        say = SequenceProgress(len(todo), stream, enabled=progress, on_frame=on_frame)
-        for m in missing:
-            say.line(f"warning: skipped {m.text()}")
-        if owned:
-            client, cluster = start_cluster(workers, scheduler)
-        link = client.dashboard_link if _has_dashboard() else None
-        say.line(f"dask: {len(client.scheduler_info().get('workers', {}))} worker(s), scheduler "
-                 f"{client.scheduler.address}; dashboard: {link or 'none (pip install bokeh for one)'}")
-        if skipped:
-            say.line(f"{len(skipped)} frame(s) already done in {out} (kept as they are); {len(todo)} to do")
-        if record is None:
-            record = _start_record(scene, settings, backend, device, warm_start, fp, present, spec, client, say)
-        held = held_scene_from_record(scene, record)
-        gains = record["held"]["gains"]
-        record["missing"] = [dataclasses.asdict(m) for m in missing]
-        record["failed"] = []
-        record.pop("cancelled", None)
-        record["requested"] = wanted
-        record["frames"] = [finished[k] for k in sorted(finished)]     # what is on disk, adopted ones included
-        _write_record(out, record)
-        run = SequenceRun(out, [], skipped, {}, missing, gains, held, settings, record=record)
-        _run_frames(client, held, settings, backend, device, todo, gains, warm_start, out, record, run, say,
-                    extra or {}, should_stop, present)
-    finally:
-        if owned and client is not None:
-            client.close()
-            if cluster is not None:
-                cluster.close()
-        outset.close()
+    with (contextlib.nullcontext(ctrl_c) if ctrl_c is not None else CtrlC(say.stream)) as ctrl_c, \
+            dask_logs_quiet():
+        if owned and scheduler:                 # a scheduler that does not answer: said before the folder is touched
+            client = connect_scheduler(scheduler)
+        try:
+            outset = OutputSet(out, [SEQUENCE_JSON]).open()          # the lock for the whole run; recovery
+        except BaseException:
+            if owned and client is not None:
+                ctrl_c.cancelling()
+                client.close()
+            raise
+        try:
+            fp = sequence_fingerprint(scene, settings, backend, warm_start)
+            record = read_record(out)
+            if record is not None and record.get("fingerprint") != fp:
+                raise SequenceError(f"{out / SEQUENCE_JSON}: written by a run of another scene or settings "
+                                    f"(fingerprint {record.get('fingerprint')}, this run {fp}); use another --out, "
+                                    f"or remove {SEQUENCE_JSON} to start afresh")
+            finished = _finished(out, record, wanted, fp) if record is not None else {}
+            todo = [f for f in present if f not in finished]
+            skipped = [f for f in present if f in finished]
+            say.total = len(todo)
+            for m in missing:
+                say.warn(f"warning: skipped {m.text()}")
+            if owned and client is None:
+                n, notes = plan_workers(scene, workers, len(todo) or 1, backend, settings)
+                for note in notes:
+                    say.warn(note)
+                client, cluster = start_cluster(n)
+            link = client.dashboard_link if _has_dashboard() else None
+            say.line(f"dask: {len(client.scheduler_info().get('workers', {}))} worker(s), scheduler "
+                     f"{client.scheduler.address}; dashboard: {link or 'none (pip install bokeh for one)'}")
+            if skipped:
+                say.line(f"{len(skipped)} frame(s) already done in {out} (kept as they are); {len(todo)} to do")
+            if record is None:
+                record = _start_record(scene, settings, backend, device, warm_start, fp, present, spec, client, say)
+            held = held_scene_from_record(scene, record)
+            gains = record["held"]["gains"]
+            record["missing"] = [dataclasses.asdict(m) for m in missing]
+            record["failed"] = []
+            record.pop("cancelled", None)
+            record["requested"] = wanted
+            record["frames"] = [finished[k] for k in sorted(finished)]     # what is on disk, adopted ones included
+            _write_record(out, record)
+            run = SequenceRun(out, [], skipped, {}, missing, gains, held, settings, record=record)
+            _run_frames(client, held, settings, backend, device, todo, gains, warm_start, out, record, run, say,
+                        extra or {}, should_stop, present, ctrl_c)
+        finally:
+            ctrl_c.cancelling()                 # the clean-up runs to its end
+            try:
+                if owned and client is not None:
+                    client.close()
+                    if cluster is not None:
+                        cluster.close()
+            finally:
+                outset.close()
     return run
 
 
@@ -539,7 +780,7 @@ def _start_record(scene, settings, backend, device, warm_start, fp, present, spe
             try:
                 per_frame[f] = fut.result()["gains"]
             except Exception as e:                # a bad frame: the others decide
-                say.line(f"warning: frame {f} cannot give gains: {_reason(e)}")
+                say.warn(f"warning: frame {f} cannot give gains: {frame_reason(f, e)}")
         if not per_frame:
             raise SequenceError(f"no frame of {gain_frames} could be reconstructed to estimate the gains "
                                 f"(see the warnings); fix those frames or start later (--frames)")
@@ -572,8 +813,15 @@ def _reason(e: BaseException) -> str:
     return text if isinstance(e, (SceneError, FileFormatError, OSError)) else f"{type(e).__name__}: {text}"
 
 
+def frame_reason(frame: int, e: BaseException) -> str:
+    """Why ``frame``'s task failed, in one line, without the frame number the line gives already."""
+    text = _reason(e)
+    prefix = f"frame {frame}: "
+    return text[len(prefix):] if text.startswith(prefix) else text
+
+
 def _run_frames(client, held, settings, backend, device, todo, gains, warm_start, out, record, run, say, extra,
-                should_stop=None, present=()):
+                should_stop=None, present=(), ctrl_c=None):
     import threading
 
     from distributed import as_completed
@@ -611,11 +859,11 @@ def _run_frames(client, held, settings, backend, device, todo, gains, warm_start
             try:
                 res = fut.result()
             except Exception as e:
-                reason = _reason(e)
+                reason = frame_reason(f, e)
                 run.failed[f] = reason
                 record["failed"].append({"frame": f, "reason": reason})
                 _write_record(out, record)
-                say.step(f, False, f"failed: {reason}")
+                say.step(f, False, "failed (the reason at the end)", f"failed: {reason}")
                 continue
             entry = {"frame": f, "files": [], "seconds": res["seconds"], "read_s": res["read_s"],
                      "operators_built": res["operators_built"], "operators_s": res["operators_s"],
@@ -631,10 +879,13 @@ def _run_frames(client, held, settings, backend, device, todo, gains, warm_start
             run.frames_done.append(f)
             say.step(f, True, f"{res['seconds']:.1f} s on worker pid {res['worker_pid']}")
     except KeyboardInterrupt:
+        if ctrl_c is not None:
+            ctrl_c.cancelling()
         run.cancelled = True
         client.cancel(list(futures))
         record["cancelled"] = True
-        _write_record(out, record)
+        with contextlib.suppress(KeyboardInterrupt):     # one deferred by the commit: the record is written
+            _write_record(out, record)
         say.line(f"cancelled: {len(run.frames_done)} frame(s) written this run; the others are cancelled "
                  f"(run again to do them)")
     finally:
