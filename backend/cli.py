@@ -1,6 +1,6 @@
 """``flame-tomography`` command line: argument parsing and one call per command.
 
-    flame-tomography check SCENE [--backend opencl|numpy|csr]     (validate, print set-up warnings)
+    flame-tomography check SCENE [--images DIR] [--backend opencl|numpy|csr]   (validate: preflight.py; warnings)
     flame-tomography simulate SCENE [--volume FILE] [--out DIR] [--noise PHOTONS[,READ[,SEED]]]
     flame-tomography reconstruct SCENE [--images DIR] [--out DIR] [--iterations N] [--resume]
     flame-tomography reconstruct-sequence SCENE [--frames A:B[:S]] --out DIR [--scheduler ADDRESS | --workers N]
