@@ -75,3 +75,27 @@ def render_all(scene_dict: dict, board: dict, folder, seed: int = 1, cameras=Non
         if cameras is not None and cam["name"] not in cameras:
             continue
         write_image(folder / f"{cam['name']}.exr", target_render.render_board(cam, board, seed=seed + k, **kw))
+
+
+#: a board with squares large enough for 128² cameras (10 mm squares: 6 to 11 pixels across at 722 mm; the
+#: 8 mm squares of BOARD are too small for the side cameras there), tilted as BOARD, at the volume's centre
+COARSE_BOARD = target_render.tilted_board([0.0, 0.0, 0.0], (8, 6), 10.0, 20.0, 35.0, 5.0)
+
+
+def nominal_at(pixels: int) -> dict:
+    """``nominal_dict`` with ``pixels``² detectors over the same 5.12 mm sensor."""
+    return {"volume": {"shape": [24] * 3, "voxel_size": [100.0 / 24] * 3},
+            "camera": [camera(k, v, pixels) for k, v in YAWS.items()]}
+
+
+def ideal_lab(root, pixels: int, board: dict = COARSE_BOARD, noise: float = 0.0, ss: int = 8, **target) -> dict:
+    """scene.toml (nominal poses), target.toml (``board``, changed by ``target``) and images/
+    rendered from the nominal poses themselves (``noise`` 0 and ``ss``² rays a pixel: ideal
+    renders) in ``root``."""
+    nominal = nominal_at(pixels)
+    (root / "scene.toml").write_text(Scene.from_dict(nominal).to_toml())
+    table = target_table(board)
+    table["target"].update(target)
+    write_target(root / "target.toml", table)
+    render_all(nominal, board, root / "images", noise=noise, ss=ss)
+    return nominal

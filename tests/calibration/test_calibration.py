@@ -66,6 +66,10 @@ def test_poses_recovered_from_one_target_pose(lab, capsys):
         with capsys.disabled():
             print(f"\n{name}: position {dpos:.3f} mm, direction {ddir:.4f} deg, up {droll:.4f} deg, rms {rms:.3f} px")
         assert dpos < 0.5 and ddir < 0.02 and droll < 0.05
+        # the error against the truth within 3σ of what the report says; the move from nominal significant
+        u = report["cameras"][name]["uncertainty"]
+        assert dpos <= 3 * u["position_sigma_norm_mm"] and ddir <= 3 * u["direction_sigma_deg"]
+        assert u["change_significant"] is True and u["position_sigma_norm_mm"] < 0.3
         assert rms < 0.1 and report["cameras"][name]["corners"] == 11 * 8
         assert (lab["root"] / "calibrated_calibration" / f"corners_{name}.png").stat().st_size > 1000
     assert "reprojection rms" in capsys.readouterr().out
