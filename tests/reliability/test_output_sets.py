@@ -355,3 +355,48 @@ def test_a_damaged_checkpoint_is_one_clear_line(scene_files, stopped, capsys, da
     err = errors_only(capsys.readouterr().err)
     assert message in err and err.count("\n") == 1 and "Traceback" not in err
     assert tree(out) == before
+
+
+def _killed_in_phase_one(tmp_path):
+    """Old a.json, b.json, c.json; a new a.json, b.json staged and journalled; the old a.json
+    moved aside: the state a kill between the first renames of the commit leaves."""
+    from flame_tomography.backend.output_set import BACKUP
+    for n in "abc":
+        (tmp_path / f"{n}.json").write_text('"old"')
+    s = OutputSet(tmp_path, {"a.json", "b.json", "c.json"}).open()
+    s.write("a.json", lambda p: p.write_text('"new"'))
+    s.write("b.json", lambda p: p.write_text('"new"'))
+    (tmp_path / JOURNAL).write_text(json.dumps({"move": ["a.json", "b.json"], "remove": ["c.json"]}))
+    (tmp_path / BACKUP).mkdir()
+    os.replace(tmp_path / "a.json", tmp_path / BACKUP / "a.json")
+    (tmp_path / LOCK).unlink()
+
+
+def test_a_kill_between_the_phases_is_rolled_forward(tmp_path):
+    from flame_tomography.backend.output_set import BACKUP
+    _killed_in_phase_one(tmp_path)
+    assert "completed the interrupted replacement of 2 file(s)" in recover(tmp_path)
+    assert {p.name: p.read_text() for p in tmp_path.iterdir()} == {"a.json": '"new"', "b.json": '"new"'}
+    assert not (tmp_path / BACKUP).exists()
+
+
+def test_recovery_whose_rename_fails_restores_the_old_set(tmp_path, monkeypatch):
+    _killed_in_phase_one(tmp_path)
+    monkeypatch.setenv("FLAME_TOMO_FAIL_RENAME", "b.json")
+    note = recover(tmp_path)
+    assert "undid an interrupted replacement, the old set is kept" in note
+    assert {p.name: p.read_text() for p in tmp_path.iterdir()} == {n: '"old"' for n in ("a.json", "b.json", "c.json")}
+
+
+def test_a_failed_rename_in_phase_two_moves_the_new_files_back(tmp_path, monkeypatch):
+    """The rename of the last new file fails after the others are in place: all go back."""
+    (tmp_path / "a.json").write_text('"old"')
+    (tmp_path / "notes.txt").write_text("mine")
+    monkeypatch.setenv("FLAME_TOMO_FAIL_RENAME", "z.json")       # z.json is new: only its move-in fails
+    with OutputSet(tmp_path, {"a.json", "m.json", "z.json"}) as s:
+        for n in ("a", "m", "z"):
+            s.write(f"{n}.json", lambda p: p.write_text('"new"'))
+        with pytest.raises(OutputError, match=r"z.json: cannot replace \(Operation not permitted\); the output "
+                                              r"folder is unchanged"):
+            s.commit()
+    assert {p.name: p.read_text() for p in tmp_path.iterdir()} == {"a.json": '"old"', "notes.txt": "mine"}
