@@ -77,12 +77,19 @@ def test_plenoptic_pose_from_refocused_image(tmp_path, request, capsys):
               f"{roll(got):.4f} deg (nominal {roll(nom):.3f}), {report['corners']} corners, rms "
               f"{report['plenoptic']['corner_rms_mm']:.3f} mm = {report['reprojection_rms_px']:.3f} refocused px")
     assert lateral(got) < 0.25 and roll(got) < 0.05
+    # the fit's standard deviations (its three numbers, from the refocused corners) cover the errors
+    u = report["uncertainty"]
+    assert u["fitted_numbers"] == 3 and u["direction_sigma_deg"] is None and u["change_significant"] is True
+    assert lateral(got) <= 3 * u["position_sigma_norm_mm"] and roll(got) <= 3 * u["roll_sigma_deg"]
+    assert 0 < u["position_sigma_norm_mm"] < 0.1
     assert angle_between(viewing_direction(got), viewing_direction(true)) < 0.01     # no tilt in, none out
     assert report["corners"] == 6 * 4 and report["plenoptic"]["corner_rms_mm"] < 0.2
     # the distance along the axis is the nominal one (the true camera is 1.5 mm further back)
     assert abs(float((Rt.T @ np.subtract(got.position, nom.position))[2])) < 1e-6
     assert (tmp_path / "out_calibration" / "corners_plenoptic.png").stat().st_size > 500
-    assert "plenoptic: 24 corners" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "plenoptic: 24 corners" in printed and f"± {u['position_sigma_norm_mm']:.2f} mm" in printed
+    assert "(direction kept)" in printed
 
 
 def test_plenoptic_tilt_is_taken_as_a_shift(tmp_path, request, capsys):
