@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import math
 from pathlib import Path
+from typing import Any
 
 from .cli_args import positive_int, positive_number
 
@@ -198,10 +199,10 @@ def _warn(lines) -> None:
 
 def cmd_compare(args) -> int:
     from . import design
+    from .cli_reconstruct import warnings_to_stderr
     from .io import write_figure, write_json, write_vdb_grids
     from .output_set import open_outputs
     from .progress import Progress
-    from .cli_reconstruct import warnings_to_stderr
     from .scene import Scene
     warnings_to_stderr()
     scenes = [Scene.load(p) for p in args.scenes]          # every file checked before any work
@@ -224,7 +225,9 @@ def cmd_compare(args) -> int:
     outset = open_outputs(args.out, DESIGN_FILES)            # a folder, writable, locked: before the work
     out = outset.target
     try:
-        results, columns, report = {}, {}, {}
+        results: dict[str, tuple] = {}
+        columns: dict[str, dict[str, Any]] = {}
+        report: dict[str, dict[str, Any]] = {}
         for name, path, sc in zip(names, args.scenes, scenes):
             cov = covs[name]
             if cov.fractions[1] == 0:                         # nothing to predict: coverage only
@@ -305,11 +308,11 @@ def _relocated(data, base: Path, out: Path):
 
 
 def cmd_optimize(args) -> int:
+    from .cli_reconstruct import warnings_to_stderr
     from .io import write_json
     from .output_set import open_outputs
     from .placement import PlacementError, check_request, optimize
     from .progress import Progress
-    from .cli_reconstruct import warnings_to_stderr
     from .scene import Scene, dumps_toml
     warnings_to_stderr()
     scene = Scene.load(args.scene)
