@@ -101,6 +101,8 @@ class FLAMETOMO_OT_calibrate_cameras(bpy.types.Operator):
                     sync.apply_values(ob.flametomo.camera, flds, schema.camera_dict(new), kind)
             sync.sync_camera(ob, scene)
         target_object(scene, target)
+        for w in cal.warnings():                  # an uncertain pose, the volume partly out of view
+            self.report({"WARNING"}, w)
         worst = max((c.reprojection_rms for c in cal.cameras.values()), default=0.0)
         self.report({"INFO"}, f"calibrated {len(cal.cameras)} camera(s), reprojection rms at most {worst:.3f} px"
                     + (f"; left as they were: {', '.join(cal.skipped)}" if cal.skipped else ""))
@@ -196,16 +198,23 @@ class FLAMETOMO_OT_calibrate_white(bpy.types.Operator):
             white = paths.absolute(self.filepath)
             dark = paths.absolute(self.dark) if self.dark else None
             target = paths.absolute(self.target) if self.target else None
+            from ..backend.io import write_image, write_json
             from ..backend.microlens_calibration import calibrate_white
-            cal = calibrate_white(sync.scene_from_blender(scene), name, white, dark=dark, target=target,
-                                  target_distance=self.target_distance if target else None)
+            from ..backend.output_set import OutputSet
             folder = paths.output_dir(scene) / "calibration"
             weights = folder / f"{name}_weights.exr"
-            from ..backend.io import write_image, write_json
-            write_image(weights, cal.weights)
-            report = cal.report()
-            report.pop("_unused_rc", None)
-            write_json(folder / f"{name}_report.json", report)
+            # the camera's two files as one set (backend/output_set.py), the folder checked before the work
+            outset = OutputSet(folder, {weights.name, f"{name}_report.json"}).open()
+            try:
+                cal = calibrate_white(sync.scene_from_blender(scene), name, white, dark=dark, target=target,
+                                      target_distance=self.target_distance if target else None)
+                report = cal.report()
+                report.pop("_unused_rc", None)
+                outset.write(weights.name, lambda p: write_image(p, cal.weights))
+                outset.write(f"{name}_report.json", lambda p: write_json(p, report))
+                outset.commit()
+            finally:
+                outset.close()
         except (SceneError, OSError, ValueError) as e:   # the backend's messages: one line each
             self.report({"ERROR"}, str(e))
             return {"CANCELLED"}

@@ -841,6 +841,9 @@ def calibrate_cameras(scene, images, target: Target, cameras=None, intrinsics: b
         new_cam = dataclasses.replace(new_cam, **pose_from_opencv(R, t, cam))
         err = np.linalg.norm(res, axis=1)
         unc = pose_uncertainty(cv2, cam, target.to_world(det.board_xy), res, R, t, K, dist, scene.volume, cam)
+        if intrinsics:
+            unc["method"] += ("; given the intrinsics found (their own uncertainty is not included: a detector "
+                              "distance off by 0.1 % moves the camera by 0.1 % of its distance along its axis)")
         done[name] = _checked(CameraCalibration(name, cam, new_cam, det, float(np.sqrt(np.mean(err ** 2))),
                                                 float(err.max()), res, found, dist, K, uncertainty=unc),
                               target, scene.volume)
