@@ -795,6 +795,18 @@ def calibrate_cameras(scene, images, target: Target, cameras=None, intrinsics: b
     if intrinsics and not target.poses:
         raise TargetError(f"{target.source}: --intrinsics needs more poses of the board: add [[target.pose]] tables "
                           f"with images = \"FOLDER\" (four or more poses in all, tilted differently)")
+    for k, pose in enumerate(target.poses if intrinsics else ()):
+        if not Path(pose.images).is_dir():
+            raise TargetError(f"{target.source}: [[target.pose]] {k + 1} images = {str(pose.images)!r} is not a "
+                              f"folder; give the folder of that pose's <camera>.png|tif|exr (relative to the target "
+                              f"file)")
+    for name in names:                      # before any image: a camera this cannot calibrate
+        cam = scene.camera(name)
+        if not isinstance(cam, (SingleLensCamera, PlenopticCamera)):
+            why = f"a {cam.kind} camera: its pose is not calibrated from the target (refine it from flame images)"
+            if cameras:
+                raise CalibrationError(f"camera {name!r}: {why}")
+            skipped[name] = why
     done: dict[str, CameraCalibration] = {}
     for name in names:
         cam = scene.camera(name)
@@ -803,10 +815,6 @@ def calibrate_cameras(scene, images, target: Target, cameras=None, intrinsics: b
                                   target, scene.volume)
             continue
         if not isinstance(cam, SingleLensCamera):
-            why = f"a {cam.kind} camera: its pose is not calibrated from the target (refine it from flame images)"
-            if cameras:
-                raise CalibrationError(f"camera {name!r}: {why}")
-            skipped[name] = why
             continue
         det = _detect(scene, name, Path(images), target, cam, "--images", True)
         if det.count < MIN_CORNERS:
