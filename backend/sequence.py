@@ -199,9 +199,10 @@ def check_sequence(scene: Scene, frames=None, strict: bool = False) -> tuple[lis
     tail = [f for f in wanted if f > present[-1]]
     if tail and all(f in nothing for f in tail):
         verb = "has" if len(tail) == 1 else "have"
+        step = f":{wanted[1] - wanted[0]}" if len(wanted) > 1 and wanted[1] - wanted[0] > 1 else ""
         raise SequenceError(f"{where}: {_ranges(tail)} {verb} no image for any camera (the recording ends at "
                             f"frame {present[-1]}); ask for frames up to {present[-1]} (--frames "
-                            f"{wanted[0]}:{present[-1]}, or [sequence] last = {present[-1]})")
+                            f"{wanted[0]}:{present[-1]}{step}, or [sequence] last = {present[-1]})")
     return present, missing
 
 
@@ -875,18 +876,24 @@ def _run_frames(client, held, settings, backend, device, todo, gains, warm_start
                 "fingerprint": record["fingerprint"], "entry": entry}})
             entries[f] = entry
             record["frames"] = [entries[k] for k in sorted(entries)]     # in frame order
+            run.frames_done.append(f)                # written: before the record, which a Ctrl-C may cut short
             _write_record(out, record)
-            run.frames_done.append(f)
             say.step(f, True, f"{res['seconds']:.1f} s on worker pid {res['worker_pid']}")
     except KeyboardInterrupt:
         if ctrl_c is not None:
             ctrl_c.cancelling()
         run.cancelled = True
         client.cancel(list(futures))
+        # a Ctrl-C during a frame's commit comes once its set is in place, before the record
+        # lists it: adopted here as a restart would (its report names this sequence)
+        for f, entry in _finished(out, record, todo, record["fingerprint"]).items():
+            if f not in entries:
+                entries[f] = entry
+                run.frames_done.append(f)
+        record["frames"] = [entries[k] for k in sorted(entries)]
         record["cancelled"] = True
         with contextlib.suppress(KeyboardInterrupt):     # one deferred by the commit: the record is written
             _write_record(out, record)
-        say.line(f"cancelled: {len(run.frames_done)} frame(s) written this run; the others are cancelled "
-                 f"(run again to do them)")
+        say.line(f"cancelled: {len(run.frames_done)} frame(s) written this run; the others are cancelled")
     finally:
         stop.set()
