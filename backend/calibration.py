@@ -17,6 +17,10 @@ corners are found in a refocused image of the board's nominal plane (the model's
 the target image on a one-voxel slab, over the slab's sensitivity), and the in-plane shift
 and rotation that carry them onto the board give its pose (its distance along the axis, which
 refocusing measures poorly, stays nominal).  OpenCV is imported only here.
+
+Every calibrated pose is checked for plausibility (``check_plausible``: in front of the
+board, within ``MAX_MOVE_FRACTION`` and ``MAX_TURN_DEG`` of the nominal pose, still seeing
+the volume) and carries its standard deviations (``pose_uncertainty``).
 """
 from __future__ import annotations
 

@@ -29,8 +29,11 @@ def add_parser(sub) -> None:
                        description="Finds the target's corners (OpenCV, sub-pixel) in DIR/<camera>.png|tif|exr, "
                                    "estimates each camera's pose (plenoptic: from a refocused image) in the world "
                                    "frame the target file fixes, and writes the scene with the new position, "
-                                   "look_at and up to OUT; the report (reprojection error per camera, pictures of "
-                                   "the corners) goes to OUT's <stem>_calibration/ folder.")
+                                   "look_at and up to OUT; the report (reprojection error per camera, each pose's "
+                                   "standard deviations, pictures of the corners) goes to OUT's <stem>_calibration/ "
+                                   "folder. A pose behind the board, moved by more than 20 % of its distance to the "
+                                   "volume, turned by more than 10° or no longer seeing the volume is refused, and "
+                                   "nothing is written.")
     c.add_argument("scene")
     c.add_argument("--images", type=Path, required=True, help="folder of <camera>.png|tif|exr: the target in the "
                                                                "pose of [target] (upright images)")
