@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import json
 import subprocess
 import sys
 
@@ -194,3 +195,25 @@ def test_a_new_set_replaces_the_old_one_whole(lab, tmp_path, capsys):
     assert not any(p.name.startswith(".flametomo") for p in out.iterdir())       # no lock, no staging left
     left = Scene.load(out / "c.toml")
     assert left.camera("center") == Scene.from_dict(copy.deepcopy(lab["nominal"])).camera("center")
+
+
+def test_an_uncertain_pose_is_a_warning(lab, tmp_path, capsys):
+    """At 128² pixels the lines of sight are known to 0.01-0.12 mm: no warning on 4.2 mm voxels,
+    one per camera (stderr and report) on 0.02 mm voxels (a box of 0.5 mm at the board's centre,
+    where they are best known: still over half a voxel)."""
+    root = lab["root"]
+    fine = copy.deepcopy(lab["nominal"])
+    fine["volume"]["voxel_size"] = [0.02] * 3
+    (tmp_path / "fine.toml").write_text(Scene.from_dict(fine).to_toml())
+    for scene, out, warned in ((root / "scene.toml", tmp_path / "coarse.toml", False),
+                               (tmp_path / "fine.toml", tmp_path / "fine_out.toml", True)):
+        assert main(["calibrate-cameras", str(scene), "--images", str(root / "images"), "--target",
+                     str(root / "target.toml"), "--out", str(out)]) == 0
+        err = capsys.readouterr().err
+        report = json.loads((out.with_name(out.stem + "_calibration") / "report.json").read_text())
+        for name, c in report["cameras"].items():
+            line = f"warning: {name}: the calibrated pose is uncertain: its lines of sight in the volume are uncertain"
+            assert (line in err) is warned
+            assert any("uncertain" in w for w in c["warnings"]) is warned
+            assert (c["uncertainty"]["sight_sigma_voxels"] > 0.5) is warned
+        assert len([w for w in report["warnings"] if "uncertain" in w]) == (3 if warned else 0)
