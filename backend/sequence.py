@@ -545,9 +545,11 @@ def plan_workers(scene: Scene, requested: int | None, frames: int, backend: str 
     notes = []
     cpus = cpus or os.cpu_count() or 1
     if n > max(frames, 1):
-        n, _ = max(frames, 1), notes.append(f"{max(frames, 1)} (one per frame to do)")
+        n = max(frames, 1)
+        notes.append(f"{n} (one per frame to do)")
     if n > cpus:
-        n, _ = cpus, notes.append(f"{cpus} (the machine's cores)")
+        n = cpus
+        notes.append(f"{cpus} (the machine's cores)")
     need = worker_bytes(scene, "numpy" if backend == "csr" else backend, settings)
     available = host_available() if available is None else available
     if available is not None and n * need > available:
@@ -823,8 +825,6 @@ def frame_reason(frame: int, e: BaseException) -> str:
 
 def _run_frames(client, held, settings, backend, device, todo, gains, warm_start, out, record, run, say, extra,
                 should_stop=None, present=(), ctrl_c=None):
-    import threading
-
     from distributed import as_completed
     futures = {}
     by_frame: dict = {}
