@@ -991,6 +991,8 @@ def open_calibration_output(out, family, error=None):
         outset = OutputSet(folder, family).open()
     except OutputError as e:
         _remove_empty(made)
+        if e.reason == "locked":              # another run's: its message names it
+            raise error(str(e)) from None
         raise error(f"--out {str(out)!r}: cannot write there ({e.reason}); give a writable folder") from None
     try:
         yield outset

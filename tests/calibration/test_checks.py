@@ -217,3 +217,14 @@ def test_an_uncertain_pose_is_a_warning(lab, tmp_path, capsys):
             assert any("uncertain" in w for w in c["warnings"]) is warned
             assert (c["uncertainty"]["sight_sigma_voxels"] > 0.5) is warned
         assert len([w for w in report["warnings"] if "uncertain" in w]) == (3 if warned else 0)
+
+
+def test_a_folder_another_run_writes_into_is_refused_before_any_image(lab, tmp_path, capsys, no_images):
+    import os
+    import socket
+
+    from flame_tomography.backend.output_set import LOCK
+    (tmp_path / LOCK).write_text(json.dumps({"pid": os.getpid(), "host": socket.gethostname(), "started": "now"}))
+    assert _run(lab["root"], out=tmp_path / "c.toml") == 2
+    _one_line(capsys, f"another run (pid {os.getpid()} on this host", "is writing into this folder")
+    assert sorted(p.name for p in tmp_path.iterdir()) == [LOCK]
