@@ -3,11 +3,13 @@ the folder is checked and locked before the work, and a commit whose rename fail
 back.  Each case asserts the one ``error:`` line, the exit status, and that the folder
 holds exactly the old set or a whole new one, byte for byte."""
 import contextlib
+import importlib.util
 import json
 import os
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 import scenes
@@ -259,21 +261,62 @@ def test_a_set_up_that_sees_nothing_is_refused_before_any_work(tmp_path, no_work
 
 # -- (g): every verb, with random rename failures -----------------------------------------------------
 
-VERBS = [_simulate, _recon, _design, _optimize, _angular]
+TESTS = Path(__file__).resolve().parent.parent
+
+
+@pytest.fixture(scope="module")
+def lab(tmp_path_factory):
+    """Inputs of the calibrations: a target's images at 128² pixels (calibrate-cameras) and a
+    white image of a plenoptic camera (calibrate), made as their own tests make them."""
+    sys.path[:0] = [str(TESTS / "calibration"), str(TESTS / "microlens")]
+    try:
+        import analytic
+        from calib_setup import ideal_lab
+        from raw_camera import write_tiff16
+    finally:
+        del sys.path[:2]
+    root = tmp_path_factory.mktemp("lab")
+    have_cv2 = importlib.util.find_spec("cv2") is not None
+    if have_cv2:
+        ideal_lab(root, 128, noise=0.01, ss=4)
+    raw, _ = analytic.white(seed=3)
+    write_tiff16(root / "white.tif", raw << 4)
+    (root / "white_scene.toml").write_text(Path(analytic.SCENE).read_text())
+    return root, have_cv2
+
+
+def _calibrate_cameras(root, out):
+    return ["calibrate-cameras", root / "scene.toml", "--images", root / "images", "--target", root / "target.toml",
+            "--out", out / "c.toml"]
+
+
+def _calibrate(root, out):
+    return ["calibrate", root / "white.tif", "--scene", root / "white_scene.toml", "--camera", "plenoptic",
+            "--quiet", "--dark", "64", "--out", out / "c.toml"]
+
+
+VERBS = [_simulate, _recon, _design, _optimize, _angular, _calibrate_cameras, _calibrate]
 
 
 @pytest.mark.parametrize("verb", VERBS, ids=lambda v: v.__name__.strip("_"))
-def test_every_verb_leaves_a_whole_set_when_renames_fail(files, earlier, monkeypatch, capsys, verb):
+def test_every_verb_leaves_a_whole_set_when_renames_fail(files, lab, tmp_path, monkeypatch, capsys, verb):
     """With each rename failing at random, every run leaves the folder holding the old set
     byte for byte (an ``error:`` line naming a file of the set) or a complete new one: the
     same names as a clean run's, every file reading back, the user's file untouched."""
-    out = earlier(verb)
+    if verb is _calibrate_cameras and not lab[1]:
+        pytest.skip("calibrate-cameras needs OpenCV (cv2)")
+    inputs = lab[0] if verb in (_calibrate_cameras, _calibrate) else files
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "notes.txt").write_text("mine")
+    assert run(verb(inputs, out)) == 0                  # the complete earlier set
+    capsys.readouterr()
     names = set(visible_tree(out))
     outcomes = []
     for seed in range(5):
         before = visible_tree(out)
         monkeypatch.setenv(HOOK, f"random:0.15:{seed}")
-        rc = run(verb(files, out))
+        rc = run(verb(inputs, out))
         err = without_progress(capsys.readouterr().err)
         outcomes.append(rc)
         if rc == 0:
