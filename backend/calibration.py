@@ -482,12 +482,23 @@ def check_plausible(cal: CameraCalibration, target: Target, volume) -> None:
                                f"from the nominal one, beyond the {100 * MAX_MOVE_FRACTION:.0f} % and "
                                f"{MAX_TURN_DEG:g}° a calibration may change: check [target] center, x_axis and "
                                f"y_axis against the scene's frame, or fix the camera's nominal position and look_at")
-    gone = volume_behind_lens(new, volume) or field_of_view(new, volume)
-    if gone and (volume_behind_lens(new, volume) or gone == "the volume is outside the field of view"):
-        raise CalibrationError(f"camera {name!r}: with the calibrated pose {gone}; check [target] center, x_axis and "
+    behind = volume_behind_lens(new, volume)
+    if behind or not _sees_some(new, volume):
+        why = behind or "the volume is outside its field of view"
+        raise CalibrationError(f"camera {name!r}: with the calibrated pose {why}; check [target] center, x_axis and "
                                f"y_axis against the scene's frame")
-    if gone and not field_of_view(nom, volume):
-        cal.warnings.append(f"{name}: with the calibrated pose {gone}")
+    partly = field_of_view(new, volume)
+    if partly and not field_of_view(nom, volume):
+        cal.warnings.append(f"{name}: with the calibrated pose {partly}")
+
+
+def _sees_some(cam, volume) -> bool:
+    """Whether the volume's bounding box, projected through the lens centre, overlaps the part
+    of the image plane that reaches the sensor (``setup_checks.field_of_view``'s test)."""
+    from .setup_checks import camera_frame_corners, chief_ray_offsets
+    st = chief_ray_offsets(cam, camera_frame_corners(cam, volume))
+    half = np.asarray(cam.image_plane_half_size, float)
+    return not (np.any(st.min(axis=0) > half) or np.any(st.max(axis=0) < -half))
 
 
 def _pose_jacobian(cv2, points: np.ndarray, R: np.ndarray, C: np.ndarray, K, dist) -> np.ndarray:

@@ -124,8 +124,8 @@ def test_implausible_poses_are_refused_with_the_reason(lab):
         check_plausible(_calibration(scene, "left", look_at=tuple(2 * p - c)), target, scene.volume)
     # the head-on camera turned by 9.5° (under the 10° bound): the 100 mm volume leaves its 4.7° half field of view
     turned = perturbed_pose(scene.camera("center"), (0.0, 9.5, 0.0))
-    with pytest.raises(CalibrationError, match="camera 'center': with the calibrated pose the volume is outside the "
-                                               "field of view"):
+    with pytest.raises(CalibrationError, match="camera 'center': with the calibrated pose the volume is outside "
+                                               "its field of view"):
         check_plausible(_calibration(scene, "center", **turned), target, scene.volume)
     # the bounds: moved 25 % of its distance refused, 15 % (aimed at the same point) allowed
     d = np.asarray(cam.look_at) - p
