@@ -7,8 +7,11 @@
 (the same as ``design compare ...``).  Prints one table with a column per set-up and writes
 ``DIR/design.json``, ``DIR/design.png`` (resolution maps through the volume's centre, one
 colour scale) and ``DIR/design_<scene>.npz`` (+ ``.vdb`` where the openvdb module is) of the
-coverage and resolution volumes.  ``design`` is a group of sub-commands: a first word that
-is not one of them (``compare``, ...) is a scene of ``compare``.
+coverage and resolution volumes, as one set (backend/output_set.py: DIR checked, locked
+and probed before any work; an older run's design_<scene> files are replaced with it).  A
+camera that sees none of the volume is warned about (stderr and design.json); ``--points``
+beyond the grid is refused before the work.  ``design`` is a group of sub-commands: a first
+word that is not one of them (``compare``, ...) is a scene of ``compare``.
 """
 from __future__ import annotations
 

@@ -1,5 +1,7 @@
-"""Output folders written as whole sets: the one output layer of ``simulate``,
-``reconstruct``, the demo and the Blender add-on.
+"""Output folders written as whole sets: the one output layer of every verb that writes
+under ``--out`` (simulate, reconstruct, reconstruct-sequence, design, design optimize, the
+calibrations, study, bench, the demo) and of the Blender add-on's jobs.  A verb opens its
+set before the work with ``open_outputs`` (or ``outputs_of`` around a block of work).
 
 Design (crash-consistent set replacement):
 
