@@ -521,8 +521,8 @@ def _pose_jacobian(cv2, points: np.ndarray, R: np.ndarray, C: np.ndarray, K, dis
     return J
 
 
-def pose_uncertainty(cv2, cam: SingleLensCamera, board_world: np.ndarray, residuals: np.ndarray, R, t, K, dist,
-                     volume, nominal: SingleLensCamera) -> dict:
+def pose_uncertainty(cv2, board_world: np.ndarray, residuals: np.ndarray, R, t, K, dist, volume,
+                     nominal: SingleLensCamera) -> dict:
     """The standard deviations of a pose fitted to corners: covariance ``σ² (JᵀJ)⁻¹`` of the six
     pose numbers (``J`` the corners' pixels' derivative, ``σ²`` the residuals' sum of squares
     over ``2N - 6``), as the lens centre's per world axis and their norm (mm), the viewing
@@ -863,7 +863,7 @@ def calibrate_cameras(scene, images, target: Target, cameras=None, intrinsics: b
             R, t, res = _solve_pose(cv2, det, target, cam, K, dist)
         new_cam = dataclasses.replace(new_cam, **pose_from_opencv(R, t, cam))
         err = np.linalg.norm(res, axis=1)
-        unc = pose_uncertainty(cv2, cam, target.to_world(det.board_xy), res, R, t, K, dist, scene.volume, cam)
+        unc = pose_uncertainty(cv2, target.to_world(det.board_xy), res, R, t, K, dist, scene.volume, cam)
         if intrinsics:
             unc["method"] += ("; given the intrinsics found (their own uncertainty is not included: a detector "
                               "distance off by 0.1 % moves the camera by 0.1 % of its distance along its axis)")
