@@ -511,15 +511,49 @@ def connect_scheduler(address: str, timeout: float = CONNECT_TIMEOUT_S):
     one that does not answer within ``timeout`` s is a ``SequenceError`` with the reason."""
     address = check_scheduler_address(address)
     try:
+        _handshake(address, timeout)
         return _distributed().Client(address, timeout=f"{timeout}s")
     except (OSError, ValueError) as e:          # TimeoutError, a refused connection, an unknown host
         cause = e.__cause__ if e.__cause__ is not None else e
-        why = " ".join(str(cause).split())
+        why = " ".join(str(cause).split()) or "it accepts the connection but sends no Dask handshake"
         if "] " in why:                        # Dask wraps the socket's error in its connector's repr
             why = why.rsplit("] ", 1)[1]
         raise SequenceError(f"--scheduler {address}: no scheduler answers within {timeout:g} s ({why}); "
                             f"check HOST:PORT, start one there with `dask scheduler`, or leave --scheduler "
                             f"out for a local cluster") from None
+    except Exception as e:                     # another server's bytes read as Dask's handshake
+        why = " ".join(f"{type(e).__name__}: {e}".split())
+        raise SequenceError(f"--scheduler {address}: what answers there is no Dask scheduler "
+                            f"({why[:120]}); check HOST:PORT (a scheduler listens on 8786 unless told "
+                            f"otherwise)") from None
+
+
+def _handshake(address: str, timeout: float) -> None:
+    """Dask's handshake with ``address`` (``distributed.comm.connect``) within ``timeout`` s all
+    told: ``Client``'s timeout covers the connection, not a server that accepts it and then says
+    nothing.  In a thread of its own: the caller may be inside an event loop (a notebook)."""
+    import asyncio
+
+    from distributed.comm import connect
+    failed: list[BaseException] = []
+
+    async def talk():
+        comm = await asyncio.wait_for(connect(address, timeout=timeout), timeout + 1)
+        await comm.close()
+
+    def run():
+        try:
+            asyncio.run(talk())
+        except BaseException as e:            # handed to the caller
+            failed.append(e)
+
+    thread = threading.Thread(target=run, daemon=True, name="flametomo-scheduler-handshake")
+    thread.start()
+    thread.join(timeout + 3)
+    if thread.is_alive():
+        raise TimeoutError()
+    if failed:
+        raise failed[0]
 
 
 def worker_bytes(scene: Scene, backend: str = "opencl", settings: ReconstructionSettings | None = None) -> float:

@@ -65,17 +65,23 @@ def test_a_malformed_scheduler_address_is_one_line_before_any_work(tmp_path, fra
     assert not (tmp_path / "out").exists()
 
 
-def test_a_scheduler_that_does_not_answer_is_one_line_within_seconds(tmp_path, frames, capsys):
+@pytest.mark.parametrize("server,why", [("none", "refused"), ("silent", "sends no dask handshake")])
+def test_a_scheduler_that_does_not_answer_is_one_line_within_seconds(tmp_path, frames, capsys, server, why):
+    """``none``: nobody listens on the port; ``silent``: a server accepts and says nothing."""
     scene = sd.write_sequence(tmp_path, frames[:2])
-    with socket.socket() as s:                   # a port nobody listens on
+    with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    t0 = time.perf_counter()
-    assert main(["reconstruct-sequence", str(scene), "--out", str(tmp_path / "out"),
-                 "--scheduler", f"tcp://127.0.0.1:{port}"]) == 2
-    assert time.perf_counter() - t0 < sequence.CONNECT_TIMEOUT_S + 10
+        if server == "silent":
+            s.listen()                           # the kernel accepts; nobody answers
+        else:
+            s.close()
+        t0 = time.perf_counter()
+        assert main(["reconstruct-sequence", str(scene), "--out", str(tmp_path / "out"),
+                     "--scheduler", f"tcp://127.0.0.1:{port}"]) == 2
+        assert time.perf_counter() - t0 < sequence.CONNECT_TIMEOUT_S + 10
     err = _one_error_line(capsys)
-    assert f"tcp://127.0.0.1:{port}: no scheduler answers" in err and "refused" in err.lower(), err
+    assert f"tcp://127.0.0.1:{port}: no scheduler answers within" in err and why in err.lower(), err
     assert not (tmp_path / "out").exists()
 
 
