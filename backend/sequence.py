@@ -36,12 +36,21 @@ quantities and does only the frames not done, leaving the finished frames' files
 are.  A frame whose task fails (a corrupt image) is reported with the reason; the others
 finish.  A worker that dies has its tasks run again elsewhere (Dask's scheduler).
 
+What the user sees.  What is wrong with the input (the frames, ``--scheduler``) is one line
+before any work (``check_sequence``, ``connect_scheduler``); a failed frame is one line with its
+reason, Dask's own log records stay off stderr (``dask_logs_quiet``; the local cluster's
+workers log nothing below CRITICAL).  ``--workers`` is capped at the frames to do, the cores
+and the memory (``plan_workers``).  Ctrl-C cancels; a second one during the clean-up waits
+for it (``CtrlC``), and the local workers ignore it and end at once when closed
+(``_worker_plugin``), so no lock, staging folder, worker process or traceback is left.
+
 ``warm_start``: frame ``k`` starts from frame ``k − 1``'s result, so the frames form one
 chain of dependent tasks and run one after another whatever the number of workers
 (parallelism 1); in exchange a frame may need fewer iterations.  Default: independent.
 """
 from __future__ import annotations
 
+import collections
 import contextlib
 import dataclasses
 import hashlib
@@ -187,7 +196,8 @@ def check_sequence(scene: Scene, frames=None, strict: bool = False) -> tuple[lis
     if missing and strict:
         raise SequenceError(f"missing frames (--strict): {missing[0].text()}"
                             + (f"; and {len(missing) - 1} more" if len(missing) > 1 else ""))
-    nothing = [f for f in wanted if sum(m.frame == f for m in missing) == len(scene.camera_names)]
+    lacking = collections.Counter(m.frame for m in missing)
+    nothing = [f for f in wanted if lacking[f] == len(scene.camera_names)]
     where = f"--frames {frames}" if isinstance(frames, str) else f"[sequence] first = {wanted[0]}, last = {wanted[-1]}"
     if not present:
         m = missing[0]
