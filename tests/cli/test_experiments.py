@@ -75,8 +75,8 @@ def test_study_figure_is_written(tmp_path):
     prof = tuple(np.exp(-0.5 * (np.arange(9) - 4.0) ** 2) for _ in range(6))
     curve = SimpleNamespace(cost=[3.0, 2.0, 1.5])
     report = {"subsets_VI-B": {"cost_no_subsets": [3.0, 2.0], "cost_2_subsets": [2.5, 1.0]}}
-    studies._plot_study({"VI-C three cameras": curve}, {"VI-C three cameras": prof}, report, tmp_path,
-                        np.array([1.0, 1.0, 1.0]))
+    studies._plot_study({"VI-C three cameras": curve}, {"VI-C three cameras": prof}, report,
+                        tmp_path / "study_curves.png", np.array([1.0, 1.0, 1.0]))
     assert (tmp_path / "study_curves.png").read_bytes()[:4] == b"\x89PNG"
 
 
