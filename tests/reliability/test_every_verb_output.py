@@ -259,6 +259,26 @@ def test_a_set_up_that_sees_nothing_is_refused_before_any_work(tmp_path, no_work
     assert not (tmp_path / "out").exists()
 
 
+def test_a_set_up_that_sees_nothing_beside_one_that_does(files, tmp_path, capsys):
+    """Compared with a working set-up, a blind one gets its coverage, its warnings and no
+    resolution (the table shows '-'), and the run goes on."""
+    d = scene_dict()
+    for cam in d["camera"]:
+        cam["look_at"] = [900.0, 0.0, 0.0]
+    blind = tmp_path / "blind.toml"
+    blind.write_text(Scene.from_dict(d).to_toml())
+    out = tmp_path / "out"
+    assert run(["design", files / "scene.toml", blind, "--out", out, "--backend", "csr", "--points", "8"]) == 0
+    captured = capsys.readouterr()
+    assert "warning: blind: no camera of the set-up sees the volume" in captured.err
+    setups = json.loads((out / "design.json").read_text())["setups"]
+    assert setups["blind"]["points"] == [] and "no camera of the set-up sees the volume" in setups["blind"]["warnings"]
+    assert setups["scene"]["points"] and setups["scene"]["warnings"] == []
+    depth = next(line for line in captured.out.splitlines() if line.startswith("depth FWHM worst"))
+    assert depth.split()[-1] == "-" and depth.split()[-2] != "-"
+    assert {"design_scene.npz", "design_blind.npz"} <= set(visible_tree(out))
+
+
 # -- (g): every verb, with random rename failures -----------------------------------------------------
 
 TESTS = Path(__file__).resolve().parent.parent
