@@ -22,7 +22,7 @@ def run_sequence(scene_path, out, frames=None, scheduler=None, workers=None, war
             print("cancelled", file=sys.stderr)
             return 130
         finally:
-            if ctrl_c.count:                    # the process ends now: a further Ctrl-C must not cut that short
+            if ctrl_c.interrupted:              # the process ends now: a further Ctrl-C must not cut that short
                 ctrl_c.previous = signal.SIG_IGN
 
 

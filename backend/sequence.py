@@ -699,21 +699,31 @@ class CtrlC:
 
     def __init__(self, stream=None):
         self.stream = stream or sys.stderr
-        self.count = 0
+        self.count = 0                      # Ctrl-Cs seen
+        self.interrupted = False            # the run was cancelled by one (maybe through a deferring commit)
+        self.waiting = False                # in the clean-up: a Ctrl-C waits for it
+        self.said = False
         self.previous = None
 
     def _handler(self, signum, frame):
         self.count += 1
-        if self.count == 1:
+        if not self.waiting:
+            self.interrupted = self.waiting = True
             raise KeyboardInterrupt
-        if self.count == 2:
+        if not self.said:
+            self.said = True
             with contextlib.suppress(Exception):     # a print cut into by this one: say nothing
                 print("cancelling: shutting the workers down and releasing the output folder; a moment",
                       file=self.stream, flush=True)
 
     def cancelling(self):
-        """From now on Ctrl-C waits (the first may have come through a deferring block)."""
-        self.count = max(self.count, 1)
+        """The run is cancelled (the Ctrl-C may have come through a commit's deferral): from now
+        on Ctrl-C waits."""
+        self.interrupted = self.waiting = True
+
+    def cleaning_up(self):
+        """The clean-up has begun: a Ctrl-C waits for its end."""
+        self.waiting = True
 
     def __enter__(self) -> CtrlC:
         if threading.current_thread() is threading.main_thread():
@@ -759,7 +769,7 @@ def reconstruct_sequence(scene: Scene, out, frames=None, *, client=None, workers
             outset = OutputSet(out, [SEQUENCE_JSON]).open()          # the lock for the whole run; recovery
         except BaseException:
             if owned and client is not None:
-                ctrl_c.cancelling()
+                ctrl_c.cleaning_up()
                 client.close()
             raise
         try:
@@ -799,7 +809,7 @@ def reconstruct_sequence(scene: Scene, out, frames=None, *, client=None, workers
             _run_frames(client, held, settings, backend, device, todo, gains, warm_start, out, record, run, say,
                         extra or {}, should_stop, present, ctrl_c)
         finally:
-            ctrl_c.cancelling()                 # the clean-up runs to its end
+            ctrl_c.cleaning_up()                # runs to its end
             try:
                 if owned and client is not None:
                     client.close()

@@ -198,3 +198,16 @@ def test_ctrl_c_twice_cancels_cleanly(tmp_path, frames, to):
     assert 1 <= len(done) < 3 and done[0] == 0, done
     assert f"frames written: {len(done)} this run" in stdout, stdout       # what the user is told is on disk
     assert json.loads((out / "sequence.json").read_text())["cancelled"]
+
+
+def test_a_finished_run_in_process_gives_ctrl_c_back(tmp_path, frames, capsys):
+    """main() called in a process that goes on (a notebook, these tests): its Ctrl-C handler
+    is the caller's again afterwards, and the progress goes to stderr, the summary to stdout."""
+    scene = sd.write_sequence(tmp_path, frames[:1])
+    before = signal.getsignal(signal.SIGINT)
+    assert main(["reconstruct-sequence", str(scene), "--out", str(tmp_path / "out"), "--workers", "1"]) == 0
+    assert signal.getsignal(signal.SIGINT) is before
+    captured = capsys.readouterr()
+    _quiet(captured.err)
+    assert "frames written: 1 this run" in captured.out
+    assert _whole_sets(tmp_path / "out") == [0]
