@@ -10,9 +10,10 @@ two cannot drift apart.
 * ``[reconstruction] subsets``: every ordered subset of every camera holds an open angular
   cell (the solver's ``CameraOperator.ordered_subsets`` refuses it after the models are
   built: minutes on a large camera);
-* with ``images``: the images (``measurements.load_measurements``: found, readable, of the
+* with ``images``: the images (``measurements.load_measurements``: readable, of the
   camera's size, not all zero or saturated, a possible ``bit_depth``); the verbs read them
-  anyway, ``check`` reads the ones the scene names (or ``--images``);
+  anyway, ``check`` reads the ones the scene names that exist (one not there yet is a
+  warning: ``simulate`` writes it) or those of ``--images``;
 * with ``sequence``: the ``[sequence]`` frames that ``reconstruct-sequence`` would find.
 """
 from __future__ import annotations
@@ -81,6 +82,11 @@ def check_before_work(scene: Scene, images: bool = False, images_dir=None, seque
         raw_frame_files(scene, scene.camera_names)
         if images:
             named = [n for n in scene.camera_names if (m := scene.measurements.get(n)) is not None and m.image]
+            absent = [n for n in named if not scene.resolve(scene.measurements[n].image).exists()]
+            if absent:       # not refused: `simulate` writes them; `reconstruct` refuses them by name
+                warnings.warn(f"the images of {', '.join(map(repr, absent))} do not exist yet (simulate writes "
+                              f"them; reconstruct needs them)", stacklevel=2)
+                named = [n for n in named if n not in absent]
             if images_dir is not None or named:
                 load_measurements(scene, images_dir, cameras=None if images_dir is not None else named)
     found += [str(w.message) for w in caught]
