@@ -633,27 +633,58 @@ def _worker_plugin():
     return QuietExit()
 
 
-def start_cluster(workers: int | None = None, scheduler: str | None = None, threads_per_worker: int = 1):
+@contextlib.contextmanager
+def _sigint_blocked():
+    """SIGINT blocked in this thread while the local cluster starts: the threads it starts
+    (Dask's event loop and the ones that spawn the worker processes, now and when a worker is
+    restarted) inherit the mask, and so do the worker processes, so a terminal's Ctrl-C never
+    reaches a worker, not even while it imports.  multiprocessing's resource tracker unblocks
+    SIGINT in the thread that first starts it: started here, beforehand.  A Ctrl-C meanwhile
+    stays pending and arrives when the block ends."""
+    if not hasattr(signal, "pthread_sigmask"):
+        yield
+        return
+    with contextlib.suppress(Exception):
+        from multiprocessing import resource_tracker
+        resource_tracker.ensure_running()
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+
+def start_cluster(workers: int | None = None, scheduler: str | None = None, threads_per_worker: int = 1,
+                  ctrl_c: CtrlC | None = None):
     """(a ``distributed.Client``, the cluster it owns or None): a ``LocalCluster`` of
     ``workers`` processes (default: one; see ``local_worker_env`` for why more on one CPU
-    rarely pays) with one thread each, or the running scheduler at ``scheduler``."""
+    rarely pays) with one thread each, or the running scheduler at ``scheduler``.  A Ctrl-C
+    while the cluster starts (``_sigint_blocked``; ``ctrl_c``'s ``deferred``) is raised once it
+    has started, and the cluster closed: one cut into Dask's start would leave the half-started
+    cluster to Dask's exit handler and its tracebacks."""
     distributed = _distributed()
     if scheduler:
         return connect_scheduler(scheduler), None
     n = workers or 1
     quiet = os.environ.get(DEBUG_ENV) != "1"
-    # silence_logs: the workers' log records stay in them (a failed task is reported by the
-    # client, one line per frame, not as Dask's "Compute Failed" block with its traceback)
-    cluster = distributed.LocalCluster(n_workers=n, threads_per_worker=threads_per_worker, processes=True,
-                                       dashboard_address=":0" if _has_dashboard() else None,
-                                       env=local_worker_env(n),
-                                       silence_logs=logging.CRITICAL if quiet else logging.WARN)
-    client = distributed.Client(cluster)
+    cluster = client = None
     try:
-        client.register_plugin(_worker_plugin())
+        with (ctrl_c.deferred() if ctrl_c is not None else contextlib.nullcontext()), _sigint_blocked():
+            # silence_logs: the workers' log records stay in them (a failed task is reported by
+            # the client, one line per frame, not as Dask's "Compute Failed" block with its traceback)
+            cluster = distributed.LocalCluster(n_workers=n, threads_per_worker=threads_per_worker, processes=True,
+                                               dashboard_address=":0" if _has_dashboard() else None,
+                                               env=local_worker_env(n),
+                                               silence_logs=logging.CRITICAL if quiet else logging.WARN)
+            client = distributed.Client(cluster)
+            client.register_plugin(_worker_plugin())
     except BaseException:
-        client.close()
-        cluster.close()
+        if ctrl_c is not None:
+            ctrl_c.cleaning_up()
+        if client is not None:
+            client.close()
+        if cluster is not None:
+            cluster.close()
         raise
     return client, cluster
 
@@ -703,10 +734,15 @@ class CtrlC:
         self.interrupted = False            # the run was cancelled by one (maybe through a deferring commit)
         self.waiting = False                # in the clean-up: a Ctrl-C waits for it
         self.said = False
+        self.deferring = False              # in ``deferred``: a Ctrl-C is held until its end
+        self.pending = False
         self.previous = None
 
     def _handler(self, signum, frame):
         self.count += 1
+        if self.deferring and not self.waiting:
+            self.pending = True
+            return
         if not self.waiting:
             self.interrupted = self.waiting = True
             raise KeyboardInterrupt
@@ -724,6 +760,19 @@ class CtrlC:
     def cleaning_up(self):
         """The clean-up has begun: a Ctrl-C waits for its end."""
         self.waiting = True
+
+    @contextlib.contextmanager
+    def deferred(self):
+        """A Ctrl-C inside the block is raised at its end (not inside Dask's cluster start)."""
+        self.deferring = True
+        try:
+            yield
+        finally:
+            self.deferring = False
+        if self.pending and not self.waiting:
+            self.pending = False
+            self.interrupted = self.waiting = True
+            raise KeyboardInterrupt
 
     def __enter__(self) -> CtrlC:
         if threading.current_thread() is threading.main_thread():
@@ -789,7 +838,7 @@ def reconstruct_sequence(scene: Scene, out, frames=None, *, client=None, workers
                 n, notes = plan_workers(scene, workers, len(todo) or 1, backend, settings)
                 for note in notes:
                     say.warn(note)
-                client, cluster = start_cluster(n)
+                client, cluster = start_cluster(n, ctrl_c=ctrl_c)
             link = client.dashboard_link if _has_dashboard() else None
             say.line(f"dask: {len(client.scheduler_info().get('workers', {}))} worker(s), scheduler "
                      f"{client.scheduler.address}; dashboard: {link or 'none (pip install bokeh for one)'}")

@@ -211,3 +211,41 @@ def test_a_finished_run_in_process_gives_ctrl_c_back(tmp_path, frames, capsys):
     _quiet(captured.err)
     assert "frames written: 1 this run" in captured.out
     assert _whole_sets(tmp_path / "out") == [0]
+
+
+def test_ctrl_c_twice_while_the_cluster_starts(tmp_path, frames):
+    """Ctrl-C from a terminal (the process group) as soon as the first worker process exists,
+    while the local cluster starts and its workers import: cancelled, nothing left behind, and
+    no worker's traceback."""
+    psutil = pytest.importorskip("psutil")       # Dask's own dependency
+    scene = sd.write_sequence(tmp_path, frames[:2])
+    out = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-m", "flame_tomography", "reconstruct-sequence", str(scene), "--out",
+                             str(out), "--workers", "2"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True, env=env())
+    try:
+        deadline = time.time() + 60
+        while time.time() < deadline and proc.poll() is None and not _worker_started(psutil, proc.pid):
+            time.sleep(0.01)
+        assert proc.poll() is None, proc.communicate()
+        os.killpg(proc.pid, signal.SIGINT)
+        time.sleep(0.2)
+        os.killpg(proc.pid, signal.SIGINT)
+        stdout, stderr = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 130, stderr
+    _quiet(stderr)
+    assert "cancelled" in stderr
+    left = {p.name for p in out.iterdir()}
+    assert LOCK not in left and STAGING not in left, left
+
+
+def _worker_started(psutil, pid) -> bool:
+    """A Dask worker process (multiprocessing's spawn) is among ``pid``'s children."""
+    try:
+        return any("spawn_main" in " ".join(c.cmdline()) for c in psutil.Process(pid).children(recursive=True))
+    except psutil.Error:                         # one that ended meanwhile
+        return False
