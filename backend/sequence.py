@@ -672,8 +672,10 @@ def start_cluster(workers: int | None = None, scheduler: str | None = None, thre
         with (ctrl_c.deferred() if ctrl_c is not None else contextlib.nullcontext()), _sigint_blocked():
             # silence_logs: the workers' log records stay in them (a failed task is reported by
             # the client, one line per frame, not as Dask's "Compute Failed" block with its traceback)
+            # the scheduler's HTTP server on a free port: without one Dask takes 8787 and warns
+            # when another cluster holds it
             cluster = distributed.LocalCluster(n_workers=n, threads_per_worker=threads_per_worker, processes=True,
-                                               dashboard_address=":0" if _has_dashboard() else None,
+                                               dashboard_address=":0" if _has_dashboard() else "127.0.0.1:0",
                                                env=local_worker_env(n),
                                                silence_logs=logging.CRITICAL if quiet else logging.WARN)
             client = distributed.Client(cluster)

@@ -4,6 +4,7 @@ is said in one line on stderr (no traceback, no Dask log record, no worker's noi
 output folder holds whole frame sets only (no lock, no staging folder)."""
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -119,8 +120,13 @@ def test_a_missing_and_an_unreadable_frame_are_one_line_each_quiet_or_not(tmp_pa
     assert len(failed) == 1, stderr
     assert "frames 2/2 (1 failed)" in stderr                     # the progress, without the reason again
     assert _whole_sets(out) == [0]
-    # --quiet: no progress, the warning about the result and the error stay (a restart: frame 0 kept)
-    rc, stdout, stderr = cli("reconstruct-sequence", scene, "--out", out, "--workers", "1", "--quiet")
+    # --quiet: no progress, the warning about the result and the error stay (a restart: frame 0 kept);
+    # Dask's default HTTP port taken, as by another cluster, must not add its warning
+    with socket.socket() as taken:
+        with contextlib.suppress(OSError):      # held by someone already: the same case
+            taken.bind(("127.0.0.1", 8787))
+            taken.listen()
+        rc, stdout, stderr = cli("reconstruct-sequence", scene, "--out", out, "--workers", "1", "--quiet")
     assert rc == 2, stderr
     lines = stderr.strip().splitlines()
     assert len(lines) == 2, stderr
