@@ -884,14 +884,16 @@ def _start_record(scene, settings, backend, device, warm_start, fp, present, spe
         say.line(f"estimating the gains on frame(s) {gain_frames} (held for the whole sequence)")
         futures = [client.submit(frame_task, FrameJob(held, f, settings, None, backend, device), pure=False,
                                  key=f"gains-{f}-{uuid.uuid4().hex[:8]}") for f in gain_frames]
+        why = {}
         for f, fut in zip(gain_frames, futures):
             try:
                 per_frame[f] = fut.result()["gains"]
-            except Exception as e:                # a bad frame: the others decide
-                say.warn(f"warning: frame {f} cannot give gains: {frame_reason(f, e)}")
+            except Exception as e:                # a bad frame: the others decide; it fails again as a frame,
+                why[f] = frame_reason(f, e)       # and is reported once, then
         if not per_frame:
-            raise SequenceError(f"no frame of {gain_frames} could be reconstructed to estimate the gains "
-                                f"(see the warnings); fix those frames or start later (--frames)")
+            first = min(why)
+            raise SequenceError(f"no frame of {gain_frames} could be reconstructed to estimate the gains (frame "
+                                f"{first}: {why[first]}); fix those frames or start later (--frames)")
         gains = {n: float(math.exp(np.mean([math.log(max(g[n], 1e-300)) for g in per_frame.values()])))
                  for n in scene.camera_names}
     return {"version": SEQUENCE_VERSION, "fingerprint": fp, "backend": backend, "warm_start": warm_start,
