@@ -888,8 +888,8 @@ def _start_record(scene, settings, backend, device, warm_start, fp, present, spe
         for f, fut in zip(gain_frames, futures):
             try:
                 per_frame[f] = fut.result()["gains"]
-            except Exception as e:                # a bad frame: the others decide; it fails again as a frame,
-                why[f] = frame_reason(f, e)       # and is reported once, then
+            except Exception as e:                # a bad frame: the others decide (it fails again among
+                why[f] = frame_reason(f, e)       # the frames, and is reported once, there)
         if not per_frame:
             first = min(why)
             raise SequenceError(f"no frame of {gain_frames} could be reconstructed to estimate the gains (frame "
