@@ -81,8 +81,9 @@ def check_before_work(scene: Scene, images: bool = False, images_dir=None, seque
         weight_files(scene, scene.camera_names)
         raw_frame_files(scene, scene.camera_names)
         if images:
-            named = [n for n in scene.camera_names if (m := scene.measurements.get(n)) is not None and m.image]
-            absent = [n for n in named if not scene.resolve(scene.measurements[n].image).exists()]
+            image = {n: m.image for n in scene.camera_names if (m := scene.measurements.get(n)) is not None and m.image}
+            named = list(image)
+            absent = [n for n in named if not scene.resolve(image[n]).exists()]
             if absent:       # not refused: `simulate` writes them; `reconstruct` refuses them by name
                 warnings.warn(f"the images of {', '.join(map(repr, absent))} do not exist yet (simulate writes "
                               f"them; reconstruct needs them)", stacklevel=2)
