@@ -17,8 +17,8 @@ import bpy
 from bpy.props import BoolProperty, FloatProperty, StringProperty
 from mathutils import Matrix, Vector
 
-from ..backend import schema
-from ..backend.scene import SceneError
+from ..backend.scene import schema
+from ..backend.scene.scene import SceneError
 from . import jobs, paths, sync
 from .units import to_units
 
@@ -79,7 +79,7 @@ class FLAMETOMO_OT_calibrate_cameras(bpy.types.Operator):
         return not jobs.refuse_while_running(cls, "its set-up (the cameras this moves)")
 
     def execute(self, context):
-        from ..backend.calibration import calibrate_cameras, load_target
+        from ..backend.calibration.poses import calibrate_cameras, load_target
         scene = context.scene
         try:
             sc = sync.scene_from_blender(scene)
@@ -198,12 +198,12 @@ class FLAMETOMO_OT_calibrate_white(bpy.types.Operator):
             white = paths.absolute(self.filepath)
             dark = paths.absolute(self.dark) if self.dark else None
             target = paths.absolute(self.target) if self.target else None
-            from ..backend.io import write_image, write_json
-            from ..backend.microlens_calibration import calibrate_white
-            from ..backend.output_set import OutputSet
+            from ..backend.calibration.microlens import calibrate_white
+            from ..backend.files.io import write_image, write_json
+            from ..backend.files.output_set import OutputSet
             folder = paths.output_dir(scene) / "calibration"
             weights = folder / f"{name}_weights.exr"
-            # the camera's two files as one set (backend/output_set.py), the folder checked before the work
+            # the camera's two files as one set (backend/files/output_set.py), the folder checked before the work
             outset = OutputSet(folder, {weights.name, f"{name}_report.json"}).open()
             try:
                 cal = calibrate_white(sync.scene_from_blender(scene), name, white, dark=dark, target=target,

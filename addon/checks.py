@@ -11,8 +11,9 @@ from __future__ import annotations
 
 import bpy
 
-from ..backend import resources, schema, setup_checks
-from ..backend.scene import Scene, SceneError
+from ..backend.model import resources
+from ..backend.scene import schema, setup_checks
+from ..backend.scene.scene import Scene, SceneError
 from . import sync
 from .units import mm_per_unit
 
@@ -160,7 +161,7 @@ def opencl_status(refresh=False) -> tuple[bool, str]:
         return _opencl_cache
     import importlib.util
     try:
-        from ..backend import opencl_model as ocl
+        from ..backend.model.backends import opencl as ocl
     except ImportError as e:
         _opencl_cache = (False, f"the OpenCL backend cannot be loaded ({e})")
         return _opencl_cache
@@ -198,7 +199,7 @@ def have_module(name: str) -> bool:
 
 
 def _find_module(name: str) -> bool:
-    from ..backend import io
+    from ..backend.files import io
     if name == "openvdb":
         return io.openvdb_module() is not None
     if name == "OpenImageIO":

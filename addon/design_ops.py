@@ -23,7 +23,7 @@ from pathlib import Path
 import bpy
 from bpy.props import EnumProperty, FloatProperty, IntProperty, StringProperty
 
-from ..backend.scene import SceneError
+from ..backend.scene.scene import SceneError
 from . import jobs, paths, sync
 from .ops import _JobOperator
 from .panels import CATEGORY
@@ -31,7 +31,7 @@ from .units import mm_per_unit
 
 COLLECTION = "Flame Tomography Design"
 VDB_NAME = "design.vdb"
-DESIGN_FILES = (VDB_NAME, "design.json")         # the job's output set (backend/output_set.py)
+DESIGN_FILES = (VDB_NAME, "design.json")         # the job's output set (backend/files/output_set.py)
 DESIGN_SHOWN = ("coverage", "fwhm_depth")        # grids that become objects (the file holds them all)
 UNITS = {"coverage": "cameras", "max_angle": "°", "fwhm_x": "mm", "fwhm_y": "mm", "fwhm_z": "mm",
          "fwhm_depth": "mm", "noise": "of the flame"}
@@ -65,7 +65,7 @@ class EvaluateJob(jobs.Job):
 
     @classmethod
     def from_blender(cls, bl_scene):
-        from ..backend.design import check_design_scene
+        from ..backend.design.resolution import check_design_scene
         from . import checks
         scene = sync.scene_from_blender(bl_scene)
         check_design_scene(scene)
@@ -87,14 +87,14 @@ class EvaluateJob(jobs.Job):
         return "solve", True
 
     def work(self):
-        from ..backend import design
-        from ..backend.io import write_json, write_vdb_grids
-        from ..backend.output_set import open_outputs
+        from ..backend.design import resolution as design
+        from ..backend.files.io import write_json, write_vdb_grids
+        from ..backend.files.output_set import open_outputs
         backend = "auto" if self.backend == "opencl" else self.backend
         cov = design.coverage(self.scene, self.blur_pixels)
         notes = design.coverage_warnings(cov)
         # the folder is checked (writable, not in use) before the work; design.vdb and
-        # design.json replace the old pair as a whole (backend/output_set.py)
+        # design.json replace the old pair as a whole (backend/files/output_set.py)
         with open_outputs(self.out_dir, DESIGN_FILES) as outset:
             ev = design.evaluate(self.scene, self.points, self.blur_pixels, progress=self.progress, backend=backend,
                                  device=self.device, coverage_of=cov)
@@ -199,7 +199,7 @@ def _slab(scene, coll, cam, slab, grid):
     import numpy as np
     from mathutils import Matrix
 
-    from ..backend.rotation import look_at_rotation
+    from ..backend.model.rotation import look_at_rotation
     near, far = (float(v) for v in slab)
     side = float(np.max(grid.extent))
     k = 1.0 / mm_per_unit(scene)
@@ -257,7 +257,7 @@ class OptimizeJob(jobs.Job):
         return "search", self.kw["confirm"] == 0
 
     def work(self):
-        from ..backend.placement import optimize
+        from ..backend.design.placement import optimize
         backend = "auto" if self.backend == "opencl" else self.backend
         return optimize(self.scene, self.move, on=self.on, backend=backend, device=self.device,
                         progress=self.progress, **self.kw)
@@ -277,7 +277,7 @@ class OptimizeJob(jobs.Job):
 
 
 def _metric_items(self, context):
-    from ..backend.placement import METRICS
+    from ..backend.design.placement import METRICS
     return [(k, k.replace("_", " ").capitalize(), v) for k, v in METRICS.items()]
 
 
@@ -311,7 +311,7 @@ class FLAMETOMO_OT_optimize_placement(_JobOperator, bpy.types.Operator):
     def make_job(self, context):
         if not have_scipy():
             raise SceneError(f"Optimize Placement needs scipy, which this Blender's Python lacks: {SCIPY_FIX}")
-        from ..backend.placement import check_request
+        from ..backend.design.placement import check_request
         bl_scene = context.scene
         scene = sync.scene_from_blender(bl_scene)
         move = self.move or ",".join(sync.model_name(ob) for ob in sync.camera_objects(bl_scene)

@@ -354,7 +354,7 @@ class SimulateJob(Job):
 
     @classmethod
     def from_blender(cls, bl_scene):
-        from ..backend.scene import SceneError
+        from ..backend.scene.scene import SceneError
         from ..backend.simulate import Noise
         s = bl_scene.flametomo
         noise = Noise(s.photons_per_unit, s.read_noise, s.seed) if s.use_noise else None
@@ -422,7 +422,7 @@ def camera_images(bl_scene, scene):
         images[name] = results.image_to_array(img)
         sources[name] = {"image": f"Blender image {img.name!r}"}
     if missing:
-        from ..backend.scene import SceneError
+        from ..backend.scene.scene import SceneError
         raise SceneError(f"no image for camera(s) {missing}: simulate, or import measured images")
     return images, sources
 
@@ -442,9 +442,9 @@ class ReconstructJob(Job):
 
     @classmethod
     def from_blender(cls, bl_scene):
-        from ..backend.io import FileFormatError
-        from ..backend.measurements import camera_weights, prepare
-        from ..backend.scene import SceneError
+        from ..backend.files.io import FileFormatError
+        from ..backend.measurements.images import camera_weights, prepare
+        from ..backend.scene.scene import SceneError
         scene = sync.scene_from_blender(bl_scene)
         images, sources = camera_images(bl_scene, scene)
         try:
@@ -467,10 +467,10 @@ class ReconstructJob(Job):
         return cls(scene, meas, None, backend, device, output_dir(bl_scene) / "reconstruction").bind(bl_scene)
 
     def work(self):
-        from ..backend.outputs import open_output_set, write_reconstruction
+        from ..backend.files.outputs import open_output_set, write_reconstruction
         from ..backend.solver import reconstruct
         # the folder is checked (writable, not in use) before the work; the files replace its
-        # old set as a whole (backend/output_set.py)
+        # old set as a whole (backend/files/output_set.py)
         # OpenCL reconstructs with the backend's automatic choice per camera: matrix-free or the
         # assembled matrix (cached on disk), whichever its estimates favour; the reports say which
         backend = "auto" if self.backend == "opencl" else self.backend

@@ -9,7 +9,7 @@ import numpy as np
 from bpy.props import BoolProperty, CollectionProperty, EnumProperty, StringProperty
 from bpy_extras.io_utils import ExportHelper, ImportHelper
 
-from ..backend.scene import Scene, SceneError
+from ..backend.scene.scene import Scene, SceneError
 from . import checks, jobs, paths, results, sync
 from .props import CAMERA_KIND_ITEMS, kind_class
 
@@ -337,7 +337,7 @@ def _read_with_blender(path, channel=None, colour_default=None):
     0..1 (OpenImageIO keeps stored units).  A colour image gives the channel asked for
     ("R", "G", "B" or 0-2, else ``colour_default``), as ``io.read_image`` does; None when
     Blender cannot read the file, a ``FileFormatError`` when the channel is missing."""
-    from ..backend.io import FileFormatError
+    from ..backend.files.io import FileFormatError
     try:
         img = bpy.data.images.load(str(path), check_existing=False)
     except RuntimeError:
@@ -387,9 +387,9 @@ class FLAMETOMO_OT_import_images(_Locked, bpy.types.Operator, ImportHelper):
         return []
 
     def execute(self, context):
-        from ..backend import schema
-        from ..backend.io import FileFormatError
-        from ..backend.measurements import read_channels, read_counts, to_upright
+        from ..backend.files.io import FileFormatError
+        from ..backend.measurements.images import read_channels, read_counts, to_upright
+        from ..backend.scene import schema
         scene = context.scene
         cams = {sync.model_name(ob): ob for ob in sync.camera_objects(scene)}
         if not cams:
@@ -479,7 +479,7 @@ class FLAMETOMO_OT_keep_results(bpy.types.Operator):
         return True
 
     def execute(self, context):
-        from ..backend.io import FileFormatError
+        from ..backend.files.io import FileFormatError
         try:
             folder = results.keep_results(context.scene)
         except (RuntimeError, FileFormatError) as e:

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import bpy
 
-from ..backend import schema
-from ..backend.cameras import CAMERA_KINDS
+from ..backend.model.cameras import CAMERA_KINDS
+from ..backend.scene import schema
 from . import checks, jobs, paths, results, sync
 from .ops import SAMPLE_ITEMS
 from .props import excluded_item, kind_class, kind_id

@@ -114,7 +114,7 @@ def output_note(scene) -> str | None:
 # The names the add-on keeps, and their rewriting when the .blend moves
 
 def _path_fields():
-    from ..backend import schema
+    from ..backend.scene import schema
     return {section: [schema.prop_name(f) for f in schema.fields(section) if f.in_blender and f.type == schema.PATH]
             for section in ("camera", "volume", "phantom")}
 

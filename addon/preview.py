@@ -17,7 +17,7 @@ import time
 
 import bpy
 
-from ..backend.scene import SceneError
+from ..backend.scene.scene import SceneError
 from . import jobs, results, sync
 
 DEBOUNCE_S = 0.4
@@ -44,8 +44,8 @@ def clear():
 def preview(bl_scene, cameras=None):
     """Preview ``cameras`` (object or model names; default all) of the Blender scene; returns
     the backend ``Preview``.  Bad set-ups raise ``SceneError`` (one line)."""
-    from ..backend.opencl_model import OpenCLUnavailable
-    from ..backend.resources import ResourceError
+    from ..backend.model.backends.opencl import OpenCLUnavailable
+    from ..backend.model.resources import ResourceError
     scene = sync.scene_from_blender(bl_scene)
     s = bl_scene.flametomo
     try:

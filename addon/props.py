@@ -1,7 +1,7 @@
 """Properties: the model's settings on cameras, the volume box and the scene.
 
 The properties of scene-file fields are made from the schema table
-(``backend/schema.py``): name, help text, bounds, default and type come from
+(``backend/scene/schema.py``): name, help text, bounds, default and type come from
 there; an optional number left out of the file (``None``) is 0 here.  What is
 not in scene files (roles, images, pose bookkeeping, devices, noise, display)
 is written out below.
@@ -26,8 +26,8 @@ from bpy.props import (
     StringProperty,
 )
 
-from ..backend import schema
-from ..backend.cameras import CAMERA_KINDS
+from ..backend.model.cameras import CAMERA_KINDS
+from ..backend.scene import schema
 
 
 def _path_options() -> set:

@@ -237,7 +237,7 @@ def frame_flame(scene, vol_ob, volume, grid, direction=None, lens=50.0):
     distance = radius / np.sin(half_fov) * 1.05
     position = centre + direction * distance
     up = (0.0, 1.0, 0.0) if abs(direction[1]) < 0.9 else (0.0, 0.0, 1.0)
-    from ..backend.rotation import look_at_rotation
+    from ..backend.model.rotation import look_at_rotation
     R = look_at_rotation(position, centre, up)
     from mathutils import Matrix, Vector
     m = Matrix.Identity(4)
@@ -350,7 +350,7 @@ def result_notes(scene) -> list[str]:
 def keep_results(scene) -> Path:
     """Copy the result's files (the whole reconstruction set) into the scene's output folder
     and read them from there; the originals stay.  Returns the folder."""
-    from ..backend.outputs import RECONSTRUCTION_FILES, open_output_set
+    from ..backend.files.outputs import RECONSTRUCTION_FILES, open_output_set
     (ob,) = result_objects(scene, "RESULT")[:1] or (None,)
     if ob is None:
         raise RuntimeError("no reconstruction to keep: Reconstruct first")

@@ -19,8 +19,8 @@ import bpy
 from bpy.props import StringProperty
 from bpy_extras.io_utils import ImportHelper
 
-from ..backend import schema
-from ..backend.scene import SceneError
+from ..backend.scene import schema
+from ..backend.scene.scene import SceneError
 from . import jobs, paths, results, sync
 from .ops import _JobOperator
 
@@ -41,7 +41,7 @@ class ReconstructSequenceJob(jobs.Job):
     def __init__(self, scene, out_dir, backend="opencl", device=None, workers=None):
         self.scene, self.out_dir = scene, Path(out_dir)
         self.backend, self.device, self.workers = backend, device, workers
-        from ..backend.sequence import frame_numbers
+        from ..backend.sequence.run import frame_numbers
         super().__init__(len(frame_numbers(scene)))
 
     @classmethod
@@ -56,7 +56,7 @@ class ReconstructSequenceJob(jobs.Job):
         return cls(scene, jobs.output_dir(bl_scene) / "sequence", backend, device).bind(bl_scene)
 
     def work(self):
-        from ..backend.sequence import reconstruct_sequence
+        from ..backend.sequence.run import reconstruct_sequence
         run = reconstruct_sequence(self.scene, self.out_dir, workers=self.workers, backend=self.backend,
                                    device=self.device, progress=False,
                                    on_frame=lambda done, total, msg: self.progress.callback(done, total, msg),

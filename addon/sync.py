@@ -25,10 +25,10 @@ import bpy
 import numpy as np
 from mathutils import Matrix, Vector
 
-from ..backend import schema
-from ..backend.cameras import SingleLensCamera
-from ..backend.rotation import look_at_rotation
-from ..backend.scene import Scene, SceneError
+from ..backend.model.cameras import SingleLensCamera
+from ..backend.model.rotation import look_at_rotation
+from ..backend.scene import schema
+from ..backend.scene.scene import Scene, SceneError
 from . import paths
 from .props import NONE_ITEM, excluded_item, format_numbers, kind_class, kind_id
 from .units import mm_per_unit, tidy, to_units

@@ -21,13 +21,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .assembled import fingerprint
-from .io import read_volume
+from .files.io import read_volume
+from .model.backends.assembled import fingerprint
+from .model.resources import check_cameras
+from .model.volume import phantom
 from .progress import Progress
-from .resources import check_cameras
-from .scene import Scene
+from .scene.scene import Scene
 from .simulate import Noise, camera_image, camera_model
-from .volume import phantom
 
 #: models kept beyond the current scene's cameras (a camera moved back finds its old model)
 SPARE_MODELS = 2

@@ -10,12 +10,12 @@ from pathlib import Path
 
 import numpy as np
 
-from .io import FileFormatError, read_volume, write_image, write_json
-from .output_set import OutputSet
+from .files.io import FileFormatError, read_volume, write_image, write_json
+from .files.output_set import OutputSet
+from .model.resources import check_cameras, check_phantom
+from .model.volume import VolumeGrid, phantom
 from .progress import Progress
-from .resources import check_cameras, check_phantom
-from .scene import Scene, SceneError
-from .volume import VolumeGrid, phantom
+from .scene.scene import Scene, SceneError
 
 
 @dataclass(frozen=True)
@@ -138,7 +138,7 @@ def image_volume(scene: Scene, x: np.ndarray, grid: VolumeGrid | None = None, no
 def camera_model(scene: Scene, name: str, grid: VolumeGrid, backend: str = "opencl", device=None):
     """The system model of camera ``name`` on ``grid``; a camera the model cannot be built
     for is a ``SceneError`` naming it.  Memory is checked by the caller (``check_cameras``)."""
-    from .system import SystemModel
+    from .model.system import SystemModel
     try:
         return SystemModel(scene.camera(name), grid, backend=backend, device=device, check_memory=False)
     except SceneError:

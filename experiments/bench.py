@@ -14,16 +14,16 @@ from pathlib import Path
 
 import numpy as np
 
-from ..backend.io import write_figure
-from ..backend.metrics import quality
-from ..backend.opencl_model import HOST, working_device
-from ..backend.output_set import outputs_of
-from ..backend.outputs import pyplot
-from ..backend.scene import Scene
+from ..backend.files.io import write_figure
+from ..backend.files.output_set import outputs_of
+from ..backend.files.outputs import pyplot
+from ..backend.measurements.metrics import quality
+from ..backend.model.backends.opencl import HOST, working_device
+from ..backend.model.system import SystemModel
+from ..backend.model.volume import downsample
+from ..backend.scene.scene import Scene
 from ..backend.simulate import simulate, source_volume
 from ..backend.solver import build_operators, reconstruct
-from ..backend.system import SystemModel
-from ..backend.volume import downsample
 
 SAMPLES = Path(__file__).resolve().parent.parent / "sample_scenes"
 
@@ -292,10 +292,10 @@ def images_to_volume(out="out/bench_reconstruction", device=None, iterations: in
     problem, its majorizers), support, iterations, writing the set (recon.vdb, .npy, report,
     plots).  The images are the demo's (tracer images recorded with gains and noise, written
     as EXR camera files into ``out/input``); only the timed run counts."""
-    from ..backend.measurements import load_measurements
-    from ..backend.output_set import OutputSet
-    from ..backend.outputs import RECONSTRUCTION_FILES, stage_reconstruction
-    from ..backend.scene import ReconstructionSettings
+    from ..backend.files.output_set import OutputSet
+    from ..backend.files.outputs import RECONSTRUCTION_FILES, stage_reconstruction
+    from ..backend.measurements.images import load_measurements
+    from ..backend.scene.scene import ReconstructionSettings
     from . import recorded
     from .demo import DEMO_SCENE, default_cache, tracer_recording
     out = Path(out)
@@ -417,7 +417,7 @@ def bench_assembled_camera(scene: Scene, name: str, device=None, old_csr=False) 
     float64 ``to_sparse`` assembly."""
     import pyopencl.array as cla
 
-    from ..backend import assembled as asm
+    from ..backend.model.backends import assembled as asm
     cam = scene.camera(name)
     rng = np.random.default_rng(0)
     t0 = time.perf_counter()
@@ -481,7 +481,7 @@ def bench_assembled(problems=("small", "issue40"), device=None, iterations=3, ol
 def _bench_assembled(problems, device, iterations, old_csr, outset) -> dict:
     import os
 
-    from ..backend import assembled as asm
+    from ..backend.model.backends import assembled as asm
     dev = working_device(device)              # None: the host path (no OpenCL device works)
     rows, runs = [], []
     for problem in problems:

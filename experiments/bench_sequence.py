@@ -34,10 +34,10 @@ from pathlib import Path
 
 import numpy as np
 
-from ..backend.io import write_image
-from ..backend.scene import Scene
+from ..backend.files.io import write_image
+from ..backend.model.volume import Ellipsoid, voxelize
+from ..backend.scene.scene import Scene
 from ..backend.simulate import image_volume
-from ..backend.volume import Ellipsoid, voxelize
 from .recorded import focused_single_lens, record
 
 GAINS = {"front": 1.0, "left": 0.8, "right": 1.25}
@@ -81,7 +81,7 @@ def sequence_bench(out_dir="out/bench_sequence", frames: int = 6, workers=(1, 2)
                    pixels: int = 64, iterations: int = 30) -> dict:
     """Run the bench (module doc); the report also goes to ``out_dir/bench_sequence.json``
     (an output set: the folder checked and locked before the work)."""
-    from ..backend.output_set import outputs_of
+    from ..backend.files.output_set import outputs_of
     with outputs_of(out_dir, ("bench_sequence.json",)) as outset:
         return _sequence_bench(outset, frames, workers, n, pixels, iterations)
 
@@ -91,8 +91,8 @@ def _sequence_bench(outset, frames, workers, n, pixels, iterations) -> dict:
 
     from distributed import Client, LocalCluster
 
-    from ..backend import sequence
-    from ..backend.output_set import OutputSet
+    from ..backend.files.output_set import OutputSet
+    from ..backend.sequence import run as sequence
     from ..backend.solver import build_operators, reconstruct
     out = outset.target
     for scratch in ["data", "loop", *(f"dask_{w}" for w in workers)]:   # the last run's, not the user's files

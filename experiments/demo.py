@@ -16,15 +16,15 @@ from pathlib import Path
 
 import numpy as np
 
-from ..backend.cli_reconstruct import Interrupts, print_summary, reconstruct_progress
-from ..backend.io import write_image, write_json, write_npy
-from ..backend.measurements import inverse_variance_weights
-from ..backend.metrics import quality
-from ..backend.outputs import RECONSTRUCTION_FILES, open_output_set, write_reconstruction
-from ..backend.scene import ReconstructionSettings, Scene
+from ..backend.cli.reconstruct import Interrupts, print_summary, reconstruct_progress
+from ..backend.files.io import write_image, write_json, write_npy
+from ..backend.files.outputs import RECONSTRUCTION_FILES, open_output_set, write_reconstruction
+from ..backend.measurements.images import inverse_variance_weights
+from ..backend.measurements.metrics import quality
+from ..backend.model.volume import VolumeGrid, downsample
+from ..backend.scene.scene import ReconstructionSettings, Scene
 from ..backend.simulate import Noise, source_volume
 from ..backend.solver import reconstruct
-from ..backend.volume import VolumeGrid, downsample
 from . import recorded
 
 SAMPLE_SCENES = Path(__file__).resolve().parent.parent / "sample_scenes"

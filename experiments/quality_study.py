@@ -20,12 +20,12 @@ from pathlib import Path
 
 import numpy as np
 
-from ..backend.io import write_json
-from ..backend.metrics import correlation, dice, quality
-from ..backend.output_set import outputs_of
-from ..backend.scene import ReconstructionSettings, Scene, SceneError
-from ..backend.schema import BOOLEAN, CHOICE, INTEGER, NUMBER, validate_reconstruction
-from ..backend.schema import fields as schema_fields
+from ..backend.files.io import write_json
+from ..backend.files.output_set import outputs_of
+from ..backend.measurements.metrics import correlation, dice, quality
+from ..backend.scene.scene import ReconstructionSettings, Scene, SceneError
+from ..backend.scene.schema import BOOLEAN, CHOICE, INTEGER, NUMBER, validate_reconstruction
+from ..backend.scene.schema import fields as schema_fields
 from ..backend.solver import build_problem, reconstruct
 from . import recorded
 

@@ -35,7 +35,7 @@ from typing import Any
 
 import numpy as np
 
-from ..backend.volume import VolumeGrid, downsample, phantom
+from ..backend.model.volume import VolumeGrid, downsample, phantom
 
 REPO = Path(__file__).resolve().parent.parent
 TRACER_PATH = REPO / "tests" / "mc_tracer.py"
@@ -246,8 +246,8 @@ def write_camera_files(rec: Recording, root: Path, formats: dict) -> tuple[Path,
     and TIFF float32 with their negative pixels; a 16-bit PNG of integer counts, clipped at 0
     and scaled to full range, as a camera's own software writes one.  Returns the scene's
     path and each camera's gain in its file's units (the PNG's scale multiplies in)."""
-    from ..backend.io import _oiio, write_image
-    from ..backend.scene import Scene
+    from ..backend.files.io import _oiio, write_image
+    from ..backend.scene.scene import Scene
     root = Path(root)
     (root / "images").mkdir(parents=True, exist_ok=True)
     d = copy.deepcopy(rec.scene)
@@ -395,7 +395,7 @@ def make_data(kind: str, setup: Setup = SMALL, cache_dir: Path | None = None) ->
 def make_cycles_data(kind: str, setup: Setup = SMALL, cache_dir: Path | None = None) -> Recording:
     """Cycles renders of phantom ``kind`` (upright, in the model's units: ``tests/cycles_render.py``)
     recorded by single-lens cameras head-on and at ±30°."""
-    from ..backend.scene import Scene
+    from ..backend.scene.scene import Scene
     cr = cycles_render()
     d = setup.cycles_scene_dict()
     sc = Scene.from_dict(d)

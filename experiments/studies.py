@@ -14,15 +14,15 @@ from typing import Any
 
 import numpy as np
 
-from ..backend.cameras import ModelSettings, PlenopticCamera
-from ..backend.io import write_figure, write_json, write_npy
-from ..backend.metrics import fwhm, quality
-from ..backend.output_set import outputs_of
-from ..backend.outputs import plot_mip, pyplot
-from ..backend.scene import ReconstructionSettings, Scene, SceneError
+from ..backend.files.io import write_figure, write_json, write_npy
+from ..backend.files.output_set import outputs_of
+from ..backend.files.outputs import plot_mip, pyplot
+from ..backend.measurements.metrics import fwhm, quality
+from ..backend.model.cameras import ModelSettings, PlenopticCamera
+from ..backend.model.system import SystemModel
+from ..backend.model.volume import phantom
+from ..backend.scene.scene import ReconstructionSettings, Scene, SceneError
 from ..backend.solver import build_operators, reconstruct
-from ..backend.system import SystemModel
-from ..backend.volume import phantom
 from . import recorded
 from .demo import (
     DEMO_SCENE,
@@ -328,7 +328,7 @@ def _traced(scene_dict: dict, cams, volume, grid, samples, seed, cache) -> dict:
 
 
 def _widths(response, peak, vs) -> dict:
-    from ..backend.design import _axis_profiles
+    from ..backend.design.resolution import _axis_profiles
     w = _axis_profiles(response, peak, vs)
     return {"fwhm_mm": [float(a[0]) for a in w], "equivalent_mm": [float(a[1]) for a in w],
             "cut": [bool(a[2]) for a in w]}
@@ -357,9 +357,9 @@ def design_study(out_dir="out/study_design", backend="auto", device=None, quick=
 
 def _design_study(outset, backend, device, quick, cache_dir, iterations, peak_photons, read_noise, seed,
                   blob_sigma) -> dict:
-    from ..backend import design
+    from ..backend.design import resolution as design
+    from ..backend.model.volume import downsample
     from ..backend.simulate import image_volume
-    from ..backend.volume import downsample
     out = outset.target
     cache = Path(cache_dir) if cache_dir is not None else default_cache(out)
     rb, sim_backend = auto_backend(backend)
@@ -424,7 +424,7 @@ def _design_study(outset, backend, device, quick, cache_dir, iterations, peak_ph
     # the prediction: the same problem built from the background's noise-free model images, at the
     # noise reconstruct found in the recorded ones (shot and read noise, and the tracer's own)
     bg = downsample(bg_fine, 2)
-    from ..backend.noise import NoiseModel
+    from ..backend.measurements.noise import NoiseModel
     models = {n: NoiseModel(m["read_noise"], m["photons_per_unit"] or math.inf) for n, m in found.items()}
     dp = design.design_problem(scene, settings, background=bg, backend=rb, device=device, operators=ops,
                                noise=models)

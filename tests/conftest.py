@@ -12,14 +12,14 @@ REPO = Path(__file__).resolve().parent.parent
 
 def pytest_terminal_summary(terminalreporter):
     """Which device the OpenCL tests ran on (or the host path, and why), also under -q."""
-    from flame_tomography.backend.opencl_model import in_use
+    from flame_tomography.backend.model.backends.opencl import in_use
     used = in_use()
     terminalreporter.write_line(f"OpenCL tests ran on: {used['device']} ({used['why']})")
 
 
 @pytest.fixture(scope="session", autouse=True)
 def assembly_cache(tmp_path_factory):
-    """Assembled matrices and the measured rates (backend/assembled.py) go to a folder of this
+    """Assembled matrices and the measured rates (backend/model/backends/assembled.py) go to a folder of this
     test session, never to the user's cache; subprocesses inherit it."""
     folder = tmp_path_factory.mktemp("flame_tomography_cache")
     old = os.environ.get("FLAME_TOMOGRAPHY_CACHE")
@@ -50,7 +50,7 @@ def ctrl_c_reaches_children():
 def opencl_device():
     """The OpenCL device the product would use; the test is skipped where none works (the
     host path, ``tests/model/test_devices.py``, runs there instead)."""
-    from flame_tomography.backend.opencl_model import working_device
+    from flame_tomography.backend.model.backends.opencl import working_device
     dev = working_device()
     if dev is None:
         pytest.skip("no working OpenCL device (the product runs on the host here)")

@@ -55,8 +55,8 @@ def render_camera(scene, camera_name: str, volume: np.ndarray, grid=None, sample
     ``camera_name``.  ``step_rate``: the volume step as a fraction of a voxel; ``unit_scale``:
     Blender's unit scale (metres per scene unit).  Blender runs in a subprocess."""
     import flame_tomography
-    from flame_tomography.backend.cameras import SingleLensCamera
-    from flame_tomography.backend.io import write_vdb
+    from flame_tomography.backend.files.io import write_vdb
+    from flame_tomography.backend.model.cameras import SingleLensCamera
     grid = grid or scene.volume
     if not isinstance(scene.camera(camera_name), SingleLensCamera):
         raise ValueError(f"camera {camera_name!r}: Cycles renders single-lens cameras only (no microlens arrays)")
@@ -179,7 +179,7 @@ def setup_scene(bpy, sc, camera_name: str, vdb_path, voxel_mm: float, samples: i
 def render_in_blender(bpy, out_dir, name="render") -> np.ndarray:
     """Render the current scene to ``out_dir/<name>.exr`` (linear float) and return its red
     channel (rows, cols) float64, upright (the file's row 0 is the picture's top)."""
-    from flame_tomography.backend.io import read_image
+    from flame_tomography.backend.files.io import read_image
     path = Path(out_dir) / f"{name}.exr"
     bpy.context.scene.render.filepath = str(path)
     bpy.ops.render.render(write_still=True)
@@ -190,7 +190,7 @@ def _main(job_path: str) -> int:
     import bpy
 
     import flame_tomography
-    from flame_tomography.backend.scene import Scene
+    from flame_tomography.backend.scene.scene import Scene
     job = json.loads(Path(job_path).read_text())
     flame_tomography.register()
     bpy.ops.wm.read_homefile(use_empty=True, use_factory_startup=True)

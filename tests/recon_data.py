@@ -59,7 +59,7 @@ def summary(rec: Recording) -> dict:
 def opencl_available() -> tuple[bool, str]:
     """(whether the default back-end has a device, why not)."""
     try:
-        from flame_tomography.backend.opencl_model import choose_device
+        from flame_tomography.backend.model.backends.opencl import choose_device
         choose_device(None)
         return True, ""
     except Exception as e:  # noqa: BLE001 - any failure means: no device to run the default back-end on
@@ -81,7 +81,7 @@ FLOOR = {"dice_40": 0.7, "correlation": 0.78, "gain": TARGET["gain"], "sum": TAR
 def assess(volume: np.ndarray, gains: dict, truth: np.ndarray, expected_gains: dict) -> dict:
     """Quality of a reconstruction (``metrics.quality``) and the relative error of each
     camera's gain (``gains[c]``: camera ``c`` records ``g_c`` times the model's image)."""
-    from flame_tomography.backend.metrics import quality
+    from flame_tomography.backend.measurements.metrics import quality
     q = quality(volume, truth)
     q["gain_errors"] = {n: float(gains[n]) / expected_gains[n] - 1.0 for n in expected_gains}
     q["gains"] = {n: float(gains[n]) for n in expected_gains}

@@ -95,10 +95,10 @@ def full_scene(phantom_file=False) -> dict:
 def write_scene_files(root, d: dict):
     """``root/scene.toml`` of the scene dict ``d`` and ``root/images/<camera>.exr`` (+ the
     .png preview) of the torch phantom on a 2x finer grid, as ``simulate`` writes them."""
-    from flame_tomography.backend.io import write_image
-    from flame_tomography.backend.scene import Scene
+    from flame_tomography.backend.files.io import write_image
+    from flame_tomography.backend.model.volume import phantom
+    from flame_tomography.backend.scene.scene import Scene
     from flame_tomography.backend.simulate import image_volume
-    from flame_tomography.backend.volume import phantom
     sc = Scene.from_dict(d)
     (root / "scene.toml").write_text(sc.to_toml())
     images, _ = image_volume(sc, phantom("torch", sc.volume, 2), backend="numpy")

@@ -19,7 +19,7 @@ from pathlib import Path
 import mc_study
 import numpy as np
 
-from flame_tomography.backend.volume import Ellipsoid, VolumeGrid, downsample, voxelize
+from flame_tomography.backend.model.volume import Ellipsoid, VolumeGrid, downsample, voxelize
 from flame_tomography.experiments import recorded
 
 SHAPE, VOXEL = (12, 12, 12), 0.5
@@ -80,8 +80,8 @@ def recorded_frames(cache_dir: Path | None, frames: int = FRAMES) -> list[dict]:
 
 def write_sequence(root: Path, frames: list[dict], multi_page: bool = False, **sequence) -> Path:
     """``root/scene.toml`` and the frames' files; returns the scene's path."""
-    from flame_tomography.backend.io import write_image
-    from flame_tomography.backend.scene import Scene
+    from flame_tomography.backend.files.io import write_image
+    from flame_tomography.backend.scene.scene import Scene
     root = Path(root)
     pattern = "images/{camera}.tif" if multi_page else "images/{camera}/{frame:04d}.tif"
     d = scene_dict(pattern, last=len(frames) - 1, **sequence)
@@ -98,7 +98,7 @@ def write_sequence(root: Path, frames: list[dict], multi_page: bool = False, **s
 
 def write_pages(path: Path, images: list) -> None:
     """A multi-page float32 TIFF (one page per image), as high-speed cameras' software writes one."""
-    from flame_tomography.backend.io import _oiio
+    from flame_tomography.backend.files.io import _oiio
     oiio = _oiio()
     path.parent.mkdir(parents=True, exist_ok=True)
     out = oiio.ImageOutput.create(str(path))

@@ -23,7 +23,7 @@ CHILD = r"""
 import dataclasses, json, sys, time
 import numpy as np
 from flame_tomography.backend import solver
-from flame_tomography.backend.scene import Scene
+from flame_tomography.backend.scene.scene import Scene
 t_start = time.perf_counter()
 scene = Scene.from_dict(json.load(open(sys.argv[1])))
 with np.load(sys.argv[2]) as z:
@@ -32,7 +32,7 @@ st = dataclasses.replace(scene.reconstruction, iterations=int(sys.argv[3]))
 t0 = time.perf_counter()
 res = solver.reconstruct(scene, images, settings=st, backend=sys.argv[4])
 wall = time.perf_counter() - t0
-from flame_tomography.backend.assembled import wait_for_cache_writes
+from flame_tomography.backend.model.backends.assembled import wait_for_cache_writes
 wait_for_cache_writes()
 print(json.dumps({"to_volume_s": wall, "process_s": time.perf_counter() - t_start,
                   "choices": {k: v["backend"] for k, v in res.info["operators"].items()},
@@ -44,7 +44,7 @@ def small_products(spec: str) -> dict:
     """Seconds of one forward+adjoint per camera of the small problem on device ``spec``."""
     import numpy as np
 
-    from flame_tomography.backend.system import SystemModel
+    from flame_tomography.backend.model.system import SystemModel
     from flame_tomography.experiments.bench import problem_scene
     scene = problem_scene("small")
     out = {}
@@ -73,8 +73,8 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     import numpy as np
 
-    from flame_tomography.backend import opencl_model as ocl
-    from flame_tomography.backend.io import write_json
+    from flame_tomography.backend.files.io import write_json
+    from flame_tomography.backend.model.backends import opencl as ocl
     from flame_tomography.backend.simulate import simulate
     from flame_tomography.experiments.bench import issue_scene
     devices = ocl.list_devices()

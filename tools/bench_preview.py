@@ -22,9 +22,9 @@ CHILD = r"""
 import json, sys, time
 t0 = time.perf_counter()
 import numpy as np
-from flame_tomography.backend.opencl_model import device_context
-from flame_tomography.backend.scene import Scene
-from flame_tomography.backend.system import SystemModel
+from flame_tomography.backend.model.backends.opencl import device_context
+from flame_tomography.backend.scene.scene import Scene
+from flame_tomography.backend.model.system import SystemModel
 t1 = time.perf_counter()
 device_context()
 t2 = time.perf_counter()

@@ -24,9 +24,9 @@ from pathlib import Path
 CHILD = r"""
 import json, os, sys, time, dataclasses
 import numpy as np
-from flame_tomography.backend.scene import Scene
+from flame_tomography.backend.scene.scene import Scene
 from flame_tomography.backend import solver
-from flame_tomography.backend.opencl_model import choose_device
+from flame_tomography.backend.model.backends.opencl import choose_device
 doc = json.load(open(sys.argv[1])); backend = sys.argv[2]; iterations = int(sys.argv[3])
 scene = Scene.from_dict(doc)
 with np.load(sys.argv[4]) as z:
@@ -41,7 +41,7 @@ res = solver.reconstruct(scene, images, settings=st, backend=backend, device=dev
 wall = time.perf_counter() - t0
 t1 = time.perf_counter()
 try:
-    from flame_tomography.backend.assembled import wait_for_cache_writes
+    from flame_tomography.backend.model.backends.assembled import wait_for_cache_writes
     wait_for_cache_writes()
 except ImportError:
     pass
@@ -61,7 +61,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     import numpy as np
 
-    from flame_tomography.backend.io import write_json
+    from flame_tomography.backend.files.io import write_json
     from flame_tomography.backend.simulate import simulate
     from flame_tomography.experiments.bench import issue_scene
     scene = issue_scene()

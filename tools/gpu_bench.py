@@ -50,10 +50,10 @@ def blob(shape) -> np.ndarray:
 def run(device: str | None, tiny: bool) -> dict:
     import pyopencl as cl
 
-    from flame_tomography.backend.opencl_model import choose_device
+    from flame_tomography.backend.model.backends.opencl import choose_device
+    from flame_tomography.backend.model.system import SystemModel
     from flame_tomography.backend.solver import reconstruct
     from flame_tomography.backend.solver.camera_operators import CameraOperator
-    from flame_tomography.backend.system import SystemModel
     from flame_tomography.experiments.bench import problem_scene, scaled_scene
     dev = choose_device(device)
     scene = scaled_scene(12) if tiny else problem_scene("paper")

@@ -27,9 +27,9 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     import numpy as np
 
-    from flame_tomography.backend import design
-    from flame_tomography.backend import placement as P
-    from flame_tomography.backend.scene import Scene
+    from flame_tomography.backend.design import placement as P
+    from flame_tomography.backend.design import resolution as design
+    from flame_tomography.backend.scene.scene import Scene
     scene = Scene.load(a.scene)
     names = a.move.split(",")
     est = P.FourierEstimate(scene, names)

@@ -52,7 +52,7 @@ def _cumulative(stats: pstats.Stats, keys) -> float:
 
 
 def profile_camera(scene, name: str) -> dict:
-    from flame_tomography.backend import assembled as asm
+    from flame_tomography.backend.model.backends import assembled as asm
     cam = scene.camera(name)
     t0 = time.perf_counter()
     cells = asm.CameraCells(cam, scene.volume)

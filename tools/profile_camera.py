@@ -188,8 +188,8 @@ def _kernel_table(events, machines) -> list[dict]:
 
 def profile_camera(scene, name: str, machines: dict, device=None) -> dict:
     """Build one camera's model on a profiling queue, then one forward and one adjoint."""
-    from flame_tomography.backend.opencl_model import profiling_context
-    from flame_tomography.backend.system import SystemModel
+    from flame_tomography.backend.model.backends.opencl import profiling_context
+    from flame_tomography.backend.model.system import SystemModel
     dc = profiling_context(device)
     cam = scene.camera(name)
     t0 = time.perf_counter()
@@ -267,7 +267,7 @@ def main(argv=None) -> int:
     p.add_argument("--device", default=None)
     p.add_argument("--json", help="also write the report here")
     a = p.parse_args(argv)
-    from flame_tomography.backend.opencl_model import choose_device
+    from flame_tomography.backend.model.backends.opencl import choose_device
     from flame_tomography.experiments.bench import problem_scene
     scene = problem_scene(a.problem)
     machines = {"cpu": machine_limits(), "h100": H100_SXM}

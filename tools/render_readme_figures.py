@@ -86,7 +86,7 @@ def _mesh_object(bpy, name, verts, edges=(), faces=(), material=None, wire=None,
 def _look(ob, position, target, up=(0.0, 1.0, 0.0)):
     from mathutils import Matrix, Vector
 
-    from flame_tomography.backend.rotation import look_at_rotation
+    from flame_tomography.backend.model.rotation import look_at_rotation
     R = look_at_rotation(position, target, up)
     m = Matrix.Identity(4)
     for i in range(3):
@@ -155,7 +155,7 @@ def camera_standins(bpy, scene):
     """A body, a lens and field-of-view edges for each model camera (these render)."""
     from flame_tomography.addon import sync
     from flame_tomography.addon.units import to_units
-    from flame_tomography.backend import schema
+    from flame_tomography.backend.scene import schema
     body_mat = _material(bpy, "fig body", (0.12, 0.13, 0.15))
     lens_mat = _material(bpy, "fig lens", (0.25, 0.45, 0.85))
     fov_mat = _material(bpy, "fig fov", (0.2, 0.2, 0.22))
@@ -193,8 +193,8 @@ def phantom_surface(bpy, scene, tmp):
     """The torch phantom's 30 % isosurface (what the cameras look at)."""
     from flame_tomography.addon import sync
     from flame_tomography.addon.units import to_units
-    from flame_tomography.backend.io import write_vdb
-    from flame_tomography.backend.volume import phantom
+    from flame_tomography.backend.files.io import write_vdb
+    from flame_tomography.backend.model.volume import phantom
     sc = sync.scene_from_blender(scene)
     x = phantom("torch", sc.volume, supersample=2)
     path = Path(tmp) / "phantom.vdb"
@@ -238,7 +238,7 @@ def hide_all_but(bpy, keep):
 def save_plenoptic_image(image: np.ndarray, path: Path, zoom_px=64, scale=4):
     """The whole image beside a zoom on its centre (nearest-neighbour), normalized to the
     maximum, as a 16-bit PNG."""
-    from flame_tomography.backend.io import write_image
+    from flame_tomography.backend.files.io import write_image
     rows, cols = image.shape
     img = image / max(float(image.max()), 1e-30)
     r0, c0 = rows // 2 - zoom_px // 2, cols // 2 - zoom_px // 2

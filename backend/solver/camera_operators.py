@@ -1,7 +1,7 @@
 """Cameras as the solver sees them: linear operators, with ordered subsets of angular cells.
 
 ``build_operators`` gives one ``CameraOperator`` per camera: a ``LinearOperator``
-(backend/operators.py) volume → image over all of the camera's angular cells, which
+(backend/model/operators.py) volume → image over all of the camera's angular cells, which
 also hands out its restrictions to subsets of cells (``ordered_subsets``, eq. 29).
 The cells, their aperture weights and the partition come from the camera's
 ``SystemModel`` (``subsets``, ``subset_weights``), the one place that defines them.
@@ -11,7 +11,7 @@ The cells, their aperture weights and the partition come from the camera's
 * ``csr``: ``MatrixCamera``, explicit scipy matrices (``operators.MatrixOperator``)
   assembled once from the float64 reference; with subsets only the subset matrices are
   assembled and the whole camera is their ``Sum``.
-* ``assembled``: ``AssembledCamera``, the float32 matrices of ``backend/assembled.py``
+* ``assembled``: ``AssembledCamera``, the float32 matrices of ``backend/model/backends/assembled.py``
   (built in seconds, kept in the disk cache), applied with scipy or, with a device queue,
   by the OpenCL CSR kernels.
 * ``auto`` (the default of ``reconstruct``): per camera, ``assembled.choose`` picks
@@ -26,8 +26,8 @@ import sys
 
 import numpy as np
 
-from ..operators import LinearOperator, MatrixOperator, Sum
-from ..scene import Scene, SceneError
+from ..model.operators import LinearOperator, MatrixOperator, Sum
+from ..scene.scene import Scene, SceneError
 
 BACKENDS = ("opencl", "numpy", "csr", "assembled", "auto")
 
@@ -131,7 +131,7 @@ class MatrixCamera(CameraOperator):
     def _restrict(self, cells) -> MatrixOperator:
         import scipy.sparse as sp
 
-        from .. import reference
+        from ..model.backends import reference
         if self._resample is None:
             self._resample = reference.resample_matrix(self.model.resampling)
         # camera_matrix reads the plan's aperture weights: restrict them to the cells
@@ -147,7 +147,7 @@ class AssembledCamera(CameraOperator):
     assembles only the subset matrices; the whole camera is their sum."""
 
     def __init__(self, camera, grid, subsets: int = 1, queue=None, cache=None):
-        from ..assembled import CameraCells
+        from ..model.backends.assembled import CameraCells
         cells = CameraCells(camera, grid)
         super().__init__(cells)
         self.camera, self.grid, self.queue_, self.cache = camera, grid, queue, cache
@@ -163,7 +163,7 @@ class AssembledCamera(CameraOperator):
         return self.queue_
 
     def _restrict(self, cells) -> LinearOperator:
-        from ..assembled import AssembledOperator, assembled_matrix
+        from ..model.backends.assembled import AssembledOperator, assembled_matrix
         info: dict = {}
         M = assembled_matrix(self.camera, self.grid, cells, self.cache, self.model, info)
         self.builds.append(info)
@@ -173,7 +173,7 @@ class AssembledCamera(CameraOperator):
 def _device_queue(device):
     """The OpenCL queue of ``device`` (None where there is no OpenCL)."""
     try:
-        from ..opencl_model import context_for
+        from ..model.backends.opencl import context_for
         return context_for(device)[1]
     except Exception:                   # noqa: BLE001 - no OpenCL: host products only
         return None
@@ -203,7 +203,7 @@ def build_operators(scene: Scene, names=None, backend: str = "opencl", device=No
         why = "matrix-free: the assembled matrix needs scipy, which this Python lacks"
         picked = {n: ("opencl", why) for n in names}
     elif backend == "auto":
-        from ..assembled import choose
+        from ..model.backends.assembled import choose
         products = 2 * (iterations if iterations is not None else scene.reconstruction.iterations) + 4
         for name in names:
             ch = choose(scene.camera(name), scene.volume, products, cache=cache, device=device)
@@ -237,7 +237,7 @@ def _assembled_cameras(scene: Scene, names, subsets, queue, cache) -> dict[str, 
     """``AssembledCamera`` of each of ``names``: the largest matrix on the host's threads and,
     beside it, the others one after another on one thread each (one assembly alone leaves a
     core partly idle in its steps that hold the GIL; more threads than cores only contend)."""
-    from ..assembled import estimate_nnz, host_threads, thread_limit
+    from ..model.backends.assembled import estimate_nnz, host_threads, thread_limit
 
     def make(name):
         return name, AssembledCamera(scene.camera(name), scene.volume, subsets, queue, cache)

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..measurements import MeasurementError
+from ..measurements.images import MeasurementError
 
 
 @dataclass
@@ -130,7 +130,7 @@ def check_fingerprint(state: ReconstructionState, fingerprint: dict) -> None:
 
 def save_checkpoint(path, state: ReconstructionState):
     """``state`` as an .npz file, written atomically."""
-    from ..io import atomic_write
+    from ..files.io import atomic_write
 
     def write(tmp: Path):
         with open(tmp, "wb") as fh:

@@ -23,11 +23,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..measurements import CameraMeasurement, MeasurementError, prepare
-from ..operators import LinearOperator
-from ..scene import ReconstructionSettings, Scene
-from ..schema import validate_reconstruction
-from ..support import resolve_support
+from ..measurements.images import CameraMeasurement, MeasurementError, prepare
+from ..measurements.support import resolve_support
+from ..model.operators import LinearOperator
+from ..scene.scene import ReconstructionSettings, Scene
+from ..scene.schema import validate_reconstruction
 from .arrays import NumpyArrays, arrays_for
 from .camera_operators import build_operators
 from .regularizer import regularizer_bound
@@ -264,7 +264,7 @@ class ReconstructionProblem:
                                      for n in range(self.n_subsets)], axis=0)
         D = self._start_D
         if self._hull is None:
-            from ..support import lit_hull
+            from ..measurements.support import lit_hull
             self._hull = lit_hull(self)
         for sel in ((D > 0) & self.support & self._hull, (D > 0) & self.support, D > 0):
             if sel.any():
@@ -321,7 +321,7 @@ class ReconstructionProblem:
 
     def _compute(self) -> dict:
         """The device the solver's arrays live on, or the host (and why)."""
-        from ..opencl_model import HOST, in_use
+        from ..model.backends.opencl import HOST, in_use
         queue = getattr(self.arrays, "queue", None)
         if queue is not None:
             return in_use(queue=queue)

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..scene import POTENTIALS
+from ..scene.scene import POTENTIALS
 
 POTENTIAL_CODES = {"quadratic": 0, "huber": 1, "fair": 2}     # as #defined in solver_potentials.cl
 REGULARIZER_CURVATURE = 36.0          # λ_max of the 26-neighbour Laplacian (docs/reconstruction.md §2)

@@ -6,7 +6,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..scene import ReconstructionSettings
+from ..scene.scene import ReconstructionSettings
 
 
 @dataclass

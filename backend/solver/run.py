@@ -7,7 +7,7 @@ import time
 import numpy as np
 
 from ..progress import Progress
-from ..scene import ReconstructionSettings, Scene
+from ..scene.scene import ReconstructionSettings, Scene
 from . import fista
 from .callbacks import CheckpointCallback, PhaseTimer, ProgressCallback
 from .checkpoint import ReconstructionState, check_fingerprint, run_fingerprint, run_meta
@@ -136,14 +136,14 @@ def reconstruct(scene: Scene, images: dict, weights: dict | None = None,
     (the reference camera's when its gain is 1), and ``result.gains`` are these."""
     t0 = time.perf_counter()
     if gains is not None:
-        from ..measurements import CameraMeasurement, prepare, with_known_gains
+        from ..measurements.images import CameraMeasurement, prepare, with_known_gains
         if not (images and all(isinstance(v, CameraMeasurement) for v in images.values())):
             images = prepare(scene, images, weights, bayer, allow_negative, noise_weights=noise_weights)
         elif weights:
             raise ValueError("weights come with CameraMeasurement objects; do not pass them twice")
         images, weights = with_known_gains(images, gains), None
         settings = dataclasses.replace(settings or scene.reconstruction, estimate_gains=False)
-    from ..assembled import cache_writes_after
+    from ..model.backends.assembled import cache_writes_after
     with cache_writes_after():          # matrices assembled here go to the disk cache after the solve
         problem = build_problem(scene, images, weights, settings, backend, device, operators, bayer,
                                 allow_negative, arrays, relative, noise_weights, assembly_cache)

@@ -18,7 +18,7 @@ def write_exr(path, array):
     """A one-value-per-pixel float EXR: through OpenImageIO where this Blender has it, else
     (Blender 4.2/4.3) through Blender's own writer (grey RGBA, float32, exact)."""
     if have_oiio():
-        from flame_tomography.backend.io import write_image
+        from flame_tomography.backend.files.io import write_image
         write_image(path, array)
         return
     import bpy

@@ -16,8 +16,8 @@ import numpy as np
 import pytest
 from blender_helpers import have_oiio, write_exr
 
-from flame_tomography.backend.cameras import CAMERA_KINDS, ModelSettings
-from flame_tomography.backend.scene import Scene
+from flame_tomography.backend.model.cameras import CAMERA_KINDS, ModelSettings
+from flame_tomography.backend.scene.scene import Scene
 
 pytestmark = pytest.mark.blender
 
@@ -86,7 +86,7 @@ def test_register_unregister_twice(bpy):
 def test_add_cameras_and_volume(fresh, scale):
     bpy = fresh
     from flame_tomography.addon import sync
-    from flame_tomography.backend.cameras import MicrolensArray
+    from flame_tomography.backend.model.cameras import MicrolensArray
     scene = bpy.context.scene
     scene.unit_settings.scale_length = scale
     mm = 1000.0 * scale                                   # mm per Blender unit
@@ -234,7 +234,7 @@ def test_moved_camera_exports_its_new_pose(fresh, tmp_path):
     from mathutils import Matrix
 
     from flame_tomography.addon import sync
-    from flame_tomography.backend.rotation import look_at_rotation
+    from flame_tomography.backend.model.rotation import look_at_rotation
     bpy.ops.flametomo.import_scene(filepath=str(SMALL3))
     ob = sync.camera_objects(bpy.context.scene)[1]                 # "left"
     ob.matrix_world = Matrix.Translation((0.0, 0.1, 0.0)) @ Matrix.Rotation(0.2, 4, "Y") @ ob.matrix_world
@@ -282,7 +282,7 @@ def test_simulate_images_match_backend(fresh, tmp_path, backend):
     ``<camera>.sim`` holding exactly the backend's arrays, and the files on disk."""
     bpy = fresh
     from flame_tomography.addon import results, sync
-    from flame_tomography.backend.io import read_image
+    from flame_tomography.backend.files.io import read_image
     from flame_tomography.backend.simulate import simulate
     scene = bpy.context.scene
     bpy.ops.flametomo.load_sample_scene(name=SMALL3.stem)
@@ -323,7 +323,7 @@ def test_simulate_without_a_working_device_runs_on_the_host(fresh, tmp_path, mon
     pytest.importorskip("scipy")
     bpy = fresh
     from flame_tomography.addon import checks, results, sync
-    from flame_tomography.backend import opencl_model
+    from flame_tomography.backend.model.backends import opencl as opencl_model
     from flame_tomography.backend.simulate import simulate
     d = Scene.load(SMALL3).to_dict()
     d["phantom"]["supersample"] = 1
@@ -357,7 +357,7 @@ def test_import_images(fresh, tmp_path):
     write_exr(tmp_path / "left.exr", left)
     right_name = "right.exr"
     if have_oiio():                       # float TIFF: OpenImageIO only (Blender writes 8/16-bit TIFF)
-        from flame_tomography.backend.io import write_image
+        from flame_tomography.backend.files.io import write_image
         right_name = "right.tif"
         write_image(tmp_path / right_name, right)
     else:
@@ -611,7 +611,7 @@ def test_every_schema_field_round_trips_file_blender_file(fresh, tmp_path, phant
     from scenes import full_scene
 
     from flame_tomography.addon import sync
-    from flame_tomography.backend import schema
+    from flame_tomography.backend.scene import schema
     scene = bpy.context.scene
     sc = Scene.from_dict(full_scene(phantom_file), base_dir=tmp_path)
     sync.build_scene(scene, sc)
@@ -646,8 +646,8 @@ def test_blender_and_file_cameras_have_identical_defaults(fresh, kind_name):
     scene's reconstruction settings."""
     bpy = fresh
     from flame_tomography.addon import sync
-    from flame_tomography.backend import schema
-    from flame_tomography.backend.scene import PhantomSpec, ReconstructionSettings
+    from flame_tomography.backend.scene import schema
+    from flame_tomography.backend.scene.scene import PhantomSpec, ReconstructionSettings
     kind = CAMERA_KINDS[kind_name]
     scene = bpy.context.scene
     assert bpy.ops.flametomo.add_volume() == {"FINISHED"}
@@ -672,7 +672,7 @@ def test_blender_property_defaults_are_the_tables(bpy):
     """Each scene-file property's Blender default is the table's default (or its preset),
     its description the help text, and 0 stands for an optional number left out."""
     from flame_tomography.addon import props, sync
-    from flame_tomography.backend import schema
+    from flame_tomography.backend.scene import schema
     groups = {"camera": props.FLAMETOMO_PG_camera, "volume": props.FLAMETOMO_PG_volume,
               "phantom": props.FLAMETOMO_PG_volume, "reconstruction": props.FLAMETOMO_PG_scene,
               "sequence": props.FLAMETOMO_PG_scene}

@@ -23,7 +23,7 @@ def test_calibrate_cameras_moves_the_cameras_and_shows_the_target(fresh, tmp_pat
     from calib_setup import BOARD, nominal_dict, render_all, target_table, true_dict, write_target
 
     from flame_tomography.addon import calibrate, sync
-    from flame_tomography.backend.scene import Scene
+    from flame_tomography.backend.scene.scene import Scene
     bpy = fresh
     nominal = nominal_dict()
     truth = Scene.from_dict(true_dict(nominal))
@@ -61,7 +61,7 @@ def test_calibrate_cameras_moves_the_cameras_and_shows_the_target(fresh, tmp_pat
 def test_calibrate_cameras_bad_target_is_one_message(fresh, tmp_path):
     from calib_setup import nominal_dict
 
-    from flame_tomography.backend.scene import Scene
+    from flame_tomography.backend.scene.scene import Scene
     bpy = fresh
     (tmp_path / "scene.toml").write_text(Scene.from_dict(nominal_dict()).to_toml())
     (tmp_path / "target.toml").write_text('[target]\nkind = "checkerboard"\nsqaures = [12, 9]\n')

@@ -149,7 +149,7 @@ def test_evaluate_and_optimize_without_cameras_are_clear_errors(fresh):
 
 def test_optimize_placement_moves_the_chosen_cameras_in_one_undo_step(quick):
     from flame_tomography.addon import design_ops, sync
-    from flame_tomography.backend import placement
+    from flame_tomography.backend.design import placement
     if not design_ops.have_scipy():
         pytest.skip("this Blender's Python has no scipy: Optimize Placement is disabled (tested below)")
     bpy = __import__("bpy")
@@ -180,7 +180,7 @@ def test_optimize_is_disabled_with_a_clear_message_without_scipy(fresh, monkeypa
     from flame_tomography.addon import design_ops
     monkeypatch.setattr(design_ops, "have_scipy", lambda: False)
     assert not design_ops.FLAMETOMO_OT_optimize_placement.poll(fresh.context)
-    from flame_tomography.backend.scene import SceneError
+    from flame_tomography.backend.scene.scene import SceneError
     with pytest.raises(SceneError, match="needs scipy"):
         design_ops.FLAMETOMO_OT_optimize_placement.make_job(None, fresh.context)
 

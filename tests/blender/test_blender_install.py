@@ -23,7 +23,7 @@ pytestmark = pytest.mark.blender
 
 
 def backend_name():
-    from flame_tomography.backend.opencl_model import OpenCLUnavailable, choose_device
+    from flame_tomography.backend.model.backends.opencl import OpenCLUnavailable, choose_device
     try:
         choose_device(None)
     except (OpenCLUnavailable, ImportError):
@@ -90,12 +90,12 @@ def test_check_zip_refuses_experiments_and_tools(tmp_path):
     tool = _tool()
     good = tmp_path / "good.zip"
     with zipfile.ZipFile(good, "w") as zf:
-        zf.writestr("backend/cli.py", "")
+        zf.writestr("backend/cli/main.py", "")
     tool.check_zip(good)
     for folder in ("experiments", "tools"):
         bad = tmp_path / f"{folder}.zip"
         with zipfile.ZipFile(bad, "w") as zf:
-            zf.writestr("backend/cli.py", "")
+            zf.writestr("backend/cli/main.py", "")
             zf.writestr(f"{folder}/demo.py", "")
         with pytest.raises(tool.BuildError, match=f"{folder}/demo.py"):
             tool.check_zip(bad)
@@ -122,7 +122,7 @@ def test_build_install_enable_run(bpy_module, tmp_path):
     assert "wheels/flametomo_probe-0.1-py3-none-any.whl" in names
     assert not any(n.startswith(("tests/", "tools/", "experiments/", ".venv/", "docs/")) or "__pycache__" in n
                    for n in names)
-    assert "backend/cli.py" in names and "backend/simulate.py" in names        # the library is all there
+    assert "backend/cli/main.py" in names and "backend/simulate.py" in names        # the library is all there
 
     # the development copy steps aside while the installed one is registered
     dev = sys.modules.get("flame_tomography.addon")

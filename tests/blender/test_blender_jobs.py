@@ -131,7 +131,7 @@ def test_progress_time_left_from_measured_steps_and_totals_never_go_down(bpy):
     the steps not begun, totals only grow, unequal known costs weigh the time left, and a
     phase whose later steps cost more gives a lower bound."""
     from flame_tomography.addon import design_ops, jobs
-    from flame_tomography.backend.scene import Scene
+    from flame_tomography.backend.scene.scene import Scene
 
     def hist(*steps, total=30, start=0.0, phase="", exact=True):
         return [(start, 0, total, None, True)] + [(t, i + 1, total, phase, exact) for i, t in enumerate(steps)]

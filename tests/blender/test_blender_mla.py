@@ -29,7 +29,7 @@ def _scene_file(tmp_path):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
     import scenes
 
-    from flame_tomography.backend.scene import Scene
+    from flame_tomography.backend.scene.scene import Scene
     cam = scenes.plenoptic(pixels=96, rotation=ROTATION, offset=OFFSET, detector_offset=DETECTOR)
     path = tmp_path / "scene.toml"
     path.write_text(Scene.from_dict(scenes.scene(cam)).to_toml())
@@ -38,7 +38,7 @@ def _scene_file(tmp_path):
 
 def test_drawn_lattice_follows_rotation_and_offset(fresh, tmp_path):
     from flame_tomography.addon import sync
-    from flame_tomography.backend.scene import Scene
+    from flame_tomography.backend.scene.scene import Scene
     bpy = fresh
     assert bpy.ops.flametomo.import_scene(filepath=str(_scene_file(tmp_path))) == {"FINISHED"}
     (ob,) = sync.camera_objects(bpy.context.scene)
@@ -94,7 +94,7 @@ def _raw_files(request, folder):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
     import raw_camera as rc
 
-    from flame_tomography.backend.scene import Scene
+    from flame_tomography.backend.scene.scene import Scene
     cache = request.config.cache.mkdir("flame_tomography_renders") if getattr(request.config, "cache", None) \
         else folder / "renders"
     cam = rc.RawCamera(**TRUE, seed=3, cache_dir=cache)
@@ -183,7 +183,7 @@ def test_calibrate_from_bad_white_image_is_one_message(fresh, tmp_path, bad):
     import scenes
 
     from flame_tomography.addon import sync
-    from flame_tomography.backend.scene import Scene
+    from flame_tomography.backend.scene.scene import Scene
     bpy = fresh
     (tmp_path / "scene.toml").write_text(Scene.from_dict(scenes.scene(scenes.plenoptic(pixels=96))).to_toml())
     rng = np.random.default_rng(0)
@@ -229,7 +229,7 @@ def test_blender_view_follows_the_detector_offset(fresh, tmp_path, kind):
 
     from flame_tomography.addon import sync
     from flame_tomography.addon.units import to_units
-    from flame_tomography.backend.scene import Scene
+    from flame_tomography.backend.scene.scene import Scene
     bpy = fresh
     s0, t0 = 0.31, -0.17
     if kind == "plenoptic":

@@ -81,7 +81,7 @@ def test_images_survive_save_and_reopen(quick, tmp_path):
 def _quick_scene_file(folder, measured: dict):
     """The small three-camera sample made quick (as ``quick_setup``), written to
     ``folder/scene.toml`` with measurement images (relative to the scene file)."""
-    from flame_tomography.backend.scene import Scene
+    from flame_tomography.backend.scene.scene import Scene
     d = Scene.load(SMALL3).to_dict()
     d["volume"].update(shape=[16, 16, 16], voxel_size=[6.25] * 3)
     d["phantom"]["supersample"] = 1
@@ -298,7 +298,7 @@ def test_failures_leave_nothing_half_made(fresh, monkeypatch, tmp_path):
     # a result that cannot be read: the earlier result stays
     bad = tmp_path / "bad.vdb"
     bad.write_bytes(b"not a vdb")
-    from flame_tomography.backend.io import write_vdb
+    from flame_tomography.backend.files.io import write_vdb
     good = tmp_path / "good" / "recon.vdb"
     vol = np.zeros((8, 8, 8), np.float32)
     vol[2:6, 2:6, 2:6] = 1.0
@@ -421,7 +421,7 @@ def test_vdb_writer_without_openvdb(bpy, tmp_path, monkeypatch):
     Blender read as the same grid: values, active voxels, mm transform, name and class."""
     import sys
 
-    from flame_tomography.backend import io
+    from flame_tomography.backend.files import io
     vdb = io.openvdb_module()
     if vdb is None:
         pytest.skip("no openvdb module to check the file against")
@@ -509,12 +509,12 @@ def test_blender_42_without_openvdb_openimageio_matplotlib(quick, tmp_path, monk
     assert any("cost.png and mip.png skipped" in text and "matplotlib" in text for _, text in reports)
 
     from flame_tomography.addon import props, sync
-    from flame_tomography.backend import schema
+    from flame_tomography.backend.scene import schema
     v = sync.volume_object(scene).flametomo.volume
     (tmp_path / "phantom.vdb").write_bytes(b"")
     v.phantom = props.excluded_item(schema.field_at("phantom", None, "kind"))
     v.phantom_file = str(tmp_path / "phantom.vdb")
-    from flame_tomography.backend.scene import SceneError
+    from flame_tomography.backend.scene.scene import SceneError
     with pytest.raises(SceneError, match="no openvdb module to read .vdb files: save the phantom as .npy"):
         jobs.SimulateJob.from_blender(scene)
     texts = [text for _, text in reports] + notes

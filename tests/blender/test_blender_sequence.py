@@ -118,7 +118,7 @@ def test_reconstruct_and_load_a_sequence_that_follows_the_timeline(fresh, tmp_pa
 def test_reconstruct_sequence_without_a_pattern_or_dask_says_what_to_do(fresh, monkeypatch):
     bpy = fresh
     from flame_tomography.addon import sequence_ops
-    from flame_tomography.backend.scene import SceneError
+    from flame_tomography.backend.scene.scene import SceneError
     with pytest.raises(SceneError, match="set the Sequence pattern"):
         sequence_ops.ReconstructSequenceJob.from_blender(bpy.context.scene)
     bpy.context.scene.flametomo.sequence_pattern = "images/{camera}/{frame:04d}.tif"

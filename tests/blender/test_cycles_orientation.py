@@ -19,8 +19,8 @@ import scenes
 from blender_helpers import have_oiio
 
 from flame_tomography.backend import Scene
-from flame_tomography.backend.measurements import to_upright
-from flame_tomography.backend.schema import ORIENTATIONS
+from flame_tomography.backend.measurements.images import to_upright
+from flame_tomography.backend.scene.schema import ORIENTATIONS
 from flame_tomography.backend.simulate import image_volume
 
 pytestmark = [pytest.mark.blender,
@@ -118,7 +118,7 @@ def _buffer(img) -> np.ndarray:
 
 def test_sim_image_shows_what_cycles_renders(bpy, case, tmp_path):
     sc, fine, x, model = case
-    from flame_tomography.backend.io import write_vdb
+    from flame_tomography.backend.files.io import write_vdb
     np.save(tmp_path / "blobs.npy", x)                          # the phantom the add-on simulates
     assert write_vdb(tmp_path / "blobs.vdb", x, fine.voxel_size, fine.center, grid_name=cycles_render.GRID)
     sc = _scene(file=str(tmp_path / "blobs.npy"))

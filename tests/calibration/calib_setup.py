@@ -10,9 +10,9 @@ import copy
 import numpy as np
 import target_render
 
-from flame_tomography.backend.calibration import perturbed_pose
-from flame_tomography.backend.io import write_image
-from flame_tomography.backend.scene import Scene, dumps_toml
+from flame_tomography.backend.calibration.poses import perturbed_pose
+from flame_tomography.backend.files.io import write_image
+from flame_tomography.backend.scene.scene import Scene, dumps_toml
 
 DISTANCE = 1.0 / (1.0 / 30.0 - 1.0 / 31.3)          # in focus at the volume's centre
 YAWS = {"center": 0.0, "left": -30.0, "right": 35.0}

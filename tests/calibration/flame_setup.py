@@ -8,7 +8,7 @@ import copy
 
 import calib_setup
 
-from flame_tomography.backend.volume import VolumeGrid, phantom
+from flame_tomography.backend.model.volume import VolumeGrid, phantom
 from flame_tomography.experiments import recorded
 
 N = 24

@@ -11,8 +11,8 @@ import copy
 
 import numpy as np
 
-from flame_tomography.backend.calibration import perturbed_pose
-from flame_tomography.backend.scene import Scene
+from flame_tomography.backend.calibration.poses import perturbed_pose
+from flame_tomography.backend.scene.scene import Scene
 from flame_tomography.experiments import recorded
 
 SETUP = recorded.SMALL

@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 from calib_setup import BOARD, nominal_dict, render_all, target_table, true_dict, write_target
 
-from flame_tomography.backend.calibration import angle_between, viewing_direction
-from flame_tomography.backend.cli import main
-from flame_tomography.backend.io import write_image
-from flame_tomography.backend.scene import Scene
-from flame_tomography.backend.target import TargetError, parse_target
+from flame_tomography.backend.calibration.poses import angle_between, viewing_direction
+from flame_tomography.backend.calibration.target import TargetError, parse_target
+from flame_tomography.backend.cli.main import main
+from flame_tomography.backend.files.io import write_image
+from flame_tomography.backend.scene.scene import Scene
 
 pytest.importorskip("cv2")
 
@@ -59,7 +59,7 @@ def test_poses_recovered_from_one_target_pose(lab, capsys):
         dpos = float(np.linalg.norm(np.subtract(got.position, true.position)))
         ddir = angle_between(viewing_direction(got), viewing_direction(true))
         # the roll: the camera's up axis as the model builds it
-        from flame_tomography.backend.rotation import look_at_rotation
+        from flame_tomography.backend.model.rotation import look_at_rotation
         droll = angle_between(look_at_rotation(got.position, got.look_at, got.up)[:, 1],
                               look_at_rotation(true.position, true.look_at, true.up)[:, 1])
         rms = report["cameras"][name]["reprojection_rms_px"]
@@ -151,7 +151,7 @@ def _charuco(lab, board: dict, folder: str):
     table = target_table(board, kind="charuco", dictionary="DICT_4X4_50", marker_size=9.0)
     write_target(lab["root"] / "charuco.toml", table)
     t = parse_target(table)
-    from flame_tomography.backend.calibration import charuco_board
+    from flame_tomography.backend.calibration.poses import charuco_board
     nx, ny = t.squares
     texture = charuco_board(t).generateImage((nx * 60, ny * 60), marginSize=0)
     assert texture.dtype == np.uint8 and cv2 is not None

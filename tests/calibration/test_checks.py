@@ -1,6 +1,6 @@
-"""``calibrate-cameras`` refuses what cannot be a calibration (backend/calibration.py:
+"""``calibrate-cameras`` refuses what cannot be a calibration (backend/calibration/poses.py:
 ``check_target_in_view``, ``check_plausible``) and writes its outputs as one set
-(backend/output_set.py), checked before any image is read: each refusal is one ``error:``
+(backend/files/output_set.py), checked before any image is read: each refusal is one ``error:``
 line, exit status 2, and the output folder as it was.  Images: the tests' ray caster
 (tests/target_render.py) at 128² pixels."""
 from __future__ import annotations
@@ -15,17 +15,17 @@ import numpy as np
 import pytest
 from calib_setup import COARSE_BOARD, ideal_lab, render_all, target_table, write_target
 
-from flame_tomography.backend import calibration
-from flame_tomography.backend.calibration import (
+from flame_tomography.backend.calibration import poses as calibration
+from flame_tomography.backend.calibration.poses import (
     MAX_MOVE_FRACTION,
     CalibrationError,
     CameraCalibration,
     check_plausible,
     perturbed_pose,
 )
-from flame_tomography.backend.cli import main
-from flame_tomography.backend.scene import Scene
-from flame_tomography.backend.target import parse_target
+from flame_tomography.backend.calibration.target import parse_target
+from flame_tomography.backend.cli.main import main
+from flame_tomography.backend.scene.scene import Scene
 
 pytest.importorskip("cv2")
 
@@ -223,7 +223,7 @@ def test_a_folder_another_run_writes_into_is_refused_before_any_image(lab, tmp_p
     import os
     import socket
 
-    from flame_tomography.backend.output_set import LOCK
+    from flame_tomography.backend.files.output_set import LOCK
     (tmp_path / LOCK).write_text(json.dumps({"pid": os.getpid(), "host": socket.gethostname(), "started": "now"}))
     assert _run(lab["root"], out=tmp_path / "c.toml") == 2
     _one_line(capsys, f"another run (pid {os.getpid()} on this host", "is writing into this folder")

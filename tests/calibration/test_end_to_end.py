@@ -8,11 +8,11 @@ import pytest
 from calib_setup import BOARD, nominal_dict, render_all, target_table, true_dict
 from flame_setup import binned, flame
 
-from flame_tomography.backend.calibration import calibrate_cameras
-from flame_tomography.backend.metrics import quality
-from flame_tomography.backend.scene import Scene
+from flame_tomography.backend.calibration.poses import calibrate_cameras
+from flame_tomography.backend.calibration.target import parse_target
+from flame_tomography.backend.measurements.metrics import quality
+from flame_tomography.backend.scene.scene import Scene
 from flame_tomography.backend.solver import reconstruct
-from flame_tomography.backend.target import parse_target
 
 pytest.importorskip("cv2")
 

@@ -13,11 +13,11 @@ import numpy as np
 import plenoptic_setup as ps
 import pytest
 
-from flame_tomography.backend.calibration import angle_between, viewing_direction
-from flame_tomography.backend.cli import main
-from flame_tomography.backend.io import write_image
-from flame_tomography.backend.rotation import look_at_rotation
-from flame_tomography.backend.scene import Scene
+from flame_tomography.backend.calibration.poses import angle_between, viewing_direction
+from flame_tomography.backend.cli.main import main
+from flame_tomography.backend.files.io import write_image
+from flame_tomography.backend.model.rotation import look_at_rotation
+from flame_tomography.backend.scene.scene import Scene
 
 pytest.importorskip("cv2")
 

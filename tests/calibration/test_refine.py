@@ -11,9 +11,9 @@ import pytest
 from calib_setup import nominal_dict
 from flame_setup import binned, flame
 
-from flame_tomography.backend.calibration import angle_between, perturbed_pose, viewing_direction
-from flame_tomography.backend.refine import refine_poses
-from flame_tomography.backend.scene import Scene
+from flame_tomography.backend.calibration.poses import angle_between, perturbed_pose, viewing_direction
+from flame_tomography.backend.calibration.refine import refine_poses
+from flame_tomography.backend.scene.scene import Scene
 
 
 @pytest.fixture(scope="module")
@@ -47,7 +47,7 @@ def test_refinement_recovers_a_turned_camera(render_cache, capsys):
 
 
 def test_perturbed_pose_turns_and_shifts_in_the_camera_frame():
-    from flame_tomography.backend.rotation import look_at_rotation
+    from flame_tomography.backend.model.rotation import look_at_rotation
     cam = Scene.from_dict(binned(nominal_dict())).camera("left")
     R = look_at_rotation(cam.position, cam.look_at, cam.up)
     turned = perturbed_pose(cam, (0.3, 0.0, 0.0))
@@ -63,9 +63,9 @@ def test_perturbed_pose_turns_and_shifts_in_the_camera_frame():
 def test_refine_from_images_lowers_the_misfit(tmp_path):
     """The path the command line takes (images from a folder), small and quick: 32² cameras,
     12³ voxels, one camera turned by 0.5°; one outer iteration must lower the misfit."""
-    from flame_tomography.backend.io import write_image
-    from flame_tomography.backend.refine import refine_from_images
-    from flame_tomography.backend.volume import VolumeGrid, phantom
+    from flame_tomography.backend.calibration.refine import refine_from_images
+    from flame_tomography.backend.files.io import write_image
+    from flame_tomography.backend.model.volume import VolumeGrid, phantom
     from flame_tomography.experiments import recorded
     truth = binned(nominal_dict(), pixels=32, n=12)
     grid = VolumeGrid((12,) * 3, (100.0 / 12,) * 3)

@@ -1,4 +1,4 @@
-"""The command line (``backend/cli.py``): every command and flag, ``reconstruct`` end to end
+"""The command line (``backend/cli/main.py``): every command and flag, ``reconstruct`` end to end
 (bad input, resume, outputs), the studies through the CLI, and the layering rule that the
 library never imports the experiments."""
 import ast
@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 import scenes
 
-from flame_tomography.backend.cli import build_parser, main
-from flame_tomography.backend.io import write_image
-from flame_tomography.backend.scene import Scene
+from flame_tomography.backend.cli.main import build_parser, main
+from flame_tomography.backend.files.io import write_image
+from flame_tomography.backend.scene.scene import Scene
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -81,7 +81,7 @@ def test_library_imports_no_experiments():
     # the CLI imports them inside the commands that use them, never at import time
     for module in _imports(REPO / "backend" / "cli.py", top_level_only=True):
         assert "experiments" not in module.split("."), module
-    code = ("import sys, flame_tomography.backend.cli as c; c.build_parser(); import flame_tomography.backend; "
+    code = ("import sys, flame_tomography.backend.cli.main as c; c.build_parser(); import flame_tomography.backend; "
             "print(sorted(m for m in sys.modules if 'experiments' in m))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=REPO.parent,
                          env=_env())
@@ -155,7 +155,7 @@ def test_reconstruct_bad_input_resume_outputs(scene_files, tmp_path, capsys):
         assert (out / f).is_file(), f
     assert not [p for p in out.iterdir() if p.name.startswith(".")]      # no temporary files left
     if rep["vdb_note"] is None:
-        from flame_tomography.backend.io import read_vdb
+        from flame_tomography.backend.files.io import read_vdb
         vol, vs, center = read_vdb(out / "recon.vdb", "emission")
         np.testing.assert_allclose(vs, [5.0] * 3)
         np.testing.assert_allclose(center, [0, 0, 0], atol=1e-9)
@@ -173,7 +173,7 @@ def test_reconstruct_bad_input_resume_outputs(scene_files, tmp_path, capsys):
 def test_reconstruct_accepts_read_noise_and_counts_negative_pixels(scene_files, tmp_path, capsys):
     """Dark-subtracted images with read noise: no flag needed, the negative pixels are counted
     in report.json and the summary; the old --allow-negative is accepted and changes nothing."""
-    from flame_tomography.backend.io import read_image
+    from flame_tomography.backend.files.io import read_image
     rng = np.random.default_rng(3)
     clean = {n: read_image(scene_files / "images" / f"{n}.exr") for n in "abc"}
     sigma = 0.005 * max(float(y.max()) for y in clean.values())

@@ -2,9 +2,9 @@
 is one ``error:`` line naming the key, the value and the words there are (exit status 2)."""
 import scenes
 
-from flame_tomography.backend.cli import main
-from flame_tomography.backend.scene import Scene
-from flame_tomography.backend.schema import ORIENTATIONS
+from flame_tomography.backend.cli.main import main
+from flame_tomography.backend.scene.scene import Scene
+from flame_tomography.backend.scene.schema import ORIENTATIONS
 
 
 def _scene_file(tmp_path, orientation):

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import scenes
 
-from flame_tomography.backend.scene import Scene
+from flame_tomography.backend.scene.scene import Scene
 from flame_tomography.experiments import bench, demo, studies
 
 

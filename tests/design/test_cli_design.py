@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from design_scenes import one_plenoptic, two_cameras
 
-from flame_tomography.backend.cli import main
-from flame_tomography.backend.scene import Scene
+from flame_tomography.backend.cli.main import main
+from flame_tomography.backend.scene.scene import Scene
 
 
 @pytest.fixture(scope="module")
@@ -76,7 +76,7 @@ def test_an_empty_scene_is_one_line(tmp_path, capsys):
 
 
 def _toml_without(d: dict, key: str) -> str:
-    from flame_tomography.backend.scene import dumps_toml
+    from flame_tomography.backend.scene.scene import dumps_toml
     return dumps_toml({k: v for k, v in d.items() if k != key})
 
 

@@ -1,4 +1,4 @@
-"""Coverage of a set-up (backend/design.py): field of view, windows, viewing angles and depth
+"""Coverage of a set-up (backend/design/resolution.py): field of view, windows, viewing angles and depth
 of field against cases computed by hand."""
 from __future__ import annotations
 
@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import scenes
 
-from flame_tomography.backend import design
-from flame_tomography.backend.scene import Scene, SceneError
+from flame_tomography.backend.design import resolution as design
+from flame_tomography.backend.scene.scene import Scene, SceneError
 
 F, D, R = 30.0, 31.3, 5.0                     # scenes.single_lens optics
 FOCUS = scenes.focus_distance(F, D)            # 722.3 mm

@@ -18,7 +18,7 @@ sys.path[:0] = [sys.argv[1], sys.argv[1] + "/design"]
 from design_scenes import two_cameras
 from flame_tomography.backend import design
 from flame_tomography.backend.preview import PreviewSession
-from flame_tomography.backend.scene import Scene
+from flame_tomography.backend.scene.scene import Scene
 s = Scene.from_dict(two_cameras())
 ev = design.evaluate(s, points=8, backend="auto")
 vols = ev.volumes()
@@ -26,7 +26,7 @@ assert all(v.shape == (8, 8, 8) for v in vols.values()), {k: v.shape for k, v in
 assert 0 < ev.summary()["fwhm_depth_worst_mm"] < 40
 assert sorted(PreviewSession(backend="numpy").preview(s).changed) == ["left", "right"]
 try:
-    from flame_tomography.backend.placement import optimize
+    from flame_tomography.backend.design.placement import optimize
     optimize(s, "left", budget=1)
 except ImportError:
     print("placement needs scipy")

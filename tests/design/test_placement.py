@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 import scenes
 
-from flame_tomography.backend import placement as P
-from flame_tomography.backend.assembled import assembled_matrix
-from flame_tomography.backend.cli import main
-from flame_tomography.backend.scene import Scene, dumps_toml
+from flame_tomography.backend.cli.main import main
+from flame_tomography.backend.design import placement as P
+from flame_tomography.backend.model.backends.assembled import assembled_matrix
+from flame_tomography.backend.scene.scene import Scene, dumps_toml
 
 
 def _tiny(yaw=2.5, third=True) -> Scene:
@@ -81,7 +81,7 @@ def test_search_improves_a_bad_set_up_and_honours_the_constraints():
 def test_windows_restrict_where_a_camera_may_go():
     """One window in the wall in front of the cameras (toward −z): a camera may move only
     where its lines of sight pass through it."""
-    from flame_tomography.backend.design import line_of_sight_open
+    from flame_tomography.backend.design.resolution import line_of_sight_open
     d = _tiny(third=False).to_dict()
     d["window"] = [{"name": "front", "center": [0.0, 0.0, -80.0], "normal": [0.0, 0.0, 1.0], "size": [120.0, 60.0]}]
     s = Scene.from_dict(d)

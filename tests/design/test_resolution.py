@@ -1,4 +1,4 @@
-"""Predicted resolution (backend/design.py): the impulse-response and noise solves against an
+"""Predicted resolution (backend/design/resolution.py): the impulse-response and noise solves against an
 explicit dense inverse, the grouping of points, and the width measurements."""
 from __future__ import annotations
 
@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from design_scenes import two_cameras
 
-from flame_tomography.backend import design
-from flame_tomography.backend.scene import Scene, SceneError
+from flame_tomography.backend.design import resolution as design
+from flame_tomography.backend.scene.scene import Scene, SceneError
 from flame_tomography.backend.solver.regularizer import regularizer_hessian
 
 
@@ -35,7 +35,7 @@ def _dense(dp):
 def test_weights_and_beta_are_reconstructs(tiny):
     """W is what reconstruct's noise model makes of the background's images at the photon
     level (measurements.prepare with that read noise and photons per unit), β is relative."""
-    from flame_tomography.backend.measurements import prepare
+    from flame_tomography.backend.measurements.images import prepare
     sc, dp = tiny
     p = dp.problem
     assert p.relative_settings["beta"] == sc.reconstruction.beta

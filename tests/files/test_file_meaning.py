@@ -7,7 +7,7 @@ import pytest
 import scenes
 
 from flame_tomography.backend import Scene, SceneError
-from flame_tomography.backend.io import (
+from flame_tomography.backend.files.io import (
     FileFormatError,
     FileFormatWarning,
     _oiio,
@@ -17,9 +17,9 @@ from flame_tomography.backend.io import (
     write_image,
     write_vdb,
 )
-from flame_tomography.backend.measurements import MeasurementError, load_measurements, prepare
+from flame_tomography.backend.measurements.images import MeasurementError, load_measurements, prepare
+from flame_tomography.backend.model.volume import VolumeGrid, downsample
 from flame_tomography.backend.simulate import simulate, source_volume
-from flame_tomography.backend.volume import VolumeGrid, downsample
 
 VDB = openvdb_module()
 needs_openvdb = pytest.mark.skipif(VDB is None, reason="no openvdb module (bpy wheel not installed)")
@@ -143,7 +143,7 @@ def test_empty_text_and_folder_vdb_files_are_one_line_errors(tmp_path):
 
 
 def test_cli_simulate_with_a_text_vdb_exits_2_with_one_line(tmp_path, capsys):
-    from flame_tomography.backend.cli import main
+    from flame_tomography.backend.cli.main import main
     Scene.from_dict(small_scene(shape=(4, 4, 4), voxel=25.0)).save(tmp_path / "s.toml")
     (tmp_path / "v.vdb").write_text("hello")
     assert main(["simulate", str(tmp_path / "s.toml"), "--volume", str(tmp_path / "v.vdb"),
@@ -204,7 +204,7 @@ def test_latin1_binary_and_folder_scene_files(tmp_path, capsys):
         Scene.load(tmp_path / "folder.toml")
     (tmp_path / "bom.toml").write_bytes(b"\xef\xbb\xbf" + text.encode())
     assert Scene.load(tmp_path / "bom.toml").to_toml() == text             # a UTF-8 byte-order mark is fine
-    from flame_tomography.backend.cli import main
+    from flame_tomography.backend.cli.main import main
     for name in ("latin1.toml", "binary.toml", "folder.toml"):
         assert main(["simulate", str(tmp_path / name), "--out", str(tmp_path / "o")]) == 2
         err = capsys.readouterr().err

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from flame_tomography.backend import Scene
-from flame_tomography.backend.io import (
+from flame_tomography.backend.files.io import (
     FileFormatError,
     openvdb_module,
     read_image,
@@ -77,7 +77,7 @@ def test_vdb_round_trip_with_mm_transform(tmp_path):
 def test_simulate_cli_writes_images_and_manifest(tmp_path, capsys):
     import scenes
 
-    from flame_tomography.backend.cli import main
+    from flame_tomography.backend.cli.main import main
     sc = Scene.from_dict(scenes.scene(scenes.single_lens("a", pixels=24), scenes.plenoptic("b", pixels=32, k=2),
                                       shape=(6, 6, 6)))
     path = tmp_path / "s.toml"

@@ -7,9 +7,9 @@ import pytest
 import scenes
 
 from flame_tomography.backend import Scene
-from flame_tomography.backend.io import write_image
-from flame_tomography.backend.measurements import MeasurementError, bayer_mask, load_measurements, to_upright
-from flame_tomography.backend.schema import ORIENTATIONS
+from flame_tomography.backend.files.io import write_image
+from flame_tomography.backend.measurements.images import MeasurementError, bayer_mask, load_measurements, to_upright
+from flame_tomography.backend.scene.schema import ORIENTATIONS
 
 COLS, ROWS = 16, 12          # a non-square detector, so that a transposed file has another shape
 

@@ -38,7 +38,7 @@ sys.path[:0] = [str(HERE.parent)]
 
 import raw_camera as rc  # noqa: E402
 
-from flame_tomography.backend.io import write_image  # noqa: E402
+from flame_tomography.backend.files.io import write_image  # noqa: E402
 
 SCENE = HERE.parents[1] / "sample_scenes" / "paper_three_cameras_small.toml"
 #: the plenoptic camera's true arrays (tests/raw_camera.py RawCamera's truth): "half pitch" turned,
@@ -131,7 +131,7 @@ def _kept(scene, out: Path):
     that removes only the hot and dead pixels: the lit pixels the nominal model's white drops
     (the misplaced array's) are kept, uncorrected, as a user without the white would have them."""
     from flame_tomography.backend import Scene
-    from flame_tomography.backend.measurements import flat_field
+    from flame_tomography.backend.measurements.images import flat_field
     ff = flat_field(scene, "plenoptic")
     keep = np.ones(scene.camera("plenoptic").image_shape, np.float32)
     for bad in (ff.hot, ff.dead):
@@ -146,7 +146,7 @@ def _kept(scene, out: Path):
 
 def measures(x: np.ndarray, truth: np.ndarray, grid) -> dict:
     """Dice, correlation, the relative L2 after the best scale, the centre of mass (mm) off the truth's."""
-    from flame_tomography.backend.metrics import correlation, dice
+    from flame_tomography.backend.measurements.metrics import correlation, dice
     x, t = np.asarray(x, np.float64), np.asarray(truth, np.float64)
 
     def com(v):
@@ -177,8 +177,8 @@ def chi2_per_pixel(scene, data: dict, result, name: str = "plenoptic") -> float:
 def one_seed(out: Path, base: dict, fine: np.ndarray, truth: np.ndarray, cache, noise_seed: int,
              backend: str, iterations: int | None, true: dict) -> dict:
     from flame_tomography.backend import Scene
-    from flame_tomography.backend.measurements import load_measurements
-    from flame_tomography.backend.microlens_calibration import calibrate_white
+    from flame_tomography.backend.calibration.microlens import calibrate_white
+    from flame_tomography.backend.measurements.images import load_measurements
     from flame_tomography.backend.solver import reconstruct
     scenes = make_files(out, base, fine, cache, noise_seed, true)
     nominal = Scene.from_dict(scenes["nominal"], base_dir=out)
@@ -252,8 +252,8 @@ def paired(seeds: list[dict]) -> dict:
 
 def run(out: Path, cache=None, setup: str = "small", phantom: str = "torch", seeds: int = 3,
         iterations: int | None = None, array: str = "half pitch", backend: str = "auto") -> dict:
-    from flame_tomography.backend.volume import VolumeGrid, downsample
-    from flame_tomography.backend.volume import phantom as make_phantom
+    from flame_tomography.backend.model.volume import VolumeGrid, downsample
+    from flame_tomography.backend.model.volume import phantom as make_phantom
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     base = base_scene(setup)

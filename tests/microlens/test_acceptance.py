@@ -19,7 +19,7 @@ import pytest
 import raw_camera as rc
 
 from flame_tomography.backend import Scene
-from flame_tomography.backend.microlens_calibration import calibrate_white
+from flame_tomography.backend.calibration.microlens import calibrate_white
 
 pytestmark = pytest.mark.slow
 
@@ -56,8 +56,8 @@ def _calibrated(case, cache, tmp_path):
 
 def _focal_lengths_at(camera, centres_rc):
     """The focal length of the lenslet whose microimage centre is nearest each (row, col)."""
-    from flame_tomography.backend.cameras import _reaching_lenslets
-    from flame_tomography.backend.microlens_calibration import magnification, st_to_pixels
+    from flame_tomography.backend.calibration.microlens import magnification, st_to_pixels
+    from flame_tomography.backend.model.cameras import _reaching_lenslets
     lens = np.array(_reaching_lenslets(camera))
     k = magnification(camera)
     det = np.asarray(camera.detector_offset)
@@ -124,13 +124,13 @@ def test_nominal_array_is_not_the_true_one(cache, tmp_path):
     """The cases above are not won by the nominal array: its microimage centres are off the true
     ones by more than the calibrated array's, everywhere but the centre."""
     cam, cal = _calibrated("-0.45 deg, 1/6 pitch, pitch +0.4 %", cache, tmp_path)
-    from flame_tomography.backend.microlens_calibration import magnification, st_to_pixels
+    from flame_tomography.backend.calibration.microlens import magnification, st_to_pixels
     truth = cam.truth["centres"]
 
     def miss(camera):
         from scipy.spatial import cKDTree
 
-        from flame_tomography.backend.cameras import _reaching_lenslets
+        from flame_tomography.backend.model.cameras import _reaching_lenslets
         lens = np.array(_reaching_lenslets(camera))[:, :2]
         rc_ = st_to_pixels(lens * magnification(camera) - np.asarray(camera.detector_offset), camera)
         return cKDTree(rc_).query(truth)[0]

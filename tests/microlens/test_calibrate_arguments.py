@@ -1,6 +1,6 @@
 """``calibrate``'s arguments and output folder are checked before an image is read (each
 refusal one ``error:`` line, exit status 2, nothing written), and its files are written as
-one set (backend/output_set.py).  Images: tests/microlens/analytic.py."""
+one set (backend/files/output_set.py).  Images: tests/microlens/analytic.py."""
 from __future__ import annotations
 
 import json
@@ -11,8 +11,8 @@ import analytic
 import pytest
 from raw_camera import write_tiff16
 
-from flame_tomography.backend import microlens_calibration
-from flame_tomography.backend.cli import main
+from flame_tomography.backend.calibration import microlens as microlens_calibration
+from flame_tomography.backend.cli.main import main
 
 
 @pytest.fixture(scope="module")

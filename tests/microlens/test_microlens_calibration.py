@@ -1,4 +1,4 @@
-"""The white-image calibration of a microlens array (backend/microlens_calibration.py) on
+"""The white-image calibration of a microlens array (backend/calibration/microlens.py) on
 analytic white and target images (tests/microlens/analytic.py: soft disks on the true
 lattice, pixel-integrated, with Bayer colours, PRNU, noise, a dead cluster and hot pixels;
 neither the model nor the tracer): the fitted pitch, rotation and offset against the truth
@@ -16,8 +16,8 @@ import numpy as np
 import pytest
 
 from flame_tomography.backend import Scene
-from flame_tomography.backend.cli import main
-from flame_tomography.backend.microlens_calibration import MicrolensCalibrationError, calibrate_white
+from flame_tomography.backend.calibration.microlens import MicrolensCalibrationError, calibrate_white
+from flame_tomography.backend.cli.main import main
 
 K = (112.0 + 2.2) / 112.0
 

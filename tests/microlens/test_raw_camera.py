@@ -176,7 +176,7 @@ def test_tracer_white_source_is_the_models_white_image():
     import mc_tracer as mc
 
     from flame_tomography.backend import Scene
-    from flame_tomography.backend.reference import white_image
+    from flame_tomography.backend.model.backends.reference import white_image
     scene = mc_study.plenoptic_scene(pose="axial", shape=(24, 24, 24), voxel=0.5, pixels=96, pitch=0.015, K=8)
     cam = scene["camera"][0]
     cam["microlens_array"].update(rotation=7.0, offset=[0.071, 0.043])

@@ -1,4 +1,4 @@
-"""The assembled operator (backend/assembled.py): the matrix equals the matrix-free operator,
+"""The assembled operator (backend/model/backends/assembled.py): the matrix equals the matrix-free operator,
 the disk cache is keyed by everything the matrix depends on and survives a restart, and
 ``auto`` picks what its estimates say."""
 from __future__ import annotations
@@ -14,14 +14,14 @@ import numpy as np
 import pytest
 import scenes
 
-from flame_tomography.backend import assembled as asm
-from flame_tomography.backend import io
-from flame_tomography.backend.scene import Scene
+from flame_tomography.backend.files import io
+from flame_tomography.backend.model.backends import assembled as asm
+from flame_tomography.backend.scene.scene import Scene
 
 
 def _opencl_ok() -> bool:
     try:
-        from flame_tomography.backend.opencl_model import choose_device
+        from flame_tomography.backend.model.backends.opencl import choose_device
         choose_device(None)
         return True
     except Exception:  # noqa: BLE001
@@ -138,7 +138,7 @@ def test_cache_survives_a_restart(tmp_path):
     # a new process finds it too, without assembling
     code = ("import sys; sys.path.insert(0, 'tests'); import scenes;"
             "from flame_tomography.backend import assembled as a;"
-            "from flame_tomography.backend.scene import Scene; a.assemble = None;"
+            "from flame_tomography.backend.scene.scene import Scene; a.assemble = None;"
             "c = scenes.single_lens(yaw=30.0, k=3, pixels=24); sc = Scene.from_dict(scenes.scene(c, shape=(8, 8, 8)));"
             f"i = {{}}; M = a.assembled_matrix(sc.cameras[0], sc.volume, cache={str(tmp_path)!r}, info=i);"
             "print(i['source'], M.nnz)")
@@ -343,7 +343,8 @@ def test_auto_measures_the_rates_of_this_machine(tmp_path, monkeypatch):
     """``auto`` without rates measures them once on this machine and keeps them under its device
     key; no working OpenCL device (any error from the device chooser) leaves only the host's
     rates, the matrix-free one infinite, and the matrix is assembled."""
-    from flame_tomography.backend import opencl_model, system
+    from flame_tomography.backend.model import system
+    from flame_tomography.backend.model.backends import opencl as opencl_model
 
     def no_device(*args, **kwargs):
         raise RuntimeError("no OpenCL device works")
@@ -434,7 +435,7 @@ def test_host_product_on_several_threads_is_bit_identical():
     adjoint equals ``M.T @ y`` to float32 rounding."""
     import scipy.sparse as sp
 
-    from flame_tomography.backend.assembled import HostCSR
+    from flame_tomography.backend.model.backends.assembled import HostCSR
     rng = np.random.default_rng(3)
     M = sp.random(5000, 3000, density=0.08, format="csr", random_state=rng, dtype=np.float32)
     x = rng.standard_normal(3000).astype(np.float32)

@@ -7,9 +7,11 @@ import numpy as np
 import pytest
 import scenes
 
-from flame_tomography.backend import Scene, opencl_stages, resources
-from flame_tomography.backend.operators import dot_test
-from flame_tomography.backend.system import SystemModel
+from flame_tomography.backend import Scene
+from flame_tomography.backend.model import resources
+from flame_tomography.backend.model.backends import opencl_stages
+from flame_tomography.backend.model.operators import dot_test
+from flame_tomography.backend.model.system import SystemModel
 
 pytestmark = pytest.mark.usefixtures("opencl_device")       # the device's bounded-memory stages
 

@@ -1,4 +1,4 @@
-"""Choosing an OpenCL device (``backend/opencl_model.py``): devices are probed (the
+"""Choosing an OpenCL device (``backend/model/backends/opencl.py``): devices are probed (the
 project's programs built) before use, a failing one is skipped with one warning and the
 next tried, GPUs first; the outcome is kept per driver in devices.json; where none works the
 host path (``system.HOST``) gives the device's results to float32 rounding."""
@@ -14,9 +14,9 @@ import numpy as np
 import pytest
 import scenes
 
-from flame_tomography.backend import opencl_model as ocl
-from flame_tomography.backend.scene import Scene
-from flame_tomography.backend.system import HOST, SystemModel
+from flame_tomography.backend.model.backends import opencl as ocl
+from flame_tomography.backend.model.system import HOST, SystemModel
+from flame_tomography.backend.scene.scene import Scene
 
 REPO = Path(__file__).resolve().parents[2]
 GPU, CPU = 4, 2                        # CL_DEVICE_TYPE_GPU, CL_DEVICE_TYPE_CPU
@@ -186,8 +186,8 @@ def test_simulate_without_a_working_device_runs_on_the_host(tmp_path):
 def test_a_slow_host_assembly_is_announced_before_it_starts(monkeypatch, tmp_path):
     """On the host path a matrix whose assembly would take minutes is said before any work,
     with the estimate and the fix; a fast one is not."""
-    from flame_tomography.backend import assembled as asm
-    from flame_tomography.backend.resources import check_model
+    from flame_tomography.backend.model.backends import assembled as asm
+    from flame_tomography.backend.model.resources import check_model
     monkeypatch.setenv("FLAME_TOMOGRAPHY_CACHE", str(tmp_path))
     monkeypatch.setenv(ocl.FAIL_BUILDS_ENV, "all")
     sc = Scene.from_dict(scenes.scene(scenes.plenoptic("p")))

@@ -14,7 +14,7 @@ import pytest
 import scenes
 
 from flame_tomography.backend import Scene
-from flame_tomography.backend.cameras import _reaching_lenslets
+from flame_tomography.backend.model.cameras import _reaching_lenslets
 
 _OK, _WHY = mc_study.model_available()
 pytestmark = pytest.mark.skipif(not _OK, reason=_WHY)
@@ -105,7 +105,7 @@ def test_sensor_off_the_axis_moves_the_field_of_view():
     """The part of the array plane whose light reaches a shifted sensor is centred on the
     chief ray through the sensor's centre: ``detector.offset · D_μm / (D_μm + D_μd)``; a sensor
     shifted by more than its width sees none of a volume on the axis."""
-    from flame_tomography.backend.setup_checks import field_of_view
+    from flame_tomography.backend.scene.setup_checks import field_of_view
     sc = Scene.from_dict(scenes.scene(scenes.plenoptic(pixels=64, detector_offset=(0.1, -0.2)), shape=(4, 4, 4),
                                       voxel=1.0))
     cam = sc.camera("plen")

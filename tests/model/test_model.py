@@ -5,8 +5,8 @@ import pytest
 import scenes
 
 from flame_tomography.backend import Scene
-from flame_tomography.backend.reference import resample_adjoint, resample_forward
-from flame_tomography.backend.rotation import Resampling, look_at_rotation
+from flame_tomography.backend.model.backends.reference import resample_adjoint, resample_forward
+from flame_tomography.backend.model.rotation import Resampling, look_at_rotation
 
 CASES = [
     ("single", "pillbox", 0.0), ("single", "dirac", 17.0), ("single", "pillbox", -33.0),
@@ -204,8 +204,8 @@ def test_to_sparse_matches_operator(rng):
 def test_bands_hold_every_nonzero_entry(rng):
     """The OpenCL tables (bands) reproduce the dense footprint exactly, both directions,
     for random magnifications (inverted too), offsets, widths and grids."""
-    from flame_tomography.backend.lightfield import Grid1D
-    from flame_tomography.backend.transport import Transport1D
+    from flame_tomography.backend.model.lightfield import Grid1D
+    from flame_tomography.backend.model.transport import Transport1D
     for _ in range(30):
         src = Grid1D(int(rng.integers(5, 40)), float(rng.uniform(0.01, 2.0)), float(rng.uniform(-1, 1)))
         dst = Grid1D(int(rng.integers(5, 60)), float(rng.uniform(0.01, 0.5)), float(rng.uniform(-1, 1)))

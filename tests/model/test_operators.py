@@ -8,9 +8,10 @@ import pytest
 import scenes
 import scipy.sparse as sp
 
-from flame_tomography.backend import Scene, reference
-from flame_tomography.backend.operators import LinearOperator, MatrixOperator, dot_test
-from flame_tomography.backend.system import SystemModel
+from flame_tomography.backend import Scene
+from flame_tomography.backend.model.backends import reference
+from flame_tomography.backend.model.operators import LinearOperator, MatrixOperator, dot_test
+from flame_tomography.backend.model.system import SystemModel
 
 CASES = [("single", "pillbox", 0.0), ("single", "dirac", 33.0), ("plen", "pillbox", 0.0),
          ("plen", "dirac", -25.0)]
@@ -187,7 +188,7 @@ def test_repeated_calls_reuse_pool_memory(rng, opencl_device):
 
 
 def test_kernel_argument_table_covers_every_kernel(opencl_device):
-    from flame_tomography.backend import opencl_model
+    from flame_tomography.backend.model.backends import opencl as opencl_model
     src = (opencl_model.KERNEL_DIR / "camera.cl").read_text()
     kernels = set(re.findall(r"__kernel\s+void\s+(\w+)", src))
     assert kernels == set(opencl_model.KERNEL_ARGS)

@@ -5,7 +5,7 @@ import numpy as np
 import scenes
 
 from flame_tomography.backend.preview import PreviewSession
-from flame_tomography.backend.scene import Scene
+from flame_tomography.backend.scene.scene import Scene
 from flame_tomography.backend.simulate import image_volume
 
 

@@ -6,9 +6,10 @@ import numpy as np
 import pytest
 import scenes
 
-from flame_tomography.backend import Scene, setup_checks
-from flame_tomography.backend.cameras import MicrolensArray, PlenopticCamera, SingleLensCamera
-from flame_tomography.backend.volume import VolumeGrid
+from flame_tomography.backend import Scene
+from flame_tomography.backend.model.cameras import MicrolensArray, PlenopticCamera, SingleLensCamera
+from flame_tomography.backend.model.volume import VolumeGrid
+from flame_tomography.backend.scene import setup_checks
 
 
 def _single(**kw):

@@ -14,7 +14,7 @@ import time
 import pytest
 import recon_data as rd
 
-from flame_tomography.backend.scene import Scene
+from flame_tomography.backend.scene.scene import Scene
 from flame_tomography.backend.solver import reconstruct
 
 _OK, _WHY = rd.opencl_available()

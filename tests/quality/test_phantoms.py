@@ -3,7 +3,7 @@ axis), has a dim outer mantle and no symmetry a flipped or rotated image could h
 import numpy as np
 import pytest
 
-from flame_tomography.backend.volume import PHANTOMS, Plume, VolumeGrid, downsample, phantom
+from flame_tomography.backend.model.volume import PHANTOMS, Plume, VolumeGrid, downsample, phantom
 
 GRID = VolumeGrid((24, 24, 24), (100 / 24,) * 3)
 

@@ -3,7 +3,7 @@ and the settings they give; the study itself runs from the command line (minutes
 import numpy as np
 import pytest
 
-from flame_tomography.backend.scene import ReconstructionSettings, SceneError
+from flame_tomography.backend.scene.scene import ReconstructionSettings, SceneError
 from flame_tomography.experiments.quality_study import VARIANTS, parse_variant, quality_study, variant_settings
 
 
@@ -89,7 +89,7 @@ def test_study_quality_through_the_cli(render_cache, tmp_path, capsys):
 
     import recon_data as rd
 
-    from flame_tomography.backend.cli import main
+    from flame_tomography.backend.cli.main import main
     ok, why = rd.opencl_available()
     if not ok:
         pytest.skip(why)

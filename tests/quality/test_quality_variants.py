@@ -4,9 +4,9 @@ import re
 
 import pytest
 
-from flame_tomography.backend import cli
-from flame_tomography.backend.scene import ReconstructionSettings, SceneError
-from flame_tomography.backend.schema import fields
+from flame_tomography.backend.cli import main as cli
+from flame_tomography.backend.scene.scene import ReconstructionSettings, SceneError
+from flame_tomography.backend.scene.schema import fields
 from flame_tomography.experiments.quality_study import VARIANTS, parse_variant, variant_settings
 
 #: a valid value of each key=value word besides the [reconstruction] keys (a word the help

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 import recon_data as rd
 
-from flame_tomography.backend.io import read_image
-from flame_tomography.backend.scene import ReconstructionSettings, Scene
-from flame_tomography.backend.volume import VolumeGrid
+from flame_tomography.backend.files.io import read_image
+from flame_tomography.backend.model.volume import VolumeGrid
+from flame_tomography.backend.scene.scene import ReconstructionSettings, Scene
 from flame_tomography.experiments import recorded
 
 

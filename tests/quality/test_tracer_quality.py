@@ -19,8 +19,8 @@ import numpy as np
 import pytest
 import recon_data as rd
 
-from flame_tomography.backend.cli import main
-from flame_tomography.backend.scene import Scene
+from flame_tomography.backend.cli.main import main
+from flame_tomography.backend.scene.scene import Scene
 from flame_tomography.backend.solver import reconstruct
 
 _OK, _WHY = rd.opencl_available()

@@ -7,9 +7,10 @@ import numpy as np
 import pytest
 import scenes
 
-from flame_tomography.backend import Scene, SceneError, cli
-from flame_tomography.backend.cli import main
-from flame_tomography.backend.measurements import MeasurementWarning, prepare
+from flame_tomography.backend import Scene, SceneError
+from flame_tomography.backend.cli import main as cli
+from flame_tomography.backend.cli.main import main
+from flame_tomography.backend.measurements.images import MeasurementWarning, prepare
 from flame_tomography.backend.simulate import Noise, SimulationWarning, image_volume
 
 

@@ -9,9 +9,9 @@ import pytest
 from reliability_helpers import scene_dict, visible_tree
 
 from flame_tomography.backend import Scene
-from flame_tomography.backend.cli import main
-from flame_tomography.backend.io import FileFormatError, read_image, write_image
-from flame_tomography.backend.measurements import MeasurementError, load_measurements
+from flame_tomography.backend.cli.main import main
+from flame_tomography.backend.files.io import FileFormatError, read_image, write_image
+from flame_tomography.backend.measurements.images import MeasurementError, load_measurements
 
 
 def _png(path, array: np.ndarray):
@@ -141,7 +141,7 @@ def test_a_support_of_a_few_voxels_is_warned_in_stderr_and_the_report(scene_file
 
 
 def test_a_support_of_enough_voxels_is_not_warned(scene_files, tmp_path):
-    from flame_tomography.backend.support import FEW_FRACTION, FEW_VOXELS, few_voxels
+    from flame_tomography.backend.measurements.support import FEW_FRACTION, FEW_VOXELS, few_voxels
     free = np.zeros((40, 40, 40), bool)
     free.reshape(-1)[:max(FEW_VOXELS, int(np.ceil(FEW_FRACTION * free.size)))] = True
     assert few_voxels(free, "support") is None

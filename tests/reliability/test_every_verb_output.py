@@ -1,4 +1,4 @@
-"""Every verb that writes files under --out writes them as one set (backend/output_set.py):
+"""Every verb that writes files under --out writes them as one set (backend/files/output_set.py):
 the folder is checked and locked before the work, and a commit whose rename fails rolls
 back.  Each case asserts the one ``error:`` line, the exit status, and that the folder
 holds exactly the old set or a whole new one, byte for byte."""
@@ -15,10 +15,11 @@ import pytest
 import scenes
 from reliability_helpers import env, errors_only, scene_dict, visible_tree
 
-from flame_tomography.backend import design, placement
-from flame_tomography.backend.cli import main
-from flame_tomography.backend.output_set import BACKUP, JOURNAL, LOCK, STAGING, check_written
-from flame_tomography.backend.scene import Scene
+from flame_tomography.backend.cli.main import main
+from flame_tomography.backend.design import placement
+from flame_tomography.backend.design import resolution as design
+from flame_tomography.backend.files.output_set import BACKUP, JOURNAL, LOCK, STAGING, check_written
+from flame_tomography.backend.scene.scene import Scene
 
 HOOK = "FLAME_TOMO_FAIL_RENAME"
 

@@ -17,7 +17,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from flame_tomography.backend import Scene
-from flame_tomography.backend.cli import main
+from flame_tomography.backend.cli.main import main
 
 CASE_SECONDS = 10             # the alarm: a case that runs longer is a hang
 

@@ -14,9 +14,9 @@ import numpy as np
 import pytest
 from reliability_helpers import RECON_SET, digest, env, report
 
-from flame_tomography.backend.cli import main
-from flame_tomography.backend.io import read_image
-from flame_tomography.backend.output_set import recover
+from flame_tomography.backend.cli.main import main
+from flame_tomography.backend.files.io import read_image
+from flame_tomography.backend.files.output_set import recover
 
 ITERATIONS = 12
 SLOW_COMMIT = 0.15          # seconds per rename in the commit (FLAME_TOMO_COMMIT_DELAY_S)
@@ -169,7 +169,7 @@ def test_kill_simulate_many_moments(scene_files, tmp_path, durations, sig):
 def test_kill_during_the_commit_is_rolled_forward(scene_files, tmp_path, verb):
     """SIGKILL once the commit journal exists (renames slowed to 1 s each): the folder mixes
     the sets only until recovery, which completes the new set."""
-    from flame_tomography.backend.output_set import JOURNAL
+    from flame_tomography.backend.files.output_set import JOURNAL
     out = tmp_path / "out"
     old_args = ("--iterations", 4) if verb == "reconstruct" else ("--noise", "100,0,1")
     new_args = ("--iterations", ITERATIONS) if verb == "reconstruct" else ("--noise", "100,0,2")

@@ -1,5 +1,5 @@
 """Issue 9, case 6: resource limits are checked before any work, from counts, and refused
-with the estimate and the fix; Ctrl-C stops model building (``backend/resources.py``)."""
+with the estimate and the fix; Ctrl-C stops model building (``backend/model/resources.py``)."""
 import signal
 import subprocess
 import sys
@@ -9,10 +9,11 @@ import numpy as np
 import pytest
 import scenes
 
-from flame_tomography.backend import Scene, resources
-from flame_tomography.backend.cli import main
-from flame_tomography.backend.resources import ResourceError, check_model, estimate_model
-from flame_tomography.backend.system import SystemModel
+from flame_tomography.backend import Scene
+from flame_tomography.backend.cli.main import main
+from flame_tomography.backend.model import resources
+from flame_tomography.backend.model.resources import ResourceError, check_model, estimate_model
+from flame_tomography.backend.model.system import SystemModel
 
 # what the issue tried, each refused within a couple of seconds (measured: milliseconds)
 HUGE = {
@@ -120,10 +121,10 @@ def test_ctrl_c_stops_model_building_and_prints_cancelled(verb, tmp_path):
     path.write_text(Scene.from_dict(d).to_toml())
     extra = ""
     if verb == "reconstruct":
-        from flame_tomography.backend.io import write_image
+        from flame_tomography.backend.files.io import write_image
         write_image(tmp_path / "images" / "plen.exr", np.ones((1000, 1000), np.float32))
         extra = f", '--images', {str(tmp_path / 'images')!r}"
-    code = ("import sys; from flame_tomography.backend.cli import main; "
+    code = ("import sys; from flame_tomography.backend.cli.main import main; "
             f"sys.exit(main([{verb!r}, {str(path)!r}, '--out', {str(tmp_path / 'o')!r}, '--quiet', "
             f"'--backend', 'numpy'{extra}]))")
     proc = subprocess.Popen([sys.executable, "-c", code], stderr=subprocess.PIPE, text=True)

@@ -13,11 +13,12 @@ import pytest
 import scenes
 from reliability_helpers import RECON_SET, errors_only, scene_dict, tree, visible_tree
 
-from flame_tomography.backend import outputs, simulate
-from flame_tomography.backend.cli import main
-from flame_tomography.backend.io import OutputError, write_image
-from flame_tomography.backend.output_set import JOURNAL, LOCK, STAGING, OutputSet, recover
-from flame_tomography.backend.scene import Scene
+from flame_tomography.backend import simulate
+from flame_tomography.backend.cli.main import main
+from flame_tomography.backend.files import outputs
+from flame_tomography.backend.files.io import OutputError, write_image
+from flame_tomography.backend.files.output_set import JOURNAL, LOCK, STAGING, OutputSet, recover
+from flame_tomography.backend.scene.scene import Scene
 
 
 def _recon(scene_files, out, *extra):
@@ -221,7 +222,7 @@ def test_second_ctrl_c_during_the_commit_is_deferred(tmp_path):
 
 @pytest.fixture
 def no_model(monkeypatch):
-    import flame_tomography.backend.system as system
+    import flame_tomography.backend.model.system as system
 
     class NoModel:
         def __init__(self, *a, **k):
@@ -293,7 +294,7 @@ def test_resume_names_what_changed(scene_files, stopped, tmp_path, capsys, flags
     # other images
     imgs = tmp_path / "imgs"
     imgs.mkdir()
-    from flame_tomography.backend.io import read_image
+    from flame_tomography.backend.files.io import read_image
     for n in "abc":
         write_image(imgs / f"{n}.exr", read_image(scene_files / "images" / f"{n}.exr") * (1.5 if n == "c" else 1))
     assert _resume(scene_files, out, None, imgs, *flags) == 2
@@ -360,7 +361,7 @@ def test_a_damaged_checkpoint_is_one_clear_line(scene_files, stopped, capsys, da
 def _killed_in_phase_one(tmp_path):
     """Old a.json, b.json, c.json; a new a.json, b.json staged and journalled; the old a.json
     moved aside: the state a kill between the first renames of the commit leaves."""
-    from flame_tomography.backend.output_set import BACKUP
+    from flame_tomography.backend.files.output_set import BACKUP
     for n in "abc":
         (tmp_path / f"{n}.json").write_text('"old"')
     s = OutputSet(tmp_path, {"a.json", "b.json", "c.json"}).open()
@@ -373,7 +374,7 @@ def _killed_in_phase_one(tmp_path):
 
 
 def test_a_kill_between_the_phases_is_rolled_forward(tmp_path):
-    from flame_tomography.backend.output_set import BACKUP
+    from flame_tomography.backend.files.output_set import BACKUP
     _killed_in_phase_one(tmp_path)
     assert "completed the interrupted replacement of 2 file(s)" in recover(tmp_path)
     assert {p.name: p.read_text() for p in tmp_path.iterdir()} == {"a.json": '"new"', "b.json": '"new"'}

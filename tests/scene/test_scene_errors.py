@@ -6,7 +6,7 @@ import pytest
 import scenes
 
 from flame_tomography.backend import Scene, SceneError
-from flame_tomography.backend.io import FileFormatError, read_volume
+from flame_tomography.backend.files.io import FileFormatError, read_volume
 from flame_tomography.backend.simulate import simulate
 
 BASE = scenes.scene(scenes.single_lens(), scenes.plenoptic())
@@ -103,7 +103,7 @@ def test_volume_file_errors(tmp_path):
 
 
 def test_conjugate_plane_rejected():
-    from flame_tomography.backend.lightfield import basis_volume
+    from flame_tomography.backend.model.lightfield import basis_volume
     with pytest.raises(ValueError, match="conjugate"):
         basis_volume(0.01, 1.0, 0.0)
 
@@ -124,7 +124,7 @@ def test_missing_required_key_without_a_typo_is_still_missing():
 
 
 def test_cli_reports_errors_without_traceback(tmp_path, capsys):
-    from flame_tomography.backend.cli import main
+    from flame_tomography.backend.cli.main import main
     p = tmp_path / "s.toml"
     p.write_text('[volume]\nshape = [4, 4, 4]\nvoxel_size = [1, 1, 1]\nshaep = 1\n')
     assert main(["simulate", str(p), "--out", str(tmp_path / "o")]) == 2

@@ -1,4 +1,4 @@
-"""The schema table (backend/schema.py): every field round-trips, every bound is enforced
+"""The schema table (backend/scene/schema.py): every field round-trips, every bound is enforced
 with a message naming the key, and the defaults live in the table only."""
 from __future__ import annotations
 
@@ -8,9 +8,10 @@ import dataclasses
 import pytest
 from scenes import full_scene
 
-from flame_tomography.backend import schema
-from flame_tomography.backend.cameras import CAMERA_KINDS, MicrolensArray, ModelSettings
-from flame_tomography.backend.scene import (
+from flame_tomography.backend.model.cameras import CAMERA_KINDS, MicrolensArray, ModelSettings
+from flame_tomography.backend.model.volume import VolumeGrid
+from flame_tomography.backend.scene import schema
+from flame_tomography.backend.scene.scene import (
     Measurement,
     PhantomSpec,
     ReconstructionSettings,
@@ -19,7 +20,6 @@ from flame_tomography.backend.scene import (
     SequenceSpec,
     dumps_toml,
 )
-from flame_tomography.backend.volume import VolumeGrid
 
 
 def _locations(f: schema.Field, d: dict):

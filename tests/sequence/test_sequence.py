@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 import sequence_data as sd
 
-from flame_tomography.backend import sequence
-from flame_tomography.backend.metrics import quality
-from flame_tomography.backend.scene import Scene
+from flame_tomography.backend.measurements.metrics import quality
+from flame_tomography.backend.scene.scene import Scene
+from flame_tomography.backend.sequence import run as sequence
 from flame_tomography.backend.solver import reconstruct
 
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
@@ -196,7 +196,7 @@ def test_multi_page_tiffs_and_frame_offsets_give_the_same_frames(tmp_path, frame
     ({"gain_frames": 1.5}, r"sequence\.gain_frames = 1\.5: expected an integer"),
 ])
 def test_bad_sequence_keys_are_one_line_errors(tmp_path, capsys, change, message):
-    from flame_tomography.backend.cli import main
+    from flame_tomography.backend.cli.main import main
     d = sd.scene_dict()
     d["sequence"] |= change
     (tmp_path / "scene.toml").write_text(_toml(d))
@@ -209,7 +209,7 @@ def test_bad_sequence_keys_are_one_line_errors(tmp_path, capsys, change, message
 
 
 def test_bad_frames_and_no_sequence_are_one_line_errors(tmp_path, capsys):
-    from flame_tomography.backend.cli import main
+    from flame_tomography.backend.cli.main import main
     d = sd.scene_dict()
     (tmp_path / "scene.toml").write_text(_toml(d))
     for frames in ("3", "4:2", "a:b", "1:5:0"):
@@ -226,5 +226,5 @@ def test_bad_frames_and_no_sequence_are_one_line_errors(tmp_path, capsys):
 
 
 def _toml(d: dict) -> str:
-    from flame_tomography.backend.scene import dumps_toml
+    from flame_tomography.backend.scene.scene import dumps_toml
     return dumps_toml(d)

@@ -2,10 +2,10 @@
 import pytest
 from solver_helpers import three_camera_scene
 
-from flame_tomography.backend.io import write_image
-from flame_tomography.backend.scene import Scene
+from flame_tomography.backend.files.io import write_image
+from flame_tomography.backend.model.volume import phantom
+from flame_tomography.backend.scene.scene import Scene
 from flame_tomography.backend.solver import build_operators
-from flame_tomography.backend.volume import phantom
 
 
 @pytest.fixture(scope="module")

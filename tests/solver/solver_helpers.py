@@ -6,7 +6,7 @@ import numpy as np
 import scenes
 
 from flame_tomography.backend import solver
-from flame_tomography.backend.scene import ReconstructionSettings
+from flame_tomography.backend.scene.scene import ReconstructionSettings
 
 # These tests state β and ν as absolute weights of the cost (the API default reads them
 # relative to the data curvature, see test_relative_strength_is_beta_times_median_d).
@@ -29,7 +29,7 @@ def median_d(sc, ops, images, **kw):
     """Median over the seen and free voxels where the light is (support.lit_hull) of the
     data majorizer Σ_c g_c² D_c at the starting gains, D_c = diag(A_cᵀW_cA_c 1) from the
     explicit matrices."""
-    from flame_tomography.backend.support import lit_hull
+    from flame_tomography.backend.measurements.support import lit_hull
     pb = build_problem(sc, images, settings=S(iterations=1, beta=0.0), backend="csr", operators=ops, **kw)
     pb.setup_majorizers()
     ones = np.ones(pb.support.size)
@@ -41,7 +41,7 @@ def median_d(sc, ops, images, **kw):
 
 def _opencl_ok():
     try:
-        from flame_tomography.backend.opencl_model import choose_device
+        from flame_tomography.backend.model.backends.opencl import choose_device
         choose_device(None)
         return True
     except Exception:

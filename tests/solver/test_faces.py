@@ -6,11 +6,11 @@ import pytest
 import scenes
 import tracer_data as T
 
-import flame_tomography.backend.support as support
-from flame_tomography.backend.scene import ReconstructionSettings as S
-from flame_tomography.backend.scene import Scene
+import flame_tomography.backend.measurements.support as support
+from flame_tomography.backend.model.volume import downsample
+from flame_tomography.backend.scene.scene import ReconstructionSettings as S
+from flame_tomography.backend.scene.scene import Scene
 from flame_tomography.backend.solver import build_operators, build_problem, reconstruct
-from flame_tomography.backend.volume import downsample
 
 GAINS = {"plen": 1.0, "left": 2.0, "right": 0.5}
 

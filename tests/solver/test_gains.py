@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 import tracer_data as T
 
-from flame_tomography.backend.scene import ReconstructionSettings as S
+from flame_tomography.backend.model.volume import downsample
+from flame_tomography.backend.scene.scene import ReconstructionSettings as S
 from flame_tomography.backend.solver import build_problem, reconstruct
-from flame_tomography.backend.volume import downsample
 
 GAINS = {"plen": 1.0, "left": 2.0, "right": 0.5}
 

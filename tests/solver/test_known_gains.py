@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import sequence_data as sd
 
-from flame_tomography.backend.measurements import MeasurementError, prepare, with_known_gains
-from flame_tomography.backend.scene import ReconstructionSettings, Scene
+from flame_tomography.backend.measurements.images import MeasurementError, prepare, with_known_gains
+from flame_tomography.backend.scene.scene import ReconstructionSettings, Scene
 from flame_tomography.backend.solver import build_problem, reconstruct
 
 
@@ -39,7 +39,7 @@ def test_the_cost_is_the_data_term_at_the_known_gains(frame):
 
 
 def test_reconstruct_with_the_true_gains_reports_them_and_recovers_the_flame(frame):
-    from flame_tomography.backend.metrics import quality
+    from flame_tomography.backend.measurements.metrics import quality
     scene = Scene.from_dict(sd.scene_dict())
     result = reconstruct(scene, frame, gains=sd.GAINS)
     assert result.gains == sd.GAINS and result.settings.estimate_gains is False

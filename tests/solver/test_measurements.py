@@ -6,15 +6,15 @@ import numpy as np
 import pytest
 from solver_helpers import S, reconstruct
 
-from flame_tomography.backend.io import write_image
-from flame_tomography.backend.measurements import (
+from flame_tomography.backend.files.io import write_image
+from flame_tomography.backend.measurements.images import (
     MeasurementError,
     MeasurementWarning,
     bayer_mask,
     load_measurements,
     prepare,
 )
-from flame_tomography.backend.scene import Scene
+from flame_tomography.backend.scene.scene import Scene
 
 
 def test_bayer_masks():
@@ -64,7 +64,7 @@ def test_negative_pixels_are_data_and_counted(three):
 def test_read_noise_reconstruction_counts_negative_pixels(three, tmp_path):
     """Images with zero-mean Gaussian read noise (many negative pixels) reconstruct with the
     default settings, and report.json counts each camera's negative pixels exactly."""
-    from flame_tomography.backend.outputs import write_reconstruction
+    from flame_tomography.backend.files.outputs import write_reconstruction
     sc, ops, x, images = three
     rng = np.random.default_rng(5)
     sigma = 0.005 * max(float(y.max()) for y in images.values())
@@ -142,7 +142,7 @@ def test_load_measurements_prefers_exr_and_checks_files(scene_files, three, tmp_
 def test_camera_weights_reads_the_scene_weight_files(three, tmp_path):
     """The one reader of weight files (CLI and add-on): PNG masks scaled to 0/1, float
     files as stored, cameras without weights left out, a missing file a clear error."""
-    from flame_tomography.backend.measurements import camera_weights
+    from flame_tomography.backend.measurements.images import camera_weights
     sc = three[0]
     d = sc.to_dict()
     mask = np.ones((20, 20))
@@ -164,7 +164,7 @@ def test_camera_weights_reads_the_scene_weight_files(three, tmp_path):
 def test_inverse_variance_weights(rng):
     """Poisson images with ppu photons per unit: W_c = ppu / mean(lit y), relative to the
     first camera; bad images are errors."""
-    from flame_tomography.backend.measurements import inverse_variance_weights
+    from flame_tomography.backend.measurements.images import inverse_variance_weights
     y = {"a": rng.poisson(50, (6, 7)) / 10.0, "b": rng.poisson(200, (6, 7)) / 4.0}
     ppu = {"a": 10.0, "b": 4.0}
     w = inverse_variance_weights(y, ppu)

@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from flame_tomography.backend.metrics import dice, fwhm
+from flame_tomography.backend.measurements.metrics import dice, fwhm
 
 
 def test_quality_measures():
@@ -16,7 +16,7 @@ def test_quality_measures():
 
 
 def test_sum_ratio_and_quality_keys():
-    from flame_tomography.backend.metrics import quality, sum_ratio
+    from flame_tomography.backend.measurements.metrics import quality, sum_ratio
     t = np.zeros((6, 6, 6))
     t[1:4, 2:5, 2:4] = 2.0
     assert sum_ratio(0.5 * t, t) == pytest.approx(0.5)

@@ -1,13 +1,13 @@
-"""The noise model (backend/noise.py): estimated from the image itself on tracer images with
+"""The noise model (backend/measurements/noise.py): estimated from the image itself on tracer images with
 known noise (Poisson photon noise and Gaussian read noise as ``simulate.Noise`` draws them),
 given values kept, and weights that do not bias a weighted fit."""
 import numpy as np
 import pytest
 import tracer_data as T
 
-from flame_tomography.backend.measurements import prepare
-from flame_tomography.backend.noise import NoiseModel, estimate_noise, noise_weights
-from flame_tomography.backend.scene import Scene
+from flame_tomography.backend.measurements.images import prepare
+from flame_tomography.backend.measurements.noise import NoiseModel, estimate_noise, noise_weights
+from flame_tomography.backend.scene.scene import Scene
 
 
 @pytest.fixture(scope="module")
@@ -64,7 +64,7 @@ def test_bayer_sites_and_dead_pixels(images):
     bad = np.where(valid, y, 1e3)
     m = estimate_noise(bad, valid)
     assert m.read_noise == pytest.approx(read_units, rel=0.2) and m.photons_per_unit == pytest.approx(ppu, rel=0.25)
-    from flame_tomography.backend.measurements import bayer_mask
+    from flame_tomography.backend.measurements.images import bayer_mask
     green = bayer_mask(y.shape, "green")
     m = estimate_noise(np.where(green, y, -5.0), green, "green")
     assert m.read_noise == pytest.approx(read_units, rel=0.2) and m.photons_per_unit == pytest.approx(ppu, rel=0.25)

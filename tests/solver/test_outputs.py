@@ -5,13 +5,13 @@ import json
 import numpy as np
 from solver_helpers import S, reconstruct
 
-from flame_tomography.backend.outputs import write_reconstruction
+from flame_tomography.backend.files.outputs import write_reconstruction
 
 
 def test_write_reconstruction_without_openvdb(three, tmp_path, monkeypatch):
     sc, ops, x, images = three
     r = reconstruct(sc, images, settings=S(iterations=2), backend="csr", operators=ops)
-    import flame_tomography.backend.io as io
+    import flame_tomography.backend.files.io as io
     real = io.openvdb_module()
     monkeypatch.setattr(io, "openvdb_module", lambda: None)
     w = write_reconstruction(sc, r, tmp_path)
@@ -30,7 +30,7 @@ def test_write_reconstruction_without_openvdb(three, tmp_path, monkeypatch):
 def test_write_reconstruction_without_matplotlib(three, tmp_path, monkeypatch):
     """Blender ships without matplotlib: the volume and the report are still written (the
     add-on uses this same writer), the plots are skipped with a note."""
-    import flame_tomography.backend.outputs as outputs
+    import flame_tomography.backend.files.outputs as outputs
     sc, ops, x, images = three
     r = reconstruct(sc, images, settings=S(iterations=2), backend="csr", operators=ops)
 

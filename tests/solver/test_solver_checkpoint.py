@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from solver_helpers import S, reconstruct
 
-from flame_tomography.backend.measurements import MeasurementError
+from flame_tomography.backend.measurements.images import MeasurementError
 from flame_tomography.backend.progress import Progress
 from flame_tomography.backend.solver import build_operators
 

@@ -5,10 +5,10 @@ import pytest
 import scenes
 from solver_helpers import S, _opencl_ok, build_problem, median_d, reconstruct
 
-from flame_tomography.backend.lightfield import spread_subsets
-from flame_tomography.backend.measurements import bayer_mask
-from flame_tomography.backend.scene import Scene
-from flame_tomography.backend.volume import phantom
+from flame_tomography.backend.measurements.images import bayer_mask
+from flame_tomography.backend.model.lightfield import spread_subsets
+from flame_tomography.backend.model.volume import phantom
+from flame_tomography.backend.scene.scene import Scene
 
 
 def test_gains_recovered_within_one_percent(three):
@@ -30,7 +30,7 @@ def test_reference_camera_sets_the_units(three):
     """With camera b (0.7× camera a) as the reference the volume is in b's units (0.7× the
     volume in a's) and the gains are relative to b; a reference camera that is not in the
     scene, or has no image, is a clear error before anything is built."""
-    from flame_tomography.backend.measurements import MeasurementError
+    from flame_tomography.backend.measurements.images import MeasurementError
     sc, ops, x, images = three
     true = {"a": 1.0, "b": 0.7, "c": 1.4}
     data = {n: true[n] * y for n, y in images.items()}

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from solver_helpers import S, _opencl_ok, build_problem, median_d, reconstruct, three_camera_scene
 
-from flame_tomography.backend.scene import Scene, SceneError
+from flame_tomography.backend.scene.scene import Scene, SceneError
 from flame_tomography.backend.solver import (
     REGULARIZER_CURVATURE,
     build_operators,
@@ -187,7 +187,7 @@ def test_negative_beta_in_scene_file_is_a_scene_error(tmp_path):
 @pytest.mark.skipif(not _opencl_ok(), reason="no OpenCL device")
 @pytest.mark.parametrize("potential", ["quadratic", "huber", "fair"])
 def test_opencl_regularizer_kernels(potential, rng):
-    from flame_tomography.backend.opencl_model import context_for
+    from flame_tomography.backend.model.backends.opencl import context_for
     from flame_tomography.backend.solver import OpenCLArrays
     a = OpenCLArrays(context_for(None)[1])
     x = rng.uniform(0, 1, (5, 7, 6)).astype(np.float32)
@@ -206,7 +206,7 @@ def test_camera_operators_are_adjoint_pairs_with_subsets(rng):
     """Every camera operator the solver uses (matrix-free float64, CSR, each ordered subset,
     and their sum) passes the dot test; a subset's matrix-free forward is its CSR forward
     (the numpy reference honours the cell mask), and the subsets add up to the camera."""
-    from flame_tomography.backend.operators import Sum, dot_test
+    from flame_tomography.backend.model.operators import Sum, dot_test
     sc = Scene.from_dict(three_camera_scene(shape=(5, 5, 5), pixels=12))
     free = build_operators(sc, ["b"], backend="numpy")["b"]
     csr = build_operators(sc, ["b"], backend="csr", subsets=2)["b"]
@@ -235,7 +235,7 @@ def test_too_many_subsets_is_a_clear_error():
 def test_opencl_camera_operator_keeps_device_arrays(rng):
     """With OpenCL the operator takes device arrays and returns device arrays; the array
     back-end passes them through without a copy to the host."""
-    from flame_tomography.backend.operators import dot_test
+    from flame_tomography.backend.model.operators import dot_test
     from flame_tomography.backend.solver import OpenCLArrays
     sc = Scene.from_dict(three_camera_scene(shape=(5, 5, 5), pixels=12))
     op = build_operators(sc, ["b"], backend="opencl")["b"]

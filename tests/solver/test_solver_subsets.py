@@ -16,12 +16,12 @@ import pytest
 import scenes
 from solver_helpers import S, reconstruct
 
-from flame_tomography.backend.lightfield import AngularGrid, spread_subsets
-from flame_tomography.backend.scene import Scene
+from flame_tomography.backend.model.lightfield import AngularGrid, spread_subsets
+from flame_tomography.backend.model.system import SystemModel
+from flame_tomography.backend.model.volume import phantom
+from flame_tomography.backend.scene.scene import Scene
 from flame_tomography.backend.simulate import image_volume
 from flame_tomography.backend.solver import build_operators
-from flame_tomography.backend.system import SystemModel
-from flame_tomography.backend.volume import phantom
 from flame_tomography.experiments.demo import noisy_images
 
 

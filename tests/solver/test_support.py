@@ -1,4 +1,4 @@
-"""The support (backend/support.py): "auto" from the images keeps the flame (tracer images of
+"""The support (backend/measurements/support.py): "auto" from the images keeps the flame (tracer images of
 phantoms at twice the grid's resolution with read noise; also with a camera's pose off by
 a pixel and a flame whose mantle is dim), "none", a volume file, and a file of the wrong
 shape as one clear line through the CLI."""
@@ -9,11 +9,11 @@ import pytest
 import tracer_data as T
 from solver_helpers import _opencl_ok
 
-from flame_tomography.backend.scene import ReconstructionSettings as S
-from flame_tomography.backend.scene import Scene
+from flame_tomography.backend.measurements.support import SupportError, dilate3d
+from flame_tomography.backend.model.volume import downsample
+from flame_tomography.backend.scene.scene import ReconstructionSettings as S
+from flame_tomography.backend.scene.scene import Scene
 from flame_tomography.backend.solver import build_operators, build_problem, reconstruct
-from flame_tomography.backend.support import SupportError, dilate3d
-from flame_tomography.backend.volume import downsample
 
 BACKEND = "opencl" if _opencl_ok() else "csr"
 GAINS = {"plen": 1.0, "left": 2.0, "right": 0.5}
@@ -61,7 +61,7 @@ def test_auto_support_keeps_the_flame(scene_ops, kind, pose_error):
 def test_support_holds_voxels_at_zero_and_is_reported(scene_ops, tmp_path):
     """Voxels off the support stay 0 (a warm start there is clipped); "none" frees all;
     report.json gives the support's size."""
-    from flame_tomography.backend.outputs import write_reconstruction
+    from flame_tomography.backend.files.outputs import write_reconstruction
     sc, ops = scene_ops
     data = images("torch")
     r = reconstruct(sc, data, settings=S(iterations=5), backend=BACKEND, operators=ops,
@@ -94,8 +94,8 @@ def test_wrong_shape_support_file_is_one_line_through_the_cli(tmp_path, capsys):
     the file, both shapes and the fix; nothing written."""
     import scenes
 
-    from flame_tomography.backend.cli import main
-    from flame_tomography.backend.io import write_image
+    from flame_tomography.backend.cli.main import main
+    from flame_tomography.backend.files.io import write_image
     d = scenes.scene(scenes.single_lens("a", pixels=16, pitch=0.1, k=2), shape=(6, 6, 6), voxel=5.0)
     d["reconstruction"] = {"iterations": 2, "support": "mask.npy"}
     (tmp_path / "scene.toml").write_text(Scene.from_dict(d).to_toml())

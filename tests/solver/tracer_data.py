@@ -14,8 +14,8 @@ import mc_study
 import mc_tracer as mc
 import numpy as np
 
+from flame_tomography.backend.model.volume import Ellipsoid, VolumeGrid, phantom, voxelize
 from flame_tomography.backend.simulate import Noise
-from flame_tomography.backend.volume import Ellipsoid, VolumeGrid, phantom, voxelize
 from flame_tomography.experiments import recorded
 
 SHAPE, VOXEL = (16, 16, 16), 0.5            # the reconstruction grid (8 mm cube)
@@ -104,7 +104,7 @@ def clean(kind: str, camera: str, K_plenoptic: int = 12, look_offset: tuple = (0
 def scene_and_operators(backend: str = "csr"):
     """The scene of ``scene_dict()`` and its operators, built once per process (CSR assembly
     takes ~15 s on 2 cores) for the modules that share them."""
-    from flame_tomography.backend.scene import Scene
+    from flame_tomography.backend.scene.scene import Scene
     from flame_tomography.backend.solver import build_operators
     sc = Scene.from_dict(scene_dict())
     return sc, build_operators(sc, backend=backend)

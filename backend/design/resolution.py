@@ -1,0 +1,788 @@
+"""Designing a camera set-up before the experiment (README, "Designing a set-up").
+
+* ``coverage``: per voxel, which cameras see it (its chief ray lands on the part of the
+  image plane whose light reaches the sensor, and no chamber wall blocks its line of
+  sight), how many, the widest angle between the viewing directions of those that do,
+  and which cameras hold it within their depth of field.
+* ``predict_resolution``: the local impulse response of the regularized reconstruction
+  (Fessler & Rogers 1996) at sample points, its widths and a noise figure.
+* ``evaluate``: both, with the timings, as one column of the ``design`` comparison.
+
+Optical access: ``[[window]]`` tables of a scene (``schema.Window``) are the apertures of a
+combustion chamber; with windows, a line of sight voxel → lens centre is open only where
+it crosses one of their rectangles.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from ..model.cameras import Camera, PlenopticCamera
+from ..model.operators import LinearOperator
+from ..model.volume import VolumeGrid
+from ..scene.scene import Scene, SceneError
+from ..scene.setup_checks import camera_frame, chief_ray_offsets
+
+if TYPE_CHECKING:
+    from ..solver.problem import ReconstructionProblem
+
+__all__ = ["Coverage", "Evaluation", "Resolution", "check_points", "coverage", "coverage_warnings",
+           "defocus_blur_pixels", "design_problem", "evaluate",
+           "focus_slab", "line_of_sight_open", "predict_resolution", "sample_points", "voxel_centers"]
+
+
+def voxel_centers(volume: VolumeGrid) -> np.ndarray:
+    """(nx, ny, nz, 3) world coordinates of the voxel centres, mm."""
+    gx, gy, gz = volume.axes
+    return np.stack(np.meshgrid(gx.centers, gy.centers, gz.centers, indexing="ij"), axis=-1)
+
+
+def line_of_sight_open(scene: Scene, points, lens_pos) -> np.ndarray:
+    """Whether the segment from each point (``(..., 3)`` mm) to ``lens_pos`` passes through
+    a window of the scene (``[[window]]``); all True when the scene has no windows (nothing
+    blocks).  A segment that does not cross a window's plane, or crosses it outside the
+    rectangle, is blocked by the chamber's walls."""
+    pts = np.asarray(points, dtype=float)
+    lens = np.asarray(lens_pos, dtype=float)
+    if not scene.windows:
+        return np.ones(pts.shape[:-1], bool)
+    ray = lens - pts
+    out = np.zeros(pts.shape[:-1], bool)
+    for w in scene.windows:
+        n, across, up = w.frame()
+        denom = ray @ n
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = ((np.asarray(w.center, float) - pts) @ n) / denom
+        hit = pts + np.where(np.isfinite(t), t, 0.0)[..., None] * ray
+        rel = hit - np.asarray(w.center, float)
+        inside = (np.abs(rel @ across) <= w.size[0] / 2) & (np.abs(rel @ up) <= w.size[1] / 2)
+        out |= np.isfinite(t) & (t >= 0) & (t <= 1) & inside
+    return out
+
+
+def defocus_blur_pixels(camera: Camera, depth) -> np.ndarray:
+    """Diameter, in detector pixels, of the geometric (thin-lens) blur spot of a point
+    ``depth`` mm in front of the main lens along its axis.
+
+    Single lens (focal ``f``, aperture radius ``R``, detector at ``D``): the cone converging
+    to the image at ``1/v = 1/f − 1/d`` is ``2R |1 − D/v|`` wide on the detector.
+
+    Plenoptic: the main lens forms that image at ``v``, ``a = D_μ − v`` in front of the
+    microlens array; a lenslet of focal ``f_μ`` images it to ``1/b = 1/f_μ − 1/a`` and the
+    detector ``D_μd`` behind the array sees it ``2 ρ |1 − D_μd/b|`` wide, ``ρ`` the part of the
+    lenslet the cone fills (``min(r, R |a/v|)``: an image on the array fills one lenslet's
+    whole microimage).  The result is the sharpest lenslet type's blur (each type has its
+    own depth of field; a multi-focus array is in focus where one of them is)."""
+    d = np.asarray(depth, dtype=float)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv_v = 1.0 / camera.focal_length - 1.0 / d
+        if not isinstance(camera, PlenopticCamera):
+            blur = 2 * camera.lens_radius * np.abs(1.0 - camera.lens_to_detector * inv_v)
+            return np.where(d > 0, blur / camera.pitch, np.inf)
+        m = camera.microlens_array
+        # a = D_μ − 1/inv_v, written without dividing by inv_v (0 for a point at the front focus)
+        inv_a = inv_v / (m.distance_from_lens * inv_v - 1.0)
+        cone = camera.lens_radius * np.abs(m.distance_from_lens * inv_v - 1.0)      # R |a / v|
+        rho = np.minimum(m.radius, cone)
+        best = np.full(d.shape, np.inf)
+        for f_mu in sorted(set(m.focal_lengths)):
+            blur = 2 * rho * np.abs(1.0 - m.distance_to_detector * (1.0 / f_mu - inv_a))
+            best = np.fmin(best, np.where(np.isfinite(inv_a), blur, 2 * rho * m.distance_to_detector / f_mu))
+    return np.where(d > 0, best / camera.pitch, np.inf)
+
+
+def focus_slab(camera: Camera, blur_pixels: float, around: float) -> tuple[float, float] | None:
+    """(near, far) mm along the axis within which the blur is under ``blur_pixels`` pixels
+    (the hull of the in-focus depths, searched from ``around``/2 to 2·``around``), or None."""
+    d = np.geomspace(around / 2, around * 2, 40001)
+    ok = defocus_blur_pixels(camera, d) < blur_pixels
+    if not ok.any():
+        return None
+    return float(d[ok].min()), float(d[ok].max())
+
+
+@dataclass
+class Coverage:
+    """What ``coverage`` finds; arrays are ``(nx, ny, nz)`` over the scene's voxels."""
+    seen: dict[str, np.ndarray]             # camera -> bool: in its field of view and not blocked
+    count: np.ndarray                       # int: cameras that see the voxel
+    max_angle_deg: np.ndarray               # largest angle between viewing directions that see it
+    in_focus: dict[str, np.ndarray]         # camera -> bool: defocus blur < blur_pixels
+    fractions: dict[int, float]             # {1, 2, 3}: fraction of the volume seen by >= k cameras
+    slabs: dict[str, tuple[float, float] | None]   # camera -> in-focus (near, far) mm along its axis
+    blur: dict[str, np.ndarray] = field(default_factory=dict)   # camera -> defocus blur, pixels
+    blocked: dict[str, np.ndarray] = field(default_factory=dict)  # camera -> in view but behind a wall
+    blur_pixels: float = 2.0
+
+    def summary(self) -> dict:
+        return {"fractions": {str(k): v for k, v in self.fractions.items()},
+                "in_focus": {n: float(np.mean(m)) for n, m in self.in_focus.items()},
+                "seen": {n: float(np.mean(m)) for n, m in self.seen.items()},
+                "blocked": {n: float(np.mean(m)) for n, m in self.blocked.items()},
+                "slabs_mm": {n: (list(s) if s else None) for n, s in self.slabs.items()},
+                "blur_pixels": self.blur_pixels}
+
+
+def coverage_warnings(cov: Coverage) -> list[str]:
+    """One line per camera that sees none of the volume's voxels (outside its field of view
+    or behind the walls: it adds nothing to the set-up), and one when no camera sees any."""
+    out = [f"camera {n} sees 0 % of the volume: aim it at the volume (look_at) or check its field of view"
+           + (" and the [[window]]s it looks through" if cov.blocked.get(n) is not None and cov.blocked[n].any()
+              else "") for n, m in cov.seen.items() if not m.any()]
+    if cov.fractions[1] == 0:
+        out.append("no camera of the set-up sees the volume")
+    return out
+
+
+def check_points(volume: VolumeGrid, points: int) -> None:
+    """Refuse a k×k×k sample grid with more points along an axis than the volume has voxels
+    there (they would share voxels): one line with the numbers and the largest count."""
+    n = int(points)
+    k = round(n ** (1 / 3)) if n > 0 else 0
+    shape = [int(v) for v in volume.shape]
+    if k > min(shape):
+        m = min(shape)
+        raise SceneError(f"--points {n} is a {k}×{k}×{k} grid, but the volume is "
+                         f"{'×'.join(map(str, shape))} voxels ({int(np.prod(shape))}): {k} points along an axis "
+                         f"of {m} voxels would share voxels; give --points {m ** 3} or fewer")
+
+
+def check_design_scene(scene: Scene):
+    """Refuse a scene there is nothing to evaluate in (one line, naming the fix)."""
+    if not scene.cameras:
+        raise SceneError("the scene has no camera: add a [[camera]] table to evaluate a set-up")
+    if int(np.prod(scene.volume.shape)) == 0:
+        raise SceneError("the scene's volume has no voxel: give [volume] shape")
+
+
+def coverage(scene: Scene, blur_pixels: float = 2.0) -> Coverage:
+    """Coverage of the scene's volume by its cameras (module doc).  A voxel is seen by a
+    camera when its centre is in front of the lens, its chief ray through the lens centre
+    lands on the part of the image plane whose light reaches the sensor (for plenoptic
+    cameras the microlens array, ``setup_checks``), and its line of sight to the lens
+    centre is open (``line_of_sight_open``).  Its viewing direction is voxel → lens centre."""
+    if not (blur_pixels > 0 and math.isfinite(blur_pixels)):
+        raise SceneError(f"blur_pixels = {blur_pixels!r}: expected a number > 0")
+    check_design_scene(scene)
+    pts = voxel_centers(scene.volume)
+    shape = pts.shape[:-1]
+    flat = pts.reshape(-1, 3)
+    seen, in_focus, blur, blocked, dirs, slabs = {}, {}, {}, {}, {}, {}
+    for cam in scene.cameras:
+        rel = camera_frame(cam, flat)
+        depth = -rel[:, 2]
+        front = depth > 0
+        st = chief_ray_offsets(cam, np.where(front[:, None], rel, -1.0))
+        inside = front & np.all(np.abs(st) <= np.asarray(cam.image_plane_half_size), axis=1)
+        open_ = line_of_sight_open(scene, flat, cam.position)
+        seen[cam.name] = (inside & open_).reshape(shape)
+        blocked[cam.name] = (inside & ~open_).reshape(shape)
+        b = defocus_blur_pixels(cam, depth)
+        blur[cam.name] = b.reshape(shape).astype(np.float32)
+        in_focus[cam.name] = (b < blur_pixels).reshape(shape)
+        d = np.asarray(cam.position, float) - flat
+        dirs[cam.name] = d / np.linalg.norm(d, axis=1, keepdims=True)
+        centre = float(-camera_frame(cam, np.asarray(scene.volume.center, float))[0, 2])
+        slabs[cam.name] = focus_slab(cam, blur_pixels, centre) if centre > 0 else None
+    names = [c.name for c in scene.cameras]
+    count = np.sum([seen[n] for n in names], axis=0).astype(np.int32)
+    angle = np.zeros(flat.shape[0])
+    for i, a in enumerate(names):
+        for b_ in names[i + 1:]:
+            both = seen[a].ravel() & seen[b_].ravel()
+            cos = np.clip(np.sum(dirs[a] * dirs[b_], axis=1), -1.0, 1.0)
+            angle = np.where(both, np.maximum(angle, np.degrees(np.arccos(cos))), angle)
+    fractions = {k: float(np.mean(count >= k)) for k in (1, 2, 3)}
+    return Coverage(seen, count, angle.reshape(shape).astype(np.float32), in_focus, fractions, slabs, blur,
+                    blocked, float(blur_pixels))
+
+
+# -- predicted resolution (Fessler & Rogers 1996) -------------------------------------------
+
+#: CG stops at this residual relative to the right-hand side, or after MAX_CG iterations
+CG_TOLERANCE = 1e-3
+MAX_CG = 300
+#: the noise solves (a delta on the right: slower to converge) stop at this residual
+NOISE_TOLERANCE = 1e-2
+#: a point's footprint: voxels where ``AᵀWA e_j`` exceeds this fraction of its peak, dilated
+FOOTPRINT_THRESHOLD = 1e-3
+FOOTPRINT_DILATION = 2
+#: photons at each camera's brightest pixel of the background image (the default photon level)
+DEFAULT_PHOTONS = 5000.0
+
+
+def sample_points(volume: VolumeGrid, points=27) -> np.ndarray:
+    """(n, 3) voxel indices: ``points`` = k³ gives a k×k×k grid at ``(i + 1)/(k + 1)`` of
+    each axis (27: 1/4, 1/2, 3/4); an ``(n, 3)`` array is taken as voxel indices."""
+    shape = np.asarray(volume.shape)
+    if np.ndim(points) == 0:
+        n = int(points)
+        k = round(n ** (1 / 3))
+        if n < 1 or k ** 3 != n:
+            raise SceneError(f"points = {points!r}: expected a cube number (1, 8, 27, 64, ...) or voxel indices")
+        q = (np.arange(k) + 1) / (k + 1)
+        axes = [np.minimum((qq * s).astype(int), s - 1) for qq, s in zip([q] * 3, shape)]
+        return np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+    idx = np.asarray(points)
+    if idx.ndim != 2 or idx.shape[1] != 3 or not np.issubdtype(idx.dtype, np.integer):
+        raise SceneError(f"points: expected a count or an (n, 3) array of voxel indices, got shape {idx.shape}")
+    if (idx < 0).any() or (idx >= shape).any():
+        raise SceneError(f"points: voxel indices outside the volume's shape {list(shape)}")
+    return idx.astype(int)
+
+
+def background_level(scene: Scene) -> float:
+    """The typical emission of the scene's flame: the mean of its phantom (or volume file)
+    over the voxels above 5 % of its peak, on the scene's grid."""
+    from ..model.volume import downsample
+    from ..simulate import source_volume
+    x, grid = source_volume(scene)
+    f = x.shape[0] // scene.volume.shape[0]
+    x = downsample(np.asarray(x, np.float64), f) if f > 1 else np.asarray(x, np.float64)
+    top = float(x.max())
+    return float(np.mean(x[x > 0.05 * top])) if top > 0 else 1.0
+
+
+@dataclass
+class DesignProblem:
+    """The reconstruction problem of a set-up imaging ``background`` (its noise-free images at
+    the photon level): the operators, ``W`` and ``β`` exactly as ``reconstruct`` builds them."""
+    problem: ReconstructionProblem   # β absolute
+    background: np.ndarray
+    level: float
+    photons_per_unit: dict
+    read_noise: dict
+    build_s: float = 0.0
+    blind: list = field(default_factory=list)     # cameras that see nothing of the volume: left out
+
+
+def design_problem(scene: Scene, settings=None, photons=None, read_noise: float = 0.0, background=None,
+                   backend: str = "auto", device=None, operators=None, noise: dict | None = None) -> DesignProblem:
+    """The problem ``reconstruct`` would solve for images of ``background`` (default: a
+    uniform volume at ``background_level``) at ``photons`` photons at each camera's brightest
+    pixel (default ``DEFAULT_PHOTONS``; a camera's ``[camera.measurement] photons_per_unit``
+    when the scene gives it and ``photons`` is None) and ``read_noise`` photons rms: the
+    weights are that noise model's ``noise.noise_weights`` of the mean images, β is relative
+    (``build_problem``), the support "auto" of those images (and voxels two cameras see).
+    ``noise``: camera -> ``NoiseModel`` to use instead (e.g. what ``reconstruct`` estimated from
+    recorded images, ``result.measurements[camera]["noise"]``).  With ``[[window]]``s, each
+    camera's operator leaves out the voxels whose line of sight to it is blocked
+    (``ThroughWindows``)."""
+    import time
+
+    from ..measurements.images import CameraMeasurement
+    from ..measurements.noise import NoiseModel, noise_weights
+    from ..scene.schema import validate_reconstruction
+    from ..solver.camera_operators import build_operators
+    from ..solver.problem import build_problem
+    check_design_scene(scene)
+    t0 = time.perf_counter()
+    settings = validate_reconstruction(settings or scene.reconstruction)
+    if photons is not None and not (photons > 0 and math.isfinite(photons)):
+        raise SceneError(f"photons = {photons!r}: expected a number > 0 (photons at the brightest pixel)")
+    if not (read_noise >= 0 and math.isfinite(read_noise)):
+        raise SceneError(f"read_noise = {read_noise!r}: expected a number >= 0 (photons rms)")
+    if background is None:
+        level = background_level(scene)
+        x = np.full(scene.volume.shape, level)
+    else:
+        x = np.asarray(background, np.float64)
+        if x.shape != tuple(scene.volume.shape):
+            raise SceneError(f"background volume of shape {list(x.shape)}: expected the grid's "
+                             f"{list(scene.volume.shape)}")
+        level = float(np.mean(x[x > 0.05 * x.max()])) if x.max() > 0 else 1.0
+    names = scene.camera_names
+    if operators is None:
+        operators = build_operators(scene, names, backend, device, 1, 2 * MAX_CG)
+    operators = _through_windows(scene, operators)
+    settings = dataclasses.replace(settings, subsets=1)      # the converged solution does not depend on them
+    data, ppu, read, blind = {}, {}, {}, []
+    for n in names:
+        y = np.asarray(operators[n].forward(x.astype(operators[n].dtype)), np.float64)
+        peak = float(y.max())
+        if not peak > 0:                # outside its field of view, or behind the walls: no data
+            blind.append(n)
+            continue
+        if noise is not None and n in noise:
+            model = noise[n]
+            ppu[n], read[n] = float(model.photons_per_unit), float(model.read_noise)
+        else:
+            given = scene.measurements[n].photons_per_unit if n in scene.measurements else None
+            ppu[n] = float(photons / peak if photons is not None else (given or DEFAULT_PHOTONS / peak))
+            read[n] = read_noise / ppu[n]                       # image units
+            model = NoiseModel(read[n], ppu[n])
+        valid = np.ones(y.shape, bool)
+        data[n] = CameraMeasurement(n, y.astype(np.float32), noise_weights(y, model, valid).astype(np.float32),
+                                    "<design background>", noise=model)
+    if not data:
+        raise SceneError(f"no camera sees the volume (cameras {blind}): aim them at it (look_at), or check the "
+                         f"[[window]]s they must look through")
+    problem = build_problem(scene, data, settings=settings, backend=backend, device=device, operators=operators)
+    return DesignProblem(problem, x, level, ppu, read, time.perf_counter() - t0, blind)
+
+
+class ThroughWindows(LinearOperator):
+    """A camera behind the chamber's walls: voxels whose line of sight to its lens centre is
+    blocked (``line_of_sight_open``) send it nothing, ``A diag(open)``; host or device arrays."""
+
+    def __init__(self, op, open_mask: np.ndarray):
+        self.op = op
+        self.domain_shape, self.range_shape = tuple(op.domain_shape), tuple(op.range_shape)
+        self.dtype, self.on_device = op.dtype, op.on_device
+        self.choice = getattr(op, "choice", None)
+        self.mask = np.asarray(open_mask, op.dtype)
+        self._device_mask = None
+
+    def _masked(self, v):
+        if isinstance(v, np.ndarray):
+            return v * self.mask
+        if self._device_mask is None:
+            import pyopencl.array as cla
+            self._device_mask = cla.to_device(v.queue, self.mask)
+        return v * self._device_mask
+
+    def _forward(self, x, out):
+        return self.op.forward(self._masked(x), out)
+
+    def _adjoint(self, y, out):
+        return self._masked(self.op.adjoint(y))
+
+
+def _through_windows(scene: Scene, operators: dict) -> dict:
+    """The operators with each camera's blocked voxels masked, where the scene has windows."""
+    if not scene.windows:
+        return operators
+    pts = voxel_centers(scene.volume)
+    return {n: ThroughWindows(op, line_of_sight_open(scene, pts, scene.camera(n).position))
+            for n, op in operators.items()}
+
+
+class Hessian:
+    """``H = Σ_c A_cᵀW_cA_c + β L`` on the free voxels (``L`` the quadratic regularizer's
+    Hessian, ``regularizer.regularizer_hessian``: the curvature of every potential at a
+    smooth background), and ``F = Σ_c A_cᵀW_cA_c`` alone, on the problem's array back-end."""
+
+    def __init__(self, problem):
+        self.p, self.a = problem, problem.arrays
+        self.beta = float(problem.settings.beta)
+        a = self.a
+        if not problem.ready:
+            problem.setup_majorizers()
+        from ..solver.regularizer import neighbour_counts
+        diag = np.asarray(a.get(problem.majorizer([1.0] * len(problem.cams))), np.float64)
+        diag = diag + self.beta * neighbour_counts(problem.volume_shape)
+        free = np.asarray(problem.support, bool)
+        self.free = a.put(free.astype(np.float64))
+        self.minv = a.put(np.where(free & (diag > 0), 1.0 / np.where(diag > 0, diag, 1.0), 0.0))
+        self.products = 0
+
+    def data(self, v):
+        a = self.a
+        parts = [a.adjoint(c.op, a.mul(c.w, a.forward(c.op, v))) for c in self.p.cams]
+        self.products += 1
+        total = parts[0]
+        for q in parts[1:]:
+            total = a.add(total, q)
+        return total
+
+    def __call__(self, v):
+        a = self.a
+        v = a.mul(self.free, v)
+        out = self.data(v)
+        if self.beta:
+            out = a.add(out, a.reg_grad(v, self.beta, "quadratic", 1.0))
+        return a.mul(self.free, out)
+
+
+def conjugate_gradients(H, b, tol: float = CG_TOLERANCE, max_iter: int = MAX_CG, progress=None):
+    """Solve ``H x = b`` (``H`` a ``Hessian``) by conjugate gradients preconditioned with the
+    diagonal ``D + β n_j`` (``D = AᵀWA1``).  Returns (x, iterations, relative residual)."""
+    a = H.a
+    b = a.mul(H.free, b)
+    nb = math.sqrt(max(a.dot(b, b), 0.0))
+    x = a.zeros(H.p.volume_shape)
+    if nb == 0:
+        return x, 0, 0.0
+    r = b
+    z = a.mul(H.minv, r)
+    p = z
+    rz = a.dot(r, z)
+    rel, k = 1.0, 0
+    while k < max_iter:
+        k += 1
+        if progress is not None:
+            progress.check()
+        q = H(p)
+        alpha = rz / a.dot(p, q)
+        x = a.lincomb(1.0, x, alpha, p)
+        r = a.lincomb(1.0, r, -alpha, q)
+        rel = math.sqrt(max(a.dot(r, r), 0.0)) / nb
+        if rel < tol:
+            break
+        z = a.mul(H.minv, r)
+        rz_new = a.dot(r, z)
+        p = a.lincomb(1.0, z, rz_new / rz, p)
+        rz = rz_new
+    return x, k, rel
+
+
+def group_points(masks: list[np.ndarray]) -> list[list[int]]:
+    """Greedy grouping of points whose footprints (boolean volumes) are pairwise disjoint:
+    each point joins the first group none of whose footprints it overlaps."""
+    groups: list[list[int]] = []
+    unions: list[np.ndarray] = []
+    for i, m in enumerate(masks):
+        for g, u in zip(groups, unions):
+            if not (u & m).any():
+                g.append(i)
+                u |= m
+                break
+        else:
+            groups.append([i])
+            unions.append(m.copy())
+    return groups
+
+
+def profile_width(profile, step: float, centre: int) -> tuple[float, float, bool]:
+    """(FWHM, equivalent width = area / peak, cut) of a sampled 1-D profile (samples ``step``
+    mm apart) about its sample ``centre`` (its peak): the half-maximum crossings found by
+    linear interpolation on each side; ``cut`` when the profile does not fall to half its
+    peak before an end (the volume's box cuts it), where the FWHM is then the equivalent
+    width."""
+    y = np.asarray(profile, np.float64)
+    peak = y[centre]
+    if not peak > 0:
+        return math.nan, math.nan, True
+    equivalent = float(np.sum(y) * step / peak)
+    half = peak / 2
+    edges = []
+    for direction in (-1, 1):
+        i = centre
+        while 0 <= i + direction < len(y) and y[i + direction] > half:
+            i += direction
+        j = i + direction
+        if not 0 <= j < len(y):
+            return equivalent, equivalent, True
+        frac = (y[i] - half) / (y[i] - y[j])
+        edges.append(i + direction * frac)
+    return float((edges[1] - edges[0]) * step), equivalent, False
+
+
+def _axis_profiles(response: np.ndarray, peak, voxel_size):
+    out = []
+    for axis in range(3):
+        sl = list(peak)
+        sl[axis] = slice(None)
+        out.append(profile_width(response[tuple(sl)], float(voxel_size[axis]), int(peak[axis])))
+    return out
+
+
+def _direction_profile(response: np.ndarray, peak, direction, voxel_size, step_voxels: float = 0.25):
+    """(FWHM, equivalent, cut) along the unit world ``direction`` through ``peak`` (trilinear)."""
+    d = np.asarray(direction, float) / np.asarray(voxel_size, float)      # index units per mm
+    d_step = d / np.linalg.norm(d) * step_voxels                          # one step in index units
+    step_mm = float(np.linalg.norm(d_step * np.asarray(voxel_size, float)))
+    shape = np.asarray(response.shape)
+    # steps to the box's faces in each direction (the last voxel centres)
+    with np.errstate(divide="ignore"):
+        t_hi = np.where(d_step > 0, (shape - 1 - np.asarray(peak)) / d_step,
+                        np.where(d_step < 0, -np.asarray(peak) / d_step, np.inf))
+        t_lo = np.where(d_step > 0, np.asarray(peak) / d_step,
+                        np.where(d_step < 0, (np.asarray(peak) - shape + 1) / d_step, np.inf))
+    n_hi, n_lo = int(np.floor(np.min(t_hi))), int(np.floor(np.min(t_lo)))
+    t = np.arange(-n_lo, n_hi + 1)
+    coords = np.asarray(peak, float)[:, None] + d_step[:, None] * t[None, :]
+    prof = trilinear(response, coords)
+    return profile_width(prof, step_mm, n_lo)
+
+
+def trilinear(volume: np.ndarray, coords) -> np.ndarray:
+    """``volume`` at fractional voxel indices ``coords`` (3, m), trilinear, clamped to the box
+    (numpy only: Blender's Python has no scipy, and Evaluate Set-up runs there)."""
+    v = np.asarray(volume, float)
+    n = np.asarray(v.shape)
+    c = np.clip(np.asarray(coords, float), 0, (n - 1)[:, None])
+    base = np.minimum(np.floor(c).astype(int), np.maximum(n - 2, 0)[:, None])
+    f = c - base
+    out = np.zeros(c.shape[1])
+    for corner in np.ndindex(2, 2, 2):
+        off = np.asarray(corner)[:, None]
+        k = np.minimum(base + off, (n - 1)[:, None])
+        w = np.prod(np.where(off == 1, f, 1 - f), axis=0)
+        out += w * v[k[0], k[1], k[2]]
+    return out
+
+
+@dataclass
+class Resolution:
+    """What ``predict_resolution`` finds at each of ``n`` sample points."""
+    points: np.ndarray                       # (n, 3) voxel indices
+    points_mm: np.ndarray                    # (n, 3) their centres, mm
+    fwhm: np.ndarray                         # (n, 3) mm along x, y, z (equivalent width where cut)
+    equivalent: np.ndarray                   # (n, 3) area-over-peak widths, mm
+    cut: np.ndarray                          # (n, 3) bool: the volume's box cuts the profile
+    fwhm_camera: dict[str, np.ndarray]       # camera -> (n,) mm along its optical axis
+    cut_camera: dict[str, np.ndarray]        # camera -> (n,) bool
+    equivalent_camera: dict[str, np.ndarray]  # camera -> (n,) mm
+    noise: np.ndarray                        # (n,) predicted standard deviation, volume units
+    noise_relative: np.ndarray               # (n,) that over the background level
+    level: float                             # background emission (volume units)
+    photons: float | None                    # photons at each camera's brightest pixel
+    beta: float                              # absolute β used (relative × median curvature)
+    groups: list[list[int]]                  # the points solved together
+    cg: list[dict]                           # per solve: group, kind, iterations, residual
+    products: int                            # forward+adjoint products of all cameras
+    timings: dict = field(default_factory=dict)
+    responses: dict[int, np.ndarray] | None = None   # point -> its response (keep_responses)
+    free: np.ndarray | None = None           # (n,) bool: the point is in the support
+
+    @property
+    def depth(self) -> np.ndarray:
+        """(n,) the widest width along a camera's axis (the depth resolution of the set-up)."""
+        return np.max(np.stack(list(self.fwhm_camera.values())), axis=0)
+
+
+def predict_resolution(scene: Scene, points=27, settings=None, photons=None, progress=None, backend: str = "auto",
+                       device=None, *, read_noise: float = 0.0, background=None, operators=None,
+                       tol: float = CG_TOLERANCE, noise_tol: float = NOISE_TOLERANCE, max_iter: int = MAX_CG,
+                       keep_responses: bool = False,
+                       design: DesignProblem | None = None, with_noise: bool = True) -> Resolution:
+    """The local impulse response of the penalized weighted least squares ``reconstruct``
+    solves (Fessler & Rogers 1996) at sample points ``j``:
+
+        l_j = (Σ_c A_cᵀW_cA_c + β L)⁻¹ Σ_c A_cᵀW_cA_c e_j,
+
+    with ``W``, β and the support of ``design_problem`` (the images of a background flame at
+    the photon level), ``L`` the quadratic regularizer's Hessian, solved by preconditioned
+    conjugate gradients.  Points whose footprints (``AᵀWA e_j`` above ``FOOTPRINT_THRESHOLD`` of
+    its peak, dilated by ``FOOTPRINT_DILATION`` voxels) are disjoint share one solve.  Widths are
+    measured through each response's peak along x, y, z and along each camera's axis
+    (trilinear); where the box cuts a profile, its equivalent width stands for the FWHM.
+    The noise figure is Fessler's ``Var x̂_j ≈ e_jᵀH⁻¹FH⁻¹e_j = u_jᵀ F u_j``, ``u = H⁻¹ Σ e_j``
+    per group (one more solve), ``u_j`` its part on point j's footprint; ``with_noise=False``
+    skips those solves (the noise figures are then NaN: the placement search's confirmation)."""
+    import time
+
+    from ..measurements.support import dilate3d
+    t0 = time.perf_counter()
+    idx = sample_points(scene.volume, points)
+    dp = design or design_problem(scene, settings, photons, read_noise, background, backend, device, operators)
+    problem = dp.problem
+    timings = {"build_s": dp.build_s}
+    H = Hessian(problem)
+    a = H.a
+    free = np.asarray(problem.support, bool)
+    n = len(idx)
+    prog = progress
+    # footprints: one F e_j per point
+    t1 = time.perf_counter()
+    Fe, masks = [], []
+    for j, (i0, i1, i2) in enumerate(idx):
+        e = np.zeros(problem.volume_shape)
+        e[i0, i1, i2] = 1.0
+        f = np.where(free, np.asarray(a.get(H.data(a.put(e))), np.float64), 0.0)
+        Fe.append(f)
+        top = float(f.max())
+        masks.append(dilate3d(f > FOOTPRINT_THRESHOLD * top, FOOTPRINT_DILATION) if top > 0
+                     else np.zeros(free.shape, bool))
+        if prog is not None:
+            prog.step(f"footprint {j + 1}/{n}")
+    groups = group_points(masks)
+    if prog is not None:                # now the number of solves is known: n footprints + 2 per group
+        prog.total = n + 2 * len(groups)
+    timings["footprints_s"] = time.perf_counter() - t1
+    responses: dict[int, np.ndarray] = {}
+    cg, noise = [], np.full(n, math.nan)
+    t_resp = t_noise = 0.0
+    for g, members in enumerate(groups):
+        ts = time.perf_counter()
+        b = np.sum([Fe[j] for j in members], axis=0)
+        x, it, rel = conjugate_gradients(H, a.put(b), tol, max_iter, prog)
+        cg.append({"group": g, "solve": "response", "points": list(members), "iterations": it, "residual": rel})
+        l_all = np.asarray(a.get(x), np.float64)
+        for j in members:
+            responses[j] = l_all * masks[j]
+        t_resp += time.perf_counter() - ts
+        if prog is not None:
+            prog.step(f"responses {g + 1}/{len(groups)}")
+        if not with_noise:
+            continue
+        ts = time.perf_counter()
+        e = np.zeros(problem.volume_shape)
+        for j in members:
+            e[tuple(idx[j])] = 1.0
+        u, it, rel = conjugate_gradients(H, a.put(e), noise_tol, max_iter, prog)
+        cg.append({"group": g, "solve": "noise", "points": list(members), "iterations": it, "residual": rel})
+        u_host = np.asarray(a.get(u), np.float64)
+        Fu = np.asarray(a.get(H.data(a.put(u_host))), np.float64)
+        for j in members:
+            noise[j] = math.sqrt(max(float(np.sum(u_host * masks[j] * Fu)), 0.0))
+        t_noise += time.perf_counter() - ts
+        if prog is not None:
+            prog.step(f"noise {g + 1}/{len(groups)}")
+    timings["responses_s"], timings["noise_s"] = t_resp, t_noise
+    vs = np.asarray(scene.volume.voxel_size, float)
+    fwhm, eq, cut = np.full((n, 3), math.nan), np.full((n, 3), math.nan), np.ones((n, 3), bool)
+    cams = scene.cameras
+    fc = {c.name: np.full(n, math.nan) for c in cams}
+    ec = {c.name: np.full(n, math.nan) for c in cams}
+    cc = {c.name: np.ones(n, bool) for c in cams}
+    centers = voxel_centers(scene.volume)
+    in_support = np.array([bool(free[tuple(p)]) for p in idx])
+    for j in range(n):
+        r = responses[j]
+        if not in_support[j] or not r.max() > 0:
+            continue
+        peak = np.unravel_index(int(np.argmax(r)), r.shape)
+        for k, (w, e_, c_) in enumerate(_axis_profiles(r, peak, vs)):
+            fwhm[j, k], eq[j, k], cut[j, k] = w, e_, c_
+        for cam in cams:
+            axis = np.asarray(cam.look_at, float) - np.asarray(cam.position, float)
+            fc[cam.name][j], ec[cam.name][j], cc[cam.name][j] = _direction_profile(r, peak, axis, vs)
+    noise[~in_support] = math.nan
+    timings["total_s"] = time.perf_counter() - t0
+    pts_mm = centers[idx[:, 0], idx[:, 1], idx[:, 2]]
+    return Resolution(idx, pts_mm, fwhm, eq, cut, fc, cc, ec, noise, noise / dp.level, dp.level, photons,
+                      float(problem.settings.beta), groups, cg, H.products, timings,
+                      responses if keep_responses else None, in_support)
+
+
+# -- evaluation of a set-up -----------------------------------------------------------------
+
+def time_per_iteration(problem, repeats: int = 2) -> float:
+    """Seconds of one forward and one adjoint of every camera (what one solver iteration
+    costs at least), the best of ``repeats``."""
+    import time
+    a = problem.arrays
+    x = a.put(np.ones(problem.volume_shape))
+    best = math.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for c in problem.cams:
+            a.adjoint(c.op, a.forward(c.op, x))
+        a.finish()
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def _median(v) -> float:
+    v = np.asarray(v, float)
+    v = v[np.isfinite(v)]
+    return float(np.median(v)) if v.size else math.nan
+
+
+def _worst(v) -> float:
+    v = np.asarray(v, float)
+    v = v[np.isfinite(v)]
+    return float(np.max(v)) if v.size else math.nan
+
+
+@dataclass
+class Evaluation:
+    """``evaluate``'s result: coverage, predicted resolution and the time of each phase."""
+    scene: Scene
+    coverage: Coverage
+    resolution: Resolution
+    timings: dict
+    seconds_per_iteration: float
+    photons_per_unit: dict = field(default_factory=dict)    # camera -> photons per image unit used
+
+    def summary(self) -> dict:
+        """One column of the comparison table (``flame-tomography design``)."""
+        r, c = self.resolution, self.coverage
+        out: dict = {"cameras": len(self.scene.cameras), "camera_names": self.scene.camera_names,
+                     "seen_by_1": c.fractions[1], "seen_by_2": c.fractions[2], "seen_by_3": c.fractions[3]}
+        for k, axis in enumerate("xyz"):
+            out[f"fwhm_{axis}_median_mm"] = _median(r.fwhm[:, k])
+            out[f"fwhm_{axis}_worst_mm"] = _worst(r.fwhm[:, k])
+        out["fwhm_depth_median_mm"] = _median(r.depth)
+        out["fwhm_depth_worst_mm"] = _worst(r.depth)
+        out["cut_by_box"] = int(np.sum(r.cut))
+        out["noise_median"] = _median(r.noise_relative)
+        out["noise_worst"] = _worst(r.noise_relative)
+        out["in_focus"] = {n: float(np.mean(m)) for n, m in c.in_focus.items()}
+        out["seconds_per_iteration"] = self.seconds_per_iteration
+        out["points"] = int(len(r.points))
+        out["groups"] = len(r.groups)
+        out["beta_absolute"] = r.beta
+        out["background_level"] = r.level
+        out["timings_s"] = dict(self.timings)
+        return out
+
+    def volumes(self) -> dict[str, np.ndarray]:
+        """name -> (nx, ny, nz) float32: ``coverage`` (cameras that see the voxel),
+        ``max_angle`` (degrees) and the resolution maps ``fwhm_x``, ``fwhm_y``, ``fwhm_z``,
+        ``fwhm_depth`` (mm) and ``noise`` (relative to the background), interpolated
+        trilinearly between the sample points where they form a grid (the default k³), else
+        from the nearest sample point; NaN-free (a point outside the support takes its
+        nearest neighbour's value)."""
+        r = self.resolution
+        out = {"coverage": self.coverage.count.astype(np.float32),
+               "max_angle": self.coverage.max_angle_deg.astype(np.float32)}
+        shape = tuple(self.scene.volume.shape)
+        maps = {"fwhm_x": r.fwhm[:, 0], "fwhm_y": r.fwhm[:, 1], "fwhm_z": r.fwhm[:, 2], "fwhm_depth": r.depth,
+                "noise": r.noise_relative}
+        for name, v in maps.items():
+            out[name] = interpolate_points(r.points, v, shape)
+        return out
+
+
+def _filled(points: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """``values`` with each NaN replaced by the value of the nearest finite point."""
+    v = np.asarray(values, float).copy()
+    ok = np.isfinite(v)
+    if not ok.any():
+        return np.zeros_like(v)
+    for i in np.flatnonzero(~ok):
+        d = np.sum((points[ok] - points[i]) ** 2, axis=1)
+        v[i] = v[ok][int(np.argmin(d))]
+    return v
+
+
+def interpolate_points(points: np.ndarray, values: np.ndarray, shape) -> np.ndarray:
+    """A (nx, ny, nz) float32 map of ``values`` at voxel indices ``points``: trilinear on the
+    grid they form when they are a full grid (clamped beyond its outer points), else the
+    nearest point's value."""
+    pts = np.asarray(points)
+    v = _filled(pts, values)
+    axes = [np.unique(pts[:, k]) for k in range(3)]
+    grid_idx = np.stack(np.meshgrid(*(np.arange(s) for s in shape), indexing="ij"), axis=-1).reshape(-1, 3)
+    if len(pts) == int(np.prod([len(a) for a in axes])) and all(len(a) >= 2 for a in axes):
+        table = np.full([len(a) for a in axes], math.nan)
+        for p, val in zip(pts, v):
+            table[tuple(int(np.searchsorted(axes[k], p[k])) for k in range(3))] = val
+        if np.isfinite(table).all():
+            # each voxel's fractional place in the table (clamped beyond its outer points)
+            where = np.stack([np.interp(grid_idx[:, k], axes[k], np.arange(len(axes[k]))) for k in range(3)])
+            return trilinear(table, where).reshape(shape).astype(np.float32)
+    nearest = np.empty(len(grid_idx), int)
+    for i in range(0, len(grid_idx), 32768):            # numpy, in slices: no k-d tree (no scipy)
+        chunk = grid_idx[i:i + 32768]
+        nearest[i:i + 32768] = np.argmin(((chunk[:, None, :] - pts[None, :, :]) ** 2).sum(axis=2), axis=1)
+    return v[nearest].reshape(shape).astype(np.float32)
+
+
+def evaluate(scene: Scene, points=27, blur_pixels: float = 2.0, settings=None, photons=None, progress=None,
+             backend: str = "auto", device=None, coverage_of: Coverage | None = None, **kwargs) -> Evaluation:
+    """Coverage and predicted resolution of a set-up, with the time of each phase
+    (``build_s``: the operators and the design problem; ``coverage_s``; ``footprints_s``;
+    ``responses_s``; ``noise_s``; ``iteration_s``: one forward+adjoint of every camera).
+    ``coverage_of``: the scene's ``coverage`` when the caller has it already (checked before
+    the work).  ``kwargs`` go to ``predict_resolution``."""
+    import time
+    t0 = time.perf_counter()
+    cov = coverage_of if coverage_of is not None else coverage(scene, blur_pixels)
+    t_cov = time.perf_counter() - t0
+    dp = kwargs.pop("design", None) or design_problem(scene, settings, photons, kwargs.pop("read_noise", 0.0),
+                                                      kwargs.pop("background", None), backend, device,
+                                                      kwargs.pop("operators", None))
+    res = predict_resolution(scene, points, settings, photons, progress, backend, device, design=dp, **kwargs)
+    per_iteration = time_per_iteration(dp.problem)
+    timings = {"build_s": dp.build_s, "coverage_s": t_cov, "footprints_s": res.timings["footprints_s"],
+               "responses_s": res.timings["responses_s"], "noise_s": res.timings["noise_s"],
+               "total_s": time.perf_counter() - t0}
+    return Evaluation(scene, cov, res, timings, per_iteration, dict(dp.photons_per_unit))
