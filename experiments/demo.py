@@ -1,7 +1,7 @@
 """``flame-tomography demo``: the bundled three-camera scene from images the project's model
 did not make, reconstructed with the default settings, compared with the phantom.
 
-The images are traced by the independent Monte Carlo tracer (``tests/mc_tracer.py``) from
+The images are traced by the independent Monte Carlo tracer (``oracles/mc_tracer.py``) from
 the scene's phantom on its finer grid (``[phantom] supersample``) and recorded as cameras
 record them (``recorded.py``): gains 0.8 and 1.25 on the cameras after the first (the
 reference), shot noise, Gaussian read noise (negative pixels), upright files.  Tracing takes

@@ -1,8 +1,8 @@
 """Images the project's model did not make, recorded as a camera records them: for the demo,
 the studies and the end-to-end quality tests (issue 8); and that issue's three-camera set-up.
 
-The images come from the independent Monte Carlo tracer of the repository's tests
-(``tests/mc_tracer.py``: continuous rays, exact line integrals through the voxel boxes, no
+The images come from the independent Monte Carlo tracer
+(``oracles/mc_tracer.py``: continuous rays, exact line integrals through the voxel boxes, no
 angular discretization, no code shared with the model), of a volume on a grid finer than the
 reconstruction's.  Then, as a camera records them (``record``):
 
@@ -23,49 +23,20 @@ from __future__ import annotations
 
 import copy
 import hashlib
-import importlib.util
 import json
 import math
-import sys
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from types import ModuleType
 from typing import Any
 
 import numpy as np
 
 from ..backend.model.volume import VolumeGrid, downsample, phantom
+from ..oracles import cycles_render, mc_tracer
 
-REPO = Path(__file__).resolve().parent.parent
-TRACER_PATH = REPO / "tests" / "mc_tracer.py"
-
-
-def _tests_module(name: str, what: str) -> ModuleType:
-    """Module ``tests/<name>.py`` of the repository (once per process, as ``name``)."""
-    path = REPO / "tests" / f"{name}.py"
-    mod = sys.modules.get(name)
-    if mod is not None and Path(mod.__file__ or "").resolve() == path:
-        return mod
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: {what} is missing (it ships with the repository's tests, not with the "
-                                f"extension); run from a checkout")
-    spec = importlib.util.spec_from_file_location(name, path)
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[name] = mod
-    spec.loader.exec_module(mod)
-    return mod
-
-
-def tracer() -> ModuleType:
-    """The Monte Carlo tracer module of the repository's tests (``tests/mc_tracer.py``)."""
-    return _tests_module("mc_tracer", "the independent tracer")
-
-
-def cycles_render() -> ModuleType:
-    """The Cycles renderer of the repository's tests (``tests/cycles_render.py``; needs ``bpy``)."""
-    return _tests_module("cycles_render", "the Cycles renderer")
+#: the tracer's source is part of the key of every cached tracer image
+TRACER_PATH = Path(mc_tracer.__file__)
 
 
 def camera_file(raw: np.ndarray, camera: dict) -> np.ndarray:
@@ -75,7 +46,7 @@ def camera_file(raw: np.ndarray, camera: dict) -> np.ndarray:
     is when the tracer's pixel 0 lies there, else turned by 180° (a tracer that images in
     the older frame, row 0 at ``+t``: the sensor seen from behind)."""
     cols, rows = camera["detector"]["pixels"]
-    S, T = tracer()._pixel_centres(int(cols), int(rows), float(camera["detector"]["pitch"]))
+    S, T = mc_tracer._pixel_centres(int(cols), int(rows), float(camera["detector"]["pitch"]))
     raw = np.asarray(raw)
     return raw if (S[0] > 0 and T[0] < 0) else np.ascontiguousarray(raw[::-1, ::-1])
 
@@ -121,7 +92,6 @@ def trace(scene: dict, camera: str, volume: np.ndarray, grid: VolumeGrid, sample
     """(image, its standard error, seconds, from the cache) of ``scene``'s camera ``camera``
     (a scene-file dict) looking at ``volume`` on ``grid``, by the tracer, in the tracer's
     frame and physical units; ``samples`` per pixel (per pixel and lenslet, plenoptic)."""
-    mc = tracer()
     cam = next(c for c in scene["camera"] if c["name"] == camera)
     table, block = cropped_volume(volume, grid)
     path = None
@@ -132,7 +102,7 @@ def trace(scene: dict, camera: str, volume: np.ndarray, grid: VolumeGrid, sample
 
     def make():
         t0 = time.perf_counter()
-        y, se = mc.render({"volume": table, "camera": [cam]}, camera, block, samples, seed)
+        y, se = mc_tracer.render({"volume": table, "camera": [cam]}, camera, block, samples, seed)
         return {"image": y, "stderr": se, "seconds": time.perf_counter() - t0}
     out, hit = cached(path, make)
     return out["image"], out["stderr"], float(out["seconds"]), hit
@@ -393,10 +363,9 @@ def make_data(kind: str, setup: Setup = SMALL, cache_dir: Path | None = None) ->
 
 
 def make_cycles_data(kind: str, setup: Setup = SMALL, cache_dir: Path | None = None) -> Recording:
-    """Cycles renders of phantom ``kind`` (upright, in the model's units: ``tests/cycles_render.py``)
+    """Cycles renders of phantom ``kind`` (upright, in the model's units: ``oracles/cycles_render.py``)
     recorded by single-lens cameras head-on and at ±30°."""
     from ..backend.scene.scene import Scene
-    cr = cycles_render()
     d = setup.cycles_scene_dict()
     sc = Scene.from_dict(d)
     fine, fine_grid = fine_phantom(kind, setup)
@@ -406,13 +375,13 @@ def make_cycles_data(kind: str, setup: Setup = SMALL, cache_dir: Path | None = N
         path = None
         if cache_dir is not None:
             key = cache_key(cam, d["volume"], setup.cycles_samples, setup.cycles_step, k,
-                            arrays=[fine.astype(np.float32)], files=[cr.__file__])
+                            arrays=[fine.astype(np.float32)], files=[cycles_render.__file__])
             path = Path(cache_dir) / f"cycles_{name}_{key}.npz"
 
         def make(name=name, k=k):
-            image = cr.render_camera(sc, name, fine.astype(np.float32), fine_grid, samples=setup.cycles_samples,
-                                     seed=k, step_rate=setup.cycles_step)
-            return {"image": image, "seconds": cr.LAST_TIMES.get("total", 0.0)}
+            image = cycles_render.render_camera(sc, name, fine.astype(np.float32), fine_grid,
+                                                samples=setup.cycles_samples, seed=k, step_rate=setup.cycles_step)
+            return {"image": image, "seconds": cycles_render.LAST_TIMES.get("total", 0.0)}
         out, hits[name] = cached(path, make)
         clean[name], seconds[name] = out["image"], float(out["seconds"])
     rec = recorded("cycles", d, fine, fine_grid, clean, {n: None for n in clean}, CYCLES_GAINS,

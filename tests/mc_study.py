@@ -31,13 +31,11 @@ from __future__ import annotations
 import copy
 import math
 import os
-import sys
 import time
 
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import mc_tracer  # noqa: E402
+from flame_tomography.oracles import mc_tracer
 
 # ---------------------------------------------------------------------------
 # volumes

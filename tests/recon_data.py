@@ -5,8 +5,8 @@ suite, ``ISSUE`` the issue's 40³): a plenoptic camera head-on (paper Table VI o
 single-lens cameras at −30° ("left") and +35° ("right") (Table VII optics), a 100 mm box
 reconstructed on ``n³`` voxels.  The phantom is voxelized at twice the grid's resolution
 (``2n``³, each fine voxel from 2³ midpoints of the analytic shapes) and imaged by the
-independent Monte Carlo tracer (``tests/mc_tracer.py``) or by Cycles
-(``tests/cycles_render.py``, single-lens cameras head-on and at ±30°), never by the
+independent Monte Carlo tracer (``oracles/mc_tracer.py``) or by Cycles
+(``oracles/cycles_render.py``, single-lens cameras head-on and at ±30°), never by the
 project's model; then recorded as a camera records it (``experiments/recorded.py``): gains
 0.8 and 1.25 on the non-reference cameras, shot noise, Gaussian read noise (negative
 pixels), upright files.  The tracer's cameras differ in brightness per pixel by more than

@@ -4,7 +4,7 @@ Three single-lens cameras (head-on, −40°, +45°; 32² pixels, in focus at the
 a 12³ grid of 0.5 mm voxels.  Frame ``k``'s flame is two ellipsoids moved up by
 ``RISE_MM · k`` and scaled by ``1 + 0.3 sin(1.3 k)`` (the flicker), voxelized on a grid
 twice as fine (2³ midpoints per fine voxel) and imaged by the independent Monte Carlo
-tracer (``tests/mc_tracer.py``), never by the project's model; then recorded as cameras
+tracer (``oracles/mc_tracer.py``), never by the project's model; then recorded as cameras
 record it (``experiments/recorded.record``): gains 1, 0.8, 1.25, Poisson shot noise and
 Gaussian read noise (negative pixels).  Tracer images are cached in a folder under a hash of
 their inputs (``recorded.trace``), so only the first run traces them (~0.2 s a camera).

@@ -89,12 +89,8 @@ TRUE = dict(rotation=0.3, offset=(0.004, -0.003), detector_offset=(0.02, -0.01),
 def _raw_files(request, folder):
     """The nominal scene (Table VI small plenoptic camera, raw measurement keys) and a white and
     a dark frame of the true array from the synthetic raw camera, in ``folder``."""
-    import sys
-    from pathlib import Path
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-    import raw_camera as rc
-
     from flame_tomography.backend.scene.scene import Scene
+    from flame_tomography.oracles import raw_camera as rc
     cache = request.config.cache.mkdir("flame_tomography_renders") if getattr(request.config, "cache", None) \
         else folder / "renders"
     cam = rc.RawCamera(**TRUE, seed=3, cache_dir=cache)
@@ -179,11 +175,11 @@ def test_calibrate_from_bad_white_image_is_one_message(fresh, tmp_path, bad):
     import sys
     from pathlib import Path
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-    import raw_camera as rc
     import scenes
 
     from flame_tomography.addon import sync
     from flame_tomography.backend.scene.scene import Scene
+    from flame_tomography.oracles import raw_camera as rc
     bpy = fresh
     (tmp_path / "scene.toml").write_text(Scene.from_dict(scenes.scene(scenes.plenoptic(pixels=96))).to_toml())
     rng = np.random.default_rng(0)

@@ -1,6 +1,6 @@
 """Orientation and units against Cycles (issue 8): the model's image of a volume is what a
 Cycles render of the Blender camera the add-on makes shows — the same picture, upright, no
-flip — and, after the conversion of ``tests/cycles_render.py`` (radiance × pitch² · πR²/D²),
+flip — and, after the conversion of ``oracles/cycles_render.py`` (radiance × pitch² · πR²/D²),
 the same values.  And the add-on's ``<camera>.sim`` image in ``bpy.data.images`` holds the
 same pixel buffer as that render loaded into ``bpy.data.images`` (both bottom-up).
 
@@ -12,7 +12,6 @@ from __future__ import annotations
 import importlib.util
 import time
 
-import cycles_render
 import numpy as np
 import pytest
 import scenes
@@ -22,6 +21,7 @@ from flame_tomography.backend import Scene
 from flame_tomography.backend.measurements.images import to_upright
 from flame_tomography.backend.scene.schema import ORIENTATIONS
 from flame_tomography.backend.simulate import image_volume
+from flame_tomography.oracles import cycles_render
 
 pytestmark = [pytest.mark.blender,
               pytest.mark.skipif(importlib.util.find_spec("bpy") is None, reason="needs the bpy module"),

@@ -1,5 +1,5 @@
 """A plenoptic camera's images of the calibration board, by the Monte Carlo tracer
-(``tests/mc_tracer.py``, not the model): the board is a thin emissive checkerboard slab (a
+(``oracles/mc_tracer.py``, not the model): the board is a thin emissive checkerboard slab (a
 volume at twice the resolution of the 24³ reconstruction grid of ``recon_data.SMALL``, two
 fine voxels thick, squares of three fine voxels so their edges are the voxels' faces) at
 the volume's centre, seen head-on by the SMALL set-up's plenoptic camera (paper Table VI
@@ -14,6 +14,7 @@ import numpy as np
 from flame_tomography.backend.calibration.poses import perturbed_pose
 from flame_tomography.backend.scene.scene import Scene
 from flame_tomography.experiments import recorded
+from flame_tomography.oracles import mc_tracer
 
 SETUP = recorded.SMALL
 FINE = recorded.BOX_MM / SETUP.n / 2                 # the fine voxel (mm): twice the grid's resolution
@@ -62,14 +63,13 @@ def board_slab() -> tuple[dict, np.ndarray]:
 
 def render(scene_dict: dict, seed: int = 0, cache_dir=None) -> np.ndarray:
     """The camera's upright image of the board: traced (cached), times a gain, with noise."""
-    mc = recorded.tracer()
     cam = scene_dict["camera"][0]
     table, block = board_slab()
     path = None
     if cache_dir is not None:
         key = recorded.cache_key(cam, table, SAMPLES, seed, arrays=[block], files=[recorded.TRACER_PATH])
         path = cache_dir / f"plenoptic_board_{key}.npz"
-    out, _ = recorded.cached(path, lambda: {"image": mc.render({"volume": table, "camera": [cam]}, cam["name"],
+    out, _ = recorded.cached(path, lambda: {"image": mc_tracer.render({"volume": table, "camera": [cam]}, cam["name"],
                                                                 block, SAMPLES, seed)[0]})
     clean = out["image"]
     rng = np.random.default_rng(seed + 100)

@@ -1,5 +1,5 @@
 """The issue's end-to-end check of raw images and the white-image calibration (issue 15):
-tracer-made raw images (``tests/raw_camera.py``: Bayer, 12 bits in 16-bit TIFFs, dark level,
+tracer-made raw images (``oracles/raw_camera.py``: Bayer, 12 bits in 16-bit TIFFs, dark level,
 PRNU, Poisson and read noise, dead and hot pixels, a lens barrel's vignetting) of a flame
 seen by a plenoptic camera whose array is turned, shifted and of another pitch than the
 scene says, and by two single-lens cameras; then ``calibrate`` and ``reconstruct`` — against
@@ -28,20 +28,17 @@ import argparse
 import copy
 import json
 import math
-import sys
 from pathlib import Path
 
 import numpy as np
 
+from flame_tomography.backend.files.io import write_image
+from flame_tomography.oracles import raw_camera as rc
+
 HERE = Path(__file__).resolve().parent
-sys.path[:0] = [str(HERE.parent)]
-
-import raw_camera as rc  # noqa: E402
-
-from flame_tomography.backend.files.io import write_image  # noqa: E402
 
 SCENE = HERE.parents[1] / "sample_scenes" / "paper_three_cameras_small.toml"
-#: the plenoptic camera's true arrays (tests/raw_camera.py RawCamera's truth): "half pitch" turned,
+#: the plenoptic camera's true arrays (oracles/raw_camera.py RawCamera's truth): "half pitch" turned,
 #: shifted by half a pitch (a glued array sits anywhere within one), 0.4 % off its pitch; "distance"
 #: the third case of the calibration table (README): the main lens–array distance 0.9 % off, the
 #: sensor off the main lens's axis
@@ -54,7 +51,7 @@ SEED = 7
 #: the cameras' Bayer patterns, in the scene's order
 BAYERS = ("GRBG", "RGGB", "BGGR")
 
-#: the raw sensor's noise, as its data sheet gives it (tests/raw_camera.py Sensor: 0.4 DN per
+#: the raw sensor's noise, as its data sheet gives it (oracles/raw_camera.py Sensor: 0.4 DN per
 #: photo-electron, 2 DN read noise, in the image and again in the dark frame subtracted)
 READ_NOISE_DN, ELECTRONS_PER_DN = math.hypot(2.0, 2.0), 1 / 0.4
 

@@ -1,4 +1,4 @@
-"""Issue 15's acceptance on tracer-made raw images (tests/raw_camera.py; slow: each camera's
+"""Issue 15's acceptance on tracer-made raw images (oracles/raw_camera.py; slow: each camera's
 white, dark and target images are traced once and cached in the pytest cache).
 
 Three true arrays of the small Table VI plenoptic camera — a fraction of a degree and a few
@@ -16,10 +16,10 @@ import math
 
 import numpy as np
 import pytest
-import raw_camera as rc
 
 from flame_tomography.backend import Scene
 from flame_tomography.backend.calibration.microlens import calibrate_white
+from flame_tomography.oracles import raw_camera as rc
 
 pytestmark = pytest.mark.slow
 

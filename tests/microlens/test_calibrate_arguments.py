@@ -9,10 +9,10 @@ import sys
 
 import analytic
 import pytest
-from raw_camera import write_tiff16
 
 from flame_tomography.backend.calibration import microlens as microlens_calibration
 from flame_tomography.backend.cli.main import main
+from flame_tomography.oracles.raw_camera import write_tiff16
 
 
 @pytest.fixture(scope="module")

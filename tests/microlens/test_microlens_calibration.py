@@ -97,7 +97,7 @@ def test_distance_from_an_analytic_target(scene):
 def test_writes_scene_weights_report_picture(scene, tmp_path):
     import OpenImageIO as oiio
     raw, _ = analytic.white(rotation=0.3, offset=(0.004, -0.003), seed=3, hot=5)
-    from raw_camera import write_tiff16
+    from flame_tomography.oracles.raw_camera import write_tiff16
     write_tiff16(tmp_path / "white.tif", raw << 4)
     write_tiff16(tmp_path / "dark.tif", analytic.dark(seed=3, hot=5) << 4)
     d = scene.to_dict()
@@ -139,7 +139,7 @@ def test_bad_white_images_are_one_line(scene, tmp_path, capsys):
         calibrate_white(scene, "plenoptic", raw, dark=np.full(raw.shape, 5000.0))
     with pytest.raises(MicrolensCalibrationError, match="needs a plenoptic camera"):
         calibrate_white(Scene.load("sample_scenes/paper_three_cameras_small.toml"), "left", raw)
-    from raw_camera import write_tiff16
+    from flame_tomography.oracles.raw_camera import write_tiff16
     write_tiff16(tmp_path / "small.tif", raw[:300])
     code = main(["calibrate", str(tmp_path / "small.tif"), "--scene", analytic.SCENE, "--camera", "plenoptic",
                  "--out", str(tmp_path / "o.toml"), "--quiet"])

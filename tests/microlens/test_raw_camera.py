@@ -1,4 +1,4 @@
-"""The synthetic raw camera (tests/raw_camera.py): its files are 16-bit TIFFs that read back
+"""The synthetic raw camera (oracles/raw_camera.py): its files are 16-bit TIFFs that read back
 as written, and its ``truth`` is what the files show — the microimages sit where the true
 array puts them (not where the nominal one would), the dead pixels give no signal on lit
 microimages, the hot pixels stand out of the dark frame, each Bayer pattern puts each colour
@@ -7,7 +7,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import raw_camera as rc
+
+from flame_tomography.oracles import raw_camera as rc
 
 TRUE = dict(rotation=0.3, offset=(0.004, -0.003), detector_offset=(0.02, -0.01), pitch=0.2002)
 
@@ -173,10 +174,10 @@ def test_tracer_white_source_is_the_models_white_image():
     image (``reference.white_image``, shape only: it is scaled to 1): NSD 2.0e-3 at 8² cells,
     7.9e-4 at 16² (MC floor 6.6e-4)."""
     import mc_study
-    import mc_tracer as mc
 
     from flame_tomography.backend import Scene
     from flame_tomography.backend.model.backends.reference import white_image
+    from flame_tomography.oracles import mc_tracer as mc
     scene = mc_study.plenoptic_scene(pose="axial", shape=(24, 24, 24), voxel=0.5, pixels=96, pitch=0.015, K=8)
     cam = scene["camera"][0]
     cam["microlens_array"].update(rotation=7.0, offset=[0.071, 0.043])

@@ -4,12 +4,12 @@ pixels the README's convention says, and the model against the independent trace
 from __future__ import annotations
 
 import mc_study
-import mc_tracer as mc
 import numpy as np
 import pytest
 import scenes
 
 from flame_tomography.backend import Scene
+from flame_tomography.oracles import mc_tracer as mc
 
 _OK, _WHY = mc_study.model_available()
 pytestmark = pytest.mark.skipif(not _OK, reason=_WHY)

@@ -5,9 +5,10 @@ from __future__ import annotations
 import math
 
 import mc_study  # noqa: E402
-import mc_tracer as mc
 import numpy as np
 import pytest
+
+from flame_tomography.oracles import mc_tracer as mc
 
 
 def _single_lens(f=30.0, R=5.0, D=None, d_o=300.0, pixels=(16, 12), pitch=0.02, position=None,

@@ -1,6 +1,6 @@
 """The light-transport model against the independent Monte Carlo tracer.
 
-The tracer (tests/mc_tracer.py) shares no code with the model: continuous
+The tracer (oracles/mc_tracer.py) shares no code with the model: continuous
 rays, exact line integrals through the voxel boxes, no angular
 discretization.  Scenes are plain scene-file dicts built in tests/mc_study.py
 (optical design and thin-lens computations are written down there).
@@ -15,9 +15,10 @@ The model is used as the product uses it, ``Scene.from_dict(d).system_model(name
 from __future__ import annotations
 
 import mc_study  # noqa: E402
-import mc_tracer as mc
 import numpy as np
 import pytest
+
+from flame_tomography.oracles import mc_tracer as mc
 
 _OK, _WHY = mc_study.model_available()
 pytestmark = pytest.mark.skipif(not _OK, reason=_WHY)

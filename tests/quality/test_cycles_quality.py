@@ -1,6 +1,6 @@
 """End-to-end reconstruction quality from Cycles renders (issue 8): single-lens cameras
 head-on ("center", the reference) and at ±30°, the phantom at twice the grid's resolution
-rendered by Blender's Cycles (``tests/cycles_render.py``: the add-on's Blender cameras, an
+rendered by Blender's Cycles (``oracles/cycles_render.py``: the add-on's Blender cameras, an
 emission-only OpenVDB volume, linear EXR, box filter) and converted to the model's units
 (radiance × pixel area × πR²/D²), then recorded with gains 0.8 and 1.25, shot and read noise
 (``recon_data``).  Reconstructed with the default settings through the public API; the
@@ -20,8 +20,8 @@ from flame_tomography.backend.solver import reconstruct
 _OK, _WHY = rd.opencl_available()
 pytestmark = [pytest.mark.blender,
               pytest.mark.skipif(importlib.util.find_spec("bpy") is None, reason="needs the bpy module"),
-              pytest.mark.skipif(importlib.util.find_spec("cycles_render") is None,
-                                 reason="needs tests/cycles_render.py"),
+              pytest.mark.skipif(importlib.util.find_spec("flame_tomography.oracles.cycles_render") is None,
+                                 reason="needs oracles/cycles_render.py"),
               pytest.mark.skipif(not _OK, reason=_WHY)]
 
 

@@ -3,7 +3,6 @@ would (upright, gains, shot and read noise with negative pixels, brightness diff
 between cameras), with the tracer's own noise below the read noise."""
 import copy
 
-import mc_tracer as mc
 import numpy as np
 import pytest
 import recon_data as rd
@@ -12,6 +11,7 @@ from flame_tomography.backend.files.io import read_image
 from flame_tomography.backend.model.volume import VolumeGrid
 from flame_tomography.backend.scene.scene import ReconstructionSettings, Scene
 from flame_tomography.experiments import recorded
+from flame_tomography.oracles import mc_tracer as mc
 
 
 @pytest.mark.parametrize("kind", ["torch", "plume"])

@@ -293,7 +293,8 @@ def lab(tmp_path_factory):
     try:
         import analytic
         from calib_setup import ideal_lab
-        from raw_camera import write_tiff16
+
+        from flame_tomography.oracles.raw_camera import write_tiff16
     finally:
         del sys.path[:2]
     root = tmp_path_factory.mktemp("lab")

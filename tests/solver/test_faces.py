@@ -59,7 +59,7 @@ def test_voxels_one_camera_sees_are_held_at_zero(monkeypatch):
     """Two cameras, the second one's detector half as wide: the voxels only the first sees
     have no depth and, left free, collect light its image holds that the other does not
     corroborate; they are held at zero (report: problem.support.unobserved_voxels)."""
-    import mc_tracer as mc
+    from flame_tomography.oracles import mc_tracer as mc
     d = scenes.scene(scenes.single_lens("a", pixels=24, pitch=0.08, k=3),
                      scenes.single_lens("b", pixels=12, pitch=0.08, k=3, yaw=40), shape=(8, 8, 8), voxel=5.0)
     fine = scenes.scene(*d["camera"], shape=(16, 16, 16), voxel=2.5)

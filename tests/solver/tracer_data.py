@@ -1,6 +1,6 @@
 """Test data the project's model did not make: a plenoptic camera head-on and two
 single-lens cameras at −30° and +35° around a 16³ grid of 0.5 mm voxels, imaged by the
-independent Monte Carlo tracer (tests/mc_tracer.py) from phantoms on a grid twice as
+independent Monte Carlo tracer (oracles/mc_tracer.py) from phantoms on a grid twice as
 fine, with Poisson and read noise as ``simulate.Noise`` draws it, and unknown gains.
 
 The renders are cached per process (``render``): the test modules that share them ask
@@ -11,12 +11,12 @@ import copy
 import functools
 
 import mc_study
-import mc_tracer as mc
 import numpy as np
 
 from flame_tomography.backend.model.volume import Ellipsoid, VolumeGrid, phantom, voxelize
 from flame_tomography.backend.simulate import Noise
 from flame_tomography.experiments import recorded
+from flame_tomography.oracles import mc_tracer as mc
 
 SHAPE, VOXEL = (16, 16, 16), 0.5            # the reconstruction grid (8 mm cube)
 FINE = 2                                    # the truth's grid is twice as fine

@@ -41,8 +41,9 @@ import tempfile
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-import mc_tracer as mc
 import numpy as np
+
+from . import mc_tracer as mc
 
 BAYER_PATTERNS = ("RGGB", "GRBG", "GBRG", "BGGR")
 CHANNELS = "RGB"
@@ -130,7 +131,7 @@ def write_tiff16(path, data: np.ndarray):
     try:
         out = oiio.ImageOutput.create(tmp)
         spec = oiio.ImageSpec(arr.shape[1], arr.shape[0], 1, "uint16")
-        spec.attribute("Software", "flame_tomography tests/raw_camera.py")
+        spec.attribute("Software", "flame_tomography oracles/raw_camera.py")
         if not (out.open(tmp, spec) and out.write_image(arr)) or out.close() is False:
             raise OSError(f"{path}: cannot write ({out.geterror()})")
         os.replace(tmp, path)
@@ -444,7 +445,7 @@ def demo_picture(camera: RawCamera, scale: int = 1, zoom: int = 4, crop: int = 4
     return (out * 255).astype(np.uint8)
 
 
-if __name__ == "__main__":          # python tests/raw_camera.py docs/img/raw_white.png
+if __name__ == "__main__":          # python -m flame_tomography.oracles.raw_camera docs/img/raw_white.png
     import sys
 
     import cv2
