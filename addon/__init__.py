@@ -44,8 +44,8 @@ def register():
     # Blender's screen operators crashed now and then while the matrix cache's writer thread ran
     # beside them (bpy 5.0, Preview's area split): the cache files are written by the thread that
     # built the matrix instead (the main thread, or a job's worker)
-    from ..backend.model.backends import assembled
-    assembled.BACKGROUND_WRITES = False
+    from ..backend.model.backends.assembled import cache as matrix_cache
+    matrix_cache.BACKGROUND_WRITES = False
     for cls in CLASSES:
         bpy.utils.register_class(cls)
     props.attach()
@@ -70,6 +70,6 @@ def unregister():
         except RuntimeError:
             pass
     checks.clear_cache()
-    from ..backend.model.backends import assembled
-    assembled.BACKGROUND_WRITES = True
+    from ..backend.model.backends.assembled import cache as matrix_cache
+    matrix_cache.BACKGROUND_WRITES = True
     _registered = False

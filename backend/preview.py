@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .files.io import read_volume
-from .model.backends.assembled import fingerprint
+from .model.backends.assembled.cache import fingerprint
 from .model.resources import check_cameras
 from .model.volume import phantom
 from .progress import Progress

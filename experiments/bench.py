@@ -417,7 +417,11 @@ def bench_assembled_camera(scene: Scene, name: str, device=None, old_csr=False) 
     float64 ``to_sparse`` assembly."""
     import pyopencl.array as cla
 
-    from ..backend.model.backends import assembled as asm
+    from ..backend.model.backends.assembled.cache import AssemblyCache
+    from ..backend.model.backends.assembled.choice import product_time
+    from ..backend.model.backends.assembled.estimates import estimate_nnz
+    from ..backend.model.backends.assembled.matrices import CameraCells, assemble
+    from ..backend.model.backends.assembled.products import AssembledOperator
     cam = scene.camera(name)
     rng = np.random.default_rng(0)
     t0 = time.perf_counter()
@@ -427,37 +431,37 @@ def bench_assembled_camera(scene: Scene, name: str, device=None, old_csr=False) 
     A.forward(x)
     row = {"camera": name, "kind": cam.kind, "voxels": int(np.prod(A.volume_shape)),
            "pixels": int(np.prod(A.image_shape)), "mf_first_image_s": time.perf_counter() - t0,
-           "mf_product_s": asm._product_time(A, x, y, A.queue if A.on_device else None), "mf_bytes": A.device_bytes(),
+           "mf_product_s": product_time(A, x, y, A.queue if A.on_device else None), "mf_bytes": A.device_bytes(),
            "mf_on": A.backend,
-           "nnz_estimate": asm.estimate_nnz(cam, scene.volume)}
+           "nnz_estimate": estimate_nnz(cam, scene.volume)}
     t0 = time.perf_counter()
-    cells = asm.CameraCells(cam, scene.volume)
+    cells = CameraCells(cam, scene.volume)
     model = cells.model()
     row["plan_s"] = time.perf_counter() - t0
     tracemalloc.start()
     t0 = time.perf_counter()
-    M = asm.assemble(model)
+    M = assemble(model)
     row["assembly_s"] = time.perf_counter() - t0
     row["assembly_peak_bytes"] = tracemalloc.get_traced_memory()[1]
     tracemalloc.stop()
     t0 = time.perf_counter()
-    host = asm.AssembledOperator(M, A.image_shape, A.volume_shape)
+    host = AssembledOperator(M, A.image_shape, A.volume_shape)
     row["transpose_s"] = time.perf_counter() - t0
     row["nnz"] = int(M.nnz)
     row["csr_bytes"] = host.nbytes
-    row["csr_host_product_s"] = asm._product_time(host, x, y)
+    row["csr_host_product_s"] = product_time(host, x, y)
     row["csr_device_product_s"] = None
     if A.on_device:                      # else the host path: no device to apply the matrix on
-        dev = asm.AssembledOperator(M, A.image_shape, A.volume_shape, queue=A.queue)
-        row["csr_device_product_s"] = asm._product_time(dev, cla.to_device(A.queue, x), cla.to_device(A.queue, y),
-                                                        A.queue)
+        dev = AssembledOperator(M, A.image_shape, A.volume_shape, queue=A.queue)
+        row["csr_device_product_s"] = product_time(dev, cla.to_device(A.queue, x), cla.to_device(A.queue, y),
+                                                   A.queue)
     row["max_rel_error"] = max(
         float(np.linalg.norm(host.forward(x) - A.forward(x)) / np.linalg.norm(A.forward(x))),
         float(np.linalg.norm(host.adjoint(y) - A.adjoint(y)) / np.linalg.norm(A.adjoint(y))))
     with tempfile.TemporaryDirectory() as d:
-        asm.AssemblyCache.of(d).store("k" * 64, M, wait=True)
+        AssemblyCache.of(d).store("k" * 64, M, wait=True)
         t0 = time.perf_counter()
-        asm.AssemblyCache.of(d).load("k" * 64)
+        AssemblyCache.of(d).load("k" * 64)
         row["cache_load_s"] = time.perf_counter() - t0
     if old_csr:
         R = SystemModel(cam, scene.volume, backend="numpy", check_memory=False)
@@ -481,7 +485,8 @@ def bench_assembled(problems=("small", "issue40"), device=None, iterations=3, ol
 def _bench_assembled(problems, device, iterations, old_csr, outset) -> dict:
     import os
 
-    from ..backend.model.backends import assembled as asm
+    from ..backend.model.backends.assembled.cache import CACHE_ENV, CACHE_SUFFIX, clear_memory, wait_for_cache_writes
+    from ..backend.model.backends.assembled.choice import Rates
     dev = working_device(device)              # None: the host path (no OpenCL device works)
     rows, runs = [], []
     for problem in problems:
@@ -494,15 +499,15 @@ def _bench_assembled(problems, device, iterations, old_csr, outset) -> dict:
         images, _ = simulate(scene, backend="opencl", device=dev)
         st = dataclasses.replace(scene.reconstruction, iterations=iterations)
         with tempfile.TemporaryDirectory() as cache:
-            old = os.environ.get(asm.CACHE_ENV)
-            os.environ[asm.CACHE_ENV] = cache
+            old = os.environ.get(CACHE_ENV)
+            os.environ[CACHE_ENV] = cache
             try:
-                asm.Rates.for_device(dev)               # measured once per device (not part of a run)
+                Rates.for_device(dev)                   # measured once per device (not part of a run)
                 for label, backend in (("matrix-free", "opencl"), ("assembled", "assembled"),
                                        ("auto, empty cache", "auto"), ("auto, cached", "auto")):
-                    asm.clear_memory()                  # a new process: at most the disk cache
+                    clear_memory()                      # a new process: at most the disk cache
                     if label != "auto, cached":         # (each run below waits for its writes)
-                        for f in Path(cache, "matrices").glob("*" + asm.CACHE_SUFFIX):
+                        for f in Path(cache, "matrices").glob("*" + CACHE_SUFFIX):
                             f.unlink()
                     t0 = time.perf_counter()
                     # auto decides for the 100 iterations of a real run (the default), of which a few are timed
@@ -510,7 +515,7 @@ def _bench_assembled(problems, device, iterations, old_csr, outset) -> dict:
                     res = reconstruct(scene, images, settings=st, backend=backend, device=dev, operators=ops)
                     wall = time.perf_counter() - t0
                     t1 = time.perf_counter()
-                    asm.wait_for_cache_writes()         # what the process still waits for at exit
+                    wait_for_cache_writes()             # what the process still waits for at exit
                     cache_wait = time.perf_counter() - t1
                     per = float(np.median(res.iteration_times))
                     setup = wall - float(np.sum(res.iteration_times))
@@ -523,9 +528,9 @@ def _bench_assembled(problems, device, iterations, old_csr, outset) -> dict:
                     runs.append(run)
             finally:
                 if old is None:
-                    os.environ.pop(asm.CACHE_ENV, None)
+                    os.environ.pop(CACHE_ENV, None)
                 else:
-                    os.environ[asm.CACHE_ENV] = old
+                    os.environ[CACHE_ENV] = old
     head = ("| problem | camera | nnz | matrix (MB) | MF fwd+adj (s) | CSR host fwd+adj (s) | CSR device fwd+adj (s) "
             "| MF / CSR | MF build (s) | plan (s) | assembly (s) | cache load (s) | old to_sparse (s) |")
     lines = [head, "|" + "---|" * 13]

@@ -19,7 +19,7 @@ def pytest_terminal_summary(terminalreporter):
 
 @pytest.fixture(scope="session", autouse=True)
 def assembly_cache(tmp_path_factory):
-    """Assembled matrices and the measured rates (backend/model/backends/assembled.py) go to a folder of this
+    """Assembled matrices and the measured rates (backend/model/backends/assembled/) go to a folder of this
     test session, never to the user's cache; subprocesses inherit it."""
     folder = tmp_path_factory.mktemp("flame_tomography_cache")
     old = os.environ.get("FLAME_TOMOGRAPHY_CACHE")

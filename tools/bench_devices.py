@@ -32,7 +32,7 @@ st = dataclasses.replace(scene.reconstruction, iterations=int(sys.argv[3]))
 t0 = time.perf_counter()
 res = solver.reconstruct(scene, images, settings=st, backend=sys.argv[4])
 wall = time.perf_counter() - t0
-from flame_tomography.backend.model.backends.assembled import wait_for_cache_writes
+from flame_tomography.backend.model.backends.assembled.cache import wait_for_cache_writes
 wait_for_cache_writes()
 print(json.dumps({"to_volume_s": wall, "process_s": time.perf_counter() - t_start,
                   "choices": {k: v["backend"] for k, v in res.info["operators"].items()},

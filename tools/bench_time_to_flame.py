@@ -34,14 +34,14 @@ with np.load(sys.argv[4]) as z:
 dev = choose_device(None)
 st = dataclasses.replace(scene.reconstruction, iterations=iterations)
 if backend == "auto":
-    from flame_tomography.backend import assembled as asm
-    asm.Rates.for_device(dev)
+    from flame_tomography.backend.model.backends.assembled.choice import Rates
+    Rates.for_device(dev)
 t0 = time.perf_counter()
 res = solver.reconstruct(scene, images, settings=st, backend=backend, device=dev)
 wall = time.perf_counter() - t0
 t1 = time.perf_counter()
 try:
-    from flame_tomography.backend.model.backends.assembled import wait_for_cache_writes
+    from flame_tomography.backend.model.backends.assembled.cache import wait_for_cache_writes
     wait_for_cache_writes()
 except ImportError:
     pass

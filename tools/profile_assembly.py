@@ -30,16 +30,17 @@ import tempfile
 import time
 from pathlib import Path
 
+#: the module that builds the matrices (the profile's functions are found by file and name)
+ASM = "assembled/matrices.py"
 STEPS = {
-    "footprint tables": [("assembled.py", "of"), ("assembled.py", "_stacked"), ("assembled.py", "__init__"),
-                         ("assembled.py", "_patch_columns")],
-    "lenslet blocks": [("assembled.py", "triplets")],
-    "slice transport": [("assembled.py", "slices")],
-    "CSR sort": [("assembled.py", "_sort_triplets")],
-    "CSR blocks": [("assembled.py", "block")],
-    "resampling": [("assembled.py", "resampling_matrix")],
+    "footprint tables": [(ASM, "of"), (ASM, "_stacked"), (ASM, "__init__"), (ASM, "_patch_columns")],
+    "lenslet blocks": [(ASM, "triplets")],
+    "slice transport": [(ASM, "slices")],
+    "CSR sort": [(ASM, "_sort_triplets")],
+    "CSR blocks": [(ASM, "block")],
+    "resampling": [(ASM, "resampling_matrix")],
     "sparse product": [("_compressed.py", "_matmul_sparse")],
-    "compaction": [("assembled.py", "_compact")],
+    "compaction": [(ASM, "_compact")],
 }
 
 
@@ -52,17 +53,19 @@ def _cumulative(stats: pstats.Stats, keys) -> float:
 
 
 def profile_camera(scene, name: str) -> dict:
-    from flame_tomography.backend.model.backends import assembled as asm
+    from flame_tomography.backend.model.backends.assembled.cache import AssemblyCache
+    from flame_tomography.backend.model.backends.assembled.matrices import CameraCells, assemble
+    from flame_tomography.backend.model.backends.assembled.threads import host_threads
     cam = scene.camera(name)
     t0 = time.perf_counter()
-    cells = asm.CameraCells(cam, scene.volume)
+    cells = CameraCells(cam, scene.volume)
     model = cells.model()
     row = {"camera": name, "kind": cam.kind, "plan_s": time.perf_counter() - t0}
     os.environ["FLAME_TOMOGRAPHY_THREADS"] = "1"
     prof = cProfile.Profile(time.process_time)      # CPU seconds: robust to a shared machine
     t0 = time.perf_counter()
     prof.enable()
-    M = asm.assemble(model)
+    M = assemble(model)
     prof.disable()
     row["one_thread_s"] = time.perf_counter() - t0
     stats = pstats.Stats(prof)
@@ -72,15 +75,15 @@ def profile_camera(scene, name: str) -> dict:
     row["steps_s"] = steps
     del os.environ["FLAME_TOMOGRAPHY_THREADS"]
     t0 = time.perf_counter()
-    M = asm.assemble(asm.CameraCells(cam, scene.volume).model())
+    M = assemble(CameraCells(cam, scene.volume).model())
     row["all_threads_s"] = time.perf_counter() - t0
-    row["threads"] = asm.host_threads()
+    row["threads"] = host_threads()
     row["nnz"] = int(M.nnz)
     t0 = time.perf_counter()
     M.T.tocsr()
     row["transpose_s"] = time.perf_counter() - t0
     with tempfile.TemporaryDirectory() as d:
-        store = asm.AssemblyCache.of(d)
+        store = AssemblyCache.of(d)
         t0 = time.perf_counter()
         store.store("k" * 64, M, wait=True)
         row["cache_write_s"] = time.perf_counter() - t0

@@ -45,7 +45,7 @@ def device_table(reprobe: bool = False, timing: bool = True) -> dict:
                "memory_gib": float(dev.global_mem_size) / 2 ** 30, "probe": result.line(),
                "ok": result.ok, "product_s": result.product_s if timing else None}
         rows.append(row)
-    from ..model.backends.assembled import host_threads
+    from ..model.backends.assembled.threads import host_threads
     host = {"name": "host", "threads": host_threads(), "product_s": ocl.product_seconds(ocl.HOST) if timing else None}
     used = ocl.in_use()
     return {"devices": rows, "host": host, "used": used, "problem": problem}

@@ -200,7 +200,7 @@ class FourierEstimate:
     along x, y, z and ``depth`` {camera: (n,)} along each camera's axis."""
 
     def __init__(self, scene: Scene, move, points: int = 27, beta: float | None = None, cache=None):
-        from ..model.backends.assembled import assembled_matrix
+        from ..model.backends.assembled.cache import assembled_matrix
         from .resolution import DEFAULT_PHOTONS, sample_points
         self.scene, self.move = scene, list(move)
         self.grid = g = scene.volume

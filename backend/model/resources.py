@@ -325,7 +325,7 @@ def check_model(camera: Camera, grid: VolumeGrid, backend: str = "opencl", devic
     if have is not None and est.host_bytes > have:
         raise _refusal(est, "host", est.host_bytes, have, "host memory")
     if backend == "host":               # the matrix's estimate walks its footprints: once the rest fits
-        from .backends.assembled import build_bytes
+        from .backends.assembled.estimates import build_bytes
         est.host_parts["assembled matrix"] = build_bytes(camera, grid)
         if have is not None and est.host_bytes > have:
             raise _refusal(est, "host", est.host_bytes, have, "host memory")
@@ -353,13 +353,14 @@ def warn_host_assembly(camera: Camera, grid: VolumeGrid) -> None:
     (the estimate from its counts and this machine's rate; nothing is said for a cached matrix)."""
     import warnings
 
-    from .backends import assembled as asm
+    from .backends.assembled.cache import AssemblyCache, cached_nnz, fingerprint
+    from .backends.assembled.choice import Rates
+    from .backends.assembled.estimates import estimate_nnz
     from .backends.opencl import INSTALL_HELP, DeviceWarning
-    key = asm.fingerprint(camera, grid)
-    if asm._cached_nnz(asm.AssemblyCache.of(None), key) is not None:
+    if cached_nnz(AssemblyCache.of(None), fingerprint(camera, grid)) is not None:
         return
-    nnz = asm.estimate_nnz(camera, grid)
-    rates = asm.Rates.for_device(None, measure=False).assembly_s_per_nnz
+    nnz = estimate_nnz(camera, grid)
+    rates = Rates.for_device(None, measure=False).assembly_s_per_nnz
     seconds = nnz * rates.get(camera.kind, max(rates.values()))
     if seconds > SLOW_ASSEMBLY_S:
         warnings.warn(f"camera[{camera.name}]: on the host its matrix (about {nnz / 1e6:.0f}M non-zeros) takes "

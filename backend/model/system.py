@@ -128,7 +128,9 @@ class SystemModel(AngularCells, LinearOperator):
     def _matrix(self, cells=None) -> LinearOperator:
         """The host path's operator over ``cells``: the assembled matrix (from this process,
         the disk cache, or built from this model's plan), kept per mask."""
-        from .backends.assembled import AssembledOperator, CameraCells, assembled_matrix
+        from .backends.assembled.cache import assembled_matrix
+        from .backends.assembled.matrices import CameraCells
+        from .backends.assembled.products import AssembledOperator
         key = b"" if cells is None else np.asarray(cells, dtype=bool).tobytes()
         op = self._matrices.get(key)
         if op is None:

@@ -11,7 +11,7 @@ The cells, their aperture weights and the partition come from the camera's
 * ``csr``: ``MatrixCamera``, explicit scipy matrices (``operators.MatrixOperator``)
   assembled once from the float64 reference; with subsets only the subset matrices are
   assembled and the whole camera is their ``Sum``.
-* ``assembled``: ``AssembledCamera``, the float32 matrices of ``backend/model/backends/assembled.py``
+* ``assembled``: ``AssembledCamera``, the float32 matrices of ``backend/model/backends/assembled/``
   (built in seconds, kept in the disk cache), applied with scipy or, with a device queue,
   by the OpenCL CSR kernels.
 * ``auto`` (the default of ``reconstruct``): per camera, ``assembled.choose`` picks
@@ -147,7 +147,7 @@ class AssembledCamera(CameraOperator):
     assembles only the subset matrices; the whole camera is their sum."""
 
     def __init__(self, camera, grid, subsets: int = 1, queue=None, cache=None):
-        from ..model.backends.assembled import CameraCells
+        from ..model.backends.assembled.matrices import CameraCells
         cells = CameraCells(camera, grid)
         super().__init__(cells)
         self.camera, self.grid, self.queue_, self.cache = camera, grid, queue, cache
@@ -163,7 +163,8 @@ class AssembledCamera(CameraOperator):
         return self.queue_
 
     def _restrict(self, cells) -> LinearOperator:
-        from ..model.backends.assembled import AssembledOperator, assembled_matrix
+        from ..model.backends.assembled.cache import assembled_matrix
+        from ..model.backends.assembled.products import AssembledOperator
         info: dict = {}
         M = assembled_matrix(self.camera, self.grid, cells, self.cache, self.model, info)
         self.builds.append(info)
@@ -203,7 +204,7 @@ def build_operators(scene: Scene, names=None, backend: str = "opencl", device=No
         why = "matrix-free: the assembled matrix needs scipy, which this Python lacks"
         picked = {n: ("opencl", why) for n in names}
     elif backend == "auto":
-        from ..model.backends.assembled import choose
+        from ..model.backends.assembled.choice import choose
         products = 2 * (iterations if iterations is not None else scene.reconstruction.iterations) + 4
         for name in names:
             ch = choose(scene.camera(name), scene.volume, products, cache=cache, device=device)
@@ -237,7 +238,8 @@ def _assembled_cameras(scene: Scene, names, subsets, queue, cache) -> dict[str, 
     """``AssembledCamera`` of each of ``names``: the largest matrix on the host's threads and,
     beside it, the others one after another on one thread each (one assembly alone leaves a
     core partly idle in its steps that hold the GIL; more threads than cores only contend)."""
-    from ..model.backends.assembled import estimate_nnz, host_threads, thread_limit
+    from ..model.backends.assembled.estimates import estimate_nnz
+    from ..model.backends.assembled.threads import host_threads, thread_limit
 
     def make(name):
         return name, AssembledCamera(scene.camera(name), scene.volume, subsets, queue, cache)

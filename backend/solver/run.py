@@ -143,7 +143,7 @@ def reconstruct(scene: Scene, images: dict, weights: dict | None = None,
             raise ValueError("weights come with CameraMeasurement objects; do not pass them twice")
         images, weights = with_known_gains(images, gains), None
         settings = dataclasses.replace(settings or scene.reconstruction, estimate_gains=False)
-    from ..model.backends.assembled import cache_writes_after
+    from ..model.backends.assembled.cache import cache_writes_after
     with cache_writes_after():          # matrices assembled here go to the disk cache after the solve
         problem = build_problem(scene, images, weights, settings, backend, device, operators, bayer,
                                 allow_negative, arrays, relative, noise_weights, assembly_cache)

@@ -10,7 +10,7 @@ import scenes
 
 from flame_tomography.backend.cli.main import main
 from flame_tomography.backend.design import placement as P
-from flame_tomography.backend.model.backends.assembled import assembled_matrix
+from flame_tomography.backend.model.backends.assembled.cache import assembled_matrix
 from flame_tomography.backend.scene.scene import Scene, dumps_toml
 
 

@@ -1,4 +1,4 @@
-"""The assembled operator (backend/model/backends/assembled.py): the matrix equals the matrix-free operator,
+"""The assembled operator (backend/model/backends/assembled/): the matrix equals the matrix-free operator,
 the disk cache is keyed by everything the matrix depends on and survives a restart, and
 ``auto`` picks what its estimates say."""
 from __future__ import annotations
@@ -9,13 +9,35 @@ import os
 import subprocess
 import sys
 import threading
+from pathlib import Path
 
 import numpy as np
 import pytest
 import scenes
 
 from flame_tomography.backend.files import io
-from flame_tomography.backend.model.backends import assembled as asm
+from flame_tomography.backend.model.backends.assembled import cache as matrix_cache
+from flame_tomography.backend.model.backends.assembled import matrices
+from flame_tomography.backend.model.backends.assembled.cache import (
+    _WRITER,
+    IDLE_WRITER,
+    AssemblyCache,
+    assembled_matrix,
+    cache_writes_after,
+    clear_memory,
+    fingerprint,
+    wait_for_cache_writes,
+)
+from flame_tomography.backend.model.backends.assembled.choice import CACHED_RUNS, Rates, choose, device_key
+from flame_tomography.backend.model.backends.assembled.estimates import BUILD_BYTES_PER_NNZ, estimate_nnz, product_work
+from flame_tomography.backend.model.backends.assembled.matrices import (
+    CameraCells,
+    _canonical_csr,
+    _csr_from_parts,
+    assemble,
+)
+from flame_tomography.backend.model.backends.assembled.products import AssembledOperator
+from flame_tomography.backend.model.backends.assembled.threads import host_threads, thread_limit
 from flame_tomography.backend.scene.scene import Scene
 
 
@@ -61,7 +83,7 @@ def test_assembled_equals_matrix_free(name, basis, rng):
     y = rng.random(ref.image_shape)
     masks = [None, ref.subsets(3)[1], rng.random(ref.angular_shape) < 0.4]
     for cells in masks:
-        M = asm.assemble(ref, cells)
+        M = assemble(ref, cells)
         assert M.dtype == np.float32 and M.indices.dtype == np.int32 and M.indptr.dtype == np.int32
         assert M.shape == ref.shape
         fx, gy = ref.forward(x, cells=cells), ref.adjoint(y, cells=cells)
@@ -70,7 +92,7 @@ def test_assembled_equals_matrix_free(name, basis, rng):
         if mf is not None:
             assert _rel(M @ x.ravel(), mf.forward(x.astype(np.float32), cells=cells)) < 1e-5
             assert _rel(M.T @ y.ravel(), mf.adjoint(y.astype(np.float32), cells=cells)) < 1e-5
-    M64 = asm.assemble(ref, masks[1], dtype=np.float64)
+    M64 = assemble(ref, masks[1], dtype=np.float64)
     assert _rel(M64 @ x.ravel(), ref.forward(x, cells=masks[1])) < 1e-12
     assert _rel(M64.T @ y.ravel(), ref.adjoint(y, cells=masks[1])) < 1e-12
 
@@ -82,7 +104,7 @@ def test_assembled_matches_old_to_sparse():
     for name in sc.camera_names:
         A = sc.system_model(name, backend="numpy")
         old = A.to_sparse().toarray()
-        new = asm.assemble(A, dtype=np.float64).toarray()
+        new = assemble(A, dtype=np.float64).toarray()
         assert np.abs(new - old).max() <= 1e-12 * np.abs(old).max()
 
 
@@ -99,19 +121,19 @@ def test_nnz_estimate_within_ten_percent():
     cams = list(CAMERAS.values()) + ESTIMATE_CAMERAS
     sc = Scene.from_dict(scenes.scene(*(dict(c, name=f"c{i}") for i, c in enumerate(cams))))
     for cam in sc.cameras:
-        true = asm.assemble(asm.CameraCells(cam, sc.volume).model()).nnz      # not kept: no other test finds it
-        assert 0.9 < asm.estimate_nnz(cam, sc.volume) / true < 1.1, cam.name
+        true = assemble(CameraCells(cam, sc.volume).model()).nnz      # not kept: no other test finds it
+        assert 0.9 < estimate_nnz(cam, sc.volume) / true < 1.1, cam.name
 
 
 def test_camera_frame_nnz_estimate_within_ten_percent(monkeypatch):
     """... and of the camera-frame matrix a rotated camera is assembled through (its build memory)."""
     import scipy.sparse as sp
     sc = Scene.from_dict(scenes.scene(CAMERAS["single rotated"], CAMERAS["plenoptic rect, rotated"]))
-    estimates = {cam.name: asm.estimate_nnz(cam, sc.volume, camera_frame=True) for cam in sc.cameras}
-    monkeypatch.setattr(asm, "resampling_matrix", lambda rs: sp.identity(
+    estimates = {cam.name: estimate_nnz(cam, sc.volume, camera_frame=True) for cam in sc.cameras}
+    monkeypatch.setattr(matrices, "resampling_matrix", lambda rs: sp.identity(
         int(np.prod([g.n for g in rs.out_grid])), format="csr"))            # stop before the resampling
     for cam in sc.cameras:
-        true = asm.assemble(asm.CameraCells(cam, sc.volume).model()).nnz
+        true = assemble(CameraCells(cam, sc.volume).model()).nnz
         assert 0.9 < estimates[cam.name] / true < 1.1, cam.name
 
 
@@ -127,31 +149,31 @@ def test_cache_survives_a_restart(tmp_path):
     sc = _scene()
     cam, grid = sc.cameras[0], sc.volume
     info: dict = {}
-    M = asm.assembled_matrix(cam, grid, cache=tmp_path, info=info)
+    M = assembled_matrix(cam, grid, cache=tmp_path, info=info)
     assert info["source"] == "built"
-    asm.wait_for_cache_writes()                      # written on a background thread
+    wait_for_cache_writes()                      # written on a background thread
     assert [f.suffix for f in (tmp_path / "matrices").iterdir()] == [".csr"]
-    asm.clear_memory()
+    clear_memory()
     info = {}
-    M2 = asm.assembled_matrix(cam, grid, cache=tmp_path, info=info)
+    M2 = assembled_matrix(cam, grid, cache=tmp_path, info=info)
     assert info["source"] == "disk" and (M != M2).nnz == 0
     # a new process finds it too, without assembling
     code = ("import sys; sys.path.insert(0, 'tests'); import scenes;"
-            "from flame_tomography.backend import assembled as a;"
+            "from flame_tomography.backend.model.backends.assembled import cache as a;"
             "from flame_tomography.backend.scene.scene import Scene; a.assemble = None;"
             "c = scenes.single_lens(yaw=30.0, k=3, pixels=24); sc = Scene.from_dict(scenes.scene(c, shape=(8, 8, 8)));"
             f"i = {{}}; M = a.assembled_matrix(sc.cameras[0], sc.volume, cache={str(tmp_path)!r}, info=i);"
             "print(i['source'], M.nnz)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
-                         cwd=str(asm.Path(__file__).resolve().parents[2]))
+                         cwd=str(Path(__file__).resolve().parents[2]))
     assert out.stdout.split() == ["disk", str(M.nnz)]
 
 
 def test_cache_key_follows_every_input():
     sc = _scene()
     cam, grid = sc.cameras[0], sc.volume
-    base = asm.fingerprint(cam, grid)
-    assert asm.fingerprint(dataclasses.replace(cam, name="other"), grid) == base      # names do not matter
+    base = fingerprint(cam, grid)
+    assert fingerprint(dataclasses.replace(cam, name="other"), grid) == base      # names do not matter
     changed = [dataclasses.replace(cam, position=(cam.position[0] + 1e-6,) + tuple(cam.position[1:])),
                dataclasses.replace(cam, look_at=(0.0, 0.1, 0.0)), dataclasses.replace(cam, up=(0.1, 1.0, 0.0)),
                dataclasses.replace(cam, focal_length=cam.focal_length * 1.001),
@@ -162,17 +184,17 @@ def test_cache_key_follows_every_input():
         changed.append(dataclasses.replace(cam, model=dataclasses.replace(cam.model, **{field: value})))
     plen = Scene.from_dict(scenes.scene(scenes.plenoptic(k=2))).cameras[0]
     mla = plen.microlens_array
-    plen_keys = {asm.fingerprint(plen, grid)} | {
-        asm.fingerprint(dataclasses.replace(plen, microlens_array=dataclasses.replace(mla, **{f: v})), grid)
+    plen_keys = {fingerprint(plen, grid)} | {
+        fingerprint(dataclasses.replace(plen, microlens_array=dataclasses.replace(mla, **{f: v})), grid)
         for f, v in (("distance_from_lens", 111.0), ("distance_to_detector", 2.1), ("radius", 0.09),
                      ("focal_lengths", (2.8, 3.0)), ("pattern", "rect"), ("pitch", 0.21),
                      ("rotation", 0.01), ("offset", (0.0, 1e-4)))}
-    plen_keys.add(asm.fingerprint(dataclasses.replace(plen, detector_offset=(1e-4, 0.0)), grid))
+    plen_keys.add(fingerprint(dataclasses.replace(plen, detector_offset=(1e-4, 0.0)), grid))
     assert len(plen_keys) == 10
     grids = [dataclasses.replace(grid, shape=(8, 8, 9)), dataclasses.replace(grid, voxel_size=(4.0, 4.0, 4.1)),
              dataclasses.replace(grid, center=(0.0, 0.0, 0.5))]
-    keys = {base} | {asm.fingerprint(c, grid) for c in changed} | {asm.fingerprint(cam, g) for g in grids}
-    keys |= {asm.fingerprint(cam, grid, np.eye(3, dtype=bool))}
+    keys = {base} | {fingerprint(c, grid) for c in changed} | {fingerprint(cam, g) for g in grids}
+    keys |= {fingerprint(cam, grid, np.eye(3, dtype=bool))}
     assert len(keys) == 1 + len(changed) + len(grids) + 1
 
 
@@ -180,11 +202,11 @@ def test_cache_key_follows_every_input():
 def test_damaged_cache_file_is_rebuilt(tmp_path, damage):
     sc = _scene()
     cam, grid = sc.cameras[0], sc.volume
-    M = asm.assembled_matrix(cam, grid, cache=tmp_path)
-    asm.clear_memory()
-    key = asm.fingerprint(cam, grid)
-    path = asm.AssemblyCache.of(tmp_path).path(key)
-    asm.wait_for_cache_writes()
+    M = assembled_matrix(cam, grid, cache=tmp_path)
+    clear_memory()
+    key = fingerprint(cam, grid)
+    path = AssemblyCache.of(tmp_path).path(key)
+    wait_for_cache_writes()
     raw = path.read_bytes()
     if damage == "truncated":
         path.write_bytes(raw[: len(raw) // 2])
@@ -202,12 +224,12 @@ def test_damaged_cache_file_is_rebuilt(tmp_path, damage):
             for r in records:
                 np.save(fh, r)
     info: dict = {}
-    M2 = asm.assembled_matrix(cam, grid, cache=tmp_path, info=info)
+    M2 = assembled_matrix(cam, grid, cache=tmp_path, info=info)
     assert info["source"] == "built" and "cache_problem" in info
     assert (M != M2).nnz == 0
-    asm.clear_memory()
+    clear_memory()
     info = {}
-    asm.assembled_matrix(cam, grid, cache=tmp_path, info=info)
+    assembled_matrix(cam, grid, cache=tmp_path, info=info)
     assert info["source"] == "disk"                  # the rebuilt file replaced the damaged one
 
 
@@ -227,46 +249,46 @@ def test_cache_is_written_in_the_background_and_tidied(tmp_path, monkeypatch):
         release.wait(10)
         return atomic_write(path, write)
     monkeypatch.setattr(io, "atomic_write", slow)
-    M = asm.assembled_matrix(cam, grid, cache=tmp_path)
-    path = asm.AssemblyCache.of(tmp_path).path(asm.fingerprint(cam, grid))
+    M = assembled_matrix(cam, grid, cache=tmp_path)
+    path = AssemblyCache.of(tmp_path).path(fingerprint(cam, grid))
     assert not path.exists()                         # returned before its file is written
-    asm.clear_memory()
+    clear_memory()
     release.set()
     info: dict = {}
-    M2 = asm.assembled_matrix(cam, grid, cache=tmp_path, info=info)   # waits for the write, reads it
+    M2 = assembled_matrix(cam, grid, cache=tmp_path, info=info)   # waits for the write, reads it
     assert info["source"] == "disk" and (M != M2).nnz == 0
     assert sorted(f.name for f in folder.iterdir()) == sorted([path.name, fresh.name])
 
 
-@pytest.mark.skipif(not asm.IDLE_WRITER, reason="idle scheduling is Linux's")
+@pytest.mark.skipif(not IDLE_WRITER, reason="idle scheduling is Linux's")
 def test_cache_writer_runs_at_idle_priority(tmp_path):
     sc = _scene()
-    asm.assembled_matrix(sc.cameras[0], sc.volume, cache=tmp_path)
-    assert asm._WRITER[0].submit(os.sched_getscheduler, 0).result() == os.SCHED_IDLE
+    assembled_matrix(sc.cameras[0], sc.volume, cache=tmp_path)
+    assert _WRITER[0].submit(os.sched_getscheduler, 0).result() == os.SCHED_IDLE
     assert os.sched_getscheduler(0) != os.SCHED_IDLE          # not the caller's
 
 
 def test_cache_writes_wait_for_the_end_of_a_solve(tmp_path, monkeypatch):
-    monkeypatch.setattr(asm, "IDLE_WRITER", False)           # elsewhere than Linux: held
+    monkeypatch.setattr(matrix_cache, "IDLE_WRITER", False)           # elsewhere than Linux: held
     sc = _scene()
     cam, grid = sc.cameras[0], sc.volume
-    path = asm.AssemblyCache.of(tmp_path).path(asm.fingerprint(cam, grid))
-    with asm.cache_writes_after():
-        asm.assembled_matrix(cam, grid, cache=tmp_path)
-        asm.wait_for_cache_writes()                  # nothing is queued yet: the write is held
+    path = AssemblyCache.of(tmp_path).path(fingerprint(cam, grid))
+    with cache_writes_after():
+        assembled_matrix(cam, grid, cache=tmp_path)
+        wait_for_cache_writes()                  # nothing is queued yet: the write is held
         assert not path.exists()
-    asm.wait_for_cache_writes()
+    wait_for_cache_writes()
     assert path.is_file()
 
 
 def test_thread_limit_is_the_threads_own():
     seen = {}
-    with asm.thread_limit(1):
-        seen["inside"] = asm.host_threads()
-        t = threading.Thread(target=lambda: seen.setdefault("other thread", asm.host_threads()))
+    with thread_limit(1):
+        seen["inside"] = host_threads()
+        t = threading.Thread(target=lambda: seen.setdefault("other thread", host_threads()))
         t.start()
         t.join()
-    assert seen["inside"] == 1 and seen["other thread"] == asm.host_threads()
+    assert seen["inside"] == 1 and seen["other thread"] == host_threads()
 
 
 def test_cameras_assembled_side_by_side_keep_the_scene_order(tmp_path):
@@ -278,40 +300,40 @@ def test_cameras_assembled_side_by_side_keep_the_scene_order(tmp_path):
     assert list(ops) == sc.camera_names
     x = np.random.default_rng(1).random(sc.volume.shape).astype(np.float32)
     for name, op in ops.items():
-        alone = asm.assemble(sc.system_model(name, backend="numpy"))
+        alone = assemble(sc.system_model(name, backend="numpy"))
         assert np.array_equal(op.forward(x).ravel(), alone @ x.ravel())
 
 
 # -- the automatic choice ---------------------------------------------------------------
 
-RATES = asm.Rates({"single_lens": 2e-9, "plenoptic": 2e-9}, 4e-9, None, {"single_lens": 1e-6, "plenoptic": 5e-7})
+RATES = Rates({"single_lens": 2e-9, "plenoptic": 2e-9}, 4e-9, None, {"single_lens": 1e-6, "plenoptic": 5e-7})
 
 
 def test_auto_picks_what_the_estimates_say(tmp_path):
     sc = Scene.from_dict(scenes.scene(scenes.plenoptic(k=4), scenes.single_lens(yaw=30.0, k=4)))
     for cam in sc.cameras:
-        small = asm.choose(cam, sc.volume, 200, cache=tmp_path, rates=RATES, host_bytes=8e9)
+        small = choose(cam, sc.volume, 200, cache=tmp_path, rates=RATES, host_bytes=8e9)
         assert small.backend == "assembled" and "assembly" in small.reason
         assert small.seconds_assembled < small.seconds_matrix_free
-        nnz = asm.estimate_nnz(cam, sc.volume)
-        tight = asm.choose(cam, sc.volume, 200, cache=tmp_path, rates=RATES,
-                           host_bytes=asm.BUILD_BYTES_PER_NNZ * nnz)       # the matrix does not fit
+        nnz = estimate_nnz(cam, sc.volume)
+        tight = choose(cam, sc.volume, 200, cache=tmp_path, rates=RATES,
+                       host_bytes=BUILD_BYTES_PER_NNZ * nnz)       # the matrix does not fit
         assert tight.backend == "opencl" and "host memory" in tight.reason
         slow_csr = dataclasses.replace(RATES, csr_s_per_nnz=1.0)
-        assert asm.choose(cam, sc.volume, 200, cache=tmp_path, rates=slow_csr, host_bytes=8e9).backend == "opencl"
+        assert choose(cam, sc.volume, 200, cache=tmp_path, rates=slow_csr, host_bytes=8e9).backend == "opencl"
         slow_build = dataclasses.replace(RATES, assembly_s_per_nnz={cam.kind: 1e-3})
-        one = asm.choose(cam, sc.volume, 1, cache=tmp_path, rates=slow_build, host_bytes=8e9)
+        one = choose(cam, sc.volume, 1, cache=tmp_path, rates=slow_build, host_bytes=8e9)
         assert one.backend == "opencl"               # one product does not pay for a slow assembly
-        asm.assembled_matrix(cam, sc.volume, cache=tmp_path)
-        cached = asm.choose(cam, sc.volume, 1, cache=tmp_path, rates=slow_build, host_bytes=8e9)
+        assembled_matrix(cam, sc.volume, cache=tmp_path)
+        cached = choose(cam, sc.volume, 1, cache=tmp_path, rates=slow_build, host_bytes=8e9)
         assert cached.backend == "assembled" and "cache" in cached.reason
 
 
 def _paying_off_in(runs: float, cam, grid, products=50):
     """Rates under which the camera's assembly costs ``runs`` times its matrix-free products
     (host products free)."""
-    nnz, t_mf = asm.estimate_nnz(cam, grid), products * 2e-9 * asm.product_work(cam, grid)
-    return asm.Rates({cam.kind: 2e-9}, 1e-15, None, {cam.kind: runs * t_mf / nnz}, True)
+    nnz, t_mf = estimate_nnz(cam, grid), products * 2e-9 * product_work(cam, grid)
+    return Rates({cam.kind: 2e-9}, 1e-15, None, {cam.kind: runs * t_mf / nnz}, True)
 
 
 def test_auto_shares_the_assembly_among_the_runs_a_cached_matrix_serves(tmp_path):
@@ -320,20 +342,20 @@ def test_auto_shares_the_assembly_among_the_runs_a_cached_matrix_serves(tmp_path
     sc = Scene.from_dict(scenes.scene(scenes.plenoptic(k=3), scenes.single_lens(yaw=30.0, k=3)))
     for cam in sc.cameras:
         rates = _paying_off_in(2.0, cam, sc.volume)
-        shared = asm.choose(cam, sc.volume, 50, cache=tmp_path, rates=rates, host_bytes=8e9)
+        shared = choose(cam, sc.volume, 50, cache=tmp_path, rates=rates, host_bytes=8e9)
         assert shared.backend == "assembled", shared.reason
-        assert f"shared by the {asm.CACHED_RUNS} runs" in shared.reason
-        whole = asm.choose(cam, sc.volume, 50, cache=False, rates=rates, host_bytes=8e9)
+        assert f"shared by the {CACHED_RUNS} runs" in shared.reason
+        whole = choose(cam, sc.volume, 50, cache=False, rates=rates, host_bytes=8e9)
         assert whole.backend == "opencl" and "counted whole (cache off)" in whole.reason
         assert whole.seconds_assembled > shared.seconds_assembled
-        slow = _paying_off_in(asm.CACHED_RUNS + 1.0, cam, sc.volume)       # not even over the cached runs
-        assert asm.choose(cam, sc.volume, 50, cache=tmp_path, rates=slow, host_bytes=8e9).backend == "opencl"
+        slow = _paying_off_in(CACHED_RUNS + 1.0, cam, sc.volume)       # not even over the cached runs
+        assert choose(cam, sc.volume, 50, cache=tmp_path, rates=slow, host_bytes=8e9).backend == "opencl"
     if os.geteuid() != 0:                         # root writes anywhere
         locked = tmp_path / "locked"
         locked.mkdir(mode=0o500)
         try:
-            ch = asm.choose(sc.cameras[1], sc.volume, 50, cache=locked, rates=_paying_off_in(2.0, sc.cameras[1],
-                            sc.volume), host_bytes=8e9)
+            ch = choose(sc.cameras[1], sc.volume, 50, cache=locked, rates=_paying_off_in(2.0, sc.cameras[1],
+                        sc.volume), host_bytes=8e9)
             assert ch.backend == "opencl" and "cache not writable" in ch.reason
         finally:
             locked.chmod(0o700)
@@ -358,34 +380,34 @@ def test_auto_measures_the_rates_of_this_machine(tmp_path, monkeypatch):
 
     monkeypatch.setattr(opencl_model, "choose_device", no_device)
     monkeypatch.setattr(system, "SystemModel", host_only)
-    key = asm.device_key(None)
+    key = device_key(None)
     assert key.endswith("no-opencl")
     measured = []
-    real_measure = asm.Rates.measure
-    monkeypatch.setattr(asm.Rates, "measure", staticmethod(lambda device=None: measured.append(1)
+    real_measure = Rates.measure
+    monkeypatch.setattr(Rates, "measure", staticmethod(lambda device=None: measured.append(1)
                                                            or real_measure(device)))
     sc = Scene.from_dict(scenes.scene(scenes.single_lens(yaw=30.0, k=3, pixels=24), shape=(8, 8, 8)))
-    ch = asm.choose(sc.cameras[0], sc.volume, 50, cache=tmp_path, host_bytes=8e9)
+    ch = choose(sc.cameras[0], sc.volume, 50, cache=tmp_path, host_bytes=8e9)
     assert measured == [1] and ch.backend == "assembled" and ch.seconds_matrix_free == float("inf")
     kept = json.loads((tmp_path / "rates.json").read_text())[key]
     assert kept["mf_s_per_unit"]["single_lens"] == float("inf") and kept["device_csr_s_per_nnz"] is None
     assert kept["csr_s_per_nnz"] > 0 and all(r > 0 for r in kept["assembly_s_per_nnz"].values())
-    asm.choose(sc.cameras[0], sc.volume, 50, cache=tmp_path, host_bytes=8e9)
+    choose(sc.cameras[0], sc.volume, 50, cache=tmp_path, host_bytes=8e9)
     assert measured == [1]                        # read back, not measured again
 
 
 def test_rates_are_measured_once_and_kept(tmp_path, monkeypatch):
     calls = []
-    monkeypatch.setattr(asm.Rates, "measure", staticmethod(lambda device=None: calls.append(1) or RATES))
-    a = asm.Rates.for_device(None, tmp_path)
-    b = asm.Rates.for_device(None, tmp_path)
+    monkeypatch.setattr(Rates, "measure", staticmethod(lambda device=None: calls.append(1) or RATES))
+    a = Rates.for_device(None, tmp_path)
+    b = Rates.for_device(None, tmp_path)
     assert calls == [1] and (tmp_path / "rates.json").is_file()
     assert b.measured and b.csr_s_per_nnz == a.csr_s_per_nnz
 
 
 def test_build_operators_auto_reports_each_choice(tmp_path, monkeypatch):
     from flame_tomography.backend.solver import build_operators
-    monkeypatch.setattr(asm.Rates, "for_device", staticmethod(lambda device=None, cache=None, measure=True: RATES))
+    monkeypatch.setattr(Rates, "for_device", staticmethod(lambda device=None, cache=None, measure=True: RATES))
     sc = Scene.from_dict(scenes.scene(scenes.single_lens(yaw=30.0, k=3, pixels=24), shape=(8, 8, 8)))
     ops = build_operators(sc, backend="auto", cache=tmp_path, iterations=50)
     ch = ops["cam"].choice
@@ -401,9 +423,9 @@ def test_device_products_equal_host(rng):
     sc = Scene.from_dict(scenes.scene(scenes.plenoptic(k=3), scenes.single_lens(yaw=30.0, k=3)))
     for cam in sc.cameras:
         A = sc.system_model(cam.name)
-        M = asm.assembled_matrix(cam, sc.volume, cache=False)
-        host = asm.AssembledOperator(M, A.image_shape, A.volume_shape)
-        dev = asm.AssembledOperator(M, A.image_shape, A.volume_shape, queue=A.queue)
+        M = assembled_matrix(cam, sc.volume, cache=False)
+        host = AssembledOperator(M, A.image_shape, A.volume_shape)
+        dev = AssembledOperator(M, A.image_shape, A.volume_shape, queue=A.queue)
         x = rng.random(A.volume_shape).astype(np.float32)
         y = rng.random(A.image_shape).astype(np.float32)
         assert _rel(dev.forward(cla.to_device(A.queue, x)).get(), host.forward(x)) < 1e-6
@@ -435,7 +457,7 @@ def test_host_product_on_several_threads_is_bit_identical():
     adjoint equals ``M.T @ y`` to float32 rounding."""
     import scipy.sparse as sp
 
-    from flame_tomography.backend.model.backends.assembled import HostCSR
+    from flame_tomography.backend.model.backends.assembled.products import HostCSR
     rng = np.random.default_rng(3)
     M = sp.random(5000, 3000, density=0.08, format="csr", random_state=rng, dtype=np.float32)
     x = rng.standard_normal(3000).astype(np.float32)
@@ -463,13 +485,13 @@ def test_assembly_is_the_same_on_any_number_of_threads(name, monkeypatch, rng):
     batch and block, and equal to the matrix-free reference."""
     sc = Scene.from_dict(scenes.scene(CAMERAS[name], shape=(9, 8, 10)))
     ref = sc.system_model("cam" if "single" in name else "plen", backend="numpy")
-    whole = asm.assemble(ref)
-    monkeypatch.setattr(asm, "LENSLET_BATCH_FLOATS", 1)          # one lenslet per batch
-    monkeypatch.setattr(asm, "CSR_BLOCK_TRIPLETS", 300)
+    whole = assemble(ref)
+    monkeypatch.setattr(matrices, "LENSLET_BATCH_FLOATS", 1)          # one lenslet per batch
+    monkeypatch.setattr(matrices, "CSR_BLOCK_TRIPLETS", 300)
     built = {}
     for threads in ("1", "3"):
         monkeypatch.setenv("FLAME_TOMOGRAPHY_THREADS", threads)
-        built[threads] = asm.assemble(ref)
+        built[threads] = assemble(ref)
     one, many = built["1"], built["3"]
     assert many.has_canonical_format and one.nnz == many.nnz
     assert np.array_equal(one.indptr, many.indptr) and np.array_equal(one.indices, many.indices)
@@ -490,12 +512,12 @@ def test_csr_from_parts_equals_scipy(monkeypatch):
         n = int(rng.integers(0, 400))
         r = rng.integers(lo, min(700, lo + 80), n).astype(np.int32)
         parts.append((rng.integers(1, 9, n).astype(np.float32), r, rng.integers(0, 90, n).astype(np.int32)))
-    monkeypatch.setattr(asm, "CSR_BLOCK_TRIPLETS", 200)
-    M = asm._csr_from_parts(parts, shape, np.float32)
+    monkeypatch.setattr(matrices, "CSR_BLOCK_TRIPLETS", 200)
+    M = _csr_from_parts(parts, shape, np.float32)
     v, r, c = (np.concatenate(a) for a in zip(*parts))
     S = sp.coo_matrix((v, (r, c)), shape=shape).tocsr()
     S.sum_duplicates()
     assert np.array_equal(M.indptr, S.indptr) and np.array_equal(M.indices, S.indices)
     assert np.array_equal(M.data, S.data)
-    C = asm._canonical_csr(v, r, c, shape)
+    C = _canonical_csr(v, r, c, shape)
     assert np.array_equal(C.indices, S.indices) and np.array_equal(C.data, S.data)

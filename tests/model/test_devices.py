@@ -186,22 +186,23 @@ def test_simulate_without_a_working_device_runs_on_the_host(tmp_path):
 def test_a_slow_host_assembly_is_announced_before_it_starts(monkeypatch, tmp_path):
     """On the host path a matrix whose assembly would take minutes is said before any work,
     with the estimate and the fix; a fast one is not."""
-    from flame_tomography.backend.model.backends import assembled as asm
+    from flame_tomography.backend.model.backends.assembled.choice import DEFAULT_RATES, Rates
+    from flame_tomography.backend.model.backends.assembled.estimates import estimate_nnz
     from flame_tomography.backend.model.resources import check_model
     monkeypatch.setenv("FLAME_TOMOGRAPHY_CACHE", str(tmp_path))
     monkeypatch.setenv(ocl.FAIL_BUILDS_ENV, "all")
     sc = Scene.from_dict(scenes.scene(scenes.plenoptic("p")))
-    nnz = asm.estimate_nnz(sc.cameras[0], sc.volume)
+    nnz = estimate_nnz(sc.cameras[0], sc.volume)
 
     def rates(seconds_per_nnz):
-        r = asm.Rates(**asm.DEFAULT_RATES)
+        r = Rates(**DEFAULT_RATES)
         r.assembly_s_per_nnz = {"plenoptic": seconds_per_nnz, "single_lens": seconds_per_nnz}
         return r
-    monkeypatch.setattr(asm.Rates, "for_device", staticmethod(lambda *a, **k: rates(600.0 / nnz)))
+    monkeypatch.setattr(Rates, "for_device", staticmethod(lambda *a, **k: rates(600.0 / nnz)))
     with pytest.warns(ocl.DeviceWarning, match=r"camera\[p\]: on the host its matrix .* takes about 10 min"):
         est = check_model(sc.cameras[0], sc.volume, "opencl")
     assert est.host_parts["assembled matrix"] > 0
-    monkeypatch.setattr(asm.Rates, "for_device", staticmethod(lambda *a, **k: rates(1.0 / nnz)))
+    monkeypatch.setattr(Rates, "for_device", staticmethod(lambda *a, **k: rates(1.0 / nnz)))
     with warnings.catch_warnings():
         warnings.filterwarnings("error", message=".*takes about")
         check_model(sc.cameras[0], sc.volume, "opencl")

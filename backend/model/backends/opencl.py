@@ -158,7 +158,7 @@ def _probe_key(dev) -> str:
 
 
 def _probe_file() -> Path:
-    from .assembled import default_cache_dir
+    from .assembled.cache import default_cache_dir
     return default_cache_dir() / "devices.json"
 
 
@@ -233,10 +233,10 @@ def _build_programs(dev) -> None:
     binary cache serves the real runs), and one kernel launched."""
     cl = _cl()
     from ...solver.arrays import _solver_kernels
-    from .assembled import _spmv_kernels
+    from .assembled.products import spmv_kernels
     dc = device_context(dev)
     _solver_kernels(cl, dc.context, bool(dev.double_fp_config))
-    _spmv_kernels(dc.context)
+    spmv_kernels(dc.context)
     x = dc.upload(np.arange(64, dtype=np.float32).reshape(4, 4, 4))
     y = dc.empty((4, 4, 4))
     dc.launch("permute3", (4, 4, 4), x, y, 4, 4, 0, 1, 4, 16, 1)       # a transpose of axes 0 and 2
@@ -251,12 +251,11 @@ TIMED_CAMERA = "single"
 def product_seconds(device, repeats: int = 3) -> float:
     """Best time of one forward plus adjoint of the timing camera on ``device`` (an OpenCL
     device, or ``HOST`` for the host path's assembled matrix, its assembly not counted)."""
-    from ...scene.scene import Scene
     from ..system import SystemModel
-    from .assembled import _probe_scene
-    scene = Scene.from_dict(_probe_scene())
-    camera = scene.camera(TIMED_CAMERA)
-    A = SystemModel(camera, scene.volume, device=device, check_memory=False)
+    from .assembled.choice import probe_setup
+    cameras, grid = probe_setup()
+    camera = next(c for c in cameras if c.name == TIMED_CAMERA)
+    A = SystemModel(camera, grid, device=device, check_memory=False)
     rng = np.random.default_rng(0)
     x = rng.random(A.volume_shape).astype(np.float32)
     y = rng.random(A.image_shape).astype(np.float32)
