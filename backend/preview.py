@@ -21,10 +21,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .files.io import read_volume
 from .model.backends.assembled.cache import fingerprint
 from .model.resources import check_cameras
-from .model.volume import phantom
+from .model.volume import phantom, read_volume_on_grid
 from .progress import Progress
 from .scene.scene import Scene
 from .simulate import Noise, camera_image, camera_model
@@ -69,7 +68,7 @@ class PreviewSession:
                 st = path.stat()
                 key["file"] = [str(path), st.st_size, st.st_mtime_ns]
             except OSError:
-                key["file"] = [str(path)]              # read_volume names what is wrong
+                key["file"] = [str(path)]              # read_volume_on_grid names what is wrong
         return json.dumps(key, sort_keys=True, default=str)
 
     def volume(self, scene: Scene) -> tuple[str, np.ndarray]:
@@ -78,7 +77,7 @@ class PreviewSession:
         if self._volume is None or self._volume[0] != key:
             grid = scene.volume
             if scene.phantom.file:
-                x = read_volume(scene.resolve(scene.phantom.file), grid, refine=True)
+                x = read_volume_on_grid(scene.resolve(scene.phantom.file), grid, refine=True)
                 f = x.shape[0] // grid.shape[0]
                 if f > 1:                              # the finer file averaged over each voxel
                     nx, ny, nz = grid.shape

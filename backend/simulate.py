@@ -10,10 +10,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .files.io import FileFormatError, read_volume, write_image, write_json
+from .files.io import FileFormatError, write_image, write_json
 from .files.output_set import OutputSet
 from .model.resources import check_cameras, check_phantom
-from .model.volume import VolumeGrid, phantom
+from .model.volume import VolumeGrid, phantom, read_volume_on_grid
 from .progress import Progress
 from .scene.scene import Scene, SceneError
 
@@ -77,11 +77,11 @@ FLOAT32_MAX = float(np.finfo(np.float32).max)
 def source_volume(scene: Scene, volume_file=None) -> tuple[np.ndarray, VolumeGrid]:
     """The volume to image and its grid: a file on the scene's grid or an integer
     refinement of it (a finer grid over the same box; a .npy by its shape, a .vdb by its
-    transform, see ``io.read_volume``) or the scene's phantom."""
+    transform, see ``model.volume.read_volume_on_grid``) or the scene's phantom."""
     if volume_file is None and scene.phantom.file:
         volume_file = scene.resolve(scene.phantom.file)
     if volume_file is not None:
-        x = read_volume(volume_file, scene.volume, refine=True)
+        x = read_volume_on_grid(volume_file, scene.volume, refine=True)
         factor = x.shape[0] // scene.volume.shape[0]
         if x.max() <= 0:
             raise FileFormatError(f"{volume_file}: the volume is empty (no positive voxel)")

@@ -8,7 +8,6 @@ import os
 import sys
 import tempfile
 import threading
-import warnings
 from pathlib import Path
 from typing import Any
 
@@ -413,7 +412,7 @@ class FileFormatWarning(UserWarning):
 SCALAR_GRID_TYPES = {"float": np.float32, "double": np.float64}
 
 
-def _vdb_block(path, grid_name: str | None = None):
+def read_vdb_block(path, grid_name: str | None = None):
     """(active block, centre of its first voxel, voxel size) of a scalar grid of a .vdb
     file (the named one, else the first), its transform checked to be axis aligned."""
     vdb = openvdb_module()
@@ -467,33 +466,31 @@ def _vdb_block(path, grid_name: str | None = None):
 
 def read_vdb(path, grid_name: str | None = None):
     """(array, voxel_size, center) of the active bounding box of a float grid (the named
-    one, else the first): the grid as stored, not placed on a scene grid (``read_volume``
-    with a ``grid`` does that)."""
-    arr, first, voxel = _vdb_block(path, grid_name)
+    one, else the first): the grid as stored, not placed on a scene grid
+    (``model.volume.read_volume_on_grid`` places it)."""
+    arr, first, voxel = read_vdb_block(path, grid_name)
     center = first + (np.asarray(arr.shape) - 1) / 2.0 * voxel
     return arr, tuple(voxel), tuple(center)
 
 
-def read_volume(path, grid=None, refine: bool = False) -> np.ndarray:
-    """A volume file (.npy or .vdb) as float64, checked: real finite numbers, 3-D, non-empty.
-
-    With ``grid`` (a ``VolumeGrid``) the result is a volume on it, or with ``refine`` on
-    ``grid.refined(f)`` for an integer ``f`` (the caller reads ``f`` from the shape): a
-    .npy by its shape, a .vdb by its transform, its active region placed in the box
-    (resampled conservatively, with a ``FileFormatWarning``, when its voxels are not
-    those of the grid; refused when it reaches outside the box).  Without ``grid`` a
-    .vdb gives its active block."""
+def read_volume(path) -> np.ndarray:
+    """A volume file (.npy or .vdb) as float64, checked: real finite numbers, 3-D, non-empty;
+    a .vdb gives its active block (``model.volume.read_volume_on_grid`` places a file on a
+    scene's grid)."""
     path = _regular_file(Path(path), "volume file")
     suffix = path.suffix.lower()
     if suffix == ".npy":
         arr = _read_npy(path)
     elif suffix == ".vdb":
-        if grid is None:
-            arr = read_vdb(path)[0]
-        else:
-            arr = _vdb_on_grid(path, grid, refine)
+        arr = read_vdb(path)[0]
     else:
         raise FileFormatError(f"{path}: unsupported volume extension; use .npy or .vdb")
+    return checked_volume(path, arr)
+
+
+def checked_volume(path, arr: np.ndarray) -> np.ndarray:
+    """``arr``, the volume read from ``path``, as float64 if it is a non-empty 3-D array of real
+    finite numbers, else a ``FileFormatError`` naming ``path`` and what is wrong."""
     if arr.ndim != 3 or arr.size == 0:
         raise FileFormatError(f"{path}: expected a non-empty 3-D array, got shape {arr.shape}")
     if np.iscomplexobj(arr):
@@ -508,8 +505,6 @@ def read_volume(path, grid=None, refine: bool = False) -> np.ndarray:
     if bad.any():
         idx = tuple(int(i) for i in np.argwhere(bad)[0])
         raise FileFormatError(f"{path}: {int(bad.sum())} NaN/inf voxel(s), first at index {idx}")
-    if grid is not None and suffix == ".npy":
-        _check_npy_shape(path, arr.shape, grid, refine)
     return arr
 
 
@@ -532,8 +527,10 @@ def _read_npy(path: Path) -> np.ndarray:
         raise FileFormatError(f"{path}: not a readable .npy file ({e})") from None
 
 
-def _check_npy_shape(path: Path, shape, grid, refine: bool):
-    base = np.asarray(grid.shape)
+def check_volume_shape(path, shape, grid_shape, refine: bool = False):
+    """A ``FileFormatError`` unless a volume of ``shape`` read from ``path`` is one of a grid
+    of ``grid_shape`` voxels, or with ``refine`` of an integer refinement of that grid."""
+    base = np.asarray(grid_shape)
     ratio = np.asarray(shape) / base
     factor = int(round(float(ratio[0])))
     if factor == 1 and np.allclose(ratio, 1):
@@ -544,25 +541,6 @@ def _check_npy_shape(path: Path, shape, grid, refine: bool):
         raise FileFormatError(f"{path}: shape {tuple(shape)} is neither [volume].shape {tuple(base)} "
                               f"nor an integer multiple of it")
     raise FileFormatError(f"{path}: shape {tuple(shape)} is not [volume].shape {tuple(base)}")
-
-
-def _vdb_on_grid(path: Path, grid, refine: bool) -> np.ndarray:
-    from ..model.volume import GridMismatch, place_block
-    block, first, voxel = _vdb_block(path)
-    if not np.isfinite(block).all():                 # before any arithmetic on it
-        bad = np.argwhere(~np.isfinite(block))
-        raise FileFormatError(f"{path}: {len(bad)} NaN/inf voxel(s) in its active region")
-    try:
-        arr, target, resampled = place_block(block, first, voxel, grid, refine=refine)
-    except GridMismatch as e:
-        raise FileFormatError(f"{path}: {e}") from None
-    if resampled:
-        warnings.warn(f"{path}: voxel size {voxel.tolist()} mm, first voxel centre {np.round(first, 6).tolist()} mm "
-                      f"is not on the scene's grid (voxel size {list(grid.voxel_size)} mm, centre "
-                      f"{list(grid.center)} mm); resampled conservatively onto {list(target.shape)} voxels of "
-                      f"{list(target.voxel_size)} mm (box averages, total emission kept)",
-                      FileFormatWarning, stacklevel=3)
-    return arr
 
 
 def write_json(path, data):

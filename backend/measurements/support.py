@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from ..files.io import FileFormatError, read_volume
+from ..model.volume import read_volume_on_grid
 from ..scene.scene import SceneError
 from ..scene.schema import SUPPORT_WORDS
 from .noise import dilate, estimate_noise, lit_pixels
@@ -134,7 +135,7 @@ def file_support(scene, value: str) -> np.ndarray:
         raise SupportError(f"{where}: {str(path)!r} {what}; give a .npy or .vdb volume of the grid's shape "
                            f"{list(grid.shape)}, or support = \"auto\" or \"none\"")
     try:
-        vol = read_volume(path, grid if str(path).lower().endswith(".vdb") else None)
+        vol = read_volume_on_grid(path, grid) if str(path).lower().endswith(".vdb") else read_volume(path)
     except FileFormatError as e:
         raise SupportError(f"{where}: {e}") from None
     if tuple(vol.shape) != tuple(grid.shape):

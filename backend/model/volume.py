@@ -1,11 +1,22 @@
-"""The voxel volume (pillbox voxels, paper eq. 16) and analytic phantoms."""
+"""The voxel volume (pillbox voxels, paper eq. 16), volume files placed on it, and analytic
+phantoms."""
 from __future__ import annotations
 
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
+from ..files.io import (
+    FileFormatError,
+    FileFormatWarning,
+    check_volume_shape,
+    checked_volume,
+    read_vdb_block,
+    read_volume,
+)
 from .lightfield import Grid1D
 
 
@@ -137,6 +148,33 @@ def _placed(block: np.ndarray, start: np.ndarray, target: VolumeGrid) -> np.ndar
         src.append(slice(c_lo - lo, c_hi - lo))
     out[tuple(dst)] = block[tuple(src)]
     return out
+
+
+def read_volume_on_grid(path, grid: VolumeGrid, refine: bool = False) -> np.ndarray:
+    """A volume file (.npy or .vdb) as float64 on ``grid``, or with ``refine`` on
+    ``grid.refined(f)`` for an integer ``f`` (the caller reads ``f`` from the shape): a .npy
+    by its shape, a .vdb by its transform, its active region placed in the box (resampled
+    conservatively, with a ``FileFormatWarning``, when its voxels are not those of the grid;
+    refused when it reaches outside the box).  Checked as ``files.io.read_volume`` checks."""
+    if Path(path).suffix.lower() != ".vdb":
+        arr = read_volume(path)
+        check_volume_shape(path, arr.shape, grid.shape, refine)
+        return arr
+    block, first, voxel = read_vdb_block(path)
+    if not np.isfinite(block).all():                 # before any arithmetic on it
+        bad = np.argwhere(~np.isfinite(block))
+        raise FileFormatError(f"{path}: {len(bad)} NaN/inf voxel(s) in its active region")
+    try:
+        arr, target, resampled = place_block(block, first, voxel, grid, refine=refine)
+    except GridMismatch as e:
+        raise FileFormatError(f"{path}: {e}") from None
+    if resampled:
+        warnings.warn(f"{path}: voxel size {voxel.tolist()} mm, first voxel centre {np.round(first, 6).tolist()} mm "
+                      f"is not on the scene's grid (voxel size {list(grid.voxel_size)} mm, centre "
+                      f"{list(grid.center)} mm); resampled conservatively onto {list(target.shape)} voxels of "
+                      f"{list(target.voxel_size)} mm (box averages, total emission kept)",
+                      FileFormatWarning, stacklevel=2)
+    return checked_volume(path, arr)
 
 
 # --------------------------------------------------------------------------

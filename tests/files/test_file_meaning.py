@@ -1,4 +1,4 @@
-"""Files read by their meaning (issue 9, cases 2, 3, 7, 8): VDB grids by their transform,
+"""Files read by their meaning: VDB grids by their transform,
 images by channel, scene and volume files that are not what they claim to be."""
 import warnings
 
@@ -18,7 +18,7 @@ from flame_tomography.backend.files.io import (
     write_vdb,
 )
 from flame_tomography.backend.measurements.images import MeasurementError, load_measurements, prepare
-from flame_tomography.backend.model.volume import VolumeGrid, downsample
+from flame_tomography.backend.model.volume import VolumeGrid, downsample, read_volume_on_grid
 from flame_tomography.backend.simulate import simulate, source_volume
 
 VDB = openvdb_module()
@@ -47,7 +47,7 @@ def small_scene(shape=(16, 16, 16), voxel=6.25, **measurement):
     return d
 
 
-# -- VDB grids by their transform (case 2) -------------------------------------------------
+# -- VDB grids by their transform -------------------------------------------------
 
 @needs_openvdb
 def test_vdb_block_of_a_larger_grid_images_like_the_npy(tmp_path):
@@ -59,7 +59,7 @@ def test_vdb_block_of_a_larger_grid_images_like_the_npy(tmp_path):
     np.save(tmp_path / "x.npy", x)
     first = -(16 - 1) / 2 * 6.25
     vdb_file(tmp_path / "x.vdb", x, (6.25,) * 3, (first,) * 3)
-    placed = read_volume(tmp_path / "x.vdb", sc.volume)
+    placed = read_volume_on_grid(tmp_path / "x.vdb", sc.volume)
     np.testing.assert_array_equal(placed, x.astype(np.float64))
     from_vdb, _ = simulate(sc, tmp_path / "x.vdb", backend="numpy")
     from_npy, _ = simulate(sc, tmp_path / "x.npy", backend="numpy")
@@ -76,7 +76,7 @@ def test_own_vdb_with_zero_borders_round_trips_to_the_npy(tmp_path):
     x = np.zeros((6, 6, 6), np.float32)
     x[1:5, :, 1:5] = np.random.default_rng(1).random((4, 6, 4)) + 0.1
     assert write_vdb(tmp_path / "own.vdb", x, sc.volume.voxel_size, sc.volume.center)
-    np.testing.assert_array_equal(read_volume(tmp_path / "own.vdb", sc.volume), x.astype(np.float64))
+    np.testing.assert_array_equal(read_volume_on_grid(tmp_path / "own.vdb", sc.volume), x.astype(np.float64))
     vol, grid = source_volume(sc, tmp_path / "own.vdb")
     assert grid == sc.volume
     np.testing.assert_array_equal(vol, x.astype(np.float64))
@@ -91,9 +91,9 @@ def test_vdb_on_a_refined_grid_and_resampled_onto_the_scene_grid(tmp_path):
     vdb_file(tmp_path / "fine.vdb", fine, (1.0,) * 3, (-3.5,) * 3)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        np.testing.assert_array_equal(read_volume(tmp_path / "fine.vdb", grid, refine=True), fine)
+        np.testing.assert_array_equal(read_volume_on_grid(tmp_path / "fine.vdb", grid, refine=True), fine)
     with pytest.warns(FileFormatWarning, match=r"fine\.vdb: voxel size \[1\.0, 1\.0, 1\.0\].*resampled conservatively"):
-        coarse = read_volume(tmp_path / "fine.vdb", grid)
+        coarse = read_volume_on_grid(tmp_path / "fine.vdb", grid)
     np.testing.assert_allclose(coarse, downsample(fine.astype(np.float64), 2), rtol=1e-12)
 
 
@@ -103,7 +103,7 @@ def test_misaligned_vdb_is_resampled_keeping_the_total(tmp_path):
     block = np.random.default_rng(3).random((4, 5, 3)).astype(np.float32) + 0.2
     vdb_file(tmp_path / "shift.vdb", block, (0.75, 0.75, 0.75), (-1.3, -2.0, 0.4))
     with pytest.warns(FileFormatWarning, match="resampled conservatively onto"):
-        x = read_volume(tmp_path / "shift.vdb", grid)
+        x = read_volume_on_grid(tmp_path / "shift.vdb", grid)
     assert x.shape == (8, 8, 8) and x.min() >= 0
     np.testing.assert_allclose(x.sum() * 1.0, block.astype(np.float64).sum() * 0.75 ** 3, rtol=1e-10)
 
@@ -115,18 +115,18 @@ def test_vdb_reaching_outside_the_box_rotated_or_not_a_fog_volume_is_refused(tmp
     vdb_file(tmp_path / "out.vdb", block, (2.0,) * 3, (-1.0, -3.0, -3.0))      # one voxel too far in +x
     with pytest.raises(FileFormatError, match=r"out\.vdb: its non-zero voxels span \[-2, 6\].*beyond the "
                                               r"scene's volume box \[-4, 4\]"):
-        read_volume(tmp_path / "out.vdb", grid)
+        read_volume_on_grid(tmp_path / "out.vdb", grid)
     rotated = VDB.createLinearTransform(2.0)
     rotated.preRotate(0.3, VDB.Axis.Z)
     vdb_file(tmp_path / "rot.vdb", block, None, None, transform=rotated)
     with pytest.raises(FileFormatError, match=r"rot\.vdb: grid 'density' is rotated, sheared or mirrored"):
-        read_volume(tmp_path / "rot.vdb", grid)
+        read_volume_on_grid(tmp_path / "rot.vdb", grid)
     vdb_file(tmp_path / "ls.vdb", block, (2.0,) * 3, (-3.0,) * 3, background=3.0)
     with pytest.raises(FileFormatError, match=r"ls\.vdb: grid 'density' has background value 3.*fog volume"):
-        read_volume(tmp_path / "ls.vdb", grid)
+        read_volume_on_grid(tmp_path / "ls.vdb", grid)
     vdb_file(tmp_path / "vec.vdb", np.ones((2, 2, 2, 3), np.float32), (2.0,) * 3, (-1.0,) * 3, grid_type="Vec3SGrid")
     with pytest.raises(FileFormatError, match=r"vec\.vdb: grid 'density' holds vec3s values"):
-        read_volume(tmp_path / "vec.vdb", grid)
+        read_volume_on_grid(tmp_path / "vec.vdb", grid)
 
 
 def test_empty_text_and_folder_vdb_files_are_one_line_errors(tmp_path):
@@ -136,10 +136,10 @@ def test_empty_text_and_folder_vdb_files_are_one_line_errors(tmp_path):
     needle = "not a readable OpenVDB file" if VDB is not None else "needs the openvdb module"
     for name in ("empty.vdb", "text.vdb"):
         with pytest.raises(FileFormatError, match=rf"{name}: {needle}"):
-            read_volume(tmp_path / name, grid)
+            read_volume_on_grid(tmp_path / name, grid)
     (tmp_path / "dir.vdb").mkdir()
     with pytest.raises(FileFormatError, match=r"dir\.vdb' is a folder, not a file"):
-        read_volume(tmp_path / "dir.vdb", grid)
+        read_volume_on_grid(tmp_path / "dir.vdb", grid)
 
 
 def test_cli_simulate_with_a_text_vdb_exits_2_with_one_line(tmp_path, capsys):
@@ -161,25 +161,25 @@ def test_complex_object_structured_and_non_finite_npy_are_refused(tmp_path):
     with warnings.catch_warnings():
         warnings.simplefilter("error")                    # no numpy ComplexWarning on the way
         with pytest.raises(FileFormatError, match=r"complex\.npy: complex values.*give the real emission"):
-            read_volume(tmp_path / "complex.npy", grid)
+            read_volume_on_grid(tmp_path / "complex.npy", grid)
     np.save(tmp_path / "object.npy", np.empty((3, 3, 3), dtype=object), allow_pickle=True)
     with pytest.raises(FileFormatError, match=r"object\.npy: holds Python objects \(dtype object\)"):
-        read_volume(tmp_path / "object.npy", grid)
+        read_volume_on_grid(tmp_path / "object.npy", grid)
     np.save(tmp_path / "struct.npy", np.zeros((3, 3, 3), dtype=[("a", "f4"), ("b", "f4")]))
     with pytest.raises(FileFormatError, match=r"struct\.npy: a structured array \(fields \['a', 'b'\]\)"):
-        read_volume(tmp_path / "struct.npy", grid)
+        read_volume_on_grid(tmp_path / "struct.npy", grid)
     inf = np.ones((3, 3, 3))
     inf[0, 1, 2] = -np.inf
     np.save(tmp_path / "inf.npy", inf)
     with pytest.raises(FileFormatError, match=r"inf\.npy: 1 NaN/inf voxel\(s\), first at index \(0, 1, 2\)"):
-        read_volume(tmp_path / "inf.npy", grid)
+        read_volume_on_grid(tmp_path / "inf.npy", grid)
     np.savez(tmp_path / "archive.npz", x=np.ones((3, 3, 3)))
     (tmp_path / "archive.npz").rename(tmp_path / "archive.npy")
     with pytest.raises(FileFormatError, match=r"archive\.npy: a \.npz archive"):
-        read_volume(tmp_path / "archive.npy", grid)
+        read_volume_on_grid(tmp_path / "archive.npy", grid)
     np.save(tmp_path / "wrong.npy", np.ones((3, 3, 4)))
     with pytest.raises(FileFormatError, match=r"shape \(3, 3, 4\) is not \[volume\]\.shape \(3, 3, 3\)"):
-        read_volume(tmp_path / "wrong.npy", grid)
+        read_volume_on_grid(tmp_path / "wrong.npy", grid)
 
 
 def test_volume_that_would_overflow_float32_is_refused(tmp_path):
@@ -189,7 +189,7 @@ def test_volume_that_would_overflow_float32_is_refused(tmp_path):
         source_volume(sc, tmp_path / "huge.npy")
 
 
-# -- scene files that are not UTF-8 text (case 7) --------------------------------------------
+# -- scene files that are not UTF-8 text --------------------------------------------
 
 def test_latin1_binary_and_folder_scene_files(tmp_path, capsys):
     text = Scene.from_dict(small_scene(shape=(4, 4, 4), voxel=25.0)).to_toml()
@@ -211,7 +211,7 @@ def test_latin1_binary_and_folder_scene_files(tmp_path, capsys):
         assert err.count("\n") == 1 and name in err and "Traceback" not in err
 
 
-# -- images by channel (case 3) --------------------------------------------------------------
+# -- images by channel --------------------------------------------------------------
 
 def write_channels(path, data: np.ndarray, names, fmt):
     """An image of several channels written with OpenImageIO as stored (no scaling)."""
