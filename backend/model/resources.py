@@ -21,8 +21,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..scene.schema import SceneError
 from .cameras import Camera, PlenopticCamera, _axis_maps
+from .errors import SceneError
 from .lightfield import Grid1D
 from .rotation import look_at_rotation, shear_factors, split_quarter_turns
 from .transport import Transport1D, band_taps
@@ -156,29 +156,56 @@ def _array_plane(camera: PlenopticCamera) -> tuple[int, int, int]:
     return _count(ext[0] / pitch + 1), _count(ext[1] / pitch + 1), _count(reach[0] * reach[1] / cell + 1)
 
 
+F32, I32, F64 = 4.0, 4.0, 8.0           # bytes per float32, int32, float64
+
+
 def estimate_model(camera: Camera, grid: VolumeGrid, backend: str = "opencl") -> ModelEstimate:
     """The memory ``SystemModel(camera, grid, backend)`` will take, from counts alone."""
     est = ModelEstimate(camera.name, backend)
-    dev, host = est.device_parts, est.host_parts
-    f32, i32, f64 = 4.0, 4.0, 8.0
-    n_world = float(np.prod([float(n) for n in grid.shape]))
-    (ns, nt, nz), m, rotated = camera_frame_shape(camera, grid)
+    frame = camera_frame_shape(camera, grid)
+    _resampling_parts(est, grid, frame, backend)
+    nas, nat, lenslets = _slice_parts(est, camera, grid, frame, backend)
+    detector = _detector_pixels(camera)
+    if isinstance(camera, PlenopticCamera):
+        _lenslet_parts(est, camera, nas, nat, lenslets, backend)
+    else:
+        est.device_parts["image plane"] = F32 * detector
+    est.device_parts["detector and image"] = 2 * F32 * detector
+    (ns, nt, nz), m, _ = frame
     n_cam = float(ns) * nt * nz
-    nks, nkt = (int(k) for k in camera.model.angular_samples)
-    cells = float(nks) * nkt
-    Ns, Nt = (int(n) for n in camera.pixels)
-    detector = float(Ns) * Nt
+    n_world = float(np.prod([float(n) for n in grid.shape]))
+    est.largest_buffer = max(est.largest_buffer, F32 * detector, F32 * n_cam, F32 * n_world * m ** 3)
+    _held_on_the_host(est, backend)
+    return est
 
-    # the volume resampling: quarter turn with the voxel split, three shears
-    dev["volume and camera-frame copies"] = f32 * (n_world + n_world * m ** 3 + 3 * n_cam)
+
+def _detector_pixels(camera: Camera) -> float:
+    Ns, Nt = (int(n) for n in camera.pixels)
+    return float(Ns) * Nt
+
+
+def _resampling_parts(est: ModelEstimate, grid: VolumeGrid, frame, backend: str) -> None:
+    """The volume resampling: quarter turn with the voxel split, three shears."""
+    dev, host = est.device_parts, est.host_parts
+    n_world = float(np.prod([float(n) for n in grid.shape]))
+    (ns, nt, nz), m, rotated = frame
+    n_cam = float(ns) * nt * nz
+    dev["volume and camera-frame copies"] = F32 * (n_world + n_world * m ** 3 + 3 * n_cam)
     host["volume index tables"] = 24 * n_world
     if rotated and backend == "numpy":               # dense (n_o1, n_o2, n_out, n_in) per shear
-        host["rotation shear matrices"] = 2 * f64 * n_cam * max(ns, nt, nz)
+        host["rotation shear matrices"] = 2 * F64 * n_cam * max(ns, nt, nz)
     shear_floats = 3 * 2 * n_cam * (1 + SHEAR_TAPS)
     if rotated and shear_floats <= SHEAR_TABLE_FLOATS:   # else computed on the fly, no tables
-        dev["rotation shear tables"] = f32 * shear_floats
+        dev["rotation shear tables"] = F32 * shear_floats
 
-    # the slice transport to the image plane (the detector, or the microlens-array plane)
+
+def _slice_parts(est: ModelEstimate, camera: Camera, grid: VolumeGrid, frame, backend: str) -> tuple[int, int, int]:
+    """The slice transport to the image plane (the detector, or the microlens-array plane);
+    returns that plane's (n_s, n_t, lenslets)."""
+    dev, host = est.device_parts, est.host_parts
+    (ns, nt, nz), m, _ = frame
+    n_cam = float(ns) * nt * nz
+    nks, nkt = (int(k) for k in camera.model.angular_samples)
     cam_pitch = [float(np.mean(grid.voxel_size)) / m] * 3
     src = (Grid1D(ns, cam_pitch[0]), Grid1D(nt, cam_pitch[1]))
     nas, nat, lenslets, dst = image_plane_grids(camera)
@@ -189,56 +216,64 @@ def estimate_model(camera: Camera, grid: VolumeGrid, backend: str = "opencl") ->
     ts, tt, tst, ttt = _slice_taps(camera, depths, src, dst, widths)
     entries_s = nks * (nas * ts + ns * tst)
     entries_t = nkt * (nat * tt + nt * ttt)
-    dev["slice tables"] = nz * (f32 + i32) * (entries_s + entries_t)     # computed on the device
+    dev["slice tables"] = nz * (F32 + I32) * (entries_s + entries_t)     # computed on the device
     per_slice = float(max(nks, nkt)) * ns * nat
     z_chunk = max(1.0, min(float(nz), (1 << 21) // max(per_slice, 1.0)))
     mixed = not isinstance(camera, PlenopticCamera)
-    dev["slice work buffers"] = f32 * z_chunk * per_slice * (2 if mixed else 1) + 2 * f32 * n_cam
-    est.largest_buffer = max(est.largest_buffer, f32 * z_chunk * per_slice)
+    dev["slice work buffers"] = F32 * z_chunk * per_slice * (2 if mixed else 1) + 2 * F32 * n_cam
+    est.largest_buffer = max(est.largest_buffer, F32 * z_chunk * per_slice)
     if backend == "numpy":                           # dense per-slice matrices, float64
-        host["slice matrices"] = 3 * f64 * (nks * nas * ns + nkt * nat * nt)
-    host["aperture weights"] = 6 * f64 * cells
+        host["slice matrices"] = 3 * F64 * (nks * nas * ns + nkt * nat * nt)
+    cells = float(nks) * nkt
+    host["aperture weights"] = 6 * F64 * cells
+    return nas, nat, lenslets
 
-    # the plenoptic stages: the per-cell array-plane light field and the lenslets
-    if isinstance(camera, PlenopticCamera):
-        light_field = f32 * cells * nas * nat
-        if light_field > f32 * LIGHT_FIELD_FLOATS:   # held a group of s-cells at a time (opencl_stages)
-            light_field = f32 * nkt * nas * nat * max(1, LIGHT_FIELD_FLOATS // (nkt * nas * nat))
-        dev["array-plane light field"] = light_field
-        est.largest_buffer = max(est.largest_buffer, light_field)
-        mla = camera.microlens_array
-        ap = camera.model.array_pitch or camera.pitch
-        patch = _count(2 * mla.radius / ap + 2)
-        micro = 2 * camera.lens_radius * mla.distance_to_detector / mla.distance_from_lens
-        spread = mla.lattice_pitch * (mla.distance_from_lens + mla.distance_to_detector) / mla.distance_from_lens
-        det_patch = _count(max(spread, micro) / camera.pitch + 3)
-        taps = min(patch, SHEAR_TAPS)
-        q = f32 * lenslets * nks * patch * det_patch
-        dev["lenslet work buffer"] = q
-        est.largest_buffer = max(est.largest_buffer, q)
-        rows = float(nks + nkt) * (det_patch + patch)
-        dev["lenslet tables"] = lenslets * (rows * (i32 + f32 * taps) + f32 * patch * patch) \
-            + i32 * COVER * (detector + nas * nat)
-        # the plan's masks and cover lists on the host while building (tables: on the device)
-        host["lenslet tables"] = lenslets * f64 * (4 * patch * patch) + 24.0 * (detector + nas * nat)
-        if backend == "numpy":
-            host["array-plane light field"] = 2 * f64 * cells * nas * nat
-    else:
-        dev["image plane"] = f32 * detector
-    dev["detector and image"] = 2 * f32 * detector
-    est.largest_buffer = max(est.largest_buffer, f32 * detector, f32 * n_cam, f32 * n_world * m ** 3)
-    if backend == "host":               # the plan and the arrays on the host (system.HOST); the
-        arrays = ("volume and camera-frame copies", "image plane", "detector and image")  # matrix: check_model
+
+def _lenslet_parts(est: ModelEstimate, camera: PlenopticCamera, nas: int, nat: int, lenslets: int,
+                   backend: str) -> None:
+    """The plenoptic stages: the per-cell array-plane light field and the lenslets."""
+    dev, host = est.device_parts, est.host_parts
+    nks, nkt = (int(k) for k in camera.model.angular_samples)
+    cells = float(nks) * nkt
+    detector = _detector_pixels(camera)
+    light_field = F32 * cells * nas * nat
+    if light_field > F32 * LIGHT_FIELD_FLOATS:   # held a group of s-cells at a time (opencl_stages)
+        light_field = F32 * nkt * nas * nat * max(1, LIGHT_FIELD_FLOATS // (nkt * nas * nat))
+    dev["array-plane light field"] = light_field
+    est.largest_buffer = max(est.largest_buffer, light_field)
+    mla = camera.microlens_array
+    ap = camera.model.array_pitch or camera.pitch
+    patch = _count(2 * mla.radius / ap + 2)
+    micro = 2 * camera.lens_radius * mla.distance_to_detector / mla.distance_from_lens
+    spread = mla.lattice_pitch * (mla.distance_from_lens + mla.distance_to_detector) / mla.distance_from_lens
+    det_patch = _count(max(spread, micro) / camera.pitch + 3)
+    taps = min(patch, SHEAR_TAPS)
+    q = F32 * lenslets * nks * patch * det_patch
+    dev["lenslet work buffer"] = q
+    est.largest_buffer = max(est.largest_buffer, q)
+    rows = float(nks + nkt) * (det_patch + patch)
+    dev["lenslet tables"] = lenslets * (rows * (I32 + F32 * taps) + F32 * patch * patch) \
+        + I32 * COVER * (detector + nas * nat)
+    # the plan's masks and cover lists on the host while building (tables: on the device)
+    host["lenslet tables"] = lenslets * F64 * (4 * patch * patch) + 24.0 * (detector + nas * nat)
+    if backend == "numpy":
+        host["array-plane light field"] = 2 * F64 * cells * nas * nat
+
+
+def _held_on_the_host(est: ModelEstimate, backend: str) -> None:
+    """Where the model runs on the host, its parts as the host holds them: ``HOST`` (the
+    ``system`` module's host path) keeps the plan and the arrays (its matrix: ``check_model``);
+    numpy has no band tables, but dense matrices per call and arrays in float64."""
+    dev, host = est.device_parts, est.host_parts
+    arrays = ("volume and camera-frame copies", "image plane", "detector and image")
+    if backend == "host":
         est.host_parts = host | {k: dev[k] for k in arrays if k in dev}
         est.device_parts = {}
-    if backend == "numpy":              # no band tables: dense matrices per call, arrays in float64
+    if backend == "numpy":
         dense = ("volume index tables", "aperture weights", "slice matrices", "rotation shear matrices",
                  "array-plane light field")
-        arrays = ("volume and camera-frame copies", "image plane", "detector and image")
-        est.host_parts = {k: v for k, v in host.items() if k in dense} | \
-            {k: 2 * dev[k] for k in arrays if k in dev}
+        est.host_parts = {k: v for k, v in host.items() if k in dense} | {k: 2 * dev[k] for k in arrays if k in dev}
         est.device_parts = {}
-    return est
 
 
 # -- what is available ----------------------------------------------------------------------

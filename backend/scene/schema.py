@@ -37,13 +37,10 @@ from ..model.cameras import (
     PlenopticCamera,
     SingleLensCamera,
 )
+from ..model.errors import SceneError  # the model's checks raise it too
 from ..model.lightfield import ANGULAR_BASES
 from ..model.rotation import look_at_rotation
 from ..model.volume import PHANTOMS, VolumeGrid
-
-
-class SceneError(ValueError):
-    """An invalid scene: the message names the key, the value and what was expected."""
 
 
 class _Required:
