@@ -1,11 +1,12 @@
-"""Structure metrics for the restructuring issue: run on any checkout.
+"""Structure metrics of the code base: run on any checkout.
 
     python tools/code_metrics.py [ROOT]
 
 Prints the largest module and the longest function (lines), the number of
 camera-kind string tests outside the camera classes, and for every scene-file
 key the number of library modules (backend/, addon/) that spell it as a string
-literal: the schema table should be the only one.
+literal: the schema table should be the only one.  ``tests/test_layers.py``
+holds the limits on module and function length, counted as here.
 """
 from __future__ import annotations
 
@@ -29,17 +30,28 @@ def library_files(root: Path):
         yield from sorted((root / folder).rglob("*.py"))
 
 
+def module_lines(path: Path) -> int:
+    """Lines of the module at ``path``."""
+    return len(path.read_text().splitlines())
+
+
+def function_lengths(path: Path) -> list[tuple[int, str, int]]:
+    """(lines from ``def`` to the last line of the body, name, first line) of every function of
+    the module at ``path``: methods and nested functions too, each counted whole."""
+    return [(node.end_lineno - node.lineno + 1, node.name, node.lineno)
+            for node in ast.walk(ast.parse(path.read_text()))
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)) and node.end_lineno is not None]
+
+
 def main(root: Path):
     files = list(library_files(root))
-    sizes = {f: len(f.read_text().splitlines()) for f in files}
-    big = max(sizes, key=sizes.get)
+    sizes = {f: module_lines(f) for f in files}
+    big = max(sizes, key=lambda f: sizes[f])
     longest = (0, "")
     for f in files:
-        for node in ast.walk(ast.parse(f.read_text())):
-            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
-                n = node.end_lineno - node.lineno + 1
-                if n > longest[0]:
-                    longest = (n, f"{f.relative_to(root)}:{node.name}")
+        for n, name, _ in function_lengths(f):
+            if n > longest[0]:
+                longest = (n, f"{f.relative_to(root)}:{name}")
     kind_tests = []
     for f in list(files) + sorted((root / "tools").glob("*.py")):
         for i, line in enumerate(f.read_text().splitlines(), 1):
