@@ -22,11 +22,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .model.backends.assembled.cache import fingerprint
+from .model.imaging import Noise, camera_image, camera_model
 from .model.resources import check_cameras
 from .model.volume import phantom, read_volume_on_grid
 from .progress import Progress
 from .scene.scene import Scene
-from .simulate import Noise, camera_image, camera_model
 
 #: models kept beyond the current scene's cameras (a camera moved back finds its old model)
 SPARE_MODELS = 2
@@ -115,7 +115,7 @@ class PreviewSession:
             t1 = clock()
             A = self._models.get(key)
             if A is None:
-                A = camera_model(scene, name, grid, self.backend, self.device)
+                A = camera_model(scene.camera(name), grid, self.backend, self.device)
                 self._models[key] = A
                 self.builds += 1
             self._models.move_to_end(key)
