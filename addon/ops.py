@@ -388,7 +388,7 @@ class FLAMETOMO_OT_import_images(_Locked, bpy.types.Operator, ImportHelper):
 
     def execute(self, context):
         from ..backend.files.io import FileFormatError
-        from ..backend.measurements.images import read_channels, read_counts, to_upright
+        from ..backend.measurements.image_files import read_channels, read_counts, to_upright
         from ..backend.scene import schema
         scene = context.scene
         cams = {sync.model_name(ob): ob for ob in sync.camera_objects(scene)}

@@ -92,7 +92,7 @@ def _sequence_bench(outset, frames, workers, n, pixels, iterations) -> dict:
     from distributed import Client, LocalCluster
 
     from ..backend.files.output_set import OutputSet
-    from ..backend.sequence import run as sequence
+    from ..backend import sequence
     from ..backend.solver import build_operators, reconstruct
     out = outset.target
     for scratch in ["data", "loop", *(f"dask_{w}" for w in workers)]:   # the last run's, not the user's files
@@ -119,7 +119,7 @@ def _sequence_bench(outset, frames, workers, n, pixels, iterations) -> dict:
         for k in range(frames):
             ts = time.perf_counter()
             r = reconstruct(held, sequence.load_frame(held, k), settings=settings, operators=ops, gains=gains)
-            sequence._write_frame_set(loop_out, held, {"frame": k, "volume": r.volume, "report": r.report()}, {})
+            sequence.write_frame_set(loop_out, held, {"frame": k, "volume": r.volume, "report": r.report()}, {})
             per_frame.append(time.perf_counter() - ts)
         t_loop = time.perf_counter() - t1 + t_build
     finally:

@@ -19,8 +19,8 @@ import numpy as np
 from ..backend.cli.reconstruct import Interrupts, print_summary, reconstruct_progress
 from ..backend.files.io import write_image, write_json, write_npy
 from ..backend.files.outputs import RECONSTRUCTION_FILES, open_output_set, write_reconstruction
-from ..backend.measurements.images import inverse_variance_weights
 from ..backend.measurements.metrics import quality
+from ..backend.measurements.weights import inverse_variance_weights
 from ..backend.model.volume import VolumeGrid, downsample
 from ..backend.scene.scene import ReconstructionSettings, Scene
 from ..backend.simulate import Noise, source_volume

@@ -67,7 +67,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..measurements.images import (
+from ..measurements.raw import (
     bayer_phases,
     check_dark_below_white,
     dead_pixels,

@@ -354,7 +354,7 @@ class Calibration:
 
 def _camera_image(scene, name: str, folder: Path, what: str) -> tuple[np.ndarray, Path]:
     """The upright float image of camera ``name`` in ``folder`` (checked against its detector)."""
-    from ..measurements.images import find_image, to_upright
+    from ..measurements.image_files import find_image, to_upright
     if not Path(folder).is_dir():
         raise CalibrationError(f"{what} {str(folder)!r}: not a folder of <camera>.png|tif|exr images")
     path = find_image(folder, name)

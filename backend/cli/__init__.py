@@ -9,4 +9,5 @@
     calibrate_cameras.py    ``calibrate-cameras``
     calibrate.py            ``calibrate`` (a microlens array from a white image)
     devices.py              ``devices``
+    preflight.py            what every verb refuses about a scene and its files before work, shared with ``check``
 """

@@ -144,7 +144,7 @@ def cmd_check(args) -> int:
     chosen back-end, and what the verbs refuse about its files: ``preflight``) and print the
     set-up warnings; builds nothing."""
     from ..model.resources import ResourceError, check_cameras, check_phantom, gib
-    from ..scene.preflight import check_before_work
+    from .preflight import check_before_work
     scene = Scene.load(args.scene)
     estimates = check_cameras(scene.cameras, scene.volume, args.backend, args.device)
     with warnings.catch_warnings():          # printed below with the set-up warnings, on stdout
@@ -170,7 +170,7 @@ def cmd_check(args) -> int:
 
 def cmd_reconstruct(args) -> int:
     from ..model.resources import check_reconstruction
-    from ..scene.preflight import check_before_work
+    from .preflight import check_before_work
     scene = Scene.load(args.scene)
     # every model, and all of them with the solver together, before the first is built
     checked = {"csr": "numpy", "assembled": "numpy", "auto": "opencl"}.get(args.backend, args.backend)
@@ -186,7 +186,7 @@ def cmd_reconstruct(args) -> int:
 
 def cmd_reconstruct_sequence(args) -> int:
     from ..model.resources import check_reconstruction
-    from ..scene.preflight import check_before_work
+    from .preflight import check_before_work
     from .reconstruct_sequence import run_sequence
     scene = Scene.load(args.scene)
     check_reconstruction(scene.cameras, scene.volume, "numpy" if args.backend == "csr" else args.backend,

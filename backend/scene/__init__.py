@@ -4,5 +4,4 @@ of a set-up that are made before any work.
     schema.py        every scene key: type, default, check, help (the one place for a key)
     scene.py         ``Scene``: a TOML file loaded, validated and turned into cameras and grid
     setup_checks.py  warnings about a set-up: fields of view, microimages, depth of field
-    preflight.py     what every verb refuses about a scene's files, shared with ``check``
 """

@@ -50,16 +50,11 @@ chain of dependent tasks and run one after another whatever the number of worker
 """
 from __future__ import annotations
 
-import collections
 import contextlib
 import dataclasses
 import hashlib
 import json
-import logging
 import math
-import os
-import signal
-import string
 import sys
 import threading
 import time
@@ -69,256 +64,16 @@ from pathlib import Path
 
 import numpy as np
 
-from ..files.io import FileFormatError, write_json, write_npy, write_vdb
+from ..files.io import write_json
 from ..files.output_set import OutputSet
-from ..measurements.images import MeasurementError, _upright_file, camera_weights, prepare, read_counts
-from ..scene.scene import Measurement, ReconstructionSettings, Scene, SceneError
+from ..scene.scene import ReconstructionSettings, Scene
+from .cluster import CtrlC, _has_dashboard, connect_scheduler, dask_logs_quiet, plan_workers, start_cluster
+from .frames import SequenceError, check_sequence, frame_numbers, held_scene, load_frame, require_sequence
+from .task import FrameJob, frame_files, frame_reason, frame_task, write_frame_set
 
 SEQUENCE_JSON = "sequence.json"
-#: one frame's set of files (``{n}``: the frame number, 4 digits or more)
-FRAME_FILES = ("recon_{n}.npy", "recon_{n}.vdb", "report_{n}.json")
 SEQUENCE_VERSION = 1
 
-
-class SequenceError(SceneError):
-    """An unusable sequence (the message names the key, camera, frame or file)."""
-
-
-def frame_files(frame: int) -> list[str]:
-    n = f"{frame:04d}"
-    return [f.format(n=n) for f in FRAME_FILES]
-
-
-# -- frames and their files --------------------------------------------------------------------
-
-def parse_frames(text: str) -> tuple[int, int, int]:
-    """``A:B[:S]`` (``--frames``): frames A to B included, step S (default 1)."""
-    parts = text.split(":")
-    expected = f"--frames {text!r}: expected A:B or A:B:S with integers 0 <= A <= B and S >= 1"
-    if len(parts) not in (2, 3) or not all(p.strip().isdigit() for p in parts):
-        raise SequenceError(expected)
-    a, b = int(parts[0]), int(parts[1])
-    s = int(parts[2]) if len(parts) == 3 else 1
-    if b < a or s < 1:
-        raise SequenceError(expected)
-    return a, b, s
-
-
-def frame_numbers(scene: Scene, frames: str | tuple | None = None) -> list[int]:
-    """The frames to reconstruct: ``[sequence]`` first..last by step, or ``frames``
-    (``"A:B[:S]"`` or a tuple)."""
-    spec = require_sequence(scene)
-    if frames is None:
-        a, b, s = spec.first, spec.last, spec.step
-    else:
-        a, b, s = parse_frames(frames) if isinstance(frames, str) else tuple(frames)
-    return list(range(a, b + 1, s))
-
-
-def require_sequence(scene: Scene):
-    if scene.sequence is None:
-        raise SequenceError("the scene has no [sequence] section: add one with pattern (e.g. "
-                            "\"images/{camera}/{frame:04d}.tif\") and last (the last frame number)")
-    return scene.sequence
-
-
-def _multi_page(pattern: str) -> bool:
-    return "frame" not in {name for _, name, _, _ in string.Formatter().parse(pattern) if name is not None}
-
-
-def frame_source(scene: Scene, camera: str, frame: int) -> tuple[Path, int | None]:
-    """(file, page or None) of ``camera``'s image of ``frame``."""
-    spec = require_sequence(scene)
-    meas = scene.measurements.get(camera)
-    number = frame + (meas.frame_offset if meas is not None else 0)
-    if number < 0:
-        raise SequenceError(f"camera {camera!r}: frame {frame} with [camera.measurement].frame_offset = "
-                            f"{meas.frame_offset if meas else 0} is file number {number} < 0")
-    if _multi_page(spec.pattern):
-        return scene.resolve(spec.pattern.format(camera=camera)), number
-    return scene.resolve(spec.pattern.format(camera=camera, frame=number)), None
-
-
-@dataclass
-class Missing:
-    frame: int
-    camera: str
-    file: str
-    why: str
-
-    def text(self) -> str:
-        return f"frame {self.frame}: camera {self.camera!r} has no image ({self.file}: {self.why})"
-
-
-def scan(scene: Scene, frames: list[int]) -> tuple[list[int], list[Missing]]:
-    """(the frames every camera has a file (page) for, what is missing), from file names and
-    page counts only (nothing is read: a corrupt file fails its frame's task)."""
-    from ..files.io import image_pages
-    pages: dict[Path, int] = {}
-    ok, missing = [], []
-    for frame in frames:
-        lacking = []
-        for cam in scene.camera_names:
-            path, page = frame_source(scene, cam, frame)
-            if not path.is_file():
-                lacking.append(Missing(frame, cam, str(path), "a folder" if path.is_dir() else "no such file"))
-                continue
-            if page is not None:
-                if path not in pages:
-                    try:
-                        pages[path] = image_pages(path)
-                    except FileFormatError:
-                        pages[path] = 1 << 30         # unreadable: its frames' tasks report why
-                if page >= pages[path]:
-                    lacking.append(Missing(frame, cam, str(path), f"no page {page}, it has {pages[path]}"))
-        (missing.extend(lacking) if lacking else ok.append(frame))
-    return ok, missing
-
-
-def _ranges(frames: list[int]) -> str:
-    return f"frame {frames[0]}" if len(frames) == 1 else f"frames {frames[0]} to {frames[-1]}"
-
-
-def check_sequence(scene: Scene, frames=None, strict: bool = False) -> tuple[list[int], list[Missing]]:
-    """Before any work: ``SequenceError`` (one line naming the key, frame and file, and the fix)
-    when there is nothing to reconstruct or the frames run past the recording; else (the
-    frames every camera has an image of, what is missing: skipped and reported).  What
-    ``reconstruct-sequence`` and ``check`` both say."""
-    spec = require_sequence(scene)
-    wanted = frame_numbers(scene, frames)
-    present, missing = scan(scene, wanted)
-    if missing and strict:
-        raise SequenceError(f"missing frames (--strict): {missing[0].text()}"
-                            + (f"; and {len(missing) - 1} more" if len(missing) > 1 else ""))
-    lacking = collections.Counter(m.frame for m in missing)
-    nothing = [f for f in wanted if lacking[f] == len(scene.camera_names)]
-    where = f"--frames {frames}" if isinstance(frames, str) else f"[sequence] first = {wanted[0]}, last = {wanted[-1]}"
-    if not present:
-        m = missing[0]
-        if len(nothing) == len(wanted):
-            raise SequenceError(f"[sequence] pattern = {spec.pattern!r} matches no image of {_ranges(wanted)} "
-                                f"(camera {m.camera!r}, frame {m.frame}: {m.file}: {m.why}); the pattern is "
-                                f"relative to the scene's folder {scene.base_dir}")
-        raise SequenceError(f"no frame of {_ranges(wanted)} has an image for every camera ({m.text()})")
-    tail = [f for f in wanted if f > present[-1]]
-    if tail and all(f in nothing for f in tail):
-        verb = "has" if len(tail) == 1 else "have"
-        step = f":{wanted[1] - wanted[0]}" if len(wanted) > 1 and wanted[1] - wanted[0] > 1 else ""
-        raise SequenceError(f"{where}: {_ranges(tail)} {verb} no image for any camera (the recording ends at "
-                            f"frame {present[-1]}); ask for frames up to {present[-1]} (--frames "
-                            f"{wanted[0]}:{present[-1]}{step}, or [sequence] last = {present[-1]})")
-    return present, missing
-
-
-def load_frame(scene: Scene, frame: int, noise_weights: bool = True) -> dict:
-    """Every camera's validated ``CameraMeasurement`` of ``frame`` (weights, Bayer channel,
-    orientation and noise model as ``load_measurements`` reads them for one image)."""
-    images, sources, bayer = {}, {}, {}
-    for name in scene.camera_names:
-        meas = scene.measurements.get(name)
-        path, page = frame_source(scene, name, frame)
-        where = f"{path}" + (f" page {page}" if page is not None else "")
-        try:
-            raw = read_counts(path, meas, page=page or 0)
-        except FileFormatError as e:
-            raise MeasurementError(f"frame {frame}: camera {name!r}: image: {e}") from None
-        images[name] = _upright_file(scene, name, raw, meas, "image", where)
-        sources[name] = {"image": where}
-        if meas is not None and meas.bayer:
-            bayer[name] = meas.bayer
-    weights, w_sources = camera_weights(scene, scene.camera_names)
-    for name, src in w_sources.items():
-        sources[name]["weights"] = src
-    orientations = {n: (scene.measurements[n].orientation if n in scene.measurements else "upright") for n in images}
-    try:
-        return prepare(scene, images, weights, bayer, True, sources, orientations, noise_weights)
-    except MeasurementError as e:
-        raise MeasurementError(f"frame {frame}: {e}") from None
-
-
-def held_scene(scene: Scene, data: dict) -> Scene:
-    """``scene`` with each camera's noise model held: the read noise and photons per unit of
-    ``data`` (a frame's measurements: given or estimated) written into its measurement."""
-    meas = {}
-    for name in scene.camera_names:
-        m = scene.measurements.get(name) or Measurement()
-        noise = data[name].noise if name in data else None
-        if noise is not None:
-            m = dataclasses.replace(m, read_noise=float(noise.read_noise),
-                                    photons_per_unit=float(noise.photons_per_unit))
-        meas[name] = m
-    return dataclasses.replace(scene, measurements=meas)
-
-
-# -- the work of one frame (runs on a worker) ---------------------------------------------------
-
-#: per worker process: fingerprint -> operators (built once, kept for every later task)
-_OPERATORS: dict[str, dict] = {}
-
-
-def operator_key(scene: Scene, backend: str, device, subsets: int) -> str:
-    """The fingerprint the worker cache is keyed by: cameras, grid, back-end, device, subsets."""
-    d = scene.to_dict()
-    optics = {"volume": d["volume"],
-              "camera": [{k: v for k, v in c.items() if k != "measurement"} for c in d["camera"]]}
-    text = json.dumps([optics, backend, str(device), subsets], sort_keys=True, default=str)
-    return hashlib.sha256(text.encode()).hexdigest()[:20]
-
-
-def worker_operators(scene: Scene, backend: str, device, subsets: int) -> tuple[dict, bool, float]:
-    """(the cameras' operators, whether this call built them, seconds spent building): built
-    once per worker process and scene fingerprint (``operator_key``)."""
-    from ..solver import build_operators
-    key = operator_key(scene, backend, device, subsets)
-    if key in _OPERATORS:
-        return _OPERATORS[key], False, 0.0
-    t0 = time.perf_counter()
-    ops = build_operators(scene, scene.camera_names, backend, device, subsets)
-    _OPERATORS.clear()                     # one scene at a time: a new scene frees the old models
-    _OPERATORS[key] = ops
-    return ops, True, time.perf_counter() - t0
-
-
-@dataclass
-class FrameJob:
-    """What a worker needs for one frame (pickled to it)."""
-    scene: Scene                           # the held scene (noise models written in)
-    frame: int
-    settings: ReconstructionSettings
-    gains: dict | None                     # held gains; None: estimate them (the gain frames)
-    backend: str = "auto"
-    device: object = None
-
-
-def frame_task(job: FrameJob, previous: dict | None = None) -> dict:
-    """Reconstruct one frame (on a worker); ``previous``: the result of the frame before
-    (``warm_start``: its volume is the starting point).  Returns what the client writes."""
-    from ..solver import reconstruct
-    t0 = time.perf_counter()
-    data = load_frame(job.scene, job.frame)
-    t_read = time.perf_counter() - t0
-    ops, built, t_build = worker_operators(job.scene, job.backend, job.device, job.settings.subsets)
-    x0 = previous["volume"] if previous is not None else None
-    result = reconstruct(job.scene, data, settings=job.settings, backend=job.backend, device=job.device,
-                         operators=ops, gains=job.gains, x0=x0)
-    report = result.report()
-    return {"frame": job.frame, "volume": result.volume, "report": report, "gains": dict(result.gains),
-            "seconds": time.perf_counter() - t0, "read_s": t_read, "operators_built": built,
-            "operators_s": t_build, "worker_pid": os.getpid(), "warm_started": x0 is not None,
-            "quality": _quality(result)}
-
-
-def _quality(result) -> dict:
-    """Numbers that say how a frame went without a truth to compare with."""
-    cost = result.cost[-1] if result.cost else result.initial_cost
-    sup = result.info.get("support") or {}
-    return {"final_cost": cost, "cost_over_initial": (cost / result.initial_cost) if result.initial_cost else None,
-            "iterations": result.iterations_done, "volume_sum": float(np.sum(result.volume, dtype=np.float64)),
-            "volume_max": float(np.max(result.volume)), "support_voxels": sup.get("voxels"),
-            "mean_iteration_s": float(np.mean(result.iteration_times)) if result.iteration_times else None}
-
-
-# -- the client --------------------------------------------------------------------------------
 
 def sequence_fingerprint(scene: Scene, settings: ReconstructionSettings, backend: str, warm_start: bool) -> str:
     """What a restarted run must share with the one that wrote ``sequence.json``: the scene
@@ -392,33 +147,6 @@ class SequenceRun:
     record: dict = dataclasses.field(default_factory=dict)      # sequence.json's content
 
 
-def _write_frame_set(out: Path, scene: Scene, res: dict, extra: dict) -> list[str]:
-    """The frame's files as one set (staged, checked, committed: ``output_set``); the folder's
-    lock is held by the run."""
-    g = scene.volume
-    names = frame_files(res["frame"])
-    npy, vdb, rep = names
-    frame_set = OutputSet(out, names)
-    vol = np.ascontiguousarray(res["volume"], np.float32)
-    frame_set.write(npy, lambda p: write_npy(p, vol))
-    note = None
-    try:
-        ok = write_vdb(frame_set.path(vdb), vol, g.voxel_size, g.center, grid_name="emission")
-    except OSError:
-        raise
-    except Exception as e:                   # a broken openvdb must not lose the frame
-        ok, note = False, f"no {vdb}: writing it failed ({e}); {npy} holds the volume"
-    if ok:
-        frame_set.add(vdb)
-    report = res["report"] | {"frame": res["frame"], "volume": {"shape": list(g.shape),
-                                                                 "voxel_size": list(g.voxel_size),
-                                                                 "center": list(g.center), "units": "mm"},
-                              "files": sorted(frame_set.staged) + [rep], "vdb_note": note} | extra
-    frame_set.write(rep, lambda p: write_json(p, report))
-    frame_set.commit()
-    return sorted(frame_set.staged)
-
-
 def _write_record(out: Path, record: dict):
     s = OutputSet(out, [SEQUENCE_JSON])
     s.write(SEQUENCE_JSON, lambda p: write_json(p, record))
@@ -462,325 +190,6 @@ def _finished(out: Path, record: dict | None, frames, fingerprint: str) -> dict:
     return out_entries
 
 
-def local_worker_env(workers: int) -> dict:
-    """Environment of a local cluster's workers: PoCL (the OpenCL CPU device) runs every kernel
-    on all the machine's cores, so N workers on one CPU share them, ``cpus // N`` threads each
-    (``POCL_MAX_PTHREAD_COUNT``), instead of N × cpus threads fighting; a GPU ignores it.  A
-    value the user set is kept."""
-    if "POCL_MAX_PTHREAD_COUNT" in os.environ:
-        return {}
-    return {"POCL_MAX_PTHREAD_COUNT": str(max(1, (os.cpu_count() or 1) // max(workers, 1)))}
-
-
-#: the form ``--scheduler`` expects
-SCHEDULER_FORM = "tcp://HOST:PORT (e.g. tcp://127.0.0.1:8786)"
-#: seconds a scheduler has to answer: an address that does not answer is said at once, not after Dask's 30 s
-CONNECT_TIMEOUT_S = 5
-#: a local worker process's memory besides its models and volumes (Python, NumPy, Dask, the
-#: OpenCL runtime: about 225 MB measured on PoCL)
-WORKER_BASE_BYTES = 300e6
-#: set to 1 to keep Dask's own log records (the CLI's FLAME_TOMO_DEBUG)
-DEBUG_ENV = "FLAME_TOMO_DEBUG"
-
-
-def _distributed():
-    try:
-        import distributed
-    except ImportError:
-        raise SequenceError("reconstruct-sequence needs Dask: pip install \"dask[distributed]\"") from None
-    return distributed
-
-
-def check_scheduler_address(address: str) -> str:
-    """``address`` as Dask spells it (``tcp://`` added where left out), or ``SequenceError``
-    naming it and the expected form: said before any work."""
-    _distributed()
-    from distributed.comm import parse_address, parse_host_port, registry
-    try:
-        scheme, location = parse_address(address)
-        registry.get_backend(scheme)                # an unknown scheme: ValueError naming the known ones
-        if scheme in ("tcp", "tls", "ws", "wss"):
-            _, port = parse_host_port(location)
-            if not 0 < int(port) < 65536:
-                raise ValueError(f"port {port} is not in 1..65535")
-    except (ValueError, TypeError) as e:
-        why = " ".join(str(e).split())
-        raise SequenceError(f"--scheduler {address!r}: not a scheduler address ({why}); expected "
-                            f"{SCHEDULER_FORM}") from None
-    return f"{scheme}://{location}"
-
-
-def connect_scheduler(address: str, timeout: float = CONNECT_TIMEOUT_S):
-    """A ``distributed.Client`` of the scheduler at ``address`` (``check_scheduler_address``);
-    one that does not answer within ``timeout`` s is a ``SequenceError`` with the reason."""
-    address = check_scheduler_address(address)
-    try:
-        _handshake(address, timeout)
-        return _distributed().Client(address, timeout=f"{timeout}s")
-    except (OSError, ValueError) as e:          # TimeoutError, a refused connection, an unknown host
-        cause = e.__cause__ if e.__cause__ is not None else e
-        why = " ".join(str(cause).split()) or "it accepts the connection but sends no Dask handshake"
-        if "] " in why:                        # Dask wraps the socket's error in its connector's repr
-            why = why.rsplit("] ", 1)[1]
-        raise SequenceError(f"--scheduler {address}: no scheduler answers within {timeout:g} s ({why}); "
-                            f"check HOST:PORT, start one there with `dask scheduler`, or leave --scheduler "
-                            f"out for a local cluster") from None
-    except Exception as e:                     # another server's bytes read as Dask's handshake
-        why = " ".join(f"{type(e).__name__}: {e}".split())
-        raise SequenceError(f"--scheduler {address}: what answers there is no Dask scheduler "
-                            f"({why[:120]}); check HOST:PORT (a scheduler listens on 8786 unless told "
-                            f"otherwise)") from None
-
-
-def _handshake(address: str, timeout: float) -> None:
-    """Dask's handshake with ``address`` (``distributed.comm.connect``) within ``timeout`` s all
-    told: ``Client``'s timeout covers the connection, not a server that accepts it and then says
-    nothing.  In a thread of its own: the caller may be inside an event loop (a notebook)."""
-    import asyncio
-
-    from distributed.comm import connect
-    failed: list[BaseException] = []
-
-    async def talk():
-        comm = await asyncio.wait_for(connect(address, timeout=timeout), timeout + 1)
-        await comm.close()
-
-    def run():
-        try:
-            asyncio.run(talk())
-        except BaseException as e:            # handed to the caller
-            failed.append(e)
-
-    thread = threading.Thread(target=run, daemon=True, name="flametomo-scheduler-handshake")
-    thread.start()
-    thread.join(timeout + 3)
-    if thread.is_alive():
-        raise TimeoutError()
-    if failed:
-        raise failed[0]
-
-
-def worker_bytes(scene: Scene, backend: str = "opencl", settings: ReconstructionSettings | None = None) -> float:
-    """Host memory one local worker process holds: its own (``WORKER_BASE_BYTES``), the
-    cameras' models (``resources.estimate_model``, kept for every later frame) and the solver's
-    volumes."""
-    from ..model.resources import SOLVER_VOLUMES, estimate_model
-    settings = settings or scene.reconstruction
-    models = sum(estimate_model(c, scene.volume, backend).host_bytes for c in scene.cameras)
-    voxels = float(np.prod([float(n) for n in scene.volume.shape]))
-    return WORKER_BASE_BYTES + models + 4.0 * voxels * (SOLVER_VOLUMES + 2 * settings.subsets)
-
-
-def plan_workers(scene: Scene, requested: int | None, frames: int, backend: str = "opencl",
-                 settings: ReconstructionSettings | None = None, cpus: int | None = None,
-                 available: float | None = None) -> tuple[int, list[str]]:
-    """(local worker processes to start, one note per cap): ``requested`` (default 1) capped at
-    the frames to do, the machine's cores (``cpus``) and the workers whose memory
-    (``worker_bytes``) fits the memory available now (``available``); ``SequenceError`` when not
-    even one does."""
-    from ..model.resources import gib, host_available
-    n = requested or 1
-    notes = []
-    cpus = cpus or os.cpu_count() or 1
-    if n > max(frames, 1):
-        n = max(frames, 1)
-        notes.append(f"{n} (one per frame to do)")
-    if n > cpus:
-        n = cpus
-        notes.append(f"{cpus} (the machine's cores)")
-    need = worker_bytes(scene, "numpy" if backend == "csr" else backend, settings)
-    available = host_available() if available is None else available
-    if available is not None and n * need > available:
-        fit = int(available // need)
-        if fit < 1:
-            raise SequenceError(f"one worker process needs about {gib(need)} of memory (its models and volumes) "
-                                f"but {gib(available)} are available; use fewer voxels or cameras, or another "
-                                f"machine (--scheduler)")
-        notes.append(f"{fit} (each needs about {gib(need)} of memory, {gib(available)} available)")
-        n = fit
-    if requested is not None and notes:
-        return n, [f"note: --workers {requested}: starting {n} worker(s): capped at " + "; then at ".join(notes)]
-    return n, []
-
-
-def _worker_plugin():
-    """The local cluster's worker processes (a ``distributed.WorkerPlugin``): they ignore
-    Ctrl-C, which a terminal sends to them too (the client cancels and shuts them down; a
-    worker stopped by it would print its traceback and be restarted), and end with
-    ``os._exit`` when closed: they hold nothing to save, and a cancelled frame's OpenCL threads
-    would otherwise keep the interpreter's exit waiting and abort it ("terminate called ...")."""
-    from distributed import WorkerPlugin
-
-    class QuietExit(WorkerPlugin):
-        name = "flametomo-quiet-exit"
-
-        def setup(self, worker):
-            if threading.current_thread() is threading.main_thread():
-                signal.signal(signal.SIGINT, signal.SIG_IGN)
-
-        def teardown(self, worker):
-            for stream in (sys.stdout, sys.stderr):
-                with contextlib.suppress(Exception):
-                    stream.flush()
-            os._exit(0)
-
-    return QuietExit()
-
-
-@contextlib.contextmanager
-def _sigint_blocked():
-    """SIGINT blocked in this thread while the local cluster starts: the threads it starts
-    (Dask's event loop and the ones that spawn the worker processes, now and when a worker is
-    restarted) inherit the mask, and so do the worker processes, so a terminal's Ctrl-C never
-    reaches a worker, not even while it imports.  multiprocessing's resource tracker unblocks
-    SIGINT in the thread that first starts it: started here, beforehand.  A Ctrl-C meanwhile
-    stays pending and arrives when the block ends."""
-    if not hasattr(signal, "pthread_sigmask"):
-        yield
-        return
-    with contextlib.suppress(Exception):
-        from multiprocessing import resource_tracker
-        resource_tracker.ensure_running()
-    old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
-    try:
-        yield
-    finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, old)
-
-
-def start_cluster(workers: int | None = None, scheduler: str | None = None, threads_per_worker: int = 1,
-                  ctrl_c: CtrlC | None = None):
-    """(a ``distributed.Client``, the cluster it owns or None): a ``LocalCluster`` of
-    ``workers`` processes (default: one; see ``local_worker_env`` for why more on one CPU
-    rarely pays) with one thread each, or the running scheduler at ``scheduler``.  A Ctrl-C
-    while the cluster starts (``_sigint_blocked``; ``ctrl_c``'s ``deferred``) is raised once it
-    has started, and the cluster closed: one cut into Dask's start would leave the half-started
-    cluster to Dask's exit handler and its tracebacks."""
-    distributed = _distributed()
-    if scheduler:
-        return connect_scheduler(scheduler), None
-    n = workers or 1
-    quiet = os.environ.get(DEBUG_ENV) != "1"
-    cluster = client = None
-    try:
-        with (ctrl_c.deferred() if ctrl_c is not None else contextlib.nullcontext()), _sigint_blocked():
-            # silence_logs: the workers' log records stay in them (a failed task is reported by
-            # the client, one line per frame, not as Dask's "Compute Failed" block with its traceback)
-            # the scheduler's HTTP server on a free port: without one Dask takes 8787 and warns
-            # when another cluster holds it
-            cluster = distributed.LocalCluster(n_workers=n, threads_per_worker=threads_per_worker, processes=True,
-                                               dashboard_address=":0" if _has_dashboard() else "127.0.0.1:0",
-                                               env=local_worker_env(n),
-                                               silence_logs=logging.CRITICAL if quiet else logging.WARN)
-            client = distributed.Client(cluster)
-            client.register_plugin(_worker_plugin())
-    except BaseException:
-        if ctrl_c is not None:
-            ctrl_c.cleaning_up()
-        if client is not None:
-            client.close()
-        if cluster is not None:
-            cluster.close()
-        raise
-    return client, cluster
-
-
-def _has_dashboard() -> bool:
-    """Dask's dashboard needs bokeh."""
-    import importlib.util
-    return importlib.util.find_spec("bokeh") is not None
-
-
-@contextlib.contextmanager
-def dask_logs_quiet():
-    """Dask's log records in this process (the scheduler of a local cluster, the client: a
-    failed or cancelled task, a worker shutting down) kept off stderr for the run: every
-    failure reaches the user as one line naming the frame.  ``FLAME_TOMO_DEBUG=1`` keeps them."""
-    if os.environ.get(DEBUG_ENV) == "1":
-        yield
-        return
-    _distributed()                              # its logging is configured when imported
-    # the handlers of "distributed" (its children propagate to them, with levels of their own);
-    # asyncio and tornado log through the root logger's last resort
-    handlers = list(logging.getLogger("distributed").handlers)
-    loggers = [logging.getLogger(name) for name in ("asyncio", "tornado", "bokeh")]
-    saved = [h.level for h in handlers], [lg.level for lg in loggers]
-    for h in handlers:
-        h.setLevel(logging.CRITICAL + 1)
-    for lg in loggers:
-        lg.setLevel(logging.CRITICAL + 1)
-    try:
-        yield
-    finally:
-        for h, level in zip(handlers, saved[0]):
-            h.setLevel(level)
-        for lg, level in zip(loggers, saved[1]):
-            lg.setLevel(level)
-
-
-class CtrlC:
-    """The run's Ctrl-C (main thread only): the first raises ``KeyboardInterrupt`` (the run
-    cancels); a later one, while the run writes ``sequence.json``, shuts the cluster down and
-    releases the folder, only says it is on its way: interrupting that clean-up would leave the
-    lock, the staging folder and worker processes behind."""
-
-    def __init__(self, stream=None):
-        self.stream = stream or sys.stderr
-        self.count = 0                      # Ctrl-Cs seen
-        self.interrupted = False            # the run was cancelled by one (maybe through a deferring commit)
-        self.waiting = False                # in the clean-up: a Ctrl-C waits for it
-        self.said = False
-        self.deferring = False              # in ``deferred``: a Ctrl-C is held until its end
-        self.pending = False
-        self.previous = None
-
-    def _handler(self, signum, frame):
-        self.count += 1
-        if self.deferring and not self.waiting:
-            self.pending = True
-            return
-        if not self.waiting:
-            self.interrupted = self.waiting = True
-            raise KeyboardInterrupt
-        if not self.said:
-            self.said = True
-            with contextlib.suppress(Exception):     # a print cut into by this one: say nothing
-                print("cancelling: shutting the workers down and releasing the output folder; a moment",
-                      file=self.stream, flush=True)
-
-    def cancelling(self):
-        """The run is cancelled (the Ctrl-C may have come through a commit's deferral): from now
-        on Ctrl-C waits."""
-        self.interrupted = self.waiting = True
-
-    def cleaning_up(self):
-        """The clean-up has begun: a Ctrl-C waits for its end."""
-        self.waiting = True
-
-    @contextlib.contextmanager
-    def deferred(self):
-        """A Ctrl-C inside the block is raised at its end (not inside Dask's cluster start)."""
-        self.deferring = True
-        try:
-            yield
-        finally:
-            self.deferring = False
-        if self.pending and not self.waiting:
-            self.pending = False
-            self.interrupted = self.waiting = True
-            raise KeyboardInterrupt
-
-    def __enter__(self) -> CtrlC:
-        if threading.current_thread() is threading.main_thread():
-            self.previous = signal.signal(signal.SIGINT, self._handler)
-        return self
-
-    def __exit__(self, *exc) -> None:
-        if self.previous is not None:
-            signal.signal(signal.SIGINT, self.previous)
-            self.previous = None
-
-
 def reconstruct_sequence(scene: Scene, out, frames=None, *, client=None, workers: int | None = None,
                          scheduler: str | None = None, warm_start: bool = False, strict: bool = False,
                          settings: ReconstructionSettings | None = None, backend: str = "auto", device=None,
@@ -818,13 +227,7 @@ def reconstruct_sequence(scene: Scene, out, frames=None, *, client=None, workers
                 client.close()
             raise
         try:
-            fp = sequence_fingerprint(scene, settings, backend, warm_start)
-            record = read_record(out)
-            if record is not None and record.get("fingerprint") != fp:
-                raise SequenceError(f"{out / SEQUENCE_JSON}: written by a run of another scene or settings "
-                                    f"(fingerprint {record.get('fingerprint')}, this run {fp}); use another --out, "
-                                    f"or remove {SEQUENCE_JSON} to start afresh")
-            finished = _finished(out, record, wanted, fp) if record is not None else {}
+            fp, record, finished = _earlier_run(out, scene, settings, backend, warm_start, wanted)
             todo = [f for f in present if f not in finished]
             skipped = [f for f in present if f in finished]
             say.total = len(todo)
@@ -835,21 +238,14 @@ def reconstruct_sequence(scene: Scene, out, frames=None, *, client=None, workers
                 for note in notes:
                     say.warn(note)
                 client, cluster = start_cluster(n, ctrl_c=ctrl_c)
-            link = client.dashboard_link if _has_dashboard() else None
-            say.line(f"dask: {len(client.scheduler_info().get('workers', {}))} worker(s), scheduler "
-                     f"{client.scheduler.address}; dashboard: {link or 'none (pip install bokeh for one)'}")
+            _say_cluster(client, say)
             if skipped:
                 say.line(f"{len(skipped)} frame(s) already done in {out} (kept as they are); {len(todo)} to do")
             if record is None:
                 record = _start_record(scene, settings, backend, device, warm_start, fp, present, spec, client, say)
             held = held_scene_from_record(scene, record)
             gains = record["held"]["gains"]
-            record["missing"] = [dataclasses.asdict(m) for m in missing]
-            record["failed"] = []
-            record.pop("cancelled", None)
-            record["requested"] = wanted
-            record["frames"] = [finished[k] for k in sorted(finished)]     # what is on disk, adopted ones included
-            _write_record(out, record)
+            _restart_record(out, record, wanted, missing, finished)
             run = SequenceRun(out, [], skipped, {}, missing, gains, held, settings, record=record)
             _run_frames(client, held, settings, backend, device, todo, gains, warm_start, out, record, run, say,
                         extra or {}, should_stop, present, ctrl_c)
@@ -863,6 +259,38 @@ def reconstruct_sequence(scene: Scene, out, frames=None, *, client=None, workers
             finally:
                 outset.close()
     return run
+
+
+def _earlier_run(out: Path, scene: Scene, settings: ReconstructionSettings, backend: str, warm_start: bool,
+                 wanted: list[int]) -> tuple[str, dict | None, dict]:
+    """(this run's fingerprint, the ``sequence.json`` an earlier run left in ``out`` or None,
+    frame -> entry of the frames it finished); a record of another scene or settings is an error."""
+    fp = sequence_fingerprint(scene, settings, backend, warm_start)
+    record = read_record(out)
+    if record is not None and record.get("fingerprint") != fp:
+        raise SequenceError(f"{out / SEQUENCE_JSON}: written by a run of another scene or settings "
+                            f"(fingerprint {record.get('fingerprint')}, this run {fp}); use another --out, "
+                            f"or remove {SEQUENCE_JSON} to start afresh")
+    finished = _finished(out, record, wanted, fp) if record is not None else {}
+    return fp, record, finished
+
+
+def _say_cluster(client, say: SequenceProgress) -> None:
+    """The cluster's workers, scheduler and dashboard, on the progress stream."""
+    link = client.dashboard_link if _has_dashboard() else None
+    say.line(f"dask: {len(client.scheduler_info().get('workers', {}))} worker(s), scheduler "
+             f"{client.scheduler.address}; dashboard: {link or 'none (pip install bokeh for one)'}")
+
+
+def _restart_record(out: Path, record: dict, wanted: list[int], missing: list, finished: dict) -> None:
+    """``record`` made this run's before any frame (what is on disk, adopted frames included;
+    this run's missing frames and none failed yet), and written."""
+    record["missing"] = [dataclasses.asdict(m) for m in missing]
+    record["failed"] = []
+    record.pop("cancelled", None)
+    record["requested"] = wanted
+    record["frames"] = [finished[k] for k in sorted(finished)]     # what is on disk, adopted ones included
+    _write_record(out, record)
 
 
 def _start_record(scene, settings, backend, device, warm_start, fp, present, spec, client, say) -> dict:
@@ -910,18 +338,6 @@ def held_scene_from_record(scene: Scene, record: dict) -> Scene:
             meas[name] = dataclasses.replace(meas[name], read_noise=float(read),
                                              photons_per_unit=float(ppu) if ppu is not None else math.inf)
     return dataclasses.replace(scene, measurements=meas)
-
-
-def _reason(e: BaseException) -> str:
-    text = " ".join(str(e).split())
-    return text if isinstance(e, (SceneError, FileFormatError, OSError)) else f"{type(e).__name__}: {text}"
-
-
-def frame_reason(frame: int, e: BaseException) -> str:
-    """Why ``frame``'s task failed, in one line, without the frame number the line gives already."""
-    text = _reason(e)
-    prefix = f"frame {frame}: "
-    return text[len(prefix):] if text.startswith(prefix) else text
 
 
 def _run_frames(client, held, settings, backend, device, todo, gains, warm_start, out, record, run, say, extra,
@@ -973,7 +389,7 @@ def _run_frames(client, held, settings, backend, device, todo, gains, warm_start
                      "finished": time.strftime("%Y-%m-%dT%H:%M:%S")}
             # the frame's report holds its sequence.json entry: a run stopped between the two
             # (Ctrl-C, a killed client) finds the frame complete next time (``_finished``)
-            entry["files"] = _write_frame_set(out, held, res, extra | {"held_gains": gains, "sequence": {
+            entry["files"] = write_frame_set(out, held, res, extra | {"held_gains": gains, "sequence": {
                 "fingerprint": record["fingerprint"], "entry": entry}})
             entries[f] = entry
             record["frames"] = [entries[k] for k in sorted(entries)]     # in frame order

@@ -18,7 +18,7 @@ import scenes
 from blender_helpers import have_oiio
 
 from flame_tomography.backend import Scene
-from flame_tomography.backend.measurements.images import to_upright
+from flame_tomography.backend.measurements.image_files import to_upright
 from flame_tomography.backend.scene.schema import ORIENTATIONS
 from flame_tomography.backend.simulate import image_volume
 from flame_tomography.oracles import cycles_render

@@ -8,7 +8,9 @@ import scenes
 
 from flame_tomography.backend import Scene
 from flame_tomography.backend.files.io import write_image
-from flame_tomography.backend.measurements.images import MeasurementError, bayer_mask, load_measurements, to_upright
+from flame_tomography.backend.measurements.image_files import to_upright
+from flame_tomography.backend.measurements.images import MeasurementError, load_measurements
+from flame_tomography.backend.measurements.raw import bayer_mask
 from flame_tomography.backend.scene.schema import ORIENTATIONS
 
 COLS, ROWS = 16, 12          # a non-square detector, so that a transposed file has another shape

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from flame_tomography.backend import Scene, SceneError
-from flame_tomography.backend.measurements.images import MeasurementError, load_measurements, model_white_image
+from flame_tomography.backend.measurements.images import MeasurementError, load_measurements
+from flame_tomography.backend.measurements.raw import model_white_image
 from flame_tomography.backend.scene.schema import BAYER_PATTERNS, ORIENTATIONS
 
 COLS, ROWS = 10, 6
@@ -112,7 +113,7 @@ def test_dark_white_saturation_hot_dead_rules(tmp_path, rng):
 def test_plenoptic_white_correction_keeps_the_models_vignetting(tmp_path):
     """Dividing by the white over the model's white image: the white image itself comes out as
     the model's white (its vignetting stays, for the model to predict), not flat."""
-    from flame_tomography.backend.measurements.images import flat_field
+    from flame_tomography.backend.measurements.raw import flat_field
     scene = Scene.load("sample_scenes/paper_plenoptic_small.toml")
     cam = scene.camera("plenoptic")
     model = model_white_image(cam)

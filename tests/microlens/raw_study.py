@@ -128,7 +128,7 @@ def _kept(scene, out: Path):
     that removes only the hot and dead pixels: the lit pixels the nominal model's white drops
     (the misplaced array's) are kept, uncorrected, as a user without the white would have them."""
     from flame_tomography.backend import Scene
-    from flame_tomography.backend.measurements.images import flat_field
+    from flame_tomography.backend.measurements.raw import flat_field
     ff = flat_field(scene, "plenoptic")
     keep = np.ones(scene.camera("plenoptic").image_shape, np.float32)
     for bad in (ff.hot, ff.dead):

@@ -13,7 +13,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from flame_tomography.backend import Scene
-from flame_tomography.backend.measurements.images import bayer_phases, dead_pixels, white_prediction
+from flame_tomography.backend.measurements.raw import bayer_phases, dead_pixels, white_prediction
 
 ROTATION = 0.3                  # deg
 RADII = (2.9, 2.55, 2.2)        # px: the three types' microimages

@@ -10,10 +10,10 @@ from flame_tomography.backend.files.io import write_image
 from flame_tomography.backend.measurements.images import (
     MeasurementError,
     MeasurementWarning,
-    bayer_mask,
     load_measurements,
     prepare,
 )
+from flame_tomography.backend.measurements.raw import bayer_mask
 from flame_tomography.backend.scene.scene import Scene
 
 
@@ -164,7 +164,7 @@ def test_camera_weights_reads_the_scene_weight_files(three, tmp_path):
 def test_inverse_variance_weights(rng):
     """Poisson images with ppu photons per unit: W_c = ppu / mean(lit y), relative to the
     first camera; bad images are errors."""
-    from flame_tomography.backend.measurements.images import inverse_variance_weights
+    from flame_tomography.backend.measurements.weights import inverse_variance_weights
     y = {"a": rng.poisson(50, (6, 7)) / 10.0, "b": rng.poisson(200, (6, 7)) / 4.0}
     ppu = {"a": 10.0, "b": 4.0}
     w = inverse_variance_weights(y, ppu)

@@ -64,7 +64,7 @@ def test_bayer_sites_and_dead_pixels(images):
     bad = np.where(valid, y, 1e3)
     m = estimate_noise(bad, valid)
     assert m.read_noise == pytest.approx(read_units, rel=0.2) and m.photons_per_unit == pytest.approx(ppu, rel=0.25)
-    from flame_tomography.backend.measurements.images import bayer_mask
+    from flame_tomography.backend.measurements.raw import bayer_mask
     green = bayer_mask(y.shape, "green")
     m = estimate_noise(np.where(green, y, -5.0), green, "green")
     assert m.read_noise == pytest.approx(read_units, rel=0.2) and m.photons_per_unit == pytest.approx(ppu, rel=0.25)

@@ -5,7 +5,7 @@ import pytest
 import scenes
 from solver_helpers import S, _opencl_ok, build_problem, median_d, reconstruct
 
-from flame_tomography.backend.measurements.images import bayer_mask
+from flame_tomography.backend.measurements.raw import bayer_mask
 from flame_tomography.backend.model.lightfield import spread_subsets
 from flame_tomography.backend.model.volume import phantom
 from flame_tomography.backend.scene.scene import Scene

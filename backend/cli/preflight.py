@@ -1,6 +1,6 @@
 """What the verbs refuse about a scene and the files it names, checked before any model is
 built; ``check`` runs the same function, so that it refuses whatever a verb would and the
-two cannot drift apart.
+two cannot drift apart.  Here, above every package it reads (scene, measurements, sequence).
 
 * ``[reconstruction] support`` a file: a regular, readable volume of the grid's shape with
   a voxel > 0 (``support.file_support``); one that keeps very few voxels is a warning
@@ -22,7 +22,7 @@ import warnings
 
 import numpy as np
 
-from .scene import Scene, SceneError
+from ..scene.scene import Scene, SceneError
 
 
 def check_subsets(scene: Scene) -> None:
@@ -52,24 +52,19 @@ def _subsets_work(weights: np.ndarray, n: int) -> bool:
 def check_sequence(scene: Scene) -> None:
     """The ``[sequence]`` frames: some frame has an image for every camera (what
     ``reconstruct-sequence`` refuses before it starts a cluster)."""
-    from ..sequence import run as sequence
-    shared = getattr(sequence, "check_sequence", None)
-    if shared is not None:
-        shared(scene)
-        return
-    present, missing = sequence.scan(scene, sequence.frame_numbers(scene))
-    if not present:
-        first = missing[0].text() if missing else "no frames"
-        raise sequence.SequenceError(f"no frame has an image for every camera ({first})")
+    from ..sequence.frames import check_sequence as check_frames
+    check_frames(scene)
 
 
 def check_before_work(scene: Scene, images: bool = False, images_dir=None, sequence: bool = False) -> list[str]:
     """Raise (``SceneError``: one line naming the key or file and the fix) what a verb would
     refuse about ``scene`` and its files (module doc); return the warnings they give (a
     verb reports those itself as it meets them, ``check`` prints them)."""
-    from ..measurements.images import load_measurements, raw_frame_files, weight_files
+    from ..measurements.images import load_measurements
+    from ..measurements.raw import raw_frame_files
     from ..measurements.support import few_voxels, file_support
-    from .schema import SUPPORT_WORDS
+    from ..measurements.weights import weight_files
+    from ..scene.schema import SUPPORT_WORDS
     found: list[str] = []
     value = scene.reconstruction.support
     if value not in SUPPORT_WORDS:
