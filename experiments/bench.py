@@ -390,13 +390,13 @@ def _reconstruction_bench(problems, iterations, csr, device, outset) -> dict:
     return report
 
 
-# -- the assembled operator against matrix-free (bench --assembled) -----------------------
+# -- the assembled operator against matrix-free (bench assembled) -----------------------
 
-def issue_scene() -> Scene:
-    """Issue 11's 40³ three-camera set-up: a 512² plenoptic camera and two 128² single-lens
-    cameras at ±30°, 6² pillbox cells (``recorded.ISSUE``'s geometry)."""
+def three_camera_40_scene() -> Scene:
+    """The 40³ three-camera set-up: a 512² plenoptic camera and two 128² single-lens cameras at
+    ±30°, 6² pillbox cells (``recorded.THREE_CAMERA_40``'s geometry)."""
     from . import recorded
-    setup = dataclasses.replace(recorded.ISSUE, plenoptic_pixels=512, single_pixels=128)
+    setup = dataclasses.replace(recorded.THREE_CAMERA_40, plenoptic_pixels=512, single_pixels=128)
     d = setup.scene_dict()
     for c in d["camera"]:
         c["model"] = {"angular_basis": "pillbox", "angular_samples": [6, 6]}
@@ -404,8 +404,8 @@ def issue_scene() -> Scene:
 
 
 def assembled_problem(problem: str) -> Scene:
-    if problem == "issue40":
-        return issue_scene()
+    if problem == "three40":
+        return three_camera_40_scene()
     if problem.startswith("scaled"):
         return scaled_scene(int(problem[len("scaled"):]))
     return problem_scene(problem)
@@ -471,9 +471,9 @@ def bench_assembled_camera(scene: Scene, name: str, device=None, old_csr=False) 
     return row
 
 
-def bench_assembled(problems=("small", "issue40"), device=None, iterations=3, old_csr=False,
+def bench_assembled(problems=("small", "three40"), device=None, iterations=3, old_csr=False,
                     out="out/bench_assembled") -> dict:
-    """Matrix-free against assembled, side by side in one run (``bench --assembled``): per camera
+    """Matrix-free against assembled, side by side in one run (``bench assembled``): per camera
     the products and the assembly; per problem the FISTA iteration with each back-end and the
     time to solution (model building or assembly plus 100 iterations: the build measured, 100 ×
     the median of ``iterations`` measured iterations), ``auto`` with an empty cache and again

@@ -1,4 +1,4 @@
-"""``flame-tomography bench --sequence``: frames per hour of ``reconstruct-sequence`` on a
+"""``flame-tomography bench sequence``: frames per hour of ``reconstruct-sequence`` on a
 LocalCluster of 1 and 2 workers against a plain loop in one process (not a timed test).
 
 The problem: three single-lens cameras (head-on, −40°, +45°; 64² pixels, 4² pillbox cells)
@@ -89,11 +89,7 @@ def sequence_bench(out_dir="out/bench_sequence", frames: int = 6, workers=(1, 2)
 def _sequence_bench(outset, frames, workers, n, pixels, iterations) -> dict:
     import shutil
 
-    from distributed import Client, LocalCluster
-
-    from ..backend.files.output_set import OutputSet
     from ..backend import sequence
-    from ..backend.solver import build_operators, reconstruct
     out = outset.target
     for scratch in ["data", "loop", *(f"dask_{w}" for w in workers)]:   # the last run's, not the user's files
         shutil.rmtree(out / scratch, ignore_errors=True)
@@ -101,12 +97,28 @@ def _sequence_bench(outset, frames, workers, n, pixels, iterations) -> dict:
     scene = Scene.load(scene_path)
     data0 = sequence.load_frame(scene, 0)
     held = sequence.held_scene(scene, data0)
-    settings = scene.reconstruction
     report: dict = {"problem": {"voxels": [n] * 3, "cameras": len(held.cameras), "pixels": pixels,
                                 "frames": frames, "iterations": iterations, "cpus": os.cpu_count()}}
+    report["loop"], gains = _plain_loop(out / "loop", scene, held, data0, frames)
+    for w in workers:
+        report[f"dask_{w}"] = _on_dask(out / f"dask_{w}", scene, held, gains, w, frames)
+    one, loop = report.get("dask_1"), report["loop"]
+    if one:
+        report["overhead_per_task_s"] = (one["wall_s"] - loop["wall_s"]) / frames
+    if one and "dask_2" in report:
+        report["scaling_efficiency_2"] = one["wall_s"] / (2 * report["dask_2"]["wall_s"])
+    report["table"] = _table(report)
+    outset.write("bench_sequence.json", lambda p: p.write_text(
+        json.dumps({k: v for k, v in report.items() if k != "table"}, indent=2)))
+    return report
 
-    # the plain loop: the same work per frame, one process
-    loop_out = out / "loop"
+
+def _plain_loop(loop_out: Path, scene: Scene, held: Scene, data0: dict, frames: int) -> tuple[dict, dict]:
+    """The same work per frame in one process, operators built once; (its row, the held gains)."""
+    from ..backend import sequence
+    from ..backend.files.output_set import OutputSet
+    from ..backend.solver import build_operators, reconstruct
+    settings = scene.reconstruction
     t0 = time.perf_counter()
     ops = build_operators(held, held.camera_names, "opencl", None, settings.subsets)
     t_build = time.perf_counter() - t0
@@ -124,54 +136,50 @@ def _sequence_bench(outset, frames, workers, n, pixels, iterations) -> dict:
         t_loop = time.perf_counter() - t1 + t_build
     finally:
         lock.close()
-    report["loop"] = {"wall_s": t_loop, "operators_s": t_build, "per_frame_s": per_frame,
-                      "mean_frame_s": float(np.mean(per_frame)), "frames_per_hour": frames / t_loop * 3600,
-                      "gain_frame_s": t_gains, "memory_mb": _rss_mb()}
+    row = {"wall_s": t_loop, "operators_s": t_build, "per_frame_s": per_frame,
+           "mean_frame_s": float(np.mean(per_frame)), "frames_per_hour": frames / t_loop * 3600,
+           "gain_frame_s": t_gains, "memory_mb": _rss_mb()}
+    return row, gains
 
-    # Dask: the same sequence.json's held gains, so only the frames are timed
+
+def _on_dask(target: Path, scene: Scene, held: Scene, gains: dict, w: int, frames: int) -> dict:
+    """``reconstruct_sequence`` on a LocalCluster of ``w`` workers, given the loop's held gains in
+    its sequence.json so that only the frames are timed; its row."""
+    from distributed import Client, LocalCluster
+
+    from ..backend import sequence
     record = {"version": sequence.SEQUENCE_VERSION,
-              "fingerprint": sequence.sequence_fingerprint(scene, settings, "opencl", False), "backend": "opencl",
-              "warm_start": False, "settings": {},
+              "fingerprint": sequence.sequence_fingerprint(scene, scene.reconstruction, "opencl", False),
+              "backend": "opencl", "warm_start": False, "settings": {},
               "held": {"gains": gains, "noise_values": {nm: [m.read_noise, m.photons_per_unit]
                                                         for nm, m in held.measurements.items()}},
               "frames": [], "failed": [], "missing": []}
-    for w in workers:
-        target = out / f"dask_{w}"
-        target.mkdir(parents=True)
-        (target / sequence.SEQUENCE_JSON).write_text(json.dumps(record))
-        t0 = time.perf_counter()
-        cluster = LocalCluster(n_workers=w, threads_per_worker=1, processes=True, dashboard_address=None,
-                               env=sequence.local_worker_env(w))      # the cores shared: cpus // w PoCL threads each
-        client = Client(cluster)
-        client.wait_for_workers(w)
-        t_start = time.perf_counter() - t0
-        try:
-            t1 = time.perf_counter()
-            run = sequence.reconstruct_sequence(scene, target, client=client, progress=False)
-            wall = time.perf_counter() - t1
-            memory = sorted(v / 2 ** 20 for v in client.run(
-                lambda: __import__("psutil").Process().memory_info().rss).values())
-        finally:
-            client.close()
-            cluster.close()
-        assert len(run.frames_done) == frames, run.failed
-        tasks = [e["seconds"] for e in run.record["frames"]]
-        report[f"dask_{w}"] = {"workers": w, "wall_s": wall, "cluster_start_s": t_start,
-                               "frames_per_hour": frames / wall * 3600, "worker_memory_mb": memory,
-                               "task_s": tasks, "mean_task_s": float(np.mean(tasks)),
-                               "operators_s": [e["operators_s"] for e in run.record["frames"] if e["operators_built"]],
-                               # the time the workers were not inside a task (scheduling, transfers, the
-                               # client writing), per frame: Dask's overhead measured within one run
-                               "idle_per_task_s": (wall * w - float(np.sum(tasks))) / frames}
-    one, loop = report.get("dask_1"), report["loop"]
-    if one:
-        report["overhead_per_task_s"] = (one["wall_s"] - loop["wall_s"]) / frames
-    if one and "dask_2" in report:
-        report["scaling_efficiency_2"] = one["wall_s"] / (2 * report["dask_2"]["wall_s"])
-    report["table"] = _table(report)
-    outset.write("bench_sequence.json", lambda p: p.write_text(
-        json.dumps({k: v for k, v in report.items() if k != "table"}, indent=2)))
-    return report
+    target.mkdir(parents=True)
+    (target / sequence.SEQUENCE_JSON).write_text(json.dumps(record))
+    t0 = time.perf_counter()
+    cluster = LocalCluster(n_workers=w, threads_per_worker=1, processes=True, dashboard_address=None,
+                           env=sequence.local_worker_env(w))      # the cores shared: cpus // w PoCL threads each
+    client = Client(cluster)
+    client.wait_for_workers(w)
+    t_start = time.perf_counter() - t0
+    try:
+        t1 = time.perf_counter()
+        run = sequence.reconstruct_sequence(scene, target, client=client, progress=False)
+        wall = time.perf_counter() - t1
+        memory = sorted(v / 2 ** 20 for v in client.run(
+            lambda: __import__("psutil").Process().memory_info().rss).values())
+    finally:
+        client.close()
+        cluster.close()
+    assert len(run.frames_done) == frames, run.failed
+    tasks = [e["seconds"] for e in run.record["frames"]]
+    return {"workers": w, "wall_s": wall, "cluster_start_s": t_start,
+            "frames_per_hour": frames / wall * 3600, "worker_memory_mb": memory,
+            "task_s": tasks, "mean_task_s": float(np.mean(tasks)),
+            "operators_s": [e["operators_s"] for e in run.record["frames"] if e["operators_built"]],
+            # the time the workers were not inside a task (scheduling, transfers, the
+            # client writing), per frame: Dask's overhead measured within one run
+            "idle_per_task_s": (wall * w - float(np.sum(tasks))) / frames}
 
 
 def _table(r: dict) -> str:

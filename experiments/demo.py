@@ -16,7 +16,6 @@ from pathlib import Path
 
 import numpy as np
 
-from ..backend.cli.reconstruct import Interrupts, print_summary, reconstruct_progress
 from ..backend.files.io import write_image, write_json, write_npy
 from ..backend.files.outputs import RECONSTRUCTION_FILES, open_output_set, write_reconstruction
 from ..backend.measurements.metrics import quality
@@ -25,13 +24,14 @@ from ..backend.model.volume import VolumeGrid, downsample
 from ..backend.scene.scene import ReconstructionSettings, Scene
 from ..backend.simulate import Noise, source_volume
 from ..backend.solver import reconstruct
+from ..backend.solver.console import Interrupts, print_summary, reconstruct_progress
 from . import recorded
 
 SAMPLE_SCENES = Path(__file__).resolve().parent.parent / "sample_scenes"
 DEMO_SCENE = SAMPLE_SCENES / "paper_three_cameras_small.toml"
 PLENOPTIC_SCENE = SAMPLE_SCENES / "paper_plenoptic_small.toml"
 
-#: the cameras' gains in scene order (the first is the reference); the issue's 0.8 and 1.25
+#: the cameras' gains in scene order (the first is the reference); 0.8 and 1.25
 DEMO_GAINS = (1.0, 0.8, 1.25)
 #: tracer samples per (pixel, lenslet) pair of a plenoptic camera and per pixel of a single-lens
 #: one: the tracer's own noise stays below the read noise (tests/quality/test_tracer_data.py)

@@ -1,7 +1,6 @@
-"""What caps the reconstruction's quality on independent data (issue 8;
-``flame-tomography study quality``).
+"""What caps the reconstruction's quality on independent data (``flame-tomography study quality``).
 
-The issue's set-up (``recorded.ISSUE``: 40³, a 400² plenoptic camera head-on, 160² single-lens
+The three-camera set-up at 40³ (``recorded.THREE_CAMERA_40``: a 400² plenoptic camera head-on, 160² single-lens
 cameras at −30° and +35°, tracer images of a phantom at 80³, gains 0.8 and 1.25, read noise of
 0.5 %) is traced once (cached) and reconstructed with variants of the default settings.  Each
 row: Dice of the 40 % isosurfaces, correlation, relative L2 and sum ratio against the truth,
@@ -43,7 +42,7 @@ VARIANTS: dict[str, tuple[dict, dict]] = {
     "huber beta×3": ({"potential": "huber", "beta": 3.0}, {}),
     "subsets 4": ({"subsets": 4}, {}),
 }
-SETUPS = {"issue": recorded.ISSUE, "small": recorded.SMALL}
+SETUPS = {"three40": recorded.THREE_CAMERA_40, "small": recorded.SMALL}
 #: who made the images: the tracer (plenoptic + two single-lens cameras) or Cycles (three single-lens)
 SOURCES = {"tracer": recorded.make_data, "cycles": recorded.make_cycles_data}
 #: the candidate rules for β of docs/reconstruction.md §2b (``beta=grid×k``, ``beta=snr×k``): the
@@ -63,7 +62,7 @@ def parse_variant(name: str) -> tuple[dict, dict]:
     factor on the default β) and ``gains=true`` (the true gains held), ``weights=unit`` (no noise
     model), e.g. ``"potential=huber beta=×10 delta=0.03"``.  Diagnostics (the project's model
     makes the images, so they say what caps the quality, never how good it is): ``images=model40``
-    the model's images of the truth on the reconstruction grid (40³ in the issue's set-up),
+    the model's images of the truth on the reconstruction grid (40³ in the ``three40`` set-up),
     ``images=model80`` of the phantom on the grid refined by 2, each with the gains and the
     same noise as the tracer's images; with them ``cameras=N`` adds single-lens cameras up to N
     (``EXTRA_YAWS``); ``oversample=N`` sets every camera's ``model.rotation_oversample`` (the
@@ -349,7 +348,7 @@ def table(rows: list[dict], cameras) -> str:
     return "\n".join(lines)
 
 
-def quality_study(out_dir="out/study_quality", phantoms=("plume",), variants=("defaults",), setup: str = "issue",
+def quality_study(out_dir="out/study_quality", phantoms=("plume",), variants=("defaults",), setup: str = "three40",
                   every: int = 50, cache_dir=None, device=None, echo=print, sources=("tracer",)) -> dict:
     """Each phantom's images from each of ``sources`` (``SOURCES``: rendered once, kept in
     ``cache_dir``, default beside ``out_dir``) reconstructed with each variant; the report

@@ -1,5 +1,5 @@
 """Images the project's model did not make, recorded as a camera records them: for the demo,
-the studies and the end-to-end quality tests (issue 8); and that issue's three-camera set-up.
+the studies and the end-to-end quality tests; and their three-camera set-up (``Setup``).
 
 The images come from the independent Monte Carlo tracer
 (``oracles/mc_tracer.py``: continuous rays, exact line integrals through the voxel boxes, no
@@ -244,7 +244,7 @@ def write_camera_files(rec: Recording, root: Path, formats: dict) -> tuple[Path,
     return scene_path, gains
 
 
-# -- the set-up of issue 8 -----------------------------------------------------------------------
+# -- the three-camera set-up of the quality tests and studies -----------------------------------
 # A plenoptic camera head-on (paper Table VI optics), single-lens cameras at −30° ("left") and
 # +35° ("right") (Table VII optics), a 100 mm box on n³ voxels; the phantom voxelized at twice
 # the grid's resolution (each fine voxel from 2³ midpoints of the analytic shapes).  The
@@ -336,10 +336,11 @@ class Setup:
 
 #: the default suite's version (24³; 45-90 s of tracing per phantom on 2 cores, once: cached)
 SMALL = Setup(n=24, plenoptic_pixels=240, single_pixels=96, plenoptic_spp=128, single_spp=64, array_pitch_factor=2)
-#: the issue's 40³ set-up, its read noise of 0.5 % and the plenoptic camera's default model (slow
-#: tests and ``study reconstruction``; more tracer samples to keep the tracer's noise below the read noise)
-ISSUE = Setup(n=40, plenoptic_pixels=400, single_pixels=160, plenoptic_spp=288, single_spp=128,
-              read_noise=0.005)
+#: the 40³ version: a 400² plenoptic camera and two 160² single-lens cameras, read noise of 0.5 % and the
+#: plenoptic camera's default model (slow tests and ``study reconstruction``; more tracer samples to keep
+#: the tracer's noise below the read noise)
+THREE_CAMERA_40 = Setup(n=40, plenoptic_pixels=400, single_pixels=160, plenoptic_spp=288, single_spp=128,
+                        read_noise=0.005)
 
 
 def fine_phantom(kind: str, setup: Setup) -> tuple[np.ndarray, VolumeGrid]:

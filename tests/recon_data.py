@@ -1,7 +1,7 @@
-"""Reconstruction test data that the project's model did not make (issue 8).
+"""Reconstruction test data that the project's model did not make.
 
-The set-up of the issue (``experiments/recorded.py``: ``Setup``, ``SMALL`` for the default
-suite, ``ISSUE`` the issue's 40³): a plenoptic camera head-on (paper Table VI optics),
+The three-camera set-up (``experiments/recorded.py``: ``Setup``, ``SMALL`` for the default
+suite, ``THREE_CAMERA_40`` its 40³ version): a plenoptic camera head-on (paper Table VI optics),
 single-lens cameras at −30° ("left") and +35° ("right") (Table VII optics), a 100 mm box
 reconstructed on ``n³`` voxels.  The phantom is voxelized at twice the grid's resolution
 (``2n``³, each fine voxel from 2³ midpoints of the analytic shapes) and imaged by the
@@ -30,11 +30,11 @@ from flame_tomography.experiments.recorded import (  # noqa: E402,F401 - the set
     CYCLES_YAWS,
     FILE_FORMATS,
     GAINS,
-    ISSUE,
     PLENOPTIC_DISTANCE,
     PNG_FULL_SCALE,
     SINGLE_DISTANCE,
     SMALL,
+    THREE_CAMERA_40,
     YAWS,
     Recording,
     Setup,
@@ -66,14 +66,14 @@ def opencl_available() -> tuple[bool, str]:
         return False, f"no OpenCL device: {e}"
 
 
-# -- what the end-to-end tests assert (issue 8) -----------------------------------------------
+# -- what the end-to-end tests assert -----------------------------------------------------
 
-#: the issue's targets: Dice of the 40 % isosurfaces and correlation against the truth on the
+#: the quality targets: Dice of the 40 % isosurfaces and correlation against the truth on the
 #: grid (at least), relative errors of the gains and of the volume's sum (the reference
 #: camera's units, at most).  Not met yet at the suite's 24³ (README "Reconstruction quality").
 TARGET = {"dice_40": 0.8, "correlation": 0.9, "gain": 0.02, "sum": 0.05}
 #: what the default settings reach today: the suite's regression floor.  Gains and sums are held
-#: to the issue's targets; Dice and correlation to what 24³ reaches, with a margin (before the
+#: to the targets; Dice and correlation to what 24³ reaches, with a margin (before the
 #: model-side gains, upright images and noise weights: Dice 0.0–0.25)
 FLOOR = {"dice_40": 0.7, "correlation": 0.78, "gain": TARGET["gain"], "sum": TARGET["sum"]}
 

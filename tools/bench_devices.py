@@ -2,7 +2,7 @@
 OpenCL device this machine lists (with its probe result) and the host path, one forward+adjoint
 of each camera of the small problem (``bench --problem small``, matrix-free on a device; the
 assembled matrix on the host, its assembly timed apart), and the 40³ set-up's time to a flame
-(``bench.issue_scene``: simulated images to the volume, 20 iterations) in a fresh process with
+(``bench.three_camera_40_scene``: simulated images to the volume, 20 iterations) in a fresh process with
 ``backend = "auto"`` on an empty matrix cache and again on the filled one, and on a device
 matrix-free (``backend = "opencl"``).  A benchmark, not a test.
 
@@ -76,12 +76,12 @@ def main(argv=None) -> int:
     from flame_tomography.backend.files.io import write_json
     from flame_tomography.backend.model.backends import opencl as ocl
     from flame_tomography.backend.simulate import simulate
-    from flame_tomography.experiments.bench import issue_scene
+    from flame_tomography.experiments.bench import three_camera_40_scene
     devices = ocl.list_devices()
     runs = [(str(i), ocl.describe(d), ocl.probe(d)) for i, d in enumerate(devices)]
     runs.append((ocl.HOST, "host (assembled matrices on the host's threads)", ocl.Probe(True)))
     work = Path(tempfile.mkdtemp(prefix="ft-devices-"))
-    scene = issue_scene()
+    scene = three_camera_40_scene()
     (work / "scene.json").write_text(json.dumps(scene.to_dict()))
     images, _ = simulate(scene)
     np.savez(work / "images.npz", **images)

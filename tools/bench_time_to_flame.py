@@ -1,5 +1,5 @@
-"""Time to a flame, side by side: each checkout's ``reconstruct`` of the same images of issue
-11's 40³ set-up (``bench.issue_scene``), in a fresh process per run, alternating checkouts
+"""Time to a flame, side by side: each checkout's ``reconstruct`` of the same images of the
+three-camera 40³ set-up (``bench.three_camera_40_scene``), in a fresh process per run, alternating checkouts
 (ABAB...), with an empty matrix cache per run (the device's rates for ``auto`` measured
 beforehand in it, as ``rates.json`` is kept across runs).  Wall time from the images in memory
 to the volume, set-up included; then what the process still waits for at exit (the cache
@@ -63,8 +63,8 @@ def main(argv=None) -> int:
 
     from flame_tomography.backend.files.io import write_json
     from flame_tomography.backend.simulate import simulate
-    from flame_tomography.experiments.bench import issue_scene
-    scene = issue_scene()
+    from flame_tomography.experiments.bench import three_camera_40_scene
+    scene = three_camera_40_scene()
     work = Path(tempfile.mkdtemp(prefix="ft-ttf-"))
     rows = []
     try:

@@ -4,7 +4,7 @@ every core (the wall time a user waits), plus the transpose a device's adjoint n
 the cache's write and read.
 
     PYTHONPATH=<dir holding flame_tomography> python tools/profile_assembly.py \
-        [--problems small issue40] [--json out/profile_assembly.json]
+        [--problems small three40] [--json out/profile_assembly.json]
 
 Steps (cumulative time of the functions named):
   footprint tables   ColumnBands.of, the lenslet transports (_stacked), _PatchTable, _patch_columns
@@ -95,7 +95,7 @@ def profile_camera(scene, name: str) -> dict:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--problems", nargs="+", default=["small", "issue40"])
+    ap.add_argument("--problems", nargs="+", default=["small", "three40"])
     ap.add_argument("--json", default="out/profile_assembly.json")
     args = ap.parse_args(argv)
     from flame_tomography.experiments.bench import assembled_problem

@@ -20,7 +20,7 @@ import math
 from pathlib import Path
 from typing import Any
 
-from .args import positive_int, positive_number
+from .args import positive_int, positive_number, with_default_subcommand
 
 #: the design sub-command a command line without one runs
 DEFAULT = "compare"
@@ -97,12 +97,7 @@ def _add_optimize(dsub):
 def route(argv: list[str], parser) -> list[str]:
     """``design A.toml ...`` as ``design compare A.toml ...`` (the first word after ``design``
     not one of its sub-commands nor a help flag)."""
-    if len(argv) >= 2 and argv[0] == "design":
-        group = parser._subparsers._group_actions[0].choices["design"]
-        names = group._subparsers._group_actions[0].choices
-        if argv[1] not in names and argv[1] not in ("-h", "--help"):
-            return ["design", DEFAULT] + argv[1:]
-    return argv
+    return with_default_subcommand(argv, parser, "design", DEFAULT)
 
 
 def _names(paths) -> list[str]:
@@ -206,7 +201,7 @@ def cmd_compare(args) -> int:
     from ..files.output_set import open_outputs
     from ..progress import Progress
     from ..scene.scene import Scene
-    from .reconstruct import warnings_to_stderr
+    from .messages import warnings_to_stderr
     warnings_to_stderr()
     scenes = [Scene.load(p) for p in args.scenes]          # every file checked before any work
     for p, sc in zip(args.scenes, scenes):
@@ -316,7 +311,7 @@ def cmd_optimize(args) -> int:
     from ..files.output_set import open_outputs
     from ..progress import Progress
     from ..scene.scene import Scene, dumps_toml
-    from .reconstruct import warnings_to_stderr
+    from .messages import warnings_to_stderr
     warnings_to_stderr()
     scene = Scene.load(args.scene)
     check_request(scene, args.move, args.on, args.budget, args.metric, args.min_separation,

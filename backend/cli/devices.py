@@ -53,7 +53,7 @@ def device_table(reprobe: bool = False, timing: bool = True) -> dict:
 
 def cmd_devices(args) -> int:
     from ..files.io import write_json
-    from .reconstruct import warnings_to_stderr
+    from .messages import warnings_to_stderr
     warnings_to_stderr()
     table = device_table(args.reprobe, not args.no_timing)
     if table["problem"]:

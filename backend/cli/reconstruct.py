@@ -1,104 +1,71 @@
-"""The ``reconstruct`` command's run: measurements in, FISTA with a progress bar,
-checkpoints and Ctrl-C handling, outputs and a summary out.  ``cli.py`` parses the
-arguments; the demo (``experiments/demo.py``) reuses the console helpers."""
+"""``flame-tomography reconstruct``: its arguments, the checks before any work, and the run:
+measurements in, FISTA with a progress bar, checkpoints and Ctrl-C handling (solver/console.py),
+outputs and a summary out."""
 from __future__ import annotations
 
 import dataclasses
-import signal
 import sys
-import threading
 import time
-import warnings
-
-import numpy as np
+from pathlib import Path
 
 from ..files.io import OutputError
 from ..files.output_set import CHECKPOINT, OutputSet
 from ..files.outputs import RECONSTRUCTION_FILES, stage_reconstruction
 from ..measurements.images import load_measurements
-from ..progress import Progress
 from ..scene.scene import Scene, SceneError
-from ..solver import load_checkpoint, reconstruct, save_checkpoint
+from ..solver import BACKENDS, load_checkpoint, reconstruct, save_checkpoint
+from ..solver.console import Interrupts, print_summary, reconstruct_progress
+from .args import DEVICE_HELP
+from .messages import print_warnings, setup_warnings, warnings_to_stderr
 
 #: seconds between checkpoints at least (the last iteration is always saved)
 CHECKPOINT_MIN_INTERVAL_S = 5.0
 
 
-class Interrupts:
-    """Ctrl-C while reconstructing: the first stops after the current iteration (through
-    ``progress.cancel()``), a second stops at once; the last complete iterate is kept
-    either way.  Before the first iteration (building, set-up) it stops at once.  Only the
-    main thread can own the SIGINT handler, elsewhere this is a no-op."""
-
-    def __init__(self, progress: Progress):
-        self.progress = progress
-        self.previous_handler = None
-
-    def __enter__(self):
-        if threading.current_thread() is threading.main_thread():
-            self.previous_handler = signal.signal(signal.SIGINT, self._handle)
-        return self
-
-    def _handle(self, signum, frame):
-        # before the first iteration of this run there is nothing to keep: stop at once
-        # (model building and the set-up can take minutes on a large model)
-        if self.progress.cancelled or self.progress.done == 0:
-            raise KeyboardInterrupt
-        self.progress.cancel()
-        print("\ninterrupt: stopping after this iteration and saving it (Ctrl-C again to stop now)",
-              file=sys.stderr, flush=True)
-
-    def __exit__(self, *exc):
-        if self.previous_handler is not None:
-            signal.signal(signal.SIGINT, self.previous_handler)
-        return False
-
-
-def reconstruct_progress(iterations: int, quiet: bool) -> Progress:
-    return Progress(max(int(iterations), 0), "reconstruct", enabled=not quiet)
+def add_parser(sub):
+    r = sub.add_parser("reconstruct", help="reconstruct the emission volume from camera images",
+                       description="FISTA reconstruction with camera gains (paper §V).")
+    r.add_argument("scene")
+    r.add_argument("--images", type=Path, help="folder with <camera>.exr|.tif|.png for each camera "
+                                               "(over [camera.measurement].image)")
+    r.add_argument("--out", default="out/reconstruct", help="output folder (default: out/reconstruct)")
+    r.add_argument("--iterations", type=int, help="total iterations (default: [reconstruction].iterations)")
+    r.add_argument("--resume", action="store_true", help=f"continue from OUT/{CHECKPOINT}")
+    r.add_argument("--backend", choices=BACKENDS, default="auto",
+                   help="auto (default: per camera matrix-free or assembled, whichever the memory and time "
+                        "estimates favour; report.json says which and why), opencl (matrix-free), assembled "
+                        "(float32 matrices built in seconds, cached on disk), numpy (float64 reference) or "
+                        "csr (float64 scipy matrices from the reference)")
+    r.add_argument("--device", default=None, help=DEVICE_HELP)
+    r.add_argument("--absolute", action="store_true",
+                   help="read [reconstruction] beta, l1 and delta as absolute values of the cost; by default "
+                        "beta and l1 are in units of the data curvature median(D), unit-free "
+                        "(beta = 1e-3 is a regulariser bound of 3.6%% of it), and delta in units of the "
+                        "volume's level")
+    r.add_argument("--allow-negative", action="store_true",
+                   help="no effect, kept for old command lines: negative pixel values (read noise) "
+                        "are always accepted and counted in report.json")
+    r.add_argument("--checkpoint-every", type=int, default=5, metavar="N",
+                   help="write the checkpoint every N iterations, at most every 5 s, and at the end "
+                        "(default 5)")
+    r.add_argument("--quiet", action="store_true")
+    r.set_defaults(func=cmd_reconstruct)
 
 
-def print_summary(result, written: dict, stream=None) -> None:
-    """Iterations, time per iteration, final cost, gains, restarts and the files written."""
-    stream = stream or sys.stdout
-
-    def line(text):
-        print(text, file=stream)
-    mean = np.mean(result.iteration_times) if result.iteration_times else float("nan")
-    final_cost = result.cost[-1] if result.cost else result.initial_cost
-    line(f"iterations: {result.iterations_done} ({'stopped early' if result.cancelled else 'done'}), "
-         f"{mean:.3g} s per iteration, final cost {final_cost:.6g}")
-    ref = result.info.get("reference_camera")
-    line(f"gains g_c (camera c records g_c × the model's image; reference {ref}): "
-         + ", ".join(f"{k} {v:.4f}" for k, v in result.gains.items()))
-    noise = {k: m["noise"] for k, m in result.measurements.items() if m.get("noise")}
-    if noise:
-        def ppu(n):
-            return "∞" if n["photons_per_unit"] is None else f"{n['photons_per_unit']:.4g}"
-        line("noise: " + "; ".join(f"{k} read {n['read_noise']:.3g} ({n['read_noise_source']}), {ppu(n)} photons "
-                                   f"per unit ({n['photons_per_unit_source']})" for k, n in noise.items()))
-    sup = result.info.get("support") or {}
-    if sup:
-        line(f"support ({sup.get('mode')}): {sup.get('voxels')} voxels free ({100 * sup.get('fraction', 1):.1f} %)"
-             + (f", {sup['unobserved_voxels']} seen by fewer than two cameras held at zero"
-                if sup.get("unobserved_voxels") else ""))
-    negative = {k: m.get("negative_pixels", 0) for k, m in result.measurements.items()}
-    if any(negative.values()):
-        line("negative pixels (read noise, used as data): " + ", ".join(f"{k} {n}" for k, n in negative.items()))
-    if result.restarts:
-        line(f"momentum restarts at iterations {result.restarts}")
-    for name in ("recon.vdb", "recon.npy", "report.json", "cost.png", "mip.png"):
-        if name in written["files"]:
-            line(f"{name}: {written['files'][name]}")
-    if written.get("vdb_note"):
-        line(written["vdb_note"])
-
-
-def warnings_to_stderr() -> None:
-    """Print warnings as one ``warning: ...`` line each (no file and line number)."""
-    def show(message, category, filename, lineno, file=None, line=None):
-        print(f"warning: {message}", file=sys.stderr)
-    warnings.showwarning = show
+def cmd_reconstruct(args) -> int:
+    from ..model.resources import check_reconstruction
+    from .preflight import check_before_work
+    scene = Scene.load(args.scene)
+    # every model, and all of them with the solver together, before the first is built
+    checked = {"csr": "numpy", "assembled": "numpy", "auto": "opencl"}.get(args.backend, args.backend)
+    check_reconstruction(scene.cameras, scene.volume, checked, args.device, scene.reconstruction.subsets)
+    check_before_work(scene)            # the files and settings `check` refuses; its warnings come with the run
+    warnings_to_stderr()
+    print_warnings(setup_warnings(scene))
+    return run_reconstruct(args.scene, images=args.images, out=args.out, iterations=args.iterations,
+                           resume=args.resume, backend=args.backend, device=args.device, absolute=args.absolute,
+                           checkpoint_every=args.checkpoint_every,
+                           quiet=args.quiet)
 
 
 def settings_with_iterations(scene: Scene, iterations: int | None):

@@ -1,12 +1,58 @@
-"""The ``reconstruct-sequence`` command: a thin layer over ``sequence.reconstruct_sequence``
-(``cli.py`` parses the arguments)."""
+"""``flame-tomography reconstruct-sequence``: every frame of the scene's [sequence], each one
+task on Dask; a thin layer over ``sequence.reconstruct_sequence``.
+
+    flame-tomography reconstruct-sequence SCENE [--frames A:B[:S]] --out DIR [--scheduler ADDRESS | --workers N]
+                                         [--warm-start] [--strict]
+"""
 from __future__ import annotations
 
 import signal
 import sys
 
 from ..scene.scene import Scene
-from .reconstruct import settings_with_iterations, warnings_to_stderr
+from ..solver import BACKENDS
+from .args import DEVICE_HELP, positive_int
+from .messages import warnings_to_stderr
+from .reconstruct import settings_with_iterations
+
+
+def add_parser(sub):
+    q = sub.add_parser("reconstruct-sequence", help="reconstruct every frame of the scene's [sequence] on Dask",
+                       description="Each frame one task on a Dask cluster (a local one by default); gains and "
+                                   "noise models held for the sequence; one set of files per frame and "
+                                   "sequence.json in OUT; a second run does only the frames not done.")
+    q.add_argument("scene")
+    q.add_argument("--frames", metavar="A:B[:S]", help="frames A to B included, step S (default: [sequence] "
+                                                       "first, last, step)")
+    q.add_argument("--out", required=True, help="output folder")
+    where = q.add_mutually_exclusive_group()
+    where.add_argument("--scheduler", metavar="ADDRESS", help="a running Dask scheduler (tcp://host:8786); "
+                                                              "default: a local cluster on this machine")
+    where.add_argument("--workers", type=positive_int, metavar="N",
+                       help="worker processes of the local cluster (default 1: on a CPU, PoCL already runs "
+                            "each frame on every core; the cores are shared between N workers); capped, with a "
+                            "note, at the frames to do, the cores and the workers whose memory fits")
+    q.add_argument("--warm-start", action="store_true",
+                   help="start each frame from the previous frame's result (the frames then run one after "
+                        "another: no parallelism)")
+    q.add_argument("--strict", action="store_true", help="a frame missing for a camera is an error (default: "
+                                                         "skipped and reported)")
+    q.add_argument("--iterations", type=int, help="iterations per frame (default: [reconstruction].iterations)")
+    q.add_argument("--backend", choices=BACKENDS, default="opencl")
+    q.add_argument("--device", default=None, help=DEVICE_HELP)
+    q.add_argument("--quiet", action="store_true", help="no progress lines (warnings and errors are printed)")
+    q.set_defaults(func=cmd_reconstruct_sequence)
+
+
+def cmd_reconstruct_sequence(args) -> int:
+    from ..model.resources import check_reconstruction
+    from .preflight import check_before_work
+    scene = Scene.load(args.scene)
+    check_reconstruction(scene.cameras, scene.volume, "numpy" if args.backend == "csr" else args.backend,
+                         args.device, scene.reconstruction.subsets)
+    check_before_work(scene)            # its frames are scanned by the run, with --frames
+    return run_sequence(args.scene, args.out, args.frames, args.scheduler, args.workers, args.warm_start,
+                        args.strict, args.iterations, args.backend, args.device, args.quiet)
 
 
 def run_sequence(scene_path, out, frames=None, scheduler=None, workers=None, warm_start=False, strict=False,

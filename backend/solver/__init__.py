@@ -17,6 +17,7 @@ reduced cost's Hessian; derivations and measurements in docs/reconstruction.md.
     run.py               solve (the loop) and reconstruct (build + solve)
     checkpoint.py        the resumable state and its file
     result.py            ReconstructionResult
+    console.py           a run in a terminal: Ctrl-C, the progress bar, the printed summary
 
 ``reconstruct(scene, images)`` is the one-call entry point; ``build_problem`` +
 ``solve`` keep the problem (majorizers) for several runs.

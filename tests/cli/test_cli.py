@@ -24,8 +24,12 @@ COMMANDS = {
     "reconstruct": {"--images", "--out", "--iterations", "--resume", "--backend", "--device", "--absolute",
                     "--allow-negative", "--checkpoint-every", "--quiet"},
     "demo": {"--out", "--iterations", "--photons", "--backend", "--device", "--quiet"},
-    "bench": {"--problem", "--device", "--json", "--no-csr", "--numpy-reference", "--reconstruction", "--scaling",
-              "--sequence", "--assembled", "--old-csr", "--build-only"},
+    "bench products": {"--problem", "--device", "--json", "--no-csr", "--numpy-reference"},
+    "bench build": {"--problem", "--device", "--json"},
+    "bench reconstruction": {"--no-csr", "--device", "--json"},
+    "bench sequence": {"--json"},
+    "bench scaling": {"--device", "--json"},
+    "bench assembled": {"--old-csr", "--device", "--json"},
     "reconstruct-sequence": {"--frames", "--out", "--scheduler", "--workers", "--warm-start", "--strict",
                              "--iterations", "--backend", "--device", "--quiet"},
     "study angular": {"--camera", "--sizes", "--reference", "--out", "--device"},
@@ -52,7 +56,7 @@ def test_every_command_and_flag():
     commands = _subparsers(build_parser())
     found = {}
     for name, p in commands.items():
-        if name in ("study", "design"):          # groups of sub-commands
+        if name in ("study", "design", "bench"):          # groups of sub-commands
             for sub, sp in _subparsers(p).items():
                 found[f"{name} {sub}"] = {o for a in sp._actions for o in a.option_strings} - {"-h", "--help"}
         else:
@@ -73,14 +77,19 @@ def _imports(path: Path, top_level_only=False):
 
 
 def test_library_imports_no_experiments():
-    library = [p for p in (REPO / "backend").glob("*.py") if p.name != "cli.py"]
-    library += list((REPO / "addon").glob("*.py")) + [REPO / "__init__.py"]
+    library = [p for p in (REPO / "backend").rglob("*.py") if p.parent.name != "cli"]
+    library += list((REPO / "addon").rglob("*.py")) + [REPO / "__init__.py"]
     for path in library:
         for module in _imports(path):
             assert "experiments" not in module.split("."), f"{path.relative_to(REPO)} imports {module}"
     # the CLI imports them inside the commands that use them, never at import time
-    for module in _imports(REPO / "backend" / "cli.py", top_level_only=True):
-        assert "experiments" not in module.split("."), module
+    for path in (REPO / "backend" / "cli").glob("*.py"):
+        for module in _imports(path, top_level_only=True):
+            assert "experiments" not in module.split("."), f"{path.relative_to(REPO)} imports {module}"
+    # and the experiments sit below the CLI: they import nothing from it
+    for path in (REPO / "experiments").rglob("*.py"):
+        for module in _imports(path):
+            assert "cli" not in module.split("."), f"{path.relative_to(REPO)} imports {module}"
     code = ("import sys, flame_tomography.backend.cli.main as c; c.build_parser(); import flame_tomography.backend; "
             "print(sorted(m for m in sys.modules if 'experiments' in m))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=REPO.parent,
@@ -224,7 +233,7 @@ def test_study_quality_names_an_unknown_variant(tmp_path, capsys):
 @pytest.mark.slow
 def test_demo_quality(tmp_path):
     """The demo (bundled three-camera scene, the 64³ torch traced by the Monte Carlo tracer,
-    gains 0.8 and 1.25, shot and read noise, default settings) meets the issue's thresholds."""
+    gains 0.8 and 1.25, shot and read noise, default settings) meets the quality thresholds (``recon_data.FLOOR``)."""
     import recon_data as rd
 
     from flame_tomography.experiments.demo import run_demo

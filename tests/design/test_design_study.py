@@ -1,4 +1,4 @@
-"""Issue 13's validation (``study design --quick``): the widths of the response to a small blob
+"""The design prediction's validation (``study design --quick``): the widths of the response to a small blob
 on a background flame, measured from two reconstructions of Monte Carlo tracer images (with
 and without the blob, shot and read noise), within 25 % of the predicted ones; and the one
 plenoptic camera's predicted depth width several times its transaxial one."""
@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import pytest
 
-from flame_tomography.experiments.studies import DESIGN_TOLERANCE, design_study
+from flame_tomography.experiments.design_study import DESIGN_TOLERANCE, design_study
 
 
 @pytest.mark.slow

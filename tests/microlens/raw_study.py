@@ -1,4 +1,4 @@
-"""The issue's end-to-end check of raw images and the white-image calibration (issue 15):
+"""An end-to-end check of raw images and the white-image calibration:
 tracer-made raw images (``oracles/raw_camera.py``: Bayer, 12 bits in 16-bit TIFFs, dark level,
 PRNU, Poisson and read noise, dead and hot pixels, a lens barrel's vignetting) of a flame
 seen by a plenoptic camera whose array is turned, shifted and of another pitch than the
@@ -16,7 +16,7 @@ alone).  Measures: Dice (40 %), correlation, relative L2 (after the best scale: 
 units differ), the plenoptic camera's χ² per pixel (its own model, gain and noise weights)
 and the centre of mass against the truth's.
 
-    PYTHONPATH=<pp-dir> python tests/microlens/raw_study.py OUT_DIR [--setup small|fine|issue8]
+    PYTHONPATH=<pp-dir> python tests/microlens/raw_study.py OUT_DIR [--setup small|fine|three40]
         [--phantom torch] [--seeds 3] [--iterations N] [--array "half pitch"|distance] [--cache DIR]
 
 writes OUT_DIR/raw_study.json (every arm's measures per seed, the paired differences'
@@ -59,8 +59,8 @@ READ_NOISE_DN, ELECTRONS_PER_DN = math.hypot(2.0, 2.0), 1 / 0.4
 def base_scene(setup: str) -> dict:
     """The scene a user writes (nominal array): "small" paper_three_cameras_small.toml (32³ of
     3.1 mm, 320² plenoptic pixels, single-lens cameras at ±30°); "fine" the same cameras on 48³
-    voxels of 2.1 mm (1.4 lenslets' footprint at the focal plane, against 2 at 32³); "issue8" the issue-8 set-up
-    (40³, 400² plenoptic pixels head-on, 160² single-lens at −30° and +35°) with the small
+    voxels of 2.1 mm (1.4 lenslets' footprint at the focal plane, against 2 at 32³); "three40" the three-camera
+    40³ set-up (400² plenoptic pixels head-on, 160² single-lens at −30° and +35°) with the small
     scene's [reconstruction]."""
     small = rc._load(SCENE)
     if setup == "small":
@@ -68,12 +68,12 @@ def base_scene(setup: str) -> dict:
     if setup == "fine":
         small["volume"] = {"shape": [48] * 3, "voxel_size": [100 / 48] * 3, "center": [0.0, 0.0, 0.0]}
         return small
-    if setup == "issue8":
-        from flame_tomography.experiments.recorded import ISSUE
-        d = ISSUE.scene_dict()
+    if setup == "three40":
+        from flame_tomography.experiments.recorded import THREE_CAMERA_40
+        d = THREE_CAMERA_40.scene_dict()
         d["reconstruction"] = small["reconstruction"]
         return d
-    raise ValueError(f"unknown set-up {setup!r}; expected small, fine or issue8")
+    raise ValueError(f"unknown set-up {setup!r}; expected small, fine or three40")
 
 
 def _measurement(name: str, bayer: str) -> dict:
@@ -273,7 +273,7 @@ def run(out: Path, cache=None, setup: str = "small", phantom: str = "torch", see
 if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("out", type=Path)
-    ap.add_argument("--setup", default="small", choices=("small", "fine", "issue8"))
+    ap.add_argument("--setup", default="small", choices=("small", "fine", "three40"))
     ap.add_argument("--phantom", default="torch")
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--iterations", type=int, default=None)

@@ -1,15 +1,15 @@
-"""End-to-end reconstruction quality from images the project's model did not make (issue 8):
+"""End-to-end reconstruction quality from images the project's model did not make:
 a plenoptic camera head-on and single-lens cameras at −30° and +35°, imaged by the Monte
 Carlo tracer from phantoms at twice the grid's resolution, upright as camera files, gains
 0.8 and 1.25 unknown to the solver, shot and read noise with negative pixels, brightness
 differing more than 10× between cameras (``recon_data``).  Reconstructed with the DEFAULT
 settings, through the public API and through ``flame-tomography reconstruct`` from camera
 files (EXR, TIFF, 16-bit PNG).  Asserted: ``recon_data.FLOOR`` (what the defaults reach today, with a margin); printed:
-how far each run is from the issue's targets ``recon_data.TARGET`` (Dice of the 40 %
+how far each run is from the targets ``recon_data.TARGET`` (Dice of the 40 %
 isosurfaces ≥ 0.8, correlation ≥ 0.9, gains within 2 %, sum within 5 %).
 
 The default suite runs the torch through the API and the plume through the command line
-(24³); ``-m slow`` adds the other pairings and the issue's 40³ set-up."""
+(24³); ``-m slow`` adds the other pairings and the 40³ set-up."""
 from __future__ import annotations
 
 import json
@@ -54,7 +54,7 @@ def reconstruct_cli(data, tmp_path) -> tuple[dict, float]:
 
 def check(q: dict, seconds: float, what: str):
     print(f"\n{what}: {rd.describe(q)} ({seconds:.0f} s)")
-    print(f"  against the issue's targets: {'; '.join(rd.shortfalls(q, rd.TARGET)) or 'all met'}")
+    print(f"  against the targets: {'; '.join(rd.shortfalls(q, rd.TARGET)) or 'all met'}")
     missed = rd.shortfalls(q)
     assert not missed, f"{what}: {'; '.join(missed)} ({rd.describe(q)})"
 
@@ -88,7 +88,7 @@ def test_torch_from_camera_files_by_the_cli(tracer_data, tmp_path):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("kind", ["torch", "plume"])
-def test_issue_set_up_40_cubed(tracer_data, kind):
-    """The issue's own set-up: 40³ voxels, the plenoptic camera's default model."""
-    q, seconds = reconstruct_api(tracer_data(kind, rd.ISSUE))
-    check(q, seconds, f"{kind}, issue set-up 40³, API defaults")
+def test_three_camera_set_up_40_cubed(tracer_data, kind):
+    """The three-camera set-up at 40³ voxels, the plenoptic camera's default model."""
+    q, seconds = reconstruct_api(tracer_data(kind, rd.THREE_CAMERA_40))
+    check(q, seconds, f"{kind}, three-camera set-up 40³, API defaults")

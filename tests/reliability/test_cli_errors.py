@@ -1,4 +1,4 @@
-"""Issue 9, cases 7-9: no traceback for ordinary input (--noise, study sizes, the last-resort
+"""No traceback for ordinary input (--noise, study sizes, the last-resort
 handler), warnings for degenerate results, and messages that point at the real fault."""
 import json
 import warnings
@@ -8,8 +8,10 @@ import pytest
 import scenes
 
 from flame_tomography.backend import Scene, SceneError
+from flame_tomography.backend.cli import check as check_verb
 from flame_tomography.backend.cli import main as cli
 from flame_tomography.backend.cli.main import main
+from flame_tomography.backend.cli.simulate import parse_noise
 from flame_tomography.backend.measurements.images import MeasurementWarning, prepare
 from flame_tomography.backend.simulate import Noise, SimulationWarning, image_volume
 
@@ -28,7 +30,7 @@ def _one_error_line(capsys) -> str:
     return err[0]
 
 
-# -- case 7: --noise and study sizes, refused by argparse with one line ---------------------------
+# -- --noise and study sizes, refused by argparse with one line ---------------------------
 
 @pytest.mark.parametrize("noise,part", [
     ("nan", "PHOTONS"), ("inf", "PHOTONS"), ("-5", "PHOTONS"), ("0", "PHOTONS"), ("x", "PHOTONS"),
@@ -48,9 +50,9 @@ def test_noise_refused_with_one_line(noise, part, tmp_path, capsys):
 
 
 def test_noise_accepted_and_the_seed_kept_exactly():
-    n = cli._noise("100, 2.5, 7")
+    n = parse_noise("100, 2.5, 7")
     assert (n.photons_per_unit, n.read_noise, n.seed) == (100.0, 2.5, 7)
-    assert cli._noise("50") == Noise(50.0, 0.0, 0)
+    assert parse_noise("50") == Noise(50.0, 0.0, 0)
 
 
 @pytest.mark.parametrize("bad", [dict(photons_per_unit=float("nan")), dict(photons_per_unit=1, read_noise=float("inf")),
@@ -84,7 +86,7 @@ def test_study_angular_sizes_refused(args, tmp_path, capsys):
 def test_internal_error_is_one_line_and_status_3(tmp_path, capsys, monkeypatch):
     def broken(args):
         raise ZeroDivisionError("a bug\non two lines")
-    monkeypatch.setattr(cli, "cmd_check", broken)
+    monkeypatch.setattr(check_verb, "cmd_check", broken)
     path = _scene_file(tmp_path)
     monkeypatch.delenv(cli.DEBUG_ENV, raising=False)
     assert main(["check", str(path)]) == cli.EXIT_INTERNAL == 3
@@ -102,13 +104,13 @@ def test_os_and_memory_errors_are_input_errors(tmp_path, capsys, monkeypatch):
 
     def full(args):
         raise OSError(28, "No space left on device", str(tmp_path / "o" / "left.exr"))
-    monkeypatch.setattr(cli, "cmd_check", full)
+    monkeypatch.setattr(check_verb, "cmd_check", full)
     assert main(["check", str(path)]) == 2
     assert _one_error_line(capsys) == f"error: {tmp_path / 'o' / 'left.exr'}: No space left on device"
 
     def memory(args):
         raise MemoryError()
-    monkeypatch.setattr(cli, "cmd_check", memory)
+    monkeypatch.setattr(check_verb, "cmd_check", memory)
     assert main(["check", str(path)]) == 2
     assert "not enough memory" in _one_error_line(capsys)
 
@@ -116,7 +118,7 @@ def test_os_and_memory_errors_are_input_errors(tmp_path, capsys, monkeypatch):
 def test_keyboard_interrupt_is_cancelled_130(tmp_path, capsys, monkeypatch):
     def interrupted(args):
         raise KeyboardInterrupt
-    monkeypatch.setattr(cli, "cmd_check", interrupted)
+    monkeypatch.setattr(check_verb, "cmd_check", interrupted)
     assert main(["check", str(_scene_file(tmp_path))]) == 130
     assert _one_error_line(capsys) == "cancelled"
 
@@ -146,7 +148,7 @@ def test_check_verb(tmp_path, capsys):
     assert "warning: cam: the field of view" in out.out and out.err == ""
 
 
-# -- case 8: warnings for degenerate results -----------------------------------------------------------
+# -- warnings for degenerate results -----------------------------------------------------------
 
 def _away_scene():
     cam = scenes.single_lens(pixels=16, pitch=0.2, k=2)
@@ -200,7 +202,7 @@ def test_camera_that_sees_nothing_is_in_the_report():
     assert any("sees no voxel" in w for w in problem.info()["warnings"])
 
 
-# -- case 9: messages that point at the real fault ------------------------------------------------------
+# -- messages that point at the real fault ------------------------------------------------------
 
 def test_camera_pointing_away_is_told_to_aim_it():
     d = scenes.scene(scenes.single_lens(), shape=(10, 10, 10), voxel=1.0)
