@@ -1,4 +1,4 @@
-"""A flame that rises and flickers, imaged frame by frame (issue 14's tests and bench).
+"""A flame that rises and flickers, imaged frame by frame (the sequence tests and bench).
 
 Three single-lens cameras (head-on, −40°, +45°; 32² pixels, in focus at the centre) around
 a 12³ grid of 0.5 mm voxels.  Frame ``k``'s flame is two ellipsoids moved up by

@@ -1,4 +1,4 @@
-"""Camera poses from images of a checkerboard (issue 12), made by the tests' own ray caster
+"""Camera poses from images of a checkerboard, made by the tests' own ray caster
 (``tests/target_render.py``) from cameras at their true poses, a few mm and a fraction of a
 degree off the scene's nominal ones: the calibrated poses must come within 0.5 mm and
 0.02° of the truth with a reprojection error under 0.1 px; bad input is one line."""

@@ -1,4 +1,4 @@
-"""End to end (issue 12): the same flame reconstructed with the scene's nominal poses and with
+"""End to end: the same flame reconstructed with the scene's nominal poses and with
 the poses calibrated from the target, the flame imaged (by the independent tracer) from the
 true poses; the calibrated Dice and correlation must be measurably better."""
 from __future__ import annotations

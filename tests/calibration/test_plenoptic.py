@@ -1,4 +1,4 @@
-"""A plenoptic camera's pose from images of a checkerboard (issue 12): the corners are found
+"""A plenoptic camera's pose from images of a checkerboard: the corners are found
 in its refocused image at the board's nominal plane (the model's adjoint over its
 sensitivity) and the in-plane shift and rotation about the axis fitted.  The images are the
 Monte Carlo tracer's (``plenoptic_setup``: a thin emissive checkerboard slab at twice the

@@ -1,4 +1,4 @@
-"""Poses refined from the flame images (issue 12): tracer images (oracles/mc_tracer.py) of the
+"""Poses refined from the flame images: tracer images (oracles/mc_tracer.py) of the
 plume from three single-lens cameras; the scene has one camera turned by 0.2°, and the
 refinement (reference camera fixed) must bring its viewing direction within 0.05° of the
 true one and lower the data misfit."""

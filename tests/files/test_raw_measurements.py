@@ -1,4 +1,4 @@
-"""Raw camera files in [camera.measurement] (issue 15): 8/12/16-bit integer TIFF and PNG and
+"""Raw camera files in [camera.measurement]: 8/12/16-bit integer TIFF and PNG and
 float EXR read back as written (``bit_depth`` for 12 bits in 16-bit files), each Bayer pattern
 keeps its colour's sites (whatever the file's orientation), and the dark, white, saturation,
 hot- and dead-pixel rules remove and correct what they say, counted in the report; bad input

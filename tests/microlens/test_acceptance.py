@@ -1,4 +1,4 @@
-"""Issue 15's acceptance on tracer-made raw images (oracles/raw_camera.py; slow: each camera's
+"""The raw-image calibration's acceptance on tracer-made raw images (oracles/raw_camera.py; slow: each camera's
 white, dark and target images are traced once and cached in the pytest cache).
 
 Three true arrays of the small Table VI plenoptic camera — a fraction of a degree and a few
@@ -8,7 +8,7 @@ calibrated from the raw white, dark and target (743 mm) files with the scene's n
 array: pitch within 0.05 %, rotation within 0.02°, offset within 0.5 µm, the distance within
 0.2 %, every lattice site's focal length right, every dead pixel inside a microimage (its
 white above ``INSIDE`` = 10 % of the peak, down the rims) found and under 0.1 % of the other
-pixels removed; the same on the 400² plenoptic camera of the issue-8 set-up.  The end-to-end reconstruction is
+pixels removed; the same on the 400² plenoptic camera of the three-camera 40³ set-up.  The end-to-end reconstruction is
 ``raw_study.py`` (``test_raw_study``)."""
 from __future__ import annotations
 
@@ -98,13 +98,13 @@ def test_calibration_on_raw_images(case, cache, tmp_path):
     assert zero[t["hot"]].all()
 
 
-def test_dead_pixels_issue8_camera(cache, tmp_path):
-    """The 400² plenoptic camera of the issue-8 set-up, as ``raw_study.py --setup issue8`` makes
+def test_dead_pixels_three_camera_40_plenoptic(cache, tmp_path):
+    """The 400² plenoptic camera of the three-camera 40³ set-up, as ``raw_study.py --setup three40`` makes
     it (its white and dark frames, the "half pitch" array): the white calibration's weights
     remove all 28 dead pixels, 5 of them on microimage rims at 7–40 % of the peak, and under
     0.1 % of the others."""
     import raw_study
-    base = raw_study.base_scene("issue8")
+    base = raw_study.base_scene("three40")
     i = [c["name"] for c in base["camera"]].index("plenoptic")
     cam = raw_study.raw_camera(base, i, cache)
     cam.white(tmp_path / "white.tif")

@@ -1,5 +1,5 @@
-"""Dead pixels of a plenoptic white image down the microimages' rims (issue 15,
-``measurements.dead_pixels``): an analytic white image — not the model's, not the tracer's —
+"""Dead pixels of a plenoptic white image down the microimages' rims
+(``measurements.dead_pixels``): an analytic white image — not the model's, not the tracer's —
 of the small Table VI array, turned, with the three focal-length types' microimages of three
 sizes, soft-edged disks integrated over the pixels, vignetting, Poisson and read noise; dead
 pixels placed in the cores and on the rims at 12–40 % of the peak.  Every one is found and

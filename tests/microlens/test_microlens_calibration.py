@@ -45,7 +45,7 @@ def test_lattice_from_an_analytic_white_image(scene, case):
     raw, truth = analytic.white(rotation=rotation, offset=offset, pitch=pitch, dead=(100, 140, 5), hot=20, seed=3)
     cal = calibrate_white(scene, "plenoptic", raw, dark=analytic.dark(hot=20, seed=3))
     m = cal.report()["microlens_array"]
-    assert abs(m["pitch"] / pitch - 1) < 5e-4 * 0.1             # a tenth of the 0.05 %
+    assert abs(m["pitch"] / pitch - 1) < 5e-4 * 0.1             # a tenth of the 0.05 % asked
     assert abs(m["rotation"] - rotation) < 0.002
     assert _off_by(m["offset"], offset, pitch) < 0.5e-3 * 0.2
     assert cal.report()["residual_px"]["rms"] < 0.06

@@ -228,7 +228,7 @@ def test_forward_and_backward_single_lens_agree():
 @pytest.mark.parametrize("placement", [{}, {"rotation": 7.0, "offset": [0.071, 0.043], "detector": [0.0531, -0.0377]}])
 def test_forward_and_backward_plenoptic_agree(placement):
     """Backward (lenslet by lenslet) and forward (nearest lenslet of each ray) tracing, also
-    through a turned, shifted array on a sensor off the axis (issue 15)."""
+    through a turned, shifted array on a sensor off the axis."""
     scene = mc_study.plenoptic_scene(shape=(12, 12, 12), voxel=1.0, pixels=40, pitch=0.02)
     cam = scene["camera"][0]
     if placement:

@@ -1,4 +1,4 @@
-"""End-to-end reconstruction quality from Cycles renders (issue 8): single-lens cameras
+"""End-to-end reconstruction quality from Cycles renders: single-lens cameras
 head-on ("center", the reference) and at ±30°, the phantom at twice the grid's resolution
 rendered by Blender's Cycles (``oracles/cycles_render.py``: the add-on's Blender cameras, an
 emission-only OpenVDB volume, linear EXR, box filter) and converted to the model's units
@@ -33,7 +33,7 @@ def _check(rec, what):
     q = rd.assess(result.volume, result.gains, rec.truth, rec.gains)
     print(f"\n{what}: {rd.describe(q)} (Cycles {sum(rec.render_s.values()):.0f} s, "
           f"reconstruction {time.perf_counter() - t0:.0f} s)")
-    print(f"  against the issue's targets: {'; '.join(rd.shortfalls(q, rd.TARGET)) or 'all met'}")
+    print(f"  against the targets: {'; '.join(rd.shortfalls(q, rd.TARGET)) or 'all met'}")
     missed = rd.shortfalls(q)
     assert not missed, f"{what}: {'; '.join(missed)} ({rd.describe(q)})"
 

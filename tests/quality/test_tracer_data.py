@@ -1,4 +1,4 @@
-"""The tracer data of the quality tests is what the issue asks for: recorded as a camera
+"""The tracer data of the quality tests is what it must be: recorded as a camera
 would (upright, gains, shot and read noise with negative pixels, brightness differing a lot
 between cameras), with the tracer's own noise below the read noise."""
 import copy

@@ -1,4 +1,4 @@
-"""Issue 9: property-based test.  Valid scene files mutated in their keys (rename, delete, add),
+"""A property-based test.  Valid scene files mutated in their keys (rename, delete, add),
 types (number <-> string <-> list <-> table), values (0, negative, huge, nan, inf) and bytes
 (flip, truncate, insert) give exit status 0, or 2 with exactly one line on stderr; never a
 traceback, an internal error (status 3) or a hang (each case under a time limit)."""

@@ -1,4 +1,4 @@
-"""Issue 9, kill tests: ``reconstruct`` and ``simulate`` as subprocesses, stopped by SIGINT
+"""Kill tests: ``reconstruct`` and ``simulate`` as subprocesses, stopped by SIGINT
 or SIGKILL at seeded random moments (the commit slowed by FLAME_TOMO_COMMIT_DELAY_S so
 that some land in it).  Once the folder is recovered (what the next run does first) it
 holds either the old complete set or the new complete set, and a resumed reconstruction

@@ -1,4 +1,4 @@
-"""Issue 9, case 6: resource limits are checked before any work, from counts, and refused
+"""Resource limits are checked before any work, from counts, and refused
 with the estimate and the fix; Ctrl-C stops model building (``backend/model/resources.py``)."""
 import signal
 import subprocess
@@ -15,7 +15,7 @@ from flame_tomography.backend.model import resources
 from flame_tomography.backend.model.resources import ResourceError, check_model, estimate_model
 from flame_tomography.backend.model.system import SystemModel
 
-# what the issue tried, each refused within a couple of seconds (measured: milliseconds)
+# problems far too large for any machine, each refused within a couple of seconds (measured: milliseconds)
 HUGE = {
     "volume 2000³ at 0.05 mm": lambda d: d["volume"].update(shape=[2000] * 3, voxel_size=[0.05] * 3),
     "detector 200000²": lambda d: d["camera"][0]["detector"].update(pixels=[200000, 200000]),

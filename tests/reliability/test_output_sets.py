@@ -1,4 +1,4 @@
-"""Issue 9, cases 1, 4, 5, 6 (write side): outputs written as whole sets, a lock per
+"""Outputs written as whole sets, a lock per
 folder, checks before work, and ``--resume`` that checks what it resumes.  Every case
 asserts the message and that what the folder held before is intact, byte for byte."""
 import contextlib
@@ -54,7 +54,7 @@ def _enospc_on_call(n):
     return wrap
 
 
-# -- case 1: a failed write ----------------------------------------------------------------------
+# -- a failed write ----------------------------------------------------------------------
 
 @pytest.mark.parametrize("writer", ["write_npy", "write_figure", "write_json"])
 def test_reconstruct_failed_write_keeps_the_old_set(scene_files, finished, monkeypatch, capsys, writer):
@@ -132,7 +132,7 @@ def test_full_disk_on_a_real_tmpfs(scene_files, tmp_path, capsys):
         assert visible_tree(sim) == before_sim
 
 
-# -- case 4: sets, the lock, a new run into a finished folder ------------------------------------
+# -- sets, the lock, a new run into a finished folder ------------------------------------
 
 def test_second_run_into_a_locked_folder_is_refused(scene_files, finished, capsys):
     before = tree(finished)
@@ -218,7 +218,7 @@ def test_second_ctrl_c_during_the_commit_is_deferred(tmp_path):
     assert (tmp_path / "a.json").read_text() == (tmp_path / "b.json").read_text() == '"new"'
 
 
-# -- case 6, write side: the output folder is checked before any work ----------------------------
+# -- write side: the output folder is checked before any work ----------------------------
 
 @pytest.fixture
 def no_model(monkeypatch):
@@ -268,7 +268,7 @@ def test_unwritable_out_without_root(scene_files, tmp_path, no_model, capsys):
         ro.chmod(0o755)
 
 
-# -- case 5: --resume checks what it resumes -----------------------------------------------------
+# -- --resume checks what it resumes -----------------------------------------------------
 
 @pytest.fixture
 def stopped(scene_files, tmp_path, capsys):

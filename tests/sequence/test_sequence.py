@@ -1,4 +1,4 @@
-"""Image sequences on Dask (issue 14): a flame that rises and flickers over 6 frames, imaged
+"""Image sequences on Dask: a flame that rises and flickers over 6 frames, imaged
 by the independent tracer (``tests/sequence_data.py``), reconstructed frame by frame on a
 LocalCluster of 2 worker processes, against single-frame ``reconstruct`` of each frame."""
 from __future__ import annotations

@@ -19,7 +19,7 @@ def images():
 
 @pytest.mark.parametrize("camera,peak,read", [
     ("left", 1000, 2.0), ("left", 300, 4.0),
-    # issue 8 open: since the tracer's upright plenoptic images, photons_per_unit reads 0.79 of
+    # an open problem: since the tracer's upright plenoptic images, photons_per_unit reads 0.79 of
     # the truth here (the microimages' pixel-scale structure taken for shot noise)
     pytest.param("plen", 200, 3.0, marks=pytest.mark.xfail(strict=True, reason="plenoptic photons_per_unit "
                                                                            "0.79 of the truth"))])
