@@ -7,21 +7,16 @@ arrays as they are (nothing leaves the device), any other operator gets a host c
 and its result is put back.  This is the one place that knows where arrays live.
 
 The OpenCL kernels are in ``kernels/solver_*.cl``, one file per operation, with the
-potentials and the partial-sum reduction shared.
+potentials and the partial-sum reduction shared; they are built per device context with the
+project's other programs (``model.backends.opencl.solver_kernels``, which the device probe
+builds too).
 """
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 
+from ..model.backends.opencl import solver_kernels
 from .regularizer import POTENTIAL_CODES, regularizer_gradient, regularizer_value
-
-KERNEL_DIR = Path(__file__).resolve().parents[2] / "kernels"    # beside kernels/camera.cl
-#: shared definitions first, then one file per operation
-KERNEL_FILES = ("solver_potentials.cl", "solver_partial_sum.cl", "solver_lincomb.cl", "solver_mul.cl",
-                "solver_prox.cl", "solver_wresid.cl", "solver_reg_grad.cl", "solver_reg_value.cl",
-                "solver_sum.cl", "solver_dot.cl", "solver_wcost.cl", "solver_inv_majorizer.cl")
 
 
 class NumpyArrays:
@@ -96,39 +91,6 @@ class NumpyArrays:
         pass
 
 
-_PROGRAMS: dict = {}      # (context, REAL) -> kernels by name, scalar types declared
-
-
-def _solver_kernels(cl, context, double: bool) -> dict:
-    """Build ``kernels/solver_*.cl`` once per context and declare each kernel's scalar
-    argument types (``None``: a buffer or local memory)."""
-    key = (context.int_ptr, double)
-    if key not in _PROGRAMS:
-        real = np.float64 if double else np.float32
-        head = ("#pragma OPENCL EXTENSION cl_khr_fp64 : enable\n#define REAL double\n" if double
-                else "#define REAL float\n")
-        src = head + "\n".join((KERNEL_DIR / f).read_text() for f in KERNEL_FILES)
-        kernels = {k.function_name: k for k in cl.Program(context, src).build().all_kernels()}
-        f32, i32, buf = np.float32, np.int32, None
-        partial_sum = [i32, buf, buf]                 # n, out partials, local scratch
-        arg_types = {
-            "ft_lincomb": [buf, f32, buf, f32, buf, i32],
-            "ft_mul": [buf, buf, buf, i32],
-            "ft_prox": [buf, buf, buf, buf, buf, f32, i32],
-            "ft_wresid": [buf, buf, buf, f32, f32, buf, i32],
-            "ft_reg_grad": [buf, buf, i32, i32, i32, i32, f32, f32],
-            "ft_reg_value": [buf, i32, i32, i32, i32, real] + partial_sum,
-            "ft_sum": [buf] + partial_sum,
-            "ft_dot": [buf, buf] + partial_sum,
-            "ft_wcost": [buf, real, real, buf, buf] + partial_sum,
-            "ft_inv_majorizer": [buf, buf, f32, buf, i32],
-        }
-        for name, types in arg_types.items():
-            kernels[name].set_scalar_arg_dtypes(types)
-        _PROGRAMS[key] = kernels
-    return _PROGRAMS[key]
-
-
 class OpenCLArrays:
     """The same algebra on ``pyopencl.array.Array`` (float32, one queue, buffers from a
     memory pool).  Reductions accumulate in double where the device has it; only their
@@ -151,7 +113,7 @@ class OpenCLArrays:
         self.double = bool(dev.double_fp_config)
         self.real = np.float64 if self.double else np.float32
         self.name = f"opencl ({dev.name.strip()})"
-        self.k = _solver_kernels(cl, queue.context, self.double)
+        self.k = solver_kernels(cl, queue.context, self.double)
         ls = 1
         limit = min(256, dev.max_work_group_size)
         while ls * 2 <= limit:

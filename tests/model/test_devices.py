@@ -121,7 +121,7 @@ def test_intel_runtime_from_pypi_is_found_in_the_venv(tmp_path):
 
 @pytest.mark.skipif(ocl.pip_runtime(Path(sys.prefix)) is None, reason="Intel's CPU runtime is not installed here")
 def test_intel_runtime_installed_here_is_listed():
-    code = ("from flame_tomography.backend import opencl_model as m; "
+    code = ("from flame_tomography.backend.model.backends import opencl as m; "
             "print([d.platform.name for d in m.list_devices()])")
     env = {k: v for k, v in os.environ.items() if k != "OCL_ICD_FILENAMES"}
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True)

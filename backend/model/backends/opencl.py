@@ -232,16 +232,55 @@ def _build_programs(dev) -> None:
     """Every program the product builds on a device, as it builds them (so the driver's
     binary cache serves the real runs), and one kernel launched."""
     cl = _cl()
-    from ...solver.arrays import _solver_kernels
     from .assembled.products import spmv_kernels
     dc = device_context(dev)
-    _solver_kernels(cl, dc.context, bool(dev.double_fp_config))
+    solver_kernels(cl, dc.context, bool(dev.double_fp_config))
     spmv_kernels(dc.context)
     x = dc.upload(np.arange(64, dtype=np.float32).reshape(4, 4, 4))
     y = dc.empty((4, 4, 4))
     dc.launch("permute3", (4, 4, 4), x, y, 4, 4, 0, 1, 4, 16, 1)       # a transpose of axes 0 and 2
     if not np.array_equal(y.get(), x.get().transpose(2, 1, 0)):
         raise RuntimeError("error: a kernel returned wrong values (a 4³ transpose)")
+
+
+#: the solver's programs (``solver_kernels``): shared definitions first, then one file per operation
+SOLVER_KERNEL_FILES = ("solver_potentials.cl", "solver_partial_sum.cl", "solver_lincomb.cl", "solver_mul.cl",
+                       "solver_prox.cl", "solver_wresid.cl", "solver_reg_grad.cl", "solver_reg_value.cl",
+                       "solver_sum.cl", "solver_dot.cl", "solver_wcost.cl", "solver_inv_majorizer.cl")
+
+
+_SOLVER_PROGRAMS: dict = {}      # (context, REAL) -> kernels by name, scalar types declared
+
+
+def solver_kernels(cl, context, double: bool) -> dict:
+    """Build the solver's ``kernels/solver_*.cl`` once per context (in double where ``double``)
+    and declare each kernel's scalar argument types (``None``: a buffer or local memory);
+    ``solver.arrays`` runs them, the device probe builds them."""
+    key = (context.int_ptr, double)
+    if key not in _SOLVER_PROGRAMS:
+        real = np.float64 if double else np.float32
+        head = ("#pragma OPENCL EXTENSION cl_khr_fp64 : enable\n#define REAL double\n" if double
+                else "#define REAL float\n")
+        src = head + "\n".join((KERNEL_DIR / f).read_text() for f in SOLVER_KERNEL_FILES)
+        kernels = {k.function_name: k for k in cl.Program(context, src).build().all_kernels()}
+        f32, i32, buf = np.float32, np.int32, None
+        partial_sum = [i32, buf, buf]                 # n, out partials, local scratch
+        arg_types = {
+            "ft_lincomb": [buf, f32, buf, f32, buf, i32],
+            "ft_mul": [buf, buf, buf, i32],
+            "ft_prox": [buf, buf, buf, buf, buf, f32, i32],
+            "ft_wresid": [buf, buf, buf, f32, f32, buf, i32],
+            "ft_reg_grad": [buf, buf, i32, i32, i32, i32, f32, f32],
+            "ft_reg_value": [buf, i32, i32, i32, i32, real] + partial_sum,
+            "ft_sum": [buf] + partial_sum,
+            "ft_dot": [buf, buf] + partial_sum,
+            "ft_wcost": [buf, real, real, buf, buf] + partial_sum,
+            "ft_inv_majorizer": [buf, buf, f32, buf, i32],
+        }
+        for name, types in arg_types.items():
+            kernels[name].set_scalar_arg_dtypes(types)
+        _SOLVER_PROGRAMS[key] = kernels
+    return _SOLVER_PROGRAMS[key]
 
 
 #: the camera the probe times: the automatic choice's probe single-lens camera (96², 8² cells, 24³ voxels)
