@@ -29,7 +29,7 @@ def _models(monkeypatch, yaw, basis, group_cells, **placement):
 
 @pytest.mark.parametrize("yaw,basis,group,placement", [
     (0.0, "pillbox", 1, {}), (-25.0, "dirac", 3, {}),
-    (10.0, "pillbox", 2, dict(rotation=7.0, offset=(0.05, -0.03), detector_offset=(0.03, 0.02)))])   # a turned, shifted array
+    (10.0, "pillbox", 2, dict(rotation=7.0, offset=(0.05, -0.03), detector_offset=(0.03, 0.02)))])  # turned, shifted
 def test_grouped_light_field_is_the_same_operator(monkeypatch, rng, yaw, basis, group, placement):
     whole, grouped = _models(monkeypatch, yaw, basis, group, **placement)
     names = [type(op).__name__ for op in grouped.stages.ops]
