@@ -64,7 +64,7 @@ def check_before_work(scene: Scene, images: bool = False, images_dir=None, seque
     from ..measurements.raw import raw_frame_files
     from ..measurements.support import few_voxels, file_support
     from ..measurements.weights import weight_files
-    from ..scene.schema import SUPPORT_WORDS
+    from ..scene.key_types import SUPPORT_WORDS
     found: list[str] = []
     value = scene.reconstruction.support
     if value not in SUPPORT_WORDS:

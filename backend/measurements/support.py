@@ -27,8 +27,8 @@ import numpy as np
 
 from ..files.io import FileFormatError, read_volume
 from ..model.volume import read_volume_on_grid
+from ..scene.key_types import SUPPORT_WORDS
 from ..scene.scene import SceneError
-from ..scene.schema import SUPPORT_WORDS
 from .noise import dilate, estimate_noise, lit_pixels
 
 LIT_SIGMAS = 4.0

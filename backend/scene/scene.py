@@ -13,9 +13,8 @@ from pathlib import Path
 from ..model.cameras import Camera, GeometryError
 from ..model.volume import VolumeGrid
 from . import schema, setup_checks
+from .key_types import BAYER_CHANNELS, POTENTIALS
 from .schema import (
-    BAYER_CHANNELS,
-    POTENTIALS,
     Measurement,
     PhantomSpec,
     ReconstructionSettings,

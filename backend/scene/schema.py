@@ -8,6 +8,8 @@ is derived from it: parsing and validation (``parse_scene``), writing
 validation of settings built in code (``validate_reconstruction``), and in the
 add-on the Blender properties, the panels and the import/export.  Adding a key
 is one line in ``FIELDS`` (plus the attribute of the object that uses it).
+The record classes of the table (``Field``, ``Table``), its type tags, the
+vocabularies of its choices and its per-value checks are in ``key_types.py``.
 
 Which camera kinds a camera field applies to is not written in the table: a
 field applies to a kind when the kind's class (``CAMERA_KINDS``) has the
@@ -19,7 +21,6 @@ Blender and the same camera written as a minimal scene file are the same model.
 """
 from __future__ import annotations
 
-import builtins
 import dataclasses
 import difflib
 import math
@@ -41,136 +42,28 @@ from ..model.errors import SceneError  # the model's checks raise it too
 from ..model.lightfield import ANGULAR_BASES
 from ..model.rotation import look_at_rotation
 from ..model.volume import PHANTOMS, VolumeGrid
-
-
-class _Required:
-    def __repr__(self):
-        return "REQUIRED"
-
-
-REQUIRED: Any = _Required()
-
-# field types
-NUMBER, INTEGER, VECTOR, NUMBERS, CHOICE, STRING, BOOLEAN, PATH = (
-    "number", "integer", "vector", "numbers", "choice", "string", "boolean", "path")
-MM, DEG, NONE = "mm", "deg", ""
-
-POTENTIALS = ("quadratic", "huber", "fair")
-#: how a camera file is turned against the upright picture (README, "Images")
-ORIENTATIONS = ("upright", "rotate180", "flip_rows", "flip_cols", "transpose")
-SUPPORT_WORDS = ("auto", "none")
-SUPPORT_FILE_EXTENSIONS = (".npy", ".vdb")
-BAYER_CHANNELS = ("red", "green", "blue")
-#: a Bayer mosaic's colours at (row 0, col 0), (0, 1), (1, 0), (1, 1) of the file
-BAYER_PATTERNS = ("RGGB", "GRBG", "GBRG", "BGGR")
-IMAGE_CHANNELS = ("R", "G", "B")
-
-
-@dataclass(frozen=True)
-class Field:
-    """One key of the scene file.  ``attr``: the attribute it sets on the object built
-    from its table (default: the key); ``prop``: its Blender property (default: the
-    table's prefix + ``attr``)."""
-    section: str
-    table: str | None
-    key: str
-    type: str
-    help: str
-    default: Any = REQUIRED
-    unit: str = NONE
-    size: int = 0                       # vectors: number of elements
-    integers: bool = False              # vectors of integers
-    positive: bool = False
-    nonnegative: bool = False
-    minimum: int | None = None          # integers
-    choices: tuple = ()
-    choice_labels: tuple = ()           # Blender labels of the choices (default: capitalized)
-    check: Callable[[Any], str | None] | None = None   # extra per-value check: what was expected
-    excluded_by: str | None = None      # a key of the same table that, when given, replaces this one
-    label: str = ""
-    attr: str = ""
-    prop: str = ""
-    preset: Any = None                  # for a new Blender object: a value, or {camera class: value}
-    none_means: str = ""                # optional fields without a value: what that means (Blender: 0)
-    image_plane: bool = False           # the lens-to-image-plane distance of the kinds it applies to
-    in_blender: bool = True             # False: kept by the Blender object itself (name, pose, centre)
-    digits: int = 3                     # Blender display precision
-    soft_max: int | None = None         # Blender slider range
-    shown_if: tuple[str, tuple] | None = None   # Blender: drawn only when key has one of the values
-    omit_default: bool = False          # not written at its default (a later key: older files stay as they were)
-
-    def __post_init__(self):
-        object.__setattr__(self, "attr", self.attr or self.key)
-        if not self.label:
-            object.__setattr__(self, "label", self.key.replace("_", " ").capitalize())
-
-    @property
-    def required(self) -> bool:
-        return self.default is REQUIRED
-
-    @property
-    def path(self) -> str:
-        return ".".join(p for p in (self.section, self.table, self.key) if p)
-
-    # ``builtins.type``: in this class body ``type`` is the field above
-    def preset_for(self, kind: builtins.type[Camera] | None = None):
-        """The value a new Blender object of ``kind`` starts with."""
-        if isinstance(self.preset, dict):
-            if kind is None or kind not in self.preset:
-                return next(iter(self.preset.values()))
-            return self.preset[kind]
-        if self.preset is not None:
-            return self.preset
-        return None if self.required else self.default
-
-    @property
-    def description(self) -> str:
-        """The help text with its unit, and what 0 means where 0 stands for 'not given'."""
-        text = self.help + (f" ({self.unit})" if self.unit else "")
-        return text + (f"; 0: {self.none_means}" if self.none_means else "")
-
-
-@dataclass(frozen=True)
-class Table:
-    """A section of the scene file or a sub-table of one.  ``build``: the class made from
-    its fields (None: they go straight to the section's object); ``attr``: the attribute
-    of the section's object holding it (the kinds without it have no such table)."""
-    section: str
-    key: str | None
-    required: bool = True
-    build: type | None = None
-    attr: str | None = None
-    prefix: str = ""                    # of its fields' Blender properties
-    label: str = ""                     # Blender: drawn in a box of this title
-    geometry: bool = False              # its fields change the camera/volume drawn in Blender
-    array: bool = False                 # [[section]]: a list of tables
-
-
-def _name_check(name):
-    if not name or not name.replace("_", "").replace("-", "").isalnum():
-        return "a non-empty name of letters, digits, '_' or '-'"
-    return None
-
-
-def _support_check(value):
-    if value in SUPPORT_WORDS or str(value).lower().endswith(SUPPORT_FILE_EXTENSIONS):
-        return None
-    return f"one of {', '.join(map(repr, SUPPORT_WORDS))} or a volume file ({', '.join(SUPPORT_FILE_EXTENSIONS)})"
-
-
-def _pattern_check(value):
-    """A ``str.format`` pattern naming only ``{camera}`` and ``{frame}`` (with a format spec)."""
-    import string
-    try:
-        names = {name for _, name, _, _ in string.Formatter().parse(value) if name is not None}
-        value.format(camera="c", frame=0)
-    except (ValueError, IndexError, KeyError, TypeError):
-        names = {"?"}
-    if "camera" not in names or not names <= {"camera", "frame"}:
-        return ("a file pattern with {camera} and optionally {frame} (a format such as {frame:04d}), "
-                "e.g. \"images/{camera}/{frame:04d}.tif\"")
-    return None
-
+from .key_types import (
+    BAYER_CHANNELS,
+    BAYER_PATTERNS,
+    BOOLEAN,
+    CHOICE,
+    DEG,
+    IMAGE_CHANNELS,
+    INTEGER,
+    MM,
+    NUMBER,
+    NUMBERS,
+    ORIENTATIONS,
+    PATH,
+    POTENTIALS,
+    STRING,
+    VECTOR,
+    Field,
+    Table,
+    name_check,
+    pattern_check,
+    support_check,
+)
 
 SL, PL = SingleLensCamera, PlenopticCamera
 _MS, _MLA = ModelSettings, MicrolensArray
@@ -192,7 +85,7 @@ FIELDS: tuple[Field, ...] = (
     _F("phantom", None, "supersample", INTEGER, "Simulate on a grid this many times finer than the volume",
        default=2, minimum=1, soft_max=8),
     # -- [[camera]] --------------------------------------------------------------------------
-    _F("camera", None, "name", STRING, "Name of the camera (images are named after it)", check=_name_check,
+    _F("camera", None, "name", STRING, "Name of the camera (images are named after it)", check=name_check,
        preset={SL: "camera", PL: "plenoptic"}, in_blender=False),
     _F("camera", None, "kind", CHOICE, "Camera kind", choices=tuple(CAMERA_KINDS), in_blender=False),
     _F("camera", None, "position", VECTOR, "Centre of the main lens", unit=MM, size=3, in_blender=False,
@@ -301,14 +194,14 @@ FIELDS: tuple[Field, ...] = (
        "(each camera records its gain times the model's image; the reference camera's gain is 1)",
        default=True),
     _F("reconstruction", None, "reference_camera", STRING, "Camera whose gain is 1: it sets the volume's units",
-       default=None, check=lambda v: None if v is None else _name_check(v), none_means="the first camera"),
+       default=None, check=lambda v: None if v is None else name_check(v), none_means="the first camera"),
     _F("reconstruction", None, "support", STRING, "Voxels the solver may make non-zero: auto (those some "
        "lit pixel sees in every camera that sees them), none (all), or a volume file (.npy/.vdb, > 0: free)",
-       default="auto", check=_support_check),
+       default="auto", check=support_check),
     # -- [sequence] (image sequences: reconstruct-sequence, backend/sequence/run.py) -----------------
     _F("sequence", None, "pattern", STRING, "Each camera's frame files, relative to the scene: a pattern with "
        "{camera} and {frame} (e.g. images/{camera}/{frame:04d}.tif); without {frame}, one multi-page TIFF per "
-       "camera whose page (from 0) is the frame's number", check=_pattern_check),
+       "camera whose page (from 0) is the frame's number", check=pattern_check),
     _F("sequence", None, "first", INTEGER, "First frame number", default=0, minimum=0),
     _F("sequence", None, "last", INTEGER, "Last frame number (included)", minimum=0, preset=0),
     _F("sequence", None, "step", INTEGER, "Frame number step", default=1, minimum=1),
@@ -316,7 +209,7 @@ FIELDS: tuple[Field, ...] = (
        "estimated (geometric mean) and held for every frame", default=1, minimum=1),
     # -- [[window]] (optical access of a combustion chamber: backend/design/resolution.py) -----------------
     # not on Blender objects (in_blender=False): the add-on keeps a scene's windows as they are
-    _F("window", None, "name", STRING, "Name of the window", check=_name_check, in_blender=False),
+    _F("window", None, "name", STRING, "Name of the window", check=name_check, in_blender=False),
     _F("window", None, "center", VECTOR, "Centre of the window's rectangle in the chamber wall", unit=MM, size=3,
        in_blender=False),
     _F("window", None, "normal", VECTOR, "Normal of the window's plane (either side)", size=3, in_blender=False),
