@@ -2,9 +2,9 @@
 
 A ``PreviewSession`` keeps, between calls, what does not change when a camera is moved or
 an optic changed: the device context and its compiled programs (cached per device by
-``opencl_model.device_context``), the source volume (the phantom or the volume file, keyed
+``model.backends.opencl.device_context``), the source volume (the phantom or the volume file, keyed
 by the scene's ``[volume]``/``[phantom]`` entries and the file's size and time), each
-camera's built model keyed by ``assembled.fingerprint`` of that camera and the grid (its
+camera's built model keyed by ``assembled.cache.fingerprint`` of that camera and the grid (its
 name plays no part: a renamed camera keeps its model), and each camera's last image.  A
 preview then builds and projects only the cameras whose fingerprint changed.
 

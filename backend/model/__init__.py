@@ -5,10 +5,12 @@
     lightfield.py  light fields: pixel grids on a plane, the angular grid and its cells
     transport.py   light transport between two planes for every angular cell
     rotation.py    resampling the volume into a camera's frame (eq. 19-23)
-    volume.py      the voxel grid (pillbox voxels, eq. 16) and analytic phantoms
+    volume.py      the voxel grid (pillbox voxels, eq. 16), volume files placed on it, phantoms
     cameras.py     single-lens and plenoptic cameras as compositions of transport steps
     operators.py   linear operators that compose and check shapes
     system.py      one camera's system model: volume -> image and back, on a chosen back-end
     resources.py   memory and time a model will need, estimated before anything is built
-    backends/      the evaluations: float64 reference, OpenCL, assembled sparse matrices
+    imaging.py     one camera's simulated image: the forward model, photon and read noise
+    errors.py      ``SceneError``, which the model's checks and every layer above raise
+    backends/      the evaluations: float64 reference, OpenCL, assembled sparse matrices (assembled/)
 """

@@ -4,8 +4,8 @@ A camera is built into a *plan*: the list of 1-D transports (per slice, per
 lenslet, per axis) with the aperture weights and masks, all in the camera
 frame (README, "Conventions").  The plan is pure geometry.  Each camera kind
 names the linear stages its model is the composition of (``Camera.stages``);
-``reference.py`` makes them in float64 numpy and ``opencl_model.py`` on an
-OpenCL device.
+``backends/reference.py`` makes them in float64 numpy, ``backends/opencl_stages.py``
+on an OpenCL device and ``backends/assembled/matrices.py`` as sparse matrices.
 """
 from __future__ import annotations
 
@@ -151,8 +151,8 @@ class Camera:
 
     def stages(self, plan: CameraPlan, factory) -> list:
         """The linear stages from the camera-frame volume to the image, outermost first
-        (``Composition`` order), made by ``factory`` (a back-end: ``reference.STAGES``
-        or an ``opencl_model.DeviceStages``)."""
+        (``Composition`` order), made by ``factory`` (a back-end: ``reference.STAGES``, an
+        ``opencl_stages.DeviceStages`` or ``assembled.matrices.STAGES``)."""
         raise NotImplementedError
 
     def _slice_plan(self, grid: Grid3, lens_position: np.ndarray, target: tuple[Grid1D, Grid1D]) -> CameraPlan:

@@ -7,8 +7,10 @@ footprints of every slice, lenslet and angular cell are tabulated once as
 bands (a few MB: O(K·N_z·N_s·taps), never the 3-D system matrix), computed
 on the device from the reference's formula (``band_table``) and compacted to
 their non-zero taps; the kernels in ``kernels/camera.cl`` gather through
-them.  The rotation's shears compute their entries on the fly (no tables:
-at the paper's size they would be GBs).  Tables and work buffers live in
+them.  The rotation's shears tabulate their entries too where the tables fit
+(``SHEAR_TABLE_FLOATS``, 2-4× faster on a CPU: ``shear_table``), else compute
+them on the fly (``shear_axis``: at the paper's size the tables would be GBs).
+Tables and work buffers live in
 one small dataclass per stage; the arrays a call returns come from the
 device's memory pool, so chaining stages allocates nothing new in steady
 state and nothing goes through the host.  Host arrays given to a stage are
@@ -179,7 +181,8 @@ def _grid_shape(grid: Grid3) -> tuple[int, int, int]:
 @dataclass
 class ShearTables:
     """One shear of the resampling: its axis, the array shapes before/after, the geometry its
-    entries are computed from on the fly (``shear_axis``: no tables) and the taps per row."""
+    entries are computed from (on the fly by ``shear_axis``, or once into ``band`` by
+    ``shear_table``), the taps per row and, where they fit, the tabulated entries."""
     axis: int
     in_shape: tuple[int, int, int]
     out_shape: tuple[int, int, int]

@@ -289,7 +289,7 @@ def _estimate_nnz(camera, grid, camera_frame: bool = False) -> float:
 
 
 #: host bytes per non-zero while a matrix is assembled (the triplets and the CSR;
-#: measured 26-35 for the plenoptic cameras of ``bench --assembled``, 52 before the blocked sort)
+#: measured 26-35 for the plenoptic cameras of ``bench assembled``, 52 before the blocked sort)
 BUILD_BYTES_PER_NNZ = 56
 #: ... per non-zero of a rotated camera's camera-frame matrix (its dense blocks with their zeros,
 #: their indices, the product with the resampling; measured 105 in float64 for the small problem)
