@@ -56,6 +56,7 @@ def profile_camera(scene, name: str) -> dict:
     from flame_tomography.backend.model.backends.assembled.cache import AssemblyCache
     from flame_tomography.backend.model.backends.assembled.matrices import CameraCells, assemble
     from flame_tomography.backend.model.backends.assembled.threads import host_threads
+    from flame_tomography.backend.model.cameras import PlenopticCamera
     cam = scene.camera(name)
     t0 = time.perf_counter()
     cells = CameraCells(cam, scene.volume)
@@ -70,8 +71,10 @@ def profile_camera(scene, name: str) -> dict:
     row["one_thread_s"] = time.perf_counter() - t0
     stats = pstats.Stats(prof)
     steps = {k: _cumulative(stats, v) for k, v in STEPS.items()}
-    steps["CSR blocks"] -= steps["CSR sort"] if cam.kind == "plenoptic" else 0.0
-    steps["slice transport"] -= steps["CSR sort"] if cam.kind != "plenoptic" else 0.0
+    # the sort runs inside the lenslet blocks of a plenoptic camera, inside the slices of a single-lens one
+    plenoptic = isinstance(cam, PlenopticCamera)
+    steps["CSR blocks"] -= steps["CSR sort"] if plenoptic else 0.0
+    steps["slice transport"] -= steps["CSR sort"] if not plenoptic else 0.0
     row["steps_s"] = steps
     del os.environ["FLAME_TOMOGRAPHY_THREADS"]
     t0 = time.perf_counter()

@@ -54,9 +54,8 @@ def _quads(n):
     return 4 * ((n + 3) // 4)
 
 
-def kernel_cost(name: str, size: tuple, args: tuple) -> tuple[float, float]:
-    """(bytes, flops) one launch must move and do, from its scalar arguments (camera.cl)."""
-    s = [a for a in args if isinstance(a, (int, float, np.integer, np.floating))]
+def _resampling_cost(name: str, size: tuple, s: list, args: tuple) -> tuple[float, float] | None:
+    """The resampling kernels' (bytes, flops): permutes, block sums, shears."""
     f4 = 4.0
     if name == "permute3":
         n = float(np.prod(size))
@@ -77,6 +76,12 @@ def kernel_cost(name: str, size: tuple, args: tuple) -> tuple[float, float]:
         outer = size[2]
         n = float(inner * n_out * outer)
         return f4 * (n + outer * n_in * inner + n * (taps + 1)), 2.0 * taps * n
+    return None
+
+
+def _slice_cost(name: str, size: tuple, s: list, args: tuple) -> tuple[float, float] | None:
+    """The slice kernels' (bytes, flops): t filters, cell mixing, s gathers and scatters."""
+    f4 = 4.0
     if name == "t_filter":
         nkt, ns, nt_in, nt_out, taps = s[:5]
         nzc = size[2] // nkt
@@ -113,6 +118,12 @@ def kernel_cost(name: str, size: tuple, args: tuple) -> tuple[float, float]:
         n = float(nt * ns_in * nzc * nkt)
         return (f4 * (n + ng * nkt * ns_out * nt + nzc * ng * ns_in * (taps + 1)),
                 2.0 * taps * ng * n)
+    return None
+
+
+def _lenslet_cost(name: str, size: tuple, s: list, args: tuple) -> tuple[float, float] | None:
+    """The lenslet kernels' (bytes, flops), forward and adjoint."""
+    f4 = 4.0
     if name == "lenslet_t":
         nks, nkt, nas, nat, ps, pt, dt, taps, g0, ng = s
         L = size[2] // ng
@@ -136,6 +147,16 @@ def kernel_cost(name: str, size: tuple, args: tuple) -> tuple[float, float]:
         cover = L * ps * pt / (nas * nat)
         return (f4 * (n + L * nks * ps * dt + nas * nat * max_cover + L * ps * pt + L * nkt * pt * (taps + 1)),
                 (2.0 * taps + 1) * n * cover)
+    return None
+
+
+def kernel_cost(name: str, size: tuple, args: tuple) -> tuple[float, float]:
+    """(bytes, flops) one launch must move and do, from its scalar arguments (camera.cl)."""
+    s = [a for a in args if isinstance(a, (int, float, np.integer, np.floating))]
+    for cost in (_resampling_cost, _slice_cost, _lenslet_cost):
+        found = cost(name, size, s, args)
+        if found is not None:
+            return found
     raise KeyError(f"no cost model for kernel {name!r}")
 
 
