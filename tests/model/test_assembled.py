@@ -28,7 +28,7 @@ from flame_tomography.backend.model.backends.assembled.cache import (
     fingerprint,
     wait_for_cache_writes,
 )
-from flame_tomography.backend.model.backends.assembled.choice import CACHED_RUNS, Rates, choose, device_key
+from flame_tomography.backend.model.backends.assembled.choice import CACHED_RUNS, Rates, choose, device_key, probe_setup
 from flame_tomography.backend.model.backends.assembled.estimates import BUILD_BYTES_PER_NNZ, estimate_nnz, product_work
 from flame_tomography.backend.model.backends.assembled.matrices import (
     CameraCells,
@@ -521,3 +521,27 @@ def test_csr_from_parts_equals_scipy(monkeypatch):
     assert np.array_equal(M.data, S.data)
     C = _canonical_csr(v, r, c, shape)
     assert np.array_equal(C.indices, S.indices) and np.array_equal(C.data, S.data)
+
+
+def test_probe_setup_is_the_scene_file_it_stands_for():
+    """The device timings' cameras and grid, built from the model's classes, are what the same
+    set-up written as a scene file reads as (the rates measured before stay valid)."""
+    def cam(name, kind, yaw, pixels, pitch):
+        c = {"name": name, "kind": kind, "look_at": [0.0, 0.0, 0.0], "up": [0.0, 1.0, 0.0],
+             "detector": {"pixels": [pixels, pixels], "pitch": pitch},
+             "model": {"angular_basis": "pillbox", "angular_samples": [8, 8]}}
+        if kind == "single_lens":
+            d, y = 1.0 / (1.0 / 30.0 - 1.0 / 31.3), np.radians(yaw)
+            c.update(position=[d * np.sin(y), 0.0, -d * np.cos(y)], lens={"focal_length": 30.0, "radius": 5.0})
+            c["detector"]["distance"] = 31.3
+        else:
+            c.update(position=[0.0, 0.0, -828.0], lens={"focal_length": 105.0, "radius": 4.5},
+                     microlens_array={"distance_from_lens": 112.0, "distance_to_detector": 2.2, "radius": 0.1,
+                                      "focal_lengths": [2.8, 3.0, 3.2], "pattern": "hex"})
+        return c
+    sc = Scene.from_dict({"volume": {"shape": [24, 24, 24], "voxel_size": [2.0] * 3, "center": [0.0, 0.0, 0.0]},
+                          "camera": [cam("single", "single_lens", 30.0, 96, 0.04),
+                                     cam("plenoptic", "plenoptic", 0.0, 128, 0.032)]})
+    cameras, grid = probe_setup()
+    assert cameras == list(sc.cameras) and grid == sc.volume
+    assert [fingerprint(c, grid) for c in cameras] == [fingerprint(c, sc.volume) for c in sc.cameras]

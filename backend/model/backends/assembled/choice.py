@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from ...cameras import MicrolensArray, ModelSettings, PlenopticCamera, SingleLensCamera
+from ...cameras import Camera, MicrolensArray, ModelSettings, PlenopticCamera, SingleLensCamera
 from ...volume import VolumeGrid
 from .cache import AssemblyCache, cached_nnz, default_cache_dir, fingerprint
 from .estimates import build_bytes, estimate_nnz, product_work
@@ -169,21 +169,22 @@ def _best(f, repeats=3) -> float:
     return best
 
 
-def probe_setup() -> tuple[list, VolumeGrid]:
+def probe_setup() -> tuple[list[Camera], VolumeGrid]:
     """The cameras and grid the device timings use (``Rates.measure``,
     ``opencl.product_seconds``): a 24³ volume of 2 mm voxels, a 96² single-lens camera at 30°
     and a 128² plenoptic camera (hex lattice, three focal lengths), 8² pillbox cells each."""
     cells = ModelSettings(angular_basis="pillbox", angular_samples=(8, 8))
-    pose = {"look_at": (0.0, 0.0, 0.0), "up": (0.0, 1.0, 0.0)}
+    look_at, up = (0.0, 0.0, 0.0), (0.0, 1.0, 0.0)
     yaw = np.radians(30.0)
     d = 1.0 / (1.0 / 30.0 - 1.0 / 31.3)               # in focus at the volume's centre
     single = SingleLensCamera(name="single", position=(float(d * np.sin(yaw)), 0.0, float(-d * np.cos(yaw))),
-                              **pose, focal_length=30.0, lens_radius=5.0, pixels=(96, 96), pitch=0.04,
+                              look_at=look_at, up=up, focal_length=30.0, lens_radius=5.0, pixels=(96, 96), pitch=0.04,
                               model=cells, detector_distance=31.3)
     mla = MicrolensArray(distance_from_lens=112.0, distance_to_detector=2.2, radius=0.1,
                          focal_lengths=(2.8, 3.0, 3.2), pattern="hex")
-    plenoptic = PlenopticCamera(name="plenoptic", position=(0.0, 0.0, -828.0), **pose, focal_length=105.0,
-                                lens_radius=4.5, pixels=(128, 128), pitch=0.032, model=cells, microlens_array=mla)
+    plenoptic = PlenopticCamera(name="plenoptic", position=(0.0, 0.0, -828.0), look_at=look_at, up=up,
+                                focal_length=105.0, lens_radius=4.5, pixels=(128, 128), pitch=0.032, model=cells,
+                                microlens_array=mla)
     return [single, plenoptic], VolumeGrid(shape=(24, 24, 24), voxel_size=(2.0, 2.0, 2.0), center=(0.0, 0.0, 0.0))
 
 
