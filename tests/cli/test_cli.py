@@ -242,3 +242,34 @@ def test_demo_quality(tmp_path):
     assert not rd.shortfalls(q), rd.describe(q)
     for f in ("recon.npy", "report.json", "mip.png", "cost.png", "quality.json", "images/plenoptic.exr"):
         assert (tmp_path / "demo" / f).is_file()
+
+
+def test_bench_modes_are_sub_commands_and_plain_bench_is_products(tmp_path, monkeypatch, capsys):
+    """``bench [--problem P]`` (the Makefile's command line) runs ``bench products``; each other
+    mode is its own sub-command with its own arguments."""
+    from flame_tomography.experiments import bench
+    calls = []
+
+    def fake(name):
+        def run(*args, **kwargs):
+            calls.append((name, args, kwargs))
+            return {"table": f"| {name} |"}
+        return run
+    for name in ("run_bench", "build_only", "reconstruction_bench", "scaling_series", "bench_assembled"):
+        monkeypatch.setattr(bench, name, fake(name))
+    report = tmp_path / "bench_small.json"
+    assert main(["bench", "--problem", "small", "--json", str(report)]) == 0
+    assert json.loads(report.read_text()) == {"table": "| run_bench |"}
+    assert main(["bench"]) == 0
+    assert main(["bench", "build", "--problem", "paper"]) == 0
+    assert main(["bench", "reconstruction", "--no-csr"]) == 0
+    assert main(["bench", "scaling", "8", "12"]) == 0
+    assert main(["bench", "assembled", "small", "three40", "--old-csr"]) == 0
+    assert calls == [
+        ("run_bench", ("small",), {"device": None, "csr": True, "numpy_reference": False}),
+        ("run_bench", ("small",), {"device": None, "csr": True, "numpy_reference": False}),
+        ("build_only", ("paper",), {"device": None}),
+        ("reconstruction_bench", (), {"csr": False, "device": None}),
+        ("scaling_series", ((8, 12),), {"device": None}),
+        ("bench_assembled", (("small", "three40"),), {"device": None, "old_csr": True})]
+    assert f"json: {report}" in capsys.readouterr().out

@@ -85,6 +85,8 @@ def test_bench_scenes_and_one_camera():
     assert sc.volume.shape == (4, 4, 4) and sc.camera_names == ["plenoptic", "left", "right"]
     assert bench.problem_scene("authors").camera_names == ["plenoptic", "left"]
     assert bench.authors_reconstruction_scene().camera_names == ["center", "left", "right"]
+    three40 = bench.assembled_problem("three40")          # ``bench assembled three40``
+    assert three40.volume.shape == (40, 40, 40) and three40.camera_names == ["plenoptic", "left", "right"]
     row = bench.bench_camera(sc, "left", csr=False)
     assert row["voxels"] == 64 and row["pixels"] == 16 * 16 and row["mf_product_s"] > 0
     assert row["mf_bytes"] > 0 if row["mf_on"] == "opencl" else row["mf_on"] == "host"
