@@ -56,8 +56,8 @@ def _traced(scene_dict: dict, cams, volume, grid, samples, seed, cache) -> dict:
 
 
 def _widths(response, peak, vs) -> dict:
-    from ..backend.design.resolution import _axis_profiles
-    w = _axis_profiles(response, peak, vs)
+    from ..backend.design.widths import axis_profiles
+    w = axis_profiles(response, peak, vs)
     return {"fwhm_mm": [float(a[0]) for a in w], "equivalent_mm": [float(a[1]) for a in w],
             "cut": [bool(a[2]) for a in w]}
 

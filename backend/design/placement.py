@@ -373,110 +373,121 @@ def check_request(scene: Scene, move, on: str, budget: int, metric: str, min_sep
     return names
 
 
-def optimize(scene: Scene, move, on: str = "ring", min_separation: float = 10.0, budget: int = 40,
-             metric: str = "worst_depth", points: int = 27, confirm: int = 3, backend: str = "auto", device=None,
-             progress: Progress | None = None, seed: int = 0, cache=None) -> Search:
-    """Move the cameras ``move`` (names, or one comma-separated string) of ``scene`` on the
-    ``on`` surface to minimize ``metric`` (module doc).  ``budget``: cheap evaluations;
-    ``confirm``: how many of the best distinct candidates the full prediction checks (0:
-    none).  Raises ``PlacementError`` for bad input and when no candidate is feasible."""
-    from scipy.optimize import minimize
-    from scipy.stats import qmc
+class _Spent(Exception):
+    """The budget of cheap evaluations (or of refused candidates) is used up: the search ends."""
 
-    from .resolution import line_of_sight_open
-    names = check_request(scene, move, on, budget, metric, min_separation)
-    clock = time.perf_counter
-    t0 = clock()
-    progress = progress or Progress(budget + confirm + 1, "optimize", enabled=False)
-    est = FourierEstimate(scene, names, points, cache=cache)
-    timings = {"setup_s": clock() - t0}
-    start = {n: camera_angles(scene, n)[:2] for n in names}
-    pts_mm = _centres(scene.volume, est.points)
-    per = 1 if on == "ring" else 2
-    lo = np.array([v for n in names for v in ([-180.0] if on == "ring" else [-180.0, -ELEVATION_LIMIT])])
-    hi = -lo
 
-    def angles_of(v) -> dict[str, tuple[float, float]]:
+class _Objective:
+    """The search's cost of a vector of angles: the cheap estimate of ``metric`` for the
+    cameras ``names`` placed there, or a large value for a refused candidate (cameras too
+    close, a line of sight that misses every window).  ``trace``: every candidate evaluated
+    or refused, in order; a candidate seen before is not evaluated again."""
+
+    def __init__(self, scene: Scene, names: list[str], on: str, min_separation: float, budget: int, metric: str,
+                 estimate: FourierEstimate, progress: Progress, clock):
+        self.scene, self.names, self.on, self.min_separation = scene, names, on, min_separation
+        self.budget, self.metric, self.estimate, self.progress, self.clock = budget, metric, estimate, progress, clock
+        self.start = {n: camera_angles(scene, n)[:2] for n in names}
+        self.points_mm = _centres(scene.volume, estimate.points)
+        self.per = 1 if on == "ring" else 2            # angles per camera in the search vector
+        self.trace: list[dict] = []
+        self.seen: dict = {}
+        self.evals = 0
+        self.refused = 0
+
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        lo = np.array([v for n in self.names for v in ([-180.0] if self.on == "ring" else [-180.0, -ELEVATION_LIMIT])])
+        return lo, -lo
+
+    def start_vector(self) -> np.ndarray:
+        return np.array([v for n in self.names for v in ((self.start[n][0],) if self.on == "ring" else self.start[n])])
+
+    def angles_of(self, v) -> dict[str, tuple[float, float]]:
         v = np.asarray(v, float)
         out = {}
-        for k, n in enumerate(names):
-            az = (float(v[k * per]) + 180.0) % 360.0 - 180.0
-            el = start[n][1] if on == "ring" else float(np.clip(v[k * per + 1], -ELEVATION_LIMIT, ELEVATION_LIMIT))
+        for k, n in enumerate(self.names):
+            az = (float(v[k * self.per]) + 180.0) % 360.0 - 180.0
+            el = (self.start[n][1] if self.on == "ring"
+                  else float(np.clip(v[k * self.per + 1], -ELEVATION_LIMIT, ELEVATION_LIMIT)))
             out[n] = (round(az, 4), round(el, 4))
         return out
 
-    def refusal(candidate: Scene) -> str | None:
-        sep = separation_deg(candidate, names)
-        if sep < min_separation:
-            return f"two cameras {sep:.1f}° apart (< {min_separation:g}°)"
-        for n in names:
-            if not np.all(line_of_sight_open(candidate, pts_mm, candidate.camera(n).position)):
+    def refusal(self, candidate: Scene) -> str | None:
+        from .resolution import line_of_sight_open
+        sep = separation_deg(candidate, self.names)
+        if sep < self.min_separation:
+            return f"two cameras {sep:.1f}° apart (< {self.min_separation:g}°)"
+        for n in self.names:
+            if not np.all(line_of_sight_open(candidate, self.points_mm, candidate.camera(n).position)):
                 return f"camera {n}: a line of sight misses every window"
         return None
 
-    trace: list[dict] = []
-    seen: dict = {}
-    state = {"evals": 0, "refused": 0}
-
-    class _Spent(Exception):
-        pass
-
-    def objective(v, check: bool = True) -> float:
-        ang = angles_of(v)
+    def __call__(self, v, check: bool = True) -> float:
+        ang = self.angles_of(v)
         key = tuple(sorted(ang.items()))
-        if key in seen:
-            return seen[key]
-        candidate = place(scene, ang)
-        why = refusal(candidate)
+        if key in self.seen:
+            return self.seen[key]
+        candidate = place(self.scene, ang)
+        why = self.refusal(candidate)
         if why is not None and check:
-            state["refused"] += 1
-            trace.append({"angles": {n: list(a) for n, a in ang.items()}, "refused": why})
-            if state["refused"] > REFUSED_TRIES * budget:
+            self.refused += 1
+            self.trace.append({"angles": {n: list(a) for n, a in ang.items()}, "refused": why})
+            if self.refused > REFUSED_TRIES * self.budget:
                 raise _Spent
-            return 1e9 + state["refused"]
-        if state["evals"] >= budget:
+            return 1e9 + self.refused
+        if self.evals >= self.budget:
             raise _Spent
-        progress.check()
-        t = clock()
-        w = est.evaluate(candidate)
-        value = metric_value(metric, w["fwhm"], w["depth"])
-        state["evals"] += 1
-        trace.append({"angles": {n: list(a) for n, a in ang.items()}, "approximate": value,
-                      "evaluation": state["evals"], "seconds": round(clock() - t, 3)}
-                     | ({} if check else {"start": True, "feasible": why is None}))
-        seen[key] = value if why is None else 1e9          # an infeasible start is no place to go
-        progress.step(f"{metric} {value:.2f} mm")
+        self.progress.check()
+        t = self.clock()
+        w = self.estimate.evaluate(candidate)
+        value = metric_value(self.metric, w["fwhm"], w["depth"])
+        self.evals += 1
+        self.trace.append({"angles": {n: list(a) for n, a in ang.items()}, "approximate": value,
+                           "evaluation": self.evals, "seconds": round(self.clock() - t, 3)}
+                          | ({} if check else {"start": True, "feasible": why is None}))
+        self.seen[key] = value if why is None else 1e9          # an infeasible start is no place to go
+        self.progress.step(f"{self.metric} {value:.2f} mm")
         return value
 
-    x0 = np.array([v for n in names for v in ((start[n][0],) if on == "ring" else start[n])])
+    def scored(self) -> list[dict]:
+        """The feasible candidates evaluated so far, best first."""
+        return sorted((e for e in self.trace if "approximate" in e and e.get("feasible", True)),
+                      key=lambda e: e["approximate"])
+
+
+def _explore(objective: _Objective, budget: int, seed: int) -> None:
+    """The search on the cheap estimate: the starting set-up (for comparison, feasible or not),
+    about two thirds of the budget on a scrambled Sobol sequence over the surface, then
+    Nelder-Mead from the best of those, until the budget is spent."""
+    from scipy.optimize import minimize
+    from scipy.stats import qmc
+    lo, hi = objective.bounds()
     try:
-        objective(x0, check=False)                  # the starting set-up, for comparison (feasible or not)
+        objective(objective.start_vector(), check=False)
         n_global = max(0, (2 * budget) // 3 - 1)
         if n_global:
             sobol = qmc.Sobol(d=len(lo), scramble=True, seed=seed)
             for v in qmc.scale(sobol.random(max(2, 1 << math.ceil(math.log2(n_global * 4)))), lo, hi):
-                if state["evals"] >= n_global + 1:
+                if objective.evals >= n_global + 1:
                     break
                 objective(v)
-        scored = [e for e in trace if "approximate" in e and e.get("feasible", True)]
+        scored = [e for e in objective.trace if "approximate" in e and e.get("feasible", True)]
         if scored:
             best0 = min(scored, key=lambda e: e["approximate"])
-            v0 = np.array([x for n in names for x in (best0["angles"][n][:per])])
+            v0 = np.array([x for n in objective.names for x in (best0["angles"][n][:objective.per])])
             simplex = [v0] + [v0 + 15.0 * np.eye(len(v0))[i] for i in range(len(v0))]
             minimize(objective, v0, method="Nelder-Mead",
                      options={"initial_simplex": np.array(simplex), "xatol": 0.5, "fatol": 1e-3,
                               "maxfev": 10 * budget})
     except _Spent:
         pass
-    timings["search_s"] = clock() - t0 - timings["setup_s"]
-    scored = sorted((e for e in trace if "approximate" in e and e.get("feasible", True)),
-                    key=lambda e: e["approximate"])
-    if not scored:
-        raise PlacementError(f"no feasible placement found for {', '.join(names)} (min separation "
-                             f"{min_separation:g}°, windows: {len(scene.windows)}); lower --min-separation or "
-                             f"check the windows")
-    # the full prediction confirms the best distinct candidates and the start
-    t1 = clock()
+
+
+def _confirm(scene: Scene, objective: _Objective, scored: list[dict], confirm: int, metric: str, points: int,
+             backend: str, device, progress: Progress) -> tuple[list[dict], dict | None]:
+    """(the best ``confirm`` distinct candidates, the start or None): each given its full
+    prediction (``confirmed``), the start too (when it was evaluated and ``confirm`` > 0)."""
+    names = objective.names
     distinct: list[dict] = []
     for e in scored if confirm > 0 else []:
         if all(max(abs(a - b) for n in names for a, b in zip(e["angles"][n], d["angles"][n])) > 2.0
@@ -484,12 +495,40 @@ def optimize(scene: Scene, move, on: str = "ring", min_separation: float = 10.0,
             distinct.append(e)
         if len(distinct) >= confirm:
             break
+    trace = objective.trace
     first = trace[0] if "approximate" in trace[0] else None
     for e in distinct + ([first] if first is not None and first not in distinct and confirm else []):
         progress.check()
         e["confirmed"] = confirmed_metric(place(scene, {n: tuple(a) for n, a in e["angles"].items()}),
                                           metric, points, backend, device)
         progress.step("confirm")
+    return distinct, first
+
+
+def optimize(scene: Scene, move, on: str = "ring", min_separation: float = 10.0, budget: int = 40,
+             metric: str = "worst_depth", points: int = 27, confirm: int = 3, backend: str = "auto", device=None,
+             progress: Progress | None = None, seed: int = 0, cache=None) -> Search:
+    """Move the cameras ``move`` (names, or one comma-separated string) of ``scene`` on the
+    ``on`` surface to minimize ``metric`` (module doc).  ``budget``: cheap evaluations;
+    ``confirm``: how many of the best distinct candidates the full prediction checks (0:
+    none).  Raises ``PlacementError`` for bad input and when no candidate is feasible."""
+    names = check_request(scene, move, on, budget, metric, min_separation)
+    clock = time.perf_counter
+    t0 = clock()
+    progress = progress or Progress(budget + confirm + 1, "optimize", enabled=False)
+    est = FourierEstimate(scene, names, points, cache=cache)
+    timings = {"setup_s": clock() - t0}
+    objective = _Objective(scene, names, on, min_separation, budget, metric, est, progress, clock)
+    _explore(objective, budget, seed)
+    timings["search_s"] = clock() - t0 - timings["setup_s"]
+    scored = objective.scored()
+    if not scored:
+        raise PlacementError(f"no feasible placement found for {', '.join(names)} (min separation "
+                             f"{min_separation:g}°, windows: {len(scene.windows)}); lower --min-separation or "
+                             f"check the windows")
+    # the full prediction confirms the best distinct candidates and the start
+    t1 = clock()
+    distinct, first = _confirm(scene, objective, scored, confirm, metric, points, backend, device, progress)
     timings["confirm_s"] = clock() - t1
     confirmed = [e for e in distinct + [first] if e is not None and e.get("confirmed") is not None
                  and e.get("feasible", True)]
@@ -497,10 +536,10 @@ def optimize(scene: Scene, move, on: str = "ring", min_separation: float = 10.0,
     angles = {n: (float(a[0]), float(a[1])) for n, a in best["angles"].items()}
     keys = ("angles", "approximate", "confirmed", "feasible")
     timings["total_s"] = clock() - t0
-    timings["evaluations"] = state["evals"]
-    timings["refused"] = state["refused"]
+    timings["evaluations"] = objective.evals
+    timings["refused"] = objective.refused
     return Search(place(scene, angles), angles, metric, {k: first[k] for k in keys if k in first} if first else None,
-                  {k: best[k] for k in keys if k in best}, trace, timings)
+                  {k: best[k] for k in keys if k in best}, trace=objective.trace, timings=timings)
 
 
 __all__ = ["MAX_BUDGET", "METRICS", "SURFACES", "FourierEstimate", "PlacementError", "Search", "camera_angles",

@@ -26,6 +26,7 @@ from ..model.operators import LinearOperator
 from ..model.volume import VolumeGrid
 from ..scene.scene import Scene, SceneError
 from ..scene.setup_checks import camera_frame, chief_ray_offsets
+from .widths import axis_profiles, direction_profile, trilinear
 
 if TYPE_CHECKING:
     from ..solver.problem import ReconstructionProblem
@@ -447,76 +448,6 @@ def group_points(masks: list[np.ndarray]) -> list[list[int]]:
     return groups
 
 
-def profile_width(profile, step: float, centre: int) -> tuple[float, float, bool]:
-    """(FWHM, equivalent width = area / peak, cut) of a sampled 1-D profile (samples ``step``
-    mm apart) about its sample ``centre`` (its peak): the half-maximum crossings found by
-    linear interpolation on each side; ``cut`` when the profile does not fall to half its
-    peak before an end (the volume's box cuts it), where the FWHM is then the equivalent
-    width."""
-    y = np.asarray(profile, np.float64)
-    peak = y[centre]
-    if not peak > 0:
-        return math.nan, math.nan, True
-    equivalent = float(np.sum(y) * step / peak)
-    half = peak / 2
-    edges = []
-    for direction in (-1, 1):
-        i = centre
-        while 0 <= i + direction < len(y) and y[i + direction] > half:
-            i += direction
-        j = i + direction
-        if not 0 <= j < len(y):
-            return equivalent, equivalent, True
-        frac = (y[i] - half) / (y[i] - y[j])
-        edges.append(i + direction * frac)
-    return float((edges[1] - edges[0]) * step), equivalent, False
-
-
-def _axis_profiles(response: np.ndarray, peak, voxel_size):
-    out = []
-    for axis in range(3):
-        sl = list(peak)
-        sl[axis] = slice(None)
-        out.append(profile_width(response[tuple(sl)], float(voxel_size[axis]), int(peak[axis])))
-    return out
-
-
-def _direction_profile(response: np.ndarray, peak, direction, voxel_size, step_voxels: float = 0.25):
-    """(FWHM, equivalent, cut) along the unit world ``direction`` through ``peak`` (trilinear)."""
-    d = np.asarray(direction, float) / np.asarray(voxel_size, float)      # index units per mm
-    d_step = d / np.linalg.norm(d) * step_voxels                          # one step in index units
-    step_mm = float(np.linalg.norm(d_step * np.asarray(voxel_size, float)))
-    shape = np.asarray(response.shape)
-    # steps to the box's faces in each direction (the last voxel centres)
-    with np.errstate(divide="ignore"):
-        t_hi = np.where(d_step > 0, (shape - 1 - np.asarray(peak)) / d_step,
-                        np.where(d_step < 0, -np.asarray(peak) / d_step, np.inf))
-        t_lo = np.where(d_step > 0, np.asarray(peak) / d_step,
-                        np.where(d_step < 0, (np.asarray(peak) - shape + 1) / d_step, np.inf))
-    n_hi, n_lo = int(np.floor(np.min(t_hi))), int(np.floor(np.min(t_lo)))
-    t = np.arange(-n_lo, n_hi + 1)
-    coords = np.asarray(peak, float)[:, None] + d_step[:, None] * t[None, :]
-    prof = trilinear(response, coords)
-    return profile_width(prof, step_mm, n_lo)
-
-
-def trilinear(volume: np.ndarray, coords) -> np.ndarray:
-    """``volume`` at fractional voxel indices ``coords`` (3, m), trilinear, clamped to the box
-    (numpy only: Blender's Python has no scipy, and Evaluate Set-up runs there)."""
-    v = np.asarray(volume, float)
-    n = np.asarray(v.shape)
-    c = np.clip(np.asarray(coords, float), 0, (n - 1)[:, None])
-    base = np.minimum(np.floor(c).astype(int), np.maximum(n - 2, 0)[:, None])
-    f = c - base
-    out = np.zeros(c.shape[1])
-    for corner in np.ndindex(2, 2, 2):
-        off = np.asarray(corner)[:, None]
-        k = np.minimum(base + off, (n - 1)[:, None])
-        w = np.prod(np.where(off == 1, f, 1 - f), axis=0)
-        out += w * v[k[0], k[1], k[2]]
-    return out
-
-
 @dataclass
 class Resolution:
     """What ``predict_resolution`` finds at each of ``n`` sample points."""
@@ -566,89 +497,115 @@ def predict_resolution(scene: Scene, points=27, settings=None, photons=None, pro
     per group (one more solve), ``u_j`` its part on point j's footprint; ``with_noise=False``
     skips those solves (the noise figures are then NaN: the placement search's confirmation)."""
     import time
-
-    from ..measurements.support import dilate3d
     t0 = time.perf_counter()
     idx = sample_points(scene.volume, points)
     dp = design or design_problem(scene, settings, photons, read_noise, background, backend, device, operators)
     problem = dp.problem
     timings = {"build_s": dp.build_s}
     H = Hessian(problem)
-    a = H.a
     free = np.asarray(problem.support, bool)
     n = len(idx)
-    prog = progress
-    # footprints: one F e_j per point
     t1 = time.perf_counter()
+    Fe, masks = _footprints(H, idx, free, progress)
+    groups = group_points(masks)
+    if progress is not None:            # now the number of solves is known: n footprints + 2 per group
+        progress.total = n + 2 * len(groups)
+    timings["footprints_s"] = time.perf_counter() - t1
+    responses, noise, cg, timings["responses_s"], timings["noise_s"] = _solve_groups(
+        H, idx, groups, Fe, masks, tol, noise_tol, max_iter, with_noise, progress)
+    in_support = np.array([bool(free[tuple(p)]) for p in idx])
+    fwhm, eq, cut, fc, cc, ec = _response_widths(scene, idx, responses, in_support)
+    noise[~in_support] = math.nan
+    timings["total_s"] = time.perf_counter() - t0
+    centers = voxel_centers(scene.volume)
+    pts_mm = centers[idx[:, 0], idx[:, 1], idx[:, 2]]
+    return Resolution(idx, pts_mm, fwhm, eq, cut, fc, cc, ec, noise, noise / dp.level, dp.level, photons,
+                      float(problem.settings.beta), groups, cg, H.products, timings,
+                      responses if keep_responses else None, in_support)
+
+
+def _footprints(H: Hessian, idx: np.ndarray, free: np.ndarray, progress) -> tuple[list, list]:
+    """(``F e_j`` for each sample point ``j``, its footprint: where it is above
+    ``FOOTPRINT_THRESHOLD`` of its peak, dilated by ``FOOTPRINT_DILATION`` voxels)."""
+    from ..measurements.support import dilate3d
+    a = H.a
+    n = len(idx)
     Fe, masks = [], []
     for j, (i0, i1, i2) in enumerate(idx):
-        e = np.zeros(problem.volume_shape)
+        e = np.zeros(H.p.volume_shape)
         e[i0, i1, i2] = 1.0
         f = np.where(free, np.asarray(a.get(H.data(a.put(e))), np.float64), 0.0)
         Fe.append(f)
         top = float(f.max())
         masks.append(dilate3d(f > FOOTPRINT_THRESHOLD * top, FOOTPRINT_DILATION) if top > 0
                      else np.zeros(free.shape, bool))
-        if prog is not None:
-            prog.step(f"footprint {j + 1}/{n}")
-    groups = group_points(masks)
-    if prog is not None:                # now the number of solves is known: n footprints + 2 per group
-        prog.total = n + 2 * len(groups)
-    timings["footprints_s"] = time.perf_counter() - t1
+        if progress is not None:
+            progress.step(f"footprint {j + 1}/{n}")
+    return Fe, masks
+
+
+def _solve_groups(H: Hessian, idx: np.ndarray, groups: list, Fe: list, masks: list, tol: float, noise_tol: float,
+                  max_iter: int, with_noise: bool, progress) -> tuple[dict, np.ndarray, list, float, float]:
+    """(point -> its response, the noise figure per point (NaN without ``with_noise``), the
+    conjugate-gradient record of each solve, seconds of the response and of the noise
+    solves): one response solve per group of points with disjoint footprints, and one more
+    for the noise (``predict_resolution``'s doc)."""
+    import time
+    a = H.a
     responses: dict[int, np.ndarray] = {}
-    cg, noise = [], np.full(n, math.nan)
+    cg, noise = [], np.full(len(idx), math.nan)
     t_resp = t_noise = 0.0
     for g, members in enumerate(groups):
         ts = time.perf_counter()
         b = np.sum([Fe[j] for j in members], axis=0)
-        x, it, rel = conjugate_gradients(H, a.put(b), tol, max_iter, prog)
+        x, it, rel = conjugate_gradients(H, a.put(b), tol, max_iter, progress)
         cg.append({"group": g, "solve": "response", "points": list(members), "iterations": it, "residual": rel})
         l_all = np.asarray(a.get(x), np.float64)
         for j in members:
             responses[j] = l_all * masks[j]
         t_resp += time.perf_counter() - ts
-        if prog is not None:
-            prog.step(f"responses {g + 1}/{len(groups)}")
+        if progress is not None:
+            progress.step(f"responses {g + 1}/{len(groups)}")
         if not with_noise:
             continue
         ts = time.perf_counter()
-        e = np.zeros(problem.volume_shape)
+        e = np.zeros(H.p.volume_shape)
         for j in members:
             e[tuple(idx[j])] = 1.0
-        u, it, rel = conjugate_gradients(H, a.put(e), noise_tol, max_iter, prog)
+        u, it, rel = conjugate_gradients(H, a.put(e), noise_tol, max_iter, progress)
         cg.append({"group": g, "solve": "noise", "points": list(members), "iterations": it, "residual": rel})
         u_host = np.asarray(a.get(u), np.float64)
         Fu = np.asarray(a.get(H.data(a.put(u_host))), np.float64)
         for j in members:
             noise[j] = math.sqrt(max(float(np.sum(u_host * masks[j] * Fu)), 0.0))
         t_noise += time.perf_counter() - ts
-        if prog is not None:
-            prog.step(f"noise {g + 1}/{len(groups)}")
-    timings["responses_s"], timings["noise_s"] = t_resp, t_noise
+        if progress is not None:
+            progress.step(f"noise {g + 1}/{len(groups)}")
+    return responses, noise, cg, t_resp, t_noise
+
+
+def _response_widths(scene: Scene, idx: np.ndarray, responses: dict, in_support: np.ndarray) -> tuple:
+    """(FWHM, equivalent width, cut by the box) along x, y, z, (n, 3) each, and by camera the
+    FWHM, cut and equivalent width along its axis, (n,) each: through each response's peak;
+    NaN for a point outside the support or without a response."""
+    n = len(idx)
     vs = np.asarray(scene.volume.voxel_size, float)
     fwhm, eq, cut = np.full((n, 3), math.nan), np.full((n, 3), math.nan), np.ones((n, 3), bool)
     cams = scene.cameras
     fc = {c.name: np.full(n, math.nan) for c in cams}
     ec = {c.name: np.full(n, math.nan) for c in cams}
     cc = {c.name: np.ones(n, bool) for c in cams}
-    centers = voxel_centers(scene.volume)
-    in_support = np.array([bool(free[tuple(p)]) for p in idx])
     for j in range(n):
         r = responses[j]
         if not in_support[j] or not r.max() > 0:
             continue
         peak = np.unravel_index(int(np.argmax(r)), r.shape)
-        for k, (w, e_, c_) in enumerate(_axis_profiles(r, peak, vs)):
+        for k, (w, e_, c_) in enumerate(axis_profiles(r, peak, vs)):
             fwhm[j, k], eq[j, k], cut[j, k] = w, e_, c_
         for cam in cams:
             axis = np.asarray(cam.look_at, float) - np.asarray(cam.position, float)
-            fc[cam.name][j], ec[cam.name][j], cc[cam.name][j] = _direction_profile(r, peak, axis, vs)
-    noise[~in_support] = math.nan
-    timings["total_s"] = time.perf_counter() - t0
-    pts_mm = centers[idx[:, 0], idx[:, 1], idx[:, 2]]
-    return Resolution(idx, pts_mm, fwhm, eq, cut, fc, cc, ec, noise, noise / dp.level, dp.level, photons,
-                      float(problem.settings.beta), groups, cg, H.products, timings,
-                      responses if keep_responses else None, in_support)
+            fc[cam.name][j], ec[cam.name][j], cc[cam.name][j] = direction_profile(r, peak, axis, vs)
+    return fwhm, eq, cut, fc, cc, ec
 
 
 # -- evaluation of a set-up -----------------------------------------------------------------

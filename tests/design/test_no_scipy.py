@@ -16,7 +16,7 @@ for m in ("scipy", "scipy.sparse", "scipy.optimize", "scipy.ndimage", "scipy.fft
     sys.modules[m] = None                          # any import of scipy fails
 sys.path[:0] = [sys.argv[1], sys.argv[1] + "/design"]
 from design_scenes import two_cameras
-from flame_tomography.backend import design
+from flame_tomography.backend.design import resolution as design
 from flame_tomography.backend.preview import PreviewSession
 from flame_tomography.backend.scene.scene import Scene
 s = Scene.from_dict(two_cameras())

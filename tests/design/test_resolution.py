@@ -9,6 +9,7 @@ import pytest
 from design_scenes import two_cameras
 
 from flame_tomography.backend.design import resolution as design
+from flame_tomography.backend.design import widths as profile_widths
 from flame_tomography.backend.scene.scene import Scene, SceneError
 from flame_tomography.backend.solver.regularizer import regularizer_hessian
 
@@ -122,13 +123,13 @@ def test_responses_of_a_group_stay_on_their_footprints():
 def test_widths_of_an_analytic_gaussian():
     sigma, step = 1.7, 0.25
     t = np.arange(-40, 41) * step
-    fwhm, eq, cut = design.profile_width(np.exp(-t * t / (2 * sigma ** 2)), step, 40)
+    fwhm, eq, cut = profile_widths.profile_width(np.exp(-t * t / (2 * sigma ** 2)), step, 40)
     assert not cut
     assert fwhm == pytest.approx(2 * math.sqrt(2 * math.log(2)) * sigma, rel=2e-3)
     assert eq == pytest.approx(math.sqrt(2 * math.pi) * sigma, rel=1e-3)
     # cut by the box on one side: no half-maximum there, so the equivalent width of what is left
     half = np.exp(-t[36:] ** 2 / (2 * sigma ** 2))
-    fwhm, eq, cut = design.profile_width(half, step, 4)
+    fwhm, eq, cut = profile_widths.profile_width(half, step, 4)
     assert cut and fwhm == eq == pytest.approx(np.sum(half) * step, rel=1e-9)
     # 3-D: an anisotropic Gaussian, along the axes and along a tilted direction (trilinear samples)
     s = np.array([1.5, 2.5, 4.0])                         # voxels
@@ -136,13 +137,13 @@ def test_widths_of_an_analytic_gaussian():
     g = np.stack(np.meshgrid(*(np.arange(41) - 20.0,) * 3, indexing="ij"), axis=-1)
     vol = np.exp(-0.5 * np.sum((g / s) ** 2, axis=-1))
     k = 2 * math.sqrt(2 * math.log(2))
-    widths = design._axis_profiles(vol, (20, 20, 20), vs)
+    widths = profile_widths.axis_profiles(vol, (20, 20, 20), vs)
     for axis in range(3):
         assert widths[axis][0] == pytest.approx(k * s[axis] * vs[axis], rel=0.01)
     d = np.array([math.sin(math.radians(30)), 0.0, -math.cos(math.radians(30))])     # mm direction
     sigma_mm = s * vs
     expected = k / math.sqrt(np.sum((d / sigma_mm) ** 2))
-    fw, _, cut = design._direction_profile(vol, (20, 20, 20), d, vs)
+    fw, _, cut = profile_widths.direction_profile(vol, (20, 20, 20), d, vs)
     assert not cut and fw == pytest.approx(expected, rel=0.02)
 
 
