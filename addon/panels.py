@@ -1,14 +1,20 @@
-"""The "Flame Tomography" sidebar tab of the 3-D viewport, Add and File menu entries,
-and job progress in the status bar."""
+"""Every panel of the add-on: the "Flame Tomography" sidebar tab of the 3-D viewport (set-up,
+camera, volume, simulate, reconstruct with its sequence box, design), the Add and File
+menu entries, and job progress in the status bar."""
 from __future__ import annotations
+
+import json
 
 import bpy
 
 from ..backend.model.cameras import CAMERA_KINDS
 from ..backend.scene import schema
 from . import checks, jobs, paths, results, sync
-from .ops import SAMPLE_ITEMS
-from .props import excluded_item, kind_class, kind_id
+
+# by module, not by name: what they find (scipy, Dask) is looked up when a panel draws
+from .operators import calibrate, design, sequence
+from .operators.scene import SAMPLE_ITEMS
+from .schema_values import excluded_item, kind_class, kind_id, replaced_choice
 from .units import mm_per_unit
 
 CATEGORY = "Flame Tomography"
@@ -57,7 +63,7 @@ def _shown(f: schema.Field, holder) -> bool:
         key, values = f.shown_if
         if getattr(holder, schema.prop_name(schema.field_at(f.section, f.table, key))) not in values:
             return False
-    replaced = sync._replacing(f)
+    replaced = replaced_choice(f)
     return replaced is None or getattr(holder, schema.prop_name(replaced)) == excluded_item(replaced)
 
 
@@ -135,8 +141,7 @@ def _lenslet_notes(box, ob, c):
     for w in checks.microimages(ob):
         _wrapped(box, w)
     if mla is not None:
-        from .calibrate import white_calibration_missing
-        missing = white_calibration_missing()
+        missing = calibrate.white_calibration_missing()
         if missing:
             _wrapped(box, missing, icon="INFO")
         else:
@@ -242,7 +247,6 @@ class FLAMETOMO_PT_reconstruct(_Panel, bpy.types.Panel):
             layout.operator("flametomo.cancel_job", text="Cancel (keep last iterate)", icon="CANCEL")
         else:
             layout.operator("flametomo.reconstruct", icon="VOLUME_DATA")
-        from .sequence_ops import draw_sequence
         draw_sequence(layout, s, job)
         col = layout.column(align=True)
         col.prop(s, "iso_fractions")
@@ -253,6 +257,102 @@ class FLAMETOMO_PT_reconstruct(_Panel, bpy.types.Panel):
             _wrapped(layout, w)
         if notes and bpy.data.filepath:
             layout.operator("flametomo.keep_results", icon="FILE_TICK")
+
+
+def draw_sequence(layout, s, job):
+    """The Sequence box of the Reconstruct panel."""
+    box = layout.box()
+    box.label(text="Sequence", icon="SEQUENCE")
+    col = box.column(align=True)
+    for f in schema.fields("sequence"):
+        col.prop(s, schema.prop_name(f))
+    if job is not None and job.label == sequence.ReconstructSequenceJob.label and job.running:
+        box.label(text=job.text())
+        box.operator("flametomo.cancel_job", text="Cancel (keep the frames written)", icon="CANCEL")
+    else:
+        row = box.row(align=True)
+        row.enabled = bool(s.sequence_pattern)
+        row.operator("flametomo.reconstruct_sequence", icon="RENDER_ANIMATION")
+        if not sequence.have_dask():
+            box.label(text="Needs Dask in Blender's Python (see the operator's message)", icon="INFO")
+    box.operator("flametomo.load_sequence", icon="FILE_FOLDER")
+
+
+# -- Design ----------------------------------------------------------------------------------------
+
+SUMMARY_ROWS = (("seen_by_1", "Seen by ≥ 1", "pct"), ("seen_by_2", "Seen by ≥ 2", "pct"),
+                ("seen_by_3", "Seen by ≥ 3", "pct"), ("fwhm_x_median_mm", "FWHM x median", "mm"),
+                ("fwhm_y_median_mm", "FWHM y median", "mm"), ("fwhm_z_median_mm", "FWHM z median", "mm"),
+                ("fwhm_depth_median_mm", "Depth FWHM median", "mm"), ("fwhm_depth_worst_mm", "Depth FWHM worst", "mm"),
+                ("noise_median", "Noise median", "pct"), ("seconds_per_iteration", "Time per iteration", "s"))
+
+
+def summary_rows(scene) -> list[tuple[str, str]]:
+    """(label, value) rows of the last evaluation's summary (empty before one)."""
+    try:
+        s = json.loads(scene.flametomo.design_summary or "{}")
+    except ValueError:
+        return []
+    out = []
+    for key, label, unit in SUMMARY_ROWS:
+        v = s.get(key)
+        if v is None:
+            continue
+        out.append((label, f"{100 * v:.1f} %" if unit == "pct" else f"{v:.2f} {unit}"))
+    return out
+
+
+def _draw_design(layout, context):
+    s = context.scene.flametomo
+    box = layout
+    row = box.row(align=True)
+    row.prop(s, "design_points")
+    row.prop(s, "design_blur_pixels")
+    job = jobs.active()
+    if job is not None and job.label in ("evaluate", "optimize") and job.running:
+        box.label(text=job.text(), icon="TIME")
+        box.operator("flametomo.cancel_job", icon="CANCEL")
+    else:
+        box.operator("flametomo.evaluate_setup", icon="VIEWZOOM")
+        col = box.column(align=True)
+        col.prop(s, "design_on", expand=True)
+        col.prop(s, "design_min_separation")
+        row = col.row(align=True)
+        row.prop(s, "design_budget")
+        row.prop(s, "design_confirm")
+        op = col.operator("flametomo.optimize_placement", icon="ORIENTATION_GIMBAL")
+        op.on, op.min_separation = s.design_on, s.design_min_separation
+        op.budget, op.confirm = s.design_budget, s.design_confirm
+        if not design.have_scipy():
+            box.label(text="No scipy: Evaluate Set-up and Reconstruct run matrix-free (slow, minutes "
+                           "instead of seconds); Optimize needs it", icon="INFO")
+    rows = summary_rows(context.scene)
+    if rows:
+        col = box.column(align=True)
+        for label, value in rows:
+            r = col.row()
+            r.label(text=label)
+            r.label(text=value)
+    for ob in design.design_objects(context.scene, "DESIGN"):
+        node = design.legend_ramp(ob)
+        lo, hi = ob.get("flametomo_range", (0.0, 1.0))
+        grid = ob.get("flametomo_grid", "")
+        sub = box.column(align=True)
+        sub.prop(ob, "hide_viewport", text=f"{grid}: {lo:.2f} – {hi:.2f} {design.UNITS.get(grid, '')}",
+                 invert_checkbox=True)
+        if node is not None:
+            sub.template_color_ramp(node, "color_ramp")
+
+
+class FLAMETOMO_PT_design(_Panel, bpy.types.Panel):
+    bl_idname = "FLAMETOMO_PT_design"
+    bl_label = "Design"
+    bl_parent_id = "FLAMETOMO_PT_main"
+    bl_options = {"DEFAULT_CLOSED"}
+
+    def draw(self, context):
+        _draw_design(self.layout, context)
+
 
 
 class FLAMETOMO_MT_samples(bpy.types.Menu):
@@ -295,9 +395,6 @@ def _status_bar(self, context):
         _progress(row, job)
         row.operator("flametomo.cancel_job", text="", icon="CANCEL")
 
-
-CLASSES = (FLAMETOMO_PT_main, FLAMETOMO_PT_camera, FLAMETOMO_PT_volume, FLAMETOMO_PT_simulate,
-           FLAMETOMO_PT_reconstruct, FLAMETOMO_MT_samples, FLAMETOMO_MT_add)
 
 MENUS = ((lambda: bpy.types.VIEW3D_MT_add, _menu_add), (lambda: bpy.types.TOPBAR_MT_file_import, _menu_import),
          (lambda: bpy.types.TOPBAR_MT_file_export, _menu_export), (lambda: bpy.types.STATUSBAR_HT_header, _status_bar))

@@ -4,7 +4,8 @@
   microlens arrays, the volume box); ``scene_dict``/``scene_from_blender``
   read them back in the scene-file schema, millimetres throughout.
 * ``sync_camera``/``sync_volume`` keep each Blender camera's own settings and
-  the drawings in step with the model's properties.
+  the drawings in step with the model's properties (the meshes and materials
+  themselves are made in ``drawing``; single values converted in ``schema_values``).
 
 Poses: the model's camera frame is the Blender camera's local frame (local
 -Z is the viewing direction, +Y up), so a camera's pose is its
@@ -18,7 +19,6 @@ import contextlib
 import copy
 import json
 import math
-import os
 from pathlib import Path
 
 import bpy
@@ -29,17 +29,12 @@ from ..backend.model.cameras import SingleLensCamera
 from ..backend.model.rotation import look_at_rotation
 from ..backend.scene import schema
 from ..backend.scene.scene import Scene, SceneError
-from . import paths
-from .props import NONE_ITEM, excluded_item, format_numbers, kind_class, kind_id
+from . import drawing, paths
+from .schema_values import base_dir, excluded_item, file_value, kind_class, kind_id, parse_focal_lengths, property_value
 from .units import mm_per_unit, tidy, to_units
 
 COLLECTION = "Flame Tomography"
 SAMPLE_DIR = Path(__file__).resolve().parent.parent / "sample_scenes"
-
-# Colours of lenslets by focal length (cyclic), sensor.
-LENSLET_COLOURS = ((0.95, 0.55, 0.10, 1.0), (0.15, 0.65, 0.95, 1.0), (0.55, 0.85, 0.20, 1.0),
-                   (0.85, 0.25, 0.65, 1.0), (0.95, 0.90, 0.25, 1.0))
-SENSOR_COLOUR = (0.08, 0.08, 0.09, 1.0)
 
 _suspended = 0
 
@@ -197,16 +192,6 @@ def mla_object(cam_ob):
     return None
 
 
-def parse_focal_lengths(text: str):
-    """The comma-separated focal lengths, or None when the text is not a list of positive numbers."""
-    try:
-        values = tuple(float(v) for v in text.replace(";", ",").split(",") if v.strip())
-    except ValueError:
-        return None
-    if not values or any(not math.isfinite(v) or v <= 0 for v in values):
-        return None
-    return values
-
 
 # -----------------------------------------------------------------------------
 # Poses
@@ -250,34 +235,6 @@ def pose(ob, scene):
 # -----------------------------------------------------------------------------
 # Reading the set-up as a scene file
 
-def _abspath(path: str, base_dir) -> str:
-    return paths.absolute(path, base_dir)
-
-
-def _rebase(path: str, old_base, new_base) -> str:
-    """A file name of the scene as it should appear in a scene file in ``new_base``."""
-    if not path:
-        return path
-    if new_base is None and not path.startswith("//"):
-        return path
-    full = _abspath(path, old_base)
-    if new_base is None:
-        return full
-    try:
-        return os.path.relpath(full, new_base).replace(os.sep, "/")
-    except ValueError:          # another drive (Windows)
-        return full
-
-
-def base_dir(scene) -> str:
-    """The folder the scene's relative file names refer to: the imported scene file's
-    (kept relative to the .blend), else the .blend's, else the working folder."""
-    s = scene.flametomo.base_dir
-    if s:
-        return paths.absolute(s)
-    return paths.blend_dir() or os.getcwd()
-
-
 # Scene-file keys the add-on reads and writes itself (the schema's); anything else in an
 # imported file (a newer schema) is kept as JSON and written back unchanged on export.
 KNOWN_CAMERA = schema.known_keys("camera")
@@ -314,61 +271,6 @@ def merge_unknown(d: dict, extra_json: str) -> dict:
         elif key not in d:
             d[key] = value
     return d
-
-
-# -----------------------------------------------------------------------------
-# Properties <-> scene-file values, by the schema's field types
-
-def _replacing(f: schema.Field):
-    """The choice field that ``f`` stands in for when chosen (the phantom's file), or None."""
-    return next((g for g in schema.fields(f.section, f.table) if g.excluded_by == f.key), None)
-
-
-def property_value(f: schema.Field, value):
-    """A scene-file value as the Blender property of ``f`` holds it."""
-    if f.type == schema.NUMBER:
-        return 0.0 if value is None else float(value)
-    if f.type == schema.INTEGER:
-        return int(value)
-    if f.type == schema.VECTOR:
-        return [int(v) if f.integers else float(v) for v in value]
-    if f.type == schema.NUMBERS:
-        return format_numbers(value)
-    if f.type == schema.CHOICE:
-        return NONE_ITEM if value is None else value
-    if f.type in (schema.STRING, schema.PATH):
-        return value or ""
-    return value
-
-
-def file_value(f: schema.Field, holder, where: str, scene=None, target_dir=None):
-    """The scene-file value of the Blender property of ``f`` on ``holder`` (None: left out)."""
-    v = getattr(holder, schema.prop_name(f))
-    if f.excluded_by is not None and v == excluded_item(f):
-        return None
-    other = _replacing(f)
-    if other is not None and getattr(holder, schema.prop_name(other)) != excluded_item(other):
-        return None
-    if f.type == schema.NUMBER:
-        return None if f.default is None and v <= 0 else tidy(v)
-    if f.type == schema.INTEGER:
-        return int(v)
-    if f.type == schema.VECTOR:
-        return [int(e) if f.integers else tidy(e) for e in v]
-    if f.type == schema.NUMBERS:
-        values = parse_focal_lengths(v)
-        if values is None:
-            raise SceneError(f"{where}.{f.key} = {v!r}: expected comma-separated positive numbers")
-        return [tidy(e) for e in values]
-    if f.type == schema.CHOICE:
-        return None if v == NONE_ITEM else v
-    if f.type == schema.PATH:
-        return _rebase(v, base_dir(scene), target_dir) if v else None
-    if f.type == schema.STRING:
-        return v or None
-    if f.type == schema.BOOLEAN:
-        return bool(v)
-    return v
 
 
 def _table_dict(flds, holder, where, scene=None, target_dir=None, placement=None) -> dict:
@@ -444,34 +346,10 @@ def scene_from_blender(scene) -> Scene:
 # -----------------------------------------------------------------------------
 # Making objects
 
-def _material(name, colour, alpha=1.0):
-    mat = bpy.data.materials.get(name)
-    if mat is None:
-        mat = bpy.data.materials.new(name)
-    mat.diffuse_color = (colour[0], colour[1], colour[2], alpha)
-    if bpy.app.version < (5, 0, 0):
-        mat.use_nodes = True
-    if mat.node_tree is not None:
-        bsdf = next((n for n in mat.node_tree.nodes if n.type == "BSDF_PRINCIPLED"), None)
-        if bsdf is not None:
-            bsdf.inputs["Base Color"].default_value = (colour[0], colour[1], colour[2], 1.0)
-            bsdf.inputs["Alpha"].default_value = alpha
-    return mat
-
-
-def _unit_cube(name):
-    me = bpy.data.meshes.new(name)
-    v = [(x, y, z) for x in (-0.5, 0.5) for y in (-0.5, 0.5) for z in (-0.5, 0.5)]
-    faces = [(0, 1, 3, 2), (4, 6, 7, 5), (0, 4, 5, 1), (2, 3, 7, 6), (0, 2, 6, 4), (1, 5, 7, 3)]
-    me.from_pydata(v, [], faces)
-    me.update()
-    return me
-
-
 def new_volume(scene, volume=None, phantom=None, name="Volume"):
     """The volume box, from the scene-file tables ``volume`` and ``phantom`` (missing keys:
     their presets)."""
-    ob = bpy.data.objects.new(name, _unit_cube(name))
+    ob = bpy.data.objects.new(name, drawing.unit_cube(name))
     setup_collection(scene).objects.link(ob)
     ob.flametomo.role = "VOLUME"
     ob.display_type = "WIRE"
@@ -568,114 +446,6 @@ def sync_camera(ob, scene):
     sync_mla(ob, scene)
 
 
-MAX_LENSLETS = 40000        # drawn; a larger array is drawn over its central part
-
-
-def _lattice(c, fls):
-    """The backend's microlens array of the camera's settings (no lenslets listed yet)."""
-    lenslets = schema.MICROLENS_ARRAY
-    values = {f.attr: file_value(f, c, "") for f in schema.fields(lenslets.section, lenslets.key)
-              if f.type != schema.NUMBERS}                   # the focal lengths: ``fls``, already checked
-    return lenslets.build(focal_lengths=fls, **values)
-
-
-def _ring(seg: int, radius: float) -> np.ndarray:
-    angles = -np.linspace(0.0, 2 * np.pi, seg, endpoint=False)      # clockwise: disks face the lens
-    return np.stack([np.cos(angles), np.sin(angles)], axis=1) * radius
-
-
-def drawing_keys(scene, c, fls) -> tuple[str, dict]:
-    """(topology, shape) of the lenslet mesh: the topology (which lenslets, how many corners,
-    which material each) changes with the lattice and the sensor; the shape (disk radius,
-    sensor distance, the focal lengths' colours) with the rest.  The array's place behind the
-    lens is in neither: a slider step that changes neither (the main lens, the array's
-    distance, the model's settings) leaves the mesh alone, one that changes only the shape
-    changes that part in place."""
-    mla = _lattice(c, fls)
-    index_of = {f: i for i, f in enumerate(fls)}
-    topology = repr((mla.pattern, mla.lattice_pitch, mla.rotation, tuple(mla.offset), tuple(c.detector_offset),
-                     tuple(c.pixels), c.pitch, mm_per_unit(scene), MAX_LENSLETS, [index_of[f] for f in fls]))
-    return topology, {"radius": repr(c.mla_radius), "sensor": repr(c.mla_distance_to_detector),
-                      "focal_lengths": repr(fls)}
-
-
-def _lenslet_materials(me, fls):
-    mats = [_material(f"FlameTomo lenslet f={tidy(f):g}", LENSLET_COLOURS[i % len(LENSLET_COLOURS)])
-            for i, f in enumerate(fls)] + [_material("FlameTomo sensor", SENSOR_COLOUR)]
-    if len(me.materials) != len(mats):
-        me.materials.clear()
-        for m in mats:
-            me.materials.append(m)
-    else:
-        for i, m in enumerate(mats):
-            if me.materials[i] != m:
-                me.materials[i] = m
-
-
-def _lenslet_mesh(name, scene, c, fls):
-    """Disks of the lenslets over the sensor (plus the sensor itself, ``distance_to_detector``
-    behind), in the array's local frame (s, t) = (x, y) about the main lens's axis, Blender
-    units: the sensor's centre at ``detector.offset``, the lattice turned by the array's
-    ``rotation`` and shifted by its ``offset`` from there (README "Microlens arrays")."""
-    mla = _lattice(c, fls)
-    half_s, half_t = c.pixels[0] * c.pitch / 2, c.pixels[1] * c.pitch / 2
-    o_s, o_t = (float(v) for v in c.detector_offset)
-    p = mla.lattice_pitch
-    cell = p * p * (math.sqrt(3) / 2 if mla.pattern == "hex" else 1.0)
-    total = 4 * half_s * half_t / cell                       # about how many cover the sensor
-    shrink = min(1.0, math.sqrt(MAX_LENSLETS / total)) if total > 0 else 1.0
-    lenslets = mla.lenslets(half_s * shrink, half_t * shrink, origin=(o_s, o_t))
-    n = len(lenslets)
-    seg = 16 if n <= 5000 else 8
-    k = 1.0 / mm_per_unit(scene)
-    centres = np.array([(cs, ct) for cs, ct, _ in lenslets], dtype=float).reshape(-1, 2)
-    index_of = {f: i for i, f in enumerate(fls)}
-    mat_index = np.array([index_of.get(f, 0) for _, _, f in lenslets] + [len(fls)], dtype=np.int32)
-    verts = np.zeros((n * seg + 4, 3))
-    verts[:n * seg, :2] = (centres[:, None, :] + _ring(seg, c.mla_radius)[None, :, :]).reshape(-1, 2) * k
-    z = c.mla_distance_to_detector * k
-    verts[n * seg:] = [((o_s - half_s) * k, (o_t - half_t) * k, z), ((o_s - half_s) * k, (o_t + half_t) * k, z),
-                       ((o_s + half_s) * k, (o_t + half_t) * k, z),
-                       ((o_s + half_s) * k, (o_t - half_t) * k, z)]   # facing the lens (-z)
-    loop_start = np.append(np.arange(n) * seg, n * seg).astype(np.int32)
-    me = bpy.data.meshes.new(name)
-    me.vertices.add(len(verts))
-    me.vertices.foreach_set("co", verts.astype(np.float32).ravel())
-    me.loops.add(len(verts))
-    me.loops.foreach_set("vertex_index", np.arange(len(verts), dtype=np.int32))
-    me.polygons.add(n + 1)
-    me.polygons.foreach_set("loop_start", loop_start)
-    if not bpy.types.MeshPolygon.bl_rna.properties["loop_total"].is_readonly:       # Blender < 4.0
-        me.polygons.foreach_set("loop_total", np.append(np.full(n, seg), 4).astype(np.int32))
-    me.update(calc_edges=True)          # valid by construction: no me.validate() (a third of the time)
-    _lenslet_materials(me, fls)
-    me.polygons.foreach_set("material_index", mat_index)
-    me["lenslets"] = n
-    me["segments"] = seg
-    me["lenslets_total"] = n if shrink >= 1.0 else int(round(total))
-    return me
-
-
-def _reshape_lenslets(me, scene, c, fls, changed):
-    """The same lattice with another disk radius, sensor distance or focal lengths: that part
-    of the mesh changed in place (a disk's centre is the mean of its corners)."""
-    k = 1.0 / mm_per_unit(scene)
-    n, seg = int(me["lenslets"]), int(me["segments"])
-    if "radius" in changed:
-        co = np.empty(len(me.vertices) * 3, dtype=np.float32)
-        me.vertices.foreach_get("co", co)
-        co = co.reshape(-1, 3)
-        centres = co[:n * seg, :2].astype(np.float64).reshape(n, seg, 2).mean(axis=1)
-        co[:n * seg, :2] = (centres[:, None, :] + _ring(seg, c.mla_radius * k)[None, :, :]).reshape(-1, 2)
-        me.vertices.foreach_set("co", co.ravel())
-    if "sensor" in changed:
-        for v in me.vertices[n * seg:]:
-            v.co.z = c.mla_distance_to_detector * k
-    if "focal_lengths" in changed:
-        _lenslet_materials(me, fls)
-    me.update()
-
-
 def sync_mla(ob, scene):
     child = mla_object(ob)
     c = ob.flametomo.camera
@@ -687,10 +457,10 @@ def sync_mla(ob, scene):
     if fls is None:
         return                              # the panel shows the error; keep the last drawing
     name = f"{ob.name}.mla"
-    topology, shape = drawing_keys(scene, c, fls)
+    topology, shape = drawing.drawing_keys(scene, c, fls)
     me = child.data if child is not None else None
     if me is None or me.get("flametomo_topology") != topology:
-        me = _lenslet_mesh(name, scene, c, fls)
+        me = drawing.lenslet_mesh(name, scene, c, fls)
         if child is None:
             child = bpy.data.objects.new(name, me)
             for coll in ob.users_collection:
@@ -707,7 +477,7 @@ def sync_mla(ob, scene):
     else:
         changed = {part for part, key in shape.items() if me.get(f"flametomo_{part}") != key}
         if changed:
-            _reshape_lenslets(me, scene, c, fls, changed)
+            drawing.reshape_lenslets(me, scene, c, fls, changed)
     for part, key in shape.items():
         me[f"flametomo_{part}"] = key
     child.matrix_parent_inverse = Matrix.Identity(4)

@@ -40,7 +40,7 @@ def main(argv=None) -> int:
                                                     enable_on_install=True) == {"FINISHED"}
     root = "bl_ext.user_default.flame_tomography"
     jobs = importlib.import_module(root + ".addon.jobs")
-    design_ops = importlib.import_module(root + ".addon.design_ops")
+    design_ops = importlib.import_module(root + ".addon.operators.design")
     scene = bpy.context.scene
     assert bpy.ops.flametomo.load_sample_scene(name=SAMPLE) == {"FINISHED"}
     scene.flametomo.output_dir = str(work / "blender")

@@ -28,7 +28,8 @@ def main(argv=None) -> int:
     from mathutils import Matrix
 
     import flame_tomography
-    from flame_tomography.addon import design_ops, jobs, preview, sync
+    from flame_tomography.addon import jobs, preview, sync
+    from flame_tomography.addon.operators import design as design_ops
     flame_tomography.register()
     bpy.ops.wm.read_homefile(use_empty=True, use_factory_startup=True)
     scene = bpy.context.scene

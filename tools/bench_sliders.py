@@ -70,7 +70,8 @@ def _redraw(bpy, panels):
 def main() -> int:
     args = _args()
     bpy = _bpy()
-    from flame_tomography.addon import panels, sync
+    from flame_tomography import addon
+    from flame_tomography.addon import sync
     bpy.ops.wm.read_homefile(use_empty=True, use_factory_startup=True)
     scene = bpy.context.scene
     bpy.ops.flametomo.add_volume()
@@ -90,7 +91,7 @@ def main() -> int:
           f"{bpy.app.version_string}")
     holders = {"plen": c, "single": single.flametomo.camera, "volume": sync.volume_object(scene).flametomo.volume,
                "scene": scene.flametomo}
-    panel_classes = [cls for cls in panels.CLASSES if issubclass(cls, bpy.types.Panel)]
+    panel_classes = [cls for cls in addon.CLASSES if issubclass(cls, bpy.types.Panel)]
     _redraw(bpy, panel_classes)                # warm caches (the OpenCL probe)
     rows = []
     print(f"{'setting':32s} {'callback ms':>12s} {'+ redraw ms':>12s}")

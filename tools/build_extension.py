@@ -23,8 +23,10 @@ match its Python.  So for each ABI (``ABIS``):
    on PATH (or in ``$BLENDER``), else ``blender_ext.py`` from the ``bpy`` wheel
    (``$BLENDER_EXT`` overrides the path); the zips are named
    ``flame_tomography-<version>-<abi>-<platform>.zip``.
-4. Check that no zip holds the experiments, tools or tests (the manifest's
-   ``paths_exclude_pattern`` leaves them out; the add-on needs none of them).
+4. Check that no zip holds the experiments, tools, tests, oracles or docs (the manifest's
+   ``paths_exclude_pattern`` leaves them out; the add-on needs none of them), and that each
+   holds every file of the add-on, the backend (all its sub-packages), the kernels and the
+   sample scenes.
 """
 from __future__ import annotations
 
@@ -61,7 +63,10 @@ ABIS = {
 REQUIREMENTS = ["pyopencl", "mako", "scipy"]
 EXTRA = {"linux-x64": ["pocl-binary-distribution"]}     # an OpenCL CPU device without drivers
 SKIP = ("numpy",)                                        # Blender ships numpy
-NOT_SHIPPED = ("experiments/", "tools/", "tests/")       # folders the zip must not contain
+NOT_SHIPPED = ("experiments/", "tools/", "tests/", "oracles/", "docs/")   # folders the zip must not contain
+# what the add-on runs from: every file of these folders (each sub-package of backend/ and
+# addon/ included) must be in the zip
+SHIPPED = ("addon", "backend", "kernels", "sample_scenes")
 
 
 class BuildError(RuntimeError):
@@ -171,12 +176,33 @@ def manifest_with_wheels(text: str, wheel_paths, versions: dict | None = None, p
 
 # -----------------------------------------------------------------------------
 
-def check_zip(path: Path) -> None:
-    """Raise if the zip holds files of a folder that is not shipped (``NOT_SHIPPED``)."""
+def shipped_files(source: Path) -> list[str]:
+    """The files of ``source`` the zip must hold: the package's ``__init__.py`` and every file
+    under ``SHIPPED`` (no caches, no hidden files), as zip names."""
+    source = Path(source)
+    out = ["__init__.py"]
+    for folder in SHIPPED:
+        for p in sorted((source / folder).rglob("*")):
+            rel = p.relative_to(source)
+            if p.is_file() and p.suffix != ".pyc" and not any(part == "__pycache__" or part.startswith(".")
+                                                               for part in rel.parts):
+                out.append(rel.as_posix())
+    return out
+
+
+def check_zip(path: Path, source: Path | None = None) -> None:
+    """Raise if the zip holds files of a folder that is not shipped (``NOT_SHIPPED``), or,
+    given the ``source`` tree it was built from, lacks a file the add-on runs from
+    (``shipped_files``: a new sub-package the manifest's patterns left out, say)."""
     with zipfile.ZipFile(path) as zf:
-        shipped = [n for n in zf.namelist() if n.startswith(NOT_SHIPPED)]
+        names = set(zf.namelist())
+    shipped = sorted(n for n in names if n.startswith(NOT_SHIPPED))
     if shipped:
         raise BuildError(f"{path} contains {len(shipped)} file(s) that are not shipped, e.g. {shipped[0]}; "
+                         "check paths_exclude_pattern in blender_manifest.toml")
+    missing = [n for n in shipped_files(source) if n not in names] if source is not None else []
+    if missing:
+        raise BuildError(f"{path} lacks {len(missing)} file(s) the add-on needs, e.g. {missing[0]}; "
                          "check paths_exclude_pattern in blender_manifest.toml")
 
 
@@ -262,7 +288,7 @@ def build(out_dir=None, download=True, split=True, platforms=None, pocl=True, wh
                     os.replace(z, dest)
                     zips.append(dest)
     for z in zips:
-        check_zip(z)
+        check_zip(z, source)
         print(f"built {z} ({z.stat().st_size / 1e6:.1f} MB)")
     return zips
 

@@ -518,7 +518,7 @@ def test_panels_draw(fresh):
     """Every panel's draw runs against the set-up (with a job running, too) and only shows
     existing properties and operators."""
     bpy = fresh
-    from flame_tomography.addon import jobs, panels, sync
+    from flame_tomography.addon import CLASSES, jobs, panels, sync
     bpy.ops.flametomo.load_sample_scene(name=SMALL3.stem)
     scene = bpy.context.scene
     plen = sync.camera_objects(scene)[0]
@@ -530,7 +530,7 @@ def test_panels_draw(fresh):
     for job in (None, fake):
         jobs._set_active(job)
         log = []
-        for cls in panels.CLASSES:
+        for cls in CLASSES:
             if issubclass(cls, bpy.types.Panel) and (not hasattr(cls, "poll") or cls.poll(bpy.context)):
                 cls.draw(SimpleNamespace(layout=_Layout(log)), bpy.context)
         panels._status_bar(SimpleNamespace(layout=_Layout(log)), bpy.context)
@@ -573,16 +573,17 @@ def test_modal_polling_and_cancel(fresh):
     module): timer ticks pass through while the worker runs, Esc cancels, the job is
     finished in the main thread once the worker stops."""
     bpy = fresh
-    from flame_tomography.addon import jobs, ops
+    from flame_tomography.addon import jobs
+    from flame_tomography.addon.operators import job_operator, reconstruct
     wm = SimpleNamespace(windows=[], event_timer_remove=lambda timer: None)
     context = SimpleNamespace(window_manager=wm, scene=bpy.context.scene)
     reports = []
     op = SimpleNamespace(report=lambda level, text: reports.append((level, text)), _timer=object())
-    modal = ops._JobOperator.modal
+    modal = job_operator.JobOperator.modal
 
     job = _SlowJob.make().start()
     op._job = job
-    assert not ops.FLAMETOMO_OT_simulate.poll(bpy.context)          # one job at a time
+    assert not reconstruct.FLAMETOMO_OT_simulate.poll(bpy.context)          # one job at a time
     assert modal(op, context, SimpleNamespace(type="TIMER", value="NOTHING")) == {"PASS_THROUGH"}
     assert modal(op, context, SimpleNamespace(type="MOUSEMOVE", value="NOTHING")) == {"PASS_THROUGH"}
     while job.status()["done"] < 3:
@@ -592,7 +593,7 @@ def test_modal_polling_and_cancel(fresh):
     assert modal(op, context, SimpleNamespace(type="TIMER", value="NOTHING")) == {"FINISHED"}
     assert job.state == "cancelled" and job.status()["done"] < 50
     assert ({"WARNING"}, "reconstruct cancelled before a result") in reports     # this job keeps nothing
-    assert jobs.active() is None and ops.FLAMETOMO_OT_simulate.poll(bpy.context)
+    assert jobs.active() is None and reconstruct.FLAMETOMO_OT_simulate.poll(bpy.context)
 
     job = _SlowJob.make(n=5, dt=0.0).start()                        # runs to the end
     op._job = job
@@ -671,16 +672,16 @@ def test_blender_and_file_cameras_have_identical_defaults(fresh, kind_name):
 def test_blender_property_defaults_are_the_tables(bpy):
     """Each scene-file property's Blender default is the table's default (or its preset),
     its description the help text, and 0 stands for an optional number left out."""
-    from flame_tomography.addon import props, sync
+    from flame_tomography.addon import properties, schema_values
     from flame_tomography.backend.scene import schema
-    groups = {"camera": props.FLAMETOMO_PG_camera, "volume": props.FLAMETOMO_PG_volume,
-              "phantom": props.FLAMETOMO_PG_volume, "reconstruction": props.FLAMETOMO_PG_scene,
-              "sequence": props.FLAMETOMO_PG_scene}
+    groups = {"camera": properties.FLAMETOMO_PG_camera, "volume": properties.FLAMETOMO_PG_volume,
+              "phantom": properties.FLAMETOMO_PG_volume, "reconstruction": properties.FLAMETOMO_PG_scene,
+              "sequence": properties.FLAMETOMO_PG_scene}
     for f in schema.FIELDS:
         if not f.in_blender:
             continue
         rna = groups[f.section].bl_rna.properties[schema.prop_name(f)]
-        expected = sync.property_value(f, f.preset_for())
+        expected = schema_values.property_value(f, f.preset_for())
         got = list(rna.default_array) if getattr(rna, "is_array", False) else rna.default
         if isinstance(expected, float):
             assert got == pytest.approx(expected, rel=1e-6), f.path
@@ -691,9 +692,9 @@ def test_blender_property_defaults_are_the_tables(bpy):
         assert rna.description == f.description, f.path
         if f.type == schema.NUMBER and f.default is None:
             assert rna.hard_min == 0.0 and "0: " in rna.description, f.path
-    rot = props.FLAMETOMO_PG_camera.bl_rna.properties["rotation_oversample"]
+    rot = properties.FLAMETOMO_PG_camera.bl_rna.properties["rotation_oversample"]
     assert rot.default == ModelSettings().rotation_oversample == 2
-    assert "angular cells" in props.FLAMETOMO_PG_scene.bl_rna.properties["subsets"].description
+    assert "angular cells" in properties.FLAMETOMO_PG_scene.bl_rna.properties["subsets"].description
 
 
 def test_schema_fields_survive_save_reopen_and_a_moved_folder(fresh, tmp_path):

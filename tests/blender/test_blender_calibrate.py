@@ -22,7 +22,8 @@ def test_calibrate_cameras_moves_the_cameras_and_shows_the_target(fresh, tmp_pat
         pytest.skip("the target's renders are read as image files: Blender 4.2/4.3 have no OpenImageIO")
     from calib_setup import BOARD, nominal_dict, render_all, target_table, true_dict, write_target
 
-    from flame_tomography.addon import calibrate, sync
+    from flame_tomography.addon import sync
+    from flame_tomography.addon.operators import calibrate
     from flame_tomography.backend.scene.scene import Scene
     bpy = fresh
     nominal = nominal_dict()

@@ -79,14 +79,15 @@ def test_preview_without_cameras_is_a_clear_error(fresh):
 # -- Evaluate Set-up, Optimize Placement ----------------------------------------------------------
 
 def _design(scene):
-    from flame_tomography.addon import design_ops
-    return {ob.name: ob for ob in design_ops.design_objects(scene)}
+    from flame_tomography.addon.operators import design
+    return {ob.name: ob for ob in design.design_objects(scene)}
 
 
 def test_evaluate_setup_brings_back_volumes_slabs_and_summary_that_survive_a_moved_project(quick, tmp_path):
     import shutil
 
-    from flame_tomography.addon import checks, design_ops
+    from flame_tomography.addon import checks, panels
+    from flame_tomography.addon.operators import design
     if not checks.have_module("openvdb"):
         pytest.skip("this Blender has no openvdb module")
     bpy = __import__("bpy")
@@ -104,8 +105,8 @@ def test_evaluate_setup_brings_back_volumes_slabs_and_summary_that_survive_a_mov
     assert [g.name for g in cov.data.grids] and "coverage" in [g.name for g in cov.data.grids]
     lo, hi = cov["flametomo_range"]
     assert lo >= 0 and hi == 3.0                              # the three cameras see the centre
-    assert design_ops.legend_ramp(cov) is not None
-    rows = dict(design_ops.summary_rows(scene))
+    assert design.legend_ramp(cov) is not None
+    rows = dict(panels.summary_rows(scene))
     assert "Depth FWHM worst" in rows and rows["Seen by ≥ 1"].endswith("%")
     # each slab: a box along its camera's axis, centred (near + far)/2 in front of the lens, holding
     # the distance the camera is focused at (the centre of the volume for these cameras)
@@ -133,7 +134,7 @@ def test_evaluate_setup_brings_back_volumes_slabs_and_summary_that_survive_a_mov
     assert cov.data.filepath.startswith("//")
     assert cov.data.grids.load() and "coverage" in [g.name for g in cov.data.grids]
     assert len([o for o in obs.values() if o.flametomo.role == "SLAB"]) == len(slabs)
-    assert dict(design_ops.summary_rows(scene)) == rows
+    assert dict(panels.summary_rows(scene)) == rows
 
 
 def test_evaluate_and_optimize_without_cameras_are_clear_errors(fresh):
@@ -141,16 +142,17 @@ def test_evaluate_and_optimize_without_cameras_are_clear_errors(fresh):
     assert bpy.ops.flametomo.add_volume() == {"FINISHED"}
     with pytest.raises(RuntimeError, match="camera"):
         bpy.ops.flametomo.evaluate_setup()
-    from flame_tomography.addon import design_ops
-    if design_ops.have_scipy():
+    from flame_tomography.addon.operators import design
+    if design.have_scipy():
         with pytest.raises(RuntimeError, match="camera"):
             bpy.ops.flametomo.optimize_placement(move="left")
 
 
 def test_optimize_placement_moves_the_chosen_cameras_in_one_undo_step(quick):
-    from flame_tomography.addon import design_ops, sync
+    from flame_tomography.addon import sync
+    from flame_tomography.addon.operators import design
     from flame_tomography.backend.design import placement
-    if not design_ops.have_scipy():
+    if not design.have_scipy():
         pytest.skip("this Blender's Python has no scipy: Optimize Placement is disabled (tested below)")
     bpy = __import__("bpy")
     scene = quick(shape=12)
@@ -168,7 +170,7 @@ def test_optimize_placement_moves_the_chosen_cameras_in_one_undo_step(quick):
     assert placement.separation_deg(sync.scene_from_blender(scene)) >= 15.0 - 1e-3
     # Blender pushes an UNDO operator's step when it finishes in the UI; the bpy module does not,
     # so the test pushes it: one step back puts both cameras where they were
-    assert {"REGISTER", "UNDO"} <= design_ops.FLAMETOMO_OT_optimize_placement.bl_options
+    assert {"REGISTER", "UNDO"} <= design.FLAMETOMO_OT_optimize_placement.bl_options
     bpy.ops.ed.undo_push(message="Optimize Placement")
     bpy.ops.ed.undo()
     back = {n: tuple(ob.matrix_world.translation) for n, ob in _cameras(bpy.context.scene).items()}
@@ -177,25 +179,26 @@ def test_optimize_placement_moves_the_chosen_cameras_in_one_undo_step(quick):
 
 
 def test_optimize_is_disabled_with_a_clear_message_without_scipy(fresh, monkeypatch):
-    from flame_tomography.addon import design_ops
-    monkeypatch.setattr(design_ops, "have_scipy", lambda: False)
-    assert not design_ops.FLAMETOMO_OT_optimize_placement.poll(fresh.context)
+    from flame_tomography.addon.operators import design
+    monkeypatch.setattr(design, "have_scipy", lambda: False)
+    assert not design.FLAMETOMO_OT_optimize_placement.poll(fresh.context)
     from flame_tomography.backend.scene.scene import SceneError
     with pytest.raises(SceneError, match="needs scipy"):
-        design_ops.FLAMETOMO_OT_optimize_placement.make_job(None, fresh.context)
+        design.FLAMETOMO_OT_optimize_placement.make_job(None, fresh.context)
 
 
 def test_evaluate_and_optimize_jobs_can_be_cancelled(quick):
     """The operators' jobs in a worker thread (as the modal operators run them): Cancel stops
     them at their next step and nothing is brought into Blender."""
-    from flame_tomography.addon import checks, design_ops
+    from flame_tomography.addon import checks
+    from flame_tomography.addon.operators import design
     if not checks.have_module("openvdb"):
         pytest.skip("this Blender has no openvdb module")
     bpy = __import__("bpy")
     scene = quick(shape=12)
-    jobs = [design_ops.EvaluateJob.from_blender(scene)]
-    if design_ops.have_scipy():
-        jobs.append(design_ops.FLAMETOMO_OT_optimize_placement.make_job(
+    jobs = [design.EvaluateJob.from_blender(scene)]
+    if design.have_scipy():
+        jobs.append(design.FLAMETOMO_OT_optimize_placement.make_job(
             type("Op", (), {"move": "right", "on": "ring", "min_separation": 10.0, "budget": 5,
                             "metric": "worst_depth", "confirm": 0})(), bpy.context))
     for job in jobs:
@@ -205,7 +208,7 @@ def test_evaluate_and_optimize_jobs_can_be_cancelled(quick):
         reports = job.finish(bpy.context)
         assert job.state == "cancelled", (job.state, job.error)
         assert any("cancelled" in text for _, text in reports)
-    assert not design_ops.design_objects(scene)
+    assert not design.design_objects(scene)
 
 
 def test_preview_shows_the_image_beside_the_cameras_cycles_view(quick):

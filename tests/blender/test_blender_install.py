@@ -101,6 +101,33 @@ def test_check_zip_refuses_experiments_and_tools(tmp_path):
             tool.check_zip(bad)
 
 
+
+def test_check_zip_refuses_a_zip_that_lacks_a_module(tmp_path):
+    """Given the tree it was built from, a zip without one file of a backend sub-package (or
+    of the add-on, the kernels, the samples) is refused, naming the file."""
+    tool = _tool()
+    src = tmp_path / "src"
+    for name in ("__init__.py", "addon/__init__.py", "addon/operators/scene.py", "backend/model/backends/opencl.py",
+                 "kernels/camera.cl", "sample_scenes/small.toml", "backend/__pycache__/x.pyc", "tests/test_x.py"):
+        (src / name).parent.mkdir(parents=True, exist_ok=True)
+        (src / name).write_text("")
+    shipped = tool.shipped_files(src)
+    assert "backend/model/backends/opencl.py" in shipped and "kernels/camera.cl" in shipped
+    assert not any("__pycache__" in n or n.startswith("tests/") for n in shipped)
+    full = tmp_path / "full.zip"
+    with zipfile.ZipFile(full, "w") as zf:
+        for name in shipped:
+            zf.writestr(name, "")
+    tool.check_zip(full, src)
+    short = tmp_path / "short.zip"
+    with zipfile.ZipFile(short, "w") as zf:
+        for name in shipped:
+            if name != "backend/model/backends/opencl.py":
+                zf.writestr(name, "")
+    tool.check_zip(short)                                   # without the tree: not checked
+    with pytest.raises(tool.BuildError, match="backend/model/backends/opencl.py"):
+        tool.check_zip(short, src)
+
 def test_build_install_enable_run(bpy_module, tmp_path):
     """The real build (on a copy of the tree, a small local wheel) installed into the
     temporary user folder and enabled; the wheel importable; the first-session walk-through
@@ -117,11 +144,12 @@ def test_build_install_enable_run(bpy_module, tmp_path):
     assert (src / "blender_manifest.toml").read_text() == manifest_before   # restored
     assert len(zips) == 1
     names = zipfile.ZipFile(zips[0]).namelist()
-    assert "blender_manifest.toml" in names and "__init__.py" in names and "addon/ops.py" in names
+    assert "blender_manifest.toml" in names and "__init__.py" in names and "addon/operators/scene.py" in names
+    assert not [n for n in tool.shipped_files(src) if n not in names]       # every sub-package, kernel, sample
     assert "kernels/camera.cl" in names and any(n.startswith("sample_scenes/") for n in names)
     assert "wheels/flametomo_probe-0.1-py3-none-any.whl" in names
-    assert not any(n.startswith(("tests/", "tools/", "experiments/", ".venv/", "docs/")) or "__pycache__" in n
-                   for n in names)
+    assert not any(n.startswith(("tests/", "tools/", "experiments/", ".venv/", "docs/", "oracles/"))
+                   or "__pycache__" in n for n in names)
     assert "backend/cli/main.py" in names and "backend/simulate.py" in names        # the library is all there
 
     # the development copy steps aside while the installed one is registered

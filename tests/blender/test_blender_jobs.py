@@ -43,7 +43,8 @@ def test_a_running_job_locks_its_setup_and_other_jobs(fresh, quick):
     poll, each with a reason; Cancel is allowed.  Afterwards the result lands in its own
     set-up and the operators are available again."""
     bpy, scene = fresh, quick()
-    from flame_tomography.addon import jobs, ops, results
+    from flame_tomography.addon import jobs, results
+    from flame_tomography.addon.operators import reconstruct
     assert bpy.ops.flametomo.simulate() == {"FINISHED"}
     assert not bpy.ops.flametomo.cancel_job.poll()
     assert "no job is running" in _refusal(bpy.ops.flametomo.cancel_job)
@@ -65,7 +66,7 @@ def test_a_running_job_locks_its_setup_and_other_jobs(fresh, quick):
                              (bpy.ops.flametomo.keep_results, {}, "output folder")):
             text = _refusal(op, **kw)
             assert "Reconstruct is running" in text and uses in text, text
-        assert ops.FLAMETOMO_OT_cancel_job.poll(bpy.context)
+        assert reconstruct.FLAMETOMO_OT_cancel_job.poll(bpy.context)
         assert len(scene.objects) and not results.result_objects(scene, "RESULT")
     finally:
         gate.set()
@@ -130,7 +131,8 @@ def test_progress_time_left_from_measured_steps_and_totals_never_go_down(bpy):
     about 27 s left at 3/30, not 900), the estimate counts down during a step but not below
     the steps not begun, totals only grow, unequal known costs weigh the time left, and a
     phase whose later steps cost more gives a lower bound."""
-    from flame_tomography.addon import design_ops, jobs
+    from flame_tomography.addon import jobs
+    from flame_tomography.addon.operators import design
     from flame_tomography.backend.scene.scene import Scene
 
     def hist(*steps, total=30, start=0.0, phase="", exact=True):
@@ -164,7 +166,7 @@ def test_progress_time_left_from_measured_steps_and_totals_never_go_down(bpy):
 
     # Evaluate Set-up: the footprints are the steps known at the start; the total grows by the
     # solves when the backend knows them, never down; a lower bound until then
-    job = design_ops.EvaluateJob(Scene.load(SMALL3), "/nonexistent", points=8)
+    job = design.EvaluateJob(Scene.load(SMALL3), "/nonexistent", points=8)
     job._mark_started()
     totals = []
     for i in range(8):
@@ -208,14 +210,15 @@ def test_loading_the_sample_into_the_general_template_hides_the_cube(bpy, tmp_pa
     """The General template's 2 m cube encloses the sample set-up: Load Sample Scene hides it
     (viewport and render) and says so in one line; the hidden cube and the set-up survive
     save and reopen."""
-    from flame_tomography.addon import ops, sync
+    from flame_tomography.addon import sync
+    from flame_tomography.addon.operators import scene as scene_operators
     bpy.ops.wm.read_homefile(use_factory_startup=True)
     scene = bpy.context.scene
     cube = scene.objects["Cube"]
     assert not cube.hide_render and not cube.hide_viewport
     reports = []
     op = SimpleNamespace(report=lambda level, text: reports.append((level, text)))
-    assert ops._load(op, bpy.context, SMALL3, sample=True) == {"FINISHED"}
+    assert scene_operators._load(op, bpy.context, SMALL3, sample=True) == {"FINISHED"}
     assert cube.hide_render and cube.hide_viewport
     (line,) = [text for _, text in reports if "Cube" in text]
     assert "hid the default 'Cube'" in line
@@ -234,4 +237,4 @@ def test_loading_the_sample_into_the_general_template_hides_the_cube(bpy, tmp_pa
     scene = bpy.context.scene
     assert scene.objects["Cube"].hide_render and scene.objects["Cube"].hide_viewport
     assert [ob.name for ob in sync.camera_objects(scene)] == cams and sync.volume_object(scene) is not None
-    assert ops.default_cube(scene) is None                          # loading again says nothing more
+    assert scene_operators.default_cube(scene) is None                          # loading again says nothing more

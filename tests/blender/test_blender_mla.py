@@ -114,7 +114,8 @@ def test_calibrate_from_white_image(fresh, tmp_path, request):
         pytest.skip("the raw camera's test images are TIFFs: Blender 4.2/4.3 have no OpenImageIO")
     import shutil
 
-    from flame_tomography.addon import calibrate, sync
+    from flame_tomography.addon import sync
+    from flame_tomography.addon.operators import calibrate
     bpy = fresh
     project = tmp_path / "project"
     project.mkdir()
@@ -199,7 +200,8 @@ def test_calibrate_from_white_image_without_scipy_says_what_to_do(fresh, tmp_pat
     the fix in one message, and nothing changes."""
     import importlib.util
 
-    from flame_tomography.addon import calibrate, sync
+    from flame_tomography.addon import sync
+    from flame_tomography.addon.operators import calibrate
     bpy = fresh
     real = importlib.util.find_spec
     monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "scipy" else real(name, *a))

@@ -317,16 +317,18 @@ def test_operators_make_one_undo_step_each(bpy):
     be checked: every operator that changes the file is one undo step (Simulate and
     Reconstruct: their images, objects and materials with it; Export: the Scene file setting);
     the others change nothing."""
-    from flame_tomography.addon import ops
+    from flame_tomography.addon import CLASSES
+    from flame_tomography.addon.operators import reconstruct, scene
+    operators = [cls for cls in CLASSES if cls.__module__ in (scene.__name__, reconstruct.__name__)]
     changes = {"add_camera", "add_volume", "load_sample_scene", "import_scene", "export_scene", "simulate",
                "reconstruct", "import_images", "keep_results", "sync", "render_through"}
-    for cls in ops.CLASSES:
+    for cls in operators:
         name = cls.bl_idname.split(".")[1]
         if name in changes:
             assert {"REGISTER", "UNDO"} <= set(getattr(cls, "bl_options", ())), name
         else:
             assert "UNDO" not in getattr(cls, "bl_options", set()), name
-    assert changes <= {cls.bl_idname.split(".")[1] for cls in ops.CLASSES}
+    assert changes <= {cls.bl_idname.split(".")[1] for cls in operators}
 
 
 def test_unregister_does_not_wait_for_a_running_job(bpy):
@@ -508,11 +510,11 @@ def test_blender_42_without_openvdb_openimageio_matplotlib(quick, tmp_path, monk
     assert "plots_note" in report
     assert any("cost.png and mip.png skipped" in text and "matplotlib" in text for _, text in reports)
 
-    from flame_tomography.addon import props, sync
+    from flame_tomography.addon import schema_values, sync
     from flame_tomography.backend.scene import schema
     v = sync.volume_object(scene).flametomo.volume
     (tmp_path / "phantom.vdb").write_bytes(b"")
-    v.phantom = props.excluded_item(schema.field_at("phantom", None, "kind"))
+    v.phantom = schema_values.excluded_item(schema.field_at("phantom", None, "kind"))
     v.phantom_file = str(tmp_path / "phantom.vdb")
     from flame_tomography.backend.scene.scene import SceneError
     with pytest.raises(SceneError, match="no openvdb module to read .vdb files: save the phantom as .npy"):

@@ -55,7 +55,7 @@ def _voxel_y_range(volume, level):
 def test_reconstruct_and_load_a_sequence_that_follows_the_timeline(fresh, tmp_path, frames):
     pytest.importorskip("distributed")
     bpy = fresh
-    from flame_tomography.addon import sequence_ops
+    from flame_tomography.addon.operators import sequence
     scene_file = sd.write_sequence(tmp_path / "data", frames[:4])
     assert bpy.ops.flametomo.import_scene(filepath=str(scene_file)) == {"FINISHED"}
     scene = bpy.context.scene
@@ -99,7 +99,7 @@ def test_reconstruct_and_load_a_sequence_that_follows_the_timeline(fresh, tmp_pa
     assert bpy.ops.flametomo.load_sequence(filepath=str(folder / "sequence.json")) == {"FINISHED"}
     (again,) = _objects(bpy, "RESULT")
     assert again.data.is_sequence and again.data.frame_start == 0
-    assert sequence_ops.sequence_frames(folder)[0] == [0, 1, 2, 3]
+    assert sequence.sequence_frames(folder)[0] == [0, 1, 2, 3]
 
     # the project folder moved elsewhere, the original gone: the frames still follow the timeline
     bpy.ops.wm.save_as_mainfile(filepath=str(blend))
@@ -117,14 +117,14 @@ def test_reconstruct_and_load_a_sequence_that_follows_the_timeline(fresh, tmp_pa
 
 def test_reconstruct_sequence_without_a_pattern_or_dask_says_what_to_do(fresh, monkeypatch):
     bpy = fresh
-    from flame_tomography.addon import sequence_ops
+    from flame_tomography.addon.operators import sequence
     from flame_tomography.backend.scene.scene import SceneError
     with pytest.raises(SceneError, match="set the Sequence pattern"):
-        sequence_ops.ReconstructSequenceJob.from_blender(bpy.context.scene)
+        sequence.ReconstructSequenceJob.from_blender(bpy.context.scene)
     bpy.context.scene.flametomo.sequence_pattern = "images/{camera}/{frame:04d}.tif"
-    monkeypatch.setattr(sequence_ops, "have_dask", lambda: False)
+    monkeypatch.setattr(sequence, "have_dask", lambda: False)
     with pytest.raises(SceneError, match=r"needs Dask.*pip install \"dask\[distributed\]\".*reconstruct-sequence"):
-        sequence_ops.ReconstructSequenceJob.from_blender(bpy.context.scene)
+        sequence.ReconstructSequenceJob.from_blender(bpy.context.scene)
 
 
 def test_cancel_keeps_the_frames_written(fresh, tmp_path, frames):
@@ -134,13 +134,14 @@ def test_cancel_keeps_the_frames_written(fresh, tmp_path, frames):
     bpy = fresh
     import time
 
-    from flame_tomography.addon import jobs, sequence_ops
+    from flame_tomography.addon import jobs
+    from flame_tomography.addon.operators import sequence
     assert bpy.ops.flametomo.import_scene(filepath=str(sd.write_sequence(tmp_path / "data", frames[:4]))) \
         == {"FINISHED"}
     scene = bpy.context.scene
     scene.flametomo.output_dir = str(tmp_path / "out")
     scene.flametomo.iterations = 60                       # frames slow enough to cancel between
-    job = sequence_ops.ReconstructSequenceJob.from_blender(scene).start()
+    job = sequence.ReconstructSequenceJob.from_blender(scene).start()
     deadline = time.time() + 120
     while job.status()["done"] < 1 and job.running and time.time() < deadline:
         time.sleep(0.05)

@@ -19,10 +19,9 @@ import bpy
 from bpy.props import StringProperty
 from bpy_extras.io_utils import ImportHelper
 
-from ..backend.scene import schema
-from ..backend.scene.scene import SceneError
-from . import jobs, paths, results, sync
-from .ops import _JobOperator
+from ...backend.scene.scene import SceneError
+from .. import jobs, paths, results, sync
+from .job_operator import JobOperator
 
 DASK_FIX = (f"install it into this Blender's Python: {sys.executable} -m pip install \"dask[distributed]\"; or run "
             f"`flame-tomography reconstruct-sequence SCENE --out DIR` outside Blender and Load Sequence from DIR")
@@ -41,7 +40,7 @@ class ReconstructSequenceJob(jobs.Job):
     def __init__(self, scene, out_dir, backend="opencl", device=None, workers=None):
         self.scene, self.out_dir = scene, Path(out_dir)
         self.backend, self.device, self.workers = backend, device, workers
-        from ..backend.sequence.run import frame_numbers
+        from ...backend.sequence.run import frame_numbers
         super().__init__(len(frame_numbers(scene)))
 
     @classmethod
@@ -56,7 +55,7 @@ class ReconstructSequenceJob(jobs.Job):
         return cls(scene, jobs.output_dir(bl_scene) / "sequence", backend, device).bind(bl_scene)
 
     def work(self):
-        from ..backend.sequence.run import reconstruct_sequence
+        from ...backend.sequence.run import reconstruct_sequence
         run = reconstruct_sequence(self.scene, self.out_dir, workers=self.workers, backend=self.backend,
                                    device=self.device, progress=False,
                                    on_frame=lambda done, total, msg: self.progress.callback(done, total, msg),
@@ -124,7 +123,7 @@ def load_sequence(scene, folder) -> bpy.types.Object:
     return ob
 
 
-class FLAMETOMO_OT_reconstruct_sequence(_JobOperator, bpy.types.Operator):
+class FLAMETOMO_OT_reconstruct_sequence(JobOperator, bpy.types.Operator):
     """Reconstruct every frame of the Sequence (one task per frame on a local Dask cluster) in the
     background; Esc or Cancel stops and keeps the frames written; a second run does only the rest"""
     bl_idname = "flametomo.reconstruct_sequence"
@@ -161,25 +160,3 @@ class FLAMETOMO_OT_load_sequence(bpy.types.Operator, ImportHelper):
         frames = list(ob["flametomo_frames"])
         self.report({"INFO"}, f"loaded {len(frames)} frame(s) {frames[0]}–{frames[-1]} from {folder}")
         return {"FINISHED"}
-
-
-def draw_sequence(layout, s, job):
-    """The Sequence box of the Reconstruct panel."""
-    box = layout.box()
-    box.label(text="Sequence", icon="SEQUENCE")
-    col = box.column(align=True)
-    for f in schema.fields("sequence"):
-        col.prop(s, schema.prop_name(f))
-    if job is not None and job.label == ReconstructSequenceJob.label and job.running:
-        box.label(text=job.text())
-        box.operator("flametomo.cancel_job", text="Cancel (keep the frames written)", icon="CANCEL")
-    else:
-        row = box.row(align=True)
-        row.enabled = bool(s.sequence_pattern)
-        row.operator("flametomo.reconstruct_sequence", icon="RENDER_ANIMATION")
-        if not have_dask():
-            box.label(text="Needs Dask in Blender's Python (see the operator's message)", icon="INFO")
-    box.operator("flametomo.load_sequence", icon="FILE_FOLDER")
-
-
-CLASSES = (FLAMETOMO_OT_reconstruct_sequence, FLAMETOMO_OT_load_sequence)

@@ -17,10 +17,10 @@ import bpy
 from bpy.props import BoolProperty, FloatProperty, StringProperty
 from mathutils import Matrix, Vector
 
-from ..backend.scene import schema
-from ..backend.scene.scene import SceneError
-from . import jobs, paths, sync
-from .units import to_units
+from ...backend.scene import schema
+from ...backend.scene.scene import SceneError
+from .. import drawing, jobs, paths, sync
+from ..units import to_units
 
 TARGET_OBJECT = "Calibration Target"
 #: the intrinsic keys a calibration may change, besides the pose
@@ -46,8 +46,8 @@ def target_object(scene, target):
             dark.append(bool(target.square_is_dark(i, j)))
     me = bpy.data.meshes.new(TARGET_OBJECT)
     me.from_pydata(verts, [], faces)
-    me.materials.append(sync._material("Calibration Target White", (0.9, 0.9, 0.9)))
-    me.materials.append(sync._material("Calibration Target Black", (0.02, 0.02, 0.02)))
+    me.materials.append(drawing.material("Calibration Target White", (0.9, 0.9, 0.9)))
+    me.materials.append(drawing.material("Calibration Target Black", (0.02, 0.02, 0.02)))
     for poly, d in zip(me.polygons, dark):
         poly.material_index = 1 if d else 0
     me.update()
@@ -79,7 +79,8 @@ class FLAMETOMO_OT_calibrate_cameras(bpy.types.Operator):
         return not jobs.refuse_while_running(cls, "its set-up (the cameras this moves)")
 
     def execute(self, context):
-        from ..backend.calibration.poses import calibrate_cameras, load_target
+        from ...backend.calibration.poses import calibrate_cameras
+        from ...backend.calibration.target import load_target
         scene = context.scene
         try:
             sc = sync.scene_from_blender(scene)
@@ -198,9 +199,9 @@ class FLAMETOMO_OT_calibrate_white(bpy.types.Operator):
             white = paths.absolute(self.filepath)
             dark = paths.absolute(self.dark) if self.dark else None
             target = paths.absolute(self.target) if self.target else None
-            from ..backend.calibration.microlens import calibrate_white
-            from ..backend.files.io import write_image, write_json
-            from ..backend.files.output_set import OutputSet
+            from ...backend.calibration.microlens import calibrate_white
+            from ...backend.files.io import write_image, write_json
+            from ...backend.files.output_set import OutputSet
             folder = paths.output_dir(scene) / "calibration"
             weights = folder / f"{name}_weights.exr"
             # the camera's two files as one set (backend/files/output_set.py), the folder checked before the work
@@ -248,5 +249,3 @@ class FLAMETOMO_OT_calibrate_white(bpy.types.Operator):
         context.window_manager.fileselect_add(self)
         return {"RUNNING_MODAL"}
 
-
-CLASSES = (FLAMETOMO_OT_calibrate_cameras, FLAMETOMO_OT_calibrate_white)

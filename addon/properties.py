@@ -1,4 +1,4 @@
-"""Properties: the model's settings on cameras, the volume box and the scene.
+"""Every PropertyGroup of the add-on: the model's settings on cameras, the volume box and the scene.
 
 The properties of scene-file fields are made from the schema table
 (``backend/scene/schema.py``): name, help text, bounds, default and type come from
@@ -26,8 +26,9 @@ from bpy.props import (
     StringProperty,
 )
 
-from ..backend.model.cameras import CAMERA_KINDS
 from ..backend.scene import schema
+from . import results, sync
+from .schema_values import CAMERA_KIND_ITEMS, NONE_ITEM, excluded_item, format_numbers
 
 
 def _path_options() -> set:
@@ -49,17 +50,14 @@ PATH_OPTIONS = _path_options()
 
 
 def _sync_camera(self, context):
-    from . import sync
     sync.sync_camera(self.id_data, context.scene)
 
 
 def _sync_volume(self, context):
-    from . import sync
     sync.sync_volume(self.id_data, context.scene)
 
 
 def _sync_isosurfaces(self, context):
-    from . import results
     results.update_isosurfaces(context.scene)
 
 
@@ -76,35 +74,6 @@ ROLES = (("NONE", "None", "Not part of the flame-tomography set-up"),
 # -- properties of scene-file fields, from the schema table ----------------------------------
 
 POSITIVE_MIN = 1e-12        # Blender's lower bound of a field that must be > 0
-NONE_ITEM = "NONE"          # the enum item of an optional choice left out of the file
-
-
-def camera_kind_items():
-    """The Blender enum of ``CAMERA_KINDS``; identifiers ``kind.upper()`` (stored in .blend files)."""
-    return [(name.upper(), name.replace("_", " ").capitalize(), (cls.__doc__ or "").split("\n")[0].replace("``", ""))
-            for name, cls in CAMERA_KINDS.items()]
-
-
-CAMERA_KIND_ITEMS = camera_kind_items()
-
-
-def kind_id(kind: type) -> str:
-    """The Blender enum identifier of a camera class."""
-    return kind.kind.upper()
-
-
-def kind_class(c) -> type:
-    """The camera class of a camera property group (or of an enum identifier)."""
-    return CAMERA_KINDS[(c if isinstance(c, str) else c.kind).lower()]
-
-
-def excluded_item(f: schema.Field) -> str:
-    """The enum item of a choice that stands for the field replacing it (the phantom's FILE)."""
-    return f.excluded_by.upper()
-
-
-def format_numbers(values) -> str:
-    return ", ".join(repr(float(v)) for v in values)
 
 
 def _choice_items(f: schema.Field):
@@ -271,8 +240,6 @@ class FLAMETOMO_PG_scene(bpy.types.PropertyGroup):
 
 
 _with_schema(FLAMETOMO_PG_scene, "reconstruction", "sequence")
-
-CLASSES = (FLAMETOMO_PG_camera, FLAMETOMO_PG_volume, FLAMETOMO_PG_object, FLAMETOMO_PG_scene)
 
 
 def attach():

@@ -23,11 +23,10 @@ from pathlib import Path
 import bpy
 from bpy.props import EnumProperty, FloatProperty, IntProperty, StringProperty
 
-from ..backend.scene.scene import SceneError
-from . import jobs, paths, sync
-from .ops import _JobOperator
-from .panels import CATEGORY
-from .units import mm_per_unit
+from ...backend.scene.scene import SceneError
+from .. import jobs, paths, sync
+from ..units import mm_per_unit
+from .job_operator import JobOperator
 
 COLLECTION = "Flame Tomography Design"
 VDB_NAME = "design.vdb"
@@ -65,8 +64,8 @@ class EvaluateJob(jobs.Job):
 
     @classmethod
     def from_blender(cls, bl_scene):
-        from ..backend.design.resolution import check_design_scene
-        from . import checks
+        from ...backend.design.resolution import check_design_scene
+        from .. import checks
         scene = sync.scene_from_blender(bl_scene)
         check_design_scene(scene)
         if not checks.have_module("openvdb"):
@@ -87,9 +86,9 @@ class EvaluateJob(jobs.Job):
         return "solve", True
 
     def work(self):
-        from ..backend.design import resolution as design
-        from ..backend.files.io import write_json, write_vdb_grids
-        from ..backend.files.output_set import open_outputs
+        from ...backend.design import resolution as design
+        from ...backend.files.io import write_json, write_vdb_grids
+        from ...backend.files.output_set import open_outputs
         backend = "auto" if self.backend == "opencl" else self.backend
         cov = design.coverage(self.scene, self.blur_pixels)
         notes = design.coverage_warnings(cov)
@@ -199,7 +198,7 @@ def _slab(scene, coll, cam, slab, grid):
     import numpy as np
     from mathutils import Matrix
 
-    from ..backend.model.rotation import look_at_rotation
+    from ...backend.model.rotation import look_at_rotation
     near, far = (float(v) for v in slab)
     side = float(np.max(grid.extent))
     k = 1.0 / mm_per_unit(scene)
@@ -226,7 +225,7 @@ def _slab(scene, coll, cam, slab, grid):
     return ob
 
 
-class FLAMETOMO_OT_evaluate_setup(_JobOperator, bpy.types.Operator):
+class FLAMETOMO_OT_evaluate_setup(JobOperator, bpy.types.Operator):
     """Predict the set-up's coverage and 3-D resolution (local impulse responses of the regularized
     reconstruction at sample points): volumes 'coverage' and 'fwhm_depth', each camera's in-focus slab,
     the summary in the panel; Esc cancels"""
@@ -257,7 +256,7 @@ class OptimizeJob(jobs.Job):
         return "search", self.kw["confirm"] == 0
 
     def work(self):
-        from ..backend.design.placement import optimize
+        from ...backend.design.placement import optimize
         backend = "auto" if self.backend == "opencl" else self.backend
         return optimize(self.scene, self.move, on=self.on, backend=backend, device=self.device,
                         progress=self.progress, **self.kw)
@@ -277,11 +276,11 @@ class OptimizeJob(jobs.Job):
 
 
 def _metric_items(self, context):
-    from ..backend.design.placement import METRICS
+    from ...backend.design.placement import METRICS
     return [(k, k.replace("_", " ").capitalize(), v) for k, v in METRICS.items()]
 
 
-class FLAMETOMO_OT_optimize_placement(_JobOperator, bpy.types.Operator):
+class FLAMETOMO_OT_optimize_placement(JobOperator, bpy.types.Operator):
     """Move the chosen cameras (on a ring or a sphere cap about the volume, distance kept, aimed at its
     centre) to where the predicted depth resolution is best; one undo step"""
     bl_idname = "flametomo.optimize_placement"
@@ -311,7 +310,7 @@ class FLAMETOMO_OT_optimize_placement(_JobOperator, bpy.types.Operator):
     def make_job(self, context):
         if not have_scipy():
             raise SceneError(f"Optimize Placement needs scipy, which this Blender's Python lacks: {SCIPY_FIX}")
-        from ..backend.design.placement import check_request
+        from ...backend.design.placement import check_request
         bl_scene = context.scene
         scene = sync.scene_from_blender(bl_scene)
         move = self.move or ",".join(sync.model_name(ob) for ob in sync.camera_objects(bl_scene)
@@ -322,84 +321,3 @@ class FLAMETOMO_OT_optimize_placement(_JobOperator, bpy.types.Operator):
         backend, device = jobs._backend_args(bl_scene)
         return OptimizeJob(scene, move, self.on, self.min_separation, self.budget, self.metric, self.confirm,
                            backend, device).bind(bl_scene)
-
-
-# -- panel ---------------------------------------------------------------------------------------
-
-SUMMARY_ROWS = (("seen_by_1", "Seen by ≥ 1", "pct"), ("seen_by_2", "Seen by ≥ 2", "pct"),
-                ("seen_by_3", "Seen by ≥ 3", "pct"), ("fwhm_x_median_mm", "FWHM x median", "mm"),
-                ("fwhm_y_median_mm", "FWHM y median", "mm"), ("fwhm_z_median_mm", "FWHM z median", "mm"),
-                ("fwhm_depth_median_mm", "Depth FWHM median", "mm"), ("fwhm_depth_worst_mm", "Depth FWHM worst", "mm"),
-                ("noise_median", "Noise median", "pct"), ("seconds_per_iteration", "Time per iteration", "s"))
-
-
-def summary_rows(scene) -> list[tuple[str, str]]:
-    """(label, value) rows of the last evaluation's summary (empty before one)."""
-    try:
-        s = json.loads(scene.flametomo.design_summary or "{}")
-    except ValueError:
-        return []
-    out = []
-    for key, label, unit in SUMMARY_ROWS:
-        v = s.get(key)
-        if v is None:
-            continue
-        out.append((label, f"{100 * v:.1f} %" if unit == "pct" else f"{v:.2f} {unit}"))
-    return out
-
-
-def draw_panel(layout, context):
-    s = context.scene.flametomo
-    box = layout
-    row = box.row(align=True)
-    row.prop(s, "design_points")
-    row.prop(s, "design_blur_pixels")
-    job = jobs.active()
-    if job is not None and job.label in ("evaluate", "optimize") and job.running:
-        box.label(text=job.text(), icon="TIME")
-        box.operator("flametomo.cancel_job", icon="CANCEL")
-    else:
-        box.operator("flametomo.evaluate_setup", icon="VIEWZOOM")
-        col = box.column(align=True)
-        col.prop(s, "design_on", expand=True)
-        col.prop(s, "design_min_separation")
-        row = col.row(align=True)
-        row.prop(s, "design_budget")
-        row.prop(s, "design_confirm")
-        op = col.operator("flametomo.optimize_placement", icon="ORIENTATION_GIMBAL")
-        op.on, op.min_separation = s.design_on, s.design_min_separation
-        op.budget, op.confirm = s.design_budget, s.design_confirm
-        if not have_scipy():
-            box.label(text="No scipy: Evaluate Set-up and Reconstruct run matrix-free (slow, minutes "
-                           "instead of seconds); Optimize needs it", icon="INFO")
-    rows = summary_rows(context.scene)
-    if rows:
-        col = box.column(align=True)
-        for label, value in rows:
-            r = col.row()
-            r.label(text=label)
-            r.label(text=value)
-    for ob in design_objects(context.scene, "DESIGN"):
-        node = legend_ramp(ob)
-        lo, hi = ob.get("flametomo_range", (0.0, 1.0))
-        grid = ob.get("flametomo_grid", "")
-        sub = box.column(align=True)
-        sub.prop(ob, "hide_viewport", text=f"{grid}: {lo:.2f} – {hi:.2f} {UNITS.get(grid, '')}", invert_checkbox=True)
-        if node is not None:
-            sub.template_color_ramp(node, "color_ramp")
-
-
-class FLAMETOMO_PT_design(bpy.types.Panel):
-    bl_idname = "FLAMETOMO_PT_design"
-    bl_label = "Design"
-    bl_space_type = "VIEW_3D"
-    bl_region_type = "UI"
-    bl_category = CATEGORY
-    bl_parent_id = "FLAMETOMO_PT_main"
-    bl_options = {"DEFAULT_CLOSED"}
-
-    def draw(self, context):
-        draw_panel(self.layout, context)
-
-
-CLASSES = (FLAMETOMO_OT_evaluate_setup, FLAMETOMO_OT_optimize_placement, FLAMETOMO_PT_design)
