@@ -55,6 +55,10 @@ What the centres cannot say, and what decides it:
   out differently (``type_sizes``); ranked against that prediction they give the types,
   and where they are too alike the target's sharpness per type does; the origin then moves
   by the smallest lattice step that puts the types right.
+
+Where each part lives: ``lattice`` (the lattice, finding and fitting microimages),
+``lenslet_types`` (which site carries which focal length), ``array_distance`` (the distance
+from a target image); this module runs the steps and writes what they found.
 """
 from __future__ import annotations
 
@@ -77,192 +81,38 @@ from ..measurements.raw import (
     white_prediction,
 )
 from ..model.cameras import PlenopticCamera
-from ..scene.scene import Measurement, Scene, SceneError
+from ..scene.scene import Measurement, Scene
+from .array_distance import distance_from_target
+from .lattice import (
+    MIN_MICROIMAGES,
+    MIN_ON_LATTICE,
+    MIN_ORDER,
+    SQRT3,
+    LatticeFit,
+    MicrolensCalibrationError,
+    find_peaks,
+    fit_lattice,
+    index_sites,
+    lattice_points,
+    magnification,
+    microimage_flux,
+    microimage_radius,
+    pixels_to_st,
+    rough_lattice,
+    site_type,
+    st_to_pixels,
+    subpixel_centres,
+)
+from .lenslet_types import shift_types, types_from_white
+from .output_files import check_output_scene, open_calibration_output, rebased, report_folder, scene_family, write_png
 
 #: the main lens's axis is taken from the microimages' brightness only when the fitted
 #: falloff's curvature is this many standard errors from zero
 AXIS_SIGNIFICANCE = 8.0
-#: at least this many microimages must be found, and this fraction of them on the lattice
-MIN_MICROIMAGES = 20
-MIN_ON_LATTICE = 0.6
-#: the lattice's angular order (|mean exp(i·order·φ)| of the neighbour directions) below
-#: which no lattice is visible
-MIN_ORDER = 0.5
-SQRT3 = math.sqrt(3.0)
-
-
-class MicrolensCalibrationError(SceneError):
-    """A white (or target) image that cannot calibrate the array; the message says why."""
-
-
-# -- the lattice ------------------------------------------------------------------------------
-
-def lattice_basis(pattern: str) -> np.ndarray:
-    """(2, 2): the unit lattice's vectors of indices a and b as columns (README "Microlens arrays")."""
-    return np.array([[1.0, 0.5], [0.0, SQRT3 / 2]]) if pattern == "hex" else np.eye(2)
-
-
-def site_type(pattern: str, ab: np.ndarray, n: int) -> np.ndarray:
-    """The focal-length index of lattice sites ``ab`` (N, 2)."""
-    ab = np.asarray(ab)
-    return ((ab[:, 0] - ab[:, 1]) if pattern == "hex" else (ab[:, 0] + ab[:, 1])) % n
-
-
-def _rot(theta: float) -> np.ndarray:
-    c, s = math.cos(theta), math.sin(theta)
-    return np.array([[c, -s], [s, c]])
-
-
-def lattice_points(params, ab: np.ndarray, pattern: str) -> np.ndarray:
-    """(N, 2) (s, t) of lattice sites ``ab`` for ``params = (T_s, T_t, spacing, rotation rad)``."""
-    ts, tt, sp, th = params
-    return np.array([ts, tt]) + sp * (_rot(th) @ lattice_basis(pattern) @ np.asarray(ab, float).T).T
-
-
-def pixels_to_st(rc: np.ndarray, cam) -> np.ndarray:
-    """Upright (row, col) pixel positions → detector (s, t) mm from the sensor's centre (README "Images")."""
-    rows, cols = cam.image_shape
-    rc = np.asarray(rc, float)
-    return np.column_stack([((cols - 1) / 2 - rc[:, 1]) * cam.pitch, (rc[:, 0] - (rows - 1) / 2) * cam.pitch])
-
-
-def st_to_pixels(st: np.ndarray, cam) -> np.ndarray:
-    rows, cols = cam.image_shape
-    st = np.asarray(st, float)
-    return np.column_stack([(rows - 1) / 2 + st[:, 1] / cam.pitch, (cols - 1) / 2 - st[:, 0] / cam.pitch])
-
-
-def magnification(cam: PlenopticCamera) -> float:
-    """``k = (D_μm + D_μd) / D_μm``: lenslet centres to microimage centres."""
-    m = cam.microlens_array
-    return (m.distance_from_lens + m.distance_to_detector) / m.distance_from_lens
-
-
-def microimage_radius(cam: PlenopticCamera) -> float:
-    """Radius (mm) of the largest microimage: the lenslet disk's image blurred by the main lens's."""
-    m = cam.microlens_array
-    dm, dd = m.distance_from_lens, m.distance_to_detector
-    return max(m.radius * abs(1 + dd / dm - dd / f) for f in m.focal_lengths) + cam.lens_radius * dd / dm
-
-
-# -- finding microimages ------------------------------------------------------------------------
-
-def find_peaks(image: np.ndarray, spacing_px: float) -> np.ndarray:
-    """(N, 2) integer (row, col) of the local maxima of ``image`` smoothed at a quarter of the
-    microimage spacing: one per bright microimage."""
-    from scipy import ndimage
-    smooth = ndimage.gaussian_filter(image, max(0.2 * spacing_px, 0.7))
-    size = max(3, int(round(0.7 * spacing_px)) | 1)
-    peak = (smooth == ndimage.maximum_filter(smooth, size=size))
-    low = ndimage.minimum_filter(smooth, size=int(round(1.5 * spacing_px)) | 1)
-    contrast = smooth - low
-    strong = contrast > 0.25 * float(np.percentile(contrast[peak], 90)) if peak.any() else peak
-    edge = 1
-    peak[:edge], peak[-edge:], peak[:, :edge], peak[:, -edge:] = False, False, False, False
-    return np.argwhere(peak & strong)
-
-
-def rough_lattice(points: np.ndarray, pattern: str, spacing: float, rotation: float):
-    """(spacing, rotation rad, order, fraction on the lattice) from the neighbour vectors of
-    ``points`` (N, 2) (s, t), near the nominal ``spacing`` and nearest the nominal
-    ``rotation`` (the lattice's symmetry leaves it defined modulo 60° or 90°)."""
-    from scipy.spatial import cKDTree
-    order = 6 if pattern == "hex" else 4
-    dist, idx = cKDTree(points).query(points, k=min(len(points), order + 1))
-    vec = points[idx[:, 1:]] - points[:, None, :]
-    length = dist[:, 1:]
-    near = (length > 0.6 * spacing) & (length < 1.4 * spacing)
-    if near.sum() < order:
-        return None
-    phi = np.arctan2(vec[..., 1][near], vec[..., 0][near])
-    z = np.mean(np.exp(1j * order * phi))
-    base = float(np.angle(z)) / order
-    period = 2 * math.pi / order
-    rot = base + period * round((rotation - base) / period)
-    on = float(np.mean(near.sum(axis=1) >= 2))
-    return float(np.median(length[near])), rot, float(abs(z)), on
-
-
-def index_sites(points: np.ndarray, params, pattern: str) -> tuple[np.ndarray, np.ndarray]:
-    """Nearest lattice indices (N, 2) of ``points`` and their distance from the site, in spacings."""
-    ts, tt, sp, th = params
-    inv = np.linalg.inv(sp * _rot(th) @ lattice_basis(pattern))
-    u = (inv @ (np.asarray(points) - np.array([ts, tt])).T).T
-    ab = np.round(u).astype(np.int64)
-    miss = np.linalg.norm((lattice_basis(pattern) @ (u - ab).T).T, axis=1)
-    return ab, miss
-
-
-def windows(shape, centres_rc: np.ndarray, half: int) -> tuple[np.ndarray, np.ndarray]:
-    """(N, 2h+1, 2h+1) row and column indices of the pixels within ``half`` of each centre's
-    nearest pixel, clipped to the image: ``img[r, q]`` are the microimages' patches."""
-    rows, cols = shape
-    dr, dc = np.mgrid[-half:half + 1, -half:half + 1]
-    base = np.round(centres_rc).astype(np.int64)
-    return (np.clip(base[:, 0, None, None] + dr[None], 0, rows - 1),
-            np.clip(base[:, 1, None, None] + dc[None], 0, cols - 1))
-
-
-def subpixel_centres(image: np.ndarray, guess_rc: np.ndarray, spacing_px: float, iterations: int = 12):
-    """(N, 2) float (row, col): each microimage's centre, by a centroid weighted with a
-    Gaussian (σ = a quarter of the spacing) re-centred on the result until it stays (the
-    centre of a symmetric spot, whatever the pixel phase)."""
-    h = int(math.ceil(0.65 * spacing_px))
-    sig2 = (0.25 * spacing_px) ** 2
-    c = np.array(guess_rc, float)
-    for _ in range(iterations):
-        r, q = windows(image.shape, c, h)
-        v = image[r, q]
-        yr, yc = r - c[:, 0, None, None], q - c[:, 1, None, None]
-        g = v * np.exp(-(yr ** 2 + yc ** 2) / (2 * sig2))
-        total = g.sum(axis=(1, 2))
-        total = np.where(total > 0, total, 1.0)
-        step = np.column_stack([(g * yr).sum(axis=(1, 2)), (g * yc).sum(axis=(1, 2))]) / total[:, None]
-        c = c + step
-        if np.max(np.abs(step)) < 1e-5:
-            break
-    return c
-
-
-@dataclass
-class LatticeFit:
-    """The microimage lattice on the sensor: ``params = (T_s, T_t, spacing, rotation)`` (mm,
-    mm, mm, rad), their covariance, the sites used and the residuals (px)."""
-    pattern: str
-    params: np.ndarray
-    cov: np.ndarray
-    ab: np.ndarray
-    residuals_px: np.ndarray          # (N,) distance of each used centre from its fitted site
-    inliers: np.ndarray               # bool (N,)
-
-    @property
-    def sigma(self) -> np.ndarray:
-        return np.sqrt(np.diag(self.cov))
-
-
-def fit_lattice(points: np.ndarray, ab: np.ndarray, pattern: str, x0, pitch_px: float) -> LatticeFit:
-    """Least squares (soft-L1 loss) of ``lattice_points`` to ``points`` (N, 2 (s, t) mm)."""
-    from scipy.optimize import least_squares
-    points, ab = np.asarray(points, float), np.asarray(ab)
-    if len(points) < MIN_MICROIMAGES:
-        raise MicrolensCalibrationError(f"only {len(points)} usable microimages; at least {MIN_MICROIMAGES} needed")
-
-    def resid(p):
-        return (lattice_points(p, ab, pattern) - points).ravel()
-
-    r0 = resid(np.asarray(x0, float))
-    scale = max(1.4826 * float(np.median(np.abs(r0))), 1e-6)
-    sol = least_squares(resid, np.asarray(x0, float), loss="soft_l1", f_scale=2 * scale, x_scale="jac")
-    res = sol.fun.reshape(-1, 2)
-    dist = np.linalg.norm(res, axis=1)
-    spread = 1.4826 * float(np.median(np.abs(sol.fun)))
-    inliers = dist < max(6 * spread, 1e-9)
-    # covariance of the least-squares solution from the inliers (robust scale of the residuals)
-    J = sol.jac.reshape(-1, 2, 4)[inliers].reshape(-1, 4)
-    dof = max(2 * int(inliers.sum()) - 4, 1)
-    s2 = float(np.sum(res[inliers] ** 2)) / dof
-    cov = np.linalg.pinv(J.T @ J) * s2
-    return LatticeFit(pattern, sol.x, cov, ab, dist / pitch_px, inliers)
+#: a microimage whose light is at least this fraction of the brightest ones' is unvignetted
+UNVIGNETTED = 0.97
+#: ... and at least this fraction of the microimages must be, else all are fitted
+MIN_WHOLE = 0.05
 
 
 # -- the calibration -------------------------------------------------------------------------------
@@ -377,6 +227,55 @@ def calibrate_white(scene: Scene, camera_name: str, white, dark=None, target=Non
         if progress is not None:
             progress.step(msg)
 
+    frames = _white_frames(scene, camera_name, white, dark, meas)
+    step("white image read")
+    # -- 1. a rough lattice from the local maxima
+    img = np.where(frames.bad, np.median(frames.level), frames.level)
+    where = f"camera {camera_name!r}: white image {_source(white) or '<array>'}"
+    params, spacing_px = _rough_lattice_params(img, cam, where)
+    step("lattice found")
+    # -- 2. every whole microimage, to sub-pixel accuracy; 3. the lattice; 4. dead pixels
+    found = _measure_microimages(img, cam, params, frames, spacing_px, step)
+    frames.removed["dead"] = int(found.dead.sum())
+    # -- the main lens's axis from the microimages' brightness
+    axis = _axis_from_brightness(found.flux, found.centres, found.kinds, cam)
+    det_off = -np.array(axis["axis_st_mm"]) if axis["observable"] else np.array(cam.detector_offset, float)
+    step("main lens axis")
+    fit, types, target_report, distance = _types_and_distance(scene, camera_name, cam, img, frames, found, target,
+                                                              target_distance, spacing_px)
+    step("target")
+    calibrated = _calibrated_camera(cam, fit.params, det_off, distance)
+    values = _lattice_values(cam, fit, det_off, found.counts, calibrated)
+    values["main_lens_axis"] = axis
+    values["focal_length_types"] = types
+    values["target"] = target_report
+    # the weights: the white image relative to its level, 0 where a rule removed the pixel
+    weights = np.clip(frames.level, 0, 1).astype(np.float32)
+    weights[frames.bad | found.dead] = 0
+    new_scene = _with_camera(scene, calibrated)
+    step("done")
+    return WhiteCalibration(new_scene, camera_name, found.centres[found.whole][fit.inliers], weights, frames.level,
+                            values, frames.removed, _source(white), _source(frames.dark),
+                            frames.dark_arr if isinstance(frames.dark_arr, float) else None, found.left_out,
+                            found.centres[~found.whole])
+
+
+@dataclass
+class _WhiteFrames:
+    """The white image as read, its dark frame or level, and what the steps share of them."""
+    white: np.ndarray                 # the raw white frame (sensor counts, upright)
+    dark: object                      # the dark as given (or the scene's): a path, an array, a level or None
+    dark_arr: np.ndarray | float | None
+    dark_val: np.ndarray | float      # what is subtracted (0 without a dark)
+    phases: np.ndarray                # ``bayer_phases`` of the frame
+    bad: np.ndarray                   # bool: hot (dark frame) and saturated pixels
+    removed: dict                     # pixels removed per rule
+    level: np.ndarray                 # the dark-subtracted white, each Bayer colour levelled
+
+
+def _white_frames(scene: Scene, camera_name: str, white, dark, meas: Measurement) -> _WhiteFrames:
+    """Step 1 of the module doc: the white and dark frames read, the dark subtracted, each Bayer
+    colour levelled, the hot and saturated pixels marked."""
     white_arr = raw_frame(scene, camera_name, white, "white image")
     if dark is None:
         dark = meas.dark if meas.dark else meas.dark_level
@@ -395,16 +294,17 @@ def calibrate_white(scene: Scene, camera_name: str, white, dark=None, target=Non
         removed["saturated"] = int(sat.sum())
         bad |= sat
     level = levelled(white_arr - dark_val, phases)
-    step("white image read")
+    return _WhiteFrames(white_arr, dark, dark_arr, dark_val, phases, bad, removed, level)
 
-    # -- 1. a rough lattice from the local maxima
+
+def _rough_lattice_params(img: np.ndarray, cam: PlenopticCamera, where: str) -> tuple[np.ndarray, float]:
+    """The lattice's ``params`` from the local maxima of ``img`` (indexed outward from the
+    centre, refitted as the indexed region grows), and the nominal microimage spacing (px)."""
     k = magnification(cam)
     mla = cam.microlens_array
     nominal_spacing = k * mla.lattice_pitch
     spacing_px = nominal_spacing / cam.pitch
-    img = np.where(bad, np.median(level), level)
     peaks = find_peaks(img, spacing_px)
-    where = f"camera {camera_name!r}: white image {_source(white) or '<array>'}"
     rough = rough_lattice(pixels_to_st(peaks, cam), mla.pattern, nominal_spacing, math.radians(mla.rotation)) \
         if len(peaks) >= MIN_MICROIMAGES else None
     if rough is None or rough[2] < MIN_ORDER or rough[3] < MIN_ON_LATTICE:
@@ -428,9 +328,31 @@ def calibrate_white(scene: Scene, camera_name: str, white, dark=None, target=Non
             raise MicrolensCalibrationError(f"{where}: no microimage lattice visible (the bright spots do not lie on a "
                                             f"{mla.pattern} lattice)")
         params = fit_lattice(peaks_st[near][ok], ab[ok], mla.pattern, params, cam.pitch).params
-    step("lattice found")
+    return params, spacing_px
 
-    # -- 2. every whole microimage, to sub-pixel accuracy; 3. the lattice; 4. dead pixels
+
+@dataclass
+class _Microimages:
+    """The microimages measured on the fitted lattice, and the lattice fitted to them."""
+    fit: LatticeFit                   # fitted to the unvignetted ones (``whole``)
+    dead: np.ndarray                  # bool: dead pixels found from the lattice's white prediction
+    centres: np.ndarray               # (N, 2) sub-pixel (row, col) of every measured microimage
+    kinds: np.ndarray                 # their sites' index types (``site_type``)
+    flux: np.ndarray                  # their light (``microimage_flux``)
+    whole: np.ndarray                 # bool: unvignetted (the fit's microimages)
+    left_out: np.ndarray              # (n, 2) sites left out for touching a marked pixel
+    counts: dict                      # the report's ``microimages``
+
+
+def _measure_microimages(img: np.ndarray, cam: PlenopticCamera, params, frames: _WhiteFrames, spacing_px: float,
+                         step) -> _Microimages:
+    """Steps 3 and 4 of the module doc, twice: every whole microimage's centre to sub-pixel
+    accuracy, the lattice fitted to the unvignetted ones, and the dead pixels its white
+    prediction finds (their microimages are left out the second time)."""
+    from scipy import ndimage
+    mla = cam.microlens_array
+    bad = frames.bad
+    det_off = np.array(cam.detector_offset, float)
     rows, cols = cam.image_shape
     r_mi = microimage_radius(cam) / cam.pitch
     half = np.array([rows, cols]) * cam.pitch / 2
@@ -447,7 +369,6 @@ def calibrate_white(scene: Scene, camera_name: str, white, dark=None, target=Non
                     & (guess[:, 1] < cols - 0.5))
         sites, g = all_ab[inside], guess[inside]
         marked = bad | dead
-        from scipy import ndimage
         near_bad = ndimage.binary_dilation(marked, iterations=max(1, int(math.ceil(0.5 * spacing_px)))) \
             if marked.any() else marked
         touched = near_bad[np.round(g[:, 0]).astype(int), np.round(g[:, 1]).astype(int)]
@@ -468,51 +389,39 @@ def calibrate_white(scene: Scene, camera_name: str, white, dark=None, target=Non
         params = fit.params
         # the neighbouring microimages of the lattice fitted so far predict each pixel's white
         trial = _calibrated_camera(cam, params, det_off, mla.distance_from_lens)
-        dead = dead_pixels(*white_prediction(white_arr - dark_val, trial, phases)) & ~bad
+        dead = dead_pixels(*white_prediction(frames.white - frames.dark_val, trial, frames.phases)) & ~bad
         step("microimages measured")
     assert fit is not None
-    removed["dead"] = int(dead.sum())
     counts = {"sites_on_sensor": int(onsensor.sum()), "cut_by_sensor_edge": int(onsensor.sum() - inside.sum()),
               "touching_marked_pixels": int(touched.sum()), "not_found": int(moved.sum()),
               "outliers": int((~fit.inliers).sum()), "used": int(fit.inliers.sum())}
-
     counts["vignetted"] = int((~whole).sum())
-    # -- the main lens's axis from the microimages' brightness
-    axis = _axis_from_brightness(flux, use_rc, kinds, cam)
-    if axis["observable"]:
-        det_off = -np.array(axis["axis_st_mm"])
-    step("main lens axis")
+    return _Microimages(fit, dead, use_rc, kinds, flux, whole, g[touched], counts)
 
-    # -- which sites carry which focal length: the microimages' sizes in the white image
+
+def _types_and_distance(scene: Scene, camera_name: str, cam: PlenopticCamera, img: np.ndarray, frames: _WhiteFrames,
+                        found: _Microimages, target, target_distance, spacing_px: float):
+    """(the fit with its types right, the types' report, the target's report, the main
+    lens–array distance): the types from the white image's microimage sizes; with a target
+    image, the distance, and the types where the sizes cannot tell."""
+    mla = cam.microlens_array
+    fit = found.fit
     n_types = len(mla.focal_lengths)
-    types = _types_from_white(img, use_rc[whole][fit.inliers], fit.ab[fit.inliers], cam, spacing_px, fit.params[3])
+    types = types_from_white(img, found.centres[found.whole][fit.inliers], fit.ab[fit.inliers], cam, spacing_px,
+                             fit.params[3])
     if types["decided"] and types["shift"]:
-        fit = _shift_types(fit, types["shift"], mla.pattern, n_types)
-    # -- the distance and pitch (and with a target, the types where the sizes cannot tell)
+        fit = shift_types(fit, types["shift"], mla.pattern, n_types)
     distance = mla.distance_from_lens
     target_report = None
     if target is not None:
         target_arr = raw_frame(scene, camera_name, target, "target image")
-        target_report = _target_calibration(cam, fit, target_arr - dark_val, white_arr - dark_val,
-                                            float(target_distance), bad | dead, spacing_px)
+        target_report = distance_from_target(cam, fit, target_arr - frames.dark_val, frames.white - frames.dark_val,
+                                             float(target_distance), frames.bad | found.dead, spacing_px)
         distance = target_report["distance_from_lens"]
         if not types["decided"] and target_report["type_shift"]:
-            fit = _shift_types(fit, target_report["type_shift"], mla.pattern, n_types)
+            fit = shift_types(fit, target_report["type_shift"], mla.pattern, n_types)
             types.update(shift=target_report["type_shift"], source="target sharpness")
-    step("target")
-    calibrated = _calibrated_camera(cam, fit.params, det_off, distance)
-    values = _lattice_values(cam, fit, det_off, counts, calibrated)
-    values["main_lens_axis"] = axis
-    values["focal_length_types"] = types
-    values["target"] = target_report
-    # the weights: the white image relative to its level, 0 where a rule removed the pixel
-    weights = np.clip(level, 0, 1).astype(np.float32)
-    weights[bad | dead] = 0
-    new_scene = _with_camera(scene, calibrated)
-    step("done")
-    return WhiteCalibration(new_scene, camera_name, use_rc[whole][fit.inliers], weights, level, values, removed,
-                            _source(white), _source(dark), dark_arr if isinstance(dark_arr, float) else None,
-                            g[touched], use_rc[~whole])
+    return fit, types, target_report, distance
 
 
 def _calibrated_camera(cam: PlenopticCamera, params, det_off, distance: float) -> PlenopticCamera:
@@ -538,22 +447,6 @@ def _with_camera(scene: Scene, cam: PlenopticCamera) -> Scene:
         if c["name"] == cam.name:
             d["camera"][i] = schema.camera_dict(cam, scene.measurements.get(cam.name))
     return Scene.from_dict(d, base_dir=scene.base_dir)
-
-
-#: a microimage whose light is at least this fraction of the brightest ones' is unvignetted
-UNVIGNETTED = 0.97
-#: ... and at least this fraction of the microimages must be, else all are fitted
-MIN_WHOLE = 0.05
-
-
-def microimage_flux(img: np.ndarray, centres_rc: np.ndarray, spacing_px: float) -> np.ndarray:
-    """Each microimage's light: the mean of ``img`` about its centre weighted by a Gaussian of
-    0.35 spacings (a smooth window: a hard-edged one would count more or fewer pixels as the
-    centre moves between them)."""
-    r, q = windows(img.shape, centres_rc, int(math.ceil(0.9 * spacing_px)))
-    dist2 = (r - centres_rc[:, 0, None, None]) ** 2 + (q - centres_rc[:, 1, None, None]) ** 2
-    g = np.exp(-dist2 / (2 * (0.35 * spacing_px) ** 2))
-    return (img[r, q] * g).sum(axis=(1, 2)) / g.sum(axis=(1, 2))
 
 
 def _axis_from_brightness(flux: np.ndarray, centres_rc: np.ndarray, kinds: np.ndarray, cam) -> dict:
@@ -630,243 +523,10 @@ def _lattice_values(cam, fit: LatticeFit, det_off, counts, calibrated=None) -> d
     return out
 
 
-# -- the target image: distance and focal-length types -------------------------------------------
-
-#: the ratio of a point's shift between neighbouring microimages to their lenslets' spacing is
-#: searched this far either side of its nominal value, in this many steps
-TARGET_SEARCH, TARGET_STEPS = 0.3, 41
-#: a microimage's core, where its white image is bright enough to divide by (a fraction of the spacing)
-CORE = 0.3
-
-
-def _neighbour_pairs(ab: np.ndarray, pattern: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(i, j, n): index pairs of neighbouring sites in ``ab`` (each pair once) and their index step."""
-    steps = [(1, 0), (0, 1), (-1, 1)] if pattern == "hex" else [(1, 0), (0, 1)]
-    where = {tuple(v): i for i, v in enumerate(ab.tolist())}
-    I, J, N = [], [], []
-    for i, (a, b) in enumerate(ab.tolist()):
-        for da, db in steps:
-            j = where.get((a + da, b + db))
-            if j is not None:
-                I.append(i)
-                J.append(j)
-                N.append((da, db))
-    return np.array(I, int), np.array(J, int), np.array(N, float).reshape(-1, 2)
-
-
-def _target_calibration(cam, fit: LatticeFit, target: np.ndarray, white: np.ndarray, z: float,
-                        bad: np.ndarray, spacing_px: float) -> dict:
-    """Main lens–array distance and the focal-length types from the image of a textured plane
-    ``z`` mm in front of the main lens (module doc); ``white``: the dark-subtracted white image."""
-    mla = cam.microlens_array
-    f, dd = cam.focal_length, mla.distance_to_detector
-    v = f * z / (z - f)                               # the plane's image behind the main lens
-    sp, th = fit.params[2], fit.params[3]
-    use = fit.inliers
-    ab = fit.ab[use]
-    centres = st_to_pixels(lattice_points(fit.params, ab, fit.pattern), cam)
-    lit = white > 0.3 * float(np.percentile(white, 95))
-    q = np.where(lit & ~bad, target / np.where(lit, white, 1.0), np.nan)
-    # the core pixels of every microimage, as offsets from its centre's pixel
-    h = int(math.ceil(CORE * spacing_px))
-    dr, dc = (x.ravel() for x in np.mgrid[-h:h + 1, -h:h + 1])
-    base = np.round(centres).astype(int)
-    pr, pc = base[:, 0, None] + dr[None], base[:, 1, None] + dc[None]
-    rows, cols = q.shape
-    on = (pr >= 0) & (pr < rows) & (pc >= 0) & (pc < cols)
-    pr, pc = np.clip(pr, 0, rows - 1), np.clip(pc, 0, cols - 1)
-    core = on & (((pr - centres[:, 0, None]) ** 2 + (pc - centres[:, 1, None]) ** 2) <= (CORE * spacing_px) ** 2)
-    I, J, N = _neighbour_pairs(ab, fit.pattern)
-    if len(I) < MIN_MICROIMAGES:
-        raise MicrolensCalibrationError(f"camera {cam.name!r}: target image: too few neighbouring microimages "
-                                        f"({len(I)} pairs) to compare")
-    step_st = sp * (_rot(th) @ lattice_basis(fit.pattern) @ N.T).T          # microimage spacing, (s, t) mm
-    step_px = np.column_stack([step_st[:, 1], -step_st[:, 0]]) / cam.pitch    # as (row, col)
-    # each pair is compared on a pixel grid about the midpoint of its two centres, both sides
-    # interpolated alike (half the shift each way), so interpolation blurs both the same
-    mid = (centres[I] + centres[J]) / 2
-    u = np.column_stack([dr, dc]).astype(float)
-    radius2 = (CORE * spacing_px) ** 2
-    from scipy import ndimage
-    valid = np.isfinite(q)
-    # cubic-spline interpolation (bilinear blurs by how far between pixels a point falls, which
-    # differs between the two sides of a pair and pulls the shift); unlit pixels are invalid
-    coeffs = ndimage.spline_filter(np.where(valid, q, float(np.nanmedian(q))), order=3)
-    invalid = ndimage.binary_dilation(~valid)
-
-    def sample(p):
-        vals = ndimage.map_coordinates(coeffs, [p[..., 0].ravel(), p[..., 1].ravel()], order=3,
-                                       prefilter=False, mode="nearest").reshape(p.shape[:-1])
-        r = np.clip(np.round(p[..., 0]).astype(int), 0, q.shape[0] - 1)
-        c = np.clip(np.round(p[..., 1]).astype(int), 0, q.shape[1] - 1)
-        return np.where(invalid[r, c], np.nan, vals)
-
-    def cost(ratio: float, sel=slice(None)) -> float:
-        # a point seen at P in microimage i is seen at P + ratio · (lenslet spacing) in microimage j
-        shift = ratio * step_px[sel] / magnification(cam)
-        pi = mid[sel, None, :] + u[None] - shift[:, None, :] / 2
-        pj = mid[sel, None, :] + u[None] + shift[:, None, :] / 2
-        ok = ((((pi - centres[I[sel], None, :]) ** 2).sum(-1) <= radius2)
-              & (((pj - centres[J[sel], None, :]) ** 2).sum(-1) <= radius2))
-        vi, vj = sample(pi), sample(pj)
-        ok &= np.isfinite(vi) & np.isfinite(vj)
-        if ok.sum() < 50:
-            return np.inf
-        return float(np.mean((vi - vj)[ok] ** 2) / np.var(np.concatenate([vi[ok], vj[ok]])))
-
-    a_nom = v - mla.distance_from_lens
-    r_nom = 1 - dd / a_nom
-    ratios = r_nom + np.linspace(-TARGET_SEARCH, TARGET_SEARCH, TARGET_STEPS)
-    costs = np.array([cost(r, slice(None, None, 4)) for r in ratios])       # coarse: a quarter of the pairs
-    best = int(np.nanargmin(costs))
-    if not np.isfinite(costs[best]) or best in (0, len(ratios) - 1) or costs[best] > 0.8 * float(np.median(costs)):
-        raise MicrolensCalibrationError(
-            f"camera {cam.name!r}: target image: neighbouring microimages do not agree at any shift (best "
-            f"{costs[best]:.3g} of the median {float(np.median(costs)):.3g}): check that it shows a textured plane "
-            f"{z:g} mm in front of the lens, in the microimages' depth of field")
-    fine = ratios[best] + np.linspace(-1.5, 1.5, 13) * (ratios[1] - ratios[0])
-
-    def refined(sel) -> tuple[float, float]:
-        """(ratio, its cost): a parabola through a finer scan about the minimum, over pairs ``sel``."""
-        fcost = np.array([cost(r, sel) for r in fine])
-        m = int(np.argmin(fcost))
-        near = slice(max(m - 4, 0), min(m + 5, len(fine)))
-        c2, c1, _ = np.polyfit(fine[near], fcost[near], 2)
-        return (float(-c1 / (2 * c2)) if c2 > 0 else float(fine[m])), float(fcost[m])
-
-    ratio, best_cost = refined(slice(None))
-    # the two halves of the pairs apart give the ratio's standard error (half their difference)
-    halves = [refined(slice(h, None, 2))[0] for h in (0, 1)]
-    ratio_se = abs(halves[0] - halves[1]) / 2
-    # the shift was in lenslet spacings σ/k at the nominal k; at the distance found k is a little other
-    a = dd / (1 - ratio)
-    k_new = (v - a + dd) / (v - a)
-    ratio *= k_new / magnification(cam)
-    a = dd / (1 - ratio)
-    distance = v - a
-    distance_se = dd / (1 - ratio) ** 2 * ratio_se                        # |dD/dratio| × its error
-    sharp = _type_sharpness(q, core, pr, pc, ab, fit.pattern, len(mla.focal_lengths))
-    blur = [abs(1 - dd * (1 / fl + 1 / a)) for fl in mla.focal_lengths]
-    shift, agree = _best_type_shift(-sharp, blur)
-    return {"target_distance_mm": z, "image_distance_mm": float(v), "disparity_ratio": ratio,
-            "distance_from_lens": float(distance), "distance_sigma_mm": float(distance_se),
-            "intermediate_image_behind_array_mm": float(a),
-            "nominal_distance_from_lens": mla.distance_from_lens,
-            "sharpness_by_index_type": [float(x) for x in sharp], "predicted_blur_by_focal_length": blur,
-            "type_shift": shift, "types_ranked_as_predicted": agree,
-            "cost_min": best_cost, "cost_median": float(np.median(costs))}
-
-
-def _type_sharpness(q, core, pr, pc, ab, pattern: str, n: int) -> np.ndarray:
-    """Mean sharpness (squared Laplacian over variance, in each microimage's core) by the
-    sites' index type ``site_type``."""
-    from scipy import ndimage
-    filled = np.where(np.isfinite(q), q, np.nanmedian(q))
-    lap = ndimage.laplace(ndimage.gaussian_filter(filled, 0.5))
-    L = np.where(core, lap[pr, pc], np.nan)
-    V = np.where(core, filled[pr, pc], np.nan)
-    per = np.nanmean(L ** 2, axis=1) / np.maximum(np.nanvar(V, axis=1), 1e-30)
-    types = site_type(pattern, ab, n)
-    return np.array([float(np.nanmedian(per[types == t])) if (types == t).any() else np.nan for t in range(n)])
-
-
-def _best_type_shift(measured, predicted) -> tuple[int | None, bool]:
-    """The cyclic shift ``c`` (index type ``t`` is focal length ``(t + c) mod n``) for which the
-    ``predicted`` values by focal length rank the index types as their ``measured`` values do
-    (and whether the ranks agree exactly); None for one focal length."""
-    n = len(predicted)
-    if n < 2:
-        return None, True
-    order = np.argsort(np.argsort(np.asarray(measured)))
-    best, score = 0, None
-    for c in range(n):
-        pred = np.argsort(np.argsort([predicted[(t + c) % n] for t in range(n)]))
-        d = float(np.sum((order - pred) ** 2))
-        if score is None or d < score:
-            best, score = c, d
-    return best, score == 0
-
-
-def type_sizes(img: np.ndarray, centres_rc: np.ndarray, ab: np.ndarray, pattern: str, n: int,
-               spacing_px: float, rotation: float) -> tuple[np.ndarray, np.ndarray]:
-    """The white image's microimages' rim brightness by index type (median, and its standard
-    error): a lenslet of focal length ``f`` images its disk ``r |1 + D_μd/D_μm - D_μd/f|`` wide,
-    so the types' microimages reach out differently.  Measured as the mean at 0.38–0.56
-    spacings from the centre, in the directions between neighbours (where no neighbour's light
-    reaches), over the mean within 0.25 spacings."""
-    r, q = windows(img.shape, centres_rc, int(math.ceil(0.6 * spacing_px)))
-    yr, yc = r - centres_rc[:, 0, None, None], q - centres_rc[:, 1, None, None]
-    dist = np.hypot(yr, yc) / spacing_px
-    period = math.pi / 3 if pattern == "hex" else math.pi / 2
-    phi = np.mod(np.arctan2(yr, -yc) - rotation, period)            # (s, t) = (-col, row) directions
-    gap = np.abs(phi - period / 2) < 0.2 * period
-    rim = gap & (dist >= 0.38) & (dist <= 0.56)
-    core = dist <= 0.25
-    v = img[r, q]
-    ratio = (v * rim).sum(axis=(1, 2)) / np.maximum(rim.sum(axis=(1, 2)), 1)
-    ratio = ratio / np.maximum((v * core).sum(axis=(1, 2)) / np.maximum(core.sum(axis=(1, 2)), 1), 1e-30)
-    types = site_type(pattern, ab, n)
-    med = np.array([float(np.median(ratio[types == t])) if (types == t).any() else np.nan for t in range(n)])
-    # standard error of each median (1.2533 σ/√N for a normal spread, σ from the MAD)
-    se = np.array([1.2533 * 1.4826 * float(np.median(np.abs(ratio[types == t] - med[t])))
-                   / math.sqrt(max(int((types == t).sum()), 1)) for t in range(n)])
-    return med, se
-
-
-#: the focal-length types are told apart by their microimages' sizes when their predicted
-#: radii differ by at least this fraction
-MIN_SIZE_CONTRAST = 0.02
-SIZE_SIGMAS = 5.0
-
-
-def _types_from_white(img, centres_rc, ab, cam, spacing_px, rotation) -> dict:
-    """The cyclic type shift from the white image's microimage sizes (``type_sizes``) against
-    each focal length's predicted microimage radius."""
-    mla = cam.microlens_array
-    dm, dd = mla.distance_from_lens, mla.distance_to_detector
-    n = len(mla.focal_lengths)
-    radius = [mla.radius * abs(1 + dd / dm - dd / f) + cam.lens_radius * dd / dm for f in mla.focal_lengths]
-    out: dict = {"predicted_radius_mm_by_focal_length": radius, "shift": 0, "decided": False,
-                 "source": "white image sizes"}
-    if n < 2:
-        out.update(decided=True, note="one focal length")
-        return out
-    sizes, se = type_sizes(img, centres_rc, ab, mla.pattern, n, spacing_px, rotation)
-    gaps = np.diff(np.sort(radius)) / np.mean(radius)
-    order = np.argsort(sizes)
-    # the measured sizes must be told apart: consecutive ones SIZE_SIGMAS standard errors apart
-    apart = bool(np.all(np.diff(sizes[order]) > SIZE_SIGMAS * np.hypot(se[order][1:], se[order][:-1])))
-    shift, agree = _best_type_shift(sizes, radius)
-    out.update(rim_brightness_by_index_type=[float(v) for v in sizes], rim_brightness_se=[float(v) for v in se],
-               sizes_distinct=apart, ranked_as_predicted=bool(agree))
-    if shift is not None and gaps.min() >= MIN_SIZE_CONTRAST and apart and agree:
-        out.update(shift=int(shift), decided=True)
-    else:
-        out["note"] = "the types' microimages are too alike in size; a target image decides"
-    return out
-
-
-def _shift_types(fit: LatticeFit, shift: int, pattern: str, n: int) -> LatticeFit:
-    """``fit`` with its index origin moved by the smallest lattice step ``m`` that makes index
-    type ``t`` the focal length ``(t + shift) mod n`` (``site_type`` of the new indices)."""
-    from dataclasses import replace
-    if shift % n == 0:
-        return fit
-    ts, tt, sp, th = fit.params
-    cands = [(ma, mb) for ma in range(-n, n + 1) for mb in range(-n, n + 1)
-             if ((ma - mb) if pattern == "hex" else (ma + mb)) % n == (-shift) % n]
-    step = lambda m: sp * (_rot(th) @ lattice_basis(pattern) @ np.asarray(m, float))      # noqa: E731
-    m = min(cands, key=lambda m: float(np.linalg.norm(step(m))))        # the smallest move
-    params = fit.params.copy()
-    params[:2] += step(m)
-    return replace(fit, params=params, ab=fit.ab - np.asarray(m))
-
-
 # -- writing --------------------------------------------------------------------------------------
 
 def white_family(out: Path, scene: Scene) -> set[str]:
-    """Every file a ``calibrate`` set written to ``out`` may hold (``calibration.scene_family``)."""
-    from .poses import scene_family
+    """Every file a ``calibrate`` set written to ``out`` may hold (``output_files.scene_family``)."""
     names = [c.name for c in scene.cameras]
     return scene_family(Path(out), ["report.json"] + [f"{n}_weights.exr" for n in names]
                         + [f"{n}_white.png" for n in names])
@@ -874,10 +534,9 @@ def white_family(out: Path, scene: Scene) -> set[str]:
 
 def write_white_calibration(cal: WhiteCalibration, scene_path, out, outset=None) -> dict:
     """``WhiteCalibration.write``: the files staged in ``outset`` (an opened
-    ``calibration.open_calibration_output``; default: opened here) and committed as one set."""
+    ``output_files.open_calibration_output``; default: opened here) and committed as one set."""
     from ..files.io import write_image, write_json
     from ..scene.scene import dumps_toml
-    from .poses import _rebased, _write_png, check_output_scene, open_calibration_output, report_folder
     out, scene_path = check_output_scene(out, scene_path, MicrolensCalibrationError), Path(scene_path)
     if outset is None:
         with open_calibration_output(out, white_family(out, cal.scene), MicrolensCalibrationError) as own:
@@ -885,7 +544,7 @@ def write_white_calibration(cal: WhiteCalibration, scene_path, out, outset=None)
     folder = report_folder(out)
     names = {"weights": f"{cal.camera}_weights.exr", "report": "report.json", "picture": f"{cal.camera}_white.png"}
     written = {"scene": out} | {k: folder / v for k, v in names.items()}
-    d = _rebased(cal.scene.to_dict(), cal.scene.base_dir, out.parent)
+    d = rebased(cal.scene.to_dict(), cal.scene.base_dir, out.parent)
     for c in d["camera"]:
         if c["name"] == cal.camera:
             m = c.setdefault("measurement", {})
@@ -909,7 +568,7 @@ def write_white_calibration(cal: WhiteCalibration, scene_path, out, outset=None)
     outset.write(rel + names["weights"], lambda p: write_image(p, cal.weights))
     outset.write(rel + names["report"], lambda p: write_json(p, json.loads(json.dumps(report, default=float))))
     picture = cal.picture()[:, :, ::-1]
-    outset.write(rel + names["picture"], lambda p: _write_png(p, picture))
+    outset.write(rel + names["picture"], lambda p: write_png(p, picture))
     outset.write(out.name, lambda p: p.write_text(text))
     outset.commit()
     return written

@@ -26,7 +26,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ..model.cameras import Camera
-from .poses import angle_between, perturbed_pose, viewing_direction
+from .pose_geometry import angle_between, perturbed_pose, viewing_direction
 
 if TYPE_CHECKING:
     from ..scene.scene import Scene
@@ -110,28 +110,15 @@ def refine_poses(scene, images: dict, cameras=None, outer: int = 4, fista_iterat
     numbers, in prior units (0.01° and 0.002 mm by default: small against the curvature of
     the misfit, large against the float32 model's rounding); ``progress(k, misfit)`` after
     each round."""
-    from scipy.optimize import least_squares
-
-    from ..model.system import SystemModel
-    from ..scene.scene import Scene
     from ..solver import reconstruct
     t0 = time.perf_counter()
     ref = scene.reconstruction.reference_camera or scene.cameras[0].name
-    names = list(cameras) if cameras else [c.name for c in scene.cameras if c.name != ref]
-    for n in names:
-        scene.camera(n)
-        if n == ref:
-            raise ValueError(f"camera {n!r} is the reference camera: it is never moved (it fixes the frame)")
+    names = _refined_names(scene, cameras, ref)
     settings = dataclasses.replace(scene.reconstruction, iterations=fista_iterations)
     nominal = {n: scene.camera(n) for n in names}
     v = {n: np.zeros(6) for n in names}
     current = scene
     evaluations = 0
-
-    def with_cams(cams: dict):
-        new = [cams.get(c.name, c) for c in scene.cameras]
-        return Scene(scene.volume, new, scene.phantom, scene.reconstruction, dict(scene.measurements), scene.source,
-                     scene.base_dir)
 
     def solve(sc):
         return reconstruct(sc, images, settings=settings, backend=backend, device=device).volume
@@ -141,43 +128,10 @@ def refine_poses(scene, images: dict, cameras=None, outer: int = 4, fista_iterat
     history = [before]
     for _ in range(outer):
         for n in names:
-            y = images[n]
-
-            def residuals(p, n=n, y=y, x=x):
-                nonlocal evaluations
-                evaluations += 1
-                trial = _moved(nominal[n], p, prior_deg, prior_mm)
-                A = SystemModel(search_model(trial) if light else trial, scene.volume, backend=backend, device=device,
-                                check_memory=False)
-                r, y2 = _residual(A.forward(x.astype(A.dtype)), y)
-                return np.concatenate([r / np.sqrt(y2), PRIOR_WEIGHT * p])
-
-            last: dict = {}
-
-            def cached(p, residuals=residuals, last=last):
-                key = np.asarray(p, float).tobytes()
-                if key not in last:
-                    last.clear()
-                    last[key] = residuals(p)
-                return last[key]
-
-            def jacobian(p, cached=cached, residuals=residuals):
-                # forward differences of a fixed step: scipy's relative steps fall back to ~1e-8 at
-                # zero, where the float32 model's rounding, not the pose, sets the difference
-                r0 = cached(p)
-                cols = []
-                for i in range(len(p)):
-                    e = np.array(p, float)
-                    e[i] += step
-                    cols.append((residuals(e) - r0) / step)
-                return np.column_stack(cols)
-
-            # x_scale: the first trial steps are 0.3 prior units (0.15°), the size of what is sought
-            fit = least_squares(cached, v[n], jac=jacobian, method="trf", x_scale=0.3,
-                                max_nfev=max(2, evaluations_per_camera // (7 * max(1, outer)) + 1), xtol=1e-4,
-                                ftol=1e-6)
-            v[n] = fit.x
-        current = with_cams({n: _moved(nominal[n], v[n], prior_deg, prior_mm) for n in names})
+            fit = _PoseFit(scene.volume, nominal[n], images[n], x, prior_deg, prior_mm, backend, device, light, step)
+            v[n] = fit.solve(v[n], max_nfev=max(2, evaluations_per_camera // (7 * max(1, outer)) + 1))
+            evaluations += fit.evaluations
+        current = _with_cameras(scene, {n: _moved(nominal[n], v[n], prior_deg, prior_mm) for n in names})
         x = solve(current)
         history.append(misfit(current, images, x, backend, device)[0])
         if progress is not None:
@@ -190,6 +144,74 @@ def refine_poses(scene, images: dict, cameras=None, outer: int = 4, fista_iterat
     return Refinement(current, deltas, before, after,
                       {n: {"before": per_before[n], "after": per_after[n]} for n in per_before}, history, ref,
                       time.perf_counter() - t0, evaluations)
+
+
+def _refined_names(scene, cameras, ref: str) -> list[str]:
+    """The cameras to refine (default: every camera but the reference ``ref``), each a camera of
+    ``scene`` and none the reference."""
+    names = list(cameras) if cameras else [c.name for c in scene.cameras if c.name != ref]
+    for n in names:
+        scene.camera(n)
+        if n == ref:
+            raise ValueError(f"camera {n!r} is the reference camera: it is never moved (it fixes the frame)")
+    return names
+
+
+def _with_cameras(scene, cams: dict):
+    """``scene`` with the cameras of ``cams`` (name -> camera) in place of its own."""
+    from ..scene.scene import Scene
+    new = [cams.get(c.name, c) for c in scene.cameras]
+    return Scene(scene.volume, new, scene.phantom, scene.reconstruction, dict(scene.measurements), scene.source,
+                 scene.base_dir)
+
+
+class _PoseFit:
+    """One camera's six pose numbers fitted to its image ``y`` with the volume ``x`` held: the
+    residuals (the data's relative misfit, then the prior) at a trial pose, their Jacobian by
+    forward differences of a fixed ``step``, and the least-squares fit of them."""
+
+    def __init__(self, grid, nominal: Camera, y, x, prior_deg: float, prior_mm: float, backend: str, device,
+                 light: bool, step: float):
+        self.grid, self.nominal, self.y, self.x = grid, nominal, y, x
+        self.prior_deg, self.prior_mm = prior_deg, prior_mm
+        self.backend, self.device, self.light, self.step = backend, device, light, step
+        self.evaluations = 0                            # models built
+        self.last: dict = {}
+
+    def residuals(self, p):
+        from ..model.system import SystemModel
+        self.evaluations += 1
+        trial = _moved(self.nominal, p, self.prior_deg, self.prior_mm)
+        A = SystemModel(search_model(trial) if self.light else trial, self.grid, backend=self.backend,
+                        device=self.device, check_memory=False)
+        r, y2 = _residual(A.forward(self.x.astype(A.dtype)), self.y)
+        return np.concatenate([r / np.sqrt(y2), PRIOR_WEIGHT * p])
+
+    def cached(self, p):
+        """``residuals`` of the last ``p`` asked again (scipy asks for the point its Jacobian is at)."""
+        key = np.asarray(p, float).tobytes()
+        if key not in self.last:
+            self.last.clear()
+            self.last[key] = self.residuals(p)
+        return self.last[key]
+
+    def jacobian(self, p):
+        # forward differences of a fixed step: scipy's relative steps fall back to ~1e-8 at
+        # zero, where the float32 model's rounding, not the pose, sets the difference
+        r0 = self.cached(p)
+        cols = []
+        for i in range(len(p)):
+            e = np.array(p, float)
+            e[i] += self.step
+            cols.append((self.residuals(e) - r0) / self.step)
+        return np.column_stack(cols)
+
+    def solve(self, v0, max_nfev: int) -> np.ndarray:
+        from scipy.optimize import least_squares
+        # x_scale: the first trial steps are 0.3 prior units (0.15°), the size of what is sought
+        fit = least_squares(self.cached, v0, jac=self.jacobian, method="trf", x_scale=0.3, max_nfev=max_nfev,
+                            xtol=1e-4, ftol=1e-6)
+        return fit.x
 
 
 def refine_from_images(scene, folder, **kw) -> Refinement:

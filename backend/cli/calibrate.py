@@ -67,20 +67,16 @@ def add_parser(sub) -> None:
 
 
 def _file(flag: str, path, what: str) -> None:
-    from ..calibration.microlens import MicrolensCalibrationError
+    from ..calibration.lattice import MicrolensCalibrationError
     if path is not None and not Path(path).is_file():
         state = "is a folder" if Path(path).is_dir() else "does not exist"
         raise MicrolensCalibrationError(f"{flag} {str(path)!r} {state}; give {what}")
 
 
 def cmd_calibrate(args) -> int:
-    from ..calibration.microlens import (
-        MicrolensCalibrationError,
-        calibrate_white,
-        check_white_arguments,
-        white_family,
-    )
-    from ..calibration.poses import check_output_scene, open_calibration_output
+    from ..calibration.lattice import MicrolensCalibrationError
+    from ..calibration.microlens import calibrate_white, check_white_arguments, white_family
+    from ..calibration.output_files import check_output_scene, open_calibration_output
     from ..progress import Progress
     from ..scene.scene import Scene
     # every argument checked, and the output folder locked and probed, before an image is read

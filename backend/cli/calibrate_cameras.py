@@ -57,7 +57,7 @@ def add_parser(sub) -> None:
 
 
 def _folder(flag: str, path: Path | None, what: str) -> None:
-    from ..calibration.poses import CalibrationError
+    from ..calibration.pose_geometry import CalibrationError
     if path is not None and not path.is_dir():
         state = "is a file" if path.exists() else "does not exist"
         raise CalibrationError(f"{flag} {str(path)!r} {state}; give the folder of {what}")
@@ -66,34 +66,34 @@ def _folder(flag: str, path: Path | None, what: str) -> None:
 def cmd_calibrate(args) -> int:
     import sys
 
-    from ..calibration import poses as calibration
+    from ..calibration.output_files import check_output_scene, open_calibration_output
+    from ..calibration.plausibility import check_target_in_view
+    from ..calibration.pose_geometry import CalibrationError
+    from ..calibration.poses import calibrate_cameras, calibration_family, write_calibration
     from ..calibration.target import load_target
     from ..scene.scene import Scene
     # every argument checked, and the output folder locked and probed, before an image is read
     scene = Scene.load(args.scene)
     target = load_target(args.target)
     if args.undistort is not None and not args.intrinsics:
-        raise calibration.CalibrationError("--undistort needs --intrinsics (the distortion is found from the "
-                                           "target's poses)")
+        raise CalibrationError("--undistort needs --intrinsics (the distortion is found from the target's poses)")
     if args.cameras:
         for n in args.cameras:
             scene.camera(n)                               # an unknown name: one line listing the cameras
     _folder("--images", args.images, "<camera>.png|tif|exr images of the target")
     _folder("--undistort", args.undistort, "images to undistort")
     _folder("--refine-from-flame", args.refine_from_flame, "flame images")
-    out = calibration.check_output_scene(args.out, args.scene)
-    calibration.check_target_in_view(scene, target, args.cameras or scene.camera_names)
-    with calibration.open_calibration_output(out, calibration.calibration_family(out, scene)) as outset:
-        cal = calibration.calibrate_cameras(scene, args.images, target, args.cameras, args.intrinsics, args.backend,
-                                            args.device)
+    out = check_output_scene(args.out, args.scene)
+    check_target_in_view(scene, target, args.cameras or scene.camera_names)
+    with open_calibration_output(out, calibration_family(out, scene)) as outset:
+        cal = calibrate_cameras(scene, args.images, target, args.cameras, args.intrinsics, args.backend, args.device)
         refined = None
         if args.refine_from_flame is not None:
             from ..calibration.refine import refine_from_images
             refined = refine_from_images(cal.scene, args.refine_from_flame, backend=args.backend, device=args.device)
             cal.scene = refined.scene
-        written = calibration.write_calibration(cal, args.scene, out, args.undistort,
-                                                extra={"refinement": refined.report()} if refined else None,
-                                                outset=outset)
+        written = write_calibration(cal, args.scene, out, args.undistort,
+                                    extra={"refinement": refined.report()} if refined else None, outset=outset)
     for name, c in cal.cameras.items():
         print(camera_line(name, c))
     for name, why in cal.skipped.items():

@@ -10,7 +10,7 @@ import copy
 import numpy as np
 import target_render
 
-from flame_tomography.backend.calibration.poses import perturbed_pose
+from flame_tomography.backend.calibration.pose_geometry import perturbed_pose
 from flame_tomography.backend.files.io import write_image
 from flame_tomography.backend.scene.scene import Scene, dumps_toml
 

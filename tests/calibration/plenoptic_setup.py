@@ -11,7 +11,7 @@ import copy
 
 import numpy as np
 
-from flame_tomography.backend.calibration.poses import perturbed_pose
+from flame_tomography.backend.calibration.pose_geometry import perturbed_pose
 from flame_tomography.backend.scene.scene import Scene
 from flame_tomography.experiments import recorded
 from flame_tomography.oracles import mc_tracer

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from calib_setup import BOARD, nominal_dict, render_all, target_table, true_dict, write_target
 
-from flame_tomography.backend.calibration.poses import angle_between, viewing_direction
+from flame_tomography.backend.calibration.pose_geometry import angle_between, viewing_direction
 from flame_tomography.backend.calibration.target import TargetError, parse_target
 from flame_tomography.backend.cli.main import main
 from flame_tomography.backend.files.io import write_image
@@ -151,7 +151,7 @@ def _charuco(lab, board: dict, folder: str):
     table = target_table(board, kind="charuco", dictionary="DICT_4X4_50", marker_size=9.0)
     write_target(lab["root"] / "charuco.toml", table)
     t = parse_target(table)
-    from flame_tomography.backend.calibration.poses import charuco_board
+    from flame_tomography.backend.calibration.corners import charuco_board
     nx, ny = t.squares
     texture = charuco_board(t).generateImage((nx * 60, ny * 60), marginSize=0)
     assert texture.dtype == np.uint8 and cv2 is not None

@@ -1,4 +1,4 @@
-"""``calibrate-cameras`` refuses what cannot be a calibration (backend/calibration/poses.py:
+"""``calibrate-cameras`` refuses what cannot be a calibration (backend/calibration/plausibility.py:
 ``check_target_in_view``, ``check_plausible``) and writes its outputs as one set
 (backend/files/output_set.py), checked before any image is read: each refusal is one ``error:``
 line, exit status 2, and the output folder as it was.  Images: the tests' ray caster
@@ -15,14 +15,10 @@ import numpy as np
 import pytest
 from calib_setup import COARSE_BOARD, ideal_lab, render_all, target_table, write_target
 
-from flame_tomography.backend.calibration import poses as calibration
-from flame_tomography.backend.calibration.poses import (
-    MAX_MOVE_FRACTION,
-    CalibrationError,
-    CameraCalibration,
-    check_plausible,
-    perturbed_pose,
-)
+from flame_tomography.backend.calibration import corners, plenoptic_poses
+from flame_tomography.backend.calibration.camera_calibration import CameraCalibration
+from flame_tomography.backend.calibration.plausibility import MAX_MOVE_FRACTION, check_plausible
+from flame_tomography.backend.calibration.pose_geometry import CalibrationError, perturbed_pose
 from flame_tomography.backend.calibration.target import parse_target
 from flame_tomography.backend.cli.main import main
 from flame_tomography.backend.scene.scene import Scene
@@ -58,8 +54,9 @@ def no_images(monkeypatch):
     """No image may be read (the refusal comes first)."""
     def refuse(*a, **k):
         raise AssertionError("an image was read before the refusal")
-    monkeypatch.setattr(calibration, "read_grey", refuse)
-    monkeypatch.setattr(calibration, "detect_corners", refuse)
+    monkeypatch.setattr(corners, "read_grey", refuse)
+    monkeypatch.setattr(corners, "detect_corners", refuse)
+    monkeypatch.setattr(plenoptic_poses, "detect_corners", refuse)
 
 
 # -- the target file against the nominal scene (before any image) -------------------------------
@@ -105,7 +102,7 @@ def test_a_board_elsewhere_than_the_target_file_says_is_refused(lab, tmp_path, c
 def _calibration(scene, name, **pose) -> CameraCalibration:
     nom = scene.camera(name)
     new = dataclasses.replace(nom, **pose)
-    det = calibration.Detection(name, "x.exr", np.zeros((2, 2), np.uint8), np.zeros((6, 2)), np.zeros((6, 2)))
+    det = corners.Detection(name, "x.exr", np.zeros((2, 2), np.uint8), np.zeros((6, 2)), np.zeros((6, 2)))
     return CameraCalibration(name, nom, new, det, 0.05, 0.1, np.zeros((6, 2)))
 
 

@@ -13,7 +13,7 @@ import numpy as np
 import plenoptic_setup as ps
 import pytest
 
-from flame_tomography.backend.calibration.poses import angle_between, viewing_direction
+from flame_tomography.backend.calibration.pose_geometry import angle_between, viewing_direction
 from flame_tomography.backend.cli.main import main
 from flame_tomography.backend.files.io import write_image
 from flame_tomography.backend.model.rotation import look_at_rotation

@@ -11,7 +11,7 @@ import pytest
 from calib_setup import nominal_dict
 from flame_setup import binned, flame
 
-from flame_tomography.backend.calibration.poses import angle_between, perturbed_pose, viewing_direction
+from flame_tomography.backend.calibration.pose_geometry import angle_between, perturbed_pose, viewing_direction
 from flame_tomography.backend.calibration.refine import refine_poses
 from flame_tomography.backend.scene.scene import Scene
 

@@ -14,7 +14,8 @@ import pytest
 import target_render
 from calib_setup import COARSE_BOARD, YAWS, ideal_lab, nominal_at, target_table
 
-from flame_tomography.backend.calibration.poses import calibrate_cameras, viewing_direction
+from flame_tomography.backend.calibration.pose_geometry import viewing_direction
+from flame_tomography.backend.calibration.poses import calibrate_cameras
 from flame_tomography.backend.calibration.target import parse_target
 from flame_tomography.backend.cli.main import main
 from flame_tomography.backend.files.io import write_image

@@ -56,7 +56,7 @@ def _calibrated(case, cache, tmp_path):
 
 def _focal_lengths_at(camera, centres_rc):
     """The focal length of the lenslet whose microimage centre is nearest each (row, col)."""
-    from flame_tomography.backend.calibration.microlens import magnification, st_to_pixels
+    from flame_tomography.backend.calibration.lattice import magnification, st_to_pixels
     from flame_tomography.backend.model.cameras import _reaching_lenslets
     lens = np.array(_reaching_lenslets(camera))
     k = magnification(camera)
@@ -124,7 +124,7 @@ def test_nominal_array_is_not_the_true_one(cache, tmp_path):
     """The cases above are not won by the nominal array: its microimage centres are off the true
     ones by more than the calibrated array's, everywhere but the centre."""
     cam, cal = _calibrated("-0.45 deg, 1/6 pitch, pitch +0.4 %", cache, tmp_path)
-    from flame_tomography.backend.calibration.microlens import magnification, st_to_pixels
+    from flame_tomography.backend.calibration.lattice import magnification, st_to_pixels
     truth = cam.truth["centres"]
 
     def miss(camera):
