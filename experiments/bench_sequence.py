@@ -164,7 +164,8 @@ def _on_dask(target: Path, scene: Scene, held: Scene, gains: dict, w: int, frame
     t_start = time.perf_counter() - t0
     try:
         t1 = time.perf_counter()
-        run = sequence.reconstruct_sequence(scene, target, client=client, progress=False)
+        # the back-end of the record's fingerprint and of the loop (the verb's default is auto)
+        run = sequence.reconstruct_sequence(scene, target, client=client, backend="opencl", progress=False)
         wall = time.perf_counter() - t1
         memory = sorted(v / 2 ** 20 for v in client.run(
             lambda: __import__("psutil").Process().memory_info().rss).values())
