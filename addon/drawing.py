@@ -1,5 +1,6 @@
 """Meshes and materials the add-on draws: the lenslets of a microlens array over its
-sensor, the volume box, plain coloured materials.
+sensor, the volume box, plain coloured materials, the reconstruction's emission and its
+isosurfaces' materials, the design volumes' colour ramp.
 
 The lenslet mesh is made in one go from arrays (``foreach_set``), and changed in place when
 only its shape changes (``drawing_keys`` tells which); ``sync.sync_mla`` decides which.
@@ -19,6 +20,9 @@ from .units import mm_per_unit, tidy
 LENSLET_COLOURS = ((0.95, 0.55, 0.10, 1.0), (0.15, 0.65, 0.95, 1.0), (0.55, 0.85, 0.20, 1.0),
                    (0.85, 0.25, 0.65, 1.0), (0.95, 0.90, 0.25, 1.0))
 SENSOR_COLOUR = (0.08, 0.08, 0.09, 1.0)
+ISO_BLOCK = 0.3             # an isosurface stops this much of the flame's light, times its alpha
+ISO_EMISSION = 0.4          # and glows this much, times its alpha (the flame's brightest ray: ~1)
+RAMP = ((0.0, (0.27, 0.00, 0.33, 1.0)), (0.5, (0.13, 0.57, 0.55, 1.0)), (1.0, (0.99, 0.91, 0.14, 1.0)))  # viridis
 
 
 def material(name, colour, alpha=1.0):
@@ -152,3 +156,108 @@ def reshape_lenslets(me, scene, c, fls, changed):
         _lenslet_materials(me, fls)
     me.update()
 
+
+# -----------------------------------------------------------------------------
+# Materials of results and design volumes
+
+def emission_material(name, vmax, grid):
+    """Emission only: the value of ``grid`` mapped from [cut, 1] x ``vmax`` to [0, 1]
+    (``flametomo_cut``), coloured by a flame ramp and times ``flametomo_scale``
+    (``results.update_material`` sets both)."""
+    mat = bpy.data.materials.new(name)          # a new one: an earlier result keeps its own (replacing
+    #                                             sets the earlier one aside and removes it with it)
+    if bpy.app.version < (5, 0, 0):
+        mat.use_nodes = True
+    nt = mat.node_tree
+    nt.nodes.clear()
+    out = nt.nodes.new("ShaderNodeOutputMaterial")
+    out.location = (600, 0)
+    attr = nt.nodes.new("ShaderNodeAttribute")
+    attr.attribute_name = grid
+    attr.location = (-700, 0)
+    cut = nt.nodes.new("ShaderNodeMapRange")
+    cut.name = "flametomo_cut"
+    cut.clamp = True
+    cut.inputs["From Max"].default_value = max(vmax, 1e-30)
+    cut.location = (-450, 0)
+    scale = nt.nodes.new("ShaderNodeMath")
+    scale.name = "flametomo_scale"
+    scale.operation = "MULTIPLY"
+    scale.location = (-150, -150)
+    ramp = nt.nodes.new("ShaderNodeValToRGB")
+    ramp.location = (-150, 200)
+    els = ramp.color_ramp.elements
+    els[0].position, els[0].color = 0.0, (0.9, 0.15, 0.02, 1.0)
+    els[1].position, els[1].color = 1.0, (1.0, 0.85, 0.45, 1.0)
+    emit = nt.nodes.new("ShaderNodeEmission")
+    emit.location = (250, 0)
+    links = nt.links
+    links.new(attr.outputs["Fac"], cut.inputs["Value"])
+    links.new(cut.outputs["Result"], ramp.inputs["Fac"])
+    links.new(cut.outputs["Result"], scale.inputs[0])
+    links.new(ramp.outputs["Color"], emit.inputs["Color"])
+    links.new(scale.outputs[0], emit.inputs["Strength"])
+    links.new(emit.outputs["Emission"], out.inputs["Volume"])
+    return mat
+
+
+def surface_material(name, colour, alpha):
+    """An isosurface that shows in a render without lights (the flame is the only light) and
+    does not hide the flame: a faint glow of its colour added to a surface that lets most
+    light through (``alpha`` sets both: the inner surfaces show more); the viewport shows
+    its colour."""
+    mat = bpy.data.materials.get(name) or bpy.data.materials.new(name)
+    mat.diffuse_color = (*colour, alpha)
+    if bpy.app.version < (5, 0, 0):
+        mat.use_nodes = True
+    nt = mat.node_tree
+    nt.nodes.clear()
+    out = nt.nodes.new("ShaderNodeOutputMaterial")
+    out.location = (400, 0)
+    clear = nt.nodes.new("ShaderNodeBsdfTransparent")
+    clear.inputs["Color"].default_value = (*([1.0 - ISO_BLOCK * alpha] * 3), 1.0)
+    clear.location = (0, 100)
+    emit = nt.nodes.new("ShaderNodeEmission")
+    emit.inputs["Color"].default_value = (*colour, 1.0)
+    emit.inputs["Strength"].default_value = ISO_EMISSION * alpha
+    emit.location = (0, -100)
+    add = nt.nodes.new("ShaderNodeAddShader")
+    add.location = (200, 0)
+    nt.links.new(clear.outputs[0], add.inputs[0])
+    nt.links.new(emit.outputs[0], add.inputs[1])
+    nt.links.new(add.outputs[0], out.inputs["Surface"])
+    if hasattr(mat, "surface_render_method"):          # EEVEE Next (4.2+)
+        mat.surface_render_method = "BLENDED"
+    return mat
+
+
+def ramp_material(name: str, grid: str, lo: float, hi: float):
+    """A design volume's colour ramp (viridis, ``RAMP``) over ``grid`` from ``lo`` to ``hi``;
+    the ramp node is named ``legend`` (the panel draws it)."""
+    mat = bpy.data.materials.new(name)
+    if bpy.app.version < (5, 0, 0):              # always on from 5.0 (the setter is deprecated)
+        mat.use_nodes = True
+    nt = mat.node_tree
+    nt.nodes.clear()
+    attr = nt.nodes.new("ShaderNodeAttribute")
+    attr.attribute_name = grid
+    rng = nt.nodes.new("ShaderNodeMapRange")
+    rng.inputs["From Min"].default_value, rng.inputs["From Max"].default_value = lo, hi
+    ramp = nt.nodes.new("ShaderNodeValToRGB")
+    ramp.name = "legend"
+    els = ramp.color_ramp.elements
+    els[0].position, els[0].color = RAMP[0]
+    els[1].position, els[1].color = RAMP[-1]
+    mid = els.new(RAMP[1][0])
+    mid.color = RAMP[1][1]
+    shader = nt.nodes.new("ShaderNodeVolumePrincipled")
+    shader.inputs["Density"].default_value = 0.02
+    out = nt.nodes.new("ShaderNodeOutputMaterial")
+    nt.links.new(attr.outputs["Fac"], rng.inputs["Value"])
+    nt.links.new(rng.outputs["Result"], ramp.inputs["Fac"])
+    nt.links.new(ramp.outputs["Color"], shader.inputs["Emission Color"])
+    nt.links.new(ramp.outputs["Color"], shader.inputs["Color"])
+    shader.inputs["Emission Strength"].default_value = 1.0
+    nt.links.new(shader.outputs["Volume"], out.inputs["Volume"])
+    mat["flametomo_range"] = [lo, hi]
+    return mat

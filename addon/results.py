@@ -1,5 +1,6 @@
 """Results in Blender: camera images as float images, reconstructions as a Volume
-object with an emission material and isosurfaces (Volume to Mesh)."""
+object with an emission material and isosurfaces (Volume to Mesh); the materials
+themselves are made in ``drawing``."""
 from __future__ import annotations
 
 import os
@@ -9,15 +10,13 @@ from pathlib import Path
 import bpy
 import numpy as np
 
-from . import paths, sync
+from . import drawing, paths, sync
 from .units import mm_per_unit
 
 RESULT_COLLECTION = "Flame Tomography Result"
 GRID = "emission"
 ISO_COLOURS = ((0.10, 0.35, 1.00), (0.10, 0.80, 0.20), (1.00, 0.10, 0.08))   # blue, green, red
-ISO_ALPHA = (0.15, 0.3, 0.5)           # how much each isosurface shows in a render:
-ISO_BLOCK = 0.3                          #   light of the flame it stops, times alpha
-ISO_EMISSION = 0.4                       #   its own glow, times alpha (the flame's brightest ray: ~1)
+ISO_ALPHA = (0.15, 0.3, 0.5)           # how much each isosurface shows in a render (drawing.surface_material)
 
 
 # -----------------------------------------------------------------------------
@@ -104,47 +103,6 @@ def haze_cut(scene) -> float:
     return float(min(fractions)) if fractions else 0.0
 
 
-def _emission_material(name, vmax):
-    """Emission only: the grid value mapped from [cut, 1] x ``vmax`` to [0, 1]
-    (``flametomo_cut``), coloured by a flame ramp and times ``flametomo_scale``
-    (``update_material`` sets both)."""
-    mat = bpy.data.materials.new(name)          # a new one: an earlier result keeps its own (replacing
-    #                                             sets the earlier one aside and removes it with it)
-    if bpy.app.version < (5, 0, 0):
-        mat.use_nodes = True
-    nt = mat.node_tree
-    nt.nodes.clear()
-    out = nt.nodes.new("ShaderNodeOutputMaterial")
-    out.location = (600, 0)
-    attr = nt.nodes.new("ShaderNodeAttribute")
-    attr.attribute_name = GRID
-    attr.location = (-700, 0)
-    cut = nt.nodes.new("ShaderNodeMapRange")
-    cut.name = "flametomo_cut"
-    cut.clamp = True
-    cut.inputs["From Max"].default_value = max(vmax, 1e-30)
-    cut.location = (-450, 0)
-    scale = nt.nodes.new("ShaderNodeMath")
-    scale.name = "flametomo_scale"
-    scale.operation = "MULTIPLY"
-    scale.location = (-150, -150)
-    ramp = nt.nodes.new("ShaderNodeValToRGB")
-    ramp.location = (-150, 200)
-    els = ramp.color_ramp.elements
-    els[0].position, els[0].color = 0.0, (0.9, 0.15, 0.02, 1.0)
-    els[1].position, els[1].color = 1.0, (1.0, 0.85, 0.45, 1.0)
-    emit = nt.nodes.new("ShaderNodeEmission")
-    emit.location = (250, 0)
-    links = nt.links
-    links.new(attr.outputs["Fac"], cut.inputs["Value"])
-    links.new(cut.outputs["Result"], ramp.inputs["Fac"])
-    links.new(cut.outputs["Result"], scale.inputs[0])
-    links.new(ramp.outputs["Color"], emit.inputs["Color"])
-    links.new(scale.outputs[0], emit.inputs["Strength"])
-    links.new(emit.outputs["Emission"], out.inputs["Volume"])
-    return mat
-
-
 def update_material(scene, vol_ob):
     """The haze cut and the scale of the result's emission from the isosurface settings and
     the emission strength (the brightest ray gains about ``emission_strength``)."""
@@ -159,36 +117,6 @@ def update_material(scene, vol_ob):
         float(vol_ob.get("flametomo_extent", 1.0)) * 0.3         # no table: a third of the box's width
     mat.node_tree.nodes["flametomo_scale"].inputs[1].default_value = \
         scene.flametomo.emission_strength / max(path, 1e-30)
-
-
-def _surface_material(name, colour, alpha):
-    """An isosurface that shows in a render without lights (the flame is the only light) and
-    does not hide the flame: a faint glow of its colour added to a surface that lets most
-    light through (``alpha`` sets both: the inner surfaces show more); the viewport shows
-    its colour."""
-    mat = bpy.data.materials.get(name) or bpy.data.materials.new(name)
-    mat.diffuse_color = (*colour, alpha)
-    if bpy.app.version < (5, 0, 0):
-        mat.use_nodes = True
-    nt = mat.node_tree
-    nt.nodes.clear()
-    out = nt.nodes.new("ShaderNodeOutputMaterial")
-    out.location = (400, 0)
-    clear = nt.nodes.new("ShaderNodeBsdfTransparent")
-    clear.inputs["Color"].default_value = (*([1.0 - ISO_BLOCK * alpha] * 3), 1.0)
-    clear.location = (0, 100)
-    emit = nt.nodes.new("ShaderNodeEmission")
-    emit.inputs["Color"].default_value = (*colour, 1.0)
-    emit.inputs["Strength"].default_value = ISO_EMISSION * alpha
-    emit.location = (0, -100)
-    add = nt.nodes.new("ShaderNodeAddShader")
-    add.location = (200, 0)
-    nt.links.new(clear.outputs[0], add.inputs[0])
-    nt.links.new(emit.outputs[0], add.inputs[1])
-    nt.links.new(add.outputs[0], out.inputs["Surface"])
-    if hasattr(mat, "surface_render_method"):          # EEVEE Next (4.2+)
-        mat.surface_render_method = "BLENDED"
-    return mat
 
 
 # -----------------------------------------------------------------------------
@@ -283,7 +211,7 @@ def load_volume(scene, vdb_path, vmax: float, extent_mm, name="Flame", volume=No
             ob["flametomo_paths"] = peak_paths(volume, [d * k for d in voxel_size_mm])
         vol.display.density = 1.0 / max(vmax, 1e-30)      # the viewport shows the normalized grid
         vol.render.space = "WORLD"             # emission per scene unit (the object's space is mm)
-        vol.materials.append(_emission_material(f"{name} emission", vmax))
+        vol.materials.append(drawing.emission_material(f"{name} emission", vmax, GRID))
         update_isosurfaces(scene)
     return ob
 
@@ -317,7 +245,7 @@ def update_isosurfaces(scene):
             mod.resolution_mode = "GRID"
             mod.adaptivity = 0.0
             mod.use_smooth_shade = True
-            ob.data.materials.append(_surface_material(f"FlameTomo isosurface {slot + 1}", colour, alpha))
+            ob.data.materials.append(drawing.surface_material(f"FlameTomo isosurface {slot + 1}", colour, alpha))
         ob.flametomo.fraction = float(fraction)
         ob.modifiers["Isosurface"].threshold = float(fraction) * vmax
         ob.name = f"{vol_ob.name} {fraction * 100:g}%"

@@ -24,7 +24,7 @@ import bpy
 from bpy.props import EnumProperty, FloatProperty, IntProperty, StringProperty
 
 from ...backend.scene.scene import SceneError
-from .. import jobs, paths, sync
+from .. import drawing, jobs, paths, sync
 from ..units import mm_per_unit
 from .job_operator import JobOperator
 
@@ -34,7 +34,6 @@ DESIGN_FILES = (VDB_NAME, "design.json")         # the job's output set (backend
 DESIGN_SHOWN = ("coverage", "fwhm_depth")        # grids that become objects (the file holds them all)
 UNITS = {"coverage": "cameras", "max_angle": "°", "fwhm_x": "mm", "fwhm_y": "mm", "fwhm_z": "mm",
          "fwhm_depth": "mm", "noise": "of the flame"}
-RAMP = ((0.0, (0.27, 0.00, 0.33, 1.0)), (0.5, (0.13, 0.57, 0.55, 1.0)), (1.0, (0.99, 0.91, 0.14, 1.0)))  # viridis
 SCIPY_FIX = (f"install it into this Blender's Python: {sys.executable} -m pip install scipy; or run "
              f"`flame-tomography design optimize SCENE --move ...` outside Blender and import the scene it writes")
 
@@ -152,39 +151,9 @@ def _design_volume(scene, coll, vdb_path: Path, grid: str, values):
     ob["flametomo_range"] = [lo, hi]
     ob["flametomo_files"] = paths.stored(vdb_path.resolve().parent)
     vol.render.space = "WORLD"
-    vol.materials.append(_ramp_material(f"Design {grid}", grid, lo, hi))
+    vol.materials.append(drawing.ramp_material(f"Design {grid}", grid, lo, hi))
     ob.hide_viewport = ob.hide_render = grid != DESIGN_SHOWN[-1]   # one shown at a time (the last)
     return ob
-
-
-def _ramp_material(name: str, grid: str, lo: float, hi: float):
-    mat = bpy.data.materials.new(name)
-    if bpy.app.version < (5, 0, 0):              # always on from 5.0 (the setter is deprecated)
-        mat.use_nodes = True
-    nt = mat.node_tree
-    nt.nodes.clear()
-    attr = nt.nodes.new("ShaderNodeAttribute")
-    attr.attribute_name = grid
-    rng = nt.nodes.new("ShaderNodeMapRange")
-    rng.inputs["From Min"].default_value, rng.inputs["From Max"].default_value = lo, hi
-    ramp = nt.nodes.new("ShaderNodeValToRGB")
-    ramp.name = "legend"
-    els = ramp.color_ramp.elements
-    els[0].position, els[0].color = RAMP[0]
-    els[1].position, els[1].color = RAMP[-1]
-    mid = els.new(RAMP[1][0])
-    mid.color = RAMP[1][1]
-    shader = nt.nodes.new("ShaderNodeVolumePrincipled")
-    shader.inputs["Density"].default_value = 0.02
-    out = nt.nodes.new("ShaderNodeOutputMaterial")
-    nt.links.new(attr.outputs["Fac"], rng.inputs["Value"])
-    nt.links.new(rng.outputs["Result"], ramp.inputs["Fac"])
-    nt.links.new(ramp.outputs["Color"], shader.inputs["Emission Color"])
-    nt.links.new(ramp.outputs["Color"], shader.inputs["Color"])
-    shader.inputs["Emission Strength"].default_value = 1.0
-    nt.links.new(shader.outputs["Volume"], out.inputs["Volume"])
-    mat["flametomo_range"] = [lo, hi]
-    return mat
 
 
 def legend_ramp(ob):
