@@ -106,10 +106,14 @@ def _env():
 
 
 def test_one_simulation_path():
-    """simulate.py is the only module that images a volume with every camera."""
-    hits = [p.relative_to(REPO).as_posix() for folder in ("backend", "experiments", "addon")
-            for p in (REPO / folder).glob("*.py") if "SystemModel(scene.camera(" in p.read_text()]
-    assert hits == ["backend/simulate.py"], hits
+    """A scene's cameras are imaged in one place, ``model/imaging.py`` (``camera_model``,
+    ``camera_image``): simulate and preview call it; nobody builds a scene camera's model for an
+    image by hand."""
+    files = [p for folder in ("backend", "experiments", "addon") for p in (REPO / folder).rglob("*.py")]
+    by_hand = [p.relative_to(REPO).as_posix() for p in files if "SystemModel(scene.camera(" in p.read_text()]
+    assert by_hand == [], by_hand
+    callers = sorted(p.relative_to(REPO).as_posix() for p in files if "camera_model(scene.camera(" in p.read_text())
+    assert callers == ["backend/preview.py", "backend/simulate.py"], callers
 
 
 # -- reconstruct end to end ----------------------------------------------------------------------
