@@ -47,8 +47,8 @@ study: setup
 	$(PY) -m flame_tomography study angular sample_scenes/paper_plenoptic_small.toml --out out/study_angular
 
 bench: setup
-	$(PY) -m flame_tomography bench --problem small --json out/bench_small.json
-	$(PY) -m flame_tomography bench --problem medium --json out/bench_medium.json
+	$(PY) -m flame_tomography bench products --problem small --json out/bench_small.json
+	$(PY) -m flame_tomography bench products --problem medium --json out/bench_medium.json
 
 extension: setup
 	$(PY) tools/build_extension.py
