@@ -11,7 +11,7 @@ import numpy as np
 from ..model.cameras import SingleLensCamera
 from ..model.rotation import look_at_rotation
 from .corners import Detection
-from .pose_geometry import angle_between, viewing_direction
+from .pose_geometry import angle_between, pose_report, viewing_direction
 
 
 @dataclass
@@ -36,8 +36,7 @@ class CameraCalibration:
         n, c = self.nominal, self.calibrated
         out = {"corners": self.detection.count, "image": self.detection.source, "method": self.detection.method,
                "reprojection_rms_px": self.reprojection_rms, "reprojection_max_px": self.reprojection_max,
-               "nominal": {"position": list(n.position), "look_at": list(n.look_at), "up": list(n.up)},
-               "calibrated": {"position": list(c.position), "look_at": list(c.look_at), "up": list(c.up)},
+               "nominal": pose_report(n), "calibrated": pose_report(c),
                "position_change_mm": float(np.linalg.norm(np.subtract(c.position, n.position))),
                "direction_change_deg": angle_between(viewing_direction(c), viewing_direction(n)),
                "up_change_deg": angle_between(look_at_rotation(c.position, c.look_at, c.up)[:, 1],

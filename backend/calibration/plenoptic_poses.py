@@ -17,7 +17,7 @@ import numpy as np
 from ..model.rotation import look_at_rotation
 from .camera_calibration import CameraCalibration
 from .corners import camera_image, detect_corners, to_grey8
-from .pose_geometry import CalibrationError, plane_points, rodrigues, rounded, viewing_direction
+from .pose_geometry import CalibrationError, plane_points, pose_dict, rodrigues, rounded, viewing_direction
 from .target import MIN_CORNERS, Target
 from .uncertainty import plenoptic_uncertainty
 
@@ -164,8 +164,8 @@ def calibrate_plenoptic(scene, name: str, folder: Path, target: Target, cam, bac
     # the board in one rigid frame): shift across the axis and turn about it, the distance kept
     ang, shift, move, unmove, R3 = _rigid_about_axis(seen, board, Rc[:, 0], Rc[:, 1], center)
     res_mm = move(seen) - board
-    pose = {"position": rounded(move(cam.position)[0]), "look_at": rounded(move(cam.look_at)[0]),
-            "up": rounded(R3 @ np.asarray(cam.up, float), 9)}
+    pose = pose_dict(rounded(move(cam.position)[0]), rounded(move(cam.look_at)[0]),
+                     rounded(R3 @ np.asarray(cam.up, float), 9))
     new_cam = dataclasses.replace(cam, **pose)
     # where the fitted pose puts the board's corners in the refocused image, minus where they were found
     res_px = ref.to_pixels(_onto_slab(cam, unmove(board), ref)) - det.pixels

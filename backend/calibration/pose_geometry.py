@@ -76,7 +76,7 @@ def pose_from_opencv(R: np.ndarray, t: np.ndarray, nominal: Camera) -> dict:
     dist = float((np.asarray(nominal.look_at, float) - pos) @ fwd)
     if not dist > 0:
         dist = float(np.linalg.norm(np.subtract(nominal.look_at, nominal.position)))
-    return {"position": rounded(pos), "look_at": rounded(pos + dist * fwd), "up": rounded(up, 9)}
+    return pose_dict(rounded(pos), rounded(pos + dist * fwd), rounded(up, 9))
 
 
 def rounded(v, digits: int = 6) -> tuple[float, float, float]:
@@ -97,6 +97,16 @@ def project(cam: SingleLensCamera, points: np.ndarray, K: np.ndarray | None = No
 
 # -- poses: small changes and the angles between them -----------------------------------------
 
+def pose_dict(position, look_at, up) -> dict:
+    """A camera's pose by the scene file's names (``dataclasses.replace(camera, **pose)`` moves it)."""
+    return {"position": position, "look_at": look_at, "up": up}
+
+
+def pose_report(cam: Camera) -> dict:
+    """``cam``'s pose as a report gives it (lists)."""
+    return {k: list(v) for k, v in pose_dict(cam.position, cam.look_at, cam.up).items()}
+
+
 def perturbed_pose(cam: Camera, rotation_deg=(0.0, 0.0, 0.0), shift_mm=(0.0, 0.0, 0.0)) -> dict:
     """``position``, ``look_at``, ``up`` of ``cam`` turned about its lens centre by the
     rotation vector ``rotation_deg`` (camera frame: right, up, back; degrees) and moved by
@@ -106,7 +116,7 @@ def perturbed_pose(cam: Camera, rotation_deg=(0.0, 0.0, 0.0), shift_mm=(0.0, 0.0
     Rc_new = Rc @ rodrigues(w)
     pos = np.asarray(cam.position, float) + Rc @ np.asarray(shift_mm, float)
     dist = float(np.linalg.norm(np.subtract(cam.look_at, cam.position)))
-    return {"position": tuple(pos), "look_at": tuple(pos - dist * Rc_new[:, 2]), "up": tuple(Rc_new[:, 1])}
+    return pose_dict(tuple(pos), tuple(pos - dist * Rc_new[:, 2]), tuple(Rc_new[:, 1]))
 
 
 def rodrigues(w: np.ndarray) -> np.ndarray:

@@ -90,9 +90,10 @@ def search_model(cam: Camera) -> Camera:
 
 
 def _moved(cam: Camera, v: np.ndarray, prior_deg: float, prior_mm: float) -> Camera:
+    """``cam`` turned and shifted by the six pose numbers ``v`` (in prior units)."""
     pose = perturbed_pose(cam, v[:3] * prior_deg, v[3:] * prior_mm)
-    p, a, u = (tuple(float(e) for e in pose[k]) for k in ("position", "look_at", "up"))
-    return dataclasses.replace(cam, position=p, look_at=a, up=u)   # type: ignore[arg-type]
+    return dataclasses.replace(cam, **{k: tuple(float(e) for e in xyz)     # type: ignore[arg-type]
+                                       for k, xyz in pose.items()})
 
 
 def refine_poses(scene, images: dict, cameras=None, outer: int = 4, fista_iterations: int = 15,
