@@ -191,7 +191,8 @@ def cli_reference() -> str:
             continue
         out.append(f"\n{'#' * min(len(words) + 1, 4)} `flame-tomography {' '.join(words)}`\n\n")
         if help_line:
-            out.append(help_line.replace("%%", "%").rstrip(".") + ".\n\n")
+            text = help_line.replace("%%", "%").rstrip(".")
+            out.append(text[:1].upper() + text[1:] + ".\n\n")
         if parser.description and parser.description != help_line:
             out.append(parser.description.replace("%%", "%") + "\n\n")
         out.append("```text\n" + _usage(parser) + "\n```\n\n")
