@@ -39,7 +39,7 @@ def main(argv=None) -> int:
     assert bpy.ops.extensions.package_install_files(filepath=str(args.zip.resolve()), repo="user_default",
                                                     enable_on_install=True) == {"FINISHED"}
     root = "bl_ext.user_default.flame_tomography"
-    jobs = importlib.import_module(root + ".addon.jobs")
+    reconstruct = importlib.import_module(root + ".addon.operators.reconstruct")
     design_ops = importlib.import_module(root + ".addon.operators.design")
     scene = bpy.context.scene
     assert bpy.ops.flametomo.load_sample_scene(name=SAMPLE) == {"FINISHED"}
@@ -56,9 +56,9 @@ def main(argv=None) -> int:
         job.finish(bpy.context)
         return seconds
 
-    out["blender_simulate_s"] = timed(jobs.SimulateJob.from_blender(scene))
+    out["blender_simulate_s"] = timed(reconstruct.SimulateJob.from_blender(scene))
     out["blender_evaluate_s"] = timed(design_ops.EvaluateJob.from_blender(scene))
-    rec = jobs.ReconstructJob.from_blender(scene)
+    rec = reconstruct.ReconstructJob.from_blender(scene)
     out["iterations"] = rec.scene.reconstruction.iterations
     out["blender_reconstruct_s"] = timed(rec)
     out["blender_choices"] = {k: v["backend"] for k, v in rec.result.info["operators"].items()}

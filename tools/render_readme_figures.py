@@ -264,7 +264,8 @@ def main() -> int:
     bpy = _bpy()
     from mathutils import Vector
 
-    from flame_tomography.addon import jobs, results, sync
+    from flame_tomography.addon import results, sync
+    from flame_tomography.addon.operators import reconstruct
     from flame_tomography.addon.units import to_units
     tmp = tempfile.mkdtemp(prefix="flametomo_fig_")
     bpy.ops.wm.read_homefile(use_empty=True, use_factory_startup=True)
@@ -316,7 +317,7 @@ def main() -> int:
 
     # 4. the reconstruction's isosurfaces
     scene.flametomo.iterations = args.iterations
-    job = jobs.ReconstructJob.from_blender(scene)
+    job = reconstruct.ReconstructJob.from_blender(scene)
     t = time.perf_counter()
     job.run()
     print(f"reconstructed {args.iterations} iterations in {time.perf_counter() - t:.0f} s ({job.state})")

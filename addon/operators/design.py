@@ -71,7 +71,7 @@ class EvaluateJob(jobs.Job):
             raise SceneError(f"Evaluate Set-up writes its volumes as VDB: this Blender has no openvdb module "
                              f"({checks.module_fix('openvdb')}); or run `flame-tomography design SCENE` outside")
         s = bl_scene.flametomo
-        backend, device = jobs._backend_args(bl_scene)
+        backend, device = jobs.backend_args(bl_scene)
         return cls(scene, jobs.output_dir(bl_scene) / "design", s.design_points, s.design_blur_pixels,
                    backend, device).bind(bl_scene)
 
@@ -287,6 +287,6 @@ class FLAMETOMO_OT_optimize_placement(JobOperator, bpy.types.Operator):
         if not move:
             raise SceneError("Optimize Placement: select the model cameras to move, or name them (Cameras)")
         check_request(scene, move, self.on, self.budget, self.metric, self.min_separation)
-        backend, device = jobs._backend_args(bl_scene)
+        backend, device = jobs.backend_args(bl_scene)
         return OptimizeJob(scene, move, self.on, self.min_separation, self.budget, self.metric, self.confirm,
                            backend, device).bind(bl_scene)

@@ -1,5 +1,5 @@
-"""Operators of images and reconstructions: simulate, import measured images, view them,
-reconstruct, cancel the running job, keep the results, probe OpenCL again."""
+"""Images and reconstructions: the Simulate and Reconstruct jobs and their operators; import
+measured images, view them, cancel the running job, keep the results, probe OpenCL again."""
 from __future__ import annotations
 
 import os
@@ -14,6 +14,179 @@ from ...backend.scene.scene import SceneError
 from .. import checks, jobs, paths, results, sync
 from .job_operator import JobOperator, Locked
 
+# -- the jobs ----------------------------------------------------------------------------------
+
+class SimulateJob(jobs.Job):
+    """Images of the scene's phantom (or volume file) for every camera: into
+    ``bpy.data.images`` as ``<camera>.sim`` and onto disk (EXR, PNG preview)."""
+
+    label = "simulate"
+
+    def __init__(self, scene, backend="opencl", device=None, noise=None, out_dir=None):
+        self.scene = scene
+        self.backend, self.device, self.noise = backend, device, noise
+        self.out_dir = Path(out_dir) if out_dir else None
+        super().__init__(len(scene.cameras))
+
+    files_note = None           # why no EXR/PNG files are written (no OpenImageIO module)
+
+    @classmethod
+    def from_blender(cls, bl_scene):
+        from ...backend.simulate import Noise
+        s = bl_scene.flametomo
+        noise = Noise(s.photons_per_unit, s.read_noise, s.seed) if s.use_noise else None
+        backend, device = jobs.backend_args(bl_scene)
+        scene = sync.scene_from_blender(bl_scene)
+        # what this Blender lacks is found before simulating, not after
+        vdb_phantom = bool(scene.phantom.file) and str(scene.phantom.file).lower().endswith(".vdb")
+        if vdb_phantom and not checks.have_module("openvdb"):
+            raise SceneError(f"phantom file {scene.phantom.file}: this Blender ({bpy.app.version_string.split()[0]}) "
+                             f"has no openvdb module to read .vdb files: save the phantom as .npy "
+                             f"({checks.module_fix('openvdb')})")
+        job = cls(scene, backend, device, noise, jobs.output_dir(bl_scene) / "simulate")
+        if not checks.have_module("OpenImageIO"):
+            job.files_note = (f"no EXR/PNG files written: this Blender ({bpy.app.version_string.split()[0]}) has no "
+                              f"OpenImageIO module ({checks.module_fix('OpenImageIO')}); the images are kept in "
+                              f"the .blend")
+        return job.bind(bl_scene)
+
+    def step_weights(self):
+        """One step per camera, costing about its rays: pixels × angular samples."""
+        return [c.pixels[0] * c.pixels[1] * c.model.angular_samples[0] * c.model.angular_samples[1]
+                for c in (self.scene.camera(n) for n in self.scene.camera_names)]
+
+    def work(self):
+        from ...backend.simulate import image_warnings, simulate, write_outputs
+        images, timings = simulate(self.scene, noise=self.noise, backend=self.backend, device=self.device,
+                                   progress=self.progress)
+        self.reports += [("WARNING", w) for name, image in images.items() for w in image_warnings(name, image)]
+        self.written = None
+        self.write_error = None
+        if self.out_dir is not None and self.files_note is None:
+            try:
+                self.written = write_outputs(self.scene, images, timings, self.out_dir)
+            except Exception as e:             # images still come into Blender
+                self.write_error = str(e)
+        return images
+
+    def apply(self, context):
+        cams = {sync.model_name(ob): ob for ob in sync.camera_objects(context.scene)}
+        for name, image in self.result.items():
+            path = self.out_dir / f"{name}.exr" if self.written else None
+            img = results.array_to_image(f"{name}.sim", image, path)
+            ob = cams.get(name)
+            if ob is not None:
+                c = ob.flametomo.camera
+                if c.image is None or c.image.name.endswith(".sim"):
+                    c.image = img
+        where = f" and written to {paths.describe(self.out_dir)}" if self.written else ""
+        self.reports.append(("INFO", f"simulated {len(self.result)} image(s) ({', '.join(self.result)}){where}"))
+        if self.files_note:
+            self.reports.append(("INFO", self.files_note))
+        if self.write_error:
+            self.reports.append(("WARNING", f"images not written to disk: {self.write_error}"))
+
+
+def camera_images(bl_scene, scene):
+    """(images, sources) for reconstruction: each camera's chosen image, else ``<camera>.sim``."""
+    images, sources, missing = {}, {}, []
+    for ob in sync.camera_objects(bl_scene):
+        name = sync.model_name(ob)
+        img = ob.flametomo.camera.image or bpy.data.images.get(f"{name}.sim")
+        if img is None:
+            missing.append(name)
+            continue
+        images[name] = results.image_to_array(img)
+        sources[name] = {"image": f"Blender image {img.name!r}"}
+    if missing:
+        raise SceneError(f"no image for camera(s) {missing}: simulate, or import measured images")
+    return images, sources
+
+
+class ReconstructJob(jobs.Job):
+    """The scene's volume from the cameras' images; the result comes back as a Volume
+    object with isosurfaces (``results.load_volume``)."""
+
+    label = "reconstruct"
+
+    def __init__(self, scene, images, weights=None, backend="opencl", device=None, out_dir=None):
+        self.scene = scene
+        self.images, self.weights = images, weights
+        self.backend, self.device = backend, device
+        self.out_dir = Path(out_dir) if out_dir else paths.session_dir() / "reconstruction"
+        super().__init__(scene.reconstruction.iterations)
+
+    @classmethod
+    def from_blender(cls, bl_scene):
+        from ...backend.files.io import FileFormatError
+        from ...backend.measurements.images import camera_weights, prepare
+        scene = sync.scene_from_blender(bl_scene)
+        images, sources = camera_images(bl_scene, scene)
+        try:
+            weights, weight_sources = camera_weights(scene, images)
+        except (SceneError, FileFormatError) as e:
+            if "OpenImageIO" not in str(e) or checks.have_module("OpenImageIO"):
+                raise
+            named = ", ".join(f"{n}: {m.weights}" for n, m in scene.measurements.items() if m.weights)
+            raise SceneError(f"weights files ({named}): this Blender ({bpy.app.version_string.split()[0]}) has no "
+                             f"OpenImageIO module to read them ({checks.module_fix('OpenImageIO')}), or clear "
+                             f"the cameras' Weights setting") from None
+        for name, src in weight_sources.items():
+            sources[name]["weights"] = src
+        bayer = {n: m.bayer for n, m in scene.measurements.items() if m.bayer and n in images}
+        # the images are upright already (import turned them); the Bayer sites are the files'
+        orientations = {n: m.orientation for n, m in scene.measurements.items() if n in images}
+        meas = prepare(scene, images, weights, bayer, sources=sources, orientations=orientations)
+        backend, device = jobs.backend_args(bl_scene)
+        # the validated measurements go on whole: their weights already hold the noise model's
+        return cls(scene, meas, None, backend, device, jobs.output_dir(bl_scene) / "reconstruction").bind(bl_scene)
+
+    def work(self):
+        from ...backend.files.outputs import open_output_set, write_reconstruction
+        from ...backend.solver import reconstruct
+        # the folder is checked (writable, not in use) before the work; the files replace its
+        # old set as a whole (backend/files/output_set.py)
+        # OpenCL reconstructs with the backend's automatic choice per camera: matrix-free or the
+        # assembled matrix (cached on disk), whichever its estimates favour; the reports say which
+        backend = "auto" if self.backend == "opencl" else self.backend
+        with open_output_set(self.out_dir) as outset:
+            result = reconstruct(self.scene, self.images, weights=self.weights,
+                                 settings=self.scene.reconstruction, backend=backend, device=self.device,
+                                 progress=self.progress)
+            self.written = write_reconstruction(self.scene, result, outset)
+            outset.commit()
+        self.reports += [("WARNING", w) for w in result.info.get("warnings", [])]
+        self.reports += [("INFO", f"camera {name}: {choice['reason']}")
+                         for name, choice in (result.info.get("operators") or {}).items() if choice]
+        if self.written["plots_note"]:          # no matplotlib (no Blender bundles it): no plots
+            self.reports.append(("INFO", "report.json written; cost.png and mip.png skipped: this Blender's Python "
+                                         f"has no matplotlib ({checks.module_fix('matplotlib')})"))
+        if self.written["vdb_note"]:
+            self.reports.append(("WARNING", self.written["vdb_note"]))
+        return result
+
+    @property
+    def vdb_path(self) -> Path:
+        return self.out_dir / "recon.vdb"
+
+    def apply(self, context):
+        vol = np.asarray(self.result.volume)
+        if not self.vdb_path.is_file():
+            why = self.written["vdb_note"] if getattr(self, "written", None) else None
+            raise RuntimeError(f"no {self.vdb_path} was written ({why or 'see the console'}); the volume is "
+                               f"{self.out_dir / 'recon.npy'}")
+        grid = self.scene.volume
+        vol_ob = results.load_volume(context.scene, self.vdb_path, float(vol.max()), grid.extent, volume=vol,
+                                     voxel_size_mm=grid.voxel_size)
+        if context.scene.flametomo.render_camera == "FRAME":      # F12 shows the flame
+            context.scene.camera = results.frame_flame(context.scene, vol_ob, vol, grid)
+        n = getattr(self.result, "iterations_done", None)
+        what = "cancelled, kept the last iterate" if self.state == "cancelled" else "finished"
+        self.reports.append(("INFO", f"reconstruction {what}" + (f" after {n} iteration(s)" if n is not None else "")
+                             + f"; files in {paths.describe(self.out_dir)}"))
+
+
+# -- the operators -------------------------------------------------------------------------------
 
 class FLAMETOMO_OT_simulate(JobOperator, bpy.types.Operator):
     """Simulate every camera's image of the phantom: float images <camera>.sim in the Image Editor,
@@ -23,7 +196,7 @@ class FLAMETOMO_OT_simulate(JobOperator, bpy.types.Operator):
     bl_options = {"REGISTER", "UNDO"}           # images, objects, materials: one undo step
 
     def make_job(self, context):
-        return jobs.SimulateJob.from_blender(context.scene)
+        return SimulateJob.from_blender(context.scene)
 
 
 class FLAMETOMO_OT_reconstruct(JobOperator, bpy.types.Operator):
@@ -34,7 +207,7 @@ class FLAMETOMO_OT_reconstruct(JobOperator, bpy.types.Operator):
     bl_options = {"REGISTER", "UNDO"}           # images, objects, materials: one undo step
 
     def make_job(self, context):
-        return jobs.ReconstructJob.from_blender(context.scene)
+        return ReconstructJob.from_blender(context.scene)
 
 
 class FLAMETOMO_OT_cancel_job(bpy.types.Operator):

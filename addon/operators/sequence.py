@@ -51,7 +51,7 @@ class ReconstructSequenceJob(jobs.Job):
         if not have_dask():
             raise SceneError(f"Reconstruct Sequence needs Dask, which this Blender's Python lacks: {DASK_FIX}")
         scene = sync.scene_from_blender(bl_scene)
-        backend, device = jobs._backend_args(bl_scene)
+        backend, device = jobs.backend_args(bl_scene)
         return cls(scene, jobs.output_dir(bl_scene) / "sequence", backend, device).bind(bl_scene)
 
     def work(self):

@@ -384,6 +384,7 @@ def test_reconstruct_volume_and_isosurfaces(fresh, tmp_path, backend):
     vertices; then once more through the operator's synchronous path."""
     bpy = fresh
     from flame_tomography.addon import jobs, results, sync
+    from flame_tomography.addon.operators import reconstruct
     scene = bpy.context.scene
     scene.unit_settings.scale_length = 0.001
     bpy.ops.flametomo.load_sample_scene(name=SMALL3.stem)
@@ -398,7 +399,7 @@ def test_reconstruct_volume_and_isosurfaces(fresh, tmp_path, backend):
 
     s.iterations = 40
     t0 = time.perf_counter()
-    job = jobs.ReconstructJob.from_blender(scene).start()
+    job = reconstruct.ReconstructJob.from_blender(scene).start()
     assert jobs.active() is job and job.running
     deadline = time.time() + 120
     while job.status()["done"] < 2 and job.running and time.time() < deadline:

@@ -50,7 +50,7 @@ def test_a_running_job_locks_its_setup_and_other_jobs(fresh, quick):
     assert "no job is running" in _refusal(bpy.ops.flametomo.cancel_job)
     assert "no finished reconstruction" in _refusal(bpy.ops.flametomo.keep_results)
 
-    job = jobs.ReconstructJob.from_blender(scene)
+    job = reconstruct.ReconstructJob.from_blender(scene)
     gate = _held(job)
     job.start()
     try:
@@ -88,8 +88,9 @@ def test_a_result_is_not_loaded_into_a_replaced_setup(fresh, quick):
     bpy = fresh
     quick()
     from flame_tomography.addon import jobs, results
+    from flame_tomography.addon.operators import reconstruct
     assert bpy.ops.flametomo.simulate() == {"FINISHED"}
-    job = jobs.ReconstructJob.from_blender(bpy.context.scene)
+    job = reconstruct.ReconstructJob.from_blender(bpy.context.scene)
     gate = _held(job)
     job.start()
     bpy.ops.wm.read_homefile(use_empty=True, use_factory_startup=True)
@@ -110,7 +111,7 @@ def test_a_result_is_not_loaded_into_a_replaced_setup(fresh, quick):
     from blender_helpers import quick_setup
     quick_setup(bpy, scene.flametomo.backend)
     assert bpy.ops.flametomo.simulate() == {"FINISHED"}
-    job = jobs.ReconstructJob.from_blender(scene)
+    job = reconstruct.ReconstructJob.from_blender(scene)
     other = bpy.data.scenes.new("Other")
     job.run()
     reports = job.finish(SimpleNamespace(scene=other))
@@ -118,7 +119,7 @@ def test_a_result_is_not_loaded_into_a_replaced_setup(fresh, quick):
     assert results.result_objects(scene, "RESULT") and not results.result_objects(other, "RESULT")
 
     # a scene renamed while its job ran is still its set-up
-    job = jobs.ReconstructJob.from_blender(scene)
+    job = reconstruct.ReconstructJob.from_blender(scene)
     job.run()
     scene.name = "Renamed"
     reports = job.finish(SimpleNamespace(scene=other))

@@ -164,6 +164,7 @@ def test_unsaved_file_writes_into_its_session_folder(quick, tmp_path):
     import tempfile
 
     from flame_tomography.addon import jobs, panels, paths, results
+    from flame_tomography.addon.operators import reconstruct
     scene = quick()
     bpy = __import__("bpy")
     out = jobs.output_dir(scene)
@@ -174,9 +175,9 @@ def test_unsaved_file_writes_into_its_session_folder(quick, tmp_path):
     assert "session's folder" in " ".join(text for kind, text in log if kind == "label")     # wrapped lines
 
     reports = []
-    job = jobs.SimulateJob.from_blender(scene).run()
+    job = reconstruct.SimulateJob.from_blender(scene).run()
     reports += job.finish(bpy.context)
-    job = jobs.ReconstructJob.from_blender(scene).run()
+    job = reconstruct.ReconstructJob.from_blender(scene).run()
     reports += job.finish(bpy.context)
     assert any("session's folder" in text for _, text in reports), reports
     session_vdb = out / "reconstruction" / "recon.vdb"
@@ -477,7 +478,8 @@ def test_blender_42_without_openvdb_openimageio_matplotlib(quick, tmp_path, monk
     module it does not have."""
     import json
 
-    from flame_tomography.addon import checks, jobs
+    from flame_tomography.addon import checks
+    from flame_tomography.addon.operators import reconstruct
     scene = quick()
     bpy = __import__("bpy")
     scene.flametomo.output_dir = str(tmp_path / "out")
@@ -487,7 +489,7 @@ def test_blender_42_without_openvdb_openimageio_matplotlib(quick, tmp_path, monk
     assert any("no OpenImageIO module" in n for n in notes) and any("no openvdb module" in n for n in notes)
 
     reports = []
-    job = jobs.SimulateJob.from_blender(scene).run()
+    job = reconstruct.SimulateJob.from_blender(scene).run()
     reports += job.finish(bpy.context)
     assert job.state == "done" and all(f"{n}.sim" in bpy.data.images for n in ("left", "right", "plenoptic"))
     assert any("no EXR/PNG files written" in text and "kept in the .blend" in text for _, text in reports)
@@ -498,7 +500,7 @@ def test_blender_42_without_openvdb_openimageio_matplotlib(quick, tmp_path, monk
     assert np.array_equal(results.image_to_array(bpy.data.images["left.measured"]), np.full((128, 128), 1e-4,
                                                                                              np.float32))
 
-    job = jobs.ReconstructJob.from_blender(scene).run()
+    job = reconstruct.ReconstructJob.from_blender(scene).run()
     reports += job.finish(bpy.context)
     assert job.state == "done", job.error or reports
     vol = _result(bpy).data
@@ -518,7 +520,7 @@ def test_blender_42_without_openvdb_openimageio_matplotlib(quick, tmp_path, monk
     v.phantom_file = str(tmp_path / "phantom.vdb")
     from flame_tomography.backend.scene.scene import SceneError
     with pytest.raises(SceneError, match="no openvdb module to read .vdb files: save the phantom as .npy"):
-        jobs.SimulateJob.from_blender(scene)
+        reconstruct.SimulateJob.from_blender(scene)
     texts = [text for _, text in reports] + notes
     assert not any("Blender bundles it" in t for t in texts)
 
