@@ -34,5 +34,5 @@ case "$choice" in
 esac
 if probe; then exit 0; fi
 echo "opencl: still no working OpenCL device: every command runs on the host (assembled matrices on the" \
-     "host's threads; README \"OpenCL devices\")"
+     "host's threads; docs/getting-started.md, \"OpenCL devices\")"
 exit 0
