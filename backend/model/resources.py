@@ -325,7 +325,7 @@ _FIXES = {
     "volume and camera-frame copies": "fewer voxels ([volume].shape) or model.rotation_oversample = 1",
     "volume index tables": "fewer voxels ([volume].shape)",
     "aperture weights": "fewer angular cells (model.angular_samples)",
-    "assembled matrix": "a working OpenCL device (README \"OpenCL devices\"), fewer angular cells "
+    "assembled matrix": "a working OpenCL device (docs/getting-started.md, \"OpenCL devices\"), fewer angular cells "
                         "(model.angular_samples), a smaller detector or fewer voxels",
     "image plane": "a smaller detector (detector.pixels)",
     "detector and image": "a smaller detector (detector.pixels)",
