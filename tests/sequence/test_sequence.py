@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 import sequence_data as sd
 
+from flame_tomography.backend import sequence
 from flame_tomography.backend.measurements.metrics import quality
 from flame_tomography.backend.scene.scene import Scene
-from flame_tomography.backend import sequence
 from flame_tomography.backend.solver import reconstruct
 
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")

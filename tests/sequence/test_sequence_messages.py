@@ -17,10 +17,10 @@ import pytest
 import sequence_data as sd
 from reliability.reliability_helpers import cli, env
 
+from flame_tomography.backend import sequence
 from flame_tomography.backend.cli.main import main
 from flame_tomography.backend.files.output_set import LOCK, STAGING
 from flame_tomography.backend.scene.scene import Scene
-from flame_tomography.backend import sequence
 
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
 
