@@ -112,3 +112,20 @@ def test_the_site_navigation_names_existing_pages():
     generated = {f"reference/{name}" for name in _generator().PAGES}
     for page in nav:
         assert (DOCS / page).exists() or page in generated, f"mkdocs.yml names {page}, which does not exist"
+
+
+def test_the_build_regenerates_the_references(tmp_path):
+    """mkdocs.yml runs the generator as a hook, and the hook writes both pages into the docs folder."""
+    config = (REPO / "mkdocs.yml").read_text(encoding="utf-8")
+    assert re.search(r"^hooks:\s*\n\s*-\s*tools/gen_reference\.py\s*$", config, flags=re.M)
+    generator = _generator()
+    generator.on_pre_build({"docs_dir": str(tmp_path)})
+    for name in generator.PAGES:
+        assert (tmp_path / "reference" / name).read_text(encoding="utf-8").startswith("# ")
+
+
+def test_the_readme_test_command_is_the_one_ci_runs():
+    readme = (REPO / "README.md").read_text(encoding="utf-8")
+    assert re.search(r"^\s+make test\s+#", readme, flags=re.M), "README: the test command is `make test`"
+    assert re.search(r"^make test \|\|", (REPO / ".ci" / "run").read_text(encoding="utf-8"), flags=re.M)
+    assert re.search(r"^make docs \|\|", (REPO / ".ci" / "run").read_text(encoding="utf-8"), flags=re.M)
