@@ -111,10 +111,12 @@ def scene_reference() -> str:
             notes.append("optional")
         if t.array:
             notes.append("any number of them" if t.key is None else "one per camera")
+        table_kinds = ""
         if t.section == "camera" and t.key is not None:
             kinds = schema._kinds_with(t)
             if kinds and len(kinds.split(" or ")) < len(schema.CAMERA_KINDS):
                 notes.append(f"cameras of kind {kinds}")
+                table_kinds = kinds
         if notes:
             out.append("*" + "; ".join(notes) + ".*\n\n")
         out.append("| key | type | unit | default | help |\n|---|---|---|---|---|\n")
@@ -122,7 +124,7 @@ def scene_reference() -> str:
             help_text = f.help
             if f.section == "camera":
                 kinds = schema._kinds_with(f)
-                if kinds and len(kinds.split(" or ")) < len(schema.CAMERA_KINDS):
+                if kinds and kinds != table_kinds and len(kinds.split(" or ")) < len(schema.CAMERA_KINDS):
                     help_text += f" (kind {kinds} only)"
             if f.excluded_by:
                 help_text += f"; not with `{f.excluded_by}`"
