@@ -97,7 +97,7 @@ def lenslet_mesh(name, scene, c, fls):
     """Disks of the lenslets over the sensor (plus the sensor itself, ``distance_to_detector``
     behind), in the array's local frame (s, t) = (x, y) about the main lens's axis, Blender
     units: the sensor's centre at ``detector.offset``, the lattice turned by the array's
-    ``rotation`` and shifted by its ``offset`` from there (README "Microlens arrays")."""
+    ``rotation`` and shifted by its ``offset`` from there (docs/model.md "Microlens arrays")."""
     mla = _lattice(c, fls)
     half_s, half_t = c.pixels[0] * c.pitch / 2, c.pixels[1] * c.pitch / 2
     o_s, o_t = (float(v) for v in c.detector_offset)

@@ -429,7 +429,7 @@ def sync_camera(ob, scene):
     cam.sensor_width = width * grow
     cam.sensor_height = height * grow
     # a detector shifted off the optical axis (detector.offset, both kinds): the view through the
-    # lens centre shifts the other way, in units of the fitted sensor side (README "Images")
+    # lens centre shifts the other way, in units of the fitted sensor side (docs/model.md "Images")
     fit = max(width, height, 1e-12)
     cam.shift_x, cam.shift_y = (-float(v) / fit for v in c.detector_offset)
     cam.dof.use_dof = True

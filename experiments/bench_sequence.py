@@ -21,7 +21,7 @@ free of the drift between runs on a shared machine, the time the workers spent o
 per frame: ``(wall × workers − Σ task seconds) / frames``), the scaling efficiency
 ``T₁ / (2 T₂)``, and each worker's resident memory after the run.  A cluster of N workers
 then takes about ``frames × per-frame cost / N + overhead × frames / N`` plus its start-up
-(README "Sequences").
+(docs/sequences.md).
 """
 from __future__ import annotations
 

@@ -11,7 +11,7 @@ reconstruction's.  Then, as a camera records them (``record``):
 * shot noise: Poisson photon counts, ``peak_photons`` at each camera's brightest pixel;
 * read noise: Gaussian, ``read_noise`` times each camera's maximum (rms), so that dark
   pixels go negative, as dark-subtracted data does;
-* orientation: a camera file is the upright picture seen through the camera (README
+* orientation: a camera file is the upright picture seen through the camera (docs/model.md,
   "Images"); ``camera_file`` makes sure of it whatever frame the tracer images in.
 
 Tracer images are expensive (tens of seconds to minutes); ``trace`` caches them in a folder
@@ -40,7 +40,7 @@ TRACER_PATH = Path(mc_tracer.__file__)
 
 
 def camera_file(raw: np.ndarray, camera: dict) -> np.ndarray:
-    """The upright picture a camera file holds (README "Images": row 0 the top of the picture
+    """The upright picture a camera file holds (docs/model.md "Images": row 0 the top of the picture
     seen through the camera, column 0 its left edge; the lens inverts, so column 0 lies at
     ``+s`` and row 0 at ``-t`` on the detector) from the tracer's image of ``camera``: as it
     is when the tracer's pixel 0 lies there, else turned by 180° (a tracer that images in
@@ -300,7 +300,7 @@ class Setup:
     read_noise: float = 0.01    # rms, of each camera's maximum
     peak_photons: float = 5000.0
     seed: int = 8
-    #: the plenoptic model's array-plane grid in detector pitches (README "Accuracy": ×2 costs
+    #: the plenoptic model's array-plane grid in detector pitches (docs/accuracy.md: ×2 costs
     #: 1.5e-3 NSD against 1.0e-3 at a third of the projection time, "a sound trade for iterative work")
     array_pitch_factor: int = 1
     cycles_samples: int = 32    # per pixel

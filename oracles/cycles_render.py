@@ -7,7 +7,7 @@ Cycles traces the model's ray geometry exactly: every ray from a point of the pi
 point of the lens disk and the conjugate point on the plane in focus.  The emitter is the
 volume as an OpenVDB grid (``io.write_vdb``) with an emission-only material.  Cycles then
 returns, per pixel, the radiance averaged over the pixel (box filter of one pixel) and the
-aperture disk, ``L̄``; the model's pixel (README "Images") is
+aperture disk, ``L̄``; the model's pixel (docs/model.md "Images") is
 
     y = ∫_pixel ∫ L du dv ds dt = L̄ · pitch² · πR²/D²
 

@@ -2,7 +2,7 @@
 
 This module shares no code with the project (it imports nothing from
 ``flame_tomography``): it re-derives the geometry from the conventions in the
-README and traces continuous rays, so that agreement with the discretized
+docs/model.md and traces continuous rays, so that agreement with the discretized
 light-transport model means something.
 
 What it computes, for each detector pixel ``i``::
@@ -45,7 +45,7 @@ actually used is ``B · m²`` with ``m = round(sqrt(samples_per_pixel / B))``
 (per pixel for the single lens, per (pixel, lenslet) pair for plenoptic).
 
 Lenslet ``(a, b)`` sits at ``detector.offset + microlens_array.offset +
-R(rotation) · nominal(a, b)`` (README "Microlens arrays"), and the pixels of a
+R(rotation) · nominal(a, b)`` (docs/model.md "Microlens arrays"), and the pixels of a
 sensor off the axis at ``detector.offset`` plus their place on the sensor.
 ``render(..., radiance=...)`` traces other sources than a volume (a white
 diffuser filling the main lens, a textured plane), ``stop=`` adds a second
@@ -290,7 +290,7 @@ def _batch_layout(spp: int) -> tuple[int, int]:
 
 def _pixel_centres(cols: int, rows: int, pitch: float):
     """Detector (s, t) of each pixel centre, rows × cols flattened.  Images are upright
-    (README "Images"): the lens inverts the scene, so a point up and to the right lands at
+    (docs/model.md "Images"): the lens inverts the scene, so a point up and to the right lands at
     s < 0, t < 0 on the detector and must appear at the top right of the array: columns
     run along -s, rows along +t."""
     s = ((cols - 1) / 2.0 - np.arange(cols)) * pitch

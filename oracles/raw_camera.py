@@ -5,7 +5,7 @@ No real raw files are available here, so this module makes them.  A ``RawCamera`
 camera of a scene-file dict whose microlens array sits on the sensor as a real one does:
 turned by ``rotation`` (deg), shifted by ``offset`` (mm), maybe with a ``pitch`` and a main
 lens–array distance off their nominal values, and the main lens's axis off the sensor's centre
-(``detector_offset``) — the README's "Microlens arrays" convention.  The independent Monte
+(``detector_offset``) — the "Microlens arrays" convention of docs/model.md.  The independent Monte
 Carlo tracer (``mc_tracer.render``) images through those true optics, with a second aperture
 behind the main lens (``stop``, default ``barrel_stop``: a lens barrel, which the project's
 model lacks) so that the
@@ -246,7 +246,7 @@ class RawCamera:
 
     def microimage_centres(self):
         """((n, 2) (row, col), (n,) focal lengths) of the lenslets whose microimage centre (the
-        chief ray through the main lens's centre) lies on the sensor (README "Microlens arrays")."""
+        chief ray through the main lens's centre) lies on the sensor (docs/model.md "Microlens arrays")."""
         cam = self.true_camera
         rows, cols = self.shape
         p = float(cam["detector"]["pitch"])
@@ -427,7 +427,7 @@ def demo_picture(camera: RawCamera, scale: int = 1, zoom: int = 4, crop: int = 4
     """(rows, cols) uint8: the raw white frame (dark level off, the Bayer mosaic left in;
     ``scale`` screen pixels per sensor pixel) beside two ``crop``-pixel corners of it ``zoom``
     times enlarged — the sensor's top-left corner (cat's-eye microimages of the lens barrel)
-    and the dead-pixel cluster (README "The synthetic raw camera")."""
+    and the dead-pixel cluster (docs/development.md "The synthetic raw camera")."""
     s = camera.sensor
     raw = (camera.white() >> s.shift).astype(float) - s.dark_level
     grey = np.clip(raw / np.percentile(raw, 99.5), 0, 1)

@@ -70,7 +70,7 @@ def opencl_available() -> tuple[bool, str]:
 
 #: the quality targets: Dice of the 40 % isosurfaces and correlation against the truth on the
 #: grid (at least), relative errors of the gains and of the volume's sum (the reference
-#: camera's units, at most).  Not met yet at the suite's 24³ (README "Reconstruction quality").
+#: camera's units, at most).  Not met yet at the suite's 24³ (docs/reconstructing.md "Reconstruction quality").
 TARGET = {"dice_40": 0.8, "correlation": 0.9, "gain": 0.02, "sum": 0.05}
 #: what the default settings reach today: the suite's regression floor.  Gains and sums are held
 #: to the targets; Dice and correlation to what 24³ reaches, with a margin (before the

@@ -1,12 +1,12 @@
 """Images of a calibration board by the tests' own ray caster (not the project's model).
 
-Re-derived from the README's conventions and sharing no code with ``flame_tomography``:
+Re-derived from the conventions of docs/model.md and sharing no code with ``flame_tomography``:
 for each pixel of a camera at a given (true) pose, rays from ``ss x ss`` points spread over
 the pixel go through the lens centre (the chief rays of the thin lens: the picture of a
 pinhole, what an in-focus board gives and the centre of any blur disk), meet the board's
 plane, and pick up the board's colour there; the pixel is their mean, plus a little noise.
 
-Upright images (README "Images"): pixel (r, c) has its centre at
+Upright images (docs/model.md "Images"): pixel (r, c) has its centre at
 ``s = off_s + ((cols - 1)/2 - c) pitch``, ``t = off_t + (r - (rows - 1)/2) pitch`` on the
 detector at ``z_c = +D`` behind the lens; camera frame ``forward = look_at - position``,
 ``x_c = forward x up``, ``y_c = x_c x forward``, ``z_c = -forward``.  With ``k1`` the

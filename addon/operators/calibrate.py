@@ -1,11 +1,9 @@
-"""*Calibrate Cameras*: a thin face over ``backend.calibration`` (README, "Calibrating the
-cameras").  It reads the set-up as a scene, lets the backend find the board's corners and
+"""*Calibrate Cameras*: a thin face over ``backend.calibration`` (docs/calibration.md).  It reads the set-up as a scene, lets the backend find the board's corners and
 the poses, then moves the camera objects (and, with intrinsics, their detector distance and
 offset) in one undo step and shows the board as a checkered plane where the target file
 puts it.
 
-*Calibrate from White Image*: a thin face over ``backend.microlens_calibration`` (README,
-"Using a real plenoptic camera") for one plenoptic camera: the array's fitted settings and
+*Calibrate from White Image*: a thin face over ``backend.calibration.microlens`` (docs/calibration.md) for one plenoptic camera: the array's fitted settings and
 the weights image in one undo step, and the white image with the fitted centres as an image
 datablock (packed into the .blend)."""
 from __future__ import annotations
@@ -118,7 +116,7 @@ class FLAMETOMO_OT_calibrate_cameras(bpy.types.Operator):
 WHITE_MODULES = ("scipy",)
 WHITE_FIX = (f"install it into this Blender's Python: {sys.executable} -m pip install scipy; or run `flame-tomography "
              f"calibrate WHITE --scene SCENE --camera NAME --out OUT.toml` outside Blender and import OUT.toml")
-#: the camera's settings a white-image calibration changes (README "Using a real plenoptic camera")
+#: the camera's settings a white-image calibration changes (docs/calibration.md)
 WHITE_KEYS = {"microlens_array": ("distance_from_lens", "pitch", "rotation", "offset", "focal_lengths"),
               "detector": ("offset",)}
 

@@ -1,5 +1,5 @@
-"""Designing a set-up in Blender: *Evaluate Set-up* and *Optimize Placement* (README,
-"Designing a set-up"), thin faces over ``backend.design`` and ``backend.placement``.
+"""Designing a set-up in Blender: *Evaluate Set-up* and *Optimize Placement* (docs/design.md),
+thin faces over ``backend.design``.
 
 Evaluate Set-up runs ``design.evaluate`` as a job (progress, Esc cancels) and writes its
 volumes (``coverage``, ``max_angle``, ``fwhm_x/y/z``, ``fwhm_depth``, ``noise``) as grids of

@@ -28,7 +28,7 @@ class MicrolensCalibrationError(SceneError):
 # -- the lattice ------------------------------------------------------------------------------
 
 def lattice_basis(pattern: str) -> np.ndarray:
-    """(2, 2): the unit lattice's vectors of indices a and b as columns (README "Microlens arrays")."""
+    """(2, 2): the unit lattice's vectors of indices a and b as columns (docs/model.md "Microlens arrays")."""
     return np.array([[1.0, 0.5], [0.0, SQRT3 / 2]]) if pattern == "hex" else np.eye(2)
 
 
@@ -51,7 +51,7 @@ def lattice_points(params, ab: np.ndarray, pattern: str) -> np.ndarray:
 
 
 def pixels_to_st(rc: np.ndarray, cam) -> np.ndarray:
-    """Upright (row, col) pixel positions → detector (s, t) mm from the sensor's centre (README "Images")."""
+    """Upright (row, col) pixel positions → detector (s, t) mm from the sensor's centre (docs/model.md "Images")."""
     rows, cols = cam.image_shape
     rc = np.asarray(rc, float)
     return np.column_stack([((cols - 1) / 2 - rc[:, 1]) * cam.pitch, (rc[:, 0] - (rows - 1) / 2) * cam.pitch])

@@ -1,10 +1,9 @@
-"""Calibration of a plenoptic camera's microlens array from a white image (README, "Using a
-real plenoptic camera").
+"""Calibration of a plenoptic camera's microlens array from a white image (docs/calibration.md).
 
 A white image (a uniform diffuser filling the main lens) shows one bright microimage
 behind every lenslet.  Its centre is where the lenslet's chief ray through the main-lens
 centre lands, so the microimage centres form the lenslet lattice magnified by
-``k = (D_μm + D_μd) / D_μm`` about the main lens's axis (README "Microlens arrays").  In the
+``k = (D_μm + D_μd) / D_μm`` about the main lens's axis (docs/model.md "Microlens arrays").  In the
 detector's ``(s, t)`` frame (origin at the sensor's centre) lenslet ``(a, b)`` of an array
 with pitch ``p``, rotation ``θ`` and offset ``O`` behind a main lens whose axis is off the
 sensor's centre by ``-detector.offset = -A`` images at::

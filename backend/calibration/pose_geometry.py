@@ -1,11 +1,11 @@
 """The camera model in OpenCV's terms, and the pose arithmetic every pose calibration shares
-(README, "Calibrating the cameras").
+(docs/calibration.md).
 
 The paraxial single-lens camera is a pinhole for the chief ray through the lens centre
 (in focus or not: a defocused point's blur disk is centred on it), so in OpenCV's frame
 (x right, y down, z forward) its matrix is ``K = [[D/p, 0, c_x], [0, D/p, c_y], [0, 0, 1]]``
 with ``D`` the detector distance, ``p`` the pixel pitch and the principal point
-``c_x = (cols - 1)/2 + offset_s/p``, ``c_y = (rows - 1)/2 - offset_t/p`` (README "Images":
+``c_x = (cols - 1)/2 + offset_s/p``, ``c_y = (rows - 1)/2 - offset_t/p`` (docs/model.md "Images":
 columns run along -s, rows along +t, the lens inverts; ``detector.offset`` shifts the
 detector in its own plane).  OpenCV's pixel centres are integers, as the upright image's.
 
@@ -61,7 +61,7 @@ def intrinsics_from_matrix(K: np.ndarray, cam: SingleLensCamera) -> dict:
 
 def world_to_opencv(cam: Camera) -> tuple[np.ndarray, np.ndarray]:
     """(R, t) with ``X_cv = R X_world + t``: OpenCV's x = camera right, y = -camera up,
-    z = forward (README "Camera frame")."""
+    z = forward (docs/model.md "Camera frame")."""
     Rc = look_at_rotation(cam.position, cam.look_at, cam.up)       # columns: right, up, back
     R = np.vstack([Rc[:, 0], -Rc[:, 1], -Rc[:, 2]])
     return R, -R @ np.asarray(cam.position, float)

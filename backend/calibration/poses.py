@@ -1,5 +1,5 @@
 """Camera poses (and intrinsics) from images of a calibration target, with OpenCV
-(README, "Calibrating the cameras"): ``calibrate_cameras``, and ``write_calibration`` of what
+(docs/calibration.md): ``calibrate_cameras``, and ``write_calibration`` of what
 it found.
 
 One pose of the board seen by every camera gives each camera's pose in the world frame the

@@ -1,4 +1,4 @@
-"""Camera poses refined from the flame images themselves (README, "Calibrating the cameras").
+"""Camera poses refined from the flame images themselves (docs/calibration.md).
 
 An outer loop around a few FISTA iterations: reconstruct the volume with the current poses
 (``solver.reconstruct``, ``fista_iterations``), then, with that volume held, move each
@@ -14,7 +14,7 @@ barely tell them apart; each number is therefore measured in units of its prior 
 (``prior_deg``, ``prior_mm``) and a prior on them picks, of the poses that fit alike, the one
 that needs the smallest change — a turn, for a camera bumped after its calibration.  A turn
 that moves the picture along the plane of co-planar cameras is not seen at all (the
-reconstruction shifts to suit it); README "Calibrating the cameras" has the measurements.
+reconstruction shifts to suit it); docs/calibration.md has the measurements.
 """
 from __future__ import annotations
 

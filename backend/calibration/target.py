@@ -1,5 +1,5 @@
 """Calibration targets: the TOML file that describes a checkerboard or ChArUco board and
-where it stands in the world (README, "Calibrating the cameras").
+where it stands in the world (docs/calibration.md).
 
     [target]
     kind = "checkerboard"          # or "charuco" (with dictionary and marker_size)

@@ -1,5 +1,5 @@
 """``flame-tomography calibrate``: a plenoptic camera's microlens array from a white image
-(README, "Using a real plenoptic camera").
+(docs/calibration.md).
 
     flame-tomography calibrate WHITE [--dark D] --scene SCENE --camera NAME [--out OUT.toml]
         [--target IMG --target-distance MM]

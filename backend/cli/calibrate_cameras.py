@@ -1,5 +1,5 @@
 """``flame-tomography calibrate-cameras``: camera poses (and intrinsics) from images of a
-calibration target, optionally refined from flame images (README, "Calibrating the cameras").
+calibration target, optionally refined from flame images (docs/calibration.md).
 
     flame-tomography calibrate-cameras SCENE --images DIR --target TARGET.toml --out OUT.toml
         [--cameras a,b] [--intrinsics] [--undistort IMAGES_DIR] [--refine-from-flame IMAGES_DIR]

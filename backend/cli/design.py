@@ -1,5 +1,5 @@
 """``flame-tomography design``: evaluate and compare camera set-ups before the experiment
-(README, "Designing a set-up").
+(docs/design.md).
 
     flame-tomography design SCENE [SCENE ...] [--out DIR] [--points N] [--blur-pixels N]
                             [--photons P] [--backend ...] [--device ...]

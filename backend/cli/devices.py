@@ -1,6 +1,6 @@
 """``flame-tomography devices``: every OpenCL platform and device with its probe result,
 its driver and the time of one small forward+adjoint product (timed by the probe), the host
-path beside them, and which one the other verbs use and why (README "OpenCL devices").
+path beside them, and which one the other verbs use and why (docs/getting-started.md "OpenCL devices").
 
     flame-tomography devices [--reprobe] [--no-timing] [--json FILE] [--require]
 

@@ -17,7 +17,7 @@ that of the quadratic regularizer's stencil; one ``F e_j`` per sample point
 and no solve.  Its widths are equivalent widths (area over peak) along the directions: the
 estimate's response has the full solve's sharp peak but a lower pedestal (the depth
 response the box confines), so its FWHM hardly tells set-ups apart, while its equivalent
-width, which weighs the pedestal, ranks them as the full prediction's FWHM does (README,
+width, which weighs the pedestal, ranks them as the full prediction's FWHM does (docs/design.md,
 "Placement search").  Every camera's matrix is assembled once (``assembled.assembled_matrix``) in
 its starting pose; a moved camera sees the volume as its starting pose sees the volume
 turned the other way (``_turn``: trilinear, a sparse matrix), so each candidate costs a few

@@ -1,4 +1,4 @@
-"""Designing a camera set-up before the experiment (README, "Designing a set-up").
+"""Designing a camera set-up before the experiment (docs/design.md).
 
 * ``coverage``: per voxel, which cameras see it (its chief ray lands on the part of the
   image plane whose light reaches the sensor, and no chamber wall blocks its line of

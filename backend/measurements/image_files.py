@@ -33,7 +33,7 @@ def shape_text(shape) -> str:
 # -- orientation ------------------------------------------------------------------
 
 def to_upright(array: np.ndarray, orientation: str) -> np.ndarray:
-    """The upright picture (README "Images") from a file's array that is the upright one
+    """The upright picture (docs/model.md "Images") from a file's array that is the upright one
     turned by ``orientation`` (``[camera.measurement].orientation``): ``"rotate180"``,
     ``"flip_rows"`` (rows in reverse order: upside down), ``"flip_cols"`` (columns in
     reverse order: left-right mirrored) or ``"transpose"``.  Each is its own inverse, so

@@ -1,6 +1,6 @@
 """Measured images and pixel weights for reconstruction (``W_c`` of paper eq. 26).
 
-Each camera needs one image (the raw detector readout, README "Images") and
+Each camera needs one image (the raw detector readout, docs/model.md "Images") and
 may have a weight image, a Bayer channel and dead pixels.  This module finds
 the files, reads them, and turns them into validated float arrays (the file
 readers and ``MeasurementError`` are in ``image_files``, the dark, white and
@@ -24,7 +24,7 @@ Bayer rules in ``raw``, the weight images in ``weights``):
 * ``bayer = "red" | "green" | "blue"`` keeps the pixel sites of that colour
   of a Bayer raw whose file's first 2 × 2 pixels hold ``bayer_pattern``
   (default RGGB: row 0, column 0 is red; paper §VI-D used green only).
-* Raw files (``raw_corrections``, README "Using a real plenoptic camera"): an
+* Raw files (``raw_corrections``, docs/calibration.md): an
   integer file's values are divided by ``2^(file bits - bit_depth)`` into sensor
   counts (a ``bit_depth`` above the file's bits is an error); pixels at or above
   ``saturation`` get weight 0; ``dark`` (a frame: its hot pixels get weight 0)
@@ -35,7 +35,7 @@ Bayer rules in ``raw``, the weight images in ``weights``):
   below the model's white) get weight 0.  ``CameraMeasurement.removed`` counts
   the pixels each rule removed.
 * ``[camera.measurement].orientation`` says how the file is turned against the
-  upright picture (README "Images"); reading undoes it (``to_upright``) before
+  upright picture (docs/model.md "Images"); reading undoes it (``to_upright``) before
   the shape check, for the image, the weight image and the Bayer sites alike.
 * Images are read by channel: a file with one colour channel is used as is;
   an RGB/RGBA file needs ``[camera.measurement].channel = "R" | "G" | "B"``

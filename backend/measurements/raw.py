@@ -114,7 +114,7 @@ def relative_flat(white: np.ndarray, model_white: np.ndarray, phases: np.ndarray
 def microimage_steps(camera) -> np.ndarray:
     """(m, 2) (row, col) px: the steps from a microimage to the nearest microimages of the same
     focal-length type on the sensor (the lenslet lattice's, magnified ``(D_μm + D_μd)/D_μm``,
-    README "Microlens arrays"): the types' microimages differ in size, so only a same-type
+    docs/model.md "Microlens arrays"): the types' microimages differ in size, so only a same-type
     neighbour shows a rim as this one has it (hex, three types: the six at √3 pitches)."""
     mla = camera.microlens_array
     k = (mla.distance_from_lens + mla.distance_to_detector) / mla.distance_from_lens

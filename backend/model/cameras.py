@@ -2,7 +2,7 @@
 
 A camera is built into a *plan*: the list of 1-D transports (per slice, per
 lenslet, per axis) with the aperture weights and masks, all in the camera
-frame (README, "Conventions").  The plan is pure geometry.  Each camera kind
+frame (docs/model.md, "Conventions").  The plan is pure geometry.  Each camera kind
 names the linear stages its model is the composition of (``Camera.stages``);
 ``backends/reference.py`` makes them in float64 numpy, ``backends/opencl_stages.py``
 on an OpenCL device and ``backends/assembled/matrices.py`` as sparse matrices.
@@ -37,7 +37,7 @@ class MicrolensArray:
     focal_lengths: tuple[float, ...]
     pattern: str = "hex"
     pitch: float | None = None
-    #: in-plane turn of the lattice, degrees counter-clockwise from +s toward +t (README
+    #: in-plane turn of the lattice, degrees counter-clockwise from +s toward +t (docs/model.md,
     #: "Microlens arrays"): a real array is glued on at a fraction of a degree
     rotation: float = 0.0
     #: (s, t) mm of lenslet (0, 0) from the detector's centre
@@ -96,7 +96,7 @@ class Camera:
     pitch: float
     model: ModelSettings = field(default_factory=ModelSettings)
     #: the detector's centre shifted in its own plane from the optical axis, (s, t) mm: the
-    #: principal-point offset a calibration finds (README "Images"); plenoptic: the main
+    #: principal-point offset a calibration finds (docs/model.md "Images"); plenoptic: the main
     #: lens's axis off the sensor's centre (the microlens array moves with the sensor)
     detector_offset: tuple[float, float] = (0.0, 0.0)
 

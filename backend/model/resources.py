@@ -1,5 +1,5 @@
 """Memory a camera model will need, estimated from counts before anything is built, and the
-checks that refuse work that cannot fit (README "What happens when things go wrong").
+checks that refuse work that cannot fit (docs/errors.md).
 
 Building a model allocates, on the host, the plan (lenslet masks and cover lists; with
 numpy, float64 matrices) and, on an OpenCL device, float32 tables (computed there), work
@@ -43,7 +43,7 @@ SHEAR_TAPS = 3
 COVER = 4
 
 
-#: angular samples per axis beyond any use: the model converges by 32² (README "Accuracy"), and
+#: angular samples per axis beyond any use: the model converges by 32² (docs/accuracy.md), and
 #: each cell costs a transport per slice and, for single-lens cameras, a cells × cells mix per
 #: pixel, so 10000² would run for hours in little memory
 MAX_ANGULAR_SAMPLES = 1024

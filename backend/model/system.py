@@ -95,7 +95,7 @@ class SystemModel(AngularCells, LinearOperator):
         t["camera stages"] = clock()
         self.stages = Composition(stages + [factory.resampling(self.resampling)])
         t["resampling stage"] = clock()
-        #: seconds per step of the build (README "Speed"): rotation factors, plan, device
+        #: seconds per step of the build (docs/benchmarks.md): rotation factors, plan, device
         #: context (and program build, first time), the camera's stages, the resampling stage
         self.build_timings = {k: t[k] - t[p] for p, k in zip(list(t), list(t)[1:])}
         self.domain_shape = self.volume_shape

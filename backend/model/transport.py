@@ -1,5 +1,5 @@
 """Light transport between two planes for one axis and every angular cell
-(paper §II-C; README "The model", *Footprint*), and the same 1-D footprint
+(paper §II-C; docs/model.md, *Footprint*), and the same 1-D footprint
 for volume shears.
 
 For a ray leaving plane q at ``s`` that lands on the angular plane at ``w``

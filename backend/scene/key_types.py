@@ -26,7 +26,7 @@ NUMBER, INTEGER, VECTOR, NUMBERS, CHOICE, STRING, BOOLEAN, PATH = (
 MM, DEG, NONE = "mm", "deg", ""
 
 POTENTIALS = ("quadratic", "huber", "fair")
-#: how a camera file is turned against the upright picture (README, "Images")
+#: how a camera file is turned against the upright picture (docs/model.md, "Images")
 ORIENTATIONS = ("upright", "rotate180", "flip_rows", "flip_cols", "transpose")
 SUPPORT_WORDS = ("auto", "none")
 SUPPORT_FILE_EXTENSIONS = (".npy", ".vdb")

@@ -1,4 +1,4 @@
-"""Scene files: TOML in millimetres, every field validated (README, "Scene files").
+"""Scene files: TOML in millimetres, every field validated (docs/scene-files.md).
 
 A bad file raises ``SceneError`` naming the key, the value and what was
 expected; an unknown key (a typo) is an error, never a silent default.

@@ -1,4 +1,4 @@
-"""The scene-file schema: one table of every field (README, "Scene files").
+"""The scene-file schema: one table of every field (docs/scene-files.md).
 
 ``FIELDS`` lists each key of a scene file once: where it sits (section,
 sub-table, key), its type, unit, default (or ``REQUIRED``), bounds and help
@@ -281,8 +281,7 @@ class Measurement:
 
 @dataclass(frozen=True)
 class Window:
-    """``[[window]]``: a rectangle in the chamber wall that cameras look through (README,
-    "Designing a set-up").  With windows in a scene, a line of sight that crosses none is
+    """``[[window]]``: a rectangle in the chamber wall that cameras look through (docs/design.md).  With windows in a scene, a line of sight that crosses none is
     blocked by the walls (``design.line_of_sight_open``)."""
     name: str
     center: tuple[float, float, float]

@@ -151,7 +151,7 @@ class ReconstructionProblem:
         Refitting the scale to the reference camera takes the regulariser's shrinkage of
         the amplitude out of what is reported (the shape is the regularised one); light
         ratios rather than the cost's weighted fits, because the model keeps every image's
-        sum exactly (README, "The model") while the coarse grid's blur, which a weighted fit
+        sum exactly (docs/model.md) while the coarse grid's blur, which a weighted fit
         reads as a lower or higher gain (4.5 % on the demo's set-up), moves light around
         inside the image only."""
         if not self.settings.estimate_gains or len(self.cams) == 1:

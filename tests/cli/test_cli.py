@@ -17,7 +17,7 @@ from flame_tomography.backend.scene.scene import Scene
 
 REPO = Path(__file__).resolve().parents[2]
 
-#: every command with its options (README "Command line"); removing one breaks scripts
+#: every command with its options (docs/getting-started.md "First commands"); removing one breaks scripts
 COMMANDS = {
     "simulate": {"--volume", "--out", "--noise", "--backend", "--device", "--quiet"},
     "check": {"--backend", "--device", "--images"},

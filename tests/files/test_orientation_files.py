@@ -1,5 +1,5 @@
 """``[camera.measurement] orientation``: a camera file turned against the upright picture
-(README "Images") is read back upright — image, weight image and Bayer sites — before the
+(docs/model.md "Images") is read back upright — image, weight image and Bayer sites — before the
 shape check, and a turned file that does not fit the camera is one error naming the
 orientation."""
 import numpy as np

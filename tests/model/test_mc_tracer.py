@@ -164,7 +164,7 @@ def test_tilted_slab_path_length():
 
 
 # --------------------------------------------------------------------------
-# orientation: the image is upright (README "Images")
+# orientation: the image is upright (docs/model.md "Images")
 # --------------------------------------------------------------------------
 
 def _centroid(y):

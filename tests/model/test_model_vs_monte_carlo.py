@@ -184,7 +184,7 @@ def test_nsd_study_table(capsys):
 def test_pillbox_more_accurate_than_dirac_when_coarse(kind, name, K):
     """Measured NSD (pillbox / dirac): single lens 5.5e-3 / 7.8e-3 at 2², 7.4e-4 / 4.2e-3 at 4²;
     plenoptic 0.21 / 1.47 at 2², 3.4e-2 / 6.8e-2 at 4².  At 8² the plenoptic Dirac image is
-    closer (4.7e-3 / 2.5e-3): see README, "Accuracy"."""
+    closer (4.7e-3 / 2.5e-3): see docs/accuracy.md."""
     pill = _compare(kind, name, "pillbox", K)[0]
     dirac = _compare(kind, name, "dirac", K)[0]
     assert pill < dirac, (pill, dirac)

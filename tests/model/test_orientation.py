@@ -1,4 +1,4 @@
-"""Image orientation by hand (README "Images", "Microlens arrays"): what the model writes is
+"""Image orientation by hand (docs/model.md "Images", "Microlens arrays"): what the model writes is
 the upright picture seen through the camera, and each plenoptic microimage is turned as the
 optics say.  No second renderer exists for the plenoptic camera, so the expectations are
 computed here from the thin-lens geometry alone.
@@ -57,7 +57,7 @@ def _centroid(y, mask=None):
 
 
 def _file_position(s, t, rows, cols, pitch):
-    """(row, col) of detector point (s, t) in the upright image (README "Images")."""
+    """(row, col) of detector point (s, t) in the upright image (docs/model.md "Images")."""
     return (rows - 1) / 2 + t / pitch, (cols - 1) / 2 - s / pitch
 
 

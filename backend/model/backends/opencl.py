@@ -29,7 +29,7 @@ import numpy as np
 KERNEL_DIR = Path(__file__).resolve().parents[3] / "kernels"      # the repository's kernels/
 _CONTEXTS: dict = {}
 
-#: the OpenCL runtimes a user can add, and how (README "OpenCL devices")
+#: the OpenCL runtimes a user can add, and how (docs/getting-started.md "OpenCL devices")
 INSTALL_HELP = ("install an OpenCL runtime that knows this processor (`apt install pocl-opencl-icd`, or "
                 "`pip install 'flame_tomography[intel-cpu]'`) or a GPU driver")
 NO_PLATFORM_HELP = f"no OpenCL platform found; {INSTALL_HELP}"

@@ -46,7 +46,7 @@ def resample_adjoint(rs: Resampling, y: np.ndarray) -> np.ndarray:
 
 # -- the stages -----------------------------------------------------------------
 # Internal detector/array arrays are indexed [s, t]; images are upright (rows, cols):
-# the lens inverts the scene, so rows run along +t and columns along -s (README,
+# the lens inverts the scene, so rows run along +t and columns along -s (docs/model.md,
 # "Conventions": image[r, c] = internal[n_s - 1 - c, r]).
 
 def to_image(internal: np.ndarray) -> np.ndarray:
