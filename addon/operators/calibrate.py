@@ -1,11 +1,12 @@
-"""*Calibrate Cameras*: a thin face over ``backend.calibration`` (docs/calibration.md).
-It reads the set-up as a scene, lets the backend find the board's corners and the poses, then moves the camera objects (and, with intrinsics, their detector distance and
-offset) in one undo step and shows the board as a checkered plane where the target file
-puts it.
+"""*Calibrate Cameras*: a thin face over ``backend.calibration`` (docs/calibration.md). It reads
+the set-up as a scene, lets the backend find the board's corners and the poses, then moves the
+camera objects (and, with intrinsics, their detector distance and offset) in one undo step and
+shows the board as a checkered plane where the target file puts it.
 
-*Calibrate from White Image*: a thin face over ``backend.calibration.microlens`` (docs/calibration.md)
-for one plenoptic camera: the array's fitted settings and the weights image in one undo step, and the white image with the fitted centres as an image
-datablock (packed into the .blend)."""
+*Calibrate from White Image*: a thin face over ``backend.calibration.microlens``
+(docs/calibration.md) for one plenoptic camera: the array's fitted settings and the weights
+image in one undo step, and the white image with the fitted centres as an image datablock
+(packed into the .blend)."""
 from __future__ import annotations
 
 import importlib.util

@@ -282,7 +282,8 @@ class Measurement:
 @dataclass(frozen=True)
 class Window:
     """``[[window]]``: a rectangle in the chamber wall that cameras look through (docs/design.md).
-    With windows in a scene, a line of sight that crosses none is blocked by the walls (``design.line_of_sight_open``)."""
+    With windows in a scene, a line of sight that crosses none is blocked by the walls
+    (``design.line_of_sight_open``)."""
     name: str
     center: tuple[float, float, float]
     normal: tuple[float, float, float]
