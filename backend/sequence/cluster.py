@@ -94,6 +94,7 @@ def _handshake(address: str, timeout: float) -> None:
     import asyncio
 
     from distributed.comm import connect
+    _reachable(address, timeout)
     failed: list[BaseException] = []
 
     async def talk():
@@ -113,6 +114,20 @@ def _handshake(address: str, timeout: float) -> None:
         raise TimeoutError()
     if failed:
         raise failed[0]
+
+
+def _reachable(address: str, timeout: float) -> None:
+    """One plain TCP connection first: a refused port is said at once.  Dask's ``connect``
+    retries until its timeout, and a retry to a free local port can meet itself (a TCP
+    self-connection), which would read as a server that accepts and says nothing."""
+    import socket
+    from urllib.parse import urlsplit
+    parts = urlsplit(address)
+    if parts.scheme not in ("tcp", "tls") or parts.port is None:
+        return
+    with socket.create_connection((parts.hostname or "", parts.port), timeout=timeout) as s:
+        if s.getsockname() == s.getpeername():
+            raise ConnectionRefusedError("Connection refused")
 
 
 def worker_bytes(scene: Scene, backend: str = "opencl", settings: ReconstructionSettings | None = None) -> float:
