@@ -47,6 +47,7 @@ def add_parser(sub):
 def cmd_reconstruct_sequence(args) -> int:
     from ..model.resources import check_reconstruction
     from .preflight import check_before_work
+    warnings_to_stderr()                # the checks' warnings (a device skipped) as one line each too
     scene = Scene.load(args.scene)
     check_reconstruction(scene.cameras, scene.volume, "numpy" if args.backend == "csr" else args.backend,
                          args.device, scene.reconstruction.subsets)

@@ -27,6 +27,11 @@ pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
 NOISE = ("Traceback", "distributed.", "Compute Failed", "KeyboardInterrupt", "terminate called")
 
 
+def _device_notice(line: str) -> bool:
+    """The machine's own notices (a device skipped, the host path): one line each, not the run's."""
+    return line.startswith(("warning: OpenCL device", "warning: running on the host"))
+
+
 def _quiet(stderr: str) -> None:
     for word in NOISE:
         assert word not in stderr, stderr
@@ -47,9 +52,9 @@ def _whole_sets(out) -> list[int]:
 
 
 def _one_error_line(capsys) -> str:
-    err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and err.startswith("error: "), err
-    return err
+    lines = [line for line in capsys.readouterr().err.strip().splitlines() if not _device_notice(line)]
+    assert len(lines) == 1 and lines[0].startswith("error: "), lines
+    return lines[0]
 
 
 @pytest.mark.parametrize("address,why", [
@@ -128,7 +133,7 @@ def test_a_missing_and_an_unreadable_frame_are_one_line_each_quiet_or_not(tmp_pa
             taken.listen()
         rc, stdout, stderr = cli("reconstruct-sequence", scene, "--out", out, "--workers", "1", "--quiet")
     assert rc == 2, stderr
-    lines = stderr.strip().splitlines()
+    lines = [line for line in stderr.strip().splitlines() if not _device_notice(line)]
     assert len(lines) == 2, stderr
     assert lines[0].startswith("warning: skipped frame 2: camera 'left' has no image") and "0002.tif" in lines[0]
     assert lines[1] == failed[0]
