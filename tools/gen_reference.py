@@ -15,6 +15,12 @@ import sys
 from collections.abc import Iterator
 from pathlib import Path
 
+try:
+    from mkdocs.plugins import event_priority
+except ImportError:                  # the tests generate the pages without MkDocs
+    def event_priority(priority):
+        return lambda f: f
+
 ROOT = Path(__file__).resolve().parent.parent
 REFERENCE_DIR = ROOT / "docs" / "reference"
 #: the generated pages, by file name (docs/reference/<name>)
@@ -223,8 +229,11 @@ def write_reference(out_dir: Path = REFERENCE_DIR) -> list[Path]:
     return written
 
 
+@event_priority(100)
 def on_config(config, **kwargs):
-    """MkDocs hook: the sources where mkdocstrings looks for them."""
+    """MkDocs hook: the sources where mkdocstrings looks for them, before mkdocstrings reads its
+    ``paths`` (without them it finds the package through the checkout and reads every folder
+    in it, the venvs too: minutes and gigabytes)."""
     package_link()
     return config
 
