@@ -33,19 +33,19 @@ class Detection:
 def read_grey(path: Path) -> np.ndarray:
     """(rows, cols) float32 of an image file: the mean of its colour channels (alpha is
     never read)."""
-    from ..files.io import FileFormatError, _oiio, _regular_file
-    oiio = _oiio()
-    path = _regular_file(Path(path), "image file")
-    inp = oiio.ImageInput.open(str(path))
-    if inp is None:
-        raise FileFormatError(f"{path}: not a readable image ({oiio.geterror()})")
+    from ..files.io import FileFormatError, _oiio, _reason, library_stderr, open_image
+    path, inp = open_image(path)
     try:
         spec = inp.spec()
-        data = inp.read_image(0, 0, 0, spec.nchannels, "float")
+        with library_stderr() as printed:
+            data = inp.read_image(0, 0, 0, spec.nchannels, "float")
+        failed = data is None or inp.has_error        # a truncated TIFF reads garbage with the error set
+        reason = _reason(inp.geterror(), _oiio().geterror(), *printed) if failed else ""
     finally:
         inp.close()
-    if data is None:
-        raise FileFormatError(f"{path}: could not read pixels ({oiio.geterror()})")
+    if failed:
+        raise FileFormatError(f"{path}: truncated or damaged: its pixels cannot be read"
+                              + (f" ({reason})" if reason else "") + "; write or copy the file again, whole")
     data = np.asarray(data, np.float32)
     if data.ndim == 2:
         return data

@@ -207,9 +207,15 @@ def test_a_bit_depth_above_32_is_a_scene_error():
 
 # -- truncated files --------------------------------------------------------------------------
 
+def _calibration_read(path):
+    from flame_tomography.backend.calibration.corners import read_grey
+    return read_grey(path)
+
+
+@pytest.mark.parametrize("reader", [read_image, _calibration_read], ids=["measurement", "calibration"])
 @pytest.mark.parametrize("ext", [".exr", ".tif", ".png"])
 @pytest.mark.parametrize("keep", [0.5, 0.02])
-def test_a_truncated_image_is_one_line_and_nothing_from_the_library(ext, keep, tmp_path, capfd):
+def test_a_truncated_image_is_one_line_and_nothing_from_the_library(ext, keep, reader, tmp_path, capfd):
     whole = tmp_path / f"whole{ext}"
     write_image(whole, np.random.default_rng(0).random((64, 80)).astype(np.float32) + 1)
     data = whole.read_bytes()
@@ -217,7 +223,7 @@ def test_a_truncated_image_is_one_line_and_nothing_from_the_library(ext, keep, t
     cut.write_bytes(data[:max(int(len(data) * keep), 8)])
     capfd.readouterr()
     with pytest.raises(FileFormatError) as e:
-        read_image(cut)
+        reader(cut)
     text = str(e.value)
     assert str(cut) in text and "\n" not in text
     assert "truncated or damaged" in text or "truncated" in text
