@@ -75,7 +75,7 @@ def stored(path) -> str:
 
 
 def in_session_dir(path: str) -> bool:
-    """Whether a stored name points into this session's temporary output folder."""
+    """Whether a stored name points into this Blender session's temporary output folder."""
     if _session_dir is None or not path:
         return False
     p = Path(absolute(path))
@@ -95,7 +95,7 @@ def output_dir(scene) -> Path:
 
 
 def describe(folder) -> str:
-    """A folder as reports name it, saying when it is only this session's."""
+    """A folder as reports name it, saying when it is only this Blender session's."""
     text = str(folder)
     if in_session_dir(text):
         text += " (this Blender session's folder: the .blend is not saved yet)"
@@ -103,10 +103,10 @@ def describe(folder) -> str:
 
 
 def output_note(scene) -> str | None:
-    """What the panel says about the output folder when it is only this session's."""
+    """What the panel says about the output folder when it is only this Blender session's."""
     if scene.flametomo.output_dir or bpy.data.filepath:
         return None
-    return (f"unsaved file: outputs go to this session's folder {session_dir()}; save the .blend "
+    return (f"unsaved file: outputs go to this Blender session's folder {session_dir()}; save the .blend "
             f"to keep them beside it")
 
 
