@@ -8,12 +8,12 @@ from __future__ import annotations
 import copy
 import dataclasses
 import json
-import subprocess
 import sys
 
 import numpy as np
 import pytest
 from calib_setup import COARSE_BOARD, ideal_lab, render_all, target_table, write_target
+from reliability.reliability_helpers import tmpfs, tree
 
 from flame_tomography.backend.calibration import corners, plenoptic_poses
 from flame_tomography.backend.calibration.camera_calibration import CameraCalibration
@@ -43,10 +43,6 @@ def _one_line(capsys, *words) -> str:
     for w in words:
         assert w in err, err
     return err
-
-
-def _tree(folder) -> dict:
-    return {p.relative_to(folder).as_posix(): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
 
 
 @pytest.fixture
@@ -92,11 +88,11 @@ def test_a_board_elsewhere_than_the_target_file_says_is_refused(lab, tmp_path, c
     out = tmp_path / "out"
     out.mkdir()
     (out / "notes.txt").write_text("mine")
-    before = _tree(out)
+    before = tree(out)
     assert main(["calibrate-cameras", str(root / "scene.toml"), "--images", str(tmp_path / "images"), "--target",
                  str(root / "target.toml"), "--out", str(out / "c.toml"), "--cameras", "center"]) == 2
     _one_line(capsys, "camera 'center'", "from the nominal one", f"{100 * MAX_MOVE_FRACTION:.0f} %", "[target] center")
-    assert _tree(out) == before and sorted(p.name for p in out.iterdir()) == ["notes.txt"]
+    assert tree(out) == before and sorted(p.name for p in out.iterdir()) == ["notes.txt"]
 
 
 def _calibration(scene, name, **pose) -> CameraCalibration:
@@ -161,18 +157,11 @@ def test_out_that_is_a_folder_or_under_a_file(lab, tmp_path, capsys, no_images):
 
 @pytest.mark.skipif(sys.platform != "linux", reason="tmpfs is Linux")
 def test_a_read_only_out_is_refused_before_any_image(lab, tmp_path, capsys, no_images):
-    ro = tmp_path / "ro"
-    ro.mkdir()
-    p = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m,ro", "tmpfs", str(ro)], capture_output=True, text=True)
-    if p.returncode != 0:
-        pytest.skip(f"cannot mount a tmpfs here ({p.stderr.strip() or p.returncode})")
-    try:
+    with tmpfs(tmp_path / "ro", "1m", "ro") as ro:
         assert _run(lab["root"], out=ro / "c.toml") == 2
         _one_line(capsys, f"--out {str(ro / 'c.toml')!r}: cannot write there (Read-only file system)")
         assert _run(lab["root"], out=ro / "sub" / "c.toml") == 2
         _one_line(capsys, "cannot write there (Read-only file system)")
-    finally:
-        subprocess.run(["umount", "-l", str(ro)], capture_output=True)
 
 
 def test_a_new_set_replaces_the_old_one_whole(lab, tmp_path, capsys):
@@ -187,7 +176,7 @@ def test_a_new_set_replaces_the_old_one_whole(lab, tmp_path, capsys):
         ["corners_center.png", "corners_left.png", "corners_right.png", "report.json"]
     assert _run(root, "--cameras", "left", out=out / "c.toml") == 0
     capsys.readouterr()
-    assert sorted(_tree(out)) == ["c.toml", "c_calibration/corners_left.png", "c_calibration/report.json",
+    assert sorted(tree(out)) == ["c.toml", "c_calibration/corners_left.png", "c_calibration/report.json",
                                   "notes.txt"]
     assert not any(p.name.startswith(".flametomo") for p in out.iterdir())       # no lock, no staging left
     left = Scene.load(out / "c.toml")

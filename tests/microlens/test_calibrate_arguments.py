@@ -4,11 +4,11 @@ one set (backend/files/output_set.py).  Images: tests/microlens/analytic.py."""
 from __future__ import annotations
 
 import json
-import subprocess
 import sys
 
 import analytic
 import pytest
+from reliability.reliability_helpers import tmpfs
 
 from flame_tomography.backend.calibration import microlens as microlens_calibration
 from flame_tomography.backend.cli.main import main
@@ -96,16 +96,9 @@ def test_out_checked_before_any_image(files, tmp_path, capsys, no_images):
 
 @pytest.mark.skipif(sys.platform != "linux", reason="tmpfs is Linux")
 def test_a_read_only_out_before_any_image(files, tmp_path, capsys, no_images):
-    ro = tmp_path / "ro"
-    ro.mkdir()
-    p = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m,ro", "tmpfs", str(ro)], capture_output=True, text=True)
-    if p.returncode != 0:
-        pytest.skip(f"cannot mount a tmpfs here ({p.stderr.strip() or p.returncode})")
-    try:
+    with tmpfs(tmp_path / "ro", "1m", "ro") as ro:
         assert main(_argv(files, out=ro / "c.toml")) == 2
         _one_line(capsys, "cannot write there (Read-only file system)")
-    finally:
-        subprocess.run(["umount", "-l", str(ro)], capture_output=True)
 
 
 def test_the_files_are_one_set(files, tmp_path, capsys):

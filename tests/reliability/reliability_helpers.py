@@ -1,6 +1,7 @@
 """Helpers of the reliability tests: a small three-camera scene (8³ voxels, 20² pixels,
 so a reconstruction on CSR takes well under a second), snapshots of folders, the CLI in
 a subprocess."""
+import contextlib
 import hashlib
 import json
 import os
@@ -8,6 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 import scenes
 
 RECON_SET = ("recon.npy", "recon.vdb", "report.json", "cost.png", "mip.png", "checkpoint.npz")
@@ -60,3 +62,18 @@ def errors_only(stderr: str) -> str:
     """stderr without the set-up warnings the test scene's side cameras get (they miss part
     of the volume): what is left is the one error line."""
     return "".join(line for line in stderr.splitlines(keepends=True) if not line.startswith("warning: "))
+
+
+@contextlib.contextmanager
+def tmpfs(path, size="1m", *options):
+    """A tmpfs of ``size`` mounted at ``path`` (``"ro"`` among ``options``: read-only) for the
+    block; the test is skipped where mounting is not allowed."""
+    path.mkdir(parents=True, exist_ok=True)
+    opts = ",".join([f"size={size}", *options])
+    p = subprocess.run(["mount", "-t", "tmpfs", "-o", opts, "tmpfs", str(path)], capture_output=True, text=True)
+    if p.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here ({p.stderr.strip() or p.returncode})")
+    try:
+        yield path
+    finally:
+        subprocess.run(["umount", "-l", str(path)], capture_output=True)

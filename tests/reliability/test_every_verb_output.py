@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 import scenes
-from reliability_helpers import env, errors_only, scene_dict, visible_tree
+from reliability_helpers import env, errors_only, scene_dict, tmpfs, visible_tree
 
 from flame_tomography.backend.cli.main import main
 from flame_tomography.backend.design import placement
@@ -185,16 +185,9 @@ def test_out_on_a_file_before_any_work(files, tmp_path, no_work, capsys, verb):
 @pytest.mark.skipif(sys.platform != "linux", reason="tmpfs is Linux")
 @pytest.mark.parametrize("verb", [_design, _optimize, _angular])
 def test_read_only_out_before_any_work(files, tmp_path, no_work, capsys, verb):
-    ro = tmp_path / "ro"
-    ro.mkdir()
-    p = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m,ro", "tmpfs", str(ro)], capture_output=True, text=True)
-    if p.returncode != 0:
-        pytest.skip(f"cannot mount a tmpfs here ({p.stderr.strip() or p.returncode})")
-    try:
+    with tmpfs(tmp_path / "ro", "1m", "ro") as ro:
         assert run(verb(files, ro / "out")) == 2
         assert "Read-only file system" in one_error(capsys)
-    finally:
-        subprocess.run(["umount", "-l", str(ro)], capture_output=True)
 
 
 def test_bench_json_on_a_folder_before_any_work(tmp_path, monkeypatch, capsys):

@@ -1,7 +1,6 @@
 """Outputs written as whole sets, a lock per
 folder, checks before work, and ``--resume`` that checks what it resumes.  Every case
 asserts the message and that what the folder held before is intact, byte for byte."""
-import contextlib
 import errno
 import json
 import os
@@ -11,7 +10,7 @@ import sys
 import numpy as np
 import pytest
 import scenes
-from reliability_helpers import RECON_SET, errors_only, scene_dict, tree, visible_tree
+from reliability_helpers import RECON_SET, errors_only, scene_dict, tmpfs, tree, visible_tree
 
 from flame_tomography.backend import simulate
 from flame_tomography.backend.cli.main import main
@@ -89,19 +88,6 @@ def test_an_empty_image_is_not_taken_for_a_written_one(tmp_path):
     assert (tmp_path / "left.exr").read_bytes() == b"good"
 
 
-@contextlib.contextmanager
-def _tmpfs(path, size, *options):
-    path.mkdir(parents=True, exist_ok=True)
-    opts = ",".join([f"size={size}", *options])
-    p = subprocess.run(["mount", "-t", "tmpfs", "-o", opts, "tmpfs", str(path)], capture_output=True, text=True)
-    if p.returncode != 0:
-        pytest.skip(f"cannot mount a tmpfs here ({p.stderr.strip() or p.returncode})")
-    try:
-        yield path
-    finally:
-        subprocess.run(["umount", "-l", str(path)], capture_output=True)
-
-
 def _fill(folder, leave):
     """Fill the file system of ``folder`` up to ``leave`` bytes."""
     st = os.statvfs(folder)
@@ -111,8 +97,8 @@ def _fill(folder, leave):
 
 
 @pytest.mark.skipif(sys.platform != "linux", reason="tmpfs is Linux")
-def test_full_disk_on_a_real_tmpfs(scene_files, tmp_path, capsys):
-    with _tmpfs(tmp_path / "disk", "4m") as disk:
+def test_full_disk_on_a_realtmpfs(scene_files, tmp_path, capsys):
+    with tmpfs(tmp_path / "disk", "4m") as disk:
         rec, sim = disk / "rec", disk / "sim"
         assert _recon(scene_files, rec) == 0 and _simulate(scene_files, sim) == 0
         before_rec, before_sim = tree(rec), tree(sim)
@@ -245,7 +231,7 @@ def test_out_on_a_file_or_under_a_file_before_any_work(scene_files, tmp_path, no
 
 def test_read_only_out_before_any_work(scene_files, tmp_path, no_model, capsys):
     ro = tmp_path / "ro"
-    with _tmpfs(ro, "1m", "ro"):
+    with tmpfs(ro, "1m", "ro"):
         for verb in (_recon, _simulate):
             assert verb(scene_files, ro / "out") == 2
             err = errors_only(capsys.readouterr().err)
