@@ -39,9 +39,9 @@ def add_parser(sub):
     r.add_argument("--device", default=None, help=DEVICE_HELP)
     r.add_argument("--absolute", action="store_true",
                    help="read [reconstruction] beta, l1 and delta as absolute values of the cost; by default "
-                        "beta and l1 are in units of the data curvature median(D), unit-free "
-                        "(beta = 1e-3 is a regulariser bound of 3.6%% of it), and delta in units of the "
-                        "volume's level")
+                        "they are unit-free: beta a prior on the flame (neighbour voxels differ by about "
+                        "level/sqrt(beta), level the flame's bright level read from the images), l1 in units of "
+                        "the data curvature median(D), delta in units of the level")
     r.add_argument("--allow-negative", action="store_true",
                    help="no effect, kept for old command lines: negative pixel values (read noise) "
                         "are always accepted and counted in report.json")

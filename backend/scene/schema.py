@@ -179,8 +179,9 @@ FIELDS: tuple[Field, ...] = (
        omit_default=True),
     # -- [reconstruction] --------------------------------------------------------------------
     _F("reconstruction", None, "iterations", INTEGER, "Iterations of the solver", default=100, minimum=1),
-    _F("reconstruction", None, "beta", NUMBER, "Weight of the smoothness regularizer, in units of the median data "
-       "curvature (1e-3: a regularizer bound of 3.6% of it)", default=1e-3, nonnegative=True, digits=6),
+    _F("reconstruction", None, "beta", NUMBER, "Weight of the smoothness prior on the flame: neighbour voxels "
+       "differ by about level/sqrt(beta), level the flame's bright level read from the images (the same for one "
+       "camera or ten)", default=1.0, nonnegative=True, digits=6),
     _F("reconstruction", None, "l1", NUMBER, "Weight of the sparsity term", default=0.0, nonnegative=True,
        label="L1", digits=6),
     _F("reconstruction", None, "potential", CHOICE, "Regularizer potential on neighbour differences",

@@ -280,7 +280,7 @@ class ReconstructionProblem:
 
     def volume_level(self) -> float:
         """A level of the volume in the solver's units from the data alone, to read a relative
-        δ against: the ``LEVEL_PERCENTILE`` percentile, over the voxels of ``data_curvature``,
+        β and δ against: the ``LEVEL_PERCENTILE`` percentile, over the voxels of ``data_curvature``,
         of the first majorize-minimize step from 0 without the prior,
         ``Σ_c g⁰_c A_cᵀW_c y_c / Σ_c g⁰_c² D_c`` — a weighted mean of the emission along each
         voxel's rays, so it follows the images' units and not the grid (one adjoint per
@@ -511,15 +511,17 @@ def build_problem(scene: Scene, images: dict, weights: dict | None = None,
 
 def set_relative(problem: ReconstructionProblem, settings: ReconstructionSettings):
     """Read ``settings``' β, ν and δ as relative (``build_problem(relative=True)``): the cost uses
-    ``β·median(D)``, ``ν·median(D)`` and, for the edge-preserving potentials, ``δ·level``
-    (``volume_level``), so that none of them depends on the images' units
-    (docs/reconstruction.md §2b)."""
+    ``β / level²``, ``ν·median(D)`` and, for the edge-preserving potentials, ``δ·level``, with
+    ``level`` the flame's level in the volume's units (``volume_level``).  β so read is the
+    weight of a prior on the flame itself (neighbour differences of about ``level / √β``), the
+    same whatever the cameras: a camera added adds data and never a heavier penalty
+    (docs/reconstruction.md §2b); none of them depends on the images' units."""
     med = problem.data_curvature()
-    changes: dict = {"beta": settings.beta * med, "l1": settings.l1 * med}
-    problem.relative_settings = {"beta": settings.beta, "l1": settings.l1, "median_D": med}
+    level = problem.volume_level()
+    changes: dict = {"beta": settings.beta / level ** 2 if level > 0 else 0.0, "l1": settings.l1 * med}
+    problem.relative_settings = {"beta": settings.beta, "l1": settings.l1, "median_D": med, "level": level}
     if settings.potential != "quadratic":
-        level = problem.volume_level()
-        problem.relative_settings |= {"delta": settings.delta, "level": level}
+        problem.relative_settings["delta"] = settings.delta
         if level > 0:
             changes["delta"] = settings.delta * level
     # the absolute weights follow the data's units (with inverse-variance weights they can be

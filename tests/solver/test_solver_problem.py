@@ -140,28 +140,41 @@ def test_gains_under_the_scale_condition(rng):
     assert scale_gains([3.0, 1.0], [0.0, 1.0], [0.5, 0.5], [1.2, 1.0]) == [1.2, pytest.approx(0.8)]
 
 
-def test_relative_strength_is_beta_times_median_d_and_delta_times_the_level(three):
+def test_relative_strength_is_beta_over_the_level_squared_and_delta_times_the_level(three):
     sc, ops, x, images = three
     dm = median_d(sc, ops, images)
-    st = S(iterations=10, beta=2e-3, l1=1e-4, potential="huber", delta=0.05)
+    st = S(iterations=10, beta=0.3, l1=1e-4, potential="huber", delta=0.05)
     rel = reconstruct(sc, images, settings=st, backend="csr", operators=ops, relative=True)
     level = rel.info["relative_settings"]["level"]
     assert 0.05 * x.max() < level < x.max()          # a weighted mean of the emission along the rays
-    ab = reconstruct(sc, images, settings=dataclasses.replace(st, beta=2e-3 * dm, l1=1e-4 * dm, delta=0.05 * level),
+    ab = reconstruct(sc, images, settings=dataclasses.replace(st, beta=0.3 / level ** 2, l1=1e-4 * dm,
+                                                              delta=0.05 * level),
                      backend="csr", operators=ops)
     np.testing.assert_allclose(rel.volume, ab.volume, rtol=1e-9, atol=1e-12)
-    assert rel.settings.beta == pytest.approx(2e-3 * dm) and rel.info["relative_settings"]["beta"] == 2e-3
+    assert rel.settings.beta == pytest.approx(0.3 / level ** 2) and rel.info["relative_settings"]["beta"] == 0.3
     assert rel.settings.delta == pytest.approx(0.05 * level) and rel.info["relative_settings"]["delta"] == 0.05
+
+
+def test_relative_beta_does_not_grow_with_the_cameras(three):
+    """β is a prior on the flame: a camera added adds data, not a heavier penalty (the data
+    curvature's median, which the cameras add up to, grows; the absolute β follows the level)."""
+    sc, ops, x, images = three
+    st = S(iterations=1, beta=0.3)
+    first = sc.camera_names[:1]
+    one = reconstruct(sc, {n: images[n] for n in first}, settings=st, backend="csr", operators=ops)
+    every = reconstruct(sc, images, settings=st, backend="csr", operators=ops)
+    assert every.info["median_D"] > 1.5 * one.info["median_D"]
+    assert every.settings.beta == pytest.approx(one.settings.beta, rel=0.3)
 
 
 def test_relative_settings_follow_the_images_units(three):
     """The same images in units 1000× smaller: with β, ν and δ relative the cost is the same up
     to the unit, so the volume comes out 1000× larger, the same shape.  δ held in the volume's
-    units instead (its meaning before) is another prior there: the shape changes.  (Unit
-    weights: these noiseless images give the noise model nothing to estimate.)"""
+    units instead (its meaning before) is another prior there: the shape changes.  (The noise
+    model's weights, which follow the units; these noiseless images get its floor.)"""
     sc, ops, x, images = three
-    st = S(iterations=40, beta=3e-3, l1=1e-4, potential="huber", delta=0.05, support="none")
-    kw = {"backend": "csr", "operators": ops, "noise_weights": False}
+    st = S(iterations=40, beta=0.3, l1=1e-4, potential="huber", delta=0.05, support="none")
+    kw = {"backend": "csr", "operators": ops}
     a = reconstruct(sc, images, settings=st, relative=True, **kw)
     scaled = {n: 1e3 * y for n, y in images.items()}
     b = reconstruct(sc, scaled, settings=st, relative=True, **kw)
