@@ -389,3 +389,61 @@ def make_cycles_data(kind: str, setup: Setup = SMALL, cache_dir: Path | None = N
                    noise_seed(setup, kind), setup.read_noise, setup.peak_photons, seconds, hits)
     rec.phantom, rec.setup = kind, setup
     return rec
+
+
+# -- small blobs on a dim flame: the resolution a reconstruction delivers ------------------------
+
+#: where the blobs sit, as fractions of each axis (apart, and not on one camera's line of sight)
+BLOB_POSITIONS = ((0.5, 0.5, 0.5), (0.3, 0.6, 0.65), (0.68, 0.35, 0.35))
+#: the dim flame around them: its level inside a sphere of radius 30 % of the box
+BLOB_BACKGROUND = 0.1
+
+
+def blob_centres(setup: Setup) -> np.ndarray:
+    """(3, 3) the blobs' centres in voxel indices of the set-up's grid."""
+    return np.asarray(BLOB_POSITIONS) * (setup.n - 1)
+
+
+def blob_phantom(setup: Setup) -> tuple[np.ndarray, VolumeGrid]:
+    """Gaussian blobs of unit peak and σ = one voxel of the set-up's grid (cut at 4σ) on a dim
+    sphere (``BLOB_BACKGROUND``, radius 30 % of the box), on the grid refined by 2."""
+    grid = setup.grid
+    fine_grid = grid.refined(2)
+    X = np.meshgrid(*[a.centers for a in fine_grid.axes], indexing="ij")
+    h = grid.voxel_size[0]
+    fine = BLOB_BACKGROUND * (sum(x * x for x in X) <= (0.3 * BOX_MM) ** 2)
+    for c in blob_centres(setup):
+        mm = [float(np.interp(ci, np.arange(setup.n), ax.centers)) for ci, ax in zip(c, grid.axes)]
+        r2 = sum((x - m) ** 2 for x, m in zip(X, mm)) / h ** 2
+        fine = fine + np.where(r2 <= 16.0, np.exp(-0.5 * r2), 0.0)
+    return fine, fine_grid
+
+
+def make_blob_data(setup: Setup, cache_dir: Path | None = None, read_noise: float = 0.005) -> Recording:
+    """Tracer images of ``blob_phantom`` by the set-up's cameras, recorded with the suite's
+    gains, shot noise and ``read_noise`` of each camera's maximum."""
+    fine, fine_grid = blob_phantom(setup)
+    rec = record_with_tracer(setup.scene_dict(), fine, fine_grid, GAINS, setup.samples(), noise_seed(setup, "blobs"),
+                             read_noise, setup.peak_photons, cache_dir)
+    rec.phantom, rec.setup = "blobs", setup
+    return rec
+
+
+def blob_widths(volume: np.ndarray, setup: Setup) -> np.ndarray:
+    """(3 blobs, 3 axes) FWHM in voxels along x, y, z through each blob's peak (the largest
+    voxel within 2 of its centre), above the local background (the median over a shell of
+    4–6 voxels around the peak)."""
+    from ..backend.design.widths import axis_profiles
+    vol = np.asarray(volume, np.float64)
+    idx = np.indices(vol.shape)
+    out = []
+    for c in blob_centres(setup):
+        i0 = np.round(c).astype(int)
+        box = tuple(slice(max(k - 2, 0), k + 3) for k in i0)
+        local = np.unravel_index(int(np.argmax(vol[box])), vol[box].shape)
+        peak = tuple(int(s.start + p) for s, p in zip(box, local))
+        d2 = sum((idx[k] - peak[k]) ** 2 for k in range(3))
+        background = float(np.median(vol[(d2 >= 16) & (d2 <= 36)]))
+        widths = axis_profiles(np.clip(vol - background, 0.0, None), peak, (1.0, 1.0, 1.0))
+        out.append([w[0] for w in widths])
+    return np.asarray(out)
