@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -35,6 +36,12 @@ from .regularizer import regularizer_bound
 #: the percentile of the first step that ``volume_level`` takes (a high one: δ is set against
 #: the flame's bright part, and the top 1 % of the voxels keeps a few stray ones out)
 LEVEL_PERCENTILE = 99.0
+#: a relative β below this is warned about: old scene files held β relative to median(D) (10⁻³)
+WEAK_PRIOR = 0.01
+
+
+class SettingsWarning(UserWarning):
+    """A reconstruction setting that is valid but very likely not what was meant."""
 
 
 @dataclass
@@ -82,6 +89,7 @@ class ReconstructionProblem:
         self.measurements: dict = {}              # camera -> CameraMeasurement.summary()
         self.operator_choices: dict = {}          # camera -> {"backend", "reason"} (build_problem)
         self.relative_settings: dict | None = None
+        self.setting_warnings: list[str] = []     # set_relative's (a β far below any useful one)
         self.support_info: dict = {"mode": "none"}
         self._hull: np.ndarray | None = None      # support.lit_hull, for data_curvature
         self._start_D: np.ndarray | None = None   # Σ g⁰² D on the host (``_start_majorizer``)
@@ -119,12 +127,16 @@ class ReconstructionProblem:
         noise's share), normalised.  Fixing one camera's gain instead (``g_ref = 1``) leaves
         only that camera's term to resist the regulariser's pull toward a smaller ``x``
         (every other term is scale-free); with the condition every camera resists, and
-        with these weights as much as with known gains (docs/reconstruction.md §1)."""
+        with these weights as much as with known gains (docs/reconstruction.md §1).  An image
+        weighted by the noise floor (a computed image, ``noise.FLOOR_PHOTONS``) has no such
+        noise in it: its ``yᵀWy`` is all information, else a camera of more pixels would
+        count for less."""
         if not self.settings.estimate_gains:
             return np.ones(len(self.cams)) / len(self.cams)
         info = []
-        for c in self.cams:
-            n = float(np.count_nonzero(np.asarray(self.arrays.get(c.w))))
+        for c, m in zip(self.cams, self.data):
+            noise = getattr(m, "noise", None)
+            n = 0.0 if noise is not None and noise.floor else float(np.count_nonzero(np.asarray(self.arrays.get(c.w))))
             info.append(max(c.ywy - n, 1e-2 * c.ywy, 0.0))
         w = np.asarray(info, np.float64)
         return w / w.sum() if w.sum() > 0 else np.ones(len(self.cams)) / len(self.cams)
@@ -338,6 +350,7 @@ class ReconstructionProblem:
         data give nothing)."""
         out = [w for m in self.data for w in m.warnings]
         out += list(self.support_info.get("warnings", []))
+        out += self.setting_warnings
         out += [f"camera {name!r} sees no voxel of the volume (its field of view misses it): its data "
                 f"give nothing; aim it at the volume (look_at)" for name, seen in self.coverage.items() if seen == 0]
         return out
@@ -518,6 +531,13 @@ def set_relative(problem: ReconstructionProblem, settings: ReconstructionSetting
     (docs/reconstruction.md §2b); none of them depends on the images' units."""
     med = problem.data_curvature()
     level = problem.volume_level()
+    if 0 < settings.beta < WEAK_PRIOR:
+        why = (f"reconstruction.beta = {settings.beta:g} is a very weak prior (neighbour voxels may differ by "
+               f"{1 / math.sqrt(settings.beta):.0f}× the flame's level); beta is relative to the flame's level "
+               f"(default 1): a value from an older scene file, relative to the data curvature, is about 10³ "
+               f"times too small")
+        warnings.warn(why, SettingsWarning, stacklevel=3)
+        problem.setting_warnings.append(why)
     changes: dict = {"beta": settings.beta / level ** 2 if level > 0 else 0.0, "l1": settings.l1 * med}
     problem.relative_settings = {"beta": settings.beta, "l1": settings.l1, "median_D": med, "level": level}
     if settings.potential != "quadratic":

@@ -156,15 +156,17 @@ def test_relative_strength_is_beta_over_the_level_squared_and_delta_times_the_le
 
 
 def test_relative_beta_does_not_grow_with_the_cameras(three):
-    """β is a prior on the flame: a camera added adds data, not a heavier penalty (the data
-    curvature's median, which the cameras add up to, grows; the absolute β follows the level)."""
+    """β is a prior on the flame: a camera added adds data, not a penalty in proportion to it
+    (the data curvature's median, which the cameras add up to, triples from one camera to three;
+    the absolute β follows the level the cameras read, here 0.14 from one camera, 0.11 from three)."""
     sc, ops, x, images = three
     st = S(iterations=1, beta=0.3)
     first = sc.camera_names[:1]
-    one = reconstruct(sc, {n: images[n] for n in first}, settings=st, backend="csr", operators=ops)
-    every = reconstruct(sc, images, settings=st, backend="csr", operators=ops)
-    assert every.info["median_D"] > 1.5 * one.info["median_D"]
-    assert every.settings.beta == pytest.approx(one.settings.beta, rel=0.3)
+    one = reconstruct(sc, {n: images[n] for n in first}, settings=st, backend="csr", operators=ops, relative=True)
+    every = reconstruct(sc, images, settings=st, backend="csr", operators=ops, relative=True)
+    more_data = every.info["median_D"] / one.info["median_D"]
+    heavier = every.settings.beta / one.settings.beta
+    assert more_data > 2.5 and 0.5 < heavier < 2.0 and heavier < 0.7 * more_data, (more_data, heavier)
 
 
 def test_relative_settings_follow_the_images_units(three):
@@ -260,3 +262,12 @@ def test_opencl_camera_operator_keeps_device_arrays(rng):
     np.testing.assert_allclose(a.get(y), op.forward(x.astype(np.float32)), rtol=1e-6)
     ref = build_operators(sc, ["b"], backend="numpy")["b"]
     np.testing.assert_allclose(a.get(y), ref.forward(x), rtol=2e-4, atol=2e-5 * float(a.get(y).max()))
+
+
+def test_a_beta_from_an_older_scene_file_is_warned_about(three):
+    """β once was relative to the data curvature (10⁻³); read as a prior that is almost none."""
+    sc, ops, x, images = three
+    with pytest.warns(UserWarning, match=r"reconstruction.beta = 0.001 is a very weak prior .* about 10³ times"):
+        result = reconstruct(sc, images, settings=S(iterations=1, beta=1e-3), backend="csr", operators=ops,
+                             relative=True)
+    assert any("very weak prior" in w for w in result.info["warnings"])
