@@ -45,12 +45,6 @@ VARIANTS: dict[str, tuple[dict, dict]] = {
 SETUPS = {"three40": recorded.THREE_CAMERA_40, "small": recorded.SMALL}
 #: who made the images: the tracer (plenoptic + two single-lens cameras) or Cycles (three single-lens)
 SOURCES = {"tracer": recorded.make_data, "cycles": recorded.make_cycles_data}
-#: the candidate rules for β of docs/reconstruction.md §2b (``beta=grid×k``, ``beta=snr×k``): the
-#: grid the relative β keeps its meaning on, and the χ² of one voxel at the volume's level,
-#: ``median(D)·level²``, on that grid, where the noise-aware rule keeps the default weight (the
-#: suite's 24³ plume: 4229 on 24³, i.e. 3172 on 32³)
-REFERENCE_CELLS = 32.0
-REFERENCE_VOXEL_CHI2 = 3172.0
 
 
 #: the study's output set (``output_set.OutputSet``)
@@ -107,15 +101,14 @@ def parse_variant(name: str) -> tuple[dict, dict]:
             if not (number >= 0 if key == "read" else number > 0):
                 raise bad("a number >= 0" if key == "read" else "a number > 0 or inf")
             kwargs[key] = number
-        elif key == "beta":                # ×k: a factor on the default; grid×k, snr×k: a rule; else the value
-            rule, times, factor = value.partition("×") if "×" in value else ("", "", value)
-            if rule not in ("", "grid", "snr"):
-                raise bad("beta=×K, beta=grid×K or beta=snr×K (K a number >= 0), or beta=VALUE")
-            number = _real(factor, bad, "a number >= 0 (beta=×K, beta=grid×K, beta=snr×K "
-                                                            "or beta=VALUE)")
+        elif key == "beta":                # ×k: a factor on the default; else the value
+            before, times, factor = value.partition("×")
+            if times and before:
+                raise bad("beta=×K (K a number >= 0) or beta=VALUE")
+            number = _real(factor if times else value, bad, "a number >= 0 (beta=×K or beta=VALUE)")
             if not 0 <= number < math.inf:
-                raise bad("a number >= 0 (beta=×K, beta=grid×K, beta=snr×K or beta=VALUE)")
-            changes["beta"] = (rule, number) if rule else number if times else ("absolute", number)
+                raise bad("a number >= 0 (beta=×K or beta=VALUE)")
+            changes["beta"] = number if times else ("absolute", number)
         elif key in settings:
             changes[key] = _setting(settings[key], value, bad)
         else:
@@ -194,32 +187,14 @@ def check_exact(name: str, exact, cameras):
                          f"the set-up has {', '.join(cameras)}")
 
 
-def variant_settings(base, changes: dict, rule_factor=None):
-    """The default ``base`` settings with ``changes`` (``beta``: a factor on the default,
-    ``("absolute", value)``, or ``(rule, k)``: ``k`` times the default times
-    ``rule_factor(rule)``, the factor of a candidate rule of §2b, 1 without one)."""
+def variant_settings(base, changes: dict):
+    """The default ``base`` settings with ``changes`` (``beta``: a factor on the default, or
+    ``("absolute", value)``)."""
     changes = dict(changes)
     if "beta" in changes:
         b = changes["beta"]
-        if isinstance(b, tuple) and b[0] == "absolute":
-            changes["beta"] = b[1]
-        elif isinstance(b, tuple):
-            changes["beta"] = base.beta * b[1] * (rule_factor(b[0]) if rule_factor else 1.0)
-        else:
-            changes["beta"] = base.beta * b
+        changes["beta"] = b[1] if isinstance(b, tuple) else base.beta * b
     return dataclasses.replace(base, **changes)
-
-
-def rule_factors(problem) -> dict:
-    """What the candidate rules of docs/reconstruction.md §2b multiply the default relative β by
-    on ``problem`` (built with the defaults): ``grid``, the same emission-field prior on any grid
-    of the box, ``(n/n_ref)²``; ``snr``, also the same weight against the noise, the prior fixed
-    in χ² units, ``(n_ref/n)·K/(median(D)·level²)`` (``K``: ``REFERENCE_VOXEL_CHI2``)."""
-    ratio = float(np.prod(problem.volume_shape)) ** (1.0 / 3.0) / REFERENCE_CELLS
-    level = problem.volume_level()
-    chi2 = problem.data_curvature() * level * level
-    return {"grid": ratio ** 2, "snr": REFERENCE_VOXEL_CHI2 / (ratio * chi2) if chi2 > 0 else 1.0,
-            "voxel_chi2": chi2, "level": level}
 
 
 class _Trace:
@@ -295,8 +270,7 @@ def run_variant(rec: recorded.Recording, name: str, every: int = 50, device=None
     """Reconstruct ``rec`` with variant ``name`` of the defaults; its row of the table."""
     changes, kwargs = parse_variant(name)
     scene = Scene.from_dict(rec.scene)
-    rules = rule_factors(fit.problem) if fit is not None else {}
-    settings = variant_settings(scene.reconstruction, changes, rules.get if rules else None)
+    settings = variant_settings(scene.reconstruction, changes)
     kwargs = dict(kwargs)
     if kwargs.get("gains") == "true":
         kwargs["gains"] = dict(rec.gains)
@@ -381,8 +355,7 @@ def _quality_study(outset, phantoms, variants, setup, every, cache_dir, device, 
     rows: dict[str, list[dict]] = {}
     truth_fits: dict = {}
     all_rows: list[dict] = []
-    rules: dict = {}
-    report = {"setup": dataclasses.asdict(SETUPS[setup]), "truth_chi2_per_pixel": truth_fits, "rules": rules,
+    report = {"setup": dataclasses.asdict(SETUPS[setup]), "truth_chi2_per_pixel": truth_fits,
               "rows": all_rows, "table": ""}
     tables: dict[str, str] = {}
     for source in sources:
@@ -394,7 +367,6 @@ def _quality_study(outset, phantoms, variants, setup, every, cache_dir, device, 
             echo(f"{source} {kind}: data in {time.perf_counter() - t0:.0f} s (cached: {rec.cached}); χ²/pixel of "
                  f"the truth " + ", ".join(f"{n} {v:.2f}" for n, v in truth_fit.items()))
             truth_fits[f"{source} {kind}" if source != "tracer" else kind] = truth_fit
-            rules[f"{source} {kind}"] = rule_factors(fit.problem)
             for name in variants:
                 row = run_variant(rec, name, every, device, assembly, echo, fit)
                 rows.setdefault(source, []).append(row)

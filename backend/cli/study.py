@@ -57,11 +57,11 @@ def _add_quality(stsub):
                     help="variants of the default settings (experiments/quality_study.py VARIANTS: defaults, "
                          "'known gains', 'iterations 400', beta×0.1, beta×0.3, beta×3, 'support none', "
                          "'unit weights', huber, 'huber beta×3', 'subsets 4'; or key=value words: any "
-                         "[reconstruction] key, beta=×K, beta=grid×K or beta=snr×K (the candidate rules of "
-                         "docs/reconstruction.md §2b), gains=true, weights=unit, and the diagnostics "
-                         "images=model40|model80 [cameras=N], exact=CAMERA[,CAMERA] (those cameras' images the "
-                         "model's of the truth on the grid), oversample=N (model.rotation_oversample), read=F "
-                         "and photons=N|inf (the images recorded afresh with that noise); default: defaults)")
+                         "[reconstruction] key, beta=×K (K times the default β), gains=true, weights=unit, "
+                         "and the diagnostics images=model40|model80 [cameras=N], exact=CAMERA[,CAMERA] (those "
+                         "cameras' images the model's of the truth on the grid), oversample=N "
+                         "(model.rotation_oversample), read=F and photons=N|inf (the images recorded afresh with "
+                         "that noise); default: defaults)")
     sq.add_argument("--data", nargs="+", choices=("tracer", "cycles"), default=["tracer"],
                     help="who makes the images: the Monte Carlo tracer (plenoptic + two single-lens cameras, "
                          "default) and/or Cycles (three single-lens cameras; needs bpy)")

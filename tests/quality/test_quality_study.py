@@ -23,17 +23,18 @@ def test_variants_change_the_defaults_as_named():
         variant_settings(base, parse_variant(name)[0])
 
 
-def test_candidate_rules_multiply_the_default_beta():
-    """``beta=grid×k`` / ``beta=snr×k``: k times the default β times the rule's factor on the
-    problem (docs/reconstruction.md §2b), which ``run_variant`` takes from the problem."""
+def test_beta_is_a_factor_on_the_default_or_a_value():
+    """``beta=×k``: k times the default relative β; ``beta=VALUE``: that relative β; a word
+    before the ``×`` (``beta=grid×2``) is refused."""
     base = ReconstructionSettings()
-    changes = parse_variant("beta=grid×2")[0]
-    assert changes == {"beta": ("grid", 2)}
-    factors = {"grid": 1.5625, "snr": 0.2}
-    assert variant_settings(base, changes, factors.get).beta == pytest.approx(2 * 1.5625 * base.beta)
-    assert variant_settings(base, parse_variant("beta=snr×0.5")[0], factors.get).beta == \
-        pytest.approx(0.5 * 0.2 * base.beta)
-    assert variant_settings(base, parse_variant("beta=×3")[0], factors.get).beta == pytest.approx(3 * base.beta)
+    assert parse_variant("beta=×3")[0] == {"beta": 3}
+    assert variant_settings(base, parse_variant("beta=×3")[0]).beta == pytest.approx(3 * base.beta)
+    assert parse_variant("beta=0.002")[0] == {"beta": ("absolute", 0.002)}
+    assert variant_settings(base, parse_variant("beta=0.002")[0]).beta == 0.002
+    assert variant_settings(base, parse_variant("beta=×0")[0]).beta == 0
+    for word in ("beta=grid×2", "beta=snr×0.5"):
+        with pytest.raises(SceneError, match=r"expected beta=×K \(K a number >= 0\) or beta=VALUE"):
+            parse_variant(word)
 
 
 @pytest.mark.parametrize("bad", ["beta*3", "potential", "colour=red", "iterations=many", "images=cycles",

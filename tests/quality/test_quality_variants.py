@@ -11,7 +11,7 @@ from flame_tomography.experiments.quality_study import VARIANTS, parse_variant, 
 
 #: a valid value of each key=value word besides the [reconstruction] keys (a word the help
 #: lists without an entry here fails the test: give it one)
-VALID = {"beta": ["×3", "grid×2", "snr×0.5", "0.002"], "gains": ["true"], "weights": ["unit"],
+VALID = {"beta": ["×3", "×0", "0.002"], "gains": ["true"], "weights": ["unit"],
          "images": ["model40", "model80"], "cameras": ["6"], "exact": ["left", "left,right"],
          "oversample": ["1", "4"], "read": ["0", "0.01"], "photons": ["400", "inf"]}
 #: ... and of each [reconstruction] key ("any [reconstruction] key")
@@ -59,6 +59,9 @@ def test_every_word_the_help_lists_parses():
     ("beta=-1", "beta=-1: expected a number >= 0"),
     ("beta=×-2", "beta=×-2: expected a number >= 0"),
     ("beta=inf", "beta=inf: expected a number >= 0"),
+    ("beta=grid×2", "beta=grid×2: expected beta=×K (K a number >= 0) or beta=VALUE"),
+    ("beta=snr×0.5", "beta=snr×0.5: expected beta=×K (K a number >= 0) or beta=VALUE"),
+    ("beta=×many", "beta=×many: expected a number >= 0 (beta=×K or beta=VALUE)"),
     ("delta=0", "delta=0: expected a number > 0"),
     ("l1=-0.1", "l1=-0.1: expected a number >= 0"),
     ("potential=cubic", "potential=cubic: expected one of quadratic, huber, fair"),
