@@ -41,7 +41,7 @@ def add_parser(sub):
                    help="read [reconstruction] beta, l1 and delta as absolute values of the cost; by default "
                         "they are unit-free: beta a prior on the flame (neighbour voxels differ by about "
                         "level/sqrt(beta), level the flame's bright level read from the images), l1 in units of "
-                        "the data curvature median(D), delta in units of the level")
+                        "the data curvature median(D) times the level, delta in units of the level")
     r.add_argument("--allow-negative", action="store_true",
                    help="no effect, kept for old command lines: negative pixel values (read noise) "
                         "are always accepted and counted in report.json")

@@ -28,8 +28,35 @@ itself (``estimate_noise``):
    and only the other fitted.
 
 With a Bayer channel the estimate runs on that colour's sub-lattices (spacing 2), and
-pixels of weight 0 are never used.  A read noise below ``READ_FLOOR`` of the image's
-peak (a noise-free, simulated image) is raised to it, so that weights stay finite.
+pixels of weight 0 are never used.
+
+**The floor: images that show no read noise.**  A read noise below ``NOISE_FREE_READ`` of
+the image's peak (given or fitted) is below what a camera records (a 16-bit file's
+quantization alone is 4.4e-6 of its full scale): the image was computed (the model's
+simulation, a Cycles render, tracer images without noise).  Its fitted shot noise is then
+the picture's own pixel-scale structure or the renderer's sampling noise, and the first
+follows the pixel size: on the four-camera simulation of tests/quality/test_added_camera.py
+it read as 1.6e7 photons for a camera of 0.04 mm pixels and 6.8e9 for one of 0.02 mm, which
+then held 0.97 of the gains' scale condition and came back at 3.8–4.2× its gain (Dice 0.00).
+Such an image is never weighted as more precise than an ideal sensor that collected
+``FLOOR_PHOTONS`` photons over the whole image: ``photons_per_unit <= FLOOR_PHOTONS /
+Σ max(y, 0)`` and ``read_noise >=`` one photon (``1 / photons_per_unit``).  Its information
+``Σ w y²`` is then about ``FLOOR_PHOTONS`` at most, whatever its pixels (the same image
+block-replicated 2×2: within 1.5 %; the old floor, a read noise of 1e-5 of the peak, gave
+1e-4× to 23×), and its weights span about 1 + the photons at its peak (1e3–4e3 measured).
+Images that show read noise (recordings) are never floored.  What the scene gives is kept:
+a given ``photons_per_unit`` is the photon the read noise is raised to, a given
+``read_noise`` (even 0) stays; with both given nothing is estimated or floored.
+
+``FLOOR_PHOTONS`` is measured, with the default relative β (24³ and 32³ set-ups): the
+suite's recordings (5000 photons at each camera's peak, read noise 1 % of it) hold 2.2e6 to
+4.9e7 photons in all and, weighted by their fitted noise, ``Σ w y²`` of 6.5e5–3.1e6 per
+camera, which β was set against.  Dice of the 40 % isosurfaces with the floor at 1e6 / 3e6 /
+1e8 / 1e9 photons: the simulated four cameras 0.92 / 0.92 / 0.87 / 0.76 (three: 0.87 / 0.88 /
+0.84 / 0.81); the tracer's noise-free torch 0.84 / 0.78 / 0.78 / 0.78 and plume 0.69 / 0.65 /
+0.45 / 0.45; Cycles' torch 0.86 / 0.88 / 0.88 / 0.88 (the same recorded with noise: 0.79,
+0.68, 0.80).  Above about 1e7 the renders keep their own sampling noise as their weights,
+and it is fitted with too little of the prior.
 
 **Weights** (``noise_weights``) are ``1 / variance`` with the signal taken from the mean
 of the pixel's weighted neighbours *without the pixel itself* (leave-one-out), clipped at
@@ -46,8 +73,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-#: the read noise is at least this fraction of the image's peak (below a 17-bit camera's quantization)
-READ_FLOOR = 1e-5
+#: a read noise below this fraction of the image's peak shows a computed image, not a recording
+#: (a 16-bit camera's quantization alone is 4.4e-6 of its full scale)
+NOISE_FREE_READ = 1e-6
+#: such an image is weighted as no more precise than an ideal sensor of this many photons in all (module doc)
+FLOOR_PHOTONS = 1e6
 #: residuals needed for an estimate
 MIN_PIXELS = 200
 #: the difference orders tried, best first (tensor binomial differences; 1: neighbour pairs)
@@ -65,7 +95,7 @@ class NoiseModel:
     photons_per_unit: float
     read_source: str = "given"
     photons_source: str = "given"
-    floor: float = 0.0                # the read-noise floor that applied (0: none)
+    floor: float = 0.0                # FLOOR_PHOTONS where the floor applied (0: none)
     pixels_used: int = 0              # residuals the estimate used
     order: int = 0                    # the difference order of the residuals (0: nothing estimated)
 
@@ -80,8 +110,8 @@ class NoiseModel:
                "read_noise_source": self.read_source, "photons_per_unit_source": self.photons_source,
                "variance": "read_noise² + signal / photons_per_unit"}
         if self.floor:
-            out["note"] = (f"read noise raised to the floor {self.floor:.3g} ({READ_FLOOR:g} of the image's peak): "
-                           f"the image shows less noise than that (a simulation?)")
+            out["note"] = (f"the image shows no read noise (a simulation or a render?): weighted as no more precise "
+                           f"than an ideal sensor of {self.floor:.3g} photons over the image")
         if not math.isfinite(self.photons_per_unit):
             out["note_photons"] = "no shot noise seen in the image (photons_per_unit = infinity)"
         if self.pixels_used:
@@ -270,15 +300,19 @@ def estimate_noise(image, valid=None, bayer=None, read_noise: float | None = Non
     given_a = None if read_noise is None else float(read_noise) ** 2
     given_b = None if photons_per_unit is None else 1.0 / float(photons_per_unit)
     a, b = _fit_variance(r, s, given_a, given_b)
-    read = math.sqrt(max(a, 0.0))
-    peak = float(np.max(s))
-    floor = READ_FLOOR * peak if peak > 0 else 0.0
-    applied = 0.0
-    if given_a is None and read < floor:
-        read, applied = floor, floor
+    read = float(read_noise) if read_noise is not None else math.sqrt(max(a, 0.0))
     ppu = float(photons_per_unit) if photons_per_unit is not None else (1.0 / b if b > 0 else math.inf)
-    return NoiseModel(float(read_noise) if read_noise is not None else read, ppu,
-                      "given" if given_a is not None else "estimated",
+    lit = img[valid]
+    peak = float(np.max(lit, initial=0.0))
+    light = float(np.sum(np.maximum(lit, 0.0)))
+    applied = 0.0
+    if light > 0 and read < NOISE_FREE_READ * peak:      # a computed image: the floor (module doc)
+        applied = FLOOR_PHOTONS
+        if photons_per_unit is None:
+            ppu = min(ppu, FLOOR_PHOTONS / light)
+        if read_noise is None:
+            read = max(read, 1.0 / ppu)
+    return NoiseModel(read, ppu, "given" if given_a is not None else "estimated",
                       "given" if given_b is not None else "estimated", applied, int(r.size), order)
 
 
@@ -293,10 +327,14 @@ def noise_weights(image, model: NoiseModel, valid) -> np.ndarray:
         s5, n5 = local_mean(img, valid, 2, centre=False)
         s = np.where(n > 0, s, np.where(n5 > 0, s5, img))
     var = model.variance(np.maximum(s, 0.0))
-    # never below one photon's variance, nor the read-noise floor (a read noise given as 0)
-    peak = float(np.max(np.abs(img[valid]), initial=0.0))
-    one_photon = 1.0 / model.photons_per_unit ** 2 if math.isfinite(model.photons_per_unit) else 0.0
-    floor = max(one_photon, (READ_FLOOR * peak) ** 2) or 1.0
+    # never below one photon's variance (a read noise given as 0); with no photon either (read 0 and
+    # no shot noise, both given) the photon of the ideal sensor of FLOOR_PHOTONS over the image
+    if math.isfinite(model.photons_per_unit):
+        floor = 1.0 / model.photons_per_unit ** 2
+    elif model.read_noise > 0:
+        floor = 0.0
+    else:
+        floor = (float(np.sum(np.maximum(img[valid], 0.0))) / FLOOR_PHOTONS) ** 2 or 1.0
     return np.where(valid, 1.0 / np.maximum(var, floor), 0.0)
 
 

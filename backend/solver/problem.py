@@ -524,7 +524,7 @@ def build_problem(scene: Scene, images: dict, weights: dict | None = None,
 
 def set_relative(problem: ReconstructionProblem, settings: ReconstructionSettings):
     """Read ``settings``' β, ν and δ as relative (``build_problem(relative=True)``): the cost uses
-    ``β / level²``, ``ν·median(D)`` and, for the edge-preserving potentials, ``δ·level``, with
+    ``β / level²``, ``ν·median(D)·level`` and, for the edge-preserving potentials, ``δ·level``, with
     ``level`` the flame's level in the volume's units (``volume_level``).  β so read is the
     weight of a prior on the flame itself (neighbour differences of about ``level / √β``), the
     same whatever the cameras: a camera added adds data and never a heavier penalty
@@ -538,7 +538,7 @@ def set_relative(problem: ReconstructionProblem, settings: ReconstructionSetting
                f"times too small")
         warnings.warn(why, SettingsWarning, stacklevel=3)
         problem.setting_warnings.append(why)
-    changes: dict = {"beta": settings.beta / level ** 2 if level > 0 else 0.0, "l1": settings.l1 * med}
+    changes: dict = {"beta": settings.beta / level ** 2 if level > 0 else 0.0, "l1": settings.l1 * med * level}
     problem.relative_settings = {"beta": settings.beta, "l1": settings.l1, "median_D": med, "level": level}
     if settings.potential != "quadratic":
         problem.relative_settings["delta"] = settings.delta

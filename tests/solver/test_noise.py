@@ -6,7 +6,13 @@ import pytest
 import tracer_data as T
 
 from flame_tomography.backend.measurements.images import prepare
-from flame_tomography.backend.measurements.noise import NoiseModel, estimate_noise, noise_weights
+from flame_tomography.backend.measurements.noise import (
+    FLOOR_PHOTONS,
+    NoiseModel,
+    estimate_noise,
+    local_mean,
+    noise_weights,
+)
 from flame_tomography.backend.scene.scene import Scene
 
 
@@ -70,11 +76,76 @@ def test_bayer_sites_and_dead_pixels(images):
     assert m.read_noise == pytest.approx(read_units, rel=0.2) and m.photons_per_unit == pytest.approx(ppu, rel=0.25)
 
 
+def information(image, **given) -> tuple[NoiseModel, np.ndarray, float]:
+    """(the noise model, the weights, Σ w y²) of ``image``."""
+    m = estimate_noise(image, **given)
+    w = noise_weights(image, m, np.ones(image.shape, bool))
+    return m, w, float(np.sum(w * np.asarray(image, np.float64) ** 2))
+
+
+def picture(n: int = 64) -> np.ndarray:
+    """A noise-free picture as the model renders one: two lobes, exactly 0 around them."""
+    r, c = (np.mgrid[0:n, 0:n] + 0.5) / n
+    y = np.exp(-0.5 * (((r - 0.55) / 0.12) ** 2 + ((c - 0.5) / 0.07) ** 2)) \
+        + 0.5 * np.exp(-0.5 * (((r - 0.3) / 0.05) ** 2 + ((c - 0.45) / 0.05) ** 2))
+    return np.where(y < 1e-3, 0.0, y)
+
+
 def test_noise_free_images_get_the_floor(images):
-    m = estimate_noise(images["left"])
-    assert m.floor > 0 and m.read_noise == pytest.approx(1e-5 * images["left"].max(), rel=0.1)
-    w = noise_weights(images["left"], m, np.ones(images["left"].shape, bool))
+    """No read noise (the tracer's image, no camera): weighted as the ideal sensor of
+    ``FLOOR_PHOTONS`` over the image, so Σ w y² is about that, and the weights span about
+    1 + the photons at the peak (the old floor, a read noise of 1e-5 of the peak: Σ w y² 7.5e7
+    from the sampling noise the fit took for shot noise, a span of 5e4)."""
+    y = images["left"]
+    m, w, info = information(y)
+    cap = FLOOR_PHOTONS / float(np.sum(np.clip(y, 0, None)))
+    assert m.floor == FLOOR_PHOTONS and m.photons_per_unit <= cap
+    assert m.read_noise == pytest.approx(1.0 / m.photons_per_unit)            # one photon
     assert np.isfinite(w).all() and w.min() > 0
+    assert info == pytest.approx(FLOOR_PHOTONS, rel=0.1)
+    assert w.max() / w.min() < 1 + 2 * m.photons_per_unit * y.max()
+    assert "no read noise" in m.summary()["note"]
+
+
+@pytest.mark.parametrize("which", ["picture", "left", "plen"])
+def test_the_floor_does_not_grow_with_the_pixels(images, which):
+    """The same image block-replicated 2×2 (4× the pixels, each with what one had) carries the
+    same information Σ w y² (within 1.5 % measured; with the old floor 1e-4×, 23× and 2.4×: the fit
+    took the picture's pixel-scale structure for noise).  Σ w y² does not depend on the images'
+    units, so the same light over 4× the pixels alike."""
+    y = picture() if which == "picture" else images[which]
+    _, _, one = information(y)
+    _, w, four = information(np.kron(y, np.ones((2, 2))))
+    assert np.isfinite(w).all() and w.min() > 0
+    assert four == pytest.approx(one, rel=0.03)
+
+
+@pytest.mark.parametrize("read", [50.0, 1.0])
+def test_recordings_are_not_floored(images, read):
+    """An image with read noise, as the suite records them (5000 photons at the peak, read noise
+    1 % of it) or from a sensor of one photon of read noise: its fitted noise is used as it is."""
+    y, read_units, ppu = T.noisy(images["left"], 5000, read, seed=3)
+    m, w, _ = information(y)
+    assert m.floor == 0 and m.read_noise == pytest.approx(read_units, rel=0.3)
+    valid = np.ones(y.shape, bool)
+    s = local_mean(y, valid, 1, centre=False)[0]
+    one_photon = 1.0 / m.photons_per_unit ** 2          # the variance's lower bound, as before the floor
+    np.testing.assert_allclose(w, 1.0 / np.maximum(m.variance(np.maximum(s, 0.0)), one_photon), rtol=1e-12)
+
+
+def test_what_the_scene_gives_is_kept_under_the_floor():
+    """A read noise given as 0 stays 0 and the fitted photons get the floor; a given photons per unit
+    stays and sets the photon the read noise is raised to; with both given nothing is floored,
+    and the weights stay finite (one photon of variance at least)."""
+    y = picture()
+    cap = FLOOR_PHOTONS / float(y.sum())
+    m, w, _ = information(y, read_noise=0.0)
+    assert (m.read_noise, m.read_source, m.floor) == (0.0, "given", FLOOR_PHOTONS)
+    assert m.photons_per_unit <= cap and np.isfinite(w).all() and w.max() <= m.photons_per_unit ** 2
+    m, w, _ = information(y, photons_per_unit=10.0 * cap)
+    assert m.photons_per_unit == 10.0 * cap and m.read_noise == pytest.approx(1.0 / (10.0 * cap))
+    m, w, _ = information(y, read_noise=0.0, photons_per_unit=cap)
+    assert m.floor == 0 and np.isfinite(w).all() and w.max() == pytest.approx(cap ** 2)
 
 
 def test_leave_one_out_weights_do_not_bias_a_weighted_fit(images):

@@ -147,7 +147,7 @@ def test_relative_strength_is_beta_over_the_level_squared_and_delta_times_the_le
     rel = reconstruct(sc, images, settings=st, backend="csr", operators=ops, relative=True)
     level = rel.info["relative_settings"]["level"]
     assert 0.05 * x.max() < level < x.max()          # a weighted mean of the emission along the rays
-    ab = reconstruct(sc, images, settings=dataclasses.replace(st, beta=0.3 / level ** 2, l1=1e-4 * dm,
+    ab = reconstruct(sc, images, settings=dataclasses.replace(st, beta=0.3 / level ** 2, l1=1e-4 * dm * level,
                                                               delta=0.05 * level),
                      backend="csr", operators=ops)
     np.testing.assert_allclose(rel.volume, ab.volume, rtol=1e-9, atol=1e-12)
