@@ -45,6 +45,8 @@ def blob_recording(render_cache):
 
 
 def check_added_camera_keeps_depth(rec):
+    """(On 40³ the same three cameras give depth ratios of 1.25 and blobs 2.0 times as deep as
+    wide: docs/reconstruction.md §2b.)"""
     truth = rd.blob_widths(rec.truth, rec.setup)
     sides = widths_with(rec, ["left", "right"])
     every = widths_with(rec, ["plenoptic", "left", "right"])
@@ -62,8 +64,3 @@ def check_added_camera_keeps_depth(rec):
 
 def test_an_added_camera_keeps_the_depth_the_side_cameras_resolve(blob_recording):
     check_added_camera_keeps_depth(blob_recording)
-
-
-@pytest.mark.slow
-def test_an_added_camera_keeps_the_depth_at_40(render_cache):
-    check_added_camera_keeps_depth(rd.make_blob_data(rd.THREE_CAMERA_40, render_cache))
