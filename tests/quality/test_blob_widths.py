@@ -44,9 +44,10 @@ def blob_recording(render_cache):
     return rd.make_blob_data(rd.SMALL, render_cache)
 
 
-def check_added_camera_keeps_depth(rec):
+def test_an_added_camera_keeps_the_depth_the_side_cameras_resolve(blob_recording):
     """(On 40³ the same three cameras give depth ratios of 1.25 and blobs 2.0 times as deep as
     wide: docs/reconstruction.md §2b.)"""
+    rec = blob_recording
     truth = rd.blob_widths(rec.truth, rec.setup)
     sides = widths_with(rec, ["left", "right"])
     every = widths_with(rec, ["plenoptic", "left", "right"])
@@ -59,8 +60,3 @@ def check_added_camera_keeps_depth(rec):
     # depth against width: at the two views' visual hull (measured 1.80–1.87), what sets it
     across = every[:, :2].mean(axis=1)
     assert np.all(every[:, 2] <= 1.05 * HULL_DEPTH_RATIO * across), (every[:, 2] / across)
-    return truth, sides, every
-
-
-def test_an_added_camera_keeps_the_depth_the_side_cameras_resolve(blob_recording):
-    check_added_camera_keeps_depth(blob_recording)
