@@ -2,10 +2,10 @@
 against reconstructions of a small blob on a background flame, from Monte Carlo tracer images.
 
 As Fessler & Rogers measure a local impulse response: a positive background flame with and
-without a small blob, both recorded with the same noise draws and reconstructed with the same
-weights and absolute β; the difference's widths through its peak against the predicted
-response ``H⁻¹ F b``.  Also the one-plenoptic set-up's predicted depth width against its
-transaxial one.
+without a small blob, both recorded with the same noise draws and reconstructed by
+``reconstruct`` with its defaults; the difference's widths through its peak against the
+predicted response ``H⁻¹ F b``.  Also the one-plenoptic set-up's predicted depth width against
+its transaxial one.
 """
 from __future__ import annotations
 
@@ -19,7 +19,7 @@ import numpy as np
 from ..backend.files.io import write_figure, write_json
 from ..backend.files.output_set import outputs_of
 from ..backend.files.outputs import pyplot
-from ..backend.scene.scene import Scene
+from ..backend.scene.scene import ReconstructionSettings, Scene
 from ..backend.solver import build_operators, reconstruct
 from . import recorded
 from .demo import DEMO_SCENE, PLENOPTIC_SCENE, auto_backend, default_cache
@@ -69,13 +69,14 @@ def design_study(out_dir="out/study_design", backend="auto", device=None, quick=
     ``blob_sigma`` voxels) at three positions, imaged by the Monte Carlo tracer on the grid
     refined by 2 (the blob traced alone with the same rays and added: the tracer's images are
     linear in the volume), recorded with shot and read noise from one normal field per camera
-    for both images of a pair, both reconstructed by ``reconstruct`` (quadratic potential, gains
-    known, support "none") with the same W and absolute β (what ``reconstruct`` derives from the
-    background's images), the difference taken; its widths through its peak along x, y, z
-    against the prediction (``design``: the problem built from the background's noise-free model
-    images at the noise ``reconstruct`` found, and the response ``H⁻¹ F b`` to the blob ``b`` on
-    the grid).  Set-up: ``paper_three_cameras_small.toml`` (``quick``: a 20³ version with smaller
-    single-lens detectors, 6² angular cells and fewer tracer samples).  Also the one-plenoptic
+    for both images of a pair, both reconstructed by ``reconstruct`` with the reconstruction
+    defaults (the schema's: relative β, potential, gains estimated, support "auto", weights from
+    each image's noise model; only the iterations set), the difference taken; its widths
+    through its peak along x, y, z against the prediction (``design``: the problem built from
+    the background's noise-free model images at the noise ``reconstruct`` found, and the
+    response ``H⁻¹ F b`` to the blob ``b`` on the grid).  Set-up: ``paper_three_cameras_small.toml``
+    (``quick``: a 20³ version with smaller single-lens detectors, 6² angular cells and fewer
+    tracer samples).  Also the one-plenoptic
     set-up's predicted depth width against its transaxial one.  Writes ``design_study.json``,
     ``design_study.png`` (the profiles) and ``design_study_responses.npz``."""
     with outputs_of(out_dir, DESIGN_STUDY_FILES) as outset:    # checked and locked before the work
@@ -125,13 +126,11 @@ def _design_study(outset, backend, device, quick, cache_dir, iterations, peak_ph
     from ..backend.design import resolution as design
     from ..backend.measurements.noise import NoiseModel
     from ..backend.model.volume import downsample
-    from ..backend.solver.problem import build_problem
     cache = Path(cache_dir) if cache_dir is not None else default_cache(outset.target)
     rb, sim_backend = auto_backend(backend)
     scene, samples = _study_scene(quick)
     iters = int(iterations or (150 if quick else 300))
-    settings = dataclasses.replace(scene.reconstruction, iterations=iters, potential="quadratic",
-                                   estimate_gains=False, l1=0.0, subsets=1, support="none")
+    settings = ReconstructionSettings(iterations=iters)          # reconstruct's defaults
     fine_grid = scene.volume.refined(2)
     t0 = time.perf_counter()
     bg_fine = design_background(fine_grid)
@@ -145,26 +144,18 @@ def _design_study(outset, backend, device, quick, cache_dir, iterations, peak_ph
     images_bg = noisy(clean_bg)
     seconds = {"trace": time.perf_counter() - t0, "reconstruct": 0.0}
     t1 = time.perf_counter()
-    # reconstruct's own problem for the background's images: its noise models, W and absolute β
-    first = build_problem(scene, images_bg, settings=settings, backend=rb, device=device, operators=ops)
-    found = {n: first.measurements[n]["noise"] for n in scene.camera_names}
-    # both reconstructions of a pair with the same W (what reconstruct's noise model makes of the
-    # background's images) and the same absolute β and support: the linearization Fessler & Rogers
-    # measure; weights estimated anew from each image would move the whole background's misfit too
-    weights = {c.name: np.asarray(first.arrays.get(c.w), np.float32) for c in first.cams}
-    fixed = dataclasses.replace(settings, beta=float(first.settings.beta))
 
     def solved(images):
-        return reconstruct(scene, images, weights, settings=fixed, backend=rb, device=device, operators=ops,
-                           noise_weights=False, relative=False)
+        return reconstruct(scene, images, settings=settings, backend=rb, device=device, operators=ops)
     res_bg = solved(images_bg)
     seconds["reconstruct"] += time.perf_counter() - t1
+    found = {n: res_bg.measurements[n]["noise"] for n in scene.camera_names}
     # the prediction: the same problem built from the background's noise-free model images, at the
     # noise reconstruct found in the recorded ones (shot and read noise, and the tracer's own)
     models = {n: NoiseModel(m["read_noise"], m["photons_per_unit"] or math.inf) for n, m in found.items()}
     dp = design.design_problem(scene, settings, background=downsample(bg_fine, 2), backend=rb, device=device,
                                operators=ops, noise=models)
-    H = design.Hessian(dp.problem)
+    H = dp.hessian()
     rows: list[dict] = []
     volumes: dict[str, np.ndarray] = {}
     for pos in DESIGN_POSITIONS:
@@ -183,8 +174,15 @@ def _design_study(outset, backend, device, quick, cache_dir, iterations, peak_ph
     trans, depth = _plenoptic_alone(scene, quick, rb, device)
     seconds["total"] = time.perf_counter() - t0
     report = {"setup": "quick 20³" if quick else str(DEMO_SCENE.name), "iterations": iters,
+              "settings": dataclasses.asdict(settings),
               "beta_relative": settings.beta, "beta_absolute_prediction": float(dp.problem.settings.beta),
-              "beta_absolute_reconstruction": float(first.settings.beta), "positions": rows,
+              "beta_absolute_reconstruction": float(res_bg.settings.beta),
+              "beta_volume_units_prediction": H.beta,
+              "level_prediction": float((dp.problem.relative_settings or {}).get("level", math.nan)),
+              "level_reconstruction": float((res_bg.info.get("relative_settings") or {}).get("level", math.nan)),
+              "support_reconstruction": res_bg.info.get("support", {}).get("fraction"),
+              "support_prediction": float(np.mean(dp.problem.support)),
+              "gains_reconstruction": res_bg.gains, "positions": rows,
               "tolerance": DESIGN_TOLERANCE, "all_within_tolerance": all(r["within_tolerance"] for r in rows),
               "plenoptic_alone": {"scene": PLENOPTIC_SCENE.name if not quick else "quick 20³",
                                   "transaxial_fwhm_median_mm": trans, "depth_fwhm_median_mm": depth,

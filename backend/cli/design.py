@@ -2,12 +2,13 @@
 (docs/design.md).
 
     flame-tomography design SCENE [SCENE ...] [--out DIR] [--points N] [--blur-pixels N]
-                            [--photons P] [--backend ...] [--device ...]
+                            [--photons P] [--no-tradeoff] [--backend ...] [--device ...]
 
 (the same as ``design compare ...``).  Prints one table with a column per set-up and writes
 ``DIR/design.json``, ``DIR/design.png`` (resolution maps through the volume's centre, one
-colour scale) and ``DIR/design_<scene>.npz`` (+ ``.vdb`` where the openvdb module is) of the
-coverage and resolution volumes, as one set (backend/files/output_set.py: DIR checked, locked
+colour scale), ``DIR/design_tradeoff.png`` (FWHM against the noise figure as β varies, at the
+volume's centre; ``--no-tradeoff``: not) and ``DIR/design_<scene>.npz`` (+ ``.vdb`` where the
+openvdb module is) of the coverage and resolution volumes, as one set (backend/files/output_set.py: DIR checked, locked
 and probed before any work; an older run's design_<scene> files are replaced with it).  A
 camera that sees none of the volume is warned about (stderr and design.json); ``--points``
 beyond the grid is refused before the work.  ``design`` is a group of sub-commands: a first
@@ -48,7 +49,8 @@ def add_parser(sub):
                         description="Coverage (cameras that see each voxel, viewing angles, depth of field) and "
                                     "the predicted resolution (local impulse response of the regularized "
                                     "reconstruction at sample points, with reconstruct's weights and β) of each "
-                                    "scene; writes design.json, design.png and design_<scene>.npz to --out.")
+                                    "scene, and its resolution-noise trade-off as β varies; writes design.json, "
+                                    "design.png, design_tradeoff.png and design_<scene>.npz to --out.")
     c.add_argument("scenes", nargs="+", metavar="SCENE")
     c.add_argument("--out", type=Path, default=Path("out/design"), help="folder of the results (default out/design)")
     c.add_argument("--points", type=_cube, default=27, help="sample points, a k×k×k grid at (i+1)/(k+1) of each "
@@ -58,6 +60,9 @@ def add_parser(sub):
     c.add_argument("--photons", type=positive_number, default=None,
                    help="photons at each camera's brightest pixel of the background flame (default: the scene's "
                         "photons_per_unit, else 5000)")
+    c.add_argument("--no-tradeoff", dest="tradeoff", action="store_false",
+                   help="skip the resolution-noise trade-off (FWHM against noise for β/10 to 10β at the volume's "
+                        "centre, design_tradeoff.png: 8 to 10 more solves per set-up)")
     c.add_argument("--backend", choices=("auto", "opencl", "assembled", "numpy", "csr"), default="auto",
                    help="the operators' back-end (default auto, as reconstruct)")
     c.add_argument("--device", default=None, help="OpenCL device")
@@ -119,7 +124,8 @@ ROWS = (("cameras", "cameras", "{:d}"),
         ("fwhm_depth_worst_mm", "depth FWHM worst (mm)", "{:.2f}"),
         ("noise_median", "noise median (% of flame)", "pct2"), ("noise_worst", "noise worst (% of flame)", "pct2"),
         ("seconds_per_iteration", "time per iteration (s)", "{:.3f}"),
-        ("evaluation_s", "evaluation time (s)", "{:.1f}"))
+        ("evaluation_s", "evaluation time (s)", "{:.1f}"),
+        ("tradeoff_s", "of which trade-off (s)", "{:.1f}"))
 
 
 def _cell(value, fmt: str) -> str:
@@ -181,10 +187,56 @@ def figure(results: dict):
     return fig
 
 
+TRADEOFF_AXES = (("x", "FWHM x"), ("y", "FWHM y"), ("z", "FWHM z"),
+                 ("depth", "depth FWHM (widest along a camera's axis)"))
+
+
+def tradeoff_figure(trades: dict):
+    """One panel per axis (x, y, z, the depth), a line per set-up: its FWHM at the volume's
+    centre against its noise figure as β goes from β/10 to 10β, the scene's β starred: a
+    set-up lower and further left resolves finer at less noise."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+    fig, axes = plt.subplots(1, len(TRADEOFF_AXES), figsize=(3.2 * len(TRADEOFF_AXES), 3.3), squeeze=False,
+                             layout="constrained")
+    lo, hi = min(min(t.factors) for t in trades.values()), max(max(t.factors) for t in trades.values())
+    fig.suptitle(f"predicted FWHM at the volume's centre against noise, β × {lo:g} to × {hi:g} "
+                 f"(★ the scene's β; small β: left, sharper and noisier)", fontsize=9)
+    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for ax, (key, label) in zip(axes[0], TRADEOFF_AXES):
+        drawn = []
+        for n, (name, t) in enumerate(trades.items()):
+            w = t.depth if key == "depth" else t.fwhm[:, "xyz".index(key)]
+            noise = 100 * np.asarray(t.noise_relative)
+            ok = np.isfinite(w) & np.isfinite(noise) & (noise > 0) & (w > 0)
+            if not ok.any():
+                continue
+            c = colours[n % len(colours)]
+            ax.plot(noise[ok], w[ok], "o-", color=c, ms=3, lw=1, label=name)
+            here = ok & (np.asarray(t.factors) == 1.0)
+            ax.plot(noise[here], w[here], "*", color=c, ms=11, mec="k", mew=0.5)
+            drawn += list(w[ok])
+        ax.set_xscale("log")
+        if drawn and max(drawn) > 5 * min(drawn):    # a plenoptic camera's depth beside the others'
+            ax.set_yscale("log")
+        elif drawn:
+            ax.set_ylim(0, 1.1 * max(drawn))         # from 0: a few % apart looks a few % apart
+        ax.set_xlabel("noise (% of the flame)", fontsize=7)
+        ax.set_ylabel(f"{label} (mm)", fontsize=7)
+        ax.set_title(label, fontsize=8)
+        ax.tick_params(labelsize=6)
+        ax.grid(True, which="both", lw=0.3, alpha=0.5)
+    axes[0][0].legend(fontsize=7)
+    return fig
+
+
 #: the files of a design comparison's set: an older run's design_<scene>.npz/.vdb belong to
 #: it too, so a run with other scenes leaves no stale volume beside a design.json that does
-#: not list it (output_set: wildcard family names)
-DESIGN_FILES = ("design.json", "design.png", "design_*.npz", "design_*.vdb")
+#: not list it (output_set: wildcard family names); a run with --no-tradeoff removes an
+#: older design_tradeoff.png with the rest of the old set
+DESIGN_FILES = ("design.json", "design.png", "design_tradeoff.png", "design_*.npz", "design_*.vdb")
 #: the files of a placement search's set (the scene's name completes the first)
 OPTIMIZE_FILES = ("optimize_trace.json",)
 
@@ -197,7 +249,7 @@ def _warn(lines) -> None:
 
 def cmd_compare(args) -> int:
     from ..design import resolution as design
-    from ..files.io import write_figure, write_json, write_vdb_grids
+    from ..files.io import write_json, write_vdb_grids
     from ..files.output_set import open_outputs
     from ..progress import Progress
     from ..scene.scene import Scene
@@ -238,25 +290,17 @@ def cmd_compare(args) -> int:
                 prog = Progress(3 * args.points, f"design {name}", enabled=True)  # at most: n footprints, 2n solves
                 try:
                     ev = design.evaluate(sc, args.points, args.blur_pixels, photons=args.photons, progress=prog,
-                                         backend=args.backend, device=args.device, coverage_of=cov)
+                                         backend=args.backend, device=args.device, coverage_of=cov,
+                                         tradeoff_factors=design.TRADEOFF_FACTORS if args.tradeoff else None)
                 finally:
                     prog.close()
                 vols = ev.volumes()
                 results[name] = (ev, vols)
                 col = ev.summary()
                 col["evaluation_s"] = ev.timings["total_s"]
+                col["tradeoff_s"] = ev.timings["tradeoff_s"] if ev.tradeoff is not None else None
                 columns[name] = col
-                r = ev.resolution
-                report[name] = {"scene": str(path), "summary": col, "coverage": cov.summary(),
-                                "points": [{"voxel": [int(v) for v in r.points[i]],
-                                            "mm": [float(v) for v in r.points_mm[i]],
-                                            "fwhm_mm": _floats(r.fwhm[i]), "equivalent_mm": _floats(r.equivalent[i]),
-                                            "cut": [bool(v) for v in r.cut[i]],
-                                            "fwhm_camera_mm": {c: _float(v[i]) for c, v in r.fwhm_camera.items()},
-                                            "noise_relative": _float(r.noise_relative[i])}
-                                           for i in range(len(r.points))],
-                                "cg": r.cg, "groups": r.groups, "products": r.products,
-                                "photons_per_unit": ev.photons_per_unit, "warnings": notes[name]}
+                report[name] = _setup_report(path, col, cov, ev, notes[name])
             outset.write(f"design_{name}.npz", lambda p, v=vols: _save_npz(p, v))
             vol = sc.volume
             if write_vdb_grids(outset.path(f"design_{name}.vdb"), vols, vol.voxel_size, vol.center):
@@ -264,16 +308,47 @@ def cmd_compare(args) -> int:
         print(table(columns))
         outset.write("design.json", lambda p: write_json(p, {
             "settings": {"points": args.points, "blur_pixels": args.blur_pixels, "photons": args.photons,
-                         "backend": args.backend}, "setups": report}))
-        fig = figure(results)
-        outset.write("design.png", lambda p: write_figure(p, fig))
-        import matplotlib.pyplot as plt
-        plt.close(fig)
+                         "backend": args.backend, "tradeoff_factors": list(design.TRADEOFF_FACTORS)
+                         if args.tradeoff else None}, "setups": report}))
+        _write_figures(outset, results)
         outset.commit()                         # the new set replaces the old one as a whole
     finally:
         outset.close()
-    print(f"results: {out / 'design.json'}, maps: {out / 'design.png'}, volumes: {out}/design_<scene>.npz")
+    extra = f", trade-off: {out / 'design_tradeoff.png'}" if args.tradeoff and results else ""
+    print(f"results: {out / 'design.json'}, maps: {out / 'design.png'}{extra}, volumes: {out}/design_<scene>.npz")
     return 0
+
+
+def _setup_report(path, col: dict, cov, ev, notes: list) -> dict:
+    """design.json's entry of an evaluated set-up: its summary, coverage, every point's widths
+    and noise, the solves, and the trade-off."""
+    r = ev.resolution
+    out = {"scene": str(path), "summary": col, "coverage": cov.summary(),
+           "points": [{"voxel": [int(v) for v in r.points[i]], "mm": [float(v) for v in r.points_mm[i]],
+                       "fwhm_mm": _floats(r.fwhm[i]), "equivalent_mm": _floats(r.equivalent[i]),
+                       "cut": [bool(v) for v in r.cut[i]],
+                       "fwhm_camera_mm": {c: _float(v[i]) for c, v in r.fwhm_camera.items()},
+                       "noise_relative": _float(r.noise_relative[i])} for i in range(len(r.points))],
+           "cg": r.cg, "groups": r.groups, "products": r.products,
+           "photons_per_unit": ev.photons_per_unit, "warnings": notes}
+    if ev.tradeoff is not None:
+        out["tradeoff"] = ev.tradeoff.summary()
+    return out
+
+
+def _write_figures(outset, results: dict):
+    """design.png (the maps) and, where a set-up has one, design_tradeoff.png."""
+    import matplotlib.pyplot as plt
+
+    from ..files.io import write_figure
+    fig = figure(results)
+    outset.write("design.png", lambda p: write_figure(p, fig))
+    plt.close(fig)
+    trades = {n: ev.tradeoff for n, (ev, _) in results.items() if ev.tradeoff is not None}
+    if trades:
+        fig = tradeoff_figure(trades)
+        outset.write("design_tradeoff.png", lambda p: write_figure(p, fig))
+        plt.close(fig)
 
 
 def _save_npz(tmp: Path, vols: dict):

@@ -21,10 +21,12 @@ width, which weighs the pedestal, ranks them as the full prediction's FWHM does 
 "Placement search").  Every camera's matrix is assembled once (``assembled.assembled_matrix``) in
 its starting pose; a moved camera sees the volume as its starting pose sees the volume
 turned the other way (``_turn``: trilinear, a sparse matrix), so each candidate costs a few
-sparse products and the FFTs.  The weights are ``design.design_problem``'s, Poisson noise on
-a uniform flame at ``design.DEFAULT_PHOTONS`` photons at each camera's brightest pixel,
-β the scene's relative β times the median data curvature ``median(Σ_c A_cᵀW_cA_c 1)`` (over
-the voxels any camera sees: the search does not find the support ``reconstruct`` would).
+sparse products and the FFTs.  The weights are ``design.design_problem``'s for the starting
+poses (Poisson noise on a uniform flame at ``design.DEFAULT_PHOTONS`` photons at each camera's
+brightest pixel, or the scene's ``photons_per_unit``), in their own units, and β is the
+prediction's, ``β / level²`` with the flame's level in the volume's units (``Hessian``): the
+same for every candidate, as ``reconstruct``'s is whatever the cameras (the estimate has no
+support: periodic over the box).
 
 Constraints: the viewing directions (centre → camera) of a moved camera and any other at
 least ``min_separation`` degrees apart; with ``[[window]]`` tables, each moved camera's lines of
@@ -193,6 +195,14 @@ def _regularizer_spectrum(shape) -> np.ndarray:
     return fft.rfftn(pad).real
 
 
+def _without_windows(scene: Scene) -> Scene:
+    if not scene.windows:
+        return scene
+    d = scene.to_dict()
+    d.pop("window", None)
+    return Scene.from_dict(d, base_dir=scene.base_dir)
+
+
 class FourierEstimate:
     """The search's cheap local impulse responses (module doc) for candidate poses of the
     cameras in ``move`` of ``scene``.  ``evaluate(scene)`` gives the widths at the sample
@@ -201,27 +211,32 @@ class FourierEstimate:
 
     def __init__(self, scene: Scene, move, points: int = 27, beta: float | None = None, cache=None):
         from ..model.backends.assembled.cache import assembled_matrix
-        from .resolution import DEFAULT_PHOTONS, sample_points
+        from ..model.operators import MatrixOperator
+        from .resolution import design_problem, sample_points, solver_scale
         self.scene, self.move = scene, list(move)
         self.grid = g = scene.volume
         self.points = sample_points(g, points)
         self.flat = np.ravel_multi_index(tuple(self.points.T), tuple(g.shape))
+        self.A = {cam.name: assembled_matrix(cam, g, cache=cache).astype(np.float64) for cam in scene.cameras}
+        # W and β from design_problem on these matrices (the windows left to the search's
+        # constraint, as the estimate's matrices ignore them): the weights' scale and the
+        # flame's level are the full prediction's, so β weighs the data as it does there
+        # (β / level², a fixed prior: a candidate pose changes the data, not the penalty)
+        ops = {n: MatrixOperator(A, scene.camera(n).image_shape, g.shape) for n, A in self.A.items()}
+        dp = design_problem(_without_windows(scene), operators=ops)
+        p = dp.problem
+        self.W = {n: np.zeros(A.shape[0]) for n, A in self.A.items()}      # a blind camera: no data
+        for c in p.cams:
+            self.W[c.name] = np.ravel(np.asarray(p.arrays.get(c.w), np.float64))
         self.beta_rel = float(scene.reconstruction.beta if beta is None else beta)
-        self.A, self.W = {}, {}
-        for cam in scene.cameras:
-            A = assembled_matrix(cam, g, cache=cache).astype(np.float64)
-            ybar = A @ np.ones(A.shape[1])
-            top = float(ybar.max()) or 1.0
-            # design_problem's Poisson weights for a uniform flame, DEFAULT_PHOTONS at the brightest
-            # pixel: W ∝ 1 / (top · ȳ), floored at one photon's variance (a common factor drops out)
-            self.A[cam.name] = A
-            self.W[cam.name] = 1.0 / (top * np.maximum(ybar, top / DEFAULT_PHOTONS))
+        #: the flame's level in the volume's units (``volume_level`` over the solver's scale)
+        self.level = float((p.relative_settings or {}).get("level", 0.0)) / solver_scale(p)
+        self.beta = self.beta_rel / self.level ** 2 if self.level > 0 else 0.0
         self.R0 = {n: look_at_rotation(scene.camera(n).position, scene.camera(n).look_at, scene.camera(n).up)
                    for n in self.move}
         E = self._unit_columns()
         fixed = [c.name for c in scene.cameras if c.name not in self.move]
         self._fixed_F = sum((self._F(n, E) for n in fixed), np.zeros((E.shape[0], E.shape[1])))
-        self._fixed_D = sum((self._F(n, np.ones((E.shape[0], 1)))[:, 0] for n in fixed), np.zeros(E.shape[0]))
         self.padded = tuple(int(k) for k in g.shape)
         self.Rhat = _regularizer_spectrum(self.padded)
 
@@ -252,10 +267,8 @@ class FourierEstimate:
         from scipy import fft
         turns = self._turns(scene)
         E = self._unit_columns()
-        N = E.shape[0]
         F = self._fixed_F + sum((self._F(n, E, T) for n, T in turns.items()), np.zeros(self._fixed_F.shape))
-        D = self._fixed_D + sum((self._F(n, np.ones((N, 1)), T)[:, 0] for n, T in turns.items()), np.zeros(N))
-        beta = self.beta_rel * (float(np.median(D[D > 0])) if np.any(D > 0) else 0.0)
+        beta = self.beta
         shape = tuple(int(k) for k in self.grid.shape)
         out = np.zeros((len(self.flat),) + self.padded)
         for i, j in enumerate(self.points):

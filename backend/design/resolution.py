@@ -1,9 +1,7 @@
 """Designing a camera set-up before the experiment (docs/design.md).
 
-* ``coverage``: per voxel, which cameras see it (its chief ray lands on the part of the
-  image plane whose light reaches the sensor, and no chamber wall blocks its line of
-  sight), how many, the widest angle between the viewing directions of those that do,
-  and which cameras hold it within their depth of field.
+* ``coverage`` (``coverage.py``, re-exported here): per voxel, which cameras see it, how
+  many, the widest angle between their viewing directions, and which hold it in focus.
 * ``predict_resolution``: the local impulse response of the regularized reconstruction
   (Fessler & Rogers 1996) at sample points, its widths and a noise figure.
 * ``evaluate``: both, with the timings, as one column of the ``design`` comparison.
@@ -21,185 +19,29 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ..model.cameras import Camera, PlenopticCamera
 from ..model.operators import LinearOperator
 from ..model.volume import VolumeGrid
 from ..scene.scene import Scene, SceneError
-from ..scene.setup_checks import camera_frame, chief_ray_offsets
+from .coverage import (  # noqa: F401 - the design API's names, kept in one place
+    Coverage,
+    check_design_scene,
+    check_points,
+    coverage,
+    coverage_warnings,
+    defocus_blur_pixels,
+    focus_slab,
+    line_of_sight_open,
+    voxel_centers,
+)
 from .widths import axis_profiles, direction_profile, trilinear
 
 if TYPE_CHECKING:
     from ..solver.problem import ReconstructionProblem
 
-__all__ = ["Coverage", "Evaluation", "Resolution", "check_points", "coverage", "coverage_warnings",
-           "defocus_blur_pixels", "design_problem", "evaluate",
-           "focus_slab", "line_of_sight_open", "predict_resolution", "sample_points", "voxel_centers"]
-
-
-def voxel_centers(volume: VolumeGrid) -> np.ndarray:
-    """(nx, ny, nz, 3) world coordinates of the voxel centres, mm."""
-    gx, gy, gz = volume.axes
-    return np.stack(np.meshgrid(gx.centers, gy.centers, gz.centers, indexing="ij"), axis=-1)
-
-
-def line_of_sight_open(scene: Scene, points, lens_pos) -> np.ndarray:
-    """Whether the segment from each point (``(..., 3)`` mm) to ``lens_pos`` passes through
-    a window of the scene (``[[window]]``); all True when the scene has no windows (nothing
-    blocks).  A segment that does not cross a window's plane, or crosses it outside the
-    rectangle, is blocked by the chamber's walls."""
-    pts = np.asarray(points, dtype=float)
-    lens = np.asarray(lens_pos, dtype=float)
-    if not scene.windows:
-        return np.ones(pts.shape[:-1], bool)
-    ray = lens - pts
-    out = np.zeros(pts.shape[:-1], bool)
-    for w in scene.windows:
-        n, across, up = w.frame()
-        denom = ray @ n
-        with np.errstate(divide="ignore", invalid="ignore"):
-            t = ((np.asarray(w.center, float) - pts) @ n) / denom
-        hit = pts + np.where(np.isfinite(t), t, 0.0)[..., None] * ray
-        rel = hit - np.asarray(w.center, float)
-        inside = (np.abs(rel @ across) <= w.size[0] / 2) & (np.abs(rel @ up) <= w.size[1] / 2)
-        out |= np.isfinite(t) & (t >= 0) & (t <= 1) & inside
-    return out
-
-
-def defocus_blur_pixels(camera: Camera, depth) -> np.ndarray:
-    """Diameter, in detector pixels, of the geometric (thin-lens) blur spot of a point
-    ``depth`` mm in front of the main lens along its axis.
-
-    Single lens (focal ``f``, aperture radius ``R``, detector at ``D``): the cone converging
-    to the image at ``1/v = 1/f − 1/d`` is ``2R |1 − D/v|`` wide on the detector.
-
-    Plenoptic: the main lens forms that image at ``v``, ``a = D_μ − v`` in front of the
-    microlens array; a lenslet of focal ``f_μ`` images it to ``1/b = 1/f_μ − 1/a`` and the
-    detector ``D_μd`` behind the array sees it ``2 ρ |1 − D_μd/b|`` wide, ``ρ`` the part of the
-    lenslet the cone fills (``min(r, R |a/v|)``: an image on the array fills one lenslet's
-    whole microimage).  The result is the sharpest lenslet type's blur (each type has its
-    own depth of field; a multi-focus array is in focus where one of them is)."""
-    d = np.asarray(depth, dtype=float)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        inv_v = 1.0 / camera.focal_length - 1.0 / d
-        if not isinstance(camera, PlenopticCamera):
-            blur = 2 * camera.lens_radius * np.abs(1.0 - camera.lens_to_detector * inv_v)
-            return np.where(d > 0, blur / camera.pitch, np.inf)
-        m = camera.microlens_array
-        # a = D_μ − 1/inv_v, written without dividing by inv_v (0 for a point at the front focus)
-        inv_a = inv_v / (m.distance_from_lens * inv_v - 1.0)
-        cone = camera.lens_radius * np.abs(m.distance_from_lens * inv_v - 1.0)      # R |a / v|
-        rho = np.minimum(m.radius, cone)
-        best = np.full(d.shape, np.inf)
-        for f_mu in sorted(set(m.focal_lengths)):
-            blur = 2 * rho * np.abs(1.0 - m.distance_to_detector * (1.0 / f_mu - inv_a))
-            best = np.fmin(best, np.where(np.isfinite(inv_a), blur, 2 * rho * m.distance_to_detector / f_mu))
-    return np.where(d > 0, best / camera.pitch, np.inf)
-
-
-def focus_slab(camera: Camera, blur_pixels: float, around: float) -> tuple[float, float] | None:
-    """(near, far) mm along the axis within which the blur is under ``blur_pixels`` pixels
-    (the hull of the in-focus depths, searched from ``around``/2 to 2·``around``), or None."""
-    d = np.geomspace(around / 2, around * 2, 40001)
-    ok = defocus_blur_pixels(camera, d) < blur_pixels
-    if not ok.any():
-        return None
-    return float(d[ok].min()), float(d[ok].max())
-
-
-@dataclass
-class Coverage:
-    """What ``coverage`` finds; arrays are ``(nx, ny, nz)`` over the scene's voxels."""
-    seen: dict[str, np.ndarray]             # camera -> bool: in its field of view and not blocked
-    count: np.ndarray                       # int: cameras that see the voxel
-    max_angle_deg: np.ndarray               # largest angle between viewing directions that see it
-    in_focus: dict[str, np.ndarray]         # camera -> bool: defocus blur < blur_pixels
-    fractions: dict[int, float]             # {1, 2, 3}: fraction of the volume seen by >= k cameras
-    slabs: dict[str, tuple[float, float] | None]   # camera -> in-focus (near, far) mm along its axis
-    blur: dict[str, np.ndarray] = field(default_factory=dict)   # camera -> defocus blur, pixels
-    blocked: dict[str, np.ndarray] = field(default_factory=dict)  # camera -> in view but behind a wall
-    blur_pixels: float = 2.0
-
-    def summary(self) -> dict:
-        return {"fractions": {str(k): v for k, v in self.fractions.items()},
-                "in_focus": {n: float(np.mean(m)) for n, m in self.in_focus.items()},
-                "seen": {n: float(np.mean(m)) for n, m in self.seen.items()},
-                "blocked": {n: float(np.mean(m)) for n, m in self.blocked.items()},
-                "slabs_mm": {n: (list(s) if s else None) for n, s in self.slabs.items()},
-                "blur_pixels": self.blur_pixels}
-
-
-def coverage_warnings(cov: Coverage) -> list[str]:
-    """One line per camera that sees none of the volume's voxels (outside its field of view
-    or behind the walls: it adds nothing to the set-up), and one when no camera sees any."""
-    out = [f"camera {n} sees 0 % of the volume: aim it at the volume (look_at) or check its field of view"
-           + (" and the [[window]]s it looks through" if cov.blocked.get(n) is not None and cov.blocked[n].any()
-              else "") for n, m in cov.seen.items() if not m.any()]
-    if cov.fractions[1] == 0:
-        out.append("no camera of the set-up sees the volume")
-    return out
-
-
-def check_points(volume: VolumeGrid, points: int) -> None:
-    """Refuse a k×k×k sample grid with more points along an axis than the volume has voxels
-    there (they would share voxels): one line with the numbers and the largest count."""
-    n = int(points)
-    k = round(n ** (1 / 3)) if n > 0 else 0
-    shape = [int(v) for v in volume.shape]
-    if k > min(shape):
-        m = min(shape)
-        raise SceneError(f"--points {n} is a {k}×{k}×{k} grid, but the volume is "
-                         f"{'×'.join(map(str, shape))} voxels ({int(np.prod(shape))}): {k} points along an axis "
-                         f"of {m} voxels would share voxels; give --points {m ** 3} or fewer")
-
-
-def check_design_scene(scene: Scene):
-    """Refuse a scene there is nothing to evaluate in (one line, naming the fix)."""
-    if not scene.cameras:
-        raise SceneError("the scene has no camera: add a [[camera]] table to evaluate a set-up")
-    if int(np.prod(scene.volume.shape)) == 0:
-        raise SceneError("the scene's volume has no voxel: give [volume] shape")
-
-
-def coverage(scene: Scene, blur_pixels: float = 2.0) -> Coverage:
-    """Coverage of the scene's volume by its cameras (module doc).  A voxel is seen by a
-    camera when its centre is in front of the lens, its chief ray through the lens centre
-    lands on the part of the image plane whose light reaches the sensor (for plenoptic
-    cameras the microlens array, ``setup_checks``), and its line of sight to the lens
-    centre is open (``line_of_sight_open``).  Its viewing direction is voxel → lens centre."""
-    if not (blur_pixels > 0 and math.isfinite(blur_pixels)):
-        raise SceneError(f"blur_pixels = {blur_pixels!r}: expected a number > 0")
-    check_design_scene(scene)
-    pts = voxel_centers(scene.volume)
-    shape = pts.shape[:-1]
-    flat = pts.reshape(-1, 3)
-    seen, in_focus, blur, blocked, dirs, slabs = {}, {}, {}, {}, {}, {}
-    for cam in scene.cameras:
-        rel = camera_frame(cam, flat)
-        depth = -rel[:, 2]
-        front = depth > 0
-        st = chief_ray_offsets(cam, np.where(front[:, None], rel, -1.0))
-        inside = front & np.all(np.abs(st) <= np.asarray(cam.image_plane_half_size), axis=1)
-        open_ = line_of_sight_open(scene, flat, cam.position)
-        seen[cam.name] = (inside & open_).reshape(shape)
-        blocked[cam.name] = (inside & ~open_).reshape(shape)
-        b = defocus_blur_pixels(cam, depth)
-        blur[cam.name] = b.reshape(shape).astype(np.float32)
-        in_focus[cam.name] = (b < blur_pixels).reshape(shape)
-        d = np.asarray(cam.position, float) - flat
-        dirs[cam.name] = d / np.linalg.norm(d, axis=1, keepdims=True)
-        centre = float(-camera_frame(cam, np.asarray(scene.volume.center, float))[0, 2])
-        slabs[cam.name] = focus_slab(cam, blur_pixels, centre) if centre > 0 else None
-    names = [c.name for c in scene.cameras]
-    count = np.sum([seen[n] for n in names], axis=0).astype(np.int32)
-    angle = np.zeros(flat.shape[0])
-    for i, a in enumerate(names):
-        for b_ in names[i + 1:]:
-            both = seen[a].ravel() & seen[b_].ravel()
-            cos = np.clip(np.sum(dirs[a] * dirs[b_], axis=1), -1.0, 1.0)
-            angle = np.where(both, np.maximum(angle, np.degrees(np.arccos(cos))), angle)
-    fractions = {k: float(np.mean(count >= k)) for k in (1, 2, 3)}
-    return Coverage(seen, count, angle.reshape(shape).astype(np.float32), in_focus, fractions, slabs, blur,
-                    blocked, float(blur_pixels))
+__all__ = ["TRADEOFF_FACTORS", "Coverage", "Evaluation", "Hessian", "Resolution", "Tradeoff", "centre_point",
+           "check_points", "coverage", "coverage_warnings", "defocus_blur_pixels", "design_problem", "evaluate",
+           "focus_slab", "line_of_sight_open", "predict_resolution", "sample_points", "solver_scale", "tradeoff",
+           "voxel_centers"]
 
 
 # -- predicted resolution (Fessler & Rogers 1996) -------------------------------------------
@@ -260,6 +102,12 @@ class DesignProblem:
     build_s: float = 0.0
     blind: list = field(default_factory=list)     # cameras that see nothing of the volume: left out
 
+    def hessian(self, at=None, beta: float | None = None) -> Hessian:
+        """The prediction's ``H`` (``Hessian``), the regularizer's curvature read at ``at``
+        (volume units; default the background, which for the uniform default is what
+        ``reconstruct`` returns from its noise-free images); ``beta``: another β (volume units)."""
+        return Hessian(self.problem, self.background if at is None else at, beta)
+
 
 def design_problem(scene: Scene, settings=None, photons=None, read_noise: float = 0.0, background=None,
                    backend: str = "auto", device=None, operators=None, noise: dict | None = None) -> DesignProblem:
@@ -267,8 +115,9 @@ def design_problem(scene: Scene, settings=None, photons=None, read_noise: float 
     uniform volume at ``background_level``) at ``photons`` photons at each camera's brightest
     pixel (default ``DEFAULT_PHOTONS``; a camera's ``[camera.measurement] photons_per_unit``
     when the scene gives it and ``photons`` is None) and ``read_noise`` photons rms: the
-    weights are that noise model's ``noise.noise_weights`` of the mean images, β is relative
-    (``build_problem``), the support "auto" of those images (and voxels two cameras see).
+    weights are that noise model's ``noise.noise_weights`` of the mean images, β and δ are
+    relative (``build_problem``: ``β / level²``, ``δ · level``), the support "auto" of those
+    images (and voxels two cameras see).
     ``noise``: camera -> ``NoiseModel`` to use instead (e.g. what ``reconstruct`` estimated from
     recorded images, ``result.measurements[camera]["noise"]``).  With ``[[window]]``s, each
     camera's operator leaves out the voxels whose line of sight to it is blocked
@@ -362,21 +211,60 @@ def _through_windows(scene: Scene, operators: dict) -> dict:
             for n, op in operators.items()}
 
 
-class Hessian:
-    """``H = Σ_c A_cᵀW_cA_c + β L`` on the free voxels (``L`` the quadratic regularizer's
-    Hessian, ``regularizer.regularizer_hessian``: the curvature of every potential at a
-    smooth background), and ``F = Σ_c A_cᵀW_cA_c`` alone, on the problem's array back-end."""
+def solver_scale(problem) -> float:
+    """The solver's volume per unit of the true volume where the data fit: ``Σ_c a_c`` (the
+    scale condition's coefficients) with estimated gains, else 1.  Images consistent with a
+    volume ``x`` are fitted by ``x_s = s x`` with every gain ``1/s`` (``Σ_c a_c g_c = 1``), so the
+    cost in the true units has β ``s² β_solver`` and δ ``δ_solver / s``."""
+    if not problem.settings.estimate_gains:
+        return 1.0
+    if not problem.ready:
+        problem.setup_majorizers()
+    return float(np.sum(problem.scale_coefficients))
 
-    def __init__(self, problem):
+
+class Hessian:
+    """``H = Σ_c A_cᵀW_cA_c + ∇²R`` on the free voxels, in the true volume's units (gains 1),
+    and ``F = Σ_c A_cᵀW_cA_c`` alone, on the problem's array back-end.  ``∇²R`` is the
+    regularizer's curvature at the volume ``at`` (volume units; taken as 0 off the support):
+    ``β Σ_pairs ψ''(x_a − x_b) (e_a − e_b)(e_a − e_b)ᵀ`` with the problem's absolute β and δ
+    carried to these units (``solver_scale``; ``beta`` given: that β, in these units, instead);
+    for the quadratic potential, or without ``at``, ``ψ'' = 1`` (the quadratic Hessian ``β L``).
+    Fessler & Rogers linearize at the estimate from noise-free data: for a structured flame
+    pass that reconstruction (an edge-preserving ψ'' follows the edges the estimate has, not
+    the flame's)."""
+
+    def __init__(self, problem, at=None, beta: float | None = None):
+        from ..solver.regularizer import HALF_NEIGHBOURS, ddpsi, neighbour_counts, pair_slices
         self.p, self.a = problem, problem.arrays
-        self.beta = float(problem.settings.beta)
+        s = problem.settings
+        self.scale = solver_scale(problem)
+        self.beta = float(s.beta) * self.scale ** 2 if beta is None else float(beta)
         a = self.a
         if not problem.ready:
             problem.setup_majorizers()
-        from ..solver.regularizer import neighbour_counts
-        diag = np.asarray(a.get(problem.majorizer([1.0] * len(problem.cams))), np.float64)
-        diag = diag + self.beta * neighbour_counts(problem.volume_shape)
         free = np.asarray(problem.support, bool)
+        shape = problem.volume_shape
+        #: per half-neighbour offset, ψ'' of the background's differences; None where all are 1
+        self.curvature = None
+        self.delta = float(s.delta) / self.scale if s.potential != "quadratic" else None
+        if self.delta is not None and at is not None and self.beta:
+            xb = np.where(free, np.asarray(at, np.float64), 0.0)
+            curv = []
+            for off in HALF_NEIGHBOURS:
+                i, j = pair_slices(shape, off)
+                curv.append((i, j, ddpsi(xb[i] - xb[j], s.potential, self.delta)))
+            if not all(np.all(c == 1.0) for _, _, c in curv):
+                self.curvature = curv
+        if self.curvature is None:
+            counts = neighbour_counts(shape).astype(np.float64)
+        else:
+            counts = np.zeros(shape)
+            for i, j, c in self.curvature:
+                counts[i] += c
+                counts[j] += c
+        diag = np.asarray(a.get(problem.majorizer([1.0] * len(problem.cams))), np.float64)
+        diag = diag + self.beta * counts
         self.free = a.put(free.astype(np.float64))
         self.minv = a.put(np.where(free & (diag > 0), 1.0 / np.where(diag > 0, diag, 1.0), 0.0))
         self.products = 0
@@ -390,18 +278,32 @@ class Hessian:
             total = a.add(total, q)
         return total
 
+    def regularizer(self, v):
+        """``∇²R v`` (``v`` zero off the support)."""
+        a = self.a
+        if self.curvature is None:
+            return a.reg_grad(v, self.beta, "quadratic", 1.0)
+        x = np.asarray(a.get(v), np.float64)          # ψ'' varies: the weighted stencil on the host
+        out = np.zeros_like(x)
+        for i, j, c in self.curvature:
+            d = c * (x[i] - x[j])
+            out[i] += d
+            out[j] -= d
+        return a.put(self.beta * out)
+
     def __call__(self, v):
         a = self.a
         v = a.mul(self.free, v)
         out = self.data(v)
         if self.beta:
-            out = a.add(out, a.reg_grad(v, self.beta, "quadratic", 1.0))
+            out = a.add(out, self.regularizer(v))
         return a.mul(self.free, out)
 
 
 def conjugate_gradients(H, b, tol: float = CG_TOLERANCE, max_iter: int = MAX_CG, progress=None):
     """Solve ``H x = b`` (``H`` a ``Hessian``) by conjugate gradients preconditioned with the
-    diagonal ``D + β n_j`` (``D = AᵀWA1``).  Returns (x, iterations, relative residual)."""
+    diagonal ``D + β Σ_l ψ''_jl`` (``D = AᵀWA1``; ``β n_j`` for the quadratic potential).
+    Returns (x, iterations, relative residual)."""
     a = H.a
     b = a.mul(H.free, b)
     nb = math.sqrt(max(a.dot(b, b), 0.0))
@@ -463,13 +365,14 @@ class Resolution:
     noise_relative: np.ndarray               # (n,) that over the background level
     level: float                             # background emission (volume units)
     photons: float | None                    # photons at each camera's brightest pixel
-    beta: float                              # absolute β used (relative × median curvature)
+    beta: float                              # absolute β of the prediction's H, in the volume's units
     groups: list[list[int]]                  # the points solved together
     cg: list[dict]                           # per solve: group, kind, iterations, residual
     products: int                            # forward+adjoint products of all cameras
     timings: dict = field(default_factory=dict)
     responses: dict[int, np.ndarray] | None = None   # point -> its response (keep_responses)
     free: np.ndarray | None = None           # (n,) bool: the point is in the support
+    peak: np.ndarray | None = None           # (n,) the response at its own point (1: no contrast lost)
 
     @property
     def depth(self) -> np.ndarray:
@@ -485,12 +388,13 @@ def predict_resolution(scene: Scene, points=27, settings=None, photons=None, pro
     """The local impulse response of the penalized weighted least squares ``reconstruct``
     solves (Fessler & Rogers 1996) at sample points ``j``:
 
-        l_j = (Σ_c A_cᵀW_cA_c + β L)⁻¹ Σ_c A_cᵀW_cA_c e_j,
+        l_j = (Σ_c A_cᵀW_cA_c + ∇²R)⁻¹ Σ_c A_cᵀW_cA_c e_j,
 
-    with ``W``, β and the support of ``design_problem`` (the images of a background flame at
-    the photon level), ``L`` the quadratic regularizer's Hessian, solved by preconditioned
-    conjugate gradients.  Points whose footprints (``AᵀWA e_j`` above ``FOOTPRINT_THRESHOLD`` of
-    its peak, dilated by ``FOOTPRINT_DILATION`` voxels) are disjoint share one solve.  Widths are
+    with ``W``, β, δ and the support of ``design_problem`` (the images of a background flame at
+    the photon level), ``∇²R`` the regularizer's curvature at the background (``Hessian``),
+    solved by preconditioned conjugate gradients.  Points whose footprints (``AᵀWA e_j``
+    above ``FOOTPRINT_THRESHOLD`` of its peak, dilated by ``FOOTPRINT_DILATION`` voxels) are
+    disjoint share one solve.  Widths are
     measured through each response's peak along x, y, z and along each camera's axis
     (trilinear); where the box cuts a profile, its equivalent width stands for the FWHM.
     The noise figure is Fessler's ``Var x̂_j ≈ e_jᵀH⁻¹FH⁻¹e_j = u_jᵀ F u_j``, ``u = H⁻¹ Σ e_j``
@@ -502,7 +406,7 @@ def predict_resolution(scene: Scene, points=27, settings=None, photons=None, pro
     dp = design or design_problem(scene, settings, photons, read_noise, background, backend, device, operators)
     problem = dp.problem
     timings = {"build_s": dp.build_s}
-    H = Hessian(problem)
+    H = dp.hessian()
     free = np.asarray(problem.support, bool)
     n = len(idx)
     t1 = time.perf_counter()
@@ -519,9 +423,10 @@ def predict_resolution(scene: Scene, points=27, settings=None, photons=None, pro
     timings["total_s"] = time.perf_counter() - t0
     centers = voxel_centers(scene.volume)
     pts_mm = centers[idx[:, 0], idx[:, 1], idx[:, 2]]
+    peak = np.array([responses[j][tuple(p)] if in_support[j] else math.nan for j, p in enumerate(idx)])
     return Resolution(idx, pts_mm, fwhm, eq, cut, fc, cc, ec, noise, noise / dp.level, dp.level, photons,
-                      float(problem.settings.beta), groups, cg, H.products, timings,
-                      responses if keep_responses else None, in_support)
+                      H.beta, groups, cg, H.products, timings,
+                      responses if keep_responses else None, in_support, peak)
 
 
 def _footprints(H: Hessian, idx: np.ndarray, free: np.ndarray, progress) -> tuple[list, list]:
@@ -608,6 +513,118 @@ def _response_widths(scene: Scene, idx: np.ndarray, responses: dict, in_support:
     return fwhm, eq, cut, fc, cc, ec
 
 
+# -- the resolution-noise trade-off ---------------------------------------------------------
+
+#: the trade-off's β, as factors of the set-up's (1: what ``reconstruct`` uses)
+TRADEOFF_FACTORS = (0.1, 0.3, 1.0, 3.0, 10.0)
+
+
+@dataclass
+class Tradeoff:
+    """Widths and noise of the local impulse response at a few points as β varies
+    (``tradeoff``): per factor of β, medians over the points."""
+    factors: np.ndarray                      # (k,) of the set-up's β
+    beta: np.ndarray                         # (k,) β of H, volume units
+    beta_relative: np.ndarray                # (k,) the scene's relative β times the factor
+    points: np.ndarray                       # (n, 3) voxel indices
+    fwhm: np.ndarray                         # (k, 3) median FWHM along x, y, z, mm
+    depth: np.ndarray                        # (k,) median of the widest along a camera's axis, mm
+    noise_relative: np.ndarray               # (k,) median noise figure over the background level
+    cut: np.ndarray                          # (k,) bool: the box cut a profile at some point
+    fwhm_camera: dict = field(default_factory=dict)   # camera -> (k,) median FWHM along its axis, mm
+    equivalent: np.ndarray | None = None     # (k, 3) median equivalent width along x, y, z, mm
+    peak: np.ndarray | None = None           # (k,) median response at its own point (1: no loss of contrast)
+    seconds: float = 0.0
+    solves: int = 0
+
+    def summary(self) -> dict:
+        """JSON-ready: a row per β."""
+        def f(v):
+            v = float(v)
+            return v if math.isfinite(v) else None
+        return {"points": [[int(v) for v in p] for p in self.points], "seconds": self.seconds,
+                "solves": self.solves,
+                "rows": [{"factor": f(self.factors[k]), "beta_relative": f(self.beta_relative[k]),
+                          "beta_absolute": f(self.beta[k]), "fwhm_x_mm": f(self.fwhm[k, 0]),
+                          "fwhm_y_mm": f(self.fwhm[k, 1]), "fwhm_z_mm": f(self.fwhm[k, 2]),
+                          "fwhm_depth_mm": f(self.depth[k]), "noise_relative": f(self.noise_relative[k]),
+                          "fwhm_camera_mm": {c: f(v[k]) for c, v in self.fwhm_camera.items()},
+                          "peak": f(self.peak[k]) if self.peak is not None else None,
+                          "cut": bool(self.cut[k])} for k in range(len(self.factors))]}
+
+
+def centre_point(volume: VolumeGrid) -> np.ndarray:
+    """(1, 3): the voxel at the volume's centre (the middle point of the odd k³ grids)."""
+    return np.array([[int(s) // 2 for s in volume.shape]])
+
+
+def tradeoff(scene: Scene, design: DesignProblem, points=None, factors=TRADEOFF_FACTORS, *,
+             known: Resolution | None = None, tol: float = CG_TOLERANCE, noise_tol: float = NOISE_TOLERANCE,
+             max_iter: int = MAX_CG, progress=None) -> Tradeoff:
+    """The resolution–noise trade-off of a set-up: ``predict_resolution``'s widths and noise
+    figure at ``points`` (voxel indices or a count; default the centre, ``centre_point``) for β
+    times each of ``factors``, the rest of ``design`` kept (a smaller β: a sharper response
+    and more noise).  The footprints and groups are found once; each factor costs one
+    response and one noise solve per group.  ``known``: a prediction of the same design
+    whose points include these, taken for the factor 1 instead of solving again."""
+    import time
+    t0 = time.perf_counter()
+    idx = centre_point(scene.volume) if points is None else sample_points(scene.volume, points)
+    H0 = design.hessian()
+    free = np.asarray(design.problem.support, bool)
+    in_support = np.array([bool(free[tuple(p)]) for p in idx])
+    factors = np.asarray(factors, float)
+    k = len(factors)
+    fwhm, eqw, depth = np.full((k, 3), math.nan), np.full((k, 3), math.nan), np.full(k, math.nan)
+    noise, cut, peak = np.full(k, math.nan), np.zeros(k, bool), np.full(k, math.nan)
+    cams = {c.name: np.full(k, math.nan) for c in scene.cameras}
+    rows = _rows_of(known, idx)
+    Fe: list = []
+    masks: list = []
+    groups: list = []
+    solves = 0
+    if progress is not None:                # a step per factor, after what the caller counted
+        progress.total += k
+    for i, f in enumerate(factors):
+        if f == 1.0 and known is not None and rows is not None and np.isfinite(known.noise[rows]).all() \
+                and known.peak is not None:
+            fw, eq, nz, pk = known.fwhm[rows], known.equivalent[rows], known.noise_relative[rows], known.peak[rows]
+            fc = {c: v[rows] for c, v in known.fwhm_camera.items()}
+            ct = known.cut[rows].any(axis=1) | np.any([known.cut_camera[c][rows] for c in known.cut_camera], axis=0)
+        else:
+            if not groups:
+                Fe, masks = _footprints(H0, idx, free, None)
+                groups = group_points(masks)
+            H = design.hessian(beta=f * H0.beta)
+            responses, nz, _, _, _ = _solve_groups(H, idx, groups, Fe, masks, tol, noise_tol, max_iter, True, None)
+            solves += 2 * len(groups)
+            fw, eq, c3, fc, cc, _ = _response_widths(scene, idx, responses, in_support)
+            nz = np.where(in_support, nz, math.nan) / design.level
+            ct = c3.any(axis=1) | np.any(list(cc.values()), axis=0)
+            pk = [responses[n][tuple(p)] if in_support[n] else math.nan for n, p in enumerate(idx)]
+        fwhm[i] = [_median(fw[:, a]) for a in range(3)]
+        eqw[i] = [_median(eq[:, a]) for a in range(3)]
+        depth[i] = _median(np.max(np.stack(list(fc.values())), axis=0))
+        for c, v in fc.items():
+            cams[c][i] = _median(v)
+        noise[i], cut[i] = _median(nz), bool(np.any(ct & in_support))
+        peak[i] = _median(pk)
+        if progress is not None:
+            progress.step(f"trade-off β × {f:g}")
+    rel = float(design.problem.relative_settings["beta"]) if design.problem.relative_settings else math.nan
+    return Tradeoff(factors, factors * H0.beta, factors * rel, idx, fwhm, depth, noise, cut, cams, eqw, peak,
+                    time.perf_counter() - t0, solves)
+
+
+def _rows_of(res: Resolution | None, idx: np.ndarray):
+    """The rows of ``res.points`` that are ``idx``'s points, in order (None: not all there)."""
+    if res is None:
+        return None
+    where = {tuple(int(v) for v in p): i for i, p in enumerate(res.points)}
+    rows = [where.get(tuple(int(v) for v in p)) for p in idx]
+    return None if any(r is None for r in rows) else np.asarray(rows)
+
+
 # -- evaluation of a set-up -----------------------------------------------------------------
 
 def time_per_iteration(problem, repeats: int = 2) -> float:
@@ -647,6 +664,7 @@ class Evaluation:
     timings: dict
     seconds_per_iteration: float
     photons_per_unit: dict = field(default_factory=dict)    # camera -> photons per image unit used
+    tradeoff: Tradeoff | None = None                        # the resolution–noise trade-off, if asked
 
     def summary(self) -> dict:
         """One column of the comparison table (``flame-tomography design``)."""
@@ -724,12 +742,15 @@ def interpolate_points(points: np.ndarray, values: np.ndarray, shape) -> np.ndar
 
 
 def evaluate(scene: Scene, points=27, blur_pixels: float = 2.0, settings=None, photons=None, progress=None,
-             backend: str = "auto", device=None, coverage_of: Coverage | None = None, **kwargs) -> Evaluation:
+             backend: str = "auto", device=None, coverage_of: Coverage | None = None, tradeoff_factors=None,
+             **kwargs) -> Evaluation:
     """Coverage and predicted resolution of a set-up, with the time of each phase
     (``build_s``: the operators and the design problem; ``coverage_s``; ``footprints_s``;
-    ``responses_s``; ``noise_s``; ``iteration_s``: one forward+adjoint of every camera).
-    ``coverage_of``: the scene's ``coverage`` when the caller has it already (checked before
-    the work).  ``kwargs`` go to ``predict_resolution``."""
+    ``responses_s``; ``noise_s``; ``tradeoff_s``; ``iteration_s``: one forward+adjoint of every
+    camera).  ``coverage_of``: the scene's ``coverage`` when the caller has it already
+    (checked before the work).  ``tradeoff_factors``: also the resolution–noise trade-off at
+    the centre for β times these (``tradeoff``; None: not).  ``kwargs`` go to
+    ``predict_resolution``."""
     import time
     t0 = time.perf_counter()
     cov = coverage_of if coverage_of is not None else coverage(scene, blur_pixels)
@@ -738,8 +759,12 @@ def evaluate(scene: Scene, points=27, blur_pixels: float = 2.0, settings=None, p
                                                       kwargs.pop("background", None), backend, device,
                                                       kwargs.pop("operators", None))
     res = predict_resolution(scene, points, settings, photons, progress, backend, device, design=dp, **kwargs)
+    trade = None
+    if tradeoff_factors is not None:
+        trade = tradeoff(scene, dp, None, tradeoff_factors, known=res, progress=progress)
     per_iteration = time_per_iteration(dp.problem)
     timings = {"build_s": dp.build_s, "coverage_s": t_cov, "footprints_s": res.timings["footprints_s"],
                "responses_s": res.timings["responses_s"], "noise_s": res.timings["noise_s"],
+               "tradeoff_s": trade.seconds if trade is not None else 0.0,
                "total_s": time.perf_counter() - t0}
-    return Evaluation(scene, cov, res, timings, per_iteration, dict(dp.photons_per_unit))
+    return Evaluation(scene, cov, res, timings, per_iteration, dict(dp.photons_per_unit), trade)

@@ -10,16 +10,17 @@ import numpy as np
 
 
 def profile_width(profile, step: float, centre: int) -> tuple[float, float, bool]:
-    """(FWHM, equivalent width = area / peak, cut) of a sampled 1-D profile (samples ``step``
-    mm apart) about its sample ``centre`` (its peak): the half-maximum crossings found by
-    linear interpolation on each side; ``cut`` when the profile does not fall to half its
-    peak before an end (the volume's box cuts it), where the FWHM is then the equivalent
-    width."""
+    """(FWHM, equivalent width = area of the positive part / peak, cut) of a sampled 1-D profile
+    (samples ``step`` mm apart) about its sample ``centre`` (its peak): the half-maximum
+    crossings found by linear interpolation on each side; ``cut`` when the profile does not
+    fall to half its peak before an end (the volume's box cuts it), where the FWHM is then the
+    equivalent width.  Negative lobes (a regularized response rings) do not count against the
+    area: with them a width could come out small or negative."""
     y = np.asarray(profile, np.float64)
     peak = y[centre]
     if not peak > 0:
         return math.nan, math.nan, True
-    equivalent = float(np.sum(y) * step / peak)
+    equivalent = float(np.sum(np.clip(y, 0.0, None)) * step / peak)
     half = peak / 2
     edges = []
     for direction in (-1, 1):

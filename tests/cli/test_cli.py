@@ -35,7 +35,7 @@ COMMANDS = {
     "study angular": {"--camera", "--sizes", "--reference", "--out", "--device"},
     "study reconstruction": {"--out", "--backend", "--device", "--quick"},
     "study design": {"--out", "--backend", "--device", "--quick"},
-    "design compare": {"--out", "--points", "--blur-pixels", "--photons", "--backend", "--device"},
+    "design compare": {"--out", "--points", "--blur-pixels", "--photons", "--backend", "--device", "--no-tradeoff"},
     "design optimize": {"--move", "--on", "--min-separation", "--budget", "--metric", "--points", "--confirm",
                         "--out", "--backend", "--device"},
     "study quality": {"--phantoms", "--variants", "--data", "--setup", "--every", "--cache", "--out", "--device"},

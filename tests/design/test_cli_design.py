@@ -40,12 +40,28 @@ def test_design_compares_two_setups(two_setups, capsys):
     # one plenoptic camera alone resolves depth far worse than across
     assert pl["summary"]["fwhm_depth_median_mm"] > 2 * pl["summary"]["fwhm_x_median_mm"]
     assert (out / "design.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # the resolution-noise trade-off: β/10 to 10β at the centre, the default among them
+    assert (out / "design_tradeoff.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    for setup in (st, pl):
+        rows = setup["tradeoff"]["rows"]
+        assert [r["factor"] for r in rows] == [0.1, 0.3, 1.0, 3.0, 10.0]
+        assert setup["tradeoff"]["points"] == [[4, 4, 4]]
+        default = rows[2]
+        assert default["beta_absolute"] == pytest.approx(setup["summary"]["beta_absolute"])
+        noise = [r["noise_relative"] for r in rows]
+        assert all(a > b for a, b in zip(noise, noise[1:]))          # more β, less noise
+        assert rows[0]["fwhm_x_mm"] <= rows[-1]["fwhm_x_mm"]          # ... and a wider response
+    assert st["summary"]["timings_s"]["tradeoff_s"] > 0
     vols = np.load(out / "design_stereo.npz")
     assert set(vols.files) == {"coverage", "max_angle", "fwhm_x", "fwhm_y", "fwhm_z", "fwhm_depth", "noise"}
     assert vols["coverage"].shape == (8, 8, 8) and vols["coverage"].max() == 2
-    # the explicit sub-command is the same command
-    assert main(["design", "compare", str(a), "--out", str(root / "again"), "--points", "1",
+    # the explicit sub-command is the same command; --no-tradeoff leaves the trade-off out, and a
+    # run into the same folder removes the older set's design_tradeoff.png
+    assert main(["design", "compare", str(a), "--out", str(out), "--points", "1", "--no-tradeoff",
                  "--backend", "csr"]) == 0
+    report = json.loads((out / "design.json").read_text())
+    assert "tradeoff" not in report["setups"]["stereo"] and report["settings"]["tradeoff_factors"] is None
+    assert not (out / "design_tradeoff.png").exists()
 
 
 @pytest.mark.parametrize("args, message", [

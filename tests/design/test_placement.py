@@ -23,7 +23,7 @@ def _tiny(yaw=2.5, third=True) -> Scene:
         cams.append(scenes.single_lens("top", pixels=20, pitch=0.12, pitch_deg=90.0, k=2))
         cams[-1]["up"] = [0.0, 0.0, 1.0]
     d = scenes.scene(*cams, shape=(10, 10, 10), voxel=4.0)
-    d["reconstruction"] = {"beta": 1e-3, "potential": "quadratic", "support": "none", "estimate_gains": False}
+    d["reconstruction"] = {"potential": "quadratic", "support": "none", "estimate_gains": False}   # β: the default
     return Scene.from_dict(d)
 
 
@@ -55,6 +55,25 @@ def test_a_turned_matrix_stands_for_the_moved_camera():
     assert rel < 0.5, rel                          # trilinear twice: blurred (turned wrong way: 1.1)
     for i in range(exact.shape[1]):                 # the same voxels light up
         assert np.corrcoef(approx[:, i], exact[:, i])[0, 1] > 0.8      # wrong way: 0.2-0.3
+
+
+def test_the_estimate_weighs_data_and_prior_as_the_full_prediction():
+    """The cheap estimate's W are design_problem's noise weights (their scale, not only their
+    shape) and its β the prediction's H's, β / level² in the volume's units: the same for
+    every candidate pose."""
+    from design_scenes import three_cameras
+
+    from flame_tomography.backend.design import resolution as design
+    s = Scene.from_dict(three_cameras(voxel=4.0))
+    est = P.FourierEstimate(s, ["left"], points=1, cache=False)
+    dp = design.design_problem(s)
+    for c in dp.problem.cams:
+        np.testing.assert_allclose(est.W[c.name], np.ravel(np.asarray(dp.problem.arrays.get(c.w))), rtol=1e-5)
+    H = dp.hessian()
+    level = dp.problem.relative_settings["level"] / H.scale           # the volume's units
+    assert est.beta == pytest.approx(H.beta, rel=1e-4) and est.level == pytest.approx(level, rel=1e-4)
+    moved = P.place(s, {"left": (-60.0, 0.0)})
+    assert est.evaluate(moved)["beta"] == est.beta
 
 
 def test_search_improves_a_bad_set_up_and_honours_the_constraints():

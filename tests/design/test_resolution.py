@@ -11,6 +11,7 @@ from design_scenes import two_cameras
 from flame_tomography.backend.design import resolution as design
 from flame_tomography.backend.design import widths as profile_widths
 from flame_tomography.backend.scene.scene import Scene, SceneError
+from flame_tomography.backend.scene.schema import _default
 from flame_tomography.backend.solver.regularizer import regularizer_hessian
 
 
@@ -35,12 +36,18 @@ def _dense(dp):
 
 def test_weights_and_beta_are_reconstructs(tiny):
     """W is what reconstruct's noise model makes of the background's images at the photon
-    level (measurements.prepare with that read noise and photons per unit), β is relative."""
+    level (measurements.prepare with that read noise and photons per unit), β is relative:
+    β / level², the prediction's H holds that β (gains known: the solver's units are the
+    volume's)."""
     from flame_tomography.backend.measurements.images import prepare
     sc, dp = tiny
     p = dp.problem
+    assert sc.reconstruction.beta == _default("reconstruction", "beta")
     assert p.relative_settings["beta"] == sc.reconstruction.beta
-    assert p.settings.beta == pytest.approx(sc.reconstruction.beta * p.relative_settings["median_D"])
+    level = p.relative_settings["level"]
+    assert level == pytest.approx(p.volume_level()) and level == pytest.approx(dp.level, rel=1e-6)
+    assert p.settings.beta == pytest.approx(sc.reconstruction.beta / level ** 2)
+    assert dp.hessian().beta == pytest.approx(p.settings.beta)
     d = sc.to_dict()
     for cam in d["camera"]:
         cam["measurement"] = {"read_noise": dp.read_noise[cam["name"]],
@@ -207,3 +214,96 @@ def test_a_camera_behind_the_wall_adds_nothing_to_the_resolution():
     open_scene = design.predict_resolution(Scene.from_dict(two_cameras(shape=(6, 6, 6), voxel=5.0, pixels=16, k=2)),
                                            pts, backend="csr", tol=1e-8)
     assert not np.allclose(open_scene.fwhm, got.fwhm, rtol=1e-2)      # without the wall the right camera counts
+
+
+def test_tradeoff_moves_along_beta_and_reuses_the_prediction(tiny):
+    """The trade-off's rows are predictions with β times each factor: the factor-1 row is the
+    prediction's own (taken from it when its points include the centre), a larger β gives a
+    wider response and less noise."""
+    sc, dp = tiny
+    centre = design.centre_point(sc.volume)
+    res = design.predict_resolution(sc, np.vstack([centre, [[1, 2, 3]]]), design=dp)
+    solved = design.tradeoff(sc, dp, factors=(0.3, 1.0, 3.0))
+    reused = design.tradeoff(sc, dp, factors=(0.3, 1.0, 3.0), known=res)
+    assert solved.solves == 6 and reused.solves == 4               # a response and a noise solve per factor
+    np.testing.assert_allclose(reused.fwhm[1], res.fwhm[0], rtol=1e-12)
+    assert reused.noise_relative[1] == pytest.approx(res.noise_relative[0], rel=1e-12)
+    np.testing.assert_allclose(solved.fwhm, reused.fwhm, rtol=2e-2)
+    np.testing.assert_allclose(solved.noise_relative, reused.noise_relative, rtol=2e-2)
+    np.testing.assert_allclose(solved.beta, np.array([0.3, 1.0, 3.0]) * res.beta, rtol=1e-12)
+    assert np.all(np.diff(solved.noise_relative) < 0) and np.all(np.diff(solved.peak) < 0)
+    assert solved.fwhm[-1, 0] > solved.fwhm[0, 0]
+
+
+def test_an_edge_preserving_potential_uses_its_curvature_at_the_flame():
+    """Huber and fair: H's regularizer is β Σ ψ''(x_a − x_b) of the flame where the response is
+    read (the dense Hessian of the potential there), with the problem's absolute δ; on a
+    uniform flame every ψ'' is 1 and H is the quadratic one."""
+    d = two_cameras(shape=(6, 6, 6), voxel=5.0, pixels=16, k=2)
+    sc = Scene.from_dict(d)
+    X = np.meshgrid(*[a.centers for a in sc.volume.axes], indexing="ij")
+    flame = 0.3 + np.exp(-0.5 * sum(x ** 2 for x in X) / 6.0 ** 2)
+    rng = np.random.default_rng(1)
+    v = rng.standard_normal(sc.volume.shape)
+    for potential in ("huber", "fair"):
+        d["reconstruction"]["potential"] = potential
+        sc = Scene.from_dict(d)
+        dp = design.design_problem(sc, backend="csr", photons=2000.0, background=flame)
+        p = dp.problem
+        assert p.settings.delta == pytest.approx(sc.reconstruction.delta * p.relative_settings["level"])
+        H = dp.hessian()
+        F, _, _ = _dense(dp)
+        R = regularizer_hessian(flame, p.settings.beta, potential, p.settings.delta).toarray()
+        np.testing.assert_allclose(np.ravel(H(v)), (F + R) @ v.ravel(), rtol=1e-9, atol=1e-9 * np.abs(F).max())
+        assert 0 < float(np.mean(np.concatenate([np.ravel(c) for _, _, c in H.curvature]))) < 1
+        flat = design.Hessian(p, np.full(sc.volume.shape, dp.level))
+        assert flat.curvature is None                     # ψ''(0) = 1: the quadratic Hessian
+
+
+def test_the_prediction_is_reconstructs_response_to_a_small_point():
+    """``reconstruct`` with its defaults (relative β, gains estimated, support auto) on the
+    noise-free images of the background with and without a small point added: the difference
+    is the predicted response (widths within 3 %, the gains' own response aside)."""
+    from design_scenes import three_cameras
+
+    from flame_tomography.backend.solver import reconstruct
+    sc0 = Scene.from_dict(three_cameras())
+    dp = design.design_problem(sc0, backend="csr", photons=5000.0)
+    d = sc0.to_dict()
+    for cam in d["camera"]:                   # the noise model design_problem assumed, for reconstruct
+        cam["measurement"] = {"read_noise": 1e-9, "photons_per_unit": dp.photons_per_unit[cam["name"]]}
+    d["reconstruction"] = {"iterations": 1500}
+    sc = Scene.from_dict(d)
+    ops = {c.name: c.op for c in dp.problem.cams}
+    j = design.centre_point(sc.volume)[0]
+    eps = 0.02 * dp.level
+    point = np.zeros(sc.volume.shape)
+    point[tuple(j)] = eps
+    y0 = {n: np.asarray(op.forward(dp.background)) for n, op in ops.items()}
+    y1 = {n: y0[n] + np.asarray(op.forward(point)) for n, op in ops.items()}
+    r0 = reconstruct(sc, y0, backend="csr", operators=ops)
+    r1 = reconstruct(sc, y1, backend="csr", operators=ops)
+    assert r0.settings.beta == pytest.approx(dp.problem.settings.beta, rel=1e-6)
+    measured = (np.asarray(r1.volume, np.float64) - np.asarray(r0.volume, np.float64)) / eps
+    res = design.predict_resolution(sc, j[None], design=dp, tol=1e-8, keep_responses=True)
+    vs = sc.volume.voxel_size
+    got = [w[0] for w in profile_widths.axis_profiles(measured, tuple(j), vs)]
+    np.testing.assert_allclose(got, res.fwhm[0], rtol=0.03)
+    assert measured[tuple(j)] == pytest.approx(res.peak[0], rel=0.03)
+
+
+def test_the_solver_scale_is_where_consistent_images_are_fitted():
+    """With estimated gains the solver fits images of a volume x by s·x with every gain 1/s
+    (s = Σ_c a_c of the scale condition): H holds the problem's β times s², in the volume's
+    units."""
+    from design_scenes import three_cameras
+    sc = Scene.from_dict(three_cameras(voxel=4.0))
+    dp = design.design_problem(sc, backend="csr")
+    p = dp.problem
+    s = design.solver_scale(p)
+    assert s == pytest.approx(float(np.sum(p.scale_coefficients))) and abs(s - 1) > 0.01
+    P = p.project(p.arrays.put(s * dp.background))
+    np.testing.assert_allclose(p.gains(P), 1 / s, rtol=1e-6)
+    assert dp.hessian().beta == pytest.approx(p.settings.beta * s ** 2)
+    known = design.design_problem(Scene.from_dict(two_cameras()), backend="csr")
+    assert design.solver_scale(known.problem) == 1.0                 # gains known: the volume's units

@@ -132,8 +132,8 @@ def test_a_design_run_with_other_scenes_replaces_the_whole_old_set(files, tmp_pa
     assert run(_design(files, out, other)) == 0
     capsys.readouterr()
     assert {n for n in visible_tree(out) if n.startswith("design")} == \
-        {"design.json", "design.png", "design_other.npz"} | ({"design_other.vdb"} if (out / "design_other.vdb").exists()
-                                                             else set())
+        {"design.json", "design.png", "design_tradeoff.png", "design_other.npz"} | \
+        ({"design_other.vdb"} if (out / "design_other.vdb").exists() else set())
     assert (out / "notes.txt").read_text() == "mine"
 
 
