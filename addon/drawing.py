@@ -160,16 +160,21 @@ def reshape_lenslets(me, scene, c, fls, changed):
 # -----------------------------------------------------------------------------
 # Materials of results and design volumes
 
+def _empty_node_tree(mat):
+    """``mat``'s node tree, emptied (nodes are always on from Blender 5.0, whose setter is deprecated)."""
+    if bpy.app.version < (5, 0, 0):
+        mat.use_nodes = True
+    mat.node_tree.nodes.clear()
+    return mat.node_tree
+
+
 def emission_material(name, vmax, grid):
     """Emission only: the value of ``grid`` mapped from [cut, 1] x ``vmax`` to [0, 1]
     (``flametomo_cut``), coloured by a flame ramp and times ``flametomo_scale``
     (``results.update_material`` sets both)."""
     mat = bpy.data.materials.new(name)          # a new one: an earlier result keeps its own (replacing
     #                                             sets the earlier one aside and removes it with it)
-    if bpy.app.version < (5, 0, 0):
-        mat.use_nodes = True
-    nt = mat.node_tree
-    nt.nodes.clear()
+    nt = _empty_node_tree(mat)
     out = nt.nodes.new("ShaderNodeOutputMaterial")
     out.location = (600, 0)
     attr = nt.nodes.new("ShaderNodeAttribute")
@@ -208,10 +213,7 @@ def surface_material(name, colour, alpha):
     its colour."""
     mat = bpy.data.materials.get(name) or bpy.data.materials.new(name)
     mat.diffuse_color = (*colour, alpha)
-    if bpy.app.version < (5, 0, 0):
-        mat.use_nodes = True
-    nt = mat.node_tree
-    nt.nodes.clear()
+    nt = _empty_node_tree(mat)
     out = nt.nodes.new("ShaderNodeOutputMaterial")
     out.location = (400, 0)
     clear = nt.nodes.new("ShaderNodeBsdfTransparent")
@@ -235,10 +237,7 @@ def ramp_material(name: str, grid: str, lo: float, hi: float):
     """A design volume's colour ramp (viridis, ``RAMP``) over ``grid`` from ``lo`` to ``hi``;
     the ramp node is named ``legend`` (the panel draws it)."""
     mat = bpy.data.materials.new(name)
-    if bpy.app.version < (5, 0, 0):              # always on from 5.0 (the setter is deprecated)
-        mat.use_nodes = True
-    nt = mat.node_tree
-    nt.nodes.clear()
+    nt = _empty_node_tree(mat)
     attr = nt.nodes.new("ShaderNodeAttribute")
     attr.attribute_name = grid
     rng = nt.nodes.new("ShaderNodeMapRange")

@@ -65,15 +65,24 @@ def errors_only(stderr: str) -> str:
 
 
 @contextlib.contextmanager
+def system_change(do: list, undo: list, what: str):
+    """Run ``do`` for the block and ``undo`` after it; the test is skipped where ``do`` is not
+    allowed (``what``: the skip's reason)."""
+    p = subprocess.run(do, capture_output=True, text=True)
+    if p.returncode != 0:
+        pytest.skip(f"{what} ({p.stderr.strip() or p.returncode})")
+    try:
+        yield
+    finally:
+        subprocess.run(undo, capture_output=True)
+
+
+@contextlib.contextmanager
 def tmpfs(path, size="1m", *options):
     """A tmpfs of ``size`` mounted at ``path`` (``"ro"`` among ``options``: read-only) for the
     block; the test is skipped where mounting is not allowed."""
     path.mkdir(parents=True, exist_ok=True)
     opts = ",".join([f"size={size}", *options])
-    p = subprocess.run(["mount", "-t", "tmpfs", "-o", opts, "tmpfs", str(path)], capture_output=True, text=True)
-    if p.returncode != 0:
-        pytest.skip(f"cannot mount a tmpfs here ({p.stderr.strip() or p.returncode})")
-    try:
+    with system_change(["mount", "-t", "tmpfs", "-o", opts, "tmpfs", str(path)], ["umount", "-l", str(path)],
+                       "cannot mount a tmpfs here"):
         yield path
-    finally:
-        subprocess.run(["umount", "-l", str(path)], capture_output=True)

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 import scenes
-from reliability_helpers import env, errors_only, scene_dict, tmpfs, visible_tree
+from reliability_helpers import env, errors_only, scene_dict, system_change, tmpfs, visible_tree
 
 from flame_tomography.backend.cli.main import main
 from flame_tomography.backend.design import placement
@@ -89,13 +89,8 @@ def earlier(files, tmp_path, capsys):
 
 @contextlib.contextmanager
 def immutable(path):
-    p = subprocess.run(["chattr", "+i", str(path)], capture_output=True, text=True)
-    if p.returncode != 0:
-        pytest.skip(f"chattr +i does not work here ({p.stderr.strip() or p.returncode})")
-    try:
+    with system_change(["chattr", "+i", str(path)], ["chattr", "-i", str(path)], "chattr +i does not work here"):
         yield path
-    finally:
-        subprocess.run(["chattr", "-i", str(path)], capture_output=True)
 
 
 # -- (a), (b): a rename that fails in the commit rolls back ------------------------------------
