@@ -1,8 +1,10 @@
 // Separable light-transport and volume-resampling kernels (paper §IV-B).
 //
 // Every 1-D operator (one slice/lenslet/column and one angular cell, one
-// axis) is a band: output row r reads TAPS consecutive inputs from start
-// J[b][r] with coefficients C[b][r][tap].  The forward and the adjoint each
+// axis) is a band: output row r reads N[b][r] <= TAPS consecutive inputs from
+// start J[b][r] with coefficients C[b][r][tap] (TAPS: the row stride of C; N:
+// the row's run of taps up to its last non-zero entry, so no gather multiplies
+// the zeros that pad the narrower rows).  The forward and the adjoint each
 // gather with their own band (the adjoint's is the transpose, built from the
 // same footprint values on the host), so every work-item owns exactly one
 // output element: no atomics, no races, and <Ax, y> = <x, A^T y> up to
@@ -112,10 +114,11 @@ const int stop = min(start + taps, cn);          // the row's window: [start, st
 
 // The band of band_table (width w_in) with the taps that are zero in every row dropped
 // (w_out: the widest run S): each row starts at its first non-zero entry, kept inside its
-// block's columns; the same entries, so gathers sum the same non-zero terms in the same order.
+// block's columns, and Nc[row] counts its taps up to the last non-zero one; the same entries,
+// so gathers sum the same non-zero terms in the same order.
 __kernel void band_compact(__global const int *J, __global const float *C, __global int *Jc,
-                           __global float *Cc, __global const real *P, const int n_cells, const int n_rows,
-                           const int w_in, const int w_out)
+                           __global float *Cc, __global int *Nc, __global const real *P, const int n_cells,
+                           const int n_rows, const int w_in, const int w_out)
 {
     const int r = get_global_id(0), k = get_global_id(1), b = get_global_id(2);
     if (r >= n_rows || k >= n_cells) return;
@@ -128,30 +131,40 @@ __kernel void band_compact(__global const int *J, __global const float *C, __glo
     const int j0 = J[row];
     const int s2 = clamp(f < w_in ? j0 + f : j0, 0, max(cn - w_out, 0));
     Jc[row] = s2;
+    int count = 0;
     for (int t = 0; t < w_out; ++t) {
         const int u = s2 + t - j0;
-        Cc[row * w_out + t] = (u >= 0 && u < w_in) ? c[u] : 0.0f;
+        const float v = (u >= 0 && u < w_in) ? c[u] : 0.0f;
+        Cc[row * w_out + t] = v;
+        if (v != 0.0f) count = t + 1;
     }
+    Nc[row] = count;
 }
 
-// Work-items of the hot gathers own four consecutive outputs along the fastest
-// axis (float4 loads and stores); the last one of a row may own fewer.
-inline float4 load4(__global const float *p, const int n)
+// Work-items of the hot gathers own VEC consecutive outputs along the fastest axis (vector
+// loads and stores; the last one of a row may own fewer).  The host sets VEC per device
+// (DeviceContext.vector): 16 on CPUs, one AVX-512 register or two AVX2 ones per accumulator.
+#ifndef VEC
+#define VEC 16
+#endif
+#define VCAT_(a, b) a##b
+#define VCAT(a, b) VCAT_(a, b)
+typedef VCAT(float, VEC) floatv;
+
+inline floatv loadv(__global const float *p, const int n)
 {
-    if (n >= 4) return vload4(0, p);
-    float4 v = (float4)(0.0f);
-    if (n > 0) v.x = p[0];
-    if (n > 1) v.y = p[1];
-    if (n > 2) v.z = p[2];
-    return v;
+    if (n >= VEC) return VCAT(vload, VEC)(0, p);
+    float tail[VEC];
+    for (int i = 0; i < VEC; ++i) tail[i] = i < n ? p[i] : 0.0f;
+    return VCAT(vload, VEC)(0, tail);
 }
 
-inline void store4(__global float *p, const float4 v, const int n)
+inline void storev(__global float *p, const floatv v, const int n)
 {
-    if (n >= 4) { vstore4(v, 0, p); return; }
-    if (n > 0) p[0] = v.x;
-    if (n > 1) p[1] = v.y;
-    if (n > 2) p[2] = v.z;
+    if (n >= VEC) { VCAT(vstore, VEC)(v, 0, p); return; }
+    float tail[VEC];
+    VCAT(vstore, VEC)(v, 0, tail);
+    for (int i = 0; i < n; ++i) p[i] = tail[i];
 }
 
 // out = permute/flip(in), each source voxel split m^3 times (m = 1: a plain permutation):
@@ -255,47 +268,54 @@ __kernel void shear_table_apply(__global const float *in, __global float *out,
     out[((size_t)o * n_out + r) * n_inner + n] = acc;
 }
 
-// t-axis transport of every slice for every t-cell (forward, step 1):
+// t-axis transport of every slice for every t-cell (forward, step 1), one work-item per
+// output column (it, slice and cell), its row of the band read once for all ns rows:
 // T[z][kt][js][it] = scale * sum_tap Ct[z][kt][it][tap] * X[z][js][Jt + tap]
 __kernel void t_filter(__global const float *X, __global float *T,
-                       __global const float *Ct, __global const int *Jt,
+                       __global const float *Ct, __global const int *Jt, __global const int *Nt,
                        const int nkt, const int ns, const int nt_in, const int nt_out,
                        const int taps, const float scale, const int z0)
 {
-    const int it = get_global_id(0), js = get_global_id(1), zk = get_global_id(2);
-    if (it >= nt_out || js >= ns) return;
+    const int it = get_global_id(0), zk = get_global_id(1);
+    if (it >= nt_out) return;
     const int z = z0 + zk / nkt;
     const int row = (z0 * nkt + zk) * nt_out + it;
-    const int j0 = Jt[row];
+    const int n = Nt[row];
     __global const float *c = Ct + (size_t)row * taps;
-    __global const float *x = X + ((size_t)z * ns + js) * nt_in + j0;
-    float acc = 0.0f;
-    for (int t = 0; t < taps; ++t)
-        acc += c[t] * x[t];
-    T[((size_t)zk * ns + js) * nt_out + it] = scale * acc;
+    __global const float *x = X + (size_t)z * ns * nt_in + Jt[row];
+    __global float *out = T + (size_t)zk * ns * nt_out + it;
+    for (int js = 0; js < ns; ++js) {
+        float acc = 0.0f;
+        for (int t = 0; t < n; ++t)
+            acc += c[t] * x[(size_t)js * nt_in + t];
+        out[(size_t)js * nt_out] = scale * acc;
+    }
 }
 
-// Adjoint of t_filter summed over t-cells (accumulate: added to X):
+// Adjoint of t_filter summed over t-cells (accumulate: added to X), one work-item per input
+// column (jt, slice):
 // X[z][js][jt] (+)= scale * sum_kt sum_tap CtT[z][kt][jt][tap] * V[z][kt][js][It + tap]
 __kernel void t_filter_adjoint(__global const float *V, __global float *X,
-                               __global const float *CtT, __global const int *It,
+                               __global const float *CtT, __global const int *It, __global const int *NtT,
                                const int nkt, const int ns, const int nt_in, const int nt_out,
                                const int taps, const float scale, const int z0, const int accumulate)
 {
-    const int jt = get_global_id(0), js = get_global_id(1), z = get_global_id(2);
-    if (jt >= nt_in || js >= ns) return;
-    float acc = 0.0f;
-    for (int kt = 0; kt < nkt; ++kt) {
-        const int zk = z * nkt + kt;
-        const int row = ((z0 + z) * nkt + kt) * nt_in + jt;
-        const int i0 = It[row];
-        __global const float *c = CtT + (size_t)row * taps;
-        __global const float *v = V + ((size_t)zk * ns + js) * nt_out + i0;
-        for (int t = 0; t < taps; ++t)
-            acc += c[t] * v[t];
+    const int jt = get_global_id(0), z = get_global_id(1);
+    if (jt >= nt_in) return;
+    const int row0 = (z0 + z) * nkt * nt_in + jt;
+    __global float *x = X + (size_t)(z0 + z) * ns * nt_in + jt;
+    for (int js = 0; js < ns; ++js) {
+        float acc = 0.0f;
+        for (int kt = 0; kt < nkt; ++kt) {
+            const int row = row0 + kt * nt_in, n = NtT[row];
+            __global const float *c = CtT + (size_t)row * taps;
+            __global const float *v = V + (((size_t)z * nkt + kt) * ns + js) * nt_out + It[row];
+            for (int t = 0; t < n; ++t)
+                acc += c[t] * v[t];
+        }
+        __global float *xi = x + (size_t)js * nt_in;
+        *xi = accumulate ? *xi + scale * acc : scale * acc;
     }
-    __global float *x = X + ((size_t)(z0 + z) * ns + js) * nt_in + jt;
-    *x = accumulate ? *x + scale * acc : scale * acc;
 }
 
 // Merge angular cells with the aperture weights: the source light field of a
@@ -313,104 +333,104 @@ __kernel void mix_cells(__global const float *in, __global float *out, __global 
     out[((size_t)z * na + a) * m + e] = acc;
 }
 
+// The s-axis kernels below read whole rows of their input (the fastest axis) VEC at a time;
+// the band row (start, count, entries) is the same for all VEC outputs.
+
 // s-axis transport to the detector summed over slices and s-cells (single lens):
 // y[is][it] = sum_z sum_ks sum_tap Cs[z][ks][is][tap] * U[z][ks][Js + tap][it]
 __kernel void s_gather_sum(__global const float *U, __global float *Y,
-                           __global const float *Cs, __global const int *Js,
+                           __global const float *Cs, __global const int *Js, __global const int *Ns,
                            const int nz, const int nks, const int ns_in, const int ns_out,
                            const int nt, const int taps, const int z0, const int accumulate)
 {
-    const int it = 4 * get_global_id(0), is = get_global_id(1);
+    const int it = VEC * get_global_id(0), is = get_global_id(1);
     if (it >= nt || is >= ns_out) return;
     const int n = nt - it;
-    float4 acc = accumulate ? load4(Y + (size_t)is * nt + it, n) : (float4)(0.0f);
+    floatv acc = accumulate ? loadv(Y + (size_t)is * nt + it, n) : (floatv)(0.0f);
     for (int zk = 0; zk < nz * nks; ++zk) {
         const int row = (z0 * nks + zk) * ns_out + is;
-        const int j0 = Js[row];
         __global const float *c = Cs + (size_t)row * taps;
-        __global const float *u = U + ((size_t)zk * ns_in + j0) * nt + it;
-        for (int t = 0; t < taps; ++t)
-            acc += c[t] * load4(u + (size_t)t * nt, n);
+        __global const float *u = U + ((size_t)zk * ns_in + Js[row]) * nt + it;
+        for (int t = 0; t < Ns[row]; ++t)
+            acc += c[t] * loadv(u + (size_t)t * nt, n);
     }
-    store4(Y + (size_t)is * nt + it, acc, n);
+    storev(Y + (size_t)is * nt + it, acc, n);
 }
 
 // Adjoint of s_gather_sum for one slice block:
 // G[z][ks][js][it] = sum_tap CsT[z][ks][js][tap] * Y[Is + tap][it]
 __kernel void s_scatter(__global const float *Y, __global float *G,
-                        __global const float *CsT, __global const int *Is,
+                        __global const float *CsT, __global const int *Is, __global const int *NsT,
                         const int ns_in, const int ns_out, const int nt, const int taps,
                         const int nks, const int z0)
 {
-    const int it = 4 * get_global_id(0), js = get_global_id(1), zk = get_global_id(2);
+    const int it = VEC * get_global_id(0), js = get_global_id(1), zk = get_global_id(2);
     if (it >= nt || js >= ns_in) return;
     const int n = nt - it;
     const int row = (z0 * nks + zk) * ns_in + js;
-    const int i0 = Is[row];
     __global const float *c = CsT + (size_t)row * taps;
-    float4 acc = (float4)(0.0f);
-    for (int t = 0; t < taps; ++t)
-        acc += c[t] * load4(Y + (size_t)(i0 + t) * nt + it, n);
-    store4(G + ((size_t)zk * ns_in + js) * nt + it, acc, n);
+    __global const float *y = Y + (size_t)Is[row] * nt + it;
+    floatv acc = (floatv)(0.0f);
+    for (int t = 0; t < NsT[row]; ++t)
+        acc += c[t] * loadv(y + (size_t)t * nt, n);
+    storev(G + ((size_t)zk * ns_in + js) * nt + it, acc, n);
 }
 
 // s-axis transport to the microlens-array plane, every cell kept (plenoptic), for the cells
 // k0 + (0 .. global size 2) (F holds those cells only):
 // F[k - k0][as][at] = W[ks][kt] * sum_z sum_tap Cs[z][ks][as][tap] * T[z][kt][Js + tap][at]
 __kernel void s_gather_cells(__global const float *T, __global float *F,
-                             __global const float *Cs, __global const int *Js,
+                             __global const float *Cs, __global const int *Js, __global const int *Ns,
                              __global const float *W,
                              const int nz, const int nks, const int nkt,
                              const int ns_in, const int ns_out, const int nt, const int taps,
                              const int z0, const int accumulate, const int k0)
 {
-    const int at = 4 * get_global_id(0), as = get_global_id(1), k = k0 + get_global_id(2);
+    const int at = VEC * get_global_id(0), as = get_global_id(1), k = k0 + get_global_id(2);
     if (at >= nt || as >= ns_out) return;
     const int n = nt - at;
     const int ks = k / nkt, kt = k % nkt;
     const float w = W[k];
-    float4 acc = (float4)(0.0f);
+    floatv acc = (floatv)(0.0f);
     if (w != 0.0f) {
         for (int z = 0; z < nz; ++z) {
             const int row = ((z0 + z) * nks + ks) * ns_out + as;
-            const int j0 = Js[row];
             __global const float *c = Cs + (size_t)row * taps;
-            __global const float *tt = T + (((size_t)z * nkt + kt) * ns_in + j0) * nt + at;
-            for (int t = 0; t < taps; ++t)
-                acc += c[t] * load4(tt + (size_t)t * nt, n);
+            __global const float *tt = T + (((size_t)z * nkt + kt) * ns_in + Js[row]) * nt + at;
+            for (int t = 0; t < Ns[row]; ++t)
+                acc += c[t] * loadv(tt + (size_t)t * nt, n);
         }
     }
     __global float *f = F + ((size_t)get_global_id(2) * ns_out + as) * nt + at;
-    store4(f, accumulate ? load4(f, n) + w * acc : w * acc, n);
+    storev(f, accumulate ? loadv(f, n) + w * acc : w * acc, n);
 }
 
 // Adjoint of s_gather_cells for one slice block and the s-cells g0 .. g0 + ng - 1 (F holds
 // those cells only):
 // G[z][kt][js][at] = sum_ks W[ks][kt] * sum_tap CsT[z][ks][js][tap] * F[ks - g0][kt][Is + tap][at]
 __kernel void s_scatter_cells(__global const float *F, __global float *G,
-                              __global const float *CsT, __global const int *Is,
+                              __global const float *CsT, __global const int *Is, __global const int *NsT,
                               __global const float *W,
                               const int nks, const int nkt, const int ns_in, const int ns_out,
                               const int nt, const int taps, const int z0, const int g0, const int ng)
 {
-    const int at = 4 * get_global_id(0), js = get_global_id(1), zk = get_global_id(2);
+    const int at = VEC * get_global_id(0), js = get_global_id(1), zk = get_global_id(2);
     if (at >= nt || js >= ns_in) return;
     const int n = nt - at;
     const int z = zk / nkt, kt = zk % nkt;
-    float4 acc = (float4)(0.0f);
+    floatv acc = (floatv)(0.0f);
     for (int ks = g0; ks < g0 + ng; ++ks) {
         const float w = W[ks * nkt + kt];
         if (w == 0.0f) continue;
         const int row = ((z0 + z) * nks + ks) * ns_in + js;
-        const int i0 = Is[row];
         __global const float *c = CsT + (size_t)row * taps;
-        __global const float *f = F + (((size_t)((ks - g0) * nkt + kt)) * ns_out + i0) * nt + at;
-        float4 part = (float4)(0.0f);
-        for (int t = 0; t < taps; ++t)
-            part += c[t] * load4(f + (size_t)t * nt, n);
+        __global const float *f = F + (((size_t)((ks - g0) * nkt + kt)) * ns_out + Is[row]) * nt + at;
+        floatv part = (floatv)(0.0f);
+        for (int t = 0; t < NsT[row]; ++t)
+            part += c[t] * loadv(f + (size_t)t * nt, n);
         acc += w * part;
     }
-    store4(G + ((size_t)zk * ns_in + js) * nt + at, acc, n);
+    storev(G + ((size_t)zk * ns_in + js) * nt + at, acc, n);
 }
 
 // Lenslets.  Each lenslet mu has a source patch of the array plane starting at
@@ -419,38 +439,45 @@ __kernel void s_scatter_cells(__global const float *F, __global float *G,
 
 // For the s-cells ks = g0 .. g0 + ng - 1 (F holds those cells only):
 // Q[mu][ks][js][it] = sum_kt sum_tap Ct[mu][kt][it][tap] * M[mu][js][jt] * F[ks - g0][kt][S0+js][T0+jt],
-// jt = Jt[mu][kt][it] + tap.
+// jt = Jt[mu][kt][it] + tap.  Each work-item owns one row (mu, ks, js) of Q and goes through
+// the transposed band (rows over the patch's jt, CtT/It/NtT), so every entry is used once and
+// an unlit or masked jt costs nothing (the forward band's rows are mostly zeros: a t-cell
+// lights a few detector pixels of the patch); each output's terms still arrive in the forward
+// band's order (kt, then jt ascending).
 __kernel void lenslet_t(__global const float *F, __global float *Q,
-                        __global const float *Ct, __global const int *Jt,
+                        __global const float *CtT, __global const int *It, __global const int *NtT,
                         __global const float *M, __global const int *S0, __global const int *T0,
                         const int nks, const int nkt, const int nas, const int nat,
                         const int ps, const int pt, const int dt, const int taps, const int g0, const int ng)
 {
-    const int it = get_global_id(0), js = get_global_id(1), mk = get_global_id(2);
-    if (it >= dt || js >= ps) return;
+    const int js = get_global_id(0), mk = get_global_id(1);
+    if (js >= ps) return;
     const int mu = mk / ng, ks = g0 + mk % ng;
     const int as = S0[mu] + js;
-    float acc = 0.0f;
-    if (as < nas) {
-        for (int kt = 0; kt < nkt; ++kt) {
-            const int row = (mu * nkt + kt) * dt + it;
-            const int j0 = Jt[row];
-            __global const float *c = Ct + (size_t)row * taps;
-            __global const float *m = M + ((size_t)mu * ps + js) * pt;
-            __global const float *f = F + (((size_t)((ks - g0) * nkt + kt)) * nas + as) * nat + T0[mu];
-            for (int t = 0; t < taps; ++t) {
-                const int jt = j0 + t;
-                acc += c[t] * m[jt] * f[jt];
-            }
+    __global float *q = Q + (((size_t)mu * nks + ks) * ps + js) * dt;
+    for (int it = 0; it < dt; ++it)
+        q[it] = 0.0f;
+    if (as >= nas) return;
+    __global const float *m = M + ((size_t)mu * ps + js) * pt;
+    for (int kt = 0; kt < nkt; ++kt) {
+        __global const float *f = F + (((size_t)((ks - g0) * nkt + kt)) * nas + as) * nat + T0[mu];
+        for (int jt = 0; jt < pt; ++jt) {
+            const float mj = m[jt];
+            const int row = (mu * nkt + kt) * pt + jt, n = NtT[row];
+            if (mj == 0.0f || n == 0) continue;
+            const float fj = f[jt];
+            __global const float *c = CtT + (size_t)row * taps;
+            __global float *qi = q + It[row];
+            for (int t = 0; t < n; ++t)
+                qi[t] += c[t] * mj * fj;
         }
     }
-    Q[(((size_t)mu * nks + ks) * ps + js) * dt + it] = acc;
 }
 
 // y[is][it] = sum over lenslets mu covering (is, it) of
 //             sum_ks sum_tap Cs[mu][ks][is-D0s][tap] * Q[mu][ks][Js + tap][it-D0t]
 __kernel void lenslet_s(__global const float *Q, __global float *Y,
-                        __global const float *Cs, __global const int *Js,
+                        __global const float *Cs, __global const int *Js, __global const int *Ns,
                         __global const int *cover, __global const int *D0s, __global const int *D0t,
                         const int nks, const int ps, const int ds, const int dt,
                         const int ns, const int nt, const int max_cover, const int taps)
@@ -463,11 +490,10 @@ __kernel void lenslet_s(__global const float *Q, __global float *Y,
         if (mu < 0) break;
         const int ls = is - D0s[mu], lt = it - D0t[mu];
         for (int ks = 0; ks < nks; ++ks) {
-            const int row = (mu * nks + ks) * ds + ls;
-            const int j0 = Js[row];
+            const int row = (mu * nks + ks) * ds + ls, nr = Ns[row];
             __global const float *c = Cs + (size_t)row * taps;
-            __global const float *qq = Q + (((size_t)mu * nks + ks) * ps + j0) * dt + lt;
-            for (int t = 0; t < taps; ++t)
+            __global const float *qq = Q + (((size_t)mu * nks + ks) * ps + Js[row]) * dt + lt;
+            for (int t = 0; t < nr; ++t)
                 acc += c[t] * qq[(size_t)t * dt];
         }
     }
@@ -476,7 +502,7 @@ __kernel void lenslet_s(__global const float *Q, __global float *Y,
 
 // Adjoint of lenslet_s: Qa[mu][ks][js][it] = sum_tap CsT[mu][ks][js][tap] * Y[D0s + Is + tap][D0t + it]
 __kernel void lenslet_s_adjoint(__global const float *Y, __global float *Qa,
-                                __global const float *CsT, __global const int *Is,
+                                __global const float *CsT, __global const int *Is, __global const int *NsT,
                                 __global const int *D0s, __global const int *D0t,
                                 const int nks, const int ps, const int dt,
                                 const int ns, const int nt, const int taps)
@@ -490,7 +516,7 @@ __kernel void lenslet_s_adjoint(__global const float *Y, __global float *Qa,
     float acc = 0.0f;
     if (t_abs < nt) {
         __global const float *c = CsT + (size_t)row * taps;
-        for (int t = 0; t < taps; ++t) {
+        for (int t = 0; t < NsT[row]; ++t) {
             const int s_abs = D0s[mu] + i0 + t;
             if (s_abs < ns)
                 acc += c[t] * Y[(size_t)s_abs * nt + t_abs];
@@ -503,7 +529,7 @@ __kernel void lenslet_s_adjoint(__global const float *Y, __global float *Qa,
 // Fa[k - k0][as][at] = sum over lenslets mu whose source patch covers (as, at) of
 // M[mu][ls][lt] * sum_tap CtT[mu][kt][lt][tap] * Qa[mu][ks][ls][It + tap]
 __kernel void lenslet_t_adjoint(__global const float *Qa, __global float *Fa,
-                                __global const float *CtT, __global const int *It,
+                                __global const float *CtT, __global const int *It, __global const int *NtT,
                                 __global const float *M, __global const int *cover,
                                 __global const int *S0, __global const int *T0,
                                 const int nks, const int nkt, const int nas, const int nat,
@@ -520,12 +546,11 @@ __kernel void lenslet_t_adjoint(__global const float *Qa, __global float *Fa,
         const int ls = as - S0[mu], lt = at - T0[mu];
         const float m = M[((size_t)mu * ps + ls) * pt + lt];
         if (m == 0.0f) continue;
-        const int row = (mu * nkt + kt) * pt + lt;
-        const int i0 = It[row];
+        const int row = (mu * nkt + kt) * pt + lt, nr = NtT[row];
         __global const float *c = CtT + (size_t)row * taps;
-        __global const float *qa = Qa + (((size_t)mu * nks + ks) * ps + ls) * dt + i0;
+        __global const float *qa = Qa + (((size_t)mu * nks + ks) * ps + ls) * dt + It[row];
         float part = 0.0f;
-        for (int t = 0; t < taps; ++t)
+        for (int t = 0; t < nr; ++t)
             part += c[t] * qa[t];
         acc += m * part;
     }

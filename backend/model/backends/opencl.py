@@ -434,22 +434,23 @@ KERNEL_ARGS: dict[str, tuple] = {
     "permute3": (None, None) + (_I,) * 7,                 # in, out; n1 n2 base st0 st1 st2 m
     "block_sum3": (None, None) + (_I,) * 3,               # fine, coarse; n1 n2 m
     "band_table": (None,) * 5 + (_I,) * 3,                # J C S P O; n_cells n_rows width
-    "band_compact": (None,) * 5 + (_I,) * 4,              # J C Jc Cc P; n_cells n_rows w_in w_out
+    "band_compact": (None,) * 6 + (_I,) * 4,              # J C Jc Cc Nc P; n_cells n_rows w_in w_out
     "shear_axis": (None,) * 3 + (_I,) * 6,                # in out G; n_in n_out n_inner n2 taps transpose
     "shear_table": (None,) * 3 + (_I,) * 6,               # J C G; n_in n_out n_inner n2 taps transpose
     "shear_table_apply": (None,) * 4 + (_I,) * 4,         # in out C J; n_in n_out n_inner taps
-    "t_filter": (None,) * 4 + (_I,) * 5 + (_F, _I),       # X T Ct Jt; nkt ns nt_in nt_out taps; scale; z0
-    "t_filter_adjoint": (None,) * 4 + (_I,) * 5 + (_F, _I, _I),   # ...; z0 accumulate
+    # the band gathers: coefficients, starts and counts of their band, then the sizes
+    "t_filter": (None,) * 5 + (_I,) * 5 + (_F, _I),       # X T Ct Jt Nt; nkt ns nt_in nt_out taps; scale; z0
+    "t_filter_adjoint": (None,) * 5 + (_I,) * 5 + (_F, _I, _I),   # ...; z0 accumulate
     "mix_cells": (None,) * 3 + (_I,) * 3,                 # in out W; na nb m
-    "s_gather_sum": (None,) * 4 + (_I,) * 8,              # U Y Cs Js; nz nks ns_in ns_out nt taps z0 accumulate
-    "s_scatter": (None,) * 4 + (_I,) * 6,                 # Y G CsT Is; ns_in ns_out nt taps nks z0
-    "s_gather_cells": (None,) * 5 + (_I,) * 10,           # T F Cs Js W; nz nks nkt ns_in ns_out nt taps z0 acc. k0
-    "s_scatter_cells": (None,) * 5 + (_I,) * 9,           # F G CsT Is W; nks nkt ns_in ns_out nt taps z0 g0 ng
-    "lenslet_t": (None,) * 7 + (_I,) * 10,                # F Q Ct Jt M S0 T0; nks nkt nas nat ps pt dt taps g0 ng
-    "lenslet_s": (None,) * 7 + (_I,) * 8,                 # Q Y Cs Js cover D0s D0t; nks ps ds dt ns nt max taps
-    "lenslet_s_adjoint": (None,) * 6 + (_I,) * 6,         # Y Qa CsT Is D0s D0t; nks ps dt ns nt taps
-    "lenslet_t_adjoint": (None,) * 8 + (_I,) * 10,        # Qa Fa CtT It M cover S0 T0; nks nkt nas nat ps pt dt
-}                                                         #   max_cover taps k0
+    "s_gather_sum": (None,) * 5 + (_I,) * 8,              # U Y Cs Js Ns; nz nks ns_in ns_out nt taps z0 accumulate
+    "s_scatter": (None,) * 5 + (_I,) * 6,                 # Y G CsT Is NsT; ns_in ns_out nt taps nks z0
+    "s_gather_cells": (None,) * 6 + (_I,) * 10,           # T F Cs Js Ns W; nz nks nkt ns_in ns_out nt taps z0 acc. k0
+    "s_scatter_cells": (None,) * 6 + (_I,) * 9,           # F G CsT Is NsT W; nks nkt ns_in ns_out nt taps z0 g0 ng
+    "lenslet_t": (None,) * 8 + (_I,) * 10,                # F Q CtT It NtT M S0 T0; nks nkt nas nat ps pt dt taps g0 ng
+    "lenslet_s": (None,) * 8 + (_I,) * 8,                 # Q Y Cs Js Ns cover D0s D0t; nks ps ds dt ns nt max taps
+    "lenslet_s_adjoint": (None,) * 7 + (_I,) * 6,         # Y Qa CsT Is NsT D0s D0t; nks ps dt ns nt taps
+    "lenslet_t_adjoint": (None,) * 9 + (_I,) * 10,        # Qa Fa CtT It NtT M cover S0 T0; nks nkt nas nat ps pt
+}                                                         #   dt max_cover taps k0
 
 
 @dataclass
@@ -469,21 +470,35 @@ class DeviceContext:
     real: type = np.float32
     #: work-items per work-group along the fastest dimension ($FLAME_TOMO_LOCAL0; 0: the driver's choice)
     local0: int = 64
+    #: outputs per work-item of the row kernels (``launch_rows``; camera.cl VEC): 16 on a CPU, one
+    #: AVX-512 register, 4 on a GPU, whose lanes are the work-items ($FLAME_TOMO_VECTOR)
+    vector: int = 16
+    #: work-items per work-group along the rows of the row kernels: on a CPU a few (measured on
+    #: PoCL: 2-8 are 1.3x faster than 64 for s_gather_cells at 16 floats each), else ``local0``
+    vector_local0: int = 8
 
-    def launch(self, name: str, size: tuple, *args):
+    def launch(self, name: str, size: tuple, *args, local0: int | None = None):
         """Run kernel ``name`` over the global ``size``; arrays are passed as their buffers.
         The fastest dimension goes in work-groups of up to ``local0`` work-items, the global
         size rounded up to a whole number of them (every camera kernel checks its bound on
         that dimension): left to the driver, a prime size such as 2089 gets work-groups of one
-        item, which neither PoCL's vectorizer nor a GPU can use."""
-        local = None
-        if self.local0 > 1:
-            l0 = min(self.local0, 1 << max(int(size[0]) - 1, 0).bit_length())
-            size = (-(-int(size[0]) // l0) * l0,) + tuple(int(n) for n in size[1:])
+        item, which neither PoCL's vectorizer nor a GPU can use.  A dimension shorter than
+        ``local0`` is one work-group of exactly its size."""
+        local, l0 = None, self.local0 if local0 is None else local0
+        if l0 > 1:
+            n0 = int(size[0])
+            l0 = n0 if n0 <= l0 else l0
+            size = (-(-n0 // l0) * l0,) + tuple(int(n) for n in size[1:])
             local = (l0,) + (1,) * (len(size) - 1)
         evt = self.kernels[name](self.queue, size, local, *[getattr(a, "data", a) for a in args])
         if self.events is not None:
             self.events.append((name, tuple(size), args, evt))
+
+    def launch_rows(self, name: str, size: tuple, *args):
+        """``launch`` of a row kernel, whose work-items own ``vector`` consecutive outputs of
+        the fastest dimension (``size[0]`` outputs)."""
+        rows = (-(-int(size[0]) // self.vector),) + tuple(size[1:])
+        self.launch(name, rows, *args, local0=self.vector_local0)
 
     def empty(self, shape):
         """An uninitialised float32 array from the pool."""
@@ -519,8 +534,12 @@ def device_context(device=None) -> DeviceContext:
         queue = cl.CommandQueue(ctx)
         src = (KERNEL_DIR / "camera.cl").read_text()
         fp64 = "cl_khr_fp64" in dev.extensions
+        gpu = not dev.type & cl.device_type.CPU
+        vector = int(os.environ.get("FLAME_TOMO_VECTOR", "4" if gpu else "16"))
+        if vector not in (2, 4, 8, 16):
+            raise ValueError(f"FLAME_TOMO_VECTOR={vector}: expected 2, 4, 8 or 16")
         # constant options, so pyopencl's binary cache (keyed by source and options) is reused
-        prg = cl.Program(ctx, src).build(options=["-DREAL_DOUBLE"] if fp64 else [])
+        prg = cl.Program(ctx, src).build(options=(["-DREAL_DOUBLE"] if fp64 else []) + [f"-DVEC={vector}"])
         kernels = {k.function_name: k for k in prg.all_kernels()}
         for name, types in KERNEL_ARGS.items():
             k = kernels[name]
@@ -530,7 +549,7 @@ def device_context(device=None) -> DeviceContext:
         pool = pyopencl.tools.MemoryPool(pyopencl.tools.ImmediateAllocator(queue))
         local0 = int(os.environ.get("FLAME_TOMO_LOCAL0", "64"))
         _CONTEXTS[key] = DeviceContext(ctx, queue, kernels, pool, real=np.float64 if fp64 else np.float32,
-                                       local0=local0)
+                                       local0=local0, vector=vector, vector_local0=local0 if gpu else 8)
     return _CONTEXTS[key]
 
 
@@ -545,7 +564,7 @@ def profiling_context(device=None) -> DeviceContext:
     queue = cl.CommandQueue(base.context, properties=cl.command_queue_properties.PROFILING_ENABLE)
     pool = pyopencl.tools.MemoryPool(pyopencl.tools.ImmediateAllocator(queue))
     return DeviceContext(base.context, queue, base.kernels, pool, events=[], allocations=[], real=base.real,
-                         local0=base.local0)
+                         local0=base.local0, vector=base.vector, vector_local0=base.vector_local0)
 
 
 def context_for(device=None):

@@ -38,10 +38,12 @@ WORK_BUFFER_FLOATS = 1 << 21      # 8 MB per slice work buffer; more slices go i
 @dataclass
 class Band:
     """A stack of 1-D band operators: output row ``r`` of block ``b`` is
-    ``Σ_tap coeffs[b, …, r, tap] · in[start[b, …, r] + tap]`` (camera.cl)."""
+    ``Σ_{tap < count[b, …, r]} coeffs[b, …, r, tap] · in[start[b, …, r] + tap]`` (camera.cl)."""
     start: object                   # int32 device array
-    coeffs: object                  # float32 device array
+    coeffs: object                  # float32 device array, ``taps`` entries per row
     taps: int
+    count: object = None            # int32 device array: the row's taps up to its last non-zero one
+                                    # (None: ``taps`` in every row, as the shear tables)
 
 
 @dataclass
@@ -89,12 +91,10 @@ def _stacked_bands(transports, dc: DeviceContext, rows=None, rows_T=None) -> Ban
         C = dc.work_buffer((len(tr), n_cells, n_rows, W))
         dc.launch("band_table", size, J, C, S, P, offsets, n_cells, n_rows, W)
         w = max(int(S.get().max()), 1)
-        if w < W:
-            Jc = dc.work_buffer((len(tr), n_cells, n_rows), np.int32)
-            Cc = dc.work_buffer((len(tr), n_cells, n_rows, w))
-            dc.launch("band_compact", size, J, C, Jc, Cc, P, n_cells, n_rows, W, w)
-            J, C = Jc, Cc
-        return Band(J, C, w)
+        Jc = dc.work_buffer((len(tr), n_cells, n_rows), np.int32)
+        Cc = dc.work_buffer((len(tr), n_cells, n_rows, w))
+        dc.launch("band_compact", size, J, C, Jc, Cc, S, P, n_cells, n_rows, W, w)   # S: the counts now
+        return Band(Jc, Cc, w, S)
 
     return BandPair(stack(False, rows, int(taps_F.max())), stack(True, rows_T, int(taps_T.max())))
 
@@ -375,14 +375,14 @@ class _DeviceSliceTransport(DeviceStage):
         ns, nt_in = self.domain_shape[:2]
         nkt, nt_out = self.tables.cells[1], self.tables.image_plane[1]
         b = self.tables.t.forward
-        self.dc.launch("t_filter", (nt_out, ns, nzc * nkt), xz, self.work.T, b.coeffs, b.start,
+        self.dc.launch("t_filter", (nt_out, nzc * nkt), xz, self.work.T, b.coeffs, b.start, b.count,
                        nkt, ns, nt_in, nt_out, b.taps, self.tables.thickness, z0)
 
     def _t_filter_adjoint(self, xz, z0, nzc, accumulate=False):
         ns, nt_in = self.domain_shape[:2]
         nkt, nt_out = self.tables.cells[1], self.tables.image_plane[1]
         b = self.tables.t.adjoint
-        self.dc.launch("t_filter_adjoint", (nt_in, ns, nzc), self.work.T, xz, b.coeffs, b.start,
+        self.dc.launch("t_filter_adjoint", (nt_in, nzc), self.work.T, xz, b.coeffs, b.start, b.count,
                        nkt, ns, nt_in, nt_out, b.taps, self.tables.thickness, z0, int(accumulate))
 
     def _from_zmajor(self, xz, out):
@@ -420,8 +420,8 @@ class DeviceSlicesToImage(_DeviceSliceTransport):
         for z0, nzc in self._chunks():
             self._t_filter(xz, z0, nzc)
             self.dc.launch("mix_cells", (m, nks, nzc), w.T, w.U, self.W, nks, nkt, m)
-            self.dc.launch("s_gather_sum", (_quads(nt_out), ns_out), w.U, y, b.coeffs, b.start,
-                           nzc, nks, ns_in, ns_out, nt_out, b.taps, z0, int(z0 > 0))
+            self.dc.launch_rows("s_gather_sum", (nt_out, ns_out), w.U, y, b.coeffs, b.start, b.count,
+                                nzc, nks, ns_in, ns_out, nt_out, b.taps, z0, int(z0 > 0))
         return y
 
     def _adjoint(self, y, out):
@@ -433,8 +433,8 @@ class DeviceSlicesToImage(_DeviceSliceTransport):
         w = self.work
         xz = self.dc.empty((nz, ns_in, nt_in))
         for z0, nzc in self._chunks():
-            self.dc.launch("s_scatter", (_quads(nt_out), ns_in, nzc * nks), y, w.U, b.coeffs, b.start,
-                           ns_in, ns_out, nt_out, b.taps, nks, z0)
+            self.dc.launch_rows("s_scatter", (nt_out, ns_in, nzc * nks), y, w.U, b.coeffs, b.start, b.count,
+                                ns_in, ns_out, nt_out, b.taps, nks, z0)
             self.dc.launch("mix_cells", (m, nkt, nzc), w.U, w.T, self.WT, nkt, nks, m)
             self._t_filter_adjoint(xz, z0, nzc)
         return self._from_zmajor(xz, out)
@@ -468,8 +468,8 @@ class DeviceSlicesToLightField(_DeviceSliceTransport):
         b = self.tables.s.forward
         for z0, nzc in self._chunks():
             self._t_filter(xz, z0, nzc)
-            self.dc.launch("s_gather_cells", (_quads(nat), nas, ng * nkt), self.work.T, f, b.coeffs, b.start,
-                           self.W, nzc, nks, nkt, ns_in, nas, nat, b.taps, z0, int(z0 > 0), g0 * nkt)
+            self.dc.launch_rows("s_gather_cells", (nat, nas, ng * nkt), self.work.T, f, b.coeffs, b.start,
+                                b.count, self.W, nzc, nks, nkt, ns_in, nas, nat, b.taps, z0, int(z0 > 0), g0 * nkt)
 
     def _adjoint(self, f, out):
         ns_in, nt_in, nz = self.domain_shape
@@ -484,8 +484,8 @@ class DeviceSlicesToLightField(_DeviceSliceTransport):
         nks, nkt, nas, nat = self.range_shape
         b = self.tables.s.adjoint
         for z0, nzc in self._chunks():
-            self.dc.launch("s_scatter_cells", (_quads(nat), ns_in, nzc * nkt), f, self.work.T, b.coeffs,
-                           b.start, self.W, nks, nkt, ns_in, nas, nat, b.taps, z0, g0, ng)
+            self.dc.launch_rows("s_scatter_cells", (nat, ns_in, nzc * nkt), f, self.work.T, b.coeffs,
+                                b.start, b.count, self.W, nks, nkt, ns_in, nas, nat, b.taps, z0, g0, ng)
             self._t_filter_adjoint(xz, z0, nzc, accumulate)
 
 
@@ -562,8 +562,9 @@ class DeviceLenslets(DeviceStage):
         """``Q`` of the s-cells g0 .. g0+ng-1 from their light field ``f`` (those cells only)."""
         L, (nks, nkt) = self.tables, self.cells
         (nas, nat), (ps, pt), dt = L.array_shape, L.patch, L.det_patch[1]
-        self.dc.launch("lenslet_t", (dt, ps, L.count * ng), f, self.Q, L.t.forward.coeffs, L.t.forward.start,
-                       L.mask, L.src_s0, L.src_t0, nks, nkt, nas, nat, ps, pt, dt, L.t.forward.taps, g0, ng)
+        b = L.t.adjoint                 # the transposed band: each entry used once (camera.cl)
+        self.dc.launch("lenslet_t", (ps, L.count * ng), f, self.Q, b.coeffs, b.start, b.count,
+                       L.mask, L.src_s0, L.src_t0, nks, nkt, nas, nat, ps, pt, dt, b.taps, g0, ng)
 
     def s_forward(self, out):
         """The detector image from ``Q``."""
@@ -571,7 +572,8 @@ class DeviceLenslets(DeviceStage):
         ps, (ds, dt) = L.patch[0], L.det_patch
         ns, nt = self.range_shape
         y = self._out(out, self.range_shape)
-        self.dc.launch("lenslet_s", (nt, ns), self.Q, y, L.s.forward.coeffs, L.s.forward.start, L.det_cover,
+        self.dc.launch("lenslet_s", (nt, ns), self.Q, y, L.s.forward.coeffs, L.s.forward.start,
+                       L.s.forward.count, L.det_cover,
                        L.dst_s0, L.dst_t0, nks, ps, ds, dt, ns, nt, L.det_cover_max, L.s.forward.taps)
         return y
 
@@ -587,14 +589,14 @@ class DeviceLenslets(DeviceStage):
         ps, dt = L.patch[0], L.det_patch[1]
         ns, nt = self.range_shape
         self.dc.launch("lenslet_s_adjoint", (dt, ps, L.count * nks), y, self.Q, L.s.adjoint.coeffs,
-                       L.s.adjoint.start, L.dst_s0, L.dst_t0, nks, ps, dt, ns, nt, L.s.adjoint.taps)
+                       L.s.adjoint.start, L.s.adjoint.count, L.dst_s0, L.dst_t0, nks, ps, dt, ns, nt, L.s.adjoint.taps)
 
     def t_adjoint(self, f, k0: int, nk: int):
         """The light field of the cells k0 .. k0+nk-1 (``f`` holds those only) from ``Q``."""
         L, (nks, nkt) = self.tables, self.cells
         (nas, nat), (ps, pt), dt = L.array_shape, L.patch, L.det_patch[1]
         self.dc.launch("lenslet_t_adjoint", (nat, nas, nk), self.Q, f, L.t.adjoint.coeffs,
-                       L.t.adjoint.start, L.mask, L.src_cover, L.src_s0, L.src_t0, nks, nkt, nas, nat,
+                       L.t.adjoint.start, L.t.adjoint.count, L.mask, L.src_cover, L.src_s0, L.src_t0, nks, nkt, nas, nat,
                        ps, pt, dt, L.src_cover_max, L.t.adjoint.taps, k0)
 
 
@@ -719,11 +721,6 @@ def _arrays_in(value, seen=None) -> list:
         for v in value:
             out += _arrays_in(v, seen)
     return out
-
-
-def _quads(n: int) -> int:
-    """Work-items for ``n`` outputs handled four at a time."""
-    return (n + 3) // 4
 
 
 def _cover_lists(patches, shape) -> np.ndarray:
