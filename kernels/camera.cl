@@ -406,7 +406,9 @@ __kernel void s_gather_cells(__global const float *T, __global float *F,
 }
 
 // Adjoint of s_gather_cells for one slice block and the s-cells g0 .. g0 + ng - 1 (F holds
-// those cells only):
+// those cells only), the slices of the block the fastest work-group index: neighbouring
+// work-groups read the same few rows of F (one row js of every slice), so F comes from
+// memory about once per call rather than once per slice:
 // G[z][kt][js][at] = sum_ks W[ks][kt] * sum_tap CsT[z][ks][js][tap] * F[ks - g0][kt][Is + tap][at]
 __kernel void s_scatter_cells(__global const float *F, __global float *G,
                               __global const float *CsT, __global const int *Is, __global const int *NsT,
@@ -414,10 +416,10 @@ __kernel void s_scatter_cells(__global const float *F, __global float *G,
                               const int nks, const int nkt, const int ns_in, const int ns_out,
                               const int nt, const int taps, const int z0, const int g0, const int ng)
 {
-    const int at = VEC * get_global_id(0), js = get_global_id(1), zk = get_global_id(2);
-    if (at >= nt || js >= ns_in) return;
+    const int at = VEC * get_global_id(0), z = get_global_id(1), kj = get_global_id(2);
+    if (at >= nt) return;
     const int n = nt - at;
-    const int z = zk / nkt, kt = zk % nkt;
+    const int kt = kj / ns_in, js = kj % ns_in;
     floatv acc = (floatv)(0.0f);
     for (int ks = g0; ks < g0 + ng; ++ks) {
         const float w = W[ks * nkt + kt];
@@ -430,7 +432,7 @@ __kernel void s_scatter_cells(__global const float *F, __global float *G,
             part += c[t] * loadv(f + (size_t)t * nt, n);
         acc += w * part;
     }
-    storev(G + ((size_t)zk * ns_in + js) * nt + at, acc, n);
+    storev(G + (((size_t)z * nkt + kt) * ns_in + js) * nt + at, acc, n);
 }
 
 // Lenslets.  Each lenslet mu has a source patch of the array plane starting at
@@ -525,34 +527,40 @@ __kernel void lenslet_s_adjoint(__global const float *Y, __global float *Qa,
     Qa[((size_t)mk * ps + js) * dt + it] = acc;
 }
 
-// Adjoint of lenslet_t for the cells k = k0 + (0 .. global size 2) (Fa holds those only):
+// Adjoint of lenslet_t for the cells k = k0 + (0 .. global size 1) (Fa holds those only).
+// One work-item owns one row (k, as) of the array plane: the lenslets whose patch holds the
+// row (Rmu[R0[as]] .. Rmu[R0[as + 1] - 1], ascending, the cover lists' order) add their terms
+// into it, each along its own contiguous run of the row:
 // Fa[k - k0][as][at] = sum over lenslets mu whose source patch covers (as, at) of
 // M[mu][ls][lt] * sum_tap CtT[mu][kt][lt][tap] * Qa[mu][ks][ls][It + tap]
 __kernel void lenslet_t_adjoint(__global const float *Qa, __global float *Fa,
                                 __global const float *CtT, __global const int *It, __global const int *NtT,
-                                __global const float *M, __global const int *cover,
+                                __global const float *M, __global const int *R0, __global const int *Rmu,
                                 __global const int *S0, __global const int *T0,
                                 const int nks, const int nkt, const int nas, const int nat,
-                                const int ps, const int pt, const int dt,
-                                const int max_cover, const int taps, const int k0)
+                                const int ps, const int pt, const int dt, const int taps, const int k0)
 {
-    const int at = get_global_id(0), as = get_global_id(1), k = k0 + get_global_id(2);
-    if (at >= nat || as >= nas) return;
+    const int as = get_global_id(0), kk = get_global_id(1), k = k0 + kk;
+    if (as >= nas) return;
     const int ks = k / nkt, kt = k % nkt;
-    float acc = 0.0f;
-    for (int q = 0; q < max_cover; ++q) {
-        const int mu = cover[((size_t)as * nat + at) * max_cover + q];
-        if (mu < 0) break;
-        const int ls = as - S0[mu], lt = at - T0[mu];
-        const float m = M[((size_t)mu * ps + ls) * pt + lt];
-        if (m == 0.0f) continue;
-        const int row = (mu * nkt + kt) * pt + lt, nr = NtT[row];
-        __global const float *c = CtT + (size_t)row * taps;
-        __global const float *qa = Qa + (((size_t)mu * nks + ks) * ps + ls) * dt + It[row];
-        float part = 0.0f;
-        for (int t = 0; t < nr; ++t)
-            part += c[t] * qa[t];
-        acc += m * part;
+    __global float *fa = Fa + ((size_t)kk * nas + as) * nat;
+    for (int at = 0; at < nat; ++at)
+        fa[at] = 0.0f;
+    for (int q = R0[as]; q < R0[as + 1]; ++q) {
+        const int mu = Rmu[q], ls = as - S0[mu];
+        __global const float *m = M + ((size_t)mu * ps + ls) * pt;
+        __global const float *qa = Qa + (((size_t)mu * nks + ks) * ps + ls) * dt;
+        __global float *f = fa + T0[mu];
+        for (int lt = 0; lt < pt; ++lt) {
+            const float ml = m[lt];
+            if (ml == 0.0f) continue;
+            const int row = (mu * nkt + kt) * pt + lt, nr = NtT[row];
+            __global const float *c = CtT + (size_t)row * taps;
+            __global const float *v = qa + It[row];
+            float part = 0.0f;
+            for (int t = 0; t < nr; ++t)
+                part += c[t] * v[t];
+            f[lt] += ml * part;
+        }
     }
-    Fa[((size_t)get_global_id(2) * nas + as) * nat + at] = acc;
 }

@@ -484,7 +484,7 @@ class DeviceSlicesToLightField(_DeviceSliceTransport):
         nks, nkt, nas, nat = self.range_shape
         b = self.tables.s.adjoint
         for z0, nzc in self._chunks():
-            self.dc.launch_rows("s_scatter_cells", (nat, ns_in, nzc * nkt), f, self.work.T, b.coeffs,
+            self.dc.launch_rows("s_scatter_cells", (nat, nzc, nkt * ns_in), f, self.work.T, b.coeffs,
                                 b.start, b.count, self.W, nks, nkt, ns_in, nas, nat, b.taps, z0, g0, ng)
             self._t_filter_adjoint(xz, z0, nzc, accumulate)
 
@@ -509,8 +509,7 @@ class LensletTables:
     dst_t0: object
     det_cover: object
     det_cover_max: int
-    src_cover: object
-    src_cover_max: int
+    src_rows: tuple                 # (R0, Rmu): per array-plane row the lenslets whose patch holds it
 
 
 class DeviceLenslets(DeviceStage):
@@ -541,14 +540,14 @@ class DeviceLenslets(DeviceStage):
             raise AssertionError("array-plane grid too small for padded lenslet patches")
         u = dc.upload_table
         det_cover = _cover_lists([(l.dst_s, l.dst_t) for l in lens], (ns, nt))
-        src_cover = _cover_lists([(l.src_s, l.src_t) for l in lens], (nas, nat))
+        R0, Rmu = _row_lists([l.src_s for l in lens], nas)
         self.tables = LensletTables(
             len(lens), (nas, nat), (ps, pt), (ds, dt),
             _stacked_bands([l.s for l in lens], dc, rows=ds, rows_T=ps),
             _stacked_bands([l.t for l in lens], dc, rows=dt, rows_T=pt),
             u(M), u(S0), u(T0), u(np.array([l.dst_s.start for l in lens], np.int32)),
             u(np.array([l.dst_t.start for l in lens], np.int32)),
-            u(det_cover), det_cover.shape[-1], u(src_cover), src_cover.shape[-1])
+            u(det_cover), det_cover.shape[-1], (u(R0), u(Rmu)))
         self.cells = tuple(plan.weights.shape)
         self.Q = dc.work_buffer((len(lens), self.cells[0], ps, dt))
         self.domain_shape = plan.light_field_shape
@@ -595,9 +594,9 @@ class DeviceLenslets(DeviceStage):
         """The light field of the cells k0 .. k0+nk-1 (``f`` holds those only) from ``Q``."""
         L, (nks, nkt) = self.tables, self.cells
         (nas, nat), (ps, pt), dt = L.array_shape, L.patch, L.det_patch[1]
-        self.dc.launch("lenslet_t_adjoint", (nat, nas, nk), self.Q, f, L.t.adjoint.coeffs,
-                       L.t.adjoint.start, L.t.adjoint.count, L.mask, L.src_cover, L.src_s0, L.src_t0, nks, nkt, nas, nat,
-                       ps, pt, dt, L.src_cover_max, L.t.adjoint.taps, k0)
+        self.dc.launch("lenslet_t_adjoint", (nas, nk), self.Q, f, L.t.adjoint.coeffs,
+                       L.t.adjoint.start, L.t.adjoint.count, L.mask, *L.src_rows, L.src_s0, L.src_t0, nks, nkt,
+                       nas, nat, ps, pt, dt, L.t.adjoint.taps, k0)
 
 
 class DeviceSlicesThroughLenslets(DeviceStage):
@@ -721,6 +720,20 @@ def _arrays_in(value, seen=None) -> list:
         for v in value:
             out += _arrays_in(v, seen)
     return out
+
+
+def _row_lists(rows, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per row 0 .. n-1, the patches (ranges of rows) that hold it, ascending: CSR as
+    (start (n + 1,), patch indices), int32."""
+    lo = np.array([r.start for r in rows], np.int64)
+    hi = np.array([r.stop for r in rows], np.int64)
+    length = hi - lo
+    patch = np.repeat(np.arange(len(rows)), length)
+    row = np.repeat(lo - np.cumsum(length) + length, length) + np.arange(int(length.sum()))
+    order = np.argsort(row, kind="stable")            # by row, patches ascending within each
+    start = np.zeros(n + 1, np.int64)
+    np.add.at(start, row + 1, 1)
+    return np.cumsum(start).astype(np.int32), patch[order].astype(np.int32)
 
 
 def _cover_lists(patches, shape) -> np.ndarray:
