@@ -441,38 +441,48 @@ __kernel void s_scatter_cells(__global const float *F, __global float *G,
 
 // For the s-cells ks = g0 .. g0 + ng - 1 (F holds those cells only):
 // Q[mu][ks][js][it] = sum_kt sum_tap Ct[mu][kt][it][tap] * M[mu][js][jt] * F[ks - g0][kt][S0+js][T0+jt],
-// jt = Jt[mu][kt][it] + tap.  Each work-item owns one row (mu, ks, js) of Q and goes through
-// the transposed band (rows over the patch's jt, CtT/It/NtT), so every entry is used once and
-// an unlit or masked jt costs nothing (the forward band's rows are mostly zeros: a t-cell
-// lights a few detector pixels of the patch); each output's terms still arrive in the forward
-// band's order (kt, then jt ascending).
+// jt = Jt[mu][kt][it] + tap.  A work-item owns VEC rows js (its lanes) and TILE outputs it of
+// one lenslet and s-cell, kept in private memory, and goes through the transposed band (rows
+// over the patch's jt: CtT/It/NtT), so every entry is used once, for VEC rows at a time, and
+// an unlit jt costs nothing (a t-cell lights a few detector pixels of the patch); each
+// output's terms still arrive in the forward band's order (kt, then jt ascending).  MT: the
+// mask transposed, (mu, pt, ps_pad), its rows padded with zeros to whole vectors.
+#define TILE 16
 __kernel void lenslet_t(__global const float *F, __global float *Q,
                         __global const float *CtT, __global const int *It, __global const int *NtT,
-                        __global const float *M, __global const int *S0, __global const int *T0,
-                        const int nks, const int nkt, const int nas, const int nat,
-                        const int ps, const int pt, const int dt, const int taps, const int g0, const int ng)
+                        __global const float *MT, __global const int *S0, __global const int *T0,
+                        const int nks, const int nkt, const int nas, const int nat, const int ps,
+                        const int ps_pad, const int pt, const int dt, const int taps, const int g0, const int ng,
+                        const int n_items)
 {
-    const int js = get_global_id(0), mk = get_global_id(1);
-    if (js >= ps) return;
+    const int mk = get_global_id(0), js0 = VEC * get_global_id(1), i0 = TILE * get_global_id(2);
+    if (mk >= n_items || js0 >= ps || i0 >= dt) return;
     const int mu = mk / ng, ks = g0 + mk % ng;
-    const int as = S0[mu] + js;
-    __global float *q = Q + (((size_t)mu * nks + ks) * ps + js) * dt;
-    for (int it = 0; it < dt; ++it)
-        q[it] = 0.0f;
-    if (as >= nas) return;
-    __global const float *m = M + ((size_t)mu * ps + js) * pt;
+    const int lanes = min(VEC, ps - js0), open = min(lanes, nas - S0[mu] - js0);
+    floatv acc[TILE];
+    for (int o = 0; o < TILE; ++o)
+        acc[o] = (floatv)(0.0f);
+    __global const float *mt = MT + (size_t)mu * pt * ps_pad + js0;
     for (int kt = 0; kt < nkt; ++kt) {
-        __global const float *f = F + (((size_t)((ks - g0) * nkt + kt)) * nas + as) * nat + T0[mu];
+        __global const float *f = F + (((size_t)((ks - g0) * nkt + kt)) * nas + S0[mu] + js0) * nat + T0[mu];
         for (int jt = 0; jt < pt; ++jt) {
-            const float mj = m[jt];
-            const int row = (mu * nkt + kt) * pt + jt, n = NtT[row];
-            if (mj == 0.0f || n == 0) continue;
-            const float fj = f[jt];
+            const int row = (mu * nkt + kt) * pt + jt, n = NtT[row], i = It[row] - i0;
+            if (n == 0 || i >= TILE || i + n <= 0) continue;
+            float column[VEC];                     // F down the patch's rows: the lanes
+            for (int l = 0; l < VEC; ++l)
+                column[l] = l < open ? f[(size_t)l * nat + jt] : 0.0f;
+            const floatv mv = VCAT(vload, VEC)(0, mt + jt * ps_pad), fv = VCAT(vload, VEC)(0, column);
             __global const float *c = CtT + (size_t)row * taps;
-            __global float *qi = q + It[row];
-            for (int t = 0; t < n; ++t)
-                qi[t] += c[t] * mj * fj;
+            for (int t = max(0, -i); t < min(n, TILE - i); ++t)
+                acc[i + t] += c[t] * mv * fv;
         }
+    }
+    __global float *q = Q + (((size_t)mu * nks + ks) * ps + js0) * dt + i0;
+    for (int o = 0; o < min(TILE, dt - i0); ++o) {
+        float out[VEC];
+        VCAT(vstore, VEC)(acc[o], 0, out);
+        for (int l = 0; l < lanes; ++l)
+            q[(size_t)l * dt + o] = out[l];
     }
 }
 

@@ -446,7 +446,8 @@ KERNEL_ARGS: dict[str, tuple] = {
     "s_scatter": (None,) * 5 + (_I,) * 6,                 # Y G CsT Is NsT; ns_in ns_out nt taps nks z0
     "s_gather_cells": (None,) * 6 + (_I,) * 10,           # T F Cs Js Ns W; nz nks nkt ns_in ns_out nt taps z0 acc. k0
     "s_scatter_cells": (None,) * 6 + (_I,) * 9,           # F G CsT Is NsT W; nks nkt ns_in ns_out nt taps z0 g0 ng
-    "lenslet_t": (None,) * 8 + (_I,) * 10,                # F Q CtT It NtT M S0 T0; nks nkt nas nat ps pt dt taps g0 ng
+    "lenslet_t": (None,) * 8 + (_I,) * 12,                # F Q CtT It NtT MT S0 T0; nks nkt nas nat ps ps_pad pt
+                                                          #   dt taps g0 ng n_items
     "lenslet_s": (None,) * 8 + (_I,) * 8,                 # Q Y Cs Js Ns cover D0s D0t; nks ps ds dt ns nt max taps
     "lenslet_s_adjoint": (None,) * 7 + (_I,) * 6,         # Y Qa CsT Is NsT D0s D0t; nks ps dt ns nt taps
     "lenslet_t_adjoint": (None,) * 10 + (_I,) * 9,        # Qa Fa CtT It NtT M R0 Rmu S0 T0; nks nkt nas nat ps pt
@@ -485,7 +486,7 @@ class DeviceContext:
         item, which neither PoCL's vectorizer nor a GPU can use.  A dimension shorter than
         ``local0`` is one work-group of exactly its size."""
         local, l0 = None, self.local0 if local0 is None else local0
-        if l0 > 1:
+        if l0 >= 1:
             n0 = int(size[0])
             l0 = n0 if n0 <= l0 else l0
             size = (-(-n0 // l0) * l0,) + tuple(int(n) for n in size[1:])

@@ -31,6 +31,7 @@ from ..transport import band_taps
 from .opencl import DeviceContext, _cl, device_context
 
 WORK_BUFFER_FLOATS = 1 << 21      # 8 MB per slice work buffer; more slices go in chunks
+LENSLET_TILE = 16                 # outputs along t a lenslet_t work-item holds (camera.cl TILE)
 
 
 # -- tables ----------------------------------------------------------------------
@@ -503,6 +504,7 @@ class LensletTables:
     s: BandPair
     t: BandPair
     mask: object
+    mask_t: object                  # the mask transposed, (μ, p_t, p_s rounded up to whole vectors)
     src_s0: object
     src_t0: object
     dst_s0: object
@@ -538,6 +540,9 @@ class DeviceLenslets(DeviceStage):
         T0 = np.array([l.src_t.start for l in lens], np.int32)
         if np.any(S0 + ps > nas) or np.any(T0 + pt > nat):
             raise AssertionError("array-plane grid too small for padded lenslet patches")
+        ps_pad = -(-ps // dc.vector) * dc.vector
+        MT = np.zeros((len(lens), pt, ps_pad), np.float32)
+        MT[:, :, :ps] = M.transpose(0, 2, 1)
         u = dc.upload_table
         det_cover = _cover_lists([(l.dst_s, l.dst_t) for l in lens], (ns, nt))
         R0, Rmu = _row_lists([l.src_s for l in lens], nas)
@@ -545,7 +550,7 @@ class DeviceLenslets(DeviceStage):
             len(lens), (nas, nat), (ps, pt), (ds, dt),
             _stacked_bands([l.s for l in lens], dc, rows=ds, rows_T=ps),
             _stacked_bands([l.t for l in lens], dc, rows=dt, rows_T=pt),
-            u(M), u(S0), u(T0), u(np.array([l.dst_s.start for l in lens], np.int32)),
+            u(M), u(MT), u(S0), u(T0), u(np.array([l.dst_s.start for l in lens], np.int32)),
             u(np.array([l.dst_t.start for l in lens], np.int32)),
             u(det_cover), det_cover.shape[-1], (u(R0), u(Rmu)))
         self.cells = tuple(plan.weights.shape)
@@ -561,9 +566,11 @@ class DeviceLenslets(DeviceStage):
         """``Q`` of the s-cells g0 .. g0+ng-1 from their light field ``f`` (those cells only)."""
         L, (nks, nkt) = self.tables, self.cells
         (nas, nat), (ps, pt), dt = L.array_shape, L.patch, L.det_patch[1]
-        b = L.t.adjoint                 # the transposed band: each entry used once (camera.cl)
-        self.dc.launch("lenslet_t", (ps, L.count * ng), f, self.Q, b.coeffs, b.start, b.count,
-                       L.mask, L.src_s0, L.src_t0, nks, nkt, nas, nat, ps, pt, dt, b.taps, g0, ng)
+        b, ps_pad = L.t.adjoint, L.mask_t.shape[2]   # the transposed band: each entry used once (camera.cl)
+        n = L.count * ng
+        self.dc.launch("lenslet_t", (n, -(-ps // self.dc.vector), -(-dt // LENSLET_TILE)), f, self.Q, b.coeffs,
+                       b.start, b.count, L.mask_t, L.src_s0, L.src_t0, nks, nkt, nas, nat, ps, ps_pad, pt, dt,
+                       b.taps, g0, ng, n, local0=self.dc.vector_local0)
 
     def s_forward(self, out):
         """The detector image from ``Q``."""
