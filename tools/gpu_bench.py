@@ -1,11 +1,13 @@
 """The paper-size three-camera problem on one OpenCL device (a GPU where there is one): model
-building per camera, forward and adjoint per camera, one FISTA iteration, peak memory; one
-JSON.  Called by ``tools/gpu_bench.sh`` (which sets up Python and checks the driver).
+building per camera, forward and adjoint per camera, one FISTA iteration, peak memory; then
+the kernels' roofline (``bench roofline``) of every camera of the 40³ three-camera set-up and
+of the paper problem's plenoptic camera, under "roofline"; one JSON.  Called by
+``tools/gpu_bench.sh`` (which sets up Python and checks the driver).
 
     python tools/gpu_bench.py [--device gpu] [--tiny] [--json out/gpu_bench.json]
 
-``--tiny``: the same set-up at 12³ voxels (a smoke run of this script on any CPU).
-A benchmark, not a test.
+``--tiny``: the same set-up at 12³ voxels, and the roofline of its cameras only (a smoke run
+of this script on any CPU).  A benchmark, not a test.
 """
 from __future__ import annotations
 
@@ -100,6 +102,18 @@ def run(device: str | None, tiny: bool) -> dict:
     return report
 
 
+#: (problem, cameras: None for all) of the roofline runs, full and tiny
+ROOFLINE = (("three40", None), ("paper", ["plenoptic"]))
+ROOFLINE_TINY = (("scaled12", None),)
+
+
+def roofline(device: str | None, tiny: bool) -> dict:
+    """``bench roofline``'s report per problem (after ``run``, its models released)."""
+    from flame_tomography.experiments.roofline import roofline as profile
+    return {problem: profile(problem, cameras=cameras, device=device)
+            for problem, cameras in (ROOFLINE_TINY if tiny else ROOFLINE)}
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--device", default="gpu", help="choose_device spec (default: gpu)")
@@ -107,11 +121,14 @@ def main(argv=None) -> int:
     p.add_argument("--json", default="out/gpu_bench.json")
     a = p.parse_args(argv)
     report = run(a.device, a.tiny)
+    report["roofline"] = roofline(a.device, a.tiny)
     Path(a.json).parent.mkdir(parents=True, exist_ok=True)
     Path(a.json).write_text(json.dumps(report, indent=2, default=str))
     for r in report["cameras"]:
         print(f"{r['camera']}: build {r['build_s']:.2f} s, forward {r['forward_s']:.4f} s, "
               f"adjoint {r['adjoint_s']:.4f} s, {r['device_bytes'] / 1e9:.2f} GB on the device")
+    for r in report["roofline"].values():
+        print(r["table"], end="\n\n")
     f = report["fista"]
     print(f"all built in {report['build_all_s']:.1f} s; FISTA iteration {min(f['iteration_s']):.3f} s; "
           f"peak {report['peak_bytes'] / 1e9:.2f} GB ({report['peak_note']}); json: {a.json}")

@@ -15,7 +15,8 @@
 #    OCL_ICD_VENDORS (pyopencl's bundled ICD loader reads it).  Refuses, with the reason, when
 #    no OpenCL device matches --device.
 # 3. Runs tools/gpu_bench.py (build the three models, forward+adjoint of each, one FISTA
-#    iteration) and writes one JSON (default out/gpu_bench.json).
+#    iteration, then the kernels' roofline of the 40³ set-up and of the paper plenoptic camera)
+#    and writes one JSON (default out/gpu_bench.json).
 # --tiny: the set-up at 12³ voxels, e.g. `tools/gpu_bench.sh --tiny --device cpu` on any CPU.
 set -euo pipefail
 
@@ -33,7 +34,7 @@ while [ $# -gt 0 ]; do
         --out) OUT=$2; shift 2 ;;
         --device) DEVICE=$2; shift 2 ;;
         --tiny) TINY=(--tiny); shift ;;
-        -h|--help) sed -n '2,22p' "$0"; exit 0 ;;
+        -h|--help) sed -n '2,20p' "$0"; exit 0 ;;
         *) echo "error: gpu_bench.sh: unknown argument $1 (see --help)" >&2; exit 2 ;;
     esac
 done

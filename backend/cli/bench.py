@@ -7,13 +7,16 @@
     flame-tomography bench sequence
     flame-tomography bench scaling N [N ...]
     flame-tomography bench assembled PROBLEM [PROBLEM ...] [--old-csr]
+    flame-tomography bench roofline [--problem three40] [--cameras NAME ...]
 
 Every one takes ``--json FILE`` (the report, checked to be writable before the work);
 ``bench`` without a sub-command is ``bench products``.
 """
 from __future__ import annotations
 
+import argparse
 import json
+import re
 from pathlib import Path
 
 from ..files.io import atomic_write
@@ -22,6 +25,14 @@ from .args import DEVICE_HELP, with_default_subcommand
 #: the benchmark a command line without a sub-command runs
 DEFAULT = "products"
 PROBLEMS = ("small", "medium", "paper", "authors")
+
+
+def _any_problem(text: str) -> str:
+    """A set-up ``experiments.bench.assembled_problem`` knows: one of PROBLEMS, three40 or scaledN."""
+    if text in PROBLEMS + ("three40",) or re.fullmatch(r"scaled[1-9][0-9]*", text):
+        return text
+    raise argparse.ArgumentTypeError(f"unknown problem {text!r}: small, medium, paper, authors, three40 "
+                                     "or scaledN (N³ voxels)")
 
 
 def route(argv: list[str], parser) -> list[str]:
@@ -77,6 +88,14 @@ def add_parser(sub):
     a.add_argument("--old-csr", action="store_true",
                    help="also time the old float64 to_sparse assembly (small only; minutes)")
     a.set_defaults(func=cmd_bench_assembled)
+    f = _bench_parser(bsub, "roofline", "one forward and one adjoint of each camera on a profiling queue: per "
+                      "kernel its time, the bytes and flops it must move and do, and its roofline floor "
+                      "(this CPU's measured limits on a CPU device, an H100 SXM's datasheet limits on "
+                      "any other; the H100's beside every row); per product wall time against its floor")
+    f.add_argument("--problem", type=_any_problem, default="three40",
+                   help="small, medium, paper, authors, three40 or scaledN (default three40)")
+    f.add_argument("--cameras", nargs="+", metavar="NAME", help="camera names (default: all)")
+    f.set_defaults(func=cmd_bench_roofline)
 
 
 def _report(args, run) -> int:
@@ -123,3 +142,8 @@ def cmd_bench_assembled(args) -> int:
     from ...experiments import bench
     return _report(args, lambda: bench.bench_assembled(tuple(args.problems), device=args.device,
                                                        old_csr=args.old_csr))
+
+
+def cmd_bench_roofline(args) -> int:
+    from ...experiments import roofline
+    return _report(args, lambda: roofline.roofline(args.problem, cameras=args.cameras, device=args.device))

@@ -30,6 +30,7 @@ COMMANDS = {
     "bench sequence": {"--json"},
     "bench scaling": {"--device", "--json"},
     "bench assembled": {"--old-csr", "--device", "--json"},
+    "bench roofline": {"--problem", "--cameras", "--device", "--json"},
     "reconstruct-sequence": {"--frames", "--out", "--scheduler", "--workers", "--warm-start", "--strict",
                              "--iterations", "--backend", "--device", "--quiet"},
     "study angular": {"--camera", "--sizes", "--reference", "--out", "--device"},
