@@ -333,52 +333,121 @@ __kernel void mix_cells(__global const float *in, __global float *out, __global 
     out[((size_t)z * na + a) * m + e] = acc;
 }
 
-// The s-axis kernels below read whole rows of their input (the fastest axis) VEC at a time;
-// the band row (start, count, entries) is the same for all VEC outputs.
+// The s-axis row kernels: a work-item owns RUN = 4 vectors of one row of the fastest axis and
+// keeps them in registers, so a band row's start, count and entries are read once for
+// 4 * VEC outputs.  Each kernel's body is an always-inline function of `whole`: called with 1
+// for a work-item whose vectors lie inside the row (plain vector loads and stores; a tail
+// check in every load costs as much as the arithmetic) and with 0 for a row's last one.
+#define RUN (4 * VEC)
+#define INLINE inline __attribute__((always_inline))
+
+INLINE floatv ld(__global const float *p, const int n, const int whole)
+{
+    return whole ? VCAT(vload, VEC)(0, p) : loadv(p, n);
+}
+
+INLINE void st(__global float *p, const floatv v, const int n, const int whole)
+{
+    if (whole) VCAT(vstore, VEC)(v, 0, p);
+    else storev(p, v, n);
+}
+
+// acc0..acc3 += c * the 4 vectors at p (n: the outputs left in the row from p)
+#define FMA4(c, p, n, whole)                                                                  \
+    do {                                                                                      \
+        a0 += (c) * ld(p, n, whole);                   a1 += (c) * ld((p) + VEC, (n) - VEC, whole); \
+        a2 += (c) * ld((p) + 2 * VEC, (n) - 2 * VEC, whole); a3 += (c) * ld((p) + 3 * VEC, (n) - 3 * VEC, whole); \
+    } while (0)
+#define STORE4(p, n, whole, E)                                                                \
+    do {                                                                                      \
+        st(p, E(a0, 0), n, whole);                   st((p) + VEC, E(a1, 1), (n) - VEC, whole);  \
+        st((p) + 2 * VEC, E(a2, 2), (n) - 2 * VEC, whole); st((p) + 3 * VEC, E(a3, 3), (n) - 3 * VEC, whole); \
+    } while (0)
+#define AS_IS(a, v) (a)
 
 // s-axis transport to the detector summed over slices and s-cells (single lens):
 // y[is][it] = sum_z sum_ks sum_tap Cs[z][ks][is][tap] * U[z][ks][Js + tap][it]
+INLINE void s_gather_sum_run(__global const float *U, __global float *y, __global const float *Cs,
+                             __global const int *Js, __global const int *Ns, const int nzk, const int ns_in,
+                             const int ns_out, const int nt, const int taps, const int n, const int accumulate,
+                             const int whole)
+{
+    floatv a0 = (floatv)(0.0f), a1 = a0, a2 = a0, a3 = a0;
+    if (accumulate) {                            // the earlier slices' sum first, as it was added
+        a0 = ld(y, n, whole);                   a1 = ld(y + VEC, n - VEC, whole);
+        a2 = ld(y + 2 * VEC, n - 2 * VEC, whole); a3 = ld(y + 3 * VEC, n - 3 * VEC, whole);
+    }
+    for (int zk = 0; zk < nzk; ++zk, U += (size_t)ns_in * nt, Js += ns_out, Ns += ns_out, Cs += (size_t)ns_out * taps) {
+        __global const float *u = U + (size_t)Js[0] * nt;
+        for (int t = 0; t < Ns[0]; ++t, u += nt)
+            FMA4(Cs[t], u, n, whole);
+    }
+    STORE4(y, n, whole, AS_IS);
+}
+
 __kernel void s_gather_sum(__global const float *U, __global float *Y,
                            __global const float *Cs, __global const int *Js, __global const int *Ns,
                            const int nz, const int nks, const int ns_in, const int ns_out,
                            const int nt, const int taps, const int z0, const int accumulate)
 {
-    const int it = VEC * get_global_id(0), is = get_global_id(1);
+    const int it = RUN * get_global_id(0), is = get_global_id(1);
     if (it >= nt || is >= ns_out) return;
+    const size_t row = (size_t)z0 * nks * ns_out + is;
     const int n = nt - it;
-    floatv acc = accumulate ? loadv(Y + (size_t)is * nt + it, n) : (floatv)(0.0f);
-    for (int zk = 0; zk < nz * nks; ++zk) {
-        const int row = (z0 * nks + zk) * ns_out + is;
-        __global const float *c = Cs + (size_t)row * taps;
-        __global const float *u = U + ((size_t)zk * ns_in + Js[row]) * nt + it;
-        for (int t = 0; t < Ns[row]; ++t)
-            acc += c[t] * loadv(u + (size_t)t * nt, n);
-    }
-    storev(Y + (size_t)is * nt + it, acc, n);
+    if (n >= RUN)
+        s_gather_sum_run(U + it, Y + (size_t)is * nt + it, Cs + row * taps, Js + row, Ns + row, nz * nks, ns_in,
+                         ns_out, nt, taps, n, accumulate, 1);
+    else
+        s_gather_sum_run(U + it, Y + (size_t)is * nt + it, Cs + row * taps, Js + row, Ns + row, nz * nks, ns_in,
+                         ns_out, nt, taps, n, accumulate, 0);
 }
 
 // Adjoint of s_gather_sum for one slice block:
 // G[z][ks][js][it] = sum_tap CsT[z][ks][js][tap] * Y[Is + tap][it]
+INLINE void s_scatter_run(__global const float *y, __global float *g, __global const float *c, const int count,
+                          const int nt, const int n, const int whole)
+{
+    floatv a0 = (floatv)(0.0f), a1 = a0, a2 = a0, a3 = a0;
+    for (int t = 0; t < count; ++t, y += nt)
+        FMA4(c[t], y, n, whole);
+    STORE4(g, n, whole, AS_IS);
+}
+
 __kernel void s_scatter(__global const float *Y, __global float *G,
                         __global const float *CsT, __global const int *Is, __global const int *NsT,
                         const int ns_in, const int ns_out, const int nt, const int taps,
                         const int nks, const int z0)
 {
-    const int it = VEC * get_global_id(0), js = get_global_id(1), zk = get_global_id(2);
+    const int it = RUN * get_global_id(0), js = get_global_id(1), zk = get_global_id(2);
     if (it >= nt || js >= ns_in) return;
     const int n = nt - it;
-    const int row = (z0 * nks + zk) * ns_in + js;
-    __global const float *c = CsT + (size_t)row * taps;
+    const size_t row = ((size_t)z0 * nks + zk) * ns_in + js;
     __global const float *y = Y + (size_t)Is[row] * nt + it;
-    floatv acc = (floatv)(0.0f);
-    for (int t = 0; t < NsT[row]; ++t)
-        acc += c[t] * loadv(y + (size_t)t * nt, n);
-    storev(G + ((size_t)zk * ns_in + js) * nt + it, acc, n);
+    __global float *g = G + ((size_t)zk * ns_in + js) * nt + it;
+    if (n >= RUN) s_scatter_run(y, g, CsT + row * taps, NsT[row], nt, n, 1);
+    else s_scatter_run(y, g, CsT + row * taps, NsT[row], nt, n, 0);
 }
 
 // s-axis transport to the microlens-array plane, every cell kept (plenoptic), for the cells
 // k0 + (0 .. global size 2) (F holds those cells only):
 // F[k - k0][as][at] = W[ks][kt] * sum_z sum_tap Cs[z][ks][as][tap] * T[z][kt][Js + tap][at]
+INLINE void s_gather_cells_run(__global const float *T, __global float *f, __global const float *Cs,
+                               __global const int *Js, __global const int *Ns, const float w, const int nz,
+                               const size_t row_step, const size_t slice_step, const int nt, const int taps,
+                               const int n, const int accumulate, const int whole)
+{
+    floatv a0 = (floatv)(0.0f), a1 = a0, a2 = a0, a3 = a0;
+    if (w != 0.0f)
+        for (int z = 0; z < nz; ++z, T += slice_step, Js += row_step, Ns += row_step, Cs += row_step * taps) {
+            __global const float *p = T + (size_t)Js[0] * nt;
+            for (int t = 0; t < Ns[0]; ++t, p += nt)
+                FMA4(Cs[t], p, n, whole);
+        }
+#define WEIGHED(a, v) (accumulate ? ld(f + (v) * VEC, n - (v) * VEC, whole) + w * (a) : w * (a))
+    STORE4(f, n, whole, WEIGHED);
+#undef WEIGHED
+}
+
 __kernel void s_gather_cells(__global const float *T, __global float *F,
                              __global const float *Cs, __global const int *Js, __global const int *Ns,
                              __global const float *W,
@@ -386,23 +455,19 @@ __kernel void s_gather_cells(__global const float *T, __global float *F,
                              const int ns_in, const int ns_out, const int nt, const int taps,
                              const int z0, const int accumulate, const int k0)
 {
-    const int at = VEC * get_global_id(0), as = get_global_id(1), k = k0 + get_global_id(2);
+    const int at = RUN * get_global_id(0), as = get_global_id(1), k = k0 + get_global_id(2);
     if (at >= nt || as >= ns_out) return;
-    const int n = nt - at;
-    const int ks = k / nkt, kt = k % nkt;
-    const float w = W[k];
-    floatv acc = (floatv)(0.0f);
-    if (w != 0.0f) {
-        for (int z = 0; z < nz; ++z) {
-            const int row = ((z0 + z) * nks + ks) * ns_out + as;
-            __global const float *c = Cs + (size_t)row * taps;
-            __global const float *tt = T + (((size_t)z * nkt + kt) * ns_in + Js[row]) * nt + at;
-            for (int t = 0; t < Ns[row]; ++t)
-                acc += c[t] * loadv(tt + (size_t)t * nt, n);
-        }
-    }
+    const int ks = k / nkt, kt = k % nkt, n = nt - at;
+    const size_t row = ((size_t)z0 * nks + ks) * ns_out + as;
+    __global const float *t = T + (size_t)kt * ns_in * nt + at;
     __global float *f = F + ((size_t)get_global_id(2) * ns_out + as) * nt + at;
-    storev(f, accumulate ? loadv(f, n) + w * acc : w * acc, n);
+    const size_t row_step = (size_t)nks * ns_out, slice_step = (size_t)nkt * ns_in * nt;
+    if (n >= RUN)
+        s_gather_cells_run(t, f, Cs + row * taps, Js + row, Ns + row, W[k], nz, row_step, slice_step, nt, taps, n,
+                           accumulate, 1);
+    else
+        s_gather_cells_run(t, f, Cs + row * taps, Js + row, Ns + row, W[k], nz, row_step, slice_step, nt, taps, n,
+                           accumulate, 0);
 }
 
 // Adjoint of s_gather_cells for one slice block and the s-cells g0 .. g0 + ng - 1 (F holds
@@ -410,29 +475,45 @@ __kernel void s_gather_cells(__global const float *T, __global float *F,
 // work-groups read the same few rows of F (one row js of every slice), so F comes from
 // memory about once per call rather than once per slice:
 // G[z][kt][js][at] = sum_ks W[ks][kt] * sum_tap CsT[z][ks][js][tap] * F[ks - g0][kt][Is + tap][at]
+INLINE void s_scatter_cells_run(__global const float *F, __global float *g, __global const float *CsT,
+                                __global const int *Is, __global const int *NsT, __global const float *W,
+                                const int ng, const int nkt, const int ns_in, const int ns_out, const int nt,
+                                const int taps, const int n, const int whole)
+{
+    floatv a0 = (floatv)(0.0f), a1 = a0, a2 = a0, a3 = a0;
+    for (int q = 0; q < ng; ++q, F += (size_t)nkt * ns_out * nt, Is += ns_in, NsT += ns_in, CsT += (size_t)ns_in * taps) {
+        const float w = W[q * nkt];
+        if (w == 0.0f) continue;
+        floatv p0 = (floatv)(0.0f), p1 = p0, p2 = p0, p3 = p0;
+        __global const float *f = F + (size_t)Is[0] * nt;
+        for (int t = 0; t < NsT[0]; ++t, f += nt) {
+            const float c = CsT[t];
+            p0 += c * ld(f, n, whole);                   p1 += c * ld(f + VEC, n - VEC, whole);
+            p2 += c * ld(f + 2 * VEC, n - 2 * VEC, whole); p3 += c * ld(f + 3 * VEC, n - 3 * VEC, whole);
+        }
+        a0 += w * p0; a1 += w * p1; a2 += w * p2; a3 += w * p3;
+    }
+    STORE4(g, n, whole, AS_IS);
+}
+
 __kernel void s_scatter_cells(__global const float *F, __global float *G,
                               __global const float *CsT, __global const int *Is, __global const int *NsT,
                               __global const float *W,
                               const int nks, const int nkt, const int ns_in, const int ns_out,
                               const int nt, const int taps, const int z0, const int g0, const int ng)
 {
-    const int at = VEC * get_global_id(0), z = get_global_id(1), kj = get_global_id(2);
+    const int at = RUN * get_global_id(0), z = get_global_id(1), kj = get_global_id(2);
     if (at >= nt) return;
-    const int n = nt - at;
-    const int kt = kj / ns_in, js = kj % ns_in;
-    floatv acc = (floatv)(0.0f);
-    for (int ks = g0; ks < g0 + ng; ++ks) {
-        const float w = W[ks * nkt + kt];
-        if (w == 0.0f) continue;
-        const int row = ((z0 + z) * nks + ks) * ns_in + js;
-        __global const float *c = CsT + (size_t)row * taps;
-        __global const float *f = F + (((size_t)((ks - g0) * nkt + kt)) * ns_out + Is[row]) * nt + at;
-        floatv part = (floatv)(0.0f);
-        for (int t = 0; t < NsT[row]; ++t)
-            part += c[t] * loadv(f + (size_t)t * nt, n);
-        acc += w * part;
-    }
-    storev(G + (((size_t)z * nkt + kt) * ns_in + js) * nt + at, acc, n);
+    const int kt = kj / ns_in, js = kj % ns_in, n = nt - at;
+    const size_t row = ((size_t)(z0 + z) * nks + g0) * ns_in + js;
+    __global const float *f = F + (size_t)kt * ns_out * nt + at;
+    __global float *g = G + (((size_t)z * nkt + kt) * ns_in + js) * nt + at;
+    if (n >= RUN)
+        s_scatter_cells_run(f, g, CsT + row * taps, Is + row, NsT + row, W + g0 * nkt + kt, ng, nkt, ns_in, ns_out,
+                            nt, taps, n, 1);
+    else
+        s_scatter_cells_run(f, g, CsT + row * taps, Is + row, NsT + row, W + g0 * nkt + kt, ng, nkt, ns_in, ns_out,
+                            nt, taps, n, 0);
 }
 
 // Lenslets.  Each lenslet mu has a source patch of the array plane starting at

@@ -496,9 +496,9 @@ class DeviceContext:
             self.events.append((name, tuple(size), args, evt))
 
     def launch_rows(self, name: str, size: tuple, *args):
-        """``launch`` of a row kernel, whose work-items own ``vector`` consecutive outputs of
-        the fastest dimension (``size[0]`` outputs)."""
-        rows = (-(-int(size[0]) // self.vector),) + tuple(size[1:])
+        """``launch`` of a row kernel, whose work-items own 4 vectors of ``vector`` consecutive
+        outputs of the fastest dimension (``size[0]`` outputs; camera.cl RUN)."""
+        rows = (-(-int(size[0]) // (4 * self.vector)),) + tuple(size[1:])
         self.launch(name, rows, *args, local0=self.vector_local0)
 
     def empty(self, shape):
