@@ -30,7 +30,7 @@ from ..rotation import Grid3, Resampling
 from ..transport import band_taps
 from .opencl import DeviceContext, _cl, device_context
 
-WORK_BUFFER_FLOATS = 1 << 21      # 8 MB per slice work buffer; more slices go in chunks
+WORK_BUFFER_FLOATS = 1 << 24      # 64 MB per slice work buffer; more slices go in chunks
 LENSLET_TILE = 16                 # outputs along t a lenslet_t work-item holds (camera.cl TILE)
 
 
