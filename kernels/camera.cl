@@ -619,39 +619,46 @@ __kernel void lenslet_s_adjoint(__global const float *Y, __global float *Qa,
 }
 
 // Adjoint of lenslet_t for the cells k = k0 + (0 .. global size 1) (Fa holds those only).
-// One work-item owns one row (k, as) of the array plane: the lenslets whose patch holds the
-// row (Rmu[R0[as]] .. Rmu[R0[as + 1] - 1], ascending, the cover lists' order) add their terms
-// into it, each along its own contiguous run of the row:
+// One work-item owns one column (k, at) of the array plane: the lenslets whose patch holds
+// the column (Cmu[C0[at]] .. Cmu[C0[at + 1] - 1], ascending, the cover lists' order) add their
+// terms into it, VEC patch rows ls at a time (the lanes), which share the column's band row;
+// MT: the mask transposed, (mu, pt, ps_pad):
 // Fa[k - k0][as][at] = sum over lenslets mu whose source patch covers (as, at) of
 // M[mu][ls][lt] * sum_tap CtT[mu][kt][lt][tap] * Qa[mu][ks][ls][It + tap]
 __kernel void lenslet_t_adjoint(__global const float *Qa, __global float *Fa,
                                 __global const float *CtT, __global const int *It, __global const int *NtT,
-                                __global const float *M, __global const int *R0, __global const int *Rmu,
+                                __global const float *MT, __global const int *C0, __global const int *Cmu,
                                 __global const int *S0, __global const int *T0,
-                                const int nks, const int nkt, const int nas, const int nat,
-                                const int ps, const int pt, const int dt, const int taps, const int k0)
+                                const int nks, const int nkt, const int nas, const int nat, const int ps,
+                                const int ps_pad, const int pt, const int dt, const int taps, const int k0)
 {
-    const int as = get_global_id(0), kk = get_global_id(1), k = k0 + kk;
-    if (as >= nas) return;
+    const int at = get_global_id(0), kk = get_global_id(1), k = k0 + kk;
+    if (at >= nat) return;
     const int ks = k / nkt, kt = k % nkt;
-    __global float *fa = Fa + ((size_t)kk * nas + as) * nat;
-    for (int at = 0; at < nat; ++at)
-        fa[at] = 0.0f;
-    for (int q = R0[as]; q < R0[as + 1]; ++q) {
-        const int mu = Rmu[q], ls = as - S0[mu];
-        __global const float *m = M + ((size_t)mu * ps + ls) * pt;
-        __global const float *qa = Qa + (((size_t)mu * nks + ks) * ps + ls) * dt;
-        __global float *f = fa + T0[mu];
-        for (int lt = 0; lt < pt; ++lt) {
-            const float ml = m[lt];
-            if (ml == 0.0f) continue;
-            const int row = (mu * nkt + kt) * pt + lt, nr = NtT[row];
-            __global const float *c = CtT + (size_t)row * taps;
-            __global const float *v = qa + It[row];
-            float part = 0.0f;
-            for (int t = 0; t < nr; ++t)
-                part += c[t] * v[t];
-            f[lt] += ml * part;
+    __global float *fa = Fa + (size_t)kk * nas * nat + at;
+    for (int as = 0; as < nas; ++as)
+        fa[(size_t)as * nat] = 0.0f;
+    for (int q = C0[at]; q < C0[at + 1]; ++q) {
+        const int mu = Cmu[q], lt = at - T0[mu];
+        const int row = (mu * nkt + kt) * pt + lt, n = NtT[row];
+        if (n == 0) continue;
+        __global const float *c = CtT + (size_t)row * taps;
+        __global const float *qa = Qa + ((size_t)(mu * nks + ks) * ps) * dt + It[row];
+        __global const float *mt = MT + ((size_t)mu * pt + lt) * ps_pad;
+        __global float *col = fa + (size_t)S0[mu] * nat;
+        for (int v = 0; v < ps; v += VEC) {
+            floatv part = (floatv)(0.0f);
+            for (int t = 0; t < n; ++t) {
+                float rows[VEC];                   // Qa down the patch's rows: the lanes
+                for (int l = 0; l < VEC; ++l)
+                    rows[l] = v + l < ps ? qa[(size_t)(v + l) * dt + t] : 0.0f;
+                part += c[t] * VCAT(vload, VEC)(0, rows);
+            }
+            float m[VEC], p[VEC];
+            VCAT(vstore, VEC)(VCAT(vload, VEC)(0, mt + v), 0, m);
+            VCAT(vstore, VEC)(part, 0, p);
+            for (int l = 0; l < min(VEC, ps - v); ++l)
+                col[(size_t)(v + l) * nat] += m[l] * p[l];
         }
     }
 }

@@ -450,8 +450,8 @@ KERNEL_ARGS: dict[str, tuple] = {
                                                           #   dt taps g0 ng n_items
     "lenslet_s": (None,) * 8 + (_I,) * 8,                 # Q Y Cs Js Ns cover D0s D0t; nks ps ds dt ns nt max taps
     "lenslet_s_adjoint": (None,) * 7 + (_I,) * 6,         # Y Qa CsT Is NsT D0s D0t; nks ps dt ns nt taps
-    "lenslet_t_adjoint": (None,) * 10 + (_I,) * 9,        # Qa Fa CtT It NtT M R0 Rmu S0 T0; nks nkt nas nat ps pt
-}                                                         #   dt taps k0
+    "lenslet_t_adjoint": (None,) * 10 + (_I,) * 10,       # Qa Fa CtT It NtT MT C0 Cmu S0 T0; nks nkt nas nat ps
+}                                                         #   ps_pad pt dt taps k0
 
 
 @dataclass

@@ -511,7 +511,7 @@ class LensletTables:
     dst_t0: object
     det_cover: object
     det_cover_max: int
-    src_rows: tuple                 # (R0, Rmu): per array-plane row the lenslets whose patch holds it
+    src_columns: tuple              # (C0, Cmu): per array-plane column the lenslets whose patch holds it
 
 
 class DeviceLenslets(DeviceStage):
@@ -545,14 +545,14 @@ class DeviceLenslets(DeviceStage):
         MT[:, :, :ps] = M.transpose(0, 2, 1)
         u = dc.upload_table
         det_cover = _cover_lists([(l.dst_s, l.dst_t) for l in lens], (ns, nt))
-        R0, Rmu = _row_lists([l.src_s for l in lens], nas)
+        C0, Cmu = _row_lists([l.src_t for l in lens], nat)
         self.tables = LensletTables(
             len(lens), (nas, nat), (ps, pt), (ds, dt),
             _stacked_bands([l.s for l in lens], dc, rows=ds, rows_T=ps),
             _stacked_bands([l.t for l in lens], dc, rows=dt, rows_T=pt),
             u(M), u(MT), u(S0), u(T0), u(np.array([l.dst_s.start for l in lens], np.int32)),
             u(np.array([l.dst_t.start for l in lens], np.int32)),
-            u(det_cover), det_cover.shape[-1], (u(R0), u(Rmu)))
+            u(det_cover), det_cover.shape[-1], (u(C0), u(Cmu)))
         self.cells = tuple(plan.weights.shape)
         self.Q = dc.work_buffer((len(lens), self.cells[0], ps, dt))
         self.domain_shape = plan.light_field_shape
@@ -601,9 +601,9 @@ class DeviceLenslets(DeviceStage):
         """The light field of the cells k0 .. k0+nk-1 (``f`` holds those only) from ``Q``."""
         L, (nks, nkt) = self.tables, self.cells
         (nas, nat), (ps, pt), dt = L.array_shape, L.patch, L.det_patch[1]
-        self.dc.launch("lenslet_t_adjoint", (nas, nk), self.Q, f, L.t.adjoint.coeffs,
-                       L.t.adjoint.start, L.t.adjoint.count, L.mask, *L.src_rows, L.src_s0, L.src_t0, nks, nkt,
-                       nas, nat, ps, pt, dt, L.t.adjoint.taps, k0)
+        b = L.t.adjoint
+        self.dc.launch("lenslet_t_adjoint", (nat, nk), self.Q, f, b.coeffs, b.start, b.count, L.mask_t,
+                       *L.src_columns, L.src_s0, L.src_t0, nks, nkt, nas, nat, ps, L.mask_t.shape[2], pt, dt, b.taps, k0)
 
 
 class DeviceSlicesThroughLenslets(DeviceStage):
