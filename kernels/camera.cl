@@ -593,15 +593,21 @@ __kernel void lenslet_s(__global const float *Q, __global float *Y,
     Y[(size_t)is * nt + it] = acc;
 }
 
-// Adjoint of lenslet_s: Qa[mu][ks][js][it] = sum_tap CsT[mu][ks][js][tap] * Y[D0s + Is + tap][D0t + it]
-__kernel void lenslet_s_adjoint(__global const float *Y, __global float *Qa,
+// Adjoint of lenslet_s, its rows js the fastest index (padded with zeros to ps_pad), so that
+// lenslet_t_adjoint reads VEC rows as one vector:
+// QaT[mu][ks][it][js] = sum_tap CsT[mu][ks][js][tap] * Y[D0s + Is + tap][D0t + it]
+__kernel void lenslet_s_adjoint(__global const float *Y, __global float *QaT,
                                 __global const float *CsT, __global const int *Is, __global const int *NsT,
                                 __global const int *D0s, __global const int *D0t,
-                                const int nks, const int ps, const int dt,
+                                const int nks, const int ps, const int ps_pad, const int dt,
                                 const int ns, const int nt, const int taps)
 {
     const int it = get_global_id(0), js = get_global_id(1), mk = get_global_id(2);
-    if (it >= dt || js >= ps) return;
+    if (it >= dt) return;
+    if (js >= ps) {
+        QaT[((size_t)mk * dt + it) * ps_pad + js] = 0.0f;
+        return;
+    }
     const int mu = mk / nks;
     const int row = mk * ps + js;
     const int i0 = Is[row];
@@ -615,17 +621,17 @@ __kernel void lenslet_s_adjoint(__global const float *Y, __global float *Qa,
                 acc += c[t] * Y[(size_t)s_abs * nt + t_abs];
         }
     }
-    Qa[((size_t)mk * ps + js) * dt + it] = acc;
+    QaT[((size_t)mk * dt + it) * ps_pad + js] = acc;
 }
 
 // Adjoint of lenslet_t for the cells k = k0 + (0 .. global size 1) (Fa holds those only).
 // One work-item owns one column (k, at) of the array plane: the lenslets whose patch holds
 // the column (Cmu[C0[at]] .. Cmu[C0[at + 1] - 1], ascending, the cover lists' order) add their
 // terms into it, VEC patch rows ls at a time (the lanes), which share the column's band row;
-// MT: the mask transposed, (mu, pt, ps_pad):
+// MT: the mask transposed, (mu, pt, ps_pad); QaT: lenslet_s_adjoint's (mu, ks, dt, ps_pad):
 // Fa[k - k0][as][at] = sum over lenslets mu whose source patch covers (as, at) of
-// M[mu][ls][lt] * sum_tap CtT[mu][kt][lt][tap] * Qa[mu][ks][ls][It + tap]
-__kernel void lenslet_t_adjoint(__global const float *Qa, __global float *Fa,
+// M[mu][ls][lt] * sum_tap CtT[mu][kt][lt][tap] * QaT[mu][ks][It + tap][ls]
+__kernel void lenslet_t_adjoint(__global const float *QaT, __global float *Fa,
                                 __global const float *CtT, __global const int *It, __global const int *NtT,
                                 __global const float *MT, __global const int *C0, __global const int *Cmu,
                                 __global const int *S0, __global const int *T0,
@@ -643,17 +649,13 @@ __kernel void lenslet_t_adjoint(__global const float *Qa, __global float *Fa,
         const int row = (mu * nkt + kt) * pt + lt, n = NtT[row];
         if (n == 0) continue;
         __global const float *c = CtT + (size_t)row * taps;
-        __global const float *qa = Qa + ((size_t)(mu * nks + ks) * ps) * dt + It[row];
+        __global const float *qa = QaT + ((size_t)(mu * nks + ks) * dt + It[row]) * ps_pad;
         __global const float *mt = MT + ((size_t)mu * pt + lt) * ps_pad;
         __global float *col = fa + (size_t)S0[mu] * nat;
         for (int v = 0; v < ps; v += VEC) {
             floatv part = (floatv)(0.0f);
-            for (int t = 0; t < n; ++t) {
-                float rows[VEC];                   // Qa down the patch's rows: the lanes
-                for (int l = 0; l < VEC; ++l)
-                    rows[l] = v + l < ps ? qa[(size_t)(v + l) * dt + t] : 0.0f;
-                part += c[t] * VCAT(vload, VEC)(0, rows);
-            }
+            for (int t = 0; t < n; ++t)
+                part += c[t] * VCAT(vload, VEC)(0, qa + (size_t)t * ps_pad + v);
             float m[VEC], p[VEC];
             VCAT(vstore, VEC)(VCAT(vload, VEC)(0, mt + v), 0, m);
             VCAT(vstore, VEC)(part, 0, p);

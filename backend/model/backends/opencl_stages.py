@@ -554,7 +554,8 @@ class DeviceLenslets(DeviceStage):
             u(np.array([l.dst_t.start for l in lens], np.int32)),
             u(det_cover), det_cover.shape[-1], (u(C0), u(Cmu)))
         self.cells = tuple(plan.weights.shape)
-        self.Q = dc.work_buffer((len(lens), self.cells[0], ps, dt))
+        # Q (μ, n_ks, p_s, d_t); in the adjoint its rows fastest and padded: (μ, n_ks, d_t, p_s padded)
+        self.Q = dc.work_buffer((len(lens), self.cells[0], ps_pad, dt))
         self.domain_shape = plan.light_field_shape
         self.range_shape = plan.detector_shape
 
@@ -592,10 +593,11 @@ class DeviceLenslets(DeviceStage):
     def s_adjoint(self, y):
         """``Q`` from the detector image."""
         L, nks = self.tables, self.cells[0]
-        ps, dt = L.patch[0], L.det_patch[1]
+        ps, dt, ps_pad = L.patch[0], L.det_patch[1], L.mask_t.shape[2]
         ns, nt = self.range_shape
-        self.dc.launch("lenslet_s_adjoint", (dt, ps, L.count * nks), y, self.Q, L.s.adjoint.coeffs,
-                       L.s.adjoint.start, L.s.adjoint.count, L.dst_s0, L.dst_t0, nks, ps, dt, ns, nt, L.s.adjoint.taps)
+        self.dc.launch("lenslet_s_adjoint", (dt, ps_pad, L.count * nks), y, self.Q, L.s.adjoint.coeffs,
+                       L.s.adjoint.start, L.s.adjoint.count, L.dst_s0, L.dst_t0, nks, ps, ps_pad, dt, ns, nt,
+                       L.s.adjoint.taps)
 
     def t_adjoint(self, f, k0: int, nk: int):
         """The light field of the cells k0 .. k0+nk-1 (``f`` holds those only) from ``Q``."""
