@@ -527,7 +527,8 @@ __kernel void s_scatter_cells(__global const float *F, __global float *G,
 // over the patch's jt: CtT/It/NtT), so every entry is used once, for VEC rows at a time, and
 // an unlit jt costs nothing (a t-cell lights a few detector pixels of the patch); each
 // output's terms still arrive in the forward band's order (kt, then jt ascending).  MT: the
-// mask transposed, (mu, pt, ps_pad), its rows padded with zeros to whole vectors.
+// mask transposed, (mu, pt, ps_pad), its rows padded with zeros to whole vectors; Q's rows
+// are dt_pad long (whole vectors, zeros past dt).
 #define TILE 16
 __kernel void lenslet_t(__global const float *F, __global float *Q,
                         __global const float *CtT, __global const int *It, __global const int *NtT,
@@ -567,30 +568,40 @@ __kernel void lenslet_t(__global const float *F, __global float *Q,
     }
 }
 
+// The detector image from Q: one work-item owns one detector row is, and the lenslets whose
+// detector patch holds the row (R0/Rmu, ascending, the cover lists' order) add their rows
+// into it, VEC columns at a time (Q's rows are padded with zeros to dt_pad, which adds zeros
+// inside the row):
 // y[is][it] = sum over lenslets mu covering (is, it) of
 //             sum_ks sum_tap Cs[mu][ks][is-D0s][tap] * Q[mu][ks][Js + tap][it-D0t]
 __kernel void lenslet_s(__global const float *Q, __global float *Y,
                         __global const float *Cs, __global const int *Js, __global const int *Ns,
-                        __global const int *cover, __global const int *D0s, __global const int *D0t,
-                        const int nks, const int ps, const int ds, const int dt,
-                        const int ns, const int nt, const int max_cover, const int taps)
+                        __global const int *R0, __global const int *Rmu,
+                        __global const int *D0s, __global const int *D0t,
+                        const int nks, const int ps, const int ds, const int dt_pad,
+                        const int ns, const int nt, const int taps)
 {
-    const int it = get_global_id(0), is = get_global_id(1);
-    if (it >= nt || is >= ns) return;
-    float acc = 0.0f;
-    for (int q = 0; q < max_cover; ++q) {
-        const int mu = cover[((size_t)is * nt + it) * max_cover + q];
-        if (mu < 0) break;
-        const int ls = is - D0s[mu], lt = it - D0t[mu];
-        for (int ks = 0; ks < nks; ++ks) {
-            const int row = (mu * nks + ks) * ds + ls, nr = Ns[row];
-            __global const float *c = Cs + (size_t)row * taps;
-            __global const float *qq = Q + (((size_t)mu * nks + ks) * ps + Js[row]) * dt + lt;
-            for (int t = 0; t < nr; ++t)
-                acc += c[t] * qq[(size_t)t * dt];
+    const int is = get_global_id(0);
+    if (is >= ns) return;
+    __global float *y = Y + (size_t)is * nt;
+    for (int it = 0; it < nt; ++it)
+        y[it] = 0.0f;
+    for (int q = R0[is]; q < R0[is + 1]; ++q) {
+        const int mu = Rmu[q], ls = is - D0s[mu];
+        __global float *yt = y + D0t[mu];
+        for (int lt = 0; lt < dt_pad; lt += VEC) {
+            const int n = nt - D0t[mu] - lt, whole = n >= VEC;
+            floatv acc = ld(yt + lt, n, whole);
+            for (int ks = 0; ks < nks; ++ks) {
+                const int row = (mu * nks + ks) * ds + ls, nr = Ns[row];
+                __global const float *c = Cs + (size_t)row * taps;
+                __global const float *qq = Q + (((size_t)mu * nks + ks) * ps + Js[row]) * dt_pad + lt;
+                for (int t = 0; t < nr; ++t)
+                    acc += c[t] * VCAT(vload, VEC)(0, qq + (size_t)t * dt_pad);
+            }
+            st(yt + lt, acc, n, whole);
         }
     }
-    Y[(size_t)is * nt + it] = acc;
 }
 
 // Adjoint of lenslet_s, its rows js the fastest index (padded with zeros to ps_pad), so that

@@ -448,7 +448,7 @@ KERNEL_ARGS: dict[str, tuple] = {
     "s_scatter_cells": (None,) * 6 + (_I,) * 9,           # F G CsT Is NsT W; nks nkt ns_in ns_out nt taps z0 g0 ng
     "lenslet_t": (None,) * 8 + (_I,) * 12,                # F Q CtT It NtT MT S0 T0; nks nkt nas nat ps ps_pad pt
                                                           #   dt taps g0 ng n_items
-    "lenslet_s": (None,) * 8 + (_I,) * 8,                 # Q Y Cs Js Ns cover D0s D0t; nks ps ds dt ns nt max taps
+    "lenslet_s": (None,) * 9 + (_I,) * 7,                 # Q Y Cs Js Ns R0 Rmu D0s D0t; nks ps ds dt_pad ns nt taps
     "lenslet_s_adjoint": (None,) * 7 + (_I,) * 7,         # Y QaT CsT Is NsT D0s D0t; nks ps ps_pad dt ns nt taps
     "lenslet_t_adjoint": (None,) * 10 + (_I,) * 10,       # QaT Fa CtT It NtT MT C0 Cmu S0 T0; nks nkt nas nat ps
 }                                                         #   ps_pad pt dt taps k0

@@ -509,8 +509,7 @@ class LensletTables:
     src_t0: object
     dst_s0: object
     dst_t0: object
-    det_cover: object
-    det_cover_max: int
+    det_rows: tuple                 # (R0, Rmu): per detector row the lenslets whose patch holds it
     src_columns: tuple              # (C0, Cmu): per array-plane column the lenslets whose patch holds it
 
 
@@ -544,7 +543,7 @@ class DeviceLenslets(DeviceStage):
         MT = np.zeros((len(lens), pt, ps_pad), np.float32)
         MT[:, :, :ps] = M.transpose(0, 2, 1)
         u = dc.upload_table
-        det_cover = _cover_lists([(l.dst_s, l.dst_t) for l in lens], (ns, nt))
+        R0, Rmu = _row_lists([l.dst_s for l in lens], ns)
         C0, Cmu = _row_lists([l.src_t for l in lens], nat)
         self.tables = LensletTables(
             len(lens), (nas, nat), (ps, pt), (ds, dt),
@@ -552,10 +551,11 @@ class DeviceLenslets(DeviceStage):
             _stacked_bands([l.t for l in lens], dc, rows=dt, rows_T=pt),
             u(M), u(MT), u(S0), u(T0), u(np.array([l.dst_s.start for l in lens], np.int32)),
             u(np.array([l.dst_t.start for l in lens], np.int32)),
-            u(det_cover), det_cover.shape[-1], (u(C0), u(Cmu)))
+            (u(R0), u(Rmu)), (u(C0), u(Cmu)))
         self.cells = tuple(plan.weights.shape)
-        # Q (μ, n_ks, p_s, d_t); in the adjoint its rows fastest and padded: (μ, n_ks, d_t, p_s padded)
-        self.Q = dc.work_buffer((len(lens), self.cells[0], ps_pad, dt))
+        # Q (μ, n_ks, p_s, d_t padded); in the adjoint its rows fastest: (μ, n_ks, d_t, p_s padded)
+        self.dt_pad = -(-dt // dc.vector) * dc.vector
+        self.Q = dc.work_buffer((len(lens), self.cells[0], max(ps * self.dt_pad, dt * ps_pad)))
         self.domain_shape = plan.light_field_shape
         self.range_shape = plan.detector_shape
 
@@ -569,9 +569,9 @@ class DeviceLenslets(DeviceStage):
         (nas, nat), (ps, pt), dt = L.array_shape, L.patch, L.det_patch[1]
         b, ps_pad = L.t.adjoint, L.mask_t.shape[2]   # the transposed band: each entry used once (camera.cl)
         n = L.count * ng
-        self.dc.launch("lenslet_t", (n, -(-ps // self.dc.vector), -(-dt // LENSLET_TILE)), f, self.Q, b.coeffs,
-                       b.start, b.count, L.mask_t, L.src_s0, L.src_t0, nks, nkt, nas, nat, ps, ps_pad, pt, dt,
-                       b.taps, g0, ng, n, local0=self.dc.vector_local0)
+        self.dc.launch("lenslet_t", (n, -(-ps // self.dc.vector), -(-self.dt_pad // LENSLET_TILE)), f, self.Q,
+                       b.coeffs, b.start, b.count, L.mask_t, L.src_s0, L.src_t0, nks, nkt, nas, nat, ps, ps_pad, pt,
+                       self.dt_pad, b.taps, g0, ng, n, local0=self.dc.vector_local0)
 
     def s_forward(self, out):
         """The detector image from ``Q``."""
@@ -579,9 +579,9 @@ class DeviceLenslets(DeviceStage):
         ps, (ds, dt) = L.patch[0], L.det_patch
         ns, nt = self.range_shape
         y = self._out(out, self.range_shape)
-        self.dc.launch("lenslet_s", (nt, ns), self.Q, y, L.s.forward.coeffs, L.s.forward.start,
-                       L.s.forward.count, L.det_cover,
-                       L.dst_s0, L.dst_t0, nks, ps, ds, dt, ns, nt, L.det_cover_max, L.s.forward.taps)
+        b = L.s.forward
+        self.dc.launch("lenslet_s", (ns,), self.Q, y, b.coeffs, b.start, b.count, *L.det_rows, L.dst_s0, L.dst_t0,
+                       nks, ps, ds, self.dt_pad, ns, nt, b.taps)
         return y
 
     def _adjoint(self, y, out):
@@ -743,49 +743,3 @@ def _row_lists(rows, n: int) -> tuple[np.ndarray, np.ndarray]:
     start = np.zeros(n + 1, np.int64)
     np.add.at(start, row + 1, 1)
     return np.cumsum(start).astype(np.int32), patch[order].astype(np.int32)
-
-
-def _cover_lists(patches, shape) -> np.ndarray:
-    """(n0, n1, max_cover) int32: indices of the patches covering each pixel, -1 padded, in
-    patch order."""
-    pairs = sum((a.stop - a.start) * (b.stop - b.start) for a, b in patches)
-    # measured: one sort of all (pixel, patch) pairs is faster for many small patches (the
-    # small problem: 0.05 s against 0.4 s), a pass over the patches for large ones (paper size)
-    return _cover_sorted(patches, shape) if pairs < (1 << 21) else _cover_by_patch(patches, shape)
-
-
-def _cover_by_patch(patches, shape) -> np.ndarray:
-    """One pass over the patches on views of the output (no index arrays)."""
-    count = np.zeros(shape, np.int32)
-    for a, b in patches:
-        count[a, b] += 1
-    mc = max(int(count.max(initial=0)), 1)
-    out = -np.ones(shape + (mc,), np.int32)
-    count[...] = 0
-    for m, (a, b) in enumerate(patches):
-        fill = count[a, b]
-        np.put_along_axis(out[a, b], fill[..., None], np.int32(m), axis=-1)
-        fill += 1
-    return out
-
-
-def _cover_sorted(patches, shape) -> np.ndarray:
-    """Every (patch, pixel) pair as a unique key pixel·L + patch, sorted: by pixel, the
-    patches in order within each; a patch's rank at a pixel is its place in that run."""
-    a0, a1 = (np.array([p[0].start for p in patches]), np.array([p[0].stop for p in patches]))
-    b0, b1 = (np.array([p[1].start for p in patches]), np.array([p[1].stop for p in patches]))
-    ha, hb = int((a1 - a0).max(initial=0)), int((b1 - b0).max(initial=0))
-    i = a0[:, None, None] + np.arange(ha)[None, :, None]
-    j = b0[:, None, None] + np.arange(hb)[None, None, :]
-    real = (i < a1[:, None, None]) & (j < b1[:, None, None])
-    L = len(patches)
-    keys = ((i * shape[1] + j) * L + np.arange(L)[:, None, None])[real]
-    keys.sort()
-    pix, m = keys // L, keys % L
-    n = np.arange(len(keys))
-    run_start = np.maximum.accumulate(np.where(np.r_[True, pix[1:] != pix[:-1]], n, 0))
-    rank = n - run_start
-    mc = max(int(rank.max(initial=0)) + 1, 1)
-    out = -np.ones((shape[0] * shape[1], mc), np.int32)
-    out[pix, rank] = m
-    return out.reshape(shape + (mc,))
