@@ -170,28 +170,32 @@ def _lenslet_cost(name: str, size: tuple, s: list, args: tuple) -> tuple[float, 
         return (f4 * (L * ng * ps * dt + ng * nkt * nas * nat + L * ps * pt + L * nkt * pt * (taps + 2)),
                 3.0 * ng * float(work))
     if name == "lenslet_s":
-        nks, ps, ds, dt, ns, nt, max_cover, taps = s
+        nks, ps, ds, dt_pad, ns, nt, taps = s
+        R0 = _host(args[5]).ravel().astype(np.int64)
+        mus = _host(args[6]).ravel().astype(np.int64)[:R0[-1]]
         L = _host(args[4]).size // (nks * ds)
-        mu = _host(args[5]).reshape(ns, nt * max_cover).astype(np.int64)
-        ls = np.arange(ns)[:, None] - _host(args[6]).ravel().astype(np.int64)[np.maximum(mu, 0)]
-        per_row = _host(args[4]).reshape(L, nks, ds).sum(axis=1)                  # taps over ks
-        work = np.where(mu >= 0, per_row[np.maximum(mu, 0), np.clip(ls, 0, ds - 1)], 0).sum()
-        return (f4 * (ns * nt + L * nks * ps * dt + ns * nt * max_cover + L * nks * ds * (taps + 2)),
-                2.0 * float(work))
+        rows = np.repeat(np.arange(len(R0) - 1), np.diff(R0))                  # detector row of each entry
+        ls = np.clip(rows - _host(args[7]).ravel().astype(np.int64)[mus], 0, ds - 1)
+        work = _host(args[4]).reshape(L, nks, ds)[mus, :, ls].sum()
+        return (f4 * (ns * nt + L * nks * ps * dt_pad + mus.size + ns + L * nks * ds * (taps + 2)),
+                2.0 * dt_pad * float(work))
     if name == "lenslet_s_adjoint":
-        nks, ps, dt, ns, nt, taps = s
+        nks, ps, ps_pad, dt, ns, nt, taps = s
         rows = size[2] * ps
-        n = float(rows * dt)
-        return f4 * (n + ns * nt + rows * (taps + 2)), 2.0 * dt * _taps(args[4], 0, rows)
+        return (f4 * (size[2] * dt * ps_pad + ns * nt + rows * (taps + 2)),
+                2.0 * dt * _taps(args[4], 0, rows))
     if name == "lenslet_t_adjoint":
-        nks, nkt, nas, nat, ps, pt, dt, taps, k0 = s
-        L = _host(args[5]).size // (ps * pt)
-        open_ = _host(args[5]).reshape(L, ps, pt) != 0
-        per_kt = np.einsum("mst,mkt->k", open_, 2.0 * _host(args[4]).reshape(L, nkt, pt) + 2.0)
-        cells = range(k0, k0 + size[1])
-        return (f4 * (size[1] * nas * nat + L * nks * ps * dt + L * ps * pt + L * nkt * pt * (taps + 2)
-                      + _host(args[7]).size + nas),
-                float(sum(per_kt[k % nkt] for k in cells)))
+        nks, nkt, nas, nat, ps, ps_pad, pt, dt, taps, k0 = s
+        C0 = _host(args[6]).ravel().astype(np.int64)
+        mus = _host(args[7]).ravel().astype(np.int64)[:C0[-1]]
+        L = _host(args[5]).size // (pt * ps_pad)
+        cols = np.repeat(np.arange(len(C0) - 1), np.diff(C0))                  # array column of each entry
+        lt = np.clip(cols - _host(args[9]).ravel().astype(np.int64)[mus], 0, pt - 1)
+        counts = _host(args[4]).reshape(L, nkt, pt)[mus, :, lt]                # (entries, kt)
+        per_kt = (2.0 * ps * counts + 2.0 * ps * (counts > 0)).sum(axis=0)
+        return (f4 * (size[1] * nas * nat + L * nks * dt * ps_pad + L * nkt * pt * (taps + 2) + L * pt * ps_pad
+                      + mus.size + nat),
+                float(sum(per_kt[k % nkt] for k in range(k0, k0 + size[1]))))
     return None
 
 
