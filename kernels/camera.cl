@@ -520,6 +520,35 @@ __kernel void s_scatter_cells(__global const float *F, __global float *G,
 // (S0[mu], T0[mu]) of size (ps, pt) (padded), a mask over it, and a detector
 // patch starting at (D0s[mu], D0t[mu]) of size (ds, dt) (padded).
 
+// VEC rows of VEC floats transposed in registers: log2(VEC) stages, each swapping the
+// off-diagonal blocks of the stage's size (8, 4, 2, 1 for 16 lanes).
+#define SWAP_BLOCKS(b, LO, HI)                                                      \
+    for (int i = 0; i < VEC; ++i)                                                   \
+        if ((i & (b)) == 0) {                                                       \
+            const floatv x = r[i], y = r[i + (b)];                                  \
+            r[i] = shuffle2(x, y, (VCAT(uint, VEC))LO);                             \
+            r[i + (b)] = shuffle2(x, y, (VCAT(uint, VEC))HI);                       \
+        }
+inline void transpose_lanes(floatv *r)
+{
+#if VEC == 16
+    SWAP_BLOCKS(8, (0, 1, 2, 3, 4, 5, 6, 7, 16, 17, 18, 19, 20, 21, 22, 23), (8, 9, 10, 11, 12, 13, 14, 15, 24, 25, 26, 27, 28, 29, 30, 31))
+    SWAP_BLOCKS(4, (0, 1, 2, 3, 16, 17, 18, 19, 8, 9, 10, 11, 24, 25, 26, 27), (4, 5, 6, 7, 20, 21, 22, 23, 12, 13, 14, 15, 28, 29, 30, 31))
+    SWAP_BLOCKS(2, (0, 1, 16, 17, 4, 5, 20, 21, 8, 9, 24, 25, 12, 13, 28, 29), (2, 3, 18, 19, 6, 7, 22, 23, 10, 11, 26, 27, 14, 15, 30, 31))
+    SWAP_BLOCKS(1, (0, 16, 2, 18, 4, 20, 6, 22, 8, 24, 10, 26, 12, 28, 14, 30), (1, 17, 3, 19, 5, 21, 7, 23, 9, 25, 11, 27, 13, 29, 15, 31))
+#elif VEC == 8
+    SWAP_BLOCKS(4, (0, 1, 2, 3, 8, 9, 10, 11), (4, 5, 6, 7, 12, 13, 14, 15))
+    SWAP_BLOCKS(2, (0, 1, 8, 9, 4, 5, 12, 13), (2, 3, 10, 11, 6, 7, 14, 15))
+    SWAP_BLOCKS(1, (0, 8, 2, 10, 4, 12, 6, 14), (1, 9, 3, 11, 5, 13, 7, 15))
+#elif VEC == 4
+    SWAP_BLOCKS(2, (0, 1, 4, 5), (2, 3, 6, 7))
+    SWAP_BLOCKS(1, (0, 4, 2, 6), (1, 5, 3, 7))
+#elif VEC == 2
+    SWAP_BLOCKS(1, (0, 2), (1, 3))
+#endif
+}
+#undef SWAP_BLOCKS
+
 // For the s-cells ks = g0 .. g0 + ng - 1 (F holds those cells only):
 // Q[mu][ks][js][it] = sum_kt sum_tap Ct[mu][kt][it][tap] * M[mu][js][jt] * F[ks - g0][kt][S0+js][T0+jt],
 // jt = Jt[mu][kt][it] + tap.  A work-item owns VEC rows js (its lanes) and TILE outputs it of
@@ -547,13 +576,17 @@ __kernel void lenslet_t(__global const float *F, __global float *Q,
     __global const float *mt = MT + (size_t)mu * pt * ps_pad + js0;
     for (int kt = 0; kt < nkt; ++kt) {
         __global const float *f = F + (((size_t)((ks - g0) * nkt + kt)) * nas + S0[mu] + js0) * nat + T0[mu];
+        floatv columns[VEC];                       // F down the patch's rows, VEC columns at a time
         for (int jt = 0; jt < pt; ++jt) {
+            if (jt % VEC == 0) {                   // rows loaded as vectors, turned into columns
+                const int n = nat - T0[mu] - jt;
+                for (int l = 0; l < VEC; ++l)
+                    columns[l] = l < open ? ld(f + (size_t)l * nat + jt, n, n >= VEC) : (floatv)(0.0f);
+                transpose_lanes(columns);
+            }
             const int row = (mu * nkt + kt) * pt + jt, n = NtT[row], i = It[row] - i0;
             if (n == 0 || i >= TILE || i + n <= 0) continue;
-            float column[VEC];                     // F down the patch's rows: the lanes
-            for (int l = 0; l < VEC; ++l)
-                column[l] = l < open ? f[(size_t)l * nat + jt] : 0.0f;
-            const floatv mv = VCAT(vload, VEC)(0, mt + jt * ps_pad), fv = VCAT(vload, VEC)(0, column);
+            const floatv mv = VCAT(vload, VEC)(0, mt + jt * ps_pad), fv = columns[jt % VEC];
             __global const float *c = CtT + (size_t)row * taps;
             for (int t = max(0, -i); t < min(n, TILE - i); ++t)
                 acc[i + t] += c[t] * mv * fv;
