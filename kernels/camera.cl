@@ -178,6 +178,25 @@ __kernel void permute3(__global const float *in, __global float *out,
     out[((size_t)i0 * n1 + i1) * n2 + i2] = in[base + (i0 / m) * st0 + (i1 / m) * st1 + (i2 / m) * st2];
 }
 
+// permute3 (m = 1) where the input runs along output axis `a` (0 or 1), not the fastest one:
+// through a TT x TT tile in local memory, so that the reads (along a) and the writes (along
+// axis 2) are both contiguous.  Work-groups (TT, TT, 1) over (axis 2, axis a, the third axis).
+#define TT 16
+__kernel void transpose3(__global const float *in, __global float *out, const int n0, const int n1, const int n2,
+                         const int base, const int st0, const int st1, const int st2, const int a)
+{
+    __local float tile[TT][TT + 1];
+    const int x = get_local_id(0), y = get_local_id(1), other = get_global_id(2);
+    const int b2 = get_group_id(0) * TT, ba = get_group_id(1) * TT, na = a == 0 ? n0 : n1;
+    int ia = ba + x, i2 = b2 + y;                 // read: x along a
+    if (ia < na && i2 < n2)
+        tile[y][x] = in[base + (a == 0 ? ia : other) * st0 + (a == 0 ? other : ia) * st1 + i2 * st2];
+    barrier(CLK_LOCAL_MEM_FENCE);
+    ia = ba + y, i2 = b2 + x;                     // write: x along axis 2
+    if (ia < na && i2 < n2)
+        out[((size_t)(a == 0 ? ia : other) * n1 + (a == 0 ? other : ia)) * n2 + i2] = tile[x][y];
+}
+
 // Adjoint of the voxel split: coarse[c0][c1][c2] = sum of the m^3 fine voxels inside it.
 __kernel void block_sum3(__global const float *fine, __global float *coarse,
                          const int n1, const int n2, const int m)
@@ -638,7 +657,8 @@ __kernel void lenslet_s(__global const float *Q, __global float *Y,
 }
 
 // Adjoint of lenslet_s, its rows js the fastest index (padded with zeros to ps_pad), so that
-// lenslet_t_adjoint reads VEC rows as one vector:
+// lenslet_t_adjoint reads VEC rows as one vector; a work-item reads the detector rows of one
+// patch row js VEC columns it at a time:
 // QaT[mu][ks][it][js] = sum_tap CsT[mu][ks][js][tap] * Y[D0s + Is + tap][D0t + it]
 __kernel void lenslet_s_adjoint(__global const float *Y, __global float *QaT,
                                 __global const float *CsT, __global const int *Is, __global const int *NsT,
@@ -646,26 +666,28 @@ __kernel void lenslet_s_adjoint(__global const float *Y, __global float *QaT,
                                 const int nks, const int ps, const int ps_pad, const int dt,
                                 const int ns, const int nt, const int taps)
 {
-    const int it = get_global_id(0), js = get_global_id(1), mk = get_global_id(2);
-    if (it >= dt) return;
+    const int js = get_global_id(0), mk = get_global_id(1);
+    if (js >= ps_pad) return;
+    __global float *q = QaT + (size_t)mk * dt * ps_pad + js;
     if (js >= ps) {
-        QaT[((size_t)mk * dt + it) * ps_pad + js] = 0.0f;
+        for (int it = 0; it < dt; ++it)
+            q[(size_t)it * ps_pad] = 0.0f;
         return;
     }
-    const int mu = mk / nks;
-    const int row = mk * ps + js;
-    const int i0 = Is[row];
-    const int t_abs = D0t[mu] + it;
-    float acc = 0.0f;
-    if (t_abs < nt) {
-        __global const float *c = CsT + (size_t)row * taps;
-        for (int t = 0; t < NsT[row]; ++t) {
-            const int s_abs = D0s[mu] + i0 + t;
-            if (s_abs < ns)
-                acc += c[t] * Y[(size_t)s_abs * nt + t_abs];
-        }
+    const int mu = mk / nks, row = mk * ps + js;
+    const int n = min(NsT[row], ns - D0s[mu] - Is[row]);           // taps inside the detector
+    __global const float *c = CsT + (size_t)row * taps;
+    __global const float *y = Y + (size_t)(D0s[mu] + Is[row]) * nt + D0t[mu];
+    for (int it = 0; it < dt; it += VEC) {
+        const int left = nt - D0t[mu] - it, whole = left >= VEC;      // columns inside the detector
+        floatv acc = (floatv)(0.0f);
+        for (int t = 0; t < n; ++t)
+            acc += c[t] * ld(y + (size_t)t * nt + it, left, whole);
+        float out[VEC];
+        VCAT(vstore, VEC)(acc, 0, out);
+        for (int l = 0; l < min(VEC, dt - it); ++l)
+            q[(size_t)(it + l) * ps_pad] = out[l];
     }
-    QaT[((size_t)mk * dt + it) * ps_pad + js] = acc;
 }
 
 // Adjoint of lenslet_t for the cells k = k0 + (0 .. global size 1) (Fa holds those only).

@@ -432,6 +432,7 @@ _I, _F = np.int32, np.float32
 # kernels' argument counts.
 KERNEL_ARGS: dict[str, tuple] = {
     "permute3": (None, None) + (_I,) * 7,                 # in, out; n1 n2 base st0 st1 st2 m
+    "transpose3": (None, None) + (_I,) * 8,               # in, out; n0 n1 n2 base st0 st1 st2 a
     "block_sum3": (None, None) + (_I,) * 3,               # fine, coarse; n1 n2 m
     "band_table": (None,) * 5 + (_I,) * 3,                # J C S P O; n_cells n_rows width
     "band_compact": (None,) * 6 + (_I,) * 4,              # J C Jc Cc Nc P; n_cells n_rows w_in w_out
@@ -478,15 +479,16 @@ class DeviceContext:
     #: PoCL: 2-8 are 1.3x faster than 64 for s_gather_cells at 16 floats each), else ``local0``
     vector_local0: int = 8
 
-    def launch(self, name: str, size: tuple, *args, local0: int | None = None):
+    def launch(self, name: str, size: tuple, *args, local0: int | None = None, local: tuple | None = None):
         """Run kernel ``name`` over the global ``size``; arrays are passed as their buffers.
         The fastest dimension goes in work-groups of up to ``local0`` work-items, the global
         size rounded up to a whole number of them (every camera kernel checks its bound on
         that dimension): left to the driver, a prime size such as 2089 gets work-groups of one
         item, which neither PoCL's vectorizer nor a GPU can use.  A dimension shorter than
-        ``local0`` is one work-group of exactly its size."""
-        local, l0 = None, self.local0 if local0 is None else local0
-        if l0 >= 1:
+        ``local0`` is one work-group of exactly its size.  ``local``: the whole work-group shape
+        (the global size a whole number of them)."""
+        l0 = self.local0 if local0 is None else local0
+        if local is None and l0 >= 1:
             n0 = int(size[0])
             l0 = n0 if n0 <= l0 else l0
             size = (-(-n0 // l0) * l0,) + tuple(int(n) for n in size[1:])

@@ -32,6 +32,7 @@ from .opencl import DeviceContext, _cl, device_context
 
 WORK_BUFFER_FLOATS = 1 << 24      # 64 MB per slice work buffer; more slices go in chunks
 LENSLET_TILE = 16                 # outputs along t a lenslet_t work-item holds (camera.cl TILE)
+TRANSPOSE_TILE = 16               # the side of transpose3's tiles (camera.cl TT)
 
 
 # -- tables ----------------------------------------------------------------------
@@ -133,7 +134,15 @@ class StridedCopy:
 
     def run(self, dc: DeviceContext, src, out):
         n0, n1, n2 = self.out_shape
-        dc.launch("permute3", (n2, n1, n0), src, out, n1, n2, self.base, *self.strides, self.refine)
+        st0, st1, st2 = self.strides
+        if self.refine == 1 and abs(st2) != 1 and 1 in (abs(st0), abs(st1)):
+            a = 0 if abs(st0) == 1 else 1      # a transpose: through tiles (camera.cl transpose3)
+            tile = TRANSPOSE_TILE
+            size = (-(-n2 // tile) * tile, -(-(n0, n1)[a] // tile) * tile, (n1, n0)[a])
+            dc.launch("transpose3", size, src, out, n0, n1, n2, self.base, st0, st1, st2, a,
+                      local=(tile, tile, 1))
+        else:
+            dc.launch("permute3", (n2, n1, n0), src, out, n1, n2, self.base, *self.strides, self.refine)
         return out
 
 
@@ -595,7 +604,7 @@ class DeviceLenslets(DeviceStage):
         L, nks = self.tables, self.cells[0]
         ps, dt, ps_pad = L.patch[0], L.det_patch[1], L.mask_t.shape[2]
         ns, nt = self.range_shape
-        self.dc.launch("lenslet_s_adjoint", (dt, ps_pad, L.count * nks), y, self.Q, L.s.adjoint.coeffs,
+        self.dc.launch("lenslet_s_adjoint", (ps_pad, L.count * nks), y, self.Q, L.s.adjoint.coeffs,
                        L.s.adjoint.start, L.s.adjoint.count, L.dst_s0, L.dst_t0, nks, ps, ps_pad, dt, ns, nt,
                        L.s.adjoint.taps)
 
