@@ -707,9 +707,7 @@ __kernel void lenslet_t_adjoint(__global const float *QaT, __global float *Fa,
     const int at = get_global_id(0), kk = get_global_id(1), k = k0 + kk;
     if (at >= nat) return;
     const int ks = k / nkt, kt = k % nkt;
-    __global float *fa = Fa + (size_t)kk * nas * nat + at;
-    for (int as = 0; as < nas; ++as)
-        fa[(size_t)as * nat] = 0.0f;
+    __global float *fa = Fa + (size_t)kk * nas * nat + at;     // zero-filled by the host
     for (int q = C0[at]; q < C0[at + 1]; ++q) {
         const int mu = Cmu[q], lt = at - T0[mu];
         const int row = (mu * nkt + kt) * pt + lt, n = NtT[row];

@@ -497,6 +497,12 @@ class DeviceContext:
         if self.events is not None:
             self.events.append((name, tuple(size), args, evt))
 
+    def fill_zero(self, array, count: int):
+        """The first ``count`` floats of a device array set to 0 (one fill, not a kernel's stores)."""
+        evt = _cl().enqueue_fill_buffer(self.queue, array.data, np.float32(0), 0, 4 * int(count))
+        if self.events is not None:
+            self.events.append(("fill", (int(count),), (), evt))
+
     def launch_rows(self, name: str, size: tuple, *args):
         """``launch`` of a row kernel, whose work-items own 4 vectors of ``vector`` consecutive
         outputs of the fastest dimension (``size[0]`` outputs; camera.cl RUN)."""

@@ -613,6 +613,7 @@ class DeviceLenslets(DeviceStage):
         L, (nks, nkt) = self.tables, self.cells
         (nas, nat), (ps, pt), dt = L.array_shape, L.patch, L.det_patch[1]
         b = L.t.adjoint
+        self.dc.fill_zero(f, nk * nas * nat)
         self.dc.launch("lenslet_t_adjoint", (nat, nk), self.Q, f, b.coeffs, b.start, b.count, L.mask_t,
                        *L.src_columns, L.src_s0, L.src_t0, nks, nkt, nas, nat, ps, L.mask_t.shape[2], pt, dt, b.taps, k0)
 
