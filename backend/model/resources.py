@@ -36,11 +36,17 @@ PHANTOM_BYTES_PER_VOXEL = 1100
 LIGHT_FIELD_FLOATS = 1 << 26
 #: a rotated camera's shear tables at most (128 MB); larger ones are computed on the fly
 SHEAR_TABLE_FLOATS = 1 << 25
+#: a slice work buffer at most (64 MB): more slices go through in chunks, each adding its part
+#: of the light field (the paper-size plenoptic camera: 10 chunks)
+WORK_BUFFER_FLOATS = 1 << 24
 #: band taps assumed per row of a shear or lenslet band (a sheared box column overlaps at most
 #: a few target voxels; measured: 2-3)
 SHEAR_TAPS = 3
-#: lenslets covering one detector or array pixel, at most (the cover lists' width)
-COVER = 4
+#: lenslets whose patch holds one detector row or array-plane column, on average (the lenslet
+#: stage's row and column lists)
+LENSLETS_PER_LINE = 64
+#: floats per vector of the row kernels on a CPU (opencl DeviceContext.vector): patches padded to it
+VECTOR = 16
 
 
 #: angular samples per axis beyond any use: the model converges by 32² (docs/accuracy.md), and
@@ -218,7 +224,7 @@ def _slice_parts(est: ModelEstimate, camera: Camera, grid: VolumeGrid, frame, ba
     entries_t = nkt * (nat * tt + nt * ttt)
     dev["slice tables"] = nz * (F32 + I32) * (entries_s + entries_t)     # computed on the device
     per_slice = float(max(nks, nkt)) * ns * nat
-    z_chunk = max(1.0, min(float(nz), (1 << 21) // max(per_slice, 1.0)))
+    z_chunk = max(1.0, min(float(nz), WORK_BUFFER_FLOATS // max(per_slice, 1.0)))
     mixed = not isinstance(camera, PlenopticCamera)
     dev["slice work buffers"] = F32 * z_chunk * per_slice * (2 if mixed else 1) + 2 * F32 * n_cam
     est.largest_buffer = max(est.largest_buffer, F32 * z_chunk * per_slice)
@@ -248,12 +254,14 @@ def _lenslet_parts(est: ModelEstimate, camera: PlenopticCamera, nas: int, nat: i
     spread = mla.lattice_pitch * (mla.distance_from_lens + mla.distance_to_detector) / mla.distance_from_lens
     det_patch = _count(max(spread, micro) / camera.pitch + 3)
     taps = min(patch, SHEAR_TAPS)
-    q = F32 * lenslets * nks * patch * det_patch
+    padded = -(-patch // VECTOR) * VECTOR          # patches padded to whole vectors (the kernels' lanes)
+    q = F32 * lenslets * nks * max(patch * -(-det_patch // VECTOR) * VECTOR, det_patch * padded)
     dev["lenslet work buffer"] = q
     est.largest_buffer = max(est.largest_buffer, q)
     rows = float(nks + nkt) * (det_patch + patch)
-    dev["lenslet tables"] = lenslets * (rows * (I32 + F32 * taps) + F32 * patch * patch) \
-        + I32 * COVER * (detector + nas * nat)
+    # bands (start, count and entries per row), the mask and its transpose, the row/column lists
+    dev["lenslet tables"] = lenslets * (rows * (2 * I32 + F32 * taps) + F32 * patch * (patch + padded)) \
+        + I32 * LENSLETS_PER_LINE * (float(detector) ** 0.5 + nat)
     # the plan's masks and cover lists on the host while building (tables: on the device)
     host["lenslet tables"] = lenslets * F64 * (4 * patch * patch) + 24.0 * (detector + nas * nat)
     if backend == "numpy":

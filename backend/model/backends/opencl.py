@@ -26,6 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..resources import VECTOR
+
 KERNEL_DIR = Path(__file__).resolve().parents[3] / "kernels"      # the repository's kernels/
 _CONTEXTS: dict = {}
 
@@ -472,9 +474,9 @@ class DeviceContext:
     real: type = np.float32
     #: work-items per work-group along the fastest dimension ($FLAME_TOMO_LOCAL0; 0: the driver's choice)
     local0: int = 64
-    #: outputs per work-item of the row kernels (``launch_rows``; camera.cl VEC): 16 on a CPU, one
-    #: AVX-512 register, 4 on a GPU, whose lanes are the work-items ($FLAME_TOMO_VECTOR)
-    vector: int = 16
+    #: floats per vector of the kernels (camera.cl VEC): 16 on a CPU, one AVX-512 register, 4 on a
+    #: GPU, whose lanes are the work-items ($FLAME_TOMO_VECTOR: 2, 4, 8 or 16)
+    vector: int = VECTOR
     #: work-items per work-group along the rows of the row kernels: on a CPU a few (measured on
     #: PoCL: 2-8 are 1.3x faster than 64 for s_gather_cells at 16 floats each), else ``local0``
     vector_local0: int = 8
@@ -544,7 +546,7 @@ def device_context(device=None) -> DeviceContext:
         src = (KERNEL_DIR / "camera.cl").read_text()
         fp64 = "cl_khr_fp64" in dev.extensions
         gpu = not dev.type & cl.device_type.CPU
-        vector = int(os.environ.get("FLAME_TOMO_VECTOR", "4" if gpu else "16"))
+        vector = int(os.environ.get("FLAME_TOMO_VECTOR", 4 if gpu else VECTOR))
         if vector not in (2, 4, 8, 16):
             raise ValueError(f"FLAME_TOMO_VECTOR={vector}: expected 2, 4, 8 or 16")
         # constant options, so pyopencl's binary cache (keyed by source and options) is reused

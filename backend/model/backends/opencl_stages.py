@@ -25,12 +25,11 @@ import numpy as np
 
 from ..cameras import CameraPlan, StageFactory
 from ..operators import LinearOperator
-from ..resources import LIGHT_FIELD_FLOATS, SHEAR_TABLE_FLOATS
+from ..resources import LIGHT_FIELD_FLOATS, SHEAR_TABLE_FLOATS, WORK_BUFFER_FLOATS
 from ..rotation import Grid3, Resampling
 from ..transport import band_taps
 from .opencl import DeviceContext, _cl, device_context
 
-WORK_BUFFER_FLOATS = 1 << 24      # 64 MB per slice work buffer; more slices go in chunks
 LENSLET_TILE = 16                 # outputs along t a lenslet_t work-item holds (camera.cl TILE)
 TRANSPOSE_TILE = 16               # the side of transpose3's tiles (camera.cl TT)
 
