@@ -371,17 +371,21 @@ INLINE void st(__global float *p, const floatv v, const int n, const int whole)
     else storev(p, v, n);
 }
 
-// acc0..acc3 += c * the 4 vectors at p (n: the outputs left in the row from p)
-#define FMA4(c, p, n, whole)                                                                  \
+// a0..a3 += c * the 4 vectors at p (n: the outputs left in the row from p); FMA4_TO names
+// another set of accumulators (b: b0..b3)
+#define FMA4_TO(a, c, p, n, whole)                                                            \
     do {                                                                                      \
-        a0 += (c) * ld(p, n, whole);                   a1 += (c) * ld((p) + VEC, (n) - VEC, whole); \
-        a2 += (c) * ld((p) + 2 * VEC, (n) - 2 * VEC, whole); a3 += (c) * ld((p) + 3 * VEC, (n) - 3 * VEC, whole); \
+        a##0 += (c) * ld(p, n, whole);                   a##1 += (c) * ld((p) + VEC, (n) - VEC, whole); \
+        a##2 += (c) * ld((p) + 2 * VEC, (n) - 2 * VEC, whole); a##3 += (c) * ld((p) + 3 * VEC, (n) - 3 * VEC, whole); \
     } while (0)
-#define STORE4(p, n, whole, E)                                                                \
+#define FMA4(c, p, n, whole) FMA4_TO(a, c, p, n, whole)
+// the 4 vectors of a set E(a0, 0) .. E(a3, 3) stored at p
+#define STORE4_OF(a, p, n, whole, E)                                                          \
     do {                                                                                      \
-        st(p, E(a0, 0), n, whole);                   st((p) + VEC, E(a1, 1), (n) - VEC, whole);  \
-        st((p) + 2 * VEC, E(a2, 2), (n) - 2 * VEC, whole); st((p) + 3 * VEC, E(a3, 3), (n) - 3 * VEC, whole); \
+        st(p, E(a##0, 0), n, whole);                   st((p) + VEC, E(a##1, 1), (n) - VEC, whole);  \
+        st((p) + 2 * VEC, E(a##2, 2), (n) - 2 * VEC, whole); st((p) + 3 * VEC, E(a##3, 3), (n) - 3 * VEC, whole); \
     } while (0)
+#define STORE4(p, n, whole, E) STORE4_OF(a, p, n, whole, E)
 #define AS_IS(a, v) (a)
 
 // s-axis transport to the detector summed over slices and s-cells (single lens):
@@ -448,23 +452,34 @@ __kernel void s_scatter(__global const float *Y, __global float *G,
 }
 
 // s-axis transport to the microlens-array plane, every cell kept (plenoptic), for the cells
-// k0 + (0 .. global size 2) (F holds those cells only):
+// k0 .. k0 + cells - 1 (F holds those cells only):
 // F[k - k0][as][at] = W[ks][kt] * sum_z sum_tap Cs[z][ks][as][tap] * T[z][kt][Js + tap][at]
+// The s-band depends on the s-cell only, so a work-item does two t-cells kt, kt + 1 of one
+// s-cell (`pair`; one where n_kt is odd) and reads each band row once for both.
 INLINE void s_gather_cells_run(__global const float *T, __global float *f, __global const float *Cs,
-                               __global const int *Js, __global const int *Ns, const float w, const int nz,
-                               const size_t row_step, const size_t slice_step, const int nt, const int taps,
-                               const int n, const int accumulate, const int whole)
+                               __global const int *Js, __global const int *Ns, const float w0, const float w1,
+                               const int nz, const size_t row_step, const size_t slice_step,
+                               const size_t cell_step, const size_t out_step, const int nt, const int taps,
+                               const int n, const int accumulate, const int pair, const int whole)
 {
-    floatv a0 = (floatv)(0.0f), a1 = a0, a2 = a0, a3 = a0;
-    if (w != 0.0f)
+    floatv a0 = (floatv)(0.0f), a1 = a0, a2 = a0, a3 = a0, b0 = a0, b1 = a0, b2 = a0, b3 = a0;
+    if (w0 != 0.0f || w1 != 0.0f)
         for (int z = 0; z < nz; ++z, T += slice_step, Js += row_step, Ns += row_step, Cs += row_step * taps) {
             __global const float *p = T + (size_t)Js[0] * nt;
-            for (int t = 0; t < Ns[0]; ++t, p += nt)
-                FMA4(Cs[t], p, n, whole);
+            for (int t = 0; t < Ns[0]; ++t, p += nt) {
+                FMA4_TO(a, Cs[t], p, n, whole);
+                if (pair) FMA4_TO(b, Cs[t], p + cell_step, n, whole);
+            }
         }
-#define WEIGHED(a, v) (accumulate ? ld(f + (v) * VEC, n - (v) * VEC, whole) + w * (a) : w * (a))
-    STORE4(f, n, whole, WEIGHED);
+#define WEIGHED(a, v) (accumulate ? ld(f + (v) * VEC, n - (v) * VEC, whole) + w0 * (a) : w0 * (a))
+    STORE4_OF(a, f, n, whole, WEIGHED);
 #undef WEIGHED
+    if (pair) {
+        f += out_step;
+#define WEIGHED(a, v) (accumulate ? ld(f + (v) * VEC, n - (v) * VEC, whole) + w1 * (a) : w1 * (a))
+        STORE4_OF(b, f, n, whole, WEIGHED);
+#undef WEIGHED
+    }
 }
 
 __kernel void s_gather_cells(__global const float *T, __global float *F,
@@ -474,19 +489,21 @@ __kernel void s_gather_cells(__global const float *T, __global float *F,
                              const int ns_in, const int ns_out, const int nt, const int taps,
                              const int z0, const int accumulate, const int k0)
 {
-    const int at = RUN * get_global_id(0), as = get_global_id(1), k = k0 + get_global_id(2);
+    const int at = RUN * get_global_id(0), as = get_global_id(1), pairs = (nkt + 1) / 2;
     if (at >= nt || as >= ns_out) return;
-    const int ks = k / nkt, kt = k % nkt, n = nt - at;
+    const int g = get_global_id(2) / pairs, kt = 2 * (get_global_id(2) % pairs);
+    const int ks = k0 / nkt + g, k = ks * nkt + kt, n = nt - at, pair = kt + 1 < nkt;
     const size_t row = ((size_t)z0 * nks + ks) * ns_out + as;
     __global const float *t = T + (size_t)kt * ns_in * nt + at;
-    __global float *f = F + ((size_t)get_global_id(2) * ns_out + as) * nt + at;
+    __global float *f = F + ((size_t)(k - k0) * ns_out + as) * nt + at;
     const size_t row_step = (size_t)nks * ns_out, slice_step = (size_t)nkt * ns_in * nt;
-    if (n >= RUN)
-        s_gather_cells_run(t, f, Cs + row * taps, Js + row, Ns + row, W[k], nz, row_step, slice_step, nt, taps, n,
-                           accumulate, 1);
-    else
-        s_gather_cells_run(t, f, Cs + row * taps, Js + row, Ns + row, W[k], nz, row_step, slice_step, nt, taps, n,
-                           accumulate, 0);
+    const size_t cell_step = (size_t)ns_in * nt, out_step = (size_t)ns_out * nt;
+    const float w0 = W[k], w1 = pair ? W[k + 1] : 0.0f;
+#define RUN_WITH(pair, whole) s_gather_cells_run(t, f, Cs + row * taps, Js + row, Ns + row, w0, w1, nz, row_step, \
+                                                 slice_step, cell_step, out_step, nt, taps, n, accumulate, pair, whole)
+    if (pair) { if (n >= RUN) RUN_WITH(1, 1); else RUN_WITH(1, 0); }
+    else      { if (n >= RUN) RUN_WITH(0, 1); else RUN_WITH(0, 0); }
+#undef RUN_WITH
 }
 
 // Adjoint of s_gather_cells for one slice block and the s-cells g0 .. g0 + ng - 1 (F holds

@@ -477,7 +477,7 @@ class DeviceSlicesToLightField(_DeviceSliceTransport):
         b = self.tables.s.forward
         for z0, nzc in self._chunks():
             self._t_filter(xz, z0, nzc)
-            self.dc.launch_rows("s_gather_cells", (nat, nas, ng * nkt), self.work.T, f, b.coeffs, b.start,
+            self.dc.launch_rows("s_gather_cells", (nat, nas, ng * -(-nkt // 2)), self.work.T, f, b.coeffs, b.start,
                                 b.count, self.W, nzc, nks, nkt, ns_in, nas, nat, b.taps, z0, int(z0 > 0), g0 * nkt)
 
     def _adjoint(self, f, out):
