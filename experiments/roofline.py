@@ -74,6 +74,10 @@ def _resampling_cost(name: str, size: tuple, s: list, args: tuple) -> tuple[floa
         n = float(np.prod(size))
         m = s[6]
         return f4 * (n + n / m ** 3), 0.0
+    if name == "transpose3":
+        return 8.0 * s[0] * s[1] * s[2], 0.0
+    if name == "fill":                             # DeviceContext.fill_zero: one buffer fill
+        return 4.0 * size[0], 0.0
     if name == "block_sum3":
         n = float(np.prod(size))
         m = s[2]
@@ -144,8 +148,10 @@ def _slice_cost(name: str, size: tuple, s: list, args: tuple) -> tuple[float, fl
     if name == "s_gather_cells":
         nz, nks, nkt, ns_in, ns_out, nt, taps, z0, acc, k0 = s
         counts = _host(args[4]).reshape(-1, nks, ns_out)[z0:z0 + nz].sum(axis=(0, 2))      # per s-cell
-        cells = [k for k in range(k0, k0 + size[2]) if _host(args[5]).ravel()[k] != 0]
-        n = float(size[2] * ns_out * nt)
+        n_cells = size[2] // ((nkt + 1) // 2) * nkt                                       # t-cells in pairs
+        weights = _host(args[5]).ravel()
+        cells = [k for k in range(k0, min(k0 + n_cells, weights.size)) if weights[k] != 0]
+        n = float(n_cells * ns_out * nt)
         return (f4 * (n * (1 + acc) + nz * nkt * ns_in * nt + nz * nks * ns_out * (taps + 2)),
                 2.0 * nt * float(sum(counts[k // nkt] for k in cells)) + (1.0 + acc) * n)
     if name == "s_scatter_cells":
@@ -181,8 +187,8 @@ def _lenslet_cost(name: str, size: tuple, s: list, args: tuple) -> tuple[float, 
                 2.0 * dt_pad * float(work))
     if name == "lenslet_s_adjoint":
         nks, ps, ps_pad, dt, ns, nt, taps = s
-        rows = size[2] * ps
-        return (f4 * (size[2] * dt * ps_pad + ns * nt + rows * (taps + 2)),
+        rows = size[1] * ps                                                     # (ps_pad, L·n_ks)
+        return (f4 * (size[1] * dt * ps_pad + ns * nt + rows * (taps + 2)),
                 2.0 * dt * _taps(args[4], 0, rows))
     if name == "lenslet_t_adjoint":
         nks, nkt, nas, nat, ps, ps_pad, pt, dt, taps, k0 = s

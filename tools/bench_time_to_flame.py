@@ -24,9 +24,16 @@ from pathlib import Path
 CHILD = r"""
 import json, os, sys, time, dataclasses
 import numpy as np
-from flame_tomography.backend.scene.scene import Scene
 from flame_tomography.backend import solver
-from flame_tomography.backend.model.backends.opencl import choose_device
+try:
+    from flame_tomography.backend.scene.scene import Scene
+    from flame_tomography.backend.model.backends.opencl import choose_device
+    from flame_tomography.backend.model.backends.assembled import cache as assembled_cache, choice
+except ImportError:                     # a checkout from before the packages (flat backend/)
+    from flame_tomography.backend.scene import Scene
+    from flame_tomography.backend.opencl_model import choose_device
+    from flame_tomography.backend import assembled as assembled_cache
+    choice = assembled_cache
 doc = json.load(open(sys.argv[1])); backend = sys.argv[2]; iterations = int(sys.argv[3])
 scene = Scene.from_dict(doc)
 with np.load(sys.argv[4]) as z:
@@ -34,17 +41,13 @@ with np.load(sys.argv[4]) as z:
 dev = choose_device(None)
 st = dataclasses.replace(scene.reconstruction, iterations=iterations)
 if backend == "auto":
-    from flame_tomography.backend.model.backends.assembled.choice import Rates
-    Rates.for_device(dev)
+    choice.Rates.for_device(dev)
 t0 = time.perf_counter()
 res = solver.reconstruct(scene, images, settings=st, backend=backend, device=dev)
 wall = time.perf_counter() - t0
 t1 = time.perf_counter()
-try:
-    from flame_tomography.backend.model.backends.assembled.cache import wait_for_cache_writes
-    wait_for_cache_writes()
-except ImportError:
-    pass
+if hasattr(assembled_cache, "wait_for_cache_writes"):
+    assembled_cache.wait_for_cache_writes()
 its = [float(t) for t in res.iteration_times]
 print(json.dumps({"wall_s": wall, "exit_wait_s": time.perf_counter() - t1, "iterations": len(its),
                   "s_per_iteration": float(np.median(its)), "setup_s": wall - sum(its),
