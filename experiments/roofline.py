@@ -70,8 +70,8 @@ def device_type(dev) -> str:
 def _resampling_cost(name: str, size: tuple, s: list, args: tuple) -> tuple[float, float] | None:
     """The resampling kernels' (bytes, flops): permutes, block sums, shears."""
     f4 = 4.0
-    if name == "permute3":
-        n = float(np.prod(size))
+    if name == "permute3":                         # a work-item per output row
+        n = float(size[0] if size[0] <= s[0] else s[0]) * size[1] * s[1]
         m = s[6]
         return f4 * (n + n / m ** 3), 0.0
     if name == "transpose3":

@@ -169,13 +169,22 @@ inline void storev(__global float *p, const floatv v, const int n)
 
 // out = permute/flip(in), each source voxel split m^3 times (m = 1: a plain permutation):
 // out[i0][i1][i2] = in[base + (i0/m)*st0 + (i1/m)*st1 + (i2/m)*st2] (strides may be negative).
+// A work-item copies one output row (i0, i1); the transposes, whose rows are strided in the
+// input, go through transpose3.
 __kernel void permute3(__global const float *in, __global float *out,
                        const int n1, const int n2,
                        const int base, const int st0, const int st1, const int st2, const int m)
 {
-    const int i2 = get_global_id(0), i1 = get_global_id(1), i0 = get_global_id(2);
-    if (i2 >= n2 || i1 >= n1) return;
-    out[((size_t)i0 * n1 + i1) * n2 + i2] = in[base + (i0 / m) * st0 + (i1 / m) * st1 + (i2 / m) * st2];
+    const int i1 = get_global_id(0), i0 = get_global_id(1);
+    if (i1 >= n1) return;
+    __global float *o = out + ((size_t)i0 * n1 + i1) * n2;
+    __global const float *src = in + base + (i0 / m) * st0 + (i1 / m) * st1;
+    if (m == 1 && st2 == 1)
+        for (int i2 = 0; i2 < n2; ++i2) o[i2] = src[i2];
+    else if (m == 1 && st2 == -1)
+        for (int i2 = 0; i2 < n2; ++i2) o[i2] = src[-i2];
+    else
+        for (int i2 = 0; i2 < n2; ++i2) o[i2] = src[(i2 / m) * st2];
 }
 
 // permute3 (m = 1) where the input runs along output axis `a` (0 or 1), not the fastest one:

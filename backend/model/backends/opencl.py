@@ -240,7 +240,7 @@ def _build_programs(dev) -> None:
     spmv_kernels(dc.context)
     x = dc.upload(np.arange(64, dtype=np.float32).reshape(4, 4, 4))
     y = dc.empty((4, 4, 4))
-    dc.launch("permute3", (4, 4, 4), x, y, 4, 4, 0, 1, 4, 16, 1)       # a transpose of axes 0 and 2
+    dc.launch("permute3", (4, 4), x, y, 4, 4, 0, 1, 4, 16, 1)          # a transpose of axes 0 and 2
     if not np.array_equal(y.get(), x.get().transpose(2, 1, 0)):
         raise RuntimeError("error: a kernel returned wrong values (a 4³ transpose)")
 

@@ -141,7 +141,8 @@ class StridedCopy:
             dc.launch("transpose3", size, src, out, n0, n1, n2, self.base, st0, st1, st2, a,
                       local=(tile, tile, 1))
         else:
-            dc.launch("permute3", (n2, n1, n0), src, out, n1, n2, self.base, *self.strides, self.refine)
+            dc.launch("permute3", (n1, n0), src, out, n1, n2, self.base, *self.strides, self.refine,
+                      local0=dc.vector_local0)
         return out
 
 
