@@ -575,7 +575,7 @@ class DeviceLenslets(DeviceStage):
     def t_forward(self, f, g0: int, ng: int):
         """``Q`` of the s-cells g0 .. g0+ng-1 from their light field ``f`` (those cells only)."""
         L, (nks, nkt) = self.tables, self.cells
-        (nas, nat), (ps, pt), dt = L.array_shape, L.patch, L.det_patch[1]
+        (nas, nat), (ps, pt) = L.array_shape, L.patch
         b, ps_pad = L.t.adjoint, L.mask_t.shape[2]   # the transposed band: each entry used once (camera.cl)
         n = L.count * ng
         self.dc.launch("lenslet_t", (n, -(-ps // self.dc.vector), -(-self.dt_pad // LENSLET_TILE)), f, self.Q,
@@ -585,7 +585,7 @@ class DeviceLenslets(DeviceStage):
     def s_forward(self, out):
         """The detector image from ``Q``."""
         L, nks = self.tables, self.cells[0]
-        ps, (ds, dt) = L.patch[0], L.det_patch
+        ps, ds = L.patch[0], L.det_patch[0]
         ns, nt = self.range_shape
         y = self._out(out, self.range_shape)
         b = L.s.forward
@@ -615,7 +615,8 @@ class DeviceLenslets(DeviceStage):
         b = L.t.adjoint
         self.dc.fill_zero(f, nk * nas * nat)
         self.dc.launch("lenslet_t_adjoint", (nat, nk), self.Q, f, b.coeffs, b.start, b.count, L.mask_t,
-                       *L.src_columns, L.src_s0, L.src_t0, nks, nkt, nas, nat, ps, L.mask_t.shape[2], pt, dt, b.taps, k0)
+                       *L.src_columns, L.src_s0, L.src_t0, nks, nkt, nas, nat, ps, L.mask_t.shape[2], pt, dt,
+                       b.taps, k0)
 
 
 class DeviceSlicesThroughLenslets(DeviceStage):
