@@ -430,6 +430,8 @@ def test_device_products_equal_host(rng):
         y = rng.random(A.image_shape).astype(np.float32)
         assert _rel(dev.forward(cla.to_device(A.queue, x)).get(), host.forward(x)) < 1e-6
         assert _rel(dev.adjoint(cla.to_device(A.queue, y)).get(), host.adjoint(y)) < 1e-6
+        assert _rel(dev.forward(x), host.forward(x)) < 1e-6        # host arrays in, host arrays out
+        assert _rel(dev.adjoint(y), host.adjoint(y)) < 1e-6
         for d in dev._dev:                        # the work-group-per-row kernel too
             d.group = 32
         assert _rel(dev.forward(cla.to_device(A.queue, x)).get(), host.forward(x)) < 1e-6

@@ -163,10 +163,14 @@ class AssembledOperator(LinearOperator):
         return int(sum(m.data.nbytes + m.indices.nbytes + m.indptr.nbytes for m in self._held))
 
     def _apply(self, which: int, a, out, out_shape):
-        if self._dev is not None and not isinstance(a, np.ndarray):
-            flat = a.reshape(-1) if a.flags.c_contiguous else a.copy().reshape(-1)
-            y = self._dev[which].apply(flat)
-            y = y.reshape(out_shape)
+        if self._dev is not None:
+            if isinstance(a, np.ndarray):   # a host array (the design tools'): through the device
+                import pyopencl.array as cla
+                y = self._dev[which].apply(cla.to_device(self.queue, np.ascontiguousarray(a, np.float32).ravel()))
+                y = y.get().reshape(out_shape)
+            else:
+                flat = a.reshape(-1) if a.flags.c_contiguous else a.copy().reshape(-1)
+                y = self._dev[which].apply(flat).reshape(out_shape)
             if out is not None:
                 out[...] = y
                 return out
