@@ -563,7 +563,7 @@ class DeviceLenslets(DeviceStage):
             (u(R0), u(Rmu)), (u(C0), u(Cmu)))
         self.cells = tuple(plan.weights.shape)
         # Q (μ, n_ks, p_s, d_t padded); in the adjoint its rows fastest: (μ, n_ks, d_t, p_s padded)
-        self.dt_pad = -(-dt // dc.vector) * dc.vector
+        self.dt_pad, self.ps_pad = -(-dt // dc.vector) * dc.vector, ps_pad
         self.Q = dc.work_buffer((len(lens), self.cells[0], max(ps * self.dt_pad, dt * ps_pad)))
         self.domain_shape = plan.light_field_shape
         self.range_shape = plan.detector_shape
@@ -576,7 +576,7 @@ class DeviceLenslets(DeviceStage):
         """``Q`` of the s-cells g0 .. g0+ng-1 from their light field ``f`` (those cells only)."""
         L, (nks, nkt) = self.tables, self.cells
         (nas, nat), (ps, pt) = L.array_shape, L.patch
-        b, ps_pad = L.t.adjoint, L.mask_t.shape[2]   # the transposed band: each entry used once (camera.cl)
+        b, ps_pad = L.t.adjoint, self.ps_pad         # the transposed band: each entry used once (camera.cl)
         n = L.count * ng
         self.dc.launch("lenslet_t", (n, -(-ps // self.dc.vector), -(-self.dt_pad // LENSLET_TILE)), f, self.Q,
                        b.coeffs, b.start, b.count, L.mask_t, L.src_s0, L.src_t0, nks, nkt, nas, nat, ps, ps_pad, pt,
@@ -602,7 +602,7 @@ class DeviceLenslets(DeviceStage):
     def s_adjoint(self, y):
         """``Q`` from the detector image."""
         L, nks = self.tables, self.cells[0]
-        ps, dt, ps_pad = L.patch[0], L.det_patch[1], L.mask_t.shape[2]
+        ps, dt, ps_pad = L.patch[0], L.det_patch[1], self.ps_pad
         ns, nt = self.range_shape
         self.dc.launch("lenslet_s_adjoint", (ps_pad, L.count * nks), y, self.Q, L.s.adjoint.coeffs,
                        L.s.adjoint.start, L.s.adjoint.count, L.dst_s0, L.dst_t0, nks, ps, ps_pad, dt, ns, nt,
@@ -615,7 +615,7 @@ class DeviceLenslets(DeviceStage):
         b = L.t.adjoint
         self.dc.fill_zero(f, nk * nas * nat)
         self.dc.launch("lenslet_t_adjoint", (nat, nk), self.Q, f, b.coeffs, b.start, b.count, L.mask_t,
-                       *L.src_columns, L.src_s0, L.src_t0, nks, nkt, nas, nat, ps, L.mask_t.shape[2], pt, dt,
+                       *L.src_columns, L.src_s0, L.src_t0, nks, nkt, nas, nat, ps, self.ps_pad, pt, dt,
                        b.taps, k0)
 
 
