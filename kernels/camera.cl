@@ -321,8 +321,10 @@ __kernel void t_filter(__global const float *X, __global float *T,
 }
 
 // Adjoint of t_filter summed over t-cells (accumulate: added to X), one work-item per input
-// column (jt, slice):
+// column (jt, slice), each band row read once for JB rows js (JB accumulators; each output's
+// sum in the order of one row at a time):
 // X[z][js][jt] (+)= scale * sum_kt sum_tap CtT[z][kt][jt][tap] * V[z][kt][js][It + tap]
+#define JB 16
 __kernel void t_filter_adjoint(__global const float *V, __global float *X,
                                __global const float *CtT, __global const int *It, __global const int *NtT,
                                const int nkt, const int ns, const int nt_in, const int nt_out,
@@ -332,17 +334,23 @@ __kernel void t_filter_adjoint(__global const float *V, __global float *X,
     if (jt >= nt_in) return;
     const int row0 = (z0 + z) * nkt * nt_in + jt;
     __global float *x = X + (size_t)(z0 + z) * ns * nt_in + jt;
-    for (int js = 0; js < ns; ++js) {
-        float acc = 0.0f;
+    for (int js = 0; js < ns; js += JB) {
+        const int nb = min(JB, ns - js);
+        float acc[JB] = {0.0f};
         for (int kt = 0; kt < nkt; ++kt) {
             const int row = row0 + kt * nt_in, n = NtT[row];
             __global const float *c = CtT + (size_t)row * taps;
             __global const float *v = V + (((size_t)z * nkt + kt) * ns + js) * nt_out + It[row];
-            for (int t = 0; t < n; ++t)
-                acc += c[t] * v[t];
+            for (int t = 0; t < n; ++t) {
+                const float ct = c[t];
+                for (int b = 0; b < JB; ++b)
+                    if (b < nb) acc[b] += ct * v[(size_t)b * nt_out + t];
+            }
         }
-        __global float *xi = x + (size_t)js * nt_in;
-        *xi = accumulate ? *xi + scale * acc : scale * acc;
+        for (int b = 0; b < nb; ++b) {
+            __global float *xi = x + (size_t)(js + b) * nt_in;
+            *xi = accumulate ? *xi + scale * acc[b] : scale * acc[b];
+        }
     }
 }
 
