@@ -630,15 +630,17 @@ __kernel void lenslet_t(__global const float *F, __global float *Q,
     for (int kt = 0; kt < nkt; ++kt) {
         __global const float *f = F + (((size_t)((ks - g0) * nkt + kt)) * nas + S0[mu] + js0) * nat + T0[mu];
         floatv columns[VEC];                       // F down the patch's rows, VEC columns at a time
+        int block = -1;                            // the columns held: jt / VEC
         for (int jt = 0; jt < pt; ++jt) {
-            if (jt % VEC == 0) {                   // rows loaded as vectors, turned into columns
-                const int n = nat - T0[mu] - jt;
-                for (int l = 0; l < VEC; ++l)
-                    columns[l] = l < open ? ld(f + (size_t)l * nat + jt, n, n >= VEC) : (floatv)(0.0f);
-                transpose_lanes(columns);
-            }
             const int row = (mu * nkt + kt) * pt + jt, n = NtT[row], i = It[row] - i0;
             if (n == 0 || i >= TILE || i + n <= 0) continue;
+            if (jt / VEC != block) {               // rows loaded as vectors, turned into columns,
+                block = jt / VEC;                  // only where this tile's outputs need them
+                const int j0 = block * VEC, left = nat - T0[mu] - j0;
+                for (int l = 0; l < VEC; ++l)
+                    columns[l] = l < open ? ld(f + (size_t)l * nat + j0, left, left >= VEC) : (floatv)(0.0f);
+                transpose_lanes(columns);
+            }
             const floatv mv = VCAT(vload, VEC)(0, mt + jt * ps_pad), fv = columns[jt % VEC];
             __global const float *c = CtT + (size_t)row * taps;
             for (int t = max(0, -i); t < min(n, TILE - i); ++t)
