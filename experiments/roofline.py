@@ -290,8 +290,13 @@ def _profile_product(dc, A, arr: np.ndarray, adjoint: bool, limits: dict) -> dic
             "floor_h100_s": sum(k["floor_h100_s"] for k in kern)}
 
 
+#: profiled runs of each product; the table keeps the one whose kernels took least time
+REPEATS = 3
+
+
 def profile_camera(scene, name: str, limits: dict, device=None) -> dict:
-    """Build one camera's model on a profiling queue, then one forward and one adjoint."""
+    """Build one camera's model on a profiling queue, then its forward and its adjoint, each
+    the best of ``REPEATS`` profiled runs."""
     from ..backend.model.backends.opencl import profiling_context
     from ..backend.model.system import SystemModel
     dc: Any = profiling_context(device)            # its queue and event lists are pyopencl's
@@ -309,8 +314,9 @@ def profile_camera(scene, name: str, limits: dict, device=None) -> dict:
     out = {"camera": name, "kind": cam.kind, "voxels": int(np.prod(A.volume_shape)),
            "pixels": int(np.prod(A.image_shape)), "build_s": build_s, "build_steps_s": A.build_timings,
            "device_bytes": A.device_bytes()}
-    out["forward"] = _profile_product(dc, A, x, False, limits)
-    out["adjoint"] = _profile_product(dc, A, y, True, limits)
+    for what, arr in (("forward", x), ("adjoint", y)):          # the best of REPEATS: a shared
+        runs = [_profile_product(dc, A, arr, what == "adjoint", limits) for _ in range(REPEATS)]
+        out[what] = min(runs, key=lambda r: r["kernel_s"])      # machine's noise is one-sided
     return out
 
 

@@ -88,9 +88,9 @@ def add_parser(sub):
     a.add_argument("--old-csr", action="store_true",
                    help="also time the old float64 to_sparse assembly (small only; minutes)")
     a.set_defaults(func=cmd_bench_assembled)
-    f = _bench_parser(bsub, "roofline", "one forward and one adjoint of each camera on a profiling queue: per "
-                      "kernel its time, the bytes and flops it must move and do, and its roofline floor "
-                      "(this CPU's measured limits on a CPU device, an H100 SXM's datasheet limits on "
+    f = _bench_parser(bsub, "roofline", "each camera's forward and adjoint on a profiling queue (best of "
+                      "three runs): per kernel its time, the bytes and flops it must move and do, and its "
+                      "roofline floor (this CPU's measured limits on a CPU device, an H100 SXM's datasheet limits on "
                       "any other; the H100's beside every row); per product wall time against its floor")
     f.add_argument("--problem", type=_any_problem, default="three40",
                    help="small, medium, paper, authors, three40 or scaledN (default three40)")
