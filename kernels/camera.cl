@@ -610,8 +610,10 @@ inline void transpose_lanes(floatv *r)
 // an unlit jt costs nothing (a t-cell lights a few detector pixels of the patch); each
 // output's terms still arrive in the forward band's order (kt, then jt ascending).  MT: the
 // mask transposed, (mu, pt, ps_pad), its rows padded with zeros to whole vectors; Q's rows
-// are dt_pad long (whole vectors, zeros past dt).
-#define TILE 16
+// are dt_pad long (whole vectors, zeros past dt).  TILE: 4 VEC-vectors of outputs per VEC
+// floats, 64 on a CPU (a paper-size patch's row in one work-item, its columns loaded once),
+// 16 on a GPU (64 registers).
+#define TILE (4 * VEC)
 __kernel void lenslet_t(__global const float *F, __global float *Q,
                         __global const float *CtT, __global const int *It, __global const int *NtT,
                         __global const float *MT, __global const int *S0, __global const int *T0,

@@ -30,7 +30,6 @@ from ..rotation import Grid3, Resampling
 from ..transport import band_taps
 from .opencl import DeviceContext, _cl, device_context
 
-LENSLET_TILE = 16                 # outputs along t a lenslet_t work-item holds (camera.cl TILE)
 TRANSPOSE_TILE = 16               # the side of transpose3's tiles (camera.cl TT)
 
 
@@ -577,9 +576,9 @@ class DeviceLenslets(DeviceStage):
         L, (nks, nkt) = self.tables, self.cells
         (nas, nat), (ps, pt) = L.array_shape, L.patch
         b, ps_pad = L.t.adjoint, self.ps_pad         # the transposed band: each entry used once (camera.cl)
-        n = L.count * ng
-        self.dc.launch("lenslet_t", (n, -(-ps // self.dc.vector), -(-self.dt_pad // LENSLET_TILE)), f, self.Q,
-                       b.coeffs, b.start, b.count, L.mask_t, L.src_s0, L.src_t0, nks, nkt, nas, nat, ps, ps_pad, pt,
+        n, tile = L.count * ng, 4 * self.dc.vector     # outputs along t per work-item (camera.cl TILE)
+        self.dc.launch("lenslet_t", (n, -(-ps // self.dc.vector), -(-self.dt_pad // tile)), f, self.Q, b.coeffs,
+                       b.start, b.count, L.mask_t, L.src_s0, L.src_t0, nks, nkt, nas, nat, ps, ps_pad, pt,
                        self.dt_pad, b.taps, g0, ng, n, local0=self.dc.vector_local0)
 
     def s_forward(self, out):
