@@ -126,9 +126,10 @@ def _slice_cost(name: str, size: tuple, s: list, args: tuple) -> tuple[float, fl
                 2.0 * ns * _taps(args[4], z0 * nkt * nt_out, rows) + n)
     if name == "t_filter_adjoint":
         nkt, ns, nt_in, nt_out, taps, _, z0, acc = s
-        rows = size[1] * nkt * nt_in
-        n = float(size[1] * ns * nt_in)
-        return (f4 * (n * (1 + acc) + size[1] * nkt * ns * nt_out + rows * (taps + 2)),
+        nzc = size[2]                                             # (column blocks, row blocks, slices)
+        rows = nzc * nkt * nt_in
+        n = float(nzc * ns * nt_in)
+        return (f4 * (n * (1 + acc) + nzc * nkt * ns * nt_out + rows * (taps + 2)),
                 2.0 * ns * _taps(args[4], z0 * nkt * nt_in, rows) + n)
     if name == "mix_cells":
         na, nb, m = s

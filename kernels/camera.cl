@@ -320,39 +320,6 @@ __kernel void t_filter(__global const float *X, __global float *T,
     }
 }
 
-// Adjoint of t_filter summed over t-cells (accumulate: added to X), one work-item per input
-// column (jt, slice), each band row read once for JB rows js (JB accumulators; each output's
-// sum in the order of one row at a time):
-// X[z][js][jt] (+)= scale * sum_kt sum_tap CtT[z][kt][jt][tap] * V[z][kt][js][It + tap]
-#define JB 16
-__kernel void t_filter_adjoint(__global const float *V, __global float *X,
-                               __global const float *CtT, __global const int *It, __global const int *NtT,
-                               const int nkt, const int ns, const int nt_in, const int nt_out,
-                               const int taps, const float scale, const int z0, const int accumulate)
-{
-    const int jt = get_global_id(0), z = get_global_id(1);
-    if (jt >= nt_in) return;
-    const int row0 = (z0 + z) * nkt * nt_in + jt;
-    __global float *x = X + (size_t)(z0 + z) * ns * nt_in + jt;
-    for (int js = 0; js < ns; js += JB) {
-        const int nb = min(JB, ns - js);
-        float acc[JB] = {0.0f};
-        for (int kt = 0; kt < nkt; ++kt) {
-            const int row = row0 + kt * nt_in, n = NtT[row];
-            __global const float *c = CtT + (size_t)row * taps;
-            __global const float *v = V + (((size_t)z * nkt + kt) * ns + js) * nt_out + It[row];
-            for (int t = 0; t < n; ++t) {
-                const float ct = c[t];
-                for (int b = 0; b < JB; ++b)
-                    if (b < nb) acc[b] += ct * v[(size_t)b * nt_out + t];
-            }
-        }
-        for (int b = 0; b < nb; ++b) {
-            __global float *xi = x + (size_t)(js + b) * nt_in;
-            *xi = accumulate ? *xi + scale * acc[b] : scale * acc[b];
-        }
-    }
-}
 
 // Merge angular cells with the aperture weights: the source light field of a
 // slice does not depend on angle, so the t-filtered images of all t-cells are
@@ -601,6 +568,57 @@ inline void transpose_lanes(floatv *r)
 #endif
 }
 #undef SWAP_BLOCKS
+
+// Adjoint of t_filter summed over t-cells (accumulate: added to X).  A work-item owns VEC
+// rows js and VEC columns jt of one slice; per t-cell it walks the V columns its band rows
+// reach, VEC at a time: a VEC x VEC tile of V loaded as rows and turned into columns in
+// registers, each column added to the outputs whose band row holds it with the entry as a
+// scalar (no gathers); the outputs turned back into rows at the end.  Each output's terms in
+// the order of its band row (kt, then tap):
+// X[z][js][jt] (+)= scale * sum_kt sum_tap CtT[z][kt][jt][tap] * V[z][kt][js][It + tap]
+__kernel void t_filter_adjoint(__global const float *V, __global float *X,
+                               __global const float *CtT, __global const int *It, __global const int *NtT,
+                               const int nkt, const int ns, const int nt_in, const int nt_out,
+                               const int taps, const float scale, const int z0, const int accumulate)
+{
+    const int jt0 = VEC * get_global_id(0), js0 = VEC * get_global_id(1), z = get_global_id(2);
+    if (jt0 >= nt_in || js0 >= ns) return;
+    const int rows = min(VEC, ns - js0), cols = min(VEC, nt_in - jt0);
+    floatv acc[VEC];                                    // acc[j]: column jt0 + j down the rows
+    for (int j = 0; j < VEC; ++j)
+        acc[j] = (floatv)(0.0f);
+    for (int kt = 0; kt < nkt; ++kt) {
+        const int row0 = ((z0 + z) * nkt + kt) * nt_in + jt0;
+        int lo = nt_out, hi = 0;                        // the V columns the band rows reach
+        for (int j = 0; j < cols; ++j)
+            if (NtT[row0 + j] > 0) {
+                lo = min(lo, It[row0 + j]);
+                hi = max(hi, It[row0 + j] + NtT[row0 + j]);
+            }
+        __global const float *v = V + (((size_t)z * nkt + kt) * ns + js0) * nt_out;
+        for (int c0 = lo; c0 < hi; c0 += VEC) {
+            floatv tile[VEC];
+            const int left = nt_out - c0;
+            for (int l = 0; l < VEC; ++l)
+                tile[l] = l < rows ? ld(v + (size_t)l * nt_out + c0, left, left >= VEC) : (floatv)(0.0f);
+            transpose_lanes(tile);                      // tile[i]: V column c0 + i down the rows
+            for (int j = 0; j < cols; ++j) {
+                const int row = row0 + j, n = NtT[row], i = It[row] - c0;
+                if (n == 0 || i >= VEC || i + n <= 0) continue;
+                __global const float *c = CtT + (size_t)row * taps;
+                for (int t = max(0, -i); t < min(n, VEC - i); ++t)
+                    acc[j] += c[t] * tile[i + t];
+            }
+        }
+    }
+    transpose_lanes(acc);                               // acc[l]: row js0 + l along the columns
+    __global float *x = X + ((size_t)(z0 + z) * ns + js0) * nt_in + jt0;
+    for (int l = 0; l < rows; ++l) {
+        __global float *xr = x + (size_t)l * nt_in;
+        const floatv out = (floatv)(scale) * acc[l];
+        st(xr, accumulate ? ld(xr, cols, cols == VEC) + out : out, cols, cols == VEC);
+    }
+}
 
 // For the s-cells ks = g0 .. g0 + ng - 1 (F holds those cells only):
 // Q[mu][ks][js][it] = sum_kt sum_tap Ct[mu][kt][it][tap] * M[mu][js][jt] * F[ks - g0][kt][S0+js][T0+jt],

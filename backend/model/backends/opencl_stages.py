@@ -391,8 +391,9 @@ class _DeviceSliceTransport(DeviceStage):
         ns, nt_in = self.domain_shape[:2]
         nkt, nt_out = self.tables.cells[1], self.tables.image_plane[1]
         b = self.tables.t.adjoint
-        self.dc.launch("t_filter_adjoint", (nt_in, nzc), self.work.T, xz, b.coeffs, b.start, b.count,
-                       nkt, ns, nt_in, nt_out, b.taps, self.tables.thickness, z0, int(accumulate))
+        v = self.dc.vector                              # VEC columns by VEC rows a work-item
+        self.dc.launch("t_filter_adjoint", (-(-nt_in // v), -(-ns // v), nzc), self.work.T, xz, b.coeffs, b.start,
+                       b.count, nkt, ns, nt_in, nt_out, b.taps, self.tables.thickness, z0, int(accumulate))
 
     def _from_zmajor(self, xz, out):
         tb = self.tables
