@@ -120,9 +120,10 @@ def _slice_cost(name: str, size: tuple, s: list, args: tuple) -> tuple[float, fl
     f4 = 4.0
     if name == "t_filter":
         nkt, ns, nt_in, nt_out, taps, _, z0 = s
-        rows = size[1] * nt_out
+        nzc = size[2]                                             # (column blocks, row blocks, slices)
+        rows = nzc * nkt * nt_out
         n = float(rows * ns)
-        return (f4 * (n + size[1] // nkt * ns * nt_in + rows * (taps + 2)),
+        return (f4 * (n + nzc * ns * nt_in + rows * (taps + 2)),
                 2.0 * ns * _taps(args[4], z0 * nkt * nt_out, rows) + n)
     if name == "t_filter_adjoint":
         nkt, ns, nt_in, nt_out, taps, _, z0, acc = s

@@ -296,29 +296,6 @@ __kernel void shear_table_apply(__global const float *in, __global float *out,
     out[((size_t)o * n_out + r) * n_inner + n] = acc;
 }
 
-// t-axis transport of every slice for every t-cell (forward, step 1), one work-item per
-// output column (it, slice and cell), its row of the band read once for all ns rows:
-// T[z][kt][js][it] = scale * sum_tap Ct[z][kt][it][tap] * X[z][js][Jt + tap]
-__kernel void t_filter(__global const float *X, __global float *T,
-                       __global const float *Ct, __global const int *Jt, __global const int *Nt,
-                       const int nkt, const int ns, const int nt_in, const int nt_out,
-                       const int taps, const float scale, const int z0)
-{
-    const int it = get_global_id(0), zk = get_global_id(1);
-    if (it >= nt_out) return;
-    const int z = z0 + zk / nkt;
-    const int row = (z0 * nkt + zk) * nt_out + it;
-    const int n = Nt[row];
-    __global const float *c = Ct + (size_t)row * taps;
-    __global const float *x = X + (size_t)z * ns * nt_in + Jt[row];
-    __global float *out = T + (size_t)zk * ns * nt_out + it;
-    for (int js = 0; js < ns; ++js) {
-        float acc = 0.0f;
-        for (int t = 0; t < n; ++t)
-            acc += c[t] * x[(size_t)js * nt_in + t];
-        out[(size_t)js * nt_out] = scale * acc;
-    }
-}
 
 
 // Merge angular cells with the aperture weights: the source light field of a
@@ -568,6 +545,53 @@ inline void transpose_lanes(floatv *r)
 #endif
 }
 #undef SWAP_BLOCKS
+
+// t-axis transport of every slice for every t-cell (forward, step 1).  A work-item owns VEC
+// rows js and VEC columns it of one slice, for every t-cell: the X columns its band rows reach,
+// VEC at a time, loaded as rows and turned into columns in registers, each added to the
+// outputs whose band row holds it with the entry as a scalar; the outputs turned back into
+// rows.  Each output's terms in tap order:
+// T[z][kt][js][it] = scale * sum_tap Ct[z][kt][it][tap] * X[z][js][Jt + tap]
+__kernel void t_filter(__global const float *X, __global float *T,
+                       __global const float *Ct, __global const int *Jt, __global const int *Nt,
+                       const int nkt, const int ns, const int nt_in, const int nt_out,
+                       const int taps, const float scale, const int z0)
+{
+    const int it0 = VEC * get_global_id(0), js0 = VEC * get_global_id(1), zs = get_global_id(2);
+    if (it0 >= nt_out || js0 >= ns) return;
+    const int rows = min(VEC, ns - js0), cols = min(VEC, nt_out - it0);
+    __global const float *x = X + ((size_t)(z0 + zs) * ns + js0) * nt_in;
+    for (int kt = 0; kt < nkt; ++kt) {
+        const int zk = zs * nkt + kt, row0 = (z0 * nkt + zk) * nt_out + it0;
+        floatv acc[VEC];                                // acc[j]: column it0 + j down the rows
+        for (int j = 0; j < VEC; ++j)
+            acc[j] = (floatv)(0.0f);
+        int lo = nt_in, hi = 0;                         // the X columns the band rows reach
+        for (int j = 0; j < cols; ++j)
+            if (Nt[row0 + j] > 0) {
+                lo = min(lo, Jt[row0 + j]);
+                hi = max(hi, Jt[row0 + j] + Nt[row0 + j]);
+            }
+        for (int c0 = lo; c0 < hi; c0 += VEC) {
+            floatv tile[VEC];
+            const int left = nt_in - c0;
+            for (int l = 0; l < VEC; ++l)
+                tile[l] = l < rows ? ld(x + (size_t)l * nt_in + c0, left, left >= VEC) : (floatv)(0.0f);
+            transpose_lanes(tile);                      // tile[i]: X column c0 + i down the rows
+            for (int j = 0; j < cols; ++j) {
+                const int row = row0 + j, n = Nt[row], i = Jt[row] - c0;
+                if (n == 0 || i >= VEC || i + n <= 0) continue;
+                __global const float *c = Ct + (size_t)row * taps;
+                for (int t = max(0, -i); t < min(n, VEC - i); ++t)
+                    acc[j] += c[t] * tile[i + t];
+            }
+        }
+        transpose_lanes(acc);                           // acc[l]: row js0 + l along the columns
+        __global float *out = T + ((size_t)zk * ns + js0) * nt_out + it0;
+        for (int l = 0; l < rows; ++l)
+            st(out + (size_t)l * nt_out, (floatv)(scale) * acc[l], cols, cols == VEC);
+    }
+}
 
 // Adjoint of t_filter summed over t-cells (accumulate: added to X).  A work-item owns VEC
 // rows js and VEC columns jt of one slice; per t-cell it walks the V columns its band rows

@@ -384,8 +384,9 @@ class _DeviceSliceTransport(DeviceStage):
         ns, nt_in = self.domain_shape[:2]
         nkt, nt_out = self.tables.cells[1], self.tables.image_plane[1]
         b = self.tables.t.forward
-        self.dc.launch("t_filter", (nt_out, nzc * nkt), xz, self.work.T, b.coeffs, b.start, b.count,
-                       nkt, ns, nt_in, nt_out, b.taps, self.tables.thickness, z0)
+        v = self.dc.vector                              # VEC columns by VEC rows a work-item
+        self.dc.launch("t_filter", (-(-nt_out // v), -(-ns // v), nzc), xz, self.work.T, b.coeffs, b.start,
+                       b.count, nkt, ns, nt_in, nt_out, b.taps, self.tables.thickness, z0)
 
     def _t_filter_adjoint(self, xz, z0, nzc, accumulate=False):
         ns, nt_in = self.domain_shape[:2]
