@@ -546,11 +546,40 @@ inline void transpose_lanes(floatv *r)
 }
 #undef SWAP_BLOCKS
 
+// The t-axis filters' core: acc[j] (a column of VEC rows, j < cols) += the band row row0 + j
+// (entries C, first column J, count N) applied along the rows of src (`rows` real rows of
+// `width` floats).  The columns the band rows reach are loaded VEC at a time as rows and
+// turned into columns in registers, so each entry multiplies a whole column as a scalar (no
+// gathers); each output's terms arrive in tap order.
+INLINE void band_rows_by_tiles(floatv *acc, __global const float *src, const int rows, const int width,
+                               __global const float *C, __global const int *J, __global const int *N,
+                               const int row0, const int cols, const int taps)
+{
+    int lo = width, hi = 0;                             // the columns the band rows reach
+    for (int j = 0; j < cols; ++j)
+        if (N[row0 + j] > 0) {
+            lo = min(lo, J[row0 + j]);
+            hi = max(hi, J[row0 + j] + N[row0 + j]);
+        }
+    for (int c0 = lo; c0 < hi; c0 += VEC) {
+        floatv tile[VEC];
+        const int left = width - c0;
+        for (int l = 0; l < VEC; ++l)
+            tile[l] = l < rows ? ld(src + (size_t)l * width + c0, left, left >= VEC) : (floatv)(0.0f);
+        transpose_lanes(tile);                          // tile[i]: column c0 + i down the rows
+        for (int j = 0; j < cols; ++j) {
+            const int row = row0 + j, n = N[row], i = J[row] - c0;
+            if (n == 0 || i >= VEC || i + n <= 0) continue;
+            __global const float *c = C + (size_t)row * taps;
+            for (int t = max(0, -i); t < min(n, VEC - i); ++t)
+                acc[j] += c[t] * tile[i + t];
+        }
+    }
+}
+
 // t-axis transport of every slice for every t-cell (forward, step 1).  A work-item owns VEC
-// rows js and VEC columns it of one slice, for every t-cell: the X columns its band rows reach,
-// VEC at a time, loaded as rows and turned into columns in registers, each added to the
-// outputs whose band row holds it with the entry as a scalar; the outputs turned back into
-// rows.  Each output's terms in tap order:
+// rows js and VEC columns it of one slice, for every t-cell (band_rows_by_tiles, its outputs
+// turned back into rows at the end):
 // T[z][kt][js][it] = scale * sum_tap Ct[z][kt][it][tap] * X[z][js][Jt + tap]
 __kernel void t_filter(__global const float *X, __global float *T,
                        __global const float *Ct, __global const int *Jt, __global const int *Nt,
@@ -566,26 +595,7 @@ __kernel void t_filter(__global const float *X, __global float *T,
         floatv acc[VEC];                                // acc[j]: column it0 + j down the rows
         for (int j = 0; j < VEC; ++j)
             acc[j] = (floatv)(0.0f);
-        int lo = nt_in, hi = 0;                         // the X columns the band rows reach
-        for (int j = 0; j < cols; ++j)
-            if (Nt[row0 + j] > 0) {
-                lo = min(lo, Jt[row0 + j]);
-                hi = max(hi, Jt[row0 + j] + Nt[row0 + j]);
-            }
-        for (int c0 = lo; c0 < hi; c0 += VEC) {
-            floatv tile[VEC];
-            const int left = nt_in - c0;
-            for (int l = 0; l < VEC; ++l)
-                tile[l] = l < rows ? ld(x + (size_t)l * nt_in + c0, left, left >= VEC) : (floatv)(0.0f);
-            transpose_lanes(tile);                      // tile[i]: X column c0 + i down the rows
-            for (int j = 0; j < cols; ++j) {
-                const int row = row0 + j, n = Nt[row], i = Jt[row] - c0;
-                if (n == 0 || i >= VEC || i + n <= 0) continue;
-                __global const float *c = Ct + (size_t)row * taps;
-                for (int t = max(0, -i); t < min(n, VEC - i); ++t)
-                    acc[j] += c[t] * tile[i + t];
-            }
-        }
+        band_rows_by_tiles(acc, x, rows, nt_in, Ct, Jt, Nt, row0, cols, taps);
         transpose_lanes(acc);                           // acc[l]: row js0 + l along the columns
         __global float *out = T + ((size_t)zk * ns + js0) * nt_out + it0;
         for (int l = 0; l < rows; ++l)
@@ -594,11 +604,8 @@ __kernel void t_filter(__global const float *X, __global float *T,
 }
 
 // Adjoint of t_filter summed over t-cells (accumulate: added to X).  A work-item owns VEC
-// rows js and VEC columns jt of one slice; per t-cell it walks the V columns its band rows
-// reach, VEC at a time: a VEC x VEC tile of V loaded as rows and turned into columns in
-// registers, each column added to the outputs whose band row holds it with the entry as a
-// scalar (no gathers); the outputs turned back into rows at the end.  Each output's terms in
-// the order of its band row (kt, then tap):
+// rows js and VEC columns jt of one slice (band_rows_by_tiles for each t-cell in turn, so each
+// output's terms arrive by kt, then tap; turned back into rows at the end):
 // X[z][js][jt] (+)= scale * sum_kt sum_tap CtT[z][kt][jt][tap] * V[z][kt][js][It + tap]
 __kernel void t_filter_adjoint(__global const float *V, __global float *X,
                                __global const float *CtT, __global const int *It, __global const int *NtT,
@@ -613,27 +620,8 @@ __kernel void t_filter_adjoint(__global const float *V, __global float *X,
         acc[j] = (floatv)(0.0f);
     for (int kt = 0; kt < nkt; ++kt) {
         const int row0 = ((z0 + z) * nkt + kt) * nt_in + jt0;
-        int lo = nt_out, hi = 0;                        // the V columns the band rows reach
-        for (int j = 0; j < cols; ++j)
-            if (NtT[row0 + j] > 0) {
-                lo = min(lo, It[row0 + j]);
-                hi = max(hi, It[row0 + j] + NtT[row0 + j]);
-            }
-        __global const float *v = V + (((size_t)z * nkt + kt) * ns + js0) * nt_out;
-        for (int c0 = lo; c0 < hi; c0 += VEC) {
-            floatv tile[VEC];
-            const int left = nt_out - c0;
-            for (int l = 0; l < VEC; ++l)
-                tile[l] = l < rows ? ld(v + (size_t)l * nt_out + c0, left, left >= VEC) : (floatv)(0.0f);
-            transpose_lanes(tile);                      // tile[i]: V column c0 + i down the rows
-            for (int j = 0; j < cols; ++j) {
-                const int row = row0 + j, n = NtT[row], i = It[row] - c0;
-                if (n == 0 || i >= VEC || i + n <= 0) continue;
-                __global const float *c = CtT + (size_t)row * taps;
-                for (int t = max(0, -i); t < min(n, VEC - i); ++t)
-                    acc[j] += c[t] * tile[i + t];
-            }
-        }
+        band_rows_by_tiles(acc, V + (((size_t)z * nkt + kt) * ns + js0) * nt_out, rows, nt_out, CtT, It, NtT,
+                           row0, cols, taps);
     }
     transpose_lanes(acc);                               // acc[l]: row js0 + l along the columns
     __global float *x = X + ((size_t)(z0 + z) * ns + js0) * nt_in + jt0;
