@@ -246,6 +246,77 @@ def _passes_stop(stop, sL, tL, u1, v1):
     return (sL + z * u1) ** 2 + (tL + z * v1) ** 2 <= rad * rad
 
 
+def _shape_open(occ: dict, x, y, image=None):
+    """1 where the point (x, y) of an occluder's own frame is in its opening, else 0 (its
+    image's value for an image)."""
+    shape = occ.get("shape", "rectangle")
+    if shape == "rectangle":
+        w, h = occ["size"]
+        return ((np.abs(x) <= w / 2) & (np.abs(y) <= h / 2)).astype(float)
+    if shape == "disc":
+        return (x * x + y * y <= occ["radius"] ** 2).astype(float)
+    if shape == "slit":
+        return (np.abs(x) <= occ["width"] / 2).astype(float)
+    if shape == "holes":
+        p, r = occ["pitch"], occ["radius"]
+        i, j = np.round(x / p), np.round(y / p)
+        inside = (x - i * p) ** 2 + (y - j * p) ** 2 <= r * r
+        if "size" in occ:
+            inside &= (np.abs(i * p) <= occ["size"][0] / 2) & (np.abs(j * p) <= occ["size"][1] / 2)
+        return inside.astype(float)
+    if shape == "image":
+        rows, cols = image.shape
+        w, h = occ["size"]
+        col = np.floor((x + w / 2) / w * cols).astype(np.int64)
+        row = np.floor((h / 2 - y) / h * rows).astype(np.int64)
+        ok = (col >= 0) & (col < cols) & (row >= 0) & (row < rows)
+        return np.where(ok, image[np.clip(row, 0, rows - 1), np.clip(col, 0, cols - 1)], 0.0)
+    raise ValueError(f"unknown occluder shape {shape!r}")
+
+
+def _occluder_value(occ: dict, s, t, image=None):
+    """Transmission of one ``[[camera.occluder]]`` table at camera-frame points (s, t) of its plane."""
+    cs, ct = occ.get("center", (0.0, 0.0))
+    a = math.radians(occ.get("rotation", 0.0))
+    x = math.cos(a) * (s - cs) + math.sin(a) * (t - ct)
+    y = -math.sin(a) * (s - cs) + math.cos(a) * (t - ct)
+    open_ = _shape_open(occ, x, y, image)
+    return 1.0 - open_ if occ.get("invert", False) else open_
+
+
+def coded_mask_pattern(cam: dict) -> np.ndarray:
+    """The random binary pattern of a coded-mask camera without a mask file: ``cells`` (cols,
+    rows), each open with probability ``open_fraction``, from ``numpy.random.default_rng(seed)``."""
+    m = cam["coded_mask"]
+    cols, rows = m.get("cells", (32, 32))
+    return (np.random.default_rng(m.get("seed", 0)).random((rows, cols)) < m.get("open_fraction", 0.5)).astype(float)
+
+
+def _through_occluders(cam: dict, sL, tL, u1, v1, u, v):
+    """Transmission of every occluder of a single-lens camera for rays leaving the main lens
+    at (sL, tL) with slopes (u1, v1) behind it and (u, v) in front: a plane at distance
+    ``d`` > 0 is crossed at ``(sL - d u, tL - d v)``, one at ``d`` < 0 (inside the camera)
+    at ``(sL + |d| u1, tL + |d| v1)``; a coded mask sits ``distance_to_detector`` in front
+    of the sensor, centred on the sensor's centre, as large as the sensor unless sized."""
+    out = np.ones(np.shape(sL))
+    planes = [(o, None) for o in cam.get("occluder", [])]
+    if cam.get("kind") == "coded_mask":
+        m = cam["coded_mask"]
+        cols, rows, pitch = _detector(cam)
+        occ = {"shape": "image", "size": m.get("size", (cols * pitch, rows * pitch)),
+               "center": _detector_offset(cam),
+               "distance": -(float(cam["detector"]["distance"]) - m["distance_to_detector"])}
+        planes.append((occ, coded_mask_pattern(cam)))
+    for occ, image in planes:
+        d = float(occ["distance"])
+        if d > 0:
+            s, t = sL - d * u, tL - d * v
+        else:
+            s, t = sL - d * u1, tL - d * v1
+        out *= _occluder_value(occ, s, t, image)
+    return out
+
+
 # --------------------------------------------------------------------------
 # sampling helpers
 # --------------------------------------------------------------------------
@@ -419,7 +490,7 @@ def render(scene: dict, camera_name: str, volume, samples_per_pixel: int, seed: 
             return camera_ray_radiance(scene, cam, volume, s, t, u, v)
     rng = np.random.default_rng(seed)
     kind = cam.get("kind", "single_lens")
-    if kind == "single_lens":
+    if kind in ("single_lens", "coded_mask"):
         acc, w, shape = _backward_single(cam, radiance, stop, samples_per_pixel, rng)
     elif kind == "plenoptic":
         acc, w, shape = _backward_plenoptic(cam, radiance, stop, samples_per_pixel, rng)
@@ -473,6 +544,7 @@ def _backward_single(cam, radiance, stop, spp, rng):
         hit = _passes_stop(stop, sL, tL, u1, v1)
         L = np.zeros(hit.shape)
         L[hit] = radiance(sL[hit], tL[hit], u[hit], v[hit])
+        L *= _through_occluders(cam, sL, tL, u1, v1, u, v)
         acc[sl] = L.reshape(k, n_b, n).mean(axis=-1)
     w = pitch * pitch * math.pi * R * R / (D * D)
     return acc, w, (rows, cols)

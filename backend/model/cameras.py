@@ -10,12 +10,13 @@ on an OpenCL device and ``backends/assembled/matrices.py`` as sparse matrices.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, ClassVar
 
 import numpy as np
 
 from .lightfield import AngularGrid, Grid1D, basis_volume
+from .occluders import CodedMask, Occluder, plane_transmission
 from .optics import RayMap, compose, disk_rect_areas, propagation, thin_lens
 from .rotation import Grid3
 from .transport import Transport1D, transport_parameters
@@ -26,6 +27,7 @@ class ModelSettings:
     angular_basis: str = "pillbox"
     angular_samples: tuple[int, int] = (8, 8)
     array_pitch: float | None = None  # microlens-array plane grid; None: the detector pitch
+    occluder_pitch: float | None = None  # occluder plane grid; None: a detector pixel seen on that plane
     rotation_oversample: int = 2      # camera-frame voxels per world voxel edge (rotated cameras)
 
 
@@ -155,8 +157,11 @@ class Camera:
         ``opencl_stages.DeviceStages`` or ``assembled.matrices.STAGES``)."""
         raise NotImplementedError
 
-    def _slice_plan(self, grid: Grid3, lens_position: np.ndarray, target: tuple[Grid1D, Grid1D]) -> CameraPlan:
-        """Transports of every volume slice to the image plane, sampled on ``target``."""
+    def _slice_plan(self, grid: Grid3, lens_position: np.ndarray, target: tuple[Grid1D, Grid1D],
+                    maps=None) -> CameraPlan:
+        """Transports of every volume slice to the image plane, sampled on ``target``
+        (``maps(d)``: the ray maps of a slice ``d`` in front of the lens to another plane)."""
+        maps = maps or (lambda d: _axis_maps(self, d, self.image_plane_distance))
         gs, gt, gz = grid
         vol_s = gs.shifted(-lens_position[0])
         vol_t = gt.shifted(-lens_position[1])
@@ -172,7 +177,7 @@ class Camera:
         target_s, target_t = target
         slices = []
         for k, d in enumerate(distances):
-            to_target, to_angular = _axis_maps(self, float(d), self.image_plane_distance)
+            to_target, to_angular = maps(float(d))
             s = Transport1D.between(vol_s, target_s, to_target, to_angular, ang.s_grid.centers, ws, basis)
             t = Transport1D.between(vol_t, target_t, to_target, to_angular, ang.t_grid.centers, wt, basis)
             slices.append(SlicePlan(k, s, t))
@@ -184,9 +189,18 @@ class SingleLensCamera(Camera):
     """A main lens imaging onto the detector ``detector_distance`` behind it (eq. 14).
 
     Stages: slice transport to the detector (angular cells summed with the aperture
-    weights), then the image layout."""
+    weights), then the image layout.  With occluders (``occluders.Occluder``): slice
+    transport to the occluders' plane (one light field per angular cell), the plane's
+    transmission and transport to the detector, then the image layout
+    (``_occluded_plan``)."""
     kind: ClassVar[str] = "single_lens"
     detector_distance: float
+    occluders: tuple[Occluder, ...] = ()
+
+    @property
+    def plane_occluders(self) -> tuple[Occluder, ...]:
+        """Every occluder in this camera's light path."""
+        return tuple(self.occluders)
 
     @property
     def lens_to_detector(self) -> float:
@@ -201,10 +215,28 @@ class SingleLensCamera(Camera):
         return (self.pixels[0] * self.pitch / 2, self.pixels[1] * self.pitch / 2)
 
     def build_plan(self, grid: Grid3, lens_position: np.ndarray) -> CameraPlan:
+        if self.plane_occluders:
+            return _occluded_plan(self, grid, lens_position)
         return self._slice_plan(grid, lens_position, self.detector_grids)
 
     def stages(self, plan: CameraPlan, factory) -> list:
+        if plan.lenslets:               # the occluders' plane in tiles: the lenslet stage's structure
+            return [factory.image_layout(plan)] + factory.through_lenslets(plan)
         return [factory.image_layout(plan), factory.slices_to_image(plan)]
+
+
+@dataclass(frozen=True, kw_only=True)
+class CodedMaskCamera(SingleLensCamera):
+    """A single-lens camera with a coded mask a short distance in front of its sensor
+    (``occluders.CodedMask``); the mask moves with the sensor (``detector_offset``)."""
+    kind: ClassVar[str] = "coded_mask"
+    coded_mask: CodedMask
+
+    @property
+    def plane_occluders(self) -> tuple[Occluder, ...]:
+        sensor = (self.pixels[0] * self.pitch, self.pixels[1] * self.pitch)
+        mask = self.coded_mask.occluder(self.detector_distance, sensor)
+        return tuple(self.occluders) + (replace(mask, center=tuple(map(float, self.detector_offset))),)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -302,7 +334,7 @@ class StageFactory:
         return [self.lenslets(plan), self.slices_to_light_field(plan)]
 
 
-CAMERA_KINDS: dict[str, type[Camera]] = {c.kind: c for c in (SingleLensCamera, PlenopticCamera)}
+CAMERA_KINDS: dict[str, type[Camera]] = {c.kind: c for c in (SingleLensCamera, PlenopticCamera, CodedMaskCamera)}
 
 
 # --------------------------------------------------------------------------
@@ -517,3 +549,150 @@ def _lenslet_masks(arr_s: Grid1D, arr_t: Grid1D, src, cs, ct, r) -> np.ndarray:
     out[m, a, b] = area / (4 * hs * ht)
     inside = (i < a1[:, None])[:, :, None] & (j < b1[:, None])[:, None, :]
     return np.where(inside, out, 0.0)
+
+
+# --------------------------------------------------------------------------
+# Occluders (paper §II-D): the plane's light field in tiles, each tile a "lenslet" whose
+# optics are the rest of the camera, so every back-end's lenslet stage applies it
+
+#: light-field pixels per axis of one tile of an occluder's plane
+OCCLUDER_TILE = 16
+
+
+def occluder_plane_problem(camera: SingleLensCamera) -> str | None:
+    """What makes ``camera``'s occluders unusable (None: nothing): planes at different
+    distances, at the main lens, or behind the detector."""
+    occ = camera.plane_occluders
+    if not occ:
+        return None
+    planes = sorted({float(o.distance) for o in occ})
+    if len(planes) > 1:
+        return (f"occluders at {planes} mm: the occluders of one camera share one plane (give them the same "
+                "distance)")
+    plane, D = planes[0], camera.detector_distance
+    if isinstance(camera, CodedMaskCamera) and camera.coded_mask.distance_to_detector >= D:
+        return (f"coded_mask.distance_to_detector = {camera.coded_mask.distance_to_detector:g}: expected less than "
+                f"detector.distance = {D:g} (the mask sits between the lens and the sensor)")
+    if plane == 0:
+        return ("an occluder at the main lens (distance 0): the aperture there is lens.radius; give a distance "
+                "> 0 (in front of the lens) or < 0 (inside the camera)")
+    if plane <= -D:
+        return (f"an occluder {-plane:g} mm behind the main lens is at or behind the detector ({D:g} mm behind "
+                f"it); give a distance between {-D:g} and 0 for one inside the camera")
+    return None
+
+
+def _occluder_maps(camera: SingleLensCamera, plane: float):
+    """(to_detector, to_angular) ray maps of the occluder plane at signed distance ``plane``,
+    and ``slice_maps(d)``: the ray maps of a slice ``d`` in front of the lens to that plane."""
+    D, f = camera.detector_distance, camera.focal_length
+    if plane > 0:
+        def slice_maps(d):
+            return propagation(d - plane), propagation(d)
+        return compose(propagation(plane), thin_lens(f), propagation(D)), propagation(plane), slice_maps
+    v = -plane
+
+    def slice_maps(d):
+        return _axis_maps(camera, d, v)
+    return propagation(D - v), propagation(-v), slice_maps
+
+
+def _whole_tiles(n: float) -> int:
+    return -(-int(np.ceil(n)) // OCCLUDER_TILE) * OCCLUDER_TILE
+
+
+def occluder_plane_axes(camera: SingleLensCamera):
+    """Per axis (s, t): the interval of the occluders' plane whose light reaches the detector
+    through some angular cell, the plane's grid pitch, and the transport parameters
+    (``transport_parameters``) from the plane to the detector."""
+    to_det, to_ang, _ = _occluder_maps(camera, float(camera.plane_occluders[0].distance))
+    ang, basis = camera.angular_grid, camera.model.angular_basis
+    out = []
+    for det, cells, width in zip(camera.detector_grids, (ang.s_grid, ang.t_grid), ang.cell_widths):
+        params = transport_parameters(to_det, to_ang, cells.centers, width, basis, det.pitch)
+        alpha, offsets, w = float(params[0]), params[1], float(params[2])
+        ends = np.array([det.lo - offsets.max() - w / 2, det.hi - offsets.min() + w / 2]) / alpha
+        # a plane pixel seen on the detector: half a detector pixel, or a quarter of a cell's
+        # own blur there where that is wider (a plane far from focus: finer only adds pixels)
+        pitch = camera.model.occluder_pitch or max(det.pitch / 2, w / 4) / abs(alpha)
+        out.append(((float(ends.min()), float(ends.max())), pitch, params))
+    return out
+
+
+def occluder_plane_shape(camera: SingleLensCamera) -> tuple[int, int]:
+    """An upper bound of the (n_s, n_t) grid of the occluders' plane (whole tiles), from the
+    camera alone (the volume's light may reach less of the plane)."""
+    n_s, n_t = (_whole_tiles((hi - lo) / pitch + 4) for (lo, hi), pitch, _ in occluder_plane_axes(camera))
+    return n_s, n_t
+
+
+def _occluded_plan(camera: SingleLensCamera, grid: Grid3, lens_position: np.ndarray) -> CameraPlan:
+    """The plan of a single-lens camera with occluders: every slice transported to the
+    occluders' plane (``plan.slices``, ``plan.array_grids``), and that plane cut in
+    ``OCCLUDER_TILE``² tiles (``plan.lenslets``), each masked by the occluders'
+    transmission and transported to the detector through the rest of the camera.  Tiles
+    that pass no light are left out."""
+    problem = occluder_plane_problem(camera)
+    if problem:
+        raise GeometryError(f"camera {camera.name!r}: {problem}")
+    occ = camera.plane_occluders
+    plane = float(occ[0].distance)
+    _, to_ang, slice_maps = _occluder_maps(camera, plane)
+    gz = grid[2]
+    nearest = float(np.min(lens_position[2] - gz.centers)) - gz.pitch / 2
+    if plane > 0 and nearest <= plane:
+        raise GeometryError(f"camera {camera.name!r}: an occluder {plane:g} mm in front of the lens is inside the "
+                            f"volume (which reaches {nearest:.4g} mm from the lens); place it between the volume "
+                            "and the lens")
+    ang, basis = camera.angular_grid, camera.model.angular_basis
+    vol = (grid[0].shifted(-lens_position[0]), grid[1].shifted(-lens_position[1]))
+    distances = lens_position[2] - gz.centers
+    plane_grids, to_detector = [], []
+    for axis, ((lo, hi), pitch, params) in enumerate(occluder_plane_axes(camera)):
+        cells, width = (ang.s_grid, ang.t_grid)[axis], ang.cell_widths[axis]
+        # the part of it that some slice's light reaches
+        lit_lo, lit_hi = np.inf, -np.inf
+        for d in distances:
+            a, o, sw, _, _ = transport_parameters(*slice_maps(float(d)), cells.centers, width, basis, 1.0)
+            span = float(a) * np.array([vol[axis].lo, vol[axis].hi])
+            lit_lo = min(lit_lo, span.min() + o.min() - sw / 2)
+            lit_hi = max(lit_hi, span.max() + o.max() + sw / 2)
+        lo, hi = max(lo, lit_lo), min(hi, lit_hi)
+        if not lo < hi:
+            raise GeometryError(f"camera {camera.name!r}: no light from the volume reaches the detector through "
+                                "the occluders' plane")
+        plane_grids.append(Grid1D(_whole_tiles((hi - lo) / pitch + 4), pitch, 0.5 * (lo + hi)))
+        to_detector.append(params)
+    det = camera.detector_grids
+    gs, gt = plane_grids
+    plan = camera._slice_plan(grid, lens_position, (gs, gt), slice_maps)
+    ws, wt = ang.cell_widths
+    plan.array_grids = (gs, gt)
+    plan.array_norm = 1.0 / (basis_volume(gs.pitch, ws, to_ang.B) * basis_volume(gt.pitch, wt, to_ang.B))
+    mask = plane_transmission(occ, gs, gt)
+    (as_, os_, ws_, hs_, ss_), (at_, ot_, wt_, ht_, st_) = to_detector
+    tiles = []
+    for a0 in range(0, gs.n, OCCLUDER_TILE):
+        for b0 in range(0, gt.n, OCCLUDER_TILE):
+            src_s, src_t = slice(a0, a0 + OCCLUDER_TILE), slice(b0, b0 + OCCLUDER_TILE)
+            tile_mask = mask[src_s, src_t]
+            if not np.any(tile_mask > 0):
+                continue
+            sub_s, sub_t = _sub_grid(gs, src_s), _sub_grid(gt, src_t)
+            s = Transport1D(sub_s, det[0], float(as_), os_, float(ws_), float(hs_), float(ss_))
+            t = Transport1D(sub_t, det[1], float(at_), ot_, float(wt_), float(ht_), float(st_))
+            (s0, s1), (t0, t1) = s.target_range(), t.target_range()
+            d_s, d_t = _index_ranges(det[0], s0, s1), _index_ranges(det[1], t0, t1)
+            dst_s, dst_t = slice(int(d_s[0]), int(d_s[1])), slice(int(d_t[0]), int(d_t[1]))
+            if dst_s.stop <= dst_s.start or dst_t.stop <= dst_t.start:
+                continue
+            s = Transport1D(sub_s, _sub_grid(det[0], dst_s), s.alpha, s.offsets, s.width, s.height, s.scale)
+            t = Transport1D(sub_t, _sub_grid(det[1], dst_t), t.alpha, t.offsets, t.width, t.height, t.scale)
+            # no lenslet: the tile's "focal length" is the main lens's in front of it, none behind it
+            focal = camera.focal_length if plane > 0 else float("inf")
+            tiles.append(LensletPlan((sub_s.center, sub_t.center), focal, src_s, src_t, dst_s, dst_t,
+                                     tile_mask, s, t))
+    if not tiles:
+        raise GeometryError(f"camera {camera.name!r}: its occluders block every ray that reaches the detector")
+    plan.lenslets = tiles
+    return plan

@@ -21,7 +21,15 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .cameras import Camera, PlenopticCamera, _axis_maps
+from .cameras import (
+    OCCLUDER_TILE,
+    Camera,
+    PlenopticCamera,
+    SingleLensCamera,
+    _axis_maps,
+    occluder_plane_axes,
+    occluder_plane_shape,
+)
 from .errors import SceneError
 from .lightfield import Grid1D
 from .rotation import look_at_rotation, shear_factors, split_quarter_turns
@@ -145,6 +153,10 @@ def image_plane_grids(camera):
         nas, nat, lenslets = _array_plane(camera)
         ap = camera.model.array_pitch or camera.pitch
         return nas, nat, lenslets, (Grid1D(nas, ap), Grid1D(nat, ap))
+    if _occluded(camera):               # the occluders' plane, in tiles (cameras._occluded_plan)
+        nos, not_ = occluder_plane_shape(camera)
+        (_, ps, _), (_, pt, _) = occluder_plane_axes(camera)
+        return nos, not_, (nos // OCCLUDER_TILE) * (not_ // OCCLUDER_TILE), (Grid1D(nos, ps), Grid1D(not_, pt))
     Ns, Nt = (int(n) for n in camera.pixels)
     return Ns, Nt, 0, camera.detector_grids
 
@@ -173,7 +185,9 @@ def estimate_model(camera: Camera, grid: VolumeGrid, backend: str = "opencl") ->
     nas, nat, lenslets = _slice_parts(est, camera, grid, frame, backend)
     detector = _detector_pixels(camera)
     if isinstance(camera, PlenopticCamera):
-        _lenslet_parts(est, camera, nas, nat, lenslets, backend)
+        _lenslet_parts(est, camera, nas, nat, lenslets, *_microlens_patches(camera), backend)
+    elif _occluded(camera):             # each tile's light can reach the whole detector
+        _lenslet_parts(est, camera, nas, nat, lenslets, OCCLUDER_TILE, max(camera.pixels), backend)
     else:
         est.device_parts["image plane"] = F32 * detector
     est.device_parts["detector and image"] = 2 * F32 * detector
@@ -225,7 +239,7 @@ def _slice_parts(est: ModelEstimate, camera: Camera, grid: VolumeGrid, frame, ba
     dev["slice tables"] = nz * (F32 + I32) * (entries_s + entries_t)     # computed on the device
     per_slice = float(max(nks, nkt)) * ns * nat
     z_chunk = max(1.0, min(float(nz), WORK_BUFFER_FLOATS // max(per_slice, 1.0)))
-    mixed = not isinstance(camera, PlenopticCamera)
+    mixed = not (isinstance(camera, PlenopticCamera) or _occluded(camera))
     dev["slice work buffers"] = F32 * z_chunk * per_slice * (2 if mixed else 1) + 2 * F32 * n_cam
     est.largest_buffer = max(est.largest_buffer, F32 * z_chunk * per_slice)
     if backend == "numpy":                           # dense per-slice matrices, float64
@@ -235,9 +249,25 @@ def _slice_parts(est: ModelEstimate, camera: Camera, grid: VolumeGrid, frame, ba
     return nas, nat, lenslets
 
 
-def _lenslet_parts(est: ModelEstimate, camera: PlenopticCamera, nas: int, nat: int, lenslets: int,
-                   backend: str) -> None:
-    """The plenoptic stages: the per-cell array-plane light field and the lenslets."""
+def _occluded(camera: Camera) -> bool:
+    return isinstance(camera, SingleLensCamera) and bool(camera.plane_occluders)
+
+
+def _microlens_patches(camera: PlenopticCamera) -> tuple[int, int]:
+    """(array-plane patch, detector patch) of one lenslet, pixels per axis."""
+    mla = camera.microlens_array
+    ap = camera.model.array_pitch or camera.pitch
+    patch = _count(2 * mla.radius / ap + 2)
+    micro = 2 * camera.lens_radius * mla.distance_to_detector / mla.distance_from_lens
+    spread = mla.lattice_pitch * (mla.distance_from_lens + mla.distance_to_detector) / mla.distance_from_lens
+    return patch, _count(max(spread, micro) / camera.pitch + 3)
+
+
+def _lenslet_parts(est: ModelEstimate, camera: Camera, nas: int, nat: int, lenslets: int, patch: int,
+                   det_patch: int, backend: str) -> None:
+    """The stages after a light field (a plenoptic camera's array plane, the occluders' plane):
+    the per-cell light field and the lenslets (or occluder tiles) of ``patch`` pixels that
+    reach ``det_patch`` detector pixels per axis."""
     dev, host = est.device_parts, est.host_parts
     nks, nkt = (int(k) for k in camera.model.angular_samples)
     cells = float(nks) * nkt
@@ -247,12 +277,6 @@ def _lenslet_parts(est: ModelEstimate, camera: PlenopticCamera, nas: int, nat: i
         light_field = F32 * nkt * nas * nat * max(1, LIGHT_FIELD_FLOATS // (nkt * nas * nat))
     dev["array-plane light field"] = light_field
     est.largest_buffer = max(est.largest_buffer, light_field)
-    mla = camera.microlens_array
-    ap = camera.model.array_pitch or camera.pitch
-    patch = _count(2 * mla.radius / ap + 2)
-    micro = 2 * camera.lens_radius * mla.distance_to_detector / mla.distance_from_lens
-    spread = mla.lattice_pitch * (mla.distance_from_lens + mla.distance_to_detector) / mla.distance_from_lens
-    det_patch = _count(max(spread, micro) / camera.pitch + 3)
     taps = min(patch, SHEAR_TAPS)
     padded = -(-patch // VECTOR) * VECTOR          # patches padded to whole vectors (the kernels' lanes)
     q = F32 * lenslets * nks * max(patch * -(-det_patch // VECTOR) * VECTOR, det_patch * padded)

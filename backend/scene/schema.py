@@ -35,11 +35,13 @@ from ..model.cameras import (
     Camera,
     MicrolensArray,
     ModelSettings,
+    CodedMaskCamera,
     PlenopticCamera,
     SingleLensCamera,
 )
 from ..model.errors import SceneError  # the model's checks raise it too
 from ..model.lightfield import ANGULAR_BASES
+from ..model.occluders import OCCLUDER_SHAPES, SHAPE_FIELDS, CodedMask, Occluder
 from ..model.rotation import look_at_rotation
 from ..model.volume import PHANTOMS, VolumeGrid
 from .key_types import (
@@ -65,8 +67,8 @@ from .key_types import (
     support_check,
 )
 
-SL, PL = SingleLensCamera, PlenopticCamera
-_MS, _MLA = ModelSettings, MicrolensArray
+SL, PL, CM = SingleLensCamera, PlenopticCamera, CodedMaskCamera
+_MS, _MLA, _OC, _CM = ModelSettings, MicrolensArray, Occluder, CodedMask
 _F = Field
 
 FIELDS: tuple[Field, ...] = (
@@ -128,6 +130,43 @@ FIELDS: tuple[Field, ...] = (
     _F("camera", "microlens_array", "offset", VECTOR, "Centre of lenslet (0, 0) in the detector frame (s, t), "
        "from the detector's centre", unit=MM, size=2, default=_MLA.offset, label="Array offset", digits=5,
        omit_default=True),
+    # -- [[camera.occluder]] (backend/model/occluders.py): kept as they are by the Blender add-on
+    _F("camera", "occluder", "distance", NUMBER, "Distance of the occluder's plane from the main lens along the "
+       "optical axis: positive in front of the lens (scene side), negative inside the camera", unit=MM,
+       in_blender=False),
+    _F("camera", "occluder", "shape", CHOICE, "The opening: rectangle (size), disc (radius), slit (width, "
+       "unbounded along t), holes (radius, pitch; within size if given) or image (file, size)",
+       default=_OC.shape, choices=OCCLUDER_SHAPES, in_blender=False),
+    _F("camera", "occluder", "size", VECTOR, "Width (along s) and height (along t) of a rectangle, of an image, "
+       "or of the holed area", unit=MM, size=2, positive=True, default=None, in_blender=False),
+    _F("camera", "occluder", "radius", NUMBER, "Radius of a disc or of each hole", unit=MM, positive=True,
+       default=None, in_blender=False),
+    _F("camera", "occluder", "width", NUMBER, "Width of a slit", unit=MM, positive=True, default=None,
+       in_blender=False),
+    _F("camera", "occluder", "pitch", NUMBER, "Spacing of the holes (a square lattice)", unit=MM, positive=True,
+       default=None, in_blender=False),
+    _F("camera", "occluder", "file", PATH, "Transmission image (grey, 0..1; integer files: 0..their largest "
+       "code), row 0 at the top, as seen from behind the camera", default=None, in_blender=False),
+    _F("camera", "occluder", "center", VECTOR, "Centre of the shape on its plane (s right, t up, from the "
+       "optical axis)", unit=MM, size=2, default=_OC.center, in_blender=False),
+    _F("camera", "occluder", "rotation", NUMBER, "In-plane turn of the shape, counter-clockwise from +s toward "
+       "+t", unit=DEG, default=_OC.rotation, in_blender=False),
+    _F("camera", "occluder", "invert", BOOLEAN, "The shape blocks and the rest passes (a bluff body, a rod)",
+       default=_OC.invert, in_blender=False),
+    # -- [camera.coded_mask] ---------------------------------------------------------------------
+    _F("camera", "coded_mask", "distance_to_detector", NUMBER, "Mask to detector", unit=MM, positive=True,
+       preset={CM: 1.0}),
+    _F("camera", "coded_mask", "size", VECTOR, "Width and height of the mask", unit=MM, size=2, positive=True,
+       default=_CM.size, none_means="the sensor's size"),
+    _F("camera", "coded_mask", "file", PATH, "Mask image (grey, 0..1; integer files: 0..their largest code), "
+       "row 0 at the top, as seen from behind the camera; without one, a random binary pattern",
+       default=_CM.file, label="Mask image"),
+    _F("camera", "coded_mask", "cells", VECTOR, "Cells (cols, rows) of the random pattern", size=2,
+       integers=True, positive=True, default=_CM.cells),
+    _F("camera", "coded_mask", "seed", INTEGER, "Seed of the random pattern (numpy.random.default_rng)",
+       default=_CM.seed, minimum=0),
+    _F("camera", "coded_mask", "open_fraction", NUMBER, "Chance of each cell of the random pattern to be open",
+       positive=True, default=_CM.open_fraction),
     _F("camera", "model", "angular_basis", CHOICE, "Angular discretization of the light field (paper §II)",
        default=_MS.angular_basis, choices=ANGULAR_BASES),
     _F("camera", "model", "angular_samples", VECTOR, "Angular samples across the main lens aperture (s, t)",
@@ -135,6 +174,10 @@ FIELDS: tuple[Field, ...] = (
     _F("camera", "model", "array_pitch", NUMBER, "Grid pitch on the microlens-array plane", unit=MM,
        positive=True, default=_MS.array_pitch, none_means="the detector pitch", label="Array-plane pitch",
        digits=5),
+    _F("camera", "model", "occluder_pitch", NUMBER, "Grid pitch on the plane of the camera's occluders", unit=MM,
+       positive=True, default=_MS.occluder_pitch, none_means="one detector pixel seen on that plane, or a quarter "
+       "of an angular cell's blur there where that is wider", label="Occluder-plane pitch", digits=5,
+       omit_default=True),
     _F("camera", "model", "rotation_oversample", INTEGER, "Camera-frame voxels per world voxel edge "
        "(rotated cameras)", default=_MS.rotation_oversample, minimum=1, label="Rotation oversampling",
        soft_max=8),
@@ -319,6 +362,9 @@ TABLES: tuple[Table, ...] = (
     Table("camera", "detector", geometry=True),
     Table("camera", "microlens_array", build=MicrolensArray, attr="microlens_array", prefix="mla_",
           label="Microlens array", geometry=True),
+    Table("camera", "coded_mask", build=CodedMask, attr="coded_mask", prefix="mask_", label="Coded mask",
+          geometry=True),
+    Table("camera", "occluder", required=False, build=Occluder, attr="occluders", array=True),
     Table("camera", "model", required=False, build=ModelSettings, attr="model"),
     Table("camera", "measurement", required=False, build=Measurement, prefix="measurement_",
           label="Measurement"),
@@ -336,7 +382,11 @@ MICROLENS_ARRAY = table("camera", "microlens_array")     # the cameras that have
 
 
 def sub_tables(section: str) -> list[Table]:
-    return [t for t in TABLES if t.section == section and t.key is not None]
+    """The sub-tables of ``section`` that hold one table each (``[camera.lens]``)."""
+    return [t for t in TABLES if t.section == section and t.key is not None and not t.array]
+
+
+OCCLUDER = table("camera", "occluder")      # [[camera.occluder]]: a list of tables in a camera
 
 
 def prop_name(f: Field) -> str:
@@ -369,8 +419,8 @@ def applies(item: Field | Table, kind: type[Camera]) -> bool:
 
 
 def camera_fields(kind: type[Camera]) -> list[Field]:
-    """The fields of a camera of class ``kind``, in file order."""
-    return [f for f in fields("camera") if applies(f, kind)]
+    """The fields of a camera of class ``kind`` in its own and its single sub-tables, in file order."""
+    return [f for f in fields("camera") if f.table != OCCLUDER.key and applies(f, kind)]
 
 
 def image_plane_field(kind: type[Camera]) -> Field:
@@ -454,6 +504,8 @@ class _Section:
 
     def vector(self, key, n, default=_MISSING, *, kind=float, positive=False):
         v = self._get(key, default)
+        if v is None and default is None:           # an optional vector left out
+            return None
         what = f"a list of {n} {'positive ' if positive else ''}{'integers' if kind is int else 'numbers'}"
         if not isinstance(v, (list, tuple)) or len(v) != n:
             self._fail(key, v, what)
@@ -555,6 +607,18 @@ def _check_dark(sec: _Section, v: dict):
         sec._fail("dark_level", v["dark_level"], "no dark_level beside dark (a dark frame or a constant, not both)")
 
 
+def _check_occluder(sec: _Section, v: dict):
+    need = [k for k in SHAPE_FIELDS[v["shape"]] if v[k] is None] + (
+        ["file"] if v["shape"] == "image" and v["file"] is None else [])
+    if need:
+        raise SceneError(f"{sec.path}: a {v['shape']} occluder needs {' and '.join(need)}")
+
+
+def _check_fraction(sec: _Section, v: dict):
+    if v["open_fraction"] > 1:
+        sec._fail("open_fraction", v["open_fraction"], "a chance between 0 and 1")
+
+
 def _check_window(sec: _Section, v: dict):
     n, up = np.asarray(v["normal"], float), np.asarray(v["up"], float)
     if not np.linalg.norm(n) > 1e-12:
@@ -568,6 +632,8 @@ CHECKS: dict[tuple[str, str | None], Callable[[_Section, dict], None]] = {
     ("window", None): _check_window,
     ("camera", "microlens_array"): _check_lenslet_pitch,
     ("camera", "measurement"): _check_dark,
+    ("camera", "occluder"): _check_occluder,
+    ("camera", "coded_mask"): _check_fraction,
 }
 
 
@@ -638,8 +704,28 @@ def parse_camera(data, index: int) -> tuple[Camera, Measurement]:
             values[t.attr] = t.build(**sub_values)
         else:
             values.update(sub_values)
+    if OCCLUDER.key in data or applies(OCCLUDER, kind):
+        values.update(_read_occluders(sec, data.get(OCCLUDER.key), kind))
     sec.done()
     return kind(**values), measurement
+
+
+def _read_occluders(sec: _Section, raw, kind: type[Camera]) -> dict:
+    """``{"occluders": (Occluder, ...)}`` of a camera's [[camera.occluder]] tables (none: {})."""
+    key = OCCLUDER.key
+    sec.seen.add(key)
+    if raw is None:
+        return {}
+    if not applies(OCCLUDER, kind):
+        sec._fail(key, raw, f"no {key} for a {kind.kind} camera (use kind = {_kinds_with(OCCLUDER)})")
+    if not isinstance(raw, list):
+        sec._fail(key, raw, f"[[{sec.path.split('[')[0]}.{key}]] tables")
+    out = []
+    for i, item in enumerate(raw):
+        sub = _Section(item, f"{sec.path}.{key}[{i}]")
+        out.append(Occluder(**_read_table(sub, "camera", key)))
+        sub.done()
+    return {OCCLUDER.attr: tuple(out)}
 
 
 def parse_scene(data) -> tuple:
@@ -727,6 +813,8 @@ def camera_dict(cam: Camera, measurement: Measurement | None = None) -> dict:
             sub = _write(getattr(cam, t.attr) if t.attr else cam, "camera", t.key, kind)
         if sub or t.required:
             d[t.key] = sub
+    if getattr(cam, OCCLUDER.attr, ()):
+        d[OCCLUDER.key] = [_write(o, "camera", OCCLUDER.key) for o in getattr(cam, OCCLUDER.attr)]
     return d
 
 
