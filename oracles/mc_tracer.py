@@ -297,13 +297,13 @@ def _through_occluders(cam: dict, sL, tL, u1, v1, u, v):
     at (sL, tL) with slopes (u1, v1) behind it and (u, v) in front: a plane at distance
     ``d`` > 0 is crossed at ``(sL - d u, tL - d v)``, one at ``d`` < 0 (inside the camera)
     at ``(sL + |d| u1, tL + |d| v1)``; a coded mask sits ``distance_to_detector`` in front
-    of the sensor, centred on the sensor's centre, as large as the sensor unless sized."""
+    of the sensor, centred on the sensor's centre, as large as the sensor."""
     out = np.ones(np.shape(sL))
     planes = [(o, None) for o in cam.get("occluder", [])]
     if cam.get("kind") == "coded_mask":
         m = cam["coded_mask"]
         cols, rows, pitch = _detector(cam)
-        occ = {"shape": "image", "size": m.get("size", (cols * pitch, rows * pitch)),
+        occ = {"shape": "image", "size": (cols * pitch, rows * pitch),
                "center": _detector_offset(cam),
                "distance": -(float(cam["detector"]["distance"]) - m["distance_to_detector"])}
         planes.append((occ, coded_mask_pattern(cam)))

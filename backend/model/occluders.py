@@ -125,11 +125,10 @@ def plane_transmission(occluders, grid_s: Grid1D, grid_t: Grid1D) -> np.ndarray:
 @dataclass(frozen=True)
 class CodedMask:
     """The mask of a coded-mask camera: a transmission pattern ``distance_to_detector`` mm in
-    front of the sensor, spanning ``size`` (default: the sensor's size).  The pattern is the
-    image ``file`` or, without one, a random binary pattern of ``cells`` (cols, rows), each
-    open with probability ``open_fraction`` (``numpy.random.default_rng(seed)``)."""
+    front of the sensor, as large as the sensor.  The pattern is the image ``file`` or, without
+    one, a random binary pattern of ``cells`` (cols, rows), each open with probability
+    ``open_fraction`` (``numpy.random.default_rng(seed)``)."""
     distance_to_detector: float
-    size: tuple[float, float] | None = None
     file: str | None = None
     cells: tuple[int, int] = (32, 32)
     seed: int = 0
@@ -149,6 +148,5 @@ class CodedMask:
     def occluder(self, detector_distance: float, sensor_size: tuple[float, float]) -> Occluder:
         """The mask as an occluder inside a camera whose sensor is ``detector_distance`` behind
         the lens."""
-        size = self.size if self.size is not None else sensor_size
         return Occluder(distance=-(detector_distance - self.distance_to_detector), shape="image",
-                        size=(float(size[0]), float(size[1])), file=self.file, image=self.pattern())
+                        size=(float(sensor_size[0]), float(sensor_size[1])), file=self.file, image=self.pattern())

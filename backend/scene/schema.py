@@ -156,8 +156,6 @@ FIELDS: tuple[Field, ...] = (
     # -- [camera.coded_mask] ---------------------------------------------------------------------
     _F("camera", "coded_mask", "distance_to_detector", NUMBER, "Mask to detector", unit=MM, positive=True,
        preset={CM: 1.0}),
-    _F("camera", "coded_mask", "size", VECTOR, "Width and height of the mask", unit=MM, size=2, positive=True,
-       default=_CM.size, none_means="the sensor's size"),
     _F("camera", "coded_mask", "file", PATH, "Mask image (grey, 0..1; integer files: 0..their largest code), "
        "row 0 at the top, as seen from behind the camera; without one, a random binary pattern",
        default=_CM.file, label="Mask image"),
