@@ -237,7 +237,8 @@ def pose(ob, scene):
 
 # Scene-file keys the add-on reads and writes itself (the schema's); anything else in an
 # imported file (a newer schema) is kept as JSON and written back unchanged on export.
-KNOWN_CAMERA = schema.known_keys("camera")
+#: a camera's [[camera.occluder]] tables have no Blender objects yet: kept as they came, like windows
+KNOWN_CAMERA = {k: v for k, v in schema.known_keys("camera").items() if k != schema.OCCLUDER.key}
 #: what the panel shows of a scene file; the tables no Blender property holds (the chamber's
 #: [[window]]s) stay in the scene's ``extra`` and go back to the file as they came
 KNOWN_SCENE = {k: v for k, v in schema.known_keys(None).items()

@@ -15,6 +15,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from .errors import SceneError
 from .lightfield import AngularGrid, Grid1D, basis_volume
 from .occluders import CodedMask, Occluder, plane_transmission
 from .optics import RayMap, compose, disk_rect_areas, propagation, thin_lens
@@ -669,7 +670,10 @@ def _occluded_plan(camera: SingleLensCamera, grid: Grid3, lens_position: np.ndar
     ws, wt = ang.cell_widths
     plan.array_grids = (gs, gt)
     plan.array_norm = 1.0 / (basis_volume(gs.pitch, ws, to_ang.B) * basis_volume(gt.pitch, wt, to_ang.B))
-    mask = plane_transmission(occ, gs, gt)
+    try:
+        mask = plane_transmission(occ, gs, gt)
+    except SceneError as e:                   # a mask image that cannot be used
+        raise SceneError(f"camera {camera.name!r}: {e}") from None
     (as_, os_, ws_, hs_, ss_), (at_, ot_, wt_, ht_, st_) = to_detector
     tiles = []
     for a0 in range(0, gs.n, OCCLUDER_TILE):

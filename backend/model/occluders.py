@@ -49,9 +49,10 @@ class Occluder:
     center: tuple[float, float] = (0.0, 0.0)
     rotation: float = 0.0
     invert: bool = False
-    #: the transmission image (rows, cols) in 0..1 (``shape = "image"``), read from ``file``
-    #: by the scene reader; not a scene key
+    #: the transmission (rows, cols) in 0..1 of an image occluder made in code; else ``file``
+    #: is read (relative to ``folder``, the scene file's) when the model is built
     image: np.ndarray | None = field(default=None, compare=False, repr=False)
+    folder: str | None = field(default=None, compare=False, repr=False)
 
     def missing(self) -> str | None:
         """The first size field this shape needs that is not given (None: all given)."""
@@ -86,15 +87,13 @@ class Occluder:
                 open_ &= (np.abs(ix * p) <= self.size[0] / 2) & (np.abs(iy * p) <= self.size[1] / 2)
             open_ = open_.astype(float)
         elif self.shape == "image":
-            if self.image is None:
-                raise ValueError(f"occluder image {self.file!r} is not read: load the scene with Scene.load, or "
-                                 "give the transmission array as image=")
-            rows, cols = self.image.shape
+            image = self.image if self.image is not None else read_transmission(self.file, self.folder)
+            rows, cols = image.shape
             w, h = self.size
             c = np.floor((x / w + 0.5) * cols).astype(np.int64)
             r = np.floor((0.5 - y / h) * rows).astype(np.int64)
             inside = (c >= 0) & (c < cols) & (r >= 0) & (r < rows)
-            open_ = np.where(inside, self.image[np.clip(r, 0, rows - 1), np.clip(c, 0, cols - 1)], 0.0)
+            open_ = np.where(inside, image[np.clip(r, 0, rows - 1), np.clip(c, 0, cols - 1)], 0.0)
         else:
             raise ValueError(f"occluder shape must be one of {OCCLUDER_SHAPES}, got {self.shape!r}")
         return 1.0 - open_ if self.invert else open_
@@ -133,15 +132,15 @@ class CodedMask:
     cells: tuple[int, int] = (32, 32)
     seed: int = 0
     open_fraction: float = 0.5
-    image: np.ndarray | None = field(default=None, compare=False, repr=False)
+    image: np.ndarray | None = field(default=None, compare=False, repr=False)     # as Occluder's
+    folder: str | None = field(default=None, compare=False, repr=False)
 
     def pattern(self) -> np.ndarray:
-        """(rows, cols) transmission 0..1: the read image, or the random binary pattern."""
+        """(rows, cols) transmission 0..1: the image, or the random binary pattern."""
         if self.image is not None:
             return self.image
         if self.file is not None:
-            raise ValueError(f"coded-mask image {self.file!r} is not read: load the scene with Scene.load, or give "
-                             "the transmission array as image=")
+            return read_transmission(self.file, self.folder)
         cols, rows = self.cells
         return (np.random.default_rng(self.seed).random((rows, cols)) < self.open_fraction).astype(float)
 
@@ -149,4 +148,27 @@ class CodedMask:
         """The mask as an occluder inside a camera whose sensor is ``detector_distance`` behind
         the lens."""
         return Occluder(distance=-(detector_distance - self.distance_to_detector), shape="image",
-                        size=(float(sensor_size[0]), float(sensor_size[1])), file=self.file, image=self.pattern())
+                        size=(float(sensor_size[0]), float(sensor_size[1])), file=self.file, folder=self.folder,
+                        image=self.image if self.file is not None else self.pattern())
+
+
+def read_transmission(file: str, folder: str | None) -> np.ndarray:
+    """The transmission 0..1 in an image file (``file`` relative to ``folder``; an integer
+    file's codes divided by its largest), or a one-line ``SceneError`` naming the file."""
+    from pathlib import Path
+
+    from ..files.io import FileFormatError, integer_bits, read_image
+    from .errors import SceneError
+    path = Path(file) if folder is None else Path(folder) / file
+    try:
+        image = read_image(path).astype(np.float64)
+        bits = integer_bits(path)
+    except FileFormatError as e:
+        raise SceneError(f"mask image {file!r}: {e}") from None
+    if bits:
+        image /= 2.0 ** bits - 1
+    lo, hi = float(np.min(image)), float(np.max(image))
+    if not (np.isfinite(lo) and np.isfinite(hi)) or lo < 0 or hi > 1:
+        raise SceneError(f"mask image {file!r}: transmission values from {lo:g} to {hi:g}; expected 0..1 (a float "
+                         "image of 0..1, or an 8- or 16-bit grey image)")
+    return image

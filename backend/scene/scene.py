@@ -11,8 +11,6 @@ import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
-
 from ..model.cameras import Camera, CodedMaskCamera, GeometryError, SingleLensCamera, occluder_plane_problem
 from ..model.volume import VolumeGrid
 from . import schema, setup_checks
@@ -72,7 +70,7 @@ class Scene:
         volume, phantom, cameras, meas, recon, sequence, windows = schema.parse_scene(data)
         scene = Scene(volume, cameras, phantom, recon, meas, copy.deepcopy(data),
                       Path(base_dir) if base_dir is not None else Path.cwd(), sequence, windows)
-        scene.cameras = [scene._with_mask_images(cam) for cam in cameras]
+        scene.cameras = [scene._with_mask_folder(cam) for cam in cameras]
         for cam in scene.cameras:
             scene._check_geometry(cam)
         return scene
@@ -86,33 +84,16 @@ class Scene:
         if occluded:
             raise SceneError(f"camera[{cam.name}]: {occluded}")
 
-    def _with_mask_images(self, cam: Camera) -> Camera:
-        """``cam`` with the transmission images of its occluders and coded mask read."""
+    def _with_mask_folder(self, cam: Camera) -> Camera:
+        """``cam`` with the scene's folder on its occluders and coded mask, whose image files
+        are read from there when the model is built."""
         if not isinstance(cam, SingleLensCamera):
             return cam
-        occ = tuple(dataclasses.replace(o, image=self._transmission(o.file, f"camera[{cam.name}].occluder[{i}]"))
-                    if o.file else o for i, o in enumerate(cam.occluders))
-        cam = dataclasses.replace(cam, occluders=occ)
-        if isinstance(cam, CodedMaskCamera) and cam.coded_mask.file:
-            image = self._transmission(cam.coded_mask.file, f"camera[{cam.name}].coded_mask")
-            cam = dataclasses.replace(cam, coded_mask=dataclasses.replace(cam.coded_mask, image=image))
+        folder = str(self.base_dir)
+        cam = dataclasses.replace(cam, occluders=tuple(dataclasses.replace(o, folder=folder) for o in cam.occluders))
+        if isinstance(cam, CodedMaskCamera):
+            cam = dataclasses.replace(cam, coded_mask=dataclasses.replace(cam.coded_mask, folder=folder))
         return cam
-
-    def _transmission(self, file: str, where: str) -> np.ndarray:
-        """A transmission image, 0..1 (an integer file's codes divided by its largest)."""
-        from ..files.io import FileFormatError, integer_bits, read_image
-        try:
-            image = read_image(self.resolve(file)).astype(np.float64)
-            bits = integer_bits(self.resolve(file))
-        except FileFormatError as e:
-            raise SceneError(f"{where}.file = {file!r}: {e}") from None
-        if bits:
-            image /= 2.0 ** bits - 1
-        lo, hi = float(np.min(image)), float(np.max(image))
-        if not (np.isfinite(lo) and np.isfinite(hi)) or lo < 0 or hi > 1:
-            raise SceneError(f"{where}.file = {file!r}: transmission values from {lo:g} to {hi:g}; expected 0..1 "
-                             "(a float image of 0..1, or an 8- or 16-bit grey image)")
-        return image
 
     # -- access ---------------------------------------------------------------
     @property

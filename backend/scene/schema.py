@@ -136,7 +136,7 @@ FIELDS: tuple[Field, ...] = (
        in_blender=False),
     _F("camera", "occluder", "shape", CHOICE, "The opening: rectangle (size), disc (radius), slit (width, "
        "unbounded along t), holes (radius, pitch; within size if given) or image (file, size)",
-       default=_OC.shape, choices=OCCLUDER_SHAPES, in_blender=False),
+       default=_OC.shape, choices=OCCLUDER_SHAPES, in_blender=False, omit_default=True),
     _F("camera", "occluder", "size", VECTOR, "Width (along s) and height (along t) of a rectangle, of an image, "
        "or of the holed area", unit=MM, size=2, positive=True, default=None, in_blender=False),
     _F("camera", "occluder", "radius", NUMBER, "Radius of a disc or of each hole", unit=MM, positive=True,
@@ -148,11 +148,11 @@ FIELDS: tuple[Field, ...] = (
     _F("camera", "occluder", "file", PATH, "Transmission image (grey, 0..1; integer files: 0..their largest "
        "code), row 0 at the top, as seen from behind the camera", default=None, in_blender=False),
     _F("camera", "occluder", "center", VECTOR, "Centre of the shape on its plane (s right, t up, from the "
-       "optical axis)", unit=MM, size=2, default=_OC.center, in_blender=False),
+       "optical axis)", unit=MM, size=2, default=_OC.center, in_blender=False, omit_default=True),
     _F("camera", "occluder", "rotation", NUMBER, "In-plane turn of the shape, counter-clockwise from +s toward "
-       "+t", unit=DEG, default=_OC.rotation, in_blender=False),
+       "+t", unit=DEG, default=_OC.rotation, in_blender=False, omit_default=True),
     _F("camera", "occluder", "invert", BOOLEAN, "The shape blocks and the rest passes (a bluff body, a rod)",
-       default=_OC.invert, in_blender=False),
+       default=_OC.invert, in_blender=False, omit_default=True),
     # -- [camera.coded_mask] ---------------------------------------------------------------------
     _F("camera", "coded_mask", "distance_to_detector", NUMBER, "Mask to detector", unit=MM, positive=True,
        preset={CM: 1.0}),
@@ -836,6 +836,7 @@ def known_keys(section: str) -> dict:
                 for t in TABLES if t.key is None}
     out: dict = {f.key: None for f in fields(section, None)}
     out.update({t.key: {f.key for f in fields(section, t.key)} for t in sub_tables(section)})
+    out.update({t.key: None for t in TABLES if t.section == section and t.array and t.key})    # [[camera.occluder]]
     return out
 
 

@@ -15,7 +15,7 @@ import pytest
 from flame_tomography.backend import Scene
 from flame_tomography.backend.files.io import write_image
 from flame_tomography.backend.model.lightfield import Grid1D
-from flame_tomography.backend.model.occluders import Occluder
+from flame_tomography.backend.model.occluders import Occluder, read_transmission
 from flame_tomography.backend.model.resources import estimate_model
 from flame_tomography.backend.scene.scene import SceneError
 from flame_tomography.oracles import mc_tracer as mc
@@ -163,7 +163,9 @@ def test_occluders_round_trip_through_the_scene_file(tmp_path):
     back = Scene.load(path)
     cam = back.camera("cam")
     assert [o.shape for o in cam.occluders] == ["image", "disc"]
-    assert cam.occluders[0].image.max() == 1.0 and cam.occluders[0].image.min() == 0.0
+    mask_read = read_transmission(cam.occluders[0].file, cam.occluders[0].folder)
+    assert mask_read.shape == (20, 30) and mask_read.max() == 1.0 and mask_read.min() == 0.0
+    back.system_model("cam", backend="numpy")                # the image is read relative to the scene
     assert back.to_dict()["camera"][0]["occluder"] == Scene.from_dict(scene, base_dir=tmp_path).to_dict()[
         "camera"][0]["occluder"]
     coded = Scene.from_dict(_scene(kind="coded_mask", coded_mask={"distance_to_detector": 2.0}))

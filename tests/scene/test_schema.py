@@ -23,12 +23,16 @@ from flame_tomography.backend.scene.scene import (
 
 
 def _locations(f: schema.Field, d: dict):
-    """The tables of ``d`` holding ``f`` (one per camera of a kind it applies to)."""
+    """The tables of ``d`` holding ``f`` (one per camera of a kind it applies to; each of a
+    camera's [[camera.occluder]] tables)."""
     sections = d[f.section] if isinstance(d[f.section], list) else [d[f.section]]
     for sec in sections:
         if f.section == "camera" and not schema.applies(f, CAMERA_KINDS[sec["kind"]]):
             continue
-        yield sec[f.table] if f.table else sec
+        if f.table == schema.OCCLUDER.key:
+            yield from sec.get(f.table, [])
+        else:
+            yield sec[f.table] if f.table else sec
 
 
 def test_full_scene_sets_every_field_to_a_non_default_value():
@@ -67,7 +71,9 @@ def test_minimal_scene_gets_the_table_defaults():
             for cam in sc.cameras:
                 if not schema.applies(f, type(cam)):
                     continue
-                if f.table == "measurement":
+                if f.table == schema.OCCLUDER.key:          # a list of tables: none by default
+                    assert cam.occluders == (), f.path
+                elif f.table == "measurement":
                     assert getattr(sc.measurements[cam.name], f.attr) == f.default, f.path
                 else:
                     assert schema.value_of(cam, f) == f.default, f.path
@@ -174,7 +180,7 @@ def test_fields_of_another_kind_are_named_with_the_kind_they_belong_to():
     d = full_scene()
     d["camera"][0]["detector"]["distance"] = 31.3
     with pytest.raises(SceneError, match=r'camera\[plen_a\]\.detector\.distance = 31.3: expected no distance '
-                                         r'for a plenoptic camera \(use kind = "single_lens"\)'):
+                                         r'for a plenoptic camera \(use kind = "single_lens" or "coded_mask"\)'):
         Scene.from_dict(d)
 
 
@@ -220,7 +226,10 @@ def test_known_keys_are_the_tables():
     top = schema.known_keys(None)
     assert set(top) == {"volume", "phantom", "camera", "reconstruction", "sequence", "window"}
     assert top["camera"] is None and top["window"] is None
+    assert cam[schema.OCCLUDER.key] is None                    # an array of tables, like [[camera]]
     for f in schema.FIELDS:
+        if f.table == schema.OCCLUDER.key:
+            continue
         if f.section == "camera":
             assert (f.key in cam[f.table]) if f.table else (cam[f.key] is None), f.path
         elif f.section == "window":                  # an array of tables, like [[camera]]

@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from ...occluders import read_transmission
 from .matrices import FORMAT_VERSION, CameraCells, assemble
 
 CACHE_ENV = "FLAME_TOMOGRAPHY_CACHE"
@@ -44,6 +45,15 @@ def _camera_entries(camera) -> dict:
     d = dataclasses.asdict(camera)
     d.pop("name", None)
     d["kind"] = camera.kind
+    # an occluder's or mask's image by its content, not by where the project folder is
+    for table in d.get("occluders", []) + ([d["coded_mask"]] if "coded_mask" in d else []):
+        table.pop("folder", None)
+        table.pop("image", None)
+    occluders = getattr(camera, "plane_occluders", ())
+    if occluders:
+        d["transmissions"] = [hashlib.sha256(np.ascontiguousarray(o.image if o.image is not None else
+                                                                  read_transmission(o.file, o.folder)).tobytes())
+                              .hexdigest() for o in occluders if o.shape == "image"]
     return d
 
 
