@@ -46,7 +46,7 @@ def _camera_entries(camera) -> dict:
     d.pop("name", None)
     d["kind"] = camera.kind
     # an occluder's or mask's image by its content, not by where the project folder is
-    for table in d.get("occluders", []) + ([d["coded_mask"]] if "coded_mask" in d else []):
+    for table in [*d.get("occluders", ()), *([d["coded_mask"]] if "coded_mask" in d else [])]:
         table.pop("folder", None)
         table.pop("image", None)
     occluders = getattr(camera, "plane_occluders", ())
