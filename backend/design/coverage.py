@@ -50,6 +50,40 @@ def line_of_sight_open(scene: Scene, points, lens_pos) -> np.ndarray:
     return out
 
 
+#: points spread over the main lens that a voxel's light through a camera's occluders is averaged over
+LENS_SAMPLES = 64
+#: a voxel less of whose light than this passes a camera's occluders is hidden from it
+HIDDEN = 0.01
+
+
+def occluder_transmission(camera: Camera, rel: np.ndarray) -> np.ndarray:
+    """The fraction of each camera-frame point's (``rel``, (n, 3), in front of the lens)
+    light into the main lens that passes the camera's occluders (docs/model.md "Occluders"):
+    the mean transmission of its rays to ``LENS_SAMPLES`` points spread evenly over the
+    aperture (a sunflower pattern); ones for a camera without occluders."""
+    occluders = getattr(camera, "plane_occluders", ())
+    out = np.ones(len(rel))
+    if not occluders:
+        return out
+    k = np.arange(LENS_SAMPLES) + 0.5
+    r, a = camera.lens_radius * np.sqrt(k / LENS_SAMPLES), k * math.pi * (3 - math.sqrt(5))
+    ls, lt = r * np.cos(a), r * np.sin(a)
+    plane = float(occluders[0].distance)
+    for i0 in range(0, len(rel), 20000):
+        p = rel[i0:i0 + 20000]
+        depth = np.maximum(-p[:, 2:3], 1e-9)
+        u, v = (ls - p[:, 0:1]) / depth, (lt - p[:, 1:2]) / depth      # slopes in front of the lens
+        if plane > 0:
+            s, t = ls - plane * u, lt - plane * v
+        else:                                                        # behind the lens, past its refraction
+            s, t = ls - plane * (u - ls / camera.focal_length), lt - plane * (v - lt / camera.focal_length)
+        through = np.ones(s.shape)
+        for o in occluders:
+            through *= o.transmission(s, t)
+        out[i0:i0 + len(p)] = through.mean(axis=1)
+    return out
+
+
 def defocus_blur_pixels(camera: Camera, depth) -> np.ndarray:
     """Diameter, in detector pixels, of the geometric (thin-lens) blur spot of a point
     ``depth`` mm in front of the main lens along its axis.
@@ -101,7 +135,9 @@ class Coverage:
     fractions: dict[int, float]             # {1, 2, 3}: fraction of the volume seen by >= k cameras
     slabs: dict[str, tuple[float, float] | None]   # camera -> in-focus (near, far) mm along its axis
     blur: dict[str, np.ndarray] = field(default_factory=dict)   # camera -> defocus blur, pixels
-    blocked: dict[str, np.ndarray] = field(default_factory=dict)  # camera -> in view but behind a wall
+    blocked: dict[str, np.ndarray] = field(default_factory=dict)  # camera -> in view but behind a wall or
+    #                                                                  its occluders
+    through_occluders: dict[str, np.ndarray] = field(default_factory=dict)  # camera -> light share passing them
     blur_pixels: float = 2.0
 
     def summary(self) -> dict:
@@ -109,6 +145,7 @@ class Coverage:
                 "in_focus": {n: float(np.mean(m)) for n, m in self.in_focus.items()},
                 "seen": {n: float(np.mean(m)) for n, m in self.seen.items()},
                 "blocked": {n: float(np.mean(m)) for n, m in self.blocked.items()},
+                "through_occluders": {n: float(np.mean(m)) for n, m in self.through_occluders.items()},
                 "slabs_mm": {n: (list(s) if s else None) for n, s in self.slabs.items()},
                 "blur_pixels": self.blur_pixels}
 
@@ -149,22 +186,25 @@ def coverage(scene: Scene, blur_pixels: float = 2.0) -> Coverage:
     """Coverage of the scene's volume by its cameras (module doc).  A voxel is seen by a
     camera when its centre is in front of the lens, its chief ray through the lens centre
     lands on the part of the image plane whose light reaches the sensor (for plenoptic
-    cameras the microlens array, ``setup_checks``), and its line of sight to the lens
-    centre is open (``line_of_sight_open``).  Its viewing direction is voxel → lens centre."""
+    cameras the microlens array, ``setup_checks``), its line of sight to the lens centre is
+    open (``line_of_sight_open``) and at least ``HIDDEN`` of its light passes the camera's
+    occluders (``occluder_transmission``).  Its viewing direction is voxel → lens centre."""
     if not (blur_pixels > 0 and math.isfinite(blur_pixels)):
         raise SceneError(f"blur_pixels = {blur_pixels!r}: expected a number > 0")
     check_design_scene(scene)
     pts = voxel_centers(scene.volume)
     shape = pts.shape[:-1]
     flat = pts.reshape(-1, 3)
-    seen, in_focus, blur, blocked, dirs, slabs = {}, {}, {}, {}, {}, {}
+    seen, in_focus, blur, blocked, dirs, slabs, through = {}, {}, {}, {}, {}, {}, {}
     for cam in scene.cameras:
         rel = camera_frame(cam, flat)
         depth = -rel[:, 2]
         front = depth > 0
         st = chief_ray_offsets(cam, np.where(front[:, None], rel, -1.0))
         inside = front & np.all(np.abs(st) <= np.asarray(cam.image_plane_half_size), axis=1)
-        open_ = line_of_sight_open(scene, flat, cam.position)
+        passed = np.where(front, occluder_transmission(cam, np.where(front[:, None], rel, -1.0)), 0.0)
+        through[cam.name] = passed.reshape(shape).astype(np.float32)
+        open_ = line_of_sight_open(scene, flat, cam.position) & (passed >= HIDDEN)
         seen[cam.name] = (inside & open_).reshape(shape)
         blocked[cam.name] = (inside & ~open_).reshape(shape)
         b = defocus_blur_pixels(cam, depth)
@@ -184,4 +224,4 @@ def coverage(scene: Scene, blur_pixels: float = 2.0) -> Coverage:
             angle = np.where(both, np.maximum(angle, np.degrees(np.arccos(cos))), angle)
     fractions = {k: float(np.mean(count >= k)) for k in (1, 2, 3)}
     return Coverage(seen, count, angle.reshape(shape).astype(np.float32), in_focus, fractions, slabs, blur,
-                    blocked, float(blur_pixels))
+                    blocked, through, float(blur_pixels))

@@ -201,3 +201,25 @@ def test_bad_occluders_are_one_line_errors(tmp_path):
     plen["camera"][0]["occluder"] = [{"distance": 100.0, "shape": "disc", "radius": 1.0}]
     with pytest.raises(SceneError, match='no occluder for a plenoptic camera'):
         Scene.from_dict(plen)
+
+
+# -- what the design tools see --------------------------------------------------------------
+
+def test_coverage_sees_what_the_model_lets_through():
+    """The share of each voxel's light that passes a slot, from rays to points over the lens
+    (``coverage``), against the model's own sensitivity with and without the slot."""
+    from flame_tomography.backend.design.coverage import coverage
+    scene = Scene.from_dict(_scene(occluder=[{"distance": 260.0, "shape": "slit", "width": 3.0}]))
+    cov = coverage(scene)
+    through, seen = cov.through_occluders["cam"], cov.seen["cam"]
+    x = scene.volume.axes[0].centers
+    assert np.all(through[np.abs(x) < 0.9] > 0.99) and np.all(through[np.abs(x) > 2.6] < 0.01)
+    assert not seen[np.abs(x) > 2.6].any() and seen[np.abs(x) < 0.9].all()
+    assert cov.blocked["cam"][np.abs(x) > 2.6].all()
+    ones = np.ones((48, 48))
+    occluded = scene.system_model("cam", backend="numpy").adjoint(ones)
+    free = Scene.from_dict(_scene()).system_model("cam", backend="numpy").adjoint(ones)
+    share = occluded / free
+    middle = np.abs(x) < 4.0                   # the voxels the whole camera sees, without the slot
+    diff = np.abs(share - through)[middle]       # a voxel centre against the whole voxel (0.6 mm)
+    assert diff.max() < 0.1 and diff.mean() < 0.02, (diff.max(), diff.mean())
