@@ -49,6 +49,43 @@ def unit_cube(name):
     return me
 
 
+def unit_square(name):
+    """A 1 × 1 plane in local XY centred on the origin, +Z its normal, UVs (0, 0) at (-x, -y)."""
+    me = bpy.data.meshes.new(name)
+    me.from_pydata([(-0.5, -0.5, 0.0), (0.5, -0.5, 0.0), (0.5, 0.5, 0.0), (-0.5, 0.5, 0.0)], [], [(0, 1, 2, 3)])
+    uv = me.uv_layers.new(name="UVMap")
+    uv.data.foreach_set("uv", [0.0, 0.0, 1.0, 0.0, 1.0, 1.0, 0.0, 1.0])
+    me.update()
+    return me
+
+
+def occluder_material(name, image=None):
+    """An occluder plane: where it has a transmission ``image``, the image's value passes the
+    light (transparent) and the rest is black; without one, a dark translucent drawing."""
+    mat = bpy.data.materials.get(name) or bpy.data.materials.new(name)
+    mat.diffuse_color = (0.05, 0.05, 0.06, 0.6)
+    nt = _empty_node_tree(mat)
+    out = nt.nodes.new("ShaderNodeOutputMaterial")
+    mix = nt.nodes.new("ShaderNodeMixShader")
+    black = nt.nodes.new("ShaderNodeEmission")
+    black.inputs["Strength"].default_value = 0.0
+    clear = nt.nodes.new("ShaderNodeBsdfTransparent")
+    nt.links.new(black.outputs[0], mix.inputs[1])
+    nt.links.new(clear.outputs[0], mix.inputs[2])
+    nt.links.new(mix.outputs[0], out.inputs["Surface"])
+    if image is not None:
+        tex = nt.nodes.new("ShaderNodeTexImage")
+        tex.image = image
+        tex.interpolation = "Closest"             # the model's transmission is the image's pixels
+        image.colorspace_settings.name = "Non-Color"
+        nt.links.new(tex.outputs["Color"], mix.inputs["Fac"])
+    else:
+        mix.inputs["Fac"].default_value = 0.4
+    if hasattr(mat, "surface_render_method"):
+        mat.surface_render_method = "BLENDED"
+    return mat
+
+
 MAX_LENSLETS = 40000        # drawn; a larger array is drawn over its central part
 
 

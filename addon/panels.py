@@ -9,6 +9,7 @@ import bpy
 
 from ..backend.model.cameras import CAMERA_KINDS
 from ..backend.scene import schema
+from ..backend.scene.scene import SceneError
 from . import checks, jobs, paths, results, sync
 
 # by module, not by name: what they find (scipy, Dask) is looked up when a panel draws
@@ -161,6 +162,36 @@ def _view_image(box, ob, c):
 # Per sub-table of [[camera]]: the box icon, and what the panel draws before/after its fields.
 _TABLE_ICONS = {"microlens_array": _lenslet_icon, "measurement": lambda: "IMAGE_DATA"}
 _TABLE_EXTRAS = {"microlens_array": (None, _lenslet_notes), "measurement": (_image_pointer, _view_image)}
+
+
+class FLAMETOMO_PT_occluder(_Panel, bpy.types.Panel):
+    bl_idname = "FLAMETOMO_PT_occluder"
+    bl_label = "Occluder"
+    bl_parent_id = "FLAMETOMO_PT_main"
+
+    @classmethod
+    def poll(cls, context):
+        ob = context.active_object
+        return ob is not None and ob.flametomo.role == "OCCLUDER"
+
+    def draw(self, context):
+        layout = self.layout
+        ob = context.active_object
+        p = ob.flametomo.occluder
+        layout.label(text=ob.name, icon="MESH_PLANE")
+        if ob.parent is None:
+            layout.prop(p, "camera")
+        draw_fields(layout, p, schema.fields("camera", schema.OCCLUDER.key))
+        cam = ob.parent if ob.parent is not None else p.camera
+        if cam is not None:
+            try:
+                table = sync.occluder_dict(ob, cam, context.scene)
+            except SceneError as e:
+                _wrapped(layout, str(e), icon="ERROR")
+            else:
+                layout.label(text=f"{table['distance']:g} mm from {cam.name}'s lens "
+                                  f"({'in front' if table['distance'] > 0 else 'inside the camera'})")
+        _wrapped(layout, "Move, turn (about its Z) and scale the plane to place and size the opening", icon="INFO")
 
 
 class FLAMETOMO_PT_volume(_Panel, bpy.types.Panel):
@@ -372,6 +403,7 @@ class FLAMETOMO_MT_add(bpy.types.Menu):
         layout = self.layout
         _add_camera_buttons(layout, lambda name: name.replace("_", "-").title() + " Camera")
         layout.operator("flametomo.add_volume", text="Voxel Volume", icon="MESH_CUBE")
+        layout.operator("flametomo.add_occluder", text="Occluder", icon="MESH_PLANE")
         layout.separator()
         layout.menu("FLAMETOMO_MT_samples")
 

@@ -115,8 +115,12 @@ def output_note(scene) -> str | None:
 
 def _path_fields():
     from ..backend.scene import schema
-    return {section: [schema.prop_name(f) for f in schema.fields(section) if f.in_blender and f.type == schema.PATH]
-            for section in ("camera", "volume", "phantom")}
+    def names(section, table=...):
+        return [schema.prop_name(f) for f in schema.fields(section, table) if f.in_blender and f.type == schema.PATH
+                and (table is not ... or not schema.table(f.section, f.table).array)]
+    out = {section: names(section) for section in ("camera", "volume", "phantom")}
+    out["occluder"] = names("camera", schema.OCCLUDER.key)
+    return out
 
 
 def path_slots():
@@ -138,6 +142,9 @@ def path_slots():
         elif ft.role == "VOLUME":
             for attr in fields["volume"] + fields["phantom"]:
                 yield ft.volume, attr, False
+        elif ft.role == "OCCLUDER":
+            for attr in fields["occluder"]:
+                yield ft.occluder, attr, False
         if "flametomo_files" in ob:
             yield ob, "flametomo_files", True
     for img in bpy.data.images:

@@ -65,6 +65,7 @@ ROLES = (("NONE", "None", "Not part of the flame-tomography set-up"),
          ("CAMERA", "Camera", "A model camera"),
          ("MLA", "Microlens array", "The microlens array drawn behind a plenoptic camera's lens"),
          ("VOLUME", "Volume", "The voxel volume to reconstruct"),
+         ("OCCLUDER", "Occluder", "A plane across a camera's light path (a port, a mesh, a bluff body, a mask)"),
          ("RESULT", "Result", "A reconstructed volume"),
          ("ISOSURFACE", "Isosurface", "An isosurface of a reconstructed volume"),
          ("VIEW", "View camera", "The camera that frames the reconstructed flame for rendering"),
@@ -127,20 +128,23 @@ def schema_property(f: schema.Field, update=None):
 
 
 def schema_properties(sections, update=None) -> dict:
-    """``{property name: property}`` of the fields of ``sections`` kept on Blender
-    properties; ``update`` on the fields that change the drawing."""
+    """``{property name: property}`` of the fields of ``sections`` ((section, table) pairs,
+    table ``...``: the section's own and single sub-tables) kept on Blender properties;
+    ``update`` on the fields that change the drawing."""
     out = {}
-    for section in sections:
-        for f in schema.fields(section):
-            if f.in_blender:
+    for section, table in sections:
+        for f in schema.fields(section, table):
+            if f.in_blender and (table is not ... or not schema.table(f.section, f.table).array):
                 geometry = schema.table(f.section, f.table).geometry
                 out[schema.prop_name(f)] = schema_property(f, update if geometry else None)
     return out
 
 
 def _with_schema(cls, *sections, update=None):
-    """``cls`` with the properties of the schema's ``sections`` added (before registering)."""
-    cls.__annotations__.update(schema_properties(sections, update))
+    """``cls`` with the properties of the schema's ``sections`` added (before registering):
+    section names (their single tables), or (section, table) pairs (one table alone)."""
+    pairs = [s if isinstance(s, tuple) else (s, ...) for s in sections]
+    cls.__annotations__.update(schema_properties(pairs, update))
     return cls
 
 
@@ -170,10 +174,29 @@ FLAMETOMO_PG_camera.__annotations__[schema.prop_name(schema.KIND)] = EnumPropert
 _with_schema(FLAMETOMO_PG_volume, "volume", "phantom", update=_sync_volume)
 
 
+def _sync_occluder(self, context):
+    from . import sync
+    ob = getattr(context, "active_object", None)
+    if ob is not None and ob.flametomo.role == "OCCLUDER":
+        sync.sync_occluder(ob)
+
+
+class FLAMETOMO_PG_occluder(bpy.types.PropertyGroup):
+    """A [[camera.occluder]] table kept on a plane object; the plane's placement and size are the
+    rest of it (``sync.occluder_dict``)."""
+    camera: PointerProperty(name="Camera", type=bpy.types.Object,
+                            description="The camera whose light path this occluder is in (a plane parented to a "
+                                        "camera belongs to it)")
+
+
+_with_schema(FLAMETOMO_PG_occluder, ("camera", schema.OCCLUDER.key), update=_sync_occluder)
+
+
 class FLAMETOMO_PG_object(bpy.types.PropertyGroup):
     role: EnumProperty(name="Role", items=ROLES, default="NONE")
     camera: PointerProperty(type=FLAMETOMO_PG_camera)
     volume: PointerProperty(type=FLAMETOMO_PG_volume)
+    occluder: PointerProperty(type=FLAMETOMO_PG_occluder)
     fraction: FloatProperty(name="Fraction", default=0.0, description="Isosurface level (fraction of the maximum)")
 
 

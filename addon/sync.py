@@ -237,8 +237,7 @@ def pose(ob, scene):
 
 # Scene-file keys the add-on reads and writes itself (the schema's); anything else in an
 # imported file (a newer schema) is kept as JSON and written back unchanged on export.
-#: a camera's [[camera.occluder]] tables have no Blender objects yet: kept as they came, like windows
-KNOWN_CAMERA = {k: v for k, v in schema.known_keys("camera").items() if k != schema.OCCLUDER.key}
+KNOWN_CAMERA = schema.known_keys("camera")
 #: what the panel shows of a scene file; the tables no Blender property holds (the chamber's
 #: [[window]]s) stay in the scene's ``extra`` and go back to the file as they came
 KNOWN_SCENE = {k: v for k, v in schema.known_keys(None).items()
@@ -307,7 +306,118 @@ def camera_dict(ob, scene, target_dir=None) -> dict:
     name = model_name(ob)
     placement = dict(name=name, kind=kind.kind, position=position, look_at=look_at, up=up)
     d = _table_dict(schema.camera_fields(kind), c, f"camera[{name}]", scene, target_dir, placement)
+    occluders = [occluder_dict(o, ob, scene, target_dir) for o in occluder_objects(scene, ob)]
+    if occluders:
+        if not schema.applies(schema.OCCLUDER, kind):
+            raise SceneError(f"camera[{name}]: occluder planes {[o.name for o in occluder_objects(scene, ob)]}: a "
+                             f"{kind.kind} camera takes none; remove them or give them another camera")
+        d[schema.OCCLUDER.key] = occluders
     return merge_unknown(d, c.extra)
+
+
+# -----------------------------------------------------------------------------
+# Occluders: plane objects across a camera's light path
+
+#: the length of the plane that draws a slit (unbounded along t), and the side of one that draws
+#: a grid of holes over the whole plane (a table without size), mm
+SLIT_LENGTH = HOLES_EXTENT = 1000.0
+#: an occluder plane may be turned this far off perpendicular to its camera's axis (rounding)
+TILT_TOLERANCE_DEG = 1e-3
+
+
+def occluder_objects(scene, cam_ob) -> list:
+    """The occluder planes of camera ``cam_ob``: its children of that role and the free ones
+    that name it, by name."""
+    return sorted((ob for ob in objects_with_role(scene, "OCCLUDER")
+                   if ob.parent == cam_ob or (ob.parent is None and ob.flametomo.occluder.camera == cam_ob)),
+                  key=lambda o: o.name)
+
+
+def _occluder_fields(in_blender: bool):
+    return [f for f in schema.fields("camera", schema.OCCLUDER.key) if f.in_blender == in_blender]
+
+
+def occluder_dict(ob, cam_ob, scene, target_dir=None) -> dict:
+    """The [[camera.occluder]] table of the plane ``ob`` in front of (or inside) ``cam_ob``:
+    its placement in the camera's frame gives distance, center and rotation, its dimensions the
+    opening's size (a disc's diameter, a slit's width); the rest are its properties."""
+    k = mm_per_unit(scene)
+    where = f"camera[{model_name(cam_ob)}].occluder[{ob.name}]"
+    rel = cam_ob.matrix_world.inverted() @ ob.matrix_world
+    R = np.array(rel.to_3x3().normalized())             # the plane's axes in the camera frame
+    tilt = math.degrees(math.acos(min(1.0, abs(float(R[2, 2])))))
+    if tilt > TILT_TOLERANCE_DEG:
+        raise SceneError(f"{where}: the plane is turned {tilt:.3g}° off perpendicular to the camera's optical axis; "
+                         "occluders are perpendicular to it: turn the plane about its own Z axis only")
+    if R[2, 2] < 0:
+        raise SceneError(f"{where}: the plane faces away from the camera (its +Z against the camera's); turn it "
+                         "180° about its X axis")
+    key = schema.OCCLUDER.key
+    d = _table_dict(_occluder_fields(True), ob.flametomo.occluder, where, scene, target_dir).get(key, {})
+    shape = d.get("shape", schema.field_at("camera", key, "shape").default)
+    def mm(v):                    # single-precision noise of a product of matrices is no offset
+        v = float(v)
+        return 0.0 if abs(v) < 1e-6 else tidy(v)
+    s, t, z = (mm(v * k) for v in rel.translation)
+    width, height = (mm(v * k) for v in ob.dimensions[:2])
+    placed = {"distance": -z, "center": [s, t], "rotation": mm(math.degrees(math.atan2(R[1, 0], R[0, 0])))}
+    if shape in ("rectangle", "image", "holes"):
+        placed["size"] = [width, height]
+    elif shape == "disc":
+        placed["radius"] = tidy(width / 2)
+    elif shape == "slit":
+        placed["width"] = width
+    if shape != "holes":
+        d.pop("radius", None)
+        d.pop("pitch", None)
+    if shape != "image":
+        d.pop("file", None)
+    d.update(placed)
+    order = [f.key for f in schema.fields("camera", key)]
+    defaults = {f.key: schema._plain(f.default) for f in schema.fields("camera", key) if f.omit_default}
+    return {key: d[key] for key in order if key in d and not (key in defaults and d[key] == defaults[key])}
+
+
+def new_occluder(scene, cam_ob, table: dict, name=None):
+    """A plane of the [[camera.occluder]] table ``table`` parented to ``cam_ob``."""
+    k = mm_per_unit(scene)
+    name = name or f"{cam_ob.name}.occluder"
+    ob = bpy.data.objects.new(name, drawing.unit_square(name))
+    for coll in cam_ob.users_collection:
+        coll.objects.link(ob)
+    ob.flametomo.role = "OCCLUDER"
+    ob.hide_render = False
+    p = ob.flametomo.occluder
+    with suspended():
+        apply_values(p, _occluder_fields(True), {schema.OCCLUDER.key: table})
+    shape = table.get("shape", "rectangle")
+    size = {"disc": lambda: [2 * table["radius"]] * 2, "slit": lambda: [table["width"], SLIT_LENGTH],
+            "holes": lambda: table.get("size", [HOLES_EXTENT] * 2)}.get(shape, lambda: table["size"])()
+    ob.parent = cam_ob
+    ob.matrix_parent_inverse = Matrix.Identity(4)
+    s, t = table.get("center", (0.0, 0.0))
+    ob.location = to_units(scene, [float(s), float(t), -float(table["distance"])])
+    ob.rotation_euler = (0.0, 0.0, math.radians(float(table.get("rotation", 0.0))))
+    ob.scale = (float(size[0]) / k, float(size[1]) / k, 1.0)
+    sync_occluder(ob, scene)
+    return ob
+
+
+def sync_occluder(ob, scene=None):
+    """The plane's material: its transmission image where it has one (what Cycles renders: the
+    image's value passes, the rest is black), else a dark translucent plane."""
+    if _suspended or ob is None or ob.flametomo.role != "OCCLUDER":
+        return
+    p = ob.flametomo.occluder
+    image = None
+    if p.occluder_shape == "image" and p.occluder_file:
+        path = paths.absolute(p.occluder_file, base_dir(scene or bpy.context.scene))
+        image = bpy.data.images.load(path, check_existing=True) if Path(path).is_file() else None
+    mat = drawing.occluder_material(f"FlameTomo occluder {ob.name}", image)
+    if len(ob.data.materials) == 0:
+        ob.data.materials.append(mat)
+    elif ob.data.materials[0] != mat:
+        ob.data.materials[0] = mat
 
 
 def volume_dict(ob, scene, target_dir=None) -> tuple[dict, dict]:
@@ -513,8 +623,8 @@ def _remove_object(ob):
 
 
 def remove_setup(scene):
-    """Remove the cameras, microlens arrays and volume boxes of ``scene``."""
-    for role in ("MLA", "CAMERA", "VOLUME"):
+    """Remove the cameras, their microlens arrays and occluders, and the volume boxes of ``scene``."""
+    for role in ("MLA", "OCCLUDER", "CAMERA", "VOLUME"):
         for ob in objects_with_role(scene, role):
             _remove_object(ob)
 
@@ -537,7 +647,8 @@ def build_scene(scene, sc: Scene, replace=True):
     """Objects for the backend scene ``sc`` in the Blender ``scene``; ``replace``: instead of
     the current set-up.  All or nothing (``replacing``).  A new set-up token
     (``setup_token``): a job made from the set-up before does not bring its result in."""
-    old = [ob for role in ("MLA", "CAMERA", "VOLUME") for ob in objects_with_role(scene, role)] if replace else []
+    old = [ob for role in ("MLA", "OCCLUDER", "CAMERA", "VOLUME") for ob in objects_with_role(scene, role)] \
+        if replace else []
     with replacing(old):
         _build(scene, sc)
         new_setup_token(scene)
@@ -560,6 +671,7 @@ def new_setup_token(scene) -> str:
 
 def _build(scene, sc: Scene):
     full = sc.to_dict()
+    scene.flametomo.base_dir = paths.stored(sc.base_dir)     # first: the objects' file names refer to it
     new_volume(scene, *(full[section] for section in ("volume", "phantom")))
     for i, cam in enumerate(sc.cameras):
         d = full["camera"][i]
@@ -568,9 +680,10 @@ def _build(scene, sc: Scene):
         ob.flametomo.camera.extra = json.dumps(extra) if extra else ""
         ob.flametomo.camera.order = i
         set_pose(ob, scene, cam.position, cam.look_at, cam.up)
+        for j, table in enumerate(d.get(schema.OCCLUDER.key, [])):
+            new_occluder(scene, ob, table, f"{ob.name}.occluder.{j:02d}")
     s = scene.flametomo
     apply_values(s, schema.fields("reconstruction"), full["reconstruction"])
     apply_values(s, schema.fields("sequence"), full.get("sequence", {}))
-    s.base_dir = paths.stored(sc.base_dir)
     extra = unknown_keys(full, KNOWN_SCENE)
     s.extra = json.dumps(extra) if extra else ""

@@ -5,12 +5,15 @@ from __future__ import annotations
 from pathlib import Path
 
 import bpy
+import numpy as np
 from bpy.props import BoolProperty, EnumProperty, StringProperty
 from bpy_extras.io_utils import ExportHelper, ImportHelper
 
+from ...backend.scene import schema
 from ...backend.scene.scene import Scene, SceneError
 from .. import jobs, paths, sync
 from ..schema_values import CAMERA_KIND_ITEMS, kind_class
+from ..units import mm_per_unit, tidy
 from .job_operator import Locked
 
 
@@ -78,6 +81,37 @@ class FLAMETOMO_OT_add_volume(AddOperator, bpy.types.Operator):
         if existing is not None:
             self.report({"WARNING"}, f"the scene already has a volume ({existing.name}); only one is used")
         return sync.new_volume(context.scene)
+
+
+class FLAMETOMO_OT_add_occluder(AddOperator, bpy.types.Operator):
+    """Add an occluder plane in front of the active camera (a port, a window frame, a mesh, a bluff
+    body), parented to it: a rectangular opening over the whole view, halfway to the volume"""
+    bl_idname = "flametomo.add_occluder"
+    bl_label = "Add Occluder"
+    bl_options = {"REGISTER", "UNDO"}
+
+    @classmethod
+    def poll(cls, context):
+        if not super().poll(context):
+            return False
+        cam = sync.camera_for(context.active_object)
+        if cam is None or not schema.applies(schema.OCCLUDER, kind_class(cam.flametomo.camera)):
+            jobs.poll_message(cls, "select a single-lens or coded-mask camera first")
+            return False
+        return True
+
+    def add(self, context):
+        scene = context.scene
+        cam_ob = sync.camera_for(context.active_object)
+        camera = Scene.from_dict(sync.scene_dict(scene), base_dir=sync.base_dir(scene)).camera(sync.model_name(cam_ob))
+        vol = sync.volume_object(scene)
+        target = np.array(vol.matrix_world.translation) * mm_per_unit(scene) if vol is not None else np.zeros(3)
+        distance = 0.5 * float(np.linalg.norm(target - np.asarray(camera.position)))
+        # the view's half extents at that distance, plus the lens: the whole cone of light passes
+        half = [h * distance / camera.image_plane_distance + camera.lens_radius for h in camera.image_plane_half_size]
+        table = {"distance": tidy(distance), "shape": "rectangle", "size": [tidy(2.2 * h) for h in half]}
+        n = len(sync.occluder_objects(scene, cam_ob))
+        return sync.new_occluder(scene, cam_ob, table, f"{cam_ob.name}.occluder.{n:02d}")
 
 
 def _sample_items():

@@ -237,7 +237,8 @@ class CodedMaskCamera(SingleLensCamera):
     def plane_occluders(self) -> tuple[Occluder, ...]:
         sensor = (self.pixels[0] * self.pitch, self.pixels[1] * self.pitch)
         mask = self.coded_mask.occluder(self.detector_distance, sensor)
-        return tuple(self.occluders) + (replace(mask, center=tuple(map(float, self.detector_offset))),)
+        ds, dt = self.detector_offset
+        return tuple(self.occluders) + (replace(mask, center=(float(ds), float(dt))),)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -588,14 +589,10 @@ def _occluder_maps(camera: SingleLensCamera, plane: float):
     and ``slice_maps(d)``: the ray maps of a slice ``d`` in front of the lens to that plane."""
     D, f = camera.detector_distance, camera.focal_length
     if plane > 0:
-        def slice_maps(d):
-            return propagation(d - plane), propagation(d)
-        return compose(propagation(plane), thin_lens(f), propagation(D)), propagation(plane), slice_maps
+        return (compose(propagation(plane), thin_lens(f), propagation(D)), propagation(plane),
+                lambda d: (propagation(d - plane), propagation(d)))
     v = -plane
-
-    def slice_maps(d):
-        return _axis_maps(camera, d, v)
-    return propagation(D - v), propagation(-v), slice_maps
+    return propagation(D - v), propagation(-v), lambda d: _axis_maps(camera, d, v)
 
 
 def _whole_tiles(n: float) -> int:
@@ -654,7 +651,8 @@ def _occluded_plan(camera: SingleLensCamera, grid: Grid3, lens_position: np.ndar
         # the part of it that some slice's light reaches
         lit_lo, lit_hi = np.inf, -np.inf
         for d in distances:
-            a, o, sw, _, _ = transport_parameters(*slice_maps(float(d)), cells.centers, width, basis, 1.0)
+            to_plane, to_lens = slice_maps(float(d))
+            a, o, sw, _, _ = transport_parameters(to_plane, to_lens, cells.centers, width, basis, 1.0)
             span = float(a) * np.array([vol[axis].lo, vol[axis].hi])
             lit_lo = min(lit_lo, span.min() + o.min() - sw / 2)
             lit_hi = max(lit_hi, span.max() + o.max() + sw / 2)

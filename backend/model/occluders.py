@@ -72,24 +72,28 @@ class Occluder:
     def transmission(self, s, t) -> np.ndarray:
         """Transmission 0..1 at the points ``(s, t)`` of the plane (arrays, broadcast)."""
         x, y = self._local(np.asarray(s, float), np.asarray(t, float))
+        missing = self.missing()
+        if missing:
+            raise ValueError(f"a {self.shape} occluder needs {missing}")
+        size, radius = self.size or (0.0, 0.0), float(self.radius or 0.0)
         if self.shape == "rectangle":
-            w, h = self.size
+            w, h = size
             open_ = ((np.abs(x) <= w / 2) & (np.abs(y) <= h / 2)).astype(float)
         elif self.shape == "disc":
-            open_ = (x * x + y * y <= self.radius ** 2).astype(float)
+            open_ = (x * x + y * y <= radius ** 2).astype(float)
         elif self.shape == "slit":
-            open_ = (np.abs(x) <= self.width / 2).astype(float) + 0.0 * y
+            open_ = (np.abs(x) <= float(self.width or 0.0) / 2).astype(float) + 0.0 * y
         elif self.shape == "holes":
-            p = self.pitch
+            p = float(self.pitch or 1.0)
             ix, iy = np.round(x / p), np.round(y / p)
-            open_ = ((x - ix * p) ** 2 + (y - iy * p) ** 2 <= self.radius ** 2)
+            inside = (x - ix * p) ** 2 + (y - iy * p) ** 2 <= radius ** 2
             if self.size is not None:
-                open_ &= (np.abs(ix * p) <= self.size[0] / 2) & (np.abs(iy * p) <= self.size[1] / 2)
-            open_ = open_.astype(float)
+                inside &= (np.abs(ix * p) <= size[0] / 2) & (np.abs(iy * p) <= size[1] / 2)
+            open_ = inside.astype(float)
         elif self.shape == "image":
-            image = self.image if self.image is not None else read_transmission(self.file, self.folder)
+            image = self.image if self.image is not None else read_transmission(str(self.file), self.folder)
             rows, cols = image.shape
-            w, h = self.size
+            w, h = size
             c = np.floor((x / w + 0.5) * cols).astype(np.int64)
             r = np.floor((0.5 - y / h) * rows).astype(np.int64)
             inside = (c >= 0) & (c < cols) & (r >= 0) & (r < rows)

@@ -9,7 +9,8 @@ validation of settings built in code (``validate_reconstruction``), and in the
 add-on the Blender properties, the panels and the import/export.  Adding a key
 is one line in ``FIELDS`` (plus the attribute of the object that uses it).
 The record classes of the table (``Field``, ``Table``), its type tags, the
-vocabularies of its choices and its per-value checks are in ``key_types.py``.
+vocabularies of its choices and its per-value checks are in ``key_types.py``; the typed reads
+of one TOML table in ``table_reader.py``.
 
 Which camera kinds a camera field applies to is not written in the table: a
 field applies to a kind when the kind's class (``CAMERA_KINDS``) has the
@@ -22,8 +23,6 @@ Blender and the same camera written as a minimal scene file are the same model.
 from __future__ import annotations
 
 import dataclasses
-import difflib
-import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -33,9 +32,9 @@ import numpy as np
 from ..model.cameras import (
     CAMERA_KINDS,
     Camera,
+    CodedMaskCamera,
     MicrolensArray,
     ModelSettings,
-    CodedMaskCamera,
     PlenopticCamera,
     SingleLensCamera,
 )
@@ -66,6 +65,7 @@ from .key_types import (
     pattern_check,
     support_check,
 )
+from .table_reader import MAX_INTEGER, MAX_NUMBER, MIN_POSITIVE, MISSING, TableReader  # noqa: F401
 
 SL, PL, CM = SingleLensCamera, PlenopticCamera, CodedMaskCamera
 _MS, _MLA, _OC, _CM = ModelSettings, MicrolensArray, Occluder, CodedMask
@@ -130,29 +130,32 @@ FIELDS: tuple[Field, ...] = (
     _F("camera", "microlens_array", "offset", VECTOR, "Centre of lenslet (0, 0) in the detector frame (s, t), "
        "from the detector's centre", unit=MM, size=2, default=_MLA.offset, label="Array offset", digits=5,
        omit_default=True),
-    # -- [[camera.occluder]] (backend/model/occluders.py): kept as they are by the Blender add-on
+    # -- [[camera.occluder]] (backend/model/occluders.py).  In Blender an occluder is a plane object
+    # in front of its camera: its placement and dimensions give distance, center, rotation and the
+    # opening's size (a disc's diameter, a slit's width: the plane's width); the rest are properties
     _F("camera", "occluder", "distance", NUMBER, "Distance of the occluder's plane from the main lens along the "
        "optical axis: positive in front of the lens (scene side), negative inside the camera", unit=MM,
        in_blender=False),
     _F("camera", "occluder", "shape", CHOICE, "The opening: rectangle (size), disc (radius), slit (width, "
        "unbounded along t), holes (radius, pitch; within size if given) or image (file, size)",
-       default=_OC.shape, choices=OCCLUDER_SHAPES, in_blender=False, omit_default=True),
+       default=_OC.shape, choices=OCCLUDER_SHAPES, omit_default=True),
     _F("camera", "occluder", "size", VECTOR, "Width (along s) and height (along t) of a rectangle, of an image, "
        "or of the holed area", unit=MM, size=2, positive=True, default=None, in_blender=False),
     _F("camera", "occluder", "radius", NUMBER, "Radius of a disc or of each hole", unit=MM, positive=True,
-       default=None, in_blender=False),
+       default=None, shown_if=("shape", ("holes",)), label="Hole radius"),
     _F("camera", "occluder", "width", NUMBER, "Width of a slit", unit=MM, positive=True, default=None,
        in_blender=False),
     _F("camera", "occluder", "pitch", NUMBER, "Spacing of the holes (a square lattice)", unit=MM, positive=True,
-       default=None, in_blender=False),
+       default=None, shown_if=("shape", ("holes",)), label="Hole pitch", prop="occluder_hole_pitch"),
     _F("camera", "occluder", "file", PATH, "Transmission image (grey, 0..1; integer files: 0..their largest "
-       "code), row 0 at the top, as seen from behind the camera", default=None, in_blender=False),
+       "code), row 0 at the top, as seen from behind the camera", default=None, shown_if=("shape", ("image",)),
+       label="Transmission image"),
     _F("camera", "occluder", "center", VECTOR, "Centre of the shape on its plane (s right, t up, from the "
        "optical axis)", unit=MM, size=2, default=_OC.center, in_blender=False, omit_default=True),
     _F("camera", "occluder", "rotation", NUMBER, "In-plane turn of the shape, counter-clockwise from +s toward "
        "+t", unit=DEG, default=_OC.rotation, in_blender=False, omit_default=True),
     _F("camera", "occluder", "invert", BOOLEAN, "The shape blocks and the rest passes (a bluff body, a rod)",
-       default=_OC.invert, in_blender=False, omit_default=True),
+       default=_OC.invert, omit_default=True),
     # -- [camera.coded_mask] ---------------------------------------------------------------------
     _F("camera", "coded_mask", "distance_to_detector", NUMBER, "Mask to detector", unit=MM, positive=True,
        preset={CM: 1.0}),
@@ -362,7 +365,8 @@ TABLES: tuple[Table, ...] = (
           label="Microlens array", geometry=True),
     Table("camera", "coded_mask", build=CodedMask, attr="coded_mask", prefix="mask_", label="Coded mask",
           geometry=True),
-    Table("camera", "occluder", required=False, build=Occluder, attr="occluders", array=True),
+    Table("camera", "occluder", required=False, build=Occluder, attr="occluders", prefix="occluder_", label="Occluder",
+          geometry=True, array=True),
     Table("camera", "model", required=False, build=ModelSettings, attr="model"),
     Table("camera", "measurement", required=False, build=Measurement, prefix="measurement_",
           label="Measurement"),
@@ -437,129 +441,18 @@ def _kinds_with(item) -> str:
 
 # -- reading -------------------------------------------------------------------------------
 
-_MISSING = object()
-#: integers beyond this are no count anyone means (and would not convert to floats exactly)
-MAX_INTEGER = 2 ** 53
-#: numbers beyond this (mm: a million km) or positive ones below MIN_POSITIVE overflow the geometry
-MAX_NUMBER = 1e12
-MIN_POSITIVE = 1e-12
 #: every key the schema knows, at any level: a given key outside it is a typo
 _SCHEMA_KEYS = frozenset({f.key for f in FIELDS} | {t.key for t in TABLES if t.key} | {t.section for t in TABLES})
 
 
-class _Section:
-    """Typed reads from one TOML table; ``done()`` rejects keys nobody read."""
-
-    seen: set[str]                      # the keys read
-
-    def __init__(self, data, path: str):
-        if not isinstance(data, dict):
-            raise SceneError(f"{path}: expected a table, got {data!r}")
-        self.data, self.path, self.seen = data, path, set()
-
-    def _get(self, key, default):
-        self.seen.add(key)
-        if key in self.data:
-            return self.data[key]
-        if default is _MISSING:
-            # a misspelt required key is reported as the unknown key it is, not only as missing
-            unknown = [k for k in self.data if isinstance(k, str) and k not in _SCHEMA_KEYS]
-            typos = difflib.get_close_matches(key, unknown, n=1)
-            if typos:
-                raise SceneError(f"{self.path}.{typos[0]}: unknown key (did you mean {key!r}?); "
-                                 f"{self.path}.{key} is missing (required)")
-            raise SceneError(f"{self.path}.{key}: missing (required)")
-        return default
-
-    def _fail(self, key, value, expected):
-        raise SceneError(f"{self.path}.{key} = {value!r}: expected {expected}")
-
-    def number(self, key, default=_MISSING, *, positive=False, nonnegative=False):
-        v = self._get(key, default)
-        if v is None:
-            return None
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-            self._fail(key, v, "a finite number")
-        if abs(v) > MAX_NUMBER:
-            self._fail(key, v, f"a number of magnitude at most {MAX_NUMBER:g}")
-        if positive and v <= 0:
-            self._fail(key, v, "a number > 0")
-        if positive and v < MIN_POSITIVE:
-            self._fail(key, v, f"a number >= {MIN_POSITIVE:g}")
-        if nonnegative and v < 0:
-            self._fail(key, v, "a number >= 0")
-        return float(v)
-
-    def integer(self, key, default=_MISSING, *, minimum=None):
-        v = self._get(key, default)
-        if isinstance(v, bool) or not isinstance(v, int):
-            self._fail(key, v, "an integer")
-        if minimum is not None and v < minimum:
-            self._fail(key, v, f"an integer >= {minimum}")
-        if abs(v) > MAX_INTEGER:
-            self._fail(key, v, f"an integer of at most {MAX_INTEGER}")
-        return int(v)
-
-    def vector(self, key, n, default=_MISSING, *, kind=float, positive=False):
-        v = self._get(key, default)
-        if v is None and default is None:           # an optional vector left out
-            return None
-        what = f"a list of {n} {'positive ' if positive else ''}{'integers' if kind is int else 'numbers'}"
-        if not isinstance(v, (list, tuple)) or len(v) != n:
-            self._fail(key, v, what)
-        for e in v:
-            if isinstance(e, bool) or not isinstance(e, (int, float)) or not math.isfinite(e):
-                self._fail(key, v, what)
-            if kind is int and (not isinstance(e, int) or abs(e) > MAX_INTEGER):
-                self._fail(key, v, what + f" (at most {MAX_INTEGER})")
-            if positive and e <= 0:
-                self._fail(key, v, what)
-            if abs(e) > MAX_NUMBER or (positive and e < MIN_POSITIVE):
-                self._fail(key, v, what + f" of magnitude {MIN_POSITIVE:g} to {MAX_NUMBER:g}")
-        return tuple(kind(e) for e in v)
-
-    def numbers(self, key, default=_MISSING, *, positive=False):
-        v = self._get(key, default)
-        if not isinstance(v, (list, tuple)) or not v:
-            self._fail(key, v, "a non-empty list of numbers")
-        return self.vector(key, len(v), positive=positive)
-
-    def choice(self, key, options, default=_MISSING):
-        v = self._get(key, default)
-        if v not in options:
-            self._fail(key, v, "one of " + ", ".join(repr(o) for o in options))
-        return v
-
-    def string(self, key, default=_MISSING):
-        v = self._get(key, default)
-        if v is not None and not isinstance(v, str):
-            self._fail(key, v, "a string")
-        return v
-
-    def boolean(self, key, default=_MISSING):
-        v = self._get(key, default)
-        if not isinstance(v, bool):
-            self._fail(key, v, "true or false")
-        return v
-
-    def table(self, key, default=_MISSING):
-        v = self._get(key, default)
-        if v is None:
-            return None
-        return _Section(v, f"{self.path}.{key}")
-
-    def done(self):
-        for key in self.data:
-            if key not in self.seen:
-                close = difflib.get_close_matches(key, sorted(self.seen), n=1)
-                hint = f" (did you mean {close[0]!r}?)" if close else ""
-                known = ", ".join(sorted(self.seen))
-                raise SceneError(f"{self.path}.{key}: unknown key{hint}; known keys: {known}")
+class _Section(TableReader):
+    """Reads of the scene file's tables: a misspelt required key is named from every key the schema knows."""
+    known = _SCHEMA_KEYS
 
 
 def _read(sec: _Section, f: Field):
     """The value of ``f`` in ``sec``, checked against the table (its default when absent)."""
-    default = _MISSING if f.required else f.default
+    default = MISSING if f.required else f.default
     if f.type == NUMBER:
         v = sec.number(f.key, default, positive=f.positive, nonnegative=f.nonnegative)
     elif f.type == INTEGER:
@@ -691,7 +584,7 @@ def parse_camera(data, index: int) -> tuple[Camera, Measurement]:
             if t.key in data:
                 sec._fail(t.key, data[t.key], f"no {t.key} for a {kind.kind} camera (use kind = {_kinds_with(t)})")
             continue
-        sub = sec.table(t.key, _MISSING if t.required else None)
+        sub = sec.table(t.key, MISSING if t.required else None)
         if sub is None:
             continue                                 # the camera's own defaults are the table's
         sub_values = _read_table(sub, "camera", t.key, kind)
@@ -710,7 +603,7 @@ def parse_camera(data, index: int) -> tuple[Camera, Measurement]:
 
 def _read_occluders(sec: _Section, raw, kind: type[Camera]) -> dict:
     """``{"occluders": (Occluder, ...)}`` of a camera's [[camera.occluder]] tables (none: {})."""
-    key = OCCLUDER.key
+    key, attr = str(OCCLUDER.key), str(OCCLUDER.attr)
     sec.seen.add(key)
     if raw is None:
         return {}
@@ -723,16 +616,16 @@ def _read_occluders(sec: _Section, raw, kind: type[Camera]) -> dict:
         sub = _Section(item, f"{sec.path}.{key}[{i}]")
         out.append(Occluder(**_read_table(sub, "camera", key)))
         sub.done()
-    return {OCCLUDER.attr: tuple(out)}
+    return {attr: tuple(out)}
 
 
 def parse_scene(data) -> tuple:
     """(volume, phantom, cameras, measurements, reconstruction, sequence or None, windows) of a
     scene-file dict."""
     top = _Section(data, "scene")
-    volume = _read_object(top._get("volume", _MISSING), "volume")
+    volume = _read_object(top._get("volume", MISSING), "volume")
     phantom = _read_object(top._get("phantom", None), "phantom")
-    cams_raw = top._get("camera", _MISSING)
+    cams_raw = top._get("camera", MISSING)
     if not isinstance(cams_raw, list) or not cams_raw:
         top._fail("camera", cams_raw, "one or more [[camera]] tables")
     cameras, measurements = [], {}
@@ -811,8 +704,9 @@ def camera_dict(cam: Camera, measurement: Measurement | None = None) -> dict:
             sub = _write(getattr(cam, t.attr) if t.attr else cam, "camera", t.key, kind)
         if sub or t.required:
             d[t.key] = sub
-    if getattr(cam, OCCLUDER.attr, ()):
-        d[OCCLUDER.key] = [_write(o, "camera", OCCLUDER.key) for o in getattr(cam, OCCLUDER.attr)]
+    occluders = getattr(cam, str(OCCLUDER.attr), ())
+    if occluders:
+        d[str(OCCLUDER.key)] = [_write(o, "camera", OCCLUDER.key) for o in occluders]
     return d
 
 
