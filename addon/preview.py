@@ -100,10 +100,10 @@ def show_beside(context, ob) -> bool:
 # -- live preview -------------------------------------------------------------------------------
 
 def _watched(update) -> bool:
-    """A depsgraph update that changes a preview: a model camera's or the volume's object
-    (its transform or its settings)."""
+    """A depsgraph update that changes a preview: a model camera's, an occluder's or the
+    volume's object (its transform or its settings)."""
     ob = update.id.original if isinstance(update.id, bpy.types.Object) else None
-    return ob is not None and ob.flametomo.role in ("CAMERA", "VOLUME")
+    return ob is not None and ob.flametomo.role in ("CAMERA", "OCCLUDER", "VOLUME")
 
 
 def note_change(scene, now=None) -> None:

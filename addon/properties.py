@@ -176,9 +176,7 @@ _with_schema(FLAMETOMO_PG_volume, "volume", "phantom", update=_sync_volume)
 
 def _sync_occluder(self, context):
     from . import sync
-    ob = getattr(context, "active_object", None)
-    if ob is not None and ob.flametomo.role == "OCCLUDER":
-        sync.sync_occluder(ob)
+    sync.sync_occluder(self.id_data, context.scene)        # the plane object holding these properties
 
 
 class FLAMETOMO_PG_occluder(bpy.types.PropertyGroup):

@@ -1,7 +1,7 @@
 """Occluders in Blender: a plane object in front of (or inside) its camera, parented to it or
 free in the world naming it; the scene file's [[camera.occluder]] tables become such planes and
 come back from them, through save, reopen and a moved project folder; Add Occluder is one undo
-step; the simulated image shows the plane's shadow."""
+step; the simulated image and the preview show the plane's shadow."""
 from __future__ import annotations
 
 import math
@@ -75,6 +75,11 @@ def test_occluder_planes_round_trip_save_reopen_and_a_moved_folder(fresh, tmp_pa
     # the mask image is found in the moved folder: the model builds with the occluders' transmission
     model = again.system_model("cam", backend="numpy")
     assert len(model.plan.lenslets) > 0
+    # a plane made an image occluder shows its image at once (the properties' update)
+    disc = _occluders(bpy)[1]
+    disc.flametomo.occluder.occluder_file = "masks/port.exr"
+    disc.flametomo.occluder.occluder_shape = "image"
+    assert disc.data.materials[0].node_tree.nodes.get("Image Texture").image is not None
 
 
 def test_a_tilted_plane_is_a_one_line_error(fresh, tmp_path):
@@ -90,7 +95,7 @@ def test_a_tilted_plane_is_a_one_line_error(fresh, tmp_path):
     assert "\n" not in str(e.value)
 
 
-def test_add_occluder_is_one_undo_step_and_the_image_shows_its_shadow(quick):
+def test_add_occluder_is_one_undo_step_and_the_images_show_its_shadow(quick):
     from flame_tomography.addon import results, sync
     bpy = __import__("bpy")
     scene = quick()
@@ -126,3 +131,16 @@ def test_add_occluder_is_one_undo_step_and_the_image_shows_its_shadow(quick):
     hidden, seen = slice(None, cols // 2 - 2), slice(cols // 2 + 2, None)
     assert shadowed[:, hidden].sum() < 0.2 * open_image[:, hidden].sum()
     assert shadowed[:, seen].sum() > 0.8 * open_image[:, seen].sum()
+    # the preview (the model cameras' quick images) shows the same shadow, and images the camera
+    # anew when only its occluder moves
+    from flame_tomography.addon import preview
+    preview.clear()
+    assert bpy.ops.flametomo.preview() == {"FINISHED"}
+    before = results.image_to_array(bpy.data.images["left.preview"]).copy()
+    assert before[:, hidden].sum() < 0.2 * before[:, seen].sum() * (open_image[:, hidden].sum()
+                                                                     / open_image[:, seen].sum())
+    plane.location.x -= plane.scale.x                 # the opening over the other side
+    bpy.context.view_layer.update()
+    assert bpy.ops.flametomo.preview() == {"FINISHED"}
+    after = results.image_to_array(bpy.data.images["left.preview"])
+    assert after[:, seen].sum() < 0.2 * before[:, seen].sum()
