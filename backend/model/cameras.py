@@ -28,7 +28,7 @@ class ModelSettings:
     angular_basis: str = "pillbox"
     angular_samples: tuple[int, int] = (8, 8)
     array_pitch: float | None = None  # microlens-array plane grid; None: the detector pitch
-    occluder_pitch: float | None = None  # occluder plane grid; None: a detector pixel seen on that plane
+    occluder_pitch: float | None = None  # occluders' plane grid; None: from the detector (occluder_plane_axes)
     rotation_oversample: int = 2      # camera-frame voxels per world voxel edge (rotated cameras)
 
 
@@ -672,29 +672,36 @@ def _occluded_plan(camera: SingleLensCamera, grid: Grid3, lens_position: np.ndar
         mask = plane_transmission(occ, gs, gt)
     except SceneError as e:                   # a mask image that cannot be used
         raise SceneError(f"camera {camera.name!r}: {e}") from None
-    (as_, os_, ws_, hs_, ss_), (at_, ot_, wt_, ht_, st_) = to_detector
-    tiles = []
-    for a0 in range(0, gs.n, OCCLUDER_TILE):
-        for b0 in range(0, gt.n, OCCLUDER_TILE):
-            src_s, src_t = slice(a0, a0 + OCCLUDER_TILE), slice(b0, b0 + OCCLUDER_TILE)
-            tile_mask = mask[src_s, src_t]
-            if not np.any(tile_mask > 0):
-                continue
-            sub_s, sub_t = _sub_grid(gs, src_s), _sub_grid(gt, src_t)
-            s = Transport1D(sub_s, det[0], float(as_), os_, float(ws_), float(hs_), float(ss_))
-            t = Transport1D(sub_t, det[1], float(at_), ot_, float(wt_), float(ht_), float(st_))
-            (s0, s1), (t0, t1) = s.target_range(), t.target_range()
-            d_s, d_t = _index_ranges(det[0], s0, s1), _index_ranges(det[1], t0, t1)
-            dst_s, dst_t = slice(int(d_s[0]), int(d_s[1])), slice(int(d_t[0]), int(d_t[1]))
-            if dst_s.stop <= dst_s.start or dst_t.stop <= dst_t.start:
-                continue
-            s = Transport1D(sub_s, _sub_grid(det[0], dst_s), s.alpha, s.offsets, s.width, s.height, s.scale)
-            t = Transport1D(sub_t, _sub_grid(det[1], dst_t), t.alpha, t.offsets, t.width, t.height, t.scale)
-            # no lenslet: the tile's "focal length" is the main lens's in front of it, none behind it
-            focal = camera.focal_length if plane > 0 else float("inf")
-            tiles.append(LensletPlan((sub_s.center, sub_t.center), focal, src_s, src_t, dst_s, dst_t,
-                                     tile_mask, s, t))
+    # no lenslet: a tile's "focal length" is the main lens's in front of it, none behind it
+    tiles = _occluder_tiles(mask, (gs, gt), det, to_detector, camera.focal_length if plane > 0 else float("inf"))
     if not tiles:
         raise GeometryError(f"camera {camera.name!r}: its occluders block every ray that reaches the detector")
     plan.lenslets = tiles
     return plan
+
+
+def _occluder_tiles(mask, plane_grids, det, to_detector, focal: float) -> list[LensletPlan]:
+    """The ``OCCLUDER_TILE``² tiles of the occluders' plane (``plane_grids``) that pass light
+    (``mask``: the plane's transmission) and reach the detector (``det``), each with its
+    transports to the detector (``to_detector``: the plane's transport parameters per axis)."""
+    gs, gt = plane_grids
+    tiles = []
+    for a0 in range(0, gs.n, OCCLUDER_TILE):
+        for b0 in range(0, gt.n, OCCLUDER_TILE):
+            src = (slice(a0, a0 + OCCLUDER_TILE), slice(b0, b0 + OCCLUDER_TILE))
+            tile_mask = mask[src]
+            if not np.any(tile_mask > 0):
+                continue
+            subs = (_sub_grid(gs, src[0]), _sub_grid(gt, src[1]))
+            dst, transports = [], []
+            for sub, grid, (alpha, offsets, width, height, scale) in zip(subs, det, to_detector):
+                t = Transport1D(sub, grid, float(alpha), offsets, float(width), float(height), float(scale))
+                a, b = _index_ranges(grid, *t.target_range())
+                dst.append(slice(int(a), int(b)))
+                transports.append(Transport1D(sub, _sub_grid(grid, dst[-1]), t.alpha, t.offsets, t.width,
+                                              t.height, t.scale) if b > a else None)
+            if None in transports:
+                continue
+            tiles.append(LensletPlan((subs[0].center, subs[1].center), focal, src[0], src[1], dst[0], dst[1],
+                                     tile_mask, transports[0], transports[1]))
+    return tiles

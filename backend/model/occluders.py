@@ -12,6 +12,7 @@ onto the light-field grid of the plane with area weights (``rasterize``).
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -158,12 +159,22 @@ class CodedMask:
 
 def read_transmission(file: str, folder: str | None) -> np.ndarray:
     """The transmission 0..1 in an image file (``file`` relative to ``folder``; an integer
-    file's codes divided by its largest), or a one-line ``SceneError`` naming the file."""
+    file's codes divided by its largest), or a one-line ``SceneError`` naming the file.  Read
+    once per version of the file (read-only array)."""
     from pathlib import Path
+    path = Path(file) if folder is None else Path(folder) / file
+    try:
+        st = path.stat()
+        version = (st.st_mtime_ns, st.st_size)
+    except OSError:
+        version = None                          # the reader names what is wrong
+    return _read_transmission(str(path), file, version)
 
+
+@functools.lru_cache(maxsize=16)
+def _read_transmission(path: str, file: str, version) -> np.ndarray:
     from ..files.io import FileFormatError, integer_bits, read_image
     from .errors import SceneError
-    path = Path(file) if folder is None else Path(folder) / file
     try:
         image = read_image(path).astype(np.float64)
         bits = integer_bits(path)
@@ -175,4 +186,5 @@ def read_transmission(file: str, folder: str | None) -> np.ndarray:
     if not (np.isfinite(lo) and np.isfinite(hi)) or lo < 0 or hi > 1:
         raise SceneError(f"mask image {file!r}: transmission values from {lo:g} to {hi:g}; expected 0..1 (a float "
                          "image of 0..1, or an 8- or 16-bit grey image)")
+    image.flags.writeable = False
     return image
