@@ -24,9 +24,10 @@ Public API::
     x2 = A.adjoint(y)
 """
 from .model.cameras import Camera, GeometryError, MicrolensArray, ModelSettings
+from .model.occluders import CodedMask, Occluder
 from .model.system import SystemModel
 from .model.volume import VolumeGrid, phantom, voxelize
 from .scene.scene import Scene, SceneError
 
-__all__ = ["Camera", "GeometryError", "MicrolensArray", "ModelSettings", "Scene", "SceneError",
-           "SystemModel", "VolumeGrid", "phantom", "voxelize"]
+__all__ = ["Camera", "CodedMask", "GeometryError", "MicrolensArray", "ModelSettings", "Occluder", "Scene",
+           "SceneError", "SystemModel", "VolumeGrid", "phantom", "voxelize"]

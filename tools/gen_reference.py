@@ -96,7 +96,7 @@ def _type_text(f) -> str:
 
 def _table_heading(t) -> str:
     name = t.section if t.key is None else f"{t.section}.{t.key}"
-    return f"[[{name}]]" if t.array and t.key is None else f"[{name}]"
+    return f"[[{name}]]" if t.array else f"[{name}]"
 
 
 def scene_reference() -> str:
@@ -116,7 +116,7 @@ def scene_reference() -> str:
         if not t.required:
             notes.append("optional")
         if t.array:
-            notes.append("any number of them" if t.key is None else "one per camera")
+            notes.append("any number of them" if t.key is None else f"any number per {t.section}")
         table_kinds = ""
         if t.section == "camera" and t.key is not None:
             kinds = schema._kinds_with(t)

@@ -176,8 +176,8 @@ FIELDS: tuple[Field, ...] = (
        positive=True, default=_MS.array_pitch, none_means="the detector pitch", label="Array-plane pitch",
        digits=5),
     _F("camera", "model", "occluder_pitch", NUMBER, "Grid pitch on the plane of the camera's occluders", unit=MM,
-       positive=True, default=_MS.occluder_pitch, none_means="one detector pixel seen on that plane, or a quarter "
-       "of an angular cell's blur there where that is wider", label="Occluder-plane pitch", digits=5,
+       positive=True, default=_MS.occluder_pitch, none_means="half a detector pixel seen on that plane, or a "
+       "quarter of an angular cell's blur there where that is wider", label="Occluder-plane pitch", digits=5,
        omit_default=True),
     _F("camera", "model", "rotation_oversample", INTEGER, "Camera-frame voxels per world voxel edge "
        "(rotated cameras)", default=_MS.rotation_oversample, minimum=1, label="Rotation oversampling",
