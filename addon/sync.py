@@ -343,8 +343,13 @@ def occluder_dict(ob, cam_ob, scene, target_dir=None) -> dict:
     opening's size (a disc's diameter, a slit's width); the rest are its properties."""
     k = mm_per_unit(scene)
     where = f"camera[{model_name(cam_ob)}].occluder[{ob.name}]"
-    rel = cam_ob.matrix_world.inverted() @ ob.matrix_world
-    R = np.array(rel.to_3x3().normalized())             # the plane's axes in the camera frame
+    # in double precision, from the placement relative to the parent where it is the camera (the
+    # numbers the user typed), else from both world matrices
+    if ob.parent == cam_ob:
+        rel = np.array(ob.matrix_parent_inverse, float) @ np.array(ob.matrix_basis, float)
+    else:
+        rel = np.linalg.inv(np.array(cam_ob.matrix_world, float)) @ np.array(ob.matrix_world, float)
+    R = rel[:3, :3] / np.linalg.norm(rel[:3, :3], axis=0)        # the plane's axes in the camera frame
     tilt = math.degrees(math.acos(min(1.0, abs(float(R[2, 2])))))
     if tilt > TILT_TOLERANCE_DEG:
         raise SceneError(f"{where}: the plane is turned {tilt:.3g}° off perpendicular to the camera's optical axis; "
@@ -358,7 +363,7 @@ def occluder_dict(ob, cam_ob, scene, target_dir=None) -> dict:
     def mm(v):                    # single-precision noise of a product of matrices is no offset
         v = float(v)
         return 0.0 if abs(v) < 1e-6 else tidy(v)
-    s, t, z = (mm(v * k) for v in rel.translation)
+    s, t, z = (mm(v * k) for v in rel[:3, 3])
     width, height = (mm(v * k) for v in ob.dimensions[:2])
     placed = {"distance": -z, "center": [s, t], "rotation": mm(math.degrees(math.atan2(R[1, 0], R[0, 0])))}
     if shape in ("rectangle", "image", "holes"):

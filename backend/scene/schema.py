@@ -142,11 +142,12 @@ FIELDS: tuple[Field, ...] = (
     _F("camera", "occluder", "size", VECTOR, "Width (along s) and height (along t) of a rectangle, of an image, "
        "or of the holed area", unit=MM, size=2, positive=True, default=None, in_blender=False),
     _F("camera", "occluder", "radius", NUMBER, "Radius of a disc or of each hole", unit=MM, positive=True,
-       default=None, shown_if=("shape", ("holes",)), label="Hole radius"),
+       default=None, none_means="not given", shown_if=("shape", ("holes",)), label="Hole radius"),
     _F("camera", "occluder", "width", NUMBER, "Width of a slit", unit=MM, positive=True, default=None,
        in_blender=False),
     _F("camera", "occluder", "pitch", NUMBER, "Spacing of the holes (a square lattice)", unit=MM, positive=True,
-       default=None, shown_if=("shape", ("holes",)), label="Hole pitch", prop="occluder_hole_pitch"),
+       default=None, none_means="not given", shown_if=("shape", ("holes",)), label="Hole pitch",
+       prop="occluder_hole_pitch"),
     _F("camera", "occluder", "file", PATH, "Transmission image (grey, 0..1; integer files: 0..their largest "
        "code), row 0 at the top, as seen from behind the camera", default=None, shown_if=("shape", ("image",)),
        label="Transmission image"),

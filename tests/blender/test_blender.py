@@ -626,16 +626,18 @@ def test_every_schema_field_round_trips_file_blender_file(fresh, tmp_path, phant
 
     holders = {"camera": [ob.flametomo.camera for ob in sync.camera_objects(scene)],
                "volume": [sync.volume_object(scene).flametomo.volume],
-               "reconstruction": [scene.flametomo], "sequence": [scene.flametomo]}
+               "reconstruction": [scene.flametomo], "sequence": [scene.flametomo],
+               schema.OCCLUDER.key: [ob.flametomo.occluder for ob in sync.objects_with_role(scene, "OCCLUDER")]}
     holders["phantom"] = holders["volume"]
     for f in schema.FIELDS:
         if not f.in_blender:
             continue
         name = schema.prop_name(f)
-        rna = holders[f.section][0].bl_rna.properties[name]
+        group = holders[f.table if f.table == schema.OCCLUDER.key else f.section]
+        rna = group[0].bl_rna.properties[name]
         default = tuple(rna.default_array) if getattr(rna, "is_array", False) else rna.default
         values = [tuple(getattr(h, name)) if getattr(rna, "is_array", False) else getattr(h, name)
-                  for h in holders[f.section]]
+                  for h in group]
         if f.section == "phantom" and f.key == ("kind" if phantom_file else "file"):
             continue                                      # the phantom's kind or file: the one not used
         assert any(v != default for v in values), f"{f.path}: Blender property {name} left at its default"
@@ -677,11 +679,12 @@ def test_blender_property_defaults_are_the_tables(bpy):
     from flame_tomography.backend.scene import schema
     groups = {"camera": properties.FLAMETOMO_PG_camera, "volume": properties.FLAMETOMO_PG_volume,
               "phantom": properties.FLAMETOMO_PG_volume, "reconstruction": properties.FLAMETOMO_PG_scene,
-              "sequence": properties.FLAMETOMO_PG_scene}
+              "sequence": properties.FLAMETOMO_PG_scene, schema.OCCLUDER.key: properties.FLAMETOMO_PG_occluder}
     for f in schema.FIELDS:
         if not f.in_blender:
             continue
-        rna = groups[f.section].bl_rna.properties[schema.prop_name(f)]
+        group = groups[f.table if f.table == schema.OCCLUDER.key else f.section]
+        rna = group.bl_rna.properties[schema.prop_name(f)]
         expected = schema_values.property_value(f, f.preset_for())
         got = list(rna.default_array) if getattr(rna, "is_array", False) else rna.default
         if isinstance(expected, float):

@@ -321,8 +321,8 @@ def test_operators_make_one_undo_step_each(bpy):
     from flame_tomography.addon import CLASSES
     from flame_tomography.addon.operators import reconstruct, scene
     operators = [cls for cls in CLASSES if cls.__module__ in (scene.__name__, reconstruct.__name__)]
-    changes = {"add_camera", "add_volume", "load_sample_scene", "import_scene", "export_scene", "simulate",
-               "reconstruct", "import_images", "keep_results", "sync", "render_through"}
+    changes = {"add_camera", "add_volume", "add_occluder", "load_sample_scene", "import_scene", "export_scene",
+               "simulate", "reconstruct", "import_images", "keep_results", "sync", "render_through"}
     for cls in operators:
         name = cls.bl_idname.split(".")[1]
         if name in changes:
