@@ -699,8 +699,8 @@ def _occluder_tiles(mask, plane_grids, det, to_detector, focal: float) -> list[L
                 a, b = _index_ranges(grid, *t.target_range())
                 dst.append(slice(int(a), int(b)))
                 transports.append(Transport1D(sub, _sub_grid(grid, dst[-1]), t.alpha, t.offsets, t.width,
-                                              t.height, t.scale) if b > a else None)
-            if None in transports:
+                                              t.height, t.scale))
+            if any(d.stop <= d.start for d in dst):           # its light misses the detector
                 continue
             tiles.append(LensletPlan((subs[0].center, subs[1].center), focal, src[0], src[1], dst[0], dst[1],
                                      tile_mask, transports[0], transports[1]))
