@@ -40,7 +40,7 @@ def test_scene_reference_has_every_key_of_the_schema(reference):
     for f in schema.FIELDS:
         table = next(t for t in schema.TABLES if (t.section, t.key) == (f.section, f.table))
         name = f.section if f.table is None else f"{f.section}.{f.table}"
-        heading = f"`[[{name}]]`" if table.array and table.key is None else f"`[{name}]`"
+        heading = f"`[[{name}]]`" if table.array else f"`[{name}]`"
         assert heading in sections, f"no section {heading} for {f.path}"
         row = re.search(rf"^\| `{re.escape(f.key)}` \|.*$", sections[heading], flags=re.M)
         assert row, f"{f.path} missing from the scene reference"
