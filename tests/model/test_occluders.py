@@ -223,3 +223,26 @@ def test_coverage_sees_what_the_model_lets_through():
     middle = np.abs(x) < 4.0                   # the voxels the whole camera sees, without the slot
     diff = np.abs(share - through)[middle]       # a voxel centre against the whole voxel (0.6 mm)
     assert diff.max() < 0.1 and diff.mean() < 0.02, (diff.max(), diff.mean())
+
+
+@pytest.mark.parametrize("camera, bound", [
+    (dict(occluder=[{"distance": 600.0, "shape": "rectangle", "size": [600.0, 300.0]}]), False),   # all open
+    (dict(kind="coded_mask", coded_mask={"distance_to_detector": 1.0, "cells": [32, 32]}), False),
+    (dict(occluder=[{"distance": 600.0, "shape": "rectangle", "size": [60.0, 30.0], "center": [0.0, -10.0]}]),
+     True)])                                                      # a port: what it blocks is counted too
+def test_assembled_size_is_estimated_before_work(camera, bound):
+    """``auto``'s non-zero estimate of an occluded camera's matrix (its memory check and its
+    choice): within 5 % where the light passes, an upper bound where the occluder blocks."""
+    import scenes
+
+    from flame_tomography.backend.model.backends.assembled.estimates import estimate_nnz
+    from flame_tomography.backend.model.backends.assembled.matrices import assemble
+    cam = scenes.single_lens("cam", pixels=96, pitch=0.05, yaw=20.0, k=4)
+    cam.update(copy.deepcopy(camera))
+    sc = Scene.from_dict(scenes.scene(cam, shape=(24, 24, 24), voxel=1.25))
+    nnz = assemble(sc.system_model("cam", backend="numpy")).nnz
+    estimate = estimate_nnz(sc.camera("cam"), sc.volume)
+    if bound:
+        assert nnz <= estimate <= 1.5 * nnz
+    else:
+        assert estimate == pytest.approx(nnz, rel=0.05)

@@ -88,12 +88,24 @@ class _FootprintGeometry:
             self.to_detector = camera.lens_to_detector / camera.image_plane_distance
         else:
             self.target = self.detector
+        # a single-lens camera's occluders: the slices land on their plane, which carries each
+        # pixel on to the detector through the rest of the camera (cameras._occluded_plan)
+        self.occluded = not self.plenoptic and bool(getattr(camera, "plane_occluders", ()))
+        if self.occluded:
+            from ...cameras import _occluder_maps, occluder_plane_axes
+            axes = occluder_plane_axes(camera)
+            self.target = tuple(Grid1D.covering(lo, hi, pitch) for (lo, hi), pitch, _ in axes)
+            self.plane_params = [(float(p[0]), np.asarray(p[1], float), float(p[2])) for _, _, p in axes]
+            self.slice_maps = _occluder_maps(camera, float(camera.plane_occluders[0].distance))[2]
 
     def slice_parameters(self, distance: float):
         """Per axis (α, offsets per cell, width) of the slice transport at ``distance``."""
         from ...cameras import _axis_maps
         from ...transport import transport_parameters
-        to_target, to_angular = _axis_maps(self.camera, float(distance), self.camera.image_plane_distance)
+        if self.occluded:
+            to_target, to_angular = self.slice_maps(float(distance))
+        else:
+            to_target, to_angular = _axis_maps(self.camera, float(distance), self.camera.image_plane_distance)
         out = []
         for axis in range(2):
             a, off, w, _, _ = transport_parameters(to_target, to_angular, self.cell_centres[axis],
@@ -153,9 +165,23 @@ class _FootprintGeometry:
             cell = np.broadcast_to(np.arange(len(self.cells))[:, None], ranges[0].shape)
             parts.append([cell.ravel()] + [r.ravel() for r in ranges])
         cell, lo_s, hi_s, lo_t, hi_t = (np.concatenate(p) for p in zip(*parts))
+        if self.occluded:
+            return self._through_plane(cell, lo_s, hi_s, lo_t, hi_t)
         if not self.plenoptic:
             return _paint(lo_s, hi_s, lo_t, hi_t)
         return self._through_lenslets(cell, lo_s, hi_s, lo_t, hi_t)
+
+    def _through_plane(self, cell, lo_s, hi_s, lo_t, hi_t):
+        """The detector pixels that the occluders' plane pixels lit in each cell reach (the
+        transmission taken as open everywhere: an upper bound where it blocks)."""
+        out = []
+        for axis, (lo, hi) in enumerate(((lo_s, hi_s), (lo_t, hi_t))):
+            plane, det = self.target[axis], self.detector[axis]
+            alpha, off, width = self.plane_params[axis]
+            ends = alpha * (plane.first + np.stack([lo, hi]) * plane.pitch) + off[self.cells[cell, axis]]
+            half = 0.5 * (det.pitch + width) + 0.5 * abs(alpha) * plane.pitch
+            out += [_open_range(ends.min(axis=0), half, det)[0], _open_range(ends.max(axis=0), half, det)[1]]
+        return _paint(*out)
 
     def _through_lenslets(self, cell, lo_s, hi_s, lo_t, hi_t):
         """The detector pixels that the array-plane pixels lit in each cell reach through every
@@ -204,8 +230,14 @@ class _FootprintGeometry:
         (fractional) pixel indices: the image-plane point carried on to the sensor (plenoptic:
         the microimages lie about their lenslets, which sit on the chief rays)."""
         out = []
-        for (alpha, off, _), x, det in zip(self.slice_parameters(depth), (s, t), self.detector):
-            out.append(((alpha * x + off.mean()) * self.to_detector - det.first) / det.pitch)
+        for axis, ((alpha, off, _), x, det) in enumerate(zip(self.slice_parameters(depth), (s, t), self.detector)):
+            on_plane = alpha * x + off.mean()
+            if self.occluded:                 # on through the rest of the camera
+                a, o, _ = self.plane_params[axis]
+                on_detector = a * on_plane + o.mean()
+            else:
+                on_detector = on_plane * self.to_detector
+            out.append((on_detector - det.first) / det.pitch)
         return out
 
 
