@@ -146,6 +146,8 @@ def test_memory_estimate_covers_the_occluded_model():
         dev = sc.system_model("cam")
     except Exception as e:                                    # noqa: BLE001
         pytest.skip(f"no OpenCL device: {e}")
+    if dev.backend != "opencl":
+        pytest.skip("no working OpenCL device: the model runs on the host")
     est = estimate_model(sc.camera("cam"), sc.volume)
     assert dev.device_bytes() <= est.device_bytes <= 3 * dev.device_bytes()
 
