@@ -360,12 +360,9 @@ def occluder_dict(ob, cam_ob, scene, target_dir=None) -> dict:
     key = schema.OCCLUDER.key
     d = _table_dict(_occluder_fields(True), ob.flametomo.occluder, where, scene, target_dir).get(key, {})
     shape = d.get("shape", schema.field_at("camera", key, "shape").default)
-    def mm(v):                    # single-precision noise of a product of matrices is no offset
-        v = float(v)
-        return 0.0 if abs(v) < 1e-6 else tidy(v)
-    s, t, z = (mm(v * k) for v in rel[:3, 3])
-    width, height = (mm(v * k) for v in ob.dimensions[:2])
-    placed = {"distance": -z, "center": [s, t], "rotation": mm(math.degrees(math.atan2(R[1, 0], R[0, 0])))}
+    s, t, z = (_snapped(v * k) for v in rel[:3, 3])
+    width, height = (_snapped(v * k) for v in ob.dimensions[:2])
+    placed = {"distance": -z, "center": [s, t], "rotation": _snapped(math.degrees(math.atan2(R[1, 0], R[0, 0])))}
     if shape in ("rectangle", "image", "holes"):
         placed["size"] = [width, height]
     elif shape == "disc":
@@ -378,9 +375,16 @@ def occluder_dict(ob, cam_ob, scene, target_dir=None) -> dict:
     if shape != "image":
         d.pop("file", None)
     d.update(placed)
-    order = [f.key for f in schema.fields("camera", key)]
     defaults = {f.key: schema._plain(f.default) for f in schema.fields("camera", key) if f.omit_default}
-    return {key: d[key] for key in order if key in d and not (key in defaults and d[key] == defaults[key])}
+    return {f.key: d[f.key] for f in schema.fields("camera", key)                 # in the schema's order
+            if f.key in d and not (f.key in defaults and d[f.key] == defaults[f.key])}
+
+
+def _snapped(v) -> float:
+    """A length or angle read from Blender, tidied; single-precision noise of a product of
+    matrices (below 1e-6) is no offset."""
+    v = float(v)
+    return 0.0 if abs(v) < 1e-6 else tidy(v)
 
 
 def new_occluder(scene, cam_ob, table: dict, name=None):
