@@ -617,11 +617,12 @@ def occluder_plane_axes(camera: SingleLensCamera):
     return out
 
 
-def occluder_plane_shape(camera: SingleLensCamera) -> tuple[int, int]:
-    """An upper bound of the (n_s, n_t) grid of the occluders' plane (whole tiles), from the
-    camera alone (the volume's light may reach less of the plane)."""
-    n_s, n_t = (_whole_tiles((hi - lo) / pitch + 4) for (lo, hi), pitch, _ in occluder_plane_axes(camera))
-    return n_s, n_t
+def occluder_plane_grids(camera: SingleLensCamera) -> tuple[Grid1D, Grid1D]:
+    """An upper bound of the occluders' plane grids (whole tiles), from the camera alone (the
+    volume's light may reach less of the plane)."""
+    g_s, g_t = (Grid1D(_whole_tiles((hi - lo) / pitch + 4), pitch, 0.5 * (lo + hi))
+                for (lo, hi), pitch, _ in occluder_plane_axes(camera))
+    return g_s, g_t
 
 
 def _occluded_plan(camera: SingleLensCamera, grid: Grid3, lens_position: np.ndarray) -> CameraPlan:

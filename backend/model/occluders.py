@@ -23,9 +23,9 @@ from .lightfield import Grid1D
 OCCLUDER_SHAPES = ("rectangle", "disc", "slit", "holes", "image")
 #: samples per light-field pixel and axis of the area-weighted rasterization
 RASTER_SAMPLES = 8
-#: which of an occluder's size fields each shape needs
+#: which of an occluder's fields each shape needs (an image's file: or its array, ``image``)
 SHAPE_FIELDS = {"rectangle": ("size",), "disc": ("radius",), "slit": ("width",), "holes": ("radius", "pitch"),
-                "image": ("size",)}
+                "image": ("size", "file")}
 
 
 @dataclass(frozen=True)
@@ -56,12 +56,10 @@ class Occluder:
     folder: str | None = field(default=None, compare=False, repr=False)
 
     def missing(self) -> str | None:
-        """The first size field this shape needs that is not given (None: all given)."""
+        """The first field this shape needs that is not given (None: all given)."""
         for key in SHAPE_FIELDS[self.shape]:
-            if getattr(self, key) is None:
+            if getattr(self, key) is None and not (key == "file" and self.image is not None):
                 return key
-        if self.shape == "image" and self.image is None and self.file is None:
-            return "file"
         return None
 
     def _local(self, s, t):

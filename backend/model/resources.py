@@ -27,8 +27,7 @@ from .cameras import (
     PlenopticCamera,
     SingleLensCamera,
     _axis_maps,
-    occluder_plane_axes,
-    occluder_plane_shape,
+    occluder_plane_grids,
 )
 from .errors import SceneError
 from .lightfield import Grid1D
@@ -154,9 +153,8 @@ def image_plane_grids(camera):
         ap = camera.model.array_pitch or camera.pitch
         return nas, nat, lenslets, (Grid1D(nas, ap), Grid1D(nat, ap))
     if _occluded(camera):               # the occluders' plane, in tiles (cameras._occluded_plan)
-        nos, not_ = occluder_plane_shape(camera)
-        (_, ps, _), (_, pt, _) = occluder_plane_axes(camera)
-        return nos, not_, (nos // OCCLUDER_TILE) * (not_ // OCCLUDER_TILE), (Grid1D(nos, ps), Grid1D(not_, pt))
+        g_s, g_t = occluder_plane_grids(camera)
+        return g_s.n, g_t.n, (g_s.n // OCCLUDER_TILE) * (g_t.n // OCCLUDER_TILE), (g_s, g_t)
     Ns, Nt = (int(n) for n in camera.pixels)
     return Ns, Nt, 0, camera.detector_grids
 

@@ -500,8 +500,7 @@ def _check_dark(sec: _Section, v: dict):
 
 
 def _check_occluder(sec: _Section, v: dict):
-    need = [k for k in SHAPE_FIELDS[v["shape"]] if v[k] is None] + (
-        ["file"] if v["shape"] == "image" and v["file"] is None else [])
+    need = [k for k in SHAPE_FIELDS[v["shape"]] if v[k] is None]
     if need:
         raise SceneError(f"{sec.path}: a {v['shape']} occluder needs {' and '.join(need)}")
 
