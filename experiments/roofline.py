@@ -193,7 +193,7 @@ def _lenslet_cost(name: str, size: tuple, s: list, args: tuple) -> tuple[float, 
         return (f4 * (size[1] * dt * ps_pad + ns * nt + rows * (taps + 2)),
                 2.0 * dt * _taps(args[4], 0, rows))
     if name == "lenslet_t_adjoint":
-        nks, nkt, nas, nat, ps, ps_pad, pt, dt, taps, k0 = s
+        nks, nkt, nas, nat, ps, ps_pad, pt, dt, taps, g0, ng = s
         C0 = _host(args[6]).ravel().astype(np.int64)
         mus = _host(args[7]).ravel().astype(np.int64)[:C0[-1]]
         L = _host(args[5]).size // (pt * ps_pad)
@@ -201,9 +201,9 @@ def _lenslet_cost(name: str, size: tuple, s: list, args: tuple) -> tuple[float, 
         lt = np.clip(cols - _host(args[9]).ravel().astype(np.int64)[mus], 0, pt - 1)
         counts = _host(args[4]).reshape(L, nkt, pt)[mus, :, lt]                # (entries, kt)
         per_kt = (2.0 * ps * counts + 2.0 * ps * (counts > 0)).sum(axis=0)
-        return (f4 * (size[1] * nas * nat + L * nks * dt * ps_pad + L * nkt * pt * (taps + 2) + L * pt * ps_pad
+        return (f4 * (ng * nkt * nas * nat + L * ng * dt * ps_pad + L * nkt * pt * (taps + 2) + L * pt * ps_pad
                       + mus.size + nat),
-                float(sum(per_kt[k % nkt] for k in range(k0, k0 + size[1]))))
+                float(ng * per_kt.sum()))
     return None
 
 

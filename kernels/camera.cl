@@ -167,6 +167,49 @@ inline void storev(__global float *p, const floatv v, const int n)
     for (int i = 0; i < n; ++i) p[i] = tail[i];
 }
 
+#define INLINE inline __attribute__((always_inline))
+
+// loadv / storev, or plain vector accesses where the caller knows the vector is whole
+INLINE floatv ld(__global const float *p, const int n, const int whole)
+{
+    return whole ? VCAT(vload, VEC)(0, p) : loadv(p, n);
+}
+
+INLINE void st(__global float *p, const floatv v, const int n, const int whole)
+{
+    if (whole) VCAT(vstore, VEC)(v, 0, p);
+    else storev(p, v, n);
+}
+
+// VEC rows of VEC floats transposed in registers: log2(VEC) stages, each swapping the
+// off-diagonal blocks of the stage's size (8, 4, 2, 1 for 16 lanes).
+#define SWAP_BLOCKS(b, LO, HI)                                                      \
+    for (int i = 0; i < VEC; ++i)                                                   \
+        if ((i & (b)) == 0) {                                                       \
+            const floatv x = r[i], y = r[i + (b)];                                  \
+            r[i] = shuffle2(x, y, (VCAT(uint, VEC))LO);                             \
+            r[i + (b)] = shuffle2(x, y, (VCAT(uint, VEC))HI);                       \
+        }
+inline void transpose_lanes(floatv *r)
+{
+#if VEC == 16
+    SWAP_BLOCKS(8, (0, 1, 2, 3, 4, 5, 6, 7, 16, 17, 18, 19, 20, 21, 22, 23), (8, 9, 10, 11, 12, 13, 14, 15, 24, 25, 26, 27, 28, 29, 30, 31))
+    SWAP_BLOCKS(4, (0, 1, 2, 3, 16, 17, 18, 19, 8, 9, 10, 11, 24, 25, 26, 27), (4, 5, 6, 7, 20, 21, 22, 23, 12, 13, 14, 15, 28, 29, 30, 31))
+    SWAP_BLOCKS(2, (0, 1, 16, 17, 4, 5, 20, 21, 8, 9, 24, 25, 12, 13, 28, 29), (2, 3, 18, 19, 6, 7, 22, 23, 10, 11, 26, 27, 14, 15, 30, 31))
+    SWAP_BLOCKS(1, (0, 16, 2, 18, 4, 20, 6, 22, 8, 24, 10, 26, 12, 28, 14, 30), (1, 17, 3, 19, 5, 21, 7, 23, 9, 25, 11, 27, 13, 29, 15, 31))
+#elif VEC == 8
+    SWAP_BLOCKS(4, (0, 1, 2, 3, 8, 9, 10, 11), (4, 5, 6, 7, 12, 13, 14, 15))
+    SWAP_BLOCKS(2, (0, 1, 8, 9, 4, 5, 12, 13), (2, 3, 10, 11, 6, 7, 14, 15))
+    SWAP_BLOCKS(1, (0, 8, 2, 10, 4, 12, 6, 14), (1, 9, 3, 11, 5, 13, 7, 15))
+#elif VEC == 4
+    SWAP_BLOCKS(2, (0, 1, 4, 5), (2, 3, 6, 7))
+    SWAP_BLOCKS(1, (0, 4, 2, 6), (1, 5, 3, 7))
+#elif VEC == 2
+    SWAP_BLOCKS(1, (0, 2), (1, 3))
+#endif
+}
+#undef SWAP_BLOCKS
+
 // out = permute/flip(in), each source voxel split m^3 times (m = 1: a plain permutation):
 // out[i0][i1][i2] = in[base + (i0/m)*st0 + (i1/m)*st1 + (i2/m)*st2] (strides may be negative).
 // A work-item copies one output row (i0, i1); the transposes, whose rows are strided in the
@@ -188,22 +231,30 @@ __kernel void permute3(__global const float *in, __global float *out,
 }
 
 // permute3 (m = 1) where the input runs along output axis `a` (0 or 1), not the fastest one:
-// through a TT x TT tile in local memory, so that the reads (along a) and the writes (along
-// axis 2) are both contiguous.  Work-groups (TT, TT, 1) over (axis 2, axis a, the third axis).
-#define TT 16
+// a work-item moves a VEC x VEC tile (axis a by axis 2, of one index of the third axis),
+// read as VEC runs along a, turned in registers, written as VEC runs along axis 2, so that
+// the reads and the writes are both contiguous.
 __kernel void transpose3(__global const float *in, __global float *out, const int n0, const int n1, const int n2,
                          const int base, const int st0, const int st1, const int st2, const int a)
 {
-    __local float tile[TT][TT + 1];
-    const int x = get_local_id(0), y = get_local_id(1), other = get_global_id(2);
-    const int b2 = get_group_id(0) * TT, ba = get_group_id(1) * TT, na = a == 0 ? n0 : n1;
-    int ia = ba + x, i2 = b2 + y;                 // read: x along a
-    if (ia < na && i2 < n2)
-        tile[y][x] = in[base + (a == 0 ? ia : other) * st0 + (a == 0 ? other : ia) * st1 + i2 * st2];
-    barrier(CLK_LOCAL_MEM_FENCE);
-    ia = ba + y, i2 = b2 + x;                     // write: x along axis 2
-    if (ia < na && i2 < n2)
-        out[((size_t)(a == 0 ? ia : other) * n1 + (a == 0 ? other : ia)) * n2 + i2] = tile[x][y];
+    const int ia0 = VEC * get_global_id(0), i20 = VEC * get_global_id(1), other = get_global_id(2);
+    const int na = a == 0 ? n0 : n1;
+    if (ia0 >= na || i20 >= n2) return;
+    const int sa = a == 0 ? st0 : st1, so = a == 0 ? st1 : st0;
+    const int ma = min(VEC, na - ia0), m2 = min(VEC, n2 - i20);
+    __global const float *src = in + base + ia0 * sa + other * so + i20 * st2;
+    floatv r[VEC];                                    // r[j]: the run along a at i2 = i20 + j
+    for (int j = 0; j < VEC; ++j) {
+        float run[VEC];
+        for (int i = 0; i < VEC; ++i)
+            run[i] = i < ma && j < m2 ? src[i * sa + j * st2] : 0.0f;
+        r[j] = VCAT(vload, VEC)(0, run);
+    }
+    transpose_lanes(r);                               // r[i]: the run along axis 2 at ia = ia0 + i
+    for (int i = 0; i < ma; ++i) {
+        const int ia = ia0 + i;
+        st(out + ((size_t)(a == 0 ? ia : other) * n1 + (a == 0 ? other : ia)) * n2 + i20, r[i], m2, m2 == VEC);
+    }
 }
 
 // Adjoint of the voxel split: coarse[c0][c1][c2] = sum of the m^3 fine voxels inside it.
@@ -319,18 +370,6 @@ __kernel void mix_cells(__global const float *in, __global float *out, __global 
 // for a work-item whose vectors lie inside the row (plain vector loads and stores; a tail
 // check in every load costs as much as the arithmetic) and with 0 for a row's last one.
 #define RUN (4 * VEC)
-#define INLINE inline __attribute__((always_inline))
-
-INLINE floatv ld(__global const float *p, const int n, const int whole)
-{
-    return whole ? VCAT(vload, VEC)(0, p) : loadv(p, n);
-}
-
-INLINE void st(__global float *p, const floatv v, const int n, const int whole)
-{
-    if (whole) VCAT(vstore, VEC)(v, 0, p);
-    else storev(p, v, n);
-}
 
 // a0..a3 += c * the 4 vectors at p (n: the outputs left in the row from p); FMA4_TO names
 // another set of accumulators (b: b0..b3)
@@ -516,35 +555,6 @@ __kernel void s_scatter_cells(__global const float *F, __global float *G,
 // Lenslets.  Each lenslet mu has a source patch of the array plane starting at
 // (S0[mu], T0[mu]) of size (ps, pt) (padded), a mask over it, and a detector
 // patch starting at (D0s[mu], D0t[mu]) of size (ds, dt) (padded).
-
-// VEC rows of VEC floats transposed in registers: log2(VEC) stages, each swapping the
-// off-diagonal blocks of the stage's size (8, 4, 2, 1 for 16 lanes).
-#define SWAP_BLOCKS(b, LO, HI)                                                      \
-    for (int i = 0; i < VEC; ++i)                                                   \
-        if ((i & (b)) == 0) {                                                       \
-            const floatv x = r[i], y = r[i + (b)];                                  \
-            r[i] = shuffle2(x, y, (VCAT(uint, VEC))LO);                             \
-            r[i + (b)] = shuffle2(x, y, (VCAT(uint, VEC))HI);                       \
-        }
-inline void transpose_lanes(floatv *r)
-{
-#if VEC == 16
-    SWAP_BLOCKS(8, (0, 1, 2, 3, 4, 5, 6, 7, 16, 17, 18, 19, 20, 21, 22, 23), (8, 9, 10, 11, 12, 13, 14, 15, 24, 25, 26, 27, 28, 29, 30, 31))
-    SWAP_BLOCKS(4, (0, 1, 2, 3, 16, 17, 18, 19, 8, 9, 10, 11, 24, 25, 26, 27), (4, 5, 6, 7, 20, 21, 22, 23, 12, 13, 14, 15, 28, 29, 30, 31))
-    SWAP_BLOCKS(2, (0, 1, 16, 17, 4, 5, 20, 21, 8, 9, 24, 25, 12, 13, 28, 29), (2, 3, 18, 19, 6, 7, 22, 23, 10, 11, 26, 27, 14, 15, 30, 31))
-    SWAP_BLOCKS(1, (0, 16, 2, 18, 4, 20, 6, 22, 8, 24, 10, 26, 12, 28, 14, 30), (1, 17, 3, 19, 5, 21, 7, 23, 9, 25, 11, 27, 13, 29, 15, 31))
-#elif VEC == 8
-    SWAP_BLOCKS(4, (0, 1, 2, 3, 8, 9, 10, 11), (4, 5, 6, 7, 12, 13, 14, 15))
-    SWAP_BLOCKS(2, (0, 1, 8, 9, 4, 5, 12, 13), (2, 3, 10, 11, 6, 7, 14, 15))
-    SWAP_BLOCKS(1, (0, 8, 2, 10, 4, 12, 6, 14), (1, 9, 3, 11, 5, 13, 7, 15))
-#elif VEC == 4
-    SWAP_BLOCKS(2, (0, 1, 4, 5), (2, 3, 6, 7))
-    SWAP_BLOCKS(1, (0, 4, 2, 6), (1, 5, 3, 7))
-#elif VEC == 2
-    SWAP_BLOCKS(1, (0, 2), (1, 3))
-#endif
-}
-#undef SWAP_BLOCKS
 
 // The t-axis filters' core: acc[j] (a column of VEC rows, j < cols) += the band row row0 + j
 // (entries C, first column J, count N) applied along the rows of src (`rows` real rows of
@@ -758,41 +768,46 @@ __kernel void lenslet_s_adjoint(__global const float *Y, __global float *QaT,
     }
 }
 
-// Adjoint of lenslet_t for the cells k = k0 + (0 .. global size 1) (Fa holds those only).
-// One work-item owns one column (k, at) of the array plane: the lenslets whose patch holds
-// the column (Cmu[C0[at]] .. Cmu[C0[at + 1] - 1], ascending, the cover lists' order) add their
-// terms into it, VEC patch rows ls at a time (the lanes), which share the column's band row;
+// Adjoint of lenslet_t for the s-cells ks = g0 .. g0 + ng - 1 (Fa holds those cells only).
+// One work-item owns one column at of the array plane and one t-cell kt, for every s-cell of
+// the group: the lenslets whose patch holds the column (Cmu[C0[at]] .. Cmu[C0[at + 1] - 1],
+// ascending, the cover lists' order) add their terms into it, VEC patch rows ls at a time
+// (the lanes), which share the column's band row and mask, looked up once for all s-cells;
 // MT: the mask transposed, (mu, pt, ps_pad); QaT: lenslet_s_adjoint's (mu, ks, dt, ps_pad):
-// Fa[k - k0][as][at] = sum over lenslets mu whose source patch covers (as, at) of
+// Fa[ks - g0][kt][as][at] = sum over lenslets mu whose source patch covers (as, at) of
 // M[mu][ls][lt] * sum_tap CtT[mu][kt][lt][tap] * QaT[mu][ks][It + tap][ls]
 __kernel void lenslet_t_adjoint(__global const float *QaT, __global float *Fa,
                                 __global const float *CtT, __global const int *It, __global const int *NtT,
                                 __global const float *MT, __global const int *C0, __global const int *Cmu,
                                 __global const int *S0, __global const int *T0,
                                 const int nks, const int nkt, const int nas, const int nat, const int ps,
-                                const int ps_pad, const int pt, const int dt, const int taps, const int k0)
+                                const int ps_pad, const int pt, const int dt, const int taps, const int g0,
+                                const int ng)
 {
-    const int at = get_global_id(0), kk = get_global_id(1), k = k0 + kk;
+    const int at = get_global_id(0), kt = get_global_id(1);
     if (at >= nat) return;
-    const int ks = k / nkt, kt = k % nkt;
-    __global float *fa = Fa + (size_t)kk * nas * nat + at;     // zero-filled by the host
+    const size_t cell = (size_t)nkt * nas * nat;                  // Fa's stride between s-cells
+    __global float *fa = Fa + (size_t)kt * nas * nat + at;        // zero-filled by the host
     for (int q = C0[at]; q < C0[at + 1]; ++q) {
         const int mu = Cmu[q], lt = at - T0[mu];
         const int row = (mu * nkt + kt) * pt + lt, n = NtT[row];
         if (n == 0) continue;
         __global const float *c = CtT + (size_t)row * taps;
-        __global const float *qa = QaT + ((size_t)(mu * nks + ks) * dt + It[row]) * ps_pad;
         __global const float *mt = MT + ((size_t)mu * pt + lt) * ps_pad;
-        __global float *col = fa + (size_t)S0[mu] * nat;
         for (int v = 0; v < ps; v += VEC) {
-            floatv part = (floatv)(0.0f);
-            for (int t = 0; t < n; ++t)
-                part += c[t] * VCAT(vload, VEC)(0, qa + (size_t)t * ps_pad + v);
-            float m[VEC], p[VEC];
-            VCAT(vstore, VEC)(VCAT(vload, VEC)(0, mt + v), 0, m);
-            VCAT(vstore, VEC)(part, 0, p);
-            for (int l = 0; l < min(VEC, ps - v); ++l)
-                col[(size_t)(v + l) * nat] += m[l] * p[l];
+            const floatv mv = VCAT(vload, VEC)(0, mt + v);
+            const int lanes = min(VEC, ps - v);
+            for (int g = 0; g < ng; ++g) {
+                __global const float *qa = QaT + ((size_t)(mu * nks + g0 + g) * dt + It[row]) * ps_pad + v;
+                floatv part = (floatv)(0.0f);
+                for (int t = 0; t < n; ++t)
+                    part += c[t] * VCAT(vload, VEC)(0, qa + (size_t)t * ps_pad);
+                float p[VEC];
+                VCAT(vstore, VEC)(mv * part, 0, p);
+                __global float *col = fa + g * cell + (size_t)(S0[mu] + v) * nat;
+                for (int l = 0; l < lanes; ++l)
+                    col[(size_t)l * nat] += p[l];
+            }
         }
     }
 }

@@ -453,8 +453,8 @@ KERNEL_ARGS: dict[str, tuple] = {
                                                           #   dt taps g0 ng n_items
     "lenslet_s": (None,) * 9 + (_I,) * 7,                 # Q Y Cs Js Ns R0 Rmu D0s D0t; nks ps ds dt_pad ns nt taps
     "lenslet_s_adjoint": (None,) * 7 + (_I,) * 7,         # Y QaT CsT Is NsT D0s D0t; nks ps ps_pad dt ns nt taps
-    "lenslet_t_adjoint": (None,) * 10 + (_I,) * 10,       # QaT Fa CtT It NtT MT C0 Cmu S0 T0; nks nkt nas nat ps
-}                                                         #   ps_pad pt dt taps k0
+    "lenslet_t_adjoint": (None,) * 10 + (_I,) * 11,       # QaT Fa CtT It NtT MT C0 Cmu S0 T0; nks nkt nas nat ps
+}                                                         #   ps_pad pt dt taps g0 ng
 
 
 @dataclass

@@ -30,7 +30,6 @@ from ..rotation import Grid3, Resampling
 from ..transport import band_taps
 from .opencl import DeviceContext, _cl, device_context
 
-TRANSPOSE_TILE = 16               # the side of transpose3's tiles (camera.cl TT)
 
 
 # -- tables ----------------------------------------------------------------------
@@ -134,11 +133,10 @@ class StridedCopy:
         n0, n1, n2 = self.out_shape
         st0, st1, st2 = self.strides
         if self.refine == 1 and abs(st2) != 1 and 1 in (abs(st0), abs(st1)):
-            a = 0 if abs(st0) == 1 else 1      # a transpose: through tiles (camera.cl transpose3)
-            tile = TRANSPOSE_TILE
-            size = (-(-n2 // tile) * tile, -(-(n0, n1)[a] // tile) * tile, (n1, n0)[a])
-            dc.launch("transpose3", size, src, out, n0, n1, n2, self.base, st0, st1, st2, a,
-                      local=(tile, tile, 1))
+            a = 0 if abs(st0) == 1 else 1      # a transpose: VEC x VEC tiles (camera.cl transpose3)
+            v = dc.vector
+            dc.launch("transpose3", (-(-(n0, n1)[a] // v), -(-n2 // v), (n1, n0)[a]), src, out, n0, n1, n2,
+                      self.base, st0, st1, st2, a)
         else:
             dc.launch("permute3", (n1, n0), src, out, n1, n2, self.base, *self.strides, self.refine,
                       local0=dc.vector_local0)
@@ -597,7 +595,7 @@ class DeviceLenslets(DeviceStage):
     def _adjoint(self, y, out):
         self.s_adjoint(y)
         f = self._out(out, self.domain_shape)
-        self.t_adjoint(f, 0, self.cells[0] * self.cells[1])
+        self.t_adjoint(f, 0, self.cells[0])
         return f
 
     def s_adjoint(self, y):
@@ -609,15 +607,15 @@ class DeviceLenslets(DeviceStage):
                        L.s.adjoint.start, L.s.adjoint.count, L.dst_s0, L.dst_t0, nks, ps, ps_pad, dt, ns, nt,
                        L.s.adjoint.taps)
 
-    def t_adjoint(self, f, k0: int, nk: int):
-        """The light field of the cells k0 .. k0+nk-1 (``f`` holds those only) from ``Q``."""
+    def t_adjoint(self, f, g0: int, ng: int):
+        """The light field of the s-cells g0 .. g0+ng-1 (``f`` holds those only) from ``Q``."""
         L, (nks, nkt) = self.tables, self.cells
         (nas, nat), (ps, pt), dt = L.array_shape, L.patch, L.det_patch[1]
         b = L.t.adjoint
-        self.dc.fill_zero(f, nk * nas * nat)
-        self.dc.launch("lenslet_t_adjoint", (nat, nk), self.Q, f, b.coeffs, b.start, b.count, L.mask_t,
+        self.dc.fill_zero(f, ng * nkt * nas * nat)
+        self.dc.launch("lenslet_t_adjoint", (nat, nkt), self.Q, f, b.coeffs, b.start, b.count, L.mask_t,
                        *L.src_columns, L.src_s0, L.src_t0, nks, nkt, nas, nat, ps, self.ps_pad, pt, dt,
-                       b.taps, k0)
+                       b.taps, g0, ng)
 
 
 class DeviceSlicesThroughLenslets(DeviceStage):
@@ -657,7 +655,7 @@ class DeviceSlicesThroughLenslets(DeviceStage):
         nkt = self.lf.range_shape[1]
         xz = self.dc.empty((nz, ns_in, nt_in))
         for g0, ng in self._groups():
-            self.lens.t_adjoint(self.F, g0 * nkt, ng * nkt)
+            self.lens.t_adjoint(self.F, g0, ng)
             self.lf.adjoint_cells(self.F, xz, g0, ng, g0 > 0)
         return self.lf._from_zmajor(xz, out)
 
