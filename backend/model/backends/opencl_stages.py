@@ -30,8 +30,6 @@ from ..rotation import Grid3, Resampling
 from ..transport import band_taps
 from .opencl import DeviceContext, _cl, device_context
 
-
-
 # -- tables ----------------------------------------------------------------------
 
 @dataclass
@@ -652,7 +650,6 @@ class DeviceSlicesThroughLenslets(DeviceStage):
     def _adjoint(self, y, out):
         self.lens.s_adjoint(y)
         ns_in, nt_in, nz = self.domain_shape
-        nkt = self.lf.range_shape[1]
         xz = self.dc.empty((nz, ns_in, nt_in))
         for g0, ng in self._groups():
             self.lens.t_adjoint(self.F, g0, ng)
