@@ -419,14 +419,14 @@ def warn_host_assembly(camera: Camera, grid: VolumeGrid) -> None:
     import warnings
 
     from .backends.assembled.cache import AssemblyCache, cached_nnz, fingerprint
-    from .backends.assembled.choice import Rates
+    from .backends.assembled.choice import Rates, rate_kind
     from .backends.assembled.estimates import estimate_nnz
     from .backends.opencl import INSTALL_HELP, DeviceWarning
     if cached_nnz(AssemblyCache.of(None), fingerprint(camera, grid)) is not None:
         return
     nnz = estimate_nnz(camera, grid)
     rates = Rates.for_device(None, measure=False).assembly_s_per_nnz
-    seconds = nnz * rates.get(camera.kind, max(rates.values()))
+    seconds = nnz * rates.get(rate_kind(camera), max(rates.values()))
     if seconds > SLOW_ASSEMBLY_S:
         warnings.warn(f"camera[{camera.name}]: on the host its matrix (about {nnz / 1e6:.0f}M non-zeros) takes "
                       f"about {seconds / 60:.0f} min to assemble before its first image (cached for the next runs); "

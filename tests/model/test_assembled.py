@@ -28,7 +28,14 @@ from flame_tomography.backend.model.backends.assembled.cache import (
     fingerprint,
     wait_for_cache_writes,
 )
-from flame_tomography.backend.model.backends.assembled.choice import CACHED_RUNS, Rates, choose, device_key, probe_setup
+from flame_tomography.backend.model.backends.assembled.choice import (
+    CACHED_RUNS,
+    Rates,
+    choose,
+    device_key,
+    probe_setup,
+    rate_kind,
+)
 from flame_tomography.backend.model.backends.assembled.estimates import BUILD_BYTES_PER_NNZ, estimate_nnz, product_work
 from flame_tomography.backend.model.backends.assembled.matrices import (
     CameraCells,
@@ -329,6 +336,20 @@ def test_auto_picks_what_the_estimates_say(tmp_path):
         assert cached.backend == "assembled" and "cache" in cached.reason
 
 
+def test_auto_prices_an_occluded_camera_with_its_own_assembly_rate(tmp_path):
+    """A camera behind an occluder assembles through the occluders' plane, several times slower
+    per non-zero: its rate (``occluded``), not its kind's, decides."""
+    from flame_tomography.backend.model.occluders import Occluder
+    sc = Scene.from_dict(scenes.scene(scenes.single_lens(yaw=30.0, k=4)))
+    open_cam = sc.cameras[0]
+    behind = dataclasses.replace(open_cam, occluders=(Occluder(distance=50.0, shape="slit", width=20.0),))
+    assert rate_kind(open_cam) == "single_lens" and rate_kind(behind) == "occluded"
+    rates = dataclasses.replace(RATES, assembly_s_per_nnz={"single_lens": 1e-6, "plenoptic": 5e-7, "occluded": 1e-3})
+    assert choose(open_cam, sc.volume, 200, cache=tmp_path, rates=rates, host_bytes=8e9).backend == "assembled"
+    slow = choose(behind, sc.volume, 200, cache=tmp_path, rates=rates, host_bytes=8e9)
+    assert slow.backend == "opencl" and slow.seconds_assembled > 1e-3 * estimate_nnz(behind, sc.volume) / CACHED_RUNS
+
+
 def _paying_off_in(runs: float, cam, grid, products=50):
     """Rates under which the camera's assembly costs ``runs`` times its matrix-free products
     (host products free)."""
@@ -541,8 +562,10 @@ def test_probe_setup_is_the_scene_file_it_stands_for():
                      microlens_array={"distance_from_lens": 112.0, "distance_to_detector": 2.2, "radius": 0.1,
                                       "focal_lengths": [2.8, 3.0, 3.2], "pattern": "hex"})
         return c
+    behind = dict(cam("occluded", "single_lens", 30.0, 96, 0.04),
+                  occluder=[{"distance": 400.0, "shape": "slit", "width": 24.0}])
     sc = Scene.from_dict({"volume": {"shape": [24, 24, 24], "voxel_size": [2.0] * 3, "center": [0.0, 0.0, 0.0]},
-                          "camera": [cam("single", "single_lens", 30.0, 96, 0.04),
+                          "camera": [cam("single", "single_lens", 30.0, 96, 0.04), behind,
                                      cam("plenoptic", "plenoptic", 0.0, 128, 0.032)]})
     cameras, grid = probe_setup()
     assert cameras == list(sc.cameras) and grid == sc.volume

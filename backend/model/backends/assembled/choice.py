@@ -8,13 +8,14 @@ from __future__ import annotations
 import json
 import os
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from ...cameras import Camera, MicrolensArray, ModelSettings, PlenopticCamera, SingleLensCamera
+from ...occluders import Occluder
 from ...volume import VolumeGrid
 from .cache import AssemblyCache, cached_nnz, default_cache_dir, fingerprint
 from .estimates import build_bytes, estimate_nnz, product_work
@@ -25,15 +26,22 @@ from .products import AssembledOperator
 #: device, the CSR of its transpose is held too (twice this)
 HELD_BYTES_PER_NNZ = 8
 #: used until this device's rates are measured (this project's 2-core CPU, PoCL)
-DEFAULT_RATES: dict[str, Any] = {"mf_s_per_unit": {"single_lens": 2e-9, "plenoptic": 2e-9}, "csr_s_per_nnz": 4e-9,
-                                 "device_csr_s_per_nnz": None,
-                                 "assembly_s_per_nnz": {"single_lens": 5e-7, "plenoptic": 1.5e-7}}
+DEFAULT_RATES: dict[str, Any] = {"mf_s_per_unit": {"single_lens": 2e-9, "plenoptic": 2e-9, "occluded": 2e-9},
+                                 "csr_s_per_nnz": 4e-9, "device_csr_s_per_nnz": None,
+                                 "assembly_s_per_nnz": {"single_lens": 5e-7, "plenoptic": 1.5e-7, "occluded": 6e-6}}
 #: the layout of rates.json (rates of another layout are measured again)
-RATES_FORMAT = 3
+RATES_FORMAT = 4
 #: runs a cached matrix is expected to serve: a reconstruct is rarely run once (its repeats with
 #: other settings, the frames of a sequence, a design study's variants reuse the same matrix), so
 #: with a writable cache ``choose`` charges each run this share of the assembly
 CACHED_RUNS = 3
+
+
+def rate_kind(camera: Camera) -> str:
+    """The rates a camera is priced with: its kind, or ``occluded`` for a single-lens camera
+    with occluders, whose light goes through the occluders' plane in tiles (its matrix
+    assembles several times slower per non-zero than an open camera's)."""
+    return "occluded" if getattr(camera, "plane_occluders", ()) else camera.kind
 
 
 def device_key(device=None) -> str:
@@ -62,7 +70,7 @@ class Rates:
     mf_s_per_unit: dict
     csr_s_per_nnz: float
     device_csr_s_per_nnz: float | None
-    assembly_s_per_nnz: dict          # per camera kind (a rotated camera pays for its camera-frame matrix)
+    assembly_s_per_nnz: dict          # per rate_kind (a rotated camera pays for its camera-frame matrix)
     measured: bool = False
 
     @staticmethod
@@ -106,15 +114,16 @@ class Rates:
 
     @staticmethod
     def measure(device=None) -> Rates:
-        """Time a probe set-up (a 24³ volume, a 96² single-lens camera at 30°, a 128²
-        plenoptic camera; 8² cells) matrix-free and assembled, a few seconds."""
+        """Time a probe set-up (a 24³ volume, a 96² single-lens camera at 30°, the same
+        behind a slit, a 128² plenoptic camera; 8² cells) matrix-free and assembled, several
+        seconds."""
         cameras, grid = probe_setup()
         mf, csr, dev_csr, asm = {}, [], [], {}
         for cam in cameras:
             r = _probe_camera(cam, grid, device)
-            asm[cam.kind] = r["assembly"]
+            asm[rate_kind(cam)] = r["assembly"]
             csr.append(r["csr"])
-            mf[cam.kind] = r["mf"]
+            mf[rate_kind(cam)] = r["mf"]
             if r["device_csr"] is not None:
                 dev_csr.append(r["device_csr"])
         return Rates(mf, float(np.median(csr)), float(np.median(dev_csr)) if dev_csr else None, asm, True)
@@ -171,8 +180,9 @@ def _best(f, repeats=3) -> float:
 
 def probe_setup() -> tuple[list[Camera], VolumeGrid]:
     """The cameras and grid the device timings use (``Rates.measure``,
-    ``opencl.product_seconds``): a 24³ volume of 2 mm voxels, a 96² single-lens camera at 30°
-    and a 128² plenoptic camera (hex lattice, three focal lengths), 8² pillbox cells each."""
+    ``opencl.product_seconds``): a 24³ volume of 2 mm voxels, a 96² single-lens camera at 30°,
+    the same behind a 24 mm slit 400 mm in front of its lens, and a 128² plenoptic camera (hex
+    lattice, three focal lengths), 8² pillbox cells each."""
     cells = ModelSettings(angular_basis="pillbox", angular_samples=(8, 8))
     look_at, up = (0.0, 0.0, 0.0), (0.0, 1.0, 0.0)
     yaw = np.radians(30.0)
@@ -185,7 +195,9 @@ def probe_setup() -> tuple[list[Camera], VolumeGrid]:
     plenoptic = PlenopticCamera(name="plenoptic", position=(0.0, 0.0, -828.0), look_at=look_at, up=up,
                                 focal_length=105.0, lens_radius=4.5, pixels=(128, 128), pitch=0.032, model=cells,
                                 microlens_array=mla)
-    return [single, plenoptic], VolumeGrid(shape=(24, 24, 24), voxel_size=(2.0, 2.0, 2.0), center=(0.0, 0.0, 0.0))
+    occluded = replace(single, name="occluded", occluders=(Occluder(distance=400.0, shape="slit", width=24.0),))
+    grid = VolumeGrid(shape=(24, 24, 24), voxel_size=(2.0, 2.0, 2.0), center=(0.0, 0.0, 0.0))
+    return [single, occluded, plenoptic], grid
 
 
 def _cache_root(cache) -> Path | None:
@@ -223,10 +235,11 @@ def choose(camera, grid, products: int = 200, cache=None, device=None, rates: Ra
     nnz = float(stored_nnz) if stored_nnz is not None else estimate_nnz(camera, grid)
     rates = rates or Rates.for_device(device, cache)
     have = host_available() if host_bytes is None else host_bytes
-    mf_rate = rates.mf_s_per_unit.get(camera.kind, max(rates.mf_s_per_unit.values()))
+    kind = rate_kind(camera)
+    mf_rate = rates.mf_s_per_unit.get(kind, max(rates.mf_s_per_unit.values()))
     t_mf = products * mf_rate * product_work(camera, grid)
     csr_rate = rates.device_csr_s_per_nnz if (on_device and rates.device_csr_s_per_nnz) else rates.csr_s_per_nnz
-    asm_rate = rates.assembly_s_per_nnz.get(camera.kind, max(rates.assembly_s_per_nnz.values()))
+    asm_rate = rates.assembly_s_per_nnz.get(kind, max(rates.assembly_s_per_nnz.values()))
     t_build = 0.0 if stored_nnz is not None else asm_rate * nnz
     runs = CACHED_RUNS if stored_nnz is None and _cache_writable(store) else 1
     t_asm = t_build / runs + products * csr_rate * nnz
