@@ -811,3 +811,42 @@ __kernel void lenslet_t_adjoint(__global const float *QaT, __global float *Fa,
         }
     }
 }
+
+// The light field's transport from the occluders' plane to the microlens-array plane, one
+// axis at a time, each angular cell c = ks * nkt + kt through its own band (Band layout:
+// rows of cell b start at J[b][i], N[b][i] taps).  Along the rows (t; band of kt), the
+// plane's transmission M (rows, t) applied to the input (mask_in) or to the output (mask_out):
+// out[c][r][i] = sum_tap C[kt][i][tap] * M[r][J + tap] * in[c][r][J[kt][i] + tap]
+__kernel void plane_t(__global const float *in, __global float *out, __global const float *C,
+                      __global const int *J, __global const int *N, __global const float *M,
+                      const int nkt, const int rows, const int n_in, const int n_out, const int taps,
+                      const int mask_in, const int mask_out)
+{
+    const int i = get_global_id(0), r = get_global_id(1), c = get_global_id(2);
+    if (i >= n_out) return;
+    const int band = (c % nkt) * n_out + i, j0 = J[band], n = N[band];
+    __global const float *x = in + ((size_t)c * rows + r) * n_in + j0;
+    __global const float *m = M + (size_t)r * n_in + j0;
+    __global const float *w = C + (size_t)band * taps;
+    float acc = 0.0f;
+    for (int t = 0; t < n; ++t)
+        acc += w[t] * (mask_in ? m[t] * x[t] : x[t]);
+    out[((size_t)c * rows + r) * n_out + i] = mask_out ? M[(size_t)r * n_out + i] * acc : acc;
+}
+
+// Along the columns (s; band of ks), times `scale`:
+// out[c][i][x] = scale * sum_tap C[ks][i][tap] * in[c][J[ks][i] + tap][x]
+__kernel void plane_s(__global const float *in, __global float *out, __global const float *C,
+                      __global const int *J, __global const int *N, const int nkt, const int cols,
+                      const int n_in, const int n_out, const int taps, const float scale)
+{
+    const int x = get_global_id(0), i = get_global_id(1), c = get_global_id(2);
+    if (x >= cols) return;
+    const int band = (c / nkt) * n_out + i, n = N[band];
+    __global const float *src = in + ((size_t)c * n_in + J[band]) * cols + x;
+    __global const float *w = C + (size_t)band * taps;
+    float acc = 0.0f;
+    for (int t = 0; t < n; ++t)
+        acc += w[t] * src[(size_t)t * cols];
+    out[((size_t)c * n_out + i) * cols + x] = scale * acc;
+}

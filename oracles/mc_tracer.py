@@ -293,11 +293,12 @@ def coded_mask_pattern(cam: dict) -> np.ndarray:
 
 
 def _through_occluders(cam: dict, sL, tL, u1, v1, u, v):
-    """Transmission of every occluder of a single-lens camera for rays leaving the main lens
-    at (sL, tL) with slopes (u1, v1) behind it and (u, v) in front: a plane at distance
-    ``d`` > 0 is crossed at ``(sL - d u, tL - d v)``, one at ``d`` < 0 (inside the camera)
-    at ``(sL + |d| u1, tL + |d| v1)``; a coded mask sits ``distance_to_detector`` in front
-    of the sensor, centred on the sensor's centre, as large as the sensor."""
+    """Transmission of every occluder of a camera for rays leaving the main lens at (sL, tL)
+    with slopes (u1, v1) behind it and (u, v) in front: a plane at distance ``d`` > 0 is
+    crossed at ``(sL - d u, tL - d v)``, one at ``d`` < 0 (inside the camera, before a
+    plenoptic camera's microlens array) at ``(sL + |d| u1, tL + |d| v1)``; a coded mask sits
+    ``distance_to_detector`` in front of the sensor, centred on the sensor's centre, as large
+    as the sensor."""
     out = np.ones(np.shape(sL))
     planes = [(o, None) for o in cam.get("occluder", [])]
     if cam.get("kind") == "coded_mask":
@@ -639,6 +640,7 @@ def _backward_plenoptic(cam, radiance, stop, spp, rng):
         L = np.zeros(hit.shape)
         if np.any(hit):
             L[hit] = radiance(sL[hit], tL[hit], u0[hit], v0[hit])
+        L *= _through_occluders(cam, sL, tL, u1, v1, u0, v0)
         np.add.at(acc, pix[sl], L.reshape(k, n_b, n).mean(axis=-1))
     w = pitch * pitch * math.pi * r * r / (Dmd * Dmd)
     return acc, w, (rows, cols)

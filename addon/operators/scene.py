@@ -96,7 +96,7 @@ class FLAMETOMO_OT_add_occluder(AddOperator, bpy.types.Operator):
             return False
         cam = sync.camera_for(context.active_object)
         if cam is None or not schema.applies(schema.OCCLUDER, kind_class(cam.flametomo.camera)):
-            jobs.poll_message(cls, "select a single-lens or coded-mask camera first")
+            jobs.poll_message(cls, "select a camera first")
             return False
         return True
 

@@ -102,6 +102,13 @@ class Camera:
     #: principal-point offset a calibration finds (docs/model.md "Images"); plenoptic: the main
     #: lens's axis off the sensor's centre (the microlens array moves with the sensor)
     detector_offset: tuple[float, float] = (0.0, 0.0)
+    #: planes across the light path (``occluders.Occluder``), all at one distance
+    occluders: tuple[Occluder, ...] = ()
+
+    @property
+    def plane_occluders(self) -> tuple[Occluder, ...]:
+        """Every occluder in this camera's light path."""
+        return tuple(self.occluders)
 
     @property
     def image_shape(self) -> tuple[int, int]:
@@ -196,12 +203,6 @@ class SingleLensCamera(Camera):
     (``_occluded_plan``)."""
     kind: ClassVar[str] = "single_lens"
     detector_distance: float
-    occluders: tuple[Occluder, ...] = ()
-
-    @property
-    def plane_occluders(self) -> tuple[Occluder, ...]:
-        """Every occluder in this camera's light path."""
-        return tuple(self.occluders)
 
     @property
     def lens_to_detector(self) -> float:
@@ -246,7 +247,10 @@ class PlenopticCamera(Camera):
     """A main lens, a microlens array and the detector behind it (plenoptic 2.0, eq. 15, 18).
 
     Stages: slice transport to the microlens-array plane (one light field per angular
-    cell), the lenslet stage (array plane → detector), then the image layout."""
+    cell), the lenslet stage (array plane → detector), then the image layout.  With
+    occluders (in front of the main lens or between it and the array): slice transport to
+    the occluders' plane, its transmission and transport to the array plane
+    (``PlaneTransfer``), then the lenslet stage."""
     kind: ClassVar[str] = "plenoptic"
     microlens_array: MicrolensArray
 
@@ -268,15 +272,22 @@ class PlenopticCamera(Camera):
     def build_plan(self, grid: Grid3, lens_position: np.ndarray) -> CameraPlan:
         reaching = _reaching_lenslets(self)
         array_s, array_t = _array_grids(self, reaching)
-        plan = self._slice_plan(grid, lens_position, (array_s, array_t))
         ws, wt = self.angular_grid.cell_widths
         b_a = -self.microlens_array.distance_from_lens
+        array_norm = 1.0 / (basis_volume(array_s.pitch, ws, b_a) * basis_volume(array_t.pitch, wt, b_a))
+        if self.plane_occluders:
+            plan = _occluders_plane_plan(self, grid, lens_position)
+            plan.plane = _plane_transfer(self, plan, (array_s, array_t), array_norm)
+        else:
+            plan = self._slice_plan(grid, lens_position, (array_s, array_t))
+            plan.array_norm = array_norm
         plan.array_grids = (array_s, array_t)
-        plan.array_norm = 1.0 / (basis_volume(array_s.pitch, ws, b_a) * basis_volume(array_t.pitch, wt, b_a))
         plan.lenslets = _lenslet_plans(self, reaching, array_s, array_t, *self.detector_grids)
         return plan
 
     def stages(self, plan: CameraPlan, factory) -> list:
+        if plan.plane is not None:
+            return [factory.image_layout(plan)] + factory.through_plane(plan)
         # [lenslets, slices_to_light_field], or one stage where a back-end bounds the light field's memory
         return [factory.image_layout(plan)] + factory.through_lenslets(plan)
 
@@ -326,14 +337,20 @@ class AngularCells:
 class StageFactory:
     """What ``Camera.stages`` builds its stages with; each back-end names its stage classes
     (``resampling``, ``slices_to_image``, ``slices_to_light_field``, ``lenslets``,
-    ``image_layout``).  ``through_lenslets``: camera-frame volume → detector through the
+    ``plane_to_array``, ``image_layout``).  ``through_lenslets``: camera-frame volume → detector through the
     microlens array, ``[lenslets, slices_to_light_field]`` (outermost first); a back-end that
     bounds the light field's memory overrides it with one stage."""
     lenslets: Callable[[CameraPlan], Any]
     slices_to_light_field: Callable[[CameraPlan], Any]
+    plane_to_array: Callable[[CameraPlan], Any]
 
     def through_lenslets(self, plan: CameraPlan) -> list:
         return [self.lenslets(plan), self.slices_to_light_field(plan)]
+
+    def through_plane(self, plan: CameraPlan) -> list:
+        """Camera-frame volume → detector through the occluders' plane and the microlens
+        array (``plan.plane``), outermost first."""
+        return [self.lenslets(plan), self.plane_to_array(plan), self.slices_to_light_field(plan)]
 
 
 CAMERA_KINDS: dict[str, type[Camera]] = {c.kind: c for c in (SingleLensCamera, PlenopticCamera, CodedMaskCamera)}
@@ -364,6 +381,17 @@ class LensletPlan:
 
 
 @dataclass
+class PlaneTransfer:
+    """The light field on the occluders' plane → the light field on the microlens-array
+    plane, per angular cell: the plane's transmission, then each cell's transport along s
+    and t (one offset per cell), times ``norm`` (1 / V of the array plane's basis)."""
+    mask: np.ndarray                # (n_s, n_t) transmission of the plane's pixels
+    s: Transport1D
+    t: Transport1D
+    norm: float
+
+
+@dataclass
 class CameraPlan:
     camera: Camera
     volume_grid: Grid3              # camera-frame volume grid (lens-axis coordinates)
@@ -371,8 +399,9 @@ class CameraPlan:
     weights: np.ndarray             # (n_ks, n_kt) aperture weights
     slices: list[SlicePlan]         # to the detector (single lens) or to the array plane
     array_grids: tuple[Grid1D, Grid1D] | None = None
-    array_norm: float = 1.0         # 1 / V^a
+    array_norm: float = 1.0         # 1 / V of the plane the slices are carried to
     lenslets: list[LensletPlan] = field(default_factory=list)
+    plane: PlaneTransfer | None = None      # occluders' plane → array plane (plenoptic)
 
     @property
     def volume_shape(self) -> tuple[int, int, int]:
@@ -393,9 +422,18 @@ class CameraPlan:
 
     @property
     def light_field_shape(self) -> tuple[int, int, int, int]:
-        """(n_ks, n_kt, n_s, n_t): one image-plane array per angular cell."""
+        """(n_ks, n_kt, n_s, n_t): one array per angular cell on the plane the slices are
+        carried to."""
         nks, nkt = self.weights.shape
         return (nks, nkt) + self.image_plane_shape
+
+    @property
+    def array_light_field_shape(self) -> tuple[int, int, int, int]:
+        """(n_ks, n_kt, n_s, n_t) of the light field the lenslet stage takes."""
+        if self.array_grids is None:
+            return self.light_field_shape
+        nks, nkt = self.weights.shape
+        return (nks, nkt, self.array_grids[0].n, self.array_grids[1].n)
 
 
 def with_aperture_weights(stages, weights):
@@ -561,9 +599,10 @@ def _lenslet_masks(arr_s: Grid1D, arr_t: Grid1D, src, cs, ct, r) -> np.ndarray:
 OCCLUDER_TILE = 16
 
 
-def occluder_plane_problem(camera: SingleLensCamera) -> str | None:
+def occluder_plane_problem(camera: Camera) -> str | None:
     """What makes ``camera``'s occluders unusable (None: nothing): planes at different
-    distances, at the main lens, or behind the detector."""
+    distances, at the main lens, or at or behind the detector (a plenoptic camera: the
+    microlens array)."""
     occ = camera.plane_occluders
     if not occ:
         return None
@@ -571,7 +610,7 @@ def occluder_plane_problem(camera: SingleLensCamera) -> str | None:
     if len(planes) > 1:
         return (f"occluders at {planes} mm: the occluders of one camera share one plane (give them the same "
                 "distance)")
-    plane, D = planes[0], camera.detector_distance
+    plane, D = planes[0], camera.image_plane_distance
     if isinstance(camera, CodedMaskCamera) and camera.coded_mask.distance_to_detector >= D:
         return (f"coded_mask.distance_to_detector = {camera.coded_mask.distance_to_detector:g}: expected less than "
                 f"detector.distance = {D:g} (the mask sits between the lens and the sensor)")
@@ -579,15 +618,18 @@ def occluder_plane_problem(camera: SingleLensCamera) -> str | None:
         return ("an occluder at the main lens (distance 0): the aperture there is lens.radius; give a distance "
                 "> 0 (in front of the lens) or < 0 (inside the camera)")
     if plane <= -D:
-        return (f"an occluder {-plane:g} mm behind the main lens is at or behind the detector ({D:g} mm behind "
+        behind = "the microlens array" if isinstance(camera, PlenopticCamera) else "the detector"
+        return (f"an occluder {-plane:g} mm behind the main lens is at or behind {behind} ({D:g} mm behind "
                 f"it); give a distance between {-D:g} and 0 for one inside the camera")
     return None
 
 
-def _occluder_maps(camera: SingleLensCamera, plane: float):
-    """(to_detector, to_angular) ray maps of the occluder plane at signed distance ``plane``,
-    and ``slice_maps(d)``: the ray maps of a slice ``d`` in front of the lens to that plane."""
-    D, f = camera.detector_distance, camera.focal_length
+def _occluder_maps(camera: Camera, plane: float):
+    """(to_target, to_angular) ray maps of the occluder plane at signed distance ``plane`` to
+    the plane the camera images onto (the detector, or a plenoptic camera's microlens
+    array), and ``slice_maps(d)``: the ray maps of a slice ``d`` in front of the lens to the
+    occluders' plane."""
+    D, f = camera.image_plane_distance, camera.focal_length
     if plane > 0:
         return (compose(propagation(plane), thin_lens(f), propagation(D)), propagation(plane),
                 lambda d: (propagation(d - plane), propagation(d)))
@@ -599,14 +641,22 @@ def _whole_tiles(n: float) -> int:
     return -(-int(np.ceil(n)) // OCCLUDER_TILE) * OCCLUDER_TILE
 
 
-def occluder_plane_axes(camera: SingleLensCamera):
+def _occluder_targets(camera: Camera) -> tuple[Grid1D, Grid1D]:
+    """The grids the occluders' plane is carried to: the detector's, or a plenoptic
+    camera's array plane."""
+    if isinstance(camera, PlenopticCamera):
+        return _array_grids(camera, _reaching_lenslets(camera))
+    return camera.detector_grids
+
+
+def occluder_plane_axes(camera: Camera):
     """Per axis (s, t): the interval of the occluders' plane whose light reaches the detector
-    through some angular cell, the plane's grid pitch, and the transport parameters
-    (``transport_parameters``) from the plane to the detector."""
+    (or the microlens array) through some angular cell, the plane's grid pitch, and the
+    transport parameters (``transport_parameters``) from the plane to there."""
     to_det, to_ang, _ = _occluder_maps(camera, float(camera.plane_occluders[0].distance))
     ang, basis = camera.angular_grid, camera.model.angular_basis
     out = []
-    for det, cells, width in zip(camera.detector_grids, (ang.s_grid, ang.t_grid), ang.cell_widths):
+    for det, cells, width in zip(_occluder_targets(camera), (ang.s_grid, ang.t_grid), ang.cell_widths):
         params = transport_parameters(to_det, to_ang, cells.centers, width, basis, det.pitch)
         alpha, offsets, w = float(params[0]), params[1], float(params[2])
         ends = np.array([det.lo - offsets.max() - w / 2, det.hi - offsets.min() + w / 2]) / alpha
@@ -617,7 +667,7 @@ def occluder_plane_axes(camera: SingleLensCamera):
     return out
 
 
-def occluder_plane_grids(camera: SingleLensCamera) -> tuple[Grid1D, Grid1D]:
+def occluder_plane_grids(camera: Camera) -> tuple[Grid1D, Grid1D]:
     """An upper bound of the occluders' plane grids (whole tiles), from the camera alone (the
     volume's light may reach less of the plane)."""
     g_s, g_t = (Grid1D(_whole_tiles((hi - lo) / pitch + 4), pitch, 0.5 * (lo + hi))
@@ -625,17 +675,14 @@ def occluder_plane_grids(camera: SingleLensCamera) -> tuple[Grid1D, Grid1D]:
     return g_s, g_t
 
 
-def _occluded_plan(camera: SingleLensCamera, grid: Grid3, lens_position: np.ndarray) -> CameraPlan:
-    """The plan of a single-lens camera with occluders: every slice transported to the
-    occluders' plane (``plan.slices``, ``plan.array_grids``), and that plane cut in
-    ``OCCLUDER_TILE``² tiles (``plan.lenslets``), each masked by the occluders'
-    transmission and transported to the detector through the rest of the camera.  Tiles
-    that pass no light are left out."""
+def _occluders_plane_plan(camera: Camera, grid: Grid3, lens_position: np.ndarray) -> CameraPlan:
+    """Every slice transported to the occluders' plane (``plan.slices``), on the part of it
+    whose light reaches the camera's image plane; ``plan.array_grids``: the plane's grids,
+    ``plan.array_norm`` its light field's normalization."""
     problem = occluder_plane_problem(camera)
     if problem:
         raise GeometryError(f"camera {camera.name!r}: {problem}")
-    occ = camera.plane_occluders
-    plane = float(occ[0].distance)
+    plane = float(camera.plane_occluders[0].distance)
     _, to_ang, slice_maps = _occluder_maps(camera, plane)
     gz = grid[2]
     nearest = float(np.min(lens_position[2] - gz.centers)) - gz.pitch / 2
@@ -646,8 +693,8 @@ def _occluded_plan(camera: SingleLensCamera, grid: Grid3, lens_position: np.ndar
     ang, basis = camera.angular_grid, camera.model.angular_basis
     vol = (grid[0].shifted(-lens_position[0]), grid[1].shifted(-lens_position[1]))
     distances = lens_position[2] - gz.centers
-    plane_grids, to_detector = [], []
-    for axis, ((lo, hi), pitch, params) in enumerate(occluder_plane_axes(camera)):
+    plane_grids = []
+    for axis, ((lo, hi), pitch, _) in enumerate(occluder_plane_axes(camera)):
         cells, width = (ang.s_grid, ang.t_grid)[axis], ang.cell_widths[axis]
         # the part of it that some slice's light reaches
         lit_lo, lit_hi = np.inf, -np.inf
@@ -662,23 +709,53 @@ def _occluded_plan(camera: SingleLensCamera, grid: Grid3, lens_position: np.ndar
             raise GeometryError(f"camera {camera.name!r}: no light from the volume reaches the detector through "
                                 "the occluders' plane")
         plane_grids.append(Grid1D(_whole_tiles((hi - lo) / pitch + 4), pitch, 0.5 * (lo + hi)))
-        to_detector.append(params)
-    det = camera.detector_grids
     gs, gt = plane_grids
     plan = camera._slice_plan(grid, lens_position, (gs, gt), slice_maps)
     ws, wt = ang.cell_widths
     plan.array_grids = (gs, gt)
     plan.array_norm = 1.0 / (basis_volume(gs.pitch, ws, to_ang.B) * basis_volume(gt.pitch, wt, to_ang.B))
+    return plan
+
+
+def _plane_mask(camera: Camera, gs: Grid1D, gt: Grid1D) -> np.ndarray:
     try:
-        mask = plane_transmission(occ, gs, gt)
+        return plane_transmission(camera.plane_occluders, gs, gt)
     except SceneError as e:                   # a mask image that cannot be used
         raise SceneError(f"camera {camera.name!r}: {e}") from None
+
+
+def _occluded_plan(camera: SingleLensCamera, grid: Grid3, lens_position: np.ndarray) -> CameraPlan:
+    """The plan of a single-lens camera with occluders: every slice transported to the
+    occluders' plane (``_occluders_plane_plan``), and that plane cut in ``OCCLUDER_TILE``²
+    tiles (``plan.lenslets``), each masked by the occluders' transmission and transported to
+    the detector through the rest of the camera.  Tiles that pass no light are left out."""
+    plan = _occluders_plane_plan(camera, grid, lens_position)
+    assert plan.array_grids is not None
+    gs, gt = plan.array_grids
+    to_detector = [params for _, _, params in occluder_plane_axes(camera)]
+    plane = float(camera.plane_occluders[0].distance)
     # no lenslet: a tile's "focal length" is the main lens's in front of it, none behind it
-    tiles = _occluder_tiles(mask, (gs, gt), det, to_detector, camera.focal_length if plane > 0 else float("inf"))
+    tiles = _occluder_tiles(_plane_mask(camera, gs, gt), (gs, gt), camera.detector_grids, to_detector,
+                            camera.focal_length if plane > 0 else float("inf"))
     if not tiles:
         raise GeometryError(f"camera {camera.name!r}: its occluders block every ray that reaches the detector")
     plan.lenslets = tiles
     return plan
+
+
+def _plane_transfer(camera: PlenopticCamera, plan: CameraPlan, arrays, array_norm: float) -> PlaneTransfer:
+    """The occluders' plane (``plan.array_grids``, as ``_occluders_plane_plan`` left them) →
+    the microlens-array plane (``arrays``), per angular cell."""
+    assert plan.array_grids is not None
+    gs, gt = plan.array_grids
+    mask = _plane_mask(camera, gs, gt)
+    if not np.any(mask > 0):
+        raise GeometryError(f"camera {camera.name!r}: its occluders block every ray that reaches the microlens "
+                            "array")
+    (_, _, ps), (_, _, pt) = occluder_plane_axes(camera)
+    s = Transport1D(gs, arrays[0], float(ps[0]), ps[1], float(ps[2]), float(ps[3]), float(ps[4]))
+    t = Transport1D(gt, arrays[1], float(pt[0]), pt[1], float(pt[2]), float(pt[3]), float(pt[4]))
+    return PlaneTransfer(mask, s, t, array_norm)
 
 
 def _occluder_tiles(mask, plane_grids, det, to_detector, focal: float) -> list[LensletPlan]:

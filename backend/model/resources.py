@@ -184,6 +184,10 @@ def estimate_model(camera: Camera, grid: VolumeGrid, backend: str = "opencl") ->
     detector = _detector_pixels(camera)
     if isinstance(camera, PlenopticCamera):
         _lenslet_parts(est, camera, nas, nat, lenslets, *_microlens_patches(camera), backend)
+        if camera.plane_occluders:      # the occluders' plane's light field and its half-transported copy
+            g_s, g_t = occluder_plane_grids(camera)
+            cells = float(np.prod(camera.model.angular_samples))
+            est.device_parts["occluders' plane"] = F32 * cells * g_s.n * (g_t.n + nat)
     elif _occluded(camera):             # each tile's light can reach the whole detector
         _lenslet_parts(est, camera, nas, nat, lenslets, OCCLUDER_TILE, max(camera.pixels), backend)
     else:

@@ -92,6 +92,39 @@ def test_model_matches_the_tracer_through_occluders(name):
     assert y.sum() / y_mc.sum() == pytest.approx(1.0, abs=1e-2)
 
 
+PLENOPTIC_CASES = {
+    # a port's slot 48 mm in front of the flame, turned 20°
+    "slit": dict(occluder=[{"distance": 780.0, "shape": "slit", "width": 4.0, "rotation": 20.0}], K=16),
+    # a field stop 12 mm in front of the microlens array, off the axis and turned
+    "stop_before_array": dict(occluder=[{"distance": -100.0, "shape": "rectangle", "size": [1.0, 0.7],
+                                         "center": [0.2, -0.1], "rotation": 15.0}], K=32),
+}
+
+
+def _plenoptic_scene(occluder=None):
+    """The tracer study's axial plenoptic camera 828 mm from a 16³ volume of 0.6 mm voxels."""
+    scene = mc_study.plenoptic_scene(shape=(16, 16, 16), voxel=0.6, pixels=96)
+    if occluder:
+        scene["camera"][0]["occluder"] = copy.deepcopy(occluder)
+    return scene
+
+
+@pytest.mark.parametrize("name", list(PLENOPTIC_CASES))
+def test_plenoptic_model_matches_the_tracer_through_occluders(name):
+    case = PLENOPTIC_CASES[name]
+    scene = _plenoptic_scene(case["occluder"])
+    x = mc_study.blob_volume(scene["volume"]["shape"], seed=11)
+    y_mc, se = mc.render(scene, "plen", x, 256, _MC_SEED)
+    y = mc_study.model_image(scene, "plen", x, "pillbox", case["K"])
+    floor = mc.noise_floor(y_mc, se)
+    assert floor < 2e-3, f"MC noise floor {floor:.1e} too high for the test to mean anything"
+    open_, _ = mc.render(_plenoptic_scene(), "plen", x, 64, _MC_SEED)
+    assert y_mc.sum() < 0.9 * open_.sum(), "the occluder should block a good part of the light"
+    nsd = mc.nsd(y, y_mc)
+    assert nsd < 1e-2, f"{name}: NSD {nsd:.2e} (MC floor {floor:.1e})"
+    assert y.sum() / y_mc.sum() == pytest.approx(1.0, abs=1e-2)
+
+
 def test_an_open_occluder_changes_nothing():
     """A wide-open plane: the light field through it reaches the detector as without it."""
     scene = _scene(occluder=[{"distance": 260.0, "shape": "rectangle", "size": [50.0, 50.0]}])
@@ -110,12 +143,26 @@ def _occluded_scene():
     return Scene.from_dict(scene)
 
 
-def test_backends_agree_and_adjoints_are_exact():
+def _occluded_plenoptic_scene(distance, size):
+    """A turned plenoptic camera (odd sizes everywhere) with a rectangle occluder that blocks part of its light."""
+    scene = mc_study.with_model(mc_study.plenoptic_scene(shape=(9, 11, 7), voxel=1.0, pixels=61), "pillbox", 5)
+    scene["camera"][0].update(look_at=[0.5, -0.3, 0.0], occluder=[
+        {"distance": distance, "shape": "rectangle", "size": size, "rotation": 15.0}])
+    return Scene.from_dict(scene)
+
+
+OCCLUDED_SCENES = {"single_lens": lambda: (_occluded_scene(), "cam"),
+                   "plenoptic_in_front": lambda: (_occluded_plenoptic_scene(700.0, [6.0, 5.0]), "plen"),
+                   "plenoptic_before_array": lambda: (_occluded_plenoptic_scene(-90.0, [1.5, 1.2]), "plen")}
+
+
+@pytest.mark.parametrize("setup", list(OCCLUDED_SCENES))
+def test_backends_agree_and_adjoints_are_exact(setup):
     pytest.importorskip("pyopencl")
-    sc = _occluded_scene()
-    ref = sc.system_model("cam", backend="numpy")
+    sc, name = OCCLUDED_SCENES[setup]()
+    ref = sc.system_model(name, backend="numpy")
     try:
-        dev = sc.system_model("cam")
+        dev = sc.system_model(name)
     except Exception as e:                                    # noqa: BLE001 - no usable OpenCL device here
         pytest.skip(f"no OpenCL device: {e}")
     rng = np.random.default_rng(5)
@@ -129,26 +176,28 @@ def test_backends_agree_and_adjoints_are_exact():
     assert np.abs(xd - xr).max() < 1e-5 * np.abs(xr).max()
 
 
-def test_assembled_matrix_is_the_reference():
+@pytest.mark.parametrize("setup", list(OCCLUDED_SCENES))
+def test_assembled_matrix_is_the_reference(setup):
     from flame_tomography.backend.model.backends.assembled.matrices import assemble
-    sc = _occluded_scene()
-    ref = sc.system_model("cam", backend="numpy")
+    sc, name = OCCLUDED_SCENES[setup]()
+    ref = sc.system_model(name, backend="numpy")
     A = assemble(ref, dtype=np.float64)
     x = np.random.default_rng(6).random(ref.volume_shape)
     y = ref.forward(x)
     np.testing.assert_allclose((A @ x.ravel()).reshape(y.shape), y, rtol=0, atol=1e-10 * np.abs(y).max())
 
 
-def test_memory_estimate_covers_the_occluded_model():
+@pytest.mark.parametrize("setup", list(OCCLUDED_SCENES))
+def test_memory_estimate_covers_the_occluded_model(setup):
     pytest.importorskip("pyopencl")
-    sc = _occluded_scene()
+    sc, name = OCCLUDED_SCENES[setup]()
     try:
-        dev = sc.system_model("cam")
+        dev = sc.system_model(name)
     except Exception as e:                                    # noqa: BLE001
         pytest.skip(f"no OpenCL device: {e}")
     if dev.backend != "opencl":
         pytest.skip("no working OpenCL device: the model runs on the host")
-    est = estimate_model(sc.camera("cam"), sc.volume)
+    est = estimate_model(sc.camera(name), sc.volume)
     assert dev.device_bytes() <= est.device_bytes <= 3 * dev.device_bytes()
 
 
@@ -200,9 +249,9 @@ def test_bad_occluders_are_one_line_errors(tmp_path):
     assert "less than detector.distance" in _error(tmp_path, kind="coded_mask",
                                                    coded_mask={"distance_to_detector": 40.0})
     plen = mc_study.plenoptic_scene()
-    plen["camera"][0]["occluder"] = [{"distance": 100.0, "shape": "disc", "radius": 1.0}]
-    with pytest.raises(SceneError, match='no occluder for a plenoptic camera'):
-        Scene.from_dict(plen)
+    plen["camera"][0]["occluder"] = [{"distance": -113.0, "shape": "disc", "radius": 1.0}]
+    with pytest.raises(SceneError, match="at or behind the microlens array"):
+        Scene.from_dict(plen).system_model("plen", backend="numpy")
 
 
 # -- what the design tools see --------------------------------------------------------------

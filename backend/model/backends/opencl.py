@@ -454,7 +454,10 @@ KERNEL_ARGS: dict[str, tuple] = {
     "lenslet_s": (None,) * 9 + (_I,) * 7,                 # Q Y Cs Js Ns R0 Rmu D0s D0t; nks ps ds dt_pad ns nt taps
     "lenslet_s_adjoint": (None,) * 7 + (_I,) * 7,         # Y QaT CsT Is NsT D0s D0t; nks ps ps_pad dt ns nt taps
     "lenslet_t_adjoint": (None,) * 10 + (_I,) * 11,       # QaT Fa CtT It NtT MT C0 Cmu S0 T0; nks nkt nas nat ps
-}                                                         #   ps_pad pt dt taps g0 ng
+                                                          #   ps_pad pt dt taps g0 ng
+    "plane_t": (None,) * 6 + (_I,) * 7,                   # in out C J N M; nkt rows n_in n_out taps mask_in mask_out
+    "plane_s": (None,) * 5 + (_I,) * 5 + (_F,),           # in out C J N; nkt cols n_in n_out taps; scale
+}
 
 
 @dataclass

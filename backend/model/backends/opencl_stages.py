@@ -562,7 +562,7 @@ class DeviceLenslets(DeviceStage):
         # Q (μ, n_ks, p_s, d_t padded); in the adjoint its rows fastest: (μ, n_ks, d_t, p_s padded)
         self.dt_pad, self.ps_pad = -(-dt // dc.vector) * dc.vector, ps_pad
         self.Q = dc.work_buffer((len(lens), self.cells[0], max(ps * self.dt_pad, dt * ps_pad)))
-        self.domain_shape = plan.light_field_shape
+        self.domain_shape = plan.array_light_field_shape
         self.range_shape = plan.detector_shape
 
     def _forward(self, f, out):
@@ -614,6 +614,49 @@ class DeviceLenslets(DeviceStage):
         self.dc.launch("lenslet_t_adjoint", (nat, nkt), self.Q, f, b.coeffs, b.start, b.count, L.mask_t,
                        *L.src_columns, L.src_s0, L.src_t0, nks, nkt, nas, nat, ps, self.ps_pad, pt, dt,
                        b.taps, g0, ng)
+
+
+class DevicePlaneToArray(DeviceStage):
+    """The light field on the occluders' plane → the microlens-array plane's (``plan.plane``):
+    ``plane_t`` (the plane's transmission, each cell's t-band) then ``plane_s`` (each cell's
+    s-band, times the array plane's normalization); the adjoint through the transposed bands
+    in the other order."""
+
+    def __init__(self, dc: DeviceContext, plan: CameraPlan):
+        super().__init__(dc)
+        p = plan.plane
+        assert p is not None, "a plan with an occluders' plane"
+        self.s, self.t = _stacked_bands([p.s], dc), _stacked_bands([p.t], dc)
+        self.mask = dc.upload_table(np.asarray(p.mask, np.float32))
+        self.norm = float(p.norm)
+        self.domain_shape = plan.light_field_shape              # (ks, kt, plane s, plane t)
+        self.range_shape = plan.array_light_field_shape         # (ks, kt, array s, array t)
+        nks, nkt, nps, _ = self.domain_shape
+        self.work = dc.work_buffer((nks * nkt, nps, self.range_shape[3]))   # t done, s not
+
+    def _forward(self, f, out):
+        nks, nkt, nps, npt = self.domain_shape
+        nas, nat = self.range_shape[2:]
+        b, c = self.t.forward, nks * nkt
+        self.dc.launch("plane_t", (nat, nps, c), f, self.work, b.coeffs, b.start, b.count, self.mask,
+                       nkt, nps, npt, nat, b.taps, 1, 0)
+        y = self._out(out, self.range_shape)
+        b = self.s.forward
+        self.dc.launch("plane_s", (nat, nas, c), self.work, y, b.coeffs, b.start, b.count, nkt, nat, nps, nas,
+                       b.taps, self.norm)
+        return y
+
+    def _adjoint(self, g, out):
+        nks, nkt, nps, npt = self.domain_shape
+        nas, nat = self.range_shape[2:]
+        b, c = self.s.adjoint, nks * nkt
+        self.dc.launch("plane_s", (nat, nps, c), g, self.work, b.coeffs, b.start, b.count, nkt, nat, nas, nps,
+                       b.taps, self.norm)
+        f = self._out(out, self.domain_shape)
+        b = self.t.adjoint
+        self.dc.launch("plane_t", (npt, nps, c), self.work, f, b.coeffs, b.start, b.count, self.mask,
+                       nkt, nps, nat, npt, b.taps, 0, 1)
+        return f
 
 
 class DeviceSlicesThroughLenslets(DeviceStage):
@@ -706,6 +749,9 @@ class DeviceStages(StageFactory):
         if nks * nkt * nas * nat <= LIGHT_FIELD_FLOATS:
             return [lens, lf]
         return [DeviceSlicesThroughLenslets(lf, lens, max(1, LIGHT_FIELD_FLOATS // (nkt * nas * nat)))]
+
+    def plane_to_array(self, plan: CameraPlan) -> DevicePlaneToArray:
+        return DevicePlaneToArray(self.dc, plan)
 
     def image_layout(self, plan: CameraPlan) -> DeviceImageLayout:
         return DeviceImageLayout(self.dc, plan)

@@ -8,6 +8,7 @@ explicit sparse ``matrix()``.
 """
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 import numpy as np
@@ -203,7 +204,7 @@ class Lenslets(LinearOperator):
 
     def __init__(self, plan: CameraPlan):
         self.plan = plan
-        self.domain_shape = plan.light_field_shape
+        self.domain_shape = plan.array_light_field_shape
         self.range_shape = plan.detector_shape
 
     def _forward(self, f, out):
@@ -261,6 +262,39 @@ class Lenslets(LinearOperator):
         return A
 
 
+class PlaneToArray(LinearOperator):
+    """The light field on the occluders' plane → the microlens-array plane's (``plan.plane``):
+    the plane's transmission, then each cell's transport along t and s."""
+
+    def __init__(self, plan: CameraPlan):
+        assert plan.plane is not None, "a plan with an occluders' plane"
+        self.plane = plan.plane
+        self.domain_shape = plan.light_field_shape
+        self.range_shape = plan.array_light_field_shape
+
+    def _forward(self, f, out):
+        p = self.plane
+        T = np.einsum("bij,abkj->abki", p.t.matrices(), f * p.mask)             # [ks, kt, ps, at]
+        return _into(out, p.norm * np.einsum("aij,abjk->abik", p.s.matrices(), T))
+
+    def _adjoint(self, g, out):
+        p = self.plane
+        T = np.einsum("aij,abik->abjk", p.s.matrices(), g)                      # [ks, kt, ps, at]
+        return _into(out, p.norm * p.mask * np.einsum("bij,abki->abkj", p.t.matrices(), T))
+
+    def cell_matrix(self, a, b):
+        """CSR of cell (a, b): array-plane pixels × occluders'-plane pixels."""
+        import scipy.sparse as sp
+        p = self.plane
+        K = sp.kron(_sparse(p.s.matrices()[a]), _sparse(p.t.matrices()[b]), format="csr")
+        return (p.norm * K) @ sp.diags(p.mask.ravel())
+
+    def matrix(self):
+        import scipy.sparse as sp
+        nks, nkt = self.domain_shape[:2]
+        return sp.block_diag([self.cell_matrix(a, b) for a in range(nks) for b in range(nkt)], format="csr")
+
+
 class ImageLayout(LinearOperator):
     """Internal detector array [s, t] → upright image (rows, cols): rows along +t,
     columns along -s."""
@@ -290,6 +324,7 @@ class ReferenceStages(StageFactory):
     slices_to_image = SlicesToImage
     slices_to_light_field = SlicesToLightField
     lenslets = Lenslets
+    plane_to_array = PlaneToArray
     image_layout = ImageLayout
 
 
@@ -326,7 +361,7 @@ def sparse_matrix(op: LinearOperator):
     ops: list[Any] = list(op.ops) if isinstance(op, Composition) else [op]
     M, i = None, 0
     while i < len(ops):
-        if i + 1 < len(ops) and hasattr(ops[i], "matrix_after"):
+        if i + 1 < len(ops) and hasattr(ops[i], "matrix_after") and isinstance(ops[i + 1], SlicesToLightField):
             block, i = ops[i].matrix_after(ops[i + 1]), i + 2
         else:
             block, i = ops[i].matrix(), i + 1
@@ -380,8 +415,10 @@ def white_image(camera) -> np.ndarray:
     if not isinstance(camera, PlenopticCamera):
         return np.ones(camera.image_shape)
     one = Grid1D(1, 1.0)
-    # a one-voxel volume far in front of the lens: only the plan's lenslets are used
-    plan = camera.build_plan((one, one, one), np.array([0.0, 0.0, 10.0 * camera.focal_length]))
+    # a one-voxel volume far in front of the lens: only the plan's lenslets are used (the
+    # flat field is the microlens array's, in front of whatever occludes the camera)
+    plan = dataclasses.replace(camera, occluders=()).build_plan((one, one, one),
+                                                                np.array([0.0, 0.0, 10.0 * camera.focal_length]))
     light = np.broadcast_to(plan.weights[:, :, None, None], plan.light_field_shape)
     det = Lenslets(plan).forward(np.ascontiguousarray(light, dtype=np.float64))
     img = to_image(det)

@@ -569,6 +569,36 @@ class ImageLayoutMatrix(_Stage):
         return sp.csr_matrix((np.ones(order.size), (np.arange(order.size), order)), shape=(order.size,) * 2)
 
 
+class ThroughPlaneMatrix(_Stage):
+    """Camera-frame volume → detector through the occluders' plane and the microlens array
+    (``plan.plane``): per angular cell, the lenslets' block times the plane's times the
+    slices' (the float64 reference's sparse blocks, scipy's products), summed over the cells."""
+
+    def __init__(self, plan: CameraPlan, weights=None):
+        self.plan, self.weights = plan, weights
+        self.domain_shape, self.range_shape = plan.volume_shape, plan.detector_shape
+
+    def with_weights(self, weights):
+        return ThroughPlaneMatrix(self.plan, weights)
+
+    def matrix(self, weights=None):
+        from .. import reference
+        sp = _sparse()
+        light_field = reference.SlicesToLightField(self.plan, self.weights)
+        plane, lenses = reference.PlaneToArray(self.plan), reference.Lenslets(self.plan)
+        per_lenslet = lenses.lenslet_matrices()
+        M = sp.csr_matrix((int(np.prod(self.range_shape)), int(np.prod(self.domain_shape))))
+        for (a, b), first in light_field.cell_matrices().items():
+            M = M + lenses.cell_matrix(a, b, per_lenslet) @ (plane.cell_matrix(a, b) @ first)
+        M = M.tocoo()
+        row_map, col_map = self.maps or (None, None)
+        rows = M.row if row_map is None else row_map[M.row]
+        cols = M.col if col_map is None else col_map[M.col]
+        shape = (M.shape[0] if row_map is None else row_map.size,
+                 M.shape[1] if col_map is None else int(col_map.max()) + 1)
+        return sp.csr_matrix((M.data, (rows, cols)), shape=shape)
+
+
 class AssemblyStages(StageFactory):
     """The stage factory of ``Camera.stages`` whose stages are matrix builders (the lenslets'
     matrix is built after, and summed over, the light field's cells: no light field is held)."""
@@ -577,6 +607,9 @@ class AssemblyStages(StageFactory):
     slices_to_light_field = SlicesToLightFieldMatrix
     lenslets = LensletsMatrix
     image_layout = ImageLayoutMatrix
+
+    def through_plane(self, plan: CameraPlan) -> list:
+        return [ThroughPlaneMatrix(plan)]
 
 
 STAGES = AssemblyStages()
