@@ -308,9 +308,6 @@ def camera_dict(ob, scene, target_dir=None) -> dict:
     d = _table_dict(schema.camera_fields(kind), c, f"camera[{name}]", scene, target_dir, placement)
     occluders = [occluder_dict(o, ob, scene, target_dir) for o in occluder_objects(scene, ob)]
     if occluders:
-        if not schema.applies(schema.OCCLUDER, kind):
-            raise SceneError(f"camera[{name}]: occluder planes {[o.name for o in occluder_objects(scene, ob)]}: a "
-                             f"{kind.kind} camera takes none; remove them or give them another camera")
         d[schema.OCCLUDER.key] = occluders
     return merge_unknown(d, c.extra)
 

@@ -68,17 +68,17 @@ def occluder_transmission(camera: Camera, rel: np.ndarray) -> np.ndarray:
     k = np.arange(LENS_SAMPLES) + 0.5
     r, a = camera.lens_radius * np.sqrt(k / LENS_SAMPLES), k * math.pi * (3 - math.sqrt(5))
     ls, lt = r * np.cos(a), r * np.sin(a)
-    plane = float(occluders[0].distance)
     for i0 in range(0, len(rel), 20000):
         p = rel[i0:i0 + 20000]
         depth = np.maximum(-p[:, 2:3], 1e-9)
         u, v = (ls - p[:, 0:1]) / depth, (lt - p[:, 1:2]) / depth      # slopes in front of the lens
-        if plane > 0:
-            s, t = ls - plane * u, lt - plane * v
-        else:                                                        # behind the lens, past its refraction
-            s, t = ls - plane * (u - ls / camera.focal_length), lt - plane * (v - lt / camera.focal_length)
-        through = np.ones(s.shape)
+        through = np.ones(u.shape)
         for o in occluders:
+            plane = float(o.distance)
+            if plane > 0:
+                s, t = ls - plane * u, lt - plane * v
+            else:                                                    # behind the lens, past its refraction
+                s, t = ls - plane * (u - ls / camera.focal_length), lt - plane * (v - lt / camera.focal_length)
             through *= o.transmission(s, t)
         out[i0:i0 + len(p)] = through.mean(axis=1)
     return out

@@ -15,9 +15,8 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from .errors import SceneError
 from .lightfield import AngularGrid, Grid1D, basis_volume
-from .occluders import CodedMask, Occluder, plane_transmission
+from .occluders import CodedMask, Occluder
 from .optics import RayMap, compose, disk_rect_areas, propagation, thin_lens
 from .rotation import Grid3
 from .transport import Transport1D, transport_parameters
@@ -200,7 +199,7 @@ class SingleLensCamera(Camera):
     weights), then the image layout.  With occluders (``occluders.Occluder``): slice
     transport to the occluders' plane (one light field per angular cell), the plane's
     transmission and transport to the detector, then the image layout
-    (``_occluded_plan``)."""
+    (``occluder_planes.occluded_plan``)."""
     kind: ClassVar[str] = "single_lens"
     detector_distance: float
 
@@ -218,10 +217,13 @@ class SingleLensCamera(Camera):
 
     def build_plan(self, grid: Grid3, lens_position: np.ndarray) -> CameraPlan:
         if self.plane_occluders:
-            return _occluded_plan(self, grid, lens_position)
+            from .occluder_planes import occluded_plan
+            return occluded_plan(self, grid, lens_position)
         return self._slice_plan(grid, lens_position, self.detector_grids)
 
     def stages(self, plan: CameraPlan, factory) -> list:
+        if plan.planes:                 # several occluders' planes, the last in tiles
+            return [factory.image_layout(plan)] + factory.through_planes(plan)
         if plan.lenslets:               # the occluders' plane in tiles: the lenslet stage's structure
             return [factory.image_layout(plan)] + factory.through_lenslets(plan)
         return [factory.image_layout(plan), factory.slices_to_image(plan)]
@@ -276,8 +278,9 @@ class PlenopticCamera(Camera):
         b_a = -self.microlens_array.distance_from_lens
         array_norm = 1.0 / (basis_volume(array_s.pitch, ws, b_a) * basis_volume(array_t.pitch, wt, b_a))
         if self.plane_occluders:
-            plan = _occluders_plane_plan(self, grid, lens_position)
-            plan.plane = _plane_transfer(self, plan, (array_s, array_t), array_norm)
+            from .occluder_planes import occluders_plane_plan, plane_transfers
+            plan = occluders_plane_plan(self, grid, lens_position)
+            plan.planes = plane_transfers(self, plan.planes_grids, (array_s, array_t), array_norm)
         else:
             plan = self._slice_plan(grid, lens_position, (array_s, array_t))
             plan.array_norm = array_norm
@@ -286,8 +289,8 @@ class PlenopticCamera(Camera):
         return plan
 
     def stages(self, plan: CameraPlan, factory) -> list:
-        if plan.plane is not None:
-            return [factory.image_layout(plan)] + factory.through_plane(plan)
+        if plan.planes:
+            return [factory.image_layout(plan)] + factory.through_planes(plan)
         # [lenslets, slices_to_light_field], or one stage where a back-end bounds the light field's memory
         return [factory.image_layout(plan)] + factory.through_lenslets(plan)
 
@@ -337,20 +340,21 @@ class AngularCells:
 class StageFactory:
     """What ``Camera.stages`` builds its stages with; each back-end names its stage classes
     (``resampling``, ``slices_to_image``, ``slices_to_light_field``, ``lenslets``,
-    ``plane_to_array``, ``image_layout``).  ``through_lenslets``: camera-frame volume → detector through the
+    ``plane_transfer``, ``image_layout``).  ``through_lenslets``: camera-frame volume → detector through the
     microlens array, ``[lenslets, slices_to_light_field]`` (outermost first); a back-end that
     bounds the light field's memory overrides it with one stage."""
     lenslets: Callable[[CameraPlan], Any]
     slices_to_light_field: Callable[[CameraPlan], Any]
-    plane_to_array: Callable[[CameraPlan], Any]
+    plane_transfer: Callable[[CameraPlan, int], Any]
 
     def through_lenslets(self, plan: CameraPlan) -> list:
         return [self.lenslets(plan), self.slices_to_light_field(plan)]
 
-    def through_plane(self, plan: CameraPlan) -> list:
-        """Camera-frame volume → detector through the occluders' plane and the microlens
-        array (``plan.plane``), outermost first."""
-        return [self.lenslets(plan), self.plane_to_array(plan), self.slices_to_light_field(plan)]
+    def through_planes(self, plan: CameraPlan) -> list:
+        """Camera-frame volume → detector through the occluders' planes (``plan.planes``, each
+        carried to the next one) and the lenslet stage, outermost first."""
+        transfers = [self.plane_transfer(plan, i) for i in reversed(range(len(plan.planes)))]
+        return [self.lenslets(plan)] + transfers + [self.slices_to_light_field(plan)]
 
 
 CAMERA_KINDS: dict[str, type[Camera]] = {c.kind: c for c in (SingleLensCamera, PlenopticCamera, CodedMaskCamera)}
@@ -382,9 +386,10 @@ class LensletPlan:
 
 @dataclass
 class PlaneTransfer:
-    """The light field on the occluders' plane → the light field on the microlens-array
-    plane, per angular cell: the plane's transmission, then each cell's transport along s
-    and t (one offset per cell), times ``norm`` (1 / V of the array plane's basis)."""
+    """The light field on one occluders' plane → the light field on the next plane (another
+    occluders' plane, or the microlens array's), per angular cell: the plane's transmission,
+    then each cell's transport along s and t (one offset per cell), times ``norm`` (1 / V of
+    the next plane's basis)."""
     mask: np.ndarray                # (n_s, n_t) transmission of the plane's pixels
     s: Transport1D
     t: Transport1D
@@ -401,7 +406,8 @@ class CameraPlan:
     array_grids: tuple[Grid1D, Grid1D] | None = None
     array_norm: float = 1.0         # 1 / V of the plane the slices are carried to
     lenslets: list[LensletPlan] = field(default_factory=list)
-    plane: PlaneTransfer | None = None      # occluders' plane → array plane (plenoptic)
+    planes: list[PlaneTransfer] = field(default_factory=list)      # occluders' planes → the next, in light order
+    planes_grids: list[tuple[Grid1D, Grid1D]] = field(default_factory=list)   # each occluders' plane's, in light order
 
     @property
     def volume_shape(self) -> tuple[int, int, int]:
@@ -426,6 +432,12 @@ class CameraPlan:
         carried to."""
         nks, nkt = self.weights.shape
         return (nks, nkt) + self.image_plane_shape
+
+    def plane_light_field_shape(self, i: int) -> tuple[int, int, int, int]:
+        """(n_ks, n_kt, n_s, n_t) of the light field on the ``i``-th occluders' plane."""
+        nks, nkt = self.weights.shape
+        gs, gt = self.planes_grids[i]
+        return (nks, nkt, gs.n, gt.n)
 
     @property
     def array_light_field_shape(self) -> tuple[int, int, int, int]:
@@ -589,197 +601,3 @@ def _lenslet_masks(arr_s: Grid1D, arr_t: Grid1D, src, cs, ct, r) -> np.ndarray:
     out[m, a, b] = area / (4 * hs * ht)
     inside = (i < a1[:, None])[:, :, None] & (j < b1[:, None])[:, None, :]
     return np.where(inside, out, 0.0)
-
-
-# --------------------------------------------------------------------------
-# Occluders (paper §II-D): the plane's light field in tiles, each tile a "lenslet" whose
-# optics are the rest of the camera, so every back-end's lenslet stage applies it
-
-#: light-field pixels per axis of one tile of an occluder's plane
-OCCLUDER_TILE = 16
-
-
-def occluder_plane_problem(camera: Camera) -> str | None:
-    """What makes ``camera``'s occluders unusable (None: nothing): planes at different
-    distances, at the main lens, or at or behind the detector (a plenoptic camera: the
-    microlens array)."""
-    occ = camera.plane_occluders
-    if not occ:
-        return None
-    planes = sorted({float(o.distance) for o in occ})
-    if len(planes) > 1:
-        return (f"occluders at {planes} mm: the occluders of one camera share one plane (give them the same "
-                "distance)")
-    plane, D = planes[0], camera.image_plane_distance
-    if isinstance(camera, CodedMaskCamera) and camera.coded_mask.distance_to_detector >= D:
-        return (f"coded_mask.distance_to_detector = {camera.coded_mask.distance_to_detector:g}: expected less than "
-                f"detector.distance = {D:g} (the mask sits between the lens and the sensor)")
-    if plane == 0:
-        return ("an occluder at the main lens (distance 0): the aperture there is lens.radius; give a distance "
-                "> 0 (in front of the lens) or < 0 (inside the camera)")
-    if plane <= -D:
-        behind = "the microlens array" if isinstance(camera, PlenopticCamera) else "the detector"
-        return (f"an occluder {-plane:g} mm behind the main lens is at or behind {behind} ({D:g} mm behind "
-                f"it); give a distance between {-D:g} and 0 for one inside the camera")
-    return None
-
-
-def _occluder_maps(camera: Camera, plane: float):
-    """(to_target, to_angular) ray maps of the occluder plane at signed distance ``plane`` to
-    the plane the camera images onto (the detector, or a plenoptic camera's microlens
-    array), and ``slice_maps(d)``: the ray maps of a slice ``d`` in front of the lens to the
-    occluders' plane."""
-    D, f = camera.image_plane_distance, camera.focal_length
-    if plane > 0:
-        return (compose(propagation(plane), thin_lens(f), propagation(D)), propagation(plane),
-                lambda d: (propagation(d - plane), propagation(d)))
-    v = -plane
-    return propagation(D - v), propagation(-v), lambda d: _axis_maps(camera, d, v)
-
-
-def _whole_tiles(n: float) -> int:
-    return -(-int(np.ceil(n)) // OCCLUDER_TILE) * OCCLUDER_TILE
-
-
-def _occluder_targets(camera: Camera) -> tuple[Grid1D, Grid1D]:
-    """The grids the occluders' plane is carried to: the detector's, or a plenoptic
-    camera's array plane."""
-    if isinstance(camera, PlenopticCamera):
-        return _array_grids(camera, _reaching_lenslets(camera))
-    return camera.detector_grids
-
-
-def occluder_plane_axes(camera: Camera):
-    """Per axis (s, t): the interval of the occluders' plane whose light reaches the detector
-    (or the microlens array) through some angular cell, the plane's grid pitch, and the
-    transport parameters (``transport_parameters``) from the plane to there."""
-    to_det, to_ang, _ = _occluder_maps(camera, float(camera.plane_occluders[0].distance))
-    ang, basis = camera.angular_grid, camera.model.angular_basis
-    out = []
-    for det, cells, width in zip(_occluder_targets(camera), (ang.s_grid, ang.t_grid), ang.cell_widths):
-        params = transport_parameters(to_det, to_ang, cells.centers, width, basis, det.pitch)
-        alpha, offsets, w = float(params[0]), params[1], float(params[2])
-        ends = np.array([det.lo - offsets.max() - w / 2, det.hi - offsets.min() + w / 2]) / alpha
-        # a plane pixel seen on the detector: half a detector pixel, or a quarter of a cell's
-        # own blur there where that is wider (a plane far from focus: finer only adds pixels)
-        pitch = camera.model.occluder_pitch or max(det.pitch / 2, w / 4) / abs(alpha)
-        out.append(((float(ends.min()), float(ends.max())), pitch, params))
-    return out
-
-
-def occluder_plane_grids(camera: Camera) -> tuple[Grid1D, Grid1D]:
-    """An upper bound of the occluders' plane grids (whole tiles), from the camera alone (the
-    volume's light may reach less of the plane)."""
-    g_s, g_t = (Grid1D(_whole_tiles((hi - lo) / pitch + 4), pitch, 0.5 * (lo + hi))
-                for (lo, hi), pitch, _ in occluder_plane_axes(camera))
-    return g_s, g_t
-
-
-def _occluders_plane_plan(camera: Camera, grid: Grid3, lens_position: np.ndarray) -> CameraPlan:
-    """Every slice transported to the occluders' plane (``plan.slices``), on the part of it
-    whose light reaches the camera's image plane; ``plan.array_grids``: the plane's grids,
-    ``plan.array_norm`` its light field's normalization."""
-    problem = occluder_plane_problem(camera)
-    if problem:
-        raise GeometryError(f"camera {camera.name!r}: {problem}")
-    plane = float(camera.plane_occluders[0].distance)
-    _, to_ang, slice_maps = _occluder_maps(camera, plane)
-    gz = grid[2]
-    nearest = float(np.min(lens_position[2] - gz.centers)) - gz.pitch / 2
-    if plane > 0 and nearest <= plane:
-        raise GeometryError(f"camera {camera.name!r}: an occluder {plane:g} mm in front of the lens is inside the "
-                            f"volume (which reaches {nearest:.4g} mm from the lens); place it between the volume "
-                            "and the lens")
-    ang, basis = camera.angular_grid, camera.model.angular_basis
-    vol = (grid[0].shifted(-lens_position[0]), grid[1].shifted(-lens_position[1]))
-    distances = lens_position[2] - gz.centers
-    plane_grids = []
-    for axis, ((lo, hi), pitch, _) in enumerate(occluder_plane_axes(camera)):
-        cells, width = (ang.s_grid, ang.t_grid)[axis], ang.cell_widths[axis]
-        # the part of it that some slice's light reaches
-        lit_lo, lit_hi = np.inf, -np.inf
-        for d in distances:
-            to_plane, to_lens = slice_maps(float(d))
-            a, o, sw, _, _ = transport_parameters(to_plane, to_lens, cells.centers, width, basis, 1.0)
-            span = float(a) * np.array([vol[axis].lo, vol[axis].hi])
-            lit_lo = min(lit_lo, span.min() + o.min() - sw / 2)
-            lit_hi = max(lit_hi, span.max() + o.max() + sw / 2)
-        lo, hi = max(lo, lit_lo), min(hi, lit_hi)
-        if not lo < hi:
-            raise GeometryError(f"camera {camera.name!r}: no light from the volume reaches the detector through "
-                                "the occluders' plane")
-        plane_grids.append(Grid1D(_whole_tiles((hi - lo) / pitch + 4), pitch, 0.5 * (lo + hi)))
-    gs, gt = plane_grids
-    plan = camera._slice_plan(grid, lens_position, (gs, gt), slice_maps)
-    ws, wt = ang.cell_widths
-    plan.array_grids = (gs, gt)
-    plan.array_norm = 1.0 / (basis_volume(gs.pitch, ws, to_ang.B) * basis_volume(gt.pitch, wt, to_ang.B))
-    return plan
-
-
-def _plane_mask(camera: Camera, gs: Grid1D, gt: Grid1D) -> np.ndarray:
-    try:
-        return plane_transmission(camera.plane_occluders, gs, gt)
-    except SceneError as e:                   # a mask image that cannot be used
-        raise SceneError(f"camera {camera.name!r}: {e}") from None
-
-
-def _occluded_plan(camera: SingleLensCamera, grid: Grid3, lens_position: np.ndarray) -> CameraPlan:
-    """The plan of a single-lens camera with occluders: every slice transported to the
-    occluders' plane (``_occluders_plane_plan``), and that plane cut in ``OCCLUDER_TILE``²
-    tiles (``plan.lenslets``), each masked by the occluders' transmission and transported to
-    the detector through the rest of the camera.  Tiles that pass no light are left out."""
-    plan = _occluders_plane_plan(camera, grid, lens_position)
-    assert plan.array_grids is not None
-    gs, gt = plan.array_grids
-    to_detector = [params for _, _, params in occluder_plane_axes(camera)]
-    plane = float(camera.plane_occluders[0].distance)
-    # no lenslet: a tile's "focal length" is the main lens's in front of it, none behind it
-    tiles = _occluder_tiles(_plane_mask(camera, gs, gt), (gs, gt), camera.detector_grids, to_detector,
-                            camera.focal_length if plane > 0 else float("inf"))
-    if not tiles:
-        raise GeometryError(f"camera {camera.name!r}: its occluders block every ray that reaches the detector")
-    plan.lenslets = tiles
-    return plan
-
-
-def _plane_transfer(camera: PlenopticCamera, plan: CameraPlan, arrays, array_norm: float) -> PlaneTransfer:
-    """The occluders' plane (``plan.array_grids``, as ``_occluders_plane_plan`` left them) →
-    the microlens-array plane (``arrays``), per angular cell."""
-    assert plan.array_grids is not None
-    gs, gt = plan.array_grids
-    mask = _plane_mask(camera, gs, gt)
-    if not np.any(mask > 0):
-        raise GeometryError(f"camera {camera.name!r}: its occluders block every ray that reaches the microlens "
-                            "array")
-    (_, _, ps), (_, _, pt) = occluder_plane_axes(camera)
-    s = Transport1D(gs, arrays[0], float(ps[0]), ps[1], float(ps[2]), float(ps[3]), float(ps[4]))
-    t = Transport1D(gt, arrays[1], float(pt[0]), pt[1], float(pt[2]), float(pt[3]), float(pt[4]))
-    return PlaneTransfer(mask, s, t, array_norm)
-
-
-def _occluder_tiles(mask, plane_grids, det, to_detector, focal: float) -> list[LensletPlan]:
-    """The ``OCCLUDER_TILE``² tiles of the occluders' plane (``plane_grids``) that pass light
-    (``mask``: the plane's transmission) and reach the detector (``det``), each with its
-    transports to the detector (``to_detector``: the plane's transport parameters per axis)."""
-    gs, gt = plane_grids
-    tiles = []
-    for a0 in range(0, gs.n, OCCLUDER_TILE):
-        for b0 in range(0, gt.n, OCCLUDER_TILE):
-            src = (slice(a0, a0 + OCCLUDER_TILE), slice(b0, b0 + OCCLUDER_TILE))
-            tile_mask = mask[src]
-            if not np.any(tile_mask > 0):
-                continue
-            subs = (_sub_grid(gs, src[0]), _sub_grid(gt, src[1]))
-            dst, transports = [], []
-            for sub, grid, (alpha, offsets, width, height, scale) in zip(subs, det, to_detector):
-                t = Transport1D(sub, grid, float(alpha), offsets, float(width), float(height), float(scale))
-                a, b = _index_ranges(grid, *t.target_range())
-                dst.append(slice(int(a), int(b)))
-                transports.append(Transport1D(sub, _sub_grid(grid, dst[-1]), t.alpha, t.offsets, t.width,
-                                              t.height, t.scale))
-            if any(d.stop <= d.start for d in dst):           # its light misses the detector
-                continue
-            tiles.append(LensletPlan((subs[0].center, subs[1].center), focal, src[0], src[1], dst[0], dst[1],
-                                     tile_mask, transports[0], transports[1]))
-    return tiles

@@ -21,16 +21,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .cameras import (
-    OCCLUDER_TILE,
-    Camera,
-    PlenopticCamera,
-    SingleLensCamera,
-    _axis_maps,
-    occluder_plane_grids,
-)
+from .cameras import Camera, PlenopticCamera, SingleLensCamera, _axis_maps
 from .errors import SceneError
 from .lightfield import Grid1D
+from .occluder_planes import OCCLUDER_TILE, occluder_distances, occluder_plane_grids
 from .rotation import look_at_rotation, shear_factors, split_quarter_turns
 from .transport import Transport1D, band_taps
 from .volume import VolumeGrid
@@ -152,7 +146,7 @@ def image_plane_grids(camera):
         nas, nat, lenslets = _array_plane(camera)
         ap = camera.model.array_pitch or camera.pitch
         return nas, nat, lenslets, (Grid1D(nas, ap), Grid1D(nat, ap))
-    if _occluded(camera):               # the occluders' plane, in tiles (cameras._occluded_plan)
+    if _occluded(camera):               # the occluders' plane, in tiles (occluder_planes.occluded_plan)
         g_s, g_t = occluder_plane_grids(camera)
         return g_s.n, g_t.n, (g_s.n // OCCLUDER_TILE) * (g_t.n // OCCLUDER_TILE), (g_s, g_t)
     Ns, Nt = (int(n) for n in camera.pixels)
@@ -184,14 +178,11 @@ def estimate_model(camera: Camera, grid: VolumeGrid, backend: str = "opencl") ->
     detector = _detector_pixels(camera)
     if isinstance(camera, PlenopticCamera):
         _lenslet_parts(est, camera, nas, nat, lenslets, *_microlens_patches(camera), backend)
-        if camera.plane_occluders:      # the occluders' plane's light field and its half-transported copy
-            g_s, g_t = occluder_plane_grids(camera)
-            cells = float(np.prod(camera.model.angular_samples))
-            est.device_parts["occluders' plane"] = F32 * cells * g_s.n * (g_t.n + nat)
     elif _occluded(camera):             # each tile's light can reach the whole detector
         _lenslet_parts(est, camera, nas, nat, lenslets, OCCLUDER_TILE, max(camera.pixels), backend)
     else:
         est.device_parts["image plane"] = F32 * detector
+    _plane_parts(est, camera, nat)
     est.device_parts["detector and image"] = 2 * F32 * detector
     (ns, nt, nz), m, _ = frame
     n_cam = float(ns) * nt * nz
@@ -249,6 +240,23 @@ def _slice_parts(est: ModelEstimate, camera: Camera, grid: VolumeGrid, frame, ba
     cells = float(nks) * nkt
     host["aperture weights"] = 6 * F64 * cells
     return nas, nat, lenslets
+
+
+def _plane_parts(est: ModelEstimate, camera: Camera, nat: int) -> None:
+    """The light fields carried between occluders' planes (``cameras.PlaneTransfer``): the
+    planes' light fields the slice parts do not count (a plenoptic camera's slices end on the
+    first plane, a single-lens camera's there too, its last plane in tiles), and each
+    transfer's half-transported copy."""
+    planes = occluder_distances(camera)
+    plenoptic = isinstance(camera, PlenopticCamera)
+    if len(planes) < (1 if plenoptic else 2):
+        return
+    cells = float(np.prod(camera.model.angular_samples))
+    grids = [occluder_plane_grids(camera, z) for z in planes]
+    held = sum(g_s.n * g_t.n for g_s, g_t in (grids if plenoptic else grids[1:]))
+    onward = [g_t.n for _, g_t in grids[1:]] + ([nat] if plenoptic else [])
+    copies = sum(g_s.n * n for (g_s, _), n in zip(grids, onward))
+    est.device_parts["occluders' planes"] = F32 * cells * (held + copies)
 
 
 def _occluded(camera: Camera) -> bool:

@@ -11,7 +11,8 @@ import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ..model.cameras import Camera, CodedMaskCamera, GeometryError, SingleLensCamera, occluder_plane_problem
+from ..model.cameras import Camera, CodedMaskCamera, GeometryError
+from ..model.occluder_planes import occluder_plane_problem
 from ..model.volume import VolumeGrid
 from . import schema, setup_checks
 from .key_types import BAYER_CHANNELS, POTENTIALS
@@ -80,15 +81,13 @@ class Scene:
         behind = setup_checks.volume_behind_lens(cam, self.volume)
         if behind:
             raise SceneError(f"camera[{cam.name}].position = {list(cam.position)}: {behind}")
-        occluded = occluder_plane_problem(cam) if isinstance(cam, SingleLensCamera) else None
+        occluded = occluder_plane_problem(cam)
         if occluded:
             raise SceneError(f"camera[{cam.name}]: {occluded}")
 
     def _with_mask_folder(self, cam: Camera) -> Camera:
         """``cam`` with the scene's folder on its occluders and coded mask, whose image files
         are read from there when the model is built."""
-        if not isinstance(cam, SingleLensCamera):
-            return cam
         folder = str(self.base_dir)
         cam = dataclasses.replace(cam, occluders=tuple(dataclasses.replace(o, folder=folder) for o in cam.occluders))
         if isinstance(cam, CodedMaskCamera):

@@ -144,3 +144,28 @@ def test_add_occluder_is_one_undo_step_and_the_images_show_its_shadow(quick):
     assert bpy.ops.flametomo.preview() == {"FINISHED"}
     after = results.image_to_array(bpy.data.images["left.preview"])
     assert after[:, seen].sum() < 0.2 * before[:, seen].sum()
+
+
+def test_a_plenoptic_camera_takes_an_occluder_too(quick):
+    """Add Occluder with the plenoptic camera selected: its plane goes into the scene file under
+    that camera, and the simulated image loses the light the moved opening hides."""
+    from flame_tomography.addon import results, sync
+    bpy = __import__("bpy")
+    scene = quick()
+    plen = {sync.model_name(ob): ob for ob in sync.camera_objects(scene)}["plenoptic"]
+    assert bpy.ops.flametomo.simulate() == {"FINISHED"}
+    open_sum = float(results.image_to_array(plen.flametomo.camera.image).sum())
+    sync.select_only(bpy.context, plen)
+    assert bpy.ops.flametomo.add_occluder() == {"FINISHED"}
+    (plane,) = _occluders(bpy)
+    assert plane.parent == plen
+    cam_table = next(c for c in sync.scene_dict(scene)["camera"] if c["name"] == "plenoptic")
+    assert cam_table["occluder"] == [sync.occluder_dict(plane, plen, scene)]
+    assert bpy.ops.flametomo.simulate() == {"FINISHED"}
+    through = float(results.image_to_array(plen.flametomo.camera.image).sum())
+    assert through == pytest.approx(open_sum, rel=0.05)             # the opening covers the whole view
+    plane.location.x += plane.scale.x / 2
+    bpy.context.view_layer.update()
+    assert bpy.ops.flametomo.simulate() == {"FINISHED"}
+    shadowed = float(results.image_to_array(plen.flametomo.camera.image).sum())
+    assert 0.2 * open_sum < shadowed < 0.8 * open_sum

@@ -350,6 +350,24 @@ def test_auto_prices_an_occluded_camera_with_its_own_assembly_rate(tmp_path):
     assert slow.backend == "opencl" and slow.seconds_assembled > 1e-3 * estimate_nnz(behind, sc.volume) / CACHED_RUNS
 
 
+def test_auto_keeps_a_camera_carried_between_planes_matrix_free(tmp_path):
+    """Through two occluders' planes (or one on a plenoptic camera) the light field goes plane
+    to plane, which the assembly builds cell by cell: matrix-free, whatever the rates say."""
+    from flame_tomography.backend.model.occluders import Occluder
+    sc = Scene.from_dict(scenes.scene(scenes.plenoptic(k=3), scenes.single_lens(yaw=30.0, k=3)))
+    plen, single = sc.cameras
+    cheap = dataclasses.replace(RATES, assembly_s_per_nnz={"single_lens": 1e-12, "plenoptic": 1e-12,
+                                                           "occluded": 1e-12})
+    slit = Occluder(distance=50.0, shape="slit", width=20.0)
+    one = dataclasses.replace(single, occluders=(slit,))
+    two = dataclasses.replace(single, occluders=(slit, Occluder(distance=-5.0, shape="disc", radius=0.2, invert=True)))
+    behind = dataclasses.replace(plen, occluders=(slit,))
+    assert choose(one, sc.volume, 200, cache=tmp_path, rates=cheap, host_bytes=64e9).backend == "assembled"
+    for cam in (two, behind):
+        ch = choose(cam, sc.volume, 200, cache=tmp_path, rates=cheap, host_bytes=64e9)
+        assert ch.backend == "opencl" and "plane" in ch.reason
+
+
 def _paying_off_in(runs: float, cam, grid, products=50):
     """Rates under which the camera's assembly costs ``runs`` times its matrix-free products
     (host products free)."""

@@ -73,6 +73,10 @@ CASES = {
     # a random binary mask 1 mm in front of the sensor (cells of 2 pixels)
     "coded_mask": dict(camera=dict(kind="coded_mask", coded_mask={"distance_to_detector": 1.0, "cells": [24, 24],
                                                                    "seed": 3}), K=16, spp=512),
+    # the slot, and a bluff body behind it on a second plane
+    "two_planes": dict(camera=dict(occluder=[{"distance": 260.0, "shape": "slit", "width": 3.0, "rotation": 20.0},
+                                             {"distance": 245.0, "shape": "disc", "radius": 1.5, "center": [0.5, 0.0],
+                                              "invert": True}]), K=16, spp=256),
 }
 
 
@@ -98,6 +102,10 @@ PLENOPTIC_CASES = {
     # a field stop 12 mm in front of the microlens array, off the axis and turned
     "stop_before_array": dict(occluder=[{"distance": -100.0, "shape": "rectangle", "size": [1.0, 0.7],
                                          "center": [0.2, -0.1], "rotation": 15.0}], K=32),
+    # both: the slot outside and the stop inside
+    "two_planes": dict(occluder=[{"distance": 780.0, "shape": "slit", "width": 4.0, "rotation": 20.0},
+                                 {"distance": -100.0, "shape": "rectangle", "size": [1.0, 0.7],
+                                  "center": [0.2, -0.1], "rotation": 15.0}], K=32),
 }
 
 
@@ -151,7 +159,18 @@ def _occluded_plenoptic_scene(distance, size):
     return Scene.from_dict(scene)
 
 
+def _two_plane_scene():
+    """A rotated single-lens camera behind a port's slot, with a speck of dust on a window 2 mm
+    in front of its sensor."""
+    scene = mc_study.single_lens_scene(pose="axial", shape=(8, 8, 8), voxel=1.2, pixels=24)
+    scene["camera"][0].update(look_at=[0.8, -0.5, 0.0], occluder=[
+        {"distance": 260.0, "shape": "slit", "width": 3.0, "rotation": 20.0},
+        {"distance": -31.0, "shape": "disc", "radius": 0.3, "invert": True}])
+    return Scene.from_dict(mc_study.with_model(scene, "pillbox", 4))
+
+
 OCCLUDED_SCENES = {"single_lens": lambda: (_occluded_scene(), "cam"),
+                   "single_lens_two_planes": lambda: (_two_plane_scene(), "cam"),
                    "plenoptic_in_front": lambda: (_occluded_plenoptic_scene(700.0, [6.0, 5.0]), "plen"),
                    "plenoptic_before_array": lambda: (_occluded_plenoptic_scene(-90.0, [1.5, 1.2]), "plen")}
 
@@ -242,8 +261,6 @@ def test_bad_occluders_are_one_line_errors(tmp_path):
                                                                       "radius": 1.0}])
     assert "inside the volume" in _error(tmp_path, occluder=[{"distance": 297.0, "shape": "disc", "radius": 1.0}])
     assert "needs size" in _error(tmp_path, occluder=[{"distance": 100.0, "shape": "rectangle"}])
-    assert "share one plane" in _error(tmp_path, occluder=[{"distance": 100.0, "shape": "disc", "radius": 1.0},
-                                                           {"distance": 90.0, "shape": "disc", "radius": 1.0}])
     assert "block every ray" in _error(tmp_path, occluder=[{"distance": 100.0, "shape": "disc", "radius": 0.01,
                                                             "center": [30.0, 0.0]}])
     assert "less than detector.distance" in _error(tmp_path, kind="coded_mask",

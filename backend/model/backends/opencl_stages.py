@@ -616,21 +616,21 @@ class DeviceLenslets(DeviceStage):
                        b.taps, g0, ng)
 
 
-class DevicePlaneToArray(DeviceStage):
-    """The light field on the occluders' plane → the microlens-array plane's (``plan.plane``):
-    ``plane_t`` (the plane's transmission, each cell's t-band) then ``plane_s`` (each cell's
-    s-band, times the array plane's normalization); the adjoint through the transposed bands
-    in the other order."""
+class DevicePlaneTransfer(DeviceStage):
+    """The light field on the ``index``-th occluders' plane → the next plane's
+    (``plan.planes[index]``): ``plane_t`` (the plane's transmission, each cell's t-band)
+    then ``plane_s`` (each cell's s-band, times the next plane's normalization); the adjoint
+    through the transposed bands in the other order."""
 
-    def __init__(self, dc: DeviceContext, plan: CameraPlan):
+    def __init__(self, dc: DeviceContext, plan: CameraPlan, index: int):
         super().__init__(dc)
-        p = plan.plane
-        assert p is not None, "a plan with an occluders' plane"
+        p = plan.planes[index]
         self.s, self.t = _stacked_bands([p.s], dc), _stacked_bands([p.t], dc)
         self.mask = dc.upload_table(np.asarray(p.mask, np.float32))
         self.norm = float(p.norm)
-        self.domain_shape = plan.light_field_shape              # (ks, kt, plane s, plane t)
-        self.range_shape = plan.array_light_field_shape         # (ks, kt, array s, array t)
+        self.domain_shape = plan.plane_light_field_shape(index)
+        last = index + 1 == len(plan.planes)
+        self.range_shape = plan.array_light_field_shape if last else plan.plane_light_field_shape(index + 1)
         nks, nkt, nps, _ = self.domain_shape
         self.work = dc.work_buffer((nks * nkt, nps, self.range_shape[3]))   # t done, s not
 
@@ -750,8 +750,8 @@ class DeviceStages(StageFactory):
             return [lens, lf]
         return [DeviceSlicesThroughLenslets(lf, lens, max(1, LIGHT_FIELD_FLOATS // (nkt * nas * nat)))]
 
-    def plane_to_array(self, plan: CameraPlan) -> DevicePlaneToArray:
-        return DevicePlaneToArray(self.dc, plan)
+    def plane_transfer(self, plan: CameraPlan, index: int) -> DevicePlaneTransfer:
+        return DevicePlaneTransfer(self.dc, plan, index)
 
     def image_layout(self, plan: CameraPlan) -> DeviceImageLayout:
         return DeviceImageLayout(self.dc, plan)

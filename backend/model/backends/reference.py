@@ -262,15 +262,16 @@ class Lenslets(LinearOperator):
         return A
 
 
-class PlaneToArray(LinearOperator):
-    """The light field on the occluders' plane → the microlens-array plane's (``plan.plane``):
-    the plane's transmission, then each cell's transport along t and s."""
+class PlaneTransferStage(LinearOperator):
+    """The light field on the ``index``-th occluders' plane → the next plane's
+    (``plan.planes[index]``): the plane's transmission, then each cell's transport along t
+    and s."""
 
-    def __init__(self, plan: CameraPlan):
-        assert plan.plane is not None, "a plan with an occluders' plane"
-        self.plane = plan.plane
-        self.domain_shape = plan.light_field_shape
-        self.range_shape = plan.array_light_field_shape
+    def __init__(self, plan: CameraPlan, index: int):
+        self.plane = plan.planes[index]
+        self.domain_shape = plan.plane_light_field_shape(index)
+        last = index + 1 == len(plan.planes)
+        self.range_shape = plan.array_light_field_shape if last else plan.plane_light_field_shape(index + 1)
 
     def _forward(self, f, out):
         p = self.plane
@@ -324,7 +325,7 @@ class ReferenceStages(StageFactory):
     slices_to_image = SlicesToImage
     slices_to_light_field = SlicesToLightField
     lenslets = Lenslets
-    plane_to_array = PlaneToArray
+    plane_transfer = PlaneTransferStage
     image_layout = ImageLayout
 
 

@@ -44,6 +44,15 @@ def rate_kind(camera: Camera) -> str:
     return "occluded" if getattr(camera, "plane_occluders", ()) else camera.kind
 
 
+def carried_between_planes(camera: Camera) -> bool:
+    """Whether the camera's model carries a light field from an occluders' plane to another
+    plane (``cameras.PlaneTransfer``): a plenoptic camera with occluders, or a single-lens
+    camera with occluders on more than one plane."""
+    from ...occluder_planes import occluder_distances
+    planes = occluder_distances(camera)
+    return len(planes) > (0 if isinstance(camera, PlenopticCamera) else 1)
+
+
 def device_key(device=None) -> str:
     """Names the hardware the rates belong to: the OpenCL device (platform, name, driver,
     compute units) and the host's processor count."""
@@ -252,6 +261,9 @@ def choose(camera, grid, products: int = 200, cache=None, device=None, rates: Ra
     if on_device and device_bytes is not None and held > 0.8 * device_bytes:
         return Choice(camera.name, "opencl", f"matrix-free: the matrix ({size}) needs about "
                       f"{gib(held)} of device memory, {gib(device_bytes)} there", nnz, t_asm, t_mf)
+    if stored_nnz is None and np.isfinite(t_mf) and carried_between_planes(camera):
+        return Choice(camera.name, "opencl", "matrix-free: its light is carried from one occluders' plane to the "
+                      "next, which the assembly builds cell by cell (slow, its size not estimated)", nnz, t_asm, t_mf)
     if stored_nnz is not None:
         how = "from the cache"
     elif runs > 1:

@@ -89,14 +89,14 @@ class _FootprintGeometry:
         else:
             self.target = self.detector
         # a single-lens camera's occluders: the slices land on their plane, which carries each
-        # pixel on to the detector through the rest of the camera (cameras._occluded_plan)
+        # pixel on to the detector through the rest of the camera (occluder_planes.occluded_plan)
         self.occluded = not self.plenoptic and bool(getattr(camera, "plane_occluders", ()))
         if self.occluded:
-            from ...cameras import _occluder_maps, occluder_plane_axes
+            from ...occluder_planes import occluder_distances, occluder_plane_axes, slice_maps
             axes = occluder_plane_axes(camera)
             self.target = tuple(Grid1D.covering(lo, hi, pitch) for (lo, hi), pitch, _ in axes)
             self.plane_params = [(float(p[0]), np.asarray(p[1], float), float(p[2])) for _, _, p in axes]
-            self.slice_maps = _occluder_maps(camera, float(camera.plane_occluders[0].distance))[2]
+            self.slice_maps = slice_maps(camera, occluder_distances(camera)[0])
 
     def slice_parameters(self, distance: float):
         """Per axis (α, offsets per cell, width) of the slice transport at ``distance``."""

@@ -569,9 +569,9 @@ class ImageLayoutMatrix(_Stage):
         return sp.csr_matrix((np.ones(order.size), (np.arange(order.size), order)), shape=(order.size,) * 2)
 
 
-class ThroughPlaneMatrix(_Stage):
-    """Camera-frame volume → detector through the occluders' plane and the microlens array
-    (``plan.plane``): per angular cell, the lenslets' block times the plane's times the
+class ThroughPlanesMatrix(_Stage):
+    """Camera-frame volume → detector through the occluders' planes (``plan.planes``) and
+    the lenslet stage: per angular cell, the lenslets' block times each plane's times the
     slices' (the float64 reference's sparse blocks, scipy's products), summed over the cells."""
 
     def __init__(self, plan: CameraPlan, weights=None):
@@ -579,17 +579,20 @@ class ThroughPlaneMatrix(_Stage):
         self.domain_shape, self.range_shape = plan.volume_shape, plan.detector_shape
 
     def with_weights(self, weights):
-        return ThroughPlaneMatrix(self.plan, weights)
+        return ThroughPlanesMatrix(self.plan, weights)
 
     def matrix(self, weights=None):
         from .. import reference
         sp = _sparse()
         light_field = reference.SlicesToLightField(self.plan, self.weights)
-        plane, lenses = reference.PlaneToArray(self.plan), reference.Lenslets(self.plan)
+        planes = [reference.PlaneTransferStage(self.plan, i) for i in range(len(self.plan.planes))]
+        lenses = reference.Lenslets(self.plan)
         per_lenslet = lenses.lenslet_matrices()
         M = sp.csr_matrix((int(np.prod(self.range_shape)), int(np.prod(self.domain_shape))))
-        for (a, b), first in light_field.cell_matrices().items():
-            M = M + lenses.cell_matrix(a, b, per_lenslet) @ (plane.cell_matrix(a, b) @ first)
+        for (a, b), block in light_field.cell_matrices().items():
+            for plane in planes:
+                block = plane.cell_matrix(a, b) @ block
+            M = M + lenses.cell_matrix(a, b, per_lenslet) @ block
         M = M.tocoo()
         row_map, col_map = self.maps or (None, None)
         rows = M.row if row_map is None else row_map[M.row]
@@ -608,8 +611,8 @@ class AssemblyStages(StageFactory):
     lenslets = LensletsMatrix
     image_layout = ImageLayoutMatrix
 
-    def through_plane(self, plan: CameraPlan) -> list:
-        return [ThroughPlaneMatrix(plan)]
+    def through_planes(self, plan: CameraPlan) -> list:
+        return [ThroughPlanesMatrix(plan)]
 
 
 STAGES = AssemblyStages()
