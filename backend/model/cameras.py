@@ -101,7 +101,7 @@ class Camera:
     #: principal-point offset a calibration finds (docs/model.md "Images"); plenoptic: the main
     #: lens's axis off the sensor's centre (the microlens array moves with the sensor)
     detector_offset: tuple[float, float] = (0.0, 0.0)
-    #: planes across the light path (``occluders.Occluder``), all at one distance
+    #: planes across the light path (``occluders.Occluder``); those at one distance share a plane
     occluders: tuple[Occluder, ...] = ()
 
     @property
@@ -197,9 +197,9 @@ class SingleLensCamera(Camera):
 
     Stages: slice transport to the detector (angular cells summed with the aperture
     weights), then the image layout.  With occluders (``occluders.Occluder``): slice
-    transport to the occluders' plane (one light field per angular cell), the plane's
-    transmission and transport to the detector, then the image layout
-    (``occluder_planes.occluded_plan``)."""
+    transport to the first occluders' plane (one light field per angular cell), each plane's
+    transmission and transport to the next plane and at last to the detector, then the image
+    layout (``occluder_planes.occluded_plan``)."""
     kind: ClassVar[str] = "single_lens"
     detector_distance: float
 
@@ -251,8 +251,8 @@ class PlenopticCamera(Camera):
     Stages: slice transport to the microlens-array plane (one light field per angular
     cell), the lenslet stage (array plane → detector), then the image layout.  With
     occluders (in front of the main lens or between it and the array): slice transport to
-    the occluders' plane, its transmission and transport to the array plane
-    (``PlaneTransfer``), then the lenslet stage."""
+    the first occluders' plane, each plane's transmission and transport to the next plane and
+    at last to the array plane (``PlaneTransfer``), then the lenslet stage."""
     kind: ClassVar[str] = "plenoptic"
     microlens_array: MicrolensArray
 
@@ -402,7 +402,7 @@ class CameraPlan:
     volume_grid: Grid3              # camera-frame volume grid (lens-axis coordinates)
     slice_thickness: float
     weights: np.ndarray             # (n_ks, n_kt) aperture weights
-    slices: list[SlicePlan]         # to the detector (single lens) or to the array plane
+    slices: list[SlicePlan]         # to the detector (single lens), the array plane or the first occluders' plane
     array_grids: tuple[Grid1D, Grid1D] | None = None
     array_norm: float = 1.0         # 1 / V of the plane the slices are carried to
     lenslets: list[LensletPlan] = field(default_factory=list)
@@ -433,11 +433,12 @@ class CameraPlan:
         nks, nkt = self.weights.shape
         return (nks, nkt) + self.image_plane_shape
 
-    def plane_light_field_shape(self, i: int) -> tuple[int, int, int, int]:
-        """(n_ks, n_kt, n_s, n_t) of the light field on the ``i``-th occluders' plane."""
+    def transfer_shapes(self, i: int) -> tuple[tuple[int, int, int, int], tuple[int, int, int, int]]:
+        """The light-field shapes (n_ks, n_kt, n_s, n_t) ``planes[i]`` carries from and to:
+        the ``i``-th occluders' plane's, and the next one's (the last: the lenslet stage's)."""
         nks, nkt = self.weights.shape
-        gs, gt = self.planes_grids[i]
-        return (nks, nkt, gs.n, gt.n)
+        shapes = [(nks, nkt, gs.n, gt.n) for gs, gt in self.planes_grids[i:i + 2]]
+        return shapes[0], (shapes[1] if i + 1 < len(self.planes) else self.array_light_field_shape)
 
     @property
     def array_light_field_shape(self) -> tuple[int, int, int, int]:

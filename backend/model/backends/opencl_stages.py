@@ -628,9 +628,7 @@ class DevicePlaneTransfer(DeviceStage):
         self.s, self.t = _stacked_bands([p.s], dc), _stacked_bands([p.t], dc)
         self.mask = dc.upload_table(np.asarray(p.mask, np.float32))
         self.norm = float(p.norm)
-        self.domain_shape = plan.plane_light_field_shape(index)
-        last = index + 1 == len(plan.planes)
-        self.range_shape = plan.array_light_field_shape if last else plan.plane_light_field_shape(index + 1)
+        self.domain_shape, self.range_shape = plan.transfer_shapes(index)
         nks, nkt, nps, _ = self.domain_shape
         self.work = dc.work_buffer((nks * nkt, nps, self.range_shape[3]))   # t done, s not
 

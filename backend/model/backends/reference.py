@@ -269,9 +269,7 @@ class PlaneTransferStage(LinearOperator):
 
     def __init__(self, plan: CameraPlan, index: int):
         self.plane = plan.planes[index]
-        self.domain_shape = plan.plane_light_field_shape(index)
-        last = index + 1 == len(plan.planes)
-        self.range_shape = plan.array_light_field_shape if last else plan.plane_light_field_shape(index + 1)
+        self.domain_shape, self.range_shape = plan.transfer_shapes(index)
 
     def _forward(self, f, out):
         p = self.plane
@@ -284,7 +282,7 @@ class PlaneTransferStage(LinearOperator):
         return _into(out, p.norm * p.mask * np.einsum("bij,abki->abkj", p.t.matrices(), T))
 
     def cell_matrix(self, a, b):
-        """CSR of cell (a, b): array-plane pixels × occluders'-plane pixels."""
+        """CSR of cell (a, b): the next plane's pixels × this plane's."""
         import scipy.sparse as sp
         p = self.plane
         K = sp.kron(_sparse(p.s.matrices()[a]), _sparse(p.t.matrices()[b]), format="csr")
