@@ -207,10 +207,30 @@ def _lenslet_cost(name: str, size: tuple, s: list, args: tuple) -> tuple[float, 
     return None
 
 
+def _plane_cost(name: str, size: tuple, s: list, args: tuple) -> tuple[float, float] | None:
+    """The occluders' plane transfers' (bytes, flops): each cell's band along one axis, every
+    input and output once, the plane's transmission once per launch."""
+    f4 = 4.0
+    if name == "plane_t":                          # (n_out, rows, cells)
+        nkt, rows, n_in, n_out, taps, mask_in, mask_out = s
+        cells = size[2]
+        taps_per_cell = _taps(args[4], 0, nkt * n_out) / max(nkt, 1)          # the band rows of one t-cell
+        return (f4 * (cells * rows * (n_in + n_out) + rows * max(n_in, n_out) + nkt * n_out * (taps + 2)),
+                cells * rows * (2.0 * taps_per_cell + (mask_in + mask_out) * n_out))
+    if name == "plane_s":                          # (cols, n_out, cells)
+        nkt, cols, n_in, n_out, taps = s[:5]
+        cells = size[2]
+        nks = max(cells // max(nkt, 1), 1)
+        taps_per_cell = _taps(args[4], 0, nks * n_out) / nks
+        return (f4 * (cells * cols * (n_in + n_out) + nks * n_out * (taps + 2)),
+                cells * cols * (2.0 * taps_per_cell + n_out))
+    return None
+
+
 def kernel_cost(name: str, size: tuple, args: tuple) -> tuple[float, float]:
     """(bytes, flops) one launch must move and do, from its scalar arguments (camera.cl)."""
     s = [a for a in args if isinstance(a, (int, float, np.integer, np.floating))]
-    for cost in (_resampling_cost, _slice_cost, _lenslet_cost):
+    for cost in (_resampling_cost, _slice_cost, _lenslet_cost, _plane_cost):
         found = cost(name, size, s, args)
         if found is not None:
             return found

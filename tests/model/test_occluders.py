@@ -80,20 +80,25 @@ CASES = {
 }
 
 
-@pytest.mark.parametrize("name", list(CASES))
-def test_model_matches_the_tracer_through_occluders(name):
-    case = CASES[name]
-    scene = _scene(**case["camera"])
+def _matches_the_tracer(name, scene, open_scene, camera, spp, K):
+    """The model's image of a blob volume through the occluders against the tracer's: NSD
+    below 1e-2, the same total light, and the occluders block a good part of it."""
     x = mc_study.blob_volume(scene["volume"]["shape"], seed=11)
-    y_mc, se = mc.render(scene, "cam", x, case["spp"], _MC_SEED)
-    y = mc_study.model_image(scene, "cam", x, "pillbox", case["K"])
+    y_mc, se = mc.render(scene, camera, x, spp, _MC_SEED)
+    y = mc_study.model_image(scene, camera, x, "pillbox", K)
     floor = mc.noise_floor(y_mc, se)
     assert floor < 2e-3, f"MC noise floor {floor:.1e} too high for the test to mean anything"
-    open_, _ = mc.render(_scene(), "cam", x, 64, _MC_SEED)
+    open_, _ = mc.render(open_scene, camera, x, 64, _MC_SEED)
     assert y_mc.sum() < 0.9 * open_.sum(), "the occluder should block a good part of the light"
     nsd = mc.nsd(y, y_mc)
     assert nsd < 1e-2, f"{name}: NSD {nsd:.2e} (MC floor {floor:.1e})"
     assert y.sum() / y_mc.sum() == pytest.approx(1.0, abs=1e-2)
+
+
+@pytest.mark.parametrize("name", list(CASES))
+def test_model_matches_the_tracer_through_occluders(name):
+    case = CASES[name]
+    _matches_the_tracer(name, _scene(**case["camera"]), _scene(), "cam", case["spp"], case["K"])
 
 
 PLENOPTIC_CASES = {
@@ -109,7 +114,7 @@ PLENOPTIC_CASES = {
 }
 
 
-def _plenoptic_scene(occluder=None):
+def _plenoptic_scene(occluder=None) -> dict:
     """The tracer study's axial plenoptic camera 828 mm from a 16³ volume of 0.6 mm voxels."""
     scene = mc_study.plenoptic_scene(shape=(16, 16, 16), voxel=0.6, pixels=96)
     if occluder:
@@ -120,17 +125,7 @@ def _plenoptic_scene(occluder=None):
 @pytest.mark.parametrize("name", list(PLENOPTIC_CASES))
 def test_plenoptic_model_matches_the_tracer_through_occluders(name):
     case = PLENOPTIC_CASES[name]
-    scene = _plenoptic_scene(case["occluder"])
-    x = mc_study.blob_volume(scene["volume"]["shape"], seed=11)
-    y_mc, se = mc.render(scene, "plen", x, 256, _MC_SEED)
-    y = mc_study.model_image(scene, "plen", x, "pillbox", case["K"])
-    floor = mc.noise_floor(y_mc, se)
-    assert floor < 2e-3, f"MC noise floor {floor:.1e} too high for the test to mean anything"
-    open_, _ = mc.render(_plenoptic_scene(), "plen", x, 64, _MC_SEED)
-    assert y_mc.sum() < 0.9 * open_.sum(), "the occluder should block a good part of the light"
-    nsd = mc.nsd(y, y_mc)
-    assert nsd < 1e-2, f"{name}: NSD {nsd:.2e} (MC floor {floor:.1e})"
-    assert y.sum() / y_mc.sum() == pytest.approx(1.0, abs=1e-2)
+    _matches_the_tracer(name, _plenoptic_scene(case["occluder"]), _plenoptic_scene(), "plen", 256, case["K"])
 
 
 def test_an_open_occluder_changes_nothing():
