@@ -146,9 +146,10 @@ def test_add_occluder_is_one_undo_step_and_the_images_show_its_shadow(quick):
     assert after[:, seen].sum() < 0.2 * before[:, seen].sum()
 
 
-def test_a_plenoptic_camera_takes_an_occluder_too(quick):
+def test_a_plenoptic_camera_takes_an_occluder_too(quick, tmp_path):
     """Add Occluder with the plenoptic camera selected: its plane goes into the scene file under
-    that camera, and the simulated image loses the light the moved opening hides."""
+    that camera, comes back after save and reopen, and the simulated image loses the light the
+    moved opening hides."""
     from flame_tomography.addon import results, sync
     bpy = __import__("bpy")
     scene = quick()
@@ -169,3 +170,11 @@ def test_a_plenoptic_camera_takes_an_occluder_too(quick):
     assert bpy.ops.flametomo.simulate() == {"FINISHED"}
     shadowed = float(results.image_to_array(plen.flametomo.camera.image).sum())
     assert 0.2 * open_sum < shadowed < 0.8 * open_sum
+    table = sync.occluder_dict(plane, plen, scene)
+    bpy.ops.wm.save_as_mainfile(filepath=str(tmp_path / "plenoptic.blend"))
+    bpy.ops.wm.read_homefile(use_empty=True, use_factory_startup=True)
+    bpy.ops.wm.open_mainfile(filepath=str(tmp_path / "plenoptic.blend"))
+    scene = bpy.context.scene
+    plen = {sync.model_name(ob): ob for ob in sync.camera_objects(scene)}["plenoptic"]
+    (plane,) = _occluders(bpy)
+    assert plane.parent == plen and sync.occluder_dict(plane, plen, scene) == table
