@@ -61,7 +61,7 @@ def occluder_transmission(camera: Camera, rel: np.ndarray) -> np.ndarray:
     light into the main lens that passes the camera's occluders (docs/model.md "Occluders"):
     the mean transmission of its rays to ``LENS_SAMPLES`` points spread evenly over the
     aperture (a sunflower pattern); ones for a camera without occluders."""
-    occluders = getattr(camera, "plane_occluders", ())
+    occluders = camera.plane_occluders
     out = np.ones(len(rel))
     if not occluders:
         return out

@@ -49,7 +49,7 @@ def _camera_entries(camera) -> dict:
     for table in [*d.get("occluders", ()), *([d["coded_mask"]] if "coded_mask" in d else [])]:
         table.pop("folder", None)
         table.pop("image", None)
-    occluders = getattr(camera, "plane_occluders", ())
+    occluders = camera.plane_occluders
     if occluders:
         d["transmissions"] = [hashlib.sha256(np.ascontiguousarray(o.image if o.image is not None else
                                                                   read_transmission(o.file, o.folder)).tobytes())

@@ -41,7 +41,7 @@ def rate_kind(camera: Camera) -> str:
     """The rates a camera is priced with: its kind, or ``occluded`` for a single-lens camera
     with occluders, whose light goes through the occluders' plane in tiles (its matrix
     assembles several times slower per non-zero than an open camera's)."""
-    return "occluded" if getattr(camera, "plane_occluders", ()) else camera.kind
+    return "occluded" if camera.plane_occluders else camera.kind
 
 
 def carried_between_planes(camera: Camera) -> bool:

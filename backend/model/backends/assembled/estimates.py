@@ -90,7 +90,7 @@ class _FootprintGeometry:
             self.target = self.detector
         # a single-lens camera's occluders: the slices land on their plane, which carries each
         # pixel on to the detector through the rest of the camera (occluder_planes.occluded_plan)
-        self.occluded = not self.plenoptic and bool(getattr(camera, "plane_occluders", ()))
+        self.occluded = not self.plenoptic and bool(camera.plane_occluders)
         if self.occluded:
             from ...occluder_planes import occluder_distances, occluder_plane_axes, slice_maps
             axes = occluder_plane_axes(camera)
